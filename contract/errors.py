@@ -1,0 +1,22 @@
+"""Errors that are the user's to fix: each names where the problem is and what it is."""
+
+from __future__ import annotations
+
+
+class UserError(Exception):
+    """A mistake in the user's input (a file, a flag): printed as one line, exit code 2."""
+
+    exit_code = 2
+
+
+class ScenarioError(UserError):
+    """A scenario file (or an override of it) that does not validate.
+
+    ``str(err)`` is one line: ``<source>: <key>: <what is wrong>``.
+    """
+
+    def __init__(self, source: str, key: str, message: str) -> None:
+        self.source = source
+        self.key = key
+        self.message = message
+        super().__init__(f"{source}: {key}: {message}")

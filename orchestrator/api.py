@@ -1,0 +1,58 @@
+"""The Python API: ``simulate`` (in-process reference) and ``run`` (distributed), for notebooks.
+
+>>> from orchestrator import simulate
+>>> res = simulate("paper-example-1", overrides=["control.ca=false"])
+>>> res.metrics.min_pair, res.trajectory.p.shape
+([2, 3], (6001, 5, 2))
+
+The CLI (``formation simulate``, ``formation run``) is a thin layer over these functions.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from contract.scenario import Scenario, load_scenario
+from orchestrator.reference import simulate_reference
+from orchestrator.results import Metrics, Trajectory, compute_metrics
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass
+class RunResult:
+    """A finished run: its scenario, metrics, trajectory and how it went."""
+
+    scenario: Scenario
+    metrics: Metrics
+    trajectory: Trajectory
+    wall_s: float
+    mode: str = "simulate"
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """The metrics object of ``--json``: the metrics plus wall time and run information."""
+        out = self.metrics.as_dict()
+        out["wall_s"] = round(self.wall_s, 6)
+        out.update(self.info)
+        return out
+
+
+def simulate(
+    scenario: str | Path | Scenario | None = None,
+    overrides: Sequence[str] = (),
+    progress: Progress | None = None,
+    trajectory: str | Path | None = None,
+) -> RunResult:
+    """Run a scenario in this process (the reference every distributed run must equal)."""
+    sc = load_scenario(scenario, overrides)
+    start = time.perf_counter()
+    traj = simulate_reference(sc, progress=progress)
+    wall = time.perf_counter() - start
+    if trajectory is not None:
+        traj.save(trajectory)
+    return RunResult(scenario=sc, metrics=compute_metrics(traj, sc), trajectory=traj, wall_s=wall)

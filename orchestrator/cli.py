@@ -1,0 +1,113 @@
+"""``formation``: the command line. Each subcommand is a thin layer over a Python function.
+
+Exit codes: 0 ok; 2 bad input (scenario, flags, files); 3 join timeout; 4 a follower lost under
+``on_agent_loss = "abort"``; 5 messages lost in the recording; 130/143 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from contract.errors import UserError
+
+Command = Callable[[argparse.Namespace], int]
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a bad flag in one line with exit code 2 (its default code)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def add_scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "scenario",
+        nargs="?",
+        default=None,
+        help="a scenario file or the name of a shipped one (default: paper-example-1)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario key by its dotted path, e.g. control.ca=false, run.dt=0.005",
+    )
+    p.add_argument("--json", action="store_true", help="print the metrics as one JSON line last")
+    p.add_argument("--trajectory", metavar="FILE.npz", help="save the whole run as a .npz file")
+
+
+def print_summary(summary: dict[str, Any], title: str) -> None:
+    """A short human summary of a run's metrics."""
+    lines = [
+        title,
+        f"  ticks                {summary['ticks']}",
+        f"  min pair distance    {summary['min_pair_distance']:.4f} "
+        f"(followers {summary['min_pair'][0]}-{summary['min_pair'][1]} at tick {summary['min_pair_tick']})",
+        f"  collision ticks      {summary['collision_ticks']}",
+        f"  max link length      {summary['max_link_length']:.4f}",
+        f"  link cut ticks       {summary['link_cut_ticks']}",
+        f"  final pos error      {summary['final_pos_error']:.6f}  (sum_i ||e_pi||)",
+        f"  final vel error      {summary['final_vel_error']:.6f}  (sum_i ||e_vi||)",
+        f"  max control jump     {summary['max_control_jump']:.4f}",
+        f"  wall time            {summary['wall_s']:.3f} s",
+    ]
+    for key in ("ticks_per_s", "startup_s", "messages_dropped"):
+        if key in summary:
+            lines.append(f"  {key.replace('_', ' '):<20} {summary[key]}")
+    print("\n".join(lines))
+
+
+def emit(summary: dict[str, Any], title: str, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(summary, sort_keys=True))
+    else:
+        print_summary(summary, title)
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from contract.scenario import load_scenario
+    from orchestrator.api import simulate
+    from orchestrator.progress import ProgressDisplay
+
+    scenario = load_scenario(args.scenario, args.overrides)
+    with ProgressDisplay(f"simulate {scenario.name}", scenario.run.dt, enabled=None if not args.json else False) as progress:
+        result = simulate(scenario, progress=progress, trajectory=args.trajectory)
+    emit(result.summary(), f"formation simulate {scenario.name} (in-process reference)", args.json)
+    if args.trajectory:
+        print(f"trajectory: {args.trajectory}", file=sys.stderr)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="formation",
+        description="Time-varying formation tracking with CA and CP, one OS process per follower.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = sub.add_parser("simulate", help="run a scenario in one process (the reference)")
+    add_scenario_args(p)
+    p.set_defaults(func=cmd_simulate)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except UserError as exc:
+        print(f"formation: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,174 @@
+"""A run's trajectory (the ``.npz`` format every tool shares) and the metrics computed from it.
+
+Row k of every array holds the values at tick k (t = k dt); states exist at ticks 0..K, controls
+at ticks 0..K-1. Metrics look at ticks 0..K (PAPER-NOTES).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from contract.errors import UserError
+from contract.scenario import Scenario
+
+Array = NDArray[np.float64]
+
+TRAJECTORY_ARRAYS = ("t", "p", "v", "p0hat", "v0hat", "u", "p0", "v0")
+
+
+@dataclass
+class Trajectory:
+    """The whole run. Shapes: t (K+1,); p, v, p0hat, v0hat (K+1, N, m); u (K, N, m);
+    p0, v0 (K+1, m); u0 (K, m); edges (E, 2) 1-based; link_up (K+1, E) bool."""
+
+    t: Array
+    p: Array
+    v: Array
+    p0hat: Array
+    v0hat: Array
+    u: Array
+    p0: Array
+    v0: Array
+    u0: Array
+    edges: NDArray[np.int64]
+    link_up: NDArray[np.bool_]
+
+    @classmethod
+    def empty(cls, ticks: int, n: int, dim: int, edges: list[tuple[int, int]]) -> Trajectory:
+        return cls(
+            t=np.zeros(ticks + 1),
+            p=np.zeros((ticks + 1, n, dim)),
+            v=np.zeros((ticks + 1, n, dim)),
+            p0hat=np.zeros((ticks + 1, n, dim)),
+            v0hat=np.zeros((ticks + 1, n, dim)),
+            u=np.zeros((ticks, n, dim)),
+            p0=np.zeros((ticks + 1, dim)),
+            v0=np.zeros((ticks + 1, dim)),
+            u0=np.zeros((ticks, dim)),
+            edges=np.array(edges, dtype=np.int64).reshape(-1, 2),
+            link_up=np.zeros((ticks + 1, len(edges)), dtype=bool),
+        )
+
+    @property
+    def ticks(self) -> int:
+        return int(self.u.shape[0])
+
+    def save(self, path: str | Path) -> None:
+        """Write the ``.npz`` file (uncompressed, exact float64)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".part")
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **{k: getattr(self, k) for k in self.__dataclass_fields__})
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Trajectory:
+        try:
+            with np.load(path) as data:
+                missing = [k for k in TRAJECTORY_ARRAYS if k not in data]
+                if missing:
+                    raise UserError(f"{path}: not a trajectory file: missing {', '.join(missing)}")
+                arrays = {k: data[k] for k in cls.__dataclass_fields__ if k in data}
+        except (OSError, ValueError) as exc:
+            raise UserError(f"{path}: cannot read trajectory: {exc}") from None
+        ticks = arrays["u"].shape[0]
+        arrays.setdefault("u0", np.zeros((ticks, arrays["p0"].shape[1])))
+        arrays.setdefault("edges", np.zeros((0, 2), dtype=np.int64))
+        arrays.setdefault("link_up", np.zeros((ticks + 1, 0), dtype=bool))
+        return cls(**arrays)
+
+
+def pair_distances(p: Array) -> Array:
+    """(..., N, N) distances for positions (..., N, m), computed as ||p_j - p_i||."""
+    rel = p[..., np.newaxis, :, :] - p[..., :, np.newaxis, :]
+    return np.sqrt(np.sum(rel * rel, axis=-1))
+
+
+def offsets_at(scenario: Scenario, t: float) -> tuple[Array, Array]:
+    """tau_p and tau_v of every follower at t, shape (N, m) each."""
+    taus = [f.tau.at(t) for f in scenario.followers]
+    return np.array([x[0] for x in taus]), np.array([x[1] for x in taus])
+
+
+@dataclass
+class Metrics:
+    """The figures every run reports (``--json``). Follower ids are 1-based."""
+
+    ticks: int
+    min_pair_distance: float
+    min_pair: list[int]
+    min_pair_tick: int
+    collision_ticks: int
+    max_link_length: float
+    link_cut_ticks: int
+    final_pos_error: float
+    final_vel_error: float
+    max_control_jump: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        out = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "extra"}
+        out.update(self.extra)
+        return out
+
+
+def compute_metrics(traj: Trajectory, scenario: Scenario, chunk: int = 256) -> Metrics:
+    """Metrics over ticks 0..K of a trajectory, chunked so memory stays O(chunk N^2)."""
+    n = traj.p.shape[1]
+    law = scenario.law
+    edges = np.array(scenario.topology.edges, dtype=np.intp).reshape(-1, 2) - 1
+    iu, ju = np.triu_indices(n, k=1)
+    best = (math.inf, (0, 0), 0)
+    collision_ticks = 0
+    max_link = 0.0
+    cut = 0
+    for start in range(0, traj.p.shape[0], chunk):
+        block = traj.p[start : start + chunk]
+        dist = pair_distances(block)
+        if n > 1:
+            pairs = dist[:, iu, ju]
+            flat = int(np.argmin(pairs))
+            k, q = divmod(flat, pairs.shape[1])
+            if pairs[k, q] < best[0]:
+                best = (float(pairs[k, q]), (int(iu[q]) + 1, int(ju[q]) + 1), start + k)
+            collision_ticks += int(np.count_nonzero((pairs < 2.0 * law.r).any(axis=1)))
+        if len(edges):
+            links = dist[:, edges[:, 0], edges[:, 1]]
+            max_link = max(max_link, float(links.max()))
+            cut += int(np.count_nonzero(links >= law.R_out))
+    t_end = float(traj.t[-1])
+    tau_p, tau_v = offsets_at(scenario, t_end)
+    e_p = traj.p[-1] - traj.p0[-1] - tau_p
+    e_v = traj.v[-1] - traj.v0[-1] - tau_v
+    jump = 0.0
+    if traj.u.shape[0] > 1:
+        jump = float(np.max(np.abs(np.diff(traj.u, axis=0))))
+    return Metrics(
+        ticks=traj.ticks,
+        min_pair_distance=best[0] if n > 1 else math.inf,
+        min_pair=list(best[1]),
+        min_pair_tick=best[2],
+        collision_ticks=collision_ticks,
+        max_link_length=max_link,
+        link_cut_ticks=cut,
+        final_pos_error=float(np.sum(np.sqrt(np.sum(e_p * e_p, axis=-1)))),
+        final_vel_error=float(np.sum(np.sqrt(np.sum(e_v * e_v, axis=-1)))),
+        max_control_jump=jump,
+    )
+
+
+def tracking_errors(traj: Trajectory, scenario: Scenario) -> tuple[Array, Array]:
+    """Per tick and follower ||e_p|| and ||e_v|| (K+1, N), the true errors of eq. (3)."""
+    taus = [offsets_at(scenario, float(t)) for t in traj.t]
+    tau_p = np.array([x[0] for x in taus])
+    tau_v = np.array([x[1] for x in taus])
+    e_p = traj.p - traj.p0[:, np.newaxis, :] - tau_p
+    e_v = traj.v - traj.v0[:, np.newaxis, :] - tau_v
+    return np.sqrt(np.sum(e_p * e_p, axis=-1)), np.sqrt(np.sum(e_v * e_v, axis=-1))
