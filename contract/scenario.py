@@ -448,7 +448,7 @@ def _vector(value: Any, dim: int, source: str, key: str) -> Vector:
         raise ScenarioError(
             source, key, f"expected a vector of {dim} numbers (dim = {dim}), got {len(value)}"
         )
-    return tuple(_number(x, source, f"{key}[{n}]") for n, x in enumerate(value))
+    return tuple(_number(x, source, f"{key}[{n}]") for n, x in enumerate(value, start=1))
 
 
 class _Validator:

@@ -1,5 +1,5 @@
 """The orchestrator: the ``formation`` CLI, the Python API and the in-process reference run."""
 
-from orchestrator.api import RunResult, simulate
+from orchestrator.api import RunResult, run, simulate
 
-__all__ = ["RunResult", "simulate"]
+__all__ = ["RunResult", "run", "simulate"]

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from contract.net import ZenohOptions
 from contract.scenario import Scenario, load_scenario
 from orchestrator.reference import simulate_reference
 from orchestrator.results import Metrics, Trajectory, compute_metrics
@@ -56,3 +57,47 @@ def simulate(
     if trajectory is not None:
         traj.save(trajectory)
     return RunResult(scenario=sc, metrics=compute_metrics(traj, sc), trajectory=traj, wall_s=wall)
+
+
+def run(
+    scenario: str | Path | Scenario | None = None,
+    overrides: Sequence[str] = (),
+    progress: Progress | None = None,
+    trajectory: str | Path | None = None,
+    zenoh: ZenohOptions | None = None,
+    join_timeout_s: float | None = None,
+    run_id: str | None = None,
+    on_started: Callable[[list[int], Any], None] | None = None,
+) -> RunResult:
+    """Run a scenario as separate OS processes over Zenoh (world, leader, one per follower).
+
+    Raises :class:`orchestrator.distributed.RunFailed` (with ``exit_code``) when the run does
+    not complete: 3 when a process does not join in time, 4 when a follower is lost.
+    """
+    from orchestrator.distributed import run_distributed
+
+    sc = load_scenario(scenario, overrides)
+    start = time.perf_counter()
+    outcome = run_distributed(
+        sc, zenoh=zenoh, progress=progress, run_id=run_id, join_timeout_s=join_timeout_s,
+        on_started=on_started,
+    )
+    wall = time.perf_counter() - start
+    if trajectory is not None:
+        outcome.trajectory.save(trajectory)
+    info = outcome.info
+    loop = info.get("loop_wall_s") or 0.0
+    summary_info = {
+        "ticks_per_s": round(sc.run.ticks / loop, 2) if loop else None,
+        "startup_s": info.get("startup_s"),
+        "messages_dropped": info.get("messages_dropped", 0),
+        "messages_dropped_by_cause": info.get("messages_dropped_by_cause", {}),
+    }
+    return RunResult(
+        scenario=sc,
+        metrics=compute_metrics(outcome.trajectory, sc),
+        trajectory=outcome.trajectory,
+        wall_s=wall,
+        mode="run",
+        info=summary_info,
+    )

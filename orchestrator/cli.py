@@ -85,6 +85,37 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from contract.net import options_from_args
+    from contract.scenario import load_scenario
+    from orchestrator.api import run
+    from orchestrator.distributed import RunFailed
+    from orchestrator.progress import ProgressDisplay
+
+    scenario = load_scenario(args.scenario, args.overrides)
+    zenoh = options_from_args(args)
+    with ProgressDisplay(f"run {scenario.name}", scenario.run.dt, enabled=None if not args.json else False) as progress:
+        try:
+            result = run(scenario, progress=progress, trajectory=args.trajectory, zenoh=zenoh,
+                         join_timeout_s=args.join_timeout)
+        except RunFailed as exc:
+            print(f"formation run: {exc}", file=sys.stderr)
+            return exc.exit_code
+    emit(result.summary(), f"formation run {scenario.name} ({scenario.n} follower processes over Zenoh)", args.json)
+    if args.trajectory:
+        print(f"trajectory: {args.trajectory}", file=sys.stderr)
+    return 0
+
+
+def _node_command(module: str) -> Command:
+    def command(args: argparse.Namespace) -> int:
+        import importlib
+
+        return int(importlib.import_module(module).main(args.rest))
+
+    return command
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="formation",
@@ -94,6 +125,24 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="run a scenario in one process (the reference)")
     add_scenario_args(p)
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("run", help="run a scenario as one OS process per follower over Zenoh")
+    add_scenario_args(p)
+    p.add_argument("--join-timeout", type=float, default=None, metavar="S",
+                   help="how long every process may take to join (default: run.join_timeout_s)")
+    from contract.net import add_zenoh_args
+
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_run)
+
+    for role, module, text in (
+        ("world", "world.process", "the world process (started by formation run)"),
+        ("leader", "leader.process", "the leader process (started by formation run)"),
+        ("agent", "agent.process", "one follower process: formation agent --id I --run RUN ..."),
+    ):
+        p = sub.add_parser(role, help=text, add_help=False)
+        p.add_argument("rest", nargs=argparse.REMAINDER)
+        p.set_defaults(func=_node_command(module))
     return parser
 
 

@@ -1,0 +1,94 @@
+"""One follower's node logic, free of I/O: ``AgentCore.step(inbox) -> FollowerOutput``.
+
+The follower process feeds it the inbox messages it receives from Zenoh; the in-process
+reference feeds it the very same Inbox values directly. Both therefore run identical code.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.law import FollowerInputs, FollowerOutput, follower_step
+from contract.messages import Inbox
+from contract.scenario import Scenario
+
+
+class AgentCore:
+    """Follower ``fid`` (1-based): its estimator state and the law, one tick at a time."""
+
+    def __init__(self, scenario: Scenario, fid: int, start_tick: int = 0) -> None:
+        if not 1 <= fid <= scenario.n:
+            raise ValueError(f"follower id {fid} is not in 1..{scenario.n}")
+        self.scenario = scenario
+        self.law = scenario.law
+        self.fid = fid
+        self.dim = scenario.dim
+        self.tick = start_tick
+        # A (re)started follower has a fresh estimator: p0hat = v0hat = 0 (PAPER-NOTES).
+        self.p0hat = np.zeros(self.dim)
+        self.v0hat = np.zeros(self.dim)
+        self._offsets = [f.tau for f in scenario.followers]
+        self._constant = all(o.is_constant for o in self._offsets)
+        self._tau_cache = [o.at(0.0) for o in self._offsets]
+        self._empty = np.zeros((0, self.dim))
+
+    def _taus(self, t: float) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        if self._constant:
+            return self._tau_cache
+        return [o.at(t) for o in self._offsets]
+
+    def inputs(self, inbox: Inbox) -> FollowerInputs:
+        """FollowerInputs for tick ``inbox.k`` from an inbox and this follower's own state."""
+        m = self.dim
+        t = inbox.k * self.law.dt
+        taus = self._taus(t)
+        tau_p, tau_v, dtau_v = taus[self.fid - 1]
+        rows = inbox.nbrs
+        if rows.shape[0]:
+            ids = tuple(int(j) for j in rows[:, 0])
+            nbr_tau_p = np.array([taus[j - 1][0] for j in ids])
+            nbr_tau_v = np.array([taus[j - 1][1] for j in ids])
+            nbr_p = rows[:, 1 : 1 + m]
+            nbr_v = rows[:, 1 + m : 1 + 2 * m]
+            nbr_p0hat = rows[:, 1 + 2 * m : 1 + 3 * m]
+            nbr_v0hat = rows[:, 1 + 3 * m : 1 + 4 * m]
+        else:
+            ids = ()
+            nbr_p = nbr_v = nbr_p0hat = nbr_v0hat = nbr_tau_p = nbr_tau_v = self._empty
+        sensed = inbox.sensed
+        if sensed.shape[0]:
+            rel_p = sensed[:, 1 : 1 + m]
+            rel_v = sensed[:, 1 + m : 1 + 2 * m]
+        else:
+            rel_p = rel_v = self._empty
+        leader = inbox.leader
+        return FollowerInputs(
+            p=inbox.p,
+            v=inbox.v,
+            p0hat=self.p0hat,
+            v0hat=self.v0hat,
+            tau_p=tau_p,
+            tau_v=tau_v,
+            dtau_v=dtau_v,
+            nbr_ids=ids,
+            nbr_p=nbr_p,
+            nbr_v=nbr_v,
+            nbr_p0hat=nbr_p0hat,
+            nbr_v0hat=nbr_v0hat,
+            nbr_tau_p=nbr_tau_p,
+            nbr_tau_v=nbr_tau_v,
+            leader_p0=None if leader is None else leader[:m],
+            leader_v0=None if leader is None else leader[m:],
+            sensed_rel_p=rel_p,
+            sensed_rel_v=rel_v,
+        )
+
+    def step(self, inbox: Inbox) -> FollowerOutput:
+        """Compute tick ``inbox.k`` (which must be the next tick) and advance the estimator."""
+        if inbox.k != self.tick:
+            raise ValueError(f"follower {self.fid}: got tick {inbox.k}, expected {self.tick}")
+        out = follower_step(self.inputs(inbox), self.law)
+        self.p0hat = out.p0hat_next
+        self.v0hat = out.v0hat_next
+        self.tick += 1
+        return out

@@ -1,0 +1,153 @@
+"""``formation agent --id I``: one follower as its own OS process.
+
+config -> session -> subscribe (its inbox, the run's events, liveliness) -> token -> hello ->
+loop: one inbox for tick k in, one out for tick k back (u_i(k) and the tick k+1 estimates).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from agent.core import AgentCore
+from contract import messages
+from contract.errors import UserError
+from contract.keys import Keys
+from contract.net import (
+    Inbox,
+    declare_publisher,
+    declare_token,
+    die_with_parent,
+    open_session,
+    options_from_args,
+    track_liveliness,
+    wait_for_tokens,
+)
+from contract.runtime import (
+    DropCounter,
+    StopRequested,
+    add_node_args,
+    install_stop_signals,
+    node_main,
+    obtain_scenario,
+    run_keys,
+    watch_liveliness,
+)
+
+PROG = "formation agent"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description="One follower of a formation run.")
+    p.add_argument("--id", type=int, required=True, dest="fid", help="the follower id (1-based)")
+    p.add_argument("--idle-timeout", type=float, default=30.0, metavar="S",
+                   help="give up when the world sends nothing for this long (default 30 s)")
+    add_node_args(p)
+    return p
+
+
+class AgentNode:
+    """The follower's message handling around an AgentCore; no Zenoh inside (testable)."""
+
+    def __init__(self, core: AgentCore, publish: Any) -> None:
+        self.core = core
+        self.publish = publish
+        self.drops = DropCounter()
+        self.seq = 0
+        self.done = False
+
+    def hello(self) -> None:
+        c = self.core
+        self.publish(messages.encode_hello(c.tick, self._next(), c.fid, c.p0hat, c.v0hat, os.getpid()))
+
+    def _next(self) -> int:
+        self.seq += 1
+        return self.seq - 1
+
+    def on_inbox(self, payload: bytes) -> None:
+        try:
+            inbox = messages.decode_inbox(payload, self.core.dim)
+        except messages.MessageError as exc:
+            self.drops.drop(exc.cause)
+            return
+        if inbox.k != self.core.tick:
+            self.drops.drop("tick")
+            return
+        c = self.core
+        out = c.step(inbox)
+        self.publish(messages.encode_out(inbox.k, self._next(), c.fid, out.u, out.p0hat_next, out.v0hat_next))
+
+    def on_event(self, payload: bytes) -> None:
+        try:
+            event = messages.decode_event(payload)
+        except messages.MessageError as exc:
+            self.drops.drop(exc.cause)
+            return
+        if event["event"] == "end":
+            self.done = True
+
+
+def body(args: argparse.Namespace) -> int:
+    if args.die_with_parent:
+        die_with_parent()
+    keys: Keys = run_keys(args)
+    opts = options_from_args(args)
+    inbox = Inbox()
+    install_stop_signals(inbox)
+    present: set[str] = set()
+    with open_session(opts) as session:
+        live = watch_liveliness(session, keys, inbox)
+        scenario = obtain_scenario(session, keys, args, inbox, present, opts.endpoints())
+        if not 1 <= args.fid <= scenario.n:
+            raise UserError(f"--id {args.fid}: the scenario has followers 1..{scenario.n}")
+        fid = args.fid
+        subs = [
+            session.declare_subscriber(keys.world_to(fid), inbox.callback("inbox")),
+            session.declare_subscriber(keys.events, inbox.callback("event")),
+        ]
+        pub = declare_publisher(session, keys.agent_out(fid))
+        bye_pub = declare_publisher(session, keys.bye("agent", fid))
+        token = declare_token(session, keys.alive("agent", fid))
+        wait_for_tokens(inbox, present, [keys.alive("world")], args.join_timeout,
+                        f"agent {fid}: waiting for the world", opts.endpoints(),
+                        on_other=lambda item: None)
+        node = AgentNode(AgentCore(scenario, fid), pub.put)
+        node.hello()
+        code = loop(node, inbox, keys, present, args.idle_timeout)
+        bye_pub.put(messages.encode_bye(node.core.tick, node._next(), fid,
+                                        {"dropped": node.drops.as_dict(), "sent": node.seq}))
+        del token, subs, live
+    return code
+
+
+def loop(node: AgentNode, inbox: Inbox, keys: Keys, present: set[str], idle_timeout: float) -> int:
+    fid = node.core.fid
+    watched = [k for k in (keys.alive("world"), keys.alive("orchestrator")) if k in present]
+    while not node.done:
+        item = inbox.get(idle_timeout)
+        if item is None:
+            print(f"{PROG} {fid}: waited {idle_timeout:g} s for tick {node.core.tick} from the world; "
+                  "giving up", flush=True, file=sys.stderr)
+            return 3
+        tag, _key, payload = item
+        if tag == "inbox":
+            node.on_inbox(payload)
+        elif tag == "event":
+            node.on_event(payload)
+        elif tag == "alive":
+            track_liveliness(item, present)
+            gone = [k.rsplit("/", 1)[-1] for k in watched if k not in present]
+            if gone:
+                print(f"{PROG} {fid}: the {gone[0]} left at tick {node.core.tick}; exiting",
+                      flush=True, file=sys.stderr)
+                return 1
+        elif tag == "stop":
+            raise StopRequested(int(payload))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return node_main(PROG, argv, build_parser, body)

@@ -1,0 +1,326 @@
+"""Every message type of a run: msgpack maps with a schema version, a type, a tick and a
+per-publisher sequence number. Encoders take plain values; decoders check everything and raise
+:class:`MessageError` (never anything else) so a receiver can drop and count a bad message.
+
+Common fields: ``ver`` (schema version), ``type``, ``k`` (the tick it belongs to), ``seq``
+(the publisher's message number, from 0), ``src`` (the sender: a follower id, or a role).
+
+Vectors are lists of m float64 (msgpack float 64: exact). A neighbour row in a follower's inbox
+is ``[j, p(m), v(m), p0hat(m), v0hat(m)]`` flattened; a sensed row is ``[j, p_j - p_i (m),
+v_j - v_i (m)]`` flattened.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+SCHEMA_VERSION = 1
+
+# Message types.
+INBOX = "inbox"  # world -> follower i: everything follower i receives for tick k
+OUT = "out"  # follower i -> world: u_i(k) and the estimates for tick k+1
+HELLO = "hello"  # follower i -> world: its estimates at the tick it (re)joins
+LEADER = "leader"  # leader -> world: p0, v0 at tick k and u0(k-1)
+CLOCK = "clock"  # world -> leader: tick k has started (the leader then sends tick k+1)
+PROGRESS = "progress"  # world -> orchestrator: a few times a second
+EVENT = "event"  # world / orchestrator -> all: join, loss, rejoin, end, fault
+BYE = "bye"  # any process -> world at the end: its counters
+
+_EMPTY = np.zeros((0, 0))
+
+
+class MessageError(Exception):
+    """A payload that is not a valid message of the expected type; ``cause`` is a short tag."""
+
+    def __init__(self, cause: str, detail: str) -> None:
+        self.cause = cause
+        super().__init__(f"{cause}: {detail}")
+
+
+def pack(obj: dict[str, Any]) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def unpack(payload: bytes, expected_type: str | tuple[str, ...]) -> dict[str, Any]:
+    """Decode and check the envelope (version, type, tick, seq)."""
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception as exc:  # msgpack raises several types for garbage
+        raise MessageError("undecodable", f"not msgpack ({type(exc).__name__})") from None
+    if not isinstance(obj, dict):
+        raise MessageError("malformed", f"expected a map, got {type(obj).__name__}")
+    if obj.get("ver") != SCHEMA_VERSION:
+        raise MessageError("version", f"schema version {obj.get('ver')!r}, expected {SCHEMA_VERSION}")
+    kinds = (expected_type,) if isinstance(expected_type, str) else expected_type
+    if obj.get("type") not in kinds:
+        raise MessageError("malformed", f"type {obj.get('type')!r}, expected {'/'.join(kinds)}")
+    for name in ("k", "seq"):
+        value = obj.get(name)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise MessageError("malformed", f"field {name!r} is not an integer")
+    return obj
+
+
+def vec(obj: dict[str, Any], name: str, dim: int) -> Array:
+    """A finite float64 vector of length dim from field ``name``."""
+    value = obj.get(name)
+    if not isinstance(value, list) or len(value) != dim:
+        raise MessageError("malformed", f"field {name!r} is not a vector of {dim} numbers")
+    try:
+        out = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise MessageError("malformed", f"field {name!r} holds non-numbers") from None
+    if not np.isfinite(out).all():
+        raise MessageError("malformed", f"field {name!r} is not finite")
+    return out
+
+
+def rows(obj: dict[str, Any], name: str, width: int) -> Array:
+    """A (n, width) float64 array from a list of equal-length numeric rows."""
+    value = obj.get(name)
+    if not isinstance(value, list):
+        raise MessageError("malformed", f"field {name!r} is not a list of rows")
+    if not value:
+        return np.zeros((0, width))
+    try:
+        out = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise MessageError("malformed", f"field {name!r} has ragged or non-numeric rows") from None
+    if out.ndim != 2 or out.shape[1] != width:
+        raise MessageError("malformed", f"field {name!r} rows are not of width {width}")
+    if not np.isfinite(out).all():
+        raise MessageError("malformed", f"field {name!r} is not finite")
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# world -> follower i
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Inbox:
+    """What follower i receives for tick k (see FollowerInputs for the meaning of each part).
+
+    ``nbrs`` rows: [j, p, v, p0hat, v0hat] of the neighbours whose data arrived over a live link,
+    sorted by j; ``sensed`` rows: [j, p_j - p_i, v_j - v_i] of the agents within r_bar, sorted by
+    j; ``leader``: [p0, v0] or None; ``delayed``: ids whose row is an older tick's data.
+    """
+
+    k: int
+    seq: int
+    p: Array
+    v: Array
+    nbrs: Array
+    sensed: Array
+    leader: Array | None
+    delayed: tuple[int, ...] = ()
+
+
+def encode_inbox(
+    k: int,
+    seq: int,
+    p: Array,
+    v: Array,
+    nbr_rows: list[list[float]],
+    sensed_rows: list[list[float]],
+    leader: list[float] | None,
+    delayed: tuple[int, ...] = (),
+) -> bytes:
+    msg: dict[str, Any] = {
+        "ver": SCHEMA_VERSION,
+        "type": INBOX,
+        "k": k,
+        "seq": seq,
+        "src": "world",
+        "p": p.tolist(),
+        "v": v.tolist(),
+        "nb": nbr_rows,
+        "ca": sensed_rows,
+        "ld": leader,
+    }
+    if delayed:
+        msg["dl"] = list(delayed)
+    return pack(msg)
+
+
+def decode_inbox(payload: bytes, dim: int) -> Inbox:
+    obj = unpack(payload, INBOX)
+    leader_raw = obj.get("ld")
+    leader = None
+    if leader_raw is not None:
+        leader = vec(obj, "ld", 2 * dim)
+    delayed = obj.get("dl", [])
+    if not isinstance(delayed, list) or not all(isinstance(x, int) for x in delayed):
+        raise MessageError("malformed", "field 'dl' is not a list of ids")
+    return Inbox(
+        k=obj["k"],
+        seq=obj["seq"],
+        p=vec(obj, "p", dim),
+        v=vec(obj, "v", dim),
+        nbrs=rows(obj, "nb", 1 + 4 * dim),
+        sensed=rows(obj, "ca", 1 + 2 * dim),
+        leader=leader,
+        delayed=tuple(delayed),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# follower i -> world
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Out:
+    """Follower i's answer for tick k: u_i(k) and p0hat_i, v0hat_i for tick k+1.
+
+    A HELLO has no ``u`` and carries the estimates for the tick the follower (re)joins at.
+    """
+
+    type: str
+    k: int
+    seq: int
+    src: int
+    u: Array | None
+    p0hat: Array
+    v0hat: Array
+
+
+def encode_out(k: int, seq: int, src: int, u: Array, p0hat: Array, v0hat: Array) -> bytes:
+    return pack(
+        {
+            "ver": SCHEMA_VERSION,
+            "type": OUT,
+            "k": k,
+            "seq": seq,
+            "src": src,
+            "u": u.tolist(),
+            "p0hat": p0hat.tolist(),
+            "v0hat": v0hat.tolist(),
+        }
+    )
+
+
+def encode_hello(k: int, seq: int, src: int, p0hat: Array, v0hat: Array, pid: int) -> bytes:
+    return pack(
+        {
+            "ver": SCHEMA_VERSION,
+            "type": HELLO,
+            "k": k,
+            "seq": seq,
+            "src": src,
+            "p0hat": p0hat.tolist(),
+            "v0hat": v0hat.tolist(),
+            "pid": pid,
+        }
+    )
+
+
+def decode_out(payload: bytes, dim: int) -> Out:
+    obj = unpack(payload, (OUT, HELLO))
+    src = obj.get("src")
+    if isinstance(src, bool) or not isinstance(src, int):
+        raise MessageError("malformed", "field 'src' is not a follower id")
+    u = vec(obj, "u", dim) if obj["type"] == OUT else None
+    return Out(
+        type=obj["type"],
+        k=obj["k"],
+        seq=obj["seq"],
+        src=src,
+        u=u,
+        p0hat=vec(obj, "p0hat", dim),
+        v0hat=vec(obj, "v0hat", dim),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# leader, clock, progress, events, bye
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class LeaderState:
+    """p0, v0 at tick k, and u0 applied over tick k-1 (None at the first tick sent)."""
+
+    k: int
+    seq: int
+    p0: Array
+    v0: Array
+    u0_prev: Array | None
+
+
+def encode_leader(k: int, seq: int, p0: Array, v0: Array, u0_prev: Array | None) -> bytes:
+    return pack(
+        {
+            "ver": SCHEMA_VERSION,
+            "type": LEADER,
+            "k": k,
+            "seq": seq,
+            "src": "leader",
+            "p0": p0.tolist(),
+            "v0": v0.tolist(),
+            "u0": None if u0_prev is None else u0_prev.tolist(),
+        }
+    )
+
+
+def decode_leader(payload: bytes, dim: int) -> LeaderState:
+    obj = unpack(payload, LEADER)
+    u0 = None if obj.get("u0") is None else vec(obj, "u0", dim)
+    return LeaderState(k=obj["k"], seq=obj["seq"], p0=vec(obj, "p0", dim), v0=vec(obj, "v0", dim), u0_prev=u0)
+
+
+def encode_clock(k: int, seq: int, t: float, end: bool = False) -> bytes:
+    return pack({"ver": SCHEMA_VERSION, "type": CLOCK, "k": k, "seq": seq, "src": "world", "t": t, "end": end})
+
+
+def decode_clock(payload: bytes) -> dict[str, Any]:
+    obj = unpack(payload, CLOCK)
+    if not isinstance(obj.get("end"), bool):
+        raise MessageError("malformed", "field 'end' is not a boolean")
+    t = obj.get("t")
+    if not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t):
+        raise MessageError("malformed", "field 't' is not a finite number")
+    return obj
+
+
+def encode_progress(k: int, seq: int, ticks: int, wall_s: float) -> bytes:
+    return pack(
+        {"ver": SCHEMA_VERSION, "type": PROGRESS, "k": k, "seq": seq, "src": "world", "ticks": ticks, "wall": wall_s}
+    )
+
+
+def decode_progress(payload: bytes) -> dict[str, Any]:
+    return unpack(payload, PROGRESS)
+
+
+def encode_event(k: int, seq: int, src: str, event: str, **fields: Any) -> bytes:
+    return pack(
+        {"ver": SCHEMA_VERSION, "type": EVENT, "k": k, "seq": seq, "src": src, "event": event, **fields}
+    )
+
+
+def decode_event(payload: bytes) -> dict[str, Any]:
+    obj = unpack(payload, EVENT)
+    if not isinstance(obj.get("event"), str):
+        raise MessageError("malformed", "field 'event' is not a string")
+    return obj
+
+
+def encode_bye(k: int, seq: int, src: str | int, counters: dict[str, Any]) -> bytes:
+    return pack({"ver": SCHEMA_VERSION, "type": BYE, "k": k, "seq": seq, "src": src, "counters": counters})
+
+
+def decode_bye(payload: bytes) -> dict[str, Any]:
+    obj = unpack(payload, BYE)
+    if not isinstance(obj.get("counters"), dict):
+        raise MessageError("malformed", "field 'counters' is not a map")
+    return obj

@@ -1,0 +1,283 @@
+"""The one shared place for Zenoh: flags, configuration, opening a session, joining a run.
+
+Every process adds the same flags (:func:`add_zenoh_args`) and opens its session with
+:func:`open_session`. Defaults follow ``ZENOH-NOTES.md``: peer mode, multicast scouting off,
+explicit endpoints, ``connect_scouted`` off so ``zenoh.open`` returns at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import socket
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from contract.errors import UserError
+
+ENCODING = "application/msgpack"
+
+
+class JoinTimeout(Exception):
+    """Some expected processes did not show up before the deadline (exit code 3)."""
+
+    exit_code = 3
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """How a process reaches the others. ``connect`` / ``listen`` are Zenoh endpoints."""
+
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+    multicast: bool = False
+    mode: str = "peer"
+    lease_ms: int | None = None
+    extra: tuple[tuple[str, str], ...] = field(default=())
+
+    def as_args(self) -> list[str]:
+        """The command-line flags that reproduce these options in a child process."""
+        out: list[str] = []
+        for ep in self.connect:
+            out += ["--connect", ep]
+        for ep in self.listen:
+            out += ["--listen", ep]
+        if self.config_file:
+            out += ["--zenoh-config", self.config_file]
+        if self.multicast:
+            out += ["--multicast"]
+        if self.mode != "peer":
+            out += ["--mode", self.mode]
+        if self.lease_ms is not None:
+            out += ["--lease-ms", str(self.lease_ms)]
+        for key, value in self.extra:
+            out += ["--zenoh-set", f"{key}={value}"]
+        return out
+
+    def endpoints(self) -> str:
+        eps = list(self.connect) or list(self.listen)
+        return ", ".join(eps) if eps else "(no endpoint)"
+
+
+def add_zenoh_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("zenoh")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="a Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="a Zenoh endpoint to listen on (repeatable)")
+    g.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file; flags apply on top")
+    g.add_argument("--multicast", action="store_true", help="turn multicast scouting on (off by default)")
+    g.add_argument("--mode", choices=("peer", "client", "router"), default="peer", help="Zenoh mode")
+    g.add_argument("--lease-ms", type=int, default=None, metavar="MS",
+                   help="Zenoh link lease (how fast a silent peer is declared gone)")
+    g.add_argument("--zenoh-set", action="append", default=[], metavar="KEY=JSON5",
+                   help="set any Zenoh config key, e.g. transport/auth/usrpwd/user='\"alice\"'")
+
+
+def options_from_args(args: argparse.Namespace) -> ZenohOptions:
+    extra = []
+    for item in args.zenoh_set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UserError(f"--zenoh-set {item!r}: expected KEY=JSON5VALUE")
+        extra.append((key, value))
+    if args.zenoh_config and not Path(args.zenoh_config).is_file():
+        raise UserError(f"--zenoh-config {args.zenoh_config}: no such file")
+    return ZenohOptions(
+        connect=tuple(args.connect),
+        listen=tuple(args.listen),
+        config_file=args.zenoh_config,
+        multicast=args.multicast,
+        mode=args.mode,
+        lease_ms=args.lease_ms,
+        extra=tuple(extra),
+    )
+
+
+def build_config(opts: ZenohOptions) -> Any:
+    """A zenoh.Config from the options (a config file first, then the flags on top)."""
+    import zenoh
+
+    if opts.config_file:
+        try:
+            conf = zenoh.Config.from_file(opts.config_file)
+        except Exception as exc:  # zenoh raises ZError with the parser's text
+            raise UserError(f"--zenoh-config {opts.config_file}: {exc}") from None
+    else:
+        conf = zenoh.Config()
+
+    def put(key: str, value: Any) -> None:
+        try:
+            conf.insert_json5(key, value if isinstance(value, str) else json.dumps(value))
+        except Exception as exc:
+            raise UserError(f"zenoh config {key} = {value}: {exc}") from None
+
+    put("mode", json.dumps(opts.mode))
+    if not opts.config_file or opts.multicast:
+        put("scouting/multicast/enabled", "true" if opts.multicast else "false")
+    if opts.connect:
+        put("connect/endpoints", list(opts.connect))
+    if opts.listen:
+        put("listen/endpoints", list(opts.listen))
+    if opts.mode == "peer":
+        put("open/return_conditions/connect_scouted", "false")
+    if opts.lease_ms is not None:
+        put("transport/link/tx/lease", str(int(opts.lease_ms)))
+    for key, value in opts.extra:
+        put(key, value)
+    return conf
+
+
+def open_session(opts: ZenohOptions) -> Any:
+    """Open a Zenoh session, turning Zenoh's errors into one clear line naming the endpoint."""
+    import zenoh
+
+    try:
+        return zenoh.open(build_config(opts))
+    except UserError:
+        raise
+    except Exception as exc:
+        raise UserError(
+            f"cannot open a Zenoh session with endpoints {opts.endpoints()}: {exc} "
+            "(is the address right and the port free/reachable?)"
+        ) from None
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free a moment ago (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+class Inbox:
+    """One queue that every subscriber callback of a process feeds; the main loop waits on it.
+
+    Zenoh callbacks only push (key, payload bytes) and return: no decoding and never a close or
+    undeclare inside a callback (ZENOH-NOTES pitfall 4). ``get`` always has a deadline.
+    """
+
+    def __init__(self) -> None:
+        self._q: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
+
+    def callback(self, tag: str) -> Callable[[Any], None]:
+        q = self._q
+
+        def on_sample(sample: Any) -> None:
+            q.put((tag, str(sample.key_expr), sample.payload.to_bytes()))
+
+        return on_sample
+
+    def liveliness_callback(self, tag: str) -> Callable[[Any], None]:
+        q = self._q
+
+        def on_sample(sample: Any) -> None:
+            kind = "put" if str(sample.kind).upper().endswith("PUT") else "delete"
+            q.put((tag, str(sample.key_expr), kind.encode()))
+
+        return on_sample
+
+    def push(self, tag: str, key: str, payload: bytes) -> None:
+        """For the process itself (e.g. a signal handler asking the loop to stop)."""
+        self._q.put((tag, key, payload))
+
+    def get(self, timeout: float) -> tuple[str, str, bytes] | None:
+        try:
+            return self._q.get(timeout=max(timeout, 0.0))
+        except queue.Empty:
+            return None
+
+
+def wait_for_tokens(
+    inbox: Inbox,
+    present: set[str],
+    expected: Iterable[str],
+    deadline_s: float,
+    what: str,
+    endpoints: str,
+    on_other: Callable[[tuple[str, str, bytes]], None] | None = None,
+) -> None:
+    """Wait until every expected liveliness key is in ``present`` (kept up to date from the
+    inbox's 'alive' items), or raise :class:`JoinTimeout` naming the missing ones."""
+    expected = set(expected)
+    end = time.monotonic() + deadline_s
+    while not expected <= present:
+        item = inbox.get(end - time.monotonic())
+        if item is None:
+            missing = sorted(expected - present)
+            raise JoinTimeout(
+                f"{what}: not joined after {deadline_s:g} s: {', '.join(_short(k) for k in missing)} "
+                f"(endpoints tried: {endpoints})"
+            )
+        track_liveliness(item, present, on_other)
+
+
+def track_liveliness(
+    item: tuple[str, str, bytes],
+    present: set[str],
+    on_other: Callable[[tuple[str, str, bytes]], None] | None = None,
+) -> None:
+    tag, key, payload = item
+    if tag == "alive":
+        if payload == b"put":
+            present.add(key)
+        else:
+            present.discard(key)
+    elif on_other is not None:
+        on_other(item)
+
+
+def _short(key: str) -> str:
+    """``agent/3`` from ``formation/<run>/alive/agent/3``."""
+    marker = "/alive/"
+    return key.split(marker, 1)[1] if marker in key else key
+
+
+def die_with_parent() -> None:
+    """Ask Linux to send this process SIGTERM when its parent dies (prctl PR_SET_PDEATHSIG).
+
+    A local child of ``formation run`` so never outlives the orchestrator, even a SIGKILLed one.
+    Elsewhere (not Linux, or started by hand) this does nothing; the liveliness watch still works.
+    """
+    import ctypes
+    import signal
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except OSError:
+        pass
+
+
+def declare_token(session: Any, key: str) -> Any:
+    return session.liveliness().declare_token(key)
+
+
+def subscribe_liveliness(session: Any, key_expr: str, inbox: Inbox) -> Any:
+    return session.liveliness().declare_subscriber(
+        key_expr, inbox.liveliness_callback("alive"), history=True
+    )
+
+
+def declare_publisher(session: Any, key: str) -> Any:
+    import zenoh
+
+    return session.declare_publisher(
+        key, congestion_control=zenoh.CongestionControl.BLOCK, encoding=ENCODING
+    )
+
+
+def listen_endpoint(port: int, host: str = "127.0.0.1") -> str:
+    return f"tcp/{host}:{port}"
+
+
+def describe(opts: Sequence[str]) -> str:
+    return ", ".join(opts)

@@ -1,0 +1,150 @@
+"""What every process of a run shares: its flags, getting the scenario, stopping on signals,
+and counting dropped messages."""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from contract import messages
+from contract.errors import UserError
+from contract.keys import Keys, check_run_id
+from contract.net import (
+    Inbox,
+    JoinTimeout,
+    add_zenoh_args,
+    subscribe_liveliness,
+    track_liveliness,
+)
+from contract.scenario import Scenario, load_scenario, scenario_from_dict
+
+
+def add_node_args(p: argparse.ArgumentParser) -> None:
+    """Flags of every run process (world, leader, agent)."""
+    p.add_argument("--run", required=True, metavar="RUN_ID", help="the run id (the key prefix)")
+    p.add_argument(
+        "--scenario",
+        metavar="SCENARIO",
+        help="read the scenario from this file or shipped name instead of asking the orchestrator",
+    )
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="with --scenario: override a scenario key")
+    p.add_argument("--join-timeout", type=float, default=10.0, metavar="S",
+                   help="how long to wait for the others to join (default 10 s)")
+    p.add_argument("--die-with-parent", action="store_true", help=argparse.SUPPRESS)
+    add_zenoh_args(p)
+
+
+def run_keys(args: argparse.Namespace) -> Keys:
+    return Keys(check_run_id(args.run))
+
+
+SCENARIO_KEY = "scenario"
+
+
+def scenario_key(keys: Keys) -> str:
+    return f"{keys.prefix}/{SCENARIO_KEY}"
+
+
+def encode_scenario(scenario: Scenario) -> bytes:
+    return messages.pack(
+        {"ver": messages.SCHEMA_VERSION, "type": "scenario", "k": 0, "seq": 0, "src": "orchestrator",
+         "source": scenario.source, "raw": dict(scenario.raw)}
+    )
+
+
+def obtain_scenario(
+    session: Any, keys: Keys, args: argparse.Namespace, inbox: Inbox, present: set[str], endpoints: str
+) -> Scenario:
+    """The scenario: from --scenario, or asked of the orchestrator once its token is seen.
+
+    The orchestrator declares its scenario queryable before its liveliness token, so once the
+    token is visible one query is enough (the same ordering as the join handshake).
+    """
+    if args.scenario:
+        return load_scenario(args.scenario, args.overrides)
+    orchestrator = keys.alive("orchestrator")
+    end = time.monotonic() + args.join_timeout
+    while orchestrator not in present:
+        item = inbox.get(end - time.monotonic())
+        if item is None:
+            raise JoinTimeout(
+                f"no orchestrator of run {keys.run_id!r} seen after {args.join_timeout:g} s "
+                f"(endpoints tried: {endpoints}); start it with 'formation run', or pass --scenario"
+            )
+        track_liveliness(item, present)
+    remaining = max(end - time.monotonic(), 1.0)
+    for reply in session.get(scenario_key(keys), timeout=remaining):
+        try:
+            payload = reply.ok.payload.to_bytes()
+            obj = messages.unpack(payload, "scenario")
+            return scenario_from_dict(obj["raw"], source=str(obj.get("source", "<orchestrator>")))
+        except (messages.MessageError, AttributeError, KeyError) as exc:
+            raise UserError(f"run {keys.run_id}: bad scenario reply from the orchestrator: {exc}") from None
+    raise JoinTimeout(f"run {keys.run_id}: the orchestrator did not answer the scenario query")
+
+
+def watch_liveliness(session: Any, keys: Keys, inbox: Inbox) -> Any:
+    return subscribe_liveliness(session, keys.alive_all, inbox)
+
+
+class StopRequested(Exception):
+    """SIGTERM or SIGINT reached a process; ``code`` is 143 or 130."""
+
+    def __init__(self, code: int) -> None:
+        self.code = code
+        super().__init__(f"stopped by signal (exit {code})")
+
+
+def install_stop_signals(inbox: Inbox) -> None:
+    """SIGTERM / SIGINT put a 'stop' item in the inbox: the loop ends and the session closes."""
+
+    def handler(signum: int, frame: Any) -> None:
+        inbox.push("stop", "", str(128 + signum).encode())
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+class DropCounter:
+    """Messages dropped, by cause (undecodable, version, malformed, tick, sender, duplicate...)."""
+
+    def __init__(self) -> None:
+        self.by_cause: collections.Counter[str] = collections.Counter()
+
+    def drop(self, cause: str) -> None:
+        self.by_cause[cause] += 1
+
+    @property
+    def total(self) -> int:
+        return sum(self.by_cause.values())
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(sorted(self.by_cause.items()))
+
+
+def fail(prog: str, message: str, code: int) -> int:
+    """Print one line on stderr and return the exit code."""
+    print(f"{prog}: {message}", file=sys.stderr, flush=True)
+    return code
+
+
+def node_main(prog: str, argv: Sequence[str] | None, build: Any, body: Any) -> int:
+    """Parse flags, run ``body(args)``, and turn every expected failure into one line + exit code."""
+    parser = build()
+    args = parser.parse_args(argv)
+    try:
+        return int(body(args))
+    except UserError as exc:
+        return fail(prog, f"error: {exc}", exc.exit_code)
+    except JoinTimeout as exc:
+        return fail(prog, str(exc), JoinTimeout.exit_code)
+    except StopRequested as exc:
+        return exc.code
+    except KeyboardInterrupt:
+        return 130

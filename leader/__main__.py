@@ -1,0 +1,5 @@
+import sys
+
+from leader.process import main
+
+sys.exit(main())

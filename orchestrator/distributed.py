@@ -1,0 +1,237 @@
+"""``formation run``: the orchestrator of a distributed run.
+
+It opens the one listen endpoint, serves the scenario, starts the world, the leader and N
+followers as separate OS processes, waits for all of them to join, follows the run, collects
+the world's result and stops everything. See ``docs/architecture.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import tempfile
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from contract import messages
+from contract.keys import Keys
+from contract.net import (
+    Inbox,
+    JoinTimeout,
+    ZenohOptions,
+    declare_token,
+    free_tcp_port,
+    listen_endpoint,
+    open_session,
+    track_liveliness,
+)
+from contract.runtime import StopRequested, encode_scenario, scenario_key
+from contract.scenario import Scenario
+from orchestrator.launch import Child, Launcher
+from orchestrator.results import Trajectory
+
+Progress = Callable[[int, int], None]
+
+
+class RunFailed(Exception):
+    """The run did not complete; ``exit_code`` is what ``formation run`` exits with."""
+
+    def __init__(self, message: str, exit_code: int) -> None:
+        self.exit_code = exit_code
+        super().__init__(message)
+
+
+@dataclass
+class DistributedOutcome:
+    trajectory: Trajectory
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def make_run_id(name: str) -> str:
+    safe = "".join(ch if ch.isalnum() or ch in "-_." else "-" for ch in name)[:40]
+    return f"{safe}-{uuid.uuid4().hex[:8]}"
+
+
+def run_distributed(
+    scenario: Scenario,
+    zenoh: ZenohOptions | None = None,
+    progress: Progress | None = None,
+    run_id: str | None = None,
+    join_timeout_s: float | None = None,
+    work_dir: Path | None = None,
+    on_started: Callable[[list[int], Keys], None] | None = None,
+) -> DistributedOutcome:
+    """Run the scenario as separate processes over Zenoh and return the world's trajectory.
+
+    ``zenoh`` given with its own ``listen``/``connect`` endpoints is passed through (multi-host);
+    by default the orchestrator listens on a free port of 127.0.0.1 and every child connects to it.
+    ``on_started(pids, keys)`` is called once the children are started (tests use it).
+    """
+    zenoh = zenoh or ZenohOptions()
+    keys = Keys(run_id or make_run_id(scenario.name))
+    join_timeout = join_timeout_s if join_timeout_s is not None else scenario.run.join_timeout_s
+    listen = zenoh.listen or (() if zenoh.connect else (listen_endpoint(free_tcp_port()),))
+    own = ZenohOptions(
+        connect=zenoh.connect,
+        listen=listen,
+        config_file=zenoh.config_file,
+        multicast=zenoh.multicast,
+        mode=zenoh.mode,
+        lease_ms=zenoh.lease_ms,
+        extra=zenoh.extra,
+    )
+    child_zenoh = ZenohOptions(
+        connect=zenoh.connect or tuple(ep.replace("0.0.0.0", "127.0.0.1") for ep in listen),
+        config_file=zenoh.config_file,
+        multicast=zenoh.multicast,
+        mode=zenoh.mode,
+        lease_ms=zenoh.lease_ms,
+        extra=zenoh.extra,
+    )
+    tmp = Path(tempfile.mkdtemp(prefix=f"formation-{keys.run_id}-")) if work_dir is None else work_dir
+    inbox = Inbox()
+    previous = signal.signal(signal.SIGTERM, _raise_stop)
+    launcher = Launcher(tmp / "logs", on_exit=lambda c, code: inbox.push("exit", c.name, str(code).encode()))
+    ok = False
+    try:
+        with open_session(own) as session:
+            payload = encode_scenario(scenario)
+            queryable = session.declare_queryable(
+                scenario_key(keys), lambda query: query.reply(scenario_key(keys), payload)
+            )
+            live = session.liveliness().declare_subscriber(
+                keys.alive_all, inbox.liveliness_callback("alive"), history=True
+            )
+            prog_sub = session.declare_subscriber(f"{keys.prefix}/world/progress", inbox.callback("progress"))
+            token = declare_token(session, keys.alive("orchestrator"))
+            common = ["--run", keys.run_id, "--join-timeout", f"{join_timeout:g}", *child_zenoh.as_args()]
+            spawn_start = time.monotonic()
+            world = launcher.spawn("world", [*common, "--result", str(tmp / "result")])
+            launcher.spawn("leader", common)
+            for i in scenario.ids:
+                launcher.spawn("agent", [*common, "--id", str(i)], fid=i)
+            if on_started is not None:
+                on_started(launcher.pids(), keys)
+            follower = RunFollower(inbox, keys, scenario, launcher, world, progress, ", ".join(child_zenoh.connect))
+            follower.wait_joined(join_timeout)
+            follower.wait_world()
+            info = dict(follower.info)
+            info["startup_s"] = round(follower.tick0_at - spawn_start, 4) if follower.tick0_at else None
+            result_dir = tmp / "result"
+            info.update(json.loads((result_dir / "result.json").read_text()))
+            traj = Trajectory.load(result_dir / "result.npz")
+            follower.wait_others(3.0)
+            del token, prog_sub, live, queryable
+        ok = True
+        return DistributedOutcome(trajectory=traj, info=info)
+    finally:
+        launcher.stop_all()
+        signal.signal(signal.SIGTERM, previous)
+        if ok and work_dir is None:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _raise_stop(signum: int, frame: Any) -> None:
+    raise StopRequested(143)
+
+
+class RunFollower:
+    """Follows a run from the orchestrator's inbox: joins, progress, exits of children."""
+
+    def __init__(self, inbox: Inbox, keys: Keys, scenario: Scenario, launcher: Launcher, world: Child,
+                 progress: Progress | None, endpoints: str) -> None:
+        self.inbox = inbox
+        self.keys = keys
+        self.scenario = scenario
+        self.launcher = launcher
+        self.world = world
+        self.progress = progress
+        self.endpoints = endpoints
+        self.present: set[str] = set()
+        self.exited: dict[str, int] = {}
+        self.tick0_at: float | None = None
+        self.last_tick = -1
+        self.info: dict[str, Any] = {}
+
+    def expected(self) -> dict[str, str]:
+        out = {self.keys.alive("world"): "world", self.keys.alive("leader"): "leader"}
+        for i in self.scenario.ids:
+            out[self.keys.alive("agent", i)] = f"agent {i}"
+        return out
+
+    def handle(self, item: tuple[str, str, bytes]) -> None:
+        tag, key, payload = item
+        if tag == "alive":
+            track_liveliness(item, self.present)
+        elif tag == "exit":
+            self.exited[key] = int(payload)
+        elif tag == "progress":
+            try:
+                msg = messages.decode_progress(payload)
+            except messages.MessageError:
+                return
+            if self.tick0_at is None:
+                self.tick0_at = time.monotonic()
+            self.last_tick = msg["k"]
+            if self.progress is not None:
+                self.progress(msg["k"], msg["ticks"])
+
+    def _child_failed(self, during: str) -> None:
+        """A child exited with an error before the world finished: stop with its message."""
+        for name, code in self.exited.items():
+            if code != 0 and name != "world":
+                child = next(c for c in self.launcher.children if c.name == name)
+                detail = " | ".join(child.last_lines(3)) or "(no output)"
+                raise RunFailed(f"{name} exited with code {code} {during}: {detail}", 1)
+
+    def wait_joined(self, timeout_s: float) -> None:
+        expected = self.expected()
+        end = time.monotonic() + timeout_s
+        while not set(expected) <= self.present:
+            if "world" in self.exited:
+                self._world_failed()
+            self._child_failed("before joining")
+            item = self.inbox.get(end - time.monotonic())
+            if item is None:
+                missing = [name for key, name in expected.items() if key not in self.present]
+                raise RunFailed(
+                    f"not joined after {timeout_s:g} s: {', '.join(missing)} "
+                    f"(endpoints tried: {self.endpoints})",
+                    JoinTimeout.exit_code,
+                )
+            self.handle(item)
+
+    def wait_world(self) -> None:
+        """Until the world exits; a run that makes no progress for too long is stopped."""
+        silence = max(10.0, 5 * self.scenario.run.loss_deadline_s)
+        last_seen = (time.monotonic(), self.last_tick)
+        while "world" not in self.exited:
+            item = self.inbox.get(silence)
+            if item is None or (time.monotonic() - last_seen[0] > silence and self.last_tick == last_seen[1]):
+                raise RunFailed(f"the world made no progress for {silence:g} s (at tick {self.last_tick})", 1)
+            self.handle(item)
+            if self.last_tick != last_seen[1]:
+                last_seen = (time.monotonic(), self.last_tick)
+            self._child_failed("during the run")
+        if self.exited["world"] != 0:
+            self._world_failed()
+
+    def _world_failed(self) -> None:
+        code = self.exited["world"]
+        detail = " | ".join(self.world.last_lines(3)) or "(no output)"
+        raise RunFailed(f"the world exited with code {code}: {detail}", code if code in (3, 4) else 1)
+
+    def wait_others(self, timeout_s: float) -> None:
+        names = {c.name for c in self.launcher.children}
+        end = time.monotonic() + timeout_s
+        while not names <= set(self.exited):
+            item = self.inbox.get(end - time.monotonic())
+            if item is None:
+                return  # stop_all() ends whoever is left
+            self.handle(item)
+

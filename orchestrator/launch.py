@@ -1,0 +1,112 @@
+"""Starting and stopping the processes of a run: never fork after zenoh.open (subprocess only),
+every child in its own session (a Ctrl-C reaches only the orchestrator, which stops them), every
+child told to die with its parent, and nothing left behind.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+
+@dataclass
+class Child:
+    """One started process: its role ('world', 'leader', 'agent'), follower id, and log file."""
+
+    role: str
+    fid: int | None
+    popen: subprocess.Popen[bytes]
+    log_path: Path
+    log: IO[bytes] = field(repr=False)
+
+    @property
+    def name(self) -> str:
+        return self.role if self.fid is None else f"{self.role} {self.fid}"
+
+    def last_lines(self, n: int = 5) -> list[str]:
+        try:
+            lines = self.log_path.read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return []
+        return lines[-n:]
+
+
+class Launcher:
+    """Spawns ``python -m <role> ...`` children and reports each exit through ``on_exit``."""
+
+    def __init__(
+        self,
+        log_dir: Path,
+        on_exit: Callable[[Child, int], None],
+        python: str = sys.executable,
+    ) -> None:
+        self.log_dir = log_dir
+        self.on_exit = on_exit
+        self.python = python
+        self.children: list[Child] = []
+        log_dir.mkdir(parents=True, exist_ok=True)
+
+    def spawn(self, role: str, args: Sequence[str], fid: int | None = None) -> Child:
+        name = role if fid is None else f"{role}-{fid}"
+        log_path = self.log_dir / f"{name}.log"
+        log = open(log_path, "ab")
+        cmd = [self.python, "-m", role, *args, "--die-with-parent"]
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        popen = subprocess.Popen(
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            env=env,
+        )
+        child = Child(role=role, fid=fid, popen=popen, log_path=log_path, log=log)
+        self.children.append(child)
+        threading.Thread(target=self._wait, args=(child,), name=f"wait-{name}", daemon=True).start()
+        return child
+
+    def _wait(self, child: Child) -> None:
+        code = child.popen.wait()
+        self.on_exit(child, code)
+
+    def alive(self) -> list[Child]:
+        return [c for c in self.children if c.popen.poll() is None]
+
+    def stop_all(self, grace_s: float = 1.5) -> None:
+        """SIGTERM every live child, wait up to grace_s, SIGKILL the rest, and reap them all."""
+        for c in self.alive():
+            _signal(c, signal.SIGTERM)
+        end = time.monotonic() + grace_s
+        for c in self.children:
+            remaining = end - time.monotonic()
+            try:
+                c.popen.wait(timeout=max(remaining, 0.0))
+            except subprocess.TimeoutExpired:
+                pass
+        for c in self.alive():
+            _signal(c, signal.SIGKILL)
+        for c in self.children:
+            try:
+                c.popen.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:  # pragma: no cover - a process stuck in the kernel
+                print(f"formation: {c.name} (pid {c.popen.pid}) did not exit after SIGKILL", file=sys.stderr)
+            c.log.close()
+
+    def pids(self) -> list[int]:
+        return [c.popen.pid for c in self.children]
+
+
+def _signal(child: Child, sig: int) -> None:
+    try:
+        child.popen.send_signal(sig)
+    except ProcessLookupError:
+        pass
