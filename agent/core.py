@@ -16,7 +16,8 @@ from contract.scenario import Scenario
 class AgentCore:
     """Follower ``fid`` (1-based): its estimator state and the law, one tick at a time."""
 
-    def __init__(self, scenario: Scenario, fid: int, start_tick: int = 0) -> None:
+    def __init__(self, scenario: Scenario, fid: int, start_tick: int | None = 0) -> None:
+        """``start_tick`` None: a (re)joining follower takes the tick of its first inbox."""
         if not 1 <= fid <= scenario.n:
             raise ValueError(f"follower id {fid} is not in 1..{scenario.n}")
         self.scenario = scenario
@@ -46,8 +47,15 @@ class AgentCore:
         rows = inbox.nbrs
         if rows.shape[0]:
             ids = tuple(int(j) for j in rows[:, 0])
-            nbr_tau_p = np.array([taus[j - 1][0] for j in ids])
-            nbr_tau_v = np.array([taus[j - 1][1] for j in ids])
+            if inbox.delayed:
+                # A delayed row is the sender's tick k-n data: its offsets are those of tick k-n.
+                lag = dict(inbox.delayed)
+                old = {n: self._taus((inbox.k - n) * self.law.dt) for n in set(lag.values())}
+                nbr_taus = [old[lag[j]][j - 1] if j in lag else taus[j - 1] for j in ids]
+            else:
+                nbr_taus = [taus[j - 1] for j in ids]
+            nbr_tau_p = np.array([x[0] for x in nbr_taus])
+            nbr_tau_v = np.array([x[1] for x in nbr_taus])
             nbr_p = rows[:, 1 : 1 + m]
             nbr_v = rows[:, 1 + m : 1 + 2 * m]
             nbr_p0hat = rows[:, 1 + 2 * m : 1 + 3 * m]
@@ -85,6 +93,8 @@ class AgentCore:
 
     def step(self, inbox: Inbox) -> FollowerOutput:
         """Compute tick ``inbox.k`` (which must be the next tick) and advance the estimator."""
+        if self.tick is None:
+            self.tick = inbox.k
         if inbox.k != self.tick:
             raise ValueError(f"follower {self.fid}: got tick {inbox.k}, expected {self.tick}")
         out = follower_step(self.inputs(inbox), self.law)

@@ -45,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--id", type=int, required=True, dest="fid", help="the follower id (1-based)")
     p.add_argument("--idle-timeout", type=float, default=30.0, metavar="S",
                    help="give up when the world sends nothing for this long (default 30 s)")
+    p.add_argument("--rejoin", action="store_true",
+                   help="join a run already under way (after a crash): fresh estimator, the world's tick")
     add_node_args(p)
     return p
 
@@ -58,10 +60,12 @@ class AgentNode:
         self.drops = DropCounter()
         self.seq = 0
         self.done = False
+        self.lost_at: int | None = None
 
     def hello(self) -> None:
         c = self.core
-        self.publish(messages.encode_hello(c.tick, self._next(), c.fid, c.p0hat, c.v0hat, os.getpid()))
+        tick = -1 if c.tick is None else c.tick
+        self.publish(messages.encode_hello(tick, self._next(), c.fid, c.p0hat, c.v0hat, os.getpid()))
 
     def _next(self) -> int:
         self.seq += 1
@@ -73,7 +77,7 @@ class AgentNode:
         except messages.MessageError as exc:
             self.drops.drop(exc.cause)
             return
-        if inbox.k != self.core.tick:
+        if self.core.tick is not None and inbox.k != self.core.tick:
             self.drops.drop("tick")
             return
         c = self.core
@@ -86,8 +90,13 @@ class AgentNode:
         except messages.MessageError as exc:
             self.drops.drop(exc.cause)
             return
-        if event["event"] == "end":
+        if event["event"] in ("end", "abort"):
             self.done = True
+        elif event["event"] == "lost" and event.get("follower") == self.core.fid:
+            # The world gave up on us (we were frozen past the deadline): leave; a restart
+            # brings a fresh process.
+            self.done = True
+            self.lost_at = event["k"]
 
 
 def body(args: argparse.Namespace) -> int:
@@ -114,11 +123,15 @@ def body(args: argparse.Namespace) -> int:
         wait_for_tokens(inbox, present, [keys.alive("world")], args.join_timeout,
                         f"agent {fid}: waiting for the world", opts.endpoints(),
                         on_other=lambda item: None)
-        node = AgentNode(AgentCore(scenario, fid), pub.put)
+        node = AgentNode(AgentCore(scenario, fid, start_tick=None if args.rejoin else 0), pub.put)
         node.hello()
         code = loop(node, inbox, keys, present, args.idle_timeout)
-        bye_pub.put(messages.encode_bye(node.core.tick, node._next(), fid,
-                                        {"dropped": node.drops.as_dict(), "sent": node.seq}))
+        if node.lost_at is not None:
+            print(f"{PROG} {fid}: the world declared this follower lost at tick {node.lost_at}; exiting",
+                  file=sys.stderr, flush=True)
+        tick = -1 if node.core.tick is None else node.core.tick
+        bye_pub.put(messages.encode_bye(tick, node._next(), fid,
+                                        {"dropped": node.drops.as_dict(), "sent": node.seq + 1}))
         del token, subs, live
     return code
 

@@ -8,6 +8,8 @@ formation/<run>/agent/<i>/out               follower i                 world
 formation/<run>/leader/state                leader                     world
 formation/<run>/world/clock                 world                      leader, orchestrator
 formation/<run>/events                      world, orchestrator        orchestrator, recorder
+formation/<run>/faults/request              world                      orchestrator
+formation/<run>/faults/done                 orchestrator               world
 formation/<run>/bye/<role>[/<i>]            every process at its end   world
 formation/<run>/alive/<role>[/<i>]          liveliness tokens          world, orchestrator, all
 ==========================================  =========================  ===========================
@@ -75,6 +77,18 @@ class Keys:
     @property
     def events(self) -> str:
         return f"{self.prefix}/events"
+
+    @property
+    def fault_request(self) -> str:
+        return f"{self.prefix}/faults/request"
+
+    @property
+    def fault_done(self) -> str:
+        return f"{self.prefix}/faults/done"
+
+    @property
+    def world_progress(self) -> str:
+        return f"{self.prefix}/world/progress"
 
     def bye(self, role: str, i: int | None = None) -> str:
         return f"{self.prefix}/bye/{role}" + (f"/{i}" if i is not None else "")

@@ -33,6 +33,8 @@ CLOCK = "clock"  # world -> leader: tick k has started (the leader then sends ti
 PROGRESS = "progress"  # world -> orchestrator: a few times a second
 EVENT = "event"  # world / orchestrator -> all: join, loss, rejoin, end, fault
 BYE = "bye"  # any process -> world at the end: its counters
+FAULT = "fault"  # world -> orchestrator: execute a process fault (kill, freeze, restart) now
+FAULT_DONE = "fault_done"  # orchestrator -> world: done (or not, with why)
 
 _EMPTY = np.zeros((0, 0))
 
@@ -112,7 +114,8 @@ class Inbox:
 
     ``nbrs`` rows: [j, p, v, p0hat, v0hat] of the neighbours whose data arrived over a live link,
     sorted by j; ``sensed`` rows: [j, p_j - p_i, v_j - v_i] of the agents within r_bar, sorted by
-    j; ``leader``: [p0, v0] or None; ``delayed``: ids whose row is an older tick's data.
+    j; ``leader``: [p0, v0] or None; ``delayed``: (j, n) for each neighbour whose row is its
+    tick k-n data (a delayed link).
     """
 
     k: int
@@ -122,7 +125,7 @@ class Inbox:
     nbrs: Array
     sensed: Array
     leader: Array | None
-    delayed: tuple[int, ...] = ()
+    delayed: tuple[tuple[int, int], ...] = ()
 
 
 def encode_inbox(
@@ -133,7 +136,7 @@ def encode_inbox(
     nbr_rows: list[list[float]],
     sensed_rows: list[list[float]],
     leader: list[float] | None,
-    delayed: tuple[int, ...] = (),
+    delayed: tuple[tuple[int, int], ...] = (),
 ) -> bytes:
     msg: dict[str, Any] = {
         "ver": SCHEMA_VERSION,
@@ -148,7 +151,7 @@ def encode_inbox(
         "ld": leader,
     }
     if delayed:
-        msg["dl"] = list(delayed)
+        msg["dl"] = [list(pair) for pair in delayed]
     return pack(msg)
 
 
@@ -159,8 +162,11 @@ def decode_inbox(payload: bytes, dim: int) -> Inbox:
     if leader_raw is not None:
         leader = vec(obj, "ld", 2 * dim)
     delayed = obj.get("dl", [])
-    if not isinstance(delayed, list) or not all(isinstance(x, int) for x in delayed):
-        raise MessageError("malformed", "field 'dl' is not a list of ids")
+    if not isinstance(delayed, list) or not all(
+        isinstance(x, list) and len(x) == 2 and all(isinstance(y, int) and not isinstance(y, bool) for y in x)
+        for x in delayed
+    ):
+        raise MessageError("malformed", "field 'dl' is not a list of [id, ticks] pairs")
     return Inbox(
         k=obj["k"],
         seq=obj["seq"],
@@ -169,7 +175,7 @@ def decode_inbox(payload: bytes, dim: int) -> Inbox:
         nbrs=rows(obj, "nb", 1 + 4 * dim),
         sensed=rows(obj, "ca", 1 + 2 * dim),
         leader=leader,
-        delayed=tuple(delayed),
+        delayed=tuple((x[0], x[1]) for x in delayed),
     )
 
 
@@ -323,4 +329,25 @@ def decode_bye(payload: bytes) -> dict[str, Any]:
     obj = unpack(payload, BYE)
     if not isinstance(obj.get("counters"), dict):
         raise MessageError("malformed", "field 'counters' is not a map")
+    return obj
+
+
+def encode_fault(k: int, seq: int, action: str, role: str, follower: int | None, duration: float) -> bytes:
+    return pack({"ver": SCHEMA_VERSION, "type": FAULT, "k": k, "seq": seq, "src": "world", "action": action,
+                 "role": role, "follower": follower, "duration": duration})
+
+
+def encode_fault_done(k: int, seq: int, action: str, role: str, follower: int | None, ok: bool,
+                      detail: str = "") -> bytes:
+    return pack({"ver": SCHEMA_VERSION, "type": FAULT_DONE, "k": k, "seq": seq, "src": "orchestrator",
+                 "action": action, "role": role, "follower": follower, "ok": ok, "detail": detail})
+
+
+def decode_fault(payload: bytes, expected: str = FAULT) -> dict[str, Any]:
+    obj = unpack(payload, expected)
+    if obj.get("action") not in ("kill", "freeze", "restart") or obj.get("role") not in ("agent", "world", "leader"):
+        raise MessageError("malformed", "not a fault action")
+    follower = obj.get("follower")
+    if follower is not None and (isinstance(follower, bool) or not isinstance(follower, int)):
+        raise MessageError("malformed", "field 'follower' is not an id")
     return obj

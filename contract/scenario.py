@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from contract.errors import ScenarioError
+from contract.faults import Fault, parse_fault_flag, restarts_need_kills, validate_faults
 
 Vector = tuple[float, ...]
 
@@ -202,6 +203,7 @@ class Scenario:
     topology: Topology
     leader: LeaderSpec
     followers: tuple[FollowerSpec, ...]
+    faults: tuple[Fault, ...] = ()
     source: str = "<scenario>"
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
@@ -249,18 +251,21 @@ def resolve_scenario_path(name_or_path: str | Path | None) -> Path:
 
 
 def load_scenario(
-    name_or_path: str | Path | Scenario | None = None, overrides: Sequence[str] = ()
+    name_or_path: str | Path | Scenario | None = None,
+    overrides: Sequence[str] = (),
+    faults: Sequence[str] = (),
 ) -> Scenario:
     """Read, override and validate a scenario: a path, a shipped name, or a Scenario object.
 
     ``overrides`` are ``dotted.key=value`` strings (the CLI's ``--set``); values are TOML
-    literals (``false``, ``0.005``, ``[1, 2]``) or, failing that, bare strings.
+    literals (``false``, ``0.005``, ``[1, 2]``) or, failing that, bare strings. ``faults`` are
+    ``--fault`` strings, appended to the scenario's ``[[faults]]``.
     """
     if isinstance(name_or_path, Scenario):
-        if not overrides:
+        if not overrides and not faults:
             return name_or_path
         return scenario_from_dict(
-            name_or_path.raw, source=name_or_path.source, overrides=overrides
+            name_or_path.raw, source=name_or_path.source, overrides=overrides, faults=faults
         )
     path = resolve_scenario_path(name_or_path)
     source = str(path)
@@ -273,16 +278,29 @@ def load_scenario(
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(source, "(toml)", f"not valid TOML: {exc}") from None
     raw.setdefault("name", path.stem)
-    return scenario_from_dict(raw, source=source, overrides=overrides)
+    return scenario_from_dict(raw, source=source, overrides=overrides, faults=faults)
 
 
 def scenario_from_dict(
-    raw: Mapping[str, Any], source: str = "<scenario>", overrides: Sequence[str] = ()
+    raw: Mapping[str, Any],
+    source: str = "<scenario>",
+    overrides: Sequence[str] = (),
+    faults: Sequence[str] = (),
 ) -> Scenario:
     """Validate a scenario given as the dict a TOML file parses to."""
     data = copy.deepcopy(dict(raw))
     for item in overrides:
         apply_override(data, item, source)
+    if faults:
+        base = _Validator(source).scenario(copy.deepcopy(data))
+        listed = data.setdefault("faults", [])
+        if not isinstance(listed, list):
+            raise ScenarioError(source, "faults", "expected an array of [[faults]] tables")
+        for text in faults:
+            table = parse_fault_flag(text)
+            # Validate the flag on its own first, so its error names the flag.
+            validate_faults([dict(table)], base.n, base.topology.edges, f"--fault {text!r}", "")
+            listed.append(table)
     return _Validator(source).scenario(data)
 
 
@@ -314,7 +332,8 @@ def apply_override(data: dict[str, Any], item: str, source: str) -> None:
                 node[part] = {}
             node = node[part]
         else:
-            raise ScenarioError(source, f"--set {key}", f"{here} is a value, not a table")
+            owner = ".".join(parts[:depth])
+            raise ScenarioError(source, f"--set {key}", f"{owner} is a value, not a table")
     last = parts[-1]
     value = parse_override_value(value_text.strip())
     if isinstance(node, list):
@@ -323,7 +342,8 @@ def apply_override(data: dict[str, Any], item: str, source: str) -> None:
     elif isinstance(node, dict):
         node[last] = value
     else:
-        raise ScenarioError(source, f"--set {key}", "the parent is a value, not a table")
+        owner = ".".join(parts[:-1])
+        raise ScenarioError(source, f"--set {key}", f"{owner} is a value, not a table")
 
 
 def _list_index(node: list[Any], part: str, source: str, where: str) -> int:
@@ -470,9 +490,10 @@ class _Validator:
         followers = self.followers(top, dim)
         topology = self.topology(top.table("topology"), len(followers))
         leader = self.leader(top.table("leader"), dim)
-        # Sections later issues add are accepted and validated by their own modules.
-        for later in ("faults", "hosts"):
-            top.used.add(later)
+        faults = validate_faults(top.raw("faults", []), len(followers), topology.edges, self.source)
+        restarts_need_kills(faults, run.dt, self.source)
+        # The [hosts] section is read by the launcher (multi-host placement).
+        top.used.add("hosts")
         top.finish()
         return Scenario(
             name=name,
@@ -483,6 +504,7 @@ class _Validator:
             topology=topology,
             leader=leader,
             followers=followers,
+            faults=faults,
             source=self.source,
             raw=data,
         )

@@ -18,7 +18,7 @@ from typing import Any
 
 from contract.net import ZenohOptions
 from contract.scenario import Scenario, load_scenario
-from orchestrator.reference import simulate_reference
+from orchestrator.reference import run_reference
 from orchestrator.results import Metrics, Trajectory, compute_metrics
 
 Progress = Callable[[int, int], None]
@@ -34,11 +34,13 @@ class RunResult:
     wall_s: float
     mode: str = "simulate"
     info: dict[str, Any] = field(default_factory=dict)
+    aborted: str | None = None  # why the run ended early (a follower lost under "abort")
 
     def summary(self) -> dict[str, Any]:
         """The metrics object of ``--json``: the metrics plus wall time and run information."""
         out = self.metrics.as_dict()
         out["wall_s"] = round(self.wall_s, 6)
+        out["aborted"] = self.aborted
         out.update(self.info)
         return out
 
@@ -48,20 +50,29 @@ def simulate(
     overrides: Sequence[str] = (),
     progress: Progress | None = None,
     trajectory: str | Path | None = None,
+    faults: Sequence[str] = (),
 ) -> RunResult:
     """Run a scenario in this process (the reference every distributed run must equal)."""
-    sc = load_scenario(scenario, overrides)
+    sc = load_scenario(scenario, overrides, faults)
     start = time.perf_counter()
-    traj = simulate_reference(sc, progress=progress)
+    outcome = run_reference(sc, progress=progress)
     wall = time.perf_counter() - start
+    traj = outcome.trajectory
     if trajectory is not None:
         traj.save(trajectory)
-    return RunResult(scenario=sc, metrics=compute_metrics(traj, sc), trajectory=traj, wall_s=wall)
+    return RunResult(
+        scenario=sc,
+        metrics=compute_metrics(traj, sc, outcome.events),
+        trajectory=traj,
+        wall_s=wall,
+        aborted=outcome.aborted,
+    )
 
 
 def run(
     scenario: str | Path | Scenario | None = None,
     overrides: Sequence[str] = (),
+    faults: Sequence[str] = (),
     progress: Progress | None = None,
     trajectory: str | Path | None = None,
     zenoh: ZenohOptions | None = None,
@@ -76,7 +87,7 @@ def run(
     """
     from orchestrator.distributed import run_distributed
 
-    sc = load_scenario(scenario, overrides)
+    sc = load_scenario(scenario, overrides, faults)
     start = time.perf_counter()
     outcome = run_distributed(
         sc, zenoh=zenoh, progress=progress, run_id=run_id, join_timeout_s=join_timeout_s,
@@ -95,9 +106,10 @@ def run(
     }
     return RunResult(
         scenario=sc,
-        metrics=compute_metrics(outcome.trajectory, sc),
+        metrics=compute_metrics(outcome.trajectory, sc, info.get("events", [])),
         trajectory=outcome.trajectory,
         wall_s=wall,
         mode="run",
         info=summary_info,
+        aborted=info.get("aborted"),
     )

@@ -39,6 +39,15 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override a scenario key by its dotted path, e.g. control.ca=false, run.dt=0.005",
     )
+    p.add_argument(
+        "--fault",
+        dest="faults",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help='inject a fault, e.g. "cut link=1-2 t0=5 t1=10", "loss link=all p=0.1", '
+        '"kill follower=3 t=20" (docs/faults.md)',
+    )
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON line last")
     p.add_argument("--trajectory", metavar="FILE.npz", help="save the whole run as a .npz file")
 
@@ -61,6 +70,16 @@ def print_summary(summary: dict[str, Any], title: str) -> None:
     for key in ("ticks_per_s", "startup_s", "messages_dropped"):
         if key in summary:
             lines.append(f"  {key.replace('_', ' '):<20} {summary[key]}")
+    down = summary.get("link_down_ticks", {})
+    if any(down.values()):
+        lines.append("  link down ticks      " + ", ".join(f"{k} {v}" for k, v in down.items()))
+    for item in summary.get("followers_lost", []):
+        lines.append(f"  follower {item['follower']} lost at tick {item['tick']}: {item['cause']}")
+    for item in summary.get("followers_rejoined", []):
+        lines.append(f"  follower {item['follower']} rejoined at tick {item['tick']}")
+    for item in summary.get("estimator_reconverge_s", []):
+        per = ", ".join(f"{i}: {'never' if s is None else f'{s:.2f} s'}" for i, s in item["reconverge_s"].items())
+        lines.append(f"  estimates re-converged after the heal at {item['healed_at_s']:g} s: {per}")
     print("\n".join(lines))
 
 
@@ -76,12 +95,16 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from orchestrator.api import simulate
     from orchestrator.progress import ProgressDisplay
 
-    scenario = load_scenario(args.scenario, args.overrides)
+    scenario = load_scenario(args.scenario, args.overrides, args.faults)
     with ProgressDisplay(f"simulate {scenario.name}", scenario.run.dt, enabled=None if not args.json else False) as progress:
         result = simulate(scenario, progress=progress, trajectory=args.trajectory)
     emit(result.summary(), f"formation simulate {scenario.name} (in-process reference)", args.json)
     if args.trajectory:
         print(f"trajectory: {args.trajectory}", file=sys.stderr)
+    if result.aborted:
+        print(f"formation simulate: {result.aborted}; the run was aborted (on_agent_loss = \"abort\")",
+              file=sys.stderr)
+        return 4
     return 0
 
 
@@ -92,7 +115,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.distributed import RunFailed
     from orchestrator.progress import ProgressDisplay
 
-    scenario = load_scenario(args.scenario, args.overrides)
+    scenario = load_scenario(args.scenario, args.overrides, args.faults)
     zenoh = options_from_args(args)
     with ProgressDisplay(f"run {scenario.name}", scenario.run.dt, enabled=None if not args.json else False) as progress:
         try:
@@ -135,6 +158,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_zenoh_args(p)
     p.set_defaults(func=cmd_run)
 
+    from orchestrator.bench import add_parser as add_bench_parser
+
+    add_bench_parser(sub)
+
     for role, module, text in (
         ("world", "world.process", "the world process (started by formation run)"),
         ("leader", "leader.process", "the leader process (started by formation run)"),
@@ -146,14 +173,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_NODE_MODULES = {"world": "world.process", "leader": "leader.process", "agent": "agent.process"}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in _NODE_MODULES:
+        # argparse's REMAINDER does not take a first argument that looks like a flag
+        # ('formation agent --id 1 ...'): hand the rest to the node's own parser directly.
+        import importlib
+
+        return int(importlib.import_module(_NODE_MODULES[argv[0]]).main(argv[1:]))
     parser = build_parser()
     args = parser.parse_args(argv)
+    from contract.runtime import StopRequested
+
     try:
         return int(args.func(args))
     except UserError as exc:
         print(f"formation: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except StopRequested as exc:  # SIGTERM during 'formation run': 143, no traceback
+        return exc.code
     except KeyboardInterrupt:
         return 130
 

@@ -7,10 +7,12 @@ the world's result and stops everything. See ``docs/architecture.md``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import signal
 import tempfile
+import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -73,6 +75,10 @@ def run_distributed(
     ``on_started(pids, keys)`` is called once the children are started (tests use it).
     """
     zenoh = zenoh or ZenohOptions()
+    if zenoh.lease_ms is None:
+        # Set the Zenoh lease to match the loss deadline, so a frozen or cut-off process is
+        # noticed within the deadline (docs/faults.md).
+        zenoh = dataclasses.replace(zenoh, lease_ms=int(scenario.run.loss_deadline_s * 1000))
     keys = Keys(run_id or make_run_id(scenario.name))
     join_timeout = join_timeout_s if join_timeout_s is not None else scenario.run.join_timeout_s
     listen = zenoh.listen or (() if zenoh.connect else (listen_endpoint(free_tcp_port()),))
@@ -107,7 +113,9 @@ def run_distributed(
             live = session.liveliness().declare_subscriber(
                 keys.alive_all, inbox.liveliness_callback("alive"), history=True
             )
-            prog_sub = session.declare_subscriber(f"{keys.prefix}/world/progress", inbox.callback("progress"))
+            prog_sub = session.declare_subscriber(keys.world_progress, inbox.callback("progress"))
+            fault_sub = session.declare_subscriber(keys.fault_request, inbox.callback("fault"))
+            fault_pub = session.declare_publisher(keys.fault_done)
             token = declare_token(session, keys.alive("orchestrator"))
             common = ["--run", keys.run_id, "--join-timeout", f"{join_timeout:g}", *child_zenoh.as_args()]
             spawn_start = time.monotonic()
@@ -117,7 +125,9 @@ def run_distributed(
                 launcher.spawn("agent", [*common, "--id", str(i)], fid=i)
             if on_started is not None:
                 on_started(launcher.pids(), keys)
-            follower = RunFollower(inbox, keys, scenario, launcher, world, progress, ", ".join(child_zenoh.connect))
+            injector = FaultInjector(launcher, fault_pub.put, lambda i: [*common, "--id", str(i), "--rejoin"])
+            follower = RunFollower(inbox, keys, scenario, launcher, world, progress, ", ".join(child_zenoh.connect),
+                                   injector)
             follower.wait_joined(join_timeout)
             follower.wait_world()
             info = dict(follower.info)
@@ -126,7 +136,8 @@ def run_distributed(
             info.update(json.loads((result_dir / "result.json").read_text()))
             traj = Trajectory.load(result_dir / "result.npz")
             follower.wait_others(3.0)
-            del token, prog_sub, live, queryable
+            injector.cancel()
+            del token, prog_sub, fault_sub, fault_pub, live, queryable
         ok = True
         return DistributedOutcome(trajectory=traj, info=info)
     finally:
@@ -144,7 +155,8 @@ class RunFollower:
     """Follows a run from the orchestrator's inbox: joins, progress, exits of children."""
 
     def __init__(self, inbox: Inbox, keys: Keys, scenario: Scenario, launcher: Launcher, world: Child,
-                 progress: Progress | None, endpoints: str) -> None:
+                 progress: Progress | None, endpoints: str, injector: FaultInjector | None = None) -> None:
+        self.injector = injector
         self.inbox = inbox
         self.keys = keys
         self.scenario = scenario
@@ -170,6 +182,8 @@ class RunFollower:
             track_liveliness(item, self.present)
         elif tag == "exit":
             self.exited[key] = int(payload)
+        elif tag == "fault" and self.injector is not None:
+            self.injector.execute(payload)
         elif tag == "progress":
             try:
                 msg = messages.decode_progress(payload)
@@ -184,8 +198,8 @@ class RunFollower:
     def _child_failed(self, during: str) -> None:
         """A child exited with an error before the world finished: stop with its message."""
         for name, code in self.exited.items():
-            if code != 0 and name != "world":
-                child = next(c for c in self.launcher.children if c.name == name)
+            child = next(c for c in self.launcher.children if c.name == name)
+            if code != 0 and name != "world" and not child.expected_exit:
                 detail = " | ".join(child.last_lines(3)) or "(no output)"
                 raise RunFailed(f"{name} exited with code {code} {during}: {detail}", 1)
 
@@ -217,13 +231,18 @@ class RunFollower:
             self.handle(item)
             if self.last_tick != last_seen[1]:
                 last_seen = (time.monotonic(), self.last_tick)
-            self._child_failed("during the run")
+            # A follower or leader exiting is the world's to judge (on_agent_loss), not ours.
         if self.exited["world"] != 0:
             self._world_failed()
 
     def _world_failed(self) -> None:
         code = self.exited["world"]
-        detail = " | ".join(self.world.last_lines(3)) or "(no output)"
+        detail = " | ".join(self.world.last_lines(2)) or "(no output)"
+        for child in self.launcher.children:
+            exit_code = self.exited.get(child.name)
+            if child is not self.world and exit_code not in (None, 0) and not child.expected_exit:
+                detail += f" | {child.name} exited with code {exit_code}: " + (
+                    " | ".join(child.last_lines(2)) or "(no output)")
         raise RunFailed(f"the world exited with code {code}: {detail}", code if code in (3, 4) else 1)
 
     def wait_others(self, timeout_s: float) -> None:
@@ -235,3 +254,54 @@ class RunFollower:
                 return  # stop_all() ends whoever is left
             self.handle(item)
 
+
+
+class FaultInjector:
+    """Executes the process faults the world asks for (kill, freeze, restart) and confirms them.
+
+    The world asks at the tick the fault is due and waits for the confirmation before it
+    publishes that tick, so the fault acts at exactly that tick (docs/faults.md).
+    """
+
+    def __init__(self, launcher: Launcher, reply: Callable[[bytes], None],
+                 restart_args: Callable[[int], list[str]]) -> None:
+        self.launcher = launcher
+        self.reply = reply
+        self.restart_args = restart_args
+        self.timers: list[threading.Timer] = []
+        self.seq = 0
+        self.done: list[dict[str, Any]] = []
+
+    def execute(self, payload: bytes) -> None:
+        try:
+            req = messages.decode_fault(payload)
+        except messages.MessageError:
+            return
+        action, role, fid = req["action"], req["role"], req["follower"]
+        ok, detail = True, ""
+        child = self.launcher.current(role, fid if role == "agent" else None)
+        if action == "restart":
+            if fid is None:
+                ok, detail = False, "a restart names a follower"
+            else:
+                self.launcher.spawn("agent", self.restart_args(fid), fid=fid)
+        elif child is None or child.popen.poll() is not None:
+            ok, detail = False, f"no live {role} {fid or ''} process"
+        elif action == "kill":
+            child.expected_exit = True
+            self.launcher.signal(child, signal.SIGKILL)
+        else:  # freeze for a duration (wall clock), then thaw
+            child.expected_exit = role == "agent"
+            self.launcher.signal(child, signal.SIGSTOP)
+            timer = threading.Timer(float(req["duration"]), self.launcher.signal, (child, signal.SIGCONT))
+            timer.daemon = True
+            timer.start()
+            self.timers.append(timer)
+        self.done.append({"k": req["k"], "action": action, "role": role, "follower": fid, "ok": ok, "detail": detail})
+        if role != "world":
+            self.reply(messages.encode_fault_done(req["k"], self.seq, action, role, fid, ok, detail))
+            self.seq += 1
+
+    def cancel(self) -> None:
+        for timer in self.timers:
+            timer.cancel()

@@ -26,10 +26,13 @@ class Child:
     popen: subprocess.Popen[bytes]
     log_path: Path
     log: IO[bytes] = field(repr=False)
+    generation: int = 1
+    expected_exit: bool = False  # killed by a fault, or told it was lost: its exit is no failure
 
     @property
     def name(self) -> str:
-        return self.role if self.fid is None else f"{self.role} {self.fid}"
+        base = self.role if self.fid is None else f"{self.role} {self.fid}"
+        return base if self.generation == 1 else f"{base} #{self.generation}"
 
     def last_lines(self, n: int = 5) -> list[str]:
         try:
@@ -55,7 +58,10 @@ class Launcher:
         log_dir.mkdir(parents=True, exist_ok=True)
 
     def spawn(self, role: str, args: Sequence[str], fid: int | None = None) -> Child:
+        generation = 1 + sum(1 for c in self.children if c.role == role and c.fid == fid)
         name = role if fid is None else f"{role}-{fid}"
+        if generation > 1:
+            name += f"-{generation}"
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "ab")
         cmd = [self.python, "-m", role, *args, "--die-with-parent"]
@@ -69,7 +75,7 @@ class Launcher:
             start_new_session=True,
             env=env,
         )
-        child = Child(role=role, fid=fid, popen=popen, log_path=log_path, log=log)
+        child = Child(role=role, fid=fid, popen=popen, log_path=log_path, log=log, generation=generation)
         self.children.append(child)
         threading.Thread(target=self._wait, args=(child,), name=f"wait-{name}", daemon=True).start()
         return child
@@ -81,9 +87,18 @@ class Launcher:
     def alive(self) -> list[Child]:
         return [c for c in self.children if c.popen.poll() is None]
 
+    def current(self, role: str, fid: int | None = None) -> Child | None:
+        """The newest process of that role (and follower id)."""
+        found = [c for c in self.children if c.role == role and c.fid == fid]
+        return found[-1] if found else None
+
+    def signal(self, child: Child, sig: int) -> None:
+        _signal(child, sig)
+
     def stop_all(self, grace_s: float = 1.5) -> None:
         """SIGTERM every live child, wait up to grace_s, SIGKILL the rest, and reap them all."""
         for c in self.alive():
+            _signal(c, signal.SIGCONT)  # a frozen child must run to handle SIGTERM
             _signal(c, signal.SIGTERM)
         end = time.monotonic() + grace_s
         for c in self.children:

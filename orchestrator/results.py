@@ -7,6 +7,7 @@ at ticks 0..K-1. Metrics look at ticks 0..K (PAPER-NOTES).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,7 +26,10 @@ TRAJECTORY_ARRAYS = ("t", "p", "v", "p0hat", "v0hat", "u", "p0", "v0")
 @dataclass
 class Trajectory:
     """The whole run. Shapes: t (K+1,); p, v, p0hat, v0hat (K+1, N, m); u (K, N, m);
-    p0, v0 (K+1, m); u0 (K, m); edges (E, 2) 1-based; link_up (K+1, E) bool."""
+    p0, v0 (K+1, m); u0 (K, m); edges (E, 2) 1-based; link_up (K+1, E) bool;
+    link_state (K+1, E) int8 (0 up, 1 range, 2 injected fault, 3 endpoint lost);
+    leader_up (K+1, N) bool (the leader link of followers that hear the leader);
+    active (K+1, N) bool (False while a follower is lost)."""
 
     t: Array
     p: Array
@@ -38,6 +42,9 @@ class Trajectory:
     u0: Array
     edges: NDArray[np.int64]
     link_up: NDArray[np.bool_]
+    link_state: NDArray[np.int8]
+    leader_up: NDArray[np.bool_]
+    active: NDArray[np.bool_]
 
     @classmethod
     def empty(cls, ticks: int, n: int, dim: int, edges: list[tuple[int, int]]) -> Trajectory:
@@ -53,7 +60,37 @@ class Trajectory:
             u0=np.zeros((ticks, dim)),
             edges=np.array(edges, dtype=np.int64).reshape(-1, 2),
             link_up=np.zeros((ticks + 1, len(edges)), dtype=bool),
+            link_state=np.zeros((ticks + 1, len(edges)), dtype=np.int8),
+            leader_up=np.ones((ticks + 1, n), dtype=bool),
+            active=np.ones((ticks + 1, n), dtype=bool),
         )
+
+    def record_state(self, k: int, t: float, world: Any, p0: Array, v0: Array) -> None:
+        """Row k of the states, from a WorldCore and the leader's state."""
+        self.t[k] = t
+        self.p[k], self.v[k] = world.p, world.v
+        self.p0hat[k], self.v0hat[k] = world.p0hat, world.v0hat
+        self.p0[k], self.v0[k] = p0, v0
+
+    def record_links(self, k: int, state: NDArray[np.int8], leader_up: NDArray[np.bool_],
+                     active: NDArray[np.bool_]) -> None:
+        self.link_state[k] = state
+        self.link_up[k] = state == 0
+        self.leader_up[k] = leader_up
+        self.active[k] = active
+
+    def truncated(self, k: int) -> Trajectory:
+        """The run up to tick k (states 0..k, controls 0..k-1): what an aborted run has."""
+        out = {}
+        for name in self.__dataclass_fields__:
+            arr = getattr(self, name)
+            if name == "edges":
+                out[name] = arr
+            elif name in ("u", "u0"):
+                out[name] = arr[:k].copy()
+            else:
+                out[name] = arr[: k + 1].copy()
+        return Trajectory(**out)
 
     @property
     def ticks(self) -> int:
@@ -82,6 +119,10 @@ class Trajectory:
         arrays.setdefault("u0", np.zeros((ticks, arrays["p0"].shape[1])))
         arrays.setdefault("edges", np.zeros((0, 2), dtype=np.int64))
         arrays.setdefault("link_up", np.zeros((ticks + 1, 0), dtype=bool))
+        n = arrays["p"].shape[1]
+        arrays.setdefault("link_state", np.where(arrays["link_up"], 0, 1).astype(np.int8))
+        arrays.setdefault("leader_up", np.ones((ticks + 1, n), dtype=bool))
+        arrays.setdefault("active", np.ones((ticks + 1, n), dtype=bool))
         return cls(**arrays)
 
 
@@ -119,8 +160,16 @@ class Metrics:
         return out
 
 
-def compute_metrics(traj: Trajectory, scenario: Scenario, chunk: int = 256) -> Metrics:
-    """Metrics over ticks 0..K of a trajectory, chunked so memory stays O(chunk N^2)."""
+RECONVERGE_TOL = 0.1  # ||p0hat_i - p0|| + ||v0hat_i - v0|| below which an estimate has converged
+
+
+def compute_metrics(
+    traj: Trajectory, scenario: Scenario, events: Sequence[Mapping[str, Any]] = (), chunk: int = 256
+) -> Metrics:
+    """Metrics over ticks 0..K of a trajectory, chunked so memory stays O(chunk N^2).
+
+    ``events`` are the run's loss / rejoin events (the world's, or the reference's).
+    """
     n = traj.p.shape[1]
     law = scenario.law
     edges = np.array(scenario.topology.edges, dtype=np.intp).reshape(-1, 2) - 1
@@ -150,7 +199,21 @@ def compute_metrics(traj: Trajectory, scenario: Scenario, chunk: int = 256) -> M
     jump = 0.0
     if traj.u.shape[0] > 1:
         jump = float(np.max(np.abs(np.diff(traj.u, axis=0))))
+    extra: dict[str, Any] = {
+        "link_down_ticks": link_down_ticks(traj),
+        "followers_lost": [
+            {"follower": e["follower"], "tick": e["k"], "cause": e.get("cause", "")}
+            for e in events if e.get("event") == "lost"
+        ],
+        "followers_rejoined": [
+            {"follower": e["follower"], "tick": e["k"]} for e in events if e.get("event") == "rejoin"
+        ],
+    }
+    reconverge = reconvergence(traj, scenario)
+    if reconverge:
+        extra["estimator_reconverge_s"] = reconverge
     return Metrics(
+        extra=extra,
         ticks=traj.ticks,
         min_pair_distance=best[0] if n > 1 else math.inf,
         min_pair=list(best[1]),
@@ -162,6 +225,50 @@ def compute_metrics(traj: Trajectory, scenario: Scenario, chunk: int = 256) -> M
         final_vel_error=float(np.sum(np.sqrt(np.sum(e_v * e_v, axis=-1)))),
         max_control_jump=jump,
     )
+
+
+def link_down_ticks(traj: Trajectory) -> dict[str, int]:
+    """Edge-ticks down, by cause: range (d >= R_out), injected (a fault), lost (an endpoint)."""
+    state = traj.link_state
+    return {"range": int(np.count_nonzero(state == 1)), "injected": int(np.count_nonzero(state == 2)),
+            "lost": int(np.count_nonzero(state == 3))}
+
+
+def estimator_errors(traj: Trajectory) -> Array:
+    """Per tick and follower, ||p0hat_i - p0|| + ||v0hat_i - v0|| (K+1, N)."""
+    ep = traj.p0hat - traj.p0[:, np.newaxis, :]
+    ev = traj.v0hat - traj.v0[:, np.newaxis, :]
+    return np.sqrt(np.sum(ep * ep, axis=-1)) + np.sqrt(np.sum(ev * ev, axis=-1))
+
+
+def reconvergence(traj: Trajectory, scenario: Scenario) -> list[dict[str, Any]]:
+    """For each partition that heals: per follower, the time from the heal until its estimate
+    error falls below RECONVERGE_TOL for good (None if it never does before the run ends)."""
+    from contract.faults import first_tick
+
+    out = []
+    dt = scenario.run.dt
+    err = estimator_errors(traj)
+    last = err.shape[0] - 1
+    for f in scenario.faults:
+        if f.kind != "partition" or not math.isfinite(f.t1):
+            continue
+        heal = first_tick(f.t1, dt)
+        if heal > last:
+            continue
+        per: dict[str, float | None] = {}
+        during_max = float(err[first_tick(f.t0, dt) : heal + 1].max()) if heal > 0 else 0.0
+        for i in range(err.shape[1]):
+            above = np.flatnonzero(err[heal:, i] >= RECONVERGE_TOL)
+            if above.size == 0:
+                per[str(i + 1)] = 0.0
+            elif above[-1] == last - heal:
+                per[str(i + 1)] = None
+            else:
+                per[str(i + 1)] = round(float((above[-1] + 1) * dt), 9)
+        out.append({"fault": f.index, "healed_at_s": heal * dt, "max_error_during": during_max,
+                    "reconverge_s": per})
+    return out
 
 
 def tracking_errors(traj: Trajectory, scenario: Scenario) -> tuple[Array, Array]:

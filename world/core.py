@@ -1,10 +1,13 @@
 """The world's node logic, free of I/O: true bodies, sensing, the link model, integration.
 
-``inboxes()`` builds what each follower receives for the current tick; ``advance()`` applies the
-followers' controls. The world process and the in-process reference both drive this class.
+``inboxes()`` builds what each active follower receives for the current tick; ``advance()``
+applies the followers' controls (zero for a lost follower, whose body drifts). The world process
+and the in-process reference both drive this class, so they agree to the bit.
 """
 
 from __future__ import annotations
+
+from collections import deque
 
 import numpy as np
 from numpy.typing import NDArray
@@ -12,7 +15,7 @@ from numpy.typing import NDArray
 from contract.messages import Inbox
 from contract.scenario import Scenario
 from world.integrator import integrator
-from world.links import LinkModel
+from world.links import UP, LinkModel
 from world.sensing import distance_matrix, sensed_indices
 
 Array = NDArray[np.float64]
@@ -34,6 +37,7 @@ class WorldCore:
         self.v = np.array([f.v for f in scenario.followers], dtype=np.float64)
         self.p0hat = np.zeros_like(self.p)
         self.v0hat = np.zeros_like(self.v)
+        self.active = np.ones(self.n, dtype=bool)
         self.hears_leader = np.array([i in scenario.topology.leader_links for i in scenario.ids])
         # For follower i (0-based): its neighbours' 0-based indices and the edge index of each.
         self._nbrs: list[tuple[NDArray[np.intp], NDArray[np.intp]]] = []
@@ -49,39 +53,103 @@ class WorldCore:
                 )
             )
         self.dist: Array = distance_matrix(self.p)
-        self.edges_up: NDArray[np.bool_] = np.zeros(len(scenario.topology.edges), dtype=bool)
+        self.edge_state: NDArray[np.int8] = np.zeros(len(scenario.topology.edges), dtype=np.int8)
+        self.leader_up: NDArray[np.bool_] = np.ones(self.n, dtype=bool)
+        # What the followers sent at earlier ticks, for delayed links: (tick table, edge states).
+        self._history: deque[tuple[Array, NDArray[np.int8]]] = deque(maxlen=self.links.faults.max_delay)
 
-    def observe(self) -> NDArray[np.bool_]:
-        """Distances and link states of the current tick (kept in ``dist`` and ``edges_up``)."""
+    @property
+    def edges_up(self) -> NDArray[np.bool_]:
+        return self.edge_state == UP
+
+    def observe(self) -> NDArray[np.int8]:
+        """Distances and link states of the current tick (kept in ``dist`` and ``edge_state``)."""
         self.dist = distance_matrix(self.p)
-        self.edges_up = self.links.edges_up(self.k, self.dist)
-        return self.edges_up
+        self.edge_state = self.links.edge_states(self.k, self.dist, self.active)
+        self.leader_up = self.links.leader_up(self.k)
+        return self.edge_state
 
-    def inboxes(self, p0: Array, v0: Array) -> list[Inbox]:
-        """What every follower receives for tick k, given the leader's state at tick k."""
+    def inboxes(self, p0: Array, v0: Array) -> list[Inbox | None]:
+        """What every follower receives for tick k (None for a lost one), given the leader's
+        state at tick k. Call once per tick, before ``advance``."""
         k = self.k
-        up = self.observe()
+        state = self.observe()
+        faults = self.links.faults
         dist = self.dist
-        leader_up = self.links.leader_up(k)
+        sigma_p, sigma_v = faults.noise_sigmas(k)
+        noisy = sigma_p > 0.0 or sigma_v > 0.0
+        p_meas, v_meas = self.p, self.v
+        if noisy:  # what each follower senses of itself (and reports to its neighbours)
+            p_meas = self.p + faults.noise(self.p.shape, sigma_p)
+            v_meas = self.v + faults.noise(self.v.shape, sigma_v)
+        table = np.concatenate([p_meas, v_meas, self.p0hat, self.v0hat], axis=1)
+        delays = faults.delays(k) if faults.max_delay else {}
         leader_row = np.concatenate([p0, v0])
-        table = np.concatenate([self.p, self.v, self.p0hat, self.v0hat], axis=1)
-        out = []
+        out: list[Inbox | None] = []
         for i in range(self.n):
+            if not self.active[i]:
+                out.append(None)
+                continue
             js, es = self._nbrs[i]
-            live = js[up[es]]
-            nbrs = np.concatenate([(live + 1)[:, np.newaxis].astype(np.float64), table[live]], axis=1)
+            delayed: list[tuple[int, int]] = []
+            if not delays:
+                live = js[state[es] == UP]
+                nbrs = np.concatenate([(live + 1)[:, np.newaxis].astype(np.float64), table[live]], axis=1)
+            else:
+                nbrs, delayed = self._delayed_rows(js, es, state, table, delays)
             idx = sensed_indices(dist, i, self.r_bar)
-            sensed = np.concatenate(
-                [(idx + 1)[:, np.newaxis].astype(np.float64), self.p[idx] - self.p[i], self.v[idx] - self.v[i]],
-                axis=1,
+            rel_p = self.p[idx] - self.p[i]
+            rel_v = self.v[idx] - self.v[i]
+            if noisy:  # what follower i senses of the others, for CA
+                rel_p = rel_p + faults.noise(rel_p.shape, sigma_p)
+                rel_v = rel_v + faults.noise(rel_v.shape, sigma_v)
+            sensed = np.concatenate([(idx + 1)[:, np.newaxis].astype(np.float64), rel_p, rel_v], axis=1)
+            leader = leader_row if (self.hears_leader[i] and self.leader_up[i]) else None
+            out.append(
+                Inbox(k=k, seq=k, p=p_meas[i], v=v_meas[i], nbrs=nbrs, sensed=sensed, leader=leader,
+                      delayed=tuple(delayed))
             )
-            leader = leader_row if (self.hears_leader[i] and leader_up[i]) else None
-            out.append(Inbox(k=k, seq=k, p=self.p[i], v=self.v[i], nbrs=nbrs, sensed=sensed, leader=leader))
+        if faults.max_delay:
+            self._history.append((table, state.copy()))
         return out
 
+    def _delayed_rows(self, js: NDArray[np.intp], es: NDArray[np.intp], state: NDArray[np.int8],
+                      table: Array, delays: dict[int, int]) -> tuple[Array, list[tuple[int, int]]]:
+        """Neighbour rows when some links are delayed: a delayed link carries the sender's
+        tick k-n data, and only if the link was up at tick k-n as well as now (PAPER-NOTES)."""
+        rows = []
+        delayed: list[tuple[int, int]] = []
+        for j, e in zip(js, es):
+            if state[e] != UP:
+                continue
+            lag = delays.get(int(e), 0)
+            if lag == 0:
+                rows.append(np.concatenate([[j + 1.0], table[j]]))
+                continue
+            if lag > len(self._history):
+                continue  # no message that old exists yet: nothing arrives
+            old_table, old_state = self._history[-lag]
+            if old_state[e] != UP:
+                continue  # the link was down when that older message was sent
+            rows.append(np.concatenate([[j + 1.0], old_table[j]]))
+            delayed.append((int(j) + 1, lag))
+        nbrs = np.array(rows) if rows else np.zeros((0, 1 + 4 * self.dim))
+        return nbrs, delayed
+
     def advance(self, u: Array, p0hat_next: Array, v0hat_next: Array) -> None:
-        """Apply u (N, m) over one period; record the estimates the followers reported."""
+        """Apply u (N, m) over one period (rows of lost followers must be 0); record the
+        estimates the followers reported (a lost follower's stay as they were)."""
         self.p, self.v = self.integrate(self.p, self.v, u, self.dt)
-        self.p0hat = p0hat_next
-        self.v0hat = v0hat_next
+        self.p0hat = np.where(self.active[:, np.newaxis], p0hat_next, self.p0hat)
+        self.v0hat = np.where(self.active[:, np.newaxis], v0hat_next, self.v0hat)
         self.k += 1
+
+    def lose(self, fid: int) -> None:
+        """Follower fid is lost from the current tick on: no inbox, links down, body drifts."""
+        self.active[fid - 1] = False
+
+    def rejoin(self, fid: int, p0hat: Array, v0hat: Array) -> None:
+        """Follower fid is back from the current tick on, with the estimates it brought."""
+        self.active[fid - 1] = True
+        self.p0hat[fid - 1] = p0hat
+        self.v0hat[fid - 1] = v0hat

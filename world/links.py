@@ -1,7 +1,10 @@
 """The link model: at every tick each graph link, and each follower's leader link, is up or down.
 
-Here: the radio's range (a link is down while d >= R_out, always on). Injected faults add to it
-(``docs/faults.md``).
+* A link is down while d >= R_out: the radio's range, always on.
+* A link is also down while an injected fault says so (``world/faults.py``).
+* A link to a follower that is lost (dead, frozen past the deadline) is down.
+Links are undirected: a fault takes both directions. The leader is virtual, so only injected
+faults cut a leader link.
 """
 
 from __future__ import annotations
@@ -10,21 +13,38 @@ import numpy as np
 from numpy.typing import NDArray
 
 from contract.scenario import Scenario
-from world.sensing import range_up
+from world.faults import FaultModel
+
+# Link state codes, per edge and tick (also in the trajectory's ``link_state``).
+UP, RANGE, INJECTED, LOST = 0, 1, 2, 3
+STATE_NAMES = {UP: "up", RANGE: "range", INJECTED: "injected", LOST: "lost"}
 
 
 class LinkModel:
-    """Range-only link model; ``edges_up`` and ``leader_up`` are evaluated once per tick."""
+    """Evaluates every link once per tick; the world process and the reference share it."""
 
     def __init__(self, scenario: Scenario) -> None:
         self.edges = list(scenario.topology.edges)
         self.R_out = scenario.law.R_out
         self.n = scenario.n
+        self.a = np.array([e[0] - 1 for e in self.edges], dtype=np.intp)
+        self.b = np.array([e[1] - 1 for e in self.edges], dtype=np.intp)
+        self.faults = FaultModel(scenario.faults, self.edges, scenario.n, scenario.run.dt, scenario.run.seed)
 
-    def edges_up(self, k: int, dist: NDArray[np.float64]) -> NDArray[np.bool_]:
-        """Per edge of the topology, in its order: may the link carry tick k's data?"""
-        return range_up(dist, self.edges, self.R_out)
+    def edge_states(self, k: int, dist: NDArray[np.float64], active: NDArray[np.bool_]) -> NDArray[np.int8]:
+        """Per edge, in the topology's order: UP, or why it is down at tick k.
+
+        Call exactly once per tick (random faults draw from their streams here).
+        """
+        state = np.zeros(len(self.edges), dtype=np.int8)
+        if not self.edges:
+            return state
+        injected = self.faults.injected_down(k)
+        state[~(active[self.a] & active[self.b])] = LOST
+        state[injected] = INJECTED
+        state[dist[self.a, self.b] >= self.R_out] = RANGE
+        return state
 
     def leader_up(self, k: int) -> NDArray[np.bool_]:
         """Per follower (index id-1): is its leader link up at tick k? (Only faults cut it.)"""
-        return np.ones(self.n, dtype=bool)
+        return ~self.faults.leader_down(k)

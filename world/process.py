@@ -1,8 +1,10 @@
 """``formation world``: integrates every body in lockstep and owns the tick.
 
-Tick k: publish the clock (the leader answers with its tick k+1 state), publish one inbox per
-follower, wait until every follower's out for tick k and the leader's tick k+1 state are in,
-integrate, repeat. Two network hops per tick on the critical path: world -> followers -> world.
+Tick k: apply the process faults due (asking the orchestrator to execute them), let lost
+followers that said hello back in, publish the clock (the leader answers with its tick k+1
+state) and one inbox per active follower, wait until every active follower's out for tick k
+and the leader's tick k+1 state are in, integrate, repeat. Two network hops per tick on the
+critical path: world -> followers -> world. ``docs/architecture.md``, ``docs/faults.md``.
 """
 
 from __future__ import annotations
@@ -46,6 +48,8 @@ from world.core import WorldCore
 PROG = "formation world"
 EXIT_AGENT_LOST = 4
 
+Send = Callable[[str, int, bytes], None]
+
 
 class AgentLost(Exception):
     """A follower died or missed a tick's deadline while the policy is 'abort' (exit 4)."""
@@ -53,6 +57,14 @@ class AgentLost(Exception):
     def __init__(self, fid: int, tick: int, cause: str) -> None:
         self.fid, self.tick, self.cause = fid, tick, cause
         super().__init__(f"follower {fid} lost at tick {tick}: {cause}")
+
+
+class RoleLost(Exception):
+    """The leader or the orchestrator left: the run cannot go on (exit 1)."""
+
+    def __init__(self, role: str, tick: int, cause: str = "its process is gone") -> None:
+        self.role, self.tick = role, tick
+        super().__init__(f"the {role} left at tick {tick} ({cause})")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,27 +77,35 @@ def build_parser() -> argparse.ArgumentParser:
 class WorldNode:
     """The world's lockstep and bookkeeping around a WorldCore; no Zenoh inside (testable).
 
-    ``send(kind, i, payload)`` publishes: kind is 'inbox' (to follower i), 'clock', 'progress'
-    or 'event'.
+    ``send(kind, i, payload)`` publishes: kind is 'inbox' (to follower i), 'clock', 'progress',
+    'event' or 'fault'.
     """
 
-    def __init__(self, scenario: Scenario, send: Callable[[str, int, bytes], None]) -> None:
+    def __init__(self, scenario: Scenario, send: Send) -> None:
         self.scenario = scenario
         self.core = WorldCore(scenario)
         self.n = scenario.n
         self.dim = scenario.dim
         self.ticks = scenario.run.ticks
+        self.dt = scenario.run.dt
+        self.abort = scenario.run.on_agent_loss == "abort"
         self.send = send
         self.drops = DropCounter()
         self.seq: dict[str, int] = {}
         self.traj = Trajectory.empty(self.ticks, self.n, self.dim, list(scenario.topology.edges))
         self.hellos: set[int] = set()
+        self.pending_rejoin: dict[int, messages.Out] = {}
         self.leader: dict[int, messages.LeaderState] = {}
         self.outs: dict[int, messages.Out] = {}
+        self.expected: set[int] = set()
+        self.fault_done: list[dict[str, Any]] = []
         self.byes: dict[str, dict[str, Any]] = {}
+        self.events: list[dict[str, Any]] = []
         self.u = np.zeros((self.n, self.dim))
         self.wall_s: float | None = None
         self.aborted: str | None = None
+        self.started = False
+        self.faulted: dict[int, str] = {}  # follower -> the loss cause of the fault acting on it now
 
     def _seq(self, stream: str) -> int:
         n = self.seq.get(stream, 0)
@@ -104,20 +124,29 @@ class WorldNode:
             self.drops.drop("sender")
             return
         if msg.type == messages.HELLO:
-            if msg.src in self.hellos or msg.k != self.core.k:
-                self.drops.drop("tick")
-                return
-            self.hellos.add(msg.src)
-            self.core.p0hat[msg.src - 1] = msg.p0hat
-            self.core.v0hat[msg.src - 1] = msg.v0hat
+            self.on_hello(msg)
             return
-        if msg.k != self.core.k:
+        if msg.k != self.core.k or msg.src not in self.expected:
             self.drops.drop("tick")
             return
         if msg.src in self.outs:
             self.drops.drop("duplicate")
             return
         self.outs[msg.src] = msg
+
+    def on_hello(self, msg: messages.Out) -> None:
+        fid = msg.src
+        if not self.started:
+            if fid in self.hellos or msg.k != 0:
+                self.drops.drop("tick")
+                return
+            self.hellos.add(fid)
+            self.core.p0hat[fid - 1] = msg.p0hat
+            self.core.v0hat[fid - 1] = msg.v0hat
+        elif self.core.active[fid - 1] or fid in self.pending_rejoin:
+            self.drops.drop("duplicate")  # a second process claiming an active follower's id
+        else:
+            self.pending_rejoin[fid] = msg
 
     def on_leader(self, payload: bytes) -> None:
         try:
@@ -130,6 +159,12 @@ class WorldNode:
             return
         self.leader[msg.k] = msg
 
+    def on_fault_done(self, payload: bytes) -> None:
+        try:
+            self.fault_done.append(messages.decode_fault(payload, messages.FAULT_DONE))
+        except messages.MessageError as exc:
+            self.drops.drop(exc.cause)
+
     def on_bye(self, key: str, payload: bytes) -> None:
         try:
             msg = messages.decode_bye(payload)
@@ -137,6 +172,39 @@ class WorldNode:
             self.drops.drop(exc.cause)
             return
         self.byes[key.rsplit("/bye/", 1)[-1]] = msg["counters"]
+
+    def on_agent_gone(self, fid: int) -> None:
+        """Follower fid's liveliness token vanished (its process is gone, or its lease ran out)."""
+        if self.core.active[fid - 1]:
+            self.lose(fid, self.faulted.get(fid, "its process is gone (liveliness token vanished)"))
+
+    # ---- losses and rejoins ----------------------------------------------------------------
+
+    def lose(self, fid: int, cause: str) -> None:
+        """Follower fid is lost at the current tick (abort: the run ends here)."""
+        k = self.core.k
+        if self.abort:
+            raise AgentLost(fid, k, cause)
+        self.core.lose(fid)
+        self.expected.discard(fid)
+        self.outs.pop(fid, None)
+        self.event("lost", follower=fid, cause=cause)
+
+    def event(self, name: str, **fields: Any) -> None:
+        k = self.core.k
+        self.events.append({"k": k, "event": name, **fields})
+        self.send("event", 0, messages.encode_event(k, self._seq("event"), "world", name, **fields))
+
+    def apply_rejoins(self) -> None:
+        """Lost followers that said hello come back at this tick, with the estimates they bring."""
+        for fid in sorted(self.pending_rejoin):
+            msg = self.pending_rejoin.pop(fid)
+            self.faulted.pop(fid, None)
+            self.core.rejoin(fid, msg.p0hat, msg.v0hat)
+            self.event("rejoin", follower=fid)
+
+    def request_fault(self, action: str, role: str, fid: int | None, duration: float) -> None:
+        self.send("fault", 0, messages.encode_fault(self.core.k, self._seq("fault"), action, role, fid, duration))
 
     # ---- the tick ----------------------------------------------------------------------------
 
@@ -146,27 +214,29 @@ class WorldNode:
 
     @property
     def tick_complete(self) -> bool:
-        return len(self.outs) == self.n and (self.core.k + 1) in self.leader
+        return self.expected <= set(self.outs) and (self.core.k + 1) in self.leader
 
-    def record(self) -> None:
-        k = self.core.k
-        c = self.core
-        lead = self.leader[k]
-        t = self.traj
-        t.t[k] = k * self.scenario.run.dt
-        t.p[k], t.v[k], t.p0hat[k], t.v0hat[k] = c.p, c.v, c.p0hat, c.v0hat
-        t.p0[k], t.v0[k] = lead.p0, lead.v0
-        if lead.u0_prev is not None and k > 0:
-            t.u0[k - 1] = lead.u0_prev
-
-    def start_tick(self) -> None:
-        """Record tick k and send every follower its inbox (after the clock, for the leader)."""
+    def record_tick(self) -> None:
+        """Record the states of tick k (before any fault of this tick acts)."""
+        self.started = True
         c = self.core
         k = c.k
-        self.record()
-        self.send("clock", 0, messages.encode_clock(k, self._seq("clock"), k * self.scenario.run.dt))
         lead = self.leader[k]
+        self.traj.record_state(k, k * self.dt, c, lead.p0, lead.v0)
+        if lead.u0_prev is not None and k > 0:
+            self.traj.u0[k - 1] = lead.u0_prev
+
+    def start_tick(self) -> None:
+        """Send the clock, then every active follower its inbox for tick k."""
+        c = self.core
+        k = c.k
+        lead = self.leader[k]
+        self.send("clock", 0, messages.encode_clock(k, self._seq("clock"), k * self.dt))
+        self.expected = set()
         for i, box in enumerate(c.inboxes(lead.p0, lead.v0), start=1):
+            if box is None:
+                continue
+            self.expected.add(i)
             payload = messages.encode_inbox(
                 k,
                 self._seq(f"inbox/{i}"),
@@ -175,35 +245,42 @@ class WorldNode:
                 box.nbrs.tolist(),
                 box.sensed.tolist(),
                 None if box.leader is None else box.leader.tolist(),
+                box.delayed,
             )
             self.send("inbox", i, payload)
-        self.traj.link_up[k] = c.edges_up
+        self.traj.record_links(k, c.edge_state, c.leader_up, c.active)
+
+    def missed_deadline(self, deadline_s: float) -> None:
+        """The tick's deadline passed: every follower whose out is missing is lost."""
+        if (self.core.k + 1) not in self.leader:
+            raise RoleLost("leader", self.core.k, f"no state for tick {self.core.k + 1} within {deadline_s:g} s")
+        for fid in sorted(self.expected - set(self.outs)):
+            self.lose(fid, self.faulted.get(fid, f"no control within the {deadline_s:g} s deadline"))
 
     def finish_tick(self) -> None:
-        """All outs of tick k are in: integrate to k+1."""
+        """All outs of tick k are in: integrate to k+1 (a lost follower's u is 0)."""
         c = self.core
-        p0hat = np.empty_like(c.p0hat)
-        v0hat = np.empty_like(c.v0hat)
-        for i in range(1, self.n + 1):
-            out = self.outs[i]
+        p0hat = c.p0hat.copy()
+        v0hat = c.v0hat.copy()
+        self.u[:] = 0.0
+        for i, out in self.outs.items():
             self.u[i - 1] = out.u
             p0hat[i - 1] = out.p0hat
             v0hat[i - 1] = out.v0hat
         self.traj.u[c.k] = self.u
         self.outs = {}
+        self.expected = set()
         self.leader.pop(c.k - 1, None)
         c.advance(self.u.copy(), p0hat, v0hat)
 
     def finish_run(self) -> None:
         """Record the last tick and tell everyone the run is over."""
-        self.record()
-        self.traj.link_up[self.core.k] = self.core.observe()
-        k = self.core.k
-        self.send("clock", 0, messages.encode_clock(k, self._seq("clock"), k * self.scenario.run.dt, end=True))
-        self.send("event", 0, messages.encode_event(k, self._seq("event"), "world", "end"))
-
-    def missing(self) -> list[int]:
-        return [i for i in range(1, self.n + 1) if i not in self.outs]
+        c = self.core
+        k = c.k
+        self.record_tick()
+        self.traj.record_links(k, c.observe(), c.leader_up, c.active)
+        self.send("clock", 0, messages.encode_clock(k, self._seq("clock"), k * self.dt, end=True))
+        self.event("end")
 
     def counters(self) -> dict[str, Any]:
         dropped: dict[str, int] = dict(self.drops.as_dict())
@@ -215,6 +292,7 @@ class WorldNode:
             "messages_dropped_by_cause": dict(sorted(dropped.items())),
             "world_dropped": self.drops.as_dict(),
             "byes": sorted(self.byes),
+            "events": self.events,
         }
 
 
@@ -233,34 +311,32 @@ class Dispatcher:
             self.node.on_out(self.keys.parse_agent_out(key), payload)
         elif tag == "leader":
             self.node.on_leader(payload)
+        elif tag == "fault_done":
+            self.node.on_fault_done(payload)
         elif tag == "bye":
             self.node.on_bye(key, payload)
         elif tag == "alive":
             track_liveliness(item, self.present)
             if self.running and payload == b"delete":
                 parsed = self.keys.parse_alive(key)
-                if parsed and parsed[0] == "agent" and parsed[1] is not None:
-                    raise AgentLost(parsed[1], self.node.core.k, "its process is gone (liveliness token vanished)")
-                if parsed and parsed[0] in ("leader", "orchestrator"):
+                if parsed and parsed[0] == "agent" and parsed[1] is not None and 1 <= parsed[1] <= self.node.n:
+                    self.node.on_agent_gone(parsed[1])
+                elif parsed and parsed[0] in ("leader", "orchestrator"):
                     raise RoleLost(parsed[0], self.node.core.k)
         elif tag == "stop":
             raise StopRequested(int(payload))
 
 
-class RoleLost(Exception):
-    def __init__(self, role: str, tick: int) -> None:
-        self.role, self.tick = role, tick
-        super().__init__(f"the {role} left at tick {tick}")
-
-
 def wait_until(inbox: Inbox, dispatch: Dispatcher, done: Callable[[], bool], deadline_s: float,
-               on_timeout: Callable[[], Exception]) -> None:
-    """Feed inbox items to ``dispatch`` until ``done()``; raise ``on_timeout()`` at the deadline."""
+               on_timeout: Callable[[], None]) -> None:
+    """Feed inbox items to ``dispatch`` until ``done()``; call ``on_timeout()`` at the deadline
+    (it raises, or makes ``done()`` true)."""
     end = time.monotonic() + deadline_s
     while not done():
         item = inbox.get(end - time.monotonic())
         if item is None:
-            raise on_timeout()
+            on_timeout()
+            return
         dispatch(item)
 
 
@@ -279,27 +355,27 @@ def body(args: argparse.Namespace) -> int:
             session.declare_subscriber(keys.agent_out_all, inbox.callback("out")),
             session.declare_subscriber(keys.leader_state, inbox.callback("leader")),
             session.declare_subscriber(keys.bye_all, inbox.callback("bye")),
+            session.declare_subscriber(keys.fault_done, inbox.callback("fault_done")),
         ]
         pubs = {i: declare_publisher(session, keys.world_to(i)) for i in scenario.ids}
-        clock = declare_publisher(session, keys.world_clock)
-        events = declare_publisher(session, keys.events)
-        progress_pub = declare_publisher(session, f"{keys.prefix}/world/progress")
+        others = {
+            "clock": declare_publisher(session, keys.world_clock),
+            "event": declare_publisher(session, keys.events),
+            "progress": declare_publisher(session, keys.world_progress),
+            "fault": declare_publisher(session, keys.fault_request),
+        }
 
         def send(kind: str, i: int, payload: bytes) -> None:
             if kind == "inbox":
                 pubs[i].put(payload)
-            elif kind == "clock":
-                clock.put(payload)
-            elif kind == "event":
-                events.put(payload)
             else:
-                progress_pub.put(payload)
+                others[kind].put(payload)
 
         node = WorldNode(scenario, send)
         dispatch = Dispatcher(node, keys, present)
         token = declare_token(session, keys.alive("world"))
         try:
-            code = run_lockstep(node, inbox, dispatch, scenario, args, opts.endpoints(), send)
+            code = run_lockstep(node, inbox, dispatch, args, opts.endpoints())
         finally:
             del token
         del subs, live
@@ -308,60 +384,116 @@ def body(args: argparse.Namespace) -> int:
     return code
 
 
-def run_lockstep(node: WorldNode, inbox: Inbox, dispatch: Dispatcher, scenario: Scenario,
-                 args: argparse.Namespace, endpoints: str, send: Callable[[str, int, bytes], None]) -> int:
+def run_lockstep(node: WorldNode, inbox: Inbox, dispatch: Dispatcher, args: argparse.Namespace,
+                 endpoints: str) -> int:
+    scenario = node.scenario
     deadline = scenario.run.loss_deadline_s
 
-    def join_timeout() -> Exception:
+    def join_timeout() -> None:
         missing = [f"agent/{i}" for i in scenario.ids if i not in node.hellos]
         if 0 not in node.leader:
             missing.append("leader")
-        return JoinTimeout(f"{PROG}: not joined after {args.join_timeout:g} s: {', '.join(missing)} "
-                           f"(endpoints tried: {endpoints})")
+        raise JoinTimeout(f"{PROG}: not joined after {args.join_timeout:g} s: {', '.join(missing)} "
+                          f"(endpoints tried: {endpoints})")
 
     wait_until(inbox, dispatch, lambda: node.joined, args.join_timeout, join_timeout)
     dispatch.running = True
     start = time.monotonic()
     last_progress = 0.0
     ticks = node.ticks
+    faults = node.core.links.faults
     try:
         while node.core.k < ticks:
             now = time.monotonic()
             if now - last_progress >= 0.1:
                 last_progress = now
-                send("progress", 0, messages.encode_progress(node.core.k, node._seq("progress"), ticks, now - start))
+                node.send("progress", 0, messages.encode_progress(node.core.k, node._seq("progress"), ticks, now - start))
+            node.record_tick()
+            if faults.has_process_faults:
+                apply_process_faults(node, inbox, dispatch, args)
+            node.apply_rejoins()
             node.start_tick()
             wait_until(inbox, dispatch, lambda: node.tick_complete, deadline,
-                       lambda: AgentLost(node.missing()[0] if node.missing() else 0, node.core.k,
-                                         f"no control within the {deadline:g} s deadline"
-                                         + ("" if node.missing() else " (the leader's state is missing)")))
+                       lambda: node.missed_deadline(deadline))
             node.finish_tick()
         node.finish_run()
     except AgentLost as exc:
-        node.send("event", 0, messages.encode_event(node.core.k, node._seq("event"), "world", "abort",
-                                                    follower=exc.fid, cause=exc.cause))
         node.aborted = str(exc)
+        node.events.append({"k": exc.tick, "event": "lost", "follower": exc.fid, "cause": exc.cause})
+        node.send("event", 0, messages.encode_event(exc.tick, node._seq("event"), "world", "abort",
+                                                    follower=exc.fid, cause=exc.cause))
         print(f"{PROG}: {exc}; aborting the run (on_agent_loss = \"abort\")", file=sys.stderr, flush=True)
         return EXIT_AGENT_LOST
     except RoleLost as exc:
+        node.aborted = str(exc)
+        node.send("event", 0, messages.encode_event(exc.tick, node._seq("event"), "world", "abort",
+                                                    role=exc.role, cause=str(exc)))
         print(f"{PROG}: {exc}; stopping", file=sys.stderr, flush=True)
         return 1
     dispatch.running = False  # from here on, processes leaving is the normal end
-    wall = time.monotonic() - start
-    node.wall_s = wall
-    send("progress", 0, messages.encode_progress(node.core.k, node._seq("progress"), ticks, wall))
-    expected = {f"agent/{i}" for i in scenario.ids} | {"leader"}
-    try:
-        wait_until(inbox, dispatch, lambda: expected <= set(node.byes), 2.0, lambda: TimeoutError())
-    except TimeoutError:
+    node.wall_s = wall = time.monotonic() - start
+    node.send("progress", 0, messages.encode_progress(node.core.k, node._seq("progress"), ticks, wall))
+    expected = {f"agent/{i}" for i in scenario.ids if node.core.active[i - 1]} | {"leader"}
+
+    def no_byes() -> None:
         missing = sorted(expected - set(node.byes))
         print(f"{PROG}: no final counters from {', '.join(missing)} within 2 s", file=sys.stderr, flush=True)
+        expected.clear()
+
+    wait_until(inbox, dispatch, lambda: expected <= set(node.byes), 2.0, no_byes)
     return 0
+
+
+def apply_process_faults(node: WorldNode, inbox: Inbox, dispatch: Dispatcher, args: argparse.Namespace) -> None:
+    """Execute the kill / freeze / restart faults due at this tick, through the orchestrator.
+
+    The world waits for the orchestrator to confirm each one before it publishes the tick, so
+    the fault acts at exactly this tick (``docs/faults.md``); a restart also waits for the new
+    process's hello.
+    """
+    core = node.core
+    for action in core.links.faults.process_actions(core.k):
+        fid = action.fid
+        if action.role == "agent" and fid is not None:
+            if action.kind in ("kill", "freeze") and not core.active[fid - 1]:
+                continue
+            if action.kind == "restart" and core.active[fid - 1]:
+                continue
+        node.fault_done.clear()
+        if action.role == "agent" and fid is not None and action.kind in ("kill", "freeze"):
+            node.faulted[fid] = ("killed (fault)" if action.kind == "kill" else
+                                 f"no control within the {node.scenario.run.loss_deadline_s:g} s deadline "
+                                 "(frozen, fault)")
+        node.request_fault(action.kind, action.role, fid, action.duration)
+        if action.role == "world":
+            continue  # the orchestrator executes it; nothing to wait for here
+        wait_until(inbox, dispatch, lambda: bool(node.fault_done), 5.0,
+                   lambda: _no_confirmation(action.kind, action.role, fid))
+        done = node.fault_done[0]
+        if not done.get("ok", False):
+            print(f"{PROG}: fault {action.kind} of {action.role} {fid or ''} at tick {core.k} not done: "
+                  f"{done.get('detail', '')}", file=sys.stderr, flush=True)
+            continue
+        if action.role == "agent" and fid is not None:
+            if action.kind == "kill" and core.active[fid - 1]:
+                node.lose(fid, "killed (fault)")
+            elif action.kind == "restart":
+                wait_until(inbox, dispatch, lambda: fid in node.pending_rejoin, args.join_timeout,
+                           lambda: _no_rejoin(fid, args.join_timeout))
+
+
+def _no_confirmation(kind: str, role: str, fid: int | None) -> None:
+    raise RoleLost("orchestrator", -1, f"no confirmation of the {kind} of {role} {fid or ''} within 5 s")
+
+
+def _no_rejoin(fid: int, timeout: float) -> None:
+    raise JoinTimeout(f"{PROG}: restarted follower {fid} did not say hello within {timeout:g} s")
 
 
 def write_result(directory: Path, node: WorldNode) -> None:
     directory.mkdir(parents=True, exist_ok=True)
-    node.traj.save(directory / "result.npz")
+    traj = node.traj if node.aborted is None else node.traj.truncated(node.core.k)
+    traj.save(directory / "result.npz")
     info = node.counters()
     info["ticks_done"] = node.core.k
     info["loop_wall_s"] = node.wall_s

@@ -1,0 +1,266 @@
+"""Fault specifications: the scenario's ``[[faults]]`` tables and the CLI's ``--fault`` strings.
+
+Both become the same validated, frozen dataclasses. Times are simulated seconds; a fault at time
+t acts from the first tick k with k dt >= t, and a window [t0, t1) covers the ticks with
+t0 <= k dt < t1. The grammar and the meaning of each kind are in ``docs/faults.md``.
+
+--fault grammar: ``KIND key=value ...``, values: a number, ``all``, a link ``1-2``, a list
+``4,5``; e.g. ``--fault "cut link=1-2 t0=5 t1=10"``, ``--fault "loss link=all p=0.1"``,
+``--fault "kill follower=3 t=20"``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from contract.errors import ScenarioError
+
+INF = math.inf
+
+LINK_KINDS = ("cut", "leader_cut", "loss", "burst", "partition", "delay")
+PROCESS_KINDS = ("kill", "freeze", "restart")
+KINDS = LINK_KINDS + PROCESS_KINDS + ("noise",)
+ROLES = ("agent", "world", "leader")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One fault. ``links`` are 1-based edges (None = every graph link); ``followers`` ids."""
+
+    index: int
+    kind: str
+    t0: float = 0.0
+    t1: float = INF
+    links: tuple[tuple[int, int], ...] | None = None
+    followers: tuple[int, ...] = ()
+    p: float = 0.0
+    p_good_to_bad: float = 0.0
+    p_bad_to_good: float = 1.0
+    loss_good: float = 0.0
+    loss_bad: float = 1.0
+    ticks: int = 0
+    role: str = "agent"
+    duration: float = 0.0
+    sigma_p: float = 0.0
+    sigma_v: float = 0.0
+
+    def tick_window(self, dt: float) -> tuple[int, float]:
+        """(first tick, end tick exclusive) of [t0, t1) on the tick grid."""
+        return first_tick(self.t0, dt), (INF if self.t1 == INF else first_tick(self.t1, dt))
+
+    def at_tick(self, dt: float) -> int:
+        return first_tick(self.t0, dt)
+
+    def describe(self) -> str:
+        where = ""
+        if self.links is not None:
+            where = " link " + ",".join(f"{a}-{b}" for a, b in self.links)
+        elif self.kind in ("loss", "burst"):
+            where = " all links"
+        if self.followers:
+            where += " follower " + ",".join(map(str, self.followers))
+        if self.kind in PROCESS_KINDS and self.role != "agent":
+            where = f" {self.role}"
+        when = f" t={self.t0:g}" if self.kind in PROCESS_KINDS else (
+            f" [{self.t0:g}, {'end' if self.t1 == INF else f'{self.t1:g}'})")
+        return f"{self.kind}{where}{when}"
+
+
+def first_tick(t: float, dt: float) -> int:
+    """The first tick k with k dt >= t (to 1e-9 of a tick)."""
+    return max(0, math.ceil(t / dt - 1e-9))
+
+
+# --------------------------------------------------------------------------------------------
+# The --fault grammar
+# --------------------------------------------------------------------------------------------
+
+
+def parse_fault_flag(text: str) -> dict[str, Any]:
+    """``"cut link=1-2 t0=5 t1=10"`` -> ``{"kind": "cut", "link": [1, 2], "t0": 5, "t1": 10}``."""
+    words = text.split()
+    if not words:
+        raise ScenarioError("--fault", "(empty)", "expected KIND key=value ..., e.g. \"cut link=1-2 t0=5 t1=10\"")
+    out: dict[str, Any] = {"kind": words[0]}
+    for word in words[1:]:
+        key, sep, value = word.partition("=")
+        if not sep or not key or not value:
+            raise ScenarioError(f"--fault {text!r}", word, "expected key=value")
+        out[key] = _flag_value(value)
+    return out
+
+
+def _flag_value(value: str) -> Any:
+    if value == "all":
+        return "all"
+    if "-" in value[1:] and all(part.isdigit() for part in value.split("-")):
+        return [int(part) for part in value.split("-")]
+    if "," in value:
+        return [_flag_value(part) for part in value.split(",") if part]
+    for cast in (int, float):
+        try:
+            return cast(value)
+        except ValueError:
+            pass
+    return value
+
+
+# --------------------------------------------------------------------------------------------
+# Validation
+# --------------------------------------------------------------------------------------------
+
+_KEYS: dict[str, set[str]] = {
+    "cut": {"link", "t0", "t1"},
+    "leader_cut": {"follower", "t0", "t1"},
+    "loss": {"link", "p", "t0", "t1"},
+    "burst": {"link", "p_good_to_bad", "p_bad_to_good", "loss_good", "loss_bad", "t0", "t1"},
+    "partition": {"group", "t0", "t1"},
+    "delay": {"link", "ticks", "t0", "t1"},
+    "kill": {"follower", "role", "t"},
+    "freeze": {"follower", "role", "t", "duration"},
+    "restart": {"follower", "t"},
+    "noise": {"sigma_p", "sigma_v", "t0", "t1"},
+}
+
+
+def validate_faults(
+    items: Any,
+    n: int,
+    edges: Sequence[tuple[int, int]],
+    source: str,
+    path: str = "faults",
+) -> tuple[Fault, ...]:
+    """Validate a list of fault tables (from TOML or --fault) against the run's followers/edges."""
+    if items is None:
+        return ()
+    if not isinstance(items, list):
+        raise ScenarioError(source, path, "expected an array of [[faults]] tables")
+    edge_set = set(edges)
+    out = []
+    for index, item in enumerate(items, start=1):
+        key = f"{path}.{index}" if path else "fault"
+        if not isinstance(item, Mapping):
+            raise ScenarioError(source, key, "expected a table")
+        out.append(_validate_one(dict(item), index, n, edge_set, source, key))
+    return tuple(out)
+
+
+def _validate_one(
+    item: dict[str, Any], index: int, n: int, edges: set[tuple[int, int]], source: str, key: str
+) -> Fault:
+    def err(name: str, message: str) -> ScenarioError:
+        return ScenarioError(source, f"{key}.{name}", message)
+
+    kind = item.pop("kind", None)
+    if kind not in KINDS:
+        raise ScenarioError(source, f"{key}.kind", f"{kind!r} is not one of {', '.join(KINDS)}")
+    allowed = _KEYS[kind]
+    for name in item:
+        if name not in allowed:
+            raise err(name, f"unknown key for a {kind} fault (allowed: {', '.join(sorted(allowed))})")
+
+    def number(name: str, default: Any = None, low: float | None = None, high: float | None = None) -> float:
+        if name not in item:
+            if default is None:
+                raise err(name, f"missing key (a {kind} fault needs it)")
+            return float(default)
+        value = item[name]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise err(name, f"expected a finite number, got {value!r}")
+        if low is not None and value < low or high is not None and value > high:
+            raise err(name, f"must be in [{low}, {high}], got {value!r}")
+        return float(value)
+
+    def follower_id(name: str) -> int:
+        value = item.get(name)
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= n:
+            raise err(name, f"expected a follower id in 1..{n}, got {value!r}")
+        return value
+
+    def link_list(name: str, allow_all: bool) -> tuple[tuple[int, int], ...] | None:
+        if name not in item:
+            raise err(name, "missing key (a link [i, j]" + (" or \"all\")" if allow_all else ")"))
+        value = item[name]
+        if value == "all" and allow_all:
+            return None
+        pairs = value if value and isinstance(value[0], list) else [value]
+        result = []
+        for pair in pairs:
+            if (not isinstance(pair, list) or len(pair) != 2
+                    or any(isinstance(x, bool) or not isinstance(x, int) for x in pair)):
+                alternative = ' or "all"' if allow_all else ""
+                raise err(name, f"expected a link [i, j]{alternative}, got {value!r}")
+            edge = (min(pair), max(pair))
+            if edge not in edges:
+                raise err(name, f"{edge[0]}-{edge[1]} is not a link of the topology")
+            result.append(edge)
+        return tuple(result)
+
+    t0 = number("t0", 0.0, low=0.0)
+    t1 = number("t1", INF) if "t1" in item else INF
+    if t1 <= t0:
+        raise err("t1", f"must be greater than t0 = {t0:g}, got {t1:g}")
+    fault = {"index": index, "kind": kind, "t0": t0, "t1": t1}
+    if kind == "cut":
+        fault["links"] = link_list("link", allow_all=False)
+    elif kind == "leader_cut":
+        fault["followers"] = (follower_id("follower"),)
+    elif kind == "loss":
+        fault["links"] = link_list("link", allow_all=True)
+        fault["p"] = number("p", low=0.0, high=1.0)
+    elif kind == "burst":
+        fault["links"] = link_list("link", allow_all=True)
+        fault["p_good_to_bad"] = number("p_good_to_bad", low=0.0, high=1.0)
+        fault["p_bad_to_good"] = number("p_bad_to_good", low=0.0, high=1.0)
+        fault["loss_good"] = number("loss_good", 0.0, low=0.0, high=1.0)
+        fault["loss_bad"] = number("loss_bad", 1.0, low=0.0, high=1.0)
+    elif kind == "partition":
+        group = item.get("group")
+        group = [group] if isinstance(group, int) and not isinstance(group, bool) else group
+        if (not isinstance(group, list) or not group
+                or any(isinstance(x, bool) or not isinstance(x, int) or not 1 <= x <= n for x in group)):
+            raise err("group", f"expected a list of follower ids in 1..{n}, got {item.get('group')!r}")
+        if len(set(group)) == n:
+            raise err("group", "a partition must leave some followers on the other side")
+        fault["followers"] = tuple(sorted(set(group)))
+    elif kind == "delay":
+        fault["links"] = link_list("link", allow_all=False)
+        ticks = item.get("ticks")
+        if isinstance(ticks, bool) or not isinstance(ticks, int) or ticks < 1:
+            raise err("ticks", f"expected a whole number of ticks >= 1, got {ticks!r}")
+        fault["ticks"] = ticks
+    elif kind in PROCESS_KINDS:
+        fault["t0"] = number("t", low=0.0)
+        fault["t1"] = INF
+        role = item.get("role", "agent")
+        if role not in ROLES or (kind == "restart" and role != "agent"):
+            raise err("role", f"expected one of {', '.join(ROLES if kind != 'restart' else ('agent',))}, got {role!r}")
+        fault["role"] = role
+        if role == "agent":
+            fault["followers"] = (follower_id("follower"),)
+        elif "follower" in item:
+            raise err("follower", f"a {kind} of the {role} names no follower")
+        if kind == "freeze":
+            fault["duration"] = number("duration", low=0.0)
+            if fault["duration"] <= 0:
+                raise err("duration", "must be > 0")
+    elif kind == "noise":
+        fault["sigma_p"] = number("sigma_p", 0.0, low=0.0)
+        fault["sigma_v"] = number("sigma_v", 0.0, low=0.0)
+    return Fault(**fault)
+
+
+def restarts_need_kills(faults: Sequence[Fault], dt: float, source: str) -> None:
+    """A restart must follow a kill (or a freeze) of the same follower."""
+    for f in faults:
+        if f.kind != "restart":
+            continue
+        fid = f.followers[0]
+        before = [g for g in faults if g.kind in ("kill", "freeze") and g.role == "agent"
+                  and g.followers == (fid,) and g.t0 < f.t0]
+        if not before:
+            raise ScenarioError(source, f"faults.{f.index}", f"restart of follower {fid} at t={f.t0:g} "
+                                "follows no kill or freeze of it")
