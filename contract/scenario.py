@@ -277,8 +277,42 @@ def load_scenario(
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(source, "(toml)", f"not valid TOML: {exc}") from None
+    raw = _resolve_extends(raw, path, source, seen=(path.resolve(),))
     raw.setdefault("name", path.stem)
     return scenario_from_dict(raw, source=source, overrides=overrides, faults=faults)
+
+
+def _resolve_extends(raw: dict[str, Any], path: Path, source: str, seen: tuple[Path, ...]) -> dict[str, Any]:
+    """``extends = "paper-example-1"`` (a shipped name, or a path relative to this file): start
+    from that scenario's tables and apply this file's on top (tables merge key by key; arrays,
+    such as ``[[followers]]`` or ``[[faults]]``, replace the base's)."""
+    base_name = raw.pop("extends", None)
+    if base_name is None:
+        return raw
+    if not isinstance(base_name, str):
+        raise ScenarioError(source, "extends", f"expected a scenario name or path, got {_kind(base_name)}")
+    candidate = path.parent / base_name
+    base_path = candidate if candidate.suffix == ".toml" and candidate.exists() else resolve_scenario_path(base_name)
+    if base_path.resolve() in seen:
+        raise ScenarioError(source, "extends", f"{base_name!r} extends itself (a cycle)")
+    try:
+        base_raw = tomllib.loads(base_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ScenarioError(source, "extends", f"cannot read {base_path}: {exc}") from None
+    base_raw = _resolve_extends(base_raw, base_path, str(base_path), seen + (base_path.resolve(),))
+    base_raw.pop("name", None)
+    base_raw.pop("description", None)
+    return _merge(base_raw, raw)
+
+
+def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
 
 
 def scenario_from_dict(

@@ -160,7 +160,7 @@ class Metrics:
         return out
 
 
-RECONVERGE_TOL = 0.1  # ||p0hat_i - p0|| + ||v0hat_i - v0|| below which an estimate has converged
+RECONVERGE_TOL = 0.1  # floor of the band an estimate must be back in to count as re-converged
 
 
 def compute_metrics(
@@ -243,7 +243,10 @@ def estimator_errors(traj: Trajectory) -> Array:
 
 def reconvergence(traj: Trajectory, scenario: Scenario) -> list[dict[str, Any]]:
     """For each partition that heals: per follower, the time from the heal until its estimate
-    error falls below RECONVERGE_TOL for good (None if it never does before the run ends)."""
+    error ||p0hat_i - p0|| + ||v0hat_i - v0|| is back, for good, inside its band before the
+    partition (twice its largest error over the second before t0, at least RECONVERGE_TOL);
+    None if it never is before the run ends. The sign() estimator chatters in an O(dt) band,
+    so "converged" means "back in that band", not zero."""
     from contract.faults import first_tick
 
     out = []
@@ -257,16 +260,23 @@ def reconvergence(traj: Trajectory, scenario: Scenario) -> list[dict[str, Any]]:
         if heal > last:
             continue
         per: dict[str, float | None] = {}
-        during_max = float(err[first_tick(f.t0, dt) : heal + 1].max()) if heal > 0 else 0.0
+        start = first_tick(f.t0, dt)
+        during = err[start : heal + 1]
+        before = err[max(0, start - int(round(1.0 / dt))) : start]
         for i in range(err.shape[1]):
-            above = np.flatnonzero(err[heal:, i] >= RECONVERGE_TOL)
+            band = max(RECONVERGE_TOL, 2.0 * float(before[:, i].max())) if before.size else RECONVERGE_TOL
+            above = np.flatnonzero(err[heal:, i] >= band)
             if above.size == 0:
                 per[str(i + 1)] = 0.0
             elif above[-1] == last - heal:
                 per[str(i + 1)] = None
             else:
                 per[str(i + 1)] = round(float((above[-1] + 1) * dt), 9)
-        out.append({"fault": f.index, "healed_at_s": heal * dt, "max_error_during": during_max,
+        out.append({"fault": f.index, "healed_at_s": heal * dt,
+                    "max_error_during": {str(i + 1): round(float(during[:, i].max()), 6)
+                                         for i in range(err.shape[1])},
+                    "band_before": {str(i + 1): round(max(RECONVERGE_TOL, 2.0 * float(before[:, i].max())), 6)
+                                    if before.size else RECONVERGE_TOL for i in range(err.shape[1])},
                     "reconverge_s": per})
     return out
 
