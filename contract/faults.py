@@ -141,9 +141,9 @@ def validate_faults(
     edge_set = set(edges)
     out = []
     for index, item in enumerate(items, start=1):
-        key = f"{path}.{index}" if path else "fault"
+        key = f"{path}.{index}" if path else ""
         if not isinstance(item, Mapping):
-            raise ScenarioError(source, key, "expected a table")
+            raise ScenarioError(source, key or "fault", "expected a table")
         out.append(_validate_one(dict(item), index, n, edge_set, source, key))
     return tuple(out)
 
@@ -152,11 +152,11 @@ def _validate_one(
     item: dict[str, Any], index: int, n: int, edges: set[tuple[int, int]], source: str, key: str
 ) -> Fault:
     def err(name: str, message: str) -> ScenarioError:
-        return ScenarioError(source, f"{key}.{name}", message)
+        return ScenarioError(source, f"{key}.{name}" if key else name, message)
 
     kind = item.pop("kind", None)
     if kind not in KINDS:
-        raise ScenarioError(source, f"{key}.kind", f"{kind!r} is not one of {', '.join(KINDS)}")
+        raise err("kind", f"{kind!r} is not one of {', '.join(KINDS)}")
     allowed = _KEYS[kind]
     for name in item:
         if name not in allowed:

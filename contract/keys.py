@@ -123,3 +123,19 @@ class Keys:
             return None
         middle = key[len(head) : -len("/out")]
         return int(middle) if middle.isdigit() else None
+
+
+# Keys added for recording (docs/logs.md). ``formation/<run>/world/state``: the world's whole
+# state of each tick, published only when the run is recorded or shown live; the recorder's
+# liveliness token is ``alive/recorder``; ``bye/world`` and ``bye/orchestrator`` carry the
+# per-key sent counts the recorder checks its log against.
+
+
+def world_state_key(keys: Keys) -> str:
+    return f"{keys.prefix}/world/state"
+
+
+def relative_key(keys: Keys, key: str) -> str | None:
+    """``world/to/3`` for ``formation/<run>/world/to/3``; None for a key of another run."""
+    head = f"{keys.prefix}/"
+    return key[len(head) :] if key.startswith(head) else None

@@ -76,6 +76,14 @@ def vec(obj: dict[str, Any], name: str, dim: int) -> Array:
     value = obj.get(name)
     if not isinstance(value, list) or len(value) != dim:
         raise MessageError("malformed", f"field {name!r} is not a vector of {dim} numbers")
+    if dim <= 4:
+        # Fast path for the per-tick vectors (u, p, v, estimates): msgpack float64s, all finite
+        # (x - x is 0.0 only for a finite x). Same float64 values as below, a third of the time.
+        for x in value:
+            if type(x) is not float or x - x != 0.0:
+                break
+        else:
+            return np.array(value)
     try:
         out = np.array(value, dtype=np.float64)
     except (TypeError, ValueError):
@@ -351,3 +359,119 @@ def decode_fault(payload: bytes, expected: str = FAULT) -> dict[str, Any]:
     if follower is not None and (isinstance(follower, bool) or not isinstance(follower, int)):
         raise MessageError("malformed", "field 'follower' is not an id")
     return obj
+
+
+# --------------------------------------------------------------------------------------------
+# world -> recorder / live view: the whole state of tick k (only when the run is recorded or live)
+# --------------------------------------------------------------------------------------------
+
+STATE = "state"  # world -> recorder: every body, estimate and link of tick k (docs/logs.md)
+
+
+@dataclass(frozen=True, slots=True)
+class WorldState:
+    """Row k of the run's trajectory as the world holds it (``orchestrator.results.Trajectory``).
+
+    p, v, p0hat, v0hat: (n, m); p0, v0: (m,); link_state: (E,) int8 (0 up, 1 range, 2 injected,
+    3 lost); leader_up, active: (n,) bool; u_prev: u(k-1) (n, m) and u0_prev: u0(k-1) (m,), None
+    at tick 0. A lost follower's body is here too (it drifts with u = 0).
+    """
+
+    k: int
+    seq: int
+    t: float
+    p: Array
+    v: Array
+    p0hat: Array
+    v0hat: Array
+    p0: Array
+    v0: Array
+    link_state: NDArray[np.int8]
+    leader_up: NDArray[np.bool_]
+    active: NDArray[np.bool_]
+    u_prev: Array | None
+    u0_prev: Array | None
+
+
+def encode_world_state(
+    k: int,
+    seq: int,
+    t: float,
+    p: Array,
+    v: Array,
+    p0hat: Array,
+    v0hat: Array,
+    p0: Array,
+    v0: Array,
+    link_state: NDArray[np.int8],
+    leader_up: NDArray[np.bool_],
+    active: NDArray[np.bool_],
+    u_prev: Array | None,
+    u0_prev: Array | None,
+) -> bytes:
+    """Matrices travel flattened row-major with their shape ``n``, ``m``."""
+    n, m = p.shape
+    return pack(
+        {
+            "ver": SCHEMA_VERSION,
+            "type": STATE,
+            "k": k,
+            "seq": seq,
+            "src": "world",
+            "t": t,
+            "n": n,
+            "m": m,
+            "p": p.ravel().tolist(),
+            "v": v.ravel().tolist(),
+            "p0hat": p0hat.ravel().tolist(),
+            "v0hat": v0hat.ravel().tolist(),
+            "p0": p0.tolist(),
+            "v0": v0.tolist(),
+            "links": link_state.tolist(),
+            "leader_up": leader_up.tolist(),
+            "active": active.tolist(),
+            "u": None if u_prev is None else u_prev.ravel().tolist(),
+            "u0": None if u0_prev is None else u0_prev.tolist(),
+        }
+    )
+
+
+def decode_world_state(payload: bytes) -> WorldState:
+    obj = unpack(payload, STATE)
+    n, m = obj.get("n"), obj.get("m")
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0 or m not in (2, 3):
+        raise MessageError("malformed", "fields 'n', 'm' are not a follower count and a dimension")
+    t = obj.get("t")
+    if not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t):
+        raise MessageError("malformed", "field 't' is not a finite number")
+
+    def mat(name: str) -> Array:
+        return vec(obj, name, n * m).reshape(n, m)
+
+    def flags(name: str, length: int) -> NDArray[np.bool_]:
+        value = obj.get(name)
+        if not isinstance(value, list) or len(value) != length or not all(isinstance(x, bool) for x in value):
+            raise MessageError("malformed", f"field {name!r} is not {length} booleans")
+        return np.array(value, dtype=bool)
+
+    links = obj.get("links")
+    if not isinstance(links, list) or not all(
+        isinstance(x, int) and not isinstance(x, bool) and 0 <= x <= 3 for x in links
+    ):
+        raise MessageError("malformed", "field 'links' is not a list of link states 0..3")
+    return WorldState(
+        k=obj["k"],
+        seq=obj["seq"],
+        t=float(t),
+        p=mat("p"),
+        v=mat("v"),
+        p0hat=mat("p0hat"),
+        v0hat=mat("v0hat"),
+        p0=vec(obj, "p0", m),
+        v0=vec(obj, "v0", m),
+        link_state=np.array(links, dtype=np.int8),
+        leader_up=flags("leader_up", n),
+        active=flags("active", n),
+        u_prev=None if obj.get("u") is None else mat("u"),
+        u0_prev=None if obj.get("u0") is None else vec(obj, "u0", m),
+    )

@@ -79,6 +79,7 @@ def run(
     join_timeout_s: float | None = None,
     run_id: str | None = None,
     on_started: Callable[[list[int], Any], None] | None = None,
+    on_running: Callable[[Any, float], None] | None = None,
 ) -> RunResult:
     """Run a scenario as separate OS processes over Zenoh (world, leader, one per follower).
 
@@ -91,7 +92,7 @@ def run(
     start = time.perf_counter()
     outcome = run_distributed(
         sc, zenoh=zenoh, progress=progress, run_id=run_id, join_timeout_s=join_timeout_s,
-        on_started=on_started,
+        on_started=on_started, on_running=on_running,
     )
     wall = time.perf_counter() - start
     if trajectory is not None:

@@ -1,15 +1,392 @@
-"""``formation bench``: the lockstep floor against the real thing (filled in by the benchmark work)."""
+"""``formation bench``: ticks/s of real runs against the bare lockstep floor, measured in one go.
+
+For each N (``--n 5,20,50``) it measures, one after the other on this machine:
+
+* the floor: ``orchestrator/floor.py``, a world-like process publishing tick k and N processes
+  each answering it with one small msgpack message, with the run's Zenoh settings and join
+  handshake; no law, no recording;
+* the real thing: ``orchestrator.api.run`` (what ``formation run`` does) on a generated grid
+  formation of N followers (spacing 8, grid edges, the leader heard by follower 1): its ticks/s
+  (the world's loop), its start-up time to tick 0 (``startup_s``), and the peak RSS of its agent
+  processes (``VmHWM`` of /proc/<pid>/status, sampled while the run goes: the largest of up to
+  three agents).
+
+It prints a table and, with ``--json``, one JSON line last. ``docs/benchmarks.md`` has the
+figures measured here. This is a benchmark, not a test: it never fails on a missed target, it
+says so.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import os
+import queue
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from contract.errors import UserError
+
+TARGET_RATIO = 0.75  # ticks/s >= 0.75 of the floor, at N = 5 and N = 50
+TARGET_STARTUP_S = 3.0  # at N = 5
+TARGET_RSS_MB = 80.0
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("bench", help="measure ticks/s against the bare lockstep floor")
+    p = sub.add_parser(
+        "bench",
+        help="measure ticks/s against the bare lockstep floor",
+        description="Measure a run's ticks/s, start-up time and agent memory against the bare "
+        "two-hop lockstep floor, for several N, in one go (see docs/benchmarks.md).",
+    )
+    p.add_argument("--n", default="5,20,50", metavar="N,N,...",
+                   help="numbers of followers to measure (default 5,20,50)")
+    p.add_argument("--ticks", type=int, default=None, metavar="K",
+                   help="ticks per run, floor and real alike (default: max(300, 10000 // N))")
+    p.add_argument("--repeat", type=int, default=1, metavar="R",
+                   help="measure each N this many times and keep the best of each (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON line last")
     p.set_defaults(func=cmd_bench)
 
 
+def parse_ns(text: str) -> list[int]:
+    try:
+        ns = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UserError(f"--n {text!r}: expected a comma-separated list of integers, e.g. 5,20,50") from None
+    if not ns or any(n < 1 for n in ns):
+        raise UserError(f"--n {text!r}: every N must be >= 1")
+    return ns
+
+
+def default_ticks(n: int) -> int:
+    return max(300, 10000 // n)
+
+
+# --------------------------------------------------------------------------------------------
+# The generated formation
+# --------------------------------------------------------------------------------------------
+
+
+def grid_scenario_dict(n: int, ticks: int, dt: float = 0.01, spacing: float = 8.0, seed: int = 0) -> dict[str, Any]:
+    """N followers on a grid ``spacing`` apart behind the leader (follower 1 at the leader),
+    grid edges as the neighbour graph (connected), the leader heard by follower 1, the law of
+    the paper's Example 1; each starts within 1 of its slot (seeded)."""
+    cols = math.ceil(math.sqrt(n))
+    rng = np.random.default_rng(seed)
+    followers = []
+    edges = []
+    for i in range(n):
+        r, c = divmod(i, cols)
+        tau = [-spacing * c, -spacing * r]
+        jitter = rng.uniform(-1.0, 1.0, 2)
+        followers.append({"p": [tau[0] + float(jitter[0]), tau[1] + float(jitter[1])], "v": [0.0, 0.0], "tau": tau})
+        if c > 0:
+            edges.append([i, i + 1])  # left neighbour (ids are 1-based)
+        if r > 0:
+            edges.append([i + 1 - cols, i + 1])  # the one above
+    return {
+        "name": f"bench-grid-{n}",
+        "description": f"formation bench: {n} followers on a {cols}-column grid",
+        "dim": 2,
+        "run": {"dt": dt, "T": round(ticks * dt, 10), "seed": seed, "join_timeout_s": 120.0,
+                "loss_deadline_s": 10.0},
+        "control": {"k1": -1.0, "k2": -0.3, "k3": 0.0, "eps1": 2.0, "eps2": 2.0, "ca": True, "cp": True,
+                    "chattering_free": True},
+        "field": {"r": 1.0, "r_out": 5.0, "r_bar": 6.0, "R_t": 32.0, "R_in": 35.0, "R_out": 39.0,
+                  "delta_ca": 200.0, "delta_conn": 200.0, "mu": 0.1},
+        "topology": {"edges": edges, "leader_links": [1]},
+        "leader": {"p": [0.0, 0.0], "v": [1.0, 0.5], "input": {"kind": "zero"}},
+        "followers": followers,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Measuring
+# --------------------------------------------------------------------------------------------
+
+
+class RssSampler(threading.Thread):
+    """Samples VmHWM (peak resident set) of some processes until stopped; keeps the largest."""
+
+    def __init__(self, pids: list[int], period_s: float = 0.2) -> None:
+        super().__init__(name="rss-sampler", daemon=True)
+        self.pids = pids
+        self.period_s = period_s
+        self.peak_kb: dict[int, int] = {}
+        self._halt = threading.Event()
+
+    def sample(self) -> None:
+        for pid in self.pids:
+            try:
+                text = Path(f"/proc/{pid}/status").read_text()
+            except OSError:
+                continue
+            for line in text.splitlines():
+                if line.startswith("VmHWM:"):
+                    kb = int(line.split()[1])
+                    self.peak_kb[pid] = max(self.peak_kb.get(pid, 0), kb)
+
+    def run(self) -> None:
+        while not self._halt.wait(self.period_s):
+            self.sample()
+
+    def stop(self) -> float | None:
+        self._halt.set()
+        self.join(timeout=2.0)
+        return max(self.peak_kb.values()) / 1024.0 if self.peak_kb else None
+
+
+_CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """utime + stime of every thread of ``pid`` so far (/proc/<pid>/stat), or None if gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_bytes()
+    except OSError:
+        return None
+    fields = stat[stat.rfind(b")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / _CLK_TCK
+
+
+class CpuWindow:
+    """CPU time each process spends per tick between two ticks of a run (K/10 and 9K/10).
+
+    ``mark(k)`` is called as the run reports its tick; the first call at or past each mark
+    snapshots the CPU times of every process (and the wall clock). ``per_tick()`` gives ms of
+    CPU per tick by role, and the wall ms per tick, over that window.
+    """
+
+    def __init__(self, roles: dict[int, str], ticks: int) -> None:
+        self.roles = roles  # pid -> 'world' / 'leader' / 'agent' / 'orchestrator'
+        self.marks = [ticks // 10, (9 * ticks) // 10]
+        self.snaps: list[tuple[int, float, dict[int, float]]] = []
+
+    def mark(self, k: int) -> None:
+        if len(self.snaps) < len(self.marks) and k >= self.marks[len(self.snaps)]:
+            now = time.monotonic()
+            cpu = {pid: c for pid in self.roles if (c := cpu_seconds(pid)) is not None}
+            self.snaps.append((k, now, cpu))
+
+    def per_tick(self) -> dict[str, float] | None:
+        if len(self.snaps) < 2 or self.snaps[1][0] <= self.snaps[0][0]:
+            return None
+        (k0, t0, c0), (k1, t1, c1) = self.snaps
+        dk = k1 - k0
+        out: dict[str, float] = {"wall": (t1 - t0) / dk * 1e3}
+        for pid, role in self.roles.items():
+            if pid in c0 and pid in c1:
+                out[role] = out.get(role, 0.0) + (c1[pid] - c0[pid]) / dk * 1e3
+        out["total"] = sum(v for k, v in out.items() if k != "wall")
+        return {k: round(v, 3) for k, v in out.items()}
+
+
+def measure_run(n: int, ticks: int) -> dict[str, Any]:
+    """One distributed run of the grid formation: ticks/s, start-up, agent peak RSS (MiB)."""
+    from contract.scenario import scenario_from_dict
+    from orchestrator.api import run
+
+    scenario = scenario_from_dict(grid_scenario_dict(n, ticks), source="<formation bench>")
+    samplers: list[RssSampler] = []
+    windows: list[CpuWindow] = []
+
+    def on_started(pids: list[int], keys: Any) -> None:
+        agents = pids[2:]  # the launcher starts the world, the leader, then agents 1..N
+        s = RssSampler(sorted({agents[0], agents[len(agents) // 2], agents[-1]}))
+        s.start()
+        samplers.append(s)
+        roles = {pids[0]: "world", pids[1]: "leader", os.getpid(): "orchestrator"}
+        roles.update({pid: "agents" for pid in agents})
+        windows.append(CpuWindow(roles, scenario.run.ticks))
+
+    def progress(k: int, total: int) -> None:
+        if windows:
+            windows[0].mark(k)
+
+    try:
+        result = run(scenario, on_started=on_started, progress=progress)
+    finally:
+        rss = samplers[0].stop() if samplers else None
+    if result.info["messages_dropped"]:
+        raise RuntimeError(f"the bench run at N = {n} dropped messages: {result.info['messages_dropped_by_cause']}")
+    return {
+        "ticks": scenario.run.ticks,
+        "ticks_per_s": result.info["ticks_per_s"],
+        "startup_s": result.info["startup_s"],
+        "agent_rss_mb": None if rss is None else round(rss, 1),
+        "cpu_ms_per_tick": windows[0].per_tick() if windows else None,
+    }
+
+
+def measure_floor(n: int, ticks: int, timeout_s: float = 300.0) -> dict[str, Any]:
+    """The bare lockstep with N answering processes: ticks/s of the floor world's loop."""
+    from contract.net import ZenohOptions, free_tcp_port, listen_endpoint, open_session
+    from orchestrator.distributed import make_run_id
+    from orchestrator.launch import Launcher
+
+    import msgpack
+
+    run_id = make_run_id(f"floor-{n}")
+    endpoint = listen_endpoint(free_tcp_port())
+    tmp = Path(tempfile.mkdtemp(prefix=f"formation-{run_id}-"))
+    events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+    launcher = Launcher(tmp / "logs", on_exit=lambda c, code: events.put(("exit", (c.name, code))))
+    ok = False
+    try:
+        # The bench's own session plays the orchestrator's part: the one listening peer.
+        with open_session(ZenohOptions(listen=(endpoint,))) as session:
+            sub = session.declare_subscriber(
+                f"floor/{run_id}/progress", lambda smp: events.put(("progress", smp.payload.to_bytes()))
+            )
+            common = ["--run", run_id, "--connect", endpoint, "--join-timeout", "120"]
+            world = launcher.spawn("orchestrator.floor", ["world", "--n", str(n), "--ticks", str(ticks), *common])
+            for i in range(1, n + 1):
+                launcher.spawn("orchestrator.floor", ["agent", "--id", str(i), *common], fid=i)
+            pids = launcher.pids()
+            roles = {pids[0]: "world", os.getpid(): "orchestrator"}
+            roles.update({pid: "agents" for pid in pids[1:]})
+            window = CpuWindow(roles, ticks)
+            end = time.monotonic() + timeout_s
+            while True:
+                try:
+                    kind, value = events.get(timeout=max(end - time.monotonic(), 0.001))
+                except queue.Empty:
+                    raise RuntimeError(f"the floor at N = {n} did not finish within {timeout_s:g} s") from None
+                if kind == "progress":
+                    window.mark(msgpack.unpackb(value)["k"])
+                    continue
+                name, code = value
+                if name == "orchestrator.floor":
+                    break
+                if code != 0:
+                    child = next(c for c in launcher.children if c.name == name)
+                    raise RuntimeError(f"floor {name} exited with {code}: {' | '.join(child.last_lines(3))}")
+            if code != 0:
+                raise RuntimeError(f"the floor world exited with {code}: {' | '.join(world.last_lines(3))}")
+            lines = [ln for ln in world.last_lines(20) if ln.startswith("{")]
+            result = json.loads(lines[-1])
+            del sub
+        ok = True
+        return {"ticks": ticks, "floor_ticks_per_s": round(result["ticks_per_s"], 2),
+                "floor_cpu_ms_per_tick": window.per_tick()}
+    finally:
+        launcher.stop_all()
+        if ok:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def bench(ns: list[int], ticks: int | None, repeat: int, log: Any) -> dict[str, Any]:
+    """Measure every N (floor, then the real run), ``repeat`` times; the best of each."""
+    load_before = os.getloadavg()
+    rows: dict[int, dict[str, Any]] = {}
+    for n in ns:
+        k = ticks or default_ticks(n)
+        best: dict[str, Any] = {}
+        for r in range(repeat):
+            print(f"  N = {n}: floor ({k} ticks) ...", file=log, flush=True)
+            floor = measure_floor(n, k)
+            print(f"  N = {n}: run ({k} ticks) ...", file=log, flush=True)
+            real = measure_run(n, k)
+            print(f"         floor {floor['floor_ticks_per_s']:.0f} ticks/s, run {real['ticks_per_s']:.0f} "
+                  f"ticks/s, start-up {real['startup_s']:.2f} s, load {os.getloadavg()[0]:.2f}",
+                  file=log, flush=True)
+            if not best:
+                best = {**floor, **real}
+                continue
+            if floor["floor_ticks_per_s"] > best["floor_ticks_per_s"]:
+                best.update(floor)
+            if real["ticks_per_s"] > best["ticks_per_s"]:
+                best["ticks_per_s"] = real["ticks_per_s"]
+                best["cpu_ms_per_tick"] = real["cpu_ms_per_tick"]
+            best["startup_s"] = min(best["startup_s"], real["startup_s"])
+            if real["agent_rss_mb"] is not None:
+                best["agent_rss_mb"] = max(best["agent_rss_mb"] or 0.0, real["agent_rss_mb"])
+        best["ratio"] = round(best["ticks_per_s"] / best["floor_ticks_per_s"], 3)
+        rows[n] = best
+    return {
+        "rows": rows,
+        "load_before": [round(x, 2) for x in load_before],
+        "load_after": [round(x, 2) for x in os.getloadavg()],
+        "cpus": os.cpu_count(),
+    }
+
+
+def targets(rows: dict[int, dict[str, Any]]) -> list[tuple[str, bool | None, str]]:
+    """(target, met or None if not measured, the figure)."""
+    out: list[tuple[str, bool | None, str]] = []
+    for n in (5, 50):
+        row = rows.get(n)
+        out.append((f"ticks/s >= {TARGET_RATIO} x floor at N = {n}",
+                    None if row is None else row["ratio"] >= TARGET_RATIO,
+                    "-" if row is None else f"{row['ratio']:.2f}"))
+    row = rows.get(5)
+    out.append((f"startup <= {TARGET_STARTUP_S:g} s at N = 5",
+                None if row is None else row["startup_s"] <= TARGET_STARTUP_S,
+                "-" if row is None else f"{row['startup_s']:.2f} s"))
+    rss = [r["agent_rss_mb"] for r in rows.values() if r.get("agent_rss_mb") is not None]
+    out.append((f"agent RSS <= {TARGET_RSS_MB:g} MB", None if not rss else max(rss) <= TARGET_RSS_MB,
+                "-" if not rss else f"{max(rss):.1f} MB"))
+    return out
+
+
+def print_table(report: dict[str, Any]) -> None:
+    rows = report["rows"]
+    print(f"formation bench: {report['cpus']} CPUs, load average {' '.join(map(str, report['load_before']))} "
+          f"before, {' '.join(map(str, report['load_after']))} after")
+    head = f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'run ticks/s':>12} {'ratio':>6} {'startup s':>10} {'agent RSS MB':>13}"
+    print(head)
+    for n, r in rows.items():
+        rss = "-" if r["agent_rss_mb"] is None else f"{r['agent_rss_mb']:.1f}"
+        print(f"{n:>4} {r['ticks']:>6} {r['floor_ticks_per_s']:>14.1f} {r['ticks_per_s']:>12.1f} "
+              f"{r['ratio']:>6.2f} {r['startup_s']:>10.2f} {rss:>13}")
+    for name, met, figure in targets(rows):
+        status = "not measured" if met is None else ("met" if met else "MISSED")
+        print(f"  target {name}: {figure} ({status})")
+    print("CPU ms per tick between ticks K/10 and 9K/10 (all threads of each process; wall = the tick period):")
+    print(f"{'N':>4} {'':>6} {'wall':>7} {'world':>7} {'leader':>7} {'agents':>7} {'orch.':>7} {'total':>7}  total/wall")
+    for n, r in rows.items():
+        for label, cpu in (("floor", r.get("floor_cpu_ms_per_tick")), ("run", r.get("cpu_ms_per_tick"))):
+            if not cpu:
+                continue
+            cells = " ".join(f"{cpu.get(k, 0.0):>7.3f}" if k in cpu else f"{'-':>7}"
+                             for k in ("wall", "world", "leader", "agents", "orchestrator", "total"))
+            print(f"{n:>4} {label:>6} {cells}  {cpu['total'] / cpu['wall']:.2f}")
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
-    raise NotImplementedError("formation bench is being written")
+    ns = parse_ns(args.n)
+    if args.ticks is not None and args.ticks < 1:
+        raise UserError(f"--ticks {args.ticks}: must be >= 1")
+    if args.repeat < 1:
+        raise UserError(f"--repeat {args.repeat}: must be >= 1")
+    report = bench(ns, args.ticks, args.repeat, sys.stderr)
+    print_table(report)
+    if args.json:
+        rows = report["rows"]
+        line = {
+            "n": ns,
+            "ticks": {str(n): r["ticks"] for n, r in rows.items()},
+            "ticks_per_s": {str(n): r["ticks_per_s"] for n, r in rows.items()},
+            "floor_ticks_per_s": {str(n): r["floor_ticks_per_s"] for n, r in rows.items()},
+            "ratio": {str(n): r["ratio"] for n, r in rows.items()},
+            "startup_s": {str(n): r["startup_s"] for n, r in rows.items()},
+            "agent_rss_mb": {str(n): r["agent_rss_mb"] for n, r in rows.items()},
+            "agent_rss_source": "VmHWM of /proc/<pid>/status, sampled every 0.2 s, max of up to 3 agents",
+            "cpu_ms_per_tick": {str(n): r.get("cpu_ms_per_tick") for n, r in rows.items()},
+            "floor_cpu_ms_per_tick": {str(n): r.get("floor_cpu_ms_per_tick") for n, r in rows.items()},
+            "load_avg_before": report["load_before"],
+            "load_avg_after": report["load_after"],
+            "cpus": report["cpus"],
+            "targets_met": {name: met for name, met, _ in targets(rows)},
+        }
+        print(json.dumps(line, sort_keys=True))
+    return 0

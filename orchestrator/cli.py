@@ -109,6 +109,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from contract.keys import check_run_id
     from contract.net import options_from_args
     from contract.scenario import load_scenario
     from orchestrator.api import run
@@ -120,7 +121,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     with ProgressDisplay(f"run {scenario.name}", scenario.run.dt, enabled=None if not args.json else False) as progress:
         try:
             result = run(scenario, progress=progress, trajectory=args.trajectory, zenoh=zenoh,
-                         join_timeout_s=args.join_timeout)
+                         join_timeout_s=args.join_timeout,
+                         run_id=None if args.run_id is None else check_run_id(args.run_id),
+                         on_running=_announce_running)
         except RunFailed as exc:
             print(f"formation run: {exc}", file=sys.stderr)
             return exc.exit_code
@@ -128,6 +131,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.trajectory:
         print(f"trajectory: {args.trajectory}", file=sys.stderr)
     return 0
+
+
+def _announce_running(keys: Any, startup_s: float) -> None:
+    """One line on stderr once tick 0 has started: the run id to find its processes and keys."""
+    print(f"formation run: {keys.run_id}: running (startup {startup_s:.2f} s)", file=sys.stderr, flush=True)
 
 
 def _node_command(module: str) -> Command:
@@ -153,6 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_args(p)
     p.add_argument("--join-timeout", type=float, default=None, metavar="S",
                    help="how long every process may take to join (default: run.join_timeout_s)")
+    p.add_argument("--run-id", metavar="ID", default=None,
+                   help="the run id (the Zenoh key prefix formation/ID/...; default <scenario>-<random>)")
     from contract.net import add_zenoh_args
 
     add_zenoh_args(p)

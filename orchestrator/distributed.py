@@ -67,12 +67,14 @@ def run_distributed(
     join_timeout_s: float | None = None,
     work_dir: Path | None = None,
     on_started: Callable[[list[int], Keys], None] | None = None,
+    on_running: Callable[[Keys, float], None] | None = None,
 ) -> DistributedOutcome:
     """Run the scenario as separate processes over Zenoh and return the world's trajectory.
 
     ``zenoh`` given with its own ``listen``/``connect`` endpoints is passed through (multi-host);
     by default the orchestrator listens on a free port of 127.0.0.1 and every child connects to it.
-    ``on_started(pids, keys)`` is called once the children are started (tests use it).
+    ``on_started(pids, keys)`` is called once the children are started (tests use it), and
+    ``on_running(keys, startup_s)`` once the world has started tick 0.
     """
     zenoh = zenoh or ZenohOptions()
     if zenoh.lease_ms is None:
@@ -128,6 +130,8 @@ def run_distributed(
             injector = FaultInjector(launcher, fault_pub.put, lambda i: [*common, "--id", str(i), "--rejoin"])
             follower = RunFollower(inbox, keys, scenario, launcher, world, progress, ", ".join(child_zenoh.connect),
                                    injector)
+            if on_running is not None:
+                follower.on_tick0 = lambda: on_running(keys, time.monotonic() - spawn_start)
             follower.wait_joined(join_timeout)
             follower.wait_world()
             info = dict(follower.info)
@@ -169,6 +173,7 @@ class RunFollower:
         self.tick0_at: float | None = None
         self.last_tick = -1
         self.info: dict[str, Any] = {}
+        self.on_tick0: Callable[[], None] | None = None
 
     def expected(self) -> dict[str, str]:
         out = {self.keys.alive("world"): "world", self.keys.alive("leader"): "leader"}
@@ -191,6 +196,8 @@ class RunFollower:
                 return
             if self.tick0_at is None:
                 self.tick0_at = time.monotonic()
+                if self.on_tick0 is not None:
+                    self.on_tick0()
             self.last_tick = msg["k"]
             if self.progress is not None:
                 self.progress(msg["k"], msg["ticks"])

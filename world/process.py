@@ -70,6 +70,12 @@ class RoleLost(Exception):
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="The world of a formation run.")
     p.add_argument("--result", metavar="DIR", help="write result.npz and result.json here")
+    # recording: publish world/state every tick (for the recorder / live view); pace the ticks
+    p.add_argument("--publish-state", action="store_true",
+                   help="publish the whole state of every tick on world/state (recorded or live runs)")
+    p.add_argument("--pace", type=float, default=0.0, metavar="X",
+                   help="run at most X simulated seconds per wall second (0: as fast as possible); "
+                        "it only delays ticks, never changes a number")
     add_node_args(p)
     return p
 
@@ -106,11 +112,40 @@ class WorldNode:
         self.aborted: str | None = None
         self.started = False
         self.faulted: dict[int, str] = {}  # follower -> the loss cause of the fault acting on it now
+        # recording: publish world/state of every tick (off: nothing on the hot path but a test)
+        self.publish_state = False
+        self.state_sent = -1  # the last tick whose state went out
 
     def _seq(self, stream: str) -> int:
         n = self.seq.get(stream, 0)
         self.seq[stream] = n + 1
         return n
+
+    # recording: the state of a tick, and what was sent on which key ---------------------------
+
+    _STREAM_KEYS = {"clock": "world/clock", "event": "events", "progress": "world/progress",
+                    "fault": "faults/request", "state": "world/state"}
+
+    def send_state(self, k: int) -> None:
+        """Publish row k of the trajectory (as recorded) on world/state, once per tick."""
+        if k == self.state_sent:
+            return
+        self.state_sent = k
+        tr = self.traj
+        self.send("state", 0, messages.encode_world_state(
+            k, self._seq("state"), float(tr.t[k]), tr.p[k], tr.v[k], tr.p0hat[k], tr.v0hat[k], tr.p0[k],
+            tr.v0[k], tr.link_state[k], tr.leader_up[k], tr.active[k],
+            tr.u[k - 1] if k > 0 else None, tr.u0[k - 1] if k > 0 else None))
+
+    def sent_by_key(self) -> dict[str, int]:
+        """Messages published per key (relative to the run prefix), for the recorder's check."""
+        out = {}
+        for stream, count in self.seq.items():
+            if stream.startswith("inbox/"):
+                out["world/to/" + stream.split("/", 1)[1]] = count
+            else:
+                out[self._STREAM_KEYS.get(stream, stream)] = count
+        return dict(sorted(out.items()))
 
     # ---- messages in -----------------------------------------------------------------------
 
@@ -249,6 +284,8 @@ class WorldNode:
             )
             self.send("inbox", i, payload)
         self.traj.record_links(k, c.edge_state, c.leader_up, c.active)
+        if self.publish_state:  # recording
+            self.send_state(k)
 
     def missed_deadline(self, deadline_s: float) -> None:
         """The tick's deadline passed: every follower whose out is missing is lost."""
@@ -279,6 +316,8 @@ class WorldNode:
         k = c.k
         self.record_tick()
         self.traj.record_links(k, c.observe(), c.leader_up, c.active)
+        if self.publish_state:  # recording
+            self.send_state(k)
         self.send("clock", 0, messages.encode_clock(k, self._seq("clock"), k * self.dt, end=True))
         self.event("end")
 
@@ -364,6 +403,11 @@ def body(args: argparse.Namespace) -> int:
             "progress": declare_publisher(session, keys.world_progress),
             "fault": declare_publisher(session, keys.fault_request),
         }
+        bye_pub = declare_publisher(session, keys.bye("world"))  # recording
+        if args.publish_state:  # recording
+            from contract.keys import world_state_key
+
+            others["state"] = declare_publisher(session, world_state_key(keys))
 
         def send(kind: str, i: int, payload: bytes) -> None:
             if kind == "inbox":
@@ -372,10 +416,15 @@ def body(args: argparse.Namespace) -> int:
                 others[kind].put(payload)
 
         node = WorldNode(scenario, send)
+        node.publish_state = bool(args.publish_state)  # recording
         dispatch = Dispatcher(node, keys, present)
         token = declare_token(session, keys.alive("world"))
         try:
             code = run_lockstep(node, inbox, dispatch, args, opts.endpoints())
+            # recording: the world's own bye, last of its messages: what it sent on each key
+            bye_pub.put(messages.encode_bye(node.core.k, 0, "world", {
+                "dropped": node.drops.as_dict(), "sent_by_key": node.sent_by_key(),
+                "byes": sorted(node.byes), "active": [i for i in scenario.ids if node.core.active[i - 1]]}))
         finally:
             del token
         del subs, live
@@ -396,14 +445,22 @@ def run_lockstep(node: WorldNode, inbox: Inbox, dispatch: Dispatcher, args: argp
         raise JoinTimeout(f"{PROG}: not joined after {args.join_timeout:g} s: {', '.join(missing)} "
                           f"(endpoints tried: {endpoints})")
 
+    dispatch.running = True  # from here on a vanished token is a lost process
     wait_until(inbox, dispatch, lambda: node.joined, args.join_timeout, join_timeout)
-    dispatch.running = True
     start = time.monotonic()
     last_progress = 0.0
     ticks = node.ticks
     faults = node.core.links.faults
+    # recording: the run has joined (an event for the log; nobody acts on it)
+    node.send("event", 0, messages.encode_event(0, node._seq("event"), "world", "join",
+                                                followers=sorted(node.hellos)))
+    pace = node.dt / args.pace if args.pace > 0 else 0.0  # recording: wall seconds per tick
     try:
         while node.core.k < ticks:
+            if pace:  # recording (--live): delay tick k until start + k * pace; the numbers do not change
+                ahead = start + node.core.k * pace - time.monotonic()
+                if ahead > 0:
+                    time.sleep(ahead)
             now = time.monotonic()
             if now - last_progress >= 0.1:
                 last_progress = now
@@ -419,6 +476,8 @@ def run_lockstep(node: WorldNode, inbox: Inbox, dispatch: Dispatcher, args: argp
         node.finish_run()
     except AgentLost as exc:
         node.aborted = str(exc)
+        if node.publish_state:  # recording: the last state (the truncated trajectory's last row)
+            node.send_state(node.core.k)
         node.events.append({"k": exc.tick, "event": "lost", "follower": exc.fid, "cause": exc.cause})
         node.send("event", 0, messages.encode_event(exc.tick, node._seq("event"), "world", "abort",
                                                     follower=exc.fid, cause=exc.cause))
@@ -426,6 +485,8 @@ def run_lockstep(node: WorldNode, inbox: Inbox, dispatch: Dispatcher, args: argp
         return EXIT_AGENT_LOST
     except RoleLost as exc:
         node.aborted = str(exc)
+        if node.publish_state:  # recording
+            node.send_state(node.core.k)
         node.send("event", 0, messages.encode_event(exc.tick, node._seq("event"), "world", "abort",
                                                     role=exc.role, cause=str(exc)))
         print(f"{PROG}: {exc}; stopping", file=sys.stderr, flush=True)

@@ -1,0 +1,168 @@
+"""The lockstep floor of ``formation bench``: the bare two-hop loop with the run's Zenoh settings.
+
+``python -m orchestrator.floor world --n N --ticks K --run RUN --connect EP`` publishes tick k
+(one small msgpack message on ``floor/<run>/tick``), waits until each of the N
+``python -m orchestrator.floor agent --id I ...`` processes has answered it with one small
+msgpack message on ``floor/<run>/ans/<i>``, and repeats K times. No law, no recording, no
+per-follower inbox: what is left is what any tick of a run costs at least (two network hops,
+N + 1 Python deliveries, N + 1 msgpack encodes and decodes).
+
+Every piece of machinery is the run's own (``contract/net.py``): the same session options
+(peer, multicast off, ``connect_scouted`` off, explicit endpoint), publishers with
+CongestionControl.BLOCK, callbacks that only push onto one queue, the join handshake
+(subscribers, then a liveliness token, then the world waits for every token), deadlines on
+every wait. The world prints one JSON line: ticks, n, wall_s, ticks_per_s, join_s; it also
+publishes ``floor/<run>/progress`` at ticks K/10 and 9K/10 (the bench reads CPU times there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+
+import msgpack
+
+from contract.net import (
+    Inbox,
+    declare_publisher,
+    declare_token,
+    die_with_parent,
+    open_session,
+    options_from_args,
+    subscribe_liveliness,
+    track_liveliness,
+    wait_for_tokens,
+)
+from contract.runtime import StopRequested, install_stop_signals, node_main
+
+PROG = "python -m orchestrator.floor"
+
+
+def _prefix(run: str) -> str:
+    return f"floor/{run}"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from contract.net import add_zenoh_args
+
+    p = argparse.ArgumentParser(prog=PROG, description="The bare lockstep of formation bench.")
+    p.add_argument("role", choices=("world", "agent"))
+    p.add_argument("--run", required=True, help="the run id (key prefix floor/<run>/)")
+    p.add_argument("--n", type=int, default=0, help="world: how many agents answer each tick")
+    p.add_argument("--id", type=int, default=0, dest="fid", help="agent: its id, 1..N")
+    p.add_argument("--ticks", type=int, default=1000, help="world: how many ticks to time")
+    p.add_argument("--dim", type=int, default=2, help="size of the vectors in an answer")
+    p.add_argument("--join-timeout", type=float, default=30.0, metavar="S")
+    p.add_argument("--tick-deadline", type=float, default=5.0, metavar="S",
+                   help="world: give up when a tick's answers take longer than this")
+    p.add_argument("--die-with-parent", action="store_true", help=argparse.SUPPRESS)
+    add_zenoh_args(p)
+    return p
+
+
+def tick_message(k: int, end: bool = False) -> bytes:
+    return msgpack.packb({"ver": 1, "type": "tick", "k": k, "seq": k, "src": "world", "t": k * 0.01,
+                          "end": end}, use_bin_type=True)
+
+
+def answer_message(k: int, fid: int, dim: int) -> bytes:
+    """The size and shape of a follower's ``out``: three float64 vectors."""
+    z = [0.0] * dim
+    return msgpack.packb({"ver": 1, "type": "out", "k": k, "seq": k, "src": fid, "u": z, "p0hat": z,
+                          "v0hat": z}, use_bin_type=True)
+
+
+def body(args: argparse.Namespace) -> int:
+    if args.die_with_parent:
+        die_with_parent()
+    opts = options_from_args(args)
+    inbox = Inbox()
+    install_stop_signals(inbox)
+    prefix = _prefix(args.run)
+    with open_session(opts) as session:
+        if args.role == "world":
+            return world(session, inbox, prefix, args, opts.endpoints())
+        return agent(session, inbox, prefix, args, opts.endpoints())
+
+
+def world(session: object, inbox: Inbox, prefix: str, args: argparse.Namespace, endpoints: str) -> int:
+    start = time.monotonic()
+    n = args.n
+    present: set[str] = set()
+    live = subscribe_liveliness(session, f"{prefix}/alive/**", inbox)
+    sub = session.declare_subscriber(f"{prefix}/ans/*", inbox.callback("ans"))  # type: ignore[attr-defined]
+    pub = declare_publisher(session, f"{prefix}/tick")
+    token = declare_token(session, f"{prefix}/alive/world")
+    wait_for_tokens(inbox, present, [f"{prefix}/alive/agent/{i}" for i in range(1, n + 1)],
+                    args.join_timeout, "floor world: waiting for the agents", endpoints)
+    joined = time.monotonic()
+    progress = declare_publisher(session, f"{prefix}/progress")
+    marks = {args.ticks // 10, (9 * args.ticks) // 10}  # where formation bench reads CPU times
+    t0 = time.monotonic()
+    for k in range(args.ticks):
+        if k in marks:
+            progress.put(msgpack.packb({"k": k, "ticks": args.ticks}))
+        pub.put(tick_message(k))
+        got = 0
+        end = time.monotonic() + args.tick_deadline
+        while got < n:
+            item = inbox.get(end - time.monotonic())
+            if item is None:
+                print(f"{PROG} world: tick {k}: {got} of {n} answers within {args.tick_deadline:g} s",
+                      file=sys.stderr, flush=True)
+                return 1
+            tag, _key, payload = item
+            if tag == "ans":
+                if msgpack.unpackb(payload, raw=False)["k"] == k:
+                    got += 1
+            elif tag == "stop":
+                raise StopRequested(int(payload))
+            else:
+                track_liveliness(item, present)
+    wall = time.monotonic() - t0
+    pub.put(tick_message(args.ticks, end=True))
+    print(json.dumps({"ticks": args.ticks, "n": n, "wall_s": wall, "ticks_per_s": args.ticks / wall,
+                      "join_s": joined - start}), flush=True)
+    del sub, live, token
+    return 0
+
+
+def agent(session: object, inbox: Inbox, prefix: str, args: argparse.Namespace, endpoints: str) -> int:
+    fid = args.fid
+    sub = session.declare_subscriber(f"{prefix}/tick", inbox.callback("tick"))  # type: ignore[attr-defined]
+    pub = declare_publisher(session, f"{prefix}/ans/{fid}")
+    present: set[str] = set()
+    live = subscribe_liveliness(session, f"{prefix}/alive/world", inbox)
+    wait_for_tokens(inbox, present, [f"{prefix}/alive/world"], args.join_timeout,
+                    f"floor agent {fid}: waiting for the world", endpoints)
+    # Announce only now: once the world sees every agent's token it ticks, and each agent has
+    # its subscriber declared and the world's in view (the run's join handshake, in one step).
+    token = declare_token(session, f"{prefix}/alive/agent/{fid}")
+    while True:
+        item = inbox.get(args.join_timeout)
+        if item is None:
+            print(f"{PROG} agent {fid}: no tick for {args.join_timeout:g} s (endpoints: {endpoints})",
+                  file=sys.stderr, flush=True)
+            return 3
+        tag, _key, payload = item
+        if tag == "stop":
+            raise StopRequested(int(payload))
+        if tag == "alive":
+            continue
+        msg = msgpack.unpackb(payload, raw=False)
+        if msg["end"]:
+            break
+        pub.put(answer_message(msg["k"], fid, args.dim))
+    del token, sub, live
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return node_main(PROG, argv, build_parser, body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,191 @@
+"""Foxglove scenes of a run: the swarm in 3-D (2-D scenarios at z = 0), built from world states.
+
+Topics (Foxglove-typed, protobuf, descriptors embedded by foxglove-sdk):
+
+* ``/scene/swarm`` (``foxglove.SceneUpdate``): one entity ``follower/<i>`` per follower (a sphere
+  of diameter 2r, blue; grey while lost; its id as a label), the entity ``leader`` (the virtual
+  leader, gold), and the entity ``links``: every graph link as a line coloured by its state:
+  green while up with d < R_t, orange while up inside the CP band R_t <= d < R_out, red (thin)
+  while down (out of range, cut by a fault, or an endpoint lost);
+* ``/scene/shells`` (``foxglove.SceneUpdate``): translucent spheres of radius r_out (the safe
+  distance) and R_out (the communication range) around every follower; toggle the topic in the
+  3D panel;
+* ``/events`` (``foxglove.Log``): joins, losses, rejoins, faults, the end.
+
+Frames are logged at :data:`SCENE_FPS` per simulated second (every ``stride`` ticks, and the
+last tick), with ``log_time`` = simulated time. ``docs/logs.md`` says how to look at them.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from contract.messages import WorldState
+from contract.scenario import Scenario
+
+SCENE_FPS = 50.0  # frames per simulated second (30-60 keeps Foxglove smooth and the log small)
+SWARM_TOPIC = "/scene/swarm"
+SHELLS_TOPIC = "/scene/shells"
+EVENTS_TOPIC = "/events"
+FRAME_ID = "world"
+
+# Link colours (r, g, b, a).
+UP_COLOUR = (0.15, 0.75, 0.25, 1.0)
+BAND_COLOUR = (1.0, 0.6, 0.0, 1.0)
+DOWN_COLOUR = (0.9, 0.1, 0.1, 0.8)
+FOLLOWER_COLOUR = (0.2, 0.45, 0.95, 1.0)
+LOST_COLOUR = (0.55, 0.55, 0.55, 0.6)
+LEADER_COLOUR = (0.95, 0.75, 0.1, 1.0)
+
+
+def stride_for(dt: float, fps: float = SCENE_FPS) -> int:
+    """Ticks between two scene frames so that there are about ``fps`` frames per simulated second
+    (never fewer than one tick apart)."""
+    return max(1, int(round(1.0 / (fps * dt))))
+
+
+def timestamp(ns: int) -> Any:
+    from foxglove.messages import Timestamp
+
+    return Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
+
+
+class SceneBuilder:
+    """Builds the Foxglove messages of a run from its world states (no I/O)."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        from foxglove import messages as fm
+
+        self.fm = fm
+        self.scenario = scenario
+        self.n = scenario.n
+        self.dim = scenario.dim
+        law = scenario.law
+        self.r = law.r
+        self.r_out = law.r_out
+        self.R_t = law.R_t
+        self.R_out = law.R_out
+        self.stride = stride_for(scenario.run.dt)
+        self.edges = np.array(scenario.topology.edges, dtype=np.intp).reshape(-1, 2) - 1
+        c = fm.Color
+        self.colours = {
+            "up": c(r=UP_COLOUR[0], g=UP_COLOUR[1], b=UP_COLOUR[2], a=UP_COLOUR[3]),
+            "band": c(r=BAND_COLOUR[0], g=BAND_COLOUR[1], b=BAND_COLOUR[2], a=BAND_COLOUR[3]),
+            "down": c(r=DOWN_COLOUR[0], g=DOWN_COLOUR[1], b=DOWN_COLOUR[2], a=DOWN_COLOUR[3]),
+            "follower": c(r=FOLLOWER_COLOUR[0], g=FOLLOWER_COLOUR[1], b=FOLLOWER_COLOUR[2], a=FOLLOWER_COLOUR[3]),
+            "lost": c(r=LOST_COLOUR[0], g=LOST_COLOUR[1], b=LOST_COLOUR[2], a=LOST_COLOUR[3]),
+            "leader": c(r=LEADER_COLOUR[0], g=LEADER_COLOUR[1], b=LEADER_COLOUR[2], a=LEADER_COLOUR[3]),
+            "text": c(r=1.0, g=1.0, b=1.0, a=1.0),
+            "shell_in": c(r=1.0, g=0.3, b=0.3, a=0.12),
+            "shell_out": c(r=0.3, g=0.6, b=1.0, a=0.04),
+        }
+        self.identity = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+        d = 2.0 * self.r
+        self.body_size = fm.Vector3(x=d, y=d, z=d)
+        self.leader_size = fm.Vector3(x=0.8 * d, y=0.8 * d, z=0.8 * d)
+        self.shell_in = fm.Vector3(x=2 * self.r_out, y=2 * self.r_out, z=2 * self.r_out)
+        self.shell_out = fm.Vector3(x=2 * self.R_out, y=2 * self.R_out, z=2 * self.R_out)
+        self.zero = fm.Vector3(x=0.0, y=0.0, z=0.0)
+
+    def wants(self, k: int, last: bool = False) -> bool:
+        """Whether tick k gets a scene frame."""
+        return last or k % self.stride == 0
+
+    def _xyz(self, row: np.ndarray) -> tuple[float, float, float]:
+        return (float(row[0]), float(row[1]), float(row[2]) if self.dim == 3 else 0.0)
+
+    def _pose(self, row: np.ndarray) -> Any:
+        x, y, z = self._xyz(row)
+        return self.fm.Pose(position=self.fm.Vector3(x=x, y=y, z=z), orientation=self.identity)
+
+    def swarm(self, st: WorldState, log_ns: int) -> Any:
+        """The SceneUpdate of one tick: followers, leader, links."""
+        fm = self.fm
+        ts = timestamp(log_ns)
+        entities = []
+        for i in range(self.n):
+            pose = self._pose(st.p[i])
+            active = bool(st.active[i])
+            label_pose = fm.Pose(
+                position=fm.Vector3(x=pose.position.x, y=pose.position.y, z=pose.position.z + 1.6 * self.r),
+                orientation=self.identity,
+            )
+            entities.append(
+                fm.SceneEntity(
+                    timestamp=ts,
+                    frame_id=FRAME_ID,
+                    id=f"follower/{i + 1}",
+                    spheres=[fm.SpherePrimitive(pose=pose, size=self.body_size,
+                                                color=self.colours["follower" if active else "lost"])],
+                    texts=[fm.TextPrimitive(pose=label_pose, billboard=True, font_size=14.0, scale_invariant=True,
+                                            color=self.colours["text"],
+                                            text=str(i + 1) if active else f"{i + 1} (lost)")],
+                    metadata=[fm.KeyValuePair(key="active", value="true" if active else "false")],
+                )
+            )
+        entities.append(
+            fm.SceneEntity(
+                timestamp=ts,
+                frame_id=FRAME_ID,
+                id="leader",
+                spheres=[fm.SpherePrimitive(pose=self._pose(st.p0), size=self.leader_size, color=self.colours["leader"])],
+                texts=[fm.TextPrimitive(pose=self._pose(st.p0 + np.r_[0.0, 1.6 * self.r, 0.0][: self.dim]),
+                                        billboard=True, font_size=14.0, scale_invariant=True,
+                                        color=self.colours["leader"], text="leader")],
+            )
+        )
+        lines = self._links(st)
+        if lines:
+            entities.append(fm.SceneEntity(timestamp=ts, frame_id=FRAME_ID, id="links", lines=lines))
+        return fm.SceneUpdate(entities=entities)
+
+    def _links(self, st: WorldState) -> list[Any]:
+        """Up to three LINE_LIST primitives: links up, up inside the CP band, down."""
+        fm = self.fm
+        if not len(self.edges):
+            return []
+        a, b = self.edges[:, 0], self.edges[:, 1]
+        rel = st.p[b] - st.p[a]
+        dist = np.sqrt(np.sum(rel * rel, axis=1))
+        down = st.link_state != 0
+        band = ~down & (dist >= self.R_t)
+        up = ~down & ~band
+        out = []
+        for mask, colour, thickness in ((up, "up", 0.25), (band, "band", 0.35), (down, "down", 0.12)):
+            idx = np.flatnonzero(mask)
+            if not idx.size:
+                continue
+            pts = []
+            for e in idx:
+                for row in (st.p[a[e]], st.p[b[e]]):
+                    x, y, z = self._xyz(row)
+                    pts.append(fm.Point3(x=x, y=y, z=z))
+            out.append(fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, pose=fm.Pose(
+                position=self.zero, orientation=self.identity), thickness=thickness, scale_invariant=False,
+                points=pts, color=self.colours[colour]))
+        return out
+
+    def shells(self, st: WorldState, log_ns: int) -> Any:
+        """Translucent r_out and R_out shells around every active follower."""
+        fm = self.fm
+        ts = timestamp(log_ns)
+        entities = []
+        for i in range(self.n):
+            pose = self._pose(st.p[i])
+            spheres = []
+            if st.active[i]:
+                spheres = [fm.SpherePrimitive(pose=pose, size=self.shell_in, color=self.colours["shell_in"]),
+                           fm.SpherePrimitive(pose=pose, size=self.shell_out, color=self.colours["shell_out"])]
+            entities.append(fm.SceneEntity(timestamp=ts, frame_id=FRAME_ID, id=f"shells/{i + 1}", spheres=spheres))
+        return fm.SceneUpdate(entities=entities)
+
+    def event_log(self, event: dict[str, Any], log_ns: int) -> Any:
+        """A foxglove.Log line for one event message of the run."""
+        fm = self.fm
+        name = str(event.get("event", "?"))
+        level = {"lost": fm.LogLevel.Warning, "abort": fm.LogLevel.Error}.get(name, fm.LogLevel.Info)
+        details = ", ".join(f"{k}={v}" for k, v in event.items() if k not in ("ver", "type", "k", "seq", "src", "event"))
+        text = f"tick {event.get('k')}: {name}" + (f" ({details})" if details else "")
+        return fm.Log(timestamp=timestamp(log_ns), level=level, message=text, name=str(event.get("src", "world")))
