@@ -39,6 +39,10 @@ class ZenohOptions:
     mode: str = "peer"
     lease_ms: int | None = None
     extra: tuple[tuple[str, str], ...] = field(default=())
+    tls_dir: str | None = None  # ca.pem, <host>.pem, <host>-key.pem (formation certs)
+    tls_host: str | None = None  # whose certificate this process presents
+    auth_file: str | None = None  # user:password lines; the first is this process's own
+    connect_timeout_s: float | None = None  # give up connecting after this long (then a clear error)
 
     def as_args(self) -> list[str]:
         """The command-line flags that reproduce these options in a child process."""
@@ -57,6 +61,12 @@ class ZenohOptions:
             out += ["--lease-ms", str(self.lease_ms)]
         for key, value in self.extra:
             out += ["--zenoh-set", f"{key}={value}"]
+        if self.tls_dir:
+            out += ["--tls", self.tls_dir]
+        if self.tls_host:
+            out += ["--tls-host", self.tls_host]
+        if self.auth_file:
+            out += ["--auth", self.auth_file]
         return out
 
     def endpoints(self) -> str:
@@ -77,6 +87,13 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
                    help="Zenoh link lease (how fast a silent peer is declared gone)")
     g.add_argument("--zenoh-set", action="append", default=[], metavar="KEY=JSON5",
                    help="set any Zenoh config key, e.g. transport/auth/usrpwd/user='\"alice\"'")
+    g.add_argument("--tls", metavar="DIR", default=None,
+                   help="use TLS with the certificates in DIR (made by 'formation certs DIR ...')")
+    g.add_argument("--tls-host", metavar="NAME", default=None,
+                   help="with --tls: the host name whose certificate this process presents")
+    g.add_argument("--auth", metavar="FILE", default=None,
+                   help="user/password authentication: a file of user:password lines "
+                        "(the first line is this process's own credentials)")
 
 
 def options_from_args(args: argparse.Namespace) -> ZenohOptions:
@@ -88,6 +105,10 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
         extra.append((key, value))
     if args.zenoh_config and not Path(args.zenoh_config).is_file():
         raise UserError(f"--zenoh-config {args.zenoh_config}: no such file")
+    if args.tls:
+        check_tls_dir(args.tls, args.tls_host)
+    if args.auth:
+        read_credentials(args.auth)
     return ZenohOptions(
         connect=tuple(args.connect),
         listen=tuple(args.listen),
@@ -96,7 +117,40 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
         mode=args.mode,
         lease_ms=args.lease_ms,
         extra=tuple(extra),
+        tls_dir=args.tls,
+        tls_host=args.tls_host,
+        auth_file=args.auth,
+        connect_timeout_s=getattr(args, "join_timeout", None),
     )
+
+
+def tls_files(tls_dir: str, host: str | None) -> dict[str, str]:
+    base = Path(tls_dir)
+    name = host or "local"
+    return {"ca": str(base / "ca.pem"), "cert": str(base / f"{name}.pem"), "key": str(base / f"{name}-key.pem")}
+
+
+def check_tls_dir(tls_dir: str, host: str | None) -> None:
+    for what, path in tls_files(tls_dir, host).items():
+        if not Path(path).is_file():
+            raise UserError(
+                f"--tls {tls_dir}: no {what} file {path} (make them with "
+                f"'formation certs {tls_dir} --host {host or 'local'}=ADDRESS', and give --tls-host)"
+            )
+
+
+def read_credentials(path: str) -> tuple[str, str]:
+    """The first user:password line of an --auth file."""
+    try:
+        lines = [ln.strip() for ln in Path(path).read_text().splitlines() if ln.strip()]
+    except OSError as exc:
+        raise UserError(f"--auth {path}: cannot read: {exc.strerror}") from None
+    if not lines or ":" not in lines[0]:
+        raise UserError(f"--auth {path}: expected user:password lines")
+    user, _, password = lines[0].partition(":")
+    if not user or not password:
+        raise UserError(f"--auth {path}: line 1: expected user:password")
+    return user, password
 
 
 def build_config(opts: ZenohOptions) -> Any:
@@ -128,6 +182,25 @@ def build_config(opts: ZenohOptions) -> Any:
         put("open/return_conditions/connect_scouted", "false")
     if opts.lease_ms is not None:
         put("transport/link/tx/lease", str(int(opts.lease_ms)))
+    if opts.connect and opts.connect_timeout_s is not None:
+        # Fail loudly when the endpoint cannot be reached, instead of waiting in silence.
+        put("connect/exit_on_failure", "true")
+        put("connect/timeout_ms", str(int(opts.connect_timeout_s * 1000)))
+    if opts.tls_dir:
+        files = tls_files(opts.tls_dir, opts.tls_host)
+        put("transport/link/tls/root_ca_certificate", json.dumps(files["ca"]))
+        put("transport/link/tls/listen_certificate", json.dumps(files["cert"]))
+        put("transport/link/tls/listen_private_key", json.dumps(files["key"]))
+        put("transport/link/tls/connect_certificate", json.dumps(files["cert"]))
+        put("transport/link/tls/connect_private_key", json.dumps(files["key"]))
+        put("transport/link/tls/enable_mtls", "true")
+        if not opts.listen:
+            put("listen/endpoints", [])  # no plain-TCP listener next to the TLS links
+    if opts.auth_file:
+        user, password = read_credentials(opts.auth_file)
+        put("transport/auth/usrpwd/user", json.dumps(user))
+        put("transport/auth/usrpwd/password", json.dumps(password))
+        put("transport/auth/usrpwd/dictionary_file", json.dumps(str(Path(opts.auth_file).resolve())))
     for key, value in opts.extra:
         put(key, value)
     return conf
@@ -142,10 +215,41 @@ def open_session(opts: ZenohOptions) -> Any:
     except UserError:
         raise
     except Exception as exc:
-        raise UserError(
-            f"cannot open a Zenoh session with endpoints {opts.endpoints()}: {exc} "
-            "(is the address right and the port free/reachable?)"
-        ) from None
+        raise ConnectFailed(diagnose(opts, str(exc))) from None
+
+
+class ConnectFailed(Exception):
+    """A process could not reach (or was refused by) its endpoint: exit code 3, with why."""
+
+    exit_code = 3
+
+
+def diagnose(opts: ZenohOptions, error: str) -> str:
+    """Say which endpoint failed and the likely cause, probing it with a plain TCP connect."""
+    if not opts.connect:
+        return f"cannot open a Zenoh session listening on {opts.endpoints()}: {error.split(' at /')[0]}"
+    causes = []
+    for ep in opts.connect:
+        proto, _, rest = ep.partition("/")
+        host, _, port = rest.rpartition(":")
+        host = host.strip("[]")
+        try:
+            with socket.create_connection((host, int(port)), timeout=1.0):
+                reachable = True
+        except (OSError, ValueError):
+            reachable = False
+        if reachable:
+            causes.append(
+                f"{ep} answers, but the Zenoh session was refused: wrong credentials (--auth), a "
+                f"certificate the other side does not trust (--tls), or a protocol mismatch ({proto})"
+            )
+        else:
+            causes.append(
+                f"nothing answers at {ep}: wrong address or port, a firewall, or the run's "
+                "orchestrator is not listening there (yet)"
+            )
+    waited = f" within {opts.connect_timeout_s:g} s" if opts.connect_timeout_s else ""
+    return f"cannot connect{waited}: " + "; ".join(causes)
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:

@@ -15,6 +15,7 @@ from contract import messages
 from contract.errors import UserError
 from contract.keys import Keys, check_run_id
 from contract.net import (
+    ConnectFailed,
     Inbox,
     JoinTimeout,
     add_zenoh_args,
@@ -144,6 +145,8 @@ def node_main(prog: str, argv: Sequence[str] | None, build: Any, body: Any) -> i
         return fail(prog, f"error: {exc}", exc.exit_code)
     except JoinTimeout as exc:
         return fail(prog, str(exc), JoinTimeout.exit_code)
+    except ConnectFailed as exc:
+        return fail(prog, str(exc), ConnectFailed.exit_code)
     except StopRequested as exc:
         return exc.code
     except KeyboardInterrupt:

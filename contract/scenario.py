@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from contract.errors import ScenarioError
 from contract.faults import Fault, parse_fault_flag, restarts_need_kills, validate_faults
+from contract.hosts import Placement, load_placement
 
 Vector = tuple[float, ...]
 
@@ -204,6 +205,7 @@ class Scenario:
     leader: LeaderSpec
     followers: tuple[FollowerSpec, ...]
     faults: tuple[Fault, ...] = ()
+    placement: Placement = field(default_factory=Placement, compare=False)
     source: str = "<scenario>"
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
@@ -526,8 +528,7 @@ class _Validator:
         leader = self.leader(top.table("leader"), dim)
         faults = validate_faults(top.raw("faults", []), len(followers), topology.edges, self.source)
         restarts_need_kills(faults, run.dt, self.source)
-        # The [hosts] section is read by the launcher (multi-host placement).
-        top.used.add("hosts")
+        placement = load_placement(top.raw("hosts", None), len(followers), self.source)
         top.finish()
         return Scenario(
             name=name,
@@ -539,6 +540,7 @@ class _Validator:
             leader=leader,
             followers=followers,
             faults=faults,
+            placement=placement,
             source=self.source,
             raw=data,
         )

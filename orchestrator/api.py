@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from contract.hosts import load_inventory
 from contract.net import ZenohOptions
 from contract.scenario import Scenario, load_scenario
 from orchestrator.reference import run_reference
@@ -80,8 +81,18 @@ def run(
     run_id: str | None = None,
     on_started: Callable[[list[int], Any], None] | None = None,
     on_running: Callable[[Any, float], None] | None = None,
+    record: Any = None,
+    hosts: str | Path | None = None,
+    manual: Sequence[int] = (),
 ) -> RunResult:
     """Run a scenario as separate OS processes over Zenoh (world, leader, one per follower).
+
+    ``record``: an ``orchestrator.recorder.RecordOptions`` (or a path for the MCAP file) to
+    record the run (and/or show it live); the summary then has ``recording``,
+    ``messages_sent``, ``messages_recorded`` and ``messages_lost`` (docs/logs.md).
+
+    ``hosts``: an inventory file placing the processes on hosts (else the scenario's [hosts]);
+    ``manual``: follower ids that someone starts by hand (``formation agent ...``).
 
     Raises :class:`orchestrator.distributed.RunFailed` (with ``exit_code``) when the run does
     not complete: 3 when a process does not join in time, 4 when a follower is lost.
@@ -89,10 +100,15 @@ def run(
     from orchestrator.distributed import run_distributed
 
     sc = load_scenario(scenario, overrides, faults)
+    if record is not None and not hasattr(record, "active"):  # recording: a bare path
+        from orchestrator.recorder import RecordOptions
+
+        record = RecordOptions(path=Path(record))
     start = time.perf_counter()
     outcome = run_distributed(
         sc, zenoh=zenoh, progress=progress, run_id=run_id, join_timeout_s=join_timeout_s,
-        on_started=on_started, on_running=on_running,
+        on_started=on_started, on_running=on_running, recording=record,
+        placement=None if hosts is None else load_inventory(str(hosts), sc.n), manual=manual,
     )
     wall = time.perf_counter() - start
     if trajectory is not None:
@@ -105,6 +121,11 @@ def run(
         "messages_dropped": info.get("messages_dropped", 0),
         "messages_dropped_by_cause": info.get("messages_dropped_by_cause", {}),
     }
+    if "recording" in info:  # recording: where, and whether every message made it
+        for key in ("recording", "messages_sent", "messages_recorded", "messages_lost", "lost_by_key",
+                    "recording_complete", "recording_error", "unverified", "scene_frames"):
+            if key in info:
+                summary_info[key] = info[key]
     return RunResult(
         scenario=sc,
         metrics=compute_metrics(outcome.trajectory, sc, info.get("events", [])),

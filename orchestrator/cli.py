@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from contract.errors import UserError
+from contract.net import ConnectFailed
 
 Command = Callable[[argparse.Namespace], int]
 
@@ -116,20 +117,46 @@ def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.distributed import RunFailed
     from orchestrator.progress import ProgressDisplay
 
+    from orchestrator import logcli  # recording
+
     scenario = load_scenario(args.scenario, args.overrides, args.faults)
     zenoh = options_from_args(args)
+    record = logcli.record_options(args, scenario)  # recording: None with --no-record (and no --live)
+    logcli.before_run(record, args)
     with ProgressDisplay(f"run {scenario.name}", scenario.run.dt, enabled=None if not args.json else False) as progress:
         try:
             result = run(scenario, progress=progress, trajectory=args.trajectory, zenoh=zenoh,
                          join_timeout_s=args.join_timeout,
                          run_id=None if args.run_id is None else check_run_id(args.run_id),
-                         on_running=_announce_running)
+                         on_running=logcli.on_running(record, _announce_running), record=record,
+                         hosts=args.hosts, manual=_ids(args.manual, scenario.n))
         except RunFailed as exc:
             print(f"formation run: {exc}", file=sys.stderr)
+            logcli.after_failure(record)
             return exc.exit_code
     emit(result.summary(), f"formation run {scenario.name} ({scenario.n} follower processes over Zenoh)", args.json)
     if args.trajectory:
         print(f"trajectory: {args.trajectory}", file=sys.stderr)
+    return logcli.after_run(result, record, args)  # recording: the log, the next command; 5 on loss
+
+
+def _ids(text: str | None, n: int) -> list[int]:
+    """``--manual 3,4`` -> [3, 4], checked against the scenario's followers."""
+    if not text:
+        return []
+    out = []
+    for part in text.split(","):
+        if not part.strip().isdigit() or not 1 <= int(part) <= n:
+            raise UserError(f"--manual {text}: expected follower ids in 1..{n}, e.g. --manual 3,4")
+        out.append(int(part))
+    return out
+
+
+def cmd_certs(args: argparse.Namespace) -> int:
+    from orchestrator.certs import make_certs
+
+    for path in make_certs(args.dir, args.host, days=args.days):
+        print(path)
     return 0
 
 
@@ -161,16 +188,31 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_args(p)
     p.add_argument("--join-timeout", type=float, default=None, metavar="S",
                    help="how long every process may take to join (default: run.join_timeout_s)")
+    p.add_argument("--hosts", metavar="FILE", default=None,
+                   help="an inventory placing the world, leader and followers on hosts (docs/multi-host.md)")
+    p.add_argument("--manual", metavar="IDS", default=None,
+                   help="followers started by hand (formation agent ...), e.g. 3,4: the run waits for them")
     p.add_argument("--run-id", metavar="ID", default=None,
                    help="the run id (the Zenoh key prefix formation/ID/...; default <scenario>-<random>)")
     from contract.net import add_zenoh_args
 
     add_zenoh_args(p)
+    from orchestrator.logcli import add_log_commands, add_record_args  # recording
+
+    add_record_args(p)
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("certs", help="make a throwaway CA and TLS certificates for the hosts of a run")
+    p.add_argument("dir", help="where to write ca.pem and NAME.pem / NAME-key.pem")
+    p.add_argument("--host", action="append", default=[], metavar="NAME=ADDRESS", required=True,
+                   help="a host and the address the others reach it at (repeatable); NAME=local for one machine")
+    p.add_argument("--days", type=int, default=30, help="validity (default 30 days)")
+    p.set_defaults(func=cmd_certs)
 
     from orchestrator.bench import add_parser as add_bench_parser
 
     add_bench_parser(sub)
+    add_log_commands(sub)  # recording: replay, report, info, log
 
     for role, module, text in (
         ("world", "world.process", "the world process (started by formation run)"),
@@ -203,6 +245,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UserError as exc:
         print(f"formation: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except ConnectFailed as exc:
+        print(f"formation: {exc}", file=sys.stderr)
+        return ConnectFailed.exit_code
     except StopRequested as exc:  # SIGTERM during 'formation run': 143, no traceback
         return exc.code
     except KeyboardInterrupt:

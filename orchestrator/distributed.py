@@ -15,7 +15,7 @@ import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,14 +26,15 @@ from contract.net import (
     Inbox,
     JoinTimeout,
     ZenohOptions,
+    declare_publisher,
     declare_token,
-    free_tcp_port,
-    listen_endpoint,
     open_session,
     track_liveliness,
 )
 from contract.runtime import StopRequested, encode_scenario, scenario_key
+from contract.hosts import Placement
 from contract.scenario import Scenario
+from orchestrator.placement import announce_manual, plan_network
 from orchestrator.launch import Child, Launcher
 from orchestrator.results import Trajectory
 
@@ -68,6 +69,9 @@ def run_distributed(
     work_dir: Path | None = None,
     on_started: Callable[[list[int], Keys], None] | None = None,
     on_running: Callable[[Keys, float], None] | None = None,
+    recording: Any = None,
+    placement: Placement | None = None,
+    manual: Sequence[int] = (),
 ) -> DistributedOutcome:
     """Run the scenario as separate processes over Zenoh and return the world's trajectory.
 
@@ -75,6 +79,7 @@ def run_distributed(
     by default the orchestrator listens on a free port of 127.0.0.1 and every child connects to it.
     ``on_started(pids, keys)`` is called once the children are started (tests use it), and
     ``on_running(keys, startup_s)`` once the world has started tick 0.
+    ``recording`` (an ``orchestrator.recorder.RecordOptions``) records the run and/or shows it live.
     """
     zenoh = zenoh or ZenohOptions()
     if zenoh.lease_ms is None:
@@ -83,24 +88,8 @@ def run_distributed(
         zenoh = dataclasses.replace(zenoh, lease_ms=int(scenario.run.loss_deadline_s * 1000))
     keys = Keys(run_id or make_run_id(scenario.name))
     join_timeout = join_timeout_s if join_timeout_s is not None else scenario.run.join_timeout_s
-    listen = zenoh.listen or (() if zenoh.connect else (listen_endpoint(free_tcp_port()),))
-    own = ZenohOptions(
-        connect=zenoh.connect,
-        listen=listen,
-        config_file=zenoh.config_file,
-        multicast=zenoh.multicast,
-        mode=zenoh.mode,
-        lease_ms=zenoh.lease_ms,
-        extra=zenoh.extra,
-    )
-    child_zenoh = ZenohOptions(
-        connect=zenoh.connect or tuple(ep.replace("0.0.0.0", "127.0.0.1") for ep in listen),
-        config_file=zenoh.config_file,
-        multicast=zenoh.multicast,
-        mode=zenoh.mode,
-        lease_ms=zenoh.lease_ms,
-        extra=zenoh.extra,
-    )
+    plan = plan_network(zenoh, placement if placement is not None else scenario.placement, tuple(manual))
+    own = plan.own
     tmp = Path(tempfile.mkdtemp(prefix=f"formation-{keys.run_id}-")) if work_dir is None else work_dir
     inbox = Inbox()
     previous = signal.signal(signal.SIGTERM, _raise_stop)
@@ -118,18 +107,43 @@ def run_distributed(
             prog_sub = session.declare_subscriber(keys.world_progress, inbox.callback("progress"))
             fault_sub = session.declare_subscriber(keys.fault_request, inbox.callback("fault"))
             fault_pub = session.declare_publisher(keys.fault_done)
-            token = declare_token(session, keys.alive("orchestrator"))
-            common = ["--run", keys.run_id, "--join-timeout", f"{join_timeout:g}", *child_zenoh.as_args()]
+            # recording: with a recorder, the orchestrator's token (which every other process waits
+            # for before it can publish anything) comes only once the recorder listens
+            rec_mod = rec = None
+            world_extra: list[str] = []
+            if recording is not None and recording.active:
+                from orchestrator import recorder as rec_mod
+
+                rec_bye = declare_publisher(session, keys.bye("orchestrator"))
+                world_extra = ["--publish-state"] + (["--pace", repr(recording.speed)] if recording.speed else [])
+            token = None if rec_mod else declare_token(session, keys.alive("orchestrator"))
+            base = ["--run", keys.run_id, "--join-timeout", f"{join_timeout:g}"]
+            if rec_mod is not None:  # recording: every process waits for the recorder before it publishes
+                base.append("--wait-recorder")
+
+            def args_of(role: str, fid: int | None = None) -> list[str]:
+                return [*base, *plan.options(role, fid).as_args()]
+
+            common = args_of("leader")
             spawn_start = time.monotonic()
-            world = launcher.spawn("world", [*common, "--result", str(tmp / "result")])
-            launcher.spawn("leader", common)
+            world = launcher.spawn("world", [*args_of("world"), "--result", str(tmp / "result"), *world_extra])
+            launcher.spawn("leader", common, host=plan.host("leader"))
             for i in scenario.ids:
-                launcher.spawn("agent", [*common, "--id", str(i)], fid=i)
+                if i not in plan.manual:
+                    launcher.spawn("agent", [*args_of("agent", i), "--id", str(i)], fid=i, host=plan.host("agent", i))
+            announce_manual(plan, keys.run_id, join_timeout)
+            if rec_mod is not None:  # recording
+                rec_args, rec_summary = rec_mod.recorder_args(keys, scenario, recording, tmp, plan.options("world").as_args(),
+                                                              join_timeout)
+                rec = launcher.spawn(rec_mod.MODULE, rec_args)
+                rec_mod.wait_ready(inbox, keys, rec.name, join_timeout)
+                token = declare_token(session, keys.alive("orchestrator"))
             if on_started is not None:
-                on_started(launcher.pids(), keys)
-            injector = FaultInjector(launcher, fault_pub.put, lambda i: [*common, "--id", str(i), "--rejoin"])
-            follower = RunFollower(inbox, keys, scenario, launcher, world, progress, ", ".join(child_zenoh.connect),
-                                   injector)
+                on_started([c.popen.pid for c in launcher.children if c is not rec], keys)
+            injector = FaultInjector(launcher, fault_pub.put,
+                                     lambda i: [*args_of("agent", i), "--id", str(i), "--rejoin"],
+                                     lambda i: plan.host("agent", i))
+            follower = RunFollower(inbox, keys, scenario, launcher, world, progress, plan.connect, injector)
             if on_running is not None:
                 follower.on_tick0 = lambda: on_running(keys, time.monotonic() - spawn_start)
             follower.wait_joined(join_timeout)
@@ -139,6 +153,10 @@ def run_distributed(
             result_dir = tmp / "result"
             info.update(json.loads((result_dir / "result.json").read_text()))
             traj = Trajectory.load(result_dir / "result.npz")
+            if rec_mod is not None and rec is not None:  # recording: the orchestrator's bye, then the counts
+                rec_bye.put(messages.encode_bye(max(follower.last_tick, 0), 0, "orchestrator",
+                                                {"sent_by_key": {"faults/done": injector.seq}}))
+                info.update(rec_mod.collect(follower, rec.name, rec_summary, recording))
             follower.wait_others(3.0)
             injector.cancel()
             del token, prog_sub, fault_sub, fault_pub, live, queryable
@@ -271,7 +289,8 @@ class FaultInjector:
     """
 
     def __init__(self, launcher: Launcher, reply: Callable[[bytes], None],
-                 restart_args: Callable[[int], list[str]]) -> None:
+                 restart_args: Callable[[int], list[str]], host_of: Callable[[int], Any] = lambda i: None) -> None:
+        self.host_of = host_of
         self.launcher = launcher
         self.reply = reply
         self.restart_args = restart_args
@@ -291,7 +310,7 @@ class FaultInjector:
             if fid is None:
                 ok, detail = False, "a restart names a follower"
             else:
-                self.launcher.spawn("agent", self.restart_args(fid), fid=fid)
+                self.launcher.spawn("agent", self.restart_args(fid), fid=fid, host=self.host_of(fid))
         elif child is None or child.popen.poll() is not None:
             ok, detail = False, f"no live {role} {fid or ''} process"
         elif action == "kill":

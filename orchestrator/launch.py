@@ -6,6 +6,7 @@ child told to die with its parent, and nothing left behind.
 from __future__ import annotations
 
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -15,6 +16,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
+
+from contract.hosts import Host
 
 
 @dataclass
@@ -28,6 +31,7 @@ class Child:
     log: IO[bytes] = field(repr=False)
     generation: int = 1
     expected_exit: bool = False  # killed by a fault, or told it was lost: its exit is no failure
+    host: Host | None = None  # None: this machine; else started over SSH on that host
 
     @property
     def name(self) -> str:
@@ -57,7 +61,12 @@ class Launcher:
         self.children: list[Child] = []
         log_dir.mkdir(parents=True, exist_ok=True)
 
-    def spawn(self, role: str, args: Sequence[str], fid: int | None = None) -> Child:
+    def spawn(self, role: str, args: Sequence[str], fid: int | None = None, host: Host | None = None) -> Child:
+        """Start ``python -m role args`` here, or on ``host`` over SSH (OpenSSH client).
+
+        A remote child is ``exec``ed by the remote shell under sshd with PR_SET_PDEATHSIG, so
+        when the local ssh client ends (we stop it, or the orchestrator dies) the remote sshd
+        session ends and the child gets SIGTERM; it also watches the orchestrator's token."""
         generation = 1 + sum(1 for c in self.children if c.role == role and c.fid == fid)
         name = role if fid is None else f"{role}-{fid}"
         if generation > 1:
@@ -65,6 +74,10 @@ class Launcher:
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "ab")
         cmd = [self.python, "-m", role, *args, "--die-with-parent"]
+        if host is not None and not host.local:
+            remote = shlex.join([host.interpreter, "-m", role, *args, "--die-with-parent"])
+            cmd = ["ssh", "-o", "BatchMode=yes", "-o", "ConnectTimeout=10", *host.ssh_options,
+                   host.ssh_target, "--", f"exec {remote}"]
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
         popen = subprocess.Popen(
@@ -75,7 +88,8 @@ class Launcher:
             start_new_session=True,
             env=env,
         )
-        child = Child(role=role, fid=fid, popen=popen, log_path=log_path, log=log, generation=generation)
+        child = Child(role=role, fid=fid, popen=popen, log_path=log_path, log=log, generation=generation,
+                      host=host if host is not None and not host.local else None)
         self.children.append(child)
         threading.Thread(target=self._wait, args=(child,), name=f"wait-{name}", daemon=True).start()
         return child
