@@ -96,7 +96,9 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
                         "(the first line is this process's own credentials)")
 
 
-def options_from_args(args: argparse.Namespace) -> ZenohOptions:
+def options_from_args(args: argparse.Namespace, check_tls: bool = True) -> ZenohOptions:
+    """The Zenoh options of the flags. ``check_tls``: check now that this process's certificate
+    files exist (the orchestrator checks per host instead, once it knows its host's name)."""
     extra = []
     for item in args.zenoh_set:
         key, sep, value = item.partition("=")
@@ -105,7 +107,7 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
         extra.append((key, value))
     if args.zenoh_config and not Path(args.zenoh_config).is_file():
         raise UserError(f"--zenoh-config {args.zenoh_config}: no such file")
-    if args.tls:
+    if args.tls and check_tls:
         check_tls_dir(args.tls, args.tls_host)
     if args.auth:
         read_credentials(args.auth)

@@ -120,7 +120,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator import logcli  # recording
 
     scenario = load_scenario(args.scenario, args.overrides, args.faults)
-    zenoh = options_from_args(args)
+    zenoh = options_from_args(args, check_tls=False)
     record = logcli.record_options(args, scenario)  # recording: None with --no-record (and no --live)
     logcli.before_run(record, args)
     with ProgressDisplay(f"run {scenario.name}", scenario.run.dt, enabled=None if not args.json else False) as progress:

@@ -12,7 +12,7 @@ import sys
 from dataclasses import dataclass
 
 from contract.hosts import MANUAL, Host, Placement
-from contract.net import ZenohOptions, free_tcp_port
+from contract.net import ZenohOptions, check_tls_dir, free_tcp_port
 
 
 @dataclass(frozen=True)
@@ -68,6 +68,8 @@ def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, .
     else:
         listen = (f"{proto}/127.0.0.1:{free_tcp_port()}",)
     home_tls = (placement.home.name if placement.used else "local") if zenoh.tls_dir else None
+    if zenoh.tls_dir:
+        check_tls_dir(zenoh.tls_dir, zenoh.tls_host or home_tls)
     own = dataclasses.replace(zenoh, listen=listen, tls_host=zenoh.tls_host or home_tls, connect_timeout_s=None)
     connect = zenoh.connect or tuple(ep.replace("0.0.0.0", "127.0.0.1") for ep in listen)
     base = dataclasses.replace(zenoh, connect=connect, listen=(), tls_host=None, connect_timeout_s=None)
