@@ -44,7 +44,7 @@ class AgentCore:
         t = inbox.k * self.law.dt
         taus = self._taus(t)
         tau_p, tau_v, dtau_v = taus[self.fid - 1]
-        rows = inbox.nbrs
+        rows = _as_rows(inbox.nbrs, 1 + 4 * m)
         if rows.shape[0]:
             ids = tuple(int(j) for j in rows[:, 0])
             if inbox.delayed:
@@ -63,16 +63,16 @@ class AgentCore:
         else:
             ids = ()
             nbr_p = nbr_v = nbr_p0hat = nbr_v0hat = nbr_tau_p = nbr_tau_v = self._empty
-        sensed = inbox.sensed
+        sensed = _as_rows(inbox.sensed, 1 + 2 * m)
         if sensed.shape[0]:
             rel_p = sensed[:, 1 : 1 + m]
             rel_v = sensed[:, 1 + m : 1 + 2 * m]
         else:
             rel_p = rel_v = self._empty
-        leader = inbox.leader
+        leader = None if inbox.leader is None else np.asarray(inbox.leader, dtype=np.float64)
         return FollowerInputs(
-            p=inbox.p,
-            v=inbox.v,
+            p=np.asarray(inbox.p, dtype=np.float64),
+            v=np.asarray(inbox.v, dtype=np.float64),
             p0hat=self.p0hat,
             v0hat=self.v0hat,
             tau_p=tau_p,
@@ -102,3 +102,10 @@ class AgentCore:
         self.v0hat = out.v0hat_next
         self.tick += 1
         return out
+
+
+def _as_rows(rows: np.ndarray | list[list[float]], width: int) -> np.ndarray:
+    """Rows as a (n, width) float64 array, whether they came decoded or as lists."""
+    if isinstance(rows, np.ndarray):
+        return rows
+    return np.array(rows, dtype=np.float64).reshape(-1, width)

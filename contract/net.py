@@ -174,6 +174,9 @@ def build_config(opts: ZenohOptions) -> Any:
             raise UserError(f"zenoh config {key} = {value}: {exc}") from None
 
     put("mode", json.dumps(opts.mode))
+    # Shared memory buys nothing for messages this small, and its pool costs every process
+    # ~16 MB of RSS once a payload passes its threshold (the scenario reply does).
+    put("transport/shared_memory/enabled", "false")
     if not opts.config_file or opts.multicast:
         put("scouting/multicast/enabled", "true" if opts.multicast else "false")
     if opts.connect:
@@ -323,12 +326,23 @@ def wait_for_tokens(
         track_liveliness(item, present, on_other)
 
 
+class StopRequested(Exception):
+    """SIGTERM or SIGINT reached a process; ``code`` is 143 or 130."""
+
+    def __init__(self, code: int) -> None:
+        self.code = code
+        super().__init__(f"stopped by signal (exit {code})")
+
+
 def track_liveliness(
     item: tuple[str, str, bytes],
     present: set[str],
     on_other: Callable[[tuple[str, str, bytes]], None] | None = None,
 ) -> None:
+    """Keep ``present`` up to date from a liveliness item; a stop request ends the wait."""
     tag, key, payload = item
+    if tag == "stop":
+        raise StopRequested(int(payload))
     if tag == "alive":
         if payload == b"put":
             present.add(key)

@@ -16,6 +16,7 @@ from contract.errors import UserError
 from contract.keys import Keys, check_run_id
 from contract.net import (
     ConnectFailed,
+    StopRequested,
     Inbox,
     JoinTimeout,
     add_zenoh_args,
@@ -92,14 +93,6 @@ def obtain_scenario(
 
 def watch_liveliness(session: Any, keys: Keys, inbox: Inbox) -> Any:
     return subscribe_liveliness(session, keys.alive_all, inbox)
-
-
-class StopRequested(Exception):
-    """SIGTERM or SIGINT reached a process; ``code`` is 143 or 130."""
-
-    def __init__(self, code: int) -> None:
-        self.code = code
-        super().__init__(f"stopped by signal (exit {code})")
 
 
 def install_stop_signals(inbox: Inbox) -> None:

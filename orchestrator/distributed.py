@@ -92,7 +92,10 @@ def run_distributed(
     own = plan.own
     tmp = Path(tempfile.mkdtemp(prefix=f"formation-{keys.run_id}-")) if work_dir is None else work_dir
     inbox = Inbox()
-    previous = signal.signal(signal.SIGTERM, _raise_stop)
+    # SIGTERM ends the run like Ctrl-C (only the main thread may set handlers; from another
+    # thread, e.g. two runs at once in a notebook, the caller's handling stays as it is).
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_stop) if main_thread else None
     launcher = Launcher(tmp / "logs", on_exit=lambda c, code: inbox.push("exit", c.name, str(code).encode()))
     ok = False
     try:
@@ -115,7 +118,8 @@ def run_distributed(
                 from orchestrator import recorder as rec_mod
 
                 rec_bye = declare_publisher(session, keys.bye("orchestrator"))
-                world_extra = ["--publish-state"] + (["--pace", repr(recording.speed)] if recording.speed else [])
+                world_extra = (["--publish-state"] + ([] if recording.direct else ["--relay"])
+                               + (["--pace", repr(recording.speed)] if recording.speed else []))
             token = None if rec_mod else declare_token(session, keys.alive("orchestrator"))
             base = ["--run", keys.run_id, "--join-timeout", f"{join_timeout:g}"]
             if rec_mod is not None:  # recording: every process waits for the recorder before it publishes
@@ -164,7 +168,8 @@ def run_distributed(
         return DistributedOutcome(trajectory=traj, info=info)
     finally:
         launcher.stop_all()
-        signal.signal(signal.SIGTERM, previous)
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
         if ok and work_dir is None:
             shutil.rmtree(tmp, ignore_errors=True)
 

@@ -16,7 +16,7 @@ from contract.messages import Inbox
 from contract.scenario import Scenario
 from world.integrator import integrator
 from world.links import UP, LinkModel
-from world.sensing import distance_matrix, sensed_indices
+from world.sensing import distance_matrix
 
 Array = NDArray[np.float64]
 
@@ -52,6 +52,8 @@ class WorldCore:
                     np.array([edge_of[(i, j)] for j in js], dtype=np.intp),
                 )
             )
+        # The same, as Python lists: (neighbour index, edge index) pairs, in id order.
+        self._nbr_lists = [list(zip(js.tolist(), es.tolist())) for js, es in self._nbrs]
         self.dist: Array = distance_matrix(self.p)
         self.edge_state: NDArray[np.int8] = np.zeros(len(scenario.topology.edges), dtype=np.int8)
         self.leader_up: NDArray[np.bool_] = np.ones(self.n, dtype=bool)
@@ -71,11 +73,15 @@ class WorldCore:
 
     def inboxes(self, p0: Array, v0: Array) -> list[Inbox | None]:
         """What every follower receives for tick k (None for a lost one), given the leader's
-        state at tick k. Call once per tick, before ``advance``."""
+        state at tick k. Call once per tick, before ``advance``.
+
+        The rows are built as Python lists of floats, the form they travel in (msgpack): the
+        world process packs them as they are and the reference hands them to the followers'
+        cores as they are; either way the follower sees the same float64 values.
+        """
         k = self.k
         state = self.observe()
         faults = self.links.faults
-        dist = self.dist
         sigma_p, sigma_v = faults.noise_sigmas(k)
         noisy = sigma_p > 0.0 or sigma_v > 0.0
         p_meas, v_meas = self.p, self.v
@@ -83,34 +89,57 @@ class WorldCore:
             p_meas = self.p + faults.noise(self.p.shape, sigma_p)
             v_meas = self.v + faults.noise(self.v.shape, sigma_v)
         table = np.concatenate([p_meas, v_meas, self.p0hat, self.v0hat], axis=1)
+        rows = table.tolist()
+        p_list, v_list = p_meas.tolist(), v_meas.tolist()
+        up = (state == UP).tolist()
         delays = faults.delays(k) if faults.max_delay else {}
-        leader_row = np.concatenate([p0, v0])
+        sensed = self._sensed_rows(noisy, sigma_p, sigma_v)
+        leader_row = np.concatenate([p0, v0]).tolist()
+        leader_up = (self.hears_leader & self.leader_up).tolist()
         out: list[Inbox | None] = []
         for i in range(self.n):
             if not self.active[i]:
                 out.append(None)
                 continue
-            js, es = self._nbrs[i]
             delayed: list[tuple[int, int]] = []
             if not delays:
-                live = js[state[es] == UP]
-                nbrs = np.concatenate([(live + 1)[:, np.newaxis].astype(np.float64), table[live]], axis=1)
+                nbrs = [[j + 1.0, *rows[j]] for j, e in self._nbr_lists[i] if up[e]]
             else:
-                nbrs, delayed = self._delayed_rows(js, es, state, table, delays)
-            idx = sensed_indices(dist, i, self.r_bar)
-            rel_p = self.p[idx] - self.p[i]
-            rel_v = self.v[idx] - self.v[i]
-            if noisy:  # what follower i senses of the others, for CA
-                rel_p = rel_p + faults.noise(rel_p.shape, sigma_p)
-                rel_v = rel_v + faults.noise(rel_v.shape, sigma_v)
-            sensed = np.concatenate([(idx + 1)[:, np.newaxis].astype(np.float64), rel_p, rel_v], axis=1)
-            leader = leader_row if (self.hears_leader[i] and self.leader_up[i]) else None
+                js, es = self._nbrs[i]
+                nbr_array, delayed = self._delayed_rows(js, es, state, table, delays)
+                nbrs = nbr_array.tolist()
             out.append(
-                Inbox(k=k, seq=k, p=p_meas[i], v=v_meas[i], nbrs=nbrs, sensed=sensed, leader=leader,
-                      delayed=tuple(delayed))
+                Inbox(k=k, seq=k, p=p_list[i], v=v_list[i], nbrs=nbrs, sensed=sensed[i],
+                      leader=leader_row if leader_up[i] else None, delayed=tuple(delayed))
             )
         if faults.max_delay:
             self._history.append((table, state.copy()))
+        return out
+
+    def _sensed_rows(self, noisy: bool, sigma_p: float, sigma_v: float) -> list[list[list[float]]]:
+        """Per follower, its rows [j, p_j - p_i, v_j - v_i] for every agent within r_bar, by id.
+
+        Lost followers sense nothing (and draw no noise); their bodies are still sensed."""
+        out: list[list[list[float]]] = [[] for _ in range(self.n)]
+        near = self.dist <= self.r_bar
+        np.fill_diagonal(near, False)
+        near &= self.active[:, np.newaxis]
+        ii, jj = np.nonzero(near)  # row-major: by i, then by j
+        if ii.size == 0:
+            return out
+        rel_p = self.p[jj] - self.p[ii]
+        rel_v = self.v[jj] - self.v[ii]
+        if noisy:  # what follower i senses of the others, for CA: drawn follower by follower
+            starts = np.searchsorted(ii, np.arange(self.n))
+            ends = np.searchsorted(ii, np.arange(self.n), side="right")
+            for i in range(self.n):
+                a, b = int(starts[i]), int(ends[i])
+                if b > a:
+                    rel_p[a:b] = rel_p[a:b] + self.links.faults.noise((b - a, self.dim), sigma_p)
+                    rel_v[a:b] = rel_v[a:b] + self.links.faults.noise((b - a, self.dim), sigma_v)
+        table = np.concatenate([(jj + 1)[:, np.newaxis].astype(np.float64), rel_p, rel_v], axis=1).tolist()
+        for i, row in zip(ii.tolist(), table):
+            out[i].append(row)
         return out
 
     def _delayed_rows(self, js: NDArray[np.intp], es: NDArray[np.intp], state: NDArray[np.int8],
