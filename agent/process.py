@@ -47,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="give up when the world sends nothing for this long (default 30 s)")
     p.add_argument("--rejoin", action="store_true",
                    help="join a run already under way (after a crash): fresh estimator, the world's tick")
+    p.add_argument("--wait-recorder", action="store_true",  # recording
+                   help="publish nothing before the recorder's token is seen (a recorded run)")
     add_node_args(p)
     return p
 
@@ -120,7 +122,8 @@ def body(args: argparse.Namespace) -> int:
         pub = declare_publisher(session, keys.agent_out(fid))
         bye_pub = declare_publisher(session, keys.bye("agent", fid))
         token = declare_token(session, keys.alive("agent", fid))
-        wait_for_tokens(inbox, present, [keys.alive("world")], args.join_timeout,
+        wait_for_tokens(inbox, present, [keys.alive("world")] + ([keys.alive("recorder")] if args.wait_recorder
+                                                                  else []), args.join_timeout,  # recording
                         f"agent {fid}: waiting for the world", opts.endpoints(),
                         on_other=lambda item: None)
         node = AgentNode(AgentCore(scenario, fid, start_tick=None if args.rejoin else 0), pub.put)
@@ -130,8 +133,10 @@ def body(args: argparse.Namespace) -> int:
             print(f"{PROG} {fid}: the world declared this follower lost at tick {node.lost_at}; exiting",
                   file=sys.stderr, flush=True)
         tick = -1 if node.core.tick is None else node.core.tick
+        sent_out = node.seq  # recording: messages published on agent/<i>/out (hello + outs)
         bye_pub.put(messages.encode_bye(tick, node._next(), fid,
-                                        {"dropped": node.drops.as_dict(), "sent": node.seq + 1}))
+                                        {"dropped": node.drops.as_dict(), "sent": node.seq + 1,
+                                         "sent_by_key": {f"agent/{fid}/out": sent_out}}))
         del token, subs, live
     return code
 

@@ -152,8 +152,8 @@ def encode_inbox(
         "k": k,
         "seq": seq,
         "src": "world",
-        "p": p.tolist(),
-        "v": v.tolist(),
+        "p": p if isinstance(p, list) else p.tolist(),
+        "v": v if isinstance(v, list) else v.tolist(),
         "nb": nbr_rows,
         "ca": sensed_rows,
         "ld": leader,
@@ -409,7 +409,8 @@ def encode_world_state(
     u_prev: Array | None,
     u0_prev: Array | None,
 ) -> bytes:
-    """Matrices travel flattened row-major with their shape ``n``, ``m``."""
+    """Arrays travel as msgpack bin: little-endian float64, row-major, with the shape ``n``, ``m``
+    (exact, and ten times cheaper to pack than lists of floats at every tick)."""
     n, m = p.shape
     return pack(
         {
@@ -421,19 +422,33 @@ def encode_world_state(
             "t": t,
             "n": n,
             "m": m,
-            "p": p.ravel().tolist(),
-            "v": v.ravel().tolist(),
-            "p0hat": p0hat.ravel().tolist(),
-            "v0hat": v0hat.ravel().tolist(),
-            "p0": p0.tolist(),
-            "v0": v0.tolist(),
+            "p": _f8(p),
+            "v": _f8(v),
+            "p0hat": _f8(p0hat),
+            "v0hat": _f8(v0hat),
+            "p0": _f8(p0),
+            "v0": _f8(v0),
             "links": link_state.tolist(),
             "leader_up": leader_up.tolist(),
             "active": active.tolist(),
-            "u": None if u_prev is None else u_prev.ravel().tolist(),
-            "u0": None if u0_prev is None else u0_prev.tolist(),
+            "u": None if u_prev is None else _f8(u_prev),
+            "u0": None if u0_prev is None else _f8(u0_prev),
         }
     )
+
+
+def _f8(a: Array) -> bytes:
+    return np.ascontiguousarray(a, dtype="<f8").tobytes()
+
+
+def _f8_field(obj: dict[str, Any], name: str, count: int) -> Array:
+    value = obj.get(name)
+    if not isinstance(value, bytes) or len(value) != 8 * count:
+        raise MessageError("malformed", f"field {name!r} is not {count} float64 (bin of {8 * count} bytes)")
+    out = np.frombuffer(value, dtype="<f8").astype(np.float64)
+    if not np.isfinite(out).all():
+        raise MessageError("malformed", f"field {name!r} is not finite")
+    return out
 
 
 def decode_world_state(payload: bytes) -> WorldState:
@@ -446,7 +461,7 @@ def decode_world_state(payload: bytes) -> WorldState:
         raise MessageError("malformed", "field 't' is not a finite number")
 
     def mat(name: str) -> Array:
-        return vec(obj, name, n * m).reshape(n, m)
+        return _f8_field(obj, name, n * m).reshape(n, m)
 
     def flags(name: str, length: int) -> NDArray[np.bool_]:
         value = obj.get(name)
@@ -467,11 +482,34 @@ def decode_world_state(payload: bytes) -> WorldState:
         v=mat("v"),
         p0hat=mat("p0hat"),
         v0hat=mat("v0hat"),
-        p0=vec(obj, "p0", m),
-        v0=vec(obj, "v0", m),
+        p0=_f8_field(obj, "p0", m),
+        v0=_f8_field(obj, "v0", m),
         link_state=np.array(links, dtype=np.int8),
         leader_up=flags("leader_up", n),
         active=flags("active", n),
         u_prev=None if obj.get("u") is None else mat("u"),
-        u0_prev=None if obj.get("u0") is None else vec(obj, "u0", m),
+        u0_prev=None if obj.get("u0") is None else _f8_field(obj, "u0", m),
     )
+
+
+# --------------------------------------------------------------------------------------------
+# world -> recorder: the tick's lockstep traffic in one message (a recorded or live run only)
+# --------------------------------------------------------------------------------------------
+
+RELAY = "relay"  # world -> recorder: copies of the messages it sent and received (docs/logs.md)
+
+
+def encode_relay(k: int, seq: int, msgs: list[tuple[str, bytes]]) -> bytes:
+    """``msgs``: (key relative to the run prefix, exact payload bytes), in the world's order."""
+    return pack({"ver": SCHEMA_VERSION, "type": RELAY, "k": k, "seq": seq, "src": "world",
+                 "msgs": [[key, payload] for key, payload in msgs]})
+
+
+def decode_relay(payload: bytes) -> tuple[dict[str, Any], list[tuple[str, bytes]]]:
+    obj = unpack(payload, RELAY)
+    msgs = obj.get("msgs")
+    if not isinstance(msgs, list) or not all(
+        isinstance(m, list) and len(m) == 2 and isinstance(m[0], str) and isinstance(m[1], bytes) for m in msgs
+    ):
+        raise MessageError("malformed", "field 'msgs' is not a list of [key, bytes] pairs")
+    return obj, [(m[0], m[1]) for m in msgs]

@@ -43,6 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="The virtual leader of a formation run.")
     p.add_argument("--idle-timeout", type=float, default=30.0, metavar="S",
                    help="give up when the world's clock is silent for this long (default 30 s)")
+    p.add_argument("--wait-recorder", action="store_true",  # recording
+                   help="publish nothing before the recorder's token is seen (a recorded run)")
     add_node_args(p)
     return p
 
@@ -95,7 +97,8 @@ def body(args: argparse.Namespace) -> int:
         pub = declare_publisher(session, keys.leader_state)
         bye_pub = declare_publisher(session, keys.bye("leader"))
         token = declare_token(session, keys.alive("leader"))
-        wait_for_tokens(inbox, present, [keys.alive("world")], args.join_timeout,
+        wait_for_tokens(inbox, present, [keys.alive("world")] + ([keys.alive("recorder")] if args.wait_recorder
+                                                                  else []), args.join_timeout,  # recording
                         "leader: waiting for the world", opts.endpoints(), on_other=lambda item: None)
         node = LeaderNode(LeaderCore(scenario), scenario.run.ticks, pub.put)
         node.send_state()
@@ -122,7 +125,8 @@ def body(args: argparse.Namespace) -> int:
             elif tag == "stop":
                 raise StopRequested(int(payload))
         bye_pub.put(messages.encode_bye(node.core.tick, node.seq, "leader",
-                                        {"dropped": node.drops.as_dict(), "sent": node.seq + 1}))
+                                        {"dropped": node.drops.as_dict(), "sent": node.seq + 1,
+                                         "sent_by_key": {"leader/state": node.seq}}))  # recording
         del token, sub, live
     return code
 

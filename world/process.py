@@ -30,6 +30,7 @@ from contract.net import (
     open_session,
     options_from_args,
     track_liveliness,
+    wait_for_tokens,
 )
 from contract.runtime import (
     DropCounter,
@@ -76,6 +77,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pace", type=float, default=0.0, metavar="X",
                    help="run at most X simulated seconds per wall second (0: as fast as possible); "
                         "it only delays ticks, never changes a number")
+    p.add_argument("--relay", action="store_true",  # recording
+                   help="send the recorder one world/relay message a tick with copies of the tick's "
+                        "inboxes, clock, state, outs and leader state (instead of it subscribing to each)")
+    p.add_argument("--wait-recorder", action="store_true",  # recording
+                   help="publish nothing before the recorder's token is seen (a recorded run)")
     add_node_args(p)
     return p
 
@@ -124,7 +130,7 @@ class WorldNode:
     # recording: the state of a tick, and what was sent on which key ---------------------------
 
     _STREAM_KEYS = {"clock": "world/clock", "event": "events", "progress": "world/progress",
-                    "fault": "faults/request", "state": "world/state"}
+                    "fault": "faults/request", "state": "world/state", "relay": "world/relay"}
 
     def send_state(self, k: int) -> None:
         """Publish row k of the trajectory (as recorded) on world/state, once per tick."""
@@ -277,9 +283,9 @@ class WorldNode:
                 self._seq(f"inbox/{i}"),
                 box.p,
                 box.v,
-                box.nbrs.tolist(),
-                box.sensed.tolist(),
-                None if box.leader is None else box.leader.tolist(),
+                box.nbrs,
+                box.sensed,
+                box.leader,
                 box.delayed,
             )
             self.send("inbox", i, payload)
@@ -343,9 +349,12 @@ class Dispatcher:
         self.keys = keys
         self.present = present
         self.running = False
+        self.relay: list[tuple[str, bytes]] | None = None  # recording: copies for the recorder
 
     def __call__(self, item: tuple[str, str, bytes]) -> None:
         tag, key, payload = item
+        if self.relay is not None and tag in ("out", "leader"):  # recording
+            self.relay.append((key, payload))
         if tag == "out":
             self.node.on_out(self.keys.parse_agent_out(key), payload)
         elif tag == "leader":
@@ -409,18 +418,42 @@ def body(args: argparse.Namespace) -> int:
 
             others["state"] = declare_publisher(session, world_state_key(keys))
 
+        relay: list[tuple[str, bytes]] | None = [] if args.relay else None  # recording
+        if relay is not None:
+            relay_pub = declare_publisher(session, f"{keys.prefix}/world/relay")
+            relayed = {"clock": keys.world_clock, "state": f"{keys.prefix}/world/state"}
+
+            def flush_relay() -> None:
+                if relay:
+                    head = len(keys.prefix) + 1
+                    relay_pub.put(messages.encode_relay(node.core.k, node._seq("relay"),
+                                                        [(key[head:], data) for key, data in relay]))
+                    relay.clear()
+
         def send(kind: str, i: int, payload: bytes) -> None:
+            if relay is not None and kind == "clock":  # recording: one relay message a tick
+                flush_relay()
             if kind == "inbox":
                 pubs[i].put(payload)
+                if relay is not None:
+                    relay.append((keys.world_to(i), payload))
             else:
                 others[kind].put(payload)
+                if relay is not None and kind in relayed:
+                    relay.append((relayed[kind], payload))
 
         node = WorldNode(scenario, send)
         node.publish_state = bool(args.publish_state)  # recording
         dispatch = Dispatcher(node, keys, present)
+        dispatch.relay = relay  # recording
         token = declare_token(session, keys.alive("world"))
         try:
+            if args.wait_recorder:  # recording: the recorder must hear this session's first message
+                wait_for_tokens(inbox, present, [keys.alive("recorder")], args.join_timeout,
+                                f"{PROG}: waiting for the recorder", opts.endpoints(), on_other=dispatch)
             code = run_lockstep(node, inbox, dispatch, args, opts.endpoints())
+            if relay is not None:  # recording: the rest of the copies
+                flush_relay()
             # recording: the world's own bye, last of its messages: what it sent on each key
             bye_pub.put(messages.encode_bye(node.core.k, 0, "world", {
                 "dropped": node.drops.as_dict(), "sent_by_key": node.sent_by_key(),
