@@ -94,12 +94,15 @@ def emit(summary: dict[str, Any], title: str, as_json: bool) -> None:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from contract.scenario import load_scenario
     from orchestrator.api import simulate
+    from orchestrator.fastref import simulate_fast, use_fast
     from orchestrator.progress import ProgressDisplay
 
     scenario = load_scenario(args.scenario, args.overrides, args.faults)
+    fast = use_fast(scenario, args.fast)  # the vectorised twin, bit-equal (docs/scaling.md)
     with ProgressDisplay(f"simulate {scenario.name}", scenario.run.dt, enabled=None if not args.json else False) as progress:
-        result = simulate(scenario, progress=progress, trajectory=args.trajectory)
-    emit(result.summary(), f"formation simulate {scenario.name} (in-process reference)", args.json)
+        result = (simulate_fast if fast else simulate)(scenario, progress=progress, trajectory=args.trajectory)
+    emit(result.summary(), f"formation simulate {scenario.name} (in-process reference{', vectorised' if fast else ''})",
+         args.json)
     if args.trajectory:
         print(f"trajectory: {args.trajectory}", file=sys.stderr)
     if result.aborted:
@@ -182,7 +185,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     p = sub.add_parser("simulate", help="run a scenario in one process (the reference)")
     add_scenario_args(p)
+    from orchestrator.fastref import add_fast_flag
+    from orchestrator.generate import add_parser as add_new_parser
+
+    add_fast_flag(p)  # --fast / --no-fast (docs/scaling.md)
     p.set_defaults(func=cmd_simulate)
+    add_new_parser(sub)  # formation new (docs/scaling.md)
 
     p = sub.add_parser("run", help="run a scenario as one OS process per follower over Zenoh")
     add_scenario_args(p)

@@ -1,0 +1,264 @@
+"""The fast (vectorised) reference equals the per-follower reference bit for bit.
+
+``orchestrator.fastref.run_fast`` against ``orchestrator.reference.run_reference`` (WorldCore,
+LeaderCore, one AgentCore per follower, i.e. ``agent.law.follower_step`` per follower): every
+array of the trajectory at every tick compared as raw float64 bits (signed zeros included), the
+events and the abort message equal. On the shipped paper scenarios over their full 60 s, on
+generated swarms where CA and CP act, and under every fault kind. Then its parts: the grid
+search of close pairs, the Verlet list, and the metrics without N x N matrices.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+
+from contract.faults import Fault
+from contract.scenario import Scenario, load_scenario, scenario_from_dict
+from orchestrator.fastref import (
+    FastUnsupported,
+    Sensing,
+    close_pairs,
+    fast_metrics,
+    pair_metrics,
+    run_fast,
+    use_fast,
+    why_not_fast,
+)
+from orchestrator.generate import generate
+from orchestrator.reference import ReferenceOutcome, run_reference
+from orchestrator.results import compute_metrics
+
+
+def _bits(x: np.ndarray) -> np.ndarray:
+    x = np.ascontiguousarray(x)
+    return x.view(np.uint64) if x.dtype == np.float64 else x
+
+
+def assert_bit_equal(ref: ReferenceOutcome, fast: ReferenceOutcome) -> None:
+    a, b = ref.trajectory, fast.trajectory
+    for name in a.__dataclass_fields__:
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.shape == y.shape, (name, x.shape, y.shape)
+        same = _bits(x) == _bits(y)
+        if not same.all():
+            rows = np.flatnonzero(~same.reshape(same.shape[0], -1).all(axis=1)) if same.ndim else [0]
+            pytest.fail(f"{name} differs first at row (tick) {rows[0]} of {x.shape[0]}: "
+                        f"max |diff| {np.max(np.abs(x.astype(float) - y.astype(float))):.3g}")
+    assert ref.events == fast.events
+    assert ref.aborted == fast.aborted
+
+
+def _both(sc: Scenario) -> tuple[ReferenceOutcome, ReferenceOutcome]:
+    ref, fast = run_reference(sc), run_fast(sc)
+    assert_bit_equal(ref, fast)
+    return ref, fast
+
+
+# --------------------------------------------------------------------------------------------
+# Bit for bit against the per-follower path
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["paper-example-1", "paper-example-2", "cp-stress"])
+def test_shipped_paper_scenarios_bit_equal_over_60_s(name: str) -> None:
+    sc = load_scenario(name)
+    ref, _ = _both(sc)
+    traj = ref.trajectory
+    assert traj.ticks == 6000
+    if name == "cp-stress":  # CP acted: links stretched into its band
+        e = np.array(sc.topology.edges) - 1
+        rel = traj.p[:, e[:, 1]] - traj.p[:, e[:, 0]]
+        assert np.sqrt(np.sum(rel * rel, axis=-1)).max() > sc.law.R_t
+
+
+def test_paper_example_1_without_ca_bit_equal() -> None:
+    """The collision of the paper's claim 1 (pairs pass through each other: d near 0)."""
+    ref, _ = _both(load_scenario("paper-example-1", ["control.ca=false", "run.T=8"]))
+    assert compute_metrics(ref.trajectory, load_scenario("paper-example-1")).collision_ticks > 0
+
+
+def test_generated_50_in_3d_bit_equal() -> None:
+    """The shipped sphere-50-3d (generated; 22 neighbour pairs must pass each other, so CA acts
+    for many pairs at once), the first 1.5 s."""
+    sc = load_scenario("sphere-50-3d", ["run.T=1.5"])
+    ref, _ = _both(sc)
+    m = compute_metrics(ref.trajectory, sc)
+    assert m.min_pair_distance < sc.law.r_out  # CA acted
+
+
+def test_generated_2d_complete_graph_and_time_varying_offsets_bit_equal() -> None:
+    """Many neighbour slots (complete graph of 12), k3 on with a deadband, the exact
+    integrator, and breathing offsets (tau_p = const + amp sin(omega t + phase), two terms)."""
+    raw = generate(12, "grid", "complete", 2, spacing=7.0, swap=True, jitter=1.0, T=2.0).raw
+    for n, f in enumerate(raw["followers"]):
+        f["tau"] = {"const": f["tau"], "terms": [
+            {"amp": [0.5 * (n % 3), 0.25], "omega": 0.5 + 0.1 * (n % 2), "phase": 0.3 * n},
+            {"amp": [0.1, -0.2], "omega": 1.5},
+        ]}
+    raw["control"].update({"k3": 2.0, "k3_deadband": 0.05})
+    raw["run"]["integrator"] = "exact"
+    _both(scenario_from_dict(raw))
+
+
+# The shipped fault experiments, their fault times moved earlier to keep the test short.
+SHIPPED_FAULTS = {
+    "faults-crash": ["run.T=8", "faults.1.t=2", "faults.2.t=3.5", "faults.3.t=4", "faults.4.t=5"],
+    "faults-loss": ["run.T=10"],
+    "faults-partition": ["run.T=8", "faults.1.t0=2", "faults.1.t1=4"],
+}
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED_FAULTS))
+def test_shipped_fault_scenarios_bit_equal(name: str) -> None:
+    ref, _ = _both(load_scenario(name, SHIPPED_FAULTS[name]))
+    if name == "faults-crash":
+        assert [(e["event"], e["follower"]) for e in ref.events] == [("lost", 4), ("rejoin", 4), ("lost", 5)]
+
+
+@pytest.mark.parametrize(
+    "faults",
+    [
+        ["noise sigma_p=0.2 sigma_v=0.05 t0=0.3", "delay link=1-2,2-3 ticks=3 t0=0.5 t1=2.5",
+         "burst link=all p_good_to_bad=0.1 p_bad_to_good=0.3"],
+        ["kill follower=3 t=0.5", "restart follower=3 t=1.2", "leader_cut follower=1 t0=0 t1=1",
+         "partition group=1,2,3,4 t0=1 t1=2", "cut link=5-6 t0=0.2 t1=1.5", "loss link=all p=0.2",
+         "freeze follower=7 t=2 duration=3"],
+    ],
+    ids=["noise-delay-burst", "processes-and-cuts"],
+)
+def test_faults_on_a_generated_swarm_bit_equal(faults: list[str]) -> None:
+    raw = generate(16, "ring", "k-nearest:2", 2, swap=True, jitter=1.0, leader_links="1,9", T=2.5).raw
+    raw["run"]["on_agent_loss"] = "continue"
+    sc = scenario_from_dict(raw, faults=faults)
+    ref, _ = _both(sc)
+    assert ref.trajectory.link_state.any()  # links went down
+
+
+@pytest.mark.parametrize("fault", ["kill follower=2 t=1", "freeze follower=4 t=1.5 duration=3"])
+def test_abort_on_loss_bit_equal(fault: str) -> None:
+    ref, _ = _both(load_scenario("paper-example-1", ["run.T=3"], [fault]))
+    assert ref.aborted and ref.trajectory.ticks < 300
+
+
+def test_noise_with_ca_off_keeps_the_stream_aligned() -> None:
+    """The world draws the sensing noise whether CA is on or not."""
+    _both(load_scenario("paper-example-1", ["run.T=4", "control.ca=false"], ["noise sigma_p=0.1 sigma_v=0.1"]))
+
+
+# --------------------------------------------------------------------------------------------
+# Its parts
+# --------------------------------------------------------------------------------------------
+
+
+def _brute_pairs(p: np.ndarray, radius: float) -> set[tuple[int, int]]:
+    rel = p[np.newaxis] - p[:, np.newaxis]
+    d = np.sqrt(np.sum(rel * rel, axis=-1))
+    i, j = np.triu_indices(p.shape[0], 1)
+    keep = d[i, j] <= radius
+    return set(zip(i[keep].tolist(), j[keep].tolist()))
+
+
+def test_close_pairs_finds_exactly_the_pairs_within_the_radius() -> None:
+    rng = np.random.default_rng(0)
+    for trial in range(150):
+        n, m = int(rng.integers(2, 250)), int(rng.integers(2, 4))
+        p = rng.uniform(-40, 40, (n, m))
+        if trial % 3 == 0:  # on cell boundaries, and exactly r apart
+            p = np.round(p / 6.0) * 6.0 + rng.choice([0.0, 1e-13, -1e-13], (n, m))
+        if trial % 5 == 0:  # far from the origin, spread out (the sparse branch)
+            p = p * 50.0 + 1e6
+        if trial % 7 == 0:  # so spread out that cell keys need renumbering; some pairs stay close
+            p = np.concatenate([p * 1e9, p[:5] * 1e9 + rng.uniform(0, 4, (5, m))])
+        a, b, d = close_pairs(p, 6.0)
+        got = list(zip(a.tolist(), b.tolist()))
+        assert len(got) == len(set(got)) and set(got) == _brute_pairs(p, 6.0), trial
+        rel = p[b] - p[a]
+        assert np.array_equal(d, np.sqrt(np.sum(rel * rel, axis=-1)))
+
+
+def test_close_pairs_by_group_keeps_groups_apart() -> None:
+    rng = np.random.default_rng(1)
+    p = rng.uniform(-20, 20, (3, 40, 3))
+    a, b, _ = close_pairs(p.reshape(-1, 3), 8.0, np.repeat(np.arange(3), 40))
+    assert np.array_equal(a // 40, b // 40)
+    for g in range(3):
+        mine = {(x % 40, y % 40) for x, y in zip(a.tolist(), b.tolist()) if x // 40 == g}
+        assert mine == _brute_pairs(p[g], 8.0)
+
+
+def test_verlet_list_never_misses_a_pair() -> None:
+    rng = np.random.default_rng(2)
+    p = rng.uniform(-25, 25, (150, 3))
+    sensing = Sensing(6.0, skin=1.5)
+    for _ in range(120):
+        p = p + rng.normal(0.0, 0.2, p.shape)
+        a, b = sensing.pairs(p)
+        assert set(zip(a.tolist(), b.tolist())) == _brute_pairs(p, 6.0)
+
+
+@pytest.mark.parametrize(
+    ("name", "overrides"),
+    [("paper-example-1", ["control.ca=false"]), ("faults-partition", SHIPPED_FAULTS["faults-partition"]),
+     ("ring-20", ["run.T=10"]),
+     ("sphere-50-3d", ["run.T=2"])],
+)
+def test_fast_metrics_equal_compute_metrics(name: str, overrides: list[str]) -> None:
+    sc = load_scenario(name, overrides)
+    out = run_fast(sc)
+    want = compute_metrics(out.trajectory, sc, out.events).as_dict()
+    got = fast_metrics(out.trajectory, sc, out.events).as_dict()
+    assert got == want
+
+
+def test_pair_metrics_when_nobody_comes_near() -> None:
+    """No pair ever within r_bar: the closest pair is still found (the search widens)."""
+    rng = np.random.default_rng(3)
+    base = np.array(np.meshgrid(np.arange(6), np.arange(6))).reshape(2, -1).T * 15.0
+    traj = base[np.newaxis] + np.cumsum(rng.normal(0, 0.05, (40, 36, 2)), axis=0)
+    traj[25, 7] = traj[25, 8] + [0.0, 7.5]  # followers 8 and 9 at tick 25, 7.5 apart
+    d, pair, tick, coll = pair_metrics(traj, 2.0)
+    rel = traj[:, np.newaxis] - traj[:, :, np.newaxis]
+    full = np.sqrt(np.sum(rel * rel, axis=-1))
+    iu, ju = np.triu_indices(36, 1)
+    flat = full[:, iu, ju]
+    k, q = divmod(int(np.argmin(flat)), flat.shape[1])
+    assert (d, pair, tick, coll) == (flat[k, q], [iu[q] + 1, ju[q] + 1], k, 0)
+    assert 6.0 < d < 15.0 and tick == 25
+
+
+# --------------------------------------------------------------------------------------------
+# Choosing it
+# --------------------------------------------------------------------------------------------
+
+
+def test_unsupported_is_refused_clearly() -> None:
+    sc = load_scenario("paper-example-1")
+    odd = dataclasses.replace(sc, faults=(Fault(index=0, kind="gremlin"),))
+    assert why_not_fast(sc) is None
+    assert "gremlin" in (why_not_fast(odd) or "")
+    with pytest.raises(FastUnsupported, match="gremlin"):
+        run_fast(odd)
+    with pytest.raises(FastUnsupported, match="--fast"):
+        use_fast(odd, True)
+    big = load_scenario("ring-20")
+    assert use_fast(big, None) and not use_fast(sc, None) and not use_fast(big, False)
+    assert not use_fast(dataclasses.replace(big, faults=odd.faults), None)
+
+
+def test_cli_fast_and_no_fast_give_the_same_numbers(formation: Any) -> None:
+    auto = formation("simulate", "ring-20", "--set", "run.T=1.5")
+    assert auto.returncode == 0, auto.stderr
+    assert "(in-process reference, vectorised)" in auto.stdout  # chosen by itself at N = 20
+    lines = []
+    for flag in ("--fast", "--no-fast"):
+        proc = formation("simulate", "ring-20", "--set", "run.T=1.5", "--json", flag)
+        assert proc.returncode == 0, proc.stderr
+        obj = json.loads(proc.stdout.strip().splitlines()[-1])
+        obj.pop("wall_s")
+        lines.append(obj)
+    assert lines[0] == lines[1]
