@@ -11,9 +11,16 @@ For each N (``--n 5,20,50``) it measures, one after the other on this machine:
   processes (``VmHWM`` of /proc/<pid>/status, sampled while the run goes: the largest of up to
   three agents).
 
+It also reads the CPU time of every process between ticks K/10 and 9K/10 (utime + stime of
+/proc/<pid>/stat at two progress reports), so each figure comes with where the CPU went.
+``--ladder`` adds two floors in between (one message per agent; and the followers' real
+decode + law + encode), ``--repeat R`` keeps the best of R, ``--zenoh-set`` tries a Zenoh
+setting on floor and run alike.
+
 It prints a table and, with ``--json``, one JSON line last. ``docs/benchmarks.md`` has the
 figures measured here. This is a benchmark, not a test: it never fails on a missed target, it
-says so.
+says so. Figures move by tens of percent with the machine's load: compare only figures taken
+in one run.
 """
 
 from __future__ import annotations
@@ -53,6 +60,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    help="ticks per run, floor and real alike (default: max(300, 10000 // N))")
     p.add_argument("--repeat", type=int, default=1, metavar="R",
                    help="measure each N this many times and keep the best of each (default 1)")
+    p.add_argument("--ladder", action="store_true",
+                   help="also measure the floor with one message per agent, and with the followers' "
+                        "real work (decode, law, encode): where a real tick's time goes")
+    p.add_argument("--zenoh-set", action="append", default=[], metavar="KEY=JSON5",
+                   help="set a Zenoh config key in every session, floor and run alike (experiments), "
+                        "e.g. transport/shared_memory/enabled=false")
     p.add_argument("--json", action="store_true", help="print one JSON line last")
     p.set_defaults(func=cmd_bench)
 
@@ -190,8 +203,9 @@ class CpuWindow:
         return {k: round(v, 3) for k, v in out.items()}
 
 
-def measure_run(n: int, ticks: int) -> dict[str, Any]:
+def measure_run(n: int, ticks: int, extra: tuple[tuple[str, str], ...] = ()) -> dict[str, Any]:
     """One distributed run of the grid formation: ticks/s, start-up, agent peak RSS (MiB)."""
+    from contract.net import ZenohOptions
     from contract.scenario import scenario_from_dict
     from orchestrator.api import run
 
@@ -213,7 +227,7 @@ def measure_run(n: int, ticks: int) -> dict[str, Any]:
             windows[0].mark(k)
 
     try:
-        result = run(scenario, on_started=on_started, progress=progress)
+        result = run(scenario, on_started=on_started, progress=progress, zenoh=ZenohOptions(extra=extra))
     finally:
         rss = samplers[0].stop() if samplers else None
     if result.info["messages_dropped"]:
@@ -227,13 +241,15 @@ def measure_run(n: int, ticks: int) -> dict[str, Any]:
     }
 
 
-def measure_floor(n: int, ticks: int, timeout_s: float = 300.0) -> dict[str, Any]:
-    """The bare lockstep with N answering processes: ticks/s of the floor world's loop."""
+def measure_floor(n: int, ticks: int, fanout: str = "one", work: str = "none",
+                  extra: tuple[tuple[str, str], ...] = (), timeout_s: float = 300.0) -> dict[str, Any]:
+    """The bare lockstep with N answering processes: ticks/s of the floor world's loop.
+    ``fanout``/``work`` add back parts of a real tick (``orchestrator/floor.py``)."""
+    import msgpack
+
     from contract.net import ZenohOptions, free_tcp_port, listen_endpoint, open_session
     from orchestrator.distributed import make_run_id
     from orchestrator.launch import Launcher
-
-    import msgpack
 
     run_id = make_run_id(f"floor-{n}")
     endpoint = listen_endpoint(free_tcp_port())
@@ -243,12 +259,13 @@ def measure_floor(n: int, ticks: int, timeout_s: float = 300.0) -> dict[str, Any
     ok = False
     try:
         # The bench's own session plays the orchestrator's part: the one listening peer.
-        with open_session(ZenohOptions(listen=(endpoint,))) as session:
+        with open_session(ZenohOptions(listen=(endpoint,), extra=extra)) as session:
             sub = session.declare_subscriber(
                 f"floor/{run_id}/progress", lambda smp: events.put(("progress", smp.payload.to_bytes()))
             )
-            common = ["--run", run_id, "--connect", endpoint, "--join-timeout", "120"]
-            world = launcher.spawn("orchestrator.floor", ["world", "--n", str(n), "--ticks", str(ticks), *common])
+            common = ["--run", run_id, "--connect", endpoint, "--join-timeout", "120", "--n", str(n),
+                      "--fanout", fanout, "--work", work, *ZenohOptions(extra=extra).as_args()]
+            world = launcher.spawn("orchestrator.floor", ["world", "--ticks", str(ticks), *common])
             for i in range(1, n + 1):
                 launcher.spawn("orchestrator.floor", ["agent", "--id", str(i), *common], fid=i)
             pids = launcher.pids()
@@ -284,8 +301,13 @@ def measure_floor(n: int, ticks: int, timeout_s: float = 300.0) -> dict[str, Any
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def bench(ns: list[int], ticks: int | None, repeat: int, log: Any) -> dict[str, Any]:
-    """Measure every N (floor, then the real run), ``repeat`` times; the best of each."""
+LADDER = (("fanout_each", "each", "none"), ("fanout_each_law", "each", "law"))
+
+
+def bench(ns: list[int], ticks: int | None, repeat: int, log: Any, ladder: bool = False,
+          extra: tuple[tuple[str, str], ...] = ()) -> dict[str, Any]:
+    """Measure every N (floor, then the real run), ``repeat`` times; the best of each. With
+    ``ladder``, also the floor with one message per agent, and with the followers' real work."""
     load_before = os.getloadavg()
     rows: dict[int, dict[str, Any]] = {}
     for n in ns:
@@ -293,15 +315,26 @@ def bench(ns: list[int], ticks: int | None, repeat: int, log: Any) -> dict[str, 
         best: dict[str, Any] = {}
         for r in range(repeat):
             print(f"  N = {n}: floor ({k} ticks) ...", file=log, flush=True)
-            floor = measure_floor(n, k)
+            floor = measure_floor(n, k, extra=extra)
             print(f"  N = {n}: run ({k} ticks) ...", file=log, flush=True)
-            real = measure_run(n, k)
+            real = measure_run(n, k, extra)
             print(f"         floor {floor['floor_ticks_per_s']:.0f} ticks/s, run {real['ticks_per_s']:.0f} "
                   f"ticks/s, start-up {real['startup_s']:.2f} s, load {os.getloadavg()[0]:.2f}",
                   file=log, flush=True)
+            steps = {}
+            if ladder:
+                for name, fanout, work in LADDER:
+                    print(f"  N = {n}: floor with --fanout {fanout} --work {work} ...", file=log, flush=True)
+                    step = measure_floor(n, k, fanout, work, extra)
+                    steps[name] = step["floor_ticks_per_s"]
+                    steps[name + "_cpu"] = step["floor_cpu_ms_per_tick"]
             if not best:
-                best = {**floor, **real}
+                best = {**floor, **real, "ladder": steps}
                 continue
+            for name, _, _ in LADDER if ladder else ():
+                if steps[name] > best["ladder"][name]:
+                    best["ladder"][name] = steps[name]
+                    best["ladder"][name + "_cpu"] = steps[name + "_cpu"]
             if floor["floor_ticks_per_s"] > best["floor_ticks_per_s"]:
                 best.update(floor)
             if real["ticks_per_s"] > best["ticks_per_s"]:
@@ -314,6 +347,7 @@ def bench(ns: list[int], ticks: int | None, repeat: int, log: Any) -> dict[str, 
         rows[n] = best
     return {
         "rows": rows,
+        "zenoh_set": [],
         "load_before": [round(x, 2) for x in load_before],
         "load_after": [round(x, 2) for x in os.getloadavg()],
         "cpus": os.cpu_count(),
@@ -341,9 +375,10 @@ def targets(rows: dict[int, dict[str, Any]]) -> list[tuple[str, bool | None, str
 def print_table(report: dict[str, Any]) -> None:
     rows = report["rows"]
     print(f"formation bench: {report['cpus']} CPUs, load average {' '.join(map(str, report['load_before']))} "
-          f"before, {' '.join(map(str, report['load_after']))} after")
-    head = f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'run ticks/s':>12} {'ratio':>6} {'startup s':>10} {'agent RSS MB':>13}"
-    print(head)
+          f"before, {' '.join(map(str, report['load_after']))} after"
+          + (f"; zenoh: {', '.join(report['zenoh_set'])}" if report.get("zenoh_set") else ""))
+    print(f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'run ticks/s':>12} {'ratio':>6} "
+          f"{'startup s':>10} {'agent RSS MB':>13}")
     for n, r in rows.items():
         rss = "-" if r["agent_rss_mb"] is None else f"{r['agent_rss_mb']:.1f}"
         print(f"{n:>4} {r['ticks']:>6} {r['floor_ticks_per_s']:>14.1f} {r['ticks_per_s']:>12.1f} "
@@ -351,10 +386,21 @@ def print_table(report: dict[str, Any]) -> None:
     for name, met, figure in targets(rows):
         status = "not measured" if met is None else ("met" if met else "MISSED")
         print(f"  target {name}: {figure} ({status})")
-    print("CPU ms per tick between ticks K/10 and 9K/10 (all threads of each process; wall = the tick period):")
-    print(f"{'N':>4} {'':>6} {'wall':>7} {'world':>7} {'leader':>7} {'agents':>7} {'orch.':>7} {'total':>7}  total/wall")
+    if any(r.get("ladder") for r in rows.values()):
+        print("ladder, ticks/s (one part of a real tick added back at a time):")
+        print(f"{'N':>4} {'floor':>8} {'+fanout each':>13} {'+agents law':>12} {'real run':>9}")
+        for n, r in rows.items():
+            lad = r.get("ladder") or {}
+            print(f"{n:>4} {r['floor_ticks_per_s']:>8.1f} {lad.get('fanout_each', float('nan')):>13.1f} "
+                  f"{lad.get('fanout_each_law', float('nan')):>12.1f} {r['ticks_per_s']:>9.1f}")
+    print("CPU ms per tick between ticks K/10 and 9K/10 "
+          "(all threads of each process; wall = the tick period):")
+    print(f"{'N':>4} {'':>6} {'wall':>7} {'world':>7} {'leader':>7} {'agents':>7} {'orch.':>7} "
+          f"{'total':>7}  total/wall")
     for n, r in rows.items():
-        for label, cpu in (("floor", r.get("floor_cpu_ms_per_tick")), ("run", r.get("cpu_ms_per_tick"))):
+        lad = r.get("ladder") or {}
+        for label, cpu in (("floor", r.get("floor_cpu_ms_per_tick")), ("each", lad.get("fanout_each_cpu")),
+                           ("law", lad.get("fanout_each_law_cpu")), ("run", r.get("cpu_ms_per_tick"))):
             if not cpu:
                 continue
             cells = " ".join(f"{cpu.get(k, 0.0):>7.3f}" if k in cpu else f"{'-':>7}"
@@ -368,7 +414,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise UserError(f"--ticks {args.ticks}: must be >= 1")
     if args.repeat < 1:
         raise UserError(f"--repeat {args.repeat}: must be >= 1")
-    report = bench(ns, args.ticks, args.repeat, sys.stderr)
+    extra = []
+    for item in args.zenoh_set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UserError(f"--zenoh-set {item!r}: expected KEY=JSON5VALUE")
+        extra.append((key, value))
+    report = bench(ns, args.ticks, args.repeat, sys.stderr, ladder=args.ladder, extra=tuple(extra))
+    report["zenoh_set"] = args.zenoh_set
     print_table(report)
     if args.json:
         rows = report["rows"]
@@ -383,9 +436,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
             "agent_rss_source": "VmHWM of /proc/<pid>/status, sampled every 0.2 s, max of up to 3 agents",
             "cpu_ms_per_tick": {str(n): r.get("cpu_ms_per_tick") for n, r in rows.items()},
             "floor_cpu_ms_per_tick": {str(n): r.get("floor_cpu_ms_per_tick") for n, r in rows.items()},
+            "ladder": {str(n): r.get("ladder") for n, r in rows.items() if r.get("ladder")},
             "load_avg_before": report["load_before"],
             "load_avg_after": report["load_after"],
             "cpus": report["cpus"],
+            "zenoh_set": report["zenoh_set"],
             "targets_met": {name: met for name, met, _ in targets(rows)},
         }
         print(json.dumps(line, sort_keys=True))

@@ -13,6 +13,14 @@ CongestionControl.BLOCK, callbacks that only push onto one queue, the join hands
 (subscribers, then a liveliness token, then the world waits for every token), deadlines on
 every wait. The world prints one JSON line: ticks, n, wall_s, ticks_per_s, join_s; it also
 publishes ``floor/<run>/progress`` at ticks K/10 and 9K/10 (the bench reads CPU times there).
+
+Two options add back one part of a real tick at a time (``formation bench --ladder``):
+
+* ``--fanout each``: the world sends one message per agent on ``floor/<run>/to/<i>`` (as the
+  real world sends one inbox per follower) instead of one broadcast;
+* ``--work law`` (agents): each agent answers with what a real follower computes: it decodes a
+  real inbox (its tick-0 inbox of the bench's grid formation), runs ``AgentCore.step`` on it
+  and sends the encoded ``out``; the world then decodes the answers with ``decode_out``.
 """
 
 from __future__ import annotations
@@ -21,7 +29,8 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import msgpack
 
@@ -51,10 +60,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="The bare lockstep of formation bench.")
     p.add_argument("role", choices=("world", "agent"))
     p.add_argument("--run", required=True, help="the run id (key prefix floor/<run>/)")
-    p.add_argument("--n", type=int, default=0, help="world: how many agents answer each tick")
+    p.add_argument("--n", type=int, default=0, help="how many agents answer each tick")
     p.add_argument("--id", type=int, default=0, dest="fid", help="agent: its id, 1..N")
     p.add_argument("--ticks", type=int, default=1000, help="world: how many ticks to time")
     p.add_argument("--dim", type=int, default=2, help="size of the vectors in an answer")
+    p.add_argument("--fanout", choices=("one", "each"), default="one",
+                   help="one broadcast tick message, or one message per agent (default one)")
+    p.add_argument("--work", choices=("none", "law"), default="none",
+                   help="none: answer at once; law: do a real follower's decode, step and encode")
     p.add_argument("--join-timeout", type=float, default=30.0, metavar="S")
     p.add_argument("--tick-deadline", type=float, default=5.0, metavar="S",
                    help="world: give up when a tick's answers take longer than this")
@@ -75,6 +88,33 @@ def answer_message(k: int, fid: int, dim: int) -> bytes:
                           "v0hat": z}, use_bin_type=True)
 
 
+def law_answerer(n: int, fid: int) -> Callable[[int], bytes]:
+    """A real follower's work for one tick, on its tick-0 inbox of the bench's grid formation:
+    decode the inbox, step the AgentCore, encode the out (stamped with tick k)."""
+    from agent.core import AgentCore
+    from contract import messages
+    from contract.scenario import scenario_from_dict
+    from leader.core import LeaderCore
+    from orchestrator.bench import grid_scenario_dict
+    from world.core import WorldCore
+
+    scenario = scenario_from_dict(grid_scenario_dict(n, 100), source="<floor>")
+    lead = LeaderCore(scenario)
+    box = WorldCore(scenario).inboxes(lead.p0, lead.v0)[fid - 1]
+    assert box is not None
+    payload = messages.encode_inbox(0, 0, box.p, box.v, box.nbrs.tolist(), box.sensed.tolist(),
+                                    None if box.leader is None else box.leader.tolist())
+    core = AgentCore(scenario, fid)
+
+    def answer(k: int) -> bytes:
+        inbox = messages.decode_inbox(payload, scenario.dim)
+        core.tick = 0
+        out = core.step(inbox)
+        return messages.encode_out(k, k, fid, out.u, out.p0hat_next, out.v0hat_next)
+
+    return answer
+
+
 def body(args: argparse.Namespace) -> int:
     if args.die_with_parent:
         die_with_parent()
@@ -88,24 +128,42 @@ def body(args: argparse.Namespace) -> int:
         return agent(session, inbox, prefix, args, opts.endpoints())
 
 
-def world(session: object, inbox: Inbox, prefix: str, args: argparse.Namespace, endpoints: str) -> int:
+def world(session: Any, inbox: Inbox, prefix: str, args: argparse.Namespace, endpoints: str) -> int:
     start = time.monotonic()
     n = args.n
     present: set[str] = set()
     live = subscribe_liveliness(session, f"{prefix}/alive/**", inbox)
-    sub = session.declare_subscriber(f"{prefix}/ans/*", inbox.callback("ans"))  # type: ignore[attr-defined]
-    pub = declare_publisher(session, f"{prefix}/tick")
+    sub = session.declare_subscriber(f"{prefix}/ans/*", inbox.callback("ans"))
+    if args.fanout == "one":
+        one = declare_publisher(session, f"{prefix}/tick")
+        pubs = None
+    else:
+        pubs = [declare_publisher(session, f"{prefix}/to/{i}") for i in range(1, n + 1)]
+    progress = declare_publisher(session, f"{prefix}/progress")
+    if args.work == "law":
+        from contract import messages
+
+        def tick_of(payload: bytes) -> int:
+            return messages.decode_out(payload, args.dim).k
+    else:
+
+        def tick_of(payload: bytes) -> int:
+            return int(msgpack.unpackb(payload, raw=False)["k"])
+
     token = declare_token(session, f"{prefix}/alive/world")
     wait_for_tokens(inbox, present, [f"{prefix}/alive/agent/{i}" for i in range(1, n + 1)],
                     args.join_timeout, "floor world: waiting for the agents", endpoints)
     joined = time.monotonic()
-    progress = declare_publisher(session, f"{prefix}/progress")
     marks = {args.ticks // 10, (9 * args.ticks) // 10}  # where formation bench reads CPU times
     t0 = time.monotonic()
     for k in range(args.ticks):
         if k in marks:
             progress.put(msgpack.packb({"k": k, "ticks": args.ticks}))
-        pub.put(tick_message(k))
+        if pubs is None:
+            one.put(tick_message(k))
+        else:
+            for pub in pubs:
+                pub.put(tick_message(k))
         got = 0
         end = time.monotonic() + args.tick_deadline
         while got < n:
@@ -116,23 +174,26 @@ def world(session: object, inbox: Inbox, prefix: str, args: argparse.Namespace, 
                 return 1
             tag, _key, payload = item
             if tag == "ans":
-                if msgpack.unpackb(payload, raw=False)["k"] == k:
+                if tick_of(payload) == k:
                     got += 1
             elif tag == "stop":
                 raise StopRequested(int(payload))
             else:
                 track_liveliness(item, present)
     wall = time.monotonic() - t0
-    pub.put(tick_message(args.ticks, end=True))
+    for pub in [one] if pubs is None else pubs:
+        pub.put(tick_message(args.ticks, end=True))
     print(json.dumps({"ticks": args.ticks, "n": n, "wall_s": wall, "ticks_per_s": args.ticks / wall,
-                      "join_s": joined - start}), flush=True)
+                      "join_s": joined - start, "fanout": args.fanout}), flush=True)
     del sub, live, token
     return 0
 
 
-def agent(session: object, inbox: Inbox, prefix: str, args: argparse.Namespace, endpoints: str) -> int:
+def agent(session: Any, inbox: Inbox, prefix: str, args: argparse.Namespace, endpoints: str) -> int:
     fid = args.fid
-    sub = session.declare_subscriber(f"{prefix}/tick", inbox.callback("tick"))  # type: ignore[attr-defined]
+    key = f"{prefix}/tick" if args.fanout == "one" else f"{prefix}/to/{fid}"
+    answer = law_answerer(args.n, fid) if args.work == "law" else (lambda k: answer_message(k, fid, args.dim))
+    sub = session.declare_subscriber(key, inbox.callback("tick"))
     pub = declare_publisher(session, f"{prefix}/ans/{fid}")
     present: set[str] = set()
     live = subscribe_liveliness(session, f"{prefix}/alive/world", inbox)
@@ -155,7 +216,7 @@ def agent(session: object, inbox: Inbox, prefix: str, args: argparse.Namespace, 
         msg = msgpack.unpackb(payload, raw=False)
         if msg["end"]:
             break
-        pub.put(answer_message(msg["k"], fid, args.dim))
+        pub.put(answer(msg["k"]))
     del token, sub, live
     return 0
 

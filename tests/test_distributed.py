@@ -1,0 +1,314 @@
+"""Distributed runs with real processes and real Zenoh sessions on 127.0.0.1.
+
+Every run listens on its own free port (the orchestrator picks one, or the test does when it
+must connect its own session). Every wait has a deadline; nothing synchronises by sleeping
+(tests poll /proc or block on a queue fed by their own Zenoh subscriber, always with a deadline).
+After every test no process of the project is left (``helpers.no_orphans``, autouse here).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from contract import messages
+from contract.keys import Keys
+from contract.net import ZenohOptions, declare_publisher, listen_endpoint
+from contract.scenario import load_scenario
+from orchestrator.api import run, simulate
+from orchestrator.distributed import run_distributed
+from orchestrator.reference import simulate_reference
+from orchestrator.results import Trajectory
+from tests.helpers import (  # noqa: F401  (no_orphans is an autouse fixture)
+    FORMATION,
+    alive,
+    assert_same_trajectory,
+    children_of,
+    formation,
+    free_port,
+    no_orphans,
+    trajectory_diff,
+    wait_for,
+    zenoh_session,
+)
+
+METRICS = ("min_pair_distance", "final_pos_error", "max_control_jump")
+
+
+# --------------------------------------------------------------------------------------------
+# (1) equal to the reference
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("name", "overrides"),
+    [("paper-example-1", ["run.T=5"]), ("paper-example-2", ["run.T=10"])],
+)
+def test_run_equals_simulate_bit_for_bit(name: str, overrides: list[str]) -> None:
+    ref = simulate(name, overrides)
+    res = run(name, overrides)
+    assert_same_trajectory(res.trajectory, ref.trajectory)
+    assert res.metrics == ref.metrics
+    assert res.info["messages_dropped"] == 0, res.info["messages_dropped_by_cause"]
+    assert res.info["ticks_per_s"] > 0 and res.info["startup_s"] > 0
+
+
+def test_cli_run_equals_simulate_over_the_full_60_s(tmp_path: Path) -> None:
+    """``formation run paper-example-1`` against ``formation simulate``: 6000 ticks, every array
+    at every tick, and the headline metrics, equal to 1e-9."""
+    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    run_p = subprocess.Popen([*FORMATION, "run", "paper-example-1", "--json", "--trajectory", str(a)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             cwd=tmp_path)  # it records into ./runs/ by default
+    sim = formation("simulate", "paper-example-1", "--json", "--trajectory", str(b), timeout_s=120,
+                    cwd=tmp_path)
+    out, err = run_p.communicate(timeout=150)
+    assert run_p.returncode == 0, err
+    assert sim.returncode == 0, sim.stderr
+    got, want = json.loads(out.strip().splitlines()[-1]), json.loads(sim.stdout.strip().splitlines()[-1])
+    assert got["ticks"] == want["ticks"] == 6000
+    for key in METRICS:
+        assert abs(got[key] - want[key]) <= 1e-9, (key, got[key], want[key])
+    assert got["messages_dropped"] == 0
+    ta, tb = Trajectory.load(a), Trajectory.load(b)
+    assert ta.p.shape == (6001, 5, 2)
+    assert_same_trajectory(ta, tb, atol=1e-9)
+
+
+# --------------------------------------------------------------------------------------------
+# (2) two runs at once
+# --------------------------------------------------------------------------------------------
+
+
+def test_two_concurrent_runs_both_equal_the_reference(tmp_path: Path) -> None:
+    """Two ``formation run`` at once (different scenarios, even different dimensions): run ids
+    keep their keys apart, so neither drops a message and both equal the reference."""
+    runs = {"paper-example-1": ["run.T=15"], "paper-example-2": ["run.T=15"]}
+    procs = {}
+    for name, overrides in runs.items():
+        sets = [x for o in overrides for x in ("--set", o)]
+        procs[name] = subprocess.Popen(
+            [*FORMATION, "run", name, *sets, "--json", "--trajectory", str(tmp_path / f"{name}.npz")],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+        )
+    # Both must be under way at the same time: two worlds alive together.
+    wait_for(lambda: all(any(c.role == "world" for c in children_of(p.pid)) for p in procs.values()),
+             30, "both runs' world processes to be alive at once")
+    results = {name: p.communicate(timeout=120) for name, p in procs.items()}
+    for name, overrides in runs.items():
+        out, err = results[name]
+        assert procs[name].returncode == 0, f"{name}: {err}"
+        summary = json.loads(out.strip().splitlines()[-1])
+        assert summary["messages_dropped"] == 0, (name, summary["messages_dropped_by_cause"])
+        ref = simulate_reference(load_scenario(name, overrides))
+        assert_same_trajectory(Trajectory.load(tmp_path / f"{name}.npz"), ref)
+
+
+# --------------------------------------------------------------------------------------------
+# (3) bad messages on the run's keys
+# --------------------------------------------------------------------------------------------
+
+
+class Injector(threading.Thread):
+    """Connects its own session to the run, waits until the run ticks, then puts bad messages
+    on the run's keys (once, at a tick >= ``at_tick``)."""
+
+    def __init__(self, endpoint: str, keys: Keys, dim: int, at_tick: int = 5) -> None:
+        super().__init__(name="injector", daemon=True)
+        self.endpoint, self.keys, self.dim, self.at_tick = endpoint, keys, dim, at_tick
+        self.sent: list[tuple[str, str]] = []
+        self.at: int | None = None
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self._run()
+        except BaseException as exc:  # noqa: BLE001 (reported by the test)
+            self.error = exc
+
+    def _run(self) -> None:
+        keys, m = self.keys, self.dim
+        q: queue.Queue[tuple[str, str, bytes]] = queue.Queue()
+        with zenoh_session(self.endpoint) as s:
+            live = s.liveliness().declare_subscriber(
+                keys.alive_all,
+                lambda smp: q.put(("alive", str(smp.key_expr), str(smp.kind).encode())),
+                history=True,
+            )
+            clock = s.declare_subscriber(keys.world_clock, lambda smp: q.put(("clock", "", smp.payload.to_bytes())))
+            seen: set[str] = set()
+            wanted = {keys.alive("world"), keys.alive("agent", 3), keys.alive("agent", 4)}
+            k = -1
+            end = time.monotonic() + 60
+            while not (wanted <= seen and k >= self.at_tick):
+                item = q.get(timeout=max(end - time.monotonic(), 0.001))
+                if item[0] == "alive" and item[2].upper().endswith(b"PUT"):
+                    seen.add(item[1])
+                elif item[0] == "clock":
+                    k = messages.decode_clock(item[2])["k"]
+            self.at = k
+            z = [0.0] * m
+            bad_version = messages.pack({"ver": messages.SCHEMA_VERSION + 1, "type": "out", "k": k + 2, "seq": 0,
+                                         "src": 1, "u": [1e6] * m, "p0hat": z, "v0hat": z})
+            bad_version_inbox = messages.pack({"ver": 0, "type": "inbox", "k": k + 2, "seq": 0, "src": "world"})
+            z3 = np.zeros(m)
+            puts = [
+                (keys.agent_out(2), b"\xc1 garbage \x00\xff"),                              # world: undecodable
+                (keys.world_to(3), b"\xc1 garbage \x00\xff"),                               # agent 3: undecodable
+                (keys.agent_out(99), messages.encode_out(k + 2, 0, 99, z3 + 1e6, z3, z3)),  # world: sender
+                (keys.agent_out(2), messages.encode_out(k + 2, 0, 3, z3 + 1e6, z3, z3)),    # world: sender (src != key)
+                (keys.agent_out(1), bad_version),                                           # world: version
+                (keys.world_to(4), bad_version_inbox),                                      # agent 4: version
+            ]
+            for key, payload in puts:
+                pub = declare_publisher(s, key)  # CongestionControl.BLOCK, as the run's own
+                pub.put(payload)
+                self.sent.append((key, payload[:12].hex()))
+                del pub
+            del live, clock
+
+
+def test_injected_bad_messages_are_dropped_and_counted_and_change_nothing() -> None:
+    overrides = ["run.T=10"]
+    scenario = load_scenario("paper-example-1", overrides)
+    endpoint = listen_endpoint(free_port())
+    injectors: list[Injector] = []
+
+    def on_started(pids: list[int], keys: Keys) -> None:
+        inj = Injector(endpoint, keys, scenario.dim)
+        inj.start()
+        injectors.append(inj)
+
+    outcome = run_distributed(scenario, zenoh=ZenohOptions(listen=(endpoint,)), on_started=on_started)
+    (inj,) = injectors
+    inj.join(timeout=10)
+    assert not inj.is_alive(), "the injector did not finish"
+    assert inj.error is None, f"the injector failed: {inj.error!r}"
+    assert inj.at is not None and inj.at < scenario.run.ticks - 100, inj.at
+    info = outcome.info
+    world = info["world_dropped"]
+    total = info["messages_dropped_by_cause"]
+    agents = {cause: total[cause] - world.get(cause, 0) for cause in total}
+    # Each one dropped exactly once, by the process it was meant for, for its cause.
+    assert world == {"sender": 2, "undecodable": 1, "version": 1}, info
+    assert {c: n for c, n in agents.items() if n} == {"undecodable": 1, "version": 1}, info
+    assert info["messages_dropped"] == len(inj.sent) == 6, info
+    assert_same_trajectory(outcome.trajectory, simulate_reference(scenario))
+
+
+# --------------------------------------------------------------------------------------------
+# (4) join timeouts
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("role_args", [["agent", "--id", "1"], ["leader"], ["world"]],
+                         ids=["agent", "leader", "world"])
+def test_a_process_without_its_orchestrator_exits_3_naming_it(role_args: list[str]) -> None:
+    endpoint = listen_endpoint(free_port())  # nobody listens there
+    start = time.monotonic()
+    res = formation(*role_args, "--run", "nobody-here-1", "--connect", endpoint, "--join-timeout", "1",
+                    timeout_s=30)
+    took = time.monotonic() - start
+    assert res.returncode == 3, (res.returncode, res.stderr)
+    assert "orchestrator" in res.stderr and endpoint in res.stderr, res.stderr
+    assert "Traceback" not in res.stderr, res.stderr
+    assert 1.0 <= took < 15, took
+
+
+def test_run_with_a_tiny_join_timeout_exits_3_naming_the_missing(tmp_path: Path) -> None:
+    res = formation("run", "paper-example-1", "--no-record", "--join-timeout", "0.05", timeout_s=60, cwd=tmp_path)
+    assert res.returncode == 3, (res.returncode, res.stderr)
+    assert "not joined after 0.05 s" in res.stderr, res.stderr
+    for name in ("world", "leader", "agent 1", "agent 5"):
+        assert name in res.stderr, res.stderr
+    assert "endpoints tried: tcp/127.0.0.1:" in res.stderr, res.stderr
+    # Recording (the default), the recorder is the first process waited for.
+    res = formation("run", "paper-example-1", "--join-timeout", "0.05", timeout_s=60, cwd=tmp_path)
+    assert res.returncode == 3, (res.returncode, res.stderr)
+    assert "0.05 s" in res.stderr and "recorder" in res.stderr, res.stderr
+
+
+# --------------------------------------------------------------------------------------------
+# (5) Ctrl-C and SIGTERM
+# --------------------------------------------------------------------------------------------
+
+
+def _wait_ticking(endpoint: str, deadline_s: float) -> int:
+    """Block (with a deadline) until the run on ``endpoint`` reports progress past tick 0."""
+    q: queue.Queue[bytes] = queue.Queue()
+    with zenoh_session(endpoint) as s:
+        sub = s.declare_subscriber("formation/*/world/progress", lambda smp: q.put(smp.payload.to_bytes()))
+        end = time.monotonic() + deadline_s
+        while True:
+            try:
+                k = messages.decode_progress(q.get(timeout=max(end - time.monotonic(), 0.001)))["k"]
+            except queue.Empty:
+                pytest.fail(f"no progress from the run on {endpoint} within {deadline_s:g} s")
+            if k > 0:
+                del sub
+                return k
+
+
+def _run_roles(pid: int) -> list[str]:
+    return sorted(c.role for c in children_of(pid) if c.role in ("world", "leader", "agent"))
+
+
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_stops_the_run_and_every_child(sig: int, code: int, tmp_path: Path) -> None:
+    endpoint = listen_endpoint(free_port())
+    p = subprocess.Popen([*FORMATION, "run", "paper-example-1", "--listen", endpoint],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         cwd=tmp_path)
+    try:
+        wait_for(lambda: _run_roles(p.pid) == ["agent"] * 5 + ["leader", "world"], 30,
+                 "the run's world, leader and 5 followers to appear")
+        _wait_ticking(endpoint, 30)
+        pids = [c.pid for c in children_of(p.pid)]  # the recorder too, when it records
+        start = time.monotonic()
+        os.killpg(p.pid, sig)  # what a terminal's Ctrl-C does: the orchestrator's process group
+        _, err = p.communicate(timeout=10)
+        took = time.monotonic() - start
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate(timeout=5)
+    assert p.returncode == code, (p.returncode, err)
+    assert "Traceback" not in err, err
+    assert took < 2.0 + 1.5, f"took {took:.2f} s to stop"
+    survivors = [pid for pid in pids if alive(pid)]
+    assert survivors == [], f"children still alive after the orchestrator exited: {survivors}"
+
+
+# --------------------------------------------------------------------------------------------
+# formation bench (a smoke test: it runs and reports; the figures are docs/benchmarks.md's)
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", [5, 20, 50])
+def test_bench_grid_formations_are_valid_connected_scenarios(n: int) -> None:
+    from contract.scenario import scenario_from_dict
+    from orchestrator.bench import grid_scenario_dict
+
+    sc = scenario_from_dict(grid_scenario_dict(n, 100))
+    assert sc.n == n and sc.run.ticks == 100 and sc.topology.leader_links == (1,)
+    assert len(sc.topology.edges) >= n - 1  # validation also checked it is connected
+
+
+def test_bench_runs_the_floor_and_a_real_run_and_prints_one_json_line() -> None:
+    res = formation("bench", "--n", "2", "--ticks", "60", "--json", timeout_s=120)
+    assert "Traceback" not in res.stderr, res.stderr
+    assert res.returncode == 0, res.stderr
+    line = json.loads(res.stdout.strip().splitlines()[-1])
+    assert line["n"] == [2]
+    for key in ("ticks_per_s", "floor_ticks_per_s", "ratio", "startup_s", "agent_rss_mb"):
+        assert line[key]["2"] > 0, (key, line)
+    assert "floor ticks/s" in res.stdout
