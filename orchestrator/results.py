@@ -168,9 +168,15 @@ def compute_metrics(
 ) -> Metrics:
     """Metrics over ticks 0..K of a trajectory, chunked so memory stays O(chunk N^2).
 
-    ``events`` are the run's loss / rejoin events (the world's, or the reference's).
+    ``events`` are the run's loss / rejoin events (the world's, or the reference's). Above 64
+    followers the pairwise part uses a cell-list search instead of N x N blocks (the same
+    numbers, tests/test_fastref.py), so a 1,000-follower run fits in memory.
     """
     n = traj.p.shape[1]
+    if n > 64:
+        from orchestrator.fastref import fast_metrics
+
+        return fast_metrics(traj, scenario, events)
     law = scenario.law
     edges = np.array(scenario.topology.edges, dtype=np.intp).reshape(-1, 2) - 1
     iu, ju = np.triu_indices(n, k=1)
