@@ -1,0 +1,395 @@
+"""The paper's claims 1-6 (PAPER-NOTES, "What the paper claims"), shown on the shipped scenarios.
+
+Every run is the in-process reference (``orchestrator.simulate``, what ``formation simulate``
+runs); claim 1 goes through the CLI exactly as ``formation simulate paper-example-1 --set
+control.ca=false --set control.cp=false --json``. Runs are module-scoped fixtures, shared
+between tests. Each assertion message carries the measured figure.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from agent.law import ca_magnitude, w_ca
+from contract.scenario import Scenario, load_scenario, scenario_from_dict
+from leader.profiles import leader_input
+from orchestrator import RunResult, simulate
+from orchestrator.results import Trajectory, compute_metrics, pair_distances, tracking_errors
+
+# --------------------------------------------------------------------------------------------
+# Shared runs
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def ex1() -> RunResult:
+    return simulate("paper-example-1")
+
+
+@pytest.fixture(scope="module")
+def ex1_half_dt() -> RunResult:
+    return simulate("paper-example-1", ["run.dt=0.005"])
+
+
+@pytest.fixture(scope="module")
+def ex1_hard() -> RunResult:
+    return simulate("paper-example-1", ["control.chattering_free=false"])
+
+
+@pytest.fixture(scope="module")
+def ex2() -> RunResult:
+    return simulate("paper-example-2")
+
+
+FINE = ("paper-example-2", ["run.dt=0.001"])
+
+
+@pytest.fixture(scope="module", autouse=True)
+def ex2_fine_started(
+    tmp_path_factory: pytest.TempPathFactory, formation_cmd: list[str]
+) -> Iterator[tuple[subprocess.Popen[str], Path]]:
+    """Example 2 at dt = 0.001 (60,000 ticks, the longest run) in a ``formation simulate``
+    subprocess started when this module starts, so that it runs on the second core while the
+    other claims run here; ``ex2_fine`` collects it (the test using it is the module's last)."""
+    out = tmp_path_factory.mktemp("fine") / "ex2-dt0.001.npz"
+    args = ["simulate", FINE[0], *[x for o in FINE[1] for x in ("--set", o)], "--json"]
+    proc = subprocess.Popen(
+        [*formation_cmd, *args, "--trajectory", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    yield proc, out
+    if proc.poll() is None:
+        proc.kill()
+        proc.communicate()
+
+
+@pytest.fixture(scope="module")
+def ex2_fine(ex2_fine_started: tuple[subprocess.Popen[str], Path]) -> tuple[RunResult, dict[str, Any]]:
+    """The dt = 0.001 run as a RunResult (from its trajectory file) and its ``--json`` line."""
+    proc, out = ex2_fine_started
+    stdout, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr
+    reported = json.loads(stdout.strip().splitlines()[-1])
+    sc = load_scenario(*FINE)
+    traj = Trajectory.load(out)
+    res = RunResult(scenario=sc, metrics=compute_metrics(traj, sc), trajectory=traj, wall_s=reported["wall_s"])
+    return res, reported
+
+
+@pytest.fixture(scope="module")
+def cp_stress_on() -> RunResult:
+    return simulate("cp-stress")
+
+
+@pytest.fixture(scope="module")
+def cp_stress_off() -> RunResult:
+    return simulate("cp-stress", ["control.cp=false"])
+
+
+def _summary(res: RunResult) -> str:
+    return json.dumps(res.summary(), sort_keys=True)
+
+
+# --------------------------------------------------------------------------------------------
+# Claim 1: without CA and CP, followers 2 and 3 of Example 1 collide
+# --------------------------------------------------------------------------------------------
+
+
+def test_claim1_example1_collides_without_ca_cp(formation: Any) -> None:
+    proc = formation(
+        "simulate", "paper-example-1", "--set", "control.ca=false", "--set", "control.cp=false", "--json"
+    )
+    assert proc.returncode == 0, proc.stderr
+    m = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert m["min_pair"] == [2, 3], f"closest pair {m['min_pair']} at {m['min_pair_distance']:.4f}"
+    assert m["min_pair_distance"] < 2.0, f"min ||p_23|| = {m['min_pair_distance']:.4f}, not < 2r = 2"
+    assert m["collision_ticks"] > 0, f"collision_ticks = {m['collision_ticks']}"
+
+
+# --------------------------------------------------------------------------------------------
+# Claim 2: with CA and CP, no collision and no link at or beyond R_out
+# --------------------------------------------------------------------------------------------
+
+
+def test_claim2_example1_no_collision_no_cut(ex1: RunResult) -> None:
+    m = ex1.metrics
+    assert m.min_pair_distance > 2.0, f"min pair distance {m.min_pair_distance:.4f} <= 2r: {_summary(ex1)}"
+    assert m.collision_ticks == 0, f"collision_ticks = {m.collision_ticks}"
+    assert m.link_cut_ticks == 0, f"link_cut_ticks = {m.link_cut_ticks}"
+    assert m.max_link_length < ex1.scenario.law.R_out, f"max link length {m.max_link_length:.4f}"
+    assert ex1.trajectory.link_up.all(), "a link was down at some tick"
+
+
+# --------------------------------------------------------------------------------------------
+# Claim 3: Example 1 tracking errors go to zero, up to an O(dt) chattering band
+# --------------------------------------------------------------------------------------------
+
+
+def test_claim3_example1_tracks(ex1: RunResult) -> None:
+    m = ex1.metrics
+    e_p, e_v = tracking_errors(ex1.trajectory, ex1.scenario)
+    start_p, start_v = float(e_p[0].sum()), float(e_v[0].sum())
+    assert m.final_pos_error < 1.5, f"final sum ||e_p|| = {m.final_pos_error:.4f} (from {start_p:.2f})"
+    assert m.final_vel_error < 0.25, f"final sum ||e_v|| = {m.final_vel_error:.4f} (from {start_v:.2f})"
+    assert m.final_pos_error < start_p / 50, f"{m.final_pos_error:.4f} vs start {start_p:.2f}"
+
+
+def test_claim3_residual_shrinks_with_dt(ex1: RunResult, ex1_half_dt: RunResult) -> None:
+    coarse, fine = ex1.metrics, ex1_half_dt.metrics
+    ratio_p = fine.final_pos_error / coarse.final_pos_error
+    ratio_v = fine.final_vel_error / coarse.final_vel_error
+    assert fine.ticks == 12000
+    assert ratio_p < 0.75, (
+        f"final pos error dt 0.005: {fine.final_pos_error:.4f}, dt 0.01: {coarse.final_pos_error:.4f} "
+        f"(ratio {ratio_p:.3f})"
+    )
+    assert ratio_v < 0.75, (
+        f"final vel error dt 0.005: {fine.final_vel_error:.4f}, dt 0.01: {coarse.final_vel_error:.4f} "
+        f"(ratio {ratio_v:.3f})"
+    )
+    # the run at half the step is as safe as the other
+    assert fine.collision_ticks == 0 and fine.link_cut_ticks == 0, _summary(ex1_half_dt)
+
+
+# --------------------------------------------------------------------------------------------
+# Claim 4: Example 2 velocity errors go to zero, position errors stay bounded
+# --------------------------------------------------------------------------------------------
+
+
+def paper_position_bound(sc: Scenario) -> dict[str, float]:
+    """V1(0) of eq. (16) with the potentials of eqs. (7), (11), and 2 V1(0)/xi (Theorem 1).
+
+    V1(0) = 1/2 sum_i ( sum_{j in N_i^ca} Psi_ca + sum_{j in N_i^conn} Psi_conn
+                        + e_pi.e_pi + e_vi.e_vi ) + 1/2 E_p^T (L x I_m) E_p,
+    with the true errors of eq. (3) at t = 0 and E_p^T (L x I) E_p = sum over edges of
+    ||e_pi - e_pj||^2. The potentials are the integrals of the force magnitudes of PAPER-NOTES
+    from the band's outer edge, rho frozen at its t = 0 value (it is a parameter of phi):
+        Psi_ca   = delta (1 - e^-rho) (1/(d - 2r + mu) - 1/(r_out - 2r + mu))        2r < d <= r_out
+                 = w_ca(d) delta (1 - e^-rho) (1/(d - 2r + mu) - 1/(r_bar - 2r + mu)) r_out < d <= r_bar
+        Psi_conn = delta (1 - e^rho) (1/(R_out - d + mu) - 1/(R_out - R_in + mu))      R_in <= d < R_out
+                 = w_cp(d) delta (1 - e^rho) (1/(R_out - d + mu) - 1/(R_out - R_t + mu)) R_t <= d < R_in
+    (each >= 0; the extracted eq. (11) is garbled and its literal sign negative, PAPER-NOTES).
+    xi is the least bound of Assumption 2, sup_t ||u0(t)||, sampled over one period of u0.
+    """
+    law = sc.law
+    p = np.array([f.p for f in sc.followers])
+    v = np.array([f.v for f in sc.followers])
+    p0, v0 = np.array(sc.leader.p), np.array(sc.leader.v)
+    tau = [f.tau.at(0.0) for f in sc.followers]
+    e_p = p - p0 - np.array([x[0] for x in tau])
+    e_v = v - v0 - np.array([x[1] for x in tau])
+    psi_ca = psi_conn = 0.0
+    for i in range(sc.n):
+        nbrs = sc.topology.neighbours(i + 1)
+        for j in range(sc.n):
+            if i == j:
+                continue
+            d = float(np.linalg.norm(p[j] - p[i]))
+            rho = float((v[i] - v[j]) @ (p[j] - p[i]) / d)
+            if rho > 0 and 2 * law.r < d <= law.r_bar:
+                g = law.delta_ca * (1 - math.exp(-rho))
+                if d <= law.r_out:
+                    psi_ca += g * (1 / (d - 2 * law.r + law.mu) - 1 / (law.r_out - 2 * law.r + law.mu))
+                else:
+                    psi_ca += float(w_ca(d, law)) * g * (
+                        1 / (d - 2 * law.r + law.mu) - 1 / (law.r_bar - 2 * law.r + law.mu)
+                    )
+            if (j + 1) in nbrs and rho < 0 and law.R_t <= d < law.R_out:
+                g = law.delta_conn * (1 - math.exp(rho))
+                outer = law.R_in if d >= law.R_in else law.R_t
+                weight = 1.0 if d >= law.R_in else float(
+                    1 + math.cos(math.pi * (d - 2 * law.R_in + law.R_t) / (2 * (law.R_t - law.R_in)))
+                )
+                psi_conn += weight * g * (1 / (law.R_out - d + law.mu) - 1 / (law.R_out - outer + law.mu))
+    laplacian = sum(float(np.sum((e_p[a - 1] - e_p[b - 1]) ** 2)) for a, b in sc.topology.edges)
+    quadratic = float(np.sum(e_p * e_p) + np.sum(e_v * e_v))
+    v1 = 0.5 * (psi_ca + psi_conn + quadratic) + 0.5 * laplacian
+    ts = np.linspace(0.0, 2 * math.pi, 8001)
+    xi = max(float(np.linalg.norm(leader_input(sc.leader.input, t, p0, v0))) for t in ts)
+    return {
+        "V1_0": v1, "psi_ca": psi_ca, "psi_conn": psi_conn, "quadratic": quadratic,
+        "laplacian": laplacian, "xi": xi, "bound": 2 * v1 / xi,
+        "bound_k3": 2 * v1 / sc.law.k3,
+    }
+
+
+def test_claim4_paper_bound_computed() -> None:
+    """V1(0) for Example 2, checked against its parts written out by hand."""
+    b = paper_position_bound(load_scenario("paper-example-2"))
+    # sup ||u0|| of u0 = [0, 0.2 sin t + 0.02, 0.5 sin t + 0.1] is at sin t = 1: sqrt(0.22^2 + 0.6^2)
+    assert b["xi"] == pytest.approx(math.hypot(0.22, 0.6), rel=1e-9), b
+    # the only CA pair at t = 0 is 1-4 (d = 5.64 in the band, closing at rho = 0.071); no CP pair
+    assert 0 < b["psi_ca"] < 1.0 and b["psi_conn"] == 0.0, b
+    assert b["quadratic"] == pytest.approx(210.30475521, rel=1e-9), b
+    assert b["V1_0"] == pytest.approx(0.5 * (b["psi_ca"] + 210.30475521 + b["laplacian"]), rel=1e-9)
+    assert 800 < b["bound"] < 900, f"2 V1(0)/xi = {b['bound']:.2f}"
+
+
+def test_claim4_example2(ex2: RunResult) -> None:
+    check_claim4(ex2)
+
+
+def check_claim4(res: RunResult) -> None:
+    m = res.metrics
+    dt = res.scenario.run.dt
+    vel_limit = 1.0 if dt >= 0.01 else 0.1
+    assert m.collision_ticks == 0, f"dt {dt}: collision_ticks = {m.collision_ticks}"
+    assert m.link_cut_ticks == 0, f"dt {dt}: link_cut_ticks = {m.link_cut_ticks}"
+    assert m.final_vel_error < vel_limit, f"dt {dt}: final sum ||e_v|| = {m.final_vel_error:.4f}"
+    e_p, e_v = tracking_errors(res.trajectory, res.scenario)
+    sum_p = e_p.sum(axis=1)
+    half = sum_p[sum_p.size // 2 :]
+    bound = paper_position_bound(res.scenario)
+    assert half.max() < 10.0, (
+        f"dt {dt}: sum ||e_p|| reached {half.max():.4f} over the second half (start {sum_p[0]:.2f})"
+    )
+    assert half.max() < bound["bound"] and half.max() < bound["bound_k3"], (
+        f"dt {dt}: sum ||e_p|| {half.max():.4f} above the paper's bound 2 V1(0)/xi = {bound['bound']:.2f}"
+    )
+    # velocity errors are small over the whole last sixth, not only at the end
+    tail_v = e_v.sum(axis=1)[int(e_v.shape[0] * 5 / 6) :]
+    assert tail_v.max() < 2 * vel_limit, f"dt {dt}: sum ||e_v|| up to {tail_v.max():.4f} in the last 10 s"
+
+
+# --------------------------------------------------------------------------------------------
+# Claim 5: the chattering-free factor removes the jump of the force at r_out
+# --------------------------------------------------------------------------------------------
+
+
+def two_followers(chattering_free: bool) -> dict[str, Any]:
+    """Follower 2 drifts towards follower 1 (its offset puts it at 4.5 < r_out): it crosses
+    r_bar, then r_out, while closing; nobody else is around and the leader sits still."""
+    return {
+        "name": "two-followers",
+        "dim": 2,
+        "run": {"dt": 0.01, "T": 10.0},
+        "control": {"k1": -1.0, "k2": -0.3, "k3": 0.0, "cp": False, "chattering_free": chattering_free},
+        "field": {
+            "r": 1.0, "r_out": 5.0, "r_bar": 6.0, "R_t": 32.0, "R_in": 35.0, "R_out": 39.0,
+            "delta_ca": 200.0, "delta_conn": 200.0, "mu": 0.1,
+        },
+        "topology": {"edges": [[1, 2]], "leader_links": [1]},
+        "leader": {"p": [0.0, 0.0], "v": [0.0, 0.0]},
+        "followers": [
+            {"p": [0.0, 0.0], "tau": [0.0, 0.0]},
+            {"p": [6.5, 0.0], "v": [-0.5, 0.0], "tau": [4.5, 0.0]},
+        ],
+    }
+
+
+def _jumps(res: RunResult) -> np.ndarray:
+    """max over followers of ||u[k+1] - u[k]||, per k."""
+    return np.linalg.norm(np.diff(res.trajectory.u, axis=0), axis=-1).max(axis=1)
+
+
+def _entries(res: RunResult, a: int, b: int) -> np.ndarray:
+    """Ticks k with d_ab(k) > r_out >= d_ab(k+1) (0-based followers a, b)."""
+    d = pair_distances(res.trajectory.p)[:, a, b]
+    r_out = res.scenario.law.r_out
+    return np.flatnonzero((d[:-1] > r_out) & (d[1:] <= r_out))
+
+
+@pytest.fixture(scope="module")
+def two_runs() -> dict[bool, RunResult]:
+    return {cf: simulate(scenario_from_dict(two_followers(cf), source="<two>")) for cf in (True, False)}
+
+
+def test_claim5_crafted_pair(two_runs: dict[bool, RunResult]) -> None:
+    smooth, hard = two_runs[True], two_runs[False]
+    jumps_smooth, jumps_hard = _jumps(smooth), _jumps(hard)
+    entry_smooth, entry_hard = _entries(smooth, 0, 1), _entries(hard, 0, 1)
+    assert entry_smooth.size and entry_hard.size, "the pair must cross r_out in both runs"
+    for res, k in ((smooth, entry_smooth[0]), (hard, entry_hard[0])):
+        tr = res.trajectory
+        rel_p, rel_v = tr.p[k + 1, 1] - tr.p[k + 1, 0], tr.v[k + 1, 1] - tr.v[k + 1, 0]
+        rho = -(rel_v @ rel_p) / np.linalg.norm(rel_p)
+        assert rho > 0, f"the pair must be closing when it crosses r_out (rho = {rho})"
+    k_hard = int(np.argmax(jumps_hard))
+    assert jumps_hard.max() > 5.0, f"hard cut-off: largest control jump only {jumps_hard.max():.4f}"
+    assert k_hard == entry_hard[0], (
+        f"hard cut-off: the largest jump ({jumps_hard.max():.4f}) is at tick {k_hard}, "
+        f"not at the r_out crossing (tick {entry_hard[0]})"
+    )
+    assert jumps_smooth.max() < 1.0, (
+        f"chattering-free: largest control jump {jumps_smooth.max():.4f} "
+        f"(at tick {int(np.argmax(jumps_smooth))}; r_out crossed at {entry_smooth[0]})"
+    )
+    assert jumps_hard.max() > 10 * jumps_smooth.max(), (jumps_hard.max(), jumps_smooth.max())
+    # the reported metric says the same
+    assert hard.metrics.max_control_jump > 10 * smooth.metrics.max_control_jump
+
+
+def test_claim5_example1_jump_at_r_out(ex1: RunResult, ex1_hard: RunResult) -> None:
+    """On Example 1, followers 1 and 2 enter each other's r_out closing fast: the control jump
+    of that tick is several times larger with the hard cut-off than with w_ca."""
+    out = {}
+    for name, res in (("w_ca", ex1), ("hard", ex1_hard)):
+        entries = _entries(res, 0, 1)
+        assert entries.size, f"{name}: followers 1 and 2 never cross r_out"
+        k = int(entries[0])
+        u = res.trajectory.u
+        out[name] = max(float(np.linalg.norm(u[k + 1, q] - u[k, q])) for q in (0, 1))
+    assert out["hard"] > 2 * out["w_ca"], (
+        f"jump at the r_out entry of pair 1-2: hard cut-off {out['hard']:.3f}, w_ca {out['w_ca']:.3f}"
+    )
+
+
+def test_claim5_ca_magnitude_continuity_across_r_out() -> None:
+    law = load_scenario("paper-example-1").law
+    hard = load_scenario("paper-example-1", ["control.chattering_free=false"]).law
+    h = 1e-9
+    d = np.array([law.r_out - h, law.r_out + h])
+    rho = np.array([1.0, 1.0])
+    smooth_gap = float(np.diff(ca_magnitude(d, rho, law))[0])
+    hard_gap = float(np.diff(ca_magnitude(d, rho, hard))[0])
+    assert abs(smooth_gap) < 1e-6, f"chattering-free: |f_ca| jumps by {smooth_gap} across r_out"
+    assert abs(hard_gap) > 10.0, f"hard cut-off: |f_ca| jumps only by {hard_gap} across r_out"
+
+
+# --------------------------------------------------------------------------------------------
+# Claim 6: connectivity preservation keeps links inside R_out (cp-stress)
+# --------------------------------------------------------------------------------------------
+
+
+def test_claim6_cp_stress(cp_stress_on: RunResult, cp_stress_off: RunResult) -> None:
+    off, on = cp_stress_off.metrics, cp_stress_on.metrics
+    R_out = cp_stress_on.scenario.law.R_out
+    assert off.link_cut_ticks > 0, f"without CP no link is cut (max link {off.max_link_length:.3f})"
+    assert off.max_link_length >= R_out, f"without CP max link {off.max_link_length:.3f}"
+    assert on.link_cut_ticks == 0, f"with CP link_cut_ticks = {on.link_cut_ticks}"
+    assert on.collision_ticks == 0, f"with CP collision_ticks = {on.collision_ticks}"
+    assert on.max_link_length < R_out, f"with CP max link {on.max_link_length:.4f}"
+    assert cp_stress_on.trajectory.link_up.all()
+    assert on.final_pos_error < 1.5, f"with CP final pos error {on.final_pos_error:.4f}"
+
+
+def test_claim6_example1_links_stay_short_without_cp() -> None:
+    """PAPER-NOTES: with the default topology Example 1 does not stretch 1-2, 1-3 past R_out even
+    without CP (the paper's Fig. says otherwise; its topology is unknown)."""
+    res = simulate("paper-example-1", ["control.cp=false"])
+    assert res.metrics.link_cut_ticks == 0, _summary(res)
+    assert 20.0 < res.metrics.max_link_length < 30.0, f"max link {res.metrics.max_link_length:.3f}"
+
+
+# --------------------------------------------------------------------------------------------
+# Claim 4 at dt = 0.001: last, so the subprocess had the whole module's time to run
+# --------------------------------------------------------------------------------------------
+
+
+def test_claim4_example2_fine_dt(ex2_fine: tuple[RunResult, dict[str, Any]]) -> None:
+    res, reported = ex2_fine
+    assert res.metrics.ticks == 60000
+    # the CLI's figures are the metrics of the trajectory it wrote
+    for key, value in res.metrics.as_dict().items():
+        assert reported[key] == value, f"{key}: --json says {reported[key]}, the trajectory gives {value}"
+    check_claim4(res)
