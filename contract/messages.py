@@ -441,16 +441,6 @@ def _f8(a: Array) -> bytes:
     return np.ascontiguousarray(a, dtype="<f8").tobytes()
 
 
-def _f8_field(obj: dict[str, Any], name: str, count: int) -> Array:
-    value = obj.get(name)
-    if not isinstance(value, bytes) or len(value) != 8 * count:
-        raise MessageError("malformed", f"field {name!r} is not {count} float64 (bin of {8 * count} bytes)")
-    out = np.frombuffer(value, dtype="<f8").astype(np.float64)
-    if not np.isfinite(out).all():
-        raise MessageError("malformed", f"field {name!r} is not finite")
-    return out
-
-
 def decode_world_state(payload: bytes) -> WorldState:
     obj = unpack(payload, STATE)
     n, m = obj.get("n"), obj.get("m")
@@ -459,36 +449,57 @@ def decode_world_state(payload: bytes) -> WorldState:
     t = obj.get("t")
     if not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t):
         raise MessageError("malformed", "field 't' is not a finite number")
-
-    def mat(name: str) -> Array:
-        return _f8_field(obj, name, n * m).reshape(n, m)
-
-    def flags(name: str, length: int) -> NDArray[np.bool_]:
+    has_u = obj.get("u") is not None
+    has_u0 = obj.get("u0") is not None
+    fields = [("p", n * m), ("v", n * m), ("p0hat", n * m), ("v0hat", n * m), ("p0", m), ("v0", m)]
+    if has_u:
+        fields.append(("u", n * m))
+    if has_u0:
+        fields.append(("u0", m))
+    parts = []
+    for name, count in fields:
         value = obj.get(name)
-        if not isinstance(value, list) or len(value) != length or not all(isinstance(x, bool) for x in value):
-            raise MessageError("malformed", f"field {name!r} is not {length} booleans")
+        if not isinstance(value, bytes) or len(value) != 8 * count:
+            raise MessageError("malformed", f"field {name!r} is not {count} float64 (bin of {8 * count} bytes)")
+        parts.append(value)
+    flat = np.frombuffer(b"".join(parts), dtype="<f8").astype(np.float64)  # one copy, one check
+    if not np.isfinite(flat).all():
+        raise MessageError("malformed", "a state array is not finite")
+    arrays: dict[str, Array] = {}
+    at = 0
+    for name, count in fields:
+        arrays[name] = flat[at : at + count]
+        at += count
+
+    def flags(name: str) -> NDArray[np.bool_]:
+        value = obj.get(name)
+        if not isinstance(value, list) or len(value) != n or not all(x is True or x is False for x in value):
+            raise MessageError("malformed", f"field {name!r} is not {n} booleans")
         return np.array(value, dtype=bool)
 
     links = obj.get("links")
-    if not isinstance(links, list) or not all(
-        isinstance(x, int) and not isinstance(x, bool) and 0 <= x <= 3 for x in links
-    ):
+    try:
+        link_state = np.array(links, dtype=np.int8)
+    except (TypeError, ValueError, OverflowError):
+        raise MessageError("malformed", "field 'links' is not a list of link states 0..3") from None
+    if not isinstance(links, list) or link_state.ndim != 1 or (link_state.size and (
+            link_state.min() < 0 or link_state.max() > 3)) or any(isinstance(x, (bool, float)) for x in links):
         raise MessageError("malformed", "field 'links' is not a list of link states 0..3")
     return WorldState(
         k=obj["k"],
         seq=obj["seq"],
         t=float(t),
-        p=mat("p"),
-        v=mat("v"),
-        p0hat=mat("p0hat"),
-        v0hat=mat("v0hat"),
-        p0=_f8_field(obj, "p0", m),
-        v0=_f8_field(obj, "v0", m),
-        link_state=np.array(links, dtype=np.int8),
-        leader_up=flags("leader_up", n),
-        active=flags("active", n),
-        u_prev=None if obj.get("u") is None else mat("u"),
-        u0_prev=None if obj.get("u0") is None else _f8_field(obj, "u0", m),
+        p=arrays["p"].reshape(n, m),
+        v=arrays["v"].reshape(n, m),
+        p0hat=arrays["p0hat"].reshape(n, m),
+        v0hat=arrays["v0hat"].reshape(n, m),
+        p0=arrays["p0"],
+        v0=arrays["v0"],
+        link_state=link_state,
+        leader_up=flags("leader_up"),
+        active=flags("active"),
+        u_prev=arrays["u"].reshape(n, m) if has_u else None,
+        u0_prev=arrays["u0"] if has_u0 else None,
     )
 
 

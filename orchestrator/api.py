@@ -123,7 +123,8 @@ def run(
     }
     if "recording" in info:  # recording: where, and whether every message made it
         for key in ("recording", "messages_sent", "messages_recorded", "messages_lost", "lost_by_key",
-                    "recording_complete", "recording_error", "unverified", "scene_frames", "recorder_cpu_s"):
+                    "recording_complete", "recording_error", "unverified", "scene_frames", "recorder_cpu_s",
+                    "log_messages_total"):
             if key in info:
                 summary_info[key] = info[key]
     return RunResult(

@@ -114,12 +114,13 @@ def run_distributed(
             # for before it can publish anything) comes only once the recorder listens
             rec_mod = rec = None
             world_extra: list[str] = []
+            if recording is not None and recording.speed:  # --speed / --realtime: the world waits
+                world_extra += ["--pace", repr(recording.speed)]
             if recording is not None and recording.active:
                 from orchestrator import recorder as rec_mod
 
                 rec_bye = declare_publisher(session, keys.bye("orchestrator"))
-                world_extra = (["--publish-state"] + ([] if recording.direct else ["--relay"])
-                               + (["--pace", repr(recording.speed)] if recording.speed else []))
+                world_extra += ["--publish-state"] + ([] if recording.direct else ["--relay"])
             token = None if rec_mod else declare_token(session, keys.alive("orchestrator"))
             base = ["--run", keys.run_id, "--join-timeout", f"{join_timeout:g}"]
             if rec_mod is not None:  # recording: every process waits for the recorder before it publishes
@@ -140,7 +141,7 @@ def run_distributed(
                 rec_args, rec_summary = rec_mod.recorder_args(keys, scenario, recording, tmp, plan.options("world").as_args(),
                                                               join_timeout)
                 rec = launcher.spawn(rec_mod.MODULE, rec_args)
-                rec_mod.wait_ready(inbox, keys, rec.name, join_timeout)
+                rec_mod.wait_ready(inbox, keys, rec, join_timeout)
                 token = declare_token(session, keys.alive("orchestrator"))
             if on_started is not None:
                 on_started([c.popen.pid for c in launcher.children if c is not rec], keys)

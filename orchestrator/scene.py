@@ -12,7 +12,7 @@ Topics (Foxglove-typed, protobuf, descriptors embedded by foxglove-sdk):
   3D panel;
 * ``/events`` (``foxglove.Log``): joins, losses, rejoins, faults, the end.
 
-Frames are logged at :data:`SCENE_FPS` per simulated second (every ``stride`` ticks, and the
+Frames are logged at least :data:`SCENE_FPS` times per simulated second (every ``stride`` ticks, and the
 last tick), with ``log_time`` = simulated time. ``docs/logs.md`` says how to look at them.
 """
 
@@ -25,7 +25,7 @@ import numpy as np
 from contract.messages import WorldState
 from contract.scenario import Scenario
 
-SCENE_FPS = 50.0  # frames per simulated second (30-60 keeps Foxglove smooth and the log small)
+SCENE_FPS = 30.0  # frames per simulated second, at least (every 3rd tick at dt = 0.01: 33 a second)
 SWARM_TOPIC = "/scene/swarm"
 SHELLS_TOPIC = "/scene/shells"
 EVENTS_TOPIC = "/events"
@@ -41,9 +41,9 @@ LEADER_COLOUR = (0.95, 0.75, 0.1, 1.0)
 
 
 def stride_for(dt: float, fps: float = SCENE_FPS) -> int:
-    """Ticks between two scene frames so that there are about ``fps`` frames per simulated second
-    (never fewer than one tick apart)."""
-    return max(1, int(round(1.0 / (fps * dt))))
+    """Ticks between two scene frames so that there are at least ``fps`` frames per simulated
+    second (or one every tick when ticks are longer than 1/fps)."""
+    return max(1, int(1.0 / (fps * dt) + 1e-9))
 
 
 def timestamp(ns: int) -> Any:
@@ -88,6 +88,7 @@ class SceneBuilder:
         self.shell_in = fm.Vector3(x=2 * self.r_out, y=2 * self.r_out, z=2 * self.r_out)
         self.shell_out = fm.Vector3(x=2 * self.R_out, y=2 * self.R_out, z=2 * self.R_out)
         self.zero = fm.Vector3(x=0.0, y=0.0, z=0.0)
+        self.origin = fm.Pose(position=self.zero, orientation=self.identity)
 
     def wants(self, k: int, last: bool = False) -> bool:
         """Whether tick k gets a scene frame."""
@@ -96,22 +97,31 @@ class SceneBuilder:
     def _xyz(self, row: np.ndarray) -> tuple[float, float, float]:
         return (float(row[0]), float(row[1]), float(row[2]) if self.dim == 3 else 0.0)
 
+    def _points(self, p: np.ndarray) -> list[list[float]]:
+        """Rows of p as [x, y, z] Python floats (z = 0 in 2-D), converted once per frame."""
+        if self.dim == 2:
+            p = np.column_stack([p, np.zeros(p.shape[0])])
+        return p.tolist()
+
     def _pose(self, row: np.ndarray) -> Any:
         x, y, z = self._xyz(row)
         return self.fm.Pose(position=self.fm.Vector3(x=x, y=y, z=z), orientation=self.identity)
+
+    def _label_pose(self, row: np.ndarray) -> Any:
+        x, y, z = self._xyz(row)
+        return self.fm.Pose(position=self.fm.Vector3(x=x, y=y, z=z + 1.6 * self.r), orientation=self.identity)
 
     def swarm(self, st: WorldState, log_ns: int) -> Any:
         """The SceneUpdate of one tick: followers, leader, links."""
         fm = self.fm
         ts = timestamp(log_ns)
+        pts = self._points(st.p)
+        lift = 1.6 * self.r
         entities = []
-        for i in range(self.n):
-            pose = self._pose(st.p[i])
+        for i, (x, y, z) in enumerate(pts):
             active = bool(st.active[i])
-            label_pose = fm.Pose(
-                position=fm.Vector3(x=pose.position.x, y=pose.position.y, z=pose.position.z + 1.6 * self.r),
-                orientation=self.identity,
-            )
+            pose = fm.Pose(position=fm.Vector3(x=x, y=y, z=z), orientation=self.identity)
+            label_pose = fm.Pose(position=fm.Vector3(x=x, y=y, z=z + lift), orientation=self.identity)
             entities.append(
                 fm.SceneEntity(
                     timestamp=ts,
@@ -122,7 +132,6 @@ class SceneBuilder:
                     texts=[fm.TextPrimitive(pose=label_pose, billboard=True, font_size=14.0, scale_invariant=True,
                                             color=self.colours["text"],
                                             text=str(i + 1) if active else f"{i + 1} (lost)")],
-                    metadata=[fm.KeyValuePair(key="active", value="true" if active else "false")],
                 )
             )
         entities.append(
@@ -130,18 +139,19 @@ class SceneBuilder:
                 timestamp=ts,
                 frame_id=FRAME_ID,
                 id="leader",
-                spheres=[fm.SpherePrimitive(pose=self._pose(st.p0), size=self.leader_size, color=self.colours["leader"])],
-                texts=[fm.TextPrimitive(pose=self._pose(st.p0 + np.r_[0.0, 1.6 * self.r, 0.0][: self.dim]),
+                spheres=[fm.SpherePrimitive(pose=self._pose(st.p0), size=self.leader_size,
+                                            color=self.colours["leader"])],
+                texts=[fm.TextPrimitive(pose=self._label_pose(st.p0),
                                         billboard=True, font_size=14.0, scale_invariant=True,
                                         color=self.colours["leader"], text="leader")],
             )
         )
-        lines = self._links(st)
+        lines = self._links(st, pts)
         if lines:
             entities.append(fm.SceneEntity(timestamp=ts, frame_id=FRAME_ID, id="links", lines=lines))
         return fm.SceneUpdate(entities=entities)
 
-    def _links(self, st: WorldState) -> list[Any]:
+    def _links(self, st: WorldState, pts: list[list[float]]) -> list[Any]:
         """Up to three LINE_LIST primitives: links up, up inside the CP band, down."""
         fm = self.fm
         if not len(self.edges):
@@ -153,18 +163,18 @@ class SceneBuilder:
         band = ~down & (dist >= self.R_t)
         up = ~down & ~band
         out = []
+        point = fm.Point3
         for mask, colour, thickness in ((up, "up", 0.25), (band, "band", 0.35), (down, "down", 0.12)):
-            idx = np.flatnonzero(mask)
-            if not idx.size:
+            idx = np.flatnonzero(mask).tolist()
+            if not idx:
                 continue
-            pts = []
+            line = []
             for e in idx:
-                for row in (st.p[a[e]], st.p[b[e]]):
-                    x, y, z = self._xyz(row)
-                    pts.append(fm.Point3(x=x, y=y, z=z))
-            out.append(fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, pose=fm.Pose(
-                position=self.zero, orientation=self.identity), thickness=thickness, scale_invariant=False,
-                points=pts, color=self.colours[colour]))
+                for x, y, z in (pts[a[e]], pts[b[e]]):
+                    line.append(point(x=x, y=y, z=z))
+            out.append(fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, pose=self.origin,
+                                        thickness=thickness, scale_invariant=False, points=line,
+                                        color=self.colours[colour]))
         return out
 
     def shells(self, st: WorldState, log_ns: int) -> Any:
@@ -172,10 +182,10 @@ class SceneBuilder:
         fm = self.fm
         ts = timestamp(log_ns)
         entities = []
-        for i in range(self.n):
-            pose = self._pose(st.p[i])
+        for i, (x, y, z) in enumerate(self._points(st.p)):
             spheres = []
             if st.active[i]:
+                pose = fm.Pose(position=fm.Vector3(x=x, y=y, z=z), orientation=self.identity)
                 spheres = [fm.SpherePrimitive(pose=pose, size=self.shell_in, color=self.colours["shell_in"]),
                            fm.SpherePrimitive(pose=pose, size=self.shell_out, color=self.colours["shell_out"])]
             entities.append(fm.SceneEntity(timestamp=ts, frame_id=FRAME_ID, id=f"shells/{i + 1}", spheres=spheres))
@@ -186,6 +196,7 @@ class SceneBuilder:
         fm = self.fm
         name = str(event.get("event", "?"))
         level = {"lost": fm.LogLevel.Warning, "abort": fm.LogLevel.Error}.get(name, fm.LogLevel.Info)
-        details = ", ".join(f"{k}={v}" for k, v in event.items() if k not in ("ver", "type", "k", "seq", "src", "event"))
+        skip = ("ver", "type", "k", "seq", "src", "event")
+        details = ", ".join(f"{k}={v}" for k, v in event.items() if k not in skip)
         text = f"tick {event.get('k')}: {name}" + (f" ({details})" if details else "")
         return fm.Log(timestamp=timestamp(log_ns), level=level, message=text, name=str(event.get("src", "world")))

@@ -1,0 +1,262 @@
+"""The command line of logs: ``formation run``'s recording flags, ``formation replay``,
+``formation report``, ``formation info`` and ``formation log recover|info`` (docs/logs.md).
+
+``orchestrator/cli.py`` calls :func:`add_record_args`, :func:`record_options`,
+:func:`on_running`, :func:`after_run` for ``formation run`` and :func:`add_log_commands` for the
+rest; every failure to read a log is one line and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+EXIT_LOST = 5
+
+
+# --------------------------------------------------------------------------------------------
+# formation run: recording and the live view
+# --------------------------------------------------------------------------------------------
+
+
+def add_record_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("recording and live view (docs/logs.md)")
+    g.add_argument("--out", metavar="DIR", default=None,
+                   help="record into DIR/run.mcap (default: runs/<UTC time>-<scenario>/run.mcap)")
+    g.add_argument("--no-record", action="store_true", help="do not record the run")
+    g.add_argument("--live", action="store_true",
+                   help="serve the run to the Foxglove app over WebSocket on 127.0.0.1 while it goes "
+                        "(paced at --speed, default real time)")
+    g.add_argument("--live-port", type=int, default=None, metavar="PORT",
+                   help="the live WebSocket port (default: a free one)")
+    g.add_argument("--realtime", action="store_true", help="pace the run at simulated time = wall time")
+    g.add_argument("--speed", type=float, default=None, metavar="X",
+                   help="pace the run at X simulated seconds per wall second (it only delays ticks; "
+                        "the numbers do not change)")
+
+
+def record_options(args: argparse.Namespace, scenario: Any) -> Any:
+    """The RecordOptions of a ``formation run`` command line (None: neither recorded nor live)."""
+    from contract.errors import UserError
+    from contract.net import free_tcp_port
+    from orchestrator.recorder import RecordOptions, default_record_path
+
+    if args.speed is not None and args.speed < 0:
+        raise UserError(f"--speed {args.speed:g}: must be >= 0 (0: as fast as possible)")
+    if args.no_record and args.out:
+        raise UserError("--out and --no-record contradict each other")
+    speed = args.speed if args.speed is not None else (1.0 if args.realtime or args.live else 0.0)
+    path = None
+    if not args.no_record:
+        if args.out:
+            out = Path(args.out)
+            path = out / "run.mcap"
+            if path.exists():
+                raise UserError(f"--out {args.out}: {path} already exists; choose another directory")
+        else:
+            path = default_record_path(scenario.name)
+    live_port = None
+    if args.live:
+        try:
+            __import__("foxglove")
+        except ImportError:
+            raise UserError("--live needs foxglove-sdk: pip install 'formation-swarm[foxglove]'") from None
+        live_port = args.live_port if args.live_port is not None else free_tcp_port()
+    if path is not None:
+        try:
+            __import__("foxglove")
+        except ImportError:
+            raise UserError("recording needs foxglove-sdk (pip install 'formation-swarm[foxglove]'); "
+                            "or run with --no-record") from None
+    opts = RecordOptions(path=path, live_port=live_port, speed=speed)
+    if not opts.active and not speed:
+        return None
+    return opts
+
+
+def _err(args: argparse.Namespace) -> Any:
+    return sys.stderr if args.json else sys.stdout
+
+
+def before_run(opts: Any, args: argparse.Namespace) -> None:
+    if opts is not None and opts.path is not None:
+        print(f"formation run: recording to {opts.path}", file=sys.stderr, flush=True)
+
+
+def on_running(opts: Any, announce: Callable[[Any, float], None] | None) -> Callable[[Any, float], None]:
+    """The tick-0 callback: the given announcement, then the live URL (the server is up by then)."""
+    from orchestrator.recorder import live_url
+
+    def callback(keys: Any, startup_s: float) -> None:
+        if announce is not None:
+            announce(keys, startup_s)
+        if opts is not None and opts.live_port is not None:
+            ws, app = live_url(opts.live_host, opts.live_port)
+            print(f"formation run: live on {ws} (Foxglove: open a connection to {ws}, or {app})",
+                  file=sys.stderr, flush=True)
+
+    return callback
+
+
+def after_run(result: Any, opts: Any, args: argparse.Namespace) -> int:
+    """Where the log is, what to run next, and exit code 5 if any message was lost."""
+    if opts is None or opts.path is None:
+        return 0
+    info = result.info
+    out = _err(args)
+    lost = info.get("messages_lost")
+    print(f"recording: {opts.path}", file=out)
+    if info.get("recording_error"):
+        print(f"formation run: RECORDING INCOMPLETE: {info['recording_error']}", file=sys.stderr)
+        return EXIT_LOST
+    if lost:
+        print(f"formation run: RECORDING LOST {lost} MESSAGES of {info.get('messages_sent')}: "
+              f"{info.get('lost_by_key')}", file=sys.stderr)
+        return EXIT_LOST
+    print(f"  {info.get('messages_recorded')} of {info.get('messages_sent')} messages of the run recorded, none lost "
+          f"(the file holds {info.get('log_messages_total')} with the Foxglove and liveliness channels)", file=out)
+    print(f"next: formation report {opts.path}", file=out)
+    return 0
+
+
+def after_failure(opts: Any) -> None:
+    if opts is not None and opts.path is not None and opts.path.exists():
+        print(f"formation run: the run's log so far: {opts.path}", file=sys.stderr)
+
+
+# --------------------------------------------------------------------------------------------
+# formation replay / report / info / log
+# --------------------------------------------------------------------------------------------
+
+
+def add_log_commands(sub: Any) -> None:
+    from contract.net import add_zenoh_args
+
+    p = sub.add_parser("replay", help="republish a recorded run on Zenoh, or --verify its law offline")
+    p.add_argument("log", metavar="LOG", help="a run.mcap file")
+    p.add_argument("--speed", type=float, default=1.0, metavar="X",
+                   help="the recorded pace (simulated time) times X; 0: as fast as possible (default 1)")
+    p.add_argument("--loop", action="store_true", help="start again at the end, until interrupted")
+    p.add_argument("--prefix", metavar="P", default=None,
+                   help="publish under another run: a run id (formation/P/...) or a key prefix with '/'")
+    p.add_argument("--wait-for", metavar="KEYEXPR", default=None,
+                   help="wait for a liveliness token matching KEYEXPR before the first message, and "
+                        "until it is gone after the last one (a listener that must get everything)")
+    p.add_argument("--wait-timeout", type=float, default=10.0, metavar="S",
+                   help="deadline of each --wait-for wait (default 10 s)")
+    p.add_argument("--verify", action="store_true",
+                   help="instead of publishing: re-run each follower's law on its recorded inputs and "
+                        "report the largest difference from its recorded outputs")
+    p.add_argument("--tolerance", type=float, default=0.0, metavar="T",
+                   help="--verify fails (exit 1) above this difference (default 0: bit for bit)")
+    p.add_argument("--json", action="store_true", help="print one JSON line last")
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("report", help="metrics and figures of one or more run logs")
+    p.add_argument("logs", nargs="+", metavar="LOG", help="run.mcap files (several: overlaid)")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="where the figures go (default: report/ next to the first log)")
+    p.add_argument("--json", action="store_true", help="print one JSON line last")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("info", help="what a run log holds: channels, counts, duration, loss")
+    p.add_argument("log", metavar="LOG")
+    p.add_argument("--json", action="store_true", help="print one JSON line")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("log", help="log tools: recover a damaged log, info")
+    logsub = p.add_subparsers(dest="log_command", required=True, parser_class=type(p))
+    q = logsub.add_parser("recover", help="write a valid MCAP file from what is readable in a damaged one")
+    q.add_argument("damaged", metavar="DAMAGED")
+    q.add_argument("out", metavar="OUT")
+    q.add_argument("--json", action="store_true", help="print one JSON line")
+    q.set_defaults(func=cmd_recover)
+    q = logsub.add_parser("info", help="the same as formation info")
+    q.add_argument("log", metavar="LOG")
+    q.add_argument("--json", action="store_true", help="print one JSON line")
+    q.set_defaults(func=cmd_info)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from contract.net import options_from_args
+    from orchestrator.replay import replay, verify
+
+    if args.verify:
+        res = verify(args.log, args.tolerance)
+        if args.json:
+            print(json.dumps(res, sort_keys=True))
+        else:
+            w = res["worst"]
+            print(f"formation replay --verify {res['log']}: {res['checked']} follower ticks re-computed, "
+                  f"largest difference {res['max_diff']:.3g}"
+                  + (f" (follower {w['follower']}, tick {w['tick']}, {w['what']})" if res["max_diff"] else "")
+                  + (f"; {res['unpaired']} outputs without their inbox" if res["unpaired"] else ""))
+            for i, p in res["per_follower"].items():
+                print(f"  follower {i}: {int(p['ticks'])} ticks, max |du| {p['u']:.3g}, |dp0hat| {p['p0hat']:.3g}, "
+                      f"|dv0hat| {p['v0hat']:.3g}")
+        if not res["ok"]:
+            print(f"formation replay: the law differs from the recording by {res['max_diff']:.3g} "
+                  f"> tolerance {args.tolerance:g}", file=sys.stderr)
+            return 1
+        return 0
+    say = (lambda line: print(line, file=sys.stderr, flush=True)) if args.json else (
+        lambda line: print(line, flush=True))
+    import signal
+
+    stopped: list[int] = []
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stopped.append(128 + signum)
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    res = replay(args.log, options_from_args(args), speed=args.speed, loop=args.loop, prefix=args.prefix,
+                 wait_for=args.wait_for, wait_timeout_s=args.wait_timeout, say=say, stop=lambda: bool(stopped))
+    if args.json:
+        print(json.dumps(res, sort_keys=True))
+    else:
+        print(f"formation replay: {res['messages']:,} messages published on {res['keys']} keys under "
+              f"{res['prefix']}/ in {res['wall_s']:.2f} s" + (f" ({res['rounds']} rounds)" if args.loop else ""))
+    return stopped[0] if stopped else 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from orchestrator.report import print_report, report
+
+    res = report(args.logs, args.out)
+    if args.json:
+        print(json.dumps(res, sort_keys=True))
+    else:
+        print_report(res)
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from orchestrator.logfile import log_info, print_info
+
+    info = log_info(args.log)
+    if args.json:
+        print(json.dumps(info, sort_keys=True))
+    else:
+        print_info(info)
+    return 0
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from orchestrator.logfile import recover
+
+    res = recover(args.damaged, args.out)
+    if args.json:
+        print(json.dumps(res, sort_keys=True))
+    else:
+        how = ("the file was complete" if res["complete"]
+               else f"stopped at the first unreadable record ({res['stopped_at']})")
+        print(f"formation log recover: {res['messages']:,} messages on {res['channels']} channels "
+              f"(+ {res['metadata']} metadata records) from {res['src']} ({res['src_bytes']:,} bytes) "
+              f"written to {res['dst']}; {how}")
+    return 0

@@ -1,0 +1,410 @@
+"""Reading run logs (``run.mcap``): open and check them, summarise them, rebuild the trajectory,
+and recover a damaged one. Every failure to read is a :class:`LogError`: one line, exit code 2.
+
+A run log is an MCAP file holding (``docs/logs.md``):
+
+* one channel per Zenoh key of the run (topic = the key ``formation/<run>/...``, message
+  encoding ``msgpack``): the exact payload bytes of every message, in arrival order, with
+  ``log_time`` = the message's simulated time (tick k -> k dt in ns);
+* ``/liveliness`` (msgpack): every liveliness token that came or went;
+* Foxglove channels (``/scene/swarm``, ``/scene/shells``, ``/events``; protobuf);
+* metadata ``formation.run`` (run id, versions, git commit...), ``formation.scenario`` (the
+  scenario as run, JSON) and, once the recorder finished, ``formation.recording`` (counts, loss).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from contract import messages
+from contract.errors import UserError
+from contract.scenario import Scenario, scenario_from_dict
+
+MAGIC = b"\x89MCAP0\r\n"
+META_RUN = "formation.run"
+META_SCENARIO = "formation.scenario"
+META_RECORDING = "formation.recording"
+LIVELINESS_TOPIC = "/liveliness"
+RAW_ENCODING = "msgpack"
+LOG_FORMAT = "1"
+
+
+class LogError(UserError):
+    """A log that cannot be read (missing, empty, truncated, foreign): one line, exit code 2."""
+
+
+@dataclass
+class ChannelInfo:
+    id: int
+    topic: str
+    message_encoding: str
+    schema_name: str
+    count: int
+
+    @property
+    def is_run_key(self) -> bool:
+        """A channel of the run's own messages (a Zenoh key), as opposed to a derived one."""
+        return self.topic.startswith("formation/") and self.message_encoding == RAW_ENCODING
+
+
+@dataclass
+class RunLog:
+    """An opened, checked run log. Iterate messages with :meth:`messages`."""
+
+    path: Path
+    run: dict[str, str]
+    scenario: Scenario
+    recording: dict[str, Any] | None
+    channels: list[ChannelInfo]
+    start_ns: int
+    end_ns: int
+    message_count: int
+    metadata_names: list[str] = field(default_factory=list)
+
+    @property
+    def run_id(self) -> str:
+        return self.run.get("run_id", "?")
+
+    @property
+    def prefix(self) -> str:
+        return self.run.get("prefix", f"formation/{self.run_id}")
+
+    @property
+    def run_channels(self) -> list[ChannelInfo]:
+        return [c for c in self.channels if c.is_run_key]
+
+    @property
+    def run_message_count(self) -> int:
+        return sum(c.count for c in self.run_channels)
+
+    def messages(self, topics: set[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
+        """(topic, log_time ns, payload) in file (arrival) order, of the given topics or all."""
+        from mcap.reader import make_reader
+
+        try:
+            with open(self.path, "rb") as fh:
+                reader = make_reader(fh)
+                for _schema, channel, message in reader.iter_messages(
+                    topics=None if topics is None else sorted(topics), log_time_order=False
+                ):
+                    yield channel.topic, message.log_time, message.data
+        except LogError:
+            raise
+        except Exception as exc:  # mcap raises several types for damaged data
+            raise LogError(f"{self.path}: damaged MCAP data ({type(exc).__name__}: {exc}); "
+                           f"try 'formation log recover {self.path} OUT'") from None
+
+    def relative(self, topic: str) -> str:
+        head = self.prefix + "/"
+        return topic[len(head):] if topic.startswith(head) else topic
+
+
+def _fail(path: Path, message: str) -> LogError:
+    return LogError(f"{path}: {message}")
+
+
+def open_log(path: str | Path) -> RunLog:
+    """Open a run log and check that it is one: a clear :class:`LogError` otherwise."""
+    from mcap.reader import make_reader
+
+    path = Path(path)
+    if not path.exists():
+        raise _fail(path, "no such file")
+    if path.is_dir():
+        candidate = path / "run.mcap"
+        if candidate.is_file():
+            path = candidate
+        else:
+            raise _fail(path, "is a directory without a run.mcap")
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            head = fh.read(len(MAGIC))
+            if size >= 2 * len(MAGIC):
+                fh.seek(size - len(MAGIC))
+                tail = fh.read(len(MAGIC))
+            else:
+                tail = b""
+    except OSError as exc:
+        raise _fail(path, f"cannot read: {exc.strerror or exc}") from None
+    if size == 0:
+        raise _fail(path, "empty file (0 bytes): not a run log")
+    if head != MAGIC:
+        raise _fail(path, "not an MCAP file (it does not start with the MCAP magic bytes)")
+    if tail != MAGIC:
+        raise _fail(path, "truncated MCAP file (no end magic: the recorder did not finish); "
+                          f"repair it with 'formation log recover {path} OUT'")
+    try:
+        with open(path, "rb") as fh:
+            reader = make_reader(fh)
+            summary = reader.get_summary()
+            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    except Exception as exc:
+        raise _fail(path, f"damaged MCAP file ({type(exc).__name__}: {exc}); "
+                          f"try 'formation log recover {path} OUT'") from None
+    if summary is None:
+        raise _fail(path, "MCAP file without a summary section (truncated or unfinished); "
+                          f"repair it with 'formation log recover {path} OUT'")
+    if META_RUN not in metadata or META_SCENARIO not in metadata:
+        raise _fail(path, f"an MCAP file, but not a formation run log (no '{META_RUN}' metadata: "
+                          "written by another tool?)")
+    try:
+        raw = json.loads(metadata[META_SCENARIO]["json"])
+        scenario = scenario_from_dict(raw, source=metadata[META_SCENARIO].get("source", str(path)))
+    except UserError as exc:
+        raise _fail(path, f"its scenario does not validate: {exc}") from None
+    except (KeyError, ValueError, TypeError) as exc:
+        raise _fail(path, f"its scenario metadata is unreadable ({type(exc).__name__}: {exc})") from None
+    recording = None
+    if META_RECORDING in metadata:
+        try:
+            recording = json.loads(metadata[META_RECORDING]["json"])
+        except (KeyError, ValueError):
+            recording = None
+    counts = dict(summary.statistics.channel_message_counts) if summary.statistics else {}
+    channels = []
+    for cid, ch in sorted(summary.channels.items()):
+        schema = summary.schemas.get(ch.schema_id)
+        channels.append(ChannelInfo(cid, ch.topic, ch.message_encoding, schema.name if schema else "",
+                                    int(counts.get(cid, 0))))
+    stats = summary.statistics
+    return RunLog(
+        path=path,
+        run=metadata[META_RUN],
+        scenario=scenario,
+        recording=recording,
+        channels=channels,
+        start_ns=int(stats.message_start_time) if stats else 0,
+        end_ns=int(stats.message_end_time) if stats else 0,
+        message_count=int(stats.message_count) if stats else sum(c.count for c in channels),
+        metadata_names=sorted(metadata),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# The trajectory and events of a log
+# --------------------------------------------------------------------------------------------
+
+
+def load_trajectory(log: RunLog) -> tuple[Any, list[dict[str, Any]]]:
+    """The run's Trajectory, rebuilt from its ``world/state`` messages, and its loss / rejoin
+    events (for ``orchestrator.results.compute_metrics``)."""
+    from orchestrator.results import Trajectory
+
+    sc = log.scenario
+    state_topic = f"{log.prefix}/world/state"
+    events_topic = f"{log.prefix}/events"
+    rows: dict[int, messages.WorldState] = {}
+    events: list[dict[str, Any]] = []
+    for topic, _t, payload in log.messages({state_topic, events_topic}):
+        try:
+            if topic == state_topic:
+                st = messages.decode_world_state(payload)
+                rows[st.k] = st
+            else:
+                ev = messages.decode_event(payload)
+                if ev.get("src") != "world":
+                    continue
+                if ev["event"] in ("lost", "rejoin"):
+                    events.append({k: v for k, v in ev.items() if k not in ("ver", "type", "seq", "src")})
+                elif ev["event"] == "abort" and "follower" in ev:
+                    events.append({"k": ev["k"], "event": "lost", "follower": ev["follower"],
+                                   "cause": ev.get("cause", "")})
+        except messages.MessageError as exc:
+            raise LogError(f"{log.path}: a {topic} message does not decode ({exc})") from None
+    if not rows:
+        raise LogError(f"{log.path}: no world states in the log (recorded with an older version, or "
+                       "the run never started)")
+    last = max(rows)
+    missing = [k for k in range(last + 1) if k not in rows]
+    if missing:
+        raise LogError(f"{log.path}: world states of {len(missing)} ticks are missing (first: tick "
+                       f"{missing[0]}); the log is incomplete")
+    n, m = sc.n, sc.dim
+    traj = Trajectory.empty(last, n, m, list(sc.topology.edges))
+    for k in range(last + 1):
+        st = rows[k]
+        if st.p.shape != (n, m) or st.link_state.shape != (len(sc.topology.edges),):
+            raise LogError(f"{log.path}: tick {k}'s world state does not fit the scenario "
+                           f"({st.p.shape[0]} followers, {st.link_state.shape[0]} links)")
+        traj.t[k] = st.t
+        traj.p[k], traj.v[k] = st.p, st.v
+        traj.p0hat[k], traj.v0hat[k] = st.p0hat, st.v0hat
+        traj.p0[k], traj.v0[k] = st.p0, st.v0
+        traj.record_links(k, st.link_state, st.leader_up, st.active)
+        if k > 0:
+            traj.u[k - 1] = st.u_prev if st.u_prev is not None else np.zeros((n, m))
+            traj.u0[k - 1] = st.u0_prev if st.u0_prev is not None else np.zeros(m)
+    events.sort(key=lambda e: e["k"])
+    return traj, events
+
+
+# --------------------------------------------------------------------------------------------
+# formation info
+# --------------------------------------------------------------------------------------------
+
+
+def log_info(path: str | Path) -> dict[str, Any]:
+    """What ``formation info`` shows, as a dict."""
+    log = open_log(path)
+    sc = log.scenario
+    rec = log.recording or {}
+    dt = sc.run.dt
+    return {
+        "log": str(log.path),
+        "bytes": os.path.getsize(log.path),
+        "run_id": log.run_id,
+        "scenario": sc.name,
+        "followers": sc.n,
+        "dim": sc.dim,
+        "dt": dt,
+        "ticks_planned": sc.run.ticks,
+        "duration_s": round((log.end_ns - log.start_ns) / 1e9, 9),
+        "start_s": log.start_ns / 1e9,
+        "end_s": log.end_ns / 1e9,
+        "messages": log.message_count,
+        "run_messages": log.run_message_count,
+        "finished": bool(rec),  # the recorder wrote its counts
+        "complete": bool(rec.get("complete")),  # ... after every process said bye
+        "messages_sent": rec.get("messages_sent"),
+        "messages_recorded": rec.get("messages_recorded"),
+        "messages_lost": rec.get("messages_lost"),
+        "lost_by_key": rec.get("lost_by_key", {}),
+        "unverified": rec.get("unverified", []),
+        "recorder_note": rec.get("note"),
+        "run": log.run,
+        "channels": [
+            {"topic": c.topic, "encoding": c.message_encoding, "schema": c.schema_name, "messages": c.count}
+            for c in log.channels
+        ],
+    }
+
+
+def print_info(info: dict[str, Any]) -> None:
+    run = info["run"]
+    lines = [
+        f"{info['log']}: run {info['run_id']} of scenario {info['scenario']} "
+        f"({info['followers']} followers, {info['dim']}-D, dt {info['dt']:g} s)",
+        f"  recorded      {run.get('started_utc', '?')} by formation {run.get('package_version', '?')} "
+        f"(git {run.get('git_commit', 'unknown')[:12]}), zenoh {run.get('zenoh_version', '?')}, "
+        f"python {run.get('python_version', '?')}",
+        f"  duration      {info['duration_s']:.3f} s simulated ({info['start_s']:g} .. {info['end_s']:g} s; "
+        f"{info['ticks_planned']} ticks planned)",
+        f"  messages      {info['messages']:,} in all; {info['run_messages']:,} of the run on "
+        f"{sum(1 for c in info['channels'] if c['topic'].startswith('formation/'))} keys",
+        f"  size          {info['bytes']:,} bytes",
+    ]
+    if not info["finished"]:
+        lines.append("  loss          unknown: the recorder did not finish (no final counts in the log)")
+    elif info["messages_lost"]:
+        lines.append(f"  loss          LOST {info['messages_lost']:,} of {info['messages_sent']:,} messages sent: "
+                     + ", ".join(f"{k} {v}" for k, v in sorted(info["lost_by_key"].items())))
+    elif not info["complete"]:
+        lines.append(f"  loss          none found in the {info['messages_recorded']:,} messages recorded, but the "
+                     "recording ended before every process said bye")
+    else:
+        lines.append(f"  loss          none: {info['messages_recorded']:,} of {info['messages_sent']:,} "
+                     "messages sent were recorded")
+    for item in info["unverified"]:
+        lines.append(f"  unverified    {item}")
+    if info.get("recorder_note"):
+        lines.append(f"  note          {info['recorder_note']}")
+    lines.append("  channels")
+    width = max((len(c["topic"]) for c in info["channels"]), default=10)
+    for c in info["channels"]:
+        lines.append(f"    {c['topic']:<{width}}  {c['encoding']:<8}  {c['schema']:<22} {c['messages']:>9,}")
+    print("\n".join(lines))
+
+
+# --------------------------------------------------------------------------------------------
+# formation log recover
+# --------------------------------------------------------------------------------------------
+
+
+def recover(src: str | Path, dst: str | Path) -> dict[str, Any]:
+    """Write to ``dst`` a valid MCAP file with everything readable in ``src`` (a log whose writer
+    was killed, or cut short): schemas, channels, metadata and messages up to the first damaged
+    record. Raises :class:`LogError` if ``src`` is not an MCAP file at all."""
+    from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import CompressionType, Writer
+
+    src, dst = Path(src), Path(dst)
+    if not src.is_file():
+        raise _fail(src, "no such file")
+    if dst.exists():
+        raise LogError(f"{dst}: already exists; give another output path")
+    size = src.stat().st_size
+    with open(src, "rb") as fh:
+        if fh.read(len(MAGIC)) != MAGIC:
+            raise _fail(src, "not an MCAP file (it does not start with the MCAP magic bytes): nothing to recover")
+    tmp = dst.with_name(dst.name + ".part")
+    counts = {"messages": 0, "channels": 0, "schemas": 0, "metadata": 0, "attachments": 0}
+    stopped = None
+    schema_ids: dict[int, int] = {}
+    channel_ids: dict[int, int] = {}
+    header = None
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    with open(src, "rb") as fin, open(tmp, "wb") as fout:
+        writer = Writer(fout, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        started = False
+
+        def start(profile: str = "", library: str = "formation log recover") -> None:
+            nonlocal started
+            if not started:
+                writer.start(profile=profile, library=library)
+                started = True
+
+        reader = StreamReader(fin, skip_magic=False, emit_chunks=False)
+        try:
+            for record in reader.records:
+                if isinstance(record, Header):
+                    header = record
+                    start(record.profile, record.library or "formation log recover")
+                elif isinstance(record, Schema):
+                    start()
+                    if record.id not in schema_ids:
+                        schema_ids[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+                        counts["schemas"] += 1
+                elif isinstance(record, Channel):
+                    start()
+                    if record.id not in channel_ids:
+                        channel_ids[record.id] = writer.register_channel(
+                            record.topic, record.message_encoding, schema_ids.get(record.schema_id, 0),
+                            dict(record.metadata))
+                        counts["channels"] += 1
+                elif isinstance(record, Message):
+                    start()
+                    if record.channel_id in channel_ids:
+                        writer.add_message(channel_ids[record.channel_id], record.log_time, record.data,
+                                           record.publish_time, record.sequence)
+                        counts["messages"] += 1
+                elif isinstance(record, Metadata):
+                    start()
+                    writer.add_metadata(record.name, dict(record.metadata))
+                    counts["metadata"] += 1
+                elif isinstance(record, Attachment):
+                    start()
+                    writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type,
+                                          record.data)
+                    counts["attachments"] += 1
+        except Exception as exc:  # the first damaged or cut record ends the salvage
+            name = type(exc).__name__
+            if name in ("EndOfFile", "RecordLengthLimitExceeded"):
+                stopped = (f"an unfinished record at byte {fin.tell():,} of {size:,} (the writer was killed "
+                           "before it closed its last chunk)")
+            else:
+                stopped = f"{name}: {exc}" if str(exc) else name
+        start()
+        writer.finish()
+    tmp.replace(dst)
+    return {"src": str(src), "dst": str(dst), "src_bytes": size, "dst_bytes": dst.stat().st_size,
+            "complete": stopped is None, "stopped_at": stopped,
+            "profile": header.profile if header else None, **counts}

@@ -1,0 +1,737 @@
+"""The recorder: every message of a run's key space into ``run.mcap``, and the live view.
+
+``python -m orchestrator.recorder --run RUN --out FILE --scenario-json FILE ...`` is started by
+``formation run`` in parallel with the other processes. It declares its subscribers, then its
+token ``alive/recorder``; the orchestrator declares its own token (which the others wait for)
+only once it sees that one, and every process of a recorded run also waits until it sees the
+recorder's token before it publishes anything (``--wait-recorder``; ZENOH-NOTES pitfall 1). So
+the recorder hears every message, hellos included.
+
+How messages reach it: the world relays (``--relay``) each tick's lockstep messages (inboxes,
+clock, state, outs, hellos, leader states) in one ``world/relay`` message of exact copies; the
+recorder subscribes to the other keys (events, faults, byes, progress) itself. With ``--direct``
+it subscribes to ``formation/<run>/**`` instead (a delivery per message: costlier, docs/logs.md).
+Samples wait in Zenoh's queues and are taken in batches every few milliseconds.
+
+What it writes (``docs/logs.md``), with foxglove-sdk's MCAP writer (one Context, so a live
+WebSocket server sees only the Foxglove channels):
+
+* one channel per key, topic = the key, encoding ``msgpack``: the exact payload bytes, log_time =
+  the message's tick k as simulated time k dt (ns); a message without a tick at the latest
+  simulated time seen;
+* ``/liveliness``: tokens that came and went; the Foxglove scene (``orchestrator/scene.py``);
+* metadata: the scenario as run, versions, git commit; at the end the counts and the loss.
+
+Losslessness: every publisher numbers its messages per key (``seq``) and says in its ``bye``
+how many it sent on each key (the world in ``bye/world``, the orchestrator in
+``bye/orchestrator``). The recorder counts gaps in the numbers and compares its counts with the
+byes; any difference is a loss: reported loudly, exit code 5.
+
+A SIGKILLed recorder leaves a file without its summary: the writer uses small chunks (32 KiB)
+and flushes every 0.2 s, so at most the last chunk (about 150 messages) is lost;
+``formation log recover`` rewrites what is readable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import msgpack
+from msgpack import unpackb
+
+from contract.keys import Keys, check_run_id
+from contract.net import add_zenoh_args, declare_token, die_with_parent, open_session, options_from_args
+from contract.runtime import fail
+from contract.scenario import Scenario, scenario_from_dict
+from orchestrator.logfile import (
+    LIVELINESS_TOPIC,
+    LOG_FORMAT,
+    META_RECORDING,
+    META_RUN,
+    META_SCENARIO,
+    RAW_ENCODING,
+)
+
+PROG = "formation recorder"
+ROLE = "recorder"
+MODULE = "orchestrator.recorder"
+EXIT_LOST = 5
+CHUNK_BYTES = 32 * 1024
+FLUSH_EVERY_S = 0.2
+BYE_GRACE_S = 3.0  # after the orchestrator's bye, how long to wait for the byes still in flight
+NICE = 10  # once it listens, the recorder yields the CPU to the run's critical path (it has slack)
+BATCH_S = 0.005  # how often the recorder takes what Zenoh has queued for it
+RELAY_KEY = "world/relay"  # the world's copies of each tick's lockstep messages (not recorded itself)
+# What the recorder subscribes to besides world/relay: the keys that are not relayed.
+DIRECT_KEYS = ("events", "faults/**", "bye/**", "world/progress")
+FIFO_DEPTH = 1 << 14  # samples Zenoh may queue for the recorder (beyond: backpressure, nothing dropped)
+
+_SCHEMAS = (
+    ("world/to/", "formation.inbox"),
+    ("agent/", "formation.out"),
+    ("leader/state", "formation.leader"),
+    ("world/clock", "formation.clock"),
+    ("world/progress", "formation.progress"),
+    ("world/state", "formation.state"),
+    ("events", "formation.event"),
+    ("faults/request", "formation.fault"),
+    ("faults/done", "formation.fault_done"),
+    ("bye/", "formation.bye"),
+)
+
+
+def schema_name(rel: str) -> str:
+    for head, name in _SCHEMAS:
+        if rel.startswith(head):
+            return name
+    return "formation.msgpack"
+
+
+@dataclass
+class _Stream:
+    """One publisher's messages on one key: (key, src)."""
+
+    last: int = -1
+    received: int = 0
+    gaps: int = 0
+    instances: int = 1
+
+
+def versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python_version": platform.python_version()}
+    for key, dist in (("package_version", "formation-swarm"), ("zenoh_version", "eclipse-zenoh"),
+                      ("foxglove_sdk_version", "foxglove-sdk"), ("mcap_version", "mcap"),
+                      ("msgpack_version", "msgpack")):
+        try:
+            out[key] = version(dist)
+        except PackageNotFoundError:
+            out[key] = "unknown"
+    return out
+
+
+def git_commit() -> str:
+    """The commit of the package's checkout, 'unknown' outside git (tolerated), '+dirty' if changed."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=3.0)
+        if head.returncode != 0:
+            return "unknown"
+        commit = head.stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=3.0)
+        return commit + ("+dirty" if dirty.returncode == 0 and dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+class RecorderCore:
+    """Writes a run's messages as they arrive; no Zenoh inside (tests feed it directly).
+
+    ``out`` is a path or a seekable binary stream for the MCAP file (None: no file, e.g. only
+    the live view); ``live`` a (host, port) to serve the Foxglove channels on.
+    """
+
+    def __init__(self, keys: Keys, scenario: Scenario, out: Any = None, live: tuple[str, int] | None = None,
+                 chunk_bytes: int = CHUNK_BYTES) -> None:
+        import foxglove
+        from foxglove.channels import LogChannel, SceneUpdateChannel
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+        from orchestrator.scene import EVENTS_TOPIC, SHELLS_TOPIC, SWARM_TOPIC, SceneBuilder
+
+        self.keys = keys
+        self.scenario = scenario
+        self.head = keys.prefix + "/"
+        self.dt_ns = scenario.run.dt * 1e9
+        self.last_tick = scenario.run.ticks
+        self.ctx = foxglove.Context()
+        self.writer = None
+        self.server = None
+        if out is not None:
+            opts = MCAPWriteOptions(chunk_size=chunk_bytes, compression=MCAPCompression.Zstd, compression_threads=0)
+            self.writer = foxglove.open_mcap(out, context=self.ctx, writer_options=opts)
+        if live is not None:
+            self.server = foxglove.start_server(
+                name=f"formation {keys.run_id}", host=live[0], port=live[1], context=self.ctx,
+                channel_filter=lambda ch: not (ch.topic.startswith("formation/") or ch.topic == LIVELINESS_TOPIC),
+            )
+        self.scene = SceneBuilder(scenario)
+        self.swarm_ch = SceneUpdateChannel(SWARM_TOPIC, context=self.ctx)
+        self.shells_ch = SceneUpdateChannel(SHELLS_TOPIC, context=self.ctx)
+        self.events_ch = LogChannel(EVENTS_TOPIC, context=self.ctx)
+        self._foxglove = foxglove
+        self.channels: dict[str, Any] = {}
+        self.alive_ch = self._raw_channel(LIVELINESS_TOPIC, "formation.liveliness") if self.writer else None
+        self.streams: dict[tuple[str, Any], _Stream] = {}
+        self.received: dict[str, int] = {}
+        self.byes: dict[str, dict[str, Any]] = {}  # 'world', 'agent/3', ...: the bye's counters (+ src)
+        self.undecodable: dict[str, int] = {}
+        self.latest_ns = 0
+        self.frames = 0
+        self.last_flush = time.monotonic()
+        self.orchestrator_bye_at: float | None = None
+        self.closed = False
+        self.present: set[str] = set()
+        self.seen_orchestrator = False
+        self.failures = 0  # messages whose handling raised (reported; should stay 0)
+        self.relay_next = 0  # the next world/relay message number
+        self.relay_lost = 0
+        self.derived = 0  # Foxglove and liveliness messages written (not messages of the run)
+
+    # ---- writing ---------------------------------------------------------------------------
+
+    def _raw_channel(self, topic: str, schema: str) -> Any:
+        return self._foxglove.Channel(
+            topic, message_encoding=RAW_ENCODING, context=self.ctx,
+            schema=self._foxglove.Schema(name=schema, encoding="", data=b""),
+        )
+
+    def write_metadata(self, name: str, data: dict[str, str]) -> None:
+        if self.writer is not None:
+            self.writer.write_metadata(name, data)
+            self.writer.flush()
+
+    def start_metadata(self, extra: dict[str, str] | None = None) -> None:
+        """The run's metadata (scenario as run, versions, git commit): written first."""
+        sc = self.scenario
+        run = {
+            "format": LOG_FORMAT,
+            "run_id": self.keys.run_id,
+            "prefix": self.keys.prefix,
+            "scenario_name": sc.name,
+            "scenario_source": sc.source,
+            "followers": str(sc.n),
+            "dim": str(sc.dim),
+            "dt": repr(sc.run.dt),
+            "ticks": str(sc.run.ticks),
+            "seed": str(sc.run.seed),
+            "started_utc": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "host": platform.node(),
+            **versions(),
+            **(extra or {}),
+        }
+        self.write_metadata(META_RUN, run)
+        self.write_metadata(META_SCENARIO, {
+            "name": sc.name, "source": sc.source, "seed": str(sc.run.seed),
+            "json": json.dumps(dict(sc.raw), sort_keys=True, default=str),
+        })
+
+    def on_sample(self, key: str, payload: bytes) -> None:
+        """One message of the run's key space, as received."""
+        if self.closed:
+            return
+        rel = key[len(self.head):] if key.startswith(self.head) else key
+        if rel == RELAY_KEY:
+            self._on_relay(payload)
+        else:
+            self._record(rel, key, payload)
+
+    def _record(self, rel: str, key: str | None, payload: bytes) -> None:
+        """Write one message (``rel``: its key after the run prefix) and do its bookkeeping."""
+        try:
+            obj = unpackb(payload, raw=False, strict_map_key=False)
+        except Exception:
+            obj = None
+        k = obj.get("k") if type(obj) is dict else None
+        if type(k) is int and k >= 0:
+            log_ns = int(k * self.dt_ns + 0.5)
+            if log_ns > self.latest_ns:
+                self.latest_ns = log_ns
+        else:
+            log_ns = self.latest_ns
+        if self.writer is not None:
+            ch = self.channels.get(rel)
+            if ch is None:
+                ch = self.channels[rel] = self._raw_channel(key or self.head + rel, schema_name(rel)).base
+            ch.log(payload, log_ns)  # BaseChannel.log(bytes, log_time): foxglove's wrapper skipped
+        self.received[rel] = self.received.get(rel, 0) + 1
+        if obj is None or type(obj.get("seq")) is not int:
+            self.undecodable[rel] = self.undecodable.get(rel, 0) + 1
+            return
+        src = obj.get("src")
+        if rel.startswith("bye/"):
+            counters = obj.get("counters")
+            self.byes[rel[4:]] = {"src": src, **(counters if isinstance(counters, dict) else {})}
+            if rel == "bye/orchestrator":
+                self.orchestrator_bye_at = time.monotonic()
+            return
+        seq = obj["seq"]
+        st = self.streams.get((rel, src))
+        if st is None:
+            st = self.streams[(rel, src)] = _Stream()
+        if seq != st.last + 1:
+            if seq > st.last + 1:
+                st.gaps += seq - st.last - 1
+            else:  # the numbering restarted: a new process on this key (a restarted follower)
+                st.instances += 1
+                st.gaps += seq
+        st.last = seq
+        st.received += 1
+        kind = obj.get("type")
+        if kind == "state":
+            self._on_state(payload, obj, log_ns)
+        elif kind == "event":
+            self.events_ch.log(self.scene.event_log(obj, log_ns), log_time=log_ns)
+            self.derived += 1
+
+    def _on_relay(self, payload: bytes) -> None:
+        """The world's copies of a tick's lockstep messages: each is recorded as if received."""
+        from contract import messages
+
+        try:
+            obj, msgs = messages.decode_relay(payload)
+        except messages.MessageError:
+            self.undecodable[RELAY_KEY] = self.undecodable.get(RELAY_KEY, 0) + 1
+            return
+        seq = obj["seq"]
+        if seq != self.relay_next:
+            self.relay_lost += max(seq - self.relay_next, 0)
+        self.relay_next = seq + 1
+        for rel, data in msgs:
+            self._record(rel, None, data)
+
+    def _on_state(self, payload: bytes, obj: dict[str, Any], log_ns: int) -> None:
+        k = obj["k"]
+        if not self.scene.wants(k, last=k >= self.last_tick):
+            return
+        from contract import messages
+
+        try:
+            st = messages.decode_world_state(payload)
+        except messages.MessageError:
+            return
+        if st.p.shape[0] != self.scenario.n:
+            return
+        self.swarm_ch.log(self.scene.swarm(st, log_ns), log_time=log_ns)
+        self.shells_ch.log(self.scene.shells(st, log_ns), log_time=log_ns)
+        self.frames += 1
+        self.derived += 2
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        if self.closed:
+            return
+        rel = key[len(self.head):] if key.startswith(self.head) else key
+        if alive:
+            self.present.add(rel)
+            if rel == "alive/orchestrator":
+                self.seen_orchestrator = True
+        else:
+            self.present.discard(rel)
+        if self.alive_ch is not None:
+            self.alive_ch.log(msgpack.packb({"ver": 1, "type": "alive", "key": rel, "alive": alive,
+                                             "wall": time.time()}), log_time=self.latest_ns)
+            self.derived += 1
+
+    def maybe_flush(self) -> None:
+        now = time.monotonic()
+        if self.writer is not None and now - self.last_flush >= FLUSH_EVERY_S:
+            self.writer.flush()
+            self.last_flush = now
+
+    # ---- the end -----------------------------------------------------------------------------
+
+    def expected_byes(self) -> set[str]:
+        """The byes the recorder must have before it can check the counts."""
+        want = {"world", "orchestrator"}
+        world = self.byes.get("world")
+        if world:
+            want |= {str(name) for name in world.get("byes", [])}
+        return want
+
+    def complete(self) -> bool:
+        """Every bye is in (or the grace after the orchestrator's bye ran out)."""
+        if self.orchestrator_bye_at is None:
+            return False
+        if self.expected_byes() <= set(self.byes):
+            return True
+        return time.monotonic() - self.orchestrator_bye_at > BYE_GRACE_S
+
+    def summary(self, note: str | None = None) -> dict[str, Any]:
+        """The counts: received, lost (gaps + what the byes say was sent and never arrived)."""
+        lost_by_key: dict[str, int] = {}
+        for (rel, _src), st in self.streams.items():
+            if st.gaps:
+                lost_by_key[rel] = lost_by_key.get(rel, 0) + st.gaps
+        covered: set[tuple[str, Any]] = set()
+        relay_lost = self.relay_lost
+        for _name, bye in self.byes.items():
+            src = bye.get("src")
+            for rel, count in (bye.get("sent_by_key") or {}).items():
+                if not isinstance(count, int):
+                    continue
+                if rel == RELAY_KEY:  # transport, not a message of the run: its loss shows per key too
+                    relay_lost += max(count - self.relay_next, 0)
+                    continue
+                st = self.streams.get((rel, src))
+                covered.add((rel, src))
+                got = 0 if st is None else st.last + 1
+                if count > got:
+                    lost_by_key[rel] = lost_by_key.get(rel, 0) + count - got
+        missing_byes = sorted(self.expected_byes() - set(self.byes)) if self.orchestrator_bye_at else []
+        unverified = []
+        for (rel, src), st in sorted(self.streams.items(), key=lambda x: x[0][0]):
+            if (rel, src) not in covered:
+                unverified.append(f"{rel}: no final count from its publisher (checked by sequence numbers only)")
+            elif st.instances > 1:
+                unverified.append(f"{rel}: {st.instances} publisher processes in turn (restart); the ends of "
+                                  "all but the last checked by sequence numbers only")
+        for name in missing_byes:
+            unverified.append(f"bye/{name}: not received")
+        lost_by_key = {k: v for k, v in sorted(lost_by_key.items()) if v}
+        lost = sum(lost_by_key.values())
+        recorded = sum(self.received.values())
+        return {
+            "messages_recorded": recorded,
+            "messages_sent": recorded + lost,
+            "messages_lost": lost,
+            "lost_by_key": lost_by_key,
+            "received_by_key": dict(sorted(self.received.items())),
+            "undecodable_by_key": dict(sorted(self.undecodable.items())),
+            "unverified": unverified,
+            "byes": sorted(self.byes),
+            "scene_frames": self.frames,
+            "log_messages_total": recorded + (self.derived if self.writer is not None else 0),
+            "recorder_failures": self.failures,
+            "relay_lost": relay_lost,
+            "end_s": self.latest_ns / 1e9,
+            "complete": self.orchestrator_bye_at is not None and not missing_byes,
+            "note": note,
+        }
+
+    def finish(self, note: str | None = None) -> dict[str, Any]:
+        """Write the counts into the log and close it (and the live server)."""
+        out = self.summary(note)
+        self.closed = True
+        if self.writer is not None:
+            self.writer.write_metadata(META_RECORDING, {
+                "json": json.dumps(out, sort_keys=True),
+                "messages_recorded": str(out["messages_recorded"]),
+                "messages_lost": str(out["messages_lost"]),
+            })
+            self.writer.close()
+            self.writer = None
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# The recorder process
+# --------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description="Record a formation run into an MCAP file.")
+    p.add_argument("--run", required=True, metavar="RUN_ID", help="the run id (the key prefix)")
+    p.add_argument("--out", metavar="FILE.mcap", help="the MCAP file to write (must not exist)")
+    p.add_argument("--scenario-json", required=True, metavar="FILE",
+                   help="the scenario as run: a JSON file {source, raw} (written by formation run)")
+    p.add_argument("--summary", metavar="FILE.json", help="write the final counts here")
+    p.add_argument("--live-port", type=int, default=None, metavar="PORT",
+                   help="also serve the Foxglove channels over WebSocket on this port (0: any)")
+    p.add_argument("--live-host", default="127.0.0.1", metavar="HOST", help="the live server's address")
+    p.add_argument("--direct", action="store_true",
+                   help="subscribe to every key of the run (the world does not relay; costlier)")
+    p.add_argument("--nice", type=int, default=NICE, metavar="N",
+                   help=f"lower the recorder's CPU priority by N (default {NICE}; 0: as the run's processes)")
+    p.add_argument("--join-timeout", type=float, default=10.0, metavar="S", help=argparse.SUPPRESS)
+    p.add_argument("--die-with-parent", action="store_true", help=argparse.SUPPRESS)
+    add_zenoh_args(p)
+    return p
+
+
+def body(args: argparse.Namespace) -> int:
+    if args.die_with_parent:
+        die_with_parent()
+    keys = Keys(check_run_id(args.run))
+    spec = json.loads(Path(args.scenario_json).read_text())
+    scenario = scenario_from_dict(spec["raw"], source=spec.get("source", "<scenario>"))
+    opts = options_from_args(args)
+    stop = threading.Event()
+    why: list[str] = []
+
+    def on_signal(signum: int, frame: Any) -> None:
+        why.append(f"stopped by signal {signum}")
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    live = None if args.live_port is None else (args.live_host, args.live_port)
+    core = RecorderCore(keys, scenario, out=args.out, live=live)
+    import zenoh
+
+    errors: list[str] = []
+
+    def handle(kind: str, sample: Any) -> None:
+        try:
+            if kind == "data":
+                core.on_sample(str(sample.key_expr), sample.payload.to_bytes())
+            else:
+                core.on_liveliness(str(sample.key_expr), str(sample.kind).upper().endswith("PUT"))
+        except Exception as exc:  # never lose the count silently
+            core.failures += 1
+            if not errors:
+                errors.append(f"{type(exc).__name__}: {exc}")
+                print(f"{PROG}: error on a {sample.key_expr} message: {errors[0]}", file=sys.stderr, flush=True)
+
+    def drain(sub: Any, kind: str) -> int:
+        n = 0
+        while True:
+            sample = sub.try_recv()
+            if sample is None:
+                return n
+            handle(kind, sample)
+            n += 1
+
+    with open_session(opts) as session:
+        # Samples wait in Zenoh's own queues and are taken in batches every BATCH_S: one wake-up
+        # for many messages (a wake-up per message cost ~50 us of CPU, more than the rest).
+        if args.direct:  # every key by itself (costs a delivery per message: docs/logs.md)
+            subs = [session.declare_subscriber(keys.everything, zenoh.handlers.FifoChannel(FIFO_DEPTH))]
+        else:
+            subs = [session.declare_subscriber(f"{keys.prefix}/{k}", zenoh.handlers.FifoChannel(FIFO_DEPTH))
+                    for k in (RELAY_KEY, *DIRECT_KEYS)]
+        live_sub = session.liveliness().declare_subscriber(keys.alive_all, zenoh.handlers.FifoChannel(4096),
+                                                           history=True)
+        token = declare_token(session, keys.alive(ROLE))
+        if args.nice:
+            try:  # from now on the run's own processes come first; the recorder catches up
+                os.nice(args.nice)
+            except OSError:
+                pass
+        if core.server is not None:
+            print(f"{PROG}: live on ws://{args.live_host}:{core.server.port}", flush=True)
+        core.start_metadata({"git_commit": git_commit()})
+        note = None
+        gone_at: float | None = None
+        while True:
+            drain(live_sub, "alive")
+            for sub in subs:
+                drain(sub, "data")
+            core.maybe_flush()
+            if core.complete():
+                break
+            if core.seen_orchestrator and "alive/orchestrator" not in core.present:
+                gone_at = gone_at or time.monotonic()
+                if time.monotonic() - gone_at > 1.0:
+                    note = "the orchestrator left before the run's end"
+                    break
+            if stop.wait(BATCH_S):
+                break
+        drain(live_sub, "alive")
+        for sub in subs:
+            drain(sub, "data")
+        if why:
+            note = f"{why[0]} before the run's end"
+        for sub in subs:
+            sub.undeclare()
+        live_sub.undeclare()
+        out = core.finish(note)
+        del token
+    out["log"] = args.out
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    out["recorder_cpu_s"] = round(ru.ru_utime + ru.ru_stime, 3)
+    if args.summary:
+        tmp = Path(args.summary + ".part")
+        tmp.write_text(json.dumps(out, sort_keys=True))
+        tmp.replace(args.summary)
+    if out["messages_lost"]:
+        print(f"{PROG}: LOST {out['messages_lost']} messages: {out['lost_by_key']}", file=sys.stderr, flush=True)
+        return EXIT_LOST
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return body(args)
+    except Exception as exc:  # one line, never a traceback in the log's place
+        return fail(PROG, f"error: {type(exc).__name__}: {exc}", 1)
+
+
+# --------------------------------------------------------------------------------------------
+# The orchestrator's side (orchestrator/distributed.py calls these)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RecordOptions:
+    """What ``formation run`` records and shows: the MCAP path (None: no file), the live
+    WebSocket port (None: no live view), and the pace (simulated s per wall s; 0: full speed)."""
+
+    path: Path | None = None
+    live_port: int | None = None
+    live_host: str = "127.0.0.1"
+    speed: float = 0.0
+    direct: bool = False  # the recorder subscribes to every key (no world relay): for comparison
+
+    @property
+    def active(self) -> bool:
+        return self.path is not None or self.live_port is not None
+
+
+def live_url(host: str, port: int) -> tuple[str, str]:
+    """The WebSocket URL and the Foxglove app link that opens it."""
+    ws = f"ws://{host}:{port}"
+    return ws, f"https://app.foxglove.dev/~/view?ds=foxglove-websocket&ds.url={ws}"
+
+
+def default_record_path(scenario_name: str, base: Path | None = None) -> Path:
+    """``runs/<UTC time>-<scenario>/run.mcap`` under the current directory (a suffix if taken)."""
+    base = Path("runs") if base is None else base
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    safe = "".join(ch if ch.isalnum() or ch in "-_." else "-" for ch in scenario_name)[:60]
+    candidate = base / f"{stamp}-{safe}"
+    n = 2
+    while candidate.exists():
+        candidate = base / f"{stamp}-{safe}-{n}"
+        n += 1
+    return candidate / "run.mcap"
+
+
+def recorder_args(keys: Keys, scenario: Scenario, opts: RecordOptions, work: Path, zenoh_args: list[str],
+                  join_timeout: float) -> tuple[list[str], Path]:
+    """The recorder's command line (and where its summary will be)."""
+    spec = work / "scenario.json"
+    spec.write_text(json.dumps({"source": scenario.source, "raw": dict(scenario.raw)}, default=str))
+    summary = work / "recording.json"
+    args = ["--run", keys.run_id, "--scenario-json", str(spec), "--summary", str(summary),
+            "--join-timeout", f"{join_timeout:g}", *zenoh_args]
+    if opts.path is not None:
+        opts.path.parent.mkdir(parents=True, exist_ok=True)
+        args += ["--out", str(opts.path.resolve())]
+    if opts.live_port is not None:
+        args += ["--live-port", str(opts.live_port), "--live-host", opts.live_host]
+    if opts.direct:
+        args.append("--direct")
+    return args, summary
+
+
+def wait_ready(inbox: Any, keys: Keys, child: Any, timeout_s: float) -> None:
+    """Until the recorder's token is visible (it listens). Other items are kept for later."""
+    from orchestrator.distributed import RunFailed
+
+    name = child.name
+    want = keys.alive(ROLE)
+    kept = []
+    end = time.monotonic() + timeout_s
+    try:
+        while True:
+            item = inbox.get(end - time.monotonic())
+            if item is None:
+                raise RunFailed(f"the recorder did not start listening within {timeout_s:g} s", 3)
+            tag, key, payload = item
+            if tag == "alive" and key == want and payload == b"put":
+                kept.append(item)
+                return
+            if tag == "exit" and key == name:
+                detail = " | ".join(child.last_lines(2)) or "(no output)"
+                raise RunFailed(f"the recorder exited with code {int(payload)} before the run started: {detail}", 1)
+            kept.append(item)
+    finally:
+        for item in kept:
+            inbox.push(*item)
+
+
+def collect(follower: Any, name: str, summary: Path, opts: RecordOptions,
+            timeout_s: float = 30.0) -> dict[str, Any]:
+    """After the orchestrator's bye: wait for the recorder to finish and read its counts."""
+    end = time.monotonic() + timeout_s
+    while name not in follower.exited:
+        item = follower.inbox.get(end - time.monotonic())
+        if item is None:
+            break
+        follower.handle(item)
+    code = follower.exited.get(name)
+    info: dict[str, Any] = {"recording": None if opts.path is None else str(opts.path)}
+    if summary.is_file():
+        data = json.loads(summary.read_text())
+        info.update({k: data.get(k) for k in ("messages_sent", "messages_recorded", "messages_lost",
+                                              "lost_by_key", "unverified", "scene_frames", "recorder_cpu_s",
+                                              "log_messages_total")})
+        info["recording_complete"] = bool(data.get("complete"))
+    else:
+        why = "did not finish in time" if code is None else f"exited with code {code}"
+        info.update({"messages_sent": None, "messages_recorded": None, "messages_lost": None,
+                     "recording_complete": False,
+                     "recording_error": f"the recorder {why}; the log is incomplete"
+                     + (f": repair it with 'formation log recover {opts.path} OUT'" if opts.path else "")})
+    return info
+
+
+# --------------------------------------------------------------------------------------------
+# The cost of recording (for formation bench)
+# --------------------------------------------------------------------------------------------
+
+
+def measure_recording_cost(scenarios: Sequence[Any] = ("paper-example-1",), ticks: int = 1000,
+                           repeats: int = 3, modes: Sequence[str] = ("relay",),
+                           work_dir: Path | None = None) -> list[dict[str, Any]]:
+    """Ticks/s of the same run without and with recording, interleaved (plain, then each mode,
+    ``repeats`` times), for ``formation bench`` and docs/logs.md.
+
+    ``scenarios``: names, paths or Scenario objects (e.g. a generated larger N); each is cut to
+    ``ticks`` ticks. ``modes``: "relay" (the default recorder: the world relays each tick's
+    lockstep messages in one message) and/or "direct" (the recorder subscribes to every key).
+    Returns one dict per scenario: n, ticks, and per mode ("plain" too) every ticks/s figure,
+    their median and best; the overhead of each mode in percent of the plain median; the
+    recorder's CPU seconds; messages recorded and lost. Figures drift between runs by tens of
+    percent on a shared 2-core machine: compare only figures of one call.
+    """
+    import statistics
+    import tempfile
+
+    from contract.scenario import load_scenario
+    from orchestrator.api import run
+
+    out = []
+    base = Path(tempfile.mkdtemp(prefix="formation-reccost-")) if work_dir is None else work_dir
+    for item in scenarios:
+        sc = load_scenario(item)
+        sc = load_scenario(sc, [f"run.T={ticks * sc.run.dt!r}"])
+        tps: dict[str, list[float]] = {"plain": [], **{m: [] for m in modes}}
+        cpu: dict[str, list[float]] = {m: [] for m in modes}
+        recorded: dict[str, Any] = {}
+        for r in range(repeats):
+            tps["plain"].append(run(sc).info["ticks_per_s"])
+            for mode in modes:
+                path = base / f"{sc.name}-{mode}-{r}" / "run.mcap"
+                info = run(sc, record=RecordOptions(path=path, direct=mode == "direct")).info
+                tps[mode].append(info["ticks_per_s"])
+                cpu[mode].append(info.get("recorder_cpu_s"))
+                recorded[mode] = {"messages_recorded": info.get("messages_recorded"),
+                                  "messages_lost": info.get("messages_lost")}
+        median = {m: statistics.median(v) for m, v in tps.items()}
+        out.append({
+            "scenario": sc.name, "n": sc.n, "ticks": sc.run.ticks, "ticks_per_s": tps,
+            "median": median, "best": {m: max(v) for m, v in tps.items()},
+            "overhead_pct": {m: round(100.0 * (median["plain"] - median[m]) / median["plain"], 1) for m in modes},
+            "recorder_cpu_s": cpu, "recorded": recorded,
+        })
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+__all__ = ["RecordOptions", "RecorderCore", "measure_recording_cost"]
