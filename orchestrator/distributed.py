@@ -136,7 +136,7 @@ def run_distributed(
             for i in scenario.ids:
                 if i not in plan.manual:
                     launcher.spawn("agent", [*args_of("agent", i), "--id", str(i)], fid=i, host=plan.host("agent", i))
-            announce_manual(plan, keys.run_id, join_timeout)
+            announce_manual(plan, keys.run_id, join_timeout, ("--wait-recorder",) if rec_mod is not None else ())
             if rec_mod is not None:  # recording
                 rec_args, rec_summary = rec_mod.recorder_args(keys, scenario, recording, tmp, plan.options("world").as_args(),
                                                               join_timeout)

@@ -42,10 +42,10 @@ class NetworkPlan:
         address = host.address if host is not None else self.placement.home.address
         return dataclasses.replace(self.base, tls_host=name, listen=(f"tls/{address}:0",))
 
-    def manual_command(self, run_id: str, fid: int, join_timeout: float) -> str:
+    def manual_command(self, run_id: str, fid: int, join_timeout: float, extra: tuple[str, ...] = ()) -> str:
         """What a person types on another machine to start follower fid by hand."""
         opts = dataclasses.replace(self.base, lease_ms=None, listen=())
-        args = " ".join(opts.as_args())
+        args = " ".join([*opts.as_args(), *extra])
         return f"formation agent --id {fid} --run {run_id} --join-timeout {join_timeout:g} {args}".strip()
 
 
@@ -82,7 +82,7 @@ def _bind(placement: Placement) -> str:
     return address if address[0].isdigit() else "0.0.0.0"
 
 
-def announce_manual(plan: NetworkPlan, run_id: str, join_timeout: float) -> None:
+def announce_manual(plan: NetworkPlan, run_id: str, join_timeout: float, extra: tuple[str, ...] = ()) -> None:
     for fid in plan.manual:
         print(f"formation run: waiting up to {join_timeout:g} s for follower {fid}, started by hand with:\n"
-              f"  {plan.manual_command(run_id, fid, join_timeout)}", file=sys.stderr, flush=True)
+              f"  {plan.manual_command(run_id, fid, join_timeout, extra)}", file=sys.stderr, flush=True)

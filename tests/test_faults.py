@@ -110,7 +110,7 @@ def rest_of_stderr(proc: subprocess.Popen[str], timeout: float) -> str:
 
 def start_run(args: list[str], run_id: str) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [*FORMATION, "run", *args, "--run-id", run_id, "--json"],
+        [*FORMATION, "run", *args, "--run-id", run_id, "--json", "--no-record"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -219,7 +219,7 @@ def test_same_seed_same_trajectory_file_twice(tmp_path):
     for n in range(2):
         path = tmp_path / f"run{n}.npz"
         proc = subprocess.run(
-            [*FORMATION, "run", "faults-loss", "--set", "run.T=2", "--json", "--trajectory", str(path)],
+            [*FORMATION, "run", "faults-loss", "--set", "run.T=2", "--json", "--no-record", "--trajectory", str(path)],
             capture_output=True, text=True, timeout=120,
         )
         assert proc.returncode == 0, proc.stderr

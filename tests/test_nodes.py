@@ -40,8 +40,8 @@ def _inbox_payload(scenario: Scenario, fid: int, k: int | None = None, **changes
     lead = LeaderCore(scenario)
     box = world.inboxes(lead.p0, lead.v0)[fid - 1]
     payload = messages.encode_inbox(
-        box.k if k is None else k, 0, box.p, box.v, box.nbrs.tolist(), box.sensed.tolist(),
-        None if box.leader is None else box.leader.tolist(),
+        box.k if k is None else k, 0, box.p, box.v, _listed(box.nbrs), _listed(box.sensed),
+        None if box.leader is None else _listed(box.leader),
     )
     if changes:
         obj = msgpack.unpackb(payload, raw=False)
@@ -435,3 +435,8 @@ def test_fake_lockstep_does_not_depend_on_arrival_order() -> None:
     sc = load_scenario("paper-example-2", ["run.T=2"])
     world, _, _ = fake_lockstep(sc, shuffle_seed=7)
     assert_same_trajectory(world.traj, simulate_reference(sc))
+
+
+def _listed(x):
+    """Rows as lists, whether WorldCore built them as lists (it does) or arrays."""
+    return x if isinstance(x, list) else x.tolist()
