@@ -29,21 +29,24 @@ class AgentCore:
         self.p0hat = np.zeros(self.dim)
         self.v0hat = np.zeros(self.dim)
         self._offsets = [f.tau for f in scenario.followers]
-        self._constant = all(o.is_constant for o in self._offsets)
-        self._tau_cache = [o.at(0.0) for o in self._offsets]
+        # Only this follower's and its graph neighbours' offsets are ever needed.
+        wanted = {fid, *scenario.topology.neighbours(fid)}
+        self._constant = all(self._offsets[i - 1].is_constant for i in wanted)
+        self._tau_cache = {i: self._offsets[i - 1].at(0.0) for i in wanted}
         self._empty = np.zeros((0, self.dim))
 
-    def _taus(self, t: float) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    def _taus(self, t: float) -> _LazyTaus:
+        """The offsets at t, by follower id (evaluated on first use, once per tick)."""
         if self._constant:
-            return self._tau_cache
-        return [o.at(t) for o in self._offsets]
+            return _LazyTaus(self._offsets, t, dict(self._tau_cache))
+        return _LazyTaus(self._offsets, t, {})
 
     def inputs(self, inbox: Inbox) -> FollowerInputs:
         """FollowerInputs for tick ``inbox.k`` from an inbox and this follower's own state."""
         m = self.dim
         t = inbox.k * self.law.dt
         taus = self._taus(t)
-        tau_p, tau_v, dtau_v = taus[self.fid - 1]
+        tau_p, tau_v, dtau_v = taus[self.fid]
         rows = _as_rows(inbox.nbrs, 1 + 4 * m)
         if rows.shape[0]:
             ids = tuple(int(j) for j in rows[:, 0])
@@ -51,9 +54,9 @@ class AgentCore:
                 # A delayed row is the sender's tick k-n data: its offsets are those of tick k-n.
                 lag = dict(inbox.delayed)
                 old = {n: self._taus((inbox.k - n) * self.law.dt) for n in set(lag.values())}
-                nbr_taus = [old[lag[j]][j - 1] if j in lag else taus[j - 1] for j in ids]
+                nbr_taus = [old[lag[j]][j] if j in lag else taus[j] for j in ids]
             else:
-                nbr_taus = [taus[j - 1] for j in ids]
+                nbr_taus = [taus[j] for j in ids]
             nbr_tau_p = np.array([x[0] for x in nbr_taus])
             nbr_tau_v = np.array([x[1] for x in nbr_taus])
             nbr_p = rows[:, 1 : 1 + m]
@@ -109,3 +112,18 @@ def _as_rows(rows: np.ndarray | list[list[float]], width: int) -> np.ndarray:
     if isinstance(rows, np.ndarray):
         return rows
     return np.array(rows, dtype=np.float64).reshape(-1, width)
+
+
+class _LazyTaus:
+    """tau(t) by follower id, computed on first use (Offset.at is the only formula)."""
+
+    def __init__(self, offsets: list, t: float, known: dict) -> None:
+        self._offsets = offsets
+        self._t = t
+        self._known = known
+
+    def __getitem__(self, fid: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        got = self._known.get(fid)
+        if got is None:
+            got = self._known[fid] = self._offsets[fid - 1].at(self._t)
+        return got
