@@ -57,9 +57,8 @@ from orchestrator.reference import ReferenceOutcome
 from orchestrator.results import (
     Metrics,
     Trajectory,
-    link_down_ticks,
+    extra_metrics,
     offsets_at,
-    reconvergence,
 )
 from world.faults import FaultModel
 from world.integrator import integrator
@@ -645,19 +644,7 @@ def fast_metrics(traj: Trajectory, scenario: Scenario, events: Sequence[Mapping[
         for start in range(0, traj.u.shape[0] - 1, chunk):
             block = traj.u[start : start + chunk + 1]
             jump = max(jump, float(np.max(np.abs(np.diff(block, axis=0)))))
-    extra: dict[str, Any] = {
-        "link_down_ticks": link_down_ticks(traj),
-        "followers_lost": [
-            {"follower": e["follower"], "tick": e["k"], "cause": e.get("cause", "")}
-            for e in events if e.get("event") == "lost"
-        ],
-        "followers_rejoined": [
-            {"follower": e["follower"], "tick": e["k"]} for e in events if e.get("event") == "rejoin"
-        ],
-    }
-    reconverge = reconvergence(traj, scenario)
-    if reconverge:
-        extra["estimator_reconverge_s"] = reconverge
+    extra = extra_metrics(traj, scenario, events)
     return Metrics(
         extra=extra,
         ticks=traj.ticks,

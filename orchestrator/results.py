@@ -205,19 +205,7 @@ def compute_metrics(
     jump = 0.0
     if traj.u.shape[0] > 1:
         jump = float(np.max(np.abs(np.diff(traj.u, axis=0))))
-    extra: dict[str, Any] = {
-        "link_down_ticks": link_down_ticks(traj),
-        "followers_lost": [
-            {"follower": e["follower"], "tick": e["k"], "cause": e.get("cause", "")}
-            for e in events if e.get("event") == "lost"
-        ],
-        "followers_rejoined": [
-            {"follower": e["follower"], "tick": e["k"]} for e in events if e.get("event") == "rejoin"
-        ],
-    }
-    reconverge = reconvergence(traj, scenario)
-    if reconverge:
-        extra["estimator_reconverge_s"] = reconverge
+    extra = extra_metrics(traj, scenario, events)
     return Metrics(
         extra=extra,
         ticks=traj.ticks,
@@ -231,6 +219,24 @@ def compute_metrics(
         final_vel_error=float(np.sum(np.sqrt(np.sum(e_v * e_v, axis=-1)))),
         max_control_jump=jump,
     )
+
+
+def extra_metrics(traj: Trajectory, scenario: Scenario, events: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """The fault metrics: link down ticks by cause, losses and rejoins, re-convergence."""
+    extra: dict[str, Any] = {
+        "link_down_ticks": link_down_ticks(traj),
+        "followers_lost": [
+            {"follower": e["follower"], "tick": e["k"], "cause": e.get("cause", "")}
+            for e in events if e.get("event") == "lost"
+        ],
+        "followers_rejoined": [
+            {"follower": e["follower"], "tick": e["k"]} for e in events if e.get("event") == "rejoin"
+        ],
+    }
+    reconverge = reconvergence(traj, scenario)
+    if reconverge:
+        extra["estimator_reconverge_s"] = reconverge
+    return extra
 
 
 def link_down_ticks(traj: Trajectory) -> dict[str, int]:
