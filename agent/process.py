@@ -20,21 +20,14 @@ from contract.net import (
     Inbox,
     declare_publisher,
     declare_token,
-    die_with_parent,
-    open_session,
-    options_from_args,
     track_liveliness,
-    wait_for_tokens,
 )
 from contract.runtime import (
     DropCounter,
     StopRequested,
     add_node_args,
-    install_stop_signals,
     node_main,
-    obtain_scenario,
-    run_keys,
-    watch_liveliness,
+    node_session,
 )
 
 PROG = "formation agent"
@@ -102,16 +95,8 @@ class AgentNode:
 
 
 def body(args: argparse.Namespace) -> int:
-    if args.die_with_parent:
-        die_with_parent()
-    keys: Keys = run_keys(args)
-    opts = options_from_args(args)
-    inbox = Inbox()
-    install_stop_signals(inbox)
-    present: set[str] = set()
-    with open_session(opts) as session:
-        live = watch_liveliness(session, keys, inbox)
-        scenario = obtain_scenario(session, keys, args, inbox, present, opts.endpoints())
+    with node_session(args) as ctx:
+        session, keys, inbox, present, scenario = ctx.session, ctx.keys, ctx.inbox, ctx.present, ctx.scenario
         if not 1 <= args.fid <= scenario.n:
             raise UserError(f"--id {args.fid}: the scenario has followers 1..{scenario.n}")
         fid = args.fid
@@ -122,10 +107,7 @@ def body(args: argparse.Namespace) -> int:
         pub = declare_publisher(session, keys.agent_out(fid))
         bye_pub = declare_publisher(session, keys.bye("agent", fid))
         token = declare_token(session, keys.alive("agent", fid))
-        wait_for_tokens(inbox, present, [keys.alive("world")] + ([keys.alive("recorder")] if args.wait_recorder
-                                                                  else []), args.join_timeout,  # recording
-                        f"agent {fid}: waiting for the world", opts.endpoints(),
-                        on_other=lambda item: None)
+        ctx.wait_for_peers(["world"], f"agent {fid}: waiting for the world")
         node = AgentNode(AgentCore(scenario, fid, start_tick=None if args.rejoin else 0), pub.put)
         node.hello()
         code = loop(node, inbox, keys, present, args.idle_timeout)
@@ -137,7 +119,7 @@ def body(args: argparse.Namespace) -> int:
         bye_pub.put(messages.encode_bye(tick, node._next(), fid,
                                         {"dropped": node.drops.as_dict(), "sent": node.seq + 1,
                                          "sent_by_key": {f"agent/{fid}/out": sent_out}}))
-        del token, subs, live
+        del token, subs
     return code
 
 

@@ -8,7 +8,9 @@ import collections
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any
 
 from contract import messages
@@ -16,12 +18,17 @@ from contract.errors import UserError
 from contract.keys import Keys, check_run_id
 from contract.net import (
     ConnectFailed,
-    StopRequested,
     Inbox,
     JoinTimeout,
+    StopRequested,
+    ZenohOptions,
     add_zenoh_args,
+    die_with_parent,
+    open_session,
+    options_from_args,
     subscribe_liveliness,
     track_liveliness,
+    wait_for_tokens,
 )
 from contract.scenario import Scenario, load_scenario, scenario_from_dict
 
@@ -126,6 +133,48 @@ def fail(prog: str, message: str, code: int) -> int:
     """Print one line on stderr and return the exit code."""
     print(f"{prog}: {message}", file=sys.stderr, flush=True)
     return code
+
+
+@dataclass
+class NodeContext:
+    """What every run process has once it is connected: its session, keys, flags' Zenoh
+    options, its one inbox, the liveliness keys present, and the scenario."""
+
+    args: argparse.Namespace
+    session: Any
+    keys: Keys
+    opts: ZenohOptions
+    inbox: Inbox
+    present: set[str]
+    scenario: Scenario
+
+    def wait_for_peers(self, roles: list[str], what: str) -> None:
+        """Wait (join deadline) for these roles' tokens, and the recorder's when recording."""
+        wanted = [self.keys.alive(r) for r in roles]
+        if getattr(self.args, "wait_recorder", False):  # recording: nothing is published before it listens
+            wanted.append(self.keys.alive("recorder"))
+        wait_for_tokens(self.inbox, self.present, wanted, self.args.join_timeout, what,
+                        self.opts.endpoints(), on_other=lambda item: None)
+
+
+@contextmanager
+def node_session(args: argparse.Namespace) -> Iterator[NodeContext]:
+    """The start of every run process: die with the parent (local children), stop on SIGTERM,
+    open the session, watch liveliness, get the scenario."""
+    if args.die_with_parent:
+        die_with_parent()
+    keys = run_keys(args)
+    opts = options_from_args(args)
+    inbox = Inbox()
+    install_stop_signals(inbox)
+    present: set[str] = set()
+    with open_session(opts) as session:
+        live = watch_liveliness(session, keys, inbox)
+        scenario = obtain_scenario(session, keys, args, inbox, present, opts.endpoints())
+        try:
+            yield NodeContext(args, session, keys, opts, inbox, present, scenario)
+        finally:
+            del live
 
 
 def node_main(prog: str, argv: Sequence[str] | None, build: Any, body: Any) -> int:

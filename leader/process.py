@@ -13,26 +13,17 @@ from collections.abc import Sequence
 from typing import Any
 
 from contract import messages
-from contract.keys import Keys
 from contract.net import (
-    Inbox,
     declare_publisher,
     declare_token,
-    die_with_parent,
-    open_session,
-    options_from_args,
     track_liveliness,
-    wait_for_tokens,
 )
 from contract.runtime import (
     DropCounter,
     StopRequested,
     add_node_args,
-    install_stop_signals,
     node_main,
-    obtain_scenario,
-    run_keys,
-    watch_liveliness,
+    node_session,
 )
 from leader.core import LeaderCore
 
@@ -83,23 +74,13 @@ class LeaderNode:
 
 
 def body(args: argparse.Namespace) -> int:
-    if args.die_with_parent:
-        die_with_parent()
-    keys: Keys = run_keys(args)
-    opts = options_from_args(args)
-    inbox = Inbox()
-    install_stop_signals(inbox)
-    present: set[str] = set()
-    with open_session(opts) as session:
-        live = watch_liveliness(session, keys, inbox)
-        scenario = obtain_scenario(session, keys, args, inbox, present, opts.endpoints())
+    with node_session(args) as ctx:
+        session, keys, inbox, present, scenario = ctx.session, ctx.keys, ctx.inbox, ctx.present, ctx.scenario
         sub = session.declare_subscriber(keys.world_clock, inbox.callback("clock"))
         pub = declare_publisher(session, keys.leader_state)
         bye_pub = declare_publisher(session, keys.bye("leader"))
         token = declare_token(session, keys.alive("leader"))
-        wait_for_tokens(inbox, present, [keys.alive("world")] + ([keys.alive("recorder")] if args.wait_recorder
-                                                                  else []), args.join_timeout,  # recording
-                        "leader: waiting for the world", opts.endpoints(), on_other=lambda item: None)
+        ctx.wait_for_peers(["world"], "leader: waiting for the world")
         node = LeaderNode(LeaderCore(scenario), scenario.run.ticks, pub.put)
         node.send_state()
         watched = [k for k in (keys.alive("world"), keys.alive("orchestrator")) if k in present]
@@ -127,7 +108,7 @@ def body(args: argparse.Namespace) -> int:
         bye_pub.put(messages.encode_bye(node.core.tick, node.seq, "leader",
                                         {"dropped": node.drops.as_dict(), "sent": node.seq + 1,
                                          "sent_by_key": {"leader/state": node.seq}}))  # recording
-        del token, sub, live
+        del token, sub
     return code
 
 

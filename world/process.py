@@ -26,9 +26,6 @@ from contract.net import (
     JoinTimeout,
     declare_publisher,
     declare_token,
-    die_with_parent,
-    open_session,
-    options_from_args,
     track_liveliness,
     wait_for_tokens,
 )
@@ -36,11 +33,8 @@ from contract.runtime import (
     DropCounter,
     StopRequested,
     add_node_args,
-    install_stop_signals,
     node_main,
-    obtain_scenario,
-    run_keys,
-    watch_liveliness,
+    node_session,
 )
 from contract.scenario import Scenario
 from orchestrator.results import Trajectory
@@ -389,16 +383,9 @@ def wait_until(inbox: Inbox, dispatch: Dispatcher, done: Callable[[], bool], dea
 
 
 def body(args: argparse.Namespace) -> int:
-    if args.die_with_parent:
-        die_with_parent()
-    keys = run_keys(args)
-    opts = options_from_args(args)
-    inbox = Inbox()
-    install_stop_signals(inbox)
-    present: set[str] = set()
-    with open_session(opts) as session:
-        live = watch_liveliness(session, keys, inbox)
-        scenario = obtain_scenario(session, keys, args, inbox, present, opts.endpoints())
+    with node_session(args) as ctx:
+        session, keys, opts, inbox, present, scenario = (
+            ctx.session, ctx.keys, ctx.opts, ctx.inbox, ctx.present, ctx.scenario)
         subs = [
             session.declare_subscriber(keys.agent_out_all, inbox.callback("out")),
             session.declare_subscriber(keys.leader_state, inbox.callback("leader")),
@@ -460,7 +447,7 @@ def body(args: argparse.Namespace) -> int:
                 "byes": sorted(node.byes), "active": [i for i in scenario.ids if node.core.active[i - 1]]}))
         finally:
             del token
-        del subs, live
+        del subs
         if args.result:
             write_result(Path(args.result), node)
     return code
