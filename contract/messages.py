@@ -84,10 +84,9 @@ def vec(obj: dict[str, Any], name: str, dim: int) -> Array:
                 break
         else:
             return np.array(value)
-    try:
-        out = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise MessageError("malformed", f"field {name!r} holds non-numbers") from None
+    if any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in value):
+        raise MessageError("malformed", f"field {name!r} holds non-numbers")
+    out = np.array(value, dtype=np.float64)
     if not np.isfinite(out).all():
         raise MessageError("malformed", f"field {name!r} is not finite")
     return out
@@ -101,9 +100,12 @@ def rows(obj: dict[str, Any], name: str, width: int) -> Array:
     if not value:
         return np.zeros((0, width))
     try:
-        out = np.array(value, dtype=np.float64)
+        raw = np.array(value)
     except (TypeError, ValueError):
         raise MessageError("malformed", f"field {name!r} has ragged or non-numeric rows") from None
+    if raw.dtype.kind not in "fiu":  # strings, booleans, mixed objects: not numbers
+        raise MessageError("malformed", f"field {name!r} has ragged or non-numeric rows")
+    out = raw.astype(np.float64)
     if out.ndim != 2 or out.shape[1] != width:
         raise MessageError("malformed", f"field {name!r} rows are not of width {width}")
     if not np.isfinite(out).all():

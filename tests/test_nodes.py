@@ -440,3 +440,14 @@ def test_fake_lockstep_does_not_depend_on_arrival_order() -> None:
 def _listed(x):
     """Rows as lists, whether WorldCore built them as lists (it does) or arrays."""
     return x if isinstance(x, list) else x.tolist()
+
+
+@pytest.mark.parametrize("field,value", [("u", ["1.0", 2.0]), ("u", [True, 1.0]), ("p0hat", [1.0])])
+def test_out_with_non_numbers_is_dropped(field, value):
+    import msgpack
+
+    good = messages.encode_out(0, 0, 1, np.zeros(2), np.zeros(2), np.zeros(2))
+    obj = msgpack.unpackb(good)
+    obj[field] = value
+    with pytest.raises(messages.MessageError, match="malformed"):
+        messages.decode_out(msgpack.packb(obj), 2)
