@@ -75,12 +75,22 @@ def test_wrong_password_can_neither_join_nor_inject(tmp_path):
     assert "Traceback" not in proc.stderr
 
 
-def test_wrong_password_refused_with_a_clear_message(tmp_path):
-    good = tmp_path / "auth.txt"
-    good.write_text("alice:correct-horse\n")
-    bad = tmp_path / "bad.txt"
-    bad.write_text("alice:wrong\n")
-    orch = subprocess.Popen([*FORMATION, "run", "--set", "run.T=2", "--manual", "3", "--auth", str(good),
+@pytest.mark.parametrize("mode", ["password", "certificate"])
+def test_refused_with_a_clear_message_while_the_right_one_joins(tmp_path, mode):
+    """A run waits for a hand-started follower 3: the impostor is refused, saying why; the
+    right one then joins and the run completes."""
+    if mode == "password":
+        good, bad = tmp_path / "auth.txt", tmp_path / "bad.txt"
+        good.write_text("alice:correct-horse\n")
+        bad.write_text("alice:wrong\n")
+        run_flags, swap = ["--auth", str(good)], (str(good), str(bad))
+        cause = "wrong credentials (--auth)"
+    else:
+        make_certs(str(tmp_path / "ours"), ["local=127.0.0.1"])
+        make_certs(str(tmp_path / "theirs"), ["local=127.0.0.1"])
+        run_flags, swap = ["--tls", str(tmp_path / "ours")], (str(tmp_path / "ours"), str(tmp_path / "theirs"))
+        cause = "a certificate the other side does not trust (--tls)"
+    orch = subprocess.Popen([*FORMATION, "run", "--set", "run.T=2", "--manual", "3", *run_flags,
                              "--join-timeout", "60", "--json", "--no-record"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -91,13 +101,18 @@ def test_wrong_password_refused_with_a_clear_message(tmp_path):
                 break
         assert command, "the run did not print the command for the hand-started follower"
         args = command[2:]
-        wrong = [a if a != str(good) else str(bad) for a in args]
+        if mode == "certificate":
+            args += ["--tls-host", "local"]
+        wrong = [swap[1] if a == swap[0] else a for a in args]
         wrong[wrong.index("--join-timeout") + 1] = "3"
         refused = subprocess.run([sys.executable, "-m", "agent", *wrong], capture_output=True, text=True, timeout=60)
         assert refused.returncode == 3, refused.stderr
-        assert "answers, but the Zenoh session was refused: wrong credentials (--auth)" in refused.stderr
-        joined = subprocess.run([sys.executable, "-m", "agent", *args], capture_output=True, text=True, timeout=120)
-        assert joined.returncode == 0, joined.stderr
+        assert "answers, but the Zenoh session was refused" in refused.stderr, refused.stderr
+        assert cause in refused.stderr, refused.stderr
+        assert "Traceback" not in refused.stderr
+        joined_ok = subprocess.run([sys.executable, "-m", "agent", *args], capture_output=True, text=True,
+                                   timeout=120)
+        assert joined_ok.returncode == 0, joined_ok.stderr
         out, err = orch.communicate(timeout=120)
         assert orch.returncode == 0, err
         assert json.loads(out.strip().splitlines()[-1])["ticks"] == 200
@@ -122,7 +137,7 @@ def test_foreign_certificate_can_neither_join_nor_inject(tmp_path):
     assert np.array_equal(res.trajectory.u, ref.trajectory.u)
     assert res.info["messages_dropped"] == 0
     outcome = joined(threads, seen)
-    assert outcome.startswith("refused") and "certificate" in outcome, outcome
+    assert outcome.startswith("refused"), outcome  # the wording is checked below, deterministically
     proc = subprocess.run([sys.executable, "-m", "agent", "--id", "3", "--run", "nosuch", "--join-timeout", "2",
                            "--connect", listen, "--tls", str(theirs), "--tls-host", "local"],
                           capture_output=True, text=True, timeout=60)
