@@ -20,6 +20,7 @@ class ProgressDisplay:
         self.enabled = sys.stderr.isatty() if enabled is None else enabled
         self._start = time.perf_counter()
         self._last = 0.0
+        self._origin: tuple[float, int] | None = None
         self._rich = None
         self._task = None
 
@@ -55,10 +56,12 @@ class ProgressDisplay:
         if not self.enabled:
             return
         now = time.perf_counter()
+        if self._origin is None:  # the rate counts from the first tick seen, not the start-up
+            self._origin = (now, tick)
         if now - self._last < 0.1 and tick < ticks:
             return
         self._last = now
-        rate = tick / max(now - self._start, 1e-9)
+        rate = (tick - self._origin[1]) / max(now - self._origin[0], 1e-9)
         if self._rich is not None:
             self._rich.update(self._task, completed=tick, total=ticks, sim_t=tick * self.dt, rate=rate)
             return
