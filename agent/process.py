@@ -56,6 +56,7 @@ class AgentNode:
         self.seq = 0
         self.done = False
         self.lost_at: int | None = None
+        self.started = False  # has an inbox of the run arrived yet?
 
     def hello(self) -> None:
         c = self.core
@@ -75,6 +76,7 @@ class AgentNode:
         if self.core.tick is not None and inbox.k != self.core.tick:
             self.drops.drop("tick")
             return
+        self.started = True
         c = self.core
         out = c.step(inbox)
         self.publish(messages.encode_out(inbox.k, self._next(), c.fid, out.u, out.p0hat_next, out.v0hat_next))
@@ -110,7 +112,7 @@ def body(args: argparse.Namespace) -> int:
         ctx.wait_for_peers(["world"], f"agent {fid}: waiting for the world")
         node = AgentNode(AgentCore(scenario, fid, start_tick=None if args.rejoin else 0), pub.put)
         node.hello()
-        code = loop(node, inbox, keys, present, args.idle_timeout)
+        code = loop(node, inbox, keys, present, args.idle_timeout, args.join_timeout)
         if node.lost_at is not None:
             print(f"{PROG} {fid}: the world declared this follower lost at tick {node.lost_at}; exiting",
                   file=sys.stderr, flush=True)
@@ -123,13 +125,17 @@ def body(args: argparse.Namespace) -> int:
     return code
 
 
-def loop(node: AgentNode, inbox: Inbox, keys: Keys, present: set[str], idle_timeout: float) -> int:
+def loop(node: AgentNode, inbox: Inbox, keys: Keys, present: set[str], idle_timeout: float,
+         join_timeout: float = 0.0) -> int:
+    """Until the run ends. The first inbox may take the others' join on top of the idle
+    deadline (the world starts tick 0 only when the last follower has joined)."""
     fid = node.core.fid
     watched = [k for k in (keys.alive("world"), keys.alive("orchestrator")) if k in present]
     while not node.done:
-        item = inbox.get(idle_timeout)
+        wait = idle_timeout if node.started else idle_timeout + join_timeout
+        item = inbox.get(wait)
         if item is None:
-            print(f"{PROG} {fid}: waited {idle_timeout:g} s for tick {node.core.tick} from the world; "
+            print(f"{PROG} {fid}: waited {wait:g} s for tick {node.core.tick} from the world; "
                   "giving up", flush=True, file=sys.stderr)
             return 3
         tag, _key, payload = item

@@ -86,9 +86,11 @@ def body(args: argparse.Namespace) -> int:
         watched = [k for k in (keys.alive("world"), keys.alive("orchestrator")) if k in present]
         code = 0
         while not node.done:
-            item = inbox.get(args.idle_timeout)
+            # The first clock may take the followers' join on top of the idle deadline.
+            wait = args.idle_timeout + (args.join_timeout if node.core.tick == 0 else 0.0)
+            item = inbox.get(wait)
             if item is None:
-                print(f"{PROG}: waited {args.idle_timeout:g} s for the world's clock at tick "
+                print(f"{PROG}: waited {wait:g} s for the world's clock at tick "
                       f"{node.core.tick}; giving up", file=sys.stderr, flush=True)
                 code = 3
                 break

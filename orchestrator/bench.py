@@ -54,8 +54,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         description="Measure a run's ticks/s, start-up time and agent memory against the bare "
         "two-hop lockstep floor, for several N, in one go (see docs/benchmarks.md).",
     )
-    p.add_argument("--n", default="5,20,50", metavar="N,N,...",
-                   help="numbers of followers to measure (default 5,20,50)")
+    p.add_argument("--n", default=None, metavar="N,N,...",
+                   help="numbers of followers to measure (default 5,20,50; with --scale 5,10,20,50,100)")
     p.add_argument("--ticks", type=int, default=None, metavar="K",
                    help="ticks per run, floor and real alike (default: max(300, 10000 // N))")
     p.add_argument("--repeat", type=int, default=1, metavar="R",
@@ -66,6 +66,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--zenoh-set", action="append", default=[], metavar="KEY=JSON5",
                    help="set a Zenoh config key in every session, floor and run alike (experiments), "
                         "e.g. transport/shared_memory/enabled=false")
+    p.add_argument("--scale", action="store_true",
+                   help="the scaling bench: N = 5,10,20,50,100 (1,000 ticks at N >= 100), total RSS and "
+                        "CPU per follower-tick of every run, the scale targets, and a PNG of ticks/s "
+                        "against N beside the floor (needs matplotlib)")
+    p.add_argument("--png", default=None, metavar="PATH",
+                   help="with --scale: where to write the plot (default bench-scale.png)")
     p.add_argument("--json", action="store_true", help="print one JSON line last")
     p.set_defaults(func=cmd_bench)
 
@@ -203,8 +209,35 @@ class CpuWindow:
         return {k: round(v, 3) for k, v in out.items()}
 
 
-def measure_run(n: int, ticks: int, extra: tuple[tuple[str, str], ...] = ()) -> dict[str, Any]:
-    """One distributed run of the grid formation: ticks/s, start-up, agent peak RSS (MiB)."""
+class TotalSampler(RssSampler):
+    """Samples VmHWM and utime + stime of every process of a run until stopped: keeps each
+    one's peak RSS and its last CPU reading (the last before it exits)."""
+
+    def __init__(self, pids: list[int], period_s: float = 0.5) -> None:
+        super().__init__(pids, period_s)
+        self.cpu_s: dict[int, float] = {}
+
+    def sample(self) -> None:
+        super().sample()
+        for pid in self.pids:
+            c = cpu_seconds(pid)
+            if c is not None:
+                self.cpu_s[pid] = max(self.cpu_s.get(pid, 0.0), c)
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` still exists and is not a zombie."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_bytes()
+    except OSError:
+        return False
+    return stat[stat.rfind(b")") + 2 :].split()[0] != b"Z"
+
+
+def measure_run(n: int, ticks: int, extra: tuple[tuple[str, str], ...] = (), totals: bool = False) -> dict[str, Any]:
+    """One distributed run of the grid formation: ticks/s, start-up, agent peak RSS (MiB).
+    With ``totals``, also the sum of every process's peak RSS, the followers' CPU time over the
+    whole run per follower-tick, and whether every process had exited once the run returned."""
     from contract.net import ZenohOptions
     from contract.scenario import scenario_from_dict
     from orchestrator.api import run
@@ -212,27 +245,53 @@ def measure_run(n: int, ticks: int, extra: tuple[tuple[str, str], ...] = ()) -> 
     scenario = scenario_from_dict(grid_scenario_dict(n, ticks), source="<formation bench>")
     samplers: list[RssSampler] = []
     windows: list[CpuWindow] = []
+    total: list[TotalSampler] = []
+    started: list[list[int]] = []
 
     def on_started(pids: list[int], keys: Any) -> None:
         agents = pids[2:]  # the launcher starts the world, the leader, then agents 1..N
+        started.append(list(pids))
         s = RssSampler(sorted({agents[0], agents[len(agents) // 2], agents[-1]}))
         s.start()
         samplers.append(s)
+        if totals:
+            t = TotalSampler(list(pids))
+            t.start()
+            total.append(t)
         roles = {pids[0]: "world", pids[1]: "leader", os.getpid(): "orchestrator"}
         roles.update({pid: "agents" for pid in agents})
         windows.append(CpuWindow(roles, scenario.run.ticks))
 
-    def progress(k: int, total: int) -> None:
+    def progress(k: int, of: int) -> None:
         if windows:
             windows[0].mark(k)
+        if total and k >= of:  # the last tick: the CPU times just before the processes exit
+            total[0].sample()
 
     try:
         result = run(scenario, on_started=on_started, progress=progress, zenoh=ZenohOptions(extra=extra))
     finally:
         rss = samplers[0].stop() if samplers else None
+        if total:
+            total[0].stop()
     if result.info["messages_dropped"]:
         raise RuntimeError(f"the bench run at N = {n} dropped messages: {result.info['messages_dropped_by_cause']}")
-    return {
+    more: dict[str, Any] = {}
+    if totals and total and started:
+        t, pids = total[0], started[0]
+        agents = pids[2:]
+        cpu = sum(t.cpu_s.get(pid, 0.0) for pid in agents)
+        deadline = time.monotonic() + 5.0
+        while (left := [pid for pid in pids if _alive(pid)]) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        more = {
+            "total_rss_mb": round(sum(t.peak_kb.values()) / 1024.0, 1) if t.peak_kb else None,
+            "total_rss_processes": len(t.peak_kb),
+            "cpu_per_follower_tick_us": round(cpu / n / scenario.run.ticks * 1e6, 1) if cpu else None,
+            "left_alive": left,
+            "clean": not left,
+        }
+    return {**more,
         "ticks": scenario.run.ticks,
         "ticks_per_s": result.info["ticks_per_s"],
         "startup_s": result.info["startup_s"],
@@ -302,6 +361,183 @@ def measure_floor(n: int, ticks: int, fanout: str = "one", work: str = "none",
 
 
 LADDER = (("fanout_each", "each", "none"), ("fanout_each_law", "each", "law"))
+
+
+def scale_ticks(n: int) -> int:
+    """Ticks per run of ``--scale``: 1,000 from N = 100 on, else ``default_ticks`` (2000 at 5,
+    1000 at 10, 500 at 20, 300 at 50)."""
+    return 1000 if n >= 100 else default_ticks(n)
+
+
+SCALE_NS = "5,10,20,50,100"
+SCALE_TARGET_N = 100
+SCALE_TARGET_TICKS = 1000
+SCALE_TARGET_STARTUP_S = 10.0
+
+
+def bench_scale(ns: list[int], ticks: int | None, log: Any, extra: tuple[tuple[str, str], ...] = ()) -> dict[str, Any]:
+    """For every N: the floor, then the real run with totals. A failure at one N is recorded
+    (its error line) and the bench goes on with the next."""
+    load_before = os.getloadavg()
+    rows: dict[int, dict[str, Any]] = {}
+    for n in ns:
+        k = ticks or scale_ticks(n)
+        row: dict[str, Any] = {"ticks": k}
+        errors = []
+        for part in ("floor", "run"):
+            print(f"  N = {n}: {part} ({k} ticks) ...", file=log, flush=True)
+            try:  # a failed floor does not stop the run from being measured, nor the reverse
+                row.update(measure_floor(n, k, extra=extra) if part == "floor"
+                           else measure_run(n, k, extra, totals=True))
+            except Exception as exc:  # noqa: BLE001 - a benchmark reports a failure and goes on
+                code = getattr(exc, "exit_code", None)
+                errors.append(f"{part}: {type(exc).__name__}{'' if code is None else f' (exit {code})'}: {exc}")
+                row[f"{part}_error"] = errors[-1]
+                print(f"  N = {n}: {part} FAILED: {errors[-1]}", file=log, flush=True)
+        if errors:
+            row["error"] = "; ".join(errors)
+        if row.get("ticks_per_s") and row.get("floor_ticks_per_s"):
+            row["ratio"] = round(row["ticks_per_s"] / row["floor_ticks_per_s"], 3)
+        print(f"         floor {row.get('floor_ticks_per_s')} ticks/s, run {row.get('ticks_per_s')} ticks/s, "
+              f"start-up {row.get('startup_s')} s, total RSS {row.get('total_rss_mb')} MB, "
+              f"load {os.getloadavg()[0]:.2f}", file=log, flush=True)
+        rows[n] = row
+    return {
+        "rows": rows,
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "load_before": [round(x, 2) for x in load_before],
+        "load_after": [round(x, 2) for x in os.getloadavg()],
+        "cpus": os.cpu_count(),
+    }
+
+
+def scale_targets(rows: dict[int, dict[str, Any]]) -> list[tuple[str, bool | None, str]]:
+    """(target, met / missed / None if not measured, the figure) for ``--scale``."""
+    out: list[tuple[str, bool | None, str]] = []
+    big = rows.get(SCALE_TARGET_N)
+    name = f"N = {SCALE_TARGET_N} starts, runs {SCALE_TARGET_TICKS:,} ticks and shuts down cleanly"
+    if big is None or (big["ticks"] < SCALE_TARGET_TICKS and "run_error" not in big):
+        out.append((name, None, "-" if big is None else f"only {big['ticks']} ticks asked"))
+    elif "run_error" in big:
+        out.append((name, False, big["run_error"]))
+    else:
+        out.append((name, bool(big.get("clean")),
+                    "clean" if big.get("clean") else f"left alive: {big.get('left_alive')}"))
+    done = {n: r for n, r in rows.items() if "ratio" in r}
+    failed = [n for n, r in rows.items() if "error" in r]
+    out.append((f"ticks/s >= {TARGET_RATIO} x floor at every N",
+                None if not done and not failed else (not failed and all(r["ratio"] >= TARGET_RATIO for r in done.values())),
+                ", ".join([f"{n}: {r['ratio']:.2f}" for n, r in done.items()] + [f"{n}: failed" for n in failed])))
+    name = f"startup < {SCALE_TARGET_STARTUP_S:g} s at N = {SCALE_TARGET_N}"
+    if big is None:
+        out.append((name, None, "-"))
+    elif big.get("startup_s") is None:
+        out.append((name, False, "did not reach tick 0" if "run_error" in big else "-"))
+    else:
+        out.append((name, big["startup_s"] < SCALE_TARGET_STARTUP_S, f"{big['startup_s']:.2f} s"))
+    return out
+
+
+def print_scale_table(report: dict[str, Any]) -> None:
+    rows = report["rows"]
+    print(f"formation bench --scale, {report['date']}: {report['cpus']} CPUs, load average "
+          f"{' '.join(map(str, report['load_before']))} before, {' '.join(map(str, report['load_after']))} after")
+    print(f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'run ticks/s':>12} {'ratio':>6} {'startup s':>10} "
+          f"{'total RSS MB':>13} {'CPU us/fol.-tick':>17} {'clean':>6}")
+    for n, r in rows.items():
+        def cell(key: str, width: int, fmt: str, r: dict[str, Any] = r) -> str:
+            v = r.get(key)
+            return f"{'-' if v is None else format(v, fmt):>{width}}"
+
+        clean = "-" if "clean" not in r else ("yes" if r["clean"] else "NO")
+        print(f"{n:>4} {r['ticks']:>6} {cell('floor_ticks_per_s', 14, '.1f')} {cell('ticks_per_s', 12, '.1f')} "
+              f"{cell('ratio', 6, '.2f')} {cell('startup_s', 10, '.2f')} {cell('total_rss_mb', 13, '.1f')} "
+              f"{cell('cpu_per_follower_tick_us', 17, '.0f')} {clean:>6}")
+        if "error" in r:
+            print(f"      N = {n} FAILED: {r['error']}")
+    for name, met, figure in scale_targets(rows):
+        status = "not measured" if met is None else ("met" if met else "MISSED")
+        print(f"  target {name}: {figure} ({status})")
+
+
+def plot_scale(report: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = report["rows"]
+    fl = [(n, r["floor_ticks_per_s"]) for n, r in rows.items() if r.get("floor_ticks_per_s")]
+    rn = [(n, r["ticks_per_s"]) for n, r in rows.items() if r.get("ticks_per_s")]
+    fig, ax = plt.subplots(figsize=(7, 5))
+    if fl:
+        ax.plot(*zip(*fl), "o-", label="floor (bare two-hop lockstep)")
+        ax.plot([n for n, _ in fl], [TARGET_RATIO * v for _, v in fl], ":", color="grey",
+                label=f"{TARGET_RATIO} x floor (target)")
+    if rn:
+        ax.plot(*zip(*rn), "s-", label="distributed run (grid formation)")
+    for n, r in rows.items():
+        if "error" in r:
+            what = " and ".join(p for p in ("floor", "run") if f"{p}_error" in r)
+            ax.axvline(n, color="red", alpha=0.4, label=f"N = {n}: {what} failed")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("followers N (one process each)")
+    ax.set_ylabel("ticks/s")
+    ax.set_title(f"formation bench --scale, {report['date']}, {report['cpus']} CPUs, "
+                 f"load {report['load_before'][0]:g}")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def cmd_scale(args: argparse.Namespace, extra: tuple[tuple[str, str], ...]) -> int:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        print("formation bench --scale: matplotlib is needed for the plot: pip install 'formation[report]' "
+              "(or matplotlib)", file=sys.stderr)
+        return 2
+    ns = parse_ns(args.n or SCALE_NS)
+    png = Path(args.png or "bench-scale.png")
+    report = bench_scale(ns, args.ticks, sys.stderr, extra)
+    plot_scale(report, png)
+    print_scale_table(report)
+    print(f"plot: {png}")
+    if args.json:
+        rows = report["rows"]
+
+        def per_n(key: str) -> dict[str, Any]:
+            return {str(n): r.get(key) for n, r in rows.items()}
+
+        line = {
+            "scale": True,
+            "n": ns,
+            "date": report["date"],
+            "ticks": per_n("ticks"),
+            "ticks_per_s": per_n("ticks_per_s"),
+            "floor_ticks_per_s": per_n("floor_ticks_per_s"),
+            "ratio": per_n("ratio"),
+            "startup_s": per_n("startup_s"),
+            "total_rss_mb": per_n("total_rss_mb"),
+            "cpu_per_follower_tick_us": per_n("cpu_per_follower_tick_us"),
+            "clean": per_n("clean"),
+            "errors": {str(n): r["error"] for n, r in rows.items() if "error" in r},
+            "total_rss_source": "sum of VmHWM (/proc/<pid>/status) of the world, leader and every follower, "
+                                "sampled every 0.5 s and at the last tick",
+            "cpu_source": "utime+stime (/proc/<pid>/stat) of every follower at its last reading (the last tick), "
+                          "over its whole life (start-up included), / N / ticks",
+            "load_avg_before": report["load_before"],
+            "load_avg_after": report["load_after"],
+            "cpus": report["cpus"],
+            "png": str(png),
+            "targets": {name: {"met": met, "figure": figure} for name, met, figure in scale_targets(rows)},
+        }
+        print(json.dumps(line, sort_keys=True))
+    return 0
 
 
 def bench(ns: list[int], ticks: int | None, repeat: int, log: Any, ladder: bool = False,
@@ -409,7 +645,7 @@ def print_table(report: dict[str, Any]) -> None:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    ns = parse_ns(args.n)
+    ns = parse_ns(args.n or "5,20,50")
     if args.ticks is not None and args.ticks < 1:
         raise UserError(f"--ticks {args.ticks}: must be >= 1")
     if args.repeat < 1:
@@ -420,6 +656,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if not sep or not key:
             raise UserError(f"--zenoh-set {item!r}: expected KEY=JSON5VALUE")
         extra.append((key, value))
+    if args.scale:
+        return cmd_scale(args, tuple(extra))
+    if args.png is not None:
+        raise UserError("--png goes with --scale")
     report = bench(ns, args.ticks, args.repeat, sys.stderr, ladder=args.ladder, extra=tuple(extra))
     report["zenoh_set"] = args.zenoh_set
     print_table(report)
