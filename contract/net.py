@@ -216,11 +216,31 @@ def open_session(opts: ZenohOptions) -> Any:
     import zenoh
 
     try:
-        return zenoh.open(build_config(opts))
+        return SessionScope(zenoh.open(build_config(opts)))
     except UserError:
         raise
     except Exception as exc:
         raise ConnectFailed(diagnose(opts, str(exc))) from None
+
+
+class SessionScope:
+    """``with open_session(opts) as session``: closes the session at the end, and a close that
+    times out (Zenoh gives up after a while with many peers leaving at once) is said in one
+    line instead of replacing whatever ended the block."""
+
+    def __init__(self, session: Any) -> None:
+        self.session = session
+
+    def __enter__(self) -> Any:
+        return self.session
+
+    def __exit__(self, *exc_info: Any) -> None:
+        try:
+            self.session.close()
+        except Exception as exc:  # zenoh.ZError: "close operation timed out!"
+            import sys
+
+            print(f"formation: closing the Zenoh session: {str(exc).split(' at /')[0]}", file=sys.stderr)
 
 
 class ConnectFailed(Exception):

@@ -10,6 +10,7 @@ Follower ids are 1-based, in the order of the ``[[followers]]`` tables.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import difflib
 import math
 import tomllib
@@ -399,6 +400,7 @@ def _list_item(node: list[Any], part: str, source: str, where: str) -> Any:
 # --------------------------------------------------------------------------------------------
 
 _INTEGRATORS = ("euler", "exact")
+DEFAULT_JOIN_TIMEOUT_S = 10.0
 _LOSS_POLICIES = ("abort", "continue")
 
 
@@ -524,6 +526,10 @@ class _Validator:
         run = self.run(top.table("run", required=False))
         law = self.law(top.table("control"), top.table("field"), dim, run.dt)
         followers = self.followers(top, dim)
+        run_table = data.get("run", {})
+        if isinstance(run_table, dict) and "join_timeout_s" not in run_table:
+            # Start-up grows with the number of processes: 10 s, or 0.3 s a follower above that.
+            run = dataclasses.replace(run, join_timeout_s=max(DEFAULT_JOIN_TIMEOUT_S, 0.3 * len(followers)))
         topology = self.topology(top.table("topology"), len(followers))
         leader = self.leader(top.table("leader"), dim)
         faults = validate_faults(top.raw("faults", []), len(followers), topology.edges, self.source)
@@ -563,7 +569,7 @@ class _Validator:
         deadline = t.number("loss_deadline_s", 2.0)
         if deadline <= 0:
             raise t.error("loss_deadline_s", f"must be > 0, got {deadline!r}")
-        join = t.number("join_timeout_s", 10.0)
+        join = t.number("join_timeout_s", DEFAULT_JOIN_TIMEOUT_S)
         if join <= 0:
             raise t.error("join_timeout_s", f"must be > 0, got {join!r}")
         t.finish()

@@ -466,7 +466,16 @@ def run_lockstep(node: WorldNode, inbox: Inbox, dispatch: Dispatcher, args: argp
                           f"(endpoints tried: {endpoints})")
 
     dispatch.running = True  # from here on a vanished token is a lost process
-    wait_until(inbox, dispatch, lambda: node.joined, args.join_timeout, join_timeout)
+    try:
+        wait_until(inbox, dispatch, lambda: node.joined, args.join_timeout, join_timeout)
+    except AgentLost as exc:  # a follower died while the others were still joining
+        node.aborted = str(exc)
+        print(f"{PROG}: {exc} (before tick 0); stopping the run", file=sys.stderr, flush=True)
+        return EXIT_AGENT_LOST
+    except RoleLost as exc:
+        node.aborted = str(exc)
+        print(f"{PROG}: {exc} (before tick 0); stopping", file=sys.stderr, flush=True)
+        return 1
     start = time.monotonic()
     last_progress = 0.0
     ticks = node.ticks
