@@ -234,6 +234,9 @@ class SessionScope:
     def __enter__(self) -> Any:
         return self.session
 
+    def __getattr__(self, name: str) -> Any:  # usable as the session itself, too
+        return getattr(self.session, name)
+
     def __exit__(self, *exc_info: Any) -> None:
         try:
             self.session.close()

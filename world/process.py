@@ -465,7 +465,9 @@ def run_lockstep(node: WorldNode, inbox: Inbox, dispatch: Dispatcher, args: argp
         raise JoinTimeout(f"{PROG}: not joined after {args.join_timeout:g} s: {', '.join(missing)} "
                           f"(endpoints tried: {endpoints})")
 
-    dispatch.running = True  # from here on a vanished token is a lost process
+    # While the peers are still meshing, Zenoh may report a token gone and back (seen with
+    # --auth): only from tick 0 on is a vanished token a lost process; a process that really
+    # dies while joining never says hello, and the join deadline names it.
     try:
         wait_until(inbox, dispatch, lambda: node.joined, args.join_timeout, join_timeout)
     except AgentLost as exc:  # a follower died while the others were still joining
@@ -476,6 +478,7 @@ def run_lockstep(node: WorldNode, inbox: Inbox, dispatch: Dispatcher, args: argp
         node.aborted = str(exc)
         print(f"{PROG}: {exc} (before tick 0); stopping", file=sys.stderr, flush=True)
         return 1
+    dispatch.running = True  # from here on a vanished token is a lost process
     start = time.monotonic()
     last_progress = 0.0
     ticks = node.ticks
