@@ -96,15 +96,21 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
                         "(the first line is this process's own credentials)")
 
 
-def options_from_args(args: argparse.Namespace, check_tls: bool = True) -> ZenohOptions:
-    """The Zenoh options of the flags. ``check_tls``: check now that this process's certificate
-    files exist (the orchestrator checks per host instead, once it knows its host's name)."""
+def parse_zenoh_sets(items: list[str]) -> list[tuple[str, str]]:
+    """``--zenoh-set KEY=JSON5`` flags as (key, value) pairs, or one clear error."""
     extra = []
-    for item in args.zenoh_set:
+    for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise UserError(f"--zenoh-set {item!r}: expected KEY=JSON5VALUE")
         extra.append((key, value))
+    return extra
+
+
+def options_from_args(args: argparse.Namespace, check_tls: bool = True) -> ZenohOptions:
+    """The Zenoh options of the flags. ``check_tls``: check now that this process's certificate
+    files exist (the orchestrator checks per host instead, once it knows its host's name)."""
+    extra = parse_zenoh_sets(args.zenoh_set)
     if args.zenoh_config and not Path(args.zenoh_config).is_file():
         raise UserError(f"--zenoh-config {args.zenoh_config}: no such file")
     if args.tls and check_tls:

@@ -650,12 +650,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise UserError(f"--ticks {args.ticks}: must be >= 1")
     if args.repeat < 1:
         raise UserError(f"--repeat {args.repeat}: must be >= 1")
-    extra = []
-    for item in args.zenoh_set:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise UserError(f"--zenoh-set {item!r}: expected KEY=JSON5VALUE")
-        extra.append((key, value))
+    from contract.net import parse_zenoh_sets
+
+    extra = parse_zenoh_sets(args.zenoh_set)
     if args.scale:
         return cmd_scale(args, tuple(extra))
     if args.png is not None:

@@ -58,7 +58,8 @@ from orchestrator.results import (
     Metrics,
     Trajectory,
     extra_metrics,
-    offsets_at,
+    final_errors,
+    max_control_jump,
 )
 from world.faults import FaultModel
 from world.integrator import integrator
@@ -635,15 +636,8 @@ def fast_metrics(traj: Trajectory, scenario: Scenario, events: Sequence[Mapping[
             links = np.sqrt(np.sum(rel * rel, axis=-1))
             max_link = max(max_link, float(links.max()))
             cut += int(np.count_nonzero(links >= law.R_out))
-    t_end = float(traj.t[-1])
-    tau_p, tau_v = offsets_at(scenario, t_end)
-    e_p = traj.p[-1] - traj.p0[-1] - tau_p
-    e_v = traj.v[-1] - traj.v0[-1] - tau_v
-    jump = 0.0
-    if traj.u.shape[0] > 1:
-        for start in range(0, traj.u.shape[0] - 1, chunk):
-            block = traj.u[start : start + chunk + 1]
-            jump = max(jump, float(np.max(np.abs(np.diff(block, axis=0)))))
+    final_pos, final_vel = final_errors(traj, scenario)
+    jump = max_control_jump(traj, chunk)
     extra = extra_metrics(traj, scenario, events)
     return Metrics(
         extra=extra,
@@ -654,8 +648,8 @@ def fast_metrics(traj: Trajectory, scenario: Scenario, events: Sequence[Mapping[
         collision_ticks=collision_ticks,
         max_link_length=max_link,
         link_cut_ticks=cut,
-        final_pos_error=float(np.sum(np.sqrt(np.sum(e_p * e_p, axis=-1)))),
-        final_vel_error=float(np.sum(np.sqrt(np.sum(e_v * e_v, axis=-1)))),
+        final_pos_error=final_pos,
+        final_vel_error=final_vel,
         max_control_jump=jump,
     )
 

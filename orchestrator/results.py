@@ -198,13 +198,8 @@ def compute_metrics(
             links = dist[:, edges[:, 0], edges[:, 1]]
             max_link = max(max_link, float(links.max()))
             cut += int(np.count_nonzero(links >= law.R_out))
-    t_end = float(traj.t[-1])
-    tau_p, tau_v = offsets_at(scenario, t_end)
-    e_p = traj.p[-1] - traj.p0[-1] - tau_p
-    e_v = traj.v[-1] - traj.v0[-1] - tau_v
-    jump = 0.0
-    if traj.u.shape[0] > 1:
-        jump = float(np.max(np.abs(np.diff(traj.u, axis=0))))
+    final_pos, final_vel = final_errors(traj, scenario)
+    jump = max_control_jump(traj)
     extra = extra_metrics(traj, scenario, events)
     return Metrics(
         extra=extra,
@@ -215,10 +210,28 @@ def compute_metrics(
         collision_ticks=collision_ticks,
         max_link_length=max_link,
         link_cut_ticks=cut,
-        final_pos_error=float(np.sum(np.sqrt(np.sum(e_p * e_p, axis=-1)))),
-        final_vel_error=float(np.sum(np.sqrt(np.sum(e_v * e_v, axis=-1)))),
+        final_pos_error=final_pos,
+        final_vel_error=final_vel,
         max_control_jump=jump,
     )
+
+
+def final_errors(traj: Trajectory, scenario: Scenario) -> tuple[float, float]:
+    """sum_i ||e_pi|| and sum_i ||e_vi|| at the last tick (eq. 3)."""
+    tau_p, tau_v = offsets_at(scenario, float(traj.t[-1]))
+    e_p = traj.p[-1] - traj.p0[-1] - tau_p
+    e_v = traj.v[-1] - traj.v0[-1] - tau_v
+    return (float(np.sum(np.sqrt(np.sum(e_p * e_p, axis=-1)))),
+            float(np.sum(np.sqrt(np.sum(e_v * e_v, axis=-1)))))
+
+
+def max_control_jump(traj: Trajectory, chunk: int = 512) -> float:
+    """The largest |u_i[k+1] - u_i[k]| component over all ticks and followers (chunked)."""
+    jump = 0.0
+    for start in range(0, max(traj.u.shape[0] - 1, 0), chunk):
+        block = traj.u[start : start + chunk + 1]
+        jump = max(jump, float(np.max(np.abs(np.diff(block, axis=0)))))
+    return jump
 
 
 def extra_metrics(traj: Trajectory, scenario: Scenario, events: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
