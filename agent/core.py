@@ -6,8 +6,6 @@ reference feeds it the very same Inbox values directly. Both therefore run ident
 
 from __future__ import annotations
 
-import numpy as np
-
 from agent.law import FollowerInputs, FollowerOutput, follower_step
 from contract.messages import Inbox
 from contract.scenario import Scenario
@@ -26,30 +24,32 @@ class AgentCore:
         self.dim = scenario.dim
         self.tick = start_tick
         # A (re)started follower has a fresh estimator: p0hat = v0hat = 0 (PAPER-NOTES).
-        self.p0hat = np.zeros(self.dim)
-        self.v0hat = np.zeros(self.dim)
+        self.p0hat: list[float] = [0.0] * self.dim
+        self.v0hat: list[float] = [0.0] * self.dim
         self._offsets = [f.tau for f in scenario.followers]
         # Only this follower's and its graph neighbours' offsets are ever needed.
         wanted = {fid, *scenario.topology.neighbours(fid)}
         self._constant = all(self._offsets[i - 1].is_constant for i in wanted)
         self._tau_cache = {i: self._offsets[i - 1].at(0.0) for i in wanted}
-        self._empty = np.zeros((0, self.dim))
 
     def _taus(self, t: float) -> _LazyTaus:
         """The offsets at t, by follower id (evaluated on first use, once per tick)."""
-        if self._constant:
-            return _LazyTaus(self._offsets, t, dict(self._tau_cache))
+        if self._constant:  # the same at every t: the cache grows, never changes
+            return _LazyTaus(self._offsets, t, self._tau_cache)
         return _LazyTaus(self._offsets, t, {})
 
     def inputs(self, inbox: Inbox) -> FollowerInputs:
-        """FollowerInputs for tick ``inbox.k`` from an inbox and this follower's own state."""
+        """FollowerInputs for tick ``inbox.k`` from an inbox and this follower's own state.
+
+        The inbox rows are sequences of floats (lists as decoded from msgpack, or numpy rows):
+        ``[j, p, v, p0hat, v0hat]`` per neighbour, ``[j, p_j - p_i, v_j - v_i]`` per sensed agent."""
         m = self.dim
         t = inbox.k * self.law.dt
         taus = self._taus(t)
         tau_p, tau_v, dtau_v = taus[self.fid]
-        rows = _as_rows(inbox.nbrs, 1 + 4 * m)
-        if rows.shape[0]:
-            ids = tuple(int(j) for j in rows[:, 0])
+        rows = inbox.nbrs
+        if len(rows):
+            ids = tuple(int(row[0]) for row in rows)
             if inbox.delayed:
                 # A delayed row is the sender's tick k-n data: its offsets are those of tick k-n.
                 lag = dict(inbox.delayed)
@@ -57,25 +57,26 @@ class AgentCore:
                 nbr_taus = [old[lag[j]][j] if j in lag else taus[j] for j in ids]
             else:
                 nbr_taus = [taus[j] for j in ids]
-            nbr_tau_p = np.array([x[0] for x in nbr_taus])
-            nbr_tau_v = np.array([x[1] for x in nbr_taus])
-            nbr_p = rows[:, 1 : 1 + m]
-            nbr_v = rows[:, 1 + m : 1 + 2 * m]
-            nbr_p0hat = rows[:, 1 + 2 * m : 1 + 3 * m]
-            nbr_v0hat = rows[:, 1 + 3 * m : 1 + 4 * m]
+            m2, m3 = 1 + 2 * m, 1 + 3 * m
+            nbr_p = [row[1 : 1 + m] for row in rows]
+            nbr_v = [row[1 + m : m2] for row in rows]
+            nbr_p0hat = [row[m2:m3] for row in rows]
+            nbr_v0hat = [row[m3 : m3 + m] for row in rows]
+            nbr_tau_p = [x[0] for x in nbr_taus]
+            nbr_tau_v = [x[1] for x in nbr_taus]
         else:
             ids = ()
-            nbr_p = nbr_v = nbr_p0hat = nbr_v0hat = nbr_tau_p = nbr_tau_v = self._empty
-        sensed = _as_rows(inbox.sensed, 1 + 2 * m)
-        if sensed.shape[0]:
-            rel_p = sensed[:, 1 : 1 + m]
-            rel_v = sensed[:, 1 + m : 1 + 2 * m]
+            nbr_p = nbr_v = nbr_p0hat = nbr_v0hat = nbr_tau_p = nbr_tau_v = ()
+        sensed = inbox.sensed
+        if len(sensed):
+            rel_p = [row[1 : 1 + m] for row in sensed]
+            rel_v = [row[1 + m : 1 + 2 * m] for row in sensed]
         else:
-            rel_p = rel_v = self._empty
-        leader = None if inbox.leader is None else np.asarray(inbox.leader, dtype=np.float64)
+            rel_p = rel_v = ()
+        leader = inbox.leader
         return FollowerInputs(
-            p=np.asarray(inbox.p, dtype=np.float64),
-            v=np.asarray(inbox.v, dtype=np.float64),
+            p=inbox.p,
+            v=inbox.v,
             p0hat=self.p0hat,
             v0hat=self.v0hat,
             tau_p=tau_p,
@@ -89,7 +90,7 @@ class AgentCore:
             nbr_tau_p=nbr_tau_p,
             nbr_tau_v=nbr_tau_v,
             leader_p0=None if leader is None else leader[:m],
-            leader_v0=None if leader is None else leader[m:],
+            leader_v0=None if leader is None else leader[m : 2 * m],
             sensed_rel_p=rel_p,
             sensed_rel_v=rel_v,
         )
@@ -107,13 +108,6 @@ class AgentCore:
         return out
 
 
-def _as_rows(rows: np.ndarray | list[list[float]], width: int) -> np.ndarray:
-    """Rows as a (n, width) float64 array, whether they came decoded or as lists."""
-    if isinstance(rows, np.ndarray):
-        return rows
-    return np.array(rows, dtype=np.float64).reshape(-1, width)
-
-
 class _LazyTaus:
     """tau(t) by follower id, computed on first use (Offset.at is the only formula)."""
 
@@ -122,7 +116,7 @@ class _LazyTaus:
         self._t = t
         self._known = known
 
-    def __getitem__(self, fid: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def __getitem__(self, fid: int) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
         got = self._known.get(fid)
         if got is None:
             got = self._known[fid] = self._offsets[fid - 1].at(self._t)

@@ -14,29 +14,40 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import msgpack
-import numpy as np
-from numpy.typing import NDArray
 
-Array = NDArray[np.float64]
+if TYPE_CHECKING:  # numpy is imported where it is used (world state), not by a follower
+    import numpy as np
+    from numpy.typing import NDArray
+
+    Array = NDArray[np.float64]
+
+Vector = Sequence[float]
 
 SCHEMA_VERSION = 1
+
+# The leader runs ahead of the world: it holds the world up to LEADER_AHEAD ticks of its states,
+# and the world's clock (every CLOCK_EVERY ticks, and at the end) says when to send more. One
+# leader message and one clock per CLOCK_EVERY ticks instead of one each per tick, and the world
+# still never waits for the leader (docs/architecture.md).
+LEADER_AHEAD = 32
+CLOCK_EVERY = 16
 
 # Message types.
 INBOX = "inbox"  # world -> follower i: everything follower i receives for tick k
 OUT = "out"  # follower i -> world: u_i(k) and the estimates for tick k+1
 HELLO = "hello"  # follower i -> world: its estimates at the tick it (re)joins
-LEADER = "leader"  # leader -> world: p0, v0 at tick k and u0(k-1)
-CLOCK = "clock"  # world -> leader: tick k has started (the leader then sends tick k+1)
+LEADER = "leader"  # leader -> world: p0, v0 of ticks k, k+1, ... and the u0 applied before each
+CLOCK = "clock"  # world -> leader: tick k has started (every LEADER_EVERY ticks: send what is due)
 PROGRESS = "progress"  # world -> orchestrator: a few times a second
 EVENT = "event"  # world / orchestrator -> all: join, loss, rejoin, end, fault
 BYE = "bye"  # any process -> world at the end: its counters
 FAULT = "fault"  # world -> orchestrator: execute a process fault (kill, freeze, restart) now
 FAULT_DONE = "fault_done"  # orchestrator -> world: done (or not, with why)
 
-_EMPTY = np.zeros((0, 0))
 
 
 class MessageError(Exception):
@@ -45,6 +56,14 @@ class MessageError(Exception):
     def __init__(self, cause: str, detail: str) -> None:
         self.cause = cause
         super().__init__(f"{cause}: {detail}")
+
+
+def _list(x: Any) -> list[float]:
+    """A vector as the list msgpack packs (lists pass as they are; numpy arrays, tuples convert)."""
+    if type(x) is list:
+        return x
+    tolist = getattr(x, "tolist", None)
+    return tolist() if tolist is not None else [float(c) for c in x]
 
 
 def pack(obj: dict[str, Any]) -> bytes:
@@ -61,55 +80,61 @@ def unpack(payload: bytes, expected_type: str | tuple[str, ...]) -> dict[str, An
         raise MessageError("malformed", f"expected a map, got {type(obj).__name__}")
     if obj.get("ver") != SCHEMA_VERSION:
         raise MessageError("version", f"schema version {obj.get('ver')!r}, expected {SCHEMA_VERSION}")
-    kinds = (expected_type,) if isinstance(expected_type, str) else expected_type
-    if obj.get("type") not in kinds:
-        raise MessageError("malformed", f"type {obj.get('type')!r}, expected {'/'.join(kinds)}")
-    for name in ("k", "seq"):
-        value = obj.get(name)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise MessageError("malformed", f"field {name!r} is not an integer")
+    kind = obj.get("type")
+    if kind != expected_type and (type(expected_type) is str or kind not in expected_type):
+        kinds = (expected_type,) if isinstance(expected_type, str) else expected_type
+        raise MessageError("malformed", f"type {kind!r}, expected {'/'.join(kinds)}")
+    if type(obj.get("k")) is not int:  # (bool is not int here: type(True) is bool)
+        raise MessageError("malformed", "field 'k' is not an integer")
+    if type(obj.get("seq")) is not int:
+        raise MessageError("malformed", "field 'seq' is not an integer")
     return obj
 
 
-def vec(obj: dict[str, Any], name: str, dim: int) -> Array:
-    """A finite float64 vector of length dim from field ``name``."""
-    value = obj.get(name)
-    if not isinstance(value, list) or len(value) != dim:
-        raise MessageError("malformed", f"field {name!r} is not a vector of {dim} numbers")
-    if dim <= 4:
-        # Fast path for the per-tick vectors (u, p, v, estimates): msgpack float64s, all finite
-        # (x - x is 0.0 only for a finite x). Same float64 values as below, a third of the time.
-        for x in value:
-            if type(x) is not float or x - x != 0.0:
-                break
-        else:
-            return np.array(value)
-    if any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in value):
-        raise MessageError("malformed", f"field {name!r} holds non-numbers")
-    out = np.array(value, dtype=np.float64)
-    if not np.isfinite(out).all():
-        raise MessageError("malformed", f"field {name!r} is not finite")
+def _finite_floats(value: list[Any], name: str) -> list[float]:
+    """The items of a decoded list as floats, or MessageError (booleans, strings, NaN, inf)."""
+    for x in value:
+        # Fast path: msgpack float64s, all finite (x - x is 0.0 only for a finite x).
+        if type(x) is not float or x - x != 0.0:
+            break
+    else:
+        return value
+    out = []
+    for x in value:
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise MessageError("malformed", f"field {name!r} holds non-numbers")
+        try:
+            f = float(x)
+        except OverflowError:
+            raise MessageError("malformed", f"field {name!r} is not finite") from None
+        if not math.isfinite(f):
+            raise MessageError("malformed", f"field {name!r} is not finite")
+        out.append(f)
     return out
 
 
-def rows(obj: dict[str, Any], name: str, width: int) -> Array:
-    """A (n, width) float64 array from a list of equal-length numeric rows."""
+def vec(obj: dict[str, Any], name: str, dim: int) -> list[float]:
+    """A vector of dim finite floats from field ``name`` (a list: no numpy on the hot path)."""
     value = obj.get(name)
-    if not isinstance(value, list):
+    if type(value) is not list or len(value) != dim:
+        raise MessageError("malformed", f"field {name!r} is not a vector of {dim} numbers")
+    return _finite_floats(value, name)
+
+
+def rows(obj: dict[str, Any], name: str, width: int) -> list[list[float]]:
+    """A list of rows of ``width`` finite floats each from field ``name``."""
+    value = obj.get(name)
+    if type(value) is not list:
         raise MessageError("malformed", f"field {name!r} is not a list of rows")
-    if not value:
-        return np.zeros((0, width))
-    try:
-        raw = np.array(value)
-    except (TypeError, ValueError):
-        raise MessageError("malformed", f"field {name!r} has ragged or non-numeric rows") from None
-    if raw.dtype.kind not in "fiu":  # strings, booleans, mixed objects: not numbers
-        raise MessageError("malformed", f"field {name!r} has ragged or non-numeric rows")
-    out = raw.astype(np.float64)
-    if out.ndim != 2 or out.shape[1] != width:
-        raise MessageError("malformed", f"field {name!r} rows are not of width {width}")
-    if not np.isfinite(out).all():
-        raise MessageError("malformed", f"field {name!r} is not finite")
+    out = value
+    for r, row in enumerate(value):
+        if type(row) is not list or len(row) != width:
+            raise MessageError("malformed", f"field {name!r} rows are not lists of width {width}")
+        checked = _finite_floats(row, name)
+        if checked is not row:
+            if out is value:
+                out = list(value)
+            out[r] = checked
     return out
 
 
@@ -118,7 +143,7 @@ def rows(obj: dict[str, Any], name: str, width: int) -> Array:
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Inbox:
     """What follower i receives for tick k (see FollowerInputs for the meaning of each part).
 
@@ -130,11 +155,11 @@ class Inbox:
 
     k: int
     seq: int
-    p: Array
-    v: Array
-    nbrs: Array
-    sensed: Array
-    leader: Array | None
+    p: Vector
+    v: Vector
+    nbrs: Sequence[Vector]
+    sensed: Sequence[Vector]
+    leader: Vector | None
     delayed: tuple[tuple[int, int], ...] = ()
 
 
@@ -154,8 +179,8 @@ def encode_inbox(
         "k": k,
         "seq": seq,
         "src": "world",
-        "p": p if isinstance(p, list) else p.tolist(),
-        "v": v if isinstance(v, list) else v.tolist(),
+        "p": _list(p),
+        "v": _list(v),
         "nb": nbr_rows,
         "ca": sensed_rows,
         "ld": leader,
@@ -194,7 +219,7 @@ def decode_inbox(payload: bytes, dim: int) -> Inbox:
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Out:
     """Follower i's answer for tick k: u_i(k) and p0hat_i, v0hat_i for tick k+1.
 
@@ -205,9 +230,9 @@ class Out:
     k: int
     seq: int
     src: int
-    u: Array | None
-    p0hat: Array
-    v0hat: Array
+    u: Vector | None
+    p0hat: Vector
+    v0hat: Vector
 
 
 def encode_out(k: int, seq: int, src: int, u: Array, p0hat: Array, v0hat: Array) -> bytes:
@@ -218,9 +243,9 @@ def encode_out(k: int, seq: int, src: int, u: Array, p0hat: Array, v0hat: Array)
             "k": k,
             "seq": seq,
             "src": src,
-            "u": u.tolist(),
-            "p0hat": p0hat.tolist(),
-            "v0hat": v0hat.tolist(),
+            "u": _list(u),
+            "p0hat": _list(p0hat),
+            "v0hat": _list(v0hat),
         }
     )
 
@@ -233,28 +258,24 @@ def encode_hello(k: int, seq: int, src: int, p0hat: Array, v0hat: Array, pid: in
             "k": k,
             "seq": seq,
             "src": src,
-            "p0hat": p0hat.tolist(),
-            "v0hat": v0hat.tolist(),
+            "p0hat": _list(p0hat),
+            "v0hat": _list(v0hat),
             "pid": pid,
         }
     )
 
 
+_OUT_TYPES = (OUT, HELLO)
+
+
 def decode_out(payload: bytes, dim: int) -> Out:
-    obj = unpack(payload, (OUT, HELLO))
+    obj = unpack(payload, _OUT_TYPES)
     src = obj.get("src")
-    if isinstance(src, bool) or not isinstance(src, int):
+    if type(src) is not int:
         raise MessageError("malformed", "field 'src' is not a follower id")
-    u = vec(obj, "u", dim) if obj["type"] == OUT else None
-    return Out(
-        type=obj["type"],
-        k=obj["k"],
-        seq=obj["seq"],
-        src=src,
-        u=u,
-        p0hat=vec(obj, "p0hat", dim),
-        v0hat=vec(obj, "v0hat", dim),
-    )
+    kind = obj["type"]
+    return Out(kind, obj["k"], obj["seq"], src, vec(obj, "u", dim) if kind == OUT else None,
+               vec(obj, "p0hat", dim), vec(obj, "v0hat", dim))
 
 
 # --------------------------------------------------------------------------------------------
@@ -262,18 +283,19 @@ def decode_out(payload: bytes, dim: int) -> Out:
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class LeaderState:
-    """p0, v0 at tick k, and u0 applied over tick k-1 (None at the first tick sent)."""
+    """p0, v0 at tick k, and u0 applied over tick k-1 (None at tick 0)."""
 
     k: int
     seq: int
-    p0: Array
-    v0: Array
-    u0_prev: Array | None
+    p0: Vector
+    v0: Vector
+    u0_prev: Vector | None
 
 
-def encode_leader(k: int, seq: int, p0: Array, v0: Array, u0_prev: Array | None) -> bytes:
+def encode_leader(k: int, seq: int, states: Sequence[tuple[Vector, Vector, Vector | None]]) -> bytes:
+    """The leader's states of ticks k, k+1, ..., one (p0, v0, u0_prev) per tick, in one message."""
     return pack(
         {
             "ver": SCHEMA_VERSION,
@@ -281,17 +303,27 @@ def encode_leader(k: int, seq: int, p0: Array, v0: Array, u0_prev: Array | None)
             "k": k,
             "seq": seq,
             "src": "leader",
-            "p0": p0.tolist(),
-            "v0": v0.tolist(),
-            "u0": None if u0_prev is None else u0_prev.tolist(),
+            "p0": [_list(p0) for p0, _, _ in states],
+            "v0": [_list(v0) for _, v0, _ in states],
+            "u0": [None if u0 is None else _list(u0) for _, _, u0 in states],
         }
     )
 
 
-def decode_leader(payload: bytes, dim: int) -> LeaderState:
+def decode_leader(payload: bytes, dim: int) -> list[LeaderState]:
+    """The states of ticks k, k+1, ... that one leader message carries (at least one)."""
     obj = unpack(payload, LEADER)
-    u0 = None if obj.get("u0") is None else vec(obj, "u0", dim)
-    return LeaderState(k=obj["k"], seq=obj["seq"], p0=vec(obj, "p0", dim), v0=vec(obj, "v0", dim), u0_prev=u0)
+    p0s, v0s, u0s = obj.get("p0"), obj.get("v0"), obj.get("u0")
+    if not (type(p0s) is list and type(v0s) is list and type(u0s) is list and p0s
+            and len(p0s) == len(v0s) == len(u0s)):
+        raise MessageError("malformed", "fields 'p0', 'v0', 'u0' are not equal, non-empty lists of states")
+    k, seq = obj["k"], obj["seq"]
+    out = []
+    for j in range(len(p0s)):
+        row = {"p0": p0s[j], "v0": v0s[j], "u0": u0s[j]}
+        u0 = None if row["u0"] is None else vec(row, "u0", dim)
+        out.append(LeaderState(k=k + j, seq=seq, p0=vec(row, "p0", dim), v0=vec(row, "v0", dim), u0_prev=u0))
+    return out
 
 
 def encode_clock(k: int, seq: int, t: float, end: bool = False) -> bytes:
@@ -440,10 +472,14 @@ def encode_world_state(
 
 
 def _f8(a: Array) -> bytes:
+    import numpy as np
+
     return np.ascontiguousarray(a, dtype="<f8").tobytes()
 
 
 def decode_world_state(payload: bytes) -> WorldState:
+    import numpy as np
+
     obj = unpack(payload, STATE)
     n, m = obj.get("n"), obj.get("m")
     if isinstance(n, bool) or not isinstance(n, int) or n < 0 or m not in (2, 3):

@@ -19,9 +19,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-from numpy.typing import NDArray
-
 from contract.errors import ScenarioError
 from contract.faults import Fault, parse_fault_flag, restarts_need_kills, validate_faults
 from contract.hosts import Placement, load_placement
@@ -56,20 +53,25 @@ class Offset:
     const: Vector
     terms: tuple[SineTerm, ...] = ()
 
-    def at(self, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """Return (tau_p, tau_v, dtau_v) at time t, each of shape (m,)."""
-        tau_p = np.array(self.const, dtype=np.float64)
-        tau_v = np.zeros_like(tau_p)
-        dtau_v = np.zeros_like(tau_p)
+    def at(self, t: float) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """Return (tau_p, tau_v, dtau_v) at time t, each a tuple of m floats.
+
+        Plain float operations, in the order the fast reference repeats on arrays:
+        tau_p = const + amp s, tau_v = 0 + (amp omega) c, dtau_v = 0 - (amp omega^2) s, term by term.
+        """
+        tau_p = [float(x) for x in self.const]
+        tau_v = [0.0] * len(tau_p)
+        dtau_v = [0.0] * len(tau_p)
         for term in self.terms:
-            amp = np.array(term.amp, dtype=np.float64)
             arg = term.omega * t + term.phase
             s = math.sin(arg)
             c = math.cos(arg)
-            tau_p = tau_p + amp * s
-            tau_v = tau_v + (amp * term.omega) * c
-            dtau_v = dtau_v - (amp * (term.omega * term.omega)) * s
-        return tau_p, tau_v, dtau_v
+            w = term.omega
+            w2 = w * w
+            tau_p = [a + x * s for a, x in zip(tau_p, term.amp)]
+            tau_v = [a + (x * w) * c for a, x in zip(tau_v, term.amp)]
+            dtau_v = [a - (x * w2) * s for a, x in zip(dtau_v, term.amp)]
+        return tuple(tau_p), tuple(tau_v), tuple(dtau_v)
 
     @property
     def is_constant(self) -> bool:

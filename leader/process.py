@@ -1,8 +1,10 @@
 """``formation leader``: the virtual leader as its own OS process.
 
-It sends p0, v0 of tick 0 once the world is there, then, each time the world's clock says tick
-k has started, the state of tick k+1: one tick ahead, so the world never waits for it. A live
-leader (a joystick, another program) would replace ``LeaderCore.advance`` and keep this loop.
+It sends its states of ticks 0 .. LEADER_AHEAD once the world is there, then, each time the
+world's clock says tick k has started (every CLOCK_EVERY ticks), those up to tick k +
+LEADER_AHEAD, in one message: ahead of the world, so the world never waits for it, and one
+message per CLOCK_EVERY ticks (``contract/messages.py``). A live leader (a joystick, another
+program) would replace ``LeaderCore.advance`` and keep this loop, with a smaller lead.
 """
 
 from __future__ import annotations
@@ -41,19 +43,33 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class LeaderNode:
-    """Answers the world's clock with the leader's state one tick ahead; no Zenoh inside."""
+    """Keeps the world supplied with the leader's states ahead of its clock; no Zenoh inside."""
 
-    def __init__(self, core: LeaderCore, ticks: int, publish: Any) -> None:
+    def __init__(self, core: LeaderCore, ticks: int, publish: Any, ahead: int = messages.LEADER_AHEAD) -> None:
         self.core = core
         self.ticks = ticks
         self.publish = publish
+        self.ahead = ahead
         self.drops = DropCounter()
         self.seq = 0
         self.done = False
+        self.clock = 0  # the last tick the world's clock announced
+        self.next = core.tick  # the first tick not sent yet (the core holds its state)
 
     def send_state(self) -> None:
+        """Send the states from ``next`` up to clock + ahead (at most the last tick), in one message."""
         c = self.core
-        self.publish(messages.encode_leader(c.tick, self.seq, c.p0, c.v0, c.u0_prev))
+        last = min(self.clock + self.ahead, self.ticks)
+        if self.next > last:
+            return
+        first = self.next
+        states = []
+        for k in range(first, last + 1):  # the core holds tick k
+            states.append((c.p0, c.v0, c.u0_prev))
+            if k < self.ticks:
+                c.advance()
+        self.next = last + 1
+        self.publish(messages.encode_leader(first, self.seq, states))
         self.seq += 1
 
     def on_clock(self, payload: bytes) -> None:
@@ -65,11 +81,11 @@ class LeaderNode:
         if clock["end"]:
             self.done = True
             return
-        # Tick k started at the world: it next needs tick k+1, which we hold once advanced.
-        if clock["k"] != self.core.tick or self.core.tick >= self.ticks:
+        k = clock["k"]
+        if not self.clock <= k <= self.ticks:  # clocks only move forward, within the run
             self.drops.drop("tick")
             return
-        self.core.advance()
+        self.clock = k
         self.send_state()
 
 
@@ -87,11 +103,11 @@ def body(args: argparse.Namespace) -> int:
         code = 0
         while not node.done:
             # The first clock may take the followers' join on top of the idle deadline.
-            wait = args.idle_timeout + (args.join_timeout if node.core.tick == 0 else 0.0)
+            wait = args.idle_timeout + (args.join_timeout if node.clock == 0 else 0.0)
             item = inbox.get(wait)
             if item is None:
-                print(f"{PROG}: waited {wait:g} s for the world's clock at tick "
-                      f"{node.core.tick}; giving up", file=sys.stderr, flush=True)
+                print(f"{PROG}: waited {wait:g} s for the world's clock after tick "
+                      f"{node.clock}; giving up", file=sys.stderr, flush=True)
                 code = 3
                 break
             tag, _key, payload = item
@@ -101,13 +117,13 @@ def body(args: argparse.Namespace) -> int:
                 track_liveliness(item, present)
                 gone = [k.rsplit("/", 1)[-1] for k in watched if k not in present]
                 if gone:
-                    print(f"{PROG}: the {gone[0]} left at tick {node.core.tick}; exiting",
+                    print(f"{PROG}: the {gone[0]} left at tick {node.clock}; exiting",
                           file=sys.stderr, flush=True)
                     code = 1
                     break
             elif tag == "stop":
                 raise StopRequested(int(payload))
-        bye_pub.put(messages.encode_bye(node.core.tick, node.seq, "leader",
+        bye_pub.put(messages.encode_bye(node.clock, node.seq, "leader",
                                         {"dropped": node.drops.as_dict(), "sent": node.seq + 1,
                                          "sent_by_key": {"leader/state": node.seq}}))  # recording
         del token, sub

@@ -16,10 +16,12 @@ How it keeps the order of every sum (PAPER-NOTES, "Rounding matters"):
   every x (signed zeros included), and an accumulator started at ``-0.0`` takes the first real
   term exactly (``-0.0 + x == x``), as the reduction starting from its first row does;
 * the CA sum runs over the sensed pairs sorted by (i, j), again slot by slot;
-* the magnitudes and the approach speed are the law's own elementwise functions
-  (``agent.law.ca_magnitude``, ``cp_magnitude``, ``approach_speed``), called on all pairs at
-  once; elementwise float64 operations do not depend on the array they are in (checked by the
-  tests, not assumed);
+* the magnitudes and the approach speed (``_ca_magnitudes``, ``_cp_magnitudes``,
+  ``_approach_speeds``) are ``agent.law.ca_magnitude``, ``cp_magnitude``, ``approach_speed``
+  written for arrays, the same float operations in the same order: +, -, *, /, sqrt are IEEE
+  operations whatever array they run in, and ``exp`` / ``cos`` are libm's ``math.exp`` /
+  ``math.cos`` applied element by element to the active pairs, as the law calls them (numpy's
+  own vectorised exp differs from libm's in the last bit for about 5 % of arguments here);
 * the CA sensing set (every body within r_bar) comes from a uniform grid of cells of side r_bar
   and a Verlet list on top (``Sensing``) instead of the reference's N x N distance matrix, with
   the distances computed by the same formula (``sqrt(sum((p_j - p_i)^2))``), so the same pairs
@@ -49,7 +51,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.law import approach_speed, ca_magnitude, cp_magnitude
 from contract.errors import UserError
 from contract.scenario import Scenario, load_scenario
 from leader.core import LeaderCore
@@ -244,6 +245,58 @@ def _slots(scenario: Scenario) -> tuple[Ints, Ints, NDArray[np.bool_]]:
 
 def _norms(x: Array) -> Array:
     return np.sqrt(np.add.reduce(x * x, axis=-1))
+
+
+def _libm(fn: Callable[[float], float], x: Array) -> Array:
+    """fn (math.exp, math.cos) of every element: the law's libm calls, not numpy's SIMD ones."""
+    return np.fromiter(map(fn, x.tolist()), dtype=np.float64, count=x.shape[0])
+
+
+def _approach_speeds(rel_p: Array, rel_v: Array, d: Array) -> Array:
+    """agent.law.approach_speed of every row: sum((-rel_v) * rel_p) / d, summed left to right."""
+    return np.add.reduce((-rel_v) * rel_p, axis=-1) / d
+
+
+def _ca_magnitudes(d: Array, rho: Array, law: Any) -> Array:
+    """agent.law.ca_magnitude of every pair (1-D arrays d, rho)."""
+    out = np.zeros_like(d)
+    active = (rho > 0.0) & (d <= law.r_bar)
+    if not active.any():
+        return out
+    da = d[active]
+    gap = np.maximum(da - 2.0 * law.r, 0.0) + law.mu
+    base = law.delta_ca * (1.0 - _libm(math.exp, -rho[active])) / (gap * gap)
+    band = da > law.r_out
+    weight = np.ones_like(da)
+    if law.chattering_free:
+        if band.any():  # agent.law.w_ca
+            arg = math.pi * (da[band] - 2.0 * law.r_out + law.r_bar) / (2.0 * (law.r_bar - law.r_out))
+            weight[band] = 1.0 + _libm(math.cos, arg)
+    else:
+        weight[band] = 0.0
+    out[active] = weight * base
+    return out
+
+
+def _cp_magnitudes(d: Array, rho: Array, law: Any) -> Array:
+    """agent.law.cp_magnitude of every pair (1-D arrays d, rho)."""
+    out = np.zeros_like(d)
+    active = (rho < 0.0) & (d >= law.R_t) & (d < law.R_out)
+    if not active.any():
+        return out
+    da = d[active]
+    gap = law.R_out - da + law.mu
+    base = law.delta_conn * (1.0 - _libm(math.exp, rho[active])) / (gap * gap)
+    band = da < law.R_in
+    weight = np.ones_like(da)
+    if law.chattering_free:
+        if band.any():  # agent.law.w_cp
+            arg = math.pi * (da[band] - 2.0 * law.R_in + law.R_t) / (2.0 * (law.R_t - law.R_in))
+            weight[band] = 1.0 + _libm(math.cos, arg)
+    else:
+        weight[band] = 0.0
+    out[active] = weight * base
+    return out
 
 
 def run_fast(scenario: Scenario, progress: Progress | None = None) -> ReferenceOutcome:
@@ -516,7 +569,7 @@ def _collision_avoidance(I: Ints, rel_p: Array, rel_v: Array, n: int, law: Any) 
     near = (d <= law.r_bar) & (d > 0.0)
     f = np.zeros(d.shape[0])
     if near.any():
-        f[near] = ca_magnitude(d[near], approach_speed(rel_p[near], rel_v[near], d[near]), law)
+        f[near] = _ca_magnitudes(d[near], _approach_speeds(rel_p[near], rel_v[near], d[near]), law)
     hit = f != 0.0
     if not hit.any():
         return np.zeros((n, m))
@@ -557,7 +610,7 @@ def _connectivity(nbr_p: Array, nbr_v: Array, pm: Array, vm: Array, live: NDArra
     if not band.any():
         return out
     f = np.zeros((n, deg))
-    f[band] = cp_magnitude(d[band], approach_speed(rel_p[band], rel_v[band], d[band]), law)
+    f[band] = _cp_magnitudes(d[band], _approach_speeds(rel_p[band], rel_v[band], d[band]), law)
     hit = f != 0.0
     if not hit.any():
         return out

@@ -1,6 +1,6 @@
 """The lockstep floor of ``formation bench``: the bare two-hop loop with the run's Zenoh settings.
 
-``python -m orchestrator.floor world --n N --ticks K --run RUN --connect EP`` publishes tick k
+``python -m orchestrator.floor world --n N --ticks K --run RUN --connect EP --listen WEP`` publishes tick k
 (one small msgpack message on ``floor/<run>/tick``), waits until each of the N
 ``python -m orchestrator.floor agent --id I ...`` processes has answered it with one small
 msgpack message on ``floor/<run>/ans/<i>``, and repeats K times. No law, no recording, no
@@ -8,7 +8,10 @@ per-follower inbox: what is left is what any tick of a run costs at least (two n
 N + 1 Python deliveries, N + 1 msgpack encodes and decodes).
 
 Every piece of machinery is the run's own (``contract/net.py``): the same session options
-(peer, multicast off, ``connect_scouted`` off, explicit endpoint), publishers with
+(peer, multicast off, ``connect_scouted`` off, explicit endpoints) and the run's star
+(``orchestrator/placement.py``): gossip off (``--no-gossip``), the floor world listening on its own
+endpoint (``--listen``) and connected to the bench's, every agent connected to both
+(``formation bench`` passes them: ``orchestrator/bench.py: measure_floor``); publishers with
 CongestionControl.BLOCK, callbacks that only push onto one queue, the join handshake
 (subscribers, then a liveliness token, then the world waits for every token), deadlines on
 every wait. The world prints one JSON line: ticks, n, wall_s, ticks_per_s, join_s; it also
@@ -102,8 +105,7 @@ def law_answerer(n: int, fid: int) -> Callable[[int], bytes]:
     lead = LeaderCore(scenario)
     box = WorldCore(scenario).inboxes(lead.p0, lead.v0)[fid - 1]
     assert box is not None
-    payload = messages.encode_inbox(0, 0, box.p, box.v, box.nbrs.tolist(), box.sensed.tolist(),
-                                    None if box.leader is None else box.leader.tolist())
+    payload = messages.encode_inbox(0, 0, box.p, box.v, box.nbrs, box.sensed, box.leader)
     core = AgentCore(scenario, fid)
 
     def answer(k: int) -> bytes:

@@ -187,7 +187,7 @@ def verify(path: str, tolerance: float = 0.0) -> dict[str, Any]:
             assert out.u is not None
             for what, a, b in (("u", res.u, out.u), ("p0hat", res.p0hat_next, out.p0hat),
                                ("v0hat", res.v0hat_next, out.v0hat)):
-                d = float(np.max(np.abs(a - b))) if a.size else 0.0
+                d = float(np.max(np.abs(np.subtract(a, b)))) if len(a) else 0.0
                 if not np.isfinite(d):
                     d = float("inf")
                 if d > per[i][what]:

@@ -348,10 +348,9 @@ def test_claim5_ca_magnitude_continuity_across_r_out() -> None:
     law = load_scenario("paper-example-1").law
     hard = load_scenario("paper-example-1", ["control.chattering_free=false"]).law
     h = 1e-9
-    d = np.array([law.r_out - h, law.r_out + h])
-    rho = np.array([1.0, 1.0])
-    smooth_gap = float(np.diff(ca_magnitude(d, rho, law))[0])
-    hard_gap = float(np.diff(ca_magnitude(d, rho, hard))[0])
+    lo, hi = law.r_out - h, law.r_out + h
+    smooth_gap = ca_magnitude(hi, 1.0, law) - ca_magnitude(lo, 1.0, law)
+    hard_gap = ca_magnitude(hi, 1.0, hard) - ca_magnitude(lo, 1.0, hard)
     assert abs(smooth_gap) < 1e-6, f"chattering-free: |f_ca| jumps by {smooth_gap} across r_out"
     assert abs(hard_gap) > 10.0, f"hard cut-off: |f_ca| jumps only by {hard_gap} across r_out"
 

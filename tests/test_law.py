@@ -48,11 +48,11 @@ def a(*x: float) -> np.ndarray:
 
 
 def ca1(d: float, rho: float, params: LawParams = LAW) -> float:
-    return float(ca_magnitude(a(d), a(rho), params)[0])
+    return ca_magnitude(d, rho, params)
 
 
 def cp1(d: float, rho: float, params: LawParams = LAW) -> float:
-    return float(cp_magnitude(a(d), a(rho), params)[0])
+    return cp_magnitude(d, rho, params)
 
 
 # The forces written out by hand (PAPER-NOTES), for comparison.
@@ -89,9 +89,9 @@ def test_chattering_free_factor_identities() -> None:
     assert float(w_cp(33.0, LAW)) == pytest.approx(1.0 - math.sqrt(3.0) / 2.0, rel=1e-14)
     # monotone over the bands: w_ca falls from 1 to 0, w_cp rises from 0 to 1
     d = np.linspace(5.0, 6.0, 101)
-    assert np.all(np.diff(w_ca(d, LAW)) < 0)
+    assert np.all(np.diff([w_ca(x, LAW) for x in d]) < 0)
     d = np.linspace(32.0, 35.0, 101)
-    assert np.all(np.diff(w_cp(d, LAW)) > 0)
+    assert np.all(np.diff([w_cp(x, LAW) for x in d]) > 0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -101,18 +101,18 @@ def test_chattering_free_factor_identities() -> None:
 
 def test_rho_hand_values_and_sign() -> None:
     # i at [0, 0] moving +x at 1, j at [4, 0] moving -x at 1: closing at 2
-    rel_p, rel_v = a(4.0, 0.0)[None], (a(-1.0, 0.0) - a(1.0, 0.0))[None]
-    rho = approach_speed(rel_p, rel_v, a(4.0))
-    assert rho[0] == 2.0, f"head-on closing pair: rho = {rho[0]}, expected 2"
+    rel_p, rel_v = [4.0, 0.0], [-1.0 - 1.0, 0.0]
+    rho = approach_speed(rel_p, rel_v, 4.0)
+    assert rho == 2.0, f"head-on closing pair: rho = {rho}, expected 2"
     # the same pair moving apart
-    rho = approach_speed(rel_p, -rel_v, a(4.0))
-    assert rho[0] == -2.0, f"opening pair: rho = {rho[0]}, expected -2"
+    rho = approach_speed(rel_p, [-x for x in rel_v], 4.0)
+    assert rho == -2.0, f"opening pair: rho = {rho}, expected -2"
     # moving side by side (perpendicular to the line of sight): rho = 0
-    rho = approach_speed(rel_p, a(0.0, 0.0)[None], a(4.0))
-    assert rho[0] == 0.0
+    rho = approach_speed(rel_p, [0.0, 0.0], 4.0)
+    assert rho == 0.0
     # j chasing i from behind, faster: closing at 0.5
-    rho = approach_speed(a(-3.0, 0.0)[None], (a(1.5, 0.0) - a(1.0, 0.0))[None], a(3.0))
-    assert rho[0] == pytest.approx(0.5, abs=1e-15), f"chasing pair: rho = {rho[0]}"
+    rho = approach_speed([-3.0, 0.0], [1.5 - 1.0, 0.0], 3.0)
+    assert rho == pytest.approx(0.5, abs=1e-15), f"chasing pair: rho = {rho}"
 
 
 def test_rho_is_the_papers_form_and_symmetric() -> None:
@@ -120,8 +120,8 @@ def test_rho_is_the_papers_form_and_symmetric() -> None:
     for _ in range(50):
         pi, pj, vi, vj = rng.normal(size=(4, 3)) * 3.0
         d = np.linalg.norm(pj - pi)
-        rho_ij = approach_speed((pj - pi)[None], (vj - vi)[None], np.array([d]))[0]
-        rho_ji = approach_speed((pi - pj)[None], (vi - vj)[None], np.array([d]))[0]
+        rho_ij = approach_speed((pj - pi).tolist(), (vj - vi).tolist(), float(d))
+        rho_ji = approach_speed((pi - pj).tolist(), (vi - vj).tolist(), float(d))
         # ||v_i|| cos(theta_ij) + ||v_j|| cos(theta_ji), theta_ij between v_i and p_j - p_i
         u_ij, u_ji = (pj - pi) / d, (pi - pj) / d
         # ||v|| cos(angle(v, u)) = v . u for a unit vector u
@@ -228,13 +228,33 @@ def test_hard_cut_off_is_discontinuous() -> None:
     assert cp1(33.0, -1.0, HARD) == 0.0
 
 
-def test_magnitudes_vectorised_match_scalar() -> None:
-    d = a(1.5, 3.0, 4.9, 5.0, 5.2, 5.8, 6.0, 7.0)
-    rho = a(1.0, -1.0, 0.3, 0.2, 2.0, 0.1, 1.0, 1.0)
-    got = ca_magnitude(d, rho, LAW)
-    assert got.shape == d.shape
-    for k in range(d.size):
-        assert got[k] == pytest.approx(ca_hand(d[k], rho[k]), rel=1e-13, abs=1e-300)
+def test_magnitudes_vectorised_twin_is_bit_equal() -> None:
+    """The fast reference's array forms (orchestrator/fastref.py) give the law's bits, pair by pair,
+    over every band and both switches, for random and edge values."""
+    from orchestrator.fastref import _approach_speeds, _ca_magnitudes, _cp_magnitudes
+
+    rng = np.random.default_rng(3)
+    d_ca = np.concatenate([rng.uniform(0.0, 7.0, 4000), a(1.5, 2.0, 5.0, 6.0, 7.0)])
+    d_cp = np.concatenate([rng.uniform(30.0, 40.0, 4000), a(32.0, 35.0, 39.0)])
+    rho = rng.normal(0.0, 3.0, d_ca.shape[0])
+    rho[::7] = 0.0
+    for params in (LAW, HARD):
+        got = _ca_magnitudes(d_ca, rho, params)
+        want = [ca_magnitude(float(x), float(r), params) for x, r in zip(d_ca, rho)]
+        assert got.tobytes() == np.array(want).tobytes()
+        rho_cp = rho[: d_cp.shape[0]]
+        got = _cp_magnitudes(d_cp, rho_cp, params)
+        want = [cp_magnitude(float(x), float(r), params) for x, r in zip(d_cp, rho_cp)]
+        assert got.tobytes() == np.array(want).tobytes()
+    for m in (2, 3):
+        rp, rv = rng.normal(size=(2, 500, m)) * 5.0
+        d = np.sqrt(np.add.reduce(rp * rp, axis=-1))
+        got = _approach_speeds(rp, rv, d)
+        want = [approach_speed(x.tolist(), y.tolist(), float(z)) for x, y, z in zip(rp, rv, d)]
+        assert got.tobytes() == np.array(want).tobytes()
+    # and the hand values
+    for x, r in zip(a(1.5, 3.0, 4.9, 5.0, 5.2, 5.8, 6.0, 7.0), a(1.0, -1.0, 0.3, 0.2, 2.0, 0.1, 1.0, 1.0)):
+        assert ca_magnitude(float(x), float(r), LAW) == pytest.approx(ca_hand(x, r), rel=1e-13, abs=1e-300)
 
 
 # --------------------------------------------------------------------------------------------
@@ -243,11 +263,11 @@ def test_magnitudes_vectorised_match_scalar() -> None:
 
 
 def _ca(pi: np.ndarray, vi: np.ndarray, pj: np.ndarray, vj: np.ndarray, params: LawParams = LAW) -> np.ndarray:
-    return collision_avoidance((pj - pi)[None], (vj - vi)[None], params)
+    return np.array(collision_avoidance([(pj - pi).tolist()], [(vj - vi).tolist()], params))
 
 
 def _cp(pi: np.ndarray, vi: np.ndarray, pj: np.ndarray, vj: np.ndarray, params: LawParams = LAW) -> np.ndarray:
-    return connectivity_preservation((pj - pi)[None], (vj - vi)[None], params)
+    return np.array(connectivity_preservation([(pj - pi).tolist()], [(vj - vi).tolist()], params))
 
 
 def test_ca_pushes_apart_hand_value() -> None:
@@ -304,7 +324,7 @@ def test_ca_sums_over_every_sensed_agent_and_skips_coincident() -> None:
     others = [(a(4.0, 0.0), a(-1.0, 0.0)), (a(0.0, -5.5), a(0.0, 2.0)), (a(0.0, 8.0), a(0.0, -9.0))]
     rel_p = np.array([p - pi for p, _ in others])
     rel_v = np.array([v - vi for _, v in others])
-    u = collision_avoidance(rel_p, rel_v, LAW)
+    u = np.array(collision_avoidance(rel_p.tolist(), rel_v.tolist(), LAW))
     parts = sum(_ca(pi, vi, p, v) for p, v in others)
     np.testing.assert_allclose(u, parts, rtol=1e-14)
     want = a(-ca_hand(4.0, 1.0), ca_hand(5.5, 2.0))       # the third is beyond r_bar
@@ -312,11 +332,11 @@ def test_ca_sums_over_every_sensed_agent_and_skips_coincident() -> None:
     # a coincident agent (d = 0) has no direction: skipped, no NaN, not even a 0/0 warning
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        u0 = collision_avoidance(np.vstack([rel_p, [0.0, 0.0]]), np.vstack([rel_v, [1.0, 1.0]]), LAW)
+        u0 = collision_avoidance(np.vstack([rel_p, [0.0, 0.0]]).tolist(), np.vstack([rel_v, [1.0, 1.0]]).tolist(), LAW)
     assert np.all(np.isfinite(u0))
     np.testing.assert_array_equal(u0, u)
     # nobody sensed
-    assert not collision_avoidance(np.zeros((0, 2)), np.zeros((0, 2)), LAW).any()
+    assert collision_avoidance([], [], LAW) == [0.0, 0.0]
 
 
 # --------------------------------------------------------------------------------------------
@@ -448,13 +468,13 @@ def test_follower_step_sums_the_terms_and_honours_switches() -> None:
     np.testing.assert_array_equal(out.u_f, formation_term(inp, LAW))
     np.testing.assert_allclose(out.u_ca, [0.0, -ca_hand(4.0, 1.0)], rtol=1e-14)
     np.testing.assert_allclose(out.u_cp, [cp_hand(36.0, -1.0), 0.0], rtol=1e-14)
-    np.testing.assert_array_equal(out.u, out.u_f + out.u_ca + out.u_cp)
+    np.testing.assert_array_equal(out.u, np.array(out.u_f) + np.array(out.u_ca) + np.array(out.u_cp))
     p_next, v_next = estimator_step(inp.p0hat, inp.v0hat, inp.nbr_p0hat, inp.nbr_v0hat,
                                     inp.leader_p0, inp.leader_v0, 2.0, 2.0, 0.01)
     np.testing.assert_array_equal(out.p0hat_next, p_next)
     np.testing.assert_array_equal(out.v0hat_next, v_next)
     off = follower_step(inp, law(ca=False, cp=False))
-    assert not off.u_ca.any() and not off.u_cp.any()
+    assert not any(off.u_ca) and not any(off.u_cp)
     np.testing.assert_array_equal(off.u, out.u_f)
     # the same inputs give the same bits
     again = follower_step(inp, LAW)

@@ -72,7 +72,7 @@ def test_agent_hello_carries_its_initial_estimates(ex1: Scenario) -> None:
     assert len(sent) == 1
     out = messages.decode_out(sent[0], ex1.dim)
     assert (out.type, out.k, out.seq, out.src, out.u) == (messages.HELLO, 0, 0, 3, None)
-    assert out.p0hat.tolist() == [0.0, 0.0] and out.v0hat.tolist() == [0.0, 0.0]
+    assert out.p0hat == [0.0, 0.0] and out.v0hat == [0.0, 0.0]
 
 
 def test_agent_answers_an_inbox_with_the_cores_output(ex1: Scenario) -> None:
@@ -83,9 +83,9 @@ def test_agent_answers_an_inbox_with_the_cores_output(ex1: Scenario) -> None:
     out = messages.decode_out(sent[0], ex1.dim)
     expected = AgentCore(ex1, 1).step(messages.decode_inbox(payload, ex1.dim))
     assert (out.type, out.k, out.src) == (messages.OUT, 0, 1)
-    assert out.u.tobytes() == expected.u.tobytes()
-    assert out.p0hat.tobytes() == expected.p0hat_next.tobytes()
-    assert out.v0hat.tobytes() == expected.v0hat_next.tobytes()
+    assert _bits(out.u) == _bits(expected.u)
+    assert _bits(out.p0hat) == _bits(expected.p0hat_next)
+    assert _bits(out.v0hat) == _bits(expected.v0hat_next)
     assert node.core.tick == 1
 
 
@@ -162,21 +162,28 @@ def _leader(scenario: Scenario) -> tuple[LeaderNode, list[bytes]]:
     return LeaderNode(LeaderCore(scenario), scenario.run.ticks, sent.append), sent
 
 
-def test_leader_answers_clock_k_with_its_state_of_tick_k_plus_1() -> None:
-    sc = load_scenario("paper-example-2", ["run.T=0.05"])
+def test_leader_runs_ahead_of_the_clock_in_one_message_per_clock() -> None:
+    sc = load_scenario("paper-example-2", ["run.T=0.8"])  # 80 ticks
+    ahead, every = messages.LEADER_AHEAD, messages.CLOCK_EVERY
     node, sent = _leader(sc)
     node.send_state()
+    states = messages.decode_leader(sent[0], sc.dim)
+    assert [s.k for s in states] == list(range(ahead + 1)) and states[0].u0_prev is None
+    for k in range(every, sc.run.ticks + 1, every):
+        before = len(sent)
+        node.on_clock(messages.encode_clock(k, k // every, k * sc.run.dt))
+        batch = messages.decode_leader(sent[-1], sc.dim) if len(sent) > before else []
+        assert len(sent) - before <= 1, "one message per clock"
+        states += batch
+        assert states[-1].k == min(k + ahead, sc.run.ticks), f"after clock {k}"
+    # every tick exactly once, in order, with the in-process leader's bits
+    assert [s.k for s in states] == list(range(sc.run.ticks + 1))
     ref = LeaderCore(sc)
-    for k in range(sc.run.ticks):
-        node.on_clock(messages.encode_clock(k, k, k * sc.run.dt))
+    for state in states[1:]:
         u0 = ref.advance()
-        state = messages.decode_leader(sent[-1], sc.dim)
-        assert state.k == k + 1
-        assert state.p0.tobytes() == ref.p0.tobytes() and state.v0.tobytes() == ref.v0.tobytes()
-        assert state.u0_prev.tobytes() == u0.tobytes()
-    first = messages.decode_leader(sent[0], sc.dim)
-    assert first.k == 0 and first.u0_prev is None
-    assert [messages.decode_leader(s, sc.dim).seq for s in sent] == list(range(len(sent)))
+        assert _bits(state.p0) == _bits(ref.p0) and _bits(state.v0) == _bits(ref.v0)
+        assert _bits(state.u0_prev) == _bits(u0)
+    assert [messages.decode_leader(s, sc.dim)[0].seq for s in sent] == list(range(len(sent)))
     assert node.drops.total == 0
 
 
@@ -186,12 +193,13 @@ def test_leader_drops_bad_clocks_and_stops_at_end(ex1: Scenario) -> None:
     node.on_clock(_with(messages.encode_clock(0, 0, 0.0), ver=0))
     node.on_clock(_with(messages.encode_clock(0, 0, 0.0), t="soon"))
     node.on_clock(_with(messages.encode_clock(0, 0, 0.0), end=1))
-    node.on_clock(messages.encode_clock(7, 0, 0.07))  # not the tick it holds
+    node.on_clock(messages.encode_clock(ex1.run.ticks + 1, 0, 0.07))  # beyond the run
     assert sent == [] and node.core.tick == 0
     assert node.drops.as_dict() == {"malformed": 2, "tick": 1, "undecodable": 1, "version": 1}
-    node.core.tick = ex1.run.ticks  # past the last tick: nothing more to send
-    node.on_clock(messages.encode_clock(ex1.run.ticks, 1, 1.0))
-    assert sent == [] and node.drops.by_cause["tick"] == 2
+    node.on_clock(messages.encode_clock(32, 1, 0.32))
+    assert len(sent) == 1
+    node.on_clock(messages.encode_clock(16, 2, 0.16))  # a clock going back
+    assert len(sent) == 1 and node.drops.by_cause["tick"] == 2
     node.on_clock(messages.encode_clock(ex1.run.ticks, 2, 1.0, end=True))
     assert node.done
 
@@ -228,7 +236,7 @@ def _joined_world(sc: Scenario) -> tuple[WorldNode, FakeWorldTransport]:
     lead = LeaderCore(sc)
     for i in sc.ids:
         node.on_out(i, _hello(sc, i))
-    node.on_leader(messages.encode_leader(0, 0, lead.p0, lead.v0, None))
+    node.on_leader(messages.encode_leader(0, 0, [(lead.p0, lead.v0, None)]))
     assert node.joined and node.drops.total == 0
     return node, tr
 
@@ -239,7 +247,7 @@ def test_world_joins_on_every_hello_and_the_leaders_first_state(ex1: Scenario) -
     lead = LeaderCore(ex1)
     for i in ex1.ids[:-1]:
         node.on_out(i, _hello(ex1, i))
-    node.on_leader(messages.encode_leader(0, 0, lead.p0, lead.v0, None))
+    node.on_leader(messages.encode_leader(0, 0, [(lead.p0, lead.v0, None)]))
     assert not node.joined
     node.on_out(ex1.n, _hello(ex1, ex1.n))
     assert node.joined and tr.sent == []
@@ -254,7 +262,7 @@ def test_world_start_tick_sends_the_clock_then_one_inbox_per_follower(ex1: Scena
     assert [i for i, _ in tr.of("inbox")] == list(ex1.ids)
     for i, payload in tr.of("inbox"):
         box = messages.decode_inbox(payload, ex1.dim)
-        assert box.k == 0 and box.p.tolist() == list(ex1.followers[i - 1].p)
+        assert box.k == 0 and box.p == list(ex1.followers[i - 1].p)
     # Follower 1 is the only one that hears the leader (leader_links = [1]).
     heard = [messages.decode_inbox(p, ex1.dim).leader is not None for _, p in tr.of("inbox")]
     assert heard == [True, False, False, False, False]
@@ -308,7 +316,7 @@ def test_world_keeps_the_first_out_of_a_tick_and_drops_a_duplicate(ex1: Scenario
     node.on_out(2, _out(ex1, 2, 0, u=1.0))
     node.on_out(2, _out(ex1, 2, 0, u=-1.0))
     assert node.drops.as_dict() == {"duplicate": 1}
-    assert node.outs[2].u.tolist() == [1.0, 1.0]
+    assert node.outs[2].u == [1.0, 1.0]
 
 
 def test_world_waits_for_every_out_and_the_leaders_next_state(ex1: Scenario) -> None:
@@ -321,11 +329,11 @@ def test_world_waits_for_every_out_and_the_leaders_next_state(ex1: Scenario) -> 
     assert not node.tick_complete and node.expected == set(node.outs)
     lead = LeaderCore(ex1)
     lead.advance()
-    node.on_leader(messages.encode_leader(5, 1, lead.p0, lead.v0, None))  # not tick 1
+    node.on_leader(messages.encode_leader(5, 1, [(lead.p0, lead.v0, None)]))  # not tick 1
     node.on_leader(b"\xc1")  # 0xc1: never valid msgpack
     assert not node.tick_complete
-    node.on_leader(messages.encode_leader(1, 1, lead.p0, lead.v0, lead.u0_prev))
-    node.on_leader(messages.encode_leader(1, 2, lead.p0, lead.v0, lead.u0_prev))  # again
+    node.on_leader(messages.encode_leader(1, 1, [(lead.p0, lead.v0, lead.u0_prev)]))
+    node.on_leader(messages.encode_leader(1, 2, [(lead.p0, lead.v0, lead.u0_prev)]))  # again
     assert node.tick_complete
     assert node.drops.as_dict() == {"tick": 2, "undecodable": 1}
     node.finish_tick()
@@ -451,3 +459,8 @@ def test_out_with_non_numbers_is_dropped(field, value):
     obj[field] = value
     with pytest.raises(messages.MessageError, match="malformed"):
         messages.decode_out(msgpack.packb(obj), 2)
+
+
+def _bits(x: object) -> bytes:
+    """The raw float64 bits of a vector, whatever its container."""
+    return np.asarray(x, dtype=np.float64).tobytes()

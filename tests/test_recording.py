@@ -118,7 +118,7 @@ def test_log_holds_every_message_the_run_sent(recorded: dict[str, Any]) -> None:
         assert counts[keys.world_to(i)] == ticks
         assert counts[keys.agent_out(i)] == ticks + 1  # hello + one out per tick
         assert counts[keys.bye("agent", i)] == 1
-    assert counts[keys.leader_state] == ticks + 1
+    assert counts[keys.leader_state] == _leader_messages(ticks)
     assert counts[f"{keys.prefix}/world/state"] == ticks + 1
     for name in ("world", "leader", "orchestrator"):
         assert counts[keys.bye(name)] == 1
@@ -373,3 +373,16 @@ def test_world_state_round_trip() -> None:
     assert st.link_state.tolist() == [0, 1, 3] and st.active.tolist() == [True, True, False, True]
     with pytest.raises(messages.MessageError):
         messages.decode_world_state(payload[:-3])
+
+
+def _leader_messages(ticks: int) -> int:
+    """How many messages the leader sends in a run of this many ticks: its first (ticks 0 ..
+    LEADER_AHEAD), then one per clock (every CLOCK_EVERY ticks) that has new ticks to send."""
+    from contract.messages import CLOCK_EVERY, LEADER_AHEAD
+
+    sent, nxt = 1, min(LEADER_AHEAD, ticks) + 1
+    for k in range(0, ticks, CLOCK_EVERY):
+        last = min(k + LEADER_AHEAD, ticks)
+        if nxt <= last:
+            sent, nxt = sent + 1, last + 1
+    return sent

@@ -130,7 +130,7 @@ def test_verify_fails_for_a_changed_law(run_log: dict[str, Any], monkeypatch: py
 
     def nudged(inputs: Any, law: Any) -> Any:
         out = real(inputs, law)
-        return type(out)(**{**{f: getattr(out, f) for f in out.__dataclass_fields__}, "u": out.u + 1e-9})
+        return type(out)(**{**{f: getattr(out, f) for f in out.__dataclass_fields__}, "u": [x + 1e-9 for x in out.u]})
 
     monkeypatch.setattr(agent.core, "follower_step", nudged)
     assert main(["replay", str(run_log["log"]), "--verify", "--json"]) == 1

@@ -86,8 +86,8 @@ def test_offset_derivatives_are_consistent() -> None:
     h = 1e-5
     for f in sc.followers:
         for t in (0.3, 5.0, 33.3):
-            p_lo, v_lo, _ = f.tau.at(t - h)
-            p_hi, v_hi, _ = f.tau.at(t + h)
+            p_lo, v_lo, _ = map(np.array, f.tau.at(t - h))
+            p_hi, v_hi, _ = map(np.array, f.tau.at(t + h))
             _, v, a = f.tau.at(t)
             np.testing.assert_allclose((p_hi - p_lo) / (2 * h), v, atol=1e-8)
             np.testing.assert_allclose((v_hi - v_lo) / (2 * h), a, atol=1e-8)

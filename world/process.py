@@ -102,6 +102,8 @@ class WorldNode:
         self.hellos: set[int] = set()
         self.pending_rejoin: dict[int, messages.Out] = {}
         self.leader: dict[int, messages.LeaderState] = {}
+        self.leader_next = 0  # the first tick whose leader state has not arrived
+        self._inbox_streams = {i: f"inbox/{i}" for i in scenario.ids}
         self.outs: dict[int, messages.Out] = {}
         self.expected: set[int] = set()
         self.fault_done: list[dict[str, Any]] = []
@@ -184,15 +186,18 @@ class WorldNode:
             self.pending_rejoin[fid] = msg
 
     def on_leader(self, payload: bytes) -> None:
+        """A batch of the leader's states: it must start at the first tick not held yet."""
         try:
-            msg = messages.decode_leader(payload, self.dim)
+            states = messages.decode_leader(payload, self.dim)
         except messages.MessageError as exc:
             self.drops.drop(exc.cause)
             return
-        if msg.k != self.core.k + (1 if self.leader else 0) or msg.k in self.leader:
+        if states[0].k != self.leader_next:
             self.drops.drop("tick")
             return
-        self.leader[msg.k] = msg
+        for state in states:
+            self.leader[state.k] = state
+        self.leader_next = states[-1].k + 1
 
     def on_fault_done(self, payload: bytes) -> None:
         try:
@@ -249,7 +254,8 @@ class WorldNode:
 
     @property
     def tick_complete(self) -> bool:
-        return self.expected <= set(self.outs) and (self.core.k + 1) in self.leader
+        # outs only ever holds expected followers (on_out, lose): counting them is enough
+        return len(self.outs) == len(self.expected) and (self.core.k + 1) in self.leader
 
     def record_tick(self) -> None:
         """Record the states of tick k (before any fault of this tick acts)."""
@@ -262,27 +268,22 @@ class WorldNode:
             self.traj.u0[k - 1] = lead.u0_prev
 
     def start_tick(self) -> None:
-        """Send the clock, then every active follower its inbox for tick k."""
+        """Send the clock (every CLOCK_EVERY ticks), then every active follower its inbox for tick k."""
         c = self.core
         k = c.k
         lead = self.leader[k]
-        self.send("clock", 0, messages.encode_clock(k, self._seq("clock"), k * self.dt))
-        self.expected = set()
+        if k % messages.CLOCK_EVERY == 0:  # the leader sends what is due (LEADER_AHEAD)
+            self.send("clock", 0, messages.encode_clock(k, self._seq("clock"), k * self.dt))
+        expected = self.expected = set()
+        seqs, streams, send, encode = self.seq, self._inbox_streams, self.send, messages.encode_inbox
         for i, box in enumerate(c.inboxes(lead.p0, lead.v0), start=1):
             if box is None:
                 continue
-            self.expected.add(i)
-            payload = messages.encode_inbox(
-                k,
-                self._seq(f"inbox/{i}"),
-                box.p,
-                box.v,
-                box.nbrs,
-                box.sensed,
-                box.leader,
-                box.delayed,
-            )
-            self.send("inbox", i, payload)
+            expected.add(i)
+            stream = streams[i]
+            seq = seqs.get(stream, 0)
+            seqs[stream] = seq + 1
+            send("inbox", i, encode(k, seq, box.p, box.v, box.nbrs, box.sensed, box.leader, box.delayed))
         self.traj.record_links(k, c.edge_state, c.leader_up, c.active)
         if self.publish_state:  # recording
             self.send_state(k)
@@ -300,10 +301,12 @@ class WorldNode:
         p0hat = c.p0hat.copy()
         v0hat = c.v0hat.copy()
         self.u[:] = 0.0
-        for i, out in self.outs.items():
-            self.u[i - 1] = out.u
-            p0hat[i - 1] = out.p0hat
-            v0hat[i - 1] = out.v0hat
+        if self.outs:
+            rows = np.fromiter(self.outs, dtype=np.intp, count=len(self.outs)) - 1
+            outs = self.outs.values()
+            self.u[rows] = [out.u for out in outs]
+            p0hat[rows] = [out.p0hat for out in outs]
+            v0hat[rows] = [out.v0hat for out in outs]
         self.traj.u[c.k] = self.u
         self.outs = {}
         self.expected = set()
