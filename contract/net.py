@@ -20,6 +20,9 @@ from typing import Any
 from contract.errors import UserError
 
 ENCODING = "application/msgpack"
+# How a process with a join deadline retries an endpoint that does not answer yet (Zenoh's
+# default: 1 s, then x2 up to 4 s). The world's listener comes up while the followers start.
+CONNECT_RETRY = {"period_init_ms": 20, "period_max_ms": 100, "period_increase_factor": 1.5}
 
 
 class JoinTimeout(Exception):
@@ -43,6 +46,7 @@ class ZenohOptions:
     tls_host: str | None = None  # whose certificate this process presents
     auth_file: str | None = None  # user:password lines; the first is this process's own
     connect_timeout_s: float | None = None  # give up connecting after this long (then a clear error)
+    gossip: bool = True  # Zenoh gossip scouting: peers learn of each other's listeners and link up
 
     def as_args(self) -> list[str]:
         """The command-line flags that reproduce these options in a child process."""
@@ -67,6 +71,8 @@ class ZenohOptions:
             out += ["--tls-host", self.tls_host]
         if self.auth_file:
             out += ["--auth", self.auth_file]
+        if not self.gossip:
+            out += ["--no-gossip"]
         return out
 
     def endpoints(self) -> str:
@@ -94,6 +100,10 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--auth", metavar="FILE", default=None,
                    help="user/password authentication: a file of user:password lines "
                         "(the first line is this process's own credentials)")
+    g.add_argument("--no-gossip", dest="gossip", action="store_false",
+                   help="turn Zenoh gossip scouting off: link only to the --connect endpoints (and to "
+                        "whoever connects to this process), never to peers learnt from others; "
+                        "without --listen the process then opens no listener")
 
 
 def parse_zenoh_sets(items: list[str]) -> list[tuple[str, str]]:
@@ -129,6 +139,7 @@ def options_from_args(args: argparse.Namespace, check_tls: bool = True) -> Zenoh
         tls_host=args.tls_host,
         auth_file=args.auth,
         connect_timeout_s=getattr(args, "join_timeout", None),
+        gossip=getattr(args, "gossip", True),
     )
 
 
@@ -185,10 +196,15 @@ def build_config(opts: ZenohOptions) -> Any:
     put("transport/shared_memory/enabled", "false")
     if not opts.config_file or opts.multicast:
         put("scouting/multicast/enabled", "true" if opts.multicast else "false")
+    if not opts.gossip:
+        put("scouting/gossip/enabled", "false")
     if opts.connect:
         put("connect/endpoints", list(opts.connect))
     if opts.listen:
         put("listen/endpoints", list(opts.listen))
+    elif not opts.gossip and not opts.config_file:
+        # Without gossip nobody can learn of a listener on a random port: open none.
+        put("listen/endpoints", [])
     if opts.mode == "peer":
         put("open/return_conditions/connect_scouted", "false")
     if opts.lease_ms is not None:
@@ -197,6 +213,10 @@ def build_config(opts: ZenohOptions) -> Any:
         # Fail loudly when the endpoint cannot be reached, instead of waiting in silence.
         put("connect/exit_on_failure", "true")
         put("connect/timeout_ms", str(int(opts.connect_timeout_s * 1000)))
+        # Retry an endpoint that is not up yet within ~0.1 s (Zenoh's default waits 1, 2, 4 s
+        # between tries: a follower started just before the world's listener would lose seconds,
+        # or give up; docs/architecture.md, start-up).
+        put("connect/retry", json.dumps(CONNECT_RETRY))
     if opts.tls_dir:
         files = tls_files(opts.tls_dir, opts.tls_host)
         put("transport/link/tls/root_ca_certificate", json.dumps(files["ca"]))
@@ -262,7 +282,7 @@ def diagnose(opts: ZenohOptions, error: str) -> str:
     """Say which endpoint failed and the likely cause, probing it with a plain TCP connect."""
     if not opts.connect:
         return f"cannot open a Zenoh session listening on {opts.endpoints()}: {error.split(' at /')[0]}"
-    causes = []
+    silent, answering = [], []
     for ep in opts.connect:
         proto, _, rest = ep.partition("/")
         host, _, port = rest.rpartition(":")
@@ -272,16 +292,15 @@ def diagnose(opts: ZenohOptions, error: str) -> str:
                 reachable = True
         except (OSError, ValueError):
             reachable = False
-        if reachable:
-            causes.append(
-                f"{ep} answers, but the Zenoh session was refused: wrong credentials (--auth), a "
-                f"certificate the other side does not trust (--tls), or a protocol mismatch ({proto})"
-            )
-        else:
-            causes.append(
-                f"nothing answers at {ep}: wrong address or port, a firewall, or the run's "
-                "orchestrator is not listening there (yet)"
-            )
+        (answering if reachable else silent).append((ep, proto))
+    # An endpoint that does not answer is the cause; only when all answer was a session refused.
+    if silent:
+        causes = [f"nothing answers at {ep}: wrong address or port, a firewall, or the run's "
+                  "orchestrator (or world) is not listening there (yet)" for ep, _ in silent]
+    else:
+        causes = [f"{ep} answers, but the Zenoh session was refused: wrong credentials (--auth), a "
+                  f"certificate the other side does not trust (--tls), or a protocol mismatch ({proto})"
+                  for ep, proto in answering]
     waited = f" within {opts.connect_timeout_s:g} s" if opts.connect_timeout_s else ""
     return f"cannot connect{waited}: " + "; ".join(causes)
 

@@ -311,22 +311,28 @@ def measure_floor(n: int, ticks: int, fanout: str = "one", work: str = "none",
     from orchestrator.launch import Launcher
 
     run_id = make_run_id(f"floor-{n}")
+    # The run's star (orchestrator/placement.py): gossip off; the floor world listens on its own
+    # endpoint; every agent connects to the world and to the bench's (the orchestrator's) endpoint.
     endpoint = listen_endpoint(free_tcp_port())
+    while (world_ep := listen_endpoint(free_tcp_port())) == endpoint:
+        pass
     tmp = Path(tempfile.mkdtemp(prefix=f"formation-{run_id}-"))
     events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
     launcher = Launcher(tmp / "logs", on_exit=lambda c, code: events.put(("exit", (c.name, code))))
     ok = False
     try:
-        # The bench's own session plays the orchestrator's part: the one listening peer.
-        with open_session(ZenohOptions(listen=(endpoint,), extra=extra)) as session:
+        # The bench's own session plays the orchestrator's part.
+        with open_session(ZenohOptions(listen=(endpoint,), extra=extra, gossip=False)) as session:
             sub = session.declare_subscriber(
                 f"floor/{run_id}/progress", lambda smp: events.put(("progress", smp.payload.to_bytes()))
             )
-            common = ["--run", run_id, "--connect", endpoint, "--join-timeout", "120", "--n", str(n),
-                      "--fanout", fanout, "--work", work, *ZenohOptions(extra=extra).as_args()]
-            world = launcher.spawn("orchestrator.floor", ["world", "--ticks", str(ticks), *common])
+            common = ["--run", run_id, "--join-timeout", "120", "--n", str(n),
+                      "--fanout", fanout, "--work", work, *ZenohOptions(extra=extra, gossip=False).as_args()]
+            world = launcher.spawn("orchestrator.floor", ["world", "--ticks", str(ticks), "--connect", endpoint,
+                                                          "--listen", world_ep, *common])
             for i in range(1, n + 1):
-                launcher.spawn("orchestrator.floor", ["agent", "--id", str(i), *common], fid=i)
+                launcher.spawn("orchestrator.floor", ["agent", "--id", str(i), "--connect", endpoint,
+                                                      "--connect", world_ep, *common], fid=i)
             pids = launcher.pids()
             roles = {pids[0]: "world", os.getpid(): "orchestrator"}
             roles.update({pid: "agents" for pid in pids[1:]})

@@ -1,8 +1,10 @@
 """``formation run``: the orchestrator of a distributed run.
 
-It opens the one listen endpoint, serves the scenario, starts the world, the leader and N
-followers as separate OS processes, waits for all of them to join, follows the run, collects
-the world's result and stops everything. See ``docs/architecture.md``.
+It opens its listen endpoint, serves the scenario, starts the world, the leader and N
+followers as separate OS processes (all at once: a follower retries the world's endpoint until it
+listens), waits for all of them to join, follows the run, collects the world's result and stops
+everything. The processes form a star (``orchestrator/placement.py``): the followers and the
+leader link to the orchestrator and to the world only. See ``docs/architecture.md``.
 """
 
 from __future__ import annotations
@@ -76,7 +78,8 @@ def run_distributed(
     """Run the scenario as separate processes over Zenoh and return the world's trajectory.
 
     ``zenoh`` given with its own ``listen``/``connect`` endpoints is passed through (multi-host);
-    by default the orchestrator listens on a free port of 127.0.0.1 and every child connects to it.
+    by default the orchestrator listens on a free port of 127.0.0.1, the world on another, and every
+    other child connects to both (a star, gossip off: ``orchestrator/placement.py``).
     ``on_started(pids, keys)`` is called once the children are started (tests use it), and
     ``on_running(keys, startup_s)`` once the world has started tick 0.
     ``recording`` (an ``orchestrator.recorder.RecordOptions``) records the run and/or shows it live.
@@ -88,7 +91,9 @@ def run_distributed(
         zenoh = dataclasses.replace(zenoh, lease_ms=int(scenario.run.loss_deadline_s * 1000))
     keys = Keys(run_id or make_run_id(scenario.name))
     join_timeout = join_timeout_s if join_timeout_s is not None else scenario.run.join_timeout_s
-    plan = plan_network(zenoh, placement if placement is not None else scenario.placement, tuple(manual))
+    recorded = recording is not None and recording.active
+    plan = plan_network(zenoh, placement if placement is not None else scenario.placement, tuple(manual),
+                        recorder=recorded)
     own = plan.own
     tmp = Path(tempfile.mkdtemp(prefix=f"formation-{keys.run_id}-")) if work_dir is None else work_dir
     inbox = Inbox()
@@ -138,8 +143,8 @@ def run_distributed(
                     launcher.spawn("agent", [*args_of("agent", i), "--id", str(i)], fid=i, host=plan.host("agent", i))
             announce_manual(plan, keys.run_id, join_timeout, ("--wait-recorder",) if rec_mod is not None else ())
             if rec_mod is not None:  # recording
-                rec_args, rec_summary = rec_mod.recorder_args(keys, scenario, recording, tmp, plan.options("world").as_args(),
-                                                              join_timeout)
+                rec_args, rec_summary = rec_mod.recorder_args(keys, scenario, recording, tmp,
+                                                              plan.options("recorder").as_args(), join_timeout)
                 rec = launcher.spawn(rec_mod.MODULE, rec_args)
                 rec_mod.wait_ready(inbox, keys, rec, join_timeout)
                 token = declare_token(session, keys.alive("orchestrator"))

@@ -1,16 +1,26 @@
-"""The network plan of a run: where the orchestrator listens, what every child connects to, on
-which host each child runs, and which followers are started by hand.
+"""The network plan of a run: where the orchestrator (and the world, and the recorder) listen,
+what every child connects to, on which host each child runs, and which followers are started by
+hand.
 
-Endpoints are explicit: the orchestrator's host listens, the others connect (multicast scouting
-stays off unless ``--multicast``). Without a placement everything is on 127.0.0.1.
+Endpoints are explicit (multicast scouting stays off unless ``--multicast``). When the
+orchestrator listens (the default: 127.0.0.1 on a free port; ``--listen``; or a placement) the run
+is a **star**: gossip is off everywhere; the world listens on its own endpoint on the
+orchestrator's host; the leader and every follower connect to the orchestrator and to the world
+only (and, in a recorded run, to the recorder, which listens too): ``docs/architecture.md``,
+start-up. With ``--connect`` (e.g. your own Zenoh router) everyone connects there and gossip stays
+as configured.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
+import ipaddress
+import socket
 import sys
 from dataclasses import dataclass
 
+from contract.errors import UserError
 from contract.hosts import MANUAL, Host, Placement
 from contract.net import ZenohOptions, check_tls_dir, free_tcp_port
 
@@ -18,9 +28,16 @@ from contract.net import ZenohOptions, check_tls_dir, free_tcp_port
 @dataclass(frozen=True)
 class NetworkPlan:
     own: ZenohOptions  # the orchestrator's session
-    base: ZenohOptions  # what every child gets (connect endpoints, lease, security...)
+    base: ZenohOptions  # what every follower and the leader get (connect endpoints, lease, security...)
     placement: Placement
     manual: tuple[int, ...]
+    world_listen: tuple[str, ...] = ()  # star: where the world listens (empty: not a star)
+    recorder_listen: tuple[str, ...] = ()  # star and recorded: where the recorder listens
+    hub_connect: tuple[str, ...] = ()  # star: the orchestrator's endpoints as the children reach them
+
+    @property
+    def star(self) -> bool:
+        return bool(self.world_listen)
 
     @property
     def connect(self) -> str:
@@ -32,15 +49,32 @@ class NetworkPlan:
         name = self.placement.host_of(role, fid)
         return None if name in (None, MANUAL) else self.placement.machines[name]
 
+    def _tls_name(self, host: Host | None) -> str:
+        return host.name if host is not None else (self.placement.home.name if self.placement.used else "local")
+
     def options(self, role: str, fid: int | None = None) -> ZenohOptions:
-        """The Zenoh options of one child: with TLS it presents its host's certificate and
-        listens only on a TLS endpoint of its host's address."""
+        """The Zenoh options of one child ('world', 'leader', 'agent', 'recorder').
+
+        Star: the world listens on its endpoint and connects to the orchestrator; the recorder
+        listens on its own and connects to the orchestrator and the world; the leader and the
+        followers connect to all of those and listen nowhere. With TLS each presents its host's
+        certificate (the world and the recorder: the orchestrator's host's).
+        Not a star (``--connect``): every child connects where the orchestrator does; with TLS it
+        listens on a TLS endpoint of its host's address, so that gossip peers can reach it."""
         host = self.host(role, fid)
+        tls_host = self._tls_name(host) if self.base.tls_dir else None
+        if self.star:
+            if role == "world":
+                return dataclasses.replace(self.base, connect=self.hub_connect, listen=self.world_listen,
+                                           tls_host=tls_host)
+            if role == "recorder":
+                return dataclasses.replace(self.base, connect=(*self.hub_connect, *_local(self.world_listen)),
+                                           listen=self.recorder_listen, tls_host=tls_host)
+            return dataclasses.replace(self.base, tls_host=tls_host)
         if not self.base.tls_dir:
             return self.base
-        name = host.name if host is not None else (self.placement.home.name if self.placement.used else "local")
         address = host.address if host is not None else self.placement.home.address
-        return dataclasses.replace(self.base, tls_host=name, listen=(f"tls/{address}:0",))
+        return dataclasses.replace(self.base, tls_host=tls_host, listen=(f"tls/{address}:0",))
 
     def manual_command(self, run_id: str, fid: int, join_timeout: float, extra: tuple[str, ...] = ()) -> str:
         """What a person types on another machine to start follower fid by hand."""
@@ -49,14 +83,20 @@ class NetworkPlan:
         return f"formation agent --id {fid} --run {run_id} --join-timeout {join_timeout:g} {args}".strip()
 
 
-def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, ...] = ()) -> NetworkPlan:
+def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, ...] = (),
+                 recorder: bool = False) -> NetworkPlan:
     """Work out the endpoints from the flags and the placement.
 
     * ``--listen`` given: the orchestrator listens there; children connect to it
       (0.0.0.0 becomes 127.0.0.1 for local children).
-    * ``--connect`` only: everyone connects there (e.g. a Zenoh router you run).
+    * ``--connect`` only: everyone connects there (e.g. a Zenoh router you run): no star.
     * a placement: the orchestrator listens on its host's address, port ``hosts.port`` or free.
     * neither: 127.0.0.1 on a free port.
+
+    When the orchestrator listens (and ``--connect`` is not given, in peer mode) the plan is a
+    star: the world listens on the orchestrator's host address, on the orchestrator's port + 1
+    when that port is fixed (``hosts.port``, ``--listen ...:7447``) else a free one; a recorded
+    run's recorder (``recorder``) on port + 2 or a free one.
     """
     proto = "tls" if zenoh.tls_dir else "tcp"
     if zenoh.listen:
@@ -64,22 +104,84 @@ def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, .
     elif zenoh.connect:
         listen = ()
     elif placement.used:
-        listen = (f"{proto}/{placement.home.address}:{placement.port or free_tcp_port(_bind(placement))}",)
+        listen = (f"{proto}/{placement.home.address}:{placement.port or free_tcp_port(_bind(placement.home.address))}",)
     else:
         listen = (f"{proto}/127.0.0.1:{free_tcp_port()}",)
     home_tls = (placement.home.name if placement.used else "local") if zenoh.tls_dir else None
     if zenoh.tls_dir:
         check_tls_dir(zenoh.tls_dir, zenoh.tls_host or home_tls)
-    own = dataclasses.replace(zenoh, listen=listen, tls_host=zenoh.tls_host or home_tls, connect_timeout_s=None)
-    connect = zenoh.connect or tuple(ep.replace("0.0.0.0", "127.0.0.1") for ep in listen)
-    base = dataclasses.replace(zenoh, connect=connect, listen=(), tls_host=None, connect_timeout_s=None)
     manual_ids = tuple(sorted(set(manual) | set(placement.manual())))
-    return NetworkPlan(own=own, base=base, placement=placement, manual=manual_ids)
+    hub = tuple(_local(listen))
+    star = bool(listen) and not zenoh.connect and zenoh.mode == "peer"
+    if not star:
+        own = dataclasses.replace(zenoh, listen=listen, tls_host=zenoh.tls_host or home_tls, connect_timeout_s=None)
+        connect = zenoh.connect or hub
+        base = dataclasses.replace(zenoh, connect=connect, listen=(), tls_host=None, connect_timeout_s=None)
+        return NetworkPlan(own=own, base=base, placement=placement, manual=manual_ids)
+    fixed = bool(zenoh.listen) or bool(placement.used and placement.port)
+    taken: set[int] = set()
+    world_listen = (_beside(listen[0], 1, "world's", fixed, taken),)
+    recorder_listen = (_beside(listen[0], 2, "recorder's", fixed, taken),) if recorder else ()
+    own = dataclasses.replace(zenoh, listen=listen, tls_host=zenoh.tls_host or home_tls, connect_timeout_s=None,
+                              gossip=False)
+    connect = (*hub, *_local(world_listen), *_local(recorder_listen))
+    base = dataclasses.replace(zenoh, connect=connect, listen=(), tls_host=None, connect_timeout_s=None,
+                               gossip=False)
+    return NetworkPlan(own=own, base=base, placement=placement, manual=manual_ids, world_listen=world_listen,
+                       recorder_listen=recorder_listen, hub_connect=hub)
 
 
-def _bind(placement: Placement) -> str:
-    address = placement.home.address
-    return address if address[0].isdigit() else "0.0.0.0"
+def _local(endpoints: tuple[str, ...] | list[str]) -> list[str]:
+    """The endpoints as a process on the same host connects to them (0.0.0.0 -> 127.0.0.1)."""
+    return [ep.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]") for ep in endpoints]
+
+
+def _split(endpoint: str) -> tuple[str, str, int]:
+    """``tcp/10.0.0.1:7447`` -> ('tcp', '10.0.0.1', 7447); one clear error otherwise."""
+    proto, sep, rest = endpoint.partition("/")
+    host, colon, port = rest.partition("#")[0].rpartition(":")
+    if not sep or not colon or not host or not port.isdigit():
+        raise UserError(f"--listen {endpoint}: expected PROTOCOL/ADDRESS:PORT, e.g. tcp/127.0.0.1:7447")
+    return proto, host, int(port)
+
+
+def _beside(endpoint: str, offset: int, whose: str, fixed: bool, taken: set[int]) -> str:
+    """Another listen endpoint on the same protocol and address as the orchestrator's: its port
+    + ``offset`` when that port was given (predictable, for firewalls), else a free port (none of
+    ``taken``, the ports this plan already chose)."""
+    proto, host, port = _split(endpoint)
+    bind = _bind(host.strip("[]"))
+    taken.add(port)
+    if not fixed or port == 0:
+        while (other := free_tcp_port(bind)) in taken:
+            pass
+        taken.add(other)
+        return f"{proto}/{host}:{other}"
+    want = port + offset
+    if not _port_free(bind, want):
+        raise UserError(f"port {want} (the {whose}, next to the orchestrator's {port} on {host}) is in use: "
+                        "free it, or choose another orchestrator port")
+    return f"{proto}/{host}:{want}"
+
+
+def _port_free(host: str, port: int) -> bool:
+    if port > 65535:
+        return False
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as Zenoh's listener: TIME_WAIT is no use
+        try:
+            s.bind((host, port))
+        except OSError as exc:  # only a listener there counts (an address not of this host: Zenoh says)
+            return exc.errno != errno.EADDRINUSE
+    return True
+
+
+def _bind(address: str) -> str:
+    """An IPv4 address to probe a free port on (names and IPv6: the wildcard)."""
+    try:
+        return address if isinstance(ipaddress.ip_address(address), ipaddress.IPv4Address) else "0.0.0.0"
+    except ValueError:
+        return "0.0.0.0"
 
 
 def announce_manual(plan: NetworkPlan, run_id: str, join_timeout: float, extra: tuple[str, ...] = ()) -> None:

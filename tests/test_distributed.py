@@ -16,6 +16,7 @@ import subprocess
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -35,10 +36,10 @@ from tests.helpers import (  # noqa: F401  (no_orphans is an autouse fixture)
     children_of,
     formation,
     free_port,
+    module_cmd,
     no_orphans,
     trajectory_diff,
     wait_for,
-    zenoh_session,
 )
 
 METRICS = ("min_pair_distance", "final_pos_error", "max_control_jump")
@@ -118,13 +119,44 @@ def test_two_concurrent_runs_both_equal_the_reference(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------------------------
 
 
+def star_port() -> int:
+    """A free port P with P + 1 and P + 2 free too: the run's orchestrator listens at P, so its
+    world at P + 1 and its recorder at P + 2 (orchestrator/placement.py)."""
+    import socket
+
+    def free(port: int) -> bool:
+        with socket.socket() as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+        return True
+
+    while True:
+        port = free_port()
+        if free(port + 1) and free(port + 2):
+            return port
+
+
+def star_session(endpoint: str, *more: str) -> Any:
+    """A session of this test linked to the run's orchestrator at ``endpoint`` (port P) and its
+    world (P + 1), and to ``more`` endpoints; no gossip, as the run's own processes."""
+    from contract.net import open_session
+
+    port = int(endpoint.rsplit(":", 1)[1])
+    world = f"tcp/127.0.0.1:{port + 1}"
+    return open_session(ZenohOptions(connect=(endpoint, world, *more), gossip=False, connect_timeout_s=20.0))
+
+
 class Injector(threading.Thread):
     """Connects its own session to the run, waits until the run ticks, then puts bad messages
-    on the run's keys (once, at a tick >= ``at_tick``)."""
+    on the run's keys (once, at a tick >= ``at_tick``). The run is a star: the injector links to
+    the orchestrator, the world and ``agents`` (the listen endpoints of followers 3 and 4)."""
 
-    def __init__(self, endpoint: str, keys: Keys, dim: int, at_tick: int = 5) -> None:
+    def __init__(self, endpoint: str, keys: Keys, dim: int, at_tick: int = 5, agents: tuple[str, ...] = ()) -> None:
         super().__init__(name="injector", daemon=True)
-        self.endpoint, self.keys, self.dim, self.at_tick = endpoint, keys, dim, at_tick
+        self.endpoint, self.keys, self.dim, self.at_tick, self.agents = endpoint, keys, dim, at_tick, agents
         self.sent: list[tuple[str, str]] = []
         self.at: int | None = None
         self.error: BaseException | None = None
@@ -138,7 +170,7 @@ class Injector(threading.Thread):
     def _run(self) -> None:
         keys, m = self.keys, self.dim
         q: queue.Queue[tuple[str, str, bytes]] = queue.Queue()
-        with zenoh_session(self.endpoint) as s:
+        with star_session(self.endpoint, *self.agents) as s:
             live = s.liveliness().declare_subscriber(
                 keys.alive_all,
                 lambda smp: q.put(("alive", str(smp.key_expr), str(smp.kind).encode())),
@@ -180,15 +212,37 @@ class Injector(threading.Thread):
 def test_injected_bad_messages_are_dropped_and_counted_and_change_nothing() -> None:
     overrides = ["run.T=10"]
     scenario = load_scenario("paper-example-1", overrides)
-    endpoint = listen_endpoint(free_port())
+    port = star_port()
+    endpoint = listen_endpoint(port)
     injectors: list[Injector] = []
+    # Followers 3 and 4 are started by hand with a listener of their own, so that the injector can
+    # reach them (in the run's star nobody else links to a follower).
+    hand = {3: listen_endpoint(free_port()), 4: listen_endpoint(free_port())}
+    procs: list[subprocess.Popen[bytes]] = []
 
     def on_started(pids: list[int], keys: Keys) -> None:
-        inj = Injector(endpoint, keys, scenario.dim)
+        for fid, ep in hand.items():
+            procs.append(subprocess.Popen(
+                module_cmd(
+                    "agent", "--id", str(fid), "--run", keys.run_id, "--join-timeout", "30", "--connect", endpoint,
+                    "--connect", listen_endpoint(port + 1), "--no-gossip", "--listen", ep,
+                    "--lease-ms", str(int(scenario.run.loss_deadline_s * 1000))),
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        inj = Injector(endpoint, keys, scenario.dim, agents=tuple(hand.values()))
         inj.start()
         injectors.append(inj)
 
-    outcome = run_distributed(scenario, zenoh=ZenohOptions(listen=(endpoint,)), on_started=on_started)
+    try:
+        outcome = run_distributed(scenario, zenoh=ZenohOptions(listen=(endpoint,)), on_started=on_started,
+                                  manual=tuple(hand))
+    finally:
+        for proc in procs:
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+    assert [proc.returncode for proc in procs] == [0, 0]
     (inj,) = injectors
     inj.join(timeout=10)
     assert not inj.is_alive(), "the injector did not finish"
@@ -243,9 +297,10 @@ def test_run_with_a_tiny_join_timeout_exits_3_naming_the_missing(tmp_path: Path)
 
 
 def _wait_ticking(endpoint: str, deadline_s: float) -> int:
-    """Block (with a deadline) until the run on ``endpoint`` reports progress past tick 0."""
+    """Block (with a deadline) until the run on ``endpoint`` reports progress past tick 0 (the
+    world's progress: the run is a star, so we link to the world too, beside the orchestrator)."""
     q: queue.Queue[bytes] = queue.Queue()
-    with zenoh_session(endpoint) as s:
+    with star_session(endpoint) as s:
         sub = s.declare_subscriber("formation/*/world/progress", lambda smp: q.put(smp.payload.to_bytes()))
         end = time.monotonic() + deadline_s
         while True:
@@ -264,7 +319,7 @@ def _run_roles(pid: int) -> list[str]:
 
 @pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
 def test_a_signal_stops_the_run_and_every_child(sig: int, code: int, tmp_path: Path) -> None:
-    endpoint = listen_endpoint(free_port())
+    endpoint = listen_endpoint(star_port())
     p = subprocess.Popen([*FORMATION, "run", "paper-example-1", "--listen", endpoint],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                          cwd=tmp_path)

@@ -66,6 +66,13 @@ ssh_options = {opts}
     return path
 
 
+def star_connect(h, proto: str) -> list[str]:
+    """What a hand-started follower connects to (the run's star): the orchestrator at PORT, the
+    world beside it at PORT + 1, gossip off (orchestrator/placement.py)."""
+    return ["--connect", f"{proto}/{h.addresses[0]}:{PORT}", "--connect", f"{proto}/{h.addresses[0]}:{PORT + 1}",
+            "--no-gossip"]
+
+
 def processes_of(run_id: str) -> list[int]:
     out = []
     for entry in Path("/proc").iterdir():
@@ -93,7 +100,7 @@ def run_across(h, tmp: Path, extra: list[str] = (), manual_extra: list[str] = ()
         for fid in (3, 4, 5):  # by hand, on the third host: they connect (with retries) until joined
             manual.append(subprocess.Popen(
                 h.exec(2, PY, "-m", "agent", "--id", str(fid), "--run", run_id, "--join-timeout", "30",
-                       "--connect", f"{'tls' if '--tls' in extra else 'tcp'}/{h.addresses[0]}:{PORT}", *manual_extra),
+                       *star_connect(h, "tls" if "--tls" in extra else "tcp"), *manual_extra),
                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
         out, err = orch.communicate(timeout=240)
         assert orch.returncode == 0, f"the run failed: {err[-3000:]}"

@@ -186,14 +186,22 @@ def test_a_sigkilled_recorder_leaves_a_log_that_log_recover_repairs(tmp_path: Pa
                              "--listen", endpoint, "--out", tmp_path / "run", "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        # Our own subscriber on the run's key space counts what the run sends.
-        session = _connect(endpoint, deadline_s=20.0)
+        # Our own subscriber on the run's key space counts what the run sends. The run is a star
+        # (docs/architecture.md): linked to the orchestrator and the world (port + 1), we hear the
+        # world's and the orchestrator's messages, and the followers' and the leader's as copies
+        # in the world's relay (transport, not recorded itself).
+        session = _connect(endpoint, deadline_s=20.0, world=f"tcp/127.0.0.1:{port + 1}")
         with session:
-            relay = f"{keys.prefix}/world/relay"  # the world's copies for the recorder: transport, not recorded
+            relay = f"{keys.prefix}/world/relay"
+            copied = (f"{keys.prefix}/world/to/", f"{keys.prefix}/world/clock", f"{keys.prefix}/world/state")
 
             def count(sample: Any) -> None:
-                if str(sample.key_expr) != relay:
-                    got.put(str(sample.key_expr))
+                key = str(sample.key_expr)
+                if key == relay:
+                    for rel, _payload in messages.decode_relay(sample.payload.to_bytes())[1]:
+                        got.put(rel)
+                elif not key.startswith(copied):
+                    got.put(key)
 
             sub = session.declare_subscriber(keys.everything, count)
             recorder_pid = _wait_for_recorder(proc.pid, run_id)
@@ -253,15 +261,17 @@ def test_a_sigkilled_recorder_leaves_a_log_that_log_recover_repairs(tmp_path: Pa
     _no_process_with(run_id)
 
 
-def _connect(endpoint: str, deadline_s: float) -> Any:
-    """A session connected to the orchestrator's endpoint, once it listens (deadline)."""
+def _connect(endpoint: str, deadline_s: float, world: str) -> Any:
+    """A session connected to the orchestrator's endpoint and another of the run's (the world's or
+    the recorder's; no gossip: the run is a star), once they listen (deadline)."""
     from contract.errors import UserError
+    from contract.net import ConnectFailed, ZenohOptions, open_session
 
     end = time.monotonic() + deadline_s
     while True:
         try:
-            return zenoh_session(endpoint)
-        except UserError:
+            return open_session(ZenohOptions(connect=(endpoint, world), gossip=False, connect_timeout_s=1.0))
+        except (UserError, ConnectFailed):  # not listening yet: Zenoh retried for 1 s
             if time.monotonic() > end:
                 raise
             time.sleep(0.05)
@@ -289,7 +299,9 @@ def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> N
                              endpoint, "--out", tmp_path / "run", "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        with _connect(endpoint, deadline_s=20.0) as session:
+        # the run is a star: the recorder listens beside the orchestrator (port + 2); the liar's
+        # bye must reach it directly
+        with _connect(endpoint, deadline_s=20.0, world=f"tcp/127.0.0.1:{port + 2}") as session:
             from contract.net import declare_publisher
 
             seen: queue.SimpleQueue[str] = queue.SimpleQueue()
