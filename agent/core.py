@@ -31,6 +31,7 @@ class AgentCore:
         wanted = {fid, *scenario.topology.neighbours(fid)}
         self._constant = all(self._offsets[i - 1].is_constant for i in wanted)
         self._tau_cache = {i: self._offsets[i - 1].at(0.0) for i in wanted}
+        self._nbr_taus: dict[tuple[int, ...], tuple[list, list]] = {}  # constant offsets, by neighbour set
 
     def _taus(self, t: float) -> _LazyTaus:
         """The offsets at t, by follower id (evaluated on first use, once per tick)."""
@@ -55,15 +56,25 @@ class AgentCore:
                 lag = dict(inbox.delayed)
                 old = {n: self._taus((inbox.k - n) * self.law.dt) for n in set(lag.values())}
                 nbr_taus = [old[lag[j]][j] if j in lag else taus[j] for j in ids]
+                nbr_tau_p = [x[0] for x in nbr_taus]
+                nbr_tau_v = [x[1] for x in nbr_taus]
+            elif self._constant:  # the same offsets for the same neighbours at every tick
+                got = self._nbr_taus.get(ids)
+                if got is None:
+                    nbr_taus = [taus[j] for j in ids]
+                    got = self._nbr_taus[ids] = ([x[0] for x in nbr_taus], [x[1] for x in nbr_taus])
+                nbr_tau_p, nbr_tau_v = got
             else:
                 nbr_taus = [taus[j] for j in ids]
-            m2, m3 = 1 + 2 * m, 1 + 3 * m
-            nbr_p = [row[1 : 1 + m] for row in rows]
-            nbr_v = [row[1 + m : m2] for row in rows]
-            nbr_p0hat = [row[m2:m3] for row in rows]
-            nbr_v0hat = [row[m3 : m3 + m] for row in rows]
-            nbr_tau_p = [x[0] for x in nbr_taus]
-            nbr_tau_v = [x[1] for x in nbr_taus]
+                nbr_tau_p = [x[0] for x in nbr_taus]
+                nbr_tau_v = [x[1] for x in nbr_taus]
+            m1, m2, m3, m4 = 1 + m, 1 + 2 * m, 1 + 3 * m, 1 + 4 * m
+            nbr_p, nbr_v, nbr_p0hat, nbr_v0hat = [], [], [], []
+            for row in rows:
+                nbr_p.append(row[1:m1])
+                nbr_v.append(row[m1:m2])
+                nbr_p0hat.append(row[m2:m3])
+                nbr_v0hat.append(row[m3:m4])
         else:
             ids = ()
             nbr_p = nbr_v = nbr_p0hat = nbr_v0hat = nbr_tau_p = nbr_tau_v = ()

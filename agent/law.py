@@ -18,13 +18,17 @@ Conventions:
 * ``sign`` is elementwise with sign(0) = 0 (and sign(-0) = +0, as numpy's).
 * Every sum runs left to right in the order given: over neighbours in the order of the rows,
   which callers keep sorted by follower id, never in arrival order (PAPER-NOTES, "Rounding
-  matters"); over the m coordinates from the first.
+  matters"); over the m coordinates from the first. A sum starts from -0.0, which gives the bits
+  of a sum that starts from its first term (-0.0 + x == x for every x, signed zeros included).
+* The loops run a coordinate at a time over plain floats, without building a list per term:
+  in CPython 3.11 a list comprehension is a function call, which cost more than its arithmetic.
 * No I/O, no clock, no global state: the same inputs give the same bits.
 """
 
 from __future__ import annotations
 
 import math
+from operator import sub as _sub
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -50,17 +54,17 @@ def sign(x: float) -> float:
 
 def norm(x: Vec) -> float:
     """sqrt(x_1^2 + ... + x_m^2), summed left to right."""
-    acc = x[0] * x[0]
-    for c in x[1:]:
-        acc = acc + c * c
+    acc = 0.0
+    for c in x:
+        acc += c * c
     return _sqrt(acc)
 
 
 def dot(a: Vec, b: Vec) -> float:
     """a_1 b_1 + ... + a_m b_m, summed left to right."""
-    acc = a[0] * b[0]
-    for x, y in zip(a[1:], b[1:]):
-        acc = acc + x * y
+    acc = -0.0
+    for x, y in zip(a, b):
+        acc += x * y
     return acc
 
 
@@ -119,25 +123,33 @@ class FollowerOutput:
 # --------------------------------------------------------------------------------------------
 
 
-def consensus_error(own: Vec, nbrs: Rows, leader: Vec | None) -> list[float]:
+def consensus_error(own: Vec, nbrs: Rows, leader: Vec | None, offsets: Rows | None = None,
+                    own_offset: Vec | None = None) -> list[float]:
     """sum_j a_ij (own - x_j) + b_i (own - x_0), summed in row order, then the leader term.
 
     ``nbrs`` holds only the live neighbours' rows; ``leader`` is None when b_i = 0 or the leader
-    link is down. With neither, the result is own * 0 (zeros of own's signs).
+    link is down. With neither, the result is own * 0 (zeros of own's signs). With ``offsets``
+    (one row per neighbour) and ``own_offset`` the terms are (own - own_offset) - (x_j - tau_j):
+    the formation term's relative errors.
     """
-    acc: list[float] | None = None
-    for row in nbrs:
-        if acc is None:
-            acc = [o - x for o, x in zip(own, row)]
+    if not len(nbrs) and leader is None:
+        if own_offset is None:
+            return [o * 0.0 for o in own]
+        return [(o - t) * 0.0 for o, t in zip(own, own_offset)]
+    out = []
+    for c in range(len(own)):
+        o = own[c] if own_offset is None else own[c] - own_offset[c]
+        acc = -0.0
+        if offsets is None:
+            for row in nbrs:
+                acc += o - row[c]
         else:
-            acc = [a + (o - x) for a, o, x in zip(acc, own, row)]
-    if leader is not None:
-        if acc is None:
-            return [o - x for o, x in zip(own, leader)]
-        return [a + (o - x) for a, o, x in zip(acc, own, leader)]
-    if acc is None:
-        return [o * 0.0 for o in own]
-    return acc
+            for row, tau in zip(nbrs, offsets):
+                acc += o - (row[c] - tau[c])
+        if leader is not None:
+            acc += o - leader[c]
+        out.append(acc)
+    return out
 
 
 def estimator_step(
@@ -159,8 +171,12 @@ def estimator_step(
     e_p = consensus_error(p0hat, nbr_p0hat, leader_p0)
     e_v = consensus_error(v0hat, nbr_v0hat, leader_v0)
     neps2 = -eps2
-    p_next = [ph + dt * (vh - eps1 * sign(e)) for ph, vh, e in zip(p0hat, v0hat, e_p)]
-    v_next = [vh + dt * (neps2 * sign(e)) for vh, e in zip(v0hat, e_v)]
+    p_next = []
+    v_next = []
+    for c in range(len(p0hat)):
+        vh = v0hat[c]
+        p_next.append(p0hat[c] + dt * (vh - eps1 * sign(e_p[c])))
+        v_next.append(vh + dt * (neps2 * sign(e_v[c])))
     return p_next, v_next
 
 
@@ -176,19 +192,18 @@ def formation_term(inp: FollowerInputs, law: LawParams) -> list[float]:
     xi_v = sum_j a_ij ((v_i - tau_vi) - (v_j - tau_vj)) + eh_v,  eh_v = v_i - v0hat_i - tau_vi
     The k3 term is dropped while ||eh_v|| < k3_deadband (Remark 2; 0 means never).
     """
-    eh_p = [(p - ph) - tp for p, ph, tp in zip(inp.p, inp.p0hat, inp.tau_p)]
-    eh_v = [(v - vh) - tv for v, vh, tv in zip(inp.v, inp.v0hat, inp.tau_v)]
-    rel_p = [[x - t for x, t in zip(row, tau)] for row, tau in zip(inp.nbr_p, inp.nbr_tau_p)]
-    rel_v = [[x - t for x, t in zip(row, tau)] for row, tau in zip(inp.nbr_v, inp.nbr_tau_v)]
-    own_p = [p - tp for p, tp in zip(inp.p, inp.tau_p)]
-    own_v = [v - tv for v, tv in zip(inp.v, inp.tau_v)]
-    xi_p = consensus_error(own_p, rel_p, None)
-    xi_v = consensus_error(own_v, rel_v, None)
+    p, v, tau_p, tau_v = inp.p, inp.v, inp.tau_p, inp.tau_v
+    xi_p = consensus_error(p, inp.nbr_p, None, inp.nbr_tau_p, tau_p)
+    xi_v = consensus_error(v, inp.nbr_v, None, inp.nbr_tau_v, tau_v)
     k1, k2, k3 = law.k1, law.k2, law.k3
-    u = [k1 * (a + b) + k2 * (c + d) for a, b, c, d in zip(xi_p, eh_p, xi_v, eh_v)]
+    m = len(p)
+    eh_v = [(v[c] - inp.v0hat[c]) - tau_v[c] for c in range(m)]
+    p0hat = inp.p0hat
+    u = [k1 * (xi_p[c] + ((p[c] - p0hat[c]) - tau_p[c])) + k2 * (xi_v[c] + eh_v[c]) for c in range(m)]
     if k3 != 0.0 and not (law.k3_deadband > 0.0 and norm(eh_v) < law.k3_deadband):
-        u = [x - k3 * sign(e) for x, e in zip(u, eh_v)]
-    return [x + d for x, d in zip(u, inp.dtau_v)]
+        u = [u[c] - k3 * sign(eh_v[c]) for c in range(m)]
+    dtau_v = inp.dtau_v
+    return [u[c] + dtau_v[c] for c in range(m)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -201,7 +216,10 @@ def approach_speed(rel_p: Vec, rel_v: Vec, d: float) -> float:
 
     rho > 0: the pair is closing; rho < 0: opening. Symmetric in i and j.
     """
-    return dot([-x for x in rel_v], rel_p) / d
+    acc = -0.0
+    for x, y in zip(rel_v, rel_p):
+        acc += (-x) * y
+    return acc / d
 
 
 def w_ca(d: float, law: LawParams) -> float:
@@ -261,7 +279,8 @@ def collision_avoidance(rel_p: Rows, rel_v: Rows, law: LawParams) -> list[float]
             continue
         f = ca_magnitude(d, approach_speed(rp, rv, d), law)
         if f != 0.0:
-            u = [a + (f * -x) / d for a, x in zip(u, rp)]
+            for c in range(len(u)):
+                u[c] += (f * -rp[c]) / d
     return u
 
 
@@ -277,7 +296,8 @@ def connectivity_preservation(rel_p: Rows, rel_v: Rows, law: LawParams) -> list[
             continue
         f = cp_magnitude(d, approach_speed(rp, rv, d), law)
         if f != 0.0:
-            u = [a + (f * x) / d for a, x in zip(u, rp)]
+            for c in range(len(u)):
+                u[c] += (f * rp[c]) / d
     return u
 
 
@@ -307,8 +327,8 @@ def follower_step(inp: FollowerInputs, law: LawParams) -> FollowerOutput:
     u_ca = collision_avoidance(inp.sensed_rel_p, inp.sensed_rel_v, law) if law.ca else zero
     if law.cp:
         p, v = inp.p, inp.v
-        rel_p = [[x - y for x, y in zip(row, p)] for row in inp.nbr_p]
-        rel_v = [[x - y for x, y in zip(row, v)] for row in inp.nbr_v]
+        rel_p = [list(map(_sub, row, p)) for row in inp.nbr_p]
+        rel_v = [list(map(_sub, row, v)) for row in inp.nbr_v]
         u_cp = connectivity_preservation(rel_p, rel_v, law)
     else:
         u_cp = zero

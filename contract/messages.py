@@ -196,22 +196,17 @@ def decode_inbox(payload: bytes, dim: int) -> Inbox:
     leader = None
     if leader_raw is not None:
         leader = vec(obj, "ld", 2 * dim)
-    delayed = obj.get("dl", [])
-    if not isinstance(delayed, list) or not all(
-        isinstance(x, list) and len(x) == 2 and all(isinstance(y, int) and not isinstance(y, bool) for y in x)
-        for x in delayed
+    delayed = obj.get("dl")
+    if delayed is None:
+        pairs: tuple[tuple[int, int], ...] = ()
+    elif type(delayed) is list and all(
+        type(x) is list and len(x) == 2 and type(x[0]) is int and type(x[1]) is int for x in delayed
     ):
+        pairs = tuple((x[0], x[1]) for x in delayed)
+    else:
         raise MessageError("malformed", "field 'dl' is not a list of [id, ticks] pairs")
-    return Inbox(
-        k=obj["k"],
-        seq=obj["seq"],
-        p=vec(obj, "p", dim),
-        v=vec(obj, "v", dim),
-        nbrs=rows(obj, "nb", 1 + 4 * dim),
-        sensed=rows(obj, "ca", 1 + 2 * dim),
-        leader=leader,
-        delayed=tuple((x[0], x[1]) for x in delayed),
-    )
+    return Inbox(obj["k"], obj["seq"], vec(obj, "p", dim), vec(obj, "v", dim), rows(obj, "nb", 1 + 4 * dim),
+                 rows(obj, "ca", 1 + 2 * dim), leader, pairs)
 
 
 # --------------------------------------------------------------------------------------------

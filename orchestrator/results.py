@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from contract.errors import UserError
 from contract.scenario import Scenario
+from world.sensing import squared_norms
 
 Array = NDArray[np.float64]
 
@@ -129,7 +130,7 @@ class Trajectory:
 def pair_distances(p: Array) -> Array:
     """(..., N, N) distances for positions (..., N, m), computed as ||p_j - p_i||."""
     rel = p[..., np.newaxis, :, :] - p[..., :, np.newaxis, :]
-    return np.sqrt(np.sum(rel * rel, axis=-1))
+    return np.sqrt(squared_norms(rel))
 
 
 def offsets_at(scenario: Scenario, t: float) -> tuple[Array, Array]:

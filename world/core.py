@@ -54,6 +54,7 @@ class WorldCore:
             )
         # The same, as Python lists: (neighbour index, edge index) pairs, in id order.
         self._nbr_lists = [list(zip(js.tolist(), es.tolist())) for js, es in self._nbrs]
+        self._id_column = np.arange(1.0, self.n + 1.0)[:, np.newaxis]  # follower ids as floats
         self.dist: Array = distance_matrix(self.p)
         self.edge_state: NDArray[np.int8] = np.zeros(len(scenario.topology.edges), dtype=np.int8)
         self.leader_up: NDArray[np.bool_] = np.ones(self.n, dtype=bool)
@@ -89,7 +90,9 @@ class WorldCore:
             p_meas = self.p + faults.noise(self.p.shape, sigma_p)
             v_meas = self.v + faults.noise(self.v.shape, sigma_v)
         table = np.concatenate([p_meas, v_meas, self.p0hat, self.v0hat], axis=1)
-        rows = table.tolist()
+        # Row j as a neighbour sends it, [j+1, p, v, p0hat, v0hat]: built once, shared by every
+        # inbox it goes into (nobody mutates a row).
+        id_rows = np.concatenate([self._id_column, table], axis=1).tolist()
         p_list, v_list = p_meas.tolist(), v_meas.tolist()
         up = (state == UP).tolist()
         delays = faults.delays(k) if faults.max_delay else {}
@@ -103,7 +106,7 @@ class WorldCore:
                 continue
             delayed: list[tuple[int, int]] = []
             if not delays:
-                nbrs = [[j + 1.0, *rows[j]] for j, e in self._nbr_lists[i] if up[e]]
+                nbrs = [id_rows[j] for j, e in self._nbr_lists[i] if up[e]]
             else:
                 js, es = self._nbrs[i]
                 nbr_array, delayed = self._delayed_rows(js, es, state, table, delays)
