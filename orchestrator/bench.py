@@ -59,7 +59,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--ticks", type=int, default=None, metavar="K",
                    help="ticks per run, floor and real alike (default: max(300, 10000 // N))")
     p.add_argument("--repeat", type=int, default=1, metavar="R",
-                   help="measure each N this many times and keep the best of each (default 1)")
+                   help="measure each N this many times (floor and run in turn) and keep the best of each (default 1)")
     p.add_argument("--ladder", action="store_true",
                    help="also measure the floor with one message per agent, and with the followers' "
                         "real work (decode, law, encode): where a real tick's time goes")
@@ -381,25 +381,37 @@ SCALE_TARGET_TICKS = 1000
 SCALE_TARGET_STARTUP_S = 10.0
 
 
-def bench_scale(ns: list[int], ticks: int | None, log: Any, extra: tuple[tuple[str, str], ...] = ()) -> dict[str, Any]:
-    """For every N: the floor, then the real run with totals. A failure at one N is recorded
-    (its error line) and the bench goes on with the next."""
+def bench_scale(ns: list[int], ticks: int | None, log: Any, extra: tuple[tuple[str, str], ...] = (),
+                repeat: int = 1) -> dict[str, Any]:
+    """For every N: the floor, then the real run with totals, ``repeat`` times in turn (floor,
+    run, floor, run, ...: a drift of the machine's speed hits both), keeping the best of each
+    (a run is clean only if every repetition was). A failure at one N is recorded (its error
+    line) and the bench goes on."""
     load_before = os.getloadavg()
     rows: dict[int, dict[str, Any]] = {}
+    best_key = {"floor": "floor_ticks_per_s", "run": "ticks_per_s"}
     for n in ns:
         k = ticks or scale_ticks(n)
-        row: dict[str, Any] = {"ticks": k}
+        row: dict[str, Any] = {"ticks": k, "repeat": repeat}
         errors = []
-        for part in ("floor", "run"):
-            print(f"  N = {n}: {part} ({k} ticks) ...", file=log, flush=True)
-            try:  # a failed floor does not stop the run from being measured, nor the reverse
-                row.update(measure_floor(n, k, extra=extra) if part == "floor"
+        clean = True
+        for r in range(repeat):
+            for part in ("floor", "run"):
+                print(f"  N = {n}: {part} ({k} ticks){f' #{r + 1}' if repeat > 1 else ''} ...", file=log, flush=True)
+                try:  # a failed floor does not stop the run from being measured, nor the reverse
+                    got = (measure_floor(n, k, extra=extra) if part == "floor"
                            else measure_run(n, k, extra, totals=True))
-            except Exception as exc:  # noqa: BLE001 - a benchmark reports a failure and goes on
-                code = getattr(exc, "exit_code", None)
-                errors.append(f"{part}: {type(exc).__name__}{'' if code is None else f' (exit {code})'}: {exc}")
-                row[f"{part}_error"] = errors[-1]
-                print(f"  N = {n}: {part} FAILED: {errors[-1]}", file=log, flush=True)
+                except Exception as exc:  # noqa: BLE001 - a benchmark reports a failure and goes on
+                    code = getattr(exc, "exit_code", None)
+                    errors.append(f"{part}: {type(exc).__name__}{'' if code is None else f' (exit {code})'}: {exc}")
+                    row[f"{part}_error"] = errors[-1]
+                    print(f"  N = {n}: {part} FAILED: {errors[-1]}", file=log, flush=True)
+                    continue
+                clean = clean and got.get("clean", True)
+                if got[best_key[part]] > row.get(best_key[part], -1.0):
+                    row.update(got)
+        if "clean" in row:
+            row["clean"] = clean
         if errors:
             row["error"] = "; ".join(errors)
         if row.get("ticks_per_s") and row.get("floor_ticks_per_s"):
@@ -509,7 +521,7 @@ def cmd_scale(args: argparse.Namespace, extra: tuple[tuple[str, str], ...]) -> i
         return 2
     ns = parse_ns(args.n or SCALE_NS)
     png = Path(args.png or "bench-scale.png")
-    report = bench_scale(ns, args.ticks, sys.stderr, extra)
+    report = bench_scale(ns, args.ticks, sys.stderr, extra, repeat=args.repeat)
     plot_scale(report, png)
     print_scale_table(report)
     print(f"plot: {png}")

@@ -464,3 +464,37 @@ def test_out_with_non_numbers_is_dropped(field, value):
 def _bits(x: object) -> bytes:
     """The raw float64 bits of a vector, whatever its container."""
     return np.asarray(x, dtype=np.float64).tobytes()
+
+
+def test_distances_a_coordinate_at_a_time_are_the_reduction_bits() -> None:
+    """world.sensing.distance_matrix (and results.pair_distances) add the squared coordinates one
+    at a time: the same bits as sqrt(sum(rel * rel, axis=-1)), in 2-D and 3-D."""
+    from orchestrator.results import pair_distances
+    from world.sensing import distance_matrix
+
+    rng = np.random.default_rng(11)
+    for m in (2, 3):
+        for n in (1, 2, 7, 60):
+            p = rng.normal(size=(n, m)) * rng.uniform(0.5, 1e4)
+            rel = p[np.newaxis, :, :] - p[:, np.newaxis, :]
+            want = np.sqrt(np.sum(rel * rel, axis=-1))
+            assert distance_matrix(p).tobytes() == want.tobytes(), (m, n)
+        traj = rng.normal(size=(5, 9, m)) * 30.0
+        rel = traj[..., np.newaxis, :, :] - traj[..., :, np.newaxis, :]
+        assert pair_distances(traj).tobytes() == np.sqrt(np.sum(rel * rel, axis=-1)).tobytes()
+
+
+def test_a_malformed_leader_batch_is_dropped(ex1: Scenario) -> None:
+    node, _ = _joined_world(ex1)
+    good = messages.decode_leader(messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], [0.0, 0.0])]), 2)
+    assert good[0].k == 1 and good[0].u0_prev == [0.0, 0.0]
+    for bad in (
+        _with(messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), p0=[]),          # no states
+        _with(messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), v0=[[1.0, 0.0]] * 2),  # unequal
+        _with(messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), p0=[["x", 0.0]]),  # not numbers
+        _with(messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), u0=None),          # not a list
+    ):
+        before = node.drops.total
+        node.on_leader(bad)
+        assert node.drops.total == before + 1 and node.drops.by_cause.get("malformed")
+    assert 1 not in node.leader
