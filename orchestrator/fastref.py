@@ -261,20 +261,13 @@ def _ca_magnitudes(d: Array, rho: Array, law: Any) -> Array:
     """agent.law.ca_magnitude of every pair (1-D arrays d, rho)."""
     out = np.zeros_like(d)
     active = (rho > 0.0) & (d <= law.r_bar)
-    if not active.any():
-        return out
-    da = d[active]
-    gap = np.maximum(da - 2.0 * law.r, 0.0) + law.mu
-    base = law.delta_ca * (1.0 - _libm(math.exp, -rho[active])) / (gap * gap)
-    band = da > law.r_out
-    weight = np.ones_like(da)
-    if law.chattering_free:
-        if band.any():  # agent.law.w_ca
-            arg = math.pi * (da[band] - 2.0 * law.r_out + law.r_bar) / (2.0 * (law.r_bar - law.r_out))
-            weight[band] = 1.0 + _libm(math.cos, arg)
-    else:
-        weight[band] = 0.0
-    out[active] = weight * base
+    if active.any():
+        da = d[active]
+        gap = np.maximum(da - 2.0 * law.r, 0.0) + law.mu
+        base = law.delta_ca * (1.0 - _libm(math.exp, -rho[active])) / (gap * gap)
+        # agent.law.w_ca over the band r_out < d <= r_bar
+        out[active] = _band_weight(da, da > law.r_out, 2.0 * law.r_out, law.r_bar, law.r_bar - law.r_out,
+                                   law.chattering_free) * base
     return out
 
 
@@ -282,21 +275,26 @@ def _cp_magnitudes(d: Array, rho: Array, law: Any) -> Array:
     """agent.law.cp_magnitude of every pair (1-D arrays d, rho)."""
     out = np.zeros_like(d)
     active = (rho < 0.0) & (d >= law.R_t) & (d < law.R_out)
-    if not active.any():
-        return out
-    da = d[active]
-    gap = law.R_out - da + law.mu
-    base = law.delta_conn * (1.0 - _libm(math.exp, rho[active])) / (gap * gap)
-    band = da < law.R_in
-    weight = np.ones_like(da)
-    if law.chattering_free:
-        if band.any():  # agent.law.w_cp
-            arg = math.pi * (da[band] - 2.0 * law.R_in + law.R_t) / (2.0 * (law.R_t - law.R_in))
-            weight[band] = 1.0 + _libm(math.cos, arg)
-    else:
-        weight[band] = 0.0
-    out[active] = weight * base
+    if active.any():
+        da = d[active]
+        gap = law.R_out - da + law.mu
+        base = law.delta_conn * (1.0 - _libm(math.exp, rho[active])) / (gap * gap)
+        # agent.law.w_cp over the band R_t <= d < R_in
+        out[active] = _band_weight(da, da < law.R_in, 2.0 * law.R_in, law.R_t, law.R_t - law.R_in,
+                                   law.chattering_free) * base
     return out
+
+
+def _band_weight(d: Array, band: NDArray[np.bool_], two_edge: float, other: float, width: float,
+                 chattering_free: bool) -> Array:
+    """1 outside the band; inside it 1 + cos(pi (d - two_edge + other) / (2 width)) (eqs. 9, 13),
+    or 0 with the hard cut-off."""
+    weight = np.ones_like(d)
+    if not chattering_free:
+        weight[band] = 0.0
+    elif band.any():
+        weight[band] = 1.0 + _libm(math.cos, math.pi * (d[band] - two_edge + other) / (2.0 * width))
+    return weight
 
 
 def run_fast(scenario: Scenario, progress: Progress | None = None) -> ReferenceOutcome:
