@@ -103,6 +103,7 @@ class WorldNode:
         self.pending_rejoin: dict[int, messages.Out] = {}
         self.leader: dict[int, messages.LeaderState] = {}
         self.leader_next = 0  # the first tick whose leader state has not arrived
+        self.ids = list(scenario.ids)
         self._inbox_streams = {i: f"inbox/{i}" for i in scenario.ids}
         self.outs: dict[int, messages.Out] = {}
         self.expected: set[int] = set()
@@ -298,20 +299,27 @@ class WorldNode:
     def finish_tick(self) -> None:
         """All outs of tick k are in: integrate to k+1 (a lost follower's u is 0)."""
         c = self.core
-        p0hat = c.p0hat.copy()
-        v0hat = c.v0hat.copy()
-        self.u[:] = 0.0
-        if self.outs:
-            rows = np.fromiter(self.outs, dtype=np.intp, count=len(self.outs)) - 1
-            outs = self.outs.values()
-            self.u[rows] = [out.u for out in outs]
-            p0hat[rows] = [out.p0hat for out in outs]
-            v0hat[rows] = [out.v0hat for out in outs]
-        self.traj.u[c.k] = self.u
+        if len(self.outs) == self.n:  # every follower answered (the usual tick): rows in id order
+            outs = [self.outs[i] for i in self.ids]
+            u = np.array([out.u for out in outs])
+            p0hat = np.array([out.p0hat for out in outs])
+            v0hat = np.array([out.v0hat for out in outs])
+        else:
+            u = np.zeros((self.n, self.dim))
+            p0hat = c.p0hat.copy()
+            v0hat = c.v0hat.copy()
+            if self.outs:
+                rows = np.fromiter(self.outs, dtype=np.intp, count=len(self.outs)) - 1
+                got = self.outs.values()
+                u[rows] = [out.u for out in got]
+                p0hat[rows] = [out.p0hat for out in got]
+                v0hat[rows] = [out.v0hat for out in got]
+        self.u = u
+        self.traj.u[c.k] = u
         self.outs = {}
         self.expected = set()
         self.leader.pop(c.k - 1, None)
-        c.advance(self.u.copy(), p0hat, v0hat)
+        c.advance(u, p0hat, v0hat)
 
     def finish_run(self) -> None:
         """Record the last tick and tell everyone the run is over."""
