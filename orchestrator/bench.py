@@ -534,6 +534,7 @@ def cmd_scale(args: argparse.Namespace, extra: tuple[tuple[str, str], ...]) -> i
         line = {
             "scale": True,
             "n": ns,
+            "repeat": args.repeat,
             "date": report["date"],
             "ticks": per_n("ticks"),
             "ticks_per_s": per_n("ticks_per_s"),
