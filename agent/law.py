@@ -28,9 +28,9 @@ Conventions:
 from __future__ import annotations
 
 import math
-from operator import sub as _sub
 from collections.abc import Sequence
 from dataclasses import dataclass
+from operator import sub as _sub
 
 from contract.scenario import LawParams
 
