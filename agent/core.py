@@ -50,7 +50,15 @@ class AgentCore:
         tau_p, tau_v, dtau_v = taus[self.fid]
         rows = inbox.nbrs
         if len(rows):
-            ids = tuple(int(row[0]) for row in rows)
+            m1, m2, m3, m4 = 1 + m, 1 + 2 * m, 1 + 3 * m, 1 + 4 * m
+            id_list, nbr_p, nbr_v, nbr_p0hat, nbr_v0hat = [], [], [], [], []
+            for row in rows:
+                id_list.append(int(row[0]))
+                nbr_p.append(row[1:m1])
+                nbr_v.append(row[m1:m2])
+                nbr_p0hat.append(row[m2:m3])
+                nbr_v0hat.append(row[m3:m4])
+            ids = tuple(id_list)
             if inbox.delayed:
                 # A delayed row is the sender's tick k-n data: its offsets are those of tick k-n.
                 lag = dict(inbox.delayed)
@@ -68,13 +76,6 @@ class AgentCore:
                 nbr_taus = [taus[j] for j in ids]
                 nbr_tau_p = [x[0] for x in nbr_taus]
                 nbr_tau_v = [x[1] for x in nbr_taus]
-            m1, m2, m3, m4 = 1 + m, 1 + 2 * m, 1 + 3 * m, 1 + 4 * m
-            nbr_p, nbr_v, nbr_p0hat, nbr_v0hat = [], [], [], []
-            for row in rows:
-                nbr_p.append(row[1:m1])
-                nbr_v.append(row[m1:m2])
-                nbr_p0hat.append(row[m2:m3])
-                nbr_v0hat.append(row[m3:m4])
         else:
             ids = ()
             nbr_p = nbr_v = nbr_p0hat = nbr_v0hat = nbr_tau_p = nbr_tau_v = ()
