@@ -193,6 +193,27 @@ def free_port() -> int:
     return free_tcp_port()
 
 
+def star_port() -> int:
+    """A free port P with P + 1 and P + 2 free too: a run whose orchestrator listens at P puts its
+    world at P + 1 and its recorder at P + 2 (orchestrator/placement.py), and stops with "port ...
+    is in use" if either is taken, so a test that gives ``--listen`` a fixed port needs all three."""
+    import socket
+
+    def free(port: int) -> bool:
+        with socket.socket() as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+        return True
+
+    while True:
+        port = free_port()
+        if port + 2 <= 65535 and free(port + 1) and free(port + 2):
+            return port
+
+
 def zenoh_session(endpoint: str) -> Any:
     """A peer session of this test process connected to ``endpoint`` (multicast off), like the
     project's own processes (contract/net.py). Use it in a ``with`` block."""

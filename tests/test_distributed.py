@@ -38,6 +38,7 @@ from tests.helpers import (  # noqa: F401  (no_orphans is an autouse fixture)
     free_port,
     module_cmd,
     no_orphans,
+    star_port,
     trajectory_diff,
     wait_for,
 )
@@ -117,26 +118,6 @@ def test_two_concurrent_runs_both_equal_the_reference(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------------------------
 # (3) bad messages on the run's keys
 # --------------------------------------------------------------------------------------------
-
-
-def star_port() -> int:
-    """A free port P with P + 1 and P + 2 free too: the run's orchestrator listens at P, so its
-    world at P + 1 and its recorder at P + 2 (orchestrator/placement.py)."""
-    import socket
-
-    def free(port: int) -> bool:
-        with socket.socket() as s:
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                return False
-        return True
-
-    while True:
-        port = free_port()
-        if free(port + 1) and free(port + 2):
-            return port
 
 
 def star_session(endpoint: str, *more: str) -> Any:

@@ -31,7 +31,7 @@ from orchestrator.logfile import META_RUN, META_SCENARIO, load_trajectory, open_
 from orchestrator.recorder import RecorderCore
 from orchestrator.reference import simulate_reference
 from orchestrator.results import Trajectory
-from tests.helpers import FORMATION, assert_same_trajectory, free_port, no_orphans, zenoh_session  # noqa: F401
+from tests.helpers import FORMATION, assert_same_trajectory, no_orphans, star_port, zenoh_session  # noqa: F401
 from tests.log_helpers import nothing_left, scene_messages  # noqa: F401
 
 T = 2.0
@@ -178,7 +178,7 @@ def test_a_sigkilled_recorder_leaves_a_log_that_log_recover_repairs(tmp_path: Pa
     damaged file is refused with a hint, `formation log recover` writes a valid file, and it
     holds all but the last few hundred messages the run had sent when the recorder died."""
     run_id = f"kill-{uuid.uuid4().hex[:8]}"
-    port = free_port()
+    port = star_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     keys = Keys(run_id)
     got: queue.SimpleQueue[str] = queue.SimpleQueue()
@@ -190,7 +190,7 @@ def test_a_sigkilled_recorder_leaves_a_log_that_log_recover_repairs(tmp_path: Pa
         # (docs/architecture.md): linked to the orchestrator and the world (port + 1), we hear the
         # world's and the orchestrator's messages, and the followers' and the leader's as copies
         # in the world's relay (transport, not recorded itself).
-        session = _connect(endpoint, deadline_s=20.0, world=f"tcp/127.0.0.1:{port + 1}")
+        session = _connect(endpoint, deadline_s=20.0, world=f"tcp/127.0.0.1:{port + 1}", run=proc)
         with session:
             relay = f"{keys.prefix}/world/relay"
             copied = (f"{keys.prefix}/world/to/", f"{keys.prefix}/world/clock", f"{keys.prefix}/world/state")
@@ -261,9 +261,10 @@ def test_a_sigkilled_recorder_leaves_a_log_that_log_recover_repairs(tmp_path: Pa
     _no_process_with(run_id)
 
 
-def _connect(endpoint: str, deadline_s: float, world: str) -> Any:
+def _connect(endpoint: str, deadline_s: float, world: str, run: subprocess.Popen[str] | None = None) -> Any:
     """A session connected to the orchestrator's endpoint and another of the run's (the world's or
-    the recorder's; no gossip: the run is a star), once they listen (deadline)."""
+    the recorder's; no gossip: the run is a star), once they listen (deadline). A ``run`` that
+    exits meanwhile fails the test with its own error."""
     from contract.errors import UserError
     from contract.net import ConnectFailed, ZenohOptions, open_session
 
@@ -272,6 +273,8 @@ def _connect(endpoint: str, deadline_s: float, world: str) -> Any:
         try:
             return open_session(ZenohOptions(connect=(endpoint, world), gossip=False, connect_timeout_s=1.0))
         except (UserError, ConnectFailed):  # not listening yet: Zenoh retried for 1 s
+            if run is not None and run.poll() is not None:
+                pytest.fail(f"the run exited with {run.returncode} before it listened: {run.communicate()[1]}")
             if time.monotonic() > end:
                 raise
             time.sleep(0.05)
@@ -292,7 +295,7 @@ def _wait_for_recorder(parent: int, run_id: str, timeout_s: float = 30.0) -> int
 def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> None:
     """A bye claiming more messages than arrived is a loss: the summary says so, exit code 5."""
     run_id = f"loss-{uuid.uuid4().hex[:8]}"
-    port = free_port()
+    port = star_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     keys = Keys(run_id)
     proc = subprocess.Popen([*FORMATION, "run", "paper-example-1", *OVERRIDES, "--run-id", run_id, "--listen",
@@ -301,7 +304,7 @@ def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> N
     try:
         # the run is a star: the recorder listens beside the orchestrator (port + 2); the liar's
         # bye must reach it directly
-        with _connect(endpoint, deadline_s=20.0, world=f"tcp/127.0.0.1:{port + 2}") as session:
+        with _connect(endpoint, deadline_s=20.0, world=f"tcp/127.0.0.1:{port + 2}", run=proc) as session:
             from contract.net import declare_publisher
 
             seen: queue.SimpleQueue[str] = queue.SimpleQueue()
