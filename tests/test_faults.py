@@ -330,6 +330,27 @@ def test_freeze_past_the_deadline_under_abort_is_a_loss():
     assert "follower 3 lost at tick 100" in str(info.value) and "frozen" in str(info.value)
 
 
+def test_a_frozen_leader_running_ahead_only_slows_the_run():
+    """The leader holds the world 17-32 ticks ahead (docs/architecture.md): a freeze shorter than
+    the deadline costs time, never a number, even when the world runs out of leader states."""
+    overrides = ["run.T=2", "run.loss_deadline_s=1.5"]
+    plain = simulate("paper-example-1", overrides)
+    frozen = run("paper-example-1", overrides, faults=["freeze role=leader t=0.5 duration=0.6"])
+    assert_same_trajectory(plain.trajectory, frozen.trajectory)
+    assert frozen.info["messages_dropped"] == 0
+
+
+def test_a_killed_leader_stops_the_run_at_once_however_far_ahead_it_was():
+    with pytest.raises(RunFailed) as info:
+        run("paper-example-1", ["run.T=20"], faults=["kill role=leader t=1"])
+    assert info.value.exit_code == 1
+    message = str(info.value)
+    assert "the leader left at tick" in message and "its process is gone" in message, message
+    # its liveliness token: at tick 100 (+ the few ticks a token takes), not 32 ticks later
+    tick = int(message.split("the leader left at tick ")[1].split()[0])
+    assert 100 <= tick < 132, message
+
+
 def test_killing_the_world_or_the_orchestrator_leaves_no_orphans():
     for victim in ("world", "orchestrator"):
         run_id = new_id(f"kill-{victim}")
