@@ -60,14 +60,6 @@ def norm(x: Vec) -> float:
     return _sqrt(acc)
 
 
-def dot(a: Vec, b: Vec) -> float:
-    """a_1 b_1 + ... + a_m b_m, summed left to right."""
-    acc = -0.0
-    for x, y in zip(a, b):
-        acc += x * y
-    return acc
-
-
 @dataclass(slots=True)
 class FollowerInputs:
     """Everything follower i knows at tick k (t = k dt), and nothing more.
