@@ -153,8 +153,16 @@ class NodeContext:
         wanted = [self.keys.alive(r) for r in roles]
         if getattr(self.args, "wait_recorder", False):  # recording: nothing is published before it listens
             wanted.append(self.keys.alive("recorder"))
-        wait_for_tokens(self.inbox, self.present, wanted, self.args.join_timeout, what,
-                        self.opts.endpoints(), on_other=lambda item: None)
+        try:
+            wait_for_tokens(self.inbox, self.present, wanted, self.args.join_timeout, what,
+                            self.opts.endpoints(), on_other=lambda item: None)
+        except JoinTimeout as exc:
+            missing_world = self.keys.alive("world") in wanted and self.keys.alive("world") not in self.present
+            if missing_world and len(self.opts.connect) < 2:
+                # A run is a star (docs/architecture.md): the world is reached on its own endpoint.
+                raise JoinTimeout(f"{exc}; a run of formation run is a star: connect to the world's "
+                                  "endpoint too (formation run prints the whole command)") from None
+            raise
 
 
 @contextmanager

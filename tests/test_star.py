@@ -210,3 +210,37 @@ def _free(port: int) -> bool:
         except OSError:
             return False
     return True
+
+
+def test_a_hand_started_follower_with_only_the_orchestrators_endpoint_is_told_about_the_world(
+        tmp_path: Path) -> None:
+    """The old way to start a follower by hand (one --connect) cannot reach the world in a star:
+    it says so in one line, with exit code 3, instead of only 'not joined'."""
+    import subprocess
+    import uuid
+
+    from tests.helpers import FORMATION, star_port, wait_for
+
+    port = star_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    run_id = f"hand-{uuid.uuid4().hex[:8]}"
+    run = subprocess.Popen([*FORMATION, "run", "paper-example-1", "--set", "run.T=1", "--run-id", run_id,
+                            "--listen", endpoint, "--manual", "3", "--join-timeout", "30", "--no-record"],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        wait_for(lambda: _listening(port) and _listening(port + 1), 30, "the run's orchestrator and world to listen")
+        agent = subprocess.run([*FORMATION, "agent", "--id", "3", "--run", run_id, "--connect", endpoint,
+                                "--no-gossip", "--join-timeout", "2"], capture_output=True, text=True, timeout=60)
+    finally:
+        run.terminate()
+        run.communicate(timeout=15)
+    assert agent.returncode == 3, agent.stderr
+    lines = agent.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in agent.stderr, agent.stderr
+    assert "waiting for the world" in lines[0] and "connect to the world's endpoint too" in lines[0], lines[0]
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.5)
+        return s.connect_ex(("127.0.0.1", port)) == 0
