@@ -115,7 +115,11 @@ def _finite_floats(value: list[Any], name: str) -> list[float]:
 
 def vec(obj: dict[str, Any], name: str, dim: int) -> list[float]:
     """A vector of dim finite floats from field ``name`` (a list: no numpy on the hot path)."""
-    value = obj.get(name)
+    return _vector(obj.get(name), name, dim)
+
+
+def _vector(value: Any, name: str, dim: int) -> list[float]:
+    """``value`` as a vector of dim finite floats (``name`` says which field, for the error)."""
     if type(value) is not list or len(value) != dim:
         raise MessageError("malformed", f"field {name!r} is not a vector of {dim} numbers")
     return _finite_floats(value, name)
@@ -314,10 +318,9 @@ def decode_leader(payload: bytes, dim: int) -> list[LeaderState]:
         raise MessageError("malformed", "fields 'p0', 'v0', 'u0' are not equal, non-empty lists of states")
     k, seq = obj["k"], obj["seq"]
     out = []
-    for j in range(len(p0s)):
-        row = {"p0": p0s[j], "v0": v0s[j], "u0": u0s[j]}
-        u0 = None if row["u0"] is None else vec(row, "u0", dim)
-        out.append(LeaderState(k=k + j, seq=seq, p0=vec(row, "p0", dim), v0=vec(row, "v0", dim), u0_prev=u0))
+    for j, (p0, v0, u0) in enumerate(zip(p0s, v0s, u0s)):
+        out.append(LeaderState(k=k + j, seq=seq, p0=_vector(p0, "p0", dim), v0=_vector(v0, "v0", dim),
+                               u0_prev=None if u0 is None else _vector(u0, "u0", dim)))
     return out
 
 

@@ -20,7 +20,7 @@ from contract.errors import UserError
 from contract.hosts import Host, Placement
 from contract.net import CONNECT_RETRY, ZenohOptions, add_zenoh_args, build_config, diagnose, options_from_args
 from orchestrator.placement import plan_network
-from tests.helpers import free_port, no_orphans  # noqa: F401  (no_orphans is an autouse fixture)
+from tests.helpers import free_port, no_orphans, star_port  # noqa: F401  (no_orphans is an autouse fixture)
 
 
 # --------------------------------------------------------------------------------------------
@@ -175,9 +175,7 @@ def test_followers_link_only_to_the_world_and_the_orchestrator(recorded: bool, t
     from orchestrator.recorder import RecordOptions
     from tests.helpers import assert_same_trajectory
 
-    port = free_port()
-    while not all(_free(port + k) for k in (1, 2)):
-        port = free_port()
+    port = star_port()
     seen: dict[str, list[int]] = {}
     pids: list[int] = []
 
@@ -203,15 +201,6 @@ def test_followers_link_only_to_the_world_and_the_orchestrator(recorded: bool, t
         assert res.info["recording_complete"], res.info
 
 
-def _free(port: int) -> bool:
-    with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
 def test_a_hand_started_follower_with_only_the_orchestrators_endpoint_is_told_about_the_world(
         tmp_path: Path) -> None:
     """The old way to start a follower by hand (one --connect) cannot reach the world in a star:
@@ -219,7 +208,7 @@ def test_a_hand_started_follower_with_only_the_orchestrators_endpoint_is_told_ab
     import subprocess
     import uuid
 
-    from tests.helpers import FORMATION, star_port, wait_for
+    from tests.helpers import FORMATION, wait_for
 
     port = star_port()
     endpoint = f"tcp/127.0.0.1:{port}"

@@ -172,16 +172,12 @@ class WorldCore:
         """Apply u (N, m) over one period (rows of lost followers must be 0); record the
         estimates the followers reported (a lost follower's stay as they were)."""
         self.p, self.v = self.integrate(self.p, self.v, u, self.dt)
-        if self._all_active:
+        if self.active.all():
             self.p0hat, self.v0hat = p0hat_next, v0hat_next
         else:
             self.p0hat = np.where(self.active[:, np.newaxis], p0hat_next, self.p0hat)
             self.v0hat = np.where(self.active[:, np.newaxis], v0hat_next, self.v0hat)
         self.k += 1
-
-    @property
-    def _all_active(self) -> bool:
-        return bool(self.active.all())
 
     def lose(self, fid: int) -> None:
         """Follower fid is lost from the current tick on: no inbox, links down, body drifts."""

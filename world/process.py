@@ -276,15 +276,13 @@ class WorldNode:
         if k % messages.CLOCK_EVERY == 0:  # the leader sends what is due (LEADER_AHEAD)
             self.send("clock", 0, messages.encode_clock(k, self._seq("clock"), k * self.dt))
         expected = self.expected = set()
-        seqs, streams, send, encode = self.seq, self._inbox_streams, self.send, messages.encode_inbox
+        streams, send, encode = self._inbox_streams, self.send, messages.encode_inbox
         for i, box in enumerate(c.inboxes(lead.p0, lead.v0), start=1):
             if box is None:
                 continue
             expected.add(i)
-            stream = streams[i]
-            seq = seqs.get(stream, 0)
-            seqs[stream] = seq + 1
-            send("inbox", i, encode(k, seq, box.p, box.v, box.nbrs, box.sensed, box.leader, box.delayed))
+            send("inbox", i, encode(k, self._seq(streams[i]), box.p, box.v, box.nbrs, box.sensed, box.leader,
+                                    box.delayed))
         self.traj.record_links(k, c.edge_state, c.leader_up, c.active)
         if self.publish_state:  # recording
             self.send_state(k)
