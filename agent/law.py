@@ -3,7 +3,7 @@
 This is the single source of the law. The in-process reference (``formation simulate``) and the
 follower process (``formation agent``) both call :func:`follower_step` with the same inputs, so
 their results agree to the bit; the vectorised twin of ``formation simulate --fast``
-(``orchestrator/fastref.py``) does the same float operations on arrays and is proven equal to
+(``simulation/batch.py``) does the same float operations on arrays and is proven equal to
 this code, bit for bit, by ``tests/test_fastref.py``. Equation numbers are the paper's; the exact
 reading of every garbled equation is ``PAPER-NOTES.md`` (see ``docs/model.md``).
 

@@ -16,19 +16,8 @@ from agent.core import AgentCore
 from contract import messages
 from contract.errors import UserError
 from contract.keys import Keys
-from contract.net import (
-    Inbox,
-    declare_publisher,
-    declare_token,
-    track_liveliness,
-)
-from contract.runtime import (
-    DropCounter,
-    StopRequested,
-    add_node_args,
-    node_main,
-    node_session,
-)
+from transport.net import Inbox, declare_publisher, declare_token, track_liveliness
+from transport.runtime import DropCounter, StopRequested, add_node_args, node_main, node_session
 
 PROG = "formation agent"
 

@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from contract.scenario import load_scenario, scenario_from_dict  # noqa: E402
-from orchestrator.reference import simulate_reference  # noqa: E402
+from simulation.reference import simulate_reference  # noqa: E402
 
 TARGET_EXAMPLE1_S = 2.0
 TARGET_GRID_TICKS_PER_S = 100.0
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     grid_rate = grid.run.ticks / grid_s
     fast_rate = None
     try:  # the vectorised twin (``formation simulate --fast``, the CLI's default from 20 followers)
-        from orchestrator.fastref import run_fast
+        from simulation.batch import run_fast
     except ImportError:
         run_fast = None
     if run_fast is not None:

@@ -4,9 +4,9 @@ For each N (default 100 and 1,000) a 3-D formation is generated (``formation new
 sphere --topology k-nearest:4 --dim 3``: spacing 8, seeded initial noise of radius 1.5, autonomous
 leader at [1, 0.5, 0.25]) and run by
 
-* the per-follower path, ``orchestrator.reference.run_reference`` (WorldCore, LeaderCore, one
+* the per-follower path, ``simulation.reference.run_reference`` (WorldCore, LeaderCore, one
   AgentCore per follower: what ``formation simulate --no-fast`` runs), and
-* the fast path, ``orchestrator.fastref.run_fast`` (what ``formation simulate --fast`` runs; it
+* the fast path, ``simulation.batch.run_fast`` (what ``formation simulate --fast`` runs; it
   is bit-equal, tests/test_fastref.py).
 
 The figure is the loop's rate, ticks/s, from the first to the last tick (the set-up, which for
@@ -34,10 +34,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from analysis.metrics import fast_metrics
 from contract.scenario import Scenario, scenario_from_dict
-from orchestrator.fastref import fast_metrics, run_fast
 from orchestrator.generate import generate
-from orchestrator.reference import run_reference
+from simulation.batch import run_fast
+from simulation.reference import run_reference
 
 TARGET_N = 1000
 TARGET_TICKS_PER_S = 100.0

@@ -20,3 +20,11 @@ class ScenarioError(UserError):
         self.key = key
         self.message = message
         super().__init__(f"{source}: {key}: {message}")
+
+
+class RunFailed(Exception):
+    """The run did not complete; ``exit_code`` is what ``formation run`` exits with."""
+
+    def __init__(self, message: str, exit_code: int) -> None:
+        self.exit_code = exit_code
+        super().__init__(message)

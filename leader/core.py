@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from contract.integrator import integrator
 from contract.scenario import Scenario
 from leader.profiles import leader_step
-from world.integrator import integrator
 
 
 class LeaderCore:

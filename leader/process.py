@@ -15,19 +15,9 @@ from collections.abc import Sequence
 from typing import Any
 
 from contract import messages
-from contract.net import (
-    declare_publisher,
-    declare_token,
-    track_liveliness,
-)
-from contract.runtime import (
-    DropCounter,
-    StopRequested,
-    add_node_args,
-    node_main,
-    node_session,
-)
 from leader.core import LeaderCore
+from transport.net import declare_publisher, declare_token, track_liveliness
+from transport.runtime import DropCounter, StopRequested, add_node_args, node_main, node_session
 
 PROG = "formation leader"
 

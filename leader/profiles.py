@@ -11,6 +11,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from contract.integrator import Integrator
 from contract.scenario import (
     LeaderInput,
     PiecewiseInput,
@@ -18,7 +19,6 @@ from contract.scenario import (
     WaypointInput,
     ZeroInput,
 )
-from world.integrator import Integrator
 
 Array = NDArray[np.float64]
 

@@ -16,11 +16,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from analysis.metrics import Metrics, compute_metrics, fast_metrics
 from contract.hosts import load_inventory
-from contract.net import ZenohOptions
 from contract.scenario import Scenario, load_scenario
-from orchestrator.reference import run_reference
-from orchestrator.results import Metrics, Trajectory, compute_metrics
+from contract.trajectory import Trajectory
+from simulation.batch import run_fast
+from simulation.reference import run_reference
+from transport.net import ZenohOptions
 
 Progress = Callable[[int, int], None]
 
@@ -70,6 +72,25 @@ def simulate(
     )
 
 
+def simulate_fast(
+    scenario: str | Path | Scenario | None = None,
+    overrides: Sequence[str] = (),
+    progress: Progress | None = None,
+    trajectory: str | Path | None = None,
+    faults: Sequence[str] = (),
+) -> Any:
+    """``simulate`` on the batch engine: a RunResult with the same numbers."""
+    sc = load_scenario(scenario, overrides, faults)
+    start = time.perf_counter()
+    outcome = run_fast(sc, progress=progress)
+    wall = time.perf_counter() - start
+    traj = outcome.trajectory
+    if trajectory is not None:
+        traj.save(trajectory)
+    return RunResult(scenario=sc, metrics=fast_metrics(traj, sc, outcome.events), trajectory=traj,
+                     wall_s=wall, aborted=outcome.aborted)
+
+
 def run(
     scenario: str | Path | Scenario | None = None,
     overrides: Sequence[str] = (),
@@ -87,7 +108,7 @@ def run(
 ) -> RunResult:
     """Run a scenario as separate OS processes over Zenoh (world, leader, one per follower).
 
-    ``record``: an ``orchestrator.recorder.RecordOptions`` (or a path for the MCAP file) to
+    ``record``: an ``orchestrator.recording.RecordOptions`` (or a path for the MCAP file) to
     record the run (and/or show it live); the summary then has ``recording``,
     ``messages_sent``, ``messages_recorded`` and ``messages_lost`` (docs/logs.md).
 
@@ -101,7 +122,7 @@ def run(
 
     sc = load_scenario(scenario, overrides, faults)
     if record is not None and not hasattr(record, "active"):  # recording: a bare path
-        from orchestrator.recorder import RecordOptions
+        from orchestrator.recording import RecordOptions
 
         record = RecordOptions(path=Path(record))
     start = time.perf_counter()

@@ -35,6 +35,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -238,9 +239,9 @@ def measure_run(n: int, ticks: int, extra: tuple[tuple[str, str], ...] = (), tot
     """One distributed run of the grid formation: ticks/s, start-up, agent peak RSS (MiB).
     With ``totals``, also the sum of every process's peak RSS, the followers' CPU time over the
     whole run per follower-tick, and whether every process had exited once the run returned."""
-    from contract.net import ZenohOptions
     from contract.scenario import scenario_from_dict
     from orchestrator.api import run
+    from transport.net import ZenohOptions
 
     scenario = scenario_from_dict(grid_scenario_dict(n, ticks), source="<formation bench>")
     samplers: list[RssSampler] = []
@@ -306,9 +307,9 @@ def measure_floor(n: int, ticks: int, fanout: str = "one", work: str = "none",
     ``fanout``/``work`` add back parts of a real tick (``orchestrator/floor.py``)."""
     import msgpack
 
-    from contract.net import ZenohOptions, free_tcp_port, listen_endpoint, open_session
     from orchestrator.distributed import make_run_id
     from orchestrator.launch import Launcher
+    from transport.net import ZenohOptions, free_tcp_port, listen_endpoint, open_session
 
     run_id = make_run_id(f"floor-{n}")
     # The run's star (orchestrator/placement.py): gossip off; the floor world listens on its own
@@ -669,7 +670,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise UserError(f"--ticks {args.ticks}: must be >= 1")
     if args.repeat < 1:
         raise UserError(f"--repeat {args.repeat}: must be >= 1")
-    from contract.net import parse_zenoh_sets
+    from transport.net import parse_zenoh_sets
 
     extra = parse_zenoh_sets(args.zenoh_set)
     if args.scale:
@@ -701,3 +702,58 @@ def cmd_bench(args: argparse.Namespace) -> int:
         }
         print(json.dumps(line, sort_keys=True))
     return 0
+
+
+# --------------------------------------------------------------------------------------------
+# The cost of recording
+# --------------------------------------------------------------------------------------------
+
+
+
+
+def measure_recording_cost(scenarios: Sequence[Any] = ("paper-example-1",), ticks: int = 1000,
+                           repeats: int = 3, modes: Sequence[str] = ("relay",),
+                           work_dir: Path | None = None) -> list[dict[str, Any]]:
+    """Ticks/s of the same run without and with recording, interleaved (plain, then each mode,
+    ``repeats`` times), for ``formation bench`` and docs/logs.md.
+
+    ``scenarios``: names, paths or Scenario objects (e.g. a generated larger N); each is cut to
+    ``ticks`` ticks. ``modes``: "relay" (the default recorder: the world relays each tick's
+    lockstep messages in one message) and/or "direct" (the recorder subscribes to every key).
+    Returns one dict per scenario: n, ticks, and per mode ("plain" too) every ticks/s figure,
+    their median and best; the overhead of each mode in percent of the plain median; the
+    recorder's CPU seconds; messages recorded and lost. Figures drift between runs by tens of
+    percent on a shared 2-core machine: compare only figures of one call.
+    """
+    import statistics
+    import tempfile
+
+    from contract.scenario import load_scenario
+    from orchestrator.api import run
+    from orchestrator.recording import RecordOptions
+
+    out = []
+    base = Path(tempfile.mkdtemp(prefix="formation-reccost-")) if work_dir is None else work_dir
+    for item in scenarios:
+        sc = load_scenario(item)
+        sc = load_scenario(sc, [f"run.T={ticks * sc.run.dt!r}"])
+        tps: dict[str, list[float]] = {"plain": [], **{m: [] for m in modes}}
+        cpu: dict[str, list[float]] = {m: [] for m in modes}
+        recorded: dict[str, Any] = {}
+        for r in range(repeats):
+            tps["plain"].append(run(sc).info["ticks_per_s"])
+            for mode in modes:
+                path = base / f"{sc.name}-{mode}-{r}" / "run.mcap"
+                info = run(sc, record=RecordOptions(path=path, direct=mode == "direct")).info
+                tps[mode].append(info["ticks_per_s"])
+                cpu[mode].append(info.get("recorder_cpu_s"))
+                recorded[mode] = {"messages_recorded": info.get("messages_recorded"),
+                                  "messages_lost": info.get("messages_lost")}
+        median = {m: statistics.median(v) for m, v in tps.items()}
+        out.append({
+            "scenario": sc.name, "n": sc.n, "ticks": sc.run.ticks, "ticks_per_s": tps,
+            "median": median, "best": {m: max(v) for m, v in tps.items()},
+            "overhead_pct": {m: round(100.0 * (median["plain"] - median[m]) / median["plain"], 1) for m in modes},
+            "recorder_cpu_s": cpu, "recorded": recorded,
+        })
+    return out

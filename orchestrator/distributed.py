@@ -23,8 +23,14 @@ from pathlib import Path
 from typing import Any
 
 from contract import messages
+from contract.errors import RunFailed
+from contract.hosts import Placement
 from contract.keys import Keys
-from contract.net import (
+from contract.scenario import Scenario
+from contract.trajectory import Trajectory
+from orchestrator.launch import Child, Launcher
+from orchestrator.placement import announce_manual, plan_network
+from transport.net import (
     Inbox,
     JoinTimeout,
     ZenohOptions,
@@ -33,22 +39,9 @@ from contract.net import (
     open_session,
     track_liveliness,
 )
-from contract.runtime import StopRequested, encode_scenario, scenario_key
-from contract.hosts import Placement
-from contract.scenario import Scenario
-from orchestrator.placement import announce_manual, plan_network
-from orchestrator.launch import Child, Launcher
-from orchestrator.results import Trajectory
+from transport.runtime import StopRequested, encode_scenario, scenario_key
 
 Progress = Callable[[int, int], None]
-
-
-class RunFailed(Exception):
-    """The run did not complete; ``exit_code`` is what ``formation run`` exits with."""
-
-    def __init__(self, message: str, exit_code: int) -> None:
-        self.exit_code = exit_code
-        super().__init__(message)
 
 
 @dataclass
@@ -82,7 +75,7 @@ def run_distributed(
     other child connects to both (a star, gossip off: ``orchestrator/placement.py``).
     ``on_started(pids, keys)`` is called once the children are started (tests use it), and
     ``on_running(keys, startup_s)`` once the world has started tick 0.
-    ``recording`` (an ``orchestrator.recorder.RecordOptions``) records the run and/or shows it live.
+    ``recording`` (an ``orchestrator.recording.RecordOptions``) records the run and/or shows it live.
     """
     zenoh = zenoh or ZenohOptions()
     if zenoh.lease_ms is None:
@@ -122,7 +115,7 @@ def run_distributed(
             if recording is not None and recording.speed:  # --speed / --realtime: the world waits
                 world_extra += ["--pace", repr(recording.speed)]
             if recording is not None and recording.active:
-                from orchestrator import recorder as rec_mod
+                from orchestrator import recording as rec_mod
 
                 rec_bye = declare_publisher(session, keys.bye("orchestrator"))
                 world_extra += ["--publish-state"] + ([] if recording.direct else ["--relay"])

@@ -7,7 +7,7 @@ msgpack message on ``floor/<run>/ans/<i>``, and repeats K times. No law, no reco
 per-follower inbox: what is left is what any tick of a run costs at least (two network hops,
 N + 1 Python deliveries, N + 1 msgpack encodes and decodes).
 
-Every piece of machinery is the run's own (``contract/net.py``): the same session options
+Every piece of machinery is the run's own (``transport/net.py``): the same session options
 (peer, multicast off, ``connect_scouted`` off, explicit endpoints) and the run's star
 (``orchestrator/placement.py``): gossip off (``--no-gossip``), the floor world listening on its own
 endpoint (``--listen``) and connected to the bench's, every agent connected to both
@@ -37,7 +37,7 @@ from typing import Any
 
 import msgpack
 
-from contract.net import (
+from transport.net import (
     Inbox,
     declare_publisher,
     declare_token,
@@ -48,7 +48,7 @@ from contract.net import (
     track_liveliness,
     wait_for_tokens,
 )
-from contract.runtime import StopRequested, install_stop_signals, node_main
+from transport.runtime import StopRequested, install_stop_signals, node_main
 
 PROG = "python -m orchestrator.floor"
 
@@ -58,7 +58,7 @@ def _prefix(run: str) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from contract.net import add_zenoh_args
+    from transport.net import add_zenoh_args
 
     p = argparse.ArgumentParser(prog=PROG, description="The bare lockstep of formation bench.")
     p.add_argument("role", choices=("world", "agent"))

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 from contract.errors import UserError
 from contract.hosts import MANUAL, Host, Placement
-from contract.net import ZenohOptions, check_tls_dir, free_tcp_port
+from transport.net import ZenohOptions, check_tls_dir, free_tcp_port
 
 
 @dataclass(frozen=True)

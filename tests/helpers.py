@@ -31,10 +31,10 @@ import pytest
 T = TypeVar("T")
 
 TAG_VAR = "FORMATION_TEST_TAG"
-ROLE_MODULES = ("world", "agent", "leader")  # and every ``-m orchestrator.<x>`` (floor, recorder)
+ROLE_MODULES = ("world", "agent", "leader", "recorder")  # and every ``-m orchestrator.<x>`` (the floor)
 
 _SCRIPT = Path(sys.executable).with_name("formation")
-FORMATION = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "orchestrator"]
+FORMATION = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "cli"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -51,7 +51,7 @@ class Proc:
 
     @property
     def role(self) -> str | None:
-        """'world', 'agent', 'leader', 'orchestrator.recorder', ... for ``python -m <role>``
+        """'world', 'agent', 'leader', 'recorder', 'orchestrator.floor', ... for ``python -m <role>``
         (a child of a run or of the bench); else None."""
         for a, b in zip(self.argv, self.argv[1:]):
             if a == "-m" and (b in ROLE_MODULES or b.startswith("orchestrator.")):
@@ -61,7 +61,7 @@ class Proc:
     @property
     def is_formation_cli(self) -> bool:
         return any(Path(a).name == "formation" for a in self.argv[:2]) or (
-            "-m" in self.argv and "orchestrator" in self.argv
+            "-m" in self.argv and "cli" in self.argv
         )
 
     def __str__(self) -> str:
@@ -110,7 +110,7 @@ def has_tag(pid: int, tag: str) -> bool:
 
 
 def project_processes(tag: str | None = None, run_id: str | None = None) -> list[Proc]:
-    """Live processes of the project: ``-m world|agent|leader|orchestrator.<x>`` children, and
+    """Live processes of the project: ``-m world|agent|leader|recorder|orchestrator.<x>`` children, and
     ``formation`` command lines; only those carrying ``tag`` in their environment and/or
     ``run_id`` on their command line when given. Never this process itself."""
     me = os.getpid()
@@ -188,7 +188,7 @@ def module_cmd(module: str, *args: str) -> list[str]:
 
 
 def free_port() -> int:
-    from contract.net import free_tcp_port
+    from transport.net import free_tcp_port
 
     return free_tcp_port()
 
@@ -216,8 +216,8 @@ def star_port() -> int:
 
 def zenoh_session(endpoint: str) -> Any:
     """A peer session of this test process connected to ``endpoint`` (multicast off), like the
-    project's own processes (contract/net.py). Use it in a ``with`` block."""
-    from contract.net import ZenohOptions, open_session
+    project's own processes (transport/net.py). Use it in a ``with`` block."""
+    from transport.net import ZenohOptions, open_session
 
     return open_session(ZenohOptions(connect=(endpoint,)))
 

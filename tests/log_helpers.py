@@ -20,7 +20,7 @@ from tests.helpers import all_processes, has_tag, no_orphans, reap_leftovers  # 
 @pytest.fixture(autouse=True)
 def nothing_left(no_orphans: str) -> Iterator[None]:  # noqa: F811
     """After the test, no process carrying the test's tag (helpers.no_orphans sets it) is alive:
-    any process, not only the roles helpers knows (the recorder is ``-m orchestrator.recorder``)."""
+    any process, not only the roles helpers knows (the recorder is ``-m recorder``)."""
     yield
     me = os.getpid()
     end = time.monotonic() + 5.0

@@ -19,10 +19,11 @@ import numpy as np
 import pytest
 
 from agent.law import ca_magnitude, w_ca
+from analysis.metrics import compute_metrics, pair_distances, tracking_errors
 from contract.scenario import Scenario, load_scenario, scenario_from_dict
+from contract.trajectory import Trajectory
 from leader.profiles import leader_input
 from orchestrator import RunResult, simulate
-from orchestrator.results import Trajectory, compute_metrics, pair_distances, tracking_errors
 
 # --------------------------------------------------------------------------------------------
 # Shared runs

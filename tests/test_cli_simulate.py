@@ -12,9 +12,10 @@ from typing import Any
 import numpy as np
 import pytest
 
+from analysis.metrics import compute_metrics
 from contract.scenario import load_scenario
+from contract.trajectory import TRAJECTORY_ARRAYS, Trajectory
 from orchestrator import simulate
-from orchestrator.results import TRAJECTORY_ARRAYS, Trajectory, compute_metrics
 
 JSON_KEYS = {
     "ticks", "min_pair_distance", "min_pair", "collision_ticks", "max_link_length",

@@ -23,12 +23,11 @@ import pytest
 
 from contract import messages
 from contract.keys import Keys
-from contract.net import ZenohOptions, declare_publisher, listen_endpoint
 from contract.scenario import load_scenario
+from contract.trajectory import Trajectory
 from orchestrator.api import run, simulate
 from orchestrator.distributed import run_distributed
-from orchestrator.reference import simulate_reference
-from orchestrator.results import Trajectory
+from simulation.reference import simulate_reference
 from tests.helpers import (  # noqa: F401  (no_orphans is an autouse fixture)
     FORMATION,
     alive,
@@ -42,6 +41,7 @@ from tests.helpers import (  # noqa: F401  (no_orphans is an autouse fixture)
     trajectory_diff,
     wait_for,
 )
+from transport.net import ZenohOptions, declare_publisher, listen_endpoint
 
 METRICS = ("min_pair_distance", "final_pos_error", "max_control_jump")
 
@@ -123,7 +123,7 @@ def test_two_concurrent_runs_both_equal_the_reference(tmp_path: Path) -> None:
 def star_session(endpoint: str, *more: str) -> Any:
     """A session of this test linked to the run's orchestrator at ``endpoint`` (port P) and its
     world (P + 1), and to ``more`` endpoints; no gossip, as the run's own processes."""
-    from contract.net import open_session
+    from transport.net import open_session
 
     port = int(endpoint.rsplit(":", 1)[1])
     world = f"tcp/127.0.0.1:{port + 1}"

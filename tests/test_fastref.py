@@ -1,6 +1,6 @@
 """The fast (vectorised) reference equals the per-follower reference bit for bit.
 
-``orchestrator.fastref.run_fast`` against ``orchestrator.reference.run_reference`` (WorldCore,
+``simulation.batch.run_fast`` against ``simulation.reference.run_reference`` (WorldCore,
 LeaderCore, one AgentCore per follower, i.e. ``agent.law.follower_step`` per follower): every
 array of the trajectory at every tick compared as raw float64 bits (signed zeros included), the
 events and the abort message equal. On the shipped paper scenarios over their full 60 s, on
@@ -17,21 +17,13 @@ from typing import Any
 import numpy as np
 import pytest
 
+from analysis.metrics import compute_metrics, fast_metrics, pair_metrics
 from contract.faults import Fault
+from contract.geometry import close_pairs
 from contract.scenario import Scenario, load_scenario, scenario_from_dict
-from orchestrator.fastref import (
-    FastUnsupported,
-    Sensing,
-    close_pairs,
-    fast_metrics,
-    pair_metrics,
-    run_fast,
-    use_fast,
-    why_not_fast,
-)
 from orchestrator.generate import generate
-from orchestrator.reference import ReferenceOutcome, run_reference
-from orchestrator.results import compute_metrics
+from simulation.batch import FastUnsupported, Sensing, run_fast, use_fast, why_not_fast
+from simulation.reference import ReferenceOutcome, run_reference
 
 
 def _bits(x: np.ndarray) -> np.ndarray:

@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from analysis.metrics import estimator_errors, tracking_errors
+from contract.errors import RunFailed
 from orchestrator import run, simulate
-from orchestrator.distributed import RunFailed
-from orchestrator.results import estimator_errors, tracking_errors
 
-FORMATION = [sys.executable, "-m", "orchestrator"]
+FORMATION = [sys.executable, "-m", "cli"]
 
 
 # ---- process helpers ---------------------------------------------------------------------------

@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 
 from contract.scenario import SCENARIO_DIR, load_scenario, scenario_from_dict
-from orchestrator.fastref import simulate_fast
+from contract.trajectory import TRAJECTORY_ARRAYS
+from orchestrator.api import simulate_fast
 from orchestrator.generate import (
     FIELD,
     GenerateError,
@@ -34,8 +35,7 @@ from orchestrator.generate import (
     min_pair,
     shape_offsets,
 )
-from orchestrator.reference import run_reference
-from orchestrator.results import TRAJECTORY_ARRAYS
+from simulation.reference import run_reference
 
 R_BAR, R_T, R = FIELD["r_bar"], FIELD["R_t"], FIELD["r"]
 

@@ -229,9 +229,9 @@ def test_hard_cut_off_is_discontinuous() -> None:
 
 
 def test_magnitudes_vectorised_twin_is_bit_equal() -> None:
-    """The fast reference's array forms (orchestrator/fastref.py) give the law's bits, pair by pair,
+    """The fast reference's array forms (simulation/batch.py) give the law's bits, pair by pair,
     over every band and both switches, for random and edge values."""
-    from orchestrator.fastref import _approach_speeds, _ca_magnitudes, _cp_magnitudes
+    from simulation.batch import _approach_speeds, _ca_magnitudes, _cp_magnitudes
 
     rng = np.random.default_rng(3)
     d_ca = np.concatenate([rng.uniform(0.0, 7.0, 4000), a(1.5, 2.0, 5.0, 6.0, 7.0)])

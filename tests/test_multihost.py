@@ -90,7 +90,7 @@ def processes_of(run_id: str) -> list[int]:
 def run_across(h, tmp: Path, extra: list[str] = (), manual_extra: list[str] = ()) -> tuple[dict, np.lib.npyio.NpzFile]:
     run_id = f"mh-{uuid.uuid4().hex[:8]}"
     traj = tmp / f"{run_id}.npz"
-    cmd = h.exec(0, PY, "-m", "orchestrator", "run", "paper-example-1", *sum((["--set", o] for o in OVERRIDES), []),
+    cmd = h.exec(0, PY, "-m", "cli", "run", "paper-example-1", *sum((["--set", o] for o in OVERRIDES), []),
                  "--hosts", str(inventory(h, tmp / "hosts.toml")), "--run-id", run_id, "--json", "--no-record",
                  "--trajectory", str(traj), "--join-timeout", "30", *extra)
     start = time.monotonic()
@@ -155,7 +155,7 @@ def test_with_netem_delay_and_loss_equals_the_reference(hosts, reference, tmp_pa
 
 def test_with_tls_equals_the_reference(hosts, reference, tmp_path):
     certs = tmp_path / "certs"
-    proc = subprocess.run([PY, "-m", "orchestrator", "certs", str(certs),
+    proc = subprocess.run([PY, "-m", "cli", "certs", str(certs),
                            *sum((["--host", f"h{i}={a}"] for i, a in enumerate(hosts.addresses)), [])],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr

@@ -23,7 +23,7 @@ from contract import messages
 from contract.scenario import Scenario, load_scenario
 from leader.core import LeaderCore
 from leader.process import LeaderNode
-from orchestrator.reference import simulate_reference
+from simulation.reference import simulate_reference
 from tests.helpers import assert_same_trajectory
 from world.core import WorldCore
 from world.process import WorldNode
@@ -469,7 +469,7 @@ def _bits(x: object) -> bytes:
 def test_distances_a_coordinate_at_a_time_are_the_reduction_bits() -> None:
     """world.sensing.distance_matrix (and results.pair_distances) add the squared coordinates one
     at a time: the same bits as sqrt(sum(rel * rel, axis=-1)), in 2-D and 3-D."""
-    from orchestrator.results import pair_distances
+    from analysis.metrics import pair_distances
     from world.sensing import distance_matrix
 
     rng = np.random.default_rng(11)

@@ -24,13 +24,14 @@ import msgpack
 import numpy as np
 import pytest
 
+from analysis.logfile import load_trajectory, open_log
 from contract import messages
 from contract.keys import Keys
+from contract.logformat import META_RUN, META_SCENARIO
 from contract.scenario import load_scenario
-from orchestrator.logfile import META_RUN, META_SCENARIO, load_trajectory, open_log
-from orchestrator.recorder import RecorderCore
-from orchestrator.reference import simulate_reference
-from orchestrator.results import Trajectory
+from contract.trajectory import Trajectory
+from recorder.process import RecorderCore
+from simulation.reference import simulate_reference
 from tests.helpers import FORMATION, assert_same_trajectory, no_orphans, star_port, zenoh_session  # noqa: F401
 from tests.log_helpers import nothing_left, scene_messages  # noqa: F401
 
@@ -266,7 +267,7 @@ def _connect(endpoint: str, deadline_s: float, world: str, run: subprocess.Popen
     the recorder's; no gossip: the run is a star), once they listen (deadline). A ``run`` that
     exits meanwhile fails the test with its own error."""
     from contract.errors import UserError
-    from contract.net import ConnectFailed, ZenohOptions, open_session
+    from transport.net import ConnectFailed, ZenohOptions, open_session
 
     end = time.monotonic() + deadline_s
     while True:
@@ -286,7 +287,7 @@ def _wait_for_recorder(parent: int, run_id: str, timeout_s: float = 30.0) -> int
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         for p in all_processes():
-            if p.ppid == parent and "orchestrator.recorder" in p.argv and p.state != "Z":
+            if p.ppid == parent and "recorder" in p.argv and p.state != "Z":
                 return p.pid
         time.sleep(0.02)
     pytest.fail("no recorder process appeared")
@@ -305,7 +306,7 @@ def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> N
         # the run is a star: the recorder listens beside the orchestrator (port + 2); the liar's
         # bye must reach it directly
         with _connect(endpoint, deadline_s=20.0, world=f"tcp/127.0.0.1:{port + 2}", run=proc) as session:
-            from contract.net import declare_publisher
+            from transport.net import declare_publisher
 
             seen: queue.SimpleQueue[str] = queue.SimpleQueue()
             live = session.liveliness().declare_subscriber(keys.alive("recorder"), lambda s: seen.put("x"),
@@ -332,7 +333,7 @@ def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> N
 def test_direct_subscription_records_the_same_messages(recorded: dict[str, Any], tmp_path: Path) -> None:
     """The recorder subscribed to every key itself (no world relay) gets the same messages."""
     from orchestrator.api import run
-    from orchestrator.recorder import RecordOptions
+    from orchestrator.recording import RecordOptions
 
     res = run("paper-example-1", [f"run.T={T}"], record=RecordOptions(path=tmp_path / "d" / "run.mcap", direct=True))
     assert res.info["messages_lost"] == 0

@@ -19,11 +19,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+from analysis.logfile import open_log
 from contract.keys import Keys
 from contract.scenario import load_scenario
-from orchestrator.logfile import open_log
-from orchestrator.reference import simulate_reference
-from orchestrator.results import Trajectory
+from contract.trajectory import Trajectory
+from simulation.reference import simulate_reference
 from tests.helpers import FORMATION, assert_same_trajectory, free_port, no_orphans, zenoh_session  # noqa: F401
 from tests.log_helpers import nothing_left  # noqa: F401
 
@@ -97,7 +97,7 @@ def test_replay_as_fast_as_possible_delivers_every_message_byte_for_byte(run_log
 
 
 def _listening_session(endpoint: str) -> Any:
-    from contract.net import ZenohOptions, open_session
+    from transport.net import ZenohOptions, open_session
 
     return open_session(ZenohOptions(listen=(endpoint,)))
 
@@ -124,7 +124,7 @@ def test_verify_recomputes_the_law_to_the_bit(run_log: dict[str, Any]) -> None:
 def test_verify_fails_for_a_changed_law(run_log: dict[str, Any], monkeypatch: pytest.MonkeyPatch,
                                         capsys: pytest.CaptureFixture[str]) -> None:
     import agent.core
-    from orchestrator.cli import main
+    from cli.main import main
 
     real = agent.core.follower_step
 

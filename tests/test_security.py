@@ -15,11 +15,11 @@ import pytest
 
 from contract import messages
 from contract.keys import Keys
-from contract.net import ConnectFailed, ZenohOptions, free_tcp_port, open_session
 from orchestrator import run, simulate
 from orchestrator.certs import make_certs
+from transport.net import ConnectFailed, ZenohOptions, free_tcp_port, open_session
 
-FORMATION = [sys.executable, "-m", "orchestrator"]
+FORMATION = [sys.executable, "-m", "cli"]
 SHORT = ["run.T=6"]
 
 

@@ -18,13 +18,19 @@ import pytest
 
 from contract.errors import UserError
 from contract.hosts import Host, Placement
-from contract.net import CONNECT_RETRY, ZenohOptions, add_zenoh_args, build_config, diagnose, options_from_args
 from orchestrator.placement import plan_network
 from tests.helpers import free_port, no_orphans, star_port  # noqa: F401  (no_orphans is an autouse fixture)
-
+from transport.net import (
+    CONNECT_RETRY,
+    ZenohOptions,
+    add_zenoh_args,
+    build_config,
+    diagnose,
+    options_from_args,
+)
 
 # --------------------------------------------------------------------------------------------
-# contract/net.py: --no-gossip
+# transport/net.py: --no-gossip
 # --------------------------------------------------------------------------------------------
 
 
@@ -172,7 +178,7 @@ def tcp_peers(pid: int) -> list[int]:
 @pytest.mark.parametrize("recorded", [False, True])
 def test_followers_link_only_to_the_world_and_the_orchestrator(recorded: bool, tmp_path: Path) -> None:
     from orchestrator.api import run, simulate
-    from orchestrator.recorder import RecordOptions
+    from orchestrator.recording import RecordOptions
     from tests.helpers import assert_same_trajectory
 
     port = star_port()

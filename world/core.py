@@ -12,9 +12,9 @@ from collections import deque
 import numpy as np
 from numpy.typing import NDArray
 
+from contract.integrator import integrator
 from contract.messages import Inbox
 from contract.scenario import Scenario
-from world.integrator import integrator
 from world.links import UP, LinkModel
 from world.sensing import distance_matrix
 

@@ -21,7 +21,9 @@ import numpy as np
 
 from contract import messages
 from contract.keys import Keys
-from contract.net import (
+from contract.scenario import Scenario
+from contract.trajectory import Trajectory
+from transport.net import (
     Inbox,
     JoinTimeout,
     declare_publisher,
@@ -29,15 +31,7 @@ from contract.net import (
     track_liveliness,
     wait_for_tokens,
 )
-from contract.runtime import (
-    DropCounter,
-    StopRequested,
-    add_node_args,
-    node_main,
-    node_session,
-)
-from contract.scenario import Scenario
-from orchestrator.results import Trajectory
+from transport.runtime import DropCounter, StopRequested, add_node_args, node_main, node_session
 from world.core import WorldCore
 
 PROG = "formation world"

@@ -1,4 +1,4 @@
-"""A run's trajectory (the ``.npz`` format every tool shares) and the metrics computed from it.
+"""The metrics computed from a run's trajectory (``contract.trajectory``).
 
 Row k of every array holds the values at tick k (t = k dt); states exist at ticks 0..K, controls
 at ticks 0..K-1. Metrics look at ticks 0..K (PAPER-NOTES).
@@ -9,123 +9,17 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from contract.errors import UserError
+from contract.geometry import close_pairs
 from contract.scenario import Scenario
+from contract.trajectory import Trajectory
 from world.sensing import squared_norms
 
 Array = NDArray[np.float64]
-
-TRAJECTORY_ARRAYS = ("t", "p", "v", "p0hat", "v0hat", "u", "p0", "v0")
-
-
-@dataclass
-class Trajectory:
-    """The whole run. Shapes: t (K+1,); p, v, p0hat, v0hat (K+1, N, m); u (K, N, m);
-    p0, v0 (K+1, m); u0 (K, m); edges (E, 2) 1-based; link_up (K+1, E) bool;
-    link_state (K+1, E) int8 (0 up, 1 range, 2 injected fault, 3 endpoint lost);
-    leader_up (K+1, N) bool (the leader link of followers that hear the leader);
-    active (K+1, N) bool (False while a follower is lost)."""
-
-    t: Array
-    p: Array
-    v: Array
-    p0hat: Array
-    v0hat: Array
-    u: Array
-    p0: Array
-    v0: Array
-    u0: Array
-    edges: NDArray[np.int64]
-    link_up: NDArray[np.bool_]
-    link_state: NDArray[np.int8]
-    leader_up: NDArray[np.bool_]
-    active: NDArray[np.bool_]
-
-    @classmethod
-    def empty(cls, ticks: int, n: int, dim: int, edges: list[tuple[int, int]]) -> Trajectory:
-        return cls(
-            t=np.zeros(ticks + 1),
-            p=np.zeros((ticks + 1, n, dim)),
-            v=np.zeros((ticks + 1, n, dim)),
-            p0hat=np.zeros((ticks + 1, n, dim)),
-            v0hat=np.zeros((ticks + 1, n, dim)),
-            u=np.zeros((ticks, n, dim)),
-            p0=np.zeros((ticks + 1, dim)),
-            v0=np.zeros((ticks + 1, dim)),
-            u0=np.zeros((ticks, dim)),
-            edges=np.array(edges, dtype=np.int64).reshape(-1, 2),
-            link_up=np.zeros((ticks + 1, len(edges)), dtype=bool),
-            link_state=np.zeros((ticks + 1, len(edges)), dtype=np.int8),
-            leader_up=np.ones((ticks + 1, n), dtype=bool),
-            active=np.ones((ticks + 1, n), dtype=bool),
-        )
-
-    def record_state(self, k: int, t: float, world: Any, p0: Array, v0: Array) -> None:
-        """Row k of the states, from a WorldCore and the leader's state."""
-        self.t[k] = t
-        self.p[k], self.v[k] = world.p, world.v
-        self.p0hat[k], self.v0hat[k] = world.p0hat, world.v0hat
-        self.p0[k], self.v0[k] = p0, v0
-
-    def record_links(self, k: int, state: NDArray[np.int8], leader_up: NDArray[np.bool_],
-                     active: NDArray[np.bool_]) -> None:
-        self.link_state[k] = state
-        self.link_up[k] = state == 0
-        self.leader_up[k] = leader_up
-        self.active[k] = active
-
-    def truncated(self, k: int) -> Trajectory:
-        """The run up to tick k (states 0..k, controls 0..k-1): what an aborted run has."""
-        out = {}
-        for name in self.__dataclass_fields__:
-            arr = getattr(self, name)
-            if name == "edges":
-                out[name] = arr
-            elif name in ("u", "u0"):
-                out[name] = arr[:k].copy()
-            else:
-                out[name] = arr[: k + 1].copy()
-        return Trajectory(**out)
-
-    @property
-    def ticks(self) -> int:
-        return int(self.u.shape[0])
-
-    def save(self, path: str | Path) -> None:
-        """Write the ``.npz`` file (uncompressed, exact float64)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".part")
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **{k: getattr(self, k) for k in self.__dataclass_fields__})
-        tmp.replace(path)
-
-    @classmethod
-    def load(cls, path: str | Path) -> Trajectory:
-        try:
-            with np.load(path) as data:
-                missing = [k for k in TRAJECTORY_ARRAYS if k not in data]
-                if missing:
-                    raise UserError(f"{path}: not a trajectory file: missing {', '.join(missing)}")
-                arrays = {k: data[k] for k in cls.__dataclass_fields__ if k in data}
-        except (OSError, ValueError) as exc:
-            raise UserError(f"{path}: cannot read trajectory: {exc}") from None
-        ticks = arrays["u"].shape[0]
-        arrays.setdefault("u0", np.zeros((ticks, arrays["p0"].shape[1])))
-        arrays.setdefault("edges", np.zeros((0, 2), dtype=np.int64))
-        arrays.setdefault("link_up", np.zeros((ticks + 1, 0), dtype=bool))
-        n = arrays["p"].shape[1]
-        arrays.setdefault("link_state", np.where(arrays["link_up"], 0, 1).astype(np.int8))
-        arrays.setdefault("leader_up", np.ones((ticks + 1, n), dtype=bool))
-        arrays.setdefault("active", np.ones((ticks + 1, n), dtype=bool))
-        return cls(**arrays)
-
 
 def pair_distances(p: Array) -> Array:
     """(..., N, N) distances for positions (..., N, m), computed as ||p_j - p_i||."""
@@ -175,8 +69,6 @@ def compute_metrics(
     """
     n = traj.p.shape[1]
     if n > 64:
-        from orchestrator.fastref import fast_metrics
-
         return fast_metrics(traj, scenario, events)
     law = scenario.law
     edges = np.array(scenario.topology.edges, dtype=np.intp).reshape(-1, 2) - 1
@@ -315,3 +207,89 @@ def tracking_errors(traj: Trajectory, scenario: Scenario) -> tuple[Array, Array]
     e_p = traj.p - traj.p0[:, np.newaxis, :] - tau_p
     e_v = traj.v - traj.v0[:, np.newaxis, :] - tau_v
     return np.sqrt(np.sum(e_p * e_p, axis=-1)), np.sqrt(np.sum(e_v * e_v, axis=-1))
+
+
+# --------------------------------------------------------------------------------------------
+# Metrics without N x N matrices
+# --------------------------------------------------------------------------------------------
+
+
+def _exact_min_pair(p: Array, chunk: int = 256) -> tuple[float, int, int]:
+    """The closest pair at one tick over all pairs (distance, i, j), i < j, first in (i, j) order."""
+    n = p.shape[0]
+    best = (math.inf, 0, 0)
+    for start in range(0, n, chunk):
+        block = p[start : start + chunk]
+        rel = p[np.newaxis, :, :] - block[:, np.newaxis, :]
+        d = np.sqrt(np.sum(rel * rel, axis=-1))
+        rows = np.arange(block.shape[0])[:, np.newaxis] + start
+        d = np.where(np.arange(n)[np.newaxis, :] > rows, d, np.inf)
+        flat = int(np.argmin(d))
+        r, c = divmod(flat, n)
+        if d[r, c] < best[0]:
+            best = (float(d[r, c]), start + r, c)
+    return best
+
+
+def pair_metrics(positions: Array, two_r: float, chunk_points: int = 1 << 16) -> tuple[float, list[int], int, int]:
+    """(min pair distance, [i, j] 1-based, its tick, ticks with a pair closer than 2r) over
+    positions (K+1, N, m), as ``compute_metrics`` finds them: the smallest distance, at its
+    earliest tick, first pair in (i, j) order. Only the pairs within max(best so far, 2r) are
+    looked at, by a grid over a chunk of ticks at a time."""
+    ticks1, n, m = positions.shape
+    if n < 2:
+        return math.inf, [0, 0], 0, 0
+    d0, i0, j0 = _exact_min_pair(positions[0])
+    best = (d0, 0, i0, j0)
+    colliding = {0} if d0 < two_r else set()
+    step = max(1, chunk_points // n)
+    for start in range(1, ticks1, step):
+        block = positions[start : start + step]
+        kk = block.shape[0]
+        radius = max(best[0], two_r)
+        group = np.repeat(np.arange(kk, dtype=np.int64), n)
+        a, b, d = close_pairs(block.reshape(kk * n, m), radius, group)
+        if d.shape[0] == 0:
+            continue
+        tick = a // n
+        i, j = a % n, b % n
+        colliding.update((start + tick[d < two_r]).tolist())
+        o = np.lexsort((j, i, tick, d))[0]
+        if d[o] < best[0]:
+            best = (float(d[o]), start + int(tick[o]), int(i[o]), int(j[o]))
+    return best[0], [best[2] + 1, best[3] + 1], best[1], len(colliding)
+
+
+def fast_metrics(traj: Trajectory, scenario: Scenario, events: Sequence[Mapping[str, Any]] = (),
+                 chunk: int = 512) -> Metrics:
+    """``analysis.metrics.compute_metrics`` without its (chunk, N, N) distance blocks: the
+    same numbers (tests/test_fastref.py compares them), in O(N) memory per tick."""
+    n = traj.p.shape[1]
+    law = scenario.law
+    edges = np.array(scenario.topology.edges, dtype=np.intp).reshape(-1, 2) - 1
+    dmin, pair, pair_tick, collision_ticks = pair_metrics(traj.p, 2.0 * law.r)
+    max_link = 0.0
+    cut = 0
+    if len(edges):
+        for start in range(0, traj.p.shape[0], chunk):
+            block = traj.p[start : start + chunk]
+            rel = block[:, edges[:, 1]] - block[:, edges[:, 0]]
+            links = np.sqrt(np.sum(rel * rel, axis=-1))
+            max_link = max(max_link, float(links.max()))
+            cut += int(np.count_nonzero(links >= law.R_out))
+    final_pos, final_vel = final_errors(traj, scenario)
+    jump = max_control_jump(traj, chunk)
+    extra = extra_metrics(traj, scenario, events)
+    return Metrics(
+        extra=extra,
+        ticks=traj.ticks,
+        min_pair_distance=dmin if n > 1 else math.inf,
+        min_pair=pair,
+        min_pair_tick=pair_tick,
+        collision_ticks=collision_ticks,
+        max_link_length=max_link,
+        link_cut_ticks=cut,
+        final_pos_error=final_pos,
+        final_vel_error=final_vel,
+        max_control_jump=jump,
+    )

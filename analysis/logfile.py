@@ -25,15 +25,16 @@ import numpy as np
 
 from contract import messages
 from contract.errors import UserError
+from contract.logformat import (  # noqa: F401  (re-exported for readers of logs)
+    LIVELINESS_TOPIC,
+    LOG_FORMAT,
+    MAGIC,
+    META_RECORDING,
+    META_RUN,
+    META_SCENARIO,
+    RAW_ENCODING,
+)
 from contract.scenario import Scenario, scenario_from_dict
-
-MAGIC = b"\x89MCAP0\r\n"
-META_RUN = "formation.run"
-META_SCENARIO = "formation.scenario"
-META_RECORDING = "formation.recording"
-LIVELINESS_TOPIC = "/liveliness"
-RAW_ENCODING = "msgpack"
-LOG_FORMAT = "1"
 
 
 class LogError(UserError):
@@ -195,8 +196,8 @@ def open_log(path: str | Path) -> RunLog:
 
 def load_trajectory(log: RunLog) -> tuple[Any, list[dict[str, Any]]]:
     """The run's Trajectory, rebuilt from its ``world/state`` messages, and its loss / rejoin
-    events (for ``orchestrator.results.compute_metrics``)."""
-    from orchestrator.results import Trajectory
+    events (for ``analysis.metrics.compute_metrics``)."""
+    from contract.trajectory import Trajectory
 
     sc = log.scenario
     state_topic = f"{log.prefix}/world/state"

@@ -22,11 +22,11 @@ from typing import Any
 
 import numpy as np
 
+from analysis.logfile import LogError, RunLog, open_log
 from contract import messages
 from contract.errors import UserError
 from contract.keys import check_run_id
-from contract.net import ZenohOptions, declare_publisher, open_session
-from orchestrator.logfile import LogError, RunLog, open_log
+from transport.net import ZenohOptions, declare_publisher, open_session
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 

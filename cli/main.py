@@ -13,7 +13,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from contract.errors import UserError
-from contract.net import ConnectFailed
+from transport.net import ConnectFailed
 
 Command = Callable[[argparse.Namespace], int]
 
@@ -92,10 +92,10 @@ def emit(summary: dict[str, Any], title: str, as_json: bool) -> None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    from cli.progress import ProgressDisplay
     from contract.scenario import load_scenario
-    from orchestrator.api import simulate
-    from orchestrator.fastref import simulate_fast, use_fast
-    from orchestrator.progress import ProgressDisplay
+    from orchestrator.api import simulate, simulate_fast
+    from simulation.batch import use_fast
 
     scenario = load_scenario(args.scenario, args.overrides, args.faults)
     fast = use_fast(scenario, args.fast)  # the vectorised twin, bit-equal (docs/scaling.md)
@@ -113,14 +113,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from cli.progress import ProgressDisplay
+    from contract.errors import RunFailed
     from contract.keys import check_run_id
-    from contract.net import options_from_args
     from contract.scenario import load_scenario
+    from cli import logs as logcli  # recording
     from orchestrator.api import run
-    from orchestrator.distributed import RunFailed
-    from orchestrator.progress import ProgressDisplay
-
-    from orchestrator import logcli  # recording
+    from transport.net import options_from_args
 
     scenario = load_scenario(args.scenario, args.overrides, args.faults)
     zenoh = options_from_args(args, check_tls=False)
@@ -185,8 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     p = sub.add_parser("simulate", help="run a scenario in one process (the reference)")
     add_scenario_args(p)
-    from orchestrator.fastref import add_fast_flag
     from orchestrator.generate import add_parser as add_new_parser
+    from simulation.batch import add_fast_flag
 
     add_fast_flag(p)  # --fast / --no-fast (docs/scaling.md)
     p.set_defaults(func=cmd_simulate)
@@ -202,10 +201,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="followers started by hand (formation agent ...), e.g. 3,4: the run waits for them")
     p.add_argument("--run-id", metavar="ID", default=None,
                    help="the run id (the Zenoh key prefix formation/ID/...; default <scenario>-<random>)")
-    from contract.net import add_zenoh_args
+    from transport.net import add_zenoh_args
 
     add_zenoh_args(p)
-    from orchestrator.logcli import add_log_commands, add_record_args  # recording
+    from cli.logs import add_log_commands, add_record_args  # recording
 
     add_record_args(p)
     p.set_defaults(func=cmd_run)
@@ -246,7 +245,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(importlib.import_module(_NODE_MODULES[argv[0]]).main(argv[1:]))
     parser = build_parser()
     args = parser.parse_args(argv)
-    from contract.runtime import StopRequested
+    from transport.runtime import StopRequested
 
     try:
         return int(args.func(args))

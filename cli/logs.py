@@ -1,7 +1,7 @@
 """The command line of logs: ``formation run``'s recording flags, ``formation replay``,
 ``formation report``, ``formation info`` and ``formation log recover|info`` (docs/logs.md).
 
-``orchestrator/cli.py`` calls :func:`add_record_args`, :func:`record_options`,
+``cli/main.py`` calls :func:`add_record_args`, :func:`record_options`,
 :func:`on_running`, :func:`after_run` for ``formation run`` and :func:`add_log_commands` for the
 rest; every failure to read a log is one line and exit code 2.
 """
@@ -42,8 +42,8 @@ def add_record_args(p: argparse.ArgumentParser) -> None:
 def record_options(args: argparse.Namespace, scenario: Any) -> Any:
     """The RecordOptions of a ``formation run`` command line (None: neither recorded nor live)."""
     from contract.errors import UserError
-    from contract.net import free_tcp_port
-    from orchestrator.recorder import RecordOptions, default_record_path
+    from orchestrator.recording import RecordOptions, default_record_path
+    from transport.net import free_tcp_port
 
     if args.speed is not None and args.speed < 0:
         raise UserError(f"--speed {args.speed:g}: must be >= 0 (0: as fast as possible)")
@@ -89,7 +89,7 @@ def before_run(opts: Any, args: argparse.Namespace) -> None:
 
 def on_running(opts: Any, announce: Callable[[Any, float], None] | None) -> Callable[[Any, float], None]:
     """The tick-0 callback: the given announcement, then the live URL (the server is up by then)."""
-    from orchestrator.recorder import live_url
+    from orchestrator.recording import live_url
 
     def callback(keys: Any, startup_s: float) -> None:
         if announce is not None:
@@ -134,7 +134,7 @@ def after_failure(opts: Any) -> None:
 
 
 def add_log_commands(sub: Any) -> None:
-    from contract.net import add_zenoh_args
+    from transport.net import add_zenoh_args
 
     p = sub.add_parser("replay", help="republish a recorded run on Zenoh, or --verify its law offline")
     p.add_argument("log", metavar="LOG", help="a run.mcap file")
@@ -183,8 +183,8 @@ def add_log_commands(sub: Any) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from contract.net import options_from_args
-    from orchestrator.replay import replay, verify
+    from analysis.replay import replay, verify
+    from transport.net import options_from_args
 
     if args.verify:
         res = verify(args.log, args.tolerance)
@@ -226,7 +226,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from orchestrator.report import print_report, report
+    from analysis.report import print_report, report
 
     res = report(args.logs, args.out)
     if args.json:
@@ -237,7 +237,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from orchestrator.logfile import log_info, print_info
+    from analysis.logfile import log_info, print_info
 
     info = log_info(args.log)
     if args.json:
@@ -248,7 +248,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
-    from orchestrator.logfile import recover
+    from analysis.logfile import recover
 
     res = recover(args.damaged, args.out)
     if args.json:

@@ -24,8 +24,8 @@ import numpy as np
 
 from agent.core import AgentCore
 from contract.scenario import Scenario
+from contract.trajectory import Trajectory
 from leader.core import LeaderCore
-from orchestrator.results import Trajectory
 from world.core import WorldCore
 
 Progress = Callable[[int, int], None]

@@ -1,6 +1,6 @@
 """The recorder: every message of a run's key space into ``run.mcap``, and the live view.
 
-``python -m orchestrator.recorder --run RUN --out FILE --scenario-json FILE ...`` is started by
+``python -m recorder --run RUN --out FILE --scenario-json FILE ...`` is started by
 ``formation run`` in parallel with the other processes. It declares its subscribers, then its
 token ``alive/recorder``; the orchestrator declares its own token (which the others wait for)
 only once it sees that one, and every process of a recorded run also waits until it sees the
@@ -19,7 +19,7 @@ WebSocket server sees only the Foxglove channels):
 * one channel per key, topic = the key, encoding ``msgpack``: the exact payload bytes, log_time =
   the message's tick k as simulated time k dt (ns); a message without a tick at the latest
   simulated time seen;
-* ``/liveliness``: tokens that came and went; the Foxglove scene (``orchestrator/scene.py``);
+* ``/liveliness``: tokens that came and went; the Foxglove scene (``recorder/scene.py``);
 * metadata: the scenario as run, versions, git commit; at the end the counts and the loss.
 
 Losslessness: every publisher numbers its messages per key (``seq``) and says in its ``bye``
@@ -53,10 +53,7 @@ import msgpack
 from msgpack import unpackb
 
 from contract.keys import Keys, check_run_id
-from contract.net import add_zenoh_args, declare_token, die_with_parent, open_session, options_from_args
-from contract.runtime import fail
-from contract.scenario import Scenario, scenario_from_dict
-from orchestrator.logfile import (
+from contract.logformat import (
     LIVELINESS_TOPIC,
     LOG_FORMAT,
     META_RECORDING,
@@ -64,10 +61,19 @@ from orchestrator.logfile import (
     META_SCENARIO,
     RAW_ENCODING,
 )
+from contract.scenario import Scenario, scenario_from_dict
+from transport.net import (
+    add_zenoh_args,
+    declare_token,
+    die_with_parent,
+    open_session,
+    options_from_args,
+)
+from transport.runtime import fail
 
 PROG = "formation recorder"
 ROLE = "recorder"
-MODULE = "orchestrator.recorder"
+MODULE = "recorder"
 EXIT_LOST = 5
 CHUNK_BYTES = 32 * 1024
 FLUSH_EVERY_S = 0.2
@@ -153,7 +159,7 @@ class RecorderCore:
         from foxglove.channels import LogChannel, SceneUpdateChannel
         from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
-        from orchestrator.scene import EVENTS_TOPIC, SHELLS_TOPIC, SWARM_TOPIC, SceneBuilder
+        from recorder.scene import EVENTS_TOPIC, SHELLS_TOPIC, SWARM_TOPIC, SceneBuilder
 
         self.keys = keys
         self.scenario = scenario
@@ -569,169 +575,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return fail(PROG, f"error: {type(exc).__name__}: {exc}", 1)
 
 
-# --------------------------------------------------------------------------------------------
-# The orchestrator's side (orchestrator/distributed.py calls these)
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class RecordOptions:
-    """What ``formation run`` records and shows: the MCAP path (None: no file), the live
-    WebSocket port (None: no live view), and the pace (simulated s per wall s; 0: full speed)."""
-
-    path: Path | None = None
-    live_port: int | None = None
-    live_host: str = "127.0.0.1"
-    speed: float = 0.0
-    direct: bool = False  # the recorder subscribes to every key (no world relay): for comparison
-
-    @property
-    def active(self) -> bool:
-        return self.path is not None or self.live_port is not None
-
-
-def live_url(host: str, port: int) -> tuple[str, str]:
-    """The WebSocket URL and the Foxglove app link that opens it."""
-    ws = f"ws://{host}:{port}"
-    return ws, f"https://app.foxglove.dev/~/view?ds=foxglove-websocket&ds.url={ws}"
-
-
-def default_record_path(scenario_name: str, base: Path | None = None) -> Path:
-    """``runs/<UTC time>-<scenario>/run.mcap`` under the current directory (a suffix if taken)."""
-    base = Path("runs") if base is None else base
-    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    safe = "".join(ch if ch.isalnum() or ch in "-_." else "-" for ch in scenario_name)[:60]
-    candidate = base / f"{stamp}-{safe}"
-    n = 2
-    while candidate.exists():
-        candidate = base / f"{stamp}-{safe}-{n}"
-        n += 1
-    return candidate / "run.mcap"
-
-
-def recorder_args(keys: Keys, scenario: Scenario, opts: RecordOptions, work: Path, zenoh_args: list[str],
-                  join_timeout: float) -> tuple[list[str], Path]:
-    """The recorder's command line (and where its summary will be)."""
-    spec = work / "scenario.json"
-    spec.write_text(json.dumps({"source": scenario.source, "raw": dict(scenario.raw)}, default=str))
-    summary = work / "recording.json"
-    args = ["--run", keys.run_id, "--scenario-json", str(spec), "--summary", str(summary),
-            "--join-timeout", f"{join_timeout:g}", *zenoh_args]
-    if opts.path is not None:
-        opts.path.parent.mkdir(parents=True, exist_ok=True)
-        args += ["--out", str(opts.path.resolve())]
-    if opts.live_port is not None:
-        args += ["--live-port", str(opts.live_port), "--live-host", opts.live_host]
-    if opts.direct:
-        args.append("--direct")
-    return args, summary
-
-
-def wait_ready(inbox: Any, keys: Keys, child: Any, timeout_s: float) -> None:
-    """Until the recorder's token is visible (it listens). Other items are kept for later."""
-    from orchestrator.distributed import RunFailed
-
-    name = child.name
-    want = keys.alive(ROLE)
-    kept = []
-    end = time.monotonic() + timeout_s
-    try:
-        while True:
-            item = inbox.get(end - time.monotonic())
-            if item is None:
-                raise RunFailed(f"the recorder did not start listening within {timeout_s:g} s", 3)
-            tag, key, payload = item
-            if tag == "alive" and key == want and payload == b"put":
-                kept.append(item)
-                return
-            if tag == "exit" and key == name:
-                detail = " | ".join(child.last_lines(2)) or "(no output)"
-                raise RunFailed(f"the recorder exited with code {int(payload)} before the run started: {detail}", 1)
-            kept.append(item)
-    finally:
-        for item in kept:
-            inbox.push(*item)
-
-
-def collect(follower: Any, name: str, summary: Path, opts: RecordOptions,
-            timeout_s: float = 30.0) -> dict[str, Any]:
-    """After the orchestrator's bye: wait for the recorder to finish and read its counts."""
-    end = time.monotonic() + timeout_s
-    while name not in follower.exited:
-        item = follower.inbox.get(end - time.monotonic())
-        if item is None:
-            break
-        follower.handle(item)
-    code = follower.exited.get(name)
-    info: dict[str, Any] = {"recording": None if opts.path is None else str(opts.path)}
-    if summary.is_file():
-        data = json.loads(summary.read_text())
-        info.update({k: data.get(k) for k in ("messages_sent", "messages_recorded", "messages_lost",
-                                              "lost_by_key", "unverified", "scene_frames", "recorder_cpu_s",
-                                              "log_messages_total")})
-        info["recording_complete"] = bool(data.get("complete"))
-    else:
-        why = "did not finish in time" if code is None else f"exited with code {code}"
-        info.update({"messages_sent": None, "messages_recorded": None, "messages_lost": None,
-                     "recording_complete": False,
-                     "recording_error": f"the recorder {why}; the log is incomplete"
-                     + (f": repair it with 'formation log recover {opts.path} OUT'" if opts.path else "")})
-    return info
-
-
-# --------------------------------------------------------------------------------------------
-# The cost of recording (for formation bench)
-# --------------------------------------------------------------------------------------------
-
-
-def measure_recording_cost(scenarios: Sequence[Any] = ("paper-example-1",), ticks: int = 1000,
-                           repeats: int = 3, modes: Sequence[str] = ("relay",),
-                           work_dir: Path | None = None) -> list[dict[str, Any]]:
-    """Ticks/s of the same run without and with recording, interleaved (plain, then each mode,
-    ``repeats`` times), for ``formation bench`` and docs/logs.md.
-
-    ``scenarios``: names, paths or Scenario objects (e.g. a generated larger N); each is cut to
-    ``ticks`` ticks. ``modes``: "relay" (the default recorder: the world relays each tick's
-    lockstep messages in one message) and/or "direct" (the recorder subscribes to every key).
-    Returns one dict per scenario: n, ticks, and per mode ("plain" too) every ticks/s figure,
-    their median and best; the overhead of each mode in percent of the plain median; the
-    recorder's CPU seconds; messages recorded and lost. Figures drift between runs by tens of
-    percent on a shared 2-core machine: compare only figures of one call.
-    """
-    import statistics
-    import tempfile
-
-    from contract.scenario import load_scenario
-    from orchestrator.api import run
-
-    out = []
-    base = Path(tempfile.mkdtemp(prefix="formation-reccost-")) if work_dir is None else work_dir
-    for item in scenarios:
-        sc = load_scenario(item)
-        sc = load_scenario(sc, [f"run.T={ticks * sc.run.dt!r}"])
-        tps: dict[str, list[float]] = {"plain": [], **{m: [] for m in modes}}
-        cpu: dict[str, list[float]] = {m: [] for m in modes}
-        recorded: dict[str, Any] = {}
-        for r in range(repeats):
-            tps["plain"].append(run(sc).info["ticks_per_s"])
-            for mode in modes:
-                path = base / f"{sc.name}-{mode}-{r}" / "run.mcap"
-                info = run(sc, record=RecordOptions(path=path, direct=mode == "direct")).info
-                tps[mode].append(info["ticks_per_s"])
-                cpu[mode].append(info.get("recorder_cpu_s"))
-                recorded[mode] = {"messages_recorded": info.get("messages_recorded"),
-                                  "messages_lost": info.get("messages_lost")}
-        median = {m: statistics.median(v) for m, v in tps.items()}
-        out.append({
-            "scenario": sc.name, "n": sc.n, "ticks": sc.run.ticks, "ticks_per_s": tps,
-            "median": median, "best": {m: max(v) for m, v in tps.items()},
-            "overhead_pct": {m: round(100.0 * (median["plain"] - median[m]) / median["plain"], 1) for m in modes},
-            "recorder_cpu_s": cpu, "recorded": recorded,
-        })
-    return out
-
-
 if __name__ == "__main__":
     sys.exit(main())
 
-__all__ = ["RecordOptions", "RecorderCore", "measure_recording_cost"]
+__all__ = ["RecorderCore", "main"]

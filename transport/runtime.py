@@ -16,7 +16,8 @@ from typing import Any
 from contract import messages
 from contract.errors import UserError
 from contract.keys import Keys, check_run_id
-from contract.net import (
+from contract.scenario import Scenario, load_scenario, scenario_from_dict
+from transport.net import (
     ConnectFailed,
     Inbox,
     JoinTimeout,
@@ -30,7 +31,6 @@ from contract.net import (
     track_liveliness,
     wait_for_tokens,
 )
-from contract.scenario import Scenario, load_scenario, scenario_from_dict
 
 
 def add_node_args(p: argparse.ArgumentParser) -> None:

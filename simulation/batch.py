@@ -1,6 +1,6 @@
 """A vectorised twin of the in-process reference: one tick of every follower at once.
 
-``run_fast(scenario)`` returns what ``orchestrator.reference.run_reference(scenario)`` returns
+``run_fast(scenario)`` returns what ``simulation.reference.run_reference(scenario)`` returns
 (the trajectory, the loss / rejoin events, the abort message) and **the same bits**: it does, for
 every follower, the float64 operations ``agent.law.follower_step`` does, in the same order, only
 on arrays of all followers instead of one follower at a time. ``tests/test_fastref.py`` compares
@@ -31,10 +31,10 @@ How it keeps the order of every sum (PAPER-NOTES, "Rounding matters"):
 
 The link model is the world's: range, and every fault of ``world/faults.py`` (cut, leader_cut,
 loss, burst, partition, delay, noise, and the kill / freeze / restart process faults with the
-meaning ``orchestrator/reference.py`` gives them), drawn from the same seeded streams in the same
+meaning ``simulation/reference.py`` gives them), drawn from the same seeded streams in the same
 order (the ``FaultModel`` itself is reused).
 
-``fast_metrics`` computes ``orchestrator.results.compute_metrics``'s numbers without its N x N
+``fast_metrics`` computes ``analysis.metrics.compute_metrics``'s numbers without its N x N
 distance matrices (a grid of the closest-pair candidates, chunked over ticks): same values.
 """
 
@@ -42,28 +42,21 @@ from __future__ import annotations
 
 import argparse
 import math
-import time
 from collections import deque
-from collections.abc import Callable, Mapping, Sequence
-from pathlib import Path
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from contract.errors import UserError
-from contract.scenario import Scenario, load_scenario
+from contract.geometry import close_pairs
+from contract.integrator import integrator
+from contract.scenario import Scenario
+from contract.trajectory import Trajectory
 from leader.core import LeaderCore
-from orchestrator.reference import ReferenceOutcome
-from orchestrator.results import (
-    Metrics,
-    Trajectory,
-    extra_metrics,
-    final_errors,
-    max_control_jump,
-)
+from simulation.reference import ReferenceOutcome
 from world.faults import FaultModel
-from world.integrator import integrator
 from world.links import INJECTED, LOST, RANGE, UP
 
 Array = NDArray[np.float64]
@@ -75,77 +68,6 @@ Progress = Callable[[int, int], None]
 AUTO_FAST_MIN_N = 20
 
 SKIN = 0.25  # the Verlet list holds the pairs within (1 + SKIN) r_bar
-_CELL_MARGIN = 1e-6  # cells a little larger than the radius: a pair within it is never 2 cells apart
-
-
-# --------------------------------------------------------------------------------------------
-# Neighbour search: all pairs within a radius, by a uniform grid of cells
-# --------------------------------------------------------------------------------------------
-
-
-def _offsets(dim: int) -> NDArray[np.int64]:
-    grids = np.meshgrid(*([np.array([-1, 0, 1])] * dim), indexing="ij")
-    return np.stack([g.ravel() for g in grids], axis=1).astype(np.int64)
-
-
-_OFFSETS = {2: _offsets(2), 3: _offsets(3)}
-
-
-def close_pairs(p: Array, radius: float, group: NDArray[np.int64] | None = None) -> tuple[Ints, Ints, Array]:
-    """All pairs (i < j) with ||p_j - p_i|| <= radius, as (i, j, d), d computed as
-    ``sqrt(sum((p_j - p_i)^2))`` (the reference's formula). ``p`` is (M, m); with ``group`` (M,)
-    only pairs within the same group count (used to search many ticks at once)."""
-    m_pts, dim = p.shape
-    empty = (np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp), np.zeros(0))
-    if m_pts < 2:
-        return empty
-    h = radius * (1.0 + _CELL_MARGIN)
-    cell = np.floor(p / h).astype(np.int64)
-    cell -= cell.min(axis=0)
-    if float(np.prod((cell.max(axis=0) + 3).astype(np.float64))) * (1.0 if group is None else group.max() + 1.0) > 2.0**50:
-        # A very spread-out swarm: number the cell columns in use (with their neighbours) per
-        # axis instead, so that the keys fit; c - 1, c, c + 1 keep consecutive ranks.
-        for c in range(dim):
-            used = np.unique(np.concatenate([cell[:, c] - 1, cell[:, c], cell[:, c] + 1]))
-            cell[:, c] = np.searchsorted(used, cell[:, c]) + 1
-    extent = cell.max(axis=0) + 3  # room for the -1..+1 offsets without wrapping
-    cell += 1
-    strides = np.ones(dim + 1, dtype=np.int64)
-    for c in range(dim):
-        strides[c + 1] = strides[c] * extent[c]
-    key = cell @ strides[:dim]
-    cells = int(strides[dim])
-    if group is not None:
-        key = key + group.astype(np.int64) * strides[dim]
-        cells *= int(group.max()) + 1
-    order = np.argsort(key, kind="stable")
-    offs = _OFFSETS[dim] @ strides[:dim]
-    # Half of the 3^m neighbour cells (and the cell itself, keeping j > i): each pair once.
-    offs = offs[offs >= 0]
-    queries = (key[:, np.newaxis] + offs[np.newaxis, :]).ravel()
-    if cells <= max(1 << 20, 16 * m_pts):  # a dense table of the cells: a lookup per query
-        count = np.bincount(key, minlength=cells + int(offs.max()) + 1)
-        lo = (np.cumsum(count) - count)[queries]
-        cnt = count[queries]
-    else:  # a sparse, spread-out swarm: binary search in the sorted keys
-        skey = key[order]
-        lo = np.searchsorted(skey, queries, side="left")
-        cnt = np.searchsorted(skey, queries, side="right") - lo
-    total = int(cnt.sum())
-    if total == 0:
-        return empty
-    owner = np.repeat(np.repeat(np.arange(m_pts), offs.shape[0]), cnt)
-    first = np.repeat(lo, cnt)
-    within = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-    other = order[first + within]
-    same_cell = np.repeat(np.tile(offs == 0, m_pts), cnt)
-    keep = np.where(same_cell, other > owner, True)
-    a = np.minimum(owner[keep], other[keep])
-    b = np.maximum(owner[keep], other[keep])
-    rel = p[b] - p[a]
-    d = np.sqrt(np.sum(rel * rel, axis=-1))
-    near = d <= radius
-    return a[near], b[near], d[near]
 
 
 # --------------------------------------------------------------------------------------------
@@ -368,7 +290,7 @@ def run_fast(scenario: Scenario, progress: Progress | None = None) -> ReferenceO
             state, leader_up = link_states(k)
             record_links(k, state, leader_up)
             break
-        # ---- process faults at the tick boundary (orchestrator/reference.py) ----
+        # ---- process faults at the tick boundary (simulation/reference.py) ----
         frozen: list[int] = []
         for action in faults.process_actions(k):
             if action.role != "agent" or action.fid is None:
@@ -620,115 +542,8 @@ def _connectivity(nbr_p: Array, nbr_v: Array, pm: Array, vm: Array, live: NDArra
 
 
 # --------------------------------------------------------------------------------------------
-# Metrics without N x N matrices
+# Which engine
 # --------------------------------------------------------------------------------------------
-
-
-def _exact_min_pair(p: Array, chunk: int = 256) -> tuple[float, int, int]:
-    """The closest pair at one tick over all pairs (distance, i, j), i < j, first in (i, j) order."""
-    n = p.shape[0]
-    best = (math.inf, 0, 0)
-    for start in range(0, n, chunk):
-        block = p[start : start + chunk]
-        rel = p[np.newaxis, :, :] - block[:, np.newaxis, :]
-        d = np.sqrt(np.sum(rel * rel, axis=-1))
-        rows = np.arange(block.shape[0])[:, np.newaxis] + start
-        d = np.where(np.arange(n)[np.newaxis, :] > rows, d, np.inf)
-        flat = int(np.argmin(d))
-        r, c = divmod(flat, n)
-        if d[r, c] < best[0]:
-            best = (float(d[r, c]), start + r, c)
-    return best
-
-
-def pair_metrics(positions: Array, two_r: float, chunk_points: int = 1 << 16) -> tuple[float, list[int], int, int]:
-    """(min pair distance, [i, j] 1-based, its tick, ticks with a pair closer than 2r) over
-    positions (K+1, N, m), as ``compute_metrics`` finds them: the smallest distance, at its
-    earliest tick, first pair in (i, j) order. Only the pairs within max(best so far, 2r) are
-    looked at, by a grid over a chunk of ticks at a time."""
-    ticks1, n, m = positions.shape
-    if n < 2:
-        return math.inf, [0, 0], 0, 0
-    d0, i0, j0 = _exact_min_pair(positions[0])
-    best = (d0, 0, i0, j0)
-    colliding = {0} if d0 < two_r else set()
-    step = max(1, chunk_points // n)
-    for start in range(1, ticks1, step):
-        block = positions[start : start + step]
-        kk = block.shape[0]
-        radius = max(best[0], two_r)
-        group = np.repeat(np.arange(kk, dtype=np.int64), n)
-        a, b, d = close_pairs(block.reshape(kk * n, m), radius, group)
-        if d.shape[0] == 0:
-            continue
-        tick = a // n
-        i, j = a % n, b % n
-        colliding.update((start + tick[d < two_r]).tolist())
-        o = np.lexsort((j, i, tick, d))[0]
-        if d[o] < best[0]:
-            best = (float(d[o]), start + int(tick[o]), int(i[o]), int(j[o]))
-    return best[0], [best[2] + 1, best[3] + 1], best[1], len(colliding)
-
-
-def fast_metrics(traj: Trajectory, scenario: Scenario, events: Sequence[Mapping[str, Any]] = (),
-                 chunk: int = 512) -> Metrics:
-    """``orchestrator.results.compute_metrics`` without its (chunk, N, N) distance blocks: the
-    same numbers (tests/test_fastref.py compares them), in O(N) memory per tick."""
-    n = traj.p.shape[1]
-    law = scenario.law
-    edges = np.array(scenario.topology.edges, dtype=np.intp).reshape(-1, 2) - 1
-    dmin, pair, pair_tick, collision_ticks = pair_metrics(traj.p, 2.0 * law.r)
-    max_link = 0.0
-    cut = 0
-    if len(edges):
-        for start in range(0, traj.p.shape[0], chunk):
-            block = traj.p[start : start + chunk]
-            rel = block[:, edges[:, 1]] - block[:, edges[:, 0]]
-            links = np.sqrt(np.sum(rel * rel, axis=-1))
-            max_link = max(max_link, float(links.max()))
-            cut += int(np.count_nonzero(links >= law.R_out))
-    final_pos, final_vel = final_errors(traj, scenario)
-    jump = max_control_jump(traj, chunk)
-    extra = extra_metrics(traj, scenario, events)
-    return Metrics(
-        extra=extra,
-        ticks=traj.ticks,
-        min_pair_distance=dmin if n > 1 else math.inf,
-        min_pair=pair,
-        min_pair_tick=pair_tick,
-        collision_ticks=collision_ticks,
-        max_link_length=max_link,
-        link_cut_ticks=cut,
-        final_pos_error=final_pos,
-        final_vel_error=final_vel,
-        max_control_jump=jump,
-    )
-
-
-# --------------------------------------------------------------------------------------------
-# The API and the CLI
-# --------------------------------------------------------------------------------------------
-
-
-def simulate_fast(
-    scenario: str | Path | Scenario | None = None,
-    overrides: Sequence[str] = (),
-    progress: Progress | None = None,
-    trajectory: str | Path | None = None,
-    faults: Sequence[str] = (),
-) -> Any:
-    """``orchestrator.api.simulate`` on the fast path: a RunResult with the same numbers."""
-    from orchestrator.api import RunResult
-
-    sc = load_scenario(scenario, overrides, faults)
-    start = time.perf_counter()
-    outcome = run_fast(sc, progress=progress)
-    wall = time.perf_counter() - start
-    traj = outcome.trajectory
-    if trajectory is not None:
-        traj.save(trajectory)
-    return RunResult(scenario=sc, metrics=fast_metrics(traj, sc, outcome.events), trajectory=traj,
-                     wall_s=wall, aborted=outcome.aborted)
 
 
 def use_fast(scenario: Scenario, flag: bool | None) -> bool:

@@ -1,6 +1,6 @@
 """``formation report LOG [LOG2 ...]``: a run's metrics and the paper's figures, from its log.
 
-The trajectory is rebuilt from the log's ``world/state`` messages (``orchestrator.logfile``), so
+The trajectory is rebuilt from the log's ``world/state`` messages (``analysis.logfile``), so
 the metrics are computed by the very function the run uses (``compute_metrics``) on the very
 numbers it had: they equal the run's. Figures (PNG, matplotlib's Agg backend):
 
@@ -24,10 +24,11 @@ from typing import Any
 
 import numpy as np
 
+from analysis.logfile import RunLog, load_trajectory, open_log
+from analysis.metrics import compute_metrics, pair_distances, tracking_errors
 from contract.errors import UserError
 from contract.scenario import Scenario
-from orchestrator.logfile import RunLog, load_trajectory, open_log
-from orchestrator.results import Trajectory, compute_metrics, pair_distances, tracking_errors
+from contract.trajectory import Trajectory
 
 FIGURES = ("trajectories", "distances", "tracking", "links", "control")
 LOG_COLOURS = ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown")

@@ -1,0 +1,1 @@
+"""Analysis: metrics of a trajectory, reading run logs, reports, replay and verification."""

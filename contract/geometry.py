@@ -1,0 +1,76 @@
+"""Geometry every layer shares: all pairs within a radius, by a uniform grid of cells."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+Ints = NDArray[np.intp]
+
+_CELL_MARGIN = 1e-6  # cells a little larger than the radius: a pair within it is never 2 cells apart
+
+
+def _offsets(dim: int) -> NDArray[np.int64]:
+    grids = np.meshgrid(*([np.array([-1, 0, 1])] * dim), indexing="ij")
+    return np.stack([g.ravel() for g in grids], axis=1).astype(np.int64)
+
+
+_OFFSETS = {2: _offsets(2), 3: _offsets(3)}
+
+
+def close_pairs(p: Array, radius: float, group: NDArray[np.int64] | None = None) -> tuple[Ints, Ints, Array]:
+    """All pairs (i < j) with ||p_j - p_i|| <= radius, as (i, j, d), d computed as
+    ``sqrt(sum((p_j - p_i)^2))`` (the reference's formula). ``p`` is (M, m); with ``group`` (M,)
+    only pairs within the same group count (used to search many ticks at once)."""
+    m_pts, dim = p.shape
+    empty = (np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp), np.zeros(0))
+    if m_pts < 2:
+        return empty
+    h = radius * (1.0 + _CELL_MARGIN)
+    cell = np.floor(p / h).astype(np.int64)
+    cell -= cell.min(axis=0)
+    if float(np.prod((cell.max(axis=0) + 3).astype(np.float64))) * (1.0 if group is None else group.max() + 1.0) > 2.0**50:
+        # A very spread-out swarm: number the cell columns in use (with their neighbours) per
+        # axis instead, so that the keys fit; c - 1, c, c + 1 keep consecutive ranks.
+        for c in range(dim):
+            used = np.unique(np.concatenate([cell[:, c] - 1, cell[:, c], cell[:, c] + 1]))
+            cell[:, c] = np.searchsorted(used, cell[:, c]) + 1
+    extent = cell.max(axis=0) + 3  # room for the -1..+1 offsets without wrapping
+    cell += 1
+    strides = np.ones(dim + 1, dtype=np.int64)
+    for c in range(dim):
+        strides[c + 1] = strides[c] * extent[c]
+    key = cell @ strides[:dim]
+    cells = int(strides[dim])
+    if group is not None:
+        key = key + group.astype(np.int64) * strides[dim]
+        cells *= int(group.max()) + 1
+    order = np.argsort(key, kind="stable")
+    offs = _OFFSETS[dim] @ strides[:dim]
+    # Half of the 3^m neighbour cells (and the cell itself, keeping j > i): each pair once.
+    offs = offs[offs >= 0]
+    queries = (key[:, np.newaxis] + offs[np.newaxis, :]).ravel()
+    if cells <= max(1 << 20, 16 * m_pts):  # a dense table of the cells: a lookup per query
+        count = np.bincount(key, minlength=cells + int(offs.max()) + 1)
+        lo = (np.cumsum(count) - count)[queries]
+        cnt = count[queries]
+    else:  # a sparse, spread-out swarm: binary search in the sorted keys
+        skey = key[order]
+        lo = np.searchsorted(skey, queries, side="left")
+        cnt = np.searchsorted(skey, queries, side="right") - lo
+    total = int(cnt.sum())
+    if total == 0:
+        return empty
+    owner = np.repeat(np.repeat(np.arange(m_pts), offs.shape[0]), cnt)
+    first = np.repeat(lo, cnt)
+    within = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    other = order[first + within]
+    same_cell = np.repeat(np.tile(offs == 0, m_pts), cnt)
+    keep = np.where(same_cell, other > owner, True)
+    a = np.minimum(owner[keep], other[keep])
+    b = np.maximum(owner[keep], other[keep])
+    rel = p[b] - p[a]
+    d = np.sqrt(np.sum(rel * rel, axis=-1))
+    near = d <= radius
+    return a[near], b[near], d[near]

@@ -1,0 +1,123 @@
+"""A run's trajectory: the ``.npz`` format every tool shares, and what every layer records into.
+
+Row k of every array holds the values at tick k (t = k dt); states exist at ticks 0..K, controls
+at ticks 0..K-1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from contract.errors import UserError
+
+Array = NDArray[np.float64]
+
+TRAJECTORY_ARRAYS = ("t", "p", "v", "p0hat", "v0hat", "u", "p0", "v0")
+
+
+@dataclass
+class Trajectory:
+    """The whole run. Shapes: t (K+1,); p, v, p0hat, v0hat (K+1, N, m); u (K, N, m);
+    p0, v0 (K+1, m); u0 (K, m); edges (E, 2) 1-based; link_up (K+1, E) bool;
+    link_state (K+1, E) int8 (0 up, 1 range, 2 injected fault, 3 endpoint lost);
+    leader_up (K+1, N) bool (the leader link of followers that hear the leader);
+    active (K+1, N) bool (False while a follower is lost)."""
+
+    t: Array
+    p: Array
+    v: Array
+    p0hat: Array
+    v0hat: Array
+    u: Array
+    p0: Array
+    v0: Array
+    u0: Array
+    edges: NDArray[np.int64]
+    link_up: NDArray[np.bool_]
+    link_state: NDArray[np.int8]
+    leader_up: NDArray[np.bool_]
+    active: NDArray[np.bool_]
+
+    @classmethod
+    def empty(cls, ticks: int, n: int, dim: int, edges: list[tuple[int, int]]) -> Trajectory:
+        return cls(
+            t=np.zeros(ticks + 1),
+            p=np.zeros((ticks + 1, n, dim)),
+            v=np.zeros((ticks + 1, n, dim)),
+            p0hat=np.zeros((ticks + 1, n, dim)),
+            v0hat=np.zeros((ticks + 1, n, dim)),
+            u=np.zeros((ticks, n, dim)),
+            p0=np.zeros((ticks + 1, dim)),
+            v0=np.zeros((ticks + 1, dim)),
+            u0=np.zeros((ticks, dim)),
+            edges=np.array(edges, dtype=np.int64).reshape(-1, 2),
+            link_up=np.zeros((ticks + 1, len(edges)), dtype=bool),
+            link_state=np.zeros((ticks + 1, len(edges)), dtype=np.int8),
+            leader_up=np.ones((ticks + 1, n), dtype=bool),
+            active=np.ones((ticks + 1, n), dtype=bool),
+        )
+
+    def record_state(self, k: int, t: float, world: Any, p0: Array, v0: Array) -> None:
+        """Row k of the states, from a WorldCore and the leader's state."""
+        self.t[k] = t
+        self.p[k], self.v[k] = world.p, world.v
+        self.p0hat[k], self.v0hat[k] = world.p0hat, world.v0hat
+        self.p0[k], self.v0[k] = p0, v0
+
+    def record_links(self, k: int, state: NDArray[np.int8], leader_up: NDArray[np.bool_],
+                     active: NDArray[np.bool_]) -> None:
+        self.link_state[k] = state
+        self.link_up[k] = state == 0
+        self.leader_up[k] = leader_up
+        self.active[k] = active
+
+    def truncated(self, k: int) -> Trajectory:
+        """The run up to tick k (states 0..k, controls 0..k-1): what an aborted run has."""
+        out = {}
+        for name in self.__dataclass_fields__:
+            arr = getattr(self, name)
+            if name == "edges":
+                out[name] = arr
+            elif name in ("u", "u0"):
+                out[name] = arr[:k].copy()
+            else:
+                out[name] = arr[: k + 1].copy()
+        return Trajectory(**out)
+
+    @property
+    def ticks(self) -> int:
+        return int(self.u.shape[0])
+
+    def save(self, path: str | Path) -> None:
+        """Write the ``.npz`` file (uncompressed, exact float64)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".part")
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **{k: getattr(self, k) for k in self.__dataclass_fields__})
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Trajectory:
+        try:
+            with np.load(path) as data:
+                missing = [k for k in TRAJECTORY_ARRAYS if k not in data]
+                if missing:
+                    raise UserError(f"{path}: not a trajectory file: missing {', '.join(missing)}")
+                arrays = {k: data[k] for k in cls.__dataclass_fields__ if k in data}
+        except (OSError, ValueError) as exc:
+            raise UserError(f"{path}: cannot read trajectory: {exc}") from None
+        ticks = arrays["u"].shape[0]
+        arrays.setdefault("u0", np.zeros((ticks, arrays["p0"].shape[1])))
+        arrays.setdefault("edges", np.zeros((0, 2), dtype=np.int64))
+        arrays.setdefault("link_up", np.zeros((ticks + 1, 0), dtype=bool))
+        n = arrays["p"].shape[1]
+        arrays.setdefault("link_state", np.where(arrays["link_up"], 0, 1).astype(np.int8))
+        arrays.setdefault("leader_up", np.ones((ticks + 1, n), dtype=bool))
+        arrays.setdefault("active", np.ones((ticks + 1, n), dtype=bool))
+        return cls(**arrays)

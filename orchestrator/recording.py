@@ -1,0 +1,121 @@
+"""The orchestrator's side of recording: what to record (``RecordOptions``), the recorder's
+command line, waiting until it listens, and collecting its counts after the run.
+The recorder itself is a node of its own (``recorder/process.py``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from contract.errors import RunFailed
+from contract.keys import Keys
+from contract.scenario import Scenario
+from recorder.process import MODULE, ROLE  # noqa: F401  (MODULE: what distributed.py spawns)
+
+
+@dataclass(frozen=True)
+class RecordOptions:
+    """What ``formation run`` records and shows: the MCAP path (None: no file), the live
+    WebSocket port (None: no live view), and the pace (simulated s per wall s; 0: full speed)."""
+
+    path: Path | None = None
+    live_port: int | None = None
+    live_host: str = "127.0.0.1"
+    speed: float = 0.0
+    direct: bool = False  # the recorder subscribes to every key (no world relay): for comparison
+
+    @property
+    def active(self) -> bool:
+        return self.path is not None or self.live_port is not None
+
+
+def live_url(host: str, port: int) -> tuple[str, str]:
+    """The WebSocket URL and the Foxglove app link that opens it."""
+    ws = f"ws://{host}:{port}"
+    return ws, f"https://app.foxglove.dev/~/view?ds=foxglove-websocket&ds.url={ws}"
+
+
+def default_record_path(scenario_name: str, base: Path | None = None) -> Path:
+    """``runs/<UTC time>-<scenario>/run.mcap`` under the current directory (a suffix if taken)."""
+    base = Path("runs") if base is None else base
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    safe = "".join(ch if ch.isalnum() or ch in "-_." else "-" for ch in scenario_name)[:60]
+    candidate = base / f"{stamp}-{safe}"
+    n = 2
+    while candidate.exists():
+        candidate = base / f"{stamp}-{safe}-{n}"
+        n += 1
+    return candidate / "run.mcap"
+
+
+def recorder_args(keys: Keys, scenario: Scenario, opts: RecordOptions, work: Path, zenoh_args: list[str],
+                  join_timeout: float) -> tuple[list[str], Path]:
+    """The recorder's command line (and where its summary will be)."""
+    spec = work / "scenario.json"
+    spec.write_text(json.dumps({"source": scenario.source, "raw": dict(scenario.raw)}, default=str))
+    summary = work / "recording.json"
+    args = ["--run", keys.run_id, "--scenario-json", str(spec), "--summary", str(summary),
+            "--join-timeout", f"{join_timeout:g}", *zenoh_args]
+    if opts.path is not None:
+        opts.path.parent.mkdir(parents=True, exist_ok=True)
+        args += ["--out", str(opts.path.resolve())]
+    if opts.live_port is not None:
+        args += ["--live-port", str(opts.live_port), "--live-host", opts.live_host]
+    if opts.direct:
+        args.append("--direct")
+    return args, summary
+
+
+def wait_ready(inbox: Any, keys: Keys, child: Any, timeout_s: float) -> None:
+    """Until the recorder's token is visible (it listens). Other items are kept for later."""
+    name = child.name
+    want = keys.alive(ROLE)
+    kept = []
+    end = time.monotonic() + timeout_s
+    try:
+        while True:
+            item = inbox.get(end - time.monotonic())
+            if item is None:
+                raise RunFailed(f"the recorder did not start listening within {timeout_s:g} s", 3)
+            tag, key, payload = item
+            if tag == "alive" and key == want and payload == b"put":
+                kept.append(item)
+                return
+            if tag == "exit" and key == name:
+                detail = " | ".join(child.last_lines(2)) or "(no output)"
+                raise RunFailed(f"the recorder exited with code {int(payload)} before the run started: {detail}", 1)
+            kept.append(item)
+    finally:
+        for item in kept:
+            inbox.push(*item)
+
+
+def collect(follower: Any, name: str, summary: Path, opts: RecordOptions,
+            timeout_s: float = 30.0) -> dict[str, Any]:
+    """After the orchestrator's bye: wait for the recorder to finish and read its counts."""
+    end = time.monotonic() + timeout_s
+    while name not in follower.exited:
+        item = follower.inbox.get(end - time.monotonic())
+        if item is None:
+            break
+        follower.handle(item)
+    code = follower.exited.get(name)
+    info: dict[str, Any] = {"recording": None if opts.path is None else str(opts.path)}
+    if summary.is_file():
+        data = json.loads(summary.read_text())
+        info.update({k: data.get(k) for k in ("messages_sent", "messages_recorded", "messages_lost",
+                                              "lost_by_key", "unverified", "scene_frames", "recorder_cpu_s",
+                                              "log_messages_total")})
+        info["recording_complete"] = bool(data.get("complete"))
+    else:
+        why = "did not finish in time" if code is None else f"exited with code {code}"
+        info.update({"messages_sent": None, "messages_recorded": None, "messages_lost": None,
+                     "recording_complete": False,
+                     "recording_error": f"the recorder {why}; the log is incomplete"
+                     + (f": repair it with 'formation log recover {opts.path} OUT'" if opts.path else "")})
+    return info

@@ -1,0 +1,5 @@
+import sys
+
+from recorder.process import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""The transport: the only code that imports zenoh (sessions, the inbox queue, the node runtime)."""
