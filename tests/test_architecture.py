@@ -1,0 +1,85 @@
+"""The layers of docs/architecture.md hold: import-linter's contracts pass, and a follower
+process loads only the contract, the transport and agent/ (no numpy, no other node, no
+simulation, analysis, orchestration or CLI module)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+FORBIDDEN_IN_A_FOLLOWER = ("numpy", "world", "leader", "recorder", "simulation", "analysis", "orchestrator")
+
+# Runs the given module as __main__ with the given argv, then prints every module it loaded.
+PROBE = """
+import json, runpy, sys
+mod, argv = sys.argv[1], sys.argv[2:]
+sys.argv = [mod, *argv]
+code = 0
+try:
+    runpy.run_module(mod, run_name="__main__", alter_sys=True)
+except SystemExit as exc:
+    code = exc.code
+print(json.dumps({"code": code, "modules": sorted(sys.modules)}), file=sys.__stdout__)
+"""
+
+
+def lint_imports() -> str:
+    exe = Path(sys.executable).with_name("lint-imports")
+    found = str(exe) if exe.exists() else shutil.which("lint-imports")
+    assert found, "lint-imports (import-linter) is not installed: pip install -e '.[test]'"
+    return found
+
+
+def test_import_linter_contracts_are_kept() -> None:
+    res = subprocess.run([lint_imports(), "--no-cache"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-2000:]
+    assert "0 broken" in res.stdout, res.stdout[-2000:]
+
+
+def loaded_by(module: str, *argv: str) -> set[str]:
+    res = subprocess.run([sys.executable, "-c", PROBE, module, *argv], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60, stdin=subprocess.DEVNULL)
+    last = res.stdout.strip().splitlines()[-1]
+    return set(json.loads(last)["modules"])
+
+
+def top_levels(modules: set[str]) -> set[str]:
+    return {m.split(".")[0] for m in modules}
+
+
+@pytest.mark.parametrize("argv", [
+    ("agent", "--help"),
+    # a follower that starts and gives up joining: everything it imports on the way to its loop
+    ("agent", "--id", "1", "--run", "arch-test-00000000", "--connect", "tcp/127.0.0.1:9",
+     "--join-timeout", "0.3"),
+    ("cli", "agent", "--help"),
+], ids=["python -m agent --help", "python -m agent (joining)", "formation agent --help"])
+def test_a_follower_loads_no_numpy_and_no_other_layer(argv: tuple[str, ...]) -> None:
+    loaded = loaded_by(*argv)
+    assert "agent.process" in loaded and "agent.law" in loaded, sorted(loaded)
+    bad = sorted(top_levels(loaded) & set(FORBIDDEN_IN_A_FOLLOWER))
+    assert not bad, f"{' '.join(argv)} loaded {bad}: " + ", ".join(
+        sorted(m for m in loaded if m.split('.')[0] in bad))[:800]
+
+
+def test_importing_an_orchestrator_submodule_loads_nothing_else() -> None:
+    code = "import json, sys, orchestrator.launch; print(json.dumps(sorted(sys.modules)))"
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    loaded = set(json.loads(res.stdout))
+    assert "orchestrator.launch" in loaded, res.stderr
+    others = sorted(m for m in loaded if m.split(".")[0] in ("simulation", "analysis", "agent", "world", "leader"))
+    assert not others, others
+    assert "orchestrator.api" not in loaded
+
+
+def test_the_api_still_loads_on_first_use() -> None:
+    code = "import orchestrator, sys; assert 'orchestrator.api' not in sys.modules; " \
+           "from orchestrator import simulate, run, RunResult; print(simulate.__module__)"
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and res.stdout.strip() == "orchestrator.api", res.stderr
