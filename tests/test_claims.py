@@ -54,11 +54,15 @@ FINE = ("paper-example-2", ["run.dt=0.001"])
 
 @pytest.fixture(scope="module", autouse=True)
 def ex2_fine_started(
-    tmp_path_factory: pytest.TempPathFactory, formation_cmd: list[str]
-) -> Iterator[tuple[subprocess.Popen[str], Path]]:
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory, formation_cmd: list[str]
+) -> Iterator[tuple[subprocess.Popen[str], Path] | None]:
     """Example 2 at dt = 0.001 (60,000 ticks, the longest run) in a ``formation simulate``
     subprocess started when this module starts, so that it runs on the second core while the
-    other claims run here; ``ex2_fine`` collects it (the test using it is the module's last)."""
+    other claims run here; ``ex2_fine`` collects it (the test using it is the module's last).
+    Not started when that test is not selected (``-k``, the mutation runs of docs/testing.md)."""
+    if not any(item.name == "test_claim4_example2_fine_dt" for item in request.session.items):
+        yield None
+        return
     out = tmp_path_factory.mktemp("fine") / "ex2-dt0.001.npz"
     args = ["simulate", FINE[0], *[x for o in FINE[1] for x in ("--set", o)], "--json"]
     proc = subprocess.Popen(
@@ -74,8 +78,9 @@ def ex2_fine_started(
 
 
 @pytest.fixture(scope="module")
-def ex2_fine(ex2_fine_started: tuple[subprocess.Popen[str], Path]) -> tuple[RunResult, dict[str, Any]]:
+def ex2_fine(ex2_fine_started: tuple[subprocess.Popen[str], Path] | None) -> tuple[RunResult, dict[str, Any]]:
     """The dt = 0.001 run as a RunResult (from its trajectory file) and its ``--json`` line."""
+    assert ex2_fine_started is not None
     proc, out = ex2_fine_started
     stdout, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr
@@ -141,7 +146,9 @@ def test_claim3_example1_tracks(ex1: RunResult) -> None:
     start_p, start_v = float(e_p[0].sum()), float(e_v[0].sum())
     assert m.final_pos_error < 1.5, f"final sum ||e_p|| = {m.final_pos_error:.4f} (from {start_p:.2f})"
     assert m.final_vel_error < 0.25, f"final sum ||e_v|| = {m.final_vel_error:.4f} (from {start_v:.2f})"
-    assert m.final_pos_error < start_p / 50, f"{m.final_pos_error:.4f} vs start {start_p:.2f}"
+    # in the band over the whole last 10 s, not only at the last tick
+    tail_p, tail_v = e_p.sum(axis=1)[-1000:].max(), e_v.sum(axis=1)[-1000:].max()
+    assert tail_p < 1.5 and tail_v < 0.25, f"last 10 s: sum ||e_p|| up to {tail_p:.4f}, ||e_v|| {tail_v:.4f}"
 
 
 def test_claim3_residual_shrinks_with_dt(ex1: RunResult, ex1_half_dt: RunResult) -> None:
@@ -224,15 +231,34 @@ def paper_position_bound(sc: Scenario) -> dict[str, float]:
 
 
 def test_claim4_paper_bound_computed() -> None:
-    """V1(0) for Example 2, checked against its parts written out by hand."""
+    """V1(0) for Example 2, checked against its parts written out by hand from PAPER-NOTES
+    (p0 = v0 = 0, so e_p = p - tau_p(0), e_v = v - tau_v(0))."""
     b = paper_position_bound(load_scenario("paper-example-2"))
+    s3 = math.sqrt(3.0)
     # sup ||u0|| of u0 = [0, 0.2 sin t + 0.02, 0.5 sin t + 0.1] is at sin t = 1: sqrt(0.22^2 + 0.6^2)
     assert b["xi"] == pytest.approx(math.hypot(0.22, 0.6), rel=1e-9), b
-    # the only CA pair at t = 0 is 1-4 (d = 5.64 in the band, closing at rho = 0.071); no CP pair
-    assert 0 < b["psi_ca"] < 1.0 and b["psi_conn"] == 0.0, b
-    assert b["quadratic"] == pytest.approx(210.30475521, rel=1e-9), b
-    assert b["V1_0"] == pytest.approx(0.5 * (b["psi_ca"] + 210.30475521 + b["laplacian"]), rel=1e-9)
-    assert 800 < b["bound"] < 900, f"2 V1(0)/xi = {b['bound']:.2f}"
+    # e_p = [7, 0.4, 1], [1, -4, 4], [3 + 4 s3, 0, 1], [6 - 4 s3, 2, 2], [0.6, 0, 4];
+    # e_v = [0.1, 0, 0], [0, -0.6, 0], [s3/2, 0.7, 0], [0.5 - s3/2, 0.5, 0], [0, 0.6, 0]
+    e_p = [(7, 0.4, 1), (1, -4, 4), (3 + 4 * s3, 0, 1), (6 - 4 * s3, 2, 2), (0.6, 0, 4)]
+    e_v = [(0.1, 0, 0), (0, -0.6, 0), (s3 / 2, 0.7, 0), (0.5 - s3 / 2, 0.5, 0), (0, 0.6, 0)]
+    quadratic = sum(x * x for e in e_p + e_v for x in e)
+    assert quadratic == pytest.approx(210.30475521, rel=1e-9)
+    assert b["quadratic"] == pytest.approx(quadratic, rel=1e-12), b
+    edges = [(1, 2), (1, 3), (2, 3), (2, 4), (3, 5), (4, 5)]
+    laplacian = sum((x - y) ** 2 for i, j in edges for x, y in zip(e_p[i - 1], e_p[j - 1]))
+    assert b["laplacian"] == pytest.approx(laplacian, rel=1e-12), b
+    # the only CA pair at t = 0 is 1-4: d = sqrt(1 + 2.4^2 + 5^2) = 5.636 in the band, closing at
+    # rho = (v1 - v4).(p4 - p1)/d = 0.4/d; counted once from each end. No CP pair (all d < R_t).
+    d = math.sqrt(1 + 2.4**2 + 25)
+    rho = 0.4 / d
+    w = 1 + math.cos(math.pi * (d - 10 + 6) / 2)
+    psi = w * 200 * (1 - math.exp(-rho)) * (1 / (d - 2 + 0.1) - 1 / (6 - 2 + 0.1))
+    assert b["psi_ca"] == pytest.approx(2 * psi, rel=1e-12) and b["psi_conn"] == 0.0, b
+    v1 = 0.5 * (2 * psi + quadratic) + 0.5 * laplacian
+    assert b["V1_0"] == pytest.approx(v1, rel=1e-12), b
+    assert b["bound"] == pytest.approx(2 * v1 / math.hypot(0.22, 0.6), rel=1e-9), b
+    assert b["bound_k3"] == pytest.approx(2 * v1 / 5.0, rel=1e-12), b
+    assert 842.0 < b["bound"] < 842.5 and 107.5 < b["bound_k3"] < 107.8, b
 
 
 def test_claim4_example2(ex2: RunResult) -> None:
@@ -249,16 +275,45 @@ def check_claim4(res: RunResult) -> None:
     e_p, e_v = tracking_errors(res.trajectory, res.scenario)
     sum_p = e_p.sum(axis=1)
     half = sum_p[sum_p.size // 2 :]
-    bound = paper_position_bound(res.scenario)
     assert half.max() < 10.0, (
         f"dt {dt}: sum ||e_p|| reached {half.max():.4f} over the second half (start {sum_p[0]:.2f})"
     )
-    assert half.max() < bound["bound"] and half.max() < bound["bound_k3"], (
-        f"dt {dt}: sum ||e_p|| {half.max():.4f} above the paper's bound 2 V1(0)/xi = {bound['bound']:.2f}"
+    # Theorem 1: sum ||e_p(t)|| <= 2 V1(0)/xi at every t >= 0, for any xi with sup ||u0|| <= xi
+    # < k3. Its premises hold here, and the tightest bound is the one at xi -> k3.
+    bound = paper_position_bound(res.scenario)
+    law = res.scenario.law
+    assert law.k1 == -1.0 and law.k2 < 0 and law.k3 > bound["xi"] and law.eps2 > bound["xi"], bound
+    worst = position_error_peak(res)
+    assert worst["value"] <= bound["bound_k3"], (
+        f"dt {dt}: sum ||e_p|| reached {worst['value']:.4f} at t = {worst['t']:g} s, above the "
+        f"paper's bound 2 V1(0)/xi = {bound['bound_k3']:.2f} (xi -> k3)"
     )
     # velocity errors are small over the whole last sixth, not only at the end
     tail_v = e_v.sum(axis=1)[int(e_v.shape[0] * 5 / 6) :]
     assert tail_v.max() < 2 * vel_limit, f"dt {dt}: sum ||e_v|| up to {tail_v.max():.4f} in the last 10 s"
+
+
+def position_error_peak(res: RunResult) -> dict[str, float]:
+    """The largest sum_i ||e_pi|| over the whole run (ticks 0..K: the transient included) and when."""
+    e_p, _ = tracking_errors(res.trajectory, res.scenario)
+    sum_p = e_p.sum(axis=1)
+    k = int(np.argmax(sum_p))
+    return {"value": float(sum_p[k]), "t": float(res.trajectory.t[k])}
+
+
+def test_claim4_bound_holds_through_the_transient_and_fails_without_its_premises(ex2: RunResult) -> None:
+    """The bound is checked at every tick: Example 2's peak, sum ||e_p|| = 29.85 at t = 0.03 s,
+    is over a quarter of 2 V1(0)/k3 = 107.7 (the second half's < 10 does not imply it). Against
+    a run outside Theorem 1's premises (eps1 = eps2 = 0.05 < sup ||u0|| = 0.64: the estimators
+    cannot follow the leader) the same check fails, at about t = 22 s."""
+    bound = paper_position_bound(ex2.scenario)["bound_k3"]
+    peak = position_error_peak(ex2)
+    assert 0.25 * bound < peak["value"] <= bound and peak["t"] < 1.0, (peak, bound)
+    slow = simulate("paper-example-2", ["control.eps1=0.05", "control.eps2=0.05", "run.T=30"])
+    assert slow.scenario.law.eps2 < paper_position_bound(slow.scenario)["xi"]
+    assert paper_position_bound(slow.scenario)["bound_k3"] == bound  # the same V1(0) and k3
+    crossed = position_error_peak(slow)
+    assert crossed["value"] > bound, f"eps = 0.05: sum ||e_p|| only up to {crossed} (bound {bound:.2f})"
 
 
 # --------------------------------------------------------------------------------------------

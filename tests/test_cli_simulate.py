@@ -6,6 +6,9 @@ Short runs (``--set run.T=...``) keep these fast; the full runs are in test_clai
 from __future__ import annotations
 
 import json
+import math
+import time
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +17,7 @@ import pytest
 
 from contract.scenario import load_scenario
 from orchestrator import simulate
-from orchestrator.results import TRAJECTORY_ARRAYS, Trajectory, compute_metrics
+from orchestrator.results import TRAJECTORY_ARRAYS
 
 JSON_KEYS = {
     "ticks", "min_pair_distance", "min_pair", "collision_ticks", "max_link_length",
@@ -105,14 +108,183 @@ def test_trajectory_file_arrays(two_short_runs: tuple[Path, Path, dict[str, Any]
         np.testing.assert_array_equal(data["v"][1:], data["v"][:-1] + 0.01 * data["u"])
 
 
+# --------------------------------------------------------------------------------------------
+# The --json figures, recounted from the trajectory file without the code that computed them
+# --------------------------------------------------------------------------------------------
+#
+# Every figure below is recomputed from the raw ``.npz`` arrays with plain Python loops, from
+# its definition in docs/model.md ("Metrics") and docs/faults.md ("Metrics", "What a process
+# fault means"), with the scenario's numbers written out here (PAPER-NOTES: r = 1, R_out = 39,
+# the default topology): no compute_metrics, fast_metrics, Trajectory, link model or offset code.
+
+EDGES = [(1, 2), (1, 3), (2, 3), (2, 4), (3, 5), (4, 5)]
+TWO_R, R_OUT, DT = 2.0, 39.0, 0.01
+
+
+def _dist(a: list[float], b: list[float]) -> float:
+    acc = 0.0
+    for x, y in zip(a, b):
+        acc += (y - x) * (y - x)
+    return math.sqrt(acc)
+
+
+def _norm(x: list[float]) -> float:
+    return _dist([0.0] * len(x), x)
+
+
+def recount(data: Any, tau_p: Any, tau_v: Any, link_state: list[list[int]] | None = None) -> dict[str, Any]:
+    """The metrics of docs/model.md from the arrays of a trajectory file, by brute force.
+
+    ``tau_p(t)``, ``tau_v(t)``: the offsets (lists of N vectors); ``link_state``: the expected
+    state of every edge at every tick (0 up, 1 range, 2 injected, 3 lost), else all from range."""
+    p, p0, v, v0, u = (data[k].tolist() for k in ("p", "p0", "v", "v0", "u"))
+    K, n = len(u), len(p[0])
+    best, best_pair, best_tick, collisions = math.inf, [0, 0], 0, 0
+    max_link, cut = 0.0, 0
+    for k in range(K + 1):
+        close = False
+        for i in range(n):
+            for j in range(i + 1, n):
+                d = _dist(p[k][i], p[k][j])
+                if d < best:
+                    best, best_pair, best_tick = d, [i + 1, j + 1], k
+                close = close or d < TWO_R
+        collisions += close
+        for a, b in EDGES:
+            d = _dist(p[k][a - 1], p[k][b - 1])
+            max_link = max(max_link, d)
+            cut += d >= R_OUT
+    T = K * DT
+    taus_p, taus_v = tau_p(T), tau_v(T)
+    pos = sum(_norm([p[K][i][c] - p0[K][c] - taus_p[i][c] for c in range(len(p0[K]))]) for i in range(n))
+    vel = sum(_norm([v[K][i][c] - v0[K][c] - taus_v[i][c] for c in range(len(v0[K]))]) for i in range(n))
+    jump = 0.0
+    for k in range(K - 1):
+        for i in range(n):
+            for c in range(len(u[k][i])):
+                jump = max(jump, abs(u[k + 1][i][c] - u[k][i][c]))
+    if link_state is None:
+        link_state = [[int(_dist(p[k][a - 1], p[k][b - 1]) >= R_OUT) for a, b in EDGES] for k in range(K + 1)]
+    down = {"range": 0, "injected": 0, "lost": 0}
+    for row in link_state:
+        for s in row:
+            if s:
+                down[("range", "injected", "lost")[s - 1]] += 1
+    return {
+        "ticks": K, "min_pair_distance": best, "min_pair": best_pair, "min_pair_tick": best_tick,
+        "collision_ticks": collisions, "max_link_length": max_link, "link_cut_ticks": cut,
+        "final_pos_error": pos, "final_vel_error": vel, "max_control_jump": jump,
+        "link_down_ticks": down, "followers_lost": [], "followers_rejoined": [], "aborted": None,
+    }
+
+
+def assert_reported(reported: dict[str, Any], want: dict[str, Any], elapsed: float) -> None:
+    """Every key of the --json line equals its recount (floats to 1e-12), nothing unchecked."""
+    assert set(reported) == set(want) | {"wall_s"}, set(reported) ^ (set(want) | {"wall_s"})
+    for key, value in want.items():
+        if isinstance(value, float):
+            assert reported[key] == pytest.approx(value, rel=1e-12, abs=0), (key, reported[key], value)
+        else:
+            assert reported[key] == value, (key, reported[key], value)
+    assert 0 < reported["wall_s"] < elapsed, (reported["wall_s"], elapsed)
+
+
+S3 = math.sqrt(3.0)
+EX2_BASE = [(0, 0, 0), (0, 8, -6), (-4 * S3, -4, -6), (4 * S3, -4, -6), (0, 0, -12)]
+EX2_DIRS = [(0, 0, 0), (0, 1, 0), (-S3 / 2, -0.5, 0), (S3 / 2, -0.5, 0), (0, 0, 0)]
+
+
+def ex2_tau_p(t: float) -> list[list[float]]:
+    """PAPER-NOTES, Example 2: tau_p(t) = tau_p(0) + 2 sin(0.5 t) w, tau_v(t) = cos(0.5 t) w."""
+    return [[b + 2 * math.sin(0.5 * t) * w for b, w in zip(base, d)] for base, d in zip(EX2_BASE, EX2_DIRS)]
+
+
+def ex2_tau_v(t: float) -> list[list[float]]:
+    return [[math.cos(0.5 * t) * w for w in d] for d in EX2_DIRS]
+
+
 def test_json_is_the_metrics_of_the_trajectory(
-    two_short_runs: tuple[Path, Path, dict[str, Any], dict[str, Any]],
+    formation: Any, tmp_path: Path,
 ) -> None:
-    path, _, m, _ = two_short_runs
-    sc = load_scenario("paper-example-2", ["run.T=5"])
-    metrics = compute_metrics(Trajectory.load(path), sc).as_dict()
-    for key, value in metrics.items():
-        assert m[key] == value, f"{key}: --json {m[key]} vs recomputed {value}"
+    """paper-example-2 for 5 s (3-D, breathing offsets, no faults): every figure recounted."""
+    path = tmp_path / "ex2.npz"
+    start = time.perf_counter()
+    m = _run_with_trajectory(formation, path, *SHORT)
+    elapsed = time.perf_counter() - start
+    with np.load(path) as data:
+        want = recount(data, ex2_tau_p, ex2_tau_v)
+        assert not np.any(data["link_state"]), "no link goes down in this run"
+    assert_reported(m, want, elapsed)
+    assert want["ticks"] == 500 and want["collision_ticks"] == 0
+
+
+FAULTY = ("cp-stress", "--set", "control.ca=false", "--set", "control.cp=false", "--set", "run.T=6",
+          "--set", "run.on_agent_loss=continue",
+          "--fault", "cut link=4-5 t0=0.5 t1=1", "--fault", "kill follower=5 t=2",
+          "--fault", "restart follower=5 t=3", "--fault", "partition group=1 t0=3.5 t1=4")
+CUT, LOST, PARTITION = range(50, 100), range(200, 300), range(350, 400)   # their ticks, by hand
+
+
+def test_json_under_faults_is_the_recount_of_the_trajectory(formation: Any, tmp_path: Path) -> None:
+    """cp-stress without CA and CP for 6 s, with a cut, a kill and its restart and a healing
+    partition: collisions, range cuts and every cause of a down link happen; each figure, the
+    link states and the re-convergence of the estimators are recounted from their definitions."""
+    path = tmp_path / "faulty.npz"
+    start = time.perf_counter()
+    m = _run_with_trajectory(formation, path, *FAULTY)
+    elapsed = time.perf_counter() - start
+    raw = tomllib.loads((Path(__file__).parents[1] / "scenarios" / "cp-stress.toml").read_text())
+    taus = [f["tau"] for f in raw["followers"]]
+    with np.load(path) as data:
+        p = data["p"].tolist()
+        K = len(p) - 1
+        # the link model from its definition: range first, then an injected fault, then a lost end
+        state = []
+        for k in range(K + 1):
+            row = []
+            for a, b in EDGES:
+                if _dist(p[k][a - 1], p[k][b - 1]) >= R_OUT:
+                    row.append(1)
+                elif (k in CUT and (a, b) == (4, 5)) or (k in PARTITION and (a == 1) != (b == 1)):
+                    row.append(2)
+                elif k in LOST and 5 in (a, b):
+                    row.append(3)
+                else:
+                    row.append(0)
+            state.append(row)
+        assert data["link_state"].tolist() == state
+        assert data["active"].tolist() == [[not (k in LOST and i == 4) for i in range(5)] for k in range(K + 1)]
+        want = recount(data, lambda t: taus, lambda t: [[0.0, 0.0]] * 5, state)
+        want["followers_lost"] = [{"follower": 5, "tick": 200, "cause": m["followers_lost"][0]["cause"]}]
+        assert "kill" in want["followers_lost"][0]["cause"], m["followers_lost"]
+        want["followers_rejoined"] = [{"follower": 5, "tick": 300}]
+        want["estimator_reconverge_s"] = [reconvergence(data, fault=4, start=350, heal=400)]
+    # the case exercises what it should
+    assert want["collision_ticks"] > 0 and want["link_cut_ticks"] > 0
+    assert all(want["link_down_ticks"][c] > 0 for c in ("range", "injected", "lost")), want["link_down_ticks"]
+    assert sorted(map(str, want["estimator_reconverge_s"][0]["reconverge_s"].values())) == [
+        "0.0", "0.83", "None", "None", "None"]
+    assert_reported(m, want, elapsed)
+
+
+def reconvergence(data: Any, fault: int, start: int, heal: int) -> dict[str, Any]:
+    """docs/faults.md: per follower, the time from the heal until ||p0hat_i - p0|| + ||v0hat_i -
+    v0|| is back, for good, under its band (twice its largest error over the second before t0,
+    at least 0.1); 0 if it never leaves it, None if it is not back by the end."""
+    ph, vh, p0, v0 = (data[k].tolist() for k in ("p0hat", "v0hat", "p0", "v0"))
+    K, n = len(p0) - 1, len(ph[0])
+    err = [[_dist(ph[k][i], p0[k]) + _dist(vh[k][i], v0[k]) for i in range(n)] for k in range(K + 1)]
+    second = round(1.0 / DT)
+    out: dict[str, Any] = {"fault": fault, "healed_at_s": heal * DT, "max_error_during": {},
+                           "band_before": {}, "reconverge_s": {}}
+    for i in range(n):
+        band = max(0.1, 2.0 * max(err[k][i] for k in range(start - second, start)))
+        above = [k for k in range(heal, K + 1) if err[k][i] >= band]
+        back = 0.0 if not above else None if above[-1] == K else round((above[-1] + 1 - heal) * DT, 9)
+        out["max_error_during"][str(i + 1)] = round(max(err[k][i] for k in range(start, heal + 1)), 6)
+        out["band_before"][str(i + 1)] = round(band, 6)
+        out["reconverge_s"][str(i + 1)] = back
+    return out
 
 
 def test_deterministic(two_short_runs: tuple[Path, Path, dict[str, Any], dict[str, Any]]) -> None:
