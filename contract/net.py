@@ -11,6 +11,7 @@ import argparse
 import json
 import queue
 import socket
+import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -241,12 +242,19 @@ def open_session(opts: ZenohOptions) -> Any:
     """Open a Zenoh session, turning Zenoh's errors into one clear line naming the endpoint."""
     import zenoh
 
+    conf = build_config(opts)
+    # Zenoh's error is the same "Timeout!" for a listener that refused the session and for none
+    # at all, so watch the endpoints with plain TCP connects while it tries (diagnose).
+    watch = EndpointWatch(opts.connect) if opts.connect and opts.connect_timeout_s else None
     try:
-        return SessionScope(zenoh.open(build_config(opts)))
-    except UserError:
-        raise
+        session = zenoh.open(conf)
     except Exception as exc:
-        raise ConnectFailed(diagnose(opts, str(exc))) from None
+        answered = watch.stop() if watch is not None else []
+        raise ConnectFailed(diagnose(opts, str(exc), answered)) from None
+    finally:
+        if watch is not None:
+            watch.stop()
+    return SessionScope(session)
 
 
 class SessionScope:
@@ -278,29 +286,70 @@ class ConnectFailed(Exception):
     exit_code = 3
 
 
-def diagnose(opts: ZenohOptions, error: str) -> str:
-    """Say which endpoint failed and the likely cause, probing it with a plain TCP connect."""
+def tcp_answers(endpoint: str, timeout_s: float = 1.0) -> bool:
+    """Whether something accepts a TCP connection at the endpoint's address and port."""
+    rest = endpoint.partition("/")[2].partition("#")[0]
+    host, _, port = rest.rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            return True
+    except (OSError, ValueError):
+        return False
+
+
+class EndpointWatch:
+    """While a session opens: which endpoints accepted a TCP connection at some moment (probed
+    after 0.2 s, then every 0.4, 0.8, 1 s ...; an endpoint that answered is not probed again).
+    A refused session is told from silence by this, also when the listener is gone by the time
+    Zenoh gives up (a run that ended meanwhile)."""
+
+    def __init__(self, endpoints: Iterable[str]) -> None:
+        self.pending = list(endpoints)
+        self.answered: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="endpoint-watch", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        interval = 0.2
+        while self.pending and not self._stop.wait(interval):
+            for ep in list(self.pending):
+                if tcp_answers(ep):
+                    self.pending.remove(ep)
+                    self.answered.append(ep)
+            interval = min(interval * 2, 1.0)
+
+    def stop(self) -> list[str]:
+        """Stop probing; the endpoints that answered."""
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        return list(self.answered)
+
+
+def diagnose(opts: ZenohOptions, error: str, answered: Iterable[str] = ()) -> str:
+    """Say which endpoint failed and the likely cause: an endpoint that accepted a TCP connection
+    (while the session was being opened, ``answered``, or now) but gave no session refused it;
+    one that never did is silent."""
     if not opts.connect:
         return f"cannot open a Zenoh session listening on {opts.endpoints()}: {error.split(' at /')[0]}"
-    silent, answering = [], []
+    earlier = set(answered)
+    silent, refused = [], []
     for ep in opts.connect:
-        proto, _, rest = ep.partition("/")
-        host, _, port = rest.rpartition(":")
-        host = host.strip("[]")
-        try:
-            with socket.create_connection((host, int(port)), timeout=1.0):
-                reachable = True
-        except (OSError, ValueError):
-            reachable = False
-        (answering if reachable else silent).append((ep, proto))
+        now = tcp_answers(ep)
+        if now or ep in earlier:
+            refused.append((ep, ep.partition("/")[0], now))
+        else:
+            silent.append(ep)
     # An endpoint that does not answer is the cause; only when all answer was a session refused.
     if silent:
         causes = [f"nothing answers at {ep}: wrong address or port, a firewall, or the run's "
-                  "orchestrator (or world) is not listening there (yet)" for ep, _ in silent]
+                  "orchestrator (or world) is not listening there (yet)" for ep in silent]
     else:
-        causes = [f"{ep} answers, but the Zenoh session was refused: wrong credentials (--auth), a "
-                  f"certificate the other side does not trust (--tls), or a protocol mismatch ({proto})"
-                  for ep, proto in answering]
+        causes = [f"{ep} {'answers' if now else 'answered'}, but the Zenoh session was "
+                  "refused: wrong credentials (--auth), a certificate the other side does not "
+                  f"trust (--tls), or a protocol mismatch ({proto})"
+                  + ("" if now else "; it answers no more (the run may have ended)")
+                  for ep, proto, now in refused]
     waited = f" within {opts.connect_timeout_s:g} s" if opts.connect_timeout_s else ""
     return f"cannot connect{waited}: " + "; ".join(causes)
 
