@@ -6,6 +6,7 @@ Needs root and ``ip netns``; :func:`unavailable` says why not, for a skip messag
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -24,15 +25,15 @@ def unavailable() -> str | None:
     if shutil.which("ip") is None:
         return "needs the ip command (iproute2)"
     name = f"fmprobe{uuid.uuid4().hex[:6]}"
-    proc = subprocess.run(["ip", "netns", "add", name], capture_output=True, text=True)
+    proc = subprocess.run(["ip", "netns", "add", name], capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         return f"cannot create a network namespace: {proc.stderr.strip()}"
-    subprocess.run(["ip", "netns", "del", name], capture_output=True)
+    subprocess.run(["ip", "netns", "del", name], capture_output=True, check=False)
     return None
 
 
 def sh(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    proc = subprocess.run(list(args), capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(list(args), capture_output=True, text=True, timeout=60, check=False)
     if check and proc.returncode != 0:
         raise RuntimeError(f"{' '.join(args)}: {proc.stderr.strip()}")
     return proc
@@ -46,8 +47,10 @@ def find_or_install_sshd() -> str | None:
     if shutil.which("apt-get") is None:
         return None
     env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
-    subprocess.run(["apt-get", "update", "-qq"], capture_output=True, env=env, timeout=300)
-    subprocess.run(["apt-get", "install", "-y", "-qq", "openssh-server"], capture_output=True, env=env, timeout=600)
+    subprocess.run(["apt-get", "update", "-qq"], capture_output=True, env=env, timeout=300,
+                   check=False)
+    subprocess.run(["apt-get", "install", "-y", "-qq", "openssh-server"], capture_output=True,
+                   env=env, timeout=600, check=False)
     return "/usr/sbin/sshd" if Path("/usr/sbin/sshd").exists() else None
 
 
@@ -88,7 +91,8 @@ def create(workdir: Path, net: int = 0) -> Hosts:
         sh("ip", "-n", h0, "link", "set", "br0", "up")
         for i in (1, 2):
             inner, outer = f"{tag}e{i}", hosts.veth(i)
-            sh("ip", "link", "add", inner, "netns", hosts.names[i], "type", "veth", "peer", "name", outer, "netns", h0)
+            sh("ip", "link", "add", inner, "netns", hosts.names[i], "type", "veth", "peer", "name",
+               outer, "netns", h0)
             sh("ip", "-n", hosts.names[i], "addr", "add", f"{hosts.addresses[i]}/24", "dev", inner)
             sh("ip", "-n", hosts.names[i], "link", "set", inner, "up")
             sh("ip", "-n", h0, "link", "set", outer, "master", "br0")
@@ -129,10 +133,11 @@ def start_sshd(hosts: Hosts, i: int, sshd: str) -> None:
         raise RuntimeError(f"sshd on {hosts.names[i]} did not start listening within 10 s")
     probe = subprocess.run(
         hosts.exec(0, "ssh", *ssh_options(hosts), f"root@{hosts.addresses[i]}", "true"),
-        capture_output=True, text=True, timeout=15,
+        capture_output=True, text=True, timeout=15, check=False,
     )
     if probe.returncode != 0:
-        raise RuntimeError(f"sshd on {hosts.names[i]} did not accept the key: {probe.stderr.strip()}")
+        raise RuntimeError(f"sshd on {hosts.names[i]} did not accept the key: "
+                           f"{probe.stderr.strip()}")
 
 
 def wait_line(proc: subprocess.Popen[bytes], marker: bytes, timeout: float) -> bool:
@@ -162,7 +167,8 @@ def wait_line(proc: subprocess.Popen[bytes], marker: bytes, timeout: float) -> b
 
 
 def ssh_options(hosts: Hosts) -> list[str]:
-    return ["-i", str(hosts.ssh_key), "-o", "StrictHostKeyChecking=no", "-o", "UserKnownHostsFile=/dev/null",
+    return ["-i", str(hosts.ssh_key), "-o", "StrictHostKeyChecking=no",
+            "-o", "UserKnownHostsFile=/dev/null",
             "-o", "LogLevel=ERROR", "-o", "BatchMode=yes"]
 
 
@@ -175,7 +181,7 @@ def destroy(hosts: Hosts) -> None:
             hosts.sshd.kill()
             hosts.sshd.wait(timeout=5)
     for name in hosts.names:
-        subprocess.run(["ip", "netns", "del", name], capture_output=True)
+        subprocess.run(["ip", "netns", "del", name], capture_output=True, check=False)
 
 
 def impair(hosts: Hosts, i: int, delay_ms: float, loss: float) -> str:
@@ -193,15 +199,18 @@ def impair(hosts: Hosts, i: int, delay_ms: float, loss: float) -> str:
     nft = shutil.which("nft")
     if nft is None and shutil.which("apt-get"):
         env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
-        subprocess.run(["apt-get", "install", "-y", "-qq", "nftables"], capture_output=True, env=env, timeout=600)
+        subprocess.run(["apt-get", "install", "-y", "-qq", "nftables"], capture_output=True,
+                       env=env, timeout=600, check=False)
         nft = shutil.which("nft")
     if nft is None:
         raise RuntimeError(f"no tc netem ({proc.stderr.strip()}) and no nft to drop packets with")
-    per_mille = int(round(loss * 1000))
+    per_mille = round(loss * 1000)
     rules = (
         "table netdev formation_impair {\n"
-        f"  chain in {{ type filter hook ingress device {dev} priority 0; numgen random mod 1000 < {per_mille} drop; }}\n"
-        f"  chain out {{ type filter hook egress device {dev} priority 0; numgen random mod 1000 < {per_mille} drop; }}\n"
+        f"  chain in {{ type filter hook ingress device {dev} priority 0; "
+        f"numgen random mod 1000 < {per_mille} counter drop; }}\n"
+        f"  chain out {{ type filter hook egress device {dev} priority 0; "
+        f"numgen random mod 1000 < {per_mille} counter drop; }}\n"
         "}\n"
     )
     path = (hosts.workdir or Path("/tmp")) / "impair.nft"
@@ -209,6 +218,25 @@ def impair(hosts: Hosts, i: int, delay_ms: float, loss: float) -> str:
     sh(*hosts.exec(0, nft, "-f", str(path)))
     return (f"loss {loss * 100:g} % each way (nftables random drop); no delay: this kernel has no "
             f"tc netem ({proc.stderr.strip()})")
+
+
+def impairment_drops(hosts: Hosts, i: int) -> int:
+    """Packets dropped so far by the impairment of host i's link, both ways, from the kernel's
+    own counters: netem's ``dropped`` (``tc -s qdisc``) or the nftables rules' counters."""
+    total = 0
+    for j, dev in ((0, hosts.veth(i)), (i, f"{hosts.tag}e{i}")):
+        out = sh(*hosts.exec(j, "tc", "-s", "-j", "qdisc", "show", "dev", dev)).stdout
+        total += sum(int(q.get("drops", 0)) for q in json.loads(out or "[]")
+                     if q.get("kind") == "netem")
+    if shutil.which("nft"):
+        proc = sh(*hosts.exec(0, "nft", "-j", "list", "table", "netdev", "formation_impair"),
+                  check=False)
+        if proc.returncode == 0:
+            for item in json.loads(proc.stdout)["nftables"]:
+                for expr in item.get("rule", {}).get("expr", []):
+                    if "counter" in expr:
+                        total += int(expr["counter"]["packets"])
+    return total
 
 
 def clear_impairment(hosts: Hosts, i: int) -> None:

@@ -1,7 +1,13 @@
 """Followers on several hosts: three network namespaces joined by veth pairs, the world and the
 orchestrator on the first, followers 1-2 launched over SSH (a real sshd) on the second,
 followers 3-5 started by hand on the third. The result must equal the single-host reference to
-1e-9, also with netem delay and loss on a link, and with TLS on.
+the bit (every array of the trajectory file), also with netem delay and loss on a link (whose
+drop counters must show the loss), and with TLS on.
+
+While each run is live, every process of it is found in /proc and its placement checked: its
+network namespace (the inode of /proc/PID/ns/net against /run/netns/NAME) is its host's, and a
+follower placed on the SSH host runs under that host's sshd (its parent is an sshd session
+process, a descendant of the sshd the test started).
 
 Needs root and ``ip netns``: skipped with the reason where either is missing (CI runs as root).
 """
@@ -9,17 +15,22 @@ Needs root and ``ip netns``: skipped with the reason where either is missing (CI
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+import threading
 import time
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from orchestrator import simulate
 from tests import netns
+from tests.helpers import all_processes, proc_info
 
 REASON = netns.unavailable()
 pytestmark = pytest.mark.skipif(REASON is not None, reason=f"multi-host test: {REASON}")
@@ -69,7 +80,8 @@ ssh_options = {opts}
 def star_connect(h, proto: str) -> list[str]:
     """What a hand-started follower connects to (the run's star): the orchestrator at PORT, the
     world beside it at PORT + 1, gossip off (orchestrator/placement.py)."""
-    return ["--connect", f"{proto}/{h.addresses[0]}:{PORT}", "--connect", f"{proto}/{h.addresses[0]}:{PORT + 1}",
+    home = h.addresses[0]
+    return ["--connect", f"{proto}/{home}:{PORT}", "--connect", f"{proto}/{home}:{PORT + 1}",
             "--no-gossip"]
 
 
@@ -87,20 +99,113 @@ def processes_of(run_id: str) -> list[int]:
     return out
 
 
-def run_across(h, tmp: Path, extra: list[str] = (), manual_extra: list[str] = ()) -> tuple[dict, np.lib.npyio.NpzFile]:
+@dataclass(frozen=True)
+class Seen:
+    """One process of the run as /proc showed it while the run was live."""
+
+    pid: int
+    host: str  # the namespace it runs in: "h0".."h2", or "elsewhere"
+    parent: str  # the command name (comm) of its parent
+    ancestors: tuple[int, ...]  # parent, grandparent, ... up to pid 1
+    orchestrator_alive: bool  # the run was not over when this was seen
+
+
+def netns_inode(pid: int) -> int | None:
+    try:
+        return os.stat(f"/proc/{pid}/ns/net").st_ino
+    except OSError:
+        return None
+
+
+def comm(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/comm").read_text().strip()
+    except OSError:
+        return "?"
+
+
+class PlacementWatch(threading.Thread):
+    """Polls /proc (with a deadline) for the run's world, leader and followers 1-5 until each
+    has been seen once, noting where it runs and under whom."""
+
+    ROLES = ("world", "leader", *(f"agent {i}" for i in range(1, 6)))
+
+    def __init__(self, h, run_id: str, orch: subprocess.Popen[str], timeout_s: float = 60.0) -> None:
+        super().__init__(name="placement-watch", daemon=True)
+        self.run_id, self.orch, self.timeout_s = run_id, orch, timeout_s
+        self.hosts = {os.stat(f"/run/netns/{name}").st_ino: f"h{i}"
+                      for i, name in enumerate(h.names)}
+        self.seen: dict[str, Seen] = {}
+
+    def role_of(self, argv: tuple[str, ...]) -> str | None:
+        """'world', 'leader' or 'agent I' for a Python process of this run (not its ssh client)."""
+        if len(argv) < 3 or not Path(argv[0]).name.startswith("python") or argv[1] != "-m":
+            return None
+        if self.run_id not in argv or argv[2] not in ("world", "leader", "agent"):
+            return None
+        return f"agent {argv[argv.index('--id') + 1]}" if argv[2] == "agent" else argv[2]
+
+    def run(self) -> None:
+        end = time.monotonic() + self.timeout_s
+        while (len(self.seen) < len(self.ROLES) and time.monotonic() < end
+               and self.orch.poll() is None):
+            for p in all_processes():
+                role = self.role_of(p.argv)
+                if role is None or role in self.seen or p.state == "Z":
+                    continue
+                inode = netns_inode(p.pid)
+                chain, up = [], p.ppid
+                while up > 1 and (info := proc_info(up)) is not None:
+                    chain.append(up)
+                    up = info.ppid
+                alive = self.orch.poll() is None and proc_info(p.pid) is not None
+                self.seen[role] = Seen(p.pid, self.hosts.get(inode, "elsewhere"), comm(p.ppid),
+                                       tuple(chain), alive)
+            time.sleep(0.02)  # a poll of other processes' /proc entries, not a synchronisation
+
+
+def assert_placed(h, watch: PlacementWatch, orch_pid: int) -> None:
+    """World and leader on h0 under the orchestrator, followers 1-2 on h1 under its sshd,
+    followers 3-5 on h2 (started by this test), each seen while the run was live."""
+    missing = [r for r in watch.ROLES if r not in watch.seen]
+    assert not missing, f"not seen while the run was live: {missing} (seen: {watch.seen})"
+    for role, seen in watch.seen.items():
+        assert seen.orchestrator_alive, f"{role} was seen only after the run had ended: {seen}"
+    where = {role: seen.host for role, seen in watch.seen.items()}
+    assert where == {"world": "h0", "leader": "h0", "agent 1": "h1", "agent 2": "h1",
+                     "agent 3": "h2", "agent 4": "h2", "agent 5": "h2"}, where
+    assert h.sshd is not None
+    for fid in (1, 2):
+        seen = watch.seen[f"agent {fid}"]
+        assert seen.parent.startswith("sshd") and h.sshd.pid in seen.ancestors, \
+            f"follower {fid} does not run under h1's sshd (pid {h.sshd.pid}): {seen}"
+        assert orch_pid not in seen.ancestors, f"follower {fid} is a local child of the run: {seen}"
+    for role in ("world", "leader"):
+        assert watch.seen[role].ancestors[0] == orch_pid, (role, watch.seen[role])
+    for fid in (3, 4, 5):
+        assert watch.seen[f"agent {fid}"].ancestors[0] == os.getpid(), watch.seen[f"agent {fid}"]
+
+
+def run_across(h, tmp: Path, extra: tuple[str, ...] = (),
+               manual_extra: tuple[str, ...] = ()) -> tuple[dict, Any]:
+    """One run across the three hosts; its --json summary and its trajectory file (np.load).
+    Fails unless every process was placed where the inventory says (assert_placed)."""
     run_id = f"mh-{uuid.uuid4().hex[:8]}"
     traj = tmp / f"{run_id}.npz"
-    cmd = h.exec(0, PY, "-m", "orchestrator", "run", "paper-example-1", *sum((["--set", o] for o in OVERRIDES), []),
-                 "--hosts", str(inventory(h, tmp / "hosts.toml")), "--run-id", run_id, "--json", "--no-record",
-                 "--trajectory", str(traj), "--join-timeout", "30", *extra)
+    sets = [a for o in OVERRIDES for a in ("--set", o)]
+    cmd = h.exec(0, PY, "-m", "orchestrator", "run", "paper-example-1", *sets,
+                 "--hosts", str(inventory(h, tmp / "hosts.toml")), "--run-id", run_id, "--json",
+                 "--no-record", "--trajectory", str(traj), "--join-timeout", "30", *extra)
     start = time.monotonic()
     orch = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    watch = PlacementWatch(h, run_id, orch)
+    watch.start()
     manual = []
     try:
         for fid in (3, 4, 5):  # by hand, on the third host: they connect (with retries) until joined
             manual.append(subprocess.Popen(
-                h.exec(2, PY, "-m", "agent", "--id", str(fid), "--run", run_id, "--join-timeout", "30",
-                       *star_connect(h, "tls" if "--tls" in extra else "tcp"), *manual_extra),
+                h.exec(2, PY, "-m", "agent", "--id", str(fid), "--run", run_id, "--join-timeout",
+                       "30", *star_connect(h, "tls" if "--tls" in extra else "tcp"), *manual_extra),
                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
         out, err = orch.communicate(timeout=240)
         assert orch.returncode == 0, f"the run failed: {err[-3000:]}"
@@ -111,6 +216,7 @@ def run_across(h, tmp: Path, extra: list[str] = (), manual_extra: list[str] = ()
             if p.poll() is None:
                 p.kill()
                 p.wait(timeout=10)
+        watch.join(timeout=10)
     wall = time.monotonic() - start
     assert orch.returncode == 0, f"the run failed: {err[-2000:]}"
     for p in manual:
@@ -119,6 +225,7 @@ def run_across(h, tmp: Path, extra: list[str] = (), manual_extra: list[str] = ()
     while processes_of(run_id) and time.monotonic() < end:
         time.sleep(0.05)
     assert not processes_of(run_id), f"processes of {run_id} survived the run"
+    assert_placed(h, watch, orch.pid)
     summary = json.loads(out.strip().splitlines()[-1])
     summary["test_wall_s"] = wall
     return summary, np.load(traj)
@@ -132,34 +239,47 @@ def reference(tmp_path_factory):
 
 
 def assert_equal_to_reference(traj, ref) -> None:
-    for name in ("p", "v", "p0hat", "v0hat", "u", "p0", "v0"):
-        diff = float(np.max(np.abs(traj[name] - ref[name])))
-        assert diff <= 1e-9, f"{name} differs from the single-host reference by {diff:.3g}"
+    """Every array of the trajectory file equal to the reference's, bit for bit (atol = 0)."""
+    assert sorted(traj.files) == sorted(ref.files), (traj.files, ref.files)
+    for name in ref.files:
+        a, b = traj[name], ref[name]
+        assert a.shape == b.shape and a.dtype == b.dtype, \
+            f"{name}: {a.shape} {a.dtype} vs {b.shape} {b.dtype}"
+        if not np.array_equal(a, b):
+            first = np.argwhere(a != b)[0]
+            diff = np.max(np.abs(a.astype(float) - b.astype(float)))
+            pytest.fail(f"{name} differs from the single-host reference (max {diff:.3g}, "
+                        f"first at {first})")
 
 
 def test_across_three_hosts_equals_the_reference(hosts, reference, tmp_path):
     summary, traj = run_across(hosts, tmp_path)
     assert_equal_to_reference(traj, reference)
-    print(f"\n3 hosts, plain TCP: {summary['ticks_per_s']} ticks/s, startup {summary['startup_s']} s")
+    print(f"\n3 hosts, plain TCP: {summary['ticks_per_s']} ticks/s, "
+          f"startup {summary['startup_s']} s")
 
 
 def test_with_netem_delay_and_loss_equals_the_reference(hosts, reference, tmp_path):
     applied = netns.impair(hosts, 1, delay_ms=2.0, loss=0.01)
     try:
         summary, traj = run_across(hosts, tmp_path)
+        dropped = netns.impairment_drops(hosts, 1)
     finally:
         netns.clear_impairment(hosts, 1)
+    # The loss was there: the link's own counters show packets of the run dropped.
+    assert dropped > 0, f"{applied}: no packet dropped on the SSH host's link during the run"
     assert_equal_to_reference(traj, reference)
-    print(f"\n3 hosts, {applied} on the SSH host's link: {summary['ticks_per_s']} ticks/s")
+    print(f"\n3 hosts, {applied} on the SSH host's link: {dropped} packets dropped, "
+          f"{summary['ticks_per_s']} ticks/s")
 
 
 def test_with_tls_equals_the_reference(hosts, reference, tmp_path):
     certs = tmp_path / "certs"
-    proc = subprocess.run([PY, "-m", "orchestrator", "certs", str(certs),
-                           *sum((["--host", f"h{i}={a}"] for i, a in enumerate(hosts.addresses)), [])],
-                          capture_output=True, text=True, timeout=60)
+    names = [a for i, addr in enumerate(hosts.addresses) for a in ("--host", f"h{i}={addr}")]
+    proc = subprocess.run([PY, "-m", "orchestrator", "certs", str(certs), *names],
+                          capture_output=True, text=True, timeout=60, check=False)
     assert proc.returncode == 0, proc.stderr
-    summary, traj = run_across(hosts, tmp_path, extra=["--tls", str(certs)],
-                               manual_extra=["--tls", str(certs), "--tls-host", "h2"])
+    summary, traj = run_across(hosts, tmp_path, extra=("--tls", str(certs)),
+                               manual_extra=("--tls", str(certs), "--tls-host", "h2"))
     assert_equal_to_reference(traj, reference)
     print(f"\n3 hosts, TLS: {summary['ticks_per_s']} ticks/s")
