@@ -171,9 +171,11 @@ def assert_placed(h, watch: PlacementWatch, orch_pid: int) -> None:
     assert not missing, f"not seen while the run was live: {missing} (seen: {watch.seen})"
     for role, seen in watch.seen.items():
         assert seen.orchestrator_alive, f"{role} was seen only after the run had ended: {seen}"
-    where = {role: seen.host for role, seen in watch.seen.items()}
-    assert where == {"world": "h0", "leader": "h0", "agent 1": "h1", "agent 2": "h1",
-                     "agent 3": "h2", "agent 4": "h2", "agent 5": "h2"}, where
+    want = {"world": "h0", "leader": "h0", "agent 1": "h1", "agent 2": "h1",
+            "agent 3": "h2", "agent 4": "h2", "agent 5": "h2"}
+    wrong = [f"{role} runs in {watch.seen[role].host}'s network namespace, not {host}'s"
+             for role, host in want.items() if watch.seen[role].host != host]
+    assert not wrong, "; ".join(wrong)
     assert h.sshd is not None
     for fid in (1, 2):
         seen = watch.seen[f"agent {fid}"]
