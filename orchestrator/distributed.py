@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from contract import messages
+from contract.hosts import Placement
 from contract.keys import Keys
 from contract.net import (
     Inbox,
@@ -34,10 +35,9 @@ from contract.net import (
     track_liveliness,
 )
 from contract.runtime import StopRequested, encode_scenario, scenario_key
-from contract.hosts import Placement
 from contract.scenario import Scenario
-from orchestrator.placement import announce_manual, plan_network
 from orchestrator.launch import Child, Launcher
+from orchestrator.placement import announce_manual, plan_network
 from orchestrator.results import Trajectory
 
 Progress = Callable[[int, int], None]
@@ -169,6 +169,10 @@ def run_distributed(
                 info.update(rec_mod.collect(follower, rec.name, rec_summary, recording))
             follower.wait_others(3.0)
             injector.cancel()
+            # Every child as the launcher reaped it: pid and exit status (-9: SIGKILL; None: still
+            # running, stopped below). Seen from outside the run's own bookkeeping (docs/faults.md).
+            info["processes"] = {c.name: {"pid": c.popen.pid, "exit": follower.exited.get(c.name)}
+                                 for c in launcher.children}
             del token, prog_sub, fault_sub, fault_pub, live, queryable
         ok = True
         return DistributedOutcome(trajectory=traj, info=info)

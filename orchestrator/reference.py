@@ -23,12 +23,14 @@ from typing import Any
 import numpy as np
 
 from agent.core import AgentCore
+from contract.messages import Inbox
 from contract.scenario import Scenario
 from leader.core import LeaderCore
 from orchestrator.results import Trajectory
 from world.core import WorldCore
 
 Progress = Callable[[int, int], None]
+InboxHook = Callable[[int, list[Inbox | None]], None]
 
 
 @dataclass
@@ -43,9 +45,14 @@ def simulate_reference(scenario: Scenario, progress: Progress | None = None) -> 
     return run_reference(scenario, progress).trajectory
 
 
-def run_reference(scenario: Scenario, progress: Progress | None = None) -> ReferenceOutcome:
+def run_reference(scenario: Scenario, progress: Progress | None = None,
+                  on_inboxes: InboxHook | None = None) -> ReferenceOutcome:
     """Run the scenario in this process: its trajectory, its loss/rejoin events, and whether a
-    loss aborted it (the trajectory then ends at that tick)."""
+    loss aborted it (the trajectory then ends at that tick).
+
+    ``on_inboxes(k, inboxes)``, if given, sees what every follower received at tick k (None for
+    a lost one): what it sensed, noise included, and its neighbours' rows, delays included (the
+    tests of the fault effects compare them with the true trajectory)."""
     ticks = scenario.run.ticks
     dt = scenario.run.dt
     abort = scenario.run.on_agent_loss == "abort"
@@ -81,6 +88,8 @@ def run_reference(scenario: Scenario, progress: Progress | None = None) -> Refer
         if abort and events and events[-1]["event"] == "lost":
             return _aborted(traj, k, events, world)
         inboxes = world.inboxes(leader.p0, leader.v0)
+        if on_inboxes is not None:
+            on_inboxes(k, inboxes)
         traj.record_links(k, world.edge_state, world.leader_up, world.active)
         u[:] = 0.0
         for i, agent in enumerate(agents):

@@ -14,16 +14,19 @@ stand in for synchronisation inside the project (which blocks on messages).
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Self, TypeVar
 
 import numpy as np
 import pytest
@@ -223,21 +226,143 @@ def zenoh_session(endpoint: str) -> Any:
 
 
 # --------------------------------------------------------------------------------------------
+# Watching a run's processes from outside
+# --------------------------------------------------------------------------------------------
+
+
+def star_session(endpoint: str, *more: str) -> Any:
+    """A session of this test linked to a run's orchestrator at ``endpoint`` (port P) and its
+    world (P + 1), and to ``more`` endpoints; no gossip, as the run's own processes (the run is a
+    star: only the world publishes the inboxes, so a test that wants them links to the world)."""
+    from contract.net import ZenohOptions, open_session
+
+    port = int(endpoint.rsplit(":", 1)[1])
+    world = f"tcp/127.0.0.1:{port + 1}"
+    return open_session(ZenohOptions(connect=(endpoint, world, *more), gossip=False, connect_timeout_s=20.0))
+
+
+@dataclass
+class Watched:
+    """One process as :class:`ProcWatch` saw it. Times are ``time.monotonic()``.
+
+    ``changes`` holds (time of the sample before, time of the sample, state) for the first sample
+    and every change of state, so a state's true start lies between the two times; ``gone_after``
+    and ``gone_at`` bracket its death the same way (the last sample alive, the first not)."""
+
+    pid: int
+    argv: tuple[str, ...]
+    first_seen: float
+    last_alive: float
+    changes: list[tuple[float, float, str]] = field(default_factory=list)
+    gone_at: float | None = None
+
+    @property
+    def role(self) -> str | None:
+        return Proc(self.pid, 0, "", self.argv).role
+
+    @property
+    def fid(self) -> int | None:
+        argv = list(self.argv)
+        return int(argv[argv.index("--id") + 1]) if "--id" in argv else None
+
+    def intervals(self, state: str) -> list[tuple[float, float, float, float]]:
+        """Each stretch spent in ``state``: (last sample before, first sample in, last sample in,
+        first sample after; the last is inf if it never left). The true stretch contains
+        [first in, last in] and lies inside (last before, first after)."""
+        out = []
+        marks = self.changes + [(self.last_alive, self.gone_at if self.gone_at is not None else math.inf, "gone")]
+        for n, (before, at, st) in enumerate(marks):
+            if st == state:
+                last_in, after = marks[n + 1][0], marks[n + 1][1]
+                out.append((before, at, last_in, after))
+        return out
+
+
+class ProcWatch(threading.Thread):
+    """Polls /proc (every ``period_s``) for the project processes under ``root`` (its children
+    with a project role, ``python -m world|agent|leader|...``) and keeps, per pid, what it saw:
+    when first and last seen alive, every change of state ('S', 'R', 'T' stopped, ...), and when
+    it was first seen gone (or a zombie). The children already known are sampled every period;
+    new ones are looked for every ``scan_every`` periods. Use it in a ``with`` block."""
+
+    def __init__(self, root: int, period_s: float = 0.002, scan_every: int = 5) -> None:
+        super().__init__(name="procwatch", daemon=True)
+        self.root, self.period_s, self.scan_every = root, period_s, scan_every
+        self.seen: dict[int, Watched] = {}
+        self.samples = 0
+        self.max_gap_s = 0.0  # the longest time between two samples (how sharp the brackets are)
+        self._halt = threading.Event()
+        self._lock = threading.Lock()
+
+    def __enter__(self) -> Self:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._halt.set()
+        self.join(timeout=5)
+
+    def _sample(self, pid: int, now: float, before: float) -> None:
+        w = self.seen[pid]
+        if w.gone_at is not None:
+            return
+        p = proc_info(pid)
+        if p is None or p.state == "Z":
+            w.gone_at = now
+            return
+        w.last_alive = now
+        if w.changes[-1][2] != p.state:
+            w.changes.append((before, now, p.state))
+
+    def run(self) -> None:
+        before = time.monotonic()
+        n = 0
+        while not self._halt.is_set():
+            now = time.monotonic()
+            with self._lock:
+                if n % self.scan_every == 0:
+                    for p in children_of(self.root):
+                        if p.pid not in self.seen and p.role is not None:
+                            self.seen[p.pid] = Watched(p.pid, p.argv, now, now, [(before, now, p.state)])
+                for pid in list(self.seen):
+                    self._sample(pid, now, before)
+                self.samples += 1
+                if n:
+                    self.max_gap_s = max(self.max_gap_s, now - before)
+            before = now
+            n += 1
+            self._halt.wait(self.period_s)
+
+    def find(self, role: str, fid: int | None = None) -> list[Watched]:
+        """The processes of that role (and follower id), in the order they were first seen."""
+        with self._lock:
+            return sorted((w for w in self.seen.values() if w.role == role and w.fid == fid),
+                          key=lambda w: w.first_seen)
+
+
+# --------------------------------------------------------------------------------------------
 # Comparing runs
 # --------------------------------------------------------------------------------------------
 
-ARRAYS = ("t", "p", "v", "p0hat", "v0hat", "u", "p0", "v0", "u0", "edges", "link_up")
+
+def trajectory_fields(a: Any, b: Any) -> list[str]:
+    """Every field of either trajectory (``orchestrator.results.Trajectory``, a dataclass): a's in
+    order, then any only b has. Nothing is listed by hand, so a new array is never skipped."""
+    for x in (a, b):
+        if not dataclasses.is_dataclass(x):
+            raise TypeError(f"not a trajectory (a dataclass of arrays): {type(x).__name__}")
+    names = [f.name for f in dataclasses.fields(a)]
+    return names + [f.name for f in dataclasses.fields(b) if f.name not in names]
 
 
 def trajectory_diff(a: Any, b: Any) -> dict[str, float]:
-    """Max |a - b| per trajectory array (inf where shapes differ): the arrays above and any
-    other array field both trajectories have."""
-    names = list(ARRAYS) + sorted(
-        (set(getattr(a, "__dataclass_fields__", ())) & set(getattr(b, "__dataclass_fields__", ())))
-        - set(ARRAYS)
-    )
+    """Max |a - b| per field of the two trajectories, every field of either (inf where one lacks
+    it, or shapes differ; nan where a value is nan)."""
     out = {}
-    for name in names:
+    for name in trajectory_fields(a, b):
+        if not (hasattr(a, name) and hasattr(b, name)):
+            out[name] = float("inf")
+            continue
         x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
         if x.shape != y.shape:
             out[name] = float("inf")
@@ -248,18 +373,37 @@ def trajectory_diff(a: Any, b: Any) -> dict[str, float]:
     return out
 
 
+def _bits_equal(x: np.ndarray, y: np.ndarray) -> bool:
+    return x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
+
+
 def assert_same_trajectory(a: Any, b: Any, atol: float = 0.0) -> None:
-    """Every array of two trajectories equal (to ``atol``; 0 means bit for bit) at every tick."""
+    """Every array of two trajectories equal at every tick: with ``atol = 0`` (the default) bit
+    for bit (same dtype, same bytes: -0.0 is not 0.0), else to ``atol``. Every field of either
+    trajectory is compared (``trajectory_fields``): ``u0``, ``edges`` and the link arrays too."""
     diff = trajectory_diff(a, b)
-    bad = {k: v for k, v in diff.items() if not v <= atol}
-    if bad:
-        where = []
-        for name, worst in bad.items():
-            x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
-            if x.shape == y.shape and x.ndim:
-                off = np.abs(x.astype(float) - y.astype(float)) > atol
-                first = int(np.argmax(off.reshape(x.shape[0], -1).any(axis=1)))
-                where.append(f"{name}: max diff {worst:.3g}, first at tick {first}")
-            else:
-                where.append(f"{name}: shapes {x.shape} vs {y.shape}")
+    where = []
+    for name, worst in diff.items():
+        if not (hasattr(a, name) and hasattr(b, name)):
+            where.append(f"{name}: only in {'the first' if hasattr(a, name) else 'the second'}")
+            continue
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        if x.shape != y.shape:
+            where.append(f"{name}: shapes {x.shape} vs {y.shape}")
+            continue
+        if (atol == 0 and _bits_equal(x, y)) or (atol > 0 and worst <= atol):
+            continue
+        if atol == 0 and x.dtype != y.dtype:
+            where.append(f"{name}: dtypes {x.dtype} vs {y.dtype}")
+            continue
+        if x.ndim == 0:
+            where.append(f"{name}: {x!r} vs {y!r}")
+            continue
+        if atol == 0:
+            rows_x, rows_y = x.reshape(x.shape[0], -1), y.reshape(y.shape[0], -1)
+            off = np.array([rx.tobytes() != ry.tobytes() for rx, ry in zip(rows_x, rows_y)])
+        else:
+            off = (np.abs(x.astype(float) - y.astype(float)) > atol).reshape(x.shape[0], -1).any(axis=1)
+        where.append(f"{name}: max diff {worst:.3g}, first at row {int(np.argmax(off))}")
+    if where:
         pytest.fail("trajectories differ: " + "; ".join(where))

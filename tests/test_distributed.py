@@ -8,6 +8,8 @@ After every test no process of the project is left (``helpers.no_orphans``, auto
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import json
 import os
 import queue
@@ -16,7 +18,6 @@ import subprocess
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -39,7 +40,7 @@ from tests.helpers import (  # noqa: F401  (no_orphans is an autouse fixture)
     module_cmd,
     no_orphans,
     star_port,
-    trajectory_diff,
+    star_session,
     wait_for,
 )
 
@@ -66,7 +67,7 @@ def test_run_equals_simulate_bit_for_bit(name: str, overrides: list[str]) -> Non
 
 def test_cli_run_equals_simulate_over_the_full_60_s(tmp_path: Path) -> None:
     """``formation run paper-example-1`` against ``formation simulate``: 6000 ticks, every array
-    at every tick, and the headline metrics, equal to 1e-9."""
+    at every tick to the bit, and every metric of ``simulate --json`` exactly (the wall time aside)."""
     a, b = tmp_path / "a.npz", tmp_path / "b.npz"
     run_p = subprocess.Popen([*FORMATION, "run", "paper-example-1", "--json", "--trajectory", str(a)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -78,12 +79,41 @@ def test_cli_run_equals_simulate_over_the_full_60_s(tmp_path: Path) -> None:
     assert sim.returncode == 0, sim.stderr
     got, want = json.loads(out.strip().splitlines()[-1]), json.loads(sim.stdout.strip().splitlines()[-1])
     assert got["ticks"] == want["ticks"] == 6000
-    for key in METRICS:
-        assert abs(got[key] - want[key]) <= 1e-9, (key, got[key], want[key])
+    metrics = sorted(set(want) - {"wall_s"})
+    assert set(METRICS) <= set(metrics), metrics
+    differ = {key: (got.get(key), want[key]) for key in metrics if got.get(key) != want[key]}
+    assert not differ, f"run vs simulate: {differ}"
     assert got["messages_dropped"] == 0
     ta, tb = Trajectory.load(a), Trajectory.load(b)
     assert ta.p.shape == (6001, 5, 2)
-    assert_same_trajectory(ta, tb, atol=1e-9)
+    assert_same_trajectory(ta, tb)
+
+
+def test_assert_same_trajectory_sees_one_ulp_in_any_array() -> None:
+    """The shared comparison covers every field of the trajectory, bit for bit: one ulp (or one
+    flipped flag) anywhere fails it, naming the array; so does -0.0 for 0.0 and a field only one
+    side has."""
+    ref = simulate_reference(load_scenario("paper-example-1", ["run.T=0.05"]))
+    assert_same_trajectory(ref, copy.deepcopy(ref))
+    for name in Trajectory.__dataclass_fields__:
+        other = copy.deepcopy(ref)
+        flat = getattr(other, name).reshape(-1)  # a view: the arrays are contiguous
+        if flat.dtype == np.bool_:
+            flat[-1] = not flat[-1]
+        elif flat.dtype.kind == "f":
+            flat[-1] = np.nextafter(flat[-1], np.inf)
+        else:
+            flat[-1] += 1
+        with pytest.raises(pytest.fail.Exception, match=rf"\b{name}: "):
+            assert_same_trajectory(ref, other)
+    other = copy.deepcopy(ref)
+    assert other.p0hat[0, 0, 0] == 0.0
+    other.p0hat[0, 0, 0] = -0.0
+    with pytest.raises(pytest.fail.Exception, match="p0hat"):
+        assert_same_trajectory(ref, other)
+    extra = dataclasses.make_dataclass("Extra", [("extra", np.ndarray)], bases=(Trajectory,))
+    with pytest.raises(pytest.fail.Exception, match="extra: only in the second"):
+        assert_same_trajectory(ref, extra(**vars(copy.deepcopy(ref)), extra=np.zeros(1)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -118,16 +148,6 @@ def test_two_concurrent_runs_both_equal_the_reference(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------------------------
 # (3) bad messages on the run's keys
 # --------------------------------------------------------------------------------------------
-
-
-def star_session(endpoint: str, *more: str) -> Any:
-    """A session of this test linked to the run's orchestrator at ``endpoint`` (port P) and its
-    world (P + 1), and to ``more`` endpoints; no gossip, as the run's own processes."""
-    from contract.net import open_session
-
-    port = int(endpoint.rsplit(":", 1)[1])
-    world = f"tcp/127.0.0.1:{port + 1}"
-    return open_session(ZenohOptions(connect=(endpoint, world, *more), gossip=False, connect_timeout_s=20.0))
 
 
 class Injector(threading.Thread):

@@ -21,6 +21,7 @@ import pytest
 from orchestrator import run, simulate
 from orchestrator.distributed import RunFailed
 from orchestrator.results import estimator_errors, tracking_errors
+from tests.helpers import ProcWatch, assert_same_trajectory
 
 FORMATION = [sys.executable, "-m", "orchestrator"]
 
@@ -130,11 +131,24 @@ def last_json(stdout: str) -> dict:
     return json.loads(stdout.strip().splitlines()[-1])
 
 
-def assert_same_trajectory(a, b) -> None:
-    for name in ("t", "p", "v", "p0hat", "v0hat", "u", "p0", "v0", "link_state", "active", "leader_up"):
-        x, y = getattr(a, name), getattr(b, name)
-        assert x.shape == y.shape, f"{name}: shapes {x.shape} vs {y.shape}"
-        assert np.array_equal(x, y), f"{name}: largest difference {np.max(np.abs(x.astype(float) - y)):.3g}"
+def assert_stopped_for(watch: ProcWatch, role: str, fid: int | None, duration: float) -> None:
+    """The process of that role (and follower id) was seen stopped (state T) once, for about
+    ``duration``: the true stop lies inside the samples that bracket it, and it lasts at least the
+    duration (SIGCONT comes a timer's duration after SIGSTOP; 50 ms are left for the stop to take
+    effect in a process that waits for a CPU); the thaw may come late under load."""
+    found = watch.find(role, fid)
+    assert len(found) == 1, f"{role} {fid or ''}: {len(found)} processes seen"
+    stops = found[0].intervals("T")
+    assert len(stops) == 1, f"{role} {fid or ''} was seen stopped {len(stops)} times: {found[0].changes}"
+    before, first_in, last_in, after = stops[0]
+    gap = f"(sampled every {watch.max_gap_s * 1000:.1f} ms at worst)"
+    assert after - before >= duration - 0.05, f"stopped for at most {after - before:.3f} s {gap}"
+    assert last_in - first_in <= duration + 0.25, f"stopped for at least {last_in - first_in:.3f} s {gap}"
+
+
+def loop_wall_s(res) -> float:
+    """The distributed run's tick loop, tick 0 to the last (the world's own clock)."""
+    return res.scenario.run.ticks / res.info["ticks_per_s"]
 
 
 # ---- CP under the range model ---------------------------------------------------------------
@@ -143,6 +157,12 @@ def assert_same_trajectory(a, b) -> None:
 def test_cp_stress_distributed_range_cuts_without_cp_and_none_with_cp():
     without = run("cp-stress", ["control.cp=false"])
     with_cp = run("cp-stress")
+    # Both equal the reference to the bit, every array and every metric.
+    for res, overrides in ((without, ["control.cp=false"]), (with_cp, [])):
+        ref = simulate("cp-stress", overrides)
+        assert_same_trajectory(res.trajectory, ref.trajectory)
+        assert res.metrics == ref.metrics, (overrides, res.metrics, ref.metrics)
+        assert res.info["messages_dropped"] == 0, res.info["messages_dropped_by_cause"]
     m0, m1 = without.metrics, with_cp.metrics
     assert m0.link_cut_ticks > 0, f"without CP no link was ever cut (max link {m0.max_link_length:.2f})"
     assert m0.extra["link_down_ticks"]["range"] == m0.link_cut_ticks
@@ -220,7 +240,7 @@ def test_same_seed_same_trajectory_file_twice(tmp_path):
         path = tmp_path / f"run{n}.npz"
         proc = subprocess.run(
             [*FORMATION, "run", "faults-loss", "--set", "run.T=2", "--json", "--no-record", "--trajectory", str(path)],
-            capture_output=True, text=True, timeout=120,
+            capture_output=True, text=True, timeout=120, check=False,
         )
         assert proc.returncode == 0, proc.stderr
         files.append(np.load(path))
@@ -250,7 +270,7 @@ def test_kill_fault_under_abort_ends_the_run_with_code_4_and_the_message():
     run_id = new_id("kill-abort")
     proc = start_run(["paper-example-1", "--set", "run.T=20", "--fault", "kill follower=3 t=1"], run_id)
     try:
-        out, err = proc.communicate(timeout=60)
+        _out, err = proc.communicate(timeout=60)
     finally:
         proc.kill()
     assert proc.returncode == 4, err
@@ -316,11 +336,18 @@ def test_kill_restart_and_freezes_under_continue_equal_the_reference():
 
 
 def test_short_freeze_only_slows_the_run():
+    """Seen from outside: follower 3's process stopped (/proc state T) for the freeze's 0.3 s,
+    the tick loop at least that long; and not a number changed."""
     overrides = ["run.T=2", "run.loss_deadline_s=1"]
     plain = simulate("paper-example-1", overrides)
-    frozen = run("paper-example-1", overrides, faults=["freeze follower=3 t=1 duration=0.3"])
+    with ProcWatch(os.getpid()) as watch:  # the run's processes are this test's children
+        frozen = run("paper-example-1", overrides, faults=["freeze follower=3 t=1 duration=0.3"])
     assert_same_trajectory(plain.trajectory, frozen.trajectory)
     assert frozen.metrics.extra["followers_lost"] == []
+    assert_stopped_for(watch, "agent", 3, 0.3)
+    for fid in (1, 2, 4, 5):
+        assert watch.find("agent", fid)[0].intervals("T") == [], f"follower {fid} was stopped too"
+    assert loop_wall_s(frozen) >= 0.3 - 0.01, f"the tick loop took {loop_wall_s(frozen):.3f} s"
 
 
 def test_freeze_past_the_deadline_under_abort_is_a_loss():
@@ -335,9 +362,13 @@ def test_a_frozen_leader_running_ahead_only_slows_the_run():
     the deadline costs time, never a number, even when the world runs out of leader states."""
     overrides = ["run.T=2", "run.loss_deadline_s=1.5"]
     plain = simulate("paper-example-1", overrides)
-    frozen = run("paper-example-1", overrides, faults=["freeze role=leader t=0.5 duration=0.6"])
+    with ProcWatch(os.getpid()) as watch:
+        frozen = run("paper-example-1", overrides, faults=["freeze role=leader t=0.5 duration=0.6"])
     assert_same_trajectory(plain.trajectory, frozen.trajectory)
     assert frozen.info["messages_dropped"] == 0
+    assert_stopped_for(watch, "leader", None, 0.6)
+    # the world cannot finish before the thawed leader sends the last states
+    assert loop_wall_s(frozen) >= 0.6 - 0.01, f"the tick loop took {loop_wall_s(frozen):.3f} s"
 
 
 def test_a_killed_leader_stops_the_run_at_once_however_far_ahead_it_was():
@@ -371,7 +402,7 @@ def test_killing_the_world_or_the_orchestrator_leaves_no_orphans():
 
 def test_bad_fault_flag_is_one_clear_line():
     proc = subprocess.run([*FORMATION, "simulate", "--fault", "cut link=1-4 t0=1"],
-                          capture_output=True, text=True, timeout=60)
+                          capture_output=True, text=True, timeout=60, check=False)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
         "formation: error: --fault 'cut link=1-4 t0=1': link: 1-4 is not a link of the topology"
