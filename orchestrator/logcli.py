@@ -149,10 +149,12 @@ def add_log_commands(sub: Any) -> None:
     p.add_argument("--wait-timeout", type=float, default=10.0, metavar="S",
                    help="deadline of each --wait-for wait (default 10 s)")
     p.add_argument("--verify", action="store_true",
-                   help="instead of publishing: re-run each follower's law on its recorded inputs and "
-                        "report the largest difference from its recorded outputs")
+                   help="instead of publishing: check the log from end to end (numbering, pairing, "
+                        "every step of every active follower, the law, the world's own step; "
+                        "docs/logs.md) and exit 1 naming the first failure")
     p.add_argument("--tolerance", type=float, default=0.0, metavar="T",
-                   help="--verify fails (exit 1) above this difference (default 0: bit for bit)")
+                   help="--verify: the largest difference allowed between the law re-run and the recorded "
+                        "controls and estimates (default 0: bit for bit; every other check is exact)")
     p.add_argument("--json", action="store_true", help="print one JSON line last")
     add_zenoh_args(p)
     p.set_defaults(func=cmd_replay)
@@ -192,16 +194,19 @@ def cmd_replay(args: argparse.Namespace) -> int:
             print(json.dumps(res, sort_keys=True))
         else:
             w = res["worst"]
-            print(f"formation replay --verify {res['log']}: {res['checked']} follower ticks re-computed, "
-                  f"largest difference {res['max_diff']:.3g}"
+            print(f"formation replay --verify {res['log']}: {res['checked']} of {res['expected']} follower steps "
+                  f"re-computed ({res['followers']} followers, {res['ticks']} ticks), largest difference "
+                  f"{res['max_diff']:.3g}"
                   + (f" (follower {w['follower']}, tick {w['tick']}, {w['what']})" if res["max_diff"] else "")
-                  + (f"; {res['unpaired']} outputs without their inbox" if res["unpaired"] else ""))
+                  + (f"; {res['late']} late answers the world did not use" if res["late"] else ""))
             for i, p in res["per_follower"].items():
                 print(f"  follower {i}: {int(p['ticks'])} ticks, max |du| {p['u']:.3g}, |dp0hat| {p['p0hat']:.3g}, "
                       f"|dv0hat| {p['v0hat']:.3g}")
+            print("  checks: " + ", ".join(f"{name} {n}" + (f" ({res['failures'][name]} FAILED)"
+                                                             if res["failures"][name] else "")
+                                           for name, n in res["checks"].items()))
         if not res["ok"]:
-            print(f"formation replay: the law differs from the recording by {res['max_diff']:.3g} "
-                  f"> tolerance {args.tolerance:g}", file=sys.stderr)
+            print(f"formation replay --verify: {res['first_failure']}", file=sys.stderr)
             return 1
         return 0
     say = (lambda line: print(line, file=sys.stderr, flush=True)) if args.json else (

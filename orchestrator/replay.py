@@ -8,25 +8,31 @@ run prefix. ``wait_for`` (a liveliness key expression) makes the replay wait, wi
 until a listener's token is there before the first message, and after the last one until that
 token is gone (the listener has what it needs): the lossless hand-shake the tests use.
 
-Verifying: each follower's law runs again on its recorded inputs: for its out of tick k, the
-inbox of tick k it received and its estimator state as it reported it (its previous out's
-p0hat, v0hat for tick k, or its hello). The largest difference from the recorded controls and
-estimates is 0 for an unchanged law.
+Verifying (``--verify``, docs/logs.md "Verifying a log"): the log is checked from end to end:
+every message numbered without a gap and paired (an out with the inbox it answers), exactly the
+steps the run was made of (every active follower at every tick), each follower's law re-run on
+its recorded inputs, and the world's own code (``WorldCore``, ``LeaderCore``) re-run on the
+recorded states: the inboxes, the link states, the step to the next state, the leader. Every
+comparison is to the bit (the law's within ``tolerance``, default 0).
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
+import msgpack
 import numpy as np
 
 from contract import messages
 from contract.errors import UserError
 from contract.keys import check_run_id
 from contract.net import ZenohOptions, declare_publisher, open_session
+from leader.core import LeaderCore
 from orchestrator.logfile import LogError, RunLog, open_log
+from world.core import WorldCore
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
@@ -137,68 +143,636 @@ def _wait_event(events: Any, want: str, timeout_s: float, error: str | None) -> 
 # --------------------------------------------------------------------------------------------
 
 
-def verify(path: str, tolerance: float = 0.0) -> dict[str, Any]:
-    """Re-run every follower's law on its recorded inputs; the largest differences."""
-    from agent.core import AgentCore
+# The checks of --verify (docs/logs.md), in the order their failures are reported: the first
+# failure is the earliest-tick failure of the first check in this order that failed.
+CHECKS = ("pairing", "coverage", "sequence", "ends", "recording", "states", "law", "controls",
+          "integration", "inboxes", "links", "leader")
 
-    log = open_log(path)
-    sc = log.scenario
-    dim = sc.dim
-    head = log.prefix + "/"
-    topics = {c.topic for c in log.run_channels
-              if c.topic.startswith(head + "world/to/") or (c.topic.startswith(head + "agent/")
-                                                            and c.topic.endswith("/out"))}
-    cores = {i: AgentCore(sc, i) for i in sc.ids}
-    # An out can reach the recorder before the inbox it answers (two senders): pair them by tick.
-    inboxes: dict[int, dict[int, bytes]] = {i: {} for i in sc.ids}
-    outs: dict[int, list[messages.Out]] = {i: [] for i in sc.ids}
-    for topic, _ns, payload in log.messages(topics):
-        rel = topic[len(head):]
-        parts = rel.split("/")
-        try:
-            if parts[0] == "world":
-                i = int(parts[2])
-                if i in inboxes:
-                    inboxes[i][messages.unpack(payload, messages.INBOX)["k"]] = payload
+
+class _Tally:
+    """How many items each check looked at, how many failed, and each check's earliest failure."""
+
+    def __init__(self) -> None:
+        self.checked = dict.fromkeys(CHECKS, 0)
+        self.failed = dict.fromkeys(CHECKS, 0)
+        self.first: dict[str, tuple[int, str]] = {}
+
+    def ok(self, check: str, n: int = 1) -> None:
+        self.checked[check] += n
+
+    def fail(self, check: str, tick: int, what: str) -> None:
+        self.checked[check] += 1
+        self.failed[check] += 1
+        if check not in self.first or tick < self.first[check][0]:
+            self.first[check] = (tick, what)
+
+    def first_failure(self) -> tuple[str | None, str | None]:
+        for check in CHECKS:
+            if check in self.first:
+                return check, self.first[check][1]
+        return None, None
+
+
+@dataclass
+class _Instance:
+    """One publisher process's messages on one key: how many, its last seq and tick."""
+
+    count: int = 0
+    last: int = -1
+    last_k: int = -1
+
+
+def _seqs(a: int, b: int) -> str:
+    return f"seq {a}" if a == b else f"seq {a}-{b} ({b - a + 1} messages)"
+
+
+def _diff(a: Any, b: Any) -> float:
+    """The largest |a - b| (inf if either is not finite, or the shapes differ)."""
+    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if x.shape != y.shape:
+        return float("inf")
+    if x.size == 0:
+        return 0.0
+    d = float(np.max(np.abs(x - y)))
+    return d if np.isfinite(d) else float("inf")
+
+
+def _bits_differ(a: Any, b: Any) -> bool:
+    """Not the same float64 values, to the bit (-0.0 and 0.0 differ; a shape change differs)."""
+    x = np.ascontiguousarray(a, dtype="<f8")
+    y = np.ascontiguousarray(b, dtype="<f8")
+    return x.shape != y.shape or x.tobytes() != y.tobytes()
+
+
+class _Verifier:
+    """``formation replay --verify``: see :func:`verify`."""
+
+    def __init__(self, log: RunLog, tolerance: float) -> None:
+        self.log = log
+        self.sc = log.scenario
+        self.n = self.sc.n
+        self.dim = self.sc.dim
+        self.ids = list(self.sc.ids)
+        self.tolerance = tolerance
+        self.tally = _Tally()
+        self.counts: dict[str, int] = {}  # messages in the log, per key (relative)
+        self.streams: dict[tuple[str, Any], list[_Instance]] = {}
+        self.inboxes: dict[int, dict[int, tuple[bytes, int]]] = {i: {} for i in self.ids}
+        self.outs: dict[int, list[tuple[int, int, messages.Out]]] = {i: [] for i in self.ids}  # (instance, seq, out)
+        self.states: dict[int, messages.WorldState] = {}
+        self.leader_batches: list[tuple[int, list[messages.LeaderState]]] = []
+        self.events: list[dict[str, Any]] = []  # the world's, in its order
+        self.byes: list[tuple[str, dict[str, Any]]] = []
+        # what the checks work out
+        self.K = 0  # the run's last tick
+        self.aborted = False
+        self.evs: dict[tuple[int, int], list[str]] = {}  # (follower, tick) -> 'lost' / 'rejoin', in order
+        self.rejoins: dict[int, list[int]] = {i: [] for i in self.ids}
+        self.midlost = np.zeros((1, self.n), dtype=bool)  # [k, i]: lost during tick k
+        self.used = np.zeros((0, self.n), dtype=bool)  # [k, i]: a step of the run (the world took its out)
+        self.out_at: dict[tuple[int, int], messages.Out] = {}
+        self.unpaired = self.checked = self.late = 0
+        self.per: dict[int, dict[str, float]] = {}
+        self.worst: dict[str, Any] = {"diff": 0.0, "follower": None, "tick": None, "what": None}
+
+    # ---- reading -------------------------------------------------------------------------
+
+    def read(self) -> None:
+        log = self.log
+        head = log.prefix + "/"
+        dim = self.dim
+        for topic, _ns, payload in log.messages({c.topic for c in log.run_channels}):
+            rel = topic.removeprefix(head)
+            self.counts[rel] = self.counts.get(rel, 0) + 1
+            parts = rel.split("/")
+            try:
+                obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+                if not isinstance(obj, dict) or not isinstance(obj.get("type"), str):
+                    raise messages.MessageError("malformed", "not a message of the run")
+                obj = messages.unpack(payload, obj["type"])
+                k, seq, src = obj["k"], obj["seq"], obj.get("src")
+                if parts[0] == "bye":
+                    self.byes.append((rel, messages.decode_bye(payload)))
+                    continue
+                if len(parts) == 3 and parts[:2] == ["world", "to"]:
+                    self.on_inbox(rel, int(parts[2]), payload, messages.decode_inbox(payload, dim), src)
+                elif len(parts) == 3 and parts[0] == "agent" and parts[2] == "out":
+                    out = messages.decode_out(payload, dim)
+                    self.on_out(rel, int(parts[1]), out)
+                    continue  # on_out numbers it (a restarted follower numbers from 0 again)
+                elif rel == "world/state":
+                    st = messages.decode_world_state(payload)
+                    if st.k in self.states:
+                        self.tally.fail("states", st.k, f"world/state: two states of tick {st.k} (seq {seq})")
+                    else:
+                        self.states[st.k] = st
+                elif rel == "leader/state":
+                    self.leader_batches.append((seq, messages.decode_leader(payload, dim)))
+                elif rel == "events" and src == "world":
+                    self.events.append(messages.decode_event(payload))
+                self.number(rel, src, seq, k, restart=False)
+            except (messages.MessageError, ValueError) as exc:
+                raise LogError(f"{log.path}: a {rel} message does not decode ({exc})") from None
+
+    def number(self, rel: str, src: Any, seq: int, k: int, restart: bool) -> int:
+        """Check one message's number against its publisher's stream (messages of one key from
+        one src, numbered from 0); a restarted follower's hello (seq 0) starts a new process's
+        stream. Returns the index of the process (0: the first)."""
+        insts = self.streams.setdefault((rel, src if isinstance(src, (str, int)) else repr(src)), [])
+        who = f"from {src}"
+        wrong = None
+        if not insts or (restart and seq == 0):
+            insts.append(_Instance())
+            if seq != 0:
+                wrong = f"{rel}: message {_seqs(0, seq - 1)} missing ({who}, before its message of tick {k})"
+        else:
+            cur = insts[-1]
+            if seq > cur.last + 1:
+                wrong = (f"{rel}: message {_seqs(cur.last + 1, seq - 1)} missing ({who}, between its messages "
+                         f"of tick {cur.last_k} and tick {k})")
+            elif seq <= cur.last:
+                wrong = f"{rel}: message seq {seq} after seq {cur.last} ({who}, tick {k}): repeated or out of order"
+        if wrong:
+            self.tally.fail("sequence", k, wrong)
+        else:
+            self.tally.ok("sequence")
+        cur = insts[-1]
+        cur.count += 1
+        cur.last = max(cur.last, seq)
+        cur.last_k = k
+        return len(insts) - 1
+
+    def on_inbox(self, rel: str, i: int, payload: bytes, box: messages.Inbox, src: Any) -> None:
+        if i not in self.inboxes:
+            self.tally.fail("sequence", box.k, f"{rel}: an inbox (tick {box.k}) to follower {i}, not a follower "
+                                               f"of the scenario ({self.ids[0]}-{self.ids[-1]})")
+            return
+        if src != "world":
+            self.tally.fail("sequence", box.k, f"{rel}: an inbox (tick {box.k}, seq {box.seq}) from {src!r}, "
+                                               "not from the world")
+            return
+        if box.k in self.inboxes[i]:
+            self.tally.fail("pairing", box.k, f"follower {i}, tick {box.k}: two inboxes ({rel} seq "
+                                              f"{self.inboxes[i][box.k][1]} and {box.seq})")
+            return
+        self.inboxes[i][box.k] = (payload, box.seq)
+
+    def on_out(self, rel: str, i: int, out: messages.Out) -> None:
+        if i not in self.outs or out.src != i:
+            self.tally.fail("sequence", out.k, f"{rel}: a message (tick {out.k}, seq {out.seq}) from "
+                                               f"{out.src!r}: not follower {i} of the scenario")
+            return
+        inst = self.number(rel, i, out.seq, out.k, restart=out.type == messages.HELLO)
+        if out.seq == 0 and out.type != messages.HELLO:
+            self.tally.fail("sequence", out.k, f"{rel}: follower {i}'s first message (tick {out.k}) is not a hello")
+        self.outs[i].append((inst, out.seq, out))
+
+    # ---- the run's extent and who was active -----------------------------------------------
+
+    def extent(self) -> int:
+        """The last tick K of the run: the world's 'end' (= run.ticks) or 'abort' event."""
+        t = self.tally
+        ends = [e for e in self.events if e["event"] in ("end", "abort")]
+        self.aborted = bool(ends) and ends[0]["event"] == "abort"
+        if not ends:
+            last = max(self.states, default=0)
+            t.fail("states", last, "events: the world's end of the run ('end' or 'abort') is not in the log")
+            return last
+        end = ends[0]["k"]
+        if not self.aborted and end != self.sc.run.ticks:
+            t.fail("states", end, f"events: the run ended at tick {end}, its scenario has {self.sc.run.ticks} ticks")
+        else:
+            t.ok("states")
+        return end
+
+    def activity(self, K: int) -> None:
+        """Who the world expected an answer from at each tick k < K, from world/state's active
+        flags and the world's lost / rejoin events; and that the flags change only by an event."""
+        t = self.tally
+        evs = self.evs
+        for e in sorted(self.events, key=lambda e: e["seq"]):
+            fid = e.get("follower")
+            if e["event"] in ("lost", "rejoin", "abort") and fid in self.inboxes:
+                kind = "rejoin" if e["event"] == "rejoin" else "lost"
+                evs.setdefault((fid, e["k"]), []).append(kind)
+                if kind == "rejoin":
+                    self.rejoins[fid].append(e["k"])
+        # midlost: lost during tick k, after its inbox went out (frozen past the deadline, gone)
+        self.midlost = np.zeros((K + 1, self.n), dtype=bool)
+        self.used = np.zeros((K, self.n), dtype=bool)  # the (follower, tick) steps the run is made of
+        st0 = self.states.get(0)
+        if st0 is not None and st0.active.shape == (self.n,):
+            if st0.active.all():
+                t.ok("states")
             else:
-                i = int(parts[1])
-                if i in outs:
-                    outs[i].append(messages.decode_out(payload, dim))
-        except (messages.MessageError, ValueError, IndexError) as exc:
-            raise LogError(f"{log.path}: a {rel} message does not decode ({exc})") from None
-    per: dict[int, dict[str, float]] = {i: {"u": 0.0, "p0hat": 0.0, "v0hat": 0.0, "ticks": 0} for i in sc.ids}
-    worst: dict[str, Any] = {"diff": 0.0, "follower": None, "tick": None, "what": None}
-    unpaired = 0
-    for i in sc.ids:
-        core = cores[i]
-        state: tuple[np.ndarray, np.ndarray] | None = None
-        for out in outs[i]:  # in the follower's own order: hello, out 0, out 1, ...
-            if out.type == messages.HELLO:
-                state = (out.p0hat, out.v0hat)
+                t.fail("states", 0, "world/state of tick 0: not every follower active (the run starts with all)")
+        for k in range(K + 1):
+            st = self.states.get(k)
+            if st is None:
                 continue
-            inbox_payload = inboxes[i].get(out.k)
-            if inbox_payload is None or state is None:
-                unpaired += 1
-                state = (out.p0hat, out.v0hat)
+            for idx, i in enumerate(self.ids):
+                last = evs.get((i, k), [None])[-1]
+                self.midlost[k, idx] = bool(st.active[idx]) and last == "lost"
+            if k < K:
+                self.used[k] = st.active & ~self.midlost[k]
+            prev = self.states.get(k - 1)
+            if prev is None or (self.aborted and k == K):
                 continue
-            core.tick = out.k
-            core.p0hat, core.v0hat = state
-            res = core.step(messages.decode_inbox(inbox_payload, dim))
-            assert out.u is not None
-            for what, a, b in (("u", res.u, out.u), ("p0hat", res.p0hat_next, out.p0hat),
-                               ("v0hat", res.v0hat_next, out.v0hat)):
-                d = float(np.max(np.abs(np.subtract(a, b)))) if len(a) else 0.0
-                if not np.isfinite(d):
-                    d = float("inf")
-                if d > per[i][what]:
-                    per[i][what] = d
-                if d > worst["diff"]:
-                    worst = {"diff": d, "follower": i, "tick": out.k, "what": what}
-            per[i]["ticks"] += 1
-            state = (out.p0hat, out.v0hat)
-    checked = sum(int(p["ticks"]) for p in per.values())
-    if checked == 0:
-        raise LogError(f"{log.path}: no follower output with its inbox in the log: nothing to verify")
-    return {"log": str(log.path), "checked": checked, "unpaired": unpaired, "max_diff": worst["diff"],
-            "worst": worst, "tolerance": tolerance, "ok": worst["diff"] <= tolerance,
-            "per_follower": {str(i): p for i, p in per.items()}}
+            before = prev.active & ~self.midlost[k - 1]
+            for idx, i in enumerate(self.ids):
+                kinds = evs.get((i, k), [])
+                if before[idx] and not st.active[idx] and "lost" not in kinds:
+                    t.fail("states", k, f"world/state of tick {k}: follower {i} is no longer active, and the "
+                                        f"world's events say no loss of it at tick {k}")
+                elif not before[idx] and st.active[idx] and "rejoin" not in kinds:
+                    t.fail("states", k, f"world/state of tick {k}: follower {i} is active again, and the "
+                                        f"world's events say no rejoin of it at tick {k}")
+                else:
+                    t.ok("states")
+
+    # ---- the checks ------------------------------------------------------------------------
+
+    def check_streams(self) -> None:
+        """Every publisher's final count (its bye) against its messages in the log, and the
+        recorder's counts per key against the log's."""
+        t = self.tally
+        got = {rel[4:]: obj for rel, obj in self.byes}
+        world = got.get("world")
+        # The orchestrator says bye once the run has ended; a run that aborted is stopped without it.
+        want = ({"world"} if self.aborted else {"world", "orchestrator"}) | set(
+            map(str, (world or {}).get("counters", {}).get("byes", [])))
+        end_k = max(self.states, default=0)
+        for name in sorted(want):
+            if name not in got:
+                t.fail("ends", end_k, f"bye/{name}: the final counts of {name} are not in the log")
+        for rel, obj in self.byes:
+            src = obj.get("src")
+            sent = obj["counters"].get("sent_by_key") or {}
+            if not isinstance(sent, dict):
+                t.fail("ends", obj["k"], f"{rel}: its 'sent_by_key' is not a map")
+                continue
+            for key, count in sorted(sent.items()):
+                if key == "world/relay" or not isinstance(count, int):
+                    continue  # the relay is transport, not in the log (docs/logs.md)
+                insts = self.streams.get((key, src), [])
+                have = [inst.last + 1 for inst in insts]
+                if count in have or (count == 0 and not have):
+                    t.ok("ends")
+                else:
+                    held = have[-1] if have else 0
+                    what = (f"the last {_seqs(held, count - 1)} missing" if count > held else
+                            f"{held - count} more than it sent")
+                    t.fail("ends", obj["k"], f"{key}: its publisher ({src}) says in {rel} it sent {count}, the "
+                                             f"log holds {held}: {what}")
+        rec = self.log.recording
+        if rec is None:
+            t.fail("recording", end_k, "the recorder's final counts (metadata formation.recording) are not in "
+                                       "the log: the recording did not finish")
+            return
+        wrote = rec.get("received_by_key") or {}
+        for rel in sorted(set(wrote) | set(self.counts)):
+            a, b = self.counts.get(rel, 0), wrote.get(rel, 0)
+            if a == b:
+                t.ok("recording")
+            else:
+                t.fail("recording", end_k, f"{rel}: the log holds {a} messages, the recorder wrote {b}")
+        if rec.get("messages_lost"):
+            t.fail("recording", end_k, f"the recorder lost {rec['messages_lost']} messages: "
+                                       f"{rec.get('lost_by_key')}")
+
+    def check_states(self, K: int) -> None:
+        """World states 0..K, each once, of the scenario's shape; tick 0 is the scenario's start."""
+        t = self.tally
+        n, m, edges = self.n, self.dim, len(self.sc.topology.edges)
+        dt = self.sc.run.dt
+        for k in range(K + 1):
+            st = self.states.get(k)
+            if st is None:
+                t.fail("states", k, f"world/state of tick {k} is not in the log")
+            elif st.p.shape != (n, m) or st.link_state.shape != (edges,):
+                t.fail("states", k, f"world/state of tick {k}: {st.p.shape[0]} followers in {st.p.shape[1]}-D and "
+                                    f"{st.link_state.shape[0]} links; the scenario has {n}, {m}-D, {edges}")
+                del self.states[k]
+            elif st.t != k * dt:
+                t.fail("states", k, f"world/state of tick {k}: t = {st.t!r}, not k dt = {k * dt!r}")
+            elif (k > 0) != (st.u_prev is not None):
+                t.fail("states", k, f"world/state of tick {k}: u(k-1) {'missing' if k else 'at tick 0'}")
+            else:
+                t.ok("states")
+        for k in sorted(self.states):
+            if k > K:
+                t.fail("states", k, f"world/state of tick {k}: after the run's last tick {K}")
+        st0 = self.states.get(0)
+        if st0 is not None:
+            start = WorldCore(self.sc)
+            for name in ("p", "v"):
+                if _bits_differ(getattr(st0, name), getattr(start, name)):
+                    t.fail("states", 0, f"world/state of tick 0: {name} is not the scenario's start")
+                else:
+                    t.ok("states")
+
+    def check_pairs(self, K: int) -> None:
+        """Every out answers an inbox, every inbox is answered (unless its follower was lost during
+        that tick, or the run stopped there), and every step the run is made of is in the log."""
+        t = self.tally
+        answered: dict[int, dict[int, int]] = {i: {} for i in self.ids}
+        for i in self.ids:
+            for _inst, seq, out in self.outs[i]:
+                if out.type == messages.HELLO:
+                    continue
+                if out.k in answered[i]:
+                    t.fail("pairing", out.k, f"follower {i}, tick {out.k}: two outs (agent/{i}/out seq "
+                                             f"{answered[i][out.k]} and {seq})")
+                    continue
+                answered[i][out.k] = seq
+                self.out_at[(i, out.k)] = out
+                if out.k in self.inboxes[i]:
+                    t.ok("pairing")
+                else:
+                    self.unpaired += 1
+                    t.fail("pairing", out.k, f"follower {i}, tick {out.k}: its out (agent/{i}/out seq {seq}) "
+                                             f"answers no inbox: world/to/{i} of tick {out.k} is not in the log")
+            for k, (_payload, seq) in sorted(self.inboxes[i].items()):
+                if k > K:
+                    t.fail("pairing", k, f"follower {i}, tick {k}: an inbox (world/to/{i} seq {seq}) after the "
+                                         f"run's last tick {K}")
+                    continue
+                excused = (k == K and self.aborted) or bool(self.midlost[k, i - 1])
+                if k in answered[i]:
+                    continue
+                if excused:
+                    t.ok("pairing")
+                else:
+                    self.unpaired += 1
+                    t.fail("pairing", k, f"follower {i}, tick {k}: its inbox (world/to/{i} seq {seq}) has no "
+                                         f"answer: agent/{i}/out of tick {k} is not in the log")
+        for k in range(K):
+            st = self.states.get(k)
+            if st is None:
+                continue
+            for idx, i in enumerate(self.ids):
+                has_in, has_out = k in self.inboxes[i], k in answered[i]
+                if self.used[k, idx]:
+                    if has_in and has_out:
+                        t.ok("coverage")
+                    else:
+                        missing = " and ".join(
+                            what for what, there in ((f"its inbox (world/to/{i})", has_in),
+                                                     (f"its out (agent/{i}/out)", has_out)) if not there)
+                        t.fail("coverage", k, f"follower {i}, tick {k}: active in world/state, but {missing} "
+                                              "not in the log")
+                elif has_in and not st.active[idx]:
+                    t.fail("coverage", k, f"follower {i}, tick {k}: an inbox (world/to/{i}) to a follower "
+                                          "world/state says is not active")
+
+    def check_law(self) -> None:
+        """Each follower's law (AgentCore.step) on its recorded inbox and estimator state."""
+        from agent.core import AgentCore
+
+        t = self.tally
+        K = self.K
+        for i in self.ids:
+            core = AgentCore(self.sc, i)
+            per = self.per[i] = {"u": 0.0, "p0hat": 0.0, "v0hat": 0.0, "ticks": 0}
+            state: tuple[Any, Any] | None = None
+            for _inst, seq, out in self.outs[i]:  # in the follower's own order: hello, out 0, out 1, ...
+                if out.type == messages.HELLO:
+                    state = (out.p0hat, out.v0hat)
+                    continue
+                box = self.inboxes[i].get(out.k)
+                if box is None or state is None:
+                    if state is None:
+                        t.fail("law", out.k, f"follower {i}, tick {out.k} (agent/{i}/out seq {seq}): no hello "
+                                             "before it: no estimator state to re-run the law from")
+                    state = (out.p0hat, out.v0hat)
+                    continue  # (no inbox: the pairing check names it)
+                core.tick = out.k
+                core.p0hat, core.v0hat = state
+                res = core.step(messages.decode_inbox(box[0], self.dim))
+                assert out.u is not None
+                bad = None
+                for what, a, b in (("u", res.u, out.u), ("p0hat", res.p0hat_next, out.p0hat),
+                                   ("v0hat", res.v0hat_next, out.v0hat)):
+                    d = _diff(a, b)
+                    per[what] = max(per[what], d)
+                    if d > self.worst["diff"]:
+                        self.worst = {"diff": d, "follower": i, "tick": out.k, "what": what}
+                    if d > self.tolerance and bad is None:
+                        bad = (what, d)
+                if bad:
+                    t.fail("law", out.k, f"follower {i}, tick {out.k} (agent/{i}/out seq {seq}): {bad[0]} differs "
+                                         f"from the law's by {bad[1]:.3g} > tolerance {self.tolerance:g}")
+                else:
+                    t.ok("law")
+                per["ticks"] += 1
+                if out.k < K and self.used[out.k, i - 1]:
+                    self.checked += 1
+                else:
+                    self.late += 1  # answered, but not used: the world had given up on it
+                state = (out.p0hat, out.v0hat)
+
+    def hellos(self) -> dict[tuple[int, int], messages.Out]:
+        """The hello each rejoin brought in: follower i's r-th rejoin is its (r+1)-th process."""
+        firsts: dict[int, list[messages.Out]] = {i: [] for i in self.ids}
+        for i in self.ids:
+            seen = set()
+            for inst, _seq, out in self.outs[i]:
+                if inst not in seen and out.type == messages.HELLO:
+                    seen.add(inst)
+                    firsts[i].append(out)
+        out: dict[tuple[int, int], messages.Out] = {}
+        for i in self.ids:
+            for r, k in enumerate(self.rejoins[i], start=1):
+                if r < len(firsts[i]):
+                    out[(i, k)] = firsts[i][r]
+                else:
+                    self.tally.fail("states", k, f"follower {i}, tick {k}: it rejoined, but no hello of a new "
+                                                 f"process on agent/{i}/out brought it in")
+        st0 = self.states.get(0)
+        if st0 is not None:
+            for i in self.ids:
+                if not firsts[i]:
+                    continue  # (the sequence check names it)
+                h = firsts[i][0]
+                if _bits_differ(st0.p0hat[i - 1], h.p0hat) or _bits_differ(st0.v0hat[i - 1], h.v0hat):
+                    self.tally.fail("states", 0, f"world/state of tick 0: follower {i}'s estimates are not its "
+                                                 f"hello's (agent/{i}/out seq 0)")
+                else:
+                    self.tally.ok("states")
+        return out
+
+    def check_world(self, K: int) -> None:
+        """Drive the world's own core (WorldCore: sensing, link model, integrator) through the
+        recorded states: tick k's inboxes and link states from world/state of tick k, and world
+        state k+1 from state k, the followers' outs and the leader's state."""
+        t = self.tally
+        core = WorldCore(self.sc)
+        hellos = self.hellos()
+        for k in range(K + 1):
+            st = self.states.get(k)
+            if st is None:
+                return  # (the states check names it); the link model's draws cannot continue
+            core.k = k
+            core.p, core.v = st.p.copy(), st.v.copy()
+            core.p0hat, core.v0hat = st.p0hat.copy(), st.v0hat.copy()
+            for (i, kk), h in hellos.items():
+                if kk == k:  # the world applies a rejoin's estimates before it sends tick k
+                    core.p0hat[i - 1], core.v0hat[i - 1] = h.p0hat, h.v0hat
+            core.active = st.active.copy()
+            if k == K:
+                if not self.aborted:  # the world's last observation (formation run's last row)
+                    self.compare_links(k, core.observe(), core.leader_up, st)
+                return
+            boxes = core.inboxes(st.p0, st.v0)
+            self.compare_links(k, core.edge_state, core.leader_up, st)
+            for idx, i in enumerate(self.ids):
+                rec = self.inboxes[i].get(k)
+                box = boxes[idx]
+                if rec is None or box is None:
+                    continue  # (pairing and coverage name it)
+                want = messages.encode_inbox(k, rec[1], box.p, box.v, box.nbrs, box.sensed, box.leader,
+                                             box.delayed)
+                if want == rec[0]:
+                    t.ok("inboxes")
+                    continue
+                a, b = messages.decode_inbox(want, self.dim), messages.decode_inbox(rec[0], self.dim)
+                field = next((f for f in ("p", "v", "nbrs", "sensed", "leader", "delayed")
+                              if getattr(a, f) != getattr(b, f)), "encoding")
+                t.fail("inboxes", k, f"follower {i}, tick {k} (world/to/{i} seq {rec[1]}): its inbox is not "
+                                     f"what the world's sensing and link model give from world/state of tick "
+                                     f"{k} ({field} differs)")
+            nxt = self.states.get(k + 1)
+            if nxt is None:
+                return
+            # u(k) and the estimates the world takes from the outs (world/process.py finish_tick)
+            u = np.zeros((self.n, self.dim))
+            p0hat, v0hat = core.p0hat.copy(), core.v0hat.copy()
+            for idx, i in enumerate(self.ids):
+                if not self.used[k, idx]:
+                    continue
+                out = self.out_at.get((i, k))
+                if out is not None:
+                    u[idx], p0hat[idx], v0hat[idx] = out.u, out.p0hat, out.v0hat
+            bad = [idx for idx in range(self.n)
+                   if nxt.u_prev is not None and _bits_differ(nxt.u_prev[idx], u[idx])]
+            if bad:
+                i = self.ids[bad[0]]
+                whose = (f"its out's (agent/{i}/out of tick {k})" if self.used[k, bad[0]] else
+                         f"0 (the world had no answer of it for tick {k})")
+                t.fail("controls", k + 1, f"world/state of tick {k + 1}: u(k) of follower {i} is not {whose}")
+            else:
+                t.ok("controls")
+            core.active = st.active & ~self.midlost[k]
+            core.advance(u, p0hat, v0hat)
+            bad_i = None
+            for name in ("p", "v", "p0hat", "v0hat"):
+                mine, theirs = getattr(core, name), getattr(nxt, name)
+                rows = [idx for idx in range(self.n) if _bits_differ(mine[idx], theirs[idx])]
+                if rows:
+                    bad_i = (name, rows[0])
+                    break
+            if bad_i:
+                name, idx = bad_i
+                t.fail("integration", k + 1, f"world/state of tick {k + 1}: {name} of follower {self.ids[idx]} is "
+                                             f"not the world's step from tick {k} (differs by "
+                                             f"{_diff(getattr(core, name)[idx], getattr(nxt, name)[idx]):.3g})")
+            else:
+                t.ok("integration")
+
+    def compare_links(self, k: int, edge_state: Any, leader_up: Any, st: messages.WorldState) -> None:
+        if np.array_equal(edge_state, st.link_state) and np.array_equal(leader_up, st.leader_up):
+            self.tally.ok("links")
+            return
+        edges = list(self.sc.topology.edges)
+        bad = [e for e in range(len(edges)) if edge_state[e] != st.link_state[e]]
+        what = (f"link {edges[bad[0]][0]}-{edges[bad[0]][1]} is {int(st.link_state[bad[0]])}, the link model says "
+                f"{int(edge_state[bad[0]])}" if bad else "the leader links differ from the link model's")
+        self.tally.fail("links", k, f"world/state of tick {k}: {what}")
+
+    def check_leader(self, K: int) -> None:
+        """The leader's states as the world takes them (a batch must start at the first tick not
+        held yet), re-stepped with the leader's own core, and world/state's p0, v0, u0 against them."""
+        t = self.tally
+        held: dict[int, messages.LeaderState] = {}
+        nxt = 0
+        for seq, batch in self.leader_batches:
+            if batch[0].k != nxt:
+                t.fail("leader", batch[0].k, f"leader/state seq {seq}: starts at tick {batch[0].k}, the world "
+                                             f"held every tick before {nxt}")
+                continue
+            for s in batch:
+                held[s.k] = s
+            nxt = batch[-1].k + 1
+        lead = self.sc.leader
+        for k in range(K + 1):
+            s = held.get(k)
+            if s is None:
+                t.fail("leader", k, f"leader/state: no state of tick {k} in the log")
+                return
+            if k == 0:
+                if _bits_differ(s.p0, lead.p) or _bits_differ(s.v0, lead.v) or s.u0_prev is not None:
+                    t.fail("leader", 0, "leader/state of tick 0: not the scenario's leader at rest")
+                else:
+                    t.ok("leader")
+            if k < K and k + 1 in held:
+                core = LeaderCore(self.sc)
+                core.tick = k
+                core.p0, core.v0 = np.array(s.p0, dtype=np.float64), np.array(s.v0, dtype=np.float64)
+                u0 = core.advance()
+                s1 = held[k + 1]
+                if (_bits_differ(core.p0, s1.p0) or _bits_differ(core.v0, s1.v0)
+                        or s1.u0_prev is None or _bits_differ(u0, s1.u0_prev)):
+                    t.fail("leader", k + 1, f"leader/state of tick {k + 1}: not the leader's step from tick {k}")
+                else:
+                    t.ok("leader")
+            st = self.states.get(k)
+            if st is None:
+                continue
+            if (_bits_differ(st.p0, s.p0) or _bits_differ(st.v0, s.v0)
+                    or (k > 0 and (st.u0_prev is None or s.u0_prev is None or _bits_differ(st.u0_prev, s.u0_prev)))):
+                t.fail("leader", k, f"world/state of tick {k}: the leader's p0, v0 or u0 are not leader/state's")
+            else:
+                t.ok("leader")
+
+    # ---- all of it ---------------------------------------------------------------------------
+
+    def run(self) -> dict[str, Any]:
+        self.read()
+        if not self.states and not any(self.outs.values()):
+            raise LogError(f"{self.log.path}: no world states and no follower outputs in the log: nothing to verify")
+        K = self.K = self.extent()
+        self.check_states(K)
+        self.activity(K)
+        self.check_streams()
+        self.check_pairs(K)
+        self.check_law()
+        self.check_world(K)
+        self.check_leader(K)
+        t = self.tally
+        expected = int(self.used.sum())
+        if self.checked != expected and not any(t.failed.values()):  # (cannot happen: a guard)
+            t.fail("coverage", K, f"{self.checked} of the run's {expected} follower steps re-computed")
+        check, first = t.first_failure()
+        failures = sum(t.failed.values())
+        if first is not None and failures > 1:
+            first += f" ({failures} failures in all: {', '.join(f'{c} {n}' for c, n in t.failed.items() if n)})"
+        return {
+            "log": str(self.log.path), "checked": self.checked, "expected": expected,
+            "followers": self.n, "ticks": K, "late": self.late, "unpaired": self.unpaired,
+            "max_diff": self.worst["diff"], "worst": self.worst, "tolerance": self.tolerance,
+            "ok": first is None, "first_failure": first, "failed_check": check,
+            "checks": t.checked, "failures": t.failed,
+            "per_follower": {str(i): p for i, p in self.per.items()},
+        }
+
+
+def verify(path: str, tolerance: float = 0.0) -> dict[str, Any]:
+    """Check a run log from end to end (docs/logs.md, "Verifying a log"): every message numbered
+    without a gap and paired (an out with the inbox it answers), exactly the steps the run was
+    made of (every active follower at every tick), each follower's law re-run on its inputs,
+    and the world re-run on the recorded states with its own code: inboxes, link states, the
+    integration to the next state, the leader. ``ok`` is False on any failure; ``first_failure``
+    names the first one (which follower, which tick, which key)."""
+    if not tolerance >= 0:
+        raise UserError(f"--tolerance {tolerance:g}: must be >= 0")
+    return _Verifier(open_log(path), tolerance).run()

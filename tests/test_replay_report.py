@@ -31,7 +31,8 @@ T = 2.0
 
 
 def _cli(*args: Any, timeout: float = 90.0, **kw: Any) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*FORMATION, *map(str, args)], capture_output=True, text=True, timeout=timeout, **kw)
+    return subprocess.run([*FORMATION, *map(str, args)], capture_output=True, text=True, timeout=timeout,
+                          check=False, **kw)
 
 
 def _last_json(text: str) -> dict[str, Any]:
@@ -117,8 +118,9 @@ def test_verify_recomputes_the_law_to_the_bit(run_log: dict[str, Any]) -> None:
     proc = _cli("replay", run_log["log"], "--verify", "--json")
     assert proc.returncode == 0, proc.stderr
     res = _last_json(proc.stdout)
-    assert res["max_diff"] == 0.0 and res["ok"]
-    assert res["checked"] == 5 * int(round(T / 0.01)) and res["unpaired"] == 0
+    assert res["max_diff"] == 0.0 and res["ok"] and res["first_failure"] is None
+    assert res["checked"] == res["expected"] == 5 * round(T / 0.01) and res["unpaired"] == 0
+    assert not any(res["failures"].values())  # (edited logs: tests/test_verify.py)
 
 
 def test_verify_fails_for_a_changed_law(run_log: dict[str, Any], monkeypatch: pytest.MonkeyPatch,
@@ -134,8 +136,10 @@ def test_verify_fails_for_a_changed_law(run_log: dict[str, Any], monkeypatch: py
 
     monkeypatch.setattr(agent.core, "follower_step", nudged)
     assert main(["replay", str(run_log["log"]), "--verify", "--json"]) == 1
-    res = _last_json(capsys.readouterr().out)
+    out, err = capsys.readouterr()
+    res = _last_json(out)
     assert 0 < res["max_diff"] < 1e-8 and res["worst"]["what"] == "u"
+    assert res["failed_check"] == "law" and err.count("\n") == 1 and "u differs from the law's" in err
     assert main(["replay", str(run_log["log"]), "--verify", "--tolerance", "1e-8"]) == 0
 
 
