@@ -113,11 +113,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from cli import logs as logcli  # recording
     from cli.progress import ProgressDisplay
     from contract.errors import RunFailed
     from contract.keys import check_run_id
     from contract.scenario import load_scenario
-    from cli import logs as logcli  # recording
     from orchestrator.api import run
     from transport.net import options_from_args
 

@@ -115,7 +115,7 @@ def run(
     ``hosts``: an inventory file placing the processes on hosts (else the scenario's [hosts]);
     ``manual``: follower ids that someone starts by hand (``formation agent ...``).
 
-    Raises :class:`orchestrator.distributed.RunFailed` (with ``exit_code``) when the run does
+    Raises :class:`contract.errors.RunFailed` (with ``exit_code``) when the run does
     not complete: 3 when a process does not join in time, 4 when a follower is lost.
     """
     from orchestrator.distributed import run_distributed
@@ -141,6 +141,7 @@ def run(
         "startup_s": info.get("startup_s"),
         "messages_dropped": info.get("messages_dropped", 0),
         "messages_dropped_by_cause": info.get("messages_dropped_by_cause", {}),
+        "processes": info.get("processes", {}),
     }
     if "recording" in info:  # recording: where, and whether every message made it
         for key in ("recording", "messages_sent", "messages_recorded", "messages_lost", "lost_by_key",

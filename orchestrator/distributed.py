@@ -162,6 +162,10 @@ def run_distributed(
                 info.update(rec_mod.collect(follower, rec.name, rec_summary, recording))
             follower.wait_others(3.0)
             injector.cancel()
+            # Every child as the launcher reaped it: pid and exit status (-9: SIGKILL; None: still
+            # running, stopped below). Seen from outside the run's own bookkeeping (docs/faults.md).
+            info["processes"] = {c.name: {"pid": c.popen.pid, "exit": follower.exited.get(c.name)}
+                                 for c in launcher.children}
             del token, prog_sub, fault_sub, fault_pub, live, queryable
         ok = True
         return DistributedOutcome(trajectory=traj, info=info)
