@@ -1,0 +1,111 @@
+"""What build of the project a process runs: the package version, the git commit and a hash of the
+project's Python sources.
+
+Every process of a run reports these when it joins (docs/architecture.md, "Join"), and the run
+stops with exit code 3 when a process's sources differ from the orchestrator's. The commit is
+"unknown" outside a git checkout (an installed wheel, a copied tree), and two unknowns would match
+even with different laws, so the sources hash is what is compared: the same sources, the same law.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+
+# The package version: the single source (pyproject.toml reads it: [tool.setuptools.dynamic]).
+VERSION = "0.1.0"
+ROOT = Path(__file__).resolve().parent.parent
+# The packages whose sources make the behaviour of a run (scenarios/ holds data, passed around).
+PACKAGES = ("contract", "transport", "agent", "leader", "world", "recorder", "simulation", "analysis",
+            "orchestrator", "cli")
+UNKNOWN = "unknown"
+
+
+@dataclass(frozen=True)
+class BuildInfo:
+    """A process's build: ``version`` (the package's), ``commit`` (git, "unknown" outside a
+    checkout, "+dirty" when the checkout has changes) and ``sources`` (sha256 of the sources,
+    hex, first 16 digits)."""
+
+    version: str
+    commit: str
+    sources: str
+
+    def as_dict(self) -> dict[str, str]:
+        return {"version": self.version, "commit": self.commit, "sources": self.sources}
+
+    @classmethod
+    def from_dict(cls, data: object) -> BuildInfo | None:
+        """The BuildInfo in a message, or None when it is missing or malformed (an older build)."""
+        if not isinstance(data, dict):
+            return None
+        fields = [data.get(k) for k in ("version", "commit", "sources")]
+        if not all(isinstance(f, str) and 0 < len(f) <= 80 for f in fields):
+            return None
+        return cls(*fields)  # type: ignore[arg-type]
+
+    def describe(self) -> str:
+        commit = self.commit if self.commit == UNKNOWN else self.commit[:12]
+        return f"{self.version} (commit {commit}, sources {self.sources})"
+
+    def same_law(self, other: BuildInfo) -> bool:
+        """The same sources: what a run requires of all its processes."""
+        return self.sources == other.sources
+
+
+def git_commit(root: Path = ROOT) -> str:
+    """The commit the checkout holding the sources is at, read from ``.git`` without running git
+    (a process of a 100-follower run pays nothing for it); "unknown" outside a checkout. Local
+    changes show in the sources hash, not here."""
+    try:
+        git = root / ".git"
+        if git.is_file():  # a worktree or submodule: "gitdir: <path>"
+            git = (root / git.read_text().split(":", 1)[1].strip()).resolve()
+        if not git.is_dir():
+            return UNKNOWN
+        head = (git / "HEAD").read_text().strip()
+        if not head.startswith("ref:"):
+            return head if _is_sha(head) else UNKNOWN
+        ref = head[4:].strip()
+        common = git / "commondir"
+        bases = [git] + ([(git / common.read_text().strip()).resolve()] if common.is_file() else [])
+        for base in bases:
+            loose = base / ref
+            if loose.is_file():
+                sha = loose.read_text().strip()
+                return sha if _is_sha(sha) else UNKNOWN
+        for base in bases:
+            packed = base / "packed-refs"
+            if packed.is_file():
+                for line in packed.read_text().splitlines():
+                    parts = line.split()
+                    if len(parts) == 2 and parts[1] == ref and _is_sha(parts[0]):
+                        return parts[0]
+    except (OSError, IndexError, UnicodeDecodeError):
+        pass
+    return UNKNOWN
+
+
+def _is_sha(text: str) -> bool:
+    return len(text) in (40, 64) and all(c in "0123456789abcdef" for c in text)
+
+
+def sources_hash(root: Path = ROOT, packages: tuple[str, ...] = PACKAGES) -> str:
+    """sha256 over every ``*.py`` of the packages, in path order, each file's relative path and
+    bytes. Line endings and timestamps do not matter; a changed character does."""
+    digest = hashlib.sha256()
+    for package in packages:
+        for path in sorted((root / package).rglob("*.py")):
+            if "__pycache__" in path.parts:
+                continue
+            digest.update(path.relative_to(root).as_posix().encode() + b"\0")
+            digest.update(path.read_bytes().replace(b"\r\n", b"\n") + b"\0")
+    return digest.hexdigest()[:16]
+
+
+@cache
+def build_info() -> BuildInfo:
+    """This process's build (computed once)."""
+    return BuildInfo(version=VERSION, commit=git_commit(), sources=sources_hash())
