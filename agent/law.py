@@ -1,10 +1,13 @@
 """One follower's control law: pure functions over float64 values (Python floats).
 
-This is the single source of the law. The in-process reference (``formation simulate``) and the
-follower process (``formation agent``) both call :func:`follower_step` with the same inputs, so
-their results agree to the bit; the vectorised twin of ``formation simulate --fast``
-(``simulation/batch.py``) does the same float operations on arrays and is proven equal to
-this code, bit for bit, by ``tests/test_fastref.py``. Equation numbers are the paper's; the exact
+The law for one follower, the one the follower process (``formation agent``) runs. The scalar
+engine of the in-process reference (``formation simulate --engine scalar``) calls
+:func:`follower_step` with the same inputs, so their results agree to the bit. Its declared
+sibling, ``agent/law_batch.py``, is the same law for every follower at once on arrays (the batch
+engine, ``--engine batch``): each of its public names is the twin of one here (``ca_magnitudes``
+of ``ca_magnitude``, ``follower_steps`` of ``follower_step``, ...), doing the same float
+operations in the same order, and is proven equal to this code, bit for bit, by
+``tests/test_law.py`` and ``tests/test_fastref.py``. Equation numbers are the paper's; the exact
 reading of every garbled equation is ``PAPER-NOTES.md`` (see ``docs/model.md``).
 
 Conventions:
@@ -14,7 +17,7 @@ Conventions:
   neighbours, where each numpy call costs more than the arithmetic it does (docs/benchmarks.md).
   Every operation is an IEEE-754 double operation (CPython never fuses a multiply and an add),
   so the bits are those of the same expression on numpy arrays; ``exp`` and ``cos`` are libm's
-  (``math``), and the fast twin calls the same functions.
+  (``math``), and the batch twin calls the same functions.
 * ``sign`` is elementwise with sign(0) = 0 (and sign(-0) = +0, as numpy's).
 * Every sum runs left to right in the order given: over neighbours in the order of the rows,
   which callers keep sorted by follower id, never in arrival order (PAPER-NOTES, "Rounding

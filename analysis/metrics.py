@@ -2,6 +2,13 @@
 
 Row k of every array holds the values at tick k (t = k dt); states exist at ticks 0..K, controls
 at ticks 0..K-1. Metrics look at ticks 0..K (PAPER-NOTES).
+
+``compute_metrics`` is the one entry point. The closest pair and the collision ticks need every
+pair at every tick; two searches give the same numbers (``tests/test_fastref.py``): ``blocks``,
+(chunk, N, N) distance blocks, memory O(chunk N^2), and ``cells``, a grid search of the pairs
+within max(best so far, 2r) (``contract.geometry.close_pairs``), memory O(N) per tick, which
+``compute_metrics`` picks above ``CELLS_ABOVE_N`` followers. Everything else (link lengths,
+final errors, the control jump, the fault metrics) is one helper each, shared by both.
 """
 
 from __future__ import annotations
@@ -14,12 +21,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from contract.geometry import close_pairs
+from contract.geometry import close_pairs, closest_pair
 from contract.scenario import Scenario
 from contract.trajectory import Trajectory
 from world.sensing import squared_norms
 
 Array = NDArray[np.float64]
+
+CELLS_ABOVE_N = 64  # compute_metrics searches pairs by cells above this many followers
+PAIR_SEARCHES = ("auto", "blocks", "cells")
+
 
 def pair_distances(p: Array) -> Array:
     """(..., N, N) distances for positions (..., N, m), computed as ||p_j - p_i||."""
@@ -59,54 +70,78 @@ RECONVERGE_TOL = 0.1  # floor of the band an estimate must be back in to count a
 
 
 def compute_metrics(
-    traj: Trajectory, scenario: Scenario, events: Sequence[Mapping[str, Any]] = (), chunk: int = 256
+    traj: Trajectory, scenario: Scenario, events: Sequence[Mapping[str, Any]] = (),
+    chunk: int = 256, pair_search: str = "auto",
 ) -> Metrics:
-    """Metrics over ticks 0..K of a trajectory, chunked so memory stays O(chunk N^2).
+    """Metrics over ticks 0..K of a trajectory, in chunks of ticks.
 
-    ``events`` are the run's loss / rejoin events (the world's, or the reference's). Above 64
-    followers the pairwise part uses a cell-list search instead of N x N blocks (the same
-    numbers, tests/test_fastref.py), so a 1,000-follower run fits in memory.
+    ``events`` are the run's loss / rejoin events (the world's, or the reference's).
+    ``pair_search``: "blocks" ((chunk, N, N) distance blocks), "cells" (a grid search, O(N)
+    memory per tick, so a 1,000-follower run fits in memory) or "auto" (cells above
+    ``CELLS_ABOVE_N`` followers); the same numbers either way (tests/test_fastref.py).
     """
+    if pair_search not in PAIR_SEARCHES:
+        raise ValueError(f"pair_search={pair_search!r}: expected one of {', '.join(PAIR_SEARCHES)}")
     n = traj.p.shape[1]
-    if n > 64:
-        return fast_metrics(traj, scenario, events)
     law = scenario.law
-    edges = np.array(scenario.topology.edges, dtype=np.intp).reshape(-1, 2) - 1
-    iu, ju = np.triu_indices(n, k=1)
-    best = (math.inf, (0, 0), 0)
-    collision_ticks = 0
-    max_link = 0.0
-    cut = 0
-    for start in range(0, traj.p.shape[0], chunk):
-        block = traj.p[start : start + chunk]
-        dist = pair_distances(block)
-        if n > 1:
-            pairs = dist[:, iu, ju]
-            flat = int(np.argmin(pairs))
-            k, q = divmod(flat, pairs.shape[1])
-            if pairs[k, q] < best[0]:
-                best = (float(pairs[k, q]), (int(iu[q]) + 1, int(ju[q]) + 1), start + k)
-            collision_ticks += int(np.count_nonzero((pairs < 2.0 * law.r).any(axis=1)))
-        if len(edges):
-            links = dist[:, edges[:, 0], edges[:, 1]]
-            max_link = max(max_link, float(links.max()))
-            cut += int(np.count_nonzero(links >= law.R_out))
+    two_r = 2.0 * law.r
+    if pair_search == "cells" or (pair_search == "auto" and n > CELLS_ABOVE_N):
+        dmin, pair, pair_tick, collision_ticks = pair_metrics(traj.p, two_r)
+    else:
+        dmin, pair, pair_tick, collision_ticks = block_pair_metrics(traj.p, two_r, chunk)
+    max_link, cut = link_metrics(traj.p, scenario.topology.edges, law.R_out)
     final_pos, final_vel = final_errors(traj, scenario)
-    jump = max_control_jump(traj)
-    extra = extra_metrics(traj, scenario, events)
     return Metrics(
-        extra=extra,
+        extra=extra_metrics(traj, scenario, events),
         ticks=traj.ticks,
-        min_pair_distance=best[0] if n > 1 else math.inf,
-        min_pair=list(best[1]),
-        min_pair_tick=best[2],
+        min_pair_distance=dmin,
+        min_pair=pair,
+        min_pair_tick=pair_tick,
         collision_ticks=collision_ticks,
         max_link_length=max_link,
         link_cut_ticks=cut,
         final_pos_error=final_pos,
         final_vel_error=final_vel,
-        max_control_jump=jump,
+        max_control_jump=max_control_jump(traj),
     )
+
+
+def block_pair_metrics(positions: Array, two_r: float,
+                       chunk: int = 256) -> tuple[float, list[int], int, int]:
+    """(min pair distance, [i, j] 1-based, its tick, ticks with a pair closer than 2r) over
+    positions (K+1, N, m), from (chunk, N, N) distance blocks: the smallest distance, at its
+    earliest tick, first pair in (i, j) order (inf, [0, 0], 0, 0 for fewer than 2 followers)."""
+    n = positions.shape[1]
+    if n < 2:
+        return math.inf, [0, 0], 0, 0
+    iu, ju = np.triu_indices(n, k=1)
+    best = (math.inf, (0, 0), 0)
+    collision_ticks = 0
+    for start in range(0, positions.shape[0], chunk):
+        pairs = pair_distances(positions[start : start + chunk])[:, iu, ju]
+        flat = int(np.argmin(pairs))
+        k, q = divmod(flat, pairs.shape[1])
+        if pairs[k, q] < best[0]:
+            best = (float(pairs[k, q]), (int(iu[q]) + 1, int(ju[q]) + 1), start + k)
+        collision_ticks += int(np.count_nonzero((pairs < two_r).any(axis=1)))
+    return best[0], list(best[1]), best[2], collision_ticks
+
+
+def link_metrics(positions: Array, edges: Sequence[tuple[int, int]], R_out: float,
+                 chunk: int = 512) -> tuple[float, int]:
+    """(the longest graph edge over ticks 0..K, edge-ticks at or beyond R_out) of positions
+    (K+1, N, m); the edges are 1-based pairs, their lengths ||p_b - p_a||."""
+    e = np.array(edges, dtype=np.intp).reshape(-1, 2) - 1
+    max_link = 0.0
+    cut = 0
+    if len(e):
+        for start in range(0, positions.shape[0], chunk):
+            block = positions[start : start + chunk]
+            rel = block[:, e[:, 1]] - block[:, e[:, 0]]
+            links = np.sqrt(np.sum(rel * rel, axis=-1))
+            max_link = max(max_link, float(links.max()))
+            cut += int(np.count_nonzero(links >= R_out))
+    return max_link, cut
 
 
 def final_errors(traj: Trajectory, scenario: Scenario) -> tuple[float, float]:
@@ -180,7 +215,7 @@ def reconvergence(traj: Trajectory, scenario: Scenario) -> list[dict[str, Any]]:
         per: dict[str, float | None] = {}
         start = first_tick(f.t0, dt)
         during = err[start : heal + 1]
-        before = err[max(0, start - int(round(1.0 / dt))) : start]
+        before = err[max(0, start - round(1.0 / dt)) : start]
         for i in range(err.shape[1]):
             band = max(RECONVERGE_TOL, 2.0 * float(before[:, i].max())) if before.size else RECONVERGE_TOL
             above = np.flatnonzero(err[heal:, i] >= band)
@@ -210,36 +245,20 @@ def tracking_errors(traj: Trajectory, scenario: Scenario) -> tuple[Array, Array]
 
 
 # --------------------------------------------------------------------------------------------
-# Metrics without N x N matrices
+# The closest pair without N x N matrices
 # --------------------------------------------------------------------------------------------
 
 
-def _exact_min_pair(p: Array, chunk: int = 256) -> tuple[float, int, int]:
-    """The closest pair at one tick over all pairs (distance, i, j), i < j, first in (i, j) order."""
-    n = p.shape[0]
-    best = (math.inf, 0, 0)
-    for start in range(0, n, chunk):
-        block = p[start : start + chunk]
-        rel = p[np.newaxis, :, :] - block[:, np.newaxis, :]
-        d = np.sqrt(np.sum(rel * rel, axis=-1))
-        rows = np.arange(block.shape[0])[:, np.newaxis] + start
-        d = np.where(np.arange(n)[np.newaxis, :] > rows, d, np.inf)
-        flat = int(np.argmin(d))
-        r, c = divmod(flat, n)
-        if d[r, c] < best[0]:
-            best = (float(d[r, c]), start + r, c)
-    return best
-
-
-def pair_metrics(positions: Array, two_r: float, chunk_points: int = 1 << 16) -> tuple[float, list[int], int, int]:
-    """(min pair distance, [i, j] 1-based, its tick, ticks with a pair closer than 2r) over
-    positions (K+1, N, m), as ``compute_metrics`` finds them: the smallest distance, at its
-    earliest tick, first pair in (i, j) order. Only the pairs within max(best so far, 2r) are
-    looked at, by a grid over a chunk of ticks at a time."""
+def pair_metrics(positions: Array, two_r: float,
+                 chunk_points: int = 1 << 16) -> tuple[float, list[int], int, int]:
+    """``block_pair_metrics`` by cells: the same four figures, by the same rule (the smallest
+    distance, at its earliest tick, first pair in (i, j) order). Tick 0 is searched over all
+    pairs (``contract.geometry.closest_pair``) to start the bound; after that only the pairs
+    within max(best so far, 2r) are looked at, by a grid over a chunk of ticks at a time."""
     ticks1, n, m = positions.shape
     if n < 2:
         return math.inf, [0, 0], 0, 0
-    d0, i0, j0 = _exact_min_pair(positions[0])
+    d0, i0, j0 = closest_pair(positions[0])
     best = (d0, 0, i0, j0)
     colliding = {0} if d0 < two_r else set()
     step = max(1, chunk_points // n)
@@ -258,38 +277,3 @@ def pair_metrics(positions: Array, two_r: float, chunk_points: int = 1 << 16) ->
         if d[o] < best[0]:
             best = (float(d[o]), start + int(tick[o]), int(i[o]), int(j[o]))
     return best[0], [best[2] + 1, best[3] + 1], best[1], len(colliding)
-
-
-def fast_metrics(traj: Trajectory, scenario: Scenario, events: Sequence[Mapping[str, Any]] = (),
-                 chunk: int = 512) -> Metrics:
-    """``analysis.metrics.compute_metrics`` without its (chunk, N, N) distance blocks: the
-    same numbers (tests/test_fastref.py compares them), in O(N) memory per tick."""
-    n = traj.p.shape[1]
-    law = scenario.law
-    edges = np.array(scenario.topology.edges, dtype=np.intp).reshape(-1, 2) - 1
-    dmin, pair, pair_tick, collision_ticks = pair_metrics(traj.p, 2.0 * law.r)
-    max_link = 0.0
-    cut = 0
-    if len(edges):
-        for start in range(0, traj.p.shape[0], chunk):
-            block = traj.p[start : start + chunk]
-            rel = block[:, edges[:, 1]] - block[:, edges[:, 0]]
-            links = np.sqrt(np.sum(rel * rel, axis=-1))
-            max_link = max(max_link, float(links.max()))
-            cut += int(np.count_nonzero(links >= law.R_out))
-    final_pos, final_vel = final_errors(traj, scenario)
-    jump = max_control_jump(traj, chunk)
-    extra = extra_metrics(traj, scenario, events)
-    return Metrics(
-        extra=extra,
-        ticks=traj.ticks,
-        min_pair_distance=dmin if n > 1 else math.inf,
-        min_pair=pair,
-        min_pair_tick=pair_tick,
-        collision_ticks=collision_ticks,
-        max_link_length=max_link,
-        link_cut_ticks=cut,
-        final_pos_error=final_pos,
-        final_vel_error=final_vel,
-        max_control_jump=jump,
-    )

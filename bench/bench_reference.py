@@ -5,7 +5,7 @@ Two figures:
 * the wall time of the reference run of the shipped ``paper-example-1`` (6,000 ticks, 5
   followers; target under 2 s);
 * the ticks per second of a generated 100-follower formation (target at least 100 ticks/s) in
-  the per-follower reference (and, for information, in the vectorised twin ``--fast``): a
+  the scalar engine (and, for information, in the batch engine, ``--engine batch``): a
   10 x 10 grid of offsets spaced 8 apart (so nobody is within r_bar = 6 in formation), an edge
   between grid neighbours (8 < R_t = 32, so CP stays quiet in formation), the leader heard by
   follower 1, initial positions = offsets + seeded uniform noise of +-0.5.
@@ -32,30 +32,30 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from contract.scenario import load_scenario, scenario_from_dict  # noqa: E402
-from simulation.reference import simulate_reference  # noqa: E402
+from contract.scenario import Scenario, load_scenario, scenario_from_dict
+from orchestrator.generate import grid_edges, grid_lattice
+from simulation.batch import run_batch
+from simulation.reference import simulate_reference
 
 TARGET_EXAMPLE1_S = 2.0
 TARGET_GRID_TICKS_PER_S = 100.0
 
 
 def grid_scenario(side: int = 10, spacing: float = 8.0, ticks: int = 300, seed: int = 0) -> dict[str, Any]:
-    """A side x side grid formation behind an autonomous leader, as the dict a TOML file gives."""
+    """A side x side grid formation behind an autonomous leader, as the dict a TOML file gives.
+
+    The point lattice and its edges are ``orchestrator.generate``'s (``grid_lattice``,
+    ``grid_edges``), as ``formation bench``'s grid; what differs here is explicit: offsets
+    tau = -spacing (col, row), initial noise uniform in +-0.5 per coordinate, the run table
+    (no join timeout or loss deadline) and the control switches left at their defaults."""
+    n = side * side
     rng = np.random.default_rng(seed)
     followers = []
-    ids = {}
-    for row in range(side):
-        for col in range(side):
-            ids[(row, col)] = len(ids) + 1
-            tau = [-spacing * col, -spacing * row]
-            p = [float(x) for x in np.array(tau) + rng.uniform(-0.5, 0.5, size=2)]
-            followers.append({"p": p, "v": [0.0, 0.0], "tau": tau})
-    edges = []
-    for (row, col), i in ids.items():
-        if col + 1 < side:
-            edges.append([i, ids[(row, col + 1)]])
-        if row + 1 < side:
-            edges.append([i, ids[(row + 1, col)]])
+    for col, row in grid_lattice(n, 2).tolist():
+        tau = [-spacing * col, -spacing * row]
+        p = [float(x) for x in np.array(tau) + rng.uniform(-0.5, 0.5, size=2)]
+        followers.append({"p": p, "v": [0.0, 0.0], "tau": tau})
+    edges = [list(e) for e in grid_edges(n, 2)]
     dt = 0.01
     return {
         "name": f"grid-{side}x{side}",
@@ -73,7 +73,7 @@ def grid_scenario(side: int = 10, spacing: float = 8.0, ticks: int = 300, seed: 
     }
 
 
-def best_time(scenario: Any, repeat: int) -> tuple[float, float]:
+def best_time(scenario: Scenario, repeat: int) -> tuple[float, float]:
     """(best wall s, best CPU s of this process) over ``repeat`` runs. On a loaded machine the
     CPU time is the steadier figure; the targets are on the wall time."""
     wall = cpu = float("inf")
@@ -98,18 +98,13 @@ def main(argv: list[str] | None = None) -> int:
     grid = scenario_from_dict(grid_scenario(args.grid_side, ticks=args.grid_ticks), source="<grid>")
     grid_s, grid_cpu = best_time(grid, args.repeat)
     grid_rate = grid.run.ticks / grid_s
-    fast_rate = None
-    try:  # the vectorised twin (``formation simulate --fast``, the CLI's default from 20 followers)
-        from simulation.batch import run_fast
-    except ImportError:
-        run_fast = None
-    if run_fast is not None:
-        best = float("inf")
-        for _ in range(args.repeat):
-            w0 = time.perf_counter()
-            run_fast(grid)
-            best = min(best, time.perf_counter() - w0)
-        fast_rate = grid.run.ticks / best
+    # the batch engine (``formation simulate --engine batch``, the default from 20 followers)
+    best = float("inf")
+    for _ in range(args.repeat):
+        w0 = time.perf_counter()
+        run_batch(grid)
+        best = min(best, time.perf_counter() - w0)
+    fast_rate = grid.run.ticks / best
 
     out = {
         "example1_ticks": ex1.run.ticks,
@@ -127,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         "grid_ticks_per_s": round(grid_rate, 1),
         "grid_target_ticks_per_s": TARGET_GRID_TICKS_PER_S,
         "grid_ok": grid_rate >= TARGET_GRID_TICKS_PER_S,
-        "grid_fast_ticks_per_s": None if fast_rate is None else round(fast_rate, 1),
+        "grid_fast_ticks_per_s": round(fast_rate, 1),
         "repeat": args.repeat,
         "load_average_1min": round(os.getloadavg()[0], 2),
         "python": platform.python_version(),
@@ -149,8 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             f"({grid_rate:.0f} ticks/s; "
             f"target >= {TARGET_GRID_TICKS_PER_S:g}: {mark[out['grid_ok']]})"
         )
-        if fast_rate is not None:
-            print(f"grid, vectorised reference (--fast): {fast_rate:.0f} ticks/s")
+        print(f"grid, batch engine (--engine batch): {fast_rate:.0f} ticks/s")
         print(f"best of {args.repeat}; python {out['python']}, numpy {out['numpy']}; "
               f"load average {os.getloadavg()[0]:.1f}")
     return 0

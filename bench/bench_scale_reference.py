@@ -1,13 +1,15 @@
-"""Speed of the in-process reference at scale: per-follower path vs the vectorised twin; not a test.
+"""Speed of the in-process reference at scale: the scalar engine vs the batch engine; not a test.
 
 For each N (default 100 and 1,000) a 3-D formation is generated (``formation new --n N --shape
 sphere --topology k-nearest:4 --dim 3``: spacing 8, seeded initial noise of radius 1.5, autonomous
 leader at [1, 0.5, 0.25]) and run by
 
-* the per-follower path, ``simulation.reference.run_reference`` (WorldCore, LeaderCore, one
-  AgentCore per follower: what ``formation simulate --no-fast`` runs), and
-* the fast path, ``simulation.batch.run_fast`` (what ``formation simulate --fast`` runs; it
-  is bit-equal, tests/test_fastref.py).
+* the scalar engine, ``simulation.reference.run_reference`` (WorldCore, LeaderCore, one
+  AgentCore per follower: what ``formation simulate --engine scalar`` runs), and
+* the batch engine, ``simulation.batch.run_batch`` (what ``formation simulate --engine batch``
+  runs; it is bit-equal, tests/test_fastref.py).
+
+The JSON keys keep their names: ``per_follower`` is the scalar engine, ``fast`` the batch one.
 
 The figure is the loop's rate, ticks/s, from the first to the last tick (the set-up, which for
 the per-follower path is O(N^2), is reported apart), in wall time and in this process's CPU
@@ -27,6 +29,7 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -34,11 +37,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from analysis.metrics import fast_metrics
+from analysis.metrics import compute_metrics
 from contract.scenario import Scenario, scenario_from_dict
 from orchestrator.generate import generate
-from simulation.batch import run_fast
-from simulation.reference import run_reference
+from simulation.batch import run_batch
+from simulation.reference import ReferenceOutcome, run_reference
 
 TARGET_N = 1000
 TARGET_TICKS_PER_S = 100.0
@@ -71,7 +74,7 @@ class Clock:
         return self.ticks / (self.last[0] - self.first[0]), self.ticks / (self.last[1] - self.first[1])
 
 
-def measure(run: Any, sc: Scenario, repeat: int) -> dict[str, float]:
+def measure(run: Callable[..., ReferenceOutcome], sc: Scenario, repeat: int) -> dict[str, Any]:
     best_wall = best_cpu = 0.0
     setup = float("inf")
     for _ in range(repeat):
@@ -103,11 +106,11 @@ def main(argv: list[str] | None = None) -> int:
         ref_ticks = args.ref_ticks or max(3, 3000 // n)
         ref = measure(run_reference, scenario(n, ref_ticks), args.repeat)
         sc_fast = scenario(n, args.fast_ticks)
-        fast = measure(run_fast, sc_fast, args.repeat)
+        fast = measure(run_batch, sc_fast, args.repeat)
         outcome = fast.pop("_outcome")
         ref.pop("_outcome")
         m0 = time.perf_counter()
-        fast_metrics(outcome.trajectory, sc_fast, outcome.events)
+        compute_metrics(outcome.trajectory, sc_fast, outcome.events)  # by cells above 64 followers
         metrics_s = time.perf_counter() - m0
         rows.append({"n": n, "dim": 3, "edges": len(sc_fast.topology.edges), "per_follower": ref, "fast": fast,
                      "speedup_cpu": round(fast["cpu_ticks_per_s"] / ref["cpu_ticks_per_s"], 1),

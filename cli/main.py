@@ -94,15 +94,14 @@ def emit(summary: dict[str, Any], title: str, as_json: bool) -> None:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from cli.progress import ProgressDisplay
     from contract.scenario import load_scenario
-    from orchestrator.api import simulate, simulate_fast
-    from simulation.batch import use_fast
+    from orchestrator.api import choose_engine, simulate
 
     scenario = load_scenario(args.scenario, args.overrides, args.faults)
-    fast = use_fast(scenario, args.fast)  # the vectorised twin, bit-equal (docs/scaling.md)
+    engine = choose_engine(scenario, args.engine)  # bit-equal either way (docs/scaling.md)
     with ProgressDisplay(f"simulate {scenario.name}", scenario.run.dt, enabled=None if not args.json else False) as progress:
-        result = (simulate_fast if fast else simulate)(scenario, progress=progress, trajectory=args.trajectory)
-    emit(result.summary(), f"formation simulate {scenario.name} (in-process reference{', vectorised' if fast else ''})",
-         args.json)
+        result = simulate(scenario, progress=progress, trajectory=args.trajectory, engine=engine)
+    emit(result.summary(), f"formation simulate {scenario.name} (in-process reference"
+         f"{', vectorised' if engine == 'batch' else ''})", args.json)
     if args.trajectory:
         print(f"trajectory: {args.trajectory}", file=sys.stderr)
     if result.aborted:
@@ -110,6 +109,20 @@ def cmd_simulate(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 4
     return 0
+
+
+def add_engine_args(p: argparse.ArgumentParser) -> None:
+    """``--engine auto|scalar|batch``, and its aliases ``--fast`` (batch), ``--no-fast`` (scalar);
+    the last one given counts."""
+    from orchestrator.api import AUTO_BATCH_MIN_N, ENGINES
+
+    p.add_argument("--engine", choices=ENGINES, default="auto",
+                   help="scalar: one law call per follower; batch: every follower at once on arrays "
+                        f"(bit-equal); auto (the default): batch from {AUTO_BATCH_MIN_N} followers on")
+    p.add_argument("--fast", dest="engine", action="store_const", const="batch",
+                   help="the same as --engine batch")
+    p.add_argument("--no-fast", dest="engine", action="store_const", const="scalar",
+                   help="the same as --engine scalar")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -185,9 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="run a scenario in one process (the reference)")
     add_scenario_args(p)
     from orchestrator.generate import add_parser as add_new_parser
-    from simulation.batch import add_fast_flag
 
-    add_fast_flag(p)  # --fast / --no-fast (docs/scaling.md)
+    add_engine_args(p)  # --engine, --fast / --no-fast (docs/scaling.md)
     p.set_defaults(func=cmd_simulate)
     add_new_parser(sub)  # formation new (docs/scaling.md)
 

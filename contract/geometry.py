@@ -1,6 +1,9 @@
-"""Geometry every layer shares: all pairs within a radius, by a uniform grid of cells."""
+"""Geometry every layer shares: all pairs within a radius, by a uniform grid of cells; the
+closest pair."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numpy.typing import NDArray
@@ -74,3 +77,23 @@ def close_pairs(p: Array, radius: float, group: NDArray[np.int64] | None = None)
     d = np.sqrt(np.sum(rel * rel, axis=-1))
     near = d <= radius
     return a[near], b[near], d[near]
+
+
+def closest_pair(p: Array, chunk: int = 512) -> tuple[float, int, int]:
+    """The closest pair of points ``p`` (M, m) over all pairs: (distance, i, j), 0-based, i < j,
+    the first in (i, j) order among equals; (inf, 0, 0) for fewer than two points. Distances
+    by the reference's formula, ``sqrt(sum((p_j - p_i)^2))``, in row chunks (memory
+    O(chunk M))."""
+    n = p.shape[0]
+    best = (math.inf, 0, 0)
+    for start in range(0, n, chunk):
+        block = p[start : start + chunk]
+        rel = p[np.newaxis, :, :] - block[:, np.newaxis, :]
+        d = np.sqrt(np.sum(rel * rel, axis=-1))
+        rows = np.arange(block.shape[0])[:, np.newaxis] + start
+        d = np.where(np.arange(n)[np.newaxis, :] > rows, d, np.inf)  # keep j > i only
+        flat = int(np.argmin(d))
+        r, c = divmod(flat, n)
+        if d[r, c] < best[0]:
+            best = (float(d[r, c]), start + r, c)
+    return best

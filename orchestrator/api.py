@@ -5,6 +5,12 @@
 >>> res.metrics.min_pair, res.trajectory.p.shape
 ([2, 3], (6001, 5, 2))
 
+``simulate`` runs one of two engines, bit-equal to each other (``tests/test_fastref.py``):
+``engine="scalar"``, the node cores in one loop, one ``agent.law.follower_step`` per follower
+(``simulation.reference``), or ``engine="batch"``, every follower at once on arrays
+(``agent.law_batch``, ``simulation.batch``); ``engine="auto"`` (the default, also the CLI's)
+picks the batch engine from ``AUTO_BATCH_MIN_N`` followers on, when it models the scenario.
+
 The CLI (``formation simulate``, ``formation run``) is a thin layer over these functions.
 """
 
@@ -14,17 +20,28 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from analysis.metrics import Metrics, compute_metrics, fast_metrics
+from analysis.metrics import Metrics, compute_metrics
+from contract.errors import UserError
 from contract.hosts import load_inventory
+from contract.keys import Keys
 from contract.scenario import Scenario, load_scenario
 from contract.trajectory import Trajectory
-from simulation.batch import run_fast
-from simulation.reference import run_reference
+from simulation.batch import BatchUnsupported, run_batch, unsupported
+from simulation.reference import ReferenceOutcome, run_reference
 from transport.net import ZenohOptions
 
+if TYPE_CHECKING:  # the recording options load only with a recorded run
+    from orchestrator.recording import RecordOptions
+
 Progress = Callable[[int, int], None]
+
+ENGINES = ("auto", "scalar", "batch")
+# engine="auto" runs the batch engine from this many followers on (it is bit-equal to the
+# scalar one, tests/test_fastref.py; below this the scalar engine is as quick).
+AUTO_BATCH_MIN_N = 20
+_RUNNERS: dict[str, Callable[..., ReferenceOutcome]] = {"scalar": run_reference, "batch": run_batch}
 
 
 @dataclass
@@ -48,17 +65,42 @@ class RunResult:
         return out
 
 
+def choose_engine(scenario: Scenario, engine: str = "auto") -> str:
+    """The engine ``simulate`` runs: "scalar" or "batch".
+
+    "auto": the batch engine from ``AUTO_BATCH_MIN_N`` followers on when it models the scenario
+    (``simulation.batch.unsupported``), else the scalar one. "batch" on a scenario it does not
+    model raises :class:`simulation.batch.BatchUnsupported`; another name, ``UserError``
+    (both exit code 2 from the CLI)."""
+    if engine not in ENGINES:
+        raise UserError(f"engine {engine!r}: expected one of {', '.join(ENGINES)}")
+    if engine == "auto":
+        batch = scenario.n >= AUTO_BATCH_MIN_N and unsupported(scenario) is None
+        return "batch" if batch else "scalar"
+    if engine == "batch":
+        reason = unsupported(scenario)
+        if reason is not None:
+            raise BatchUnsupported(f"engine batch: {reason}; use the scalar engine "
+                                   "(--engine scalar)")
+    return engine
+
+
 def simulate(
     scenario: str | Path | Scenario | None = None,
     overrides: Sequence[str] = (),
     progress: Progress | None = None,
     trajectory: str | Path | None = None,
     faults: Sequence[str] = (),
+    engine: str = "auto",
 ) -> RunResult:
-    """Run a scenario in this process (the reference every distributed run must equal)."""
+    """Run a scenario in this process (the reference every distributed run must equal).
+
+    ``engine``: "scalar", "batch" or "auto" (``choose_engine``); the results are the same bits
+    either way, and ``info["engine"]`` (the ``--json`` summary's ``engine``) says which ran."""
     sc = load_scenario(scenario, overrides, faults)
+    chosen = choose_engine(sc, engine)
     start = time.perf_counter()
-    outcome = run_reference(sc, progress=progress)
+    outcome = _RUNNERS[chosen](sc, progress=progress)
     wall = time.perf_counter() - start
     traj = outcome.trajectory
     if trajectory is not None:
@@ -68,27 +110,9 @@ def simulate(
         metrics=compute_metrics(traj, sc, outcome.events),
         trajectory=traj,
         wall_s=wall,
+        info={"engine": chosen},
         aborted=outcome.aborted,
     )
-
-
-def simulate_fast(
-    scenario: str | Path | Scenario | None = None,
-    overrides: Sequence[str] = (),
-    progress: Progress | None = None,
-    trajectory: str | Path | None = None,
-    faults: Sequence[str] = (),
-) -> Any:
-    """``simulate`` on the batch engine: a RunResult with the same numbers."""
-    sc = load_scenario(scenario, overrides, faults)
-    start = time.perf_counter()
-    outcome = run_fast(sc, progress=progress)
-    wall = time.perf_counter() - start
-    traj = outcome.trajectory
-    if trajectory is not None:
-        traj.save(trajectory)
-    return RunResult(scenario=sc, metrics=fast_metrics(traj, sc, outcome.events), trajectory=traj,
-                     wall_s=wall, aborted=outcome.aborted)
 
 
 def run(
@@ -100,9 +124,9 @@ def run(
     zenoh: ZenohOptions | None = None,
     join_timeout_s: float | None = None,
     run_id: str | None = None,
-    on_started: Callable[[list[int], Any], None] | None = None,
-    on_running: Callable[[Any, float], None] | None = None,
-    record: Any = None,
+    on_started: Callable[[list[int], Keys], None] | None = None,
+    on_running: Callable[[Keys, float], None] | None = None,
+    record: RecordOptions | str | Path | None = None,
     hosts: str | Path | None = None,
     manual: Sequence[int] = (),
 ) -> RunResult:

@@ -56,6 +56,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from contract.errors import UserError
+from contract.geometry import closest_pair
+from contract.graph import unreached
 
 Array = NDArray[np.float64]
 
@@ -122,17 +124,41 @@ def _ring(n: int, spacing: float) -> Array:
     return np.stack([radius * np.cos(ang), radius * np.sin(ang)], axis=1)
 
 
-def _grid(n: int, dim: int, spacing: float) -> Array:
+def grid_side(n: int, dim: int) -> int:
+    """The side of the smallest side^dim lattice that holds n points (2-D: ceil(sqrt(n)))."""
     side = math.ceil(round(n ** (1.0 / dim), 9))
     while side**dim < n:
         side += 1
+    return side
+
+
+def grid_lattice(n: int, dim: int) -> NDArray[np.intp]:
+    """The first n points of that lattice, row by row (x fastest, then y, then z), as integer
+    coordinates (n, dim): the one point lattice of every grid formation (``--shape grid`` here,
+    ``formation bench``'s, ``bench/bench_reference.py``'s), which differ in what they build on
+    it (signs of the axes, centring, edges, initial noise)."""
+    side = grid_side(n, dim)
     idx = np.arange(n)
     cols = [idx % side, (idx // side) % side]
     if dim == 3:
         cols.append(idx // (side * side))
+    return np.stack(cols, axis=1)
+
+
+def grid_edges(n: int, dim: int) -> list[tuple[int, int]]:
+    """The lattice's edges over its first n points: per point, in id order, its lower neighbour
+    along x, then along y (then z), as 1-based (lower id, id) pairs."""
+    side = grid_side(n, dim)
+    cells = grid_lattice(n, dim)
+    strides = [side**a for a in range(dim)]
+    return [(i + 1 - strides[a], i + 1) for i in range(n) for a in range(dim) if cells[i, a] > 0]
+
+
+def _grid(n: int, dim: int, spacing: float) -> Array:
+    cells = grid_lattice(n, dim)
     # x decreases along a row (behind the leader, which travels towards +x), y across rows.
-    pts = np.stack([-spacing * cols[0], spacing * cols[1]] + ([spacing * cols[2]] if dim == 3 else []), axis=1)
-    return pts.astype(np.float64)
+    cols = [-spacing * cells[:, 0], spacing * cells[:, 1]] + ([spacing * cells[:, 2]] if dim == 3 else [])
+    return np.stack(cols, axis=1).astype(np.float64)
 
 
 def _sphere(n: int, spacing: float) -> Array:
@@ -144,7 +170,7 @@ def _sphere(n: int, spacing: float) -> Array:
     rho = np.sqrt(1.0 - z * z)
     theta = golden * k
     unit = np.stack([rho * np.cos(theta), rho * np.sin(theta), z], axis=1)
-    dmin, _ = min_pair(unit)
+    dmin, _, _ = closest_pair(unit)
     return unit * (spacing / dmin)
 
 
@@ -162,45 +188,12 @@ def _wedge(n: int, spacing: float) -> Array:
 # --------------------------------------------------------------------------------------------
 
 
-def min_pair(p: Array, chunk: int = 512) -> tuple[float, tuple[int, int]]:
-    """The closest pair (distance, (i, j) 0-based, i < j), in row chunks (memory O(chunk N))."""
-    n = p.shape[0]
-    best = (math.inf, (0, 0))
-    for start in range(0, n, chunk):
-        block = p[start : start + chunk]
-        rel = p[np.newaxis, :, :] - block[:, np.newaxis, :]
-        d = np.sqrt(np.sum(rel * rel, axis=-1))
-        rows = np.arange(block.shape[0])[:, np.newaxis] + start
-        d[np.arange(n)[np.newaxis, :] <= rows] = np.inf  # keep j > i only
-        flat = int(np.argmin(d))
-        r, c = divmod(flat, n)
-        if d[r, c] < best[0]:
-            best = (float(d[r, c]), (start + r, c))
-    return best
-
-
 def _edge_lengths(p: Array, edges: Sequence[tuple[int, int]]) -> Array:
     if not edges:
         return np.zeros(0)
     e = np.array(edges, dtype=np.intp) - 1
     rel = p[e[:, 1]] - p[e[:, 0]]
     return np.sqrt(np.sum(rel * rel, axis=-1))
-
-
-def connected(n: int, edges: Sequence[tuple[int, int]]) -> list[int]:
-    """Followers (1-based) not reachable from follower 1; empty when the graph is connected."""
-    adj: list[list[int]] = [[] for _ in range(n + 1)]
-    for a, b in edges:
-        adj[a].append(b)
-        adj[b].append(a)
-    seen = {1}
-    stack = [1]
-    while stack:
-        for j in adj[stack.pop()]:
-            if j not in seen:
-                seen.add(j)
-                stack.append(j)
-    return [i for i in range(1, n + 1) if i not in seen]
 
 
 # --------------------------------------------------------------------------------------------
@@ -546,7 +539,7 @@ def generate(
     edges, used = topology_edges(kind, k, offsets, notes)
     what = f"{shape} of {n} (--spacing {spacing:g})"
     if n > 1:
-        dmin, (i, j) = min_pair(offsets)
+        dmin, i, j = closest_pair(offsets)
         if not dmin > r_bar:
             raise GenerateError(
                 f"{what}: followers {i + 1} and {j + 1} are {dmin:.4g} apart in the formation, not outside "
@@ -562,9 +555,9 @@ def generate(
             f"or fewer followers" + (" (a Delaunay triangulation has the convex hull's edges: long on a ring "
                                      "or a partly filled grid)" if kind == "delaunay" else "")
         )
-    unreached = connected(n, edges)
-    if unreached:
-        shown = ", ".join(map(str, unreached[:10])) + (" ..." if len(unreached) > 10 else "")
+    cut_off = unreached(n, edges)
+    if cut_off:
+        shown = ", ".join(map(str, cut_off[:10])) + (" ..." if len(cut_off) > 10 else "")
         raise GenerateError(
             f"{what}, topology {used}: the graph is not connected (followers {shown} cannot be reached from "
             f"follower 1); use a larger K or another --topology"
@@ -595,7 +588,7 @@ def generate(
             for i in range(n)
         ],
     }
-    init_min = min_pair(p_init)[0] if n > 1 else math.inf
+    init_min = closest_pair(p_init)[0] if n > 1 else math.inf
     init_link = float(_edge_lengths(p_init, edges).max()) if edges else 0.0
     header = [
         f"Generated by: {command}",
@@ -603,7 +596,7 @@ def generate(
          f"topology {used} ({len(edges)} edges), leader heard by {', '.join(map(str, links))}; "
          f"the paper's Example 1 gains and radii; autonomous leader at v0 = {fmt_value(v0)}."),
         (f"Checked: in formation every pair > r_bar = {r_bar:g} apart (closest "
-         f"{min_pair(offsets)[0] if n > 1 else math.inf:.4g}), every link < R_t = {R_t:g} (longest "
+         f"{closest_pair(offsets)[0] if n > 1 else math.inf:.4g}), every link < R_t = {R_t:g} (longest "
          f"{float(lengths.max()) if len(lengths) else 0.0:.4g}); graph connected;"),
         f"initially every pair >= {min_gap:g} apart (closest {init_min:.4g}), every link < R_t (longest {init_link:.4g}).",
         f"{ticks} ticks of dt = {dt:g} s. Initial positions: offsets + noise in a ball of radius {jitter:g}, seed {seed}"

@@ -115,7 +115,7 @@ def test_trajectory_file_arrays(two_short_runs: tuple[Path, Path, dict[str, Any]
 # Every figure below is recomputed from the raw ``.npz`` arrays with plain Python loops, from
 # its definition in docs/model.md ("Metrics") and docs/faults.md ("Metrics", "What a process
 # fault means"), with the scenario's numbers written out here (PAPER-NOTES: r = 1, R_out = 39,
-# the default topology): no compute_metrics, fast_metrics, Trajectory, link model or offset code.
+# the default topology): no compute_metrics, pair_metrics, Trajectory, link model or offset code.
 
 EDGES = [(1, 2), (1, 3), (2, 3), (2, 4), (3, 5), (4, 5)]
 TWO_R, R_OUT, DT = 2.0, 39.0, 0.01
@@ -175,6 +175,7 @@ def recount(data: Any, tau_p: Any, tau_v: Any, link_state: list[list[int]] | Non
         "collision_ticks": collisions, "max_link_length": max_link, "link_cut_ticks": cut,
         "final_pos_error": pos, "final_vel_error": vel, "max_control_jump": jump,
         "link_down_ticks": down, "followers_lost": [], "followers_rejoined": [], "aborted": None,
+        "engine": "scalar",  # 5 followers: --engine auto runs the scalar engine (docs/scaling.md)
     }
 
 
@@ -300,3 +301,50 @@ def test_deterministic(two_short_runs: tuple[Path, Path, dict[str, Any], dict[st
     ma, mb = dict(ma), dict(mb)
     ma.pop("wall_s"), mb.pop("wall_s")
     assert ma == mb
+
+
+# --------------------------------------------------------------------------------------------
+# --engine auto | scalar | batch (and its aliases --fast, --no-fast)
+# --------------------------------------------------------------------------------------------
+
+ENGINE_RUN = ("ring-20", "--set", "run.T=1")  # 20 followers: auto takes the batch engine
+
+
+@pytest.mark.parametrize(("flags", "engine"), [
+    ((), "batch"), (("--engine", "auto"), "batch"), (("--engine", "batch"), "batch"),
+    (("--engine", "scalar"), "scalar"), (("--fast",), "batch"), (("--no-fast",), "scalar"),
+    (("--fast", "--engine", "scalar"), "scalar"), (("--engine", "scalar", "--fast"), "batch"),
+], ids=["none", "auto", "batch", "scalar", "--fast", "--no-fast", "last-wins-engine",
+        "last-wins-alias"])
+def test_engine_flag_and_aliases(formation: Any, tmp_path: Path, flags: tuple[str, ...],
+                                 engine: str) -> None:
+    """Each spelling runs the engine it names (``engine`` in --json, ``vectorised`` in the title);
+    the figures and every array of the --trajectory file are the scalar engine's, bit for bit."""
+    traj = tmp_path / "run.npz"
+    m = _run_with_trajectory(formation, traj, *ENGINE_RUN, *flags)
+    assert m.pop("engine") == engine
+    human = formation("simulate", *ENGINE_RUN, *flags)
+    assert human.returncode == 0, human.stderr
+    title = human.stdout.splitlines()[0]
+    vectorised = ", vectorised" if engine == "batch" else ""
+    assert title == f"formation simulate ring-20 (in-process reference{vectorised})"
+    want = simulate("ring-20", ["run.T=1"], engine="scalar")
+    got = want.summary()
+    assert got.pop("engine") == "scalar"
+    for summary in (m, got):
+        summary.pop("wall_s")
+    assert m == got
+    with np.load(traj) as data:
+        for key in TRAJECTORY_ARRAYS:
+            assert data[key].tobytes() == getattr(want.trajectory, key).tobytes(), key
+
+
+@pytest.mark.parametrize("flags", [("--engine", "warp"), ("--engine",), ("--engine", "Batch")])
+def test_bad_engine_name_is_one_line_exit_2(formation: Any, flags: tuple[str, ...]) -> None:
+    proc = formation("simulate", "paper-example-1", "--set", "run.T=0.1", *flags)
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--engine" in lines[0], proc.stderr
+    if len(flags) == 2:
+        assert repr(flags[1]) in lines[0] and "auto" in lines[0] and "scalar" in lines[0], lines[0]

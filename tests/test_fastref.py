@@ -1,28 +1,35 @@
-"""The fast (vectorised) reference equals the per-follower reference bit for bit.
+"""The batch engine equals the scalar one (the per-follower reference) bit for bit.
 
-``simulation.batch.run_fast`` against ``simulation.reference.run_reference`` (WorldCore,
-LeaderCore, one AgentCore per follower, i.e. ``agent.law.follower_step`` per follower): every
-array of the trajectory at every tick compared as raw float64 bits (signed zeros included), the
-events and the abort message equal. On the shipped paper scenarios over their full 60 s, on
-generated swarms where CA and CP act, and under every fault kind. Then its parts: the grid
-search of close pairs, the Verlet list, and the metrics without N x N matrices.
+``simulation.batch.run_batch`` (``agent.law_batch.follower_steps`` for every follower at once)
+against ``simulation.reference.run_reference`` (WorldCore, LeaderCore, one AgentCore per
+follower, i.e. ``agent.law.follower_step`` per follower): every array of the trajectory at every
+tick compared as raw float64 bits (signed zeros included), the events and the abort message
+equal. On the shipped paper scenarios over their full 60 s, on generated swarms where CA and CP
+act, and under every fault kind. Then its parts: the grid search of close pairs, the Verlet
+list, and the metrics without N x N matrices; and the choice of engine,
+``orchestrator.api.simulate(engine=...)`` and ``formation simulate --engine``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import time
 from typing import Any
 
 import numpy as np
 import pytest
 
-from analysis.metrics import compute_metrics, fast_metrics, pair_metrics
+from analysis.metrics import compute_metrics, pair_metrics
+from contract.errors import UserError
 from contract.faults import Fault
 from contract.geometry import close_pairs
 from contract.scenario import Scenario, load_scenario, scenario_from_dict
+from contract.trajectory import Trajectory
+from orchestrator.api import choose_engine, simulate
 from orchestrator.generate import generate
-from simulation.batch import FastUnsupported, Sensing, run_fast, use_fast, why_not_fast
+from simulation.batch import BatchUnsupported, Sensing, run_batch, unsupported
 from simulation.reference import ReferenceOutcome, run_reference
 
 
@@ -46,7 +53,7 @@ def assert_bit_equal(ref: ReferenceOutcome, fast: ReferenceOutcome) -> None:
 
 
 def _both(sc: Scenario) -> tuple[ReferenceOutcome, ReferenceOutcome]:
-    ref, fast = run_reference(sc), run_fast(sc)
+    ref, fast = run_reference(sc), run_batch(sc)
     assert_bit_equal(ref, fast)
     return ref, fast
 
@@ -200,10 +207,12 @@ def test_verlet_list_never_misses_a_pair() -> None:
      ("sphere-50-3d", ["run.T=2"])],
 )
 def test_fast_metrics_equal_compute_metrics(name: str, overrides: list[str]) -> None:
+    """The pair search by cells (what compute_metrics uses above 64 followers) gives the
+    numbers of the (chunk, N, N) blocks it uses below."""
     sc = load_scenario(name, overrides)
-    out = run_fast(sc)
+    out = run_batch(sc)
     want = compute_metrics(out.trajectory, sc, out.events).as_dict()
-    got = fast_metrics(out.trajectory, sc, out.events).as_dict()
+    got = compute_metrics(out.trajectory, sc, out.events, pair_search="cells").as_dict()
     assert got == want
 
 
@@ -231,15 +240,69 @@ def test_pair_metrics_when_nobody_comes_near() -> None:
 def test_unsupported_is_refused_clearly() -> None:
     sc = load_scenario("paper-example-1")
     odd = dataclasses.replace(sc, faults=(Fault(index=0, kind="gremlin"),))
-    assert why_not_fast(sc) is None
-    assert "gremlin" in (why_not_fast(odd) or "")
-    with pytest.raises(FastUnsupported, match="gremlin"):
-        run_fast(odd)
-    with pytest.raises(FastUnsupported, match="--fast"):
-        use_fast(odd, True)
+    assert unsupported(sc) is None
+    assert "gremlin" in (unsupported(odd) or "")
+    with pytest.raises(BatchUnsupported, match="gremlin"):
+        run_batch(odd)
+    with pytest.raises(BatchUnsupported, match="engine batch"):
+        choose_engine(odd, "batch")
     big = load_scenario("ring-20")
-    assert use_fast(big, None) and not use_fast(sc, None) and not use_fast(big, False)
-    assert not use_fast(dataclasses.replace(big, faults=odd.faults), None)
+    assert choose_engine(big, "auto") == "batch" and choose_engine(sc, "auto") == "scalar"
+    assert choose_engine(big, "scalar") == "scalar"
+    assert choose_engine(dataclasses.replace(big, faults=odd.faults), "auto") == "scalar"
+
+
+def _assert_same_result(a: Any, b: Any) -> None:
+    """Two RunResults of one scenario: every trajectory array bit for bit, the same metrics."""
+    for name in Trajectory.__dataclass_fields__:
+        x, y = getattr(a.trajectory, name), getattr(b.trajectory, name)
+        assert x.shape == y.shape and _bits(x).tobytes() == _bits(y).tobytes(), name
+    assert a.metrics.as_dict() == b.metrics.as_dict()
+    assert a.aborted == b.aborted
+
+
+@pytest.mark.parametrize(("name", "overrides", "auto"), [
+    ("ring-20", ["run.T=1.5"], "batch"),  # 20 followers: auto takes the batch engine
+    ("paper-example-1", ["run.T=3", "control.ca=false"], "scalar"),  # 5: the scalar one
+])
+def test_simulate_engine_each_value_same_bits(name: str, overrides: list[str], auto: str) -> None:
+    """``simulate(engine=...)``: "scalar" and "batch" run the engine named (``info["engine"]``,
+    the --json summary's ``engine``), "auto" the one ``choose_engine`` picks; the results are
+    the same bits whichever ran."""
+    results = {e: simulate(name, overrides, engine=e) for e in ("scalar", "batch", "auto")}
+    ran = {e: r.info["engine"] for e, r in results.items()}
+    assert ran == {"scalar": "scalar", "batch": "batch", "auto": auto}
+    assert results["auto"].summary()["engine"] == auto
+    _assert_same_result(results["scalar"], results["batch"])
+    _assert_same_result(results["scalar"], results["auto"])
+
+
+def test_the_engine_named_is_the_one_that_ran() -> None:
+    """The bits cannot tell the engines apart, their cost can: at N = 200 (20 ticks) the batch
+    engine takes about a tenth of the scalar one's CPU time (measured: 0.013 s against 0.13 s,
+    metrics included), so "batch" and "auto" must cost under a third of "scalar". CPU time of
+    this process, which the machine's load barely moves; the best of two runs each."""
+    sc = scenario_from_dict(generate(200, "sphere", "k-nearest:4", 3, T=0.2).raw)
+
+    def cpu(engine: str) -> float:
+        best = math.inf
+        for _ in range(2):
+            start = time.process_time()
+            ran = simulate(sc, engine=engine).info["engine"]
+            assert ran == ("scalar" if engine == "scalar" else "batch")
+            best = min(best, time.process_time() - start)
+        return best
+
+    scalar, batch, auto = cpu("scalar"), cpu("batch"), cpu("auto")
+    assert 3.0 * batch < scalar and 3.0 * auto < scalar, (scalar, batch, auto)
+
+
+def test_simulate_refuses_a_bad_engine_name() -> None:
+    with pytest.raises(UserError, match=r"engine 'warp': expected one of auto, scalar, batch"):
+        simulate("paper-example-1", ["run.T=0.1"], engine="warp")
+    with pytest.raises(BatchUnsupported, match="gremlin"):
+        simulate(dataclasses.replace(load_scenario("paper-example-1", ["run.T=0.1"]),
+                                     faults=(Fault(index=0, kind="gremlin"),)), engine="batch")
 
 
 def test_cli_fast_and_no_fast_give_the_same_numbers(formation: Any) -> None:
@@ -247,10 +310,11 @@ def test_cli_fast_and_no_fast_give_the_same_numbers(formation: Any) -> None:
     assert auto.returncode == 0, auto.stderr
     assert "(in-process reference, vectorised)" in auto.stdout  # chosen by itself at N = 20
     lines = []
-    for flag in ("--fast", "--no-fast"):
+    for flag, engine in (("--fast", "batch"), ("--no-fast", "scalar")):
         proc = formation("simulate", "ring-20", "--set", "run.T=1.5", "--json", flag)
         assert proc.returncode == 0, proc.stderr
         obj = json.loads(proc.stdout.strip().splitlines()[-1])
         obj.pop("wall_s")
+        assert obj.pop("engine") == engine, (flag, engine)
         lines.append(obj)
     assert lines[0] == lines[1]

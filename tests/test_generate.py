@@ -22,17 +22,17 @@ from typing import Any
 import numpy as np
 import pytest
 
+from contract.geometry import closest_pair
+from contract.graph import unreached
 from contract.scenario import SCENARIO_DIR, load_scenario, scenario_from_dict
 from contract.trajectory import TRAJECTORY_ARRAYS
-from orchestrator.api import simulate_fast
+from orchestrator.api import simulate
 from orchestrator.generate import (
     FIELD,
     GenerateError,
-    connected,
     delaunay_edges_2d,
     fmt_float,
     generate,
-    min_pair,
     shape_offsets,
 )
 from simulation.reference import run_reference
@@ -52,12 +52,12 @@ def _check_promises(raw: dict[str, Any]) -> None:
     p = np.array([f.p for f in sc.followers])
     edges = sc.topology.edges
     if sc.n > 1:
-        assert min_pair(tau)[0] > R_BAR
-        assert min_pair(p)[0] >= 2 * R + 1.0
+        assert closest_pair(tau)[0] > R_BAR
+        assert closest_pair(p)[0] >= 2 * R + 1.0
     if edges:
         assert _lengths(tau, edges).max() < R_T
         assert _lengths(p, edges).max() < R_T
-    assert connected(sc.n, edges) == []
+    assert unreached(sc.n, edges) == []
     assert sc.law.k1 == -1.0 and sc.law.k2 == -0.3 and sc.law.k3 == 0.0
     assert (sc.law.r, sc.law.r_out, sc.law.r_bar, sc.law.R_t, sc.law.R_in, sc.law.R_out) == (1, 5, 6, 32, 35, 39)
     assert sc.leader.input.kind == "zero" and any(x != 0 for x in sc.leader.v)
@@ -216,22 +216,22 @@ def test_generated_scenario_runs_distributed_equal_to_the_reference() -> None:
 def test_ring_20_no_collision_no_cut_with_ca_and_cp() -> None:
     """The shipped ring-20 (a generated 20-follower ring; 8 neighbour pairs start in each other's
     slots and must pass each other): over the full 60 s, with CA and CP on, no pair ever closer
-    than 2r and no link ever cut; without CA the same start collides. (The fast path is the
-    reference's bit-equal twin: tests/test_fastref.py.)"""
-    on = simulate_fast("ring-20").metrics
+    than 2r and no link ever cut; without CA the same start collides. (The batch engine is the
+    scalar one's bit-equal twin: tests/test_fastref.py.)"""
+    on = simulate("ring-20", engine="batch").metrics
     assert on.ticks == 6000
     assert on.min_pair_distance > 2 * R and on.collision_ticks == 0
     assert on.link_cut_ticks == 0 and on.extra["link_down_ticks"]["range"] == 0
     assert on.min_pair_distance < 5.0  # CA was needed: pairs came inside r_out
-    off = simulate_fast("ring-20", overrides=["control.ca=false"]).metrics
+    off = simulate("ring-20", overrides=["control.ca=false"], engine="batch").metrics
     assert off.collision_ticks > 0 and off.min_pair_distance < 2 * R
 
 
 def test_3d_swarm_of_20_no_collision_no_cut() -> None:
     gen = generate(20, "sphere", "k-nearest:4", 3, swap=True, jitter=1.0, seed=3, leader_links="1,10,20", T=20.0)
-    on = simulate_fast(scenario_from_dict(gen.raw)).metrics
+    on = simulate(scenario_from_dict(gen.raw), engine="batch").metrics
     assert on.min_pair_distance > 2 * R and on.collision_ticks == 0 and on.link_cut_ticks == 0
-    off = simulate_fast(scenario_from_dict(gen.raw), overrides=["control.ca=false"]).metrics
+    off = simulate(scenario_from_dict(gen.raw), overrides=["control.ca=false"], engine="batch").metrics
     assert off.collision_ticks > 0
 
 

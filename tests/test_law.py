@@ -229,9 +229,9 @@ def test_hard_cut_off_is_discontinuous() -> None:
 
 
 def test_magnitudes_vectorised_twin_is_bit_equal() -> None:
-    """The fast reference's array forms (simulation/batch.py) give the law's bits, pair by pair,
+    """The batch law's array forms (agent/law_batch.py) give the law's bits, pair by pair,
     over every band and both switches, for random and edge values."""
-    from simulation.batch import _approach_speeds, _ca_magnitudes, _cp_magnitudes
+    from agent.law_batch import approach_speeds, ca_magnitudes, cp_magnitudes
 
     rng = np.random.default_rng(3)
     d_ca = np.concatenate([rng.uniform(0.0, 7.0, 4000), a(1.5, 2.0, 5.0, 6.0, 7.0)])
@@ -239,17 +239,17 @@ def test_magnitudes_vectorised_twin_is_bit_equal() -> None:
     rho = rng.normal(0.0, 3.0, d_ca.shape[0])
     rho[::7] = 0.0
     for params in (LAW, HARD):
-        got = _ca_magnitudes(d_ca, rho, params)
+        got = ca_magnitudes(d_ca, rho, params)
         want = [ca_magnitude(float(x), float(r), params) for x, r in zip(d_ca, rho)]
         assert got.tobytes() == np.array(want).tobytes()
         rho_cp = rho[: d_cp.shape[0]]
-        got = _cp_magnitudes(d_cp, rho_cp, params)
+        got = cp_magnitudes(d_cp, rho_cp, params)
         want = [cp_magnitude(float(x), float(r), params) for x, r in zip(d_cp, rho_cp)]
         assert got.tobytes() == np.array(want).tobytes()
     for m in (2, 3):
         rp, rv = rng.normal(size=(2, 500, m)) * 5.0
         d = np.sqrt(np.add.reduce(rp * rp, axis=-1))
-        got = _approach_speeds(rp, rv, d)
+        got = approach_speeds(rp, rv, d)
         want = [approach_speed(x.tolist(), y.tolist(), float(z)) for x, y, z in zip(rp, rv, d)]
         assert got.tobytes() == np.array(want).tobytes()
     # and the hand values
@@ -372,7 +372,7 @@ def _path_estimators(dt: float, n: int = 4, T: float = 20.0, eps: float = 2.0):
     The leader moves at constant velocity; every estimate starts at 0. Returns per tick the
     largest |p0hat - p0| and |v0hat - v0| over followers and components.
     """
-    ticks = int(round(T / dt))
+    ticks = round(T / dt)
     p0, v0 = a(3.0, -1.0), a(1.0, -0.5)
     ph, vh = np.zeros((n, 2)), np.zeros((n, 2))
     nbrs = [[j for j in (i - 1, i + 1) if 0 <= j < n] for i in range(n)]
@@ -419,15 +419,15 @@ def test_estimator_converges_in_finite_time_on_a_path() -> None:
 
 
 def _inputs(**changes: object) -> FollowerInputs:
-    base = dict(
-        p=a(1.0, 2.0), v=a(0.5, 0.0), p0hat=a(0.0, 0.0), v0hat=a(0.1, 0.1),
-        tau_p=a(-1.0, 0.0), tau_v=a(0.0, 0.2), dtau_v=a(0.3, -0.3),
-        nbr_ids=(2,), nbr_p=np.array([[4.0, 1.0]]), nbr_v=np.array([[0.0, 0.0]]),
-        nbr_p0hat=np.array([[0.2, 0.0]]), nbr_v0hat=np.array([[0.0, 0.1]]),
-        nbr_tau_p=np.array([[2.0, 0.0]]), nbr_tau_v=np.array([[0.0, 0.0]]),
-        leader_p0=None, leader_v0=None,
-        sensed_rel_p=np.zeros((0, 2)), sensed_rel_v=np.zeros((0, 2)),
-    )
+    base = {
+        "p": a(1.0, 2.0), "v": a(0.5, 0.0), "p0hat": a(0.0, 0.0), "v0hat": a(0.1, 0.1),
+        "tau_p": a(-1.0, 0.0), "tau_v": a(0.0, 0.2), "dtau_v": a(0.3, -0.3),
+        "nbr_ids": (2,), "nbr_p": np.array([[4.0, 1.0]]), "nbr_v": np.array([[0.0, 0.0]]),
+        "nbr_p0hat": np.array([[0.2, 0.0]]), "nbr_v0hat": np.array([[0.0, 0.1]]),
+        "nbr_tau_p": np.array([[2.0, 0.0]]), "nbr_tau_v": np.array([[0.0, 0.0]]),
+        "leader_p0": None, "leader_v0": None,
+        "sensed_rel_p": np.zeros((0, 2)), "sensed_rel_v": np.zeros((0, 2)),
+    }
     base.update(changes)
     return FollowerInputs(**base)  # type: ignore[arg-type]
 

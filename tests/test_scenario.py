@@ -1,4 +1,4 @@
-"""Scenario files (contract/scenario.py): the shipped ones load, overrides work, and every bad
+"""Scenario files (contract/scenario/): the shipped ones load, overrides work, and every bad
 file is refused with a ScenarioError naming the source and the key; through the CLI a bad file is
 exit code 2 and one line on stderr, never a traceback."""
 

@@ -1,405 +1,45 @@
-"""Scenario files: TOML read with tomllib into validated, frozen dataclasses.
+"""Validating a scenario table (the dict a TOML file parses to) into ``contract.scenario.types``.
 
-The file format, key by key, is documented in ``docs/scenarios.md``. Every check here raises
-:class:`ScenarioError` naming the file, the dotted key and what is wrong; nothing else escapes
-:func:`load_scenario` for a bad file.
-
-Follower ids are 1-based, in the order of the ``[[followers]]`` tables.
+Every check raises :class:`contract.errors.ScenarioError` naming the file, the dotted key and
+what is wrong; an unknown key is an error too (with the closest known key as a hint).
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import difflib
 import math
-import tomllib
-from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
+from collections.abc import Iterable
 from typing import Any
 
 from contract.errors import ScenarioError
-from contract.faults import Fault, parse_fault_flag, restarts_need_kills, validate_faults
-from contract.hosts import Placement, load_placement
-
-Vector = tuple[float, ...]
+from contract.faults import restarts_need_kills, validate_faults
+from contract.graph import unreached
+from contract.hosts import load_placement
+from contract.scenario.types import (
+    FollowerSpec,
+    LawParams,
+    LeaderInput,
+    LeaderSpec,
+    Offset,
+    PiecewiseInput,
+    RunSpec,
+    Scenario,
+    SineTerm,
+    SinusoidInput,
+    Topology,
+    Vector,
+    WaypointInput,
+    ZeroInput,
+)
 
 _MISSING = object()
 
 
-# --------------------------------------------------------------------------------------------
-# The dataclasses
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class SineTerm:
-    """One term ``amp * sin(omega * t + phase)`` of a sum of sinusoids (amp is a vector)."""
-
-    amp: Vector
-    omega: float
-    phase: float = 0.0
-
-
-@dataclass(frozen=True)
-class Offset:
-    """A formation offset tau_p(t) = const + sum_k amp_k sin(omega_k t + phase_k).
-
-    tau_v(t) is its exact time derivative and d(tau_v)/dt(t) its second derivative, so the
-    offsets are consistent by construction (PAPER-NOTES: tau_v = d(tau_p)/dt).
-    """
-
-    const: Vector
-    terms: tuple[SineTerm, ...] = ()
-
-    def at(self, t: float) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
-        """Return (tau_p, tau_v, dtau_v) at time t, each a tuple of m floats.
-
-        Plain float operations, in the order the fast reference repeats on arrays:
-        tau_p = const + amp s, tau_v = 0 + (amp omega) c, dtau_v = 0 - (amp omega^2) s, term by term.
-        """
-        tau_p = [float(x) for x in self.const]
-        tau_v = [0.0] * len(tau_p)
-        dtau_v = [0.0] * len(tau_p)
-        for term in self.terms:
-            arg = term.omega * t + term.phase
-            s = math.sin(arg)
-            c = math.cos(arg)
-            w = term.omega
-            w2 = w * w
-            tau_p = [a + x * s for a, x in zip(tau_p, term.amp)]
-            tau_v = [a + (x * w) * c for a, x in zip(tau_v, term.amp)]
-            dtau_v = [a - (x * w2) * s for a, x in zip(dtau_v, term.amp)]
-        return tuple(tau_p), tuple(tau_v), tuple(dtau_v)
-
-    @property
-    def is_constant(self) -> bool:
-        return not self.terms
-
-
-@dataclass(frozen=True)
-class FollowerSpec:
-    """One follower: 1-based id, initial state and formation offset."""
-
-    id: int
-    p: Vector
-    v: Vector
-    tau: Offset
-
-
-@dataclass(frozen=True)
-class ZeroInput:
-    """u0(t) = 0: the autonomous leader."""
-
-    kind: str = "zero"
-
-
-@dataclass(frozen=True)
-class SinusoidInput:
-    """u0(t) = const + sum_k amp_k sin(omega_k t + phase_k) (Example 2 of the paper)."""
-
-    const: Vector
-    terms: tuple[SineTerm, ...] = ()
-    kind: str = "sinusoid"
-
-
-@dataclass(frozen=True)
-class PiecewiseInput:
-    """u0(t) = u_k for t_k <= t < t_{k+1}; zero before the first segment."""
-
-    times: tuple[float, ...]
-    values: tuple[Vector, ...]
-    kind: str = "piecewise"
-
-
-@dataclass(frozen=True)
-class WaypointInput:
-    """The leader tracks a piecewise-linear path through timed waypoints.
-
-    With (p_ref, v_ref) the path's position and velocity at t (held at the last point after the
-    last time), u0 = sat(kp (p_ref - p0) + kd (v_ref - v0), u_max): bounded by u_max, as
-    Assumption 2 asks.
-    """
-
-    times: tuple[float, ...]
-    points: tuple[Vector, ...]
-    kp: float = 1.0
-    kd: float = 2.0
-    u_max: float = 1.0
-    kind: str = "waypoints"
-
-
-LeaderInput = ZeroInput | SinusoidInput | PiecewiseInput | WaypointInput
-
-
-@dataclass(frozen=True)
-class LeaderSpec:
-    p: Vector
-    v: Vector
-    input: LeaderInput
-
-
-@dataclass(frozen=True)
-class Topology:
-    """Undirected follower graph (1-based ids, each edge once as (low, high)) and b_i."""
-
-    edges: tuple[tuple[int, int], ...]
-    leader_links: tuple[int, ...]
-
-    def neighbours(self, i: int) -> tuple[int, ...]:
-        """Graph neighbours of follower i, sorted by id (the order every sum uses)."""
-        out = [b for a, b in self.edges if a == i] + [a for a, b in self.edges if b == i]
-        return tuple(sorted(out))
-
-
-@dataclass(frozen=True)
-class LawParams:
-    """Everything one follower's law needs besides its inputs (gains, radii, switches, dt)."""
-
-    dim: int
-    dt: float
-    k1: float
-    k2: float
-    k3: float
-    eps1: float
-    eps2: float
-    ca: bool
-    cp: bool
-    chattering_free: bool
-    k3_deadband: float
-    r: float
-    r_out: float
-    r_bar: float
-    R_t: float
-    R_in: float
-    R_out: float
-    delta_ca: float
-    delta_conn: float
-    mu: float
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    dt: float
-    T: float
-    seed: int
-    integrator: str
-    on_agent_loss: str
-    loss_deadline_s: float
-    join_timeout_s: float
-
-    @property
-    def ticks(self) -> int:
-        """K, the number of ticks: states exist at ticks 0..K."""
-        return int(round(self.T / self.dt))
-
-
-@dataclass(frozen=True)
-class Scenario:
-    """A whole, validated scenario. ``raw`` is the TOML table it came from (overrides applied)."""
-
-    name: str
-    description: str
-    dim: int
-    run: RunSpec
-    law: LawParams
-    topology: Topology
-    leader: LeaderSpec
-    followers: tuple[FollowerSpec, ...]
-    faults: tuple[Fault, ...] = ()
-    placement: Placement = field(default_factory=Placement, compare=False)
-    source: str = "<scenario>"
-    raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
-
-    @property
-    def n(self) -> int:
-        return len(self.followers)
-
-    @property
-    def ids(self) -> tuple[int, ...]:
-        return tuple(f.id for f in self.followers)
-
-
-# --------------------------------------------------------------------------------------------
-# Loading
-# --------------------------------------------------------------------------------------------
-
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
-DEFAULT_SCENARIO = "paper-example-1"
-
-
-def shipped_scenarios() -> list[str]:
-    """Names of the scenarios shipped with the package."""
-    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
-
-
-def resolve_scenario_path(name_or_path: str | Path | None) -> Path:
-    """A path as given, or the shipped scenario of that name; None means the default."""
-    if name_or_path is None:
-        name_or_path = DEFAULT_SCENARIO
-    path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists() or "/" in str(name_or_path):
-        if not path.exists():
-            raise ScenarioError(str(path), "(file)", "no such file")
-        return path
-    shipped = SCENARIO_DIR / f"{name_or_path}.toml"
-    if shipped.exists():
-        return shipped
-    close = difflib.get_close_matches(str(name_or_path), shipped_scenarios(), n=1)
-    hint = f" (did you mean {close[0]}?)" if close else ""
-    raise ScenarioError(
-        str(name_or_path),
-        "(scenario)",
-        f"neither a file nor a shipped scenario{hint}; shipped: {', '.join(shipped_scenarios())}",
-    )
-
-
-def load_scenario(
-    name_or_path: str | Path | Scenario | None = None,
-    overrides: Sequence[str] = (),
-    faults: Sequence[str] = (),
-) -> Scenario:
-    """Read, override and validate a scenario: a path, a shipped name, or a Scenario object.
-
-    ``overrides`` are ``dotted.key=value`` strings (the CLI's ``--set``); values are TOML
-    literals (``false``, ``0.005``, ``[1, 2]``) or, failing that, bare strings. ``faults`` are
-    ``--fault`` strings, appended to the scenario's ``[[faults]]``.
-    """
-    if isinstance(name_or_path, Scenario):
-        if not overrides and not faults:
-            return name_or_path
-        return scenario_from_dict(
-            name_or_path.raw, source=name_or_path.source, overrides=overrides, faults=faults
-        )
-    path = resolve_scenario_path(name_or_path)
-    source = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(source, "(file)", f"cannot read: {exc}") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(source, "(toml)", f"not valid TOML: {exc}") from None
-    raw = _resolve_extends(raw, path, source, seen=(path.resolve(),))
-    raw.setdefault("name", path.stem)
-    return scenario_from_dict(raw, source=source, overrides=overrides, faults=faults)
-
-
-def _resolve_extends(raw: dict[str, Any], path: Path, source: str, seen: tuple[Path, ...]) -> dict[str, Any]:
-    """``extends = "paper-example-1"`` (a shipped name, or a path relative to this file): start
-    from that scenario's tables and apply this file's on top (tables merge key by key; arrays,
-    such as ``[[followers]]`` or ``[[faults]]``, replace the base's)."""
-    base_name = raw.pop("extends", None)
-    if base_name is None:
-        return raw
-    if not isinstance(base_name, str):
-        raise ScenarioError(source, "extends", f"expected a scenario name or path, got {_kind(base_name)}")
-    candidate = path.parent / base_name
-    base_path = candidate if candidate.suffix == ".toml" and candidate.exists() else resolve_scenario_path(base_name)
-    if base_path.resolve() in seen:
-        raise ScenarioError(source, "extends", f"{base_name!r} extends itself (a cycle)")
-    try:
-        base_raw = tomllib.loads(base_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ScenarioError(source, "extends", f"cannot read {base_path}: {exc}") from None
-    base_raw = _resolve_extends(base_raw, base_path, str(base_path), seen + (base_path.resolve(),))
-    base_raw.pop("name", None)
-    base_raw.pop("description", None)
-    return _merge(base_raw, raw)
-
-
-def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in top.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = value
-    return out
-
-
-def scenario_from_dict(
-    raw: Mapping[str, Any],
-    source: str = "<scenario>",
-    overrides: Sequence[str] = (),
-    faults: Sequence[str] = (),
-) -> Scenario:
-    """Validate a scenario given as the dict a TOML file parses to."""
-    data = copy.deepcopy(dict(raw))
-    for item in overrides:
-        apply_override(data, item, source)
-    if faults:
-        base = _Validator(source).scenario(copy.deepcopy(data))
-        listed = data.setdefault("faults", [])
-        if not isinstance(listed, list):
-            raise ScenarioError(source, "faults", "expected an array of [[faults]] tables")
-        for text in faults:
-            table = parse_fault_flag(text)
-            # Validate the flag on its own first, so its error names the flag.
-            validate_faults([dict(table)], base.n, base.topology.edges, f"--fault {text!r}", "")
-            listed.append(table)
+def validate(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
+    """The validated Scenario of a scenario table; ``source`` names it in every error."""
     return _Validator(source).scenario(data)
 
-
-def parse_override_value(text: str) -> Any:
-    """A TOML literal if it parses as one, else the bare string."""
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
-
-
-def apply_override(data: dict[str, Any], item: str, source: str) -> None:
-    """Apply one ``dotted.key=value`` to the raw scenario dict, in place.
-
-    A numeric path part indexes a list 1-based (``followers.2.p=[0, 1]``).
-    """
-    key, sep, value_text = item.partition("=")
-    key = key.strip()
-    if not sep or not key:
-        raise ScenarioError(source, f"--set {item}", "expected KEY=VALUE, e.g. control.ca=false")
-    parts = key.split(".")
-    node: Any = data
-    for depth, part in enumerate(parts[:-1]):
-        here = ".".join(parts[: depth + 1])
-        if isinstance(node, list):
-            node = _list_item(node, part, source, here)
-        elif isinstance(node, dict):
-            if part not in node:
-                node[part] = {}
-            node = node[part]
-        else:
-            owner = ".".join(parts[:depth])
-            raise ScenarioError(source, f"--set {key}", f"{owner} is a value, not a table")
-    last = parts[-1]
-    value = parse_override_value(value_text.strip())
-    if isinstance(node, list):
-        index = _list_index(node, last, source, key)
-        node[index] = value
-    elif isinstance(node, dict):
-        node[last] = value
-    else:
-        owner = ".".join(parts[:-1])
-        raise ScenarioError(source, f"--set {key}", f"{owner} is a value, not a table")
-
-
-def _list_index(node: list[Any], part: str, source: str, where: str) -> int:
-    if not part.isdigit() or not 1 <= int(part) <= len(node):
-        raise ScenarioError(
-            source, f"--set {where}", f"index {part!r} out of range 1..{len(node)} (1-based)"
-        )
-    return int(part) - 1
-
-
-def _list_item(node: list[Any], part: str, source: str, where: str) -> Any:
-    return node[_list_index(node, part, source, where)]
-
-
-# --------------------------------------------------------------------------------------------
-# Validation
-# --------------------------------------------------------------------------------------------
 
 _INTEGRATORS = ("euler", "exact")
 DEFAULT_JOIN_TIMEOUT_S = 10.0
@@ -411,7 +51,7 @@ class _Table:
 
     def __init__(self, data: Any, path: str, source: str) -> None:
         if not isinstance(data, dict):
-            raise ScenarioError(source, path or "(top)", f"expected a table, got {_kind(data)}")
+            raise ScenarioError(source, path or "(top)", f"expected a table, got {kind_of(data)}")
         self.data = data
         self.path = path
         self.source = source
@@ -437,7 +77,7 @@ class _Table:
     def table(self, name: str, required: bool = True) -> _Table:
         value = self.raw(name, _MISSING if required else {})
         if not isinstance(value, dict):
-            raise self.error(name, f"expected a table, got {_kind(value)}")
+            raise self.error(name, f"expected a table, got {kind_of(value)}")
         return _Table(value, self.key(name), self.source)
 
     def number(self, name: str, default: Any = _MISSING) -> float:
@@ -447,19 +87,19 @@ class _Table:
     def integer(self, name: str, default: Any = _MISSING) -> int:
         value = self.raw(name, default)
         if isinstance(value, bool) or not isinstance(value, int):
-            raise self.error(name, f"expected an integer, got {_kind(value)}")
+            raise self.error(name, f"expected an integer, got {kind_of(value)}")
         return value
 
     def boolean(self, name: str, default: Any = _MISSING) -> bool:
         value = self.raw(name, default)
         if not isinstance(value, bool):
-            raise self.error(name, f"expected true or false, got {_kind(value)}")
+            raise self.error(name, f"expected true or false, got {kind_of(value)}")
         return value
 
     def string(self, name: str, default: Any = _MISSING, choices: Iterable[str] = ()) -> str:
         value = self.raw(name, default)
         if not isinstance(value, str):
-            raise self.error(name, f"expected a string, got {_kind(value)}")
+            raise self.error(name, f"expected a string, got {kind_of(value)}")
         choices = tuple(choices)
         if choices and value not in choices:
             raise self.error(name, f"{value!r} is not one of {', '.join(choices)}")
@@ -478,7 +118,8 @@ class _Table:
                 raise self.error(name, f"unknown key{hint}")
 
 
-def _kind(value: Any) -> str:
+def kind_of(value: Any) -> str:
+    """How a TOML value is named in a message: 'number 3', 'a table', ..."""
     if isinstance(value, bool):
         return f"boolean {str(value).lower()}"
     if isinstance(value, (int, float)):
@@ -494,7 +135,7 @@ def _kind(value: Any) -> str:
 
 def _number(value: Any, source: str, key: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ScenarioError(source, key, f"expected a number, got {_kind(value)}")
+        raise ScenarioError(source, key, f"expected a number, got {kind_of(value)}")
     out = float(value)
     if not math.isfinite(out):
         raise ScenarioError(source, key, f"must be a finite number, got {value!r}")
@@ -503,7 +144,7 @@ def _number(value: Any, source: str, key: str) -> float:
 
 def _vector(value: Any, dim: int, source: str, key: str) -> Vector:
     if not isinstance(value, list):
-        raise ScenarioError(source, key, f"expected a vector of {dim} numbers, got {_kind(value)}")
+        raise ScenarioError(source, key, f"expected a vector of {dim} numbers, got {kind_of(value)}")
     if len(value) != dim:
         raise ScenarioError(
             source, key, f"expected a vector of {dim} numbers (dim = {dim}), got {len(value)}"
@@ -663,7 +304,7 @@ class _Validator:
     def sine_terms(self, t: _Table, dim: int) -> tuple[SineTerm, ...]:
         items = t.raw("terms", [])
         if not isinstance(items, list):
-            raise t.error("terms", f"expected an array of tables, got {_kind(items)}")
+            raise t.error("terms", f"expected an array of tables, got {kind_of(items)}")
         out = []
         for n, item in enumerate(items, start=1):
             term = _Table(item, f"{t.key('terms')}.{n}", self.source)
@@ -677,7 +318,7 @@ class _Validator:
     def topology(self, t: _Table, n: int) -> Topology:
         raw_edges = t.raw("edges")
         if not isinstance(raw_edges, list):
-            raise t.error("edges", f"expected an array of [i, j] pairs, got {_kind(raw_edges)}")
+            raise t.error("edges", f"expected an array of [i, j] pairs, got {kind_of(raw_edges)}")
         edges: list[tuple[int, int]] = []
         for k, pair in enumerate(raw_edges, start=1):
             key = f"{t.key('edges')}[{k}]"
@@ -711,12 +352,12 @@ class _Validator:
                 raise t.error("leader_links", f"follower {x} is listed twice")
             links.append(x)
         t.finish()
-        unreached = _unreached(n, edges)
-        if unreached:
+        cut_off = unreached(n, edges)
+        if cut_off:
             raise t.error(
                 "edges",
                 "the follower graph is not connected (Assumption 1): followers "
-                f"{', '.join(map(str, unreached))} cannot be reached from follower 1",
+                f"{', '.join(map(str, cut_off))} cannot be reached from follower 1",
             )
         return Topology(edges=tuple(sorted(edges)), leader_links=tuple(sorted(links)))
 
@@ -767,18 +408,3 @@ class _Validator:
             values.append(sub.vector(vec, dim))
             sub.finish()
         return tuple(times), tuple(values)
-
-
-def _unreached(n: int, edges: Sequence[tuple[int, int]]) -> list[int]:
-    adjacency: dict[int, set[int]] = {i: set() for i in range(1, n + 1)}
-    for a, b in edges:
-        adjacency[a].add(b)
-        adjacency[b].add(a)
-    seen = {1}
-    stack = [1]
-    while stack:
-        for j in adjacency[stack.pop()]:
-            if j not in seen:
-                seen.add(j)
-                stack.append(j)
-    return [i for i in range(1, n + 1) if i not in seen]
