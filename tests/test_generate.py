@@ -33,6 +33,8 @@ from orchestrator.generate import (
     delaunay_edges_2d,
     fmt_float,
     generate,
+    grid_edges,
+    grid_lattice,
     shape_offsets,
 )
 from simulation.reference import run_reference
@@ -92,6 +94,33 @@ def test_generated_scenarios_keep_their_promises(n: int, shape: str, topology: s
     for f, back in zip(gen.raw["followers"], raw["followers"], strict=True):
         for key in ("p", "tau"):
             assert [struct.pack("<d", x) for x in f[key]] == [struct.pack("<d", x) for x in back[key]]
+
+
+def test_one_grid_lattice_and_what_each_grid_builds_on_it() -> None:
+    """``grid_lattice`` is the one point lattice (row by row, x fastest; side = the smallest
+    with side^dim >= n) and ``grid_edges`` its edges (per point, its lower neighbour along x
+    then y); ``formation new --shape grid`` and ``formation bench``'s grid build on it, each in
+    its own way: written out by hand here."""
+    from orchestrator.bench import grid_scenario_dict
+
+    assert grid_lattice(7, 2).tolist() == [[0, 0], [1, 0], [2, 0], [0, 1], [1, 1], [2, 1], [0, 2]]
+    assert grid_lattice(8, 3).tolist()[:5] == [[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [0, 0, 1]]
+    assert grid_lattice(9, 3).tolist()[:4] == [[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0]]  # side 3
+    assert grid_lattice(4, 2).tolist() == [[0, 0], [1, 0], [0, 1], [1, 1]]  # a perfect square: side 2
+    assert grid_edges(5, 2) == [(1, 2), (2, 3), (1, 4), (4, 5), (2, 5)]
+    assert grid_edges(8, 3) == [(1, 2), (1, 3), (3, 4), (2, 4), (1, 5), (5, 6), (2, 6), (5, 7),
+                                (3, 7), (7, 8), (6, 8), (4, 8)]
+    # formation new: x = -spacing col, y = +spacing row, centred on the leader
+    cells = [(0, 0), (1, 0), (2, 0), (0, 1), (1, 1)]
+    mean = (sum(-8.0 * c for c, _ in cells) / 5, sum(8.0 * r for _, r in cells) / 5)
+    want = [[-8.0 * c - mean[0], 8.0 * r - mean[1]] for c, r in cells]
+    np.testing.assert_allclose(shape_offsets("grid", 5, 2, 8.0), want, rtol=0, atol=1e-12)
+    # formation bench: tau = -spacing (col, row), follower 1 at the leader, the lattice's edges
+    raw = grid_scenario_dict(5, 10)
+    assert [f["tau"] for f in raw["followers"]] == [[-8.0 * c, -8.0 * r] for c, r in cells]
+    assert raw["topology"]["edges"] == [[1, 2], [2, 3], [1, 4], [4, 5], [2, 5]]
+    for f in raw["followers"]:
+        assert all(abs(p - t) <= 1.0 for p, t in zip(f["p"], f["tau"]))
 
 
 def test_seed_changes_the_start_not_the_formation() -> None:
