@@ -1,7 +1,8 @@
 """``formation agent --id I``: one follower as its own OS process.
 
 config -> session -> subscribe (its inbox, the run's events, liveliness) -> token -> hello ->
-loop: one inbox for tick k in, one out for tick k back (u_i(k) and the tick k+1 estimates).
+the node loop (``transport/node.py``) until the run ends: tick k's inputs in (today the world's
+inbox), then one out for tick k back (u_i(k) and the tick k+1 estimates).
 """
 
 from __future__ import annotations
@@ -9,15 +10,15 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
 
 from agent.core import AgentCore
 from contract import messages
 from contract.errors import UserError
 from contract.keys import Keys
-from transport.net import Inbox, declare_publisher, declare_token, track_liveliness
-from transport.runtime import DropCounter, StopRequested, add_node_args, node_main, node_session
+from transport.net import declare_publisher, declare_token
+from transport.node import DeadlinePassed, NodeLoop, PeerLeft
+from transport.runtime import DropCounter, add_node_args, node_main, node_session
 
 PROG = "formation agent"
 
@@ -36,9 +37,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class AgentNode:
-    """The follower's message handling around an AgentCore; no Zenoh inside (testable)."""
+    """The follower's message handling around an AgentCore; no Zenoh inside (testable).
 
-    def __init__(self, core: AgentCore, publish: Any) -> None:
+    A message only delivers an input of tick k; the node steps when it holds everything tick k
+    needs (:meth:`ready`; today that is the world's inbox alone, a neighbour's message will be
+    another input of the same tick).
+    """
+
+    def __init__(self, core: AgentCore, publish: Callable[[bytes], None]) -> None:
         self.core = core
         self.publish = publish
         self.drops = DropCounter()
@@ -46,6 +52,7 @@ class AgentNode:
         self.done = False
         self.lost_at: int | None = None
         self.started = False  # has an inbox of the run arrived yet?
+        self.inbox: messages.Inbox | None = None  # the world's message of the tick to compute
 
     def hello(self) -> None:
         c = self.core
@@ -66,6 +73,19 @@ class AgentNode:
             self.drops.drop("tick")
             return
         self.started = True
+        self.inbox = inbox
+        self.step_if_ready()
+
+    def ready(self) -> bool:
+        """Whether every input of the tick is in (today: the world's inbox)."""
+        return self.inbox is not None
+
+    def step_if_ready(self) -> None:
+        """Compute the tick and publish its out, once every input of the tick is in."""
+        if not self.ready():
+            return
+        inbox, self.inbox = self.inbox, None
+        assert inbox is not None
         c = self.core
         out = c.step(inbox)
         self.publish(messages.encode_out(inbox.k, self._next(), c.fid, out.u, out.p0hat_next, out.v0hat_next))
@@ -85,23 +105,24 @@ class AgentNode:
             self.lost_at = event["k"]
 
 
-def body(args: argparse.Namespace) -> int:
+def run_follower(args: argparse.Namespace) -> int:
+    """Join the run as follower ``--id``, answer every tick until the run ends, say bye."""
     with node_session(args) as ctx:
-        session, keys, inbox, present, scenario = ctx.session, ctx.keys, ctx.inbox, ctx.present, ctx.scenario
+        keys, loop, scenario = ctx.keys, ctx.loop, ctx.scenario
         if not 1 <= args.fid <= scenario.n:
             raise UserError(f"--id {args.fid}: the scenario has followers 1..{scenario.n}")
         fid = args.fid
-        subs = [
-            session.declare_subscriber(keys.world_to(fid), inbox.callback("inbox")),
-            session.declare_subscriber(keys.events, inbox.callback("event")),
-        ]
-        pub = declare_publisher(session, keys.agent_out(fid))
-        bye_pub = declare_publisher(session, keys.bye("agent", fid))
-        token = declare_token(session, keys.alive("agent", fid))
+        inbox_tag = loop.subscribe(keys.world_to(fid))
+        event_tag = loop.subscribe(keys.events)
+        pub = declare_publisher(ctx.session, keys.agent_out(fid))
+        bye_pub = declare_publisher(ctx.session, keys.bye("agent", fid))
+        token = declare_token(ctx.session, keys.alive("agent", fid))
         ctx.wait_for_peers(["world"], f"agent {fid}: waiting for the world")
         node = AgentNode(AgentCore(scenario, fid, start_tick=None if args.rejoin else 0), pub.put)
+        loop.on(inbox_tag, lambda _key, payload: node.on_inbox(payload))
+        loop.on(event_tag, lambda _key, payload: node.on_event(payload))
         node.hello()
-        code = loop(node, inbox, keys, present, args.idle_timeout, args.join_timeout)
+        code = follow_world(node, loop, keys, args.idle_timeout, args.join_timeout)
         if node.lost_at is not None:
             print(f"{PROG} {fid}: the world declared this follower lost at tick {node.lost_at}; exiting",
                   file=sys.stderr, flush=True)
@@ -110,39 +131,34 @@ def body(args: argparse.Namespace) -> int:
         bye_pub.put(messages.encode_bye(tick, node._next(), fid,
                                         {"dropped": node.drops.as_dict(), "sent": node.seq + 1,
                                          "sent_by_key": {f"agent/{fid}/out": sent_out}}))
-        del token, subs
+        del token
     return code
 
 
-def loop(node: AgentNode, inbox: Inbox, keys: Keys, present: set[str], idle_timeout: float,
-         join_timeout: float = 0.0) -> int:
-    """Until the run ends. The first inbox may take the others' join on top of the idle
-    deadline (the world starts tick 0 only when the last follower has joined)."""
+def follow_world(node: AgentNode, loop: NodeLoop, keys: Keys, idle_timeout: float,
+                 join_timeout: float = 0.0) -> int:
+    """Until the run ends: 0; 3 when the world sends nothing for ``idle_timeout`` (the first
+    inbox may take the others' join on top: the world starts tick 0 only when the last follower
+    has joined); 1 when the world or the orchestrator leaves."""
     fid = node.core.fid
-    watched = [k for k in (keys.alive("world"), keys.alive("orchestrator")) if k in present]
-    while not node.done:
-        wait = idle_timeout if node.started else idle_timeout + join_timeout
-        item = inbox.get(wait)
-        if item is None:
-            print(f"{PROG} {fid}: waited {wait:g} s for tick {node.core.tick} from the world; "
-                  "giving up", flush=True, file=sys.stderr)
-            return 3
-        tag, _key, payload = item
-        if tag == "inbox":
-            node.on_inbox(payload)
-        elif tag == "event":
-            node.on_event(payload)
-        elif tag == "alive":
-            track_liveliness(item, present)
-            gone = [k.rsplit("/", 1)[-1] for k in watched if k not in present]
-            if gone:
-                print(f"{PROG} {fid}: the {gone[0]} left at tick {node.core.tick}; exiting",
-                      flush=True, file=sys.stderr)
-                return 1
-        elif tag == "stop":
-            raise StopRequested(int(payload))
+    loop.watch_present({keys.alive("world"): "world", keys.alive("orchestrator"): "orchestrator"})
+
+    def waiting_for() -> str:
+        return f"tick {node.core.tick} from the world"
+
+    try:
+        loop.run_until(lambda: node.started or node.done, idle_timeout + join_timeout, waiting_for,
+                       idle=True)
+        loop.run_until(lambda: node.done, idle_timeout, waiting_for, idle=True)
+    except DeadlinePassed as exc:
+        print(f"{PROG} {fid}: {exc}; giving up", flush=True, file=sys.stderr)
+        return 3
+    except PeerLeft as exc:
+        print(f"{PROG} {fid}: the {exc.role} left at tick {node.core.tick}; exiting", flush=True,
+              file=sys.stderr)
+        return 1
     return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return node_main(PROG, argv, build_parser, body)
+    return node_main(PROG, argv, build_parser, run_follower)

@@ -644,7 +644,7 @@ class _Verifier:
             nxt = self.states.get(k + 1)
             if nxt is None:
                 return
-            # u(k) and the estimates the world takes from the outs (world/process.py finish_tick)
+            # u(k) and the estimates the world takes from the outs (world/node.py: take_answers)
             u = np.zeros((self.n, self.dim))
             p0hat, v0hat = core.p0hat.copy(), core.v0hat.copy()
             for idx, i in enumerate(self.ids):

@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
 
 from contract import messages
+from contract.keys import Keys
 from leader.core import LeaderCore
-from transport.net import declare_publisher, declare_token, track_liveliness
-from transport.runtime import DropCounter, StopRequested, add_node_args, node_main, node_session
+from transport.net import declare_publisher, declare_token
+from transport.node import DeadlinePassed, NodeLoop, PeerLeft
+from transport.runtime import DropCounter, add_node_args, node_main, node_session
 
 PROG = "formation leader"
 
@@ -35,7 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
 class LeaderNode:
     """Keeps the world supplied with the leader's states ahead of its clock; no Zenoh inside."""
 
-    def __init__(self, core: LeaderCore, ticks: int, publish: Any, ahead: int = messages.LEADER_AHEAD) -> None:
+    def __init__(self, core: LeaderCore, ticks: int, publish: Callable[[bytes], None],
+                 ahead: int = messages.LEADER_AHEAD) -> None:
         self.core = core
         self.ticks = ticks
         self.publish = publish
@@ -79,46 +81,49 @@ class LeaderNode:
         self.send_state()
 
 
-def body(args: argparse.Namespace) -> int:
+def run_leader(args: argparse.Namespace) -> int:
+    """Join the run as its leader, keep the world supplied ahead of its clock, say bye."""
     with node_session(args) as ctx:
-        session, keys, inbox, present, scenario = ctx.session, ctx.keys, ctx.inbox, ctx.present, ctx.scenario
-        sub = session.declare_subscriber(keys.world_clock, inbox.callback("clock"))
-        pub = declare_publisher(session, keys.leader_state)
-        bye_pub = declare_publisher(session, keys.bye("leader"))
-        token = declare_token(session, keys.alive("leader"))
+        keys, loop, scenario = ctx.keys, ctx.loop, ctx.scenario
+        clock_tag = loop.subscribe(keys.world_clock)
+        pub = declare_publisher(ctx.session, keys.leader_state)
+        bye_pub = declare_publisher(ctx.session, keys.bye("leader"))
+        token = declare_token(ctx.session, keys.alive("leader"))
         ctx.wait_for_peers(["world"], "leader: waiting for the world")
         node = LeaderNode(LeaderCore(scenario), scenario.run.ticks, pub.put)
+        loop.on(clock_tag, lambda _key, payload: node.on_clock(payload))
         node.send_state()
-        watched = [k for k in (keys.alive("world"), keys.alive("orchestrator")) if k in present]
-        code = 0
-        while not node.done:
-            # The first clock may take the followers' join on top of the idle deadline.
-            wait = args.idle_timeout + (args.join_timeout if node.clock == 0 else 0.0)
-            item = inbox.get(wait)
-            if item is None:
-                print(f"{PROG}: waited {wait:g} s for the world's clock after tick "
-                      f"{node.clock}; giving up", file=sys.stderr, flush=True)
-                code = 3
-                break
-            tag, _key, payload = item
-            if tag == "clock":
-                node.on_clock(payload)
-            elif tag == "alive":
-                track_liveliness(item, present)
-                gone = [k.rsplit("/", 1)[-1] for k in watched if k not in present]
-                if gone:
-                    print(f"{PROG}: the {gone[0]} left at tick {node.clock}; exiting",
-                          file=sys.stderr, flush=True)
-                    code = 1
-                    break
-            elif tag == "stop":
-                raise StopRequested(int(payload))
+        code = follow_clock(node, loop, keys, args.idle_timeout, args.join_timeout)
         bye_pub.put(messages.encode_bye(node.clock, node.seq, "leader",
                                         {"dropped": node.drops.as_dict(), "sent": node.seq + 1,
                                          "sent_by_key": {"leader/state": node.seq}}))  # recording
-        del token, sub
+        del token
     return code
 
 
+def follow_clock(node: LeaderNode, loop: NodeLoop, keys: Keys, idle_timeout: float,
+                 join_timeout: float) -> int:
+    """Until the run ends: 0; 3 when the world's clock is silent for ``idle_timeout`` (until the
+    clock passes tick 0, the followers' join on top); 1 when the world or the orchestrator
+    leaves."""
+    loop.watch_present({keys.alive("world"): "world", keys.alive("orchestrator"): "orchestrator"})
+
+    def waiting_for() -> str:
+        return f"the world's clock after tick {node.clock}"
+
+    try:
+        loop.run_until(lambda: node.clock != 0 or node.done, idle_timeout + join_timeout,
+                       waiting_for, idle=True)
+        loop.run_until(lambda: node.done, idle_timeout, waiting_for, idle=True)
+    except DeadlinePassed as exc:
+        print(f"{PROG}: {exc}; giving up", file=sys.stderr, flush=True)
+        return 3
+    except PeerLeft as exc:
+        print(f"{PROG}: the {exc.role} left at tick {node.clock}; exiting", file=sys.stderr,
+              flush=True)
+        return 1
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    return node_main(PROG, argv, build_parser, body)
+    return node_main(PROG, argv, build_parser, run_leader)

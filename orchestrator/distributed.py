@@ -31,7 +31,7 @@ from contract.trajectory import Trajectory
 from orchestrator.launch import Child, Launcher
 from orchestrator.placement import announce_manual, plan_network
 from transport.net import (
-    Inbox,
+    EventQueue,
     JoinTimeout,
     ZenohOptions,
     declare_publisher,
@@ -89,7 +89,7 @@ def run_distributed(
                         recorder=recorded)
     own = plan.own
     tmp = Path(tempfile.mkdtemp(prefix=f"formation-{keys.run_id}-")) if work_dir is None else work_dir
-    inbox = Inbox()
+    inbox = EventQueue()
     # SIGTERM ends the run like Ctrl-C (only the main thread may set handlers; from another
     # thread, e.g. two runs at once in a notebook, the caller's handling stays as it is).
     main_thread = threading.current_thread() is threading.main_thread()
@@ -184,7 +184,7 @@ def _raise_stop(signum: int, frame: Any) -> None:
 class RunFollower:
     """Follows a run from the orchestrator's inbox: joins, progress, exits of children."""
 
-    def __init__(self, inbox: Inbox, keys: Keys, scenario: Scenario, launcher: Launcher, world: Child,
+    def __init__(self, inbox: EventQueue, keys: Keys, scenario: Scenario, launcher: Launcher, world: Child,
                  progress: Progress | None, endpoints: str, injector: FaultInjector | None = None) -> None:
         self.injector = injector
         self.inbox = inbox

@@ -7,11 +7,13 @@ msgpack message on ``floor/<run>/ans/<i>``, and repeats K times. No law, no reco
 per-follower inbox: what is left is what any tick of a run costs at least (two network hops,
 N + 1 Python deliveries, N + 1 msgpack encodes and decodes).
 
-Every piece of machinery is the run's own (``transport/net.py``): the same session options
+It is bare on purpose: it measures Zenoh and the event queue without the project's runtime, so
+it does not use the node loop of the run's processes (``transport/node.py``) and waits on its
+queue itself. What it does use is the run's own (``transport/net.py``): the same session options
 (peer, multicast off, ``connect_scouted`` off, explicit endpoints) and the run's star
 (``orchestrator/placement.py``): gossip off (``--no-gossip``), the floor world listening on its own
 endpoint (``--listen``) and connected to the bench's, every agent connected to both
-(``formation bench`` passes them: ``orchestrator/bench.py: measure_floor``); publishers with
+(``formation bench`` passes them: ``orchestrator/bench/measure.py: measure_floor``); publishers with
 CongestionControl.BLOCK, callbacks that only push onto one queue, the join handshake
 (subscribers, then a liveliness token, then the world waits for every token), deadlines on
 every wait. The world prints one JSON line: ticks, n, wall_s, ticks_per_s, join_s; it also
@@ -38,7 +40,7 @@ from typing import Any
 import msgpack
 
 from transport.net import (
-    Inbox,
+    EventQueue,
     declare_publisher,
     declare_token,
     die_with_parent,
@@ -117,11 +119,12 @@ def law_answerer(n: int, fid: int) -> Callable[[int], bytes]:
     return answer
 
 
-def body(args: argparse.Namespace) -> int:
+def run_floor(args: argparse.Namespace) -> int:
+    """Be the floor's world or one of its agents (``role``)."""
     if args.die_with_parent:
         die_with_parent()
     opts = options_from_args(args)
-    inbox = Inbox()
+    inbox = EventQueue()
     install_stop_signals(inbox)
     prefix = _prefix(args.run)
     with open_session(opts) as session:
@@ -130,7 +133,7 @@ def body(args: argparse.Namespace) -> int:
         return agent(session, inbox, prefix, args, opts.endpoints())
 
 
-def world(session: Any, inbox: Inbox, prefix: str, args: argparse.Namespace, endpoints: str) -> int:
+def world(session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace, endpoints: str) -> int:
     start = time.monotonic()
     n = args.n
     present: set[str] = set()
@@ -191,7 +194,7 @@ def world(session: Any, inbox: Inbox, prefix: str, args: argparse.Namespace, end
     return 0
 
 
-def agent(session: Any, inbox: Inbox, prefix: str, args: argparse.Namespace, endpoints: str) -> int:
+def agent(session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace, endpoints: str) -> int:
     fid = args.fid
     key = f"{prefix}/tick" if args.fanout == "one" else f"{prefix}/to/{fid}"
     answer = law_answerer(args.n, fid) if args.work == "law" else (lambda k: answer_message(k, fid, args.dim))
@@ -224,7 +227,7 @@ def agent(session: Any, inbox: Inbox, prefix: str, args: argparse.Namespace, end
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return node_main(PROG, argv, build_parser, body)
+    return node_main(PROG, argv, build_parser, run_floor)
 
 
 if __name__ == "__main__":

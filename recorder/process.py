@@ -1,35 +1,21 @@
-"""The recorder: every message of a run's key space into ``run.mcap``, and the live view.
+"""``python -m recorder``: the recorder process of a run, around its node (``recorder/core.py``).
 
-``python -m recorder --run RUN --out FILE --scenario-json FILE ...`` is started by
-``formation run`` in parallel with the other processes. It declares its subscribers, then its
-token ``alive/recorder``; the orchestrator declares its own token (which the others wait for)
-only once it sees that one, and every process of a recorded run also waits until it sees the
-recorder's token before it publishes anything (``--wait-recorder``; ZENOH-NOTES pitfall 1). So
-the recorder hears every message, hellos included.
+``formation run`` starts it in parallel with the other processes (``orchestrator/recording.py``
+gives its command line). It declares its subscribers, then its token ``alive/recorder``; the
+orchestrator declares its own token (which the others wait for) only once it sees that one, and
+every process of a recorded run also waits until it sees the recorder's token before it
+publishes anything (``--wait-recorder``; ZENOH-NOTES pitfall 1). So the recorder hears every
+message, hellos included.
 
-How messages reach it: the world relays (``--relay``) each tick's lockstep messages (inboxes,
-clock, state, outs, hellos, leader states) in one ``world/relay`` message of exact copies; the
-recorder subscribes to the other keys (events, faults, byes, progress) itself. With ``--direct``
-it subscribes to ``formation/<run>/**`` instead (a delivery per message: costlier, docs/logs.md).
-Samples wait in Zenoh's queues and are taken in batches every few milliseconds.
+How messages reach it: the world relays (``--relay``) each tick's lockstep messages in one
+``world/relay`` message; the recorder subscribes to the other keys (events, faults, byes,
+progress) itself. With ``--direct`` it subscribes to ``formation/<run>/**`` instead (a delivery
+per message: costlier, docs/logs.md). Samples wait in Zenoh's queues and the node loop takes
+them in batches every few milliseconds (``transport.node.BatchedQueue``).
 
-What it writes (``docs/logs.md``), with foxglove-sdk's MCAP writer (one Context, so a live
-WebSocket server sees only the Foxglove channels):
-
-* one channel per key, topic = the key, encoding ``msgpack``: the exact payload bytes, log_time =
-  the message's tick k as simulated time k dt (ns); a message without a tick at the latest
-  simulated time seen;
-* ``/liveliness``: tokens that came and went; the Foxglove scene (``recorder/scene.py``);
-* metadata: the scenario as run, versions, git commit; at the end the counts and the loss.
-
-Losslessness: every publisher numbers its messages per key (``seq``) and says in its ``bye``
-how many it sent on each key (the world in ``bye/world``, the orchestrator in
-``bye/orchestrator``). The recorder counts gaps in the numbers and compares its counts with the
-byes; any difference is a loss: reported loudly, exit code 5.
-
-A SIGKILLed recorder leaves a file without its summary: the writer uses small chunks (32 KiB)
-and flushes every 0.2 s, so at most the last chunk (about 150 messages) is lost;
-``formation log recover`` rewrites what is readable.
+It ends when every process's bye is in (the run's end), when the orchestrator has been gone
+for a second, or on SIGTERM / SIGINT; it then takes what is still queued, writes the counts and
+closes the file. Any message lost: reported loudly, exit code 5.
 """
 
 from __future__ import annotations
@@ -37,410 +23,37 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import signal
-import subprocess
 import sys
-import threading
-import time
-from collections.abc import Sequence
-from dataclasses import dataclass
-from datetime import datetime, timezone
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
-
-import msgpack
-from msgpack import unpackb
+from typing import TypeVar
 
 from contract.keys import Keys, check_run_id
-from contract.logformat import (
-    LIVELINESS_TOPIC,
-    LOG_FORMAT,
-    META_RECORDING,
-    META_RUN,
-    META_SCENARIO,
-    RAW_ENCODING,
-)
-from contract.scenario import Scenario, scenario_from_dict
+from contract.scenario import scenario_from_dict
+from recorder.core import FLUSH_EVERY_S, RELAY_KEY, RecorderCore, git_commit
 from transport.net import (
+    StopRequested,
     add_zenoh_args,
     declare_token,
     die_with_parent,
     open_session,
     options_from_args,
 )
-from transport.runtime import fail
+from transport.node import BatchedQueue, DeadlinePassed, NodeLoop, PeerLeft
+from transport.runtime import fail, install_stop_signals
 
 PROG = "formation recorder"
 ROLE = "recorder"
-MODULE = "recorder"
+MODULE = "recorder"  # what formation run starts: python -m recorder
 EXIT_LOST = 5
-CHUNK_BYTES = 32 * 1024
-FLUSH_EVERY_S = 0.2
-BYE_GRACE_S = 3.0  # after the orchestrator's bye, how long to wait for the byes still in flight
 NICE = 10  # once it listens, the recorder yields the CPU to the run's critical path (it has slack)
 BATCH_S = 0.005  # how often the recorder takes what Zenoh has queued for it
-RELAY_KEY = "world/relay"  # the world's copies of each tick's lockstep messages (not recorded itself)
 # What the recorder subscribes to besides world/relay: the keys that are not relayed.
 DIRECT_KEYS = ("events", "faults/**", "bye/**", "world/progress")
 FIFO_DEPTH = 1 << 14  # samples Zenoh may queue for the recorder (beyond: backpressure, nothing dropped)
+ORCHESTRATOR_GRACE_S = 1.0  # the orchestrator gone this long (its last messages in): the end
 
-_SCHEMAS = (
-    ("world/to/", "formation.inbox"),
-    ("agent/", "formation.out"),
-    ("leader/state", "formation.leader"),
-    ("world/clock", "formation.clock"),
-    ("world/progress", "formation.progress"),
-    ("world/state", "formation.state"),
-    ("events", "formation.event"),
-    ("faults/request", "formation.fault"),
-    ("faults/done", "formation.fault_done"),
-    ("bye/", "formation.bye"),
-)
-
-
-def schema_name(rel: str) -> str:
-    for head, name in _SCHEMAS:
-        if rel.startswith(head):
-            return name
-    return "formation.msgpack"
-
-
-@dataclass
-class _Stream:
-    """One publisher's messages on one key: (key, src)."""
-
-    last: int = -1
-    received: int = 0
-    gaps: int = 0
-    instances: int = 1
-
-
-def versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {"python_version": platform.python_version()}
-    for key, dist in (("package_version", "formation-swarm"), ("zenoh_version", "eclipse-zenoh"),
-                      ("foxglove_sdk_version", "foxglove-sdk"), ("mcap_version", "mcap"),
-                      ("msgpack_version", "msgpack")):
-        try:
-            out[key] = version(dist)
-        except PackageNotFoundError:
-            out[key] = "unknown"
-    return out
-
-
-def git_commit() -> str:
-    """The commit of the package's checkout, 'unknown' outside git (tolerated), '+dirty' if changed."""
-    root = Path(__file__).resolve().parent.parent
-    try:
-        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              timeout=3.0)
-        if head.returncode != 0:
-            return "unknown"
-        commit = head.stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=3.0)
-        return commit + ("+dirty" if dirty.returncode == 0 and dirty.stdout.strip() else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
-class RecorderCore:
-    """Writes a run's messages as they arrive; no Zenoh inside (tests feed it directly).
-
-    ``out`` is a path or a seekable binary stream for the MCAP file (None: no file, e.g. only
-    the live view); ``live`` a (host, port) to serve the Foxglove channels on.
-    """
-
-    def __init__(self, keys: Keys, scenario: Scenario, out: Any = None, live: tuple[str, int] | None = None,
-                 chunk_bytes: int = CHUNK_BYTES) -> None:
-        import foxglove
-        from foxglove.channels import LogChannel, SceneUpdateChannel
-        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
-
-        from recorder.scene import EVENTS_TOPIC, SHELLS_TOPIC, SWARM_TOPIC, SceneBuilder
-
-        self.keys = keys
-        self.scenario = scenario
-        self.head = keys.prefix + "/"
-        self.dt_ns = scenario.run.dt * 1e9
-        self.last_tick = scenario.run.ticks
-        self.ctx = foxglove.Context()
-        self.writer = None
-        self.server = None
-        if out is not None:
-            opts = MCAPWriteOptions(chunk_size=chunk_bytes, compression=MCAPCompression.Zstd, compression_threads=0)
-            self.writer = foxglove.open_mcap(out, context=self.ctx, writer_options=opts)
-        if live is not None:
-            self.server = foxglove.start_server(
-                name=f"formation {keys.run_id}", host=live[0], port=live[1], context=self.ctx,
-                channel_filter=lambda ch: not (ch.topic.startswith("formation/") or ch.topic == LIVELINESS_TOPIC),
-            )
-        self.scene = SceneBuilder(scenario)
-        self.swarm_ch = SceneUpdateChannel(SWARM_TOPIC, context=self.ctx)
-        self.shells_ch = SceneUpdateChannel(SHELLS_TOPIC, context=self.ctx)
-        self.events_ch = LogChannel(EVENTS_TOPIC, context=self.ctx)
-        self._foxglove = foxglove
-        self.channels: dict[str, Any] = {}
-        self.alive_ch = self._raw_channel(LIVELINESS_TOPIC, "formation.liveliness") if self.writer else None
-        self.streams: dict[tuple[str, Any], _Stream] = {}
-        self.received: dict[str, int] = {}
-        self.byes: dict[str, dict[str, Any]] = {}  # 'world', 'agent/3', ...: the bye's counters (+ src)
-        self.undecodable: dict[str, int] = {}
-        self.latest_ns = 0
-        self.frames = 0
-        self.last_flush = time.monotonic()
-        self.orchestrator_bye_at: float | None = None
-        self.closed = False
-        self.present: set[str] = set()
-        self.seen_orchestrator = False
-        self.failures = 0  # messages whose handling raised (reported; should stay 0)
-        self.relay_next = 0  # the next world/relay message number
-        self.relay_lost = 0
-        self.derived = 0  # Foxglove and liveliness messages written (not messages of the run)
-
-    # ---- writing ---------------------------------------------------------------------------
-
-    def _raw_channel(self, topic: str, schema: str) -> Any:
-        return self._foxglove.Channel(
-            topic, message_encoding=RAW_ENCODING, context=self.ctx,
-            schema=self._foxglove.Schema(name=schema, encoding="", data=b""),
-        )
-
-    def write_metadata(self, name: str, data: dict[str, str]) -> None:
-        if self.writer is not None:
-            self.writer.write_metadata(name, data)
-            self.writer.flush()
-
-    def start_metadata(self, extra: dict[str, str] | None = None) -> None:
-        """The run's metadata (scenario as run, versions, git commit): written first."""
-        sc = self.scenario
-        run = {
-            "format": LOG_FORMAT,
-            "run_id": self.keys.run_id,
-            "prefix": self.keys.prefix,
-            "scenario_name": sc.name,
-            "scenario_source": sc.source,
-            "followers": str(sc.n),
-            "dim": str(sc.dim),
-            "dt": repr(sc.run.dt),
-            "ticks": str(sc.run.ticks),
-            "seed": str(sc.run.seed),
-            "started_utc": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-            "host": platform.node(),
-            **versions(),
-            **(extra or {}),
-        }
-        self.write_metadata(META_RUN, run)
-        self.write_metadata(META_SCENARIO, {
-            "name": sc.name, "source": sc.source, "seed": str(sc.run.seed),
-            "json": json.dumps(dict(sc.raw), sort_keys=True, default=str),
-        })
-
-    def on_sample(self, key: str, payload: bytes) -> None:
-        """One message of the run's key space, as received."""
-        if self.closed:
-            return
-        rel = key[len(self.head):] if key.startswith(self.head) else key
-        if rel == RELAY_KEY:
-            self._on_relay(payload)
-        else:
-            self._record(rel, key, payload)
-
-    def _record(self, rel: str, key: str | None, payload: bytes) -> None:
-        """Write one message (``rel``: its key after the run prefix) and do its bookkeeping."""
-        try:
-            obj = unpackb(payload, raw=False, strict_map_key=False)
-        except Exception:
-            obj = None
-        k = obj.get("k") if type(obj) is dict else None
-        if type(k) is int and k >= 0:
-            log_ns = int(k * self.dt_ns + 0.5)
-            if log_ns > self.latest_ns:
-                self.latest_ns = log_ns
-        else:
-            log_ns = self.latest_ns
-        if self.writer is not None:
-            ch = self.channels.get(rel)
-            if ch is None:
-                ch = self.channels[rel] = self._raw_channel(key or self.head + rel, schema_name(rel)).base
-            ch.log(payload, log_ns)  # BaseChannel.log(bytes, log_time): foxglove's wrapper skipped
-        self.received[rel] = self.received.get(rel, 0) + 1
-        if obj is None or type(obj.get("seq")) is not int:
-            self.undecodable[rel] = self.undecodable.get(rel, 0) + 1
-            return
-        src = obj.get("src")
-        if rel.startswith("bye/"):
-            counters = obj.get("counters")
-            self.byes[rel[4:]] = {"src": src, **(counters if isinstance(counters, dict) else {})}
-            if rel == "bye/orchestrator":
-                self.orchestrator_bye_at = time.monotonic()
-            return
-        seq = obj["seq"]
-        st = self.streams.get((rel, src))
-        if st is None:
-            st = self.streams[(rel, src)] = _Stream()
-        if seq != st.last + 1:
-            if seq > st.last + 1:
-                st.gaps += seq - st.last - 1
-            else:  # the numbering restarted: a new process on this key (a restarted follower)
-                st.instances += 1
-                st.gaps += seq
-        st.last = seq
-        st.received += 1
-        kind = obj.get("type")
-        if kind == "state":
-            self._on_state(payload, obj, log_ns)
-        elif kind == "event":
-            self.events_ch.log(self.scene.event_log(obj, log_ns), log_time=log_ns)
-            self.derived += 1
-
-    def _on_relay(self, payload: bytes) -> None:
-        """The world's copies of a tick's lockstep messages: each is recorded as if received."""
-        from contract import messages
-
-        try:
-            obj, msgs = messages.decode_relay(payload)
-        except messages.MessageError:
-            self.undecodable[RELAY_KEY] = self.undecodable.get(RELAY_KEY, 0) + 1
-            return
-        seq = obj["seq"]
-        if seq != self.relay_next:
-            self.relay_lost += max(seq - self.relay_next, 0)
-        self.relay_next = seq + 1
-        for rel, data in msgs:
-            self._record(rel, None, data)
-
-    def _on_state(self, payload: bytes, obj: dict[str, Any], log_ns: int) -> None:
-        k = obj["k"]
-        if not self.scene.wants(k, last=k >= self.last_tick):
-            return
-        from contract import messages
-
-        try:
-            st = messages.decode_world_state(payload)
-        except messages.MessageError:
-            return
-        if st.p.shape[0] != self.scenario.n:
-            return
-        self.swarm_ch.log(self.scene.swarm(st, log_ns), log_time=log_ns)
-        self.shells_ch.log(self.scene.shells(st, log_ns), log_time=log_ns)
-        self.frames += 1
-        self.derived += 2
-
-    def on_liveliness(self, key: str, alive: bool) -> None:
-        if self.closed:
-            return
-        rel = key[len(self.head):] if key.startswith(self.head) else key
-        if alive:
-            self.present.add(rel)
-            if rel == "alive/orchestrator":
-                self.seen_orchestrator = True
-        else:
-            self.present.discard(rel)
-        if self.alive_ch is not None:
-            self.alive_ch.log(msgpack.packb({"ver": 1, "type": "alive", "key": rel, "alive": alive,
-                                             "wall": time.time()}), log_time=self.latest_ns)
-            self.derived += 1
-
-    def maybe_flush(self) -> None:
-        now = time.monotonic()
-        if self.writer is not None and now - self.last_flush >= FLUSH_EVERY_S:
-            self.writer.flush()
-            self.last_flush = now
-
-    # ---- the end -----------------------------------------------------------------------------
-
-    def expected_byes(self) -> set[str]:
-        """The byes the recorder must have before it can check the counts."""
-        want = {"world", "orchestrator"}
-        world = self.byes.get("world")
-        if world:
-            want |= {str(name) for name in world.get("byes", [])}
-        return want
-
-    def complete(self) -> bool:
-        """Every bye is in (or the grace after the orchestrator's bye ran out)."""
-        if self.orchestrator_bye_at is None:
-            return False
-        if self.expected_byes() <= set(self.byes):
-            return True
-        return time.monotonic() - self.orchestrator_bye_at > BYE_GRACE_S
-
-    def summary(self, note: str | None = None) -> dict[str, Any]:
-        """The counts: received, lost (gaps + what the byes say was sent and never arrived)."""
-        lost_by_key: dict[str, int] = {}
-        for (rel, _src), st in self.streams.items():
-            if st.gaps:
-                lost_by_key[rel] = lost_by_key.get(rel, 0) + st.gaps
-        covered: set[tuple[str, Any]] = set()
-        relay_lost = self.relay_lost
-        for _name, bye in self.byes.items():
-            src = bye.get("src")
-            for rel, count in (bye.get("sent_by_key") or {}).items():
-                if not isinstance(count, int):
-                    continue
-                if rel == RELAY_KEY:  # transport, not a message of the run: its loss shows per key too
-                    relay_lost += max(count - self.relay_next, 0)
-                    continue
-                st = self.streams.get((rel, src))
-                covered.add((rel, src))
-                got = 0 if st is None else st.last + 1
-                if count > got:
-                    lost_by_key[rel] = lost_by_key.get(rel, 0) + count - got
-        missing_byes = sorted(self.expected_byes() - set(self.byes)) if self.orchestrator_bye_at else []
-        unverified = []
-        for (rel, src), st in sorted(self.streams.items(), key=lambda x: x[0][0]):
-            if (rel, src) not in covered:
-                unverified.append(f"{rel}: no final count from its publisher (checked by sequence numbers only)")
-            elif st.instances > 1:
-                unverified.append(f"{rel}: {st.instances} publisher processes in turn (restart); the ends of "
-                                  "all but the last checked by sequence numbers only")
-        for name in missing_byes:
-            unverified.append(f"bye/{name}: not received")
-        lost_by_key = {k: v for k, v in sorted(lost_by_key.items()) if v}
-        lost = sum(lost_by_key.values())
-        recorded = sum(self.received.values())
-        return {
-            "messages_recorded": recorded,
-            "messages_sent": recorded + lost,
-            "messages_lost": lost,
-            "lost_by_key": lost_by_key,
-            "received_by_key": dict(sorted(self.received.items())),
-            "undecodable_by_key": dict(sorted(self.undecodable.items())),
-            "unverified": unverified,
-            "byes": sorted(self.byes),
-            "scene_frames": self.frames,
-            "log_messages_total": recorded + (self.derived if self.writer is not None else 0),
-            "recorder_failures": self.failures,
-            "relay_lost": relay_lost,
-            "end_s": self.latest_ns / 1e9,
-            "complete": self.orchestrator_bye_at is not None and not missing_byes,
-            "note": note,
-        }
-
-    def finish(self, note: str | None = None) -> dict[str, Any]:
-        """Write the counts into the log and close it (and the live server)."""
-        out = self.summary(note)
-        self.closed = True
-        if self.writer is not None:
-            self.writer.write_metadata(META_RECORDING, {
-                "json": json.dumps(out, sort_keys=True),
-                "messages_recorded": str(out["messages_recorded"]),
-                "messages_lost": str(out["messages_lost"]),
-            })
-            self.writer.close()
-            self.writer = None
-        if self.server is not None:
-            self.server.stop()
-            self.server = None
-        return out
-
-
-# --------------------------------------------------------------------------------------------
-# The recorder process
-# --------------------------------------------------------------------------------------------
+T = TypeVar("T")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -463,59 +76,31 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def body(args: argparse.Namespace) -> int:
+def run_recorder(args: argparse.Namespace) -> int:
+    """Record the run until its end; the exit code (0, or 5 when messages were lost)."""
     if args.die_with_parent:
         die_with_parent()
     keys = Keys(check_run_id(args.run))
     spec = json.loads(Path(args.scenario_json).read_text())
     scenario = scenario_from_dict(spec["raw"], source=spec.get("source", "<scenario>"))
     opts = options_from_args(args)
-    stop = threading.Event()
-    why: list[str] = []
-
-    def on_signal(signum: int, frame: Any) -> None:
-        why.append(f"stopped by signal {signum}")
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    loop = NodeLoop(events=BatchedQueue(BATCH_S, FIFO_DEPTH))
+    install_stop_signals(loop.queue)
     live = None if args.live_port is None else (args.live_host, args.live_port)
     core = RecorderCore(keys, scenario, out=args.out, live=live)
-    import zenoh
-
-    errors: list[str] = []
-
-    def handle(kind: str, sample: Any) -> None:
-        try:
-            if kind == "data":
-                core.on_sample(str(sample.key_expr), sample.payload.to_bytes())
-            else:
-                core.on_liveliness(str(sample.key_expr), str(sample.kind).upper().endswith("PUT"))
-        except Exception as exc:  # never lose the count silently
-            core.failures += 1
-            if not errors:
-                errors.append(f"{type(exc).__name__}: {exc}")
-                print(f"{PROG}: error on a {sample.key_expr} message: {errors[0]}", file=sys.stderr, flush=True)
-
-    def drain(sub: Any, kind: str) -> int:
-        n = 0
-        while True:
-            sample = sub.try_recv()
-            if sample is None:
-                return n
-            handle(kind, sample)
-            n += 1
-
     with open_session(opts) as session:
+        loop.session = session
         # Samples wait in Zenoh's own queues and are taken in batches every BATCH_S: one wake-up
         # for many messages (a wake-up per message cost ~50 us of CPU, more than the rest).
+        record = guarded(core, core.on_sample)
         if args.direct:  # every key by itself (costs a delivery per message: docs/logs.md)
-            subs = [session.declare_subscriber(keys.everything, zenoh.handlers.FifoChannel(FIFO_DEPTH))]
+            loop.subscribe(keys.everything, record)
         else:
-            subs = [session.declare_subscriber(f"{keys.prefix}/{k}", zenoh.handlers.FifoChannel(FIFO_DEPTH))
-                    for k in (RELAY_KEY, *DIRECT_KEYS)]
-        live_sub = session.liveliness().declare_subscriber(keys.alive_all, zenoh.handlers.FifoChannel(4096),
-                                                           history=True)
+            for k in (RELAY_KEY, *DIRECT_KEYS):
+                loop.subscribe(f"{keys.prefix}/{k}", record)
+        loop.subscribe_liveliness(keys.alive_all)
+        loop.on_liveliness = guarded(core, core.on_liveliness)
+        loop.every(FLUSH_EVERY_S, core.maybe_flush)
         token = declare_token(session, keys.alive(ROLE))
         if args.nice:
             try:  # from now on the run's own processes come first; the recorder catches up
@@ -525,30 +110,11 @@ def body(args: argparse.Namespace) -> int:
         if core.server is not None:
             print(f"{PROG}: live on ws://{args.live_host}:{core.server.port}", flush=True)
         core.start_metadata({"git_commit": git_commit()})
-        note = None
-        gone_at: float | None = None
-        while True:
-            drain(live_sub, "alive")
-            for sub in subs:
-                drain(sub, "data")
-            core.maybe_flush()
-            if core.complete():
-                break
-            if core.seen_orchestrator and "alive/orchestrator" not in core.present:
-                gone_at = gone_at or time.monotonic()
-                if time.monotonic() - gone_at > 1.0:
-                    note = "the orchestrator left before the run's end"
-                    break
-            if stop.wait(BATCH_S):
-                break
-        drain(live_sub, "alive")
-        for sub in subs:
-            drain(sub, "data")
-        if why:
-            note = f"{why[0]} before the run's end"
-        for sub in subs:
-            sub.undeclare()
-        live_sub.undeclare()
+        note = record_until_the_end(loop, core, keys, args.join_timeout)
+        loop.drain()
+        if loop.stopped is not None:
+            note = f"stopped by signal {loop.stopped - 128} before the run's end"
+        loop.close()
         out = core.finish(note)
         del token
     out["log"] = args.out
@@ -561,21 +127,57 @@ def body(args: argparse.Namespace) -> int:
         tmp.write_text(json.dumps(out, sort_keys=True))
         tmp.replace(args.summary)
     if out["messages_lost"]:
-        print(f"{PROG}: LOST {out['messages_lost']} messages: {out['lost_by_key']}", file=sys.stderr, flush=True)
+        print(f"{PROG}: LOST {out['messages_lost']} messages: {out['lost_by_key']}", file=sys.stderr,
+              flush=True)
         return EXIT_LOST
     return 0
+
+
+def record_until_the_end(loop: NodeLoop, core: RecorderCore, keys: Keys,
+                         join_timeout: float) -> str | None:
+    """Until every bye is in; the note for the log when the run did not end so: the orchestrator
+    gone (or never seen within the join deadline), or a stop request."""
+    orchestrator = keys.alive("orchestrator")
+    try:
+        loop.run_until(lambda: orchestrator in loop.present or core.complete(), join_timeout,
+                       f"the orchestrator of run {keys.run_id}")
+        # The run's end has no deadline of its own: the orchestrator's token bounds it (present
+        # here, or the run is complete already).
+        loop.watch(orchestrator, "orchestrator", grace_s=ORCHESTRATOR_GRACE_S)
+        loop.run_until(core.complete, None, "every process's bye (the run's end)")
+    except DeadlinePassed as exc:
+        return f"{exc} before the run's end"
+    except PeerLeft:
+        return "the orchestrator left before the run's end"
+    except StopRequested:
+        return None  # said by the caller, from loop.stopped
+    return None
+
+
+def guarded(core: RecorderCore, handle: Callable[[str, T], None]) -> Callable[[str, T], None]:
+    """``handle``, with any exception counted and the first one said (never lose the count)."""
+    errors: list[str] = []
+
+    def run(key: str, value: T) -> None:
+        try:
+            handle(key, value)
+        except Exception as exc:  # noqa: BLE001  a message that breaks the recorder: counted
+            core.failures += 1
+            if not errors:
+                errors.append(f"{type(exc).__name__}: {exc}")
+                print(f"{PROG}: error on a {key} message: {errors[0]}", file=sys.stderr, flush=True)
+
+    return run
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return body(args)
-    except Exception as exc:  # one line, never a traceback in the log's place
+        return run_recorder(args)
+    except Exception as exc:  # noqa: BLE001  one line, never a traceback in the log's place
         return fail(PROG, f"error: {type(exc).__name__}: {exc}", 1)
 
 
 if __name__ == "__main__":
     sys.exit(main())
-
-__all__ = ["RecorderCore", "main"]

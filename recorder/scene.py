@@ -18,12 +18,15 @@ last tick), with ``log_time`` = simulated time. ``docs/logs.md`` says how to loo
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from contract.messages import WorldState
 from contract.scenario import Scenario
+
+if TYPE_CHECKING:
+    from foxglove.messages import LinePrimitive, Log, Pose, SceneUpdate, Timestamp
 
 SCENE_FPS = 30.0  # frames per simulated second, at least (every 3rd tick at dt = 0.01: 33 a second)
 SWARM_TOPIC = "/scene/swarm"
@@ -46,7 +49,7 @@ def stride_for(dt: float, fps: float = SCENE_FPS) -> int:
     return max(1, int(1.0 / (fps * dt) + 1e-9))
 
 
-def timestamp(ns: int) -> Any:
+def timestamp(ns: int) -> Timestamp:
     from foxglove.messages import Timestamp
 
     return Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
@@ -103,15 +106,15 @@ class SceneBuilder:
             p = np.column_stack([p, np.zeros(p.shape[0])])
         return p.tolist()
 
-    def _pose(self, row: np.ndarray) -> Any:
+    def _pose(self, row: np.ndarray) -> Pose:
         x, y, z = self._xyz(row)
         return self.fm.Pose(position=self.fm.Vector3(x=x, y=y, z=z), orientation=self.identity)
 
-    def _label_pose(self, row: np.ndarray) -> Any:
+    def _label_pose(self, row: np.ndarray) -> Pose:
         x, y, z = self._xyz(row)
         return self.fm.Pose(position=self.fm.Vector3(x=x, y=y, z=z + 1.6 * self.r), orientation=self.identity)
 
-    def swarm(self, st: WorldState, log_ns: int) -> Any:
+    def swarm(self, st: WorldState, log_ns: int) -> SceneUpdate:
         """The SceneUpdate of one tick: followers, leader, links."""
         fm = self.fm
         ts = timestamp(log_ns)
@@ -151,7 +154,7 @@ class SceneBuilder:
             entities.append(fm.SceneEntity(timestamp=ts, frame_id=FRAME_ID, id="links", lines=lines))
         return fm.SceneUpdate(entities=entities)
 
-    def _links(self, st: WorldState, pts: list[list[float]]) -> list[Any]:
+    def _links(self, st: WorldState, pts: list[list[float]]) -> list[LinePrimitive]:
         """Up to three LINE_LIST primitives: links up, up inside the CP band, down."""
         fm = self.fm
         if not len(self.edges):
@@ -177,7 +180,7 @@ class SceneBuilder:
                                         color=self.colours[colour]))
         return out
 
-    def shells(self, st: WorldState, log_ns: int) -> Any:
+    def shells(self, st: WorldState, log_ns: int) -> SceneUpdate:
         """Translucent r_out and R_out shells around every active follower."""
         fm = self.fm
         ts = timestamp(log_ns)
@@ -191,7 +194,7 @@ class SceneBuilder:
             entities.append(fm.SceneEntity(timestamp=ts, frame_id=FRAME_ID, id=f"shells/{i + 1}", spheres=spheres))
         return fm.SceneUpdate(entities=entities)
 
-    def event_log(self, event: dict[str, Any], log_ns: int) -> Any:
+    def event_log(self, event: dict[str, Any], log_ns: int) -> Log:
         """A foxglove.Log line for one event message of the run."""
         fm = self.fm
         name = str(event.get("event", "?"))

@@ -2,8 +2,9 @@
 
 It drives the very node cores the processes drive (``world.core.WorldCore``,
 ``leader.core.LeaderCore``, ``agent.core.AgentCore``) with the same values the processes
-exchange, in the tick order of PAPER-NOTES, so a distributed run equals it to the bit, faults
-included. Process faults take the meaning ``docs/faults.md`` gives them:
+exchange, in the world's one tick sequence (``world/tick.py``, the order of PAPER-NOTES), so a
+distributed run equals it to the bit, faults included. Process faults take the meaning
+``docs/faults.md`` gives them:
 
 * kill of follower i at tick k: gone before tick k (no inbox, links down from k, u_i(k) = 0);
 * freeze of follower i at tick k longer than ``run.loss_deadline_s``: it got tick k's inbox but
@@ -28,6 +29,7 @@ from contract.scenario import Scenario
 from contract.trajectory import Trajectory
 from leader.core import LeaderCore
 from world.core import WorldCore
+from world.tick import Answers, TickSteps, run_ticks
 
 Progress = Callable[[int, int], None]
 InboxHook = Callable[[int, list[Inbox | None]], None]
@@ -53,46 +55,76 @@ def run_reference(scenario: Scenario, progress: Progress | None = None,
     ``on_inboxes(k, inboxes)``, if given, sees what every follower received at tick k (None for
     a lost one): what it sensed, noise included, and its neighbours' rows, delays included (the
     tests of the fault effects compare them with the true trajectory)."""
-    ticks = scenario.run.ticks
-    dt = scenario.run.dt
-    abort = scenario.run.on_agent_loss == "abort"
-    deadline = scenario.run.loss_deadline_s
     world = WorldCore(scenario)
-    faults = world.links.faults
-    leader = LeaderCore(scenario)
-    agents: list[AgentCore] = [AgentCore(scenario, i) for i in scenario.ids]
-    traj = Trajectory.empty(ticks, scenario.n, scenario.dim, list(scenario.topology.edges))
-    events: list[dict[str, Any]] = []
-    u = np.zeros_like(world.p)
-    p0hat_next = np.zeros_like(world.p)
-    v0hat_next = np.zeros_like(world.p)
-    for k in range(ticks + 1):
-        traj.record_state(k, k * dt, world, leader.p0, leader.v0)
-        if k == ticks:
-            traj.record_links(k, world.observe(), world.leader_up, world.active)
-            break
-        frozen: list[int] = []
-        for action in faults.process_actions(k):
+    edges = list(scenario.topology.edges)
+    traj = Trajectory.empty(scenario.run.ticks, scenario.n, scenario.dim, edges)
+    steps = InProcess(scenario, world, progress, on_inboxes)
+    try:
+        run_ticks(world, traj, steps)
+    except _Aborted:
+        last = steps.events[-1]
+        message = f"follower {last['follower']} lost at tick {world.k}: {last['cause']}"
+        return ReferenceOutcome(trajectory=traj.truncated(world.k), events=steps.events,
+                                aborted=message)
+    return ReferenceOutcome(trajectory=traj, events=steps.events)
+
+
+class _Aborted(Exception):
+    """A loss under ``on_agent_loss = "abort"``: the run ends at this tick."""
+
+
+class InProcess(TickSteps):
+    """The tick sequence's steps in one process: the leader's and every follower's core called
+    directly, the process faults as ``docs/faults.md`` gives them (the module's docstring)."""
+
+    def __init__(self, scenario: Scenario, world: WorldCore, progress: Progress | None,
+                 on_inboxes: InboxHook | None) -> None:
+        self.scenario = scenario
+        self.world = world
+        self.progress = progress
+        self.on_inboxes = on_inboxes
+        self.ticks = scenario.run.ticks
+        self.abort = scenario.run.on_agent_loss == "abort"
+        self.deadline = scenario.run.loss_deadline_s
+        self.leader = LeaderCore(scenario)
+        self.agents: list[AgentCore] = [AgentCore(scenario, i) for i in scenario.ids]
+        self.events: list[dict[str, Any]] = []
+        self.frozen: list[int] = []
+        self.u = np.zeros_like(world.p)
+        self.p0hat_next = np.zeros_like(world.p)
+        self.v0hat_next = np.zeros_like(world.p)
+
+    def leader_at(self, k: int) -> LeaderCore:
+        while self.leader.tick < k:
+            self.leader.advance()
+        return self.leader
+
+    def process_changes(self, k: int) -> None:
+        world, events = self.world, self.events
+        self.frozen = frozen = []
+        for action in world.links.faults.process_actions(k):
             if action.role != "agent" or action.fid is None:
                 continue
             fid = action.fid
             if action.kind == "kill" and world.active[fid - 1]:
                 world.lose(fid)
                 events.append({"k": k, "event": "lost", "follower": fid, "cause": "killed (fault)"})
-            elif action.kind == "freeze" and world.active[fid - 1] and action.duration > deadline:
+            elif (action.kind == "freeze" and world.active[fid - 1]
+                  and action.duration > self.deadline):
                 frozen.append(fid)
             elif action.kind == "restart" and not world.active[fid - 1]:
-                agents[fid - 1] = AgentCore(scenario, fid, start_tick=k)
-                world.rejoin(fid, agents[fid - 1].p0hat, agents[fid - 1].v0hat)
+                agent = self.agents[fid - 1] = AgentCore(self.scenario, fid, start_tick=k)
+                world.rejoin(fid, agent.p0hat, agent.v0hat)
                 events.append({"k": k, "event": "rejoin", "follower": fid})
-        if abort and events and events[-1]["event"] == "lost":
-            return _aborted(traj, k, events, world)
-        inboxes = world.inboxes(leader.p0, leader.v0)
-        if on_inboxes is not None:
-            on_inboxes(k, inboxes)
-        traj.record_links(k, world.edge_state, world.leader_up, world.active)
+        if self.abort and events and events[-1]["event"] == "lost":
+            raise _Aborted
+
+    def answers(self, k: int, inboxes: list[Inbox | None]) -> Answers:
+        if self.on_inboxes is not None:
+            self.on_inboxes(k, inboxes)
+        u, p0hat_next, v0hat_next = self.u, self.p0hat_next, self.v0hat_next
         u[:] = 0.0
-        for i, agent in enumerate(agents):
+        for i, agent in enumerate(self.agents):
             box = inboxes[i]
             if box is None:
                 continue
@@ -100,22 +132,15 @@ def run_reference(scenario: Scenario, progress: Progress | None = None,
             u[i] = out.u
             p0hat_next[i] = out.p0hat_next
             v0hat_next[i] = out.v0hat_next
-        for fid in frozen:
+        for fid in self.frozen:  # it got tick k's inbox but never answered
             u[fid - 1] = 0.0
-            world.lose(fid)
-            events.append({"k": k, "event": "lost", "follower": fid,
-                           "cause": f"no control within the {deadline:g} s deadline (frozen, fault)"})
-        if abort and frozen:
-            return _aborted(traj, k, events, world)
-        traj.u[k] = u
-        world.advance(u.copy(), p0hat_next.copy(), v0hat_next.copy())
-        traj.u0[k] = leader.advance()
-        if progress is not None:
-            progress(k + 1, ticks)
-    return ReferenceOutcome(trajectory=traj, events=events)
+            self.world.lose(fid)
+            cause = f"no control within the {self.deadline:g} s deadline (frozen, fault)"
+            self.events.append({"k": k, "event": "lost", "follower": fid, "cause": cause})
+        if self.abort and self.frozen:
+            raise _Aborted
+        return Answers(u.copy(), p0hat_next.copy(), v0hat_next.copy())
 
-
-def _aborted(traj: Trajectory, k: int, events: list[dict[str, Any]], world: WorldCore) -> ReferenceOutcome:
-    last = events[-1]
-    message = f"follower {last['follower']} lost at tick {k}: {last['cause']}"
-    return ReferenceOutcome(trajectory=traj.truncated(k), events=events, aborted=message)
+    def end_tick(self, k: int) -> None:
+        if self.progress is not None:
+            self.progress(k + 1, self.ticks)

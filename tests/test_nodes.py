@@ -3,8 +3,9 @@
 ``AgentNode``, ``LeaderNode`` and ``WorldNode`` take a publish/send callable; here it appends to
 a list, and the tests feed the nodes encoded messages from ``contract/messages.py`` and check
 what they publish and what they drop (by cause). The last tests wire the three nodes together by
-in-memory queues into the full lockstep of ``world/process.py`` and compare it with the
-in-process reference bit for bit, including with the outs arriving in a shuffled order.
+in-memory queues into the world's one tick sequence (``world/tick.py``, which the world process
+runs over Zenoh) and compare it with the in-process reference bit for bit, including with the
+outs arriving in a shuffled order.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ from leader.process import LeaderNode
 from simulation.reference import simulate_reference
 from tests.helpers import assert_same_trajectory
 from world.core import WorldCore
-from world.process import WorldNode
+from world.node import WorldNode
+from world.tick import close_tick, open_tick, run_ticks
 
 
 @pytest.fixture(scope="module")
@@ -230,6 +232,16 @@ def _out(sc: Scenario, fid: int, k: int, src: int | None = None, u: float = 0.0)
     return messages.encode_out(k, k + 1, fid if src is None else src, np.full(sc.dim, u), z, z)
 
 
+def _start_tick(node: WorldNode) -> None:
+    """The world's tick up to its sends (world/tick.py: open_tick, then the node's sends)."""
+    node.send_tick(node.core.k, open_tick(node.core, node.traj, node))
+
+
+def _finish_tick(node: WorldNode) -> None:
+    """The world's tick from the outs on (world/tick.py: close_tick)."""
+    close_tick(node.core, node.traj, node.take_answers())
+
+
 def _joined_world(sc: Scenario) -> tuple[WorldNode, FakeWorldTransport]:
     tr = FakeWorldTransport()
     node = WorldNode(sc, tr)
@@ -255,8 +267,7 @@ def test_world_joins_on_every_hello_and_the_leaders_first_state(ex1: Scenario) -
 
 def test_world_start_tick_sends_the_clock_then_one_inbox_per_follower(ex1: Scenario) -> None:
     node, tr = _joined_world(ex1)
-    node.record_tick()
-    node.start_tick()
+    _start_tick(node)
     assert [kind for kind, _, _ in tr.sent] == ["clock"] + ["inbox"] * ex1.n
     assert messages.decode_clock(tr.of("clock")[0][1])["k"] == 0
     assert [i for i, _ in tr.of("inbox")] == list(ex1.ids)
@@ -292,8 +303,7 @@ def test_world_start_tick_sends_the_clock_then_one_inbox_per_follower(ex1: Scena
 def test_world_drops_and_counts_a_bad_out(ex1: Scenario, key_id: int | None, payload_of: Any,
                                           cause: str) -> None:
     node, _ = _joined_world(ex1)
-    node.record_tick()
-    node.start_tick()
+    _start_tick(node)
     node.on_out(key_id, payload_of(ex1))
     assert node.drops.as_dict() == {cause: 1}
     assert node.outs == {}
@@ -311,8 +321,7 @@ def test_world_drops_a_second_hello_before_the_run_starts(ex1: Scenario) -> None
 
 def test_world_keeps_the_first_out_of_a_tick_and_drops_a_duplicate(ex1: Scenario) -> None:
     node, _ = _joined_world(ex1)
-    node.record_tick()
-    node.start_tick()
+    _start_tick(node)
     node.on_out(2, _out(ex1, 2, 0, u=1.0))
     node.on_out(2, _out(ex1, 2, 0, u=-1.0))
     assert node.drops.as_dict() == {"duplicate": 1}
@@ -321,8 +330,7 @@ def test_world_keeps_the_first_out_of_a_tick_and_drops_a_duplicate(ex1: Scenario
 
 def test_world_waits_for_every_out_and_the_leaders_next_state(ex1: Scenario) -> None:
     node, _ = _joined_world(ex1)
-    node.record_tick()
-    node.start_tick()
+    _start_tick(node)
     for i in ex1.ids:
         assert not node.tick_complete
         node.on_out(i, _out(ex1, i, 0))
@@ -336,7 +344,7 @@ def test_world_waits_for_every_out_and_the_leaders_next_state(ex1: Scenario) -> 
     node.on_leader(messages.encode_leader(1, 2, [(lead.p0, lead.v0, lead.u0_prev)]))  # again
     assert node.tick_complete
     assert node.drops.as_dict() == {"tick": 2, "undecodable": 1}
-    node.finish_tick()
+    _finish_tick(node)
     assert node.core.k == 1 and node.outs == {}
 
 
@@ -358,8 +366,19 @@ def test_world_sums_the_counters_of_every_bye(ex1: Scenario) -> None:
 # --------------------------------------------------------------------------------------------
 
 
+class InMemoryWorld(WorldNode):
+    """A WorldNode whose followers answer through ``deliver`` (in-memory queues)."""
+
+    deliver: Callable[[], None]
+
+    def wait_for_answers(self) -> None:
+        self.deliver()
+        assert self.tick_complete, f"tick {self.core.k}: missing {sorted(self.expected - set(self.outs))}"
+
+
 def fake_lockstep(scenario: Scenario, shuffle_seed: int | None = None) -> tuple[WorldNode, list[AgentNode], LeaderNode]:
-    """world/process.py's lockstep with every message passed through an in-memory queue.
+    """The world's tick sequence (world/tick.py: run_ticks, as world/lockstep.py runs it) with
+    every message passed through an in-memory queue.
 
     Each node publishes encoded bytes exactly as its process does; the 'network' delivers them
     to whoever subscribes to that key (optionally in a shuffled order). Returns the nodes at
@@ -379,7 +398,7 @@ def fake_lockstep(scenario: Scenario, shuffle_seed: int | None = None) -> tuple[
             for q in to_agent.values():
                 q.append(("event", payload))
 
-    world = WorldNode(scenario, world_send)
+    world = InMemoryWorld(scenario, world_send)
     leader = LeaderNode(LeaderCore(scenario), scenario.run.ticks, lambda b: to_world.append(("leader", None, b)))
     def agent_publish(fid: int) -> Callable[[bytes], None]:
         return lambda b: to_world.append(("out", fid, b))
@@ -408,19 +427,14 @@ def fake_lockstep(scenario: Scenario, shuffle_seed: int | None = None) -> tuple[
                 else:
                     world.on_leader(payload)
 
+    world.deliver = deliver
     for a in agents:
         a.hello()
     leader.send_state()
     deliver()
     assert world.joined
-    while world.core.k < world.ticks:  # world/process.py: run_lockstep, without faults
-        world.record_tick()
-        world.apply_rejoins()
-        world.start_tick()
-        deliver()
-        assert world.tick_complete, f"tick {world.core.k}: missing {sorted(world.expected - set(world.outs))}"
-        world.finish_tick()
-    world.finish_run()
+    run_ticks(world.core, world.traj, world)  # the one tick sequence, without faults
+    world.end_run()
     deliver()
     return world, agents, leader
 

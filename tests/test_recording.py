@@ -30,7 +30,7 @@ from contract.keys import Keys
 from contract.logformat import META_RUN, META_SCENARIO
 from contract.scenario import load_scenario
 from contract.trajectory import Trajectory
-from recorder.process import RecorderCore
+from recorder.core import RecorderCore
 from simulation.reference import simulate_reference
 from tests.helpers import FORMATION, assert_same_trajectory, no_orphans, star_port, zenoh_session  # noqa: F401
 from tests.log_helpers import nothing_left, scene_messages  # noqa: F401

@@ -16,9 +16,12 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from contract.errors import UserError
+
+if TYPE_CHECKING:
+    import zenoh
 
 ENCODING = "application/msgpack"
 # How a process with a join deadline retries an endpoint that does not answer yet (Zenoh's
@@ -173,22 +176,22 @@ def read_credentials(path: str) -> tuple[str, str]:
     return user, password
 
 
-def build_config(opts: ZenohOptions) -> Any:
+def build_config(opts: ZenohOptions) -> zenoh.Config:
     """A zenoh.Config from the options (a config file first, then the flags on top)."""
     import zenoh
 
     if opts.config_file:
         try:
             conf = zenoh.Config.from_file(opts.config_file)
-        except Exception as exc:  # zenoh raises ZError with the parser's text
+        except Exception as exc:  # noqa: BLE001  zenoh raises ZError with the parser's text
             raise UserError(f"--zenoh-config {opts.config_file}: {exc}") from None
     else:
         conf = zenoh.Config()
 
-    def put(key: str, value: Any) -> None:
+    def put(key: str, value: str | list[str]) -> None:
         try:
             conf.insert_json5(key, value if isinstance(value, str) else json.dumps(value))
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001  any refusal of zenoh's: one line naming the key
             raise UserError(f"zenoh config {key} = {value}: {exc}") from None
 
     put("mode", json.dumps(opts.mode))
@@ -238,7 +241,7 @@ def build_config(opts: ZenohOptions) -> Any:
     return conf
 
 
-def open_session(opts: ZenohOptions) -> Any:
+def open_session(opts: ZenohOptions) -> SessionScope:
     """Open a Zenoh session, turning Zenoh's errors into one clear line naming the endpoint."""
     import zenoh
 
@@ -248,7 +251,7 @@ def open_session(opts: ZenohOptions) -> Any:
     watch = EndpointWatch(opts.connect) if opts.connect and opts.connect_timeout_s else None
     try:
         session = zenoh.open(conf)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001  any failure to open: one line naming the endpoint
         answered = watch.stop() if watch is not None else []
         raise ConnectFailed(diagnose(opts, str(exc), answered)) from None
     finally:
@@ -262,19 +265,19 @@ class SessionScope:
     times out (Zenoh gives up after a while with many peers leaving at once) is said in one
     line instead of replacing whatever ended the block."""
 
-    def __init__(self, session: Any) -> None:
+    def __init__(self, session: zenoh.Session) -> None:
         self.session = session
 
-    def __enter__(self) -> Any:
+    def __enter__(self) -> zenoh.Session:
         return self.session
 
     def __getattr__(self, name: str) -> Any:  # usable as the session itself, too
         return getattr(self.session, name)
 
-    def __exit__(self, *exc_info: Any) -> None:
+    def __exit__(self, *exc_info: object) -> None:
         try:
             self.session.close()
-        except Exception as exc:  # zenoh.ZError: "close operation timed out!"
+        except Exception as exc:  # noqa: BLE001  zenoh.ZError: "close operation timed out!"
             import sys
 
             print(f"formation: closing the Zenoh session: {str(exc).split(' at /')[0]}", file=sys.stderr)
@@ -361,63 +364,75 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-class Inbox:
-    """One queue that every subscriber callback of a process feeds; the main loop waits on it.
+Item = tuple[str, str, bytes]  # (tag, key, payload): what a process's queue holds
 
-    Zenoh callbacks only push (key, payload bytes) and return: no decoding and never a close or
-    undeclare inside a callback (ZENOH-NOTES pitfall 4). ``get`` always has a deadline.
+
+class EventQueue:
+    """The one queue that every subscriber callback of a process feeds; its loop waits on it
+    (``transport/node.py``; the orchestrator and the bench's floor read it directly).
+
+    Zenoh callbacks only push (tag, key, payload bytes) and return: no decoding and never a
+    close or undeclare inside a callback (ZENOH-NOTES pitfall 4). ``get`` always has a deadline.
     """
 
     def __init__(self) -> None:
-        self._q: queue.SimpleQueue[tuple[str, str, bytes]] = queue.SimpleQueue()
+        self._q: queue.SimpleQueue[Item] = queue.SimpleQueue()
 
-    def callback(self, tag: str) -> Callable[[Any], None]:
+    def callback(self, tag: str) -> Callable[[zenoh.Sample], None]:
         q = self._q
 
-        def on_sample(sample: Any) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:
             q.put((tag, str(sample.key_expr), sample.payload.to_bytes()))
 
         return on_sample
 
-    def liveliness_callback(self, tag: str) -> Callable[[Any], None]:
+    def liveliness_callback(self, tag: str) -> Callable[[zenoh.Sample], None]:
         q = self._q
 
-        def on_sample(sample: Any) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:
             kind = "put" if str(sample.kind).upper().endswith("PUT") else "delete"
             q.put((tag, str(sample.key_expr), kind.encode()))
 
         return on_sample
 
+    def subscribe(self, session: zenoh.Session, key_expr: str, tag: str) -> zenoh.Subscriber:
+        return session.declare_subscriber(key_expr, self.callback(tag))
+
+    def subscribe_liveliness(self, session: zenoh.Session, key_expr: str, tag: str) -> zenoh.Subscriber:
+        return session.liveliness().declare_subscriber(key_expr, self.liveliness_callback(tag), history=True)
+
     def push(self, tag: str, key: str, payload: bytes) -> None:
         """For the process itself (e.g. a signal handler asking the loop to stop)."""
         self._q.put((tag, key, payload))
 
-    def get(self, timeout: float) -> tuple[str, str, bytes] | None:
+    def get(self, timeout: float | None) -> Item | None:
+        """The next item within ``timeout`` seconds (None: until one comes), or None."""
         try:
-            return self._q.get(timeout=max(timeout, 0.0))
+            return self._q.get(timeout=None if timeout is None else max(timeout, 0.0))
         except queue.Empty:
             return None
 
 
 def wait_for_tokens(
-    inbox: Inbox,
+    events: EventQueue,
     present: set[str],
     expected: Iterable[str],
     deadline_s: float,
     what: str,
     endpoints: str,
-    on_other: Callable[[tuple[str, str, bytes]], None] | None = None,
+    on_other: Callable[[Item], None] | None = None,
 ) -> None:
     """Wait until every expected liveliness key is in ``present`` (kept up to date from the
-    inbox's 'alive' items), or raise :class:`JoinTimeout` naming the missing ones."""
+    queue's 'alive' items), or raise :class:`JoinTimeout` naming the missing ones. (The nodes
+    wait with ``NodeLoop.wait_for_tokens``; this is the bare floor's and the orchestrator's.)"""
     expected = set(expected)
     end = time.monotonic() + deadline_s
     while not expected <= present:
-        item = inbox.get(end - time.monotonic())
+        item = events.get(end - time.monotonic())
         if item is None:
             missing = sorted(expected - present)
             raise JoinTimeout(
-                f"{what}: not joined after {deadline_s:g} s: {', '.join(_short(k) for k in missing)} "
+                f"{what}: not joined after {deadline_s:g} s: {', '.join(short_key(k) for k in missing)} "
                 f"(endpoints tried: {endpoints})"
             )
         track_liveliness(item, present, on_other)
@@ -432,9 +447,9 @@ class StopRequested(Exception):
 
 
 def track_liveliness(
-    item: tuple[str, str, bytes],
+    item: Item,
     present: set[str],
-    on_other: Callable[[tuple[str, str, bytes]], None] | None = None,
+    on_other: Callable[[Item], None] | None = None,
 ) -> None:
     """Keep ``present`` up to date from a liveliness item; a stop request ends the wait."""
     tag, key, payload = item
@@ -449,7 +464,7 @@ def track_liveliness(
         on_other(item)
 
 
-def _short(key: str) -> str:
+def short_key(key: str) -> str:
     """``agent/3`` from ``formation/<run>/alive/agent/3``."""
     marker = "/alive/"
     return key.split(marker, 1)[1] if marker in key else key
@@ -474,17 +489,15 @@ def die_with_parent() -> None:
         pass
 
 
-def declare_token(session: Any, key: str) -> Any:
+def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
     return session.liveliness().declare_token(key)
 
 
-def subscribe_liveliness(session: Any, key_expr: str, inbox: Inbox) -> Any:
-    return session.liveliness().declare_subscriber(
-        key_expr, inbox.liveliness_callback("alive"), history=True
-    )
+def subscribe_liveliness(session: zenoh.Session, key_expr: str, events: EventQueue) -> zenoh.Subscriber:
+    return events.subscribe_liveliness(session, key_expr, "alive")
 
 
-def declare_publisher(session: Any, key: str) -> Any:
+def declare_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     import zenoh
 
     return session.declare_publisher(

@@ -1,5 +1,5 @@
-"""What every process of a run shares: its flags, getting the scenario, stopping on signals,
-and counting dropped messages."""
+"""What every process of a run shares: its flags, its session and node loop, getting the
+scenario, stopping on signals, counting dropped messages, and its main."""
 
 from __future__ import annotations
 
@@ -8,10 +8,11 @@ import collections
 import signal
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from types import FrameType
+from typing import TYPE_CHECKING
 
 from contract import messages
 from contract.errors import UserError
@@ -19,7 +20,6 @@ from contract.keys import Keys, check_run_id
 from contract.scenario import Scenario, load_scenario, scenario_from_dict
 from transport.net import (
     ConnectFailed,
-    Inbox,
     JoinTimeout,
     StopRequested,
     ZenohOptions,
@@ -27,10 +27,11 @@ from transport.net import (
     die_with_parent,
     open_session,
     options_from_args,
-    subscribe_liveliness,
-    track_liveliness,
-    wait_for_tokens,
 )
+from transport.node import NodeLoop, Queue
+
+if TYPE_CHECKING:
+    import zenoh
 
 
 def add_node_args(p: argparse.ArgumentParser) -> None:
@@ -68,7 +69,7 @@ def encode_scenario(scenario: Scenario) -> bytes:
 
 
 def obtain_scenario(
-    session: Any, keys: Keys, args: argparse.Namespace, inbox: Inbox, present: set[str], endpoints: str
+    session: zenoh.Session, keys: Keys, args: argparse.Namespace, loop: NodeLoop, endpoints: str
 ) -> Scenario:
     """The scenario: from --scenario, or asked of the orchestrator once its token is seen.
 
@@ -79,14 +80,15 @@ def obtain_scenario(
         return load_scenario(args.scenario, args.overrides)
     orchestrator = keys.alive("orchestrator")
     end = time.monotonic() + args.join_timeout
-    while orchestrator not in present:
-        item = inbox.get(end - time.monotonic())
-        if item is None:
-            raise JoinTimeout(
-                f"no orchestrator of run {keys.run_id!r} seen after {args.join_timeout:g} s "
-                f"(endpoints tried: {endpoints}); start it with 'formation run', or pass --scenario"
-            )
-        track_liveliness(item, present)
+
+    def unseen() -> None:
+        raise JoinTimeout(
+            f"no orchestrator of run {keys.run_id!r} seen after {args.join_timeout:g} s "
+            f"(endpoints tried: {endpoints}); start it with 'formation run', or pass --scenario"
+        )
+
+    loop.run_until(lambda: orchestrator in loop.present, args.join_timeout,
+                   f"the orchestrator of run {keys.run_id}", on_timeout=unseen)
     remaining = max(end - time.monotonic(), 1.0)
     for reply in session.get(scenario_key(keys), timeout=remaining):
         try:
@@ -98,15 +100,11 @@ def obtain_scenario(
     raise JoinTimeout(f"run {keys.run_id}: the orchestrator did not answer the scenario query")
 
 
-def watch_liveliness(session: Any, keys: Keys, inbox: Inbox) -> Any:
-    return subscribe_liveliness(session, keys.alive_all, inbox)
+def install_stop_signals(events: Queue) -> None:
+    """SIGTERM / SIGINT put a 'stop' item in the queue: the loop ends and the session closes."""
 
-
-def install_stop_signals(inbox: Inbox) -> None:
-    """SIGTERM / SIGINT put a 'stop' item in the inbox: the loop ends and the session closes."""
-
-    def handler(signum: int, frame: Any) -> None:
-        inbox.push("stop", "", str(128 + signum).encode())
+    def handler(signum: int, frame: FrameType | None) -> None:
+        events.push("stop", "", str(128 + signum).encode())
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
@@ -137,27 +135,26 @@ def fail(prog: str, message: str, code: int) -> int:
 
 @dataclass
 class NodeContext:
-    """What every run process has once it is connected: its session, keys, flags' Zenoh
-    options, its one inbox, the liveliness keys present, and the scenario."""
+    """What every run process has once it is connected: its flags, session, keys and Zenoh
+    options, its node loop (one queue, the liveliness keys present), and the scenario."""
 
     args: argparse.Namespace
-    session: Any
+    session: zenoh.Session
     keys: Keys
     opts: ZenohOptions
-    inbox: Inbox
-    present: set[str]
+    loop: NodeLoop
     scenario: Scenario
 
     def wait_for_peers(self, roles: list[str], what: str) -> None:
-        """Wait (join deadline) for these roles' tokens, and the recorder's when recording."""
+        """Wait (join deadline) for these roles' tokens, and the recorder's when recording.
+        Inputs that already have a handler go to it meanwhile; the others are dropped."""
         wanted = [self.keys.alive(r) for r in roles]
         if getattr(self.args, "wait_recorder", False):  # recording: nothing is published before it listens
             wanted.append(self.keys.alive("recorder"))
         try:
-            wait_for_tokens(self.inbox, self.present, wanted, self.args.join_timeout, what,
-                            self.opts.endpoints(), on_other=lambda item: None)
+            self.loop.wait_for_tokens(wanted, self.args.join_timeout, what, self.opts.endpoints())
         except JoinTimeout as exc:
-            missing_world = self.keys.alive("world") in wanted and self.keys.alive("world") not in self.present
+            missing_world = self.keys.alive("world") in wanted and self.keys.alive("world") not in self.loop.present
             if missing_world and len(self.opts.connect) < 2:
                 # A run is a star (docs/architecture.md): the world is reached on its own endpoint.
                 raise JoinTimeout(f"{exc}; a run of formation run is a star: connect to the world's "
@@ -173,24 +170,25 @@ def node_session(args: argparse.Namespace) -> Iterator[NodeContext]:
         die_with_parent()
     keys = run_keys(args)
     opts = options_from_args(args)
-    inbox = Inbox()
-    install_stop_signals(inbox)
-    present: set[str] = set()
+    loop = NodeLoop()
+    install_stop_signals(loop.queue)
     with open_session(opts) as session:
-        live = watch_liveliness(session, keys, inbox)
-        scenario = obtain_scenario(session, keys, args, inbox, present, opts.endpoints())
+        loop.session = session
+        loop.subscribe_liveliness(keys.alive_all)
+        scenario = obtain_scenario(session, keys, args, loop, opts.endpoints())
         try:
-            yield NodeContext(args, session, keys, opts, inbox, present, scenario)
+            yield NodeContext(args, session, keys, opts, loop, scenario)
         finally:
-            del live
+            loop.close()
 
 
-def node_main(prog: str, argv: Sequence[str] | None, build: Any, body: Any) -> int:
-    """Parse flags, run ``body(args)``, and turn every expected failure into one line + exit code."""
+def node_main(prog: str, argv: Sequence[str] | None, build: Callable[[], argparse.ArgumentParser],
+              run: Callable[[argparse.Namespace], int]) -> int:
+    """Parse flags, ``run(args)``, and turn every expected failure into one line + exit code."""
     parser = build()
     args = parser.parse_args(argv)
     try:
-        return int(body(args))
+        return int(run(args))
     except UserError as exc:
         return fail(prog, f"error: {exc}", exc.exit_code)
     except JoinTimeout as exc:

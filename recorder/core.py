@@ -1,0 +1,410 @@
+"""The recorder's node: every message of a run's key space into ``run.mcap``, and the live view.
+
+``RecorderCore`` takes the messages as they arrive (``on_sample``, ``on_liveliness``) and writes
+them with foxglove-sdk's MCAP writer (one Context, so a live WebSocket server sees only the
+Foxglove channels); no Zenoh inside (tests feed it directly). The process around it is
+``recorder/process.py``. What it writes (``docs/logs.md``):
+
+* one channel per key, topic = the key, encoding ``msgpack``: the exact payload bytes, log_time =
+  the message's tick k as simulated time k dt (ns); a message without a tick at the latest
+  simulated time seen;
+* ``/liveliness``: tokens that came and went; the Foxglove scene (``recorder/scene.py``);
+* metadata: the scenario as run, versions, git commit; at the end the counts and the loss.
+
+The world relays (``--relay``) each tick's lockstep messages (inboxes, clock, state, outs,
+hellos, leader states) in one ``world/relay`` message of exact copies: each is recorded as if
+received.
+
+Losslessness: every publisher numbers its messages per key (``seq``) and says in its ``bye``
+how many it sent on each key (the world in ``bye/world``, the orchestrator in
+``bye/orchestrator``). The core counts gaps in the numbers and compares its counts with the
+byes; any difference is a loss (the process reports it loudly, exit code 5).
+
+The writer uses small chunks (32 KiB) and is flushed every 0.2 s, so a SIGKILLed recorder loses
+at most the last chunk (about 150 messages); ``formation log recover`` rewrites what is readable.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import time
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any
+
+import msgpack
+from msgpack import unpackb
+
+from contract.keys import Keys
+from contract.logformat import (
+    LIVELINESS_TOPIC,
+    LOG_FORMAT,
+    META_RECORDING,
+    META_RUN,
+    META_SCENARIO,
+    RAW_ENCODING,
+)
+from contract.scenario import Scenario
+
+if TYPE_CHECKING:
+    import foxglove
+    from foxglove.mcap import MCAPWriter
+
+CHUNK_BYTES = 32 * 1024
+FLUSH_EVERY_S = 0.2
+BYE_GRACE_S = 3.0  # after the orchestrator's bye, how long to wait for the byes still in flight
+RELAY_KEY = "world/relay"  # the world's copies of each tick's lockstep messages (not recorded itself)
+
+_SCHEMAS = (
+    ("world/to/", "formation.inbox"),
+    ("agent/", "formation.out"),
+    ("leader/state", "formation.leader"),
+    ("world/clock", "formation.clock"),
+    ("world/progress", "formation.progress"),
+    ("world/state", "formation.state"),
+    ("events", "formation.event"),
+    ("faults/request", "formation.fault"),
+    ("faults/done", "formation.fault_done"),
+    ("bye/", "formation.bye"),
+)
+
+
+def schema_name(rel: str) -> str:
+    for head, name in _SCHEMAS:
+        if rel.startswith(head):
+            return name
+    return "formation.msgpack"
+
+
+@dataclass
+class _Stream:
+    """One publisher's messages on one key: (key, src)."""
+
+    last: int = -1
+    received: int = 0
+    gaps: int = 0
+    instances: int = 1
+
+
+def versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python_version": platform.python_version()}
+    for key, dist in (("package_version", "formation-swarm"), ("zenoh_version", "eclipse-zenoh"),
+                      ("foxglove_sdk_version", "foxglove-sdk"), ("mcap_version", "mcap"),
+                      ("msgpack_version", "msgpack")):
+        try:
+            out[key] = version(dist)
+        except PackageNotFoundError:
+            out[key] = "unknown"
+    return out
+
+
+def git_commit() -> str:
+    """The commit of the package's checkout, 'unknown' outside git (tolerated), '+dirty' if changed."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=3.0, check=False)
+        if head.returncode != 0:
+            return "unknown"
+        commit = head.stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=3.0, check=False)
+        return commit + ("+dirty" if dirty.returncode == 0 and dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+class RecorderCore:
+    """Writes a run's messages as they arrive; no Zenoh inside (tests feed it directly).
+
+    ``out`` is a path or a seekable binary stream for the MCAP file (None: no file, e.g. only
+    the live view); ``live`` a (host, port) to serve the Foxglove channels on.
+    """
+
+    def __init__(self, keys: Keys, scenario: Scenario, out: str | Path | IO[bytes] | None = None,
+                 live: tuple[str, int] | None = None, chunk_bytes: int = CHUNK_BYTES) -> None:
+        import foxglove
+        from foxglove.channels import LogChannel, SceneUpdateChannel
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+        from recorder.scene import EVENTS_TOPIC, SHELLS_TOPIC, SWARM_TOPIC, SceneBuilder
+
+        self.keys = keys
+        self.scenario = scenario
+        self.head = keys.prefix + "/"
+        self.dt_ns = scenario.run.dt * 1e9
+        self.last_tick = scenario.run.ticks
+        self.ctx = foxglove.Context()
+        self.writer: MCAPWriter | None = None
+        self.server: foxglove.WebSocketServer | None = None
+        if out is not None:
+            opts = MCAPWriteOptions(chunk_size=chunk_bytes, compression=MCAPCompression.Zstd, compression_threads=0)
+            self.writer = foxglove.open_mcap(out, context=self.ctx, writer_options=opts)
+        if live is not None:
+            self.server = foxglove.start_server(
+                name=f"formation {keys.run_id}", host=live[0], port=live[1], context=self.ctx,
+                channel_filter=lambda ch: not (ch.topic.startswith("formation/") or ch.topic == LIVELINESS_TOPIC),
+            )
+        self.scene = SceneBuilder(scenario)
+        self.swarm_ch = SceneUpdateChannel(SWARM_TOPIC, context=self.ctx)
+        self.shells_ch = SceneUpdateChannel(SHELLS_TOPIC, context=self.ctx)
+        self.events_ch = LogChannel(EVENTS_TOPIC, context=self.ctx)
+        self._foxglove = foxglove
+        self.channels: dict[str, Any] = {}
+        self.alive_ch = self._raw_channel(LIVELINESS_TOPIC, "formation.liveliness") if self.writer else None
+        self.streams: dict[tuple[str, Any], _Stream] = {}
+        self.received: dict[str, int] = {}
+        self.byes: dict[str, dict[str, Any]] = {}  # 'world', 'agent/3', ...: the bye's counters (+ src)
+        self.undecodable: dict[str, int] = {}
+        self.latest_ns = 0
+        self.frames = 0
+        self.last_flush = time.monotonic()
+        self.orchestrator_bye_at: float | None = None
+        self.closed = False
+        self.present: set[str] = set()
+        self.seen_orchestrator = False
+        self.failures = 0  # messages whose handling raised (reported; should stay 0)
+        self.relay_next = 0  # the next world/relay message number
+        self.relay_lost = 0
+        self.derived = 0  # Foxglove and liveliness messages written (not messages of the run)
+
+    # ---- writing ---------------------------------------------------------------------------
+
+    def _raw_channel(self, topic: str, schema: str) -> foxglove.Channel:
+        return self._foxglove.Channel(
+            topic, message_encoding=RAW_ENCODING, context=self.ctx,
+            schema=self._foxglove.Schema(name=schema, encoding="", data=b""),
+        )
+
+    def write_metadata(self, name: str, data: dict[str, str]) -> None:
+        if self.writer is not None:
+            self.writer.write_metadata(name, data)
+            self.writer.flush()
+
+    def start_metadata(self, extra: dict[str, str] | None = None) -> None:
+        """The run's metadata (scenario as run, versions, git commit): written first."""
+        sc = self.scenario
+        run = {
+            "format": LOG_FORMAT,
+            "run_id": self.keys.run_id,
+            "prefix": self.keys.prefix,
+            "scenario_name": sc.name,
+            "scenario_source": sc.source,
+            "followers": str(sc.n),
+            "dim": str(sc.dim),
+            "dt": repr(sc.run.dt),
+            "ticks": str(sc.run.ticks),
+            "seed": str(sc.run.seed),
+            "started_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "host": platform.node(),
+            **versions(),
+            **(extra or {}),
+        }
+        self.write_metadata(META_RUN, run)
+        self.write_metadata(META_SCENARIO, {
+            "name": sc.name, "source": sc.source, "seed": str(sc.run.seed),
+            "json": json.dumps(dict(sc.raw), sort_keys=True, default=str),
+        })
+
+    def on_sample(self, key: str, payload: bytes) -> None:
+        """One message of the run's key space, as received."""
+        if self.closed:
+            return
+        rel = key.removeprefix(self.head)
+        if rel == RELAY_KEY:
+            self._on_relay(payload)
+        else:
+            self._record(rel, key, payload)
+
+    def _record(self, rel: str, key: str | None, payload: bytes) -> None:
+        """Write one message (``rel``: its key after the run prefix) and do its bookkeeping."""
+        try:
+            obj = unpackb(payload, raw=False, strict_map_key=False)
+        except Exception:  # noqa: BLE001  whatever msgpack refuses is counted as undecodable
+            obj = None
+        k = obj.get("k") if type(obj) is dict else None
+        if type(k) is int and k >= 0:
+            log_ns = int(k * self.dt_ns + 0.5)
+            self.latest_ns = max(self.latest_ns, log_ns)
+        else:
+            log_ns = self.latest_ns
+        if self.writer is not None:
+            ch = self.channels.get(rel)
+            if ch is None:
+                ch = self.channels[rel] = self._raw_channel(key or self.head + rel, schema_name(rel)).base
+            ch.log(payload, log_ns)  # BaseChannel.log(bytes, log_time): foxglove's wrapper skipped
+        self.received[rel] = self.received.get(rel, 0) + 1
+        if obj is None or type(obj.get("seq")) is not int:
+            self.undecodable[rel] = self.undecodable.get(rel, 0) + 1
+            return
+        src = obj.get("src")
+        if rel.startswith("bye/"):
+            counters = obj.get("counters")
+            self.byes[rel[4:]] = {"src": src, **(counters if isinstance(counters, dict) else {})}
+            if rel == "bye/orchestrator":
+                self.orchestrator_bye_at = time.monotonic()
+            return
+        seq = obj["seq"]
+        st = self.streams.get((rel, src))
+        if st is None:
+            st = self.streams[(rel, src)] = _Stream()
+        if seq != st.last + 1:
+            if seq > st.last + 1:
+                st.gaps += seq - st.last - 1
+            else:  # the numbering restarted: a new process on this key (a restarted follower)
+                st.instances += 1
+                st.gaps += seq
+        st.last = seq
+        st.received += 1
+        kind = obj.get("type")
+        if kind == "state":
+            self._on_state(payload, obj, log_ns)
+        elif kind == "event":
+            self.events_ch.log(self.scene.event_log(obj, log_ns), log_time=log_ns)
+            self.derived += 1
+
+    def _on_relay(self, payload: bytes) -> None:
+        """The world's copies of a tick's lockstep messages: each is recorded as if received."""
+        from contract import messages
+
+        try:
+            obj, msgs = messages.decode_relay(payload)
+        except messages.MessageError:
+            self.undecodable[RELAY_KEY] = self.undecodable.get(RELAY_KEY, 0) + 1
+            return
+        seq = obj["seq"]
+        if seq != self.relay_next:
+            self.relay_lost += max(seq - self.relay_next, 0)
+        self.relay_next = seq + 1
+        for rel, data in msgs:
+            self._record(rel, None, data)
+
+    def _on_state(self, payload: bytes, obj: dict[str, Any], log_ns: int) -> None:
+        k = obj["k"]
+        if not self.scene.wants(k, last=k >= self.last_tick):
+            return
+        from contract import messages
+
+        try:
+            st = messages.decode_world_state(payload)
+        except messages.MessageError:
+            return
+        if st.p.shape[0] != self.scenario.n:
+            return
+        self.swarm_ch.log(self.scene.swarm(st, log_ns), log_time=log_ns)
+        self.shells_ch.log(self.scene.shells(st, log_ns), log_time=log_ns)
+        self.frames += 1
+        self.derived += 2
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        if self.closed:
+            return
+        rel = key.removeprefix(self.head)
+        if alive:
+            self.present.add(rel)
+            if rel == "alive/orchestrator":
+                self.seen_orchestrator = True
+        else:
+            self.present.discard(rel)
+        if self.alive_ch is not None:
+            self.alive_ch.log(msgpack.packb({"ver": 1, "type": "alive", "key": rel, "alive": alive,
+                                             "wall": time.time()}), log_time=self.latest_ns)
+            self.derived += 1
+
+    def maybe_flush(self) -> None:
+        now = time.monotonic()
+        if self.writer is not None and now - self.last_flush >= FLUSH_EVERY_S:
+            self.writer.flush()
+            self.last_flush = now
+
+    # ---- the end -----------------------------------------------------------------------------
+
+    def expected_byes(self) -> set[str]:
+        """The byes the recorder must have before it can check the counts."""
+        want = {"world", "orchestrator"}
+        world = self.byes.get("world")
+        if world:
+            want |= {str(name) for name in world.get("byes", [])}
+        return want
+
+    def complete(self) -> bool:
+        """Every bye is in (or the grace after the orchestrator's bye ran out)."""
+        if self.orchestrator_bye_at is None:
+            return False
+        if self.expected_byes() <= set(self.byes):
+            return True
+        return time.monotonic() - self.orchestrator_bye_at > BYE_GRACE_S
+
+    def summary(self, note: str | None = None) -> dict[str, Any]:
+        """The counts: received, lost (gaps + what the byes say was sent and never arrived)."""
+        lost_by_key: dict[str, int] = {}
+        for (rel, _src), st in self.streams.items():
+            if st.gaps:
+                lost_by_key[rel] = lost_by_key.get(rel, 0) + st.gaps
+        covered: set[tuple[str, Any]] = set()
+        relay_lost = self.relay_lost
+        for bye in self.byes.values():
+            src = bye.get("src")
+            for rel, count in (bye.get("sent_by_key") or {}).items():
+                if not isinstance(count, int):
+                    continue
+                if rel == RELAY_KEY:  # transport, not a message of the run: its loss shows per key too
+                    relay_lost += max(count - self.relay_next, 0)
+                    continue
+                st = self.streams.get((rel, src))
+                covered.add((rel, src))
+                got = 0 if st is None else st.last + 1
+                if count > got:
+                    lost_by_key[rel] = lost_by_key.get(rel, 0) + count - got
+        missing_byes = sorted(self.expected_byes() - set(self.byes)) if self.orchestrator_bye_at else []
+        unverified = []
+        for (rel, src), st in sorted(self.streams.items(), key=lambda x: x[0][0]):
+            if (rel, src) not in covered:
+                unverified.append(f"{rel}: no final count from its publisher (checked by sequence numbers only)")
+            elif st.instances > 1:
+                unverified.append(f"{rel}: {st.instances} publisher processes in turn (restart); the ends of "
+                                  "all but the last checked by sequence numbers only")
+        for name in missing_byes:
+            unverified.append(f"bye/{name}: not received")
+        lost_by_key = {k: v for k, v in sorted(lost_by_key.items()) if v}
+        lost = sum(lost_by_key.values())
+        recorded = sum(self.received.values())
+        return {
+            "messages_recorded": recorded,
+            "messages_sent": recorded + lost,
+            "messages_lost": lost,
+            "lost_by_key": lost_by_key,
+            "received_by_key": dict(sorted(self.received.items())),
+            "undecodable_by_key": dict(sorted(self.undecodable.items())),
+            "unverified": unverified,
+            "byes": sorted(self.byes),
+            "scene_frames": self.frames,
+            "log_messages_total": recorded + (self.derived if self.writer is not None else 0),
+            "recorder_failures": self.failures,
+            "relay_lost": relay_lost,
+            "end_s": self.latest_ns / 1e9,
+            "complete": self.orchestrator_bye_at is not None and not missing_byes,
+            "note": note,
+        }
+
+    def finish(self, note: str | None = None) -> dict[str, Any]:
+        """Write the counts into the log and close it (and the live server)."""
+        out = self.summary(note)
+        self.closed = True
+        if self.writer is not None:
+            self.writer.write_metadata(META_RECORDING, {
+                "json": json.dumps(out, sort_keys=True),
+                "messages_recorded": str(out["messages_recorded"]),
+                "messages_lost": str(out["messages_lost"]),
+            })
+            self.writer.close()
+            self.writer = None
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+        return out

@@ -1,0 +1,308 @@
+"""The world's node: its messages in and out and its bookkeeping around a ``WorldCore``, and
+its side of the one tick sequence (``world/tick.py``). No Zenoh inside: the world process
+(``world/lockstep.py``) and the tests' in-memory lockstep (``tests/test_nodes.py``) drive it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, ClassVar
+
+import numpy as np
+
+from contract import messages
+from contract.scenario import Scenario
+from contract.trajectory import Trajectory
+from transport.runtime import DropCounter
+from world.core import WorldCore
+from world.tick import Answers, TickSteps
+
+Send = Callable[[str, int, bytes], None]
+
+
+class AgentLost(Exception):
+    """A follower died or missed a tick's deadline while the policy is 'abort' (exit 4)."""
+
+    def __init__(self, fid: int, tick: int, cause: str) -> None:
+        self.fid, self.tick, self.cause = fid, tick, cause
+        super().__init__(f"follower {fid} lost at tick {tick}: {cause}")
+
+
+class RoleLost(Exception):
+    """The leader or the orchestrator left: the run cannot go on (exit 1)."""
+
+    def __init__(self, role: str, tick: int, cause: str = "its process is gone") -> None:
+        self.role, self.tick = role, tick
+        super().__init__(f"the {role} left at tick {tick} ({cause})")
+
+
+class WorldNode(TickSteps):
+    """The world's messages and bookkeeping around a WorldCore, and its steps of the tick
+    sequence; no Zenoh inside (testable).
+
+    ``send(kind, i, payload)`` publishes: kind is 'inbox' (to follower i), 'clock', 'progress',
+    'event', 'fault' or 'state'. How the followers' outs come back is the caller's
+    (:meth:`wait_for_answers`).
+    """
+
+    def __init__(self, scenario: Scenario, send: Send) -> None:
+        self.scenario = scenario
+        self.core = WorldCore(scenario)
+        self.n = scenario.n
+        self.dim = scenario.dim
+        self.ticks = scenario.run.ticks
+        self.dt = scenario.run.dt
+        self.abort = scenario.run.on_agent_loss == "abort"
+        self.send = send
+        self.drops = DropCounter()
+        self.seq: dict[str, int] = {}
+        self.traj = Trajectory.empty(self.ticks, self.n, self.dim, list(scenario.topology.edges))
+        self.hellos: set[int] = set()
+        self.pending_rejoin: dict[int, messages.Out] = {}
+        self.leader: dict[int, messages.LeaderState] = {}
+        self.leader_next = 0  # the first tick whose leader state has not arrived
+        self.ids = list(scenario.ids)
+        self._inbox_streams = {i: f"inbox/{i}" for i in scenario.ids}
+        self.outs: dict[int, messages.Out] = {}
+        self.expected: set[int] = set()
+        self.fault_done: list[dict[str, Any]] = []
+        self.byes: dict[str, dict[str, Any]] = {}
+        self.events: list[dict[str, Any]] = []
+        self.wall_s: float | None = None
+        self.aborted: str | None = None
+        self.started = False
+        self.faulted: dict[int, str] = {}  # follower -> the loss cause of the fault acting on it now
+        # recording: publish world/state of every tick (off: nothing on the hot path but a test)
+        self.publish_state = False
+        self.state_sent = -1  # the last tick whose state went out
+
+    def _seq(self, stream: str) -> int:
+        n = self.seq.get(stream, 0)
+        self.seq[stream] = n + 1
+        return n
+
+    # recording: the state of a tick, and what was sent on which key ---------------------------
+
+    _STREAM_KEYS: ClassVar[dict[str, str]] = {
+        "clock": "world/clock", "event": "events", "progress": "world/progress",
+        "fault": "faults/request", "state": "world/state", "relay": "world/relay"}
+
+    def send_state(self, k: int) -> None:
+        """Publish row k of the trajectory (as recorded) on world/state, once per tick."""
+        if k == self.state_sent:
+            return
+        self.state_sent = k
+        tr = self.traj
+        self.send("state", 0, messages.encode_world_state(
+            k, self._seq("state"), float(tr.t[k]), tr.p[k], tr.v[k], tr.p0hat[k], tr.v0hat[k], tr.p0[k],
+            tr.v0[k], tr.link_state[k], tr.leader_up[k], tr.active[k],
+            tr.u[k - 1] if k > 0 else None, tr.u0[k - 1] if k > 0 else None))
+
+    def sent_by_key(self) -> dict[str, int]:
+        """Messages published per key (relative to the run prefix), for the recorder's check."""
+        out = {}
+        for stream, count in self.seq.items():
+            if stream.startswith("inbox/"):
+                out["world/to/" + stream.split("/", 1)[1]] = count
+            else:
+                out[self._STREAM_KEYS.get(stream, stream)] = count
+        return dict(sorted(out.items()))
+
+    # ---- messages in -----------------------------------------------------------------------
+
+    def on_out(self, key_id: int | None, payload: bytes) -> None:
+        try:
+            msg = messages.decode_out(payload, self.dim)
+        except messages.MessageError as exc:
+            self.drops.drop(exc.cause)
+            return
+        if key_id is None or msg.src != key_id or not 1 <= msg.src <= self.n:
+            self.drops.drop("sender")
+            return
+        if msg.type == messages.HELLO:
+            self.on_hello(msg)
+            return
+        if msg.k != self.core.k or msg.src not in self.expected:
+            self.drops.drop("tick")
+            return
+        if msg.src in self.outs:
+            self.drops.drop("duplicate")
+            return
+        self.outs[msg.src] = msg
+
+    def on_hello(self, msg: messages.Out) -> None:
+        fid = msg.src
+        if not self.started:
+            if fid in self.hellos or msg.k != 0:
+                self.drops.drop("tick")
+                return
+            self.hellos.add(fid)
+            self.core.p0hat[fid - 1] = msg.p0hat
+            self.core.v0hat[fid - 1] = msg.v0hat
+        elif self.core.active[fid - 1] or fid in self.pending_rejoin:
+            self.drops.drop("duplicate")  # a second process claiming an active follower's id
+        else:
+            self.pending_rejoin[fid] = msg
+
+    def on_leader(self, payload: bytes) -> None:
+        """A batch of the leader's states: it must start at the first tick not held yet."""
+        try:
+            states = messages.decode_leader(payload, self.dim)
+        except messages.MessageError as exc:
+            self.drops.drop(exc.cause)
+            return
+        if states[0].k != self.leader_next:
+            self.drops.drop("tick")
+            return
+        for state in states:
+            self.leader[state.k] = state
+        self.leader_next = states[-1].k + 1
+
+    def on_fault_done(self, payload: bytes) -> None:
+        try:
+            self.fault_done.append(messages.decode_fault(payload, messages.FAULT_DONE))
+        except messages.MessageError as exc:
+            self.drops.drop(exc.cause)
+
+    def on_bye(self, key: str, payload: bytes) -> None:
+        try:
+            msg = messages.decode_bye(payload)
+        except messages.MessageError as exc:
+            self.drops.drop(exc.cause)
+            return
+        self.byes[key.rsplit("/bye/", 1)[-1]] = msg["counters"]
+
+    def on_agent_gone(self, fid: int) -> None:
+        """Follower fid's liveliness token vanished (its process is gone, or its lease ran out)."""
+        if self.core.active[fid - 1]:
+            self.lose(fid, self.faulted.get(fid, "its process is gone (liveliness token vanished)"))
+
+    # ---- losses and rejoins ----------------------------------------------------------------
+
+    def lose(self, fid: int, cause: str) -> None:
+        """Follower fid is lost at the current tick (abort: the run ends here)."""
+        k = self.core.k
+        if self.abort:
+            raise AgentLost(fid, k, cause)
+        self.core.lose(fid)
+        self.expected.discard(fid)
+        self.outs.pop(fid, None)
+        self.event("lost", follower=fid, cause=cause)
+
+    def event(self, name: str, **fields: Any) -> None:
+        k = self.core.k
+        self.events.append({"k": k, "event": name, **fields})
+        self.send("event", 0, messages.encode_event(k, self._seq("event"), "world", name, **fields))
+
+    def apply_rejoins(self) -> None:
+        """Lost followers that said hello come back at this tick, with the estimates they bring."""
+        for fid in sorted(self.pending_rejoin):
+            msg = self.pending_rejoin.pop(fid)
+            self.faulted.pop(fid, None)
+            self.core.rejoin(fid, msg.p0hat, msg.v0hat)
+            self.event("rejoin", follower=fid)
+
+    def request_fault(self, action: str, role: str, fid: int | None, duration: float) -> None:
+        self.send("fault", 0, messages.encode_fault(self.core.k, self._seq("fault"), action, role, fid, duration))
+
+    # ---- the tick (world/tick.py): this node's steps -----------------------------------------
+
+    @property
+    def joined(self) -> bool:
+        return len(self.hellos) == self.n and 0 in self.leader
+
+    @property
+    def tick_complete(self) -> bool:
+        # outs only ever holds expected followers (on_out, lose): counting them is enough
+        return len(self.outs) == len(self.expected) and (self.core.k + 1) in self.leader
+
+    def leader_at(self, k: int) -> messages.LeaderState:
+        return self.leader[k]
+
+    def process_changes(self, k: int) -> None:
+        """From the first tick on a hello is a rejoin: the faults due, then the rejoins."""
+        self.started = True
+        self.apply_faults(k)
+        self.apply_rejoins()
+
+    def apply_faults(self, k: int) -> None:
+        """The process faults due at tick k: the world process executes them through the
+        orchestrator (``world/lockstep.py``); without one, none."""
+
+    def answers(self, k: int, inboxes: list[messages.Inbox | None]) -> Answers:
+        self.send_tick(k, inboxes)
+        self.wait_for_answers()
+        return self.take_answers()
+
+    def wait_for_answers(self) -> None:
+        """Until :attr:`tick_complete` (or the tick's deadline): the caller's transport."""
+        raise NotImplementedError("a WorldNode needs a transport to wait for the followers' outs")
+
+    def send_tick(self, k: int, inboxes: list[messages.Inbox | None]) -> None:
+        """Send the clock (every CLOCK_EVERY ticks), then every active follower its inbox of tick
+        k, then (recording) the state of tick k."""
+        if k % messages.CLOCK_EVERY == 0:  # the leader sends what is due (LEADER_AHEAD)
+            self.send("clock", 0, messages.encode_clock(k, self._seq("clock"), k * self.dt))
+        expected = self.expected = set()
+        streams, send, encode = self._inbox_streams, self.send, messages.encode_inbox
+        for i, box in enumerate(inboxes, start=1):
+            if box is None:
+                continue
+            expected.add(i)
+            send("inbox", i, encode(k, self._seq(streams[i]), box.p, box.v, box.nbrs, box.sensed, box.leader,
+                                    box.delayed))
+        if self.publish_state:  # recording
+            self.send_state(k)
+
+    def missed_deadline(self, deadline_s: float) -> None:
+        """The tick's deadline passed: every follower whose out is missing is lost."""
+        if (self.core.k + 1) not in self.leader:
+            raise RoleLost("leader", self.core.k, f"no state for tick {self.core.k + 1} within {deadline_s:g} s")
+        for fid in sorted(self.expected - set(self.outs)):
+            self.lose(fid, self.faulted.get(fid, f"no control within the {deadline_s:g} s deadline"))
+
+    def take_answers(self) -> Answers:
+        """The outs of tick k as rows in id order (a lost follower's u is 0), and a fresh tick."""
+        c = self.core
+        if len(self.outs) == self.n:  # every follower answered (the usual tick): rows in id order
+            outs = [self.outs[i] for i in self.ids]
+            u = np.array([out.u for out in outs])
+            p0hat = np.array([out.p0hat for out in outs])
+            v0hat = np.array([out.v0hat for out in outs])
+        else:
+            u = np.zeros((self.n, self.dim))
+            p0hat = c.p0hat.copy()
+            v0hat = c.v0hat.copy()
+            if self.outs:
+                rows = np.fromiter(self.outs, dtype=np.intp, count=len(self.outs)) - 1
+                got = self.outs.values()
+                u[rows] = [out.u for out in got]
+                p0hat[rows] = [out.p0hat for out in got]
+                v0hat[rows] = [out.v0hat for out in got]
+        self.outs = {}
+        self.expected = set()
+        self.leader.pop(c.k - 1, None)
+        return Answers(u, p0hat, v0hat)
+
+    def end_run(self) -> None:
+        """The last tick is recorded (``world/tick.py: close_run``): tell everyone it is over."""
+        k = self.core.k
+        if self.publish_state:  # recording
+            self.send_state(k)
+        self.send("clock", 0, messages.encode_clock(k, self._seq("clock"), k * self.dt, end=True))
+        self.event("end")
+
+    def counters(self) -> dict[str, Any]:
+        dropped: dict[str, int] = dict(self.drops.as_dict())
+        for counters in self.byes.values():
+            for cause, count in counters.get("dropped", {}).items():
+                dropped[cause] = dropped.get(cause, 0) + int(count)
+        return {
+            "messages_dropped": sum(dropped.values()),
+            "messages_dropped_by_cause": dict(sorted(dropped.items())),
+            "world_dropped": self.drops.as_dict(),
+            "byes": sorted(self.byes),
+            "events": self.events,
+        }
+
+
