@@ -67,7 +67,7 @@ def test_run_equals_simulate_bit_for_bit(name: str, overrides: list[str]) -> Non
 
 def test_cli_run_equals_simulate_over_the_full_60_s(tmp_path: Path) -> None:
     """``formation run paper-example-1`` against ``formation simulate``: 6000 ticks, every array
-    at every tick to the bit, and every metric of ``simulate --json`` exactly (the wall time aside)."""
+    at every tick to the bit, and every metric of ``simulate --json`` exactly (the wall time and the engine aside)."""
     a, b = tmp_path / "a.npz", tmp_path / "b.npz"
     run_p = subprocess.Popen([*FORMATION, "run", "paper-example-1", "--json", "--trajectory", str(a)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -79,7 +79,8 @@ def test_cli_run_equals_simulate_over_the_full_60_s(tmp_path: Path) -> None:
     assert sim.returncode == 0, sim.stderr
     got, want = json.loads(out.strip().splitlines()[-1]), json.loads(sim.stdout.strip().splitlines()[-1])
     assert got["ticks"] == want["ticks"] == 6000
-    metrics = sorted(set(want) - {"wall_s"})
+    # what legitimately differs: the wall time, and which engine ran (simulate names its engine)
+    metrics = sorted(set(want) - {"wall_s", "engine"})
     assert set(METRICS) <= set(metrics), metrics
     differ = {key: (got.get(key), want[key]) for key in metrics if got.get(key) != want[key]}
     assert not differ, f"run vs simulate: {differ}"
