@@ -132,7 +132,9 @@ def _norm(x: list[float]) -> float:
     return _dist([0.0] * len(x), x)
 
 
-def recount(data: Any, tau_p: Any, tau_v: Any, link_state: list[list[int]] | None = None) -> dict[str, Any]:
+def recount(
+    data: Any, tau_p: Any, tau_v: Any, link_state: list[list[int]] | None = None
+) -> dict[str, Any]:
     """The metrics of docs/model.md from the arrays of a trajectory file, by brute force.
 
     ``tau_p(t)``, ``tau_v(t)``: the offsets (lists of N vectors); ``link_state``: the expected
@@ -156,15 +158,17 @@ def recount(data: Any, tau_p: Any, tau_v: Any, link_state: list[list[int]] | Non
             cut += d >= R_OUT
     T = K * DT
     taus_p, taus_v = tau_p(T), tau_v(T)
-    pos = sum(_norm([p[K][i][c] - p0[K][c] - taus_p[i][c] for c in range(len(p0[K]))]) for i in range(n))
-    vel = sum(_norm([v[K][i][c] - v0[K][c] - taus_v[i][c] for c in range(len(v0[K]))]) for i in range(n))
+    m = len(p0[K])
+    pos = sum(_norm([p[K][i][c] - p0[K][c] - taus_p[i][c] for c in range(m)]) for i in range(n))
+    vel = sum(_norm([v[K][i][c] - v0[K][c] - taus_v[i][c] for c in range(m)]) for i in range(n))
     jump = 0.0
     for k in range(K - 1):
         for i in range(n):
             for c in range(len(u[k][i])):
                 jump = max(jump, abs(u[k + 1][i][c] - u[k][i][c]))
     if link_state is None:
-        link_state = [[int(_dist(p[k][a - 1], p[k][b - 1]) >= R_OUT) for a, b in EDGES] for k in range(K + 1)]
+        link_state = [[int(_dist(p[k][a - 1], p[k][b - 1]) >= R_OUT) for a, b in EDGES]
+                      for k in range(K + 1)]
     down = {"range": 0, "injected": 0, "lost": 0}
     for row in link_state:
         for s in row:
@@ -183,7 +187,8 @@ def assert_reported(reported: dict[str, Any], want: dict[str, Any], elapsed: flo
     assert set(reported) == set(want) | {"wall_s"}, set(reported) ^ (set(want) | {"wall_s"})
     for key, value in want.items():
         if isinstance(value, float):
-            assert reported[key] == pytest.approx(value, rel=1e-12, abs=0), (key, reported[key], value)
+            got = reported[key]
+            assert got == pytest.approx(value, rel=1e-12, abs=0), (key, got, value)
         else:
             assert reported[key] == value, (key, reported[key], value)
     assert 0 < reported["wall_s"] < elapsed, (reported["wall_s"], elapsed)
@@ -196,7 +201,8 @@ EX2_DIRS = [(0, 0, 0), (0, 1, 0), (-S3 / 2, -0.5, 0), (S3 / 2, -0.5, 0), (0, 0, 
 
 def ex2_tau_p(t: float) -> list[list[float]]:
     """PAPER-NOTES, Example 2: tau_p(t) = tau_p(0) + 2 sin(0.5 t) w, tau_v(t) = cos(0.5 t) w."""
-    return [[b + 2 * math.sin(0.5 * t) * w for b, w in zip(base, d)] for base, d in zip(EX2_BASE, EX2_DIRS)]
+    s = 2 * math.sin(0.5 * t)
+    return [[b + s * w for b, w in zip(base, d)] for base, d in zip(EX2_BASE, EX2_DIRS)]
 
 
 def ex2_tau_v(t: float) -> list[list[float]]:
@@ -218,11 +224,51 @@ def test_json_is_the_metrics_of_the_trajectory(
     assert want["ticks"] == 500 and want["collision_ticks"] == 0
 
 
-FAULTY = ("cp-stress", "--set", "control.ca=false", "--set", "control.cp=false", "--set", "run.T=6",
-          "--set", "run.on_agent_loss=continue",
-          "--fault", "cut link=4-5 t0=0.5 t1=1", "--fault", "kill follower=5 t=2",
-          "--fault", "restart follower=5 t=3", "--fault", "partition group=1 t0=3.5 t1=4")
+FAULTY_SET = ["control.ca=false", "control.cp=false", "run.T=6", "run.on_agent_loss=continue"]
+FAULTY_FAULTS = ["cut link=4-5 t0=0.5 t1=1", "kill follower=5 t=2", "restart follower=5 t=3",
+                 "partition group=1 t0=3.5 t1=4"]
+FAULTY = ("cp-stress", *(x for o in FAULTY_SET for x in ("--set", o)),
+          *(x for f in FAULTY_FAULTS for x in ("--fault", f)))
 CUT, LOST, PARTITION = range(50, 100), range(200, 300), range(350, 400)   # their ticks, by hand
+
+
+def faulty_expected(data: Any, cause: str) -> dict[str, Any]:
+    """The figures of the FAULTY run recounted from its arrays (``data``: name -> array), after
+    checking its link states and its ``active`` mask against their definitions (docs/faults.md:
+    range first, then an injected fault, then a lost end; a killed follower is out from its kill
+    tick until its restart tick). ``cause``: the loss cause as reported (it must name the kill)."""
+    raw = tomllib.loads((Path(__file__).parents[1] / "scenarios" / "cp-stress.toml").read_text())
+    taus = [f["tau"] for f in raw["followers"]]
+    p = data["p"].tolist()
+    K = len(p) - 1
+    state = []
+    for k in range(K + 1):
+        row = []
+        for a, b in EDGES:
+            if _dist(p[k][a - 1], p[k][b - 1]) >= R_OUT:
+                row.append(1)
+            elif (k in CUT and (a, b) == (4, 5)) or (k in PARTITION and (a == 1) != (b == 1)):
+                row.append(2)
+            elif k in LOST and 5 in (a, b):
+                row.append(3)
+            else:
+                row.append(0)
+        state.append(row)
+    assert data["link_state"].tolist() == state
+    active = [[not (k in LOST and i == 4) for i in range(5)] for k in range(K + 1)]
+    assert data["active"].tolist() == active
+    want = recount(data, lambda t: taus, lambda t: [[0.0, 0.0]] * 5, state)
+    assert "kill" in cause, cause
+    want["followers_lost"] = [{"follower": 5, "tick": 200, "cause": cause}]
+    want["followers_rejoined"] = [{"follower": 5, "tick": 300}]
+    want["estimator_reconverge_s"] = [reconvergence(data, fault=4, start=350, heal=400)]
+    # the case exercises what it should
+    assert want["collision_ticks"] > 0 and want["link_cut_ticks"] > 0
+    down = want["link_down_ticks"]
+    assert all(down[c] > 0 for c in ("range", "injected", "lost")), down
+    assert sorted(map(str, want["estimator_reconverge_s"][0]["reconverge_s"].values())) == [
+        "0.0", "0.83", "None", "None", "None"]
+    return want
 
 
 def test_json_under_faults_is_the_recount_of_the_trajectory(formation: Any, tmp_path: Path) -> None:
@@ -233,55 +279,33 @@ def test_json_under_faults_is_the_recount_of_the_trajectory(formation: Any, tmp_
     start = time.perf_counter()
     m = _run_with_trajectory(formation, path, *FAULTY)
     elapsed = time.perf_counter() - start
-    raw = tomllib.loads((Path(__file__).parents[1] / "scenarios" / "cp-stress.toml").read_text())
-    taus = [f["tau"] for f in raw["followers"]]
     with np.load(path) as data:
-        p = data["p"].tolist()
-        K = len(p) - 1
-        # the link model from its definition: range first, then an injected fault, then a lost end
-        state = []
-        for k in range(K + 1):
-            row = []
-            for a, b in EDGES:
-                if _dist(p[k][a - 1], p[k][b - 1]) >= R_OUT:
-                    row.append(1)
-                elif (k in CUT and (a, b) == (4, 5)) or (k in PARTITION and (a == 1) != (b == 1)):
-                    row.append(2)
-                elif k in LOST and 5 in (a, b):
-                    row.append(3)
-                else:
-                    row.append(0)
-            state.append(row)
-        assert data["link_state"].tolist() == state
-        assert data["active"].tolist() == [[not (k in LOST and i == 4) for i in range(5)] for k in range(K + 1)]
-        want = recount(data, lambda t: taus, lambda t: [[0.0, 0.0]] * 5, state)
-        want["followers_lost"] = [{"follower": 5, "tick": 200, "cause": m["followers_lost"][0]["cause"]}]
-        assert "kill" in want["followers_lost"][0]["cause"], m["followers_lost"]
-        want["followers_rejoined"] = [{"follower": 5, "tick": 300}]
-        want["estimator_reconverge_s"] = [reconvergence(data, fault=4, start=350, heal=400)]
-    # the case exercises what it should
-    assert want["collision_ticks"] > 0 and want["link_cut_ticks"] > 0
-    assert all(want["link_down_ticks"][c] > 0 for c in ("range", "injected", "lost")), want["link_down_ticks"]
-    assert sorted(map(str, want["estimator_reconverge_s"][0]["reconverge_s"].values())) == [
-        "0.0", "0.83", "None", "None", "None"]
+        want = faulty_expected(data, m["followers_lost"][0]["cause"])
     assert_reported(m, want, elapsed)
 
 
 def reconvergence(data: Any, fault: int, start: int, heal: int) -> dict[str, Any]:
     """docs/faults.md: per follower, the time from the heal until ||p0hat_i - p0|| + ||v0hat_i -
     v0|| is back, for good, under its band (twice its largest error over the second before t0,
-    at least 0.1); 0 if it never leaves it, None if it is not back by the end."""
+    or the ticks before it if the run is younger, at least 0.1); 0 if it never leaves it, None if
+    it is not back by the end."""
     ph, vh, p0, v0 = (data[k].tolist() for k in ("p0hat", "v0hat", "p0", "v0"))
     K, n = len(p0) - 1, len(ph[0])
-    err = [[_dist(ph[k][i], p0[k]) + _dist(vh[k][i], v0[k]) for i in range(n)] for k in range(K + 1)]
+    err = [[_dist(ph[k][i], p0[k]) + _dist(vh[k][i], v0[k]) for i in range(n)]
+           for k in range(K + 1)]
     second = round(1.0 / DT)
     out: dict[str, Any] = {"fault": fault, "healed_at_s": heal * DT, "max_error_during": {},
                            "band_before": {}, "reconverge_s": {}}
     for i in range(n):
-        band = max(0.1, 2.0 * max(err[k][i] for k in range(start - second, start)))
+        before = [err[k][i] for k in range(max(0, start - second), start)]
+        band = max(0.1, 2.0 * max(before)) if before else 0.1
         above = [k for k in range(heal, K + 1) if err[k][i] >= band]
-        back = 0.0 if not above else None if above[-1] == K else round((above[-1] + 1 - heal) * DT, 9)
-        out["max_error_during"][str(i + 1)] = round(max(err[k][i] for k in range(start, heal + 1)), 6)
+        if not above:
+            back: float | None = 0.0
+        else:
+            back = None if above[-1] == K else round((above[-1] + 1 - heal) * DT, 9)
+        during = max(err[k][i] for k in range(start, heal + 1))
+        out["max_error_during"][str(i + 1)] = round(during, 6)
         out["band_before"][str(i + 1)] = round(band, 6)
         out["reconverge_s"][str(i + 1)] = back
     return out
