@@ -54,7 +54,9 @@ FINE = ("paper-example-2", ["run.dt=0.001"])
 
 @pytest.fixture(scope="module", autouse=True)
 def ex2_fine_started(
-    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory, formation_cmd: list[str]
+    request: pytest.FixtureRequest,
+    tmp_path_factory: pytest.TempPathFactory,
+    formation_cmd: list[str],
 ) -> Iterator[tuple[subprocess.Popen[str], Path] | None]:
     """Example 2 at dt = 0.001 (60,000 ticks, the longest run) in a ``formation simulate``
     subprocess started when this module starts, so that it runs on the second core while the
@@ -78,7 +80,9 @@ def ex2_fine_started(
 
 
 @pytest.fixture(scope="module")
-def ex2_fine(ex2_fine_started: tuple[subprocess.Popen[str], Path] | None) -> tuple[RunResult, dict[str, Any]]:
+def ex2_fine(
+    ex2_fine_started: tuple[subprocess.Popen[str], Path] | None,
+) -> tuple[RunResult, dict[str, Any]]:
     """The dt = 0.001 run as a RunResult (from its trajectory file) and its ``--json`` line."""
     assert ex2_fine_started is not None
     proc, out = ex2_fine_started
@@ -148,7 +152,9 @@ def test_claim3_example1_tracks(ex1: RunResult) -> None:
     assert m.final_vel_error < 0.25, f"final sum ||e_v|| = {m.final_vel_error:.4f} (from {start_v:.2f})"
     # in the band over the whole last 10 s, not only at the last tick
     tail_p, tail_v = e_p.sum(axis=1)[-1000:].max(), e_v.sum(axis=1)[-1000:].max()
-    assert tail_p < 1.5 and tail_v < 0.25, f"last 10 s: sum ||e_p|| up to {tail_p:.4f}, ||e_v|| {tail_v:.4f}"
+    assert tail_p < 1.5 and tail_v < 0.25, (
+        f"last 10 s: sum ||e_p|| up to {tail_p:.4f}, ||e_v|| {tail_v:.4f}"
+    )
 
 
 def test_claim3_residual_shrinks_with_dt(ex1: RunResult, ex1_half_dt: RunResult) -> None:
@@ -294,14 +300,17 @@ def check_claim4(res: RunResult) -> None:
 
 
 def position_error_peak(res: RunResult) -> dict[str, float]:
-    """The largest sum_i ||e_pi|| over the whole run (ticks 0..K: the transient included) and when."""
+    """The largest sum_i ||e_pi|| over the whole run (ticks 0..K: the transient included), and
+    when."""
     e_p, _ = tracking_errors(res.trajectory, res.scenario)
     sum_p = e_p.sum(axis=1)
     k = int(np.argmax(sum_p))
     return {"value": float(sum_p[k]), "t": float(res.trajectory.t[k])}
 
 
-def test_claim4_bound_holds_through_the_transient_and_fails_without_its_premises(ex2: RunResult) -> None:
+def test_claim4_bound_holds_through_the_transient_and_fails_without_its_premises(
+    ex2: RunResult,
+) -> None:
     """The bound is checked at every tick: Example 2's peak, sum ||e_p|| = 29.85 at t = 0.03 s,
     is over a quarter of 2 V1(0)/k3 = 107.7 (the second half's < 10 does not imply it). Against
     a run outside Theorem 1's premises (eps1 = eps2 = 0.05 < sup ||u0|| = 0.64: the estimators
@@ -313,7 +322,9 @@ def test_claim4_bound_holds_through_the_transient_and_fails_without_its_premises
     assert slow.scenario.law.eps2 < paper_position_bound(slow.scenario)["xi"]
     assert paper_position_bound(slow.scenario)["bound_k3"] == bound  # the same V1(0) and k3
     crossed = position_error_peak(slow)
-    assert crossed["value"] > bound, f"eps = 0.05: sum ||e_p|| only up to {crossed} (bound {bound:.2f})"
+    assert crossed["value"] > bound, (
+        f"eps = 0.05: sum ||e_p|| only up to {crossed} (bound {bound:.2f})"
+    )
 
 
 # --------------------------------------------------------------------------------------------
