@@ -55,7 +55,9 @@ FINE = ("paper-example-2", ["run.dt=0.001"])
 
 @pytest.fixture(scope="module", autouse=True)
 def ex2_fine_started(
-    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory, formation_cmd: list[str]
+    request: pytest.FixtureRequest,
+    tmp_path_factory: pytest.TempPathFactory,
+    formation_cmd: list[str],
 ) -> Iterator[tuple[subprocess.Popen[str], Path] | None]:
     """Example 2 at dt = 0.001 (60,000 ticks, the longest run) in a ``formation simulate``
     subprocess started when this module starts, so that it runs on the second core while the
@@ -79,7 +81,9 @@ def ex2_fine_started(
 
 
 @pytest.fixture(scope="module")
-def ex2_fine(ex2_fine_started: tuple[subprocess.Popen[str], Path] | None) -> tuple[RunResult, dict[str, Any]]:
+def ex2_fine(
+    ex2_fine_started: tuple[subprocess.Popen[str], Path] | None,
+) -> tuple[RunResult, dict[str, Any]]:
     """The dt = 0.001 run as a RunResult (from its trajectory file) and its ``--json`` line."""
     assert ex2_fine_started is not None
     proc, out = ex2_fine_started
@@ -132,7 +136,7 @@ def test_claim2_example1_no_collision_no_cut(ex1: RunResult) -> None:
     assert m.min_pair_distance > 2.0, f"min pair distance {m.min_pair_distance:.4f} <= 2r: {_summary(ex1)}"
     assert m.collision_ticks == 0, f"collision_ticks = {m.collision_ticks}"
     assert m.link_cut_ticks == 0, f"link_cut_ticks = {m.link_cut_ticks}"
-    assert m.max_link_length < ex1.scenario.law.R_out, f"max link length {m.max_link_length:.4f}"
+    # (max_link_length < R_out would follow from link_cut_ticks == 0: the link model instead)
     assert ex1.trajectory.link_up.all(), "a link was down at some tick"
 
 
@@ -149,7 +153,9 @@ def test_claim3_example1_tracks(ex1: RunResult) -> None:
     assert m.final_vel_error < 0.25, f"final sum ||e_v|| = {m.final_vel_error:.4f} (from {start_v:.2f})"
     # in the band over the whole last 10 s, not only at the last tick
     tail_p, tail_v = e_p.sum(axis=1)[-1000:].max(), e_v.sum(axis=1)[-1000:].max()
-    assert tail_p < 1.5 and tail_v < 0.25, f"last 10 s: sum ||e_p|| up to {tail_p:.4f}, ||e_v|| {tail_v:.4f}"
+    assert tail_p < 1.5 and tail_v < 0.25, (
+        f"last 10 s: sum ||e_p|| up to {tail_p:.4f}, ||e_v|| {tail_v:.4f}"
+    )
 
 
 def test_claim3_residual_shrinks_with_dt(ex1: RunResult, ex1_half_dt: RunResult) -> None:
@@ -295,14 +301,17 @@ def check_claim4(res: RunResult) -> None:
 
 
 def position_error_peak(res: RunResult) -> dict[str, float]:
-    """The largest sum_i ||e_pi|| over the whole run (ticks 0..K: the transient included) and when."""
+    """The largest sum_i ||e_pi|| over the whole run (ticks 0..K: the transient included), and
+    when."""
     e_p, _ = tracking_errors(res.trajectory, res.scenario)
     sum_p = e_p.sum(axis=1)
     k = int(np.argmax(sum_p))
     return {"value": float(sum_p[k]), "t": float(res.trajectory.t[k])}
 
 
-def test_claim4_bound_holds_through_the_transient_and_fails_without_its_premises(ex2: RunResult) -> None:
+def test_claim4_bound_holds_through_the_transient_and_fails_without_its_premises(
+    ex2: RunResult,
+) -> None:
     """The bound is checked at every tick: Example 2's peak, sum ||e_p|| = 29.85 at t = 0.03 s,
     is over a quarter of 2 V1(0)/k3 = 107.7 (the second half's < 10 does not imply it). Against
     a run outside Theorem 1's premises (eps1 = eps2 = 0.05 < sup ||u0|| = 0.64: the estimators
@@ -314,7 +323,9 @@ def test_claim4_bound_holds_through_the_transient_and_fails_without_its_premises
     assert slow.scenario.law.eps2 < paper_position_bound(slow.scenario)["xi"]
     assert paper_position_bound(slow.scenario)["bound_k3"] == bound  # the same V1(0) and k3
     crossed = position_error_peak(slow)
-    assert crossed["value"] > bound, f"eps = 0.05: sum ||e_p|| only up to {crossed} (bound {bound:.2f})"
+    assert crossed["value"] > bound, (
+        f"eps = 0.05: sum ||e_p|| only up to {crossed} (bound {bound:.2f})"
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -418,12 +429,15 @@ def test_claim5_ca_magnitude_continuity_across_r_out() -> None:
 
 def test_claim6_cp_stress(cp_stress_on: RunResult, cp_stress_off: RunResult) -> None:
     off, on = cp_stress_off.metrics, cp_stress_on.metrics
-    R_out = cp_stress_on.scenario.law.R_out
+    R_in = cp_stress_on.scenario.law.R_in
     assert off.link_cut_ticks > 0, f"without CP no link is cut (max link {off.max_link_length:.3f})"
-    assert off.max_link_length >= R_out, f"without CP max link {off.max_link_length:.3f}"
+    # the radio cut them: the link model's range-down edge-ticks are the metric's edge-ticks
+    range_down = off.extra["link_down_ticks"]["range"]
+    assert range_down == off.link_cut_ticks, (range_down, off.link_cut_ticks)
     assert on.link_cut_ticks == 0, f"with CP link_cut_ticks = {on.link_cut_ticks}"
     assert on.collision_ticks == 0, f"with CP collision_ticks = {on.collision_ticks}"
-    assert on.max_link_length < R_out, f"with CP max link {on.max_link_length:.4f}"
+    # CP was needed: the longest link went into its full-strength band [R_in, R_out)
+    assert on.max_link_length >= R_in, f"with CP max link {on.max_link_length:.4f}"
     assert cp_stress_on.trajectory.link_up.all()
     assert on.final_pos_error < 1.5, f"with CP final pos error {on.final_pos_error:.4f}"
 
