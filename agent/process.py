@@ -107,7 +107,7 @@ class AgentNode:
 
 def run_follower(args: argparse.Namespace) -> int:
     """Join the run as follower ``--id``, answer every tick until the run ends, say bye."""
-    with node_session(args) as ctx:
+    with node_session(args, "agent") as ctx:
         keys, loop, scenario = ctx.keys, ctx.loop, ctx.scenario
         if not 1 <= args.fid <= scenario.n:
             raise UserError(f"--id {args.fid}: the scenario has followers 1..{scenario.n}")

@@ -1,7 +1,8 @@
 """``formation``: the command line. Each subcommand is a thin layer over a Python function.
 
-Exit codes: 0 ok; 2 bad input (scenario, flags, files); 3 join timeout; 4 a follower lost under
-``on_agent_loss = "abort"``; 5 messages lost in the recording; 130/143 interrupted.
+Exit codes: 0 ok; 1 a process failed; 2 bad input (scenario, flags, files); 3 join timeout (or a
+refused build); 4 a follower lost under ``on_agent_loss = "abort"``; 5 messages lost in the
+recording; 130/143 interrupted; 141 broken pipe.
 """
 
 from __future__ import annotations
@@ -144,7 +145,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                          join_timeout_s=args.join_timeout,
                          run_id=None if args.run_id is None else check_run_id(args.run_id),
                          on_running=logcli.on_running(record, _announce_running), record=record,
-                         hosts=args.hosts, manual=_ids(args.manual, scenario.n))
+                         hosts=args.hosts, manual=_ids(args.manual, scenario.n),
+                         allow_version_mismatch=args.allow_version_mismatch)
         except RunFailed as exc:
             print(f"formation run: {exc}", file=sys.stderr)
             logcli.after_failure(record)
@@ -213,6 +215,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="followers started by hand (formation agent ...), e.g. 3,4: the run waits for them")
     p.add_argument("--run-id", metavar="ID", default=None,
                    help="the run id (the Zenoh key prefix formation/ID/...; default <scenario>-<random>)")
+    p.add_argument("--allow-version-mismatch", action="store_true",
+                   help="let processes whose sources differ from this one's join, with a warning "
+                        "(default: the run stops with exit code 3; docs/architecture.md, Join)")
     from transport.net import add_zenoh_args
 
     add_zenoh_args(p)

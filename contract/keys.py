@@ -11,6 +11,7 @@ formation/<run>/events                      world, orchestrator        orchestra
 formation/<run>/faults/request              world                      orchestrator
 formation/<run>/faults/done                 orchestrator               world
 formation/<run>/bye/<role>[/<i>]            every process at its end   world
+formation/<run>/builds                      orchestrator (recorded)    recorder
 formation/<run>/alive/<role>[/<i>]          liveliness tokens          world, orchestrator, all
 ==========================================  =========================  ===========================
 
@@ -89,6 +90,11 @@ class Keys:
     @property
     def world_progress(self) -> str:
         return f"{self.prefix}/world/progress"
+
+    @property
+    def builds(self) -> str:
+        """Every process's build, as the orchestrator checked it at join (to the recorder)."""
+        return f"{self.prefix}/builds"
 
     def bye(self, role: str, i: int | None = None) -> str:
         return f"{self.prefix}/bye/{role}" + (f"/{i}" if i is not None else "")

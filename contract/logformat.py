@@ -8,6 +8,7 @@ MAGIC = b"\x89MCAP0\r\n"
 META_RUN = "formation.run"
 META_SCENARIO = "formation.scenario"
 META_RECORDING = "formation.recording"
+META_BUILDS = "formation.builds"  # every process's build (version, commit, sources hash, host)
 LIVELINESS_TOPIC = "/liveliness"
 RAW_ENCODING = "msgpack"
 LOG_FORMAT = "1"

@@ -47,6 +47,7 @@ EVENT = "event"  # world / orchestrator -> all: join, loss, rejoin, end, fault
 BYE = "bye"  # any process -> world at the end: its counters
 FAULT = "fault"  # world -> orchestrator: execute a process fault (kill, freeze, restart) now
 FAULT_DONE = "fault_done"  # orchestrator -> world: done (or not, with why)
+BUILDS = "builds"  # orchestrator -> recorder: every process's build, checked at join (contract/version.py)
 
 
 
@@ -370,6 +371,19 @@ def decode_bye(payload: bytes) -> dict[str, Any]:
     if not isinstance(obj.get("counters"), dict):
         raise MessageError("malformed", "field 'counters' is not a map")
     return obj
+
+
+def encode_builds(k: int, seq: int, builds: dict[str, dict[str, Any]]) -> bytes:
+    return pack({"ver": SCHEMA_VERSION, "type": BUILDS, "k": k, "seq": seq, "src": "orchestrator",
+                 "builds": builds})
+
+
+def decode_builds(payload: bytes) -> dict[str, dict[str, Any]]:
+    obj = unpack(payload, BUILDS)
+    builds = obj.get("builds")
+    if not isinstance(builds, dict) or not all(isinstance(v, dict) for v in builds.values()):
+        raise MessageError("malformed", "field 'builds' is not a map of maps")
+    return builds
 
 
 def encode_fault(k: int, seq: int, action: str, role: str, follower: int | None, duration: float) -> bytes:

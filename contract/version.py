@@ -109,3 +109,63 @@ def sources_hash(root: Path = ROOT, packages: tuple[str, ...] = PACKAGES) -> str
 def build_info() -> BuildInfo:
     """This process's build (computed once)."""
     return BuildInfo(version=VERSION, commit=git_commit(), sources=sources_hash())
+
+
+# --------------------------------------------------------------------------------------------
+# The join request: what a process sends with its scenario query (docs/architecture.md, "Join")
+# --------------------------------------------------------------------------------------------
+# Deliberately its own small msgpack map, outside contract/messages.py and its schema version:
+# the messages between the processes may change from one build to another, and the check that
+# tells two builds apart must read every build's request the same way.
+
+
+@dataclass(frozen=True)
+class JoinRequest:
+    """Who asks to join (``role``: world, leader, agent, recorder; ``follower`` for an agent),
+    from which machine (``host``: its host name as it knows it) and pid, and its build."""
+
+    role: str
+    follower: int | None
+    host: str
+    pid: int
+    build: BuildInfo
+
+    @property
+    def name(self) -> str:
+        """'agent 3', 'world': how the run names the process."""
+        return self.role if self.follower is None else f"{self.role} {self.follower}"
+
+
+def encode_join_request(role: str, follower: int | None = None) -> bytes:
+    """This process's join request (its build included)."""
+    import os
+    import platform
+
+    import msgpack
+
+    return msgpack.packb({"join": 1, "role": role, "follower": follower, "host": platform.node(),
+                          "pid": os.getpid(), "build": build_info().as_dict()}, use_bin_type=True)
+
+
+def decode_join_request(payload: bytes | None) -> JoinRequest | None:
+    """The join request in a scenario query's payload; None when there is none or it is not one
+    (a process of an older build, which asks without one)."""
+    if not payload:
+        return None
+    import msgpack
+
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception:  # noqa: BLE001  msgpack raises several types for garbage
+        return None
+    if not isinstance(obj, dict):
+        return None
+    build = BuildInfo.from_dict(obj.get("build"))
+    role, follower, host, pid = (obj.get(k) for k in ("role", "follower", "host", "pid"))
+    if build is None or not isinstance(role, str) or not 0 < len(role) <= 40:
+        return None
+    if follower is not None and (isinstance(follower, bool) or not isinstance(follower, int)):
+        return None
+    host = host if isinstance(host, str) and len(host) <= 255 else "?"
+    pid = pid if isinstance(pid, int) and not isinstance(pid, bool) else 0
+    return JoinRequest(role=role, follower=follower, host=host, pid=pid, build=build)

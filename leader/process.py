@@ -83,7 +83,7 @@ class LeaderNode:
 
 def run_leader(args: argparse.Namespace) -> int:
     """Join the run as its leader, keep the world supplied ahead of its clock, say bye."""
-    with node_session(args) as ctx:
+    with node_session(args, "leader") as ctx:
         keys, loop, scenario = ctx.keys, ctx.loop, ctx.scenario
         clock_tag = loop.subscribe(keys.world_clock)
         pub = declare_publisher(ctx.session, keys.leader_state)

@@ -129,6 +129,7 @@ def run(
     record: RecordOptions | str | Path | None = None,
     hosts: str | Path | None = None,
     manual: Sequence[int] = (),
+    allow_version_mismatch: bool = False,
 ) -> RunResult:
     """Run a scenario as separate OS processes over Zenoh (world, leader, one per follower).
 
@@ -138,6 +139,7 @@ def run(
 
     ``hosts``: an inventory file placing the processes on hosts (else the scenario's [hosts]);
     ``manual``: follower ids that someone starts by hand (``formation agent ...``).
+    ``allow_version_mismatch``: let processes whose sources differ from this one's join (warned).
 
     Raises :class:`contract.errors.RunFailed` (with ``exit_code``) when the run does
     not complete: 3 when a process does not join in time, 4 when a follower is lost.
@@ -154,6 +156,7 @@ def run(
         sc, zenoh=zenoh, progress=progress, run_id=run_id, join_timeout_s=join_timeout_s,
         on_started=on_started, on_running=on_running, recording=record,
         placement=None if hosts is None else load_inventory(str(hosts), sc.n), manual=manual,
+        allow_version_mismatch=allow_version_mismatch,
     )
     wall = time.perf_counter() - start
     if trajectory is not None:

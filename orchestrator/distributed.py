@@ -13,6 +13,7 @@ import dataclasses
 import json
 import shutil
 import signal
+import sys
 import tempfile
 import threading
 import time
@@ -30,6 +31,7 @@ from contract.scenario import Scenario
 from contract.trajectory import Trajectory
 from orchestrator.launch import Child, Launcher
 from orchestrator.placement import announce_manual, plan_network
+from orchestrator.versions import ALLOWED, REFUSED, REPORTED, BuildCheck
 from transport.net import (
     EventQueue,
     JoinTimeout,
@@ -42,6 +44,7 @@ from transport.net import (
 from transport.runtime import StopRequested, encode_scenario, scenario_key
 
 Progress = Callable[[int, int], None]
+OLDER_GRACE_S = 2.0  # how long a refused older build has to exit, so the run can name it
 
 
 @dataclass
@@ -67,6 +70,7 @@ def run_distributed(
     recording: Any = None,
     placement: Placement | None = None,
     manual: Sequence[int] = (),
+    allow_version_mismatch: bool = False,
 ) -> DistributedOutcome:
     """Run the scenario as separate processes over Zenoh and return the world's trajectory.
 
@@ -76,6 +80,8 @@ def run_distributed(
     ``on_started(pids, keys)`` is called once the children are started (tests use it), and
     ``on_running(keys, startup_s)`` once the world has started tick 0.
     ``recording`` (an ``orchestrator.recording.RecordOptions``) records the run and/or shows it live.
+    Every process's build is checked when it joins (``orchestrator/versions.py``): sources that
+    differ from the orchestrator's stop the run with exit code 3, unless ``allow_version_mismatch``.
     """
     zenoh = zenoh or ZenohOptions()
     if zenoh.lease_ms is None:
@@ -99,9 +105,9 @@ def run_distributed(
     try:
         with open_session(own) as session:
             payload = encode_scenario(scenario)
-            queryable = session.declare_queryable(
-                scenario_key(keys), lambda query: query.reply(scenario_key(keys), payload)
-            )
+            check = BuildCheck(keys.run_id, scenario_key(keys), payload,
+                               lambda r: plan.where(r.role, r.follower, r.host), inbox.push, allow_version_mismatch)
+            queryable = session.declare_queryable(scenario_key(keys), check.on_query)
             live = session.liveliness().declare_subscriber(
                 keys.alive_all, inbox.liveliness_callback("alive"), history=True
             )
@@ -118,6 +124,7 @@ def run_distributed(
                 from orchestrator import recording as rec_mod
 
                 rec_bye = declare_publisher(session, keys.bye("orchestrator"))
+                builds_pub = declare_publisher(session, keys.builds)  # every process's build, for the log
                 world_extra += ["--publish-state"] + ([] if recording.direct else ["--relay"])
             token = None if rec_mod else declare_token(session, keys.alive("orchestrator"))
             base = ["--run", keys.run_id, "--join-timeout", f"{join_timeout:g}"]
@@ -150,6 +157,10 @@ def run_distributed(
             if on_running is not None:
                 follower.on_tick0 = lambda: on_running(keys, time.monotonic() - spawn_start)
             follower.wait_joined(join_timeout)
+            if rec_mod is not None:  # recording: every process's build into the log's metadata
+                follower.on_build = lambda: builds_pub.put(
+                    messages.encode_builds(0, follower.builds_sent, check.snapshot()))
+                follower.publish_builds()
             follower.wait_world()
             info = dict(follower.info)
             info["startup_s"] = round(follower.tick0_at - spawn_start, 4) if follower.tick0_at else None
@@ -158,7 +169,8 @@ def run_distributed(
             traj = Trajectory.load(result_dir / "result.npz")
             if rec_mod is not None and rec is not None:  # recording: the orchestrator's bye, then the counts
                 rec_bye.put(messages.encode_bye(max(follower.last_tick, 0), 0, "orchestrator",
-                                                {"sent_by_key": {"faults/done": injector.seq}}))
+                                                {"sent_by_key": {"faults/done": injector.seq,
+                                                                 "builds": follower.builds_sent}}))
                 info.update(rec_mod.collect(follower, rec.name, rec_summary, recording))
             follower.wait_others(3.0)
             injector.cancel()
@@ -200,6 +212,9 @@ class RunFollower:
         self.last_tick = -1
         self.info: dict[str, Any] = {}
         self.on_tick0: Callable[[], None] | None = None
+        self.on_build: Callable[[], None] | None = None  # recording: publish the builds (after the join)
+        self.builds_sent = 0
+        self.older_refused: tuple[float, str] | None = None  # a query without a version: when, the line
 
     def expected(self) -> dict[str, str]:
         out = {self.keys.alive("world"): "world", self.keys.alive("leader"): "leader"}
@@ -215,6 +230,8 @@ class RunFollower:
             self.exited[key] = int(payload)
         elif tag == "fault" and self.injector is not None:
             self.injector.execute(payload)
+        elif tag in (REFUSED, ALLOWED, REPORTED):
+            self._on_build(tag, key, payload.decode(errors="replace"))
         elif tag == "progress":
             try:
                 msg = messages.decode_progress(payload)
@@ -228,6 +245,35 @@ class RunFollower:
             if self.progress is not None:
                 self.progress(msg["k"], msg["ticks"])
 
+    def _on_build(self, tag: str, name: str, line: str) -> None:
+        """A process's build, checked by the orchestrator's BuildCheck (orchestrator/versions.py)."""
+        if tag == REFUSED and name:
+            raise RunFailed(line, JoinTimeout.exit_code)
+        if tag == REFUSED:  # an older build, which does not say who it is: named by its exit, below
+            self.older_refused = self.older_refused or (time.monotonic(), line)
+        elif tag == ALLOWED:
+            print(f"formation run: warning (--allow-version-mismatch): {line}", file=sys.stderr, flush=True)
+        else:
+            self.publish_builds()
+
+    def publish_builds(self) -> None:
+        if self.on_build is not None:
+            self.on_build()
+            self.builds_sent += 1
+
+    def _older_build(self) -> None:
+        """Stop the run for a refused older build: named by the child that exited since (it
+        fails on the refusal), or, after OLDER_GRACE_S, by who has not joined."""
+        assert self.older_refused is not None
+        at, line = self.older_refused
+        for name, code in self.exited.items():
+            child = next(c for c in self.launcher.children if c.name == name)
+            if code != 0 and not child.expected_exit:
+                raise RunFailed(f"{name} {child.where} was refused: {line}", JoinTimeout.exit_code)
+        if time.monotonic() - at >= OLDER_GRACE_S:
+            missing = [n for key, n in self.expected().items() if key not in self.present]
+            raise RunFailed(f"{line} (not joined: {', '.join(missing) or 'none'})", JoinTimeout.exit_code)
+
     def _child_failed(self, during: str) -> None:
         """A child exited with an error before the world finished: stop with its message."""
         for name, code in self.exited.items():
@@ -240,10 +286,17 @@ class RunFollower:
         expected = self.expected()
         end = time.monotonic() + timeout_s
         while not set(expected) <= self.present:
+            if self.older_refused is not None:
+                self._older_build()
             if "world" in self.exited:
                 self._world_failed()
             self._child_failed("before joining")
-            item = self.inbox.get(end - time.monotonic())
+            wait = end - time.monotonic()
+            if self.older_refused is not None:
+                wait = min(wait, self.older_refused[0] + OLDER_GRACE_S - time.monotonic())
+            item = self.inbox.get(wait)
+            if item is None and self.older_refused is not None:
+                self._older_build()
             if item is None:
                 missing = [name for key, name in expected.items() if key not in self.present]
                 raise RunFailed(
@@ -258,6 +311,8 @@ class RunFollower:
         silence = max(10.0, 5 * self.scenario.run.loss_deadline_s)
         last_seen = (time.monotonic(), self.last_tick)
         while "world" not in self.exited:
+            if self.older_refused is not None:  # a restarted process of an older build
+                raise RunFailed(self.older_refused[1], JoinTimeout.exit_code)
             item = self.inbox.get(silence)
             if item is None or (time.monotonic() - last_seen[0] > silence and self.last_tick == last_seen[1]):
                 raise RunFailed(f"the world made no progress for {silence:g} s (at tick {self.last_tick})", 1)

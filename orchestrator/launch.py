@@ -34,6 +34,11 @@ class Child:
     host: Host | None = None  # None: this machine; else started over SSH on that host
 
     @property
+    def where(self) -> str:
+        """'on lab2 (10.0.0.2)' (started over SSH) or 'on this host'."""
+        return "on this host" if self.host is None else f"on {self.host.name} ({self.host.address})"
+
+    @property
     def name(self) -> str:
         base = self.role if self.fid is None else f"{self.role} {self.fid}"
         return base if self.generation == 1 else f"{base} #{self.generation}"

@@ -49,6 +49,13 @@ class NetworkPlan:
         name = self.placement.host_of(role, fid)
         return None if name in (None, MANUAL) else self.placement.machines[name]
 
+    def where(self, role: str, fid: int | None = None, reported_host: str | None = None) -> str:
+        """Where a process runs, for a message: 'on lab2 (10.0.0.2)', 'on this host', or
+        'started by hand (on <the host name it gave>)'."""
+        if role == "agent" and fid in self.manual:
+            return "started by hand" + (f" (on {reported_host})" if reported_host else "")
+        return where(self.host(role, fid))
+
     def _tls_name(self, host: Host | None) -> str:
         return host.name if host is not None else (self.placement.home.name if self.placement.used else "local")
 
@@ -129,6 +136,11 @@ def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, .
                                gossip=False)
     return NetworkPlan(own=own, base=base, placement=placement, manual=manual_ids, world_listen=world_listen,
                        recorder_listen=recorder_listen, hub_connect=hub)
+
+
+def where(host: Host | None) -> str:
+    """'on lab2 (10.0.0.2)' for a host of the inventory, 'on this host' for None (local)."""
+    return "on this host" if host is None or host.local else f"on {host.name} ({host.address})"
 
 
 def _local(endpoints: tuple[str, ...] | list[str]) -> list[str]:

@@ -42,6 +42,7 @@ from contract.keys import Keys
 from contract.logformat import (
     LIVELINESS_TOPIC,
     LOG_FORMAT,
+    META_BUILDS,
     META_RECORDING,
     META_RUN,
     META_SCENARIO,
@@ -264,6 +265,8 @@ class RecorderCore:
         kind = obj.get("type")
         if kind == "state":
             self._on_state(payload, obj, log_ns)
+        elif kind == "builds":
+            self._on_builds(payload)
         elif kind == "event":
             self.events_ch.log(self.scene.event_log(obj, log_ns), log_time=log_ns)
             self.derived += 1
@@ -283,6 +286,21 @@ class RecorderCore:
         self.relay_next = seq + 1
         for rel, data in msgs:
             self._record(rel, None, data)
+
+    def _on_builds(self, payload: bytes) -> None:
+        """Every process's build as the orchestrator checked it at join, and the recorder's own:
+        the metadata record ``formation.builds`` (one line per process, and all of it as JSON)."""
+        from contract import messages
+        from contract.version import build_info
+
+        try:
+            builds = messages.decode_builds(payload)
+        except messages.MessageError:
+            return
+        builds = {**builds, "recorder": {**build_info().as_dict(), "host": platform.node(), "where": "on this host"}}
+        lines = {name: f"{b.get('version')} (commit {b.get('commit')}, sources {b.get('sources')}) "
+                       f"{b.get('where', '')}".strip() for name, b in builds.items()}
+        self.write_metadata(META_BUILDS, {**lines, "json": json.dumps(builds, sort_keys=True)})
 
     def _on_state(self, payload: bytes, obj: dict[str, Any], log_ns: int) -> None:
         k = obj["k"]

@@ -49,7 +49,7 @@ EXIT_LOST = 5
 NICE = 10  # once it listens, the recorder yields the CPU to the run's critical path (it has slack)
 BATCH_S = 0.005  # how often the recorder takes what Zenoh has queued for it
 # What the recorder subscribes to besides world/relay: the keys that are not relayed.
-DIRECT_KEYS = ("events", "faults/**", "bye/**", "world/progress")
+DIRECT_KEYS = ("events", "faults/**", "bye/**", "world/progress", "builds")
 FIFO_DEPTH = 1 << 14  # samples Zenoh may queue for the recorder (beyond: backpressure, nothing dropped)
 ORCHESTRATOR_GRACE_S = 1.0  # the orchestrator gone this long (its last messages in): the end
 

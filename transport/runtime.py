@@ -18,6 +18,7 @@ from contract import messages
 from contract.errors import UserError
 from contract.keys import Keys, check_run_id
 from contract.scenario import Scenario, load_scenario, scenario_from_dict
+from contract.version import encode_join_request
 from transport.net import (
     ConnectFailed,
     JoinTimeout,
@@ -68,13 +69,23 @@ def encode_scenario(scenario: Scenario) -> bytes:
     )
 
 
+class VersionRefused(Exception):
+    """The orchestrator refused this process's build (its sources differ): exit code 3."""
+
+    exit_code = 3
+
+
 def obtain_scenario(
-    session: zenoh.Session, keys: Keys, args: argparse.Namespace, loop: NodeLoop, endpoints: str
+    session: zenoh.Session, keys: Keys, args: argparse.Namespace, loop: NodeLoop, endpoints: str,
+    role: str = "agent",
 ) -> Scenario:
     """The scenario: from --scenario, or asked of the orchestrator once its token is seen.
 
     The orchestrator declares its scenario queryable before its liveliness token, so once the
-    token is visible one query is enough (the same ordering as the join handshake).
+    token is visible one query is enough (the same ordering as the join handshake). The query
+    carries this process's join request (``contract/version.py``: role, host, build); the
+    orchestrator answers with the scenario, or refuses a build whose sources differ from its own
+    with an error reply that says why (:class:`VersionRefused`).
     """
     if args.scenario:
         return load_scenario(args.scenario, args.overrides)
@@ -90,7 +101,10 @@ def obtain_scenario(
     loop.run_until(lambda: orchestrator in loop.present, args.join_timeout,
                    f"the orchestrator of run {keys.run_id}", on_timeout=unseen)
     remaining = max(end - time.monotonic(), 1.0)
-    for reply in session.get(scenario_key(keys), timeout=remaining):
+    request = encode_join_request(role, getattr(args, "fid", None) if role == "agent" else None)
+    for reply in session.get(scenario_key(keys), timeout=remaining, payload=request):
+        if reply.err is not None:
+            raise VersionRefused(reply.err.payload.to_bytes().decode(errors="replace"))
         try:
             payload = reply.ok.payload.to_bytes()
             obj = messages.unpack(payload, "scenario")
@@ -163,9 +177,9 @@ class NodeContext:
 
 
 @contextmanager
-def node_session(args: argparse.Namespace) -> Iterator[NodeContext]:
-    """The start of every run process: die with the parent (local children), stop on SIGTERM,
-    open the session, watch liveliness, get the scenario."""
+def node_session(args: argparse.Namespace, role: str) -> Iterator[NodeContext]:
+    """The start of every run process (``role``: world, leader, agent): die with the parent
+    (local children), stop on SIGTERM, open the session, watch liveliness, get the scenario."""
     if args.die_with_parent:
         die_with_parent()
     keys = run_keys(args)
@@ -175,7 +189,7 @@ def node_session(args: argparse.Namespace) -> Iterator[NodeContext]:
     with open_session(opts) as session:
         loop.session = session
         loop.subscribe_liveliness(keys.alive_all)
-        scenario = obtain_scenario(session, keys, args, loop, opts.endpoints())
+        scenario = obtain_scenario(session, keys, args, loop, opts.endpoints(), role)
         try:
             yield NodeContext(args, session, keys, opts, loop, scenario)
         finally:
@@ -195,6 +209,8 @@ def node_main(prog: str, argv: Sequence[str] | None, build: Callable[[], argpars
         return fail(prog, str(exc), JoinTimeout.exit_code)
     except ConnectFailed as exc:
         return fail(prog, str(exc), ConnectFailed.exit_code)
+    except VersionRefused as exc:
+        return fail(prog, str(exc), VersionRefused.exit_code)
     except StopRequested as exc:
         return exc.code
     except KeyboardInterrupt:

@@ -94,7 +94,7 @@ class Outlets:
 
 def run_world(args: argparse.Namespace) -> int:
     """Be the world of the run: declare, join, run the lockstep, say bye, write the result."""
-    with node_session(args) as ctx:
+    with node_session(args, "world") as ctx:
         session, keys, loop, scenario = ctx.session, ctx.keys, ctx.loop, ctx.scenario
 
         def on_out(key: str, payload: bytes) -> None:
