@@ -12,6 +12,7 @@ formation/<run>/faults/request              world                      orchestra
 formation/<run>/faults/done                 orchestrator               world
 formation/<run>/bye/<role>[/<i>]            every process at its end   world
 formation/<run>/builds                      orchestrator (recorded)    recorder
+formation/<run>/heartbeat/<role>            world, recorder            orchestrator (recorder)
 formation/<run>/alive/<role>[/<i>]          liveliness tokens          world, orchestrator, all
 ==========================================  =========================  ===========================
 
@@ -90,6 +91,14 @@ class Keys:
     @property
     def world_progress(self) -> str:
         return f"{self.prefix}/world/progress"
+
+    def heartbeat(self, role: str) -> str:
+        """The heartbeat of the world's or the recorder's loop (docs/faults.md, frozen processes)."""
+        return f"{self.prefix}/heartbeat/{role}"
+
+    @property
+    def heartbeat_all(self) -> str:
+        return f"{self.prefix}/heartbeat/*"
 
     @property
     def builds(self) -> str:

@@ -47,6 +47,7 @@ EVENT = "event"  # world / orchestrator -> all: join, loss, rejoin, end, fault
 BYE = "bye"  # any process -> world at the end: its counters
 FAULT = "fault"  # world -> orchestrator: execute a process fault (kill, freeze, restart) now
 FAULT_DONE = "fault_done"  # orchestrator -> world: done (or not, with why)
+HEARTBEAT = "heartbeat"  # world / recorder -> orchestrator: my loop runs (every HEARTBEAT_S)
 BUILDS = "builds"  # orchestrator -> recorder: every process's build, checked at join (contract/version.py)
 
 
@@ -370,6 +371,17 @@ def decode_bye(payload: bytes) -> dict[str, Any]:
     obj = unpack(payload, BYE)
     if not isinstance(obj.get("counters"), dict):
         raise MessageError("malformed", "field 'counters' is not a map")
+    return obj
+
+
+def encode_heartbeat(k: int, seq: int, src: str) -> bytes:
+    return pack({"ver": SCHEMA_VERSION, "type": HEARTBEAT, "k": k, "seq": seq, "src": src})
+
+
+def decode_heartbeat(payload: bytes) -> dict[str, Any]:
+    obj = unpack(payload, HEARTBEAT)
+    if not isinstance(obj.get("src"), str):
+        raise MessageError("malformed", "field 'src' is not a role")
     return obj
 
 

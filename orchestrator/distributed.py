@@ -113,6 +113,7 @@ def run_distributed(
             )
             prog_sub = session.declare_subscriber(keys.world_progress, inbox.callback("progress"))
             fault_sub = session.declare_subscriber(keys.fault_request, inbox.callback("fault"))
+            beat_sub = session.declare_subscriber(keys.heartbeat_all, inbox.callback("heartbeat"))
             fault_pub = session.declare_publisher(keys.fault_done)
             # recording: with a recorder, the orchestrator's token (which every other process waits
             # for before it can publish anything) comes only once the recorder listens
@@ -156,6 +157,8 @@ def run_distributed(
             follower = RunFollower(inbox, keys, scenario, launcher, world, progress, plan.connect, injector)
             if on_running is not None:
                 follower.on_tick0 = lambda: on_running(keys, time.monotonic() - spawn_start)
+            if rec is not None:  # recording: its heartbeat is watched too (record.on_stall)
+                follower.recorder = (rec.name, recording.path)
             follower.wait_joined(join_timeout)
             if rec_mod is not None:  # recording: every process's build into the log's metadata
                 follower.on_build = lambda: builds_pub.put(
@@ -178,7 +181,7 @@ def run_distributed(
             # running, stopped below). Seen from outside the run's own bookkeeping (docs/faults.md).
             info["processes"] = {c.name: {"pid": c.popen.pid, "exit": follower.exited.get(c.name)}
                                  for c in launcher.children}
-            del token, prog_sub, fault_sub, fault_pub, live, queryable
+            del token, prog_sub, fault_sub, fault_pub, live, queryable, beat_sub
         ok = True
         return DistributedOutcome(trajectory=traj, info=info)
     finally:
@@ -215,6 +218,9 @@ class RunFollower:
         self.on_build: Callable[[], None] | None = None  # recording: publish the builds (after the join)
         self.builds_sent = 0
         self.older_refused: tuple[float, str] | None = None  # a query without a version: when, the line
+        self.heartbeat_at: dict[str, tuple[float, int]] = {}  # role -> (when, its tick) of its last heartbeat
+        self.recorder: tuple[str, Path | None] | None = None  # recording: the recorder's name and log
+        self.recorder_stalled: str | None = None  # recording: why, once its heartbeat stopped (on_stall)
 
     def expected(self) -> dict[str, str]:
         out = {self.keys.alive("world"): "world", self.keys.alive("leader"): "leader"}
@@ -232,6 +238,12 @@ class RunFollower:
             self.injector.execute(payload)
         elif tag in (REFUSED, ALLOWED, REPORTED):
             self._on_build(tag, key, payload.decode(errors="replace"))
+        elif tag == "heartbeat":
+            try:
+                beat = messages.decode_heartbeat(payload)
+            except messages.MessageError:
+                return
+            self.heartbeat_at[beat["src"]] = (time.monotonic(), beat["k"])
         elif tag == "progress":
             try:
                 msg = messages.decode_progress(payload)
@@ -307,21 +319,60 @@ class RunFollower:
             self.handle(item)
 
     def wait_world(self) -> None:
-        """Until the world exits; a run that makes no progress for too long is stopped."""
-        silence = max(10.0, 5 * self.scenario.run.loss_deadline_s)
-        last_seen = (time.monotonic(), self.last_tick)
+        """Until the world exits. The world's heartbeat (and, recording, the recorder's) must come
+        within ``run.loss_deadline_s``: the world stalls legitimately while it waits for a frozen
+        follower's deadline or a restart, which its tick progress cannot tell from a frozen world."""
+        start = time.monotonic()
         while "world" not in self.exited:
             if self.older_refused is not None:  # a restarted process of an older build
                 raise RunFailed(self.older_refused[1], JoinTimeout.exit_code)
-            item = self.inbox.get(silence)
-            if item is None or (time.monotonic() - last_seen[0] > silence and self.last_tick == last_seen[1]):
-                raise RunFailed(f"the world made no progress for {silence:g} s (at tick {self.last_tick})", 1)
-            self.handle(item)
-            if self.last_tick != last_seen[1]:
-                last_seen = (time.monotonic(), self.last_tick)
+            due = self.check_heartbeats(start)
+            item = self.inbox.get(due - time.monotonic())
+            if item is not None:
+                self.handle(item)
             # A follower or leader exiting is the world's to judge (on_agent_loss), not ours.
         if self.exited["world"] != 0:
             self._world_failed()
+
+    def silent_for(self, role: str, since: float) -> float:
+        """How long ``role`` has sent no heartbeat (counted from ``since`` at the most)."""
+        at = max(self.heartbeat_at.get(role, (since, -1))[0], since)
+        return time.monotonic() - at
+
+    def check_heartbeats(self, since: float) -> float:
+        """Stop the run (the world) or apply ``record.on_stall`` (the recorder) when a heartbeat
+        is overdue; when the next one is due at the latest."""
+        deadline = self.scenario.run.loss_deadline_s
+        roles = ["world"] + (["recorder"] if self.recorder is not None and self.recorder_stalled is None else [])
+        due = time.monotonic() + deadline
+        for role in roles:
+            silent = self.silent_for(role, since)
+            if silent > deadline:
+                self._stalled(role, silent)
+            else:
+                due = min(due, time.monotonic() + deadline - silent)
+        return due + 0.01
+
+    def _stalled(self, role: str, silent: float) -> None:
+        if role == "world":
+            raise RunFailed(f"the world (pid {self.world.popen.pid}, {self.world.where}) sent no heartbeat for "
+                            f"{silent:.1f} s (at tick {self.last_tick}): it is frozen or stuck, or its host is cut "
+                            f"off (run.loss_deadline_s = {self.scenario.run.loss_deadline_s:g})", 1)
+        assert self.recorder is not None
+        name, path = self.recorder
+        child = next(c for c in self.launcher.children if c.name == name)
+        k = self.heartbeat_at.get("recorder", (0.0, 0))[1]
+        why = (f"exited with code {self.exited[name]}" if name in self.exited
+               else f"(pid {child.popen.pid}) sent no heartbeat for {silent:.1f} s: it is frozen or stalled")
+        salvage = (f"the log so far is salvageable: formation log recover {path} OUT" if path is not None
+                   else "the live view stopped")
+        policy = self.scenario.record.on_stall
+        line = f"the recorder {why} (recorded up to tick {k}, the run at tick {self.last_tick})"
+        if policy == "abort":
+            raise RunFailed(f"{line}; stopping the run (record.on_stall = \"abort\"); {salvage}", 5)
+        self.recorder_stalled = line
+        print(f"formation run: {line}; the run goes on unrecorded (record.on_stall = \"continue\") and will "
+              f"exit 5; {salvage}", file=sys.stderr, flush=True)
 
     def _world_failed(self) -> None:
         code = self.exited["world"]

@@ -97,12 +97,22 @@ def wait_ready(inbox: Any, keys: Keys, child: Any, timeout_s: float) -> None:
 
 def collect(follower: Any, name: str, summary: Path, opts: RecordOptions,
             timeout_s: float = 30.0) -> dict[str, Any]:
-    """After the orchestrator's bye: wait for the recorder to finish and read its counts."""
+    """After the orchestrator's bye: wait for the recorder to finish and read its counts (not
+    for one that stalled, nor past its heartbeat's deadline: ``follower.recorder_stalled``)."""
     end = time.monotonic() + timeout_s
-    while name not in follower.exited:
-        item = follower.inbox.get(end - time.monotonic())
-        if item is None:
+    since = time.monotonic()
+    deadline = follower.scenario.run.loss_deadline_s
+    while name not in follower.exited and follower.recorder_stalled is None:
+        silent = follower.silent_for("recorder", since)
+        if silent > deadline:
+            follower.recorder_stalled = (f"the recorder sent no heartbeat for {silent:.1f} s at the run's end: "
+                                         "it is frozen or stalled")
             break
+        item = follower.inbox.get(min(end, time.monotonic() + deadline - silent + 0.01) - time.monotonic())
+        if item is None:
+            if time.monotonic() >= end:
+                break
+            continue
         follower.handle(item)
     code = follower.exited.get(name)
     info: dict[str, Any] = {"recording": None if opts.path is None else str(opts.path)}
@@ -113,9 +123,10 @@ def collect(follower: Any, name: str, summary: Path, opts: RecordOptions,
                                               "log_messages_total")})
         info["recording_complete"] = bool(data.get("complete"))
     else:
-        why = "did not finish in time" if code is None else f"exited with code {code}"
+        why = ("did not finish in time" if code is None else f"exited with code {code}")
+        stalled = follower.recorder_stalled
         info.update({"messages_sent": None, "messages_recorded": None, "messages_lost": None,
                      "recording_complete": False,
-                     "recording_error": f"the recorder {why}; the log is incomplete"
+                     "recording_error": (stalled if stalled else f"the recorder {why}") + "; the log is incomplete"
                      + (f": repair it with 'formation log recover {opts.path} OUT'" if opts.path else "")})
     return info

@@ -40,7 +40,7 @@ from transport.net import (
     options_from_args,
 )
 from transport.node import BatchedQueue, DeadlinePassed, NodeLoop, PeerLeft
-from transport.runtime import fail, install_stop_signals
+from transport.runtime import Heartbeat, fail, install_stop_signals
 
 PROG = "formation recorder"
 ROLE = "recorder"
@@ -49,7 +49,7 @@ EXIT_LOST = 5
 NICE = 10  # once it listens, the recorder yields the CPU to the run's critical path (it has slack)
 BATCH_S = 0.005  # how often the recorder takes what Zenoh has queued for it
 # What the recorder subscribes to besides world/relay: the keys that are not relayed.
-DIRECT_KEYS = ("events", "faults/**", "bye/**", "world/progress", "builds")
+DIRECT_KEYS = ("events", "faults/**", "bye/**", "world/progress", "builds", "heartbeat/world")
 FIFO_DEPTH = 1 << 14  # samples Zenoh may queue for the recorder (beyond: backpressure, nothing dropped)
 ORCHESTRATOR_GRACE_S = 1.0  # the orchestrator gone this long (its last messages in): the end
 
@@ -102,6 +102,8 @@ def run_recorder(args: argparse.Namespace) -> int:
         loop.on_liveliness = guarded(core, core.on_liveliness)
         loop.every(FLUSH_EVERY_S, core.maybe_flush)
         token = declare_token(session, keys.alive(ROLE))
+        # the orchestrator's sign that this loop runs (record.on_stall: docs/logs.md)
+        heartbeat = Heartbeat(session, loop, keys, ROLE, lambda: int(core.latest_ns / core.dt_ns))
         if args.nice:
             try:  # from now on the run's own processes come first; the recorder catches up
                 os.nice(args.nice)
@@ -116,7 +118,7 @@ def run_recorder(args: argparse.Namespace) -> int:
             note = f"stopped by signal {loop.stopped - 128} before the run's end"
         loop.close()
         out = core.finish(note)
-        del token
+        del token, heartbeat
     out["log"] = args.out
     import resource
 

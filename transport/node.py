@@ -235,6 +235,11 @@ class NodeLoop:
         dues = [timer.due for timer in self._timers] + list(self._leaving.values())
         return min(dues, default=math.inf)
 
+    def fire_timers(self) -> None:
+        """Run the timers that are due now (for a process that waits outside the loop, e.g. the
+        world pacing its ticks with a sleep)."""
+        self._fire_due(time.monotonic())
+
     def _fire_due(self, t: float) -> None:
         """Run the timers that are due; a watched peer whose grace ran out ends the node."""
         for timer in self._timers:

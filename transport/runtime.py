@@ -124,6 +124,33 @@ def install_stop_signals(events: Queue) -> None:
     signal.signal(signal.SIGINT, handler)
 
 
+HEARTBEAT_S = 0.25  # how often the world's and the recorder's loops say they run
+
+
+class Heartbeat:
+    """The heartbeat of a process's node loop: a ``heartbeat`` message on ``heartbeat/<role>``
+    every HEARTBEAT_S from a timer of the loop, so it beats while the loop runs (waiting on a
+    deadline included) and stops when the process is frozen or its loop is stuck. The
+    orchestrator declares the process stalled when none comes within ``run.loss_deadline_s``:
+    tick progress cannot tell a frozen world from one that waits for a frozen follower
+    (docs/faults.md)."""
+
+    def __init__(self, session: zenoh.Session, loop: NodeLoop, keys: Keys, role: str,
+                 tick: Callable[[], int]) -> None:
+        import zenoh
+
+        # never to this process itself (the recorder subscribes to everything with --direct)
+        self.pub = session.declare_publisher(keys.heartbeat(role), congestion_control=zenoh.CongestionControl.BLOCK,
+                                             allowed_destination=zenoh.Locality.REMOTE)
+        self.role, self.tick, self.sent = role, tick, 0
+        loop.every(HEARTBEAT_S, self.beat)
+        self.beat()
+
+    def beat(self) -> None:
+        self.pub.put(messages.encode_heartbeat(max(self.tick(), 0), self.sent, self.role))
+        self.sent += 1
+
+
 class DropCounter:
     """Messages dropped, by cause (undecodable, version, malformed, tick, sender, duplicate...)."""
 

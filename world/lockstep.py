@@ -19,6 +19,7 @@ from contract.keys import Keys
 from contract.scenario import Scenario
 from transport.net import JoinTimeout
 from transport.node import NodeLoop, PeerLeft
+from transport.runtime import HEARTBEAT_S
 from world.node import AgentLost, RoleLost, Send, WorldNode
 from world.tick import run_ticks
 
@@ -46,9 +47,9 @@ class LockstepWorld(WorldNode):
 
     def begin_tick(self, k: int) -> None:
         if self.pace:  # recording (--live): tick k waits until start + k * pace; no number changes
-            ahead = self.start + k * self.pace - time.monotonic()
-            if ahead > 0:
-                time.sleep(ahead)
+            while (ahead := self.start + k * self.pace - time.monotonic()) > 0:
+                time.sleep(min(ahead, HEARTBEAT_S))
+                self.loop.fire_timers()  # the heartbeat goes on while the world paces
         now = time.monotonic()
         if now - self.last_progress >= 0.1:
             self.last_progress = now

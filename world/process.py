@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 from contract import messages
 from contract.keys import Keys, world_state_key
 from transport.net import declare_publisher, declare_token
-from transport.runtime import add_node_args, node_main, node_session
+from transport.runtime import Heartbeat, add_node_args, node_main, node_session
 from world.lockstep import PROG, LockstepWorld, run_lockstep
 from world.node import WorldNode
 
@@ -118,12 +118,14 @@ def run_world(args: argparse.Namespace) -> int:
             if args.wait_recorder:  # recording: the recorder must hear this session's first message
                 loop.wait_for_tokens([keys.alive("recorder")], args.join_timeout,
                                      f"{PROG}: waiting for the recorder", ctx.opts.endpoints())
+            heartbeat = Heartbeat(session, loop, keys, "world", lambda: node.core.k)  # a frozen world shows
             code = run_lockstep(node, ctx.opts.endpoints())
             outlets.flush()  # recording: the rest of the copies
             # recording: the world's own bye, last of its messages: what it sent on each key
             active = [i for i in scenario.ids if node.core.active[i - 1]]
             bye_pub.put(messages.encode_bye(node.core.k, 0, "world", {
-                "dropped": node.drops.as_dict(), "sent_by_key": node.sent_by_key(),
+                "dropped": node.drops.as_dict(),
+                "sent_by_key": {**node.sent_by_key(), "heartbeat/world": heartbeat.sent},
                 "byes": sorted(node.byes), "active": active}))
         finally:
             del token

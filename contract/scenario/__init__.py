@@ -27,6 +27,7 @@ from contract.scenario.types import (
     LeaderSpec,
     Offset,
     PiecewiseInput,
+    RecordSpec,
     RunSpec,
     Scenario,
     SineTerm,
@@ -40,7 +41,7 @@ from contract.scenario.validate import DEFAULT_JOIN_TIMEOUT_S, validate
 
 __all__ = [
     "DEFAULT_JOIN_TIMEOUT_S", "DEFAULT_SCENARIO", "SCENARIO_DIR", "FollowerSpec", "LawParams",
-    "LeaderInput", "LeaderSpec", "Offset", "PiecewiseInput", "RunSpec", "Scenario", "SineTerm",
+    "LeaderInput", "LeaderSpec", "Offset", "PiecewiseInput", "RecordSpec", "RunSpec", "Scenario", "SineTerm",
     "SinusoidInput", "Topology", "Vector", "WaypointInput", "ZeroInput", "apply_override",
     "load_scenario", "parse_override_value", "resolve_scenario_path", "scenario_from_dict",
     "shipped_scenarios", "validate",

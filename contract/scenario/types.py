@@ -179,6 +179,15 @@ class RunSpec:
 
 
 @dataclass(frozen=True)
+class RecordSpec:
+    """The ``[record]`` table: what a recorded run does when its recorder stalls (no heartbeat
+    within ``run.loss_deadline_s``): ``"abort"`` the run (exit 5 at once) or ``"continue"`` it
+    unrecorded (exit 5 at the end)."""
+
+    on_stall: str = "abort"
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A whole, validated scenario. ``raw`` is the TOML table it came from (overrides applied)."""
 
@@ -194,6 +203,7 @@ class Scenario:
     placement: Placement = field(default_factory=Placement, compare=False)
     source: str = "<scenario>"
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    record: RecordSpec = field(default_factory=RecordSpec)
 
     @property
     def n(self) -> int:

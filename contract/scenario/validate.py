@@ -23,6 +23,7 @@ from contract.scenario.types import (
     LeaderSpec,
     Offset,
     PiecewiseInput,
+    RecordSpec,
     RunSpec,
     Scenario,
     SineTerm,
@@ -44,6 +45,7 @@ def validate(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
 _INTEGRATORS = ("euler", "exact")
 DEFAULT_JOIN_TIMEOUT_S = 10.0
 _LOSS_POLICIES = ("abort", "continue")
+_STALL_POLICIES = ("abort", "continue")  # record.on_stall: a recorder that stalls
 
 
 class _Table:
@@ -178,6 +180,9 @@ class _Validator:
         faults = validate_faults(top.raw("faults", []), len(followers), topology.edges, self.source)
         restarts_need_kills(faults, run.dt, self.source)
         placement = load_placement(top.raw("hosts", None), len(followers), self.source)
+        record_table = top.table("record", required=False)
+        record = RecordSpec(on_stall=record_table.string("on_stall", "abort", _STALL_POLICIES))
+        record_table.finish()
         top.finish()
         return Scenario(
             name=name,
@@ -190,6 +195,7 @@ class _Validator:
             followers=followers,
             faults=faults,
             placement=placement,
+            record=record,
             source=self.source,
             raw=data,
         )

@@ -1,0 +1,97 @@
+"""A frozen process of a run is noticed within ``run.loss_deadline_s`` + 1 s, whichever it is
+(issue 15, items 1 and 2; docs/faults.md, "Dead and frozen processes").
+
+Each test starts a real ``formation run`` at real time (``--realtime``: the run lasts its T in
+wall time), SIGSTOPs one process of one role a second after tick 0, and watches from outside:
+when the frozen process leaves the stopped state (the orchestrator, having noticed, continues
+and stops it) or, for a recorder the run goes on without, when the run says so on stderr. The
+run must end with its exit code and a line naming the frozen process.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.helpers import FORMATION, ProcWatch, Watched, no_orphans, wait_for  # noqa: F401 (fixture)
+
+DEADLINE_S = 2.0  # run.loss_deadline_s, the default
+T = 6.0
+FREEZE_AFTER_S = 1.0  # after tick 0
+
+# role -> (extra flags, exit code, what the run's error line says)
+CASES = {
+    "world": (["--no-record"], 1, "the world (pid"),
+    "agent": (["--no-record"], 4, "follower 1 lost at tick"),
+    "leader": (["--no-record"], 1, "the leader left at tick"),
+    "recorder": ([], 5, "the recorder (pid"),
+    "recorder-continue": (["--set", "record.on_stall=continue"], 5, "the recorder (pid"),
+}
+
+
+class StderrLines(threading.Thread):
+    """Every line of a process's stderr with the time it was read."""
+
+    def __init__(self, proc: subprocess.Popen[str]) -> None:
+        super().__init__(daemon=True)
+        self.proc, self.lines = proc, []  # type: ignore[var-annotated]
+        self.start()
+
+    def run(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.lines.append((time.monotonic(), line.rstrip("\n")))
+
+    def first(self, text: str) -> tuple[float, str] | None:
+        return next(((t, line) for t, line in list(self.lines) if text in line), None)
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_a_frozen_process_is_noticed_within_the_deadline_plus_1_s(case: str, tmp_path: Path) -> None:
+    role = case.split("-")[0]
+    flags, code, names = CASES[case]
+    out = [] if "--no-record" in flags else ["--out", str(tmp_path / "rec")]
+    orch = subprocess.Popen([*FORMATION, "run", "--set", f"run.T={T:g}", "--realtime", *flags, *out],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        with ProcWatch(orch.pid) as watch:
+            err = StderrLines(orch)
+            started = wait_for(lambda: err.first(": running (startup"), 60, "the run's tick 0")[0]
+            wait_for(lambda: time.monotonic() >= started + FREEZE_AFTER_S, 5, "a second of the run")
+            frozen: Watched = watch.find(role, 1 if role == "agent" else None)[0]
+            os.kill(frozen.pid, signal.SIGSTOP)
+            stopped_at = time.monotonic()
+            orch.wait(timeout=T + 60)
+            err.join(timeout=10)
+    finally:
+        if orch.poll() is None:
+            orch.kill()
+            orch.wait()
+    text = "\n".join(line for _, line in err.lines)
+    assert orch.returncode == code, text
+    said = err.first(names)
+    assert said is not None, f"no line naming the frozen {role}: {text}"
+    assert "Traceback" not in text, text
+    stretches = frozen.intervals("T")
+    assert stretches, f"the {role} was never seen stopped"
+    thawed = stretches[0][3]  # the first sample after the stop: the orchestrator had noticed by then
+    noticed = min(thawed, said[0]) - stopped_at
+    assert noticed <= DEADLINE_S + 1.0, f"the frozen {role} was noticed after {noticed:.2f} s: {said[1]}"
+    if role == "recorder":
+        log = tmp_path / "rec" / "run.mcap"
+        assert f"formation log recover {log}" in said[1], said[1]
+        assert ("record.on_stall = \"continue\"" in said[1]) == case.endswith("continue"), said[1]
+        recovered = subprocess.run([*FORMATION, "log", "recover", str(log), str(tmp_path / "saved.mcap"),
+                                    "--json"], capture_output=True, text=True, timeout=60, check=False)
+        assert recovered.returncode == 0, recovered.stderr
+        assert json.loads(recovered.stdout.splitlines()[-1])["messages"] > 0, recovered.stdout
+        if case.endswith("continue"):  # the run went on to its end, unrecorded
+            assert "RECORDING INCOMPLETE" in text and orch.stdout is not None
+            assert "ticks                600" in orch.stdout.read(), text
