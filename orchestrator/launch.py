@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import IO
 
 from contract.hosts import Host
+from transport.net import PARENT_PID_VAR, PDEATHSIG_EXEC
 
 
 @dataclass
@@ -69,9 +70,12 @@ class Launcher:
     def spawn(self, role: str, args: Sequence[str], fid: int | None = None, host: Host | None = None) -> Child:
         """Start ``python -m role args`` here, or on ``host`` over SSH (OpenSSH client).
 
-        A remote child is ``exec``ed by the remote shell under sshd with PR_SET_PDEATHSIG, so
+        A local child asks for SIGKILL on its parent's death itself (``--die-with-parent``); the
+        local ssh client of a remote child is started through a few lines of Python that ask for
+        it before they exec ssh (PDEATHSIG_EXEC), so a killed orchestrator takes it too. The
+        remote child is ``exec``ed by the remote shell under sshd with PR_SET_PDEATHSIG, so
         when the local ssh client ends (we stop it, or the orchestrator dies) the remote sshd
-        session ends and the child gets SIGTERM; it also watches the orchestrator's token."""
+        session ends and the child is killed; it also watches the orchestrator's token."""
         generation = 1 + sum(1 for c in self.children if c.role == role and c.fid == fid)
         name = role if fid is None else f"{role}-{fid}"
         if generation > 1:
@@ -83,8 +87,10 @@ class Launcher:
             remote = shlex.join([host.interpreter, "-m", role, *args, "--die-with-parent"])
             cmd = ["ssh", "-o", "BatchMode=yes", "-o", "ConnectTimeout=10", *host.ssh_options,
                    host.ssh_target, "--", f"exec {remote}"]
+            cmd = [self.python, "-S", "-c", PDEATHSIG_EXEC, str(os.getpid()), *cmd]
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
+        env[PARENT_PID_VAR] = str(os.getpid())  # a child started as the orchestrator dies ends
         popen = subprocess.Popen(
             cmd,
             stdin=subprocess.DEVNULL,

@@ -95,3 +95,38 @@ def test_a_frozen_process_is_noticed_within_the_deadline_plus_1_s(case: str, tmp
         if case.endswith("continue"):  # the run went on to its end, unrecorded
             assert "RECORDING INCOMPLETE" in text and orch.stdout is not None
             assert "ticks                600" in orch.stdout.read(), text
+
+
+@pytest.mark.parametrize("role", ["world", "leader", "agent", "recorder"])
+def test_nothing_outlives_a_killed_orchestrator_not_even_a_stopped_process(role: str, tmp_path: Path,
+                                                                           no_orphans: str) -> None:
+    """Issue 15, item 3: one process of the run is stopped (SIGSTOP: it can handle no signal),
+    then the orchestrator is SIGKILLed; 3 s later no process of the run is left, stopped or not."""
+    from tests.helpers import project_processes
+
+    orch = subprocess.Popen([*FORMATION, "run", "--set", f"run.T={T:g}", "--realtime", "--out",
+                             str(tmp_path / "rec")], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, cwd=tmp_path)
+    try:
+        with ProcWatch(orch.pid) as watch:
+            err = StderrLines(orch)
+            wait_for(lambda: err.first(": running (startup"), 60, "the run's tick 0")
+            children = {w.pid for w in watch.seen.values()}
+            frozen = watch.find(role, 1 if role == "agent" else None)[0]
+            os.kill(frozen.pid, signal.SIGSTOP)
+            wait_for(lambda: frozen.changes[-1][2] == "T", 5, f"the {role} to be stopped")
+            orch.kill()
+            orch.wait(timeout=10)
+            killed_at = time.monotonic()
+    finally:
+        if orch.poll() is None:
+            orch.kill()
+            orch.wait()
+    assert len(children) >= 8, children  # world, leader, 5 followers, recorder
+    left = project_processes(tag=no_orphans)
+    while left and time.monotonic() < killed_at + 3.0:
+        time.sleep(0.05)
+        left = project_processes(tag=no_orphans)
+    for p in left:  # (the no_orphans fixture would reap them too, and fail)
+        os.kill(p.pid, signal.SIGKILL)
+    assert not left, f"3 s after the orchestrator's SIGKILL (the {role} stopped): " + "; ".join(map(str, left))

@@ -470,13 +470,22 @@ def short_key(key: str) -> str:
     return key.split(marker, 1)[1] if marker in key else key
 
 
-def die_with_parent() -> None:
-    """Ask Linux to send this process SIGTERM when its parent dies (prctl PR_SET_PDEATHSIG).
+PARENT_PID_VAR = "FORMATION_PARENT_PID"  # set by the orchestrator for its children
 
-    A local child of ``formation run`` so never outlives the orchestrator, even a SIGKILLed one.
-    Elsewhere (not Linux, or started by hand) this does nothing; the liveliness watch still works.
+
+def die_with_parent() -> None:
+    """Ask Linux to SIGKILL this process when its parent dies (prctl PR_SET_PDEATHSIG).
+
+    A child of ``formation run`` so never outlives the orchestrator, even a SIGKILLed one, and
+    even while it is stopped (SIGSTOP): a stopped process runs no handler, so a SIGTERM would wait
+    for a SIGCONT that never comes; SIGKILL needs none. (The orchestrator's own stop, on Ctrl-C,
+    SIGTERM or the run's end, is graceful: it continues and SIGTERMs its children first.) A parent
+    that died before this call (``FORMATION_PARENT_PID`` is not the parent any more) ends this
+    process at once. Elsewhere (not Linux, or started by hand) this does nothing; the liveliness
+    watch still works.
     """
     import ctypes
+    import os
     import signal
     import sys
 
@@ -484,9 +493,18 @@ def die_with_parent() -> None:
         return
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
     except OSError:
-        pass
+        return
+    expected = os.environ.get(PARENT_PID_VAR, "")
+    if expected.isdigit() and os.getppid() != int(expected):
+        os._exit(1)  # the orchestrator died while this process started
+
+
+# Runs the OpenSSH client of a remote child (a C program that cannot ask for a death signal
+# itself): asks for SIGKILL on the parent's death, checks the parent is still there, and execs.
+PDEATHSIG_EXEC = ("import ctypes,os,sys;ctypes.CDLL('libc.so.6').prctl(1,9,0,0,0);"
+                  "os.getppid()==int(sys.argv[1]) or os._exit(1);os.execvp(sys.argv[2],sys.argv[2:])")
 
 
 def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
