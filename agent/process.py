@@ -122,6 +122,9 @@ def run_follower(args: argparse.Namespace) -> int:
         loop.on(inbox_tag, lambda _key, payload: node.on_inbox(payload))
         loop.on(event_tag, lambda _key, payload: node.on_event(payload))
         node.hello()
+        if not args.die_with_parent:  # started by hand: say that it is in (formation run's children log nothing)
+            print(f"{PROG} {fid}: joined run {keys.run_id} ({scenario.name}, {scenario.n} followers); the run "
+                  "starts when every process has joined", flush=True)
         code = follow_world(node, loop, keys, args.idle_timeout, args.join_timeout)
         if node.lost_at is not None:
             print(f"{PROG} {fid}: the world declared this follower lost at tick {node.lost_at}; exiting",

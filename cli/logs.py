@@ -117,6 +117,13 @@ def after_run(result: Any, opts: Any, args: argparse.Namespace) -> int:
         print(f"formation run: RECORDING LOST {lost} MESSAGES of {info.get('messages_sent')}: "
               f"{info.get('lost_by_key')}", file=sys.stderr)
         return EXIT_LOST
+    if not info.get("recording_complete"):  # as the JSON says: never "none lost" for a log not checked to the end
+        missing = [u for u in info.get("unverified") or [] if u.endswith("not received")]
+        print(f"formation run: RECORDING INCOMPLETE: {info.get('messages_recorded')} messages recorded, but "
+              f"the count could not be checked to the end: {'; '.join(missing) or 'no final counts'} "
+              "(a process that did not reach the recorder: a hand-started follower needs the recorder's "
+              "endpoint and --wait-recorder, docs/multi-host.md)", file=sys.stderr)
+        return EXIT_LOST
     print(f"  {info.get('messages_recorded')} of {info.get('messages_sent')} messages of the run recorded, none lost "
           f"(the file holds {info.get('log_messages_total')} with the Foxglove and liveliness channels)", file=out)
     print(f"next: formation report {opts.path}", file=out)

@@ -30,7 +30,7 @@ from contract.keys import Keys
 from contract.scenario import Scenario
 from contract.trajectory import Trajectory
 from orchestrator.launch import Child, Launcher
-from orchestrator.placement import announce_manual, plan_network
+from orchestrator.placement import announce_manual, join_deadline, plan_network
 from orchestrator.versions import ALLOWED, REFUSED, REPORTED, BuildCheck
 from transport.net import (
     EventQueue,
@@ -89,10 +89,11 @@ def run_distributed(
         # noticed within the deadline (docs/faults.md).
         zenoh = dataclasses.replace(zenoh, lease_ms=int(scenario.run.loss_deadline_s * 1000))
     keys = Keys(run_id or make_run_id(scenario.name))
-    join_timeout = join_timeout_s if join_timeout_s is not None else scenario.run.join_timeout_s
     recorded = recording is not None and recording.active
     plan = plan_network(zenoh, placement if placement is not None else scenario.placement, tuple(manual),
                         recorder=recorded)
+    join_timeout = join_deadline(join_timeout_s, scenario.run.join_timeout_s,
+                                 "join_timeout_s" in (scenario.raw.get("run") or {}), plan.manual)
     own = plan.own
     tmp = Path(tempfile.mkdtemp(prefix=f"formation-{keys.run_id}-")) if work_dir is None else work_dir
     inbox = EventQueue()

@@ -100,12 +100,20 @@ def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, .
     * a placement: the orchestrator listens on its host's address, port ``hosts.port`` or free.
     * neither: 127.0.0.1 on a free port.
 
+    ``--manual`` followers need an address other machines reach: ``--listen``, ``--connect`` or a
+    placement, else one clear error (127.0.0.1 would be silently unreachable).
+
     When the orchestrator listens (and ``--connect`` is not given, in peer mode) the plan is a
     star: the world listens on the orchestrator's host address, on the orchestrator's port + 1
     when that port is fixed (``hosts.port``, ``--listen ...:7447``) else a free one; a recorded
     run's recorder (``recorder``) on port + 2 or a free one.
     """
     proto = "tls" if zenoh.tls_dir else "tcp"
+    if manual and not (zenoh.listen or zenoh.connect or placement.used):
+        ids = ",".join(map(str, manual))
+        raise UserError(f"--manual {ids}: without --listen the run listens on 127.0.0.1 only, which no other "
+                        f"machine reaches: give --listen {proto}/ADDRESS:PORT with this host's address (or "
+                        f"{proto}/127.0.0.1:PORT for followers on this machine), or an inventory (--hosts)")
     if zenoh.listen:
         listen = zenoh.listen
     elif zenoh.connect:
@@ -194,6 +202,20 @@ def _bind(address: str) -> str:
         return address if isinstance(ipaddress.ip_address(address), ipaddress.IPv4Address) else "0.0.0.0"
     except ValueError:
         return "0.0.0.0"
+
+
+MANUAL_JOIN_TIMEOUT_S = 120.0  # a person copies a command to another machine and starts it
+
+
+def join_deadline(given: float | None, scenario_default: float, explicit: bool, manual: tuple[int, ...]) -> float:
+    """The run's join deadline: ``--join-timeout`` (``given``), else ``run.join_timeout_s``; when
+    followers are started by hand and neither was given (``explicit``: the scenario sets it), at
+    least MANUAL_JOIN_TIMEOUT_S."""
+    if given is not None:
+        return given
+    if manual and not explicit:
+        return max(scenario_default, MANUAL_JOIN_TIMEOUT_S)
+    return scenario_default
 
 
 def announce_manual(plan: NetworkPlan, run_id: str, join_timeout: float, extra: tuple[str, ...] = ()) -> None:

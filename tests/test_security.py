@@ -207,8 +207,9 @@ def test_refused_with_a_clear_message_while_the_right_one_joins(tmp_path, mode):
         make_certs(str(tmp_path / "theirs"), ["local=127.0.0.1"])
         run_flags = ["--tls", str(tmp_path / "ours")]
         swap = (str(tmp_path / "ours"), str(tmp_path / "theirs"))
+    listen = f"{'tls' if mode == 'certificate' else 'tcp'}/127.0.0.1:{star_port()}"  # --manual needs an address
     orch = subprocess.Popen([*FORMATION, "run", "--set", "run.T=2", "--manual", "3", *run_flags,
-                             "--join-timeout", "60", "--json", "--no-record"],
+                             "--listen", listen, "--join-timeout", "60", "--json", "--no-record"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         args = hand_command(orch)
@@ -245,7 +246,8 @@ def test_a_refusal_is_told_as_one_also_when_the_run_ended_meanwhile(tmp_path):
     good.write_text("alice:correct-horse\n")
     bad.write_text("alice:wrong\n")
     orch = subprocess.Popen([*FORMATION, "run", "--set", "run.T=2", "--manual", "3", "--auth",
-                             str(good), "--join-timeout", "3", "--json", "--no-record"],
+                             str(good), "--listen", f"tcp/127.0.0.1:{star_port()}", "--join-timeout", "3",
+                             "--json", "--no-record"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     follower = None
     try:

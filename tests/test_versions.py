@@ -28,9 +28,9 @@ from contract.version import (
     encode_join_request,
     sources_hash,
 )
-from tests.helpers import FORMATION, no_orphans  # noqa: F401 (fixture)
+from tests.helpers import FORMATION, no_orphans, star_port  # noqa: F401 (fixture)
 
-RUN = ["run", "--set", "run.T=0.5", "--manual", "5", "--join-timeout", "60"]
+RUN = ["run", "--set", "run.T=0.5", "--manual", "5", "--join-timeout", "60"]  # and --listen (a free port)
 
 
 def test_a_join_request_round_trips_and_an_older_query_has_none() -> None:
@@ -81,7 +81,7 @@ def older_checkout(dest: Path) -> Path:
 @pytest.fixture
 def orchestrator(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[subprocess.Popen[str]]:
     extra = request.param
-    proc = subprocess.Popen([*FORMATION, *RUN, *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    proc = subprocess.Popen([*FORMATION, *RUN, "--listen", f"tcp/127.0.0.1:{star_port()}", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, cwd=tmp_path)
     yield proc
     if proc.poll() is None:
