@@ -137,6 +137,7 @@ def run_distributed(
                 return [*base, *plan.options(role, fid).as_args()]
 
             common = args_of("leader")
+            launcher.open_masters([plan.host("leader"), *(plan.host("agent", i) for i in scenario.ids)], keys.run_id)
             spawn_start = time.monotonic()
             world = launcher.spawn("world", [*args_of("world"), "--result", str(tmp / "result"), *world_extra])
             launcher.spawn("leader", common, host=plan.host("leader"))
@@ -293,7 +294,9 @@ class RunFollower:
             child = next(c for c in self.launcher.children if c.name == name)
             if code != 0 and name != "world" and not child.expected_exit:
                 detail = " | ".join(child.last_lines(3)) or "(no output)"
-                raise RunFailed(f"{name} exited with code {code} {during}: {detail}", 1)
+                raise RunFailed(f"{name} {child.where} exited with code {code} {during}: {detail}"
+                                + failure_hint(child, code, detail),
+                                JoinTimeout.exit_code if during == "before joining" else 1)
 
     def wait_joined(self, timeout_s: float) -> None:
         expected = self.expected()
@@ -311,7 +314,7 @@ class RunFollower:
             if item is None and self.older_refused is not None:
                 self._older_build()
             if item is None:
-                missing = [name for key, name in expected.items() if key not in self.present]
+                missing = [self._who(name) for key, name in expected.items() if key not in self.present]
                 raise RunFailed(
                     f"not joined after {timeout_s:g} s: {', '.join(missing)} "
                     f"(endpoints tried: {self.endpoints})",
@@ -375,13 +378,20 @@ class RunFollower:
         print(f"formation run: {line}; the run goes on unrecorded (record.on_stall = \"continue\") and will "
               f"exit 5; {salvage}", file=sys.stderr, flush=True)
 
+    def _who(self, name: str) -> str:
+        """'agent 3 on lab2 (10.0.0.2)', 'agent 5 (started by hand)', 'world': a process and where."""
+        child = next((c for c in reversed(self.launcher.children) if c.name == name), None)
+        if child is None:
+            return f"{name} (started by hand)" if name.startswith("agent") else name
+        return name if child.host is None else f"{name} {child.where}"
+
     def _world_failed(self) -> None:
         code = self.exited["world"]
         detail = " | ".join(self.world.last_lines(2)) or "(no output)"
         for child in self.launcher.children:
             exit_code = self.exited.get(child.name)
             if child is not self.world and exit_code not in (None, 0) and not child.expected_exit:
-                detail += f" | {child.name} exited with code {exit_code}: " + (
+                detail += f" | {self._who(child.name)} exited with code {exit_code}: " + (
                     " | ".join(child.last_lines(2)) or "(no output)")
         raise RunFailed(f"the world exited with code {code}: {detail}", code if code in (3, 4) else 1)
 
@@ -394,6 +404,21 @@ class RunFollower:
                 return  # stop_all() ends whoever is left
             self.handle(item)
 
+
+
+def failure_hint(child: Child, code: int, detail: str) -> str:
+    """What a failure of a child started over SSH likely means (docs/multi-host.md)."""
+    if child.host is None:
+        return ""
+    if code == 255:  # the OpenSSH client's own failure
+        return (f" (ssh {child.host.ssh_target} failed: check the host's address in the inventory, that its sshd "
+                "runs and that the key lets this host in without a prompt: BatchMode)")
+    if code == 2 and "unrecognized arguments" in detail:
+        return " (the host may run an older build of formation: update its checkout)"
+    if code in (2, 127) and any(word in detail for word in ("no such file", "No such file", "not found", "--tls", "--auth")):
+        return (" (every host needs the package at its inventory's venv or python, and the files of --tls, "
+                "--auth and --zenoh-config at the same absolute path as on this host: docs/multi-host.md)")
+    return ""
 
 
 class FaultInjector:

@@ -7,12 +7,14 @@ from __future__ import annotations
 
 import os
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
@@ -65,7 +67,16 @@ class Launcher:
         self.on_exit = on_exit
         self.python = python
         self.children: list[Child] = []
+        self.masters: dict[str, SshMaster] = {}  # host name -> its one SSH connection
         log_dir.mkdir(parents=True, exist_ok=True)
+
+    def open_masters(self, hosts: Iterable[Host | None], tag: str) -> None:
+        """Start one SSH connection (ControlMaster) to each remote host, all at once; the
+        remote children of a host then share it (``spawn`` waits for it). ``tag`` (the run id)
+        names its control socket's directory."""
+        for host in hosts:
+            if host is not None and not host.local and host.name not in self.masters:
+                self.masters[host.name] = SshMaster(host, self.python, self.log_dir, tag)
 
     def spawn(self, role: str, args: Sequence[str], fid: int | None = None, host: Host | None = None) -> Child:
         """Start ``python -m role args`` here, or on ``host`` over SSH (OpenSSH client).
@@ -85,8 +96,9 @@ class Launcher:
         cmd = [self.python, "-m", role, *args, "--die-with-parent"]
         if host is not None and not host.local:
             remote = shlex.join([host.interpreter, "-m", role, *args, "--die-with-parent"])
-            cmd = ["ssh", "-o", "BatchMode=yes", "-o", "ConnectTimeout=10", *host.ssh_options,
-                   host.ssh_target, "--", f"exec {remote}"]
+            master = self.masters.get(host.name)
+            mux = master.client_options() if master is not None else []
+            cmd = ["ssh", *SSH_OPTIONS, *mux, *host.ssh_options, host.ssh_target, "--", f"exec {remote}"]
             cmd = [self.python, "-S", "-c", PDEATHSIG_EXEC, str(os.getpid()), *cmd]
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
@@ -140,9 +152,64 @@ class Launcher:
             except subprocess.TimeoutExpired:  # pragma: no cover - a process stuck in the kernel
                 print(f"formation: {c.name} (pid {c.popen.pid}) did not exit after SIGKILL", file=sys.stderr)
             c.log.close()
+        for master in self.masters.values():  # the children's connections, once they are gone
+            master.close()
 
     def pids(self) -> list[int]:
         return [c.popen.pid for c in self.children]
+
+
+SSH_OPTIONS = ("-o", "BatchMode=yes", "-o", "ConnectTimeout=10")
+MASTER_WAIT_S = 15.0  # how long a remote child's spawn waits for its host's connection
+
+
+class SshMaster:
+    """One SSH connection to a host that every remote child of the run on that host shares
+    (``ssh -M -N``, OpenSSH's ControlMaster), instead of one connection per child.
+
+    ``ControlPersist=no``: the connection is this process, a child of the orchestrator with the
+    same death signal as the others (PDEATHSIG_EXEC), so it never outlives the run; the
+    orchestrator closes it after its children (``Launcher.stop_all``). A child's own ssh is a
+    multiplexing client (``ControlMaster=no``): killing it (a fault) ends only its session; when
+    the connection is not up (it failed, or is still starting), the client connects by itself,
+    and a failure is its own to report (docs/multi-host.md)."""
+
+    def __init__(self, host: Host, python: str, log_dir: Path, tag: str) -> None:
+        self.host = host
+        safe = "".join(ch if ch.isalnum() or ch in "-_." else "-" for ch in tag)[:24]
+        self.dir = Path(tempfile.mkdtemp(prefix=f"fssh-{safe}-"))
+        self.path = self.dir / "%C"  # ssh's hash of the connection: short enough for a socket path
+        self.log = open(log_dir / f"ssh-{host.name}.log", "ab")  # noqa: SIM115  (closed in close)
+        cmd = ["ssh", "-M", "-N", "-o", "ControlPersist=no", "-o", f"ControlPath={self.path}", *SSH_OPTIONS,
+               *host.ssh_options, host.ssh_target]
+        env = dict(os.environ, **{PARENT_PID_VAR: str(os.getpid())})
+        self.popen = subprocess.Popen([python, "-S", "-c", PDEATHSIG_EXEC, str(os.getpid()), *cmd],
+                                      stdin=subprocess.DEVNULL, stdout=self.log, stderr=subprocess.STDOUT,
+                                      start_new_session=True, env=env)
+        self.ready: bool | None = None  # None: not looked at yet
+
+    def client_options(self) -> list[str]:
+        """A child's ssh options: through this connection once it is up (waiting for it up to
+        MASTER_WAIT_S), else none (the child's ssh connects by itself)."""
+        if self.ready is None:
+            end = time.monotonic() + MASTER_WAIT_S
+            while not any(self.dir.iterdir()) and self.popen.poll() is None and time.monotonic() < end:
+                time.sleep(0.01)  # polls for the socket ssh creates once authenticated (nothing to wait on)
+            self.ready = any(self.dir.iterdir()) and self.popen.poll() is None
+        if not self.ready:
+            return []
+        return ["-o", "ControlMaster=no", "-o", f"ControlPath={self.path}"]
+
+    def close(self) -> None:
+        if self.popen.poll() is None:
+            self.popen.terminate()
+            try:
+                self.popen.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait(timeout=2.0)
+        self.log.close()
+        shutil.rmtree(self.dir, ignore_errors=True)
 
 
 def _signal(child: Child, sig: int) -> None:

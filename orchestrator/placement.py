@@ -19,6 +19,7 @@ import ipaddress
 import socket
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 from contract.errors import UserError
 from contract.hosts import MANUAL, Host, Placement
@@ -100,6 +101,9 @@ def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, .
     * a placement: the orchestrator listens on its host's address, port ``hosts.port`` or free.
     * neither: 127.0.0.1 on a free port.
 
+    The files of ``--tls``, ``--auth`` and ``--zenoh-config`` are passed on as absolute paths of
+    this host (:func:`absolute_paths`): a relative one would be looked up in a remote home.
+
     ``--manual`` followers need an address other machines reach: ``--listen``, ``--connect`` or a
     placement, else one clear error (127.0.0.1 would be silently unreachable).
 
@@ -108,6 +112,7 @@ def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, .
     when that port is fixed (``hosts.port``, ``--listen ...:7447``) else a free one; a recorded
     run's recorder (``recorder``) on port + 2 or a free one.
     """
+    zenoh = absolute_paths(zenoh)
     proto = "tls" if zenoh.tls_dir else "tcp"
     if manual and not (zenoh.listen or zenoh.connect or placement.used):
         ids = ",".join(map(str, manual))
@@ -149,6 +154,17 @@ def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, .
 def where(host: Host | None) -> str:
     """'on lab2 (10.0.0.2)' for a host of the inventory, 'on this host' for None (local)."""
     return "on this host" if host is None or host.local else f"on {host.name} ({host.address})"
+
+
+def absolute_paths(zenoh: ZenohOptions) -> ZenohOptions:
+    """The options with ``--tls DIR``, ``--auth FILE`` and ``--zenoh-config FILE`` made absolute
+    (resolved here, before any child is started): every child gets the same path, on this host
+    and on every other (docs/multi-host.md: each host keeps its files at that path)."""
+    def absolute(path: str | None) -> str | None:
+        return None if path is None else str(Path(path).expanduser().resolve())
+
+    return dataclasses.replace(zenoh, tls_dir=absolute(zenoh.tls_dir), auth_file=absolute(zenoh.auth_file),
+                               config_file=absolute(zenoh.config_file))
 
 
 def _local(endpoints: tuple[str, ...] | list[str]) -> list[str]:

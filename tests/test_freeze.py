@@ -98,11 +98,12 @@ def test_a_frozen_process_is_noticed_within_the_deadline_plus_1_s(case: str, tmp
 
 
 @pytest.mark.parametrize("role", ["world", "leader", "agent", "recorder"])
-def test_nothing_outlives_a_killed_orchestrator_not_even_a_stopped_process(role: str, tmp_path: Path,
-                                                                           no_orphans: str) -> None:
+def test_nothing_outlives_a_killed_orchestrator_not_even_a_stopped_process(role: str, tmp_path: Path) -> None:
     """Issue 15, item 3: one process of the run is stopped (SIGSTOP: it can handle no signal),
     then the orchestrator is SIGKILLed; 3 s later no process of the run is left, stopped or not."""
-    from tests.helpers import project_processes
+    from tests.helpers import TAG_VAR, project_processes
+
+    tag = os.environ[TAG_VAR]  # every process this test starts carries it (the no_orphans fixture)
 
     orch = subprocess.Popen([*FORMATION, "run", "--set", f"run.T={T:g}", "--realtime", "--out",
                              str(tmp_path / "rec")], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
@@ -123,10 +124,10 @@ def test_nothing_outlives_a_killed_orchestrator_not_even_a_stopped_process(role:
             orch.kill()
             orch.wait()
     assert len(children) >= 8, children  # world, leader, 5 followers, recorder
-    left = project_processes(tag=no_orphans)
+    left = project_processes(tag=tag)
     while left and time.monotonic() < killed_at + 3.0:
         time.sleep(0.05)
-        left = project_processes(tag=no_orphans)
+        left = project_processes(tag=tag)
     for p in left:  # (the no_orphans fixture would reap them too, and fail)
         os.kill(p.pid, signal.SIGKILL)
     assert not left, f"3 s after the orchestrator's SIGKILL (the {role} stopped): " + "; ".join(map(str, left))

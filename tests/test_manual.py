@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -114,7 +115,7 @@ def test_manual_joins_get_a_longer_default_deadline(tmp_path: Path, runs: list[R
 
 def docs_hand_start_example() -> str:
     """The docs' hand-start command (docs/multi-host.md, section 4), joined into one line."""
-    blocks = re.findall(r"```sh\n(.*?)```", DOCS.read_text(), flags=re.S)
+    blocks = re.findall(r"```sh\n(.*?)```", DOCS.read_text(), flags=re.DOTALL)
     for block in blocks:
         text = block.replace("\\\n", " ")
         for line in text.splitlines():
@@ -126,8 +127,12 @@ def docs_hand_start_example() -> str:
 def test_the_docs_hand_start_example_joins_a_recorded_tls_run_and_says_so(tmp_path: Path,
                                                                           runs: list[Run]) -> None:
     """Item 8: the docs' example, with the docs' addresses replaced by this machine's, joins a
-    recorded TLS run; the recording is complete; the follower prints one line when it joins."""
+    recorded TLS run; the recording is complete; the follower prints one line when it joins.
+    It runs where only lab3's bundle was copied (item 10: no other host's key, no CA key)."""
     make_certs(str(tmp_path / "certs"), ["local=127.0.0.1", "lab3=127.0.0.1"])
+    lab3 = tmp_path / "lab3"  # "the other machine": lab3's bundle alone, under certs/
+    shutil.copytree(tmp_path / "certs" / "lab3", lab3 / "certs" / "lab3")
+    assert sorted(f.name for f in (lab3 / "certs").rglob("*.pem")) == ["ca.pem", "lab3-key.pem", "lab3.pem"]
     run = Run(tmp_path, "--out", "rec", "--tls", "certs", proto="tls")
     runs.append(run)
     printed = run.hand_command()
@@ -139,7 +144,7 @@ def test_the_docs_hand_start_example_joins_a_recorded_tls_run_and_says_so(tmp_pa
     args = example.split()[2:]
     flags = {a for a in args if a.startswith("--")}
     assert flags >= {a for a in printed if a.startswith("--")}, (example, printed)
-    joined = agent(args, tmp_path)
+    joined = agent(args, lab3)
     assert joined.returncode == 0, joined.stderr
     said = joined.stdout.strip().splitlines()
     assert len(said) == 1 and said[0].startswith(f"formation agent 5: joined run {run_id}"), joined.stdout

@@ -54,14 +54,14 @@ def hosts(tmp_path_factory):
         netns.destroy(h)
 
 
-def inventory(h, path: Path) -> Path:
+def inventory(h, path: Path, followers: str = "h1 = [1, 2], manual = [3, 4, 5]") -> Path:
     opts = json.dumps(netns.ssh_options(h))
     path.write_text(
         f"""[hosts]
 world = "h0"
 leader = "h0"
 port = {PORT}
-followers = {{ h1 = [1, 2], manual = [3, 4, 5] }}
+followers = {{ {followers} }}
 
 [hosts.machines.h0]
 address = "{h.addresses[0]}"
@@ -72,17 +72,15 @@ address = "{h.addresses[1]}"
 user = "root"
 python = "{PY}"
 ssh_options = {opts}
+
+[hosts.machines.h2]
+address = "{h.addresses[2]}"
+user = "root"
+python = "{PY}"
+ssh_options = {opts}
 """
     )
     return path
-
-
-def star_connect(h, proto: str) -> list[str]:
-    """What a hand-started follower connects to (the run's star): the orchestrator at PORT, the
-    world beside it at PORT + 1, gossip off (orchestrator/placement.py)."""
-    home = h.addresses[0]
-    return ["--connect", f"{proto}/{home}:{PORT}", "--connect", f"{proto}/{home}:{PORT + 1}",
-            "--no-gossip"]
 
 
 def processes_of(run_id: str) -> list[int]:
@@ -182,6 +180,10 @@ def assert_placed(h, watch: PlacementWatch, orch_pid: int) -> None:
         assert seen.parent.startswith("sshd") and h.sshd.pid in seen.ancestors, \
             f"follower {fid} does not run under h1's sshd (pid {h.sshd.pid}): {seen}"
         assert orch_pid not in seen.ancestors, f"follower {fid} is a local child of the run: {seen}"
+    # One SSH connection to h1 for both (ControlMaster): the same sshd connection process
+    # forked both sessions (one connection each would give each its own).
+    one, two = watch.seen["agent 1"].ancestors[0], watch.seen["agent 2"].ancestors[0]
+    assert one == two, f"followers 1 and 2 came over two SSH connections (sshd pids {one}, {two})"
     for role in ("world", "leader"):
         assert watch.seen[role].ancestors[0] == orch_pid, (role, watch.seen[role])
     for fid in (3, 4, 5):
@@ -189,27 +191,40 @@ def assert_placed(h, watch: PlacementWatch, orch_pid: int) -> None:
 
 
 def run_across(h, tmp: Path, extra: tuple[str, ...] = (),
-               manual_extra: tuple[str, ...] = ()) -> tuple[dict, Any]:
+               manual_extra: tuple[str, ...] = (), record: bool = False) -> tuple[dict, Any]:
     """One run across the three hosts; its --json summary and its trajectory file (np.load).
-    Fails unless every process was placed where the inventory says (assert_placed)."""
+    Fails unless every process was placed where the inventory says (assert_placed). Run from
+    ``tmp`` (relative paths in ``extra`` are relative to it). Followers 3-5 are started on the
+    third host with the commands the run prints for them (plus ``manual_extra``), as a person
+    would; with ``record`` the run is recorded (those commands then name the recorder too)."""
     run_id = f"mh-{uuid.uuid4().hex[:8]}"
     traj = tmp / f"{run_id}.npz"
     sets = [a for o in OVERRIDES for a in ("--set", o)]
+    rec = ["--out", str(tmp / "rec")] if record else ["--no-record"]
     cmd = h.exec(0, PY, "-m", "cli", "run", "paper-example-1", *sets,
                  "--hosts", str(inventory(h, tmp / "hosts.toml")), "--run-id", run_id, "--json",
-                 "--no-record", "--trajectory", str(traj), "--join-timeout", "30", *extra)
+                 *rec, "--trajectory", str(traj), "--join-timeout", "30", *extra)
     start = time.monotonic()
-    orch = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    orch = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp)
     watch = PlacementWatch(h, run_id, orch)
     watch.start()
     manual = []
+    said = []
     try:
-        for fid in (3, 4, 5):  # by hand, on the third host: they connect (with retries) until joined
-            manual.append(subprocess.Popen(
-                h.exec(2, PY, "-m", "agent", "--id", str(fid), "--run", run_id, "--join-timeout",
-                       "30", *star_connect(h, "tls" if "--tls" in extra else "tcp"), *manual_extra),
-                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+        assert orch.stderr is not None
+        for line in orch.stderr:  # the run prints one command per hand-started follower
+            said.append(line)
+            if line.strip().startswith("formation agent"):
+                args = line.split()[2:]
+                assert "--join-timeout" in args and ("--wait-recorder" in args) == record, line
+                manual.append(subprocess.Popen(h.exec(2, PY, "-m", "agent", *args, *manual_extra),
+                                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                               cwd=tmp))
+                if len(manual) == 3:
+                    break
+        assert len(manual) == 3, f"the run printed {len(manual)} hand-start commands: {''.join(said)}"
         out, err = orch.communicate(timeout=240)
+        err = "".join(said) + err
         assert orch.returncode == 0, f"the run failed: {err[-3000:]}"
         for p in manual:
             p.wait(timeout=30)
@@ -275,13 +290,33 @@ def test_with_netem_delay_and_loss_equals_the_reference(hosts, reference, tmp_pa
           f"{summary['ticks_per_s']} ticks/s")
 
 
-def test_with_tls_equals_the_reference(hosts, reference, tmp_path):
-    certs = tmp_path / "certs"
+def test_with_tls_and_auth_from_relative_paths_recorded_equals_the_reference(hosts, reference, tmp_path):
+    """docs/multi-host.md as written: ``--tls certs/`` and ``--auth auth.txt`` relative to where
+    ``formation run`` is typed (they reach the SSH host as absolute paths, where the same files
+    are: the namespaces share one file system), recorded, the hand-started followers started with
+    the printed commands (recorder endpoint and --wait-recorder included) plus --tls-host."""
     names = [a for i, addr in enumerate(hosts.addresses) for a in ("--host", f"h{i}={addr}")]
-    proc = subprocess.run([PY, "-m", "cli", "certs", str(certs), *names],
-                          capture_output=True, text=True, timeout=60, check=False)
+    proc = subprocess.run([PY, "-m", "cli", "certs", "certs/", *names],
+                          capture_output=True, text=True, timeout=60, check=False, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    summary, traj = run_across(hosts, tmp_path, extra=("--tls", str(certs)),
-                               manual_extra=("--tls", str(certs), "--tls-host", "h2"))
+    (tmp_path / "auth.txt").write_text("alice:correct-horse\n")
+    summary, traj = run_across(hosts, tmp_path, extra=("--tls", "certs/", "--auth", "auth.txt"),
+                               manual_extra=("--tls-host", "h2"), record=True)
     assert_equal_to_reference(traj, reference)
-    print(f"\n3 hosts, TLS: {summary['ticks_per_s']} ticks/s")
+    assert summary["recording_complete"] and summary["messages_lost"] == 0, summary
+    print(f"\n3 hosts, TLS and a password, recorded: {summary['ticks_per_s']} ticks/s")
+
+
+def test_an_unreachable_ssh_host_is_named_with_its_address_exit_3(hosts, tmp_path):
+    """Item 6: follower 1 placed on h2, which runs no sshd: the run exits 3 (a process did not
+    join) with one line naming the follower, the host and its address, and ssh's own words."""
+    inv = inventory(hosts, tmp_path / "hosts.toml", followers="h2 = [1]")
+    proc = subprocess.run(hosts.exec(0, PY, "-m", "cli", "run", "paper-example-1", "--set", "run.T=1",
+                                     "--hosts", str(inv), "--no-record", "--join-timeout", "30"),
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode == 3, proc.stderr
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.startswith("formation run:")]
+    assert len(lines) == 1, proc.stderr
+    line = lines[0]
+    assert f"agent 1 on h2 ({hosts.addresses[2]}) exited with code 255 before joining" in line, line
+    assert "ssh" in line and "Connection refused" in line, line

@@ -314,3 +314,31 @@ def test_bad_certs_host_flag(tmp_path, spec):
     proc = subprocess.run([*FORMATION, "certs", str(tmp_path), "--host", spec], capture_output=True,
                           text=True, timeout=60, check=False)
     assert proc.returncode == 2 and "expected NAME=ADDRESS" in proc.stderr
+
+
+def test_certs_writes_one_bundle_per_host_and_the_ca_key_stays(tmp_path):
+    """Issue 15, item 10: DIR/NAME/ holds exactly what host NAME needs (the CA certificate, its
+    own certificate and key), the CA key is only in DIR, and each bundle verifies on its own."""
+    proc = subprocess.run([*FORMATION, "certs", str(tmp_path), "--host", "lab1=10.0.0.1", "--host",
+                           "lab2=lab2.example"], capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_file() and p.suffix == ".pem") == ["ca-key.pem", "ca.pem"]
+    for name in ("lab1", "lab2"):
+        bundle = tmp_path / name
+        assert sorted(p.name for p in bundle.iterdir()) == ["ca.pem", f"{name}-key.pem", f"{name}.pem"]
+        assert (bundle / f"{name}-key.pem").stat().st_mode & 0o077 == 0
+        check = subprocess.run(["openssl", "verify", "-CAfile", str(bundle / "ca.pem"), str(bundle / f"{name}.pem")],
+                               capture_output=True, text=True, timeout=30, check=False)
+        assert check.returncode == 0, check.stdout + check.stderr
+    assert not list(tmp_path.rglob("*/ca-key.pem")), "a bundle holds the CA's key"
+
+
+def test_an_openssl_failure_is_one_plain_line(tmp_path):
+    (tmp_path / "ca.pem").write_text("not a certificate\n")  # an existing (broken) CA is reused
+    (tmp_path / "ca-key.pem").write_text("not a key\n")
+    proc = subprocess.run([*FORMATION, "certs", str(tmp_path), "--host", "lab1=10.0.0.1"], capture_output=True,
+                          text=True, timeout=60, check=False)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "openssl x509 -req failed: " in lines[0], lines
+    assert "['" not in lines[0] and "Traceback" not in proc.stderr, lines

@@ -148,8 +148,11 @@ def options_from_args(args: argparse.Namespace, check_tls: bool = True) -> Zenoh
 
 
 def tls_files(tls_dir: str, host: str | None) -> dict[str, str]:
-    base = Path(tls_dir)
+    """Host ``host``'s files in ``--tls DIR``: its bundle ``DIR/HOST/`` (what ``formation certs``
+    writes, and what the orchestrator's host holds for every host), or ``DIR`` itself (a bundle
+    copied to its host, or certificates side by side). ``host`` None: "local"."""
     name = host or "local"
+    base = Path(tls_dir) / name if (Path(tls_dir) / name / f"{name}.pem").is_file() else Path(tls_dir)
     return {"ca": str(base / "ca.pem"), "cert": str(base / f"{name}.pem"), "key": str(base / f"{name}-key.pem")}
 
 
