@@ -39,6 +39,7 @@ from transport.net import (
     declare_publisher,
     declare_token,
     open_session,
+    refused_connections,
     track_liveliness,
 )
 from transport.runtime import StopRequested, encode_scenario, scenario_key
@@ -159,6 +160,7 @@ def run_distributed(
             follower = RunFollower(inbox, keys, scenario, launcher, world, progress, plan.connect, injector)
             if on_running is not None:
                 follower.on_tick0 = lambda: on_running(keys, time.monotonic() - spawn_start)
+            follower.listen = (*plan.own.listen, *plan.world_listen, *plan.recorder_listen)
             if rec is not None:  # recording: its heartbeat is watched too (record.on_stall)
                 follower.recorder = (rec.name, recording.path)
             follower.wait_joined(join_timeout)
@@ -217,6 +219,7 @@ class RunFollower:
         self.last_tick = -1
         self.info: dict[str, Any] = {}
         self.on_tick0: Callable[[], None] | None = None
+        self.listen: tuple[str, ...] = ()  # the run's listen endpoints on this host (the refusal hint)
         self.on_build: Callable[[], None] | None = None  # recording: publish the builds (after the join)
         self.builds_sent = 0
         self.older_refused: tuple[float, str] | None = None  # a query without a version: when, the line
@@ -317,7 +320,7 @@ class RunFollower:
                 missing = [self._who(name) for key, name in expected.items() if key not in self.present]
                 raise RunFailed(
                     f"not joined after {timeout_s:g} s: {', '.join(missing)} "
-                    f"(endpoints tried: {self.endpoints})",
+                    f"(endpoints tried: {self.endpoints})" + self._refusals(),
                     JoinTimeout.exit_code,
                 )
             self.handle(item)
@@ -377,6 +380,16 @@ class RunFollower:
         self.recorder_stalled = line
         print(f"formation run: {line}; the run goes on unrecorded (record.on_stall = \"continue\") and will "
               f"exit 5; {salvage}", file=sys.stderr, flush=True)
+
+    def _refusals(self) -> str:
+        """A hint when sessions to the run's endpoints were refused meanwhile (transport/net.py:
+        ``refused_connections``): a process that tried with other credentials."""
+        refused = refused_connections(self.listen)
+        if not refused:
+            return ""
+        peers = ", ".join(f"{n} from {peer}" for peer, n in sorted(refused.items()))
+        return (f"; sessions to this run's endpoints were refused meanwhile ({peers}): a process with other "
+                "credentials? (the --auth file, or a --tls certificate not of this run's CA; it says so itself)")
 
     def _who(self, name: str) -> str:
         """'agent 3 on lab2 (10.0.0.2)', 'agent 5 (started by hand)', 'world': a process and where."""

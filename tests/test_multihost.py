@@ -320,3 +320,42 @@ def test_an_unreachable_ssh_host_is_named_with_its_address_exit_3(hosts, tmp_pat
     line = lines[0]
     assert f"agent 1 on h2 ({hosts.addresses[2]}) exited with code 255 before joining" in line, line
     assert "ssh" in line and "Connection refused" in line, line
+
+
+def test_a_stopped_remote_follower_dies_with_a_killed_orchestrator(hosts, tmp_path):
+    """Item 3 over SSH: follower 1 on h1 stopped (SIGSTOP), then the orchestrator SIGKILLed: 3 s
+    later nothing of the run is left on any host: not the stopped follower under h1's sshd, not
+    the other one, not the local children, not the SSH connection."""
+    import signal
+
+    run_id = f"mh-{uuid.uuid4().hex[:8]}"
+    inv = inventory(hosts, tmp_path / "hosts.toml", followers="h1 = [1, 2]")
+    orch = subprocess.Popen(hosts.exec(0, PY, "-m", "cli", "run", "paper-example-1", "--set", "run.T=30",
+                                       "--realtime", "--hosts", str(inv), "--run-id", run_id, "--no-record"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        assert orch.stderr is not None
+        for line in orch.stderr:
+            if ": running (startup" in line:
+                break
+        else:
+            pytest.fail(f"the run did not start (exit {orch.wait()})")
+        remote = [p for p in all_processes() if run_id in p.argv and p.argv[1:3] == ("-m", "agent")
+                  and p.argv[p.argv.index("--id") + 1] == "1" and comm(p.ppid).startswith("sshd")]
+        assert len(remote) == 1, remote
+        os.kill(remote[0].pid, signal.SIGSTOP)
+        orch.kill()
+        orch.wait(timeout=10)
+        killed = time.monotonic()
+        left = processes_of(run_id)
+        while left and time.monotonic() < killed + 3.0:
+            time.sleep(0.05)  # polls /proc with a deadline: watching other processes, no synchronisation
+            left = processes_of(run_id)
+    finally:
+        if orch.poll() is None:
+            orch.kill()
+            orch.wait(timeout=10)
+    survivors = [str(proc_info(pid)) for pid in left]
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, "3 s after the orchestrator's SIGKILL: " + "; ".join(survivors)

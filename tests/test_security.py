@@ -255,8 +255,11 @@ def test_a_refusal_is_told_as_one_also_when_the_run_ended_meanwhile(tmp_path):
         args[args.index("--join-timeout") + 1] = "8"
         follower = subprocess.Popen([sys.executable, "-m", "agent", *args],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        orch.communicate(timeout=60)
+        _, run_err = orch.communicate(timeout=60)
         assert orch.returncode == 3, "the run should have given up waiting for follower 3"
+        # the run's side (item 9): not only "not joined", but that sessions were refused meanwhile
+        assert "not joined after 3 s: agent 3 (started by hand)" in run_err, run_err
+        assert "sessions to this run's endpoints were refused meanwhile" in run_err and "--auth" in run_err, run_err
         assert follower.poll() is None, "the follower gave up before the run did"
         _, err = follower.communicate(timeout=60)
         assert follower.returncode == 3, err

@@ -360,6 +360,47 @@ def diagnose(opts: ZenohOptions, error: str, answered: Iterable[str] = ()) -> st
     return f"cannot connect{waited}: " + "; ".join(causes)
 
 
+def refused_connections(endpoints: Iterable[str]) -> dict[str, int]:
+    """Connections to these listen endpoints (of this host) that the listener closed lately, by
+    the peer's address: the sockets in TIME_WAIT whose local port is an endpoint's, as Linux
+    lists them (/proc/net/tcp, tcp6; they stay there ~60 s). A listener that refuses a session
+    (a wrong password, a certificate of another CA) closes the connection itself, once per
+    attempt of the peer; a session that ends normally is closed later, and a plain TCP probe
+    (``EndpointWatch``) is closed by the prober. Empty where /proc is not there."""
+    ports = set()
+    for ep in endpoints:
+        try:
+            ports.add(int(ep.partition("#")[0].rpartition(":")[2]))
+        except ValueError:
+            pass
+    found: dict[str, int] = {}
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            rows = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            fields = row.split()
+            if len(fields) < 4 or fields[3] != "06":  # 06: TIME_WAIT
+                continue
+            local, remote = fields[1], fields[2]
+            if int(local.rpartition(":")[2], 16) in ports:
+                peer = _hex_address(remote.rpartition(":")[0])
+                found[peer] = found.get(peer, 0) + 1
+    return found
+
+
+def _hex_address(text: str) -> str:
+    """/proc/net/tcp's address (little-endian 32-bit words in hex) as text."""
+    import ipaddress
+
+    raw = bytes.fromhex(text)
+    words = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
+    address = ipaddress.ip_address(words)
+    mapped = getattr(address, "ipv4_mapped", None)
+    return str(mapped or address)
+
+
 def free_tcp_port(host: str = "127.0.0.1") -> int:
     """A TCP port that was free a moment ago (the OS picks it)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
