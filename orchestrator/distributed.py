@@ -92,7 +92,7 @@ def run_distributed(
     keys = Keys(run_id or make_run_id(scenario.name))
     recorded = recording is not None and recording.active
     plan = plan_network(zenoh, placement if placement is not None else scenario.placement, tuple(manual),
-                        recorder=recorded)
+                        recorder=recorded, followers=scenario.ids)
     join_timeout = join_deadline(join_timeout_s, scenario.run.join_timeout_s,
                                  "join_timeout_s" in (scenario.raw.get("run") or {}), plan.manual)
     own = plan.own

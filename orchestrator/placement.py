@@ -16,8 +16,10 @@ from __future__ import annotations
 import dataclasses
 import errno
 import ipaddress
+import json
 import socket
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +37,7 @@ class NetworkPlan:
     world_listen: tuple[str, ...] = ()  # star: where the world listens (empty: not a star)
     recorder_listen: tuple[str, ...] = ()  # star and recorded: where the recorder listens
     hub_connect: tuple[str, ...] = ()  # star: the orchestrator's endpoints as the children reach them
+    acl: tuple[tuple[str, str], ...] = ()  # star with TLS: the hubs' access control (publish_acl)
 
     @property
     def star(self) -> bool:
@@ -74,10 +77,11 @@ class NetworkPlan:
         if self.star:
             if role == "world":
                 return dataclasses.replace(self.base, connect=self.hub_connect, listen=self.world_listen,
-                                           tls_host=tls_host)
+                                           tls_host=tls_host, extra=(*self.base.extra, *self.acl))
             if role == "recorder":
                 return dataclasses.replace(self.base, connect=(*self.hub_connect, *_local(self.world_listen)),
-                                           listen=self.recorder_listen, tls_host=tls_host)
+                                           listen=self.recorder_listen, tls_host=tls_host,
+                                           extra=(*self.base.extra, *self.acl))
             return dataclasses.replace(self.base, tls_host=tls_host)
         if not self.base.tls_dir:
             return self.base
@@ -92,7 +96,7 @@ class NetworkPlan:
 
 
 def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, ...] = (),
-                 recorder: bool = False) -> NetworkPlan:
+                 recorder: bool = False, followers: Sequence[int] = ()) -> NetworkPlan:
     """Work out the endpoints from the flags and the placement.
 
     * ``--listen`` given: the orchestrator listens there; children connect to it
@@ -103,6 +107,10 @@ def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, .
 
     The files of ``--tls``, ``--auth`` and ``--zenoh-config`` are passed on as absolute paths of
     this host (:func:`absolute_paths`): a relative one would be looked up in a remote home.
+
+    A star with TLS and the run's ``followers`` given: the hubs (the orchestrator, the world, the
+    recorder) get an access-control policy so that each host may publish only its own
+    processes' keys (:func:`publish_acl`).
 
     ``--manual`` followers need an address other machines reach: ``--listen``, ``--connect`` or a
     placement, else one clear error (127.0.0.1 would be silently unreachable).
@@ -142,18 +150,75 @@ def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, .
     taken: set[int] = set()
     world_listen = (_beside(listen[0], 1, "world's", fixed, taken),)
     recorder_listen = (_beside(listen[0], 2, "recorder's", fixed, taken),) if recorder else ()
+    acl: tuple[tuple[str, str], ...] = ()
+    policy = publish_acl(placement, zenoh.tls_host or home_tls or "local", tls_names(zenoh.tls_dir),
+                         followers, manual_ids) if zenoh.tls_dir and followers else None
+    if policy is not None:
+        acl = (("access_control", policy),)
     own = dataclasses.replace(zenoh, listen=listen, tls_host=zenoh.tls_host or home_tls, connect_timeout_s=None,
-                              gossip=False)
+                              gossip=False, extra=(*zenoh.extra, *acl))
     connect = (*hub, *_local(world_listen), *_local(recorder_listen))
     base = dataclasses.replace(zenoh, connect=connect, listen=(), tls_host=None, connect_timeout_s=None,
                                gossip=False)
     return NetworkPlan(own=own, base=base, placement=placement, manual=manual_ids, world_listen=world_listen,
-                       recorder_listen=recorder_listen, hub_connect=hub)
+                       recorder_listen=recorder_listen, hub_connect=hub, acl=acl)
 
 
 def where(host: Host | None) -> str:
     """'on lab2 (10.0.0.2)' for a host of the inventory, 'on this host' for None (local)."""
     return "on this host" if host is None or host.local else f"on {host.name} ({host.address})"
+
+
+def tls_names(tls_dir: str) -> list[str]:
+    """The hosts with a bundle in ``--tls DIR`` (``DIR/NAME/NAME.pem``, as ``formation certs``
+    writes them; the certificate's CN is NAME)."""
+    base = Path(tls_dir)
+    return sorted(d.name for d in base.iterdir() if (d / f"{d.name}.pem").is_file()) if base.is_dir() else []
+
+
+# The keys a process publishes (and the liveliness token it declares), of any run: formation/*/...
+_ROLE_KEYS = {
+    "world": ("world/**", "events", "faults/request", "heartbeat/world", "bye/world", "alive/world"),
+    "orchestrator": ("faults/done", "builds", "bye/orchestrator", "alive/orchestrator"),
+    "recorder": ("heartbeat/recorder", "alive/recorder"),
+    "leader": ("leader/**", "bye/leader", "alive/leader"),
+}
+
+
+def _follower_keys(fid: int) -> tuple[str, ...]:
+    return (f"agent/{fid}/**", f"bye/agent/{fid}", f"alive/agent/{fid}")
+
+
+def publish_acl(placement: Placement, home: str, names: Sequence[str], followers: Sequence[int],
+                manual: Sequence[int]) -> str | None:
+    """A Zenoh access-control policy for the hubs of a TLS run (JSON5 of ``access_control``): a
+    peer presenting host NAME's certificate (its CN) may publish (put, delete, liveliness token)
+    only the keys of the processes that run on NAME: follower j's only from j's host, the
+    leader's only from the leader's, the world's, the orchestrator's and the recorder's only from
+    the orchestrator's host (``home``, unrestricted). The keys of a follower started by hand may
+    come from any host of the run (the inventory's, or one with a bundle in --tls DIR): the run
+    does not know where a person starts it. Every other message, and every other certificate, is allowed
+    (the CA signs only the run's hosts). Zenoh applies a deny over any allow, so each host gets
+    one rule listing what it may not publish."""
+    hosts = sorted({*names, *placement.machines} - {home})
+    rules, subjects, policies = [], [], []
+    for name in hosts:
+        own = {fid for fid in followers if placement.used and placement.host_of("agent", fid) == name}
+        own |= set(manual)  # started by hand: wherever a person starts them
+        denied = [k for fid in followers if fid not in own for k in _follower_keys(fid)]
+        for role, keys in _ROLE_KEYS.items():
+            if not (role == "leader" and placement.used and placement.leader == name):
+                denied += keys
+        rule = f"not-of-{name}"
+        rules.append({"id": rule, "permission": "deny", "flows": ["ingress"],
+                      "messages": ["put", "delete", "liveliness_token"],
+                      "key_exprs": [f"formation/*/{k}" for k in denied]})
+        subjects.append({"id": f"host-{name}", "cert_common_names": [name]})
+        policies.append({"id": f"policy-{name}", "rules": [rule], "subjects": [f"host-{name}"]})
+    if not hosts:  # one host only: nothing to tell apart
+        return None
+    return json.dumps({"enabled": True, "default_permission": "allow", "rules": rules,
+                       "subjects": subjects, "policies": policies})
 
 
 def absolute_paths(zenoh: ZenohOptions) -> ZenohOptions:

@@ -345,3 +345,50 @@ def test_an_openssl_failure_is_one_plain_line(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "openssl x509 -req failed: " in lines[0], lines
     assert "['" not in lines[0] and "Traceback" not in proc.stderr, lines
+
+
+def test_a_follower_hosts_certificate_may_publish_only_its_own_followers_keys(tmp_path):
+    """Issue 15, item 12: with --tls the hubs hold an access-control policy by host. A peer with
+    lab2's certificate (a host of the run, which runs none of followers 1-4) puts one undecodable
+    message on follower 2's key and one on the world's events: both refused by the hubs (the
+    world drops nothing for them, the log holds neither); the same on follower 5's key (started
+    by hand: allowed from any host of the run) reaches the world and is dropped and counted."""
+    from mcap.reader import make_reader
+
+    make_certs(str(tmp_path / "certs"), ["local=127.0.0.1", "lab2=127.0.0.1", "lab3=127.0.0.1"])
+    port = star_port()
+    hubs = tuple(f"tls/127.0.0.1:{port + i}" for i in range(3))  # orchestrator, world, recorder
+    orch = subprocess.Popen([*FORMATION, "run", "--set", "run.T=4", "--realtime", "--manual", "5", "--listen",
+                             hubs[0], "--tls", str(tmp_path / "certs"), "--out", str(tmp_path / "rec"), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    follower = None
+    try:
+        args = hand_command(orch)
+        run_id = args[args.index("--run") + 1]
+        keys = Keys(run_id)
+        follower = subprocess.Popen([sys.executable, "-m", "agent", *args, "--tls-host", "lab3"],
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        garbage = b"\xc1 from lab2 \x00"
+        insider = ZenohOptions(connect=hubs, tls_dir=str(tmp_path / "certs"), tls_host="lab2", gossip=False,
+                               connect_timeout_s=30.0)
+        with open_session(insider) as s:
+            seen: queue.SimpleQueue[str] = queue.SimpleQueue()
+            live = s.liveliness().declare_subscriber(keys.alive("world"), lambda smp: seen.put(str(smp.kind)),
+                                                     history=True)
+            assert "PUT" in seen.get(timeout=60).upper(), "the world's token was not seen"
+            put_all(s, [(keys.agent_out(2), garbage), (keys.events, garbage), (keys.agent_out(5), garbage)])
+            del live
+        out, err = orch.communicate(timeout=90)
+        assert orch.returncode == 0, err
+        assert follower.wait(timeout=30) == 0, follower.stderr.read() if follower.stderr else ""
+    finally:
+        stop(orch)
+        if follower is not None:
+            stop(follower)
+    summary = json.loads(out.strip().splitlines()[-1])
+    dropped = {cause: n for cause, n in summary["messages_dropped_by_cause"].items() if n}
+    assert dropped == {"undecodable": 1}, summary  # follower 5's key only: 2's never reached the world
+    with open(tmp_path / "rec" / "run.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        from_lab2 = [(ch.topic) for _, ch, msg in reader.iter_messages() if msg.data == garbage]
+    assert from_lab2 == [keys.agent_out(5)], from_lab2  # the recorder too: not follower 2's, not events
