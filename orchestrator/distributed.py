@@ -354,7 +354,8 @@ class RunFollower:
         due = time.monotonic() + deadline
         for role in roles:
             silent = self.silent_for(role, since)
-            if silent > deadline:
+            if silent > deadline or (role == "recorder" and self.recorder is not None
+                                     and self.recorder[0] in self.exited):  # a dead recorder: at once
                 self._stalled(role, silent)
             else:
                 due = min(due, time.monotonic() + deadline - silent)
