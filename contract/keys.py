@@ -11,6 +11,8 @@ formation/<run>/events                      world, orchestrator        orchestra
 formation/<run>/faults/request              world                      orchestrator
 formation/<run>/faults/done                 orchestrator               world
 formation/<run>/bye/<role>[/<i>]            every process at its end   world
+formation/<run>/builds                      orchestrator (recorded)    recorder
+formation/<run>/heartbeat/<role>            world, recorder            orchestrator (recorder)
 formation/<run>/alive/<role>[/<i>]          liveliness tokens          world, orchestrator, all
 ==========================================  =========================  ===========================
 
@@ -89,6 +91,19 @@ class Keys:
     @property
     def world_progress(self) -> str:
         return f"{self.prefix}/world/progress"
+
+    def heartbeat(self, role: str) -> str:
+        """The heartbeat of the world's or the recorder's loop (docs/faults.md, frozen processes)."""
+        return f"{self.prefix}/heartbeat/{role}"
+
+    @property
+    def heartbeat_all(self) -> str:
+        return f"{self.prefix}/heartbeat/*"
+
+    @property
+    def builds(self) -> str:
+        """Every process's build, as the orchestrator checked it at join (to the recorder)."""
+        return f"{self.prefix}/builds"
 
     def bye(self, role: str, i: int | None = None) -> str:
         return f"{self.prefix}/bye/{role}" + (f"/{i}" if i is not None else "")

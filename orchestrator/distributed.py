@@ -13,6 +13,7 @@ import dataclasses
 import json
 import shutil
 import signal
+import sys
 import tempfile
 import threading
 import time
@@ -29,7 +30,8 @@ from contract.keys import Keys
 from contract.scenario import Scenario
 from contract.trajectory import Trajectory
 from orchestrator.launch import Child, Launcher
-from orchestrator.placement import announce_manual, plan_network
+from orchestrator.placement import announce_manual, join_deadline, plan_network
+from orchestrator.versions import ALLOWED, REFUSED, REPORTED, BuildCheck
 from transport.net import (
     EventQueue,
     JoinTimeout,
@@ -37,11 +39,13 @@ from transport.net import (
     declare_publisher,
     declare_token,
     open_session,
+    refused_connections,
     track_liveliness,
 )
 from transport.runtime import StopRequested, encode_scenario, scenario_key
 
 Progress = Callable[[int, int], None]
+OLDER_GRACE_S = 2.0  # how long a refused older build has to exit, so the run can name it
 
 
 @dataclass
@@ -67,6 +71,7 @@ def run_distributed(
     recording: Any = None,
     placement: Placement | None = None,
     manual: Sequence[int] = (),
+    allow_version_mismatch: bool = False,
 ) -> DistributedOutcome:
     """Run the scenario as separate processes over Zenoh and return the world's trajectory.
 
@@ -76,6 +81,8 @@ def run_distributed(
     ``on_started(pids, keys)`` is called once the children are started (tests use it), and
     ``on_running(keys, startup_s)`` once the world has started tick 0.
     ``recording`` (an ``orchestrator.recording.RecordOptions``) records the run and/or shows it live.
+    Every process's build is checked when it joins (``orchestrator/versions.py``): sources that
+    differ from the orchestrator's stop the run with exit code 3, unless ``allow_version_mismatch``.
     """
     zenoh = zenoh or ZenohOptions()
     if zenoh.lease_ms is None:
@@ -83,10 +90,11 @@ def run_distributed(
         # noticed within the deadline (docs/faults.md).
         zenoh = dataclasses.replace(zenoh, lease_ms=int(scenario.run.loss_deadline_s * 1000))
     keys = Keys(run_id or make_run_id(scenario.name))
-    join_timeout = join_timeout_s if join_timeout_s is not None else scenario.run.join_timeout_s
     recorded = recording is not None and recording.active
     plan = plan_network(zenoh, placement if placement is not None else scenario.placement, tuple(manual),
-                        recorder=recorded)
+                        recorder=recorded, followers=scenario.ids)
+    join_timeout = join_deadline(join_timeout_s, scenario.run.join_timeout_s,
+                                 "join_timeout_s" in (scenario.raw.get("run") or {}), plan.manual)
     own = plan.own
     tmp = Path(tempfile.mkdtemp(prefix=f"formation-{keys.run_id}-")) if work_dir is None else work_dir
     inbox = EventQueue()
@@ -99,14 +107,15 @@ def run_distributed(
     try:
         with open_session(own) as session:
             payload = encode_scenario(scenario)
-            queryable = session.declare_queryable(
-                scenario_key(keys), lambda query: query.reply(scenario_key(keys), payload)
-            )
+            check = BuildCheck(keys.run_id, scenario_key(keys), payload,
+                               lambda r: plan.where(r.role, r.follower, r.host), inbox.push, allow_version_mismatch)
+            queryable = session.declare_queryable(scenario_key(keys), check.on_query)
             live = session.liveliness().declare_subscriber(
                 keys.alive_all, inbox.liveliness_callback("alive"), history=True
             )
             prog_sub = session.declare_subscriber(keys.world_progress, inbox.callback("progress"))
             fault_sub = session.declare_subscriber(keys.fault_request, inbox.callback("fault"))
+            beat_sub = session.declare_subscriber(keys.heartbeat_all, inbox.callback("heartbeat"))
             fault_pub = session.declare_publisher(keys.fault_done)
             # recording: with a recorder, the orchestrator's token (which every other process waits
             # for before it can publish anything) comes only once the recorder listens
@@ -118,6 +127,7 @@ def run_distributed(
                 from orchestrator import recording as rec_mod
 
                 rec_bye = declare_publisher(session, keys.bye("orchestrator"))
+                builds_pub = declare_publisher(session, keys.builds)  # every process's build, for the log
                 world_extra += ["--publish-state"] + ([] if recording.direct else ["--relay"])
             token = None if rec_mod else declare_token(session, keys.alive("orchestrator"))
             base = ["--run", keys.run_id, "--join-timeout", f"{join_timeout:g}"]
@@ -128,6 +138,7 @@ def run_distributed(
                 return [*base, *plan.options(role, fid).as_args()]
 
             common = args_of("leader")
+            launcher.open_masters([plan.host("leader"), *(plan.host("agent", i) for i in scenario.ids)], keys.run_id)
             spawn_start = time.monotonic()
             world = launcher.spawn("world", [*args_of("world"), "--result", str(tmp / "result"), *world_extra])
             launcher.spawn("leader", common, host=plan.host("leader"))
@@ -149,7 +160,14 @@ def run_distributed(
             follower = RunFollower(inbox, keys, scenario, launcher, world, progress, plan.connect, injector)
             if on_running is not None:
                 follower.on_tick0 = lambda: on_running(keys, time.monotonic() - spawn_start)
+            follower.listen = (*plan.own.listen, *plan.world_listen, *plan.recorder_listen)
+            if rec is not None:  # recording: its heartbeat is watched too (record.on_stall)
+                follower.recorder = (rec.name, recording.path)
             follower.wait_joined(join_timeout)
+            if rec_mod is not None:  # recording: every process's build into the log's metadata
+                follower.on_build = lambda: builds_pub.put(
+                    messages.encode_builds(0, follower.builds_sent, check.snapshot()))
+                follower.publish_builds()
             follower.wait_world()
             info = dict(follower.info)
             info["startup_s"] = round(follower.tick0_at - spawn_start, 4) if follower.tick0_at else None
@@ -158,7 +176,8 @@ def run_distributed(
             traj = Trajectory.load(result_dir / "result.npz")
             if rec_mod is not None and rec is not None:  # recording: the orchestrator's bye, then the counts
                 rec_bye.put(messages.encode_bye(max(follower.last_tick, 0), 0, "orchestrator",
-                                                {"sent_by_key": {"faults/done": injector.seq}}))
+                                                {"sent_by_key": {"faults/done": injector.seq,
+                                                                 "builds": follower.builds_sent}}))
                 info.update(rec_mod.collect(follower, rec.name, rec_summary, recording))
             follower.wait_others(3.0)
             injector.cancel()
@@ -166,7 +185,7 @@ def run_distributed(
             # running, stopped below). Seen from outside the run's own bookkeeping (docs/faults.md).
             info["processes"] = {c.name: {"pid": c.popen.pid, "exit": follower.exited.get(c.name)}
                                  for c in launcher.children}
-            del token, prog_sub, fault_sub, fault_pub, live, queryable
+            del token, prog_sub, fault_sub, fault_pub, live, queryable, beat_sub
         ok = True
         return DistributedOutcome(trajectory=traj, info=info)
     finally:
@@ -200,6 +219,13 @@ class RunFollower:
         self.last_tick = -1
         self.info: dict[str, Any] = {}
         self.on_tick0: Callable[[], None] | None = None
+        self.listen: tuple[str, ...] = ()  # the run's listen endpoints on this host (the refusal hint)
+        self.on_build: Callable[[], None] | None = None  # recording: publish the builds (after the join)
+        self.builds_sent = 0
+        self.older_refused: tuple[float, str] | None = None  # a query without a version: when, the line
+        self.heartbeat_at: dict[str, tuple[float, int]] = {}  # role -> (when, its tick) of its last heartbeat
+        self.recorder: tuple[str, Path | None] | None = None  # recording: the recorder's name and log
+        self.recorder_stalled: str | None = None  # recording: why, once its heartbeat stopped (on_stall)
 
     def expected(self) -> dict[str, str]:
         out = {self.keys.alive("world"): "world", self.keys.alive("leader"): "leader"}
@@ -215,6 +241,14 @@ class RunFollower:
             self.exited[key] = int(payload)
         elif tag == "fault" and self.injector is not None:
             self.injector.execute(payload)
+        elif tag in (REFUSED, ALLOWED, REPORTED):
+            self._on_build(tag, key, payload.decode(errors="replace"))
+        elif tag == "heartbeat":
+            try:
+                beat = messages.decode_heartbeat(payload)
+            except messages.MessageError:
+                return
+            self.heartbeat_at[beat["src"]] = (time.monotonic(), beat["k"])
         elif tag == "progress":
             try:
                 msg = messages.decode_progress(payload)
@@ -228,45 +262,142 @@ class RunFollower:
             if self.progress is not None:
                 self.progress(msg["k"], msg["ticks"])
 
+    def _on_build(self, tag: str, name: str, line: str) -> None:
+        """A process's build, checked by the orchestrator's BuildCheck (orchestrator/versions.py)."""
+        if tag == REFUSED and name:
+            raise RunFailed(line, JoinTimeout.exit_code)
+        if tag == REFUSED:  # an older build, which does not say who it is: named by its exit, below
+            self.older_refused = self.older_refused or (time.monotonic(), line)
+        elif tag == ALLOWED:
+            print(f"formation run: warning (--allow-version-mismatch): {line}", file=sys.stderr, flush=True)
+        else:
+            self.publish_builds()
+
+    def publish_builds(self) -> None:
+        if self.on_build is not None:
+            self.on_build()
+            self.builds_sent += 1
+
+    def _older_build(self) -> None:
+        """Stop the run for a refused older build: named by the child that exited since (it
+        fails on the refusal), or, after OLDER_GRACE_S, by who has not joined."""
+        assert self.older_refused is not None
+        at, line = self.older_refused
+        for name, code in self.exited.items():
+            child = next(c for c in self.launcher.children if c.name == name)
+            if code != 0 and not child.expected_exit:
+                raise RunFailed(f"{name} {child.where} was refused: {line}", JoinTimeout.exit_code)
+        if time.monotonic() - at >= OLDER_GRACE_S:
+            missing = [n for key, n in self.expected().items() if key not in self.present]
+            raise RunFailed(f"{line} (not joined: {', '.join(missing) or 'none'})", JoinTimeout.exit_code)
+
     def _child_failed(self, during: str) -> None:
         """A child exited with an error before the world finished: stop with its message."""
         for name, code in self.exited.items():
             child = next(c for c in self.launcher.children if c.name == name)
             if code != 0 and name != "world" and not child.expected_exit:
                 detail = " | ".join(child.last_lines(3)) or "(no output)"
-                raise RunFailed(f"{name} exited with code {code} {during}: {detail}", 1)
+                raise RunFailed(f"{name} {child.where} exited with code {code} {during}: {detail}"
+                                + failure_hint(child, code, detail),
+                                JoinTimeout.exit_code if during == "before joining" else 1)
 
     def wait_joined(self, timeout_s: float) -> None:
         expected = self.expected()
         end = time.monotonic() + timeout_s
         while not set(expected) <= self.present:
+            if self.older_refused is not None:
+                self._older_build()
             if "world" in self.exited:
                 self._world_failed()
             self._child_failed("before joining")
-            item = self.inbox.get(end - time.monotonic())
+            wait = end - time.monotonic()
+            if self.older_refused is not None:
+                wait = min(wait, self.older_refused[0] + OLDER_GRACE_S - time.monotonic())
+            item = self.inbox.get(wait)
+            if item is None and self.older_refused is not None:
+                self._older_build()
             if item is None:
-                missing = [name for key, name in expected.items() if key not in self.present]
+                missing = [self._who(name) for key, name in expected.items() if key not in self.present]
                 raise RunFailed(
                     f"not joined after {timeout_s:g} s: {', '.join(missing)} "
-                    f"(endpoints tried: {self.endpoints})",
+                    f"(endpoints tried: {self.endpoints})" + self._refusals(),
                     JoinTimeout.exit_code,
                 )
             self.handle(item)
 
     def wait_world(self) -> None:
-        """Until the world exits; a run that makes no progress for too long is stopped."""
-        silence = max(10.0, 5 * self.scenario.run.loss_deadline_s)
-        last_seen = (time.monotonic(), self.last_tick)
+        """Until the world exits. The world's heartbeat (and, recording, the recorder's) must come
+        within ``run.loss_deadline_s``: the world stalls legitimately while it waits for a frozen
+        follower's deadline or a restart, which its tick progress cannot tell from a frozen world."""
+        start = time.monotonic()
         while "world" not in self.exited:
-            item = self.inbox.get(silence)
-            if item is None or (time.monotonic() - last_seen[0] > silence and self.last_tick == last_seen[1]):
-                raise RunFailed(f"the world made no progress for {silence:g} s (at tick {self.last_tick})", 1)
-            self.handle(item)
-            if self.last_tick != last_seen[1]:
-                last_seen = (time.monotonic(), self.last_tick)
+            if self.older_refused is not None:  # a restarted process of an older build
+                raise RunFailed(self.older_refused[1], JoinTimeout.exit_code)
+            due = self.check_heartbeats(start)
+            item = self.inbox.get(due - time.monotonic())
+            if item is not None:
+                self.handle(item)
             # A follower or leader exiting is the world's to judge (on_agent_loss), not ours.
         if self.exited["world"] != 0:
             self._world_failed()
+
+    def silent_for(self, role: str, since: float) -> float:
+        """How long ``role`` has sent no heartbeat (counted from ``since`` at the most)."""
+        at = max(self.heartbeat_at.get(role, (since, -1))[0], since)
+        return time.monotonic() - at
+
+    def check_heartbeats(self, since: float) -> float:
+        """Stop the run (the world) or apply ``record.on_stall`` (the recorder) when a heartbeat
+        is overdue; when the next one is due at the latest."""
+        deadline = self.scenario.run.loss_deadline_s
+        roles = ["world"] + (["recorder"] if self.recorder is not None and self.recorder_stalled is None else [])
+        due = time.monotonic() + deadline
+        for role in roles:
+            silent = self.silent_for(role, since)
+            if silent > deadline or (role == "recorder" and self.recorder is not None
+                                     and self.recorder[0] in self.exited):  # a dead recorder: at once
+                self._stalled(role, silent)
+            else:
+                due = min(due, time.monotonic() + deadline - silent)
+        return due + 0.01
+
+    def _stalled(self, role: str, silent: float) -> None:
+        if role == "world":
+            raise RunFailed(f"the world (pid {self.world.popen.pid}, {self.world.where}) sent no heartbeat for "
+                            f"{silent:.1f} s (at tick {self.last_tick}): it is frozen or stuck, or its host is cut "
+                            f"off (run.loss_deadline_s = {self.scenario.run.loss_deadline_s:g})", 1)
+        assert self.recorder is not None
+        name, path = self.recorder
+        child = next(c for c in self.launcher.children if c.name == name)
+        k = self.heartbeat_at.get("recorder", (0.0, 0))[1]
+        why = (f"exited with code {self.exited[name]}" if name in self.exited
+               else f"(pid {child.popen.pid}) sent no heartbeat for {silent:.1f} s: it is frozen or stalled")
+        salvage = (f"the log so far is salvageable: formation log recover {path} OUT" if path is not None
+                   else "the live view stopped")
+        policy = self.scenario.record.on_stall
+        line = f"the recorder {why} (recorded up to tick {k}, the run at tick {self.last_tick})"
+        if policy == "abort":
+            raise RunFailed(f"{line}; stopping the run (record.on_stall = \"abort\"); {salvage}", 5)
+        self.recorder_stalled = line
+        print(f"formation run: {line}; the run goes on unrecorded (record.on_stall = \"continue\") and will "
+              f"exit 5; {salvage}", file=sys.stderr, flush=True)
+
+    def _refusals(self) -> str:
+        """A hint when sessions to the run's endpoints were refused meanwhile (transport/net.py:
+        ``refused_connections``): a process that tried with other credentials."""
+        refused = refused_connections(self.listen)
+        if not refused:
+            return ""
+        peers = ", ".join(f"{n} from {peer}" for peer, n in sorted(refused.items()))
+        return (f"; sessions to this run's endpoints were refused meanwhile ({peers}): a process with other "
+                "credentials? (the --auth file, or a --tls certificate not of this run's CA; it says so itself)")
+
+    def _who(self, name: str) -> str:
+        """'agent 3 on lab2 (10.0.0.2)', 'agent 5 (started by hand)', 'world': a process and where."""
+        child = next((c for c in reversed(self.launcher.children) if c.name == name), None)
+        if child is None:
+            return f"{name} (started by hand)" if name.startswith("agent") else name
+        return name if child.host is None else f"{name} {child.where}"
 
     def _world_failed(self) -> None:
         code = self.exited["world"]
@@ -274,7 +405,7 @@ class RunFollower:
         for child in self.launcher.children:
             exit_code = self.exited.get(child.name)
             if child is not self.world and exit_code not in (None, 0) and not child.expected_exit:
-                detail += f" | {child.name} exited with code {exit_code}: " + (
+                detail += f" | {self._who(child.name)} exited with code {exit_code}: " + (
                     " | ".join(child.last_lines(2)) or "(no output)")
         raise RunFailed(f"the world exited with code {code}: {detail}", code if code in (3, 4) else 1)
 
@@ -287,6 +418,21 @@ class RunFollower:
                 return  # stop_all() ends whoever is left
             self.handle(item)
 
+
+
+def failure_hint(child: Child, code: int, detail: str) -> str:
+    """What a failure of a child started over SSH likely means (docs/multi-host.md)."""
+    if child.host is None:
+        return ""
+    if code == 255:  # the OpenSSH client's own failure
+        return (f" (ssh {child.host.ssh_target} failed: check the host's address in the inventory, that its sshd "
+                "runs and that the key lets this host in without a prompt: BatchMode)")
+    if code == 2 and "unrecognized arguments" in detail:
+        return " (the host may run an older build of formation: update its checkout)"
+    if code in (2, 127) and any(word in detail for word in ("no such file", "No such file", "not found", "--tls", "--auth")):
+        return (" (every host needs the package at its inventory's venv or python, and the files of --tls, "
+                "--auth and --zenoh-config at the same absolute path as on this host: docs/multi-host.md)")
+    return ""
 
 
 class FaultInjector:

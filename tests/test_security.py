@@ -207,8 +207,9 @@ def test_refused_with_a_clear_message_while_the_right_one_joins(tmp_path, mode):
         make_certs(str(tmp_path / "theirs"), ["local=127.0.0.1"])
         run_flags = ["--tls", str(tmp_path / "ours")]
         swap = (str(tmp_path / "ours"), str(tmp_path / "theirs"))
+    listen = f"{'tls' if mode == 'certificate' else 'tcp'}/127.0.0.1:{star_port()}"  # --manual needs an address
     orch = subprocess.Popen([*FORMATION, "run", "--set", "run.T=2", "--manual", "3", *run_flags,
-                             "--join-timeout", "60", "--json", "--no-record"],
+                             "--listen", listen, "--join-timeout", "60", "--json", "--no-record"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         args = hand_command(orch)
@@ -245,7 +246,8 @@ def test_a_refusal_is_told_as_one_also_when_the_run_ended_meanwhile(tmp_path):
     good.write_text("alice:correct-horse\n")
     bad.write_text("alice:wrong\n")
     orch = subprocess.Popen([*FORMATION, "run", "--set", "run.T=2", "--manual", "3", "--auth",
-                             str(good), "--join-timeout", "3", "--json", "--no-record"],
+                             str(good), "--listen", f"tcp/127.0.0.1:{star_port()}", "--join-timeout", "3",
+                             "--json", "--no-record"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     follower = None
     try:
@@ -253,8 +255,11 @@ def test_a_refusal_is_told_as_one_also_when_the_run_ended_meanwhile(tmp_path):
         args[args.index("--join-timeout") + 1] = "8"
         follower = subprocess.Popen([sys.executable, "-m", "agent", *args],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        orch.communicate(timeout=60)
+        _, run_err = orch.communicate(timeout=60)
         assert orch.returncode == 3, "the run should have given up waiting for follower 3"
+        # the run's side (item 9): not only "not joined", but that sessions were refused meanwhile
+        assert "not joined after 3 s: agent 3 (started by hand)" in run_err, run_err
+        assert "sessions to this run's endpoints were refused meanwhile" in run_err and "--auth" in run_err, run_err
         assert follower.poll() is None, "the follower gave up before the run did"
         _, err = follower.communicate(timeout=60)
         assert follower.returncode == 3, err
@@ -312,3 +317,78 @@ def test_bad_certs_host_flag(tmp_path, spec):
     proc = subprocess.run([*FORMATION, "certs", str(tmp_path), "--host", spec], capture_output=True,
                           text=True, timeout=60, check=False)
     assert proc.returncode == 2 and "expected NAME=ADDRESS" in proc.stderr
+
+
+def test_certs_writes_one_bundle_per_host_and_the_ca_key_stays(tmp_path):
+    """Issue 15, item 10: DIR/NAME/ holds exactly what host NAME needs (the CA certificate, its
+    own certificate and key), the CA key is only in DIR, and each bundle verifies on its own."""
+    proc = subprocess.run([*FORMATION, "certs", str(tmp_path), "--host", "lab1=10.0.0.1", "--host",
+                           "lab2=lab2.example"], capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_file() and p.suffix == ".pem") == ["ca-key.pem", "ca.pem"]
+    for name in ("lab1", "lab2"):
+        bundle = tmp_path / name
+        assert sorted(p.name for p in bundle.iterdir()) == ["ca.pem", f"{name}-key.pem", f"{name}.pem"]
+        assert (bundle / f"{name}-key.pem").stat().st_mode & 0o077 == 0
+        check = subprocess.run(["openssl", "verify", "-CAfile", str(bundle / "ca.pem"), str(bundle / f"{name}.pem")],
+                               capture_output=True, text=True, timeout=30, check=False)
+        assert check.returncode == 0, check.stdout + check.stderr
+    assert not list(tmp_path.rglob("*/ca-key.pem")), "a bundle holds the CA's key"
+
+
+def test_an_openssl_failure_is_one_plain_line(tmp_path):
+    (tmp_path / "ca.pem").write_text("not a certificate\n")  # an existing (broken) CA is reused
+    (tmp_path / "ca-key.pem").write_text("not a key\n")
+    proc = subprocess.run([*FORMATION, "certs", str(tmp_path), "--host", "lab1=10.0.0.1"], capture_output=True,
+                          text=True, timeout=60, check=False)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "openssl x509 -req failed: " in lines[0], lines
+    assert "['" not in lines[0] and "Traceback" not in proc.stderr, lines
+
+
+def test_a_follower_hosts_certificate_may_publish_only_its_own_followers_keys(tmp_path):
+    """Issue 15, item 12: with --tls the hubs hold an access-control policy by host. A peer with
+    lab2's certificate (a host of the run, which runs none of followers 1-4) puts one undecodable
+    message on follower 2's key and one on the world's events: both refused by the hubs (the
+    world drops nothing for them, the log holds neither); the same on follower 5's key (started
+    by hand: allowed from any host of the run) reaches the world and is dropped and counted."""
+    from mcap.reader import make_reader
+
+    make_certs(str(tmp_path / "certs"), ["local=127.0.0.1", "lab2=127.0.0.1", "lab3=127.0.0.1"])
+    port = star_port()
+    hubs = tuple(f"tls/127.0.0.1:{port + i}" for i in range(3))  # orchestrator, world, recorder
+    orch = subprocess.Popen([*FORMATION, "run", "--set", "run.T=4", "--realtime", "--manual", "5", "--listen",
+                             hubs[0], "--tls", str(tmp_path / "certs"), "--out", str(tmp_path / "rec"), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    follower = None
+    try:
+        args = hand_command(orch)
+        run_id = args[args.index("--run") + 1]
+        keys = Keys(run_id)
+        follower = subprocess.Popen([sys.executable, "-m", "agent", *args, "--tls-host", "lab3"],
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        garbage = b"\xc1 from lab2 \x00"
+        insider = ZenohOptions(connect=hubs, tls_dir=str(tmp_path / "certs"), tls_host="lab2", gossip=False,
+                               connect_timeout_s=30.0)
+        with open_session(insider) as s:
+            seen: queue.SimpleQueue[str] = queue.SimpleQueue()
+            live = s.liveliness().declare_subscriber(keys.alive("world"), lambda smp: seen.put(str(smp.kind)),
+                                                     history=True)
+            assert "PUT" in seen.get(timeout=60).upper(), "the world's token was not seen"
+            put_all(s, [(keys.agent_out(2), garbage), (keys.events, garbage), (keys.agent_out(5), garbage)])
+            del live
+        out, err = orch.communicate(timeout=90)
+        assert orch.returncode == 0, err
+        assert follower.wait(timeout=30) == 0, follower.stderr.read() if follower.stderr else ""
+    finally:
+        stop(orch)
+        if follower is not None:
+            stop(follower)
+    summary = json.loads(out.strip().splitlines()[-1])
+    dropped = {cause: n for cause, n in summary["messages_dropped_by_cause"].items() if n}
+    assert dropped == {"undecodable": 1}, summary  # follower 5's key only: 2's never reached the world
+    with open(tmp_path / "rec" / "run.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        from_lab2 = [(ch.topic) for _, ch, msg in reader.iter_messages() if msg.data == garbage]
+    assert from_lab2 == [keys.agent_out(5)], from_lab2  # the recorder too: not follower 2's, not events

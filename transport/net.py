@@ -148,8 +148,11 @@ def options_from_args(args: argparse.Namespace, check_tls: bool = True) -> Zenoh
 
 
 def tls_files(tls_dir: str, host: str | None) -> dict[str, str]:
-    base = Path(tls_dir)
+    """Host ``host``'s files in ``--tls DIR``: its bundle ``DIR/HOST/`` (what ``formation certs``
+    writes, and what the orchestrator's host holds for every host), or ``DIR`` itself (a bundle
+    copied to its host, or certificates side by side). ``host`` None: "local"."""
     name = host or "local"
+    base = Path(tls_dir) / name if (Path(tls_dir) / name / f"{name}.pem").is_file() else Path(tls_dir)
     return {"ca": str(base / "ca.pem"), "cert": str(base / f"{name}.pem"), "key": str(base / f"{name}-key.pem")}
 
 
@@ -357,6 +360,47 @@ def diagnose(opts: ZenohOptions, error: str, answered: Iterable[str] = ()) -> st
     return f"cannot connect{waited}: " + "; ".join(causes)
 
 
+def refused_connections(endpoints: Iterable[str]) -> dict[str, int]:
+    """Connections to these listen endpoints (of this host) that the listener closed lately, by
+    the peer's address: the sockets in TIME_WAIT whose local port is an endpoint's, as Linux
+    lists them (/proc/net/tcp, tcp6; they stay there ~60 s). A listener that refuses a session
+    (a wrong password, a certificate of another CA) closes the connection itself, once per
+    attempt of the peer; a session that ends normally is closed later, and a plain TCP probe
+    (``EndpointWatch``) is closed by the prober. Empty where /proc is not there."""
+    ports = set()
+    for ep in endpoints:
+        try:
+            ports.add(int(ep.partition("#")[0].rpartition(":")[2]))
+        except ValueError:
+            pass
+    found: dict[str, int] = {}
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            rows = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            fields = row.split()
+            if len(fields) < 4 or fields[3] != "06":  # 06: TIME_WAIT
+                continue
+            local, remote = fields[1], fields[2]
+            if int(local.rpartition(":")[2], 16) in ports:
+                peer = _hex_address(remote.rpartition(":")[0])
+                found[peer] = found.get(peer, 0) + 1
+    return found
+
+
+def _hex_address(text: str) -> str:
+    """/proc/net/tcp's address (little-endian 32-bit words in hex) as text."""
+    import ipaddress
+
+    raw = bytes.fromhex(text)
+    words = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
+    address = ipaddress.ip_address(words)
+    mapped = getattr(address, "ipv4_mapped", None)
+    return str(mapped or address)
+
+
 def free_tcp_port(host: str = "127.0.0.1") -> int:
     """A TCP port that was free a moment ago (the OS picks it)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -470,13 +514,22 @@ def short_key(key: str) -> str:
     return key.split(marker, 1)[1] if marker in key else key
 
 
-def die_with_parent() -> None:
-    """Ask Linux to send this process SIGTERM when its parent dies (prctl PR_SET_PDEATHSIG).
+PARENT_PID_VAR = "FORMATION_PARENT_PID"  # set by the orchestrator for its children
 
-    A local child of ``formation run`` so never outlives the orchestrator, even a SIGKILLed one.
-    Elsewhere (not Linux, or started by hand) this does nothing; the liveliness watch still works.
+
+def die_with_parent() -> None:
+    """Ask Linux to SIGKILL this process when its parent dies (prctl PR_SET_PDEATHSIG).
+
+    A child of ``formation run`` so never outlives the orchestrator, even a SIGKILLed one, and
+    even while it is stopped (SIGSTOP): a stopped process runs no handler, so a SIGTERM would wait
+    for a SIGCONT that never comes; SIGKILL needs none. (The orchestrator's own stop, on Ctrl-C,
+    SIGTERM or the run's end, is graceful: it continues and SIGTERMs its children first.) A parent
+    that died before this call (``FORMATION_PARENT_PID`` is not the parent any more) ends this
+    process at once. Elsewhere (not Linux, or started by hand) this does nothing; the liveliness
+    watch still works.
     """
     import ctypes
+    import os
     import signal
     import sys
 
@@ -484,9 +537,18 @@ def die_with_parent() -> None:
         return
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
     except OSError:
-        pass
+        return
+    expected = os.environ.get(PARENT_PID_VAR, "")
+    if expected.isdigit() and os.getppid() != int(expected):
+        os._exit(1)  # the orchestrator died while this process started
+
+
+# Runs the OpenSSH client of a remote child (a C program that cannot ask for a death signal
+# itself): asks for SIGKILL on the parent's death, checks the parent is still there, and execs.
+PDEATHSIG_EXEC = ("import ctypes,os,sys;ctypes.CDLL('libc.so.6').prctl(1,9,0,0,0);"
+                  "os.getppid()==int(sys.argv[1]) or os._exit(1);os.execvp(sys.argv[2],sys.argv[2:])")
 
 
 def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
