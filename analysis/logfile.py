@@ -158,7 +158,9 @@ def open_log(path: str | Path) -> RunLog:
                           "written by another tool?)")
     try:
         raw = json.loads(metadata[META_SCENARIO]["json"])
-        scenario = scenario_from_dict(raw, source=metadata[META_SCENARIO].get("source", str(path)))
+        overrides = json.loads(metadata[META_SCENARIO].get("overrides", "[]"))
+        scenario = scenario_from_dict(raw, source=metadata[META_SCENARIO].get("source", str(path)),
+                                      applied=[str(o) for o in overrides])
     except UserError as exc:
         raise _fail(path, f"its scenario does not validate: {exc}") from None
     except (KeyError, ValueError, TypeError) as exc:

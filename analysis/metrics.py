@@ -1,14 +1,15 @@
 """The metrics computed from a run's trajectory (``contract.trajectory``).
 
 Row k of every array holds the values at tick k (t = k dt); states exist at ticks 0..K, controls
-at ticks 0..K-1. Metrics look at ticks 0..K (PAPER-NOTES).
+at ticks 0..K-1. Metrics look at ticks 0..K. Every field is defined in docs/results.md.
 
 ``compute_metrics`` is the one entry point. The closest pair and the collision ticks need every
 pair at every tick; two searches give the same numbers (``tests/test_fastref.py``): ``blocks``,
 (chunk, N, N) distance blocks, memory O(chunk N^2), and ``cells``, a grid search of the pairs
 within max(best so far, 2r) (``contract.geometry.close_pairs``), memory O(N) per tick, which
 ``compute_metrics`` picks above ``CELLS_ABOVE_N`` followers. Everything else (link lengths,
-final errors, the control jump, the fault metrics) is one helper each, shared by both.
+final errors, the control jump, the fault metrics, the connectivity of the followers' graph) is
+one helper each, shared by both.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from numpy.typing import NDArray
 from contract.geometry import close_pairs, closest_pair
 from contract.scenario import Scenario
 from contract.trajectory import Trajectory
+from world.links import FAULT, LOST, RANGE, UP
 from world.sensing import squared_norms
 
 Array = NDArray[np.float64]
@@ -46,26 +48,32 @@ def offsets_at(scenario: Scenario, t: float) -> tuple[Array, Array]:
 
 @dataclass
 class Metrics:
-    """The figures every run reports (``--json``). Follower ids are 1-based."""
+    """The figures every run reports (its result row, docs/results.md: one table of every field).
+    Follower ids are 1-based; None where a figure is not defined (one follower has no pair, a
+    graph without edges has no link length)."""
 
-    ticks: int
-    min_pair_distance: float
-    min_pair: list[int]
-    min_pair_tick: int
+    ticks_done: int
+    min_pair_distance: float | None
+    min_pair: list[int] | None
+    min_pair_tick: int | None
     collision_ticks: int
-    max_link_length: float
-    link_cut_ticks: int
+    max_link_length: float | None
+    out_of_range_edge_ticks: int
     final_pos_error: float
     final_vel_error: float
     max_control_jump: float
-    extra: dict[str, Any] = field(default_factory=dict)
+    link_down_edge_ticks: dict[str, int] = field(default_factory=dict)
+    leader_link_down_ticks: int = 0
+    connectivity: dict[str, dict[str, Any]] = field(default_factory=dict)
+    followers_lost: list[dict[str, Any]] = field(default_factory=list)
+    followers_rejoined: list[dict[str, Any]] = field(default_factory=list)
+    estimator_reconverge_s: list[dict[str, Any]] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
-        out = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "extra"}
-        out.update(self.extra)
-        return out
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
+METRIC_KEYS = tuple(Metrics.__dataclass_fields__)
 RECONVERGE_TOL = 0.1  # floor of the band an estimate must be back in to count as re-converged
 
 
@@ -89,20 +97,31 @@ def compute_metrics(
         dmin, pair, pair_tick, collision_ticks = pair_metrics(traj.p, two_r)
     else:
         dmin, pair, pair_tick, collision_ticks = block_pair_metrics(traj.p, two_r, chunk)
-    max_link, cut = link_metrics(traj.p, scenario.topology.edges, law.R_out)
+    max_link, out_of_range = link_metrics(traj.p, scenario.topology.edges, law.R_out)
     final_pos, final_vel = final_errors(traj, scenario)
+    single = n < 2  # no pair: the closest pair is not defined (null in the row, docs/results.md)
     return Metrics(
-        extra=extra_metrics(traj, scenario, events),
-        ticks=traj.ticks,
-        min_pair_distance=dmin,
-        min_pair=pair,
-        min_pair_tick=pair_tick,
+        ticks_done=traj.ticks,
+        min_pair_distance=None if single else dmin,
+        min_pair=None if single else pair,
+        min_pair_tick=None if single else pair_tick,
         collision_ticks=collision_ticks,
-        max_link_length=max_link,
-        link_cut_ticks=cut,
+        max_link_length=max_link if len(scenario.topology.edges) else None,
+        out_of_range_edge_ticks=out_of_range,
         final_pos_error=final_pos,
         final_vel_error=final_vel,
         max_control_jump=max_control_jump(traj),
+        link_down_edge_ticks=link_down_edge_ticks(traj),
+        leader_link_down_ticks=leader_link_down_ticks(traj, scenario),
+        connectivity=connectivity_metrics(traj.link_state, traj.edges, n, scenario.run.dt),
+        followers_lost=[
+            {"follower": e["follower"], "tick": e["k"], "cause": e.get("cause", "")}
+            for e in events if e.get("event") == "lost"
+        ],
+        followers_rejoined=[
+            {"follower": e["follower"], "tick": e["k"]} for e in events if e.get("event") == "rejoin"
+        ],
+        estimator_reconverge_s=reconvergence(traj, scenario),
     )
 
 
@@ -110,7 +129,8 @@ def block_pair_metrics(positions: Array, two_r: float,
                        chunk: int = 256) -> tuple[float, list[int], int, int]:
     """(min pair distance, [i, j] 1-based, its tick, ticks with a pair closer than 2r) over
     positions (K+1, N, m), from (chunk, N, N) distance blocks: the smallest distance, at its
-    earliest tick, first pair in (i, j) order (inf, [0, 0], 0, 0 for fewer than 2 followers)."""
+    earliest tick, first pair in (i, j) order (inf, [0, 0], 0, 0 for fewer than 2 followers;
+    ``compute_metrics`` reports those as None)."""
     n = positions.shape[1]
     if n < 2:
         return math.inf, [0, 0], 0, 0
@@ -162,29 +182,21 @@ def max_control_jump(traj: Trajectory, chunk: int = 512) -> float:
     return jump
 
 
-def extra_metrics(traj: Trajectory, scenario: Scenario, events: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """The fault metrics: link down ticks by cause, losses and rejoins, re-convergence."""
-    extra: dict[str, Any] = {
-        "link_down_ticks": link_down_ticks(traj),
-        "followers_lost": [
-            {"follower": e["follower"], "tick": e["k"], "cause": e.get("cause", "")}
-            for e in events if e.get("event") == "lost"
-        ],
-        "followers_rejoined": [
-            {"follower": e["follower"], "tick": e["k"]} for e in events if e.get("event") == "rejoin"
-        ],
-    }
-    reconverge = reconvergence(traj, scenario)
-    if reconverge:
-        extra["estimator_reconverge_s"] = reconverge
-    return extra
-
-
-def link_down_ticks(traj: Trajectory) -> dict[str, int]:
-    """Edge-ticks down, by cause: range (d >= R_out), injected (a fault), lost (an endpoint)."""
+def link_down_edge_ticks(traj: Trajectory) -> dict[str, int]:
+    """(tick, edge) pairs down, by cause: ``range`` (d >= R_out), ``fault`` (a link fault: cut,
+    loss, burst, partition, delay), ``endpoint_lost`` (an end is a lost follower). One cause per
+    edge-tick, by the link model's precedence range > fault > endpoint_lost (world/links.py)."""
     state = traj.link_state
-    return {"range": int(np.count_nonzero(state == 1)), "injected": int(np.count_nonzero(state == 2)),
-            "lost": int(np.count_nonzero(state == 3))}
+    return {"range": int(np.count_nonzero(state == RANGE)), "fault": int(np.count_nonzero(state == FAULT)),
+            "endpoint_lost": int(np.count_nonzero(state == LOST))}
+
+
+def leader_link_down_ticks(traj: Trajectory, scenario: Scenario) -> int:
+    """(tick, follower) pairs with a follower that hears the leader (b_i = 1) not hearing it (a
+    ``leader_cut``). ``leader_up`` of a follower without a leader link is True and means
+    nothing: it is not counted."""
+    hears = [i - 1 for i in scenario.topology.leader_links]
+    return int(np.count_nonzero(~traj.leader_up[:, hears])) if hears else 0
 
 
 def estimator_errors(traj: Trajectory) -> Array:
@@ -277,3 +289,93 @@ def pair_metrics(positions: Array, two_r: float,
         if d[o] < best[0]:
             best = (float(d[o]), start + int(tick[o]), int(i[o]), int(j[o]))
     return best[0], [best[2] + 1, best[3] + 1], best[1], len(colliding)
+
+
+# --------------------------------------------------------------------------------------------
+# Connectivity of the followers' graph (the topology's edges, the leader left out)
+# --------------------------------------------------------------------------------------------
+
+CONNECTIVITY_VIEWS = ("range", "any")
+
+
+def connected_ticks(up: NDArray[np.bool_], edges: NDArray[np.int64], n: int) -> NDArray[np.bool_]:
+    """Per tick, is the graph of the ``n`` followers whose edge e (1-based ids ``edges[e]``) is up
+    at that tick (``up`` (T, E)) connected? One follower is connected; n > 1 followers and no
+    edge are not.
+
+    Each distinct up-pattern (a few usually; at most T) is labelled once: every follower starts
+    with its own index as label, and each round every up edge gives both ends the smaller of
+    their labels, then every label jumps to its label's label, until nothing changes. The
+    labels then are each component's smallest index, so the graph is connected when all are 0.
+    """
+    ticks = up.shape[0]
+    if n <= 1:
+        return np.ones(ticks, dtype=bool)
+    if up.shape[1] == 0 or ticks == 0:
+        return np.zeros(ticks, dtype=bool)
+    patterns, which = np.unique(up, axis=0, return_inverse=True)
+    a = edges[:, 0].astype(np.intp) - 1
+    b = edges[:, 1].astype(np.intp) - 1
+    labels = np.tile(np.arange(n, dtype=np.intp), (patterns.shape[0], 1))
+    rows, cols = np.nonzero(patterns)
+    ea, eb = a[cols], b[cols]
+    while True:
+        before = labels.copy()
+        low = np.minimum(labels[rows, ea], labels[rows, eb])
+        np.minimum.at(labels, (rows, ea), low)
+        np.minimum.at(labels, (rows, eb), low)
+        labels = np.take_along_axis(labels, labels, axis=1)
+        if np.array_equal(labels, before):
+            break
+    return (labels.max(axis=1) == 0)[np.asarray(which).reshape(-1)]
+
+
+def longest_runs(down: NDArray[np.bool_]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Per column of ``down`` (T, E): the length of its longest run of consecutive True, and the
+    tick that run starts at (the earliest of equal runs; 0 for a column never True)."""
+    ticks, count = down.shape
+    best = np.zeros(count, dtype=np.int64)
+    start = np.zeros(count, dtype=np.int64)
+    run = np.zeros(count, dtype=np.int64)
+    for k in range(ticks):
+        run = np.where(down[k], run + 1, 0)
+        longer = run > best
+        best[longer] = run[longer]
+        start[longer] = k - run[longer] + 1
+    return best, start
+
+
+def connectivity_metrics(link_state: NDArray[np.int8], edges: NDArray[np.int64], n: int,
+                         dt: float) -> dict[str, dict[str, Any]]:
+    """The followers' graph over ticks 0..K, counted twice (docs/results.md):
+
+    * ``range``: an edge is down while d >= R_out (``link_state == RANGE``: range takes
+      precedence over every other cause in the link model, so this is exactly the range's
+      doing): the question connectivity preservation answers;
+    * ``any``: an edge is down while it is down for any cause (range, a link fault, a lost
+      endpoint): the links the law could actually use.
+
+    Per view: the ticks (and seconds, ticks x dt) the graph is disconnected, the edges ever
+    down, and the longest run of consecutive down ticks of any one edge: its length, seconds,
+    edge (the first in the topology's order among edges with equally long runs) and first tick
+    (of that edge's earliest such run).
+    """
+    out: dict[str, dict[str, Any]] = {}
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    for view in CONNECTIVITY_VIEWS:
+        down = link_state == RANGE if view == "range" else link_state != UP
+        apart = ~connected_ticks(~down, edges, n)
+        ticks_apart = int(np.count_nonzero(apart))
+        runs, starts = longest_runs(down)
+        worst = int(np.argmax(runs)) if runs.size and runs.max() > 0 else None
+        longest = int(runs[worst]) if worst is not None else 0
+        out[view] = {
+            "disconnected_ticks": ticks_apart,
+            "disconnected_s": round(ticks_apart * dt, 9),
+            "edges_ever_down": int(np.count_nonzero(down.any(axis=0))),
+            "longest_down_ticks": longest,
+            "longest_down_s": round(longest * dt, 9),
+            "longest_down_edge": None if worst is None else [int(edges[worst, 0]), int(edges[worst, 1])],
+            "longest_down_from_tick": None if worst is None else int(starts[worst]),
+        }
+    return out

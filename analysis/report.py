@@ -34,7 +34,7 @@ FIGURES = ("trajectories", "distances", "tracking", "links", "control")
 LOG_COLOURS = ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown")
 STATE_COLOURS = ("#2ca02c", "#ff9f1c", "#d62728", "#9467bd", "#7f7f7f")
 STATE_LABELS = ("up (d < R_t)", "up, CP band (R_t <= d < R_out)", "down: out of range (d >= R_out)",
-                "down: cut by a fault", "down: endpoint lost")
+                "down: a link fault (cut, loss, burst, partition, delay)", "down: an endpoint lost")
 
 
 @dataclass
@@ -72,8 +72,26 @@ def _pyplot() -> Any:
     return plt
 
 
-def report(paths: list[str], out_dir: str | Path | None = None) -> dict[str, Any]:
-    """Metrics of every log and the figures; returns what ``--json`` prints."""
+@dataclass
+class Report:
+    """What ``formation report`` made: the runs it read and the figures it wrote."""
+
+    runs: list[LoadedRun]
+    out: Path
+    figures: list[str]
+
+    def values(self, run: LoadedRun) -> dict[str, Any]:
+        """One run's part of its result row: its metrics, the log, and the report's figures."""
+        rec = run.log.recording or {}
+        return {**run.metrics, "run_id": run.log.run_id, "log": str(run.log.path), "label": run.label,
+                "effort": effort(run), "report_dir": str(self.out), "figures": self.figures,
+                "recording": str(run.log.path), "recording_complete": bool(rec.get("complete")),
+                **{k: rec.get(k) for k in ("messages_sent", "messages_recorded", "messages_lost",
+                                           "lost_by_key", "unverified")}}
+
+
+def report(paths: list[str], out_dir: str | Path | None = None) -> Report:
+    """Metrics of every log and the figures (``formation report``; its rows: ``Report.values``)."""
     if not paths:
         raise UserError("formation report: give at least one log")
     runs = [load_run(p) for p in paths]
@@ -89,13 +107,7 @@ def report(paths: list[str], out_dir: str | Path | None = None) -> dict[str, Any
         fig.savefig(path, dpi=110)
         plt.close(fig)
         figures.append(str(path))
-    entries = [{"log": str(r.log.path), "run_id": r.log.run_id, "scenario": r.scenario.name, "label": r.label,
-                "metrics": r.metrics, "effort": effort(r)} for r in runs]
-    result: dict[str, Any] = {"out": str(out), "figures": figures, "logs": entries}
-    if len(runs) == 1:
-        result["metrics"] = runs[0].metrics
-        result["log"] = entries[0]["log"]
-    return result
+    return Report(runs=runs, out=out, figures=figures)
 
 
 def effort(run: LoadedRun) -> dict[str, float]:
@@ -103,31 +115,6 @@ def effort(run: LoadedRun) -> dict[str, float]:
     dt = run.scenario.run.dt
     sq = np.sum(run.traj.u * run.traj.u, axis=-1)
     return {str(i + 1): float(np.sum(sq[:, i]) * dt) for i in range(sq.shape[1])}
-
-
-def print_report(result: dict[str, Any]) -> None:
-    for entry in result["logs"]:
-        m = entry["metrics"]
-        lines = [
-            f"formation report {entry['log']}: {entry['label']}",
-            f"  ticks                {m['ticks']}",
-            f"  min pair distance    {m['min_pair_distance']:.4f} (followers {m['min_pair'][0]}-{m['min_pair'][1]} "
-            f"at tick {m['min_pair_tick']})",
-            f"  collision ticks      {m['collision_ticks']}",
-            f"  max link length      {m['max_link_length']:.4f}",
-            f"  link cut ticks       {m['link_cut_ticks']}",
-            f"  final pos error      {m['final_pos_error']:.6f}  (sum_i ||e_pi||)",
-            f"  final vel error      {m['final_vel_error']:.6f}  (sum_i ||e_vi||)",
-            f"  max control jump     {m['max_control_jump']:.4f}",
-        ]
-        for item in m.get("followers_lost", []):
-            lines.append(f"  follower {item['follower']} lost at tick {item['tick']}: {item['cause']}")
-        for item in m.get("followers_rejoined", []):
-            lines.append(f"  follower {item['follower']} rejoined at tick {item['tick']}")
-        print("\n".join(lines))
-    print(f"figures in {result['out']}:")
-    for f in result["figures"]:
-        print(f"  {f}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -301,7 +288,8 @@ def fig_tracking(plt: Any, runs: list[LoadedRun]) -> Any:
 
 
 def link_codes(run: LoadedRun) -> np.ndarray:
-    """(K+1, E) codes: 0 up, 1 up in the CP band, 2 out of range, 3 cut by a fault, 4 lost."""
+    """(K+1, E) codes: 0 up, 1 up in the CP band, 2 out of range, 3 down by a link fault,
+    4 an endpoint lost (the link state plus one: world/links.py; range takes precedence)."""
     tr, sc = run.traj, run.scenario
     edges = np.array(sc.topology.edges, dtype=int).reshape(-1, 2) - 1
     if not len(edges):

@@ -15,9 +15,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-EXIT_LOST = 5
-
-
 # --------------------------------------------------------------------------------------------
 # formation run: recording and the live view
 # --------------------------------------------------------------------------------------------
@@ -103,24 +100,24 @@ def on_running(opts: Any, announce: Callable[[Any, float], None] | None) -> Call
 
 
 def after_run(result: Any, opts: Any, args: argparse.Namespace) -> int:
-    """Where the log is, what to run next, and exit code 5 if any message was lost."""
+    """Where the log is, what to run next; the run's exit code (5 if any message was lost)."""
     if opts is None or opts.path is None:
-        return 0
+        return result.exit_code
     info = result.info
     out = _err(args)
     lost = info.get("messages_lost")
     print(f"recording: {opts.path}", file=out)
     if info.get("recording_error"):
         print(f"formation run: RECORDING INCOMPLETE: {info['recording_error']}", file=sys.stderr)
-        return EXIT_LOST
+        return result.exit_code
     if lost:
         print(f"formation run: RECORDING LOST {lost} MESSAGES of {info.get('messages_sent')}: "
               f"{info.get('lost_by_key')}", file=sys.stderr)
-        return EXIT_LOST
+        return result.exit_code
     print(f"  {info.get('messages_recorded')} of {info.get('messages_sent')} messages of the run recorded, none lost "
           f"(the file holds {info.get('log_messages_total')} with the Foxglove and liveliness channels)", file=out)
     print(f"next: formation report {opts.path}", file=out)
-    return 0
+    return result.exit_code
 
 
 def after_failure(opts: Any) -> None:
@@ -231,22 +228,40 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from analysis.report import print_report, report
+    """One result row per log (``--json``: one line each, in the order given), then the figures."""
+    from analysis.report import report
+    from cli.rows import print_row, summary_lines
+    from orchestrator.api import make_row
 
     res = report(args.logs, args.out)
-    if args.json:
-        print(json.dumps(res, sort_keys=True))
-    else:
-        print_report(res)
+    for run in res.runs:
+        row = make_row(run.scenario, "report", "run", 0, None, res.values(run))
+        if args.json:
+            print_row(row)
+        else:
+            print("\n".join([f"formation report {run.log.path}: {run.label}", *summary_lines(row)]))
+    if not args.json:
+        print(f"figures in {res.out}:")
+        for f in res.figures:
+            print(f"  {f}")
     return 0
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from analysis.logfile import log_info, print_info
+    """What a log holds; ``--json``: its result row (no metrics: ``formation report`` computes
+    them) with the log's own fields after the row's."""
+    from analysis.logfile import log_info, open_log, print_info
+    from cli.rows import note_theorem1, print_row
+    from orchestrator.api import make_row
 
     info = log_info(args.log)
+    log = open_log(args.log)
+    note_theorem1("info", log.scenario)
     if args.json:
-        print(json.dumps(info, sort_keys=True))
+        values = {**info, "recording": info["log"], "recording_complete": info["complete"]}
+        for key in ("scenario", "followers", "dim", "dt"):  # the row's own inputs say these
+            values.pop(key)
+        print_row(make_row(log.scenario, "info", "run", 0, None, values))
     else:
         print_info(info)
     return 0

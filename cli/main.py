@@ -7,22 +7,38 @@ Exit codes: 0 ok; 2 bad input (scenario, flags, files); 3 join timeout; 4 a foll
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from cli.rows import emit, note_theorem1, print_row, print_summary
 from contract.errors import UserError
 from transport.net import ConnectFailed
 
 Command = Callable[[argparse.Namespace], int]
 
 
+class BadFlag(UserError):
+    """A command line argparse refuses: one line, exit code 2."""
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse that reports a bad flag in one line with exit code 2 (its default code)."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        raise BadFlag(f"{self.prog}: error: {message} (see {self.prog} --help)")
+
+
+class _Version(argparse.Action):
+    """``formation --version``: the build (contract/version.py), e.g.
+    ``formation 0.1.0 (commit 230b16093a6d, sources 772e882b9c8c9ab0)``."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        from contract.version import build_info
+
+        print(f"formation {build_info().describe()}")
+        parser.exit(0)
 
 
 def add_scenario_args(p: argparse.ArgumentParser) -> None:
@@ -53,62 +69,24 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trajectory", metavar="FILE.npz", help="save the whole run as a .npz file")
 
 
-def print_summary(summary: dict[str, Any], title: str) -> None:
-    """A short human summary of a run's metrics."""
-    lines = [
-        title,
-        f"  ticks                {summary['ticks']}",
-        f"  min pair distance    {summary['min_pair_distance']:.4f} "
-        f"(followers {summary['min_pair'][0]}-{summary['min_pair'][1]} at tick {summary['min_pair_tick']})",
-        f"  collision ticks      {summary['collision_ticks']}",
-        f"  max link length      {summary['max_link_length']:.4f}",
-        f"  link cut ticks       {summary['link_cut_ticks']}",
-        f"  final pos error      {summary['final_pos_error']:.6f}  (sum_i ||e_pi||)",
-        f"  final vel error      {summary['final_vel_error']:.6f}  (sum_i ||e_vi||)",
-        f"  max control jump     {summary['max_control_jump']:.4f}",
-        f"  wall time            {summary['wall_s']:.3f} s",
-    ]
-    for key in ("ticks_per_s", "startup_s", "messages_dropped"):
-        if key in summary:
-            lines.append(f"  {key.replace('_', ' '):<20} {summary[key]}")
-    down = summary.get("link_down_ticks", {})
-    if any(down.values()):
-        lines.append("  link down ticks      " + ", ".join(f"{k} {v}" for k, v in down.items()))
-    for item in summary.get("followers_lost", []):
-        lines.append(f"  follower {item['follower']} lost at tick {item['tick']}: {item['cause']}")
-    for item in summary.get("followers_rejoined", []):
-        lines.append(f"  follower {item['follower']} rejoined at tick {item['tick']}")
-    for item in summary.get("estimator_reconverge_s", []):
-        per = ", ".join(f"{i}: {'never' if s is None else f'{s:.2f} s'}" for i, s in item["reconverge_s"].items())
-        lines.append(f"  estimates re-converged after the heal at {item['healed_at_s']:g} s: {per}")
-    print("\n".join(lines))
-
-
-def emit(summary: dict[str, Any], title: str, as_json: bool) -> None:
-    if as_json:
-        print(json.dumps(summary, sort_keys=True))
-    else:
-        print_summary(summary, title)
-
-
 def cmd_simulate(args: argparse.Namespace) -> int:
     from cli.progress import ProgressDisplay
     from contract.scenario import load_scenario
     from orchestrator.api import choose_engine, simulate
 
     scenario = load_scenario(args.scenario, args.overrides, args.faults)
+    args.loaded_scenario = scenario  # for the row of a failure after this point
+    note_theorem1("simulate", scenario)
     engine = choose_engine(scenario, args.engine)  # bit-equal either way (docs/scaling.md)
     with ProgressDisplay(f"simulate {scenario.name}", scenario.run.dt, enabled=None if not args.json else False) as progress:
         result = simulate(scenario, progress=progress, trajectory=args.trajectory, engine=engine)
-    emit(result.summary(), f"formation simulate {scenario.name} (in-process reference"
+    emit(result.row(), f"formation simulate {scenario.name} (in-process reference"
          f"{', vectorised' if engine == 'batch' else ''})", args.json)
     if args.trajectory:
         print(f"trajectory: {args.trajectory}", file=sys.stderr)
-    if result.aborted:
-        print(f"formation simulate: {result.aborted}; the run was aborted (on_agent_loss = \"abort\")",
-              file=sys.stderr)
-        return 4
-    return 0
+    if result.error:
+        print(f"formation simulate: {result.error}", file=sys.stderr)
+    return result.exit_code
 
 
 def add_engine_args(p: argparse.ArgumentParser) -> None:
@@ -135,6 +113,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from transport.net import options_from_args
 
     scenario = load_scenario(args.scenario, args.overrides, args.faults)
+    args.loaded_scenario = scenario  # for the row of a failure after this point
+    note_theorem1("run", scenario)
     zenoh = options_from_args(args, check_tls=False)
     record = logcli.record_options(args, scenario)  # recording: None with --no-record (and no --live)
     logcli.before_run(record, args)
@@ -148,11 +128,23 @@ def cmd_run(args: argparse.Namespace) -> int:
         except RunFailed as exc:
             print(f"formation run: {exc}", file=sys.stderr)
             logcli.after_failure(record)
+            if args.json:
+                from orchestrator.api import failure_row
+
+                row = failure_row(scenario, "run", "run", exc.exit_code, str(exc))
+                row["run_id"] = getattr(exc, "run_id", None)
+                print_row(row)
             return exc.exit_code
-    emit(result.summary(), f"formation run {scenario.name} ({scenario.n} follower processes over Zenoh)", args.json)
+    row = result.row()
+    title = f"formation run {scenario.name} ({scenario.n} follower processes over Zenoh)"
+    if not args.json:
+        print_summary(row, title)
     if args.trajectory:
         print(f"trajectory: {args.trajectory}", file=sys.stderr)
-    return logcli.after_run(result, record, args)  # recording: the log, the next command; 5 on loss
+    code = logcli.after_run(result, record, args)  # recording: the log, the next command; 5 on loss
+    if args.json:
+        print_row(row)  # last: the whole result, also when the recording is incomplete (exit 5)
+    return code
 
 
 def _ids(text: str | None, n: int) -> list[int]:
@@ -194,6 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="formation",
         description="Time-varying formation tracking with CA and CP, one OS process per follower.",
     )
+    parser.add_argument("--version", action=_Version, nargs=0,
+                        help="print the package version, git commit and sources hash, and exit")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     p = sub.add_parser("simulate", help="run a scenario in one process (the reference)")
     add_scenario_args(p)
@@ -245,6 +239,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 _NODE_MODULES = {"world": "world.process", "leader": "leader.process", "agent": "agent.process"}
+_ROW_COMMANDS = {"simulate": "simulate", "run": "run", "report": None, "info": None}  # -> mode
+
+
+def _failure_row(argv: list[str], args: argparse.Namespace | None, exit_code: int, error: str) -> None:
+    """With ``--json``, the row of a command that failed (docs/results.md): also for a bad flag,
+    a scenario that does not load, a log that cannot be read, an interrupted run."""
+    command = args.command if args is not None else next((a for a in argv if not a.startswith("-")), None)
+    if "--json" not in argv or command not in _ROW_COMMANDS or (args is not None and not args.json):
+        return
+    from orchestrator.api import failure_row
+
+    scenario = getattr(args, "loaded_scenario", None)
+    inputs: dict[str, Any] = {}
+    if scenario is None and args is not None and command in ("simulate", "run"):
+        inputs = {"scenario": args.scenario, "overrides": list(args.overrides)}
+    print_row(failure_row(scenario, command, _ROW_COMMANDS[command], exit_code, error, **inputs))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -256,20 +266,29 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return int(importlib.import_module(_NODE_MODULES[argv[0]]).main(argv[1:]))
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except BadFlag as exc:
+        print(exc, file=sys.stderr)
+        _failure_row(argv, None, exc.exit_code, str(exc))
+        return exc.exit_code
     from transport.runtime import StopRequested
 
     try:
         return int(args.func(args))
     except UserError as exc:
         print(f"formation: error: {exc}", file=sys.stderr)
+        _failure_row(argv, args, exc.exit_code, str(exc))
         return exc.exit_code
     except ConnectFailed as exc:
         print(f"formation: {exc}", file=sys.stderr)
+        _failure_row(argv, args, ConnectFailed.exit_code, str(exc))
         return ConnectFailed.exit_code
     except StopRequested as exc:  # SIGTERM during 'formation run': 143, no traceback
+        _failure_row(argv, args, exc.code, "interrupted (SIGTERM)")
         return exc.code
     except KeyboardInterrupt:
+        _failure_row(argv, args, 130, "interrupted (SIGINT)")
         return 130
     except BrokenPipeError:
         # The reader of our output went away (formation ... | head): stop quietly.

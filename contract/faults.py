@@ -51,6 +51,22 @@ class Fault:
         """(first tick, end tick exclusive) of [t0, t1) on the tick grid."""
         return first_tick(self.t0, dt), (INF if self.t1 == INF else first_tick(self.t1, dt))
 
+    def as_dict(self) -> dict[str, Any]:
+        """Every parsed field in JSON's types (a run's result echoes its faults so):
+        ``links`` a list of [i, j] (None: every graph link), ``followers`` a list, ``t1``
+        None for "until the end" (JSON has no Infinity)."""
+        out: dict[str, Any] = {}
+        for name in self.__dataclass_fields__:
+            value = getattr(self, name)
+            if name == "links":
+                value = None if value is None else [list(e) for e in value]
+            elif name == "followers":
+                value = list(value)
+            elif isinstance(value, float) and not math.isfinite(value):
+                value = None
+            out[name] = value
+        return out
+
     def at_tick(self, dt: float) -> int:
         return first_tick(self.t0, dt)
 

@@ -24,8 +24,10 @@ TRAJECTORY_ARRAYS = ("t", "p", "v", "p0hat", "v0hat", "u", "p0", "v0")
 class Trajectory:
     """The whole run. Shapes: t (K+1,); p, v, p0hat, v0hat (K+1, N, m); u (K, N, m);
     p0, v0 (K+1, m); u0 (K, m); edges (E, 2) 1-based; link_up (K+1, E) bool;
-    link_state (K+1, E) int8 (0 up, 1 range, 2 injected fault, 3 endpoint lost);
-    leader_up (K+1, N) bool (the leader link of followers that hear the leader);
+    link_state (K+1, E) int8 (0 up, 1 range: d >= R_out, 2 a link fault, 3 an endpoint lost;
+    one state per edge-tick, range > fault > endpoint lost: world/links.py);
+    leader_up (K+1, N) bool (False while a leader_cut cuts follower i's leader link; it means
+    something only for the followers that hear the leader, topology.leader_links);
     active (K+1, N) bool (False while a follower is lost)."""
 
     t: Array

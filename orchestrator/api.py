@@ -11,18 +11,25 @@
 (``agent.law_batch``, ``simulation.batch``); ``engine="auto"`` (the default, also the CLI's)
 picks the batch engine from ``AUTO_BATCH_MIN_N`` followers on, when it models the scenario.
 
-The CLI (``formation simulate``, ``formation run``) is a thin layer over these functions.
+The CLI (``formation simulate``, ``formation run``) is a thin layer over these functions. Every
+result has one row (``RunResult.row()``, ``failure_row``, ``flatten_row`` for CSV), the object
+every ``--json`` prints last; docs/results.md defines each of its fields.
 """
 
 from __future__ import annotations
 
+import json
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from analysis.metrics import Metrics, compute_metrics
+import numpy as np
+
+from analysis.metrics import METRIC_KEYS, Metrics, compute_metrics
+from analysis.theorem import check_theorem1
 from contract.errors import UserError
 from contract.hosts import load_inventory
 from contract.keys import Keys
@@ -37,6 +44,9 @@ if TYPE_CHECKING:  # the recording options load only with a recorded run
 
 Progress = Callable[[int, int], None]
 
+EXIT_ABORTED = 4  # a follower lost under on_agent_loss = "abort"
+EXIT_RECORDING_INCOMPLETE = 5  # the run completed, its log did not
+
 ENGINES = ("auto", "scalar", "batch")
 # engine="auto" runs the batch engine from this many followers on (it is bit-equal to the
 # scalar one, tests/test_fastref.py; below this the scalar engine is as quick).
@@ -44,9 +54,27 @@ AUTO_BATCH_MIN_N = 20
 _RUNNERS: dict[str, Callable[..., ReferenceOutcome]] = {"scalar": run_reference, "batch": run_batch}
 
 
+ROW_SCHEMA = "formation.result/1"
+COMMANDS = ("simulate", "run", "report", "info")
+# The keys of every result row, in this order (docs/results.md defines each). Every row has all of
+# them, null where a command does not get that far or does not apply; a command may add its own
+# after them (report: its figures; info: the log's channels).
+INPUT_KEYS = ("scenario", "source", "seed", "overrides", "faults", "dt", "T", "ticks", "n", "dim")
+BUILD_KEYS = ("version", "commit", "sources")
+RUN_KEYS = ("run_id", "wall_s", "aborted", "theorem1", "ticks_per_s", "startup_s", "messages_dropped",
+            "messages_dropped_by_cause", "processes", "logs")
+RECORDING_KEYS = ("recording", "recording_complete", "recording_error", "messages_sent", "messages_recorded",
+                  "messages_lost", "lost_by_key", "unverified", "scene_frames", "recorder_cpu_s",
+                  "log_messages_total")
+ROW_KEYS = ("schema", "command", "mode", "engine", *INPUT_KEYS, *BUILD_KEYS, "exit_code", "error",
+            *METRIC_KEYS, *RUN_KEYS, *RECORDING_KEYS)
+
+
 @dataclass
 class RunResult:
-    """A finished run: its scenario, metrics, trajectory and how it went."""
+    """A finished run: its scenario, metrics, trajectory and how it went.
+
+    ``row()`` is its result row, the object ``--json`` prints last (docs/results.md)."""
 
     scenario: Scenario
     metrics: Metrics
@@ -55,14 +83,109 @@ class RunResult:
     mode: str = "simulate"
     info: dict[str, Any] = field(default_factory=dict)
     aborted: str | None = None  # why the run ended early (a follower lost under "abort")
+    exit_code: int = 0
+    error: str | None = None
 
-    def summary(self) -> dict[str, Any]:
-        """The metrics object of ``--json``: the metrics plus wall time and run information."""
-        out = self.metrics.as_dict()
-        out["wall_s"] = round(self.wall_s, 6)
-        out["aborted"] = self.aborted
-        out.update(self.info)
-        return out
+    def row(self, command: str | None = None) -> dict[str, Any]:
+        """The result row: inputs, build, outcome, every metric, run information; strict JSON
+        (no NaN or Infinity: null). ``command`` defaults to the mode ("simulate" or "run")."""
+        values: dict[str, Any] = {**self.metrics.as_dict(), "wall_s": round(self.wall_s, 6),
+                                  "aborted": self.aborted, **self.info}
+        return make_row(self.scenario, command or self.mode, self.mode, self.exit_code,
+                        self.error if self.error is not None else self.aborted, values)
+
+
+def scenario_inputs(scenario: Scenario) -> dict[str, Any]:
+    """What a row echoes of its scenario, in real types: name, source file, seed, the ``--set``
+    overrides applied, the parsed faults, dt, T, ticks planned, n, dim."""
+    run = scenario.run
+    source = scenario.source
+    return {
+        "scenario": scenario.name,
+        "source": None if source.startswith("<") else source,  # "<scenario>": built in memory
+        "seed": int(run.seed),
+        "overrides": list(scenario.overrides),
+        "faults": [f.as_dict() for f in scenario.faults],
+        "dt": float(run.dt),
+        "T": float(run.T),
+        "ticks": int(run.ticks),
+        "n": scenario.n,
+        "dim": scenario.dim,
+    }
+
+
+def make_row(scenario: Scenario | None, command: str, mode: str | None, exit_code: int, error: str | None,
+             values: dict[str, Any] | None = None, /, **inputs: Any) -> dict[str, Any]:
+    """A result row: every key of ``ROW_KEYS`` (null unless given), then any other key of
+    ``values``; the inputs from ``scenario`` when there is one, else from ``inputs``."""
+    if command not in COMMANDS:
+        raise ValueError(f"command {command!r}: expected one of {', '.join(COMMANDS)}")
+    from contract.version import build_info
+
+    row: dict[str, Any] = dict.fromkeys(ROW_KEYS)
+    row.update(schema=ROW_SCHEMA, command=command, mode=mode)
+    if scenario is not None:
+        row.update(scenario_inputs(scenario))
+        row["theorem1"] = check_theorem1(scenario).as_dict()
+    for key, value in inputs.items():
+        if key not in INPUT_KEYS:
+            raise TypeError(f"failure_row: {key!r} is not an input ({', '.join(INPUT_KEYS)})")
+        row[key] = value
+    row.update(build_info().as_dict())
+    row.update(values or {})
+    row["exit_code"] = int(exit_code)
+    row["error"] = None if error is None else one_line(error)
+    return strict(row)
+
+
+def failure_row(scenario: Scenario | None, command: str, mode: str | None, exit_code: int, error: str,
+                /, **inputs: Any) -> dict[str, Any]:
+    """The row of a run that failed before it had a result: every metric null. ``scenario`` is
+    None when it did not load (then give what is known as ``inputs``: ``scenario="x.toml"``...)."""
+    return make_row(scenario, command, mode, exit_code, error, None, **inputs)
+
+
+def one_line(text: str) -> str:
+    """An error message as one line."""
+    return " ".join(str(text).split())
+
+
+def strict(value: Any) -> Any:
+    """``value`` in JSON's own types, with every NaN or Infinity as None: ``json.dumps(...,
+    allow_nan=False)`` takes it (numpy scalars become Python numbers, tuples lists)."""
+    if isinstance(value, dict):
+        return {str(k): strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict(v) for v in value]
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    return value
+
+
+def flatten_row(row: dict[str, Any]) -> dict[str, Any]:
+    """A row with only scalar values, for CSV: nested dicts flattened with "."
+    (``link_down_edge_ticks.range``, ``connectivity.any.disconnected_ticks``), lists as compact
+    JSON strings (``overrides``, ``faults``, ``min_pair``); None stays None (an empty cell)."""
+    out: dict[str, Any] = {}
+
+    def walk(prefix: str, value: Any) -> None:
+        if isinstance(value, dict) and value:
+            for k, v in value.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), v)
+        elif isinstance(value, dict):
+            out[prefix] = "{}"
+        elif isinstance(value, (list, tuple)):
+            out[prefix] = json.dumps(strict(value), separators=(",", ":"), allow_nan=False)
+        else:
+            out[prefix] = value
+
+    for key, value in row.items():
+        walk(key, value)
+    return out
 
 
 def choose_engine(scenario: Scenario, engine: str = "auto") -> str:
@@ -96,7 +219,7 @@ def simulate(
     """Run a scenario in this process (the reference every distributed run must equal).
 
     ``engine``: "scalar", "batch" or "auto" (``choose_engine``); the results are the same bits
-    either way, and ``info["engine"]`` (the ``--json`` summary's ``engine``) says which ran."""
+    either way, and the row's ``engine`` says which ran."""
     sc = load_scenario(scenario, overrides, faults)
     chosen = choose_engine(sc, engine)
     start = time.perf_counter()
@@ -112,6 +235,9 @@ def simulate(
         wall_s=wall,
         info={"engine": chosen},
         aborted=outcome.aborted,
+        exit_code=EXIT_ABORTED if outcome.aborted else 0,
+        error=None if outcome.aborted is None else f"{outcome.aborted}; the run was aborted "
+        "(on_agent_loss = \"abort\")",
     )
 
 
@@ -133,34 +259,44 @@ def run(
     """Run a scenario as separate OS processes over Zenoh (world, leader, one per follower).
 
     ``record``: an ``orchestrator.recording.RecordOptions`` (or a path for the MCAP file) to
-    record the run (and/or show it live); the summary then has ``recording``,
-    ``messages_sent``, ``messages_recorded`` and ``messages_lost`` (docs/logs.md).
+    record the run (and/or show it live); the row then has ``recording``,
+    ``messages_sent``, ``messages_recorded`` and ``messages_lost`` (docs/logs.md), and a run
+    whose log is incomplete has ``exit_code`` 5 and its ``error``, with its whole result.
 
     ``hosts``: an inventory file placing the processes on hosts (else the scenario's [hosts]);
     ``manual``: follower ids that someone starts by hand (``formation agent ...``).
 
-    Raises :class:`contract.errors.RunFailed` (with ``exit_code``) when the run does
-    not complete: 3 when a process does not join in time, 4 when a follower is lost.
+    Raises :class:`contract.errors.RunFailed` (with ``exit_code`` and ``run_id``) when the run
+    does not complete: 3 when a process does not join in time, 4 when a follower is lost
+    (``failure_row`` makes its row).
     """
-    from orchestrator.distributed import run_distributed
+    from contract.errors import RunFailed
+    from orchestrator.distributed import make_run_id, run_distributed
 
     sc = load_scenario(scenario, overrides, faults)
+    run_id = run_id or make_run_id(sc.name)
     if record is not None and not hasattr(record, "active"):  # recording: a bare path
         from orchestrator.recording import RecordOptions
 
         record = RecordOptions(path=Path(record))
     start = time.perf_counter()
-    outcome = run_distributed(
-        sc, zenoh=zenoh, progress=progress, run_id=run_id, join_timeout_s=join_timeout_s,
-        on_started=on_started, on_running=on_running, recording=record,
-        placement=None if hosts is None else load_inventory(str(hosts), sc.n), manual=manual,
-    )
+    try:
+        outcome = run_distributed(
+            sc, zenoh=zenoh, progress=progress, run_id=run_id, join_timeout_s=join_timeout_s,
+            on_started=on_started, on_running=on_running, recording=record,
+            placement=None if hosts is None else load_inventory(str(hosts), sc.n), manual=manual,
+        )
+    except RunFailed as exc:
+        exc.run_id = run_id  # type: ignore[attr-defined]  # for the failure's row
+        raise
     wall = time.perf_counter() - start
     if trajectory is not None:
         outcome.trajectory.save(trajectory)
     info = outcome.info
     loop = info.get("loop_wall_s") or 0.0
     summary_info = {
+        "engine": "distributed",
+        "run_id": run_id,
         "ticks_per_s": round(sc.run.ticks / loop, 2) if loop else None,
         "startup_s": info.get("startup_s"),
         "messages_dropped": info.get("messages_dropped", 0),
@@ -173,6 +309,7 @@ def run(
                     "log_messages_total"):
             if key in info:
                 summary_info[key] = info[key]
+    error = recording_problem(summary_info)
     return RunResult(
         scenario=sc,
         metrics=compute_metrics(outcome.trajectory, sc, info.get("events", [])),
@@ -181,4 +318,16 @@ def run(
         mode="run",
         info=summary_info,
         aborted=info.get("aborted"),
+        exit_code=EXIT_RECORDING_INCOMPLETE if error else 0,
+        error=error,
     )
+
+
+def recording_problem(info: dict[str, Any]) -> str | None:
+    """Why a completed run's recording is incomplete (exit code 5), or None."""
+    if info.get("recording_error"):
+        return f"recording incomplete: {info['recording_error']}"
+    if info.get("messages_lost"):
+        return (f"recording lost {info['messages_lost']} messages of {info.get('messages_sent')}: "
+                f"{info.get('lost_by_key')}")
+    return None

@@ -57,7 +57,8 @@ def recorder_args(keys: Keys, scenario: Scenario, opts: RecordOptions, work: Pat
                   join_timeout: float) -> tuple[list[str], Path]:
     """The recorder's command line (and where its summary will be)."""
     spec = work / "scenario.json"
-    spec.write_text(json.dumps({"source": scenario.source, "raw": dict(scenario.raw)}, default=str))
+    spec.write_text(json.dumps({"source": scenario.source, "raw": dict(scenario.raw),
+                                "overrides": list(scenario.overrides)}, default=str))
     summary = work / "recording.json"
     args = ["--run", keys.run_id, "--scenario-json", str(spec), "--summary", str(summary),
             "--join-timeout", f"{join_timeout:g}", *zenoh_args]

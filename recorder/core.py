@@ -209,6 +209,7 @@ class RecorderCore:
         self.write_metadata(META_SCENARIO, {
             "name": sc.name, "source": sc.source, "seed": str(sc.run.seed),
             "json": json.dumps(dict(sc.raw), sort_keys=True, default=str),
+            "overrides": json.dumps(list(sc.overrides)),
         })
 
     def on_sample(self, key: str, payload: bytes) -> None:

@@ -82,7 +82,8 @@ def run_recorder(args: argparse.Namespace) -> int:
         die_with_parent()
     keys = Keys(check_run_id(args.run))
     spec = json.loads(Path(args.scenario_json).read_text())
-    scenario = scenario_from_dict(spec["raw"], source=spec.get("source", "<scenario>"))
+    scenario = scenario_from_dict(spec["raw"], source=spec.get("source", "<scenario>"),
+                                  applied=spec.get("overrides", ()))
     opts = options_from_args(args)
     loop = NodeLoop(events=BatchedQueue(BATCH_S, FIFO_DEPTH))
     install_stop_signals(loop.queue)

@@ -44,7 +44,7 @@ from contract.trajectory import Trajectory
 from leader.core import LeaderCore
 from simulation.reference import ReferenceOutcome
 from world.faults import FaultModel
-from world.links import INJECTED, LOST, RANGE, UP
+from world.links import FAULT, LOST, RANGE, UP
 
 Array = NDArray[np.float64]
 Ints = NDArray[np.intp]
@@ -143,7 +143,7 @@ def run_batch(scenario: Scenario, progress: Progress | None = None) -> Reference
         if edges:
             injected = faults.injected_down(k)
             state[~(active[ea] & active[eb])] = LOST
-            state[injected] = INJECTED
+            state[injected] = FAULT
             rel = p[eb] - p[ea]
             state[np.sqrt(np.sum(rel * rel, axis=-1)) >= law.R_out] = RANGE
         return state, ~faults.leader_down(k)

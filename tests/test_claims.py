@@ -103,7 +103,7 @@ def cp_stress_off() -> RunResult:
 
 
 def _summary(res: RunResult) -> str:
-    return json.dumps(res.summary(), sort_keys=True)
+    return json.dumps(res.row(), sort_keys=True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -131,7 +131,7 @@ def test_claim2_example1_no_collision_no_cut(ex1: RunResult) -> None:
     m = ex1.metrics
     assert m.min_pair_distance > 2.0, f"min pair distance {m.min_pair_distance:.4f} <= 2r: {_summary(ex1)}"
     assert m.collision_ticks == 0, f"collision_ticks = {m.collision_ticks}"
-    assert m.link_cut_ticks == 0, f"link_cut_ticks = {m.link_cut_ticks}"
+    assert m.out_of_range_edge_ticks == 0, f"out_of_range_edge_ticks = {m.out_of_range_edge_ticks}"
     assert m.max_link_length < ex1.scenario.law.R_out, f"max link length {m.max_link_length:.4f}"
     assert ex1.trajectory.link_up.all(), "a link was down at some tick"
 
@@ -156,7 +156,7 @@ def test_claim3_residual_shrinks_with_dt(ex1: RunResult, ex1_half_dt: RunResult)
     coarse, fine = ex1.metrics, ex1_half_dt.metrics
     ratio_p = fine.final_pos_error / coarse.final_pos_error
     ratio_v = fine.final_vel_error / coarse.final_vel_error
-    assert fine.ticks == 12000
+    assert fine.ticks_done == 12000
     assert ratio_p < 0.75, (
         f"final pos error dt 0.005: {fine.final_pos_error:.4f}, dt 0.01: {coarse.final_pos_error:.4f} "
         f"(ratio {ratio_p:.3f})"
@@ -166,7 +166,7 @@ def test_claim3_residual_shrinks_with_dt(ex1: RunResult, ex1_half_dt: RunResult)
         f"(ratio {ratio_v:.3f})"
     )
     # the run at half the step is as safe as the other
-    assert fine.collision_ticks == 0 and fine.link_cut_ticks == 0, _summary(ex1_half_dt)
+    assert fine.collision_ticks == 0 and fine.out_of_range_edge_ticks == 0, _summary(ex1_half_dt)
 
 
 # --------------------------------------------------------------------------------------------
@@ -271,7 +271,7 @@ def check_claim4(res: RunResult) -> None:
     dt = res.scenario.run.dt
     vel_limit = 1.0 if dt >= 0.01 else 0.1
     assert m.collision_ticks == 0, f"dt {dt}: collision_ticks = {m.collision_ticks}"
-    assert m.link_cut_ticks == 0, f"dt {dt}: link_cut_ticks = {m.link_cut_ticks}"
+    assert m.out_of_range_edge_ticks == 0, f"dt {dt}: out_of_range_edge_ticks = {m.out_of_range_edge_ticks}"
     assert m.final_vel_error < vel_limit, f"dt {dt}: final sum ||e_v|| = {m.final_vel_error:.4f}"
     e_p, e_v = tracking_errors(res.trajectory, res.scenario)
     sum_p = e_p.sum(axis=1)
@@ -419,9 +419,9 @@ def test_claim5_ca_magnitude_continuity_across_r_out() -> None:
 def test_claim6_cp_stress(cp_stress_on: RunResult, cp_stress_off: RunResult) -> None:
     off, on = cp_stress_off.metrics, cp_stress_on.metrics
     R_out = cp_stress_on.scenario.law.R_out
-    assert off.link_cut_ticks > 0, f"without CP no link is cut (max link {off.max_link_length:.3f})"
+    assert off.out_of_range_edge_ticks > 0, f"without CP no link is cut (max link {off.max_link_length:.3f})"
     assert off.max_link_length >= R_out, f"without CP max link {off.max_link_length:.3f}"
-    assert on.link_cut_ticks == 0, f"with CP link_cut_ticks = {on.link_cut_ticks}"
+    assert on.out_of_range_edge_ticks == 0, f"with CP out_of_range_edge_ticks = {on.out_of_range_edge_ticks}"
     assert on.collision_ticks == 0, f"with CP collision_ticks = {on.collision_ticks}"
     assert on.max_link_length < R_out, f"with CP max link {on.max_link_length:.4f}"
     assert cp_stress_on.trajectory.link_up.all()
@@ -432,7 +432,7 @@ def test_claim6_example1_links_stay_short_without_cp() -> None:
     """PAPER-NOTES: with the default topology Example 1 does not stretch 1-2, 1-3 past R_out even
     without CP (the paper's Fig. says otherwise; its topology is unknown)."""
     res = simulate("paper-example-1", ["control.cp=false"])
-    assert res.metrics.link_cut_ticks == 0, _summary(res)
+    assert res.metrics.out_of_range_edge_ticks == 0, _summary(res)
     assert 20.0 < res.metrics.max_link_length < 30.0, f"max link {res.metrics.max_link_length:.3f}"
 
 
@@ -443,7 +443,7 @@ def test_claim6_example1_links_stay_short_without_cp() -> None:
 
 def test_claim4_example2_fine_dt(ex2_fine: tuple[RunResult, dict[str, Any]]) -> None:
     res, reported = ex2_fine
-    assert res.metrics.ticks == 60000
+    assert res.metrics.ticks_done == 60000
     # the CLI's figures are the metrics of the trajectory it wrote
     for key, value in res.metrics.as_dict().items():
         assert reported[key] == value, f"{key}: --json says {reported[key]}, the trajectory gives {value}"

@@ -17,11 +17,14 @@ import pytest
 
 from contract.scenario import load_scenario
 from contract.trajectory import TRAJECTORY_ARRAYS
+from contract.version import build_info
 from orchestrator import simulate
+from orchestrator.api import BUILD_KEYS, INPUT_KEYS, ROW_KEYS
+from tests import recount as rc
 
 JSON_KEYS = {
-    "ticks", "min_pair_distance", "min_pair", "collision_ticks", "max_link_length",
-    "link_cut_ticks", "final_pos_error", "final_vel_error", "max_control_jump", "wall_s",
+    "ticks_done", "min_pair_distance", "min_pair", "collision_ticks", "max_link_length",
+    "out_of_range_edge_ticks", "final_pos_error", "final_vel_error", "max_control_jump", "wall_s",
 }
 
 
@@ -38,15 +41,22 @@ def test_json_line(formation: Any) -> None:
     proc = formation("simulate", "paper-example-1", "--set", "run.T=2", "--json")
     m = _json_line(proc)
     assert JSON_KEYS <= set(m), f"missing keys: {JSON_KEYS - set(m)}"
-    assert m["ticks"] == 200
+    assert m["ticks"] == m["ticks_done"] == 200
     assert isinstance(m["min_pair"], list) and len(m["min_pair"]) == 2
     assert all(isinstance(x, int) and 1 <= x <= 5 for x in m["min_pair"])
-    for key in ("collision_ticks", "link_cut_ticks", "ticks"):
+    for key in ("collision_ticks", "out_of_range_edge_ticks", "ticks_done"):
         assert isinstance(m[key], int), (key, m[key])
     for key in ("min_pair_distance", "max_link_length", "final_pos_error", "final_vel_error",
                 "max_control_jump", "wall_s"):
         assert isinstance(m[key], float) and np.isfinite(m[key]), (key, m[key])
     assert m["wall_s"] > 0
+    # the inputs, echoed in their real types; the build; the outcome
+    assert {k: m[k] for k in INPUT_KEYS} == {
+        "scenario": "paper-example-1", "source": str(Path(__file__).parents[1] / "scenarios" / "paper-example-1.toml"),
+        "seed": 0, "overrides": ["run.T=2"], "faults": [], "dt": 0.01, "T": 2.0, "ticks": 200, "n": 5, "dim": 2}
+    assert {k: m[k] for k in BUILD_KEYS} == build_info().as_dict()
+    assert (m["schema"], m["command"], m["mode"], m["exit_code"], m["error"]) == (
+        "formation.result/1", "simulate", "simulate", 0, None)
     # --json prints only the JSON line on stdout
     assert len(proc.stdout.strip().splitlines()) == 1, proc.stdout
 
@@ -136,7 +146,8 @@ def recount(data: Any, tau_p: Any, tau_v: Any, link_state: list[list[int]] | Non
     """The metrics of docs/model.md from the arrays of a trajectory file, by brute force.
 
     ``tau_p(t)``, ``tau_v(t)``: the offsets (lists of N vectors); ``link_state``: the expected
-    state of every edge at every tick (0 up, 1 range, 2 injected, 3 lost), else all from range."""
+    state of every edge at every tick (0 up, 1 range, 2 a link fault, 3 an endpoint lost), else
+    all from range."""
     p, p0, v, v0, u = (data[k].tolist() for k in ("p", "p0", "v", "v0", "u"))
     K, n = len(u), len(p[0])
     best, best_pair, best_tick, collisions = math.inf, [0, 0], 0, 0
@@ -165,23 +176,33 @@ def recount(data: Any, tau_p: Any, tau_v: Any, link_state: list[list[int]] | Non
                 jump = max(jump, abs(u[k + 1][i][c] - u[k][i][c]))
     if link_state is None:
         link_state = [[int(_dist(p[k][a - 1], p[k][b - 1]) >= R_OUT) for a, b in EDGES] for k in range(K + 1)]
-    down = {"range": 0, "injected": 0, "lost": 0}
+    down = {"range": 0, "fault": 0, "endpoint_lost": 0}
     for row in link_state:
         for s in row:
             if s:
-                down[("range", "injected", "lost")[s - 1]] += 1
+                down[("range", "fault", "endpoint_lost")[s - 1]] += 1
     return {
-        "ticks": K, "min_pair_distance": best, "min_pair": best_pair, "min_pair_tick": best_tick,
-        "collision_ticks": collisions, "max_link_length": max_link, "link_cut_ticks": cut,
+        "schema": "formation.result/1", "command": "simulate", "mode": "simulate", "exit_code": 0, "error": None,
+        "ticks_done": K, "min_pair_distance": best, "min_pair": best_pair, "min_pair_tick": best_tick,
+        "collision_ticks": collisions, "max_link_length": max_link, "out_of_range_edge_ticks": cut,
         "final_pos_error": pos, "final_vel_error": vel, "max_control_jump": jump,
-        "link_down_ticks": down, "followers_lost": [], "followers_rejoined": [], "aborted": None,
+        "link_down_edge_ticks": down, "leader_link_down_ticks": 0,
+        "connectivity": rc.connectivity(link_state, EDGES, n, DT),
+        "followers_lost": [], "followers_rejoined": [], "estimator_reconverge_s": [], "aborted": None,
         "engine": "scalar",  # 5 followers: --engine auto runs the scalar engine (docs/scaling.md)
     }
 
 
+# the row's keys a recount does not give: the inputs (test_json_line checks them), the build, the
+# wall time; every other key of a simulate row is null (it is about a distributed run)
+NOT_RECOUNTED = {*INPUT_KEYS, *BUILD_KEYS, "wall_s", "theorem1"}
+
+
 def assert_reported(reported: dict[str, Any], want: dict[str, Any], elapsed: float) -> None:
     """Every key of the --json line equals its recount (floats to 1e-12), nothing unchecked."""
-    assert set(reported) == set(want) | {"wall_s"}, set(reported) ^ (set(want) | {"wall_s"})
+    assert list(reported) == list(ROW_KEYS), set(reported) ^ set(ROW_KEYS)
+    for key in set(ROW_KEYS) - set(want) - NOT_RECOUNTED:
+        assert reported[key] is None, (key, reported[key])
     for key, value in want.items():
         if isinstance(value, float):
             assert reported[key] == pytest.approx(value, rel=1e-12, abs=0), (key, reported[key], value)
@@ -216,7 +237,7 @@ def test_json_is_the_metrics_of_the_trajectory(
         want = recount(data, ex2_tau_p, ex2_tau_v)
         assert not np.any(data["link_state"]), "no link goes down in this run"
     assert_reported(m, want, elapsed)
-    assert want["ticks"] == 500 and want["collision_ticks"] == 0
+    assert want["ticks_done"] == 500 and want["collision_ticks"] == 0
 
 
 FAULTY = ("cp-stress", "--set", "control.ca=false", "--set", "control.cp=false", "--set", "run.T=6",
@@ -239,7 +260,7 @@ def test_json_under_faults_is_the_recount_of_the_trajectory(formation: Any, tmp_
     with np.load(path) as data:
         p = data["p"].tolist()
         K = len(p) - 1
-        # the link model from its definition: range first, then an injected fault, then a lost end
+        # the link model from its definition: range first, then a link fault, then a lost end
         state = []
         for k in range(K + 1):
             row = []
@@ -261,8 +282,10 @@ def test_json_under_faults_is_the_recount_of_the_trajectory(formation: Any, tmp_
         want["followers_rejoined"] = [{"follower": 5, "tick": 300}]
         want["estimator_reconverge_s"] = [reconvergence(data, fault=4, start=350, heal=400)]
     # the case exercises what it should
-    assert want["collision_ticks"] > 0 and want["link_cut_ticks"] > 0
-    assert all(want["link_down_ticks"][c] > 0 for c in ("range", "injected", "lost")), want["link_down_ticks"]
+    assert want["collision_ticks"] > 0 and want["out_of_range_edge_ticks"] > 0
+    assert all(want["link_down_edge_ticks"][c] > 0 for c in ("range", "fault", "endpoint_lost")), \
+        want["link_down_edge_ticks"]
+    assert want["connectivity"]["range"]["disconnected_ticks"] > 0  # the range splits the graph
     assert sorted(map(str, want["estimator_reconverge_s"][0]["reconverge_s"].values())) == [
         "0.0", "0.83", "None", "None", "None"]
     assert_reported(m, want, elapsed)
@@ -329,7 +352,7 @@ def test_engine_flag_and_aliases(formation: Any, tmp_path: Path, flags: tuple[st
     vectorised = ", vectorised" if engine == "batch" else ""
     assert title == f"formation simulate ring-20 (in-process reference{vectorised})"
     want = simulate("ring-20", ["run.T=1"], engine="scalar")
-    got = want.summary()
+    got = want.row()
     assert got.pop("engine") == "scalar"
     for summary in (m, got):
         summary.pop("wall_s")

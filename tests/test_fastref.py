@@ -272,7 +272,7 @@ def test_simulate_engine_each_value_same_bits(name: str, overrides: list[str], a
     results = {e: simulate(name, overrides, engine=e) for e in ("scalar", "batch", "auto")}
     ran = {e: r.info["engine"] for e, r in results.items()}
     assert ran == {"scalar": "scalar", "batch": "batch", "auto": auto}
-    assert results["auto"].summary()["engine"] == auto
+    assert results["auto"].row()["engine"] == auto
     _assert_same_result(results["scalar"], results["batch"])
     _assert_same_result(results["scalar"], results["auto"])
 

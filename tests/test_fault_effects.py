@@ -376,8 +376,8 @@ def test_kill_restart_and_freeze_in_the_reference() -> None:
     assert traj.active[200, 1] and not traj.active[201:, 1].any() and (traj.u[200:, 1] == 0).all()
     assert (traj.link_state[201:][:, edges2] == 3).all()
     assert traj.active[:, 2].all()
-    assert [(x["follower"], x["tick"]) for x in res.metrics.extra["followers_lost"]] == [(4, 100), (2, 200)]
-    assert [(x["follower"], x["tick"]) for x in res.metrics.extra["followers_rejoined"]] == [(4, 150)]
+    assert [(x["follower"], x["tick"]) for x in res.metrics.followers_lost] == [(4, 100), (2, 200)]
+    assert [(x["follower"], x["tick"]) for x in res.metrics.followers_rejoined] == [(4, 150)]
 
 
 def test_a_kill_is_a_sigkill_at_its_tick_and_a_restart_a_new_process(tmp_path: Path) -> None:

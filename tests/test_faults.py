@@ -164,9 +164,9 @@ def test_cp_stress_distributed_range_cuts_without_cp_and_none_with_cp():
         assert res.metrics == ref.metrics, (overrides, res.metrics, ref.metrics)
         assert res.info["messages_dropped"] == 0, res.info["messages_dropped_by_cause"]
     m0, m1 = without.metrics, with_cp.metrics
-    assert m0.link_cut_ticks > 0, f"without CP no link was ever cut (max link {m0.max_link_length:.2f})"
-    assert m0.extra["link_down_ticks"]["range"] == m0.link_cut_ticks
-    assert m1.link_cut_ticks == 0, f"with CP {m1.link_cut_ticks} edge-ticks were cut"
+    assert m0.out_of_range_edge_ticks > 0, f"without CP no link was ever cut (max link {m0.max_link_length:.2f})"
+    assert m0.link_down_edge_ticks["range"] == m0.out_of_range_edge_ticks
+    assert m1.out_of_range_edge_ticks == 0, f"with CP {m1.out_of_range_edge_ticks} edge-ticks were cut"
     assert m1.collision_ticks == 0, f"with CP {m1.collision_ticks} collision ticks"
     assert m1.max_link_length < 39.0, f"with CP the longest link was {m1.max_link_length:.3f}"
     # How the formation fares after the cuts: the links come back in range once the transient is
@@ -216,10 +216,10 @@ def test_seeded_random_faults_reproduce_bit_for_bit_and_depend_on_the_seed():
     b = simulate("faults-loss", ["run.T=10"])
     c = simulate("faults-loss", ["run.T=10", "run.seed=8"])
     assert_same_trajectory(a.trajectory, b.trajectory)
-    assert a.metrics.extra["link_down_ticks"]["injected"] > 0
+    assert a.metrics.link_down_edge_ticks["fault"] > 0
     assert not np.array_equal(a.trajectory.link_state, c.trajectory.link_state), "another seed, same losses"
     # About 30 % of the edge-ticks (plus the bursts on 1-2) are lost.
-    share = a.metrics.extra["link_down_ticks"]["injected"] / a.trajectory.link_state.size
+    share = a.metrics.link_down_edge_ticks["fault"] / a.trajectory.link_state.size
     assert 0.25 < share < 0.45, f"{share:.3f} of the edge-ticks were lost"
 
 
@@ -228,8 +228,8 @@ def test_distributed_run_equals_reference_with_every_link_fault(tmp_path):
     ref = simulate("paper-example-2", overrides, faults=LINK_FAULTS)
     dist = run("paper-example-2", overrides, faults=LINK_FAULTS)
     assert_same_trajectory(ref.trajectory, dist.trajectory)
-    down = dist.metrics.extra["link_down_ticks"]
-    assert down["injected"] > 0 and down == ref.metrics.extra["link_down_ticks"]
+    down = dist.metrics.link_down_edge_ticks
+    assert down["fault"] > 0 and down == ref.metrics.link_down_edge_ticks
     assert not dist.trajectory.leader_up[80:120, 0].any() and dist.trajectory.leader_up[120:, 0].all()
     assert dist.info["messages_dropped"] == 0
 
@@ -257,7 +257,7 @@ def test_partition_estimates_diverge_then_reconverge():
     after = err[int(25 / dt) :, 3].max()
     assert during > 3 * before, f"follower 4's estimate did not diverge: {before:.3f} -> {during:.3f}"
     assert after < 0.5 * during, f"follower 4's estimate did not re-converge: {during:.3f} -> {after:.3f}"
-    item = res.metrics.extra["estimator_reconverge_s"][0]
+    item = res.metrics.estimator_reconverge_s[0]
     times = item["reconverge_s"]
     assert times["4"] is not None and times["5"] is not None, item
     assert 0 < times["4"] < 5, f"re-convergence of follower 4 took {times['4']} s"
@@ -309,7 +309,7 @@ def test_kill_by_hand_abort_ends_within_3_s_and_continue_completes():
         proc.kill()
     assert proc.returncode == 0, err
     summary = last_json(out)
-    assert summary["ticks"] == 1000
+    assert summary["ticks_done"] == 1000
     lost = summary["followers_lost"]
     assert lost and lost[0]["follower"] == 2, summary
     assert_no_orphans(run_id)
@@ -326,10 +326,10 @@ def test_kill_restart_and_freezes_under_continue_equal_the_reference():
     ref = simulate("paper-example-1", overrides, faults=faults)
     dist = run("paper-example-1", overrides, faults=faults)
     assert_same_trajectory(ref.trajectory, dist.trajectory)
-    lost = [(x["follower"], x["tick"]) for x in dist.metrics.extra["followers_lost"]]
-    assert lost == [(4, 100), (5, 300)], dist.metrics.extra["followers_lost"]
-    assert "frozen" in dist.metrics.extra["followers_lost"][1]["cause"]
-    assert [(x["follower"], x["tick"]) for x in dist.metrics.extra["followers_rejoined"]] == [(4, 150)]
+    lost = [(x["follower"], x["tick"]) for x in dist.metrics.followers_lost]
+    assert lost == [(4, 100), (5, 300)], dist.metrics.followers_lost
+    assert "frozen" in dist.metrics.followers_lost[1]["cause"]
+    assert [(x["follower"], x["tick"]) for x in dist.metrics.followers_rejoined] == [(4, 150)]
     assert not dist.trajectory.active[120, 3] and dist.trajectory.active[160, 3]
     # The lost follower's body drifts with zero input.
     assert np.all(dist.trajectory.u[300:, 4] == 0.0)
@@ -343,7 +343,7 @@ def test_short_freeze_only_slows_the_run():
     with ProcWatch(os.getpid()) as watch:  # the run's processes are this test's children
         frozen = run("paper-example-1", overrides, faults=["freeze follower=3 t=1 duration=0.3"])
     assert_same_trajectory(plain.trajectory, frozen.trajectory)
-    assert frozen.metrics.extra["followers_lost"] == []
+    assert frozen.metrics.followers_lost == []
     assert_stopped_for(watch, "agent", 3, 0.3)
     for fid in (1, 2, 4, 5):
         assert watch.find("agent", fid)[0].intervals("T") == [], f"follower {fid} was stopped too"

@@ -222,7 +222,7 @@ def test_generated_file_runs_with_formation_simulate(formation: Any, tmp_path: P
     import json
 
     m = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert m["ticks"] == 100 and m["collision_ticks"] == 0 and m["link_cut_ticks"] == 0
+    assert m["ticks_done"] == 100 and m["collision_ticks"] == 0 and m["out_of_range_edge_ticks"] == 0
 
 
 def test_generated_scenario_runs_distributed_equal_to_the_reference() -> None:
@@ -248,9 +248,9 @@ def test_ring_20_no_collision_no_cut_with_ca_and_cp() -> None:
     than 2r and no link ever cut; without CA the same start collides. (The batch engine is the
     scalar one's bit-equal twin: tests/test_fastref.py.)"""
     on = simulate("ring-20", engine="batch").metrics
-    assert on.ticks == 6000
+    assert on.ticks_done == 6000
     assert on.min_pair_distance > 2 * R and on.collision_ticks == 0
-    assert on.link_cut_ticks == 0 and on.extra["link_down_ticks"]["range"] == 0
+    assert on.out_of_range_edge_ticks == 0 and on.link_down_edge_ticks["range"] == 0
     assert on.min_pair_distance < 5.0  # CA was needed: pairs came inside r_out
     off = simulate("ring-20", overrides=["control.ca=false"], engine="batch").metrics
     assert off.collision_ticks > 0 and off.min_pair_distance < 2 * R
@@ -259,7 +259,7 @@ def test_ring_20_no_collision_no_cut_with_ca_and_cp() -> None:
 def test_3d_swarm_of_20_no_collision_no_cut() -> None:
     gen = generate(20, "sphere", "k-nearest:4", 3, swap=True, jitter=1.0, seed=3, leader_links="1,10,20", T=20.0)
     on = simulate(scenario_from_dict(gen.raw), engine="batch").metrics
-    assert on.min_pair_distance > 2 * R and on.collision_ticks == 0 and on.link_cut_ticks == 0
+    assert on.min_pair_distance > 2 * R and on.collision_ticks == 0 and on.out_of_range_edge_ticks == 0
     off = simulate(scenario_from_dict(gen.raw), overrides=["control.ca=false"], engine="batch").metrics
     assert off.collision_ticks > 0
 

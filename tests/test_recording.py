@@ -230,6 +230,9 @@ def test_a_sigkilled_recorder_leaves_a_log_that_log_recover_repairs(tmp_path: Pa
             proc.communicate()
     assert proc.returncode == 5, err
     assert "RECORDING INCOMPLETE" in err and "formation log recover" in err
+    row = json.loads(out.strip().splitlines()[-1], parse_constant=_no_constant)  # the whole result
+    assert row["exit_code"] == 5 and row["error"].startswith("recording incomplete: the recorder"), row["error"]
+    assert row["ticks_done"] == row["ticks"] == 800 and isinstance(row["min_pair_distance"], float)
     damaged = tmp_path / "run" / "run.mcap"
     info = _cli("info", damaged)
     assert info.returncode == 2 and "truncated" in info.stderr and "Traceback" not in info.stderr
@@ -281,6 +284,10 @@ def _connect(endpoint: str, deadline_s: float, world: str, run: subprocess.Popen
             time.sleep(0.05)
 
 
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} in a --json line")
+
+
 def _wait_for_recorder(parent: int, run_id: str, timeout_s: float = 30.0) -> int:
     from tests.helpers import all_processes
 
@@ -326,6 +333,8 @@ def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> N
     assert proc.returncode == 5, err
     summary = _last_json(out)
     assert summary["messages_lost"] > 0 and summary["lost_by_key"].get("leader/state", 0) > 0
+    assert summary["exit_code"] == 5 and summary["error"].startswith("recording lost "), summary["error"]
+    assert summary["ticks_done"] == summary["ticks"] and isinstance(summary["final_pos_error"], float)
     assert "RECORDING LOST" in err
     _no_process_with(run_id)
 

@@ -153,8 +153,12 @@ def test_report_metrics_equal_the_runs_and_figures_are_written(run_log: dict[str
     assert proc.returncode == 0, proc.stderr
     res = _last_json(proc.stdout)
     run = run_log["summary"]
-    for key, value in res["metrics"].items():
-        assert run[key] == value, key
+    from analysis.metrics import METRIC_KEYS
+    from orchestrator.api import INPUT_KEYS
+
+    for key in (*METRIC_KEYS, *INPUT_KEYS, "run_id", "messages_sent", "messages_lost"):
+        assert run[key] == res[key], key
+    assert (res["command"], res["mode"], res["exit_code"], res["error"]) == ("report", "run", 0, None)
     names = sorted(Path(f).name for f in res["figures"])
     assert names == sorted(f"{n}.png" for n in ("trajectories", "distances", "tracking", "links", "control"))
     for f in res["figures"]:
@@ -165,9 +169,10 @@ def test_report_metrics_equal_the_runs_and_figures_are_written(run_log: dict[str
 def test_report_overlays_two_logs(run_log: dict[str, Any], tmp_path: Path) -> None:
     proc = _cli("report", run_log["log"], run_log["log"], "--out", tmp_path / "cmp", "--json")
     assert proc.returncode == 0, proc.stderr
-    res = _last_json(proc.stdout)
-    assert len(res["logs"]) == 2 and res["logs"][0]["metrics"] == res["logs"][1]["metrics"]
-    assert all(Path(f).is_file() for f in res["figures"])
+    rows = [json.loads(line) for line in proc.stdout.strip().splitlines()]  # one row per log
+    assert len(rows) == 2 and {k: v for k, v in rows[0].items() if k != "label"} == {
+        k: v for k, v in rows[1].items() if k != "label"}
+    assert all(Path(f).is_file() for f in rows[-1]["figures"])
 
 
 def test_report_without_matplotlib_says_how_to_get_it(run_log: dict[str, Any], tmp_path: Path) -> None:
@@ -189,6 +194,9 @@ def test_info_shows_channels_counts_duration_scenario_and_loss(run_log: dict[str
     assert "none:" in text and "world/state" in text and "/scene/swarm" in text
     info = _last_json(_cli("info", run_log["log"], "--json").stdout)
     assert info["messages_lost"] == 0 and info["duration_s"] == T and info["scenario"] == "paper-example-1"
+    # the row of its run's inputs, in their real types
+    assert (info["seed"], info["dt"], info["T"], info["overrides"], info["faults"]) == (0, 0.01, T, [f"run.T={T}"], [])
+    assert info["command"] == "info" and info["run_id"] == run_log["summary"]["run_id"]
     by_topic = {c["topic"]: c["messages"] for c in info["channels"]}
     assert sum(v for k, v in by_topic.items() if k.startswith("formation/")) == run_log["summary"]["messages_sent"]
 

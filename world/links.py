@@ -1,10 +1,17 @@
 """The link model: at every tick each graph link, and each follower's leader link, is up or down.
 
-* A link is down while d >= R_out: the radio's range, always on.
-* A link is also down while an injected fault says so (``world/faults.py``).
-* A link to a follower that is lost (dead, frozen past the deadline) is down.
-Links are undirected: a fault takes both directions. The leader is virtual, so only injected
-faults cut a leader link.
+* A link is down while d >= R_out: the radio's range, always on (state ``RANGE``).
+* A link is also down while a link fault says so (``world/faults.py``: cut, loss, burst,
+  partition, delay; state ``FAULT``).
+* A link to a follower that is lost (dead, frozen past the deadline) is down (``LOST``).
+
+One state per edge and tick: when several causes hold at once, RANGE wins over FAULT, which
+wins over LOST. So ``link_state == RANGE`` is exactly "d >= R_out", whatever else holds, and a
+fault or a loss shows only on an edge within range (docs/results.md).
+
+Links are undirected: a fault takes both directions. The leader is virtual, so only a
+``leader_cut`` fault cuts a leader link; ``leader_up`` of a follower that does not hear the
+leader (b_i = 0) is True unless a ``leader_cut`` names it, and means nothing.
 """
 
 from __future__ import annotations
@@ -16,8 +23,8 @@ from contract.scenario import Scenario
 from world.faults import FaultModel
 
 # Link state codes, per edge and tick (also in the trajectory's ``link_state``).
-UP, RANGE, INJECTED, LOST = 0, 1, 2, 3
-STATE_NAMES = {UP: "up", RANGE: "range", INJECTED: "injected", LOST: "lost"}
+UP, RANGE, FAULT, LOST = 0, 1, 2, 3
+STATE_NAMES = {UP: "up", RANGE: "range", FAULT: "fault", LOST: "endpoint_lost"}
 
 
 class LinkModel:
@@ -40,8 +47,9 @@ class LinkModel:
         if not self.edges:
             return state
         injected = self.faults.injected_down(k)
+        # in order of precedence, the last written wins: LOST < FAULT < RANGE
         state[~(active[self.a] & active[self.b])] = LOST
-        state[injected] = INJECTED
+        state[injected] = FAULT
         state[dist[self.a, self.b] >= self.R_out] = RANGE
         return state
 

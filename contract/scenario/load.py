@@ -9,6 +9,7 @@ nothing else escapes :func:`load_scenario` for a bad file.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import difflib
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -65,7 +66,8 @@ def load_scenario(
         if not overrides and not faults:
             return name_or_path
         return scenario_from_dict(
-            name_or_path.raw, source=name_or_path.source, overrides=overrides, faults=faults
+            name_or_path.raw, source=name_or_path.source, overrides=overrides, faults=faults,
+            applied=name_or_path.overrides,
         )
     path = resolve_scenario_path(name_or_path)
     source = str(path)
@@ -120,8 +122,11 @@ def scenario_from_dict(
     source: str = "<scenario>",
     overrides: Sequence[str] = (),
     faults: Sequence[str] = (),
+    applied: Sequence[str] = (),
 ) -> Scenario:
-    """Validate a scenario given as the dict a TOML file parses to."""
+    """Validate a scenario given as the dict a TOML file parses to. ``applied``: the overrides
+    ``raw`` already holds (a Scenario's own, or a log's); the result's ``overrides`` are those
+    and then ``overrides``."""
     data = copy.deepcopy(dict(raw))
     for item in overrides:
         apply_override(data, item, source)
@@ -135,7 +140,8 @@ def scenario_from_dict(
             # Validate the flag on its own first, so its error names the flag.
             validate_faults([dict(table)], base.n, base.topology.edges, f"--fault {text!r}", "")
             listed.append(table)
-    return validate(data, source)
+    scenario = validate(data, source)
+    return dataclasses.replace(scenario, overrides=(*applied, *overrides))
 
 
 def parse_override_value(text: str) -> Any:

@@ -180,7 +180,8 @@ class RunSpec:
 
 @dataclass(frozen=True)
 class Scenario:
-    """A whole, validated scenario. ``raw`` is the TOML table it came from (overrides applied)."""
+    """A whole, validated scenario. ``raw`` is the TOML table it came from (overrides applied);
+    ``overrides`` the ``--set`` strings applied to it, in order (a run's result echoes them)."""
 
     name: str
     description: str
@@ -194,6 +195,7 @@ class Scenario:
     placement: Placement = field(default_factory=Placement, compare=False)
     source: str = "<scenario>"
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    overrides: tuple[str, ...] = field(default=(), compare=False)
 
     @property
     def n(self) -> int:
