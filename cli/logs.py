@@ -120,9 +120,12 @@ def after_run(result: Any, opts: Any, args: argparse.Namespace) -> int:
     return result.exit_code
 
 
-def after_failure(opts: Any) -> None:
+def after_failure(opts: Any, logs: str | None = None) -> None:
+    """Where a failed run's log so far and its processes' logs are."""
     if opts is not None and opts.path is not None and opts.path.exists():
         print(f"formation run: the run's log so far: {opts.path}", file=sys.stderr)
+    if logs:
+        print(f"formation run: the processes' logs: {logs}", file=sys.stderr)
 
 
 # --------------------------------------------------------------------------------------------

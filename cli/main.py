@@ -127,12 +127,12 @@ def cmd_run(args: argparse.Namespace) -> int:
                          hosts=args.hosts, manual=_ids(args.manual, scenario.n))
         except RunFailed as exc:
             print(f"formation run: {exc}", file=sys.stderr)
-            logcli.after_failure(record)
+            logcli.after_failure(record, getattr(exc, "logs", None))
             if args.json:
                 from orchestrator.api import failure_row
 
                 row = failure_row(scenario, "run", "run", exc.exit_code, str(exc))
-                row["run_id"] = getattr(exc, "run_id", None)
+                row.update(run_id=getattr(exc, "run_id", None), logs=getattr(exc, "logs", None))
                 print_row(row)
             return exc.exit_code
     row = result.row()
@@ -242,6 +242,12 @@ _NODE_MODULES = {"world": "world.process", "leader": "leader.process", "agent": 
 _ROW_COMMANDS = {"simulate": "simulate", "run": "run", "report": None, "info": None}  # -> mode
 
 
+def _kept_logs(exc: BaseException) -> None:
+    """An interrupted ``formation run`` keeps its children's logs: say where."""
+    if getattr(exc, "logs", None):
+        print(f"formation run: the processes' logs: {exc.logs}", file=sys.stderr)  # type: ignore[attr-defined]
+
+
 def _failure_row(argv: list[str], args: argparse.Namespace | None, exit_code: int, error: str) -> None:
     """With ``--json``, the row of a command that failed (docs/results.md): also for a bad flag,
     a scenario that does not load, a log that cannot be read, an interrupted run."""
@@ -285,9 +291,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         _failure_row(argv, args, ConnectFailed.exit_code, str(exc))
         return ConnectFailed.exit_code
     except StopRequested as exc:  # SIGTERM during 'formation run': 143, no traceback
+        _kept_logs(exc)
         _failure_row(argv, args, exc.code, "interrupted (SIGTERM)")
         return exc.code
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
+        _kept_logs(exc)
         _failure_row(argv, args, 130, "interrupted (SIGINT)")
         return 130
     except BrokenPipeError:

@@ -94,7 +94,10 @@ def run_distributed(
     # thread, e.g. two runs at once in a notebook, the caller's handling stays as it is).
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_stop) if main_thread else None
-    launcher = Launcher(tmp / "logs", on_exit=lambda c, code: inbox.push("exit", c.name, str(code).encode()))
+    # the children's logs: in the run's directory when it is recorded (runs/<run>/logs/), else in the
+    # temporary directory, which is kept when the run fails (its path is in the error)
+    logs = (recording.path.parent if recorded and recording.path is not None else tmp) / "logs"
+    launcher = Launcher(logs, on_exit=lambda c, code: inbox.push("exit", c.name, str(code).encode()))
     ok = False
     try:
         with open_session(own) as session:
@@ -168,7 +171,11 @@ def run_distributed(
                                  for c in launcher.children}
             del token, prog_sub, fault_sub, fault_pub, live, queryable
         ok = True
+        info["logs"] = str(logs) if logs.parent != tmp or work_dir is not None else None  # None: deleted
         return DistributedOutcome(trajectory=traj, info=info)
+    except BaseException as exc:  # a failure, an interrupt: the children's logs are kept, and said where
+        exc.logs = str(logs)  # type: ignore[attr-defined]
+        raise
     finally:
         launcher.stop_all()
         if main_thread:

@@ -186,6 +186,13 @@ def test_report_without_matplotlib_says_how_to_get_it(run_log: dict[str, Any], t
     assert "Traceback" not in proc.stderr
 
 
+def test_the_processes_logs_sit_in_the_runs_directory(run_log: dict[str, Any]) -> None:
+    logs = run_log["log"].parent / "logs"
+    assert run_log["summary"]["logs"] == str(logs)
+    assert sorted(p.name for p in logs.iterdir()) == sorted(
+        ["world.log", "leader.log", "recorder.log", *(f"agent-{i}.log" for i in range(1, 6))])
+
+
 def test_info_shows_channels_counts_duration_scenario_and_loss(run_log: dict[str, Any]) -> None:
     proc = _cli("info", run_log["log"])
     assert proc.returncode == 0, proc.stderr

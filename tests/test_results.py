@@ -10,6 +10,8 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -140,6 +142,11 @@ def test_a_run_that_does_not_join_prints_its_row(formation: Any) -> None:
     assert proc.returncode == 3, proc.stderr
     row = last_row(proc)
     assert row["mode"] == "run" and "agent 2" in row["error"] and row["run_id"].startswith("paper-example-1-")
+    # the processes' logs of a failed run are kept, and said where
+    logs = Path(row["logs"])
+    assert f"the processes' logs: {logs}" in proc.stderr
+    assert (logs / "world.log").is_file() and (logs / "leader.log").is_file() and (logs / "agent-1.log").is_file()
+    shutil.rmtree(logs.parent)  # the --no-record run's temporary directory
     assert row["ticks_done"] is None and row["min_pair_distance"] is None
     assert row["overrides"] == ["run.T=1"] and row["seed"] == 0 and row["T"] == 1.0
     assert row["faults"] == [{"index": 1, "kind": "loss", "t0": 0.0, "t1": None, "links": [[1, 2]],
@@ -179,3 +186,55 @@ def test_failure_row_and_flatten_row(lossy: Any) -> None:
     writer.writerow(flat)
     back = next(csv.DictReader(io.StringIO(buf.getvalue())))
     assert back["min_pair_distance"] == repr(lossy.metrics.min_pair_distance) and back["run_id"] == ""
+
+
+# --------------------------------------------------------------------------------------------
+# formation --version; Theorem 1's conditions
+# --------------------------------------------------------------------------------------------
+
+
+def test_version_prints_the_build(formation: Any) -> None:
+    from contract.version import build_info
+
+    proc = formation("--version")
+    assert proc.returncode == 0, proc.stderr
+    b = build_info()
+    assert proc.stdout == f"formation {b.version} (commit {b.commit[:12]}, sources {b.sources})\n"
+
+
+@pytest.mark.parametrize("name", ["paper-example-1", "paper-example-2", "cp-stress", "cp-permanent",
+                                  "faults-partition", "faults-loss", "faults-crash", "ring-20", "sphere-50-3d"])
+def test_shipped_scenarios_meet_theorem1(name: str) -> None:
+    from analysis.theorem import check_theorem1
+    from contract.scenario import load_scenario
+
+    got = check_theorem1(load_scenario(name))
+    assert got.holds and got.why is None, got
+
+
+def test_sup_u0_of_example_2_is_its_peak() -> None:
+    """u0 = [0, 0.2 sin t + 0.02, 0.5 sin t + 0.1]: largest at sin t = 1, sqrt(0.22^2 + 0.6^2)."""
+    from analysis.theorem import sup_u0
+    from contract.scenario import load_scenario
+
+    xi = sup_u0(load_scenario("paper-example-2").leader.input)
+    assert xi == pytest.approx(math.sqrt(0.22**2 + 0.6**2), abs=1e-15) and f"{xi:.4f}" == "0.6391"
+    sampled = max(math.hypot(0.2 * math.sin(t / 1000) + 0.02, 0.5 * math.sin(t / 1000) + 0.1) for t in range(7000))
+    assert sampled <= xi < sampled + 1e-6
+
+
+def test_outside_theorem1_warns_once_and_runs(formation: Any) -> None:
+    """Example 2 with k3 = 0.5 < sup ||u0||: one line on stderr with the numbers, the row's
+    theorem1 says why, and the run goes ahead; the paper's examples print no such line."""
+    proc = formation("simulate", "paper-example-2", "--set", "run.T=0.2", "--set", "control.k3=0.5",
+                     "--set", "control.eps2=0.6", "--json")
+    assert proc.returncode == 0, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if "Theorem 1" in line]
+    assert len(lines) == 1 and "k3 = 0.5 is not > sup ||u0|| = 0.6391" in lines[0], proc.stderr
+    assert "eps2 = 0.6 is not > sup ||u0|| = 0.6391" in lines[0]
+    row = last_row(proc)
+    assert row["theorem1"]["holds"] is False and "k3 = 0.5" in row["theorem1"]["why"] and row["ticks_done"] == 20
+    for name in ("paper-example-1", "paper-example-2"):
+        ok = formation("simulate", name, "--set", "run.T=0.1", "--json")
+        assert ok.returncode == 0 and "Theorem" not in ok.stderr, ok.stderr
+        assert last_row(ok)["theorem1"]["holds"] is True
