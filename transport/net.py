@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import queue
 import socket
 import threading
@@ -27,6 +28,9 @@ ENCODING = "application/msgpack"
 # How a process with a join deadline retries an endpoint that does not answer yet (Zenoh's
 # default: 1 s, then x2 up to 4 s). The world's listener comes up while the followers start.
 CONNECT_RETRY = {"period_init_ms": 20, "period_max_ms": 100, "period_increase_factor": 1.5}
+# Zenoh's convention: a config file named by this variable applies when no -c/--config is given
+# (it reaches the children as --zenoh-config: docs/multi-host.md).
+CONFIG_ENV = "ZENOH_CONFIG"
 
 
 class JoinTimeout(Exception):
@@ -86,17 +90,21 @@ class ZenohOptions:
 
 def add_zenoh_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("zenoh")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+    g.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
                    help="a Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+    g.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
                    help="a Zenoh endpoint to listen on (repeatable)")
-    g.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file; flags apply on top")
+    g.add_argument("-c", "--config", "--zenoh-config", dest="zenoh_config", metavar="FILE",
+                   help=f"a Zenoh JSON5 config file (default: ${CONFIG_ENV}); the run's own keys apply on top "
+                        "(docs/multi-host.md)")
     g.add_argument("--multicast", action="store_true", help="turn multicast scouting on (off by default)")
     g.add_argument("--mode", choices=("peer", "client", "router"), default="peer", help="Zenoh mode")
     g.add_argument("--lease-ms", type=int, default=None, metavar="MS",
                    help="Zenoh link lease (how fast a silent peer is declared gone)")
     g.add_argument("--zenoh-set", action="append", default=[], metavar="KEY=JSON5",
                    help="set any Zenoh config key, e.g. transport/auth/usrpwd/user='\"alice\"'")
+    g.add_argument("--cfg", dest="zenoh_cfg", action="append", default=[], metavar="KEY:JSON5",
+                   help="the same as --zenoh-set, in Zenoh's own spelling, e.g. --cfg 'transport/link/tx/lease:3000'")
     g.add_argument("--tls", metavar="DIR", default=None,
                    help="use TLS with the certificates in DIR (made by 'formation certs DIR ...')")
     g.add_argument("--tls-host", metavar="NAME", default=None,
@@ -110,13 +118,14 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
                         "without --listen the process then opens no listener")
 
 
-def parse_zenoh_sets(items: list[str]) -> list[tuple[str, str]]:
-    """``--zenoh-set KEY=JSON5`` flags as (key, value) pairs, or one clear error."""
+def parse_zenoh_sets(items: list[str], sep: str = "=", flag: str = "--zenoh-set") -> list[tuple[str, str]]:
+    """``--zenoh-set KEY=JSON5`` (or ``--cfg KEY:JSON5``) flags as (key, value) pairs, or one clear
+    error. The key ends at the first separator (a value may hold more, e.g. an endpoint's port)."""
     extra = []
     for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise UserError(f"--zenoh-set {item!r}: expected KEY=JSON5VALUE")
+        key, found, value = item.partition(sep)
+        if not found or not key:
+            raise UserError(f"{flag} {item!r}: expected KEY{sep}JSON5VALUE")
         extra.append((key, value))
     return extra
 
@@ -124,9 +133,11 @@ def parse_zenoh_sets(items: list[str]) -> list[tuple[str, str]]:
 def options_from_args(args: argparse.Namespace, check_tls: bool = True) -> ZenohOptions:
     """The Zenoh options of the flags. ``check_tls``: check now that this process's certificate
     files exist (the orchestrator checks per host instead, once it knows its host's name)."""
-    extra = parse_zenoh_sets(args.zenoh_set)
-    if args.zenoh_config and not Path(args.zenoh_config).is_file():
-        raise UserError(f"--zenoh-config {args.zenoh_config}: no such file")
+    extra = parse_zenoh_sets(args.zenoh_set) + parse_zenoh_sets(getattr(args, "zenoh_cfg", []), ":", "--cfg")
+    config = args.zenoh_config or os.environ.get(CONFIG_ENV) or None
+    if config and not Path(config).is_file():
+        flag = "--zenoh-config" if args.zenoh_config else f"${CONFIG_ENV}"
+        raise UserError(f"{flag} {config}: no such file")
     if args.tls and check_tls:
         check_tls_dir(args.tls, args.tls_host)
     if args.auth:
@@ -134,7 +145,7 @@ def options_from_args(args: argparse.Namespace, check_tls: bool = True) -> Zenoh
     return ZenohOptions(
         connect=tuple(args.connect),
         listen=tuple(args.listen),
-        config_file=args.zenoh_config,
+        config_file=config,
         multicast=args.multicast,
         mode=args.mode,
         lease_ms=args.lease_ms,
