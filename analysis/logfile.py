@@ -25,6 +25,7 @@ import numpy as np
 
 from contract import messages
 from contract.errors import UserError
+from contract.faults import Fault
 from contract.logformat import (  # noqa: F401  (re-exported for readers of logs)
     LIVELINESS_TOPIC,
     LOG_FORMAT,
@@ -265,6 +266,9 @@ def log_info(path: str | Path) -> dict[str, Any]:
         "bytes": os.path.getsize(log.path),
         "run_id": log.run_id,
         "scenario": sc.name,
+        "seed": sc.run.seed,
+        "overrides": list(sc.overrides),
+        "faults": [f.as_dict() for f in sc.faults],
         "followers": sc.n,
         "dim": sc.dim,
         "dt": dt,
@@ -295,6 +299,9 @@ def print_info(info: dict[str, Any]) -> None:
     lines = [
         f"{info['log']}: run {info['run_id']} of scenario {info['scenario']} "
         f"({info['followers']} followers, {info['dim']}-D, dt {info['dt']:g} s)",
+        f"  inputs        seed {info['seed']}"
+        + "".join(f"; --set {o}" for o in info["overrides"])
+        + "".join(f"; fault {Fault.from_dict(f).describe()}" for f in info["faults"]),
         f"  recorded      {run.get('started_utc', '?')} by formation {run.get('package_version', '?')} "
         f"(git {run.get('git_commit', 'unknown')[:12]}), zenoh {run.get('zenoh_version', '?')}, "
         f"python {run.get('python_version', '?')}",

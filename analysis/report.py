@@ -1,15 +1,18 @@
-"""``formation report LOG [LOG2 ...]``: a run's metrics and the paper's figures, from its log.
+"""``formation report LOG [LOG2 ...]``: a run's metrics and the paper's figures, from its log or
+from the ``.npz`` file of ``--trajectory`` (which carries its scenario and events).
 
 The trajectory is rebuilt from the log's ``world/state`` messages (``analysis.logfile``), so
 the metrics are computed by the very function the run uses (``compute_metrics``) on the very
-numbers it had: they equal the run's. Figures (PNG, matplotlib's Agg backend):
+numbers it had: they equal the run's. Figures (matplotlib's Agg backend; PNG, or SVG / PDF with
+``--format``):
 
 * ``trajectories.png``: paths with formation snapshots at a few times (the paper's Figs. 4, 7;
   3-D runs in a 3-D plot);
 * ``distances.png``: every pair's distance with 2r, and every graph link's length with R_t and
   R_out (Figs. 5, 8);
 * ``tracking.png``: position and velocity tracking errors ||e_p||, ||e_v|| (Figs. 6, 9);
-* ``links.png``: each link's state over time (up, in the CP band, out of range, cut, lost);
+* ``links.png``: each link's state over time (up, in the CP band, out of range, down by a link
+  fault, an endpoint lost);
 * ``control.png``: the control effort ||u_i|| of each follower.
 
 Given several logs, each figure overlays (or sets side by side) them, e.g. a run without and
@@ -27,11 +30,14 @@ import numpy as np
 from analysis.logfile import RunLog, load_trajectory, open_log
 from analysis.metrics import compute_metrics, pair_distances, tracking_errors
 from contract.errors import UserError
-from contract.scenario import Scenario
+from contract.scenario import Scenario, scenario_from_dict
 from contract.trajectory import Trajectory
 
 FIGURES = ("trajectories", "distances", "tracking", "links", "control")
+FORMATS = ("png", "svg", "pdf")  # --format: raster, or vector figures for papers
 LOG_COLOURS = ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown")
+SNAPSHOT_SHADES = ("0.75", "0.55", "0.35", "0.1")  # the formation's graph, early (light) to late (dark)
+SNAPSHOT_STYLES = (":", "-.", "--", "-")
 STATE_COLOURS = ("#2ca02c", "#ff9f1c", "#d62728", "#9467bd", "#7f7f7f")
 STATE_LABELS = ("up (d < R_t)", "up, CP band (R_t <= d < R_out)", "down: out of range (d >= R_out)",
                 "down: a link fault (cut, loss, burst, partition, delay)", "down: an endpoint lost")
@@ -39,25 +45,66 @@ STATE_LABELS = ("up (d < R_t)", "up, CP band (R_t <= d < R_out)", "down: out of 
 
 @dataclass
 class LoadedRun:
-    log: RunLog
+    """One input of ``formation report``: a run log (``log``), or a ``--trajectory`` file."""
+
+    path: Path
+    scenario: Scenario
     traj: Trajectory
     events: list[dict[str, Any]]
     metrics: dict[str, Any]
     label: str
-
-    @property
-    def scenario(self) -> Scenario:
-        return self.log.scenario
+    mode: str = "run"
+    engine: str | None = "distributed"
+    run_id: str | None = None
+    log: RunLog | None = None
 
 
 def load_run(path: str | Path) -> LoadedRun:
+    """A run log (``run.mcap``, or its directory) or a ``.npz`` written by ``--trajectory``."""
+    if str(path).endswith(".npz"):
+        return load_trajectory_file(path)
     log = open_log(path)
     traj, events = load_trajectory(log)
     metrics = compute_metrics(traj, log.scenario, events).as_dict()
-    law = log.scenario.law
-    flags = f"CA {'on' if law.ca else 'off'}, CP {'on' if law.cp else 'off'}"
-    name = log.path.parent.name if log.path.name == "run.mcap" else log.path.stem
-    return LoadedRun(log, traj, events, metrics, f"{name} ({flags})")
+    return LoadedRun(log.path, log.scenario, traj, events, metrics, run_label(log.scenario),
+                     run_id=log.run_id, log=log)
+
+
+def load_trajectory_file(path: str | Path) -> LoadedRun:
+    """A ``--trajectory`` file: its arrays and the scenario, events and mode it carries."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: no such file")
+    meta = Trajectory.load_meta(path)
+    if meta is None or not isinstance(meta.get("scenario"), dict):
+        raise UserError(f"{path}: a trajectory file without its scenario (written by an older version); "
+                        "write it again with --trajectory, or report the run's log")
+    spec = meta["scenario"]
+    try:
+        scenario = scenario_from_dict(spec["raw"], source=str(spec.get("source", path)),
+                                      applied=[str(o) for o in spec.get("overrides", [])])
+    except UserError as exc:
+        raise UserError(f"{path}: its scenario does not validate: {exc}") from None
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise UserError(f"{path}: its scenario is unreadable ({type(exc).__name__}: {exc})") from None
+    traj = Trajectory.load(path)
+    if traj.p.shape[1:] != (scenario.n, scenario.dim) or traj.edges.shape[0] != len(scenario.topology.edges):
+        raise UserError(f"{path}: its arrays do not fit its scenario ({traj.p.shape[1]} followers, "
+                        f"{traj.edges.shape[0]} links)")
+    events = [e for e in meta.get("events", []) if isinstance(e, dict)]
+    metrics = compute_metrics(traj, scenario, events).as_dict()
+    return LoadedRun(path, scenario, traj, events, metrics, run_label(scenario), mode=str(meta.get("mode", "simulate")),
+                     engine=meta.get("engine"), run_id=meta.get("run_id"))
+
+
+def run_label(sc: Scenario) -> str:
+    """A run's name in the figures and the text: the scenario, its overrides, the switches, the
+    seed and the number of faults (each fault in full in the trajectories' title and the text)."""
+    law = sc.law
+    flags = f"CA {'on' if law.ca else 'off'}, CP {'on' if law.cp else 'off'}, seed {sc.run.seed}"
+    if sc.faults:
+        flags += f", {len(sc.faults)} fault{'s' if len(sc.faults) > 1 else ''}"
+    return " ".join([sc.name, *sc.overrides]) + f" ({flags})"
 
 
 def _pyplot() -> Any:
@@ -82,29 +129,34 @@ class Report:
 
     def values(self, run: LoadedRun) -> dict[str, Any]:
         """One run's part of its result row: its metrics, the log, and the report's figures."""
-        rec = run.log.recording or {}
-        return {**run.metrics, "run_id": run.log.run_id, "log": str(run.log.path), "label": run.label,
-                "effort": effort(run), "report_dir": str(self.out), "figures": self.figures,
-                "recording": str(run.log.path), "recording_complete": bool(rec.get("complete")),
-                **{k: rec.get(k) for k in ("messages_sent", "messages_recorded", "messages_lost",
-                                           "lost_by_key", "unverified")}}
+        out = {**run.metrics, "engine": run.engine, "run_id": run.run_id, "log": str(run.path), "label": run.label,
+               "effort": effort(run), "report_dir": str(self.out), "figures": self.figures}
+        if run.log is not None:  # a run log: what the recorder counted
+            rec = run.log.recording or {}
+            out.update({"recording": str(run.log.path), "recording_complete": bool(rec.get("complete")),
+                        **{k: rec.get(k) for k in ("messages_sent", "messages_recorded", "messages_lost",
+                                                   "lost_by_key", "unverified")}})
+        return out
 
 
-def report(paths: list[str], out_dir: str | Path | None = None) -> Report:
-    """Metrics of every log and the figures (``formation report``; its rows: ``Report.values``)."""
+def report(paths: list[str], out_dir: str | Path | None = None, fmt: str = "png") -> Report:
+    """Metrics of every log (or ``--trajectory`` file) and the figures, in ``fmt`` (png, svg,
+    pdf); ``formation report``, its rows: ``Report.values``."""
     if not paths:
         raise UserError("formation report: give at least one log")
+    if fmt not in FORMATS:
+        raise UserError(f"--format {fmt}: expected one of {', '.join(FORMATS)}")
     runs = [load_run(p) for p in paths]
     plt = _pyplot()
-    out = Path(out_dir) if out_dir is not None else runs[0].log.path.parent / (
+    out = Path(out_dir) if out_dir is not None else runs[0].path.parent / (
         "report" if len(runs) == 1 else "report-compare")
     out.mkdir(parents=True, exist_ok=True)
     figures = []
     for name, fn in (("trajectories", fig_trajectories), ("distances", fig_distances),
                      ("tracking", fig_tracking), ("links", fig_links), ("control", fig_control)):
         fig = fn(plt, runs)
-        path = out / f"{name}.png"
-        fig.savefig(path, dpi=110)
+        path = out / f"{name}.{fmt}"
+        fig.savefig(path, dpi=110, format=fmt)
         plt.close(fig)
         figures.append(str(path))
     return Report(runs=runs, out=out, figures=figures)
@@ -151,20 +203,19 @@ def fig_trajectories(plt: Any, runs: list[LoadedRun]) -> Any:
             pts = tr.p[:, i, :]
             ax.plot(*[pts[:, d] for d in range(dim)], color=colours[i], lw=1.2, label=f"follower {i + 1}")
         ax.plot(*[tr.p0[:, d] for d in range(dim)], color="k", ls="--", lw=1.2, label="leader")
-        for k in snaps:
+        # each snapshot's graph in its own shade and line style, named in the legend (labels next to
+        # the formations overlapped where they pass close to each other)
+        for s_i, k in enumerate(snaps):
             p = tr.p[k]
-            for a, b in edges:
-                ax.plot(*[[p[a, d], p[b, d]] for d in range(dim)], color="0.45", lw=0.8, alpha=0.8)
+            shade = SNAPSHOT_SHADES[s_i % len(SNAPSHOT_SHADES)]
+            style = SNAPSHOT_STYLES[s_i % len(SNAPSHOT_STYLES)]
+            for e, (a, b) in enumerate(edges):
+                ax.plot(*[[p[a, d], p[b, d]] for d in range(dim)], color=shade, ls=style, lw=0.9, alpha=0.9,
+                        label=f"formation at t = {tr.t[k]:g} s" if e == 0 else None)
             for i in range(n):
                 ax.scatter(*[[p[i, d]] for d in range(dim)], color=colours[i], s=28, edgecolor="k", lw=0.4,
                            zorder=3)
             ax.scatter(*[[tr.p0[k, d]] for d in range(dim)], marker="*", color="k", s=90, zorder=4)
-            anchor = tr.p[k].max(axis=0)
-            if dim == 2:
-                ax.annotate(f"t = {tr.t[k]:g} s", (anchor[0], anchor[1]), textcoords="offset points",
-                            xytext=(4, 4), fontsize=8, color="0.25")
-            else:
-                ax.text(anchor[0], anchor[1], anchor[2], f"t = {tr.t[k]:g} s", fontsize=8, color="0.25")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         if dim == 3:
@@ -172,8 +223,9 @@ def fig_trajectories(plt: Any, runs: list[LoadedRun]) -> Any:
         else:
             ax.set_aspect("equal", adjustable="datalim")
             ax.grid(True, alpha=0.3)
-        ax.set_title(f"{run.label}\ntrajectories, formation at t = " + ", ".join(f"{tr.t[k]:g}" for k in snaps)
-                     + " s", fontsize=10)
+        faults = "".join(f"\n{f.describe()}" for f in sc.faults)
+        ax.set_title(f"{run.label}{faults}\ntrajectories, formation at t = "
+                     + ", ".join(f"{tr.t[k]:g}" for k in snaps) + " s", fontsize=10 if not faults else 8)
         ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
     return fig

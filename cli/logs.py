@@ -159,10 +159,13 @@ def add_log_commands(sub: Any) -> None:
     add_zenoh_args(p)
     p.set_defaults(func=cmd_replay)
 
-    p = sub.add_parser("report", help="metrics and figures of one or more run logs")
-    p.add_argument("logs", nargs="+", metavar="LOG", help="run.mcap files (several: overlaid)")
+    p = sub.add_parser("report", help="metrics and figures of one or more run logs or trajectory files")
+    p.add_argument("logs", nargs="+", metavar="LOG",
+                   help="run.mcap files or .npz files of --trajectory (several: overlaid)")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="where the figures go (default: report/ next to the first log)")
+    p.add_argument("--format", dest="fmt", choices=("png", "svg", "pdf"), default="png",
+                   help="the figures' file format (svg, pdf: vector figures; default png)")
     p.add_argument("--json", action="store_true", help="print one JSON line last")
     p.set_defaults(func=cmd_report)
 
@@ -236,13 +239,13 @@ def cmd_report(args: argparse.Namespace) -> int:
     from cli.rows import print_row, summary_lines
     from orchestrator.api import make_row
 
-    res = report(args.logs, args.out)
+    res = report(args.logs, args.out, args.fmt)
     for run in res.runs:
-        row = make_row(run.scenario, "report", "run", 0, None, res.values(run))
+        row = make_row(run.scenario, "report", run.mode, 0, None, res.values(run))
         if args.json:
             print_row(row)
         else:
-            print("\n".join([f"formation report {run.log.path}: {run.label}", *summary_lines(row)]))
+            print("\n".join([f"formation report {run.path}: {run.label}", *summary_lines(row)]))
     if not args.json:
         print(f"figures in {res.out}:")
         for f in res.figures:
@@ -262,7 +265,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     note_theorem1("info", log.scenario)
     if args.json:
         values = {**info, "recording": info["log"], "recording_complete": info["complete"]}
-        for key in ("scenario", "followers", "dim", "dt"):  # the row's own inputs say these
+        for key in ("scenario", "seed", "overrides", "faults", "followers", "dim", "dt"):  # the row's inputs
             values.pop(key)
         print_row(make_row(log.scenario, "info", "run", 0, None, values))
     else:

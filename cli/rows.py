@@ -22,7 +22,8 @@ def _num(value: Any, spec: str) -> str:
 def summary_lines(row: dict[str, Any]) -> list[str]:
     """The human lines of a row's metrics (``formation simulate``, ``run`` and ``report``)."""
     pair = row.get("min_pair")
-    lines = [
+    lines = [f"  inputs               {inputs_line(row)}"] if row.get("seed") is not None else []
+    lines += [
         f"  ticks                {row['ticks_done']}" + (f" of {row['ticks']}" if row.get("ticks") not in
                                                           (None, row["ticks_done"]) else ""),
         f"  min pair distance    {_num(row['min_pair_distance'], '.4f')}"
@@ -59,6 +60,16 @@ def summary_lines(row: dict[str, Any]) -> list[str]:
         per = ", ".join(f"{i}: {'never' if s is None else f'{s:.2f} s'}" for i, s in item["reconverge_s"].items())
         lines.append(f"  estimates re-converged after the heal at {item['healed_at_s']:g} s: {per}")
     return lines
+
+
+def inputs_line(row: dict[str, Any]) -> str:
+    """What a run was given, in one line: seed, overrides, faults (a row's inputs)."""
+    from contract.faults import Fault
+
+    parts = [f"seed {row['seed']}"]
+    parts += [f"--set {o}" for o in row.get("overrides") or []]
+    parts += [f"fault {Fault.from_dict(f).describe()}" for f in row.get("faults") or []]
+    return "; ".join(parts)
 
 
 def emit(row: dict[str, Any], title: str, as_json: bool) -> None:

@@ -82,7 +82,25 @@ class Fault:
             where = f" {self.role}"
         when = f" t={self.t0:g}" if self.kind in PROCESS_KINDS else (
             f" [{self.t0:g}, {'end' if self.t1 == INF else f'{self.t1:g}'})")
-        return f"{self.kind}{where}{when}"
+        what = {
+            "loss": f" p={self.p:g}",
+            "burst": f" p_good_to_bad={self.p_good_to_bad:g} p_bad_to_good={self.p_bad_to_good:g}"
+                     f" loss_good={self.loss_good:g} loss_bad={self.loss_bad:g}",
+            "delay": f" ticks={self.ticks}",
+            "freeze": f" duration={self.duration:g}",
+            "noise": f" sigma_p={self.sigma_p:g} sigma_v={self.sigma_v:g}",
+        }.get(self.kind, "")
+        return f"{self.kind}{where}{when}{what}"
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Fault:
+        """The inverse of :meth:`as_dict` (a row's or a log's faults)."""
+        out = dict(data)
+        out["t1"] = INF if out.get("t1") is None else out["t1"]
+        if out.get("links") is not None:
+            out["links"] = tuple(tuple(e) for e in out["links"])
+        out["followers"] = tuple(out.get("followers", ()))
+        return cls(**out)
 
 
 def first_tick(t: float, dt: float) -> int:

@@ -6,6 +6,7 @@ at ticks 0..K-1.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ from contract.errors import UserError
 Array = NDArray[np.float64]
 
 TRAJECTORY_ARRAYS = ("t", "p", "v", "p0hat", "v0hat", "u", "p0", "v0")
+META_ARRAY = "meta"  # JSON: the run's scenario, events and mode (``Trajectory.save(meta=...)``)
 
 
 @dataclass
@@ -95,14 +97,33 @@ class Trajectory:
     def ticks(self) -> int:
         return int(self.u.shape[0])
 
-    def save(self, path: str | Path) -> None:
-        """Write the ``.npz`` file (uncompressed, exact float64)."""
+    def save(self, path: str | Path, meta: dict[str, Any] | None = None) -> None:
+        """Write the ``.npz`` file (uncompressed, exact float64). ``meta``: what the file says
+        about its run (the scenario as run, its events, the mode: ``--trajectory`` writes it so
+        that ``formation report`` can read the file), stored as JSON in the array ``meta``."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".part")
+        arrays = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        if meta is not None:
+            arrays[META_ARRAY] = np.array(json.dumps(meta, default=str))
         with open(tmp, "wb") as fh:
-            np.savez(fh, **{k: getattr(self, k) for k in self.__dataclass_fields__})
+            np.savez(fh, **arrays)
         tmp.replace(path)
+
+    @staticmethod
+    def load_meta(path: str | Path) -> dict[str, Any] | None:
+        """The ``meta`` a ``.npz`` file was saved with, or None (a file without it)."""
+        try:
+            with np.load(path) as data:
+                if META_ARRAY not in data:
+                    return None
+                meta = json.loads(str(data[META_ARRAY]))
+        except (OSError, ValueError) as exc:
+            raise UserError(f"{path}: cannot read trajectory: {exc}") from None
+        if not isinstance(meta, dict):
+            raise UserError(f"{path}: its meta is not a JSON object")
+        return meta
 
     @classmethod
     def load(cls, path: str | Path) -> Trajectory:

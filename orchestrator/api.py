@@ -227,7 +227,7 @@ def simulate(
     wall = time.perf_counter() - start
     traj = outcome.trajectory
     if trajectory is not None:
-        traj.save(trajectory)
+        traj.save(trajectory, trajectory_meta(sc, "simulate", chosen, outcome.events))
     return RunResult(
         scenario=sc,
         metrics=compute_metrics(traj, sc, outcome.events),
@@ -290,9 +290,10 @@ def run(
         exc.run_id = run_id  # type: ignore[attr-defined]  # for the failure's row
         raise
     wall = time.perf_counter() - start
-    if trajectory is not None:
-        outcome.trajectory.save(trajectory)
     info = outcome.info
+    if trajectory is not None:
+        outcome.trajectory.save(trajectory, trajectory_meta(sc, "run", "distributed", info.get("events", []),
+                                                           run_id))
     loop = info.get("loop_wall_s") or 0.0
     summary_info = {
         "engine": "distributed",
@@ -322,6 +323,16 @@ def run(
         exit_code=EXIT_RECORDING_INCOMPLETE if error else 0,
         error=error,
     )
+
+
+def trajectory_meta(scenario: Scenario, mode: str, engine: str, events: Sequence[Any],
+                    run_id: str | None = None) -> dict[str, Any]:
+    """What a ``--trajectory`` file carries besides its arrays, so that ``formation report`` can
+    read it: the scenario as run (its table, source and overrides), the loss / rejoin events,
+    the mode and engine, the run id."""
+    return {"format": "formation.trajectory/1", "scenario": {"raw": dict(scenario.raw), "source": scenario.source,
+                                                             "overrides": list(scenario.overrides)},
+            "events": list(events), "mode": mode, "engine": engine, "run_id": run_id}
 
 
 def recording_problem(info: dict[str, Any]) -> str | None:

@@ -198,6 +198,7 @@ def test_info_shows_channels_counts_duration_scenario_and_loss(run_log: dict[str
     assert proc.returncode == 0, proc.stderr
     text = proc.stdout
     assert "paper-example-1" in text and "2.000 s simulated" in text
+    assert f"  inputs        seed 0; --set run.T={T}\n" in text, text  # how it was run
     assert "none:" in text and "world/state" in text and "/scene/swarm" in text
     info = _last_json(_cli("info", run_log["log"], "--json").stdout)
     assert info["messages_lost"] == 0 and info["duration_s"] == T and info["scenario"] == "paper-example-1"
@@ -332,3 +333,77 @@ def _wait_line(lines: queue.SimpleQueue[str], needle: str, timeout_s: float) -> 
             pytest.fail(f"no line with {needle!r} within {timeout_s:g} s")
         if needle in line:
             return line
+
+
+# --------------------------------------------------------------------------------------------
+# report: from a --trajectory file, vector formats, the figures' labels
+# --------------------------------------------------------------------------------------------
+
+FAULTY = ("paper-example-1", "--set", "run.T=3", "--set", "run.on_agent_loss=continue",
+          "--fault", "loss link=all p=0.2", "--fault", "kill follower=4 t=1", "--fault", "restart follower=4 t=2")
+
+
+def test_report_reads_a_trajectory_file_and_equals_the_run(tmp_path: Path) -> None:
+    """simulate --trajectory, then report the .npz: the same metrics (the loss and rejoin events
+    included: the file carries them with its scenario), the inputs, in SVG."""
+    from analysis.metrics import METRIC_KEYS
+    from orchestrator.api import INPUT_KEYS
+
+    npz = tmp_path / "faulty.npz"
+    sim = _cli("simulate", *FAULTY, "--trajectory", npz, "--json")
+    assert sim.returncode == 0, sim.stderr
+    want = _last_json(sim.stdout)
+    assert want["followers_lost"] and want["followers_rejoined"]
+    proc = _cli("report", npz, "--out", tmp_path / "rep", "--format", "svg", "--json")
+    assert proc.returncode == 0, proc.stderr
+    got = _last_json(proc.stdout)
+    for key in (*METRIC_KEYS, *INPUT_KEYS, "engine"):
+        assert got[key] == want[key], key
+    assert (got["command"], got["mode"], got["recording"]) == ("report", "simulate", None)
+    assert sorted(Path(f).name for f in got["figures"]) == sorted(f"{n}.svg" for n in (
+        "trajectories", "distances", "tracking", "links", "control"))
+    assert all(Path(f).read_text().lstrip().startswith("<?xml") for f in got["figures"])
+    human = _cli("report", npz, "--out", tmp_path / "rep2")
+    assert human.returncode == 0, human.stderr
+    assert "  inputs               seed 0; --set run.T=3; --set run.on_agent_loss=continue; fault loss all " \
+           "links [0, end) p=0.2; fault kill follower 4 t=1; fault restart follower 4 t=2" in human.stdout
+    assert "  link down edge-ticks range 0, fault " in human.stdout, human.stdout
+
+
+def test_report_in_pdf(run_log: dict[str, Any], tmp_path: Path) -> None:
+    proc = _cli("report", run_log["log"], "--out", tmp_path / "pdf", "--format", "pdf", "--json")
+    assert proc.returncode == 0, proc.stderr
+    figures = _last_json(proc.stdout)["figures"]
+    assert len(figures) == 5 and all(Path(f).read_bytes()[:5] == b"%PDF-" for f in figures)
+
+
+def test_a_trajectory_without_its_scenario_is_refused_in_one_line(tmp_path: Path) -> None:
+    from orchestrator import simulate
+
+    old = tmp_path / "old.npz"
+    simulate("paper-example-1", ["run.T=0.1"]).trajectory.save(old)  # no meta: as older versions wrote
+    proc = _cli("report", old, "--out", tmp_path / "x")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines() == [f"formation: error: {old}: a trajectory file without its scenario "
+                                                "(written by an older version); write it again with --trajectory, "
+                                                "or report the run's log"]
+
+
+def test_trajectory_snapshots_are_named_in_the_legend_not_on_the_plot(run_log: dict[str, Any]) -> None:
+    """The formation at each snapshot time is named once in the legend (labels drawn next to
+    the formations overlapped where the formation passes close to where it was)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from analysis.report import _snapshot_ticks, fig_trajectories, load_run
+
+    run = load_run(run_log["log"])
+    fig = fig_trajectories(plt, [run])
+    ax = fig.axes[0]
+    names = [t.get_text() for t in ax.get_legend().get_texts()]
+    times = [f"formation at t = {run.traj.t[k]:g} s" for k in _snapshot_ticks(run.traj)]
+    assert [n for n in names if n.startswith("formation at")] == times and len(times) == 4
+    assert not ax.texts  # no label drawn on the plot itself
+    plt.close(fig)
