@@ -7,7 +7,9 @@ A run log is an MCAP file holding (``docs/logs.md``):
   encoding ``msgpack``): the exact payload bytes of every message, in arrival order, with
   ``log_time`` = the message's simulated time (tick k -> k dt in ns);
 * ``/liveliness`` (msgpack): every liveliness token that came or went;
-* Foxglove channels (``/scene/swarm``, ``/scene/shells``, ``/events``; protobuf);
+* ``/metrics`` (JSON, with its JSON schema): one message a tick (``recorder/metrics.py``);
+* Foxglove channels (``/scene/swarm``, ``/scene/shells``, ``/events``; protobuf; with
+  foxglove-sdk only);
 * metadata ``formation.run`` (run id, versions, git commit...), ``formation.scenario`` (the
   scenario as run, JSON) and, once the recorder finished, ``formation.recording`` (counts, loss).
 """

@@ -63,12 +63,6 @@ def record_options(args: argparse.Namespace, scenario: Any) -> Any:
         except ImportError:
             raise UserError("--live needs foxglove-sdk: pip install 'formation-swarm[foxglove]'") from None
         live_port = args.live_port if args.live_port is not None else free_tcp_port()
-    if path is not None:
-        try:
-            __import__("foxglove")
-        except ImportError:
-            raise UserError("recording needs foxglove-sdk (pip install 'formation-swarm[foxglove]'); "
-                            "or run with --no-record") from None
     opts = RecordOptions(path=path, live_port=live_port, speed=speed)
     if not opts.active and not speed:
         return None
@@ -80,8 +74,13 @@ def _err(args: argparse.Namespace) -> Any:
 
 
 def before_run(opts: Any, args: argparse.Namespace) -> None:
+    """Where the run is recorded, and which channels (the Foxglove scene needs foxglove-sdk)."""
     if opts is not None and opts.path is not None:
-        print(f"formation run: recording to {opts.path}", file=sys.stderr, flush=True)
+        from recorder.core import foxglove_available
+
+        what = ("the raw channels, /metrics and the Foxglove scene" if foxglove_available() else
+                "the raw channels and /metrics; no Foxglove scene (pip install 'formation-swarm[foxglove]')")
+        print(f"formation run: recording to {opts.path}: {what}", file=sys.stderr, flush=True)
 
 
 def on_running(opts: Any, announce: Callable[[Any, float], None] | None) -> Callable[[Any, float], None]:
@@ -92,9 +91,11 @@ def on_running(opts: Any, announce: Callable[[Any, float], None] | None) -> Call
         if announce is not None:
             announce(keys, startup_s)
         if opts is not None and opts.live_port is not None:
+            from recorder.metrics import LAYOUT
+
             ws, app = live_url(opts.live_host, opts.live_port)
-            print(f"formation run: live on {ws} (Foxglove: open a connection to {ws}, or {app})",
-                  file=sys.stderr, flush=True)
+            print(f"formation run: live on {ws} (Foxglove: open a connection to {ws}, or {app}); "
+                  f"a layout with the scene and plots of /metrics: {LAYOUT}", file=sys.stderr, flush=True)
 
     return callback
 

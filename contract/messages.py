@@ -404,8 +404,8 @@ STATE = "state"  # world -> recorder: every body, estimate and link of tick k (d
 class WorldState:
     """Row k of the run's trajectory as the world holds it (``contract.trajectory.Trajectory``).
 
-    p, v, p0hat, v0hat: (n, m); p0, v0: (m,); link_state: (E,) int8 (0 up, 1 range, 2 injected,
-    3 lost); leader_up, active: (n,) bool; u_prev: u(k-1) (n, m) and u0_prev: u0(k-1) (m,), None
+    p, v, p0hat, v0hat: (n, m); p0, v0: (m,); link_state: (E,) int8 (0 up, 1 range, 2 a link
+    fault, 3 an endpoint lost); leader_up, active: (n,) bool; u_prev: u(k-1) (n, m) and u0_prev: u0(k-1) (m,), None
     at tick 0. A lost follower's body is here too (it drifts with u = 0).
     """
 

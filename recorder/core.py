@@ -33,7 +33,7 @@ import time
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any
+from typing import IO, Any
 
 import msgpack
 from msgpack import unpackb
@@ -48,10 +48,7 @@ from contract.logformat import (
     RAW_ENCODING,
 )
 from contract.scenario import Scenario
-
-if TYPE_CHECKING:
-    import foxglove
-    from foxglove.mcap import MCAPWriter
+from contract.version import build_info
 
 CHUNK_BYTES = 32 * 1024
 FLUSH_EVERY_S = 0.2
@@ -119,50 +116,146 @@ def git_commit() -> str:
         return "unknown"
 
 
+def foxglove_available() -> bool:
+    """Whether foxglove-sdk is installed: the Foxglove scene channels and the live view need it;
+    the raw channels, ``/liveliness`` and ``/metrics`` need only ``mcap`` (a core dependency)."""
+    try:
+        import foxglove  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class McapSink:
+    """The log file through the ``mcap`` library (a core install: no foxglove-sdk)."""
+
+    def __init__(self, out: str | Path | IO[bytes], chunk_bytes: int) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self._owns = isinstance(out, (str, Path))
+        self._fh: IO[bytes] = open(out, "wb") if self._owns else out  # type: ignore[arg-type]  # noqa: SIM115
+        self.writer = Writer(self._fh, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
+        self.writer.start(profile="", library=f"formation {build_info().version} (mcap)")
+        self.live = False
+
+    def channel(self, topic: str, message_encoding: str, schema_name: str, schema_encoding: str,
+                schema_data: bytes) -> int:
+        sid = self.writer.register_schema(schema_name, schema_encoding, schema_data)
+        return self.writer.register_channel(topic, message_encoding, sid)
+
+    def log(self, channel: int, data: bytes, log_ns: int) -> None:
+        self.writer.add_message(channel, log_time=log_ns, data=data, publish_time=log_ns)
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        self.writer.add_metadata(name, data)
+
+    def flush(self) -> None:
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.finish()
+        if self._owns:
+            self._fh.close()
+
+
+class FoxgloveSink:
+    """The log file through foxglove-sdk's writer (Rust: about 1 us a message against the mcap
+    library's 6), and the live WebSocket view on the same channels (not the raw ones)."""
+
+    def __init__(self, out: str | Path | IO[bytes] | None, live: tuple[str, int] | None, chunk_bytes: int,
+                 run_id: str) -> None:
+        import foxglove
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+        self.fox = foxglove
+        self.ctx = foxglove.Context()
+        self.writer: Any = None
+        self.server: Any = None
+        if out is not None:
+            opts = MCAPWriteOptions(chunk_size=chunk_bytes, compression=MCAPCompression.Zstd, compression_threads=0)
+            self.writer = foxglove.open_mcap(out, context=self.ctx, writer_options=opts)
+        if live is not None:
+            self.server = foxglove.start_server(
+                name=f"formation {run_id}", host=live[0], port=live[1], context=self.ctx,
+                channel_filter=lambda ch: not (ch.topic.startswith("formation/") or ch.topic == LIVELINESS_TOPIC),
+            )
+        self.live = live is not None
+
+    def channel(self, topic: str, message_encoding: str, schema_name: str, schema_encoding: str,
+                schema_data: bytes) -> Any:
+        schema = self.fox.Schema(name=schema_name, encoding=schema_encoding, data=schema_data)
+        return self.fox.Channel(topic, message_encoding=message_encoding, context=self.ctx, schema=schema).base
+
+    def log(self, channel: Any, data: bytes, log_ns: int) -> None:
+        channel.log(data, log_ns)  # BaseChannel.log(bytes, log_time): foxglove's wrapper skipped
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        if self.writer is not None:
+            self.writer.write_metadata(name, data)
+
+    def flush(self) -> None:
+        if self.writer is not None:
+            self.writer.flush()
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+
 class RecorderCore:
     """Writes a run's messages as they arrive; no Zenoh inside (tests feed it directly).
 
     ``out`` is a path or a seekable binary stream for the MCAP file (None: no file, e.g. only
-    the live view); ``live`` a (host, port) to serve the Foxglove channels on.
+    the live view); ``live`` a (host, port) to serve the Foxglove channels on (needs
+    foxglove-sdk). ``scene``: write the Foxglove scene channels (``/scene/swarm``,
+    ``/scene/shells``, ``/events``) and use foxglove-sdk's writer; default: when foxglove-sdk
+    is installed. Without it the file is written with the ``mcap`` library: the raw channels,
+    ``/liveliness`` and ``/metrics`` (docs/logs.md).
     """
 
     def __init__(self, keys: Keys, scenario: Scenario, out: str | Path | IO[bytes] | None = None,
-                 live: tuple[str, int] | None = None, chunk_bytes: int = CHUNK_BYTES) -> None:
-        import foxglove
-        from foxglove.channels import LogChannel, SceneUpdateChannel
-        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
-
-        from recorder.scene import EVENTS_TOPIC, SHELLS_TOPIC, SWARM_TOPIC, SceneBuilder
+                 live: tuple[str, int] | None = None, chunk_bytes: int = CHUNK_BYTES,
+                 scene: bool | None = None) -> None:
+        from recorder.metrics import METRICS_SCHEMA_NAME, METRICS_TOPIC, SCHEMA_BYTES, TickMetrics
 
         self.keys = keys
         self.scenario = scenario
         self.head = keys.prefix + "/"
         self.dt_ns = scenario.run.dt * 1e9
         self.last_tick = scenario.run.ticks
-        self.ctx = foxglove.Context()
-        self.writer: MCAPWriter | None = None
-        self.server: foxglove.WebSocketServer | None = None
-        if out is not None:
-            opts = MCAPWriteOptions(chunk_size=chunk_bytes, compression=MCAPCompression.Zstd, compression_threads=0)
-            self.writer = foxglove.open_mcap(out, context=self.ctx, writer_options=opts)
-        if live is not None:
-            self.server = foxglove.start_server(
-                name=f"formation {keys.run_id}", host=live[0], port=live[1], context=self.ctx,
-                channel_filter=lambda ch: not (ch.topic.startswith("formation/") or ch.topic == LIVELINESS_TOPIC),
-            )
-        self.scene = SceneBuilder(scenario)
-        self.swarm_ch = SceneUpdateChannel(SWARM_TOPIC, context=self.ctx)
-        self.shells_ch = SceneUpdateChannel(SHELLS_TOPIC, context=self.ctx)
-        self.events_ch = LogChannel(EVENTS_TOPIC, context=self.ctx)
-        self._foxglove = foxglove
+        self.with_scene = (foxglove_available() if scene is None else scene) or live is not None
+        self.sink: McapSink | FoxgloveSink | None = None
+        if self.with_scene:
+            self.sink = FoxgloveSink(out, live, chunk_bytes, keys.run_id)
+        elif out is not None:
+            self.sink = McapSink(out, chunk_bytes)
+        self.writes_file = out is not None
+        self.metrics = TickMetrics(scenario)
+        self.metrics_ch = self._channel(METRICS_TOPIC, "json", METRICS_SCHEMA_NAME, "jsonschema", SCHEMA_BYTES)
+        self.scene = None
+        if self.with_scene:
+            from foxglove import messages as fm
+
+            from recorder.scene import EVENTS_TOPIC, SHELLS_TOPIC, SWARM_TOPIC, SceneBuilder
+
+            self.scene = SceneBuilder(scenario)
+            self.scene_ch = {}
+            for topic, kind in ((SWARM_TOPIC, fm.SceneUpdate), (SHELLS_TOPIC, fm.SceneUpdate), (EVENTS_TOPIC, fm.Log)):
+                sch = kind.get_schema()
+                self.scene_ch[topic] = self._channel(topic, sch.encoding, sch.name, sch.encoding, bytes(sch.data))
         self.channels: dict[str, Any] = {}
-        self.alive_ch = self._raw_channel(LIVELINESS_TOPIC, "formation.liveliness") if self.writer else None
+        self.alive_ch = self._raw_channel(LIVELINESS_TOPIC, "formation.liveliness") if self.writes_file else None
         self.streams: dict[tuple[str, Any], _Stream] = {}
         self.received: dict[str, int] = {}
         self.byes: dict[str, dict[str, Any]] = {}  # 'world', 'agent/3', ...: the bye's counters (+ src)
         self.undecodable: dict[str, int] = {}
         self.latest_ns = 0
         self.frames = 0
+        self.metric_messages = 0
         self.last_flush = time.monotonic()
         self.orchestrator_bye_at: float | None = None
         self.closed = False
@@ -171,20 +264,51 @@ class RecorderCore:
         self.failures = 0  # messages whose handling raised (reported; should stay 0)
         self.relay_next = 0  # the next world/relay message number
         self.relay_lost = 0
-        self.derived = 0  # Foxglove and liveliness messages written (not messages of the run)
+        self.derived = 0  # Foxglove, metrics and liveliness messages written (not messages of the run)
 
     # ---- writing ---------------------------------------------------------------------------
 
-    def _raw_channel(self, topic: str, schema: str) -> foxglove.Channel:
-        return self._foxglove.Channel(
-            topic, message_encoding=RAW_ENCODING, context=self.ctx,
-            schema=self._foxglove.Schema(name=schema, encoding="", data=b""),
-        )
+    @property
+    def channel_set(self) -> str:
+        """What the file holds besides the raw channels, in words."""
+        if self.with_scene:
+            return "the raw channels, /metrics and the Foxglove scene (/scene/swarm, /scene/shells, /events)"
+        return ("the raw channels and /metrics; no Foxglove scene (it needs foxglove-sdk: "
+                "pip install 'formation-swarm[foxglove]')")
+
+    def _channel(self, topic: str, message_encoding: str, schema_name: str, schema_encoding: str,
+                 schema_data: bytes) -> Any:
+        if self.sink is None:
+            return None
+        return self.sink.channel(topic, message_encoding, schema_name, schema_encoding, schema_data)
+
+    def _raw_channel(self, topic: str, schema: str) -> Any:
+        """A channel of msgpack bytes (a key of the run, /liveliness): a schema name, no schema data."""
+        return self._channel(topic, RAW_ENCODING, schema, "", b"")
+
+    def _write(self, channel: Any, data: bytes, log_ns: int) -> None:
+        if self.sink is not None and channel is not None:
+            self.sink.log(channel, data, log_ns)
+
+    def _derived(self, channel: Any, data: bytes, log_ns: int) -> None:
+        """A Foxglove or metrics message (into the file, and to the live view)."""
+        self._write(channel, data, log_ns)
+        self.derived += 1
+
+    @property
+    def server(self) -> Any:
+        """The live view's WebSocket server, or None."""
+        return getattr(self.sink, "server", None)
+
+    @property
+    def writer(self) -> Any:
+        """The file's writer, or None (no file, or closed)."""
+        return self.sink if self.writes_file and not self.closed else None
 
     def write_metadata(self, name: str, data: dict[str, str]) -> None:
-        if self.writer is not None:
-            self.writer.write_metadata(name, data)
-            self.writer.flush()
+        if self.sink is not None and self.writes_file:
+            self.sink.metadata(name, data)
+            self.sink.flush()
 
     def start_metadata(self, extra: dict[str, str] | None = None) -> None:
         """The run's metadata (scenario as run, versions, git commit): written first."""
@@ -234,11 +358,11 @@ class RecorderCore:
             self.latest_ns = max(self.latest_ns, log_ns)
         else:
             log_ns = self.latest_ns
-        if self.writer is not None:
-            ch = self.channels.get(rel)
-            if ch is None:
-                ch = self.channels[rel] = self._raw_channel(key or self.head + rel, schema_name(rel)).base
-            ch.log(payload, log_ns)  # BaseChannel.log(bytes, log_time): foxglove's wrapper skipped
+        if self.writes_file:
+            cid = self.channels.get(rel)
+            if cid is None:
+                cid = self.channels[rel] = self._raw_channel(key or self.head + rel, schema_name(rel))
+            self._write(cid, payload, log_ns)
         self.received[rel] = self.received.get(rel, 0) + 1
         if obj is None or type(obj.get("seq")) is not int:
             self.undecodable[rel] = self.undecodable.get(rel, 0) + 1
@@ -265,9 +389,11 @@ class RecorderCore:
         kind = obj.get("type")
         if kind == "state":
             self._on_state(payload, obj, log_ns)
-        elif kind == "event":
-            self.events_ch.log(self.scene.event_log(obj, log_ns), log_time=log_ns)
-            self.derived += 1
+        elif kind == "event" and self.scene is not None:
+            from recorder.scene import EVENTS_TOPIC
+
+            log = self.scene.event_log(obj, log_ns, wall_ns=time.time_ns())
+            self._derived(self.scene_ch[EVENTS_TOPIC], log.encode(), log_ns)
 
     def _on_relay(self, payload: bytes) -> None:
         """The world's copies of a tick's lockstep messages: each is recorded as if received."""
@@ -286,21 +412,25 @@ class RecorderCore:
             self._record(rel, None, data)
 
     def _on_state(self, payload: bytes, obj: dict[str, Any], log_ns: int) -> None:
-        k = obj["k"]
-        if not self.scene.wants(k, last=k >= self.last_tick):
-            return
+        """A tick's world state: its /metrics message, and a scene frame every few ticks."""
         from contract import messages
 
         try:
             st = messages.decode_world_state(payload)
         except messages.MessageError:
             return
-        if st.p.shape[0] != self.scenario.n:
+        if st.p.shape[0] != self.scenario.n or st.link_state.shape[0] != len(self.scenario.topology.edges):
             return
-        self.swarm_ch.log(self.scene.swarm(st, log_ns), log_time=log_ns)
-        self.shells_ch.log(self.scene.shells(st, log_ns), log_time=log_ns)
+        self._derived(self.metrics_ch, self.metrics.encode(st, log_ns), log_ns)
+        self.metric_messages += 1
+        k = obj["k"]
+        if self.scene is None or not self.scene.wants(k, last=k >= self.last_tick):
+            return
+        from recorder.scene import SHELLS_TOPIC, SWARM_TOPIC
+
+        self._derived(self.scene_ch[SWARM_TOPIC], self.scene.swarm(st, log_ns).encode(), log_ns)
+        self._derived(self.scene_ch[SHELLS_TOPIC], self.scene.shells(st, log_ns).encode(), log_ns)
         self.frames += 1
-        self.derived += 2
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         if self.closed:
@@ -313,14 +443,14 @@ class RecorderCore:
         else:
             self.present.discard(rel)
         if self.alive_ch is not None:
-            self.alive_ch.log(msgpack.packb({"ver": 1, "type": "alive", "key": rel, "alive": alive,
-                                             "wall": time.time()}), log_time=self.latest_ns)
+            self._write(self.alive_ch, msgpack.packb({"ver": 1, "type": "alive", "key": rel, "alive": alive,
+                                                       "wall": time.time()}), self.latest_ns)
             self.derived += 1
 
     def maybe_flush(self) -> None:
         now = time.monotonic()
         if self.writer is not None and now - self.last_flush >= FLUSH_EVERY_S:
-            self.writer.flush()
+            self.sink.flush()  # type: ignore[union-attr]
             self.last_flush = now
 
     # ---- the end -----------------------------------------------------------------------------
@@ -385,7 +515,9 @@ class RecorderCore:
             "unverified": unverified,
             "byes": sorted(self.byes),
             "scene_frames": self.frames,
-            "log_messages_total": recorded + (self.derived if self.writer is not None else 0),
+            "metrics_messages": self.metric_messages,
+            "foxglove_scene": self.with_scene,
+            "log_messages_total": recorded + (self.derived if self.writes_file else 0),
             "recorder_failures": self.failures,
             "relay_lost": relay_lost,
             "end_s": self.latest_ns / 1e9,
@@ -397,15 +529,13 @@ class RecorderCore:
         """Write the counts into the log and close it (and the live server)."""
         out = self.summary(note)
         self.closed = True
-        if self.writer is not None:
-            self.writer.write_metadata(META_RECORDING, {
-                "json": json.dumps(out, sort_keys=True),
-                "messages_recorded": str(out["messages_recorded"]),
-                "messages_lost": str(out["messages_lost"]),
-            })
-            self.writer.close()
-            self.writer = None
-        if self.server is not None:
-            self.server.stop()
-            self.server = None
+        if self.sink is not None:
+            if self.writes_file:
+                self.sink.metadata(META_RECORDING, {
+                    "json": json.dumps(out, sort_keys=True),
+                    "messages_recorded": str(out["messages_recorded"]),
+                    "messages_lost": str(out["messages_lost"]),
+                })
+            self.sink.close()
+            self.sink = None
         return out

@@ -1,16 +1,18 @@
 """Foxglove scenes of a run: the swarm in 3-D (2-D scenarios at z = 0), built from world states.
 
-Topics (Foxglove-typed, protobuf, descriptors embedded by foxglove-sdk):
+Topics (Foxglove-typed, protobuf; the schemas are foxglove-sdk's descriptors, written into the
+file by ``recorder/core.py``; only when foxglove-sdk is installed):
 
 * ``/scene/swarm`` (``foxglove.SceneUpdate``): one entity ``follower/<i>`` per follower (a sphere
   of diameter 2r, blue; grey while lost; its id as a label), the entity ``leader`` (the virtual
   leader, gold), and the entity ``links``: every graph link as a line coloured by its state:
   green while up with d < R_t, orange while up inside the CP band R_t <= d < R_out, red (thin)
-  while down (out of range, cut by a fault, or an endpoint lost);
+  while down (out of range, a link fault, or an endpoint lost);
 * ``/scene/shells`` (``foxglove.SceneUpdate``): translucent spheres of radius r_out (the safe
   distance) and R_out (the communication range) around every follower; toggle the topic in the
   3D panel;
-* ``/events`` (``foxglove.Log``): joins, losses, rejoins, faults, the end.
+* ``/events`` (``foxglove.Log``): joins, losses, rejoins, faults, the end (stamped with the wall
+  clock; the text says the tick and its simulated time).
 
 Frames are logged at least :data:`SCENE_FPS` times per simulated second (every ``stride`` ticks, and the
 last tick), with ``log_time`` = simulated time. ``docs/logs.md`` says how to look at them.
@@ -194,12 +196,16 @@ class SceneBuilder:
             entities.append(fm.SceneEntity(timestamp=ts, frame_id=FRAME_ID, id=f"shells/{i + 1}", spheres=spheres))
         return fm.SceneUpdate(entities=entities)
 
-    def event_log(self, event: dict[str, Any], log_ns: int) -> Log:
-        """A foxglove.Log line for one event message of the run."""
+    def event_log(self, event: dict[str, Any], log_ns: int, wall_ns: int | None = None) -> Log:
+        """A foxglove.Log line for one event message of the run. Its ``timestamp`` is the wall
+        clock (UTC) when the recorder got it, ``wall_ns`` (the message's log time is its
+        simulated time, which is 0 at tick 0: an empty timestamp); the text names the tick and
+        the simulated time."""
         fm = self.fm
         name = str(event.get("event", "?"))
         level = {"lost": fm.LogLevel.Warning, "abort": fm.LogLevel.Error}.get(name, fm.LogLevel.Info)
         skip = ("ver", "type", "k", "seq", "src", "event")
         details = ", ".join(f"{k}={v}" for k, v in event.items() if k not in skip)
-        text = f"tick {event.get('k')}: {name}" + (f" ({details})" if details else "")
-        return fm.Log(timestamp=timestamp(log_ns), level=level, message=text, name=str(event.get("src", "world")))
+        text = f"tick {event.get('k')} (t = {log_ns / 1e9:g} s): {name}" + (f" ({details})" if details else "")
+        return fm.Log(timestamp=timestamp(log_ns if wall_ns is None else wall_ns), level=level, message=text,
+                      name=str(event.get("src", "world")))

@@ -384,9 +384,9 @@ def test_a_trajectory_without_its_scenario_is_refused_in_one_line(tmp_path: Path
     simulate("paper-example-1", ["run.T=0.1"]).trajectory.save(old)  # no meta: as older versions wrote
     proc = _cli("report", old, "--out", tmp_path / "x")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert proc.stderr.strip().splitlines() == [f"formation: error: {old}: a trajectory file without its scenario "
+    assert proc.stderr.strip().splitlines() == [(f"formation: error: {old}: a trajectory file without its scenario "
                                                 "(written by an older version); write it again with --trajectory, "
-                                                "or report the run's log"]
+                                                "or report the run's log")]
 
 
 def test_trajectory_snapshots_are_named_in_the_legend_not_on_the_plot(run_log: dict[str, Any]) -> None:
