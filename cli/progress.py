@@ -1,7 +1,8 @@
 """A progress display for long runs: tick, simulated time, ticks/s and ETA, on a TTY only.
 
-It uses ``rich`` when it is installed (the ``progress`` extra) and a one-line fallback otherwise.
-It is silent when stderr is not a terminal or when asked to be (``--json``).
+It uses ``rich`` when it is installed (the ``progress`` extra) and a one-line fallback otherwise;
+both draw on stderr (stdout carries the result). It is silent when stderr is not a terminal or
+when asked to be (``--json``).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ class ProgressDisplay:
         if not self.enabled:
             return self
         try:
+            from rich.console import Console
             from rich.progress import (
                 BarColumn,
                 Progress,
@@ -46,7 +48,7 @@ class ProgressDisplay:
             TextColumn("ETA"),
             TimeRemainingColumn(),
             transient=True,
-            console=None,
+            console=Console(file=sys.stderr),  # stderr, as the fallback: stdout is the result's
         )
         self._rich.__enter__()
         self._task = self._rich.add_task(self.label, total=1, sim_t=0.0, rate=0.0)
