@@ -23,7 +23,7 @@ class AgentCore:
         self.fid = fid
         self.dim = scenario.dim
         self.tick = start_tick
-        # A (re)started follower has a fresh estimator: p0hat = v0hat = 0 (PAPER-NOTES).
+        # A (re)started follower has a fresh estimator: p0hat = v0hat = 0 (docs/model.md).
         self.p0hat: list[float] = [0.0] * self.dim
         self.v0hat: list[float] = [0.0] * self.dim
         self._offsets = [f.tau for f in scenario.followers]

@@ -8,7 +8,7 @@ engine, ``--engine batch``): each of its public names is the twin of one here (`
 of ``ca_magnitude``, ``follower_steps`` of ``follower_step``, ...), doing the same float
 operations in the same order, and is proven equal to this code, bit for bit, by
 ``tests/test_law.py`` and ``tests/test_fastref.py``. Equation numbers are the paper's; the exact
-reading of every garbled equation is ``PAPER-NOTES.md`` (see ``docs/model.md``).
+reading of every garbled equation is ``docs/model.md``.
 
 Conventions:
 * ``m`` is the dimension (2 or 3); a vector is a sequence of m floats (a list, a tuple, or a
@@ -20,8 +20,8 @@ Conventions:
   (``math``), and the batch twin calls the same functions.
 * ``sign`` is elementwise with sign(0) = 0 (and sign(-0) = +0, as numpy's).
 * Every sum runs left to right in the order given: over neighbours in the order of the rows,
-  which callers keep sorted by follower id, never in arrival order (PAPER-NOTES, "Rounding
-  matters"); over the m coordinates from the first. A sum starts from -0.0, which gives the bits
+  which callers keep sorted by follower id, never in arrival order (docs/model.md, "Rounding
+  order"); over the m coordinates from the first. A sum starts from -0.0, which gives the bits
   of a sum that starts from its first term (-0.0 + x == x for every x, signed zeros included).
 * The loops run a coordinate at a time over plain floats, without building a list per term:
   in CPython 3.11 a list comprehension is a function call, which cost more than its arithmetic.
@@ -228,7 +228,7 @@ def w_cp(d: float, law: LawParams) -> float:
 
 
 def ca_magnitude(d: float, rho: float, law: LawParams) -> float:
-    """|f_ca| of one pair (eqs. 7-9, as the force of PAPER-NOTES), >= 0, repulsive.
+    """|f_ca| of one pair (eqs. 7-9, as the force of docs/model.md), >= 0, repulsive.
 
     delta_ca (1 - exp(-rho)) / (max(d - 2r, 0) + mu)^2   if rho > 0 and d <= r_out
     w_ca(d) * (same)                                      if rho > 0 and r_out < d <= r_bar
@@ -245,7 +245,7 @@ def ca_magnitude(d: float, rho: float, law: LawParams) -> float:
 
 
 def cp_magnitude(d: float, rho: float, law: LawParams) -> float:
-    """|f_cp| of one neighbour pair (eqs. 11-13, as the force of PAPER-NOTES), >= 0, attractive.
+    """|f_cp| of one neighbour pair (eqs. 11-13, as the force of docs/model.md), >= 0, attractive.
 
     delta_conn (1 - exp(rho)) / (R_out - d + mu)^2   if rho < 0 and R_in <= d < R_out
     w_cp(d) * (same)                                  if rho < 0 and R_t <= d < R_in

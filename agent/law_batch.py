@@ -31,7 +31,7 @@ each call ``consensus_error`` (twice); here ``consensus_errors_of`` does those f
 pass, the four quantities side by side (columns never mix), and hands the results to
 ``estimator_steps`` and ``formation_terms``.
 
-How the order of every sum is kept (PAPER-NOTES, "Rounding matters"):
+How the order of every sum is kept (docs/model.md, "Rounding order"):
 
 * graph sums run over **neighbour slots**: follower i's graph neighbours sorted by id are its
   slots 0..D-1 (``BatchInputs.nbr_index``, (N, D)); slot s of every follower is added in one

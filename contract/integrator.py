@@ -1,6 +1,6 @@
 """Integrators of the double integrator p' = v, v' = u (eqs. 1-2), control held over a period.
 
-``euler`` is the default and the reference (PAPER-NOTES):
+``euler`` is the default and the reference (docs/model.md):
     p[k+1] = p[k] + dt v[k],   v[k+1] = v[k] + dt u[k]
 ``exact`` is the exact zero-order-hold solution of the double integrator:
     p[k+1] = p[k] + dt v[k] + (dt^2 / 2) u[k],   v[k+1] = v[k] + dt u[k]

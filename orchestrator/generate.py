@@ -64,7 +64,7 @@ Array = NDArray[np.float64]
 SHAPES = ("ring", "grid", "sphere", "wedge")
 TOPOLOGIES = ("ring", "k-nearest:K", "delaunay", "complete")
 
-# The paper's Example 1 (PAPER-NOTES, "The paper's two simulations").
+# The paper's Example 1 (docs/model.md, "The paper's two simulations, as read").
 CONTROL = {"k1": -1.0, "k2": -0.3, "k3": 0.0, "eps1": 2.0, "eps2": 2.0, "ca": True, "cp": True,
            "chattering_free": True}
 FIELD = {"r": 1.0, "r_out": 5.0, "r_bar": 6.0, "R_t": 32.0, "R_in": 35.0, "R_out": 39.0,

@@ -2,7 +2,7 @@
 
 It drives the very node cores the processes drive (``world.core.WorldCore``,
 ``leader.core.LeaderCore``, ``agent.core.AgentCore``) with the same values the processes
-exchange, in the world's one tick sequence (``world/tick.py``, the order of PAPER-NOTES), so a
+exchange, in the world's one tick sequence (``world/tick.py``, the order of docs/model.md, "One tick"), so a
 distributed run equals it to the bit, faults included. Process faults take the meaning
 ``docs/faults.md`` gives them:
 

@@ -124,7 +124,7 @@ def test_trajectory_file_arrays(two_short_runs: tuple[Path, Path, dict[str, Any]
 #
 # Every figure below is recomputed from the raw ``.npz`` arrays with plain Python loops, from
 # its definition in docs/model.md ("Metrics") and docs/faults.md ("Metrics", "What a process
-# fault means"), with the scenario's numbers written out here (PAPER-NOTES: r = 1, R_out = 39,
+# fault means"), with the scenario's numbers written out here (docs/model.md: r = 1, R_out = 39,
 # the default topology): no compute_metrics, pair_metrics, Trajectory, link model or offset code.
 
 EDGES = [(1, 2), (1, 3), (2, 3), (2, 4), (3, 5), (4, 5)]
@@ -217,7 +217,7 @@ EX2_DIRS = [(0, 0, 0), (0, 1, 0), (-S3 / 2, -0.5, 0), (S3 / 2, -0.5, 0), (0, 0, 
 
 
 def ex2_tau_p(t: float) -> list[list[float]]:
-    """PAPER-NOTES, Example 2: tau_p(t) = tau_p(0) + 2 sin(0.5 t) w, tau_v(t) = cos(0.5 t) w."""
+    """docs/model.md, Example 2: tau_p(t) = tau_p(0) + 2 sin(0.5 t) w, tau_v(t) = cos(0.5 t) w."""
     return [[b + 2 * math.sin(0.5 * t) * w for b, w in zip(base, d)] for base, d in zip(EX2_BASE, EX2_DIRS)]
 
 

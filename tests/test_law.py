@@ -1,6 +1,6 @@
 """Unit tests of the pure law (agent/law.py) against hand-computed values and identities.
 
-The reading of every equation is PAPER-NOTES.md; the numbers below are written out by hand
+The reading of every equation is docs/model.md; the numbers below are written out by hand
 from those formulas (with the paper's parameters: r = 1, r_out = 5, r_bar = 6, R_t = 32,
 R_in = 35, R_out = 39, delta_ca = delta_conn = 200, mu = 0.1).
 """
@@ -55,7 +55,7 @@ def cp1(d: float, rho: float, params: LawParams = LAW) -> float:
     return cp_magnitude(d, rho, params)
 
 
-# The forces written out by hand (PAPER-NOTES), for comparison.
+# The forces written out by hand (docs/model.md), for comparison.
 def ca_hand(d: float, rho: float) -> float:
     if rho <= 0 or d > 6.0:
         return 0.0

@@ -148,7 +148,7 @@ class WorldCore:
     def _delayed_rows(self, js: NDArray[np.intp], es: NDArray[np.intp], state: NDArray[np.int8],
                       table: Array, delays: dict[int, int]) -> tuple[Array, list[tuple[int, int]]]:
         """Neighbour rows when some links are delayed: a delayed link carries the sender's
-        tick k-n data, and only if the link was up at tick k-n as well as now (PAPER-NOTES)."""
+        tick k-n data, and only if the link was up at tick k-n as well as now (docs/model.md)."""
         rows = []
         delayed: list[tuple[int, int]] = []
         for j, e in zip(js, es):

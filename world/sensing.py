@@ -1,7 +1,7 @@
 """What the world senses for the followers, and the radio's range model. Pure functions.
 
 * Collision avoidance uses every agent within r_bar, graph neighbour or not (sensed, not sent).
-* A graph link (i, j) carries nothing while d_ij >= R_out (PAPER-NOTES, communication model).
+* A graph link (i, j) carries nothing while d_ij >= R_out (docs/model.md, communication model).
 """
 
 from __future__ import annotations

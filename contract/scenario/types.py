@@ -30,7 +30,7 @@ class Offset:
     """A formation offset tau_p(t) = const + sum_k amp_k sin(omega_k t + phase_k).
 
     tau_v(t) is its exact time derivative and d(tau_v)/dt(t) its second derivative, so the
-    offsets are consistent by construction (PAPER-NOTES: tau_v = d(tau_p)/dt).
+    offsets are consistent by construction (docs/model.md: tau_v = d(tau_p)/dt).
     """
 
     const: Vector
