@@ -320,7 +320,9 @@ def test_deterministic(two_short_runs: tuple[Path, Path, dict[str, Any], dict[st
         assert sorted(da.files) == sorted(db.files)
         for key in da.files:
             assert np.array_equal(da[key], db[key]), f"{key} differs between two runs"
-            assert np.array_equal(da[key], getattr(api, key)), f"{key} differs from simulate()"
+            if key != "meta":  # the file's scenario and events (docs/logs.md, report), not an array of the run
+                assert np.array_equal(da[key], getattr(api, key)), f"{key} differs from simulate()"
+        assert "meta" in da.files
     ma, mb = dict(ma), dict(mb)
     ma.pop("wall_s"), mb.pop("wall_s")
     assert ma == mb

@@ -245,6 +245,10 @@ def test_same_seed_same_trajectory_file_twice(tmp_path):
         assert proc.returncode == 0, proc.stderr
         files.append(np.load(path))
     for name in files[0].files:
+        if name == "meta":  # the file's scenario and events, and its run's id (each run its own)
+            first, second = ({k: v for k, v in json.loads(str(f[name])).items() if k != "run_id"} for f in files)
+            assert first == second
+            continue
         assert np.array_equal(files[0][name], files[1][name]), f"{name} differs between two runs"
 
 

@@ -244,6 +244,8 @@ def assert_equal_to_reference(traj, ref) -> None:
     """Every array of the trajectory file equal to the reference's, bit for bit (atol = 0)."""
     assert sorted(traj.files) == sorted(ref.files), (traj.files, ref.files)
     for name in ref.files:
+        if name == "meta":  # the file's scenario and mode ("run" against "simulate"), not an array
+            continue
         a, b = traj[name], ref[name]
         assert a.shape == b.shape and a.dtype == b.dtype, \
             f"{name}: {a.shape} {a.dtype} vs {b.shape} {b.dtype}"
