@@ -7,7 +7,9 @@ A run log is an MCAP file holding (``docs/logs.md``):
   encoding ``msgpack``): the exact payload bytes of every message, in arrival order, with
   ``log_time`` = the message's simulated time (tick k -> k dt in ns);
 * ``/liveliness`` (msgpack): every liveliness token that came or went;
-* Foxglove channels (``/scene/swarm``, ``/scene/shells``, ``/events``; protobuf);
+* ``/metrics`` (JSON, with its JSON schema): one message a tick (``recorder/metrics.py``);
+* Foxglove channels (``/scene/swarm``, ``/scene/shells``, ``/events``; protobuf; with
+  foxglove-sdk only);
 * metadata ``formation.run`` (run id, versions, git commit...), ``formation.scenario`` (the
   scenario as run, JSON) and, once the recorder finished, ``formation.recording`` (counts, loss).
 """
@@ -25,6 +27,7 @@ import numpy as np
 
 from contract import messages
 from contract.errors import UserError
+from contract.faults import Fault
 from contract.logformat import (  # noqa: F401  (re-exported for readers of logs)
     LIVELINESS_TOPIC,
     LOG_FORMAT,
@@ -158,7 +161,9 @@ def open_log(path: str | Path) -> RunLog:
                           "written by another tool?)")
     try:
         raw = json.loads(metadata[META_SCENARIO]["json"])
-        scenario = scenario_from_dict(raw, source=metadata[META_SCENARIO].get("source", str(path)))
+        overrides = json.loads(metadata[META_SCENARIO].get("overrides", "[]"))
+        scenario = scenario_from_dict(raw, source=metadata[META_SCENARIO].get("source", str(path)),
+                                      applied=[str(o) for o in overrides])
     except UserError as exc:
         raise _fail(path, f"its scenario does not validate: {exc}") from None
     except (KeyError, ValueError, TypeError) as exc:
@@ -263,6 +268,9 @@ def log_info(path: str | Path) -> dict[str, Any]:
         "bytes": os.path.getsize(log.path),
         "run_id": log.run_id,
         "scenario": sc.name,
+        "seed": sc.run.seed,
+        "overrides": list(sc.overrides),
+        "faults": [f.as_dict() for f in sc.faults],
         "followers": sc.n,
         "dim": sc.dim,
         "dt": dt,
@@ -293,6 +301,9 @@ def print_info(info: dict[str, Any]) -> None:
     lines = [
         f"{info['log']}: run {info['run_id']} of scenario {info['scenario']} "
         f"({info['followers']} followers, {info['dim']}-D, dt {info['dt']:g} s)",
+        f"  inputs        seed {info['seed']}"
+        + "".join(f"; --set {o}" for o in info["overrides"])
+        + "".join(f"; fault {Fault.from_dict(f).describe()}" for f in info["faults"]),
         f"  recorded      {run.get('started_utc', '?')} by formation {run.get('package_version', '?')} "
         f"(git {run.get('git_commit', 'unknown')[:12]}), zenoh {run.get('zenoh_version', '?')}, "
         f"python {run.get('python_version', '?')}",

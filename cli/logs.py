@@ -15,9 +15,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-EXIT_LOST = 5
-
-
 # --------------------------------------------------------------------------------------------
 # formation run: recording and the live view
 # --------------------------------------------------------------------------------------------
@@ -66,12 +63,6 @@ def record_options(args: argparse.Namespace, scenario: Any) -> Any:
         except ImportError:
             raise UserError("--live needs foxglove-sdk: pip install 'formation-swarm[foxglove]'") from None
         live_port = args.live_port if args.live_port is not None else free_tcp_port()
-    if path is not None:
-        try:
-            __import__("foxglove")
-        except ImportError:
-            raise UserError("recording needs foxglove-sdk (pip install 'formation-swarm[foxglove]'); "
-                            "or run with --no-record") from None
     opts = RecordOptions(path=path, live_port=live_port, speed=speed)
     if not opts.active and not speed:
         return None
@@ -83,8 +74,13 @@ def _err(args: argparse.Namespace) -> Any:
 
 
 def before_run(opts: Any, args: argparse.Namespace) -> None:
+    """Where the run is recorded, and which channels (the Foxglove scene needs foxglove-sdk)."""
     if opts is not None and opts.path is not None:
-        print(f"formation run: recording to {opts.path}", file=sys.stderr, flush=True)
+        from recorder.core import foxglove_available
+
+        what = ("the raw channels, /metrics and the Foxglove scene" if foxglove_available() else
+                "the raw channels and /metrics; no Foxglove scene (pip install 'formation-swarm[foxglove]')")
+        print(f"formation run: recording to {opts.path}: {what}", file=sys.stderr, flush=True)
 
 
 def on_running(opts: Any, announce: Callable[[Any, float], None] | None) -> Callable[[Any, float], None]:
@@ -95,44 +91,49 @@ def on_running(opts: Any, announce: Callable[[Any, float], None] | None) -> Call
         if announce is not None:
             announce(keys, startup_s)
         if opts is not None and opts.live_port is not None:
+            from recorder.metrics import LAYOUT
+
             ws, app = live_url(opts.live_host, opts.live_port)
-            print(f"formation run: live on {ws} (Foxglove: open a connection to {ws}, or {app})",
-                  file=sys.stderr, flush=True)
+            print(f"formation run: live on {ws} (Foxglove: open a connection to {ws}, or {app}); "
+                  f"a layout with the scene and plots of /metrics: {LAYOUT}", file=sys.stderr, flush=True)
 
     return callback
 
 
 def after_run(result: Any, opts: Any, args: argparse.Namespace) -> int:
-    """Where the log is, what to run next, and exit code 5 if any message was lost."""
+    """Where the log is, what to run next; the run's exit code (5 if any message was lost)."""
     if opts is None or opts.path is None:
-        return 0
+        return result.exit_code
     info = result.info
     out = _err(args)
     lost = info.get("messages_lost")
     print(f"recording: {opts.path}", file=out)
     if info.get("recording_error"):
         print(f"formation run: RECORDING INCOMPLETE: {info['recording_error']}", file=sys.stderr)
-        return EXIT_LOST
+        return result.exit_code
     if lost:
         print(f"formation run: RECORDING LOST {lost} MESSAGES of {info.get('messages_sent')}: "
               f"{info.get('lost_by_key')}", file=sys.stderr)
-        return EXIT_LOST
+        return result.exit_code
     if not info.get("recording_complete"):  # as the JSON says: never "none lost" for a log not checked to the end
         missing = [u for u in info.get("unverified") or [] if u.endswith("not received")]
         print(f"formation run: RECORDING INCOMPLETE: {info.get('messages_recorded')} messages recorded, but "
               f"the count could not be checked to the end: {'; '.join(missing) or 'no final counts'} "
               "(a process that did not reach the recorder: a hand-started follower needs the recorder's "
               "endpoint and --wait-recorder, docs/multi-host.md)", file=sys.stderr)
-        return EXIT_LOST
+        return result.exit_code
     print(f"  {info.get('messages_recorded')} of {info.get('messages_sent')} messages of the run recorded, none lost "
           f"(the file holds {info.get('log_messages_total')} with the Foxglove and liveliness channels)", file=out)
     print(f"next: formation report {opts.path}", file=out)
-    return 0
+    return result.exit_code
 
 
-def after_failure(opts: Any) -> None:
+def after_failure(opts: Any, logs: str | None = None) -> None:
+    """Where a failed run's log so far and its processes' logs are."""
     if opts is not None and opts.path is not None and opts.path.exists():
         print(f"formation run: the run's log so far: {opts.path}", file=sys.stderr)
+    if logs:
+        print(f"formation run: the processes' logs: {logs}", file=sys.stderr)
 
 
 # --------------------------------------------------------------------------------------------
@@ -166,10 +167,13 @@ def add_log_commands(sub: Any) -> None:
     add_zenoh_args(p)
     p.set_defaults(func=cmd_replay)
 
-    p = sub.add_parser("report", help="metrics and figures of one or more run logs")
-    p.add_argument("logs", nargs="+", metavar="LOG", help="run.mcap files (several: overlaid)")
+    p = sub.add_parser("report", help="metrics and figures of one or more run logs or trajectory files")
+    p.add_argument("logs", nargs="+", metavar="LOG",
+                   help="run.mcap files or .npz files of --trajectory (several: overlaid)")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="where the figures go (default: report/ next to the first log)")
+    p.add_argument("--format", dest="fmt", choices=("png", "svg", "pdf"), default="png",
+                   help="the figures' file format (svg, pdf: vector figures; default png)")
     p.add_argument("--json", action="store_true", help="print one JSON line last")
     p.set_defaults(func=cmd_report)
 
@@ -238,22 +242,40 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from analysis.report import print_report, report
+    """One result row per log (``--json``: one line each, in the order given), then the figures."""
+    from analysis.report import report
+    from cli.rows import print_row, summary_lines
+    from orchestrator.api import make_row
 
-    res = report(args.logs, args.out)
-    if args.json:
-        print(json.dumps(res, sort_keys=True))
-    else:
-        print_report(res)
+    res = report(args.logs, args.out, args.fmt)
+    for run in res.runs:
+        row = make_row(run.scenario, "report", run.mode, 0, None, res.values(run))
+        if args.json:
+            print_row(row)
+        else:
+            print("\n".join([f"formation report {run.path}: {run.label}", *summary_lines(row)]))
+    if not args.json:
+        print(f"figures in {res.out}:")
+        for f in res.figures:
+            print(f"  {f}")
     return 0
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from analysis.logfile import log_info, print_info
+    """What a log holds; ``--json``: its result row (no metrics: ``formation report`` computes
+    them) with the log's own fields after the row's."""
+    from analysis.logfile import log_info, open_log, print_info
+    from cli.rows import note_theorem1, print_row
+    from orchestrator.api import make_row
 
     info = log_info(args.log)
+    log = open_log(args.log)
+    note_theorem1("info", log.scenario)
     if args.json:
-        print(json.dumps(info, sort_keys=True))
+        values = {**info, "recording": info["log"], "recording_complete": info["complete"]}
+        for key in ("scenario", "seed", "overrides", "faults", "followers", "dim", "dt"):  # the row's inputs
+            values.pop(key)
+        print_row(make_row(log.scenario, "info", "run", 0, None, values))
     else:
         print_info(info)
     return 0

@@ -51,6 +51,22 @@ class Fault:
         """(first tick, end tick exclusive) of [t0, t1) on the tick grid."""
         return first_tick(self.t0, dt), (INF if self.t1 == INF else first_tick(self.t1, dt))
 
+    def as_dict(self) -> dict[str, Any]:
+        """Every parsed field in JSON's types (a run's result echoes its faults so):
+        ``links`` a list of [i, j] (None: every graph link), ``followers`` a list, ``t1``
+        None for "until the end" (JSON has no Infinity)."""
+        out: dict[str, Any] = {}
+        for name in self.__dataclass_fields__:
+            value = getattr(self, name)
+            if name == "links":
+                value = None if value is None else [list(e) for e in value]
+            elif name == "followers":
+                value = list(value)
+            elif isinstance(value, float) and not math.isfinite(value):
+                value = None
+            out[name] = value
+        return out
+
     def at_tick(self, dt: float) -> int:
         return first_tick(self.t0, dt)
 
@@ -66,7 +82,25 @@ class Fault:
             where = f" {self.role}"
         when = f" t={self.t0:g}" if self.kind in PROCESS_KINDS else (
             f" [{self.t0:g}, {'end' if self.t1 == INF else f'{self.t1:g}'})")
-        return f"{self.kind}{where}{when}"
+        what = {
+            "loss": f" p={self.p:g}",
+            "burst": f" p_good_to_bad={self.p_good_to_bad:g} p_bad_to_good={self.p_bad_to_good:g}"
+                     f" loss_good={self.loss_good:g} loss_bad={self.loss_bad:g}",
+            "delay": f" ticks={self.ticks}",
+            "freeze": f" duration={self.duration:g}",
+            "noise": f" sigma_p={self.sigma_p:g} sigma_v={self.sigma_v:g}",
+        }.get(self.kind, "")
+        return f"{self.kind}{where}{when}{what}"
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Fault:
+        """The inverse of :meth:`as_dict` (a row's or a log's faults)."""
+        out = dict(data)
+        out["t1"] = INF if out.get("t1") is None else out["t1"]
+        if out.get("links") is not None:
+            out["links"] = tuple(tuple(e) for e in out["links"])
+        out["followers"] = tuple(out.get("followers", ()))
+        return cls(**out)
 
 
 def first_tick(t: float, dt: float) -> int:

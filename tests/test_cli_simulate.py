@@ -17,11 +17,14 @@ import pytest
 
 from contract.scenario import load_scenario
 from contract.trajectory import TRAJECTORY_ARRAYS
+from contract.version import build_info
 from orchestrator import simulate
+from orchestrator.api import BUILD_KEYS, INPUT_KEYS, ROW_KEYS
+from tests import recount as rc
 
 JSON_KEYS = {
-    "ticks", "min_pair_distance", "min_pair", "collision_ticks", "max_link_length",
-    "link_cut_ticks", "final_pos_error", "final_vel_error", "max_control_jump", "wall_s",
+    "ticks_done", "min_pair_distance", "min_pair", "collision_ticks", "max_link_length",
+    "out_of_range_edge_ticks", "final_pos_error", "final_vel_error", "max_control_jump", "wall_s",
 }
 
 
@@ -38,15 +41,22 @@ def test_json_line(formation: Any) -> None:
     proc = formation("simulate", "paper-example-1", "--set", "run.T=2", "--json")
     m = _json_line(proc)
     assert JSON_KEYS <= set(m), f"missing keys: {JSON_KEYS - set(m)}"
-    assert m["ticks"] == 200
+    assert m["ticks"] == m["ticks_done"] == 200
     assert isinstance(m["min_pair"], list) and len(m["min_pair"]) == 2
     assert all(isinstance(x, int) and 1 <= x <= 5 for x in m["min_pair"])
-    for key in ("collision_ticks", "link_cut_ticks", "ticks"):
+    for key in ("collision_ticks", "out_of_range_edge_ticks", "ticks_done"):
         assert isinstance(m[key], int), (key, m[key])
     for key in ("min_pair_distance", "max_link_length", "final_pos_error", "final_vel_error",
                 "max_control_jump", "wall_s"):
         assert isinstance(m[key], float) and np.isfinite(m[key]), (key, m[key])
     assert m["wall_s"] > 0
+    # the inputs, echoed in their real types; the build; the outcome
+    assert {k: m[k] for k in INPUT_KEYS} == {
+        "scenario": "paper-example-1", "source": str(Path(__file__).parents[1] / "scenarios" / "paper-example-1.toml"),
+        "seed": 0, "overrides": ["run.T=2"], "faults": [], "dt": 0.01, "T": 2.0, "ticks": 200, "n": 5, "dim": 2}
+    assert {k: m[k] for k in BUILD_KEYS} == build_info().as_dict()
+    assert (m["schema"], m["command"], m["mode"], m["exit_code"], m["error"]) == (
+        "formation.result/1", "simulate", "simulate", 0, None)
     # --json prints only the JSON line on stdout
     assert len(proc.stdout.strip().splitlines()) == 1, proc.stdout
 
@@ -114,7 +124,7 @@ def test_trajectory_file_arrays(two_short_runs: tuple[Path, Path, dict[str, Any]
 #
 # Every figure below is recomputed from the raw ``.npz`` arrays with plain Python loops, from
 # its definition in docs/model.md ("Metrics") and docs/faults.md ("Metrics", "What a process
-# fault means"), with the scenario's numbers written out here (PAPER-NOTES: r = 1, R_out = 39,
+# fault means"), with the scenario's numbers written out here (docs/model.md: r = 1, R_out = 39,
 # the default topology): no compute_metrics, pair_metrics, Trajectory, link model or offset code.
 
 EDGES = [(1, 2), (1, 3), (2, 3), (2, 4), (3, 5), (4, 5)]
@@ -132,13 +142,12 @@ def _norm(x: list[float]) -> float:
     return _dist([0.0] * len(x), x)
 
 
-def recount(
-    data: Any, tau_p: Any, tau_v: Any, link_state: list[list[int]] | None = None
-) -> dict[str, Any]:
+def recount(data: Any, tau_p: Any, tau_v: Any, link_state: list[list[int]] | None = None) -> dict[str, Any]:
     """The metrics of docs/model.md from the arrays of a trajectory file, by brute force.
 
     ``tau_p(t)``, ``tau_v(t)``: the offsets (lists of N vectors); ``link_state``: the expected
-    state of every edge at every tick (0 up, 1 range, 2 injected, 3 lost), else all from range."""
+    state of every edge at every tick (0 up, 1 range, 2 a link fault, 3 an endpoint lost), else
+    all from range."""
     p, p0, v, v0, u = (data[k].tolist() for k in ("p", "p0", "v", "v0", "u"))
     K, n = len(u), len(p[0])
     best, best_pair, best_tick, collisions = math.inf, [0, 0], 0, 0
@@ -158,38 +167,45 @@ def recount(
             cut += d >= R_OUT
     T = K * DT
     taus_p, taus_v = tau_p(T), tau_v(T)
-    m = len(p0[K])
-    pos = sum(_norm([p[K][i][c] - p0[K][c] - taus_p[i][c] for c in range(m)]) for i in range(n))
-    vel = sum(_norm([v[K][i][c] - v0[K][c] - taus_v[i][c] for c in range(m)]) for i in range(n))
+    pos = sum(_norm([p[K][i][c] - p0[K][c] - taus_p[i][c] for c in range(len(p0[K]))]) for i in range(n))
+    vel = sum(_norm([v[K][i][c] - v0[K][c] - taus_v[i][c] for c in range(len(v0[K]))]) for i in range(n))
     jump = 0.0
     for k in range(K - 1):
         for i in range(n):
             for c in range(len(u[k][i])):
                 jump = max(jump, abs(u[k + 1][i][c] - u[k][i][c]))
     if link_state is None:
-        link_state = [[int(_dist(p[k][a - 1], p[k][b - 1]) >= R_OUT) for a, b in EDGES]
-                      for k in range(K + 1)]
-    down = {"range": 0, "injected": 0, "lost": 0}
+        link_state = [[int(_dist(p[k][a - 1], p[k][b - 1]) >= R_OUT) for a, b in EDGES] for k in range(K + 1)]
+    down = {"range": 0, "fault": 0, "endpoint_lost": 0}
     for row in link_state:
         for s in row:
             if s:
-                down[("range", "injected", "lost")[s - 1]] += 1
+                down[("range", "fault", "endpoint_lost")[s - 1]] += 1
     return {
-        "ticks": K, "min_pair_distance": best, "min_pair": best_pair, "min_pair_tick": best_tick,
-        "collision_ticks": collisions, "max_link_length": max_link, "link_cut_ticks": cut,
+        "schema": "formation.result/1", "command": "simulate", "mode": "simulate", "exit_code": 0, "error": None,
+        "ticks_done": K, "min_pair_distance": best, "min_pair": best_pair, "min_pair_tick": best_tick,
+        "collision_ticks": collisions, "max_link_length": max_link, "out_of_range_edge_ticks": cut,
         "final_pos_error": pos, "final_vel_error": vel, "max_control_jump": jump,
-        "link_down_ticks": down, "followers_lost": [], "followers_rejoined": [], "aborted": None,
+        "link_down_edge_ticks": down, "leader_link_down_ticks": 0,
+        "connectivity": rc.connectivity(link_state, EDGES, n, DT),
+        "followers_lost": [], "followers_rejoined": [], "estimator_reconverge_s": [], "aborted": None,
         "engine": "scalar",  # 5 followers: --engine auto runs the scalar engine (docs/scaling.md)
     }
 
 
+# the row's keys a recount does not give: the inputs (test_json_line checks them), the build, the
+# wall time; every other key of a simulate row is null (it is about a distributed run)
+NOT_RECOUNTED = {*INPUT_KEYS, *BUILD_KEYS, "wall_s", "theorem1"}
+
+
 def assert_reported(reported: dict[str, Any], want: dict[str, Any], elapsed: float) -> None:
     """Every key of the --json line equals its recount (floats to 1e-12), nothing unchecked."""
-    assert set(reported) == set(want) | {"wall_s"}, set(reported) ^ (set(want) | {"wall_s"})
+    assert list(reported) == list(ROW_KEYS), set(reported) ^ set(ROW_KEYS)
+    for key in set(ROW_KEYS) - set(want) - NOT_RECOUNTED:
+        assert reported[key] is None, (key, reported[key])
     for key, value in want.items():
         if isinstance(value, float):
-            got = reported[key]
-            assert got == pytest.approx(value, rel=1e-12, abs=0), (key, got, value)
+            assert reported[key] == pytest.approx(value, rel=1e-12, abs=0), (key, reported[key], value)
         else:
             assert reported[key] == value, (key, reported[key], value)
     assert 0 < reported["wall_s"] < elapsed, (reported["wall_s"], elapsed)
@@ -201,9 +217,8 @@ EX2_DIRS = [(0, 0, 0), (0, 1, 0), (-S3 / 2, -0.5, 0), (S3 / 2, -0.5, 0), (0, 0, 
 
 
 def ex2_tau_p(t: float) -> list[list[float]]:
-    """PAPER-NOTES, Example 2: tau_p(t) = tau_p(0) + 2 sin(0.5 t) w, tau_v(t) = cos(0.5 t) w."""
-    s = 2 * math.sin(0.5 * t)
-    return [[b + s * w for b, w in zip(base, d)] for base, d in zip(EX2_BASE, EX2_DIRS)]
+    """docs/model.md, Example 2: tau_p(t) = tau_p(0) + 2 sin(0.5 t) w, tau_v(t) = cos(0.5 t) w."""
+    return [[b + 2 * math.sin(0.5 * t) * w for b, w in zip(base, d)] for base, d in zip(EX2_BASE, EX2_DIRS)]
 
 
 def ex2_tau_v(t: float) -> list[list[float]]:
@@ -222,22 +237,22 @@ def test_json_is_the_metrics_of_the_trajectory(
         want = recount(data, ex2_tau_p, ex2_tau_v)
         assert not np.any(data["link_state"]), "no link goes down in this run"
     assert_reported(m, want, elapsed)
-    assert want["ticks"] == 500 and want["collision_ticks"] == 0
+    assert want["ticks_done"] == 500 and want["collision_ticks"] == 0
 
 
 FAULTY_SET = ["control.ca=false", "control.cp=false", "run.T=6", "run.on_agent_loss=continue"]
 FAULTY_FAULTS = ["cut link=4-5 t0=0.5 t1=1", "kill follower=5 t=2", "restart follower=5 t=3",
                  "partition group=1 t0=3.5 t1=4"]
+CUT, LOST, PARTITION = range(50, 100), range(200, 300), range(350, 400)   # their ticks, by hand
 FAULTY = ("cp-stress", *(x for o in FAULTY_SET for x in ("--set", o)),
           *(x for f in FAULTY_FAULTS for x in ("--fault", f)))
-CUT, LOST, PARTITION = range(50, 100), range(200, 300), range(350, 400)   # their ticks, by hand
 
 
 def faulty_expected(data: Any, cause: str) -> dict[str, Any]:
     """The figures of the FAULTY run recounted from its arrays (``data``: name -> array), after
     checking its link states and its ``active`` mask against their definitions (docs/faults.md:
-    range first, then an injected fault, then a lost end; a killed follower is out from its kill
-    tick until its restart tick). ``cause``: the loss cause as reported (it must name the kill)."""
+    range first, then a link fault, then a lost end; a killed follower is out from its kill tick
+    until its restart tick). ``cause``: the loss cause as reported (it must name the kill)."""
     raw = tomllib.loads((Path(__file__).parents[1] / "scenarios" / "cp-stress.toml").read_text())
     taus = [f["tau"] for f in raw["followers"]]
     p = data["p"].tolist()
@@ -256,17 +271,17 @@ def faulty_expected(data: Any, cause: str) -> dict[str, Any]:
                 row.append(0)
         state.append(row)
     assert data["link_state"].tolist() == state
-    active = [[not (k in LOST and i == 4) for i in range(5)] for k in range(K + 1)]
-    assert data["active"].tolist() == active
+    assert data["active"].tolist() == [[not (k in LOST and i == 4) for i in range(5)] for k in range(K + 1)]
     want = recount(data, lambda t: taus, lambda t: [[0.0, 0.0]] * 5, state)
     assert "kill" in cause, cause
     want["followers_lost"] = [{"follower": 5, "tick": 200, "cause": cause}]
     want["followers_rejoined"] = [{"follower": 5, "tick": 300}]
     want["estimator_reconverge_s"] = [reconvergence(data, fault=4, start=350, heal=400)]
     # the case exercises what it should
-    assert want["collision_ticks"] > 0 and want["link_cut_ticks"] > 0
-    down = want["link_down_ticks"]
-    assert all(down[c] > 0 for c in ("range", "injected", "lost")), down
+    assert want["collision_ticks"] > 0 and want["out_of_range_edge_ticks"] > 0
+    assert all(want["link_down_edge_ticks"][c] > 0 for c in ("range", "fault", "endpoint_lost")), \
+        want["link_down_edge_ticks"]
+    assert want["connectivity"]["range"]["disconnected_ticks"] > 0  # the range splits the graph
     assert sorted(map(str, want["estimator_reconverge_s"][0]["reconverge_s"].values())) == [
         "0.0", "0.83", "None", "None", "None"]
     return want
@@ -321,7 +336,9 @@ def test_deterministic(two_short_runs: tuple[Path, Path, dict[str, Any], dict[st
         assert sorted(da.files) == sorted(db.files)
         for key in da.files:
             assert np.array_equal(da[key], db[key]), f"{key} differs between two runs"
-            assert np.array_equal(da[key], getattr(api, key)), f"{key} differs from simulate()"
+            if key != "meta":  # the file's scenario and events (docs/logs.md, report), not an array of the run
+                assert np.array_equal(da[key], getattr(api, key)), f"{key} differs from simulate()"
+        assert "meta" in da.files
     ma, mb = dict(ma), dict(mb)
     ma.pop("wall_s"), mb.pop("wall_s")
     assert ma == mb
@@ -353,7 +370,7 @@ def test_engine_flag_and_aliases(formation: Any, tmp_path: Path, flags: tuple[st
     vectorised = ", vectorised" if engine == "batch" else ""
     assert title == f"formation simulate ring-20 (in-process reference{vectorised})"
     want = simulate("ring-20", ["run.T=1"], engine="scalar")
-    got = want.summary()
+    got = want.row()
     assert got.pop("engine") == "scalar"
     for summary in (m, got):
         summary.pop("wall_s")

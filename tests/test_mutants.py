@@ -29,8 +29,8 @@ from agent.law import (
     w_cp,
 )
 from analysis.metrics import (
+    METRIC_KEYS,
     compute_metrics,
-    extra_metrics,
     max_control_jump,
     pair_metrics,
     tracking_errors,
@@ -462,9 +462,8 @@ def ex2_short():
 def test_metrics_under_faults_are_the_recount(faulty) -> None:
     """compute_metrics and fast_metrics on the faulty case of test_cli_simulate, in-process."""
     data = _arrays(faulty.trajectory)
-    want = faulty_expected(data, faulty.metrics.extra["followers_lost"][0]["cause"])
-    want.pop("aborted")
-    want.pop("engine")  # which engine ran: in the --json line, not a metric
+    want = faulty_expected(data, faulty.metrics.followers_lost[0]["cause"])
+    want = {key: want[key] for key in METRIC_KEYS}  # the row's metrics (not its inputs or outcome)
     events = [
         {"event": "lost", "follower": 5, "k": 200, "cause": want["followers_lost"][0]["cause"]},
         {"event": "rejoin", "follower": 5, "k": 300},
@@ -481,8 +480,7 @@ def test_metrics_under_faults_are_the_recount(faulty) -> None:
 
 def test_metrics_of_a_time_varying_formation_are_the_recount(ex2_short) -> None:
     want = recount(_arrays(ex2_short.trajectory), ex2_tau_p, ex2_tau_v)
-    want.pop("aborted")
-    want.pop("engine")  # which engine ran: in the --json line, not a metric
+    want = {key: want[key] for key in METRIC_KEYS}  # the row's metrics (not its inputs or outcome)
     for metrics in (ex2_short.metrics, fast_metrics(ex2_short.trajectory, ex2_short.scenario)):
         got = metrics.as_dict()
         assert set(got) == set(want)
@@ -559,7 +557,7 @@ def _pairwise(metrics: Any) -> tuple[Any, ...]:
         "min_pair_tick",
         "collision_ticks",
         "max_link_length",
-        "link_cut_ticks",
+        "out_of_range_edge_ticks",
     )
     return tuple(m[k] for k in keys)
 
@@ -596,9 +594,14 @@ def test_pair_metrics_two_followers_exactly_2r_apart_at_tick_0() -> None:
 
 
 def test_metrics_of_a_single_follower() -> None:
-    """N = 1, no link: no pair (infinite distance, pair [0, 0] at tick 0), no link length."""
+    """N = 1, no link: no pair and no link length. The search says so with an infinite distance
+    (pair [0, 0] at tick 0); the metrics, strict JSON, with None (docs/results.md)."""
     traj = _trajectory(np.zeros((10, 1, 2)), [])
-    _all_three(traj, _line(1, 0.5, []), (math.inf, [0, 0], 0, 0, 0.0, 0))
+    sc = _line(1, 0.5, [])
+    for pair_search in ("blocks", "cells"):
+        got = _pairwise(compute_metrics(traj, sc, chunk=3, pair_search=pair_search))
+        assert got == (None, None, None, 0, None, 0), (pair_search, got)
+    assert pair_metrics(traj.p, 2.0 * sc.law.r, chunk_points=2) == (math.inf, [0, 0], 0, 0)
 
 
 def test_metrics_above_64_followers_are_the_brute_force_count() -> None:
@@ -617,7 +620,7 @@ def test_metrics_above_64_followers_are_the_brute_force_count() -> None:
     got = compute_metrics(traj, sc, events)
     longest = max(math.dist(p[k, a - 1], p[k, b - 1]) for k in range(10) for a, b in edges)
     assert _pairwise(got) == (0.5, [5, 6], 2, 1, longest, 0)
-    assert got.extra["followers_lost"] == [{"follower": 7, "tick": 3, "cause": "killed (fault)"}]
+    assert got.followers_lost == [{"follower": 7, "tick": 3, "cause": "killed (fault)"}]
 
 
 def test_max_control_jump_over_chunk_edges() -> None:
@@ -634,8 +637,8 @@ def test_max_control_jump_over_chunk_edges() -> None:
 
 def test_a_loss_event_without_a_cause_reports_an_empty_one() -> None:
     traj = Trajectory.empty(3, 2, 2, [(1, 2)])
-    extra = extra_metrics(traj, _line(2, 0.5, [[1, 2]]), [{"event": "lost", "follower": 2, "k": 1}])
-    assert extra["followers_lost"] == [{"follower": 2, "tick": 1, "cause": ""}]
+    m = compute_metrics(traj, _line(2, 0.5, [[1, 2]]), [{"event": "lost", "follower": 2, "k": 1}])
+    assert m.followers_lost == [{"follower": 2, "tick": 1, "cause": ""}]
 
 
 def test_reconvergence_of_partitions_healing_early_at_the_end_and_after_it() -> None:
@@ -655,7 +658,7 @@ def test_reconvergence_of_partitions_healing_early_at_the_end_and_after_it() -> 
         reconvergence(data, fault=3, start=150, heal=200),
         reconvergence(data, fault=4, start=0, heal=20),
     ]
-    assert res.metrics.extra["estimator_reconverge_s"] == want
+    assert res.metrics.estimator_reconverge_s == want
     # no tick before t0 = 0: the band is its floor, 0.1
     assert set(want[2]["band_before"].values()) == {0.1}
     # the band of the partition at 1.5 s looks at the second before it only, not at tick 0..49

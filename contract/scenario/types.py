@@ -30,7 +30,7 @@ class Offset:
     """A formation offset tau_p(t) = const + sum_k amp_k sin(omega_k t + phase_k).
 
     tau_v(t) is its exact time derivative and d(tau_v)/dt(t) its second derivative, so the
-    offsets are consistent by construction (PAPER-NOTES: tau_v = d(tau_p)/dt).
+    offsets are consistent by construction (docs/model.md: tau_v = d(tau_p)/dt).
     """
 
     const: Vector
@@ -189,7 +189,8 @@ class RecordSpec:
 
 @dataclass(frozen=True)
 class Scenario:
-    """A whole, validated scenario. ``raw`` is the TOML table it came from (overrides applied)."""
+    """A whole, validated scenario. ``raw`` is the TOML table it came from (overrides applied);
+    ``overrides`` the ``--set`` strings applied to it, in order (a run's result echoes them)."""
 
     name: str
     description: str
@@ -204,6 +205,7 @@ class Scenario:
     source: str = "<scenario>"
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
     record: RecordSpec = field(default_factory=RecordSpec)
+    overrides: tuple[str, ...] = field(default=(), compare=False)
 
     @property
     def n(self) -> int:
