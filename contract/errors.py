@@ -28,3 +28,16 @@ class RunFailed(Exception):
     def __init__(self, message: str, exit_code: int) -> None:
         self.exit_code = exit_code
         super().__init__(message)
+
+
+class CampaignError(UserError):
+    """A campaign file that does not validate (``formation sweep``, docs/experiments.md).
+
+    ``str(err)`` is one line: ``<source>: <key>: <what is wrong>``, as for scenarios.
+    """
+
+    def __init__(self, source: str, key: str, message: str) -> None:
+        self.source = source
+        self.key = key
+        self.message = message
+        super().__init__(f"{source}: {key}: {message}")

@@ -55,6 +55,7 @@ class RunResult:
     mode: str = "simulate"
     info: dict[str, Any] = field(default_factory=dict)
     aborted: str | None = None  # why the run ended early (a follower lost under "abort")
+    overrides: tuple[str, ...] = ()  # the --set strings applied, in order (the row's inputs)
 
     def summary(self) -> dict[str, Any]:
         """The metrics object of ``--json``: the metrics plus wall time and run information."""
@@ -63,6 +64,112 @@ class RunResult:
         out["aborted"] = self.aborted
         out.update(self.info)
         return out
+
+    def row(self) -> dict[str, Any]:
+        """The result row (schema ``formation.result/1``, docs/results.md): the inputs, the build,
+        the outcome, every metric and the run information, one flat JSON-safe dict."""
+        # MINIMAL ROW (issue 14's stand-in): the lead replaces row(), failure_row and
+        # flatten_row with issue 16's at the merge. It follows the agreed schema; the metric
+        # names are today's summary()'s.
+        out = _row_head(self.scenario, self.mode, self.mode, self.overrides)
+        out["engine"] = self.info.get("engine", "distributed" if self.mode == "run" else None)
+        out["exit_code"] = 4 if self.aborted else 0
+        out["error"] = self.aborted
+        summary = self.summary()
+        summary.pop("ticks", None)  # the planned ticks are the inputs' (the run ran them all)
+        summary.pop("engine", None)
+        out.update(summary)
+        return _strict(out)
+
+    def to_dataset(self) -> Any:
+        """The trajectory as an ``xarray.Dataset``: p, v, p0hat, v0hat (t, follower, axis), u
+        (t_u, follower, axis), p0, v0 (t, axis), link_state and link_up (t, edge), active
+        (t, follower); the row in ``attrs`` (needs the ``xarray`` extra)."""
+        from analysis.dataset import trajectory_dataset
+
+        return trajectory_dataset(self.trajectory, self.scenario, self.row())
+
+
+ROW_SCHEMA = "formation.result/1"
+
+
+def _row_head(scenario: Scenario | None, command: str, mode: str, overrides: Sequence[str],
+              /, **inputs: Any) -> dict[str, Any]:
+    """The row's first keys: schema, command, the inputs, the mode and the build."""
+    from contract.version import build_info
+
+    out: dict[str, Any] = {"schema": ROW_SCHEMA, "command": command}
+    if scenario is not None:
+        source = scenario.source if not scenario.source.startswith("<") else None
+        out.update(scenario=scenario.name, source=source, seed=scenario.run.seed, overrides=list(overrides),
+                   faults=[_fault_dict(f) for f in scenario.faults], dt=scenario.run.dt, T=scenario.run.T,
+                   ticks=scenario.run.ticks, n=scenario.n, dim=scenario.dim)
+    else:
+        out.update(scenario=None, source=None, seed=None, overrides=list(overrides), faults=[], dt=None,
+                   T=None, ticks=None, n=None, dim=None)
+    out.update({k: v for k, v in inputs.items() if k in out})
+    out["mode"] = mode
+    out.update(build_info().as_dict())
+    return out
+
+
+def _fault_dict(fault: Any) -> dict[str, Any]:
+    import dataclasses
+
+    return {k: list(map(list, v)) if k == "links" and v is not None else list(v) if isinstance(v, tuple) else v
+            for k, v in dataclasses.asdict(fault).items()}
+
+
+def _strict(value: Any) -> Any:
+    """NaN and infinities as null, tuples as lists: ``json.dumps(allow_nan=False)`` succeeds."""
+    import math
+
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v) for v in value]
+    return value
+
+
+def failure_row(scenario_or_none: Scenario | None, command: str, mode: str, exit_code: int, error: str,
+                /, **inputs: Any) -> dict[str, Any]:
+    """The row of a run that failed before it had a result: inputs (from the scenario, else from
+    ``inputs``), build, outcome, every metric null."""
+    # MINIMAL ROW (issue 14's stand-in, see RunResult.row).
+    overrides = inputs.pop("overrides", ())
+    out = _row_head(scenario_or_none, command, mode, overrides, **inputs)
+    out["engine"] = inputs.get("engine", "distributed" if mode == "run" else None)
+    out["exit_code"] = exit_code
+    out["error"] = error
+    out.update({k: None for k in Metrics.__dataclass_fields__ if k not in ("extra", "ticks")})
+    out.update({k: None for k in ("link_down_ticks", "followers_lost", "followers_rejoined")})
+    out["wall_s"] = inputs.get("wall_s")
+    out["aborted"] = None
+    return _strict(out)
+
+
+def flatten_row(row: dict[str, Any]) -> dict[str, Any]:
+    """A row with nested dicts flattened by "." (``link_down_ticks.range``) and lists as compact
+    JSON strings: one scalar per key, for CSV."""
+    # MINIMAL ROW (issue 14's stand-in, see RunResult.row).
+    import json
+
+    out: dict[str, Any] = {}
+
+    def put(prefix: str, value: Any) -> None:
+        if isinstance(value, dict):
+            for k, v in value.items():
+                put(f"{prefix}.{k}", v)
+        elif isinstance(value, (list, tuple)):
+            out[prefix] = json.dumps(value, separators=(",", ":"), allow_nan=False)
+        else:
+            out[prefix] = value
+
+    for key, value in row.items():
+        put(key, value)
+    return out
 
 
 def choose_engine(scenario: Scenario, engine: str = "auto") -> str:
@@ -87,16 +194,20 @@ def choose_engine(scenario: Scenario, engine: str = "auto") -> str:
 
 def simulate(
     scenario: str | Path | Scenario | None = None,
+    *,
     overrides: Sequence[str] = (),
-    progress: Progress | None = None,
-    trajectory: str | Path | None = None,
     faults: Sequence[str] = (),
+    trajectory: str | Path | None = None,
+    progress: Progress | None = None,
     engine: str = "auto",
 ) -> RunResult:
     """Run a scenario in this process (the reference every distributed run must equal).
 
-    ``engine``: "scalar", "batch" or "auto" (``choose_engine``); the results are the same bits
-    either way, and ``info["engine"]`` (the ``--json`` summary's ``engine``) says which ran."""
+    The options are keyword-only and come in the order ``run`` takes them: ``overrides``
+    (``--set``), ``faults`` (``--fault``), ``trajectory`` (a ``.npz`` path), ``progress`` (a
+    callable of (tick, ticks)), then this mode's own: ``engine``, "scalar", "batch" or "auto"
+    (``choose_engine``); the results are the same bits either way, and ``info["engine"]``
+    (the ``--json`` summary's ``engine``) says which ran."""
     sc = load_scenario(scenario, overrides, faults)
     chosen = choose_engine(sc, engine)
     start = time.perf_counter()
@@ -112,25 +223,30 @@ def simulate(
         wall_s=wall,
         info={"engine": chosen},
         aborted=outcome.aborted,
+        overrides=tuple(overrides),
     )
 
 
 def run(
     scenario: str | Path | Scenario | None = None,
+    *,
     overrides: Sequence[str] = (),
     faults: Sequence[str] = (),
-    progress: Progress | None = None,
     trajectory: str | Path | None = None,
+    progress: Progress | None = None,
+    record: RecordOptions | str | Path | None = None,
+    hosts: str | Path | None = None,
+    manual: Sequence[int] = (),
     zenoh: ZenohOptions | None = None,
     join_timeout_s: float | None = None,
     run_id: str | None = None,
     on_started: Callable[[list[int], Keys], None] | None = None,
     on_running: Callable[[Keys, float], None] | None = None,
-    record: RecordOptions | str | Path | None = None,
-    hosts: str | Path | None = None,
-    manual: Sequence[int] = (),
 ) -> RunResult:
     """Run a scenario as separate OS processes over Zenoh (world, leader, one per follower).
+
+    The options are keyword-only; the first four are ``simulate``'s, in its order
+    (``overrides``, ``faults``, ``trajectory``, ``progress``), then this mode's own.
 
     ``record``: an ``orchestrator.recording.RecordOptions`` (or a path for the MCAP file) to
     record the run (and/or show it live); the summary then has ``recording``,
@@ -181,4 +297,5 @@ def run(
         mode="run",
         info=summary_info,
         aborted=info.get("aborted"),
+        overrides=tuple(overrides),
     )

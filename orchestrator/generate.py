@@ -58,6 +58,7 @@ from numpy.typing import NDArray
 from contract.errors import UserError
 from contract.geometry import closest_pair
 from contract.graph import unreached
+from contract.scenario.dump import fmt_value
 
 Array = NDArray[np.float64]
 
@@ -410,33 +411,6 @@ def _violators(p: Array, edges: Sequence[tuple[int, int]], min_gap: float, max_l
 # --------------------------------------------------------------------------------------------
 # TOML, by hand
 # --------------------------------------------------------------------------------------------
-
-
-def fmt_float(x: float) -> str:
-    """A TOML float that reads back to the same float64 (repr round-trips)."""
-    x = float(x)
-    if not math.isfinite(x):
-        raise ValueError(f"not a finite number: {x!r}")
-    text = repr(x + 0.0)  # no -0.0
-    if "e" not in text and "." not in text:
-        text += ".0"
-    return text
-
-
-def fmt_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return fmt_float(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(fmt_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {fmt_value(x)}" for k, x in v.items()) + " }"
-    raise TypeError(f"cannot write {type(v).__name__} as TOML")
 
 
 def to_toml(raw: dict[str, Any], header: Sequence[str]) -> str:

@@ -37,12 +37,12 @@ def ex1() -> RunResult:
 
 @pytest.fixture(scope="module")
 def ex1_half_dt() -> RunResult:
-    return simulate("paper-example-1", ["run.dt=0.005"])
+    return simulate("paper-example-1", overrides=["run.dt=0.005"])
 
 
 @pytest.fixture(scope="module")
 def ex1_hard() -> RunResult:
-    return simulate("paper-example-1", ["control.chattering_free=false"])
+    return simulate("paper-example-1", overrides=["control.chattering_free=false"])
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +99,7 @@ def cp_stress_on() -> RunResult:
 
 @pytest.fixture(scope="module")
 def cp_stress_off() -> RunResult:
-    return simulate("cp-stress", ["control.cp=false"])
+    return simulate("cp-stress", overrides=["control.cp=false"])
 
 
 def _summary(res: RunResult) -> str:
@@ -310,7 +310,7 @@ def test_claim4_bound_holds_through_the_transient_and_fails_without_its_premises
     bound = paper_position_bound(ex2.scenario)["bound_k3"]
     peak = position_error_peak(ex2)
     assert 0.25 * bound < peak["value"] <= bound and peak["t"] < 1.0, (peak, bound)
-    slow = simulate("paper-example-2", ["control.eps1=0.05", "control.eps2=0.05", "run.T=30"])
+    slow = simulate("paper-example-2", overrides=["control.eps1=0.05", "control.eps2=0.05", "run.T=30"])
     assert slow.scenario.law.eps2 < paper_position_bound(slow.scenario)["xi"]
     assert paper_position_bound(slow.scenario)["bound_k3"] == bound  # the same V1(0) and k3
     crossed = position_error_peak(slow)
@@ -431,7 +431,7 @@ def test_claim6_cp_stress(cp_stress_on: RunResult, cp_stress_off: RunResult) -> 
 def test_claim6_example1_links_stay_short_without_cp() -> None:
     """PAPER-NOTES: with the default topology Example 1 does not stretch 1-2, 1-3 past R_out even
     without CP (the paper's Fig. says otherwise; its topology is unknown)."""
-    res = simulate("paper-example-1", ["control.cp=false"])
+    res = simulate("paper-example-1", overrides=["control.cp=false"])
     assert res.metrics.link_cut_ticks == 0, _summary(res)
     assert 20.0 < res.metrics.max_link_length < 30.0, f"max link {res.metrics.max_link_length:.3f}"
 

@@ -292,7 +292,7 @@ def test_deterministic(two_short_runs: tuple[Path, Path, dict[str, Any], dict[st
     """The same scenario twice gives identical trajectories, bit for bit; and the CLI's run is
     the in-process API's."""
     a, b, ma, mb = two_short_runs
-    api = simulate("paper-example-2", ["run.T=5"]).trajectory
+    api = simulate("paper-example-2", overrides=["run.T=5"]).trajectory
     with np.load(a) as da, np.load(b) as db:
         assert sorted(da.files) == sorted(db.files)
         for key in da.files:
@@ -328,7 +328,7 @@ def test_engine_flag_and_aliases(formation: Any, tmp_path: Path, flags: tuple[st
     title = human.stdout.splitlines()[0]
     vectorised = ", vectorised" if engine == "batch" else ""
     assert title == f"formation simulate ring-20 (in-process reference{vectorised})"
-    want = simulate("ring-20", ["run.T=1"], engine="scalar")
+    want = simulate("ring-20", overrides=["run.T=1"], engine="scalar")
     got = want.summary()
     assert got.pop("engine") == "scalar"
     for summary in (m, got):

@@ -57,8 +57,8 @@ METRICS = ("min_pair_distance", "final_pos_error", "max_control_jump")
     [("paper-example-1", ["run.T=5"]), ("paper-example-2", ["run.T=10"])],
 )
 def test_run_equals_simulate_bit_for_bit(name: str, overrides: list[str]) -> None:
-    ref = simulate(name, overrides)
-    res = run(name, overrides)
+    ref = simulate(name, overrides=overrides)
+    res = run(name, overrides=overrides)
     assert_same_trajectory(res.trajectory, ref.trajectory)
     assert res.metrics == ref.metrics
     assert res.info["messages_dropped"] == 0, res.info["messages_dropped_by_cause"]

@@ -269,7 +269,7 @@ def test_simulate_engine_each_value_same_bits(name: str, overrides: list[str], a
     """``simulate(engine=...)``: "scalar" and "batch" run the engine named (``info["engine"]``,
     the --json summary's ``engine``), "auto" the one ``choose_engine`` picks; the results are
     the same bits whichever ran."""
-    results = {e: simulate(name, overrides, engine=e) for e in ("scalar", "batch", "auto")}
+    results = {e: simulate(name, overrides=overrides, engine=e) for e in ("scalar", "batch", "auto")}
     ran = {e: r.info["engine"] for e, r in results.items()}
     assert ran == {"scalar": "scalar", "batch": "batch", "auto": auto}
     assert results["auto"].summary()["engine"] == auto
@@ -299,7 +299,7 @@ def test_the_engine_named_is_the_one_that_ran() -> None:
 
 def test_simulate_refuses_a_bad_engine_name() -> None:
     with pytest.raises(UserError, match=r"engine 'warp': expected one of auto, scalar, batch"):
-        simulate("paper-example-1", ["run.T=0.1"], engine="warp")
+        simulate("paper-example-1", overrides=["run.T=0.1"], engine="warp")
     with pytest.raises(BatchUnsupported, match="gremlin"):
         simulate(dataclasses.replace(load_scenario("paper-example-1", ["run.T=0.1"]),
                                      faults=(Fault(index=0, kind="gremlin"),)), engine="batch")

@@ -122,7 +122,7 @@ def dist_all(tmp_path_factory: pytest.TempPathFactory) -> tuple[Trajectory, Boxe
     """The same faults in a distributed run, recorded (the log holds every inbox sent)."""
     path = tmp_path_factory.mktemp("effects") / "run.mcap"
     run_id = f"test-effects-{uuid.uuid4().hex[:8]}"
-    res = run(SCENARIO, OVERRIDES, faults=list(FAULTS.values()), record=path, run_id=run_id)
+    res = run(SCENARIO, overrides=OVERRIDES, faults=list(FAULTS.values()), record=path, run_id=run_id)
     assert_no_project_processes(run_id=run_id)
     assert res.info["messages_lost"] == 0 and res.info["messages_dropped"] == 0, res.info
     return res.trajectory, log_inboxes(path, res.scenario.n, res.scenario.dim), res.info
@@ -360,8 +360,8 @@ def test_kill_restart_and_freeze_in_the_reference() -> None:
     faults = ["kill follower=4 t=1", "restart follower=4 t=1.5", "freeze follower=2 t=2 duration=1",
               "freeze follower=3 t=2.5 duration=0.2"]
     overrides = ["run.T=3", "run.on_agent_loss=continue", "run.loss_deadline_s=0.5"]
-    res = simulate(SCENARIO, overrides, faults=faults)
-    plain = simulate(SCENARIO, overrides)
+    res = simulate(SCENARIO, overrides=overrides, faults=faults)
+    plain = simulate(SCENARIO, overrides=overrides)
     traj = res.trajectory
     assert first_difference(traj, plain.trajectory) == 100
     edges4 = [e for e, (a, b) in enumerate(traj.edges.tolist()) if 4 in (a, b)]
@@ -434,5 +434,5 @@ def test_a_kill_is_a_sigkill_at_its_tick_and_a_restart_a_new_process(tmp_path: P
         (w,) = watch.find("agent", fid)
         assert w.gone_at is None or w.gone_at > received[190], f"follower {fid} left before tick 190 {gap}"
         assert reaped[f"agent {fid}"] == {"pid": w.pid, "exit": 0}, reaped
-    ref = simulate(SCENARIO, overrides, faults=faults)
+    ref = simulate(SCENARIO, overrides=overrides, faults=faults)
     assert_same_trajectory(Trajectory.load(tmp_path / "t.npz"), ref.trajectory)

@@ -155,11 +155,11 @@ def loop_wall_s(res) -> float:
 
 
 def test_cp_stress_distributed_range_cuts_without_cp_and_none_with_cp():
-    without = run("cp-stress", ["control.cp=false"])
+    without = run("cp-stress", overrides=["control.cp=false"])
     with_cp = run("cp-stress")
     # Both equal the reference to the bit, every array and every metric.
     for res, overrides in ((without, ["control.cp=false"]), (with_cp, [])):
-        ref = simulate("cp-stress", overrides)
+        ref = simulate("cp-stress", overrides=overrides)
         assert_same_trajectory(res.trajectory, ref.trajectory)
         assert res.metrics == ref.metrics, (overrides, res.metrics, ref.metrics)
         assert res.info["messages_dropped"] == 0, res.info["messages_dropped_by_cause"]
@@ -179,7 +179,7 @@ def test_cp_stress_distributed_range_cuts_without_cp_and_none_with_cp():
 
 
 def test_cp_permanent_cut_without_cp_kept_with_cp():
-    without = simulate("cp-permanent", ["control.cp=false"])
+    without = simulate("cp-permanent", overrides=["control.cp=false"])
     with_cp = simulate("cp-permanent")
     ep0, _ = tracking_errors(without.trajectory, without.scenario)
     ep1, _ = tracking_errors(with_cp.trajectory, with_cp.scenario)
@@ -212,9 +212,9 @@ LINK_FAULTS = [
 
 
 def test_seeded_random_faults_reproduce_bit_for_bit_and_depend_on_the_seed():
-    a = simulate("faults-loss", ["run.T=10"])
-    b = simulate("faults-loss", ["run.T=10"])
-    c = simulate("faults-loss", ["run.T=10", "run.seed=8"])
+    a = simulate("faults-loss", overrides=["run.T=10"])
+    b = simulate("faults-loss", overrides=["run.T=10"])
+    c = simulate("faults-loss", overrides=["run.T=10", "run.seed=8"])
     assert_same_trajectory(a.trajectory, b.trajectory)
     assert a.metrics.extra["link_down_ticks"]["injected"] > 0
     assert not np.array_equal(a.trajectory.link_state, c.trajectory.link_state), "another seed, same losses"
@@ -225,8 +225,8 @@ def test_seeded_random_faults_reproduce_bit_for_bit_and_depend_on_the_seed():
 
 def test_distributed_run_equals_reference_with_every_link_fault(tmp_path):
     overrides = ["run.T=3"]
-    ref = simulate("paper-example-2", overrides, faults=LINK_FAULTS)
-    dist = run("paper-example-2", overrides, faults=LINK_FAULTS)
+    ref = simulate("paper-example-2", overrides=overrides, faults=LINK_FAULTS)
+    dist = run("paper-example-2", overrides=overrides, faults=LINK_FAULTS)
     assert_same_trajectory(ref.trajectory, dist.trajectory)
     down = dist.metrics.extra["link_down_ticks"]
     assert down["injected"] > 0 and down == ref.metrics.extra["link_down_ticks"]
@@ -249,7 +249,7 @@ def test_same_seed_same_trajectory_file_twice(tmp_path):
 
 
 def test_partition_estimates_diverge_then_reconverge():
-    res = simulate("faults-partition", ["run.T=30"])
+    res = simulate("faults-partition", overrides=["run.T=30"])
     err = estimator_errors(res.trajectory)
     dt = res.scenario.run.dt
     before = err[int(9 / dt) : int(10 / dt), 3].max()
@@ -323,8 +323,8 @@ def test_kill_restart_and_freezes_under_continue_equal_the_reference():
         "freeze follower=2 t=2 duration=0.1",  # shorter than the deadline: only slows
         "freeze follower=5 t=3 duration=1.5",  # longer: lost at that tick
     ]
-    ref = simulate("paper-example-1", overrides, faults=faults)
-    dist = run("paper-example-1", overrides, faults=faults)
+    ref = simulate("paper-example-1", overrides=overrides, faults=faults)
+    dist = run("paper-example-1", overrides=overrides, faults=faults)
     assert_same_trajectory(ref.trajectory, dist.trajectory)
     lost = [(x["follower"], x["tick"]) for x in dist.metrics.extra["followers_lost"]]
     assert lost == [(4, 100), (5, 300)], dist.metrics.extra["followers_lost"]
@@ -339,9 +339,9 @@ def test_short_freeze_only_slows_the_run():
     """Seen from outside: follower 3's process stopped (/proc state T) for the freeze's 0.3 s,
     the tick loop at least that long; and not a number changed."""
     overrides = ["run.T=2", "run.loss_deadline_s=1"]
-    plain = simulate("paper-example-1", overrides)
+    plain = simulate("paper-example-1", overrides=overrides)
     with ProcWatch(os.getpid()) as watch:  # the run's processes are this test's children
-        frozen = run("paper-example-1", overrides, faults=["freeze follower=3 t=1 duration=0.3"])
+        frozen = run("paper-example-1", overrides=overrides, faults=["freeze follower=3 t=1 duration=0.3"])
     assert_same_trajectory(plain.trajectory, frozen.trajectory)
     assert frozen.metrics.extra["followers_lost"] == []
     assert_stopped_for(watch, "agent", 3, 0.3)
@@ -352,7 +352,7 @@ def test_short_freeze_only_slows_the_run():
 
 def test_freeze_past_the_deadline_under_abort_is_a_loss():
     with pytest.raises(RunFailed) as info:
-        run("paper-example-1", ["run.T=5", "run.loss_deadline_s=0.5"], faults=["freeze follower=3 t=1 duration=2"])
+        run("paper-example-1", overrides=["run.T=5", "run.loss_deadline_s=0.5"], faults=["freeze follower=3 t=1 duration=2"])
     assert info.value.exit_code == 4
     assert "follower 3 lost at tick 100" in str(info.value) and "frozen" in str(info.value)
 
@@ -361,9 +361,9 @@ def test_a_frozen_leader_running_ahead_only_slows_the_run():
     """The leader holds the world 17-32 ticks ahead (docs/architecture.md): a freeze shorter than
     the deadline costs time, never a number, even when the world runs out of leader states."""
     overrides = ["run.T=2", "run.loss_deadline_s=1.5"]
-    plain = simulate("paper-example-1", overrides)
+    plain = simulate("paper-example-1", overrides=overrides)
     with ProcWatch(os.getpid()) as watch:
-        frozen = run("paper-example-1", overrides, faults=["freeze role=leader t=0.5 duration=0.6"])
+        frozen = run("paper-example-1", overrides=overrides, faults=["freeze role=leader t=0.5 duration=0.6"])
     assert_same_trajectory(plain.trajectory, frozen.trajectory)
     assert frozen.info["messages_dropped"] == 0
     assert_stopped_for(watch, "leader", None, 0.6)
@@ -373,7 +373,7 @@ def test_a_frozen_leader_running_ahead_only_slows_the_run():
 
 def test_a_killed_leader_stops_the_run_at_once_however_far_ahead_it_was():
     with pytest.raises(RunFailed) as info:
-        run("paper-example-1", ["run.T=20"], faults=["kill role=leader t=1"])
+        run("paper-example-1", overrides=["run.T=20"], faults=["kill role=leader t=1"])
     assert info.value.exit_code == 1
     message = str(info.value)
     assert "the leader left at tick" in message and "its process is gone" in message, message

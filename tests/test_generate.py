@@ -25,13 +25,13 @@ import pytest
 from contract.geometry import closest_pair
 from contract.graph import unreached
 from contract.scenario import SCENARIO_DIR, load_scenario, scenario_from_dict
+from contract.scenario.dump import fmt_float
 from contract.trajectory import TRAJECTORY_ARRAYS
 from orchestrator.api import simulate
 from orchestrator.generate import (
     FIELD,
     GenerateError,
     delaunay_edges_2d,
-    fmt_float,
     generate,
     grid_edges,
     grid_lattice,

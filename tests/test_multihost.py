@@ -236,7 +236,7 @@ def run_across(h, tmp: Path, extra: tuple[str, ...] = (),
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     path = tmp_path_factory.mktemp("ref") / "ref.npz"
-    simulate("paper-example-1", OVERRIDES, trajectory=path)
+    simulate("paper-example-1", overrides=OVERRIDES, trajectory=path)
     return np.load(path)
 
 

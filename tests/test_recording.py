@@ -335,7 +335,7 @@ def test_direct_subscription_records_the_same_messages(recorded: dict[str, Any],
     from orchestrator.api import run
     from orchestrator.recording import RecordOptions
 
-    res = run("paper-example-1", [f"run.T={T}"], record=RecordOptions(path=tmp_path / "d" / "run.mcap", direct=True))
+    res = run("paper-example-1", overrides=[f"run.T={T}"], record=RecordOptions(path=tmp_path / "d" / "run.mcap", direct=True))
     assert res.info["messages_lost"] == 0
 
     def counts(path: Path) -> dict[str, int]:

@@ -161,7 +161,7 @@ def test_a_rogue_is_refused_by_every_hub_of_a_live_run_and_an_insider_is_counted
     port = star_port()
     # the orchestrator's endpoint, and the world's beside it (orchestrator/placement.py)
     hubs = (f"{sec.proto}/127.0.0.1:{port}", f"{sec.proto}/127.0.0.1:{port + 1}")
-    ref = simulate("paper-example-1", SHORT)
+    ref = simulate("paper-example-1", overrides=SHORT)
     attacks: list[Attack] = []
 
     def on_running(keys: Keys, startup_s: float) -> None:
@@ -169,7 +169,7 @@ def test_a_rogue_is_refused_by_every_hub_of_a_live_run_and_an_insider_is_counted
         attack.start()
         attacks.append(attack)
 
-    res = run("paper-example-1", SHORT, zenoh=dataclasses.replace(sec.run, listen=(hubs[0],)),
+    res = run("paper-example-1", overrides=SHORT, zenoh=dataclasses.replace(sec.run, listen=(hubs[0],)),
               on_running=on_running, record=RecordOptions(speed=1.0))
     (attack,) = attacks
     attack.join(timeout=30)

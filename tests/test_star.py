@@ -193,14 +193,14 @@ def test_followers_link_only_to_the_world_and_the_orchestrator(recorded: bool, t
 
     # paced at real time (the world's --pace): every process is still there when tick 0 is seen
     record = RecordOptions(path=tmp_path / "run.mcap" if recorded else None, speed=1.0)
-    res = run("paper-example-1", ["run.T=3"], zenoh=ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)),
+    res = run("paper-example-1", overrides=["run.T=3"], zenoh=ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)),
               on_started=lambda p, keys: pids.extend(p), on_running=on_running, record=record)
     hubs = [port, port + 1] + ([port + 2] if recorded else [])
     for name in ("leader", *(f"agent {i}" for i in range(1, 6))):
         assert seen[name] == hubs, f"{name} links to ports {seen[name]}, expected only {hubs}"
     # the world: its link to the orchestrator, and (remote ports of) the 6 that connected to it
     assert port in seen["world"] and len(seen["world"]) == 1 + 6 + (1 if recorded else 0), seen["world"]
-    ref = simulate("paper-example-1", ["run.T=3"])
+    ref = simulate("paper-example-1", overrides=["run.T=3"])
     assert_same_trajectory(res.trajectory, ref.trajectory)
     if recorded:
         assert res.info["messages_lost"] == 0, res.info

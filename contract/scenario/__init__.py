@@ -16,6 +16,7 @@ from contract.scenario.load import (
     apply_override,
     load_scenario,
     parse_override_value,
+    read_scenario,
     resolve_scenario_path,
     scenario_from_dict,
     shipped_scenarios,
@@ -42,6 +43,6 @@ __all__ = [
     "DEFAULT_JOIN_TIMEOUT_S", "DEFAULT_SCENARIO", "SCENARIO_DIR", "FollowerSpec", "LawParams",
     "LeaderInput", "LeaderSpec", "Offset", "PiecewiseInput", "RunSpec", "Scenario", "SineTerm",
     "SinusoidInput", "Topology", "Vector", "WaypointInput", "ZeroInput", "apply_override",
-    "load_scenario", "parse_override_value", "resolve_scenario_path", "scenario_from_dict",
+    "load_scenario", "parse_override_value", "read_scenario", "resolve_scenario_path", "scenario_from_dict",
     "shipped_scenarios", "validate",
 ]

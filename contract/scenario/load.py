@@ -67,6 +67,15 @@ def load_scenario(
         return scenario_from_dict(
             name_or_path.raw, source=name_or_path.source, overrides=overrides, faults=faults
         )
+    raw, source = read_scenario(name_or_path)
+    return scenario_from_dict(raw, source=source, overrides=overrides, faults=faults)
+
+
+def read_scenario(name_or_path: str | Path | None = None) -> tuple[dict[str, Any], str]:
+    """The dict a scenario file parses to, ``extends`` resolved and ``name`` set, before any
+    override or validation; and its source (the file's path). ``load_scenario`` is this, then
+    ``scenario_from_dict``; a campaign reads each scenario once and applies each job's
+    overrides to it."""
     path = resolve_scenario_path(name_or_path)
     source = str(path)
     try:
@@ -79,7 +88,7 @@ def load_scenario(
         raise ScenarioError(source, "(toml)", f"not valid TOML: {exc}") from None
     raw = _resolve_extends(raw, path, source, seen=(path.resolve(),))
     raw.setdefault("name", path.stem)
-    return scenario_from_dict(raw, source=source, overrides=overrides, faults=faults)
+    return raw, source
 
 
 def _resolve_extends(raw: dict[str, Any], path: Path, source: str, seen: tuple[Path, ...]) -> dict[str, Any]:

@@ -1,0 +1,1 @@
+"""The shipped campaigns (``formation sweep NAME``): TOML files, package data like ``scenarios/``."""
