@@ -159,8 +159,9 @@ def add_log_commands(sub: Any) -> None:
     add_zenoh_args(p)
     p.set_defaults(func=cmd_replay)
 
-    p = sub.add_parser("report", help="metrics and figures of one or more run logs")
-    p.add_argument("logs", nargs="+", metavar="LOG", help="run.mcap files (several: overlaid)")
+    p = sub.add_parser("report", help="metrics and figures of run logs, or of one or two sweep directories")
+    p.add_argument("logs", nargs="+", metavar="LOG",
+                   help="run.mcap files (several: overlaid), or a sweep directory (two: compared)")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="where the figures go (default: report/ next to the first log)")
     p.add_argument("--json", action="store_true", help="print one JSON line last")
@@ -233,6 +234,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from analysis.report import print_report, report
 
+    if any(Path(p).is_dir() for p in args.logs):  # sweep directories (formation sweep)
+        from analysis.sweep.report import print_sweep_report, report_sweeps
+
+        res = report_sweeps(args.logs, args.out)
+        if args.json:
+            print(json.dumps(res, sort_keys=True, allow_nan=False))
+        else:
+            print_sweep_report(res)
+        return 0
     res = report(args.logs, args.out)
     if args.json:
         print(json.dumps(res, sort_keys=True))

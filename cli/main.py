@@ -1,7 +1,8 @@
 """``formation``: the command line. Each subcommand is a thin layer over a Python function.
 
-Exit codes: 0 ok; 2 bad input (scenario, flags, files); 3 join timeout; 4 a follower lost under
-``on_agent_loss = "abort"``; 5 messages lost in the recording; 130/143 interrupted.
+Exit codes: 0 ok; 2 bad input (scenario, campaign, flags, files); 3 join timeout; 4 a follower lost
+under ``on_agent_loss = "abort"``; 5 messages lost in the recording; ``formation sweep``: 1 a job
+failed, 6 an expectation failed; 130/143 interrupted.
 """
 
 from __future__ import annotations
@@ -231,6 +232,9 @@ def build_parser() -> argparse.ArgumentParser:
     from orchestrator.bench import add_parser as add_bench_parser
 
     add_bench_parser(sub)
+    from cli.sweep import add_parser as add_sweep_parser
+
+    add_sweep_parser(sub)  # formation sweep (docs/experiments.md)
     add_log_commands(sub)  # recording: replay, report, info, log
 
     for role, module, text in (
