@@ -2,7 +2,7 @@
 
 Live (one line rewritten with a carriage return) on a terminal and in Jupyter (ipykernel's
 stderr shows a rewritten line as one line); elsewhere (a log file, CI) a line every tenth of the
-jobs. A failed job is always one line of its own. ``enabled=False`` silences all but those.
+jobs (and at least once a minute). A failed job is always one line of its own. ``enabled=False`` silences all but those.
 """
 
 from __future__ import annotations
@@ -10,6 +10,8 @@ from __future__ import annotations
 import sys
 import time
 from typing import Any, TextIO
+
+LOG_EVERY_S = 60.0  # without a terminal: a line every tenth of the jobs, and at least this often
 
 
 def in_jupyter() -> bool:
@@ -68,9 +70,12 @@ class JobProgress:
             return
         fraction = (self.skipped + self.done_count) / max(self.total, 1)
         if self.mode == "log":
-            if fraction + 1e-12 >= self._next_log or self.done_count + self.skipped == self.total:
+            now = time.perf_counter()
+            due = fraction + 1e-12 >= self._next_log or now - self._last >= LOG_EVERY_S
+            if due or self.done_count + self.skipped == self.total:
                 while self._next_log <= fraction + 1e-12:
                     self._next_log += 0.1
+                self._last = now
                 print(self.line(), file=self.stream, flush=True)
             return
         self._emit(self.line(), force=self.done_count + self.skipped == self.total)
