@@ -13,7 +13,7 @@ import multiprocessing
 import os
 import signal
 from collections.abc import Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from typing import Any
 
 from contract.errors import UserError
@@ -49,18 +49,29 @@ def _ignore_sigint() -> None:
 
 
 class PoolExecutor:
-    """``jobs`` local worker processes (spawned: no state of this process leaks into a job)."""
+    """``jobs`` local worker processes (spawned: no state of this process leaks into a job). At
+    most ``jobs`` are handed to the pool at a time, so that after Ctrl-C only the running jobs
+    finish (the pool would otherwise have queued more to its workers already)."""
 
     def __init__(self, jobs: int) -> None:
+        self.jobs = jobs
         self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
                                         initializer=_ignore_sigint)
         self.futures: dict[Future[dict[str, Any]], JobSpec] = {}
         self.yielded: set[int] = set()
 
     def run(self, specs: Sequence[JobSpec]) -> Iterator[Finished]:
-        self.futures = {self.pool.submit(run_job, s): s for s in specs}
-        for fut in as_completed(self.futures):
-            yield self._finished(fut)
+        queue = list(reversed(specs))
+        running: set[Future[dict[str, Any]]] = set()
+        while queue or running:
+            while queue and len(running) < self.jobs:
+                spec = queue.pop()
+                fut = self.pool.submit(run_job, spec)
+                self.futures[fut] = spec
+                running.add(fut)
+            done, running = wait(running, return_when=FIRST_COMPLETED)
+            for fut in sorted(done, key=lambda f: self.futures[f].index):
+                yield self._finished(fut)
 
     def _finished(self, fut: Future[dict[str, Any]]) -> Finished:
         spec = self.futures[fut]

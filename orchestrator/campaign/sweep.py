@@ -222,7 +222,7 @@ def _read_done(path: Path) -> dict[str, Any] | None:
 
 def _write_json(path: Path, obj: Any) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, sort_keys=True, allow_nan=False) + "\n", encoding="utf-8")
+    tmp.write_text(json.dumps(obj, allow_nan=False) + "\n", encoding="utf-8")  # in the row's order
     tmp.replace(path)
 
 
