@@ -164,3 +164,24 @@ def test_the_row_is_strict_json() -> None:
     fail = failure_row(None, "run", "run", 3, "a process did not join", scenario="x", seed=4)
     assert (fail["scenario"], fail["seed"], fail["exit_code"], fail["min_pair_distance"]) == ("x", 4, 3, None)
     json.dumps(fail, allow_nan=False)
+
+
+def test_a_jobs_key_names_its_scenario_mode_and_code(tmp_path: object) -> None:
+    import dataclasses
+
+    from contract.version import build_info
+    from orchestrator.campaign.sweep import plan_jobs
+
+    build = build_info()
+    c = campaign(seeds=[0, 1], grid={"control.cp": [True, False]})
+    keys = [p.spec.key for p in plan_jobs(c, tmp_path, build)]  # type: ignore[arg-type]
+    assert len(set(keys)) == 4 and keys == [p.spec.key for p in plan_jobs(c, tmp_path, build)]  # type: ignore[arg-type]
+    other_code = dataclasses.replace(build, sources="0" * 16)
+    assert not set(keys) & {p.spec.key for p in plan_jobs(c, tmp_path, other_code)}  # type: ignore[arg-type]
+    other_version = dataclasses.replace(build, version="9.9.9")
+    assert not set(keys) & {p.spec.key for p in plan_jobs(c, tmp_path, other_version)}  # type: ignore[arg-type]
+    other_engine = dataclasses.replace(c, engine="batch")
+    assert not set(keys) & {p.spec.key for p in plan_jobs(other_engine, tmp_path, build)}  # type: ignore[arg-type]
+    # a campaign file that changes nothing of a job's run keeps its key (the name is not in it)
+    renamed = dataclasses.replace(c, name="other", description="x")
+    assert [p.spec.key for p in plan_jobs(renamed, tmp_path, build)] == keys  # type: ignore[arg-type]
