@@ -267,7 +267,6 @@ def run_sweep(
     build = build_info()
     planned = plan_jobs(c, out_dir, build)
     check_columns(c, planned[0])
-    (out_dir / "jobs").mkdir(parents=True, exist_ok=True)
 
     rows: dict[int, dict[str, Any]] = {}
     todo: list[PlannedJob] = []
@@ -280,23 +279,16 @@ def run_sweep(
         done = _read_done(path) if resume else None
         if done is not None:
             rows[p.job.index] = table_row(p, done)
-            continue
-        if path.exists():
-            shutil.rmtree(path)
-        path.mkdir(parents=True)
-        (path / "scenario.toml").write_text(dump_scenario(
-            p.scenario.raw, header=f"campaign {c.name}, job {p.job.index}: {p.job.label()}\n"
-                                   f"formation simulate {p.scenario.source} " + " ".join(
-                                       f"--set {o!r}" for o in p.job.overrides)
-                                   + "".join(f" --fault {f!r}" for f in p.job.faults)), encoding="utf-8")
-        todo.append(p)
+        else:
+            todo.append(p)
     skipped = len(rows)
-    index_campaign = campaign_index(c.name, c.description, c.source, c.mode, c.seeds, c.axes, c.metrics, c.expect,
-                                    c.raw)
-    write_index(out_dir, index_campaign, build.as_dict(), len(planned), _ordered(rows), complete=False)
-
     workers = jobs if jobs is not None else default_jobs(c.mode)
     workers = max(1, min(workers, len(todo)))
+    index_campaign = campaign_index(c.name, c.description, c.source, c.mode, c.seeds, c.axes, c.metrics, c.expect,
+                                    c.raw)
+    # the executor first (a cluster that cannot be reached is an error before anything is written)
+    executor = make_executor(workers, cluster, build.sources) if todo else None
+
     display = JobProgress(c.name, len(planned), skipped, enabled=progress)
     by_index = {p.job.index: p for p in todo}
     interrupted: BaseException | None = None
@@ -315,8 +307,9 @@ def run_sweep(
         if on_job is not None:
             on_job(rows[spec.index])
 
-    executor = make_executor(workers, cluster, build.sources) if todo else None
     try:
+        _prepare_dirs(c, out_dir, todo)
+        write_index(out_dir, index_campaign, build.as_dict(), len(planned), _ordered(rows), complete=False)
         display.start_line()
         if executor is not None:
             for spec, row in executor.run([p.spec for p in todo]):
@@ -339,6 +332,21 @@ def run_sweep(
               file=sys.stderr, flush=True)
         raise interrupted
     return outcome
+
+
+def _prepare_dirs(c: Campaign, out_dir: Path, todo: Sequence[PlannedJob]) -> None:
+    """A fresh directory for every job to run, with its resolved scenario."""
+    (out_dir / "jobs").mkdir(parents=True, exist_ok=True)
+    for p in todo:
+        path = out_dir / p.dir
+        if path.exists():
+            shutil.rmtree(path)
+        path.mkdir(parents=True)
+        (path / "scenario.toml").write_text(dump_scenario(
+            p.scenario.raw, header=f"campaign {c.name}, job {p.job.index}: {p.job.label()}\n"
+                                   f"formation simulate {p.scenario.source} " + " ".join(
+                                       f"--set {o!r}" for o in p.job.overrides)
+                                   + "".join(f" --fault {f!r}" for f in p.job.faults)), encoding="utf-8")
 
 
 def _ordered(rows: Mapping[int, dict[str, Any]]) -> list[dict[str, Any]]:
