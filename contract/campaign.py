@@ -39,7 +39,7 @@ CAMPAIGN_KEYS = ("name", "description", "scenario", "mode", "seeds", "engine", "
 PLACEHOLDER = re.compile(r"\{([A-Za-z_][A-Za-z0-9_]*)\}")
 _EXPECT = re.compile(r"^\s*(?P<metric>[^\s=!<>]+)\s*(?P<op>==|!=|<=|>=|<|>)\s*(?P<number>\S+)"
                      r"(?:\s+where\s+(?P<where>.+?))?\s*$")
-_CONDITION = re.compile(r"^\s*(?P<key>[^\s=]+)\s*==\s*(?P<value>.+?)\s*$")
+_CONDITION = re.compile(r"^\s*(?P<key>[^\s=!<>]+)\s*(?P<op>==|!=|<=|>=|<|>)\s*(?P<value>.+?)\s*$")
 
 
 @dataclass(frozen=True)
@@ -60,24 +60,39 @@ class Axis:
 
 @dataclass(frozen=True)
 class Expectation:
-    """``METRIC OP NUMBER [where KEY == VALUE [and KEY == VALUE ...]]``: checked on every row
-    whose job ran (exit code 0) and whose values match every condition."""
+    """``METRIC OP NUMBER [where KEY OP VALUE [and KEY OP VALUE ...]]``: checked on every row
+    whose job ran (exit code 0) and whose values match every condition (== and != take any grid
+    value, the other operators numbers)."""
 
     text: str
     metric: str
     op: str
     number: float
-    where: tuple[tuple[str, Any], ...] = ()
+    where: tuple[tuple[str, str, Any], ...] = ()  # (key, op, value)
 
     def applies(self, values: Mapping[str, Any]) -> bool:
-        return all(key in values and same_value(values[key], want) for key, want in self.where)
+        for key, op, want in self.where:
+            if key not in values:
+                return False
+            have = values[key]
+            if op in ("==", "!="):
+                if same_value(have, want) != (op == "=="):
+                    return False
+            elif not compare(have, op, want):
+                return False
+        return True
 
     def holds(self, value: Any) -> bool:
         """The metric's value satisfies the comparison (a missing or null value never does)."""
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
-            return False
-        return {"==": value == self.number, "!=": value != self.number, "<": value < self.number,
-                "<=": value <= self.number, ">": value > self.number, ">=": value >= self.number}[self.op]
+        return compare(value, self.op, self.number)
+
+
+def compare(value: Any, op: str, number: float) -> bool:
+    """``value OP number`` for a number value (a boolean, a string, null or NaN: False)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+        return False
+    return {"==": value == number, "!=": value != number, "<": value < number,
+            "<=": value <= number, ">": value > number, ">=": value >= number}[op]
 
 
 @dataclass(frozen=True)
@@ -302,7 +317,7 @@ def campaign_from_dict(raw: Mapping[str, Any], source: str = "<campaign>", base_
 
 def parse_expectation(text: str, where_key: str, axis_values: Mapping[str, tuple[Any, ...]],
                       err: Any) -> Expectation:
-    """``collision_ticks == 0 where control.ca == true and p == 0.2`` (the metric is checked
+    """``collision_ticks == 0 where control.ca == true and run.dt <= 0.01`` (the metric is checked
     against the result row later, when the columns are known)."""
     m = _EXPECT.match(text)
     if not m:
@@ -311,20 +326,25 @@ def parse_expectation(text: str, where_key: str, axis_values: Mapping[str, tuple
     number = parse_override_value(m.group("number"))
     if isinstance(number, bool) or not isinstance(number, (int, float)) or not math.isfinite(number):
         raise err(where_key, f"{text!r}: {m.group('number')!r} is not a finite number")
-    where: list[tuple[str, Any]] = []
+    where: list[tuple[str, str, Any]] = []
     if m.group("where"):
         for part in re.split(r"\s+and\s+", m.group("where")):
             c = _CONDITION.match(part)
             if not c:
-                raise err(where_key, f"{text!r}: expected \"where KEY == VALUE [and KEY == VALUE]\", got {part!r}")
-            key, value = c.group("key"), parse_override_value(c.group("value"))
+                raise err(where_key, f"{text!r}: expected \"where KEY OP VALUE [and KEY OP VALUE]\", got {part!r}")
+            key, op, value = c.group("key"), c.group("op"), parse_override_value(c.group("value"))
             if key not in axis_values:
                 keys = ", ".join(axis_values) or "none"
                 raise err(where_key, f"{text!r}: {key} is not a key of the grid (grid keys: {keys})")
-            if not any(same_value(value, v) for v in axis_values[key]):
-                levels = ", ".join(fmt_label(v) for v in axis_values[key])
-                raise err(where_key, f"{text!r}: {fmt_label(value)} is not a value of {key} ({levels})")
-            where.append((key, value))
+            levels = axis_values[key]
+            if op in ("==", "!=") and not any(same_value(value, v) for v in levels):
+                listed = ", ".join(fmt_label(v) for v in levels)
+                raise err(where_key, f"{text!r}: {fmt_label(value)} is not a value of {key} ({listed})")
+            if op not in ("==", "!=") and not (
+                    isinstance(value, (int, float)) and not isinstance(value, bool)
+                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in levels)):
+                raise err(where_key, f"{text!r}: {op} compares numbers; {key} or {fmt_label(value)} is not one")
+            where.append((key, op, value))
     return Expectation(text=text.strip(), metric=m.group("metric"), op=m.group("op"), number=number,
                        where=tuple(where))
 

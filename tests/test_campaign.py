@@ -65,6 +65,8 @@ def test_without_seeds_the_scenario_keeps_its_own() -> None:
     ({"grid": {"control.cp": [True, False]}, "expect": ["collision_ticks == 0 where control.cp == 1"]},
      "campaign.expect[1]", "1 is not a value of control.cp"),
     ({"expect": ["collision_ticks == nan"]}, "campaign.expect[1]", "not a finite number"),
+    ({"grid": {"control.cp": [True, False]}, "expect": ["collision_ticks == 0 where control.cp < 1"]},
+     "campaign.expect[1]", "< compares numbers"),
     ({"set": ["control.cp"]}, "campaign.set[1]", "KEY=VALUE"),
     ({"scenario": ["cp-stress", "cp-stress"]}, "campaign.scenario[2]", "listed twice"),
 ])
@@ -79,8 +81,11 @@ def test_expectations() -> None:
     c = campaign(grid={"control.cp": [True, False], "p": [0.0, 0.5]}, faults=["loss link=all p={p}"],
                  expect=["link_cut_ticks == 0 where control.cp == true and p == 0", "min_pair_distance >= 2"])
     cut, dist = c.expect
-    assert (cut.metric, cut.op, cut.number, cut.where) == ("link_cut_ticks", "==", 0, (("control.cp", True), ("p", 0)))
+    assert (cut.metric, cut.op, cut.number, cut.where) == ("link_cut_ticks", "==", 0,
+                                                          (("control.cp", "==", True), ("p", "==", 0)))
     assert cut.applies({"control.cp": True, "p": 0.0}) and not cut.applies({"control.cp": 1, "p": 0.0})
+    small = campaign(grid={"run.dt": [0.01, 0.02]}, expect=["collision_ticks == 0 where run.dt < 0.015"]).expect[0]
+    assert small.applies({"run.dt": 0.01}) and not small.applies({"run.dt": 0.02})
     assert not dist.holds(None) and not dist.holds(float("nan")) and dist.holds(2) and not dist.holds(1.99)
     rows = [{"job": i, "control.cp": cp, "p": p, "seed": 0, "exit_code": 0 if i != 3 else 4,
              "link_cut_ticks": cuts, "min_pair_distance": d}
