@@ -372,3 +372,18 @@ def test_progress_shows_jobs_and_eta() -> None:
     assert lines[-2] == "formation sweep: job y failed (exit 3): boom"
     assert lines[-1].startswith("sweep c: 20/20 jobs, 5 from before, 1 failed") and "ETA 0 s" in lines[-1]
     assert 3 <= len(lines) <= 10  # a line a tenth, not one a job
+
+
+def test_resume_finds_jobs_the_campaign_numbers_anew(tmp_path: Path) -> None:
+    from orchestrator.campaign import run_sweep
+
+    raw: dict[str, Any] = {"campaign": {"scenario": "faults-loss", "set": ["run.T=0.2"], "metrics": ["collision_ticks"]},
+                           "grid": {"faults.1.p": [0.1, 0.3]}}
+    first = run_sweep(campaign_from_dict(raw, source="<a>"), out=tmp_path / "s", jobs=1, progress=False)
+    raw["grid"]["faults.1.p"] = [0.0, 0.1, 0.3]  # a value before the others: jobs 0, 1 become 1, 2
+    again = run_sweep(campaign_from_dict(raw, source="<b>"), out=tmp_path / "s", jobs=1, resume=True, progress=False)
+    assert (again.ran, again.skipped) == (1, 2)
+    assert [r["job_dir"][5:9] for r in again.rows] == ["0000", "0001", "0002"]
+    assert sorted(p.name for p in (tmp_path / "s" / "jobs").iterdir()) == [r["job_dir"][5:] for r in again.rows]
+    for old, new in zip(first.rows, again.rows[1:]):
+        assert same_except_wall_clock(old, {**new, "job": old["job"], "job_dir": old["job_dir"]}) == []
