@@ -16,9 +16,11 @@ from typing import Any
 
 
 def add_parser(sub: Any) -> None:
+    from contract.campaign import shipped_campaigns
+
     p = sub.add_parser("sweep", help="run a campaign: scenarios x grid x seeds, tables, statistics, plots")
     p.add_argument("campaign", metavar="CAMPAIGN", help="a campaign file or the name of a shipped one "
-                   "(campaigns/: cp-loss, dt-guarantees)")
+                   f"({', '.join(shipped_campaigns())})")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="the sweep directory (default: sweeps/<UTC time>-<campaign>)")
     p.add_argument("--jobs", type=int, default=None, metavar="J",

@@ -206,9 +206,14 @@ def test_run_mode_rows_equal_simulate_rows(tmp_path: Path) -> None:
     from analysis.sweep.table import metric_columns
     from orchestrator.campaign import run_sweep
 
-    raw = {"campaign": {"scenario": "faults-loss", "mode": "run", "seeds": [0, 1], "set": ["run.T=1"]}}
+    raw: dict[str, Any] = {"campaign": {"scenario": "faults-loss", "mode": "run", "seeds": [0, 1], "set": ["run.T=1"],
+                                        "record": True}}
     ran = run_sweep(campaign_from_dict(raw, source="<run-mode>"), out=tmp_path / "run", progress=False)
+    for row in ran.rows:  # each job's log in its directory, whole
+        log = tmp_path / "run" / row["job_dir"] / "run.mcap"
+        assert log.stat().st_size > 0 and row["recording"] == str(log) and row["messages_lost"] == 0
     raw["campaign"]["mode"] = "simulate"
+    del raw["campaign"]["record"]
     ref = run_sweep(campaign_from_dict(raw, source="<simulate-mode>"), out=tmp_path / "sim", progress=False)
     assert ran.exit_code == ref.exit_code == 0
     assert [r["mode"] for r in ran.rows] == ["run", "run"] and [r["n"] for r in ran.rows] == [5, 5]
