@@ -11,6 +11,7 @@ its 95 % confidence interval (Welch).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -149,7 +150,10 @@ def report_sweeps(paths: Sequence[str | Path], out_dir: str | Path | None = None
         result["compared"] = len(rows)
         result["differ"] = sum(1 for r in rows if r["differs"])
     metrics = [m for m in first.summary_metrics if all(m in s.summary_metrics for s in sweeps)]
-    result["figures"] = [str(p) for p in plot_sweeps([s.view() for s in sweeps], metrics, out / "plots")]
+    views = [s.view() for s in sweeps]
+    if len(sweeps) == 2:  # labelled by directory: two sweeps of one campaign have the same name
+        views = [dataclasses.replace(v, name=s.path.name) for v, s in zip(views, sweeps)]
+    result["figures"] = [str(p) for p in plot_sweeps(views, metrics, out / "plots")]
     return result
 
 
