@@ -167,9 +167,11 @@ def add_log_commands(sub: Any) -> None:
     add_zenoh_args(p)
     p.set_defaults(func=cmd_replay)
 
-    p = sub.add_parser("report", help="metrics and figures of one or more run logs or trajectory files")
+    p = sub.add_parser("report", help="metrics and figures of run logs or trajectory files, or of one or two "
+                       "sweep directories")
     p.add_argument("logs", nargs="+", metavar="LOG",
-                   help="run.mcap files or .npz files of --trajectory (several: overlaid)")
+                   help="run.mcap files or .npz files of --trajectory (several: overlaid), or a sweep "
+                        "directory (two: compared)")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="where the figures go (default: report/ next to the first log)")
     p.add_argument("--format", dest="fmt", choices=("png", "svg", "pdf"), default="png",
@@ -247,6 +249,15 @@ def cmd_report(args: argparse.Namespace) -> int:
     from cli.rows import print_row, summary_lines
     from orchestrator.api import make_row
 
+    if any(Path(p).is_dir() for p in args.logs):  # sweep directories (formation sweep)
+        from analysis.sweep.report import print_sweep_report, report_sweeps
+
+        res = report_sweeps(args.logs, args.out)
+        if args.json:
+            print(json.dumps(res, sort_keys=True, allow_nan=False))
+        else:
+            print_sweep_report(res)
+        return 0
     res = report(args.logs, args.out, args.fmt)
     for run in res.runs:
         row = make_row(run.scenario, "report", run.mode, 0, None, res.values(run))

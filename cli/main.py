@@ -1,8 +1,9 @@
 """``formation``: the command line. Each subcommand is a thin layer over a Python function.
 
-Exit codes: 0 ok; 1 a process failed; 2 bad input (scenario, flags, files); 3 join timeout (or a
-refused build); 4 a follower lost under ``on_agent_loss = "abort"``; 5 messages lost in the
-recording; 130/143 interrupted; 141 broken pipe.
+Exit codes: 0 ok; 1 a process failed (``formation sweep``: a job failed); 2 bad input (scenario,
+campaign, flags, files); 3 join timeout (or a refused build); 4 a follower lost under
+``on_agent_loss = "abort"``; 5 messages lost in the recording; 6 an expectation of a sweep failed;
+130/143 interrupted; 141 broken pipe.
 """
 
 from __future__ import annotations
@@ -230,6 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     from orchestrator.bench import add_parser as add_bench_parser
 
     add_bench_parser(sub)
+    from cli.sweep import add_parser as add_sweep_parser
+
+    add_sweep_parser(sub)  # formation sweep (docs/experiments.md)
     add_log_commands(sub)  # recording: replay, report, info, log
 
     for role, module, text in (

@@ -94,6 +94,14 @@ class RunResult:
         return make_row(self.scenario, command or self.mode, self.mode, self.exit_code,
                         self.error if self.error is not None else self.aborted, values)
 
+    def to_dataset(self) -> Any:
+        """The trajectory as an ``xarray.Dataset``: p, v, p0hat, v0hat (t, follower, axis), u
+        (t_u, follower, axis), p0, v0 (t, axis), link_state and link_up (t, edge), active
+        (t, follower); the row in ``attrs`` (needs the ``xarray`` extra)."""
+        from analysis.dataset import trajectory_dataset
+
+        return trajectory_dataset(self.trajectory, self.scenario, self.row())
+
 
 def scenario_inputs(scenario: Scenario) -> dict[str, Any]:
     """What a row echoes of its scenario, in real types: name, source file, seed, the ``--set``
@@ -210,16 +218,20 @@ def choose_engine(scenario: Scenario, engine: str = "auto") -> str:
 
 def simulate(
     scenario: str | Path | Scenario | None = None,
+    *,
     overrides: Sequence[str] = (),
-    progress: Progress | None = None,
-    trajectory: str | Path | None = None,
     faults: Sequence[str] = (),
+    trajectory: str | Path | None = None,
+    progress: Progress | None = None,
     engine: str = "auto",
 ) -> RunResult:
     """Run a scenario in this process (the reference every distributed run must equal).
 
-    ``engine``: "scalar", "batch" or "auto" (``choose_engine``); the results are the same bits
-    either way, and the row's ``engine`` says which ran."""
+    The options are keyword-only and come in the order ``run`` takes them: ``overrides``
+    (``--set``), ``faults`` (``--fault``), ``trajectory`` (a ``.npz`` path), ``progress`` (a
+    callable of (tick, ticks)), then this mode's own: ``engine``, "scalar", "batch" or "auto"
+    (``choose_engine``); the results are the same bits either way, and the row's ``engine``
+    says which ran."""
     sc = load_scenario(scenario, overrides, faults)
     chosen = choose_engine(sc, engine)
     start = time.perf_counter()
@@ -243,21 +255,25 @@ def simulate(
 
 def run(
     scenario: str | Path | Scenario | None = None,
+    *,
     overrides: Sequence[str] = (),
     faults: Sequence[str] = (),
-    progress: Progress | None = None,
     trajectory: str | Path | None = None,
+    progress: Progress | None = None,
+    record: RecordOptions | str | Path | None = None,
+    hosts: str | Path | None = None,
+    manual: Sequence[int] = (),
     zenoh: ZenohOptions | None = None,
     join_timeout_s: float | None = None,
     run_id: str | None = None,
     on_started: Callable[[list[int], Keys], None] | None = None,
     on_running: Callable[[Keys, float], None] | None = None,
-    record: RecordOptions | str | Path | None = None,
-    hosts: str | Path | None = None,
-    manual: Sequence[int] = (),
     allow_version_mismatch: bool = False,
 ) -> RunResult:
     """Run a scenario as separate OS processes over Zenoh (world, leader, one per follower).
+
+    The options are keyword-only; the first four are ``simulate``'s, in its order
+    (``overrides``, ``faults``, ``trajectory``, ``progress``), then this mode's own.
 
     ``record``: an ``orchestrator.recording.RecordOptions`` (or a path for the MCAP file) to
     record the run (and/or show it live); the row then has ``recording``,

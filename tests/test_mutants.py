@@ -456,7 +456,7 @@ def faulty():
 
 @pytest.fixture(scope="module")
 def ex2_short():
-    return simulate("paper-example-2", ["run.T=5"])
+    return simulate("paper-example-2", overrides=["run.T=5"])
 
 
 def test_metrics_under_faults_are_the_recount(faulty) -> None:
@@ -651,7 +651,7 @@ def test_reconvergence_of_partitions_healing_early_at_the_end_and_after_it() -> 
         "partition group=2 t0=1.5 t1=2",
         "partition group=3 t0=0 t1=0.2",
     ]
-    res = simulate("paper-example-1", ["run.T=2"], faults=faults)
+    res = simulate("paper-example-1", overrides=["run.T=2"], faults=faults)
     data = _arrays(res.trajectory)
     want = [
         reconvergence(data, fault=2, start=30, heal=50),

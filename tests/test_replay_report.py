@@ -381,7 +381,7 @@ def test_a_trajectory_without_its_scenario_is_refused_in_one_line(tmp_path: Path
     from orchestrator import simulate
 
     old = tmp_path / "old.npz"
-    simulate("paper-example-1", ["run.T=0.1"]).trajectory.save(old)  # no meta: as older versions wrote
+    simulate("paper-example-1", overrides=["run.T=0.1"]).trajectory.save(old)  # no meta: as older versions wrote
     proc = _cli("report", old, "--out", tmp_path / "x")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines() == [(f"formation: error: {old}: a trajectory file without its scenario "
