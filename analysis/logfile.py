@@ -101,13 +101,13 @@ class RunLog:
                     yield channel.topic, message.log_time, message.data
         except LogError:
             raise
-        except Exception as exc:  # mcap raises several types for damaged data
+        except Exception as exc:  # noqa: BLE001  (mcap raises several types for damaged data)
             raise LogError(f"{self.path}: damaged MCAP data ({type(exc).__name__}: {exc}); "
                            f"try 'formation log recover {self.path} OUT'") from None
 
     def relative(self, topic: str) -> str:
         head = self.prefix + "/"
-        return topic[len(head):] if topic.startswith(head) else topic
+        return topic.removeprefix(head)
 
 
 def _fail(path: Path, message: str) -> LogError:
@@ -150,7 +150,7 @@ def open_log(path: str | Path) -> RunLog:
             reader = make_reader(fh)
             summary = reader.get_summary()
             metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001  (mcap raises several types for a damaged file)
         raise _fail(path, f"damaged MCAP file ({type(exc).__name__}: {exc}); "
                           f"try 'formation log recover {path} OUT'") from None
     if summary is None:
@@ -299,18 +299,18 @@ def log_info(path: str | Path) -> dict[str, Any]:
 def print_info(info: dict[str, Any]) -> None:
     run = info["run"]
     lines = [
-        f"{info['log']}: run {info['run_id']} of scenario {info['scenario']} "
-        f"({info['followers']} followers, {info['dim']}-D, dt {info['dt']:g} s)",
+        (f"{info['log']}: run {info['run_id']} of scenario {info['scenario']} "
+         f"({info['followers']} followers, {info['dim']}-D, dt {info['dt']:g} s)"),
         f"  inputs        seed {info['seed']}"
         + "".join(f"; --set {o}" for o in info["overrides"])
         + "".join(f"; fault {Fault.from_dict(f).describe()}" for f in info["faults"]),
-        f"  recorded      {run.get('started_utc', '?')} by formation {run.get('package_version', '?')} "
-        f"(git {run.get('git_commit', 'unknown')[:12]}), zenoh {run.get('zenoh_version', '?')}, "
-        f"python {run.get('python_version', '?')}",
-        f"  duration      {info['duration_s']:.3f} s simulated ({info['start_s']:g} .. {info['end_s']:g} s; "
-        f"{info['ticks_planned']} ticks planned)",
-        f"  messages      {info['messages']:,} in all; {info['run_messages']:,} of the run on "
-        f"{sum(1 for c in info['channels'] if c['topic'].startswith('formation/'))} keys",
+        (f"  recorded      {run.get('started_utc', '?')} by formation {run.get('package_version', '?')} "
+         f"(git {run.get('git_commit', 'unknown')[:12]}), zenoh {run.get('zenoh_version', '?')}, "
+         f"python {run.get('python_version', '?')}"),
+        (f"  duration      {info['duration_s']:.3f} s simulated ({info['start_s']:g} .. {info['end_s']:g} s; "
+         f"{info['ticks_planned']} ticks planned)"),
+        (f"  messages      {info['messages']:,} in all; {info['run_messages']:,} of the run on "
+         f"{sum(1 for c in info['channels'] if c['topic'].startswith('formation/'))} keys"),
         f"  size          {info['bytes']:,} bytes",
     ]
     if not info["finished"]:
@@ -407,7 +407,7 @@ def recover(src: str | Path, dst: str | Path) -> dict[str, Any]:
                     writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type,
                                           record.data)
                     counts["attachments"] += 1
-        except Exception as exc:  # the first damaged or cut record ends the salvage
+        except Exception as exc:  # noqa: BLE001  (the first damaged or cut record ends the salvage)
             name = type(exc).__name__
             if name in ("EndOfFile", "RecordLengthLimitExceeded"):
                 stopped = (f"an unfinished record at byte {fin.tell():,} of {size:,} (the writer was killed "

@@ -181,7 +181,7 @@ def _follower_colours(plt: Any, n: int) -> list[Any]:
 
 def _snapshot_ticks(traj: Trajectory, count: int = 4) -> list[int]:
     last = traj.p.shape[0] - 1
-    return sorted({int(round(x)) for x in np.linspace(0, last, count)})
+    return sorted({round(x) for x in np.linspace(0, last, count)})
 
 
 def fig_trajectories(plt: Any, runs: list[LoadedRun]) -> Any:
@@ -272,7 +272,7 @@ def fig_distances(plt: Any, runs: list[LoadedRun]) -> Any:
     for ax in (top, bottom):
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7, ncol=2, loc="upper right")
-        lo, hi = ax.get_ylim()
+        _lo, hi = ax.get_ylim()
         ax.set_ylim(0, hi * 1.3)  # room for the legend above the curves
     bottom.set_ylim(0, max(bottom.get_ylim()[1], law.R_out * 1.3))
     fig.tight_layout()

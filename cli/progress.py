@@ -10,6 +10,7 @@ from __future__ import annotations
 import sys
 import time
 from types import TracebackType
+from typing import Self
 
 
 class ProgressDisplay:
@@ -25,7 +26,7 @@ class ProgressDisplay:
         self._rich = None
         self._task = None
 
-    def __enter__(self) -> ProgressDisplay:
+    def __enter__(self) -> Self:
         self._start = time.perf_counter()
         if not self.enabled:
             return self

@@ -76,7 +76,7 @@ def unpack(payload: bytes, expected_type: str | tuple[str, ...]) -> dict[str, An
     """Decode and check the envelope (version, type, tick, seq)."""
     try:
         obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
-    except Exception as exc:  # msgpack raises several types for garbage
+    except Exception as exc:  # noqa: BLE001  (msgpack raises several types for garbage)
         raise MessageError("undecodable", f"not msgpack ({type(exc).__name__})") from None
     if not isinstance(obj, dict):
         raise MessageError("malformed", f"expected a map, got {type(obj).__name__}")

@@ -19,7 +19,7 @@ from contract.errors import UserError
 
 
 def _openssl(args: list[str], cwd: Path) -> None:
-    proc = subprocess.run(["openssl", *args], cwd=cwd, capture_output=True, text=True)
+    proc = subprocess.run(["openssl", *args], cwd=cwd, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
         raise UserError(f"openssl {' '.join(args[:2])} failed: {last}")

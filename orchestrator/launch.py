@@ -92,7 +92,7 @@ class Launcher:
         if generation > 1:
             name += f"-{generation}"
         log_path = self.log_dir / f"{name}.log"
-        log = open(log_path, "ab")
+        log = open(log_path, "ab")  # noqa: SIM115  (the child's stdout: closed when it is reaped)
         cmd = [self.python, "-m", role, *args, "--die-with-parent"]
         if host is not None and not host.local:
             remote = shlex.join([host.interpreter, "-m", role, *args, "--die-with-parent"])

@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +43,7 @@ def live_url(host: str, port: int) -> tuple[str, str]:
 def default_record_path(scenario_name: str, base: Path | None = None) -> Path:
     """``runs/<UTC time>-<scenario>/run.mcap`` under the current directory (a suffix if taken)."""
     base = Path("runs") if base is None else base
-    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     safe = "".join(ch if ch.isalnum() or ch in "-_." else "-" for ch in scenario_name)[:60]
     candidate = base / f"{stamp}-{safe}"
     n = 2

@@ -35,6 +35,7 @@ def run_formation(*args: str, cwd: str | Path | None = None, timeout: float = 12
         capture_output=True,
         text=True,
         timeout=timeout,
+        check=False,
     )
 
 

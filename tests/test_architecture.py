@@ -37,14 +37,15 @@ def lint_imports() -> str:
 
 
 def test_import_linter_contracts_are_kept() -> None:
-    res = subprocess.run([lint_imports(), "--no-cache"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    res = subprocess.run([lint_imports(), "--no-cache"], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                         check=False)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-2000:]
     assert "0 broken" in res.stdout, res.stdout[-2000:]
 
 
 def loaded_by(module: str, *argv: str) -> set[str]:
     res = subprocess.run([sys.executable, "-c", PROBE, module, *argv], cwd=ROOT, capture_output=True,
-                         text=True, timeout=60, stdin=subprocess.DEVNULL)
+                         text=True, timeout=60, stdin=subprocess.DEVNULL, check=False)
     last = res.stdout.strip().splitlines()[-1]
     return set(json.loads(last)["modules"])
 
@@ -70,7 +71,8 @@ def test_a_follower_loads_no_numpy_and_no_other_layer(argv: tuple[str, ...]) -> 
 
 def test_importing_an_orchestrator_submodule_loads_nothing_else() -> None:
     code = "import json, sys, orchestrator.launch; print(json.dumps(sorted(sys.modules)))"
-    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                         check=False)
     loaded = set(json.loads(res.stdout))
     assert "orchestrator.launch" in loaded, res.stderr
     others = sorted(m for m in loaded if m.split(".")[0] in ("simulation", "analysis", "agent", "world", "leader"))
@@ -81,5 +83,6 @@ def test_importing_an_orchestrator_submodule_loads_nothing_else() -> None:
 def test_the_api_still_loads_on_first_use() -> None:
     code = "import orchestrator, sys; assert 'orchestrator.api' not in sys.modules; " \
            "from orchestrator import simulate, run, RunResult; print(simulate.__module__)"
-    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                         check=False)
     assert res.returncode == 0 and res.stdout.strip() == "orchestrator.api", res.stderr

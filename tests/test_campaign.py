@@ -79,16 +79,16 @@ def test_errors_name_the_key(table: dict[str, object], where: str, message: str)
 
 def test_expectations() -> None:
     c = campaign(grid={"control.cp": [True, False], "p": [0.0, 0.5]}, faults=["loss link=all p={p}"],
-                 expect=["link_cut_ticks == 0 where control.cp == true and p == 0", "min_pair_distance >= 2"])
+                 expect=["out_of_range_edge_ticks == 0 where control.cp == true and p == 0", "min_pair_distance >= 2"])
     cut, dist = c.expect
-    assert (cut.metric, cut.op, cut.number, cut.where) == ("link_cut_ticks", "==", 0,
+    assert (cut.metric, cut.op, cut.number, cut.where) == ("out_of_range_edge_ticks", "==", 0,
                                                           (("control.cp", "==", True), ("p", "==", 0)))
     assert cut.applies({"control.cp": True, "p": 0.0}) and not cut.applies({"control.cp": 1, "p": 0.0})
     small = campaign(grid={"run.dt": [0.01, 0.02]}, expect=["collision_ticks == 0 where run.dt < 0.015"]).expect[0]
     assert small.applies({"run.dt": 0.01}) and not small.applies({"run.dt": 0.02})
     assert not dist.holds(None) and not dist.holds(float("nan")) and dist.holds(2) and not dist.holds(1.99)
     rows = [{"job": i, "control.cp": cp, "p": p, "seed": 0, "exit_code": 0 if i != 3 else 4,
-             "link_cut_ticks": cuts, "min_pair_distance": d}
+             "out_of_range_edge_ticks": cuts, "min_pair_distance": d}
             for i, (cp, p, cuts, d) in enumerate([(True, 0.0, 0, 3.0), (True, 0.5, 7, 3.0), (False, 0.0, 9, 1.5),
                                                   (False, 0.5, 9, None)])]
     failures = check_expectations(rows, c.expect, c.axes)
@@ -165,7 +165,7 @@ def test_the_row_is_strict_json() -> None:
     json.dumps(row, allow_nan=False)
     flat = flatten_row(row)
     assert all(v is None or isinstance(v, (str, int, float)) for v in flat.values())
-    assert flat["link_down_ticks.range"] == 0 and flat["overrides"].startswith('["run.T=0.1"')
+    assert flat["link_down_edge_ticks.range"] == 0 and flat["overrides"].startswith('["run.T=0.1"')
     fail = failure_row(None, "run", "run", 3, "a process did not join", scenario="x", seed=4)
     assert (fail["scenario"], fail["seed"], fail["exit_code"], fail["min_pair_distance"]) == ("x", 4, 3, None)
     json.dumps(fail, allow_nan=False)

@@ -40,7 +40,8 @@ OVERRIDES = ["--set", f"run.T={T}"]
 
 
 def _cli(*args: str, cwd: Path | None = None, timeout: float = 90.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*FORMATION, *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=cwd)
+    return subprocess.run([*FORMATION, *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=cwd,
+                          check=False)
 
 
 def _last_json(text: str) -> dict[str, Any]:
@@ -114,7 +115,7 @@ def test_log_holds_every_message_the_run_sent(recorded: dict[str, Any]) -> None:
     assert sum(counts.values()) == summary["messages_sent"]
     assert everything == summary["log_messages_total"]  # + the Foxglove and liveliness channels
     keys = Keys(recorded["run_id"])
-    ticks = int(round(T / 0.01))
+    ticks = round(T / 0.01)
     for i in range(1, 6):
         assert counts[keys.world_to(i)] == ticks
         assert counts[keys.agent_out(i)] == ticks + 1  # hello + one out per tick

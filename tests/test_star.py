@@ -225,7 +225,8 @@ def test_a_hand_started_follower_with_only_the_orchestrators_endpoint_is_told_ab
     try:
         wait_for(lambda: _listening(port) and _listening(port + 1), 30, "the run's orchestrator and world to listen")
         agent = subprocess.run([*FORMATION, "agent", "--id", "3", "--run", run_id, "--connect", endpoint,
-                                "--no-gossip", "--join-timeout", "2"], capture_output=True, text=True, timeout=60)
+                                "--no-gossip", "--join-timeout", "2"], capture_output=True, text=True, timeout=60,
+                               check=False)
     finally:
         run.terminate()
         run.communicate(timeout=15)

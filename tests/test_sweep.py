@@ -36,7 +36,7 @@ GRID = """\
 scenario = "faults-loss"
 seeds = [0, 1, 2]
 set = ["run.T=20"]
-metrics = ["min_pair_distance", "collision_ticks", "link_down_ticks.injected", "final_pos_error"]
+metrics = ["min_pair_distance", "collision_ticks", "link_down_edge_ticks.fault", "final_pos_error"]
 expect = ["collision_ticks == 0"]
 
 [grid]
@@ -93,13 +93,13 @@ def test_grid_rows_equal_single_simulate_runs(grid_sweep: dict[str, Any]) -> Non
         single = json.loads(stdout.splitlines()[-1])
         job = json.loads((out / r["job_dir"] / "result.json").read_text())
         common = set(single) & set(job)
-        assert {"min_pair_distance", "collision_ticks", "link_down_ticks", "final_pos_error"} <= common
+        assert {"min_pair_distance", "collision_ticks", "link_down_edge_ticks", "final_pos_error"} <= common
         assert same_except_wall_clock({k: single[k] for k in common}, {k: job[k] for k in common}) == [], r["job"]
         # the table's row is the job's row, flattened
-        assert r["link_down_ticks.injected"] == single["link_down_ticks"]["injected"]
+        assert r["link_down_edge_ticks.fault"] == single["link_down_edge_ticks"]["fault"]
         assert r["min_pair_distance"] == single["min_pair_distance"]
     # the loss rate did something (on top of the scenario's bursts on 1-2), and the seeds too
-    injected = [r["link_down_ticks.injected"] for r in rows]
+    injected = [r["link_down_edge_ticks.fault"] for r in rows]
     assert all(injected[3 + s] > injected[s] for s in range(3)) and len(set(injected[3:])) == 3, injected
 
 

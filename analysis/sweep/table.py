@@ -3,7 +3,7 @@ the expectations, and their files (CSV, Parquet).
 
 A results row (built by ``orchestrator.campaign``) is the job's columns (``job``, each swept key
 by its own name, ``seed``), then the job's result row flattened (``orchestrator.api.flatten_row``:
-``link_down_ticks.range``, lists as JSON text), then ``job_dir``. Which columns are metrics is read off the row, never listed:
+``link_down_edge_ticks.range``, lists as JSON text), then ``job_dir``. Which columns are metrics is read off the row, never listed:
 every numeric column that is not one of the result row's fixed fields (``ROW_FIELDS``: inputs,
 build, outcome, run information; docs/results.md) nor one of the job's own.
 """
