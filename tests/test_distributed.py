@@ -79,7 +79,10 @@ def test_cli_run_equals_simulate_over_the_full_60_s(tmp_path: Path) -> None:
     assert sim.returncode == 0, sim.stderr
     got, want = json.loads(out.strip().splitlines()[-1]), json.loads(sim.stdout.strip().splitlines()[-1])
     assert got["ticks"] == want["ticks"] == 6000
-    metrics = sorted(set(want) - {"wall_s"})
+    from analysis.metrics import METRIC_KEYS
+    from orchestrator.api import BUILD_KEYS, INPUT_KEYS
+
+    metrics = [*METRIC_KEYS, *INPUT_KEYS, *BUILD_KEYS, "theorem1", "exit_code", "error"]  # not how it ran
     assert set(METRICS) <= set(metrics), metrics
     differ = {key: (got.get(key), want[key]) for key in metrics if got.get(key) != want[key]}
     assert not differ, f"run vs simulate: {differ}"
