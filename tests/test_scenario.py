@@ -433,7 +433,15 @@ def _one_line_error(proc: Any) -> str:
     assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
-    assert proc.stdout == "", proc.stdout
+    if "--json" in proc.args:  # stdout: the failure's result row, one strict JSON line (docs/results.md)
+        import json
+
+        rows = proc.stdout.splitlines()
+        assert len(rows) == 1, proc.stdout
+        row = json.loads(rows[0], parse_constant=lambda c: pytest.fail(f"{c} in the row"))
+        assert row["exit_code"] == 2 and lines[0] == f"formation: error: {row['error']}", (row, lines)
+    else:
+        assert proc.stdout == "", proc.stdout
     return lines[0]
 
 
