@@ -42,7 +42,7 @@ from transport.net import (
     refused_connections,
     track_liveliness,
 )
-from transport.runtime import StopRequested, encode_scenario, scenario_key
+from transport.runtime import StopRequested, encode_scenario, heartbeat_deadline, scenario_key
 
 Progress = Callable[[int, int], None]
 OLDER_GRACE_S = 2.0  # how long a refused older build has to exit, so the run can name it
@@ -349,7 +349,7 @@ class RunFollower:
     def check_heartbeats(self, since: float) -> float:
         """Stop the run (the world) or apply ``record.on_stall`` (the recorder) when a heartbeat
         is overdue; when the next one is due at the latest."""
-        deadline = self.scenario.run.loss_deadline_s
+        deadline = heartbeat_deadline(self.scenario.run.loss_deadline_s)
         roles = ["world"] + (["recorder"] if self.recorder is not None and self.recorder_stalled is None else [])
         due = time.monotonic() + deadline
         for role in roles:

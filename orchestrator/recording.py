@@ -101,7 +101,9 @@ def collect(follower: Any, name: str, summary: Path, opts: RecordOptions,
     for one that stalled, nor past its heartbeat's deadline: ``follower.recorder_stalled``)."""
     end = time.monotonic() + timeout_s
     since = time.monotonic()
-    deadline = follower.scenario.run.loss_deadline_s
+    from transport.runtime import heartbeat_deadline
+
+    deadline = heartbeat_deadline(follower.scenario.run.loss_deadline_s)
     while name not in follower.exited and follower.recorder_stalled is None:
         silent = follower.silent_for("recorder", since)
         if silent > deadline:

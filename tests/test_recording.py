@@ -229,7 +229,9 @@ def test_a_sigkilled_recorder_leaves_a_log_that_log_recover_repairs(tmp_path: Pa
             proc.kill()
             proc.communicate()
     assert proc.returncode == 5, err
-    assert "RECORDING INCOMPLETE" in err and "formation log recover" in err
+    # record.on_stall = "abort" (the default): the run stops at once, naming the recorder and the salvage
+    assert "formation run: the recorder " in err and "stopping the run" in err, err
+    assert "formation log recover" in err, err
     damaged = tmp_path / "run" / "run.mcap"
     info = _cli("info", damaged)
     assert info.returncode == 2 and "truncated" in info.stderr and "Traceback" not in info.stderr

@@ -124,7 +124,14 @@ def install_stop_signals(events: Queue) -> None:
     signal.signal(signal.SIGINT, handler)
 
 
-HEARTBEAT_S = 0.25  # how often the world's and the recorder's loops say they run
+HEARTBEAT_S = 0.1  # how often the world's and the recorder's loops say they run
+HEARTBEAT_GRACE_S = 0.4  # beyond run.loss_deadline_s: a loaded machine delays a beat, not a freeze
+
+
+def heartbeat_deadline(loss_deadline_s: float) -> float:
+    """How long the orchestrator waits for a heartbeat before it declares the process stalled:
+    the loss deadline and a little (a freeze is then noticed within the deadline + 0.5 s)."""
+    return loss_deadline_s + HEARTBEAT_GRACE_S
 
 
 class Heartbeat:
