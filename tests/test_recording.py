@@ -230,10 +230,11 @@ def test_a_sigkilled_recorder_leaves_a_log_that_log_recover_repairs(tmp_path: Pa
             proc.kill()
             proc.communicate()
     assert proc.returncode == 5, err
-    assert "RECORDING INCOMPLETE" in err and "formation log recover" in err
-    row = json.loads(out.strip().splitlines()[-1], parse_constant=_no_constant)  # the whole result
-    assert row["exit_code"] == 5 and row["error"].startswith("recording incomplete: the recorder"), row["error"]
-    assert row["ticks_done"] == row["ticks"] == 800 and isinstance(row["min_pair_distance"], float)
+    # record.on_stall = "abort" (the default): the run stops at once, naming the recorder and the salvage
+    assert "formation run: the recorder " in err and "stopping the run" in err, err
+    assert "formation log recover" in err, err
+    row = json.loads(out.strip().splitlines()[-1], parse_constant=_no_constant)  # the failure's row
+    assert row["exit_code"] == 5 and "recorder" in row["error"], row["error"]
     damaged = tmp_path / "run" / "run.mcap"
     info = _cli("info", damaged)
     assert info.returncode == 2 and "truncated" in info.stderr and "Traceback" not in info.stderr
