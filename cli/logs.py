@@ -116,7 +116,7 @@ def after_run(result: Any, opts: Any, args: argparse.Namespace) -> int:
               f"{info.get('lost_by_key')}", file=sys.stderr)
         return result.exit_code
     print(f"  {info.get('messages_recorded')} of {info.get('messages_sent')} messages of the run recorded, none lost "
-          f"(the file holds {info.get('log_messages_total')} with the Foxglove and liveliness channels)", file=out)
+          f"(the file holds {info.get('log_messages_total')} with /metrics, /liveliness and the Foxglove scene)", file=out)
     print(f"next: formation report {opts.path}", file=out)
     return result.exit_code
 
