@@ -342,7 +342,7 @@ def test_direct_subscription_records_the_same_messages(recorded: dict[str, Any],
 
     def counts(path: Path) -> dict[str, int]:
         log = open_log(path)
-        return {log.relative(c.topic): c.count for c in log.run_channels if not c.topic.endswith("/world/progress")}
+        return {log.relative(c.topic): c.count for c in log.run_channels if not c.topic.endswith(("/world/progress", "/heartbeat/world"))}  # by the wall clock
 
     assert counts(tmp_path / "d" / "run.mcap") == counts(recorded["log"])
     assert_same_trajectory(load_trajectory(open_log(tmp_path / "d" / "run.mcap"))[0],
