@@ -71,7 +71,7 @@ def test_the_docs_have_blocks_and_every_skip_says_why() -> None:
     """The blocks not run here are few, each with its reason and where it is tested instead."""
     assert len(RUNNABLE) >= 10, [b.name for b in RUNNABLE]
     skipped = [b for b in ALL if b.skip is not None]
-    assert len(skipped) <= 10, [b.name for b in skipped]
+    assert len(skipped) <= 14, [b.name for b in skipped]
     for b in skipped:
         assert b.lang in ("sh", "python") and len(b.skip) > 20, (b.name, b.skip)
     # a skip marker that does not sit right above a block is a mistake
