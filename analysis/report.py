@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from analysis.logfile import RunLog, load_trajectory, open_log
+from analysis.logfile import RunLog, load_trajectory, network_drops, open_log
 from analysis.metrics import compute_metrics, pair_distances, tracking_errors
 from contract.errors import UserError
 from contract.scenario import Scenario
@@ -54,6 +54,8 @@ def load_run(path: str | Path) -> LoadedRun:
     log = open_log(path)
     traj, events = load_trajectory(log)
     metrics = compute_metrics(traj, log.scenario, events).as_dict()
+    # network links: the real network's drops, per path, apart from the link model's (emulated)
+    metrics["network_drops"] = network_drops(log)
     law = log.scenario.law
     flags = f"CA {'on' if law.ca else 'off'}, CP {'on' if law.cp else 'off'}"
     name = log.path.parent.name if log.path.name == "run.mcap" else log.path.stem
@@ -120,6 +122,13 @@ def print_report(result: dict[str, Any]) -> None:
             f"  final vel error      {m['final_vel_error']:.6f}  (sum_i ||e_vi||)",
             f"  max control jump     {m['max_control_jump']:.4f}",
         ]
+        down = m.get("link_down_ticks", {})
+        if any(down.values()):
+            lines.append("  link down ticks      " + ", ".join(f"{k} {v}" for k, v in down.items())
+                         + "  (the link model's, per link)")
+        if m.get("network_drops"):
+            lines.append("  network drops        " + ", ".join(f"{path} {n}" for path, n in m["network_drops"].items())
+                         + "  (ticks a follower's law went without a neighbour's data: path sender->receiver)")
         for item in m.get("followers_lost", []):
             lines.append(f"  follower {item['follower']} lost at tick {item['tick']}: {item['cause']}")
         for item in m.get("followers_rejoined", []):

@@ -75,6 +75,8 @@ def print_summary(summary: dict[str, Any], title: str) -> None:
     down = summary.get("link_down_ticks", {})
     if any(down.values()):
         lines.append("  link down ticks      " + ", ".join(f"{k} {v}" for k, v in down.items()))
+    if summary.get("network_drops"):  # network links: per path sender->receiver (docs/faults.md)
+        lines.append("  network drops        " + ", ".join(f"{k} {v}" for k, v in summary["network_drops"].items()))
     for item in summary.get("followers_lost", []):
         lines.append(f"  follower {item['follower']} lost at tick {item['tick']}: {item['cause']}")
     for item in summary.get("followers_rejoined", []):
@@ -135,7 +137,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.api import run
     from transport.net import options_from_args
 
-    scenario = load_scenario(args.scenario, args.overrides, args.faults)
+    links = [f"run.links={args.links}"] if args.links else []  # --links network
+    scenario = load_scenario(args.scenario, [*args.overrides, *links], args.faults)
     zenoh = options_from_args(args, check_tls=False)
     record = logcli.record_options(args, scenario)  # recording: None with --no-record (and no --live)
     logcli.before_run(record, args)
@@ -209,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_args(p)
     p.add_argument("--join-timeout", type=float, default=None, metavar="S",
                    help="how long every process may take to join (default: run.join_timeout_s)")
+    p.add_argument("--links", choices=("emulated", "network"), default=None,
+                   help="the same as --set run.links=...: emulated (deterministic, the default) or "
+                        "network (the real network's drops between followers count too; docs/faults.md)")
     p.add_argument("--hosts", metavar="FILE", default=None,
                    help="an inventory placing the world, leader and followers on hosts (docs/multi-host.md)")
     p.add_argument("--manual", metavar="IDS", default=None,

@@ -169,6 +169,9 @@ def run(
         "messages_dropped": info.get("messages_dropped", 0),
         "messages_dropped_by_cause": info.get("messages_dropped_by_cause", {}),
         "processes": info.get("processes", {}),
+        "links": sc.run.links,
+        # network links: per path "j->i", the ticks follower i's law went without j's data
+        "network_drops": info.get("network_drops", {}),
     }
     if "recording" in info:  # recording: where, and whether every message made it
         for key in ("recording", "messages_sent", "messages_recorded", "messages_lost", "lost_by_key",

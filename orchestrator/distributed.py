@@ -92,7 +92,7 @@ def run_distributed(
     join_timeout = join_timeout_s if join_timeout_s is not None else scenario.run.join_timeout_s
     recorded = recording is not None and recording.active
     plan = plan_network(zenoh, placement if placement is not None else scenario.placement, tuple(manual),
-                        recorder=recorded)
+                        recorder=recorded, edges=scenario.topology.edges)
     own = plan.own
     tmp = Path(tempfile.mkdtemp(prefix=f"formation-{keys.run_id}-")) if work_dir is None else work_dir
     inbox = EventQueue()
@@ -280,7 +280,8 @@ class RunFollower:
             child = next(c for c in self.launcher.children if c.name == name)
             if code != 0 and name != "world" and not child.expected_exit:
                 detail = " | ".join(child.last_lines(3)) or "(no output)"
-                raise RunFailed(f"{name} exited with code {code} {during}: {detail}", 1)
+                # 3: it could not join (e.g. a neighbour's link is not up: the line names both)
+                raise RunFailed(f"{name} exited with code {code} {during}: {detail}", 3 if code == 3 else 1)
 
     def wait_joined(self, timeout_s: float) -> None:
         expected = self.expected()

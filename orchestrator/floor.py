@@ -107,14 +107,20 @@ def law_answerer(n: int, fid: int) -> Callable[[int], bytes]:
     lead = LeaderCore(scenario)
     box = WorldCore(scenario).inboxes(lead.p0, lead.v0)[fid - 1]
     assert box is not None
-    payload = messages.encode_inbox(0, 0, box.p, box.v, box.nbrs, box.sensed, box.leader)
+    payload = messages.encode_inbox(box)
     core = AgentCore(scenario, fid)
+    # its neighbours' data of tick 0, as they send it (their first reports)
+    world = WorldCore(scenario)
+    firsts = {j: AgentCore(scenario, j).first_report(b) for j, b in enumerate(world.inboxes(lead.p0, lead.v0), 1)}
 
     def answer(k: int) -> bytes:
         inbox = messages.decode_inbox(payload, scenario.dim)
         core.tick = 0
-        out = core.step(inbox)
-        return messages.encode_out(k, k, fid, out.u, out.p0hat_next, out.v0hat_next)
+        for j in core.radio.neighbours:
+            core.radio.data[j][0] = firsts[j]
+        ans = core.answer(inbox)
+        out, data = ans.out, ans.data
+        return messages.encode_out(k, k, fid, out.u, out.p0hat_next, out.v0hat_next, data.p, data.v)
 
     return answer
 

@@ -181,7 +181,9 @@ def test_one_dropped_inbox_is_named(plain: Path, tmp_path: Path, capsys: pytest.
 
 def test_the_gutted_log_of_issue_11_is_refused(plain: Path, tmp_path: Path,
                                                capsys: pytest.CaptureFixture[str]) -> None:
-    """All inboxes but 5 removed: the old verify said ok (checked 5, unpaired 495)."""
+    """All inboxes but 5 removed: the old verify said ok (checked 5, unpaired 495). Of follower 1's
+    5 steps, 4 can be re-run: at tick 0 its neighbours' data is their sensed state of tick 0,
+    which only their (removed) inboxes of tick 0 hold."""
     kept = {"world/to/1": 5}
 
     def gut(rel: str, nth: int, payload: bytes) -> bytes | None:
@@ -190,7 +192,8 @@ def test_the_gutted_log_of_issue_11_is_refused(plain: Path, tmp_path: Path,
         return payload
 
     res = _refused(_edited(plain, tmp_path, gut), capsys, "pairing", "follower 2, tick 0", "world/to/2")
-    assert res["unpaired"] == N * TICKS - 5 and res["checked"] == 5 and res["expected"] == N * TICKS
+    assert res["unpaired"] == N * TICKS - 5 and res["checked"] == 4 and res["expected"] == N * TICKS
+    assert res["failures"]["law"] == 1
     assert res["failures"]["coverage"] == N * TICKS - 5 and res["failures"]["ends"] == N  # each inbox stream's tail
 
 
@@ -259,7 +262,11 @@ def test_a_step_removed_and_renumbered_is_missed_by_the_coverage(plain: Path, tm
     path = _edited(plain, tmp_path, _renumber({"world/to/3": 41, "agent/3/out": 41}))
     res = _refused(path, capsys, "coverage", "follower 3, tick 41", "world/to/3", "agent/3/out")
     assert res["failures"]["sequence"] == res["failures"]["pairing"] == res["failures"]["ends"] == 0
-    assert res["checked"] == N * TICKS - 1 and res["expected"] == N * TICKS
+    # follower 3's out of tick 41 carried its data of tick 42: its neighbours 1, 2, 5 cannot be
+    # re-run at tick 42 either (the law check names each), and its own tick 42 starts from the
+    # estimates of tick 41, not of 42
+    assert res["checked"] == N * TICKS - 1 - 3 and res["expected"] == N * TICKS
+    assert res["failures"]["law"] == 3 + 1
 
 
 def test_a_world_state_removed_and_renumbered_is_missing(plain: Path, tmp_path: Path,
