@@ -25,6 +25,7 @@ from transport.node import DeadlinePassed, NodeLoop, PeerLeft
 from transport.runtime import DropCounter, NodeContext, add_node_args, node_main, node_session
 
 PROG = "formation agent"
+NEIGHBOUR_SHARE = 0.75  # of the join deadline, for the neighbours' tokens (wait_for_world_and_neighbours)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -309,12 +310,14 @@ def wait_for_world_and_neighbours(ctx: NodeContext, fid: int, neighbours: Sequen
         missing = sorted(j for key, j in wanted.items() if key not in ctx.loop.present)
         pairs = ", ".join(f"followers {fid} and {j}" for j in missing)
         raise JoinTimeout(
-            f"agent {fid}: {pairs} cannot hear each other: no token of neighbour "
-            f"{', '.join(map(str, missing))} in view after {ctx.args.join_timeout:g} s (its link to follower "
+            f"agent {fid}: {pairs} cannot hear each other: no token of neighbour{'s' if len(missing) > 1 else ''} "
+            f"{', '.join(map(str, missing))} in view after {NEIGHBOUR_SHARE * ctx.args.join_timeout:g} s (its link to follower "
             f"{fid} is not up: a --connect, --zenoh-config or router that does not link or route neighbours; "
             f"endpoints of this follower: {ctx.opts.endpoints()}; docs/multi-host.md)")
 
-    ctx.loop.run_until(lambda: set(wanted) <= ctx.loop.present, ctx.args.join_timeout,
+    # three quarters of the join deadline: this line, which names the link, comes before the
+    # world's "not joined" (which can only name who did not say hello)
+    ctx.loop.run_until(lambda: set(wanted) <= ctx.loop.present, NEIGHBOUR_SHARE * ctx.args.join_timeout,
                        f"agent {fid}: waiting for its neighbours", on_timeout=unseen)
 
 

@@ -275,8 +275,9 @@ class RunFollower:
             raise RunFailed(f"{line} (not joined: {', '.join(missing) or 'none'})", JoinTimeout.exit_code)
 
     def _child_failed(self, during: str) -> None:
-        """A child exited with an error before the world finished: stop with its message."""
-        for name, code in self.exited.items():
+        """A child exited with an error before the world finished: stop with its message (one
+        that could not join first: exit 3 names its cause; the others may only have followed)."""
+        for name, code in sorted(self.exited.items(), key=lambda item: item[1] != 3):
             child = next(c for c in self.launcher.children if c.name == name)
             if code != 0 and name != "world" and not child.expected_exit:
                 detail = " | ".join(child.last_lines(3)) or "(no output)"
@@ -320,7 +321,9 @@ class RunFollower:
             self.handle(item)
             if self.last_tick != last_seen[1]:
                 last_seen = (time.monotonic(), self.last_tick)
-            # A follower or leader exiting is the world's to judge (on_agent_loss), not ours.
+            if self.tick0_at is None:  # not started yet: a child that fails cannot have joined
+                self._child_failed("before the run started")
+            # Once it runs, a follower or leader exiting is the world's to judge (on_agent_loss).
         if self.exited["world"] != 0:
             self._world_failed()
 

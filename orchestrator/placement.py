@@ -157,8 +157,9 @@ def neighbour_links(edges: Sequence[tuple[int, int]], placement: Placement, manu
     """Who listens for whom: for each graph edge (a, b), a < b, a listens and b connects to it,
     unless a is started by hand on a machine the placement does not know (then b listens); two such
     neighbours cannot link (one clear error). A listener's endpoint is on its host's address (this
-    host's for a local run), on the orchestrator's protocol, at the orchestrator's port + 2 + id
-    when that port is fixed, else on a free port."""
+    host's for a local run), on the orchestrator's protocol: on another host at the
+    orchestrator's port + 2 + id when that port is fixed (predictable, for firewalls), else on a
+    port that is free here (on this host: free when the plan is made)."""
     proto, _host, port = _split(hub)
     unknown = set(manual) if placement.used else set()
 
@@ -167,6 +168,10 @@ def neighbour_links(edges: Sequence[tuple[int, int]], placement: Placement, manu
             return "127.0.0.1" if _host in ("0.0.0.0", "[::]") else _host
         name = placement.host_of("agent", fid)
         return placement.machines[name].address if name in placement.machines else placement.home.address
+
+    def remote(fid: int) -> bool:
+        name = placement.host_of("agent", fid) if placement.used else None
+        return name in placement.machines and not placement.machines[name].local
 
     listens: dict[int, str] = {}
     connects: dict[int, list[str]] = {}
@@ -177,10 +182,10 @@ def neighbour_links(edges: Sequence[tuple[int, int]], placement: Placement, manu
                             "on a machine of [hosts.machines] (docs/multi-host.md)")
         server, client = (b, a) if a in unknown else (a, b)
         if server not in listens:
-            if fixed and port:
+            if fixed and port and remote(server):
                 want = port + 2 + server
             else:
-                while (want := free_tcp_port(_bind(address(server)))) in taken:
+                while (want := _free_port(address(server))) in taken:
                     pass
             taken.add(want)
             listens[server] = f"{proto}/{address(server)}:{want}"
@@ -224,6 +229,14 @@ def _beside(endpoint: str, offset: int, whose: str, fixed: bool, taken: set[int]
         raise UserError(f"port {want} (the {whose}, next to the orchestrator's {port} on {host}) is in use: "
                         "free it, or choose another orchestrator port")
     return f"{proto}/{host}:{want}"
+
+
+def _free_port(address: str) -> int:
+    """A port free on this host, at that address if it is one of this host's, else anywhere."""
+    try:
+        return free_tcp_port(_bind(address))
+    except OSError:
+        return free_tcp_port("0.0.0.0")
 
 
 def _port_free(host: str, port: int) -> bool:

@@ -13,6 +13,7 @@ import dataclasses
 import json
 import os
 import queue
+import re
 import signal
 import subprocess
 import threading
@@ -290,6 +291,34 @@ def test_run_with_a_tiny_join_timeout_exits_3_naming_the_missing(tmp_path: Path)
     res = formation("run", "paper-example-1", "--join-timeout", "0.05", timeout_s=60, cwd=tmp_path)
     assert res.returncode == 3, (res.returncode, res.stderr)
     assert "0.05 s" in res.stderr and "recorder" in res.stderr, res.stderr
+
+
+def test_a_follower_that_cannot_link_to_its_neighbours_stops_the_run_at_join_naming_both(tmp_path: Path) -> None:
+    """Follower 5 started by hand with only the orchestrator's and the world's endpoints (not its
+    neighbours' 3 and 4, which the run hands out): it joins the world, but no neighbour link comes
+    up; the run stops at join with exit 3, one line naming both followers of a link."""
+    port = star_port()
+    endpoint = listen_endpoint(port)
+    run_id = f"nolink-{os.getpid()}-{int(time.monotonic() * 1000) % 100000}"
+    run_p = subprocess.Popen([*FORMATION, "run", "paper-example-1", "--set", "run.T=1", "--run-id", run_id,
+                              "--listen", endpoint, "--manual", "5", "--join-timeout", "4", "--no-record"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    hand = subprocess.Popen([*FORMATION, "agent", "--id", "5", "--run", run_id, "--connect", endpoint,
+                             "--connect", listen_endpoint(port + 1), "--no-gossip", "--join-timeout", "4"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = run_p.communicate(timeout=60)
+        _, hand_err = hand.communicate(timeout=30)
+    finally:
+        for p in (run_p, hand):
+            if p.poll() is None:
+                p.kill()
+                p.communicate(timeout=10)
+    assert run_p.returncode == 3, err
+    lines = [ln for ln in err.strip().splitlines() if "waiting up to" not in ln and not ln.startswith("  ")]
+    assert "Traceback" not in err and len(lines) == 1, err
+    assert re.search(r"followers (3 and 5|5 and 3|4 and 5|5 and 4) cannot hear each other", lines[0]), lines[0]
+    assert hand.returncode == 3 and "cannot hear each other" in hand_err, hand_err
 
 
 # --------------------------------------------------------------------------------------------

@@ -309,3 +309,29 @@ def test_a_changed_link_state_fails_the_link_model(faulty: Path, tmp_path: Path,
 
     _refused(_edited(faulty, tmp_path, _at("world/state", 25, edit)), capsys, "links",
              "world/state of tick 25", f"link {edges[e][0]}-{edges[e][1]} is 0, the link model says 2")
+
+
+def test_a_log_of_schema_version_1_is_refused_by_verify_and_read_by_report_and_info(
+        plain: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A log of the previous message schema (the world relayed the neighbours' data): replay
+    --verify refuses it in one line naming the version; info says the version; report reads its
+    world states and events (unchanged since version 1) and gives the same metrics."""
+    from analysis.logfile import log_info
+    from analysis.report import load_run
+
+    def v1(rel: str, nth: int, payload: bytes) -> bytes:
+        obj = unpack(payload)
+        obj["ver"] = 1
+        return pack(obj)
+
+    def no_version(name: str, meta: dict[str, str]) -> dict[str, str]:
+        return {k: v for k, v in meta.items() if k != "schema_version"} if name == "formation.run" else meta
+
+    old = tmp_path / "v1.mcap"
+    edit_log(plain, old, v1, metadata_change=no_version)
+    capsys.readouterr()
+    code = main(["replay", str(old), "--verify"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "schema version 1" in err[0] and "Traceback" not in err[0], err
+    assert log_info(old)["schema_version"] == 1 and log_info(plain)["schema_version"] == 2
+    assert load_run(old).metrics == load_run(plain).metrics

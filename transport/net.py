@@ -330,9 +330,11 @@ class EndpointWatch:
 
 
 def diagnose(opts: ZenohOptions, error: str, answered: Iterable[str] = ()) -> str:
-    """Say which endpoint failed and the likely cause: an endpoint that accepted a TCP connection
-    (while the session was being opened, ``answered``, or now) but gave no session refused it;
-    one that never did is silent."""
+    """Say which endpoint failed and the likely cause: a listener that could not be opened; an
+    endpoint that accepted a TCP connection (while the session was being opened, ``answered``, or
+    now) but gave no session refused it; one that never did is silent."""
+    if "new TCP listener" in error or "Address already in use" in error:
+        return f"cannot listen on {', '.join(opts.listen)}: {error.split(' at /')[0]}"
     if not opts.connect:
         return f"cannot open a Zenoh session listening on {opts.endpoints()}: {error.split(' at /')[0]}"
     earlier = set(answered)
