@@ -161,7 +161,8 @@ def neighbour_links(edges: Sequence[tuple[int, int]], placement: Placement, manu
     orchestrator's port + 2 + id when that port is fixed (predictable, for firewalls), else on a
     port that is free here (on this host: free when the plan is made)."""
     proto, _host, port = _split(hub)
-    unknown = set(manual) if placement.used else set()
+    # started by hand on a machine the placement does not know (a manual machine it knows)
+    unknown = {i for i in manual if placement.followers.get(i) == MANUAL} if placement.used else set()
 
     def address(fid: int) -> str:
         if not placement.used:

@@ -8,9 +8,9 @@ run is recorded), whatever N.
 
 from __future__ import annotations
 
-import dataclasses
-
 import argparse
+import dataclasses
+import itertools
 import json
 import os
 import socket
@@ -136,6 +136,13 @@ def test_two_hand_started_neighbours_on_unknown_machines_are_one_clear_error() -
     # one of them alone: it connects to its neighbour, which listens on its host
     plan = plan_network(ZenohOptions(), dataclasses.replace(placement, followers={3: "manual"}), edges=[(1, 3), (3, 5)])
     assert sorted(plan.neighbour_listen) == [1, 5]  # (on the home host: free ports)
+    # both on a machine with manual = true: started by hand, at an address the plan knows
+    lab3 = Host("lab3", "10.0.0.3", manual=True)
+    on_lab3 = dataclasses.replace(placement, machines={"lab1": home, "lab3": lab3}, followers={3: "lab3", 5: "lab3"})
+    plan3 = plan_network(ZenohOptions(), on_lab3, edges=[(1, 3), (3, 5)])
+    assert plan3.manual == (3, 5) and plan3.neighbour_listen[3] == "tcp/10.0.0.3:7452"
+    assert plan3.options("agent", 5).connect[-1] == "tcp/10.0.0.3:7452"
+    assert "--listen tcp/10.0.0.3:7452" in plan3.manual_command("R", 3, 10)
     assert plan.options("agent", 3).listen == ()
     assert plan.options("agent", 3).connect[-2:] == (plan.neighbour_listen[1], plan.neighbour_listen[5])
 
@@ -216,7 +223,7 @@ def tcp_peers(pid: int) -> list[int]:
 
 
 def _endpoint_port(argv: tuple[str, ...], flag: str) -> list[int]:
-    return [int(b.rsplit(":", 1)[1]) for a, b in zip(argv, argv[1:]) if a == flag]
+    return [int(b.rsplit(":", 1)[1]) for a, b in itertools.pairwise(argv) if a == flag]
 
 
 @pytest.mark.parametrize("recorded", [False, True])
