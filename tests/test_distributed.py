@@ -394,6 +394,8 @@ def test_bench_runs_the_floor_and_a_real_run_and_prints_one_json_line() -> None:
     assert res.returncode == 0, res.stderr
     line = json.loads(res.stdout.strip().splitlines()[-1])
     assert line["n"] == [2]
-    for key in ("ticks_per_s", "floor_ticks_per_s", "ratio", "startup_s", "agent_rss_mb"):
+    for key in ("ticks_per_s", "floor_ticks_per_s", "neighbour_floor_ticks_per_s", "ratio", "neighbour_ratio",
+                "startup_s", "agent_rss_mb"):
         assert line[key]["2"] > 0, (key, line)
+    assert "nbr floor" in res.stdout and "neighbour floor (60 ticks)" in res.stderr
     assert "floor ticks/s" in res.stdout
