@@ -262,8 +262,8 @@ def run_follower(args: argparse.Namespace) -> int:
         node.alive_keys = {key: j for j, key in alive_of.items()}
         loop.on(inbox_tag, lambda _key, payload: node.on_inbox(payload))
         loop.on(event_tag, lambda _key, payload: node.on_event(payload))
-        for tag in nbr_tags:
-            loop.on(tag, lambda key, payload: node.on_nbr(keys.parse_agent_out(key, "nbr"), payload))
+        for j, tag in zip(neighbours, nbr_tags):  # one subscription per neighbour key: its id is the tag's
+            loop.on(tag, lambda _key, payload, j=j: node.on_nbr(j, payload))
         loop.on_liveliness = node.on_liveliness
         node.hello()
         code = follow_world(node, loop, keys, args.idle_timeout, args.join_timeout)

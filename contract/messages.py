@@ -375,8 +375,9 @@ class NbrData:
 
 def encode_nbr(k: int, seq: int, src: int, p: Vector, v: Vector, p0hat: Vector, v0hat: Vector,
                again: bool = False) -> bytes:
-    msg = {"ver": SCHEMA_VERSION, "type": NBR, "k": k, "seq": seq, "src": src, "p": _list(p), "v": _list(v),
-           "p0hat": _list(p0hat), "v0hat": _list(v0hat)}
+    """``d``: p, v, p0hat, v0hat in one vector of 4 m floats (one check on the way in)."""
+    msg = {"ver": SCHEMA_VERSION, "type": NBR, "k": k, "seq": seq, "src": src,
+           "d": [*_list(p), *_list(v), *_list(p0hat), *_list(v0hat)]}
     if again:
         msg["again"] = True
     return pack(msg)
@@ -387,8 +388,9 @@ def decode_nbr(payload: bytes, dim: int) -> NbrData:
     src = obj.get("src")
     if type(src) is not int:
         raise MessageError("malformed", "field 'src' is not a follower id")
-    return NbrData(obj["k"], obj["seq"], src, vec(obj, "p", dim), vec(obj, "v", dim), vec(obj, "p0hat", dim),
-                   vec(obj, "v0hat", dim), obj.get("again") is True)
+    d = vec(obj, "d", 4 * dim)
+    return NbrData(obj["k"], obj["seq"], src, d[:dim], d[dim:2 * dim], d[2 * dim:3 * dim], d[3 * dim:],
+                   obj.get("again") is True)
 
 
 # --------------------------------------------------------------------------------------------

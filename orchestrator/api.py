@@ -172,6 +172,8 @@ def run(
         "links": sc.run.links,
         # network links: per path "j->i", the ticks follower i's law went without j's data
         "network_drops": info.get("network_drops", {}),
+        # as the receivers counted them: link-ticks whose neighbour data did not reach a law, by cause
+        "unheard_by_cause": info.get("unheard_by_cause", {}),
     }
     if "recording" in info:  # recording: where, and whether every message made it
         for key in ("recording", "messages_sent", "messages_recorded", "messages_lost", "lost_by_key",
