@@ -179,9 +179,11 @@ class AgentNode:
         unheard = tuple(j for j in missing if j not in self.gone) if self.timed_out else ()
         ans = c.answer(inbox, unheard, gone)
         out, data = ans.out, ans.data
+        # the neighbours' data first: once the world holds this out it may freeze this process
+        # (a fault due at the next tick), and the neighbours need this data at that tick
+        self.send_nbr(data, inbox)
         self.publish(messages.encode_out(inbox.k, self._next(), c.fid, out.u, out.p0hat_next, out.v0hat_next,
                                          data.p, data.v, unheard, gone))
-        self.send_nbr(data, inbox)
 
     def send_nbr(self, data: messages.NbrData, inbox: messages.Inbox, again: bool = False) -> None:
         """Send this follower's data to its neighbours; held until every neighbour whose link is up
@@ -247,7 +249,7 @@ def run_follower(args: argparse.Namespace) -> int:
         neighbours = scenario.topology.neighbours(fid)
         inbox_tag, event_tag, nbr_tags = subscribe_inputs(loop, keys, fid, neighbours)
         pub = declare_publisher(ctx.session, keys.agent_out(fid))
-        nbr_pub = declare_publisher(ctx.session, keys.agent_nbr(fid), drop=True)
+        nbr_pub = declare_publisher(ctx.session, keys.agent_nbr(fid), drop=True, express=True)
         bye_pub = declare_publisher(ctx.session, keys.bye("agent", fid))
         token = declare_token(ctx.session, keys.alive("agent", fid))
         wait_for_world_and_neighbours(ctx, fid, neighbours, rejoin=args.rejoin)

@@ -499,14 +499,16 @@ def subscribe_liveliness(session: zenoh.Session, key_expr: str, events: EventQue
     return events.subscribe_liveliness(session, key_expr, "alive")
 
 
-def declare_publisher(session: zenoh.Session, key: str, drop: bool = False) -> zenoh.Publisher:
+def declare_publisher(session: zenoh.Session, key: str, drop: bool = False,
+                      express: bool = False) -> zenoh.Publisher:
     """A publisher with CongestionControl.BLOCK (nothing is dropped on the way), or with
     ``drop`` DROP: a link that does not drain drops the message instead of blocking the put (a
-    follower's data for its neighbours: docs/architecture.md)."""
+    follower's data for its neighbours: docs/architecture.md). ``express``: not batched, sent at
+    once."""
     import zenoh
 
     cc = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
-    return session.declare_publisher(key, congestion_control=cc, encoding=ENCODING)
+    return session.declare_publisher(key, congestion_control=cc, encoding=ENCODING, express=express)
 
 
 def listen_endpoint(port: int, host: str = "127.0.0.1") -> str:
