@@ -114,6 +114,7 @@ def test_the_hand_started_follower_of_multi_host_is_what_the_run_prints(tmp_path
     placement = Placement(machines=machines, world="lab1", leader="lab1",
                           followers={1: "lab2", 2: "lab2", 3: "lab3", 4: "lab3", 5: "manual"}, port=7447)
     plan = plan_network(ZenohOptions(tls_dir="certs/"), placement, manual=(5,), recorder=True)
-    printed = plan.manual_command("RUN", 5, 10.0, ("--wait-recorder",))
-    printed = printed.replace(" --join-timeout 10", "") + " --tls-host lab3"
+    printed = plan.manual_command("RUN", 5, 120.0, ("--wait-recorder",))  # a hand join's deadline
+    # the run prints --tls made absolute (issue 15): the doc writes it as the user typed it
+    printed = printed.replace(f"--tls {Path('certs').resolve()}", "--tls certs/") + " --tls-host lab3"
     assert documented == " ".join(printed.split()), (documented, printed)

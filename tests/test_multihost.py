@@ -317,7 +317,9 @@ def test_an_unreachable_ssh_host_is_named_with_its_address_exit_3(hosts, tmp_pat
                                      "--hosts", str(inv), "--no-record", "--join-timeout", "30"),
                           capture_output=True, text=True, timeout=120, check=False)
     assert proc.returncode == 3, proc.stderr
-    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.startswith("formation run:")]
+    # the error line; (issue 16) a failed run also says where the processes' logs are
+    lines = [ln for ln in proc.stderr.strip().splitlines()
+             if ln.startswith("formation run:") and "the processes' logs" not in ln]
     assert len(lines) == 1, proc.stderr
     line = lines[0]
     assert f"agent 1 on h2 ({hosts.addresses[2]}) exited with code 255 before joining" in line, line

@@ -451,7 +451,7 @@ def _same(got: dict, want: dict) -> None:
 
 @pytest.fixture(scope="module")
 def faulty():
-    return simulate("cp-stress", FAULTY_SET, faults=FAULTY_FAULTS)
+    return simulate("cp-stress", overrides=FAULTY_SET, faults=FAULTY_FAULTS)
 
 
 @pytest.fixture(scope="module")

@@ -137,7 +137,8 @@ def test_a_failure_still_prints_its_row(formation: Any, args: tuple[str, ...], c
 def test_a_run_that_does_not_join_prints_its_row(formation: Any) -> None:
     """A follower that is to be started by hand and never is: exit 3, the row says why, with the
     inputs and the run id."""
-    proc = formation("run", "paper-example-1", "--set", "run.T=1", "--manual", "2", "--join-timeout", "1",
+    proc = formation("run", "paper-example-1", "--set", "run.T=1", "--manual", "2", "--listen", "tcp/127.0.0.1:0",
+                     "--join-timeout", "1",
                      "--no-record", "--json", "--fault", "loss link=1-2 p=0.5")
     assert proc.returncode == 3, proc.stderr
     row = last_row(proc)

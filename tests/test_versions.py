@@ -119,7 +119,8 @@ def test_a_follower_of_other_sources_is_refused_and_the_run_exits_3_naming_both(
     agent = start_by_hand(copy, hand_command(orchestrator))
     _, err = orchestrator.communicate(timeout=60)
     assert orchestrator.returncode == 3, err
-    last = err.strip().splitlines()[-1]
+    # the error line, then (issue 16) the line that says where the processes' logs are
+    last = next(line for line in reversed(err.strip().splitlines()) if "the processes' logs" not in line)
     assert last.startswith("formation run: agent 5 started by hand"), err
     assert f"sources {theirs}" in last and f"sources {ours}" in last and "commit unknown" in last, last
     assert "--allow-version-mismatch" in last and "Traceback" not in err, err
@@ -136,7 +137,8 @@ def test_a_follower_of_an_older_build_is_refused_as_older(orchestrator: subproce
     agent = start_by_hand(old, hand_command(orchestrator))
     _, err = orchestrator.communicate(timeout=60)
     assert orchestrator.returncode == 3, err
-    last = err.strip().splitlines()[-1]
+    # the error line, then (issue 16) the line that says where the processes' logs are
+    last = next(line for line in reversed(err.strip().splitlines()) if "the processes' logs" not in line)
     assert "a process of an older build asked to join" in last and "not joined: agent 5" in last, err
     assert f"sources {build_info().sources}" in last, last
     assert agent.returncode != 0, agent.stderr  # it cannot read the refusal it was sent
