@@ -1,14 +1,30 @@
-"""One follower's node logic, free of I/O: ``AgentCore.step(inbox) -> FollowerOutput``.
+"""One follower's node logic, free of I/O: ``AgentCore.answer(inbox) -> Answer``.
 
-The follower process feeds it the inbox messages it receives from Zenoh; the in-process
-reference feeds it the very same Inbox values directly. Both therefore run identical code.
+The follower process feeds it the world's inbox and its neighbours' data as they come from
+Zenoh (``radio``, ``agent/radio.py``); the in-process reference feeds it the very same values
+directly. Both therefore run identical code. ``step`` is the law on an inbox whose neighbour
+rows are already there (what ``answer`` does after the radio, and what ``replay --verify`` re-runs).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from agent.law import FollowerInputs, FollowerOutput, follower_step
-from contract.messages import Inbox
+from agent.radio import Radio
+from contract.integrator import float_integrator
+from contract.messages import Inbox, NbrData
 from contract.scenario import Scenario
+
+
+@dataclass(slots=True)
+class Answer:
+    """What follower i produces for tick k: the law's output, the inbox as the law took it (its
+    neighbour rows filled in by the radio), and its own data of tick k+1 for its neighbours."""
+
+    out: FollowerOutput
+    heard: Inbox
+    data: NbrData
 
 
 class AgentCore:
@@ -32,6 +48,12 @@ class AgentCore:
         self._constant = all(self._offsets[i - 1].is_constant for i in wanted)
         self._tau_cache = {i: self._offsets[i - 1].at(0.0) for i in wanted}
         self._nbr_taus: dict[tuple[int, ...], tuple[list, list]] = {}  # constant offsets, by neighbour set
+        max_delay = max((f.ticks for f in scenario.faults if f.kind == "delay"), default=0)
+        self.radio = Radio(fid, scenario.topology.neighbours(fid), max_delay)
+        self._integrate = float_integrator(scenario.run.integrator)
+        # This follower's own data, by the tick it is for, as sent to its neighbours (the last
+        # few: a neighbour that rejoins is sent the current one again).
+        self.reports: dict[int, NbrData] = {}
 
     def _taus(self, t: float) -> _LazyTaus:
         """The offsets at t, by follower id (evaluated on first use, once per tick)."""
@@ -106,6 +128,40 @@ class AgentCore:
             sensed_rel_p=rel_p,
             sensed_rel_v=rel_v,
         )
+
+    def first_report(self, inbox: Inbox) -> NbrData | None:
+        """At this follower's first tick (tick 0, or the tick it rejoins at) it has sent its
+        neighbours no data of that tick yet: its data of tick ``inbox.k`` (the inbox's sensed p, v
+        and its fresh estimates), to send at once. None on every other tick."""
+        if inbox.k in self.reports:
+            return None
+        return self._report(NbrData(inbox.k, 0, self.fid, inbox.p, inbox.v, self.p0hat, self.v0hat))
+
+    def answer(self, inbox: Inbox, unheard: tuple[int, ...] = (), gone: tuple[int, ...] = ()) -> Answer:
+        """Tick ``inbox.k``: the radio applies the inbox's link states to the neighbours' data
+        (``unheard``: with network links, the neighbours whose data did not arrive in time;
+        ``gone``: those whose process left before it sent it), the law steps, and this follower's data of tick k+1 is made for its neighbours: p, v of
+        tick k+1 integrated here with the run's integrator from its true state (its sensed one,
+        unless noise is on) and u(k), plus the noise the world drew for its tick k+1 sensing;
+        the estimates of tick k+1. The same values the world will sense and hold for it."""
+        heard = self.radio.deliver(inbox, unheard, gone)
+        out = self.step(heard)
+        p = inbox.p if inbox.true_p is None else inbox.true_p
+        v = inbox.v if inbox.true_v is None else inbox.true_v
+        p_next, v_next = self._integrate(p, v, out.u, self.law.dt)
+        if inbox.noise_p is not None:
+            assert inbox.noise_v is not None
+            p_next = [a + b for a, b in zip(p_next, inbox.noise_p)]
+            v_next = [a + b for a, b in zip(v_next, inbox.noise_v)]
+        data = self._report(NbrData(inbox.k + 1, 0, self.fid, p_next, v_next, out.p0hat_next, out.v0hat_next))
+        return Answer(out, heard, data)
+
+    def _report(self, data: NbrData) -> NbrData:
+        reports = self.reports
+        reports[data.k] = data
+        for t in [t for t in reports if t < data.k - 2]:
+            del reports[t]
+        return data
 
     def step(self, inbox: Inbox) -> FollowerOutput:
         """Compute tick ``inbox.k`` (which must be the next tick) and advance the estimator."""

@@ -1,8 +1,11 @@
 """``formation agent --id I``: one follower as its own OS process.
 
-config -> session -> subscribe (its inbox, the run's events, liveliness) -> token -> hello ->
-the node loop (``transport/node.py``) until the run ends: tick k's inputs in (today the world's
-inbox), then one out for tick k back (u_i(k) and the tick k+1 estimates).
+config -> session -> subscribe (its inbox, each graph neighbour's data, the run's events,
+liveliness) -> token -> the world's and every neighbour's token in view (the join handshake of
+each neighbour link) -> hello -> the node loop (``transport/node.py``) until the run ends: tick
+k's inputs in (the world's inbox and the neighbours' data of the tick the inbox's link states
+let through), then one out for tick k back to the world (u_i(k) and its data of tick k+1) and
+the same data to its neighbours on its own key.
 """
 
 from __future__ import annotations
@@ -16,11 +19,13 @@ from agent.core import AgentCore
 from contract import messages
 from contract.errors import UserError
 from contract.keys import Keys
-from transport.net import declare_publisher, declare_token
+from contract.radio import NETWORK_LINKS, UP
+from transport.net import JoinTimeout, declare_publisher, declare_token
 from transport.node import DeadlinePassed, NodeLoop, PeerLeft
-from transport.runtime import DropCounter, add_node_args, node_main, node_session
+from transport.runtime import DropCounter, NodeContext, add_node_args, node_main, node_session
 
 PROG = "formation agent"
+NEIGHBOUR_SHARE = 0.75  # of the join deadline, for the neighbours' tokens (wait_for_world_and_neighbours)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -39,20 +44,48 @@ def build_parser() -> argparse.ArgumentParser:
 class AgentNode:
     """The follower's message handling around an AgentCore; no Zenoh inside (testable).
 
-    A message only delivers an input of tick k; the node steps when it holds everything tick k
-    needs (:meth:`ready`; today that is the world's inbox alone, a neighbour's message will be
-    another input of the same tick).
+    A message only delivers an input of tick k: the world's inbox, or a neighbour's data. The
+    node steps when it holds everything tick k needs (:meth:`ready`): the inbox, and the data of
+    every neighbour whose link the inbox says is up (of tick k - n over a link delayed by n).
+    With network links (``link_timeout_s``) data still missing that long after the inbox counts
+    as lost (cause ``network``, named in the out); with emulated links there is no such timeout,
+    and after ``stall_after_s`` the node tells the world which path failed (a ``stall``).
+
+    A neighbour whose token vanishes while the node waits for its data (its process died in the
+    middle of its first tick, before it sent it) is not waited for: its data counts as lost, and
+    the out says so (``gone``).
+
+    ``publish`` sends to the world, ``publish_nbr`` to the neighbours; ``schedule(delay)`` arms
+    the node's one timer (None: disarm), which calls :meth:`on_timer`; ``sees(j)`` says whether
+    neighbour j's token is in view (its subscription to this follower's data has reached here);
+    ``alive_keys`` maps each neighbour's liveliness key to its id.
     """
 
-    def __init__(self, core: AgentCore, publish: Callable[[bytes], None]) -> None:
+    def __init__(self, core: AgentCore, publish: Callable[[bytes], None],
+                 publish_nbr: Callable[[bytes], None] | None = None, link_timeout_s: float | None = None,
+                 stall_after_s: float = 1.0, schedule: Callable[[float | None], None] | None = None,
+                 sees: Callable[[int], bool] | None = None) -> None:
         self.core = core
         self.publish = publish
+        self.publish_nbr = publish_nbr if publish_nbr is not None else (lambda payload: None)
+        self.link_timeout_s = link_timeout_s
+        self.stall_after_s = stall_after_s
+        self.schedule = schedule if schedule is not None else (lambda delay: None)
+        self.sees = sees if sees is not None else (lambda j: True)
+        self.neighbours = core.radio.neighbours
         self.drops = DropCounter()
         self.seq = 0
+        self.nbr_seq = 0
         self.done = False
         self.lost_at: int | None = None
         self.started = False  # has an inbox of the run arrived yet?
         self.inbox: messages.Inbox | None = None  # the world's message of the tick to compute
+        self.timed_out = False  # network links: the wait for this tick's neighbour data ran out
+        self.stalled = False  # emulated links: the world was told a path failed
+        self.held: list[tuple[bytes, tuple[int, ...]]] = []  # data held until these neighbours are in view
+        self.resend: dict[int, int] = {}  # neighbour -> tick: it rejoined; send it that tick's data again
+        self.alive_keys: dict[str, int] = {}  # a neighbour's liveliness key -> its id
+        self.gone: set[int] = set()  # neighbours whose token vanished (and did not come back)
 
     def hello(self) -> None:
         c = self.core
@@ -72,23 +105,130 @@ class AgentNode:
         if self.core.tick is not None and inbox.k != self.core.tick:
             self.drops.drop("tick")
             return
+        if len(inbox.links) != len(self.neighbours):
+            self.drops.drop("malformed")  # one link state per graph neighbour, or it is not ours
+            return
         self.started = True
+        for j in inbox.fresh:
+            # j rejoins at this tick: a new process, which needs our data of the tick (it went
+            # out before j was back); sent again once its token is in view
+            self.gone.discard(j)
+            self.resend[j] = inbox.k
+        if inbox.fresh:
+            self.on_liveliness("", True)
+        first = self.core.first_report(inbox)
+        if first is not None:  # tick 0, a rejoin: no out of the tick before carried it
+            self.send_nbr(first, inbox)
         self.inbox = inbox
+        self.timed_out = False
+        if self.core.radio.missing(inbox):
+            self.schedule(self.link_timeout_s if self.link_timeout_s is not None else self.stall_after_s)
         self.step_if_ready()
 
+    def on_nbr(self, key_id: int | None, payload: bytes) -> None:
+        """Neighbour ``key_id``'s data (the id of the key it came on)."""
+        try:
+            msg = messages.decode_nbr(payload, self.core.dim)
+        except messages.MessageError as exc:
+            self.drops.drop(exc.cause)
+            return
+        cause = self.core.radio.receive(key_id, msg, self.core.tick)
+        if cause is not None:
+            self.drops.drop(cause)
+            return
+        self.step_if_ready()
+
+    def waiting_for(self, inbox: messages.Inbox) -> list[int]:
+        """The neighbours whose data of this tick the law still waits for."""
+        return [j for j in self.core.radio.missing(inbox) if j not in self.gone]
+
     def ready(self) -> bool:
-        """Whether every input of the tick is in (today: the world's inbox)."""
-        return self.inbox is not None
+        """Whether every input of the tick is in: the inbox, and the data of every neighbour its
+        link states let through (or, with network links, the wait for them has run out)."""
+        inbox = self.inbox
+        return inbox is not None and not self.stalled and (self.timed_out or not self.waiting_for(inbox))
+
+    def on_timer(self) -> None:
+        """The wait for this tick's neighbour data ran out."""
+        inbox = self.inbox
+        if inbox is None or self.stalled:
+            return
+        missing = self.waiting_for(inbox)
+        if not missing:
+            return
+        if self.link_timeout_s is not None:
+            self.timed_out = True
+            self.step_if_ready()
+            return
+        c = self.core
+        self.stalled = True
+        self.publish(messages.encode_stall(inbox.k, self._next(), c.fid, c.p0hat, c.v0hat, missing,
+                                           self.stall_after_s))
 
     def step_if_ready(self) -> None:
-        """Compute the tick and publish its out, once every input of the tick is in."""
+        """Compute the tick and publish its out (to the world) and this follower's data of the
+        next tick (to its neighbours), once every input of the tick is in."""
         if not self.ready():
             return
         inbox, self.inbox = self.inbox, None
         assert inbox is not None
+        self.schedule(None)
         c = self.core
-        out = c.step(inbox)
-        self.publish(messages.encode_out(inbox.k, self._next(), c.fid, out.u, out.p0hat_next, out.v0hat_next))
+        missing = c.radio.missing(inbox)
+        if self.link_timeout_s is not None:
+            # network links: a neighbour whose token is gone may be dead or its link closed (a cut
+            # that outlasted the lease): this follower cannot tell, so it is a network drop too
+            gone: tuple[int, ...] = ()
+            unheard = tuple(j for j in missing if self.timed_out or j in self.gone)
+        else:
+            gone = tuple(j for j in missing if j in self.gone)
+            unheard = ()
+        ans = c.answer(inbox, unheard, gone)
+        out, data = ans.out, ans.data
+        # the neighbours' data first: once the world holds this out it may freeze this process
+        # (a fault due at the next tick), and the neighbours need this data at that tick
+        self.send_nbr(data, inbox)
+        self.publish(messages.encode_out(inbox.k, self._next(), c.fid, out.u, out.p0hat_next, out.v0hat_next,
+                                         data.p, data.v, unheard, gone))
+
+    def send_nbr(self, data: messages.NbrData, inbox: messages.Inbox, again: bool = False) -> None:
+        """Send this follower's data to its neighbours; held until every neighbour whose link is up
+        is in view or gone (after a rejoin, its or theirs, a subscription may not have reached
+        here yet: ZENOH-NOTES pitfall 1)."""
+        payload = messages.encode_nbr(data.k, self.nbr_seq, data.src, data.p, data.v, data.p0hat, data.v0hat,
+                                      again)
+        self.nbr_seq += 1
+        up = tuple(j for j, code in zip(self.neighbours, inbox.links) if code == UP)
+        if self.held or not self._in_view(up):
+            self.held.append((payload, up))
+            return
+        self.publish_nbr(payload)
+
+    def _in_view(self, ids: Sequence[int]) -> bool:
+        return all(self.sees(j) or j in self.gone for j in ids)
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        """A token came or went: send what was held for a neighbour now in view; a neighbour
+        whose token vanished is waited for no more (:meth:`ready`)."""
+        who = self.alive_keys.get(key)
+        if who is not None:
+            if alive:
+                self.gone.discard(who)
+            else:
+                self.gone.add(who)
+        while self.held and self._in_view(self.held[0][1]):
+            self.publish_nbr(self.held.pop(0)[0])
+        for j, k in list(self.resend.items()):
+            data = self.core.reports.get(k)
+            if data is None:
+                del self.resend[j]
+            elif self.sees(j):
+                del self.resend[j]
+                self.publish_nbr(messages.encode_nbr(data.k, self.nbr_seq, data.src, data.p, data.v,
+                                                     data.p0hat, data.v0hat, again=True))
+                self.nbr_seq += 1
+        if who is not None and not alive:
+            self.step_if_ready()  # a neighbour it waited for is gone
 
     def on_event(self, payload: bytes) -> None:
         try:
@@ -112,15 +252,27 @@ def run_follower(args: argparse.Namespace) -> int:
         if not 1 <= args.fid <= scenario.n:
             raise UserError(f"--id {args.fid}: the scenario has followers 1..{scenario.n}")
         fid = args.fid
-        inbox_tag = loop.subscribe(keys.world_to(fid))
-        event_tag = loop.subscribe(keys.events)
+        neighbours = scenario.topology.neighbours(fid)
+        inbox_tag, event_tag, nbr_tags = subscribe_inputs(loop, keys, fid, neighbours)
         pub = declare_publisher(ctx.session, keys.agent_out(fid))
+        nbr_pub = declare_publisher(ctx.session, keys.agent_nbr(fid), drop=True, express=True)
         bye_pub = declare_publisher(ctx.session, keys.bye("agent", fid))
         token = declare_token(ctx.session, keys.alive("agent", fid))
-        ctx.wait_for_peers(["world"], f"agent {fid}: waiting for the world")
-        node = AgentNode(AgentCore(scenario, fid, start_tick=None if args.rejoin else 0), pub.put)
+        wait_for_world_and_neighbours(ctx, fid, neighbours, rejoin=args.rejoin)
+        run = scenario.run
+        timer = loop.timer(lambda: node.on_timer())
+        alive_of = {j: keys.alive("agent", j) for j in neighbours}
+        node = AgentNode(AgentCore(scenario, fid, start_tick=None if args.rejoin else 0), pub.put, nbr_pub.put,
+                         run.link_timeout_ms / 1000.0 if run.links == NETWORK_LINKS else None,
+                         run.loss_deadline_s / 2.0,
+                         lambda delay: timer.disarm() if delay is None else timer.arm(delay),
+                         lambda j: alive_of[j] in loop.present)
+        node.alive_keys = {key: j for j, key in alive_of.items()}
         loop.on(inbox_tag, lambda _key, payload: node.on_inbox(payload))
         loop.on(event_tag, lambda _key, payload: node.on_event(payload))
+        for j, tag in zip(neighbours, nbr_tags):  # one subscription per neighbour key: its id is the tag's
+            loop.on(tag, lambda _key, payload, j=j: node.on_nbr(j, payload))
+        loop.on_liveliness = node.on_liveliness
         node.hello()
         if not args.die_with_parent:  # started by hand: say that it is in (formation run's children log nothing)
             print(f"{PROG} {fid}: joined run {keys.run_id} ({scenario.name}, {scenario.n} followers); the run "
@@ -131,11 +283,53 @@ def run_follower(args: argparse.Namespace) -> int:
                   file=sys.stderr, flush=True)
         tick = -1 if node.core.tick is None else node.core.tick
         sent_out = node.seq  # recording: messages published on agent/<i>/out (hello + outs)
+        radio = node.core.radio
         bye_pub.put(messages.encode_bye(tick, node._next(), fid,
                                         {"dropped": node.drops.as_dict(), "sent": node.seq + 1,
-                                         "sent_by_key": {f"agent/{fid}/out": sent_out}}))
+                                         "sent_by_key": {f"agent/{fid}/out": sent_out},
+                                         "nbr_sent": node.nbr_seq,
+                                         "unheard": dict(sorted(radio.unheard.items())),
+                                         "network_from": {str(j): n for j, n in sorted(radio.network_from.items())}}))
         del token
     return code
+
+
+def subscribe_inputs(loop: NodeLoop, keys: Keys, fid: int,
+                     neighbours: Sequence[int]) -> tuple[str, str, list[str]]:
+    """A follower's subscriptions (before its token): its inbox from the world, the run's
+    events, and the data of each of its graph neighbours on that neighbour's own key, no other
+    follower's. Returns their tags (inbox, events, one per neighbour)."""
+    inbox_tag = loop.subscribe(keys.world_to(fid))
+    event_tag = loop.subscribe(keys.events)
+    return inbox_tag, event_tag, [loop.subscribe(keys.agent_nbr(j)) for j in neighbours]
+
+
+def wait_for_world_and_neighbours(ctx: NodeContext, fid: int, neighbours: Sequence[int], rejoin: bool) -> None:
+    """The join handshake: the world's token, and (at the start of the run) every graph
+    neighbour's, whose subscriptions to this follower's data have then reached here and whose
+    data this follower's subscriptions reach (ZENOH-NOTES pitfall 1). A neighbour not in view by
+    the join deadline: exit 3 naming both followers. A rejoining follower waits for the world
+    only: a lost neighbour never comes; its data is held until each neighbour whose link is up
+    is in view (:meth:`AgentNode.send_nbr`)."""
+    keys = ctx.keys
+    ctx.wait_for_peers(["world"], f"agent {fid}: waiting for the world")
+    if rejoin or not neighbours:
+        return
+    wanted = {keys.alive("agent", j): j for j in neighbours}
+
+    def unseen() -> None:
+        missing = sorted(j for key, j in wanted.items() if key not in ctx.loop.present)
+        pairs = ", ".join(f"followers {fid} and {j}" for j in missing)
+        raise JoinTimeout(
+            f"agent {fid}: {pairs} cannot hear each other: no token of neighbour{'s' if len(missing) > 1 else ''} "
+            f"{', '.join(map(str, missing))} in view after {NEIGHBOUR_SHARE * ctx.args.join_timeout:g} s (its link to follower "
+            f"{fid} is not up: a --connect, --zenoh-config or router that does not link or route neighbours; "
+            f"endpoints of this follower: {ctx.opts.endpoints()}; docs/multi-host.md)")
+
+    # three quarters of the join deadline: this line, which names the link, comes before the
+    # world's "not joined" (which can only name who did not say hello)
+    ctx.loop.run_until(lambda: set(wanted) <= ctx.loop.present, NEIGHBOUR_SHARE * ctx.args.join_timeout,
+                       f"agent {fid}: waiting for its neighbours", on_timeout=unseen)
 
 
 def follow_world(node: AgentNode, loop: NodeLoop, keys: Keys, idle_timeout: float,

@@ -105,6 +105,24 @@ class RunLog:
             raise LogError(f"{self.path}: damaged MCAP data ({type(exc).__name__}: {exc}); "
                            f"try 'formation log recover {self.path} OUT'") from None
 
+    @property
+    def schema_version(self) -> int | None:
+        """The message schema version of the run's messages (``contract/messages.py``): from the
+        metadata, or (logs written before it was there) from the first run message."""
+        ver = self.run.get("schema_version")
+        if ver is not None and str(ver).isdigit():
+            return int(ver)
+        import msgpack
+
+        for _topic, _ns, payload in self.messages({c.topic for c in self.run_channels}):
+            try:
+                obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+            except (ValueError, msgpack.UnpackException):
+                obj = None  # a message that does not decode says nothing
+            if isinstance(obj, dict) and type(obj.get("ver")) is int:
+                return int(obj["ver"])
+        return None
+
     def relative(self, topic: str) -> str:
         head = self.prefix + "/"
         return topic.removeprefix(head)
@@ -212,10 +230,10 @@ def load_trajectory(log: RunLog) -> tuple[Any, list[dict[str, Any]]]:
     for topic, _t, payload in log.messages({state_topic, events_topic}):
         try:
             if topic == state_topic:
-                st = messages.decode_world_state(payload)
+                st = messages.decode_world_state(payload, messages.LOG_VERSIONS)
                 rows[st.k] = st
             else:
-                ev = messages.decode_event(payload)
+                ev = messages.decode_event(payload, messages.LOG_VERSIONS)
                 if ev.get("src") != "world":
                     continue
                 if ev["event"] in ("lost", "rejoin"):
@@ -250,6 +268,22 @@ def load_trajectory(log: RunLog) -> tuple[Any, list[dict[str, Any]]]:
             traj.u0[k - 1] = st.u0_prev if st.u0_prev is not None else np.zeros(m)
     events.sort(key=lambda e: e["k"])
     return traj, events
+
+
+def network_drops(log: RunLog) -> dict[str, int]:
+    """Network links: per path "j->i", the ticks follower i's law went without j's data because
+    it did not arrive in time (each out's ``nw``); a log of emulated links has none."""
+    head, tail = f"{log.prefix}/agent/", "/out"
+    topics = {c.topic for c in log.run_channels if c.topic.startswith(head) and c.topic.endswith(tail)}
+    drops: dict[tuple[int, int], int] = {}
+    for _topic, _ns, payload in log.messages(topics):
+        try:
+            out = messages.decode_out(payload, log.scenario.dim)
+        except messages.MessageError:
+            continue  # an older schema, or a message the run dropped too
+        for j in out.unheard if out.type == messages.OUT else ():
+            drops[(out.src, j)] = drops.get((out.src, j), 0) + 1
+    return {f"{j}->{i}": n for (i, j), n in sorted(drops.items())}
 
 
 # --------------------------------------------------------------------------------------------
@@ -289,6 +323,7 @@ def log_info(path: str | Path) -> dict[str, Any]:
         "unverified": rec.get("unverified", []),
         "recorder_note": rec.get("note"),
         "run": log.run,
+        "schema_version": log.schema_version,
         "channels": [
             {"topic": c.topic, "encoding": c.message_encoding, "schema": c.schema_name, "messages": c.count}
             for c in log.channels
@@ -312,6 +347,7 @@ def print_info(info: dict[str, Any]) -> None:
         (f"  messages      {info['messages']:,} in all; {info['run_messages']:,} of the run on "
          f"{sum(1 for c in info['channels'] if c['topic'].startswith('formation/'))} keys"),
         f"  size          {info['bytes']:,} bytes",
+        f"  messages of   schema version {info['schema_version']}",
     ]
     if not info["finished"]:
         lines.append("  loss          unknown: the recorder did not finish (no final counts in the log)")

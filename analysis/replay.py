@@ -14,10 +14,18 @@ steps the run was made of (every active follower at every tick), each follower's
 its recorded inputs, and the world's own code (``WorldCore``, ``LeaderCore``) re-run on the
 recorded states: the inboxes, the link states, the step to the next state, the leader. Every
 comparison is to the bit (the law's within ``tolerance``, default 0).
+
+A follower's inputs of tick k are its inbox (world/to/<i>) and the data of each neighbour that
+inbox lets through (its link codes, ``contract/radio.py``), less those its out says it did not
+hear (``nw``, network links): neighbour j's data of tick t is what j's out of tick t - 1 carries
+(``p``, ``v``, ``p0hat``, ``v0hat``), or, at j's first tick (0, or a rejoin), its inbox's sensed
+state and its hello's estimates. The ``reports`` check holds every such datum to the state the
+world sensed for j at that tick.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -146,7 +154,7 @@ def _wait_event(events: Any, want: str, timeout_s: float, error: str | None) -> 
 # The checks of --verify (docs/logs.md), in the order their failures are reported: the first
 # failure is the earliest-tick failure of the first check in this order that failed.
 CHECKS = ("pairing", "coverage", "sequence", "ends", "recording", "states", "law", "controls",
-          "integration", "inboxes", "links", "leader")
+          "integration", "inboxes", "reports", "links", "leader")
 
 
 class _Tally:
@@ -260,6 +268,10 @@ class _Verifier:
                     out = messages.decode_out(payload, dim)
                     self.on_out(rel, int(parts[1]), out)
                     continue  # on_out numbers it (a restarted follower numbers from 0 again)
+                elif len(parts) == 3 and parts[0] == "agent" and parts[2] == "nbr":  # --direct only
+                    nbr = messages.decode_nbr(payload, dim)
+                    self.number(rel, src, seq, k, restart=nbr.seq == 0)
+                    continue
                 elif rel == "world/state":
                     st = messages.decode_world_state(payload)
                     if st.k in self.states:
@@ -525,12 +537,58 @@ class _Verifier:
                     t.fail("coverage", k, f"follower {i}, tick {k}: an inbox (world/to/{i}) to a follower "
                                           "world/state says is not active")
 
+    def neighbour_data(self) -> dict[int, dict[int, tuple[Any, Any, Any, Any]]]:
+        """Follower j's data of tick t as its neighbours got it: from its out of tick t - 1 (p, v,
+        p0hat, v0hat), or at its first tick (0, a rejoin) its inbox's p, v and its hello's
+        estimates."""
+        data: dict[int, dict[int, tuple[Any, Any, Any, Any]]] = {i: {} for i in self.ids}
+        for j in self.ids:
+            hello: messages.Out | None = None
+            first_of: set[int] = set()
+            for inst, _seq, out in self.outs[j]:
+                if out.type == messages.HELLO:
+                    hello = out
+                elif out.type == messages.OUT:
+                    data[j][out.k + 1] = (out.p, out.v, out.p0hat, out.v0hat)
+                    if inst not in first_of and hello is not None and out.k in self.inboxes[j]:
+                        first_of.add(inst)  # the first tick of this process: its data went at once
+                        box = messages.decode_inbox(self.inboxes[j][out.k][0], self.dim)
+                        data[j][out.k] = (box.p, box.v, hello.p0hat, hello.v0hat)
+        return data
+
+    def heard(self, i: int, out: messages.Out, box: messages.Inbox,
+              data: dict[int, dict[int, tuple[Any, Any, Any, Any]]]) -> messages.Inbox | str:
+        """The inbox as follower i's law took it, or why it cannot be rebuilt from the log."""
+        rows: list[list[float]] = []
+        delayed: list[tuple[int, int]] = []
+        lag = dict(box.delayed)
+        neighbours = self.sc.topology.neighbours(i)
+        if len(box.links) != len(neighbours):
+            return f"its inbox has {len(box.links)} link states, the follower {len(neighbours)} neighbours"
+        if out.unheard and self.sc.run.links != "network":
+            return f"its out says it did not hear {list(out.unheard)}, in a run with emulated links"
+        for j, code in zip(neighbours, box.links):
+            if code != 0 or j in out.unheard or j in out.gone:
+                continue
+            t = box.k - lag.get(j, 0)
+            got = data[j].get(t)
+            if got is None:
+                return (f"its inbox lets follower {j}'s data of tick {t} through, and no message in the log "
+                        f"carries it (agent/{j}/out of tick {t - 1})")
+            rows.append([float(j), *got[0], *got[1], *got[2], *got[3]])
+            if lag.get(j, 0):
+                delayed.append((j, lag[j]))
+        return dataclasses.replace(box, nbrs=rows, delayed=tuple(delayed))
+
     def check_law(self) -> None:
-        """Each follower's law (AgentCore.step) on its recorded inbox and estimator state."""
+        """Each follower's law (AgentCore.step) on its recorded inputs: its inbox and the
+        neighbours' data the inbox's link states let through, and its estimator state."""
         from agent.core import AgentCore
 
         t = self.tally
         K = self.K
+        data = self.neighbour_data()
+        self.check_reports(data)
         for i in self.ids:
             core = AgentCore(self.sc, i)
             per = self.per[i] = {"u": 0.0, "p0hat": 0.0, "v0hat": 0.0, "ticks": 0}
@@ -539,6 +597,8 @@ class _Verifier:
                 if out.type == messages.HELLO:
                     state = (out.p0hat, out.v0hat)
                     continue
+                if out.type == messages.STALL:
+                    continue  # no step: the run stopped at that tick (the path failed)
                 box = self.inboxes[i].get(out.k)
                 if box is None or state is None:
                     if state is None:
@@ -546,9 +606,14 @@ class _Verifier:
                                              "before it: no estimator state to re-run the law from")
                     state = (out.p0hat, out.v0hat)
                     continue  # (no inbox: the pairing check names it)
+                heard = self.heard(i, out, messages.decode_inbox(box[0], self.dim), data)
+                if isinstance(heard, str):
+                    t.fail("law", out.k, f"follower {i}, tick {out.k} (agent/{i}/out seq {seq}): {heard}")
+                    state = (out.p0hat, out.v0hat)
+                    continue
                 core.tick = out.k
                 core.p0hat, core.v0hat = state
-                res = core.step(messages.decode_inbox(box[0], self.dim))
+                res = core.step(heard)
                 assert out.u is not None
                 bad = None
                 for what, a, b in (("u", res.u, out.u), ("p0hat", res.p0hat_next, out.p0hat),
@@ -570,6 +635,25 @@ class _Verifier:
                 else:
                     self.late += 1  # answered, but not used: the world had given up on it
                 state = (out.p0hat, out.v0hat)
+
+    def check_reports(self, data: dict[int, dict[int, tuple[Any, Any, Any, Any]]]) -> None:
+        """Every follower's data of tick t + 1 (sent with its out of tick t) is its own state as
+        the world sensed it at tick t + 1 (its inbox then), where it has one."""
+        t = self.tally
+        for j in self.ids:
+            for _inst, seq, out in self.outs[j]:
+                if out.type != messages.OUT:
+                    continue
+                nxt = self.inboxes[j].get(out.k + 1)
+                if nxt is None:
+                    continue  # lost, or the end of the run
+                box = messages.decode_inbox(nxt[0], self.dim)
+                if _bits_differ(out.p, box.p) or _bits_differ(out.v, box.v):
+                    t.fail("reports", out.k + 1, f"follower {j}, tick {out.k} (agent/{j}/out seq {seq}): the p, v "
+                                                 f"it sent its neighbours for tick {out.k + 1} are not its state as "
+                                                 f"the world sensed it then (world/to/{j} seq {nxt[1]})")
+                else:
+                    t.ok("reports")
 
     def hellos(self) -> dict[tuple[int, int], messages.Out]:
         """The hello each rejoin brought in: follower i's r-th rejoin is its (r+1)-th process."""
@@ -630,14 +714,13 @@ class _Verifier:
                 box = boxes[idx]
                 if rec is None or box is None:
                     continue  # (pairing and coverage name it)
-                want = messages.encode_inbox(k, rec[1], box.p, box.v, box.nbrs, box.sensed, box.leader,
-                                             box.delayed)
+                want = messages.encode_inbox(box, rec[1])
                 if want == rec[0]:
                     t.ok("inboxes")
                     continue
                 a, b = messages.decode_inbox(want, self.dim), messages.decode_inbox(rec[0], self.dim)
-                field = next((f for f in ("p", "v", "nbrs", "sensed", "leader", "delayed")
-                              if getattr(a, f) != getattr(b, f)), "encoding")
+                field = next((f for f in ("p", "v", "sensed", "leader", "links", "delayed", "true_p", "true_v",
+                                          "noise_p", "noise_v") if getattr(a, f) != getattr(b, f)), "encoding")
                 t.fail("inboxes", k, f"follower {i}, tick {k} (world/to/{i} seq {rec[1]}): its inbox is not "
                                      f"what the world's sensing and link model give from world/state of tick "
                                      f"{k} ({field} differs)")
@@ -766,6 +849,27 @@ class _Verifier:
         }
 
 
+def law_inputs(path: str) -> dict[int, list[messages.Inbox | None]]:
+    """Per tick, per follower (index id-1), the inbox as its law took it in a recorded run: the
+    world's inbox with the rows of the neighbours' data it let through (and that was heard), as
+    ``formation replay --verify`` rebuilds them; None where the log holds no step."""
+    log = open_log(path)
+    v = _Verifier(log, 0.0)
+    v.read()
+    data = v.neighbour_data()
+    out: dict[int, list[messages.Inbox | None]] = {}
+    for i in v.ids:
+        for _inst, _seq, step in v.outs[i]:
+            box = v.inboxes[i].get(step.k)
+            if step.type != messages.OUT or box is None:
+                continue
+            heard = v.heard(i, step, messages.decode_inbox(box[0], v.dim), data)
+            if isinstance(heard, str):
+                raise LogError(f"{log.path}: follower {i}, tick {step.k}: {heard}")
+            out.setdefault(step.k, [None] * v.n)[i - 1] = heard
+    return out
+
+
 def verify(path: str, tolerance: float = 0.0) -> dict[str, Any]:
     """Check a run log from end to end (docs/logs.md, "Verifying a log"): every message numbered
     without a gap and paired (an out with the inbox it answers), exactly the steps the run was
@@ -775,4 +879,10 @@ def verify(path: str, tolerance: float = 0.0) -> dict[str, Any]:
     names the first one (which follower, which tick, which key)."""
     if not tolerance >= 0:
         raise UserError(f"--tolerance {tolerance:g}: must be >= 0")
-    return _Verifier(open_log(path), tolerance).run()
+    log = open_log(path)
+    ver = log.schema_version
+    if ver != messages.SCHEMA_VERSION:
+        raise LogError(f"{log.path}: its messages are of schema version {ver}; formation replay --verify checks "
+                       f"version {messages.SCHEMA_VERSION} logs only (version 1: the world relayed the neighbours' "
+                       "data), formation report and formation info read it")
+    return _Verifier(log, tolerance).run()

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from analysis.logfile import RunLog, load_trajectory, open_log
+from analysis.logfile import RunLog, load_trajectory, network_drops, open_log
 from analysis.metrics import compute_metrics, pair_distances, tracking_errors
 from contract.errors import UserError
 from contract.scenario import Scenario, scenario_from_dict
@@ -66,6 +66,8 @@ def load_run(path: str | Path) -> LoadedRun:
     log = open_log(path)
     traj, events = load_trajectory(log)
     metrics = compute_metrics(traj, log.scenario, events).as_dict()
+    # network links: the real network's drops, per path, apart from the link model's (emulated)
+    metrics["network_drops"] = network_drops(log)
     return LoadedRun(log.path, log.scenario, traj, events, metrics, run_label(log.scenario),
                      run_id=log.run_id, log=log)
 

@@ -114,7 +114,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.api import run
     from transport.net import options_from_args
 
-    scenario = load_scenario(args.scenario, args.overrides, args.faults)
+    links = [f"run.links={args.links}"] if args.links else []  # --links network
+    scenario = load_scenario(args.scenario, [*args.overrides, *links], args.faults)
     args.loaded_scenario = scenario  # for the row of a failure after this point
     note_theorem1("run", scenario)
     zenoh = options_from_args(args, check_tls=False)
@@ -204,6 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_args(p)
     p.add_argument("--join-timeout", type=float, default=None, metavar="S",
                    help="how long every process may take to join (default: run.join_timeout_s)")
+    p.add_argument("--links", choices=("emulated", "network"), default=None,
+                   help="the same as --set run.links=...: emulated (deterministic, the default) or "
+                        "network (the real network's drops between followers count too; docs/faults.md)")
     p.add_argument("--hosts", metavar="FILE", default=None,
                    help="an inventory placing the world, leader and followers on hosts (docs/multi-host.md)")
     p.add_argument("--manual", metavar="IDS", default=None,

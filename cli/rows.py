@@ -43,6 +43,9 @@ def summary_lines(row: dict[str, Any]) -> list[str]:
     down = row.get("link_down_edge_ticks") or {}
     if any(down.values()):
         lines.append("  link down edge-ticks " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in down.items()))
+    if row.get("network_drops"):  # network links: per path sender->receiver (docs/faults.md)
+        lines.append("  network drops        " + ", ".join(f"{k} {v}" for k, v in row["network_drops"].items())
+                     + "  (ticks a law went without a neighbour's data, apart from the link model's)")
     if row.get("leader_link_down_ticks"):
         lines.append(f"  leader link down     {row['leader_link_down_ticks']} follower-ticks")
     for view, text in (("range", "by range"), ("any", "by any cause")):

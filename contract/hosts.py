@@ -18,7 +18,9 @@ file given with ``--hosts FILE`` (a TOML file holding the same ``[hosts]`` table
     ssh_options = ["-i", "~/.ssh/lab", "-p", "22"]
 
 ``manual`` followers are started by hand (``formation agent --id I --run RUN --connect ...``):
-the run waits for them up to the join deadline. ``docs/multi-host.md`` has the whole story.
+the run waits for them up to the join deadline. So are the followers of a machine with
+``manual = true``: the run does not start them over SSH, but knows the address their graph
+neighbours reach them at. ``docs/multi-host.md`` has the whole story.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ class Host:
     user: str | None = None
     python: str | None = None
     ssh_options: tuple[str, ...] = ()
+    manual: bool = False  # its followers are started by hand (the run prints their commands)
 
     @property
     def ssh_target(self) -> str:
@@ -76,7 +79,9 @@ class Placement:
         return self.machines[self.world] if self.world else Host("local", "127.0.0.1", local=True)
 
     def manual(self) -> list[int]:
-        return sorted(i for i, h in self.followers.items() if h == MANUAL)
+        """The followers started by hand: listed as ``manual``, or placed on a ``manual`` machine."""
+        return sorted(i for i, h in self.followers.items()
+                      if h == MANUAL or (h in self.machines and self.machines[h].manual))
 
 
 def load_placement(raw: Any, n: int, source: str) -> Placement:
@@ -126,7 +131,7 @@ def _host(name: str, item: Any, source: str) -> Host:
     key = f"hosts.machines.{name}"
     if not isinstance(item, dict):
         raise ScenarioError(source, key, "expected a table")
-    allowed = {"address", "local", "user", "venv", "python", "ssh_options"}
+    allowed = {"address", "local", "user", "venv", "python", "ssh_options", "manual"}
     for k in item:
         if k not in allowed:
             raise ScenarioError(source, f"{key}.{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
@@ -148,7 +153,11 @@ def _host(name: str, item: Any, source: str) -> Host:
     user = item.get("user")
     if user is not None and not isinstance(user, str):
         raise ScenarioError(source, f"{key}.user", "expected a string")
-    return Host(name=name, address=address, local=local, user=user, python=python, ssh_options=tuple(opts))
+    manual = item.get("manual", False)
+    if not isinstance(manual, bool):
+        raise ScenarioError(source, f"{key}.manual", "expected true or false")
+    return Host(name=name, address=address, local=local, user=user, python=python, ssh_options=tuple(opts),
+                manual=manual)
 
 
 def load_inventory(path: str, n: int) -> Placement:

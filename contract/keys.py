@@ -5,6 +5,7 @@ key                                         publisher                  subscribe
 ==========================================  =========================  ===========================
 formation/<run>/world/to/<i>                world (one per follower)   follower i
 formation/<run>/agent/<i>/out               follower i                 world
+formation/<run>/agent/<i>/nbr               follower i                 i's graph neighbours
 formation/<run>/leader/state                leader                     world
 formation/<run>/world/clock                 world                      leader, orchestrator
 formation/<run>/events                      world, orchestrator        orchestrator, recorder
@@ -67,6 +68,10 @@ class Keys:
     @property
     def agent_out_all(self) -> str:
         return f"{self.prefix}/agent/*/out"
+
+    def agent_nbr(self, i: int) -> str:
+        """Follower i's data for its graph neighbours (only they subscribe)."""
+        return f"{self.prefix}/agent/{i}/nbr"
 
     @property
     def leader_state(self) -> str:
@@ -131,12 +136,13 @@ class Keys:
             return parts[0], int(parts[1])
         return None
 
-    def parse_agent_out(self, key: str) -> int | None:
-        """The follower id of ``.../agent/<i>/out``, or None if the key is not of that form."""
-        head = f"{self.prefix}/agent/"
-        if not key.startswith(head) or not key.endswith("/out"):
+    def parse_agent_out(self, key: str, leaf: str = "out") -> int | None:
+        """The follower id of ``.../agent/<i>/out`` (or ``/<leaf>``), or None if the key is not of
+        that form."""
+        head, tail = f"{self.prefix}/agent/", f"/{leaf}"
+        if not key.startswith(head) or not key.endswith(tail):
             return None
-        middle = key[len(head) : -len("/out")]
+        middle = key[len(head) : -len(tail)]
         return int(middle) if middle.isdigit() else None
 
 

@@ -5,9 +5,17 @@ per-publisher sequence number. Encoders take plain values; decoders check everyt
 Common fields: ``ver`` (schema version), ``type``, ``k`` (the tick it belongs to), ``seq``
 (the publisher's message number, from 0), ``src`` (the sender: a follower id, or a role).
 
-Vectors are lists of m float64 (msgpack float 64: exact). A neighbour row in a follower's inbox
-is ``[j, p(m), v(m), p0hat(m), v0hat(m)]`` flattened; a sensed row is ``[j, p_j - p_i (m),
-v_j - v_i (m)]`` flattened.
+Vectors are lists of m float64 (msgpack float 64: exact). A sensed row in a follower's inbox is
+``[j, p_j - p_i (m), v_j - v_i (m)]`` flattened. A neighbour's data reaches a follower on that
+neighbour's own key (``nbr``, ``agent/<j>/nbr``), not in the world's inbox; the inbox says, per
+graph neighbour, whether the link lets it through (``contract/radio.py``, docs/architecture.md).
+
+Schema version 2 (issue 13): the inbox lost its neighbour rows (``nb``) and gained the link codes
+(``ln``) and, with noise on, the follower's true state and its next tick's noise (``tp``, ``tv``,
+``np``, ``nv``); an out carries the follower's data of tick k + 1 (``p``, ``v``) and, with
+network links, the neighbours it did not hear (``nw``); new types ``nbr`` and ``stall``. Logs of
+version 1 are read by ``formation report`` and ``formation info`` (their world states, events and
+byes are the same) and refused by ``formation replay --verify`` (``LOG_VERSIONS``).
 """
 
 from __future__ import annotations
@@ -27,7 +35,9 @@ if TYPE_CHECKING:  # numpy is imported where it is used (world state), not by a 
 
 Vector = Sequence[float]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+# Versions whose world states, events and byes a log reader still decodes (unchanged since 1).
+LOG_VERSIONS = (1, 2)
 
 # The leader runs ahead of the world: it holds the world up to LEADER_AHEAD ticks of its states,
 # and the world's clock (every CLOCK_EVERY ticks, and at the end) says when to send more. One
@@ -37,8 +47,10 @@ LEADER_AHEAD = 32
 CLOCK_EVERY = 16
 
 # Message types.
-INBOX = "inbox"  # world -> follower i: everything follower i receives for tick k
-OUT = "out"  # follower i -> world: u_i(k) and the estimates for tick k+1
+INBOX = "inbox"  # world -> follower i: what is i's own for tick k (its sensing, its links' states)
+OUT = "out"  # follower i -> world: u_i(k) and its data of tick k+1 (estimates, p, v)
+NBR = "nbr"  # follower j -> its graph neighbours: its data of tick k (p, v, p0hat, v0hat)
+STALL = "stall"  # follower i -> world (emulated links): a neighbour's data never came; stop the run
 HELLO = "hello"  # follower i -> world: its estimates at the tick it (re)joins
 LEADER = "leader"  # leader -> world: p0, v0 of ticks k, k+1, ... and the u0 applied before each
 CLOCK = "clock"  # world -> leader: tick k has started (every CLOCK_EVERY ticks: send what is due)
@@ -72,16 +84,19 @@ def pack(obj: dict[str, Any]) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 
 
-def unpack(payload: bytes, expected_type: str | tuple[str, ...]) -> dict[str, Any]:
-    """Decode and check the envelope (version, type, tick, seq)."""
+def unpack(payload: bytes, expected_type: str | tuple[str, ...],
+           versions: tuple[int, ...] = (SCHEMA_VERSION,)) -> dict[str, Any]:
+    """Decode and check the envelope (version, type, tick, seq); ``versions``: the schema
+    versions accepted (a log reader passes ``LOG_VERSIONS`` for the messages that never changed)."""
     try:
         obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
     except Exception as exc:  # noqa: BLE001  (msgpack raises several types for garbage)
         raise MessageError("undecodable", f"not msgpack ({type(exc).__name__})") from None
     if not isinstance(obj, dict):
         raise MessageError("malformed", f"expected a map, got {type(obj).__name__}")
-    if obj.get("ver") != SCHEMA_VERSION:
-        raise MessageError("version", f"schema version {obj.get('ver')!r}, expected {SCHEMA_VERSION}")
+    ver = obj.get("ver")
+    if type(ver) is not int or ver not in versions:
+        raise MessageError("version", f"schema version {ver!r}, expected {'/'.join(map(str, versions))}")
     kind = obj.get("type")
     if kind != expected_type and (type(expected_type) is str or kind not in expected_type):
         kinds = (expected_type,) if isinstance(expected_type, str) else expected_type
@@ -151,12 +166,19 @@ def rows(obj: dict[str, Any], name: str, width: int) -> list[list[float]]:
 
 @dataclass(slots=True)
 class Inbox:
-    """What follower i receives for tick k (see FollowerInputs for the meaning of each part).
+    """What follower i receives from the world for tick k, and (``nbrs``) what reached its law.
 
-    ``nbrs`` rows: [j, p, v, p0hat, v0hat] of the neighbours whose data arrived over a live link,
-    sorted by j; ``sensed`` rows: [j, p_j - p_i, v_j - v_i] of the agents within r_bar, sorted by
-    j; ``leader``: [p0, v0] or None; ``delayed``: (j, n) for each neighbour whose row is its
-    tick k-n data (a delayed link).
+    On the wire (world -> i): ``p``, ``v``, its sensed state; ``sensed`` rows [j, p_j - p_i,
+    v_j - v_i] of the agents within r_bar, sorted by j; ``leader``: [p0, v0] or None; ``links``:
+    one code per graph neighbour of i, in id order (``contract/radio.py``: 0 the neighbour's data
+    reaches the law, else why not); ``delayed``: (j, n) for each neighbour whose data of tick
+    k - n reaches it (a delayed link, code 0). With noise on: ``true_p``, ``true_v``, i's true
+    state at tick k (noise at tick k), and ``noise_p``, ``noise_v``, the noise already drawn for
+    its tick k+1 sensing (noise at tick k + 1): what i needs to report its tick k+1 state to its
+    neighbours as they would sense it (docs/architecture.md); the law never reads them.
+
+    ``nbrs`` is never on the wire: the receiver's radio (``agent/radio.py``) fills it with the
+    rows [j, p, v, p0hat, v0hat] of the neighbours' data that reached the law, sorted by j.
     """
 
     k: int
@@ -167,33 +189,41 @@ class Inbox:
     sensed: Sequence[Vector]
     leader: Vector | None
     delayed: tuple[tuple[int, int], ...] = ()
+    links: tuple[int, ...] = ()
+    true_p: Vector | None = None
+    true_v: Vector | None = None
+    noise_p: Vector | None = None
+    noise_v: Vector | None = None
+    fresh: tuple[int, ...] = ()
 
 
-def encode_inbox(
-    k: int,
-    seq: int,
-    p: Array,
-    v: Array,
-    nbr_rows: list[list[float]],
-    sensed_rows: list[list[float]],
-    leader: list[float] | None,
-    delayed: tuple[tuple[int, int], ...] = (),
-) -> bytes:
+def encode_inbox(box: Inbox, seq: int | None = None) -> bytes:
+    """The wire form of an inbox (``seq``: the message number, default ``box.seq``)."""
     msg: dict[str, Any] = {
         "ver": SCHEMA_VERSION,
         "type": INBOX,
-        "k": k,
-        "seq": seq,
+        "k": box.k,
+        "seq": box.seq if seq is None else seq,
         "src": "world",
-        "p": _list(p),
-        "v": _list(v),
-        "nb": nbr_rows,
-        "ca": sensed_rows,
-        "ld": leader,
+        "p": _list(box.p),
+        "v": _list(box.v),
+        "ca": box.sensed,
+        "ld": box.leader,
+        "ln": list(box.links),
     }
-    if delayed:
-        msg["dl"] = [list(pair) for pair in delayed]
+    if box.delayed:
+        msg["dl"] = [list(pair) for pair in box.delayed]
+    if box.true_p is not None:
+        msg["tp"], msg["tv"] = _list(box.true_p), _list(box.true_v)
+    if box.noise_p is not None:
+        msg["np"], msg["nv"] = _list(box.noise_p), _list(box.noise_v)
+    if box.fresh:
+        msg["rj"] = list(box.fresh)
     return pack(msg)
+
+
+def _optional(obj: dict[str, Any], name: str, dim: int) -> list[float] | None:
+    return None if obj.get(name) is None else vec(obj, name, dim)
 
 
 def decode_inbox(payload: bytes, dim: int) -> Inbox:
@@ -211,8 +241,16 @@ def decode_inbox(payload: bytes, dim: int) -> Inbox:
         pairs = tuple((x[0], x[1]) for x in delayed)
     else:
         raise MessageError("malformed", "field 'dl' is not a list of [id, ticks] pairs")
-    return Inbox(obj["k"], obj["seq"], vec(obj, "p", dim), vec(obj, "v", dim), rows(obj, "nb", 1 + 4 * dim),
-                 rows(obj, "ca", 1 + 2 * dim), leader, pairs)
+    links = obj.get("ln")
+    if type(links) is not list or not all(type(c) is int and 0 <= c <= 4 for c in links):
+        raise MessageError("malformed", "field 'ln' is not a list of link codes 0..4")
+    true_p, true_v = _optional(obj, "tp", dim), _optional(obj, "tv", dim)
+    noise_p, noise_v = _optional(obj, "np", dim), _optional(obj, "nv", dim)
+    if (true_p is None) != (true_v is None) or (noise_p is None) != (noise_v is None):
+        raise MessageError("malformed", "fields 'tp'/'tv' or 'np'/'nv' come in pairs")
+    return Inbox(obj["k"], obj["seq"], vec(obj, "p", dim), vec(obj, "v", dim), (),
+                 rows(obj, "ca", 1 + 2 * dim), leader, pairs, tuple(links), true_p, true_v, noise_p, noise_v,
+                 _ids(obj, "rj"))
 
 
 # --------------------------------------------------------------------------------------------
@@ -222,9 +260,15 @@ def decode_inbox(payload: bytes, dim: int) -> Inbox:
 
 @dataclass(slots=True)
 class Out:
-    """Follower i's answer for tick k: u_i(k) and p0hat_i, v0hat_i for tick k+1.
+    """Follower i's answer for tick k: u_i(k) and its data of tick k+1 (p0hat, v0hat, and p, v as
+    its neighbours get them), and the neighbours whose data its law went without although the
+    inbox let it through: ``unheard`` (network links: it had not arrived in time) and ``gone``
+    (the neighbour's process left while it waited: a follower killed in the middle of its first
+    tick, before it could send its data).
 
-    A HELLO has no ``u`` and carries the estimates for the tick the follower (re)joins at.
+    A HELLO has no ``u`` (nor ``p``, ``v``) and carries the estimates for the tick the follower
+    (re)joins at. A STALL (emulated links) says which neighbours' data of tick k never came
+    (``unheard``): the world stops the run naming those paths.
     """
 
     type: str
@@ -234,21 +278,31 @@ class Out:
     u: Vector | None
     p0hat: Vector
     v0hat: Vector
+    p: Vector | None = None
+    v: Vector | None = None
+    unheard: tuple[int, ...] = ()
+    gone: tuple[int, ...] = ()
 
 
-def encode_out(k: int, seq: int, src: int, u: Array, p0hat: Array, v0hat: Array) -> bytes:
-    return pack(
-        {
-            "ver": SCHEMA_VERSION,
-            "type": OUT,
-            "k": k,
-            "seq": seq,
-            "src": src,
-            "u": _list(u),
-            "p0hat": _list(p0hat),
-            "v0hat": _list(v0hat),
-        }
-    )
+def encode_out(k: int, seq: int, src: int, u: Array, p0hat: Array, v0hat: Array, p: Array, v: Array,
+               unheard: Sequence[int] = (), gone: Sequence[int] = ()) -> bytes:
+    msg = {
+        "ver": SCHEMA_VERSION,
+        "type": OUT,
+        "k": k,
+        "seq": seq,
+        "src": src,
+        "u": _list(u),
+        "p0hat": _list(p0hat),
+        "v0hat": _list(v0hat),
+        "p": _list(p),
+        "v": _list(v),
+    }
+    if unheard:
+        msg["nw"] = list(unheard)
+    if gone:
+        msg["gn"] = list(gone)
+    return pack(msg)
 
 
 def encode_hello(k: int, seq: int, src: int, p0hat: Array, v0hat: Array, pid: int) -> bytes:
@@ -266,7 +320,20 @@ def encode_hello(k: int, seq: int, src: int, p0hat: Array, v0hat: Array, pid: in
     )
 
 
-_OUT_TYPES = (OUT, HELLO)
+def encode_stall(k: int, seq: int, src: int, p0hat: Array, v0hat: Array, missing: Sequence[int],
+                 waited_s: float) -> bytes:
+    return pack({"ver": SCHEMA_VERSION, "type": STALL, "k": k, "seq": seq, "src": src, "p0hat": _list(p0hat),
+                 "v0hat": _list(v0hat), "nw": list(missing), "waited": waited_s})
+
+
+_OUT_TYPES = (OUT, HELLO, STALL)
+
+
+def _ids(obj: dict[str, Any], name: str) -> tuple[int, ...]:
+    value = obj.get(name, [])
+    if type(value) is not list or not all(type(x) is int for x in value):
+        raise MessageError("malformed", f"field {name!r} is not a list of follower ids")
+    return tuple(value)
 
 
 def decode_out(payload: bytes, dim: int) -> Out:
@@ -275,8 +342,56 @@ def decode_out(payload: bytes, dim: int) -> Out:
     if type(src) is not int:
         raise MessageError("malformed", "field 'src' is not a follower id")
     kind = obj["type"]
-    return Out(kind, obj["k"], obj["seq"], src, vec(obj, "u", dim) if kind == OUT else None,
-               vec(obj, "p0hat", dim), vec(obj, "v0hat", dim))
+    if kind == OUT:
+        return Out(kind, obj["k"], obj["seq"], src, vec(obj, "u", dim), vec(obj, "p0hat", dim),
+                   vec(obj, "v0hat", dim), vec(obj, "p", dim), vec(obj, "v", dim), _ids(obj, "nw"), _ids(obj, "gn"))
+    return Out(kind, obj["k"], obj["seq"], src, None, vec(obj, "p0hat", dim), vec(obj, "v0hat", dim),
+               unheard=_ids(obj, "nw"))
+
+
+# --------------------------------------------------------------------------------------------
+# follower j -> its graph neighbours
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class NbrData:
+    """Follower j's data of tick k as its neighbours get it: its sensed p, v (noise included) and
+    its estimates p0hat, v0hat. Sent with its out of tick k - 1 (or, at tick 0 and at a rejoin,
+    as soon as its inbox of tick k arrives)."""
+
+    k: int
+    seq: int
+    src: int
+    p: Vector
+    v: Vector
+    p0hat: Vector
+    v0hat: Vector
+    again: bool = False  # sent again, for a neighbour that rejoined: the others have it already
+
+    def row(self) -> list[float]:
+        """[j, p, v, p0hat, v0hat]: the row the law takes (``agent/core.py``)."""
+        return [float(self.src), *self.p, *self.v, *self.p0hat, *self.v0hat]
+
+
+def encode_nbr(k: int, seq: int, src: int, p: Vector, v: Vector, p0hat: Vector, v0hat: Vector,
+               again: bool = False) -> bytes:
+    """``d``: p, v, p0hat, v0hat in one vector of 4 m floats (one check on the way in)."""
+    msg = {"ver": SCHEMA_VERSION, "type": NBR, "k": k, "seq": seq, "src": src,
+           "d": [*_list(p), *_list(v), *_list(p0hat), *_list(v0hat)]}
+    if again:
+        msg["again"] = True
+    return pack(msg)
+
+
+def decode_nbr(payload: bytes, dim: int) -> NbrData:
+    obj = unpack(payload, NBR)
+    src = obj.get("src")
+    if type(src) is not int:
+        raise MessageError("malformed", "field 'src' is not a follower id")
+    d = vec(obj, "d", 4 * dim)
+    return NbrData(obj["k"], obj["seq"], src, d[:dim], d[dim:2 * dim], d[2 * dim:3 * dim], d[3 * dim:],
+                   obj.get("again") is True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -356,8 +471,8 @@ def encode_event(k: int, seq: int, src: str, event: str, **fields: Any) -> bytes
     )
 
 
-def decode_event(payload: bytes) -> dict[str, Any]:
-    obj = unpack(payload, EVENT)
+def decode_event(payload: bytes, versions: tuple[int, ...] = (SCHEMA_VERSION,)) -> dict[str, Any]:
+    obj = unpack(payload, EVENT, versions)
     if not isinstance(obj.get("event"), str):
         raise MessageError("malformed", "field 'event' is not a string")
     return obj
@@ -367,8 +482,8 @@ def encode_bye(k: int, seq: int, src: str | int, counters: dict[str, Any]) -> by
     return pack({"ver": SCHEMA_VERSION, "type": BYE, "k": k, "seq": seq, "src": src, "counters": counters})
 
 
-def decode_bye(payload: bytes) -> dict[str, Any]:
-    obj = unpack(payload, BYE)
+def decode_bye(payload: bytes, versions: tuple[int, ...] = (SCHEMA_VERSION,)) -> dict[str, Any]:
+    obj = unpack(payload, BYE, versions)
     if not isinstance(obj.get("counters"), dict):
         raise MessageError("malformed", "field 'counters' is not a map")
     return obj
@@ -501,10 +616,10 @@ def _f8(a: Array) -> bytes:
     return np.ascontiguousarray(a, dtype="<f8").tobytes()
 
 
-def decode_world_state(payload: bytes) -> WorldState:
+def decode_world_state(payload: bytes, versions: tuple[int, ...] = (SCHEMA_VERSION,)) -> WorldState:
     import numpy as np
 
-    obj = unpack(payload, STATE)
+    obj = unpack(payload, STATE, versions)
     n, m = obj.get("n"), obj.get("m")
     if isinstance(n, bool) or not isinstance(n, int) or n < 0 or m not in (2, 3):
         raise MessageError("malformed", "fields 'n', 'm' are not a follower count and a dimension")

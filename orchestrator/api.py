@@ -59,10 +59,10 @@ COMMANDS = ("simulate", "run", "report", "info")
 # The keys of every result row, in this order (docs/results.md defines each). Every row has all of
 # them, null where a command does not get that far or does not apply; a command may add its own
 # after them (report: its figures; info: the log's channels).
-INPUT_KEYS = ("scenario", "source", "seed", "overrides", "faults", "dt", "T", "ticks", "n", "dim")
+INPUT_KEYS = ("scenario", "source", "seed", "overrides", "faults", "dt", "T", "ticks", "n", "dim", "links")
 BUILD_KEYS = ("version", "commit", "sources")
 RUN_KEYS = ("run_id", "wall_s", "aborted", "theorem1", "ticks_per_s", "startup_s", "messages_dropped",
-            "messages_dropped_by_cause", "processes", "logs")
+            "messages_dropped_by_cause", "processes", "logs", "network_drops", "unheard_by_cause")
 RECORDING_KEYS = ("recording", "recording_complete", "recording_error", "messages_sent", "messages_recorded",
                   "messages_lost", "lost_by_key", "unverified", "scene_frames", "recorder_cpu_s",
                   "log_messages_total")
@@ -105,7 +105,7 @@ class RunResult:
 
 def scenario_inputs(scenario: Scenario) -> dict[str, Any]:
     """What a row echoes of its scenario, in real types: name, source file, seed, the ``--set``
-    overrides applied, the parsed faults, dt, T, ticks planned, n, dim."""
+    overrides applied, the parsed faults, dt, T, ticks planned, n, dim, and ``run.links``."""
     run = scenario.run
     source = scenario.source
     return {
@@ -119,6 +119,7 @@ def scenario_inputs(scenario: Scenario) -> dict[str, Any]:
         "ticks": int(run.ticks),
         "n": scenario.n,
         "dim": scenario.dim,
+        "links": run.links,
     }
 
 
@@ -323,6 +324,10 @@ def run(
         "messages_dropped_by_cause": info.get("messages_dropped_by_cause", {}),
         "processes": info.get("processes", {}),
         "logs": info.get("logs"),
+        # network links: per path "j->i", the ticks follower i's law went without j's data
+        "network_drops": info.get("network_drops", {}),
+        # as the receivers counted them: link-ticks whose neighbour data did not reach a law, by cause
+        "unheard_by_cause": info.get("unheard_by_cause", {}),
     }
     if "recording" in info:  # recording: where, and whether every message made it
         for key in ("recording", "messages_sent", "messages_recorded", "messages_lost", "lost_by_key",

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import shutil
 import signal
 import sys
@@ -46,6 +47,8 @@ from transport.runtime import StopRequested, encode_scenario, heartbeat_deadline
 
 Progress = Callable[[int, int], None]
 OLDER_GRACE_S = 2.0  # how long a refused older build has to exit, so the run can name it
+# a follower's join failure for neighbours not in view (agent/process.py, wait_for_world_and_neighbours)
+NEIGHBOURS_UNSEEN = re.compile(r"cannot hear each other: no token of neighbours? (\d+(?:, \d+)*) in view")
 
 
 @dataclass
@@ -92,7 +95,7 @@ def run_distributed(
     keys = Keys(run_id or make_run_id(scenario.name))
     recorded = recording is not None and recording.active
     plan = plan_network(zenoh, placement if placement is not None else scenario.placement, tuple(manual),
-                        recorder=recorded, followers=scenario.ids)
+                        recorder=recorded, followers=scenario.ids, edges=scenario.topology.edges)
     join_timeout = join_deadline(join_timeout_s, scenario.run.join_timeout_s,
                                  "join_timeout_s" in (scenario.raw.get("run") or {}), plan.manual)
     own = plan.own
@@ -221,6 +224,8 @@ class RunFollower:
         self.progress = progress
         self.endpoints = endpoints
         self.present: set[str] = set()
+        self.ever_present: set[str] = set()  # every token seen at least once
+        self.waited_for: dict[str, tuple[int, ...]] = {}  # follower -> the absent neighbours it gave up on
         self.exited: dict[str, int] = {}
         self.tick0_at: float | None = None
         self.last_tick = -1
@@ -244,6 +249,7 @@ class RunFollower:
         tag, key, payload = item
         if tag == "alive":
             track_liveliness(item, self.present)
+            self.ever_present |= self.present
         elif tag == "exit":
             self.exited[key] = int(payload)
         elif tag == "fault" and self.injector is not None:
@@ -299,14 +305,32 @@ class RunFollower:
             raise RunFailed(f"{line} (not joined: {', '.join(missing) or 'none'})", JoinTimeout.exit_code)
 
     def _child_failed(self, during: str) -> None:
-        """A child exited with an error before the world finished: stop with its message."""
-        for name, code in self.exited.items():
+        """A child exited with an error before the world finished: stop with its message (one
+        that could not join first: exit 3 names its cause; the others may only have followed)."""
+        for name, code in sorted(self.exited.items(), key=lambda item: item[1] != 3):
             child = next(c for c in self.launcher.children if c.name == name)
             if code != 0 and name != "world" and not child.expected_exit:
                 detail = " | ".join(child.last_lines(3)) or "(no output)"
+                if during == "before joining" and name in self.waited_for or self._waited_for_absent(name, code, detail):
+                    continue  # a consequence: the neighbour it waited for never joined (wait_joined names it)
+                # 3: it could not join (e.g. a neighbour's link is not up: the line names both)
                 raise RunFailed(f"{name} {child.where} exited with code {code} {during}: {detail}"
                                 + failure_hint(child, code, detail),
-                                JoinTimeout.exit_code if during == "before joining" else 1)
+                                JoinTimeout.exit_code if during == "before joining" or code == 3 else 1)
+
+    def _waited_for_absent(self, name: str, code: int, detail: str) -> bool:
+        """Whether follower ``name`` exited 3 at join because neighbours that never joined the
+        run at all were not in view (``agent/process.py``: "cannot hear each other: no token of
+        neighbour(s) ..."): then the cause is theirs, and the run names them, not the link."""
+        match = NEIGHBOURS_UNSEEN.search(detail)
+        if code != JoinTimeout.exit_code or match is None or not name.startswith("agent "):
+            return False
+        ids = tuple(int(j) for j in match.group(1).split(", "))
+        absent = tuple(j for j in ids if self.keys.alive("agent", j) not in self.ever_present)
+        if not absent:
+            return False
+        self.waited_for[name] = absent
+        return True
 
     def wait_joined(self, timeout_s: float) -> None:
         expected = self.expected()
@@ -324,10 +348,13 @@ class RunFollower:
             if item is None and self.older_refused is not None:
                 self._older_build()
             if item is None:
-                missing = [self._who(name) for key, name in expected.items() if key not in self.present]
+                missing = [self._who(name) for key, name in expected.items()
+                           if key not in self.present and name not in self.waited_for]
+                gave_up = "".join(f"; {name} gave up waiting for its neighbour{'s' if len(ids) > 1 else ''} "
+                                  f"{', '.join(map(str, ids))}" for name, ids in sorted(self.waited_for.items()))
                 raise RunFailed(
                     f"not joined after {timeout_s:g} s: {', '.join(missing)} "
-                    f"(endpoints tried: {self.endpoints})" + self._refusals(),
+                    f"(endpoints tried: {self.endpoints})" + gave_up + self._refusals(),
                     JoinTimeout.exit_code,
                 )
             self.handle(item)
@@ -344,7 +371,9 @@ class RunFollower:
             item = self.inbox.get(due - time.monotonic())
             if item is not None:
                 self.handle(item)
-            # A follower or leader exiting is the world's to judge (on_agent_loss), not ours.
+            if self.tick0_at is None:  # not started yet: a child that fails cannot have joined
+                self._child_failed("before the run started")
+            # Once it runs, a follower or leader exiting is the world's to judge (on_agent_loss).
         if self.exited["world"] != 0:
             self._world_failed()
 

@@ -19,6 +19,14 @@ CongestionControl.BLOCK, callbacks that only push onto one queue, the join hands
 every wait. The world prints one JSON line: ticks, n, wall_s, ticks_per_s, join_s; it also
 publishes ``floor/<run>/progress`` at ticks K/10 and 9K/10 (the bench reads CPU times there).
 
+The **neighbour floor** (``--neighbours J,K,...`` on each agent, its graph neighbours in the
+run's topology, with the endpoints the run would hand out: ``formation bench`` passes them) has
+the message pattern of a real run: each agent also subscribes to its neighbours' keys
+(``floor/<run>/nbr/<j>``), publishes its own there beside its answer (its own publisher, DROP),
+and answers tick k only once it holds its neighbours' messages of tick k - 1 (k >= 1): the "p2p"
+pattern of ZENOH-NOTES. Its join: subscribers, a token, every neighbour's token in view, then a
+second token (``ready``) that the world waits for.
+
 Two options add back one part of a real tick at a time (``formation bench --ladder``):
 
 * ``--fanout each``: the world sends one message per agent on ``floor/<run>/to/<i>`` (as the
@@ -73,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="one broadcast tick message, or one message per agent (default one)")
     p.add_argument("--work", choices=("none", "law"), default="none",
                    help="none: answer at once; law: do a real follower's decode, step and encode")
+    p.add_argument("--neighbours", default="", metavar="J,K,...",
+                   help="agent: also hear these agents (the neighbour floor): answer tick k once their "
+                        "messages of tick k - 1 are in")
     p.add_argument("--join-timeout", type=float, default=30.0, metavar="S")
     p.add_argument("--tick-deadline", type=float, default=5.0, metavar="S",
                    help="world: give up when a tick's answers take longer than this")
@@ -107,14 +118,20 @@ def law_answerer(n: int, fid: int) -> Callable[[int], bytes]:
     lead = LeaderCore(scenario)
     box = WorldCore(scenario).inboxes(lead.p0, lead.v0)[fid - 1]
     assert box is not None
-    payload = messages.encode_inbox(0, 0, box.p, box.v, box.nbrs, box.sensed, box.leader)
+    payload = messages.encode_inbox(box)
     core = AgentCore(scenario, fid)
+    # its neighbours' data of tick 0, as they send it (their first reports)
+    world = WorldCore(scenario)
+    firsts = {j: AgentCore(scenario, j).first_report(b) for j, b in enumerate(world.inboxes(lead.p0, lead.v0), 1)}
 
     def answer(k: int) -> bytes:
         inbox = messages.decode_inbox(payload, scenario.dim)
         core.tick = 0
-        out = core.step(inbox)
-        return messages.encode_out(k, k, fid, out.u, out.p0hat_next, out.v0hat_next)
+        for j in core.radio.neighbours:
+            core.radio.data[j][0] = firsts[j]
+        ans = core.answer(inbox)
+        out, data = ans.out, ans.data
+        return messages.encode_out(k, k, fid, out.u, out.p0hat_next, out.v0hat_next, data.p, data.v)
 
     return answer
 
@@ -156,7 +173,7 @@ def world(session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace
             return int(msgpack.unpackb(payload, raw=False)["k"])
 
     token = declare_token(session, f"{prefix}/alive/world")
-    wait_for_tokens(inbox, present, [f"{prefix}/alive/agent/{i}" for i in range(1, n + 1)],
+    wait_for_tokens(inbox, present, [f"{prefix}/alive/ready/{i}" for i in range(1, n + 1)],
                     args.join_timeout, "floor world: waiting for the agents", endpoints)
     joined = time.monotonic()
     marks = {args.ticks // 10, (9 * args.ticks) // 10}  # where formation bench reads CPU times
@@ -198,15 +215,22 @@ def agent(session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace
     fid = args.fid
     key = f"{prefix}/tick" if args.fanout == "one" else f"{prefix}/to/{fid}"
     answer = law_answerer(args.n, fid) if args.work == "law" else (lambda k: answer_message(k, fid, args.dim))
+    neighbours = [int(x) for x in args.neighbours.split(",") if x.strip()]
     sub = session.declare_subscriber(key, inbox.callback("tick"))
+    nbr_subs = [session.declare_subscriber(f"{prefix}/nbr/{j}", inbox.callback("nbr")) for j in neighbours]
     pub = declare_publisher(session, f"{prefix}/ans/{fid}")
+    nbr_pub = declare_publisher(session, f"{prefix}/nbr/{fid}", drop=True) if neighbours else None
     present: set[str] = set()
-    live = subscribe_liveliness(session, f"{prefix}/alive/world", inbox)
-    wait_for_tokens(inbox, present, [f"{prefix}/alive/world"], args.join_timeout,
-                    f"floor agent {fid}: waiting for the world", endpoints)
-    # Announce only now: once the world sees every agent's token it ticks, and each agent has
-    # its subscriber declared and the world's in view (the run's join handshake, in one step).
+    live = subscribe_liveliness(session, f"{prefix}/alive/**", inbox)
     token = declare_token(session, f"{prefix}/alive/agent/{fid}")
+    wait_for_tokens(inbox, present, [f"{prefix}/alive/world", *(f"{prefix}/alive/agent/{j}" for j in neighbours)],
+                    args.join_timeout, f"floor agent {fid}: waiting for the world and its neighbours", endpoints)
+    # Announce only now: once the world sees every agent's ready token it ticks, and each agent has
+    # its subscribers declared and the world's (and its neighbours') in view: the run's join
+    # handshake, per link.
+    ready = declare_token(session, f"{prefix}/alive/ready/{fid}")
+    heard: dict[int, int] = {}  # tick -> how many neighbours' messages of that tick are in
+    pending: int | None = None  # a tick received, waiting for the neighbours' messages of the one before
     while True:
         item = inbox.get(args.join_timeout)
         if item is None:
@@ -219,10 +243,19 @@ def agent(session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace
         if tag == "alive":
             continue
         msg = msgpack.unpackb(payload, raw=False)
-        if msg["end"]:
+        if tag == "nbr":
+            heard[msg["k"]] = heard.get(msg["k"], 0) + 1
+        elif msg["end"]:
             break
-        pub.put(answer(msg["k"]))
-    del token, sub, live
+        else:
+            pending = msg["k"]
+        if pending is not None and (pending == 0 or heard.get(pending - 1, 0) >= len(neighbours)):
+            k, pending = pending, None
+            heard.pop(k - 1, None)
+            pub.put(answer(k))
+            if nbr_pub is not None:
+                nbr_pub.put(answer_message(k, fid, 2 * args.dim))  # its data: p, v, p0hat, v0hat
+    del token, ready, sub, nbr_subs, live
     return 0
 
 

@@ -7,8 +7,11 @@ orchestrator listens (the default: 127.0.0.1 on a free port; ``--listen``; or a 
 is a **star**: gossip is off everywhere; the world listens on its own endpoint on the
 orchestrator's host; the leader and every follower connect to the orchestrator and to the world
 only (and, in a recorded run, to the recorder, which listens too): ``docs/architecture.md``,
-start-up. With ``--connect`` (e.g. your own Zenoh router) everyone connects there and gossip stays
-as configured.
+start-up. In a star the followers are also linked to their graph neighbours, directly: for each
+edge one end listens on an endpoint of its host (the lower id when both ends are placed; never a
+follower started by hand on an unknown machine) and the other connects to it, so a neighbour's
+message never passes through a third process or host (docs/architecture.md). With ``--connect``
+(e.g. your own Zenoh router) everyone connects there and gossip stays as configured.
 """
 
 from __future__ import annotations
@@ -38,6 +41,9 @@ class NetworkPlan:
     recorder_listen: tuple[str, ...] = ()  # star and recorded: where the recorder listens
     hub_connect: tuple[str, ...] = ()  # star: the orchestrator's endpoints as the children reach them
     acl: tuple[tuple[str, str], ...] = ()  # star with TLS: the hubs' access control (publish_acl)
+    # star: follower -> the endpoint it listens on for its neighbours, and the ones it connects to
+    neighbour_listen: dict[int, str] = dataclasses.field(default_factory=dict)
+    neighbour_connect: dict[int, tuple[str, ...]] = dataclasses.field(default_factory=dict)
 
     @property
     def star(self) -> bool:
@@ -82,6 +88,13 @@ class NetworkPlan:
                 return dataclasses.replace(self.base, connect=(*self.hub_connect, *_local(self.world_listen)),
                                            listen=self.recorder_listen, tls_host=tls_host,
                                            extra=(*self.base.extra, *self.acl))
+            if role == "agent" and fid is not None:
+                # a follower that listens for its neighbours is a hub of those links: it gets the
+                # hubs' access control too, so a neighbour's host may publish only its own keys there
+                listen = self.neighbour_listen.get(fid)
+                return dataclasses.replace(self.base, tls_host=tls_host, listen=(listen,) if listen else (),
+                                           connect=(*self.base.connect, *self.neighbour_connect.get(fid, ())),
+                                           extra=(*self.base.extra, *self.acl) if listen else self.base.extra)
             return dataclasses.replace(self.base, tls_host=tls_host)
         if not self.base.tls_dir:
             return self.base
@@ -90,13 +103,14 @@ class NetworkPlan:
 
     def manual_command(self, run_id: str, fid: int, join_timeout: float, extra: tuple[str, ...] = ()) -> str:
         """What a person types on another machine to start follower fid by hand."""
-        opts = dataclasses.replace(self.base, lease_ms=None, listen=())
+        opts = dataclasses.replace(self.options("agent", fid), lease_ms=None, tls_host=None)
         args = " ".join([*opts.as_args(), *extra])
         return f"formation agent --id {fid} --run {run_id} --join-timeout {join_timeout:g} {args}".strip()
 
 
 def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, ...] = (),
-                 recorder: bool = False, followers: Sequence[int] = ()) -> NetworkPlan:
+                 recorder: bool = False, followers: Sequence[int] = (),
+                 edges: Sequence[tuple[int, int]] = ()) -> NetworkPlan:
     """Work out the endpoints from the flags and the placement.
 
     * ``--listen`` given: the orchestrator listens there; children connect to it
@@ -109,7 +123,7 @@ def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, .
     this host (:func:`absolute_paths`): a relative one would be looked up in a remote home.
 
     A star with TLS and the run's ``followers`` given: the hubs (the orchestrator, the world, the
-    recorder) get an access-control policy so that each host may publish only its own
+    recorder, and each follower that listens for its neighbours) get an access-control policy so that each host may publish only its own
     processes' keys (:func:`publish_acl`).
 
     ``--manual`` followers need an address other machines reach: ``--listen``, ``--connect`` or a
@@ -118,7 +132,8 @@ def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, .
     When the orchestrator listens (and ``--connect`` is not given, in peer mode) the plan is a
     star: the world listens on the orchestrator's host address, on the orchestrator's port + 1
     when that port is fixed (``hosts.port``, ``--listen ...:7447``) else a free one; a recorded
-    run's recorder (``recorder``) on port + 2 or a free one.
+    run's recorder (``recorder``) on port + 2 or a free one. The followers' links to their graph
+    neighbours (``edges``): :func:`neighbour_links`.
     """
     zenoh = absolute_paths(zenoh)
     proto = "tls" if zenoh.tls_dir else "tcp"
@@ -160,8 +175,52 @@ def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, .
     connect = (*hub, *_local(world_listen), *_local(recorder_listen))
     base = dataclasses.replace(zenoh, connect=connect, listen=(), tls_host=None, connect_timeout_s=None,
                                gossip=False)
+    listens, connects = neighbour_links(edges, placement, manual_ids, listen[0], fixed, taken)
     return NetworkPlan(own=own, base=base, placement=placement, manual=manual_ids, world_listen=world_listen,
-                       recorder_listen=recorder_listen, hub_connect=hub, acl=acl)
+                       recorder_listen=recorder_listen, hub_connect=hub, acl=acl, neighbour_listen=listens,
+                       neighbour_connect=connects)
+
+
+def neighbour_links(edges: Sequence[tuple[int, int]], placement: Placement, manual: tuple[int, ...],
+                    hub: str, fixed: bool, taken: set[int]) -> tuple[dict[int, str], dict[int, tuple[str, ...]]]:
+    """Who listens for whom: for each graph edge (a, b), a < b, a listens and b connects to it,
+    unless a is started by hand on a machine the placement does not know (then b listens); two such
+    neighbours cannot link (one clear error). A listener's endpoint is on its host's address (this
+    host's for a local run), on the orchestrator's protocol: on another host at the
+    orchestrator's port + 2 + id when that port is fixed (predictable, for firewalls), else on a
+    port that is free here (on this host: free when the plan is made)."""
+    proto, _host, port = _split(hub)
+    # started by hand on a machine the placement does not know (a manual machine it knows)
+    unknown = {i for i in manual if placement.followers.get(i) == MANUAL} if placement.used else set()
+
+    def address(fid: int) -> str:
+        if not placement.used:
+            return "127.0.0.1" if _host in ("0.0.0.0", "[::]") else _host
+        name = placement.host_of("agent", fid)
+        return placement.machines[name].address if name in placement.machines else placement.home.address
+
+    def remote(fid: int) -> bool:
+        name = placement.host_of("agent", fid) if placement.used else None
+        return name in placement.machines and not placement.machines[name].local
+
+    listens: dict[int, str] = {}
+    connects: dict[int, list[str]] = {}
+    for a, b in sorted((min(e), max(e)) for e in edges):
+        if a in unknown and b in unknown:
+            raise UserError(f"followers {a} and {b} are graph neighbours and both started by hand on machines "
+                            "the placement does not know: they cannot link to each other; place one of them "
+                            "on a machine of [hosts.machines] (docs/multi-host.md)")
+        server, client = (b, a) if a in unknown else (a, b)
+        if server not in listens:
+            if fixed and port and remote(server):
+                want = port + 2 + server
+            else:
+                while (want := _free_port(address(server))) in taken:
+                    pass
+            taken.add(want)
+            listens[server] = f"{proto}/{address(server)}:{want}"
+        connects.setdefault(client, []).append(listens[server])
+    return listens, {fid: tuple(eps) for fid, eps in connects.items()}
 
 
 def where(host: Host | None) -> str:
@@ -263,6 +322,14 @@ def _beside(endpoint: str, offset: int, whose: str, fixed: bool, taken: set[int]
         raise UserError(f"port {want} (the {whose}, next to the orchestrator's {port} on {host}) is in use: "
                         "free it, or choose another orchestrator port")
     return f"{proto}/{host}:{want}"
+
+
+def _free_port(address: str) -> int:
+    """A port free on this host, at that address if it is one of this host's, else anywhere."""
+    try:
+        return free_tcp_port(_bind(address))
+    except OSError:
+        return free_tcp_port("0.0.0.0")
 
 
 def _port_free(host: str, port: int) -> bool:

@@ -48,6 +48,7 @@ from contract.logformat import (
     META_SCENARIO,
     RAW_ENCODING,
 )
+from contract.messages import SCHEMA_VERSION
 from contract.scenario import Scenario
 from contract.version import build_info
 
@@ -327,6 +328,7 @@ class RecorderCore:
             "seed": str(sc.run.seed),
             "started_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
             "host": platform.node(),
+            "schema_version": str(SCHEMA_VERSION),  # of the run's messages (contract/messages.py)
             **versions(),
             **(extra or {}),
         }

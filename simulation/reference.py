@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from agent.core import AgentCore
-from contract.messages import Inbox
+from contract.messages import Inbox, NbrData
 from contract.scenario import Scenario
 from contract.trajectory import Trajectory
 from leader.core import LeaderCore
@@ -52,9 +52,10 @@ def run_reference(scenario: Scenario, progress: Progress | None = None,
     """Run the scenario in this process: its trajectory, its loss/rejoin events, and whether a
     loss aborted it (the trajectory then ends at that tick).
 
-    ``on_inboxes(k, inboxes)``, if given, sees what every follower received at tick k (None for
-    a lost one): what it sensed, noise included, and its neighbours' rows, delays included (the
-    tests of the fault effects compare them with the true trajectory)."""
+    ``on_inboxes(k, inboxes)``, if given, sees what every follower's law took at tick k (None for
+    a lost one): the world's inbox (what it sensed, noise included) with the rows of the
+    neighbours' data that crossed a live link, delays included (the tests of the fault effects
+    compare them with the true trajectory)."""
     world = WorldCore(scenario)
     edges = list(scenario.topology.edges)
     traj = Trajectory.empty(scenario.run.ticks, scenario.n, scenario.dim, edges)
@@ -116,22 +117,47 @@ class InProcess(TickSteps):
                 agent = self.agents[fid - 1] = AgentCore(self.scenario, fid, start_tick=k)
                 world.rejoin(fid, agent.p0hat, agent.v0hat)
                 events.append({"k": k, "event": "rejoin", "follower": fid})
+                # its neighbours send it again their data of this tick (sent before it was back)
+                for j in self.scenario.topology.neighbours(fid):
+                    data = self.agents[j - 1].reports.get(k)
+                    if world.active[j - 1] and data is not None:
+                        self._receive(fid, j, data)
         if self.abort and events and events[-1]["event"] == "lost":
             raise _Aborted
 
+    def _receive(self, fid: int, src: int, data: NbrData) -> None:
+        """Follower fid's radio receives neighbour src's data (as its process would)."""
+        cause = self.agents[fid - 1].radio.receive(src, data, self.agents[fid - 1].tick)
+        assert cause is None, f"follower {fid} dropped {src}'s data of tick {data.k}: {cause}"
+
+    def _send(self, src: int, data: NbrData) -> None:
+        """Follower src's data to every graph neighbour that is there to receive it."""
+        active = self.world.active
+        for j in self.scenario.topology.neighbours(src):
+            if active[j - 1]:
+                self._receive(j, src, data)
+
     def answers(self, k: int, inboxes: list[Inbox | None]) -> Answers:
-        if self.on_inboxes is not None:
-            self.on_inboxes(k, inboxes)
         u, p0hat_next, v0hat_next = self.u, self.p0hat_next, self.v0hat_next
         u[:] = 0.0
-        for i, agent in enumerate(self.agents):
+        agents = self.agents
+        for i, box in enumerate(inboxes):  # tick 0, a rejoin: its data of tick k, sent at once
+            if box is not None and (first := agents[i].first_report(box)) is not None:
+                self._send(i + 1, first)
+        heard: list[Inbox | None] = [None] * len(agents)
+        for i, agent in enumerate(agents):
             box = inboxes[i]
             if box is None:
                 continue
-            out = agent.step(box)
-            u[i] = out.u
-            p0hat_next[i] = out.p0hat_next
-            v0hat_next[i] = out.v0hat_next
+            ans = agent.answer(box)
+            heard[i] = ans.heard
+            u[i] = ans.out.u
+            p0hat_next[i] = ans.out.p0hat_next
+            v0hat_next[i] = ans.out.v0hat_next
+            if i + 1 not in self.frozen:  # a frozen follower sends nothing
+                self._send(i + 1, ans.data)
+        if self.on_inboxes is not None:
+            self.on_inboxes(k, heard)
         for fid in self.frozen:  # it got tick k's inbox but never answered
             u[fid - 1] = 0.0
             self.world.lose(fid)

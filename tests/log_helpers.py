@@ -69,13 +69,15 @@ def scene_messages(path: Path, topic: str) -> list[tuple[int, Any]]:
 Change = Callable[[str, int, bytes], "bytes | None"]
 
 
-def edit_log(src: Path, dst: Path, change: Change, fix_counts: bool = True) -> dict[str, int]:
+def edit_log(src: Path, dst: Path, change: Change, fix_counts: bool = True,
+             metadata_change: Callable[[str, dict[str, str]], dict[str, str]] | None = None) -> dict[str, int]:
     """Copy the MCAP file ``src`` to ``dst`` message by message, passing every message of the
     run through ``change(rel, nth, payload)``: ``rel`` is its key after the run prefix, ``nth``
     its index among that key's messages (from 0); it returns the payload to write (the same or
     another) or None to leave the message out. Schemas, channels, times, sequence numbers and
     metadata are copied; with ``fix_counts`` the recorder's counts per key (metadata
-    ``formation.recording``) are made to match the new file, as a careful forger would.
+    ``formation.recording``) are made to match the new file, as a careful forger would;
+    ``metadata_change(name, record)`` gives each metadata record as it is to be written.
     Returns how many messages were changed and left out."""
     from mcap.reader import make_reader
     from mcap.writer import CompressionType, Writer
@@ -117,6 +119,8 @@ def edit_log(src: Path, dst: Path, change: Change, fix_counts: bool = True) -> d
                 rec["received_by_key"] = dict(sorted(counts.items()))
                 rec["messages_recorded"] = rec["messages_sent"] = sum(counts.values())
                 meta = {**meta, "json": json.dumps(rec, sort_keys=True)}
+            if metadata_change is not None:
+                meta = metadata_change(name, meta)
             w.add_metadata(name, meta)
         w.finish()
     return done

@@ -244,3 +244,36 @@ def clear_impairment(hosts: Hosts, i: int) -> None:
     sh(*hosts.exec(i, "tc", "qdisc", "del", "dev", f"{hosts.tag}e{i}", "root"), check=False)
     if shutil.which("nft"):
         sh(*hosts.exec(0, "nft", "delete", "table", "netdev", "formation_impair"), check=False)
+
+
+def cut(hosts: Hosts, a: int, b: int) -> None:
+    """Drop all traffic between hosts a and b (both 1 or 2: the hosts behind the bridge), in both
+    directions, with an nftables rule on the bridge's ports in host 0 (counted); host 0 still
+    reaches both and they it."""
+    nft = shutil.which("nft")
+    if nft is None:
+        raise RuntimeError("no nft to cut a link with")
+    rules = (
+        "table netdev formation_cut {\n"
+        f"  chain from_a {{ type filter hook ingress device {hosts.veth(a)} priority 0; "
+        f"ip daddr {hosts.addresses[b]} counter drop; }}\n"
+        f"  chain from_b {{ type filter hook ingress device {hosts.veth(b)} priority 0; "
+        f"ip daddr {hosts.addresses[a]} counter drop; }}\n"
+        "}\n"
+    )
+    path = (hosts.workdir or Path("/tmp")) / "cut.nft"
+    path.write_text(rules)
+    sh(*hosts.exec(0, nft, "-f", str(path)))
+
+
+def cut_drops(hosts: Hosts) -> int:
+    """Packets the cut dropped so far (its rules' counters)."""
+    proc = sh(*hosts.exec(0, "nft", "-j", "list", "table", "netdev", "formation_cut"), check=False)
+    if proc.returncode != 0:
+        return 0
+    return sum(int(expr["counter"]["packets"]) for item in json.loads(proc.stdout)["nftables"]
+               for expr in item.get("rule", {}).get("expr", []) if "counter" in expr)
+
+
+def uncut(hosts: Hosts) -> None:
+    sh(*hosts.exec(0, "nft", "delete", "table", "netdev", "formation_cut"), check=False)

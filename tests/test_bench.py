@@ -18,13 +18,14 @@ def test_bench_scale_writes_the_png_and_one_json_line_with_the_documented_keys(t
     assert png.stat().st_size > 1000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     line = json.loads(res.stdout.strip().splitlines()[-1])
     assert line["n"] == [3] and line["errors"] == {} and line["clean"] == {"3": True}
-    assert line["repeat"] == 2 and "run (50 ticks) #2" in res.stderr  # floor and run in turn, twice
-    for key in ("ticks_per_s", "floor_ticks_per_s", "ratio", "startup_s", "total_rss_mb",
-                "cpu_per_follower_tick_us"):
+    assert line["repeat"] == 2 and "run (50 ticks) #2" in res.stderr  # floors and run in turn, twice
+    assert "neighbour floor (50 ticks) #2" in res.stderr
+    for key in ("ticks_per_s", "floor_ticks_per_s", "neighbour_floor_ticks_per_s", "ratio", "neighbour_ratio",
+                "startup_s", "total_rss_mb", "cpu_per_follower_tick_us"):
         assert line[key]["3"] > 0, (key, line)
     assert set(line["targets"]) == {
         "N = 100 starts, runs 1,000 ticks and shuts down cleanly",
-        "ticks/s >= 0.75 x floor at every N",
+        "ticks/s >= 0.75 x neighbour floor at every N",
         "startup < 10 s at N = 100",
     }
     assert line["targets"]["startup < 10 s at N = 100"]["met"] is None  # N = 100 not measured

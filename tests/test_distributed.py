@@ -13,6 +13,7 @@ import dataclasses
 import json
 import os
 import queue
+import re
 import signal
 import subprocess
 import threading
@@ -156,7 +157,8 @@ def test_two_concurrent_runs_both_equal_the_reference(tmp_path: Path) -> None:
 class Injector(threading.Thread):
     """Connects its own session to the run, waits until the run ticks, then puts bad messages
     on the run's keys (once, at a tick >= ``at_tick``). The run is a star: the injector links to
-    the orchestrator, the world and ``agents`` (the listen endpoints of followers 3 and 4)."""
+    the orchestrator, the world and ``agents`` (the endpoints followers 3 and 4 listen on for
+    their graph neighbours)."""
 
     def __init__(self, endpoint: str, keys: Keys, dim: int, at_tick: int = 5, agents: tuple[str, ...] = ()) -> None:
         super().__init__(name="injector", daemon=True)
@@ -197,13 +199,17 @@ class Injector(threading.Thread):
                                          "src": 1, "u": [1e6] * m, "p0hat": z, "v0hat": z})
             bad_version_inbox = messages.pack({"ver": 0, "type": "inbox", "k": k + 2, "seq": 0, "src": "world"})
             z3 = np.zeros(m)
+            big = z3 + 1e6
             puts = [
                 (keys.agent_out(2), b"\xc1 garbage \x00\xff"),                              # world: undecodable
                 (keys.world_to(3), b"\xc1 garbage \x00\xff"),                               # agent 3: undecodable
-                (keys.agent_out(99), messages.encode_out(k + 2, 0, 99, z3 + 1e6, z3, z3)),  # world: sender
-                (keys.agent_out(2), messages.encode_out(k + 2, 0, 3, z3 + 1e6, z3, z3)),    # world: sender (src != key)
+                (keys.agent_out(99), messages.encode_out(k + 2, 0, 99, big, z3, z3, z3, z3)),  # world: sender
+                (keys.agent_out(2), messages.encode_out(k + 2, 0, 3, big, z3, z3, z3, z3)),    # world: sender (src != key)
                 (keys.agent_out(1), bad_version),                                           # world: version
                 (keys.world_to(4), bad_version_inbox),                                      # agent 4: version
+                # On neighbour 2's key (3 and 4 hear 2), data of the coming ticks from src 5 (also a
+                # neighbour of both): agents 3, 4: sender; if either law took it, it would be 1e6 off.
+                *[(keys.agent_nbr(2), messages.encode_nbr(k + d, 0, 5, big, big, big, big)) for d in (1, 2)],
             ]
             for key, payload in puts:
                 pub = declare_publisher(s, key)  # CongestionControl.BLOCK, as the run's own
@@ -214,39 +220,32 @@ class Injector(threading.Thread):
 
 
 def test_injected_bad_messages_are_dropped_and_counted_and_change_nothing() -> None:
+    """Bad messages on the world's, a follower's and a neighbour's keys, among them data on
+    neighbour 2's key whose src is not 2: each dropped and counted by the process it reached, for
+    its cause, and no law ever sees one (the run equals the reference, and no follower went
+    without a neighbour's datum)."""
+    from tests.helpers import proc_info
+
     overrides = ["run.T=10"]
     scenario = load_scenario("paper-example-1", overrides)
     port = star_port()
     endpoint = listen_endpoint(port)
     injectors: list[Injector] = []
-    # Followers 3 and 4 are started by hand with a listener of their own, so that the injector can
-    # reach them (in the run's star nobody else links to a follower).
-    hand = {3: listen_endpoint(free_port()), 4: listen_endpoint(free_port())}
-    procs: list[subprocess.Popen[bytes]] = []
 
     def on_started(pids: list[int], keys: Keys) -> None:
-        for fid, ep in hand.items():
-            procs.append(subprocess.Popen(
-                module_cmd(
-                    "agent", "--id", str(fid), "--run", keys.run_id, "--join-timeout", "30", "--connect", endpoint,
-                    "--connect", listen_endpoint(port + 1), "--no-gossip", "--listen", ep,
-                    "--lease-ms", str(int(scenario.run.loss_deadline_s * 1000))),
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-        inj = Injector(endpoint, keys, scenario.dim, agents=tuple(hand.values()))
+        # followers 3 and 4 listen for their neighbours 5 (the orchestrator handed them the
+        # endpoints on their command lines): the injector links to them there
+        listens = {}
+        for pid in pids:
+            info = proc_info(pid)
+            argv = info.argv if info is not None else ()
+            if "agent" in argv and "--listen" in argv:
+                listens[argv[argv.index("--id") + 1]] = argv[argv.index("--listen") + 1]
+        inj = Injector(endpoint, keys, scenario.dim, agents=(listens["3"], listens["4"]))
         inj.start()
         injectors.append(inj)
 
-    try:
-        outcome = run_distributed(scenario, zenoh=ZenohOptions(listen=(endpoint,)), on_started=on_started,
-                                  manual=tuple(hand))
-    finally:
-        for proc in procs:
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
-    assert [proc.returncode for proc in procs] == [0, 0]
+    outcome = run_distributed(scenario, zenoh=ZenohOptions(listen=(endpoint,)), on_started=on_started)
     (inj,) = injectors
     inj.join(timeout=10)
     assert not inj.is_alive(), "the injector did not finish"
@@ -256,11 +255,13 @@ def test_injected_bad_messages_are_dropped_and_counted_and_change_nothing() -> N
     world = info["world_dropped"]
     total = info["messages_dropped_by_cause"]
     agents = {cause: total[cause] - world.get(cause, 0) for cause in total}
-    # Each one dropped exactly once, by the process it was meant for, for its cause.
+    # Each one dropped exactly once by the process it was meant for (the two on neighbour 2's
+    # key by both followers that hear 2), for its cause.
     assert world == {"sender": 2, "undecodable": 1, "version": 1}, info
-    assert {c: n for c, n in agents.items() if n} == {"undecodable": 1, "version": 1}, info
-    assert info["messages_dropped"] == len(inj.sent) == 6, info
+    assert {c: n for c, n in agents.items() if n} == {"undecodable": 1, "version": 1, "sender": 4}, info
+    assert len(inj.sent) == 8 and info["messages_dropped"] == 10, info
     assert_same_trajectory(outcome.trajectory, simulate_reference(scenario))
+    assert info["unheard_by_cause"] == {} and info["network_drops"] == {}, info
 
 
 # --------------------------------------------------------------------------------------------
@@ -294,6 +295,35 @@ def test_run_with_a_tiny_join_timeout_exits_3_naming_the_missing(tmp_path: Path)
     res = formation("run", "paper-example-1", "--join-timeout", "0.05", timeout_s=60, cwd=tmp_path)
     assert res.returncode == 3, (res.returncode, res.stderr)
     assert "0.05 s" in res.stderr and "recorder" in res.stderr, res.stderr
+
+
+def test_a_follower_that_cannot_link_to_its_neighbours_stops_the_run_at_join_naming_both(tmp_path: Path) -> None:
+    """Follower 5 started by hand with only the orchestrator's and the world's endpoints (not its
+    neighbours' 3 and 4, which the run hands out): it joins the world, but no neighbour link comes
+    up; the run stops at join with exit 3, one line naming both followers of a link."""
+    port = star_port()
+    endpoint = listen_endpoint(port)
+    run_id = f"nolink-{os.getpid()}-{int(time.monotonic() * 1000) % 100000}"
+    run_p = subprocess.Popen([*FORMATION, "run", "paper-example-1", "--set", "run.T=1", "--run-id", run_id,
+                              "--listen", endpoint, "--manual", "5", "--join-timeout", "4", "--no-record"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    hand = subprocess.Popen([*FORMATION, "agent", "--id", "5", "--run", run_id, "--connect", endpoint,
+                             "--connect", listen_endpoint(port + 1), "--no-gossip", "--join-timeout", "4"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = run_p.communicate(timeout=60)
+        _, hand_err = hand.communicate(timeout=30)
+    finally:
+        for p in (run_p, hand):
+            if p.poll() is None:
+                p.kill()
+                p.communicate(timeout=10)
+    assert run_p.returncode == 3, err
+    lines = [ln for ln in err.strip().splitlines() if "waiting up to" not in ln and not ln.startswith("  ")
+             and "the processes' logs" not in ln]
+    assert "Traceback" not in err and len(lines) == 1, err
+    assert re.search(r"followers (3 and 5|5 and 3|4 and 5|5 and 4) cannot hear each other", lines[0]), lines[0]
+    assert hand.returncode == 3 and "cannot hear each other" in hand_err, hand_err
 
 
 # --------------------------------------------------------------------------------------------
@@ -369,6 +399,8 @@ def test_bench_runs_the_floor_and_a_real_run_and_prints_one_json_line() -> None:
     assert res.returncode == 0, res.stderr
     line = json.loads(res.stdout.strip().splitlines()[-1])
     assert line["n"] == [2]
-    for key in ("ticks_per_s", "floor_ticks_per_s", "ratio", "startup_s", "agent_rss_mb"):
+    for key in ("ticks_per_s", "floor_ticks_per_s", "neighbour_floor_ticks_per_s", "ratio", "neighbour_ratio",
+                "startup_s", "agent_rss_mb"):
         assert line[key]["2"] > 0, (key, line)
+    assert "nbr floor" in res.stdout and "neighbour floor (60 ticks)" in res.stderr
     assert "floor ticks/s" in res.stdout

@@ -1,11 +1,13 @@
 """Every fault kind does what docs/faults.md says, seen in what it changes.
 
 * Link faults (cut, leader_cut, loss, burst, partition): the link states of the trajectory, down
-  ("injected") exactly inside their windows and up outside them.
-* delay and noise: what the followers received, against the true trajectory. The reference shows
-  every inbox (``run_reference(on_inboxes=...)``); a recorded distributed run has them in its MCAP
-  log (what the world sent). A delayed row is the sender's data of exactly n ticks before; the
-  noise's sigma is estimated from the sensed-minus-true residual.
+  ("fault") exactly inside their windows and up outside them.
+* delay and noise: what the followers' laws took, against the true trajectory. The reference shows
+  every inbox with the neighbours' rows that reached the law (``run_reference(on_inboxes=...)``);
+  a recorded distributed run has them in its MCAP log (the world's inboxes and the neighbours'
+  data they let through, rebuilt as ``replay --verify`` does: ``analysis.replay.law_inputs``). A
+  delayed row is the sender's data of exactly n ticks before; the noise's sigma is estimated
+  from the sensed-minus-true residual.
 * Each of these faults alone, against a fault-free run: nothing differs before its first effect,
   and the run changes at that very tick.
 * Process faults, from outside the run: /proc (the follower's pid, its death, its stopped state,
@@ -28,7 +30,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from analysis.logfile import open_log
+from analysis.replay import law_inputs
 from contract import messages
 from contract.keys import Keys
 from contract.scenario import Scenario, load_scenario
@@ -84,17 +86,10 @@ def reference(faults: list[str]) -> tuple[Scenario, Trajectory, Boxes]:
 
 
 def log_inboxes(path: Path, n: int, dim: int) -> Boxes:
-    """The inboxes of a recorded run, as the world sent them (its world/to/<i> messages)."""
-    log = open_log(path)
-    head = log.prefix + "/world/to/"
-    topics = {c.topic for c in log.run_channels if c.topic.startswith(head)}
-    boxes: Boxes = {}
-    for topic, _ns, payload in log.messages(topics):
-        box = messages.decode_inbox(payload, dim)
-        row = boxes.setdefault(box.k, [None] * n)
-        i = int(topic[len(head):])
-        assert row[i - 1] is None, f"two inboxes for follower {i} at tick {box.k}"
-        row[i - 1] = box
+    """The inboxes of a recorded run as the followers' laws took them: the world's world/to/<i>
+    messages with the neighbours' data (from their outs) that they let through."""
+    boxes = law_inputs(str(path))
+    assert all(len(row) == n for row in boxes.values())
     return boxes
 
 
@@ -158,7 +153,7 @@ def edge_index(traj: Trajectory, a: int, b: int) -> int:
 
 
 def check_link_states(traj: Trajectory) -> None:
-    """Each link fault downs its links ("injected", 2) exactly inside its window; all else is up."""
+    """Each link fault downs its links ("fault", 2) exactly inside its window; all else is up."""
     state = traj.link_state
     assert state.shape == (TICKS + 1, 6)
     assert set(np.unique(state).tolist()) <= {0, 2}, "a link went down for another cause (range, lost)"

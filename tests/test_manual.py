@@ -141,6 +141,10 @@ def test_the_docs_hand_start_example_joins_a_recorded_tls_run_and_says_so(tmp_pa
     for offset in range(3):  # the orchestrator's, the world's and the recorder's endpoints
         example = example.replace(f"10.0.0.1:{7447 + offset}", f"127.0.0.1:{run.port + offset}")
     example = example.replace("--run RUN", f"--run {run_id}")
+    # its graph neighbours 3 and 4 (lab3 in the docs, followers of this host here), in order
+    printed_connects = [printed[i + 1] for i, a in enumerate(printed) if a == "--connect"]
+    for docs_ep, here in zip(("10.0.0.3:7452", "10.0.0.3:7453"), printed_connects[3:], strict=True):
+        example = example.replace(docs_ep, here.split("/", 1)[1])
     args = example.split()[2:]
     flags = {a for a in args if a.startswith("--")}
     assert flags >= {a for a in printed if a.startswith("--")}, (example, printed)
@@ -152,3 +156,21 @@ def test_the_docs_hand_start_example_joins_a_recorded_tls_run_and_says_so(tmp_pa
     assert run.proc.returncode == 0, err
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["recording_complete"] and summary["messages_lost"] == 0, summary
+
+
+def test_a_hand_started_follower_that_never_comes_is_named_not_its_neighbours(tmp_path: Path, runs: list[Run]) -> None:
+    """Follower 5 is never started: its neighbours 3 and 4 give up on its token first (at three
+    quarters of the deadline, exit 3), but the cause is that 5 never joined, so the run names 5
+    (and says who gave up waiting for it), not a link between them, and exits 3."""
+    run = Run(tmp_path, "--no-record", "--join-timeout", "4")
+    runs.append(run)
+    run.hand_command()  # printed, and never run
+    out, err = run.finish()
+    assert run.proc.returncode == 3, err
+    lines = [ln for ln in err.splitlines() if ln.startswith("formation run:") and "waiting up to" not in ln
+             and "the processes' logs" not in ln]
+    assert len(lines) == 1, err
+    assert "not joined after 4 s: agent 5 (started by hand) (endpoints tried" in lines[0], lines[0]
+    assert "agent 3 gave up waiting for its neighbour 5" in lines[0], lines[0]
+    assert "agent 4 gave up waiting for its neighbour 5" in lines[0], lines[0]
+    assert "cannot hear each other" not in lines[0] and "Traceback" not in err, lines[0]

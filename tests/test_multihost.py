@@ -1,8 +1,16 @@
 """Followers on several hosts: three network namespaces joined by veth pairs, the world and the
 orchestrator on the first, followers 1-2 launched over SSH (a real sshd) on the second,
-followers 3-5 started by hand on the third. The result must equal the single-host reference to
-the bit (every array of the trajectory file), also with netem delay and loss on a link (whose
-drop counters must show the loss), and with TLS on.
+followers 3-5 started by hand on the third (with the commands the run prints: a machine of the
+inventory with ``manual = true``). The result must equal the single-host reference to the bit
+(every array of the trajectory file), also with netem delay and loss on a link (whose drop
+counters must show the loss), and with TLS on.
+
+Followers talk to their graph neighbours directly (docs/architecture.md), so a fault between two
+follower hosts cuts exactly the formation links across it: with followers spread over all three
+namespaces (1 beside the world, 2-3 on the second, 4-5 on the third) and network links, an
+nftables rule that drops all traffic between the second and the third for a while shows
+``network`` drops on the links 2-4 and 3-5 only, both ways; the links to the world stay up, the
+run completes, and its log verifies. With emulated links the same placement equals the reference.
 
 While each run is live, every process of it is found in /proc and its placement checked: its
 network namespace (the inode of /proc/PID/ns/net against /run/netns/NAME) is its host's, and a
@@ -54,8 +62,16 @@ def hosts(tmp_path_factory):
         netns.destroy(h)
 
 
-def inventory(h, path: Path, followers: str = "h1 = [1, 2], manual = [3, 4, 5]") -> Path:
+DEFAULT_PLACEMENT = {"h1": (1, 2), "h2": (3, 4, 5)}  # h1: over SSH; h2: by hand (manual = true)
+
+
+def inventory(h, path: Path, placement: dict[str, tuple[int, ...]] = DEFAULT_PLACEMENT,
+              h2: str = "manual") -> Path:
+    """The inventory: h0 this host, h1 over SSH, h2 a machine whose followers are started by hand
+    (``h2="manual"``: ``manual = true``) or one reached over SSH (``h2="ssh"``; it runs no sshd)."""
+    h2_how = "manual = true" if h2 == "manual" else f'user = "root"\npython = "{PY}"\nssh_options = {{opts}}'
     opts = json.dumps(netns.ssh_options(h))
+    followers = ", ".join(f"{host} = {list(ids)}" for host, ids in placement.items())
     path.write_text(
         f"""[hosts]
 world = "h0"
@@ -75,12 +91,59 @@ ssh_options = {opts}
 
 [hosts.machines.h2]
 address = "{h.addresses[2]}"
-user = "root"
-python = "{PY}"
-ssh_options = {opts}
+{h2_how.replace("{opts}", opts)}
 """
     )
     return path
+
+
+class StderrLines(threading.Thread):
+    """Reads a process's stderr line by line (kept, with the time each came) for the test to
+    wait on, with a deadline."""
+
+    def __init__(self, proc: subprocess.Popen[str]) -> None:
+        super().__init__(name="stderr-lines", daemon=True)
+        self.proc = proc
+        self.lines: list[tuple[float, str]] = []
+        self.done = False
+        self.cond = threading.Condition()
+
+    def run(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            with self.cond:
+                self.lines.append((time.monotonic(), line.rstrip("\n")))
+                self.cond.notify_all()
+        with self.cond:
+            self.done = True
+            self.cond.notify_all()
+
+    def wait_for(self, predicate, timeout_s: float, what: str):
+        """The first value ``predicate(lines)`` gives that is not None, within the deadline."""
+        end = time.monotonic() + timeout_s
+        with self.cond:
+            while (got := predicate(self.lines)) is None:
+                left = end - time.monotonic()
+                if self.done or left <= 0:
+                    pytest.fail(f"waited {timeout_s:g} s for {what}; the run said: "
+                                f"{[ln for _, ln in self.lines][-5:]}")
+                self.cond.wait(timeout=left)
+            return got
+
+    @property
+    def text(self) -> str:
+        return "\n".join(ln for _, ln in self.lines)
+
+
+def manual_commands(lines: list[tuple[float, str]], ids: tuple[int, ...]) -> dict[int, list[str]] | None:
+    """The commands the run printed for its hand-started followers (``formation agent --id I ...``,
+    the line after "started by hand with:"), once all of ``ids`` are there."""
+    found: dict[int, list[str]] = {}
+    for _t, line in lines:
+        words = line.split()
+        if words[:2] == ["formation", "agent"] and "--id" in words:
+            found[int(words[words.index("--id") + 1])] = words[2:]
+    return found if set(ids) <= set(found) else None
 
 
 def processes_of(run_id: str) -> list[int]:
@@ -162,69 +225,79 @@ class PlacementWatch(threading.Thread):
             time.sleep(0.02)  # a poll of other processes' /proc entries, not a synchronisation
 
 
-def assert_placed(h, watch: PlacementWatch, orch_pid: int) -> None:
-    """World and leader on h0 under the orchestrator, followers 1-2 on h1 under its sshd,
-    followers 3-5 on h2 (started by this test), each seen while the run was live."""
+def assert_placed(h, watch: PlacementWatch, orch_pid: int,
+                  placement: dict[str, tuple[int, ...]] = DEFAULT_PLACEMENT) -> None:
+    """World and leader on h0 under the orchestrator, followers on h1 under its sshd, followers
+    on h2 started by this test (and those of neither, on h0 under the orchestrator), each seen
+    while the run was live."""
     missing = [r for r in watch.ROLES if r not in watch.seen]
     assert not missing, f"not seen while the run was live: {missing} (seen: {watch.seen})"
     for role, seen in watch.seen.items():
         assert seen.orchestrator_alive, f"{role} was seen only after the run had ended: {seen}"
-    want = {"world": "h0", "leader": "h0", "agent 1": "h1", "agent 2": "h1",
-            "agent 3": "h2", "agent 4": "h2", "agent 5": "h2"}
+    host_of = {i: host for host, ids in placement.items() for i in ids}
+    want = {"world": "h0", "leader": "h0", **{f"agent {i}": host_of.get(i, "h0") for i in range(1, 6)}}
     wrong = [f"{role} runs in {watch.seen[role].host}'s network namespace, not {host}'s"
              for role, host in want.items() if watch.seen[role].host != host]
     assert not wrong, "; ".join(wrong)
     assert h.sshd is not None
-    for fid in (1, 2):
+    for fid in placement.get("h1", ()):
         seen = watch.seen[f"agent {fid}"]
         assert seen.parent.startswith("sshd") and h.sshd.pid in seen.ancestors, \
             f"follower {fid} does not run under h1's sshd (pid {h.sshd.pid}): {seen}"
         assert orch_pid not in seen.ancestors, f"follower {fid} is a local child of the run: {seen}"
-    # One SSH connection to h1 for both (ControlMaster): the same sshd connection process
-    # forked both sessions (one connection each would give each its own).
-    one, two = watch.seen["agent 1"].ancestors[0], watch.seen["agent 2"].ancestors[0]
-    assert one == two, f"followers 1 and 2 came over two SSH connections (sshd pids {one}, {two})"
-    for role in ("world", "leader"):
+    on_h1 = placement.get("h1", ())
+    if len(on_h1) >= 2:
+        # One SSH connection to h1 for all (ControlMaster): the same sshd connection process
+        # forked every session (one connection each would give each its own).
+        first = {watch.seen[f"agent {fid}"].ancestors[0] for fid in on_h1}
+        assert len(first) == 1, f"followers {on_h1} came over several SSH connections (sshd pids {first})"
+    for role in ("world", "leader", *(f"agent {i}" for i in range(1, 6) if i not in host_of)):
         assert watch.seen[role].ancestors[0] == orch_pid, (role, watch.seen[role])
-    for fid in (3, 4, 5):
+    for fid in placement.get("h2", ()):
         assert watch.seen[f"agent {fid}"].ancestors[0] == os.getpid(), watch.seen[f"agent {fid}"]
 
 
-def run_across(h, tmp: Path, extra: tuple[str, ...] = (),
-               manual_extra: tuple[str, ...] = (), record: bool = False) -> tuple[dict, Any]:
+def run_across(h, tmp: Path, extra: tuple[str, ...] = (), manual_extra: tuple[str, ...] = (),
+               placement: dict[str, tuple[int, ...]] = DEFAULT_PLACEMENT, overrides: tuple[str, ...] = (),
+               record: Path | None = None, while_running=None) -> tuple[dict, Any]:
     """One run across the three hosts; its --json summary and its trajectory file (np.load).
-    Fails unless every process was placed where the inventory says (assert_placed). Run from
-    ``tmp`` (relative paths in ``extra`` are relative to it). Followers 3-5 are started on the
-    third host with the commands the run prints for them (plus ``manual_extra``), as a person
-    would; with ``record`` the run is recorded (those commands then name the recorder too)."""
+    Run from ``tmp`` (relative paths in ``extra`` are relative to it). The followers on h2 are
+    started here, by hand, with the commands the run prints for them (plus ``manual_extra``), as
+    a person would; with ``record`` (a directory) the run is recorded there (those commands then
+    name the recorder too).
+    ``while_running(tick0_at)`` is called once the run has started tick 0. Fails unless every
+    process was placed where the inventory says (assert_placed)."""
     run_id = f"mh-{uuid.uuid4().hex[:8]}"
     traj = tmp / f"{run_id}.npz"
-    sets = [a for o in OVERRIDES for a in ("--set", o)]
-    rec = ["--out", str(tmp / "rec")] if record else ["--no-record"]
+    sets = [a for o in (*OVERRIDES, *overrides) for a in ("--set", o)]
+    recording = ["--out", str(record)] if record is not None else ["--no-record"]
     cmd = h.exec(0, PY, "-m", "cli", "run", "paper-example-1", *sets,
-                 "--hosts", str(inventory(h, tmp / "hosts.toml")), "--run-id", run_id, "--json",
-                 *rec, "--trajectory", str(traj), "--join-timeout", "30", *extra)
+                 "--hosts", str(inventory(h, tmp / "hosts.toml", placement)), "--run-id", run_id, "--json",
+                 *recording, "--trajectory", str(traj), "--join-timeout", "30", *extra)
     start = time.monotonic()
     orch = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp)
+    err_lines = StderrLines(orch)
+    err_lines.start()
     watch = PlacementWatch(h, run_id, orch)
     watch.start()
     manual = []
-    said = []
+    hand = placement.get("h2", ())
     try:
-        assert orch.stderr is not None
-        for line in orch.stderr:  # the run prints one command per hand-started follower
-            said.append(line)
-            if line.strip().startswith("formation agent"):
-                args = line.split()[2:]
-                assert "--join-timeout" in args and ("--wait-recorder" in args) == record, line
-                manual.append(subprocess.Popen(h.exec(2, PY, "-m", "agent", *args, *manual_extra),
-                                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                               cwd=tmp))
-                if len(manual) == 3:
-                    break
-        assert len(manual) == 3, f"the run printed {len(manual)} hand-start commands: {''.join(said)}"
-        out, err = orch.communicate(timeout=240)
-        err = "".join(said) + err
+        commands = err_lines.wait_for(lambda lines: manual_commands(lines, hand), 60,
+                                      f"the commands for followers {hand}")
+        for fid in hand:  # by hand, on the third host: they connect (with retries) until joined
+            args = commands[fid]
+            assert "--join-timeout" in args and ("--wait-recorder" in args) == (record is not None), args
+            manual.append(subprocess.Popen(h.exec(2, PY, "-m", "agent", *args, *manual_extra),
+                                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                           cwd=tmp))
+        if while_running is not None:
+            tick0 = err_lines.wait_for(lambda lines: next((t for t, ln in lines if ": running" in ln), None),
+                                       90, "the run to start tick 0")
+            while_running(tick0)
+        out, _ = orch.communicate(timeout=240)
+        err_lines.join(timeout=10)
+        err = err_lines.text
         assert orch.returncode == 0, f"the run failed: {err[-3000:]}"
         for p in manual:
             p.wait(timeout=30)
@@ -235,14 +308,13 @@ def run_across(h, tmp: Path, extra: tuple[str, ...] = (),
                 p.wait(timeout=10)
         watch.join(timeout=10)
     wall = time.monotonic() - start
-    assert orch.returncode == 0, f"the run failed: {err[-2000:]}"
     for p in manual:
         assert p.returncode == 0, p.stderr.read()
     end = time.monotonic() + 10
     while processes_of(run_id) and time.monotonic() < end:
         time.sleep(0.05)
     assert not processes_of(run_id), f"processes of {run_id} survived the run"
-    assert_placed(h, watch, orch.pid)
+    assert_placed(h, watch, orch.pid, placement)
     summary = json.loads(out.strip().splitlines()[-1])
     summary["test_wall_s"] = wall
     return summary, np.load(traj)
@@ -303,7 +375,7 @@ def test_with_tls_and_auth_from_relative_paths_recorded_equals_the_reference(hos
     assert proc.returncode == 0, proc.stderr
     (tmp_path / "auth.txt").write_text("alice:correct-horse\n")
     summary, traj = run_across(hosts, tmp_path, extra=("--tls", "certs/", "--auth", "auth.txt"),
-                               manual_extra=("--tls-host", "h2"), record=True)
+                               manual_extra=("--tls-host", "h2"), record=tmp_path / "rec")
     assert_equal_to_reference(traj, reference)
     assert summary["recording_complete"] and summary["messages_lost"] == 0, summary
     print(f"\n3 hosts, TLS and a password, recorded: {summary['ticks_per_s']} ticks/s")
@@ -312,7 +384,7 @@ def test_with_tls_and_auth_from_relative_paths_recorded_equals_the_reference(hos
 def test_an_unreachable_ssh_host_is_named_with_its_address_exit_3(hosts, tmp_path):
     """Item 6: follower 1 placed on h2, which runs no sshd: the run exits 3 (a process did not
     join) with one line naming the follower, the host and its address, and ssh's own words."""
-    inv = inventory(hosts, tmp_path / "hosts.toml", followers="h2 = [1]")
+    inv = inventory(hosts, tmp_path / "hosts.toml", {"h2": (1,)}, h2="ssh")
     proc = subprocess.run(hosts.exec(0, PY, "-m", "cli", "run", "paper-example-1", "--set", "run.T=1",
                                      "--hosts", str(inv), "--no-record", "--join-timeout", "30"),
                           capture_output=True, text=True, timeout=120, check=False)
@@ -333,7 +405,7 @@ def test_a_stopped_remote_follower_dies_with_a_killed_orchestrator(hosts, tmp_pa
     import signal
 
     run_id = f"mh-{uuid.uuid4().hex[:8]}"
-    inv = inventory(hosts, tmp_path / "hosts.toml", followers="h1 = [1, 2]")
+    inv = inventory(hosts, tmp_path / "hosts.toml", {"h1": (1, 2)})
     orch = subprocess.Popen(hosts.exec(0, PY, "-m", "cli", "run", "paper-example-1", "--set", "run.T=30",
                                        "--realtime", "--hosts", str(inv), "--run-id", run_id, "--no-record"),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -363,3 +435,68 @@ def test_a_stopped_remote_follower_dies_with_a_killed_orchestrator(hosts, tmp_pa
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     assert not left, "3 s after the orchestrator's SIGKILL: " + "; ".join(survivors)
+
+
+# --------------------------------------------------------------------------------------------
+# A cut between two follower hosts: network links
+# --------------------------------------------------------------------------------------------
+
+SPREAD = {"h1": (2, 3), "h2": (4, 5)}  # follower 1 beside the world on h0
+CUT_PATHS = {"2->4", "4->2", "3->5", "5->3"}  # paper-example-1's edges 2-4 and 3-5 cross h1-h2
+LEASE_MS = 5000  # longer than the cut: the links between h1 and h2 outlive it (TCP retransmits)
+
+
+def test_spread_over_three_hosts_with_emulated_links_equals_the_reference(hosts, reference, tmp_path):
+    summary, traj = run_across(hosts, tmp_path, placement=SPREAD)
+    assert_equal_to_reference(traj, reference)
+    assert summary["network_drops"] == {} and summary["messages_dropped"] == 0, summary
+
+
+def test_a_cut_between_two_follower_hosts_drops_only_the_links_across_it(hosts, tmp_path):
+    """network links; from 1 s after tick 0, for 1 s, all traffic between h1 and h2 dropped
+    (nftables on the bridge): only 2-4 and 3-5 show network drops, both ways; no follower is lost,
+    the links to the world stay up, the drops stop once the cut is gone, and the log verifies."""
+    from analysis.logfile import open_log
+    from analysis.replay import verify
+    from contract import messages
+
+    window: dict[str, float] = {}
+
+    def cut_for_a_while(tick0: float) -> None:
+        # the fault's schedule (wall time, as a freeze's duration), not a synchronisation
+        time.sleep(max(tick0 + 1.0 - time.monotonic(), 0.0))
+        netns.cut(hosts, 1, 2)
+        window["on"] = time.monotonic()
+        try:
+            time.sleep(1.0)
+        finally:
+            window["dropped"] = netns.cut_drops(hosts)
+            netns.uncut(hosts)
+            window["off"] = time.monotonic()
+
+    log = tmp_path / "cut"
+    try:
+        summary, _traj = run_across(
+            hosts, tmp_path, placement=SPREAD, record=log, while_running=cut_for_a_while,
+            extra=("--links", "network", "--lease-ms", str(LEASE_MS), "--speed", "1"),
+            overrides=("run.T=6", "run.link_timeout_ms=50", f"run.loss_deadline_s={LEASE_MS / 1000:g}"))
+    finally:
+        netns.uncut(hosts)
+    assert window.get("dropped", 0) > 0, f"the cut dropped no packet: {window}"
+    drops = summary["network_drops"]
+    assert set(drops) == CUT_PATHS, f"network drops on {drops}, expected exactly the paths {sorted(CUT_PATHS)}"
+    assert summary["followers_lost"] == [] and summary["link_down_edge_ticks"] == {"range": 0, "fault": 0, "endpoint_lost": 0}
+    assert set(summary["messages_dropped_by_cause"]) <= {"late"}, summary["messages_dropped_by_cause"]
+    # when: from the log, the ticks each path went without its neighbour's data
+    run = open_log(log / "run.mcap")
+    ticks = []
+    for topic, _ns, payload in run.messages({c.topic for c in run.run_channels if c.topic.endswith("/out")}):
+        out = messages.decode_out(payload, 2)
+        if out.type == messages.OUT and out.unheard:
+            ticks.append(out.k)
+    assert ticks and max(ticks) < 600 - 100, f"network drops at ticks {min(ticks)}..{max(ticks)} of 600"
+    res = verify(str(log / "run.mcap"))
+    assert res["ok"], res["first_failure"]
+    assert res["checked"] == res["expected"] == 5 * 600
+    print(f"\ncut h1-h2 for {window['off'] - window['on']:.2f} s: {window['dropped']} packets dropped; network "
+          f"drops {drops} at ticks {min(ticks)}-{max(ticks)}; {summary['ticks_per_s']} ticks/s")

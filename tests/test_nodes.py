@@ -11,6 +11,7 @@ outs arriving in a shuffled order.
 from __future__ import annotations
 
 import collections
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -36,15 +37,18 @@ def ex1() -> Scenario:
     return load_scenario("paper-example-1", ["run.T=1"])
 
 
+def _inboxes(scenario: Scenario) -> list[messages.Inbox]:
+    """Every follower's inbox from the world at tick 0."""
+    lead = LeaderCore(scenario)
+    return [box for box in WorldCore(scenario).inboxes(lead.p0, lead.v0) if box is not None]
+
+
 def _inbox_payload(scenario: Scenario, fid: int, k: int | None = None, **changes: Any) -> bytes:
     """The inbox the world sends follower ``fid`` at tick 0 (``k`` and fields overridable)."""
-    world = WorldCore(scenario)
-    lead = LeaderCore(scenario)
-    box = world.inboxes(lead.p0, lead.v0)[fid - 1]
-    payload = messages.encode_inbox(
-        box.k if k is None else k, 0, box.p, box.v, _listed(box.nbrs), _listed(box.sensed),
-        None if box.leader is None else _listed(box.leader),
-    )
+    box = _inboxes(scenario)[fid - 1]
+    if k is not None:
+        box.k = k
+    payload = messages.encode_inbox(box)
     if changes:
         obj = msgpack.unpackb(payload, raw=False)
         obj.update(changes)
@@ -63,9 +67,26 @@ def _with(payload: bytes, **changes: Any) -> bytes:
 # --------------------------------------------------------------------------------------------
 
 
-def _agent(scenario: Scenario, fid: int = 1) -> tuple[AgentNode, list[bytes]]:
+def _agent(scenario: Scenario, fid: int = 1, nbr: list[bytes] | None = None) -> tuple[AgentNode, list[bytes]]:
     sent: list[bytes] = []
-    return AgentNode(AgentCore(scenario, fid), sent.append), sent
+    return AgentNode(AgentCore(scenario, fid), sent.append, None if nbr is None else nbr.append), sent
+
+
+def _nbr_payloads(scenario: Scenario, fid: int) -> list[tuple[int, bytes]]:
+    """(j, payload): the tick-0 data of each graph neighbour j of ``fid``, as j sends it."""
+    boxes = _inboxes(scenario)
+    out = []
+    for j in scenario.topology.neighbours(fid):
+        d = AgentCore(scenario, j).first_report(boxes[j - 1])
+        assert d is not None
+        out.append((j, messages.encode_nbr(d.k, 0, j, d.p, d.v, d.p0hat, d.v0hat)))
+    return out
+
+
+def _fed(node: AgentNode, scenario: Scenario, fid: int) -> None:
+    """Give the node its neighbours' data of tick 0."""
+    for j, payload in _nbr_payloads(scenario, fid):
+        node.on_nbr(j, payload)
 
 
 def test_agent_hello_carries_its_initial_estimates(ex1: Scenario) -> None:
@@ -78,16 +99,30 @@ def test_agent_hello_carries_its_initial_estimates(ex1: Scenario) -> None:
 
 
 def test_agent_answers_an_inbox_with_the_cores_output(ex1: Scenario) -> None:
-    node, sent = _agent(ex1, 1)
+    nbr: list[bytes] = []
+    node, sent = _agent(ex1, 1, nbr)
     payload = _inbox_payload(ex1, 1)
     node.on_inbox(payload)
-    assert node.drops.total == 0 and len(sent) == 1
+    # its tick-0 data went to its neighbours at once; it waits for theirs (links 1-2, 1-3 up)
+    assert sent == [] and len(nbr) == 1 and node.core.tick == 0
+    first = messages.decode_nbr(nbr[0], ex1.dim)
+    box = messages.decode_inbox(payload, ex1.dim)
+    assert (first.k, first.src, first.p, first.v, first.p0hat) == (0, 1, box.p, box.v, [0.0, 0.0])
+    _fed(node, ex1, 1)
+    assert node.drops.total == 0 and len(sent) == 1 and len(nbr) == 2
     out = messages.decode_out(sent[0], ex1.dim)
-    expected = AgentCore(ex1, 1).step(messages.decode_inbox(payload, ex1.dim))
+    rows = [[float(j), *messages.decode_nbr(b, ex1.dim).p, *messages.decode_nbr(b, ex1.dim).v, 0.0, 0.0, 0.0, 0.0]
+            for j, b in _nbr_payloads(ex1, 1)]
+    expected = AgentCore(ex1, 1).step(dataclasses.replace(box, nbrs=rows))
     assert (out.type, out.k, out.src) == (messages.OUT, 0, 1)
     assert _bits(out.u) == _bits(expected.u)
     assert _bits(out.p0hat) == _bits(expected.p0hat_next)
     assert _bits(out.v0hat) == _bits(expected.v0hat_next)
+    # its data of tick 1: its own Euler step from its sensed state, the estimates of tick 1
+    data = messages.decode_nbr(nbr[1], ex1.dim)
+    assert data.k == 1 and _bits(data.p) == _bits(np.array(box.p) + ex1.run.dt * np.array(box.v))
+    assert _bits(data.v) == _bits(np.array(box.v) + ex1.run.dt * np.array(out.u))
+    assert (data.p, data.v, data.p0hat, data.v0hat) == (out.p, out.v, out.p0hat, out.v0hat)
     assert node.core.tick == 1
 
 
@@ -103,15 +138,18 @@ def test_agent_answers_an_inbox_with_the_cores_output(ex1: Scenario) -> None:
         (lambda sc: _inbox_payload(sc, 1, k="0"), "malformed"),
         (lambda sc: _inbox_payload(sc, 1, p=[1.0]), "malformed"),
         (lambda sc: _inbox_payload(sc, 1, v=[float("nan"), 0.0]), "malformed"),
-        (lambda sc: _inbox_payload(sc, 1, nb=[[2.0, 1.0]]), "malformed"),
+        (lambda sc: _inbox_payload(sc, 1, ca=[[2.0, 1.0]]), "malformed"),
+        (lambda sc: _inbox_payload(sc, 1, ln=[0]), "malformed"),  # one link state per neighbour
+        (lambda sc: _inbox_payload(sc, 1, ln=[0, 7]), "malformed"),
+        (lambda sc: _inbox_payload(sc, 1, tp=[0.0, 0.0]), "malformed"),  # tp without tv
         (lambda sc: _inbox_payload(sc, 1, ca="rows"), "malformed"),
         (lambda sc: _inbox_payload(sc, 1, ld=[1.0, 2.0, 3.0]), "malformed"),
         (lambda sc: _inbox_payload(sc, 1, k=5), "tick"),
         (lambda sc: _inbox_payload(sc, 1, k=-1), "tick"),
     ],
     ids=["garbage", "empty", "not-a-map", "newer-version", "no-version", "wrong-type",
-         "tick-not-int", "short-vector", "nan", "ragged-rows", "rows-not-list", "leader-width",
-         "future-tick", "past-tick"],
+         "tick-not-int", "short-vector", "nan", "ragged-rows", "too-few-links", "bad-link-code",
+         "true-state-half", "rows-not-list", "leader-width", "future-tick", "past-tick"],
 )
 def test_agent_drops_and_counts_a_bad_inbox(ex1: Scenario, payload_of: Any, cause: str) -> None:
     node, sent = _agent(ex1, 1)
@@ -121,6 +159,7 @@ def test_agent_drops_and_counts_a_bad_inbox(ex1: Scenario, payload_of: Any, caus
     assert node.core.tick == 0
     # It still computes the next good inbox, exactly as if nothing had come before.
     node.on_inbox(_inbox_payload(ex1, 1))
+    _fed(node, ex1, 1)
     assert len(sent) == 1 and node.core.tick == 1
 
 
@@ -128,6 +167,7 @@ def test_agent_drops_a_repeated_inbox_as_a_wrong_tick(ex1: Scenario) -> None:
     node, sent = _agent(ex1, 2)
     payload = _inbox_payload(ex1, 2)
     node.on_inbox(payload)
+    _fed(node, ex1, 2)
     node.on_inbox(payload)
     assert len(sent) == 1 and node.drops.as_dict() == {"tick": 1}
 
@@ -152,6 +192,176 @@ def test_agent_leaves_when_the_world_declares_it_lost_and_only_then(ex1: Scenari
     assert not node.done
     node.on_event(messages.encode_event(8, 1, "world", "lost", follower=2, cause="x"))
     assert node.done and node.lost_at == 8
+
+
+# --------------------------------------------------------------------------------------------
+# AgentNode and its neighbours: the subscriptions, the radio at the receiver
+# --------------------------------------------------------------------------------------------
+
+
+class FakeQueue:
+    """A node loop's queue that records what is subscribed to (no Zenoh)."""
+
+    def __init__(self) -> None:
+        self.subscribed: list[str] = []
+
+    def subscribe(self, session: object, key_expr: str, tag: str) -> object:
+        self.subscribed.append(key_expr)
+        return self
+
+    def undeclare(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize("name", ["paper-example-1", "paper-example-2", "ring-20", "sphere-50-3d"])
+def test_a_follower_subscribes_to_exactly_its_neighbours_keys(name: str) -> None:
+    """Through a fake transport: follower i's subscriptions are its inbox, the events, and one per
+    graph neighbour j on j's own key; no other follower's key, no wildcard."""
+    from agent.process import subscribe_inputs
+    from contract.keys import Keys
+    from transport.node import NodeLoop
+
+    sc = load_scenario(name)
+    keys = Keys("unit")
+    for i in sc.ids:
+        q = FakeQueue()
+        loop = NodeLoop(session=object(), events=q)  # type: ignore[arg-type]
+        subscribe_inputs(loop, keys, i, sc.topology.neighbours(i))
+        agent_keys = {k for k in q.subscribed if "/agent/" in k}
+        assert agent_keys == {keys.agent_nbr(j) for j in sc.topology.neighbours(i)}, (i, q.subscribed)
+        assert set(q.subscribed) - agent_keys == {keys.world_to(i), keys.events}
+        assert not any("*" in k for k in q.subscribed), q.subscribed
+        assert len(q.subscribed) == len(set(q.subscribed)) == 2 + len(sc.topology.neighbours(i))
+
+
+def _nbr(sc: Scenario, j: int, k: int, p: float, src: int | None = None) -> bytes:
+    z = [0.0] * sc.dim
+    return messages.encode_nbr(k, 0, j if src is None else src, [p] * sc.dim, z, z, z)
+
+
+def _node(sc: Scenario, fid: int, link_timeout_s: float | None = None
+          ) -> tuple[AgentNode, list[bytes], list[bytes], list[float | None]]:
+    sent: list[bytes] = []
+    nbr: list[bytes] = []
+    timer: list[float | None] = []
+    node = AgentNode(AgentCore(sc, fid), sent.append, nbr.append, link_timeout_s, 0.75, timer.append)
+    return node, sent, nbr, timer
+
+
+def test_data_on_a_neighbours_key_from_another_sender_never_reaches_the_law(ex1: Scenario) -> None:
+    """Follower 1 (neighbours 2, 3): a datum on 2's key whose src is 3 (or 5, no neighbour), and one
+    on the key of 4 (no neighbour), are dropped as 'sender'; the law takes only the true ones."""
+    node, sent, _, _ = _node(ex1, 1)
+    node.on_inbox(_inbox_payload(ex1, 1))
+    node.on_nbr(2, _nbr(ex1, 2, 0, 1e6, src=3))
+    node.on_nbr(2, _nbr(ex1, 2, 0, 1e6, src=5))
+    node.on_nbr(4, _nbr(ex1, 4, 0, 1e6))
+    node.on_nbr(None, _nbr(ex1, 2, 0, 1e6))  # a key that is not agent/<j>/nbr
+    assert node.drops.as_dict() == {"sender": 4} and sent == []
+    node.on_nbr(2, _nbr(ex1, 2, 2, 1e6))  # beyond the next tick
+    assert node.drops.as_dict() == {"sender": 4, "tick": 1}
+    _fed(node, ex1, 1)
+    node.drops.by_cause.clear()
+    clean, clean_sent = _agent(ex1, 1)
+    clean.on_inbox(_inbox_payload(ex1, 1))
+    _fed(clean, ex1, 1)
+    assert sent == clean_sent and len(sent) == 1  # the same out, to the bit
+    assert node.core.radio.unheard == {}
+
+
+def test_the_radio_applies_the_inboxs_link_states(ex1: Scenario) -> None:
+    """A link the inbox says is down: the neighbour's datum (which came) never reaches the law,
+    counted by cause; a delayed link: the datum of tick k - n; the node waits for nothing else."""
+    node, sent, _, timer = _node(ex1, 1)
+    core = node.core
+    core.radio.max_delay = 1  # (as a scenario with a delay fault of one tick)
+    payload = _inbox_payload(ex1, 1, ln=[2, 0])  # 1-2 down (injected), 1-3 up
+    node.on_nbr(2, _nbr(ex1, 2, 0, 7.0))
+    node.on_inbox(payload)
+    assert timer == [0.75] and sent == []  # waits for 3 only, with the stall deadline armed
+    node.on_nbr(3, _nbr(ex1, 3, 0, 9.0))
+    assert len(sent) == 1 and timer[-1] is None
+    assert core.radio.unheard == {"fault": 1}
+    # tick 1: link 1-3 delayed by one tick: the law takes 3's datum of tick 0 (kept), not of tick 1
+    node.on_nbr(2, _nbr(ex1, 2, 1, 5.0))
+    node.on_nbr(3, _nbr(ex1, 3, 1, 123.0))
+    box = messages.decode_inbox(_inbox_payload(ex1, 1, k=1, ln=[0, 0], dl=[[3, 1]]), ex1.dim)
+    heard = core.radio.deliver(box)
+    assert [r[:3] for r in heard.nbrs] == [[2.0, 5.0, 5.0], [3.0, 9.0, 9.0]] and heard.delayed == ((3, 1),)
+
+
+def test_network_links_a_missing_datum_times_out_as_a_network_drop(ex1: Scenario) -> None:
+    node, sent, _, timer = _node(ex1, 1, link_timeout_s=0.05)
+    node.on_inbox(_inbox_payload(ex1, 1))
+    node.on_nbr(3, _nbr(ex1, 3, 0, 9.0))
+    assert sent == [] and timer == [0.05]
+    node.on_timer()  # the loop's timer: run.link_timeout_ms passed, 2's datum is not in
+    (out,) = [messages.decode_out(b, ex1.dim) for b in sent]
+    assert out.unheard == (2,) and node.core.radio.unheard == {"network": 1}
+    assert node.core.radio.network_from == {2: 1}
+    node.on_nbr(2, _nbr(ex1, 2, 0, 1.0))  # too late: tick 0 is done
+    assert node.drops.as_dict() == {"late": 1}
+
+
+def test_emulated_links_a_missing_datum_stalls_naming_the_path(ex1: Scenario) -> None:
+    node, sent, _, _ = _node(ex1, 1)
+    node.on_inbox(_inbox_payload(ex1, 1))
+    node.on_nbr(3, _nbr(ex1, 3, 0, 9.0))
+    node.on_timer()
+    (stall,) = [messages.decode_out(b, ex1.dim) for b in sent]
+    assert (stall.type, stall.k, stall.unheard) == (messages.STALL, 0, (2,))
+    node.on_nbr(2, _nbr(ex1, 2, 0, 1.0))
+    assert len(sent) == 1, "a stalled follower does not answer the tick any more"
+    world, _ = _joined_world(ex1)
+    _start_tick(world)
+    from world.node import PathFailed
+
+    with pytest.raises(PathFailed, match=r"the path 2 -> 1 failed"):
+        world.on_out(1, sent[0])
+
+
+def test_a_neighbour_that_rejoins_is_sent_the_current_data_again_once_in_view(ex1: Scenario) -> None:
+    """Follower 4 is back at tick 1 (its inbox says so: ``rj``): follower 2 sends it its data of
+    tick 1 again, which 4's new process missed, once 4's new token is in view."""
+    seen = {1, 3, 4}  # follower 2's neighbours, in view
+    nbr: list[bytes] = []
+    node = AgentNode(AgentCore(ex1, 2), lambda b: None, nbr.append, sees=seen.__contains__)
+    node.on_inbox(_inbox_payload(ex1, 2))
+    _fed(node, ex1, 2)
+    assert [messages.decode_nbr(b, ex1.dim).k for b in nbr] == [0, 1]
+    seen.discard(4)  # 4 was lost, then restarted: its new process's token is not in view yet
+    node.on_inbox(_inbox_payload(ex1, 2, k=1, rj=[4]))
+    assert len(nbr) == 2  # its subscription may not be here yet (ZENOH-NOTES pitfall 1)
+    seen.add(4)
+    node.on_liveliness("formation/r/alive/agent/4", True)
+    again = messages.decode_nbr(nbr[-1], ex1.dim)
+    assert (again.k, again.again, again.p) == (1, True, messages.decode_nbr(nbr[1], ex1.dim).p)
+    # a receiver that has it already takes the repeat silently
+    other = AgentCore(ex1, 1)
+    assert other.radio.receive(2, messages.decode_nbr(nbr[1], ex1.dim), 1) is None
+    assert other.radio.receive(2, again, 1) is None
+    assert other.radio.receive(2, messages.decode_nbr(nbr[1], ex1.dim), 1) == "duplicate"
+
+
+def test_a_neighbour_that_dies_before_it_sent_its_first_data_is_not_waited_for(ex1: Scenario) -> None:
+    """Follower 2 killed in the middle of tick 0 (its token vanishes before its data of tick 0
+    went out): follower 1 steps without it, counts the link as lost and says so in its out."""
+    node, sent, _, _ = _node(ex1, 1)
+    node.alive_keys = {"formation/r/alive/agent/2": 2}
+    node.on_inbox(_inbox_payload(ex1, 1))
+    node.on_nbr(3, _nbr(ex1, 3, 0, 9.0))
+    assert sent == []
+    node.on_liveliness("formation/r/alive/agent/2", False)
+    (out,) = [messages.decode_out(b, ex1.dim) for b in sent]
+    assert out.gone == (2,) and out.unheard == () and node.core.radio.unheard == {"endpoint_lost": 1}
+    # with network links it cannot tell a dead neighbour from a closed link: a network drop
+    net, net_sent, _, _ = _node(ex1, 1, link_timeout_s=5.0)
+    net.alive_keys = {"formation/r/alive/agent/2": 2}
+    net.on_inbox(_inbox_payload(ex1, 1))
+    net.on_nbr(3, _nbr(ex1, 3, 0, 9.0))
+    net.on_liveliness("formation/r/alive/agent/2", False)
+    (out,) = [messages.decode_out(b, ex1.dim) for b in net_sent]
+    assert out.unheard == (2,) and out.gone == () and net.core.radio.unheard == {"network": 1}
 
 
 # --------------------------------------------------------------------------------------------
@@ -229,7 +439,7 @@ def _hello(sc: Scenario, fid: int, k: int = 0, src: int | None = None) -> bytes:
 
 def _out(sc: Scenario, fid: int, k: int, src: int | None = None, u: float = 0.0) -> bytes:
     z = np.zeros(sc.dim)
-    return messages.encode_out(k, k + 1, fid if src is None else src, np.full(sc.dim, u), z, z)
+    return messages.encode_out(k, k + 1, fid if src is None else src, np.full(sc.dim, u), z, z, z, z)
 
 
 def _start_tick(node: WorldNode) -> None:
@@ -289,7 +499,9 @@ def test_world_start_tick_sends_the_clock_then_one_inbox_per_follower(ex1: Scena
         (2, lambda sc: _with(_out(sc, 2, 0), src="2"), "malformed"),
         (2, lambda sc: _with(_out(sc, 2, 0), src=True), "malformed"),
         (2, lambda sc: b"\xc1\xc1\xc1", "undecodable"),
-        (2, lambda sc: _with(_out(sc, 2, 0), ver=2), "version"),
+        (2, lambda sc: _with(_out(sc, 2, 0), ver=1), "version"),  # an older build's out
+        (2, lambda sc: _with(_out(sc, 2, 0), p=[0.0]), "malformed"),  # its data of tick 1, short
+        (2, lambda sc: _with(_out(sc, 2, 0), nw=["3"]), "malformed"),
         (2, lambda sc: _with(_out(sc, 2, 0), u=[0.0, 0.0, 0.0]), "malformed"),
         (2, lambda sc: _with(_out(sc, 2, 0), u=[float("inf"), 0.0]), "malformed"),
         (2, lambda sc: _with(_out(sc, 2, 0), type=messages.INBOX), "malformed"),
@@ -298,7 +510,8 @@ def test_world_start_tick_sends_the_clock_then_one_inbox_per_follower(ex1: Scena
         (2, lambda sc: _hello(sc, 2), "duplicate"),  # a second process claiming active follower 2
     ],
     ids=["unknown-id-99", "id-0", "src-not-key", "no-key-id", "src-string", "src-bool", "garbage",
-         "version", "wrong-dim", "inf", "wrong-type", "future-tick", "past-tick", "second-hello"],
+         "version", "short-data", "unheard-not-ids", "wrong-dim", "inf", "wrong-type", "future-tick",
+         "past-tick", "second-hello"],
 )
 def test_world_drops_and_counts_a_bad_out(ex1: Scenario, key_id: int | None, payload_of: Any,
                                           cause: str) -> None:
@@ -387,23 +600,31 @@ def fake_lockstep(scenario: Scenario, shuffle_seed: int | None = None) -> tuple[
     rng = np.random.default_rng(shuffle_seed) if shuffle_seed is not None else None
     to_world: collections.deque[tuple[str, int | None, bytes]] = collections.deque()
     to_leader: collections.deque[bytes] = collections.deque()
-    to_agent: dict[int, collections.deque[tuple[str, bytes]]] = {i: collections.deque() for i in scenario.ids}
+    to_agent: dict[int, collections.deque[tuple[str, int | None, bytes]]] = {
+        i: collections.deque() for i in scenario.ids}
 
     def world_send(kind: str, i: int, payload: bytes) -> None:
         if kind == "inbox":
-            to_agent[i].append(("inbox", payload))
+            to_agent[i].append(("inbox", None, payload))
         elif kind == "clock":
             to_leader.append(payload)
         elif kind == "event":
             for q in to_agent.values():
-                q.append(("event", payload))
+                q.append(("event", None, payload))
 
     world = InMemoryWorld(scenario, world_send)
     leader = LeaderNode(LeaderCore(scenario), scenario.run.ticks, lambda b: to_world.append(("leader", None, b)))
     def agent_publish(fid: int) -> Callable[[bytes], None]:
         return lambda b: to_world.append(("out", fid, b))
 
-    agents = [AgentNode(AgentCore(scenario, i), agent_publish(i)) for i in scenario.ids]
+    def agent_publish_nbr(fid: int) -> Callable[[bytes], None]:
+        """On agent/<fid>/nbr: to every graph neighbour, and to nobody else."""
+        def put(b: bytes) -> None:
+            for j in scenario.topology.neighbours(fid):
+                to_agent[j].append(("nbr", fid, b))
+        return put
+
+    agents = [AgentNode(AgentCore(scenario, i), agent_publish(i), agent_publish_nbr(i)) for i in scenario.ids]
 
     def deliver() -> None:
         """Run every queue dry; the world's messages of one round in a random order if asked."""
@@ -414,9 +635,16 @@ def fake_lockstep(scenario: Scenario, shuffle_seed: int | None = None) -> tuple[
             if rng is not None:
                 rng.shuffle(ids)
             for i in ids:
-                while to_agent[i]:
-                    kind, payload = to_agent[i].popleft()
-                    (agents[i - 1].on_inbox if kind == "inbox" else agents[i - 1].on_event)(payload)
+                box = to_agent[i]
+                if rng is not None:  # the neighbours' data and the inbox in any order
+                    box = collections.deque(box[j] for j in rng.permutation(len(box)))
+                    to_agent[i].clear()
+                while box:
+                    kind, key_id, payload = box.popleft()
+                    if kind == "nbr":
+                        agents[i - 1].on_nbr(key_id, payload)
+                    else:
+                        (agents[i - 1].on_inbox if kind == "inbox" else agents[i - 1].on_event)(payload)
             batch = list(to_world)
             to_world.clear()
             if rng is not None:
@@ -449,8 +677,10 @@ def test_fake_lockstep_equals_the_reference_bit_for_bit(name: str, overrides: li
     assert_same_trajectory(world.traj, simulate_reference(sc))
     assert world.drops.total == 0 and all(a.drops.total == 0 for a in agents)
     assert all(a.done for a in agents) and leader.done
-    # Each follower published one hello and one out per tick.
+    # Each follower published one hello and one out per tick, and its data of every tick to its
+    # neighbours (tick 0 at once, then with each out).
     assert [a.seq for a in agents] == [sc.run.ticks + 1] * sc.n
+    assert [a.nbr_seq for a in agents] == [sc.run.ticks + 1] * sc.n
 
 
 def test_fake_lockstep_does_not_depend_on_arrival_order() -> None:
@@ -459,16 +689,11 @@ def test_fake_lockstep_does_not_depend_on_arrival_order() -> None:
     assert_same_trajectory(world.traj, simulate_reference(sc))
 
 
-def _listed(x):
-    """Rows as lists, whether WorldCore built them as lists (it does) or arrays."""
-    return x if isinstance(x, list) else x.tolist()
-
-
 @pytest.mark.parametrize("field,value", [("u", ["1.0", 2.0]), ("u", [True, 1.0]), ("p0hat", [1.0])])
 def test_out_with_non_numbers_is_dropped(field, value):
     import msgpack
 
-    good = messages.encode_out(0, 0, 1, np.zeros(2), np.zeros(2), np.zeros(2))
+    good = messages.encode_out(0, 0, 1, np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2))
     obj = msgpack.unpackb(good)
     obj[field] = value
     with pytest.raises(messages.MessageError, match="malformed"):

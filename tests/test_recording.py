@@ -342,7 +342,9 @@ def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> N
 
 
 def test_direct_subscription_records_the_same_messages(recorded: dict[str, Any], tmp_path: Path) -> None:
-    """The recorder subscribed to every key itself (no world relay) gets the same messages."""
+    """The recorder subscribed to every key itself (no world relay) gets the same messages, and
+    the followers' messages to their neighbours (agent/<i>/nbr, which the relay does not carry:
+    their data is in each out too); the log verifies."""
     from orchestrator.api import run
     from orchestrator.recording import RecordOptions
 
@@ -353,7 +355,13 @@ def test_direct_subscription_records_the_same_messages(recorded: dict[str, Any],
         log = open_log(path)
         return {log.relative(c.topic): c.count for c in log.run_channels if not c.topic.endswith(("/world/progress", "/heartbeat/world"))}  # by the wall clock
 
-    assert counts(tmp_path / "d" / "run.mcap") == counts(recorded["log"])
+    direct = counts(tmp_path / "d" / "run.mcap")
+    nbr = {key: direct.pop(key) for key in [k for k in direct if k.endswith("/nbr")]}
+    assert nbr == {f"agent/{i}/nbr": res.scenario.run.ticks + 1 for i in res.scenario.ids}
+    assert direct == counts(recorded["log"])
+    from analysis.replay import verify
+
+    assert verify(str(tmp_path / "d" / "run.mcap"))["ok"]
     assert_same_trajectory(load_trajectory(open_log(tmp_path / "d" / "run.mcap"))[0],
                            load_trajectory(open_log(recorded["log"]))[0])
 
@@ -373,10 +381,10 @@ def test_recorder_counts_gaps_tails_and_restarts(tmp_path: Path) -> None:
     out = "formation/unit/agent/3/out"
     z = np.zeros(2)
     core.on_sample(out, messages.encode_hello(0, 0, 3, z, z, 1))
-    core.on_sample(out, messages.encode_out(0, 1, 3, z, z, z))
-    core.on_sample(out, messages.encode_out(2, 3, 3, z, z, z))  # seq 2 never arrived
+    core.on_sample(out, messages.encode_out(0, 1, 3, z, z, z, z, z))
+    core.on_sample(out, messages.encode_out(2, 3, 3, z, z, z, z, z))  # seq 2 never arrived
     core.on_sample(out, messages.encode_hello(-1, 0, 3, z, z, 2))  # a restarted process
-    core.on_sample(out, messages.encode_out(3, 1, 3, z, z, z))
+    core.on_sample(out, messages.encode_out(3, 1, 3, z, z, z, z, z))
     core.on_sample("formation/unit/bye/agent/3",
                    messages.encode_bye(5, 9, 3, {"sent_by_key": {"agent/3/out": 4}}))  # seq 2, 3 never came
     s = core.summary()

@@ -46,7 +46,7 @@ def bad_messages(keys: Keys, k: int, dim: int) -> list[tuple[str, bytes]]:
     z = np.zeros(dim)
     return [
         (keys.agent_out(2), b"\xc1 garbage \x00\xff"),
-        (keys.agent_out(2), messages.encode_out(k + 2, 0, 3, z + 1e6, z, z)),
+        (keys.agent_out(2), messages.encode_out(k + 2, 0, 3, z + 1e6, z, z, z, z)),
     ]
 
 

@@ -9,6 +9,8 @@ run is recorded), whatever N.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import itertools
 import json
 import os
 import socket
@@ -97,7 +99,54 @@ def test_default_plan_is_a_star_on_127_0_0_1() -> None:
         assert o.connect == (orch, world) and o.listen == () and not o.gossip and o.lease_ms == 2000
     cmd = plan.manual_command("RUN", 3, 10)
     assert f"--connect {orch} --connect {world}" in cmd and "--no-gossip" in cmd
-    assert "--lease-ms" not in cmd and "--listen" not in cmd
+    assert "--lease-ms" not in cmd and "--listen" not in cmd  # (no edges given: no neighbour links)
+
+
+def test_neighbours_are_linked_directly_the_lower_id_listening() -> None:
+    """paper-example-1's edges 1-2, 1-3, 2-3, 2-4, 3-5, 4-5: 1, 2, 3, 4 listen for their
+    higher-id neighbours, who connect to them; a hand-started follower gets the same endpoints."""
+    edges = [(1, 2), (1, 3), (2, 3), (2, 4), (3, 5), (4, 5)]
+    # (--manual needs --listen: 127.0.0.1 here, for a follower started by hand on this machine)
+    listen = (f"tcp/127.0.0.1:{free_port()}",)
+    plan = plan_network(ZenohOptions(lease_ms=2000, listen=listen), Placement(), manual=(3,), edges=edges)
+    hubs = (*plan.own.listen, *plan.world_listen)
+    ep = plan.neighbour_listen
+    assert sorted(ep) == [1, 2, 3, 4] and len(set(ep.values())) == 4
+    assert all(e.startswith("tcp/127.0.0.1:") for e in ep.values())
+    want = {1: (), 2: (ep[1],), 3: (ep[1], ep[2]), 4: (ep[2],), 5: (ep[3], ep[4])}
+    for i in range(1, 6):
+        o = plan.options("agent", i)
+        assert o.connect == (*hubs, *want[i]), i
+        assert o.listen == ((ep[i],) if i in ep else ()), i
+    cmd = plan.manual_command("RUN", 3, 10)
+    assert f"--connect {ep[1]} --connect {ep[2]}" in cmd and f"--listen {ep[3]}" in cmd
+    # a fixed orchestrator port: on another host the orchestrator's port + 2 + id, here a free one
+    home = Host("lab1", "10.0.0.1", local=True)
+    placement = Placement(machines={"lab1": home, "lab2": Host("lab2", "10.0.0.2")}, world="lab1",
+                          leader="lab1", followers={1: "lab2", 2: "lab2"}, port=7447)
+    fixed = plan_network(ZenohOptions(), placement, edges=edges)
+    assert fixed.neighbour_listen[1] == "tcp/10.0.0.2:7450" and fixed.neighbour_listen[2] == "tcp/10.0.0.2:7451"
+    assert fixed.neighbour_listen[3].startswith("tcp/10.0.0.1:") and fixed.neighbour_listen[3] != "tcp/10.0.0.1:7452"
+
+
+def test_two_hand_started_neighbours_on_unknown_machines_are_one_clear_error() -> None:
+    home = Host("lab1", "10.0.0.1", local=True)
+    placement = Placement(machines={"lab1": home}, world="lab1", leader="lab1",
+                          followers={3: "manual", 5: "manual"}, port=7447)
+    with pytest.raises(UserError, match="followers 3 and 5 are graph neighbours and both started by hand"):
+        plan_network(ZenohOptions(), placement, edges=[(1, 3), (3, 5)])
+    # one of them alone: it connects to its neighbour, which listens on its host
+    plan = plan_network(ZenohOptions(), dataclasses.replace(placement, followers={3: "manual"}), edges=[(1, 3), (3, 5)])
+    assert sorted(plan.neighbour_listen) == [1, 5]  # (on the home host: free ports)
+    # both on a machine with manual = true: started by hand, at an address the plan knows
+    lab3 = Host("lab3", "10.0.0.3", manual=True)
+    on_lab3 = dataclasses.replace(placement, machines={"lab1": home, "lab3": lab3}, followers={3: "lab3", 5: "lab3"})
+    plan3 = plan_network(ZenohOptions(), on_lab3, edges=[(1, 3), (3, 5)])
+    assert plan3.manual == (3, 5) and plan3.neighbour_listen[3] == "tcp/10.0.0.3:7452"
+    assert plan3.options("agent", 5).connect[-1] == "tcp/10.0.0.3:7452"
+    assert "--listen tcp/10.0.0.3:7452" in plan3.manual_command("R", 3, 10)
+    assert plan.options("agent", 3).listen == ()
+    assert plan.options("agent", 3).connect[-2:] == (plan.neighbour_listen[1], plan.neighbour_listen[5])
 
 
 def test_recorded_star_the_recorder_listens_and_everyone_connects_to_it() -> None:
@@ -175,14 +224,22 @@ def tcp_peers(pid: int) -> list[int]:
     return sorted(ports)
 
 
+def _endpoint_port(argv: tuple[str, ...], flag: str) -> list[int]:
+    return [int(b.rsplit(":", 1)[1]) for a, b in itertools.pairwise(argv) if a == flag]
+
+
 @pytest.mark.parametrize("recorded", [False, True])
-def test_followers_link_only_to_the_world_and_the_orchestrator(recorded: bool, tmp_path: Path) -> None:
+def test_followers_link_only_to_the_hubs_and_their_graph_neighbours(recorded: bool, tmp_path: Path) -> None:
+    """Each follower holds exactly one TCP link to the orchestrator, the world (and the recorder)
+    and one to each of its graph neighbours: to the neighbour's listener when the neighbour has
+    the lower id, from the neighbour otherwise; none to any other follower."""
     from orchestrator.api import run, simulate
     from orchestrator.recording import RecordOptions
-    from tests.helpers import assert_same_trajectory
+    from tests.helpers import assert_same_trajectory, proc_info
 
     port = star_port()
     seen: dict[str, list[int]] = {}
+    argv: dict[str, tuple[str, ...]] = {}
     pids: list[int] = []
 
     def on_running(keys: object, startup_s: float) -> None:  # tick 0 has started: everyone joined
@@ -190,14 +247,27 @@ def test_followers_link_only_to_the_world_and_the_orchestrator(recorded: bool, t
         seen["leader"] = tcp_peers(pids[1])
         for i, pid in enumerate(pids[2:], start=1):
             seen[f"agent {i}"] = tcp_peers(pid)
+            info = proc_info(pid)
+            argv[f"agent {i}"] = info.argv if info is not None else ()
 
     # paced at real time (the world's --pace): every process is still there when tick 0 is seen
     record = RecordOptions(path=tmp_path / "run.mcap" if recorded else None, speed=1.0)
     res = run("paper-example-1", overrides=["run.T=3"], zenoh=ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)),
               on_started=lambda p, keys: pids.extend(p), on_running=on_running, record=record)
     hubs = [port, port + 1] + ([port + 2] if recorded else [])
-    for name in ("leader", *(f"agent {i}" for i in range(1, 6))):
-        assert seen[name] == hubs, f"{name} links to ports {seen[name]}, expected only {hubs}"
+    assert seen["leader"] == hubs, f"the leader links to ports {seen['leader']}, expected only {hubs}"
+    topology = res.scenario.topology
+    listen = {i: _endpoint_port(argv[f"agent {i}"], "--listen") for i in range(1, 6)}
+    for i in range(1, 6):
+        lower = [j for j in topology.neighbours(i) if j < i]
+        higher = [j for j in topology.neighbours(i) if j > i]
+        assert listen[i] == ([] if not higher else listen[i][:1]), (i, listen)
+        to_listeners = sorted(hubs + [listen[j][0] for j in lower])
+        known = set(hubs) | {p for ps in listen.values() for p in ps}
+        outgoing = sorted(p for p in seen[f"agent {i}"] if p in known)
+        incoming = [p for p in seen[f"agent {i}"] if p not in known]  # a neighbour's ephemeral port
+        assert outgoing == to_listeners, f"agent {i} links to {outgoing}, expected {to_listeners}"
+        assert len(incoming) == len(higher), f"agent {i}: {len(incoming)} links in, neighbours {higher} connect"
     # the world: its link to the orchestrator, and (remote ports of) the 6 that connected to it
     assert port in seen["world"] and len(seen["world"]) == 1 + 6 + (1 if recorded else 0), seen["world"]
     ref = simulate("paper-example-1", overrides=["run.T=3"])

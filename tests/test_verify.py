@@ -181,7 +181,9 @@ def test_one_dropped_inbox_is_named(plain: Path, tmp_path: Path, capsys: pytest.
 
 def test_the_gutted_log_of_issue_11_is_refused(plain: Path, tmp_path: Path,
                                                capsys: pytest.CaptureFixture[str]) -> None:
-    """All inboxes but 5 removed: the old verify said ok (checked 5, unpaired 495)."""
+    """All inboxes but 5 removed: the old verify said ok (checked 5, unpaired 495). Of follower 1's
+    5 steps, 4 can be re-run: at tick 0 its neighbours' data is their sensed state of tick 0,
+    which only their (removed) inboxes of tick 0 hold."""
     kept = {"world/to/1": 5}
 
     def gut(rel: str, nth: int, payload: bytes) -> bytes | None:
@@ -190,7 +192,8 @@ def test_the_gutted_log_of_issue_11_is_refused(plain: Path, tmp_path: Path,
         return payload
 
     res = _refused(_edited(plain, tmp_path, gut), capsys, "pairing", "follower 2, tick 0", "world/to/2")
-    assert res["unpaired"] == N * TICKS - 5 and res["checked"] == 5 and res["expected"] == N * TICKS
+    assert res["unpaired"] == N * TICKS - 5 and res["checked"] == 4 and res["expected"] == N * TICKS
+    assert res["failures"]["law"] == 1
     assert res["failures"]["coverage"] == N * TICKS - 5 and res["failures"]["ends"] == N  # each inbox stream's tail
 
 
@@ -259,7 +262,11 @@ def test_a_step_removed_and_renumbered_is_missed_by_the_coverage(plain: Path, tm
     path = _edited(plain, tmp_path, _renumber({"world/to/3": 41, "agent/3/out": 41}))
     res = _refused(path, capsys, "coverage", "follower 3, tick 41", "world/to/3", "agent/3/out")
     assert res["failures"]["sequence"] == res["failures"]["pairing"] == res["failures"]["ends"] == 0
-    assert res["checked"] == N * TICKS - 1 and res["expected"] == N * TICKS
+    # follower 3's out of tick 41 carried its data of tick 42: its neighbours 1, 2, 5 cannot be
+    # re-run at tick 42 either (the law check names each), and its own tick 42 starts from the
+    # estimates of tick 41, not of 42
+    assert res["checked"] == N * TICKS - 1 - 3 and res["expected"] == N * TICKS
+    assert res["failures"]["law"] == 3 + 1
 
 
 def test_a_world_state_removed_and_renumbered_is_missing(plain: Path, tmp_path: Path,
@@ -302,3 +309,29 @@ def test_a_changed_link_state_fails_the_link_model(faulty: Path, tmp_path: Path,
 
     _refused(_edited(faulty, tmp_path, _at("world/state", 25, edit)), capsys, "links",
              "world/state of tick 25", f"link {edges[e][0]}-{edges[e][1]} is 0, the link model says 2")
+
+
+def test_a_log_of_schema_version_1_is_refused_by_verify_and_read_by_report_and_info(
+        plain: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A log of the previous message schema (the world relayed the neighbours' data): replay
+    --verify refuses it in one line naming the version; info says the version; report reads its
+    world states and events (unchanged since version 1) and gives the same metrics."""
+    from analysis.logfile import log_info
+    from analysis.report import load_run
+
+    def v1(rel: str, nth: int, payload: bytes) -> bytes:
+        obj = unpack(payload)
+        obj["ver"] = 1
+        return pack(obj)
+
+    def no_version(name: str, meta: dict[str, str]) -> dict[str, str]:
+        return {k: v for k, v in meta.items() if k != "schema_version"} if name == "formation.run" else meta
+
+    old = tmp_path / "v1.mcap"
+    edit_log(plain, old, v1, metadata_change=no_version)
+    capsys.readouterr()
+    code = main(["replay", str(old), "--verify"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "schema version 1" in err[0] and "Traceback" not in err[0], err
+    assert log_info(old)["schema_version"] == 1 and log_info(plain)["schema_version"] == 2
+    assert load_run(old).metrics == load_run(plain).metrics

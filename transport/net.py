@@ -344,9 +344,11 @@ class EndpointWatch:
 
 
 def diagnose(opts: ZenohOptions, error: str, answered: Iterable[str] = ()) -> str:
-    """Say which endpoint failed and the likely cause: an endpoint that accepted a TCP connection
-    (while the session was being opened, ``answered``, or now) but gave no session refused it;
-    one that never did is silent."""
+    """Say which endpoint failed and the likely cause: a listener that could not be opened; an
+    endpoint that accepted a TCP connection (while the session was being opened, ``answered``, or
+    now) but gave no session refused it; one that never did is silent."""
+    if "new TCP listener" in error or "Address already in use" in error:
+        return f"cannot listen on {', '.join(opts.listen)}: {error.split(' at /')[0]}"
     if not opts.connect:
         return f"cannot open a Zenoh session listening on {opts.endpoints()}: {error.split(' at /')[0]}"
     earlier = set(answered)
@@ -570,12 +572,16 @@ def subscribe_liveliness(session: zenoh.Session, key_expr: str, events: EventQue
     return events.subscribe_liveliness(session, key_expr, "alive")
 
 
-def declare_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+def declare_publisher(session: zenoh.Session, key: str, drop: bool = False,
+                      express: bool = False) -> zenoh.Publisher:
+    """A publisher with CongestionControl.BLOCK (nothing is dropped on the way), or with
+    ``drop`` DROP: a link that does not drain drops the message instead of blocking the put (a
+    follower's data for its neighbours: docs/architecture.md). ``express``: not batched, sent at
+    once."""
     import zenoh
 
-    return session.declare_publisher(
-        key, congestion_control=zenoh.CongestionControl.BLOCK, encoding=ENCODING
-    )
+    cc = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
+    return session.declare_publisher(key, congestion_control=cc, encoding=ENCODING, express=express)
 
 
 def listen_endpoint(port: int, host: str = "127.0.0.1") -> str:

@@ -21,6 +21,8 @@ it cannot live without, then waits for what its role needs:
   :class:`DeadlinePassed` saying how long it waited and for what.
 * **timers**: ``loop.every(period_s, fn)`` calls ``fn`` between inputs at least that often (the
   recorder flushes its file so), and a time-dependent ``ready`` is looked at as often.
+  ``loop.timer(fn)`` is a one-shot timer a handler arms (``.arm(delay_s)``) and disarms: a
+  follower's wait for a neighbour's data of the tick (``run.link_timeout_ms``).
 * **stop**: SIGTERM / SIGINT (``transport.runtime.install_stop_signals``) put a stop item in the
   queue; it ends any wait with :class:`StopRequested`.
 
@@ -139,6 +141,13 @@ class NodeLoop:
         """Call ``fn()`` between inputs at least every ``period_s`` while waiting."""
         self._timers.append(_Timer(time.monotonic() + period_s, period_s, fn))
 
+    def timer(self, fn: Callable[[], None]) -> OneShot:
+        """A one-shot timer, disarmed: ``arm(delay_s)`` makes the loop call ``fn()`` once that
+        much later (between inputs), ``disarm()`` takes it back. A handler may arm it."""
+        timer = OneShot(math.inf, None, fn)
+        self._timers.append(timer)
+        return timer
+
     def close(self) -> None:
         """Undeclare the subscribers (the session closes after)."""
         for sub in self._declared:
@@ -225,8 +234,7 @@ class NodeLoop:
             if item is None:
                 continue  # a timer, a grace or the deadline is due: looked at above
             self.handle(item)
-            if item[0] == ALIVE:  # a watched peer may have started its grace
-                due = self._next_due()
+            due = self._next_due()  # a watched peer may have started its grace, a handler armed a timer
             if idle and deadline_s is not None:
                 end = now() + deadline_s
 
@@ -244,8 +252,8 @@ class NodeLoop:
         """Run the timers that are due; a watched peer whose grace ran out ends the node."""
         for timer in self._timers:
             if t >= timer.due:
+                timer.due = math.inf if timer.period_s is None else t + timer.period_s
                 timer.fn()
-                timer.due = t + timer.period_s
         for key, when in self._leaving.items():
             if t >= when:
                 raise PeerLeft(self.watched[key][0], key)
@@ -282,9 +290,23 @@ class NodeLoop:
 
 @dataclass
 class _Timer:
-    due: float  # time.monotonic() of the next call
-    period_s: float
+    due: float  # time.monotonic() of the next call (inf: none)
+    period_s: float | None  # None: one-shot
     fn: Callable[[], None]
+
+
+class OneShot(_Timer):
+    """A one-shot timer of a node loop (:meth:`NodeLoop.timer`)."""
+
+    def arm(self, delay_s: float) -> None:
+        self.due = time.monotonic() + delay_s
+
+    def disarm(self) -> None:
+        self.due = math.inf
+
+    @property
+    def armed(self) -> bool:
+        return self.due != math.inf
 
 
 def _text(waiting_for: str | Callable[[], str]) -> str:

@@ -1,8 +1,10 @@
 """The world's node logic, free of I/O: true bodies, sensing, the link model, integration.
 
-``inboxes()`` builds what each active follower receives for the current tick; ``advance()``
-applies the followers' controls (zero for a lost follower, whose body drifts). The world process
-and the in-process reference both drive this class, so they agree to the bit.
+``inboxes()`` builds what each active follower receives from the world for the current tick
+(what is its own: its sensing, the states of its links); ``advance()`` applies the followers'
+controls (zero for a lost follower, whose body drifts). The world process and the in-process
+reference both drive this class, so they agree to the bit. The followers' data for each other
+does not pass here: it goes from neighbour to neighbour (docs/architecture.md).
 """
 
 from __future__ import annotations
@@ -14,8 +16,9 @@ from numpy.typing import NDArray
 
 from contract.integrator import integrator
 from contract.messages import Inbox
+from contract.radio import TOO_OLD, UP
 from contract.scenario import Scenario
-from world.links import UP, LinkModel
+from world.links import LinkModel
 from world.sensing import distance_matrix
 
 Array = NDArray[np.float64]
@@ -39,27 +42,20 @@ class WorldCore:
         self.v0hat = np.zeros_like(self.v)
         self.active = np.ones(self.n, dtype=bool)
         self.hears_leader = np.array([i in scenario.topology.leader_links for i in scenario.ids])
-        # For follower i (0-based): its neighbours' 0-based indices and the edge index of each.
-        self._nbrs: list[tuple[NDArray[np.intp], NDArray[np.intp]]] = []
+        # For follower i (0-based): (neighbour index, edge index) pairs, its neighbours in id order.
         edge_of = {}
         for e, (a, b) in enumerate(scenario.topology.edges):
             edge_of[(a, b)] = edge_of[(b, a)] = e
-        for i in scenario.ids:
-            js = scenario.topology.neighbours(i)
-            self._nbrs.append(
-                (
-                    np.array([j - 1 for j in js], dtype=np.intp),
-                    np.array([edge_of[(i, j)] for j in js], dtype=np.intp),
-                )
-            )
-        # The same, as Python lists: (neighbour index, edge index) pairs, in id order.
-        self._nbr_lists = [list(zip(js.tolist(), es.tolist())) for js, es in self._nbrs]
-        self._id_column = np.arange(1.0, self.n + 1.0)[:, np.newaxis]  # follower ids as floats
+        self._nbr_lists = [[(j - 1, edge_of[(i, j)]) for j in scenario.topology.neighbours(i)]
+                           for i in scenario.ids]
         self.dist: Array = distance_matrix(self.p)
         self.edge_state: NDArray[np.int8] = np.zeros(len(scenario.topology.edges), dtype=np.int8)
         self.leader_up: NDArray[np.bool_] = np.ones(self.n, dtype=bool)
-        # What the followers sent at earlier ticks, for delayed links: (tick table, edge states).
-        self._history: deque[tuple[Array, NDArray[np.int8]]] = deque(maxlen=self.links.faults.max_delay)
+        # The link states of earlier ticks, for delayed links.
+        self._history: deque[NDArray[np.int8]] = deque(maxlen=self.links.faults.max_delay)
+        # The noise of the followers' own sensing, drawn one tick ahead: (tick, p noise, v noise).
+        self._noise: tuple[int, Array, Array] | None = None
+        self._was_active = self.active.copy()  # at the last inboxes(): who is back at this tick
 
     @property
     def edges_up(self) -> NDArray[np.bool_]:
@@ -72,13 +68,26 @@ class WorldCore:
         self.leader_up = self.links.leader_up(self.k)
         return self.edge_state
 
-    def inboxes(self, p0: Array, v0: Array) -> list[Inbox | None]:
-        """What every follower receives for tick k (None for a lost one), given the leader's
-        state at tick k. Call once per tick, before ``advance``.
+    def _own_noise(self, k: int, sigma_p: float, sigma_v: float) -> tuple[Array, Array]:
+        """The noise of every follower's sensing of itself at tick k: drawn at tick k - 1 (after
+        that tick's CA noise, the order the draws have always had), or now at the first tick."""
+        held = self._noise
+        if held is not None and held[0] == k:
+            return held[1], held[2]
+        faults = self.links.faults
+        return faults.noise(self.p.shape, sigma_p), faults.noise(self.v.shape, sigma_v)
 
-        The rows are built as Python lists of floats, the form they travel in (msgpack): the
-        world process packs them as they are and the reference hands them to the followers'
-        cores as they are; either way the follower sees the same float64 values.
+    def inboxes(self, p0: Array, v0: Array) -> list[Inbox | None]:
+        """What every follower receives from the world for tick k (None for a lost one), given the
+        leader's state at tick k. Call once per tick, before ``advance``.
+
+        Per follower: its sensed p, v; its CA sensing; one link code per graph neighbour
+        (``contract/radio.py``: up, or why the neighbour's data does not reach it) and the delay of
+        each delayed link; the leader's state if it hears it; the neighbours that rejoin now. With noise on at tick k its true
+        p, v; with noise on at tick k+1 the noise drawn for its sensing then (docs/architecture.md:
+        it reports its tick k+1 state to its neighbours as they would sense it). Vectors are
+        Python lists of floats, the form they travel in (msgpack); the world process packs them
+        as they are and the reference hands them to the followers' cores as they are.
         """
         k = self.k
         state = self.observe()
@@ -87,16 +96,23 @@ class WorldCore:
         noisy = sigma_p > 0.0 or sigma_v > 0.0
         p_meas, v_meas = self.p, self.v
         if noisy:  # what each follower senses of itself (and reports to its neighbours)
-            p_meas = self.p + faults.noise(self.p.shape, sigma_p)
-            v_meas = self.v + faults.noise(self.v.shape, sigma_v)
-        table = np.concatenate([p_meas, v_meas, self.p0hat, self.v0hat], axis=1)
-        # Row j as a neighbour sends it, [j+1, p, v, p0hat, v0hat]: built once, shared by every
-        # inbox it goes into (nobody mutates a row).
-        id_rows = np.concatenate([self._id_column, table], axis=1).tolist()
+            noise_p, noise_v = self._own_noise(k, sigma_p, sigma_v)
+            p_meas = self.p + noise_p
+            v_meas = self.v + noise_v
         p_list, v_list = p_meas.tolist(), v_meas.tolist()
-        up = (state == UP).tolist()
+        codes = state.tolist()
         delays = faults.delays(k) if faults.max_delay else {}
         sensed = self._sensed_rows(noisy, sigma_p, sigma_v)
+        ahead_p, ahead_v = faults.noise_sigmas(k + 1)
+        next_noise: tuple[list, list] | None = None
+        if ahead_p > 0.0 or ahead_v > 0.0:  # drawn now: after this tick's CA noise, as always
+            n_p, n_v = faults.noise(self.p.shape, ahead_p), faults.noise(self.v.shape, ahead_v)
+            self._noise = (k + 1, n_p, n_v)
+            next_noise = (n_p.tolist(), n_v.tolist())
+        true_p = self.p.tolist() if noisy else None
+        true_v = self.v.tolist() if noisy else None
+        back = (self.active & ~self._was_active).tolist()  # rejoined at this tick
+        self._was_active = self.active.copy()
         leader_row = np.concatenate([p0, v0]).tolist()
         leader_up = (self.hears_leader & self.leader_up).tolist()
         out: list[Inbox | None] = []
@@ -106,17 +122,20 @@ class WorldCore:
                 continue
             delayed: list[tuple[int, int]] = []
             if not delays:
-                nbrs = [id_rows[j] for j, e in self._nbr_lists[i] if up[e]]
+                links = tuple([codes[e] for _j, e in self._nbr_lists[i]])
             else:
-                js, es = self._nbrs[i]
-                nbr_array, delayed = self._delayed_rows(js, es, state, table, delays)
-                nbrs = nbr_array.tolist()
+                links, delayed = self._delayed_links(i, state, delays)
             out.append(
-                Inbox(k=k, seq=k, p=p_list[i], v=v_list[i], nbrs=nbrs, sensed=sensed[i],
-                      leader=leader_row if leader_up[i] else None, delayed=tuple(delayed))
+                Inbox(k=k, seq=k, p=p_list[i], v=v_list[i], nbrs=(), sensed=sensed[i],
+                      leader=leader_row if leader_up[i] else None, delayed=tuple(delayed), links=links,
+                      true_p=None if true_p is None else true_p[i],
+                      true_v=None if true_v is None else true_v[i],
+                      noise_p=None if next_noise is None else next_noise[0][i],
+                      noise_v=None if next_noise is None else next_noise[1][i],
+                      fresh=tuple([j + 1 for j, _e in self._nbr_lists[i] if back[j]]) if any(back) else ())
             )
         if faults.max_delay:
-            self._history.append((table, state.copy()))
+            self._history.append(state.copy())
         return out
 
     def _sensed_rows(self, noisy: bool, sigma_p: float, sigma_v: float) -> list[list[list[float]]]:
@@ -145,28 +164,25 @@ class WorldCore:
             out[i].append(row)
         return out
 
-    def _delayed_rows(self, js: NDArray[np.intp], es: NDArray[np.intp], state: NDArray[np.int8],
-                      table: Array, delays: dict[int, int]) -> tuple[Array, list[tuple[int, int]]]:
-        """Neighbour rows when some links are delayed: a delayed link carries the sender's
-        tick k-n data, and only if the link was up at tick k-n as well as now (docs/model.md)."""
-        rows = []
+    def _delayed_links(self, i: int, state: NDArray[np.int8],
+                       delays: dict[int, int]) -> tuple[tuple[int, ...], list[tuple[int, int]]]:
+        """Follower i's link codes when some links are delayed: a link delayed by n carries the
+        sender's tick k-n data, and only if the link was up at tick k-n as well as now
+        (docs/model.md); else the cause it was down then (or, before tick n, ``TOO_OLD``)."""
+        codes: list[int] = []
         delayed: list[tuple[int, int]] = []
-        for j, e in zip(js, es):
-            if state[e] != UP:
-                continue
-            lag = delays.get(int(e), 0)
-            if lag == 0:
-                rows.append(np.concatenate([[j + 1.0], table[j]]))
-                continue
-            if lag > len(self._history):
-                continue  # no message that old exists yet: nothing arrives
-            old_table, old_state = self._history[-lag]
-            if old_state[e] != UP:
-                continue  # the link was down when that older message was sent
-            rows.append(np.concatenate([[j + 1.0], old_table[j]]))
-            delayed.append((int(j) + 1, lag))
-        nbrs = np.array(rows) if rows else np.zeros((0, 1 + 4 * self.dim))
-        return nbrs, delayed
+        for j, e in self._nbr_lists[i]:
+            code = int(state[e])
+            lag = delays.get(e, 0)
+            if code == UP and lag:
+                if lag > len(self._history):
+                    code = TOO_OLD  # no message that old exists yet: nothing arrives
+                else:
+                    code = int(self._history[-lag][e])  # down when that older message was sent?
+                    if code == UP:
+                        delayed.append((j + 1, lag))
+            codes.append(code)
+        return tuple(codes), delayed
 
     def advance(self, u: Array, p0hat_next: Array, v0hat_next: Array) -> None:
         """Apply u (N, m) over one period (rows of lost followers must be 0); record the

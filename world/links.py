@@ -19,12 +19,11 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from contract.radio import FAULT, LOST, RANGE, STATE_NAMES, UP  # noqa: F401  (re-exported)
 from contract.scenario import Scenario
 from world.faults import FaultModel
 
-# Link state codes, per edge and tick (also in the trajectory's ``link_state``).
-UP, RANGE, FAULT, LOST = 0, 1, 2, 3
-STATE_NAMES = {UP: "up", RANGE: "range", FAULT: "fault", LOST: "endpoint_lost"}
+# Link state codes, per edge and tick (also in the trajectory's ``link_state``): contract/radio.py.
 
 
 class LinkModel:

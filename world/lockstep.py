@@ -20,7 +20,7 @@ from contract.scenario import Scenario
 from transport.net import JoinTimeout
 from transport.node import NodeLoop, PeerLeft
 from transport.runtime import HEARTBEAT_S
-from world.node import AgentLost, RoleLost, Send, WorldNode
+from world.node import AgentLost, PathFailed, RoleLost, Send, WorldNode
 from world.tick import run_ticks
 
 PROG = "formation world"
@@ -117,6 +117,14 @@ def run_lockstep(node: LockstepWorld, endpoints: str) -> int:
         print(f"{PROG}: {exc}; aborting the run (on_agent_loss = \"abort\")", file=sys.stderr,
               flush=True)
         return EXIT_AGENT_LOST
+    except PathFailed as exc:
+        node.aborted = str(exc)
+        if node.publish_state:  # recording
+            node.send_state(node.core.k)
+        node.send("event", 0, messages.encode_event(exc.tick, node._seq("event"), "world", "abort",
+                                                    receiver=exc.receiver, senders=list(exc.senders), cause=str(exc)))
+        print(f"{PROG}: {exc}; stopping", file=sys.stderr, flush=True)
+        return 1
     except RoleLost as exc:
         node.aborted = str(exc)
         if node.publish_state:  # recording

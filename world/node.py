@@ -28,6 +28,20 @@ class AgentLost(Exception):
         super().__init__(f"follower {fid} lost at tick {tick}: {cause}")
 
 
+class PathFailed(Exception):
+    """With emulated links, a follower never got a neighbour's data of the tick: a path between
+    two followers failed, and no timeout can end it deterministically (exit 1)."""
+
+    def __init__(self, receiver: int, senders: tuple[int, ...], tick: int, waited_s: float) -> None:
+        self.receiver, self.senders, self.tick = receiver, senders, tick
+        paths = ", ".join(f"{j} -> {receiver}" for j in senders)
+        super().__init__(
+            f"tick {tick}: follower {receiver} got no data from its neighbour{'s' if len(senders) > 1 else ''} "
+            f"{', '.join(map(str, senders))} within {waited_s:g} s: the path{'s' if len(senders) > 1 else ''} "
+            f"{paths} failed (with emulated links a real network fault has no timeout; run.links = "
+            '"network" counts it as a network drop)')
+
+
 class RoleLost(Exception):
     """The leader or the orchestrator left: the run cannot go on (exit 1)."""
 
@@ -72,6 +86,8 @@ class WorldNode(TickSteps):
         self.aborted: str | None = None
         self.started = False
         self.faulted: dict[int, str] = {}  # follower -> the loss cause of the fault acting on it now
+        # network links: (receiver, sender) -> ticks the receiver's law went without the sender's data
+        self.network_drops: dict[tuple[int, int], int] = {}
         # recording: publish world/state of every tick (off: nothing on the hot path but a test)
         self.publish_state = False
         self.state_sent = -1  # the last tick whose state went out
@@ -125,10 +141,15 @@ class WorldNode(TickSteps):
         if msg.k != self.core.k or msg.src not in self.expected:
             self.drops.drop("tick")
             return
+        if msg.type == messages.STALL:
+            waited = messages.unpack(payload, messages.STALL).get("waited", 0.0)
+            raise PathFailed(msg.src, msg.unheard, msg.k, float(waited) if isinstance(waited, (int, float)) else 0.0)
         if msg.src in self.outs:
             self.drops.drop("duplicate")
             return
         self.outs[msg.src] = msg
+        for j in msg.unheard:  # network links: the receiver's law went without j's data
+            self.network_drops[(msg.src, j)] = self.network_drops.get((msg.src, j), 0) + 1
 
     def on_hello(self, msg: messages.Out) -> None:
         fid = msg.src
@@ -249,8 +270,7 @@ class WorldNode(TickSteps):
             if box is None:
                 continue
             expected.add(i)
-            send("inbox", i, encode(k, self._seq(streams[i]), box.p, box.v, box.nbrs, box.sensed, box.leader,
-                                    box.delayed))
+            send("inbox", i, encode(box, self._seq(streams[i])))
         if self.publish_state:  # recording
             self.send_state(k)
 
@@ -294,13 +314,21 @@ class WorldNode(TickSteps):
 
     def counters(self) -> dict[str, Any]:
         dropped: dict[str, int] = dict(self.drops.as_dict())
+        unheard: dict[str, int] = {}
         for counters in self.byes.values():
             for cause, count in counters.get("dropped", {}).items():
                 dropped[cause] = dropped.get(cause, 0) + int(count)
+            for cause, count in counters.get("unheard", {}).items():
+                unheard[cause] = unheard.get(cause, 0) + int(count)
         return {
             "messages_dropped": sum(dropped.values()),
             "messages_dropped_by_cause": dict(sorted(dropped.items())),
             "world_dropped": self.drops.as_dict(),
+            # as the receivers counted them: the link-ticks a neighbour's data did not reach a law,
+            # by cause (each link twice, once per direction)
+            "unheard_by_cause": dict(sorted(unheard.items())),
+            # network links: per path sender -> receiver, the ticks its data did not reach the law
+            "network_drops": {f"{j}->{i}": n for (i, j), n in sorted(self.network_drops.items())},
             "byes": sorted(self.byes),
             "events": self.events,
         }

@@ -171,6 +171,8 @@ class RunSpec:
     on_agent_loss: str
     loss_deadline_s: float
     join_timeout_s: float
+    links: str = "emulated"  # "emulated": deterministic; "network": the real network's drops count too
+    link_timeout_ms: float = 100.0  # network links: how long a follower waits for a neighbour's data
 
     @property
     def ticks(self) -> int:

@@ -221,8 +221,12 @@ class _Validator:
         join = t.number("join_timeout_s", DEFAULT_JOIN_TIMEOUT_S)
         if join <= 0:
             raise t.error("join_timeout_s", f"must be > 0, got {join!r}")
+        links = t.string("links", "emulated", ("emulated", "network"))
+        link_timeout = t.number("link_timeout_ms", 100.0)
+        if link_timeout <= 0:
+            raise t.error("link_timeout_ms", f"must be > 0, got {link_timeout!r}")
         t.finish()
-        return RunSpec(dt, T, seed, integrator, on_loss, deadline, join)
+        return RunSpec(dt, T, seed, integrator, on_loss, deadline, join, links, link_timeout)
 
     def law(self, c: _Table, f: _Table, dim: int, dt: float) -> LawParams:
         k1 = c.number("k1")

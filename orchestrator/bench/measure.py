@@ -141,9 +141,13 @@ def measure_run(n: int, ticks: int, extra: tuple[tuple[str, str], ...] = (), tot
 
 
 def measure_floor(n: int, ticks: int, fanout: str = "one", work: str = "none",
-                  extra: tuple[tuple[str, str], ...] = (), timeout_s: float = 300.0) -> dict[str, Any]:
+                  extra: tuple[tuple[str, str], ...] = (), timeout_s: float = 300.0,
+                  neighbours: bool = False) -> dict[str, Any]:
     """The bare lockstep with N answering processes: ticks/s of the floor world's loop.
-    ``fanout``/``work`` add back parts of a real tick (``orchestrator/floor.py``)."""
+    ``fanout``/``work`` add back parts of a real tick (``orchestrator/floor.py``). With
+    ``neighbours``, the neighbour floor: each agent also hears its neighbours of the bench's grid
+    formation over the links a run would make (``orchestrator.placement.neighbour_links``) and
+    answers tick k once their messages of tick k - 1 are in (keys ``neighbour_floor_...``)."""
     import msgpack
 
     from orchestrator.distributed import make_run_id
@@ -170,9 +174,10 @@ def measure_floor(n: int, ticks: int, fanout: str = "one", work: str = "none",
                       "--fanout", fanout, "--work", work, *ZenohOptions(extra=extra, gossip=False).as_args()]
             world = launcher.spawn("orchestrator.floor", ["world", "--ticks", str(ticks), "--connect", endpoint,
                                                           "--listen", world_ep, *common])
+            links = _neighbour_args(n, endpoint) if neighbours else {}
             for i in range(1, n + 1):
                 launcher.spawn("orchestrator.floor", ["agent", "--id", str(i), "--connect", endpoint,
-                                                      "--connect", world_ep, *common], fid=i)
+                                                      "--connect", world_ep, *links.get(i, []), *common], fid=i)
             pids = launcher.pids()
             roles = {pids[0]: "world", os.getpid(): "orchestrator"}
             roles.update({pid: "agents" for pid in pids[1:]})
@@ -198,12 +203,33 @@ def measure_floor(n: int, ticks: int, fanout: str = "one", work: str = "none",
             result = json.loads(lines[-1])
             del sub
         ok = True
-        return {"ticks": ticks, "floor_ticks_per_s": round(result["ticks_per_s"], 2),
-                "floor_cpu_ms_per_tick": window.per_tick()}
+        name = "neighbour_floor" if neighbours else "floor"
+        return {"ticks": ticks, f"{name}_ticks_per_s": round(result["ticks_per_s"], 2),
+                f"{name}_cpu_ms_per_tick": window.per_tick()}
     finally:
         launcher.stop_all()
         if ok:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _neighbour_args(n: int, hub: str) -> dict[int, list[str]]:
+    """Per floor agent: --neighbours (its graph neighbours in the bench's grid) and the endpoints
+    a run would hand it for them (the lower id listens, the other connects to it)."""
+    from contract.hosts import Placement
+    from orchestrator.placement import neighbour_links
+
+    edges = grid_edges(n, 2)
+    listens, connects = neighbour_links(edges, Placement(), (), hub, False, set())
+    out: dict[int, list[str]] = {}
+    for i in range(1, n + 1):
+        nbrs = sorted({b for a, b in edges if a == i} | {a for a, b in edges if b == i})
+        args = ["--neighbours", ",".join(map(str, nbrs))] if nbrs else []
+        if i in listens:
+            args += ["--listen", listens[i]]
+        for ep in connects.get(i, ()):
+            args += ["--connect", ep]
+        out[i] = args
+    return out
 
 
 LADDER = (("fanout_each", "each", "none"), ("fanout_each_law", "each", "law"))
@@ -221,9 +247,12 @@ def bench(ns: list[int], ticks: int | None, repeat: int, log: TextIO, ladder: bo
         for r in range(repeat):
             print(f"  N = {n}: floor ({k} ticks) ...", file=log, flush=True)
             floor = measure_floor(n, k, extra=extra)
+            print(f"  N = {n}: neighbour floor ({k} ticks) ...", file=log, flush=True)
+            floor.update(measure_floor(n, k, extra=extra, neighbours=True))
             print(f"  N = {n}: run ({k} ticks) ...", file=log, flush=True)
             real = measure_run(n, k, extra)
-            print(f"         floor {floor['floor_ticks_per_s']:.0f} ticks/s, run {real['ticks_per_s']:.0f} "
+            print(f"         floor {floor['floor_ticks_per_s']:.0f} ticks/s, neighbour floor "
+                  f"{floor['neighbour_floor_ticks_per_s']:.0f}, run {real['ticks_per_s']:.0f} "
                   f"ticks/s, start-up {real['startup_s']:.2f} s, load {os.getloadavg()[0]:.2f}",
                   file=log, flush=True)
             steps = {}
@@ -240,8 +269,10 @@ def bench(ns: list[int], ticks: int | None, repeat: int, log: TextIO, ladder: bo
                 if steps[name] > best["ladder"][name]:
                     best["ladder"][name] = steps[name]
                     best["ladder"][name + "_cpu"] = steps[name + "_cpu"]
-            if floor["floor_ticks_per_s"] > best["floor_ticks_per_s"]:
-                best.update(floor)
+            for name in ("floor", "neighbour_floor"):
+                if floor[f"{name}_ticks_per_s"] > best[f"{name}_ticks_per_s"]:
+                    best[f"{name}_ticks_per_s"] = floor[f"{name}_ticks_per_s"]
+                    best[f"{name}_cpu_ms_per_tick"] = floor[f"{name}_cpu_ms_per_tick"]
             if real["ticks_per_s"] > best["ticks_per_s"]:
                 best["ticks_per_s"] = real["ticks_per_s"]
                 best["cpu_ms_per_tick"] = real["cpu_ms_per_tick"]
@@ -249,6 +280,7 @@ def bench(ns: list[int], ticks: int | None, repeat: int, log: TextIO, ladder: bo
             if real["agent_rss_mb"] is not None:
                 best["agent_rss_mb"] = max(best["agent_rss_mb"] or 0.0, real["agent_rss_mb"])
         best["ratio"] = round(best["ticks_per_s"] / best["floor_ticks_per_s"], 3)
+        best["neighbour_ratio"] = round(best["ticks_per_s"] / best["neighbour_floor_ticks_per_s"], 3)
         rows[n] = best
     return {
         "rows": rows,
@@ -264,9 +296,9 @@ def targets(rows: dict[int, dict[str, Any]]) -> list[tuple[str, bool | None, str
     out: list[tuple[str, bool | None, str]] = []
     for n in (5, 50):
         row = rows.get(n)
-        out.append((f"ticks/s >= {TARGET_RATIO} x floor at N = {n}",
-                    None if row is None else row["ratio"] >= TARGET_RATIO,
-                    "-" if row is None else f"{row['ratio']:.2f}"))
+        out.append((f"ticks/s >= {TARGET_RATIO} x neighbour floor at N = {n}",
+                    None if row is None else row["neighbour_ratio"] >= TARGET_RATIO,
+                    "-" if row is None else f"{row['neighbour_ratio']:.2f}"))
     row = rows.get(5)
     out.append((f"startup <= {TARGET_STARTUP_S:g} s at N = 5",
                 None if row is None else row["startup_s"] <= TARGET_STARTUP_S,
@@ -282,12 +314,13 @@ def print_table(report: dict[str, Any]) -> None:
     print(f"formation bench: {report['cpus']} CPUs, load average {' '.join(map(str, report['load_before']))} "
           f"before, {' '.join(map(str, report['load_after']))} after"
           + (f"; zenoh: {', '.join(report['zenoh_set'])}" if report.get("zenoh_set") else ""))
-    print(f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'run ticks/s':>12} {'ratio':>6} "
-          f"{'startup s':>10} {'agent RSS MB':>13}")
+    print(f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'nbr floor':>10} {'run ticks/s':>12} {'ratio':>6} "
+          f"{'nbr ratio':>10} {'startup s':>10} {'agent RSS MB':>13}")
     for n, r in rows.items():
         rss = "-" if r["agent_rss_mb"] is None else f"{r['agent_rss_mb']:.1f}"
-        print(f"{n:>4} {r['ticks']:>6} {r['floor_ticks_per_s']:>14.1f} {r['ticks_per_s']:>12.1f} "
-              f"{r['ratio']:>6.2f} {r['startup_s']:>10.2f} {rss:>13}")
+        print(f"{n:>4} {r['ticks']:>6} {r['floor_ticks_per_s']:>14.1f} {r['neighbour_floor_ticks_per_s']:>10.1f} "
+              f"{r['ticks_per_s']:>12.1f} {r['ratio']:>6.2f} {r['neighbour_ratio']:>10.2f} {r['startup_s']:>10.2f} "
+              f"{rss:>13}")
     for name, met, figure in targets(rows):
         status = "not measured" if met is None else ("met" if met else "MISSED")
         print(f"  target {name}: {figure} ({status})")
@@ -304,7 +337,8 @@ def print_table(report: dict[str, Any]) -> None:
           f"{'total':>7}  total/wall")
     for n, r in rows.items():
         lad = r.get("ladder") or {}
-        for label, cpu in (("floor", r.get("floor_cpu_ms_per_tick")), ("each", lad.get("fanout_each_cpu")),
+        for label, cpu in (("floor", r.get("floor_cpu_ms_per_tick")),
+                           ("nbr", r.get("neighbour_floor_cpu_ms_per_tick")), ("each", lad.get("fanout_each_cpu")),
                            ("law", lad.get("fanout_each_law_cpu")), ("run", r.get("cpu_ms_per_tick"))):
             if not cpu:
                 continue

@@ -1,5 +1,5 @@
-"""``formation bench --scale``: N = 5 ... 100 (1,000 ticks at N >= 100), the floor and the real
-run with totals (every process's peak RSS, CPU per follower-tick, a clean shutdown), the scale
+"""``formation bench --scale``: N = 5 ... 100 (1,000 ticks at N >= 100), the two floors (bare,
+and with the neighbours' messages) and the real run with totals (every process's peak RSS, CPU per follower-tick, a clean shutdown), the scale
 targets, the table and a PNG of ticks/s against N beside the floor."""
 
 from __future__ import annotations
@@ -32,18 +32,20 @@ def bench_scale(ns: list[int], ticks: int | None, log: TextIO, extra: tuple[tupl
     line) and the bench goes on."""
     load_before = os.getloadavg()
     rows: dict[int, dict[str, Any]] = {}
-    best_key = {"floor": "floor_ticks_per_s", "run": "ticks_per_s"}
+    best_key = {"floor": "floor_ticks_per_s", "neighbour_floor": "neighbour_floor_ticks_per_s",
+                "run": "ticks_per_s"}
     for n in ns:
         k = ticks or scale_ticks(n)
         row: dict[str, Any] = {"ticks": k, "repeat": repeat}
         errors = []
         clean = True
         for r in range(repeat):
-            for part in ("floor", "run"):
-                print(f"  N = {n}: {part} ({k} ticks){f' #{r + 1}' if repeat > 1 else ''} ...", file=log, flush=True)
+            for part in ("floor", "neighbour_floor", "run"):
+                print(f"  N = {n}: {part.replace('_', ' ')} ({k} ticks){f' #{r + 1}' if repeat > 1 else ''} ...",
+                      file=log, flush=True)
                 try:  # a failed floor does not stop the run from being measured, nor the reverse
-                    got = (measure_floor(n, k, extra=extra) if part == "floor"
-                           else measure_run(n, k, extra, totals=True))
+                    got = (measure_floor(n, k, extra=extra, neighbours=part == "neighbour_floor")
+                           if part != "run" else measure_run(n, k, extra, totals=True))
                 except Exception as exc:  # noqa: BLE001 - a benchmark reports a failure and goes on
                     code = getattr(exc, "exit_code", None)
                     errors.append(f"{part}: {type(exc).__name__}{'' if code is None else f' (exit {code})'}: {exc}")
@@ -59,7 +61,10 @@ def bench_scale(ns: list[int], ticks: int | None, log: TextIO, extra: tuple[tupl
             row["error"] = "; ".join(errors)
         if row.get("ticks_per_s") and row.get("floor_ticks_per_s"):
             row["ratio"] = round(row["ticks_per_s"] / row["floor_ticks_per_s"], 3)
-        print(f"         floor {row.get('floor_ticks_per_s')} ticks/s, run {row.get('ticks_per_s')} ticks/s, "
+        if row.get("ticks_per_s") and row.get("neighbour_floor_ticks_per_s"):
+            row["neighbour_ratio"] = round(row["ticks_per_s"] / row["neighbour_floor_ticks_per_s"], 3)
+        print(f"         floor {row.get('floor_ticks_per_s')} ticks/s, neighbour floor "
+              f"{row.get('neighbour_floor_ticks_per_s')}, run {row.get('ticks_per_s')} ticks/s, "
               f"start-up {row.get('startup_s')} s, total RSS {row.get('total_rss_mb')} MB, "
               f"load {os.getloadavg()[0]:.2f}", file=log, flush=True)
         rows[n] = row
@@ -84,11 +89,13 @@ def scale_targets(rows: dict[int, dict[str, Any]]) -> list[tuple[str, bool | Non
     else:
         out.append((name, bool(big.get("clean")),
                     "clean" if big.get("clean") else f"left alive: {big.get('left_alive')}"))
-    done = {n: r for n, r in rows.items() if "ratio" in r}
+    done = {n: r for n, r in rows.items() if "neighbour_ratio" in r}
     failed = [n for n, r in rows.items() if "error" in r]
-    out.append((f"ticks/s >= {TARGET_RATIO} x floor at every N",
-                None if not done and not failed else (not failed and all(r["ratio"] >= TARGET_RATIO for r in done.values())),
-                ", ".join([f"{n}: {r['ratio']:.2f}" for n, r in done.items()] + [f"{n}: failed" for n in failed])))
+    out.append((f"ticks/s >= {TARGET_RATIO} x neighbour floor at every N",
+                None if not done and not failed else (not failed and all(r["neighbour_ratio"] >= TARGET_RATIO
+                                                                         for r in done.values())),
+                ", ".join([f"{n}: {r['neighbour_ratio']:.2f}" for n, r in done.items()]
+                          + [f"{n}: failed" for n in failed])))
     name = f"startup < {SCALE_TARGET_STARTUP_S:g} s at N = {SCALE_TARGET_N}"
     if big is None:
         out.append((name, None, "-"))
@@ -103,16 +110,18 @@ def print_scale_table(report: dict[str, Any]) -> None:
     rows = report["rows"]
     print(f"formation bench --scale, {report['date']}: {report['cpus']} CPUs, load average "
           f"{' '.join(map(str, report['load_before']))} before, {' '.join(map(str, report['load_after']))} after")
-    print(f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'run ticks/s':>12} {'ratio':>6} {'startup s':>10} "
-          f"{'total RSS MB':>13} {'CPU us/fol.-tick':>17} {'clean':>6}")
+    print(f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'nbr floor':>10} {'run ticks/s':>12} {'ratio':>6} "
+          f"{'nbr ratio':>10} {'startup s':>10} {'total RSS MB':>13} {'CPU us/fol.-tick':>17} {'clean':>6}")
     for n, r in rows.items():
         def cell(key: str, width: int, fmt: str, r: dict[str, Any] = r) -> str:
             v = r.get(key)
             return f"{'-' if v is None else format(v, fmt):>{width}}"
 
         clean = "-" if "clean" not in r else ("yes" if r["clean"] else "NO")
-        print(f"{n:>4} {r['ticks']:>6} {cell('floor_ticks_per_s', 14, '.1f')} {cell('ticks_per_s', 12, '.1f')} "
-              f"{cell('ratio', 6, '.2f')} {cell('startup_s', 10, '.2f')} {cell('total_rss_mb', 13, '.1f')} "
+        print(f"{n:>4} {r['ticks']:>6} {cell('floor_ticks_per_s', 14, '.1f')} "
+              f"{cell('neighbour_floor_ticks_per_s', 10, '.1f')} {cell('ticks_per_s', 12, '.1f')} "
+              f"{cell('ratio', 6, '.2f')} {cell('neighbour_ratio', 10, '.2f')} {cell('startup_s', 10, '.2f')} "
+              f"{cell('total_rss_mb', 13, '.1f')} "
               f"{cell('cpu_per_follower_tick_us', 17, '.0f')} {clean:>6}")
         if "error" in r:
             print(f"      N = {n} FAILED: {r['error']}")
@@ -129,17 +138,21 @@ def plot_scale(report: dict[str, Any], path: Path) -> None:
 
     rows = report["rows"]
     fl = [(n, r["floor_ticks_per_s"]) for n, r in rows.items() if r.get("floor_ticks_per_s")]
+    nf = [(n, r["neighbour_floor_ticks_per_s"]) for n, r in rows.items() if r.get("neighbour_floor_ticks_per_s")]
     rn = [(n, r["ticks_per_s"]) for n, r in rows.items() if r.get("ticks_per_s")]
     fig, ax = plt.subplots(figsize=(7, 5))
     if fl:
         ax.plot(*zip(*fl), "o-", label="floor (bare two-hop lockstep)")
-        ax.plot([n for n, _ in fl], [TARGET_RATIO * v for _, v in fl], ":", color="grey",
-                label=f"{TARGET_RATIO} x floor (target)")
+    if nf:
+        ax.plot(*zip(*nf), "^-", label="neighbour floor (and each agent hears its neighbours)")
+        ax.plot([n for n, _ in nf], [TARGET_RATIO * v for _, v in nf], ":", color="grey",
+                label=f"{TARGET_RATIO} x neighbour floor (target)")
     if rn:
         ax.plot(*zip(*rn), "s-", label="distributed run (grid formation)")
     for n, r in rows.items():
         if "error" in r:
-            what = " and ".join(p for p in ("floor", "run") if f"{p}_error" in r)
+            what = " and ".join(p.replace("_", " ") for p in ("floor", "neighbour_floor", "run")
+                                if f"{p}_error" in r)
             ax.axvline(n, color="red", alpha=0.4, label=f"N = {n}: {what} failed")
     ax.set_xscale("log")
     ax.set_yscale("log")
