@@ -194,7 +194,7 @@ class AgentNode:
     def send_nbr(self, data: messages.NbrData, inbox: messages.Inbox, again: bool = False) -> None:
         """Send this follower's data to its neighbours; held until every neighbour whose link is up
         is in view or gone (after a rejoin, its or theirs, a subscription may not have reached
-        here yet: ZENOH-NOTES pitfall 1)."""
+        here yet: docs/architecture.md, Zenoh pitfall 1)."""
         payload = messages.encode_nbr(data.k, self.nbr_seq, data.src, data.p, data.v, data.p0hat, data.v0hat,
                                       again)
         self.nbr_seq += 1
@@ -255,7 +255,11 @@ def run_follower(args: argparse.Namespace) -> int:
         neighbours = scenario.topology.neighbours(fid)
         inbox_tag, event_tag, nbr_tags = subscribe_inputs(loop, keys, fid, neighbours)
         pub = declare_publisher(ctx.session, keys.agent_out(fid))
-        nbr_pub = declare_publisher(ctx.session, keys.agent_nbr(fid), drop=True, express=True)
+        # its own publisher, express; with network links DROP (a link that does not drain drops
+        # the data, a network drop at the receiver, and never holds the out to the world back),
+        # with emulated links BLOCK: a datum dropped on the way would stall a deterministic run
+        nbr_pub = declare_publisher(ctx.session, keys.agent_nbr(fid), drop=scenario.run.links == NETWORK_LINKS,
+                                    express=True)
         bye_pub = declare_publisher(ctx.session, keys.bye("agent", fid))
         token = declare_token(ctx.session, keys.alive("agent", fid))
         wait_for_world_and_neighbours(ctx, fid, neighbours, rejoin=args.rejoin)
@@ -307,7 +311,7 @@ def subscribe_inputs(loop: NodeLoop, keys: Keys, fid: int,
 def wait_for_world_and_neighbours(ctx: NodeContext, fid: int, neighbours: Sequence[int], rejoin: bool) -> None:
     """The join handshake: the world's token, and (at the start of the run) every graph
     neighbour's, whose subscriptions to this follower's data have then reached here and whose
-    data this follower's subscriptions reach (ZENOH-NOTES pitfall 1). A neighbour not in view by
+    data this follower's subscriptions reach (docs/architecture.md, Zenoh pitfall 1). A neighbour not in view by
     the join deadline: exit 3 naming both followers. A rejoining follower waits for the world
     only: a lost neighbour never comes; its data is held until each neighbour whose link is up
     is in view (:meth:`AgentNode.send_nbr`)."""

@@ -26,6 +26,7 @@ from typing import Any
 from contract.errors import CampaignError, ScenarioError
 from contract.scenario import parse_override_value, resolve_scenario_path
 from contract.scenario.dump import fmt_value
+from contract.shipped import resolve_shipped, shipped_names
 
 CAMPAIGN_DIR = Path(__file__).resolve().parent.parent / "campaigns"
 MODES = ("simulate", "run")
@@ -199,23 +200,12 @@ def fault_specs(value: Any) -> list[str]:
 
 
 def shipped_campaigns() -> list[str]:
-    return sorted(p.stem for p in CAMPAIGN_DIR.glob("*.toml"))
+    return shipped_names(CAMPAIGN_DIR)
 
 
 def resolve_campaign_path(name_or_path: str | Path) -> Path:
     """A path as given, or the shipped campaign of that name."""
-    path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists() or "/" in str(name_or_path):
-        if not path.is_file():
-            raise CampaignError(str(path), "(file)", "no such file")
-        return path
-    shipped = CAMPAIGN_DIR / f"{name_or_path}.toml"
-    if shipped.exists():
-        return shipped
-    close = difflib.get_close_matches(str(name_or_path), shipped_campaigns(), n=1)
-    hint = f" (did you mean {close[0]}?)" if close else ""
-    raise CampaignError(str(name_or_path), "(campaign)",
-                        f"neither a file nor a shipped campaign{hint}; shipped: {', '.join(shipped_campaigns())}")
+    return resolve_shipped(name_or_path, CAMPAIGN_DIR, "campaign", CampaignError)
 
 
 def load_campaign(name_or_path: str | Path | Campaign) -> Campaign:

@@ -67,9 +67,6 @@ class Fault:
             out[name] = value
         return out
 
-    def at_tick(self, dt: float) -> int:
-        return first_tick(self.t0, dt)
-
     def describe(self) -> str:
         where = ""
         if self.links is not None:

@@ -329,6 +329,13 @@ def encode_stall(k: int, seq: int, src: int, p0hat: Array, v0hat: Array, missing
 _OUT_TYPES = (OUT, HELLO, STALL)
 
 
+def _src(obj: dict[str, Any]) -> int:
+    src = obj.get("src")
+    if type(src) is not int:
+        raise MessageError("malformed", "field 'src' is not a follower id")
+    return src
+
+
 def _ids(obj: dict[str, Any], name: str) -> tuple[int, ...]:
     value = obj.get(name, [])
     if type(value) is not list or not all(type(x) is int for x in value):
@@ -338,9 +345,7 @@ def _ids(obj: dict[str, Any], name: str) -> tuple[int, ...]:
 
 def decode_out(payload: bytes, dim: int) -> Out:
     obj = unpack(payload, _OUT_TYPES)
-    src = obj.get("src")
-    if type(src) is not int:
-        raise MessageError("malformed", "field 'src' is not a follower id")
+    src = _src(obj)
     kind = obj["type"]
     if kind == OUT:
         return Out(kind, obj["k"], obj["seq"], src, vec(obj, "u", dim), vec(obj, "p0hat", dim),
@@ -386,9 +391,7 @@ def encode_nbr(k: int, seq: int, src: int, p: Vector, v: Vector, p0hat: Vector, 
 
 def decode_nbr(payload: bytes, dim: int) -> NbrData:
     obj = unpack(payload, NBR)
-    src = obj.get("src")
-    if type(src) is not int:
-        raise MessageError("malformed", "field 'src' is not a follower id")
+    src = _src(obj)
     d = vec(obj, "d", 4 * dim)
     return NbrData(obj["k"], obj["seq"], src, d[:dim], d[dim:2 * dim], d[2 * dim:3 * dim], d[3 * dim:],
                    obj.get("again") is True)

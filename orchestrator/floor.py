@@ -24,7 +24,7 @@ run's topology, with the endpoints the run would hand out: ``formation bench`` p
 the message pattern of a real run: each agent also subscribes to its neighbours' keys
 (``floor/<run>/nbr/<j>``), publishes its own there beside its answer (its own publisher, DROP),
 and answers tick k only once it holds its neighbours' messages of tick k - 1 (k >= 1): the "p2p"
-pattern of ZENOH-NOTES. Its join: subscribers, a token, every neighbour's token in view, then a
+pattern. Its join: subscribers, a token, every neighbour's token in view, then a
 second token (``ready``) that the world waits for.
 
 Two options add back one part of a real tick at a time (``formation bench --ladder``):

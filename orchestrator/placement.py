@@ -20,6 +20,7 @@ import dataclasses
 import errno
 import ipaddress
 import json
+import shlex
 import socket
 import sys
 from collections.abc import Sequence
@@ -102,9 +103,10 @@ class NetworkPlan:
         return dataclasses.replace(self.base, tls_host=tls_host, listen=(f"tls/{address}:0",))
 
     def manual_command(self, run_id: str, fid: int, join_timeout: float, extra: tuple[str, ...] = ()) -> str:
-        """What a person types on another machine to start follower fid by hand."""
+        """What a person types on another machine to start follower fid by hand (one shell line:
+        arguments quoted where they need it, e.g. a listening follower's access-control policy)."""
         opts = dataclasses.replace(self.options("agent", fid), lease_ms=None, tls_host=None)
-        args = " ".join([*opts.as_args(), *extra])
+        args = shlex.join([*opts.as_args(), *extra])
         return f"formation agent --id {fid} --run {run_id} --join-timeout {join_timeout:g} {args}".strip()
 
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import json
 import platform
-import subprocess
 import time
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -100,22 +99,6 @@ def versions() -> dict[str, str]:
         except PackageNotFoundError:
             out[key] = "unknown"
     return out
-
-
-def git_commit() -> str:
-    """The commit of the package's checkout, 'unknown' outside git (tolerated), '+dirty' if changed."""
-    root = Path(__file__).resolve().parent.parent
-    try:
-        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              timeout=3.0, check=False)
-        if head.returncode != 0:
-            return "unknown"
-        commit = head.stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=3.0, check=False)
-        return commit + ("+dirty" if dirty.returncode == 0 and dirty.stdout.strip() else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def foxglove_available() -> bool:

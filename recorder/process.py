@@ -4,7 +4,7 @@
 gives its command line). It declares its subscribers, then its token ``alive/recorder``; the
 orchestrator declares its own token (which the others wait for) only once it sees that one, and
 every process of a recorded run also waits until it sees the recorder's token before it
-publishes anything (``--wait-recorder``; ZENOH-NOTES pitfall 1). So the recorder hears every
+publishes anything (``--wait-recorder``; docs/architecture.md, Zenoh pitfall 1). So the recorder hears every
 message, hellos included.
 
 How messages reach it: the world relays (``--relay``) each tick's lockstep messages in one
@@ -30,7 +30,8 @@ from typing import TypeVar
 
 from contract.keys import Keys, check_run_id
 from contract.scenario import scenario_from_dict
-from recorder.core import FLUSH_EVERY_S, RELAY_KEY, RecorderCore, git_commit
+from contract.version import build_info
+from recorder.core import FLUSH_EVERY_S, RELAY_KEY, RecorderCore
 from transport.net import (
     StopRequested,
     add_zenoh_args,
@@ -112,7 +113,8 @@ def run_recorder(args: argparse.Namespace) -> int:
                 pass
         if core.server is not None:
             print(f"{PROG}: live on ws://{args.live_host}:{core.server.port}", flush=True)
-        core.start_metadata({"git_commit": git_commit()})
+        build = build_info()
+        core.start_metadata({"git_commit": build.commit, "sources": build.sources})
         note = record_until_the_end(loop, core, keys, args.join_timeout)
         loop.drain()
         if loop.stopped is not None:

@@ -62,6 +62,12 @@ class Proc:
         return None
 
     @property
+    def is_pool_worker(self) -> bool:
+        """A worker of a multiprocessing pool (``formation sweep --jobs N``): its argv names no
+        role, only ``--multiprocessing-fork`` (the tag in its environment says whose it is)."""
+        return "--multiprocessing-fork" in self.argv
+
+    @property
     def is_formation_cli(self) -> bool:
         return any(Path(a).name == "formation" for a in self.argv[:2]) or (
             "-m" in self.argv and "cli" in self.argv
@@ -113,13 +119,13 @@ def has_tag(pid: int, tag: str) -> bool:
 
 
 def project_processes(tag: str | None = None, run_id: str | None = None) -> list[Proc]:
-    """Live processes of the project: ``-m world|agent|leader|recorder|orchestrator.<x>`` children, and
-    ``formation`` command lines; only those carrying ``tag`` in their environment and/or
+    """Live processes of the project: ``-m world|agent|leader|recorder|orchestrator.<x>`` children,
+    ``formation`` command lines, and (with ``tag``) the sweep's pool workers; only those carrying ``tag`` in their environment and/or
     ``run_id`` on their command line when given. Never this process itself."""
     me = os.getpid()
     out = []
     for p in all_processes():
-        if p.pid == me or p.state == "Z" or not (p.role or p.is_formation_cli):
+        if p.pid == me or p.state == "Z" or not (p.role or p.is_formation_cli or (tag and p.is_pool_worker)):
             continue
         if run_id is not None and not any(run_id in a for a in p.argv):
             continue
@@ -131,6 +137,24 @@ def project_processes(tag: str | None = None, run_id: str | None = None) -> list
 
 def children_of(pid: int) -> list[Proc]:
     return [p for p in all_processes() if p.ppid == pid and p.state != "Z"]
+
+
+class ReportingThread(threading.Thread):
+    """A daemon thread whose ``_run`` raises into ``error`` (for the test to report), not into
+    the void of a thread's end."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(name=name, daemon=True)
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self._run()
+        except BaseException as exc:  # noqa: BLE001 (reported by the test)
+            self.error = exc
+
+    def _run(self) -> None:
+        raise NotImplementedError
 
 
 def wait_for(predicate: Callable[[], T], timeout_s: float, what: str, interval_s: float = 0.02) -> T:

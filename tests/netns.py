@@ -213,11 +213,16 @@ def impair(hosts: Hosts, i: int, delay_ms: float, loss: float) -> str:
         f"numgen random mod 1000 < {per_mille} counter drop; }}\n"
         "}\n"
     )
-    path = (hosts.workdir or Path("/tmp")) / "impair.nft"
-    path.write_text(rules)
-    sh(*hosts.exec(0, nft, "-f", str(path)))
+    load_nft(hosts, nft, "impair", rules)
     return (f"loss {loss * 100:g} % each way (nftables random drop); no delay: this kernel has no "
             f"tc netem ({proc.stderr.strip()})")
+
+
+def load_nft(hosts: Hosts, nft: str, name: str, rules: str) -> None:
+    """Load an nftables ruleset in host 0 (written to ``NAME.nft`` in the work directory)."""
+    path = (hosts.workdir or Path("/tmp")) / f"{name}.nft"
+    path.write_text(rules)
+    sh(*hosts.exec(0, nft, "-f", str(path)))
 
 
 def impairment_drops(hosts: Hosts, i: int) -> int:
@@ -261,9 +266,7 @@ def cut(hosts: Hosts, a: int, b: int) -> None:
         f"ip daddr {hosts.addresses[a]} counter drop; }}\n"
         "}\n"
     )
-    path = (hosts.workdir or Path("/tmp")) / "cut.nft"
-    path.write_text(rules)
-    sh(*hosts.exec(0, nft, "-f", str(path)))
+    load_nft(hosts, nft, "cut", rules)
 
 
 def cut_drops(hosts: Hosts) -> int:

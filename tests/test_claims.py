@@ -1,4 +1,4 @@
-"""The paper's claims 1-6 (PAPER-NOTES, "What the paper claims"), shown on the shipped scenarios.
+"""The paper's claims 1-6 (docs/model.md, "The paper's claims"), shown on the shipped scenarios.
 
 Every run is the in-process reference (``orchestrator.simulate``, what ``formation simulate``
 runs); claim 1 goes through the CLI exactly as ``formation simulate paper-example-1 --set
@@ -186,13 +186,13 @@ def paper_position_bound(sc: Scenario) -> dict[str, float]:
     V1(0) = 1/2 sum_i ( sum_{j in N_i^ca} Psi_ca + sum_{j in N_i^conn} Psi_conn
                         + e_pi.e_pi + e_vi.e_vi ) + 1/2 E_p^T (L x I_m) E_p,
     with the true errors of eq. (3) at t = 0 and E_p^T (L x I) E_p = sum over edges of
-    ||e_pi - e_pj||^2. The potentials are the integrals of the force magnitudes of PAPER-NOTES
+    ||e_pi - e_pj||^2. The potentials are the integrals of the force magnitudes of docs/model.md
     from the band's outer edge, rho frozen at its t = 0 value (it is a parameter of phi):
         Psi_ca   = delta (1 - e^-rho) (1/(d - 2r + mu) - 1/(r_out - 2r + mu))        2r < d <= r_out
                  = w_ca(d) delta (1 - e^-rho) (1/(d - 2r + mu) - 1/(r_bar - 2r + mu)) r_out < d <= r_bar
         Psi_conn = delta (1 - e^rho) (1/(R_out - d + mu) - 1/(R_out - R_in + mu))      R_in <= d < R_out
                  = w_cp(d) delta (1 - e^rho) (1/(R_out - d + mu) - 1/(R_out - R_t + mu)) R_t <= d < R_in
-    (each >= 0; the extracted eq. (11) is garbled and its literal sign negative, PAPER-NOTES).
+    (each >= 0; the extracted eq. (11) is garbled and its literal sign negative, docs/model.md).
     xi is the least bound of Assumption 2, sup_t ||u0(t)||, sampled over one period of u0.
     """
     law = sc.law
@@ -238,7 +238,7 @@ def paper_position_bound(sc: Scenario) -> dict[str, float]:
 
 
 def test_claim4_paper_bound_computed() -> None:
-    """V1(0) for Example 2, checked against its parts written out by hand from PAPER-NOTES
+    """V1(0) for Example 2, checked against its parts written out by hand from docs/model.md
     (p0 = v0 = 0, so e_p = p - tau_p(0), e_v = v - tau_v(0))."""
     b = paper_position_bound(load_scenario("paper-example-2"))
     s3 = math.sqrt(3.0)
@@ -443,7 +443,7 @@ def test_claim6_cp_stress(cp_stress_on: RunResult, cp_stress_off: RunResult) -> 
 
 
 def test_claim6_example1_links_stay_short_without_cp() -> None:
-    """PAPER-NOTES: with the default topology Example 1 does not stretch 1-2, 1-3 past R_out even
+    """docs/model.md: with the default topology Example 1 does not stretch 1-2, 1-3 past R_out even
     without CP (the paper's Fig. says otherwise; its topology is unknown)."""
     res = simulate("paper-example-1", overrides=["control.cp=false"])
     assert res.metrics.out_of_range_edge_ticks == 0, _summary(res)

@@ -53,7 +53,8 @@ def test_json_line(formation: Any) -> None:
     # the inputs, echoed in their real types; the build; the outcome
     assert {k: m[k] for k in INPUT_KEYS} == {
         "scenario": "paper-example-1", "source": str(Path(__file__).parents[1] / "scenarios" / "paper-example-1.toml"),
-        "seed": 0, "overrides": ["run.T=2"], "faults": [], "dt": 0.01, "T": 2.0, "ticks": 200, "n": 5, "dim": 2}
+        "seed": 0, "overrides": ["run.T=2"], "faults": [], "dt": 0.01, "T": 2.0, "ticks": 200, "n": 5, "dim": 2,
+        "links": "emulated"}
     assert {k: m[k] for k in BUILD_KEYS} == build_info().as_dict()
     assert (m["schema"], m["command"], m["mode"], m["exit_code"], m["error"]) == (
         "formation.result/1", "simulate", "simulate", 0, None)

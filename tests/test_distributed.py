@@ -16,7 +16,6 @@ import queue
 import re
 import signal
 import subprocess
-import threading
 import time
 from pathlib import Path
 
@@ -30,15 +29,14 @@ from contract.trajectory import Trajectory
 from orchestrator.api import run, simulate
 from orchestrator.distributed import run_distributed
 from simulation.reference import simulate_reference
-from tests.helpers import (  # noqa: F401  (no_orphans is an autouse fixture)
+from tests.helpers import (
     FORMATION,
+    ReportingThread,
     alive,
     assert_same_trajectory,
     children_of,
     formation,
     free_port,
-    module_cmd,
-    no_orphans,
     star_port,
     star_session,
     wait_for,
@@ -154,24 +152,17 @@ def test_two_concurrent_runs_both_equal_the_reference(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-class Injector(threading.Thread):
+class Injector(ReportingThread):
     """Connects its own session to the run, waits until the run ticks, then puts bad messages
     on the run's keys (once, at a tick >= ``at_tick``). The run is a star: the injector links to
     the orchestrator, the world and ``agents`` (the endpoints followers 3 and 4 listen on for
     their graph neighbours)."""
 
     def __init__(self, endpoint: str, keys: Keys, dim: int, at_tick: int = 5, agents: tuple[str, ...] = ()) -> None:
-        super().__init__(name="injector", daemon=True)
+        super().__init__("injector")
         self.endpoint, self.keys, self.dim, self.at_tick, self.agents = endpoint, keys, dim, at_tick, agents
         self.sent: list[tuple[str, str]] = []
         self.at: int | None = None
-        self.error: BaseException | None = None
-
-    def run(self) -> None:
-        try:
-            self._run()
-        except BaseException as exc:  # noqa: BLE001 (reported by the test)
-            self.error = exc
 
     def _run(self) -> None:
         keys, m = self.keys, self.dim

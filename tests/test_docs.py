@@ -106,14 +106,16 @@ def test_the_hand_started_follower_of_multi_host_is_what_the_run_prints(tmp_path
     make_certs("certs/", ["lab1=10.0.0.1", "lab2=10.0.0.2", "lab3=10.0.0.3"], days=1)  # as the doc's step
 
     text = (ROOT / "docs" / "multi-host.md").read_text()
-    m = re.search(r"^(formation agent --id 5 --run RUN [^\n]*\\\n[^\n#]*)", text, re.MULTILINE)
+    m = re.search(r"^(formation agent --id 5 --run RUN (?:[^\n]*\\\n)*[^\n#]*)", text, re.MULTILINE)
     assert m, "the hand-start example is not in docs/multi-host.md"
     documented = " ".join(m.group(1).replace("\\\n", " ").split())
     machines = {name: Host(name=name, address=f"10.0.0.{i}", local=i == 1) for i, name in
                 enumerate(("lab1", "lab2", "lab3"), start=1)}
     placement = Placement(machines=machines, world="lab1", leader="lab1",
                           followers={1: "lab2", 2: "lab2", 3: "lab3", 4: "lab3", 5: "manual"}, port=7447)
-    plan = plan_network(ZenohOptions(tls_dir="certs/"), placement, manual=(5,), recorder=True)
+    edges = [(1, 2), (1, 3), (2, 3), (2, 4), (3, 5), (4, 5)]  # paper-example-1's graph: 5 hears 3 and 4
+    plan = plan_network(ZenohOptions(tls_dir="certs/"), placement, manual=(5,), recorder=True,
+                        followers=range(1, 6), edges=edges)
     printed = plan.manual_command("RUN", 5, 120.0, ("--wait-recorder",))  # a hand join's deadline
     # the run prints --tls made absolute (issue 15): the doc writes it as the user typed it
     printed = printed.replace(f"--tls {Path('certs').resolve()}", "--tls certs/") + " --tls-host lab3"

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import re
+import shlex
 import shutil
 import signal
 import subprocess
@@ -41,7 +42,7 @@ class Run:
         for line in self.proc.stderr:
             self.said.append(line.rstrip("\n"))
             if line.strip().startswith("formation agent"):
-                return line.split()[2:]
+                return shlex.split(line)[2:]
         pytest.fail(f"no hand-start command printed (exit {self.proc.wait()}): {self.said}")
 
     def finish(self, timeout: float = 90) -> tuple[str, str]:
@@ -165,7 +166,7 @@ def test_a_hand_started_follower_that_never_comes_is_named_not_its_neighbours(tm
     run = Run(tmp_path, "--no-record", "--join-timeout", "4")
     runs.append(run)
     run.hand_command()  # printed, and never run
-    out, err = run.finish()
+    _out, err = run.finish()
     assert run.proc.returncode == 3, err
     lines = [ln for ln in err.splitlines() if ln.startswith("formation run:") and "waiting up to" not in ln
              and "the processes' logs" not in ln]

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import subprocess
 import sys
 import threading
@@ -140,7 +141,7 @@ def manual_commands(lines: list[tuple[float, str]], ids: tuple[int, ...]) -> dic
     the line after "started by hand with:"), once all of ``ids`` are there."""
     found: dict[int, list[str]] = {}
     for _t, line in lines:
-        words = line.split()
+        words = shlex.split(line)
         if words[:2] == ["formation", "agent"] and "--id" in words:
             found[int(words[words.index("--id") + 1])] = words[2:]
     return found if set(ids) <= set(found) else None
@@ -298,7 +299,12 @@ def run_across(h, tmp: Path, extra: tuple[str, ...] = (), manual_extra: tuple[st
         out, _ = orch.communicate(timeout=240)
         err_lines.join(timeout=10)
         err = err_lines.text
-        assert orch.returncode == 0, f"the run failed: {err[-3000:]}"
+        if orch.returncode != 0:  # what the hand-started followers said too
+            for p in manual:
+                if p.poll() is None:
+                    p.kill()
+            said_by_hand = [f"follower {fid}: " + p.communicate(timeout=30)[1][-800:] for fid, p in zip(hand, manual)]
+            pytest.fail(f"the run failed: {err[-3000:]}\n" + "\n".join(said_by_hand))
         for p in manual:
             p.wait(timeout=30)
     finally:

@@ -331,7 +331,7 @@ def test_a_neighbour_that_rejoins_is_sent_the_current_data_again_once_in_view(ex
     assert [messages.decode_nbr(b, ex1.dim).k for b in nbr] == [0, 1]
     seen.discard(4)  # 4 was lost, then restarted: its new process's token is not in view yet
     node.on_inbox(_inbox_payload(ex1, 2, k=1, rj=[4]))
-    assert len(nbr) == 2  # its subscription may not be here yet (ZENOH-NOTES pitfall 1)
+    assert len(nbr) == 2  # its subscription may not be here yet (docs/architecture.md, Zenoh pitfall 1)
     seen.add(4)
     node.on_liveliness("formation/r/alive/agent/4", True)
     again = messages.decode_nbr(nbr[-1], ex1.dim)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import queue
+import shlex
 import subprocess
 import sys
 import threading
@@ -30,7 +31,7 @@ from contract.keys import Keys
 from orchestrator import run, simulate
 from orchestrator.certs import make_certs
 from orchestrator.recording import RecordOptions
-from tests.helpers import assert_same_trajectory, no_orphans, star_port  # noqa: F401 (fixture)
+from tests.helpers import ReportingThread, assert_same_trajectory, no_orphans, star_port  # noqa: F401 (fixture)
 from transport.net import ConnectFailed, ZenohOptions, declare_publisher, open_session
 
 FORMATION = [sys.executable, "-m", "cli"]
@@ -85,25 +86,18 @@ def secured(mode: str, tmp_path: Path) -> Secured:
                            ZenohOptions(tls_dir=str(theirs), tls_host="local")})
 
 
-class Attack(threading.Thread):
+class Attack(ReportingThread):
     """Started at the run's tick 0. The insider links to both hubs and follows the world's clock;
     once the run ticks, every rogue tries every hub on its own, in parallel (and, should its
     session open, puts the bad messages); then the insider puts them itself."""
 
     def __init__(self, keys: Keys, hubs: tuple[str, ...], sec: Secured, dim: int) -> None:
-        super().__init__(name="attack", daemon=True)
+        super().__init__("attack")
         self.keys, self.hubs, self.sec, self.dim = keys, hubs, sec, dim
         self.outcomes: dict[tuple[str, str], str] = {}
         self.k_start = -1
         self.k_after_rogues: int | None = None
         self.ended_during_attack = False
-        self.error: BaseException | None = None
-
-    def run(self) -> None:
-        try:
-            self._run()
-        except BaseException as exc:  # noqa: BLE001 (reported by the test)
-            self.error = exc
 
     def _run(self) -> None:
         clock: queue.SimpleQueue[bytes] = queue.SimpleQueue()
@@ -294,7 +288,7 @@ def hand_command(orch: subprocess.Popen[str]) -> list[str]:
     assert orch.stderr is not None
     for line in orch.stderr:
         if line.strip().startswith("formation agent"):
-            return line.split()[2:]
+            return shlex.split(line)[2:]
     pytest.fail(f"the run did not print the hand-started follower's command (exit {orch.wait()})")
 
 

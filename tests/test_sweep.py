@@ -151,6 +151,28 @@ def test_summary_is_the_statistics_of_the_rows(grid_sweep: dict[str, Any]) -> No
     assert figures == sorted(f"{m}-vs-faults.1.p.png" for m in grid_sweep["json"]["metrics"])
 
 
+def test_a_sigkilled_sweep_leaves_no_pool_worker_behind(grid_sweep: dict[str, Any], tmp_path: Path) -> None:
+    """SIGKILL (no handler runs): the pool's workers die with the sweep (PR_SET_PDEATHSIG), and a
+    run-mode job's children with their worker in turn; nothing carrying this test's tag is left."""
+    out = tmp_path / "out"
+    sweep = subprocess.Popen([*FORMATION, "sweep", str(grid_sweep["campaign"]), "--out", str(out), "--jobs", "2"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        tag = os.environ[TAG_VAR]
+        workers = wait_for(lambda: [p.pid for p in all_processes() if p.ppid == sweep.pid and p.state != "Z"
+                                    and "--multiprocessing-fork" in p.argv and has_tag(p.pid, tag)] or None,
+                           60, "the sweep's pool workers to start")
+        wait_for(lambda: len(list(out.glob("jobs/*/result.json"))) >= 1, 120, "a first job of the sweep to finish")
+        sweep.kill()
+        sweep.wait(timeout=30)
+    finally:
+        if sweep.poll() is None:
+            sweep.kill()
+            sweep.wait(timeout=30)
+    assert workers, "no pool worker seen"
+    wait_for(lambda: not tagged(os.environ[TAG_VAR]) or None, 10, "the sweep's worker processes to die with it")
+
+
 def test_resume_after_sigint_runs_only_the_missing_jobs(grid_sweep: dict[str, Any], tmp_path: Path) -> None:
     out = tmp_path / "out"
     sweep = subprocess.Popen([*FORMATION, "sweep", str(grid_sweep["campaign"]), "--out", str(out), "--jobs", "2"],

@@ -10,6 +10,7 @@ Zenoh on 127.0.0.1.
 from __future__ import annotations
 
 import json
+import shlex
 import subprocess
 import sys
 import tarfile
@@ -94,7 +95,7 @@ def hand_command(orch: subprocess.Popen[str]) -> list[str]:
     assert orch.stderr is not None
     for line in orch.stderr:
         if line.strip().startswith("formation agent"):
-            return line.split()[2:]
+            return shlex.split(line)[2:]
     pytest.fail(f"the run did not print the hand-started follower's command (exit {orch.wait()})")
 
 

@@ -1,7 +1,7 @@
 """The one shared place for Zenoh: flags, configuration, opening a session, joining a run.
 
 Every process adds the same flags (:func:`add_zenoh_args`) and opens its session with
-:func:`open_session`. Defaults follow ``ZENOH-NOTES.md``: peer mode, multicast scouting off,
+:func:`open_session`. Defaults follow docs/architecture.md ("Zenoh facts"): peer mode, multicast scouting off,
 explicit endpoints, ``connect_scouted`` off so ``zenoh.open`` returns at once.
 """
 
@@ -429,7 +429,7 @@ class EventQueue:
     (``transport/node.py``; the orchestrator and the bench's floor read it directly).
 
     Zenoh callbacks only push (tag, key, payload bytes) and return: no decoding and never a
-    close or undeclare inside a callback (ZENOH-NOTES pitfall 4). ``get`` always has a deadline.
+    close or undeclare inside a callback (docs/architecture.md, Zenoh pitfall 4). ``get`` always has a deadline.
     """
 
     def __init__(self) -> None:

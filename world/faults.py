@@ -6,14 +6,13 @@ the in-process reference alike.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from contract.faults import INF, Fault, first_tick
+from contract.faults import Fault, first_tick
 
 Bools = NDArray[np.bool_]
 
@@ -128,8 +127,3 @@ class FaultModel:
     @property
     def has_process_faults(self) -> bool:
         return any(f.kind in ("kill", "freeze", "restart") for f in self.faults)
-
-
-def partition_windows(faults: Sequence[Fault]) -> list[Fault]:
-    """Partitions that heal (finite t1), for the re-convergence metric."""
-    return [f for f in faults if f.kind == "partition" and f.t1 != INF and not math.isinf(f.t1)]

@@ -1,12 +1,11 @@
-"""What the world senses for the followers, and the radio's range model. Pure functions.
+"""The distances the world senses with, bit for bit the same everywhere. Pure functions.
 
-* Collision avoidance uses every agent within r_bar, graph neighbour or not (sensed, not sent).
-* A graph link (i, j) carries nothing while d_ij >= R_out (docs/model.md, communication model).
+Collision avoidance uses every agent within r_bar, graph neighbour or not (sensed, not sent:
+``world.core.WorldCore``); the radio's range cut, d_ij >= R_out, is the link model's
+(``world.links.LinkModel``).
 """
 
 from __future__ import annotations
-
-from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,25 +29,3 @@ def squared_norms(x: Array) -> Array:
     for c in range(1, x.shape[-1]):
         acc = acc + x[..., c] * x[..., c]
     return acc
-
-
-def sensed_indices(dist: Array, i: int, r_bar: float) -> NDArray[np.intp]:
-    """0-based indices j != i with D[i, j] <= r_bar, ascending (the order CA sums in)."""
-    row = dist[i]
-    idx = np.flatnonzero(row <= r_bar)
-    return idx[idx != i]
-
-
-def sense(p: Array, v: Array, dist: Array, i: int, r_bar: float) -> tuple[NDArray[np.intp], Array, Array]:
-    """(indices, p_j - p_i, v_j - v_i) for the agents follower i (0-based) senses for CA."""
-    idx = sensed_indices(dist, i, r_bar)
-    return idx, p[idx] - p[i], v[idx] - v[i]
-
-
-def range_up(dist: Array, edges: Sequence[tuple[int, int]], R_out: float) -> NDArray[np.bool_]:
-    """Per edge (1-based ids, in the given order): True while d < R_out (the radio's range)."""
-    if not edges:
-        return np.zeros(0, dtype=bool)
-    a = np.fromiter((e[0] - 1 for e in edges), dtype=np.intp, count=len(edges))
-    b = np.fromiter((e[1] - 1 for e in edges), dtype=np.intp, count=len(edges))
-    return dist[a, b] < R_out

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import difflib
 import tomllib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -20,6 +19,7 @@ from contract.errors import ScenarioError
 from contract.faults import parse_fault_flag, validate_faults
 from contract.scenario.types import Scenario
 from contract.scenario.validate import kind_of, validate
+from contract.shipped import resolve_shipped, shipped_names
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent.parent / "scenarios"
 DEFAULT_SCENARIO = "paper-example-1"
@@ -27,28 +27,13 @@ DEFAULT_SCENARIO = "paper-example-1"
 
 def shipped_scenarios() -> list[str]:
     """Names of the scenarios shipped with the package."""
-    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+    return shipped_names(SCENARIO_DIR)
 
 
 def resolve_scenario_path(name_or_path: str | Path | None) -> Path:
     """A path as given, or the shipped scenario of that name; None means the default."""
-    if name_or_path is None:
-        name_or_path = DEFAULT_SCENARIO
-    path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists() or "/" in str(name_or_path):
-        if not path.exists():
-            raise ScenarioError(str(path), "(file)", "no such file")
-        return path
-    shipped = SCENARIO_DIR / f"{name_or_path}.toml"
-    if shipped.exists():
-        return shipped
-    close = difflib.get_close_matches(str(name_or_path), shipped_scenarios(), n=1)
-    hint = f" (did you mean {close[0]}?)" if close else ""
-    raise ScenarioError(
-        str(name_or_path),
-        "(scenario)",
-        f"neither a file nor a shipped scenario{hint}; shipped: {', '.join(shipped_scenarios())}",
-    )
+    return resolve_shipped(DEFAULT_SCENARIO if name_or_path is None else name_or_path, SCENARIO_DIR,
+                           "scenario", ScenarioError)
 
 
 def load_scenario(

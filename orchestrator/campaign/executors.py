@@ -18,6 +18,7 @@ from typing import Any
 
 from contract.errors import UserError
 from orchestrator.campaign.job import JobSpec, run_job, worker_sources
+from transport.net import PARENT_PID_VAR, die_with_parent
 
 Finished = tuple[JobSpec, dict[str, Any]]
 WORKER_WAIT_S = 30.0  # how long --cluster waits for a first worker
@@ -42,9 +43,12 @@ class InlineExecutor:
         pass
 
 
-def _ignore_sigint() -> None:
-    """Pool workers leave Ctrl-C to the sweep, which lets running jobs finish (their results are
-    kept, so ``--resume`` does not run them again)."""
+def _init_worker(sweep_pid: int) -> None:
+    """A pool worker dies with the sweep, even a SIGKILLed one (``die_with_parent``: its runs'
+    children die with it in turn), and leaves Ctrl-C to the sweep, which lets running jobs
+    finish (their results are kept, so ``--resume`` does not run them again)."""
+    os.environ[PARENT_PID_VAR] = str(sweep_pid)  # the sweep gone before this call: exit now
+    die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
@@ -56,7 +60,7 @@ class PoolExecutor:
     def __init__(self, jobs: int) -> None:
         self.jobs = jobs
         self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=_ignore_sigint)
+                                        initializer=_init_worker, initargs=(os.getpid(),))
         self.futures: dict[Future[dict[str, Any]], JobSpec] = {}
         self.yielded: set[int] = set()
 
