@@ -12,10 +12,9 @@ network links, data that had not arrived in time counts as the link down, cause 
 from __future__ import annotations
 
 import collections
-import dataclasses
 from collections.abc import Iterable, Sequence
 
-from contract.messages import Inbox, NbrData
+from contract.messages import Inbox, NbrData, heard_inbox
 from contract.radio import CAUSES, LOST, NETWORK, UP
 
 
@@ -93,7 +92,7 @@ class Radio:
             if n:
                 delayed.append((j, n))
         self.forget(box.k + 1)
-        return dataclasses.replace(box, nbrs=rows, delayed=tuple(delayed))
+        return heard_inbox(box, rows, tuple(delayed))
 
     def forget(self, next_tick: int) -> None:
         """Drop the data older than tick ``next_tick`` - max_delay (no later tick asks for it)."""

@@ -197,6 +197,13 @@ class Inbox:
     fresh: tuple[int, ...] = ()
 
 
+def heard_inbox(box: Inbox, nbrs: Sequence[Vector], delayed: tuple[tuple[int, int], ...]) -> Inbox:
+    """``box`` with the neighbour rows that reached the law (``dataclasses.replace``, without its
+    per-call field introspection: it runs once a tick on every follower)."""
+    return Inbox(box.k, box.seq, box.p, box.v, nbrs, box.sensed, box.leader, delayed, box.links, box.true_p,
+                 box.true_v, box.noise_p, box.noise_v, box.fresh)
+
+
 def encode_inbox(box: Inbox, seq: int | None = None) -> bytes:
     """The wire form of an inbox (``seq``: the message number, default ``box.seq``)."""
     msg: dict[str, Any] = {

@@ -30,3 +30,19 @@ def test_bench_scale_writes_the_png_and_one_json_line_with_the_documented_keys(t
     }
     assert line["targets"]["startup < 10 s at N = 100"]["met"] is None  # N = 100 not measured
     assert "total RSS MB" in res.stdout
+
+
+def test_bench_measures_the_recordings_cost_at_n_5_beside_the_plain_run() -> None:
+    """``formation bench --n 5``: the floors, the run and the same run recorded (every message in
+    the log, or the bench fails); the cost is 1 - recorded / plain ticks/s, and its target is
+    judged (a smoke test: 100 ticks say nothing of the figure itself)."""
+    res = formation("bench", "--n", "5", "--ticks", "100", "--json", timeout_s=180)
+    assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr
+    assert "N = 5: run, recorded (100 ticks)" in res.stderr
+    line = json.loads(res.stdout.strip().splitlines()[-1])
+    plain, recorded = line["ticks_per_s"]["5"], line["recorded_ticks_per_s"]["5"]
+    assert plain > 0 and recorded > 0
+    assert line["recording_cost_pct"]["5"] == round(100.0 * (1.0 - recorded / plain), 1)
+    met = line["targets_met"]["recording costs <= 10 % of ticks/s at N = 5"]
+    assert met is (line["recording_cost_pct"]["5"] <= 10.0)
+    assert "recording costs <= 10 % of ticks/s at N = 5" in res.stdout

@@ -737,3 +737,17 @@ def test_a_malformed_leader_batch_is_dropped(ex1: Scenario) -> None:
         node.on_leader(bad)
         assert node.drops.total == before + 1 and node.drops.by_cause.get("malformed")
     assert 1 not in node.leader
+
+
+def test_heard_inbox_is_replace_of_its_neighbour_rows() -> None:
+    """The radio's fast copy of an inbox keeps every field (a field added to Inbox and not to
+    ``heard_inbox`` fails here): the same as ``dataclasses.replace``."""
+    import dataclasses
+
+    box = messages.Inbox(7, 3, [1.0, 2.0], [3.0, 4.0], [], [[2.0, 0.5, 0.5, 0.1, 0.1]], [9.0, 9.0, 1.0, 1.0],
+                         ((2, 1),), (0, 2), [1.5, 2.5], [3.5, 4.5], [0.01, 0.02], [0.03, 0.04], (5,))
+    assert {f.name for f in dataclasses.fields(box)} == set(box.__slots__)
+    for f in dataclasses.fields(box):  # every field set to something other than its default
+        assert getattr(box, f.name) != f.default, f.name
+    rows = [[2.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]]
+    assert messages.heard_inbox(box, rows, ((2, 1),)) == dataclasses.replace(box, nbrs=rows, delayed=((2, 1),))

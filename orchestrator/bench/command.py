@@ -135,6 +135,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
             "ratio": {str(n): r["ratio"] for n, r in rows.items()},
             "neighbour_ratio": {str(n): r["neighbour_ratio"] for n, r in rows.items()},
             "startup_s": {str(n): r["startup_s"] for n, r in rows.items()},
+            "recorded_ticks_per_s": {str(n): r["recorded_ticks_per_s"] for n, r in rows.items()
+                                     if "recorded_ticks_per_s" in r},
+            "recording_cost_pct": {str(n): r["recording_cost_pct"] for n, r in rows.items()
+                                   if "recording_cost_pct" in r},
             "agent_rss_mb": {str(n): r["agent_rss_mb"] for n, r in rows.items()},
             "agent_rss_source": "VmHWM of /proc/<pid>/status, sampled every 0.2 s, max of up to 3 agents",
             "cpu_ms_per_tick": {str(n): r.get("cpu_ms_per_tick") for n, r in rows.items()},

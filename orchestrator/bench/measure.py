@@ -24,6 +24,8 @@ from orchestrator.generate import grid_edges, grid_lattice, grid_side
 TARGET_RATIO = 0.75  # ticks/s >= 0.75 of the floor, at N = 5 and N = 50
 TARGET_STARTUP_S = 3.0  # at N = 5
 TARGET_RSS_MB = 80.0
+TARGET_RECORDING_PCT = 10.0  # recording costs at most this much of ticks/s, at N = 5
+RECORDING_AT_N = 5  # the N whose recorded run the bench measures beside the plain one
 
 
 def default_ticks(n: int) -> int:
@@ -72,6 +74,25 @@ def grid_scenario_dict(n: int, ticks: int, dt: float = 0.01, spacing: float = 8.
 # --------------------------------------------------------------------------------------------
 # Measuring
 # --------------------------------------------------------------------------------------------
+
+
+def measure_recorded_run(n: int, ticks: int, extra: tuple[tuple[str, str], ...] = ()) -> float:
+    """The ticks/s of the same grid run as :func:`measure_run`, recorded (the default recorder,
+    into a temporary directory, removed after); it must record every message."""
+    from contract.scenario import scenario_from_dict
+    from orchestrator.api import run
+    from orchestrator.recording import RecordOptions
+    from transport.net import ZenohOptions
+
+    scenario = scenario_from_dict(grid_scenario_dict(n, ticks), source="<formation bench>")
+    out = Path(tempfile.mkdtemp(prefix="formation-bench-rec-"))
+    try:
+        result = run(scenario, record=RecordOptions(path=out / "run.mcap"), zenoh=ZenohOptions(extra=extra))
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    if not result.info.get("recording_complete") or result.info.get("messages_lost"):
+        raise RuntimeError(f"the bench's recorded run at N = {n} lost messages: {result.info.get('lost_by_key')}")
+    return float(result.info["ticks_per_s"])
 
 
 def measure_run(n: int, ticks: int, extra: tuple[tuple[str, str], ...] = (), totals: bool = False) -> dict[str, Any]:
@@ -251,6 +272,9 @@ def bench(ns: list[int], ticks: int | None, repeat: int, log: TextIO, ladder: bo
             floor.update(measure_floor(n, k, extra=extra, neighbours=True))
             print(f"  N = {n}: run ({k} ticks) ...", file=log, flush=True)
             real = measure_run(n, k, extra)
+            if n == RECORDING_AT_N:  # the same run recorded, right after the plain one
+                print(f"  N = {n}: run, recorded ({k} ticks) ...", file=log, flush=True)
+                real["recorded_ticks_per_s"] = measure_recorded_run(n, k, extra)
             print(f"         floor {floor['floor_ticks_per_s']:.0f} ticks/s, neighbour floor "
                   f"{floor['neighbour_floor_ticks_per_s']:.0f}, run {real['ticks_per_s']:.0f} "
                   f"ticks/s, start-up {real['startup_s']:.2f} s, load {os.getloadavg()[0]:.2f}",
@@ -273,6 +297,8 @@ def bench(ns: list[int], ticks: int | None, repeat: int, log: TextIO, ladder: bo
                 if floor[f"{name}_ticks_per_s"] > best[f"{name}_ticks_per_s"]:
                     best[f"{name}_ticks_per_s"] = floor[f"{name}_ticks_per_s"]
                     best[f"{name}_cpu_ms_per_tick"] = floor[f"{name}_cpu_ms_per_tick"]
+            if real.get("recorded_ticks_per_s", 0.0) > best.get("recorded_ticks_per_s", 0.0):
+                best["recorded_ticks_per_s"] = real["recorded_ticks_per_s"]
             if real["ticks_per_s"] > best["ticks_per_s"]:
                 best["ticks_per_s"] = real["ticks_per_s"]
                 best["cpu_ms_per_tick"] = real["cpu_ms_per_tick"]
@@ -281,6 +307,8 @@ def bench(ns: list[int], ticks: int | None, repeat: int, log: TextIO, ladder: bo
                 best["agent_rss_mb"] = max(best["agent_rss_mb"] or 0.0, real["agent_rss_mb"])
         best["ratio"] = round(best["ticks_per_s"] / best["floor_ticks_per_s"], 3)
         best["neighbour_ratio"] = round(best["ticks_per_s"] / best["neighbour_floor_ticks_per_s"], 3)
+        if "recorded_ticks_per_s" in best:  # best recorded against best plain: the cost of recording
+            best["recording_cost_pct"] = round(100.0 * (1.0 - best["recorded_ticks_per_s"] / best["ticks_per_s"]), 1)
         rows[n] = best
     return {
         "rows": rows,
@@ -303,6 +331,11 @@ def targets(rows: dict[int, dict[str, Any]]) -> list[tuple[str, bool | None, str
     out.append((f"startup <= {TARGET_STARTUP_S:g} s at N = 5",
                 None if row is None else row["startup_s"] <= TARGET_STARTUP_S,
                 "-" if row is None else f"{row['startup_s']:.2f} s"))
+    cost = (rows.get(RECORDING_AT_N) or {}).get("recording_cost_pct")
+    out.append((f"recording costs <= {TARGET_RECORDING_PCT:g} % of ticks/s at N = {RECORDING_AT_N}",
+                None if cost is None else cost <= TARGET_RECORDING_PCT, "-" if cost is None else
+                f"{cost:.1f} % ({rows[RECORDING_AT_N]['recorded_ticks_per_s']:.0f} against "
+                f"{rows[RECORDING_AT_N]['ticks_per_s']:.0f} ticks/s)"))
     rss = [r["agent_rss_mb"] for r in rows.values() if r.get("agent_rss_mb") is not None]
     out.append((f"agent RSS <= {TARGET_RSS_MB:g} MB", None if not rss else max(rss) <= TARGET_RSS_MB,
                 "-" if not rss else f"{max(rss):.1f} MB"))
