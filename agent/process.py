@@ -255,11 +255,11 @@ def run_follower(args: argparse.Namespace) -> int:
         neighbours = scenario.topology.neighbours(fid)
         inbox_tag, event_tag, nbr_tags = subscribe_inputs(loop, keys, fid, neighbours)
         pub = declare_publisher(ctx.session, keys.agent_out(fid))
-        # its own publisher, express; with network links DROP (a link that does not drain drops
-        # the data, a network drop at the receiver, and never holds the out to the world back),
-        # with emulated links BLOCK: a datum dropped on the way would stall a deterministic run
-        nbr_pub = declare_publisher(ctx.session, keys.agent_nbr(fid), drop=scenario.run.links == NETWORK_LINKS,
-                                    express=True)
+        # its own publisher; with network links DROP (a link that does not drain drops the data,
+        # a network drop at the receiver, and never holds the out to the world back), with
+        # emulated links BLOCK: a datum dropped on the way would stall a deterministic run. Not
+        # express: batched as Zenoh does by default, 10 % more ticks/s at N = 5 (docs/benchmarks.md)
+        nbr_pub = declare_publisher(ctx.session, keys.agent_nbr(fid), drop=scenario.run.links == NETWORK_LINKS)
         bye_pub = declare_publisher(ctx.session, keys.bye("agent", fid))
         token = declare_token(ctx.session, keys.alive("agent", fid))
         wait_for_world_and_neighbours(ctx, fid, neighbours, rejoin=args.rejoin)

@@ -22,7 +22,7 @@ publishes ``floor/<run>/progress`` at ticks K/10 and 9K/10 (the bench reads CPU 
 The **neighbour floor** (``--neighbours J,K,...`` on each agent, its graph neighbours in the
 run's topology, with the endpoints the run would hand out: ``formation bench`` passes them) has
 the message pattern of a real run: each agent also subscribes to its neighbours' keys
-(``floor/<run>/nbr/<j>``), publishes its own there beside its answer (its own publisher, DROP),
+(``floor/<run>/nbr/<j>``), publishes its own there just before its answer (its own publisher, BLOCK, not express: as a follower of a run with emulated links),
 and answers tick k only once it holds its neighbours' messages of tick k - 1 (k >= 1): the "p2p"
 pattern. Its join: subscribers, a token, every neighbour's token in view, then a
 second token (``ready``) that the world waits for.
@@ -219,7 +219,8 @@ def agent(session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace
     sub = session.declare_subscriber(key, inbox.callback("tick"))
     nbr_subs = [session.declare_subscriber(f"{prefix}/nbr/{j}", inbox.callback("nbr")) for j in neighbours]
     pub = declare_publisher(session, f"{prefix}/ans/{fid}")
-    nbr_pub = declare_publisher(session, f"{prefix}/nbr/{fid}", drop=True) if neighbours else None
+    # as the run's, with its default emulated links: its own publisher, BLOCK, not express
+    nbr_pub = declare_publisher(session, f"{prefix}/nbr/{fid}") if neighbours else None
     present: set[str] = set()
     live = subscribe_liveliness(session, f"{prefix}/alive/**", inbox)
     token = declare_token(session, f"{prefix}/alive/agent/{fid}")
@@ -252,9 +253,9 @@ def agent(session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace
         if pending is not None and (pending == 0 or heard.get(pending - 1, 0) >= len(neighbours)):
             k, pending = pending, None
             heard.pop(k - 1, None)
-            pub.put(answer(k))
-            if nbr_pub is not None:
+            if nbr_pub is not None:  # first, as a follower of the run sends its data (agent/process.py)
                 nbr_pub.put(answer_message(k, fid, 2 * args.dim))  # its data: p, v, p0hat, v0hat
+            pub.put(answer(k))
     del token, ready, sub, nbr_subs, live
     return 0
 
