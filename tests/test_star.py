@@ -310,3 +310,18 @@ def _listening(port: int) -> bool:
     with socket.socket() as s:
         s.settimeout(0.5)
         return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def test_planned_listen_ports_are_below_the_ephemeral_range() -> None:
+    """Every port the plan chooses for a process to listen on later (the orchestrator's, the
+    world's, the recorder's, each neighbour link's) lies below the kernel's ephemeral range,
+    from which the OS takes the local port of every outgoing connection: none of the run's own
+    connections can take one before its listener starts (an N = 50 run once failed so)."""
+    low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    edges = [(i, j) for i in range(1, 21) for j in range(i + 1, 21) if j - i <= 3]
+    for _ in range(5):
+        plan = plan_network(ZenohOptions(), Placement(), recorder=True, edges=edges)
+        endpoints = [*plan.own.listen, *plan.world_listen, *plan.recorder_listen, *plan.neighbour_listen.values()]
+        ports = [int(ep.rsplit(":", 1)[1]) for ep in endpoints]
+        assert len(ports) == 3 + 20 - 1 and len(set(ports)) == len(ports), ports  # (follower 20 listens for no one)
+        assert all(1024 <= p < low for p in ports), (low, sorted(ports))

@@ -11,6 +11,7 @@ import argparse
 import json
 import os
 import queue
+import random
 import socket
 import threading
 import time
@@ -415,10 +416,35 @@ def _hex_address(text: str) -> str:
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that was free a moment ago (the OS picks it)."""
+    """A TCP port to listen on (now or a moment later) that is free now.
+
+    It is taken from below the kernel's ephemeral range (``ip_local_port_range``, 32768-60999 by
+    default): the OS gives the local port of every outgoing connection from that range, so a
+    port chosen there (``bind(0)``), free when chosen, can be taken by one of the run's own
+    connections before the process that is to listen on it has started ("Address in use": seen
+    at N = 50, where some 50 listeners and hundreds of connections start together). A random
+    port of [10000, low), tested with a bind; the OS's own choice if 64 tries find none."""
+    low = _ephemeral_low()
+    rng = random.SystemRandom()
+    for _ in range(64 if low > 10000 else 0):
+        port = rng.randrange(10000, low)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return port
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+def _ephemeral_low() -> int:
+    """The lowest port of the kernel's ephemeral range (32768 where it cannot be read)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
 
 
 Item = tuple[str, str, bytes]  # (tag, key, payload): what a process's queue holds
