@@ -277,8 +277,11 @@ def run_across(h, tmp: Path, extra: tuple[str, ...] = (), manual_extra: tuple[st
                  *recording, "--trajectory", str(traj), "--join-timeout", "30", *extra)
     start = time.monotonic()
     orch = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp)
-    err_lines = StderrLines(orch)
+    err_lines = StderrLines(orch)  # the one reader of its stderr (communicate() would be a second)
     err_lines.start()
+    stdout: list[str] = []
+    out_reader = threading.Thread(target=lambda: stdout.append(orch.stdout.read()), name="stdout", daemon=True)
+    out_reader.start()
     watch = PlacementWatch(h, run_id, orch)
     watch.start()
     manual = []
@@ -296,8 +299,10 @@ def run_across(h, tmp: Path, extra: tuple[str, ...] = (), manual_extra: tuple[st
             tick0 = err_lines.wait_for(lambda lines: next((t for t, ln in lines if ": running" in ln), None),
                                        90, "the run to start tick 0")
             while_running(tick0)
-        out, _ = orch.communicate(timeout=240)
+        orch.wait(timeout=240)
+        out_reader.join(timeout=10)
         err_lines.join(timeout=10)
+        out = "".join(stdout)
         err = err_lines.text
         if orch.returncode != 0:  # what the hand-started followers said too
             for p in manual:

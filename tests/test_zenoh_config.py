@@ -16,7 +16,7 @@ import pytest
 
 from contract.hosts import Host, Placement
 from orchestrator.placement import plan_network
-from tests.helpers import FORMATION, no_orphans  # noqa: F401  (no_orphans: autouse, no process left behind)
+from tests.helpers import FORMATION, no_orphans, wait_for  # noqa: F401  (no_orphans: autouse, no process left behind)
 from transport.net import CONFIG_ENV, ZenohOptions, add_zenoh_args, build_config, options_from_args
 
 # a key the run never sets, and keys it must set (mode, endpoints) that the file tries to change
@@ -106,6 +106,15 @@ def test_the_config_reaches_every_child_remote_ones_too(config_file: Path) -> No
     assert plan.host("agent", 1) is remote
 
 
+def exec_argv(pid: int) -> list[str] | None:
+    """Process pid's argv once it runs ``python -m <module>``; None before (or if it is gone)."""
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+    except OSError:
+        return None
+    return argv if "-m" in argv[1:3] else None
+
+
 def test_a_run_under_zenoh_config_passes_it_to_its_processes(config_file: Path, tmp_path: Path,
                                                              monkeypatch: pytest.MonkeyPatch) -> None:
     """A real run (7 processes) with ZENOH_CONFIG set: it completes, and each child's command line
@@ -117,8 +126,8 @@ def test_a_run_under_zenoh_config_passes_it_to_its_processes(config_file: Path, 
     seen: dict[int, list[str]] = {}
 
     def on_started(pids: list[int], keys: Any) -> None:
-        for pid in pids:
-            seen[pid] = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+        for pid in pids:  # once the child has exec'd its module (before, /proc shows its parent's)
+            seen[pid] = wait_for(lambda pid=pid: exec_argv(pid), 10, f"process {pid} to exec its module")
 
     res = run("paper-example-1", overrides=["run.T=0.2"], zenoh=opts, on_started=on_started)
     assert res.exit_code == 0 and res.metrics.ticks_done == 20
