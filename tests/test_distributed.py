@@ -51,10 +51,28 @@ METRICS = ("min_pair_distance", "final_pos_error", "max_control_jump")
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(
-    ("name", "overrides"),
-    [("paper-example-1", ["run.T=5"]), ("paper-example-2", ["run.T=10"])],
-)
+# Every shipped scenario, cut short (faults-partition's window moved into the cut); cp-stress is
+# in test_faults.py (CP on and off), faults-crash's kill, restart and freezes there too
+# (test_kill_restart_and_freezes_under_continue_equal_the_reference), paper-example-1's full
+# 60 s below.
+SHIPPED_SHORT = [
+    ("paper-example-1", ["run.T=5"]),
+    ("paper-example-2", ["run.T=10"]),
+    ("cp-permanent", ["run.T=5"]),
+    ("faults-loss", ["run.T=3"]),
+    ("faults-partition", ["run.T=2", "faults.1.t0=0.5", "faults.1.t1=1.5"]),
+    ("ring-20", ["run.T=1"]),
+    ("sphere-50-3d", ["run.T=0.3"]),
+]
+
+
+def test_every_shipped_scenario_is_covered_by_an_equality_test() -> None:
+    from contract.scenario import shipped_scenarios
+
+    assert set(shipped_scenarios()) == {"cp-stress", "faults-crash", *(n for n, _ in SHIPPED_SHORT)}
+
+
+@pytest.mark.parametrize(("name", "overrides"), SHIPPED_SHORT, ids=[n for n, _ in SHIPPED_SHORT])
 def test_run_equals_simulate_bit_for_bit(name: str, overrides: list[str]) -> None:
     ref = simulate(name, overrides=overrides)
     res = run(name, overrides=overrides)
@@ -62,6 +80,8 @@ def test_run_equals_simulate_bit_for_bit(name: str, overrides: list[str]) -> Non
     assert res.metrics == ref.metrics
     assert res.info["messages_dropped"] == 0, res.info["messages_dropped_by_cause"]
     assert res.info["ticks_per_s"] > 0 and res.info["startup_s"] > 0
+    if name == "faults-partition":  # the moved window does cut the links across it
+        assert res.metrics.link_down_edge_ticks["fault"] > 0, res.metrics.link_down_edge_ticks
 
 
 def test_cli_run_equals_simulate_over_the_full_60_s(tmp_path: Path) -> None:
