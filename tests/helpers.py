@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -212,6 +213,31 @@ def formation(*args: str, timeout_s: float = 120.0, **kwargs: Any) -> subprocess
 
 def module_cmd(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", module, *map(str, args)]
+
+
+def hand_command(proc: subprocess.Popen[str], said: list[str] | None = None) -> list[str]:
+    """The arguments (after ``formation agent``) of the first hand-start command a ``formation
+    run`` prints on stderr, split as a shell would; the lines read on the way go to ``said``.
+    Reading ends at the run's exit at the latest (its stderr closes), and then fails."""
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        if said is not None:
+            said.append(line.rstrip("\n"))
+        if line.strip().startswith("formation agent"):
+            return shlex.split(line)[2:]
+    pytest.fail(f"the run did not print a hand-start command (exit {proc.wait()}): {said or ''}")
+
+
+def config_value(opts: Any, key: str) -> Any:
+    """The value at ``key`` ("a/b/c") of the Zenoh config these ``ZenohOptions`` build."""
+    import json
+
+    from transport.net import build_config
+
+    conf = json.loads(str(build_config(opts)))
+    for part in key.split("/"):
+        conf = conf[part]
+    return conf
 
 
 def free_port() -> int:

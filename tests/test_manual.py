@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import re
-import shlex
 import shutil
 import signal
 import subprocess
@@ -21,6 +20,7 @@ import pytest
 from orchestrator.certs import make_certs
 from orchestrator.placement import MANUAL_JOIN_TIMEOUT_S, join_deadline
 from tests.helpers import FORMATION, no_orphans, star_port  # noqa: F401 (fixture)
+from tests.helpers import hand_command as printed_hand_command
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "multi-host.md"
 
@@ -38,12 +38,7 @@ class Run:
 
     def hand_command(self) -> list[str]:
         """The command the run prints for follower 5, as a list (without ``formation agent``)."""
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.said.append(line.rstrip("\n"))
-            if line.strip().startswith("formation agent"):
-                return shlex.split(line)[2:]
-        pytest.fail(f"no hand-start command printed (exit {self.proc.wait()}): {self.said}")
+        return printed_hand_command(self.proc, self.said)
 
     def finish(self, timeout: float = 90) -> tuple[str, str]:
         out, err = self.proc.communicate(timeout=timeout)

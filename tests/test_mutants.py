@@ -207,6 +207,12 @@ def test_formation_k3_term_with_k3_one_and_at_the_deadband() -> None:
 # --------------------------------------------------------------------------------------------
 
 
+def field(r: float) -> dict[str, float]:
+    """Example 1's field (docs/scenarios.md) with agent radius r."""
+    return {"r": r, "r_out": 5.0, "r_bar": 6.0, "R_t": 32.0, "R_in": 35.0, "R_out": 39.0,
+            "delta_ca": 200.0, "delta_conn": 200.0, "mu": 0.1}
+
+
 def _chain(tau3_terms: list[dict[str, Any]], tau2_terms: list[dict[str, Any]] | None = None) -> Any:
     """Three followers on a path 1-2-3 (2-D); follower 3's (and 2's) offset may vary in time."""
 
@@ -219,17 +225,7 @@ def _chain(tau3_terms: list[dict[str, Any]], tau2_terms: list[dict[str, Any]] | 
             "dim": 2,
             "run": {"dt": 0.01, "T": 1.0},
             "control": {"k1": -1.0, "k2": -0.3, "k3": 0.0},
-            "field": {
-                "r": 1.0,
-                "r_out": 5.0,
-                "r_bar": 6.0,
-                "R_t": 32.0,
-                "R_in": 35.0,
-                "R_out": 39.0,
-                "delta_ca": 200.0,
-                "delta_conn": 200.0,
-                "mu": 0.1,
-            },
+            "field": field(1.0),
             "topology": {"edges": [[1, 2], [2, 3]], "leader_links": [1]},
             "leader": {"p": [0.0, 0.0], "v": [0.0, 0.0]},
             "followers": [
@@ -515,24 +511,13 @@ def test_tracking_errors_are_the_recount(ex2_short) -> None:
 
 def _line(n: int, r: float, edges: list[list[int]]) -> Any:
     """n followers on a line, agent radius r (2r = 1 for r = 0.5), the given edges."""
-    field = {
-        "r": r,
-        "r_out": 5.0,
-        "r_bar": 6.0,
-        "R_t": 32.0,
-        "R_in": 35.0,
-        "R_out": 39.0,
-        "delta_ca": 200.0,
-        "delta_conn": 200.0,
-        "mu": 0.1,
-    }
     return scenario_from_dict(
         {
             "name": "line",
             "dim": 2,
             "run": {"dt": 0.01, "T": 0.09},
             "control": {"k1": -1.0, "k2": -0.3, "k3": 0.0},
-            "field": field,
+            "field": field(r),
             "topology": {"edges": edges, "leader_links": [1]},
             "leader": {"p": [0.0, 0.0], "v": [0.0, 0.0]},
             "followers": [{"p": [20.0 * i, 0.0], "tau": [20.0 * i, 0.0]} for i in range(n)],

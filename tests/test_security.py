@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import queue
-import shlex
 import subprocess
 import sys
 import threading
@@ -31,7 +30,13 @@ from contract.keys import Keys
 from orchestrator import run, simulate
 from orchestrator.certs import make_certs
 from orchestrator.recording import RecordOptions
-from tests.helpers import ReportingThread, assert_same_trajectory, no_orphans, star_port  # noqa: F401 (fixture)
+from tests.helpers import (  # noqa: F401 (fixture)
+    ReportingThread,
+    assert_same_trajectory,
+    hand_command,
+    no_orphans,
+    star_port,
+)
 from transport.net import ConnectFailed, ZenohOptions, declare_publisher, open_session
 
 FORMATION = [sys.executable, "-m", "cli"]
@@ -281,15 +286,6 @@ def test_nothing_answers_is_not_a_refusal(tmp_path):
     assert f"nothing answers at {endpoint}" in proc.stderr, proc.stderr
     assert "refused" not in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr
-
-
-def hand_command(orch: subprocess.Popen[str]) -> list[str]:
-    """The arguments of the command the run prints for its hand-started follower 3."""
-    assert orch.stderr is not None
-    for line in orch.stderr:
-        if line.strip().startswith("formation agent"):
-            return shlex.split(line)[2:]
-    pytest.fail(f"the run did not print the hand-started follower's command (exit {orch.wait()})")
 
 
 def stop(proc: subprocess.Popen[str]) -> None:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
-import json
 import os
 import socket
 from pathlib import Path
@@ -21,12 +20,11 @@ import pytest
 from contract.errors import UserError
 from contract.hosts import Host, Placement
 from orchestrator.placement import plan_network
-from tests.helpers import free_port, no_orphans, star_port  # noqa: F401  (no_orphans is an autouse fixture)
+from tests.helpers import config_value, free_port, no_orphans, star_port  # noqa: F401  (no_orphans is an autouse fixture)
 from transport.net import (
     CONNECT_RETRY,
     ZenohOptions,
     add_zenoh_args,
-    build_config,
     diagnose,
     options_from_args,
 )
@@ -41,13 +39,6 @@ def parse(*argv: str) -> argparse.Namespace:
     add_zenoh_args(p)
     p.add_argument("--join-timeout", type=float, default=None)
     return p.parse_args(list(argv))
-
-
-def config_value(opts: ZenohOptions, key: str) -> object:
-    conf = json.loads(str(build_config(opts)))
-    for part in key.split("/"):
-        conf = conf[part]
-    return conf
 
 
 def test_no_gossip_flag_round_trips_and_turns_gossip_off() -> None:

@@ -10,7 +10,6 @@ Zenoh on 127.0.0.1.
 from __future__ import annotations
 
 import json
-import shlex
 import subprocess
 import sys
 import tarfile
@@ -29,7 +28,7 @@ from contract.version import (
     encode_join_request,
     sources_hash,
 )
-from tests.helpers import FORMATION, no_orphans, star_port  # noqa: F401 (fixture)
+from tests.helpers import FORMATION, hand_command, no_orphans, star_port  # noqa: F401 (fixture)
 
 RUN = ["run", "--set", "run.T=0.5", "--manual", "5", "--join-timeout", "60"]  # and --listen (a free port)
 
@@ -88,15 +87,6 @@ def orchestrator(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[sub
     if proc.poll() is None:
         proc.kill()
     proc.communicate(timeout=30)
-
-
-def hand_command(orch: subprocess.Popen[str]) -> list[str]:
-    """The flags of the command the run prints for its hand-started follower 5."""
-    assert orch.stderr is not None
-    for line in orch.stderr:
-        if line.strip().startswith("formation agent"):
-            return shlex.split(line)[2:]
-    pytest.fail(f"the run did not print the hand-started follower's command (exit {orch.wait()})")
 
 
 def start_by_hand(tree: Path, args: list[str]) -> subprocess.CompletedProcess[str]:

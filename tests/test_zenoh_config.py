@@ -6,7 +6,6 @@ command line); zenoh's example flags ``-e``, ``-l``, ``-c``/``--config`` and ``-
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 from pathlib import Path
@@ -16,8 +15,8 @@ import pytest
 
 from contract.hosts import Host, Placement
 from orchestrator.placement import plan_network
-from tests.helpers import FORMATION, no_orphans, wait_for  # noqa: F401  (no_orphans: autouse, no process left behind)
-from transport.net import CONFIG_ENV, ZenohOptions, add_zenoh_args, build_config, options_from_args
+from tests.helpers import FORMATION, config_value, no_orphans, wait_for  # noqa: F401  (no_orphans: autouse, no process left behind)
+from transport.net import CONFIG_ENV, ZenohOptions, add_zenoh_args, options_from_args
 
 # a key the run never sets, and keys it must set (mode, endpoints) that the file tries to change
 CONFIG = """{
@@ -35,13 +34,6 @@ def parse(*argv: str) -> argparse.Namespace:
     return p.parse_args(list(argv))
 
 
-def value(opts: ZenohOptions, key: str) -> Any:
-    conf = json.loads(str(build_config(opts)))
-    for part in key.split("/"):
-        conf = conf[part]
-    return conf
-
-
 @pytest.fixture()
 def config_file(tmp_path: Path) -> Path:
     path = tmp_path / "zenoh.json5"
@@ -54,12 +46,12 @@ def test_zenoh_config_applies_first_and_the_runs_keys_win(config_file: Path,
     monkeypatch.setenv(CONFIG_ENV, str(config_file))
     opts = options_from_args(parse("-e", "tcp/127.0.0.1:7000"))
     assert opts.config_file == str(config_file)
-    assert value(opts, "transport/link/rx/buffer_size") == 32768  # the file's own key
-    assert value(opts, "mode") == "peer"  # the run's keys win
-    assert value(opts, "connect/endpoints") == ["tcp/127.0.0.1:7000"]
+    assert config_value(opts, "transport/link/rx/buffer_size") == 32768  # the file's own key
+    assert config_value(opts, "mode") == "peer"  # the run's keys win
+    assert config_value(opts, "connect/endpoints") == ["tcp/127.0.0.1:7000"]
     # without the variable the key is Zenoh's default
     monkeypatch.delenv(CONFIG_ENV)
-    assert value(options_from_args(parse()), "transport/link/rx/buffer_size") == 65535
+    assert config_value(options_from_args(parse()), "transport/link/rx/buffer_size") == 65535
 
 
 def test_an_explicit_config_flag_beats_the_variable(config_file: Path, tmp_path: Path,
@@ -69,7 +61,7 @@ def test_an_explicit_config_flag_beats_the_variable(config_file: Path, tmp_path:
     monkeypatch.setenv(CONFIG_ENV, str(config_file))
     for flag in ("-c", "--config", "--zenoh-config"):
         opts = options_from_args(parse(flag, str(other)))
-        assert opts.config_file == str(other) and value(opts, "transport/link/rx/buffer_size") == 16384
+        assert opts.config_file == str(other) and config_value(opts, "transport/link/rx/buffer_size") == 16384
 
 
 def test_zenoh_flag_aliases_are_the_long_flags() -> None:
@@ -80,8 +72,8 @@ def test_zenoh_flag_aliases_are_the_long_flags() -> None:
                                    "--zenoh-set", "transport/link/tx/lease=3000",
                                    "--zenoh-set", 'connect/endpoints=["tcp/127.0.0.1:9"]'))
     assert short == long and short.connect == ("tcp/127.0.0.1:1",)
-    assert value(short, "transport/link/tx/lease") == 3000
-    assert value(short, "connect/endpoints") == ["tcp/127.0.0.1:9"]  # --cfg comes last: it wins
+    assert config_value(short, "transport/link/tx/lease") == 3000
+    assert config_value(short, "connect/endpoints") == ["tcp/127.0.0.1:9"]  # --cfg comes last: it wins
 
 
 def test_a_missing_config_is_one_line_exit_2(tmp_path: Path) -> None:
