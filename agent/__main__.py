@@ -1,5 +1,5 @@
 import sys
 
-from agent.process import main
+from formation.agent.process import main
 
 sys.exit(main())

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from agent.law import FollowerInputs, FollowerOutput, follower_step
-from agent.radio import Radio
-from contract.integrator import float_integrator
-from contract.messages import Inbox, NbrData
-from contract.scenario import Scenario
+from formation.agent.law import FollowerInputs, FollowerOutput, follower_step
+from formation.agent.radio import Radio
+from formation.contract.integrator import float_integrator
+from formation.contract.messages import Inbox, NbrData
+from formation.contract.scenario import Scenario
 
 
 @dataclass(slots=True)
@@ -47,7 +47,9 @@ class AgentCore:
         wanted = {fid, *scenario.topology.neighbours(fid)}
         self._constant = all(self._offsets[i - 1].is_constant for i in wanted)
         self._tau_cache = {i: self._offsets[i - 1].at(0.0) for i in wanted}
-        self._nbr_taus: dict[tuple[int, ...], tuple[list, list]] = {}  # constant offsets, by neighbour set
+        self._nbr_taus: dict[
+            tuple[int, ...], tuple[list, list]
+        ] = {}  # constant offsets, by neighbour set
         max_delay = max((f.ticks for f in scenario.faults if f.kind == "delay"), default=0)
         self.radio = Radio(fid, scenario.topology.neighbours(fid), max_delay)
         self._integrate = float_integrator(scenario.run.integrator)
@@ -137,7 +139,9 @@ class AgentCore:
             return None
         return self._report(NbrData(inbox.k, 0, self.fid, inbox.p, inbox.v, self.p0hat, self.v0hat))
 
-    def answer(self, inbox: Inbox, unheard: tuple[int, ...] = (), gone: tuple[int, ...] = ()) -> Answer:
+    def answer(
+        self, inbox: Inbox, unheard: tuple[int, ...] = (), gone: tuple[int, ...] = ()
+    ) -> Answer:
         """Tick ``inbox.k``: the radio applies the inbox's link states to the neighbours' data
         (``unheard``: with network links, the neighbours whose data did not arrive in time;
         ``gone``: those whose process left before it sent it), the law steps, and this follower's data of tick k+1 is made for its neighbours: p, v of
@@ -151,9 +155,11 @@ class AgentCore:
         p_next, v_next = self._integrate(p, v, out.u, self.law.dt)
         if inbox.noise_p is not None:
             assert inbox.noise_v is not None
-            p_next = [a + b for a, b in zip(p_next, inbox.noise_p)]
-            v_next = [a + b for a, b in zip(v_next, inbox.noise_v)]
-        data = self._report(NbrData(inbox.k + 1, 0, self.fid, p_next, v_next, out.p0hat_next, out.v0hat_next))
+            p_next = [a + b for a, b in zip(p_next, inbox.noise_p, strict=False)]
+            v_next = [a + b for a, b in zip(v_next, inbox.noise_v, strict=False)]
+        data = self._report(
+            NbrData(inbox.k + 1, 0, self.fid, p_next, v_next, out.p0hat_next, out.v0hat_next)
+        )
         return Answer(out, heard, data)
 
     def _report(self, data: NbrData) -> NbrData:
@@ -184,7 +190,9 @@ class _LazyTaus:
         self._t = t
         self._known = known
 
-    def __getitem__(self, fid: int) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+    def __getitem__(
+        self, fid: int
+    ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
         got = self._known.get(fid)
         if got is None:
             got = self._known[fid] = self._offsets[fid - 1].at(self._t)

@@ -35,7 +35,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from operator import sub as _sub
 
-from contract.scenario import LawParams
+from formation.contract.scenario import LawParams
 
 Vec = Sequence[float]
 Rows = Sequence[Vec]
@@ -118,8 +118,13 @@ class FollowerOutput:
 # --------------------------------------------------------------------------------------------
 
 
-def consensus_error(own: Vec, nbrs: Rows, leader: Vec | None, offsets: Rows | None = None,
-                    own_offset: Vec | None = None) -> list[float]:
+def consensus_error(
+    own: Vec,
+    nbrs: Rows,
+    leader: Vec | None,
+    offsets: Rows | None = None,
+    own_offset: Vec | None = None,
+) -> list[float]:
     """sum_j a_ij (own - x_j) + b_i (own - x_0), summed in row order, then the leader term.
 
     ``nbrs`` holds only the live neighbours' rows; ``leader`` is None when b_i = 0 or the leader
@@ -130,7 +135,7 @@ def consensus_error(own: Vec, nbrs: Rows, leader: Vec | None, offsets: Rows | No
     if not len(nbrs) and leader is None:
         if own_offset is None:
             return [o * 0.0 for o in own]
-        return [(o - t) * 0.0 for o, t in zip(own, own_offset)]
+        return [(o - t) * 0.0 for o, t in zip(own, own_offset, strict=False)]
     out = []
     for c in range(len(own)):
         o = own[c] if own_offset is None else own[c] - own_offset[c]
@@ -139,7 +144,7 @@ def consensus_error(own: Vec, nbrs: Rows, leader: Vec | None, offsets: Rows | No
             for row in nbrs:
                 acc += o - row[c]
         else:
-            for row, tau in zip(nbrs, offsets):
+            for row, tau in zip(nbrs, offsets, strict=False):
                 acc += o - (row[c] - tau[c])
         if leader is not None:
             acc += o - leader[c]
@@ -194,7 +199,9 @@ def formation_term(inp: FollowerInputs, law: LawParams) -> list[float]:
     m = len(p)
     eh_v = [(v[c] - inp.v0hat[c]) - tau_v[c] for c in range(m)]
     p0hat = inp.p0hat
-    u = [k1 * (xi_p[c] + ((p[c] - p0hat[c]) - tau_p[c])) + k2 * (xi_v[c] + eh_v[c]) for c in range(m)]
+    u = [
+        k1 * (xi_p[c] + ((p[c] - p0hat[c]) - tau_p[c])) + k2 * (xi_v[c] + eh_v[c]) for c in range(m)
+    ]
     if k3 != 0.0 and not (law.k3_deadband > 0.0 and norm(eh_v) < law.k3_deadband):
         u = [u[c] - k3 * sign(eh_v[c]) for c in range(m)]
     dtau_v = inp.dtau_v
@@ -212,7 +219,7 @@ def approach_speed(rel_p: Vec, rel_v: Vec, d: float) -> float:
     rho > 0: the pair is closing; rho < 0: opening. Symmetric in i and j.
     """
     acc = -0.0
-    for x, y in zip(rel_v, rel_p):
+    for x, y in zip(rel_v, rel_p, strict=False):
         acc += (-x) * y
     return acc / d
 
@@ -268,7 +275,7 @@ def collision_avoidance(rel_p: Rows, rel_v: Rows, law: LawParams) -> list[float]
     """
     u = [0.0] * law.dim
     r_bar = law.r_bar
-    for rp, rv in zip(rel_p, rel_v):
+    for rp, rv in zip(rel_p, rel_v, strict=False):
         d = norm(rp)
         if not (d <= r_bar and d > 0.0):
             continue
@@ -285,7 +292,7 @@ def connectivity_preservation(rel_p: Rows, rel_v: Rows, law: LawParams) -> list[
     Rows are p_j - p_i and v_j - v_i as the neighbours sent them.
     """
     u = [0.0] * law.dim
-    for rp, rv in zip(rel_p, rel_v):
+    for rp, rv in zip(rel_p, rel_v, strict=False):
         d = norm(rp)
         if not (law.R_t <= d < law.R_out):
             continue
@@ -327,7 +334,7 @@ def follower_step(inp: FollowerInputs, law: LawParams) -> FollowerOutput:
         u_cp = connectivity_preservation(rel_p, rel_v, law)
     else:
         u_cp = zero
-    u = [(a + b) + c for a, b, c in zip(u_f, u_ca, u_cp)]
+    u = [(a + b) + c for a, b, c in zip(u_f, u_ca, u_cp, strict=False)]
     return FollowerOutput(
         u=u, u_f=u_f, u_ca=u_ca, u_cp=u_cp, p0hat_next=p0hat_next, v0hat_next=v0hat_next
     )

@@ -64,7 +64,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from contract.scenario import LawParams, Scenario
+from formation.contract.scenario import LawParams, Scenario
 
 Array = NDArray[np.float64]
 Ints = NDArray[np.intp]
@@ -117,8 +117,10 @@ class BatchOffsets:
             amp_w2 = amp * (omega * omega)[:, np.newaxis]
             pairs = sorted({(float(omega[i]), float(phase[i])) for i in np.flatnonzero(has)})
             slot_of = {pair: s for s, pair in enumerate(pairs)}
-            which = np.array([slot_of[(float(omega[i]), float(phase[i]))] if has[i] else 0
-                              for i in range(n)], dtype=np.intp)
+            which = np.array(
+                [slot_of[(float(omega[i]), float(phase[i]))] if has[i] else 0 for i in range(n)],
+                dtype=np.intp,
+            )
             self.slots.append((has[:, np.newaxis], amp, amp_w, amp_w2, pairs, which))
         self._cache = self._compute(0.0) if self.constant else None
 
@@ -207,8 +209,9 @@ class BatchOutput:
 # --------------------------------------------------------------------------------------------
 
 
-def consensus_errors(own: Array, nbrs: Array, live: Bools, leader: Array | None = None,
-                     hears: Bools | None = None) -> Array:
+def consensus_errors(
+    own: Array, nbrs: Array, live: Bools, leader: Array | None = None, hears: Bools | None = None
+) -> Array:
     """``agent.law.consensus_error`` of every follower: sum_j a_ij (own - x_j) + b_i (own - x_0).
 
     ``own`` (N, w), ``nbrs`` (N, D, w) by neighbour slot, ``live`` (N, D): the live slots'
@@ -251,8 +254,9 @@ def slot_rows(inp: BatchInputs) -> tuple[Array, Array, Array, Array]:
     return own, nbrs, nbr_p, nbr_v
 
 
-def consensus_errors_of(own: Array, nbrs: Array,
-                        inp: BatchInputs) -> tuple[Array, Array, Array, Array]:
+def consensus_errors_of(
+    own: Array, nbrs: Array, inp: BatchInputs
+) -> tuple[Array, Array, Array, Array]:
     """The four ``consensus_error`` calls of ``estimator_step`` (eq. 4: e_p over p0hat, e_v
     over v0hat, with the leader) and ``formation_term`` (eq. 5: the sums of xi_p over
     p - tau_p and of xi_v over v - tau_v, without), as one ``consensus_errors`` over the four
@@ -261,13 +265,16 @@ def consensus_errors_of(own: Array, nbrs: Array,
     m = w // 4
     leader = np.concatenate([inp.leader_p0, inp.leader_v0, np.zeros(2 * m)])
     hears = np.zeros((n, w), dtype=bool)
-    hears[:, : 2 * m] = inp.hears_leader[:, np.newaxis]  # the leader: a reference of the estimates only
+    hears[:, : 2 * m] = inp.hears_leader[
+        :, np.newaxis
+    ]  # the leader: a reference of the estimates only
     e = consensus_errors(own, nbrs, inp.nbr_live, leader, hears)
     return e[:, :m], e[:, m : 2 * m], e[:, 2 * m : 3 * m], e[:, 3 * m :]
 
 
-def estimator_steps(p0hat: Array, v0hat: Array, e_p: Array, e_v: Array, eps1: float, eps2: float,
-                    dt: float) -> tuple[Array, Array]:
+def estimator_steps(
+    p0hat: Array, v0hat: Array, e_p: Array, e_v: Array, eps1: float, eps2: float, dt: float
+) -> tuple[Array, Array]:
     """``agent.law.estimator_step`` of every follower: eq. (4), one forward Euler step, from
     the consensus errors e_p, e_v of the estimates (``consensus_errors_of``):
 
@@ -325,8 +332,9 @@ def w_cps(d: Array, law: LawParams) -> Array:
     return 1.0 + _libm(math.cos, arg)
 
 
-def _weights(d: Array, band: Bools, law: LawParams,
-             w: Callable[[Array, LawParams], Array]) -> Array:
+def _weights(
+    d: Array, band: Bools, law: LawParams, w: Callable[[Array, LawParams], Array]
+) -> Array:
     """1 outside the smoothing band; inside it the band's w (or 0 with the hard cut-off)."""
     weight = np.ones_like(d)
     if not law.chattering_free:
@@ -438,13 +446,17 @@ def follower_steps(inp: BatchInputs, law: LawParams) -> BatchOutput:
     estimator's Euler step, from tick-k inputs only; the estimates returned are for tick k+1."""
     own, nbrs, nbr_p, nbr_v = slot_rows(inp)
     e_p, e_v, xi_p, xi_v = consensus_errors_of(own, nbrs, inp)
-    p0hat_next, v0hat_next = estimator_steps(inp.p0hat, inp.v0hat, e_p, e_v, law.eps1, law.eps2,
-                                             law.dt)
+    p0hat_next, v0hat_next = estimator_steps(
+        inp.p0hat, inp.v0hat, e_p, e_v, law.eps1, law.eps2, law.dt
+    )
     u_f = formation_terms(inp, xi_p, xi_v, law)
     n = inp.p.shape[0]
     zero = np.zeros_like(inp.p)
-    u_ca = (collision_avoidances(inp.sensed_owner, inp.sensed_rel_p, inp.sensed_rel_v, n, law)
-            if law.ca else zero)
+    u_ca = (
+        collision_avoidances(inp.sensed_owner, inp.sensed_rel_p, inp.sensed_rel_v, n, law)
+        if law.ca
+        else zero
+    )
     if law.cp:
         rel_p = nbr_p - inp.p[:, np.newaxis, :]
         rel_v = nbr_v - inp.v[:, np.newaxis, :]
@@ -452,5 +464,6 @@ def follower_steps(inp: BatchInputs, law: LawParams) -> BatchOutput:
     else:
         u_cp = zero
     u = (u_f + u_ca) + u_cp
-    return BatchOutput(u=u, u_f=u_f, u_ca=u_ca, u_cp=u_cp, p0hat_next=p0hat_next,
-                       v0hat_next=v0hat_next)
+    return BatchOutput(
+        u=u, u_f=u_f, u_ca=u_ca, u_cp=u_cp, p0hat_next=p0hat_next, v0hat_next=v0hat_next
+    )

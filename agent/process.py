@@ -15,28 +15,47 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 
-from agent.core import AgentCore
-from contract import messages
-from contract.errors import UserError
-from contract.keys import Keys
-from contract.radio import NETWORK_LINKS, UP
-from transport.net import JoinTimeout, declare_publisher, declare_token
-from transport.node import DeadlinePassed, NodeLoop, PeerLeft
-from transport.runtime import DropCounter, NodeContext, add_node_args, node_main, node_session
+from formation.agent.core import AgentCore
+from formation.contract import messages
+from formation.contract.errors import UserError
+from formation.contract.keys import Keys
+from formation.contract.radio import NETWORK_LINKS, UP
+from formation.transport.net import JoinTimeout, declare_publisher, declare_token
+from formation.transport.node import DeadlinePassed, NodeLoop, PeerLeft
+from formation.transport.runtime import (
+    DropCounter,
+    NodeContext,
+    add_node_args,
+    node_main,
+    node_session,
+)
 
 PROG = "formation agent"
-NEIGHBOUR_SHARE = 0.75  # of the join deadline, for the neighbours' tokens (wait_for_world_and_neighbours)
+NEIGHBOUR_SHARE = (
+    0.75  # of the join deadline, for the neighbours' tokens (wait_for_world_and_neighbours)
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="One follower of a formation run.")
     p.add_argument("--id", type=int, required=True, dest="fid", help="the follower id (1-based)")
-    p.add_argument("--idle-timeout", type=float, default=30.0, metavar="S",
-                   help="give up when the world sends nothing for this long (default 30 s)")
-    p.add_argument("--rejoin", action="store_true",
-                   help="join a run already under way (after a crash): fresh estimator, the world's tick")
-    p.add_argument("--wait-recorder", action="store_true",  # recording
-                   help="publish nothing before the recorder's token is seen (a recorded run)")
+    p.add_argument(
+        "--idle-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="give up when the world sends nothing for this long (default 30 s)",
+    )
+    p.add_argument(
+        "--rejoin",
+        action="store_true",
+        help="join a run already under way (after a crash): fresh estimator, the world's tick",
+    )
+    p.add_argument(
+        "--wait-recorder",
+        action="store_true",  # recording
+        help="publish nothing before the recorder's token is seen (a recorded run)",
+    )
     add_node_args(p)
     return p
 
@@ -61,10 +80,16 @@ class AgentNode:
     ``alive_keys`` maps each neighbour's liveliness key to its id.
     """
 
-    def __init__(self, core: AgentCore, publish: Callable[[bytes], None],
-                 publish_nbr: Callable[[bytes], None] | None = None, link_timeout_s: float | None = None,
-                 stall_after_s: float = 1.0, schedule: Callable[[float | None], None] | None = None,
-                 sees: Callable[[int], bool] | None = None) -> None:
+    def __init__(
+        self,
+        core: AgentCore,
+        publish: Callable[[bytes], None],
+        publish_nbr: Callable[[bytes], None] | None = None,
+        link_timeout_s: float | None = None,
+        stall_after_s: float = 1.0,
+        schedule: Callable[[float | None], None] | None = None,
+        sees: Callable[[int], bool] | None = None,
+    ) -> None:
         self.core = core
         self.publish = publish
         self.publish_nbr = publish_nbr if publish_nbr is not None else (lambda payload: None)
@@ -82,15 +107,21 @@ class AgentNode:
         self.inbox: messages.Inbox | None = None  # the world's message of the tick to compute
         self.timed_out = False  # network links: the wait for this tick's neighbour data ran out
         self.stalled = False  # emulated links: the world was told a path failed
-        self.held: list[tuple[bytes, tuple[int, ...]]] = []  # data held until these neighbours are in view
-        self.resend: dict[int, int] = {}  # neighbour -> tick: it rejoined; send it that tick's data again
+        self.held: list[
+            tuple[bytes, tuple[int, ...]]
+        ] = []  # data held until these neighbours are in view
+        self.resend: dict[
+            int, int
+        ] = {}  # neighbour -> tick: it rejoined; send it that tick's data again
         self.alive_keys: dict[str, int] = {}  # a neighbour's liveliness key -> its id
         self.gone: set[int] = set()  # neighbours whose token vanished (and did not come back)
 
     def hello(self) -> None:
         c = self.core
         tick = -1 if c.tick is None else c.tick
-        self.publish(messages.encode_hello(tick, self._next(), c.fid, c.p0hat, c.v0hat, os.getpid()))
+        self.publish(
+            messages.encode_hello(tick, self._next(), c.fid, c.p0hat, c.v0hat, os.getpid())
+        )
 
     def _next(self) -> int:
         self.seq += 1
@@ -122,7 +153,9 @@ class AgentNode:
         self.inbox = inbox
         self.timed_out = False
         if self.core.radio.missing(inbox):
-            self.schedule(self.link_timeout_s if self.link_timeout_s is not None else self.stall_after_s)
+            self.schedule(
+                self.link_timeout_s if self.link_timeout_s is not None else self.stall_after_s
+            )
         self.step_if_ready()
 
     def on_nbr(self, key_id: int | None, payload: bytes) -> None:
@@ -146,7 +179,11 @@ class AgentNode:
         """Whether every input of the tick is in: the inbox, and the data of every neighbour its
         link states let through (or, with network links, the wait for them has run out)."""
         inbox = self.inbox
-        return inbox is not None and not self.stalled and (self.timed_out or not self.waiting_for(inbox))
+        return (
+            inbox is not None
+            and not self.stalled
+            and (self.timed_out or not self.waiting_for(inbox))
+        )
 
     def on_timer(self) -> None:
         """The wait for this tick's neighbour data ran out."""
@@ -162,8 +199,11 @@ class AgentNode:
             return
         c = self.core
         self.stalled = True
-        self.publish(messages.encode_stall(inbox.k, self._next(), c.fid, c.p0hat, c.v0hat, missing,
-                                           self.stall_after_s))
+        self.publish(
+            messages.encode_stall(
+                inbox.k, self._next(), c.fid, c.p0hat, c.v0hat, missing, self.stall_after_s
+            )
+        )
 
     def step_if_ready(self) -> None:
         """Compute the tick and publish its out (to the world) and this follower's data of the
@@ -188,17 +228,30 @@ class AgentNode:
         # the neighbours' data first: once the world holds this out it may freeze this process
         # (a fault due at the next tick), and the neighbours need this data at that tick
         self.send_nbr(data, inbox)
-        self.publish(messages.encode_out(inbox.k, self._next(), c.fid, out.u, out.p0hat_next, out.v0hat_next,
-                                         data.p, data.v, unheard, gone))
+        self.publish(
+            messages.encode_out(
+                inbox.k,
+                self._next(),
+                c.fid,
+                out.u,
+                out.p0hat_next,
+                out.v0hat_next,
+                data.p,
+                data.v,
+                unheard,
+                gone,
+            )
+        )
 
     def send_nbr(self, data: messages.NbrData, inbox: messages.Inbox, again: bool = False) -> None:
         """Send this follower's data to its neighbours; held until every neighbour whose link is up
         is in view or gone (after a rejoin, its or theirs, a subscription may not have reached
         here yet: docs/architecture.md, Zenoh pitfall 1)."""
-        payload = messages.encode_nbr(data.k, self.nbr_seq, data.src, data.p, data.v, data.p0hat, data.v0hat,
-                                      again)
+        payload = messages.encode_nbr(
+            data.k, self.nbr_seq, data.src, data.p, data.v, data.p0hat, data.v0hat, again
+        )
         self.nbr_seq += 1
-        up = tuple(j for j, code in zip(self.neighbours, inbox.links) if code == UP)
+        up = tuple(j for j, code in zip(self.neighbours, inbox.links, strict=False) if code == UP)
         if self.held or not self._in_view(up):
             self.held.append((payload, up))
             return
@@ -224,8 +277,18 @@ class AgentNode:
                 del self.resend[j]
             elif self.sees(j):
                 del self.resend[j]
-                self.publish_nbr(messages.encode_nbr(data.k, self.nbr_seq, data.src, data.p, data.v,
-                                                     data.p0hat, data.v0hat, again=True))
+                self.publish_nbr(
+                    messages.encode_nbr(
+                        data.k,
+                        self.nbr_seq,
+                        data.src,
+                        data.p,
+                        data.v,
+                        data.p0hat,
+                        data.v0hat,
+                        again=True,
+                    )
+                )
                 self.nbr_seq += 1
         if who is not None and not alive:
             self.step_if_ready()  # a neighbour it waited for is gone
@@ -259,47 +322,73 @@ def run_follower(args: argparse.Namespace) -> int:
         # a network drop at the receiver, and never holds the out to the world back), with
         # emulated links BLOCK: a datum dropped on the way would stall a deterministic run. Not
         # express: batched as Zenoh does by default, 10 % more ticks/s at N = 5 (docs/benchmarks.md)
-        nbr_pub = declare_publisher(ctx.session, keys.agent_nbr(fid), drop=scenario.run.links == NETWORK_LINKS)
+        nbr_pub = declare_publisher(
+            ctx.session, keys.agent_nbr(fid), drop=scenario.run.links == NETWORK_LINKS
+        )
         bye_pub = declare_publisher(ctx.session, keys.bye("agent", fid))
         token = declare_token(ctx.session, keys.alive("agent", fid))
         wait_for_world_and_neighbours(ctx, fid, neighbours, rejoin=args.rejoin)
         run = scenario.run
         timer = loop.timer(lambda: node.on_timer())
         alive_of = {j: keys.alive("agent", j) for j in neighbours}
-        node = AgentNode(AgentCore(scenario, fid, start_tick=None if args.rejoin else 0), pub.put, nbr_pub.put,
-                         run.link_timeout_ms / 1000.0 if run.links == NETWORK_LINKS else None,
-                         run.loss_deadline_s / 2.0,
-                         lambda delay: timer.disarm() if delay is None else timer.arm(delay),
-                         lambda j: alive_of[j] in loop.present)
+        node = AgentNode(
+            AgentCore(scenario, fid, start_tick=None if args.rejoin else 0),
+            pub.put,
+            nbr_pub.put,
+            run.link_timeout_ms / 1000.0 if run.links == NETWORK_LINKS else None,
+            run.loss_deadline_s / 2.0,
+            lambda delay: timer.disarm() if delay is None else timer.arm(delay),
+            lambda j: alive_of[j] in loop.present,
+        )
         node.alive_keys = {key: j for j, key in alive_of.items()}
         loop.on(inbox_tag, lambda _key, payload: node.on_inbox(payload))
         loop.on(event_tag, lambda _key, payload: node.on_event(payload))
-        for j, tag in zip(neighbours, nbr_tags):  # one subscription per neighbour key: its id is the tag's
+        for j, tag in zip(
+            neighbours, nbr_tags, strict=False
+        ):  # one subscription per neighbour key: its id is the tag's
             loop.on(tag, lambda _key, payload, j=j: node.on_nbr(j, payload))
         loop.on_liveliness = node.on_liveliness
         node.hello()
-        if not args.die_with_parent:  # started by hand: say that it is in (formation run's children log nothing)
-            print(f"{PROG} {fid}: joined run {keys.run_id} ({scenario.name}, {scenario.n} followers); the run "
-                  "starts when every process has joined", flush=True)
+        if (
+            not args.die_with_parent
+        ):  # started by hand: say that it is in (formation run's children log nothing)
+            print(
+                f"{PROG} {fid}: joined run {keys.run_id} ({scenario.name}, {scenario.n} followers); the run "
+                "starts when every process has joined",
+                flush=True,
+            )
         code = follow_world(node, loop, keys, args.idle_timeout, args.join_timeout)
         if node.lost_at is not None:
-            print(f"{PROG} {fid}: the world declared this follower lost at tick {node.lost_at}; exiting",
-                  file=sys.stderr, flush=True)
+            print(
+                f"{PROG} {fid}: the world declared this follower lost at tick {node.lost_at}; exiting",
+                file=sys.stderr,
+                flush=True,
+            )
         tick = -1 if node.core.tick is None else node.core.tick
         sent_out = node.seq  # recording: messages published on agent/<i>/out (hello + outs)
         radio = node.core.radio
-        bye_pub.put(messages.encode_bye(tick, node._next(), fid,
-                                        {"dropped": node.drops.as_dict(), "sent": node.seq + 1,
-                                         "sent_by_key": {f"agent/{fid}/out": sent_out},
-                                         "nbr_sent": node.nbr_seq,
-                                         "unheard": dict(sorted(radio.unheard.items())),
-                                         "network_from": {str(j): n for j, n in sorted(radio.network_from.items())}}))
+        bye_pub.put(
+            messages.encode_bye(
+                tick,
+                node._next(),
+                fid,
+                {
+                    "dropped": node.drops.as_dict(),
+                    "sent": node.seq + 1,
+                    "sent_by_key": {f"agent/{fid}/out": sent_out},
+                    "nbr_sent": node.nbr_seq,
+                    "unheard": dict(sorted(radio.unheard.items())),
+                    "network_from": {str(j): n for j, n in sorted(radio.network_from.items())},
+                },
+            )
+        )
         del token
     return code
 
 
-def subscribe_inputs(loop: NodeLoop, keys: Keys, fid: int,
-                     neighbours: Sequence[int]) -> tuple[str, str, list[str]]:
+def subscribe_inputs(
+    loop: NodeLoop, keys: Keys, fid: int, neighbours: Sequence[int]
+) -> tuple[str, str, list[str]]:
     """A follower's subscriptions (before its token): its inbox from the world, the run's
     events, and the data of each of its graph neighbours on that neighbour's own key, no other
     follower's. Returns their tags (inbox, events, one per neighbour)."""
@@ -308,7 +397,9 @@ def subscribe_inputs(loop: NodeLoop, keys: Keys, fid: int,
     return inbox_tag, event_tag, [loop.subscribe(keys.agent_nbr(j)) for j in neighbours]
 
 
-def wait_for_world_and_neighbours(ctx: NodeContext, fid: int, neighbours: Sequence[int], rejoin: bool) -> None:
+def wait_for_world_and_neighbours(
+    ctx: NodeContext, fid: int, neighbours: Sequence[int], rejoin: bool
+) -> None:
     """The join handshake: the world's token, and (at the start of the run) every graph
     neighbour's, whose subscriptions to this follower's data have then reached here and whose
     data this follower's subscriptions reach (docs/architecture.md, Zenoh pitfall 1). A neighbour not in view by
@@ -328,16 +419,22 @@ def wait_for_world_and_neighbours(ctx: NodeContext, fid: int, neighbours: Sequen
             f"agent {fid}: {pairs} cannot hear each other: no token of neighbour{'s' if len(missing) > 1 else ''} "
             f"{', '.join(map(str, missing))} in view after {NEIGHBOUR_SHARE * ctx.args.join_timeout:g} s (its link to follower "
             f"{fid} is not up: a --connect, --zenoh-config or router that does not link or route neighbours; "
-            f"endpoints of this follower: {ctx.opts.endpoints()}; docs/multi-host.md)")
+            f"endpoints of this follower: {ctx.opts.endpoints()}; docs/multi-host.md)"
+        )
 
     # three quarters of the join deadline: this line, which names the link, comes before the
     # world's "not joined" (which can only name who did not say hello)
-    ctx.loop.run_until(lambda: set(wanted) <= ctx.loop.present, NEIGHBOUR_SHARE * ctx.args.join_timeout,
-                       f"agent {fid}: waiting for its neighbours", on_timeout=unseen)
+    ctx.loop.run_until(
+        lambda: set(wanted) <= ctx.loop.present,
+        NEIGHBOUR_SHARE * ctx.args.join_timeout,
+        f"agent {fid}: waiting for its neighbours",
+        on_timeout=unseen,
+    )
 
 
-def follow_world(node: AgentNode, loop: NodeLoop, keys: Keys, idle_timeout: float,
-                 join_timeout: float = 0.0) -> int:
+def follow_world(
+    node: AgentNode, loop: NodeLoop, keys: Keys, idle_timeout: float, join_timeout: float = 0.0
+) -> int:
     """Until the run ends: 0; 3 when the world sends nothing for ``idle_timeout`` (the first
     inbox may take the others' join on top: the world starts tick 0 only when the last follower
     has joined); 1 when the world or the orchestrator leaves."""
@@ -348,15 +445,19 @@ def follow_world(node: AgentNode, loop: NodeLoop, keys: Keys, idle_timeout: floa
         return f"tick {node.core.tick} from the world"
 
     try:
-        loop.run_until(lambda: node.started or node.done, idle_timeout + join_timeout, waiting_for,
-                       idle=True)
+        loop.run_until(
+            lambda: node.started or node.done, idle_timeout + join_timeout, waiting_for, idle=True
+        )
         loop.run_until(lambda: node.done, idle_timeout, waiting_for, idle=True)
     except DeadlinePassed as exc:
         print(f"{PROG} {fid}: {exc}; giving up", flush=True, file=sys.stderr)
         return 3
     except PeerLeft as exc:
-        print(f"{PROG} {fid}: the {exc.role} left at tick {node.core.tick}; exiting", flush=True,
-              file=sys.stderr)
+        print(
+            f"{PROG} {fid}: the {exc.role} left at tick {node.core.tick}; exiting",
+            flush=True,
+            file=sys.stderr,
+        )
         return 1
     return 0
 

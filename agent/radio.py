@@ -14,8 +14,8 @@ from __future__ import annotations
 import collections
 from collections.abc import Iterable, Sequence
 
-from contract.messages import Inbox, NbrData, heard_inbox
-from contract.radio import CAUSES, LOST, NETWORK, UP
+from formation.contract.messages import Inbox, NbrData, heard_inbox
+from formation.contract.radio import CAUSES, LOST, NETWORK, UP
 
 
 class Radio:
@@ -29,7 +29,9 @@ class Radio:
         # per cause: the link-ticks whose neighbour data did not reach the law
         self.unheard: collections.Counter[str] = collections.Counter()
         self.network_from: collections.Counter[int] = collections.Counter()  # j -> ticks (network)
-        self.given_up: set[tuple[int, int]] = set()  # (j, tick): data the law went without (network)
+        self.given_up: set[tuple[int, int]] = (
+            set()
+        )  # (j, tick): data the law went without (network)
 
     def receive(self, key_id: int | None, msg: NbrData, tick: int | None) -> str | None:
         """Keep j's data of tick ``msg.k``; or the cause it is dropped: ``sender`` (not on its
@@ -53,9 +55,15 @@ class Radio:
         """(j, tick) of every datum the law of tick ``box.k`` gets: one per live link."""
         if not box.delayed:
             k = box.k
-            return [(j, k) for j, code in zip(self.neighbours, box.links) if code == UP]
+            return [
+                (j, k) for j, code in zip(self.neighbours, box.links, strict=False) if code == UP
+            ]
         lag = dict(box.delayed)
-        return [(j, box.k - lag.get(j, 0)) for j, code in zip(self.neighbours, box.links) if code == UP]
+        return [
+            (j, box.k - lag.get(j, 0))
+            for j, code in zip(self.neighbours, box.links, strict=False)
+            if code == UP
+        ]
 
     def missing(self, box: Inbox) -> list[int]:
         """The neighbours whose datum for this tick has not arrived (yet)."""
@@ -74,7 +82,7 @@ class Radio:
         lost = set(unheard)
         left = set(gone)
         data, counts = self.data, self.unheard
-        for j, code in zip(self.neighbours, box.links):
+        for j, code in zip(self.neighbours, box.links, strict=False):
             if code != UP:
                 counts[CAUSES[code]] += 1
                 continue
@@ -101,4 +109,6 @@ class Radio:
             for t in [t for t in store if t < oldest]:
                 del store[t]
         if self.given_up:
-            self.given_up = {(j, t) for j, t in self.given_up if t >= oldest - 50}  # a late one counts
+            self.given_up = {
+                (j, t) for j, t in self.given_up if t >= oldest - 50
+            }  # a late one counts

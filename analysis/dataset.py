@@ -22,9 +22,9 @@ import json
 from collections.abc import Mapping
 from typing import Any
 
-from contract.errors import UserError
-from contract.scenario import Scenario
-from contract.trajectory import Trajectory
+from formation.contract.errors import UserError
+from formation.contract.scenario import Scenario
+from formation.contract.trajectory import Trajectory
 
 AXES = ("x", "y", "z")
 
@@ -33,8 +33,9 @@ def trajectory_dataset(traj: Trajectory, scenario: Scenario, row: Mapping[str, A
     try:
         import xarray as xr
     except ImportError:
-        raise UserError("to_dataset needs xarray: pip install 'formation-swarm[xarray]' "
-                        "(or pip install xarray)") from None
+        raise UserError(
+            "to_dataset needs xarray: pip install 'formation-swarm[xarray]' (or pip install xarray)"
+        ) from None
     dim = traj.p.shape[2]
     coords = {
         "t": traj.t,

@@ -25,10 +25,10 @@ from typing import Any
 
 import numpy as np
 
-from contract import messages
-from contract.errors import UserError
-from contract.faults import Fault
-from contract.logformat import (  # noqa: F401  (re-exported for readers of logs)
+from formation.contract import messages
+from formation.contract.errors import UserError
+from formation.contract.faults import Fault
+from formation.contract.logformat import (  # noqa: F401  (re-exported for readers of logs)
     LIVELINESS_TOPIC,
     LOG_FORMAT,
     MAGIC,
@@ -37,7 +37,7 @@ from contract.logformat import (  # noqa: F401  (re-exported for readers of logs
     META_SCENARIO,
     RAW_ENCODING,
 )
-from contract.scenario import Scenario, scenario_from_dict
+from formation.contract.scenario import Scenario, scenario_from_dict
 
 
 class LogError(UserError):
@@ -102,8 +102,10 @@ class RunLog:
         except LogError:
             raise
         except Exception as exc:  # noqa: BLE001  (mcap raises several types for damaged data)
-            raise LogError(f"{self.path}: damaged MCAP data ({type(exc).__name__}: {exc}); "
-                           f"try 'formation log recover {self.path} OUT'") from None
+            raise LogError(
+                f"{self.path}: damaged MCAP data ({type(exc).__name__}: {exc}); "
+                f"try 'formation log recover {self.path} OUT'"
+            ) from None
 
     @property
     def schema_version(self) -> int | None:
@@ -161,31 +163,48 @@ def open_log(path: str | Path) -> RunLog:
     if head != MAGIC:
         raise _fail(path, "not an MCAP file (it does not start with the MCAP magic bytes)")
     if tail != MAGIC:
-        raise _fail(path, "truncated MCAP file (no end magic: the recorder did not finish); "
-                          f"repair it with 'formation log recover {path} OUT'")
+        raise _fail(
+            path,
+            "truncated MCAP file (no end magic: the recorder did not finish); "
+            f"repair it with 'formation log recover {path} OUT'",
+        )
     try:
         with open(path, "rb") as fh:
             reader = make_reader(fh)
             summary = reader.get_summary()
             metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
     except Exception as exc:  # noqa: BLE001  (mcap raises several types for a damaged file)
-        raise _fail(path, f"damaged MCAP file ({type(exc).__name__}: {exc}); "
-                          f"try 'formation log recover {path} OUT'") from None
+        raise _fail(
+            path,
+            f"damaged MCAP file ({type(exc).__name__}: {exc}); "
+            f"try 'formation log recover {path} OUT'",
+        ) from None
     if summary is None:
-        raise _fail(path, "MCAP file without a summary section (truncated or unfinished); "
-                          f"repair it with 'formation log recover {path} OUT'")
+        raise _fail(
+            path,
+            "MCAP file without a summary section (truncated or unfinished); "
+            f"repair it with 'formation log recover {path} OUT'",
+        )
     if META_RUN not in metadata or META_SCENARIO not in metadata:
-        raise _fail(path, f"an MCAP file, but not a formation run log (no '{META_RUN}' metadata: "
-                          "written by another tool?)")
+        raise _fail(
+            path,
+            f"an MCAP file, but not a formation run log (no '{META_RUN}' metadata: "
+            "written by another tool?)",
+        )
     try:
         raw = json.loads(metadata[META_SCENARIO]["json"])
         overrides = json.loads(metadata[META_SCENARIO].get("overrides", "[]"))
-        scenario = scenario_from_dict(raw, source=metadata[META_SCENARIO].get("source", str(path)),
-                                      applied=[str(o) for o in overrides])
+        scenario = scenario_from_dict(
+            raw,
+            source=metadata[META_SCENARIO].get("source", str(path)),
+            applied=[str(o) for o in overrides],
+        )
     except UserError as exc:
         raise _fail(path, f"its scenario does not validate: {exc}") from None
     except (KeyError, ValueError, TypeError) as exc:
-        raise _fail(path, f"its scenario metadata is unreadable ({type(exc).__name__}: {exc})") from None
+        raise _fail(
+            path, f"its scenario metadata is unreadable ({type(exc).__name__}: {exc})"
+        ) from None
     recording = None
     if META_RECORDING in metadata:
         try:
@@ -196,8 +215,15 @@ def open_log(path: str | Path) -> RunLog:
     channels = []
     for cid, ch in sorted(summary.channels.items()):
         schema = summary.schemas.get(ch.schema_id)
-        channels.append(ChannelInfo(cid, ch.topic, ch.message_encoding, schema.name if schema else "",
-                                    int(counts.get(cid, 0))))
+        channels.append(
+            ChannelInfo(
+                cid,
+                ch.topic,
+                ch.message_encoding,
+                schema.name if schema else "",
+                int(counts.get(cid, 0)),
+            )
+        )
     stats = summary.statistics
     return RunLog(
         path=path,
@@ -220,7 +246,7 @@ def open_log(path: str | Path) -> RunLog:
 def load_trajectory(log: RunLog) -> tuple[Any, list[dict[str, Any]]]:
     """The run's Trajectory, rebuilt from its ``world/state`` messages, and its loss / rejoin
     events (for ``analysis.metrics.compute_metrics``)."""
-    from contract.trajectory import Trajectory
+    from formation.contract.trajectory import Trajectory
 
     sc = log.scenario
     state_topic = f"{log.prefix}/world/state"
@@ -237,27 +263,41 @@ def load_trajectory(log: RunLog) -> tuple[Any, list[dict[str, Any]]]:
                 if ev.get("src") != "world":
                     continue
                 if ev["event"] in ("lost", "rejoin"):
-                    events.append({k: v for k, v in ev.items() if k not in ("ver", "type", "seq", "src")})
+                    events.append(
+                        {k: v for k, v in ev.items() if k not in ("ver", "type", "seq", "src")}
+                    )
                 elif ev["event"] == "abort" and "follower" in ev:
-                    events.append({"k": ev["k"], "event": "lost", "follower": ev["follower"],
-                                   "cause": ev.get("cause", "")})
+                    events.append(
+                        {
+                            "k": ev["k"],
+                            "event": "lost",
+                            "follower": ev["follower"],
+                            "cause": ev.get("cause", ""),
+                        }
+                    )
         except messages.MessageError as exc:
             raise LogError(f"{log.path}: a {topic} message does not decode ({exc})") from None
     if not rows:
-        raise LogError(f"{log.path}: no world states in the log (recorded with an older version, or "
-                       "the run never started)")
+        raise LogError(
+            f"{log.path}: no world states in the log (recorded with an older version, or "
+            "the run never started)"
+        )
     last = max(rows)
     missing = [k for k in range(last + 1) if k not in rows]
     if missing:
-        raise LogError(f"{log.path}: world states of {len(missing)} ticks are missing (first: tick "
-                       f"{missing[0]}); the log is incomplete")
+        raise LogError(
+            f"{log.path}: world states of {len(missing)} ticks are missing (first: tick "
+            f"{missing[0]}); the log is incomplete"
+        )
     n, m = sc.n, sc.dim
     traj = Trajectory.empty(last, n, m, list(sc.topology.edges))
     for k in range(last + 1):
         st = rows[k]
         if st.p.shape != (n, m) or st.link_state.shape != (len(sc.topology.edges),):
-            raise LogError(f"{log.path}: tick {k}'s world state does not fit the scenario "
-                           f"({st.p.shape[0]} followers, {st.link_state.shape[0]} links)")
+            raise LogError(
+                f"{log.path}: tick {k}'s world state does not fit the scenario "
+                f"({st.p.shape[0]} followers, {st.link_state.shape[0]} links)"
+            )
         traj.t[k] = st.t
         traj.p[k], traj.v[k] = st.p, st.v
         traj.p0hat[k], traj.v0hat[k] = st.p0hat, st.v0hat
@@ -274,7 +314,9 @@ def network_drops(log: RunLog) -> dict[str, int]:
     """Network links: per path "j->i", the ticks follower i's law went without j's data because
     it did not arrive in time (each out's ``nw``); a log of emulated links has none."""
     head, tail = f"{log.prefix}/agent/", "/out"
-    topics = {c.topic for c in log.run_channels if c.topic.startswith(head) and c.topic.endswith(tail)}
+    topics = {
+        c.topic for c in log.run_channels if c.topic.startswith(head) and c.topic.endswith(tail)
+    }
     drops: dict[tuple[int, int], int] = {}
     for _topic, _ns, payload in log.messages(topics):
         try:
@@ -325,7 +367,12 @@ def log_info(path: str | Path) -> dict[str, Any]:
         "run": log.run,
         "schema_version": log.schema_version,
         "channels": [
-            {"topic": c.topic, "encoding": c.message_encoding, "schema": c.schema_name, "messages": c.count}
+            {
+                "topic": c.topic,
+                "encoding": c.message_encoding,
+                "schema": c.schema_name,
+                "messages": c.count,
+            }
             for c in log.channels
         ],
     }
@@ -334,32 +381,48 @@ def log_info(path: str | Path) -> dict[str, Any]:
 def print_info(info: dict[str, Any]) -> None:
     run = info["run"]
     lines = [
-        (f"{info['log']}: run {info['run_id']} of scenario {info['scenario']} "
-         f"({info['followers']} followers, {info['dim']}-D, dt {info['dt']:g} s)"),
+        (
+            f"{info['log']}: run {info['run_id']} of scenario {info['scenario']} "
+            f"({info['followers']} followers, {info['dim']}-D, dt {info['dt']:g} s)"
+        ),
         f"  inputs        seed {info['seed']}"
         + "".join(f"; --set {o}" for o in info["overrides"])
         + "".join(f"; fault {Fault.from_dict(f).describe()}" for f in info["faults"]),
-        (f"  recorded      {run.get('started_utc', '?')} by formation {run.get('package_version', '?')} "
-         f"(git {run.get('git_commit', 'unknown')[:12]}), zenoh {run.get('zenoh_version', '?')}, "
-         f"python {run.get('python_version', '?')}"),
-        (f"  duration      {info['duration_s']:.3f} s simulated ({info['start_s']:g} .. {info['end_s']:g} s; "
-         f"{info['ticks_planned']} ticks planned)"),
-        (f"  messages      {info['messages']:,} in all; {info['run_messages']:,} of the run on "
-         f"{sum(1 for c in info['channels'] if c['topic'].startswith('formation/'))} keys"),
+        (
+            f"  recorded      {run.get('started_utc', '?')} by formation {run.get('package_version', '?')} "
+            f"(git {run.get('git_commit', 'unknown')[:12]}), zenoh {run.get('zenoh_version', '?')}, "
+            f"python {run.get('python_version', '?')}"
+        ),
+        (
+            f"  duration      {info['duration_s']:.3f} s simulated ({info['start_s']:g} .. {info['end_s']:g} s; "
+            f"{info['ticks_planned']} ticks planned)"
+        ),
+        (
+            f"  messages      {info['messages']:,} in all; {info['run_messages']:,} of the run on "
+            f"{sum(1 for c in info['channels'] if c['topic'].startswith('formation/'))} keys"
+        ),
         f"  size          {info['bytes']:,} bytes",
         f"  messages of   schema version {info['schema_version']}",
     ]
     if not info["finished"]:
-        lines.append("  loss          unknown: the recorder did not finish (no final counts in the log)")
+        lines.append(
+            "  loss          unknown: the recorder did not finish (no final counts in the log)"
+        )
     elif info["messages_lost"]:
-        lines.append(f"  loss          LOST {info['messages_lost']:,} of {info['messages_sent']:,} messages sent: "
-                     + ", ".join(f"{k} {v}" for k, v in sorted(info["lost_by_key"].items())))
+        lines.append(
+            f"  loss          LOST {info['messages_lost']:,} of {info['messages_sent']:,} messages sent: "
+            + ", ".join(f"{k} {v}" for k, v in sorted(info["lost_by_key"].items()))
+        )
     elif not info["complete"]:
-        lines.append(f"  loss          none found in the {info['messages_recorded']:,} messages recorded, but the "
-                     "recording ended before every process said bye")
+        lines.append(
+            f"  loss          none found in the {info['messages_recorded']:,} messages recorded, but the "
+            "recording ended before every process said bye"
+        )
     else:
-        lines.append(f"  loss          none: {info['messages_recorded']:,} of {info['messages_sent']:,} "
-                     "messages sent were recorded")
+        lines.append(
+            f"  loss          none: {info['messages_recorded']:,} of {info['messages_sent']:,} "
+            "messages sent were recorded"
+        )
     for item in info["unverified"]:
         lines.append(f"  unverified    {item}")
     if info.get("recorder_note"):
@@ -367,7 +430,9 @@ def print_info(info: dict[str, Any]) -> None:
     lines.append("  channels")
     width = max((len(c["topic"]) for c in info["channels"]), default=10)
     for c in info["channels"]:
-        lines.append(f"    {c['topic']:<{width}}  {c['encoding']:<8}  {c['schema']:<22} {c['messages']:>9,}")
+        lines.append(
+            f"    {c['topic']:<{width}}  {c['encoding']:<8}  {c['schema']:<22} {c['messages']:>9,}"
+        )
     print("\n".join(lines))
 
 
@@ -392,7 +457,10 @@ def recover(src: str | Path, dst: str | Path) -> dict[str, Any]:
     size = src.stat().st_size
     with open(src, "rb") as fh:
         if fh.read(len(MAGIC)) != MAGIC:
-            raise _fail(src, "not an MCAP file (it does not start with the MCAP magic bytes): nothing to recover")
+            raise _fail(
+                src,
+                "not an MCAP file (it does not start with the MCAP magic bytes): nothing to recover",
+            )
     tmp = dst.with_name(dst.name + ".part")
     counts = {"messages": 0, "channels": 0, "schemas": 0, "metadata": 0, "attachments": 0}
     stopped = None
@@ -419,20 +487,30 @@ def recover(src: str | Path, dst: str | Path) -> dict[str, Any]:
                 elif isinstance(record, Schema):
                     start()
                     if record.id not in schema_ids:
-                        schema_ids[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+                        schema_ids[record.id] = writer.register_schema(
+                            record.name, record.encoding, record.data
+                        )
                         counts["schemas"] += 1
                 elif isinstance(record, Channel):
                     start()
                     if record.id not in channel_ids:
                         channel_ids[record.id] = writer.register_channel(
-                            record.topic, record.message_encoding, schema_ids.get(record.schema_id, 0),
-                            dict(record.metadata))
+                            record.topic,
+                            record.message_encoding,
+                            schema_ids.get(record.schema_id, 0),
+                            dict(record.metadata),
+                        )
                         counts["channels"] += 1
                 elif isinstance(record, Message):
                     start()
                     if record.channel_id in channel_ids:
-                        writer.add_message(channel_ids[record.channel_id], record.log_time, record.data,
-                                           record.publish_time, record.sequence)
+                        writer.add_message(
+                            channel_ids[record.channel_id],
+                            record.log_time,
+                            record.data,
+                            record.publish_time,
+                            record.sequence,
+                        )
                         counts["messages"] += 1
                 elif isinstance(record, Metadata):
                     start()
@@ -440,19 +518,33 @@ def recover(src: str | Path, dst: str | Path) -> dict[str, Any]:
                     counts["metadata"] += 1
                 elif isinstance(record, Attachment):
                     start()
-                    writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type,
-                                          record.data)
+                    writer.add_attachment(
+                        record.create_time,
+                        record.log_time,
+                        record.name,
+                        record.media_type,
+                        record.data,
+                    )
                     counts["attachments"] += 1
         except Exception as exc:  # noqa: BLE001  (the first damaged or cut record ends the salvage)
             name = type(exc).__name__
             if name in ("EndOfFile", "RecordLengthLimitExceeded"):
-                stopped = (f"an unfinished record at byte {fin.tell():,} of {size:,} (the writer was killed "
-                           "before it closed its last chunk)")
+                stopped = (
+                    f"an unfinished record at byte {fin.tell():,} of {size:,} (the writer was killed "
+                    "before it closed its last chunk)"
+                )
             else:
                 stopped = f"{name}: {exc}" if str(exc) else name
         start()
         writer.finish()
     tmp.replace(dst)
-    return {"src": str(src), "dst": str(dst), "src_bytes": size, "dst_bytes": dst.stat().st_size,
-            "complete": stopped is None, "stopped_at": stopped,
-            "profile": header.profile if header else None, **counts}
+    return {
+        "src": str(src),
+        "dst": str(dst),
+        "src_bytes": size,
+        "dst_bytes": dst.stat().st_size,
+        "complete": stopped is None,
+        "stopped_at": stopped,
+        "profile": header.profile if header else None,
+        **counts,
+    }

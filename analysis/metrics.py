@@ -22,11 +22,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from contract.geometry import close_pairs, closest_pair
-from contract.scenario import Scenario
-from contract.trajectory import Trajectory
-from world.links import FAULT, LOST, RANGE, UP
-from world.sensing import squared_norms
+from formation.contract.geometry import close_pairs, closest_pair
+from formation.contract.scenario import Scenario
+from formation.contract.trajectory import Trajectory
+from formation.world.links import FAULT, LOST, RANGE, UP
+from formation.world.sensing import squared_norms
 
 Array = NDArray[np.float64]
 
@@ -78,8 +78,11 @@ RECONVERGE_TOL = 0.1  # floor of the band an estimate must be back in to count a
 
 
 def compute_metrics(
-    traj: Trajectory, scenario: Scenario, events: Sequence[Mapping[str, Any]] = (),
-    chunk: int = 256, pair_search: str = "auto",
+    traj: Trajectory,
+    scenario: Scenario,
+    events: Sequence[Mapping[str, Any]] = (),
+    chunk: int = 256,
+    pair_search: str = "auto",
 ) -> Metrics:
     """Metrics over ticks 0..K of a trajectory, in chunks of ticks.
 
@@ -116,17 +119,21 @@ def compute_metrics(
         connectivity=connectivity_metrics(traj.link_state, traj.edges, n, scenario.run.dt),
         followers_lost=[
             {"follower": e["follower"], "tick": e["k"], "cause": e.get("cause", "")}
-            for e in events if e.get("event") == "lost"
+            for e in events
+            if e.get("event") == "lost"
         ],
         followers_rejoined=[
-            {"follower": e["follower"], "tick": e["k"]} for e in events if e.get("event") == "rejoin"
+            {"follower": e["follower"], "tick": e["k"]}
+            for e in events
+            if e.get("event") == "rejoin"
         ],
         estimator_reconverge_s=reconvergence(traj, scenario),
     )
 
 
-def block_pair_metrics(positions: Array, two_r: float,
-                       chunk: int = 256) -> tuple[float, list[int], int, int]:
+def block_pair_metrics(
+    positions: Array, two_r: float, chunk: int = 256
+) -> tuple[float, list[int], int, int]:
     """(min pair distance, [i, j] 1-based, its tick, ticks with a pair closer than 2r) over
     positions (K+1, N, m), from (chunk, N, N) distance blocks: the smallest distance, at its
     earliest tick, first pair in (i, j) order (inf, [0, 0], 0, 0 for fewer than 2 followers;
@@ -147,8 +154,9 @@ def block_pair_metrics(positions: Array, two_r: float,
     return best[0], list(best[1]), best[2], collision_ticks
 
 
-def link_metrics(positions: Array, edges: Sequence[tuple[int, int]], R_out: float,
-                 chunk: int = 512) -> tuple[float, int]:
+def link_metrics(
+    positions: Array, edges: Sequence[tuple[int, int]], R_out: float, chunk: int = 512
+) -> tuple[float, int]:
     """(the longest graph edge over ticks 0..K, edge-ticks at or beyond R_out) of positions
     (K+1, N, m); the edges are 1-based pairs, their lengths ||p_b - p_a||."""
     e = np.array(edges, dtype=np.intp).reshape(-1, 2) - 1
@@ -169,8 +177,10 @@ def final_errors(traj: Trajectory, scenario: Scenario) -> tuple[float, float]:
     tau_p, tau_v = offsets_at(scenario, float(traj.t[-1]))
     e_p = traj.p[-1] - traj.p0[-1] - tau_p
     e_v = traj.v[-1] - traj.v0[-1] - tau_v
-    return (float(np.sum(np.sqrt(np.sum(e_p * e_p, axis=-1)))),
-            float(np.sum(np.sqrt(np.sum(e_v * e_v, axis=-1)))))
+    return (
+        float(np.sum(np.sqrt(np.sum(e_p * e_p, axis=-1)))),
+        float(np.sum(np.sqrt(np.sum(e_v * e_v, axis=-1)))),
+    )
 
 
 def max_control_jump(traj: Trajectory, chunk: int = 512) -> float:
@@ -187,8 +197,11 @@ def link_down_edge_ticks(traj: Trajectory) -> dict[str, int]:
     loss, burst, partition, delay), ``endpoint_lost`` (an end is a lost follower). One cause per
     edge-tick, by the link model's precedence range > fault > endpoint_lost (world/links.py)."""
     state = traj.link_state
-    return {"range": int(np.count_nonzero(state == RANGE)), "fault": int(np.count_nonzero(state == FAULT)),
-            "endpoint_lost": int(np.count_nonzero(state == LOST))}
+    return {
+        "range": int(np.count_nonzero(state == RANGE)),
+        "fault": int(np.count_nonzero(state == FAULT)),
+        "endpoint_lost": int(np.count_nonzero(state == LOST)),
+    }
 
 
 def leader_link_down_ticks(traj: Trajectory, scenario: Scenario) -> int:
@@ -212,7 +225,7 @@ def reconvergence(traj: Trajectory, scenario: Scenario) -> list[dict[str, Any]]:
     partition (twice its largest error over the second before t0, at least RECONVERGE_TOL);
     None if it never is before the run ends. The sign() estimator chatters in an O(dt) band,
     so "converged" means "back in that band", not zero."""
-    from contract.faults import first_tick
+    from formation.contract.faults import first_tick
 
     out = []
     dt = scenario.run.dt
@@ -229,7 +242,11 @@ def reconvergence(traj: Trajectory, scenario: Scenario) -> list[dict[str, Any]]:
         during = err[start : heal + 1]
         before = err[max(0, start - round(1.0 / dt)) : start]
         for i in range(err.shape[1]):
-            band = max(RECONVERGE_TOL, 2.0 * float(before[:, i].max())) if before.size else RECONVERGE_TOL
+            band = (
+                max(RECONVERGE_TOL, 2.0 * float(before[:, i].max()))
+                if before.size
+                else RECONVERGE_TOL
+            )
             above = np.flatnonzero(err[heal:, i] >= band)
             if above.size == 0:
                 per[str(i + 1)] = 0.0
@@ -237,12 +254,22 @@ def reconvergence(traj: Trajectory, scenario: Scenario) -> list[dict[str, Any]]:
                 per[str(i + 1)] = None
             else:
                 per[str(i + 1)] = round(float((above[-1] + 1) * dt), 9)
-        out.append({"fault": f.index, "healed_at_s": heal * dt,
-                    "max_error_during": {str(i + 1): round(float(during[:, i].max()), 6)
-                                         for i in range(err.shape[1])},
-                    "band_before": {str(i + 1): round(max(RECONVERGE_TOL, 2.0 * float(before[:, i].max())), 6)
-                                    if before.size else RECONVERGE_TOL for i in range(err.shape[1])},
-                    "reconverge_s": per})
+        out.append(
+            {
+                "fault": f.index,
+                "healed_at_s": heal * dt,
+                "max_error_during": {
+                    str(i + 1): round(float(during[:, i].max()), 6) for i in range(err.shape[1])
+                },
+                "band_before": {
+                    str(i + 1): round(max(RECONVERGE_TOL, 2.0 * float(before[:, i].max())), 6)
+                    if before.size
+                    else RECONVERGE_TOL
+                    for i in range(err.shape[1])
+                },
+                "reconverge_s": per,
+            }
+        )
     return out
 
 
@@ -261,8 +288,9 @@ def tracking_errors(traj: Trajectory, scenario: Scenario) -> tuple[Array, Array]
 # --------------------------------------------------------------------------------------------
 
 
-def pair_metrics(positions: Array, two_r: float,
-                 chunk_points: int = 1 << 16) -> tuple[float, list[int], int, int]:
+def pair_metrics(
+    positions: Array, two_r: float, chunk_points: int = 1 << 16
+) -> tuple[float, list[int], int, int]:
     """``block_pair_metrics`` by cells: the same four figures, by the same rule (the smallest
     distance, at its earliest tick, first pair in (i, j) order). Tick 0 is searched over all
     pairs (``contract.geometry.closest_pair``) to start the bound; after that only the pairs
@@ -345,8 +373,9 @@ def longest_runs(down: NDArray[np.bool_]) -> tuple[NDArray[np.int64], NDArray[np
     return best, start
 
 
-def connectivity_metrics(link_state: NDArray[np.int8], edges: NDArray[np.int64], n: int,
-                         dt: float) -> dict[str, dict[str, Any]]:
+def connectivity_metrics(
+    link_state: NDArray[np.int8], edges: NDArray[np.int64], n: int, dt: float
+) -> dict[str, dict[str, Any]]:
     """The followers' graph over ticks 0..K, counted twice (docs/results.md):
 
     * ``range``: an edge is down while d >= R_out (``link_state == RANGE``: range takes
@@ -375,7 +404,9 @@ def connectivity_metrics(link_state: NDArray[np.int8], edges: NDArray[np.int64],
             "edges_ever_down": int(np.count_nonzero(down.any(axis=0))),
             "longest_down_ticks": longest,
             "longest_down_s": round(longest * dt, 9),
-            "longest_down_edge": None if worst is None else [int(edges[worst, 0]), int(edges[worst, 1])],
+            "longest_down_edge": None
+            if worst is None
+            else [int(edges[worst, 0]), int(edges[worst, 1])],
             "longest_down_from_tick": None if worst is None else int(starts[worst]),
         }
     return out

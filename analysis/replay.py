@@ -34,13 +34,13 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from analysis.logfile import LogError, RunLog, open_log
-from contract import messages
-from contract.errors import UserError
-from contract.keys import check_run_id
-from leader.core import LeaderCore
-from transport.net import ZenohOptions, declare_publisher, open_session
-from world.core import WorldCore
+from formation.analysis.logfile import LogError, RunLog, open_log
+from formation.contract import messages
+from formation.contract.errors import UserError
+from formation.contract.keys import check_run_id
+from formation.leader.core import LeaderCore
+from formation.transport.net import ZenohOptions, declare_publisher, open_session
+from formation.world.core import WorldCore
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
@@ -79,29 +79,42 @@ def replay(
     target = new_prefix(log, prefix)
     zenoh = zenoh or ZenohOptions()
     if not zenoh.connect and not zenoh.listen and not zenoh.config_file:
-        zenoh = ZenohOptions(listen=(DEFAULT_LISTEN,), multicast=zenoh.multicast, mode=zenoh.mode,
-                             lease_ms=zenoh.lease_ms, extra=zenoh.extra)
+        zenoh = ZenohOptions(
+            listen=(DEFAULT_LISTEN,),
+            multicast=zenoh.multicast,
+            mode=zenoh.mode,
+            lease_ms=zenoh.lease_ms,
+            extra=zenoh.extra,
+        )
 
     def key_of(topic: str) -> str:
-        return target + topic[len(log.prefix):] if topic.startswith(log.prefix) else topic
+        return target + topic[len(log.prefix) :] if topic.startswith(log.prefix) else topic
 
     sent = 0
     rounds = 0
     start = time.monotonic()
     with open_session(zenoh) as session:
-        say(f"formation replay: {log.run_message_count:,} messages of {log.path} on {len(topics)} keys under "
+        say(
+            f"formation replay: {log.run_message_count:,} messages of {log.path} on {len(topics)} keys under "
             f"{target}/ (endpoints {zenoh.endpoints()}), speed "
-            f"{'as fast as possible' if speed == 0 else f'{speed:g}x'}")
+            f"{'as fast as possible' if speed == 0 else f'{speed:g}x'}"
+        )
         import queue
 
         events: queue.SimpleQueue[str] = queue.SimpleQueue()
         watch = None
         if wait_for:
+
             def on_token(sample: Any) -> None:
                 events.put("put" if str(sample.kind).upper().endswith("PUT") else "delete")
 
             watch = session.liveliness().declare_subscriber(wait_for, on_token, history=True)
-            _wait_event(events, "put", wait_timeout_s, f"no listener token {wait_for!r} within {wait_timeout_s:g} s")
+            _wait_event(
+                events,
+                "put",
+                wait_timeout_s,
+                f"no listener token {wait_for!r} within {wait_timeout_s:g} s",
+            )
         pubs = {t: declare_publisher(session, key_of(t)) for t in sorted(topics)}
         while True:
             rounds += 1
@@ -125,8 +138,15 @@ def replay(
         if watch is not None and not stop():
             _wait_event(events, "delete", wait_timeout_s, None)
         del pubs, watch
-    return {"log": str(log.path), "prefix": target, "messages": sent, "keys": len(topics), "rounds": rounds,
-            "log_messages": log.run_message_count, "wall_s": round(time.monotonic() - start, 3)}
+    return {
+        "log": str(log.path),
+        "prefix": target,
+        "messages": sent,
+        "keys": len(topics),
+        "rounds": rounds,
+        "log_messages": log.run_message_count,
+        "wall_s": round(time.monotonic() - start, 3),
+    }
 
 
 def _wait_event(events: Any, want: str, timeout_s: float, error: str | None) -> bool:
@@ -153,8 +173,21 @@ def _wait_event(events: Any, want: str, timeout_s: float, error: str | None) -> 
 
 # The checks of --verify (docs/logs.md), in the order their failures are reported: the first
 # failure is the earliest-tick failure of the first check in this order that failed.
-CHECKS = ("pairing", "coverage", "sequence", "ends", "recording", "states", "law", "controls",
-          "integration", "inboxes", "reports", "links", "leader")
+CHECKS = (
+    "pairing",
+    "coverage",
+    "sequence",
+    "ends",
+    "recording",
+    "states",
+    "law",
+    "controls",
+    "integration",
+    "inboxes",
+    "reports",
+    "links",
+    "leader",
+)
 
 
 class _Tally:
@@ -226,7 +259,9 @@ class _Verifier:
         self.counts: dict[str, int] = {}  # messages in the log, per key (relative)
         self.streams: dict[tuple[str, Any], list[_Instance]] = {}
         self.inboxes: dict[int, dict[int, tuple[bytes, int]]] = {i: {} for i in self.ids}
-        self.outs: dict[int, list[tuple[int, int, messages.Out]]] = {i: [] for i in self.ids}  # (instance, seq, out)
+        self.outs: dict[int, list[tuple[int, int, messages.Out]]] = {
+            i: [] for i in self.ids
+        }  # (instance, seq, out)
         self.states: dict[int, messages.WorldState] = {}
         self.leader_batches: list[tuple[int, list[messages.LeaderState]]] = []
         self.events: list[dict[str, Any]] = []  # the world's, in its order
@@ -234,10 +269,14 @@ class _Verifier:
         # what the checks work out
         self.K = 0  # the run's last tick
         self.aborted = False
-        self.evs: dict[tuple[int, int], list[str]] = {}  # (follower, tick) -> 'lost' / 'rejoin', in order
+        self.evs: dict[
+            tuple[int, int], list[str]
+        ] = {}  # (follower, tick) -> 'lost' / 'rejoin', in order
         self.rejoins: dict[int, list[int]] = {i: [] for i in self.ids}
         self.midlost = np.zeros((1, self.n), dtype=bool)  # [k, i]: lost during tick k
-        self.used = np.zeros((0, self.n), dtype=bool)  # [k, i]: a step of the run (the world took its out)
+        self.used = np.zeros(
+            (0, self.n), dtype=bool
+        )  # [k, i]: a step of the run (the world took its out)
         self.out_at: dict[tuple[int, int], messages.Out] = {}
         self.unpaired = self.checked = self.late = 0
         self.per: dict[int, dict[str, float]] = {}
@@ -263,7 +302,9 @@ class _Verifier:
                     self.byes.append((rel, messages.decode_bye(payload)))
                     continue
                 if len(parts) == 3 and parts[:2] == ["world", "to"]:
-                    self.on_inbox(rel, int(parts[2]), payload, messages.decode_inbox(payload, dim), src)
+                    self.on_inbox(
+                        rel, int(parts[2]), payload, messages.decode_inbox(payload, dim), src
+                    )
                 elif len(parts) == 3 and parts[0] == "agent" and parts[2] == "out":
                     out = messages.decode_out(payload, dim)
                     self.on_out(rel, int(parts[1]), out)
@@ -275,7 +316,9 @@ class _Verifier:
                 elif rel == "world/state":
                     st = messages.decode_world_state(payload)
                     if st.k in self.states:
-                        self.tally.fail("states", st.k, f"world/state: two states of tick {st.k} (seq {seq})")
+                        self.tally.fail(
+                            "states", st.k, f"world/state: two states of tick {st.k} (seq {seq})"
+                        )
                     else:
                         self.states[st.k] = st
                 elif rel == "leader/state":
@@ -290,7 +333,9 @@ class _Verifier:
         """Check one message's number against its publisher's stream (messages of one key from
         one src, numbered from 0); a restarted follower's hello (seq 0) starts a new process's
         stream. Returns the index of the process (0: the first)."""
-        insts = self.streams.setdefault((rel, src if isinstance(src, (str, int)) else repr(src)), [])
+        insts = self.streams.setdefault(
+            (rel, src if isinstance(src, (str, int)) else repr(src)), []
+        )
         who = f"from {src}"
         wrong = None
         if not insts or (restart and seq == 0):
@@ -300,8 +345,10 @@ class _Verifier:
         else:
             cur = insts[-1]
             if seq > cur.last + 1:
-                wrong = (f"{rel}: message {_seqs(cur.last + 1, seq - 1)} missing ({who}, between its messages "
-                         f"of tick {cur.last_k} and tick {k})")
+                wrong = (
+                    f"{rel}: message {_seqs(cur.last + 1, seq - 1)} missing ({who}, between its messages "
+                    f"of tick {cur.last_k} and tick {k})"
+                )
             elif seq <= cur.last:
                 wrong = f"{rel}: message seq {seq} after seq {cur.last} ({who}, tick {k}): repeated or out of order"
         if wrong:
@@ -316,27 +363,46 @@ class _Verifier:
 
     def on_inbox(self, rel: str, i: int, payload: bytes, box: messages.Inbox, src: Any) -> None:
         if i not in self.inboxes:
-            self.tally.fail("sequence", box.k, f"{rel}: an inbox (tick {box.k}) to follower {i}, not a follower "
-                                               f"of the scenario ({self.ids[0]}-{self.ids[-1]})")
+            self.tally.fail(
+                "sequence",
+                box.k,
+                f"{rel}: an inbox (tick {box.k}) to follower {i}, not a follower "
+                f"of the scenario ({self.ids[0]}-{self.ids[-1]})",
+            )
             return
         if src != "world":
-            self.tally.fail("sequence", box.k, f"{rel}: an inbox (tick {box.k}, seq {box.seq}) from {src!r}, "
-                                               "not from the world")
+            self.tally.fail(
+                "sequence",
+                box.k,
+                f"{rel}: an inbox (tick {box.k}, seq {box.seq}) from {src!r}, not from the world",
+            )
             return
         if box.k in self.inboxes[i]:
-            self.tally.fail("pairing", box.k, f"follower {i}, tick {box.k}: two inboxes ({rel} seq "
-                                              f"{self.inboxes[i][box.k][1]} and {box.seq})")
+            self.tally.fail(
+                "pairing",
+                box.k,
+                f"follower {i}, tick {box.k}: two inboxes ({rel} seq "
+                f"{self.inboxes[i][box.k][1]} and {box.seq})",
+            )
             return
         self.inboxes[i][box.k] = (payload, box.seq)
 
     def on_out(self, rel: str, i: int, out: messages.Out) -> None:
         if i not in self.outs or out.src != i:
-            self.tally.fail("sequence", out.k, f"{rel}: a message (tick {out.k}, seq {out.seq}) from "
-                                               f"{out.src!r}: not follower {i} of the scenario")
+            self.tally.fail(
+                "sequence",
+                out.k,
+                f"{rel}: a message (tick {out.k}, seq {out.seq}) from "
+                f"{out.src!r}: not follower {i} of the scenario",
+            )
             return
         inst = self.number(rel, i, out.seq, out.k, restart=out.type == messages.HELLO)
         if out.seq == 0 and out.type != messages.HELLO:
-            self.tally.fail("sequence", out.k, f"{rel}: follower {i}'s first message (tick {out.k}) is not a hello")
+            self.tally.fail(
+                "sequence",
+                out.k,
+                f"{rel}: follower {i}'s first message (tick {out.k}) is not a hello",
+            )
         self.outs[i].append((inst, out.seq, out))
 
     # ---- the run's extent and who was active -----------------------------------------------
@@ -348,11 +414,19 @@ class _Verifier:
         self.aborted = bool(ends) and ends[0]["event"] == "abort"
         if not ends:
             last = max(self.states, default=0)
-            t.fail("states", last, "events: the world's end of the run ('end' or 'abort') is not in the log")
+            t.fail(
+                "states",
+                last,
+                "events: the world's end of the run ('end' or 'abort') is not in the log",
+            )
             return last
         end = ends[0]["k"]
         if not self.aborted and end != self.sc.run.ticks:
-            t.fail("states", end, f"events: the run ended at tick {end}, its scenario has {self.sc.run.ticks} ticks")
+            t.fail(
+                "states",
+                end,
+                f"events: the run ended at tick {end}, its scenario has {self.sc.run.ticks} ticks",
+            )
         else:
             t.ok("states")
         return end
@@ -371,13 +445,19 @@ class _Verifier:
                     self.rejoins[fid].append(e["k"])
         # midlost: lost during tick k, after its inbox went out (frozen past the deadline, gone)
         self.midlost = np.zeros((K + 1, self.n), dtype=bool)
-        self.used = np.zeros((K, self.n), dtype=bool)  # the (follower, tick) steps the run is made of
+        self.used = np.zeros(
+            (K, self.n), dtype=bool
+        )  # the (follower, tick) steps the run is made of
         st0 = self.states.get(0)
         if st0 is not None and st0.active.shape == (self.n,):
             if st0.active.all():
                 t.ok("states")
             else:
-                t.fail("states", 0, "world/state of tick 0: not every follower active (the run starts with all)")
+                t.fail(
+                    "states",
+                    0,
+                    "world/state of tick 0: not every follower active (the run starts with all)",
+                )
         for k in range(K + 1):
             st = self.states.get(k)
             if st is None:
@@ -394,11 +474,19 @@ class _Verifier:
             for idx, i in enumerate(self.ids):
                 kinds = evs.get((i, k), [])
                 if before[idx] and not st.active[idx] and "lost" not in kinds:
-                    t.fail("states", k, f"world/state of tick {k}: follower {i} is no longer active, and the "
-                                        f"world's events say no loss of it at tick {k}")
+                    t.fail(
+                        "states",
+                        k,
+                        f"world/state of tick {k}: follower {i} is no longer active, and the "
+                        f"world's events say no loss of it at tick {k}",
+                    )
                 elif not before[idx] and st.active[idx] and "rejoin" not in kinds:
-                    t.fail("states", k, f"world/state of tick {k}: follower {i} is active again, and the "
-                                        f"world's events say no rejoin of it at tick {k}")
+                    t.fail(
+                        "states",
+                        k,
+                        f"world/state of tick {k}: follower {i} is active again, and the "
+                        f"world's events say no rejoin of it at tick {k}",
+                    )
                 else:
                     t.ok("states")
 
@@ -412,7 +500,8 @@ class _Verifier:
         world = got.get("world")
         # The orchestrator says bye once the run has ended; a run that aborted is stopped without it.
         want = ({"world"} if self.aborted else {"world", "orchestrator"}) | set(
-            map(str, (world or {}).get("counters", {}).get("byes", [])))
+            map(str, (world or {}).get("counters", {}).get("byes", []))
+        )
         end_k = max(self.states, default=0)
         for name in sorted(want):
             if name not in got:
@@ -432,14 +521,25 @@ class _Verifier:
                     t.ok("ends")
                 else:
                     held = have[-1] if have else 0
-                    what = (f"the last {_seqs(held, count - 1)} missing" if count > held else
-                            f"{held - count} more than it sent")
-                    t.fail("ends", obj["k"], f"{key}: its publisher ({src}) says in {rel} it sent {count}, the "
-                                             f"log holds {held}: {what}")
+                    what = (
+                        f"the last {_seqs(held, count - 1)} missing"
+                        if count > held
+                        else f"{held - count} more than it sent"
+                    )
+                    t.fail(
+                        "ends",
+                        obj["k"],
+                        f"{key}: its publisher ({src}) says in {rel} it sent {count}, the "
+                        f"log holds {held}: {what}",
+                    )
         rec = self.log.recording
         if rec is None:
-            t.fail("recording", end_k, "the recorder's final counts (metadata formation.recording) are not in "
-                                       "the log: the recording did not finish")
+            t.fail(
+                "recording",
+                end_k,
+                "the recorder's final counts (metadata formation.recording) are not in "
+                "the log: the recording did not finish",
+            )
             return
         wrote = rec.get("received_by_key") or {}
         for rel in sorted(set(wrote) | set(self.counts)):
@@ -447,10 +547,15 @@ class _Verifier:
             if a == b:
                 t.ok("recording")
             else:
-                t.fail("recording", end_k, f"{rel}: the log holds {a} messages, the recorder wrote {b}")
+                t.fail(
+                    "recording", end_k, f"{rel}: the log holds {a} messages, the recorder wrote {b}"
+                )
         if rec.get("messages_lost"):
-            t.fail("recording", end_k, f"the recorder lost {rec['messages_lost']} messages: "
-                                       f"{rec.get('lost_by_key')}")
+            t.fail(
+                "recording",
+                end_k,
+                f"the recorder lost {rec['messages_lost']} messages: {rec.get('lost_by_key')}",
+            )
 
     def check_states(self, K: int) -> None:
         """World states 0..K, each once, of the scenario's shape; tick 0 is the scenario's start."""
@@ -462,13 +567,21 @@ class _Verifier:
             if st is None:
                 t.fail("states", k, f"world/state of tick {k} is not in the log")
             elif st.p.shape != (n, m) or st.link_state.shape != (edges,):
-                t.fail("states", k, f"world/state of tick {k}: {st.p.shape[0]} followers in {st.p.shape[1]}-D and "
-                                    f"{st.link_state.shape[0]} links; the scenario has {n}, {m}-D, {edges}")
+                t.fail(
+                    "states",
+                    k,
+                    f"world/state of tick {k}: {st.p.shape[0]} followers in {st.p.shape[1]}-D and "
+                    f"{st.link_state.shape[0]} links; the scenario has {n}, {m}-D, {edges}",
+                )
                 del self.states[k]
             elif st.t != k * dt:
                 t.fail("states", k, f"world/state of tick {k}: t = {st.t!r}, not k dt = {k * dt!r}")
             elif (k > 0) != (st.u_prev is not None):
-                t.fail("states", k, f"world/state of tick {k}: u(k-1) {'missing' if k else 'at tick 0'}")
+                t.fail(
+                    "states",
+                    k,
+                    f"world/state of tick {k}: u(k-1) {'missing' if k else 'at tick 0'}",
+                )
             else:
                 t.ok("states")
         for k in sorted(self.states):
@@ -479,7 +592,9 @@ class _Verifier:
             start = WorldCore(self.sc)
             for name in ("p", "v"):
                 if _bits_differ(getattr(st0, name), getattr(start, name)):
-                    t.fail("states", 0, f"world/state of tick 0: {name} is not the scenario's start")
+                    t.fail(
+                        "states", 0, f"world/state of tick 0: {name} is not the scenario's start"
+                    )
                 else:
                     t.ok("states")
 
@@ -493,8 +608,12 @@ class _Verifier:
                 if out.type == messages.HELLO:
                     continue
                 if out.k in answered[i]:
-                    t.fail("pairing", out.k, f"follower {i}, tick {out.k}: two outs (agent/{i}/out seq "
-                                             f"{answered[i][out.k]} and {seq})")
+                    t.fail(
+                        "pairing",
+                        out.k,
+                        f"follower {i}, tick {out.k}: two outs (agent/{i}/out seq "
+                        f"{answered[i][out.k]} and {seq})",
+                    )
                     continue
                 answered[i][out.k] = seq
                 self.out_at[(i, out.k)] = out
@@ -502,12 +621,20 @@ class _Verifier:
                     t.ok("pairing")
                 else:
                     self.unpaired += 1
-                    t.fail("pairing", out.k, f"follower {i}, tick {out.k}: its out (agent/{i}/out seq {seq}) "
-                                             f"answers no inbox: world/to/{i} of tick {out.k} is not in the log")
+                    t.fail(
+                        "pairing",
+                        out.k,
+                        f"follower {i}, tick {out.k}: its out (agent/{i}/out seq {seq}) "
+                        f"answers no inbox: world/to/{i} of tick {out.k} is not in the log",
+                    )
             for k, (_payload, seq) in sorted(self.inboxes[i].items()):
                 if k > K:
-                    t.fail("pairing", k, f"follower {i}, tick {k}: an inbox (world/to/{i} seq {seq}) after the "
-                                         f"run's last tick {K}")
+                    t.fail(
+                        "pairing",
+                        k,
+                        f"follower {i}, tick {k}: an inbox (world/to/{i} seq {seq}) after the "
+                        f"run's last tick {K}",
+                    )
                     continue
                 excused = (k == K and self.aborted) or bool(self.midlost[k, i - 1])
                 if k in answered[i]:
@@ -516,8 +643,12 @@ class _Verifier:
                     t.ok("pairing")
                 else:
                     self.unpaired += 1
-                    t.fail("pairing", k, f"follower {i}, tick {k}: its inbox (world/to/{i} seq {seq}) has no "
-                                         f"answer: agent/{i}/out of tick {k} is not in the log")
+                    t.fail(
+                        "pairing",
+                        k,
+                        f"follower {i}, tick {k}: its inbox (world/to/{i} seq {seq}) has no "
+                        f"answer: agent/{i}/out of tick {k} is not in the log",
+                    )
         for k in range(K):
             st = self.states.get(k)
             if st is None:
@@ -529,13 +660,26 @@ class _Verifier:
                         t.ok("coverage")
                     else:
                         missing = " and ".join(
-                            what for what, there in ((f"its inbox (world/to/{i})", has_in),
-                                                     (f"its out (agent/{i}/out)", has_out)) if not there)
-                        t.fail("coverage", k, f"follower {i}, tick {k}: active in world/state, but {missing} "
-                                              "not in the log")
+                            what
+                            for what, there in (
+                                (f"its inbox (world/to/{i})", has_in),
+                                (f"its out (agent/{i}/out)", has_out),
+                            )
+                            if not there
+                        )
+                        t.fail(
+                            "coverage",
+                            k,
+                            f"follower {i}, tick {k}: active in world/state, but {missing} "
+                            "not in the log",
+                        )
                 elif has_in and not st.active[idx]:
-                    t.fail("coverage", k, f"follower {i}, tick {k}: an inbox (world/to/{i}) to a follower "
-                                          "world/state says is not active")
+                    t.fail(
+                        "coverage",
+                        k,
+                        f"follower {i}, tick {k}: an inbox (world/to/{i}) to a follower "
+                        "world/state says is not active",
+                    )
 
     def neighbour_data(self) -> dict[int, dict[int, tuple[Any, Any, Any, Any]]]:
         """Follower j's data of tick t as its neighbours got it: from its out of tick t - 1 (p, v,
@@ -556,8 +700,13 @@ class _Verifier:
                         data[j][out.k] = (box.p, box.v, hello.p0hat, hello.v0hat)
         return data
 
-    def heard(self, i: int, out: messages.Out, box: messages.Inbox,
-              data: dict[int, dict[int, tuple[Any, Any, Any, Any]]]) -> messages.Inbox | str:
+    def heard(
+        self,
+        i: int,
+        out: messages.Out,
+        box: messages.Inbox,
+        data: dict[int, dict[int, tuple[Any, Any, Any, Any]]],
+    ) -> messages.Inbox | str:
         """The inbox as follower i's law took it, or why it cannot be rebuilt from the log."""
         rows: list[list[float]] = []
         delayed: list[tuple[int, int]] = []
@@ -567,14 +716,16 @@ class _Verifier:
             return f"its inbox has {len(box.links)} link states, the follower {len(neighbours)} neighbours"
         if out.unheard and self.sc.run.links != "network":
             return f"its out says it did not hear {list(out.unheard)}, in a run with emulated links"
-        for j, code in zip(neighbours, box.links):
+        for j, code in zip(neighbours, box.links, strict=False):
             if code != 0 or j in out.unheard or j in out.gone:
                 continue
             t = box.k - lag.get(j, 0)
             got = data[j].get(t)
             if got is None:
-                return (f"its inbox lets follower {j}'s data of tick {t} through, and no message in the log "
-                        f"carries it (agent/{j}/out of tick {t - 1})")
+                return (
+                    f"its inbox lets follower {j}'s data of tick {t} through, and no message in the log "
+                    f"carries it (agent/{j}/out of tick {t - 1})"
+                )
             rows.append([float(j), *got[0], *got[1], *got[2], *got[3]])
             if lag.get(j, 0):
                 delayed.append((j, lag[j]))
@@ -583,7 +734,7 @@ class _Verifier:
     def check_law(self) -> None:
         """Each follower's law (AgentCore.step) on its recorded inputs: its inbox and the
         neighbours' data the inbox's link states let through, and its estimator state."""
-        from agent.core import AgentCore
+        from formation.agent.core import AgentCore
 
         t = self.tally
         K = self.K
@@ -593,7 +744,9 @@ class _Verifier:
             core = AgentCore(self.sc, i)
             per = self.per[i] = {"u": 0.0, "p0hat": 0.0, "v0hat": 0.0, "ticks": 0}
             state: tuple[Any, Any] | None = None
-            for _inst, seq, out in self.outs[i]:  # in the follower's own order: hello, out 0, out 1, ...
+            for _inst, seq, out in self.outs[
+                i
+            ]:  # in the follower's own order: hello, out 0, out 1, ...
                 if out.type == messages.HELLO:
                     state = (out.p0hat, out.v0hat)
                     continue
@@ -602,13 +755,21 @@ class _Verifier:
                 box = self.inboxes[i].get(out.k)
                 if box is None or state is None:
                     if state is None:
-                        t.fail("law", out.k, f"follower {i}, tick {out.k} (agent/{i}/out seq {seq}): no hello "
-                                             "before it: no estimator state to re-run the law from")
+                        t.fail(
+                            "law",
+                            out.k,
+                            f"follower {i}, tick {out.k} (agent/{i}/out seq {seq}): no hello "
+                            "before it: no estimator state to re-run the law from",
+                        )
                     state = (out.p0hat, out.v0hat)
                     continue  # (no inbox: the pairing check names it)
                 heard = self.heard(i, out, messages.decode_inbox(box[0], self.dim), data)
                 if isinstance(heard, str):
-                    t.fail("law", out.k, f"follower {i}, tick {out.k} (agent/{i}/out seq {seq}): {heard}")
+                    t.fail(
+                        "law",
+                        out.k,
+                        f"follower {i}, tick {out.k} (agent/{i}/out seq {seq}): {heard}",
+                    )
                     state = (out.p0hat, out.v0hat)
                     continue
                 core.tick = out.k
@@ -616,8 +777,11 @@ class _Verifier:
                 res = core.step(heard)
                 assert out.u is not None
                 bad = None
-                for what, a, b in (("u", res.u, out.u), ("p0hat", res.p0hat_next, out.p0hat),
-                                   ("v0hat", res.v0hat_next, out.v0hat)):
+                for what, a, b in (
+                    ("u", res.u, out.u),
+                    ("p0hat", res.p0hat_next, out.p0hat),
+                    ("v0hat", res.v0hat_next, out.v0hat),
+                ):
                     d = _diff(a, b)
                     per[what] = max(per[what], d)
                     if d > self.worst["diff"]:
@@ -625,8 +789,12 @@ class _Verifier:
                     if d > self.tolerance and bad is None:
                         bad = (what, d)
                 if bad:
-                    t.fail("law", out.k, f"follower {i}, tick {out.k} (agent/{i}/out seq {seq}): {bad[0]} differs "
-                                         f"from the law's by {bad[1]:.3g} > tolerance {self.tolerance:g}")
+                    t.fail(
+                        "law",
+                        out.k,
+                        f"follower {i}, tick {out.k} (agent/{i}/out seq {seq}): {bad[0]} differs "
+                        f"from the law's by {bad[1]:.3g} > tolerance {self.tolerance:g}",
+                    )
                 else:
                     t.ok("law")
                 per["ticks"] += 1
@@ -649,9 +817,13 @@ class _Verifier:
                     continue  # lost, or the end of the run
                 box = messages.decode_inbox(nxt[0], self.dim)
                 if _bits_differ(out.p, box.p) or _bits_differ(out.v, box.v):
-                    t.fail("reports", out.k + 1, f"follower {j}, tick {out.k} (agent/{j}/out seq {seq}): the p, v "
-                                                 f"it sent its neighbours for tick {out.k + 1} are not its state as "
-                                                 f"the world sensed it then (world/to/{j} seq {nxt[1]})")
+                    t.fail(
+                        "reports",
+                        out.k + 1,
+                        f"follower {j}, tick {out.k} (agent/{j}/out seq {seq}): the p, v "
+                        f"it sent its neighbours for tick {out.k + 1} are not its state as "
+                        f"the world sensed it then (world/to/{j} seq {nxt[1]})",
+                    )
                 else:
                     t.ok("reports")
 
@@ -670,17 +842,27 @@ class _Verifier:
                 if r < len(firsts[i]):
                     out[(i, k)] = firsts[i][r]
                 else:
-                    self.tally.fail("states", k, f"follower {i}, tick {k}: it rejoined, but no hello of a new "
-                                                 f"process on agent/{i}/out brought it in")
+                    self.tally.fail(
+                        "states",
+                        k,
+                        f"follower {i}, tick {k}: it rejoined, but no hello of a new "
+                        f"process on agent/{i}/out brought it in",
+                    )
         st0 = self.states.get(0)
         if st0 is not None:
             for i in self.ids:
                 if not firsts[i]:
                     continue  # (the sequence check names it)
                 h = firsts[i][0]
-                if _bits_differ(st0.p0hat[i - 1], h.p0hat) or _bits_differ(st0.v0hat[i - 1], h.v0hat):
-                    self.tally.fail("states", 0, f"world/state of tick 0: follower {i}'s estimates are not its "
-                                                 f"hello's (agent/{i}/out seq 0)")
+                if _bits_differ(st0.p0hat[i - 1], h.p0hat) or _bits_differ(
+                    st0.v0hat[i - 1], h.v0hat
+                ):
+                    self.tally.fail(
+                        "states",
+                        0,
+                        f"world/state of tick 0: follower {i}'s estimates are not its "
+                        f"hello's (agent/{i}/out seq 0)",
+                    )
                 else:
                     self.tally.ok("states")
         return out
@@ -718,12 +900,36 @@ class _Verifier:
                 if want == rec[0]:
                     t.ok("inboxes")
                     continue
-                a, b = messages.decode_inbox(want, self.dim), messages.decode_inbox(rec[0], self.dim)
-                field = next((f for f in ("p", "v", "sensed", "leader", "links", "delayed", "true_p", "true_v",
-                                          "noise_p", "noise_v") if getattr(a, f) != getattr(b, f)), "encoding")
-                t.fail("inboxes", k, f"follower {i}, tick {k} (world/to/{i} seq {rec[1]}): its inbox is not "
-                                     f"what the world's sensing and link model give from world/state of tick "
-                                     f"{k} ({field} differs)")
+                a, b = (
+                    messages.decode_inbox(want, self.dim),
+                    messages.decode_inbox(rec[0], self.dim),
+                )
+                field = next(
+                    (
+                        f
+                        for f in (
+                            "p",
+                            "v",
+                            "sensed",
+                            "leader",
+                            "links",
+                            "delayed",
+                            "true_p",
+                            "true_v",
+                            "noise_p",
+                            "noise_v",
+                        )
+                        if getattr(a, f) != getattr(b, f)
+                    ),
+                    "encoding",
+                )
+                t.fail(
+                    "inboxes",
+                    k,
+                    f"follower {i}, tick {k} (world/to/{i} seq {rec[1]}): its inbox is not "
+                    f"what the world's sensing and link model give from world/state of tick "
+                    f"{k} ({field} differs)",
+                )
             nxt = self.states.get(k + 1)
             if nxt is None:
                 return
@@ -736,13 +942,23 @@ class _Verifier:
                 out = self.out_at.get((i, k))
                 if out is not None:
                     u[idx], p0hat[idx], v0hat[idx] = out.u, out.p0hat, out.v0hat
-            bad = [idx for idx in range(self.n)
-                   if nxt.u_prev is not None and _bits_differ(nxt.u_prev[idx], u[idx])]
+            bad = [
+                idx
+                for idx in range(self.n)
+                if nxt.u_prev is not None and _bits_differ(nxt.u_prev[idx], u[idx])
+            ]
             if bad:
                 i = self.ids[bad[0]]
-                whose = (f"its out's (agent/{i}/out of tick {k})" if self.used[k, bad[0]] else
-                         f"0 (the world had no answer of it for tick {k})")
-                t.fail("controls", k + 1, f"world/state of tick {k + 1}: u(k) of follower {i} is not {whose}")
+                whose = (
+                    f"its out's (agent/{i}/out of tick {k})"
+                    if self.used[k, bad[0]]
+                    else f"0 (the world had no answer of it for tick {k})"
+                )
+                t.fail(
+                    "controls",
+                    k + 1,
+                    f"world/state of tick {k + 1}: u(k) of follower {i} is not {whose}",
+                )
             else:
                 t.ok("controls")
             core.active = st.active & ~self.midlost[k]
@@ -756,20 +972,30 @@ class _Verifier:
                     break
             if bad_i:
                 name, idx = bad_i
-                t.fail("integration", k + 1, f"world/state of tick {k + 1}: {name} of follower {self.ids[idx]} is "
-                                             f"not the world's step from tick {k} (differs by "
-                                             f"{_diff(getattr(core, name)[idx], getattr(nxt, name)[idx]):.3g})")
+                t.fail(
+                    "integration",
+                    k + 1,
+                    f"world/state of tick {k + 1}: {name} of follower {self.ids[idx]} is "
+                    f"not the world's step from tick {k} (differs by "
+                    f"{_diff(getattr(core, name)[idx], getattr(nxt, name)[idx]):.3g})",
+                )
             else:
                 t.ok("integration")
 
-    def compare_links(self, k: int, edge_state: Any, leader_up: Any, st: messages.WorldState) -> None:
+    def compare_links(
+        self, k: int, edge_state: Any, leader_up: Any, st: messages.WorldState
+    ) -> None:
         if np.array_equal(edge_state, st.link_state) and np.array_equal(leader_up, st.leader_up):
             self.tally.ok("links")
             return
         edges = list(self.sc.topology.edges)
         bad = [e for e in range(len(edges)) if edge_state[e] != st.link_state[e]]
-        what = (f"link {edges[bad[0]][0]}-{edges[bad[0]][1]} is {int(st.link_state[bad[0]])}, the link model says "
-                f"{int(edge_state[bad[0]])}" if bad else "the leader links differ from the link model's")
+        what = (
+            f"link {edges[bad[0]][0]}-{edges[bad[0]][1]} is {int(st.link_state[bad[0]])}, the link model says "
+            f"{int(edge_state[bad[0]])}"
+            if bad
+            else "the leader links differ from the link model's"
+        )
         self.tally.fail("links", k, f"world/state of tick {k}: {what}")
 
     def check_leader(self, K: int) -> None:
@@ -780,8 +1006,12 @@ class _Verifier:
         nxt = 0
         for seq, batch in self.leader_batches:
             if batch[0].k != nxt:
-                t.fail("leader", batch[0].k, f"leader/state seq {seq}: starts at tick {batch[0].k}, the world "
-                                             f"held every tick before {nxt}")
+                t.fail(
+                    "leader",
+                    batch[0].k,
+                    f"leader/state seq {seq}: starts at tick {batch[0].k}, the world "
+                    f"held every tick before {nxt}",
+                )
                 continue
             for s in batch:
                 held[s.k] = s
@@ -793,27 +1023,56 @@ class _Verifier:
                 t.fail("leader", k, f"leader/state: no state of tick {k} in the log")
                 return
             if k == 0:
-                if _bits_differ(s.p0, lead.p) or _bits_differ(s.v0, lead.v) or s.u0_prev is not None:
+                if (
+                    _bits_differ(s.p0, lead.p)
+                    or _bits_differ(s.v0, lead.v)
+                    or s.u0_prev is not None
+                ):
                     t.fail("leader", 0, "leader/state of tick 0: not the scenario's leader at rest")
                 else:
                     t.ok("leader")
             if k < K and k + 1 in held:
                 core = LeaderCore(self.sc)
                 core.tick = k
-                core.p0, core.v0 = np.array(s.p0, dtype=np.float64), np.array(s.v0, dtype=np.float64)
+                core.p0, core.v0 = (
+                    np.array(s.p0, dtype=np.float64),
+                    np.array(s.v0, dtype=np.float64),
+                )
                 u0 = core.advance()
                 s1 = held[k + 1]
-                if (_bits_differ(core.p0, s1.p0) or _bits_differ(core.v0, s1.v0)
-                        or s1.u0_prev is None or _bits_differ(u0, s1.u0_prev)):
-                    t.fail("leader", k + 1, f"leader/state of tick {k + 1}: not the leader's step from tick {k}")
+                if (
+                    _bits_differ(core.p0, s1.p0)
+                    or _bits_differ(core.v0, s1.v0)
+                    or s1.u0_prev is None
+                    or _bits_differ(u0, s1.u0_prev)
+                ):
+                    t.fail(
+                        "leader",
+                        k + 1,
+                        f"leader/state of tick {k + 1}: not the leader's step from tick {k}",
+                    )
                 else:
                     t.ok("leader")
             st = self.states.get(k)
             if st is None:
                 continue
-            if (_bits_differ(st.p0, s.p0) or _bits_differ(st.v0, s.v0)
-                    or (k > 0 and (st.u0_prev is None or s.u0_prev is None or _bits_differ(st.u0_prev, s.u0_prev)))):
-                t.fail("leader", k, f"world/state of tick {k}: the leader's p0, v0 or u0 are not leader/state's")
+            if (
+                _bits_differ(st.p0, s.p0)
+                or _bits_differ(st.v0, s.v0)
+                or (
+                    k > 0
+                    and (
+                        st.u0_prev is None
+                        or s.u0_prev is None
+                        or _bits_differ(st.u0_prev, s.u0_prev)
+                    )
+                )
+            ):
+                t.fail(
+                    "leader",
+                    k,
+                    f"world/state of tick {k}: the leader's p0, v0 or u0 are not leader/state's",
+                )
             else:
                 t.ok("leader")
 
@@ -822,7 +1081,9 @@ class _Verifier:
     def run(self) -> dict[str, Any]:
         self.read()
         if not self.states and not any(self.outs.values()):
-            raise LogError(f"{self.log.path}: no world states and no follower outputs in the log: nothing to verify")
+            raise LogError(
+                f"{self.log.path}: no world states and no follower outputs in the log: nothing to verify"
+            )
         K = self.K = self.extent()
         self.check_states(K)
         self.activity(K)
@@ -834,17 +1095,29 @@ class _Verifier:
         t = self.tally
         expected = int(self.used.sum())
         if self.checked != expected and not any(t.failed.values()):  # (cannot happen: a guard)
-            t.fail("coverage", K, f"{self.checked} of the run's {expected} follower steps re-computed")
+            t.fail(
+                "coverage", K, f"{self.checked} of the run's {expected} follower steps re-computed"
+            )
         check, first = t.first_failure()
         failures = sum(t.failed.values())
         if first is not None and failures > 1:
             first += f" ({failures} failures in all: {', '.join(f'{c} {n}' for c, n in t.failed.items() if n)})"
         return {
-            "log": str(self.log.path), "checked": self.checked, "expected": expected,
-            "followers": self.n, "ticks": K, "late": self.late, "unpaired": self.unpaired,
-            "max_diff": self.worst["diff"], "worst": self.worst, "tolerance": self.tolerance,
-            "ok": first is None, "first_failure": first, "failed_check": check,
-            "checks": t.checked, "failures": t.failed,
+            "log": str(self.log.path),
+            "checked": self.checked,
+            "expected": expected,
+            "followers": self.n,
+            "ticks": K,
+            "late": self.late,
+            "unpaired": self.unpaired,
+            "max_diff": self.worst["diff"],
+            "worst": self.worst,
+            "tolerance": self.tolerance,
+            "ok": first is None,
+            "first_failure": first,
+            "failed_check": check,
+            "checks": t.checked,
+            "failures": t.failed,
             "per_follower": {str(i): p for i, p in self.per.items()},
         }
 
@@ -882,7 +1155,9 @@ def verify(path: str, tolerance: float = 0.0) -> dict[str, Any]:
     log = open_log(path)
     ver = log.schema_version
     if ver != messages.SCHEMA_VERSION:
-        raise LogError(f"{log.path}: its messages are of schema version {ver}; formation replay --verify checks "
-                       f"version {messages.SCHEMA_VERSION} logs only (version 1: the world relayed the neighbours' "
-                       "data), formation report and formation info read it")
+        raise LogError(
+            f"{log.path}: its messages are of schema version {ver}; formation replay --verify checks "
+            f"version {messages.SCHEMA_VERSION} logs only (version 1: the world relayed the neighbours' "
+            "data), formation report and formation info read it"
+        )
     return _Verifier(log, tolerance).run()

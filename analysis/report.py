@@ -27,20 +27,30 @@ from typing import Any
 
 import numpy as np
 
-from analysis.logfile import RunLog, load_trajectory, network_drops, open_log
-from analysis.metrics import compute_metrics, pair_distances, tracking_errors
-from contract.errors import UserError
-from contract.scenario import Scenario, scenario_from_dict
-from contract.trajectory import Trajectory
+from formation.analysis.logfile import RunLog, load_trajectory, network_drops, open_log
+from formation.analysis.metrics import compute_metrics, pair_distances, tracking_errors
+from formation.contract.errors import UserError
+from formation.contract.scenario import Scenario, scenario_from_dict
+from formation.contract.trajectory import Trajectory
 
 FIGURES = ("trajectories", "distances", "tracking", "links", "control")
 FORMATS = ("png", "svg", "pdf")  # --format: raster, or vector figures for papers
 LOG_COLOURS = ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown")
-SNAPSHOT_SHADES = ("0.75", "0.55", "0.35", "0.1")  # the formation's graph, early (light) to late (dark)
+SNAPSHOT_SHADES = (
+    "0.75",
+    "0.55",
+    "0.35",
+    "0.1",
+)  # the formation's graph, early (light) to late (dark)
 SNAPSHOT_STYLES = (":", "-.", "--", "-")
 STATE_COLOURS = ("#2ca02c", "#ff9f1c", "#d62728", "#9467bd", "#7f7f7f")
-STATE_LABELS = ("up (d < R_t)", "up, CP band (R_t <= d < R_out)", "down: out of range (d >= R_out)",
-                "down: a link fault (cut, loss, burst, partition, delay)", "down: an endpoint lost")
+STATE_LABELS = (
+    "up (d < R_t)",
+    "up, CP band (R_t <= d < R_out)",
+    "down: out of range (d >= R_out)",
+    "down: a link fault (cut, loss, burst, partition, delay)",
+    "down: an endpoint lost",
+)
 
 
 @dataclass
@@ -68,8 +78,16 @@ def load_run(path: str | Path) -> LoadedRun:
     metrics = compute_metrics(traj, log.scenario, events).as_dict()
     # network links: the real network's drops, per path, apart from the link model's (emulated)
     metrics["network_drops"] = network_drops(log)
-    return LoadedRun(log.path, log.scenario, traj, events, metrics, run_label(log.scenario),
-                     run_id=log.run_id, log=log)
+    return LoadedRun(
+        log.path,
+        log.scenario,
+        traj,
+        events,
+        metrics,
+        run_label(log.scenario),
+        run_id=log.run_id,
+        log=log,
+    )
 
 
 def load_trajectory_file(path: str | Path) -> LoadedRun:
@@ -79,24 +97,44 @@ def load_trajectory_file(path: str | Path) -> LoadedRun:
         raise UserError(f"{path}: no such file")
     meta = Trajectory.load_meta(path)
     if meta is None or not isinstance(meta.get("scenario"), dict):
-        raise UserError(f"{path}: a trajectory file without its scenario (written by an older version); "
-                        "write it again with --trajectory, or report the run's log")
+        raise UserError(
+            f"{path}: a trajectory file without its scenario (written by an older version); "
+            "write it again with --trajectory, or report the run's log"
+        )
     spec = meta["scenario"]
     try:
-        scenario = scenario_from_dict(spec["raw"], source=str(spec.get("source", path)),
-                                      applied=[str(o) for o in spec.get("overrides", [])])
+        scenario = scenario_from_dict(
+            spec["raw"],
+            source=str(spec.get("source", path)),
+            applied=[str(o) for o in spec.get("overrides", [])],
+        )
     except UserError as exc:
         raise UserError(f"{path}: its scenario does not validate: {exc}") from None
     except (KeyError, TypeError, AttributeError) as exc:
-        raise UserError(f"{path}: its scenario is unreadable ({type(exc).__name__}: {exc})") from None
+        raise UserError(
+            f"{path}: its scenario is unreadable ({type(exc).__name__}: {exc})"
+        ) from None
     traj = Trajectory.load(path)
-    if traj.p.shape[1:] != (scenario.n, scenario.dim) or traj.edges.shape[0] != len(scenario.topology.edges):
-        raise UserError(f"{path}: its arrays do not fit its scenario ({traj.p.shape[1]} followers, "
-                        f"{traj.edges.shape[0]} links)")
+    if traj.p.shape[1:] != (scenario.n, scenario.dim) or traj.edges.shape[0] != len(
+        scenario.topology.edges
+    ):
+        raise UserError(
+            f"{path}: its arrays do not fit its scenario ({traj.p.shape[1]} followers, "
+            f"{traj.edges.shape[0]} links)"
+        )
     events = [e for e in meta.get("events", []) if isinstance(e, dict)]
     metrics = compute_metrics(traj, scenario, events).as_dict()
-    return LoadedRun(path, scenario, traj, events, metrics, run_label(scenario), mode=str(meta.get("mode", "simulate")),
-                     engine=meta.get("engine"), run_id=meta.get("run_id"))
+    return LoadedRun(
+        path,
+        scenario,
+        traj,
+        events,
+        metrics,
+        run_label(scenario),
+        mode=str(meta.get("mode", "simulate")),
+        engine=meta.get("engine"),
+        run_id=meta.get("run_id"),
+    )
 
 
 def run_label(sc: Scenario) -> str:
@@ -113,8 +151,10 @@ def _pyplot() -> Any:
     try:
         import matplotlib
     except ImportError:
-        raise UserError("formation report needs matplotlib for its figures: "
-                        "pip install 'formation-swarm[report]' (or pip install matplotlib)") from None
+        raise UserError(
+            "formation report needs matplotlib for its figures: "
+            "pip install 'formation-swarm[report]' (or pip install matplotlib)"
+        ) from None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -131,13 +171,34 @@ class Report:
 
     def values(self, run: LoadedRun) -> dict[str, Any]:
         """One run's part of its result row: its metrics, the log, and the report's figures."""
-        out = {**run.metrics, "engine": run.engine, "run_id": run.run_id, "log": str(run.path), "label": run.label,
-               "effort": effort(run), "report_dir": str(self.out), "figures": self.figures}
+        out = {
+            **run.metrics,
+            "engine": run.engine,
+            "run_id": run.run_id,
+            "log": str(run.path),
+            "label": run.label,
+            "effort": effort(run),
+            "report_dir": str(self.out),
+            "figures": self.figures,
+        }
         if run.log is not None:  # a run log: what the recorder counted
             rec = run.log.recording or {}
-            out.update({"recording": str(run.log.path), "recording_complete": bool(rec.get("complete")),
-                        **{k: rec.get(k) for k in ("messages_sent", "messages_recorded", "messages_lost",
-                                                   "lost_by_key", "unverified")}})
+            out.update(
+                {
+                    "recording": str(run.log.path),
+                    "recording_complete": bool(rec.get("complete")),
+                    **{
+                        k: rec.get(k)
+                        for k in (
+                            "messages_sent",
+                            "messages_recorded",
+                            "messages_lost",
+                            "lost_by_key",
+                            "unverified",
+                        )
+                    },
+                }
+            )
         return out
 
 
@@ -150,12 +211,20 @@ def report(paths: list[str], out_dir: str | Path | None = None, fmt: str = "png"
         raise UserError(f"--format {fmt}: expected one of {', '.join(FORMATS)}")
     runs = [load_run(p) for p in paths]
     plt = _pyplot()
-    out = Path(out_dir) if out_dir is not None else runs[0].path.parent / (
-        "report" if len(runs) == 1 else "report-compare")
+    out = (
+        Path(out_dir)
+        if out_dir is not None
+        else runs[0].path.parent / ("report" if len(runs) == 1 else "report-compare")
+    )
     out.mkdir(parents=True, exist_ok=True)
     figures = []
-    for name, fn in (("trajectories", fig_trajectories), ("distances", fig_distances),
-                     ("tracking", fig_tracking), ("links", fig_links), ("control", fig_control)):
+    for name, fn in (
+        ("trajectories", fig_trajectories),
+        ("distances", fig_distances),
+        ("tracking", fig_tracking),
+        ("links", fig_links),
+        ("control", fig_control),
+    ):
         fig = fn(plt, runs)
         path = out / f"{name}.{fmt}"
         fig.savefig(path, dpi=110, format=fmt)
@@ -203,7 +272,12 @@ def fig_trajectories(plt: Any, runs: list[LoadedRun]) -> Any:
         edges = np.array(sc.topology.edges, dtype=int).reshape(-1, 2) - 1
         for i in range(n):
             pts = tr.p[:, i, :]
-            ax.plot(*[pts[:, d] for d in range(dim)], color=colours[i], lw=1.2, label=f"follower {i + 1}")
+            ax.plot(
+                *[pts[:, d] for d in range(dim)],
+                color=colours[i],
+                lw=1.2,
+                label=f"follower {i + 1}",
+            )
         ax.plot(*[tr.p0[:, d] for d in range(dim)], color="k", ls="--", lw=1.2, label="leader")
         # each snapshot's graph in its own shade and line style, named in the legend (labels next to
         # the formations overlapped where they pass close to each other)
@@ -212,11 +286,23 @@ def fig_trajectories(plt: Any, runs: list[LoadedRun]) -> Any:
             shade = SNAPSHOT_SHADES[s_i % len(SNAPSHOT_SHADES)]
             style = SNAPSHOT_STYLES[s_i % len(SNAPSHOT_STYLES)]
             for e, (a, b) in enumerate(edges):
-                ax.plot(*[[p[a, d], p[b, d]] for d in range(dim)], color=shade, ls=style, lw=0.9, alpha=0.9,
-                        label=f"formation at t = {tr.t[k]:g} s" if e == 0 else None)
+                ax.plot(
+                    *[[p[a, d], p[b, d]] for d in range(dim)],
+                    color=shade,
+                    ls=style,
+                    lw=0.9,
+                    alpha=0.9,
+                    label=f"formation at t = {tr.t[k]:g} s" if e == 0 else None,
+                )
             for i in range(n):
-                ax.scatter(*[[p[i, d]] for d in range(dim)], color=colours[i], s=28, edgecolor="k", lw=0.4,
-                           zorder=3)
+                ax.scatter(
+                    *[[p[i, d]] for d in range(dim)],
+                    color=colours[i],
+                    s=28,
+                    edgecolor="k",
+                    lw=0.4,
+                    zorder=3,
+                )
             ax.scatter(*[[tr.p0[k, d]] for d in range(dim)], marker="*", color="k", s=90, zorder=4)
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
@@ -226,8 +312,12 @@ def fig_trajectories(plt: Any, runs: list[LoadedRun]) -> Any:
             ax.set_aspect("equal", adjustable="datalim")
             ax.grid(True, alpha=0.3)
         faults = "".join(f"\n{f.describe()}" for f in sc.faults)
-        ax.set_title(f"{run.label}{faults}\ntrajectories, formation at t = "
-                     + ", ".join(f"{tr.t[k]:g}" for k in snaps) + " s", fontsize=10 if not faults else 8)
+        ax.set_title(
+            f"{run.label}{faults}\ntrajectories, formation at t = "
+            + ", ".join(f"{tr.t[k]:g}" for k in snaps)
+            + " s",
+            fontsize=10 if not faults else 8,
+        )
         ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
     return fig
@@ -248,28 +338,59 @@ def fig_distances(plt: Any, runs: list[LoadedRun]) -> Any:
         if single:
             colours = _follower_colours(plt, max(len(iu), 1))
             for q in range(pairs.shape[1]):
-                top.plot(tr.t, pairs[:, q], lw=0.9, color=colours[q % len(colours)],
-                         label=f"||p_{iu[q] + 1}{ju[q] + 1}||" if pairs.shape[1] <= 12 else None)
+                top.plot(
+                    tr.t,
+                    pairs[:, q],
+                    lw=0.9,
+                    color=colours[q % len(colours)],
+                    label=f"||p_{iu[q] + 1}{ju[q] + 1}||" if pairs.shape[1] <= 12 else None,
+                )
             for e in range(links.shape[1]):
                 a, b = edges[e]
-                bottom.plot(tr.t, links[:, e], lw=0.9, label=f"link {a + 1}-{b + 1}" if links.shape[1] <= 12 else None)
+                bottom.plot(
+                    tr.t,
+                    links[:, e],
+                    lw=0.9,
+                    label=f"link {a + 1}-{b + 1}" if links.shape[1] <= 12 else None,
+                )
         else:
             colour = LOG_COLOURS[c % len(LOG_COLOURS)]
             top.plot(tr.t, pairs, lw=0.6, color=colour, alpha=0.3)
-            top.plot(tr.t, pairs.min(axis=1), lw=2.0, color=colour, label=f"{run.label}: closest pair")
+            top.plot(
+                tr.t, pairs.min(axis=1), lw=2.0, color=colour, label=f"{run.label}: closest pair"
+            )
             if links.shape[1]:
                 bottom.plot(tr.t, links, lw=0.6, color=colour, alpha=0.3)
-                bottom.plot(tr.t, links.max(axis=1), lw=2.0, color=colour, label=f"{run.label}: longest link")
+                bottom.plot(
+                    tr.t,
+                    links.max(axis=1),
+                    lw=2.0,
+                    color=colour,
+                    label=f"{run.label}: longest link",
+                )
     _closest_inset(top, runs, law, single)
     top.axhline(2 * law.r, color="red", ls="--", lw=1.2, label=f"2r = {2 * law.r:g} (collision)")
-    top.axhline(law.r_out, color="0.4", ls=":", lw=1.0, label=f"r_out = {law.r_out:g} (safe distance)")
-    bottom.axhline(law.R_out, color="blue", ls="--", lw=1.2, label=f"R_out = {law.R_out:g} (communication range)")
-    bottom.axhline(law.R_t, color="orange", ls=":", lw=1.0, label=f"R_t = {law.R_t:g} (CP band starts)")
+    top.axhline(
+        law.r_out, color="0.4", ls=":", lw=1.0, label=f"r_out = {law.r_out:g} (safe distance)"
+    )
+    bottom.axhline(
+        law.R_out,
+        color="blue",
+        ls="--",
+        lw=1.2,
+        label=f"R_out = {law.R_out:g} (communication range)",
+    )
+    bottom.axhline(
+        law.R_t, color="orange", ls=":", lw=1.0, label=f"R_t = {law.R_t:g} (CP band starts)"
+    )
     top.set_ylabel("distance between followers [m]")
     bottom.set_ylabel("length of graph links [m]")
     bottom.set_xlabel("time [s]")
-    top.set_title("pairwise distances (collision avoidance)" + ("" if single else ": " + " vs ".join(
-        r.label for r in runs)), fontsize=10)
+    top.set_title(
+        "pairwise distances (collision avoidance)"
+        + ("" if single else ": " + " vs ".join(r.label for r in runs)),
+        fontsize=10,
+    )
     bottom.set_title("neighbour distances (connectivity preservation)", fontsize=10)
     for ax in (top, bottom):
         ax.grid(True, alpha=0.3)
@@ -306,8 +427,12 @@ def _closest_inset(ax: Any, runs: list[LoadedRun], law: Any, single: bool) -> No
         mask = (tr.t >= lo) & (tr.t <= hi)
         dist = pair_distances(tr.p[mask])
         iu, ju = np.triu_indices(run.scenario.n, k=1)
-        inset.plot(tr.t[mask], dist[:, iu, ju].min(axis=1), lw=1.5,
-                   color="k" if single else LOG_COLOURS[c % len(LOG_COLOURS)])
+        inset.plot(
+            tr.t[mask],
+            dist[:, iu, ju].min(axis=1),
+            lw=1.5,
+            color="k" if single else LOG_COLOURS[c % len(LOG_COLOURS)],
+        )
     inset.axhline(2 * law.r, color="red", ls="--", lw=1.0)
     inset.set_title(f"closest pair, t = {lo:g}..{hi:g} s", fontsize=7)
     inset.tick_params(labelsize=6)
@@ -327,8 +452,12 @@ def fig_tracking(plt: Any, runs: list[LoadedRun]) -> Any:
                 bottom.plot(tr.t, e_v[:, i], color=colours[i], lw=1.0, label=f"follower {i + 1}")
         else:
             colour = LOG_COLOURS[c % len(LOG_COLOURS)]
-            top.plot(tr.t, e_p.sum(axis=1), color=colour, lw=1.4, label=f"{run.label}: sum_i ||e_pi||")
-            bottom.plot(tr.t, e_v.sum(axis=1), color=colour, lw=1.4, label=f"{run.label}: sum_i ||e_vi||")
+            top.plot(
+                tr.t, e_p.sum(axis=1), color=colour, lw=1.4, label=f"{run.label}: sum_i ||e_pi||"
+            )
+            bottom.plot(
+                tr.t, e_v.sum(axis=1), color=colour, lw=1.4, label=f"{run.label}: sum_i ||e_vi||"
+            )
     top.set_ylabel("position error ||p_i - p_0 - tau_pi|| [m]")
     bottom.set_ylabel("velocity error ||v_i - v_0 - tau_vi|| [m/s]")
     bottom.set_xlabel("time [s]")
@@ -361,21 +490,36 @@ def fig_links(plt: Any, runs: list[LoadedRun]) -> Any:
 
     rows = len(runs)
     e = max(len(r.scenario.topology.edges) for r in runs)
-    fig, axs = plt.subplots(rows, 1, figsize=(9.0, 1.2 + 0.35 * (e + runs[0].scenario.n) * rows + 0.8),
-                            squeeze=False)
+    fig, axs = plt.subplots(
+        rows, 1, figsize=(9.0, 1.2 + 0.35 * (e + runs[0].scenario.n) * rows + 0.8), squeeze=False
+    )
     cmap = ListedColormap(STATE_COLOURS)
     for ax, run in zip(axs[:, 0], runs, strict=True):
         tr, sc = run.traj, run.scenario
         codes = link_codes(run)
         hears = [i for i in sc.topology.leader_links]
-        leader = np.where(tr.leader_up[:, [i - 1 for i in hears]], 0, 3) if hears else np.zeros((len(tr.t), 0))
+        leader = (
+            np.where(tr.leader_up[:, [i - 1 for i in hears]], 0, 3)
+            if hears
+            else np.zeros((len(tr.t), 0))
+        )
         lost = np.where(tr.active, 0, 4)
         grid = np.concatenate([codes, leader, lost], axis=1).T
-        labels = ([f"link {a}-{b}" for a, b in sc.topology.edges] + [f"leader-{i}" for i in hears]
-                  + [f"follower {i} alive" for i in sc.ids])
+        labels = (
+            [f"link {a}-{b}" for a, b in sc.topology.edges]
+            + [f"leader-{i}" for i in hears]
+            + [f"follower {i} alive" for i in sc.ids]
+        )
         t_end = float(tr.t[-1]) if len(tr.t) else 0.0
-        ax.imshow(grid, aspect="auto", interpolation="nearest", cmap=cmap, vmin=-0.5, vmax=4.5,
-                  extent=(0.0, t_end, len(labels) - 0.5, -0.5))
+        ax.imshow(
+            grid,
+            aspect="auto",
+            interpolation="nearest",
+            cmap=cmap,
+            vmin=-0.5,
+            vmax=4.5,
+            extent=(0.0, t_end, len(labels) - 0.5, -0.5),
+        )
         ax.set_yticks(range(len(labels)))
         ax.set_yticklabels(labels, fontsize=7)
         ax.set_title(f"{run.label}: link states over time", fontsize=10)
@@ -399,8 +543,13 @@ def fig_control(plt: Any, runs: list[LoadedRun]) -> Any:
                 ax.plot(t, mag[:, i], color=colours[i], lw=0.9, label=f"follower {i + 1}")
         else:
             colour = LOG_COLOURS[c % len(LOG_COLOURS)]
-            ax.plot(t, mag.max(axis=1) if mag.size else t * 0, color=colour, lw=1.2,
-                    label=f"{run.label}: max_i ||u_i||")
+            ax.plot(
+                t,
+                mag.max(axis=1) if mag.size else t * 0,
+                color=colour,
+                lw=1.2,
+                label=f"{run.label}: max_i ||u_i||",
+            )
     ax.set_yscale("symlog", linthresh=1.0)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("control effort ||u_i|| [m/s²]")

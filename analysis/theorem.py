@@ -13,8 +13,13 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from contract.scenario import Scenario
-from contract.scenario.types import PiecewiseInput, SinusoidInput, WaypointInput, ZeroInput
+from formation.contract.scenario import Scenario
+from formation.contract.scenario.types import (
+    PiecewiseInput,
+    SinusoidInput,
+    WaypointInput,
+    ZeroInput,
+)
 
 
 def _norm(x: tuple[float, ...] | list[float]) -> float:
@@ -65,8 +70,10 @@ class Theorem1:
         """The one line the commands print on stderr, or None when the conditions hold."""
         if self.holds:
             return None
-        return (f"scenario {scenario_name} lies outside Theorem 1's sufficient conditions: {self.why} "
-                "(the run goes ahead; docs/model.md)")
+        return (
+            f"scenario {scenario_name} lies outside Theorem 1's sufficient conditions: {self.why} "
+            "(the run goes ahead; docs/model.md)"
+        )
 
 
 def check_theorem1(scenario: Scenario) -> Theorem1:
@@ -87,5 +94,7 @@ def check_theorem1(scenario: Scenario) -> Theorem1:
         if not law.k3 > xi:
             broken.append(f"k3 = {law.k3:g} is not > sup ||u0|| = {xi:.4f}")
         if not law.eps2 > xi:
-            broken.append(f"eps2 = {law.eps2:g} is not > sup ||u0|| = {xi:.4f} (the estimator's condition)")
+            broken.append(
+                f"eps2 = {law.eps2:g} is not > sup ||u0|| = {xi:.4f} (the estimator's condition)"
+            )
     return Theorem1(holds=not broken, why="; ".join(broken) or None, sup_u0=xi)

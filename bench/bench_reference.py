@@ -32,16 +32,18 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from contract.scenario import Scenario, load_scenario, scenario_from_dict
-from orchestrator.generate import grid_edges, grid_lattice
-from simulation.batch import run_batch
-from simulation.reference import simulate_reference
+from formation.contract.scenario import Scenario, load_scenario, scenario_from_dict
+from formation.orchestrator.generate import grid_edges, grid_lattice
+from formation.simulation.batch import run_batch
+from formation.simulation.reference import simulate_reference
 
 TARGET_EXAMPLE1_S = 2.0
 TARGET_GRID_TICKS_PER_S = 100.0
 
 
-def grid_scenario(side: int = 10, spacing: float = 8.0, ticks: int = 300, seed: int = 0) -> dict[str, Any]:
+def grid_scenario(
+    side: int = 10, spacing: float = 8.0, ticks: int = 300, seed: int = 0
+) -> dict[str, Any]:
     """A side x side grid formation behind an autonomous leader, as the dict a TOML file gives.
 
     The point lattice and its edges are ``orchestrator.generate``'s (``grid_lattice``,
@@ -64,8 +66,15 @@ def grid_scenario(side: int = 10, spacing: float = 8.0, ticks: int = 300, seed: 
         "run": {"dt": dt, "T": ticks * dt, "seed": seed},
         "control": {"k1": -1.0, "k2": -0.3, "k3": 0.0, "eps1": 2.0, "eps2": 2.0},
         "field": {
-            "r": 1.0, "r_out": 5.0, "r_bar": 6.0, "R_t": 32.0, "R_in": 35.0, "R_out": 39.0,
-            "delta_ca": 200.0, "delta_conn": 200.0, "mu": 0.1,
+            "r": 1.0,
+            "r_out": 5.0,
+            "r_bar": 6.0,
+            "R_t": 32.0,
+            "R_in": 35.0,
+            "R_out": 39.0,
+            "delta_ca": 200.0,
+            "delta_conn": 200.0,
+            "mu": 0.1,
         },
         "topology": {"edges": edges, "leader_links": [1]},
         "leader": {"p": [0.0, 0.0], "v": [1.0, 0.5], "input": {"kind": "zero"}},
@@ -145,8 +154,10 @@ def main(argv: list[str] | None = None) -> int:
             f"target >= {TARGET_GRID_TICKS_PER_S:g}: {mark[out['grid_ok']]})"
         )
         print(f"grid, batch engine (--engine batch): {fast_rate:.0f} ticks/s")
-        print(f"best of {args.repeat}; python {out['python']}, numpy {out['numpy']}; "
-              f"load average {os.getloadavg()[0]:.1f}")
+        print(
+            f"best of {args.repeat}; python {out['python']}, numpy {out['numpy']}; "
+            f"load average {os.getloadavg()[0]:.1f}"
+        )
     return 0
 
 

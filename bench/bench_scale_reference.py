@@ -37,19 +37,28 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from analysis.metrics import compute_metrics
-from contract.scenario import Scenario, scenario_from_dict
-from orchestrator.generate import generate
-from simulation.batch import run_batch
-from simulation.reference import ReferenceOutcome, run_reference
+from formation.analysis.metrics import compute_metrics
+from formation.contract.scenario import Scenario, scenario_from_dict
+from formation.orchestrator.generate import generate
+from formation.simulation.batch import run_batch
+from formation.simulation.reference import ReferenceOutcome, run_reference
 
 TARGET_N = 1000
 TARGET_TICKS_PER_S = 100.0
 
 
 def scenario(n: int, ticks: int) -> Scenario:
-    gen = generate(n, shape="sphere", topology="k-nearest:4", dim=3, seed=0, spacing=8.0, jitter=1.5,
-                   T=ticks * 0.01, dt=0.01)
+    gen = generate(
+        n,
+        shape="sphere",
+        topology="k-nearest:4",
+        dim=3,
+        seed=0,
+        spacing=8.0,
+        jitter=1.5,
+        T=ticks * 0.01,
+        dt=0.01,
+    )
     return scenario_from_dict(gen.raw, source=f"<bench sphere {n}>")
 
 
@@ -71,7 +80,9 @@ class Clock:
 
     def rates(self) -> tuple[float, float]:
         assert self.first is not None and self.last is not None and self.ticks > 0
-        return self.ticks / (self.last[0] - self.first[0]), self.ticks / (self.last[1] - self.first[1])
+        return self.ticks / (self.last[0] - self.first[0]), self.ticks / (
+            self.last[1] - self.first[1]
+        )
 
 
 def measure(run: Callable[..., ReferenceOutcome], sc: Scenario, repeat: int) -> dict[str, Any]:
@@ -85,18 +96,31 @@ def measure(run: Callable[..., ReferenceOutcome], sc: Scenario, repeat: int) -> 
         assert clock.first is not None
         setup = min(setup, clock.first[0] - start)  # set-up and the first tick
         best_wall, best_cpu = max(best_wall, wall), max(best_cpu, cpu)
-    return {"ticks": sc.run.ticks, "ticks_per_s": round(best_wall, 1), "cpu_ticks_per_s": round(best_cpu, 1),
-            "setup_s": round(setup, 3), "_outcome": out}
+    return {
+        "ticks": sc.run.ticks,
+        "ticks_per_s": round(best_wall, 1),
+        "cpu_ticks_per_s": round(best_cpu, 1),
+        "setup_s": round(setup, 3),
+        "_outcome": out,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", action="store_true", help="print the figures as one JSON line")
     parser.add_argument("--n", default="100,1000", help="numbers of followers (default 100,1000)")
-    parser.add_argument("--fast-ticks", type=int, default=500, help="ticks of each fast run (default 500)")
-    parser.add_argument("--ref-ticks", type=int, default=None,
-                        help="ticks of each per-follower run (default max(3, 3000 // N))")
-    parser.add_argument("--repeat", type=int, default=2, help="runs per figure; the best counts (default 2)")
+    parser.add_argument(
+        "--fast-ticks", type=int, default=500, help="ticks of each fast run (default 500)"
+    )
+    parser.add_argument(
+        "--ref-ticks",
+        type=int,
+        default=None,
+        help="ticks of each per-follower run (default max(3, 3000 // N))",
+    )
+    parser.add_argument(
+        "--repeat", type=int, default=2, help="runs per figure; the best counts (default 2)"
+    )
     args = parser.parse_args(argv)
     ns = [int(x) for x in args.n.split(",") if x.strip()]
 
@@ -112,15 +136,26 @@ def main(argv: list[str] | None = None) -> int:
         m0 = time.perf_counter()
         compute_metrics(outcome.trajectory, sc_fast, outcome.events)  # by cells above 64 followers
         metrics_s = time.perf_counter() - m0
-        rows.append({"n": n, "dim": 3, "edges": len(sc_fast.topology.edges), "per_follower": ref, "fast": fast,
-                     "speedup_cpu": round(fast["cpu_ticks_per_s"] / ref["cpu_ticks_per_s"], 1),
-                     "fast_metrics_s": round(metrics_s, 3)})
+        rows.append(
+            {
+                "n": n,
+                "dim": 3,
+                "edges": len(sc_fast.topology.edges),
+                "per_follower": ref,
+                "fast": fast,
+                "speedup_cpu": round(fast["cpu_ticks_per_s"] / ref["cpu_ticks_per_s"], 1),
+                "fast_metrics_s": round(metrics_s, 3),
+            }
+        )
     load_after = os.getloadavg()
     target = next((r for r in rows if r["n"] == TARGET_N), None)
     out = {
         "rows": rows,
-        "target": {"n": TARGET_N, "ticks_per_s": TARGET_TICKS_PER_S,
-                   "ok": None if target is None else target["fast"]["ticks_per_s"] >= TARGET_TICKS_PER_S},
+        "target": {
+            "n": TARGET_N,
+            "ticks_per_s": TARGET_TICKS_PER_S,
+            "ok": None if target is None else target["fast"]["ticks_per_s"] >= TARGET_TICKS_PER_S,
+        },
         "repeat": args.repeat,
         "load_average_1min": [round(load_before[0], 2), round(load_after[0], 2)],
         "cpus": os.cpu_count(),
@@ -130,18 +165,26 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(out, sort_keys=True))
         return 0
-    print(f"{'N':>6} {'edges':>6}  {'path':<13} {'ticks':>6} {'ticks/s wall':>13} {'ticks/s CPU':>12} {'set-up s':>9}")
+    print(
+        f"{'N':>6} {'edges':>6}  {'path':<13} {'ticks':>6} {'ticks/s wall':>13} {'ticks/s CPU':>12} {'set-up s':>9}"
+    )
     for r in rows:
         for path in ("per_follower", "fast"):
             x = r[path]
-            print(f"{r['n']:>6} {r['edges']:>6}  {path.replace('_', '-'):<13} {x['ticks']:>6} "
-                  f"{x['ticks_per_s']:>13.1f} {x['cpu_ticks_per_s']:>12.1f} {x['setup_s']:>9.3f}")
-        print(f"{'':>6} {'':>6}  fast/per-follower (CPU) x{r['speedup_cpu']}; fast metrics {r['fast_metrics_s']:.3f} s")
+            print(
+                f"{r['n']:>6} {r['edges']:>6}  {path.replace('_', '-'):<13} {x['ticks']:>6} "
+                f"{x['ticks_per_s']:>13.1f} {x['cpu_ticks_per_s']:>12.1f} {x['setup_s']:>9.3f}"
+            )
+        print(
+            f"{'':>6} {'':>6}  fast/per-follower (CPU) x{r['speedup_cpu']}; fast metrics {r['fast_metrics_s']:.3f} s"
+        )
     if target is not None:
         mark = "ok" if out["target"]["ok"] else "MISSED"
         print(f"target: >= {TARGET_TICKS_PER_S:g} ticks/s at N = {TARGET_N} (wall): {mark}")
-    print(f"best of {args.repeat}; {out['cpus']} CPUs; load average {load_before[0]:.1f} -> {load_after[0]:.1f}; "
-          f"python {out['python']}, numpy {out['numpy']}")
+    print(
+        f"best of {args.repeat}; {out['cpus']} CPUs; load average {load_before[0]:.1f} -> {load_after[0]:.1f}; "
+        f"python {out['python']}, numpy {out['numpy']}"
+    )
     return 0
 
 

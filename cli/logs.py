@@ -22,25 +22,44 @@ from typing import Any
 
 def add_record_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("recording and live view (docs/logs.md)")
-    g.add_argument("--out", metavar="DIR", default=None,
-                   help="record into DIR/run.mcap (default: runs/<UTC time>-<scenario>/run.mcap)")
+    g.add_argument(
+        "--out",
+        metavar="DIR",
+        default=None,
+        help="record into DIR/run.mcap (default: runs/<UTC time>-<scenario>/run.mcap)",
+    )
     g.add_argument("--no-record", action="store_true", help="do not record the run")
-    g.add_argument("--live", action="store_true",
-                   help="serve the run to the Foxglove app over WebSocket on 127.0.0.1 while it goes "
-                        "(paced at --speed, default real time)")
-    g.add_argument("--live-port", type=int, default=None, metavar="PORT",
-                   help="the live WebSocket port (default: a free one)")
-    g.add_argument("--realtime", action="store_true", help="pace the run at simulated time = wall time")
-    g.add_argument("--speed", type=float, default=None, metavar="X",
-                   help="pace the run at X simulated seconds per wall second (it only delays ticks; "
-                        "the numbers do not change)")
+    g.add_argument(
+        "--live",
+        action="store_true",
+        help="serve the run to the Foxglove app over WebSocket on 127.0.0.1 while it goes "
+        "(paced at --speed, default real time)",
+    )
+    g.add_argument(
+        "--live-port",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="the live WebSocket port (default: a free one)",
+    )
+    g.add_argument(
+        "--realtime", action="store_true", help="pace the run at simulated time = wall time"
+    )
+    g.add_argument(
+        "--speed",
+        type=float,
+        default=None,
+        metavar="X",
+        help="pace the run at X simulated seconds per wall second (it only delays ticks; "
+        "the numbers do not change)",
+    )
 
 
 def record_options(args: argparse.Namespace, scenario: Any) -> Any:
     """The RecordOptions of a ``formation run`` command line (None: neither recorded nor live)."""
-    from contract.errors import UserError
-    from orchestrator.recording import RecordOptions, default_record_path
-    from transport.net import free_tcp_port
+    from formation.contract.errors import UserError
+    from formation.orchestrator.recording import RecordOptions, default_record_path
+    from formation.transport.net import free_tcp_port
 
     if args.speed is not None and args.speed < 0:
         raise UserError(f"--speed {args.speed:g}: must be >= 0 (0: as fast as possible)")
@@ -53,7 +72,9 @@ def record_options(args: argparse.Namespace, scenario: Any) -> Any:
             out = Path(args.out)
             path = out / "run.mcap"
             if path.exists():
-                raise UserError(f"--out {args.out}: {path} already exists; choose another directory")
+                raise UserError(
+                    f"--out {args.out}: {path} already exists; choose another directory"
+                )
         else:
             path = default_record_path(scenario.name)
     live_port = None
@@ -61,7 +82,9 @@ def record_options(args: argparse.Namespace, scenario: Any) -> Any:
         try:
             __import__("foxglove")
         except ImportError:
-            raise UserError("--live needs foxglove-sdk: pip install 'formation-swarm[foxglove]'") from None
+            raise UserError(
+                "--live needs foxglove-sdk: pip install 'formation-swarm[foxglove]'"
+            ) from None
         live_port = args.live_port if args.live_port is not None else free_tcp_port()
     opts = RecordOptions(path=path, live_port=live_port, speed=speed)
     if not opts.active and not speed:
@@ -76,26 +99,35 @@ def _err(args: argparse.Namespace) -> Any:
 def before_run(opts: Any, args: argparse.Namespace) -> None:
     """Where the run is recorded, and which channels (the Foxglove scene needs foxglove-sdk)."""
     if opts is not None and opts.path is not None:
-        from recorder.core import foxglove_available
+        from formation.recorder.core import foxglove_available
 
-        what = ("the raw channels, /metrics and the Foxglove scene" if foxglove_available() else
-                "the raw channels and /metrics; no Foxglove scene (pip install 'formation-swarm[foxglove]')")
+        what = (
+            "the raw channels, /metrics and the Foxglove scene"
+            if foxglove_available()
+            else "the raw channels and /metrics; no Foxglove scene (pip install 'formation-swarm[foxglove]')"
+        )
         print(f"formation run: recording to {opts.path}: {what}", file=sys.stderr, flush=True)
 
 
-def on_running(opts: Any, announce: Callable[[Any, float], None] | None) -> Callable[[Any, float], None]:
+def on_running(
+    opts: Any, announce: Callable[[Any, float], None] | None
+) -> Callable[[Any, float], None]:
     """The tick-0 callback: the given announcement, then the live URL (the server is up by then)."""
-    from orchestrator.recording import live_url
+    from formation.orchestrator.recording import live_url
 
     def callback(keys: Any, startup_s: float) -> None:
         if announce is not None:
             announce(keys, startup_s)
         if opts is not None and opts.live_port is not None:
-            from recorder.metrics import LAYOUT
+            from formation.recorder.metrics import LAYOUT
 
             ws, app = live_url(opts.live_host, opts.live_port)
-            print(f"formation run: live on {ws} (Foxglove: open a connection to {ws}, or {app}); "
-                  f"a layout with the scene and plots of /metrics: {LAYOUT}", file=sys.stderr, flush=True)
+            print(
+                f"formation run: live on {ws} (Foxglove: open a connection to {ws}, or {app}); "
+                f"a layout with the scene and plots of /metrics: {LAYOUT}",
+                file=sys.stderr,
+                flush=True,
+            )
 
     return callback
 
@@ -112,18 +144,29 @@ def after_run(result: Any, opts: Any, args: argparse.Namespace) -> int:
         print(f"formation run: RECORDING INCOMPLETE: {info['recording_error']}", file=sys.stderr)
         return result.exit_code
     if lost:
-        print(f"formation run: RECORDING LOST {lost} MESSAGES of {info.get('messages_sent')}: "
-              f"{info.get('lost_by_key')}", file=sys.stderr)
+        print(
+            f"formation run: RECORDING LOST {lost} MESSAGES of {info.get('messages_sent')}: "
+            f"{info.get('lost_by_key')}",
+            file=sys.stderr,
+        )
         return result.exit_code
-    if not info.get("recording_complete"):  # as the JSON says: never "none lost" for a log not checked to the end
+    if not info.get(
+        "recording_complete"
+    ):  # as the JSON says: never "none lost" for a log not checked to the end
         missing = [u for u in info.get("unverified") or [] if u.endswith("not received")]
-        print(f"formation run: RECORDING INCOMPLETE: {info.get('messages_recorded')} messages recorded, but "
-              f"the count could not be checked to the end: {'; '.join(missing) or 'no final counts'} "
-              "(a process that did not reach the recorder: a hand-started follower needs the recorder's "
-              "endpoint and --wait-recorder, docs/multi-host.md)", file=sys.stderr)
+        print(
+            f"formation run: RECORDING INCOMPLETE: {info.get('messages_recorded')} messages recorded, but "
+            f"the count could not be checked to the end: {'; '.join(missing) or 'no final counts'} "
+            "(a process that did not reach the recorder: a hand-started follower needs the recorder's "
+            "endpoint and --wait-recorder, docs/multi-host.md)",
+            file=sys.stderr,
+        )
         return result.exit_code
-    print(f"  {info.get('messages_recorded')} of {info.get('messages_sent')} messages of the run recorded, none lost "
-          f"(the file holds {info.get('log_messages_total')} with /metrics, /liveliness and the Foxglove scene)", file=out)
+    print(
+        f"  {info.get('messages_recorded')} of {info.get('messages_sent')} messages of the run recorded, none lost "
+        f"(the file holds {info.get('log_messages_total')} with /metrics, /liveliness and the Foxglove scene)",
+        file=out,
+    )
     print(f"next: formation report {opts.path}", file=out)
     return result.exit_code
 
@@ -142,40 +185,84 @@ def after_failure(opts: Any, logs: str | None = None) -> None:
 
 
 def add_log_commands(sub: Any) -> None:
-    from transport.net import add_zenoh_args
+    from formation.transport.net import add_zenoh_args
 
-    p = sub.add_parser("replay", help="republish a recorded run on Zenoh, or --verify its law offline")
+    p = sub.add_parser(
+        "replay", help="republish a recorded run on Zenoh, or --verify its law offline"
+    )
     p.add_argument("log", metavar="LOG", help="a run.mcap file")
-    p.add_argument("--speed", type=float, default=1.0, metavar="X",
-                   help="the recorded pace (simulated time) times X; 0: as fast as possible (default 1)")
+    p.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="the recorded pace (simulated time) times X; 0: as fast as possible (default 1)",
+    )
     p.add_argument("--loop", action="store_true", help="start again at the end, until interrupted")
-    p.add_argument("--prefix", metavar="P", default=None,
-                   help="publish under another run: a run id (formation/P/...) or a key prefix with '/'")
-    p.add_argument("--wait-for", metavar="KEYEXPR", default=None,
-                   help="wait for a liveliness token matching KEYEXPR before the first message, and "
-                        "until it is gone after the last one (a listener that must get everything)")
-    p.add_argument("--wait-timeout", type=float, default=10.0, metavar="S",
-                   help="deadline of each --wait-for wait (default 10 s)")
-    p.add_argument("--verify", action="store_true",
-                   help="instead of publishing: check the log from end to end (numbering, pairing, "
-                        "every step of every active follower, the law, the world's own step; "
-                        "docs/logs.md) and exit 1 naming the first failure")
-    p.add_argument("--tolerance", type=float, default=0.0, metavar="T",
-                   help="--verify: the largest difference allowed between the law re-run and the recorded "
-                        "controls and estimates (default 0: bit for bit; every other check is exact)")
+    p.add_argument(
+        "--prefix",
+        metavar="P",
+        default=None,
+        help="publish under another run: a run id (formation/P/...) or a key prefix with '/'",
+    )
+    p.add_argument(
+        "--wait-for",
+        metavar="KEYEXPR",
+        default=None,
+        help="wait for a liveliness token matching KEYEXPR before the first message, and "
+        "until it is gone after the last one (a listener that must get everything)",
+    )
+    p.add_argument(
+        "--wait-timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="deadline of each --wait-for wait (default 10 s)",
+    )
+    p.add_argument(
+        "--verify",
+        action="store_true",
+        help="instead of publishing: check the log from end to end (numbering, pairing, "
+        "every step of every active follower, the law, the world's own step; "
+        "docs/logs.md) and exit 1 naming the first failure",
+    )
+    p.add_argument(
+        "--tolerance",
+        type=float,
+        default=0.0,
+        metavar="T",
+        help="--verify: the largest difference allowed between the law re-run and the recorded "
+        "controls and estimates (default 0: bit for bit; every other check is exact)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON line last")
     add_zenoh_args(p)
     p.set_defaults(func=cmd_replay)
 
-    p = sub.add_parser("report", help="metrics and figures of run logs or trajectory files, or of one or two "
-                       "sweep directories")
-    p.add_argument("logs", nargs="+", metavar="LOG",
-                   help="run.mcap files or .npz files of --trajectory (several: overlaid), or a sweep "
-                        "directory (two: compared)")
-    p.add_argument("--out", metavar="DIR", default=None,
-                   help="where the figures go (default: report/ next to the first log)")
-    p.add_argument("--format", dest="fmt", choices=("png", "svg", "pdf"), default="png",
-                   help="the figures' file format (svg, pdf: vector figures; default png)")
+    p = sub.add_parser(
+        "report",
+        help="metrics and figures of run logs or trajectory files, or of one or two "
+        "sweep directories",
+    )
+    p.add_argument(
+        "logs",
+        nargs="+",
+        metavar="LOG",
+        help="run.mcap files or .npz files of --trajectory (several: overlaid), or a sweep "
+        "directory (two: compared)",
+    )
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        default=None,
+        help="where the figures go (default: report/ next to the first log)",
+    )
+    p.add_argument(
+        "--format",
+        dest="fmt",
+        choices=("png", "svg", "pdf"),
+        default="png",
+        help="the figures' file format (svg, pdf: vector figures; default png)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON line last")
     p.set_defaults(func=cmd_report)
 
@@ -186,7 +273,9 @@ def add_log_commands(sub: Any) -> None:
 
     p = sub.add_parser("log", help="log tools: recover a damaged log, info")
     logsub = p.add_subparsers(dest="log_command", required=True, parser_class=type(p))
-    q = logsub.add_parser("recover", help="write a valid MCAP file from what is readable in a damaged one")
+    q = logsub.add_parser(
+        "recover", help="write a valid MCAP file from what is readable in a damaged one"
+    )
     q.add_argument("damaged", metavar="DAMAGED")
     q.add_argument("out", metavar="OUT")
     q.add_argument("--json", action="store_true", help="print one JSON line")
@@ -198,8 +287,8 @@ def add_log_commands(sub: Any) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from analysis.replay import replay, verify
-    from transport.net import options_from_args
+    from formation.analysis.replay import replay, verify
+    from formation.transport.net import options_from_args
 
     if args.verify:
         res = verify(args.log, args.tolerance)
@@ -207,23 +296,39 @@ def cmd_replay(args: argparse.Namespace) -> int:
             print(json.dumps(res, sort_keys=True))
         else:
             w = res["worst"]
-            print(f"formation replay --verify {res['log']}: {res['checked']} of {res['expected']} follower steps "
-                  f"re-computed ({res['followers']} followers, {res['ticks']} ticks), largest difference "
-                  f"{res['max_diff']:.3g}"
-                  + (f" (follower {w['follower']}, tick {w['tick']}, {w['what']})" if res["max_diff"] else "")
-                  + (f"; {res['late']} late answers the world did not use" if res["late"] else ""))
+            print(
+                f"formation replay --verify {res['log']}: {res['checked']} of {res['expected']} follower steps "
+                f"re-computed ({res['followers']} followers, {res['ticks']} ticks), largest difference "
+                f"{res['max_diff']:.3g}"
+                + (
+                    f" (follower {w['follower']}, tick {w['tick']}, {w['what']})"
+                    if res["max_diff"]
+                    else ""
+                )
+                + (f"; {res['late']} late answers the world did not use" if res["late"] else "")
+            )
             for i, p in res["per_follower"].items():
-                print(f"  follower {i}: {int(p['ticks'])} ticks, max |du| {p['u']:.3g}, |dp0hat| {p['p0hat']:.3g}, "
-                      f"|dv0hat| {p['v0hat']:.3g}")
-            print("  checks: " + ", ".join(f"{name} {n}" + (f" ({res['failures'][name]} FAILED)"
-                                                             if res["failures"][name] else "")
-                                           for name, n in res["checks"].items()))
+                print(
+                    f"  follower {i}: {int(p['ticks'])} ticks, max |du| {p['u']:.3g}, |dp0hat| {p['p0hat']:.3g}, "
+                    f"|dv0hat| {p['v0hat']:.3g}"
+                )
+            print(
+                "  checks: "
+                + ", ".join(
+                    f"{name} {n}"
+                    + (f" ({res['failures'][name]} FAILED)" if res["failures"][name] else "")
+                    for name, n in res["checks"].items()
+                )
+            )
         if not res["ok"]:
             print(f"formation replay --verify: {res['first_failure']}", file=sys.stderr)
             return 1
         return 0
-    say = (lambda line: print(line, file=sys.stderr, flush=True)) if args.json else (
-        lambda line: print(line, flush=True))
+    say = (
+        (lambda line: print(line, file=sys.stderr, flush=True))
+        if args.json
+        else (lambda line: print(line, flush=True))
+    )
     import signal
 
     stopped: list[int] = []
@@ -233,24 +338,36 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    res = replay(args.log, options_from_args(args), speed=args.speed, loop=args.loop, prefix=args.prefix,
-                 wait_for=args.wait_for, wait_timeout_s=args.wait_timeout, say=say, stop=lambda: bool(stopped))
+    res = replay(
+        args.log,
+        options_from_args(args),
+        speed=args.speed,
+        loop=args.loop,
+        prefix=args.prefix,
+        wait_for=args.wait_for,
+        wait_timeout_s=args.wait_timeout,
+        say=say,
+        stop=lambda: bool(stopped),
+    )
     if args.json:
         print(json.dumps(res, sort_keys=True))
     else:
-        print(f"formation replay: {res['messages']:,} messages published on {res['keys']} keys under "
-              f"{res['prefix']}/ in {res['wall_s']:.2f} s" + (f" ({res['rounds']} rounds)" if args.loop else ""))
+        print(
+            f"formation replay: {res['messages']:,} messages published on {res['keys']} keys under "
+            f"{res['prefix']}/ in {res['wall_s']:.2f} s"
+            + (f" ({res['rounds']} rounds)" if args.loop else "")
+        )
     return stopped[0] if stopped else 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
     """One result row per log (``--json``: one line each, in the order given), then the figures."""
-    from analysis.report import report
-    from cli.rows import print_row, summary_lines
-    from orchestrator.api import make_row
+    from formation.analysis.report import report
+    from formation.cli.rows import print_row, summary_lines
+    from formation.orchestrator.api import make_row
 
     if any(Path(p).is_dir() for p in args.logs):  # sweep directories (formation sweep)
-        from analysis.sweep.report import print_sweep_report, report_sweeps
+        from formation.analysis.sweep.report import print_sweep_report, report_sweeps
 
         res = report_sweeps(args.logs, args.out)
         if args.json:
@@ -275,16 +392,24 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_info(args: argparse.Namespace) -> int:
     """What a log holds; ``--json``: its result row (no metrics: ``formation report`` computes
     them) with the log's own fields after the row's."""
-    from analysis.logfile import log_info, open_log, print_info
-    from cli.rows import note_theorem1, print_row
-    from orchestrator.api import make_row
+    from formation.analysis.logfile import log_info, open_log, print_info
+    from formation.cli.rows import note_theorem1, print_row
+    from formation.orchestrator.api import make_row
 
     info = log_info(args.log)
     log = open_log(args.log)
     note_theorem1("info", log.scenario)
     if args.json:
         values = {**info, "recording": info["log"], "recording_complete": info["complete"]}
-        for key in ("scenario", "seed", "overrides", "faults", "followers", "dim", "dt"):  # the row's inputs
+        for key in (
+            "scenario",
+            "seed",
+            "overrides",
+            "faults",
+            "followers",
+            "dim",
+            "dt",
+        ):  # the row's inputs
             values.pop(key)
         print_row(make_row(log.scenario, "info", "run", 0, None, values))
     else:
@@ -293,15 +418,20 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
-    from analysis.logfile import recover
+    from formation.analysis.logfile import recover
 
     res = recover(args.damaged, args.out)
     if args.json:
         print(json.dumps(res, sort_keys=True))
     else:
-        how = ("the file was complete" if res["complete"]
-               else f"stopped at the first unreadable record ({res['stopped_at']})")
-        print(f"formation log recover: {res['messages']:,} messages on {res['channels']} channels "
-              f"(+ {res['metadata']} metadata records) from {res['src']} ({res['src_bytes']:,} bytes) "
-              f"written to {res['dst']}; {how}")
+        how = (
+            "the file was complete"
+            if res["complete"]
+            else f"stopped at the first unreadable record ({res['stopped_at']})"
+        )
+        print(
+            f"formation log recover: {res['messages']:,} messages on {res['channels']} channels "
+            f"(+ {res['metadata']} metadata records) from {res['src']} ({res['src_bytes']:,} bytes) "
+            f"written to {res['dst']}; {how}"
+        )
     return 0

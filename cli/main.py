@@ -13,9 +13,9 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from cli.rows import emit, note_theorem1, print_row, print_summary
-from contract.errors import UserError
-from transport.net import ConnectFailed
+from formation.cli.rows import emit, note_theorem1, print_row, print_summary
+from formation.contract.errors import UserError
+from formation.transport.net import ConnectFailed
 
 Command = Callable[[argparse.Namespace], int]
 
@@ -35,9 +35,14 @@ class _Version(argparse.Action):
     """``formation --version``: the build (contract/version.py), e.g.
     ``formation 0.1.0 (commit 230b16093a6d, sources 772e882b9c8c9ab0)``."""
 
-    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
-                 option_string: str | None = None) -> None:
-        from contract.version import build_info
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: Any,
+        option_string: str | None = None,
+    ) -> None:
+        from formation.contract.version import build_info
 
         print(f"formation {build_info().describe()}")
         parser.exit(0)
@@ -72,18 +77,24 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from cli.progress import ProgressDisplay
-    from contract.scenario import load_scenario
-    from orchestrator.api import choose_engine, simulate
+    from formation.cli.progress import ProgressDisplay
+    from formation.contract.scenario import load_scenario
+    from formation.orchestrator.api import choose_engine, simulate
 
     scenario = load_scenario(args.scenario, args.overrides, args.faults)
     args.loaded_scenario = scenario  # for the row of a failure after this point
     note_theorem1("simulate", scenario)
     engine = choose_engine(scenario, args.engine)  # bit-equal either way (docs/scaling.md)
-    with ProgressDisplay(f"simulate {scenario.name}", scenario.run.dt, enabled=None if not args.json else False) as progress:
+    with ProgressDisplay(
+        f"simulate {scenario.name}", scenario.run.dt, enabled=None if not args.json else False
+    ) as progress:
         result = simulate(scenario, progress=progress, trajectory=args.trajectory, engine=engine)
-    emit(result.row(), f"formation simulate {scenario.name} (in-process reference"
-         f"{', vectorised' if engine == 'batch' else ''})", args.json)
+    emit(
+        result.row(),
+        f"formation simulate {scenario.name} (in-process reference"
+        f"{', vectorised' if engine == 'batch' else ''})",
+        args.json,
+    )
     if args.trajectory:
         print(f"trajectory: {args.trajectory}", file=sys.stderr)
     if result.error:
@@ -94,46 +105,71 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def add_engine_args(p: argparse.ArgumentParser) -> None:
     """``--engine auto|scalar|batch``, and its aliases ``--fast`` (batch), ``--no-fast`` (scalar);
     the last one given counts."""
-    from orchestrator.api import AUTO_BATCH_MIN_N, ENGINES
+    from formation.orchestrator.api import AUTO_BATCH_MIN_N, ENGINES
 
-    p.add_argument("--engine", choices=ENGINES, default="auto",
-                   help="scalar: one law call per follower; batch: every follower at once on arrays "
-                        f"(bit-equal); auto (the default): batch from {AUTO_BATCH_MIN_N} followers on")
-    p.add_argument("--fast", dest="engine", action="store_const", const="batch",
-                   help="the same as --engine batch")
-    p.add_argument("--no-fast", dest="engine", action="store_const", const="scalar",
-                   help="the same as --engine scalar")
+    p.add_argument(
+        "--engine",
+        choices=ENGINES,
+        default="auto",
+        help="scalar: one law call per follower; batch: every follower at once on arrays "
+        f"(bit-equal); auto (the default): batch from {AUTO_BATCH_MIN_N} followers on",
+    )
+    p.add_argument(
+        "--fast",
+        dest="engine",
+        action="store_const",
+        const="batch",
+        help="the same as --engine batch",
+    )
+    p.add_argument(
+        "--no-fast",
+        dest="engine",
+        action="store_const",
+        const="scalar",
+        help="the same as --engine scalar",
+    )
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from cli import logs as logcli  # recording
-    from cli.progress import ProgressDisplay
-    from contract.errors import RunFailed
-    from contract.keys import check_run_id
-    from contract.scenario import load_scenario
-    from orchestrator.api import run
-    from transport.net import options_from_args
+    from formation.cli import logs as logcli  # recording
+    from formation.cli.progress import ProgressDisplay
+    from formation.contract.errors import RunFailed
+    from formation.contract.keys import check_run_id
+    from formation.contract.scenario import load_scenario
+    from formation.orchestrator.api import run
+    from formation.transport.net import options_from_args
 
     links = [f"run.links={args.links}"] if args.links else []  # --links network
     scenario = load_scenario(args.scenario, [*args.overrides, *links], args.faults)
     args.loaded_scenario = scenario  # for the row of a failure after this point
     note_theorem1("run", scenario)
     zenoh = options_from_args(args, check_tls=False)
-    record = logcli.record_options(args, scenario)  # recording: None with --no-record (and no --live)
+    record = logcli.record_options(
+        args, scenario
+    )  # recording: None with --no-record (and no --live)
     logcli.before_run(record, args)
-    with ProgressDisplay(f"run {scenario.name}", scenario.run.dt, enabled=None if not args.json else False) as progress:
+    with ProgressDisplay(
+        f"run {scenario.name}", scenario.run.dt, enabled=None if not args.json else False
+    ) as progress:
         try:
-            result = run(scenario, progress=progress, trajectory=args.trajectory, zenoh=zenoh,
-                         join_timeout_s=args.join_timeout,
-                         run_id=None if args.run_id is None else check_run_id(args.run_id),
-                         on_running=logcli.on_running(record, _announce_running), record=record,
-                         hosts=args.hosts, manual=_ids(args.manual, scenario.n),
-                         allow_version_mismatch=args.allow_version_mismatch)
+            result = run(
+                scenario,
+                progress=progress,
+                trajectory=args.trajectory,
+                zenoh=zenoh,
+                join_timeout_s=args.join_timeout,
+                run_id=None if args.run_id is None else check_run_id(args.run_id),
+                on_running=logcli.on_running(record, _announce_running),
+                record=record,
+                hosts=args.hosts,
+                manual=_ids(args.manual, scenario.n),
+                allow_version_mismatch=args.allow_version_mismatch,
+            )
         except RunFailed as exc:
             print(f"formation run: {exc}", file=sys.stderr)
             logcli.after_failure(record, getattr(exc, "logs", None))
             if args.json:
-                from orchestrator.api import failure_row
+                from formation.orchestrator.api import failure_row
 
                 row = failure_row(scenario, "run", "run", exc.exit_code, str(exc))
                 row.update(run_id=getattr(exc, "run_id", None), logs=getattr(exc, "logs", None))
@@ -164,7 +200,7 @@ def _ids(text: str | None, n: int) -> list[int]:
 
 
 def cmd_certs(args: argparse.Namespace) -> int:
-    from orchestrator.certs import make_certs
+    from formation.orchestrator.certs import make_certs
 
     for path in make_certs(args.dir, args.host, days=args.days):
         print(path)
@@ -173,7 +209,11 @@ def cmd_certs(args: argparse.Namespace) -> int:
 
 def _announce_running(keys: Any, startup_s: float) -> None:
     """One line on stderr once tick 0 has started: the run id to find its processes and keys."""
-    print(f"formation run: {keys.run_id}: running (startup {startup_s:.2f} s)", file=sys.stderr, flush=True)
+    print(
+        f"formation run: {keys.run_id}: running (startup {startup_s:.2f} s)",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def _node_command(module: str) -> Command:
@@ -190,12 +230,16 @@ def build_parser() -> argparse.ArgumentParser:
         prog="formation",
         description="Time-varying formation tracking with CA and CP, one OS process per follower.",
     )
-    parser.add_argument("--version", action=_Version, nargs=0,
-                        help="print the package version, git commit and sources hash, and exit")
+    parser.add_argument(
+        "--version",
+        action=_Version,
+        nargs=0,
+        help="print the package version, git commit and sources hash, and exit",
+    )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     p = sub.add_parser("simulate", help="run a scenario in one process (the reference)")
     add_scenario_args(p)
-    from orchestrator.generate import add_parser as add_new_parser
+    from formation.orchestrator.generate import add_parser as add_new_parser
 
     add_engine_args(p)  # --engine, --fast / --no-fast (docs/scaling.md)
     p.set_defaults(func=cmd_simulate)
@@ -203,47 +247,83 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="run a scenario as one OS process per follower over Zenoh")
     add_scenario_args(p)
-    p.add_argument("--join-timeout", type=float, default=None, metavar="S",
-                   help="how long every process may take to join (default: run.join_timeout_s)")
-    p.add_argument("--links", choices=("emulated", "network"), default=None,
-                   help="the same as --set run.links=...: emulated (deterministic, the default) or "
-                        "network (the real network's drops between followers count too; docs/faults.md)")
-    p.add_argument("--hosts", metavar="FILE", default=None,
-                   help="an inventory placing the world, leader and followers on hosts (docs/multi-host.md)")
-    p.add_argument("--manual", metavar="IDS", default=None,
-                   help="followers started by hand (formation agent ...), e.g. 3,4: the run waits for them")
-    p.add_argument("--run-id", metavar="ID", default=None,
-                   help="the run id (the Zenoh key prefix formation/ID/...; default <scenario>-<random>)")
-    p.add_argument("--allow-version-mismatch", action="store_true",
-                   help="let processes whose sources differ from this one's join, with a warning "
-                        "(default: the run stops with exit code 3; docs/architecture.md, Join)")
-    from transport.net import add_zenoh_args
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="how long every process may take to join (default: run.join_timeout_s)",
+    )
+    p.add_argument(
+        "--links",
+        choices=("emulated", "network"),
+        default=None,
+        help="the same as --set run.links=...: emulated (deterministic, the default) or "
+        "network (the real network's drops between followers count too; docs/faults.md)",
+    )
+    p.add_argument(
+        "--hosts",
+        metavar="FILE",
+        default=None,
+        help="an inventory placing the world, leader and followers on hosts (docs/multi-host.md)",
+    )
+    p.add_argument(
+        "--manual",
+        metavar="IDS",
+        default=None,
+        help="followers started by hand (formation agent ...), e.g. 3,4: the run waits for them",
+    )
+    p.add_argument(
+        "--run-id",
+        metavar="ID",
+        default=None,
+        help="the run id (the Zenoh key prefix formation/ID/...; default <scenario>-<random>)",
+    )
+    p.add_argument(
+        "--allow-version-mismatch",
+        action="store_true",
+        help="let processes whose sources differ from this one's join, with a warning "
+        "(default: the run stops with exit code 3; docs/architecture.md, Join)",
+    )
+    from formation.transport.net import add_zenoh_args
 
     add_zenoh_args(p)
-    from cli.logs import add_log_commands, add_record_args  # recording
+    from formation.cli.logs import add_log_commands, add_record_args  # recording
 
     add_record_args(p)
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("certs", help="make a throwaway CA and TLS certificates for the hosts of a run")
+    p = sub.add_parser(
+        "certs", help="make a throwaway CA and TLS certificates for the hosts of a run"
+    )
     p.add_argument("dir", help="where to write ca.pem and NAME.pem / NAME-key.pem")
-    p.add_argument("--host", action="append", default=[], metavar="NAME=ADDRESS", required=True,
-                   help="a host and the address the others reach it at (repeatable); NAME=local for one machine")
+    p.add_argument(
+        "--host",
+        action="append",
+        default=[],
+        metavar="NAME=ADDRESS",
+        required=True,
+        help="a host and the address the others reach it at (repeatable); NAME=local for one machine",
+    )
     p.add_argument("--days", type=int, default=30, help="validity (default 30 days)")
     p.set_defaults(func=cmd_certs)
 
-    from orchestrator.bench import add_parser as add_bench_parser
+    from formation.orchestrator.bench import add_parser as add_bench_parser
 
     add_bench_parser(sub)
-    from cli.sweep import add_parser as add_sweep_parser
+    from formation.cli.sweep import add_parser as add_sweep_parser
 
     add_sweep_parser(sub)  # formation sweep (docs/experiments.md)
     add_log_commands(sub)  # recording: replay, report, info, log
 
     for role, module, text in (
-        ("world", "world.process", "the world process (started by formation run)"),
-        ("leader", "leader.process", "the leader process (started by formation run)"),
-        ("agent", "agent.process", "one follower process: formation agent --id I --run RUN ..."),
+        ("world", "formation.world.process", "the world process (started by formation run)"),
+        ("leader", "formation.leader.process", "the leader process (started by formation run)"),
+        (
+            "agent",
+            "formation.agent.process",
+            "one follower process: formation agent --id I --run RUN ...",
+        ),
     ):
         p = sub.add_parser(role, help=text, add_help=False)
         p.add_argument("rest", nargs=argparse.REMAINDER)
@@ -251,7 +331,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_NODE_MODULES = {"world": "world.process", "leader": "leader.process", "agent": "agent.process"}
+_NODE_MODULES = {
+    "world": "formation.world.process",
+    "leader": "formation.leader.process",
+    "agent": "formation.agent.process",
+}
 _ROW_COMMANDS = {"simulate": "simulate", "run": "run", "report": None, "info": None}  # -> mode
 
 
@@ -261,13 +345,17 @@ def _kept_logs(exc: BaseException) -> None:
         print(f"formation run: the processes' logs: {exc.logs}", file=sys.stderr)  # type: ignore[attr-defined]
 
 
-def _failure_row(argv: list[str], args: argparse.Namespace | None, exit_code: int, error: str) -> None:
+def _failure_row(
+    argv: list[str], args: argparse.Namespace | None, exit_code: int, error: str
+) -> None:
     """With ``--json``, the row of a command that failed (docs/results.md): also for a bad flag,
     a scenario that does not load, a log that cannot be read, an interrupted run."""
-    command = args.command if args is not None else next((a for a in argv if not a.startswith("-")), None)
+    command = (
+        args.command if args is not None else next((a for a in argv if not a.startswith("-")), None)
+    )
     if "--json" not in argv or command not in _ROW_COMMANDS or (args is not None and not args.json):
         return
-    from orchestrator.api import failure_row
+    from formation.orchestrator.api import failure_row
 
     scenario = getattr(args, "loaded_scenario", None)
     inputs: dict[str, Any] = {}
@@ -291,7 +379,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(exc, file=sys.stderr)
         _failure_row(argv, None, exc.exit_code, str(exc))
         return exc.exit_code
-    from transport.runtime import StopRequested
+    from formation.transport.runtime import StopRequested
 
     try:
         return int(args.func(args))

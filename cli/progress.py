@@ -66,7 +66,9 @@ class ProgressDisplay:
         self._last = now
         rate = (tick - self._origin[1]) / max(now - self._origin[0], 1e-9)
         if self._rich is not None:
-            self._rich.update(self._task, completed=tick, total=ticks, sim_t=tick * self.dt, rate=rate)
+            self._rich.update(
+                self._task, completed=tick, total=ticks, sim_t=tick * self.dt, rate=rate
+            )
             return
         eta = (ticks - tick) / rate if rate > 0 else 0.0
         sys.stderr.write(

@@ -24,10 +24,14 @@ def summary_lines(row: dict[str, Any]) -> list[str]:
     pair = row.get("min_pair")
     lines = [f"  inputs               {inputs_line(row)}"] if row.get("seed") is not None else []
     lines += [
-        f"  ticks                {row['ticks_done']}" + (f" of {row['ticks']}" if row.get("ticks") not in
-                                                          (None, row["ticks_done"]) else ""),
+        f"  ticks                {row['ticks_done']}"
+        + (f" of {row['ticks']}" if row.get("ticks") not in (None, row["ticks_done"]) else ""),
         f"  min pair distance    {_num(row['min_pair_distance'], '.4f')}"
-        + (f" (followers {pair[0]}-{pair[1]} at tick {row['min_pair_tick']})" if pair else " (one follower: no pair)"),
+        + (
+            f" (followers {pair[0]}-{pair[1]} at tick {row['min_pair_tick']})"
+            if pair
+            else " (one follower: no pair)"
+        ),
         f"  collision ticks      {row['collision_ticks']}",
         f"  max link length      {_num(row['max_link_length'], '.4f')}",
         f"  out-of-range ticks   {row['out_of_range_edge_ticks']}  (edge-ticks with d >= R_out)",
@@ -42,32 +46,47 @@ def summary_lines(row: dict[str, Any]) -> list[str]:
             lines.append(f"  {key.replace('_', ' '):<20} {row[key]}")
     down = row.get("link_down_edge_ticks") or {}
     if any(down.values()):
-        lines.append("  link down edge-ticks " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in down.items()))
+        lines.append(
+            "  link down edge-ticks "
+            + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in down.items())
+        )
     if row.get("network_drops"):  # network links: per path sender->receiver (docs/faults.md)
-        lines.append("  network drops        " + ", ".join(f"{k} {v}" for k, v in row["network_drops"].items())
-                     + "  (ticks a law went without a neighbour's data, apart from the link model's)")
+        lines.append(
+            "  network drops        "
+            + ", ".join(f"{k} {v}" for k, v in row["network_drops"].items())
+            + "  (ticks a law went without a neighbour's data, apart from the link model's)"
+        )
     if row.get("leader_link_down_ticks"):
         lines.append(f"  leader link down     {row['leader_link_down_ticks']} follower-ticks")
     for view, text in (("range", "by range"), ("any", "by any cause")):
         c = (row.get("connectivity") or {}).get(view)
         if c and (c["disconnected_ticks"] or c["edges_ever_down"]):
             edge = c["longest_down_edge"]
-            lines.append(f"  graph {text:<14} disconnected {c['disconnected_ticks']} ticks ({c['disconnected_s']:g} s); "
-                         f"{c['edges_ever_down']} edges ever down, longest {c['longest_down_ticks']} ticks"
-                         + (f" (link {edge[0]}-{edge[1]} from tick {c['longest_down_from_tick']})" if edge else ""))
+            lines.append(
+                f"  graph {text:<14} disconnected {c['disconnected_ticks']} ticks ({c['disconnected_s']:g} s); "
+                f"{c['edges_ever_down']} edges ever down, longest {c['longest_down_ticks']} ticks"
+                + (
+                    f" (link {edge[0]}-{edge[1]} from tick {c['longest_down_from_tick']})"
+                    if edge
+                    else ""
+                )
+            )
     for item in row.get("followers_lost") or []:
         lines.append(f"  follower {item['follower']} lost at tick {item['tick']}: {item['cause']}")
     for item in row.get("followers_rejoined") or []:
         lines.append(f"  follower {item['follower']} rejoined at tick {item['tick']}")
     for item in row.get("estimator_reconverge_s") or []:
-        per = ", ".join(f"{i}: {'never' if s is None else f'{s:.2f} s'}" for i, s in item["reconverge_s"].items())
+        per = ", ".join(
+            f"{i}: {'never' if s is None else f'{s:.2f} s'}"
+            for i, s in item["reconverge_s"].items()
+        )
         lines.append(f"  estimates re-converged after the heal at {item['healed_at_s']:g} s: {per}")
     return lines
 
 
 def inputs_line(row: dict[str, Any]) -> str:
     """What a run was given, in one line: seed, overrides, faults (a row's inputs)."""
-    from contract.faults import Fault
+    from formation.contract.faults import Fault
 
     parts = [f"seed {row['seed']}"]
     parts += [f"--set {o}" for o in row.get("overrides") or []]
@@ -88,14 +107,12 @@ def print_row(row: dict[str, Any]) -> None:
     print(json.dumps(row, allow_nan=False), flush=True)
 
 
-
-
 def note_theorem1(command: str, scenario: Any) -> None:
     """One line on stderr when the scenario lies outside Theorem 1's sufficient conditions
     (``analysis.theorem``); the command goes ahead."""
     import sys
 
-    from analysis.theorem import check_theorem1
+    from formation.analysis.theorem import check_theorem1
 
     line = check_theorem1(scenario).line(scenario.name)
     if line is not None:

@@ -16,37 +16,68 @@ from typing import Any
 
 
 def add_parser(sub: Any) -> None:
-    from contract.campaign import shipped_campaigns
+    from formation.contract.campaign import shipped_campaigns
 
-    p = sub.add_parser("sweep", help="run a campaign: scenarios x grid x seeds, tables, statistics, plots")
-    p.add_argument("campaign", metavar="CAMPAIGN", help="a campaign file or the name of a shipped one "
-                   f"({', '.join(shipped_campaigns())})")
-    p.add_argument("--out", metavar="DIR", default=None,
-                   help="the sweep directory (default: sweeps/<UTC time>-<campaign>)")
-    p.add_argument("--jobs", type=int, default=None, metavar="J",
-                   help="jobs at once on this machine (default: the CPU count in simulate mode, 1 in run mode)")
-    p.add_argument("--resume", action="store_true",
-                   help="keep the jobs of --out DIR that already have a result (same scenario, mode and code); "
-                        "run the others")
-    p.add_argument("--cluster", metavar="ADDRESS", default=None,
-                   help="send the jobs to a Dask distributed scheduler, e.g. tcp://HOST:8786 (simulate mode; "
-                        "the cluster extra)")
+    p = sub.add_parser(
+        "sweep", help="run a campaign: scenarios x grid x seeds, tables, statistics, plots"
+    )
+    p.add_argument(
+        "campaign",
+        metavar="CAMPAIGN",
+        help=f"a campaign file or the name of a shipped one ({', '.join(shipped_campaigns())})",
+    )
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        default=None,
+        help="the sweep directory (default: sweeps/<UTC time>-<campaign>)",
+    )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        metavar="J",
+        help="jobs at once on this machine (default: the CPU count in simulate mode, 1 in run mode)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the jobs of --out DIR that already have a result (same scenario, mode and code); "
+        "run the others",
+    )
+    p.add_argument(
+        "--cluster",
+        metavar="ADDRESS",
+        default=None,
+        help="send the jobs to a Dask distributed scheduler, e.g. tcp://HOST:8786 (simulate mode; "
+        "the cluster extra)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress display on stderr")
-    p.add_argument("--json", action="store_true", help="print one JSON line last: what ran, where the files are")
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print one JSON line last: what ran, where the files are",
+    )
     p.set_defaults(func=cmd_sweep)
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from orchestrator.campaign import run_sweep
-    from transport.net import StopRequested
+    from formation.orchestrator.campaign import run_sweep
+    from formation.transport.net import StopRequested
 
     def on_term(signum: int, frame: Any) -> None:
         raise StopRequested(143)
 
     previous = signal.signal(signal.SIGTERM, on_term)
     try:
-        outcome = run_sweep(args.campaign, out=args.out, jobs=args.jobs, resume=args.resume, cluster=args.cluster,
-                            progress=False if args.no_progress else None)
+        outcome = run_sweep(
+            args.campaign,
+            out=args.out,
+            jobs=args.jobs,
+            resume=args.resume,
+            cluster=args.cluster,
+            progress=False if args.no_progress else None,
+        )
     except KeyboardInterrupt:
         return 130
     except StopRequested as exc:
@@ -55,8 +86,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, previous)
     out = sys.stderr if args.json else sys.stdout
     c = outcome.campaign
-    print(f"formation sweep {c.name}: {len(outcome.rows)} jobs ({outcome.ran} ran, {outcome.skipped} from before), "
-          f"{len(outcome.failed)} failed; {c.mode} mode", file=out)
+    print(
+        f"formation sweep {c.name}: {len(outcome.rows)} jobs ({outcome.ran} ran, {outcome.skipped} from before), "
+        f"{len(outcome.failed)} failed; {c.mode} mode",
+        file=out,
+    )
     for path in outcome.tables:
         print(f"  table   {path}", file=out)
     if outcome.figures:
@@ -64,8 +98,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     for note in outcome.notes:
         print(f"  note    {note}", file=out)
     for row in outcome.failed:
-        print(f"formation sweep: job {row['job']} failed (exit {row['exit_code']}): {row.get('error')}",
-              file=sys.stderr)
+        print(
+            f"formation sweep: job {row['job']} failed (exit {row['exit_code']}): {row.get('error')}",
+            file=sys.stderr,
+        )
     for failure in outcome.expectation_failures:
         print(f"formation sweep: {failure.describe()}", file=sys.stderr)
     if args.json:

@@ -23,10 +23,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from contract.errors import CampaignError, ScenarioError
-from contract.scenario import parse_override_value, resolve_scenario_path
-from contract.scenario.dump import fmt_value
-from contract.shipped import resolve_shipped, shipped_names
+from formation.contract.errors import CampaignError, ScenarioError
+from formation.contract.scenario import parse_override_value, resolve_scenario_path
+from formation.contract.scenario.dump import fmt_value
+from formation.contract.shipped import resolve_shipped, shipped_names
 
 CAMPAIGN_DIR = Path(__file__).resolve().parent.parent / "campaigns"
 MODES = ("simulate", "run")
@@ -35,11 +35,25 @@ OPS = ("==", "!=", "<=", ">=", "<", ">")
 # The grid keys that are not scenario keys: the fault axis (each value: a --fault spec, a list of
 # them, or "" for none).
 FAULT_AXIS = "fault"
-CAMPAIGN_KEYS = ("name", "description", "scenario", "mode", "seeds", "engine", "set", "faults",
-                 "metrics", "expect", "record", "hosts")
+CAMPAIGN_KEYS = (
+    "name",
+    "description",
+    "scenario",
+    "mode",
+    "seeds",
+    "engine",
+    "set",
+    "faults",
+    "metrics",
+    "expect",
+    "record",
+    "hosts",
+)
 PLACEHOLDER = re.compile(r"\{([A-Za-z_][A-Za-z0-9_]*)\}")
-_EXPECT = re.compile(r"^\s*(?P<metric>[^\s=!<>]+)\s*(?P<op>==|!=|<=|>=|<|>)\s*(?P<number>\S+)"
-                     r"(?:\s+where\s+(?P<where>.+?))?\s*$")
+_EXPECT = re.compile(
+    r"^\s*(?P<metric>[^\s=!<>]+)\s*(?P<op>==|!=|<=|>=|<|>)\s*(?P<number>\S+)"
+    r"(?:\s+where\s+(?P<where>.+?))?\s*$"
+)
 _CONDITION = re.compile(r"^\s*(?P<key>[^\s=!<>]+)\s*(?P<op>==|!=|<=|>=|<|>)\s*(?P<value>.+?)\s*$")
 
 
@@ -92,8 +106,14 @@ def compare(value: Any, op: str, number: float) -> bool:
     """``value OP number`` for a number value (a boolean, a string, null or NaN: False)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
         return False
-    return {"==": value == number, "!=": value != number, "<": value < number,
-            "<=": value <= number, ">": value > number, ">=": value >= number}[op]
+    return {
+        "==": value == number,
+        "!=": value != number,
+        "<": value < number,
+        "<=": value <= number,
+        ">": value > number,
+        ">=": value >= number,
+    }[op]
 
 
 @dataclass(frozen=True)
@@ -148,7 +168,10 @@ class Campaign:
     def points(self) -> list[tuple[tuple[str, Any], ...]]:
         """Every grid point, as (key, value) pairs in axis order; the last axis varies fastest."""
         keys = [a.key for a in self.axes]
-        return [tuple(zip(keys, combo)) for combo in itertools.product(*(a.values for a in self.axes))]
+        return [
+            tuple(zip(keys, combo, strict=False))
+            for combo in itertools.product(*(a.values for a in self.axes))
+        ]
 
     def jobs(self) -> list[Job]:
         """Every job: each grid point times each seed (seeds vary fastest)."""
@@ -165,8 +188,16 @@ class Campaign:
                     faults += fault_specs(v)
             for seed in seeds:
                 seed_set = [] if seed is None else [f"run.seed={seed}"]
-                out.append(Job(index=len(out), scenario=scenario, values=point, seed=seed,
-                               overrides=(*self.overrides, *sets, *seed_set), faults=tuple(faults)))
+                out.append(
+                    Job(
+                        index=len(out),
+                        scenario=scenario,
+                        values=point,
+                        seed=seed,
+                        overrides=(*self.overrides, *sets, *seed_set),
+                        faults=tuple(faults),
+                    )
+                )
         return out
 
 
@@ -223,8 +254,12 @@ def load_campaign(name_or_path: str | Path | Campaign) -> Campaign:
     return campaign_from_dict(raw, source=source, base_dir=path.parent, default_name=path.stem)
 
 
-def campaign_from_dict(raw: Mapping[str, Any], source: str = "<campaign>", base_dir: Path | None = None,
-                       default_name: str = "campaign") -> Campaign:
+def campaign_from_dict(
+    raw: Mapping[str, Any],
+    source: str = "<campaign>",
+    base_dir: Path | None = None,
+    default_name: str = "campaign",
+) -> Campaign:
     """Validate a campaign given as the dict its TOML parses to. Relative scenario and hosts paths
     are looked up next to the campaign file (``base_dir``) first."""
     base_dir = Path(".") if base_dir is None else base_dir
@@ -235,7 +270,7 @@ def campaign_from_dict(raw: Mapping[str, Any], source: str = "<campaign>", base_
     _known(raw, ("campaign", "grid"), "", err)
     table = raw.get("campaign")
     if not isinstance(table, Mapping):
-        raise err("campaign", "missing [campaign] table (it needs at least scenario = \"NAME\")")
+        raise err("campaign", 'missing [campaign] table (it needs at least scenario = "NAME")')
     _known(table, CAMPAIGN_KEYS, "campaign.", err)
     grid = raw.get("grid", {})
     if not isinstance(grid, Mapping):
@@ -246,21 +281,21 @@ def campaign_from_dict(raw: Mapping[str, Any], source: str = "<campaign>", base_
     scenarios = _scenarios(table.get("scenario"), base_dir, err)
     mode = table.get("mode", "simulate")
     if mode not in MODES:
-        raise err("campaign.mode", f"expected \"simulate\" or \"run\", got {mode!r}")
+        raise err("campaign.mode", f'expected "simulate" or "run", got {mode!r}')
     engine = table.get("engine", "auto")
     if engine not in ENGINES:
         raise err("campaign.engine", f"expected one of {', '.join(ENGINES)}, got {engine!r}")
     if "engine" in table and mode != "simulate":
-        raise err("campaign.engine", "only for mode = \"simulate\" (a run is distributed)")
+        raise err("campaign.engine", 'only for mode = "simulate" (a run is distributed)')
     record = table.get("record", False)
     if not isinstance(record, bool):
         raise err("campaign.record", f"expected true or false, got {record!r}")
     if record and mode != "run":
-        raise err("campaign.record", "only for mode = \"run\" (simulate mode records nothing)")
+        raise err("campaign.record", 'only for mode = "run" (simulate mode records nothing)')
     hosts = None
     if "hosts" in table:
         if mode != "run":
-            raise err("campaign.hosts", "only for mode = \"run\"")
+            raise err("campaign.hosts", 'only for mode = "run"')
         text = _string(table["hosts"], "campaign.hosts", err)
         hosts = base_dir / text if (base_dir / text).is_file() else Path(text)
         if not hosts.is_file():
@@ -269,7 +304,7 @@ def campaign_from_dict(raw: Mapping[str, Any], source: str = "<campaign>", base_
     overrides = tuple(_strings(table.get("set", []), "campaign.set", err))
     for i, item in enumerate(overrides, start=1):
         if "=" not in item:
-            raise err(f"campaign.set[{i}]", f"expected \"KEY=VALUE\", got {item!r}")
+            raise err(f"campaign.set[{i}]", f'expected "KEY=VALUE", got {item!r}')
     faults = tuple(_strings(table.get("faults", []), "campaign.faults", err))
     placeholders = {m.group(1) for f in faults for m in PLACEHOLDER.finditer(f)}
 
@@ -292,58 +327,104 @@ def campaign_from_dict(raw: Mapping[str, Any], source: str = "<campaign>", base_
         axes.append(Axis(key, kind, tuple(values)))
     missing = sorted(placeholders - {a.key for a in axes if a.kind == "placeholder"})
     if missing:
-        raise err("campaign.faults", f"placeholder {{{missing[0]}}} has no values: add [grid] {missing[0]} = [...]")
+        raise err(
+            "campaign.faults",
+            f"placeholder {{{missing[0]}}} has no values: add [grid] {missing[0]} = [...]",
+        )
 
     metrics = tuple(_strings(table.get("metrics", []), "campaign.metrics", err))
     axis_values = {a.key: a.values for a in axes}
     if seeds is not None:
         axis_values["seed"] = seeds
-    expect = tuple(parse_expectation(text, f"campaign.expect[{i}]", axis_values, err)
-                   for i, text in enumerate(_strings(table.get("expect", []), "campaign.expect", err), start=1))
-    return Campaign(name=name, description=description, source=source, scenarios=tuple(scenarios), mode=mode,
-                    engine=engine, seeds=seeds, axes=tuple(axes), overrides=overrides, faults=faults,
-                    metrics=metrics, expect=expect, record=record, hosts=hosts, raw=dict(raw))
+    expect = tuple(
+        parse_expectation(text, f"campaign.expect[{i}]", axis_values, err)
+        for i, text in enumerate(_strings(table.get("expect", []), "campaign.expect", err), start=1)
+    )
+    return Campaign(
+        name=name,
+        description=description,
+        source=source,
+        scenarios=tuple(scenarios),
+        mode=mode,
+        engine=engine,
+        seeds=seeds,
+        axes=tuple(axes),
+        overrides=overrides,
+        faults=faults,
+        metrics=metrics,
+        expect=expect,
+        record=record,
+        hosts=hosts,
+        raw=dict(raw),
+    )
 
 
-def parse_expectation(text: str, where_key: str, axis_values: Mapping[str, tuple[Any, ...]],
-                      err: Any) -> Expectation:
+def parse_expectation(
+    text: str, where_key: str, axis_values: Mapping[str, tuple[Any, ...]], err: Any
+) -> Expectation:
     """``collision_ticks == 0 where control.ca == true and run.dt <= 0.01`` (the metric is checked
     against the result row later, when the columns are known)."""
     m = _EXPECT.match(text)
     if not m:
-        raise err(where_key, f"{text!r}: expected \"METRIC OP NUMBER [where KEY == VALUE]\", OP one of "
-                  f"{' '.join(OPS)}, e.g. \"collision_ticks == 0 where control.ca == true\"")
+        raise err(
+            where_key,
+            f'{text!r}: expected "METRIC OP NUMBER [where KEY == VALUE]", OP one of '
+            f'{" ".join(OPS)}, e.g. "collision_ticks == 0 where control.ca == true"',
+        )
     number = parse_override_value(m.group("number"))
-    if isinstance(number, bool) or not isinstance(number, (int, float)) or not math.isfinite(number):
+    if (
+        isinstance(number, bool)
+        or not isinstance(number, (int, float))
+        or not math.isfinite(number)
+    ):
         raise err(where_key, f"{text!r}: {m.group('number')!r} is not a finite number")
     where: list[tuple[str, str, Any]] = []
     if m.group("where"):
         for part in re.split(r"\s+and\s+", m.group("where")):
             c = _CONDITION.match(part)
             if not c:
-                raise err(where_key, f"{text!r}: expected \"where KEY OP VALUE [and KEY OP VALUE]\", got {part!r}")
+                raise err(
+                    where_key,
+                    f'{text!r}: expected "where KEY OP VALUE [and KEY OP VALUE]", got {part!r}',
+                )
             key, op, value = c.group("key"), c.group("op"), parse_override_value(c.group("value"))
             if key not in axis_values:
                 keys = ", ".join(axis_values) or "none"
-                raise err(where_key, f"{text!r}: {key} is not a key of the grid (grid keys: {keys})")
+                raise err(
+                    where_key, f"{text!r}: {key} is not a key of the grid (grid keys: {keys})"
+                )
             levels = axis_values[key]
             if op in ("==", "!=") and not any(same_value(value, v) for v in levels):
                 listed = ", ".join(fmt_label(v) for v in levels)
-                raise err(where_key, f"{text!r}: {fmt_label(value)} is not a value of {key} ({listed})")
+                raise err(
+                    where_key, f"{text!r}: {fmt_label(value)} is not a value of {key} ({listed})"
+                )
             if op not in ("==", "!=") and not (
-                    isinstance(value, (int, float)) and not isinstance(value, bool)
-                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in levels)):
-                raise err(where_key, f"{text!r}: {op} compares numbers; {key} or {fmt_label(value)} is not one")
+                isinstance(value, (int, float))
+                and not isinstance(value, bool)
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in levels)
+            ):
+                raise err(
+                    where_key,
+                    f"{text!r}: {op} compares numbers; {key} or {fmt_label(value)} is not one",
+                )
             where.append((key, op, value))
-    return Expectation(text=text.strip(), metric=m.group("metric"), op=m.group("op"), number=number,
-                       where=tuple(where))
+    return Expectation(
+        text=text.strip(),
+        metric=m.group("metric"),
+        op=m.group("op"),
+        number=number,
+        where=tuple(where),
+    )
 
 
 def _known(table: Mapping[str, Any], known: tuple[str, ...], prefix: str, err: Any) -> None:
     for key in table:
         if key not in known:
             close = difflib.get_close_matches(key, known, n=1)
-            hint = f" (did you mean {prefix}{close[0]}?)" if close else f" (known: {', '.join(known)})"
+            hint = (
+                f" (did you mean {prefix}{close[0]}?)" if close else f" (known: {', '.join(known)})"
+            )
             raise err(f"{prefix}{key}", f"unknown key{hint}")
 
 
@@ -363,10 +444,16 @@ def _strings(value: Any, key: str, err: Any) -> list[str]:
 
 def _scenarios(value: Any, base_dir: Path, err: Any) -> list[tuple[str, Path]]:
     if value is None:
-        raise err("campaign.scenario", "missing key: a shipped scenario's name or a path (or an array of them)")
+        raise err(
+            "campaign.scenario",
+            "missing key: a shipped scenario's name or a path (or an array of them)",
+        )
     items = [value] if isinstance(value, str) else value
     if not isinstance(items, list) or not items or not all(isinstance(v, str) for v in items):
-        raise err("campaign.scenario", f"expected a scenario name or path, or an array of them, got {value!r}")
+        raise err(
+            "campaign.scenario",
+            f"expected a scenario name or path, or an array of them, got {value!r}",
+        )
     out = []
     for i, item in enumerate(items, start=1):
         key = "campaign.scenario" if isinstance(value, str) else f"campaign.scenario[{i}]"
@@ -374,7 +461,9 @@ def _scenarios(value: Any, base_dir: Path, err: Any) -> list[tuple[str, Path]]:
             raise err(key, f"{item!r} is listed twice")
         near = base_dir / item
         try:
-            path = near if near.suffix == ".toml" and near.is_file() else resolve_scenario_path(item)
+            path = (
+                near if near.suffix == ".toml" and near.is_file() else resolve_scenario_path(item)
+            )
         except ScenarioError as exc:
             raise err(key, exc.message) from None
         out.append((item, path))
@@ -391,7 +480,10 @@ def _seeds(value: Any, err: Any) -> tuple[int, ...] | None:
     if isinstance(value, str):
         parts = value.split(":")
         if not 2 <= len(parts) <= 3 or not all(p.strip().isdigit() for p in parts):
-            raise err(key, f"expected \"START:STOP\" (Python's range, e.g. \"0:20\" is 0 to 19) or a list, got {value!r}")
+            raise err(
+                key,
+                f'expected "START:STOP" (Python\'s range, e.g. "0:20" is 0 to 19) or a list, got {value!r}',
+            )
         numbers = [int(p) for p in parts]
         if len(numbers) == 3 and numbers[2] == 0:
             raise err(key, f"{value!r}: the step must be > 0")
@@ -399,9 +491,12 @@ def _seeds(value: Any, err: Any) -> tuple[int, ...] | None:
         if not seeds:
             raise err(key, f"{value!r} is empty (STOP must exceed START)")
         return tuple(seeds)
-    if (not isinstance(value, list) or not value
-            or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in value)):
-        raise err(key, f"expected a non-empty list of integers >= 0 or \"START:STOP\", got {value!r}")
+    if (
+        not isinstance(value, list)
+        or not value
+        or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in value)
+    ):
+        raise err(key, f'expected a non-empty list of integers >= 0 or "START:STOP", got {value!r}')
     if len(set(value)) != len(value):
         raise err(key, f"a seed is listed twice in {value!r}")
     return tuple(value)
@@ -409,9 +504,11 @@ def _seeds(value: Any, err: Any) -> tuple[int, ...] | None:
 
 def _check_grid_value(value: Any, kind: str, key: str, err: Any) -> None:
     if kind == "fault":
-        if isinstance(value, str) or (isinstance(value, list) and all(isinstance(v, str) for v in value)):
+        if isinstance(value, str) or (
+            isinstance(value, list) and all(isinstance(v, str) for v in value)
+        ):
             return
-        raise err(key, f"expected a --fault spec, a list of them or \"\" (none), got {value!r}")
+        raise err(key, f'expected a --fault spec, a list of them or "" (none), got {value!r}')
     if isinstance(value, float) and not math.isfinite(value):
         raise err(key, f"must be a finite number, got {value!r}")
     if kind == "placeholder" and not isinstance(value, (bool, int, float, str)):

@@ -16,7 +16,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from contract.errors import ScenarioError
+from formation.contract.errors import ScenarioError
 
 INF = math.inf
 
@@ -77,12 +77,15 @@ class Fault:
             where += " follower " + ",".join(map(str, self.followers))
         if self.kind in PROCESS_KINDS and self.role != "agent":
             where = f" {self.role}"
-        when = f" t={self.t0:g}" if self.kind in PROCESS_KINDS else (
-            f" [{self.t0:g}, {'end' if self.t1 == INF else f'{self.t1:g}'})")
+        when = (
+            f" t={self.t0:g}"
+            if self.kind in PROCESS_KINDS
+            else (f" [{self.t0:g}, {'end' if self.t1 == INF else f'{self.t1:g}'})")
+        )
         what = {
             "loss": f" p={self.p:g}",
             "burst": f" p_good_to_bad={self.p_good_to_bad:g} p_bad_to_good={self.p_bad_to_good:g}"
-                     f" loss_good={self.loss_good:g} loss_bad={self.loss_bad:g}",
+            f" loss_good={self.loss_good:g} loss_bad={self.loss_bad:g}",
             "delay": f" ticks={self.ticks}",
             "freeze": f" duration={self.duration:g}",
             "noise": f" sigma_p={self.sigma_p:g} sigma_v={self.sigma_v:g}",
@@ -114,7 +117,9 @@ def parse_fault_flag(text: str) -> dict[str, Any]:
     """``"cut link=1-2 t0=5 t1=10"`` -> ``{"kind": "cut", "link": [1, 2], "t0": 5, "t1": 10}``."""
     words = text.split()
     if not words:
-        raise ScenarioError("--fault", "(empty)", "expected KIND key=value ..., e.g. \"cut link=1-2 t0=5 t1=10\"")
+        raise ScenarioError(
+            "--fault", "(empty)", 'expected KIND key=value ..., e.g. "cut link=1-2 t0=5 t1=10"'
+        )
     out: dict[str, Any] = {"kind": words[0]}
     for word in words[1:]:
         key, sep, value = word.partition("=")
@@ -191,15 +196,23 @@ def _validate_one(
     allowed = _KEYS[kind]
     for name in item:
         if name not in allowed:
-            raise err(name, f"unknown key for a {kind} fault (allowed: {', '.join(sorted(allowed))})")
+            raise err(
+                name, f"unknown key for a {kind} fault (allowed: {', '.join(sorted(allowed))})"
+            )
 
-    def number(name: str, default: Any = None, low: float | None = None, high: float | None = None) -> float:
+    def number(
+        name: str, default: Any = None, low: float | None = None, high: float | None = None
+    ) -> float:
         if name not in item:
             if default is None:
                 raise err(name, f"missing key (a {kind} fault needs it)")
             return float(default)
         value = item[name]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float))
+            or not math.isfinite(value)
+        ):
             raise err(name, f"expected a finite number, got {value!r}")
         if low is not None and value < low or high is not None and value > high:
             raise err(name, f"must be in [{low}, {high}], got {value!r}")
@@ -213,15 +226,18 @@ def _validate_one(
 
     def link_list(name: str, allow_all: bool) -> tuple[tuple[int, int], ...] | None:
         if name not in item:
-            raise err(name, "missing key (a link [i, j]" + (" or \"all\")" if allow_all else ")"))
+            raise err(name, "missing key (a link [i, j]" + (' or "all")' if allow_all else ")"))
         value = item[name]
         if value == "all" and allow_all:
             return None
         pairs = value if value and isinstance(value[0], list) else [value]
         result = []
         for pair in pairs:
-            if (not isinstance(pair, list) or len(pair) != 2
-                    or any(isinstance(x, bool) or not isinstance(x, int) for x in pair)):
+            if (
+                not isinstance(pair, list)
+                or len(pair) != 2
+                or any(isinstance(x, bool) or not isinstance(x, int) for x in pair)
+            ):
                 alternative = ' or "all"' if allow_all else ""
                 raise err(name, f"expected a link [i, j]{alternative}, got {value!r}")
             edge = (min(pair), max(pair))
@@ -251,9 +267,14 @@ def _validate_one(
     elif kind == "partition":
         group = item.get("group")
         group = [group] if isinstance(group, int) and not isinstance(group, bool) else group
-        if (not isinstance(group, list) or not group
-                or any(isinstance(x, bool) or not isinstance(x, int) or not 1 <= x <= n for x in group)):
-            raise err("group", f"expected a list of follower ids in 1..{n}, got {item.get('group')!r}")
+        if (
+            not isinstance(group, list)
+            or not group
+            or any(isinstance(x, bool) or not isinstance(x, int) or not 1 <= x <= n for x in group)
+        ):
+            raise err(
+                "group", f"expected a list of follower ids in 1..{n}, got {item.get('group')!r}"
+            )
         if len(set(group)) == n:
             raise err("group", "a partition must leave some followers on the other side")
         fault["followers"] = tuple(sorted(set(group)))
@@ -268,7 +289,10 @@ def _validate_one(
         fault["t1"] = INF
         role = item.get("role", "agent")
         if role not in ROLES or (kind == "restart" and role != "agent"):
-            raise err("role", f"expected one of {', '.join(ROLES if kind != 'restart' else ('agent',))}, got {role!r}")
+            raise err(
+                "role",
+                f"expected one of {', '.join(ROLES if kind != 'restart' else ('agent',))}, got {role!r}",
+            )
         fault["role"] = role
         if role == "agent":
             fault["followers"] = (follower_id("follower"),)
@@ -290,8 +314,17 @@ def restarts_need_kills(faults: Sequence[Fault], dt: float, source: str) -> None
         if f.kind != "restart":
             continue
         fid = f.followers[0]
-        before = [g for g in faults if g.kind in ("kill", "freeze") and g.role == "agent"
-                  and g.followers == (fid,) and g.t0 < f.t0]
+        before = [
+            g
+            for g in faults
+            if g.kind in ("kill", "freeze")
+            and g.role == "agent"
+            and g.followers == (fid,)
+            and g.t0 < f.t0
+        ]
         if not before:
-            raise ScenarioError(source, f"faults.{f.index}", f"restart of follower {fid} at t={f.t0:g} "
-                                "follows no kill or freeze of it")
+            raise ScenarioError(
+                source,
+                f"faults.{f.index}",
+                f"restart of follower {fid} at t={f.t0:g} follows no kill or freeze of it",
+            )

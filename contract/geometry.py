@@ -11,7 +11,9 @@ from numpy.typing import NDArray
 Array = NDArray[np.float64]
 Ints = NDArray[np.intp]
 
-_CELL_MARGIN = 1e-6  # cells a little larger than the radius: a pair within it is never 2 cells apart
+_CELL_MARGIN = (
+    1e-6  # cells a little larger than the radius: a pair within it is never 2 cells apart
+)
 
 
 def _offsets(dim: int) -> NDArray[np.int64]:
@@ -22,7 +24,9 @@ def _offsets(dim: int) -> NDArray[np.int64]:
 _OFFSETS = {2: _offsets(2), 3: _offsets(3)}
 
 
-def close_pairs(p: Array, radius: float, group: NDArray[np.int64] | None = None) -> tuple[Ints, Ints, Array]:
+def close_pairs(
+    p: Array, radius: float, group: NDArray[np.int64] | None = None
+) -> tuple[Ints, Ints, Array]:
     """All pairs (i < j) with ||p_j - p_i|| <= radius, as (i, j, d), d computed as
     ``sqrt(sum((p_j - p_i)^2))`` (the reference's formula). ``p`` is (M, m); with ``group`` (M,)
     only pairs within the same group count (used to search many ticks at once)."""
@@ -33,7 +37,11 @@ def close_pairs(p: Array, radius: float, group: NDArray[np.int64] | None = None)
     h = radius * (1.0 + _CELL_MARGIN)
     cell = np.floor(p / h).astype(np.int64)
     cell -= cell.min(axis=0)
-    if float(np.prod((cell.max(axis=0) + 3).astype(np.float64))) * (1.0 if group is None else group.max() + 1.0) > 2.0**50:
+    if (
+        float(np.prod((cell.max(axis=0) + 3).astype(np.float64)))
+        * (1.0 if group is None else group.max() + 1.0)
+        > 2.0**50
+    ):
         # A very spread-out swarm: number the cell columns in use (with their neighbours) per
         # axis instead, so that the keys fit; c - 1, c, c + 1 keep consecutive ranks.
         for c in range(dim):

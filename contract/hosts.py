@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from contract.errors import ScenarioError
+from formation.contract.errors import ScenarioError
 
 MANUAL = "manual"
 
@@ -80,8 +80,11 @@ class Placement:
 
     def manual(self) -> list[int]:
         """The followers started by hand: listed as ``manual``, or placed on a ``manual`` machine."""
-        return sorted(i for i, h in self.followers.items()
-                      if h == MANUAL or (h in self.machines and self.machines[h].manual))
+        return sorted(
+            i
+            for i, h in self.followers.items()
+            if h == MANUAL or (h in self.machines and self.machines[h].manual)
+        )
 
 
 def load_placement(raw: Any, n: int, source: str) -> Placement:
@@ -93,18 +96,27 @@ def load_placement(raw: Any, n: int, source: str) -> Placement:
     allowed = {"machines", "world", "leader", "followers", "port"}
     for key in raw:
         if key not in allowed:
-            raise ScenarioError(source, f"hosts.{key}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+            raise ScenarioError(
+                source, f"hosts.{key}", f"unknown key (allowed: {', '.join(sorted(allowed))})"
+            )
     machines_raw = raw.get("machines")
     if not isinstance(machines_raw, dict) or not machines_raw:
-        raise ScenarioError(source, "hosts.machines", "expected one or more [hosts.machines.NAME] tables")
+        raise ScenarioError(
+            source, "hosts.machines", "expected one or more [hosts.machines.NAME] tables"
+        )
     machines = {name: _host(name, item, source) for name, item in machines_raw.items()}
     locals_ = [h.name for h in machines.values() if h.local]
     world = raw.get("world", locals_[0] if locals_ else None)
     if world not in machines:
-        raise ScenarioError(source, "hosts.world", f"names no machine ({world!r}); machines: {', '.join(machines)}")
+        raise ScenarioError(
+            source, "hosts.world", f"names no machine ({world!r}); machines: {', '.join(machines)}"
+        )
     if not machines[world].local:
-        raise ScenarioError(source, "hosts.world",
-                            f"the world runs beside the orchestrator: machine {world!r} must have local = true")
+        raise ScenarioError(
+            source,
+            "hosts.world",
+            f"the world runs beside the orchestrator: machine {world!r} must have local = true",
+        )
     leader = raw.get("leader", world)
     if leader not in machines:
         raise ScenarioError(source, "hosts.leader", f"names no machine ({leader!r})")
@@ -114,15 +126,27 @@ def load_placement(raw: Any, n: int, source: str) -> Placement:
         raise ScenarioError(source, "hosts.followers", "expected a table of host = [follower ids]")
     for host, ids in placed.items():
         if host not in machines and host != MANUAL:
-            raise ScenarioError(source, f"hosts.followers.{host}", f"names no machine (machines: {', '.join(machines)})")
-        if not isinstance(ids, list) or any(isinstance(i, bool) or not isinstance(i, int) or not 1 <= i <= n for i in ids):
-            raise ScenarioError(source, f"hosts.followers.{host}", f"expected a list of follower ids in 1..{n}")
+            raise ScenarioError(
+                source,
+                f"hosts.followers.{host}",
+                f"names no machine (machines: {', '.join(machines)})",
+            )
+        if not isinstance(ids, list) or any(
+            isinstance(i, bool) or not isinstance(i, int) or not 1 <= i <= n for i in ids
+        ):
+            raise ScenarioError(
+                source, f"hosts.followers.{host}", f"expected a list of follower ids in 1..{n}"
+            )
         for i in ids:
             if i in followers:
-                raise ScenarioError(source, f"hosts.followers.{host}", f"follower {i} is placed twice")
+                raise ScenarioError(
+                    source, f"hosts.followers.{host}", f"follower {i} is placed twice"
+                )
             followers[i] = host
     port = raw.get("port")
-    if port is not None and (isinstance(port, bool) or not isinstance(port, int) or not 0 < port < 65536):
+    if port is not None and (
+        isinstance(port, bool) or not isinstance(port, int) or not 0 < port < 65536
+    ):
         raise ScenarioError(source, "hosts.port", f"expected a TCP port, got {port!r}")
     return Placement(machines=machines, world=world, leader=leader, followers=followers, port=port)
 
@@ -134,10 +158,14 @@ def _host(name: str, item: Any, source: str) -> Host:
     allowed = {"address", "local", "user", "venv", "python", "ssh_options", "manual"}
     for k in item:
         if k not in allowed:
-            raise ScenarioError(source, f"{key}.{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+            raise ScenarioError(
+                source, f"{key}.{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})"
+            )
     address = item.get("address")
     if not isinstance(address, str) or not address:
-        raise ScenarioError(source, f"{key}.address", "missing key (the address the other hosts reach it at)")
+        raise ScenarioError(
+            source, f"{key}.address", "missing key (the address the other hosts reach it at)"
+        )
     local = item.get("local", False)
     if not isinstance(local, bool):
         raise ScenarioError(source, f"{key}.local", "expected true or false")
@@ -156,8 +184,15 @@ def _host(name: str, item: Any, source: str) -> Host:
     manual = item.get("manual", False)
     if not isinstance(manual, bool):
         raise ScenarioError(source, f"{key}.manual", "expected true or false")
-    return Host(name=name, address=address, local=local, user=user, python=python, ssh_options=tuple(opts),
-                manual=manual)
+    return Host(
+        name=name,
+        address=address,
+        local=local,
+        user=user,
+        python=python,
+        ssh_options=tuple(opts),
+        manual=manual,
+    )
 
 
 def load_inventory(path: str, n: int) -> Placement:

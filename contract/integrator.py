@@ -47,8 +47,10 @@ def euler_floats(p: Floats, v: Floats, u: Floats, dt: float) -> tuple[list[float
 def exact_zoh_floats(p: Floats, v: Floats, u: Floats, dt: float) -> tuple[list[float], list[float]]:
     """:func:`exact_zoh` on lists of floats, element by element (the same order of operations)."""
     h = 0.5 * dt * dt
-    return ([p[c] + dt * v[c] + h * u[c] for c in range(len(p))],
-            [v[c] + dt * u[c] for c in range(len(v))])
+    return (
+        [p[c] + dt * v[c] + h * u[c] for c in range(len(p))],
+        [v[c] + dt * u[c] for c in range(len(v))],
+    )
 
 
 INTEGRATORS: dict[str, Integrator] = {"euler": euler, "exact": exact_zoh}

@@ -25,7 +25,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from contract.errors import UserError
+from formation.contract.errors import UserError
 
 ROOT = "formation"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")

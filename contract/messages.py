@@ -63,7 +63,6 @@ HEARTBEAT = "heartbeat"  # world / recorder -> orchestrator: my loop runs (every
 BUILDS = "builds"  # orchestrator -> recorder: every process's build, checked at join (contract/version.py)
 
 
-
 class MessageError(Exception):
     """A payload that is not a valid message of the expected type; ``cause`` is a short tag."""
 
@@ -84,8 +83,11 @@ def pack(obj: dict[str, Any]) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 
 
-def unpack(payload: bytes, expected_type: str | tuple[str, ...],
-           versions: tuple[int, ...] = (SCHEMA_VERSION,)) -> dict[str, Any]:
+def unpack(
+    payload: bytes,
+    expected_type: str | tuple[str, ...],
+    versions: tuple[int, ...] = (SCHEMA_VERSION,),
+) -> dict[str, Any]:
     """Decode and check the envelope (version, type, tick, seq); ``versions``: the schema
     versions accepted (a log reader passes ``LOG_VERSIONS`` for the messages that never changed)."""
     try:
@@ -96,7 +98,9 @@ def unpack(payload: bytes, expected_type: str | tuple[str, ...],
         raise MessageError("malformed", f"expected a map, got {type(obj).__name__}")
     ver = obj.get("ver")
     if type(ver) is not int or ver not in versions:
-        raise MessageError("version", f"schema version {ver!r}, expected {'/'.join(map(str, versions))}")
+        raise MessageError(
+            "version", f"schema version {ver!r}, expected {'/'.join(map(str, versions))}"
+        )
     kind = obj.get("type")
     if kind != expected_type and (type(expected_type) is str or kind not in expected_type):
         kinds = (expected_type,) if isinstance(expected_type, str) else expected_type
@@ -200,8 +204,22 @@ class Inbox:
 def heard_inbox(box: Inbox, nbrs: Sequence[Vector], delayed: tuple[tuple[int, int], ...]) -> Inbox:
     """``box`` with the neighbour rows that reached the law (``dataclasses.replace``, without its
     per-call field introspection: it runs once a tick on every follower)."""
-    return Inbox(box.k, box.seq, box.p, box.v, nbrs, box.sensed, box.leader, delayed, box.links, box.true_p,
-                 box.true_v, box.noise_p, box.noise_v, box.fresh)
+    return Inbox(
+        box.k,
+        box.seq,
+        box.p,
+        box.v,
+        nbrs,
+        box.sensed,
+        box.leader,
+        delayed,
+        box.links,
+        box.true_p,
+        box.true_v,
+        box.noise_p,
+        box.noise_v,
+        box.fresh,
+    )
 
 
 def encode_inbox(box: Inbox, seq: int | None = None) -> bytes:
@@ -255,9 +273,22 @@ def decode_inbox(payload: bytes, dim: int) -> Inbox:
     noise_p, noise_v = _optional(obj, "np", dim), _optional(obj, "nv", dim)
     if (true_p is None) != (true_v is None) or (noise_p is None) != (noise_v is None):
         raise MessageError("malformed", "fields 'tp'/'tv' or 'np'/'nv' come in pairs")
-    return Inbox(obj["k"], obj["seq"], vec(obj, "p", dim), vec(obj, "v", dim), (),
-                 rows(obj, "ca", 1 + 2 * dim), leader, pairs, tuple(links), true_p, true_v, noise_p, noise_v,
-                 _ids(obj, "rj"))
+    return Inbox(
+        obj["k"],
+        obj["seq"],
+        vec(obj, "p", dim),
+        vec(obj, "v", dim),
+        (),
+        rows(obj, "ca", 1 + 2 * dim),
+        leader,
+        pairs,
+        tuple(links),
+        true_p,
+        true_v,
+        noise_p,
+        noise_v,
+        _ids(obj, "rj"),
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -291,8 +322,18 @@ class Out:
     gone: tuple[int, ...] = ()
 
 
-def encode_out(k: int, seq: int, src: int, u: Array, p0hat: Array, v0hat: Array, p: Array, v: Array,
-               unheard: Sequence[int] = (), gone: Sequence[int] = ()) -> bytes:
+def encode_out(
+    k: int,
+    seq: int,
+    src: int,
+    u: Array,
+    p0hat: Array,
+    v0hat: Array,
+    p: Array,
+    v: Array,
+    unheard: Sequence[int] = (),
+    gone: Sequence[int] = (),
+) -> bytes:
     msg = {
         "ver": SCHEMA_VERSION,
         "type": OUT,
@@ -327,10 +368,22 @@ def encode_hello(k: int, seq: int, src: int, p0hat: Array, v0hat: Array, pid: in
     )
 
 
-def encode_stall(k: int, seq: int, src: int, p0hat: Array, v0hat: Array, missing: Sequence[int],
-                 waited_s: float) -> bytes:
-    return pack({"ver": SCHEMA_VERSION, "type": STALL, "k": k, "seq": seq, "src": src, "p0hat": _list(p0hat),
-                 "v0hat": _list(v0hat), "nw": list(missing), "waited": waited_s})
+def encode_stall(
+    k: int, seq: int, src: int, p0hat: Array, v0hat: Array, missing: Sequence[int], waited_s: float
+) -> bytes:
+    return pack(
+        {
+            "ver": SCHEMA_VERSION,
+            "type": STALL,
+            "k": k,
+            "seq": seq,
+            "src": src,
+            "p0hat": _list(p0hat),
+            "v0hat": _list(v0hat),
+            "nw": list(missing),
+            "waited": waited_s,
+        }
+    )
 
 
 _OUT_TYPES = (OUT, HELLO, STALL)
@@ -355,10 +408,29 @@ def decode_out(payload: bytes, dim: int) -> Out:
     src = _src(obj)
     kind = obj["type"]
     if kind == OUT:
-        return Out(kind, obj["k"], obj["seq"], src, vec(obj, "u", dim), vec(obj, "p0hat", dim),
-                   vec(obj, "v0hat", dim), vec(obj, "p", dim), vec(obj, "v", dim), _ids(obj, "nw"), _ids(obj, "gn"))
-    return Out(kind, obj["k"], obj["seq"], src, None, vec(obj, "p0hat", dim), vec(obj, "v0hat", dim),
-               unheard=_ids(obj, "nw"))
+        return Out(
+            kind,
+            obj["k"],
+            obj["seq"],
+            src,
+            vec(obj, "u", dim),
+            vec(obj, "p0hat", dim),
+            vec(obj, "v0hat", dim),
+            vec(obj, "p", dim),
+            vec(obj, "v", dim),
+            _ids(obj, "nw"),
+            _ids(obj, "gn"),
+        )
+    return Out(
+        kind,
+        obj["k"],
+        obj["seq"],
+        src,
+        None,
+        vec(obj, "p0hat", dim),
+        vec(obj, "v0hat", dim),
+        unheard=_ids(obj, "nw"),
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -386,11 +458,25 @@ class NbrData:
         return [float(self.src), *self.p, *self.v, *self.p0hat, *self.v0hat]
 
 
-def encode_nbr(k: int, seq: int, src: int, p: Vector, v: Vector, p0hat: Vector, v0hat: Vector,
-               again: bool = False) -> bytes:
+def encode_nbr(
+    k: int,
+    seq: int,
+    src: int,
+    p: Vector,
+    v: Vector,
+    p0hat: Vector,
+    v0hat: Vector,
+    again: bool = False,
+) -> bytes:
     """``d``: p, v, p0hat, v0hat in one vector of 4 m floats (one check on the way in)."""
-    msg = {"ver": SCHEMA_VERSION, "type": NBR, "k": k, "seq": seq, "src": src,
-           "d": [*_list(p), *_list(v), *_list(p0hat), *_list(v0hat)]}
+    msg = {
+        "ver": SCHEMA_VERSION,
+        "type": NBR,
+        "k": k,
+        "seq": seq,
+        "src": src,
+        "d": [*_list(p), *_list(v), *_list(p0hat), *_list(v0hat)],
+    }
     if again:
         msg["again"] = True
     return pack(msg)
@@ -400,8 +486,16 @@ def decode_nbr(payload: bytes, dim: int) -> NbrData:
     obj = unpack(payload, NBR)
     src = _src(obj)
     d = vec(obj, "d", 4 * dim)
-    return NbrData(obj["k"], obj["seq"], src, d[:dim], d[dim:2 * dim], d[2 * dim:3 * dim], d[3 * dim:],
-                   obj.get("again") is True)
+    return NbrData(
+        obj["k"],
+        obj["seq"],
+        src,
+        d[:dim],
+        d[dim : 2 * dim],
+        d[2 * dim : 3 * dim],
+        d[3 * dim :],
+        obj.get("again") is True,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -420,7 +514,9 @@ class LeaderState:
     u0_prev: Vector | None
 
 
-def encode_leader(k: int, seq: int, states: Sequence[tuple[Vector, Vector, Vector | None]]) -> bytes:
+def encode_leader(
+    k: int, seq: int, states: Sequence[tuple[Vector, Vector, Vector | None]]
+) -> bytes:
     """The leader's states of ticks k, k+1, ..., one (p0, v0, u0_prev) per tick, in one message."""
     return pack(
         {
@@ -440,19 +536,43 @@ def decode_leader(payload: bytes, dim: int) -> list[LeaderState]:
     """The states of ticks k, k+1, ... that one leader message carries (at least one)."""
     obj = unpack(payload, LEADER)
     p0s, v0s, u0s = obj.get("p0"), obj.get("v0"), obj.get("u0")
-    if not (type(p0s) is list and type(v0s) is list and type(u0s) is list and p0s
-            and len(p0s) == len(v0s) == len(u0s)):
-        raise MessageError("malformed", "fields 'p0', 'v0', 'u0' are not equal, non-empty lists of states")
+    if not (
+        type(p0s) is list
+        and type(v0s) is list
+        and type(u0s) is list
+        and p0s
+        and len(p0s) == len(v0s) == len(u0s)
+    ):
+        raise MessageError(
+            "malformed", "fields 'p0', 'v0', 'u0' are not equal, non-empty lists of states"
+        )
     k, seq = obj["k"], obj["seq"]
     out = []
-    for j, (p0, v0, u0) in enumerate(zip(p0s, v0s, u0s)):
-        out.append(LeaderState(k=k + j, seq=seq, p0=_vector(p0, "p0", dim), v0=_vector(v0, "v0", dim),
-                               u0_prev=None if u0 is None else _vector(u0, "u0", dim)))
+    for j, (p0, v0, u0) in enumerate(zip(p0s, v0s, u0s, strict=False)):
+        out.append(
+            LeaderState(
+                k=k + j,
+                seq=seq,
+                p0=_vector(p0, "p0", dim),
+                v0=_vector(v0, "v0", dim),
+                u0_prev=None if u0 is None else _vector(u0, "u0", dim),
+            )
+        )
     return out
 
 
 def encode_clock(k: int, seq: int, t: float, end: bool = False) -> bytes:
-    return pack({"ver": SCHEMA_VERSION, "type": CLOCK, "k": k, "seq": seq, "src": "world", "t": t, "end": end})
+    return pack(
+        {
+            "ver": SCHEMA_VERSION,
+            "type": CLOCK,
+            "k": k,
+            "seq": seq,
+            "src": "world",
+            "t": t,
+            "end": end,
+        }
+    )
 
 
 def decode_clock(payload: bytes) -> dict[str, Any]:
@@ -467,7 +587,15 @@ def decode_clock(payload: bytes) -> dict[str, Any]:
 
 def encode_progress(k: int, seq: int, ticks: int, wall_s: float) -> bytes:
     return pack(
-        {"ver": SCHEMA_VERSION, "type": PROGRESS, "k": k, "seq": seq, "src": "world", "ticks": ticks, "wall": wall_s}
+        {
+            "ver": SCHEMA_VERSION,
+            "type": PROGRESS,
+            "k": k,
+            "seq": seq,
+            "src": "world",
+            "ticks": ticks,
+            "wall": wall_s,
+        }
     )
 
 
@@ -477,7 +605,15 @@ def decode_progress(payload: bytes) -> dict[str, Any]:
 
 def encode_event(k: int, seq: int, src: str, event: str, **fields: Any) -> bytes:
     return pack(
-        {"ver": SCHEMA_VERSION, "type": EVENT, "k": k, "seq": seq, "src": src, "event": event, **fields}
+        {
+            "ver": SCHEMA_VERSION,
+            "type": EVENT,
+            "k": k,
+            "seq": seq,
+            "src": src,
+            "event": event,
+            **fields,
+        }
     )
 
 
@@ -489,7 +625,9 @@ def decode_event(payload: bytes, versions: tuple[int, ...] = (SCHEMA_VERSION,)) 
 
 
 def encode_bye(k: int, seq: int, src: str | int, counters: dict[str, Any]) -> bytes:
-    return pack({"ver": SCHEMA_VERSION, "type": BYE, "k": k, "seq": seq, "src": src, "counters": counters})
+    return pack(
+        {"ver": SCHEMA_VERSION, "type": BYE, "k": k, "seq": seq, "src": src, "counters": counters}
+    )
 
 
 def decode_bye(payload: bytes, versions: tuple[int, ...] = (SCHEMA_VERSION,)) -> dict[str, Any]:
@@ -511,8 +649,16 @@ def decode_heartbeat(payload: bytes) -> dict[str, Any]:
 
 
 def encode_builds(k: int, seq: int, builds: dict[str, dict[str, Any]]) -> bytes:
-    return pack({"ver": SCHEMA_VERSION, "type": BUILDS, "k": k, "seq": seq, "src": "orchestrator",
-                 "builds": builds})
+    return pack(
+        {
+            "ver": SCHEMA_VERSION,
+            "type": BUILDS,
+            "k": k,
+            "seq": seq,
+            "src": "orchestrator",
+            "builds": builds,
+        }
+    )
 
 
 def decode_builds(payload: bytes) -> dict[str, dict[str, Any]]:
@@ -523,20 +669,50 @@ def decode_builds(payload: bytes) -> dict[str, dict[str, Any]]:
     return builds
 
 
-def encode_fault(k: int, seq: int, action: str, role: str, follower: int | None, duration: float) -> bytes:
-    return pack({"ver": SCHEMA_VERSION, "type": FAULT, "k": k, "seq": seq, "src": "world", "action": action,
-                 "role": role, "follower": follower, "duration": duration})
+def encode_fault(
+    k: int, seq: int, action: str, role: str, follower: int | None, duration: float
+) -> bytes:
+    return pack(
+        {
+            "ver": SCHEMA_VERSION,
+            "type": FAULT,
+            "k": k,
+            "seq": seq,
+            "src": "world",
+            "action": action,
+            "role": role,
+            "follower": follower,
+            "duration": duration,
+        }
+    )
 
 
-def encode_fault_done(k: int, seq: int, action: str, role: str, follower: int | None, ok: bool,
-                      detail: str = "") -> bytes:
-    return pack({"ver": SCHEMA_VERSION, "type": FAULT_DONE, "k": k, "seq": seq, "src": "orchestrator",
-                 "action": action, "role": role, "follower": follower, "ok": ok, "detail": detail})
+def encode_fault_done(
+    k: int, seq: int, action: str, role: str, follower: int | None, ok: bool, detail: str = ""
+) -> bytes:
+    return pack(
+        {
+            "ver": SCHEMA_VERSION,
+            "type": FAULT_DONE,
+            "k": k,
+            "seq": seq,
+            "src": "orchestrator",
+            "action": action,
+            "role": role,
+            "follower": follower,
+            "ok": ok,
+            "detail": detail,
+        }
+    )
 
 
 def decode_fault(payload: bytes, expected: str = FAULT) -> dict[str, Any]:
     obj = unpack(payload, expected)
-    if obj.get("action") not in ("kill", "freeze", "restart") or obj.get("role") not in ("agent", "world", "leader"):
+    if obj.get("action") not in ("kill", "freeze", "restart") or obj.get("role") not in (
+        "agent",
+        "world",
+        "leader",
+    ):
         raise MessageError("malformed", "not a fault action")
     follower = obj.get("follower")
     if follower is not None and (isinstance(follower, bool) or not isinstance(follower, int)):
@@ -647,7 +823,9 @@ def decode_world_state(payload: bytes, versions: tuple[int, ...] = (SCHEMA_VERSI
     for name, count in fields:
         value = obj.get(name)
         if not isinstance(value, bytes) or len(value) != 8 * count:
-            raise MessageError("malformed", f"field {name!r} is not {count} float64 (bin of {8 * count} bytes)")
+            raise MessageError(
+                "malformed", f"field {name!r} is not {count} float64 (bin of {8 * count} bytes)"
+            )
         parts.append(value)
     flat = np.frombuffer(b"".join(parts), dtype="<f8").astype(np.float64)  # one copy, one check
     if not np.isfinite(flat).all():
@@ -660,7 +838,11 @@ def decode_world_state(payload: bytes, versions: tuple[int, ...] = (SCHEMA_VERSI
 
     def flags(name: str) -> NDArray[np.bool_]:
         value = obj.get(name)
-        if not isinstance(value, list) or len(value) != n or not all(x is True or x is False for x in value):
+        if (
+            not isinstance(value, list)
+            or len(value) != n
+            or not all(x is True or x is False for x in value)
+        ):
             raise MessageError("malformed", f"field {name!r} is not {n} booleans")
         return np.array(value, dtype=bool)
 
@@ -669,8 +851,12 @@ def decode_world_state(payload: bytes, versions: tuple[int, ...] = (SCHEMA_VERSI
         link_state = np.array(links, dtype=np.int8)
     except (TypeError, ValueError, OverflowError):
         raise MessageError("malformed", "field 'links' is not a list of link states 0..3") from None
-    if not isinstance(links, list) or link_state.ndim != 1 or (link_state.size and (
-            link_state.min() < 0 or link_state.max() > 3)) or any(isinstance(x, (bool, float)) for x in links):
+    if (
+        not isinstance(links, list)
+        or link_state.ndim != 1
+        or (link_state.size and (link_state.min() < 0 or link_state.max() > 3))
+        or any(isinstance(x, (bool, float)) for x in links)
+    ):
         raise MessageError("malformed", "field 'links' is not a list of link states 0..3")
     return WorldState(
         k=obj["k"],
@@ -699,15 +885,24 @@ RELAY = "relay"  # world -> recorder: copies of the messages it sent and receive
 
 def encode_relay(k: int, seq: int, msgs: list[tuple[str, bytes]]) -> bytes:
     """``msgs``: (key relative to the run prefix, exact payload bytes), in the world's order."""
-    return pack({"ver": SCHEMA_VERSION, "type": RELAY, "k": k, "seq": seq, "src": "world",
-                 "msgs": [[key, payload] for key, payload in msgs]})
+    return pack(
+        {
+            "ver": SCHEMA_VERSION,
+            "type": RELAY,
+            "k": k,
+            "seq": seq,
+            "src": "world",
+            "msgs": [[key, payload] for key, payload in msgs],
+        }
+    )
 
 
 def decode_relay(payload: bytes) -> tuple[dict[str, Any], list[tuple[str, bytes]]]:
     obj = unpack(payload, RELAY)
     msgs = obj.get("msgs")
     if not isinstance(msgs, list) or not all(
-        isinstance(m, list) and len(m) == 2 and isinstance(m[0], str) and isinstance(m[1], bytes) for m in msgs
+        isinstance(m, list) and len(m) == 2 and isinstance(m[0], str) and isinstance(m[1], bytes)
+        for m in msgs
     ):
         raise MessageError("malformed", "field 'msgs' is not a list of [key, bytes] pairs")
     return obj, [(m[0], m[1]) for m in msgs]

@@ -13,8 +13,12 @@ def shipped_names(directory: Path) -> list[str]:
     return sorted(p.stem for p in directory.glob("*.toml"))
 
 
-def resolve_shipped(name_or_path: str | Path, directory: Path, what: str,
-                    error: Callable[[str, str, str], Exception]) -> Path:
+def resolve_shipped(
+    name_or_path: str | Path,
+    directory: Path,
+    what: str,
+    error: Callable[[str, str, str], Exception],
+) -> Path:
     """A path as given (it must be a file), or the shipped ``what`` ("scenario", "campaign") of
     that name in ``directory``; otherwise ``error(source, where, message)`` is raised, naming the
     closest shipped name and all of them."""
@@ -29,4 +33,8 @@ def resolve_shipped(name_or_path: str | Path, directory: Path, what: str,
     names = shipped_names(directory)
     close = difflib.get_close_matches(str(name_or_path), names, n=1)
     hint = f" (did you mean {close[0]}?)" if close else ""
-    raise error(str(name_or_path), f"({what})", f"neither a file nor a shipped {what}{hint}; shipped: {', '.join(names)}")
+    raise error(
+        str(name_or_path),
+        f"({what})",
+        f"neither a file nor a shipped {what}{hint}; shipped: {', '.join(names)}",
+    )

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from contract.errors import UserError
+from formation.contract.errors import UserError
 
 Array = NDArray[np.float64]
 
@@ -73,8 +73,13 @@ class Trajectory:
         self.p0hat[k], self.v0hat[k] = world.p0hat, world.v0hat
         self.p0[k], self.v0[k] = p0, v0
 
-    def record_links(self, k: int, state: NDArray[np.int8], leader_up: NDArray[np.bool_],
-                     active: NDArray[np.bool_]) -> None:
+    def record_links(
+        self,
+        k: int,
+        state: NDArray[np.int8],
+        leader_up: NDArray[np.bool_],
+        active: NDArray[np.bool_],
+    ) -> None:
         self.link_state[k] = state
         self.link_up[k] = state == 0
         self.leader_up[k] = leader_up

@@ -18,8 +18,18 @@ from pathlib import Path
 VERSION = "0.1.0"
 ROOT = Path(__file__).resolve().parent.parent
 # The packages whose sources make the behaviour of a run (scenarios/ holds data, passed around).
-PACKAGES = ("contract", "transport", "agent", "leader", "world", "recorder", "simulation", "analysis",
-            "orchestrator", "cli")
+PACKAGES = (
+    "contract",
+    "transport",
+    "agent",
+    "leader",
+    "world",
+    "recorder",
+    "simulation",
+    "analysis",
+    "orchestrator",
+    "cli",
+)
 UNKNOWN = "unknown"
 
 
@@ -143,8 +153,17 @@ def encode_join_request(role: str, follower: int | None = None) -> bytes:
 
     import msgpack
 
-    return msgpack.packb({"join": 1, "role": role, "follower": follower, "host": platform.node(),
-                          "pid": os.getpid(), "build": build_info().as_dict()}, use_bin_type=True)
+    return msgpack.packb(
+        {
+            "join": 1,
+            "role": role,
+            "follower": follower,
+            "host": platform.node(),
+            "pid": os.getpid(),
+            "build": build_info().as_dict(),
+        },
+        use_bin_type=True,
+    )
 
 
 def decode_join_request(payload: bytes | None) -> JoinRequest | None:

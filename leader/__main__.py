@@ -1,5 +1,5 @@
 import sys
 
-from leader.process import main
+from formation.leader.process import main
 
 sys.exit(main())

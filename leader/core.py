@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from contract.integrator import integrator
-from contract.scenario import Scenario
-from leader.profiles import leader_step
+from formation.contract.integrator import integrator
+from formation.contract.scenario import Scenario
+from formation.leader.profiles import leader_step
 
 
 class LeaderCore:

@@ -13,22 +13,30 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
-from contract import messages
-from contract.keys import Keys
-from leader.core import LeaderCore
-from transport.net import declare_publisher, declare_token
-from transport.node import DeadlinePassed, NodeLoop, PeerLeft
-from transport.runtime import DropCounter, add_node_args, node_main, node_session
+from formation.contract import messages
+from formation.contract.keys import Keys
+from formation.leader.core import LeaderCore
+from formation.transport.net import declare_publisher, declare_token
+from formation.transport.node import DeadlinePassed, NodeLoop, PeerLeft
+from formation.transport.runtime import DropCounter, add_node_args, node_main, node_session
 
 PROG = "formation leader"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="The virtual leader of a formation run.")
-    p.add_argument("--idle-timeout", type=float, default=30.0, metavar="S",
-                   help="give up when the world's clock is silent for this long (default 30 s)")
-    p.add_argument("--wait-recorder", action="store_true",  # recording
-                   help="publish nothing before the recorder's token is seen (a recorded run)")
+    p.add_argument(
+        "--idle-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="give up when the world's clock is silent for this long (default 30 s)",
+    )
+    p.add_argument(
+        "--wait-recorder",
+        action="store_true",  # recording
+        help="publish nothing before the recorder's token is seen (a recorded run)",
+    )
     add_node_args(p)
     return p
 
@@ -36,8 +44,13 @@ def build_parser() -> argparse.ArgumentParser:
 class LeaderNode:
     """Keeps the world supplied with the leader's states ahead of its clock; no Zenoh inside."""
 
-    def __init__(self, core: LeaderCore, ticks: int, publish: Callable[[bytes], None],
-                 ahead: int = messages.LEADER_AHEAD) -> None:
+    def __init__(
+        self,
+        core: LeaderCore,
+        ticks: int,
+        publish: Callable[[bytes], None],
+        ahead: int = messages.LEADER_AHEAD,
+    ) -> None:
         self.core = core
         self.ticks = ticks
         self.publish = publish
@@ -94,15 +107,25 @@ def run_leader(args: argparse.Namespace) -> int:
         loop.on(clock_tag, lambda _key, payload: node.on_clock(payload))
         node.send_state()
         code = follow_clock(node, loop, keys, args.idle_timeout, args.join_timeout)
-        bye_pub.put(messages.encode_bye(node.clock, node.seq, "leader",
-                                        {"dropped": node.drops.as_dict(), "sent": node.seq + 1,
-                                         "sent_by_key": {"leader/state": node.seq}}))  # recording
+        bye_pub.put(
+            messages.encode_bye(
+                node.clock,
+                node.seq,
+                "leader",
+                {
+                    "dropped": node.drops.as_dict(),
+                    "sent": node.seq + 1,
+                    "sent_by_key": {"leader/state": node.seq},
+                },
+            )
+        )  # recording
         del token
     return code
 
 
-def follow_clock(node: LeaderNode, loop: NodeLoop, keys: Keys, idle_timeout: float,
-                 join_timeout: float) -> int:
+def follow_clock(
+    node: LeaderNode, loop: NodeLoop, keys: Keys, idle_timeout: float, join_timeout: float
+) -> int:
     """Until the run ends: 0; 3 when the world's clock is silent for ``idle_timeout`` (until the
     clock passes tick 0, the followers' join on top); 1 when the world or the orchestrator
     leaves."""
@@ -112,15 +135,22 @@ def follow_clock(node: LeaderNode, loop: NodeLoop, keys: Keys, idle_timeout: flo
         return f"the world's clock after tick {node.clock}"
 
     try:
-        loop.run_until(lambda: node.clock != 0 or node.done, idle_timeout + join_timeout,
-                       waiting_for, idle=True)
+        loop.run_until(
+            lambda: node.clock != 0 or node.done,
+            idle_timeout + join_timeout,
+            waiting_for,
+            idle=True,
+        )
         loop.run_until(lambda: node.done, idle_timeout, waiting_for, idle=True)
     except DeadlinePassed as exc:
         print(f"{PROG}: {exc}; giving up", file=sys.stderr, flush=True)
         return 3
     except PeerLeft as exc:
-        print(f"{PROG}: the {exc.role} left at tick {node.clock}; exiting", file=sys.stderr,
-              flush=True)
+        print(
+            f"{PROG}: the {exc.role} left at tick {node.clock}; exiting",
+            file=sys.stderr,
+            flush=True,
+        )
         return 1
     return 0
 

@@ -11,8 +11,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from contract.integrator import Integrator
-from contract.scenario import (
+from formation.contract.integrator import Integrator
+from formation.contract.scenario import (
     LeaderInput,
     PiecewiseInput,
     SinusoidInput,

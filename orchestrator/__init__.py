@@ -1,7 +1,7 @@
 """Orchestration: the Python API (``simulate``, ``run``, ``sweep``), the distributed run, campaigns, launch, placement,
 fault execution, recording options, certificates, benchmarks and the scenario generator.
 
-``from orchestrator import simulate, run, sweep`` loads the API on first use (a module ``__getattr__``),
+``from formation.orchestrator import simulate, run, sweep`` loads the API on first use (a module ``__getattr__``),
 so that importing any submodule of the package loads nothing else.
 """
 
@@ -10,19 +10,19 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from orchestrator.api import RunResult, run, simulate
-    from orchestrator.campaign import sweep
+    from formation.orchestrator.api import RunResult, run, simulate
+    from formation.orchestrator.campaign import sweep
 
 __all__ = ["RunResult", "run", "simulate", "sweep"]
 
 
 def __getattr__(name: str) -> Any:
     if name == "sweep":
-        from orchestrator.campaign import sweep
+        from formation.orchestrator.campaign import sweep
 
         return sweep
     if name in __all__:
-        from orchestrator import api
+        from formation.orchestrator import api
 
         return getattr(api, name)
-    raise AttributeError(f"module 'orchestrator' has no attribute {name!r}")
+    raise AttributeError(f"module 'formation.orchestrator' has no attribute {name!r}")

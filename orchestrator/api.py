@@ -28,19 +28,19 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from analysis.metrics import METRIC_KEYS, Metrics, compute_metrics
-from analysis.theorem import check_theorem1
-from contract.errors import UserError
-from contract.hosts import load_inventory
-from contract.keys import Keys
-from contract.scenario import Scenario, load_scenario
-from contract.trajectory import Trajectory
-from simulation.batch import BatchUnsupported, run_batch, unsupported
-from simulation.reference import ReferenceOutcome, run_reference
-from transport.net import ZenohOptions
+from formation.analysis.metrics import METRIC_KEYS, Metrics, compute_metrics
+from formation.analysis.theorem import check_theorem1
+from formation.contract.errors import UserError
+from formation.contract.hosts import load_inventory
+from formation.contract.keys import Keys
+from formation.contract.scenario import Scenario, load_scenario
+from formation.contract.trajectory import Trajectory
+from formation.simulation.batch import BatchUnsupported, run_batch, unsupported
+from formation.simulation.reference import ReferenceOutcome, run_reference
+from formation.transport.net import ZenohOptions
 
 if TYPE_CHECKING:  # the recording options load only with a recorded run
-    from orchestrator.recording import RecordOptions
+    from formation.orchestrator.recording import RecordOptions
 
 Progress = Callable[[int, int], None]
 
@@ -59,15 +59,60 @@ COMMANDS = ("simulate", "run", "report", "info")
 # The keys of every result row, in this order (docs/results.md defines each). Every row has all of
 # them, null where a command does not get that far or does not apply; a command may add its own
 # after them (report: its figures; info: the log's channels).
-INPUT_KEYS = ("scenario", "source", "seed", "overrides", "faults", "dt", "T", "ticks", "n", "dim", "links")
+INPUT_KEYS = (
+    "scenario",
+    "source",
+    "seed",
+    "overrides",
+    "faults",
+    "dt",
+    "T",
+    "ticks",
+    "n",
+    "dim",
+    "links",
+)
 BUILD_KEYS = ("version", "commit", "sources")
-RUN_KEYS = ("run_id", "wall_s", "aborted", "theorem1", "ticks_per_s", "startup_s", "messages_dropped",
-            "messages_dropped_by_cause", "processes", "logs", "network_drops", "unheard_by_cause")
-RECORDING_KEYS = ("recording", "recording_complete", "recording_error", "messages_sent", "messages_recorded",
-                  "messages_lost", "lost_by_key", "unverified", "scene_frames", "recorder_cpu_s",
-                  "log_messages_total")
-ROW_KEYS = ("schema", "command", "mode", "engine", *INPUT_KEYS, *BUILD_KEYS, "exit_code", "error",
-            *METRIC_KEYS, *RUN_KEYS, *RECORDING_KEYS)
+RUN_KEYS = (
+    "run_id",
+    "wall_s",
+    "aborted",
+    "theorem1",
+    "ticks_per_s",
+    "startup_s",
+    "messages_dropped",
+    "messages_dropped_by_cause",
+    "processes",
+    "logs",
+    "network_drops",
+    "unheard_by_cause",
+)
+RECORDING_KEYS = (
+    "recording",
+    "recording_complete",
+    "recording_error",
+    "messages_sent",
+    "messages_recorded",
+    "messages_lost",
+    "lost_by_key",
+    "unverified",
+    "scene_frames",
+    "recorder_cpu_s",
+    "log_messages_total",
+)
+ROW_KEYS = (
+    "schema",
+    "command",
+    "mode",
+    "engine",
+    *INPUT_KEYS,
+    *BUILD_KEYS,
+    "exit_code",
+    "error",
+    *METRIC_KEYS,
+    *RUN_KEYS,
+    *RECORDING_KEYS,
+)
 
 
 @dataclass
@@ -89,16 +134,26 @@ class RunResult:
     def row(self, command: str | None = None) -> dict[str, Any]:
         """The result row: inputs, build, outcome, every metric, run information; strict JSON
         (no NaN or Infinity: null). ``command`` defaults to the mode ("simulate" or "run")."""
-        values: dict[str, Any] = {**self.metrics.as_dict(), "wall_s": round(self.wall_s, 6),
-                                  "aborted": self.aborted, **self.info}
-        return make_row(self.scenario, command or self.mode, self.mode, self.exit_code,
-                        self.error if self.error is not None else self.aborted, values)
+        values: dict[str, Any] = {
+            **self.metrics.as_dict(),
+            "wall_s": round(self.wall_s, 6),
+            "aborted": self.aborted,
+            **self.info,
+        }
+        return make_row(
+            self.scenario,
+            command or self.mode,
+            self.mode,
+            self.exit_code,
+            self.error if self.error is not None else self.aborted,
+            values,
+        )
 
     def to_dataset(self) -> Any:
         """The trajectory as an ``xarray.Dataset``: p, v, p0hat, v0hat (t, follower, axis), u
         (t_u, follower, axis), p0, v0 (t, axis), link_state and link_up (t, edge), active
         (t, follower); the row in ``attrs`` (needs the ``xarray`` extra)."""
-        from analysis.dataset import trajectory_dataset
+        from formation.analysis.dataset import trajectory_dataset
 
         return trajectory_dataset(self.trajectory, self.scenario, self.row())
 
@@ -123,13 +178,21 @@ def scenario_inputs(scenario: Scenario) -> dict[str, Any]:
     }
 
 
-def make_row(scenario: Scenario | None, command: str, mode: str | None, exit_code: int, error: str | None,
-             values: dict[str, Any] | None = None, /, **inputs: Any) -> dict[str, Any]:
+def make_row(
+    scenario: Scenario | None,
+    command: str,
+    mode: str | None,
+    exit_code: int,
+    error: str | None,
+    values: dict[str, Any] | None = None,
+    /,
+    **inputs: Any,
+) -> dict[str, Any]:
     """A result row: every key of ``ROW_KEYS`` (null unless given), then any other key of
     ``values``; the inputs from ``scenario`` when there is one, else from ``inputs``."""
     if command not in COMMANDS:
         raise ValueError(f"command {command!r}: expected one of {', '.join(COMMANDS)}")
-    from contract.version import build_info
+    from formation.contract.version import build_info
 
     row: dict[str, Any] = dict.fromkeys(ROW_KEYS)
     row.update(schema=ROW_SCHEMA, command=command, mode=mode)
@@ -147,8 +210,15 @@ def make_row(scenario: Scenario | None, command: str, mode: str | None, exit_cod
     return strict(row)
 
 
-def failure_row(scenario: Scenario | None, command: str, mode: str | None, exit_code: int, error: str,
-                /, **inputs: Any) -> dict[str, Any]:
+def failure_row(
+    scenario: Scenario | None,
+    command: str,
+    mode: str | None,
+    exit_code: int,
+    error: str,
+    /,
+    **inputs: Any,
+) -> dict[str, Any]:
     """The row of a run that failed before it had a result: every metric null. ``scenario`` is
     None when it did not load (then give what is known as ``inputs``: ``scenario="x.toml"``...)."""
     return make_row(scenario, command, mode, exit_code, error, None, **inputs)
@@ -212,8 +282,9 @@ def choose_engine(scenario: Scenario, engine: str = "auto") -> str:
     if engine == "batch":
         reason = unsupported(scenario)
         if reason is not None:
-            raise BatchUnsupported(f"engine batch: {reason}; use the scalar engine "
-                                   "(--engine scalar)")
+            raise BatchUnsupported(
+                f"engine batch: {reason}; use the scalar engine (--engine scalar)"
+            )
     return engine
 
 
@@ -249,8 +320,9 @@ def simulate(
         info={"engine": chosen},
         aborted=outcome.aborted,
         exit_code=EXIT_ABORTED if outcome.aborted else 0,
-        error=None if outcome.aborted is None else f"{outcome.aborted}; the run was aborted "
-        "(on_agent_loss = \"abort\")",
+        error=None
+        if outcome.aborted is None
+        else f'{outcome.aborted}; the run was aborted (on_agent_loss = "abort")',
     )
 
 
@@ -289,21 +361,28 @@ def run(
     does not complete: 3 when a process does not join in time, 4 when a follower is lost
     (``failure_row`` makes its row).
     """
-    from contract.errors import RunFailed
-    from orchestrator.distributed import make_run_id, run_distributed
+    from formation.contract.errors import RunFailed
+    from formation.orchestrator.distributed import make_run_id, run_distributed
 
     sc = load_scenario(scenario, overrides, faults)
     run_id = run_id or make_run_id(sc.name)
     if record is not None and not hasattr(record, "active"):  # recording: a bare path
-        from orchestrator.recording import RecordOptions
+        from formation.orchestrator.recording import RecordOptions
 
         record = RecordOptions(path=Path(record))
     start = time.perf_counter()
     try:
         outcome = run_distributed(
-            sc, zenoh=zenoh, progress=progress, run_id=run_id, join_timeout_s=join_timeout_s,
-            on_started=on_started, on_running=on_running, recording=record,
-            placement=None if hosts is None else load_inventory(str(hosts), sc.n), manual=manual,
+            sc,
+            zenoh=zenoh,
+            progress=progress,
+            run_id=run_id,
+            join_timeout_s=join_timeout_s,
+            on_started=on_started,
+            on_running=on_running,
+            recording=record,
+            placement=None if hosts is None else load_inventory(str(hosts), sc.n),
+            manual=manual,
             allow_version_mismatch=allow_version_mismatch,
         )
     except RunFailed as exc:
@@ -312,8 +391,9 @@ def run(
     wall = time.perf_counter() - start
     info = outcome.info
     if trajectory is not None:
-        outcome.trajectory.save(trajectory, trajectory_meta(sc, "run", "distributed", info.get("events", []),
-                                                           run_id))
+        outcome.trajectory.save(
+            trajectory, trajectory_meta(sc, "run", "distributed", info.get("events", []), run_id)
+        )
     loop = info.get("loop_wall_s") or 0.0
     summary_info = {
         "engine": "distributed",
@@ -330,9 +410,19 @@ def run(
         "unheard_by_cause": info.get("unheard_by_cause", {}),
     }
     if "recording" in info:  # recording: where, and whether every message made it
-        for key in ("recording", "messages_sent", "messages_recorded", "messages_lost", "lost_by_key",
-                    "recording_complete", "recording_error", "unverified", "scene_frames", "recorder_cpu_s",
-                    "log_messages_total"):
+        for key in (
+            "recording",
+            "messages_sent",
+            "messages_recorded",
+            "messages_lost",
+            "lost_by_key",
+            "recording_complete",
+            "recording_error",
+            "unverified",
+            "scene_frames",
+            "recorder_cpu_s",
+            "log_messages_total",
+        ):
             if key in info:
                 summary_info[key] = info[key]
     error = recording_problem(summary_info)
@@ -349,14 +439,24 @@ def run(
     )
 
 
-def trajectory_meta(scenario: Scenario, mode: str, engine: str, events: Sequence[Any],
-                    run_id: str | None = None) -> dict[str, Any]:
+def trajectory_meta(
+    scenario: Scenario, mode: str, engine: str, events: Sequence[Any], run_id: str | None = None
+) -> dict[str, Any]:
     """What a ``--trajectory`` file carries besides its arrays, so that ``formation report`` can
     read it: the scenario as run (its table, source and overrides), the loss / rejoin events,
     the mode and engine, the run id."""
-    return {"format": "formation.trajectory/1", "scenario": {"raw": dict(scenario.raw), "source": scenario.source,
-                                                             "overrides": list(scenario.overrides)},
-            "events": list(events), "mode": mode, "engine": engine, "run_id": run_id}
+    return {
+        "format": "formation.trajectory/1",
+        "scenario": {
+            "raw": dict(scenario.raw),
+            "source": scenario.source,
+            "overrides": list(scenario.overrides),
+        },
+        "events": list(events),
+        "mode": mode,
+        "engine": engine,
+        "run_id": run_id,
+    }
 
 
 def recording_problem(info: dict[str, Any]) -> str | None:
@@ -364,10 +464,13 @@ def recording_problem(info: dict[str, Any]) -> str | None:
     if info.get("recording_error"):
         return f"recording incomplete: {info['recording_error']}"
     if info.get("messages_lost"):
-        return (f"recording lost {info['messages_lost']} messages of {info.get('messages_sent')}: "
-                f"{info.get('lost_by_key')}")
+        return (
+            f"recording lost {info['messages_lost']} messages of {info.get('messages_sent')}: "
+            f"{info.get('lost_by_key')}"
+        )
     if "recording_complete" in info and not info["recording_complete"]:
         missing = [u for u in info.get("unverified") or [] if u.endswith("not received")]
-        return ("recording incomplete: the count could not be checked to the end: "
-                + ("; ".join(missing) or "no final counts"))
+        return "recording incomplete: the count could not be checked to the end: " + (
+            "; ".join(missing) or "no final counts"
+        )
     return None

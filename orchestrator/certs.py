@@ -15,7 +15,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
-from contract.errors import UserError
+from formation.contract.errors import UserError
 
 
 def _openssl(args: list[str], cwd: Path) -> None:
@@ -27,7 +27,9 @@ def _openssl(args: list[str], cwd: Path) -> None:
 
 def make_certs(directory: str, hosts: list[str], days: int = 30) -> list[Path]:
     if shutil.which("openssl") is None:
-        raise UserError("formation certs needs the openssl command (Debian: apt-get install openssl)")
+        raise UserError(
+            "formation certs needs the openssl command (Debian: apt-get install openssl)"
+        )
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     parsed = []
@@ -38,8 +40,22 @@ def make_certs(directory: str, hosts: list[str], days: int = 30) -> list[Path]:
         parsed.append((name, address))
     ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
     if not (out / "ca.pem").exists():
-        _openssl(["req", "-x509", *ec, "-keyout", "ca-key.pem", "-out", "ca.pem", "-days", str(days),
-                  "-subj", "/CN=formation throwaway CA"], out)
+        _openssl(
+            [
+                "req",
+                "-x509",
+                *ec,
+                "-keyout",
+                "ca-key.pem",
+                "-out",
+                "ca.pem",
+                "-days",
+                str(days),
+                "-subj",
+                "/CN=formation throwaway CA",
+            ],
+            out,
+        )
     written = [out / "ca.pem"]
     for name, address in parsed:
         bundle = out / name
@@ -53,10 +69,41 @@ def make_certs(directory: str, hosts: list[str], days: int = 30) -> list[Path]:
             f"subjectAltName={san}\nbasicConstraints=CA:FALSE\n"
             "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth,clientAuth\n"
         )
-        _openssl(["req", *ec, "-keyout", f"{name}-key.pem", "-out", f"{name}.csr", "-subj", f"/CN={name}"], bundle)
-        _openssl(["x509", "-req", "-in", f"{name}.csr", "-CA", "../ca.pem", "-CAkey", "../ca-key.pem",
-                  "-CAcreateserial", "-CAserial", "../ca.srl", "-out", f"{name}.pem", "-days", str(days),
-                  "-extfile", f"{name}.ext"], bundle)
+        _openssl(
+            [
+                "req",
+                *ec,
+                "-keyout",
+                f"{name}-key.pem",
+                "-out",
+                f"{name}.csr",
+                "-subj",
+                f"/CN={name}",
+            ],
+            bundle,
+        )
+        _openssl(
+            [
+                "x509",
+                "-req",
+                "-in",
+                f"{name}.csr",
+                "-CA",
+                "../ca.pem",
+                "-CAkey",
+                "../ca-key.pem",
+                "-CAcreateserial",
+                "-CAserial",
+                "../ca.srl",
+                "-out",
+                f"{name}.pem",
+                "-days",
+                str(days),
+                "-extfile",
+                f"{name}.ext",
+            ],
+            bundle,
+        )
         for tmp in (f"{name}.csr", f"{name}.ext"):
             (bundle / tmp).unlink(missing_ok=True)
         (bundle / f"{name}-key.pem").chmod(0o600)

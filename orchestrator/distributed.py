@@ -24,16 +24,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from contract import messages
-from contract.errors import RunFailed
-from contract.hosts import Placement
-from contract.keys import Keys
-from contract.scenario import Scenario
-from contract.trajectory import Trajectory
-from orchestrator.launch import Child, Launcher
-from orchestrator.placement import announce_manual, join_deadline, plan_network
-from orchestrator.versions import ALLOWED, REFUSED, REPORTED, BuildCheck
-from transport.net import (
+from formation.contract import messages
+from formation.contract.errors import RunFailed
+from formation.contract.hosts import Placement
+from formation.contract.keys import Keys
+from formation.contract.scenario import Scenario
+from formation.contract.trajectory import Trajectory
+from formation.orchestrator.launch import Child, Launcher
+from formation.orchestrator.placement import announce_manual, join_deadline, plan_network
+from formation.orchestrator.versions import ALLOWED, REFUSED, REPORTED, BuildCheck
+from formation.transport.net import (
     EventQueue,
     JoinTimeout,
     ZenohOptions,
@@ -43,12 +43,19 @@ from transport.net import (
     refused_connections,
     track_liveliness,
 )
-from transport.runtime import StopRequested, encode_scenario, heartbeat_deadline, scenario_key
+from formation.transport.runtime import (
+    StopRequested,
+    encode_scenario,
+    heartbeat_deadline,
+    scenario_key,
+)
 
 Progress = Callable[[int, int], None]
 OLDER_GRACE_S = 2.0  # how long a refused older build has to exit, so the run can name it
 # a follower's join failure for neighbours not in view (agent/process.py, wait_for_world_and_neighbours)
-NEIGHBOURS_UNSEEN = re.compile(r"cannot hear each other: no token of neighbours? (\d+(?:, \d+)*) in view")
+NEIGHBOURS_UNSEEN = re.compile(
+    r"cannot hear each other: no token of neighbours? (\d+(?:, \d+)*) in view"
+)
 
 
 @dataclass
@@ -94,12 +101,24 @@ def run_distributed(
         zenoh = dataclasses.replace(zenoh, lease_ms=int(scenario.run.loss_deadline_s * 1000))
     keys = Keys(run_id or make_run_id(scenario.name))
     recorded = recording is not None and recording.active
-    plan = plan_network(zenoh, placement if placement is not None else scenario.placement, tuple(manual),
-                        recorder=recorded, followers=scenario.ids, edges=scenario.topology.edges)
-    join_timeout = join_deadline(join_timeout_s, scenario.run.join_timeout_s,
-                                 "join_timeout_s" in (scenario.raw.get("run") or {}), plan.manual)
+    plan = plan_network(
+        zenoh,
+        placement if placement is not None else scenario.placement,
+        tuple(manual),
+        recorder=recorded,
+        followers=scenario.ids,
+        edges=scenario.topology.edges,
+    )
+    join_timeout = join_deadline(
+        join_timeout_s,
+        scenario.run.join_timeout_s,
+        "join_timeout_s" in (scenario.raw.get("run") or {}),
+        plan.manual,
+    )
     own = plan.own
-    tmp = Path(tempfile.mkdtemp(prefix=f"formation-{keys.run_id}-")) if work_dir is None else work_dir
+    tmp = (
+        Path(tempfile.mkdtemp(prefix=f"formation-{keys.run_id}-")) if work_dir is None else work_dir
+    )
     inbox = EventQueue()
     # SIGTERM ends the run like Ctrl-C (only the main thread may set handlers; from another
     # thread, e.g. two runs at once in a notebook, the caller's handling stays as it is).
@@ -108,13 +127,21 @@ def run_distributed(
     # the children's logs: in the run's directory when it is recorded (runs/<run>/logs/), else in the
     # temporary directory, which is kept when the run fails (its path is in the error)
     logs = (recording.path.parent if recorded and recording.path is not None else tmp) / "logs"
-    launcher = Launcher(logs, on_exit=lambda c, code: inbox.push("exit", c.name, str(code).encode()))
+    launcher = Launcher(
+        logs, on_exit=lambda c, code: inbox.push("exit", c.name, str(code).encode())
+    )
     ok = False
     try:
         with open_session(own) as session:
             payload = encode_scenario(scenario)
-            check = BuildCheck(keys.run_id, scenario_key(keys), payload,
-                               lambda r: plan.where(r.role, r.follower, r.host), inbox.push, allow_version_mismatch)
+            check = BuildCheck(
+                keys.run_id,
+                scenario_key(keys),
+                payload,
+                lambda r: plan.where(r.role, r.follower, r.host),
+                inbox.push,
+                allow_version_mismatch,
+            )
             queryable = session.declare_queryable(scenario_key(keys), check.on_query)
             live = session.liveliness().declare_subscriber(
                 keys.alive_all, inbox.liveliness_callback("alive"), history=True
@@ -130,40 +157,61 @@ def run_distributed(
             if recording is not None and recording.speed:  # --speed / --realtime: the world waits
                 world_extra += ["--pace", repr(recording.speed)]
             if recording is not None and recording.active:
-                from orchestrator import recording as rec_mod
+                from formation.orchestrator import recording as rec_mod
 
                 rec_bye = declare_publisher(session, keys.bye("orchestrator"))
-                builds_pub = declare_publisher(session, keys.builds)  # every process's build, for the log
+                builds_pub = declare_publisher(
+                    session, keys.builds
+                )  # every process's build, for the log
                 world_extra += ["--publish-state"] + ([] if recording.direct else ["--relay"])
             token = None if rec_mod else declare_token(session, keys.alive("orchestrator"))
             base = ["--run", keys.run_id, "--join-timeout", f"{join_timeout:g}"]
-            if rec_mod is not None:  # recording: every process waits for the recorder before it publishes
+            if (
+                rec_mod is not None
+            ):  # recording: every process waits for the recorder before it publishes
                 base.append("--wait-recorder")
 
             def args_of(role: str, fid: int | None = None) -> list[str]:
                 return [*base, *plan.options(role, fid).as_args()]
 
             common = args_of("leader")
-            launcher.open_masters([plan.host("leader"), *(plan.host("agent", i) for i in scenario.ids)], keys.run_id)
+            launcher.open_masters(
+                [plan.host("leader"), *(plan.host("agent", i) for i in scenario.ids)], keys.run_id
+            )
             spawn_start = time.monotonic()
-            world = launcher.spawn("world", [*args_of("world"), "--result", str(tmp / "result"), *world_extra])
+            world = launcher.spawn(
+                "world", [*args_of("world"), "--result", str(tmp / "result"), *world_extra]
+            )
             launcher.spawn("leader", common, host=plan.host("leader"))
             for i in scenario.ids:
                 if i not in plan.manual:
-                    launcher.spawn("agent", [*args_of("agent", i), "--id", str(i)], fid=i, host=plan.host("agent", i))
-            announce_manual(plan, keys.run_id, join_timeout, ("--wait-recorder",) if rec_mod is not None else ())
+                    launcher.spawn(
+                        "agent",
+                        [*args_of("agent", i), "--id", str(i)],
+                        fid=i,
+                        host=plan.host("agent", i),
+                    )
+            announce_manual(
+                plan, keys.run_id, join_timeout, ("--wait-recorder",) if rec_mod is not None else ()
+            )
             if rec_mod is not None:  # recording
-                rec_args, rec_summary = rec_mod.recorder_args(keys, scenario, recording, tmp,
-                                                              plan.options("recorder").as_args(), join_timeout)
+                rec_args, rec_summary = rec_mod.recorder_args(
+                    keys, scenario, recording, tmp, plan.options("recorder").as_args(), join_timeout
+                )
                 rec = launcher.spawn(rec_mod.MODULE, rec_args)
                 rec_mod.wait_ready(inbox, keys, rec, join_timeout)
                 token = declare_token(session, keys.alive("orchestrator"))
             if on_started is not None:
                 on_started([c.popen.pid for c in launcher.children if c is not rec], keys)
-            injector = FaultInjector(launcher, fault_pub.put,
-                                     lambda i: [*args_of("agent", i), "--id", str(i), "--rejoin"],
-                                     lambda i: plan.host("agent", i))
-            follower = RunFollower(inbox, keys, scenario, launcher, world, progress, plan.connect, injector)
+            injector = FaultInjector(
+                launcher,
+                fault_pub.put,
+                lambda i: [*args_of("agent", i), "--id", str(i), "--rejoin"],
+                lambda i: plan.host("agent", i),
+            )
+            follower = RunFollower(
+                inbox, keys, scenario, launcher, world, progress, plan.connect, injector
+            )
             if on_running is not None:
                 follower.on_tick0 = lambda: on_running(keys, time.monotonic() - spawn_start)
             follower.listen = (*plan.own.listen, *plan.world_listen, *plan.recorder_listen)
@@ -172,30 +220,51 @@ def run_distributed(
             follower.wait_joined(join_timeout)
             if rec_mod is not None:  # recording: every process's build into the log's metadata
                 follower.on_build = lambda: builds_pub.put(
-                    messages.encode_builds(0, follower.builds_sent, check.snapshot()))
+                    messages.encode_builds(0, follower.builds_sent, check.snapshot())
+                )
                 follower.publish_builds()
             follower.wait_world()
             info = dict(follower.info)
-            info["startup_s"] = round(follower.tick0_at - spawn_start, 4) if follower.tick0_at else None
+            info["startup_s"] = (
+                round(follower.tick0_at - spawn_start, 4) if follower.tick0_at else None
+            )
             result_dir = tmp / "result"
             info.update(json.loads((result_dir / "result.json").read_text()))
             traj = Trajectory.load(result_dir / "result.npz")
-            if rec_mod is not None and rec is not None:  # recording: the orchestrator's bye, then the counts
-                rec_bye.put(messages.encode_bye(max(follower.last_tick, 0), 0, "orchestrator",
-                                                {"sent_by_key": {"faults/done": injector.seq,
-                                                                 "builds": follower.builds_sent}}))
+            if (
+                rec_mod is not None and rec is not None
+            ):  # recording: the orchestrator's bye, then the counts
+                rec_bye.put(
+                    messages.encode_bye(
+                        max(follower.last_tick, 0),
+                        0,
+                        "orchestrator",
+                        {
+                            "sent_by_key": {
+                                "faults/done": injector.seq,
+                                "builds": follower.builds_sent,
+                            }
+                        },
+                    )
+                )
                 info.update(rec_mod.collect(follower, rec.name, rec_summary, recording))
             follower.wait_others(3.0)
             injector.cancel()
             # Every child as the launcher reaped it: pid and exit status (-9: SIGKILL; None: still
             # running, stopped below). Seen from outside the run's own bookkeeping (docs/faults.md).
-            info["processes"] = {c.name: {"pid": c.popen.pid, "exit": follower.exited.get(c.name)}
-                                 for c in launcher.children}
+            info["processes"] = {
+                c.name: {"pid": c.popen.pid, "exit": follower.exited.get(c.name)}
+                for c in launcher.children
+            }
             del token, prog_sub, fault_sub, fault_pub, live, queryable, beat_sub
         ok = True
-        info["logs"] = str(logs) if logs.parent != tmp or work_dir is not None else None  # None: deleted
+        info["logs"] = (
+            str(logs) if logs.parent != tmp or work_dir is not None else None
+        )  # None: deleted
         return DistributedOutcome(trajectory=traj, info=info)
-    except BaseException as exc:  # a failure, an interrupt: the children's logs are kept, and said where
+    except (
+        BaseException
+    ) as exc:  # a failure, an interrupt: the children's logs are kept, and said where
         exc.logs = str(logs)  # type: ignore[attr-defined]
         raise
     finally:
@@ -213,8 +282,17 @@ def _raise_stop(signum: int, frame: Any) -> None:
 class RunFollower:
     """Follows a run from the orchestrator's inbox: joins, progress, exits of children."""
 
-    def __init__(self, inbox: EventQueue, keys: Keys, scenario: Scenario, launcher: Launcher, world: Child,
-                 progress: Progress | None, endpoints: str, injector: FaultInjector | None = None) -> None:
+    def __init__(
+        self,
+        inbox: EventQueue,
+        keys: Keys,
+        scenario: Scenario,
+        launcher: Launcher,
+        world: Child,
+        progress: Progress | None,
+        endpoints: str,
+        injector: FaultInjector | None = None,
+    ) -> None:
         self.injector = injector
         self.inbox = inbox
         self.keys = keys
@@ -225,19 +303,33 @@ class RunFollower:
         self.endpoints = endpoints
         self.present: set[str] = set()
         self.ever_present: set[str] = set()  # every token seen at least once
-        self.waited_for: dict[str, tuple[int, ...]] = {}  # follower -> the absent neighbours it gave up on
+        self.waited_for: dict[
+            str, tuple[int, ...]
+        ] = {}  # follower -> the absent neighbours it gave up on
         self.exited: dict[str, int] = {}
         self.tick0_at: float | None = None
         self.last_tick = -1
         self.info: dict[str, Any] = {}
         self.on_tick0: Callable[[], None] | None = None
-        self.listen: tuple[str, ...] = ()  # the run's listen endpoints on this host (the refusal hint)
-        self.on_build: Callable[[], None] | None = None  # recording: publish the builds (after the join)
+        self.listen: tuple[
+            str, ...
+        ] = ()  # the run's listen endpoints on this host (the refusal hint)
+        self.on_build: Callable[[], None] | None = (
+            None  # recording: publish the builds (after the join)
+        )
         self.builds_sent = 0
-        self.older_refused: tuple[float, str] | None = None  # a query without a version: when, the line
-        self.heartbeat_at: dict[str, tuple[float, int]] = {}  # role -> (when, its tick) of its last heartbeat
-        self.recorder: tuple[str, Path | None] | None = None  # recording: the recorder's name and log
-        self.recorder_stalled: str | None = None  # recording: why, once its heartbeat stopped (on_stall)
+        self.older_refused: tuple[float, str] | None = (
+            None  # a query without a version: when, the line
+        )
+        self.heartbeat_at: dict[
+            str, tuple[float, int]
+        ] = {}  # role -> (when, its tick) of its last heartbeat
+        self.recorder: tuple[str, Path | None] | None = (
+            None  # recording: the recorder's name and log
+        )
+        self.recorder_stalled: str | None = (
+            None  # recording: why, once its heartbeat stopped (on_stall)
+        )
 
     def expected(self) -> dict[str, str]:
         out = {self.keys.alive("world"): "world", self.keys.alive("leader"): "leader"}
@@ -282,7 +374,11 @@ class RunFollower:
         if tag == REFUSED:  # an older build, which does not say who it is: named by its exit, below
             self.older_refused = self.older_refused or (time.monotonic(), line)
         elif tag == ALLOWED:
-            print(f"formation run: warning (--allow-version-mismatch): {line}", file=sys.stderr, flush=True)
+            print(
+                f"formation run: warning (--allow-version-mismatch): {line}",
+                file=sys.stderr,
+                flush=True,
+            )
         else:
             self.publish_builds()
 
@@ -302,7 +398,9 @@ class RunFollower:
                 raise RunFailed(f"{name} {child.where} was refused: {line}", JoinTimeout.exit_code)
         if time.monotonic() - at >= OLDER_GRACE_S:
             missing = [n for key, n in self.expected().items() if key not in self.present]
-            raise RunFailed(f"{line} (not joined: {', '.join(missing) or 'none'})", JoinTimeout.exit_code)
+            raise RunFailed(
+                f"{line} (not joined: {', '.join(missing) or 'none'})", JoinTimeout.exit_code
+            )
 
     def _child_failed(self, during: str) -> None:
         """A child exited with an error before the world finished: stop with its message (one
@@ -311,12 +409,18 @@ class RunFollower:
             child = next(c for c in self.launcher.children if c.name == name)
             if code != 0 and name != "world" and not child.expected_exit:
                 detail = " | ".join(child.last_lines(3)) or "(no output)"
-                if during == "before joining" and name in self.waited_for or self._waited_for_absent(name, code, detail):
+                if (
+                    during == "before joining"
+                    and name in self.waited_for
+                    or self._waited_for_absent(name, code, detail)
+                ):
                     continue  # a consequence: the neighbour it waited for never joined (wait_joined names it)
                 # 3: it could not join (e.g. a neighbour's link is not up: the line names both)
-                raise RunFailed(f"{name} {child.where} exited with code {code} {during}: {detail}"
-                                + failure_hint(child, code, detail),
-                                JoinTimeout.exit_code if during == "before joining" or code == 3 else 1)
+                raise RunFailed(
+                    f"{name} {child.where} exited with code {code} {during}: {detail}"
+                    + failure_hint(child, code, detail),
+                    JoinTimeout.exit_code if during == "before joining" or code == 3 else 1,
+                )
 
     def _waited_for_absent(self, name: str, code: int, detail: str) -> bool:
         """Whether follower ``name`` exited 3 at join because neighbours that never joined the
@@ -348,10 +452,16 @@ class RunFollower:
             if item is None and self.older_refused is not None:
                 self._older_build()
             if item is None:
-                missing = [self._who(name) for key, name in expected.items()
-                           if key not in self.present and name not in self.waited_for]
-                gave_up = "".join(f"; {name} gave up waiting for its neighbour{'s' if len(ids) > 1 else ''} "
-                                  f"{', '.join(map(str, ids))}" for name, ids in sorted(self.waited_for.items()))
+                missing = [
+                    self._who(name)
+                    for key, name in expected.items()
+                    if key not in self.present and name not in self.waited_for
+                ]
+                gave_up = "".join(
+                    f"; {name} gave up waiting for its neighbour{'s' if len(ids) > 1 else ''} "
+                    f"{', '.join(map(str, ids))}"
+                    for name, ids in sorted(self.waited_for.items())
+                )
                 raise RunFailed(
                     f"not joined after {timeout_s:g} s: {', '.join(missing)} "
                     f"(endpoints tried: {self.endpoints})" + gave_up + self._refusals(),
@@ -386,12 +496,15 @@ class RunFollower:
         """Stop the run (the world) or apply ``record.on_stall`` (the recorder) when a heartbeat
         is overdue; when the next one is due at the latest."""
         deadline = heartbeat_deadline(self.scenario.run.loss_deadline_s)
-        roles = ["world"] + (["recorder"] if self.recorder is not None and self.recorder_stalled is None else [])
+        roles = ["world"] + (
+            ["recorder"] if self.recorder is not None and self.recorder_stalled is None else []
+        )
         due = time.monotonic() + deadline
         for role in roles:
             silent = self.silent_for(role, since)
-            if silent > deadline or (role == "recorder" and self.recorder is not None
-                                     and self.recorder[0] in self.exited):  # a dead recorder: at once
+            if silent > deadline or (
+                role == "recorder" and self.recorder is not None and self.recorder[0] in self.exited
+            ):  # a dead recorder: at once
                 self._stalled(role, silent)
             else:
                 due = min(due, time.monotonic() + deadline - silent)
@@ -399,24 +512,37 @@ class RunFollower:
 
     def _stalled(self, role: str, silent: float) -> None:
         if role == "world":
-            raise RunFailed(f"the world (pid {self.world.popen.pid}, {self.world.where}) sent no heartbeat for "
-                            f"{silent:.1f} s (at tick {self.last_tick}): it is frozen or stuck, or its host is cut "
-                            f"off (run.loss_deadline_s = {self.scenario.run.loss_deadline_s:g})", 1)
+            raise RunFailed(
+                f"the world (pid {self.world.popen.pid}, {self.world.where}) sent no heartbeat for "
+                f"{silent:.1f} s (at tick {self.last_tick}): it is frozen or stuck, or its host is cut "
+                f"off (run.loss_deadline_s = {self.scenario.run.loss_deadline_s:g})",
+                1,
+            )
         assert self.recorder is not None
         name, path = self.recorder
         child = next(c for c in self.launcher.children if c.name == name)
         k = self.heartbeat_at.get("recorder", (0.0, 0))[1]
-        why = (f"exited with code {self.exited[name]}" if name in self.exited
-               else f"(pid {child.popen.pid}) sent no heartbeat for {silent:.1f} s: it is frozen or stalled")
-        salvage = (f"the log so far is salvageable: formation log recover {path} OUT" if path is not None
-                   else "the live view stopped")
+        why = (
+            f"exited with code {self.exited[name]}"
+            if name in self.exited
+            else f"(pid {child.popen.pid}) sent no heartbeat for {silent:.1f} s: it is frozen or stalled"
+        )
+        salvage = (
+            f"the log so far is salvageable: formation log recover {path} OUT"
+            if path is not None
+            else "the live view stopped"
+        )
         policy = self.scenario.record.on_stall
         line = f"the recorder {why} (recorded up to tick {k}, the run at tick {self.last_tick})"
         if policy == "abort":
-            raise RunFailed(f"{line}; stopping the run (record.on_stall = \"abort\"); {salvage}", 5)
+            raise RunFailed(f'{line}; stopping the run (record.on_stall = "abort"); {salvage}', 5)
         self.recorder_stalled = line
-        print(f"formation run: {line}; the run goes on unrecorded (record.on_stall = \"continue\") and will "
-              f"exit 5; {salvage}", file=sys.stderr, flush=True)
+        print(
+            f'formation run: {line}; the run goes on unrecorded (record.on_stall = "continue") and will '
+            f"exit 5; {salvage}",
+            file=sys.stderr,
+            flush=True,
+        )
 
     def _refusals(self) -> str:
         """A hint when sessions to the run's endpoints were refused meanwhile (transport/net.py:
@@ -425,8 +551,10 @@ class RunFollower:
         if not refused:
             return ""
         peers = ", ".join(f"{n} from {peer}" for peer, n in sorted(refused.items()))
-        return (f"; sessions to this run's endpoints were refused meanwhile ({peers}): a process with other "
-                "credentials? (the --auth file, or a --tls certificate not of this run's CA; it says so itself)")
+        return (
+            f"; sessions to this run's endpoints were refused meanwhile ({peers}): a process with other "
+            "credentials? (the --auth file, or a --tls certificate not of this run's CA; it says so itself)"
+        )
 
     def _who(self, name: str) -> str:
         """'agent 3 on lab2 (10.0.0.2)', 'agent 5 (started by hand)', 'world': a process and where."""
@@ -442,8 +570,11 @@ class RunFollower:
             exit_code = self.exited.get(child.name)
             if child is not self.world and exit_code not in (None, 0) and not child.expected_exit:
                 detail += f" | {self._who(child.name)} exited with code {exit_code}: " + (
-                    " | ".join(child.last_lines(2)) or "(no output)")
-        raise RunFailed(f"the world exited with code {code}: {detail}", code if code in (3, 4) else 1)
+                    " | ".join(child.last_lines(2)) or "(no output)"
+                )
+        raise RunFailed(
+            f"the world exited with code {code}: {detail}", code if code in (3, 4) else 1
+        )
 
     def wait_others(self, timeout_s: float) -> None:
         names = {c.name for c in self.launcher.children}
@@ -455,19 +586,24 @@ class RunFollower:
             self.handle(item)
 
 
-
 def failure_hint(child: Child, code: int, detail: str) -> str:
     """What a failure of a child started over SSH likely means (docs/multi-host.md)."""
     if child.host is None:
         return ""
     if code == 255:  # the OpenSSH client's own failure
-        return (f" (ssh {child.host.ssh_target} failed: check the host's address in the inventory, that its sshd "
-                "runs and that the key lets this host in without a prompt: BatchMode)")
+        return (
+            f" (ssh {child.host.ssh_target} failed: check the host's address in the inventory, that its sshd "
+            "runs and that the key lets this host in without a prompt: BatchMode)"
+        )
     if code == 2 and "unrecognized arguments" in detail:
         return " (the host may run an older build of formation: update its checkout)"
-    if code in (2, 127) and any(word in detail for word in ("no such file", "No such file", "not found", "--tls", "--auth")):
-        return (" (every host needs the package at its inventory's venv or python, and the files of --tls, "
-                "--auth and --zenoh-config at the same absolute path as on this host: docs/multi-host.md)")
+    if code in (2, 127) and any(
+        word in detail for word in ("no such file", "No such file", "not found", "--tls", "--auth")
+    ):
+        return (
+            " (every host needs the package at its inventory's venv or python, and the files of --tls, "
+            "--auth and --zenoh-config at the same absolute path as on this host: docs/multi-host.md)"
+        )
     return ""
 
 
@@ -478,8 +614,13 @@ class FaultInjector:
     publishes that tick, so the fault acts at exactly that tick (docs/faults.md).
     """
 
-    def __init__(self, launcher: Launcher, reply: Callable[[bytes], None],
-                 restart_args: Callable[[int], list[str]], host_of: Callable[[int], Any] = lambda i: None) -> None:
+    def __init__(
+        self,
+        launcher: Launcher,
+        reply: Callable[[bytes], None],
+        restart_args: Callable[[int], list[str]],
+        host_of: Callable[[int], Any] = lambda i: None,
+    ) -> None:
         self.host_of = host_of
         self.launcher = launcher
         self.reply = reply
@@ -500,7 +641,9 @@ class FaultInjector:
             if fid is None:
                 ok, detail = False, "a restart names a follower"
             else:
-                self.launcher.spawn("agent", self.restart_args(fid), fid=fid, host=self.host_of(fid))
+                self.launcher.spawn(
+                    "agent", self.restart_args(fid), fid=fid, host=self.host_of(fid)
+                )
         elif child is None or child.popen.poll() is not None:
             ok, detail = False, f"no live {role} {fid or ''} process"
         elif action == "kill":
@@ -509,13 +652,26 @@ class FaultInjector:
         else:  # freeze for a duration (wall clock), then thaw
             child.expected_exit = role == "agent"
             self.launcher.signal(child, signal.SIGSTOP)
-            timer = threading.Timer(float(req["duration"]), self.launcher.signal, (child, signal.SIGCONT))
+            timer = threading.Timer(
+                float(req["duration"]), self.launcher.signal, (child, signal.SIGCONT)
+            )
             timer.daemon = True
             timer.start()
             self.timers.append(timer)
-        self.done.append({"k": req["k"], "action": action, "role": role, "follower": fid, "ok": ok, "detail": detail})
+        self.done.append(
+            {
+                "k": req["k"],
+                "action": action,
+                "role": role,
+                "follower": fid,
+                "ok": ok,
+                "detail": detail,
+            }
+        )
         if role != "world":
-            self.reply(messages.encode_fault_done(req["k"], self.seq, action, role, fid, ok, detail))
+            self.reply(
+                messages.encode_fault_done(req["k"], self.seq, action, role, fid, ok, detail)
+            )
             self.seq += 1
 
     def cancel(self) -> None:

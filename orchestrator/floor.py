@@ -1,8 +1,8 @@
 """The lockstep floor of ``formation bench``: the bare two-hop loop with the run's Zenoh settings.
 
-``python -m orchestrator.floor world --n N --ticks K --run RUN --connect EP --listen WEP`` publishes tick k
+``python -m formation.orchestrator.floor world --n N --ticks K --run RUN --connect EP --listen WEP`` publishes tick k
 (one small msgpack message on ``floor/<run>/tick``), waits until each of the N
-``python -m orchestrator.floor agent --id I ...`` processes has answered it with one small
+``python -m formation.orchestrator.floor agent --id I ...`` processes has answered it with one small
 msgpack message on ``floor/<run>/ans/<i>``, and repeats K times. No law, no recording, no
 per-follower inbox: what is left is what any tick of a run costs at least (two network hops,
 N + 1 Python deliveries, N + 1 msgpack encodes and decodes).
@@ -47,7 +47,7 @@ from typing import Any
 
 import msgpack
 
-from transport.net import (
+from formation.transport.net import (
     EventQueue,
     declare_publisher,
     declare_token,
@@ -58,9 +58,9 @@ from transport.net import (
     track_liveliness,
     wait_for_tokens,
 )
-from transport.runtime import StopRequested, install_stop_signals, node_main
+from formation.transport.runtime import StopRequested, install_stop_signals, node_main
 
-PROG = "python -m orchestrator.floor"
+PROG = "python -m formation.orchestrator.floor"
 
 
 def _prefix(run: str) -> str:
@@ -68,7 +68,7 @@ def _prefix(run: str) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from transport.net import add_zenoh_args
+    from formation.transport.net import add_zenoh_args
 
     p = argparse.ArgumentParser(prog=PROG, description="The bare lockstep of formation bench.")
     p.add_argument("role", choices=("world", "agent"))
@@ -77,42 +77,63 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--id", type=int, default=0, dest="fid", help="agent: its id, 1..N")
     p.add_argument("--ticks", type=int, default=1000, help="world: how many ticks to time")
     p.add_argument("--dim", type=int, default=2, help="size of the vectors in an answer")
-    p.add_argument("--fanout", choices=("one", "each"), default="one",
-                   help="one broadcast tick message, or one message per agent (default one)")
-    p.add_argument("--work", choices=("none", "law"), default="none",
-                   help="none: answer at once; law: do a real follower's decode, step and encode")
-    p.add_argument("--neighbours", default="", metavar="J,K,...",
-                   help="agent: also hear these agents (the neighbour floor): answer tick k once their "
-                        "messages of tick k - 1 are in")
+    p.add_argument(
+        "--fanout",
+        choices=("one", "each"),
+        default="one",
+        help="one broadcast tick message, or one message per agent (default one)",
+    )
+    p.add_argument(
+        "--work",
+        choices=("none", "law"),
+        default="none",
+        help="none: answer at once; law: do a real follower's decode, step and encode",
+    )
+    p.add_argument(
+        "--neighbours",
+        default="",
+        metavar="J,K,...",
+        help="agent: also hear these agents (the neighbour floor): answer tick k once their "
+        "messages of tick k - 1 are in",
+    )
     p.add_argument("--join-timeout", type=float, default=30.0, metavar="S")
-    p.add_argument("--tick-deadline", type=float, default=5.0, metavar="S",
-                   help="world: give up when a tick's answers take longer than this")
+    p.add_argument(
+        "--tick-deadline",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="world: give up when a tick's answers take longer than this",
+    )
     p.add_argument("--die-with-parent", action="store_true", help=argparse.SUPPRESS)
     add_zenoh_args(p)
     return p
 
 
 def tick_message(k: int, end: bool = False) -> bytes:
-    return msgpack.packb({"ver": 1, "type": "tick", "k": k, "seq": k, "src": "world", "t": k * 0.01,
-                          "end": end}, use_bin_type=True)
+    return msgpack.packb(
+        {"ver": 1, "type": "tick", "k": k, "seq": k, "src": "world", "t": k * 0.01, "end": end},
+        use_bin_type=True,
+    )
 
 
 def answer_message(k: int, fid: int, dim: int) -> bytes:
     """The size and shape of a follower's ``out``: three float64 vectors."""
     z = [0.0] * dim
-    return msgpack.packb({"ver": 1, "type": "out", "k": k, "seq": k, "src": fid, "u": z, "p0hat": z,
-                          "v0hat": z}, use_bin_type=True)
+    return msgpack.packb(
+        {"ver": 1, "type": "out", "k": k, "seq": k, "src": fid, "u": z, "p0hat": z, "v0hat": z},
+        use_bin_type=True,
+    )
 
 
 def law_answerer(n: int, fid: int) -> Callable[[int], bytes]:
     """A real follower's work for one tick, on its tick-0 inbox of the bench's grid formation:
     decode the inbox, step the AgentCore, encode the out (stamped with tick k)."""
-    from agent.core import AgentCore
-    from contract import messages
-    from contract.scenario import scenario_from_dict
-    from leader.core import LeaderCore
-    from orchestrator.bench import grid_scenario_dict
-    from world.core import WorldCore
+    from formation.agent.core import AgentCore
+    from formation.contract import messages
+    from formation.contract.scenario import scenario_from_dict
+    from formation.leader.core import LeaderCore
+    from formation.orchestrator.bench import grid_scenario_dict
+    from formation.world.core import WorldCore
 
     scenario = scenario_from_dict(grid_scenario_dict(n, 100), source="<floor>")
     lead = LeaderCore(scenario)
@@ -122,7 +143,10 @@ def law_answerer(n: int, fid: int) -> Callable[[int], bytes]:
     core = AgentCore(scenario, fid)
     # its neighbours' data of tick 0, as they send it (their first reports)
     world = WorldCore(scenario)
-    firsts = {j: AgentCore(scenario, j).first_report(b) for j, b in enumerate(world.inboxes(lead.p0, lead.v0), 1)}
+    firsts = {
+        j: AgentCore(scenario, j).first_report(b)
+        for j, b in enumerate(world.inboxes(lead.p0, lead.v0), 1)
+    }
 
     def answer(k: int) -> bytes:
         inbox = messages.decode_inbox(payload, scenario.dim)
@@ -150,7 +174,9 @@ def run_floor(args: argparse.Namespace) -> int:
         return agent(session, inbox, prefix, args, opts.endpoints())
 
 
-def world(session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace, endpoints: str) -> int:
+def world(
+    session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace, endpoints: str
+) -> int:
     start = time.monotonic()
     n = args.n
     present: set[str] = set()
@@ -163,7 +189,7 @@ def world(session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace
         pubs = [declare_publisher(session, f"{prefix}/to/{i}") for i in range(1, n + 1)]
     progress = declare_publisher(session, f"{prefix}/progress")
     if args.work == "law":
-        from contract import messages
+        from formation.contract import messages
 
         def tick_of(payload: bytes) -> int:
             return messages.decode_out(payload, args.dim).k
@@ -173,8 +199,14 @@ def world(session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace
             return int(msgpack.unpackb(payload, raw=False)["k"])
 
     token = declare_token(session, f"{prefix}/alive/world")
-    wait_for_tokens(inbox, present, [f"{prefix}/alive/ready/{i}" for i in range(1, n + 1)],
-                    args.join_timeout, "floor world: waiting for the agents", endpoints)
+    wait_for_tokens(
+        inbox,
+        present,
+        [f"{prefix}/alive/ready/{i}" for i in range(1, n + 1)],
+        args.join_timeout,
+        "floor world: waiting for the agents",
+        endpoints,
+    )
     joined = time.monotonic()
     marks = {args.ticks // 10, (9 * args.ticks) // 10}  # where formation bench reads CPU times
     t0 = time.monotonic()
@@ -191,8 +223,11 @@ def world(session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace
         while got < n:
             item = inbox.get(end - time.monotonic())
             if item is None:
-                print(f"{PROG} world: tick {k}: {got} of {n} answers within {args.tick_deadline:g} s",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"{PROG} world: tick {k}: {got} of {n} answers within {args.tick_deadline:g} s",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 return 1
             tag, _key, payload = item
             if tag == "ans":
@@ -205,38 +240,68 @@ def world(session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace
     wall = time.monotonic() - t0
     for pub in [one] if pubs is None else pubs:
         pub.put(tick_message(args.ticks, end=True))
-    print(json.dumps({"ticks": args.ticks, "n": n, "wall_s": wall, "ticks_per_s": args.ticks / wall,
-                      "join_s": joined - start, "fanout": args.fanout}), flush=True)
+    print(
+        json.dumps(
+            {
+                "ticks": args.ticks,
+                "n": n,
+                "wall_s": wall,
+                "ticks_per_s": args.ticks / wall,
+                "join_s": joined - start,
+                "fanout": args.fanout,
+            }
+        ),
+        flush=True,
+    )
     del sub, live, token
     return 0
 
 
-def agent(session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace, endpoints: str) -> int:
+def agent(
+    session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace, endpoints: str
+) -> int:
     fid = args.fid
     key = f"{prefix}/tick" if args.fanout == "one" else f"{prefix}/to/{fid}"
-    answer = law_answerer(args.n, fid) if args.work == "law" else (lambda k: answer_message(k, fid, args.dim))
+    answer = (
+        law_answerer(args.n, fid)
+        if args.work == "law"
+        else (lambda k: answer_message(k, fid, args.dim))
+    )
     neighbours = [int(x) for x in args.neighbours.split(",") if x.strip()]
     sub = session.declare_subscriber(key, inbox.callback("tick"))
-    nbr_subs = [session.declare_subscriber(f"{prefix}/nbr/{j}", inbox.callback("nbr")) for j in neighbours]
+    nbr_subs = [
+        session.declare_subscriber(f"{prefix}/nbr/{j}", inbox.callback("nbr")) for j in neighbours
+    ]
     pub = declare_publisher(session, f"{prefix}/ans/{fid}")
     # as the run's, with its default emulated links: its own publisher, BLOCK, not express
     nbr_pub = declare_publisher(session, f"{prefix}/nbr/{fid}") if neighbours else None
     present: set[str] = set()
     live = subscribe_liveliness(session, f"{prefix}/alive/**", inbox)
     token = declare_token(session, f"{prefix}/alive/agent/{fid}")
-    wait_for_tokens(inbox, present, [f"{prefix}/alive/world", *(f"{prefix}/alive/agent/{j}" for j in neighbours)],
-                    args.join_timeout, f"floor agent {fid}: waiting for the world and its neighbours", endpoints)
+    wait_for_tokens(
+        inbox,
+        present,
+        [f"{prefix}/alive/world", *(f"{prefix}/alive/agent/{j}" for j in neighbours)],
+        args.join_timeout,
+        f"floor agent {fid}: waiting for the world and its neighbours",
+        endpoints,
+    )
     # Announce only now: once the world sees every agent's ready token it ticks, and each agent has
     # its subscribers declared and the world's (and its neighbours') in view: the run's join
     # handshake, per link.
     ready = declare_token(session, f"{prefix}/alive/ready/{fid}")
     heard: dict[int, int] = {}  # tick -> how many neighbours' messages of that tick are in
-    pending: int | None = None  # a tick received, waiting for the neighbours' messages of the one before
+    pending: int | None = (
+        None  # a tick received, waiting for the neighbours' messages of the one before
+    )
     while True:
         item = inbox.get(args.join_timeout)
         if item is None:
-            print(f"{PROG} agent {fid}: no tick for {args.join_timeout:g} s (endpoints: {endpoints})",
-                  file=sys.stderr, flush=True)
+            print(
+                f"{PROG} agent {fid}: no tick for {args.join_timeout:g} s (endpoints: {endpoints})",
+                file=sys.stderr,
+                flush=True,
+            )
             return 3
         tag, _key, payload = item
         if tag == "stop":
@@ -253,7 +318,9 @@ def agent(session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace
         if pending is not None and (pending == 0 or heard.get(pending - 1, 0) >= len(neighbours)):
             k, pending = pending, None
             heard.pop(k - 1, None)
-            if nbr_pub is not None:  # first, as a follower of the run sends its data (agent/process.py)
+            if (
+                nbr_pub is not None
+            ):  # first, as a follower of the run sends its data (agent/process.py)
                 nbr_pub.put(answer_message(k, fid, 2 * args.dim))  # its data: p, v, p0hat, v0hat
             pub.put(answer(k))
     del token, ready, sub, nbr_subs, live

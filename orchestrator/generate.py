@@ -55,10 +55,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from contract.errors import UserError
-from contract.geometry import closest_pair
-from contract.graph import unreached
-from contract.scenario.dump import fmt_value
+from formation.contract.errors import UserError
+from formation.contract.geometry import closest_pair
+from formation.contract.graph import unreached
+from formation.contract.scenario.dump import fmt_value
 
 Array = NDArray[np.float64]
 
@@ -66,10 +66,27 @@ SHAPES = ("ring", "grid", "sphere", "wedge")
 TOPOLOGIES = ("ring", "k-nearest:K", "delaunay", "complete")
 
 # The paper's Example 1 (docs/model.md, "The paper's two simulations, as read").
-CONTROL = {"k1": -1.0, "k2": -0.3, "k3": 0.0, "eps1": 2.0, "eps2": 2.0, "ca": True, "cp": True,
-           "chattering_free": True}
-FIELD = {"r": 1.0, "r_out": 5.0, "r_bar": 6.0, "R_t": 32.0, "R_in": 35.0, "R_out": 39.0,
-         "delta_ca": 200.0, "delta_conn": 200.0, "mu": 0.1}
+CONTROL = {
+    "k1": -1.0,
+    "k2": -0.3,
+    "k3": 0.0,
+    "eps1": 2.0,
+    "eps2": 2.0,
+    "ca": True,
+    "cp": True,
+    "chattering_free": True,
+}
+FIELD = {
+    "r": 1.0,
+    "r_out": 5.0,
+    "r_bar": 6.0,
+    "R_t": 32.0,
+    "R_in": 35.0,
+    "R_out": 39.0,
+    "delta_ca": 200.0,
+    "delta_conn": 200.0,
+    "mu": 0.1,
+}
 INITIAL_MARGIN = 1.0  # initial pairs at least 2 r + this apart
 DELAUNAY_3D_FALLBACK_K = 6
 WEDGE_HALF_ANGLE = math.radians(30.0)
@@ -103,7 +120,9 @@ def shape_offsets(shape: str, n: int, dim: int, spacing: float) -> Array:
         pts = _grid(n, dim, spacing)
     elif shape == "sphere":
         if dim != 3:
-            raise GenerateError("--shape sphere needs --dim 3 (for a filled 2-D formation use --shape grid)")
+            raise GenerateError(
+                "--shape sphere needs --dim 3 (for a filled 2-D formation use --shape grid)"
+            )
         pts = _sphere(n, spacing)
     elif shape == "wedge":
         pts = _wedge(n, spacing)
@@ -158,7 +177,9 @@ def grid_edges(n: int, dim: int) -> list[tuple[int, int]]:
 def _grid(n: int, dim: int, spacing: float) -> Array:
     cells = grid_lattice(n, dim)
     # x decreases along a row (behind the leader, which travels towards +x), y across rows.
-    cols = [-spacing * cells[:, 0], spacing * cells[:, 1]] + ([spacing * cells[:, 2]] if dim == 3 else [])
+    cols = [-spacing * cells[:, 0], spacing * cells[:, 1]] + (
+        [spacing * cells[:, 2]] if dim == 3 else []
+    )
     return np.stack(cols, axis=1).astype(np.float64)
 
 
@@ -180,7 +201,12 @@ def _wedge(n: int, spacing: float) -> Array:
     for i in range(1, n):
         k = (i + 1) // 2  # position along the arm
         side = 1.0 if i % 2 else -1.0  # alternately left and right
-        pts.append((-spacing * k * math.cos(WEDGE_HALF_ANGLE), side * spacing * k * math.sin(WEDGE_HALF_ANGLE)))
+        pts.append(
+            (
+                -spacing * k * math.cos(WEDGE_HALF_ANGLE),
+                side * spacing * k * math.sin(WEDGE_HALF_ANGLE),
+            )
+        )
     return np.array(pts, dtype=np.float64)
 
 
@@ -209,12 +235,18 @@ def parse_topology(text: str) -> tuple[str, int]:
     if text.startswith(("k-nearest:", "knn:")):
         value = text.split(":", 1)[1]
         if not value.isdigit() or int(value) < 1:
-            raise GenerateError(f"--topology {text!r}: K must be a positive integer, e.g. k-nearest:3")
+            raise GenerateError(
+                f"--topology {text!r}: K must be a positive integer, e.g. k-nearest:3"
+            )
         return "k-nearest", int(value)
-    raise GenerateError(f"--topology {text!r}: expected one of ring, k-nearest:K, delaunay, complete")
+    raise GenerateError(
+        f"--topology {text!r}: expected one of ring, k-nearest:K, delaunay, complete"
+    )
 
 
-def topology_edges(kind: str, k: int, offsets: Array, notes: list[str]) -> tuple[list[tuple[int, int]], str]:
+def topology_edges(
+    kind: str, k: int, offsets: Array, notes: list[str]
+) -> tuple[list[tuple[int, int]], str]:
     """Edges (1-based, (low, high), sorted) and the name of the topology actually built."""
     n = offsets.shape[0]
     if kind == "ring":
@@ -271,9 +303,13 @@ def delaunay_edges_2d(points: Array) -> list[tuple[int, int]]:
     pts = points + rng.uniform(-1e-7, 1e-7, points.shape) * spread
     centre = pts.mean(axis=0)
     big = 100.0 * spread
-    sup = np.array([centre + big * np.array([0.0, 3.0]),
-                    centre + big * np.array([-3.0, -2.0]),
-                    centre + big * np.array([3.0, -2.0])])
+    sup = np.array(
+        [
+            centre + big * np.array([0.0, 3.0]),
+            centre + big * np.array([-3.0, -2.0]),
+            centre + big * np.array([3.0, -2.0]),
+        ]
+    )
     allp = np.concatenate([pts, sup])
     cap = 2 * n + 8
     tri = np.zeros((cap * 2, 3), dtype=np.intp)
@@ -326,8 +362,11 @@ def delaunay_edges_2d(points: Array) -> list[tuple[int, int]]:
         # the Delaunay triangulation of the real points has no such triangle.
         (ax, ay), (bx, by), (cx, cy) = points[a], points[b], points[c]
         area2 = abs((bx - ax) * (cy - ay) - (by - ay) * (cx - ax))
-        longest = max(np.sum((points[a] - points[b]) ** 2), np.sum((points[b] - points[c]) ** 2),
-                      np.sum((points[c] - points[a]) ** 2))
+        longest = max(
+            np.sum((points[a] - points[b]) ** 2),
+            np.sum((points[b] - points[c]) ** 2),
+            np.sum((points[c] - points[a]) ** 2),
+        )
         if area2 <= 1e-9 * longest:
             continue
         for u, w in ((a, b), (b, c), (c, a)):
@@ -340,7 +379,9 @@ def delaunay_edges_2d(points: Array) -> list[tuple[int, int]]:
 # --------------------------------------------------------------------------------------------
 
 
-def swap_slots(n: int, edges: Sequence[tuple[int, int]], rng: np.random.Generator) -> tuple[NDArray[np.intp], int]:
+def swap_slots(
+    n: int, edges: Sequence[tuple[int, int]], rng: np.random.Generator
+) -> tuple[NDArray[np.intp], int]:
     """A seeded maximal matching of the graph: each matched pair starts in each other's slot.
     Returns (slot each follower starts in, 0-based; number of swapped pairs)."""
     slot = np.arange(n)
@@ -355,9 +396,16 @@ def swap_slots(n: int, edges: Sequence[tuple[int, int]], rng: np.random.Generato
     return slot, pairs
 
 
-def initial_positions(offsets: Array, leader_p: Array, edges: Sequence[tuple[int, int]], jitter: float,
-                      rng: np.random.Generator, min_gap: float, max_link: float,
-                      start_slot: NDArray[np.intp] | None = None) -> Array:
+def initial_positions(
+    offsets: Array,
+    leader_p: Array,
+    edges: Sequence[tuple[int, int]],
+    jitter: float,
+    rng: np.random.Generator,
+    min_gap: float,
+    max_link: float,
+    start_slot: NDArray[np.intp] | None = None,
+) -> Array:
     """Offsets (of ``start_slot``, default their own) + leader position + seeded noise uniform in
     a ball of radius ``jitter``; a follower too close to another (< min_gap) or with a link
     >= max_link gets a new draw (up to 200 rounds)."""
@@ -381,15 +429,22 @@ def initial_positions(offsets: Array, leader_p: Array, edges: Sequence[tuple[int
     lengths = _edge_lengths(p, edges)
     if len(lengths) and lengths.max() >= max_link:
         e = int(np.argmax(lengths))
-        why = (f"the link {edges[e][0]}-{edges[e][1]} would start {lengths[e]:.4g} long, not under R_t = {max_link:g}"
-               + ("; --swap moves followers one link away from their slots: use a denser --topology" if start_slot is not None else ""))
+        why = (
+            f"the link {edges[e][0]}-{edges[e][1]} would start {lengths[e]:.4g} long, not under R_t = {max_link:g}"
+            + (
+                "; --swap moves followers one link away from their slots: use a denser --topology"
+                if start_slot is not None
+                else ""
+            )
+        )
     else:
         why = f"some pair would start closer than {min_gap:g} (2 r + {INITIAL_MARGIN:g}); use a smaller --jitter"
     raise GenerateError(f"could not place the initial positions (--jitter {jitter:g}): {why}")
 
 
-def _violators(p: Array, edges: Sequence[tuple[int, int]], min_gap: float, max_link: float,
-               chunk: int = 512) -> set[int]:
+def _violators(
+    p: Array, edges: Sequence[tuple[int, int]], min_gap: float, max_link: float, chunk: int = 512
+) -> set[int]:
     n = p.shape[0]
     bad: set[int] = set()
     for start in range(0, n, chunk):
@@ -398,11 +453,11 @@ def _violators(p: Array, edges: Sequence[tuple[int, int]], min_gap: float, max_l
         d = np.sqrt(np.sum(rel * rel, axis=-1))
         rows = np.arange(block.shape[0])
         d[rows, rows + start] = np.inf
-        for r, c in zip(*np.nonzero(d < min_gap)):
+        for r, c in zip(*np.nonzero(d < min_gap), strict=False):
             bad.add(int(max(start + r, c)))  # redraw the higher id of the pair
     if edges:
         lengths = _edge_lengths(p, edges)
-        for (a, b), length in zip(edges, lengths):
+        for (_, b), length in zip(edges, lengths, strict=False):
             if length >= max_link:
                 bad.add(b - 1)
     return bad
@@ -425,7 +480,9 @@ def to_toml(raw: dict[str, Any], header: Sequence[str]) -> str:
     if edges:
         lines.append("edges = [")
         for start in range(0, len(edges), 8):
-            lines.append("    " + ", ".join(fmt_value(list(e)) for e in edges[start : start + 8]) + ",")
+            lines.append(
+                "    " + ", ".join(fmt_value(list(e)) for e in edges[start : start + 8]) + ","
+            )
         lines.append("]")
     else:
         lines.append("edges = []")
@@ -445,12 +502,16 @@ def parse_ids(text: str, n: int, flag: str = "--leader-links") -> list[int]:
     try:
         ids = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise GenerateError(f"{flag} {text!r}: expected follower ids separated by commas, e.g. 1,2") from None
+        raise GenerateError(
+            f"{flag} {text!r}: expected follower ids separated by commas, e.g. 1,2"
+        ) from None
     if not ids:
         raise GenerateError(f"{flag} {text!r}: at least one follower must hear the leader")
     for i in ids:
         if not 1 <= i <= n:
-            raise GenerateError(f"{flag} {text!r}: follower {i} does not exist (followers are 1..{n})")
+            raise GenerateError(
+                f"{flag} {text!r}: follower {i} does not exist (followers are 1..{n})"
+            )
     if len(set(ids)) != len(ids):
         raise GenerateError(f"{flag} {text!r}: a follower is listed twice")
     return sorted(ids)
@@ -460,9 +521,13 @@ def parse_vector(text: str, dim: int, flag: str) -> list[float]:
     try:
         vals = [float(x) for x in text.split(",")]
     except ValueError:
-        raise GenerateError(f"{flag} {text!r}: expected {dim} numbers separated by commas") from None
+        raise GenerateError(
+            f"{flag} {text!r}: expected {dim} numbers separated by commas"
+        ) from None
     if len(vals) != dim or not all(math.isfinite(x) for x in vals):
-        raise GenerateError(f"{flag} {text!r}: expected {dim} finite numbers separated by commas (--dim {dim})")
+        raise GenerateError(
+            f"{flag} {text!r}: expected {dim} finite numbers separated by commas (--dim {dim})"
+        )
     return vals
 
 
@@ -500,7 +565,11 @@ def generate(
         raise GenerateError(f"--jitter {jitter!r}: must be >= 0")
     if seed < 0:
         raise GenerateError(f"--seed {seed}: must be >= 0")
-    links = parse_ids(leader_links, n) if isinstance(leader_links, str) else parse_ids(",".join(map(str, leader_links)), n)
+    links = (
+        parse_ids(leader_links, n)
+        if isinstance(leader_links, str)
+        else parse_ids(",".join(map(str, leader_links)), n)
+    )
     kind, k = parse_topology(topology)
     v0 = list(map(float, leader_v)) if leader_v is not None else default_leader_v(dim)
     if len(v0) != dim:
@@ -526,8 +595,13 @@ def generate(
         raise GenerateError(
             f"{what}, topology {used}: neighbours {a} and {b} are {lengths[e]:.4g} apart in the formation, "
             f"not inside R_t = {R_t:g}; use a sparser --topology (ring, k-nearest:K), a smaller --spacing "
-            f"or fewer followers" + (" (a Delaunay triangulation has the convex hull's edges: long on a ring "
-                                     "or a partly filled grid)" if kind == "delaunay" else "")
+            f"or fewer followers"
+            + (
+                " (a Delaunay triangulation has the convex hull's edges: long on a ring "
+                "or a partly filled grid)"
+                if kind == "delaunay"
+                else ""
+            )
         )
     cut_off = unreached(n, edges)
     if cut_off:
@@ -543,14 +617,16 @@ def generate(
     start_slot, swapped = swap_slots(n, edges, rng) if swap else (None, 0)
     p_init = initial_positions(offsets, leader_p, edges, jitter, rng, min_gap, R_t, start_slot)
 
-    command = canonical_command(n, shape, topology, dim, links, seed, spacing, name, T, dt, jitter, leader_v, swap)
+    command = canonical_command(
+        n, shape, topology, dim, links, seed, spacing, name, T, dt, jitter, leader_v, swap
+    )
     if output:
         command += f" -o {output}"
     ticks = round(T / dt)
     raw: dict[str, Any] = {
         "name": name,
         "description": f"generated: {shape} of {n} followers in {dim}-D, topology {used}, leader heard by "
-                       f"{', '.join(map(str, links))}",
+        f"{', '.join(map(str, links))}",
         "dim": dim,
         "run": {"dt": float(dt), "T": float(T), "seed": int(seed)},
         "control": dict(CONTROL),
@@ -558,7 +634,11 @@ def generate(
         "topology": {"edges": [list(e) for e in edges], "leader_links": links},
         "leader": {"p": [float(x) for x in leader_p], "v": v0, "input": {"kind": "zero"}},
         "followers": [
-            {"p": [float(x) for x in p_init[i]], "v": [0.0] * dim, "tau": [float(x) for x in offsets[i]]}
+            {
+                "p": [float(x) for x in p_init[i]],
+                "v": [0.0] * dim,
+                "tau": [float(x) for x in offsets[i]],
+            }
             for i in range(n)
         ],
     }
@@ -566,12 +646,16 @@ def generate(
     init_link = float(_edge_lengths(p_init, edges).max()) if edges else 0.0
     header = [
         f"Generated by: {command}",
-        (f"{shape} of {n} followers in {dim}-D{' (flat, z = 0)' if dim == 3 and shape in ('ring', 'wedge') else ''}, "
-         f"topology {used} ({len(edges)} edges), leader heard by {', '.join(map(str, links))}; "
-         f"the paper's Example 1 gains and radii; autonomous leader at v0 = {fmt_value(v0)}."),
-        (f"Checked: in formation every pair > r_bar = {r_bar:g} apart (closest "
-         f"{closest_pair(offsets)[0] if n > 1 else math.inf:.4g}), every link < R_t = {R_t:g} (longest "
-         f"{float(lengths.max()) if len(lengths) else 0.0:.4g}); graph connected;"),
+        (
+            f"{shape} of {n} followers in {dim}-D{' (flat, z = 0)' if dim == 3 and shape in ('ring', 'wedge') else ''}, "
+            f"topology {used} ({len(edges)} edges), leader heard by {', '.join(map(str, links))}; "
+            f"the paper's Example 1 gains and radii; autonomous leader at v0 = {fmt_value(v0)}."
+        ),
+        (
+            f"Checked: in formation every pair > r_bar = {r_bar:g} apart (closest "
+            f"{closest_pair(offsets)[0] if n > 1 else math.inf:.4g}), every link < R_t = {R_t:g} (longest "
+            f"{float(lengths.max()) if len(lengths) else 0.0:.4g}); graph connected;"
+        ),
         f"initially every pair >= {min_gap:g} apart (closest {init_min:.4g}), every link < R_t (longest {init_link:.4g}).",
         f"{ticks} ticks of dt = {dt:g} s. Initial positions: offsets + noise in a ball of radius {jitter:g}, seed {seed}"
         + (f"; {swapped} neighbour pairs start in each other's slots (--swap)." if swap else "."),
@@ -581,21 +665,35 @@ def generate(
     back = tomllib.loads(text)
     if back != raw:
         raise AssertionError("generated TOML does not read back to the same values")
-    from contract.scenario import scenario_from_dict
+    from formation.contract.scenario import scenario_from_dict
 
     scenario_from_dict(back, source=f"<formation new {name}>")
     return Generated(text=text, raw=raw, command=command, notes=notes, topology_used=used)
 
 
-def canonical_command(n: int, shape: str, topology: str, dim: int, links: Sequence[int], seed: int,
-                      spacing: float, name: str, T: float, dt: float, jitter: float,
-                      leader_v: Sequence[float] | None, swap: bool = False) -> str:
+def canonical_command(
+    n: int,
+    shape: str,
+    topology: str,
+    dim: int,
+    links: Sequence[int],
+    seed: int,
+    spacing: float,
+    name: str,
+    T: float,
+    dt: float,
+    jitter: float,
+    leader_v: Sequence[float] | None,
+    swap: bool = False,
+) -> str:
     def num(x: float) -> str:  # exact (repr), without a trailing .0
         return repr(float(x)).removesuffix(".0")
 
-    parts = [f"formation new --n {n} --shape {shape} --topology {topology} --dim {dim}",
-             f"--leader-links {','.join(map(str, links))} --seed {seed} --spacing {num(spacing)}",
-             f"--jitter {num(jitter)} --T {num(T)} --dt {num(dt)}"]
+    parts = [
+        f"formation new --n {n} --shape {shape} --topology {topology} --dim {dim}",
+        f"--leader-links {','.join(map(str, links))} --seed {seed} --spacing {num(spacing)}",
+        f"--jitter {num(jitter)} --T {num(T)} --dt {num(dt)}",
+    ]
     if leader_v is not None:
         parts.append("--leader-v " + ",".join(num(x) for x in leader_v))
     if swap:
@@ -620,34 +718,74 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     )
     p.add_argument("--n", type=int, required=True, help="number of followers")
     p.add_argument("--shape", choices=SHAPES, default="grid", help="formation shape (default grid)")
-    p.add_argument("--topology", default="k-nearest:3", metavar="|".join(TOPOLOGIES),
-                   help="follower graph (default k-nearest:3)")
+    p.add_argument(
+        "--topology",
+        default="k-nearest:3",
+        metavar="|".join(TOPOLOGIES),
+        help="follower graph (default k-nearest:3)",
+    )
     p.add_argument("--dim", type=int, choices=(2, 3), default=2, help="dimension (default 2)")
-    p.add_argument("--leader-links", default="1", metavar="I,J,...",
-                   help="followers that hear the leader (default 1)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the initial noise (and run.seed; default 0)")
-    p.add_argument("--spacing", type=float, default=8.0,
-                   help="distance between adjacent followers in formation (default 8; must exceed r_bar = 6)")
-    p.add_argument("--jitter", type=float, default=1.5,
-                   help="initial positions: offsets + noise uniform in a ball of this radius (default 1.5)")
-    p.add_argument("--leader-v", default=None, metavar="VX,VY[,VZ]",
-                   help="the leader's constant velocity (default 1,0.5 or 1,0.5,0.25)")
-    p.add_argument("--swap", action="store_true",
-                   help="start the pairs of a seeded matching of the graph in each other's slots, so that "
-                        "they must pass each other (a collision-avoidance stress test)")
+    p.add_argument(
+        "--leader-links",
+        default="1",
+        metavar="I,J,...",
+        help="followers that hear the leader (default 1)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the initial noise (and run.seed; default 0)"
+    )
+    p.add_argument(
+        "--spacing",
+        type=float,
+        default=8.0,
+        help="distance between adjacent followers in formation (default 8; must exceed r_bar = 6)",
+    )
+    p.add_argument(
+        "--jitter",
+        type=float,
+        default=1.5,
+        help="initial positions: offsets + noise uniform in a ball of this radius (default 1.5)",
+    )
+    p.add_argument(
+        "--leader-v",
+        default=None,
+        metavar="VX,VY[,VZ]",
+        help="the leader's constant velocity (default 1,0.5 or 1,0.5,0.25)",
+    )
+    p.add_argument(
+        "--swap",
+        action="store_true",
+        help="start the pairs of a seeded matching of the graph in each other's slots, so that "
+        "they must pass each other (a collision-avoidance stress test)",
+    )
     p.add_argument("--T", type=float, default=60.0, help="run length, s (default 60)")
     p.add_argument("--dt", type=float, default=0.01, help="control period, s (default 0.01)")
     p.add_argument("--name", default=None, help="scenario name (default SHAPE-N[-3d])")
-    p.add_argument("-o", "--output", metavar="FILE", default=None, help="write here instead of stdout")
+    p.add_argument(
+        "-o", "--output", metavar="FILE", default=None, help="write here instead of stdout"
+    )
     p.set_defaults(func=cmd_new)
 
 
 def cmd_new(args: argparse.Namespace) -> int:
-    leader_v = None if args.leader_v is None else parse_vector(args.leader_v, args.dim, "--leader-v")
+    leader_v = (
+        None if args.leader_v is None else parse_vector(args.leader_v, args.dim, "--leader-v")
+    )
     gen = generate(
-        n=args.n, shape=args.shape, topology=args.topology, dim=args.dim, leader_links=args.leader_links,
-        seed=args.seed, spacing=args.spacing, name=args.name, T=args.T, dt=args.dt, jitter=args.jitter,
-        leader_v=leader_v, swap=args.swap, output=args.output,
+        n=args.n,
+        shape=args.shape,
+        topology=args.topology,
+        dim=args.dim,
+        leader_links=args.leader_links,
+        seed=args.seed,
+        spacing=args.spacing,
+        name=args.name,
+        T=args.T,
+        dt=args.dt,
+        jitter=args.jitter,
+        leader_v=leader_v,
+        swap=args.swap,
+        output=args.output,
     )
     for note in gen.notes:
         print(f"formation new: {note}", file=sys.stderr)
@@ -657,8 +795,10 @@ def cmd_new(args: argparse.Namespace) -> int:
             path.write_text(gen.text, encoding="utf-8")
         except OSError as exc:
             raise GenerateError(f"-o {args.output}: cannot write: {exc}") from None
-        print(f"formation new: wrote {path} ({args.n} followers, {len(gen.raw['topology']['edges'])} edges)",
-              file=sys.stderr)
+        print(
+            f"formation new: wrote {path} ({args.n} followers, {len(gen.raw['topology']['edges'])} edges)",
+            file=sys.stderr,
+        )
     else:
         sys.stdout.write(gen.text)
     return 0

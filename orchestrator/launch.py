@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
-from contract.hosts import Host
-from transport.net import PARENT_PID_VAR, PDEATHSIG_EXEC
+from formation.contract.hosts import Host
+from formation.transport.net import PARENT_PID_VAR, PDEATHSIG_EXEC
 
 
 @dataclass
@@ -78,8 +78,10 @@ class Launcher:
             if host is not None and not host.local and host.name not in self.masters:
                 self.masters[host.name] = SshMaster(host, self.python, self.log_dir, tag)
 
-    def spawn(self, role: str, args: Sequence[str], fid: int | None = None, host: Host | None = None) -> Child:
-        """Start ``python -m role args`` here, or on ``host`` over SSH (OpenSSH client).
+    def spawn(
+        self, role: str, args: Sequence[str], fid: int | None = None, host: Host | None = None
+    ) -> Child:
+        """Start ``python -m formation.<role> args`` here, or on ``host`` over SSH (OpenSSH client).
 
         A local child asks for SIGKILL on its parent's death itself (``--die-with-parent``); the
         local ssh client of a remote child is started through a few lines of Python that ask for
@@ -93,12 +95,22 @@ class Launcher:
             name += f"-{generation}"
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "ab")  # noqa: SIM115  (the child's stdout: closed when it is reaped)
-        cmd = [self.python, "-m", role, *args, "--die-with-parent"]
+        cmd = [self.python, "-m", f"formation.{role}", *args, "--die-with-parent"]
         if host is not None and not host.local:
-            remote = shlex.join([host.interpreter, "-m", role, *args, "--die-with-parent"])
+            remote = shlex.join(
+                [host.interpreter, "-m", f"formation.{role}", *args, "--die-with-parent"]
+            )
             master = self.masters.get(host.name)
             mux = master.client_options() if master is not None else []
-            cmd = ["ssh", *SSH_OPTIONS, *mux, *host.ssh_options, host.ssh_target, "--", f"exec {remote}"]
+            cmd = [
+                "ssh",
+                *SSH_OPTIONS,
+                *mux,
+                *host.ssh_options,
+                host.ssh_target,
+                "--",
+                f"exec {remote}",
+            ]
             cmd = [self.python, "-S", "-c", PDEATHSIG_EXEC, str(os.getpid()), *cmd]
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
@@ -111,8 +123,15 @@ class Launcher:
             start_new_session=True,
             env=env,
         )
-        child = Child(role=role, fid=fid, popen=popen, log_path=log_path, log=log, generation=generation,
-                      host=host if host is not None and not host.local else None)
+        child = Child(
+            role=role,
+            fid=fid,
+            popen=popen,
+            log_path=log_path,
+            log=log,
+            generation=generation,
+            host=host if host is not None and not host.local else None,
+        )
         self.children.append(child)
         threading.Thread(target=self._wait, args=(child,), name=f"wait-{name}", daemon=True).start()
         return child
@@ -150,7 +169,10 @@ class Launcher:
             try:
                 c.popen.wait(timeout=2.0)
             except subprocess.TimeoutExpired:  # pragma: no cover - a process stuck in the kernel
-                print(f"formation: {c.name} (pid {c.popen.pid}) did not exit after SIGKILL", file=sys.stderr)
+                print(
+                    f"formation: {c.name} (pid {c.popen.pid}) did not exit after SIGKILL",
+                    file=sys.stderr,
+                )
             c.log.close()
         for master in self.masters.values():  # the children's connections, once they are gone
             master.close()
@@ -180,12 +202,27 @@ class SshMaster:
         self.dir = Path(tempfile.mkdtemp(prefix=f"fssh-{safe}-"))
         self.path = self.dir / "%C"  # ssh's hash of the connection: short enough for a socket path
         self.log = open(log_dir / f"ssh-{host.name}.log", "ab")  # noqa: SIM115  (closed in close)
-        cmd = ["ssh", "-M", "-N", "-o", "ControlPersist=no", "-o", f"ControlPath={self.path}", *SSH_OPTIONS,
-               *host.ssh_options, host.ssh_target]
+        cmd = [
+            "ssh",
+            "-M",
+            "-N",
+            "-o",
+            "ControlPersist=no",
+            "-o",
+            f"ControlPath={self.path}",
+            *SSH_OPTIONS,
+            *host.ssh_options,
+            host.ssh_target,
+        ]
         env = dict(os.environ, **{PARENT_PID_VAR: str(os.getpid())})
-        self.popen = subprocess.Popen([python, "-S", "-c", PDEATHSIG_EXEC, str(os.getpid()), *cmd],
-                                      stdin=subprocess.DEVNULL, stdout=self.log, stderr=subprocess.STDOUT,
-                                      start_new_session=True, env=env)
+        self.popen = subprocess.Popen(
+            [python, "-S", "-c", PDEATHSIG_EXEC, str(os.getpid()), *cmd],
+            stdin=subprocess.DEVNULL,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            env=env,
+        )
         self.ready: bool | None = None  # None: not looked at yet
 
     def client_options(self) -> list[str]:
@@ -193,8 +230,12 @@ class SshMaster:
         MASTER_WAIT_S), else none (the child's ssh connects by itself)."""
         if self.ready is None:
             end = time.monotonic() + MASTER_WAIT_S
-            while not any(self.dir.iterdir()) and self.popen.poll() is None and time.monotonic() < end:
-                time.sleep(0.01)  # polls for the socket ssh creates once authenticated (nothing to wait on)
+            while (
+                not any(self.dir.iterdir()) and self.popen.poll() is None and time.monotonic() < end
+            ):
+                time.sleep(
+                    0.01
+                )  # polls for the socket ssh creates once authenticated (nothing to wait on)
             self.ready = any(self.dir.iterdir()) and self.popen.poll() is None
         if not self.ready:
             return []

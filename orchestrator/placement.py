@@ -27,9 +27,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from contract.errors import UserError
-from contract.hosts import MANUAL, Host, Placement
-from transport.net import ZenohOptions, check_tls_dir, free_tcp_port
+from formation.contract.errors import UserError
+from formation.contract.hosts import MANUAL, Host, Placement
+from formation.transport.net import ZenohOptions, check_tls_dir, free_tcp_port
 
 
 @dataclass(frozen=True)
@@ -40,7 +40,9 @@ class NetworkPlan:
     manual: tuple[int, ...]
     world_listen: tuple[str, ...] = ()  # star: where the world listens (empty: not a star)
     recorder_listen: tuple[str, ...] = ()  # star and recorded: where the recorder listens
-    hub_connect: tuple[str, ...] = ()  # star: the orchestrator's endpoints as the children reach them
+    hub_connect: tuple[
+        str, ...
+    ] = ()  # star: the orchestrator's endpoints as the children reach them
     acl: tuple[tuple[str, str], ...] = ()  # star with TLS: the hubs' access control (publish_acl)
     # star: follower -> the endpoint it listens on for its neighbours, and the ones it connects to
     neighbour_listen: dict[int, str] = dataclasses.field(default_factory=dict)
@@ -68,7 +70,11 @@ class NetworkPlan:
         return where(self.host(role, fid))
 
     def _tls_name(self, host: Host | None) -> str:
-        return host.name if host is not None else (self.placement.home.name if self.placement.used else "local")
+        return (
+            host.name
+            if host is not None
+            else (self.placement.home.name if self.placement.used else "local")
+        )
 
     def options(self, role: str, fid: int | None = None) -> ZenohOptions:
         """The Zenoh options of one child ('world', 'leader', 'agent', 'recorder').
@@ -83,26 +89,41 @@ class NetworkPlan:
         tls_host = self._tls_name(host) if self.base.tls_dir else None
         if self.star:
             if role == "world":
-                return dataclasses.replace(self.base, connect=self.hub_connect, listen=self.world_listen,
-                                           tls_host=tls_host, extra=(*self.base.extra, *self.acl))
+                return dataclasses.replace(
+                    self.base,
+                    connect=self.hub_connect,
+                    listen=self.world_listen,
+                    tls_host=tls_host,
+                    extra=(*self.base.extra, *self.acl),
+                )
             if role == "recorder":
-                return dataclasses.replace(self.base, connect=(*self.hub_connect, *_local(self.world_listen)),
-                                           listen=self.recorder_listen, tls_host=tls_host,
-                                           extra=(*self.base.extra, *self.acl))
+                return dataclasses.replace(
+                    self.base,
+                    connect=(*self.hub_connect, *_local(self.world_listen)),
+                    listen=self.recorder_listen,
+                    tls_host=tls_host,
+                    extra=(*self.base.extra, *self.acl),
+                )
             if role == "agent" and fid is not None:
                 # a follower that listens for its neighbours is a hub of those links: it gets the
                 # hubs' access control too, so a neighbour's host may publish only its own keys there
                 listen = self.neighbour_listen.get(fid)
-                return dataclasses.replace(self.base, tls_host=tls_host, listen=(listen,) if listen else (),
-                                           connect=(*self.base.connect, *self.neighbour_connect.get(fid, ())),
-                                           extra=(*self.base.extra, *self.acl) if listen else self.base.extra)
+                return dataclasses.replace(
+                    self.base,
+                    tls_host=tls_host,
+                    listen=(listen,) if listen else (),
+                    connect=(*self.base.connect, *self.neighbour_connect.get(fid, ())),
+                    extra=(*self.base.extra, *self.acl) if listen else self.base.extra,
+                )
             return dataclasses.replace(self.base, tls_host=tls_host)
         if not self.base.tls_dir:
             return self.base
         address = host.address if host is not None else self.placement.home.address
         return dataclasses.replace(self.base, tls_host=tls_host, listen=(f"tls/{address}:0",))
 
-    def manual_command(self, run_id: str, fid: int, join_timeout: float, extra: tuple[str, ...] = ()) -> str:
+    def manual_command(
+        self, run_id: str, fid: int, join_timeout: float, extra: tuple[str, ...] = ()
+    ) -> str:
         """What a person types on another machine to start follower fid by hand (one shell line:
         arguments quoted where they need it, e.g. a listening follower's access-control policy)."""
         opts = dataclasses.replace(self.options("agent", fid), lease_ms=None, tls_host=None)
@@ -110,9 +131,14 @@ class NetworkPlan:
         return f"formation agent --id {fid} --run {run_id} --join-timeout {join_timeout:g} {args}".strip()
 
 
-def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, ...] = (),
-                 recorder: bool = False, followers: Sequence[int] = (),
-                 edges: Sequence[tuple[int, int]] = ()) -> NetworkPlan:
+def plan_network(
+    zenoh: ZenohOptions,
+    placement: Placement,
+    manual: tuple[int, ...] = (),
+    recorder: bool = False,
+    followers: Sequence[int] = (),
+    edges: Sequence[tuple[int, int]] = (),
+) -> NetworkPlan:
     """Work out the endpoints from the flags and the placement.
 
     * ``--listen`` given: the orchestrator listens there; children connect to it
@@ -141,15 +167,19 @@ def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, .
     proto = "tls" if zenoh.tls_dir else "tcp"
     if manual and not (zenoh.listen or zenoh.connect or placement.used):
         ids = ",".join(map(str, manual))
-        raise UserError(f"--manual {ids}: without --listen the run listens on 127.0.0.1 only, which no other "
-                        f"machine reaches: give --listen {proto}/ADDRESS:PORT with this host's address (or "
-                        f"{proto}/127.0.0.1:PORT for followers on this machine), or an inventory (--hosts)")
+        raise UserError(
+            f"--manual {ids}: without --listen the run listens on 127.0.0.1 only, which no other "
+            f"machine reaches: give --listen {proto}/ADDRESS:PORT with this host's address (or "
+            f"{proto}/127.0.0.1:PORT for followers on this machine), or an inventory (--hosts)"
+        )
     if zenoh.listen:
         listen = zenoh.listen
     elif zenoh.connect:
         listen = ()
     elif placement.used:
-        listen = (f"{proto}/{placement.home.address}:{placement.port or free_tcp_port(_bind(placement.home.address))}",)
+        listen = (
+            f"{proto}/{placement.home.address}:{placement.port or free_tcp_port(_bind(placement.home.address))}",
+        )
     else:
         listen = (f"{proto}/127.0.0.1:{free_tcp_port()}",)
     home_tls = (placement.home.name if placement.used else "local") if zenoh.tls_dir else None
@@ -159,32 +189,67 @@ def plan_network(zenoh: ZenohOptions, placement: Placement, manual: tuple[int, .
     hub = tuple(_local(listen))
     star = bool(listen) and not zenoh.connect and zenoh.mode == "peer"
     if not star:
-        own = dataclasses.replace(zenoh, listen=listen, tls_host=zenoh.tls_host or home_tls, connect_timeout_s=None)
+        own = dataclasses.replace(
+            zenoh, listen=listen, tls_host=zenoh.tls_host or home_tls, connect_timeout_s=None
+        )
         connect = zenoh.connect or hub
-        base = dataclasses.replace(zenoh, connect=connect, listen=(), tls_host=None, connect_timeout_s=None)
+        base = dataclasses.replace(
+            zenoh, connect=connect, listen=(), tls_host=None, connect_timeout_s=None
+        )
         return NetworkPlan(own=own, base=base, placement=placement, manual=manual_ids)
     fixed = bool(zenoh.listen) or bool(placement.used and placement.port)
     taken: set[int] = set()
     world_listen = (_beside(listen[0], 1, "world's", fixed, taken),)
     recorder_listen = (_beside(listen[0], 2, "recorder's", fixed, taken),) if recorder else ()
     acl: tuple[tuple[str, str], ...] = ()
-    policy = publish_acl(placement, zenoh.tls_host or home_tls or "local", tls_names(zenoh.tls_dir),
-                         followers, manual_ids) if zenoh.tls_dir and followers else None
+    policy = (
+        publish_acl(
+            placement,
+            zenoh.tls_host or home_tls or "local",
+            tls_names(zenoh.tls_dir),
+            followers,
+            manual_ids,
+        )
+        if zenoh.tls_dir and followers
+        else None
+    )
     if policy is not None:
         acl = (("access_control", policy),)
-    own = dataclasses.replace(zenoh, listen=listen, tls_host=zenoh.tls_host or home_tls, connect_timeout_s=None,
-                              gossip=False, extra=(*zenoh.extra, *acl))
+    own = dataclasses.replace(
+        zenoh,
+        listen=listen,
+        tls_host=zenoh.tls_host or home_tls,
+        connect_timeout_s=None,
+        gossip=False,
+        extra=(*zenoh.extra, *acl),
+    )
     connect = (*hub, *_local(world_listen), *_local(recorder_listen))
-    base = dataclasses.replace(zenoh, connect=connect, listen=(), tls_host=None, connect_timeout_s=None,
-                               gossip=False)
+    base = dataclasses.replace(
+        zenoh, connect=connect, listen=(), tls_host=None, connect_timeout_s=None, gossip=False
+    )
     listens, connects = neighbour_links(edges, placement, manual_ids, listen[0], fixed, taken)
-    return NetworkPlan(own=own, base=base, placement=placement, manual=manual_ids, world_listen=world_listen,
-                       recorder_listen=recorder_listen, hub_connect=hub, acl=acl, neighbour_listen=listens,
-                       neighbour_connect=connects)
+    return NetworkPlan(
+        own=own,
+        base=base,
+        placement=placement,
+        manual=manual_ids,
+        world_listen=world_listen,
+        recorder_listen=recorder_listen,
+        hub_connect=hub,
+        acl=acl,
+        neighbour_listen=listens,
+        neighbour_connect=connects,
+    )
 
 
-def neighbour_links(edges: Sequence[tuple[int, int]], placement: Placement, manual: tuple[int, ...],
-                    hub: str, fixed: bool, taken: set[int]) -> tuple[dict[int, str], dict[int, tuple[str, ...]]]:
+def neighbour_links(
+    edges: Sequence[tuple[int, int]],
+    placement: Placement,
+    manual: tuple[int, ...],
+    hub: str,
+    fixed: bool,
+    taken: set[int],
+) -> tuple[dict[int, str], dict[int, tuple[str, ...]]]:
     """Who listens for whom: for each graph edge (a, b), a < b, a listens and b connects to it,
     unless a is started by hand on a machine the placement does not know (then b listens); two such
     neighbours cannot link (one clear error). A listener's endpoint is on its host's address (this
@@ -193,13 +258,19 @@ def neighbour_links(edges: Sequence[tuple[int, int]], placement: Placement, manu
     port that is free here (on this host: free when the plan is made)."""
     proto, _host, port = _split(hub)
     # started by hand on a machine the placement does not know (a manual machine it knows)
-    unknown = {i for i in manual if placement.followers.get(i) == MANUAL} if placement.used else set()
+    unknown = (
+        {i for i in manual if placement.followers.get(i) == MANUAL} if placement.used else set()
+    )
 
     def address(fid: int) -> str:
         if not placement.used:
             return "127.0.0.1" if _host in ("0.0.0.0", "[::]") else _host
         name = placement.host_of("agent", fid)
-        return placement.machines[name].address if name in placement.machines else placement.home.address
+        return (
+            placement.machines[name].address
+            if name in placement.machines
+            else placement.home.address
+        )
 
     def remote(fid: int) -> bool:
         name = placement.host_of("agent", fid) if placement.used else None
@@ -209,9 +280,11 @@ def neighbour_links(edges: Sequence[tuple[int, int]], placement: Placement, manu
     connects: dict[int, list[str]] = {}
     for a, b in sorted((min(e), max(e)) for e in edges):
         if a in unknown and b in unknown:
-            raise UserError(f"followers {a} and {b} are graph neighbours and both started by hand on machines "
-                            "the placement does not know: they cannot link to each other; place one of them "
-                            "on a machine of [hosts.machines] (docs/multi-host.md)")
+            raise UserError(
+                f"followers {a} and {b} are graph neighbours and both started by hand on machines "
+                "the placement does not know: they cannot link to each other; place one of them "
+                "on a machine of [hosts.machines] (docs/multi-host.md)"
+            )
         server, client = (b, a) if a in unknown else (a, b)
         if server not in listens:
             if fixed and port and remote(server):
@@ -234,12 +307,23 @@ def tls_names(tls_dir: str) -> list[str]:
     """The hosts with a bundle in ``--tls DIR`` (``DIR/NAME/NAME.pem``, as ``formation certs``
     writes them; the certificate's CN is NAME)."""
     base = Path(tls_dir)
-    return sorted(d.name for d in base.iterdir() if (d / f"{d.name}.pem").is_file()) if base.is_dir() else []
+    return (
+        sorted(d.name for d in base.iterdir() if (d / f"{d.name}.pem").is_file())
+        if base.is_dir()
+        else []
+    )
 
 
 # The keys a process publishes (and the liveliness token it declares), of any run: formation/*/...
 _ROLE_KEYS = {
-    "world": ("world/**", "events", "faults/request", "heartbeat/world", "bye/world", "alive/world"),
+    "world": (
+        "world/**",
+        "events",
+        "faults/request",
+        "heartbeat/world",
+        "bye/world",
+        "alive/world",
+    ),
     "orchestrator": ("faults/done", "builds", "bye/orchestrator", "alive/orchestrator"),
     "recorder": ("heartbeat/recorder", "alive/recorder"),
     "leader": ("leader/**", "bye/leader", "alive/leader"),
@@ -250,8 +334,13 @@ def _follower_keys(fid: int) -> tuple[str, ...]:
     return (f"agent/{fid}/**", f"bye/agent/{fid}", f"alive/agent/{fid}")
 
 
-def publish_acl(placement: Placement, home: str, names: Sequence[str], followers: Sequence[int],
-                manual: Sequence[int]) -> str | None:
+def publish_acl(
+    placement: Placement,
+    home: str,
+    names: Sequence[str],
+    followers: Sequence[int],
+    manual: Sequence[int],
+) -> str | None:
     """A Zenoh access-control policy for the hubs of a TLS run (JSON5 of ``access_control``): a
     peer presenting host NAME's certificate (its CN) may publish (put, delete, liveliness token)
     only the keys of the processes that run on NAME: follower j's only from j's host, the
@@ -264,33 +353,53 @@ def publish_acl(placement: Placement, home: str, names: Sequence[str], followers
     hosts = sorted({*names, *placement.machines} - {home})
     rules, subjects, policies = [], [], []
     for name in hosts:
-        own = {fid for fid in followers if placement.used and placement.host_of("agent", fid) == name}
+        own = {
+            fid for fid in followers if placement.used and placement.host_of("agent", fid) == name
+        }
         own |= set(manual)  # started by hand: wherever a person starts them
         denied = [k for fid in followers if fid not in own for k in _follower_keys(fid)]
         for role, keys in _ROLE_KEYS.items():
             if not (role == "leader" and placement.used and placement.leader == name):
                 denied += keys
         rule = f"not-of-{name}"
-        rules.append({"id": rule, "permission": "deny", "flows": ["ingress"],
-                      "messages": ["put", "delete", "liveliness_token"],
-                      "key_exprs": [f"formation/*/{k}" for k in denied]})
+        rules.append(
+            {
+                "id": rule,
+                "permission": "deny",
+                "flows": ["ingress"],
+                "messages": ["put", "delete", "liveliness_token"],
+                "key_exprs": [f"formation/*/{k}" for k in denied],
+            }
+        )
         subjects.append({"id": f"host-{name}", "cert_common_names": [name]})
         policies.append({"id": f"policy-{name}", "rules": [rule], "subjects": [f"host-{name}"]})
     if not hosts:  # one host only: nothing to tell apart
         return None
-    return json.dumps({"enabled": True, "default_permission": "allow", "rules": rules,
-                       "subjects": subjects, "policies": policies})
+    return json.dumps(
+        {
+            "enabled": True,
+            "default_permission": "allow",
+            "rules": rules,
+            "subjects": subjects,
+            "policies": policies,
+        }
+    )
 
 
 def absolute_paths(zenoh: ZenohOptions) -> ZenohOptions:
     """The options with ``--tls DIR``, ``--auth FILE`` and ``--zenoh-config FILE`` made absolute
     (resolved here, before any child is started): every child gets the same path, on this host
     and on every other (docs/multi-host.md: each host keeps its files at that path)."""
+
     def absolute(path: str | None) -> str | None:
         return None if path is None else str(Path(path).expanduser().resolve())
 
-    return dataclasses.replace(zenoh, tls_dir=absolute(zenoh.tls_dir), auth_file=absolute(zenoh.auth_file),
-                               config_file=absolute(zenoh.config_file))
+    return dataclasses.replace(
+        zenoh,
+        tls_dir=absolute(zenoh.tls_dir),
+        auth_file=absolute(zenoh.auth_file),
+        config_file=absolute(zenoh.config_file),
+    )
 
 
 def _local(endpoints: tuple[str, ...] | list[str]) -> list[str]:
@@ -303,7 +412,9 @@ def _split(endpoint: str) -> tuple[str, str, int]:
     proto, sep, rest = endpoint.partition("/")
     host, colon, port = rest.partition("#")[0].rpartition(":")
     if not sep or not colon or not host or not port.isdigit():
-        raise UserError(f"--listen {endpoint}: expected PROTOCOL/ADDRESS:PORT, e.g. tcp/127.0.0.1:7447")
+        raise UserError(
+            f"--listen {endpoint}: expected PROTOCOL/ADDRESS:PORT, e.g. tcp/127.0.0.1:7447"
+        )
     return proto, host, int(port)
 
 
@@ -321,8 +432,10 @@ def _beside(endpoint: str, offset: int, whose: str, fixed: bool, taken: set[int]
         return f"{proto}/{host}:{other}"
     want = port + offset
     if not _port_free(bind, want):
-        raise UserError(f"port {want} (the {whose}, next to the orchestrator's {port} on {host}) is in use: "
-                        "free it, or choose another orchestrator port")
+        raise UserError(
+            f"port {want} (the {whose}, next to the orchestrator's {port} on {host}) is in use: "
+            "free it, or choose another orchestrator port"
+        )
     return f"{proto}/{host}:{want}"
 
 
@@ -338,10 +451,14 @@ def _port_free(host: str, port: int) -> bool:
     if port > 65535:
         return False
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as Zenoh's listener: TIME_WAIT is no use
+        s.setsockopt(
+            socket.SOL_SOCKET, socket.SO_REUSEADDR, 1
+        )  # as Zenoh's listener: TIME_WAIT is no use
         try:
             s.bind((host, port))
-        except OSError as exc:  # only a listener there counts (an address not of this host: Zenoh says)
+        except (
+            OSError
+        ) as exc:  # only a listener there counts (an address not of this host: Zenoh says)
             return exc.errno != errno.EADDRINUSE
     return True
 
@@ -349,7 +466,11 @@ def _port_free(host: str, port: int) -> bool:
 def _bind(address: str) -> str:
     """An IPv4 address to probe a free port on (names and IPv6: the wildcard)."""
     try:
-        return address if isinstance(ipaddress.ip_address(address), ipaddress.IPv4Address) else "0.0.0.0"
+        return (
+            address
+            if isinstance(ipaddress.ip_address(address), ipaddress.IPv4Address)
+            else "0.0.0.0"
+        )
     except ValueError:
         return "0.0.0.0"
 
@@ -357,7 +478,9 @@ def _bind(address: str) -> str:
 MANUAL_JOIN_TIMEOUT_S = 120.0  # a person copies a command to another machine and starts it
 
 
-def join_deadline(given: float | None, scenario_default: float, explicit: bool, manual: tuple[int, ...]) -> float:
+def join_deadline(
+    given: float | None, scenario_default: float, explicit: bool, manual: tuple[int, ...]
+) -> float:
     """The run's join deadline: ``--join-timeout`` (``given``), else ``run.join_timeout_s``; when
     followers are started by hand and neither was given (``explicit``: the scenario sets it), at
     least MANUAL_JOIN_TIMEOUT_S."""
@@ -368,7 +491,13 @@ def join_deadline(given: float | None, scenario_default: float, explicit: bool, 
     return scenario_default
 
 
-def announce_manual(plan: NetworkPlan, run_id: str, join_timeout: float, extra: tuple[str, ...] = ()) -> None:
+def announce_manual(
+    plan: NetworkPlan, run_id: str, join_timeout: float, extra: tuple[str, ...] = ()
+) -> None:
     for fid in plan.manual:
-        print(f"formation run: waiting up to {join_timeout:g} s for follower {fid}, started by hand with:\n"
-              f"  {plan.manual_command(run_id, fid, join_timeout, extra)}", file=sys.stderr, flush=True)
+        print(
+            f"formation run: waiting up to {join_timeout:g} s for follower {fid}, started by hand with:\n"
+            f"  {plan.manual_command(run_id, fid, join_timeout, extra)}",
+            file=sys.stderr,
+            flush=True,
+        )

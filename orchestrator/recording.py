@@ -12,10 +12,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from contract.errors import RunFailed
-from contract.keys import Keys
-from contract.scenario import Scenario
-from recorder.process import MODULE, ROLE  # noqa: F401  (MODULE: what distributed.py spawns)
+from formation.contract.errors import RunFailed
+from formation.contract.keys import Keys
+from formation.contract.scenario import Scenario
+from formation.recorder.process import MODULE, ROLE  # noqa: F401  (MODULE: what distributed.py spawns)
 
 
 @dataclass(frozen=True)
@@ -53,15 +53,38 @@ def default_record_path(scenario_name: str, base: Path | None = None) -> Path:
     return candidate / "run.mcap"
 
 
-def recorder_args(keys: Keys, scenario: Scenario, opts: RecordOptions, work: Path, zenoh_args: list[str],
-                  join_timeout: float) -> tuple[list[str], Path]:
+def recorder_args(
+    keys: Keys,
+    scenario: Scenario,
+    opts: RecordOptions,
+    work: Path,
+    zenoh_args: list[str],
+    join_timeout: float,
+) -> tuple[list[str], Path]:
     """The recorder's command line (and where its summary will be)."""
     spec = work / "scenario.json"
-    spec.write_text(json.dumps({"source": scenario.source, "raw": dict(scenario.raw),
-                                "overrides": list(scenario.overrides)}, default=str))
+    spec.write_text(
+        json.dumps(
+            {
+                "source": scenario.source,
+                "raw": dict(scenario.raw),
+                "overrides": list(scenario.overrides),
+            },
+            default=str,
+        )
+    )
     summary = work / "recording.json"
-    args = ["--run", keys.run_id, "--scenario-json", str(spec), "--summary", str(summary),
-            "--join-timeout", f"{join_timeout:g}", *zenoh_args]
+    args = [
+        "--run",
+        keys.run_id,
+        "--scenario-json",
+        str(spec),
+        "--summary",
+        str(summary),
+        "--join-timeout",
+        f"{join_timeout:g}",
+        *zenoh_args,
+    ]
     if opts.path is not None:
         opts.path.parent.mkdir(parents=True, exist_ok=True)
         args += ["--out", str(opts.path.resolve())]
@@ -89,29 +112,37 @@ def wait_ready(inbox: Any, keys: Keys, child: Any, timeout_s: float) -> None:
                 return
             if tag == "exit" and key == name:
                 detail = " | ".join(child.last_lines(2)) or "(no output)"
-                raise RunFailed(f"the recorder exited with code {int(payload)} before the run started: {detail}", 1)
+                raise RunFailed(
+                    f"the recorder exited with code {int(payload)} before the run started: {detail}",
+                    1,
+                )
             kept.append(item)
     finally:
         for item in kept:
             inbox.push(*item)
 
 
-def collect(follower: Any, name: str, summary: Path, opts: RecordOptions,
-            timeout_s: float = 30.0) -> dict[str, Any]:
+def collect(
+    follower: Any, name: str, summary: Path, opts: RecordOptions, timeout_s: float = 30.0
+) -> dict[str, Any]:
     """After the orchestrator's bye: wait for the recorder to finish and read its counts (not
     for one that stalled, nor past its heartbeat's deadline: ``follower.recorder_stalled``)."""
     end = time.monotonic() + timeout_s
     since = time.monotonic()
-    from transport.runtime import heartbeat_deadline
+    from formation.transport.runtime import heartbeat_deadline
 
     deadline = heartbeat_deadline(follower.scenario.run.loss_deadline_s)
     while name not in follower.exited and follower.recorder_stalled is None:
         silent = follower.silent_for("recorder", since)
         if silent > deadline:
-            follower.recorder_stalled = (f"the recorder sent no heartbeat for {silent:.1f} s at the run's end: "
-                                         "it is frozen or stalled")
+            follower.recorder_stalled = (
+                f"the recorder sent no heartbeat for {silent:.1f} s at the run's end: "
+                "it is frozen or stalled"
+            )
             break
-        item = follower.inbox.get(min(end, time.monotonic() + deadline - silent + 0.01) - time.monotonic())
+        item = follower.inbox.get(
+            min(end, time.monotonic() + deadline - silent + 0.01) - time.monotonic()
+        )
         if item is None:
             if time.monotonic() >= end:
                 break
@@ -121,15 +152,36 @@ def collect(follower: Any, name: str, summary: Path, opts: RecordOptions,
     info: dict[str, Any] = {"recording": None if opts.path is None else str(opts.path)}
     if summary.is_file():
         data = json.loads(summary.read_text())
-        info.update({k: data.get(k) for k in ("messages_sent", "messages_recorded", "messages_lost",
-                                              "lost_by_key", "unverified", "scene_frames", "recorder_cpu_s",
-                                              "log_messages_total")})
+        info.update(
+            {
+                k: data.get(k)
+                for k in (
+                    "messages_sent",
+                    "messages_recorded",
+                    "messages_lost",
+                    "lost_by_key",
+                    "unverified",
+                    "scene_frames",
+                    "recorder_cpu_s",
+                    "log_messages_total",
+                )
+            }
+        )
         info["recording_complete"] = bool(data.get("complete"))
     else:
-        why = ("did not finish in time" if code is None else f"exited with code {code}")
+        why = "did not finish in time" if code is None else f"exited with code {code}"
         stalled = follower.recorder_stalled
-        info.update({"messages_sent": None, "messages_recorded": None, "messages_lost": None,
-                     "recording_complete": False,
-                     "recording_error": (stalled if stalled else f"the recorder {why}") + "; the log is incomplete"
-                     + (f": repair it with 'formation log recover {opts.path} OUT'" if opts.path else "")})
+        info.update(
+            {
+                "messages_sent": None,
+                "messages_recorded": None,
+                "messages_lost": None,
+                "recording_complete": False,
+                "recording_error": (stalled if stalled else f"the recorder {why}")
+                + "; the log is incomplete"
+                + (
+                    f": repair it with 'formation log recover {opts.path} OUT'" if opts.path else ""
+                ),
+            }
+        )
     return info

@@ -18,7 +18,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from contract.version import BuildInfo, JoinRequest, build_info, decode_join_request
+from formation.contract.version import BuildInfo, JoinRequest, build_info, decode_join_request
 
 # The tags it pushes onto the orchestrator's queue (key: the process's name, payload: the line).
 REFUSED = "version-refused"  # a build refused (key "" when the query named nobody: an older build)
@@ -34,9 +34,15 @@ class BuildCheck:
     ``where(request)`` says where a process runs ("on lab2 (10.0.0.2)"), ``push(tag, key,
     payload)`` hands what happened to the run's queue."""
 
-    def __init__(self, run_id: str, reply_key: str, scenario_payload: bytes,
-                 where: Callable[[JoinRequest], str], push: Callable[[str, str, bytes], None],
-                 allow_mismatch: bool = False) -> None:
+    def __init__(
+        self,
+        run_id: str,
+        reply_key: str,
+        scenario_payload: bytes,
+        where: Callable[[JoinRequest], str],
+        push: Callable[[str, str, bytes], None],
+        allow_mismatch: bool = False,
+    ) -> None:
         self.run_id = run_id
         self.reply_key = reply_key
         self.scenario_payload = scenario_payload
@@ -46,15 +52,18 @@ class BuildCheck:
         self.own = build_info()
         self._lock = threading.Lock()
         self.builds: dict[str, dict[str, Any]] = {
-            "orchestrator": {**self.own.as_dict(), "host": platform.node(), "where": "on this host"}}
+            "orchestrator": {**self.own.as_dict(), "host": platform.node(), "where": "on this host"}
+        }
 
     def on_query(self, query: Any) -> None:
         """A scenario query (Zenoh's callback thread): reply, and tell the run."""
         payload = query.payload.to_bytes() if query.payload is not None else None
         request = decode_join_request(payload)
         if request is None:
-            line = (f"a process of an older build asked to join run {self.run_id} (its scenario query "
-                    f"carried no version); the orchestrator runs formation {self.own.describe()}: {ADVICE}")
+            line = (
+                f"a process of an older build asked to join run {self.run_id} (its scenario query "
+                f"carried no version); the orchestrator runs formation {self.own.describe()}: {ADVICE}"
+            )
             if self.allow_mismatch:
                 query.reply(self.reply_key, self.scenario_payload)
                 self.push(ALLOWED, "", line.encode())
@@ -83,8 +92,12 @@ class BuildCheck:
             while name in self.builds:
                 n += 1
                 name = f"{request.name} #{n}"
-            self.builds[name] = {**request.build.as_dict(), "host": request.host, "pid": request.pid,
-                                 "where": self.where(request)}
+            self.builds[name] = {
+                **request.build.as_dict(),
+                "host": request.host,
+                "pid": request.pid,
+                "where": self.where(request),
+            }
             return name
 
     def snapshot(self) -> dict[str, dict[str, Any]]:
@@ -94,5 +107,7 @@ class BuildCheck:
 
 def mismatch_line(name: str, where: str, theirs: BuildInfo, own: BuildInfo) -> str:
     """One line: who, where, both builds, what to do."""
-    return (f"{name} {where} runs formation {theirs.describe()}, the orchestrator formation "
-            f"{own.describe()}: the sources differ; {ADVICE}")
+    return (
+        f"{name} {where} runs formation {theirs.describe()}, the orchestrator formation "
+        f"{own.describe()}: the sources differ; {ADVICE}"
+    )

@@ -1,5 +1,5 @@
 import sys
 
-from recorder.process import main
+from formation.recorder.process import main
 
 sys.exit(main())

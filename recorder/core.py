@@ -37,8 +37,8 @@ from typing import IO, Any
 import msgpack
 from msgpack import unpackb
 
-from contract.keys import Keys
-from contract.logformat import (
+from formation.contract.keys import Keys
+from formation.contract.logformat import (
     LIVELINESS_TOPIC,
     LOG_FORMAT,
     META_BUILDS,
@@ -47,14 +47,16 @@ from contract.logformat import (
     META_SCENARIO,
     RAW_ENCODING,
 )
-from contract.messages import SCHEMA_VERSION
-from contract.scenario import Scenario
-from contract.version import build_info
+from formation.contract.messages import SCHEMA_VERSION
+from formation.contract.scenario import Scenario
+from formation.contract.version import build_info
 
 CHUNK_BYTES = 32 * 1024
 FLUSH_EVERY_S = 0.2
 BYE_GRACE_S = 3.0  # after the orchestrator's bye, how long to wait for the byes still in flight
-RELAY_KEY = "world/relay"  # the world's copies of each tick's lockstep messages (not recorded itself)
+RELAY_KEY = (
+    "world/relay"  # the world's copies of each tick's lockstep messages (not recorded itself)
+)
 
 _SCHEMAS = (
     ("world/to/", "formation.inbox"),
@@ -91,9 +93,13 @@ def versions() -> dict[str, str]:
     from importlib.metadata import PackageNotFoundError, version
 
     out = {"python_version": platform.python_version()}
-    for key, dist in (("package_version", "formation-swarm"), ("zenoh_version", "eclipse-zenoh"),
-                      ("foxglove_sdk_version", "foxglove-sdk"), ("mcap_version", "mcap"),
-                      ("msgpack_version", "msgpack")):
+    for key, dist in (
+        ("package_version", "formation-swarm"),
+        ("zenoh_version", "eclipse-zenoh"),
+        ("foxglove_sdk_version", "foxglove-sdk"),
+        ("mcap_version", "mcap"),
+        ("msgpack_version", "msgpack"),
+    ):
         try:
             out[key] = version(dist)
         except PackageNotFoundError:
@@ -123,8 +129,14 @@ class McapSink:
         self.writer.start(profile="", library=f"formation {build_info().version} (mcap)")
         self.live = False
 
-    def channel(self, topic: str, message_encoding: str, schema_name: str, schema_encoding: str,
-                schema_data: bytes) -> int:
+    def channel(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_name: str,
+        schema_encoding: str,
+        schema_data: bytes,
+    ) -> int:
         sid = self.writer.register_schema(schema_name, schema_encoding, schema_data)
         return self.writer.register_channel(topic, message_encoding, sid)
 
@@ -147,8 +159,13 @@ class FoxgloveSink:
     """The log file through foxglove-sdk's writer (Rust: about 1 us a message against the mcap
     library's 6), and the live WebSocket view on the same channels (not the raw ones)."""
 
-    def __init__(self, out: str | Path | IO[bytes] | None, live: tuple[str, int] | None, chunk_bytes: int,
-                 run_id: str) -> None:
+    def __init__(
+        self,
+        out: str | Path | IO[bytes] | None,
+        live: tuple[str, int] | None,
+        chunk_bytes: int,
+        run_id: str,
+    ) -> None:
         import foxglove
         from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
@@ -157,19 +174,34 @@ class FoxgloveSink:
         self.writer: Any = None
         self.server: Any = None
         if out is not None:
-            opts = MCAPWriteOptions(chunk_size=chunk_bytes, compression=MCAPCompression.Zstd, compression_threads=0)
+            opts = MCAPWriteOptions(
+                chunk_size=chunk_bytes, compression=MCAPCompression.Zstd, compression_threads=0
+            )
             self.writer = foxglove.open_mcap(out, context=self.ctx, writer_options=opts)
         if live is not None:
             self.server = foxglove.start_server(
-                name=f"formation {run_id}", host=live[0], port=live[1], context=self.ctx,
-                channel_filter=lambda ch: not (ch.topic.startswith("formation/") or ch.topic == LIVELINESS_TOPIC),
+                name=f"formation {run_id}",
+                host=live[0],
+                port=live[1],
+                context=self.ctx,
+                channel_filter=lambda ch: (
+                    not (ch.topic.startswith("formation/") or ch.topic == LIVELINESS_TOPIC)
+                ),
             )
         self.live = live is not None
 
-    def channel(self, topic: str, message_encoding: str, schema_name: str, schema_encoding: str,
-                schema_data: bytes) -> Any:
+    def channel(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_name: str,
+        schema_encoding: str,
+        schema_data: bytes,
+    ) -> Any:
         schema = self.fox.Schema(name=schema_name, encoding=schema_encoding, data=schema_data)
-        return self.fox.Channel(topic, message_encoding=message_encoding, context=self.ctx, schema=schema).base
+        return self.fox.Channel(
+            topic, message_encoding=message_encoding, context=self.ctx, schema=schema
+        ).base
 
     def log(self, channel: Any, data: bytes, log_ns: int) -> None:
         channel.log(data, log_ns)  # BaseChannel.log(bytes, log_time): foxglove's wrapper skipped
@@ -202,10 +234,21 @@ class RecorderCore:
     ``/liveliness`` and ``/metrics`` (docs/logs.md).
     """
 
-    def __init__(self, keys: Keys, scenario: Scenario, out: str | Path | IO[bytes] | None = None,
-                 live: tuple[str, int] | None = None, chunk_bytes: int = CHUNK_BYTES,
-                 scene: bool | None = None) -> None:
-        from recorder.metrics import METRICS_SCHEMA_NAME, METRICS_TOPIC, SCHEMA_BYTES, TickMetrics
+    def __init__(
+        self,
+        keys: Keys,
+        scenario: Scenario,
+        out: str | Path | IO[bytes] | None = None,
+        live: tuple[str, int] | None = None,
+        chunk_bytes: int = CHUNK_BYTES,
+        scene: bool | None = None,
+    ) -> None:
+        from formation.recorder.metrics import (
+            METRICS_SCHEMA_NAME,
+            METRICS_TOPIC,
+            SCHEMA_BYTES,
+            TickMetrics,
+        )
 
         self.keys = keys
         self.scenario = scenario
@@ -220,23 +263,42 @@ class RecorderCore:
             self.sink = McapSink(out, chunk_bytes)
         self.writes_file = out is not None
         self.metrics = TickMetrics(scenario)
-        self.metrics_ch = self._channel(METRICS_TOPIC, "json", METRICS_SCHEMA_NAME, "jsonschema", SCHEMA_BYTES)
+        self.metrics_ch = self._channel(
+            METRICS_TOPIC, "json", METRICS_SCHEMA_NAME, "jsonschema", SCHEMA_BYTES
+        )
         self.scene = None
         if self.with_scene:
             from foxglove import messages as fm
 
-            from recorder.scene import EVENTS_TOPIC, SHELLS_TOPIC, SWARM_TOPIC, SceneBuilder
+            from formation.recorder.scene import (
+                EVENTS_TOPIC,
+                SHELLS_TOPIC,
+                SWARM_TOPIC,
+                SceneBuilder,
+            )
 
             self.scene = SceneBuilder(scenario)
             self.scene_ch = {}
-            for topic, kind in ((SWARM_TOPIC, fm.SceneUpdate), (SHELLS_TOPIC, fm.SceneUpdate), (EVENTS_TOPIC, fm.Log)):
+            for topic, kind in (
+                (SWARM_TOPIC, fm.SceneUpdate),
+                (SHELLS_TOPIC, fm.SceneUpdate),
+                (EVENTS_TOPIC, fm.Log),
+            ):
                 sch = kind.get_schema()
-                self.scene_ch[topic] = self._channel(topic, sch.encoding, sch.name, sch.encoding, bytes(sch.data))
+                self.scene_ch[topic] = self._channel(
+                    topic, sch.encoding, sch.name, sch.encoding, bytes(sch.data)
+                )
         self.channels: dict[str, Any] = {}
-        self.alive_ch = self._raw_channel(LIVELINESS_TOPIC, "formation.liveliness") if self.writes_file else None
+        self.alive_ch = (
+            self._raw_channel(LIVELINESS_TOPIC, "formation.liveliness")
+            if self.writes_file
+            else None
+        )
         self.streams: dict[tuple[str, Any], _Stream] = {}
         self.received: dict[str, int] = {}
-        self.byes: dict[str, dict[str, Any]] = {}  # 'world', 'agent/3', ...: the bye's counters (+ src)
+        self.byes: dict[
+            str, dict[str, Any]
+        ] = {}  # 'world', 'agent/3', ...: the bye's counters (+ src)
         self.undecodable: dict[str, int] = {}
         self.latest_ns = 0
         self.frames = 0
@@ -249,7 +311,9 @@ class RecorderCore:
         self.failures = 0  # messages whose handling raised (reported; should stay 0)
         self.relay_next = 0  # the next world/relay message number
         self.relay_lost = 0
-        self.derived = 0  # Foxglove, metrics and liveliness messages written (not messages of the run)
+        self.derived = (
+            0  # Foxglove, metrics and liveliness messages written (not messages of the run)
+        )
 
     # ---- writing ---------------------------------------------------------------------------
 
@@ -258,11 +322,19 @@ class RecorderCore:
         """What the file holds besides the raw channels, in words."""
         if self.with_scene:
             return "the raw channels, /metrics and the Foxglove scene (/scene/swarm, /scene/shells, /events)"
-        return ("the raw channels and /metrics; no Foxglove scene (it needs foxglove-sdk: "
-                "pip install 'formation-swarm[foxglove]')")
+        return (
+            "the raw channels and /metrics; no Foxglove scene (it needs foxglove-sdk: "
+            "pip install 'formation-swarm[foxglove]')"
+        )
 
-    def _channel(self, topic: str, message_encoding: str, schema_name: str, schema_encoding: str,
-                 schema_data: bytes) -> Any:
+    def _channel(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_name: str,
+        schema_encoding: str,
+        schema_data: bytes,
+    ) -> Any:
         if self.sink is None:
             return None
         return self.sink.channel(topic, message_encoding, schema_name, schema_encoding, schema_data)
@@ -316,11 +388,16 @@ class RecorderCore:
             **(extra or {}),
         }
         self.write_metadata(META_RUN, run)
-        self.write_metadata(META_SCENARIO, {
-            "name": sc.name, "source": sc.source, "seed": str(sc.run.seed),
-            "json": json.dumps(dict(sc.raw), sort_keys=True, default=str),
-            "overrides": json.dumps(list(sc.overrides)),
-        })
+        self.write_metadata(
+            META_SCENARIO,
+            {
+                "name": sc.name,
+                "source": sc.source,
+                "seed": str(sc.run.seed),
+                "json": json.dumps(dict(sc.raw), sort_keys=True, default=str),
+                "overrides": json.dumps(list(sc.overrides)),
+            },
+        )
 
     def on_sample(self, key: str, payload: bytes) -> None:
         """One message of the run's key space, as received."""
@@ -347,7 +424,9 @@ class RecorderCore:
         if self.writes_file:
             cid = self.channels.get(rel)
             if cid is None:
-                cid = self.channels[rel] = self._raw_channel(key or self.head + rel, schema_name(rel))
+                cid = self.channels[rel] = self._raw_channel(
+                    key or self.head + rel, schema_name(rel)
+                )
             self._write(cid, payload, log_ns)
         self.received[rel] = self.received.get(rel, 0) + 1
         if obj is None or type(obj.get("seq")) is not int:
@@ -378,14 +457,14 @@ class RecorderCore:
         elif kind == "builds":
             self._on_builds(payload)
         elif kind == "event" and self.scene is not None:
-            from recorder.scene import EVENTS_TOPIC
+            from formation.recorder.scene import EVENTS_TOPIC
 
             log = self.scene.event_log(obj, log_ns, wall_ns=time.time_ns())
             self._derived(self.scene_ch[EVENTS_TOPIC], log.encode(), log_ns)
 
     def _on_relay(self, payload: bytes) -> None:
         """The world's copies of a tick's lockstep messages: each is recorded as if received."""
-        from contract import messages
+        from formation.contract import messages
 
         try:
             obj, msgs = messages.decode_relay(payload)
@@ -402,34 +481,46 @@ class RecorderCore:
     def _on_builds(self, payload: bytes) -> None:
         """Every process's build as the orchestrator checked it at join, and the recorder's own:
         the metadata record ``formation.builds`` (one line per process, and all of it as JSON)."""
-        from contract import messages
-        from contract.version import build_info
+        from formation.contract import messages
+        from formation.contract.version import build_info
 
         try:
             builds = messages.decode_builds(payload)
         except messages.MessageError:
             return
-        builds = {**builds, "recorder": {**build_info().as_dict(), "host": platform.node(), "where": "on this host"}}
-        lines = {name: f"{b.get('version')} (commit {b.get('commit')}, sources {b.get('sources')}) "
-                       f"{b.get('where', '')}".strip() for name, b in builds.items()}
+        builds = {
+            **builds,
+            "recorder": {
+                **build_info().as_dict(),
+                "host": platform.node(),
+                "where": "on this host",
+            },
+        }
+        lines = {
+            name: f"{b.get('version')} (commit {b.get('commit')}, sources {b.get('sources')}) "
+            f"{b.get('where', '')}".strip()
+            for name, b in builds.items()
+        }
         self.write_metadata(META_BUILDS, {**lines, "json": json.dumps(builds, sort_keys=True)})
 
     def _on_state(self, payload: bytes, obj: dict[str, Any], log_ns: int) -> None:
         """A tick's world state: its /metrics message, and a scene frame every few ticks."""
-        from contract import messages
+        from formation.contract import messages
 
         try:
             st = messages.decode_world_state(payload)
         except messages.MessageError:
             return
-        if st.p.shape[0] != self.scenario.n or st.link_state.shape[0] != len(self.scenario.topology.edges):
+        if st.p.shape[0] != self.scenario.n or st.link_state.shape[0] != len(
+            self.scenario.topology.edges
+        ):
             return
         self._derived(self.metrics_ch, self.metrics.encode(st, log_ns), log_ns)
         self.metric_messages += 1
         k = obj["k"]
         if self.scene is None or not self.scene.wants(k, last=k >= self.last_tick):
             return
-        from recorder.scene import SHELLS_TOPIC, SWARM_TOPIC
+        from formation.recorder.scene import SHELLS_TOPIC, SWARM_TOPIC
 
         self._derived(self.scene_ch[SWARM_TOPIC], self.scene.swarm(st, log_ns).encode(), log_ns)
         self._derived(self.scene_ch[SHELLS_TOPIC], self.scene.shells(st, log_ns).encode(), log_ns)
@@ -446,8 +537,13 @@ class RecorderCore:
         else:
             self.present.discard(rel)
         if self.alive_ch is not None:
-            self._write(self.alive_ch, msgpack.packb({"ver": 1, "type": "alive", "key": rel, "alive": alive,
-                                                       "wall": time.time()}), self.latest_ns)
+            self._write(
+                self.alive_ch,
+                msgpack.packb(
+                    {"ver": 1, "type": "alive", "key": rel, "alive": alive, "wall": time.time()}
+                ),
+                self.latest_ns,
+            )
             self.derived += 1
 
     def maybe_flush(self) -> None:
@@ -487,7 +583,9 @@ class RecorderCore:
             for rel, count in (bye.get("sent_by_key") or {}).items():
                 if not isinstance(count, int):
                     continue
-                if rel == RELAY_KEY:  # transport, not a message of the run: its loss shows per key too
+                if (
+                    rel == RELAY_KEY
+                ):  # transport, not a message of the run: its loss shows per key too
                     relay_lost += max(count - self.relay_next, 0)
                     continue
                 st = self.streams.get((rel, src))
@@ -495,14 +593,20 @@ class RecorderCore:
                 got = 0 if st is None else st.last + 1
                 if count > got:
                     lost_by_key[rel] = lost_by_key.get(rel, 0) + count - got
-        missing_byes = sorted(self.expected_byes() - set(self.byes)) if self.orchestrator_bye_at else []
+        missing_byes = (
+            sorted(self.expected_byes() - set(self.byes)) if self.orchestrator_bye_at else []
+        )
         unverified = []
         for (rel, src), st in sorted(self.streams.items(), key=lambda x: x[0][0]):
             if (rel, src) not in covered:
-                unverified.append(f"{rel}: no final count from its publisher (checked by sequence numbers only)")
+                unverified.append(
+                    f"{rel}: no final count from its publisher (checked by sequence numbers only)"
+                )
             elif st.instances > 1:
-                unverified.append(f"{rel}: {st.instances} publisher processes in turn (restart); the ends of "
-                                  "all but the last checked by sequence numbers only")
+                unverified.append(
+                    f"{rel}: {st.instances} publisher processes in turn (restart); the ends of "
+                    "all but the last checked by sequence numbers only"
+                )
         for name in missing_byes:
             unverified.append(f"bye/{name}: not received")
         lost_by_key = {k: v for k, v in sorted(lost_by_key.items()) if v}
@@ -534,11 +638,14 @@ class RecorderCore:
         self.closed = True
         if self.sink is not None:
             if self.writes_file:
-                self.sink.metadata(META_RECORDING, {
-                    "json": json.dumps(out, sort_keys=True),
-                    "messages_recorded": str(out["messages_recorded"]),
-                    "messages_lost": str(out["messages_lost"]),
-                })
+                self.sink.metadata(
+                    META_RECORDING,
+                    {
+                        "json": json.dumps(out, sort_keys=True),
+                        "messages_recorded": str(out["messages_recorded"]),
+                        "messages_lost": str(out["messages_lost"]),
+                    },
+                )
             self.sink.close()
             self.sink = None
         return out

@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from contract.geometry import closest_pair
-from contract.messages import WorldState
-from contract.scenario import Scenario
+from formation.contract.geometry import closest_pair
+from formation.contract.messages import WorldState
+from formation.contract.scenario import Scenario
 
 METRICS_TOPIC = "/metrics"
 # A Foxglove layout: the 3-D scene, the event log and plots of these metrics (docs/logs.md)
@@ -29,8 +29,12 @@ CAUSES = ("range", "fault", "endpoint_lost")  # link states 1, 2, 3 (world/links
 
 _NUMBER_OR_NULL = {"type": ["number", "null"]}
 _PER_FOLLOWER = {"type": "array", "items": _NUMBER_OR_NULL}
-_COUNTS = {"type": "object", "additionalProperties": False, "required": ["up", *CAUSES],
-           "properties": {k: {"type": "integer", "minimum": 0} for k in ("up", *CAUSES)}}
+_COUNTS = {
+    "type": "object",
+    "additionalProperties": False,
+    "required": ["up", *CAUSES],
+    "properties": {k: {"type": "integer", "minimum": 0} for k in ("up", *CAUSES)},
+}
 
 SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
@@ -38,31 +42,62 @@ SCHEMA: dict[str, Any] = {
     "description": "One tick of a formation run (docs/logs.md). Follower arrays are indexed by id - 1.",
     "type": "object",
     "additionalProperties": False,
-    "required": ["timestamp", "tick", "t", "closest_pair", "e_p", "e_v", "u_norm", "links", "connected"],
+    "required": [
+        "timestamp",
+        "tick",
+        "t",
+        "closest_pair",
+        "e_p",
+        "e_v",
+        "u_norm",
+        "links",
+        "connected",
+    ],
     "properties": {
-        "timestamp": {"type": "object", "description": "simulated time t = k dt",
-                      "additionalProperties": False, "required": ["sec", "nsec"],
-                      "properties": {"sec": {"type": "integer", "minimum": 0},
-                                     "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}}},
+        "timestamp": {
+            "type": "object",
+            "description": "simulated time t = k dt",
+            "additionalProperties": False,
+            "required": ["sec", "nsec"],
+            "properties": {
+                "sec": {"type": "integer", "minimum": 0},
+                "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
+            },
+        },
         "tick": {"type": "integer", "minimum": 0},
         "t": {"type": "number", "minimum": 0},
-        "closest_pair": {"type": "object", "additionalProperties": False,
-                         "required": ["distance", "i", "j"],
-                         "description": "the closest pair of followers (null with one follower)",
-                         "properties": {"distance": _NUMBER_OR_NULL, "i": {"type": ["integer", "null"]},
-                                        "j": {"type": ["integer", "null"]}}},
+        "closest_pair": {
+            "type": "object",
+            "additionalProperties": False,
+            "required": ["distance", "i", "j"],
+            "description": "the closest pair of followers (null with one follower)",
+            "properties": {
+                "distance": _NUMBER_OR_NULL,
+                "i": {"type": ["integer", "null"]},
+                "j": {"type": ["integer", "null"]},
+            },
+        },
         "e_p": {**_PER_FOLLOWER, "description": "per follower ||p_i - p0 - tau_pi||"},
         "e_v": {**_PER_FOLLOWER, "description": "per follower ||v_i - v0 - tau_vi||"},
         "e_p_sum": _NUMBER_OR_NULL,
         "e_v_sum": _NUMBER_OR_NULL,
-        "u_norm": {**_PER_FOLLOWER, "description": "per follower ||u_i|| applied from tick k-1 to k "
-                                                   "(null at tick 0)"},
+        "u_norm": {
+            **_PER_FOLLOWER,
+            "description": "per follower ||u_i|| applied from tick k-1 to k (null at tick 0)",
+        },
         "u_norm_max": _NUMBER_OR_NULL,
-        "links": {**_COUNTS, "description": "graph links up, and down by cause (one cause per link)"},
+        "links": {
+            **_COUNTS,
+            "description": "graph links up, and down by cause (one cause per link)",
+        },
         "leader_links_down": {"type": "integer", "minimum": 0},
         "active": {"type": "integer", "minimum": 0, "description": "followers not lost"},
-        "connected": {"type": "object", "additionalProperties": False, "required": ["range", "any"],
-                      "properties": {"range": {"type": "boolean"}, "any": {"type": "boolean"}}},
+        "connected": {
+            "type": "object",
+            "additionalProperties": False,
+            "required": ["range", "any"],
+            "properties": {"range": {"type": "boolean"}, "any": {"type": "boolean"}},
+        },
     },
 }
 SCHEMA_BYTES = json.dumps(SCHEMA, separators=(",", ":")).encode()
@@ -120,7 +155,10 @@ class TickMetrics:
         else:
             pair = {"distance": None, "i": None, "j": None}
         state = st.link_state.tolist()
-        counts = {"up": state.count(0), **{c: state.count(s) for s, c in enumerate(CAUSES, start=1)}}
+        counts = {
+            "up": state.count(0),
+            **{c: state.count(s) for s, c in enumerate(CAUSES, start=1)},
+        }
         u = None if st.u_prev is None else np.sqrt(np.sum(st.u_prev * st.u_prev, axis=1))
         ep, ev = [_finite(x) for x in e_p.tolist()], [_finite(x) for x in e_v.tolist()]
         return {
@@ -137,8 +175,10 @@ class TickMetrics:
             "links": counts,
             "leader_links_down": int(sum(1 for i in self.hears if not st.leader_up[i])),
             "active": int(np.count_nonzero(st.active)),
-            "connected": {"range": _connected(self.n, self.edges, [s != 1 for s in state]),
-                          "any": _connected(self.n, self.edges, [s == 0 for s in state])},
+            "connected": {
+                "range": _connected(self.n, self.edges, [s != 1 for s in state]),
+                "any": _connected(self.n, self.edges, [s == 0 for s in state]),
+            },
         }
 
     def encode(self, st: WorldState, log_ns: int) -> bytes:

@@ -1,4 +1,4 @@
-"""``python -m recorder``: the recorder process of a run, around its node (``recorder/core.py``).
+"""``python -m formation.recorder``: the recorder process of a run, around its node (``recorder/core.py``).
 
 ``formation run`` starts it in parallel with the other processes (``orchestrator/recording.py``
 gives its command line). It declares its subscribers, then its token ``alive/recorder``; the
@@ -28,11 +28,11 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TypeVar
 
-from contract.keys import Keys, check_run_id
-from contract.scenario import scenario_from_dict
-from contract.version import build_info
-from recorder.core import FLUSH_EVERY_S, RELAY_KEY, RecorderCore
-from transport.net import (
+from formation.contract.keys import Keys, check_run_id
+from formation.contract.scenario import scenario_from_dict
+from formation.contract.version import build_info
+from formation.recorder.core import FLUSH_EVERY_S, RELAY_KEY, RecorderCore
+from formation.transport.net import (
     StopRequested,
     add_zenoh_args,
     declare_token,
@@ -40,18 +40,20 @@ from transport.net import (
     open_session,
     options_from_args,
 )
-from transport.node import BatchedQueue, DeadlinePassed, NodeLoop, PeerLeft
-from transport.runtime import Heartbeat, fail, install_stop_signals
+from formation.transport.node import BatchedQueue, DeadlinePassed, NodeLoop, PeerLeft
+from formation.transport.runtime import Heartbeat, fail, install_stop_signals
 
 PROG = "formation recorder"
 ROLE = "recorder"
-MODULE = "recorder"  # what formation run starts: python -m recorder
+MODULE = "recorder"  # what formation run starts: python -m formation.recorder
 EXIT_LOST = 5
 NICE = 10  # once it listens, the recorder yields the CPU to the run's critical path (it has slack)
 BATCH_S = 0.005  # how often the recorder takes what Zenoh has queued for it
 # What the recorder subscribes to besides world/relay: the keys that are not relayed.
 DIRECT_KEYS = ("events", "faults/**", "bye/**", "world/progress", "builds", "heartbeat/world")
-FIFO_DEPTH = 1 << 14  # samples Zenoh may queue for the recorder (beyond: backpressure, nothing dropped)
+FIFO_DEPTH = (
+    1 << 14
+)  # samples Zenoh may queue for the recorder (beyond: backpressure, nothing dropped)
 ORCHESTRATOR_GRACE_S = 1.0  # the orchestrator gone this long (its last messages in): the end
 
 T = TypeVar("T")
@@ -61,16 +63,35 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Record a formation run into an MCAP file.")
     p.add_argument("--run", required=True, metavar="RUN_ID", help="the run id (the key prefix)")
     p.add_argument("--out", metavar="FILE.mcap", help="the MCAP file to write (must not exist)")
-    p.add_argument("--scenario-json", required=True, metavar="FILE",
-                   help="the scenario as run: a JSON file {source, raw} (written by formation run)")
+    p.add_argument(
+        "--scenario-json",
+        required=True,
+        metavar="FILE",
+        help="the scenario as run: a JSON file {source, raw} (written by formation run)",
+    )
     p.add_argument("--summary", metavar="FILE.json", help="write the final counts here")
-    p.add_argument("--live-port", type=int, default=None, metavar="PORT",
-                   help="also serve the Foxglove channels over WebSocket on this port (0: any)")
-    p.add_argument("--live-host", default="127.0.0.1", metavar="HOST", help="the live server's address")
-    p.add_argument("--direct", action="store_true",
-                   help="subscribe to every key of the run (the world does not relay; costlier)")
-    p.add_argument("--nice", type=int, default=NICE, metavar="N",
-                   help=f"lower the recorder's CPU priority by N (default {NICE}; 0: as the run's processes)")
+    p.add_argument(
+        "--live-port",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="also serve the Foxglove channels over WebSocket on this port (0: any)",
+    )
+    p.add_argument(
+        "--live-host", default="127.0.0.1", metavar="HOST", help="the live server's address"
+    )
+    p.add_argument(
+        "--direct",
+        action="store_true",
+        help="subscribe to every key of the run (the world does not relay; costlier)",
+    )
+    p.add_argument(
+        "--nice",
+        type=int,
+        default=NICE,
+        metavar="N",
+        help=f"lower the recorder's CPU priority by N (default {NICE}; 0: as the run's processes)",
+    )
     p.add_argument("--join-timeout", type=float, default=10.0, metavar="S", help=argparse.SUPPRESS)
     p.add_argument("--die-with-parent", action="store_true", help=argparse.SUPPRESS)
     add_zenoh_args(p)
@@ -83,8 +104,9 @@ def run_recorder(args: argparse.Namespace) -> int:
         die_with_parent()
     keys = Keys(check_run_id(args.run))
     spec = json.loads(Path(args.scenario_json).read_text())
-    scenario = scenario_from_dict(spec["raw"], source=spec.get("source", "<scenario>"),
-                                  applied=spec.get("overrides", ()))
+    scenario = scenario_from_dict(
+        spec["raw"], source=spec.get("source", "<scenario>"), applied=spec.get("overrides", ())
+    )
     opts = options_from_args(args)
     loop = NodeLoop(events=BatchedQueue(BATCH_S, FIFO_DEPTH))
     install_stop_signals(loop.queue)
@@ -132,20 +154,27 @@ def run_recorder(args: argparse.Namespace) -> int:
         tmp.write_text(json.dumps(out, sort_keys=True))
         tmp.replace(args.summary)
     if out["messages_lost"]:
-        print(f"{PROG}: LOST {out['messages_lost']} messages: {out['lost_by_key']}", file=sys.stderr,
-              flush=True)
+        print(
+            f"{PROG}: LOST {out['messages_lost']} messages: {out['lost_by_key']}",
+            file=sys.stderr,
+            flush=True,
+        )
         return EXIT_LOST
     return 0
 
 
-def record_until_the_end(loop: NodeLoop, core: RecorderCore, keys: Keys,
-                         join_timeout: float) -> str | None:
+def record_until_the_end(
+    loop: NodeLoop, core: RecorderCore, keys: Keys, join_timeout: float
+) -> str | None:
     """Until every bye is in; the note for the log when the run did not end so: the orchestrator
     gone (or never seen within the join deadline), or a stop request."""
     orchestrator = keys.alive("orchestrator")
     try:
-        loop.run_until(lambda: orchestrator in loop.present or core.complete(), join_timeout,
-                       f"the orchestrator of run {keys.run_id}")
+        loop.run_until(
+            lambda: orchestrator in loop.present or core.complete(),
+            join_timeout,
+            f"the orchestrator of run {keys.run_id}",
+        )
         # The run's end has no deadline of its own: the orchestrator's token bounds it (present
         # here, or the run is complete already).
         loop.watch(orchestrator, "orchestrator", grace_s=ORCHESTRATOR_GRACE_S)

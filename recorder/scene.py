@@ -24,8 +24,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from contract.messages import WorldState
-from contract.scenario import Scenario
+from formation.contract.messages import WorldState
+from formation.contract.scenario import Scenario
 
 if TYPE_CHECKING:
     from foxglove.messages import LinePrimitive, Log, Pose, SceneUpdate, Timestamp
@@ -79,9 +79,16 @@ class SceneBuilder:
             "up": c(r=UP_COLOUR[0], g=UP_COLOUR[1], b=UP_COLOUR[2], a=UP_COLOUR[3]),
             "band": c(r=BAND_COLOUR[0], g=BAND_COLOUR[1], b=BAND_COLOUR[2], a=BAND_COLOUR[3]),
             "down": c(r=DOWN_COLOUR[0], g=DOWN_COLOUR[1], b=DOWN_COLOUR[2], a=DOWN_COLOUR[3]),
-            "follower": c(r=FOLLOWER_COLOUR[0], g=FOLLOWER_COLOUR[1], b=FOLLOWER_COLOUR[2], a=FOLLOWER_COLOUR[3]),
+            "follower": c(
+                r=FOLLOWER_COLOUR[0],
+                g=FOLLOWER_COLOUR[1],
+                b=FOLLOWER_COLOUR[2],
+                a=FOLLOWER_COLOUR[3],
+            ),
             "lost": c(r=LOST_COLOUR[0], g=LOST_COLOUR[1], b=LOST_COLOUR[2], a=LOST_COLOUR[3]),
-            "leader": c(r=LEADER_COLOUR[0], g=LEADER_COLOUR[1], b=LEADER_COLOUR[2], a=LEADER_COLOUR[3]),
+            "leader": c(
+                r=LEADER_COLOUR[0], g=LEADER_COLOUR[1], b=LEADER_COLOUR[2], a=LEADER_COLOUR[3]
+            ),
             "text": c(r=1.0, g=1.0, b=1.0, a=1.0),
             "shell_in": c(r=1.0, g=0.3, b=0.3, a=0.12),
             "shell_out": c(r=0.3, g=0.6, b=1.0, a=0.04),
@@ -114,7 +121,9 @@ class SceneBuilder:
 
     def _label_pose(self, row: np.ndarray) -> Pose:
         x, y, z = self._xyz(row)
-        return self.fm.Pose(position=self.fm.Vector3(x=x, y=y, z=z + 1.6 * self.r), orientation=self.identity)
+        return self.fm.Pose(
+            position=self.fm.Vector3(x=x, y=y, z=z + 1.6 * self.r), orientation=self.identity
+        )
 
     def swarm(self, st: WorldState, log_ns: int) -> SceneUpdate:
         """The SceneUpdate of one tick: followers, leader, links."""
@@ -126,17 +135,31 @@ class SceneBuilder:
         for i, (x, y, z) in enumerate(pts):
             active = bool(st.active[i])
             pose = fm.Pose(position=fm.Vector3(x=x, y=y, z=z), orientation=self.identity)
-            label_pose = fm.Pose(position=fm.Vector3(x=x, y=y, z=z + lift), orientation=self.identity)
+            label_pose = fm.Pose(
+                position=fm.Vector3(x=x, y=y, z=z + lift), orientation=self.identity
+            )
             entities.append(
                 fm.SceneEntity(
                     timestamp=ts,
                     frame_id=FRAME_ID,
                     id=f"follower/{i + 1}",
-                    spheres=[fm.SpherePrimitive(pose=pose, size=self.body_size,
-                                                color=self.colours["follower" if active else "lost"])],
-                    texts=[fm.TextPrimitive(pose=label_pose, billboard=True, font_size=14.0, scale_invariant=True,
-                                            color=self.colours["text"],
-                                            text=str(i + 1) if active else f"{i + 1} (lost)")],
+                    spheres=[
+                        fm.SpherePrimitive(
+                            pose=pose,
+                            size=self.body_size,
+                            color=self.colours["follower" if active else "lost"],
+                        )
+                    ],
+                    texts=[
+                        fm.TextPrimitive(
+                            pose=label_pose,
+                            billboard=True,
+                            font_size=14.0,
+                            scale_invariant=True,
+                            color=self.colours["text"],
+                            text=str(i + 1) if active else f"{i + 1} (lost)",
+                        )
+                    ],
                 )
             )
         entities.append(
@@ -144,16 +167,28 @@ class SceneBuilder:
                 timestamp=ts,
                 frame_id=FRAME_ID,
                 id="leader",
-                spheres=[fm.SpherePrimitive(pose=self._pose(st.p0), size=self.leader_size,
-                                            color=self.colours["leader"])],
-                texts=[fm.TextPrimitive(pose=self._label_pose(st.p0),
-                                        billboard=True, font_size=14.0, scale_invariant=True,
-                                        color=self.colours["leader"], text="leader")],
+                spheres=[
+                    fm.SpherePrimitive(
+                        pose=self._pose(st.p0), size=self.leader_size, color=self.colours["leader"]
+                    )
+                ],
+                texts=[
+                    fm.TextPrimitive(
+                        pose=self._label_pose(st.p0),
+                        billboard=True,
+                        font_size=14.0,
+                        scale_invariant=True,
+                        color=self.colours["leader"],
+                        text="leader",
+                    )
+                ],
             )
         )
         lines = self._links(st, pts)
         if lines:
-            entities.append(fm.SceneEntity(timestamp=ts, frame_id=FRAME_ID, id="links", lines=lines))
+            entities.append(
+                fm.SceneEntity(timestamp=ts, frame_id=FRAME_ID, id="links", lines=lines)
+            )
         return fm.SceneUpdate(entities=entities)
 
     def _links(self, st: WorldState, pts: list[list[float]]) -> list[LinePrimitive]:
@@ -169,7 +204,11 @@ class SceneBuilder:
         up = ~down & ~band
         out = []
         point = fm.Point3
-        for mask, colour, thickness in ((up, "up", 0.25), (band, "band", 0.35), (down, "down", 0.12)):
+        for mask, colour, thickness in (
+            (up, "up", 0.25),
+            (band, "band", 0.35),
+            (down, "down", 0.12),
+        ):
             idx = np.flatnonzero(mask).tolist()
             if not idx:
                 continue
@@ -177,9 +216,16 @@ class SceneBuilder:
             for e in idx:
                 for x, y, z in (pts[a[e]], pts[b[e]]):
                     line.append(point(x=x, y=y, z=z))
-            out.append(fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, pose=self.origin,
-                                        thickness=thickness, scale_invariant=False, points=line,
-                                        color=self.colours[colour]))
+            out.append(
+                fm.LinePrimitive(
+                    type=fm.LinePrimitiveLineType.LineList,
+                    pose=self.origin,
+                    thickness=thickness,
+                    scale_invariant=False,
+                    points=line,
+                    color=self.colours[colour],
+                )
+            )
         return out
 
     def shells(self, st: WorldState, log_ns: int) -> SceneUpdate:
@@ -191,9 +237,19 @@ class SceneBuilder:
             spheres = []
             if st.active[i]:
                 pose = fm.Pose(position=fm.Vector3(x=x, y=y, z=z), orientation=self.identity)
-                spheres = [fm.SpherePrimitive(pose=pose, size=self.shell_in, color=self.colours["shell_in"]),
-                           fm.SpherePrimitive(pose=pose, size=self.shell_out, color=self.colours["shell_out"])]
-            entities.append(fm.SceneEntity(timestamp=ts, frame_id=FRAME_ID, id=f"shells/{i + 1}", spheres=spheres))
+                spheres = [
+                    fm.SpherePrimitive(
+                        pose=pose, size=self.shell_in, color=self.colours["shell_in"]
+                    ),
+                    fm.SpherePrimitive(
+                        pose=pose, size=self.shell_out, color=self.colours["shell_out"]
+                    ),
+                ]
+            entities.append(
+                fm.SceneEntity(
+                    timestamp=ts, frame_id=FRAME_ID, id=f"shells/{i + 1}", spheres=spheres
+                )
+            )
         return fm.SceneUpdate(entities=entities)
 
     def event_log(self, event: dict[str, Any], log_ns: int, wall_ns: int | None = None) -> Log:
@@ -203,9 +259,17 @@ class SceneBuilder:
         the simulated time."""
         fm = self.fm
         name = str(event.get("event", "?"))
-        level = {"lost": fm.LogLevel.Warning, "abort": fm.LogLevel.Error}.get(name, fm.LogLevel.Info)
+        level = {"lost": fm.LogLevel.Warning, "abort": fm.LogLevel.Error}.get(
+            name, fm.LogLevel.Info
+        )
         skip = ("ver", "type", "k", "seq", "src", "event")
         details = ", ".join(f"{k}={v}" for k, v in event.items() if k not in skip)
-        text = f"tick {event.get('k')} (t = {log_ns / 1e9:g} s): {name}" + (f" ({details})" if details else "")
-        return fm.Log(timestamp=timestamp(log_ns if wall_ns is None else wall_ns), level=level, message=text,
-                      name=str(event.get("src", "world")))
+        text = f"tick {event.get('k')} (t = {log_ns / 1e9:g} s): {name}" + (
+            f" ({details})" if details else ""
+        )
+        return fm.Log(
+            timestamp=timestamp(log_ns if wall_ns is None else wall_ns),
+            level=level,
+            message=text,
+            name=str(event.get("src", "world")),
+        )

@@ -35,16 +35,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.law_batch import BatchInputs, BatchOffsets, follower_steps
-from contract.errors import UserError
-from contract.geometry import close_pairs
-from contract.integrator import integrator
-from contract.scenario import Scenario
-from contract.trajectory import Trajectory
-from leader.core import LeaderCore
-from simulation.reference import ReferenceOutcome
-from world.faults import FaultModel
-from world.links import FAULT, LOST, RANGE, UP
+from formation.agent.law_batch import BatchInputs, BatchOffsets, follower_steps
+from formation.contract.errors import UserError
+from formation.contract.geometry import close_pairs
+from formation.contract.integrator import integrator
+from formation.contract.scenario import Scenario
+from formation.contract.trajectory import Trajectory
+from formation.leader.core import LeaderCore
+from formation.simulation.reference import ReferenceOutcome
+from formation.world.faults import FaultModel
+from formation.world.links import FAULT, LOST, RANGE, UP
 
 Array = NDArray[np.float64]
 Ints = NDArray[np.intp]
@@ -56,8 +56,18 @@ SKIN = 0.25  # the Verlet list holds the pairs within (1 + SKIN) r_bar
 
 # The fault kinds this engine models (world / leader process faults exist only in distributed
 # runs, in this engine as in the reference).
-SUPPORTED_FAULTS = ("cut", "leader_cut", "loss", "burst", "partition", "delay", "noise",
-                    "kill", "freeze", "restart")
+SUPPORTED_FAULTS = (
+    "cut",
+    "leader_cut",
+    "loss",
+    "burst",
+    "partition",
+    "delay",
+    "noise",
+    "kill",
+    "freeze",
+    "restart",
+)
 
 
 class BatchUnsupported(UserError):
@@ -70,8 +80,9 @@ def unsupported(scenario: Scenario) -> str | None:
         if f.kind in ("kill", "freeze", "restart") and f.role != "agent":
             continue  # world / leader process faults: only in distributed runs (as in the reference)
         if f.kind not in SUPPORTED_FAULTS:
-            return (f"fault kind {f.kind!r} (faults.{f.index + 1}) is not supported by the batch "
-                    "engine")
+            return (
+                f"fault kind {f.kind!r} (faults.{f.index + 1}) is not supported by the batch engine"
+            )
     return None
 
 
@@ -92,7 +103,7 @@ def _slots(scenario: Scenario) -> tuple[Ints, Ints, Bools]:
         row.sort()
         for s, (j, e) in enumerate(row):
             idx[i, s], edge[i, s], valid[i, s] = j, e, True
-        idx[i, len(row):] = i
+        idx[i, len(row) :] = i
     return idx, edge, valid
 
 
@@ -106,8 +117,9 @@ def run_batch(scenario: Scenario, progress: Progress | None = None) -> Reference
     ``run_reference``. Raises :class:`BatchUnsupported` for a scenario it cannot run exactly."""
     reason = unsupported(scenario)
     if reason is not None:
-        raise BatchUnsupported(f"{scenario.source}: {reason}; use the scalar engine "
-                               "(--engine scalar)")
+        raise BatchUnsupported(
+            f"{scenario.source}: {reason}; use the scalar engine (--engine scalar)"
+        )
     law = scenario.law
     run = scenario.run
     n, m = scenario.n, scenario.dim
@@ -215,12 +227,28 @@ def run_batch(scenario: Scenario, progress: Progress | None = None) -> Reference
                 sensed = no_rows
 
         # ---- every follower's law, all at once (agent.law_batch) ----
-        out = follower_steps(BatchInputs(
-            p=pm, v=vm, p0hat=p0hat, v0hat=v0hat, tau_p=tau_p, tau_v=tau_v, dtau_v=dtau_v,
-            nbr_index=nb_idx, nbr_live=live, leader_p0=leader.p0, leader_v0=leader.v0,
-            hears_leader=hears & leader_up, sensed_owner=sensed[0], sensed_rel_p=sensed[1],
-            sensed_rel_v=sensed[2], delayed_slots=delayed[0], delayed_rows=delayed[1],
-        ), law)
+        out = follower_steps(
+            BatchInputs(
+                p=pm,
+                v=vm,
+                p0hat=p0hat,
+                v0hat=v0hat,
+                tau_p=tau_p,
+                tau_v=tau_v,
+                dtau_v=dtau_v,
+                nbr_index=nb_idx,
+                nbr_live=live,
+                leader_p0=leader.p0,
+                leader_v0=leader.v0,
+                hears_leader=hears & leader_up,
+                sensed_owner=sensed[0],
+                sensed_rel_p=sensed[1],
+                sensed_rel_v=sensed[2],
+                delayed_slots=delayed[0],
+                delayed_rows=delayed[1],
+            ),
+            law,
+        )
         u = np.where(active[:, np.newaxis], out.u, 0.0)
 
         for fid in frozen:
@@ -240,8 +268,17 @@ def run_batch(scenario: Scenario, progress: Progress | None = None) -> Reference
     return ReferenceOutcome(trajectory=traj, events=events)
 
 
-def _delayed(live: Bools, nb_idx: Ints, nb_edge: Ints, delays: Mapping[int, int], history: History,
-             offsets: BatchOffsets, k: int, dt: float, m: int) -> tuple[Bools, tuple[Ints, Array]]:
+def _delayed(
+    live: Bools,
+    nb_idx: Ints,
+    nb_edge: Ints,
+    delays: Mapping[int, int],
+    history: History,
+    offsets: BatchOffsets,
+    k: int,
+    dt: float,
+    m: int,
+) -> tuple[Bools, tuple[Ints, Array]]:
     """Delayed links (WorldCore._delayed_rows, AgentCore.inputs): the slot carries the sender's
     tick k-n data and offsets, and only if the link was up at tick k-n as well as now. Returns
     the live slots and the delayed ones, (i, s) with their rows [p, v, p0hat, v0hat, tau_p,
@@ -249,7 +286,7 @@ def _delayed(live: Bools, nb_idx: Ints, nb_edge: Ints, delays: Mapping[int, int]
     live = live.copy()
     slots: list[tuple[int, int]] = []
     rows: list[Array] = []
-    for i, s in zip(*np.nonzero(live)):
+    for i, s in zip(*np.nonzero(live), strict=False):
         lag = delays.get(int(nb_edge[i, s]), 0)
         if lag == 0:
             continue
@@ -296,40 +333,54 @@ class Sensing:
         return float(np.sqrt(np.max(np.sum(step * step, axis=-1)))) if p.shape[0] else 0.0
 
 
-def _sensed(sensing: Sensing, p: Array, v: Array, active: Bools, faults: FaultModel | None,
-            sigma_p: float, sigma_v: float) -> tuple[Ints, Array, Array]:
+def _sensed(
+    sensing: Sensing,
+    p: Array,
+    v: Array,
+    active: Bools,
+    faults: FaultModel | None,
+    sigma_p: float,
+    sigma_v: float,
+) -> tuple[Ints, Array, Array]:
     """What every active follower senses for CA (WorldCore.inboxes): the bodies within r_bar,
     as rows (i, p_j - p_i, v_j - v_i) sorted by (i, j), with the sensing noise when it is on."""
     n = p.shape[0]
     a, b = sensing.pairs(p)
     # Directed pairs (i senses j), sorted by (i, j): the order of the sensed rows.
-    I = np.concatenate([a, b])
+    src = np.concatenate([a, b])
     J = np.concatenate([b, a])
-    keep = active[I]
-    I, J = I[keep], J[keep]
-    order = np.lexsort((J, I))
-    I, J = I[order], J[order]
-    rel_p = p[J] - p[I]
-    rel_v = v[J] - v[I]
+    keep = active[src]
+    src, J = src[keep], J[keep]
+    order = np.lexsort((J, src))
+    src, J = src[order], J[order]
+    rel_p = p[J] - p[src]
+    rel_v = v[J] - v[src]
     if faults is not None:
-        rel_p, rel_v = _sensing_noise(I, rel_p, rel_v, n, faults, sigma_p, sigma_v)
-    return I, rel_p, rel_v
+        rel_p, rel_v = _sensing_noise(src, rel_p, rel_v, n, faults, sigma_p, sigma_v)
+    return src, rel_p, rel_v
 
 
-def _sensing_noise(I: Ints, rel_p: Array, rel_v: Array, n: int, faults: FaultModel, sigma_p: float,
-                   sigma_v: float) -> tuple[Array, Array]:
+def _sensing_noise(
+    src: Ints,
+    rel_p: Array,
+    rel_v: Array,
+    n: int,
+    faults: FaultModel,
+    sigma_p: float,
+    sigma_v: float,
+) -> tuple[Array, Array]:
     """The world draws, follower by follower (active ones, by id), rel_p's noise then rel_v's:
     one stream, so one draw of the whole length, cut the same way."""
     m = rel_p.shape[1]
-    total = I.shape[0]
+    total = src.shape[0]
     if total == 0:
         return rel_p, rel_v
     z = faults.noise((2 * total * m,), 1.0)
-    counts = np.bincount(I, minlength=n)
+    counts = np.bincount(src, minlength=n)
     start = np.cumsum(counts) - counts  # first pair of each follower
-    pos = np.arange(total) - start[I]
-    base = 2 * m * start[I]  # where follower I's draws begin
+    pos = np.arange(total) - start[src]
+    base = 2 * m * start[src]  # where each sensing follower's draws begin
     cols = np.arange(m)
     ip = (base + pos * m)[:, np.newaxis] + cols
-    iv = (base + counts[I] * m + pos * m)[:, np.newaxis] + cols
+    iv = (base + counts[src] * m + pos * m)[:, np.newaxis] + cols
     return rel_p + sigma_p * z[ip], rel_v + sigma_v * z[iv]

@@ -23,13 +23,13 @@ from typing import Any
 
 import numpy as np
 
-from agent.core import AgentCore
-from contract.messages import Inbox, NbrData
-from contract.scenario import Scenario
-from contract.trajectory import Trajectory
-from leader.core import LeaderCore
-from world.core import WorldCore
-from world.tick import Answers, TickSteps, run_ticks
+from formation.agent.core import AgentCore
+from formation.contract.messages import Inbox, NbrData
+from formation.contract.scenario import Scenario
+from formation.contract.trajectory import Trajectory
+from formation.leader.core import LeaderCore
+from formation.world.core import WorldCore
+from formation.world.tick import Answers, TickSteps, run_ticks
 
 Progress = Callable[[int, int], None]
 InboxHook = Callable[[int, list[Inbox | None]], None]
@@ -47,8 +47,9 @@ def simulate_reference(scenario: Scenario, progress: Progress | None = None) -> 
     return run_reference(scenario, progress).trajectory
 
 
-def run_reference(scenario: Scenario, progress: Progress | None = None,
-                  on_inboxes: InboxHook | None = None) -> ReferenceOutcome:
+def run_reference(
+    scenario: Scenario, progress: Progress | None = None, on_inboxes: InboxHook | None = None
+) -> ReferenceOutcome:
     """Run the scenario in this process: its trajectory, its loss/rejoin events, and whether a
     loss aborted it (the trajectory then ends at that tick).
 
@@ -65,8 +66,9 @@ def run_reference(scenario: Scenario, progress: Progress | None = None,
     except _Aborted:
         last = steps.events[-1]
         message = f"follower {last['follower']} lost at tick {world.k}: {last['cause']}"
-        return ReferenceOutcome(trajectory=traj.truncated(world.k), events=steps.events,
-                                aborted=message)
+        return ReferenceOutcome(
+            trajectory=traj.truncated(world.k), events=steps.events, aborted=message
+        )
     return ReferenceOutcome(trajectory=traj, events=steps.events)
 
 
@@ -78,8 +80,13 @@ class InProcess(TickSteps):
     """The tick sequence's steps in one process: the leader's and every follower's core called
     directly, the process faults as ``docs/faults.md`` gives them (the module's docstring)."""
 
-    def __init__(self, scenario: Scenario, world: WorldCore, progress: Progress | None,
-                 on_inboxes: InboxHook | None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        world: WorldCore,
+        progress: Progress | None,
+        on_inboxes: InboxHook | None,
+    ) -> None:
         self.scenario = scenario
         self.world = world
         self.progress = progress
@@ -110,8 +117,11 @@ class InProcess(TickSteps):
             if action.kind == "kill" and world.active[fid - 1]:
                 world.lose(fid)
                 events.append({"k": k, "event": "lost", "follower": fid, "cause": "killed (fault)"})
-            elif (action.kind == "freeze" and world.active[fid - 1]
-                  and action.duration > self.deadline):
+            elif (
+                action.kind == "freeze"
+                and world.active[fid - 1]
+                and action.duration > self.deadline
+            ):
                 frozen.append(fid)
             elif action.kind == "restart" and not world.active[fid - 1]:
                 agent = self.agents[fid - 1] = AgentCore(self.scenario, fid, start_tick=k)

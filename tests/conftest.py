@@ -1,7 +1,7 @@
 """Shared test helpers, kept minimal.
 
 * ``formation``: a function running the ``formation`` CLI in a subprocess (the console script
-  installed next to this interpreter, else ``python -m cli``), returning the
+  installed next to this interpreter, else ``python -m formation``), returning the
   CompletedProcess with text stdout/stderr; never raises on a non-zero exit code.
 * ``formation_cmd``: that command as a list, for tests that start it themselves (Popen).
 * ``example1_raw``: a fresh deep copy of the shipped ``paper-example-1.toml`` as a dict, for
@@ -20,15 +20,17 @@ from typing import Any
 
 import pytest
 
-from contract.scenario import SCENARIO_DIR
+from formation.contract.scenario import SCENARIO_DIR
 
 _SCRIPT = Path(sys.executable).with_name("formation")
-FORMATION_CMD = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "cli"]
+FORMATION_CMD = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "formation.cli"]
 
 _EXAMPLE1 = tomllib.loads((SCENARIO_DIR / "paper-example-1.toml").read_text(encoding="utf-8"))
 
 
-def run_formation(*args: str, cwd: str | Path | None = None, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+def run_formation(
+    *args: str, cwd: str | Path | None = None, timeout: float = 120.0
+) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [*FORMATION_CMD, *map(str, args)],
         cwd=cwd,

@@ -35,10 +35,15 @@ import pytest
 T = TypeVar("T")
 
 TAG_VAR = "FORMATION_TEST_TAG"
-ROLE_MODULES = ("world", "agent", "leader", "recorder")  # and every ``-m orchestrator.<x>`` (the floor)
+ROLE_MODULES = (
+    "world",
+    "agent",
+    "leader",
+    "recorder",
+)  # and every ``-m orchestrator.<x>`` (the floor)
 
 _SCRIPT = Path(sys.executable).with_name("formation")
-FORMATION = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "cli"]
+FORMATION = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "formation.cli"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -57,9 +62,14 @@ class Proc:
     def role(self) -> str | None:
         """'world', 'agent', 'leader', 'recorder', 'orchestrator.floor', ... for ``python -m <role>``
         (a child of a run or of the bench); else None."""
-        for a, b in zip(self.argv, self.argv[1:]):
-            if a == "-m" and (b in ROLE_MODULES or b.startswith("orchestrator.")):
-                return b
+        for a, b in zip(self.argv, self.argv[1:], strict=False):
+            role = b.removeprefix("formation.")
+            if (
+                a == "-m"
+                and role != b
+                and (role in ROLE_MODULES or role.startswith("orchestrator."))
+            ):
+                return role
         return None
 
     @property
@@ -71,7 +81,7 @@ class Proc:
     @property
     def is_formation_cli(self) -> bool:
         return any(Path(a).name == "formation" for a in self.argv[:2]) or (
-            "-m" in self.argv and "cli" in self.argv
+            "-m" in self.argv and "formation.cli" in self.argv
         )
 
     def __str__(self) -> str:
@@ -120,13 +130,17 @@ def has_tag(pid: int, tag: str) -> bool:
 
 
 def project_processes(tag: str | None = None, run_id: str | None = None) -> list[Proc]:
-    """Live processes of the project: ``-m world|agent|leader|recorder|orchestrator.<x>`` children,
+    """Live processes of the project: ``-m formation.world|agent|leader|recorder|orchestrator.<x>`` children,
     ``formation`` command lines, and (with ``tag``) the sweep's pool workers; only those carrying ``tag`` in their environment and/or
     ``run_id`` on their command line when given. Never this process itself."""
     me = os.getpid()
     out = []
     for p in all_processes():
-        if p.pid == me or p.state == "Z" or not (p.role or p.is_formation_cli or (tag and p.is_pool_worker)):
+        if (
+            p.pid == me
+            or p.state == "Z"
+            or not (p.role or p.is_formation_cli or (tag and p.is_pool_worker))
+        ):
             continue
         if run_id is not None and not any(run_id in a for a in p.argv):
             continue
@@ -158,7 +172,9 @@ class ReportingThread(threading.Thread):
         raise NotImplementedError
 
 
-def wait_for(predicate: Callable[[], T], timeout_s: float, what: str, interval_s: float = 0.02) -> T:
+def wait_for(
+    predicate: Callable[[], T], timeout_s: float, what: str, interval_s: float = 0.02
+) -> T:
     """Poll ``predicate`` until it returns something truthy (returned), or fail at the deadline."""
     end = time.monotonic() + timeout_s
     while True:
@@ -178,8 +194,9 @@ def reap_leftovers(procs: Sequence[Proc]) -> None:
             pass
 
 
-def assert_no_project_processes(tag: str | None = None, run_id: str | None = None,
-                                timeout_s: float = 5.0) -> None:
+def assert_no_project_processes(
+    tag: str | None = None, run_id: str | None = None, timeout_s: float = 5.0
+) -> None:
     """Wait up to ``timeout_s`` until no matching process is alive; else kill them and fail."""
     end = time.monotonic() + timeout_s
     left = project_processes(tag, run_id)
@@ -205,14 +222,22 @@ def no_orphans(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
 # --------------------------------------------------------------------------------------------
 
 
-def formation(*args: str, timeout_s: float = 120.0, **kwargs: Any) -> subprocess.CompletedProcess[str]:
+def formation(
+    *args: str, timeout_s: float = 120.0, **kwargs: Any
+) -> subprocess.CompletedProcess[str]:
     """Run the ``formation`` CLI to its end (with a deadline); never raises on an exit code."""
-    return subprocess.run([*FORMATION, *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout_s, check=False, **kwargs)
+    return subprocess.run(
+        [*FORMATION, *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        check=False,
+        **kwargs,
+    )
 
 
 def module_cmd(module: str, *args: str) -> list[str]:
-    return [sys.executable, "-m", module, *map(str, args)]
+    return [sys.executable, "-m", f"formation.{module}", *map(str, args)]
 
 
 def hand_command(proc: subprocess.Popen[str], said: list[str] | None = None) -> list[str]:
@@ -232,7 +257,7 @@ def config_value(opts: Any, key: str) -> Any:
     """The value at ``key`` ("a/b/c") of the Zenoh config these ``ZenohOptions`` build."""
     import json
 
-    from transport.net import build_config
+    from formation.transport.net import build_config
 
     conf = json.loads(str(build_config(opts)))
     for part in key.split("/"):
@@ -241,7 +266,7 @@ def config_value(opts: Any, key: str) -> Any:
 
 
 def free_port() -> int:
-    from transport.net import free_tcp_port
+    from formation.transport.net import free_tcp_port
 
     return free_tcp_port()
 
@@ -270,7 +295,7 @@ def star_port() -> int:
 def zenoh_session(endpoint: str) -> Any:
     """A peer session of this test process connected to ``endpoint`` (multicast off), like the
     project's own processes (transport/net.py). Use it in a ``with`` block."""
-    from transport.net import ZenohOptions, open_session
+    from formation.transport.net import ZenohOptions, open_session
 
     return open_session(ZenohOptions(connect=(endpoint,)))
 
@@ -284,11 +309,13 @@ def star_session(endpoint: str, *more: str) -> Any:
     """A session of this test linked to a run's orchestrator at ``endpoint`` (port P) and its
     world (P + 1), and to ``more`` endpoints; no gossip, as the run's own processes (the run is a
     star: only the world publishes the inboxes, so a test that wants them links to the world)."""
-    from transport.net import ZenohOptions, open_session
+    from formation.transport.net import ZenohOptions, open_session
 
     port = int(endpoint.rsplit(":", 1)[1])
     world = f"tcp/127.0.0.1:{port + 1}"
-    return open_session(ZenohOptions(connect=(endpoint, world, *more), gossip=False, connect_timeout_s=20.0))
+    return open_session(
+        ZenohOptions(connect=(endpoint, world, *more), gossip=False, connect_timeout_s=20.0)
+    )
 
 
 @dataclass
@@ -320,7 +347,9 @@ class Watched:
         first sample after; the last is inf if it never left). The true stretch contains
         [first in, last in] and lies inside (last before, first after)."""
         out = []
-        marks = self.changes + [(self.last_alive, self.gone_at if self.gone_at is not None else math.inf, "gone")]
+        marks = self.changes + [
+            (self.last_alive, self.gone_at if self.gone_at is not None else math.inf, "gone")
+        ]
         for n, (before, at, st) in enumerate(marks):
             if st == state:
                 last_in, after = marks[n + 1][0], marks[n + 1][1]
@@ -330,7 +359,7 @@ class Watched:
 
 class ProcWatch(threading.Thread):
     """Polls /proc (every ``period_s``) for the project processes under ``root`` (its children
-    with a project role, ``python -m world|agent|leader|...``) and keeps, per pid, what it saw:
+    with a project role, ``python -m formation.world|agent|leader|...``) and keeps, per pid, what it saw:
     when first and last seen alive, every change of state ('S', 'R', 'T' stopped, ...), and when
     it was first seen gone (or a zombie). The children already known are sampled every period;
     new ones are looked for every ``scan_every`` periods. Use it in a ``with`` block."""
@@ -373,7 +402,9 @@ class ProcWatch(threading.Thread):
                 if n % self.scan_every == 0:
                     for p in children_of(self.root):
                         if p.pid not in self.seen and p.role is not None:
-                            self.seen[p.pid] = Watched(p.pid, p.argv, now, now, [(before, now, p.state)])
+                            self.seen[p.pid] = Watched(
+                                p.pid, p.argv, now, now, [(before, now, p.state)]
+                            )
                 for pid in list(self.seen):
                     self._sample(pid, now, before)
                 self.samples += 1
@@ -386,8 +417,10 @@ class ProcWatch(threading.Thread):
     def find(self, role: str, fid: int | None = None) -> list[Watched]:
         """The processes of that role (and follower id), in the order they were first seen."""
         with self._lock:
-            return sorted((w for w in self.seen.values() if w.role == role and w.fid == fid),
-                          key=lambda w: w.first_seen)
+            return sorted(
+                (w for w in self.seen.values() if w.role == role and w.fid == fid),
+                key=lambda w: w.first_seen,
+            )
 
 
 # --------------------------------------------------------------------------------------------
@@ -451,9 +484,15 @@ def assert_same_trajectory(a: Any, b: Any, atol: float = 0.0) -> None:
             continue
         if atol == 0:
             rows_x, rows_y = x.reshape(x.shape[0], -1), y.reshape(y.shape[0], -1)
-            off = np.array([rx.tobytes() != ry.tobytes() for rx, ry in zip(rows_x, rows_y)])
+            off = np.array(
+                [rx.tobytes() != ry.tobytes() for rx, ry in zip(rows_x, rows_y, strict=False)]
+            )
         else:
-            off = (np.abs(x.astype(float) - y.astype(float)) > atol).reshape(x.shape[0], -1).any(axis=1)
+            off = (
+                (np.abs(x.astype(float) - y.astype(float)) > atol)
+                .reshape(x.shape[0], -1)
+                .any(axis=1)
+            )
         where.append(f"{name}: max diff {worst:.3g}, first at row {int(np.argmax(off))}")
     if where:
         pytest.fail("trajectories differ: " + "; ".join(where))

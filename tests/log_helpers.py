@@ -23,12 +23,16 @@ from tests.helpers import all_processes, has_tag, no_orphans, reap_leftovers  # 
 @pytest.fixture(autouse=True)
 def nothing_left(no_orphans: str) -> Iterator[None]:  # noqa: F811
     """After the test, no process carrying the test's tag (helpers.no_orphans sets it) is alive:
-    any process, not only the roles helpers knows (the recorder is ``-m recorder``)."""
+    any process, not only the roles helpers knows (the recorder is ``-m formation.recorder``)."""
     yield
     me = os.getpid()
     end = time.monotonic() + 5.0
     while True:
-        left = [p for p in all_processes() if p.pid != me and p.state != "Z" and has_tag(p.pid, no_orphans)]
+        left = [
+            p
+            for p in all_processes()
+            if p.pid != me and p.state != "Z" and has_tag(p.pid, no_orphans)
+        ]
         if not left or time.monotonic() >= end:
             break
         time.sleep(0.05)
@@ -56,7 +60,9 @@ def scene_messages(path: Path, topic: str) -> list[tuple[int, Any]]:
                 pool = descriptor_pool.DescriptorPool()
                 for fd in fds.file:
                     pool.Add(fd)
-                cls = classes[schema.id] = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+                cls = classes[schema.id] = message_factory.GetMessageClass(
+                    pool.FindMessageTypeByName(schema.name)
+                )
             out.append((message.log_time, cls.FromString(message.data)))
     return out
 
@@ -69,8 +75,13 @@ def scene_messages(path: Path, topic: str) -> list[tuple[int, Any]]:
 Change = Callable[[str, int, bytes], "bytes | None"]
 
 
-def edit_log(src: Path, dst: Path, change: Change, fix_counts: bool = True,
-             metadata_change: Callable[[str, dict[str, str]], dict[str, str]] | None = None) -> dict[str, int]:
+def edit_log(
+    src: Path,
+    dst: Path,
+    change: Change,
+    fix_counts: bool = True,
+    metadata_change: Callable[[str, dict[str, str]], dict[str, str]] | None = None,
+) -> dict[str, int]:
     """Copy the MCAP file ``src`` to ``dst`` message by message, passing every message of the
     run through ``change(rel, nth, payload)``: ``rel`` is its key after the run prefix, ``nth``
     its index among that key's messages (from 0); it returns the payload to write (the same or
@@ -88,21 +99,29 @@ def edit_log(src: Path, dst: Path, change: Change, fix_counts: bool = True,
         assert summary is not None
         metadata = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
         prefix = dict(metadata)["formation.run"]["prefix"] + "/"
-        records = [(ch.id, msg.log_time, msg.publish_time, msg.sequence, msg.data)
-                   for _s, ch, msg in reader.iter_messages(log_time_order=False)]
+        records = [
+            (ch.id, msg.log_time, msg.publish_time, msg.sequence, msg.data)
+            for _s, ch, msg in reader.iter_messages(log_time_order=False)
+        ]
     done = {"changed": 0, "dropped": 0}
     counts: dict[str, int] = {}
     nth: dict[str, int] = {}
     with open(dst, "wb") as out:
         w = Writer(out, compression=CompressionType.ZSTD)
         w.start(profile="", library="tests/log_helpers.edit_log")
-        schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
-        channel_ids = {cid: w.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0),
-                                               dict(c.metadata)) for cid, c in summary.channels.items()}
+        schema_ids = {
+            sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()
+        }
+        channel_ids = {
+            cid: w.register_channel(
+                c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0), dict(c.metadata)
+            )
+            for cid, c in summary.channels.items()
+        }
         for cid, log_time, publish_time, sequence, data in records:
             topic = summary.channels[cid].topic
             if topic.startswith(prefix):
-                rel = topic[len(prefix):]
+                rel = topic[len(prefix) :]
                 index = nth[rel] = nth.get(rel, -1) + 1
                 new = change(rel, index, data)
                 if new is None:

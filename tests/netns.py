@@ -47,10 +47,16 @@ def find_or_install_sshd() -> str | None:
     if shutil.which("apt-get") is None:
         return None
     env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
-    subprocess.run(["apt-get", "update", "-qq"], capture_output=True, env=env, timeout=300,
-                   check=False)
-    subprocess.run(["apt-get", "install", "-y", "-qq", "openssh-server"], capture_output=True,
-                   env=env, timeout=600, check=False)
+    subprocess.run(
+        ["apt-get", "update", "-qq"], capture_output=True, env=env, timeout=300, check=False
+    )
+    subprocess.run(
+        ["apt-get", "install", "-y", "-qq", "openssh-server"],
+        capture_output=True,
+        env=env,
+        timeout=600,
+        check=False,
+    )
     return "/usr/sbin/sshd" if Path("/usr/sbin/sshd").exists() else None
 
 
@@ -91,8 +97,21 @@ def create(workdir: Path, net: int = 0) -> Hosts:
         sh("ip", "-n", h0, "link", "set", "br0", "up")
         for i in (1, 2):
             inner, outer = f"{tag}e{i}", hosts.veth(i)
-            sh("ip", "link", "add", inner, "netns", hosts.names[i], "type", "veth", "peer", "name",
-               outer, "netns", h0)
+            sh(
+                "ip",
+                "link",
+                "add",
+                inner,
+                "netns",
+                hosts.names[i],
+                "type",
+                "veth",
+                "peer",
+                "name",
+                outer,
+                "netns",
+                h0,
+            )
             sh("ip", "-n", hosts.names[i], "addr", "add", f"{hosts.addresses[i]}/24", "dev", inner)
             sh("ip", "-n", hosts.names[i], "link", "set", inner, "up")
             sh("ip", "-n", h0, "link", "set", outer, "master", "br0")
@@ -124,8 +143,11 @@ def start_sshd(hosts: Hosts, i: int, sshd: str) -> None:
         "KbdInteractiveAuthentication no\nUsePAM no\nStrictModes no\n"
         f"PidFile {work / 'sshd.pid'}\nLogLevel INFO\n"
     )
-    hosts.sshd = subprocess.Popen(hosts.exec(i, sshd, "-D", "-e", "-f", str(config)),
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    hosts.sshd = subprocess.Popen(
+        hosts.exec(i, sshd, "-D", "-e", "-f", str(config)),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     hosts.ssh_key = key
     # sshd says "Server listening on ..." once it accepts connections: wait for that line.
     ready = wait_line(hosts.sshd, b"Server listening", timeout=10)
@@ -133,11 +155,15 @@ def start_sshd(hosts: Hosts, i: int, sshd: str) -> None:
         raise RuntimeError(f"sshd on {hosts.names[i]} did not start listening within 10 s")
     probe = subprocess.run(
         hosts.exec(0, "ssh", *ssh_options(hosts), f"root@{hosts.addresses[i]}", "true"),
-        capture_output=True, text=True, timeout=15, check=False,
+        capture_output=True,
+        text=True,
+        timeout=15,
+        check=False,
     )
     if probe.returncode != 0:
-        raise RuntimeError(f"sshd on {hosts.names[i]} did not accept the key: "
-                           f"{probe.stderr.strip()}")
+        raise RuntimeError(
+            f"sshd on {hosts.names[i]} did not accept the key: {probe.stderr.strip()}"
+        )
 
 
 def wait_line(proc: subprocess.Popen[bytes], marker: bytes, timeout: float) -> bool:
@@ -167,9 +193,18 @@ def wait_line(proc: subprocess.Popen[bytes], marker: bytes, timeout: float) -> b
 
 
 def ssh_options(hosts: Hosts) -> list[str]:
-    return ["-i", str(hosts.ssh_key), "-o", "StrictHostKeyChecking=no",
-            "-o", "UserKnownHostsFile=/dev/null",
-            "-o", "LogLevel=ERROR", "-o", "BatchMode=yes"]
+    return [
+        "-i",
+        str(hosts.ssh_key),
+        "-o",
+        "StrictHostKeyChecking=no",
+        "-o",
+        "UserKnownHostsFile=/dev/null",
+        "-o",
+        "LogLevel=ERROR",
+        "-o",
+        "BatchMode=yes",
+    ]
 
 
 def destroy(hosts: Hosts) -> None:
@@ -189,18 +224,52 @@ def impair(hosts: Hosts, i: int, delay_ms: float, loss: float) -> str:
     where it has not (``Specified qdisc kind is unknown``), loss alone with an nftables
     random-drop rule on the link's ingress and egress. Returns what was applied."""
     dev = hosts.veth(i)
-    proc = sh(*hosts.exec(0, "tc", "qdisc", "add", "dev", dev, "root", "netem",
-                          "delay", f"{delay_ms:g}ms", "loss", f"{loss * 100:g}%"), check=False)
+    proc = sh(
+        *hosts.exec(
+            0,
+            "tc",
+            "qdisc",
+            "add",
+            "dev",
+            dev,
+            "root",
+            "netem",
+            "delay",
+            f"{delay_ms:g}ms",
+            "loss",
+            f"{loss * 100:g}%",
+        ),
+        check=False,
+    )
     if proc.returncode == 0:
         # and the other direction, on the far side of the link
-        sh(*hosts.exec(i, "tc", "qdisc", "add", "dev", f"{hosts.tag}e{i}", "root", "netem",
-                       "delay", f"{delay_ms:g}ms", "loss", f"{loss * 100:g}%"))
+        sh(
+            *hosts.exec(
+                i,
+                "tc",
+                "qdisc",
+                "add",
+                "dev",
+                f"{hosts.tag}e{i}",
+                "root",
+                "netem",
+                "delay",
+                f"{delay_ms:g}ms",
+                "loss",
+                f"{loss * 100:g}%",
+            )
+        )
         return f"tc netem delay {delay_ms:g} ms, loss {loss * 100:g} % each way"
     nft = shutil.which("nft")
     if nft is None and shutil.which("apt-get"):
         env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
-        subprocess.run(["apt-get", "install", "-y", "-qq", "nftables"], capture_output=True,
-                       env=env, timeout=600, check=False)
+        subprocess.run(
+            ["apt-get", "install", "-y", "-qq", "nftables"],
+            capture_output=True,
+            env=env,
+            timeout=600,
+            check=False,
+        )
         nft = shutil.which("nft")
     if nft is None:
         raise RuntimeError(f"no tc netem ({proc.stderr.strip()}) and no nft to drop packets with")
@@ -214,8 +283,10 @@ def impair(hosts: Hosts, i: int, delay_ms: float, loss: float) -> str:
         "}\n"
     )
     load_nft(hosts, nft, "impair", rules)
-    return (f"loss {loss * 100:g} % each way (nftables random drop); no delay: this kernel has no "
-            f"tc netem ({proc.stderr.strip()})")
+    return (
+        f"loss {loss * 100:g} % each way (nftables random drop); no delay: this kernel has no "
+        f"tc netem ({proc.stderr.strip()})"
+    )
 
 
 def load_nft(hosts: Hosts, nft: str, name: str, rules: str) -> None:
@@ -231,11 +302,13 @@ def impairment_drops(hosts: Hosts, i: int) -> int:
     total = 0
     for j, dev in ((0, hosts.veth(i)), (i, f"{hosts.tag}e{i}")):
         out = sh(*hosts.exec(j, "tc", "-s", "-j", "qdisc", "show", "dev", dev)).stdout
-        total += sum(int(q.get("drops", 0)) for q in json.loads(out or "[]")
-                     if q.get("kind") == "netem")
+        total += sum(
+            int(q.get("drops", 0)) for q in json.loads(out or "[]") if q.get("kind") == "netem"
+        )
     if shutil.which("nft"):
-        proc = sh(*hosts.exec(0, "nft", "-j", "list", "table", "netdev", "formation_impair"),
-                  check=False)
+        proc = sh(
+            *hosts.exec(0, "nft", "-j", "list", "table", "netdev", "formation_impair"), check=False
+        )
         if proc.returncode == 0:
             for item in json.loads(proc.stdout)["nftables"]:
                 for expr in item.get("rule", {}).get("expr", []):
@@ -274,8 +347,12 @@ def cut_drops(hosts: Hosts) -> int:
     proc = sh(*hosts.exec(0, "nft", "-j", "list", "table", "netdev", "formation_cut"), check=False)
     if proc.returncode != 0:
         return 0
-    return sum(int(expr["counter"]["packets"]) for item in json.loads(proc.stdout)["nftables"]
-               for expr in item.get("rule", {}).get("expr", []) if "counter" in expr)
+    return sum(
+        int(expr["counter"]["packets"])
+        for item in json.loads(proc.stdout)["nftables"]
+        for expr in item.get("rule", {}).get("expr", [])
+        if "counter" in expr
+    )
 
 
 def uncut(hosts: Hosts) -> None:

@@ -27,8 +27,9 @@ def components(n: int, up_edges: Sequence[tuple[int, int]]) -> int:
     return count
 
 
-def connectivity(link_state: Sequence[Sequence[int]], edges: Sequence[tuple[int, int]], n: int,
-                 dt: float) -> dict[str, dict[str, Any]]:
+def connectivity(
+    link_state: Sequence[Sequence[int]], edges: Sequence[tuple[int, int]], n: int, dt: float
+) -> dict[str, dict[str, Any]]:
     """docs/results.md, "connectivity": per view (``range``: state 1; ``any``: any state but 0),
     tick by tick, a union-find over the edges up in that view; the runs of each edge's down ticks
     walked one by one."""
@@ -37,7 +38,9 @@ def connectivity(link_state: Sequence[Sequence[int]], edges: Sequence[tuple[int,
         apart = 0
         ever = [False] * len(edges)
         run = [0] * len(edges)
-        longest = [(0, 0)] * len(edges)  # per edge: (its longest run, the tick its earliest such run starts)
+        longest = [(0, 0)] * len(
+            edges
+        )  # per edge: (its longest run, the tick its earliest such run starts)
         for k, row in enumerate(link_state):
             up = [edges[e] for e, s in enumerate(row) if not is_down(s)]
             if n > 1 and components(n, up) > 1:

@@ -13,7 +13,15 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-FORBIDDEN_IN_A_FOLLOWER = ("numpy", "world", "leader", "recorder", "simulation", "analysis", "orchestrator")
+FORBIDDEN_IN_A_FOLLOWER = (
+    "numpy",
+    "world",
+    "leader",
+    "recorder",
+    "simulation",
+    "analysis",
+    "orchestrator",
+)
 
 # Runs the given module as __main__ with the given argv, then prints every module it loaded.
 PROBE = """
@@ -37,52 +45,106 @@ def lint_imports() -> str:
 
 
 def test_import_linter_contracts_are_kept() -> None:
-    res = subprocess.run([lint_imports(), "--no-cache"], cwd=ROOT, capture_output=True, text=True, timeout=120,
-                         check=False)
+    res = subprocess.run(
+        [lint_imports(), "--no-cache"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-2000:]
     assert "0 broken" in res.stdout, res.stdout[-2000:]
 
 
 def loaded_by(module: str, *argv: str) -> set[str]:
-    res = subprocess.run([sys.executable, "-c", PROBE, module, *argv], cwd=ROOT, capture_output=True,
-                         text=True, timeout=60, stdin=subprocess.DEVNULL, check=False)
+    res = subprocess.run(
+        [sys.executable, "-c", PROBE, module, *argv],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        stdin=subprocess.DEVNULL,
+        check=False,
+    )
     last = res.stdout.strip().splitlines()[-1]
     return set(json.loads(last)["modules"])
 
 
+def layer_of(module: str) -> str:
+    """'agent' for 'formation.agent.law'; the top-level name for anything else ('numpy')."""
+    parts = module.split(".")
+    return parts[1] if parts[0] == "formation" and len(parts) > 1 else parts[0]
+
+
 def top_levels(modules: set[str]) -> set[str]:
-    return {m.split(".")[0] for m in modules}
+    return {layer_of(m) for m in modules}
 
 
-@pytest.mark.parametrize("argv", [
-    ("agent", "--help"),
-    # a follower that starts and gives up joining: everything it imports on the way to its loop
-    ("agent", "--id", "1", "--run", "arch-test-00000000", "--connect", "tcp/127.0.0.1:9",
-     "--join-timeout", "0.3"),
-    ("cli", "agent", "--help"),
-], ids=["python -m agent --help", "python -m agent (joining)", "formation agent --help"])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ("formation.agent", "--help"),
+        # a follower that starts and gives up joining: everything it imports on the way to its loop
+        (
+            "formation.agent",
+            "--id",
+            "1",
+            "--run",
+            "arch-test-00000000",
+            "--connect",
+            "tcp/127.0.0.1:9",
+            "--join-timeout",
+            "0.3",
+        ),
+        ("formation.cli", "agent", "--help"),
+    ],
+    ids=[
+        "python -m formation.agent --help",
+        "python -m formation.agent (joining)",
+        "formation agent --help",
+    ],
+)
 def test_a_follower_loads_no_numpy_and_no_other_layer(argv: tuple[str, ...]) -> None:
     loaded = loaded_by(*argv)
-    assert "agent.process" in loaded and "agent.law" in loaded, sorted(loaded)
+    assert "formation.agent.process" in loaded and "formation.agent.law" in loaded, sorted(loaded)
     bad = sorted(top_levels(loaded) & set(FORBIDDEN_IN_A_FOLLOWER))
-    assert not bad, f"{' '.join(argv)} loaded {bad}: " + ", ".join(
-        sorted(m for m in loaded if m.split('.')[0] in bad))[:800]
+    assert not bad, (
+        f"{' '.join(argv)} loaded {bad}: "
+        + ", ".join(sorted(m for m in loaded if layer_of(m) in bad))[:800]
+    )
 
 
 def test_importing_an_orchestrator_submodule_loads_nothing_else() -> None:
-    code = "import json, sys, orchestrator.launch; print(json.dumps(sorted(sys.modules)))"
-    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60,
-                         check=False)
+    code = "import json, sys, formation.orchestrator.launch; print(json.dumps(sorted(sys.modules)))"
+    res = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     loaded = set(json.loads(res.stdout))
-    assert "orchestrator.launch" in loaded, res.stderr
-    others = sorted(m for m in loaded if m.split(".")[0] in ("simulation", "analysis", "agent", "world", "leader"))
+    assert "formation.orchestrator.launch" in loaded, res.stderr
+    others = sorted(
+        m for m in loaded if layer_of(m) in ("simulation", "analysis", "agent", "world", "leader")
+    )
     assert not others, others
-    assert "orchestrator.api" not in loaded
+    assert "formation.orchestrator.api" not in loaded
 
 
 def test_the_api_still_loads_on_first_use() -> None:
-    code = "import orchestrator, sys; assert 'orchestrator.api' not in sys.modules; " \
-           "from orchestrator import simulate, run, RunResult; print(simulate.__module__)"
-    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60,
-                         check=False)
-    assert res.returncode == 0 and res.stdout.strip() == "orchestrator.api", res.stderr
+    code = (
+        "import formation.orchestrator, sys; assert 'formation.orchestrator.api' not in sys.modules; "
+        "from formation.orchestrator import simulate, run, RunResult; print(simulate.__module__)"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert res.returncode == 0 and res.stdout.strip() == "formation.orchestrator.api", res.stderr

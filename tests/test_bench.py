@@ -9,19 +9,43 @@ from pathlib import Path
 from tests.helpers import formation, no_orphans  # noqa: F401 - no_orphans is an autouse fixture
 
 
-def test_bench_scale_writes_the_png_and_one_json_line_with_the_documented_keys(tmp_path: Path) -> None:
+def test_bench_scale_writes_the_png_and_one_json_line_with_the_documented_keys(
+    tmp_path: Path,
+) -> None:
     png = tmp_path / "scale.png"
-    res = formation("bench", "--scale", "--n", "3", "--ticks", "50", "--repeat", "2", "--json", "--png", png,
-                    timeout_s=180)
+    res = formation(
+        "bench",
+        "--scale",
+        "--n",
+        "3",
+        "--ticks",
+        "50",
+        "--repeat",
+        "2",
+        "--json",
+        "--png",
+        png,
+        timeout_s=180,
+    )
     assert "Traceback" not in res.stderr, res.stderr
     assert res.returncode == 0, res.stderr
     assert png.stat().st_size > 1000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     line = json.loads(res.stdout.strip().splitlines()[-1])
     assert line["n"] == [3] and line["errors"] == {} and line["clean"] == {"3": True}
-    assert line["repeat"] == 2 and "run (50 ticks) #2" in res.stderr  # floors and run in turn, twice
+    assert (
+        line["repeat"] == 2 and "run (50 ticks) #2" in res.stderr
+    )  # floors and run in turn, twice
     assert "neighbour floor (50 ticks) #2" in res.stderr
-    for key in ("ticks_per_s", "floor_ticks_per_s", "neighbour_floor_ticks_per_s", "ratio", "neighbour_ratio",
-                "startup_s", "total_rss_mb", "cpu_per_follower_tick_us"):
+    for key in (
+        "ticks_per_s",
+        "floor_ticks_per_s",
+        "neighbour_floor_ticks_per_s",
+        "ratio",
+        "neighbour_ratio",
+        "startup_s",
+        "total_rss_mb",
+        "cpu_per_follower_tick_us",
+    ):
         assert line[key]["3"] > 0, (key, line)
     assert set(line["targets"]) == {
         "N = 100 starts, runs 1,000 ticks and shuts down cleanly",

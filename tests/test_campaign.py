@@ -9,32 +9,49 @@ import math
 
 import pytest
 
-from analysis.sweep.stats import betainc, describe, t_cdf, t_quantile, welch
-from analysis.sweep.table import check_expectations, metric_columns, summarize
-from contract.campaign import Axis, campaign_from_dict, load_campaign, shipped_campaigns
-from contract.errors import CampaignError
+from formation.analysis.sweep.stats import betainc, describe, t_cdf, t_quantile, welch
+from formation.analysis.sweep.table import check_expectations, metric_columns, summarize
+from formation.contract.campaign import Axis, campaign_from_dict, load_campaign, shipped_campaigns
+from formation.contract.errors import CampaignError
 
 
 def campaign(**table: object) -> object:
     grid = table.pop("grid", {})
-    return campaign_from_dict({"campaign": {"scenario": "cp-stress", **table}, "grid": grid}, source="<t>")
+    return campaign_from_dict(
+        {"campaign": {"scenario": "cp-stress", **table}, "grid": grid}, source="<t>"
+    )
 
 
 def test_the_minimal_form_of_the_issue() -> None:
-    c = campaign_from_dict({"campaign": {"scenario": "faults-loss", "mode": "simulate", "seeds": [0, 1, 2]},
-                            "grid": {"faults.1.p": [0.0, 0.2]}}, source="<t>")
+    c = campaign_from_dict(
+        {
+            "campaign": {"scenario": "faults-loss", "mode": "simulate", "seeds": [0, 1, 2]},
+            "grid": {"faults.1.p": [0.0, 0.2]},
+        },
+        source="<t>",
+    )
     jobs = c.jobs()
-    assert [(j.values, j.seed) for j in jobs] == [((("faults.1.p", p),), s) for p in (0.0, 0.2) for s in (0, 1, 2)]
+    assert [(j.values, j.seed) for j in jobs] == [
+        ((("faults.1.p", p),), s) for p in (0.0, 0.2) for s in (0, 1, 2)
+    ]
     assert jobs[4].overrides == ("faults.1.p=0.2", "run.seed=1") and jobs[4].faults == ()
     assert jobs[4].label() == "faults.1.p=0.2, seed=1"
 
 
 def test_grid_kinds_seeds_and_placeholders() -> None:
-    c = campaign(scenario=["paper-example-1", "cp-stress"], seeds="0:20:10", set=["run.T=1"],
-                 faults=["loss link=all p={p}"],
-                 grid={"p": [0, 0.25], "control.cp": [True, False], "fault": ["", ["cut link=1-2 t0=0.5"]]})
-    assert [(a.key, a.kind) for a in c.axes] == [("scenario", "scenario"), ("p", "placeholder"),
-                                                ("control.cp", "set"), ("fault", "fault")]
+    c = campaign(
+        scenario=["paper-example-1", "cp-stress"],
+        seeds="0:20:10",
+        set=["run.T=1"],
+        faults=["loss link=all p={p}"],
+        grid={"p": [0, 0.25], "control.cp": [True, False], "fault": ["", ["cut link=1-2 t0=0.5"]]},
+    )
+    assert [(a.key, a.kind) for a in c.axes] == [
+        ("scenario", "scenario"),
+        ("p", "placeholder"),
+        ("control.cp", "set"),
+        ("fault", "fault"),
+    ]
     assert c.seeds == (0, 10)  # Python's range
     jobs = c.jobs()
     assert len(jobs) == 2 * 2 * 2 * 2 * 2 and [j.index for j in jobs] == list(range(32))
@@ -48,28 +65,45 @@ def test_grid_kinds_seeds_and_placeholders() -> None:
 
 def test_without_seeds_the_scenario_keeps_its_own() -> None:
     jobs = campaign(grid={"run.dt": [0.01, 0.02]}).jobs()
-    assert [j.seed for j in jobs] == [None, None] and all("run.seed" not in " ".join(j.overrides) for j in jobs)
+    assert [j.seed for j in jobs] == [None, None] and all(
+        "run.seed" not in " ".join(j.overrides) for j in jobs
+    )
 
 
-@pytest.mark.parametrize(("table", "where", "message"), [
-    ({"seeds": "0:0"}, "campaign.seeds", "is empty"),
-    ({"seeds": [1, 1]}, "campaign.seeds", "listed twice"),
-    ({"seeds": [-1]}, "campaign.seeds", "integers >= 0"),
-    ({"seeds": "a:b"}, "campaign.seeds", "START:STOP"),
-    ({"mode": "distributed"}, "campaign.mode", "\"simulate\" or \"run\""),
-    ({"record": True}, "campaign.record", "only for mode = \"run\""),
-    ({"hosts": "nowhere.toml", "mode": "run"}, "campaign.hosts", "no such file"),
-    ({"grid": {"seed": [1]}}, "grid.seed", "campaign.seeds"),
-    ({"grid": {"scenario": ["cp-stress"]}}, "grid.scenario", "campaign.scenario (a list)"),
-    ({"grid": {"control.cp": []}}, 'grid."control.cp"', "non-empty array"),
-    ({"grid": {"control.cp": [True, False]}, "expect": ["collision_ticks == 0 where control.cp == 1"]},
-     "campaign.expect[1]", "1 is not a value of control.cp"),
-    ({"expect": ["collision_ticks == nan"]}, "campaign.expect[1]", "not a finite number"),
-    ({"grid": {"control.cp": [True, False]}, "expect": ["collision_ticks == 0 where control.cp < 1"]},
-     "campaign.expect[1]", "< compares numbers"),
-    ({"set": ["control.cp"]}, "campaign.set[1]", "KEY=VALUE"),
-    ({"scenario": ["cp-stress", "cp-stress"]}, "campaign.scenario[2]", "listed twice"),
-])
+@pytest.mark.parametrize(
+    ("table", "where", "message"),
+    [
+        ({"seeds": "0:0"}, "campaign.seeds", "is empty"),
+        ({"seeds": [1, 1]}, "campaign.seeds", "listed twice"),
+        ({"seeds": [-1]}, "campaign.seeds", "integers >= 0"),
+        ({"seeds": "a:b"}, "campaign.seeds", "START:STOP"),
+        ({"mode": "distributed"}, "campaign.mode", '"simulate" or "run"'),
+        ({"record": True}, "campaign.record", 'only for mode = "run"'),
+        ({"hosts": "nowhere.toml", "mode": "run"}, "campaign.hosts", "no such file"),
+        ({"grid": {"seed": [1]}}, "grid.seed", "campaign.seeds"),
+        ({"grid": {"scenario": ["cp-stress"]}}, "grid.scenario", "campaign.scenario (a list)"),
+        ({"grid": {"control.cp": []}}, 'grid."control.cp"', "non-empty array"),
+        (
+            {
+                "grid": {"control.cp": [True, False]},
+                "expect": ["collision_ticks == 0 where control.cp == 1"],
+            },
+            "campaign.expect[1]",
+            "1 is not a value of control.cp",
+        ),
+        ({"expect": ["collision_ticks == nan"]}, "campaign.expect[1]", "not a finite number"),
+        (
+            {
+                "grid": {"control.cp": [True, False]},
+                "expect": ["collision_ticks == 0 where control.cp < 1"],
+            },
+            "campaign.expect[1]",
+            "< compares numbers",
+        ),
+        ({"set": ["control.cp"]}, "campaign.set[1]", "KEY=VALUE"),
+        ({"scenario": ["cp-stress", "cp-stress"]}, "campaign.scenario[2]", "listed twice"),
+    ],
+)
 def test_errors_name_the_key(table: dict[str, object], where: str, message: str) -> None:
     with pytest.raises(CampaignError) as info:
         campaign(**table)
@@ -78,23 +112,56 @@ def test_errors_name_the_key(table: dict[str, object], where: str, message: str)
 
 
 def test_expectations() -> None:
-    c = campaign(grid={"control.cp": [True, False], "p": [0.0, 0.5]}, faults=["loss link=all p={p}"],
-                 expect=["out_of_range_edge_ticks == 0 where control.cp == true and p == 0", "min_pair_distance >= 2"])
+    c = campaign(
+        grid={"control.cp": [True, False], "p": [0.0, 0.5]},
+        faults=["loss link=all p={p}"],
+        expect=[
+            "out_of_range_edge_ticks == 0 where control.cp == true and p == 0",
+            "min_pair_distance >= 2",
+        ],
+    )
     cut, dist = c.expect
-    assert (cut.metric, cut.op, cut.number, cut.where) == ("out_of_range_edge_ticks", "==", 0,
-                                                          (("control.cp", "==", True), ("p", "==", 0)))
-    assert cut.applies({"control.cp": True, "p": 0.0}) and not cut.applies({"control.cp": 1, "p": 0.0})
-    small = campaign(grid={"run.dt": [0.01, 0.02]}, expect=["collision_ticks == 0 where run.dt < 0.015"]).expect[0]
+    assert (cut.metric, cut.op, cut.number, cut.where) == (
+        "out_of_range_edge_ticks",
+        "==",
+        0,
+        (("control.cp", "==", True), ("p", "==", 0)),
+    )
+    assert cut.applies({"control.cp": True, "p": 0.0}) and not cut.applies(
+        {"control.cp": 1, "p": 0.0}
+    )
+    small = campaign(
+        grid={"run.dt": [0.01, 0.02]}, expect=["collision_ticks == 0 where run.dt < 0.015"]
+    ).expect[0]
     assert small.applies({"run.dt": 0.01}) and not small.applies({"run.dt": 0.02})
-    assert not dist.holds(None) and not dist.holds(float("nan")) and dist.holds(2) and not dist.holds(1.99)
-    rows = [{"job": i, "control.cp": cp, "p": p, "seed": 0, "exit_code": 0 if i != 3 else 4,
-             "out_of_range_edge_ticks": cuts, "min_pair_distance": d}
-            for i, (cp, p, cuts, d) in enumerate([(True, 0.0, 0, 3.0), (True, 0.5, 7, 3.0), (False, 0.0, 9, 1.5),
-                                                  (False, 0.5, 9, None)])]
+    assert (
+        not dist.holds(None)
+        and not dist.holds(float("nan"))
+        and dist.holds(2)
+        and not dist.holds(1.99)
+    )
+    rows = [
+        {
+            "job": i,
+            "control.cp": cp,
+            "p": p,
+            "seed": 0,
+            "exit_code": 0 if i != 3 else 4,
+            "out_of_range_edge_ticks": cuts,
+            "min_pair_distance": d,
+        }
+        for i, (cp, p, cuts, d) in enumerate(
+            [(True, 0.0, 0, 3.0), (True, 0.5, 7, 3.0), (False, 0.0, 9, 1.5), (False, 0.5, 9, None)]
+        )
+    ]
     failures = check_expectations(rows, c.expect, c.axes)
-    assert [f.expectation.text for f in failures] == ["min_pair_distance >= 2"]  # the cut one holds where it applies
+    assert [f.expectation.text for f in failures] == [
+        "min_pair_distance >= 2"
+    ]  # the cut one holds where it applies
     assert [j for j, _, _ in failures[0].rows] == [2]  # job 3 failed: not checked
-    assert "job 2 (control.cp=false, p=0.0, seed=0): min_pair_distance = 1.5" in failures[0].describe()
+    assert (
+        "job 2 (control.cp=false, p=0.0, seed=0): min_pair_distance = 1.5" in failures[0].describe()
+    )
 
 
 def test_shipped_campaigns_load() -> None:
@@ -104,9 +171,19 @@ def test_shipped_campaigns_load() -> None:
     assert len(load_campaign("dt-guarantees").jobs()) == 2 * 9 * 2
 
 
-@pytest.mark.parametrize(("df", "want"), [(1, 12.706204736174707), (2, 4.302652729749464), (3, 3.182446305284263),
-                                          (5, 2.570581835636314), (10, 2.228138851986273), (19, 2.093024054408263),
-                                          (30, 2.042272456301238), (100, 1.983971518523552)])
+@pytest.mark.parametrize(
+    ("df", "want"),
+    [
+        (1, 12.706204736174707),
+        (2, 4.302652729749464),
+        (3, 3.182446305284263),
+        (5, 2.570581835636314),
+        (10, 2.228138851986273),
+        (19, 2.093024054408263),
+        (30, 2.042272456301238),
+        (100, 1.983971518523552),
+    ],
+)
 def test_student_t_against_the_tables(df: int, want: float) -> None:
     assert t_quantile(0.975, df) == pytest.approx(want, rel=1e-11)
     assert t_cdf(want, df) == pytest.approx(0.975, abs=1e-13)
@@ -125,7 +202,9 @@ def test_describe_and_welch() -> None:
     s = describe([2.0, 4.0, 4.0, 4.0, 5.0, 5.0, 7.0, 9.0])
     assert (s.n, s.mean, s.min, s.max) == (8, 5.0, 2.0, 9.0)
     assert s.std == pytest.approx(math.sqrt(32 / 7))
-    assert s.ci95_high - s.mean == pytest.approx(2.364624251592785 * math.sqrt(32 / 7) / math.sqrt(8))
+    assert s.ci95_high - s.mean == pytest.approx(
+        2.364624251592785 * math.sqrt(32 / 7) / math.sqrt(8)
+    )
     one = describe([3.0])
     assert (one.n, one.mean, one.std, one.ci95_low) == (1, 3.0, None, None)
     assert describe([]).mean is None
@@ -144,22 +223,28 @@ def test_describe_and_welch() -> None:
 
 def test_summary_groups_by_point_and_skips_failed_jobs() -> None:
     axes = (Axis("p", "placeholder", (0.0, 0.5)),)
-    rows = [{"job": 0, "p": 0.0, "seed": 0, "exit_code": 0, "m": 1.0, "ticks": 5},
-            {"job": 1, "p": 0.0, "seed": 1, "exit_code": 0, "m": 3.0, "ticks": 5},
-            {"job": 2, "p": 0.5, "seed": 0, "exit_code": 3, "m": None, "ticks": 5},
-            {"job": 3, "p": 0.5, "seed": 1, "exit_code": 0, "m": 4.0, "ticks": 5}]
+    rows = [
+        {"job": 0, "p": 0.0, "seed": 0, "exit_code": 0, "m": 1.0, "ticks": 5},
+        {"job": 1, "p": 0.0, "seed": 1, "exit_code": 0, "m": 3.0, "ticks": 5},
+        {"job": 2, "p": 0.5, "seed": 0, "exit_code": 3, "m": None, "ticks": 5},
+        {"job": 3, "p": 0.5, "seed": 1, "exit_code": 0, "m": 4.0, "ticks": 5},
+    ]
     assert metric_columns(rows, axes) == ["m"]  # ticks, seed, job, p and exit_code are not metrics
     points = summarize(rows, axes, ["m"])
     assert [(p.values, p.jobs, p.failed, p.stats["m"].n, p.stats["m"].mean) for p in points] == [
-        ((("p", 0.0),), 2, 0, 2, 2.0), ((("p", 0.5),), 2, 1, 1, 4.0)]
+        ((("p", 0.0),), 2, 0, 2, 2.0),
+        ((("p", 0.5),), 2, 1, 1, 4.0),
+    ]
 
 
 def test_the_row_is_strict_json() -> None:
-    from orchestrator import simulate
-    from orchestrator.api import failure_row, flatten_row
+    from formation.orchestrator import simulate
+    from formation.orchestrator.api import failure_row, flatten_row
 
-    one = simulate("paper-example-1", overrides=["run.T=0.1", "followers=[{p=[0.0, 0.0], tau=[0.0, 0.0]}]",
-                                                 "topology.edges=[]"])
+    one = simulate(
+        "paper-example-1",
+        overrides=["run.T=0.1", "followers=[{p=[0.0, 0.0], tau=[0.0, 0.0]}]", "topology.edges=[]"],
+    )
     row = one.row()
     assert row["min_pair_distance"] is None  # inf for one follower: null
     json.dumps(row, allow_nan=False)
@@ -167,15 +252,20 @@ def test_the_row_is_strict_json() -> None:
     assert all(v is None or isinstance(v, (str, int, float)) for v in flat.values())
     assert flat["link_down_edge_ticks.range"] == 0 and flat["overrides"].startswith('["run.T=0.1"')
     fail = failure_row(None, "run", "run", 3, "a process did not join", scenario="x", seed=4)
-    assert (fail["scenario"], fail["seed"], fail["exit_code"], fail["min_pair_distance"]) == ("x", 4, 3, None)
+    assert (fail["scenario"], fail["seed"], fail["exit_code"], fail["min_pair_distance"]) == (
+        "x",
+        4,
+        3,
+        None,
+    )
     json.dumps(fail, allow_nan=False)
 
 
 def test_a_jobs_key_names_its_scenario_mode_and_code(tmp_path: object) -> None:
     import dataclasses
 
-    from contract.version import build_info
-    from orchestrator.campaign.sweep import plan_jobs
+    from formation.contract.version import build_info
+    from formation.orchestrator.campaign.sweep import plan_jobs
 
     build = build_info()
     c = campaign(seeds=[0, 1], grid={"control.cp": [True, False]})

@@ -18,12 +18,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agent.law import ca_magnitude, w_ca
-from analysis.metrics import compute_metrics, pair_distances, tracking_errors
-from contract.scenario import Scenario, load_scenario, scenario_from_dict
-from contract.trajectory import Trajectory
-from leader.profiles import leader_input
-from orchestrator import RunResult, simulate
+from formation.agent.law import ca_magnitude, w_ca
+from formation.analysis.metrics import compute_metrics, pair_distances, tracking_errors
+from formation.contract.scenario import Scenario, load_scenario, scenario_from_dict
+from formation.contract.trajectory import Trajectory
+from formation.leader.profiles import leader_input
+from formation.orchestrator import RunResult, simulate
 
 # --------------------------------------------------------------------------------------------
 # Shared runs
@@ -92,7 +92,9 @@ def ex2_fine(
     reported = json.loads(stdout.strip().splitlines()[-1])
     sc = load_scenario(*FINE)
     traj = Trajectory.load(out)
-    res = RunResult(scenario=sc, metrics=compute_metrics(traj, sc), trajectory=traj, wall_s=reported["wall_s"])
+    res = RunResult(
+        scenario=sc, metrics=compute_metrics(traj, sc), trajectory=traj, wall_s=reported["wall_s"]
+    )
     return res, reported
 
 
@@ -117,12 +119,20 @@ def _summary(res: RunResult) -> str:
 
 def test_claim1_example1_collides_without_ca_cp(formation: Any) -> None:
     proc = formation(
-        "simulate", "paper-example-1", "--set", "control.ca=false", "--set", "control.cp=false", "--json"
+        "simulate",
+        "paper-example-1",
+        "--set",
+        "control.ca=false",
+        "--set",
+        "control.cp=false",
+        "--json",
     )
     assert proc.returncode == 0, proc.stderr
     m = json.loads(proc.stdout.strip().splitlines()[-1])
     assert m["min_pair"] == [2, 3], f"closest pair {m['min_pair']} at {m['min_pair_distance']:.4f}"
-    assert m["min_pair_distance"] < 2.0, f"min ||p_23|| = {m['min_pair_distance']:.4f}, not < 2r = 2"
+    assert m["min_pair_distance"] < 2.0, (
+        f"min ||p_23|| = {m['min_pair_distance']:.4f}, not < 2r = 2"
+    )
     assert m["collision_ticks"] > 0, f"collision_ticks = {m['collision_ticks']}"
 
 
@@ -133,7 +143,9 @@ def test_claim1_example1_collides_without_ca_cp(formation: Any) -> None:
 
 def test_claim2_example1_no_collision_no_cut(ex1: RunResult) -> None:
     m = ex1.metrics
-    assert m.min_pair_distance > 2.0, f"min pair distance {m.min_pair_distance:.4f} <= 2r: {_summary(ex1)}"
+    assert m.min_pair_distance > 2.0, (
+        f"min pair distance {m.min_pair_distance:.4f} <= 2r: {_summary(ex1)}"
+    )
     assert m.collision_ticks == 0, f"collision_ticks = {m.collision_ticks}"
     assert m.out_of_range_edge_ticks == 0, f"out_of_range_edge_ticks = {m.out_of_range_edge_ticks}"
     # (max_link_length < R_out would follow from out_of_range_edge_ticks == 0: the link model instead)
@@ -149,8 +161,12 @@ def test_claim3_example1_tracks(ex1: RunResult) -> None:
     m = ex1.metrics
     e_p, e_v = tracking_errors(ex1.trajectory, ex1.scenario)
     start_p, start_v = float(e_p[0].sum()), float(e_v[0].sum())
-    assert m.final_pos_error < 1.5, f"final sum ||e_p|| = {m.final_pos_error:.4f} (from {start_p:.2f})"
-    assert m.final_vel_error < 0.25, f"final sum ||e_v|| = {m.final_vel_error:.4f} (from {start_v:.2f})"
+    assert m.final_pos_error < 1.5, (
+        f"final sum ||e_p|| = {m.final_pos_error:.4f} (from {start_p:.2f})"
+    )
+    assert m.final_vel_error < 0.25, (
+        f"final sum ||e_v|| = {m.final_vel_error:.4f} (from {start_v:.2f})"
+    )
     # in the band over the whole last 10 s, not only at the last tick
     tail_p, tail_v = e_p.sum(axis=1)[-1000:].max(), e_v.sum(axis=1)[-1000:].max()
     assert tail_p < 1.5 and tail_v < 0.25, (
@@ -213,26 +229,44 @@ def paper_position_bound(sc: Scenario) -> dict[str, float]:
             if rho > 0 and 2 * law.r < d <= law.r_bar:
                 g = law.delta_ca * (1 - math.exp(-rho))
                 if d <= law.r_out:
-                    psi_ca += g * (1 / (d - 2 * law.r + law.mu) - 1 / (law.r_out - 2 * law.r + law.mu))
+                    psi_ca += g * (
+                        1 / (d - 2 * law.r + law.mu) - 1 / (law.r_out - 2 * law.r + law.mu)
+                    )
                 else:
-                    psi_ca += float(w_ca(d, law)) * g * (
-                        1 / (d - 2 * law.r + law.mu) - 1 / (law.r_bar - 2 * law.r + law.mu)
+                    psi_ca += (
+                        float(w_ca(d, law))
+                        * g
+                        * (1 / (d - 2 * law.r + law.mu) - 1 / (law.r_bar - 2 * law.r + law.mu))
                     )
             if (j + 1) in nbrs and rho < 0 and law.R_t <= d < law.R_out:
                 g = law.delta_conn * (1 - math.exp(rho))
                 outer = law.R_in if d >= law.R_in else law.R_t
-                weight = 1.0 if d >= law.R_in else float(
-                    1 + math.cos(math.pi * (d - 2 * law.R_in + law.R_t) / (2 * (law.R_t - law.R_in)))
+                weight = (
+                    1.0
+                    if d >= law.R_in
+                    else float(
+                        1
+                        + math.cos(
+                            math.pi * (d - 2 * law.R_in + law.R_t) / (2 * (law.R_t - law.R_in))
+                        )
+                    )
                 )
-                psi_conn += weight * g * (1 / (law.R_out - d + law.mu) - 1 / (law.R_out - outer + law.mu))
+                psi_conn += (
+                    weight * g * (1 / (law.R_out - d + law.mu) - 1 / (law.R_out - outer + law.mu))
+                )
     laplacian = sum(float(np.sum((e_p[a - 1] - e_p[b - 1]) ** 2)) for a, b in sc.topology.edges)
     quadratic = float(np.sum(e_p * e_p) + np.sum(e_v * e_v))
     v1 = 0.5 * (psi_ca + psi_conn + quadratic) + 0.5 * laplacian
     ts = np.linspace(0.0, 2 * math.pi, 8001)
     xi = max(float(np.linalg.norm(leader_input(sc.leader.input, t, p0, v0))) for t in ts)
     return {
-        "V1_0": v1, "psi_ca": psi_ca, "psi_conn": psi_conn, "quadratic": quadratic,
-        "laplacian": laplacian, "xi": xi, "bound": 2 * v1 / xi,
+        "V1_0": v1,
+        "psi_ca": psi_ca,
+        "psi_conn": psi_conn,
+        "quadratic": quadratic,
+        "laplacian": laplacian,
+        "xi": xi,
+        "bound": 2 * v1 / xi,
         "bound_k3": 2 * v1 / sc.law.k3,
     }
 
@@ -252,7 +286,9 @@ def test_claim4_paper_bound_computed() -> None:
     assert quadratic == pytest.approx(210.30475521, rel=1e-9)
     assert b["quadratic"] == pytest.approx(quadratic, rel=1e-12), b
     edges = [(1, 2), (1, 3), (2, 3), (2, 4), (3, 5), (4, 5)]
-    laplacian = sum((x - y) ** 2 for i, j in edges for x, y in zip(e_p[i - 1], e_p[j - 1]))
+    laplacian = sum(
+        (x - y) ** 2 for i, j in edges for x, y in zip(e_p[i - 1], e_p[j - 1], strict=False)
+    )
     assert b["laplacian"] == pytest.approx(laplacian, rel=1e-12), b
     # the only CA pair at t = 0 is 1-4: d = sqrt(1 + 2.4^2 + 5^2) = 5.636 in the band, closing at
     # rho = (v1 - v4).(p4 - p1)/d = 0.4/d; counted once from each end. No CP pair (all d < R_t).
@@ -277,7 +313,9 @@ def check_claim4(res: RunResult) -> None:
     dt = res.scenario.run.dt
     vel_limit = 1.0 if dt >= 0.01 else 0.1
     assert m.collision_ticks == 0, f"dt {dt}: collision_ticks = {m.collision_ticks}"
-    assert m.out_of_range_edge_ticks == 0, f"dt {dt}: out_of_range_edge_ticks = {m.out_of_range_edge_ticks}"
+    assert m.out_of_range_edge_ticks == 0, (
+        f"dt {dt}: out_of_range_edge_ticks = {m.out_of_range_edge_ticks}"
+    )
     assert m.final_vel_error < vel_limit, f"dt {dt}: final sum ||e_v|| = {m.final_vel_error:.4f}"
     e_p, e_v = tracking_errors(res.trajectory, res.scenario)
     sum_p = e_p.sum(axis=1)
@@ -297,7 +335,9 @@ def check_claim4(res: RunResult) -> None:
     )
     # velocity errors are small over the whole last sixth, not only at the end
     tail_v = e_v.sum(axis=1)[int(e_v.shape[0] * 5 / 6) :]
-    assert tail_v.max() < 2 * vel_limit, f"dt {dt}: sum ||e_v|| up to {tail_v.max():.4f} in the last 10 s"
+    assert tail_v.max() < 2 * vel_limit, (
+        f"dt {dt}: sum ||e_v|| up to {tail_v.max():.4f} in the last 10 s"
+    )
 
 
 def position_error_peak(res: RunResult) -> dict[str, float]:
@@ -319,7 +359,9 @@ def test_claim4_bound_holds_through_the_transient_and_fails_without_its_premises
     bound = paper_position_bound(ex2.scenario)["bound_k3"]
     peak = position_error_peak(ex2)
     assert 0.25 * bound < peak["value"] <= bound and peak["t"] < 1.0, (peak, bound)
-    slow = simulate("paper-example-2", overrides=["control.eps1=0.05", "control.eps2=0.05", "run.T=30"])
+    slow = simulate(
+        "paper-example-2", overrides=["control.eps1=0.05", "control.eps2=0.05", "run.T=30"]
+    )
     assert slow.scenario.law.eps2 < paper_position_bound(slow.scenario)["xi"]
     assert paper_position_bound(slow.scenario)["bound_k3"] == bound  # the same V1(0) and k3
     crossed = position_error_peak(slow)
@@ -340,10 +382,23 @@ def two_followers(chattering_free: bool) -> dict[str, Any]:
         "name": "two-followers",
         "dim": 2,
         "run": {"dt": 0.01, "T": 10.0},
-        "control": {"k1": -1.0, "k2": -0.3, "k3": 0.0, "cp": False, "chattering_free": chattering_free},
+        "control": {
+            "k1": -1.0,
+            "k2": -0.3,
+            "k3": 0.0,
+            "cp": False,
+            "chattering_free": chattering_free,
+        },
         "field": {
-            "r": 1.0, "r_out": 5.0, "r_bar": 6.0, "R_t": 32.0, "R_in": 35.0, "R_out": 39.0,
-            "delta_ca": 200.0, "delta_conn": 200.0, "mu": 0.1,
+            "r": 1.0,
+            "r_out": 5.0,
+            "r_bar": 6.0,
+            "R_t": 32.0,
+            "R_in": 35.0,
+            "R_out": 39.0,
+            "delta_ca": 200.0,
+            "delta_conn": 200.0,
+            "mu": 0.1,
         },
         "topology": {"edges": [[1, 2]], "leader_links": [1]},
         "leader": {"p": [0.0, 0.0], "v": [0.0, 0.0]},
@@ -368,7 +423,9 @@ def _entries(res: RunResult, a: int, b: int) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def two_runs() -> dict[bool, RunResult]:
-    return {cf: simulate(scenario_from_dict(two_followers(cf), source="<two>")) for cf in (True, False)}
+    return {
+        cf: simulate(scenario_from_dict(two_followers(cf), source="<two>")) for cf in (True, False)
+    }
 
 
 def test_claim5_crafted_pair(two_runs: dict[bool, RunResult]) -> None:
@@ -430,11 +487,15 @@ def test_claim5_ca_magnitude_continuity_across_r_out() -> None:
 def test_claim6_cp_stress(cp_stress_on: RunResult, cp_stress_off: RunResult) -> None:
     off, on = cp_stress_off.metrics, cp_stress_on.metrics
     R_in = cp_stress_on.scenario.law.R_in
-    assert off.out_of_range_edge_ticks > 0, f"without CP no link is cut (max link {off.max_link_length:.3f})"
+    assert off.out_of_range_edge_ticks > 0, (
+        f"without CP no link is cut (max link {off.max_link_length:.3f})"
+    )
     # the radio cut them: the link model's range-down edge-ticks are the metric's edge-ticks
     range_down = off.link_down_edge_ticks["range"]
     assert range_down == off.out_of_range_edge_ticks, (range_down, off.out_of_range_edge_ticks)
-    assert on.out_of_range_edge_ticks == 0, f"with CP out_of_range_edge_ticks = {on.out_of_range_edge_ticks}"
+    assert on.out_of_range_edge_ticks == 0, (
+        f"with CP out_of_range_edge_ticks = {on.out_of_range_edge_ticks}"
+    )
     assert on.collision_ticks == 0, f"with CP collision_ticks = {on.collision_ticks}"
     # CP was needed: the longest link went into its full-strength band [R_in, R_out)
     assert on.max_link_length >= R_in, f"with CP max link {on.max_link_length:.4f}"
@@ -460,5 +521,7 @@ def test_claim4_example2_fine_dt(ex2_fine: tuple[RunResult, dict[str, Any]]) -> 
     assert res.metrics.ticks_done == 60000
     # the CLI's figures are the metrics of the trajectory it wrote
     for key, value in res.metrics.as_dict().items():
-        assert reported[key] == value, f"{key}: --json says {reported[key]}, the trajectory gives {value}"
+        assert reported[key] == value, (
+            f"{key}: --json says {reported[key]}, the trajectory gives {value}"
+        )
     check_claim4(res)

@@ -15,16 +15,24 @@ from typing import Any
 import numpy as np
 import pytest
 
-from contract.scenario import load_scenario
-from contract.trajectory import TRAJECTORY_ARRAYS
-from contract.version import build_info
-from orchestrator import simulate
-from orchestrator.api import BUILD_KEYS, INPUT_KEYS, ROW_KEYS
+from formation.contract.scenario import load_scenario
+from formation.contract.trajectory import TRAJECTORY_ARRAYS
+from formation.contract.version import build_info
+from formation.orchestrator import simulate
+from formation.orchestrator.api import BUILD_KEYS, INPUT_KEYS, ROW_KEYS
 from tests import recount as rc
 
 JSON_KEYS = {
-    "ticks_done", "min_pair_distance", "min_pair", "collision_ticks", "max_link_length",
-    "out_of_range_edge_ticks", "final_pos_error", "final_vel_error", "max_control_jump", "wall_s",
+    "ticks_done",
+    "min_pair_distance",
+    "min_pair",
+    "collision_ticks",
+    "max_link_length",
+    "out_of_range_edge_ticks",
+    "final_pos_error",
+    "final_vel_error",
+    "max_control_jump",
+    "wall_s",
 }
 
 
@@ -46,18 +54,38 @@ def test_json_line(formation: Any) -> None:
     assert all(isinstance(x, int) and 1 <= x <= 5 for x in m["min_pair"])
     for key in ("collision_ticks", "out_of_range_edge_ticks", "ticks_done"):
         assert isinstance(m[key], int), (key, m[key])
-    for key in ("min_pair_distance", "max_link_length", "final_pos_error", "final_vel_error",
-                "max_control_jump", "wall_s"):
+    for key in (
+        "min_pair_distance",
+        "max_link_length",
+        "final_pos_error",
+        "final_vel_error",
+        "max_control_jump",
+        "wall_s",
+    ):
         assert isinstance(m[key], float) and np.isfinite(m[key]), (key, m[key])
     assert m["wall_s"] > 0
     # the inputs, echoed in their real types; the build; the outcome
     assert {k: m[k] for k in INPUT_KEYS} == {
-        "scenario": "paper-example-1", "source": str(Path(__file__).parents[1] / "scenarios" / "paper-example-1.toml"),
-        "seed": 0, "overrides": ["run.T=2"], "faults": [], "dt": 0.01, "T": 2.0, "ticks": 200, "n": 5, "dim": 2,
-        "links": "emulated"}
+        "scenario": "paper-example-1",
+        "source": str(Path(__file__).parents[1] / "scenarios" / "paper-example-1.toml"),
+        "seed": 0,
+        "overrides": ["run.T=2"],
+        "faults": [],
+        "dt": 0.01,
+        "T": 2.0,
+        "ticks": 200,
+        "n": 5,
+        "dim": 2,
+        "links": "emulated",
+    }
     assert {k: m[k] for k in BUILD_KEYS} == build_info().as_dict()
     assert (m["schema"], m["command"], m["mode"], m["exit_code"], m["error"]) == (
-        "formation.result/1", "simulate", "simulate", 0, None)
+        "formation.result/1",
+        "simulate",
+        "simulate",
+        0,
+        None,
+    )
     # --json prints only the JSON line on stdout
     assert len(proc.stdout.strip().splitlines()) == 1, proc.stdout
 
@@ -65,7 +93,9 @@ def test_json_line(formation: Any) -> None:
 def test_human_summary(formation: Any) -> None:
     proc = formation("simulate", "paper-example-1", "--set", "run.T=0.5")
     assert proc.returncode == 0, proc.stderr
-    assert "min pair distance" in proc.stdout and "ticks                50" in proc.stdout, proc.stdout
+    assert "min pair distance" in proc.stdout and "ticks                50" in proc.stdout, (
+        proc.stdout
+    )
     with pytest.raises(json.JSONDecodeError):
         json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -93,7 +123,9 @@ def two_short_runs(
     return a, b, ma, mb
 
 
-def test_trajectory_file_arrays(two_short_runs: tuple[Path, Path, dict[str, Any], dict[str, Any]]) -> None:
+def test_trajectory_file_arrays(
+    two_short_runs: tuple[Path, Path, dict[str, Any], dict[str, Any]],
+) -> None:
     path, _, m, _ = two_short_runs
     K, N, dim = 500, 5, 3
     assert m["ticks"] == K
@@ -134,7 +166,7 @@ TWO_R, R_OUT, DT = 2.0, 39.0, 0.01
 
 def _dist(a: list[float], b: list[float]) -> float:
     acc = 0.0
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=False):
         acc += (y - x) * (y - x)
     return math.sqrt(acc)
 
@@ -143,7 +175,9 @@ def _norm(x: list[float]) -> float:
     return _dist([0.0] * len(x), x)
 
 
-def recount(data: Any, tau_p: Any, tau_v: Any, link_state: list[list[int]] | None = None) -> dict[str, Any]:
+def recount(
+    data: Any, tau_p: Any, tau_v: Any, link_state: list[list[int]] | None = None
+) -> dict[str, Any]:
     """The metrics of docs/model.md from the arrays of a trajectory file, by brute force.
 
     ``tau_p(t)``, ``tau_v(t)``: the offsets (lists of N vectors); ``link_state``: the expected
@@ -168,28 +202,49 @@ def recount(data: Any, tau_p: Any, tau_v: Any, link_state: list[list[int]] | Non
             cut += d >= R_OUT
     T = K * DT
     taus_p, taus_v = tau_p(T), tau_v(T)
-    pos = sum(_norm([p[K][i][c] - p0[K][c] - taus_p[i][c] for c in range(len(p0[K]))]) for i in range(n))
-    vel = sum(_norm([v[K][i][c] - v0[K][c] - taus_v[i][c] for c in range(len(v0[K]))]) for i in range(n))
+    pos = sum(
+        _norm([p[K][i][c] - p0[K][c] - taus_p[i][c] for c in range(len(p0[K]))]) for i in range(n)
+    )
+    vel = sum(
+        _norm([v[K][i][c] - v0[K][c] - taus_v[i][c] for c in range(len(v0[K]))]) for i in range(n)
+    )
     jump = 0.0
     for k in range(K - 1):
         for i in range(n):
             for c in range(len(u[k][i])):
                 jump = max(jump, abs(u[k + 1][i][c] - u[k][i][c]))
     if link_state is None:
-        link_state = [[int(_dist(p[k][a - 1], p[k][b - 1]) >= R_OUT) for a, b in EDGES] for k in range(K + 1)]
+        link_state = [
+            [int(_dist(p[k][a - 1], p[k][b - 1]) >= R_OUT) for a, b in EDGES] for k in range(K + 1)
+        ]
     down = {"range": 0, "fault": 0, "endpoint_lost": 0}
     for row in link_state:
         for s in row:
             if s:
                 down[("range", "fault", "endpoint_lost")[s - 1]] += 1
     return {
-        "schema": "formation.result/1", "command": "simulate", "mode": "simulate", "exit_code": 0, "error": None,
-        "ticks_done": K, "min_pair_distance": best, "min_pair": best_pair, "min_pair_tick": best_tick,
-        "collision_ticks": collisions, "max_link_length": max_link, "out_of_range_edge_ticks": cut,
-        "final_pos_error": pos, "final_vel_error": vel, "max_control_jump": jump,
-        "link_down_edge_ticks": down, "leader_link_down_ticks": 0,
+        "schema": "formation.result/1",
+        "command": "simulate",
+        "mode": "simulate",
+        "exit_code": 0,
+        "error": None,
+        "ticks_done": K,
+        "min_pair_distance": best,
+        "min_pair": best_pair,
+        "min_pair_tick": best_tick,
+        "collision_ticks": collisions,
+        "max_link_length": max_link,
+        "out_of_range_edge_ticks": cut,
+        "final_pos_error": pos,
+        "final_vel_error": vel,
+        "max_control_jump": jump,
+        "link_down_edge_ticks": down,
+        "leader_link_down_ticks": 0,
         "connectivity": rc.connectivity(link_state, EDGES, n, DT),
-        "followers_lost": [], "followers_rejoined": [], "estimator_reconverge_s": [], "aborted": None,
+        "followers_lost": [],
+        "followers_rejoined": [],
+        "estimator_reconverge_s": [],
+        "aborted": None,
         "engine": "scalar",  # 5 followers: --engine auto runs the scalar engine (docs/scaling.md)
     }
 
@@ -206,7 +261,11 @@ def assert_reported(reported: dict[str, Any], want: dict[str, Any], elapsed: flo
         assert reported[key] is None, (key, reported[key])
     for key, value in want.items():
         if isinstance(value, float):
-            assert reported[key] == pytest.approx(value, rel=1e-12, abs=0), (key, reported[key], value)
+            assert reported[key] == pytest.approx(value, rel=1e-12, abs=0), (
+                key,
+                reported[key],
+                value,
+            )
         else:
             assert reported[key] == value, (key, reported[key], value)
     assert 0 < reported["wall_s"] < elapsed, (reported["wall_s"], elapsed)
@@ -219,7 +278,10 @@ EX2_DIRS = [(0, 0, 0), (0, 1, 0), (-S3 / 2, -0.5, 0), (S3 / 2, -0.5, 0), (0, 0, 
 
 def ex2_tau_p(t: float) -> list[list[float]]:
     """docs/model.md, Example 2: tau_p(t) = tau_p(0) + 2 sin(0.5 t) w, tau_v(t) = cos(0.5 t) w."""
-    return [[b + 2 * math.sin(0.5 * t) * w for b, w in zip(base, d)] for base, d in zip(EX2_BASE, EX2_DIRS)]
+    return [
+        [b + 2 * math.sin(0.5 * t) * w for b, w in zip(base, d, strict=False)]
+        for base, d in zip(EX2_BASE, EX2_DIRS, strict=False)
+    ]
 
 
 def ex2_tau_v(t: float) -> list[list[float]]:
@@ -227,7 +289,8 @@ def ex2_tau_v(t: float) -> list[list[float]]:
 
 
 def test_json_is_the_metrics_of_the_trajectory(
-    formation: Any, tmp_path: Path,
+    formation: Any,
+    tmp_path: Path,
 ) -> None:
     """paper-example-2 for 5 s (3-D, breathing offsets, no faults): every figure recounted."""
     path = tmp_path / "ex2.npz"
@@ -242,11 +305,18 @@ def test_json_is_the_metrics_of_the_trajectory(
 
 
 FAULTY_SET = ["control.ca=false", "control.cp=false", "run.T=6", "run.on_agent_loss=continue"]
-FAULTY_FAULTS = ["cut link=4-5 t0=0.5 t1=1", "kill follower=5 t=2", "restart follower=5 t=3",
-                 "partition group=1 t0=3.5 t1=4"]
-CUT, LOST, PARTITION = range(50, 100), range(200, 300), range(350, 400)   # their ticks, by hand
-FAULTY = ("cp-stress", *(x for o in FAULTY_SET for x in ("--set", o)),
-          *(x for f in FAULTY_FAULTS for x in ("--fault", f)))
+FAULTY_FAULTS = [
+    "cut link=4-5 t0=0.5 t1=1",
+    "kill follower=5 t=2",
+    "restart follower=5 t=3",
+    "partition group=1 t0=3.5 t1=4",
+]
+CUT, LOST, PARTITION = range(50, 100), range(200, 300), range(350, 400)  # their ticks, by hand
+FAULTY = (
+    "cp-stress",
+    *(x for o in FAULTY_SET for x in ("--set", o)),
+    *(x for f in FAULTY_FAULTS for x in ("--fault", f)),
+)
 
 
 def faulty_expected(data: Any, cause: str) -> dict[str, Any]:
@@ -272,7 +342,9 @@ def faulty_expected(data: Any, cause: str) -> dict[str, Any]:
                 row.append(0)
         state.append(row)
     assert data["link_state"].tolist() == state
-    assert data["active"].tolist() == [[not (k in LOST and i == 4) for i in range(5)] for k in range(K + 1)]
+    assert data["active"].tolist() == [
+        [not (k in LOST and i == 4) for i in range(5)] for k in range(K + 1)
+    ]
     want = recount(data, lambda t: taus, lambda t: [[0.0, 0.0]] * 5, state)
     assert "kill" in cause, cause
     want["followers_lost"] = [{"follower": 5, "tick": 200, "cause": cause}]
@@ -280,11 +352,17 @@ def faulty_expected(data: Any, cause: str) -> dict[str, Any]:
     want["estimator_reconverge_s"] = [reconvergence(data, fault=4, start=350, heal=400)]
     # the case exercises what it should
     assert want["collision_ticks"] > 0 and want["out_of_range_edge_ticks"] > 0
-    assert all(want["link_down_edge_ticks"][c] > 0 for c in ("range", "fault", "endpoint_lost")), \
+    assert all(want["link_down_edge_ticks"][c] > 0 for c in ("range", "fault", "endpoint_lost")), (
         want["link_down_edge_ticks"]
+    )
     assert want["connectivity"]["range"]["disconnected_ticks"] > 0  # the range splits the graph
     assert sorted(map(str, want["estimator_reconverge_s"][0]["reconverge_s"].values())) == [
-        "0.0", "0.83", "None", "None", "None"]
+        "0.0",
+        "0.83",
+        "None",
+        "None",
+        "None",
+    ]
     return want
 
 
@@ -308,11 +386,17 @@ def reconvergence(data: Any, fault: int, start: int, heal: int) -> dict[str, Any
     it is not back by the end."""
     ph, vh, p0, v0 = (data[k].tolist() for k in ("p0hat", "v0hat", "p0", "v0"))
     K, n = len(p0) - 1, len(ph[0])
-    err = [[_dist(ph[k][i], p0[k]) + _dist(vh[k][i], v0[k]) for i in range(n)]
-           for k in range(K + 1)]
+    err = [
+        [_dist(ph[k][i], p0[k]) + _dist(vh[k][i], v0[k]) for i in range(n)] for k in range(K + 1)
+    ]
     second = round(1.0 / DT)
-    out: dict[str, Any] = {"fault": fault, "healed_at_s": heal * DT, "max_error_during": {},
-                           "band_before": {}, "reconverge_s": {}}
+    out: dict[str, Any] = {
+        "fault": fault,
+        "healed_at_s": heal * DT,
+        "max_error_during": {},
+        "band_before": {},
+        "reconverge_s": {},
+    }
     for i in range(n):
         before = [err[k][i] for k in range(max(0, start - second), start)]
         band = max(0.1, 2.0 * max(before)) if before else 0.1
@@ -337,7 +421,9 @@ def test_deterministic(two_short_runs: tuple[Path, Path, dict[str, Any], dict[st
         assert sorted(da.files) == sorted(db.files)
         for key in da.files:
             assert np.array_equal(da[key], db[key]), f"{key} differs between two runs"
-            if key != "meta":  # the file's scenario and events (docs/logs.md, report), not an array of the run
+            if (
+                key != "meta"
+            ):  # the file's scenario and events (docs/logs.md, report), not an array of the run
                 assert np.array_equal(da[key], getattr(api, key)), f"{key} differs from simulate()"
         assert "meta" in da.files
     ma, mb = dict(ma), dict(mb)
@@ -352,14 +438,32 @@ def test_deterministic(two_short_runs: tuple[Path, Path, dict[str, Any], dict[st
 ENGINE_RUN = ("ring-20", "--set", "run.T=1")  # 20 followers: auto takes the batch engine
 
 
-@pytest.mark.parametrize(("flags", "engine"), [
-    ((), "batch"), (("--engine", "auto"), "batch"), (("--engine", "batch"), "batch"),
-    (("--engine", "scalar"), "scalar"), (("--fast",), "batch"), (("--no-fast",), "scalar"),
-    (("--fast", "--engine", "scalar"), "scalar"), (("--engine", "scalar", "--fast"), "batch"),
-], ids=["none", "auto", "batch", "scalar", "--fast", "--no-fast", "last-wins-engine",
-        "last-wins-alias"])
-def test_engine_flag_and_aliases(formation: Any, tmp_path: Path, flags: tuple[str, ...],
-                                 engine: str) -> None:
+@pytest.mark.parametrize(
+    ("flags", "engine"),
+    [
+        ((), "batch"),
+        (("--engine", "auto"), "batch"),
+        (("--engine", "batch"), "batch"),
+        (("--engine", "scalar"), "scalar"),
+        (("--fast",), "batch"),
+        (("--no-fast",), "scalar"),
+        (("--fast", "--engine", "scalar"), "scalar"),
+        (("--engine", "scalar", "--fast"), "batch"),
+    ],
+    ids=[
+        "none",
+        "auto",
+        "batch",
+        "scalar",
+        "--fast",
+        "--no-fast",
+        "last-wins-engine",
+        "last-wins-alias",
+    ],
+)
+def test_engine_flag_and_aliases(
+    formation: Any, tmp_path: Path, flags: tuple[str, ...], engine: str
+) -> None:
     """Each spelling runs the engine it names (``engine`` in --json, ``vectorised`` in the title);
     the figures and every array of the --trajectory file are the scalar engine's, bit for bit."""
     traj = tmp_path / "run.npz"

@@ -22,13 +22,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from contract import messages
-from contract.keys import Keys
-from contract.scenario import load_scenario
-from contract.trajectory import Trajectory
-from orchestrator.api import run, simulate
-from orchestrator.distributed import run_distributed
-from simulation.reference import simulate_reference
+from formation.contract import messages
+from formation.contract.keys import Keys
+from formation.contract.scenario import load_scenario
+from formation.contract.trajectory import Trajectory
+from formation.orchestrator.api import run, simulate
+from formation.orchestrator.distributed import run_distributed
+from formation.simulation.reference import simulate_reference
+from formation.transport.net import ZenohOptions, declare_publisher, listen_endpoint
 from tests.helpers import (
     FORMATION,
     ReportingThread,
@@ -41,7 +42,6 @@ from tests.helpers import (
     star_session,
     wait_for,
 )
-from transport.net import ZenohOptions, declare_publisher, listen_endpoint
 
 METRICS = ("min_pair_distance", "final_pos_error", "max_control_jump")
 
@@ -67,7 +67,7 @@ SHIPPED_SHORT = [
 
 
 def test_every_shipped_scenario_is_covered_by_an_equality_test() -> None:
-    from contract.scenario import shipped_scenarios
+    from formation.contract.scenario import shipped_scenarios
 
     assert set(shipped_scenarios()) == {"cp-stress", "faults-crash", *(n for n, _ in SHIPPED_SHORT)}
 
@@ -88,20 +88,35 @@ def test_cli_run_equals_simulate_over_the_full_60_s(tmp_path: Path) -> None:
     """``formation run paper-example-1`` against ``formation simulate``: 6000 ticks, every array
     at every tick to the bit, and every metric of ``simulate --json`` exactly (the wall time and the engine aside)."""
     a, b = tmp_path / "a.npz", tmp_path / "b.npz"
-    run_p = subprocess.Popen([*FORMATION, "run", "paper-example-1", "--json", "--trajectory", str(a)],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                             cwd=tmp_path)  # it records into ./runs/ by default
-    sim = formation("simulate", "paper-example-1", "--json", "--trajectory", str(b), timeout_s=120,
-                    cwd=tmp_path)
+    run_p = subprocess.Popen(
+        [*FORMATION, "run", "paper-example-1", "--json", "--trajectory", str(a)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )  # it records into ./runs/ by default
+    sim = formation(
+        "simulate", "paper-example-1", "--json", "--trajectory", str(b), timeout_s=120, cwd=tmp_path
+    )
     out, err = run_p.communicate(timeout=150)
     assert run_p.returncode == 0, err
     assert sim.returncode == 0, sim.stderr
-    got, want = json.loads(out.strip().splitlines()[-1]), json.loads(sim.stdout.strip().splitlines()[-1])
+    got, want = (
+        json.loads(out.strip().splitlines()[-1]),
+        json.loads(sim.stdout.strip().splitlines()[-1]),
+    )
     assert got["ticks"] == want["ticks"] == 6000
-    from analysis.metrics import METRIC_KEYS
-    from orchestrator.api import BUILD_KEYS, INPUT_KEYS
+    from formation.analysis.metrics import METRIC_KEYS
+    from formation.orchestrator.api import BUILD_KEYS, INPUT_KEYS
 
-    metrics = [*METRIC_KEYS, *INPUT_KEYS, *BUILD_KEYS, "theorem1", "exit_code", "error"]  # not how it ran
+    metrics = [
+        *METRIC_KEYS,
+        *INPUT_KEYS,
+        *BUILD_KEYS,
+        "theorem1",
+        "exit_code",
+        "error",
+    ]  # not how it ran
     assert set(METRICS) <= set(metrics), metrics
     differ = {key: (got.get(key), want[key]) for key in metrics if got.get(key) != want[key]}
     assert not differ, f"run vs simulate: {differ}"
@@ -151,12 +166,26 @@ def test_two_concurrent_runs_both_equal_the_reference(tmp_path: Path) -> None:
     for name, overrides in runs.items():
         sets = [x for o in overrides for x in ("--set", o)]
         procs[name] = subprocess.Popen(
-            [*FORMATION, "run", name, *sets, "--json", "--trajectory", str(tmp_path / f"{name}.npz")],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+            [
+                *FORMATION,
+                "run",
+                name,
+                *sets,
+                "--json",
+                "--trajectory",
+                str(tmp_path / f"{name}.npz"),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=tmp_path,
         )
     # Both must be under way at the same time: two worlds alive together.
-    wait_for(lambda: all(any(c.role == "world" for c in children_of(p.pid)) for p in procs.values()),
-             30, "both runs' world processes to be alive at once")
+    wait_for(
+        lambda: all(any(c.role == "world" for c in children_of(p.pid)) for p in procs.values()),
+        30,
+        "both runs' world processes to be alive at once",
+    )
     results = {name: p.communicate(timeout=120) for name, p in procs.items()}
     for name, overrides in runs.items():
         out, err = results[name]
@@ -178,9 +207,17 @@ class Injector(ReportingThread):
     the orchestrator, the world and ``agents`` (the endpoints followers 3 and 4 listen on for
     their graph neighbours)."""
 
-    def __init__(self, endpoint: str, keys: Keys, dim: int, at_tick: int = 5, agents: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self, endpoint: str, keys: Keys, dim: int, at_tick: int = 5, agents: tuple[str, ...] = ()
+    ) -> None:
         super().__init__("injector")
-        self.endpoint, self.keys, self.dim, self.at_tick, self.agents = endpoint, keys, dim, at_tick, agents
+        self.endpoint, self.keys, self.dim, self.at_tick, self.agents = (
+            endpoint,
+            keys,
+            dim,
+            at_tick,
+            agents,
+        )
         self.sent: list[tuple[str, str]] = []
         self.at: int | None = None
 
@@ -193,7 +230,9 @@ class Injector(ReportingThread):
                 lambda smp: q.put(("alive", str(smp.key_expr), str(smp.kind).encode())),
                 history=True,
             )
-            clock = s.declare_subscriber(keys.world_clock, lambda smp: q.put(("clock", "", smp.payload.to_bytes())))
+            clock = s.declare_subscriber(
+                keys.world_clock, lambda smp: q.put(("clock", "", smp.payload.to_bytes()))
+            )
             seen: set[str] = set()
             wanted = {keys.alive("world"), keys.alive("agent", 3), keys.alive("agent", 4)}
             k = -1
@@ -206,21 +245,42 @@ class Injector(ReportingThread):
                     k = messages.decode_clock(item[2])["k"]
             self.at = k
             z = [0.0] * m
-            bad_version = messages.pack({"ver": messages.SCHEMA_VERSION + 1, "type": "out", "k": k + 2, "seq": 0,
-                                         "src": 1, "u": [1e6] * m, "p0hat": z, "v0hat": z})
-            bad_version_inbox = messages.pack({"ver": 0, "type": "inbox", "k": k + 2, "seq": 0, "src": "world"})
+            bad_version = messages.pack(
+                {
+                    "ver": messages.SCHEMA_VERSION + 1,
+                    "type": "out",
+                    "k": k + 2,
+                    "seq": 0,
+                    "src": 1,
+                    "u": [1e6] * m,
+                    "p0hat": z,
+                    "v0hat": z,
+                }
+            )
+            bad_version_inbox = messages.pack(
+                {"ver": 0, "type": "inbox", "k": k + 2, "seq": 0, "src": "world"}
+            )
             z3 = np.zeros(m)
             big = z3 + 1e6
             puts = [
-                (keys.agent_out(2), b"\xc1 garbage \x00\xff"),                              # world: undecodable
-                (keys.world_to(3), b"\xc1 garbage \x00\xff"),                               # agent 3: undecodable
-                (keys.agent_out(99), messages.encode_out(k + 2, 0, 99, big, z3, z3, z3, z3)),  # world: sender
-                (keys.agent_out(2), messages.encode_out(k + 2, 0, 3, big, z3, z3, z3, z3)),    # world: sender (src != key)
-                (keys.agent_out(1), bad_version),                                           # world: version
-                (keys.world_to(4), bad_version_inbox),                                      # agent 4: version
+                (keys.agent_out(2), b"\xc1 garbage \x00\xff"),  # world: undecodable
+                (keys.world_to(3), b"\xc1 garbage \x00\xff"),  # agent 3: undecodable
+                (
+                    keys.agent_out(99),
+                    messages.encode_out(k + 2, 0, 99, big, z3, z3, z3, z3),
+                ),  # world: sender
+                (
+                    keys.agent_out(2),
+                    messages.encode_out(k + 2, 0, 3, big, z3, z3, z3, z3),
+                ),  # world: sender (src != key)
+                (keys.agent_out(1), bad_version),  # world: version
+                (keys.world_to(4), bad_version_inbox),  # agent 4: version
                 # On neighbour 2's key (3 and 4 hear 2), data of the coming ticks from src 5 (also a
                 # neighbour of both): agents 3, 4: sender; if either law took it, it would be 1e6 off.
-                *[(keys.agent_nbr(2), messages.encode_nbr(k + d, 0, 5, big, big, big, big)) for d in (1, 2)],
+                *[
+                    (keys.agent_nbr(2), messages.encode_nbr(k + d, 0, 5, big, big, big, big))
+                    for d in (1, 2)
+                ],
             ]
             for key, payload in puts:
                 pub = declare_publisher(s, key)  # CongestionControl.BLOCK, as the run's own
@@ -256,7 +316,9 @@ def test_injected_bad_messages_are_dropped_and_counted_and_change_nothing() -> N
         inj.start()
         injectors.append(inj)
 
-    outcome = run_distributed(scenario, zenoh=ZenohOptions(listen=(endpoint,)), on_started=on_started)
+    outcome = run_distributed(
+        scenario, zenoh=ZenohOptions(listen=(endpoint,)), on_started=on_started
+    )
     (inj,) = injectors
     inj.join(timeout=10)
     assert not inj.is_alive(), "the injector did not finish"
@@ -269,7 +331,11 @@ def test_injected_bad_messages_are_dropped_and_counted_and_change_nothing() -> N
     # Each one dropped exactly once by the process it was meant for (the two on neighbour 2's
     # key by both followers that hear 2), for its cause.
     assert world == {"sender": 2, "undecodable": 1, "version": 1}, info
-    assert {c: n for c, n in agents.items() if n} == {"undecodable": 1, "version": 1, "sender": 4}, info
+    assert {c: n for c, n in agents.items() if n} == {
+        "undecodable": 1,
+        "version": 1,
+        "sender": 4,
+    }, info
     assert len(inj.sent) == 8 and info["messages_dropped"] == 10, info
     assert_same_trajectory(outcome.trajectory, simulate_reference(scenario))
     assert info["unheard_by_cause"] == {} and info["network_drops"] == {}, info
@@ -280,13 +346,22 @@ def test_injected_bad_messages_are_dropped_and_counted_and_change_nothing() -> N
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("role_args", [["agent", "--id", "1"], ["leader"], ["world"]],
-                         ids=["agent", "leader", "world"])
+@pytest.mark.parametrize(
+    "role_args", [["agent", "--id", "1"], ["leader"], ["world"]], ids=["agent", "leader", "world"]
+)
 def test_a_process_without_its_orchestrator_exits_3_naming_it(role_args: list[str]) -> None:
     endpoint = listen_endpoint(free_port())  # nobody listens there
     start = time.monotonic()
-    res = formation(*role_args, "--run", "nobody-here-1", "--connect", endpoint, "--join-timeout", "1",
-                    timeout_s=30)
+    res = formation(
+        *role_args,
+        "--run",
+        "nobody-here-1",
+        "--connect",
+        endpoint,
+        "--join-timeout",
+        "1",
+        timeout_s=30,
+    )
     took = time.monotonic() - start
     assert res.returncode == 3, (res.returncode, res.stderr)
     assert "orchestrator" in res.stderr and endpoint in res.stderr, res.stderr
@@ -295,32 +370,80 @@ def test_a_process_without_its_orchestrator_exits_3_naming_it(role_args: list[st
 
 
 def test_run_with_a_tiny_join_timeout_exits_3_naming_the_missing(tmp_path: Path) -> None:
-    res = formation("run", "paper-example-1", "--no-record", "--join-timeout", "0.05", timeout_s=60, cwd=tmp_path)
+    res = formation(
+        "run",
+        "paper-example-1",
+        "--no-record",
+        "--join-timeout",
+        "0.05",
+        timeout_s=60,
+        cwd=tmp_path,
+    )
     assert res.returncode == 3, (res.returncode, res.stderr)
     assert "not joined after 0.05 s" in res.stderr, res.stderr
     for name in ("world", "leader", "agent 1", "agent 5"):
         assert name in res.stderr, res.stderr
     assert "endpoints tried: tcp/127.0.0.1:" in res.stderr, res.stderr
-    assert "refused" not in res.stderr, res.stderr  # nobody was refused (tests/test_security.py: when one is)
+    assert "refused" not in res.stderr, (
+        res.stderr
+    )  # nobody was refused (tests/test_security.py: when one is)
     # Recording (the default), the recorder is the first process waited for.
     res = formation("run", "paper-example-1", "--join-timeout", "0.05", timeout_s=60, cwd=tmp_path)
     assert res.returncode == 3, (res.returncode, res.stderr)
     assert "0.05 s" in res.stderr and "recorder" in res.stderr, res.stderr
 
 
-def test_a_follower_that_cannot_link_to_its_neighbours_stops_the_run_at_join_naming_both(tmp_path: Path) -> None:
+def test_a_follower_that_cannot_link_to_its_neighbours_stops_the_run_at_join_naming_both(
+    tmp_path: Path,
+) -> None:
     """Follower 5 started by hand with only the orchestrator's and the world's endpoints (not its
     neighbours' 3 and 4, which the run hands out): it joins the world, but no neighbour link comes
     up; the run stops at join with exit 3, one line naming both followers of a link."""
     port = star_port()
     endpoint = listen_endpoint(port)
     run_id = f"nolink-{os.getpid()}-{int(time.monotonic() * 1000) % 100000}"
-    run_p = subprocess.Popen([*FORMATION, "run", "paper-example-1", "--set", "run.T=1", "--run-id", run_id,
-                              "--listen", endpoint, "--manual", "5", "--join-timeout", "4", "--no-record"],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
-    hand = subprocess.Popen([*FORMATION, "agent", "--id", "5", "--run", run_id, "--connect", endpoint,
-                             "--connect", listen_endpoint(port + 1), "--no-gossip", "--join-timeout", "4"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    run_p = subprocess.Popen(
+        [
+            *FORMATION,
+            "run",
+            "paper-example-1",
+            "--set",
+            "run.T=1",
+            "--run-id",
+            run_id,
+            "--listen",
+            endpoint,
+            "--manual",
+            "5",
+            "--join-timeout",
+            "4",
+            "--no-record",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
+    hand = subprocess.Popen(
+        [
+            *FORMATION,
+            "agent",
+            "--id",
+            "5",
+            "--run",
+            run_id,
+            "--connect",
+            endpoint,
+            "--connect",
+            listen_endpoint(port + 1),
+            "--no-gossip",
+            "--join-timeout",
+            "4",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         _, err = run_p.communicate(timeout=60)
         _, hand_err = hand.communicate(timeout=30)
@@ -330,10 +453,15 @@ def test_a_follower_that_cannot_link_to_its_neighbours_stops_the_run_at_join_nam
                 p.kill()
                 p.communicate(timeout=10)
     assert run_p.returncode == 3, err
-    lines = [ln for ln in err.strip().splitlines() if "waiting up to" not in ln and not ln.startswith("  ")
-             and "the processes' logs" not in ln]
+    lines = [
+        ln
+        for ln in err.strip().splitlines()
+        if "waiting up to" not in ln and not ln.startswith("  ") and "the processes' logs" not in ln
+    ]
     assert "Traceback" not in err and len(lines) == 1, err
-    assert re.search(r"followers (3 and 5|5 and 3|4 and 5|5 and 4) cannot hear each other", lines[0]), lines[0]
+    assert re.search(
+        r"followers (3 and 5|5 and 3|4 and 5|5 and 4) cannot hear each other", lines[0]
+    ), lines[0]
     assert hand.returncode == 3 and "cannot hear each other" in hand_err, hand_err
 
 
@@ -347,7 +475,9 @@ def _wait_ticking(endpoint: str, deadline_s: float) -> int:
     world's progress: the run is a star, so we link to the world too, beside the orchestrator)."""
     q: queue.Queue[bytes] = queue.Queue()
     with star_session(endpoint) as s:
-        sub = s.declare_subscriber("formation/*/world/progress", lambda smp: q.put(smp.payload.to_bytes()))
+        sub = s.declare_subscriber(
+            "formation/*/world/progress", lambda smp: q.put(smp.payload.to_bytes())
+        )
         end = time.monotonic() + deadline_s
         while True:
             try:
@@ -363,15 +493,25 @@ def _run_roles(pid: int) -> list[str]:
     return sorted(c.role for c in children_of(pid) if c.role in ("world", "leader", "agent"))
 
 
-@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize(
+    ("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"]
+)
 def test_a_signal_stops_the_run_and_every_child(sig: int, code: int, tmp_path: Path) -> None:
     endpoint = listen_endpoint(star_port())
-    p = subprocess.Popen([*FORMATION, "run", "paper-example-1", "--listen", endpoint],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-                         cwd=tmp_path)
+    p = subprocess.Popen(
+        [*FORMATION, "run", "paper-example-1", "--listen", endpoint],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        cwd=tmp_path,
+    )
     try:
-        wait_for(lambda: _run_roles(p.pid) == ["agent"] * 5 + ["leader", "world"], 30,
-                 "the run's world, leader and 5 followers to appear")
+        wait_for(
+            lambda: _run_roles(p.pid) == ["agent"] * 5 + ["leader", "world"],
+            30,
+            "the run's world, leader and 5 followers to appear",
+        )
         _wait_ticking(endpoint, 30)
         pids = [c.pid for c in children_of(p.pid)]  # the recorder too, when it records
         start = time.monotonic()
@@ -396,8 +536,8 @@ def test_a_signal_stops_the_run_and_every_child(sig: int, code: int, tmp_path: P
 
 @pytest.mark.parametrize("n", [5, 20, 50])
 def test_bench_grid_formations_are_valid_connected_scenarios(n: int) -> None:
-    from contract.scenario import scenario_from_dict
-    from orchestrator.bench import grid_scenario_dict
+    from formation.contract.scenario import scenario_from_dict
+    from formation.orchestrator.bench import grid_scenario_dict
 
     sc = scenario_from_dict(grid_scenario_dict(n, 100))
     assert sc.n == n and sc.run.ticks == 100 and sc.topology.leader_links == (1,)
@@ -410,8 +550,15 @@ def test_bench_runs_the_floor_and_a_real_run_and_prints_one_json_line() -> None:
     assert res.returncode == 0, res.stderr
     line = json.loads(res.stdout.strip().splitlines()[-1])
     assert line["n"] == [2]
-    for key in ("ticks_per_s", "floor_ticks_per_s", "neighbour_floor_ticks_per_s", "ratio", "neighbour_ratio",
-                "startup_s", "agent_rss_mb"):
+    for key in (
+        "ticks_per_s",
+        "floor_ticks_per_s",
+        "neighbour_floor_ticks_per_s",
+        "ratio",
+        "neighbour_ratio",
+        "startup_s",
+        "agent_rss_mb",
+    ):
         assert line[key]["2"] > 0, (key, line)
     assert "nbr floor" in res.stdout and "neighbour floor (60 ticks)" in res.stderr
     assert "floor ticks/s" in res.stdout

@@ -54,7 +54,15 @@ def blocks() -> list[Block]:
             line = text.count("\n", 0, m.start()) + 1
             before = text[: m.start()].rstrip("\n").rsplit("\n", 1)[-1]
             skip = SKIP.match(before)
-            out.append(Block(path, line, m.group("lang"), m.group("body"), skip.group("why") if skip else None))
+            out.append(
+                Block(
+                    path,
+                    line,
+                    m.group("lang"),
+                    m.group("body"),
+                    skip.group("why") if skip else None,
+                )
+            )
     return out
 
 
@@ -81,42 +89,74 @@ def test_the_docs_have_blocks_and_every_skip_says_why() -> None:
 
 @pytest.mark.parametrize("block", RUNNABLE, ids=[b.name for b in RUNNABLE])
 def test_block_runs(block: Block, tmp_path: Path) -> None:
-    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
-           "MPLBACKEND": "Agg"}
+    env = {
+        **os.environ,
+        "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
+        "MPLBACKEND": "Agg",
+    }
     if block.lang == "sh":
         cmd = ["bash", "-e", "-o", "pipefail", "-c", shortened(block.body)]
     else:
         cmd = [sys.executable, "-c", block.body]
-    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240, check=False)
-    assert proc.returncode == 0, f"{block.name} exited {proc.returncode}:\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}"
+    proc = subprocess.run(
+        cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240, check=False
+    )
+    assert proc.returncode == 0, (
+        f"{block.name} exited {proc.returncode}:\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}"
+    )
     assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
 
 
-def test_the_hand_started_follower_of_multi_host_is_what_the_run_prints(tmp_path: Path,
-                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_hand_started_follower_of_multi_host_is_what_the_run_prints(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """docs/multi-host.md's TLS example cannot run here (several machines; tests/test_multihost.py
     runs the real thing in network namespaces): its hand-start command must be, flag for flag,
     what the orchestrator prints for that placement (recorded: the recorder's endpoint too)."""
-    from contract.hosts import Host, Placement
-    from orchestrator.certs import make_certs
-    from orchestrator.placement import plan_network
-    from transport.net import ZenohOptions
+    from formation.contract.hosts import Host, Placement
+    from formation.orchestrator.certs import make_certs
+    from formation.orchestrator.placement import plan_network
+    from formation.transport.net import ZenohOptions
 
     monkeypatch.chdir(tmp_path)
-    make_certs("certs/", ["lab1=10.0.0.1", "lab2=10.0.0.2", "lab3=10.0.0.3"], days=1)  # as the doc's step
+    make_certs(
+        "certs/", ["lab1=10.0.0.1", "lab2=10.0.0.2", "lab3=10.0.0.3"], days=1
+    )  # as the doc's step
 
     text = (ROOT / "docs" / "multi-host.md").read_text()
     m = re.search(r"^(formation agent --id 5 --run RUN (?:[^\n]*\\\n)*[^\n#]*)", text, re.MULTILINE)
     assert m, "the hand-start example is not in docs/multi-host.md"
     documented = " ".join(m.group(1).replace("\\\n", " ").split())
-    machines = {name: Host(name=name, address=f"10.0.0.{i}", local=i == 1) for i, name in
-                enumerate(("lab1", "lab2", "lab3"), start=1)}
-    placement = Placement(machines=machines, world="lab1", leader="lab1",
-                          followers={1: "lab2", 2: "lab2", 3: "lab3", 4: "lab3", 5: "manual"}, port=7447)
-    edges = [(1, 2), (1, 3), (2, 3), (2, 4), (3, 5), (4, 5)]  # paper-example-1's graph: 5 hears 3 and 4
-    plan = plan_network(ZenohOptions(tls_dir="certs/"), placement, manual=(5,), recorder=True,
-                        followers=range(1, 6), edges=edges)
+    machines = {
+        name: Host(name=name, address=f"10.0.0.{i}", local=i == 1)
+        for i, name in enumerate(("lab1", "lab2", "lab3"), start=1)
+    }
+    placement = Placement(
+        machines=machines,
+        world="lab1",
+        leader="lab1",
+        followers={1: "lab2", 2: "lab2", 3: "lab3", 4: "lab3", 5: "manual"},
+        port=7447,
+    )
+    edges = [
+        (1, 2),
+        (1, 3),
+        (2, 3),
+        (2, 4),
+        (3, 5),
+        (4, 5),
+    ]  # paper-example-1's graph: 5 hears 3 and 4
+    plan = plan_network(
+        ZenohOptions(tls_dir="certs/"),
+        placement,
+        manual=(5,),
+        recorder=True,
+        followers=range(1, 6),
+        edges=edges,
+    )
     printed = plan.manual_command("RUN", 5, 120.0, ("--wait-recorder",))  # a hand join's deadline
     # the run prints --tls made absolute (issue 15): the doc writes it as the user typed it
-    printed = printed.replace(f"--tls {Path('certs').resolve()}", "--tls certs/") + " --tls-host lab3"
+    printed = (
+        printed.replace(f"--tls {Path('certs').resolve()}", "--tls certs/") + " --tls-host lab3"
+    )
     assert documented == " ".join(printed.split()), (documented, printed)

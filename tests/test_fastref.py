@@ -21,16 +21,16 @@ from typing import Any
 import numpy as np
 import pytest
 
-from analysis.metrics import compute_metrics, pair_metrics
-from contract.errors import UserError
-from contract.faults import Fault
-from contract.geometry import close_pairs
-from contract.scenario import Scenario, load_scenario, scenario_from_dict
-from contract.trajectory import Trajectory
-from orchestrator.api import choose_engine, simulate
-from orchestrator.generate import generate
-from simulation.batch import BatchUnsupported, Sensing, run_batch, unsupported
-from simulation.reference import ReferenceOutcome, run_reference
+from formation.analysis.metrics import compute_metrics, pair_metrics
+from formation.contract.errors import UserError
+from formation.contract.faults import Fault
+from formation.contract.geometry import close_pairs
+from formation.contract.scenario import Scenario, load_scenario, scenario_from_dict
+from formation.contract.trajectory import Trajectory
+from formation.orchestrator.api import choose_engine, simulate
+from formation.orchestrator.generate import generate
+from formation.simulation.batch import BatchUnsupported, Sensing, run_batch, unsupported
+from formation.simulation.reference import ReferenceOutcome, run_reference
 
 
 def _bits(x: np.ndarray) -> np.ndarray:
@@ -45,9 +45,13 @@ def assert_bit_equal(ref: ReferenceOutcome, fast: ReferenceOutcome) -> None:
         assert x.shape == y.shape, (name, x.shape, y.shape)
         same = _bits(x) == _bits(y)
         if not same.all():
-            rows = np.flatnonzero(~same.reshape(same.shape[0], -1).all(axis=1)) if same.ndim else [0]
-            pytest.fail(f"{name} differs first at row (tick) {rows[0]} of {x.shape[0]}: "
-                        f"max |diff| {np.max(np.abs(x.astype(float) - y.astype(float))):.3g}")
+            rows = (
+                np.flatnonzero(~same.reshape(same.shape[0], -1).all(axis=1)) if same.ndim else [0]
+            )
+            pytest.fail(
+                f"{name} differs first at row (tick) {rows[0]} of {x.shape[0]}: "
+                f"max |diff| {np.max(np.abs(x.astype(float) - y.astype(float))):.3g}"
+            )
     assert ref.events == fast.events
     assert ref.aborted == fast.aborted
 
@@ -95,10 +99,13 @@ def test_generated_2d_complete_graph_and_time_varying_offsets_bit_equal() -> Non
     integrator, and breathing offsets (tau_p = const + amp sin(omega t + phase), two terms)."""
     raw = generate(12, "grid", "complete", 2, spacing=7.0, swap=True, jitter=1.0, T=2.0).raw
     for n, f in enumerate(raw["followers"]):
-        f["tau"] = {"const": f["tau"], "terms": [
-            {"amp": [0.5 * (n % 3), 0.25], "omega": 0.5 + 0.1 * (n % 2), "phase": 0.3 * n},
-            {"amp": [0.1, -0.2], "omega": 1.5},
-        ]}
+        f["tau"] = {
+            "const": f["tau"],
+            "terms": [
+                {"amp": [0.5 * (n % 3), 0.25], "omega": 0.5 + 0.1 * (n % 2), "phase": 0.3 * n},
+                {"amp": [0.1, -0.2], "omega": 1.5},
+            ],
+        }
     raw["control"].update({"k3": 2.0, "k3_deadband": 0.05})
     raw["run"]["integrator"] = "exact"
     _both(scenario_from_dict(raw))
@@ -116,22 +123,37 @@ SHIPPED_FAULTS = {
 def test_shipped_fault_scenarios_bit_equal(name: str) -> None:
     ref, _ = _both(load_scenario(name, SHIPPED_FAULTS[name]))
     if name == "faults-crash":
-        assert [(e["event"], e["follower"]) for e in ref.events] == [("lost", 4), ("rejoin", 4), ("lost", 5)]
+        assert [(e["event"], e["follower"]) for e in ref.events] == [
+            ("lost", 4),
+            ("rejoin", 4),
+            ("lost", 5),
+        ]
 
 
 @pytest.mark.parametrize(
     "faults",
     [
-        ["noise sigma_p=0.2 sigma_v=0.05 t0=0.3", "delay link=1-2,2-3 ticks=3 t0=0.5 t1=2.5",
-         "burst link=all p_good_to_bad=0.1 p_bad_to_good=0.3"],
-        ["kill follower=3 t=0.5", "restart follower=3 t=1.2", "leader_cut follower=1 t0=0 t1=1",
-         "partition group=1,2,3,4 t0=1 t1=2", "cut link=5-6 t0=0.2 t1=1.5", "loss link=all p=0.2",
-         "freeze follower=7 t=2 duration=3"],
+        [
+            "noise sigma_p=0.2 sigma_v=0.05 t0=0.3",
+            "delay link=1-2,2-3 ticks=3 t0=0.5 t1=2.5",
+            "burst link=all p_good_to_bad=0.1 p_bad_to_good=0.3",
+        ],
+        [
+            "kill follower=3 t=0.5",
+            "restart follower=3 t=1.2",
+            "leader_cut follower=1 t0=0 t1=1",
+            "partition group=1,2,3,4 t0=1 t1=2",
+            "cut link=5-6 t0=0.2 t1=1.5",
+            "loss link=all p=0.2",
+            "freeze follower=7 t=2 duration=3",
+        ],
     ],
     ids=["noise-delay-burst", "processes-and-cuts"],
 )
 def test_faults_on_a_generated_swarm_bit_equal(faults: list[str]) -> None:
-    raw = generate(16, "ring", "k-nearest:2", 2, swap=True, jitter=1.0, leader_links="1,9", T=2.5).raw
+    raw = generate(
+        16, "ring", "k-nearest:2", 2, swap=True, jitter=1.0, leader_links="1,9", T=2.5
+    ).raw
     raw["run"]["on_agent_loss"] = "continue"
     sc = scenario_from_dict(raw, faults=faults)
     ref, _ = _both(sc)
@@ -146,7 +168,11 @@ def test_abort_on_loss_bit_equal(fault: str) -> None:
 
 def test_noise_with_ca_off_keeps_the_stream_aligned() -> None:
     """The world draws the sensing noise whether CA is on or not."""
-    _both(load_scenario("paper-example-1", ["run.T=4", "control.ca=false"], ["noise sigma_p=0.1 sigma_v=0.1"]))
+    _both(
+        load_scenario(
+            "paper-example-1", ["run.T=4", "control.ca=false"], ["noise sigma_p=0.1 sigma_v=0.1"]
+        )
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -159,7 +185,7 @@ def _brute_pairs(p: np.ndarray, radius: float) -> set[tuple[int, int]]:
     d = np.sqrt(np.sum(rel * rel, axis=-1))
     i, j = np.triu_indices(p.shape[0], 1)
     keep = d[i, j] <= radius
-    return set(zip(i[keep].tolist(), j[keep].tolist()))
+    return set(zip(i[keep].tolist(), j[keep].tolist(), strict=False))
 
 
 def test_close_pairs_finds_exactly_the_pairs_within_the_radius() -> None:
@@ -174,7 +200,7 @@ def test_close_pairs_finds_exactly_the_pairs_within_the_radius() -> None:
         if trial % 7 == 0:  # so spread out that cell keys need renumbering; some pairs stay close
             p = np.concatenate([p * 1e9, p[:5] * 1e9 + rng.uniform(0, 4, (5, m))])
         a, b, d = close_pairs(p, 6.0)
-        got = list(zip(a.tolist(), b.tolist()))
+        got = list(zip(a.tolist(), b.tolist(), strict=False))
         assert len(got) == len(set(got)) and set(got) == _brute_pairs(p, 6.0), trial
         rel = p[b] - p[a]
         assert np.array_equal(d, np.sqrt(np.sum(rel * rel, axis=-1)))
@@ -186,7 +212,9 @@ def test_close_pairs_by_group_keeps_groups_apart() -> None:
     a, b, _ = close_pairs(p.reshape(-1, 3), 8.0, np.repeat(np.arange(3), 40))
     assert np.array_equal(a // 40, b // 40)
     for g in range(3):
-        mine = {(x % 40, y % 40) for x, y in zip(a.tolist(), b.tolist()) if x // 40 == g}
+        mine = {
+            (x % 40, y % 40) for x, y in zip(a.tolist(), b.tolist(), strict=False) if x // 40 == g
+        }
         assert mine == _brute_pairs(p[g], 8.0)
 
 
@@ -197,14 +225,17 @@ def test_verlet_list_never_misses_a_pair() -> None:
     for _ in range(120):
         p = p + rng.normal(0.0, 0.2, p.shape)
         a, b = sensing.pairs(p)
-        assert set(zip(a.tolist(), b.tolist())) == _brute_pairs(p, 6.0)
+        assert set(zip(a.tolist(), b.tolist(), strict=False)) == _brute_pairs(p, 6.0)
 
 
 @pytest.mark.parametrize(
     ("name", "overrides"),
-    [("paper-example-1", ["control.ca=false"]), ("faults-partition", SHIPPED_FAULTS["faults-partition"]),
-     ("ring-20", ["run.T=10"]),
-     ("sphere-50-3d", ["run.T=2"])],
+    [
+        ("paper-example-1", ["control.ca=false"]),
+        ("faults-partition", SHIPPED_FAULTS["faults-partition"]),
+        ("ring-20", ["run.T=10"]),
+        ("sphere-50-3d", ["run.T=2"]),
+    ],
 )
 def test_fast_metrics_equal_compute_metrics(name: str, overrides: list[str]) -> None:
     """The pair search by cells (what compute_metrics uses above 64 followers) gives the
@@ -261,15 +292,20 @@ def _assert_same_result(a: Any, b: Any) -> None:
     assert a.aborted == b.aborted
 
 
-@pytest.mark.parametrize(("name", "overrides", "auto"), [
-    ("ring-20", ["run.T=1.5"], "batch"),  # 20 followers: auto takes the batch engine
-    ("paper-example-1", ["run.T=3", "control.ca=false"], "scalar"),  # 5: the scalar one
-])
+@pytest.mark.parametrize(
+    ("name", "overrides", "auto"),
+    [
+        ("ring-20", ["run.T=1.5"], "batch"),  # 20 followers: auto takes the batch engine
+        ("paper-example-1", ["run.T=3", "control.ca=false"], "scalar"),  # 5: the scalar one
+    ],
+)
 def test_simulate_engine_each_value_same_bits(name: str, overrides: list[str], auto: str) -> None:
     """``simulate(engine=...)``: "scalar" and "batch" run the engine named (``info["engine"]``,
     the --json summary's ``engine``), "auto" the one ``choose_engine`` picks; the results are
     the same bits whichever ran."""
-    results = {e: simulate(name, overrides=overrides, engine=e) for e in ("scalar", "batch", "auto")}
+    results = {
+        e: simulate(name, overrides=overrides, engine=e) for e in ("scalar", "batch", "auto")
+    }
     ran = {e: r.info["engine"] for e, r in results.items()}
     assert ran == {"scalar": "scalar", "batch": "batch", "auto": auto}
     assert results["auto"].row()["engine"] == auto
@@ -301,8 +337,13 @@ def test_simulate_refuses_a_bad_engine_name() -> None:
     with pytest.raises(UserError, match=r"engine 'warp': expected one of auto, scalar, batch"):
         simulate("paper-example-1", overrides=["run.T=0.1"], engine="warp")
     with pytest.raises(BatchUnsupported, match="gremlin"):
-        simulate(dataclasses.replace(load_scenario("paper-example-1", ["run.T=0.1"]),
-                                     faults=(Fault(index=0, kind="gremlin"),)), engine="batch")
+        simulate(
+            dataclasses.replace(
+                load_scenario("paper-example-1", ["run.T=0.1"]),
+                faults=(Fault(index=0, kind="gremlin"),),
+            ),
+            engine="batch",
+        )
 
 
 def test_cli_fast_and_no_fast_give_the_same_numbers(formation: Any) -> None:

@@ -30,13 +30,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from analysis.replay import law_inputs
-from contract import messages
-from contract.keys import Keys
-from contract.scenario import Scenario, load_scenario
-from contract.trajectory import Trajectory
-from orchestrator import run, simulate
-from simulation.reference import run_reference
+from formation.analysis.replay import law_inputs
+from formation.contract import messages
+from formation.contract.keys import Keys
+from formation.contract.scenario import Scenario, load_scenario
+from formation.contract.trajectory import Trajectory
+from formation.orchestrator import run, simulate
+from formation.simulation.reference import run_reference
+from formation.transport.net import listen_endpoint
 from tests.helpers import (  # noqa: F401  (no_orphans is an autouse fixture)
     FORMATION,
     ProcWatch,
@@ -46,7 +47,6 @@ from tests.helpers import (  # noqa: F401  (no_orphans is an autouse fixture)
     star_port,
     star_session,
 )
-from transport.net import listen_endpoint
 
 SCENARIO = "paper-example-1"  # edges 1-2, 1-3, 2-3, 2-4, 3-5, 4-5; follower 1 hears the leader
 OVERRIDES = ["run.T=4"]  # dt = 0.01: 400 ticks
@@ -62,10 +62,24 @@ LOSS = "loss link=all p=0.3 t0=2.3 t1=2.7"
 BURST = "burst link=2-4 p_good_to_bad=0.2 p_bad_to_good=0.3 t0=2.8 t1=3.2"
 LEADER_CUT = "leader_cut follower=1 t0=3.3 t1=3.5"
 DELAY = "delay link=3-5 ticks=3 t0=3.6 t1=3.9"
-FAULTS = {"noise": NOISE, "cut": CUT, "partition": PARTITION, "loss": LOSS, "burst": BURST,
-          "leader_cut": LEADER_CUT, "delay": DELAY}
-WINDOW = {"noise": (20, 140), "cut": (150, 180), "partition": (190, 220), "loss": (230, 270),
-          "burst": (280, 320), "leader_cut": (330, 350), "delay": (360, 390)}
+FAULTS = {
+    "noise": NOISE,
+    "cut": CUT,
+    "partition": PARTITION,
+    "loss": LOSS,
+    "burst": BURST,
+    "leader_cut": LEADER_CUT,
+    "delay": DELAY,
+}
+WINDOW = {
+    "noise": (20, 140),
+    "cut": (150, 180),
+    "partition": (190, 220),
+    "loss": (230, 270),
+    "burst": (280, 320),
+    "leader_cut": (330, 350),
+    "delay": (360, 390),
+}
 LOSS_P, DELAY_TICKS, DELAY_LINK = 0.3, 3, (3, 5)
 SIGMA_P, SIGMA_V = 0.05, 0.02
 
@@ -97,9 +111,19 @@ def inbox_values(box: Any) -> tuple[Any, ...]:
     """What a follower's law uses of an inbox, as plain floats (the seq number aside)."""
     if box is None:
         return (None,)
-    rows = lambda xs: tuple(tuple(float(x) for x in r) for r in xs)
-    return (box.k, tuple(map(float, box.p)), tuple(map(float, box.v)), rows(box.nbrs), rows(box.sensed),
-            None if box.leader is None else tuple(map(float, box.leader)), tuple(box.delayed))
+
+    def rows(xs: Any) -> tuple[tuple[float, ...], ...]:
+        return tuple(tuple(float(x) for x in r) for r in xs)
+
+    return (
+        box.k,
+        tuple(map(float, box.p)),
+        tuple(map(float, box.v)),
+        rows(box.nbrs),
+        rows(box.sensed),
+        None if box.leader is None else tuple(map(float, box.leader)),
+        tuple(box.delayed),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +141,9 @@ def dist_all(tmp_path_factory: pytest.TempPathFactory) -> tuple[Trajectory, Boxe
     """The same faults in a distributed run, recorded (the log holds every inbox sent)."""
     path = tmp_path_factory.mktemp("effects") / "run.mcap"
     run_id = f"test-effects-{uuid.uuid4().hex[:8]}"
-    res = run(SCENARIO, overrides=OVERRIDES, faults=list(FAULTS.values()), record=path, run_id=run_id)
+    res = run(
+        SCENARIO, overrides=OVERRIDES, faults=list(FAULTS.values()), record=path, run_id=run_id
+    )
     assert_no_project_processes(run_id=run_id)
     assert res.info["messages_lost"] == 0 and res.info["messages_dropped"] == 0, res.info
     return res.trajectory, log_inboxes(path, res.scenario.n, res.scenario.dim), res.info
@@ -141,7 +167,7 @@ def first_difference(a: Trajectory, b: Trajectory) -> int | None:
             continue
         x, y = getattr(a, name), getattr(b, name)
         assert x.shape == y.shape, name
-        off = np.flatnonzero([rx.tobytes() != ry.tobytes() for rx, ry in zip(x, y)])
+        off = np.flatnonzero([rx.tobytes() != ry.tobytes() for rx, ry in zip(x, y, strict=False)])
         if off.size:
             shift = 1 if name in ("t", "p", "v", "p0hat", "v0hat", "p0", "v0") else 0
             firsts.append(int(off[0]) - shift)
@@ -156,9 +182,11 @@ def check_link_states(traj: Trajectory) -> None:
     """Each link fault downs its links ("fault", 2) exactly inside its window; all else is up."""
     state = traj.link_state
     assert state.shape == (TICKS + 1, 6)
-    assert set(np.unique(state).tolist()) <= {0, 2}, "a link went down for another cause (range, lost)"
+    assert set(np.unique(state).tolist()) <= {0, 2}, (
+        "a link went down for another cause (range, lost)"
+    )
     assert np.array_equal(traj.link_up, state == 0)
-    allowed = np.zeros(state.shape, dtype=bool)   # where an injected fault may down a link
+    allowed = np.zeros(state.shape, dtype=bool)  # where an injected fault may down a link
     required = np.zeros(state.shape, dtype=bool)  # where one must
     s, e = WINDOW["cut"]
     required[s:e, edge_index(traj, 1, 2)] = True
@@ -173,13 +201,17 @@ def check_link_states(traj: Trajectory) -> None:
     stray = np.argwhere((state != 0) & ~allowed)
     assert stray.size == 0, f"links down outside every window (tick, edge): {stray[:5].tolist()}"
     missing = np.argwhere((state != 2) & required)
-    assert missing.size == 0, f"links up inside a cut or partition window (tick, edge): {missing[:5].tolist()}"
+    assert missing.size == 0, (
+        f"links up inside a cut or partition window (tick, edge): {missing[:5].tolist()}"
+    )
     # loss: each edge-tick of the window is down with probability p, independently (5 sigma)
     s, e = WINDOW["loss"]
     draws = state[s:e].size
     down = int(np.count_nonzero(state[s:e] == 2))
     spread = 5 * math.sqrt(draws * LOSS_P * (1 - LOSS_P))
-    assert abs(down - LOSS_P * draws) <= spread, f"loss p={LOSS_P}: {down} of {draws} edge-ticks down"
+    assert abs(down - LOSS_P * draws) <= spread, (
+        f"loss p={LOSS_P}: {down} of {draws} edge-ticks down"
+    )
     # burst: the link spends some ticks in its bad state (down), not all
     s, e = WINDOW["burst"]
     column = state[s:e, edge_index(traj, 2, 4)]
@@ -188,13 +220,20 @@ def check_link_states(traj: Trajectory) -> None:
     s, e = WINDOW["leader_cut"]
     expect = np.ones(traj.leader_up.shape, dtype=bool)
     expect[s:e, 0] = False
-    assert np.array_equal(traj.leader_up, expect), np.argwhere(traj.leader_up != expect)[:5].tolist()
+    assert np.array_equal(traj.leader_up, expect), np.argwhere(traj.leader_up != expect)[
+        :5
+    ].tolist()
 
 
 def neighbour_row(traj: Trajectory, k: int, j: int) -> tuple[float, ...]:
     """Follower j's row as its neighbours get it at tick k: [j, p, v, p0hat, v0hat] (true values)."""
-    return (float(j), *traj.p[k, j - 1].tolist(), *traj.v[k, j - 1].tolist(),
-            *traj.p0hat[k, j - 1].tolist(), *traj.v0hat[k, j - 1].tolist())
+    return (
+        float(j),
+        *traj.p[k, j - 1].tolist(),
+        *traj.v[k, j - 1].tolist(),
+        *traj.p0hat[k, j - 1].tolist(),
+        *traj.v0hat[k, j - 1].tolist(),
+    )
 
 
 def check_delay(traj: Trajectory, boxes: Boxes, reference_at: Trajectory | None = None) -> None:
@@ -216,17 +255,22 @@ def check_delay(traj: Trajectory, boxes: Boxes, reference_at: Trajectory | None 
             box = boxes[k][recv - 1]
             rows = {int(r[0]): tuple(map(float, r)) for r in box.nbrs}
             if not up:
-                assert send not in rows, f"tick {k}: follower {recv} got a row from {send} over a down link"
+                assert send not in rows, (
+                    f"tick {k}: follower {recv} got a row from {send} over a down link"
+                )
                 continue
             assert send in rows, f"tick {k}: follower {recv} got no row from {send}"
             assert rows[send] == neighbour_row(traj, k - lag, send), (
-                f"tick {k}: follower {recv}'s row of {send} is not its tick {k - lag} data")
+                f"tick {k}: follower {recv}'s row of {send} is not its tick {k - lag} data"
+            )
             if reference_at is not None and lag and k - lag < start:
                 assert rows[send] == neighbour_row(reference_at, k - lag, send), k
             assert tuple(box.delayed) == (((send, n),) if lag else ()), (k, box.delayed)
             for j, row in rows.items():
                 if j != send:
-                    assert row == neighbour_row(traj, k, j), f"tick {k}: {recv}'s row of {j} is not current"
+                    assert row == neighbour_row(traj, k, j), (
+                        f"tick {k}: {recv}'s row of {j} is not current"
+                    )
 
 
 def assert_gaussian(residual: np.ndarray, sigma: float, what: str) -> None:
@@ -237,7 +281,8 @@ def assert_gaussian(residual: np.ndarray, sigma: float, what: str) -> None:
     assert m >= 500, f"{what}: only {m} samples"
     ratio = float(np.mean(x * x)) / sigma**2
     assert abs(ratio - 1.0) <= 5 * math.sqrt(2.0 / m), (
-        f"{what}: sigma estimated {math.sqrt(ratio) * sigma:.4g} from {m} samples, the fault's is {sigma:g}")
+        f"{what}: sigma estimated {math.sqrt(ratio) * sigma:.4g} from {m} samples, the fault's is {sigma:g}"
+    )
     assert abs(float(np.mean(x))) <= 5 * sigma / math.sqrt(m), f"{what}: mean {np.mean(x):.3g}"
 
 
@@ -256,22 +301,31 @@ def check_noise(traj: Trajectory, boxes: Boxes, r_bar: float) -> None:
             sensed = np.array(box.sensed).reshape(-1, 1 + 2 * p.shape[1])
             js = sensed[:, 0].astype(int) - 1
             near = [j for j in range(len(p)) if j != i and dist[i, j] <= r_bar]
-            assert js.tolist() == near, f"tick {k}: follower {i + 1} senses {js + 1}, within r_bar: {near}"
-            sp = sensed[:, 1:1 + p.shape[1]] - (p[js] - p[i])
-            sv = sensed[:, 1 + p.shape[1]:] - (v[js] - v[i])
+            assert js.tolist() == near, (
+                f"tick {k}: follower {i + 1} senses {js + 1}, within r_bar: {near}"
+            )
+            sp = sensed[:, 1 : 1 + p.shape[1]] - (p[js] - p[i])
+            sv = sensed[:, 1 + p.shape[1] :] - (v[js] - v[i])
             if inside:
                 own_p.append(dp)
                 own_v.append(dv)
                 rel_p.append(sp.ravel())
                 rel_v.append(sv.ravel())
             else:
-                assert not dp.any() and not dv.any(), f"tick {k}: follower {i + 1}'s own state is noisy"
-                assert not sp.any() and not sv.any(), f"tick {k}: follower {i + 1}'s sensed rows are noisy"
+                assert not dp.any() and not dv.any(), (
+                    f"tick {k}: follower {i + 1}'s own state is noisy"
+                )
+                assert not sp.any() and not sv.any(), (
+                    f"tick {k}: follower {i + 1}'s sensed rows are noisy"
+                )
             # its neighbours get what it measured of itself
             for row in box.nbrs:
                 j = int(row[0])
                 if j not in dict(box.delayed):
-                    assert list(row[1:1 + 2 * p.shape[1]]) == [*boxes[k][j - 1].p, *boxes[k][j - 1].v], (k, i, j)
+                    assert list(row[1 : 1 + 2 * p.shape[1]]) == [
+                        *boxes[k][j - 1].p,
+                        *boxes[k][j - 1].v,
+                    ], (k, i, j)
     assert_gaussian(np.concatenate(own_p), SIGMA_P, "own position")
     assert_gaussian(np.concatenate(own_v), SIGMA_V, "own velocity")
     assert_gaussian(np.concatenate(rel_p), SIGMA_P, "sensed relative positions")
@@ -284,7 +338,9 @@ def check_noise(traj: Trajectory, boxes: Boxes, r_bar: float) -> None:
 
 
 @pytest.mark.parametrize("kind", list(FAULTS))
-def test_each_fault_alone_changes_the_run_from_its_first_effect_on(kind: str, clean: Trajectory) -> None:
+def test_each_fault_alone_changes_the_run_from_its_first_effect_on(
+    kind: str, clean: Trajectory
+) -> None:
     _sc, traj, boxes = reference([FAULTS[kind]])
     start, end = WINDOW[kind]
     if kind == "leader_cut":
@@ -297,20 +353,28 @@ def test_each_fault_alone_changes_the_run_from_its_first_effect_on(kind: str, cl
         down = np.flatnonzero((traj.link_state == 2).any(axis=1))
         assert down.size, f"{kind}: no link was ever down"
         effect = int(down[0])
-        assert start <= effect and int(down[-1]) < end, f"{kind}: links down at ticks {down.tolist()}"
+        assert start <= effect and int(down[-1]) < end, (
+            f"{kind}: links down at ticks {down.tolist()}"
+        )
         if kind in ("cut", "partition"):
             assert down.tolist() == list(range(start, end))
     first = first_difference(traj, clean)
-    assert first == effect, f"{kind}: the run first differs at tick {first}, the fault acts from {effect}"
+    assert first == effect, (
+        f"{kind}: the run first differs at tick {first}, the fault acts from {effect}"
+    )
     if kind == "delay":
         check_delay(traj, boxes, reference_at=clean)
     if kind == "noise":  # outside its window every inbox holds the true values
         for k in (*range(start), *range(end, TICKS)):
             for i, box in enumerate(boxes[k]):
-                assert list(box.p) == traj.p[k, i].tolist() and list(box.v) == traj.v[k, i].tolist(), (k, i)
+                assert (
+                    list(box.p) == traj.p[k, i].tolist() and list(box.v) == traj.v[k, i].tolist()
+                ), (k, i)
 
 
-def test_every_fault_together_leaves_the_run_alone_before_the_first(ref_all: Any, clean: Trajectory) -> None:
+def test_every_fault_together_leaves_the_run_alone_before_the_first(
+    ref_all: Any, clean: Trajectory
+) -> None:
     assert first_difference(ref_all[1], clean) == min(start for start, _end in WINDOW.values())
 
 
@@ -326,22 +390,29 @@ def test_the_distributed_run_got_the_reference_inboxes(ref_all: Any, dist_all: A
     assert sorted(boxes) == sorted(ref_boxes) == list(range(TICKS))
     for k in range(TICKS):
         for i in range(len(ref_boxes[k])):
-            assert inbox_values(boxes[k][i]) == inbox_values(ref_boxes[k][i]), f"tick {k}, follower {i + 1}"
+            assert inbox_values(boxes[k][i]) == inbox_values(ref_boxes[k][i]), (
+                f"tick {k}, follower {i + 1}"
+            )
 
 
 @pytest.mark.parametrize("which", ["reference", "distributed"])
-def test_link_faults_down_their_links_inside_their_windows_only(which: str, ref_all: Any, dist_all: Any) -> None:
+def test_link_faults_down_their_links_inside_their_windows_only(
+    which: str, ref_all: Any, dist_all: Any
+) -> None:
     check_link_states(both(ref_all, dist_all, which)[0])
 
 
 @pytest.mark.parametrize("which", ["reference", "distributed"])
-def test_a_delayed_link_carries_the_data_of_n_ticks_before(which: str, ref_all: Any, dist_all: Any) -> None:
+def test_a_delayed_link_carries_the_data_of_n_ticks_before(
+    which: str, ref_all: Any, dist_all: Any
+) -> None:
     check_delay(*both(ref_all, dist_all, which))
 
 
 @pytest.mark.parametrize("which", ["reference", "distributed"])
-def test_noise_has_the_fault_sigma_inside_its_window_and_none_outside(which: str, ref_all: Any,
-                                                                     dist_all: Any) -> None:
+def test_noise_has_the_fault_sigma_inside_its_window_and_none_outside(
+    which: str, ref_all: Any, dist_all: Any
+) -> None:
     check_noise(*both(ref_all, dist_all, which), r_bar=ref_all[0].law.r_bar)
 
 
@@ -352,8 +423,12 @@ def test_noise_has_the_fault_sigma_inside_its_window_and_none_outside(which: str
 
 def test_kill_restart_and_freeze_in_the_reference() -> None:
     """What the reference models (docs/faults.md, tick by tick); the processes are checked below."""
-    faults = ["kill follower=4 t=1", "restart follower=4 t=1.5", "freeze follower=2 t=2 duration=1",
-              "freeze follower=3 t=2.5 duration=0.2"]
+    faults = [
+        "kill follower=4 t=1",
+        "restart follower=4 t=1.5",
+        "freeze follower=2 t=2 duration=1",
+        "freeze follower=3 t=2.5 duration=0.2",
+    ]
     overrides = ["run.T=3", "run.on_agent_loss=continue", "run.loss_deadline_s=0.5"]
     res = simulate(SCENARIO, overrides=overrides, faults=faults)
     plain = simulate(SCENARIO, overrides=overrides)
@@ -383,16 +458,31 @@ def test_a_kill_is_a_sigkill_at_its_tick_and_a_restart_a_new_process(tmp_path: P
     endpoint = listen_endpoint(star_port())
     faults = ["kill follower=4 t=1", "restart follower=4 t=1.5"]
     overrides = ["run.T=2", "run.on_agent_loss=continue"]
-    args = ["run", SCENARIO, "--speed", "1", "--no-record", "--json", "--listen", endpoint, "--run-id", run_id,
-            "--trajectory", str(tmp_path / "t.npz"), *[x for o in overrides for x in ("--set", o)],
-            *[x for f in faults for x in ("--fault", f)]]
+    args = [
+        "run",
+        SCENARIO,
+        "--speed",
+        "1",
+        "--no-record",
+        "--json",
+        "--listen",
+        endpoint,
+        "--run-id",
+        run_id,
+        "--trajectory",
+        str(tmp_path / "t.npz"),
+        *[x for o in overrides for x in ("--set", o)],
+        *[x for f in faults for x in ("--fault", f)],
+    ]
     received: dict[int, float] = {}  # tick -> when this test got follower 1's inbox of it
 
     def on_inbox(sample: Any) -> None:
         k = messages.unpack(sample.payload.to_bytes(), messages.INBOX)["k"]
         received.setdefault(k, time.monotonic())
 
-    proc = subprocess.Popen([*FORMATION, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [*FORMATION, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     try:
         with ProcWatch(proc.pid) as watch, star_session(endpoint) as session:
             sub = session.declare_subscriber(Keys(run_id).world_to(1), on_inbox)
@@ -423,11 +513,15 @@ def test_a_kill_is_a_sigkill_at_its_tick_and_a_restart_a_new_process(tmp_path: P
     # before it publishes tick 150), alive to the end
     assert second.pid != first.pid and "--rejoin" in second.argv and "--rejoin" not in first.argv
     assert reaped["agent 4 #2"] == {"pid": second.pid, "exit": 0}, reaped
-    assert received[140] < second.first_seen < received[150], f"the new process appeared late or early {gap}"
+    assert received[140] < second.first_seen < received[150], (
+        f"the new process appeared late or early {gap}"
+    )
     assert second.gone_at is None or second.gone_at > received[190]
     for fid in (1, 2, 3, 5):  # nobody else died
         (w,) = watch.find("agent", fid)
-        assert w.gone_at is None or w.gone_at > received[190], f"follower {fid} left before tick 190 {gap}"
+        assert w.gone_at is None or w.gone_at > received[190], (
+            f"follower {fid} left before tick 190 {gap}"
+        )
         assert reaped[f"agent {fid}"] == {"pid": w.pid, "exit": 0}, reaped
     ref = simulate(SCENARIO, overrides=overrides, faults=faults)
     assert_same_trajectory(Trajectory.load(tmp_path / "t.npz"), ref.trajectory)

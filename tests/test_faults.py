@@ -18,12 +18,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from analysis.metrics import estimator_errors, tracking_errors
-from contract.errors import RunFailed
-from orchestrator import run, simulate
+from formation.analysis.metrics import estimator_errors, tracking_errors
+from formation.contract.errors import RunFailed
+from formation.orchestrator import run, simulate
 from tests.helpers import ProcWatch, assert_same_trajectory
 
-FORMATION = [sys.executable, "-m", "cli"]
+FORMATION = [sys.executable, "-m", "formation.cli"]
 
 
 # ---- process helpers ---------------------------------------------------------------------------
@@ -139,11 +139,15 @@ def assert_stopped_for(watch: ProcWatch, role: str, fid: int | None, duration: f
     found = watch.find(role, fid)
     assert len(found) == 1, f"{role} {fid or ''}: {len(found)} processes seen"
     stops = found[0].intervals("T")
-    assert len(stops) == 1, f"{role} {fid or ''} was seen stopped {len(stops)} times: {found[0].changes}"
+    assert len(stops) == 1, (
+        f"{role} {fid or ''} was seen stopped {len(stops)} times: {found[0].changes}"
+    )
     before, first_in, last_in, after = stops[0]
     gap = f"(sampled every {watch.max_gap_s * 1000:.1f} ms at worst)"
     assert after - before >= duration - 0.05, f"stopped for at most {after - before:.3f} s {gap}"
-    assert last_in - first_in <= duration + 0.25, f"stopped for at least {last_in - first_in:.3f} s {gap}"
+    assert last_in - first_in <= duration + 0.25, (
+        f"stopped for at least {last_in - first_in:.3f} s {gap}"
+    )
 
 
 def loop_wall_s(res) -> float:
@@ -164,9 +168,13 @@ def test_cp_stress_distributed_range_cuts_without_cp_and_none_with_cp():
         assert res.metrics == ref.metrics, (overrides, res.metrics, ref.metrics)
         assert res.info["messages_dropped"] == 0, res.info["messages_dropped_by_cause"]
     m0, m1 = without.metrics, with_cp.metrics
-    assert m0.out_of_range_edge_ticks > 0, f"without CP no link was ever cut (max link {m0.max_link_length:.2f})"
+    assert m0.out_of_range_edge_ticks > 0, (
+        f"without CP no link was ever cut (max link {m0.max_link_length:.2f})"
+    )
     assert m0.link_down_edge_ticks["range"] == m0.out_of_range_edge_ticks
-    assert m1.out_of_range_edge_ticks == 0, f"with CP {m1.out_of_range_edge_ticks} edge-ticks were cut"
+    assert m1.out_of_range_edge_ticks == 0, (
+        f"with CP {m1.out_of_range_edge_ticks} edge-ticks were cut"
+    )
     assert m1.collision_ticks == 0, f"with CP {m1.collision_ticks} collision ticks"
     assert m1.max_link_length < 39.0, f"with CP the longest link was {m1.max_link_length:.3f}"
     # How the formation fares after the cuts: the links come back in range once the transient is
@@ -195,7 +203,9 @@ def test_cp_permanent_cut_without_cp_kept_with_cp():
         f"final position error without CP {without.metrics.final_pos_error:.2f}, "
         f"with CP {with_cp.metrics.final_pos_error:.2f}"
     )
-    assert ep0[-1, 2] > 50 > ep1[-1, 2] + 45, f"follower 3's error: {ep0[-1, 2]:.2f} vs {ep1[-1, 2]:.2f}"
+    assert ep0[-1, 2] > 50 > ep1[-1, 2] + 45, (
+        f"follower 3's error: {ep0[-1, 2]:.2f} vs {ep1[-1, 2]:.2f}"
+    )
 
 
 # ---- injected link faults: determinism and equality with the reference ------------------------
@@ -217,7 +227,9 @@ def test_seeded_random_faults_reproduce_bit_for_bit_and_depend_on_the_seed():
     c = simulate("faults-loss", overrides=["run.T=10", "run.seed=8"])
     assert_same_trajectory(a.trajectory, b.trajectory)
     assert a.metrics.link_down_edge_ticks["fault"] > 0
-    assert not np.array_equal(a.trajectory.link_state, c.trajectory.link_state), "another seed, same losses"
+    assert not np.array_equal(a.trajectory.link_state, c.trajectory.link_state), (
+        "another seed, same losses"
+    )
     # About 30 % of the edge-ticks (plus the bursts on 1-2) are lost.
     share = a.metrics.link_down_edge_ticks["fault"] / a.trajectory.link_state.size
     assert 0.25 < share < 0.45, f"{share:.3f} of the edge-ticks were lost"
@@ -230,7 +242,9 @@ def test_distributed_run_equals_reference_with_every_link_fault(tmp_path):
     assert_same_trajectory(ref.trajectory, dist.trajectory)
     down = dist.metrics.link_down_edge_ticks
     assert down["fault"] > 0 and down == ref.metrics.link_down_edge_ticks
-    assert not dist.trajectory.leader_up[80:120, 0].any() and dist.trajectory.leader_up[120:, 0].all()
+    assert (
+        not dist.trajectory.leader_up[80:120, 0].any() and dist.trajectory.leader_up[120:, 0].all()
+    )
     assert dist.info["messages_dropped"] == 0
 
 
@@ -239,14 +253,29 @@ def test_same_seed_same_trajectory_file_twice(tmp_path):
     for n in range(2):
         path = tmp_path / f"run{n}.npz"
         proc = subprocess.run(
-            [*FORMATION, "run", "faults-loss", "--set", "run.T=2", "--json", "--no-record", "--trajectory", str(path)],
-            capture_output=True, text=True, timeout=120, check=False,
+            [
+                *FORMATION,
+                "run",
+                "faults-loss",
+                "--set",
+                "run.T=2",
+                "--json",
+                "--no-record",
+                "--trajectory",
+                str(path),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=False,
         )
         assert proc.returncode == 0, proc.stderr
         files.append(np.load(path))
     for name in files[0].files:
         if name == "meta":  # the file's scenario and events, and its run's id (each run its own)
-            first, second = ({k: v for k, v in json.loads(str(f[name])).items() if k != "run_id"} for f in files)
+            first, second = (
+                {k: v for k, v in json.loads(str(f[name])).items() if k != "run_id"} for f in files
+            )
             assert first == second
             continue
         assert np.array_equal(files[0][name], files[1][name]), f"{name} differs between two runs"
@@ -259,8 +288,12 @@ def test_partition_estimates_diverge_then_reconverge():
     before = err[int(9 / dt) : int(10 / dt), 3].max()
     during = err[int(10 / dt) : int(20 / dt), 3].max()
     after = err[int(25 / dt) :, 3].max()
-    assert during > 3 * before, f"follower 4's estimate did not diverge: {before:.3f} -> {during:.3f}"
-    assert after < 0.5 * during, f"follower 4's estimate did not re-converge: {during:.3f} -> {after:.3f}"
+    assert during > 3 * before, (
+        f"follower 4's estimate did not diverge: {before:.3f} -> {during:.3f}"
+    )
+    assert after < 0.5 * during, (
+        f"follower 4's estimate did not re-converge: {during:.3f} -> {after:.3f}"
+    )
     item = res.metrics.estimator_reconverge_s[0]
     times = item["reconverge_s"]
     assert times["4"] is not None and times["5"] is not None, item
@@ -272,7 +305,9 @@ def test_partition_estimates_diverge_then_reconverge():
 
 def test_kill_fault_under_abort_ends_the_run_with_code_4_and_the_message():
     run_id = new_id("kill-abort")
-    proc = start_run(["paper-example-1", "--set", "run.T=20", "--fault", "kill follower=3 t=1"], run_id)
+    proc = start_run(
+        ["paper-example-1", "--set", "run.T=20", "--fault", "kill follower=3 t=1"], run_id
+    )
     try:
         _out, err = proc.communicate(timeout=60)
     finally:
@@ -303,7 +338,9 @@ def test_kill_by_hand_abort_ends_within_3_s_and_continue_completes():
 
     # continue: the run completes without follower 2
     run_id = new_id("hand-continue")
-    proc = start_run(["paper-example-1", "--set", "run.T=10", "--set", "run.on_agent_loss=continue"], run_id)
+    proc = start_run(
+        ["paper-example-1", "--set", "run.T=10", "--set", "run.on_agent_loss=continue"], run_id
+    )
     try:
         wait_running(proc)
         os.kill(child_pid(run_id, ["agent", "--id", "2"]), signal.SIGKILL)
@@ -345,7 +382,9 @@ def test_short_freeze_only_slows_the_run():
     overrides = ["run.T=2", "run.loss_deadline_s=1"]
     plain = simulate("paper-example-1", overrides=overrides)
     with ProcWatch(os.getpid()) as watch:  # the run's processes are this test's children
-        frozen = run("paper-example-1", overrides=overrides, faults=["freeze follower=3 t=1 duration=0.3"])
+        frozen = run(
+            "paper-example-1", overrides=overrides, faults=["freeze follower=3 t=1 duration=0.3"]
+        )
     assert_same_trajectory(plain.trajectory, frozen.trajectory)
     assert frozen.metrics.followers_lost == []
     assert_stopped_for(watch, "agent", 3, 0.3)
@@ -356,7 +395,11 @@ def test_short_freeze_only_slows_the_run():
 
 def test_freeze_past_the_deadline_under_abort_is_a_loss():
     with pytest.raises(RunFailed) as info:
-        run("paper-example-1", overrides=["run.T=5", "run.loss_deadline_s=0.5"], faults=["freeze follower=3 t=1 duration=2"])
+        run(
+            "paper-example-1",
+            overrides=["run.T=5", "run.loss_deadline_s=0.5"],
+            faults=["freeze follower=3 t=1 duration=2"],
+        )
     assert info.value.exit_code == 4
     assert "follower 3 lost at tick 100" in str(info.value) and "frozen" in str(info.value)
 
@@ -367,7 +410,9 @@ def test_a_frozen_leader_running_ahead_only_slows_the_run():
     overrides = ["run.T=2", "run.loss_deadline_s=1.5"]
     plain = simulate("paper-example-1", overrides=overrides)
     with ProcWatch(os.getpid()) as watch:
-        frozen = run("paper-example-1", overrides=overrides, faults=["freeze role=leader t=0.5 duration=0.6"])
+        frozen = run(
+            "paper-example-1", overrides=overrides, faults=["freeze role=leader t=0.5 duration=0.6"]
+        )
     assert_same_trajectory(plain.trajectory, frozen.trajectory)
     assert frozen.info["messages_dropped"] == 0
     assert_stopped_for(watch, "leader", None, 0.6)
@@ -405,8 +450,13 @@ def test_killing_the_world_or_the_orchestrator_leaves_no_orphans():
 
 
 def test_bad_fault_flag_is_one_clear_line():
-    proc = subprocess.run([*FORMATION, "simulate", "--fault", "cut link=1-4 t0=1"],
-                          capture_output=True, text=True, timeout=60, check=False)
+    proc = subprocess.run(
+        [*FORMATION, "simulate", "--fault", "cut link=1-4 t0=1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
         "formation: error: --fault 'cut link=1-4 t0=1': link: 1-4 is not a link of the topology"

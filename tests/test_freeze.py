@@ -54,12 +54,19 @@ class StderrLines(threading.Thread):
 
 
 @pytest.mark.parametrize("case", list(CASES))
-def test_a_frozen_process_is_noticed_within_the_deadline_plus_1_s(case: str, tmp_path: Path) -> None:
+def test_a_frozen_process_is_noticed_within_the_deadline_plus_1_s(
+    case: str, tmp_path: Path
+) -> None:
     role = case.split("-")[0]
     flags, code, names = CASES[case]
     out = [] if "--no-record" in flags else ["--out", str(tmp_path / "rec")]
-    orch = subprocess.Popen([*FORMATION, "run", "--set", f"run.T={T:g}", "--realtime", *flags, *out],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    orch = subprocess.Popen(
+        [*FORMATION, "run", "--set", f"run.T={T:g}", "--realtime", *flags, *out],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
     try:
         with ProcWatch(orch.pid) as watch:
             err = StderrLines(orch)
@@ -81,15 +88,24 @@ def test_a_frozen_process_is_noticed_within_the_deadline_plus_1_s(case: str, tmp
     assert "Traceback" not in text, text
     stretches = frozen.intervals("T")
     assert stretches, f"the {role} was never seen stopped"
-    thawed = stretches[0][3]  # the first sample after the stop: the orchestrator had noticed by then
+    thawed = stretches[0][
+        3
+    ]  # the first sample after the stop: the orchestrator had noticed by then
     noticed = min(thawed, said[0]) - stopped_at
-    assert noticed <= DEADLINE_S + 1.0, f"the frozen {role} was noticed after {noticed:.2f} s: {said[1]}"
+    assert noticed <= DEADLINE_S + 1.0, (
+        f"the frozen {role} was noticed after {noticed:.2f} s: {said[1]}"
+    )
     if role == "recorder":
         log = tmp_path / "rec" / "run.mcap"
         assert f"formation log recover {log}" in said[1], said[1]
-        assert ("record.on_stall = \"continue\"" in said[1]) == case.endswith("continue"), said[1]
-        recovered = subprocess.run([*FORMATION, "log", "recover", str(log), str(tmp_path / "saved.mcap"),
-                                    "--json"], capture_output=True, text=True, timeout=60, check=False)
+        assert ('record.on_stall = "continue"' in said[1]) == case.endswith("continue"), said[1]
+        recovered = subprocess.run(
+            [*FORMATION, "log", "recover", str(log), str(tmp_path / "saved.mcap"), "--json"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
         assert recovered.returncode == 0, recovered.stderr
         assert json.loads(recovered.stdout.splitlines()[-1])["messages"] > 0, recovered.stdout
         if case.endswith("continue"):  # the run went on to its end, unrecorded
@@ -98,16 +114,22 @@ def test_a_frozen_process_is_noticed_within_the_deadline_plus_1_s(case: str, tmp
 
 
 @pytest.mark.parametrize("role", ["world", "leader", "agent", "recorder"])
-def test_nothing_outlives_a_killed_orchestrator_not_even_a_stopped_process(role: str, tmp_path: Path) -> None:
+def test_nothing_outlives_a_killed_orchestrator_not_even_a_stopped_process(
+    role: str, tmp_path: Path
+) -> None:
     """Issue 15, item 3: one process of the run is stopped (SIGSTOP: it can handle no signal),
     then the orchestrator is SIGKILLed; 3 s later no process of the run is left, stopped or not."""
     from tests.helpers import TAG_VAR, project_processes
 
     tag = os.environ[TAG_VAR]  # every process this test starts carries it (the no_orphans fixture)
 
-    orch = subprocess.Popen([*FORMATION, "run", "--set", f"run.T={T:g}", "--realtime", "--out",
-                             str(tmp_path / "rec")], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True, cwd=tmp_path)
+    orch = subprocess.Popen(
+        [*FORMATION, "run", "--set", f"run.T={T:g}", "--realtime", "--out", str(tmp_path / "rec")],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
     try:
         with ProcWatch(orch.pid) as watch:
             err = StderrLines(orch)
@@ -130,4 +152,6 @@ def test_nothing_outlives_a_killed_orchestrator_not_even_a_stopped_process(role:
         left = project_processes(tag=tag)
     for p in left:  # (the no_orphans fixture would reap them too, and fail)
         os.kill(p.pid, signal.SIGKILL)
-    assert not left, f"3 s after the orchestrator's SIGKILL (the {role} stopped): " + "; ".join(map(str, left))
+    assert not left, f"3 s after the orchestrator's SIGKILL (the {role} stopped): " + "; ".join(
+        map(str, left)
+    )

@@ -22,13 +22,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from contract.geometry import closest_pair
-from contract.graph import unreached
-from contract.scenario import SCENARIO_DIR, load_scenario, scenario_from_dict
-from contract.scenario.dump import fmt_float
-from contract.trajectory import TRAJECTORY_ARRAYS
-from orchestrator.api import simulate
-from orchestrator.generate import (
+from formation.contract.geometry import closest_pair
+from formation.contract.graph import unreached
+from formation.contract.scenario import SCENARIO_DIR, load_scenario, scenario_from_dict
+from formation.contract.scenario.dump import fmt_float
+from formation.contract.trajectory import TRAJECTORY_ARRAYS
+from formation.orchestrator.api import simulate
+from formation.orchestrator.generate import (
     FIELD,
     GenerateError,
     delaunay_edges_2d,
@@ -37,7 +37,7 @@ from orchestrator.generate import (
     grid_lattice,
     shape_offsets,
 )
-from simulation.reference import run_reference
+from formation.simulation.reference import run_reference
 
 R_BAR, R_T, R = FIELD["r_bar"], FIELD["R_t"], FIELD["r"]
 
@@ -61,7 +61,14 @@ def _check_promises(raw: dict[str, Any]) -> None:
         assert _lengths(p, edges).max() < R_T
     assert unreached(sc.n, edges) == []
     assert sc.law.k1 == -1.0 and sc.law.k2 == -0.3 and sc.law.k3 == 0.0
-    assert (sc.law.r, sc.law.r_out, sc.law.r_bar, sc.law.R_t, sc.law.R_in, sc.law.R_out) == (1, 5, 6, 32, 35, 39)
+    assert (sc.law.r, sc.law.r_out, sc.law.r_bar, sc.law.R_t, sc.law.R_in, sc.law.R_out) == (
+        1,
+        5,
+        6,
+        32,
+        35,
+        39,
+    )
     assert sc.leader.input.kind == "zero" and any(x != 0 for x in sc.leader.v)
 
 
@@ -80,8 +87,9 @@ def _check_promises(raw: dict[str, Any]) -> None:
         (2, "wedge", "delaunay", 3, {}),
     ],
 )
-def test_generated_scenarios_keep_their_promises(n: int, shape: str, topology: str, dim: int,
-                                                 extra: dict[str, Any]) -> None:
+def test_generated_scenarios_keep_their_promises(
+    n: int, shape: str, topology: str, dim: int, extra: dict[str, Any]
+) -> None:
     gen = generate(n, shape, topology, dim, **extra)
     raw = tomllib.loads(gen.text)
     assert raw == gen.raw
@@ -93,7 +101,9 @@ def test_generated_scenarios_keep_their_promises(n: int, shape: str, topology: s
     # Every float is written so that it reads back to the same bits.
     for f, back in zip(gen.raw["followers"], raw["followers"], strict=True):
         for key in ("p", "tau"):
-            assert [struct.pack("<d", x) for x in f[key]] == [struct.pack("<d", x) for x in back[key]]
+            assert [struct.pack("<d", x) for x in f[key]] == [
+                struct.pack("<d", x) for x in back[key]
+            ]
 
 
 def test_one_grid_lattice_and_what_each_grid_builds_on_it() -> None:
@@ -101,15 +111,38 @@ def test_one_grid_lattice_and_what_each_grid_builds_on_it() -> None:
     with side^dim >= n) and ``grid_edges`` its edges (per point, its lower neighbour along x
     then y); ``formation new --shape grid`` and ``formation bench``'s grid build on it, each in
     its own way: written out by hand here."""
-    from orchestrator.bench import grid_scenario_dict
+    from formation.orchestrator.bench import grid_scenario_dict
 
     assert grid_lattice(7, 2).tolist() == [[0, 0], [1, 0], [2, 0], [0, 1], [1, 1], [2, 1], [0, 2]]
-    assert grid_lattice(8, 3).tolist()[:5] == [[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [0, 0, 1]]
+    assert grid_lattice(8, 3).tolist()[:5] == [
+        [0, 0, 0],
+        [1, 0, 0],
+        [0, 1, 0],
+        [1, 1, 0],
+        [0, 0, 1],
+    ]
     assert grid_lattice(9, 3).tolist()[:4] == [[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0]]  # side 3
-    assert grid_lattice(4, 2).tolist() == [[0, 0], [1, 0], [0, 1], [1, 1]]  # a perfect square: side 2
+    assert grid_lattice(4, 2).tolist() == [
+        [0, 0],
+        [1, 0],
+        [0, 1],
+        [1, 1],
+    ]  # a perfect square: side 2
     assert grid_edges(5, 2) == [(1, 2), (2, 3), (1, 4), (4, 5), (2, 5)]
-    assert grid_edges(8, 3) == [(1, 2), (1, 3), (3, 4), (2, 4), (1, 5), (5, 6), (2, 6), (5, 7),
-                                (3, 7), (7, 8), (6, 8), (4, 8)]
+    assert grid_edges(8, 3) == [
+        (1, 2),
+        (1, 3),
+        (3, 4),
+        (2, 4),
+        (1, 5),
+        (5, 6),
+        (2, 6),
+        (5, 7),
+        (3, 7),
+        (7, 8),
+        (6, 8),
+        (4, 8),
+    ]
     # formation new: x = -spacing col, y = +spacing row, centred on the leader
     cells = [(0, 0), (1, 0), (2, 0), (0, 1), (1, 1)]
     mean = (sum(-8.0 * c for c, _ in cells) / 5, sum(8.0 * r for _, r in cells) / 5)
@@ -120,7 +153,7 @@ def test_one_grid_lattice_and_what_each_grid_builds_on_it() -> None:
     assert [f["tau"] for f in raw["followers"]] == [[-8.0 * c, -8.0 * r] for c, r in cells]
     assert raw["topology"]["edges"] == [[1, 2], [2, 3], [1, 4], [4, 5], [2, 5]]
     for f in raw["followers"]:
-        assert all(abs(p - t) <= 1.0 for p, t in zip(f["p"], f["tau"]))
+        assert all(abs(p - t) <= 1.0 for p, t in zip(f["p"], f["tau"], strict=False))
 
 
 def test_seed_changes_the_start_not_the_formation() -> None:
@@ -134,11 +167,20 @@ def test_seed_changes_the_start_not_the_formation() -> None:
 
 def test_fmt_float_round_trips() -> None:
     rng = np.random.default_rng(0)
-    values = list(rng.standard_normal(200) * 10.0 ** rng.integers(-20, 20, 200)) + [0.1, -0.0, 1e16, 5e-324, 2.0]
+    values = list(rng.standard_normal(200) * 10.0 ** rng.integers(-20, 20, 200)) + [
+        0.1,
+        -0.0,
+        1e16,
+        5e-324,
+        2.0,
+    ]
     text = "\n".join(f"x{i} = {fmt_float(v)}" for i, v in enumerate(values))
     back = tomllib.loads(text)
     for i, v in enumerate(values):
-        assert struct.pack("<d", back[f"x{i}"]) == struct.pack("<d", v + 0.0), (v, fmt_float(v))  # -0.0 as 0.0
+        assert struct.pack("<d", back[f"x{i}"]) == struct.pack("<d", v + 0.0), (
+            v,
+            fmt_float(v),
+        )  # -0.0 as 0.0
 
 
 def test_delaunay_of_a_lattice() -> None:
@@ -160,15 +202,28 @@ def test_3d_delaunay_falls_back_to_knn_and_says_so() -> None:
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"n": 50, "shape": "ring", "topology": "complete"}, r"neighbours \d+ and \d+ are 127\.4 apart .* not inside R_t = 32"),
+        (
+            {"n": 50, "shape": "ring", "topology": "complete"},
+            r"neighbours \d+ and \d+ are 127\.4 apart .* not inside R_t = 32",
+        ),
         ({"n": 20, "shape": "ring", "topology": "delaunay"}, r"not inside R_t = 32.*convex hull"),
         ({"n": 10, "spacing": 5.0}, r"5 apart in the formation, not outside r_bar = 6"),
         ({"n": 200, "shape": "sphere", "topology": "k-nearest:1", "dim": 3}, r"not connected"),
         ({"n": 10, "shape": "sphere", "dim": 2}, r"--shape sphere needs --dim 3"),
         ({"n": 5, "leader_links": "1,9"}, r"follower 9 does not exist"),
         ({"n": 5, "topology": "k-nearest:x"}, r"K must be a positive integer"),
-        ({"n": 20, "shape": "wedge", "topology": "k-nearest:3", "swap": True, "spacing": 8.0, "jitter": 1.0, "seed": 1},
-         r"would start .* long, not under R_t = 32; --swap"),
+        (
+            {
+                "n": 20,
+                "shape": "wedge",
+                "topology": "k-nearest:3",
+                "swap": True,
+                "spacing": 8.0,
+                "jitter": 1.0,
+                "seed": 1,
+            },
+            r"would start .* long, not under R_t = 32; --swap",
+        ),
     ],
 )
 def test_impossible_requests_fail_clearly(kwargs: dict[str, Any], match: str) -> None:
@@ -178,8 +233,25 @@ def test_impossible_requests_fail_clearly(kwargs: dict[str, Any], match: str) ->
 
 def test_cli_new_writes_a_file_and_fails_with_exit_2(formation: Any, tmp_path: Path) -> None:
     out = tmp_path / "big.toml"
-    proc = formation("new", "--n", "30", "--shape", "wedge", "--topology", "k-nearest:3", "--dim", "3",
-                     "--leader-links", "1,2", "--seed", "4", "--name", "big", "-o", str(out))
+    proc = formation(
+        "new",
+        "--n",
+        "30",
+        "--shape",
+        "wedge",
+        "--topology",
+        "k-nearest:3",
+        "--dim",
+        "3",
+        "--leader-links",
+        "1,2",
+        "--seed",
+        "4",
+        "--name",
+        "big",
+        "-o",
+        str(out),
+    )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout == ""
     text = out.read_text()
@@ -196,14 +268,15 @@ def test_cli_new_writes_a_file_and_fails_with_exit_2(formation: Any, tmp_path: P
 
 
 @pytest.mark.parametrize("name", ["ring-20", "sphere-50-3d"])
-def test_shipped_generated_scenarios_are_what_their_command_writes(formation: Any, name: str,
-                                                                     tmp_path: Path) -> None:
+def test_shipped_generated_scenarios_are_what_their_command_writes(
+    formation: Any, name: str, tmp_path: Path
+) -> None:
     shipped = SCENARIO_DIR / f"{name}.toml"
     text = shipped.read_text()
     first = text.splitlines()[0]
     prefix = "# Generated by: formation new "
     assert first.startswith(prefix)
-    args = first[len(prefix):].split()
+    args = first[len(prefix) :].split()
     o = args.index("-o")
     assert args[o + 1] == f"scenarios/{name}.toml"
     (tmp_path / "scenarios").mkdir()
@@ -222,12 +295,14 @@ def test_generated_file_runs_with_formation_simulate(formation: Any, tmp_path: P
     import json
 
     m = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert m["ticks_done"] == 100 and m["collision_ticks"] == 0 and m["out_of_range_edge_ticks"] == 0
+    assert (
+        m["ticks_done"] == 100 and m["collision_ticks"] == 0 and m["out_of_range_edge_ticks"] == 0
+    )
 
 
 def test_generated_scenario_runs_distributed_equal_to_the_reference() -> None:
     """``formation run`` (10 processes over Zenoh) of a generated 8-follower scenario."""
-    from orchestrator.api import run
+    from formation.orchestrator.api import run
 
     sc = scenario_from_dict(generate(8, "ring", "k-nearest:2", 2, swap=True, T=0.5).raw)
     res = run(sc)
@@ -257,17 +332,31 @@ def test_ring_20_no_collision_no_cut_with_ca_and_cp() -> None:
 
 
 def test_3d_swarm_of_20_no_collision_no_cut() -> None:
-    gen = generate(20, "sphere", "k-nearest:4", 3, swap=True, jitter=1.0, seed=3, leader_links="1,10,20", T=20.0)
+    gen = generate(
+        20,
+        "sphere",
+        "k-nearest:4",
+        3,
+        swap=True,
+        jitter=1.0,
+        seed=3,
+        leader_links="1,10,20",
+        T=20.0,
+    )
     on = simulate(scenario_from_dict(gen.raw), engine="batch").metrics
-    assert on.min_pair_distance > 2 * R and on.collision_ticks == 0 and on.out_of_range_edge_ticks == 0
-    off = simulate(scenario_from_dict(gen.raw), overrides=["control.ca=false"], engine="batch").metrics
+    assert (
+        on.min_pair_distance > 2 * R and on.collision_ticks == 0 and on.out_of_range_edge_ticks == 0
+    )
+    off = simulate(
+        scenario_from_dict(gen.raw), overrides=["control.ca=false"], engine="batch"
+    ).metrics
     assert off.collision_ticks > 0
 
 
 def test_ring_20_distributed_equals_the_reference() -> None:
     """``formation run`` of the shipped ring-20 (22 processes over Zenoh) over the first 2 s,
     when the swapped pairs pass each other under CA: equal to the reference bit for bit."""
-    from orchestrator.api import run
+    from formation.orchestrator.api import run
 
     sc = load_scenario("ring-20", ["run.T=2"])
     res = run(sc)

@@ -14,7 +14,7 @@ import warnings
 import numpy as np
 import pytest
 
-from agent.law import (
+from formation.agent.law import (
     FollowerInputs,
     approach_speed,
     ca_magnitude,
@@ -28,13 +28,29 @@ from agent.law import (
     w_ca,
     w_cp,
 )
-from contract.scenario import LawParams
+from formation.contract.scenario import LawParams
 
 LAW = LawParams(
-    dim=2, dt=0.01, k1=-1.0, k2=-0.3, k3=0.0, eps1=2.0, eps2=2.0,
-    ca=True, cp=True, chattering_free=True, k3_deadband=0.0,
-    r=1.0, r_out=5.0, r_bar=6.0, R_t=32.0, R_in=35.0, R_out=39.0,
-    delta_ca=200.0, delta_conn=200.0, mu=0.1,
+    dim=2,
+    dt=0.01,
+    k1=-1.0,
+    k2=-0.3,
+    k3=0.0,
+    eps1=2.0,
+    eps2=2.0,
+    ca=True,
+    cp=True,
+    chattering_free=True,
+    k3_deadband=0.0,
+    r=1.0,
+    r_out=5.0,
+    r_bar=6.0,
+    R_t=32.0,
+    R_in=35.0,
+    R_out=39.0,
+    delta_ca=200.0,
+    delta_conn=200.0,
+    mu=0.1,
 )
 HARD = dataclasses.replace(LAW, chattering_free=False)
 
@@ -137,7 +153,16 @@ def test_rho_is_the_papers_form_and_symmetric() -> None:
 
 @pytest.mark.parametrize(
     "d, rho",
-    [(4.0, 1.0), (5.0, 0.3), (5.5, 0.5), (5.9, 2.0), (3.0, 0.01), (2.5, 4.0), (1.5, 1.0), (2.0, 1.0)],
+    [
+        (4.0, 1.0),
+        (5.0, 0.3),
+        (5.5, 0.5),
+        (5.9, 2.0),
+        (3.0, 0.01),
+        (2.5, 4.0),
+        (1.5, 1.0),
+        (2.0, 1.0),
+    ],
 )
 def test_ca_magnitude_hand_values(d: float, rho: float) -> None:
     assert ca1(d, rho) == pytest.approx(ca_hand(d, rho), rel=1e-13)
@@ -231,7 +256,7 @@ def test_hard_cut_off_is_discontinuous() -> None:
 def test_magnitudes_vectorised_twin_is_bit_equal() -> None:
     """The batch law's array forms (agent/law_batch.py) give the law's bits, pair by pair,
     over every band and both switches, for random and edge values."""
-    from agent.law_batch import approach_speeds, ca_magnitudes, cp_magnitudes
+    from formation.agent.law_batch import approach_speeds, ca_magnitudes, cp_magnitudes
 
     rng = np.random.default_rng(3)
     d_ca = np.concatenate([rng.uniform(0.0, 7.0, 4000), a(1.5, 2.0, 5.0, 6.0, 7.0)])
@@ -240,21 +265,32 @@ def test_magnitudes_vectorised_twin_is_bit_equal() -> None:
     rho[::7] = 0.0
     for params in (LAW, HARD):
         got = ca_magnitudes(d_ca, rho, params)
-        want = [ca_magnitude(float(x), float(r), params) for x, r in zip(d_ca, rho)]
+        want = [ca_magnitude(float(x), float(r), params) for x, r in zip(d_ca, rho, strict=False)]
         assert got.tobytes() == np.array(want).tobytes()
         rho_cp = rho[: d_cp.shape[0]]
         got = cp_magnitudes(d_cp, rho_cp, params)
-        want = [cp_magnitude(float(x), float(r), params) for x, r in zip(d_cp, rho_cp)]
+        want = [
+            cp_magnitude(float(x), float(r), params) for x, r in zip(d_cp, rho_cp, strict=False)
+        ]
         assert got.tobytes() == np.array(want).tobytes()
     for m in (2, 3):
         rp, rv = rng.normal(size=(2, 500, m)) * 5.0
         d = np.sqrt(np.add.reduce(rp * rp, axis=-1))
         got = approach_speeds(rp, rv, d)
-        want = [approach_speed(x.tolist(), y.tolist(), float(z)) for x, y, z in zip(rp, rv, d)]
+        want = [
+            approach_speed(x.tolist(), y.tolist(), float(z))
+            for x, y, z in zip(rp, rv, d, strict=False)
+        ]
         assert got.tobytes() == np.array(want).tobytes()
     # and the hand values
-    for x, r in zip(a(1.5, 3.0, 4.9, 5.0, 5.2, 5.8, 6.0, 7.0), a(1.0, -1.0, 0.3, 0.2, 2.0, 0.1, 1.0, 1.0)):
-        assert ca_magnitude(float(x), float(r), LAW) == pytest.approx(ca_hand(x, r), rel=1e-13, abs=1e-300)
+    for x, r in zip(
+        a(1.5, 3.0, 4.9, 5.0, 5.2, 5.8, 6.0, 7.0),
+        a(1.0, -1.0, 0.3, 0.2, 2.0, 0.1, 1.0, 1.0),
+        strict=False,
+    ):
+        assert ca_magnitude(float(x), float(r), LAW) == pytest.approx(
+            ca_hand(x, r), rel=1e-13, abs=1e-300
+        )
 
 
 # --------------------------------------------------------------------------------------------
@@ -262,11 +298,15 @@ def test_magnitudes_vectorised_twin_is_bit_equal() -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def _ca(pi: np.ndarray, vi: np.ndarray, pj: np.ndarray, vj: np.ndarray, params: LawParams = LAW) -> np.ndarray:
+def _ca(
+    pi: np.ndarray, vi: np.ndarray, pj: np.ndarray, vj: np.ndarray, params: LawParams = LAW
+) -> np.ndarray:
     return np.array(collision_avoidance([(pj - pi).tolist()], [(vj - vi).tolist()], params))
 
 
-def _cp(pi: np.ndarray, vi: np.ndarray, pj: np.ndarray, vj: np.ndarray, params: LawParams = LAW) -> np.ndarray:
+def _cp(
+    pi: np.ndarray, vi: np.ndarray, pj: np.ndarray, vj: np.ndarray, params: LawParams = LAW
+) -> np.ndarray:
     return np.array(connectivity_preservation([(pj - pi).tolist()], [(vj - vi).tolist()], params))
 
 
@@ -276,8 +316,8 @@ def test_ca_pushes_apart_hand_value() -> None:
     f = 200 * (1 - math.exp(-1)) / 4.41
     np.testing.assert_allclose(u, [-f, 0.0], rtol=1e-14)
     # along (p_i - p_j)/d in 3-D
-    pi, pj = a(1.0, 1.0, 1.0), a(3.0, 2.0, -1.0)          # d = 3
-    vi, vj = a(1.0, 0.0, 0.0), a(0.0, 0.0, 0.0)           # rho = (vi - vj).(pj - pi)/d = 2/3
+    pi, pj = a(1.0, 1.0, 1.0), a(3.0, 2.0, -1.0)  # d = 3
+    vi, vj = a(1.0, 0.0, 0.0), a(0.0, 0.0, 0.0)  # rho = (vi - vj).(pj - pi)/d = 2/3
     u = _ca(pi, vi, pj, vj, law(dim=3))
     f = 200 * (1 - math.exp(-2 / 3)) / 1.1**2
     np.testing.assert_allclose(u, f * (pi - pj) / 3.0, rtol=1e-13)
@@ -289,10 +329,10 @@ def test_cp_pulls_together_hand_value() -> None:
     u = _cp(a(0.0, 0.0), a(0.0, 0.0), a(36.0, 0.0), a(1.0, 0.0))
     f = 200 * (1 - math.exp(-1)) / 3.1**2
     np.testing.assert_allclose(u, [f, 0.0], rtol=1e-14)
-    pi, pj = a(0.0, 0.0, 0.0), a(20.0, 20.0, 10.0)        # d = 30 < R_t: nothing
+    pi, pj = a(0.0, 0.0, 0.0), a(20.0, 20.0, 10.0)  # d = 30 < R_t: nothing
     assert not _cp(pi, a(0, 0, 0), pj, a(5, 5, 5), law(dim=3)).any()
-    pj = a(24.0, 24.0, 12.0)                               # d = 36
-    u = _cp(pi, a(0.0, 0.0, 0.0), pj, a(2.0, 2.0, 1.0), law(dim=3))   # rho = -3
+    pj = a(24.0, 24.0, 12.0)  # d = 36
+    u = _cp(pi, a(0.0, 0.0, 0.0), pj, a(2.0, 2.0, 1.0), law(dim=3))  # rho = -3
     assert u @ (pj - pi) > 0, "CP must pull i towards j"
     np.testing.assert_allclose(u / np.linalg.norm(u), (pj - pi) / 36.0, rtol=1e-13)
 
@@ -327,12 +367,14 @@ def test_ca_sums_over_every_sensed_agent_and_skips_coincident() -> None:
     u = np.array(collision_avoidance(rel_p.tolist(), rel_v.tolist(), LAW))
     parts = sum(_ca(pi, vi, p, v) for p, v in others)
     np.testing.assert_allclose(u, parts, rtol=1e-14)
-    want = a(-ca_hand(4.0, 1.0), ca_hand(5.5, 2.0))       # the third is beyond r_bar
+    want = a(-ca_hand(4.0, 1.0), ca_hand(5.5, 2.0))  # the third is beyond r_bar
     np.testing.assert_allclose(u, want, rtol=1e-13)
     # a coincident agent (d = 0) has no direction: skipped, no NaN, not even a 0/0 warning
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        u0 = collision_avoidance(np.vstack([rel_p, [0.0, 0.0]]).tolist(), np.vstack([rel_v, [1.0, 1.0]]).tolist(), LAW)
+        u0 = collision_avoidance(
+            np.vstack([rel_p, [0.0, 0.0]]).tolist(), np.vstack([rel_v, [1.0, 1.0]]).tolist(), LAW
+        )
     assert np.all(np.isfinite(u0))
     np.testing.assert_array_equal(u0, u)
     # nobody sensed
@@ -355,13 +397,31 @@ def test_consensus_error_hand_values() -> None:
 
 def test_estimator_step_hand_values() -> None:
     # leader only: p0hat - p0 = [-1, 1] -> sign [-1, 1]; v0hat - v0 = [0, -1] -> sign [0, -1]
-    p, v = estimator_step(a(0.0, 0.0), a(1.0, 0.0), np.zeros((0, 2)), np.zeros((0, 2)),
-                          a(1.0, -1.0), a(1.0, 1.0), 2.0, 3.0, 0.01)
+    p, v = estimator_step(
+        a(0.0, 0.0),
+        a(1.0, 0.0),
+        np.zeros((0, 2)),
+        np.zeros((0, 2)),
+        a(1.0, -1.0),
+        a(1.0, 1.0),
+        2.0,
+        3.0,
+        0.01,
+    )
     np.testing.assert_allclose(p, [0.01 * (1.0 + 2.0), 0.01 * (0.0 - 2.0)], rtol=1e-15)
     np.testing.assert_allclose(v, [1.0, 0.0 + 0.01 * 3.0], rtol=1e-15)
     # sign(0) = 0: an estimate already equal to its neighbours' does not move
-    p, v = estimator_step(a(2.0, 2.0), a(0.0, 0.0), np.array([[2.0, 2.0]]), np.array([[0.0, 0.0]]),
-                          None, None, 2.0, 2.0, 0.01)
+    p, v = estimator_step(
+        a(2.0, 2.0),
+        a(0.0, 0.0),
+        np.array([[2.0, 2.0]]),
+        np.array([[0.0, 0.0]]),
+        None,
+        None,
+        2.0,
+        2.0,
+        0.01,
+    )
     np.testing.assert_array_equal(p, [2.0, 2.0])
     np.testing.assert_array_equal(v, [0.0, 0.0])
 
@@ -385,8 +445,15 @@ def _path_estimators(dt: float, n: int = 4, T: float = 20.0, eps: float = 2.0):
         ph_next, vh_next = np.empty_like(ph), np.empty_like(vh)
         for i in range(n):
             ph_next[i], vh_next[i] = estimator_step(
-                ph[i], vh[i], ph[nbrs[i]], vh[nbrs[i]],
-                p0 if i == 0 else None, v0 if i == 0 else None, eps, eps, dt,
+                ph[i],
+                vh[i],
+                ph[nbrs[i]],
+                vh[nbrs[i]],
+                p0 if i == 0 else None,
+                v0 if i == 0 else None,
+                eps,
+                eps,
+                dt,
             )
         ph, vh = ph_next, vh_next
         p0 = p0 + dt * v0
@@ -398,7 +465,7 @@ def test_estimator_converges_in_finite_time_on_a_path() -> None:
     tails = {}
     for dt in (0.01, 0.005):
         err_p, err_v = _path_estimators(dt)
-        band_p, band_v = 16 * 2.0 * dt, 8 * 2.0 * dt      # multiples of eps * dt
+        band_p, band_v = 16 * 2.0 * dt, 8 * 2.0 * dt  # multiples of eps * dt
         out_p = np.flatnonzero(err_p > band_p)
         out_v = np.flatnonzero(err_v > band_v)
         t_p = (out_p[-1] + 1) * dt if out_p.size else 0.0
@@ -410,7 +477,9 @@ def test_estimator_converges_in_finite_time_on_a_path() -> None:
     # the residual band is O(dt): halving dt (about) halves it
     ratio_p = tails[0.005][0] / tails[0.01][0]
     ratio_v = tails[0.005][1] / tails[0.01][1]
-    assert ratio_p < 0.65 and ratio_v < 0.65, f"band ratios dt/2 vs dt: p {ratio_p}, v {ratio_v}; {tails}"
+    assert ratio_p < 0.65 and ratio_v < 0.65, (
+        f"band ratios dt/2 vs dt: p {ratio_p}, v {ratio_v}; {tails}"
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -420,13 +489,24 @@ def test_estimator_converges_in_finite_time_on_a_path() -> None:
 
 def _inputs(**changes: object) -> FollowerInputs:
     base = {
-        "p": a(1.0, 2.0), "v": a(0.5, 0.0), "p0hat": a(0.0, 0.0), "v0hat": a(0.1, 0.1),
-        "tau_p": a(-1.0, 0.0), "tau_v": a(0.0, 0.2), "dtau_v": a(0.3, -0.3),
-        "nbr_ids": (2,), "nbr_p": np.array([[4.0, 1.0]]), "nbr_v": np.array([[0.0, 0.0]]),
-        "nbr_p0hat": np.array([[0.2, 0.0]]), "nbr_v0hat": np.array([[0.0, 0.1]]),
-        "nbr_tau_p": np.array([[2.0, 0.0]]), "nbr_tau_v": np.array([[0.0, 0.0]]),
-        "leader_p0": None, "leader_v0": None,
-        "sensed_rel_p": np.zeros((0, 2)), "sensed_rel_v": np.zeros((0, 2)),
+        "p": a(1.0, 2.0),
+        "v": a(0.5, 0.0),
+        "p0hat": a(0.0, 0.0),
+        "v0hat": a(0.1, 0.1),
+        "tau_p": a(-1.0, 0.0),
+        "tau_v": a(0.0, 0.2),
+        "dtau_v": a(0.3, -0.3),
+        "nbr_ids": (2,),
+        "nbr_p": np.array([[4.0, 1.0]]),
+        "nbr_v": np.array([[0.0, 0.0]]),
+        "nbr_p0hat": np.array([[0.2, 0.0]]),
+        "nbr_v0hat": np.array([[0.0, 0.1]]),
+        "nbr_tau_p": np.array([[2.0, 0.0]]),
+        "nbr_tau_v": np.array([[0.0, 0.0]]),
+        "leader_p0": None,
+        "leader_v0": None,
+        "sensed_rel_p": np.zeros((0, 2)),
+        "sensed_rel_v": np.zeros((0, 2)),
     }
     base.update(changes)
     return FollowerInputs(**base)  # type: ignore[arg-type]
@@ -439,38 +519,73 @@ def test_formation_term_hand_values() -> None:
     np.testing.assert_allclose(formation_term(inp, law(k3=0.0)), [-1.97, -3.15], rtol=1e-14)
     np.testing.assert_allclose(formation_term(inp, law(k3=5.0)), [-6.97, 1.85], rtol=1e-14)
     # Remark 2 deadband: ||eh_v|| = 0.5; the k3 term is dropped below the deadband only
-    np.testing.assert_allclose(formation_term(inp, law(k3=5.0, k3_deadband=0.6)), [-1.97, -3.15], rtol=1e-14)
-    np.testing.assert_allclose(formation_term(inp, law(k3=5.0, k3_deadband=0.4)), [-6.97, 1.85], rtol=1e-14)
+    np.testing.assert_allclose(
+        formation_term(inp, law(k3=5.0, k3_deadband=0.6)), [-1.97, -3.15], rtol=1e-14
+    )
+    np.testing.assert_allclose(
+        formation_term(inp, law(k3=5.0, k3_deadband=0.4)), [-6.97, 1.85], rtol=1e-14
+    )
     # no neighbour over a live link: xi = eh
-    alone = _inputs(nbr_ids=(), nbr_p=np.zeros((0, 2)), nbr_v=np.zeros((0, 2)),
-                    nbr_p0hat=np.zeros((0, 2)), nbr_v0hat=np.zeros((0, 2)),
-                    nbr_tau_p=np.zeros((0, 2)), nbr_tau_v=np.zeros((0, 2)))
-    np.testing.assert_allclose(formation_term(alone, LAW), [-2 - 0.12 + 0.3, -2 + 0.09 - 0.3], rtol=1e-14)
+    alone = _inputs(
+        nbr_ids=(),
+        nbr_p=np.zeros((0, 2)),
+        nbr_v=np.zeros((0, 2)),
+        nbr_p0hat=np.zeros((0, 2)),
+        nbr_v0hat=np.zeros((0, 2)),
+        nbr_tau_p=np.zeros((0, 2)),
+        nbr_tau_v=np.zeros((0, 2)),
+    )
+    np.testing.assert_allclose(
+        formation_term(alone, LAW), [-2 - 0.12 + 0.3, -2 + 0.09 - 0.3], rtol=1e-14
+    )
 
 
 def test_formation_term_zero_in_formation() -> None:
     """At the desired formation with exact estimates (and tau_v constant), u_f = 0."""
     # (values exact in binary, so eh = 0 exactly and sign(eh) = 0)
-    inp = _inputs(p=a(-1.0, 0.0) + a(5.0, 5.0), v=a(0.0, 0.5) + a(1.0, 1.0), tau_v=a(0.0, 0.5),
-                  p0hat=a(5.0, 5.0), v0hat=a(1.0, 1.0), dtau_v=a(0.0, 0.0),
-                  nbr_p=np.array([[7.0, 5.0]]), nbr_v=np.array([[1.0, 1.0]]))
+    inp = _inputs(
+        p=a(-1.0, 0.0) + a(5.0, 5.0),
+        v=a(0.0, 0.5) + a(1.0, 1.0),
+        tau_v=a(0.0, 0.5),
+        p0hat=a(5.0, 5.0),
+        v0hat=a(1.0, 1.0),
+        dtau_v=a(0.0, 0.0),
+        nbr_p=np.array([[7.0, 5.0]]),
+        nbr_v=np.array([[1.0, 1.0]]),
+    )
     np.testing.assert_allclose(formation_term(inp, law(k3=5.0)), [0.0, 0.0], atol=1e-15)
 
 
 def test_follower_step_sums_the_terms_and_honours_switches() -> None:
     # a neighbour at d = 36 opening (CP active) and a sensed agent at d = 4 closing (CA active)
     inp = _inputs(
-        p=a(0.0, 0.0), v=a(0.0, 0.0), nbr_p=np.array([[36.0, 0.0]]), nbr_v=np.array([[1.0, 0.0]]),
-        sensed_rel_p=np.array([[0.0, 4.0]]), sensed_rel_v=np.array([[0.0, -1.0]]),
-        leader_p0=a(0.5, 0.5), leader_v0=a(0.0, 0.0),
+        p=a(0.0, 0.0),
+        v=a(0.0, 0.0),
+        nbr_p=np.array([[36.0, 0.0]]),
+        nbr_v=np.array([[1.0, 0.0]]),
+        sensed_rel_p=np.array([[0.0, 4.0]]),
+        sensed_rel_v=np.array([[0.0, -1.0]]),
+        leader_p0=a(0.5, 0.5),
+        leader_v0=a(0.0, 0.0),
     )
     out = follower_step(inp, LAW)
     np.testing.assert_array_equal(out.u_f, formation_term(inp, LAW))
     np.testing.assert_allclose(out.u_ca, [0.0, -ca_hand(4.0, 1.0)], rtol=1e-14)
     np.testing.assert_allclose(out.u_cp, [cp_hand(36.0, -1.0), 0.0], rtol=1e-14)
-    np.testing.assert_array_equal(out.u, np.array(out.u_f) + np.array(out.u_ca) + np.array(out.u_cp))
-    p_next, v_next = estimator_step(inp.p0hat, inp.v0hat, inp.nbr_p0hat, inp.nbr_v0hat,
-                                    inp.leader_p0, inp.leader_v0, 2.0, 2.0, 0.01)
+    np.testing.assert_array_equal(
+        out.u, np.array(out.u_f) + np.array(out.u_ca) + np.array(out.u_cp)
+    )
+    p_next, v_next = estimator_step(
+        inp.p0hat,
+        inp.v0hat,
+        inp.nbr_p0hat,
+        inp.nbr_v0hat,
+        inp.leader_p0,
+        inp.leader_v0,
+        2.0,
+        2.0,
+        0.01,
+    )
     np.testing.assert_array_equal(out.p0hat_next, p_next)
     np.testing.assert_array_equal(out.v0hat_next, v_next)
     off = follower_step(inp, law(ca=False, cp=False))

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from orchestrator.certs import make_certs
-from orchestrator.placement import MANUAL_JOIN_TIMEOUT_S, join_deadline
+from formation.orchestrator.certs import make_certs
+from formation.orchestrator.placement import MANUAL_JOIN_TIMEOUT_S, join_deadline
 from tests.helpers import FORMATION, no_orphans, star_port  # noqa: F401 (fixture)
 from tests.helpers import hand_command as printed_hand_command
 
@@ -31,9 +31,24 @@ class Run:
     def __init__(self, tmp: Path, *flags: str, proto: str = "tcp") -> None:
         self.port = star_port()
         self.listen = f"{proto}/127.0.0.1:{self.port}"
-        self.proc = subprocess.Popen([*FORMATION, "run", "--set", "run.T=0.5", "--manual", "5", "--listen",
-                                      self.listen, "--json", *flags], stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, text=True, cwd=tmp)
+        self.proc = subprocess.Popen(
+            [
+                *FORMATION,
+                "run",
+                "--set",
+                "run.T=0.5",
+                "--manual",
+                "5",
+                "--listen",
+                self.listen,
+                "--json",
+                *flags,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=tmp,
+        )
         self.said: list[str] = []
 
     def hand_command(self) -> list[str]:
@@ -59,11 +74,19 @@ def runs() -> Iterator[list[Run]]:
 
 
 def agent(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "agent", *args], capture_output=True, text=True, timeout=90,
-                          check=False, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "formation.agent", *args],
+        capture_output=True,
+        text=True,
+        timeout=90,
+        check=False,
+        cwd=cwd,
+    )
 
 
-def test_an_incomplete_recording_exits_5_and_never_says_none_lost(tmp_path: Path, runs: list[Run]) -> None:
+def test_an_incomplete_recording_exits_5_and_never_says_none_lost(
+    tmp_path: Path, runs: list[Run]
+) -> None:
     """Item 4: a hand-started follower without the recorder's endpoint and --wait-recorder (as
     the docs' example once had it): its bye never reaches the recorder. The JSON says the
     recording is incomplete; so must the human line, and the exit code is 5."""
@@ -87,11 +110,22 @@ def test_an_incomplete_recording_exits_5_and_never_says_none_lost(tmp_path: Path
 
 
 def test_manual_without_an_address_others_reach_is_one_clear_error(tmp_path: Path) -> None:
-    proc = subprocess.run([*FORMATION, "run", "--manual", "5", "--no-record"], capture_output=True, text=True,
-                          timeout=60, check=False, cwd=tmp_path)
+    proc = subprocess.run(
+        [*FORMATION, "run", "--manual", "5", "--no-record"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and "--manual 5" in lines[0] and "--listen" in lines[0] and "127.0.0.1" in lines[0], lines
+    assert (
+        len(lines) == 1
+        and "--manual 5" in lines[0]
+        and "--listen" in lines[0]
+        and "127.0.0.1" in lines[0]
+    ), lines
 
 
 def test_manual_joins_get_a_longer_default_deadline(tmp_path: Path, runs: list[Run]) -> None:
@@ -120,15 +154,20 @@ def docs_hand_start_example() -> str:
     pytest.fail("docs/multi-host.md has no hand-start example (formation agent --id 5 ...)")
 
 
-def test_the_docs_hand_start_example_joins_a_recorded_tls_run_and_says_so(tmp_path: Path,
-                                                                          runs: list[Run]) -> None:
+def test_the_docs_hand_start_example_joins_a_recorded_tls_run_and_says_so(
+    tmp_path: Path, runs: list[Run]
+) -> None:
     """Item 8: the docs' example, with the docs' addresses replaced by this machine's, joins a
     recorded TLS run; the recording is complete; the follower prints one line when it joins.
     It runs where only lab3's bundle was copied (item 10: no other host's key, no CA key)."""
     make_certs(str(tmp_path / "certs"), ["local=127.0.0.1", "lab3=127.0.0.1"])
     lab3 = tmp_path / "lab3"  # "the other machine": lab3's bundle alone, under certs/
     shutil.copytree(tmp_path / "certs" / "lab3", lab3 / "certs" / "lab3")
-    assert sorted(f.name for f in (lab3 / "certs").rglob("*.pem")) == ["ca.pem", "lab3-key.pem", "lab3.pem"]
+    assert sorted(f.name for f in (lab3 / "certs").rglob("*.pem")) == [
+        "ca.pem",
+        "lab3-key.pem",
+        "lab3.pem",
+    ]
     run = Run(tmp_path, "--out", "rec", "--tls", "certs", proto="tls")
     runs.append(run)
     printed = run.hand_command()
@@ -147,14 +186,18 @@ def test_the_docs_hand_start_example_joins_a_recorded_tls_run_and_says_so(tmp_pa
     joined = agent(args, lab3)
     assert joined.returncode == 0, joined.stderr
     said = joined.stdout.strip().splitlines()
-    assert len(said) == 1 and said[0].startswith(f"formation agent 5: joined run {run_id}"), joined.stdout
+    assert len(said) == 1 and said[0].startswith(f"formation agent 5: joined run {run_id}"), (
+        joined.stdout
+    )
     out, err = run.finish()
     assert run.proc.returncode == 0, err
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["recording_complete"] and summary["messages_lost"] == 0, summary
 
 
-def test_a_hand_started_follower_that_never_comes_is_named_not_its_neighbours(tmp_path: Path, runs: list[Run]) -> None:
+def test_a_hand_started_follower_that_never_comes_is_named_not_its_neighbours(
+    tmp_path: Path, runs: list[Run]
+) -> None:
     """Follower 5 is never started: its neighbours 3 and 4 give up on its token first (at three
     quarters of the deadline, exit 3), but the cause is that 5 never joined, so the run names 5
     (and says who gave up waiting for it), not a link between them, and exits 3."""
@@ -163,8 +206,13 @@ def test_a_hand_started_follower_that_never_comes_is_named_not_its_neighbours(tm
     run.hand_command()  # printed, and never run
     _out, err = run.finish()
     assert run.proc.returncode == 3, err
-    lines = [ln for ln in err.splitlines() if ln.startswith("formation run:") and "waiting up to" not in ln
-             and "the processes' logs" not in ln]
+    lines = [
+        ln
+        for ln in err.splitlines()
+        if ln.startswith("formation run:")
+        and "waiting up to" not in ln
+        and "the processes' logs" not in ln
+    ]
     assert len(lines) == 1, err
     assert "not joined after 4 s: agent 5 (started by hand) (endpoints tried" in lines[0], lines[0]
     assert "agent 3 gave up waiting for its neighbour 5" in lines[0], lines[0]

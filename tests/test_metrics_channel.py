@@ -20,19 +20,37 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from analysis.logfile import load_trajectory, open_log
-from analysis.metrics import connected_ticks, tracking_errors
-from recorder.metrics import LAYOUT, METRICS_SCHEMA_NAME, METRICS_TOPIC
+from formation.analysis.logfile import load_trajectory, open_log
+from formation.analysis.metrics import connected_ticks, tracking_errors
+from formation.recorder.metrics import LAYOUT, METRICS_SCHEMA_NAME, METRICS_TOPIC
 from tests.helpers import FORMATION, no_orphans  # noqa: F401  (no_orphans: autouse)
 
-RUN = ("paper-example-1", "--set", "run.T=3", "--set", "run.on_agent_loss=continue",
-       "--fault", "partition group=4,5 t0=0.5 t1=1", "--fault", "loss link=1-2 p=0.3",
-       "--fault", "kill follower=3 t=1.5", "--fault", "restart follower=3 t=2")
+RUN = (
+    "paper-example-1",
+    "--set",
+    "run.T=3",
+    "--set",
+    "run.on_agent_loss=continue",
+    "--fault",
+    "partition group=4,5 t0=0.5 t1=1",
+    "--fault",
+    "loss link=1-2 p=0.3",
+    "--fault",
+    "kill follower=3 t=1.5",
+    "--fault",
+    "restart follower=3 t=2",
+)
 
 
 def _run(out: Path, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*FORMATION, "run", *RUN, "--out", str(out), "--json"], capture_output=True, text=True,
-                          timeout=120, env=env, check=False)
+    return subprocess.run(
+        [*FORMATION, "run", *RUN, "--out", str(out), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+        check=False,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +58,10 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("fox") / "run"
     proc = _run(out)
     assert proc.returncode == 0, proc.stderr
-    assert "recording to " in proc.stderr and "the raw channels, /metrics and the Foxglove scene" in proc.stderr
+    assert (
+        "recording to " in proc.stderr
+        and "the raw channels, /metrics and the Foxglove scene" in proc.stderr
+    )
     return out / "run.mcap"
 
 
@@ -54,7 +75,9 @@ def _messages(path: Path, topic: str) -> tuple[Any, list[tuple[int, bytes]]]:
     return schema, out
 
 
-def test_metrics_channel_validates_against_its_schema_and_equals_the_trajectory(recorded: Path) -> None:
+def test_metrics_channel_validates_against_its_schema_and_equals_the_trajectory(
+    recorded: Path,
+) -> None:
     schema, msgs = _messages(recorded, METRICS_TOPIC)
     assert schema.name == METRICS_SCHEMA_NAME and schema.encoding == "jsonschema"
     validator = jsonschema.Draft202012Validator(json.loads(schema.data))  # the schema in the file
@@ -65,20 +88,32 @@ def test_metrics_channel_validates_against_its_schema_and_equals_the_trajectory(
     edges = traj.edges
     for view, down in (("range", traj.link_state == 1), ("any", traj.link_state != 0)):
         assert connected_ticks(~down, edges, 5).tolist() == [
-            json.loads(d)["connected"][view] for _t, d in msgs], view
+            json.loads(d)["connected"][view] for _t, d in msgs
+        ], view
     for log_ns, data in msgs:
         m = json.loads(data, parse_constant=lambda c: pytest.fail(f"{c} in /metrics"))
         validator.validate(m)
         k = m["tick"]
-        assert log_ns == round(k * 0.01 * 1e9) and m["timestamp"] == {"sec": log_ns // 10**9, "nsec": log_ns % 10**9}
-        assert m["e_p"] == pytest.approx(e_p[k].tolist(), rel=1e-12) and m["e_v"] == pytest.approx(e_v[k].tolist(), rel=1e-12)
+        assert log_ns == round(k * 0.01 * 1e9) and m["timestamp"] == {
+            "sec": log_ns // 10**9,
+            "nsec": log_ns % 10**9,
+        }
+        assert m["e_p"] == pytest.approx(e_p[k].tolist(), rel=1e-12) and m["e_v"] == pytest.approx(
+            e_v[k].tolist(), rel=1e-12
+        )
         state = traj.link_state[k].tolist()
-        assert m["links"] == {"up": state.count(0), "range": state.count(1), "fault": state.count(2),
-                              "endpoint_lost": state.count(3)}
+        assert m["links"] == {
+            "up": state.count(0),
+            "range": state.count(1),
+            "fault": state.count(2),
+            "endpoint_lost": state.count(3),
+        }
         d = np.linalg.norm(traj.p[k][:, None] - traj.p[k][None], axis=-1) + np.eye(5) * 1e9
         assert m["closest_pair"]["distance"] == pytest.approx(d.min(), rel=1e-12)
         if k > 0:
-            assert m["u_norm"] == pytest.approx(np.linalg.norm(traj.u[k - 1], axis=1).tolist(), rel=1e-12)
+            assert m["u_norm"] == pytest.approx(
+                np.linalg.norm(traj.u[k - 1], axis=1).tolist(), rel=1e-12
+            )
         else:
             assert m["u_norm"] == [None] * 5
         assert m["active"] == int(traj.active[k].sum())
@@ -86,7 +121,9 @@ def test_metrics_channel_validates_against_its_schema_and_equals_the_trajectory(
     assert seen == {"fault", "endpoint_lost"}, seen  # the run exercises the causes it should
 
 
-def test_scene_channels_decode_with_foxgloves_decoder_and_events_carry_a_timestamp(recorded: Path) -> None:
+def test_scene_channels_decode_with_foxgloves_decoder_and_events_carry_a_timestamp(
+    recorded: Path,
+) -> None:
     from mcap_protobuf.decoder import DecoderFactory
 
     kinds: dict[str, set[str]] = {}
@@ -94,13 +131,17 @@ def test_scene_channels_decode_with_foxgloves_decoder_and_events_carry_a_timesta
     with open(recorded, "rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         for schema, channel, _msg, decoded in reader.iter_decoded_messages(
-                topics=["/scene/swarm", "/scene/shells", "/events"], log_time_order=False):
+            topics=["/scene/swarm", "/scene/shells", "/events"], log_time_order=False
+        ):
             kinds.setdefault(channel.topic, set()).add(type(decoded).DESCRIPTOR.full_name)
             assert schema.name == type(decoded).DESCRIPTOR.full_name
             if channel.topic == "/events":
                 events.append(decoded)
-    assert kinds == {"/scene/swarm": {"foxglove.SceneUpdate"}, "/scene/shells": {"foxglove.SceneUpdate"},
-                     "/events": {"foxglove.Log"}}
+    assert kinds == {
+        "/scene/swarm": {"foxglove.SceneUpdate"},
+        "/scene/shells": {"foxglove.SceneUpdate"},
+        "/events": {"foxglove.Log"},
+    }
     assert events[0].message.startswith("tick 0 (t = 0 s): join")
     assert all(e.timestamp.seconds > 1_600_000_000 for e in events)  # the wall clock, never empty
 
@@ -110,7 +151,12 @@ def test_the_layout_plots_fields_of_the_schema_and_topics_of_the_log(recorded: P
     schema = json.loads(_messages(recorded, METRICS_TOPIC)[0].data)
     with open(recorded, "rb") as fh:
         topics = {c.topic for c in make_reader(fh).get_summary().channels.values()}
-    plotted = [p["value"] for key, cfg in layout["configById"].items() if key.startswith("Plot!") for p in cfg["paths"]]
+    plotted = [
+        p["value"]
+        for key, cfg in layout["configById"].items()
+        if key.startswith("Plot!")
+        for p in cfg["paths"]
+    ]
     assert plotted
     for path in plotted:
         topic, _, fields = path.partition(".")
@@ -120,7 +166,9 @@ def test_the_layout_plots_fields_of_the_schema_and_topics_of_the_log(recorded: P
             node = node["properties"][name]  # a KeyError names a field the channel does not have
         assert "number" in node["type"] or node["type"] in ("integer", "boolean"), path
     shown = {t for key, cfg in layout["configById"].items() for t in (cfg.get("topics") or {})}
-    shown |= {cfg["topicToRender"] for cfg in layout["configById"].values() if "topicToRender" in cfg}
+    shown |= {
+        cfg["topicToRender"] for cfg in layout["configById"].values() if "topicToRender" in cfg
+    }
     assert shown and shown <= topics, shown - topics
 
     def panels(node: Any) -> set[str]:
@@ -135,26 +183,51 @@ def test_a_core_install_records_the_raw_channels_and_metrics(tmp_path: Path) -> 
     blocker = tmp_path / "block" / "foxglove"
     blocker.mkdir(parents=True)
     (blocker / "__init__.py").write_text("raise ImportError('no foxglove-sdk here')\n")
-    env = {**os.environ, "PYTHONPATH": f"{blocker.parent}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    env = {
+        **os.environ,
+        "PYTHONPATH": f"{blocker.parent}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+    }
     proc = _run(tmp_path / "core", env)
     assert proc.returncode == 0, proc.stderr
     lines = [line for line in proc.stderr.splitlines() if "recording to" in line]
-    assert lines == [(f"formation run: recording to {tmp_path / 'core' / 'run.mcap'}: the raw channels and /metrics; "
-                     "no Foxglove scene (pip install 'formation-swarm[foxglove]')")], proc.stderr
+    assert lines == [
+        (
+            f"formation run: recording to {tmp_path / 'core' / 'run.mcap'}: the raw channels and /metrics; "
+            "no Foxglove scene (pip install 'formation-swarm[foxglove]')"
+        )
+    ], proc.stderr
     row = json.loads(proc.stdout.strip().splitlines()[-1])
     assert row["messages_lost"] == 0 and row["recording_complete"] and row["scene_frames"] == 0
     log = tmp_path / "core" / "run.mcap"
     with open(log, "rb") as fh:
         summary = make_reader(fh).get_summary()
     topics = {c.topic for c in summary.channels.values()}
-    assert {METRICS_TOPIC, "/liveliness"} <= topics and not topics & {"/scene/swarm", "/scene/shells", "/events"}
+    assert {METRICS_TOPIC, "/liveliness"} <= topics and not topics & {
+        "/scene/swarm",
+        "/scene/shells",
+        "/events",
+    }
     assert sum(1 for t in topics if t.startswith("formation/")) > 20
     validator = jsonschema.Draft202012Validator(json.loads(_messages(log, METRICS_TOPIC)[0].data))
     for _t, data in _messages(log, METRICS_TOPIC)[1]:
         validator.validate(json.loads(data))
-    verify = subprocess.run([*FORMATION, "replay", str(log), "--verify", "--json"], capture_output=True, text=True,
-                            timeout=120, env=env, check=False)
-    assert verify.returncode == 0 and json.loads(verify.stdout.splitlines()[-1])["ok"], verify.stderr
-    live = subprocess.run([*FORMATION, "run", "--set", "run.T=0.1", "--live"], capture_output=True, text=True,
-                          timeout=60, env=env, check=False)
+    verify = subprocess.run(
+        [*FORMATION, "replay", str(log), "--verify", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+        check=False,
+    )
+    assert verify.returncode == 0 and json.loads(verify.stdout.splitlines()[-1])["ok"], (
+        verify.stderr
+    )
+    live = subprocess.run(
+        [*FORMATION, "run", "--set", "run.T=0.1", "--live"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+        check=False,
+    )
     assert live.returncode == 2 and "--live needs foxglove-sdk" in live.stderr

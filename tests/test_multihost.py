@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from orchestrator import simulate
+from formation.orchestrator import simulate
 from tests import netns
 from tests.helpers import all_processes, proc_info
 
@@ -66,11 +66,16 @@ def hosts(tmp_path_factory):
 DEFAULT_PLACEMENT = {"h1": (1, 2), "h2": (3, 4, 5)}  # h1: over SSH; h2: by hand (manual = true)
 
 
-def inventory(h, path: Path, placement: dict[str, tuple[int, ...]] = DEFAULT_PLACEMENT,
-              h2: str = "manual") -> Path:
+def inventory(
+    h, path: Path, placement: dict[str, tuple[int, ...]] = DEFAULT_PLACEMENT, h2: str = "manual"
+) -> Path:
     """The inventory: h0 this host, h1 over SSH, h2 a machine whose followers are started by hand
     (``h2="manual"``: ``manual = true``) or one reached over SSH (``h2="ssh"``; it runs no sshd)."""
-    h2_how = "manual = true" if h2 == "manual" else f'user = "root"\npython = "{PY}"\nssh_options = {{opts}}'
+    h2_how = (
+        "manual = true"
+        if h2 == "manual"
+        else f'user = "root"\npython = "{PY}"\nssh_options = {{opts}}'
+    )
     opts = json.dumps(netns.ssh_options(h))
     followers = ", ".join(f"{host} = {list(ids)}" for host, ids in placement.items())
     path.write_text(
@@ -126,8 +131,10 @@ class StderrLines(threading.Thread):
             while (got := predicate(self.lines)) is None:
                 left = end - time.monotonic()
                 if self.done or left <= 0:
-                    pytest.fail(f"waited {timeout_s:g} s for {what}; the run said: "
-                                f"{[ln for _, ln in self.lines][-5:]}")
+                    pytest.fail(
+                        f"waited {timeout_s:g} s for {what}; the run said: "
+                        f"{[ln for _, ln in self.lines][-5:]}"
+                    )
                 self.cond.wait(timeout=left)
             return got
 
@@ -136,7 +143,9 @@ class StderrLines(threading.Thread):
         return "\n".join(ln for _, ln in self.lines)
 
 
-def manual_commands(lines: list[tuple[float, str]], ids: tuple[int, ...]) -> dict[int, list[str]] | None:
+def manual_commands(
+    lines: list[tuple[float, str]], ids: tuple[int, ...]
+) -> dict[int, list[str]] | None:
     """The commands the run printed for its hand-started followers (``formation agent --id I ...``,
     the line after "started by hand with:"), once all of ``ids`` are there."""
     found: dict[int, list[str]] = {}
@@ -192,25 +201,30 @@ class PlacementWatch(threading.Thread):
 
     ROLES = ("world", "leader", *(f"agent {i}" for i in range(1, 6)))
 
-    def __init__(self, h, run_id: str, orch: subprocess.Popen[str], timeout_s: float = 60.0) -> None:
+    def __init__(
+        self, h, run_id: str, orch: subprocess.Popen[str], timeout_s: float = 60.0
+    ) -> None:
         super().__init__(name="placement-watch", daemon=True)
         self.run_id, self.orch, self.timeout_s = run_id, orch, timeout_s
-        self.hosts = {os.stat(f"/run/netns/{name}").st_ino: f"h{i}"
-                      for i, name in enumerate(h.names)}
+        self.hosts = {
+            os.stat(f"/run/netns/{name}").st_ino: f"h{i}" for i, name in enumerate(h.names)
+        }
         self.seen: dict[str, Seen] = {}
 
     def role_of(self, argv: tuple[str, ...]) -> str | None:
         """'world', 'leader' or 'agent I' for a Python process of this run (not its ssh client)."""
         if len(argv) < 3 or not Path(argv[0]).name.startswith("python") or argv[1] != "-m":
             return None
-        if self.run_id not in argv or argv[2] not in ("world", "leader", "agent"):
+        role = argv[2].removeprefix("formation.")
+        if self.run_id not in argv or role not in ("world", "leader", "agent"):
             return None
-        return f"agent {argv[argv.index('--id') + 1]}" if argv[2] == "agent" else argv[2]
+        return f"agent {argv[argv.index('--id') + 1]}" if role == "agent" else role
 
     def run(self) -> None:
         end = time.monotonic() + self.timeout_s
-        while (len(self.seen) < len(self.ROLES) and time.monotonic() < end
-               and self.orch.poll() is None):
+        while (
+            len(self.seen) < len(self.ROLES) and time.monotonic() < end and self.orch.poll() is None
+        ):
             for p in all_processes():
                 role = self.role_of(p.argv)
                 if role is None or role in self.seen or p.state == "Z":
@@ -221,13 +235,18 @@ class PlacementWatch(threading.Thread):
                     chain.append(up)
                     up = info.ppid
                 alive = self.orch.poll() is None and proc_info(p.pid) is not None
-                self.seen[role] = Seen(p.pid, self.hosts.get(inode, "elsewhere"), comm(p.ppid),
-                                       tuple(chain), alive)
+                self.seen[role] = Seen(
+                    p.pid, self.hosts.get(inode, "elsewhere"), comm(p.ppid), tuple(chain), alive
+                )
             time.sleep(0.02)  # a poll of other processes' /proc entries, not a synchronisation
 
 
-def assert_placed(h, watch: PlacementWatch, orch_pid: int,
-                  placement: dict[str, tuple[int, ...]] = DEFAULT_PLACEMENT) -> None:
+def assert_placed(
+    h,
+    watch: PlacementWatch,
+    orch_pid: int,
+    placement: dict[str, tuple[int, ...]] = DEFAULT_PLACEMENT,
+) -> None:
     """World and leader on h0 under the orchestrator, followers on h1 under its sshd, followers
     on h2 started by this test (and those of neither, on h0 under the orchestrator), each seen
     while the run was live."""
@@ -236,31 +255,48 @@ def assert_placed(h, watch: PlacementWatch, orch_pid: int,
     for role, seen in watch.seen.items():
         assert seen.orchestrator_alive, f"{role} was seen only after the run had ended: {seen}"
     host_of = {i: host for host, ids in placement.items() for i in ids}
-    want = {"world": "h0", "leader": "h0", **{f"agent {i}": host_of.get(i, "h0") for i in range(1, 6)}}
-    wrong = [f"{role} runs in {watch.seen[role].host}'s network namespace, not {host}'s"
-             for role, host in want.items() if watch.seen[role].host != host]
+    want = {
+        "world": "h0",
+        "leader": "h0",
+        **{f"agent {i}": host_of.get(i, "h0") for i in range(1, 6)},
+    }
+    wrong = [
+        f"{role} runs in {watch.seen[role].host}'s network namespace, not {host}'s"
+        for role, host in want.items()
+        if watch.seen[role].host != host
+    ]
     assert not wrong, "; ".join(wrong)
     assert h.sshd is not None
     for fid in placement.get("h1", ()):
         seen = watch.seen[f"agent {fid}"]
-        assert seen.parent.startswith("sshd") and h.sshd.pid in seen.ancestors, \
+        assert seen.parent.startswith("sshd") and h.sshd.pid in seen.ancestors, (
             f"follower {fid} does not run under h1's sshd (pid {h.sshd.pid}): {seen}"
+        )
         assert orch_pid not in seen.ancestors, f"follower {fid} is a local child of the run: {seen}"
     on_h1 = placement.get("h1", ())
     if len(on_h1) >= 2:
         # One SSH connection to h1 for all (ControlMaster): the same sshd connection process
         # forked every session (one connection each would give each its own).
         first = {watch.seen[f"agent {fid}"].ancestors[0] for fid in on_h1}
-        assert len(first) == 1, f"followers {on_h1} came over several SSH connections (sshd pids {first})"
+        assert len(first) == 1, (
+            f"followers {on_h1} came over several SSH connections (sshd pids {first})"
+        )
     for role in ("world", "leader", *(f"agent {i}" for i in range(1, 6) if i not in host_of)):
         assert watch.seen[role].ancestors[0] == orch_pid, (role, watch.seen[role])
     for fid in placement.get("h2", ()):
         assert watch.seen[f"agent {fid}"].ancestors[0] == os.getpid(), watch.seen[f"agent {fid}"]
 
 
-def run_across(h, tmp: Path, extra: tuple[str, ...] = (), manual_extra: tuple[str, ...] = (),
-               placement: dict[str, tuple[int, ...]] = DEFAULT_PLACEMENT, overrides: tuple[str, ...] = (),
-               record: Path | None = None, while_running=None) -> tuple[dict, Any]:
+def run_across(
+    h,
+    tmp: Path,
+    extra: tuple[str, ...] = (),
+    manual_extra: tuple[str, ...] = (),
+    placement: dict[str, tuple[int, ...]] = DEFAULT_PLACEMENT,
+    overrides: tuple[str, ...] = (),
+    record: Path | None = None,
+    while_running=None,
+) -> tuple[dict, Any]:
     """One run across the three hosts; its --json summary and its trajectory file (np.load).
     Run from ``tmp`` (relative paths in ``extra`` are relative to it). The followers on h2 are
     started here, by hand, with the commands the run prints for them (plus ``manual_extra``), as
@@ -272,32 +308,63 @@ def run_across(h, tmp: Path, extra: tuple[str, ...] = (), manual_extra: tuple[st
     traj = tmp / f"{run_id}.npz"
     sets = [a for o in (*OVERRIDES, *overrides) for a in ("--set", o)]
     recording = ["--out", str(record)] if record is not None else ["--no-record"]
-    cmd = h.exec(0, PY, "-m", "cli", "run", "paper-example-1", *sets,
-                 "--hosts", str(inventory(h, tmp / "hosts.toml", placement)), "--run-id", run_id, "--json",
-                 *recording, "--trajectory", str(traj), "--join-timeout", "30", *extra)
+    cmd = h.exec(
+        0,
+        PY,
+        "-m",
+        "formation.cli",
+        "run",
+        "paper-example-1",
+        *sets,
+        "--hosts",
+        str(inventory(h, tmp / "hosts.toml", placement)),
+        "--run-id",
+        run_id,
+        "--json",
+        *recording,
+        "--trajectory",
+        str(traj),
+        "--join-timeout",
+        "30",
+        *extra,
+    )
     start = time.monotonic()
     orch = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp)
     err_lines = StderrLines(orch)  # the one reader of its stderr (communicate() would be a second)
     err_lines.start()
     stdout: list[str] = []
-    out_reader = threading.Thread(target=lambda: stdout.append(orch.stdout.read()), name="stdout", daemon=True)
+    out_reader = threading.Thread(
+        target=lambda: stdout.append(orch.stdout.read()), name="stdout", daemon=True
+    )
     out_reader.start()
     watch = PlacementWatch(h, run_id, orch)
     watch.start()
     manual = []
     hand = placement.get("h2", ())
     try:
-        commands = err_lines.wait_for(lambda lines: manual_commands(lines, hand), 60,
-                                      f"the commands for followers {hand}")
+        commands = err_lines.wait_for(
+            lambda lines: manual_commands(lines, hand), 60, f"the commands for followers {hand}"
+        )
         for fid in hand:  # by hand, on the third host: they connect (with retries) until joined
             args = commands[fid]
-            assert "--join-timeout" in args and ("--wait-recorder" in args) == (record is not None), args
-            manual.append(subprocess.Popen(h.exec(2, PY, "-m", "agent", *args, *manual_extra),
-                                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                           cwd=tmp))
+            assert "--join-timeout" in args and ("--wait-recorder" in args) == (
+                record is not None
+            ), args
+            manual.append(
+                subprocess.Popen(
+                    h.exec(2, PY, "-m", "formation.agent", *args, *manual_extra),
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                    cwd=tmp,
+                )
+            )
         if while_running is not None:
-            tick0 = err_lines.wait_for(lambda lines: next((t for t, ln in lines if ": running" in ln), None),
-                                       90, "the run to start tick 0")
+            tick0 = err_lines.wait_for(
+                lambda lines: next((t for t, ln in lines if ": running" in ln), None),
+                90,
+                "the run to start tick 0",
+            )
             while_running(tick0)
         orch.wait(timeout=240)
         out_reader.join(timeout=10)
@@ -308,7 +375,10 @@ def run_across(h, tmp: Path, extra: tuple[str, ...] = (), manual_extra: tuple[st
             for p in manual:
                 if p.poll() is None:
                     p.kill()
-            said_by_hand = [f"follower {fid}: " + p.communicate(timeout=30)[1][-800:] for fid, p in zip(hand, manual)]
+            said_by_hand = [
+                f"follower {fid}: " + p.communicate(timeout=30)[1][-800:]
+                for fid, p in zip(hand, manual, strict=False)
+            ]
             pytest.fail(f"the run failed: {err[-3000:]}\n" + "\n".join(said_by_hand))
         for p in manual:
             p.wait(timeout=30)
@@ -345,20 +415,23 @@ def assert_equal_to_reference(traj, ref) -> None:
         if name == "meta":  # the file's scenario and mode ("run" against "simulate"), not an array
             continue
         a, b = traj[name], ref[name]
-        assert a.shape == b.shape and a.dtype == b.dtype, \
+        assert a.shape == b.shape and a.dtype == b.dtype, (
             f"{name}: {a.shape} {a.dtype} vs {b.shape} {b.dtype}"
+        )
         if not np.array_equal(a, b):
             first = np.argwhere(a != b)[0]
             diff = np.max(np.abs(a.astype(float) - b.astype(float)))
-            pytest.fail(f"{name} differs from the single-host reference (max {diff:.3g}, "
-                        f"first at {first})")
+            pytest.fail(
+                f"{name} differs from the single-host reference (max {diff:.3g}, first at {first})"
+            )
 
 
 def test_across_three_hosts_equals_the_reference(hosts, reference, tmp_path):
     summary, traj = run_across(hosts, tmp_path)
     assert_equal_to_reference(traj, reference)
-    print(f"\n3 hosts, plain TCP: {summary['ticks_per_s']} ticks/s, "
-          f"startup {summary['startup_s']} s")
+    print(
+        f"\n3 hosts, plain TCP: {summary['ticks_per_s']} ticks/s, startup {summary['startup_s']} s"
+    )
 
 
 def test_with_netem_delay_and_loss_equals_the_reference(hosts, reference, tmp_path):
@@ -371,22 +444,37 @@ def test_with_netem_delay_and_loss_equals_the_reference(hosts, reference, tmp_pa
     # The loss was there: the link's own counters show packets of the run dropped.
     assert dropped > 0, f"{applied}: no packet dropped on the SSH host's link during the run"
     assert_equal_to_reference(traj, reference)
-    print(f"\n3 hosts, {applied} on the SSH host's link: {dropped} packets dropped, "
-          f"{summary['ticks_per_s']} ticks/s")
+    print(
+        f"\n3 hosts, {applied} on the SSH host's link: {dropped} packets dropped, "
+        f"{summary['ticks_per_s']} ticks/s"
+    )
 
 
-def test_with_tls_and_auth_from_relative_paths_recorded_equals_the_reference(hosts, reference, tmp_path):
+def test_with_tls_and_auth_from_relative_paths_recorded_equals_the_reference(
+    hosts, reference, tmp_path
+):
     """docs/multi-host.md as written: ``--tls certs/`` and ``--auth auth.txt`` relative to where
     ``formation run`` is typed (they reach the SSH host as absolute paths, where the same files
     are: the namespaces share one file system), recorded, the hand-started followers started with
     the printed commands (recorder endpoint and --wait-recorder included) plus --tls-host."""
     names = [a for i, addr in enumerate(hosts.addresses) for a in ("--host", f"h{i}={addr}")]
-    proc = subprocess.run([PY, "-m", "cli", "certs", "certs/", *names],
-                          capture_output=True, text=True, timeout=60, check=False, cwd=tmp_path)
+    proc = subprocess.run(
+        [PY, "-m", "formation.cli", "certs", "certs/", *names],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr
     (tmp_path / "auth.txt").write_text("alice:correct-horse\n")
-    summary, traj = run_across(hosts, tmp_path, extra=("--tls", "certs/", "--auth", "auth.txt"),
-                               manual_extra=("--tls-host", "h2"), record=tmp_path / "rec")
+    summary, traj = run_across(
+        hosts,
+        tmp_path,
+        extra=("--tls", "certs/", "--auth", "auth.txt"),
+        manual_extra=("--tls-host", "h2"),
+        record=tmp_path / "rec",
+    )
     assert_equal_to_reference(traj, reference)
     assert summary["recording_complete"] and summary["messages_lost"] == 0, summary
     print(f"\n3 hosts, TLS and a password, recorded: {summary['ticks_per_s']} ticks/s")
@@ -396,13 +484,34 @@ def test_an_unreachable_ssh_host_is_named_with_its_address_exit_3(hosts, tmp_pat
     """Item 6: follower 1 placed on h2, which runs no sshd: the run exits 3 (a process did not
     join) with one line naming the follower, the host and its address, and ssh's own words."""
     inv = inventory(hosts, tmp_path / "hosts.toml", {"h2": (1,)}, h2="ssh")
-    proc = subprocess.run(hosts.exec(0, PY, "-m", "cli", "run", "paper-example-1", "--set", "run.T=1",
-                                     "--hosts", str(inv), "--no-record", "--join-timeout", "30"),
-                          capture_output=True, text=True, timeout=120, check=False)
+    proc = subprocess.run(
+        hosts.exec(
+            0,
+            PY,
+            "-m",
+            "formation.cli",
+            "run",
+            "paper-example-1",
+            "--set",
+            "run.T=1",
+            "--hosts",
+            str(inv),
+            "--no-record",
+            "--join-timeout",
+            "30",
+        ),
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert proc.returncode == 3, proc.stderr
     # the error line; (issue 16) a failed run also says where the processes' logs are
-    lines = [ln for ln in proc.stderr.strip().splitlines()
-             if ln.startswith("formation run:") and "the processes' logs" not in ln]
+    lines = [
+        ln
+        for ln in proc.stderr.strip().splitlines()
+        if ln.startswith("formation run:") and "the processes' logs" not in ln
+    ]
     assert len(lines) == 1, proc.stderr
     line = lines[0]
     assert f"agent 1 on h2 ({hosts.addresses[2]}) exited with code 255 before joining" in line, line
@@ -417,9 +526,27 @@ def test_a_stopped_remote_follower_dies_with_a_killed_orchestrator(hosts, tmp_pa
 
     run_id = f"mh-{uuid.uuid4().hex[:8]}"
     inv = inventory(hosts, tmp_path / "hosts.toml", {"h1": (1, 2)})
-    orch = subprocess.Popen(hosts.exec(0, PY, "-m", "cli", "run", "paper-example-1", "--set", "run.T=30",
-                                       "--realtime", "--hosts", str(inv), "--run-id", run_id, "--no-record"),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    orch = subprocess.Popen(
+        hosts.exec(
+            0,
+            PY,
+            "-m",
+            "formation.cli",
+            "run",
+            "paper-example-1",
+            "--set",
+            "run.T=30",
+            "--realtime",
+            "--hosts",
+            str(inv),
+            "--run-id",
+            run_id,
+            "--no-record",
+        ),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert orch.stderr is not None
         for line in orch.stderr:
@@ -427,8 +554,14 @@ def test_a_stopped_remote_follower_dies_with_a_killed_orchestrator(hosts, tmp_pa
                 break
         else:
             pytest.fail(f"the run did not start (exit {orch.wait()})")
-        remote = [p for p in all_processes() if run_id in p.argv and p.argv[1:3] == ("-m", "agent")
-                  and p.argv[p.argv.index("--id") + 1] == "1" and comm(p.ppid).startswith("sshd")]
+        remote = [
+            p
+            for p in all_processes()
+            if run_id in p.argv
+            and p.argv[1:3] == ("-m", "formation.agent")
+            and p.argv[p.argv.index("--id") + 1] == "1"
+            and comm(p.ppid).startswith("sshd")
+        ]
         assert len(remote) == 1, remote
         os.kill(remote[0].pid, signal.SIGSTOP)
         orch.kill()
@@ -436,7 +569,9 @@ def test_a_stopped_remote_follower_dies_with_a_killed_orchestrator(hosts, tmp_pa
         killed = time.monotonic()
         left = processes_of(run_id)
         while left and time.monotonic() < killed + 3.0:
-            time.sleep(0.05)  # polls /proc with a deadline: watching other processes, no synchronisation
+            time.sleep(
+                0.05
+            )  # polls /proc with a deadline: watching other processes, no synchronisation
             left = processes_of(run_id)
     finally:
         if orch.poll() is None:
@@ -457,7 +592,9 @@ CUT_PATHS = {"2->4", "4->2", "3->5", "5->3"}  # paper-example-1's edges 2-4 and 
 LEASE_MS = 5000  # longer than the cut: the links between h1 and h2 outlive it (TCP retransmits)
 
 
-def test_spread_over_three_hosts_with_emulated_links_equals_the_reference(hosts, reference, tmp_path):
+def test_spread_over_three_hosts_with_emulated_links_equals_the_reference(
+    hosts, reference, tmp_path
+):
     summary, traj = run_across(hosts, tmp_path, placement=SPREAD)
     assert_equal_to_reference(traj, reference)
     assert summary["network_drops"] == {} and summary["messages_dropped"] == 0, summary
@@ -467,9 +604,9 @@ def test_a_cut_between_two_follower_hosts_drops_only_the_links_across_it(hosts, 
     """network links; from 1 s after tick 0, for 1 s, all traffic between h1 and h2 dropped
     (nftables on the bridge): only 2-4 and 3-5 show network drops, both ways; no follower is lost,
     the links to the world stay up, the drops stop once the cut is gone, and the log verifies."""
-    from analysis.logfile import open_log
-    from analysis.replay import verify
-    from contract import messages
+    from formation.analysis.logfile import open_log
+    from formation.analysis.replay import verify
+    from formation.contract import messages
 
     window: dict[str, float] = {}
 
@@ -488,26 +625,49 @@ def test_a_cut_between_two_follower_hosts_drops_only_the_links_across_it(hosts, 
     log = tmp_path / "cut"
     try:
         summary, _traj = run_across(
-            hosts, tmp_path, placement=SPREAD, record=log, while_running=cut_for_a_while,
+            hosts,
+            tmp_path,
+            placement=SPREAD,
+            record=log,
+            while_running=cut_for_a_while,
             extra=("--links", "network", "--lease-ms", str(LEASE_MS), "--speed", "1"),
-            overrides=("run.T=6", "run.link_timeout_ms=50", f"run.loss_deadline_s={LEASE_MS / 1000:g}"))
+            overrides=(
+                "run.T=6",
+                "run.link_timeout_ms=50",
+                f"run.loss_deadline_s={LEASE_MS / 1000:g}",
+            ),
+        )
     finally:
         netns.uncut(hosts)
     assert window.get("dropped", 0) > 0, f"the cut dropped no packet: {window}"
     drops = summary["network_drops"]
-    assert set(drops) == CUT_PATHS, f"network drops on {drops}, expected exactly the paths {sorted(CUT_PATHS)}"
-    assert summary["followers_lost"] == [] and summary["link_down_edge_ticks"] == {"range": 0, "fault": 0, "endpoint_lost": 0}
-    assert set(summary["messages_dropped_by_cause"]) <= {"late"}, summary["messages_dropped_by_cause"]
+    assert set(drops) == CUT_PATHS, (
+        f"network drops on {drops}, expected exactly the paths {sorted(CUT_PATHS)}"
+    )
+    assert summary["followers_lost"] == [] and summary["link_down_edge_ticks"] == {
+        "range": 0,
+        "fault": 0,
+        "endpoint_lost": 0,
+    }
+    assert set(summary["messages_dropped_by_cause"]) <= {"late"}, summary[
+        "messages_dropped_by_cause"
+    ]
     # when: from the log, the ticks each path went without its neighbour's data
     run = open_log(log / "run.mcap")
     ticks = []
-    for topic, _ns, payload in run.messages({c.topic for c in run.run_channels if c.topic.endswith("/out")}):
+    for _topic, _ns, payload in run.messages(
+        {c.topic for c in run.run_channels if c.topic.endswith("/out")}
+    ):
         out = messages.decode_out(payload, 2)
         if out.type == messages.OUT and out.unheard:
             ticks.append(out.k)
-    assert ticks and max(ticks) < 600 - 100, f"network drops at ticks {min(ticks)}..{max(ticks)} of 600"
+    assert ticks and max(ticks) < 600 - 100, (
+        f"network drops at ticks {min(ticks)}..{max(ticks)} of 600"
+    )
     res = verify(str(log / "run.mcap"))
     assert res["ok"], res["first_failure"]
     assert res["checked"] == res["expected"] == 5 * 600
-    print(f"\ncut h1-h2 for {window['off'] - window['on']:.2f} s: {window['dropped']} packets dropped; network "
-          f"drops {drops} at ticks {min(ticks)}-{max(ticks)}; {summary['ticks_per_s']} ticks/s")
+    print(
+        f"\ncut h1-h2 for {window['off'] - window['on']:.2f} s: {window['dropped']} packets dropped; network "
+        f"drops {drops} at ticks {min(ticks)}-{max(ticks)}; {summary['ticks_per_s']} ticks/s"
+    )

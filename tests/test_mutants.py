@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agent.core import AgentCore
-from agent.law import (
+from formation.agent.core import AgentCore
+from formation.agent.law import (
     FollowerInputs,
     ca_magnitude,
     collision_avoidance,
@@ -28,18 +28,20 @@ from agent.law import (
     w_ca,
     w_cp,
 )
-from analysis.metrics import (
+from formation.analysis.metrics import (
     METRIC_KEYS,
     compute_metrics,
     max_control_jump,
     pair_metrics,
     tracking_errors,
 )
-from contract.faults import first_tick
-from contract.messages import Inbox
-from contract.scenario import load_scenario, scenario_from_dict
-from contract.trajectory import Trajectory
-from orchestrator import simulate
+from formation.contract.faults import first_tick
+from formation.contract.messages import Inbox
+from formation.contract.scenario import load_scenario, scenario_from_dict
+from formation.contract.trajectory import Trajectory
+from formation.orchestrator import simulate
+from formation.world.faults import FaultModel
+from formation.world.links import RANGE, UP, LinkModel
 from tests.test_cli_simulate import (
     FAULTY_FAULTS,
     FAULTY_SET,
@@ -50,8 +52,6 @@ from tests.test_cli_simulate import (
     recount,
 )
 from tests.test_law import LAW
-from world.faults import FaultModel
-from world.links import RANGE, UP, LinkModel
 
 E1 = 1.0 - math.exp(-1.0)  # 1 - e^-1, the (1 - exp(-rho)) factor at rho = 1
 
@@ -74,10 +74,10 @@ def test_sign_is_numpys_sign_bit_for_bit() -> None:
     assert math.isnan(sign(math.nan))
 
 
-
 def fast_metrics(traj: Trajectory, scenario: Any, events: Any = (), chunk: int = 512) -> Any:
     """compute_metrics by the cell search (what the N > 64 path runs), in chunks of ``chunk``."""
     return compute_metrics(traj, scenario, events, chunk=chunk, pair_search="cells")
+
 
 def test_ca_magnitude_with_another_agent_radius() -> None:
     """r = 0.5 and r = 2 (the other tests all have r = 1, where 2r = 2/r): the gap is d - 2r."""
@@ -209,8 +209,17 @@ def test_formation_k3_term_with_k3_one_and_at_the_deadband() -> None:
 
 def field(r: float) -> dict[str, float]:
     """Example 1's field (docs/scenarios.md) with agent radius r."""
-    return {"r": r, "r_out": 5.0, "r_bar": 6.0, "R_t": 32.0, "R_in": 35.0, "R_out": 39.0,
-            "delta_ca": 200.0, "delta_conn": 200.0, "mu": 0.1}
+    return {
+        "r": r,
+        "r_out": 5.0,
+        "r_bar": 6.0,
+        "R_t": 32.0,
+        "R_in": 35.0,
+        "R_out": 39.0,
+        "delta_ca": 200.0,
+        "delta_conn": 200.0,
+        "mu": 0.1,
+    }
 
 
 def _chain(tau3_terms: list[dict[str, Any]], tau2_terms: list[dict[str, Any]] | None = None) -> Any:

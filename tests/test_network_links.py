@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from analysis.replay import verify
-from contract.trajectory import Trajectory
-from orchestrator import simulate
+from formation.analysis.replay import verify
+from formation.contract.trajectory import Trajectory
+from formation.orchestrator import simulate
 from tests.helpers import FORMATION, assert_same_trajectory, no_orphans  # noqa: F401  (autouse)
 
 OVERRIDES = ["run.T=3"]
@@ -27,10 +27,27 @@ OVERRIDES = ["run.T=3"]
 @pytest.fixture(scope="module")
 def network_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, Path, Path]:
     d = tmp_path_factory.mktemp("network")
-    proc = subprocess.run([*FORMATION, "run", "paper-example-1", *[x for o in OVERRIDES for x in ("--set", o)],
-                           "--links", "network", "--set", "run.link_timeout_ms=1000", "--out", str(d / "run"),
-                           "--trajectory", str(d / "t.npz"), "--json"],
-                          capture_output=True, text=True, timeout=180, check=False)
+    proc = subprocess.run(
+        [
+            *FORMATION,
+            "run",
+            "paper-example-1",
+            *[x for o in OVERRIDES for x in ("--set", o)],
+            "--links",
+            "network",
+            "--set",
+            "run.link_timeout_ms=1000",
+            "--out",
+            str(d / "run"),
+            "--trajectory",
+            str(d / "t.npz"),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        check=False,
+    )
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout.strip().splitlines()[-1]), d / "run" / "run.mcap", d / "t.npz"
 
@@ -39,25 +56,44 @@ def test_network_links_with_nothing_wrong_drop_nothing_and_equal_the_reference(n
     summary, _log, traj = network_run
     assert summary["links"] == "network"
     assert summary["network_drops"] == {} and summary["messages_dropped"] == 0, summary
-    assert_same_trajectory(Trajectory.load(traj), simulate("paper-example-1", overrides=OVERRIDES).trajectory)
+    assert_same_trajectory(
+        Trajectory.load(traj), simulate("paper-example-1", overrides=OVERRIDES).trajectory
+    )
 
 
-def test_the_network_links_log_verifies_and_reports_no_network_drops(network_run, tmp_path: Path) -> None:
+def test_the_network_links_log_verifies_and_reports_no_network_drops(
+    network_run, tmp_path: Path
+) -> None:
     _summary, log, _traj = network_run
     res = verify(str(log))
     assert res["ok"], res["first_failure"]
     assert res["checked"] == res["expected"] == 5 * 300 and res["checks"]["reports"] > 0
-    proc = subprocess.run([*FORMATION, "report", str(log), "--out", str(tmp_path / "rep"), "--json"],
-                          capture_output=True, text=True, timeout=120, check=False)
+    proc = subprocess.run(
+        [*FORMATION, "report", str(log), "--out", str(tmp_path / "rep"), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout.strip().splitlines()[-1])["network_drops"] == {}
 
 
 def test_a_bad_links_value_is_one_clear_line() -> None:
-    proc = subprocess.run([*FORMATION, "run", "paper-example-1", "--set", "run.links=wifi", "--no-record"],
-                          capture_output=True, text=True, timeout=60, check=False)
+    proc = subprocess.run(
+        [*FORMATION, "run", "paper-example-1", "--set", "run.links=wifi", "--no-record"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and "run.links" in proc.stderr, proc.stderr
-    proc = subprocess.run([*FORMATION, "run", "paper-example-1", "--set", "run.link_timeout_ms=0", "--no-record"],
-                          capture_output=True, text=True, timeout=60, check=False)
+    proc = subprocess.run(
+        [*FORMATION, "run", "paper-example-1", "--set", "run.link_timeout_ms=0", "--no-record"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert proc.returncode == 2 and "run.link_timeout_ms" in proc.stderr, proc.stderr

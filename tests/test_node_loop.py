@@ -21,12 +21,11 @@ from typing import Any
 
 import pytest
 
-from contract import messages
-from contract.keys import Keys
-from contract.logformat import META_RECORDING
-from contract.scenario import load_scenario
-from tests.helpers import free_port, module_cmd, no_orphans  # noqa: F401  (no_orphans: autouse)
-from transport.net import (
+from formation.contract import messages
+from formation.contract.keys import Keys
+from formation.contract.logformat import META_RECORDING
+from formation.contract.scenario import load_scenario
+from formation.transport.net import (
     EventQueue,
     StopRequested,
     ZenohOptions,
@@ -34,7 +33,8 @@ from transport.net import (
     listen_endpoint,
     open_session,
 )
-from transport.node import ALIVE, BatchedQueue, DeadlinePassed, NodeLoop, PeerLeft
+from formation.transport.node import ALIVE, BatchedQueue, DeadlinePassed, NodeLoop, PeerLeft
+from tests.helpers import free_port, module_cmd, no_orphans  # noqa: F401  (no_orphans: autouse)
 
 # --------------------------------------------------------------------------------------------
 # NodeLoop
@@ -205,7 +205,7 @@ def test_the_batched_queue_delivers_every_sample_in_order_and_wakes_at_a_stop() 
 
 
 class Recorder:
-    """``python -m recorder`` started by hand, linked to this test's session (which plays the
+    """``python -m formation.recorder`` started by hand, linked to this test's session (which plays the
     orchestrator's part where a test wants it)."""
 
     def __init__(self, tmp: Path, join_timeout: float = 10.0) -> None:
@@ -222,12 +222,31 @@ class Recorder:
             self.seen.put((str(sample.key_expr), str(sample.kind).upper().endswith("PUT")))
 
         self.live = self.session.liveliness().declare_subscriber(
-            self.keys.alive("recorder"), on_alive, history=True)
+            self.keys.alive("recorder"), on_alive, history=True
+        )
         self.proc = subprocess.Popen(
-            module_cmd("recorder", "--run", self.keys.run_id, "--scenario-json", spec,
-                       "--out", self.log, "--summary", self.summary, "--join-timeout", join_timeout,
-                       "--connect", self.endpoint, "--no-gossip", "--nice", 0),
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            module_cmd(
+                "recorder",
+                "--run",
+                self.keys.run_id,
+                "--scenario-json",
+                spec,
+                "--out",
+                self.log,
+                "--summary",
+                self.summary,
+                "--join-timeout",
+                join_timeout,
+                "--connect",
+                self.endpoint,
+                "--no-gossip",
+                "--nice",
+                0,
+            ),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
 
     def wait_listening(self, timeout_s: float = 30.0) -> None:
         try:
@@ -288,7 +307,8 @@ def _messages_in(path: Path, topic: str) -> int:
 
 
 def test_the_recorder_flushes_while_it_waits_and_ends_when_its_orchestrator_leaves(
-        recorder: Any) -> None:
+    recorder: Any,
+) -> None:
     r = recorder()
     token = r.session.liveliness().declare_token(r.keys.alive("orchestrator"))
     r.wait_listening()

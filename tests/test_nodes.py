@@ -19,17 +19,17 @@ import msgpack
 import numpy as np
 import pytest
 
-from agent.core import AgentCore
-from agent.process import AgentNode
-from contract import messages
-from contract.scenario import Scenario, load_scenario
-from leader.core import LeaderCore
-from leader.process import LeaderNode
-from simulation.reference import simulate_reference
+from formation.agent.core import AgentCore
+from formation.agent.process import AgentNode
+from formation.contract import messages
+from formation.contract.scenario import Scenario, load_scenario
+from formation.leader.core import LeaderCore
+from formation.leader.process import LeaderNode
+from formation.simulation.reference import simulate_reference
+from formation.world.core import WorldCore
+from formation.world.node import WorldNode
+from formation.world.tick import close_tick, open_tick, run_ticks
 from tests.helpers import assert_same_trajectory
-from world.core import WorldCore
-from world.node import WorldNode
-from world.tick import close_tick, open_tick, run_ticks
 
 
 @pytest.fixture(scope="module")
@@ -67,9 +67,13 @@ def _with(payload: bytes, **changes: Any) -> bytes:
 # --------------------------------------------------------------------------------------------
 
 
-def _agent(scenario: Scenario, fid: int = 1, nbr: list[bytes] | None = None) -> tuple[AgentNode, list[bytes]]:
+def _agent(
+    scenario: Scenario, fid: int = 1, nbr: list[bytes] | None = None
+) -> tuple[AgentNode, list[bytes]]:
     sent: list[bytes] = []
-    return AgentNode(AgentCore(scenario, fid), sent.append, None if nbr is None else nbr.append), sent
+    return AgentNode(
+        AgentCore(scenario, fid), sent.append, None if nbr is None else nbr.append
+    ), sent
 
 
 def _nbr_payloads(scenario: Scenario, fid: int) -> list[tuple[int, bytes]]:
@@ -111,8 +115,18 @@ def test_agent_answers_an_inbox_with_the_cores_output(ex1: Scenario) -> None:
     _fed(node, ex1, 1)
     assert node.drops.total == 0 and len(sent) == 1 and len(nbr) == 2
     out = messages.decode_out(sent[0], ex1.dim)
-    rows = [[float(j), *messages.decode_nbr(b, ex1.dim).p, *messages.decode_nbr(b, ex1.dim).v, 0.0, 0.0, 0.0, 0.0]
-            for j, b in _nbr_payloads(ex1, 1)]
+    rows = [
+        [
+            float(j),
+            *messages.decode_nbr(b, ex1.dim).p,
+            *messages.decode_nbr(b, ex1.dim).v,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        ]
+        for j, b in _nbr_payloads(ex1, 1)
+    ]
     expected = AgentCore(ex1, 1).step(dataclasses.replace(box, nbrs=rows))
     assert (out.type, out.k, out.src) == (messages.OUT, 0, 1)
     assert _bits(out.u) == _bits(expected.u)
@@ -147,9 +161,25 @@ def test_agent_answers_an_inbox_with_the_cores_output(ex1: Scenario) -> None:
         (lambda sc: _inbox_payload(sc, 1, k=5), "tick"),
         (lambda sc: _inbox_payload(sc, 1, k=-1), "tick"),
     ],
-    ids=["garbage", "empty", "not-a-map", "newer-version", "no-version", "wrong-type",
-         "tick-not-int", "short-vector", "nan", "ragged-rows", "too-few-links", "bad-link-code",
-         "true-state-half", "rows-not-list", "leader-width", "future-tick", "past-tick"],
+    ids=[
+        "garbage",
+        "empty",
+        "not-a-map",
+        "newer-version",
+        "no-version",
+        "wrong-type",
+        "tick-not-int",
+        "short-vector",
+        "nan",
+        "ragged-rows",
+        "too-few-links",
+        "bad-link-code",
+        "true-state-half",
+        "rows-not-list",
+        "leader-width",
+        "future-tick",
+        "past-tick",
+    ],
 )
 def test_agent_drops_and_counts_a_bad_inbox(ex1: Scenario, payload_of: Any, cause: str) -> None:
     node, sent = _agent(ex1, 1)
@@ -217,9 +247,9 @@ class FakeQueue:
 def test_a_follower_subscribes_to_exactly_its_neighbours_keys(name: str) -> None:
     """Through a fake transport: follower i's subscriptions are its inbox, the events, and one per
     graph neighbour j on j's own key; no other follower's key, no wildcard."""
-    from agent.process import subscribe_inputs
-    from contract.keys import Keys
-    from transport.node import NodeLoop
+    from formation.agent.process import subscribe_inputs
+    from formation.contract.keys import Keys
+    from formation.transport.node import NodeLoop
 
     sc = load_scenario(name)
     keys = Keys("unit")
@@ -228,7 +258,10 @@ def test_a_follower_subscribes_to_exactly_its_neighbours_keys(name: str) -> None
         loop = NodeLoop(session=object(), events=q)  # type: ignore[arg-type]
         subscribe_inputs(loop, keys, i, sc.topology.neighbours(i))
         agent_keys = {k for k in q.subscribed if "/agent/" in k}
-        assert agent_keys == {keys.agent_nbr(j) for j in sc.topology.neighbours(i)}, (i, q.subscribed)
+        assert agent_keys == {keys.agent_nbr(j) for j in sc.topology.neighbours(i)}, (
+            i,
+            q.subscribed,
+        )
         assert set(q.subscribed) - agent_keys == {keys.world_to(i), keys.events}
         assert not any("*" in k for k in q.subscribed), q.subscribed
         assert len(q.subscribed) == len(set(q.subscribed)) == 2 + len(sc.topology.neighbours(i))
@@ -239,12 +272,15 @@ def _nbr(sc: Scenario, j: int, k: int, p: float, src: int | None = None) -> byte
     return messages.encode_nbr(k, 0, j if src is None else src, [p] * sc.dim, z, z, z)
 
 
-def _node(sc: Scenario, fid: int, link_timeout_s: float | None = None
-          ) -> tuple[AgentNode, list[bytes], list[bytes], list[float | None]]:
+def _node(
+    sc: Scenario, fid: int, link_timeout_s: float | None = None
+) -> tuple[AgentNode, list[bytes], list[bytes], list[float | None]]:
     sent: list[bytes] = []
     nbr: list[bytes] = []
     timer: list[float | None] = []
-    node = AgentNode(AgentCore(sc, fid), sent.append, nbr.append, link_timeout_s, 0.75, timer.append)
+    node = AgentNode(
+        AgentCore(sc, fid), sent.append, nbr.append, link_timeout_s, 0.75, timer.append
+    )
     return node, sent, nbr, timer
 
 
@@ -287,7 +323,9 @@ def test_the_radio_applies_the_inboxs_link_states(ex1: Scenario) -> None:
     node.on_nbr(3, _nbr(ex1, 3, 1, 123.0))
     box = messages.decode_inbox(_inbox_payload(ex1, 1, k=1, ln=[0, 0], dl=[[3, 1]]), ex1.dim)
     heard = core.radio.deliver(box)
-    assert [r[:3] for r in heard.nbrs] == [[2.0, 5.0, 5.0], [3.0, 9.0, 9.0]] and heard.delayed == ((3, 1),)
+    assert [r[:3] for r in heard.nbrs] == [[2.0, 5.0, 5.0], [3.0, 9.0, 9.0]] and heard.delayed == (
+        (3, 1),
+    )
 
 
 def test_network_links_a_missing_datum_times_out_as_a_network_drop(ex1: Scenario) -> None:
@@ -314,13 +352,15 @@ def test_emulated_links_a_missing_datum_stalls_naming_the_path(ex1: Scenario) ->
     assert len(sent) == 1, "a stalled follower does not answer the tick any more"
     world, _ = _joined_world(ex1)
     _start_tick(world)
-    from world.node import PathFailed
+    from formation.world.node import PathFailed
 
     with pytest.raises(PathFailed, match=r"the path 2 -> 1 failed"):
         world.on_out(1, sent[0])
 
 
-def test_a_neighbour_that_rejoins_is_sent_the_current_data_again_once_in_view(ex1: Scenario) -> None:
+def test_a_neighbour_that_rejoins_is_sent_the_current_data_again_once_in_view(
+    ex1: Scenario,
+) -> None:
     """Follower 4 is back at tick 1 (its inbox says so: ``rj``): follower 2 sends it its data of
     tick 1 again, which 4's new process missed, once 4's new token is in view."""
     seen = {1, 3, 4}  # follower 2's neighbours, in view
@@ -331,7 +371,9 @@ def test_a_neighbour_that_rejoins_is_sent_the_current_data_again_once_in_view(ex
     assert [messages.decode_nbr(b, ex1.dim).k for b in nbr] == [0, 1]
     seen.discard(4)  # 4 was lost, then restarted: its new process's token is not in view yet
     node.on_inbox(_inbox_payload(ex1, 2, k=1, rj=[4]))
-    assert len(nbr) == 2  # its subscription may not be here yet (docs/architecture.md, Zenoh pitfall 1)
+    assert (
+        len(nbr) == 2
+    )  # its subscription may not be here yet (docs/architecture.md, Zenoh pitfall 1)
     seen.add(4)
     node.on_liveliness("formation/r/alive/agent/4", True)
     again = messages.decode_nbr(nbr[-1], ex1.dim)
@@ -343,7 +385,9 @@ def test_a_neighbour_that_rejoins_is_sent_the_current_data_again_once_in_view(ex
     assert other.radio.receive(2, messages.decode_nbr(nbr[1], ex1.dim), 1) == "duplicate"
 
 
-def test_a_neighbour_that_dies_before_it_sent_its_first_data_is_not_waited_for(ex1: Scenario) -> None:
+def test_a_neighbour_that_dies_before_it_sent_its_first_data_is_not_waited_for(
+    ex1: Scenario,
+) -> None:
     """Follower 2 killed in the middle of tick 0 (its token vanishes before its data of tick 0
     went out): follower 1 steps without it, counts the link as lost and says so in its out."""
     node, sent, _, _ = _node(ex1, 1)
@@ -353,7 +397,9 @@ def test_a_neighbour_that_dies_before_it_sent_its_first_data_is_not_waited_for(e
     assert sent == []
     node.on_liveliness("formation/r/alive/agent/2", False)
     (out,) = [messages.decode_out(b, ex1.dim) for b in sent]
-    assert out.gone == (2,) and out.unheard == () and node.core.radio.unheard == {"endpoint_lost": 1}
+    assert (
+        out.gone == (2,) and out.unheard == () and node.core.radio.unheard == {"endpoint_lost": 1}
+    )
     # with network links it cannot tell a dead neighbour from a closed link: a network drop
     net, net_sent, _, _ = _node(ex1, 1, link_timeout_s=5.0)
     net.alive_keys = {"formation/r/alive/agent/2": 2}
@@ -439,7 +485,9 @@ def _hello(sc: Scenario, fid: int, k: int = 0, src: int | None = None) -> bytes:
 
 def _out(sc: Scenario, fid: int, k: int, src: int | None = None, u: float = 0.0) -> bytes:
     z = np.zeros(sc.dim)
-    return messages.encode_out(k, k + 1, fid if src is None else src, np.full(sc.dim, u), z, z, z, z)
+    return messages.encode_out(
+        k, k + 1, fid if src is None else src, np.full(sc.dim, u), z, z, z, z
+    )
 
 
 def _start_tick(node: WorldNode) -> None:
@@ -492,7 +540,11 @@ def test_world_start_tick_sends_the_clock_then_one_inbox_per_follower(ex1: Scena
 @pytest.mark.parametrize(
     ("key_id", "payload_of", "cause"),
     [
-        (99, lambda sc: _out(sc, 99, 0), "sender"),  # a well-formed out from a follower not in the run
+        (
+            99,
+            lambda sc: _out(sc, 99, 0),
+            "sender",
+        ),  # a well-formed out from a follower not in the run
         (0, lambda sc: _out(sc, 0, 0), "sender"),
         (2, lambda sc: _out(sc, 2, 0, src=3), "sender"),  # src disagrees with the key
         (None, lambda sc: _out(sc, 2, 0), "sender"),  # a key that is not agent/<i>/out
@@ -509,12 +561,28 @@ def test_world_start_tick_sends_the_clock_then_one_inbox_per_follower(ex1: Scena
         (2, lambda sc: _out(sc, 2, -1), "tick"),
         (2, lambda sc: _hello(sc, 2), "duplicate"),  # a second process claiming active follower 2
     ],
-    ids=["unknown-id-99", "id-0", "src-not-key", "no-key-id", "src-string", "src-bool", "garbage",
-         "version", "short-data", "unheard-not-ids", "wrong-dim", "inf", "wrong-type", "future-tick",
-         "past-tick", "second-hello"],
+    ids=[
+        "unknown-id-99",
+        "id-0",
+        "src-not-key",
+        "no-key-id",
+        "src-string",
+        "src-bool",
+        "garbage",
+        "version",
+        "short-data",
+        "unheard-not-ids",
+        "wrong-dim",
+        "inf",
+        "wrong-type",
+        "future-tick",
+        "past-tick",
+        "second-hello",
+    ],
 )
-def test_world_drops_and_counts_a_bad_out(ex1: Scenario, key_id: int | None, payload_of: Any,
-                                          cause: str) -> None:
+def test_world_drops_and_counts_a_bad_out(
+    ex1: Scenario, key_id: int | None, payload_of: Any, cause: str
+) -> None:
     node, _ = _joined_world(ex1)
     _start_tick(node)
     node.on_out(key_id, payload_of(ex1))
@@ -564,8 +632,12 @@ def test_world_waits_for_every_out_and_the_leaders_next_state(ex1: Scenario) -> 
 def test_world_sums_the_counters_of_every_bye(ex1: Scenario) -> None:
     node, _ = _joined_world(ex1)
     node.on_out(None, b"junk")
-    node.on_bye("formation/r/bye/agent/3", messages.encode_bye(9, 0, 3, {"dropped": {"undecodable": 2}}))
-    node.on_bye("formation/r/bye/leader", messages.encode_bye(9, 0, "leader", {"dropped": {"tick": 1}}))
+    node.on_bye(
+        "formation/r/bye/agent/3", messages.encode_bye(9, 0, 3, {"dropped": {"undecodable": 2}})
+    )
+    node.on_bye(
+        "formation/r/bye/leader", messages.encode_bye(9, 0, "leader", {"dropped": {"tick": 1}})
+    )
     node.on_bye("formation/r/bye/agent/4", b"junk")
     c = node.counters()
     assert c["messages_dropped"] == 5
@@ -586,10 +658,14 @@ class InMemoryWorld(WorldNode):
 
     def wait_for_answers(self) -> None:
         self.deliver()
-        assert self.tick_complete, f"tick {self.core.k}: missing {sorted(self.expected - set(self.outs))}"
+        assert self.tick_complete, (
+            f"tick {self.core.k}: missing {sorted(self.expected - set(self.outs))}"
+        )
 
 
-def fake_lockstep(scenario: Scenario, shuffle_seed: int | None = None) -> tuple[WorldNode, list[AgentNode], LeaderNode]:
+def fake_lockstep(
+    scenario: Scenario, shuffle_seed: int | None = None
+) -> tuple[WorldNode, list[AgentNode], LeaderNode]:
     """The world's tick sequence (world/tick.py: run_ticks, as world/lockstep.py runs it) with
     every message passed through an in-memory queue.
 
@@ -601,7 +677,8 @@ def fake_lockstep(scenario: Scenario, shuffle_seed: int | None = None) -> tuple[
     to_world: collections.deque[tuple[str, int | None, bytes]] = collections.deque()
     to_leader: collections.deque[bytes] = collections.deque()
     to_agent: dict[int, collections.deque[tuple[str, int | None, bytes]]] = {
-        i: collections.deque() for i in scenario.ids}
+        i: collections.deque() for i in scenario.ids
+    }
 
     def world_send(kind: str, i: int, payload: bytes) -> None:
         if kind == "inbox":
@@ -613,18 +690,26 @@ def fake_lockstep(scenario: Scenario, shuffle_seed: int | None = None) -> tuple[
                 q.append(("event", None, payload))
 
     world = InMemoryWorld(scenario, world_send)
-    leader = LeaderNode(LeaderCore(scenario), scenario.run.ticks, lambda b: to_world.append(("leader", None, b)))
+    leader = LeaderNode(
+        LeaderCore(scenario), scenario.run.ticks, lambda b: to_world.append(("leader", None, b))
+    )
+
     def agent_publish(fid: int) -> Callable[[bytes], None]:
         return lambda b: to_world.append(("out", fid, b))
 
     def agent_publish_nbr(fid: int) -> Callable[[bytes], None]:
         """On agent/<fid>/nbr: to every graph neighbour, and to nobody else."""
+
         def put(b: bytes) -> None:
             for j in scenario.topology.neighbours(fid):
                 to_agent[j].append(("nbr", fid, b))
+
         return put
 
-    agents = [AgentNode(AgentCore(scenario, i), agent_publish(i), agent_publish_nbr(i)) for i in scenario.ids]
+    agents = [
+        AgentNode(AgentCore(scenario, i), agent_publish(i), agent_publish_nbr(i))
+        for i in scenario.ids
+    ]
 
     def deliver() -> None:
         """Run every queue dry; the world's messages of one round in a random order if asked."""
@@ -644,7 +729,9 @@ def fake_lockstep(scenario: Scenario, shuffle_seed: int | None = None) -> tuple[
                     if kind == "nbr":
                         agents[i - 1].on_nbr(key_id, payload)
                     else:
-                        (agents[i - 1].on_inbox if kind == "inbox" else agents[i - 1].on_event)(payload)
+                        (agents[i - 1].on_inbox if kind == "inbox" else agents[i - 1].on_event)(
+                            payload
+                        )
             batch = list(to_world)
             to_world.clear()
             if rng is not None:
@@ -669,7 +756,11 @@ def fake_lockstep(scenario: Scenario, shuffle_seed: int | None = None) -> tuple[
 
 @pytest.mark.parametrize(
     ("name", "overrides"),
-    [("paper-example-1", ["run.T=3"]), ("paper-example-2", ["run.T=3"]), ("cp-stress", ["run.T=2"])],
+    [
+        ("paper-example-1", ["run.T=3"]),
+        ("paper-example-2", ["run.T=3"]),
+        ("cp-stress", ["run.T=2"]),
+    ],
 )
 def test_fake_lockstep_equals_the_reference_bit_for_bit(name: str, overrides: list[str]) -> None:
     sc = load_scenario(name, overrides)
@@ -693,7 +784,9 @@ def test_fake_lockstep_does_not_depend_on_arrival_order() -> None:
 def test_out_with_non_numbers_is_dropped(field, value):
     import msgpack
 
-    good = messages.encode_out(0, 0, 1, np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2))
+    good = messages.encode_out(
+        0, 0, 1, np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2)
+    )
     obj = msgpack.unpackb(good)
     obj[field] = value
     with pytest.raises(messages.MessageError, match="malformed"):
@@ -708,8 +801,8 @@ def _bits(x: object) -> bytes:
 def test_distances_a_coordinate_at_a_time_are_the_reduction_bits() -> None:
     """world.sensing.distance_matrix (and results.pair_distances) add the squared coordinates one
     at a time: the same bits as sqrt(sum(rel * rel, axis=-1)), in 2-D and 3-D."""
-    from analysis.metrics import pair_distances
-    from world.sensing import distance_matrix
+    from formation.analysis.metrics import pair_distances
+    from formation.world.sensing import distance_matrix
 
     rng = np.random.default_rng(11)
     for m in (2, 3):
@@ -725,13 +818,21 @@ def test_distances_a_coordinate_at_a_time_are_the_reduction_bits() -> None:
 
 def test_a_malformed_leader_batch_is_dropped(ex1: Scenario) -> None:
     node, _ = _joined_world(ex1)
-    good = messages.decode_leader(messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], [0.0, 0.0])]), 2)
+    good = messages.decode_leader(
+        messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], [0.0, 0.0])]), 2
+    )
     assert good[0].k == 1 and good[0].u0_prev == [0.0, 0.0]
     for bad in (
-        _with(messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), p0=[]),          # no states
-        _with(messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), v0=[[1.0, 0.0]] * 2),  # unequal
-        _with(messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), p0=[["x", 0.0]]),  # not numbers
-        _with(messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), u0=None),          # not a list
+        _with(messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), p0=[]),  # no states
+        _with(
+            messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), v0=[[1.0, 0.0]] * 2
+        ),  # unequal
+        _with(
+            messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), p0=[["x", 0.0]]
+        ),  # not numbers
+        _with(
+            messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), u0=None
+        ),  # not a list
     ):
         before = node.drops.total
         node.on_leader(bad)
@@ -744,10 +845,26 @@ def test_heard_inbox_is_replace_of_its_neighbour_rows() -> None:
     ``heard_inbox`` fails here): the same as ``dataclasses.replace``."""
     import dataclasses
 
-    box = messages.Inbox(7, 3, [1.0, 2.0], [3.0, 4.0], [], [[2.0, 0.5, 0.5, 0.1, 0.1]], [9.0, 9.0, 1.0, 1.0],
-                         ((2, 1),), (0, 2), [1.5, 2.5], [3.5, 4.5], [0.01, 0.02], [0.03, 0.04], (5,))
+    box = messages.Inbox(
+        7,
+        3,
+        [1.0, 2.0],
+        [3.0, 4.0],
+        [],
+        [[2.0, 0.5, 0.5, 0.1, 0.1]],
+        [9.0, 9.0, 1.0, 1.0],
+        ((2, 1),),
+        (0, 2),
+        [1.5, 2.5],
+        [3.5, 4.5],
+        [0.01, 0.02],
+        [0.03, 0.04],
+        (5,),
+    )
     assert {f.name for f in dataclasses.fields(box)} == set(box.__slots__)
     for f in dataclasses.fields(box):  # every field set to something other than its default
         assert getattr(box, f.name) != f.default, f.name
     rows = [[2.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]]
-    assert messages.heard_inbox(box, rows, ((2, 1),)) == dataclasses.replace(box, nbrs=rows, delayed=((2, 1),))
+    assert messages.heard_inbox(box, rows, ((2, 1),)) == dataclasses.replace(
+        box, nbrs=rows, delayed=((2, 1),)
+    )

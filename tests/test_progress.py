@@ -6,11 +6,12 @@ import sys
 
 import pytest
 
-from cli.progress import ProgressDisplay
+from formation.cli.progress import ProgressDisplay
 
 
 def test_rich_progress_draws_on_stderr(capsys: pytest.CaptureFixture[str]) -> None:
     import rich.progress  # noqa: F401  (the progress extra, in [test]; the fallback is below)
+
     with ProgressDisplay("run x", 0.01, enabled=True) as progress:
         assert progress._rich is not None and progress._rich.console.file is sys.stderr
         for k in range(0, 101, 10):
@@ -18,8 +19,12 @@ def test_rich_progress_draws_on_stderr(capsys: pytest.CaptureFixture[str]) -> No
     assert capsys.readouterr().out == ""
 
 
-def test_the_fallback_draws_on_stderr(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setitem(sys.modules, "rich.progress", None)  # as without the extra: the import fails
+def test_the_fallback_draws_on_stderr(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(
+        sys.modules, "rich.progress", None
+    )  # as without the extra: the import fails
     with ProgressDisplay("run x", 0.01, enabled=True) as progress:
         assert progress._rich is None
         progress(0, 100)

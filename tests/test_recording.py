@@ -24,14 +24,14 @@ import msgpack
 import numpy as np
 import pytest
 
-from analysis.logfile import load_trajectory, open_log
-from contract import messages
-from contract.keys import Keys
-from contract.logformat import META_RUN, META_SCENARIO
-from contract.scenario import load_scenario
-from contract.trajectory import Trajectory
-from recorder.core import RecorderCore
-from simulation.reference import simulate_reference
+from formation.analysis.logfile import load_trajectory, open_log
+from formation.contract import messages
+from formation.contract.keys import Keys
+from formation.contract.logformat import META_RUN, META_SCENARIO
+from formation.contract.scenario import load_scenario
+from formation.contract.trajectory import Trajectory
+from formation.recorder.core import RecorderCore
+from formation.simulation.reference import simulate_reference
 from tests.helpers import FORMATION, assert_same_trajectory, no_orphans, star_port, zenoh_session  # noqa: F401
 from tests.log_helpers import nothing_left, scene_messages  # noqa: F401
 
@@ -39,9 +39,17 @@ T = 2.0
 OVERRIDES = ["--set", f"run.T={T}"]
 
 
-def _cli(*args: str, cwd: Path | None = None, timeout: float = 90.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*FORMATION, *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=cwd,
-                          check=False)
+def _cli(
+    *args: str, cwd: Path | None = None, timeout: float = 90.0
+) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [*FORMATION, *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=cwd,
+        check=False,
+    )
 
 
 def _last_json(text: str) -> dict[str, Any]:
@@ -69,20 +77,41 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """One recorded run of paper-example-1 (T = 2 s), by the CLI, with the default output path."""
     cwd = tmp_path_factory.mktemp("rec")
     run_id = f"rec-{uuid.uuid4().hex[:8]}"
-    proc = _cli("run", "paper-example-1", *OVERRIDES, "--run-id", run_id, "--json",
-                "--trajectory", cwd / "traj.npz", cwd=cwd)
+    proc = _cli(
+        "run",
+        "paper-example-1",
+        *OVERRIDES,
+        "--run-id",
+        run_id,
+        "--json",
+        "--trajectory",
+        cwd / "traj.npz",
+        cwd=cwd,
+    )
     assert proc.returncode == 0, proc.stderr
     _no_process_with(run_id)
     logs = sorted(cwd.glob("runs/*/run.mcap"))
     assert len(logs) == 1, list(cwd.rglob("*"))
-    return {"cwd": cwd, "log": logs[0], "summary": _last_json(proc.stdout), "stdout": proc.stdout,
-            "stderr": proc.stderr, "run_id": run_id}
+    return {
+        "cwd": cwd,
+        "log": logs[0],
+        "summary": _last_json(proc.stdout),
+        "stdout": proc.stdout,
+        "stderr": proc.stderr,
+        "run_id": run_id,
+    }
 
 
-def test_run_records_by_default_and_prints_the_path_and_the_next_command(recorded: dict[str, Any]) -> None:
+def test_run_records_by_default_and_prints_the_path_and_the_next_command(
+    recorded: dict[str, Any],
+) -> None:
     log = recorded["log"]
     rel = log.relative_to(recorded["cwd"])
-    assert rel.parts[0] == "runs" and rel.parts[1].endswith("-paper-example-1") and rel.name == "run.mcap"
+    assert (
+        rel.parts[0] == "runs"
+        and rel.parts[1].endswith("-paper-example-1")
+        and rel.name == "run.mcap"
+    )
     # the stamp is UTC: YYYYmmddTHHMMSSZ
     assert len(rel.parts[1].split("-", 1)[0]) == 16 and rel.parts[1][15] == "Z"
     err = recorded["stderr"]
@@ -161,18 +190,26 @@ def test_scene_channels_decode_from_the_descriptors_in_the_file(recorded: dict[s
     for _t, update in frames:
         ids = [e.id for e in update.entities]
         followers = [i for i in ids if i.startswith("follower/")]
-        assert sorted(followers) == [f"follower/{i}" for i in range(1, 6)]  # one entity per follower
+        assert sorted(followers) == [
+            f"follower/{i}" for i in range(1, 6)
+        ]  # one entity per follower
         assert ids.count("leader") == 1
         ent = {e.id: e for e in update.entities}
-        assert all(len(ent[f].spheres) == 1 and ent[f].spheres[0].size.x == 2.0 for f in followers)  # radius r = 1
+        assert all(
+            len(ent[f].spheres) == 1 and ent[f].spheres[0].size.x == 2.0 for f in followers
+        )  # radius r = 1
         assert ent["follower/1"].frame_id == "world"
-        assert all(sphere.pose.position.z == 0.0 for f in followers for sphere in ent[f].spheres)  # 2-D at z = 0
+        assert all(
+            sphere.pose.position.z == 0.0 for f in followers for sphere in ent[f].spheres
+        )  # 2-D at z = 0
         lines = ent["links"].lines
         assert sum(len(line.points) for line in lines) == 2 * 6  # every graph link, both ends
     shells = scene_messages(recorded["log"], "/scene/shells")
     assert len(shells) == len(frames)
     events = scene_messages(recorded["log"], "/events")
-    assert any("join" in log.message for _t, log in events) and any("end" in log.message for _t, log in events)
+    assert any("join" in log.message for _t, log in events) and any(
+        "end" in log.message for _t, log in events
+    )
 
 
 def test_a_sigkilled_recorder_leaves_a_log_that_log_recover_repairs(tmp_path: Path) -> None:
@@ -184,9 +221,25 @@ def test_a_sigkilled_recorder_leaves_a_log_that_log_recover_repairs(tmp_path: Pa
     endpoint = f"tcp/127.0.0.1:{port}"
     keys = Keys(run_id)
     got: queue.SimpleQueue[str] = queue.SimpleQueue()
-    proc = subprocess.Popen([*FORMATION, "run", "paper-example-1", "--set", "run.T=8", "--run-id", run_id,
-                             "--listen", endpoint, "--out", tmp_path / "run", "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            *FORMATION,
+            "run",
+            "paper-example-1",
+            "--set",
+            "run.T=8",
+            "--run-id",
+            run_id,
+            "--listen",
+            endpoint,
+            "--out",
+            tmp_path / "run",
+            "--json",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         # Our own subscriber on the run's key space counts what the run sends. The run is a star
         # (docs/architecture.md): linked to the orchestrator and the world (port + 1), we hear the
@@ -195,7 +248,11 @@ def test_a_sigkilled_recorder_leaves_a_log_that_log_recover_repairs(tmp_path: Pa
         session = _connect(endpoint, deadline_s=20.0, world=f"tcp/127.0.0.1:{port + 1}", run=proc)
         with session:
             relay = f"{keys.prefix}/world/relay"
-            copied = (f"{keys.prefix}/world/to/", f"{keys.prefix}/world/clock", f"{keys.prefix}/world/state")
+            copied = (
+                f"{keys.prefix}/world/to/",
+                f"{keys.prefix}/world/clock",
+                f"{keys.prefix}/world/state",
+            )
 
             def count(sample: Any) -> None:
                 key = str(sample.key_expr)
@@ -260,27 +317,35 @@ def test_a_sigkilled_recorder_leaves_a_log_that_log_recover_repairs(tmp_path: Pa
     for topic_src, got_seqs in seqs.items():
         assert got_seqs == list(range(len(got_seqs))), topic_src  # a clean prefix of every stream
     lost = sent_at_kill - run_messages
-    assert lost < 500, f"recovered {run_messages} of about {sent_at_kill} messages sent before the kill"
+    assert lost < 500, (
+        f"recovered {run_messages} of about {sent_at_kill} messages sent before the kill"
+    )
     # The recovered log reads as a run log: info works (the loss is unknown: no final counts).
     info = _cli("info", fixed)
     assert info.returncode == 0 and "unknown" in info.stdout, info.stderr
     _no_process_with(run_id)
 
 
-def _connect(endpoint: str, deadline_s: float, world: str, run: subprocess.Popen[str] | None = None) -> Any:
+def _connect(
+    endpoint: str, deadline_s: float, world: str, run: subprocess.Popen[str] | None = None
+) -> Any:
     """A session connected to the orchestrator's endpoint and another of the run's (the world's or
     the recorder's; no gossip: the run is a star), once they listen (deadline). A ``run`` that
     exits meanwhile fails the test with its own error."""
-    from contract.errors import UserError
-    from transport.net import ConnectFailed, ZenohOptions, open_session
+    from formation.contract.errors import UserError
+    from formation.transport.net import ConnectFailed, ZenohOptions, open_session
 
     end = time.monotonic() + deadline_s
     while True:
         try:
-            return open_session(ZenohOptions(connect=(endpoint, world), gossip=False, connect_timeout_s=1.0))
+            return open_session(
+                ZenohOptions(connect=(endpoint, world), gossip=False, connect_timeout_s=1.0)
+            )
         except (UserError, ConnectFailed):  # not listening yet: Zenoh retried for 1 s
             if run is not None and run.poll() is not None:
-                pytest.fail(f"the run exited with {run.returncode} before it listened: {run.communicate()[1]}")
+                pytest.fail(
+                    f"the run exited with {run.returncode} before it listened: {run.communicate()[1]}"
+                )
             if time.monotonic() > end:
                 raise
             time.sleep(0.05)
@@ -308,18 +373,36 @@ def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> N
     port = star_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     keys = Keys(run_id)
-    proc = subprocess.Popen([*FORMATION, "run", "paper-example-1", *OVERRIDES, "--run-id", run_id, "--listen",
-                             endpoint, "--out", tmp_path / "run", "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            *FORMATION,
+            "run",
+            "paper-example-1",
+            *OVERRIDES,
+            "--run-id",
+            run_id,
+            "--listen",
+            endpoint,
+            "--out",
+            tmp_path / "run",
+            "--json",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         # the run is a star: the recorder listens beside the orchestrator (port + 2); the liar's
         # bye must reach it directly
-        with _connect(endpoint, deadline_s=20.0, world=f"tcp/127.0.0.1:{port + 2}", run=proc) as session:
-            from transport.net import declare_publisher
+        with _connect(
+            endpoint, deadline_s=20.0, world=f"tcp/127.0.0.1:{port + 2}", run=proc
+        ) as session:
+            from formation.transport.net import declare_publisher
 
             seen: queue.SimpleQueue[str] = queue.SimpleQueue()
-            live = session.liveliness().declare_subscriber(keys.alive("recorder"), lambda s: seen.put("x"),
-                                                           history=True)
+            live = session.liveliness().declare_subscriber(
+                keys.alive("recorder"), lambda s: seen.put("x"), history=True
+            )
             try:
                 seen.get(timeout=30.0)
             except queue.Empty:
@@ -335,35 +418,51 @@ def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> N
     assert proc.returncode == 5, err
     summary = _last_json(out)
     assert summary["messages_lost"] > 0 and summary["lost_by_key"].get("leader/state", 0) > 0
-    assert summary["exit_code"] == 5 and summary["error"].startswith("recording lost "), summary["error"]
-    assert summary["ticks_done"] == summary["ticks"] and isinstance(summary["final_pos_error"], float)
+    assert summary["exit_code"] == 5 and summary["error"].startswith("recording lost "), summary[
+        "error"
+    ]
+    assert summary["ticks_done"] == summary["ticks"] and isinstance(
+        summary["final_pos_error"], float
+    )
     assert "RECORDING LOST" in err
     _no_process_with(run_id)
 
 
-def test_direct_subscription_records_the_same_messages(recorded: dict[str, Any], tmp_path: Path) -> None:
+def test_direct_subscription_records_the_same_messages(
+    recorded: dict[str, Any], tmp_path: Path
+) -> None:
     """The recorder subscribed to every key itself (no world relay) gets the same messages, and
     the followers' messages to their neighbours (agent/<i>/nbr, which the relay does not carry:
     their data is in each out too); the log verifies."""
-    from orchestrator.api import run
-    from orchestrator.recording import RecordOptions
+    from formation.orchestrator.api import run
+    from formation.orchestrator.recording import RecordOptions
 
-    res = run("paper-example-1", overrides=[f"run.T={T}"], record=RecordOptions(path=tmp_path / "d" / "run.mcap", direct=True))
+    res = run(
+        "paper-example-1",
+        overrides=[f"run.T={T}"],
+        record=RecordOptions(path=tmp_path / "d" / "run.mcap", direct=True),
+    )
     assert res.info["messages_lost"] == 0
 
     def counts(path: Path) -> dict[str, int]:
         log = open_log(path)
-        return {log.relative(c.topic): c.count for c in log.run_channels if not c.topic.endswith(("/world/progress", "/heartbeat/world"))}  # by the wall clock
+        return {
+            log.relative(c.topic): c.count
+            for c in log.run_channels
+            if not c.topic.endswith(("/world/progress", "/heartbeat/world"))
+        }  # by the wall clock
 
     direct = counts(tmp_path / "d" / "run.mcap")
     nbr = {key: direct.pop(key) for key in [k for k in direct if k.endswith("/nbr")]}
     assert nbr == {f"agent/{i}/nbr": res.scenario.run.ticks + 1 for i in res.scenario.ids}
     assert direct == counts(recorded["log"])
-    from analysis.replay import verify
+    from formation.analysis.replay import verify
 
     assert verify(str(tmp_path / "d" / "run.mcap"))["ok"]
-    assert_same_trajectory(load_trajectory(open_log(tmp_path / "d" / "run.mcap"))[0],
-                           load_trajectory(open_log(recorded["log"]))[0])
+    assert_same_trajectory(
+        load_trajectory(open_log(tmp_path / "d" / "run.mcap"))[0],
+        load_trajectory(open_log(recorded["log"]))[0],
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -385,8 +484,10 @@ def test_recorder_counts_gaps_tails_and_restarts(tmp_path: Path) -> None:
     core.on_sample(out, messages.encode_out(2, 3, 3, z, z, z, z, z))  # seq 2 never arrived
     core.on_sample(out, messages.encode_hello(-1, 0, 3, z, z, 2))  # a restarted process
     core.on_sample(out, messages.encode_out(3, 1, 3, z, z, z, z, z))
-    core.on_sample("formation/unit/bye/agent/3",
-                   messages.encode_bye(5, 9, 3, {"sent_by_key": {"agent/3/out": 4}}))  # seq 2, 3 never came
+    core.on_sample(
+        "formation/unit/bye/agent/3",
+        messages.encode_bye(5, 9, 3, {"sent_by_key": {"agent/3/out": 4}}),
+    )  # seq 2, 3 never came
     s = core.summary()
     assert s["lost_by_key"] == {"agent/3/out": 1 + 2}
     assert s["messages_lost"] == 3 and s["messages_recorded"] == 6 and s["messages_sent"] == 9
@@ -398,9 +499,22 @@ def test_world_state_round_trip() -> None:
     rng = np.random.default_rng(1)
     p, v, ph, vh = (rng.normal(size=(4, 3)) for _ in range(4))
     u = rng.normal(size=(4, 3))
-    payload = messages.encode_world_state(7, 7, 0.07, p, v, ph, vh, np.ones(3), np.zeros(3),
-                                          np.array([0, 1, 3], dtype=np.int8), np.array([True, False, True, True]),
-                                          np.array([True, True, False, True]), u, np.ones(3))
+    payload = messages.encode_world_state(
+        7,
+        7,
+        0.07,
+        p,
+        v,
+        ph,
+        vh,
+        np.ones(3),
+        np.zeros(3),
+        np.array([0, 1, 3], dtype=np.int8),
+        np.array([True, False, True, True]),
+        np.array([True, True, False, True]),
+        u,
+        np.ones(3),
+    )
     st = messages.decode_world_state(payload)
     assert st.k == 7 and st.t == 0.07
     for a, b in ((st.p, p), (st.v, v), (st.p0hat, ph), (st.v0hat, vh), (st.u_prev, u)):
@@ -413,7 +527,7 @@ def test_world_state_round_trip() -> None:
 def _leader_messages(ticks: int) -> int:
     """How many messages the leader sends in a run of this many ticks: its first (ticks 0 ..
     LEADER_AHEAD), then one per clock (every CLOCK_EVERY ticks) that has new ticks to send."""
-    from contract.messages import CLOCK_EVERY, LEADER_AHEAD
+    from formation.contract.messages import CLOCK_EVERY, LEADER_AHEAD
 
     sent, nxt = 1, min(LEADER_AHEAD, ticks) + 1
     for k in range(0, ticks, CLOCK_EVERY):

@@ -25,11 +25,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from contract import messages
-from contract.keys import Keys
-from orchestrator import run, simulate
-from orchestrator.certs import make_certs
-from orchestrator.recording import RecordOptions
+from formation.contract import messages
+from formation.contract.keys import Keys
+from formation.orchestrator import run, simulate
+from formation.orchestrator.certs import make_certs
+from formation.orchestrator.recording import RecordOptions
+from formation.transport.net import ConnectFailed, ZenohOptions, declare_publisher, open_session
 from tests.helpers import (  # noqa: F401 (fixture)
     ReportingThread,
     assert_same_trajectory,
@@ -37,9 +38,8 @@ from tests.helpers import (  # noqa: F401 (fixture)
     no_orphans,
     star_port,
 )
-from transport.net import ConnectFailed, ZenohOptions, declare_publisher, open_session
 
-FORMATION = [sys.executable, "-m", "cli"]
+FORMATION = [sys.executable, "-m", "formation.cli"]
 T = 6.0  # simulated s; paced at real time, so the run ticks for T s of wall time
 SHORT = [f"run.T={T:g}"]
 ROGUE_TIMEOUT_S = 2.0  # a refused session is only known when Zenoh gives up trying
@@ -79,16 +79,24 @@ def secured(mode: str, tmp_path: Path) -> Secured:
         good.write_text("alice:correct-horse\n")
         bad.write_text("alice:wrong\n")
         right = ZenohOptions(auth_file=str(good))
-        return Secured(run=right, good=right, proto="tcp",
-                       rogues={"wrong password": ZenohOptions(auth_file=str(bad)),
-                               "no credentials": ZenohOptions()})
+        return Secured(
+            run=right,
+            good=right,
+            proto="tcp",
+            rogues={
+                "wrong password": ZenohOptions(auth_file=str(bad)),
+                "no credentials": ZenohOptions(),
+            },
+        )
     ours, theirs = tmp_path / "ours", tmp_path / "theirs"
     make_certs(str(ours), ["local=127.0.0.1"])
     make_certs(str(theirs), ["local=127.0.0.1"])  # a CA of their own
-    return Secured(run=ZenohOptions(tls_dir=str(ours)), proto="tls",
-                   good=ZenohOptions(tls_dir=str(ours), tls_host="local"),
-                   rogues={"foreign certificate":
-                           ZenohOptions(tls_dir=str(theirs), tls_host="local")})
+    return Secured(
+        run=ZenohOptions(tls_dir=str(ours)),
+        proto="tls",
+        good=ZenohOptions(tls_dir=str(ours), tls_host="local"),
+        rogues={"foreign certificate": ZenohOptions(tls_dir=str(theirs), tls_host="local")},
+    )
 
 
 class Attack(ReportingThread):
@@ -120,20 +128,27 @@ class Attack(ReportingThread):
                         payload = clock.get(timeout=max(end - time.monotonic(), 0.0))
                 except queue.Empty:
                     if state["k"] < wait_for:
-                        raise TimeoutError(f"the world's clock did not say tick {wait_for} within "
-                                           f"{deadline_s:g} s (at {state['k']})") from None
+                        raise TimeoutError(
+                            f"the world's clock did not say tick {wait_for} within "
+                            f"{deadline_s:g} s (at {state['k']})"
+                        ) from None
                     return state["k"]
                 msg = messages.decode_clock(payload)
                 state["k"], state["end"] = max(state["k"], msg["k"]), state["end"] or msg["end"]
 
-        insider = dataclasses.replace(self.sec.good, connect=self.hubs, gossip=False,
-                                      connect_timeout_s=20.0)
+        insider = dataclasses.replace(
+            self.sec.good, connect=self.hubs, gossip=False, connect_timeout_s=20.0
+        )
         with open_session(insider) as s:
-            sub = s.declare_subscriber(self.keys.world_clock,
-                                       lambda smp: clock.put(smp.payload.to_bytes()))
+            sub = s.declare_subscriber(
+                self.keys.world_clock, lambda smp: clock.put(smp.payload.to_bytes())
+            )
             self.k_start = tick(wait_for=5, deadline_s=20.0)
-            threads = [threading.Thread(target=self._rogue, args=(name, opts, hub), daemon=True)
-                       for name, opts in self.sec.rogues.items() for hub in self.hubs]
+            threads = [
+                threading.Thread(target=self._rogue, args=(name, opts, hub), daemon=True)
+                for name, opts in self.sec.rogues.items()
+                for hub in self.hubs
+            ]
             for th in threads:
                 th.start()
             for th in threads:
@@ -144,8 +159,9 @@ class Attack(ReportingThread):
             del sub
 
     def _rogue(self, name: str, opts: ZenohOptions, hub: str) -> None:
-        rogue = dataclasses.replace(opts, connect=(hub,), gossip=False,
-                                    connect_timeout_s=ROGUE_TIMEOUT_S)
+        rogue = dataclasses.replace(
+            opts, connect=(hub,), gossip=False, connect_timeout_s=ROGUE_TIMEOUT_S
+        )
         try:
             with open_session(rogue) as s:
                 put_all(s, bad_messages(self.keys, self.k_start, self.dim))
@@ -168,8 +184,13 @@ def test_a_rogue_is_refused_by_every_hub_of_a_live_run_and_an_insider_is_counted
         attack.start()
         attacks.append(attack)
 
-    res = run("paper-example-1", overrides=SHORT, zenoh=dataclasses.replace(sec.run, listen=(hubs[0],)),
-              on_running=on_running, record=RecordOptions(speed=1.0))
+    res = run(
+        "paper-example-1",
+        overrides=SHORT,
+        zenoh=dataclasses.replace(sec.run, listen=(hubs[0],)),
+        on_running=on_running,
+        record=RecordOptions(speed=1.0),
+    )
     (attack,) = attacks
     attack.join(timeout=30)
     assert not attack.is_alive(), "the attack did not finish"
@@ -207,28 +228,56 @@ def test_refused_with_a_clear_message_while_the_right_one_joins(tmp_path, mode):
         run_flags = ["--tls", str(tmp_path / "ours")]
         swap = (str(tmp_path / "ours"), str(tmp_path / "theirs"))
     listen = f"{'tls' if mode == 'certificate' else 'tcp'}/127.0.0.1:{star_port()}"  # --manual needs an address
-    orch = subprocess.Popen([*FORMATION, "run", "--set", "run.T=2", "--manual", "3", *run_flags,
-                             "--listen", listen, "--join-timeout", "60", "--json", "--no-record"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    orch = subprocess.Popen(
+        [
+            *FORMATION,
+            "run",
+            "--set",
+            "run.T=2",
+            "--manual",
+            "3",
+            *run_flags,
+            "--listen",
+            listen,
+            "--join-timeout",
+            "60",
+            "--json",
+            "--no-record",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         args = hand_command(orch)
         if mode == "certificate":
             args += ["--tls-host", "local"]
         wrong = [swap[1] if a == swap[0] else a for a in args]
         wrong[wrong.index("--join-timeout") + 1] = "3"
-        refused = subprocess.run([sys.executable, "-m", "agent", *wrong], capture_output=True,
-                                 text=True, timeout=60, check=False)
+        refused = subprocess.run(
+            [sys.executable, "-m", "formation.agent", *wrong],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
         assert orch.poll() is None, "the run ended before the impostor's attempt did"
         assert refused.returncode == 3, refused.stderr
         hubs = [wrong[i + 1] for i, a in enumerate(wrong) if a == "--connect"]
         for hub in hubs:
-            assert f"{hub} answers, but the Zenoh session was refused" in refused.stderr, \
+            assert f"{hub} answers, but the Zenoh session was refused" in refused.stderr, (
                 refused.stderr
+            )
         assert "nothing answers" not in refused.stderr, refused.stderr
         assert len(refused.stderr.strip().splitlines()) == 1, refused.stderr
         assert "Traceback" not in refused.stderr
-        joined_ok = subprocess.run([sys.executable, "-m", "agent", *args], capture_output=True,
-                                   text=True, timeout=120, check=False)
+        joined_ok = subprocess.run(
+            [sys.executable, "-m", "formation.agent", *args],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=False,
+        )
         assert joined_ok.returncode == 0, joined_ok.stderr
         out, err = orch.communicate(timeout=120)
         assert orch.returncode == 0, err
@@ -244,28 +293,54 @@ def test_a_refusal_is_told_as_one_also_when_the_run_ended_meanwhile(tmp_path):
     good, bad = tmp_path / "auth.txt", tmp_path / "bad.txt"
     good.write_text("alice:correct-horse\n")
     bad.write_text("alice:wrong\n")
-    orch = subprocess.Popen([*FORMATION, "run", "--set", "run.T=2", "--manual", "3", "--auth",
-                             str(good), "--listen", f"tcp/127.0.0.1:{star_port()}", "--join-timeout", "3",
-                             "--json", "--no-record"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    orch = subprocess.Popen(
+        [
+            *FORMATION,
+            "run",
+            "--set",
+            "run.T=2",
+            "--manual",
+            "3",
+            "--auth",
+            str(good),
+            "--listen",
+            f"tcp/127.0.0.1:{star_port()}",
+            "--join-timeout",
+            "3",
+            "--json",
+            "--no-record",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     follower = None
     try:
         args = [str(bad) if a == str(good) else a for a in hand_command(orch)]
         args[args.index("--join-timeout") + 1] = "8"
-        follower = subprocess.Popen([sys.executable, "-m", "agent", *args],
-                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        follower = subprocess.Popen(
+            [sys.executable, "-m", "formation.agent", *args],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         _, run_err = orch.communicate(timeout=60)
         assert orch.returncode == 3, "the run should have given up waiting for follower 3"
         # the run's side (item 9): not only "not joined", but that sessions were refused meanwhile
         assert "not joined after 3 s: agent 3 (started by hand)" in run_err, run_err
-        assert "sessions to this run's endpoints were refused meanwhile" in run_err and "--auth" in run_err, run_err
+        assert (
+            "sessions to this run's endpoints were refused meanwhile" in run_err
+            and "--auth" in run_err
+        ), run_err
         assert follower.poll() is None, "the follower gave up before the run did"
         _, err = follower.communicate(timeout=60)
         assert follower.returncode == 3, err
         hubs = [args[i + 1] for i, a in enumerate(args) if a == "--connect"]
         for hub in hubs:
-            assert (f"{hub} answered, but the Zenoh session was refused" in err
-                    and "it answers no more (the run may have ended)" in err), err
+            assert (
+                f"{hub} answered, but the Zenoh session was refused" in err
+                and "it answers no more (the run may have ended)" in err
+            ), err
         assert "nothing answers" not in err and len(err.strip().splitlines()) == 1, err
     finally:
         stop(orch)
@@ -279,9 +354,27 @@ def test_nothing_answers_is_not_a_refusal(tmp_path):
     bad = tmp_path / "bad.txt"
     bad.write_text("alice:wrong\n")
     endpoint = f"tcp/127.0.0.1:{star_port()}"  # nobody listens there
-    proc = subprocess.run([sys.executable, "-m", "agent", "--id", "3", "--run", "nosuch",
-                           "--join-timeout", "1", "--connect", endpoint, "--auth", str(bad)],
-                          capture_output=True, text=True, timeout=60, check=False)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "formation.agent",
+            "--id",
+            "3",
+            "--run",
+            "nosuch",
+            "--join-timeout",
+            "1",
+            "--connect",
+            endpoint,
+            "--auth",
+            str(bad),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert proc.returncode == 3, proc.stderr
     assert f"nothing answers at {endpoint}" in proc.stderr, proc.stderr
     assert "refused" not in proc.stderr, proc.stderr
@@ -295,33 +388,81 @@ def stop(proc: subprocess.Popen[str]) -> None:
 
 
 def test_missing_certificate_is_a_clear_error(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "agent", "--id", "1", "--run", "x", "--connect",
-                           "tls/127.0.0.1:9", "--tls", str(tmp_path), "--tls-host", "h9"],
-                          capture_output=True, text=True, timeout=60, check=False)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "formation.agent",
+            "--id",
+            "1",
+            "--run",
+            "x",
+            "--connect",
+            "tls/127.0.0.1:9",
+            "--tls",
+            str(tmp_path),
+            "--tls-host",
+            "h9",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert proc.returncode == 2
     assert f"no ca file {Path(tmp_path) / 'ca.pem'}" in proc.stderr, proc.stderr
 
 
 @pytest.mark.parametrize("spec", ["lab1", "=1.2.3.4", "a/b=1.2.3.4"])
 def test_bad_certs_host_flag(tmp_path, spec):
-    proc = subprocess.run([*FORMATION, "certs", str(tmp_path), "--host", spec], capture_output=True,
-                          text=True, timeout=60, check=False)
+    proc = subprocess.run(
+        [*FORMATION, "certs", str(tmp_path), "--host", spec],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert proc.returncode == 2 and "expected NAME=ADDRESS" in proc.stderr
 
 
 def test_certs_writes_one_bundle_per_host_and_the_ca_key_stays(tmp_path):
     """Issue 15, item 10: DIR/NAME/ holds exactly what host NAME needs (the CA certificate, its
     own certificate and key), the CA key is only in DIR, and each bundle verifies on its own."""
-    proc = subprocess.run([*FORMATION, "certs", str(tmp_path), "--host", "lab1=10.0.0.1", "--host",
-                           "lab2=lab2.example"], capture_output=True, text=True, timeout=60, check=False)
+    proc = subprocess.run(
+        [
+            *FORMATION,
+            "certs",
+            str(tmp_path),
+            "--host",
+            "lab1=10.0.0.1",
+            "--host",
+            "lab2=lab2.example",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert proc.returncode == 0, proc.stderr
-    assert sorted(p.name for p in tmp_path.iterdir() if p.is_file() and p.suffix == ".pem") == ["ca-key.pem", "ca.pem"]
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_file() and p.suffix == ".pem") == [
+        "ca-key.pem",
+        "ca.pem",
+    ]
     for name in ("lab1", "lab2"):
         bundle = tmp_path / name
-        assert sorted(p.name for p in bundle.iterdir()) == ["ca.pem", f"{name}-key.pem", f"{name}.pem"]
+        assert sorted(p.name for p in bundle.iterdir()) == [
+            "ca.pem",
+            f"{name}-key.pem",
+            f"{name}.pem",
+        ]
         assert (bundle / f"{name}-key.pem").stat().st_mode & 0o077 == 0
-        check = subprocess.run(["openssl", "verify", "-CAfile", str(bundle / "ca.pem"), str(bundle / f"{name}.pem")],
-                               capture_output=True, text=True, timeout=30, check=False)
+        check = subprocess.run(
+            ["openssl", "verify", "-CAfile", str(bundle / "ca.pem"), str(bundle / f"{name}.pem")],
+            capture_output=True,
+            text=True,
+            timeout=30,
+            check=False,
+        )
         assert check.returncode == 0, check.stdout + check.stderr
     assert not list(tmp_path.rglob("*/ca-key.pem")), "a bundle holds the CA's key"
 
@@ -329,8 +470,13 @@ def test_certs_writes_one_bundle_per_host_and_the_ca_key_stays(tmp_path):
 def test_an_openssl_failure_is_one_plain_line(tmp_path):
     (tmp_path / "ca.pem").write_text("not a certificate\n")  # an existing (broken) CA is reused
     (tmp_path / "ca-key.pem").write_text("not a key\n")
-    proc = subprocess.run([*FORMATION, "certs", str(tmp_path), "--host", "lab1=10.0.0.1"], capture_output=True,
-                          text=True, timeout=60, check=False)
+    proc = subprocess.run(
+        [*FORMATION, "certs", str(tmp_path), "--host", "lab1=10.0.0.1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "openssl x509 -req failed: " in lines[0], lines
@@ -348,25 +494,60 @@ def test_a_follower_hosts_certificate_may_publish_only_its_own_followers_keys(tm
     make_certs(str(tmp_path / "certs"), ["local=127.0.0.1", "lab2=127.0.0.1", "lab3=127.0.0.1"])
     port = star_port()
     hubs = tuple(f"tls/127.0.0.1:{port + i}" for i in range(3))  # orchestrator, world, recorder
-    orch = subprocess.Popen([*FORMATION, "run", "--set", "run.T=4", "--realtime", "--manual", "5", "--listen",
-                             hubs[0], "--tls", str(tmp_path / "certs"), "--out", str(tmp_path / "rec"), "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    orch = subprocess.Popen(
+        [
+            *FORMATION,
+            "run",
+            "--set",
+            "run.T=4",
+            "--realtime",
+            "--manual",
+            "5",
+            "--listen",
+            hubs[0],
+            "--tls",
+            str(tmp_path / "certs"),
+            "--out",
+            str(tmp_path / "rec"),
+            "--json",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     follower = None
     try:
         args = hand_command(orch)
         run_id = args[args.index("--run") + 1]
         keys = Keys(run_id)
-        follower = subprocess.Popen([sys.executable, "-m", "agent", *args, "--tls-host", "lab3"],
-                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        follower = subprocess.Popen(
+            [sys.executable, "-m", "formation.agent", *args, "--tls-host", "lab3"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         garbage = b"\xc1 from lab2 \x00"
-        insider = ZenohOptions(connect=hubs, tls_dir=str(tmp_path / "certs"), tls_host="lab2", gossip=False,
-                               connect_timeout_s=30.0)
+        insider = ZenohOptions(
+            connect=hubs,
+            tls_dir=str(tmp_path / "certs"),
+            tls_host="lab2",
+            gossip=False,
+            connect_timeout_s=30.0,
+        )
         with open_session(insider) as s:
             seen: queue.SimpleQueue[str] = queue.SimpleQueue()
-            live = s.liveliness().declare_subscriber(keys.alive("world"), lambda smp: seen.put(str(smp.kind)),
-                                                     history=True)
+            live = s.liveliness().declare_subscriber(
+                keys.alive("world"), lambda smp: seen.put(str(smp.kind)), history=True
+            )
             assert "PUT" in seen.get(timeout=60).upper(), "the world's token was not seen"
-            put_all(s, [(keys.agent_out(2), garbage), (keys.events, garbage), (keys.agent_out(5), garbage)])
+            put_all(
+                s,
+                [
+                    (keys.agent_out(2), garbage),
+                    (keys.events, garbage),
+                    (keys.agent_out(5), garbage),
+                ],
+            )
             del live
         out, err = orch.communicate(timeout=90)
         assert orch.returncode == 0, err
@@ -377,8 +558,12 @@ def test_a_follower_hosts_certificate_may_publish_only_its_own_followers_keys(tm
             stop(follower)
     summary = json.loads(out.strip().splitlines()[-1])
     dropped = {cause: n for cause, n in summary["messages_dropped_by_cause"].items() if n}
-    assert dropped == {"undecodable": 1}, summary  # follower 5's key only: 2's never reached the world
+    assert dropped == {"undecodable": 1}, (
+        summary
+    )  # follower 5's key only: 2's never reached the world
     with open(tmp_path / "rec" / "run.mcap", "rb") as fh:
         reader = make_reader(fh)
         from_lab2 = [(ch.topic) for _, ch, msg in reader.iter_messages() if msg.data == garbage]
-    assert from_lab2 == [keys.agent_out(5)], from_lab2  # the recorder too: not follower 2's, not events
+    assert from_lab2 == [keys.agent_out(5)], (
+        from_lab2
+    )  # the recorder too: not follower 2's, not events

@@ -17,17 +17,17 @@ from pathlib import Path
 
 import pytest
 
-from contract.errors import UserError
-from contract.hosts import Host, Placement
-from orchestrator.placement import plan_network
-from tests.helpers import config_value, free_port, no_orphans, star_port  # noqa: F401  (no_orphans is an autouse fixture)
-from transport.net import (
+from formation.contract.errors import UserError
+from formation.contract.hosts import Host, Placement
+from formation.orchestrator.placement import plan_network
+from formation.transport.net import (
     CONNECT_RETRY,
     ZenohOptions,
     add_zenoh_args,
     diagnose,
     options_from_args,
 )
+from tests.helpers import config_value, free_port, no_orphans, star_port  # noqa: F401  (no_orphans is an autouse fixture)
 
 # --------------------------------------------------------------------------------------------
 # transport/net.py: --no-gossip
@@ -81,7 +81,9 @@ def test_default_plan_is_a_star_on_127_0_0_1() -> None:
     assert plan.star
     (orch,) = plan.own.listen
     (world,) = plan.world_listen
-    assert orch.startswith("tcp/127.0.0.1:") and world.startswith("tcp/127.0.0.1:") and orch != world
+    assert (
+        orch.startswith("tcp/127.0.0.1:") and world.startswith("tcp/127.0.0.1:") and orch != world
+    )
     assert not plan.own.gossip
     w = plan.options("world")
     assert w.listen == (world,) and w.connect == (orch,) and not w.gossip
@@ -99,7 +101,9 @@ def test_neighbours_are_linked_directly_the_lower_id_listening() -> None:
     edges = [(1, 2), (1, 3), (2, 3), (2, 4), (3, 5), (4, 5)]
     # (--manual needs --listen: 127.0.0.1 here, for a follower started by hand on this machine)
     listen = (f"tcp/127.0.0.1:{free_port()}",)
-    plan = plan_network(ZenohOptions(lease_ms=2000, listen=listen), Placement(), manual=(3,), edges=edges)
+    plan = plan_network(
+        ZenohOptions(lease_ms=2000, listen=listen), Placement(), manual=(3,), edges=edges
+    )
     hubs = (*plan.own.listen, *plan.world_listen)
     ep = plan.neighbour_listen
     assert sorted(ep) == [1, 2, 3, 4] and len(set(ep.values())) == 4
@@ -113,31 +117,58 @@ def test_neighbours_are_linked_directly_the_lower_id_listening() -> None:
     assert f"--connect {ep[1]} --connect {ep[2]}" in cmd and f"--listen {ep[3]}" in cmd
     # a fixed orchestrator port: on another host the orchestrator's port + 2 + id, here a free one
     home = Host("lab1", "10.0.0.1", local=True)
-    placement = Placement(machines={"lab1": home, "lab2": Host("lab2", "10.0.0.2")}, world="lab1",
-                          leader="lab1", followers={1: "lab2", 2: "lab2"}, port=7447)
+    placement = Placement(
+        machines={"lab1": home, "lab2": Host("lab2", "10.0.0.2")},
+        world="lab1",
+        leader="lab1",
+        followers={1: "lab2", 2: "lab2"},
+        port=7447,
+    )
     fixed = plan_network(ZenohOptions(), placement, edges=edges)
-    assert fixed.neighbour_listen[1] == "tcp/10.0.0.2:7450" and fixed.neighbour_listen[2] == "tcp/10.0.0.2:7451"
-    assert fixed.neighbour_listen[3].startswith("tcp/10.0.0.1:") and fixed.neighbour_listen[3] != "tcp/10.0.0.1:7452"
+    assert (
+        fixed.neighbour_listen[1] == "tcp/10.0.0.2:7450"
+        and fixed.neighbour_listen[2] == "tcp/10.0.0.2:7451"
+    )
+    assert (
+        fixed.neighbour_listen[3].startswith("tcp/10.0.0.1:")
+        and fixed.neighbour_listen[3] != "tcp/10.0.0.1:7452"
+    )
 
 
 def test_two_hand_started_neighbours_on_unknown_machines_are_one_clear_error() -> None:
     home = Host("lab1", "10.0.0.1", local=True)
-    placement = Placement(machines={"lab1": home}, world="lab1", leader="lab1",
-                          followers={3: "manual", 5: "manual"}, port=7447)
-    with pytest.raises(UserError, match="followers 3 and 5 are graph neighbours and both started by hand"):
+    placement = Placement(
+        machines={"lab1": home},
+        world="lab1",
+        leader="lab1",
+        followers={3: "manual", 5: "manual"},
+        port=7447,
+    )
+    with pytest.raises(
+        UserError, match="followers 3 and 5 are graph neighbours and both started by hand"
+    ):
         plan_network(ZenohOptions(), placement, edges=[(1, 3), (3, 5)])
     # one of them alone: it connects to its neighbour, which listens on its host
-    plan = plan_network(ZenohOptions(), dataclasses.replace(placement, followers={3: "manual"}), edges=[(1, 3), (3, 5)])
+    plan = plan_network(
+        ZenohOptions(),
+        dataclasses.replace(placement, followers={3: "manual"}),
+        edges=[(1, 3), (3, 5)],
+    )
     assert sorted(plan.neighbour_listen) == [1, 5]  # (on the home host: free ports)
     # both on a machine with manual = true: started by hand, at an address the plan knows
     lab3 = Host("lab3", "10.0.0.3", manual=True)
-    on_lab3 = dataclasses.replace(placement, machines={"lab1": home, "lab3": lab3}, followers={3: "lab3", 5: "lab3"})
+    on_lab3 = dataclasses.replace(
+        placement, machines={"lab1": home, "lab3": lab3}, followers={3: "lab3", 5: "lab3"}
+    )
     plan3 = plan_network(ZenohOptions(), on_lab3, edges=[(1, 3), (3, 5)])
     assert plan3.manual == (3, 5) and plan3.neighbour_listen[3] == "tcp/10.0.0.3:7452"
     assert plan3.options("agent", 5).connect[-1] == "tcp/10.0.0.3:7452"
     assert "--listen tcp/10.0.0.3:7452" in plan3.manual_command("R", 3, 10)
     assert plan.options("agent", 3).listen == ()
-    assert plan.options("agent", 3).connect[-2:] == (plan.neighbour_listen[1], plan.neighbour_listen[5])
+    assert plan.options("agent", 3).connect[-2:] == (
+        plan.neighbour_listen[1],
+        plan.neighbour_listen[5],
+    )
 
 
 def test_recorded_star_the_recorder_listens_and_everyone_connects_to_it() -> None:
@@ -148,7 +179,11 @@ def test_recorded_star_the_recorder_listens_and_everyone_connects_to_it() -> Non
     assert rec.listen == ("tcp/0.0.0.0:7449",)
     assert rec.connect == ("tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448")
     assert plan.options("world").connect == ("tcp/127.0.0.1:7447",)
-    assert plan.options("agent", 2).connect == ("tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449")
+    assert plan.options("agent", 2).connect == (
+        "tcp/127.0.0.1:7447",
+        "tcp/127.0.0.1:7448",
+        "tcp/127.0.0.1:7449",
+    )
 
 
 def test_connect_only_keeps_todays_behaviour() -> None:
@@ -159,13 +194,20 @@ def test_connect_only_keeps_todays_behaviour() -> None:
         assert o.connect == ("tcp/10.0.0.9:7447",) and o.gossip and o.listen == ()
 
 
-def test_placement_with_tls_world_on_the_home_address_children_listen_nowhere(tmp_path: Path) -> None:
-    from orchestrator.certs import make_certs
+def test_placement_with_tls_world_on_the_home_address_children_listen_nowhere(
+    tmp_path: Path,
+) -> None:
+    from formation.orchestrator.certs import make_certs
 
     make_certs(str(tmp_path), ["lab1=10.0.0.1", "lab2=10.0.0.2"])
     home = Host("lab1", "10.0.0.1", local=True)
-    placement = Placement(machines={"lab1": home, "lab2": Host("lab2", "10.0.0.2")}, world="lab1",
-                          leader="lab1", followers={1: "lab2", 2: "manual"}, port=7447)
+    placement = Placement(
+        machines={"lab1": home, "lab2": Host("lab2", "10.0.0.2")},
+        world="lab1",
+        leader="lab1",
+        followers={1: "lab2", 2: "manual"},
+        port=7447,
+    )
     plan = plan_network(ZenohOptions(tls_dir=str(tmp_path)), placement)
     assert plan.own.listen == ("tls/10.0.0.1:7447",) and plan.own.tls_host == "lab1"
     assert plan.world_listen == ("tls/10.0.0.1:7448",)
@@ -176,7 +218,9 @@ def test_placement_with_tls_world_on_the_home_address_children_listen_nowhere(tm
     assert remote.listen == () and remote.tls_host == "lab2"
     assert config_value(remote, "listen/endpoints") == []
     assert plan.manual == (2,)
-    assert "--connect tls/10.0.0.1:7447 --connect tls/10.0.0.1:7448" in plan.manual_command("R", 2, 10)
+    assert "--connect tls/10.0.0.1:7447 --connect tls/10.0.0.1:7448" in plan.manual_command(
+        "R", 2, 10
+    )
 
 
 def test_a_taken_port_beside_the_orchestrator_is_one_clear_error() -> None:
@@ -220,12 +264,14 @@ def _endpoint_port(argv: tuple[str, ...], flag: str) -> list[int]:
 
 
 @pytest.mark.parametrize("recorded", [False, True])
-def test_followers_link_only_to_the_hubs_and_their_graph_neighbours(recorded: bool, tmp_path: Path) -> None:
+def test_followers_link_only_to_the_hubs_and_their_graph_neighbours(
+    recorded: bool, tmp_path: Path
+) -> None:
     """Each follower holds exactly one TCP link to the orchestrator, the world (and the recorder)
     and one to each of its graph neighbours: to the neighbour's listener when the neighbour has
     the lower id, from the neighbour otherwise; none to any other follower."""
-    from orchestrator.api import run, simulate
-    from orchestrator.recording import RecordOptions
+    from formation.orchestrator.api import run, simulate
+    from formation.orchestrator.recording import RecordOptions
     from tests.helpers import assert_same_trajectory, proc_info
 
     port = star_port()
@@ -243,10 +289,18 @@ def test_followers_link_only_to_the_hubs_and_their_graph_neighbours(recorded: bo
 
     # paced at real time (the world's --pace): every process is still there when tick 0 is seen
     record = RecordOptions(path=tmp_path / "run.mcap" if recorded else None, speed=1.0)
-    res = run("paper-example-1", overrides=["run.T=3"], zenoh=ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)),
-              on_started=lambda p, keys: pids.extend(p), on_running=on_running, record=record)
+    res = run(
+        "paper-example-1",
+        overrides=["run.T=3"],
+        zenoh=ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)),
+        on_started=lambda p, keys: pids.extend(p),
+        on_running=on_running,
+        record=record,
+    )
     hubs = [port, port + 1] + ([port + 2] if recorded else [])
-    assert seen["leader"] == hubs, f"the leader links to ports {seen['leader']}, expected only {hubs}"
+    assert seen["leader"] == hubs, (
+        f"the leader links to ports {seen['leader']}, expected only {hubs}"
+    )
     topology = res.scenario.topology
     listen = {i: _endpoint_port(argv[f"agent {i}"], "--listen") for i in range(1, 6)}
     for i in range(1, 6):
@@ -258,9 +312,13 @@ def test_followers_link_only_to_the_hubs_and_their_graph_neighbours(recorded: bo
         outgoing = sorted(p for p in seen[f"agent {i}"] if p in known)
         incoming = [p for p in seen[f"agent {i}"] if p not in known]  # a neighbour's ephemeral port
         assert outgoing == to_listeners, f"agent {i} links to {outgoing}, expected {to_listeners}"
-        assert len(incoming) == len(higher), f"agent {i}: {len(incoming)} links in, neighbours {higher} connect"
+        assert len(incoming) == len(higher), (
+            f"agent {i}: {len(incoming)} links in, neighbours {higher} connect"
+        )
     # the world: its link to the orchestrator, and (remote ports of) the 6 that connected to it
-    assert port in seen["world"] and len(seen["world"]) == 1 + 6 + (1 if recorded else 0), seen["world"]
+    assert port in seen["world"] and len(seen["world"]) == 1 + 6 + (1 if recorded else 0), seen[
+        "world"
+    ]
     ref = simulate("paper-example-1", overrides=["run.T=3"])
     assert_same_trajectory(res.trajectory, ref.trajectory)
     if recorded:
@@ -269,7 +327,8 @@ def test_followers_link_only_to_the_hubs_and_their_graph_neighbours(recorded: bo
 
 
 def test_a_hand_started_follower_with_only_the_orchestrators_endpoint_is_told_about_the_world(
-        tmp_path: Path) -> None:
+    tmp_path: Path,
+) -> None:
     """The old way to start a follower by hand (one --connect) cannot reach the world in a star:
     it says so in one line, with exit code 3, instead of only 'not joined'."""
     import subprocess
@@ -280,21 +339,62 @@ def test_a_hand_started_follower_with_only_the_orchestrators_endpoint_is_told_ab
     port = star_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     run_id = f"hand-{uuid.uuid4().hex[:8]}"
-    run = subprocess.Popen([*FORMATION, "run", "paper-example-1", "--set", "run.T=1", "--run-id", run_id,
-                            "--listen", endpoint, "--manual", "3", "--join-timeout", "30", "--no-record"],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    run = subprocess.Popen(
+        [
+            *FORMATION,
+            "run",
+            "paper-example-1",
+            "--set",
+            "run.T=1",
+            "--run-id",
+            run_id,
+            "--listen",
+            endpoint,
+            "--manual",
+            "3",
+            "--join-timeout",
+            "30",
+            "--no-record",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
     try:
-        wait_for(lambda: _listening(port) and _listening(port + 1), 30, "the run's orchestrator and world to listen")
-        agent = subprocess.run([*FORMATION, "agent", "--id", "3", "--run", run_id, "--connect", endpoint,
-                                "--no-gossip", "--join-timeout", "2"], capture_output=True, text=True, timeout=60,
-                               check=False)
+        wait_for(
+            lambda: _listening(port) and _listening(port + 1),
+            30,
+            "the run's orchestrator and world to listen",
+        )
+        agent = subprocess.run(
+            [
+                *FORMATION,
+                "agent",
+                "--id",
+                "3",
+                "--run",
+                run_id,
+                "--connect",
+                endpoint,
+                "--no-gossip",
+                "--join-timeout",
+                "2",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
     finally:
         run.terminate()
         run.communicate(timeout=15)
     assert agent.returncode == 3, agent.stderr
     lines = agent.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in agent.stderr, agent.stderr
-    assert "waiting for the world" in lines[0] and "connect to the world's endpoint too" in lines[0], lines[0]
+    assert (
+        "waiting for the world" in lines[0] and "connect to the world's endpoint too" in lines[0]
+    ), lines[0]
 
 
 def _listening(port: int) -> bool:
@@ -312,7 +412,14 @@ def test_planned_listen_ports_are_below_the_ephemeral_range() -> None:
     edges = [(i, j) for i in range(1, 21) for j in range(i + 1, 21) if j - i <= 3]
     for _ in range(5):
         plan = plan_network(ZenohOptions(), Placement(), recorder=True, edges=edges)
-        endpoints = [*plan.own.listen, *plan.world_listen, *plan.recorder_listen, *plan.neighbour_listen.values()]
+        endpoints = [
+            *plan.own.listen,
+            *plan.world_listen,
+            *plan.recorder_listen,
+            *plan.neighbour_listen.values(),
+        ]
         ports = [int(ep.rsplit(":", 1)[1]) for ep in endpoints]
-        assert len(ports) == 3 + 20 - 1 and len(set(ports)) == len(ports), ports  # (follower 20 listens for no one)
+        assert len(ports) == 3 + 20 - 1 and len(set(ports)) == len(ports), (
+            ports
+        )  # (follower 20 listens for no one)
         assert all(1024 <= p < low for p in ports), (low, sorted(ports))

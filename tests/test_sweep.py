@@ -20,7 +20,7 @@ from typing import Any
 
 import pytest
 
-from contract.campaign import campaign_from_dict, load_campaign
+from formation.contract.campaign import campaign_from_dict, load_campaign
 from tests.helpers import (  # noqa: F401
     FORMATION,
     TAG_VAR,
@@ -59,52 +59,85 @@ def read_index(out: Path) -> dict[str, Any]:
 def tagged(tag: str) -> list[int]:
     """Live processes carrying this test's tag (the sweep, its pool workers, its runs)."""
     me = os.getpid()
-    return [p.pid for p in all_processes() if p.pid != me and p.state != "Z" and has_tag(p.pid, tag)]
+    return [
+        p.pid for p in all_processes() if p.pid != me and p.state != "Z" and has_tag(p.pid, tag)
+    ]
 
 
 @pytest.fixture(scope="module")
 def grid_sweep(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     base = tmp_path_factory.mktemp("grid")
     (base / "grid.toml").write_text(GRID)
-    proc = formation("sweep", base / "grid.toml", "--out", base / "out", "--jobs", "2", "--json", timeout_s=180)
+    proc = formation(
+        "sweep", base / "grid.toml", "--out", base / "out", "--jobs", "2", "--json", timeout_s=180
+    )
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
-    return {"dir": base / "out", "campaign": base / "grid.toml", "json": json.loads(proc.stdout.splitlines()[-1]),
-            "index": read_index(base / "out")}
+    return {
+        "dir": base / "out",
+        "campaign": base / "grid.toml",
+        "json": json.loads(proc.stdout.splitlines()[-1]),
+        "index": read_index(base / "out"),
+    }
 
 
 def test_grid_rows_equal_single_simulate_runs(grid_sweep: dict[str, Any]) -> None:
     out, index = grid_sweep["dir"], grid_sweep["index"]
     rows = index["rows"]
-    assert [(r["faults.1.p"], r["seed"]) for r in rows] == [(p, s) for p in (0.0, 0.2) for s in (0, 1, 2)]
+    assert [(r["faults.1.p"], r["seed"]) for r in rows] == [
+        (p, s) for p in (0.0, 0.2) for s in (0, 1, 2)
+    ]
     assert grid_sweep["json"]["ran"] == 6 and grid_sweep["json"]["exit_code"] == 0
     # Each job as its own `formation simulate`, with the same sets and seed (two at a time).
     procs = []
     for r in rows:
-        args = ["simulate", "faults-loss", "--set", "run.T=20", "--set", f"faults.1.p={r['faults.1.p']!r}",
-                "--set", f"run.seed={r['seed']}", "--json"]
-        procs.append(subprocess.Popen([*FORMATION, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+        args = [
+            "simulate",
+            "faults-loss",
+            "--set",
+            "run.T=20",
+            "--set",
+            f"faults.1.p={r['faults.1.p']!r}",
+            "--set",
+            f"run.seed={r['seed']}",
+            "--json",
+        ]
+        procs.append(
+            subprocess.Popen(
+                [*FORMATION, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+            )
+        )
         if len(procs) % 2 == 0 or r is rows[-1]:
             for p in procs[-2:]:
                 p.wait(timeout=120)
-    for r, p in zip(rows, procs):
+    for r, p in zip(rows, procs, strict=False):
         stdout, stderr = p.communicate(timeout=60)
         assert p.returncode == 0, stderr
         single = json.loads(stdout.splitlines()[-1])
         job = json.loads((out / r["job_dir"] / "result.json").read_text())
         common = set(single) & set(job)
-        assert {"min_pair_distance", "collision_ticks", "link_down_edge_ticks", "final_pos_error"} <= common
-        assert same_except_wall_clock({k: single[k] for k in common}, {k: job[k] for k in common}) == [], r["job"]
+        assert {
+            "min_pair_distance",
+            "collision_ticks",
+            "link_down_edge_ticks",
+            "final_pos_error",
+        } <= common
+        assert (
+            same_except_wall_clock({k: single[k] for k in common}, {k: job[k] for k in common})
+            == []
+        ), r["job"]
         # the table's row is the job's row, flattened
         assert r["link_down_edge_ticks.fault"] == single["link_down_edge_ticks"]["fault"]
         assert r["min_pair_distance"] == single["min_pair_distance"]
     # the loss rate did something (on top of the scenario's bursts on 1-2), and the seeds too
     injected = [r["link_down_edge_ticks.fault"] for r in rows]
-    assert all(injected[3 + s] > injected[s] for s in range(3)) and len(set(injected[3:])) == 3, injected
+    assert all(injected[3 + s] > injected[s] for s in range(3)) and len(set(injected[3:])) == 3, (
+        injected
+    )
 
 
 def test_results_csv_and_job_directories(grid_sweep: dict[str, Any]) -> None:
-    from contract.scenario import load_scenario, scenario_from_dict
+    from formation.contract.scenario import load_scenario, scenario_from_dict
 
     out, rows = grid_sweep["dir"], grid_sweep["index"]["rows"]
     with (out / "results.csv").open(newline="") as fh:
@@ -112,17 +145,24 @@ def test_results_csv_and_job_directories(grid_sweep: dict[str, Any]) -> None:
     assert len(table) == 6
     assert list(table[0])[:3] == ["job", "faults.1.p", "seed"]
     metrics = grid_sweep["json"]["metrics"]
-    for line, row in zip(table, rows):
+    for line, row in zip(table, rows, strict=False):
         for key in ("faults.1.p", *metrics):
             assert float(line[key]) == row[key], key  # the CSV's floats are the exact ones
-        assert line["exit_code"] == "0" and line["error"] == "" and line["version"] == row["version"]
+        assert (
+            line["exit_code"] == "0" and line["error"] == "" and line["version"] == row["version"]
+        )
     # the job directory: the resolved scenario reads back to the very scenario the job ran
     import tomllib
 
     for row in rows:
         d = out / row["job_dir"]
-        back = scenario_from_dict(tomllib.loads((d / "scenario.toml").read_text()), source=row["source"])
-        want = load_scenario("faults-loss", ["run.T=20", f"faults.1.p={row['faults.1.p']!r}", f"run.seed={row['seed']}"])
+        back = scenario_from_dict(
+            tomllib.loads((d / "scenario.toml").read_text()), source=row["source"]
+        )
+        want = load_scenario(
+            "faults-loss",
+            ["run.T=20", f"faults.1.p={row['faults.1.p']!r}", f"run.seed={row['seed']}"],
+        )
         assert back == want
     pq = pytest.importorskip("pyarrow.parquet")  # the parquet extra (in the test extra)
     frame = pq.read_table(out / "results.parquet").to_pylist()
@@ -130,7 +170,7 @@ def test_results_csv_and_job_directories(grid_sweep: dict[str, Any]) -> None:
 
 
 def test_summary_is_the_statistics_of_the_rows(grid_sweep: dict[str, Any]) -> None:
-    from analysis.sweep.stats import t_quantile
+    from formation.analysis.sweep.stats import t_quantile
 
     out, rows = grid_sweep["dir"], grid_sweep["index"]["rows"]
     with (out / "summary.csv").open(newline="") as fh:
@@ -146,23 +186,47 @@ def test_summary_is_the_statistics_of_the_rows(grid_sweep: dict[str, Any]) -> No
         assert float(s["final_pos_error.std"]) == pytest.approx(std, rel=1e-9)
         assert float(s["final_pos_error.ci95_low"]) == pytest.approx(mean - half, rel=1e-9)
         assert float(s["final_pos_error.ci95_high"]) == pytest.approx(mean + half, rel=1e-9)
-        assert float(s["final_pos_error.min"]) == min(xs) and float(s["final_pos_error.max"]) == max(xs)
+        assert float(s["final_pos_error.min"]) == min(xs) and float(
+            s["final_pos_error.max"]
+        ) == max(xs)
     figures = sorted(p.name for p in (out / "plots").glob("*.png"))
     assert figures == sorted(f"{m}-vs-faults.1.p.png" for m in grid_sweep["json"]["metrics"])
 
 
-def test_a_sigkilled_sweep_leaves_no_pool_worker_behind(grid_sweep: dict[str, Any], tmp_path: Path) -> None:
+def test_a_sigkilled_sweep_leaves_no_pool_worker_behind(
+    grid_sweep: dict[str, Any], tmp_path: Path
+) -> None:
     """SIGKILL (no handler runs): the pool's workers die with the sweep (PR_SET_PDEATHSIG), and a
     run-mode job's children with their worker in turn; nothing carrying this test's tag is left."""
     out = tmp_path / "out"
-    sweep = subprocess.Popen([*FORMATION, "sweep", str(grid_sweep["campaign"]), "--out", str(out), "--jobs", "2"],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    sweep = subprocess.Popen(
+        [*FORMATION, "sweep", str(grid_sweep["campaign"]), "--out", str(out), "--jobs", "2"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         tag = os.environ[TAG_VAR]
-        workers = wait_for(lambda: [p.pid for p in all_processes() if p.ppid == sweep.pid and p.state != "Z"
-                                    and "--multiprocessing-fork" in p.argv and has_tag(p.pid, tag)] or None,
-                           60, "the sweep's pool workers to start")
-        wait_for(lambda: len(list(out.glob("jobs/*/result.json"))) >= 1, 120, "a first job of the sweep to finish")
+        workers = wait_for(
+            lambda: (
+                [
+                    p.pid
+                    for p in all_processes()
+                    if p.ppid == sweep.pid
+                    and p.state != "Z"
+                    and "--multiprocessing-fork" in p.argv
+                    and has_tag(p.pid, tag)
+                ]
+                or None
+            ),
+            60,
+            "the sweep's pool workers to start",
+        )
+        wait_for(
+            lambda: len(list(out.glob("jobs/*/result.json"))) >= 1,
+            120,
+            "a first job of the sweep to finish",
+        )
         sweep.kill()
         sweep.wait(timeout=30)
     finally:
@@ -170,15 +234,29 @@ def test_a_sigkilled_sweep_leaves_no_pool_worker_behind(grid_sweep: dict[str, An
             sweep.kill()
             sweep.wait(timeout=30)
     assert workers, "no pool worker seen"
-    wait_for(lambda: not tagged(os.environ[TAG_VAR]) or None, 10, "the sweep's worker processes to die with it")
+    wait_for(
+        lambda: not tagged(os.environ[TAG_VAR]) or None,
+        10,
+        "the sweep's worker processes to die with it",
+    )
 
 
-def test_resume_after_sigint_runs_only_the_missing_jobs(grid_sweep: dict[str, Any], tmp_path: Path) -> None:
+def test_resume_after_sigint_runs_only_the_missing_jobs(
+    grid_sweep: dict[str, Any], tmp_path: Path
+) -> None:
     out = tmp_path / "out"
-    sweep = subprocess.Popen([*FORMATION, "sweep", str(grid_sweep["campaign"]), "--out", str(out), "--jobs", "2"],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sweep = subprocess.Popen(
+        [*FORMATION, "sweep", str(grid_sweep["campaign"]), "--out", str(out), "--jobs", "2"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
-        wait_for(lambda: len(list(out.glob("jobs/*/result.json"))) >= 2, 120, "two jobs of the sweep to finish")
+        wait_for(
+            lambda: len(list(out.glob("jobs/*/result.json"))) >= 2,
+            120,
+            "two jobs of the sweep to finish",
+        )
         sweep.send_signal(signal.SIGINT)
         _, stderr = sweep.communicate(timeout=60)
     finally:
@@ -187,11 +265,16 @@ def test_resume_after_sigint_runs_only_the_missing_jobs(grid_sweep: dict[str, An
     assert sweep.returncode == 130, stderr
     assert "--resume" in stderr and "Traceback" not in stderr
     wait_for(lambda: not tagged(os.environ[TAG_VAR]), 10, "the sweep's worker processes to exit")
-    done = {p.parent.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.glob("jobs/*/result.json")}
+    done = {
+        p.parent.name: (p.stat().st_mtime_ns, p.read_bytes())
+        for p in out.glob("jobs/*/result.json")
+    }
     assert 2 <= len(done) < 6, f"{len(done)} jobs done: not interrupted mid-way"
     assert len(read_index(out)["rows"]) == len(done)  # the partial tables hold what finished
 
-    proc = formation("sweep", grid_sweep["campaign"], "--out", out, "--resume", "--json", timeout_s=180)
+    proc = formation(
+        "sweep", grid_sweep["campaign"], "--out", out, "--resume", "--json", timeout_s=180
+    )
     assert proc.returncode == 0, proc.stderr
     res = json.loads(proc.stdout.splitlines()[-1])
     assert (res["ran"], res["skipped"]) == (6 - len(done), len(done))
@@ -200,59 +283,84 @@ def test_resume_after_sigint_runs_only_the_missing_jobs(grid_sweep: dict[str, An
         assert (path.stat().st_mtime_ns, path.read_bytes()) == (mtime, data)
     a, b = read_index(out)["rows"], grid_sweep["index"]["rows"]
     assert len(a) == len(b) == 6
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=False):
         assert same_except_wall_clock(x, y) == [], x["job"]
     # a second --resume has nothing left to do
-    again = formation("sweep", grid_sweep["campaign"], "--out", out, "--resume", "--json", timeout_s=120)
+    again = formation(
+        "sweep", grid_sweep["campaign"], "--out", out, "--resume", "--json", timeout_s=120
+    )
     assert json.loads(again.stdout.splitlines()[-1])["ran"] == 0, again.stderr
 
 
 def test_local_cluster_gives_the_same_table(grid_sweep: dict[str, Any], tmp_path: Path) -> None:
     from distributed import LocalCluster
 
-    from orchestrator import sweep
+    from formation.orchestrator import sweep
 
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        frame = sweep(str(grid_sweep["campaign"]), out=tmp_path / "dask", cluster=cluster.scheduler_address,
-                      progress=False)
+    with LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        frame = sweep(
+            str(grid_sweep["campaign"]),
+            out=tmp_path / "dask",
+            cluster=cluster.scheduler_address,
+            progress=False,
+        )
     want = grid_sweep["index"]["rows"]
     assert type(frame).__name__ == "DataFrame" and len(frame) == 6  # pandas, from the pandas extra
     got = read_index(tmp_path / "dask")["rows"]
-    for x, y in zip(got, want):
+    for x, y in zip(got, want, strict=False):
         assert same_except_wall_clock(x, y) == [], x["job"]
     assert list(frame["min_pair_distance"]) == [r["min_pair_distance"] for r in want]
     assert list(frame.columns[:3]) == ["job", "faults.1.p", "seed"]
 
 
 def test_run_mode_rows_equal_simulate_rows(tmp_path: Path) -> None:
-    from analysis.sweep.table import metric_columns
-    from orchestrator.campaign import run_sweep
+    from formation.analysis.sweep.table import metric_columns
+    from formation.orchestrator.campaign import run_sweep
 
-    raw: dict[str, Any] = {"campaign": {"scenario": "faults-loss", "mode": "run", "seeds": [0, 1], "set": ["run.T=1"],
-                                        "record": True}}
-    ran = run_sweep(campaign_from_dict(raw, source="<run-mode>"), out=tmp_path / "run", progress=False)
+    raw: dict[str, Any] = {
+        "campaign": {
+            "scenario": "faults-loss",
+            "mode": "run",
+            "seeds": [0, 1],
+            "set": ["run.T=1"],
+            "record": True,
+        }
+    }
+    ran = run_sweep(
+        campaign_from_dict(raw, source="<run-mode>"), out=tmp_path / "run", progress=False
+    )
     for row in ran.rows:  # each job's log in its directory, whole
         log = tmp_path / "run" / row["job_dir"] / "run.mcap"
         assert log.stat().st_size > 0 and row["recording"] == str(log) and row["messages_lost"] == 0
     raw["campaign"]["mode"] = "simulate"
     del raw["campaign"]["record"]
-    ref = run_sweep(campaign_from_dict(raw, source="<simulate-mode>"), out=tmp_path / "sim", progress=False)
+    ref = run_sweep(
+        campaign_from_dict(raw, source="<simulate-mode>"), out=tmp_path / "sim", progress=False
+    )
     assert ran.exit_code == ref.exit_code == 0
     assert [r["mode"] for r in ran.rows] == ["run", "run"] and [r["n"] for r in ran.rows] == [5, 5]
     assert [r["engine"] for r in ran.rows] == ["distributed"] * 2
     metrics = metric_columns(ref.rows)
     assert {"min_pair_distance", "collision_ticks", "final_vel_error"} <= set(metrics)
-    for a, b in zip(ran.rows, ref.rows):
+    for a, b in zip(ran.rows, ref.rows, strict=False):
         for key in (*metrics, "seed", "overrides", "faults", "ticks", "scenario", "exit_code"):
             assert a[key] == b[key], key
     assert ran.rows[0]["final_pos_error"] != ran.rows[1]["final_pos_error"]  # the seeds differ
 
 
 def test_a_failing_job_is_a_row_and_exit_1(tmp_path: Path) -> None:
-    from orchestrator.campaign import run_sweep
+    from formation.orchestrator.campaign import run_sweep
 
-    raw = {"campaign": {"scenario": "paper-example-1", "set": ["run.T=0.5"], "metrics": ["collision_ticks"]},
-           "grid": {"fault": ["", "kill follower=3 t=0.2"]}}  # run.on_agent_loss = "abort": the kill ends it
+    raw = {
+        "campaign": {
+            "scenario": "paper-example-1",
+            "set": ["run.T=0.5"],
+            "metrics": ["collision_ticks"],
+        },
+        "grid": {"fault": ["", "kill follower=3 t=0.2"]},
+    }  # run.on_agent_loss = "abort": the kill ends it
     res = run_sweep(campaign_from_dict(raw, source="<kill>"), out=tmp_path / "k", progress=False)
     assert res.exit_code == 1
     assert [r["exit_code"] for r in res.rows] == [0, 4]
@@ -274,34 +382,61 @@ expect = ["min_pair_distance > 3.5 where control.ca == true", "collision_ticks =
     proc = formation("sweep", tmp_path / "e.toml", "--out", tmp_path / "o", "--jobs", "1")
     assert proc.returncode == 6, proc.stderr
     line = next(ln for ln in proc.stderr.splitlines() if "expectation" in ln)
-    assert ("'min_pair_distance > 3.5 where control.ca == true' fails in 1 row(s): "
-            "job 0 (control.ca=true, seed=0): min_pair_distance = 3.33") in line
+    assert (
+        "'min_pair_distance > 3.5 where control.ca == true' fails in 1 row(s): "
+        "job 0 (control.ca=true, seed=0): min_pair_distance = 3.33"
+    ) in line
     assert "collision_ticks" not in proc.stderr  # it holds
 
 
 BAD = [
     ("[campaign]\nscenario = 'faults-loss'\nseeds = '5:2'\n", "campaign.seeds: '5:2' is empty"),
-    ("[campaign]\nscenario = 'faults-los'\n", "campaign.scenario: neither a file nor a shipped scenario (did you mean faults-loss?)"),
-    ("[campaign]\nscenario = 'faults-loss'\nmod = 'run'\n", "campaign.mod: unknown key (did you mean campaign.mode?)"),
-    ("[campaign]\nscenario = 'faults-loss'\n[grid]\n'control.caa' = [true]\n",
-     "job 0 (control.caa=true): "),
-    ("[campaign]\nscenario = 'cp-stress'\nfaults = ['loss link=all p={p}']\n", "placeholder {p} has no values"),
-    ("[campaign]\nscenario = 'faults-loss'\nexpect = ['colision_ticks == 0']\n",
-     "campaign.expect[1]: 'colision_ticks' is not a column of the result row (did you mean collision_ticks?)"),
-    ("[campaign]\nscenario = 'faults-loss'\nexpect = ['collision_ticks = 0']\n", "expected \"METRIC OP NUMBER"),
-    ("[campaign]\nscenario = 'faults-loss'\nexpect = ['collision_ticks == 0 where p == 1']\n[grid]\n'faults.1.p' = [0.1]\n",
-     "p is not a key of the grid"),
-    ("[campaign]\nscenario = 'faults-loss'\n[grid]\n'faults.1.p' = [0.1, 0.1]\n", "0.1 is listed twice"),
+    (
+        "[campaign]\nscenario = 'faults-los'\n",
+        "campaign.scenario: neither a file nor a shipped scenario (did you mean faults-loss?)",
+    ),
+    (
+        "[campaign]\nscenario = 'faults-loss'\nmod = 'run'\n",
+        "campaign.mod: unknown key (did you mean campaign.mode?)",
+    ),
+    (
+        "[campaign]\nscenario = 'faults-loss'\n[grid]\n'control.caa' = [true]\n",
+        "job 0 (control.caa=true): ",
+    ),
+    (
+        "[campaign]\nscenario = 'cp-stress'\nfaults = ['loss link=all p={p}']\n",
+        "placeholder {p} has no values",
+    ),
+    (
+        "[campaign]\nscenario = 'faults-loss'\nexpect = ['colision_ticks == 0']\n",
+        "campaign.expect[1]: 'colision_ticks' is not a column of the result row (did you mean collision_ticks?)",
+    ),
+    (
+        "[campaign]\nscenario = 'faults-loss'\nexpect = ['collision_ticks = 0']\n",
+        'expected "METRIC OP NUMBER',
+    ),
+    (
+        "[campaign]\nscenario = 'faults-loss'\nexpect = ['collision_ticks == 0 where p == 1']\n[grid]\n'faults.1.p' = [0.1]\n",
+        "p is not a key of the grid",
+    ),
+    (
+        "[campaign]\nscenario = 'faults-loss'\n[grid]\n'faults.1.p' = [0.1, 0.1]\n",
+        "0.1 is listed twice",
+    ),
     ("[campaign]\nscenario = 'faults-loss'\n[grid]\n'run.dt' = [0.007]\n", "job 0 (run.dt=0.007)"),
     ("[campaign\n", "not valid TOML"),
-    ("[campaign]\nscenario = 'faults-loss'\nmode = 'run'\nengine = 'batch'\n", "campaign.engine: only for mode"),
+    (
+        "[campaign]\nscenario = 'faults-loss'\nmode = 'run'\nengine = 'batch'\n",
+        "campaign.engine: only for mode",
+    ),
 ]
 
 
 @pytest.mark.parametrize(("text", "message"), BAD)
-def test_bad_campaign_files_are_one_line_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                                    text: str, message: str) -> None:
-    from cli.main import main
+def test_bad_campaign_files_are_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, message: str
+) -> None:
+    from formation.cli.main import main
 
     path = tmp_path / "bad.toml"
     path.write_text(text)
@@ -319,14 +454,18 @@ def test_bad_flags_and_the_real_command(tmp_path: Path) -> None:
     assert "did you mean cp-loss?" in proc.stderr
     (tmp_path / "m.toml").write_text("[campaign]\nscenario = 'faults-loss'\nmode = 'run'\n")
     proc = formation("sweep", tmp_path / "m.toml", "--cluster", "tcp://127.0.0.1:9")
-    assert proc.returncode == 2 and "--cluster runs simulate-mode campaigns" in proc.stderr, proc.stderr
+    assert proc.returncode == 2 and "--cluster runs simulate-mode campaigns" in proc.stderr, (
+        proc.stderr
+    )
     proc = formation("sweep", "cp-loss", "--jobs", "0")
     assert proc.returncode == 2 and "--jobs 0" in proc.stderr, proc.stderr
 
 
 def test_an_existing_sweep_needs_resume(grid_sweep: dict[str, Any]) -> None:
     proc = formation("sweep", grid_sweep["campaign"], "--out", grid_sweep["dir"])
-    assert proc.returncode == 2 and "already holds a sweep; add --resume" in proc.stderr, proc.stderr
+    assert proc.returncode == 2 and "already holds a sweep; add --resume" in proc.stderr, (
+        proc.stderr
+    )
 
 
 def test_report_redraws_and_compares_sweeps(grid_sweep: dict[str, Any], tmp_path: Path) -> None:
@@ -337,8 +476,13 @@ def test_report_redraws_and_compares_sweeps(grid_sweep: dict[str, Any], tmp_path
     assert (tmp_path / "again" / "summary.csv").read_text() == (out / "summary.csv").read_text()
     assert len(res["figures"]) == len(grid_sweep["json"]["metrics"])
     # the same sweep against one with the loss rates of its second level only, at T = 10
-    (tmp_path / "b.toml").write_text(GRID.replace("run.T=20", "run.T=10").replace("[0.0, 0.2]", "[0.2]"))
-    assert formation("sweep", tmp_path / "b.toml", "--out", tmp_path / "b", "--jobs", "1").returncode == 0
+    (tmp_path / "b.toml").write_text(
+        GRID.replace("run.T=20", "run.T=10").replace("[0.0, 0.2]", "[0.2]")
+    )
+    assert (
+        formation("sweep", tmp_path / "b.toml", "--out", tmp_path / "b", "--jobs", "1").returncode
+        == 0
+    )
     proc = formation("report", out, tmp_path / "b", "--out", tmp_path / "cmp", "--json")
     assert proc.returncode == 0, proc.stderr
     with (tmp_path / "cmp" / "compare.csv").open(newline="") as fh:
@@ -354,32 +498,36 @@ def test_report_redraws_and_compares_sweeps(grid_sweep: dict[str, Any], tmp_path
 def test_a_shipped_campaign_with_two_seeds_and_a_short_T(tmp_path: Path) -> None:
     import tomllib
 
-    from orchestrator.campaign import run_sweep
+    from formation.orchestrator.campaign import run_sweep
 
     path = load_campaign("cp-loss").source
     raw = tomllib.loads(Path(path).read_text())
     raw["campaign"]["seeds"] = [0, 1]
     raw["campaign"]["set"] = ["run.T=1"]
-    res = run_sweep(campaign_from_dict(raw, source=path), out=tmp_path / "cp", jobs=1, progress=False)
+    res = run_sweep(
+        campaign_from_dict(raw, source=path), out=tmp_path / "cp", jobs=1, progress=False
+    )
     assert len(res.rows) == 6 * 2 * 2 and res.exit_code == 0
     assert {p.name for p in res.figures} == {f"{m}-vs-p.png" for m in raw["campaign"]["metrics"]}
     assert [a.key for a in res.campaign.axes] == ["p", "control.cp"]
     assert {r["faults"].count('"kind":"loss"') for r in res.rows} == {1}
     # the other shipped campaign expands into valid jobs (not run here)
-    from contract.version import build_info
-    from orchestrator.campaign.sweep import plan_jobs
+    from formation.contract.version import build_info
+    from formation.orchestrator.campaign.sweep import plan_jobs
 
     planned = plan_jobs(load_campaign("dt-guarantees"), tmp_path / "dt", build_info())
     assert len(planned) == 2 * 9 * 2 and planned[-1].scenario.run.dt == 0.02
 
 
 def test_to_dataset() -> None:
-    from orchestrator import simulate
+    from formation.orchestrator import simulate
 
     res = simulate("faults-loss", overrides=["run.T=0.5"])
     ds = res.to_dataset()
     assert dict(ds.sizes) == {"t": 51, "t_u": 50, "follower": 5, "axis": 2, "edge": 6}
-    assert (ds["p"].values == res.trajectory.p).all() and (ds["link_state"].values == res.trajectory.link_state).all()
+    assert (ds["p"].values == res.trajectory.p).all() and (
+        ds["link_state"].values == res.trajectory.link_state
+    ).all()
     assert list(ds["edge"].values[:2]) == ["1-2", "1-3"]
     assert json.loads(ds.attrs["row"]) == res.row() and ds.attrs["seed"] == 7
 
@@ -387,7 +535,7 @@ def test_to_dataset() -> None:
 def test_progress_shows_jobs_and_eta() -> None:
     import io
 
-    from orchestrator.campaign.progress import JobProgress
+    from formation.orchestrator.campaign.progress import JobProgress
 
     stream = io.StringIO()
     progress = JobProgress("c", total=20, skipped=5, stream=stream)
@@ -397,20 +545,41 @@ def test_progress_shows_jobs_and_eta() -> None:
     progress.done("y", {"exit_code": 3, "error": "boom"})
     lines = stream.getvalue().splitlines()
     assert lines[-2] == "formation sweep: job y failed (exit 3): boom"
-    assert lines[-1].startswith("sweep c: 20/20 jobs, 5 from before, 1 failed") and "ETA 0 s" in lines[-1]
+    assert (
+        lines[-1].startswith("sweep c: 20/20 jobs, 5 from before, 1 failed")
+        and "ETA 0 s" in lines[-1]
+    )
     assert 3 <= len(lines) <= 10  # a line a tenth, not one a job
 
 
 def test_resume_finds_jobs_the_campaign_numbers_anew(tmp_path: Path) -> None:
-    from orchestrator.campaign import run_sweep
+    from formation.orchestrator.campaign import run_sweep
 
-    raw: dict[str, Any] = {"campaign": {"scenario": "faults-loss", "set": ["run.T=0.2"], "metrics": ["collision_ticks"]},
-                           "grid": {"faults.1.p": [0.1, 0.3]}}
-    first = run_sweep(campaign_from_dict(raw, source="<a>"), out=tmp_path / "s", jobs=1, progress=False)
+    raw: dict[str, Any] = {
+        "campaign": {
+            "scenario": "faults-loss",
+            "set": ["run.T=0.2"],
+            "metrics": ["collision_ticks"],
+        },
+        "grid": {"faults.1.p": [0.1, 0.3]},
+    }
+    first = run_sweep(
+        campaign_from_dict(raw, source="<a>"), out=tmp_path / "s", jobs=1, progress=False
+    )
     raw["grid"]["faults.1.p"] = [0.0, 0.1, 0.3]  # a value before the others: jobs 0, 1 become 1, 2
-    again = run_sweep(campaign_from_dict(raw, source="<b>"), out=tmp_path / "s", jobs=1, resume=True, progress=False)
+    again = run_sweep(
+        campaign_from_dict(raw, source="<b>"),
+        out=tmp_path / "s",
+        jobs=1,
+        resume=True,
+        progress=False,
+    )
     assert (again.ran, again.skipped) == (1, 2)
     assert [r["job_dir"][5:9] for r in again.rows] == ["0000", "0001", "0002"]
-    assert sorted(p.name for p in (tmp_path / "s" / "jobs").iterdir()) == [r["job_dir"][5:] for r in again.rows]
-    for old, new in zip(first.rows, again.rows[1:]):
-        assert same_except_wall_clock(old, {**new, "job": old["job"], "job_dir": old["job_dir"]}) == []
+    assert sorted(p.name for p in (tmp_path / "s" / "jobs").iterdir()) == [
+        r["job_dir"][5:] for r in again.rows
+    ]
+    for old, new in zip(first.rows, again.rows[1:], strict=False):
+        assert (
+            same_except_wall_clock(old, {**new, "job": old["job"], "job_dir": old["job_dir"]}) == []
+        )

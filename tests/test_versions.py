@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from contract.version import (
+from formation.contract.version import (
     PACKAGES,
     ROOT,
     BuildInfo,
@@ -30,14 +30,28 @@ from contract.version import (
 )
 from tests.helpers import FORMATION, hand_command, no_orphans, star_port  # noqa: F401 (fixture)
 
-RUN = ["run", "--set", "run.T=0.5", "--manual", "5", "--join-timeout", "60"]  # and --listen (a free port)
+RUN = [
+    "run",
+    "--set",
+    "run.T=0.5",
+    "--manual",
+    "5",
+    "--join-timeout",
+    "60",
+]  # and --listen (a free port)
 
 
 def test_a_join_request_round_trips_and_an_older_query_has_none() -> None:
     req = decode_join_request(encode_join_request("agent", 3))
     assert req is not None and req.name == "agent 3" and req.build == build_info()
     assert decode_join_request(encode_join_request("world")).name == "world"  # type: ignore[union-attr]
-    for older in (None, b"", b"\xc1 not msgpack", b"\x90", b"\x81\xa4join\x01"):  # nothing, garbage, no build
+    for older in (
+        None,
+        b"",
+        b"\xc1 not msgpack",
+        b"\x90",
+        b"\x81\xa4join\x01",
+    ):  # nothing, garbage, no build
         assert decode_join_request(older) is None
 
 
@@ -47,7 +61,9 @@ def test_the_sources_hash_sees_one_changed_character(tmp_path: Path) -> None:
     law = copy / "agent" / "law.py"
     law.write_text(law.read_text().replace("def ", "def  ", 1))
     assert sources_hash(copy) != build_info().sources
-    assert not BuildInfo("0.1.0", "unknown", sources_hash(copy)).same_law(BuildInfo("0.1.0", "unknown", "x"))
+    assert not BuildInfo("0.1.0", "unknown", sources_hash(copy)).same_law(
+        BuildInfo("0.1.0", "unknown", "x")
+    )
 
 
 def copy_sources(dest: Path) -> Path:
@@ -66,8 +82,21 @@ def older_checkout(dest: Path) -> Path:
     """The project as it was just before every process reported its build: git's tree of the
     parent of the commit that added the join request."""
     git = ["git", "-C", str(ROOT)]
-    found = subprocess.run([*git, "log", "-n1", "--format=%H", "-S", "encode_join_request", "--",
-                            "transport/runtime.py"], capture_output=True, text=True, check=False)
+    found = subprocess.run(
+        [
+            *git,
+            "log",
+            "-n1",
+            "--format=%H",
+            "-S",
+            "encode_join_request",
+            "--",
+            "transport/runtime.py",
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     commit = found.stdout.strip()
     if found.returncode != 0 or not commit:
         pytest.skip("needs the project's git history (the older build is an older commit)")
@@ -81,8 +110,13 @@ def older_checkout(dest: Path) -> Path:
 @pytest.fixture
 def orchestrator(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[subprocess.Popen[str]]:
     extra = request.param
-    proc = subprocess.Popen([*FORMATION, *RUN, "--listen", f"tcp/127.0.0.1:{star_port()}", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, cwd=tmp_path)
+    proc = subprocess.Popen(
+        [*FORMATION, *RUN, "--listen", f"tcp/127.0.0.1:{star_port()}", *extra],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
     yield proc
     if proc.poll() is None:
         proc.kill()
@@ -90,9 +124,16 @@ def orchestrator(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[sub
 
 
 def start_by_hand(tree: Path, args: list[str]) -> subprocess.CompletedProcess[str]:
-    """``python -m agent ARGS`` from another tree (its own sources come first on sys.path)."""
-    return subprocess.run([sys.executable, "-m", "agent", *args], cwd=tree, capture_output=True, text=True,
-                          timeout=90, check=False, env=_env_without_pythonpath())
+    """``python -m formation.agent ARGS`` from another tree (its own sources come first on sys.path)."""
+    return subprocess.run(
+        [sys.executable, "-m", "formation.agent", *args],
+        cwd=tree,
+        capture_output=True,
+        text=True,
+        timeout=90,
+        check=False,
+        env=_env_without_pythonpath(),
+    )
 
 
 def _env_without_pythonpath() -> dict[str, str]:
@@ -103,47 +144,66 @@ def _env_without_pythonpath() -> dict[str, str]:
 
 @pytest.mark.parametrize("orchestrator", [["--no-record"]], indirect=True)
 def test_a_follower_of_other_sources_is_refused_and_the_run_exits_3_naming_both(
-        orchestrator: subprocess.Popen[str], tmp_path: Path) -> None:
+    orchestrator: subprocess.Popen[str], tmp_path: Path
+) -> None:
     copy = copy_sources(tmp_path / "other")
-    (copy / "agent" / "law.py").write_text((copy / "agent" / "law.py").read_text() + "\n# another law\n")
+    (copy / "agent" / "law.py").write_text(
+        (copy / "agent" / "law.py").read_text() + "\n# another law\n"
+    )
     theirs, ours = sources_hash(copy), build_info().sources
     agent = start_by_hand(copy, hand_command(orchestrator))
     _, err = orchestrator.communicate(timeout=60)
     assert orchestrator.returncode == 3, err
     # the error line, then (issue 16) the line that says where the processes' logs are
-    last = next(line for line in reversed(err.strip().splitlines()) if "the processes' logs" not in line)
+    last = next(
+        line for line in reversed(err.strip().splitlines()) if "the processes' logs" not in line
+    )
     assert last.startswith("formation run: agent 5 started by hand"), err
-    assert f"sources {theirs}" in last and f"sources {ours}" in last and "commit unknown" in last, last
+    assert f"sources {theirs}" in last and f"sources {ours}" in last and "commit unknown" in last, (
+        last
+    )
     assert "--allow-version-mismatch" in last and "Traceback" not in err, err
     assert agent.returncode == 3, agent.stderr
     lines = agent.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("formation agent: refused by the orchestrator"), agent.stderr
+    assert len(lines) == 1 and lines[0].startswith(
+        "formation agent: refused by the orchestrator"
+    ), agent.stderr
     assert f"sources {theirs}" in lines[0] and f"sources {ours}" in lines[0], lines[0]
 
 
 @pytest.mark.parametrize("orchestrator", [["--no-record"]], indirect=True)
-def test_a_follower_of_an_older_build_is_refused_as_older(orchestrator: subprocess.Popen[str],
-                                                          tmp_path: Path) -> None:
+def test_a_follower_of_an_older_build_is_refused_as_older(
+    orchestrator: subprocess.Popen[str], tmp_path: Path
+) -> None:
     old = older_checkout(tmp_path / "old")
     agent = start_by_hand(old, hand_command(orchestrator))
     _, err = orchestrator.communicate(timeout=60)
     assert orchestrator.returncode == 3, err
     # the error line, then (issue 16) the line that says where the processes' logs are
-    last = next(line for line in reversed(err.strip().splitlines()) if "the processes' logs" not in line)
-    assert "a process of an older build asked to join" in last and "not joined: agent 5" in last, err
+    last = next(
+        line for line in reversed(err.strip().splitlines()) if "the processes' logs" not in line
+    )
+    assert "a process of an older build asked to join" in last and "not joined: agent 5" in last, (
+        err
+    )
     assert f"sources {build_info().sources}" in last, last
     assert agent.returncode != 0, agent.stderr  # it cannot read the refusal it was sent
 
 
-@pytest.mark.parametrize("orchestrator", [["--allow-version-mismatch", "--out", "rec"]], indirect=True)
-def test_allowed_mismatch_runs_warned_and_the_log_lists_every_build(orchestrator: subprocess.Popen[str],
-                                                                     tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    "orchestrator", [["--allow-version-mismatch", "--out", "rec"]], indirect=True
+)
+def test_allowed_mismatch_runs_warned_and_the_log_lists_every_build(
+    orchestrator: subprocess.Popen[str], tmp_path: Path
+) -> None:
     from mcap.reader import make_reader
 
-    from contract.logformat import META_BUILDS
+    from formation.contract.logformat import META_BUILDS
 
     copy = copy_sources(tmp_path / "other")
-    (copy / "agent" / "law.py").write_text((copy / "agent" / "law.py").read_text() + "\n# another law\n")
+    (copy / "agent" / "law.py").write_text(
+        (copy / "agent" / "law.py").read_text() + "\n# another law\n"
+    )
     agent = start_by_hand(copy, hand_command(orchestrator))
     _, err = orchestrator.communicate(timeout=90)
     assert orchestrator.returncode == 0, err

@@ -13,10 +13,10 @@ from typing import Any
 
 import pytest
 
-from contract.hosts import Host, Placement
-from orchestrator.placement import plan_network
+from formation.contract.hosts import Host, Placement
+from formation.orchestrator.placement import plan_network
+from formation.transport.net import CONFIG_ENV, ZenohOptions, add_zenoh_args, options_from_args
 from tests.helpers import FORMATION, config_value, no_orphans, wait_for  # noqa: F401  (no_orphans: autouse, no process left behind)
-from transport.net import CONFIG_ENV, ZenohOptions, add_zenoh_args, options_from_args
 
 # a key the run never sets, and keys it must set (mode, endpoints) that the file tries to change
 CONFIG = """{
@@ -41,8 +41,9 @@ def config_file(tmp_path: Path) -> Path:
     return path
 
 
-def test_zenoh_config_applies_first_and_the_runs_keys_win(config_file: Path,
-                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+def test_zenoh_config_applies_first_and_the_runs_keys_win(
+    config_file: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setenv(CONFIG_ENV, str(config_file))
     opts = options_from_args(parse("-e", "tcp/127.0.0.1:7000"))
     assert opts.config_file == str(config_file)
@@ -54,34 +55,67 @@ def test_zenoh_config_applies_first_and_the_runs_keys_win(config_file: Path,
     assert config_value(options_from_args(parse()), "transport/link/rx/buffer_size") == 65535
 
 
-def test_an_explicit_config_flag_beats_the_variable(config_file: Path, tmp_path: Path,
-                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+def test_an_explicit_config_flag_beats_the_variable(
+    config_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     other = tmp_path / "other.json5"
-    other.write_text('{ transport: { link: { rx: { buffer_size: 16384 } } } }')
+    other.write_text("{ transport: { link: { rx: { buffer_size: 16384 } } } }")
     monkeypatch.setenv(CONFIG_ENV, str(config_file))
     for flag in ("-c", "--config", "--zenoh-config"):
         opts = options_from_args(parse(flag, str(other)))
-        assert opts.config_file == str(other) and config_value(opts, "transport/link/rx/buffer_size") == 16384
+        assert (
+            opts.config_file == str(other)
+            and config_value(opts, "transport/link/rx/buffer_size") == 16384
+        )
 
 
 def test_zenoh_flag_aliases_are_the_long_flags() -> None:
-    short = options_from_args(parse("-e", "tcp/127.0.0.1:1", "-l", "tcp/127.0.0.1:2",
-                                    "--cfg", "transport/link/tx/lease:3000",
-                                    "--cfg", 'connect/endpoints:["tcp/127.0.0.1:9"]'))
-    long = options_from_args(parse("--connect", "tcp/127.0.0.1:1", "--listen", "tcp/127.0.0.1:2",
-                                   "--zenoh-set", "transport/link/tx/lease=3000",
-                                   "--zenoh-set", 'connect/endpoints=["tcp/127.0.0.1:9"]'))
+    short = options_from_args(
+        parse(
+            "-e",
+            "tcp/127.0.0.1:1",
+            "-l",
+            "tcp/127.0.0.1:2",
+            "--cfg",
+            "transport/link/tx/lease:3000",
+            "--cfg",
+            'connect/endpoints:["tcp/127.0.0.1:9"]',
+        )
+    )
+    long = options_from_args(
+        parse(
+            "--connect",
+            "tcp/127.0.0.1:1",
+            "--listen",
+            "tcp/127.0.0.1:2",
+            "--zenoh-set",
+            "transport/link/tx/lease=3000",
+            "--zenoh-set",
+            'connect/endpoints=["tcp/127.0.0.1:9"]',
+        )
+    )
     assert short == long and short.connect == ("tcp/127.0.0.1:1",)
     assert config_value(short, "transport/link/tx/lease") == 3000
-    assert config_value(short, "connect/endpoints") == ["tcp/127.0.0.1:9"]  # --cfg comes last: it wins
+    assert config_value(short, "connect/endpoints") == [
+        "tcp/127.0.0.1:9"
+    ]  # --cfg comes last: it wins
 
 
 def test_a_missing_config_is_one_line_exit_2(tmp_path: Path) -> None:
     env = {**os.environ, CONFIG_ENV: str(tmp_path / "nowhere.json5")}
-    proc = subprocess.run([*FORMATION, "run", "--set", "run.T=0.1", "--no-record"], capture_output=True,
-                          text=True, timeout=60, env=env, check=False)
+    proc = subprocess.run(
+        [*FORMATION, "run", "--set", "run.T=0.1", "--no-record"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+        check=False,
+    )
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert proc.stderr.strip() == f"formation: error: ${CONFIG_ENV} {tmp_path / 'nowhere.json5'}: no such file"
+    assert (
+        proc.stderr.strip()
+        == f"formation: error: ${CONFIG_ENV} {tmp_path / 'nowhere.json5'}: no such file"
+    )
 
 
 def test_the_config_reaches_every_child_remote_ones_too(config_file: Path) -> None:
@@ -89,10 +123,21 @@ def test_the_config_reaches_every_child_remote_ones_too(config_file: Path) -> No
     line is built from these flags: docs/multi-host.md, the same path on every host)."""
     base = ZenohOptions(config_file=str(config_file))
     remote = Host(name="lab2", address="10.0.0.2")
-    placement = Placement(machines={"lab1": Host(name="lab1", address="127.0.0.1", local=True), "lab2": remote},
-                          world="lab1", leader="lab1", followers={1: "lab2"}, port=17447)
+    placement = Placement(
+        machines={"lab1": Host(name="lab1", address="127.0.0.1", local=True), "lab2": remote},
+        world="lab1",
+        leader="lab1",
+        followers={1: "lab2"},
+        port=17447,
+    )
     plan = plan_network(base, placement, recorder=True)
-    for role, fid in (("world", None), ("leader", None), ("recorder", None), ("agent", 1), ("agent", 2)):
+    for role, fid in (
+        ("world", None),
+        ("leader", None),
+        ("recorder", None),
+        ("agent", 1),
+        ("agent", 2),
+    ):
         args = plan.options(role, fid).as_args()
         assert args[args.index("--zenoh-config") + 1] == str(config_file), (role, fid, args)
     assert plan.host("agent", 1) is remote
@@ -107,11 +152,12 @@ def exec_argv(pid: int) -> list[str] | None:
     return argv if "-m" in argv[1:3] else None
 
 
-def test_a_run_under_zenoh_config_passes_it_to_its_processes(config_file: Path, tmp_path: Path,
-                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_run_under_zenoh_config_passes_it_to_its_processes(
+    config_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A real run (7 processes) with ZENOH_CONFIG set: it completes, and each child's command line
     (read from /proc while it runs) names the file."""
-    from orchestrator.api import run
+    from formation.orchestrator.api import run
 
     monkeypatch.setenv(CONFIG_ENV, str(config_file))
     opts = options_from_args(parse())
@@ -119,7 +165,9 @@ def test_a_run_under_zenoh_config_passes_it_to_its_processes(config_file: Path, 
 
     def on_started(pids: list[int], keys: Any) -> None:
         for pid in pids:  # once the child has exec'd its module (before, /proc shows its parent's)
-            seen[pid] = wait_for(lambda pid=pid: exec_argv(pid), 10, f"process {pid} to exec its module")
+            seen[pid] = wait_for(
+                lambda pid=pid: exec_argv(pid), 10, f"process {pid} to exec its module"
+            )
 
     res = run("paper-example-1", overrides=["run.T=0.2"], zenoh=opts, on_started=on_started)
     assert res.exit_code == 0 and res.metrics.ticks_done == 20

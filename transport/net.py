@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from contract.errors import UserError
+from formation.contract.errors import UserError
 
 if TYPE_CHECKING:
     import zenoh
@@ -54,7 +54,9 @@ class ZenohOptions:
     tls_dir: str | None = None  # ca.pem, <host>.pem, <host>-key.pem (formation certs)
     tls_host: str | None = None  # whose certificate this process presents
     auth_file: str | None = None  # user:password lines; the first is this process's own
-    connect_timeout_s: float | None = None  # give up connecting after this long (then a clear error)
+    connect_timeout_s: float | None = (
+        None  # give up connecting after this long (then a clear error)
+    )
     gossip: bool = True  # Zenoh gossip scouting: peers learn of each other's listeners and link up
 
     def as_args(self) -> list[str]:
@@ -91,35 +93,91 @@ class ZenohOptions:
 
 def add_zenoh_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("zenoh")
-    g.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="a Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    g.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="a Zenoh endpoint to listen on (repeatable)")
-    g.add_argument("-c", "--config", "--zenoh-config", dest="zenoh_config", metavar="FILE",
-                   help=f"a Zenoh JSON5 config file (default: ${CONFIG_ENV}); the run's own keys apply on top "
-                        "(docs/multi-host.md)")
-    g.add_argument("--multicast", action="store_true", help="turn multicast scouting on (off by default)")
-    g.add_argument("--mode", choices=("peer", "client", "router"), default="peer", help="Zenoh mode")
-    g.add_argument("--lease-ms", type=int, default=None, metavar="MS",
-                   help="Zenoh link lease (how fast a silent peer is declared gone)")
-    g.add_argument("--zenoh-set", action="append", default=[], metavar="KEY=JSON5",
-                   help="set any Zenoh config key, e.g. transport/auth/usrpwd/user='\"alice\"'")
-    g.add_argument("--cfg", dest="zenoh_cfg", action="append", default=[], metavar="KEY:JSON5",
-                   help="the same as --zenoh-set, in Zenoh's own spelling, e.g. --cfg 'transport/link/tx/lease:3000'")
-    g.add_argument("--tls", metavar="DIR", default=None,
-                   help="use TLS with the certificates in DIR (made by 'formation certs DIR ...')")
-    g.add_argument("--tls-host", metavar="NAME", default=None,
-                   help="with --tls: the host name whose certificate this process presents")
-    g.add_argument("--auth", metavar="FILE", default=None,
-                   help="user/password authentication: a file of user:password lines "
-                        "(the first line is this process's own credentials)")
-    g.add_argument("--no-gossip", dest="gossip", action="store_false",
-                   help="turn Zenoh gossip scouting off: link only to the --connect endpoints (and to "
-                        "whoever connects to this process), never to peers learnt from others; "
-                        "without --listen the process then opens no listener")
+    g.add_argument(
+        "-e",
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="a Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    g.add_argument(
+        "-l",
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="a Zenoh endpoint to listen on (repeatable)",
+    )
+    g.add_argument(
+        "-c",
+        "--config",
+        "--zenoh-config",
+        dest="zenoh_config",
+        metavar="FILE",
+        help=f"a Zenoh JSON5 config file (default: ${CONFIG_ENV}); the run's own keys apply on top "
+        "(docs/multi-host.md)",
+    )
+    g.add_argument(
+        "--multicast", action="store_true", help="turn multicast scouting on (off by default)"
+    )
+    g.add_argument(
+        "--mode", choices=("peer", "client", "router"), default="peer", help="Zenoh mode"
+    )
+    g.add_argument(
+        "--lease-ms",
+        type=int,
+        default=None,
+        metavar="MS",
+        help="Zenoh link lease (how fast a silent peer is declared gone)",
+    )
+    g.add_argument(
+        "--zenoh-set",
+        action="append",
+        default=[],
+        metavar="KEY=JSON5",
+        help="set any Zenoh config key, e.g. transport/auth/usrpwd/user='\"alice\"'",
+    )
+    g.add_argument(
+        "--cfg",
+        dest="zenoh_cfg",
+        action="append",
+        default=[],
+        metavar="KEY:JSON5",
+        help="the same as --zenoh-set, in Zenoh's own spelling, e.g. --cfg 'transport/link/tx/lease:3000'",
+    )
+    g.add_argument(
+        "--tls",
+        metavar="DIR",
+        default=None,
+        help="use TLS with the certificates in DIR (made by 'formation certs DIR ...')",
+    )
+    g.add_argument(
+        "--tls-host",
+        metavar="NAME",
+        default=None,
+        help="with --tls: the host name whose certificate this process presents",
+    )
+    g.add_argument(
+        "--auth",
+        metavar="FILE",
+        default=None,
+        help="user/password authentication: a file of user:password lines "
+        "(the first line is this process's own credentials)",
+    )
+    g.add_argument(
+        "--no-gossip",
+        dest="gossip",
+        action="store_false",
+        help="turn Zenoh gossip scouting off: link only to the --connect endpoints (and to "
+        "whoever connects to this process), never to peers learnt from others; "
+        "without --listen the process then opens no listener",
+    )
 
 
-def parse_zenoh_sets(items: list[str], sep: str = "=", flag: str = "--zenoh-set") -> list[tuple[str, str]]:
+def parse_zenoh_sets(
+    items: list[str], sep: str = "=", flag: str = "--zenoh-set"
+) -> list[tuple[str, str]]:
     """``--zenoh-set KEY=JSON5`` (or ``--cfg KEY:JSON5``) flags as (key, value) pairs, or one clear
     error. The key ends at the first separator (a value may hold more, e.g. an endpoint's port)."""
     extra = []
@@ -134,7 +192,9 @@ def parse_zenoh_sets(items: list[str], sep: str = "=", flag: str = "--zenoh-set"
 def options_from_args(args: argparse.Namespace, check_tls: bool = True) -> ZenohOptions:
     """The Zenoh options of the flags. ``check_tls``: check now that this process's certificate
     files exist (the orchestrator checks per host instead, once it knows its host's name)."""
-    extra = parse_zenoh_sets(args.zenoh_set) + parse_zenoh_sets(getattr(args, "zenoh_cfg", []), ":", "--cfg")
+    extra = parse_zenoh_sets(args.zenoh_set) + parse_zenoh_sets(
+        getattr(args, "zenoh_cfg", []), ":", "--cfg"
+    )
     config = args.zenoh_config or os.environ.get(CONFIG_ENV) or None
     if config and not Path(config).is_file():
         flag = "--zenoh-config" if args.zenoh_config else f"${CONFIG_ENV}"
@@ -164,8 +224,14 @@ def tls_files(tls_dir: str, host: str | None) -> dict[str, str]:
     writes, and what the orchestrator's host holds for every host), or ``DIR`` itself (a bundle
     copied to its host, or certificates side by side). ``host`` None: "local"."""
     name = host or "local"
-    base = Path(tls_dir) / name if (Path(tls_dir) / name / f"{name}.pem").is_file() else Path(tls_dir)
-    return {"ca": str(base / "ca.pem"), "cert": str(base / f"{name}.pem"), "key": str(base / f"{name}-key.pem")}
+    base = (
+        Path(tls_dir) / name if (Path(tls_dir) / name / f"{name}.pem").is_file() else Path(tls_dir)
+    )
+    return {
+        "ca": str(base / "ca.pem"),
+        "cert": str(base / f"{name}.pem"),
+        "key": str(base / f"{name}-key.pem"),
+    }
 
 
 def check_tls_dir(tls_dir: str, host: str | None) -> None:
@@ -250,7 +316,9 @@ def build_config(opts: ZenohOptions) -> zenoh.Config:
         user, password = read_credentials(opts.auth_file)
         put("transport/auth/usrpwd/user", json.dumps(user))
         put("transport/auth/usrpwd/password", json.dumps(password))
-        put("transport/auth/usrpwd/dictionary_file", json.dumps(str(Path(opts.auth_file).resolve())))
+        put(
+            "transport/auth/usrpwd/dictionary_file", json.dumps(str(Path(opts.auth_file).resolve()))
+        )
     for key, value in opts.extra:
         put(key, value)
     return conf
@@ -295,7 +363,10 @@ class SessionScope:
         except Exception as exc:  # noqa: BLE001  zenoh.ZError: "close operation timed out!"
             import sys
 
-            print(f"formation: closing the Zenoh session: {str(exc).split(' at /')[0]}", file=sys.stderr)
+            print(
+                f"formation: closing the Zenoh session: {str(exc).split(' at /')[0]}",
+                file=sys.stderr,
+            )
 
 
 class ConnectFailed(Exception):
@@ -362,14 +433,19 @@ def diagnose(opts: ZenohOptions, error: str, answered: Iterable[str] = ()) -> st
             silent.append(ep)
     # An endpoint that does not answer is the cause; only when all answer was a session refused.
     if silent:
-        causes = [f"nothing answers at {ep}: wrong address or port, a firewall, or the run's "
-                  "orchestrator (or world) is not listening there (yet)" for ep in silent]
+        causes = [
+            f"nothing answers at {ep}: wrong address or port, a firewall, or the run's "
+            "orchestrator (or world) is not listening there (yet)"
+            for ep in silent
+        ]
     else:
-        causes = [f"{ep} {'answers' if now else 'answered'}, but the Zenoh session was "
-                  "refused: wrong credentials (--auth), a certificate the other side does not "
-                  f"trust (--tls), or a protocol mismatch ({proto})"
-                  + ("" if now else "; it answers no more (the run may have ended)")
-                  for ep, proto, now in refused]
+        causes = [
+            f"{ep} {'answers' if now else 'answered'}, but the Zenoh session was "
+            "refused: wrong credentials (--auth), a certificate the other side does not "
+            f"trust (--tls), or a protocol mismatch ({proto})"
+            + ("" if now else "; it answers no more (the run may have ended)")
+            for ep, proto, now in refused
+        ]
     waited = f" within {opts.connect_timeout_s:g} s" if opts.connect_timeout_s else ""
     return f"cannot connect{waited}: " + "; ".join(causes)
 
@@ -409,7 +485,7 @@ def _hex_address(text: str) -> str:
     import ipaddress
 
     raw = bytes.fromhex(text)
-    words = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
+    words = b"".join(raw[i : i + 4][::-1] for i in range(0, len(raw), 4))
     address = ipaddress.ip_address(words)
     mapped = getattr(address, "ipv4_mapped", None)
     return str(mapped or address)
@@ -481,8 +557,12 @@ class EventQueue:
     def subscribe(self, session: zenoh.Session, key_expr: str, tag: str) -> zenoh.Subscriber:
         return session.declare_subscriber(key_expr, self.callback(tag))
 
-    def subscribe_liveliness(self, session: zenoh.Session, key_expr: str, tag: str) -> zenoh.Subscriber:
-        return session.liveliness().declare_subscriber(key_expr, self.liveliness_callback(tag), history=True)
+    def subscribe_liveliness(
+        self, session: zenoh.Session, key_expr: str, tag: str
+    ) -> zenoh.Subscriber:
+        return session.liveliness().declare_subscriber(
+            key_expr, self.liveliness_callback(tag), history=True
+        )
 
     def push(self, tag: str, key: str, payload: bytes) -> None:
         """For the process itself (e.g. a signal handler asking the loop to stop)."""
@@ -586,20 +666,25 @@ def die_with_parent() -> None:
 
 # Runs the OpenSSH client of a remote child (a C program that cannot ask for a death signal
 # itself): asks for SIGKILL on the parent's death, checks the parent is still there, and execs.
-PDEATHSIG_EXEC = ("import ctypes,os,sys;ctypes.CDLL('libc.so.6').prctl(1,9,0,0,0);"
-                  "os.getppid()==int(sys.argv[1]) or os._exit(1);os.execvp(sys.argv[2],sys.argv[2:])")
+PDEATHSIG_EXEC = (
+    "import ctypes,os,sys;ctypes.CDLL('libc.so.6').prctl(1,9,0,0,0);"
+    "os.getppid()==int(sys.argv[1]) or os._exit(1);os.execvp(sys.argv[2],sys.argv[2:])"
+)
 
 
 def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
     return session.liveliness().declare_token(key)
 
 
-def subscribe_liveliness(session: zenoh.Session, key_expr: str, events: EventQueue) -> zenoh.Subscriber:
+def subscribe_liveliness(
+    session: zenoh.Session, key_expr: str, events: EventQueue
+) -> zenoh.Subscriber:
     return events.subscribe_liveliness(session, key_expr, "alive")
 
 
-def declare_publisher(session: zenoh.Session, key: str, drop: bool = False,
-                      express: bool = False) -> zenoh.Publisher:
+def declare_publisher(
+    session: zenoh.Session, key: str, drop: bool = False, express: bool = False
+) -> zenoh.Publisher:
     """A publisher with CongestionControl.BLOCK (nothing is dropped on the way), or with
     ``drop`` DROP: a link that does not drain drops the message instead of blocking the put (a
     follower's data for its neighbours: docs/architecture.md). ``express``: not batched, sent at

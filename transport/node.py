@@ -43,7 +43,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
-from transport.net import EventQueue, Item, JoinTimeout, StopRequested, short_key
+from formation.transport.net import EventQueue, Item, JoinTimeout, StopRequested, short_key
 
 if TYPE_CHECKING:
     import zenoh
@@ -79,8 +79,9 @@ class Queue(Protocol):
 
     def subscribe(self, session: zenoh.Session, key_expr: str, tag: str) -> zenoh.Subscriber: ...
 
-    def subscribe_liveliness(self, session: zenoh.Session, key_expr: str,
-                             tag: str) -> zenoh.Subscriber: ...
+    def subscribe_liveliness(
+        self, session: zenoh.Session, key_expr: str, tag: str
+    ) -> zenoh.Subscriber: ...
 
 
 class NodeLoop:
@@ -100,8 +101,9 @@ class NodeLoop:
 
     # ---- declaring -----------------------------------------------------------------------
 
-    def subscribe(self, key_expr: str, handler: Handler | None = None,
-                  tag: str | None = None) -> str:
+    def subscribe(
+        self, key_expr: str, handler: Handler | None = None, tag: str | None = None
+    ) -> str:
         """A Zenoh subscriber on ``key_expr`` whose samples reach ``handler(key, payload)``;
         returns its tag (``key_expr`` unless given), for :meth:`on`."""
         if self.session is None:
@@ -183,9 +185,15 @@ class NodeLoop:
 
     # ---- waiting -------------------------------------------------------------------------
 
-    def run_until(self, ready: Callable[[], bool], deadline_s: float | None,
-                  waiting_for: str | Callable[[], str],
-                  on_timeout: Callable[[], None] | None = None, *, idle: bool = False) -> None:
+    def run_until(
+        self,
+        ready: Callable[[], bool],
+        deadline_s: float | None,
+        waiting_for: str | Callable[[], str],
+        on_timeout: Callable[[], None] | None = None,
+        *,
+        idle: bool = False,
+    ) -> None:
         """Hand every input to its handler until ``ready()``.
 
         ``deadline_s``: how long to wait, or with ``idle`` how long since the last input (a peer
@@ -195,8 +203,9 @@ class NodeLoop:
         that watches a peer: the wait ends at the latest when that peer's token goes.
         """
         if deadline_s is None and not self.watched:
-            raise ValueError(f"waiting for {_text(waiting_for)} without a deadline and without "
-                             "a watched peer")
+            raise ValueError(
+                f"waiting for {_text(waiting_for)} without a deadline and without a watched peer"
+            )
         if self._timers or deadline_s is None or any(g > 0.0 for _r, g in self.watched.values()):
             self._run_timed(ready, deadline_s, waiting_for, on_timeout, idle)
             return
@@ -211,9 +220,14 @@ class NodeLoop:
             if idle:
                 end = now() + deadline_s
 
-    def _run_timed(self, ready: Callable[[], bool], deadline_s: float | None,
-                   waiting_for: str | Callable[[], str], on_timeout: Callable[[], None] | None,
-                   idle: bool) -> None:
+    def _run_timed(
+        self,
+        ready: Callable[[], bool],
+        deadline_s: float | None,
+        waiting_for: str | Callable[[], str],
+        on_timeout: Callable[[], None] | None,
+        idle: bool,
+    ) -> None:
         """:meth:`run_until` with timers, peers leaving after a grace, or no deadline."""
         now = time.monotonic
         end = math.inf if deadline_s is None else now() + deadline_s
@@ -234,7 +248,9 @@ class NodeLoop:
             if item is None:
                 continue  # a timer, a grace or the deadline is due: looked at above
             self.handle(item)
-            due = self._next_due()  # a watched peer may have started its grace, a handler armed a timer
+            due = (
+                self._next_due()
+            )  # a watched peer may have started its grace, a handler armed a timer
             if idle and deadline_s is not None:
                 end = now() + deadline_s
 
@@ -259,22 +275,27 @@ class NodeLoop:
                 raise PeerLeft(self.watched[key][0], key)
 
     @staticmethod
-    def _timed_out(deadline_s: float, waiting_for: str | Callable[[], str],
-                   on_timeout: Callable[[], None] | None) -> None:
+    def _timed_out(
+        deadline_s: float,
+        waiting_for: str | Callable[[], str],
+        on_timeout: Callable[[], None] | None,
+    ) -> None:
         if on_timeout is None:
             raise DeadlinePassed(_text(waiting_for), deadline_s)
         on_timeout()
 
-    def wait_for_tokens(self, expected: Iterable[str], deadline_s: float, what: str,
-                        endpoints: str) -> None:
+    def wait_for_tokens(
+        self, expected: Iterable[str], deadline_s: float, what: str, endpoints: str
+    ) -> None:
         """Until every expected liveliness key is present (other inputs go to their handlers),
         or :class:`JoinTimeout` naming the missing ones and the endpoints tried."""
         wanted = set(expected)
 
         def missing() -> None:
             names = ", ".join(short_key(k) for k in sorted(wanted - self.present))
-            raise JoinTimeout(f"{what}: not joined after {deadline_s:g} s: {names} "
-                              f"(endpoints tried: {endpoints})")
+            raise JoinTimeout(
+                f"{what}: not joined after {deadline_s:g} s: {names} (endpoints tried: {endpoints})"
+            )
 
         self.run_until(lambda: wanted <= self.present, deadline_s, what, on_timeout=missing)
 
@@ -337,12 +358,14 @@ class BatchedQueue:
         self._sources.append((tag, False, sub))
         return sub
 
-    def subscribe_liveliness(self, session: zenoh.Session, key_expr: str,
-                             tag: str) -> zenoh.Subscriber:
+    def subscribe_liveliness(
+        self, session: zenoh.Session, key_expr: str, tag: str
+    ) -> zenoh.Subscriber:
         import zenoh
 
         sub = session.liveliness().declare_subscriber(
-            key_expr, zenoh.handlers.FifoChannel(self.liveliness_depth), history=True)
+            key_expr, zenoh.handlers.FifoChannel(self.liveliness_depth), history=True
+        )
         self._sources.insert(0, (tag, True, sub))  # liveliness first, as a batch is taken
         return sub
 

@@ -14,12 +14,12 @@ from dataclasses import dataclass
 from types import FrameType
 from typing import TYPE_CHECKING
 
-from contract import messages
-from contract.errors import UserError
-from contract.keys import Keys, check_run_id
-from contract.scenario import Scenario, load_scenario, scenario_from_dict
-from contract.version import encode_join_request
-from transport.net import (
+from formation.contract import messages
+from formation.contract.errors import UserError
+from formation.contract.keys import Keys, check_run_id
+from formation.contract.scenario import Scenario, load_scenario, scenario_from_dict
+from formation.contract.version import encode_join_request
+from formation.transport.net import (
     ConnectFailed,
     JoinTimeout,
     StopRequested,
@@ -29,7 +29,7 @@ from transport.net import (
     open_session,
     options_from_args,
 )
-from transport.node import NodeLoop, Queue
+from formation.transport.node import NodeLoop, Queue
 
 if TYPE_CHECKING:
     import zenoh
@@ -43,10 +43,21 @@ def add_node_args(p: argparse.ArgumentParser) -> None:
         metavar="SCENARIO",
         help="read the scenario from this file or shipped name instead of asking the orchestrator",
     )
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="with --scenario: override a scenario key")
-    p.add_argument("--join-timeout", type=float, default=10.0, metavar="S",
-                   help="how long to wait for the others to join (default 10 s)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="with --scenario: override a scenario key",
+    )
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="how long to wait for the others to join (default 10 s)",
+    )
     p.add_argument("--die-with-parent", action="store_true", help=argparse.SUPPRESS)
     add_zenoh_args(p)
 
@@ -64,8 +75,15 @@ def scenario_key(keys: Keys) -> str:
 
 def encode_scenario(scenario: Scenario) -> bytes:
     return messages.pack(
-        {"ver": messages.SCHEMA_VERSION, "type": "scenario", "k": 0, "seq": 0, "src": "orchestrator",
-         "source": scenario.source, "raw": dict(scenario.raw)}
+        {
+            "ver": messages.SCHEMA_VERSION,
+            "type": "scenario",
+            "k": 0,
+            "seq": 0,
+            "src": "orchestrator",
+            "source": scenario.source,
+            "raw": dict(scenario.raw),
+        }
     )
 
 
@@ -76,7 +94,11 @@ class VersionRefused(Exception):
 
 
 def obtain_scenario(
-    session: zenoh.Session, keys: Keys, args: argparse.Namespace, loop: NodeLoop, endpoints: str,
+    session: zenoh.Session,
+    keys: Keys,
+    args: argparse.Namespace,
+    loop: NodeLoop,
+    endpoints: str,
     role: str = "agent",
 ) -> Scenario:
     """The scenario: from --scenario, or asked of the orchestrator once its token is seen.
@@ -98,8 +120,12 @@ def obtain_scenario(
             f"(endpoints tried: {endpoints}); start it with 'formation run', or pass --scenario"
         )
 
-    loop.run_until(lambda: orchestrator in loop.present, args.join_timeout,
-                   f"the orchestrator of run {keys.run_id}", on_timeout=unseen)
+    loop.run_until(
+        lambda: orchestrator in loop.present,
+        args.join_timeout,
+        f"the orchestrator of run {keys.run_id}",
+        on_timeout=unseen,
+    )
     remaining = max(end - time.monotonic(), 1.0)
     request = encode_join_request(role, getattr(args, "fid", None) if role == "agent" else None)
     for reply in session.get(scenario_key(keys), timeout=remaining, payload=request):
@@ -110,7 +136,9 @@ def obtain_scenario(
             obj = messages.unpack(payload, "scenario")
             return scenario_from_dict(obj["raw"], source=str(obj.get("source", "<orchestrator>")))
         except (messages.MessageError, AttributeError, KeyError) as exc:
-            raise UserError(f"run {keys.run_id}: bad scenario reply from the orchestrator: {exc}") from None
+            raise UserError(
+                f"run {keys.run_id}: bad scenario reply from the orchestrator: {exc}"
+            ) from None
     raise JoinTimeout(f"run {keys.run_id}: the orchestrator did not answer the scenario query")
 
 
@@ -142,13 +170,17 @@ class Heartbeat:
     tick progress cannot tell a frozen world from one that waits for a frozen follower
     (docs/faults.md)."""
 
-    def __init__(self, session: zenoh.Session, loop: NodeLoop, keys: Keys, role: str,
-                 tick: Callable[[], int]) -> None:
+    def __init__(
+        self, session: zenoh.Session, loop: NodeLoop, keys: Keys, role: str, tick: Callable[[], int]
+    ) -> None:
         import zenoh
 
         # never to this process itself (the recorder subscribes to everything with --direct)
-        self.pub = session.declare_publisher(keys.heartbeat(role), congestion_control=zenoh.CongestionControl.BLOCK,
-                                             allowed_destination=zenoh.Locality.REMOTE)
+        self.pub = session.declare_publisher(
+            keys.heartbeat(role),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            allowed_destination=zenoh.Locality.REMOTE,
+        )
         self.role, self.tick, self.sent = role, tick, 0
         loop.every(HEARTBEAT_S, self.beat)
         self.beat()
@@ -197,16 +229,23 @@ class NodeContext:
         """Wait (join deadline) for these roles' tokens, and the recorder's when recording.
         Inputs that already have a handler go to it meanwhile; the others are dropped."""
         wanted = [self.keys.alive(r) for r in roles]
-        if getattr(self.args, "wait_recorder", False):  # recording: nothing is published before it listens
+        if getattr(
+            self.args, "wait_recorder", False
+        ):  # recording: nothing is published before it listens
             wanted.append(self.keys.alive("recorder"))
         try:
             self.loop.wait_for_tokens(wanted, self.args.join_timeout, what, self.opts.endpoints())
         except JoinTimeout as exc:
-            missing_world = self.keys.alive("world") in wanted and self.keys.alive("world") not in self.loop.present
+            missing_world = (
+                self.keys.alive("world") in wanted
+                and self.keys.alive("world") not in self.loop.present
+            )
             if missing_world and len(self.opts.connect) < 2:
                 # A run is a star (docs/architecture.md): the world is reached on its own endpoint.
-                raise JoinTimeout(f"{exc}; a run of formation run is a star: connect to the world's "
-                                  "endpoint too (formation run prints the whole command)") from None
+                raise JoinTimeout(
+                    f"{exc}; a run of formation run is a star: connect to the world's "
+                    "endpoint too (formation run prints the whole command)"
+                ) from None
             raise
 
 
@@ -230,8 +269,12 @@ def node_session(args: argparse.Namespace, role: str) -> Iterator[NodeContext]:
             loop.close()
 
 
-def node_main(prog: str, argv: Sequence[str] | None, build: Callable[[], argparse.ArgumentParser],
-              run: Callable[[argparse.Namespace], int]) -> int:
+def node_main(
+    prog: str,
+    argv: Sequence[str] | None,
+    build: Callable[[], argparse.ArgumentParser],
+    run: Callable[[argparse.Namespace], int],
+) -> int:
     """Parse flags, ``run(args)``, and turn every expected failure into one line + exit code."""
     parser = build()
     args = parser.parse_args(argv)

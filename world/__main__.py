@@ -1,5 +1,5 @@
 import sys
 
-from world.process import main
+from formation.world.process import main
 
 sys.exit(main())

@@ -14,12 +14,12 @@ from collections import deque
 import numpy as np
 from numpy.typing import NDArray
 
-from contract.integrator import integrator
-from contract.messages import Inbox
-from contract.radio import TOO_OLD, UP
-from contract.scenario import Scenario
-from world.links import LinkModel
-from world.sensing import distance_matrix
+from formation.contract.integrator import integrator
+from formation.contract.messages import Inbox
+from formation.contract.radio import TOO_OLD, UP
+from formation.contract.scenario import Scenario
+from formation.world.links import LinkModel
+from formation.world.sensing import distance_matrix
 
 Array = NDArray[np.float64]
 
@@ -46,8 +46,10 @@ class WorldCore:
         edge_of = {}
         for e, (a, b) in enumerate(scenario.topology.edges):
             edge_of[(a, b)] = edge_of[(b, a)] = e
-        self._nbr_lists = [[(j - 1, edge_of[(i, j)]) for j in scenario.topology.neighbours(i)]
-                           for i in scenario.ids]
+        self._nbr_lists = [
+            [(j - 1, edge_of[(i, j)]) for j in scenario.topology.neighbours(i)]
+            for i in scenario.ids
+        ]
         self.dist: Array = distance_matrix(self.p)
         self.edge_state: NDArray[np.int8] = np.zeros(len(scenario.topology.edges), dtype=np.int8)
         self.leader_up: NDArray[np.bool_] = np.ones(self.n, dtype=bool)
@@ -126,13 +128,24 @@ class WorldCore:
             else:
                 links, delayed = self._delayed_links(i, state, delays)
             out.append(
-                Inbox(k=k, seq=k, p=p_list[i], v=v_list[i], nbrs=(), sensed=sensed[i],
-                      leader=leader_row if leader_up[i] else None, delayed=tuple(delayed), links=links,
-                      true_p=None if true_p is None else true_p[i],
-                      true_v=None if true_v is None else true_v[i],
-                      noise_p=None if next_noise is None else next_noise[0][i],
-                      noise_v=None if next_noise is None else next_noise[1][i],
-                      fresh=tuple([j + 1 for j, _e in self._nbr_lists[i] if back[j]]) if any(back) else ())
+                Inbox(
+                    k=k,
+                    seq=k,
+                    p=p_list[i],
+                    v=v_list[i],
+                    nbrs=(),
+                    sensed=sensed[i],
+                    leader=leader_row if leader_up[i] else None,
+                    delayed=tuple(delayed),
+                    links=links,
+                    true_p=None if true_p is None else true_p[i],
+                    true_v=None if true_v is None else true_v[i],
+                    noise_p=None if next_noise is None else next_noise[0][i],
+                    noise_v=None if next_noise is None else next_noise[1][i],
+                    fresh=tuple([j + 1 for j, _e in self._nbr_lists[i] if back[j]])
+                    if any(back)
+                    else (),
+                )
             )
         if faults.max_delay:
             self._history.append(state.copy())
@@ -159,13 +172,16 @@ class WorldCore:
                 if b > a:
                     rel_p[a:b] = rel_p[a:b] + self.links.faults.noise((b - a, self.dim), sigma_p)
                     rel_v[a:b] = rel_v[a:b] + self.links.faults.noise((b - a, self.dim), sigma_v)
-        table = np.concatenate([(jj + 1)[:, np.newaxis].astype(np.float64), rel_p, rel_v], axis=1).tolist()
-        for i, row in zip(ii.tolist(), table):
+        table = np.concatenate(
+            [(jj + 1)[:, np.newaxis].astype(np.float64), rel_p, rel_v], axis=1
+        ).tolist()
+        for i, row in zip(ii.tolist(), table, strict=False):
             out[i].append(row)
         return out
 
-    def _delayed_links(self, i: int, state: NDArray[np.int8],
-                       delays: dict[int, int]) -> tuple[tuple[int, ...], list[tuple[int, int]]]:
+    def _delayed_links(
+        self, i: int, state: NDArray[np.int8], delays: dict[int, int]
+    ) -> tuple[tuple[int, ...], list[tuple[int, int]]]:
         """Follower i's link codes when some links are delayed: a link delayed by n carries the
         sender's tick k-n data, and only if the link was up at tick k-n as well as now
         (docs/model.md); else the cause it was down then (or, before tick n, ``TOO_OLD``)."""

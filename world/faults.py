@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from contract.faults import Fault, first_tick
+from formation.contract.faults import Fault, first_tick
 
 Bools = NDArray[np.bool_]
 
@@ -33,17 +33,28 @@ class ProcessAction:
 class FaultModel:
     """Evaluates the scenario's faults at each tick; call each method once per tick, in order."""
 
-    def __init__(self, faults: Sequence[Fault], edges: Sequence[tuple[int, int]], n: int, dt: float,
-                 seed: int) -> None:
+    def __init__(
+        self,
+        faults: Sequence[Fault],
+        edges: Sequence[tuple[int, int]],
+        n: int,
+        dt: float,
+        seed: int,
+    ) -> None:
         self.faults = tuple(faults)
         self.edges = list(edges)
         self.n = n
         self.dt = dt
         self.edge_index = {e: k for k, e in enumerate(self.edges)}
         self._windows = {f.index: f.tick_window(dt) for f in self.faults}
-        self._rng = {f.index: np.random.default_rng([seed, f.index])
-                     for f in self.faults if f.kind in ("loss", "burst")}
-        self._bad = {f.index: np.zeros(self._count(f), dtype=bool) for f in self.faults if f.kind == "burst"}
+        self._rng = {
+            f.index: np.random.default_rng([seed, f.index])
+            for f in self.faults
+            if f.kind in ("loss", "burst")
+        }
+        self._bad = {
+            f.index: np.zeros(self._count(f), dtype=bool) for f in self.faults if f.kind == "burst"
+        }
         self._noise_rng = np.random.default_rng([seed, NOISE_STREAM])
         self.max_delay = max((f.ticks for f in self.faults if f.kind == "delay"), default=0)
 

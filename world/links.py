@@ -19,9 +19,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from contract.radio import FAULT, LOST, RANGE, STATE_NAMES, UP  # noqa: F401  (re-exported)
-from contract.scenario import Scenario
-from world.faults import FaultModel
+from formation.contract.radio import FAULT, LOST, RANGE, STATE_NAMES, UP  # noqa: F401  (re-exported)
+from formation.contract.scenario import Scenario
+from formation.world.faults import FaultModel
 
 # Link state codes, per edge and tick (also in the trajectory's ``link_state``): contract/radio.py.
 
@@ -35,9 +35,13 @@ class LinkModel:
         self.n = scenario.n
         self.a = np.array([e[0] - 1 for e in self.edges], dtype=np.intp)
         self.b = np.array([e[1] - 1 for e in self.edges], dtype=np.intp)
-        self.faults = FaultModel(scenario.faults, self.edges, scenario.n, scenario.run.dt, scenario.run.seed)
+        self.faults = FaultModel(
+            scenario.faults, self.edges, scenario.n, scenario.run.dt, scenario.run.seed
+        )
 
-    def edge_states(self, k: int, dist: NDArray[np.float64], active: NDArray[np.bool_]) -> NDArray[np.int8]:
+    def edge_states(
+        self, k: int, dist: NDArray[np.float64], active: NDArray[np.bool_]
+    ) -> NDArray[np.int8]:
         """Per edge, in the topology's order: UP, or why it is down at tick k.
 
         Call exactly once per tick (random faults draw from their streams here).

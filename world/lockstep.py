@@ -14,14 +14,14 @@ import argparse
 import sys
 import time
 
-from contract import messages
-from contract.keys import Keys
-from contract.scenario import Scenario
-from transport.net import JoinTimeout
-from transport.node import NodeLoop, PeerLeft
-from transport.runtime import HEARTBEAT_S
-from world.node import AgentLost, PathFailed, RoleLost, Send, WorldNode
-from world.tick import run_ticks
+from formation.contract import messages
+from formation.contract.keys import Keys
+from formation.contract.scenario import Scenario
+from formation.transport.net import JoinTimeout
+from formation.transport.node import NodeLoop, PeerLeft
+from formation.transport.runtime import HEARTBEAT_S
+from formation.world.node import AgentLost, PathFailed, RoleLost, Send, WorldNode
+from formation.world.tick import run_ticks
 
 PROG = "formation world"
 EXIT_AGENT_LOST = 4
@@ -34,8 +34,9 @@ class LockstepWorld(WorldNode):
     through the node loop, with the tick's deadline; process faults go through the orchestrator;
     progress (and, with ``--pace``, the wall clock) at the start of every tick."""
 
-    def __init__(self, scenario: Scenario, send: Send, loop: NodeLoop, keys: Keys,
-                 args: argparse.Namespace) -> None:
+    def __init__(
+        self, scenario: Scenario, send: Send, loop: NodeLoop, keys: Keys, args: argparse.Namespace
+    ) -> None:
         super().__init__(scenario, send)
         self.loop = loop
         self.keys = keys
@@ -53,8 +54,11 @@ class LockstepWorld(WorldNode):
         now = time.monotonic()
         if now - self.last_progress >= 0.1:
             self.last_progress = now
-            self.send("progress", 0, messages.encode_progress(k, self._seq("progress"), self.ticks,
-                                                              now - self.start))
+            self.send(
+                "progress",
+                0,
+                messages.encode_progress(k, self._seq("progress"), self.ticks, now - self.start),
+            )
 
     def apply_faults(self, k: int) -> None:
         if self.core.links.faults.has_process_faults:
@@ -62,9 +66,12 @@ class LockstepWorld(WorldNode):
 
     def wait_for_answers(self) -> None:
         deadline = self.deadline_s
-        self.loop.run_until(lambda: self.tick_complete, deadline,
-                            "every active follower's out and the leader's next state",
-                            on_timeout=lambda: self.missed_deadline(deadline))
+        self.loop.run_until(
+            lambda: self.tick_complete,
+            deadline,
+            "every active follower's out and the leader's next state",
+            on_timeout=lambda: self.missed_deadline(deadline),
+        )
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         """While the run goes: a follower whose token vanished is lost."""
@@ -84,14 +91,20 @@ def run_lockstep(node: LockstepWorld, endpoints: str) -> int:
         missing = [f"agent/{i}" for i in scenario.ids if i not in node.hellos]
         if 0 not in node.leader:
             missing.append("leader")
-        raise JoinTimeout(f"{PROG}: not joined after {args.join_timeout:g} s: {', '.join(missing)} "
-                          f"(endpoints tried: {endpoints})")
+        raise JoinTimeout(
+            f"{PROG}: not joined after {args.join_timeout:g} s: {', '.join(missing)} "
+            f"(endpoints tried: {endpoints})"
+        )
 
     # While the peers are still meshing, Zenoh may report a token gone and back (seen with
     # --auth): only from tick 0 on is a vanished token a lost process; a process that really
     # dies while joining never says hello, and the join deadline names it.
-    loop.run_until(lambda: node.joined, args.join_timeout,
-                   "every follower's hello and the leader's first state", on_timeout=join_timeout)
+    loop.run_until(
+        lambda: node.joined,
+        args.join_timeout,
+        "every follower's hello and the leader's first state",
+        on_timeout=join_timeout,
+    )
     # from here on a vanished token is a lost process
     loop.watch(keys.alive("leader"), "leader")
     loop.watch(keys.alive("orchestrator"), "orchestrator")
@@ -99,8 +112,13 @@ def run_lockstep(node: LockstepWorld, endpoints: str) -> int:
     node.start = time.monotonic()
     ticks = node.ticks
     # recording: the run has joined (an event for the log; nobody acts on it)
-    node.send("event", 0, messages.encode_event(0, node._seq("event"), "world", "join",
-                                                followers=sorted(node.hellos)))
+    node.send(
+        "event",
+        0,
+        messages.encode_event(
+            0, node._seq("event"), "world", "join", followers=sorted(node.hellos)
+        ),
+    )
     try:
         try:
             run_ticks(node.core, node.traj, node)
@@ -111,43 +129,77 @@ def run_lockstep(node: LockstepWorld, endpoints: str) -> int:
         node.aborted = str(exc)
         if node.publish_state:  # recording: the last state (the truncated trajectory's last row)
             node.send_state(node.core.k)
-        node.events.append({"k": exc.tick, "event": "lost", "follower": exc.fid, "cause": exc.cause})
-        node.send("event", 0, messages.encode_event(exc.tick, node._seq("event"), "world", "abort",
-                                                    follower=exc.fid, cause=exc.cause))
-        print(f"{PROG}: {exc}; aborting the run (on_agent_loss = \"abort\")", file=sys.stderr,
-              flush=True)
+        node.events.append(
+            {"k": exc.tick, "event": "lost", "follower": exc.fid, "cause": exc.cause}
+        )
+        node.send(
+            "event",
+            0,
+            messages.encode_event(
+                exc.tick, node._seq("event"), "world", "abort", follower=exc.fid, cause=exc.cause
+            ),
+        )
+        print(
+            f'{PROG}: {exc}; aborting the run (on_agent_loss = "abort")',
+            file=sys.stderr,
+            flush=True,
+        )
         return EXIT_AGENT_LOST
     except PathFailed as exc:
         node.aborted = str(exc)
         if node.publish_state:  # recording
             node.send_state(node.core.k)
-        node.send("event", 0, messages.encode_event(exc.tick, node._seq("event"), "world", "abort",
-                                                    receiver=exc.receiver, senders=list(exc.senders), cause=str(exc)))
+        node.send(
+            "event",
+            0,
+            messages.encode_event(
+                exc.tick,
+                node._seq("event"),
+                "world",
+                "abort",
+                receiver=exc.receiver,
+                senders=list(exc.senders),
+                cause=str(exc),
+            ),
+        )
         print(f"{PROG}: {exc}; stopping", file=sys.stderr, flush=True)
         return 1
     except RoleLost as exc:
         node.aborted = str(exc)
         if node.publish_state:  # recording
             node.send_state(node.core.k)
-        node.send("event", 0, messages.encode_event(exc.tick, node._seq("event"), "world", "abort",
-                                                    role=exc.role, cause=str(exc)))
+        node.send(
+            "event",
+            0,
+            messages.encode_event(
+                exc.tick, node._seq("event"), "world", "abort", role=exc.role, cause=str(exc)
+            ),
+        )
         print(f"{PROG}: {exc}; stopping", file=sys.stderr, flush=True)
         return 1
     loop.unwatch()  # from here on, processes leaving is the normal end
     loop.on_liveliness = None
     node.wall_s = wall = time.monotonic() - node.start
-    node.send("progress", 0, messages.encode_progress(node.core.k, node._seq("progress"), ticks,
-                                                      wall))
+    node.send(
+        "progress", 0, messages.encode_progress(node.core.k, node._seq("progress"), ticks, wall)
+    )
     expected = {f"agent/{i}" for i in scenario.ids if node.core.active[i - 1]} | {"leader"}
 
     def no_byes() -> None:
         missing = sorted(expected - set(node.byes))
-        print(f"{PROG}: no final counters from {', '.join(missing)} within {BYE_WAIT_S:g} s",
-              file=sys.stderr, flush=True)
+        print(
+            f"{PROG}: no final counters from {', '.join(missing)} within {BYE_WAIT_S:g} s",
+            file=sys.stderr,
+            flush=True,
+        )
         expected.clear()
 
-    loop.run_until(lambda: expected <= set(node.byes), BYE_WAIT_S, "every process's final counters",
-                   on_timeout=no_byes)
+    loop.run_until(
+        lambda: expected <= set(node.byes),
+        BYE_WAIT_S,
+        "every process's final counters",
+        on_timeout=no_byes,
+    )
     return 0
 
 
@@ -168,33 +220,51 @@ def apply_process_faults(node: WorldNode, loop: NodeLoop, args: argparse.Namespa
                 continue
         node.fault_done.clear()
         if action.role == "agent" and fid is not None and action.kind in ("kill", "freeze"):
-            node.faulted[fid] = ("killed (fault)" if action.kind == "kill" else
-                                 f"no control within the {node.scenario.run.loss_deadline_s:g} s deadline "
-                                 "(frozen, fault)")
+            node.faulted[fid] = (
+                "killed (fault)"
+                if action.kind == "kill"
+                else f"no control within the {node.scenario.run.loss_deadline_s:g} s deadline "
+                "(frozen, fault)"
+            )
         node.request_fault(action.kind, action.role, fid, action.duration)
         if action.role == "world":
             continue  # the orchestrator executes it; nothing to wait for here
-        what = (f"the orchestrator's confirmation of the {action.kind} of {action.role} "
-                f"{fid or ''}").rstrip()
-        loop.run_until(lambda: bool(node.fault_done), FAULT_CONFIRM_S, what,
-                       on_timeout=lambda a=action: _no_confirmation(a.kind, a.role, a.fid))
+        what = (
+            f"the orchestrator's confirmation of the {action.kind} of {action.role} {fid or ''}"
+        ).rstrip()
+        loop.run_until(
+            lambda: bool(node.fault_done),
+            FAULT_CONFIRM_S,
+            what,
+            on_timeout=lambda a=action: _no_confirmation(a.kind, a.role, a.fid),
+        )
         done = node.fault_done[0]
         if not done.get("ok", False):
-            print(f"{PROG}: fault {action.kind} of {action.role} {fid or ''} at tick {core.k} not done: "
-                  f"{done.get('detail', '')}", file=sys.stderr, flush=True)
+            print(
+                f"{PROG}: fault {action.kind} of {action.role} {fid or ''} at tick {core.k} not done: "
+                f"{done.get('detail', '')}",
+                file=sys.stderr,
+                flush=True,
+            )
             continue
         if action.role == "agent" and fid is not None:
             if action.kind == "kill" and core.active[fid - 1]:
                 node.lose(fid, "killed (fault)")
             elif action.kind == "restart":
-                loop.run_until(lambda f=fid: f in node.pending_rejoin, args.join_timeout,
-                               f"the hello of restarted follower {fid}",
-                               on_timeout=lambda f=fid: _no_rejoin(f, args.join_timeout))
+                loop.run_until(
+                    lambda f=fid: f in node.pending_rejoin,
+                    args.join_timeout,
+                    f"the hello of restarted follower {fid}",
+                    on_timeout=lambda f=fid: _no_rejoin(f, args.join_timeout),
+                )
 
 
 def _no_confirmation(kind: str, role: str, fid: int | None) -> None:
-    raise RoleLost("orchestrator", -1, f"no confirmation of the {kind} of {role} {fid or ''} within "
-                                       f"{FAULT_CONFIRM_S:g} s")
+    raise RoleLost(
+        "orchestrator",
+        -1,
+        f"no confirmation of the {kind} of {role} {fid or ''} within {FAULT_CONFIRM_S:g} s",
+    )
 
 
 def _no_rejoin(fid: int, timeout: float) -> None:

@@ -10,12 +10,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from contract import messages
-from contract.scenario import Scenario
-from contract.trajectory import Trajectory
-from transport.runtime import DropCounter
-from world.core import WorldCore
-from world.tick import Answers, TickSteps
+from formation.contract import messages
+from formation.contract.scenario import Scenario
+from formation.contract.trajectory import Trajectory
+from formation.transport.runtime import DropCounter
+from formation.world.core import WorldCore
+from formation.world.tick import Answers, TickSteps
 
 Send = Callable[[str, int, bytes], None]
 
@@ -39,7 +39,8 @@ class PathFailed(Exception):
             f"tick {tick}: follower {receiver} got no data from its neighbour{'s' if len(senders) > 1 else ''} "
             f"{', '.join(map(str, senders))} within {waited_s:g} s: the path{'s' if len(senders) > 1 else ''} "
             f"{paths} failed (with emulated links a real network fault has no timeout; run.links = "
-            '"network" counts it as a network drop)')
+            '"network" counts it as a network drop)'
+        )
 
 
 class RoleLost(Exception):
@@ -85,7 +86,9 @@ class WorldNode(TickSteps):
         self.wall_s: float | None = None
         self.aborted: str | None = None
         self.started = False
-        self.faulted: dict[int, str] = {}  # follower -> the loss cause of the fault acting on it now
+        self.faulted: dict[
+            int, str
+        ] = {}  # follower -> the loss cause of the fault acting on it now
         # network links: (receiver, sender) -> ticks the receiver's law went without the sender's data
         self.network_drops: dict[tuple[int, int], int] = {}
         # recording: publish world/state of every tick (off: nothing on the hot path but a test)
@@ -100,8 +103,13 @@ class WorldNode(TickSteps):
     # recording: the state of a tick, and what was sent on which key ---------------------------
 
     _STREAM_KEYS: ClassVar[dict[str, str]] = {
-        "clock": "world/clock", "event": "events", "progress": "world/progress",
-        "fault": "faults/request", "state": "world/state", "relay": "world/relay"}
+        "clock": "world/clock",
+        "event": "events",
+        "progress": "world/progress",
+        "fault": "faults/request",
+        "state": "world/state",
+        "relay": "world/relay",
+    }
 
     def send_state(self, k: int) -> None:
         """Publish row k of the trajectory (as recorded) on world/state, once per tick."""
@@ -109,10 +117,26 @@ class WorldNode(TickSteps):
             return
         self.state_sent = k
         tr = self.traj
-        self.send("state", 0, messages.encode_world_state(
-            k, self._seq("state"), float(tr.t[k]), tr.p[k], tr.v[k], tr.p0hat[k], tr.v0hat[k], tr.p0[k],
-            tr.v0[k], tr.link_state[k], tr.leader_up[k], tr.active[k],
-            tr.u[k - 1] if k > 0 else None, tr.u0[k - 1] if k > 0 else None))
+        self.send(
+            "state",
+            0,
+            messages.encode_world_state(
+                k,
+                self._seq("state"),
+                float(tr.t[k]),
+                tr.p[k],
+                tr.v[k],
+                tr.p0hat[k],
+                tr.v0hat[k],
+                tr.p0[k],
+                tr.v0[k],
+                tr.link_state[k],
+                tr.leader_up[k],
+                tr.active[k],
+                tr.u[k - 1] if k > 0 else None,
+                tr.u0[k - 1] if k > 0 else None,
+            ),
+        )
 
     def sent_by_key(self) -> dict[str, int]:
         """Messages published per key (relative to the run prefix), for the recorder's check."""
@@ -143,7 +167,12 @@ class WorldNode(TickSteps):
             return
         if msg.type == messages.STALL:
             waited = messages.unpack(payload, messages.STALL).get("waited", 0.0)
-            raise PathFailed(msg.src, msg.unheard, msg.k, float(waited) if isinstance(waited, (int, float)) else 0.0)
+            raise PathFailed(
+                msg.src,
+                msg.unheard,
+                msg.k,
+                float(waited) if isinstance(waited, (int, float)) else 0.0,
+            )
         if msg.src in self.outs:
             self.drops.drop("duplicate")
             return
@@ -224,7 +253,11 @@ class WorldNode(TickSteps):
             self.event("rejoin", follower=fid)
 
     def request_fault(self, action: str, role: str, fid: int | None, duration: float) -> None:
-        self.send("fault", 0, messages.encode_fault(self.core.k, self._seq("fault"), action, role, fid, duration))
+        self.send(
+            "fault",
+            0,
+            messages.encode_fault(self.core.k, self._seq("fault"), action, role, fid, duration),
+        )
 
     # ---- the tick (world/tick.py): this node's steps -----------------------------------------
 
@@ -277,9 +310,15 @@ class WorldNode(TickSteps):
     def missed_deadline(self, deadline_s: float) -> None:
         """The tick's deadline passed: every follower whose out is missing is lost."""
         if (self.core.k + 1) not in self.leader:
-            raise RoleLost("leader", self.core.k, f"no state for tick {self.core.k + 1} within {deadline_s:g} s")
+            raise RoleLost(
+                "leader",
+                self.core.k,
+                f"no state for tick {self.core.k + 1} within {deadline_s:g} s",
+            )
         for fid in sorted(self.expected - set(self.outs)):
-            self.lose(fid, self.faulted.get(fid, f"no control within the {deadline_s:g} s deadline"))
+            self.lose(
+                fid, self.faulted.get(fid, f"no control within the {deadline_s:g} s deadline")
+            )
 
     def take_answers(self) -> Answers:
         """The outs of tick k as rows in id order (a lost follower's u is 0), and a fresh tick."""
@@ -332,5 +371,3 @@ class WorldNode(TickSteps):
             "byes": sorted(self.byes),
             "events": self.events,
         }
-
-

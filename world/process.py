@@ -1,4 +1,4 @@
-"""``formation world``: the process around the world's node; ``python -m world``.
+"""``formation world``: the process around the world's node; ``python -m formation.world``.
 
 Flags, the session, the subscribers and publishers, the relay to the recorder, the result
 files. The node is ``world/node.py`` (``WorldNode``), its lockstep ``world/lockstep.py``, the
@@ -13,30 +13,45 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from contract import messages
-from contract.keys import Keys, world_state_key
-from transport.net import declare_publisher, declare_token
-from transport.runtime import Heartbeat, add_node_args, node_main, node_session
-from world.lockstep import PROG, LockstepWorld, run_lockstep
-from world.node import WorldNode
+from formation.contract import messages
+from formation.contract.keys import Keys, world_state_key
+from formation.transport.net import declare_publisher, declare_token
+from formation.transport.runtime import Heartbeat, add_node_args, node_main, node_session
+from formation.world.lockstep import PROG, LockstepWorld, run_lockstep
+from formation.world.node import WorldNode
 
 if TYPE_CHECKING:
     import zenoh
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="The world of a formation run.")
     p.add_argument("--result", metavar="DIR", help="write result.npz and result.json here")
     # recording: publish world/state every tick (for the recorder / live view); pace the ticks
-    p.add_argument("--publish-state", action="store_true",
-                   help="publish the whole state of every tick on world/state (recorded or live runs)")
-    p.add_argument("--pace", type=float, default=0.0, metavar="X",
-                   help="run at most X simulated seconds per wall second (0: as fast as possible); "
-                        "it only delays ticks, never changes a number")
-    p.add_argument("--relay", action="store_true",  # recording
-                   help="send the recorder one world/relay message a tick with copies of the tick's "
-                        "inboxes, clock, state, outs and leader state (instead of it subscribing to each)")
-    p.add_argument("--wait-recorder", action="store_true",  # recording
-                   help="publish nothing before the recorder's token is seen (a recorded run)")
+    p.add_argument(
+        "--publish-state",
+        action="store_true",
+        help="publish the whole state of every tick on world/state (recorded or live runs)",
+    )
+    p.add_argument(
+        "--pace",
+        type=float,
+        default=0.0,
+        metavar="X",
+        help="run at most X simulated seconds per wall second (0: as fast as possible); "
+        "it only delays ticks, never changes a number",
+    )
+    p.add_argument(
+        "--relay",
+        action="store_true",  # recording
+        help="send the recorder one world/relay message a tick with copies of the tick's "
+        "inboxes, clock, state, outs and leader state (instead of it subscribing to each)",
+    )
+    p.add_argument(
+        "--wait-recorder",
+        action="store_true",  # recording
+        help="publish nothing before the recorder's token is seen (a recorded run)",
+    )
     add_node_args(p)
     return p
 
@@ -46,8 +61,9 @@ class Outlets:
     ``--relay``, the copies of each tick's lockstep messages for the recorder, sent as one
     ``world/relay`` message a tick (before each clock, and once at the end: :meth:`flush`)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, ids: Sequence[int],
-                 args: argparse.Namespace) -> None:
+    def __init__(
+        self, session: zenoh.Session, keys: Keys, ids: Sequence[int], args: argparse.Namespace
+    ) -> None:
         self.keys = keys
         self.pubs = {i: declare_publisher(session, keys.world_to(i)) for i in ids}
         self.others = {
@@ -116,17 +132,32 @@ def run_world(args: argparse.Namespace) -> int:
         token = declare_token(session, keys.alive("world"))
         try:
             if args.wait_recorder:  # recording: the recorder must hear this session's first message
-                loop.wait_for_tokens([keys.alive("recorder")], args.join_timeout,
-                                     f"{PROG}: waiting for the recorder", ctx.opts.endpoints())
-            heartbeat = Heartbeat(session, loop, keys, "world", lambda: node.core.k)  # a frozen world shows
+                loop.wait_for_tokens(
+                    [keys.alive("recorder")],
+                    args.join_timeout,
+                    f"{PROG}: waiting for the recorder",
+                    ctx.opts.endpoints(),
+                )
+            heartbeat = Heartbeat(
+                session, loop, keys, "world", lambda: node.core.k
+            )  # a frozen world shows
             code = run_lockstep(node, ctx.opts.endpoints())
             outlets.flush()  # recording: the rest of the copies
             # recording: the world's own bye, last of its messages: what it sent on each key
             active = [i for i in scenario.ids if node.core.active[i - 1]]
-            bye_pub.put(messages.encode_bye(node.core.k, 0, "world", {
-                "dropped": node.drops.as_dict(),
-                "sent_by_key": {**node.sent_by_key(), "heartbeat/world": heartbeat.sent},
-                "byes": sorted(node.byes), "active": active}))
+            bye_pub.put(
+                messages.encode_bye(
+                    node.core.k,
+                    0,
+                    "world",
+                    {
+                        "dropped": node.drops.as_dict(),
+                        "sent_by_key": {**node.sent_by_key(), "heartbeat/world": heartbeat.sent},
+                        "byes": sorted(node.byes),
+                        "active": active,
+                    },
+                )
+            )
         finally:
             del token
         if args.result:

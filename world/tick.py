@@ -33,9 +33,9 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from contract.messages import Inbox
-from contract.trajectory import Trajectory
-from world.core import WorldCore
+from formation.contract.messages import Inbox
+from formation.contract.trajectory import Trajectory
+from formation.world.core import WorldCore
 
 Array = NDArray[np.float64]
 

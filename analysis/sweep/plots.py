@@ -15,10 +15,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from analysis.sweep.stats import CONFIDENCE
-from analysis.sweep.table import PointSummary
-from contract.campaign import Axis, fmt_label, same_value
-from contract.errors import UserError
+from formation.analysis.sweep.stats import CONFIDENCE
+from formation.analysis.sweep.table import PointSummary
+from formation.contract.campaign import Axis, fmt_label, same_value
+from formation.contract.errors import UserError
 
 STYLES = ("-", "--", ":", "-.")
 
@@ -38,8 +38,10 @@ def pyplot() -> Any:
     try:
         import matplotlib
     except ImportError:
-        raise UserError("the sweep's figures need matplotlib: pip install 'formation-swarm[report]' "
-                        "(or pip install matplotlib)") from None
+        raise UserError(
+            "the sweep's figures need matplotlib: pip install 'formation-swarm[report]' "
+            "(or pip install matplotlib)"
+        ) from None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -61,11 +63,13 @@ def plot_sweeps(views: Sequence[SweepView], metrics: Sequence[str], out_dir: Pat
         for x in xs:
             fig, ax = plt.subplots(figsize=(7.0, 4.5))
             drawn = 0
-            for style, view in zip(STYLES, views):
+            for style, view in zip(STYLES, views, strict=False):
                 axis = next((a for a in view.axes if a.key == x.key), None)
                 if axis is None:
                     continue
-                drawn += _draw(ax, view, axis, metric, style, prefix=f"{view.name}: " if len(views) > 1 else "")
+                drawn += _draw(
+                    ax, view, axis, metric, style, prefix=f"{view.name}: " if len(views) > 1 else ""
+                )
             if not drawn:
                 plt.close(fig)
                 continue
@@ -73,8 +77,13 @@ def plot_sweeps(views: Sequence[SweepView], metrics: Sequence[str], out_dir: Pat
             ax.set_ylabel(metric)
             seeds = ", ".join(f"{v.seeds}" for v in views)
             ax.set_title(f"{metric} against {x.key}", fontsize=11)
-            fig.text(0.01, 0.01, f"mean over seeds ({seeds} per point); band: {CONFIDENCE:.0%} CI (Student's t)",
-                     fontsize=7, color="0.35")
+            fig.text(
+                0.01,
+                0.01,
+                f"mean over seeds ({seeds} per point); band: {CONFIDENCE:.0%} CI (Student's t)",
+                fontsize=7,
+                color="0.35",
+            )
             if ax.get_legend_handles_labels()[0]:
                 ax.legend(fontsize=7, loc="best")
             ax.grid(True, alpha=0.3)
@@ -93,7 +102,7 @@ def _draw(ax: Any, view: SweepView, x: Axis, metric: str, style: str, prefix: st
     for p in view.points:
         level = tuple((a.key, p.value(a.key)) for a in others)
         for lv, members in groups:
-            if all(same_value(a[1], b[1]) for a, b in zip(lv, level)):
+            if all(same_value(a[1], b[1]) for a, b in zip(lv, level, strict=False)):
                 members.append(p)
                 break
         else:
@@ -102,7 +111,10 @@ def _draw(ax: Any, view: SweepView, x: Axis, metric: str, style: str, prefix: st
     for level, members in groups:
         order = {fmt_label(v): i for i, v in enumerate(x.values)}
         members.sort(key=lambda p: order.get(fmt_label(p.value(x.key)), 0))
-        pos = [p.value(x.key) if x.numeric else order.get(fmt_label(p.value(x.key)), 0) for p in members]
+        pos = [
+            p.value(x.key) if x.numeric else order.get(fmt_label(p.value(x.key)), 0)
+            for p in members
+        ]
         stats = [p.stats[metric] for p in members]
         keep = [i for i, s in enumerate(stats) if s.mean is not None]
         if not keep:
@@ -113,8 +125,14 @@ def _draw(ax: Any, view: SweepView, x: Axis, metric: str, style: str, prefix: st
         line = ax.plot(px, mean, style, marker="o", markersize=4, label=label)[0]
         band = [i for i in keep if stats[i].ci95_low is not None]
         if band:
-            ax.fill_between([pos[i] for i in band], [stats[i].ci95_low for i in band],
-                            [stats[i].ci95_high for i in band], color=line.get_color(), alpha=0.18, linewidth=0)
+            ax.fill_between(
+                [pos[i] for i in band],
+                [stats[i].ci95_low for i in band],
+                [stats[i].ci95_high for i in band],
+                color=line.get_color(),
+                alpha=0.18,
+                linewidth=0,
+            )
         drawn += 1
     if not x.numeric:
         ax.set_xticks(range(len(x.values)), [fmt_label(v) for v in x.values], fontsize=8)

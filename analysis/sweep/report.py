@@ -18,11 +18,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from analysis.sweep.plots import SweepView, plot_sweeps
-from analysis.sweep.stats import welch
-from analysis.sweep.table import PointSummary, metric_columns, point_key, summarize, write_csv
-from contract.campaign import Axis, Expectation, parse_expectation
-from contract.errors import UserError
+from formation.analysis.sweep.plots import SweepView, plot_sweeps
+from formation.analysis.sweep.stats import welch
+from formation.analysis.sweep.table import (
+    PointSummary,
+    metric_columns,
+    point_key,
+    summarize,
+    write_csv,
+)
+from formation.contract.campaign import Axis, Expectation, parse_expectation
+from formation.contract.errors import UserError
 
 SWEEP_SCHEMA = "formation.sweep/1"
 INDEX = "sweep.json"
@@ -55,23 +61,57 @@ class SweepData:
         return SweepView(self.name, self.axes, tuple(self.summary()), len(self.seeds or (None,)))
 
 
-def campaign_index(name: str, description: str, source: str, mode: str, seeds: Sequence[int] | None,
-                   axes: Sequence[Axis], metrics: Sequence[str], expect: Sequence[Expectation],
-                   raw: Mapping[str, Any]) -> dict[str, Any]:
+def campaign_index(
+    name: str,
+    description: str,
+    source: str,
+    mode: str,
+    seeds: Sequence[int] | None,
+    axes: Sequence[Axis],
+    metrics: Sequence[str],
+    expect: Sequence[Expectation],
+    raw: Mapping[str, Any],
+) -> dict[str, Any]:
     """The ``campaign`` object of ``sweep.json``."""
-    return {"name": name, "description": description, "source": source, "mode": mode,
-            "seeds": None if seeds is None else list(seeds),
-            "axes": [{"key": a.key, "kind": a.kind, "values": list(a.values)} for a in axes],
-            "metrics": list(metrics), "expect": [e.text for e in expect], "raw": dict(raw)}
+    return {
+        "name": name,
+        "description": description,
+        "source": source,
+        "mode": mode,
+        "seeds": None if seeds is None else list(seeds),
+        "axes": [{"key": a.key, "kind": a.kind, "values": list(a.values)} for a in axes],
+        "metrics": list(metrics),
+        "expect": [e.text for e in expect],
+        "raw": dict(raw),
+    }
 
 
-def write_index(out_dir: Path, campaign: Mapping[str, Any], build: Mapping[str, Any], jobs: int,
-                rows: Sequence[Mapping[str, Any]], complete: bool) -> Path:
+def write_index(
+    out_dir: Path,
+    campaign: Mapping[str, Any],
+    build: Mapping[str, Any],
+    jobs: int,
+    rows: Sequence[Mapping[str, Any]],
+    complete: bool,
+) -> Path:
     path = out_dir / INDEX
     tmp = path.with_name(INDEX + ".tmp")
-    tmp.write_text(json.dumps({"schema": SWEEP_SCHEMA, "campaign": dict(campaign), "build": dict(build),
-                               "jobs": jobs, "complete": complete, "rows": list(rows)},
-                              allow_nan=False, indent=1) + "\n", encoding="utf-8")
+    tmp.write_text(
+        json.dumps(
+            {
+                "schema": SWEEP_SCHEMA,
+                "campaign": dict(campaign),
+                "build": dict(build),
+                "jobs": jobs,
+                "complete": complete,
+                "rows": list(rows),
+            },
+            allow_nan=False,
+            indent=1,
+        )
+        + "\n",
+        encoding="utf-8",
+    )
     tmp.replace(path)
     return path
 
@@ -96,11 +136,30 @@ def read_sweep(path: str | Path) -> SweepData:
         def err(key: str, message: str) -> UserError:
             return UserError(f"{index}: {key}: {message}")
 
-        expect = tuple(parse_expectation(t, f"campaign.expect[{i}]", axis_values, err)
-                       for i, t in enumerate(c["expect"], start=1))
-        return SweepData(index.parent, c["name"], c["mode"], axes, seeds, tuple(c["metrics"]), expect,
-                         int(data["jobs"]), tuple(data["rows"]), c)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        expect = tuple(
+            parse_expectation(t, f"campaign.expect[{i}]", axis_values, err)
+            for i, t in enumerate(c["expect"], start=1)
+        )
+        return SweepData(
+            index.parent,
+            c["name"],
+            c["mode"],
+            axes,
+            seeds,
+            tuple(c["metrics"]),
+            expect,
+            int(data["jobs"]),
+            tuple(data["rows"]),
+            c,
+        )
+    except (
+        OSError,
+        UnicodeDecodeError,
+        json.JSONDecodeError,
+        KeyError,
+        TypeError,
+        ValueError,
+    ) as exc:
         raise UserError(f"{index}: not a readable sweep index: {exc}") from None
 
 
@@ -122,10 +181,20 @@ def compare_rows(a: SweepData, b: SweepData) -> list[dict[str, Any]]:
         q = pb[key]
         for m in metrics:
             diff, low, high = welch(p.stats[m], q.stats[m])
-            out.append({**dict(p.values), "metric": m, "n_a": p.stats[m].n, "mean_a": p.stats[m].mean,
-                        "n_b": q.stats[m].n, "mean_b": q.stats[m].mean, "diff": diff,
-                        "diff_ci95_low": low, "diff_ci95_high": high,
-                        "differs": None if low is None else not (low <= 0.0 <= high)})
+            out.append(
+                {
+                    **dict(p.values),
+                    "metric": m,
+                    "n_a": p.stats[m].n,
+                    "mean_a": p.stats[m].mean,
+                    "n_b": q.stats[m].n,
+                    "mean_b": q.stats[m].mean,
+                    "diff": diff,
+                    "diff_ci95_low": low,
+                    "diff_ci95_high": high,
+                    "differs": None if low is None else not (low <= 0.0 <= high),
+                }
+            )
     return out
 
 
@@ -140,10 +209,17 @@ def report_sweeps(paths: Sequence[str | Path], out_dir: str | Path | None = None
         out_dir = first.path / ("report" if len(sweeps) == 1 else f"compare-{sweeps[1].path.name}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    result: dict[str, Any] = {"sweeps": [str(s.path) for s in sweeps], "out": str(out), "tables": [], "figures": []}
+    result: dict[str, Any] = {
+        "sweeps": [str(s.path) for s in sweeps],
+        "out": str(out),
+        "tables": [],
+        "figures": [],
+    }
     for s in sweeps:
         name = "summary.csv" if len(sweeps) == 1 else f"summary-{s.path.name}.csv"
-        result["tables"].append(str(write_csv(out / name, summary_rows(s.summary(), s.summary_metrics))))
+        result["tables"].append(
+            str(write_csv(out / name, summary_rows(s.summary(), s.summary_metrics)))
+        )
     if len(sweeps) == 2:
         rows = compare_rows(*sweeps)
         result["tables"].append(str(write_csv(out / "compare.csv", rows)))
@@ -152,7 +228,9 @@ def report_sweeps(paths: Sequence[str | Path], out_dir: str | Path | None = None
     metrics = [m for m in first.summary_metrics if all(m in s.summary_metrics for s in sweeps)]
     views = [s.view() for s in sweeps]
     if len(sweeps) == 2:  # labelled by directory: two sweeps of one campaign have the same name
-        views = [dataclasses.replace(v, name=s.path.name) for v, s in zip(views, sweeps)]
+        views = [
+            dataclasses.replace(v, name=s.path.name) for v, s in zip(views, sweeps, strict=False)
+        ]
     result["figures"] = [str(p) for p in plot_sweeps(views, metrics, out / "plots")]
     return result
 
@@ -162,6 +240,8 @@ def print_sweep_report(res: Mapping[str, Any]) -> None:
     for t in res["tables"]:
         print(f"  table   {t}")
     if "compared" in res:
-        print(f"  {res['compared']} (grid point, metric) pairs compared; the 95 % CI of the difference "
-              f"excludes 0 in {res['differ']}")
+        print(
+            f"  {res['compared']} (grid point, metric) pairs compared; the 95 % CI of the difference "
+            f"excludes 0 in {res['differ']}"
+        )
     print(f"  {len(res['figures'])} figures in {Path(res['out']) / 'plots'}")

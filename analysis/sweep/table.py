@@ -17,20 +17,57 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from analysis.sweep.stats import Stats, describe
-from contract.campaign import Axis, Expectation, fmt_label, same_value
+from formation.analysis.sweep.stats import Stats, describe
+from formation.contract.campaign import Axis, Expectation, fmt_label, same_value
 
 # The result row's fields that are not metrics (docs/results.md): the inputs, the mode and
 # engine, the build, the outcome and the run information. A nested one (messages_dropped_by_cause,
 # processes, lost_by_key) is excluded with all its flattened columns.
-ROW_FIELDS = frozenset({
-    "schema", "command", "scenario", "source", "seed", "overrides", "faults", "dt", "T", "ticks", "n", "dim",
-    "mode", "engine", "version", "commit", "sources", "exit_code", "error", "aborted",
-    "wall_s", "ticks_per_s", "startup_s", "messages_dropped", "messages_dropped_by_cause", "processes",
-    "recording", "messages_sent", "messages_recorded", "messages_lost", "lost_by_key", "recording_complete",
-    "recording_error", "unverified", "scene_frames", "recorder_cpu_s", "log_messages_total",
-    "run_id", "theorem1", "logs", "ticks_done",
-})
+ROW_FIELDS = frozenset(
+    {
+        "schema",
+        "command",
+        "scenario",
+        "source",
+        "seed",
+        "overrides",
+        "faults",
+        "dt",
+        "T",
+        "ticks",
+        "n",
+        "dim",
+        "mode",
+        "engine",
+        "version",
+        "commit",
+        "sources",
+        "exit_code",
+        "error",
+        "aborted",
+        "wall_s",
+        "ticks_per_s",
+        "startup_s",
+        "messages_dropped",
+        "messages_dropped_by_cause",
+        "processes",
+        "recording",
+        "messages_sent",
+        "messages_recorded",
+        "messages_lost",
+        "lost_by_key",
+        "recording_complete",
+        "recording_error",
+        "unverified",
+        "scene_frames",
+        "recorder_cpu_s",
+        "log_messages_total",
+        "run_id",
+        "theorem1",
+        "logs",
+        "ticks_done",
+    }
+)
 JOB_COLUMNS = ("job", "seed", "job_dir")
 
 
@@ -86,7 +123,9 @@ def point_key(values: Sequence[tuple[str, Any]]) -> tuple[tuple[str, str], ...]:
     return tuple((k, f"{type(v).__name__}:{fmt_label(v)}") for k, v in values)
 
 
-def summarize(rows: Sequence[Mapping[str, Any]], axes: Sequence[Axis], metrics: Sequence[str]) -> list[PointSummary]:
+def summarize(
+    rows: Sequence[Mapping[str, Any]], axes: Sequence[Axis], metrics: Sequence[str]
+) -> list[PointSummary]:
     """Group the rows by grid point (the axes' values; seeds are what is averaged over), in the
     order the points first appear; a metric's sample is its non-null values over the rows whose
     job ran (exit code 0)."""
@@ -101,7 +140,10 @@ def summarize(rows: Sequence[Mapping[str, Any]], axes: Sequence[Axis], metrics: 
     out = []
     for pk, group in groups.items():
         ran = [r for r in group if r.get("exit_code") == 0]
-        stats = {m: describe([r[m] for r in ran if is_number(r.get(m)) and math.isfinite(r[m])]) for m in metrics}
+        stats = {
+            m: describe([r[m] for r in ran if is_number(r.get(m)) and math.isfinite(r[m])])
+            for m in metrics
+        }
         out.append(PointSummary(points[pk], len(group), len(group) - len(ran), stats))
     return out
 
@@ -114,10 +156,14 @@ class ExpectationFailure:
     rows: tuple[tuple[int, str, Any], ...]
 
     def describe(self, limit: int = 5) -> str:
-        shown = "; ".join(f"job {job} ({label}): {self.expectation.metric} = {fmt_label(value) if value is not None else 'null'}"
-                          for job, label, value in self.rows[:limit])
+        shown = "; ".join(
+            f"job {job} ({label}): {self.expectation.metric} = {fmt_label(value) if value is not None else 'null'}"
+            for job, label, value in self.rows[:limit]
+        )
         more = f"; and {len(self.rows) - limit} more" if len(self.rows) > limit else ""
-        return f"expectation {self.expectation.text!r} fails in {len(self.rows)} row(s): {shown}{more}"
+        return (
+            f"expectation {self.expectation.text!r} fails in {len(self.rows)} row(s): {shown}{more}"
+        )
 
 
 def row_label(row: Mapping[str, Any], axes: Sequence[Axis]) -> str:
@@ -127,8 +173,9 @@ def row_label(row: Mapping[str, Any], axes: Sequence[Axis]) -> str:
     return ", ".join(parts)
 
 
-def check_expectations(rows: Sequence[Mapping[str, Any]], expectations: Sequence[Expectation],
-                       axes: Sequence[Axis]) -> list[ExpectationFailure]:
+def check_expectations(
+    rows: Sequence[Mapping[str, Any]], expectations: Sequence[Expectation], axes: Sequence[Axis]
+) -> list[ExpectationFailure]:
     """Each expectation over the rows whose job ran and whose values match its conditions."""
     out = []
     for e in expectations:
@@ -163,7 +210,9 @@ def _csv_value(value: Any) -> Any:
     return value
 
 
-def write_csv(path: Path, rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None) -> Path:
+def write_csv(
+    path: Path, rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None
+) -> Path:
     """The rows as CSV (null as an empty field, booleans as true/false, floats exact)."""
     columns = list(columns) if columns is not None else columns_of(rows)
     tmp = path.with_name(path.name + ".tmp")
@@ -194,11 +243,15 @@ def write_parquet(path: Path, rows: Sequence[Mapping[str, Any]]) -> Path | None:
             arrays[c] = pa.array(values, type=pa.bool_())
         elif present and all(is_number(v) for v in present):
             ints = all(isinstance(v, int) for v in present)
-            arrays[c] = pa.array(values if ints else [None if v is None else float(v) for v in values],
-                                 type=pa.int64() if ints else pa.float64())
+            arrays[c] = pa.array(
+                values if ints else [None if v is None else float(v) for v in values],
+                type=pa.int64() if ints else pa.float64(),
+            )
         else:
-            arrays[c] = pa.array([None if v is None else v if isinstance(v, str) else fmt_label(v) for v in values],
-                                 type=pa.string())
+            arrays[c] = pa.array(
+                [None if v is None else v if isinstance(v, str) else fmt_label(v) for v in values],
+                type=pa.string(),
+            )
     tmp = path.with_name(path.name + ".tmp")
     pq.write_table(pa.table(arrays), tmp)
     tmp.replace(path)

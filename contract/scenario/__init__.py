@@ -10,7 +10,7 @@ The file format, key by key, is documented in ``docs/scenarios.md``. The package
 Everything public is re-exported here: ``from contract.scenario import Scenario, load_scenario``.
 """
 
-from contract.scenario.load import (
+from formation.contract.scenario.load import (
     DEFAULT_SCENARIO,
     SCENARIO_DIR,
     apply_override,
@@ -21,7 +21,7 @@ from contract.scenario.load import (
     scenario_from_dict,
     shipped_scenarios,
 )
-from contract.scenario.types import (
+from formation.contract.scenario.types import (
     FollowerSpec,
     LawParams,
     LeaderInput,
@@ -38,12 +38,33 @@ from contract.scenario.types import (
     WaypointInput,
     ZeroInput,
 )
-from contract.scenario.validate import DEFAULT_JOIN_TIMEOUT_S, validate
+from formation.contract.scenario.validate import DEFAULT_JOIN_TIMEOUT_S, validate
 
 __all__ = [
-    "DEFAULT_JOIN_TIMEOUT_S", "DEFAULT_SCENARIO", "SCENARIO_DIR", "FollowerSpec", "LawParams",
-    "LeaderInput", "LeaderSpec", "Offset", "PiecewiseInput", "RecordSpec", "RunSpec", "Scenario", "SineTerm",
-    "SinusoidInput", "Topology", "Vector", "WaypointInput", "ZeroInput", "apply_override",
-    "load_scenario", "parse_override_value", "read_scenario", "resolve_scenario_path", "scenario_from_dict",
-    "shipped_scenarios", "validate",
+    "DEFAULT_JOIN_TIMEOUT_S",
+    "DEFAULT_SCENARIO",
+    "SCENARIO_DIR",
+    "FollowerSpec",
+    "LawParams",
+    "LeaderInput",
+    "LeaderSpec",
+    "Offset",
+    "PiecewiseInput",
+    "RecordSpec",
+    "RunSpec",
+    "Scenario",
+    "SineTerm",
+    "SinusoidInput",
+    "Topology",
+    "Vector",
+    "WaypointInput",
+    "ZeroInput",
+    "apply_override",
+    "load_scenario",
+    "parse_override_value",
+    "read_scenario",
+    "resolve_scenario_path",
+    "scenario_from_dict",
+    "shipped_scenarios",
+    "validate",
 ]

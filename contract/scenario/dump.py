@@ -61,9 +61,13 @@ def dump_scenario(raw: Mapping[str, Any], header: str = "") -> str:
             lines.append(f"{fmt_key(key)} = {fmt_value(value)}")
     for key, value in raw.items():
         if isinstance(value, Mapping):
-            lines += ["", f"[{fmt_key(key)}]"] + [f"{fmt_key(k)} = {fmt_value(v)}" for k, v in value.items()]
+            lines += ["", f"[{fmt_key(key)}]"] + [
+                f"{fmt_key(k)} = {fmt_value(v)}" for k, v in value.items()
+            ]
     for key, value in raw.items():
         if _is_table_array(value):
             for item in value:
-                lines += ["", f"[[{fmt_key(key)}]]"] + [f"{fmt_key(k)} = {fmt_value(v)}" for k, v in item.items()]
+                lines += ["", f"[[{fmt_key(key)}]]"] + [
+                    f"{fmt_key(k)} = {fmt_value(v)}" for k, v in item.items()
+                ]
     return "\n".join(lines) + "\n"

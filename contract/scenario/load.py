@@ -15,11 +15,11 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from contract.errors import ScenarioError
-from contract.faults import parse_fault_flag, validate_faults
-from contract.scenario.types import Scenario
-from contract.scenario.validate import kind_of, validate
-from contract.shipped import resolve_shipped, shipped_names
+from formation.contract.errors import ScenarioError
+from formation.contract.faults import parse_fault_flag, validate_faults
+from formation.contract.scenario.types import Scenario
+from formation.contract.scenario.validate import kind_of, validate
+from formation.contract.shipped import resolve_shipped, shipped_names
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent.parent / "scenarios"
 DEFAULT_SCENARIO = "paper-example-1"
@@ -32,8 +32,12 @@ def shipped_scenarios() -> list[str]:
 
 def resolve_scenario_path(name_or_path: str | Path | None) -> Path:
     """A path as given, or the shipped scenario of that name; None means the default."""
-    return resolve_shipped(DEFAULT_SCENARIO if name_or_path is None else name_or_path, SCENARIO_DIR,
-                           "scenario", ScenarioError)
+    return resolve_shipped(
+        DEFAULT_SCENARIO if name_or_path is None else name_or_path,
+        SCENARIO_DIR,
+        "scenario",
+        ScenarioError,
+    )
 
 
 def load_scenario(
@@ -51,7 +55,10 @@ def load_scenario(
         if not overrides and not faults:
             return name_or_path
         return scenario_from_dict(
-            name_or_path.raw, source=name_or_path.source, overrides=overrides, faults=faults,
+            name_or_path.raw,
+            source=name_or_path.source,
+            overrides=overrides,
+            faults=faults,
             applied=name_or_path.overrides,
         )
     raw, source = read_scenario(name_or_path)
@@ -78,7 +85,9 @@ def read_scenario(name_or_path: str | Path | None = None) -> tuple[dict[str, Any
     return raw, source
 
 
-def _resolve_extends(raw: dict[str, Any], path: Path, source: str, seen: tuple[Path, ...]) -> dict[str, Any]:
+def _resolve_extends(
+    raw: dict[str, Any], path: Path, source: str, seen: tuple[Path, ...]
+) -> dict[str, Any]:
     """``extends = "paper-example-1"`` (a shipped name, or a path relative to this file): start
     from that scenario's tables and apply this file's on top (tables merge key by key; arrays,
     such as ``[[followers]]`` or ``[[faults]]``, replace the base's)."""
@@ -86,9 +95,15 @@ def _resolve_extends(raw: dict[str, Any], path: Path, source: str, seen: tuple[P
     if base_name is None:
         return raw
     if not isinstance(base_name, str):
-        raise ScenarioError(source, "extends", f"expected a scenario name or path, got {kind_of(base_name)}")
+        raise ScenarioError(
+            source, "extends", f"expected a scenario name or path, got {kind_of(base_name)}"
+        )
     candidate = path.parent / base_name
-    base_path = candidate if candidate.suffix == ".toml" and candidate.exists() else resolve_scenario_path(base_name)
+    base_path = (
+        candidate
+        if candidate.suffix == ".toml" and candidate.exists()
+        else resolve_scenario_path(base_name)
+    )
     if base_path.resolve() in seen:
         raise ScenarioError(source, "extends", f"{base_name!r} extends itself (a cycle)")
     try:

@@ -10,8 +10,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from contract.faults import Fault
-from contract.hosts import Placement
+from formation.contract.faults import Fault
+from formation.contract.hosts import Placement
 
 Vector = tuple[float, ...]
 
@@ -51,9 +51,9 @@ class Offset:
             c = math.cos(arg)
             w = term.omega
             w2 = w * w
-            tau_p = [a + x * s for a, x in zip(tau_p, term.amp)]
-            tau_v = [a + (x * w) * c for a, x in zip(tau_v, term.amp)]
-            dtau_v = [a - (x * w2) * s for a, x in zip(dtau_v, term.amp)]
+            tau_p = [a + x * s for a, x in zip(tau_p, term.amp, strict=False)]
+            tau_v = [a + (x * w) * c for a, x in zip(tau_v, term.amp, strict=False)]
+            dtau_v = [a - (x * w2) * s for a, x in zip(dtau_v, term.amp, strict=False)]
         return tuple(tau_p), tuple(tau_v), tuple(dtau_v)
 
     @property
@@ -171,8 +171,12 @@ class RunSpec:
     on_agent_loss: str
     loss_deadline_s: float
     join_timeout_s: float
-    links: str = "emulated"  # "emulated": deterministic; "network": the real network's drops count too
-    link_timeout_ms: float = 100.0  # network links: how long a follower waits for a neighbour's data
+    links: str = (
+        "emulated"  # "emulated": deterministic; "network": the real network's drops count too
+    )
+    link_timeout_ms: float = (
+        100.0  # network links: how long a follower waits for a neighbour's data
+    )
 
     @property
     def ticks(self) -> int:

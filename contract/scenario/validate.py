@@ -12,11 +12,11 @@ import math
 from collections.abc import Iterable
 from typing import Any
 
-from contract.errors import ScenarioError
-from contract.faults import restarts_need_kills, validate_faults
-from contract.graph import unreached
-from contract.hosts import load_placement
-from contract.scenario.types import (
+from formation.contract.errors import ScenarioError
+from formation.contract.faults import restarts_need_kills, validate_faults
+from formation.contract.graph import unreached
+from formation.contract.hosts import load_placement
+from formation.contract.scenario.types import (
     FollowerSpec,
     LawParams,
     LeaderInput,
@@ -146,7 +146,9 @@ def _number(value: Any, source: str, key: str) -> float:
 
 def _vector(value: Any, dim: int, source: str, key: str) -> Vector:
     if not isinstance(value, list):
-        raise ScenarioError(source, key, f"expected a vector of {dim} numbers, got {kind_of(value)}")
+        raise ScenarioError(
+            source, key, f"expected a vector of {dim} numbers, got {kind_of(value)}"
+        )
     if len(value) != dim:
         raise ScenarioError(
             source, key, f"expected a vector of {dim} numbers (dim = {dim}), got {len(value)}"
@@ -174,7 +176,9 @@ class _Validator:
         run_table = data.get("run", {})
         if isinstance(run_table, dict) and "join_timeout_s" not in run_table:
             # Start-up grows with the number of processes: 10 s, or 0.3 s a follower above that.
-            run = dataclasses.replace(run, join_timeout_s=max(DEFAULT_JOIN_TIMEOUT_S, 0.3 * len(followers)))
+            run = dataclasses.replace(
+                run, join_timeout_s=max(DEFAULT_JOIN_TIMEOUT_S, 0.3 * len(followers))
+            )
         topology = self.topology(top.table("topology"), len(followers))
         leader = self.leader(top.table("leader"), dim)
         faults = validate_faults(top.raw("faults", []), len(followers), topology.edges, self.source)
@@ -392,8 +396,10 @@ class _Validator:
             spec = PiecewiseInput(times=times, values=values)
         else:
             times, points = self.timed_vectors(t, "points", "p", dim)
-            gains = {name: t.number(name, default) for name, default in
-                     (("kp", 1.0), ("kd", 2.0), ("u_max", 1.0))}
+            gains = {
+                name: t.number(name, default)
+                for name, default in (("kp", 1.0), ("kd", 2.0), ("u_max", 1.0))
+            }
             for name, value in gains.items():
                 if value <= 0:
                     raise t.error(name, f"must be > 0, got {value!r}")

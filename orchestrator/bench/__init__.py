@@ -31,7 +31,7 @@ The package, by job:
 * ``command``: the ``formation bench`` parser and command (the ``--json`` lines).
 """
 
-from orchestrator.bench.command import add_parser, cmd_bench
-from orchestrator.bench.measure import grid_scenario_dict, measure_recording_cost
+from formation.orchestrator.bench.command import add_parser, cmd_bench
+from formation.orchestrator.bench.measure import grid_scenario_dict, measure_recording_cost
 
 __all__ = ["add_parser", "cmd_bench", "grid_scenario_dict", "measure_recording_cost"]

@@ -9,9 +9,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from contract.errors import UserError
-from orchestrator.bench.measure import bench, print_table, targets
-from orchestrator.bench.scale import (
+from formation.contract.errors import UserError
+from formation.orchestrator.bench.measure import bench, print_table, targets
+from formation.orchestrator.bench.scale import (
     SCALE_NS,
     bench_scale,
     plot_scale,
@@ -27,24 +27,53 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         description="Measure a run's ticks/s, start-up time and agent memory against the bare "
         "two-hop lockstep floor, for several N, in one go (see docs/benchmarks.md).",
     )
-    p.add_argument("--n", default=None, metavar="N,N,...",
-                   help="numbers of followers to measure (default 5,20,50; with --scale 5,10,20,50,100)")
-    p.add_argument("--ticks", type=int, default=None, metavar="K",
-                   help="ticks per run, floor and real alike (default: max(300, 10000 // N))")
-    p.add_argument("--repeat", type=int, default=1, metavar="R",
-                   help="measure each N this many times (floor and run in turn) and keep the best of each (default 1)")
-    p.add_argument("--ladder", action="store_true",
-                   help="also measure the floor with one message per agent, and with the followers' "
-                        "real work (decode, law, encode): where a real tick's time goes")
-    p.add_argument("--zenoh-set", action="append", default=[], metavar="KEY=JSON5",
-                   help="set a Zenoh config key in every session, floor and run alike (experiments), "
-                        "e.g. transport/shared_memory/enabled=false")
-    p.add_argument("--scale", action="store_true",
-                   help="the scaling bench: N = 5,10,20,50,100 (1,000 ticks at N >= 100), total RSS and "
-                        "CPU per follower-tick of every run, the scale targets, and a PNG of ticks/s "
-                        "against N beside the floor (needs matplotlib)")
-    p.add_argument("--png", default=None, metavar="PATH",
-                   help="with --scale: where to write the plot (default bench-scale.png)")
+    p.add_argument(
+        "--n",
+        default=None,
+        metavar="N,N,...",
+        help="numbers of followers to measure (default 5,20,50; with --scale 5,10,20,50,100)",
+    )
+    p.add_argument(
+        "--ticks",
+        type=int,
+        default=None,
+        metavar="K",
+        help="ticks per run, floor and real alike (default: max(300, 10000 // N))",
+    )
+    p.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        metavar="R",
+        help="measure each N this many times (floor and run in turn) and keep the best of each (default 1)",
+    )
+    p.add_argument(
+        "--ladder",
+        action="store_true",
+        help="also measure the floor with one message per agent, and with the followers' "
+        "real work (decode, law, encode): where a real tick's time goes",
+    )
+    p.add_argument(
+        "--zenoh-set",
+        action="append",
+        default=[],
+        metavar="KEY=JSON5",
+        help="set a Zenoh config key in every session, floor and run alike (experiments), "
+        "e.g. transport/shared_memory/enabled=false",
+    )
+    p.add_argument(
+        "--scale",
+        action="store_true",
+        help="the scaling bench: N = 5,10,20,50,100 (1,000 ticks at N >= 100), total RSS and "
+        "CPU per follower-tick of every run, the scale targets, and a PNG of ticks/s "
+        "against N beside the floor (needs matplotlib)",
+    )
+    p.add_argument(
+        "--png",
+        default=None,
+        metavar="PATH",
+        help="with --scale: where to write the plot (default bench-scale.png)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON line last")
     p.set_defaults(func=cmd_bench)
 
@@ -53,7 +82,9 @@ def parse_ns(text: str) -> list[int]:
     try:
         ns = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise UserError(f"--n {text!r}: expected a comma-separated list of integers, e.g. 5,20,50") from None
+        raise UserError(
+            f"--n {text!r}: expected a comma-separated list of integers, e.g. 5,20,50"
+        ) from None
     if not ns or any(n < 1 for n in ns):
         raise UserError(f"--n {text!r}: every N must be >= 1")
     return ns
@@ -63,8 +94,11 @@ def cmd_scale(args: argparse.Namespace, extra: tuple[tuple[str, str], ...]) -> i
     try:
         import matplotlib  # noqa: F401
     except ImportError:
-        print("formation bench --scale: matplotlib is needed for the plot: pip install 'formation[report]' "
-              "(or matplotlib)", file=sys.stderr)
+        print(
+            "formation bench --scale: matplotlib is needed for the plot: pip install 'formation[report]' "
+            "(or matplotlib)",
+            file=sys.stderr,
+        )
         return 2
     ns = parse_ns(args.n or SCALE_NS)
     png = Path(args.png or "bench-scale.png")
@@ -95,14 +129,16 @@ def cmd_scale(args: argparse.Namespace, extra: tuple[tuple[str, str], ...]) -> i
             "clean": per_n("clean"),
             "errors": {str(n): r["error"] for n, r in rows.items() if "error" in r},
             "total_rss_source": "sum of VmHWM (/proc/<pid>/status) of the world, leader and every follower, "
-                                "sampled every 0.5 s and at the last tick",
+            "sampled every 0.5 s and at the last tick",
             "cpu_source": "utime+stime (/proc/<pid>/stat) of every follower at its last reading (the last tick), "
-                          "over its whole life (start-up included), / N / ticks",
+            "over its whole life (start-up included), / N / ticks",
             "load_avg_before": report["load_before"],
             "load_avg_after": report["load_after"],
             "cpus": report["cpus"],
             "png": str(png),
-            "targets": {name: {"met": met, "figure": figure} for name, met, figure in scale_targets(rows)},
+            "targets": {
+                name: {"met": met, "figure": figure} for name, met, figure in scale_targets(rows)
+            },
         }
         print(json.dumps(line, sort_keys=True))
     return 0
@@ -114,7 +150,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise UserError(f"--ticks {args.ticks}: must be >= 1")
     if args.repeat < 1:
         raise UserError(f"--repeat {args.repeat}: must be >= 1")
-    from transport.net import parse_zenoh_sets
+    from formation.transport.net import parse_zenoh_sets
 
     extra = parse_zenoh_sets(args.zenoh_set)
     if args.scale:
@@ -131,20 +167,31 @@ def cmd_bench(args: argparse.Namespace) -> int:
             "ticks": {str(n): r["ticks"] for n, r in rows.items()},
             "ticks_per_s": {str(n): r["ticks_per_s"] for n, r in rows.items()},
             "floor_ticks_per_s": {str(n): r["floor_ticks_per_s"] for n, r in rows.items()},
-            "neighbour_floor_ticks_per_s": {str(n): r["neighbour_floor_ticks_per_s"] for n, r in rows.items()},
+            "neighbour_floor_ticks_per_s": {
+                str(n): r["neighbour_floor_ticks_per_s"] for n, r in rows.items()
+            },
             "ratio": {str(n): r["ratio"] for n, r in rows.items()},
             "neighbour_ratio": {str(n): r["neighbour_ratio"] for n, r in rows.items()},
             "startup_s": {str(n): r["startup_s"] for n, r in rows.items()},
-            "recorded_ticks_per_s": {str(n): r["recorded_ticks_per_s"] for n, r in rows.items()
-                                     if "recorded_ticks_per_s" in r},
-            "recording_cost_pct": {str(n): r["recording_cost_pct"] for n, r in rows.items()
-                                   if "recording_cost_pct" in r},
+            "recorded_ticks_per_s": {
+                str(n): r["recorded_ticks_per_s"]
+                for n, r in rows.items()
+                if "recorded_ticks_per_s" in r
+            },
+            "recording_cost_pct": {
+                str(n): r["recording_cost_pct"]
+                for n, r in rows.items()
+                if "recording_cost_pct" in r
+            },
             "agent_rss_mb": {str(n): r["agent_rss_mb"] for n, r in rows.items()},
             "agent_rss_source": "VmHWM of /proc/<pid>/status, sampled every 0.2 s, max of up to 3 agents",
             "cpu_ms_per_tick": {str(n): r.get("cpu_ms_per_tick") for n, r in rows.items()},
-            "floor_cpu_ms_per_tick": {str(n): r.get("floor_cpu_ms_per_tick") for n, r in rows.items()},
-            "neighbour_floor_cpu_ms_per_tick": {str(n): r.get("neighbour_floor_cpu_ms_per_tick")
-                                                for n, r in rows.items()},
+            "floor_cpu_ms_per_tick": {
+                str(n): r.get("floor_cpu_ms_per_tick") for n, r in rows.items()
+            },
+            "neighbour_floor_cpu_ms_per_tick": {
+                str(n): r.get("neighbour_floor_cpu_ms_per_tick") for n, r in rows.items()
+            },
             "ladder": {str(n): r.get("ladder") for n, r in rows.items() if r.get("ladder")},
             "load_avg_before": report["load_before"],
             "load_avg_after": report["load_after"],

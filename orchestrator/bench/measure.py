@@ -16,10 +16,10 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from contract.keys import Keys
-from contract.scenario import Scenario
-from orchestrator.bench.procfs import CpuWindow, RssSampler, TotalSampler, alive
-from orchestrator.generate import grid_edges, grid_lattice, grid_side
+from formation.contract.keys import Keys
+from formation.contract.scenario import Scenario
+from formation.orchestrator.bench.procfs import CpuWindow, RssSampler, TotalSampler, alive
+from formation.orchestrator.generate import grid_edges, grid_lattice, grid_side
 
 TARGET_RATIO = 0.75  # ticks/s >= 0.75 of the floor, at N = 5 and N = 50
 TARGET_STARTUP_S = 3.0  # at N = 5
@@ -37,7 +37,9 @@ def default_ticks(n: int) -> int:
 # --------------------------------------------------------------------------------------------
 
 
-def grid_scenario_dict(n: int, ticks: int, dt: float = 0.01, spacing: float = 8.0, seed: int = 0) -> dict[str, Any]:
+def grid_scenario_dict(
+    n: int, ticks: int, dt: float = 0.01, spacing: float = 8.0, seed: int = 0
+) -> dict[str, Any]:
     """N followers on a grid ``spacing`` apart behind the leader (follower 1 at the leader), the
     law of the paper's Example 1, the leader heard by follower 1.
 
@@ -53,18 +55,46 @@ def grid_scenario_dict(n: int, ticks: int, dt: float = 0.01, spacing: float = 8.
     for c, r in grid_lattice(n, 2).tolist():
         tau = [-spacing * c, -spacing * r]
         jitter = rng.uniform(-1.0, 1.0, 2)
-        followers.append({"p": [tau[0] + float(jitter[0]), tau[1] + float(jitter[1])], "v": [0.0, 0.0], "tau": tau})
+        followers.append(
+            {
+                "p": [tau[0] + float(jitter[0]), tau[1] + float(jitter[1])],
+                "v": [0.0, 0.0],
+                "tau": tau,
+            }
+        )
     edges = [list(e) for e in grid_edges(n, 2)]
     return {
         "name": f"bench-grid-{n}",
         "description": f"formation bench: {n} followers on a {cols}-column grid",
         "dim": 2,
-        "run": {"dt": dt, "T": round(ticks * dt, 10), "seed": seed, "join_timeout_s": 120.0,
-                "loss_deadline_s": 10.0},
-        "control": {"k1": -1.0, "k2": -0.3, "k3": 0.0, "eps1": 2.0, "eps2": 2.0, "ca": True, "cp": True,
-                    "chattering_free": True},
-        "field": {"r": 1.0, "r_out": 5.0, "r_bar": 6.0, "R_t": 32.0, "R_in": 35.0, "R_out": 39.0,
-                  "delta_ca": 200.0, "delta_conn": 200.0, "mu": 0.1},
+        "run": {
+            "dt": dt,
+            "T": round(ticks * dt, 10),
+            "seed": seed,
+            "join_timeout_s": 120.0,
+            "loss_deadline_s": 10.0,
+        },
+        "control": {
+            "k1": -1.0,
+            "k2": -0.3,
+            "k3": 0.0,
+            "eps1": 2.0,
+            "eps2": 2.0,
+            "ca": True,
+            "cp": True,
+            "chattering_free": True,
+        },
+        "field": {
+            "r": 1.0,
+            "r_out": 5.0,
+            "r_bar": 6.0,
+            "R_t": 32.0,
+            "R_in": 35.0,
+            "R_out": 39.0,
+            "delta_ca": 200.0,
+            "delta_conn": 200.0,
+            "mu": 0.1,
+        },
         "topology": {"edges": edges, "leader_links": [1]},
         "leader": {"p": [0.0, 0.0], "v": [1.0, 0.5], "input": {"kind": "zero"}},
         "followers": followers,
@@ -79,29 +109,35 @@ def grid_scenario_dict(n: int, ticks: int, dt: float = 0.01, spacing: float = 8.
 def measure_recorded_run(n: int, ticks: int, extra: tuple[tuple[str, str], ...] = ()) -> float:
     """The ticks/s of the same grid run as :func:`measure_run`, recorded (the default recorder,
     into a temporary directory, removed after); it must record every message."""
-    from contract.scenario import scenario_from_dict
-    from orchestrator.api import run
-    from orchestrator.recording import RecordOptions
-    from transport.net import ZenohOptions
+    from formation.contract.scenario import scenario_from_dict
+    from formation.orchestrator.api import run
+    from formation.orchestrator.recording import RecordOptions
+    from formation.transport.net import ZenohOptions
 
     scenario = scenario_from_dict(grid_scenario_dict(n, ticks), source="<formation bench>")
     out = Path(tempfile.mkdtemp(prefix="formation-bench-rec-"))
     try:
-        result = run(scenario, record=RecordOptions(path=out / "run.mcap"), zenoh=ZenohOptions(extra=extra))
+        result = run(
+            scenario, record=RecordOptions(path=out / "run.mcap"), zenoh=ZenohOptions(extra=extra)
+        )
     finally:
         shutil.rmtree(out, ignore_errors=True)
     if not result.info.get("recording_complete") or result.info.get("messages_lost"):
-        raise RuntimeError(f"the bench's recorded run at N = {n} lost messages: {result.info.get('lost_by_key')}")
+        raise RuntimeError(
+            f"the bench's recorded run at N = {n} lost messages: {result.info.get('lost_by_key')}"
+        )
     return float(result.info["ticks_per_s"])
 
 
-def measure_run(n: int, ticks: int, extra: tuple[tuple[str, str], ...] = (), totals: bool = False) -> dict[str, Any]:
+def measure_run(
+    n: int, ticks: int, extra: tuple[tuple[str, str], ...] = (), totals: bool = False
+) -> dict[str, Any]:
     """One distributed run of the grid formation: ticks/s, start-up, agent peak RSS (MiB).
     With ``totals``, also the sum of every process's peak RSS, the followers' CPU time over the
     whole run per follower-tick, and whether every process had exited once the run returned."""
-    from contract.scenario import scenario_from_dict
-    from orchestrator.api import run
-    from transport.net import ZenohOptions
+    from formation.contract.scenario import scenario_from_dict
+    from formation.orchestrator.api import run
+    from formation.transport.net import ZenohOptions
 
     scenario = scenario_from_dict(grid_scenario_dict(n, ticks), source="<formation bench>")
     samplers: list[RssSampler] = []
@@ -130,13 +166,17 @@ def measure_run(n: int, ticks: int, extra: tuple[tuple[str, str], ...] = (), tot
             total[0].sample()
 
     try:
-        result = run(scenario, on_started=on_started, progress=progress, zenoh=ZenohOptions(extra=extra))
+        result = run(
+            scenario, on_started=on_started, progress=progress, zenoh=ZenohOptions(extra=extra)
+        )
     finally:
         rss = samplers[0].stop() if samplers else None
         if total:
             total[0].stop()
     if result.info["messages_dropped"]:
-        raise RuntimeError(f"the bench run at N = {n} dropped messages: {result.info['messages_dropped_by_cause']}")
+        raise RuntimeError(
+            f"the bench run at N = {n} dropped messages: {result.info['messages_dropped_by_cause']}"
+        )
     more: dict[str, Any] = {}
     if totals and total and started:
         t, pids = total[0], started[0]
@@ -148,11 +188,14 @@ def measure_run(n: int, ticks: int, extra: tuple[tuple[str, str], ...] = (), tot
         more = {
             "total_rss_mb": round(sum(t.peak_kb.values()) / 1024.0, 1) if t.peak_kb else None,
             "total_rss_processes": len(t.peak_kb),
-            "cpu_per_follower_tick_us": round(cpu / n / scenario.run.ticks * 1e6, 1) if cpu else None,
+            "cpu_per_follower_tick_us": round(cpu / n / scenario.run.ticks * 1e6, 1)
+            if cpu
+            else None,
             "left_alive": left,
             "clean": not left,
         }
-    return {**more,
+    return {
+        **more,
         "ticks": scenario.run.ticks,
         "ticks_per_s": result.info["ticks_per_s"],
         "startup_s": result.info["startup_s"],
@@ -161,9 +204,15 @@ def measure_run(n: int, ticks: int, extra: tuple[tuple[str, str], ...] = (), tot
     }
 
 
-def measure_floor(n: int, ticks: int, fanout: str = "one", work: str = "none",
-                  extra: tuple[tuple[str, str], ...] = (), timeout_s: float = 300.0,
-                  neighbours: bool = False) -> dict[str, Any]:
+def measure_floor(
+    n: int,
+    ticks: int,
+    fanout: str = "one",
+    work: str = "none",
+    extra: tuple[tuple[str, str], ...] = (),
+    timeout_s: float = 300.0,
+    neighbours: bool = False,
+) -> dict[str, Any]:
     """The bare lockstep with N answering processes: ticks/s of the floor world's loop.
     ``fanout``/``work`` add back parts of a real tick (``orchestrator/floor.py``). With
     ``neighbours``, the neighbour floor: each agent also hears its neighbours of the bench's grid
@@ -171,9 +220,9 @@ def measure_floor(n: int, ticks: int, fanout: str = "one", work: str = "none",
     answers tick k once their messages of tick k - 1 are in (keys ``neighbour_floor_...``)."""
     import msgpack
 
-    from orchestrator.distributed import make_run_id
-    from orchestrator.launch import Launcher
-    from transport.net import ZenohOptions, free_tcp_port, listen_endpoint, open_session
+    from formation.orchestrator.distributed import make_run_id
+    from formation.orchestrator.launch import Launcher
+    from formation.transport.net import ZenohOptions, free_tcp_port, listen_endpoint, open_session
 
     run_id = make_run_id(f"floor-{n}")
     # The run's star (orchestrator/placement.py): gossip off; the floor world listens on its own
@@ -189,16 +238,52 @@ def measure_floor(n: int, ticks: int, fanout: str = "one", work: str = "none",
         # The bench's own session plays the orchestrator's part.
         with open_session(ZenohOptions(listen=(endpoint,), extra=extra, gossip=False)) as session:
             sub = session.declare_subscriber(
-                f"floor/{run_id}/progress", lambda smp: events.put(("progress", smp.payload.to_bytes()))
+                f"floor/{run_id}/progress",
+                lambda smp: events.put(("progress", smp.payload.to_bytes())),
             )
-            common = ["--run", run_id, "--join-timeout", "120", "--n", str(n),
-                      "--fanout", fanout, "--work", work, *ZenohOptions(extra=extra, gossip=False).as_args()]
-            world = launcher.spawn("orchestrator.floor", ["world", "--ticks", str(ticks), "--connect", endpoint,
-                                                          "--listen", world_ep, *common])
+            common = [
+                "--run",
+                run_id,
+                "--join-timeout",
+                "120",
+                "--n",
+                str(n),
+                "--fanout",
+                fanout,
+                "--work",
+                work,
+                *ZenohOptions(extra=extra, gossip=False).as_args(),
+            ]
+            world = launcher.spawn(
+                "orchestrator.floor",
+                [
+                    "world",
+                    "--ticks",
+                    str(ticks),
+                    "--connect",
+                    endpoint,
+                    "--listen",
+                    world_ep,
+                    *common,
+                ],
+            )
             links = _neighbour_args(n, endpoint) if neighbours else {}
             for i in range(1, n + 1):
-                launcher.spawn("orchestrator.floor", ["agent", "--id", str(i), "--connect", endpoint,
-                                                      "--connect", world_ep, *links.get(i, []), *common], fid=i)
+                launcher.spawn(
+                    "orchestrator.floor",
+                    [
+                        "agent",
+                        "--id",
+                        str(i),
+                        "--connect",
+                        endpoint,
+                        "--connect",
+                        world_ep,
+                        *links.get(i, []),
+                        *common,
+                    ],
+                    fid=i,
+                )
             pids = launcher.pids()
             roles = {pids[0]: "world", os.getpid(): "orchestrator"}
             roles.update({pid: "agents" for pid in pids[1:]})
@@ -208,7 +293,9 @@ def measure_floor(n: int, ticks: int, fanout: str = "one", work: str = "none",
                 try:
                     kind, value = events.get(timeout=max(end - time.monotonic(), 0.001))
                 except queue.Empty:
-                    raise RuntimeError(f"the floor at N = {n} did not finish within {timeout_s:g} s") from None
+                    raise RuntimeError(
+                        f"the floor at N = {n} did not finish within {timeout_s:g} s"
+                    ) from None
                 if kind == "progress":
                     window.mark(msgpack.unpackb(value)["k"])
                     continue
@@ -217,16 +304,23 @@ def measure_floor(n: int, ticks: int, fanout: str = "one", work: str = "none",
                     break
                 if code != 0:
                     child = next(c for c in launcher.children if c.name == name)
-                    raise RuntimeError(f"floor {name} exited with {code}: {' | '.join(child.last_lines(3))}")
+                    raise RuntimeError(
+                        f"floor {name} exited with {code}: {' | '.join(child.last_lines(3))}"
+                    )
             if code != 0:
-                raise RuntimeError(f"the floor world exited with {code}: {' | '.join(world.last_lines(3))}")
+                raise RuntimeError(
+                    f"the floor world exited with {code}: {' | '.join(world.last_lines(3))}"
+                )
             lines = [ln for ln in world.last_lines(20) if ln.startswith("{")]
             result = json.loads(lines[-1])
             del sub
         ok = True
         name = "neighbour_floor" if neighbours else "floor"
-        return {"ticks": ticks, f"{name}_ticks_per_s": round(result["ticks_per_s"], 2),
-                f"{name}_cpu_ms_per_tick": window.per_tick()}
+        return {
+            "ticks": ticks,
+            f"{name}_ticks_per_s": round(result["ticks_per_s"], 2),
+            f"{name}_cpu_ms_per_tick": window.per_tick(),
+        }
     finally:
         launcher.stop_all()
         if ok:
@@ -236,8 +330,8 @@ def measure_floor(n: int, ticks: int, fanout: str = "one", work: str = "none",
 def _neighbour_args(n: int, hub: str) -> dict[int, list[str]]:
     """Per floor agent: --neighbours (its graph neighbours in the bench's grid) and the endpoints
     a run would hand it for them (the lower id listens, the other connects to it)."""
-    from contract.hosts import Placement
-    from orchestrator.placement import neighbour_links
+    from formation.contract.hosts import Placement
+    from formation.orchestrator.placement import neighbour_links
 
     edges = grid_edges(n, 2)
     listens, connects = neighbour_links(edges, Placement(), (), hub, False, set())
@@ -256,8 +350,14 @@ def _neighbour_args(n: int, hub: str) -> dict[int, list[str]]:
 LADDER = (("fanout_each", "each", "none"), ("fanout_each_law", "each", "law"))
 
 
-def bench(ns: list[int], ticks: int | None, repeat: int, log: TextIO, ladder: bool = False,
-          extra: tuple[tuple[str, str], ...] = ()) -> dict[str, Any]:
+def bench(
+    ns: list[int],
+    ticks: int | None,
+    repeat: int,
+    log: TextIO,
+    ladder: bool = False,
+    extra: tuple[tuple[str, str], ...] = (),
+) -> dict[str, Any]:
     """Measure every N (floor, then the real run), ``repeat`` times; the best of each. With
     ``ladder``, also the floor with one message per agent, and with the followers' real work."""
     load_before = os.getloadavg()
@@ -265,7 +365,7 @@ def bench(ns: list[int], ticks: int | None, repeat: int, log: TextIO, ladder: bo
     for n in ns:
         k = ticks or default_ticks(n)
         best: dict[str, Any] = {}
-        for r in range(repeat):
+        for _ in range(repeat):
             print(f"  N = {n}: floor ({k} ticks) ...", file=log, flush=True)
             floor = measure_floor(n, k, extra=extra)
             print(f"  N = {n}: neighbour floor ({k} ticks) ...", file=log, flush=True)
@@ -275,14 +375,21 @@ def bench(ns: list[int], ticks: int | None, repeat: int, log: TextIO, ladder: bo
             if n == RECORDING_AT_N:  # the same run recorded, right after the plain one
                 print(f"  N = {n}: run, recorded ({k} ticks) ...", file=log, flush=True)
                 real["recorded_ticks_per_s"] = measure_recorded_run(n, k, extra)
-            print(f"         floor {floor['floor_ticks_per_s']:.0f} ticks/s, neighbour floor "
-                  f"{floor['neighbour_floor_ticks_per_s']:.0f}, run {real['ticks_per_s']:.0f} "
-                  f"ticks/s, start-up {real['startup_s']:.2f} s, load {os.getloadavg()[0]:.2f}",
-                  file=log, flush=True)
+            print(
+                f"         floor {floor['floor_ticks_per_s']:.0f} ticks/s, neighbour floor "
+                f"{floor['neighbour_floor_ticks_per_s']:.0f}, run {real['ticks_per_s']:.0f} "
+                f"ticks/s, start-up {real['startup_s']:.2f} s, load {os.getloadavg()[0]:.2f}",
+                file=log,
+                flush=True,
+            )
             steps = {}
             if ladder:
                 for name, fanout, work in LADDER:
-                    print(f"  N = {n}: floor with --fanout {fanout} --work {work} ...", file=log, flush=True)
+                    print(
+                        f"  N = {n}: floor with --fanout {fanout} --work {work} ...",
+                        file=log,
+                        flush=True,
+                    )
                     step = measure_floor(n, k, fanout, work, extra)
                     steps[name] = step["floor_ticks_per_s"]
                     steps[name + "_cpu"] = step["floor_cpu_ms_per_tick"]
@@ -306,9 +413,15 @@ def bench(ns: list[int], ticks: int | None, repeat: int, log: TextIO, ladder: bo
             if real["agent_rss_mb"] is not None:
                 best["agent_rss_mb"] = max(best["agent_rss_mb"] or 0.0, real["agent_rss_mb"])
         best["ratio"] = round(best["ticks_per_s"] / best["floor_ticks_per_s"], 3)
-        best["neighbour_ratio"] = round(best["ticks_per_s"] / best["neighbour_floor_ticks_per_s"], 3)
-        if "recorded_ticks_per_s" in best:  # best recorded against best plain: the cost of recording
-            best["recording_cost_pct"] = round(100.0 * (1.0 - best["recorded_ticks_per_s"] / best["ticks_per_s"]), 1)
+        best["neighbour_ratio"] = round(
+            best["ticks_per_s"] / best["neighbour_floor_ticks_per_s"], 3
+        )
+        if (
+            "recorded_ticks_per_s" in best
+        ):  # best recorded against best plain: the cost of recording
+            best["recording_cost_pct"] = round(
+                100.0 * (1.0 - best["recorded_ticks_per_s"] / best["ticks_per_s"]), 1
+            )
         rows[n] = best
     return {
         "rows": rows,
@@ -324,36 +437,61 @@ def targets(rows: dict[int, dict[str, Any]]) -> list[tuple[str, bool | None, str
     out: list[tuple[str, bool | None, str]] = []
     for n in (5, 50):
         row = rows.get(n)
-        out.append((f"ticks/s >= {TARGET_RATIO} x neighbour floor at N = {n}",
-                    None if row is None else row["neighbour_ratio"] >= TARGET_RATIO,
-                    "-" if row is None else f"{row['neighbour_ratio']:.2f}"))
+        out.append(
+            (
+                f"ticks/s >= {TARGET_RATIO} x neighbour floor at N = {n}",
+                None if row is None else row["neighbour_ratio"] >= TARGET_RATIO,
+                "-" if row is None else f"{row['neighbour_ratio']:.2f}",
+            )
+        )
     row = rows.get(5)
-    out.append((f"startup <= {TARGET_STARTUP_S:g} s at N = 5",
-                None if row is None else row["startup_s"] <= TARGET_STARTUP_S,
-                "-" if row is None else f"{row['startup_s']:.2f} s"))
+    out.append(
+        (
+            f"startup <= {TARGET_STARTUP_S:g} s at N = 5",
+            None if row is None else row["startup_s"] <= TARGET_STARTUP_S,
+            "-" if row is None else f"{row['startup_s']:.2f} s",
+        )
+    )
     cost = (rows.get(RECORDING_AT_N) or {}).get("recording_cost_pct")
-    out.append((f"recording costs <= {TARGET_RECORDING_PCT:g} % of ticks/s at N = {RECORDING_AT_N}",
-                None if cost is None else cost <= TARGET_RECORDING_PCT, "-" if cost is None else
-                f"{cost:.1f} % ({rows[RECORDING_AT_N]['recorded_ticks_per_s']:.0f} against "
-                f"{rows[RECORDING_AT_N]['ticks_per_s']:.0f} ticks/s)"))
+    out.append(
+        (
+            f"recording costs <= {TARGET_RECORDING_PCT:g} % of ticks/s at N = {RECORDING_AT_N}",
+            None if cost is None else cost <= TARGET_RECORDING_PCT,
+            "-"
+            if cost is None
+            else f"{cost:.1f} % ({rows[RECORDING_AT_N]['recorded_ticks_per_s']:.0f} against "
+            f"{rows[RECORDING_AT_N]['ticks_per_s']:.0f} ticks/s)",
+        )
+    )
     rss = [r["agent_rss_mb"] for r in rows.values() if r.get("agent_rss_mb") is not None]
-    out.append((f"agent RSS <= {TARGET_RSS_MB:g} MB", None if not rss else max(rss) <= TARGET_RSS_MB,
-                "-" if not rss else f"{max(rss):.1f} MB"))
+    out.append(
+        (
+            f"agent RSS <= {TARGET_RSS_MB:g} MB",
+            None if not rss else max(rss) <= TARGET_RSS_MB,
+            "-" if not rss else f"{max(rss):.1f} MB",
+        )
+    )
     return out
 
 
 def print_table(report: dict[str, Any]) -> None:
     rows = report["rows"]
-    print(f"formation bench: {report['cpus']} CPUs, load average {' '.join(map(str, report['load_before']))} "
-          f"before, {' '.join(map(str, report['load_after']))} after"
-          + (f"; zenoh: {', '.join(report['zenoh_set'])}" if report.get("zenoh_set") else ""))
-    print(f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'nbr floor':>10} {'run ticks/s':>12} {'ratio':>6} "
-          f"{'nbr ratio':>10} {'startup s':>10} {'agent RSS MB':>13}")
+    print(
+        f"formation bench: {report['cpus']} CPUs, load average {' '.join(map(str, report['load_before']))} "
+        f"before, {' '.join(map(str, report['load_after']))} after"
+        + (f"; zenoh: {', '.join(report['zenoh_set'])}" if report.get("zenoh_set") else "")
+    )
+    print(
+        f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'nbr floor':>10} {'run ticks/s':>12} {'ratio':>6} "
+        f"{'nbr ratio':>10} {'startup s':>10} {'agent RSS MB':>13}"
+    )
     for n, r in rows.items():
         rss = "-" if r["agent_rss_mb"] is None else f"{r['agent_rss_mb']:.1f}"
-        print(f"{n:>4} {r['ticks']:>6} {r['floor_ticks_per_s']:>14.1f} {r['neighbour_floor_ticks_per_s']:>10.1f} "
-              f"{r['ticks_per_s']:>12.1f} {r['ratio']:>6.2f} {r['neighbour_ratio']:>10.2f} {r['startup_s']:>10.2f} "
-              f"{rss:>13}")
+        print(
+            f"{n:>4} {r['ticks']:>6} {r['floor_ticks_per_s']:>14.1f} {r['neighbour_floor_ticks_per_s']:>10.1f} "
+            f"{r['ticks_per_s']:>12.1f} {r['ratio']:>6.2f} {r['neighbour_ratio']:>10.2f} {r['startup_s']:>10.2f} "
+            f"{rss:>13}"
+        )
     for name, met, figure in targets(rows):
         status = "not measured" if met is None else ("met" if met else "MISSED")
         print(f"  target {name}: {figure} ({status})")
@@ -362,21 +500,33 @@ def print_table(report: dict[str, Any]) -> None:
         print(f"{'N':>4} {'floor':>8} {'+fanout each':>13} {'+agents law':>12} {'real run':>9}")
         for n, r in rows.items():
             lad = r.get("ladder") or {}
-            print(f"{n:>4} {r['floor_ticks_per_s']:>8.1f} {lad.get('fanout_each', float('nan')):>13.1f} "
-                  f"{lad.get('fanout_each_law', float('nan')):>12.1f} {r['ticks_per_s']:>9.1f}")
-    print("CPU ms per tick between ticks K/10 and 9K/10 "
-          "(all threads of each process; wall = the tick period):")
-    print(f"{'N':>4} {'':>6} {'wall':>7} {'world':>7} {'leader':>7} {'agents':>7} {'orch.':>7} "
-          f"{'total':>7}  total/wall")
+            print(
+                f"{n:>4} {r['floor_ticks_per_s']:>8.1f} {lad.get('fanout_each', float('nan')):>13.1f} "
+                f"{lad.get('fanout_each_law', float('nan')):>12.1f} {r['ticks_per_s']:>9.1f}"
+            )
+    print(
+        "CPU ms per tick between ticks K/10 and 9K/10 "
+        "(all threads of each process; wall = the tick period):"
+    )
+    print(
+        f"{'N':>4} {'':>6} {'wall':>7} {'world':>7} {'leader':>7} {'agents':>7} {'orch.':>7} "
+        f"{'total':>7}  total/wall"
+    )
     for n, r in rows.items():
         lad = r.get("ladder") or {}
-        for label, cpu in (("floor", r.get("floor_cpu_ms_per_tick")),
-                           ("nbr", r.get("neighbour_floor_cpu_ms_per_tick")), ("each", lad.get("fanout_each_cpu")),
-                           ("law", lad.get("fanout_each_law_cpu")), ("run", r.get("cpu_ms_per_tick"))):
+        for label, cpu in (
+            ("floor", r.get("floor_cpu_ms_per_tick")),
+            ("nbr", r.get("neighbour_floor_cpu_ms_per_tick")),
+            ("each", lad.get("fanout_each_cpu")),
+            ("law", lad.get("fanout_each_law_cpu")),
+            ("run", r.get("cpu_ms_per_tick")),
+        ):
             if not cpu:
                 continue
-            cells = " ".join(f"{cpu.get(k, 0.0):>7.3f}" if k in cpu else f"{'-':>7}"
-                             for k in ("wall", "world", "leader", "agents", "orchestrator", "total"))
+            cells = " ".join(
+                f"{cpu.get(k, 0.0):>7.3f}" if k in cpu else f"{'-':>7}"
+                for k in ("wall", "world", "leader", "agents", "orchestrator", "total")
+            )
             print(f"{n:>4} {label:>6} {cells}  {cpu['total'] / cpu['wall']:.2f}")
 
 
@@ -385,9 +535,13 @@ def print_table(report: dict[str, Any]) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def measure_recording_cost(scenarios: Sequence[str | Path | Scenario] = ("paper-example-1",), ticks: int = 1000,
-                           repeats: int = 3, modes: Sequence[str] = ("relay",),
-                           work_dir: Path | None = None) -> list[dict[str, Any]]:
+def measure_recording_cost(
+    scenarios: Sequence[str | Path | Scenario] = ("paper-example-1",),
+    ticks: int = 1000,
+    repeats: int = 3,
+    modes: Sequence[str] = ("relay",),
+    work_dir: Path | None = None,
+) -> list[dict[str, Any]]:
     """Ticks/s of the same run without and with recording, interleaved (plain, then each mode,
     ``repeats`` times), for ``formation bench`` and docs/logs.md.
 
@@ -402,9 +556,9 @@ def measure_recording_cost(scenarios: Sequence[str | Path | Scenario] = ("paper-
     import statistics
     import tempfile
 
-    from contract.scenario import load_scenario
-    from orchestrator.api import run
-    from orchestrator.recording import RecordOptions
+    from formation.contract.scenario import load_scenario
+    from formation.orchestrator.api import run
+    from formation.orchestrator.recording import RecordOptions
 
     out = []
     base = Path(tempfile.mkdtemp(prefix="formation-reccost-")) if work_dir is None else work_dir
@@ -421,13 +575,25 @@ def measure_recording_cost(scenarios: Sequence[str | Path | Scenario] = ("paper-
                 info = run(sc, record=RecordOptions(path=path, direct=mode == "direct")).info
                 tps[mode].append(info["ticks_per_s"])
                 cpu[mode].append(info.get("recorder_cpu_s"))
-                recorded[mode] = {"messages_recorded": info.get("messages_recorded"),
-                                  "messages_lost": info.get("messages_lost")}
+                recorded[mode] = {
+                    "messages_recorded": info.get("messages_recorded"),
+                    "messages_lost": info.get("messages_lost"),
+                }
         median = {m: statistics.median(v) for m, v in tps.items()}
-        out.append({
-            "scenario": sc.name, "n": sc.n, "ticks": sc.run.ticks, "ticks_per_s": tps,
-            "median": median, "best": {m: max(v) for m, v in tps.items()},
-            "overhead_pct": {m: round(100.0 * (median["plain"] - median[m]) / median["plain"], 1) for m in modes},
-            "recorder_cpu_s": cpu, "recorded": recorded,
-        })
+        out.append(
+            {
+                "scenario": sc.name,
+                "n": sc.n,
+                "ticks": sc.run.ticks,
+                "ticks_per_s": tps,
+                "median": median,
+                "best": {m: max(v) for m, v in tps.items()},
+                "overhead_pct": {
+                    m: round(100.0 * (median["plain"] - median[m]) / median["plain"], 1)
+                    for m in modes
+                },
+                "recorder_cpu_s": cpu,
+                "recorded": recorded,
+            }
+        )
     return out

@@ -9,7 +9,12 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
-from orchestrator.bench.measure import TARGET_RATIO, default_ticks, measure_floor, measure_run
+from formation.orchestrator.bench.measure import (
+    TARGET_RATIO,
+    default_ticks,
+    measure_floor,
+    measure_run,
+)
 
 
 def scale_ticks(n: int) -> int:
@@ -24,16 +29,24 @@ SCALE_TARGET_TICKS = 1000
 SCALE_TARGET_STARTUP_S = 10.0
 
 
-def bench_scale(ns: list[int], ticks: int | None, log: TextIO, extra: tuple[tuple[str, str], ...] = (),
-                repeat: int = 1) -> dict[str, Any]:
+def bench_scale(
+    ns: list[int],
+    ticks: int | None,
+    log: TextIO,
+    extra: tuple[tuple[str, str], ...] = (),
+    repeat: int = 1,
+) -> dict[str, Any]:
     """For every N: the floor, then the real run with totals, ``repeat`` times in turn (floor,
     run, floor, run, ...: a drift of the machine's speed hits both), keeping the best of each
     (a run is clean only if every repetition was). A failure at one N is recorded (its error
     line) and the bench goes on."""
     load_before = os.getloadavg()
     rows: dict[int, dict[str, Any]] = {}
-    best_key = {"floor": "floor_ticks_per_s", "neighbour_floor": "neighbour_floor_ticks_per_s",
-                "run": "ticks_per_s"}
+    best_key = {
+        "floor": "floor_ticks_per_s",
+        "neighbour_floor": "neighbour_floor_ticks_per_s",
+        "run": "ticks_per_s",
+    }
     for n in ns:
         k = ticks or scale_ticks(n)
         row: dict[str, Any] = {"ticks": k, "repeat": repeat}
@@ -41,14 +54,22 @@ def bench_scale(ns: list[int], ticks: int | None, log: TextIO, extra: tuple[tupl
         clean = True
         for r in range(repeat):
             for part in ("floor", "neighbour_floor", "run"):
-                print(f"  N = {n}: {part.replace('_', ' ')} ({k} ticks){f' #{r + 1}' if repeat > 1 else ''} ...",
-                      file=log, flush=True)
+                print(
+                    f"  N = {n}: {part.replace('_', ' ')} ({k} ticks){f' #{r + 1}' if repeat > 1 else ''} ...",
+                    file=log,
+                    flush=True,
+                )
                 try:  # a failed floor does not stop the run from being measured, nor the reverse
-                    got = (measure_floor(n, k, extra=extra, neighbours=part == "neighbour_floor")
-                           if part != "run" else measure_run(n, k, extra, totals=True))
+                    got = (
+                        measure_floor(n, k, extra=extra, neighbours=part == "neighbour_floor")
+                        if part != "run"
+                        else measure_run(n, k, extra, totals=True)
+                    )
                 except Exception as exc:  # noqa: BLE001 - a benchmark reports a failure and goes on
                     code = getattr(exc, "exit_code", None)
-                    errors.append(f"{part}: {type(exc).__name__}{'' if code is None else f' (exit {code})'}: {exc}")
+                    errors.append(
+                        f"{part}: {type(exc).__name__}{'' if code is None else f' (exit {code})'}: {exc}"
+                    )
                     row[f"{part}_error"] = errors[-1]
                     print(f"  N = {n}: {part} FAILED: {errors[-1]}", file=log, flush=True)
                     continue
@@ -62,11 +83,17 @@ def bench_scale(ns: list[int], ticks: int | None, log: TextIO, extra: tuple[tupl
         if row.get("ticks_per_s") and row.get("floor_ticks_per_s"):
             row["ratio"] = round(row["ticks_per_s"] / row["floor_ticks_per_s"], 3)
         if row.get("ticks_per_s") and row.get("neighbour_floor_ticks_per_s"):
-            row["neighbour_ratio"] = round(row["ticks_per_s"] / row["neighbour_floor_ticks_per_s"], 3)
-        print(f"         floor {row.get('floor_ticks_per_s')} ticks/s, neighbour floor "
-              f"{row.get('neighbour_floor_ticks_per_s')}, run {row.get('ticks_per_s')} ticks/s, "
-              f"start-up {row.get('startup_s')} s, total RSS {row.get('total_rss_mb')} MB, "
-              f"load {os.getloadavg()[0]:.2f}", file=log, flush=True)
+            row["neighbour_ratio"] = round(
+                row["ticks_per_s"] / row["neighbour_floor_ticks_per_s"], 3
+            )
+        print(
+            f"         floor {row.get('floor_ticks_per_s')} ticks/s, neighbour floor "
+            f"{row.get('neighbour_floor_ticks_per_s')}, run {row.get('ticks_per_s')} ticks/s, "
+            f"start-up {row.get('startup_s')} s, total RSS {row.get('total_rss_mb')} MB, "
+            f"load {os.getloadavg()[0]:.2f}",
+            file=log,
+            flush=True,
+        )
         rows[n] = row
     return {
         "rows": rows,
@@ -87,15 +114,27 @@ def scale_targets(rows: dict[int, dict[str, Any]]) -> list[tuple[str, bool | Non
     elif "run_error" in big:
         out.append((name, False, big["run_error"]))
     else:
-        out.append((name, bool(big.get("clean")),
-                    "clean" if big.get("clean") else f"left alive: {big.get('left_alive')}"))
+        out.append(
+            (
+                name,
+                bool(big.get("clean")),
+                "clean" if big.get("clean") else f"left alive: {big.get('left_alive')}",
+            )
+        )
     done = {n: r for n, r in rows.items() if "neighbour_ratio" in r}
     failed = [n for n, r in rows.items() if "error" in r]
-    out.append((f"ticks/s >= {TARGET_RATIO} x neighbour floor at every N",
-                None if not done and not failed else (not failed and all(r["neighbour_ratio"] >= TARGET_RATIO
-                                                                         for r in done.values())),
-                ", ".join([f"{n}: {r['neighbour_ratio']:.2f}" for n, r in done.items()]
-                          + [f"{n}: failed" for n in failed])))
+    out.append(
+        (
+            f"ticks/s >= {TARGET_RATIO} x neighbour floor at every N",
+            None
+            if not done and not failed
+            else (not failed and all(r["neighbour_ratio"] >= TARGET_RATIO for r in done.values())),
+            ", ".join(
+                [f"{n}: {r['neighbour_ratio']:.2f}" for n, r in done.items()]
+                + [f"{n}: failed" for n in failed]
+            ),
+        )
+    )
     name = f"startup < {SCALE_TARGET_STARTUP_S:g} s at N = {SCALE_TARGET_N}"
     if big is None:
         out.append((name, None, "-"))
@@ -108,21 +147,28 @@ def scale_targets(rows: dict[int, dict[str, Any]]) -> list[tuple[str, bool | Non
 
 def print_scale_table(report: dict[str, Any]) -> None:
     rows = report["rows"]
-    print(f"formation bench --scale, {report['date']}: {report['cpus']} CPUs, load average "
-          f"{' '.join(map(str, report['load_before']))} before, {' '.join(map(str, report['load_after']))} after")
-    print(f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'nbr floor':>10} {'run ticks/s':>12} {'ratio':>6} "
-          f"{'nbr ratio':>10} {'startup s':>10} {'total RSS MB':>13} {'CPU us/fol.-tick':>17} {'clean':>6}")
+    print(
+        f"formation bench --scale, {report['date']}: {report['cpus']} CPUs, load average "
+        f"{' '.join(map(str, report['load_before']))} before, {' '.join(map(str, report['load_after']))} after"
+    )
+    print(
+        f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'nbr floor':>10} {'run ticks/s':>12} {'ratio':>6} "
+        f"{'nbr ratio':>10} {'startup s':>10} {'total RSS MB':>13} {'CPU us/fol.-tick':>17} {'clean':>6}"
+    )
     for n, r in rows.items():
+
         def cell(key: str, width: int, fmt: str, r: dict[str, Any] = r) -> str:
             v = r.get(key)
             return f"{'-' if v is None else format(v, fmt):>{width}}"
 
         clean = "-" if "clean" not in r else ("yes" if r["clean"] else "NO")
-        print(f"{n:>4} {r['ticks']:>6} {cell('floor_ticks_per_s', 14, '.1f')} "
-              f"{cell('neighbour_floor_ticks_per_s', 10, '.1f')} {cell('ticks_per_s', 12, '.1f')} "
-              f"{cell('ratio', 6, '.2f')} {cell('neighbour_ratio', 10, '.2f')} {cell('startup_s', 10, '.2f')} "
-              f"{cell('total_rss_mb', 13, '.1f')} "
-              f"{cell('cpu_per_follower_tick_us', 17, '.0f')} {clean:>6}")
+        print(
+            f"{n:>4} {r['ticks']:>6} {cell('floor_ticks_per_s', 14, '.1f')} "
+            f"{cell('neighbour_floor_ticks_per_s', 10, '.1f')} {cell('ticks_per_s', 12, '.1f')} "
+            f"{cell('ratio', 6, '.2f')} {cell('neighbour_ratio', 10, '.2f')} {cell('startup_s', 10, '.2f')} "
+            f"{cell('total_rss_mb', 13, '.1f')} "
+            f"{cell('cpu_per_follower_tick_us', 17, '.0f')} {clean:>6}"
+        )
         if "error" in r:
             print(f"      N = {n} FAILED: {r['error']}")
     for name, met, figure in scale_targets(rows):
@@ -138,28 +184,46 @@ def plot_scale(report: dict[str, Any], path: Path) -> None:
 
     rows = report["rows"]
     fl = [(n, r["floor_ticks_per_s"]) for n, r in rows.items() if r.get("floor_ticks_per_s")]
-    nf = [(n, r["neighbour_floor_ticks_per_s"]) for n, r in rows.items() if r.get("neighbour_floor_ticks_per_s")]
+    nf = [
+        (n, r["neighbour_floor_ticks_per_s"])
+        for n, r in rows.items()
+        if r.get("neighbour_floor_ticks_per_s")
+    ]
     rn = [(n, r["ticks_per_s"]) for n, r in rows.items() if r.get("ticks_per_s")]
     fig, ax = plt.subplots(figsize=(7, 5))
     if fl:
-        ax.plot(*zip(*fl), "o-", label="floor (bare two-hop lockstep)")
+        ax.plot(*zip(*fl, strict=False), "o-", label="floor (bare two-hop lockstep)")
     if nf:
-        ax.plot(*zip(*nf), "^-", label="neighbour floor (and each agent hears its neighbours)")
-        ax.plot([n for n, _ in nf], [TARGET_RATIO * v for _, v in nf], ":", color="grey",
-                label=f"{TARGET_RATIO} x neighbour floor (target)")
+        ax.plot(
+            *zip(*nf, strict=False),
+            "^-",
+            label="neighbour floor (and each agent hears its neighbours)",
+        )
+        ax.plot(
+            [n for n, _ in nf],
+            [TARGET_RATIO * v for _, v in nf],
+            ":",
+            color="grey",
+            label=f"{TARGET_RATIO} x neighbour floor (target)",
+        )
     if rn:
-        ax.plot(*zip(*rn), "s-", label="distributed run (grid formation)")
+        ax.plot(*zip(*rn, strict=False), "s-", label="distributed run (grid formation)")
     for n, r in rows.items():
         if "error" in r:
-            what = " and ".join(p.replace("_", " ") for p in ("floor", "neighbour_floor", "run")
-                                if f"{p}_error" in r)
+            what = " and ".join(
+                p.replace("_", " ")
+                for p in ("floor", "neighbour_floor", "run")
+                if f"{p}_error" in r
+            )
             ax.axvline(n, color="red", alpha=0.4, label=f"N = {n}: {what} failed")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("followers N (one process each)")
     ax.set_ylabel("ticks/s")
-    ax.set_title(f"formation bench --scale, {report['date']}, {report['cpus']} CPUs, "
-                 f"load {report['load_before'][0]:g}")
+    ax.set_title(
+        f"formation bench --scale, {report['date']}, {report['cpus']} CPUs, "
+        f"load {report['load_before'][0]:g}"
+    )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()

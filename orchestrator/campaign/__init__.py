@@ -9,6 +9,6 @@
 The campaign file itself is ``contract.campaign``; the statistics and figures ``analysis.sweep``.
 """
 
-from orchestrator.campaign.sweep import SweepOutcome, run_sweep, sweep
+from formation.orchestrator.campaign.sweep import SweepOutcome, run_sweep, sweep
 
 __all__ = ["SweepOutcome", "run_sweep", "sweep"]

@@ -16,9 +16,9 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from typing import Any
 
-from contract.errors import UserError
-from orchestrator.campaign.job import JobSpec, run_job, worker_sources
-from transport.net import PARENT_PID_VAR, die_with_parent
+from formation.contract.errors import UserError
+from formation.orchestrator.campaign.job import JobSpec, run_job, worker_sources
+from formation.transport.net import PARENT_PID_VAR, die_with_parent
 
 Finished = tuple[JobSpec, dict[str, Any]]
 WORKER_WAIT_S = 30.0  # how long --cluster waits for a first worker
@@ -59,8 +59,12 @@ class PoolExecutor:
 
     def __init__(self, jobs: int) -> None:
         self.jobs = jobs
-        self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=_init_worker, initargs=(os.getpid(),))
+        self.pool = ProcessPoolExecutor(
+            max_workers=jobs,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(os.getpid(),),
+        )
         self.futures: dict[Future[dict[str, Any]], JobSpec] = {}
         self.yielded: set[int] = set()
 
@@ -87,8 +91,11 @@ class PoolExecutor:
 
     def stop(self) -> list[Finished]:
         self.pool.shutdown(wait=True, cancel_futures=True)
-        return [self._finished(f) for f, s in self.futures.items()
-                if s.index not in self.yielded and f.done() and not f.cancelled()]
+        return [
+            self._finished(f)
+            for f, s in self.futures.items()
+            if s.index not in self.yielded and f.done() and not f.cancelled()
+        ]
 
     def close(self) -> None:
         self.pool.shutdown(wait=True, cancel_futures=True)
@@ -102,33 +109,43 @@ class DaskExecutor:
         try:
             from distributed import Client
         except ImportError:
-            raise UserError("--cluster needs dask's distributed scheduler client: "
-                            "pip install 'formation-swarm[cluster]' (or pip install distributed)") from None
+            raise UserError(
+                "--cluster needs dask's distributed scheduler client: "
+                "pip install 'formation-swarm[cluster]' (or pip install distributed)"
+            ) from None
         try:
             self.client = Client(address, timeout="10s")
         except (OSError, TimeoutError, ValueError) as exc:
-            raise UserError(f"--cluster {address}: cannot reach a Dask scheduler there ({_short(exc)})") from None
+            raise UserError(
+                f"--cluster {address}: cannot reach a Dask scheduler there ({_short(exc)})"
+            ) from None
         self.futures: list[Any] = []
         try:
             self.client.wait_for_workers(1, timeout=WORKER_WAIT_S)
         except (TimeoutError, OSError) as exc:
             self.client.close()
-            raise UserError(f"--cluster {address}: no worker joined the scheduler within {WORKER_WAIT_S:g} s "
-                            f"({_short(exc)}); start one with: dask worker {address}") from None
+            raise UserError(
+                f"--cluster {address}: no worker joined the scheduler within {WORKER_WAIT_S:g} s "
+                f"({_short(exc)}); start one with: dask worker {address}"
+            ) from None
         sources = self.client.run(worker_sources)
         other = {w: s for w, s in sources.items() if s != expected_sources}
         if other:
             self.client.close()
             worker, theirs = next(iter(other.items()))
-            raise UserError(f"--cluster {address}: worker {worker} runs other sources ({theirs}) than this "
-                            f"sweep ({expected_sources}); install the same code on every worker")
+            raise UserError(
+                f"--cluster {address}: worker {worker} runs other sources ({theirs}) than this "
+                f"sweep ({expected_sources}); install the same code on every worker"
+            )
 
     def run(self, specs: Sequence[JobSpec]) -> Iterator[Finished]:
         from distributed import as_completed as dask_completed
 
         by_key = {}
         for spec in specs:
-            fut = self.client.submit(run_job, spec, key=f"formation-job-{spec.index}-{spec.key}", pure=False)
+            fut = self.client.submit(
+                run_job, spec, key=f"formation-job-{spec.index}-{spec.key}", pure=False
+            )
             by_key[fut.key] = spec
             self.futures.append(fut)
         for fut in dask_completed(self.futures):
@@ -136,7 +153,9 @@ class DaskExecutor:
             try:
                 row = fut.result()
             except Exception as exc:  # noqa: BLE001  (a task the cluster gave up on: its row says why)
-                row = _lost_row(spec, f"the cluster did not run it ({type(exc).__name__}: {_short(exc)})")
+                row = _lost_row(
+                    spec, f"the cluster did not run it ({type(exc).__name__}: {_short(exc)})"
+                )
             yield spec, row
 
     def stop(self) -> list[Finished]:
@@ -148,10 +167,12 @@ class DaskExecutor:
 
 
 def _lost_row(spec: JobSpec, error: str) -> dict[str, Any]:
-    from contract.scenario import scenario_from_dict
-    from orchestrator.api import failure_row
+    from formation.contract.scenario import scenario_from_dict
+    from formation.orchestrator.api import failure_row
 
-    scenario = scenario_from_dict(spec.raw, source=spec.source, overrides=spec.overrides, faults=spec.faults)
+    scenario = scenario_from_dict(
+        spec.raw, source=spec.source, overrides=spec.overrides, faults=spec.faults
+    )
     return failure_row(scenario, spec.mode, spec.mode, 1, error, overrides=list(spec.overrides))
 
 

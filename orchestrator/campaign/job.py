@@ -33,35 +33,57 @@ class JobSpec:
 
 def run_job(spec: JobSpec) -> dict[str, Any]:
     """Run the job; its result row (``RunResult.row()``), or its failure row."""
-    from contract.errors import RunFailed, UserError
-    from contract.scenario import Scenario, scenario_from_dict
-    from orchestrator import api
-    from transport.net import StopRequested
+    from formation.contract.errors import RunFailed, UserError
+    from formation.contract.scenario import Scenario, scenario_from_dict
+    from formation.orchestrator import api
+    from formation.transport.net import StopRequested
 
     scenario: Scenario | None = None
-    inputs = {"overrides": list(spec.overrides), "scenario": spec.raw.get("name"), "source": spec.source}
+    inputs = {
+        "overrides": list(spec.overrides),
+        "scenario": spec.raw.get("name"),
+        "source": spec.source,
+    }
     try:
         base = scenario_from_dict(spec.raw, source=spec.source)
-        scenario = scenario_from_dict(spec.raw, source=spec.source, overrides=spec.overrides, faults=spec.faults)
+        scenario = scenario_from_dict(
+            spec.raw, source=spec.source, overrides=spec.overrides, faults=spec.faults
+        )
         if spec.mode == "simulate":
-            result = api.simulate(base, overrides=spec.overrides, faults=spec.faults, engine=spec.engine)
+            result = api.simulate(
+                base, overrides=spec.overrides, faults=spec.faults, engine=spec.engine
+            )
         else:
-            result = api.run(base, overrides=spec.overrides, faults=spec.faults, record=spec.record_path,
-                             hosts=spec.hosts)
+            result = api.run(
+                base,
+                overrides=spec.overrides,
+                faults=spec.faults,
+                record=spec.record_path,
+                hosts=spec.hosts,
+            )
         row = result.row()
-        lost = row.get("recording_error") or (f"{row['messages_lost']} messages lost in the recording"
-                                              if row.get("messages_lost") else None)
+        lost = row.get("recording_error") or (
+            f"{row['messages_lost']} messages lost in the recording"
+            if row.get("messages_lost")
+            else None
+        )
         if lost and row["exit_code"] == 0:  # as formation run: exit 5 when the log is not whole
             row["exit_code"], row["error"] = 5, lost
         return row
     except StopRequested:
         raise
     except RunFailed as exc:
-        return api.failure_row(scenario, spec.mode, spec.mode, exc.exit_code, _one_line(exc), **inputs)
+        return api.failure_row(
+            scenario, spec.mode, spec.mode, exc.exit_code, _one_line(exc), **inputs
+        )
     except UserError as exc:
-        return api.failure_row(scenario, spec.mode, spec.mode, exc.exit_code, _one_line(exc), **inputs)
+        return api.failure_row(
+            scenario, spec.mode, spec.mode, exc.exit_code, _one_line(exc), **inputs
+        )
     except Exception as exc:  # noqa: BLE001  (a job's crash is its row, never the end of the sweep)
-        return api.failure_row(scenario, spec.mode, spec.mode, 1, f"{type(exc).__name__}: {_one_line(exc)}", **inputs)
+        return api.failure_row(
+            scenario, spec.mode, spec.mode, 1, f"{type(exc).__name__}: {_one_line(exc)}", **inputs
+        )
 
 
 def _one_line(exc: BaseException) -> str:
@@ -71,6 +93,6 @@ def _one_line(exc: BaseException) -> str:
 
 def worker_sources() -> str:
     """The sources hash of the process this runs in (a Dask worker's, to compare with ours)."""
-    from contract.version import build_info
+    from formation.contract.version import build_info
 
     return build_info().sources

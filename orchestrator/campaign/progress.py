@@ -26,8 +26,14 @@ def in_jupyter() -> bool:
 class JobProgress:
     """Call ``done(label, row)`` as jobs finish; ``close()`` at the end."""
 
-    def __init__(self, name: str, total: int, skipped: int = 0, enabled: bool | None = None,
-                 stream: TextIO | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        total: int,
+        skipped: int = 0,
+        enabled: bool | None = None,
+        stream: TextIO | None = None,
+    ) -> None:
         self.name = name
         self.total = total
         self.skipped = skipped
@@ -64,8 +70,11 @@ class JobProgress:
         if row.get("exit_code") != 0:
             self.failed += 1
             self._clear()
-            print(f"formation sweep: job {label} failed (exit {row.get('exit_code')}): {row.get('error')}",
-                  file=self.stream, flush=True)
+            print(
+                f"formation sweep: job {label} failed (exit {row.get('exit_code')}): {row.get('error')}",
+                file=self.stream,
+                flush=True,
+            )
         if self.mode == "off":
             return
         fraction = (self.skipped + self.done_count) / max(self.total, 1)

@@ -27,9 +27,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from analysis.sweep.plots import SweepView, plot_sweeps
-from analysis.sweep.report import INDEX, campaign_index, summary_rows, write_index
-from analysis.sweep.table import (
+from formation.analysis.sweep.plots import SweepView, plot_sweeps
+from formation.analysis.sweep.report import INDEX, campaign_index, summary_rows, write_index
+from formation.analysis.sweep.table import (
     ExpectationFailure,
     PointSummary,
     check_expectations,
@@ -39,16 +39,16 @@ from analysis.sweep.table import (
     write_csv,
     write_parquet,
 )
-from contract.campaign import Campaign, Job, load_campaign
-from contract.errors import CampaignError, ScenarioError, UserError
-from contract.scenario import Scenario, read_scenario, scenario_from_dict
-from contract.scenario.dump import dump_scenario, fmt_value
-from contract.version import BuildInfo, build_info
-from orchestrator.api import failure_row, flatten_row, simulate
-from orchestrator.campaign.executors import default_jobs, make_executor
-from orchestrator.campaign.job import JobSpec
-from orchestrator.campaign.progress import JobProgress
-from transport.net import StopRequested
+from formation.contract.campaign import Campaign, Job, load_campaign
+from formation.contract.errors import CampaignError, ScenarioError, UserError
+from formation.contract.scenario import Scenario, read_scenario, scenario_from_dict
+from formation.contract.scenario.dump import dump_scenario, fmt_value
+from formation.contract.version import BuildInfo, build_info
+from formation.orchestrator.api import failure_row, flatten_row, simulate
+from formation.orchestrator.campaign.executors import default_jobs, make_executor
+from formation.orchestrator.campaign.job import JobSpec
+from formation.orchestrator.campaign.progress import JobProgress
+from formation.transport.net import StopRequested
 
 KEY_DIGITS = 12
 EXIT_JOB_FAILED = 1
@@ -92,12 +92,23 @@ class SweepOutcome:
         return EXIT_EXPECTATION if self.expectation_failures else 0
 
     def as_json(self) -> dict[str, Any]:
-        return {"campaign": self.campaign.name, "out": str(self.out_dir), "jobs": len(self.campaign.jobs()),
-                "ran": self.ran, "skipped": self.skipped, "failed": [r["job"] for r in self.failed],
-                "expectations_failed": [{"expectation": f.expectation.text, "jobs": [j for j, _, _ in f.rows]}
-                                        for f in self.expectation_failures],
-                "metrics": self.metrics, "tables": [str(p) for p in self.tables],
-                "figures": [str(p) for p in self.figures], "notes": self.notes, "exit_code": self.exit_code}
+        return {
+            "campaign": self.campaign.name,
+            "out": str(self.out_dir),
+            "jobs": len(self.campaign.jobs()),
+            "ran": self.ran,
+            "skipped": self.skipped,
+            "failed": [r["job"] for r in self.failed],
+            "expectations_failed": [
+                {"expectation": f.expectation.text, "jobs": [j for j, _, _ in f.rows]}
+                for f in self.expectation_failures
+            ],
+            "metrics": self.metrics,
+            "tables": [str(p) for p in self.tables],
+            "figures": [str(p) for p in self.figures],
+            "notes": self.notes,
+            "exit_code": self.exit_code,
+        }
 
     def table(self) -> Any:
         """The rows as a pandas DataFrame when pandas is installed, else the list of dicts."""
@@ -116,11 +127,16 @@ class SweepOutcome:
 def job_key(scenario: Scenario, job: Job, campaign: Campaign, build: BuildInfo) -> str:
     """The content hash a job's result is kept under (hex sha256)."""
     payload = {
-        "scenario": scenario.raw, "source": scenario.source, "overrides": list(job.overrides),
-        "faults": list(job.faults), "mode": campaign.mode,
-        "engine": campaign.engine if campaign.mode == "simulate" else None, "record": campaign.record,
+        "scenario": scenario.raw,
+        "source": scenario.source,
+        "overrides": list(job.overrides),
+        "faults": list(job.faults),
+        "mode": campaign.mode,
+        "engine": campaign.engine if campaign.mode == "simulate" else None,
+        "record": campaign.record,
         "hosts": None if campaign.hosts is None else campaign.hosts.read_text(encoding="utf-8"),
-        "version": build.version, "sources": build.sources,
+        "version": build.version,
+        "sources": build.sources,
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
 
@@ -139,19 +155,35 @@ def plan_jobs(campaign: Campaign, out_dir: Path, build: BuildInfo) -> list[Plann
     for job in campaign.jobs():
         raw, source = raws[job.scenario]
         try:
-            scenario = scenario_from_dict(raw, source=source, overrides=job.overrides, faults=job.faults)
+            scenario = scenario_from_dict(
+                raw, source=source, overrides=job.overrides, faults=job.faults
+            )
         except ScenarioError as exc:
-            raise CampaignError(campaign.source, f"job {job.index} ({job.label()})", str(exc)) from None
+            raise CampaignError(
+                campaign.source, f"job {job.index} ({job.label()})", str(exc)
+            ) from None
         key = job_key(scenario, job, campaign, build)
         if key in seen:
-            raise CampaignError(campaign.source, f"job {job.index} ({job.label()})",
-                                f"the same run as job {seen[key]}: two grid values that change nothing")
+            raise CampaignError(
+                campaign.source,
+                f"job {job.index} ({job.label()})",
+                f"the same run as job {seen[key]}: two grid values that change nothing",
+            )
         seen[key] = job.index
         rel = f"jobs/{job.index:04d}-{key[:KEY_DIGITS]}"
         record = str((out_dir / rel / "run.mcap").resolve()) if campaign.record else None
-        spec = JobSpec(index=job.index, key=key, raw=raw, source=source, overrides=job.overrides,
-                       faults=job.faults, mode=campaign.mode, engine=campaign.engine, record_path=record,
-                       hosts=None if campaign.hosts is None else str(campaign.hosts))
+        spec = JobSpec(
+            index=job.index,
+            key=key,
+            raw=raw,
+            source=source,
+            overrides=job.overrides,
+            faults=job.faults,
+            mode=campaign.mode,
+            engine=campaign.engine,
+            record_path=record,
+            hosts=None if campaign.hosts is None else str(campaign.hosts),
+        )
         planned.append(PlannedJob(job, scenario, spec, rel))
     return planned
 
@@ -163,9 +195,12 @@ def check_columns(campaign: Campaign, first: PlannedJob) -> None:
     columns: dict[str, Any] = {}
     try:
         dt = first.scenario.run.dt
-        probe = scenario_from_dict(first.spec.raw, source=first.spec.source,
-                                   overrides=(*first.spec.overrides, f"run.T={fmt_value(dt)}"),
-                                   faults=first.spec.faults)
+        probe = scenario_from_dict(
+            first.spec.raw,
+            source=first.spec.source,
+            overrides=(*first.spec.overrides, f"run.T={fmt_value(dt)}"),
+            faults=first.spec.faults,
+        )
         columns.update(flatten_row(simulate(probe, engine="scalar").row()))
     except (UserError, ValueError, RuntimeError):
         pass  # the job itself will say what is wrong
@@ -180,13 +215,20 @@ def check_columns(campaign: Campaign, first: PlannedJob) -> None:
 
             close = difflib.get_close_matches(name, list(columns), n=1)
             hint = f" (did you mean {close[0]}?)" if close else ""
-            raise CampaignError(campaign.source, where, f"{name!r} is not a column of the result row{hint}")
+            raise CampaignError(
+                campaign.source, where, f"{name!r} is not a column of the result row{hint}"
+            )
         if isinstance(columns[name], (str, bool)):
-            raise CampaignError(campaign.source, where, f"{name!r} is not a number (it is {columns[name]!r})")
+            raise CampaignError(
+                campaign.source, where, f"{name!r} is not a number (it is {columns[name]!r})"
+            )
     for axis in campaign.axes:
         if axis.kind == "placeholder" and axis.key in columns:
-            raise CampaignError(campaign.source, f"grid.{axis.key}",
-                                f"a placeholder may not be named like a column of the result row ({axis.key})")
+            raise CampaignError(
+                campaign.source,
+                f"grid.{axis.key}",
+                f"a placeholder may not be named like a column of the result row ({axis.key})",
+            )
 
 
 def default_out_dir(name: str, base: Path | None = None) -> Path:
@@ -250,20 +292,26 @@ def run_sweep(
     them, and KeyboardInterrupt (StopRequested for SIGTERM) is raised again."""
     c = load_campaign(campaign)
     if cluster is not None and c.mode != "simulate":
-        raise UserError(f"--cluster runs simulate-mode campaigns; {c.source} has mode = \"run\" "
-                        "(a distributed run spans hosts through the scenario's [hosts])")
+        raise UserError(
+            f'--cluster runs simulate-mode campaigns; {c.source} has mode = "run" '
+            "(a distributed run spans hosts through the scenario's [hosts])"
+        )
     if jobs is not None and jobs < 1:
         raise UserError(f"--jobs {jobs}: expected at least 1")
     if c.record:
         try:
             __import__("foxglove")
         except ImportError:
-            raise UserError(f"{c.source}: campaign.record: recording needs foxglove-sdk "
-                            "(pip install 'formation-swarm[foxglove]')") from None
+            raise UserError(
+                f"{c.source}: campaign.record: recording needs foxglove-sdk "
+                "(pip install 'formation-swarm[foxglove]')"
+            ) from None
     out_dir = Path(out) if out is not None else default_out_dir(c.name)
     if not resume and ((out_dir / INDEX).exists() or (out_dir / "jobs").exists()):
-        raise UserError(f"--out {out_dir}: already holds a sweep; add --resume to finish it, or choose "
-                        "another directory")
+        raise UserError(
+            f"--out {out_dir}: already holds a sweep; add --resume to finish it, or choose "
+            "another directory"
+        )
     build = build_info()
     planned = plan_jobs(c, out_dir, build)
     check_columns(c, planned[0])
@@ -284,8 +332,9 @@ def run_sweep(
     skipped = len(rows)
     workers = jobs if jobs is not None else default_jobs(c.mode)
     workers = max(1, min(workers, len(todo)))
-    index_campaign = campaign_index(c.name, c.description, c.source, c.mode, c.seeds, c.axes, c.metrics, c.expect,
-                                    c.raw)
+    index_campaign = campaign_index(
+        c.name, c.description, c.source, c.mode, c.seeds, c.axes, c.metrics, c.expect, c.raw
+    )
     # the executor first (a cluster that cannot be reached is an error before anything is written)
     executor = make_executor(workers, cluster, build.sources) if todo else None
 
@@ -298,8 +347,12 @@ def run_sweep(
         nonlocal ran
         p = by_index[spec.index]
         if row.get("sources") not in (None, build.sources) and row.get("exit_code") == 0:
-            row = dict(row, exit_code=1, error=f"ran on other sources ({row.get('sources')}) than the "
-                                               f"sweep's ({build.sources})")
+            row = dict(
+                row,
+                exit_code=1,
+                error=f"ran on other sources ({row.get('sources')}) than the "
+                f"sweep's ({build.sources})",
+            )
         _write_json(out_dir / p.dir / "result.json", row)
         rows[spec.index] = table_row(p, row)
         ran += 1
@@ -309,7 +362,9 @@ def run_sweep(
 
     try:
         _prepare_dirs(c, out_dir, todo)
-        write_index(out_dir, index_campaign, build.as_dict(), len(planned), _ordered(rows), complete=False)
+        write_index(
+            out_dir, index_campaign, build.as_dict(), len(planned), _ordered(rows), complete=False
+        )
         display.start_line()
         if executor is not None:
             for spec, row in executor.run([p.spec for p in todo]):
@@ -324,12 +379,17 @@ def run_sweep(
             executor.close()
         display.close()
 
-    outcome = _finish(c, out_dir, build, index_campaign, planned, rows, ran, skipped, interrupted is not None)
+    outcome = _finish(
+        c, out_dir, build, index_campaign, planned, rows, ran, skipped, interrupted is not None
+    )
     if interrupted is not None:
         left = len(planned) - len(rows)
-        print(f"formation sweep: interrupted with {left} of {len(planned)} jobs left; the results so far are in "
-              f"{out_dir}; to run the rest: formation sweep {c.source} --out {out_dir} --resume",
-              file=sys.stderr, flush=True)
+        print(
+            f"formation sweep: interrupted with {left} of {len(planned)} jobs left; the results so far are in "
+            f"{out_dir}; to run the rest: formation sweep {c.source} --out {out_dir} --resume",
+            file=sys.stderr,
+            flush=True,
+        )
         raise interrupted
     return outcome
 
@@ -342,20 +402,33 @@ def _prepare_dirs(c: Campaign, out_dir: Path, todo: Sequence[PlannedJob]) -> Non
         if path.exists():
             shutil.rmtree(path)
         path.mkdir(parents=True)
-        (path / "scenario.toml").write_text(dump_scenario(
-            p.scenario.raw, header=f"campaign {c.name}, job {p.job.index}: {p.job.label()}\n"
-                                   f"formation simulate {p.scenario.source} " + " ".join(
-                                       f"--set {o!r}" for o in p.job.overrides)
-                                   + "".join(f" --fault {f!r}" for f in p.job.faults)), encoding="utf-8")
+        (path / "scenario.toml").write_text(
+            dump_scenario(
+                p.scenario.raw,
+                header=f"campaign {c.name}, job {p.job.index}: {p.job.label()}\n"
+                f"formation simulate {p.scenario.source} "
+                + " ".join(f"--set {o!r}" for o in p.job.overrides)
+                + "".join(f" --fault {f!r}" for f in p.job.faults),
+            ),
+            encoding="utf-8",
+        )
 
 
 def _ordered(rows: Mapping[int, dict[str, Any]]) -> list[dict[str, Any]]:
     return [rows[i] for i in sorted(rows)]
 
 
-def _finish(c: Campaign, out_dir: Path, build: BuildInfo, index_campaign: Mapping[str, Any],
-            planned: Sequence[PlannedJob], rows: Mapping[int, dict[str, Any]], ran: int, skipped: int,
-            interrupted: bool) -> SweepOutcome:
+def _finish(
+    c: Campaign,
+    out_dir: Path,
+    build: BuildInfo,
+    index_campaign: Mapping[str, Any],
+    planned: Sequence[PlannedJob],
+    rows: Mapping[int, dict[str, Any]],
+    ran: int,
+    skipped: int,
+    interrupted: bool,
+) -> SweepOutcome:
     """The tables, the figures, the index and the expectations of the rows there are."""
     table = _ordered(rows)
     metrics = list(c.metrics) or metric_columns(table, c.axes)
@@ -365,9 +438,13 @@ def _finish(c: Campaign, out_dir: Path, build: BuildInfo, index_campaign: Mappin
     if parquet is not None:
         outcome.tables.append(parquet)
     else:
-        outcome.notes.append("no results.parquet: it needs pyarrow (pip install 'formation-swarm[parquet]')")
+        outcome.notes.append(
+            "no results.parquet: it needs pyarrow (pip install 'formation-swarm[parquet]')"
+        )
     outcome.summary = summarize(table, c.axes, metrics)
-    outcome.tables.append(write_csv(out_dir / "summary.csv", summary_rows(outcome.summary, metrics)))
+    outcome.tables.append(
+        write_csv(out_dir / "summary.csv", summary_rows(outcome.summary, metrics))
+    )
     try:
         view = SweepView(c.name, c.axes, tuple(outcome.summary), len(c.seeds or (None,)))
         outcome.figures = plot_sweeps([view], metrics, out_dir / "plots") if c.axes else []
@@ -392,4 +469,6 @@ def sweep(
     """Run a campaign and return its rows: a pandas DataFrame when pandas is installed (the
     ``pandas`` extra), else a list of dicts, one per job, the columns of results.csv. The sweep
     directory is written as by ``formation sweep`` (``run_sweep`` returns the whole outcome)."""
-    return run_sweep(campaign, out=out, jobs=jobs, resume=resume, cluster=cluster, progress=progress).table()
+    return run_sweep(
+        campaign, out=out, jobs=jobs, resume=resume, cluster=cluster, progress=progress
+    ).table()
