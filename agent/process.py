@@ -20,7 +20,7 @@ from formation.contract import messages
 from formation.contract.errors import UserError
 from formation.contract.keys import Keys
 from formation.contract.radio import NETWORK_LINKS, UP
-from formation.transport.net import JoinTimeout, declare_publisher, declare_token
+from formation.transport.events import JoinTimeout
 from formation.transport.node import DeadlinePassed, NodeLoop, PeerLeft
 from formation.transport.runtime import (
     DropCounter,
@@ -29,6 +29,7 @@ from formation.transport.runtime import (
     node_main,
     node_session,
 )
+from formation.transport.session import declare_publisher, declare_token
 
 PROG = "formation agent"
 NEIGHBOUR_SHARE = (

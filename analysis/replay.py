@@ -39,7 +39,8 @@ from formation.contract import messages
 from formation.contract.errors import UserError
 from formation.contract.keys import check_run_id
 from formation.leader.core import LeaderCore
-from formation.transport.net import ZenohOptions, declare_publisher, open_session
+from formation.transport.options import ZenohOptions
+from formation.transport.session import declare_publisher, open_session
 from formation.world.core import WorldCore
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"

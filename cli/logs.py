@@ -59,7 +59,7 @@ def record_options(args: argparse.Namespace, scenario: Any) -> Any:
     """The RecordOptions of a ``formation run`` command line (None: neither recorded nor live)."""
     from formation.contract.errors import UserError
     from formation.orchestrator.recording import RecordOptions, default_record_path
-    from formation.transport.net import free_tcp_port
+    from formation.transport.ports import free_tcp_port
 
     if args.speed is not None and args.speed < 0:
         raise UserError(f"--speed {args.speed:g}: must be >= 0 (0: as fast as possible)")
@@ -185,7 +185,7 @@ def after_failure(opts: Any, logs: str | None = None) -> None:
 
 
 def add_log_commands(sub: Any) -> None:
-    from formation.transport.net import add_zenoh_args
+    from formation.transport.options import add_zenoh_args
 
     p = sub.add_parser(
         "replay", help="republish a recorded run on Zenoh, or --verify its law offline"
@@ -288,7 +288,7 @@ def add_log_commands(sub: Any) -> None:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from formation.analysis.replay import replay, verify
-    from formation.transport.net import options_from_args
+    from formation.transport.options import options_from_args
 
     if args.verify:
         res = verify(args.log, args.tolerance)

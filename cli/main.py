@@ -15,7 +15,7 @@ from typing import Any
 
 from formation.cli.rows import emit, note_theorem1, print_row, print_summary
 from formation.contract.errors import UserError
-from formation.transport.net import ConnectFailed
+from formation.transport.session import ConnectFailed
 
 Command = Callable[[argparse.Namespace], int]
 
@@ -137,7 +137,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from formation.contract.keys import check_run_id
     from formation.contract.scenario import load_scenario
     from formation.orchestrator.api import run
-    from formation.transport.net import options_from_args
+    from formation.transport.options import options_from_args
 
     links = [f"run.links={args.links}"] if args.links else []  # --links network
     scenario = load_scenario(args.scenario, [*args.overrides, *links], args.faults)
@@ -285,7 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="let processes whose sources differ from this one's join, with a warning "
         "(default: the run stops with exit code 3; docs/architecture.md, Join)",
     )
-    from formation.transport.net import add_zenoh_args
+    from formation.transport.options import add_zenoh_args
 
     add_zenoh_args(p)
     from formation.cli.logs import add_log_commands, add_record_args  # recording
@@ -379,7 +379,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(exc, file=sys.stderr)
         _failure_row(argv, None, exc.exit_code, str(exc))
         return exc.exit_code
-    from formation.transport.runtime import StopRequested
+    from formation.transport.lifetime import StopRequested
 
     try:
         return int(args.func(args))

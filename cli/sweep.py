@@ -63,7 +63,7 @@ def add_parser(sub: Any) -> None:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from formation.orchestrator.campaign import run_sweep
-    from formation.transport.net import StopRequested
+    from formation.transport.lifetime import StopRequested
 
     def on_term(signum: int, frame: Any) -> None:
         raise StopRequested(143)

@@ -16,9 +16,9 @@ from collections.abc import Callable, Sequence
 from formation.contract import messages
 from formation.contract.keys import Keys
 from formation.leader.core import LeaderCore
-from formation.transport.net import declare_publisher, declare_token
 from formation.transport.node import DeadlinePassed, NodeLoop, PeerLeft
 from formation.transport.runtime import DropCounter, add_node_args, node_main, node_session
+from formation.transport.session import declare_publisher, declare_token
 
 PROG = "formation leader"
 

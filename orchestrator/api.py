@@ -37,7 +37,7 @@ from formation.contract.scenario import Scenario, load_scenario
 from formation.contract.trajectory import Trajectory
 from formation.simulation.batch import BatchUnsupported, run_batch, unsupported
 from formation.simulation.reference import ReferenceOutcome, run_reference
-from formation.transport.net import ZenohOptions
+from formation.transport.options import ZenohOptions
 
 if TYPE_CHECKING:  # the recording options load only with a recorded run
     from formation.orchestrator.recording import RecordOptions

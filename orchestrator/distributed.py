@@ -33,22 +33,16 @@ from formation.contract.trajectory import Trajectory
 from formation.orchestrator.launch import Child, Launcher
 from formation.orchestrator.placement import announce_manual, join_deadline, plan_network
 from formation.orchestrator.versions import ALLOWED, REFUSED, REPORTED, BuildCheck
-from formation.transport.net import (
-    EventQueue,
-    JoinTimeout,
-    ZenohOptions,
-    declare_publisher,
-    declare_token,
-    open_session,
-    refused_connections,
-    track_liveliness,
-)
+from formation.transport.diagnosis import refused_connections
+from formation.transport.events import EventQueue, JoinTimeout, track_liveliness
+from formation.transport.options import ZenohOptions
 from formation.transport.runtime import (
     StopRequested,
     encode_scenario,
     heartbeat_deadline,
     scenario_key,
 )
+from formation.transport.session import declare_publisher, declare_token, open_session
 
 Progress = Callable[[int, int], None]
 OLDER_GRACE_S = 2.0  # how long a refused older build has to exit, so the run can name it
@@ -545,8 +539,9 @@ class RunFollower:
         )
 
     def _refusals(self) -> str:
-        """A hint when sessions to the run's endpoints were refused meanwhile (transport/net.py:
-        ``refused_connections``): a process that tried with other credentials."""
+        """A hint when sessions to the run's endpoints were refused meanwhile
+        (transport/diagnosis.py: ``refused_connections``): a process that tried with other
+        credentials."""
         refused = refused_connections(self.listen)
         if not refused:
             return ""

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import IO
 
 from formation.contract.hosts import Host
-from formation.transport.net import PARENT_PID_VAR, PDEATHSIG_EXEC
+from formation.transport.lifetime import PARENT_PID_VAR, PDEATHSIG_EXEC
 
 
 @dataclass

@@ -17,11 +17,8 @@ message never passes through a third process or host (docs/architecture.md). Wit
 from __future__ import annotations
 
 import dataclasses
-import errno
-import ipaddress
 import json
 import shlex
-import socket
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -29,7 +26,9 @@ from pathlib import Path
 
 from formation.contract.errors import UserError
 from formation.contract.hosts import MANUAL, Host, Placement
-from formation.transport.net import ZenohOptions, check_tls_dir, free_tcp_port
+from formation.transport.options import ZenohOptions
+from formation.transport.ports import bind_address, free_port_for, free_tcp_port, port_is_free
+from formation.transport.tls import check_tls_dir
 
 
 @dataclass(frozen=True)
@@ -178,7 +177,7 @@ def plan_network(
         listen = ()
     elif placement.used:
         listen = (
-            f"{proto}/{placement.home.address}:{placement.port or free_tcp_port(_bind(placement.home.address))}",
+            f"{proto}/{placement.home.address}:{placement.port or free_tcp_port(bind_address(placement.home.address))}",
         )
     else:
         listen = (f"{proto}/127.0.0.1:{free_tcp_port()}",)
@@ -290,7 +289,7 @@ def neighbour_links(
             if fixed and port and remote(server):
                 want = port + 2 + server
             else:
-                while (want := _free_port(address(server))) in taken:
+                while (want := free_port_for(address(server))) in taken:
                     pass
             taken.add(want)
             listens[server] = f"{proto}/{address(server)}:{want}"
@@ -423,7 +422,7 @@ def _beside(endpoint: str, offset: int, whose: str, fixed: bool, taken: set[int]
     + ``offset`` when that port was given (predictable, for firewalls), else a free port (none of
     ``taken``, the ports this plan already chose)."""
     proto, host, port = _split(endpoint)
-    bind = _bind(host.strip("[]"))
+    bind = bind_address(host.strip("[]"))
     taken.add(port)
     if not fixed or port == 0:
         while (other := free_tcp_port(bind)) in taken:
@@ -431,48 +430,12 @@ def _beside(endpoint: str, offset: int, whose: str, fixed: bool, taken: set[int]
         taken.add(other)
         return f"{proto}/{host}:{other}"
     want = port + offset
-    if not _port_free(bind, want):
+    if not port_is_free(bind, want):
         raise UserError(
             f"port {want} (the {whose}, next to the orchestrator's {port} on {host}) is in use: "
             "free it, or choose another orchestrator port"
         )
     return f"{proto}/{host}:{want}"
-
-
-def _free_port(address: str) -> int:
-    """A port free on this host, at that address if it is one of this host's, else anywhere."""
-    try:
-        return free_tcp_port(_bind(address))
-    except OSError:
-        return free_tcp_port("0.0.0.0")
-
-
-def _port_free(host: str, port: int) -> bool:
-    if port > 65535:
-        return False
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.setsockopt(
-            socket.SOL_SOCKET, socket.SO_REUSEADDR, 1
-        )  # as Zenoh's listener: TIME_WAIT is no use
-        try:
-            s.bind((host, port))
-        except (
-            OSError
-        ) as exc:  # only a listener there counts (an address not of this host: Zenoh says)
-            return exc.errno != errno.EADDRINUSE
-    return True
-
-
-def _bind(address: str) -> str:
-    """An IPv4 address to probe a free port on (names and IPv6: the wildcard)."""
-    try:
-        return (
-            address
-            if isinstance(ipaddress.ip_address(address), ipaddress.IPv4Address)
-            else "0.0.0.0"
-        )
-    except ValueError:
-        return "0.0.0.0"
 
 
 MANUAL_JOIN_TIMEOUT_S = 120.0  # a person copies a command to another machine and starts it

@@ -32,16 +32,11 @@ from formation.contract.keys import Keys, check_run_id
 from formation.contract.scenario import scenario_from_dict
 from formation.contract.version import build_info
 from formation.recorder.core import FLUSH_EVERY_S, RELAY_KEY, RecorderCore
-from formation.transport.net import (
-    StopRequested,
-    add_zenoh_args,
-    declare_token,
-    die_with_parent,
-    open_session,
-    options_from_args,
-)
+from formation.transport.lifetime import StopRequested, die_with_parent, install_stop_signals
 from formation.transport.node import BatchedQueue, DeadlinePassed, NodeLoop, PeerLeft
-from formation.transport.runtime import Heartbeat, fail, install_stop_signals
+from formation.transport.options import add_zenoh_args, options_from_args
+from formation.transport.runtime import Heartbeat, fail
+from formation.transport.session import declare_token, open_session
 
 PROG = "formation recorder"
 ROLE = "recorder"

@@ -60,8 +60,8 @@ class Proc:
 
     @property
     def role(self) -> str | None:
-        """'world', 'agent', 'leader', 'recorder', 'orchestrator.floor', ... for ``python -m <role>``
-        (a child of a run or of the bench); else None."""
+        """'world', 'agent', 'leader', 'recorder', 'orchestrator.bench.floor', ... for
+        ``python -m <role>`` (a child of a run or of the bench); else None."""
         for a, b in zip(self.argv, self.argv[1:], strict=False):
             role = b.removeprefix("formation.")
             if (
@@ -257,7 +257,7 @@ def config_value(opts: Any, key: str) -> Any:
     """The value at ``key`` ("a/b/c") of the Zenoh config these ``ZenohOptions`` build."""
     import json
 
-    from formation.transport.net import build_config
+    from formation.transport.options import build_config
 
     conf = json.loads(str(build_config(opts)))
     for part in key.split("/"):
@@ -266,7 +266,7 @@ def config_value(opts: Any, key: str) -> Any:
 
 
 def free_port() -> int:
-    from formation.transport.net import free_tcp_port
+    from formation.transport.ports import free_tcp_port
 
     return free_tcp_port()
 
@@ -294,8 +294,9 @@ def star_port() -> int:
 
 def zenoh_session(endpoint: str) -> Any:
     """A peer session of this test process connected to ``endpoint`` (multicast off), like the
-    project's own processes (transport/net.py). Use it in a ``with`` block."""
-    from formation.transport.net import ZenohOptions, open_session
+    project's own processes (transport/options.py). Use it in a ``with`` block."""
+    from formation.transport.options import ZenohOptions
+    from formation.transport.session import open_session
 
     return open_session(ZenohOptions(connect=(endpoint,)))
 
@@ -309,7 +310,8 @@ def star_session(endpoint: str, *more: str) -> Any:
     """A session of this test linked to a run's orchestrator at ``endpoint`` (port P) and its
     world (P + 1), and to ``more`` endpoints; no gossip, as the run's own processes (the run is a
     star: only the world publishes the inboxes, so a test that wants them links to the world)."""
-    from formation.transport.net import ZenohOptions, open_session
+    from formation.transport.options import ZenohOptions
+    from formation.transport.session import open_session
 
     port = int(endpoint.rsplit(":", 1)[1])
     world = f"tcp/127.0.0.1:{port + 1}"

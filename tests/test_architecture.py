@@ -4,6 +4,7 @@ simulation, analysis, orchestration or CLI module)."""
 
 from __future__ import annotations
 
+import ast
 import json
 import shutil
 import subprocess
@@ -148,3 +149,93 @@ def test_the_api_still_loads_on_first_use() -> None:
         check=False,
     )
     assert res.returncode == 0 and res.stdout.strip() == "formation.orchestrator.api", res.stderr
+
+
+# Zenoh's session API above the transport: import-linter sees imports, not calls, so this walks
+# the code. Outside transport/, no module imports zenoh, names zenoh.open, or declares a publisher,
+# subscriber, queryable or liveliness token itself: it calls transport/session.py (or an
+# EventQueue). tests/ is not walked: a test probes a run from outside, with its own sessions.
+ZENOH_DECLARES = (
+    "declare_subscriber",
+    "declare_publisher",
+    "declare_queryable",
+    "declare_token",
+    "liveliness",
+)
+# Still calling zenoh themselves, each moved to transport's functions by its own refactor (the
+# run-monitor and verify refactors): empty this once both have landed.
+ZENOH_ALLOWED = (
+    "orchestrator/distributed.py",  # (moved by the run-monitor refactor)
+    "analysis/replay.py",  # (moved by the verify refactor)
+)
+
+
+def zenoh_uses(tree: ast.AST) -> list[tuple[int, str]]:
+    """(line, what) for each use of zenoh's API that belongs in transport/."""
+    found: list[tuple[int, str]] = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found += [
+                (node.lineno, f"import {a.name}")
+                for a in node.names
+                if a.name.split(".")[0] == "zenoh"
+            ]
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "zenoh":
+            found.append((node.lineno, f"from {node.module} import ..."))
+        elif (
+            isinstance(node, ast.Attribute)
+            and node.attr == "open"
+            and isinstance(node.value, ast.Name)
+            and node.value.id == "zenoh"
+        ):
+            found.append((node.lineno, "zenoh.open"))
+        elif (
+            isinstance(node, ast.Call)
+            and isinstance(node.func, ast.Attribute)
+            and node.func.attr in ZENOH_DECLARES
+        ):
+            found.append((node.lineno, f".{node.func.attr}(...)"))
+    return sorted(found)
+
+
+def source_files() -> list[Path]:
+    """Every Python file of the layers (the folders ``formation/`` links to), but transport/."""
+    layers = [p.resolve() for p in (ROOT / "formation").iterdir() if p.is_symlink() and p.is_dir()]
+    assert any(p.name == "transport" for p in layers), layers
+    return sorted(f for layer in layers if layer.name != "transport" for f in layer.rglob("*.py"))
+
+
+@pytest.mark.fast
+def test_only_the_transport_calls_zenoh() -> None:
+    uses = {
+        f.relative_to(ROOT).as_posix(): zenoh_uses(ast.parse(f.read_text(), str(f)))
+        for f in source_files()
+    }
+    bad = [
+        f"{path}:{line}: {what}"
+        for path, found in sorted(uses.items())
+        if path not in ZENOH_ALLOWED
+        for line, what in found
+    ]
+    assert not bad, "zenoh used outside transport/ (use transport/session.py):\n" + "\n".join(bad)
+    stale = [path for path in ZENOH_ALLOWED if not uses.get(path)]
+    assert not stale, f"{stale} no longer call zenoh: remove them from ZENOH_ALLOWED"
+
+
+@pytest.mark.fast
+def test_the_zenoh_walk_sees_each_kind_of_use() -> None:
+    code = (
+        "import zenoh\nfrom zenoh import Config\ns = zenoh.open(c)\ns.declare_subscriber('k', f)\n"
+        "s.declare_publisher('k')\ns.declare_queryable('k', f)\ns.liveliness().declare_token('k')\n"
+        "declare_publisher(s, 'k')  # transport's own function: fine\n"
+    )
+    assert [what for _, what in zenoh_uses(ast.parse(code))] == [
+        "import zenoh",
+        "from zenoh import ...",
+        "zenoh.open",
+        ".declare_subscriber(...)",
+        ".declare_publisher(...)",
+        ".declare_queryable(...)",
+        ".declare_token(...)",
+        ".liveliness(...)",
+    ]

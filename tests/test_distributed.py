@@ -29,7 +29,9 @@ from formation.contract.trajectory import Trajectory
 from formation.orchestrator.api import run, simulate
 from formation.orchestrator.distributed import run_distributed
 from formation.simulation.reference import simulate_reference
-from formation.transport.net import ZenohOptions, declare_publisher, listen_endpoint
+from formation.transport.options import ZenohOptions
+from formation.transport.ports import listen_endpoint
+from formation.transport.session import declare_publisher
 from tests.helpers import (
     FORMATION,
     ReportingThread,

@@ -116,7 +116,7 @@ def test_the_hand_started_follower_of_multi_host_is_what_the_run_prints(
     from formation.contract.hosts import Host, Placement
     from formation.orchestrator.certs import make_certs
     from formation.orchestrator.placement import plan_network
-    from formation.transport.net import ZenohOptions
+    from formation.transport.options import ZenohOptions
 
     monkeypatch.chdir(tmp_path)
     make_certs(

@@ -37,7 +37,7 @@ from formation.contract.scenario import Scenario, load_scenario
 from formation.contract.trajectory import Trajectory
 from formation.orchestrator import run, simulate
 from formation.simulation.reference import run_reference
-from formation.transport.net import listen_endpoint
+from formation.transport.ports import listen_endpoint
 from tests.helpers import (  # noqa: F401  (no_orphans is an autouse fixture)
     FORMATION,
     ProcWatch,

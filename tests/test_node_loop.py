@@ -25,15 +25,12 @@ from formation.contract import messages
 from formation.contract.keys import Keys
 from formation.contract.logformat import META_RECORDING
 from formation.contract.scenario import load_scenario
-from formation.transport.net import (
-    EventQueue,
-    StopRequested,
-    ZenohOptions,
-    declare_publisher,
-    listen_endpoint,
-    open_session,
-)
+from formation.transport.events import EventQueue
+from formation.transport.lifetime import StopRequested
 from formation.transport.node import ALIVE, BatchedQueue, DeadlinePassed, NodeLoop, PeerLeft
+from formation.transport.options import ZenohOptions
+from formation.transport.ports import listen_endpoint
+from formation.transport.session import declare_publisher, open_session
 from tests.helpers import free_port, module_cmd, no_orphans  # noqa: F401  (no_orphans: autouse)
 
 # --------------------------------------------------------------------------------------------

@@ -333,7 +333,8 @@ def _connect(
     the recorder's; no gossip: the run is a star), once they listen (deadline). A ``run`` that
     exits meanwhile fails the test with its own error."""
     from formation.contract.errors import UserError
-    from formation.transport.net import ConnectFailed, ZenohOptions, open_session
+    from formation.transport.options import ZenohOptions
+    from formation.transport.session import ConnectFailed, open_session
 
     end = time.monotonic() + deadline_s
     while True:
@@ -397,7 +398,7 @@ def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> N
         with _connect(
             endpoint, deadline_s=20.0, world=f"tcp/127.0.0.1:{port + 2}", run=proc
         ) as session:
-            from formation.transport.net import declare_publisher
+            from formation.transport.session import declare_publisher
 
             seen: queue.SimpleQueue[str] = queue.SimpleQueue()
             live = session.liveliness().declare_subscriber(

@@ -123,7 +123,8 @@ def test_replay_as_fast_as_possible_delivers_every_message_byte_for_byte(
 
 
 def _listening_session(endpoint: str) -> Any:
-    from formation.transport.net import ZenohOptions, open_session
+    from formation.transport.options import ZenohOptions
+    from formation.transport.session import open_session
 
     return open_session(ZenohOptions(listen=(endpoint,)))
 

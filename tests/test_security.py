@@ -30,7 +30,8 @@ from formation.contract.keys import Keys
 from formation.orchestrator import run, simulate
 from formation.orchestrator.certs import make_certs
 from formation.orchestrator.recording import RecordOptions
-from formation.transport.net import ConnectFailed, ZenohOptions, declare_publisher, open_session
+from formation.transport.options import ZenohOptions
+from formation.transport.session import ConnectFailed, declare_publisher, open_session
 from tests.helpers import (  # noqa: F401 (fixture)
     ReportingThread,
     assert_same_trajectory,

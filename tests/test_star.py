@@ -20,17 +20,17 @@ import pytest
 from formation.contract.errors import UserError
 from formation.contract.hosts import Host, Placement
 from formation.orchestrator.placement import plan_network
-from formation.transport.net import (
+from formation.transport.diagnosis import diagnose
+from formation.transport.options import (
     CONNECT_RETRY,
     ZenohOptions,
     add_zenoh_args,
-    diagnose,
     options_from_args,
 )
 from tests.helpers import config_value, free_port, no_orphans, star_port  # noqa: F401  (no_orphans is an autouse fixture)
 
 # --------------------------------------------------------------------------------------------
-# transport/net.py: --no-gossip
+# transport/options.py: --no-gossip
 # --------------------------------------------------------------------------------------------
 
 

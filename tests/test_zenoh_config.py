@@ -15,7 +15,7 @@ import pytest
 
 from formation.contract.hosts import Host, Placement
 from formation.orchestrator.placement import plan_network
-from formation.transport.net import CONFIG_ENV, ZenohOptions, add_zenoh_args, options_from_args
+from formation.transport.options import CONFIG_ENV, ZenohOptions, add_zenoh_args, options_from_args
 from tests.helpers import FORMATION, config_value, no_orphans, wait_for  # noqa: F401  (no_orphans: autouse, no process left behind)
 
 # a key the run never sets, and keys it must set (mode, endpoints) that the file tries to change

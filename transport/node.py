@@ -23,15 +23,15 @@ it cannot live without, then waits for what its role needs:
   recorder flushes its file so), and a time-dependent ``ready`` is looked at as often.
   ``loop.timer(fn)`` is a one-shot timer a handler arms (``.arm(delay_s)``) and disarms: a
   follower's wait for a neighbour's data of the tick (``run.link_timeout_ms``).
-* **stop**: SIGTERM / SIGINT (``transport.runtime.install_stop_signals``) put a stop item in the
+* **stop**: SIGTERM / SIGINT (``transport.lifetime.install_stop_signals``) put a stop item in the
   queue; it ends any wait with :class:`StopRequested`.
 
-Items come from one queue: :class:`transport.net.EventQueue`, which Zenoh callbacks feed a sample
-at a time, or :class:`BatchedQueue`, which takes what Zenoh's own FIFO handlers hold in batches
-every few milliseconds (the recorder: one wake-up for many messages).
+Items come from one queue: :class:`transport.events.EventQueue`, which Zenoh callbacks feed a
+sample at a time, or :class:`BatchedQueue`, which takes what Zenoh's own FIFO handlers hold in
+batches every few milliseconds (the recorder: one wake-up for many messages).
 
-``orchestrator/floor.py`` (the bench's bare floor) does not use this loop on purpose: it measures
-Zenoh and the event queue without any of the runtime.
+``orchestrator/bench/floor.py`` (the bench's bare floor) does not use this loop on purpose: it
+measures Zenoh and the event queue without any of the runtime.
 """
 
 from __future__ import annotations
@@ -43,7 +43,8 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
-from formation.transport.net import EventQueue, Item, JoinTimeout, StopRequested, short_key
+from formation.transport.events import EventQueue, Item, JoinTimeout, short_key
+from formation.transport.lifetime import StopRequested
 
 if TYPE_CHECKING:
     import zenoh

@@ -1,17 +1,16 @@
 """What every process of a run shares: its flags, its session and node loop, getting the
-scenario, stopping on signals, counting dropped messages, and its main."""
+scenario, stopping on signals (``transport/lifetime.py``), counting dropped messages, and its
+main."""
 
 from __future__ import annotations
 
 import argparse
 import collections
-import signal
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from types import FrameType
 from typing import TYPE_CHECKING
 
 from formation.contract import messages
@@ -19,17 +18,11 @@ from formation.contract.errors import UserError
 from formation.contract.keys import Keys, check_run_id
 from formation.contract.scenario import Scenario, load_scenario, scenario_from_dict
 from formation.contract.version import encode_join_request
-from formation.transport.net import (
-    ConnectFailed,
-    JoinTimeout,
-    StopRequested,
-    ZenohOptions,
-    add_zenoh_args,
-    die_with_parent,
-    open_session,
-    options_from_args,
-)
-from formation.transport.node import NodeLoop, Queue
+from formation.transport.events import JoinTimeout
+from formation.transport.lifetime import StopRequested, die_with_parent, install_stop_signals
+from formation.transport.node import NodeLoop
+from formation.transport.options import ZenohOptions, add_zenoh_args, options_from_args
+from formation.transport.session import ConnectFailed, declare_publisher, open_session, query
 
 if TYPE_CHECKING:
     import zenoh
@@ -128,7 +121,7 @@ def obtain_scenario(
     )
     remaining = max(end - time.monotonic(), 1.0)
     request = encode_join_request(role, getattr(args, "fid", None) if role == "agent" else None)
-    for reply in session.get(scenario_key(keys), timeout=remaining, payload=request):
+    for reply in query(session, scenario_key(keys), request, remaining):
         if reply.err is not None:
             raise VersionRefused(reply.err.payload.to_bytes().decode(errors="replace"))
         try:
@@ -140,16 +133,6 @@ def obtain_scenario(
                 f"run {keys.run_id}: bad scenario reply from the orchestrator: {exc}"
             ) from None
     raise JoinTimeout(f"run {keys.run_id}: the orchestrator did not answer the scenario query")
-
-
-def install_stop_signals(events: Queue) -> None:
-    """SIGTERM / SIGINT put a 'stop' item in the queue: the loop ends and the session closes."""
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        events.push("stop", "", str(128 + signum).encode())
-
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
 
 
 HEARTBEAT_S = 0.1  # how often the world's and the recorder's loops say they run
@@ -173,14 +156,8 @@ class Heartbeat:
     def __init__(
         self, session: zenoh.Session, loop: NodeLoop, keys: Keys, role: str, tick: Callable[[], int]
     ) -> None:
-        import zenoh
-
         # never to this process itself (the recorder subscribes to everything with --direct)
-        self.pub = session.declare_publisher(
-            keys.heartbeat(role),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            allowed_destination=zenoh.Locality.REMOTE,
-        )
+        self.pub = declare_publisher(session, keys.heartbeat(role), encoding=None, remote_only=True)
         self.role, self.tick, self.sent = role, tick, 0
         loop.every(HEARTBEAT_S, self.beat)
         self.beat()

@@ -17,7 +17,7 @@ import time
 from formation.contract import messages
 from formation.contract.keys import Keys
 from formation.contract.scenario import Scenario
-from formation.transport.net import JoinTimeout
+from formation.transport.events import JoinTimeout
 from formation.transport.node import NodeLoop, PeerLeft
 from formation.transport.runtime import HEARTBEAT_S
 from formation.world.node import AgentLost, PathFailed, RoleLost, Send, WorldNode

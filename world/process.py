@@ -15,13 +15,13 @@ from typing import TYPE_CHECKING
 
 from formation.contract import messages
 from formation.contract.keys import Keys, world_state_key
-from formation.transport.net import declare_publisher, declare_token
 from formation.transport.runtime import Heartbeat, add_node_args, node_main, node_session
+from formation.transport.session import declare_publisher, declare_token
 from formation.world.lockstep import PROG, LockstepWorld, run_lockstep
 from formation.world.node import WorldNode
 
 if TYPE_CHECKING:
-    import zenoh
+    from formation.transport.session import Session
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -62,7 +62,7 @@ class Outlets:
     ``world/relay`` message a tick (before each clock, and once at the end: :meth:`flush`)."""
 
     def __init__(
-        self, session: zenoh.Session, keys: Keys, ids: Sequence[int], args: argparse.Namespace
+        self, session: Session, keys: Keys, ids: Sequence[int], args: argparse.Namespace
     ) -> None:
         self.keys = keys
         self.pubs = {i: declare_publisher(session, keys.world_to(i)) for i in ids}

@@ -2,7 +2,7 @@
 
 For each N (``--n 5,20,50``) it measures, one after the other on this machine:
 
-* the floor: ``orchestrator/floor.py``, a world-like process publishing tick k and N processes
+* the floor: ``orchestrator/bench/floor.py``, a world-like process publishing tick k and N processes
   each answering it with one small msgpack message, with the run's Zenoh settings and join
   handshake; no law, no recording;
 * the real thing: ``orchestrator.api.run`` (what ``formation run`` does) on a generated grid
@@ -28,10 +28,31 @@ The package, by job:
 * ``measure``: one floor, one real run, the bench over several N, its targets and table, and
   the cost of recording (``measure_recording_cost``);
 * ``scale``: ``--scale``, N = 5 ... 100 with totals, its targets, table and plot;
-* ``command``: the ``formation bench`` parser and command (the ``--json`` lines).
+* ``command``: the ``formation bench`` parser and command (the ``--json`` lines);
+* ``floor``: the floors' processes (``python -m formation.orchestrator.bench.floor world|agent``).
+
+The names below load on first use (a module ``__getattr__``): every floor process imports this
+package, and loads neither numpy nor the bench for it (the floor is the bench's yardstick).
 """
 
-from formation.orchestrator.bench.command import add_parser, cmd_bench
-from formation.orchestrator.bench.measure import grid_scenario_dict, measure_recording_cost
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from formation.orchestrator.bench.command import add_parser, cmd_bench
+    from formation.orchestrator.bench.measure import grid_scenario_dict, measure_recording_cost
 
 __all__ = ["add_parser", "cmd_bench", "grid_scenario_dict", "measure_recording_cost"]
+
+
+def __getattr__(name: str) -> Any:
+    if name in ("add_parser", "cmd_bench"):
+        from formation.orchestrator.bench import command
+
+        return getattr(command, name)
+    if name in __all__:
+        from formation.orchestrator.bench import measure
+
+        return getattr(measure, name)
+    raise AttributeError(f"module 'formation.orchestrator.bench' has no attribute {name!r}")

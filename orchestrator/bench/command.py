@@ -150,7 +150,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise UserError(f"--ticks {args.ticks}: must be >= 1")
     if args.repeat < 1:
         raise UserError(f"--repeat {args.repeat}: must be >= 1")
-    from formation.transport.net import parse_zenoh_sets
+    from formation.transport.options import parse_zenoh_sets
 
     extra = parse_zenoh_sets(args.zenoh_set)
     if args.scale:

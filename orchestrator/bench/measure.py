@@ -112,7 +112,7 @@ def measure_recorded_run(n: int, ticks: int, extra: tuple[tuple[str, str], ...] 
     from formation.contract.scenario import scenario_from_dict
     from formation.orchestrator.api import run
     from formation.orchestrator.recording import RecordOptions
-    from formation.transport.net import ZenohOptions
+    from formation.transport.options import ZenohOptions
 
     scenario = scenario_from_dict(grid_scenario_dict(n, ticks), source="<formation bench>")
     out = Path(tempfile.mkdtemp(prefix="formation-bench-rec-"))
@@ -137,7 +137,7 @@ def measure_run(
     whole run per follower-tick, and whether every process had exited once the run returned."""
     from formation.contract.scenario import scenario_from_dict
     from formation.orchestrator.api import run
-    from formation.transport.net import ZenohOptions
+    from formation.transport.options import ZenohOptions
 
     scenario = scenario_from_dict(grid_scenario_dict(n, ticks), source="<formation bench>")
     samplers: list[RssSampler] = []
@@ -214,7 +214,7 @@ def measure_floor(
     neighbours: bool = False,
 ) -> dict[str, Any]:
     """The bare lockstep with N answering processes: ticks/s of the floor world's loop.
-    ``fanout``/``work`` add back parts of a real tick (``orchestrator/floor.py``). With
+    ``fanout``/``work`` add back parts of a real tick (``orchestrator/bench/floor.py``). With
     ``neighbours``, the neighbour floor: each agent also hears its neighbours of the bench's grid
     formation over the links a run would make (``orchestrator.placement.neighbour_links``) and
     answers tick k once their messages of tick k - 1 are in (keys ``neighbour_floor_...``)."""
@@ -222,7 +222,9 @@ def measure_floor(
 
     from formation.orchestrator.distributed import make_run_id
     from formation.orchestrator.launch import Launcher
-    from formation.transport.net import ZenohOptions, free_tcp_port, listen_endpoint, open_session
+    from formation.transport.options import ZenohOptions
+    from formation.transport.ports import free_tcp_port, listen_endpoint
+    from formation.transport.session import declare_subscriber, open_session
 
     run_id = make_run_id(f"floor-{n}")
     # The run's star (orchestrator/placement.py): gossip off; the floor world listens on its own
@@ -237,7 +239,8 @@ def measure_floor(
     try:
         # The bench's own session plays the orchestrator's part.
         with open_session(ZenohOptions(listen=(endpoint,), extra=extra, gossip=False)) as session:
-            sub = session.declare_subscriber(
+            sub = declare_subscriber(
+                session,
                 f"floor/{run_id}/progress",
                 lambda smp: events.put(("progress", smp.payload.to_bytes())),
             )
@@ -255,7 +258,7 @@ def measure_floor(
                 *ZenohOptions(extra=extra, gossip=False).as_args(),
             ]
             world = launcher.spawn(
-                "orchestrator.floor",
+                "orchestrator.bench.floor",
                 [
                     "world",
                     "--ticks",
@@ -270,7 +273,7 @@ def measure_floor(
             links = _neighbour_args(n, endpoint) if neighbours else {}
             for i in range(1, n + 1):
                 launcher.spawn(
-                    "orchestrator.floor",
+                    "orchestrator.bench.floor",
                     [
                         "agent",
                         "--id",
@@ -300,7 +303,7 @@ def measure_floor(
                     window.mark(msgpack.unpackb(value)["k"])
                     continue
                 name, code = value
-                if name == "orchestrator.floor":
+                if name == "orchestrator.bench.floor":
                     break
                 if code != 0:
                     child = next(c for c in launcher.children if c.name == name)

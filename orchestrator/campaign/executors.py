@@ -18,7 +18,7 @@ from typing import Any
 
 from formation.contract.errors import UserError
 from formation.orchestrator.campaign.job import JobSpec, run_job, worker_sources
-from formation.transport.net import PARENT_PID_VAR, die_with_parent
+from formation.transport.lifetime import PARENT_PID_VAR, die_with_parent
 
 Finished = tuple[JobSpec, dict[str, Any]]
 WORKER_WAIT_S = 30.0  # how long --cluster waits for a first worker

@@ -36,7 +36,7 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
     from formation.contract.errors import RunFailed, UserError
     from formation.contract.scenario import Scenario, scenario_from_dict
     from formation.orchestrator import api
-    from formation.transport.net import StopRequested
+    from formation.transport.lifetime import StopRequested
 
     scenario: Scenario | None = None
     inputs = {

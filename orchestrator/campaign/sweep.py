@@ -48,7 +48,7 @@ from formation.orchestrator.api import failure_row, flatten_row, simulate
 from formation.orchestrator.campaign.executors import default_jobs, make_executor
 from formation.orchestrator.campaign.job import JobSpec
 from formation.orchestrator.campaign.progress import JobProgress
-from formation.transport.net import StopRequested
+from formation.transport.lifetime import StopRequested
 
 KEY_DIGITS = 12
 EXIT_JOB_FAILED = 1

@@ -1,15 +1,15 @@
 """The lockstep floor of ``formation bench``: the bare two-hop loop with the run's Zenoh settings.
 
-``python -m formation.orchestrator.floor world --n N --ticks K --run RUN --connect EP --listen WEP`` publishes tick k
-(one small msgpack message on ``floor/<run>/tick``), waits until each of the N
-``python -m formation.orchestrator.floor agent --id I ...`` processes has answered it with one small
-msgpack message on ``floor/<run>/ans/<i>``, and repeats K times. No law, no recording, no
-per-follower inbox: what is left is what any tick of a run costs at least (two network hops,
-N + 1 Python deliveries, N + 1 msgpack encodes and decodes).
+``python -m formation.orchestrator.bench.floor world --n N --ticks K --run RUN --connect EP
+--listen WEP`` publishes tick k (one small msgpack message on ``floor/<run>/tick``), waits until
+each of the N ``python -m formation.orchestrator.bench.floor agent --id I ...`` processes has
+answered it with one small msgpack message on ``floor/<run>/ans/<i>``, and repeats K times. No
+law, no recording, no per-follower inbox: what is left is what any tick of a run costs at least
+(two network hops, N + 1 Python deliveries, N + 1 msgpack encodes and decodes).
 
 It is bare on purpose: it measures Zenoh and the event queue without the project's runtime, so
 it does not use the node loop of the run's processes (``transport/node.py``) and waits on its
-queue itself. What it does use is the run's own (``transport/net.py``): the same session options
+queue itself. What it does use is the run's own (``transport/``): the same session options
 (peer, multicast off, ``connect_scouted`` off, explicit endpoints) and the run's star
 (``orchestrator/placement.py``): gossip off (``--no-gossip``), the floor world listening on its own
 endpoint (``--listen``) and connected to the bench's, every agent connected to both
@@ -47,20 +47,13 @@ from typing import Any
 
 import msgpack
 
-from formation.transport.net import (
-    EventQueue,
-    declare_publisher,
-    declare_token,
-    die_with_parent,
-    open_session,
-    options_from_args,
-    subscribe_liveliness,
-    track_liveliness,
-    wait_for_tokens,
-)
-from formation.transport.runtime import StopRequested, install_stop_signals, node_main
+from formation.transport.events import EventQueue, track_liveliness, wait_for_tokens
+from formation.transport.lifetime import StopRequested, die_with_parent, install_stop_signals
+from formation.transport.options import options_from_args
+from formation.transport.runtime import node_main
+from formation.transport.session import declare_publisher, declare_token, open_session
 
-PROG = "python -m formation.orchestrator.floor"
+PROG = "python -m formation.orchestrator.bench.floor"
 
 
 def _prefix(run: str) -> str:
@@ -68,7 +61,7 @@ def _prefix(run: str) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from formation.transport.net import add_zenoh_args
+    from formation.transport.options import add_zenoh_args
 
     p = argparse.ArgumentParser(prog=PROG, description="The bare lockstep of formation bench.")
     p.add_argument("role", choices=("world", "agent"))
@@ -180,8 +173,8 @@ def world(
     start = time.monotonic()
     n = args.n
     present: set[str] = set()
-    live = subscribe_liveliness(session, f"{prefix}/alive/**", inbox)
-    sub = session.declare_subscriber(f"{prefix}/ans/*", inbox.callback("ans"))
+    live = inbox.subscribe_liveliness(session, f"{prefix}/alive/**", "alive")
+    sub = inbox.subscribe(session, f"{prefix}/ans/*", "ans")
     if args.fanout == "one":
         one = declare_publisher(session, f"{prefix}/tick")
         pubs = None
@@ -268,15 +261,13 @@ def agent(
         else (lambda k: answer_message(k, fid, args.dim))
     )
     neighbours = [int(x) for x in args.neighbours.split(",") if x.strip()]
-    sub = session.declare_subscriber(key, inbox.callback("tick"))
-    nbr_subs = [
-        session.declare_subscriber(f"{prefix}/nbr/{j}", inbox.callback("nbr")) for j in neighbours
-    ]
+    sub = inbox.subscribe(session, key, "tick")
+    nbr_subs = [inbox.subscribe(session, f"{prefix}/nbr/{j}", "nbr") for j in neighbours]
     pub = declare_publisher(session, f"{prefix}/ans/{fid}")
     # as the run's, with its default emulated links: its own publisher, BLOCK, not express
     nbr_pub = declare_publisher(session, f"{prefix}/nbr/{fid}") if neighbours else None
     present: set[str] = set()
-    live = subscribe_liveliness(session, f"{prefix}/alive/**", inbox)
+    live = inbox.subscribe_liveliness(session, f"{prefix}/alive/**", "alive")
     token = declare_token(session, f"{prefix}/alive/agent/{fid}")
     wait_for_tokens(
         inbox,

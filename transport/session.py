@@ -1,0 +1,136 @@
+"""Zenoh sessions: opening one, and declaring publishers, subscribers, liveliness tokens,
+liveliness subscribers and queryables on it, and querying.
+
+Above the transport, zenoh's session API is called only through these functions
+(``tests/test_architecture.py`` walks the code for it). Inside the transport, the node loop's
+``BatchedQueue`` (``transport/node.py``) declares its FIFO-channel subscribers itself.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from typing import TYPE_CHECKING, Any
+
+from formation.transport.diagnosis import EndpointWatch, diagnose
+from formation.transport.options import ZenohOptions, build_config
+
+if TYPE_CHECKING:
+    import zenoh
+    from zenoh import Session as Session  # for the type hints of the layers above
+
+ENCODING = "application/msgpack"
+
+
+def open_session(opts: ZenohOptions) -> SessionScope:
+    """Open a Zenoh session, turning Zenoh's errors into one clear line naming the endpoint."""
+    import zenoh
+
+    conf = build_config(opts)
+    # Zenoh's error is the same "Timeout!" for a listener that refused the session and for none
+    # at all, so watch the endpoints with plain TCP connects while it tries (diagnose).
+    watch = EndpointWatch(opts.connect) if opts.connect and opts.connect_timeout_s else None
+    try:
+        session = zenoh.open(conf)
+    except Exception as exc:  # noqa: BLE001  any failure to open: one line naming the endpoint
+        answered = watch.stop() if watch is not None else []
+        raise ConnectFailed(diagnose(opts, str(exc), answered)) from None
+    finally:
+        if watch is not None:
+            watch.stop()
+    return SessionScope(session)
+
+
+class SessionScope:
+    """``with open_session(opts) as session``: closes the session at the end, and a close that
+    times out (Zenoh gives up after a while with many peers leaving at once) is said in one
+    line instead of replacing whatever ended the block."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+
+    def __enter__(self) -> zenoh.Session:
+        return self.session
+
+    def __getattr__(self, name: str) -> Any:  # usable as the session itself, too
+        return getattr(self.session, name)
+
+    def __exit__(self, *exc_info: object) -> None:
+        try:
+            self.session.close()
+        except Exception as exc:  # noqa: BLE001  zenoh.ZError: "close operation timed out!"
+            import sys
+
+            print(
+                f"formation: closing the Zenoh session: {str(exc).split(' at /')[0]}",
+                file=sys.stderr,
+            )
+
+
+class ConnectFailed(Exception):
+    """A process could not reach (or was refused by) its endpoint: exit code 3, with why."""
+
+    exit_code = 3
+
+
+def declare_publisher(
+    session: zenoh.Session,
+    key: str,
+    drop: bool = False,
+    express: bool = False,
+    encoding: str | None = ENCODING,
+    remote_only: bool = False,
+) -> zenoh.Publisher:
+    """A publisher with CongestionControl.BLOCK (nothing is dropped on the way), or with
+    ``drop`` DROP: a link that does not drain drops the message instead of blocking the put (a
+    follower's data for its neighbours: docs/architecture.md). ``express``: not batched, sent at
+    once. ``encoding`` None: none is declared. ``remote_only``: never delivered to this process's
+    own subscribers. (``drop=True, encoding=None``: Zenoh's defaults.)"""
+    import zenoh
+
+    cc = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
+    return session.declare_publisher(
+        key,
+        congestion_control=cc,
+        encoding=encoding,
+        express=express,
+        allowed_destination=zenoh.Locality.REMOTE if remote_only else None,
+    )
+
+
+def declare_subscriber(
+    session: zenoh.Session, key_expr: str, callback: Callable[[zenoh.Sample], Any]
+) -> zenoh.Subscriber:
+    """A subscriber that calls ``callback`` with each sample, on Zenoh's thread: it only hands the
+    sample on (docs/architecture.md, Zenoh pitfall 4)."""
+    return session.declare_subscriber(key_expr, callback)
+
+
+def declare_liveliness_subscriber(
+    session: zenoh.Session,
+    key_expr: str,
+    callback: Callable[[zenoh.Sample], Any],
+    history: bool = True,
+) -> zenoh.Subscriber:
+    """A subscriber to the liveliness tokens under ``key_expr``: ``callback`` gets a PUT sample
+    when one appears and a DELETE when it goes; with ``history``, also one PUT for each token
+    already there."""
+    return session.liveliness().declare_subscriber(key_expr, callback, history=history)
+
+
+def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
+    """A liveliness token: this process is there, until the token or the session goes."""
+    return session.liveliness().declare_token(key)
+
+
+def declare_queryable(
+    session: zenoh.Session, key_expr: str, callback: Callable[[zenoh.Query], Any]
+) -> zenoh.Queryable:
+    """A queryable that calls ``callback`` with each query, on Zenoh's thread."""
+    return session.declare_queryable(key_expr, callback)
+
+
+def query(
+    session: zenoh.Session, key_expr: str, payload: bytes, timeout_s: float
+) -> Iterable[zenoh.Reply]:
+    """The replies to one query, as they come, until ``timeout_s`` (``session.get``)."""
+    return session.get(key_expr, timeout=timeout_s, payload=payload)
