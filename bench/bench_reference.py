@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from formation.contract.scenario import Scenario, load_scenario, scenario_from_dict
-from formation.orchestrator.generate import grid_edges, grid_lattice
+from formation.contract.scenario.generate import grid_edges, grid_lattice
 from formation.simulation.batch import run_batch
 from formation.simulation.reference import simulate_reference
 
@@ -46,7 +46,7 @@ def grid_scenario(
 ) -> dict[str, Any]:
     """A side x side grid formation behind an autonomous leader, as the dict a TOML file gives.
 
-    The point lattice and its edges are ``orchestrator.generate``'s (``grid_lattice``,
+    The point lattice and its edges are ``contract.scenario.generate``'s (``grid_lattice``,
     ``grid_edges``), as ``formation bench``'s grid; what differs here is explicit: offsets
     tau = -spacing (col, row), initial noise uniform in +-0.5 per coordinate, the run table
     (no join timeout or loss deadline) and the control switches left at their defaults."""

@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from formation.analysis.metrics import compute_metrics
 from formation.contract.scenario import Scenario, scenario_from_dict
-from formation.orchestrator.generate import generate
+from formation.contract.scenario.generate import generate
 from formation.simulation.batch import run_batch
 from formation.simulation.reference import ReferenceOutcome, run_reference
 

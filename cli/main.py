@@ -239,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     p = sub.add_parser("simulate", help="run a scenario in one process (the reference)")
     add_scenario_args(p)
-    from formation.orchestrator.generate import add_parser as add_new_parser
+    from formation.cli.new import add_parser as add_new_parser
 
     add_engine_args(p)  # --engine, --fast / --no-fast (docs/scaling.md)
     p.set_defaults(func=cmd_simulate)

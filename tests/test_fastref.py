@@ -26,9 +26,9 @@ from formation.contract.errors import UserError
 from formation.contract.faults import Fault
 from formation.contract.geometry import close_pairs
 from formation.contract.scenario import Scenario, load_scenario, scenario_from_dict
+from formation.contract.scenario.generate import generate
 from formation.contract.trajectory import Trajectory
 from formation.orchestrator.api import choose_engine, simulate
-from formation.orchestrator.generate import generate
 from formation.simulation.batch import BatchUnsupported, Sensing, run_batch, unsupported
 from formation.simulation.reference import ReferenceOutcome, run_reference
 

@@ -25,10 +25,9 @@ import pytest
 from formation.contract.geometry import closest_pair
 from formation.contract.graph import unreached
 from formation.contract.scenario import SCENARIO_DIR, load_scenario, scenario_from_dict
-from formation.contract.scenario.dump import fmt_float
-from formation.contract.trajectory import TRAJECTORY_ARRAYS
-from formation.orchestrator.api import simulate
-from formation.orchestrator.generate import (
+from formation.contract.scenario.dump import dump_scenario, fmt_float
+from formation.contract.scenario.generate import (
+    EDGES_PER_LINE,
     FIELD,
     GenerateError,
     delaunay_edges_2d,
@@ -37,6 +36,8 @@ from formation.orchestrator.generate import (
     grid_lattice,
     shape_offsets,
 )
+from formation.contract.trajectory import TRAJECTORY_ARRAYS
+from formation.orchestrator.api import simulate
 from formation.simulation.reference import run_reference
 
 R_BAR, R_T, R = FIELD["r_bar"], FIELD["R_t"], FIELD["r"]
@@ -284,6 +285,20 @@ def test_shipped_generated_scenarios_are_what_their_command_writes(
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "scenarios" / f"{name}.toml").read_text() == text
     _check_promises(tomllib.loads(text))
+
+
+@pytest.mark.fast
+@pytest.mark.parametrize("name", ["ring-20", "sphere-50-3d"])
+def test_the_one_toml_writer_writes_each_shipped_generated_file_byte_for_byte(name: str) -> None:
+    """``contract.scenario.dump`` is the one TOML writer, ``formation new``'s too: a shipped
+    generated file, read and written again with its own header (the edges ``EDGES_PER_LINE`` a
+    line), is the same bytes. The values are read, not computed, so this holds on every CPU (the
+    test above recomputes them, with numpy's sin and cos)."""
+    text = (SCENARIO_DIR / f"{name}.toml").read_text()
+    comments = [line for line in text.splitlines() if line.startswith("#")]
+    assert text.startswith("\n".join(comments) + "\n")  # the header is the top's comment lines
+    header = "\n".join(line.removeprefix("#").removeprefix(" ") for line in comments)
+    assert dump_scenario(tomllib.loads(text), header, rows_per_line=EDGES_PER_LINE) == text
 
 
 def test_generated_file_runs_with_formation_simulate(formation: Any, tmp_path: Path) -> None:

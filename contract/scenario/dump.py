@@ -2,9 +2,11 @@
 overrides and ``--fault`` flags applied) as a file that ``load_scenario`` reads to the same
 scenario, every float to the bit (``repr`` round-trips).
 
-``tomllib`` only reads; this is the small writer the project needs: top-level values, then one
-``[table]`` per table (nested tables inline), then one ``[[name]]`` per table of an array of
-tables (``[[followers]]``, ``[[faults]]``).
+``tomllib`` only reads; this is the project's one TOML writer (a campaign job's
+``scenario.toml``, ``formation new``'s files): top-level values, then one ``[table]`` per table
+(nested tables inline), then one ``[[name]]`` per table of an array of tables (``[[followers]]``,
+``[[faults]]``). With ``rows_per_line``, an array of arrays (``topology.edges``) is written over
+several lines, that many rows a line.
 """
 
 from __future__ import annotations
@@ -53,21 +55,42 @@ def _is_table_array(v: Any) -> bool:
     return isinstance(v, (list, tuple)) and len(v) > 0 and all(isinstance(x, Mapping) for x in v)
 
 
-def dump_scenario(raw: Mapping[str, Any], header: str = "") -> str:
-    """The TOML text of a scenario dict; ``header`` becomes comment lines at the top."""
+def _is_array_of_arrays(v: Any) -> bool:
+    return (
+        isinstance(v, (list, tuple)) and len(v) > 0 and all(isinstance(x, (list, tuple)) for x in v)
+    )
+
+
+def fmt_entry(key: str, value: Any, rows_per_line: int | None = None) -> list[str]:
+    """The lines of ``key = value``: one line, or, for an array of arrays with ``rows_per_line``,
+    ``key = [``, then that many rows a line (each line ending in a comma), then ``]``."""
+    if rows_per_line is None or not _is_array_of_arrays(value):
+        return [f"{fmt_key(key)} = {fmt_value(value)}"]
+    rows = [
+        "    " + ", ".join(fmt_value(row) for row in value[start : start + rows_per_line]) + ","
+        for start in range(0, len(value), rows_per_line)
+    ]
+    return [f"{fmt_key(key)} = [", *rows, "]"]
+
+
+def dump_scenario(
+    raw: Mapping[str, Any], header: str = "", rows_per_line: int | None = None
+) -> str:
+    """The TOML text of a scenario dict; ``header`` becomes comment lines at the top;
+    ``rows_per_line``: write each array of arrays over several lines (``fmt_entry``)."""
     lines = [f"# {line}" if line else "#" for line in header.splitlines()]
     for key, value in raw.items():
         if not isinstance(value, Mapping) and not _is_table_array(value):
-            lines.append(f"{fmt_key(key)} = {fmt_value(value)}")
+            lines += fmt_entry(key, value, rows_per_line)
     for key, value in raw.items():
         if isinstance(value, Mapping):
-            lines += ["", f"[{fmt_key(key)}]"] + [
-                f"{fmt_key(k)} = {fmt_value(v)}" for k, v in value.items()
-            ]
+            lines += ["", f"[{fmt_key(key)}]"]
+            for k, v in value.items():
+                lines += fmt_entry(k, v, rows_per_line)
     for key, value in raw.items():
         if _is_table_array(value):
             for item in value:
-                lines += ["", f"[[{fmt_key(key)}]]"] + [
-                    f"{fmt_key(k)} = {fmt_value(v)}" for k, v in item.items()
-                ]
+                lines += ["", f"[[{fmt_key(key)}]]"]
+                for k, v in item.items():
+                    lines += fmt_entry(k, v, rows_per_line)
     return "\n".join(lines) + "\n"

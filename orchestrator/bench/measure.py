@@ -18,8 +18,8 @@ import numpy as np
 
 from formation.contract.keys import Keys
 from formation.contract.scenario import Scenario
+from formation.contract.scenario.generate import grid_edges, grid_lattice, grid_side
 from formation.orchestrator.bench.procfs import CpuWindow, RssSampler, TotalSampler, alive
-from formation.orchestrator.generate import grid_edges, grid_lattice, grid_side
 
 TARGET_RATIO = 0.75  # ticks/s >= 0.75 of the floor, at N = 5 and N = 50
 TARGET_STARTUP_S = 3.0  # at N = 5
@@ -43,7 +43,7 @@ def grid_scenario_dict(
     """N followers on a grid ``spacing`` apart behind the leader (follower 1 at the leader), the
     law of the paper's Example 1, the leader heard by follower 1.
 
-    The points are ``orchestrator.generate.grid_lattice``'s (ceil(sqrt(N)) columns) and the
+    The points are ``contract.scenario.generate.grid_lattice``'s (ceil(sqrt(N)) columns) and the
     neighbour graph its edges (``grid_edges``: connected). What is this bench's own: the offsets
     tau = -spacing (col, row), rows running towards -y and follower 1 at the leader (``formation
     new --shape grid`` runs them towards +y and centres the grid), each follower starting within

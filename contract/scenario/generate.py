@@ -1,4 +1,5 @@
-"""``formation new``: write a scenario TOML for a formation of any size.
+"""Scenario generation: a scenario for a formation of any size, built and checked here, pure (no
+files, no flags: ``formation new``, its command, is ``cli/new.py``).
 
     formation new --n 50 --shape ring --topology k-nearest:3 --dim 2 --leader-links 1,2 > big.toml
 
@@ -33,7 +34,8 @@ which pair breaks which bound):
 * the initial positions (offsets plus seeded noise, uniform in a ball of radius ``--jitter``)
   keep every pair at least 2 r + 1 apart and every neighbour link shorter than R_t;
 * the text passes ``contract.scenario`` validation (it is parsed and validated before it is
-  written) and every float is written with ``repr``, so it reads back to the same bits.
+  written) and every float is written with ``repr``, so it reads back to the same bits; the text
+  is ``contract.scenario.dump``'s, the one TOML writer (the edges ``EDGES_PER_LINE`` a line).
 
 The gains and radii are the paper's Example 1 (k1 = -1, k2 = -0.3, k3 = 0, r = 1, r_out = 5,
 r_bar = 6, R_t = 32, R_in = 35, R_out = 39, delta 200, mu 0.1, eps 2); the leader is autonomous
@@ -43,13 +45,10 @@ r_bar = 6, R_t = 32, R_in = 35, R_out = 39, delta 200, mu 0.1, eps 2); the leade
 
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -58,7 +57,7 @@ from numpy.typing import NDArray
 from formation.contract.errors import UserError
 from formation.contract.geometry import closest_pair
 from formation.contract.graph import unreached
-from formation.contract.scenario.dump import fmt_value
+from formation.contract.scenario.dump import dump_scenario, fmt_value
 
 Array = NDArray[np.float64]
 
@@ -90,6 +89,7 @@ FIELD = {
 INITIAL_MARGIN = 1.0  # initial pairs at least 2 r + this apart
 DELAUNAY_3D_FALLBACK_K = 6
 WEDGE_HALF_ANGLE = math.radians(30.0)
+EDGES_PER_LINE = 8  # the edges' rows in the written file
 
 
 class GenerateError(UserError):
@@ -464,36 +464,6 @@ def _violators(
 
 
 # --------------------------------------------------------------------------------------------
-# TOML, by hand
-# --------------------------------------------------------------------------------------------
-
-
-def to_toml(raw: dict[str, Any], header: Sequence[str]) -> str:
-    lines = [f"# {h}" if h else "#" for h in header]
-    for key in ("name", "description", "dim"):
-        lines.append(f"{key} = {fmt_value(raw[key])}")
-    for table in ("run", "control", "field"):
-        lines += ["", f"[{table}]"] + [f"{k} = {fmt_value(v)}" for k, v in raw[table].items()]
-    topo = raw["topology"]
-    lines += ["", "[topology]"]
-    edges = topo["edges"]
-    if edges:
-        lines.append("edges = [")
-        for start in range(0, len(edges), 8):
-            lines.append(
-                "    " + ", ".join(fmt_value(list(e)) for e in edges[start : start + 8]) + ","
-            )
-        lines.append("]")
-    else:
-        lines.append("edges = []")
-    lines.append(f"leader_links = {fmt_value(topo['leader_links'])}")
-    lines += ["", "[leader]"] + [f"{k} = {fmt_value(v)}" for k, v in raw["leader"].items()]
-    for f in raw["followers"]:
-        lines += ["", "[[followers]]"] + [f"{k} = {fmt_value(v)}" for k, v in f.items()]
-    return "\n".join(lines) + "\n"
-
-
-# --------------------------------------------------------------------------------------------
 # The whole scenario
 # --------------------------------------------------------------------------------------------
 
@@ -660,7 +630,7 @@ def generate(
         f"{ticks} ticks of dt = {dt:g} s. Initial positions: offsets + noise in a ball of radius {jitter:g}, seed {seed}"
         + (f"; {swapped} neighbour pairs start in each other's slots (--swap)." if swap else "."),
     ] + [f"Note: {x}" for x in notes]
-    text = to_toml(raw, header)
+    text = dump_scenario(raw, header="\n".join(header), rows_per_line=EDGES_PER_LINE)
     # What we write must read back to the same dict and validate.
     back = tomllib.loads(text)
     if back != raw:
@@ -700,105 +670,3 @@ def canonical_command(
         parts.append("--swap")
     parts.append(f"--name {name}")
     return " ".join(parts)
-
-
-# --------------------------------------------------------------------------------------------
-# The command line
-# --------------------------------------------------------------------------------------------
-
-
-def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser(
-        "new",
-        help="write a scenario TOML for a formation of any size",
-        description="Write a scenario for N followers in a ring, grid, sphere or wedge formation, with "
-        "a ring, k-nearest, Delaunay or complete graph, the paper's Example 1 gains, and seeded initial "
-        "positions; checks that the formation keeps pairs outside r_bar and links inside R_t "
-        "(docs/scaling.md).",
-    )
-    p.add_argument("--n", type=int, required=True, help="number of followers")
-    p.add_argument("--shape", choices=SHAPES, default="grid", help="formation shape (default grid)")
-    p.add_argument(
-        "--topology",
-        default="k-nearest:3",
-        metavar="|".join(TOPOLOGIES),
-        help="follower graph (default k-nearest:3)",
-    )
-    p.add_argument("--dim", type=int, choices=(2, 3), default=2, help="dimension (default 2)")
-    p.add_argument(
-        "--leader-links",
-        default="1",
-        metavar="I,J,...",
-        help="followers that hear the leader (default 1)",
-    )
-    p.add_argument(
-        "--seed", type=int, default=0, help="seed of the initial noise (and run.seed; default 0)"
-    )
-    p.add_argument(
-        "--spacing",
-        type=float,
-        default=8.0,
-        help="distance between adjacent followers in formation (default 8; must exceed r_bar = 6)",
-    )
-    p.add_argument(
-        "--jitter",
-        type=float,
-        default=1.5,
-        help="initial positions: offsets + noise uniform in a ball of this radius (default 1.5)",
-    )
-    p.add_argument(
-        "--leader-v",
-        default=None,
-        metavar="VX,VY[,VZ]",
-        help="the leader's constant velocity (default 1,0.5 or 1,0.5,0.25)",
-    )
-    p.add_argument(
-        "--swap",
-        action="store_true",
-        help="start the pairs of a seeded matching of the graph in each other's slots, so that "
-        "they must pass each other (a collision-avoidance stress test)",
-    )
-    p.add_argument("--T", type=float, default=60.0, help="run length, s (default 60)")
-    p.add_argument("--dt", type=float, default=0.01, help="control period, s (default 0.01)")
-    p.add_argument("--name", default=None, help="scenario name (default SHAPE-N[-3d])")
-    p.add_argument(
-        "-o", "--output", metavar="FILE", default=None, help="write here instead of stdout"
-    )
-    p.set_defaults(func=cmd_new)
-
-
-def cmd_new(args: argparse.Namespace) -> int:
-    leader_v = (
-        None if args.leader_v is None else parse_vector(args.leader_v, args.dim, "--leader-v")
-    )
-    gen = generate(
-        n=args.n,
-        shape=args.shape,
-        topology=args.topology,
-        dim=args.dim,
-        leader_links=args.leader_links,
-        seed=args.seed,
-        spacing=args.spacing,
-        name=args.name,
-        T=args.T,
-        dt=args.dt,
-        jitter=args.jitter,
-        leader_v=leader_v,
-        swap=args.swap,
-        output=args.output,
-    )
-    for note in gen.notes:
-        print(f"formation new: {note}", file=sys.stderr)
-    if args.output:
-        path = Path(args.output)
-        try:
-            path.write_text(gen.text, encoding="utf-8")
-        except OSError as exc:
-            raise GenerateError(f"-o {args.output}: cannot write: {exc}") from None
-        print(
-            f"formation new: wrote {path} ({args.n} followers, {len(gen.raw['topology']['edges'])} edges)",
-            file=sys.stderr,
-        )
-    else:
-        sys.stdout.write(gen.text)
-    return 0
