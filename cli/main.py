@@ -239,10 +239,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     p = sub.add_parser("simulate", help="run a scenario in one process (the reference)")
     add_scenario_args(p)
-    from formation.cli.new import add_parser as add_new_parser
-
     add_engine_args(p)  # --engine, --fast / --no-fast (docs/scaling.md)
     p.set_defaults(func=cmd_simulate)
+    from formation.cli.new import add_parser as add_new_parser
+
     add_new_parser(sub)  # formation new (docs/scaling.md)
 
     p = sub.add_parser("run", help="run a scenario as one OS process per follower over Zenoh")
@@ -308,7 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--days", type=int, default=30, help="validity (default 30 days)")
     p.set_defaults(func=cmd_certs)
 
-    from formation.orchestrator.bench import add_parser as add_bench_parser
+    from formation.cli.bench import add_parser as add_bench_parser
 
     add_bench_parser(sub)
     from formation.cli.sweep import add_parser as add_sweep_parser

@@ -27,11 +27,11 @@ The package, by job:
 * ``procfs``: sampling /proc (peak RSS, CPU time, whether a process is alive);
 * ``measure``: one floor, one real run, the bench over several N, its targets and table, and
   the cost of recording (``measure_recording_cost``);
-* ``scale``: ``--scale``, N = 5 ... 100 with totals, its targets, table and plot;
-* ``command``: the ``formation bench`` parser and command (the ``--json`` lines).
+* ``scale``: ``--scale``, N = 5 ... 100 with totals, its targets, table and plot.
+
+The ``formation bench`` parser and command (the table, the ``--json`` lines) are ``cli/bench.py``.
 """
 
-from formation.orchestrator.bench.command import add_parser, cmd_bench
 from formation.orchestrator.bench.measure import grid_scenario_dict, measure_recording_cost
 
-__all__ = ["add_parser", "cmd_bench", "grid_scenario_dict", "measure_recording_cost"]
+__all__ = ["grid_scenario_dict", "measure_recording_cost"]

@@ -1,5 +1,6 @@
 """The ``formation bench`` command: its parser, and the table and ``--json`` line of the bench
-(``orchestrator.bench.measure``) or of ``--scale`` (``orchestrator.bench.scale``)."""
+(``orchestrator.bench.measure``) or of ``--scale`` (``orchestrator.bench.scale``); the measuring
+is ``orchestrator/bench/``'s, loaded only when the command runs (docs/benchmarks.md)."""
 
 from __future__ import annotations
 
@@ -10,14 +11,6 @@ from pathlib import Path
 from typing import Any
 
 from formation.contract.errors import UserError
-from formation.orchestrator.bench.measure import bench, print_table, targets
-from formation.orchestrator.bench.scale import (
-    SCALE_NS,
-    bench_scale,
-    plot_scale,
-    print_scale_table,
-    scale_targets,
-)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -100,6 +93,14 @@ def cmd_scale(args: argparse.Namespace, extra: tuple[tuple[str, str], ...]) -> i
             file=sys.stderr,
         )
         return 2
+    from formation.orchestrator.bench.scale import (
+        SCALE_NS,
+        bench_scale,
+        plot_scale,
+        print_scale_table,
+        scale_targets,
+    )
+
     ns = parse_ns(args.n or SCALE_NS)
     png = Path(args.png or "bench-scale.png")
     report = bench_scale(ns, args.ticks, sys.stderr, extra, repeat=args.repeat)
@@ -157,6 +158,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return cmd_scale(args, tuple(extra))
     if args.png is not None:
         raise UserError("--png goes with --scale")
+    from formation.orchestrator.bench.measure import bench, print_table, targets
+
     report = bench(ns, args.ticks, args.repeat, sys.stderr, ladder=args.ladder, extra=tuple(extra))
     report["zenoh_set"] = args.zenoh_set
     print_table(report)
