@@ -99,7 +99,7 @@ def _err(args: argparse.Namespace) -> Any:
 def before_run(opts: Any, args: argparse.Namespace) -> None:
     """Where the run is recorded, and which channels (the Foxglove scene needs foxglove-sdk)."""
     if opts is not None and opts.path is not None:
-        from formation.recorder.core import foxglove_available
+        from formation.recorder.sinks import foxglove_available
 
         what = (
             "the raw channels, /metrics and the Foxglove scene"

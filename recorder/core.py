@@ -1,8 +1,11 @@
 """The recorder's node: every message of a run's key space into ``run.mcap``, and the live view.
 
-``RecorderCore`` takes the messages as they arrive (``on_sample``, ``on_liveliness``) and writes
-them with foxglove-sdk's MCAP writer (one Context, so a live WebSocket server sees only the
-Foxglove channels); no Zenoh inside (tests feed it directly). The process around it is
+``RecorderCore`` takes the messages as they arrive (``on_sample``, ``on_liveliness``), keeps the
+books (channels, sequence numbers, byes, the loss) and hands what it writes to one sink
+(``recorder/sinks.py``): with the Foxglove scene (the default when foxglove-sdk is installed,
+and always with the live view) foxglove-sdk's MCAP writer and live server on one Context;
+without foxglove-sdk the ``mcap`` library's ``Writer`` (the raw channels, ``/liveliness`` and
+``/metrics`` only). No Zenoh inside (tests feed it directly). The process around it is
 ``recorder/process.py``. What it writes (``docs/logs.md``):
 
 * one channel per key, topic = the key, encoding ``msgpack``: the exact payload bytes, log_time =
@@ -50,8 +53,8 @@ from formation.contract.logformat import (
 from formation.contract.messages import SCHEMA_VERSION
 from formation.contract.scenario import Scenario
 from formation.contract.version import build_info
+from formation.recorder.sinks import CHUNK_BYTES, Sink, foxglove_available, open_sink
 
-CHUNK_BYTES = 32 * 1024
 FLUSH_EVERY_S = 0.2
 BYE_GRACE_S = 3.0  # after the orchestrator's bye, how long to wait for the byes still in flight
 RELAY_KEY = (
@@ -107,122 +110,6 @@ def versions() -> dict[str, str]:
     return out
 
 
-def foxglove_available() -> bool:
-    """Whether foxglove-sdk is installed: the Foxglove scene channels and the live view need it;
-    the raw channels, ``/liveliness`` and ``/metrics`` need only ``mcap`` (a core dependency)."""
-    try:
-        import foxglove  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-class McapSink:
-    """The log file through the ``mcap`` library (a core install: no foxglove-sdk)."""
-
-    def __init__(self, out: str | Path | IO[bytes], chunk_bytes: int) -> None:
-        from mcap.writer import CompressionType, Writer
-
-        self._owns = isinstance(out, (str, Path))
-        self._fh: IO[bytes] = open(out, "wb") if self._owns else out  # type: ignore[arg-type]  # noqa: SIM115
-        self.writer = Writer(self._fh, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
-        self.writer.start(profile="", library=f"formation {build_info().version} (mcap)")
-        self.live = False
-
-    def channel(
-        self,
-        topic: str,
-        message_encoding: str,
-        schema_name: str,
-        schema_encoding: str,
-        schema_data: bytes,
-    ) -> int:
-        sid = self.writer.register_schema(schema_name, schema_encoding, schema_data)
-        return self.writer.register_channel(topic, message_encoding, sid)
-
-    def log(self, channel: int, data: bytes, log_ns: int) -> None:
-        self.writer.add_message(channel, log_time=log_ns, data=data, publish_time=log_ns)
-
-    def metadata(self, name: str, data: dict[str, str]) -> None:
-        self.writer.add_metadata(name, data)
-
-    def flush(self) -> None:
-        self.writer.flush()
-
-    def close(self) -> None:
-        self.writer.finish()
-        if self._owns:
-            self._fh.close()
-
-
-class FoxgloveSink:
-    """The log file through foxglove-sdk's writer (Rust: about 1 us a message against the mcap
-    library's 6), and the live WebSocket view on the same channels (not the raw ones)."""
-
-    def __init__(
-        self,
-        out: str | Path | IO[bytes] | None,
-        live: tuple[str, int] | None,
-        chunk_bytes: int,
-        run_id: str,
-    ) -> None:
-        import foxglove
-        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
-
-        self.fox = foxglove
-        self.ctx = foxglove.Context()
-        self.writer: Any = None
-        self.server: Any = None
-        if out is not None:
-            opts = MCAPWriteOptions(
-                chunk_size=chunk_bytes, compression=MCAPCompression.Zstd, compression_threads=0
-            )
-            self.writer = foxglove.open_mcap(out, context=self.ctx, writer_options=opts)
-        if live is not None:
-            self.server = foxglove.start_server(
-                name=f"formation {run_id}",
-                host=live[0],
-                port=live[1],
-                context=self.ctx,
-                channel_filter=lambda ch: (
-                    not (ch.topic.startswith("formation/") or ch.topic == LIVELINESS_TOPIC)
-                ),
-            )
-        self.live = live is not None
-
-    def channel(
-        self,
-        topic: str,
-        message_encoding: str,
-        schema_name: str,
-        schema_encoding: str,
-        schema_data: bytes,
-    ) -> Any:
-        schema = self.fox.Schema(name=schema_name, encoding=schema_encoding, data=schema_data)
-        return self.fox.Channel(
-            topic, message_encoding=message_encoding, context=self.ctx, schema=schema
-        ).base
-
-    def log(self, channel: Any, data: bytes, log_ns: int) -> None:
-        channel.log(data, log_ns)  # BaseChannel.log(bytes, log_time): foxglove's wrapper skipped
-
-    def metadata(self, name: str, data: dict[str, str]) -> None:
-        if self.writer is not None:
-            self.writer.write_metadata(name, data)
-
-    def flush(self) -> None:
-        if self.writer is not None:
-            self.writer.flush()
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
-            self.writer = None
-        if self.server is not None:
-            self.server.stop()
-            self.server = None
-
-
 class RecorderCore:
     """Writes a run's messages as they arrive; no Zenoh inside (tests feed it directly).
 
@@ -256,11 +143,7 @@ class RecorderCore:
         self.dt_ns = scenario.run.dt * 1e9
         self.last_tick = scenario.run.ticks
         self.with_scene = (foxglove_available() if scene is None else scene) or live is not None
-        self.sink: McapSink | FoxgloveSink | None = None
-        if self.with_scene:
-            self.sink = FoxgloveSink(out, live, chunk_bytes, keys.run_id)
-        elif out is not None:
-            self.sink = McapSink(out, chunk_bytes)
+        self.sink: Sink | None = open_sink(out, live, chunk_bytes, keys.run_id, self.with_scene)
         self.writes_file = out is not None
         self.metrics = TickMetrics(scenario)
         self.metrics_ch = self._channel(
@@ -482,7 +365,6 @@ class RecorderCore:
         """Every process's build as the orchestrator checked it at join, and the recorder's own:
         the metadata record ``formation.builds`` (one line per process, and all of it as JSON)."""
         from formation.contract import messages
-        from formation.contract.version import build_info
 
         try:
             builds = messages.decode_builds(payload)

@@ -1,0 +1,158 @@
+"""The recorder's sinks: where ``RecorderCore`` (``recorder/core.py``) writes, one of two.
+
+* ``FoxgloveSink``: foxglove-sdk's MCAP writer (``foxglove.open_mcap``; Rust, about 1 us a
+  message against the ``mcap`` library's 6) and, with ``--live``, its WebSocket server, both on
+  one ``foxglove.Context``: the server sees the same channels but the raw ones (the run's keys,
+  ``/liveliness``). Used when the file holds the Foxglove scene (foxglove-sdk installed) or the
+  run is served live.
+* ``McapSink``: the ``mcap`` library's ``Writer`` (a core dependency: no foxglove-sdk), for the
+  raw channels, ``/liveliness`` and ``/metrics``.
+
+Both write zstd chunks of ``CHUNK_BYTES`` (small, so a SIGKILLed recorder loses at most the last
+one) and answer the same five calls: ``channel``, ``log``, ``metadata``, ``flush``, ``close``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import IO, Any
+
+from formation.contract.logformat import LIVELINESS_TOPIC
+from formation.contract.version import build_info
+
+CHUNK_BYTES = 32 * 1024
+
+
+def foxglove_available() -> bool:
+    """Whether foxglove-sdk is installed: the Foxglove scene channels and the live view need it;
+    the raw channels, ``/liveliness`` and ``/metrics`` need only ``mcap`` (a core dependency)."""
+    try:
+        import foxglove  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class McapSink:
+    """The log file through the ``mcap`` library (a core install: no foxglove-sdk)."""
+
+    def __init__(self, out: str | Path | IO[bytes], chunk_bytes: int) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self._owns = isinstance(out, (str, Path))
+        self._fh: IO[bytes] = open(out, "wb") if self._owns else out  # type: ignore[arg-type]  # noqa: SIM115
+        self.writer = Writer(self._fh, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
+        self.writer.start(profile="", library=f"formation {build_info().version} (mcap)")
+        self.live = False
+
+    def channel(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_name: str,
+        schema_encoding: str,
+        schema_data: bytes,
+    ) -> int:
+        sid = self.writer.register_schema(schema_name, schema_encoding, schema_data)
+        return self.writer.register_channel(topic, message_encoding, sid)
+
+    def log(self, channel: int, data: bytes, log_ns: int) -> None:
+        self.writer.add_message(channel, log_time=log_ns, data=data, publish_time=log_ns)
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        self.writer.add_metadata(name, data)
+
+    def flush(self) -> None:
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.finish()
+        if self._owns:
+            self._fh.close()
+
+
+class FoxgloveSink:
+    """The log file through foxglove-sdk's writer (Rust: about 1 us a message against the mcap
+    library's 6), and the live WebSocket view on the same channels (not the raw ones)."""
+
+    def __init__(
+        self,
+        out: str | Path | IO[bytes] | None,
+        live: tuple[str, int] | None,
+        chunk_bytes: int,
+        run_id: str,
+    ) -> None:
+        import foxglove
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+        self.fox = foxglove
+        self.ctx = foxglove.Context()
+        self.writer: Any = None
+        self.server: Any = None
+        if out is not None:
+            opts = MCAPWriteOptions(
+                chunk_size=chunk_bytes, compression=MCAPCompression.Zstd, compression_threads=0
+            )
+            self.writer = foxglove.open_mcap(out, context=self.ctx, writer_options=opts)
+        if live is not None:
+            self.server = foxglove.start_server(
+                name=f"formation {run_id}",
+                host=live[0],
+                port=live[1],
+                context=self.ctx,
+                channel_filter=lambda ch: (
+                    not (ch.topic.startswith("formation/") or ch.topic == LIVELINESS_TOPIC)
+                ),
+            )
+        self.live = live is not None
+
+    def channel(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_name: str,
+        schema_encoding: str,
+        schema_data: bytes,
+    ) -> Any:
+        schema = self.fox.Schema(name=schema_name, encoding=schema_encoding, data=schema_data)
+        return self.fox.Channel(
+            topic, message_encoding=message_encoding, context=self.ctx, schema=schema
+        ).base
+
+    def log(self, channel: Any, data: bytes, log_ns: int) -> None:
+        channel.log(data, log_ns)  # BaseChannel.log(bytes, log_time): foxglove's wrapper skipped
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        if self.writer is not None:
+            self.writer.write_metadata(name, data)
+
+    def flush(self) -> None:
+        if self.writer is not None:
+            self.writer.flush()
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+
+Sink = McapSink | FoxgloveSink
+
+
+def open_sink(
+    out: str | Path | IO[bytes] | None,
+    live: tuple[str, int] | None,
+    chunk_bytes: int,
+    run_id: str,
+    with_scene: bool,
+) -> Sink | None:
+    """foxglove-sdk's sink with the scene (or the live view), else the ``mcap`` library's for a
+    file, else none (no file, no live view)."""
+    if with_scene:
+        return FoxgloveSink(out, live, chunk_bytes, run_id)
+    if out is not None:
+        return McapSink(out, chunk_bytes)
+    return None
