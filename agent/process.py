@@ -19,7 +19,7 @@ from formation.agent.core import AgentCore
 from formation.contract import messages
 from formation.contract.errors import UserError
 from formation.contract.keys import Keys
-from formation.contract.radio import NETWORK_LINKS, UP
+from formation.contract.radio import LINKS_NETWORK, UP
 from formation.transport.net import JoinTimeout, declare_publisher, declare_token
 from formation.transport.node import DeadlinePassed, NodeLoop, PeerLeft
 from formation.transport.runtime import (
@@ -323,7 +323,7 @@ def run_follower(args: argparse.Namespace) -> int:
         # emulated links BLOCK: a datum dropped on the way would stall a deterministic run. Not
         # express: batched as Zenoh does by default, 10 % more ticks/s at N = 5 (docs/benchmarks.md)
         nbr_pub = declare_publisher(
-            ctx.session, keys.agent_nbr(fid), drop=scenario.run.links == NETWORK_LINKS
+            ctx.session, keys.agent_nbr(fid), drop=scenario.run.links == LINKS_NETWORK
         )
         bye_pub = declare_publisher(ctx.session, keys.bye("agent", fid))
         token = declare_token(ctx.session, keys.alive("agent", fid))
@@ -335,7 +335,7 @@ def run_follower(args: argparse.Namespace) -> int:
             AgentCore(scenario, fid, start_tick=None if args.rejoin else 0),
             pub.put,
             nbr_pub.put,
-            run.link_timeout_ms / 1000.0 if run.links == NETWORK_LINKS else None,
+            run.link_timeout_ms / 1000.0 if run.links == LINKS_NETWORK else None,
             run.loss_deadline_s / 2.0,
             lambda delay: timer.disarm() if delay is None else timer.arm(delay),
             lambda j: alive_of[j] in loop.present,

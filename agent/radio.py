@@ -15,7 +15,7 @@ import collections
 from collections.abc import Iterable, Sequence
 
 from formation.contract.messages import Inbox, NbrData, heard_inbox
-from formation.contract.radio import CAUSES, LOST, NETWORK, UP
+from formation.contract.radio import CAUSE_NETWORK, CAUSES, LOST, UP
 
 
 class Radio:
@@ -92,7 +92,7 @@ class Radio:
             n = lag.get(j, 0)
             got = data[j].get(box.k - n)
             if got is None or j in lost:
-                counts[NETWORK] += 1
+                counts[CAUSE_NETWORK] += 1
                 self.network_from[j] += 1
                 self.given_up.add((j, box.k - n))
                 continue
