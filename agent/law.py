@@ -7,7 +7,7 @@ sibling, ``agent/law_batch.py``, is the same law for every follower at once on a
 engine, ``--engine batch``): each of its public names is the twin of one here (``ca_magnitudes``
 of ``ca_magnitude``, ``follower_steps`` of ``follower_step``, ...), doing the same float
 operations in the same order, and is proven equal to this code, bit for bit, by
-``tests/test_law.py`` and ``tests/test_fastref.py``. Equation numbers are the paper's; the exact
+``tests/test_law.py`` and ``tests/test_batch_engine.py``. Equation numbers are the paper's; the exact
 reading of every garbled equation is ``docs/model.md``.
 
 Conventions:

@@ -3,7 +3,7 @@
 The declared sibling of the per-follower law. Each public name here is the twin of the one in
 ``agent.law`` without (or with) its plural ``s``, and does the same IEEE-754 double operations in
 the same order, on arrays with one row per follower (or per pair) instead of one follower's plain
-floats; ``tests/test_law.py`` and ``tests/test_fastref.py`` prove the twins equal, bit for bit:
+floats; ``tests/test_law.py`` and ``tests/test_batch_engine.py`` prove the twins equal, bit for bit:
 
 ================================  =========================================  =========
 ``agent.law`` (one follower)      ``agent.law_batch`` (every follower)       equations

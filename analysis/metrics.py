@@ -4,7 +4,7 @@ Row k of every array holds the values at tick k (t = k dt); states exist at tick
 at ticks 0..K-1. Metrics look at ticks 0..K. Every field is defined in docs/results.md.
 
 ``compute_metrics`` is the one entry point. The closest pair and the collision ticks need every
-pair at every tick; two searches give the same numbers (``tests/test_fastref.py``): ``blocks``,
+pair at every tick; two searches give the same numbers (``tests/test_batch_engine.py``): ``blocks``,
 (chunk, N, N) distance blocks, memory O(chunk N^2), and ``cells``, a grid search of the pairs
 within max(best so far, 2r) (``contract.geometry.close_pairs``), memory O(N) per tick, which
 ``compute_metrics`` picks above ``CELLS_ABOVE_N`` followers. Everything else (link lengths,
@@ -89,7 +89,7 @@ def compute_metrics(
     ``events`` are the run's loss / rejoin events (the world's, or the reference's).
     ``pair_search``: "blocks" ((chunk, N, N) distance blocks), "cells" (a grid search, O(N)
     memory per tick, so a 1,000-follower run fits in memory) or "auto" (cells above
-    ``CELLS_ABOVE_N`` followers); the same numbers either way (tests/test_fastref.py).
+    ``CELLS_ABOVE_N`` followers); the same numbers either way (tests/test_batch_engine.py).
     """
     if pair_search not in PAIR_SEARCHES:
         raise ValueError(f"pair_search={pair_search!r}: expected one of {', '.join(PAIR_SEARCHES)}")

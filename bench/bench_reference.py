@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         w0 = time.perf_counter()
         run_batch(grid)
         best = min(best, time.perf_counter() - w0)
-    fast_rate = grid.run.ticks / best
+    batch_rate = grid.run.ticks / best
 
     out = {
         "example1_ticks": ex1.run.ticks,
@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         "grid_ticks_per_s": round(grid_rate, 1),
         "grid_target_ticks_per_s": TARGET_GRID_TICKS_PER_S,
         "grid_ok": grid_rate >= TARGET_GRID_TICKS_PER_S,
-        "grid_fast_ticks_per_s": round(fast_rate, 1),
+        "grid_fast_ticks_per_s": round(batch_rate, 1),
         "repeat": args.repeat,
         "load_average_1min": round(os.getloadavg()[0], 2),
         "python": platform.python_version(),
@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
             f"({grid_rate:.0f} ticks/s; "
             f"target >= {TARGET_GRID_TICKS_PER_S:g}: {mark[out['grid_ok']]})"
         )
-        print(f"grid, batch engine (--engine batch): {fast_rate:.0f} ticks/s")
+        print(f"grid, batch engine (--engine batch): {batch_rate:.0f} ticks/s")
         print(
             f"best of {args.repeat}; python {out['python']}, numpy {out['numpy']}; "
             f"load average {os.getloadavg()[0]:.1f}"

@@ -7,9 +7,10 @@ leader at [1, 0.5, 0.25]) and run by
 * the scalar engine, ``simulation.reference.run_reference`` (WorldCore, LeaderCore, one
   AgentCore per follower: what ``formation simulate --engine scalar`` runs), and
 * the batch engine, ``simulation.batch.run_batch`` (what ``formation simulate --engine batch``
-  runs; it is bit-equal, tests/test_fastref.py).
+  runs; it is bit-equal, tests/test_batch_engine.py).
 
-The JSON keys keep their names: ``per_follower`` is the scalar engine, ``fast`` the batch one.
+The JSON keys keep their names: ``per_follower`` is the scalar engine, ``fast`` the batch one
+(and ``fast_metrics_s`` the metrics of its run), as in the figures of docs/scaling.md.
 
 The figure is the loop's rate, ticks/s, from the first to the last tick (the set-up, which for
 the per-follower path is O(N^2), is reported apart), in wall time and in this process's CPU
@@ -18,7 +19,7 @@ N = 1,000) is on the wall time. Each figure is the best of ``--repeat`` runs.
 
     .venv/bin/python bench/bench_scale_reference.py
     .venv/bin/python bench/bench_scale_reference.py --json
-    .venv/bin/python bench/bench_scale_reference.py --n 100,1000,3000 --fast-ticks 300 --repeat 3
+    .venv/bin/python bench/bench_scale_reference.py --n 100,1000,3000 --batch-ticks 300 --repeat 3
 """
 
 from __future__ import annotations
@@ -110,7 +111,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print the figures as one JSON line")
     parser.add_argument("--n", default="100,1000", help="numbers of followers (default 100,1000)")
     parser.add_argument(
-        "--fast-ticks", type=int, default=500, help="ticks of each fast run (default 500)"
+        "--batch-ticks",
+        "--fast-ticks",
+        dest="batch_ticks",
+        type=int,
+        default=500,
+        help="ticks of each batch-engine run (default 500; --fast-ticks is the old name)",
     )
     parser.add_argument(
         "--ref-ticks",
@@ -129,21 +135,21 @@ def main(argv: list[str] | None = None) -> int:
     for n in ns:
         ref_ticks = args.ref_ticks or max(3, 3000 // n)
         ref = measure(run_reference, scenario(n, ref_ticks), args.repeat)
-        sc_fast = scenario(n, args.fast_ticks)
-        fast = measure(run_batch, sc_fast, args.repeat)
-        outcome = fast.pop("_outcome")
+        sc_batch = scenario(n, args.batch_ticks)
+        batch = measure(run_batch, sc_batch, args.repeat)
+        outcome = batch.pop("_outcome")
         ref.pop("_outcome")
         m0 = time.perf_counter()
-        compute_metrics(outcome.trajectory, sc_fast, outcome.events)  # by cells above 64 followers
+        compute_metrics(outcome.trajectory, sc_batch, outcome.events)  # by cells above 64 followers
         metrics_s = time.perf_counter() - m0
         rows.append(
             {
                 "n": n,
                 "dim": 3,
-                "edges": len(sc_fast.topology.edges),
+                "edges": len(sc_batch.topology.edges),
                 "per_follower": ref,
-                "fast": fast,
-                "speedup_cpu": round(fast["cpu_ticks_per_s"] / ref["cpu_ticks_per_s"], 1),
+                "fast": batch,
+                "speedup_cpu": round(batch["cpu_ticks_per_s"] / ref["cpu_ticks_per_s"], 1),
                 "fast_metrics_s": round(metrics_s, 3),
             }
         )

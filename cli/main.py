@@ -92,7 +92,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     emit(
         result.row(),
         f"formation simulate {scenario.name} (in-process reference"
-        f"{', vectorised' if engine == 'batch' else ''})",
+        f"{', batch engine' if engine == 'batch' else ''})",
         args.json,
     )
     if args.trajectory:

@@ -5,7 +5,7 @@
 >>> res.metrics.min_pair, res.trajectory.p.shape
 ([2, 3], (6001, 5, 2))
 
-``simulate`` runs one of two engines, bit-equal to each other (``tests/test_fastref.py``):
+``simulate`` runs one of two engines, bit-equal to each other (``tests/test_batch_engine.py``):
 ``engine="scalar"``, the node cores in one loop, one ``agent.law.follower_step`` per follower
 (``simulation.reference``), or ``engine="batch"``, every follower at once on arrays
 (``agent.law_batch``, ``simulation.batch``); ``engine="auto"`` (the default, also the CLI's)
@@ -49,7 +49,7 @@ EXIT_RECORDING_INCOMPLETE = 5  # the run completed, its log did not
 
 ENGINES = ("auto", "scalar", "batch")
 # engine="auto" runs the batch engine from this many followers on (it is bit-equal to the
-# scalar one, tests/test_fastref.py; below this the scalar engine is as quick).
+# scalar one, tests/test_batch_engine.py; below this the scalar engine is as quick).
 AUTO_BATCH_MIN_N = 20
 _RUNNERS: dict[str, Callable[..., ReferenceOutcome]] = {"scalar": run_reference, "batch": run_batch}
 

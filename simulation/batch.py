@@ -5,7 +5,7 @@
 module is its world: the tick loop over all followers, the link states, the faults, what each
 follower senses and hears. The followers' law is ``agent.law_batch.follower_steps``, the
 declared twin of ``agent.law.follower_step`` (equation for equation; see that module for how
-the order of every sum is kept). ``tests/test_fastref.py`` compares the two engines tick by tick
+the order of every sum is kept). ``tests/test_batch_engine.py`` compares the two engines tick by tick
 on the shipped scenarios, on generated ones and under every fault kind.
 
 The world's part, done as ``world/core.py`` and ``simulation/reference.py`` do it:

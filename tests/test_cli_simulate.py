@@ -464,7 +464,7 @@ ENGINE_RUN = ("ring-20", "--set", "run.T=1")  # 20 followers: auto takes the bat
 def test_engine_flag_and_aliases(
     formation: Any, tmp_path: Path, flags: tuple[str, ...], engine: str
 ) -> None:
-    """Each spelling runs the engine it names (``engine`` in --json, ``vectorised`` in the title);
+    """Each spelling runs the engine it names (``engine`` in --json, ``batch engine`` in the title);
     the figures and every array of the --trajectory file are the scalar engine's, bit for bit."""
     traj = tmp_path / "run.npz"
     m = _run_with_trajectory(formation, traj, *ENGINE_RUN, *flags)
@@ -472,8 +472,8 @@ def test_engine_flag_and_aliases(
     human = formation("simulate", *ENGINE_RUN, *flags)
     assert human.returncode == 0, human.stderr
     title = human.stdout.splitlines()[0]
-    vectorised = ", vectorised" if engine == "batch" else ""
-    assert title == f"formation simulate ring-20 (in-process reference{vectorised})"
+    batch = ", batch engine" if engine == "batch" else ""
+    assert title == f"formation simulate ring-20 (in-process reference{batch})"
     want = simulate("ring-20", overrides=["run.T=1"], engine="scalar")
     got = want.row()
     assert got.pop("engine") == "scalar"

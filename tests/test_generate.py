@@ -336,7 +336,7 @@ def test_ring_20_no_collision_no_cut_with_ca_and_cp() -> None:
     """The shipped ring-20 (a generated 20-follower ring; 8 neighbour pairs start in each other's
     slots and must pass each other): over the full 60 s, with CA and CP on, no pair ever closer
     than 2r and no link ever cut; without CA the same start collides. (The batch engine is the
-    scalar one's bit-equal twin: tests/test_fastref.py.)"""
+    scalar one's bit-equal twin: tests/test_batch_engine.py.)"""
     on = simulate("ring-20", engine="batch").metrics
     assert on.ticks_done == 6000
     assert on.min_pair_distance > 2 * R and on.collision_ticks == 0

@@ -253,7 +253,7 @@ def test_hard_cut_off_is_discontinuous() -> None:
     assert cp1(33.0, -1.0, HARD) == 0.0
 
 
-def test_magnitudes_vectorised_twin_is_bit_equal() -> None:
+def test_magnitudes_batch_twin_is_bit_equal() -> None:
     """The batch law's array forms (agent/law_batch.py) give the law's bits, pair by pair,
     over every band and both switches, for random and edge values."""
     from formation.agent.law_batch import approach_speeds, ca_magnitudes, cp_magnitudes

@@ -66,7 +66,7 @@ def _bits(x: float) -> bytes:
 
 
 def test_sign_is_numpys_sign_bit_for_bit() -> None:
-    """sign(+-0) = +0 and sign(NaN) = NaN, as numpy's (the fast twin uses np.sign; a -0.0 would
+    """sign(+-0) = +0 and sign(NaN) = NaN, as numpy's (the batch twin uses np.sign; a -0.0 would
     change the bits of the estimator's step)."""
     for x in (0.0, -0.0, 1.5, -2.0, 5e-324, -5e-324, math.inf, -math.inf):
         assert _bits(sign(x)) == _bits(float(np.sign(x))), x

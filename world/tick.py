@@ -20,8 +20,8 @@ step (a loss under ``on_agent_loss = "abort"``); the trajectory is then cut at t
 
 Used by ``world/lockstep.py`` (the world process), ``simulation/reference.py`` (the in-process
 reference) and ``tests/test_nodes.py`` (the fake lockstep), so the three run one order. The
-batch engine (``simulation/batch.py``) keeps a vectorised copy of it, and its tests hold it to
-the reference bit for bit.
+batch engine (``simulation/batch.py``) keeps its own copy of it, on arrays, and its tests hold it
+to the reference bit for bit.
 """
 
 from __future__ import annotations

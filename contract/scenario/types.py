@@ -39,7 +39,7 @@ class Offset:
     def at(self, t: float) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
         """Return (tau_p, tau_v, dtau_v) at time t, each a tuple of m floats.
 
-        Plain float operations, in the order the fast reference repeats on arrays:
+        Plain float operations, in the order the batch engine repeats on arrays:
         tau_p = const + amp s, tau_v = 0 + (amp omega) c, dtau_v = 0 - (amp omega^2) s, term by term.
         """
         tau_p = [float(x) for x in self.const]

@@ -38,8 +38,8 @@ def _bits(x: np.ndarray) -> np.ndarray:
     return x.view(np.uint64) if x.dtype == np.float64 else x
 
 
-def assert_bit_equal(ref: ReferenceOutcome, fast: ReferenceOutcome) -> None:
-    a, b = ref.trajectory, fast.trajectory
+def assert_bit_equal(ref: ReferenceOutcome, batch: ReferenceOutcome) -> None:
+    a, b = ref.trajectory, batch.trajectory
     for name in a.__dataclass_fields__:
         x, y = getattr(a, name), getattr(b, name)
         assert x.shape == y.shape, (name, x.shape, y.shape)
@@ -52,14 +52,14 @@ def assert_bit_equal(ref: ReferenceOutcome, fast: ReferenceOutcome) -> None:
                 f"{name} differs first at row (tick) {rows[0]} of {x.shape[0]}: "
                 f"max |diff| {np.max(np.abs(x.astype(float) - y.astype(float))):.3g}"
             )
-    assert ref.events == fast.events
-    assert ref.aborted == fast.aborted
+    assert ref.events == batch.events
+    assert ref.aborted == batch.aborted
 
 
 def _both(sc: Scenario) -> tuple[ReferenceOutcome, ReferenceOutcome]:
-    ref, fast = run_reference(sc), run_batch(sc)
-    assert_bit_equal(ref, fast)
-    return ref, fast
+    ref, batch = run_reference(sc), run_batch(sc)
+    assert_bit_equal(ref, batch)
+    return ref, batch
 
 
 # --------------------------------------------------------------------------------------------
@@ -237,7 +237,7 @@ def test_verlet_list_never_misses_a_pair() -> None:
         ("sphere-50-3d", ["run.T=2"]),
     ],
 )
-def test_fast_metrics_equal_compute_metrics(name: str, overrides: list[str]) -> None:
+def test_metrics_by_cells_equal_those_by_blocks(name: str, overrides: list[str]) -> None:
     """The pair search by cells (what compute_metrics uses above 64 followers) gives the
     numbers of the (chunk, N, N) blocks it uses below."""
     sc = load_scenario(name, overrides)
@@ -347,9 +347,10 @@ def test_simulate_refuses_a_bad_engine_name() -> None:
 
 
 def test_cli_fast_and_no_fast_give_the_same_numbers(formation: Any) -> None:
+    """``--fast`` and ``--no-fast``, the aliases of ``--engine batch`` and ``--engine scalar``."""
     auto = formation("simulate", "ring-20", "--set", "run.T=1.5")
     assert auto.returncode == 0, auto.stderr
-    assert "(in-process reference, vectorised)" in auto.stdout  # chosen by itself at N = 20
+    assert "(in-process reference, batch engine)" in auto.stdout  # chosen by itself at N = 20
     lines = []
     for flag, engine in (("--fast", "batch"), ("--no-fast", "scalar")):
         proc = formation("simulate", "ring-20", "--set", "run.T=1.5", "--json", flag)
