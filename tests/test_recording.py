@@ -361,7 +361,7 @@ def _wait_for_recorder(parent: int, run_id: str, timeout_s: float = 30.0) -> int
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         for p in all_processes():
-            if p.ppid == parent and "recorder" in p.argv and p.state != "Z":
+            if p.ppid == parent and "formation.recorder" in p.argv and p.state != "Z":
                 return p.pid
         time.sleep(0.02)
     pytest.fail("no recorder process appeared")
