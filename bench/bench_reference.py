@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from formation.contract.scenario import Scenario, load_scenario, scenario_from_dict
-from formation.orchestrator.generate import grid_edges, grid_lattice
+from formation.contract.scenario.generate import grid_edges, grid_lattice
 from formation.simulation.batch import run_batch
 from formation.simulation.reference import simulate_reference
 
@@ -46,7 +46,7 @@ def grid_scenario(
 ) -> dict[str, Any]:
     """A side x side grid formation behind an autonomous leader, as the dict a TOML file gives.
 
-    The point lattice and its edges are ``orchestrator.generate``'s (``grid_lattice``,
+    The point lattice and its edges are ``contract.scenario.generate``'s (``grid_lattice``,
     ``grid_edges``), as ``formation bench``'s grid; what differs here is explicit: offsets
     tau = -spacing (col, row), initial noise uniform in +-0.5 per coordinate, the run table
     (no join timeout or loss deadline) and the control switches left at their defaults."""
@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         w0 = time.perf_counter()
         run_batch(grid)
         best = min(best, time.perf_counter() - w0)
-    fast_rate = grid.run.ticks / best
+    batch_rate = grid.run.ticks / best
 
     out = {
         "example1_ticks": ex1.run.ticks,
@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         "grid_ticks_per_s": round(grid_rate, 1),
         "grid_target_ticks_per_s": TARGET_GRID_TICKS_PER_S,
         "grid_ok": grid_rate >= TARGET_GRID_TICKS_PER_S,
-        "grid_fast_ticks_per_s": round(fast_rate, 1),
+        "grid_fast_ticks_per_s": round(batch_rate, 1),
         "repeat": args.repeat,
         "load_average_1min": round(os.getloadavg()[0], 2),
         "python": platform.python_version(),
@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
             f"({grid_rate:.0f} ticks/s; "
             f"target >= {TARGET_GRID_TICKS_PER_S:g}: {mark[out['grid_ok']]})"
         )
-        print(f"grid, batch engine (--engine batch): {fast_rate:.0f} ticks/s")
+        print(f"grid, batch engine (--engine batch): {batch_rate:.0f} ticks/s")
         print(
             f"best of {args.repeat}; python {out['python']}, numpy {out['numpy']}; "
             f"load average {os.getloadavg()[0]:.1f}"

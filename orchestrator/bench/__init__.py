@@ -28,9 +28,9 @@ The package, by job:
 * ``measure``: one floor, one real run, the bench over several N, its targets and table, and
   the cost of recording (``measure_recording_cost``);
 * ``scale``: ``--scale``, N = 5 ... 100 with totals, its targets, table and plot;
-* ``command``: the ``formation bench`` parser and command (the ``--json`` lines);
 * ``floor``: the floors' processes (``python -m formation.orchestrator.bench.floor world|agent``).
 
+The ``formation bench`` parser and command (the table, the ``--json`` lines) are ``cli/bench.py``.
 The names below load on first use (a module ``__getattr__``): every floor process imports this
 package, and loads neither numpy nor the bench for it (the floor is the bench's yardstick).
 """
@@ -40,17 +40,12 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from formation.orchestrator.bench.command import add_parser, cmd_bench
     from formation.orchestrator.bench.measure import grid_scenario_dict, measure_recording_cost
 
-__all__ = ["add_parser", "cmd_bench", "grid_scenario_dict", "measure_recording_cost"]
+__all__ = ["grid_scenario_dict", "measure_recording_cost"]
 
 
 def __getattr__(name: str) -> Any:
-    if name in ("add_parser", "cmd_bench"):
-        from formation.orchestrator.bench import command
-
-        return getattr(command, name)
     if name in __all__:
         from formation.orchestrator.bench import measure
 
