@@ -136,12 +136,24 @@ def shape_offsets(shape: str, n: int, dim: int, spacing: float) -> Array:
     return pts + 0.0
 
 
+def _cos(x: Array) -> Array:
+    """cos of each element with libm's ``math.cos``, as the law computes: numpy's vectorised
+    kernels differ by an ulp between CPU extensions (AVX2, AVX-512), libm's do not
+    (docs/model.md, "The same numbers on every machine")."""
+    return np.array([math.cos(float(a)) for a in x], dtype=np.float64)
+
+
+def _sin(x: Array) -> Array:
+    """sin of each element with libm's ``math.sin`` (as :func:`_cos`)."""
+    return np.array([math.sin(float(a)) for a in x], dtype=np.float64)
+
+
 def _ring(n: int, spacing: float) -> Array:
     if n == 1:
         return np.zeros((1, 2))
     radius = spacing / (2.0 * math.sin(math.pi / n)) if n > 2 else spacing / 2.0
     ang = 2.0 * math.pi * np.arange(n) / n
-    return np.stack([radius * np.cos(ang), radius * np.sin(ang)], axis=1)
+    return np.stack([radius * _cos(ang), radius * _sin(ang)], axis=1)
 
 
 def grid_side(n: int, dim: int) -> int:
@@ -191,7 +203,7 @@ def _sphere(n: int, spacing: float) -> Array:
     z = 1.0 - 2.0 * (k + 0.5) / n
     rho = np.sqrt(1.0 - z * z)
     theta = golden * k
-    unit = np.stack([rho * np.cos(theta), rho * np.sin(theta), z], axis=1)
+    unit = np.stack([rho * _cos(theta), rho * _sin(theta), z], axis=1)
     dmin, _, _ = closest_pair(unit)
     return unit * (spacing / dmin)
 
