@@ -1,23 +1,36 @@
-"""Every Zenoh key of a run. All of them sit under ``formation/<run-id>/``, so runs never mix.
+"""Every Zenoh key of a run, spelled here only. All of them sit under ``formation/<run-id>/``, so
+runs never mix.
 
-==========================================  =========================  ===========================
-key                                         publisher                  subscribers
-==========================================  =========================  ===========================
-formation/<run>/world/to/<i>                world (one per follower)   follower i
-formation/<run>/agent/<i>/out               follower i                 world
-formation/<run>/agent/<i>/nbr               follower i                 i's graph neighbours
-formation/<run>/leader/state                leader                     world
-formation/<run>/world/clock                 world                      leader, orchestrator
-formation/<run>/events                      world, orchestrator        orchestrator, recorder
-formation/<run>/faults/request              world                      orchestrator
-formation/<run>/faults/done                 orchestrator               world
-formation/<run>/bye/<role>[/<i>]            every process at its end   world
-formation/<run>/builds                      orchestrator (recorded)    recorder
-formation/<run>/heartbeat/<role>            world, recorder            orchestrator (recorder)
-formation/<run>/alive/<role>[/<i>]          liveliness tokens          world, orchestrator, all
-==========================================  =========================  ===========================
+=================================  ==============================  =================================
+key (after ``formation/<run>/``)   publisher                       subscribers
+=================================  ==============================  =================================
+``world/to/<i>``                   world (one per follower)        follower i
+``agent/<i>/out``                  follower i                      world
+``agent/<i>/nbr``                  follower i                      i's graph neighbours
+``leader/state``                   leader                          world
+``world/clock``                    world                           leader
+``world/progress``                 world                           orchestrator, recorder
+``world/state``                    world (recorded or live runs)   recorder
+``world/relay``                    world (recorded runs)           recorder
+``events``                         world                           followers, recorder
+``faults/request``                 world                           orchestrator, recorder
+``faults/done``                    orchestrator                    world, recorder
+``bye/<role>[/<i>]``               world, leader, followers,       world, recorder
+                                   orchestrator (recorded runs)
+``builds``                         orchestrator (recorded runs)    recorder
+``heartbeat/<role>``               world, recorder                 orchestrator (the world's: the
+                                                                   recorder too)
+``alive/<role>[/<i>]``             liveliness tokens: world,       world, followers, leader,
+                                   leader, followers,              orchestrator, recorder (each
+                                   orchestrator, recorder          the peers it needs)
+``scenario``                       orchestrator (a queryable)      world, leader, followers query it
+=================================  ==============================  =================================
 
-``docs/architecture.md`` explains who sends what when.
+The recorder of a recorded run gets the lockstep keys (``world/to/<i>``, ``agent/<i>/out``,
+``leader/state``, ``world/clock``, ``world/state``) as copies in ``world/relay``; with
+``--direct`` it subscribes to the run's whole key space instead (``agent/<i>/nbr`` included).
+``docs/architecture.md`` explains who sends what when; :data:`PUBLISHES` is what each role
+publishes (the access control of a TLS run lets only that role's host publish it).
 """
 
 from __future__ import annotations
@@ -40,9 +53,67 @@ def check_run_id(run_id: str) -> str:
     return run_id
 
 
+# Each key after the run's prefix ``formation/<run>/``: its one spelling (the recorder, the log
+# readers, the access control and the byes' per-key counts speak in these).
+LEADER_STATE = "leader/state"
+WORLD_CLOCK = "world/clock"
+WORLD_PROGRESS = "world/progress"
+WORLD_STATE = "world/state"  # recorded or live runs only
+WORLD_RELAY = "world/relay"  # recorded runs only: transport, not recorded itself (docs/logs.md)
+EVENTS = "events"
+FAULT_REQUEST = "faults/request"
+FAULT_DONE = "faults/done"
+BUILDS = "builds"
+SCENARIO = "scenario"
+
+
+def world_to(i: int | str) -> str:
+    """``world/to/<i>`` (``*``: every follower's)."""
+    return f"world/to/{i}"
+
+
+def agent_out(i: int | str) -> str:
+    return f"agent/{i}/out"
+
+
+def agent_nbr(i: int | str) -> str:
+    return f"agent/{i}/nbr"
+
+
+def bye(role: str, i: int | None = None) -> str:
+    """``bye/<role>`` or ``bye/agent/<i>`` (``bye/**``: everyone's)."""
+    return f"bye/{role}" + (f"/{i}" if i is not None else "")
+
+
+def heartbeat(role: str) -> str:
+    return f"heartbeat/{role}"
+
+
+def alive(role: str, i: int | None = None) -> str:
+    """A liveliness token: ``alive/<role>`` or ``alive/agent/<i>``."""
+    return f"alive/{role}" + (f"/{i}" if i is not None else "")
+
+
+# The keys each role publishes (puts, and the liveliness token it declares), after the run's
+# prefix: what the access control of a TLS run (orchestrator/placement.py) lets only the hosts of
+# that role publish. ``world/**`` is world/to/<i>, world/clock, world/progress, world/state and
+# world/relay. The scenario is the orchestrator's queryable: its replies are not puts.
+PUBLISHES: dict[str, tuple[str, ...]] = {
+    "world": ("world/**", EVENTS, FAULT_REQUEST, heartbeat("world"), bye("world"), alive("world")),
+    "orchestrator": (FAULT_DONE, BUILDS, bye("orchestrator"), alive("orchestrator")),
+    "recorder": (heartbeat("recorder"), alive("recorder")),
+    "leader": ("leader/**", bye("leader"), alive("leader")),
+}
+
+
+def follower_publishes(fid: int) -> tuple[str, ...]:
+    """What follower fid publishes: ``agent/<fid>/out`` and ``/nbr``, its bye, its token."""
+    return (f"agent/{fid}/**", bye("agent", fid), alive("agent", fid))
+
+
 @dataclass(frozen=True)
 class Keys:
-    """The keys of one run."""
+    """The keys of one run: each one of the spellings above under the run's prefix."""
 
     run_id: str
 
@@ -50,83 +121,102 @@ class Keys:
     def prefix(self) -> str:
         return f"{ROOT}/{self.run_id}"
 
+    def at(self, rel: str) -> str:
+        """The run's key of ``rel`` (a key after the prefix, as spelled above)."""
+        return f"{self.prefix}/{rel}"
+
     @property
     def everything(self) -> str:
-        """The run's whole key space (what the recorder subscribes to)."""
+        """The run's whole key space (what the recorder subscribes to with ``--direct``)."""
         return f"{self.prefix}/**"
 
     def world_to(self, i: int) -> str:
-        return f"{self.prefix}/world/to/{i}"
+        return self.at(world_to(i))
 
     @property
     def world_to_all(self) -> str:
-        return f"{self.prefix}/world/to/*"
+        return self.at(world_to("*"))
 
     def agent_out(self, i: int) -> str:
-        return f"{self.prefix}/agent/{i}/out"
+        return self.at(agent_out(i))
 
     @property
     def agent_out_all(self) -> str:
-        return f"{self.prefix}/agent/*/out"
+        return self.at(agent_out("*"))
 
     def agent_nbr(self, i: int) -> str:
         """Follower i's data for its graph neighbours (only they subscribe)."""
-        return f"{self.prefix}/agent/{i}/nbr"
+        return self.at(agent_nbr(i))
 
     @property
     def leader_state(self) -> str:
-        return f"{self.prefix}/leader/state"
+        return self.at(LEADER_STATE)
 
     @property
     def world_clock(self) -> str:
-        return f"{self.prefix}/world/clock"
-
-    @property
-    def events(self) -> str:
-        return f"{self.prefix}/events"
-
-    @property
-    def fault_request(self) -> str:
-        return f"{self.prefix}/faults/request"
-
-    @property
-    def fault_done(self) -> str:
-        return f"{self.prefix}/faults/done"
+        return self.at(WORLD_CLOCK)
 
     @property
     def world_progress(self) -> str:
-        return f"{self.prefix}/world/progress"
+        return self.at(WORLD_PROGRESS)
+
+    @property
+    def world_state(self) -> str:
+        """The world's whole state of each tick (recorded or live runs only)."""
+        return self.at(WORLD_STATE)
+
+    @property
+    def world_relay(self) -> str:
+        """The world's copies of each tick's lockstep messages, to the recorder (recorded runs)."""
+        return self.at(WORLD_RELAY)
+
+    @property
+    def events(self) -> str:
+        return self.at(EVENTS)
+
+    @property
+    def fault_request(self) -> str:
+        return self.at(FAULT_REQUEST)
+
+    @property
+    def fault_done(self) -> str:
+        return self.at(FAULT_DONE)
+
+    @property
+    def scenario(self) -> str:
+        """The orchestrator's scenario queryable (a process's join: docs/architecture.md)."""
+        return self.at(SCENARIO)
 
     def heartbeat(self, role: str) -> str:
-        """The heartbeat of the world's or the recorder's loop (docs/faults.md, frozen processes)."""
-        return f"{self.prefix}/heartbeat/{role}"
+        """The heartbeat of the world's or the recorder's loop (docs/faults.md: frozen ones)."""
+        return self.at(heartbeat(role))
 
     @property
     def heartbeat_all(self) -> str:
-        return f"{self.prefix}/heartbeat/*"
+        return self.at(heartbeat("*"))
 
     @property
     def builds(self) -> str:
         """Every process's build, as the orchestrator checked it at join (to the recorder)."""
-        return f"{self.prefix}/builds"
+        return self.at(BUILDS)
 
     def bye(self, role: str, i: int | None = None) -> str:
-        return f"{self.prefix}/bye/{role}" + (f"/{i}" if i is not None else "")
+        return self.at(bye(role, i))
 
     @property
     def bye_all(self) -> str:
-        return f"{self.prefix}/bye/**"
+        return self.at(bye("**"))
 
     def alive(self, role: str, i: int | None = None) -> str:
-        return f"{self.prefix}/alive/{role}" + (f"/{i}" if i is not None else "")
+        return self.at(alive(role, i))
 
     @property
     def alive_all(self) -> str:
-        return f"{self.prefix}/alive/**"
+        return self.at(alive("**"))
 
     def parse_alive(self, key: str) -> tuple[str, int | None] | None:
         """('agent', 3) for ``.../alive/agent/3``, ('world', None) for ``.../alive/world``."""
-        head = f"{self.prefix}/alive/"
+        head = self.at(alive(""))
         if not key.startswith(head):
             return None
         parts = key[len(head) :].split("/")
@@ -144,16 +234,6 @@ class Keys:
             return None
         middle = key[len(head) : -len(tail)]
         return int(middle) if middle.isdigit() else None
-
-
-# Keys added for recording (docs/logs.md). ``formation/<run>/world/state``: the world's whole
-# state of each tick, published only when the run is recorded or shown live; the recorder's
-# liveliness token is ``alive/recorder``; ``bye/world`` and ``bye/orchestrator`` carry the
-# per-key sent counts the recorder checks its log against.
-
-
-def world_state_key(keys: Keys) -> str:
-    return f"{keys.prefix}/world/state"
 
 
 def relative_key(keys: Keys, key: str) -> str | None:
