@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from formation.agent.law import FollowerInputs, FollowerOutput, follower_step
 from formation.agent.radio import Radio
 from formation.contract.integrator import float_integrator
-from formation.contract.messages import Inbox, NbrData
+from formation.contract.messages.lockstep import Inbox, NbrData
 from formation.contract.scenario import Scenario
 
 
@@ -103,10 +103,10 @@ class AgentCore:
         else:
             ids = ()
             nbr_p = nbr_v = nbr_p0hat = nbr_v0hat = nbr_tau_p = nbr_tau_v = ()
-        sensed = inbox.sensed
-        if len(sensed):
-            rel_p = [row[1 : 1 + m] for row in sensed]
-            rel_v = [row[1 + m : 1 + 2 * m] for row in sensed]
+        ca_rows = inbox.ca_rows
+        if len(ca_rows):
+            rel_p = [row[1 : 1 + m] for row in ca_rows]
+            rel_v = [row[1 + m : 1 + 2 * m] for row in ca_rows]
         else:
             rel_p = rel_v = ()
         leader = inbox.leader

@@ -16,9 +16,20 @@ import sys
 from collections.abc import Callable, Sequence
 
 from formation.agent.core import AgentCore
-from formation.contract import messages
 from formation.contract.errors import UserError
-from formation.contract.keys import Keys
+from formation.contract.keys import Keys, rel_agent_out
+from formation.contract.messages.control import Bye, Event
+from formation.contract.messages.lockstep import (
+    Inbox,
+    NbrData,
+    decode_inbox,
+    decode_nbr,
+    encode_hello,
+    encode_nbr,
+    encode_out,
+    encode_stall,
+)
+from formation.contract.messages.wire import MessageError
 from formation.contract.radio import LINKS_NETWORK, UP
 from formation.transport.events import JoinTimeout
 from formation.transport.node import DeadlinePassed, NodeLoop, PeerLeft
@@ -105,7 +116,7 @@ class AgentNode:
         self.done = False
         self.lost_at: int | None = None
         self.started = False  # has an inbox of the run arrived yet?
-        self.inbox: messages.Inbox | None = None  # the world's message of the tick to compute
+        self.inbox: Inbox | None = None  # the world's message of the tick to compute
         self.timed_out = False  # network links: the wait for this tick's neighbour data ran out
         self.stalled = False  # emulated links: the world was told a path failed
         self.held: list[
@@ -120,9 +131,7 @@ class AgentNode:
     def hello(self) -> None:
         c = self.core
         tick = -1 if c.tick is None else c.tick
-        self.publish(
-            messages.encode_hello(tick, self._next(), c.fid, c.p0hat, c.v0hat, os.getpid())
-        )
+        self.publish(encode_hello(tick, self._next(), c.fid, c.p0hat, c.v0hat, os.getpid()))
 
     def _next(self) -> int:
         self.seq += 1
@@ -130,8 +139,8 @@ class AgentNode:
 
     def on_inbox(self, payload: bytes) -> None:
         try:
-            inbox = messages.decode_inbox(payload, self.core.dim)
-        except messages.MessageError as exc:
+            inbox = decode_inbox(payload, self.core.dim)
+        except MessageError as exc:
             self.drops.drop(exc.cause)
             return
         if self.core.tick is not None and inbox.k != self.core.tick:
@@ -141,12 +150,12 @@ class AgentNode:
             self.drops.drop("malformed")  # one link state per graph neighbour, or it is not ours
             return
         self.started = True
-        for j in inbox.fresh:
+        for j in inbox.rejoined:
             # j rejoins at this tick: a new process, which needs our data of the tick (it went
             # out before j was back); sent again once its token is in view
             self.gone.discard(j)
             self.resend[j] = inbox.k
-        if inbox.fresh:
+        if inbox.rejoined:
             self.on_liveliness("", True)
         first = self.core.first_report(inbox)
         if first is not None:  # tick 0, a rejoin: no out of the tick before carried it
@@ -162,8 +171,8 @@ class AgentNode:
     def on_nbr(self, key_id: int | None, payload: bytes) -> None:
         """Neighbour ``key_id``'s data (the id of the key it came on)."""
         try:
-            msg = messages.decode_nbr(payload, self.core.dim)
-        except messages.MessageError as exc:
+            msg = decode_nbr(payload, self.core.dim)
+        except MessageError as exc:
             self.drops.drop(exc.cause)
             return
         cause = self.core.radio.receive(key_id, msg, self.core.tick)
@@ -172,7 +181,7 @@ class AgentNode:
             return
         self.step_if_ready()
 
-    def waiting_for(self, inbox: messages.Inbox) -> list[int]:
+    def waiting_for(self, inbox: Inbox) -> list[int]:
         """The neighbours whose data of this tick the law still waits for."""
         return [j for j in self.core.radio.missing(inbox) if j not in self.gone]
 
@@ -201,7 +210,7 @@ class AgentNode:
         c = self.core
         self.stalled = True
         self.publish(
-            messages.encode_stall(
+            encode_stall(
                 inbox.k, self._next(), c.fid, c.p0hat, c.v0hat, missing, self.stall_after_s
             )
         )
@@ -230,7 +239,7 @@ class AgentNode:
         # (a fault due at the next tick), and the neighbours need this data at that tick
         self.send_nbr(data, inbox)
         self.publish(
-            messages.encode_out(
+            encode_out(
                 inbox.k,
                 self._next(),
                 c.fid,
@@ -244,11 +253,11 @@ class AgentNode:
             )
         )
 
-    def send_nbr(self, data: messages.NbrData, inbox: messages.Inbox, again: bool = False) -> None:
+    def send_nbr(self, data: NbrData, inbox: Inbox, again: bool = False) -> None:
         """Send this follower's data to its neighbours; held until every neighbour whose link is up
         is in view or gone (after a rejoin, its or theirs, a subscription may not have reached
         here yet: docs/architecture.md, Zenoh pitfall 1)."""
-        payload = messages.encode_nbr(
+        payload = encode_nbr(
             data.k, self.nbr_seq, data.src, data.p, data.v, data.p0hat, data.v0hat, again
         )
         self.nbr_seq += 1
@@ -279,7 +288,7 @@ class AgentNode:
             elif self.sees(j):
                 del self.resend[j]
                 self.publish_nbr(
-                    messages.encode_nbr(
+                    encode_nbr(
                         data.k,
                         self.nbr_seq,
                         data.src,
@@ -296,17 +305,17 @@ class AgentNode:
 
     def on_event(self, payload: bytes) -> None:
         try:
-            event = messages.decode_event(payload)
-        except messages.MessageError as exc:
+            event = Event.decode(payload)
+        except MessageError as exc:
             self.drops.drop(exc.cause)
             return
-        if event["event"] in ("end", "abort"):
+        if event.name in ("end", "abort"):
             self.done = True
-        elif event["event"] == "lost" and event.get("follower") == self.core.fid:
+        elif event.name == "lost" and event.follower == self.core.fid:
             # The world gave up on us (we were frozen past the deadline): leave; a restart
             # brings a fresh process.
             self.done = True
-            self.lost_at = event["k"]
+            self.lost_at = event.k
 
 
 def run_follower(args: argparse.Namespace) -> int:
@@ -369,19 +378,19 @@ def run_follower(args: argparse.Namespace) -> int:
         sent_out = node.seq  # recording: messages published on agent/<i>/out (hello + outs)
         radio = node.core.radio
         bye_pub.put(
-            messages.encode_bye(
+            Bye(
                 tick,
                 node._next(),
                 fid,
                 {
                     "dropped": node.drops.as_dict(),
                     "sent": node.seq + 1,
-                    "sent_by_key": {f"agent/{fid}/out": sent_out},
+                    "sent_by_key": {rel_agent_out(fid): sent_out},
                     "nbr_sent": node.nbr_seq,
                     "unheard": dict(sorted(radio.unheard.items())),
                     "network_from": {str(j): n for j, n in sorted(radio.network_from.items())},
                 },
-            )
+            ).encode()
         )
         del token
     return code

@@ -14,7 +14,7 @@ from __future__ import annotations
 import collections
 from collections.abc import Iterable, Sequence
 
-from formation.contract.messages import Inbox, NbrData, heard_inbox
+from formation.contract.messages.lockstep import Inbox, NbrData, heard_inbox
 from formation.contract.radio import CAUSE_NETWORK, CAUSES, LOST, UP
 
 

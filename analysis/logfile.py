@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from formation.contract import messages
 from formation.contract.errors import UserError
 from formation.contract.faults import Fault
+from formation.contract.keys import EVENTS, WORLD_STATE, parse_rel_agent
 from formation.contract.logformat import (  # noqa: F401  (re-exported for readers of logs)
     LIVELINESS_TOPIC,
     LOG_FORMAT,
@@ -37,6 +37,10 @@ from formation.contract.logformat import (  # noqa: F401  (re-exported for reade
     META_SCENARIO,
     RAW_ENCODING,
 )
+from formation.contract.messages.control import Event
+from formation.contract.messages.lockstep import OUT, decode_out
+from formation.contract.messages.recording import WorldState
+from formation.contract.messages.wire import LOG_VERSIONS, MessageError
 from formation.contract.scenario import Scenario, scenario_from_dict
 
 
@@ -249,33 +253,30 @@ def load_trajectory(log: RunLog) -> tuple[Any, list[dict[str, Any]]]:
     from formation.contract.trajectory import Trajectory
 
     sc = log.scenario
-    state_topic = f"{log.prefix}/world/state"
-    events_topic = f"{log.prefix}/events"
-    rows: dict[int, messages.WorldState] = {}
+    state_topic, events_topic = f"{log.prefix}/{WORLD_STATE}", f"{log.prefix}/{EVENTS}"
+    rows: dict[int, WorldState] = {}
     events: list[dict[str, Any]] = []
     for topic, _t, payload in log.messages({state_topic, events_topic}):
         try:
             if topic == state_topic:
-                st = messages.decode_world_state(payload, messages.LOG_VERSIONS)
+                st = WorldState.decode(payload, LOG_VERSIONS)
                 rows[st.k] = st
             else:
-                ev = messages.decode_event(payload, messages.LOG_VERSIONS)
-                if ev.get("src") != "world":
+                ev = Event.decode(payload, LOG_VERSIONS)
+                if ev.src != "world":
                     continue
-                if ev["event"] in ("lost", "rejoin"):
-                    events.append(
-                        {k: v for k, v in ev.items() if k not in ("ver", "type", "seq", "src")}
-                    )
-                elif ev["event"] == "abort" and "follower" in ev:
+                if ev.name in ("lost", "rejoin"):
+                    events.append({"k": ev.k, "event": ev.name, **ev.details()})
+                elif ev.name == "abort" and ev.follower is not None:
                     events.append(
                         {
-                            "k": ev["k"],
+                            "k": ev.k,
                             "event": "lost",
-                            "follower": ev["follower"],
-                            "cause": ev.get("cause", ""),
+                            "follower": ev.follower,
+                            "cause": ev.cause or "",
                         }
                     )
-        except messages.MessageError as exc:
+        except MessageError as exc:
             raise LogError(f"{log.path}: a {topic} message does not decode ({exc})") from None
     if not rows:
         raise LogError(
@@ -313,17 +314,16 @@ def load_trajectory(log: RunLog) -> tuple[Any, list[dict[str, Any]]]:
 def network_drops(log: RunLog) -> dict[str, int]:
     """Network links: per path "j->i", the ticks follower i's law went without j's data because
     it did not arrive in time (each out's ``nw``); a log of emulated links has none."""
-    head, tail = f"{log.prefix}/agent/", "/out"
     topics = {
-        c.topic for c in log.run_channels if c.topic.startswith(head) and c.topic.endswith(tail)
+        c.topic for c in log.run_channels if parse_rel_agent(log.relative(c.topic)) is not None
     }
     drops: dict[tuple[int, int], int] = {}
     for _topic, _ns, payload in log.messages(topics):
         try:
-            out = messages.decode_out(payload, log.scenario.dim)
-        except messages.MessageError:
+            out = decode_out(payload, log.scenario.dim)
+        except MessageError:
             continue  # an older schema, or a message the run dropped too
-        for j in out.unheard if out.type == messages.OUT else ():
+        for j in out.unheard if out.type == OUT else ():
             drops[(out.src, j)] = drops.get((out.src, j), 0) + 1
     return {f"{j}->{i}": n for (i, j), n in sorted(drops.items())}
 

@@ -35,9 +35,31 @@ import msgpack
 import numpy as np
 
 from formation.analysis.logfile import LogError, RunLog, open_log
-from formation.contract import messages
 from formation.contract.errors import UserError
-from formation.contract.keys import check_run_id
+from formation.contract.keys import (
+    EVENTS,
+    LEADER_STATE,
+    WORLD_RELAY,
+    WORLD_STATE,
+    check_run_id,
+    rel_bye,
+)
+from formation.contract.messages.control import Bye, Event
+from formation.contract.messages.lockstep import (
+    HELLO,
+    OUT,
+    STALL,
+    Inbox,
+    LeaderState,
+    Out,
+    decode_inbox,
+    decode_leader,
+    decode_nbr,
+    decode_out,
+    encode_inbox,
+)
+from formation.contract.messages.recording import WorldState
+from formation.contract.messages.wire import SCHEMA_VERSION, MessageError, unpack
 from formation.leader.core import LeaderCore
 from formation.transport.options import ZenohOptions
 from formation.transport.session import declare_publisher, open_session
@@ -260,13 +282,13 @@ class _Verifier:
         self.counts: dict[str, int] = {}  # messages in the log, per key (relative)
         self.streams: dict[tuple[str, Any], list[_Instance]] = {}
         self.inboxes: dict[int, dict[int, tuple[bytes, int]]] = {i: {} for i in self.ids}
-        self.outs: dict[int, list[tuple[int, int, messages.Out]]] = {
+        self.outs: dict[int, list[tuple[int, int, Out]]] = {
             i: [] for i in self.ids
         }  # (instance, seq, out)
-        self.states: dict[int, messages.WorldState] = {}
-        self.leader_batches: list[tuple[int, list[messages.LeaderState]]] = []
-        self.events: list[dict[str, Any]] = []  # the world's, in its order
-        self.byes: list[tuple[str, dict[str, Any]]] = []
+        self.states: dict[int, WorldState] = {}
+        self.leader_batches: list[tuple[int, list[LeaderState]]] = []
+        self.events: list[Event] = []  # the world's, in its order
+        self.byes: list[tuple[str, Bye]] = []
         # what the checks work out
         self.K = 0  # the run's last tick
         self.aborted = False
@@ -278,7 +300,7 @@ class _Verifier:
         self.used = np.zeros(
             (0, self.n), dtype=bool
         )  # [k, i]: a step of the run (the world took its out)
-        self.out_at: dict[tuple[int, int], messages.Out] = {}
+        self.out_at: dict[tuple[int, int], Out] = {}
         self.unpaired = self.checked = self.late = 0
         self.per: dict[int, dict[str, float]] = {}
         self.worst: dict[str, Any] = {"diff": 0.0, "follower": None, "tick": None, "what": None}
@@ -296,38 +318,36 @@ class _Verifier:
             try:
                 obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
                 if not isinstance(obj, dict) or not isinstance(obj.get("type"), str):
-                    raise messages.MessageError("malformed", "not a message of the run")
-                obj = messages.unpack(payload, obj["type"])
+                    raise MessageError("malformed", "not a message of the run")
+                obj = unpack(payload, obj["type"])
                 k, seq, src = obj["k"], obj["seq"], obj.get("src")
                 if parts[0] == "bye":
-                    self.byes.append((rel, messages.decode_bye(payload)))
+                    self.byes.append((rel, Bye.decode(payload)))
                     continue
                 if len(parts) == 3 and parts[:2] == ["world", "to"]:
-                    self.on_inbox(
-                        rel, int(parts[2]), payload, messages.decode_inbox(payload, dim), src
-                    )
+                    self.on_inbox(rel, int(parts[2]), payload, decode_inbox(payload, dim), src)
                 elif len(parts) == 3 and parts[0] == "agent" and parts[2] == "out":
-                    out = messages.decode_out(payload, dim)
+                    out = decode_out(payload, dim)
                     self.on_out(rel, int(parts[1]), out)
                     continue  # on_out numbers it (a restarted follower numbers from 0 again)
                 elif len(parts) == 3 and parts[0] == "agent" and parts[2] == "nbr":  # --direct only
-                    nbr = messages.decode_nbr(payload, dim)
+                    nbr = decode_nbr(payload, dim)
                     self.number(rel, src, seq, k, restart=nbr.seq == 0)
                     continue
-                elif rel == "world/state":
-                    st = messages.decode_world_state(payload)
+                elif rel == WORLD_STATE:
+                    st = WorldState.decode(payload)
                     if st.k in self.states:
                         self.tally.fail(
                             "states", st.k, f"world/state: two states of tick {st.k} (seq {seq})"
                         )
                     else:
                         self.states[st.k] = st
-                elif rel == "leader/state":
-                    self.leader_batches.append((seq, messages.decode_leader(payload, dim)))
-                elif rel == "events" and src == "world":
-                    self.events.append(messages.decode_event(payload))
+                elif rel == LEADER_STATE:
+                    self.leader_batches.append((seq, decode_leader(payload, dim)))
+                elif rel == EVENTS and src == "world":
+                    self.events.append(Event.decode(payload))
                 self.number(rel, src, seq, k, restart=False)
-            except (messages.MessageError, ValueError) as exc:
+            except (MessageError, ValueError) as exc:
                 raise LogError(f"{log.path}: a {rel} message does not decode ({exc})") from None
 
     def number(self, rel: str, src: Any, seq: int, k: int, restart: bool) -> int:
@@ -362,7 +382,7 @@ class _Verifier:
         cur.last_k = k
         return len(insts) - 1
 
-    def on_inbox(self, rel: str, i: int, payload: bytes, box: messages.Inbox, src: Any) -> None:
+    def on_inbox(self, rel: str, i: int, payload: bytes, box: Inbox, src: Any) -> None:
         if i not in self.inboxes:
             self.tally.fail(
                 "sequence",
@@ -388,7 +408,7 @@ class _Verifier:
             return
         self.inboxes[i][box.k] = (payload, box.seq)
 
-    def on_out(self, rel: str, i: int, out: messages.Out) -> None:
+    def on_out(self, rel: str, i: int, out: Out) -> None:
         if i not in self.outs or out.src != i:
             self.tally.fail(
                 "sequence",
@@ -397,8 +417,8 @@ class _Verifier:
                 f"{out.src!r}: not follower {i} of the scenario",
             )
             return
-        inst = self.number(rel, i, out.seq, out.k, restart=out.type == messages.HELLO)
-        if out.seq == 0 and out.type != messages.HELLO:
+        inst = self.number(rel, i, out.seq, out.k, restart=out.type == HELLO)
+        if out.seq == 0 and out.type != HELLO:
             self.tally.fail(
                 "sequence",
                 out.k,
@@ -411,8 +431,8 @@ class _Verifier:
     def extent(self) -> int:
         """The last tick K of the run: the world's 'end' (= run.ticks) or 'abort' event."""
         t = self.tally
-        ends = [e for e in self.events if e["event"] in ("end", "abort")]
-        self.aborted = bool(ends) and ends[0]["event"] == "abort"
+        ends = [e for e in self.events if e.name in ("end", "abort")]
+        self.aborted = bool(ends) and ends[0].name == "abort"
         if not ends:
             last = max(self.states, default=0)
             t.fail(
@@ -421,7 +441,7 @@ class _Verifier:
                 "events: the world's end of the run ('end' or 'abort') is not in the log",
             )
             return last
-        end = ends[0]["k"]
+        end = ends[0].k
         if not self.aborted and end != self.sc.run.ticks:
             t.fail(
                 "states",
@@ -437,13 +457,13 @@ class _Verifier:
         flags and the world's lost / rejoin events; and that the flags change only by an event."""
         t = self.tally
         evs = self.evs
-        for e in sorted(self.events, key=lambda e: e["seq"]):
-            fid = e.get("follower")
-            if e["event"] in ("lost", "rejoin", "abort") and fid in self.inboxes:
-                kind = "rejoin" if e["event"] == "rejoin" else "lost"
-                evs.setdefault((fid, e["k"]), []).append(kind)
+        for e in sorted(self.events, key=lambda e: e.seq):
+            fid = e.follower
+            if e.name in ("lost", "rejoin", "abort") and fid in self.inboxes:
+                kind = "rejoin" if e.name == "rejoin" else "lost"
+                evs.setdefault((fid, e.k), []).append(kind)
                 if kind == "rejoin":
-                    self.rejoins[fid].append(e["k"])
+                    self.rejoins[fid].append(e.k)
         # midlost: lost during tick k, after its inbox went out (frozen past the deadline, gone)
         self.midlost = np.zeros((K + 1, self.n), dtype=bool)
         self.used = np.zeros(
@@ -497,24 +517,26 @@ class _Verifier:
         """Every publisher's final count (its bye) against its messages in the log, and the
         recorder's counts per key against the log's."""
         t = self.tally
-        got = {rel[4:]: obj for rel, obj in self.byes}
+        got = {rel.removeprefix(rel_bye("")): bye for rel, bye in self.byes}
         world = got.get("world")
         # The orchestrator says bye once the run has ended; a run that aborted is stopped without it.
         want = ({"world"} if self.aborted else {"world", "orchestrator"}) | set(
-            map(str, (world or {}).get("counters", {}).get("byes", []))
+            map(str, world.counters.get("byes", []) if world is not None else [])
         )
         end_k = max(self.states, default=0)
         for name in sorted(want):
             if name not in got:
-                t.fail("ends", end_k, f"bye/{name}: the final counts of {name} are not in the log")
-        for rel, obj in self.byes:
-            src = obj.get("src")
-            sent = obj["counters"].get("sent_by_key") or {}
+                t.fail(
+                    "ends", end_k, f"{rel_bye(name)}: the final counts of {name} are not in the log"
+                )
+        for rel, bye in self.byes:
+            src = bye.src
+            sent = bye.counters.get("sent_by_key") or {}
             if not isinstance(sent, dict):
-                t.fail("ends", obj["k"], f"{rel}: its 'sent_by_key' is not a map")
+                t.fail("ends", bye.k, f"{rel}: its 'sent_by_key' is not a map")
                 continue
             for key, count in sorted(sent.items()):
-                if key == "world/relay" or not isinstance(count, int):
+                if key == WORLD_RELAY or not isinstance(count, int):
                     continue  # the relay is transport, not in the log (docs/logs.md)
                 insts = self.streams.get((key, src), [])
                 have = [inst.last + 1 for inst in insts]
@@ -529,7 +551,7 @@ class _Verifier:
                     )
                     t.fail(
                         "ends",
-                        obj["k"],
+                        bye.k,
                         f"{key}: its publisher ({src}) says in {rel} it sent {count}, the "
                         f"log holds {held}: {what}",
                     )
@@ -606,7 +628,7 @@ class _Verifier:
         answered: dict[int, dict[int, int]] = {i: {} for i in self.ids}
         for i in self.ids:
             for _inst, seq, out in self.outs[i]:
-                if out.type == messages.HELLO:
+                if out.type == HELLO:
                     continue
                 if out.k in answered[i]:
                     t.fail(
@@ -688,26 +710,26 @@ class _Verifier:
         estimates."""
         data: dict[int, dict[int, tuple[Any, Any, Any, Any]]] = {i: {} for i in self.ids}
         for j in self.ids:
-            hello: messages.Out | None = None
+            hello: Out | None = None
             first_of: set[int] = set()
             for inst, _seq, out in self.outs[j]:
-                if out.type == messages.HELLO:
+                if out.type == HELLO:
                     hello = out
-                elif out.type == messages.OUT:
+                elif out.type == OUT:
                     data[j][out.k + 1] = (out.p, out.v, out.p0hat, out.v0hat)
                     if inst not in first_of and hello is not None and out.k in self.inboxes[j]:
                         first_of.add(inst)  # the first tick of this process: its data went at once
-                        box = messages.decode_inbox(self.inboxes[j][out.k][0], self.dim)
+                        box = decode_inbox(self.inboxes[j][out.k][0], self.dim)
                         data[j][out.k] = (box.p, box.v, hello.p0hat, hello.v0hat)
         return data
 
     def heard(
         self,
         i: int,
-        out: messages.Out,
-        box: messages.Inbox,
+        out: Out,
+        box: Inbox,
         data: dict[int, dict[int, tuple[Any, Any, Any, Any]]],
-    ) -> messages.Inbox | str:
+    ) -> Inbox | str:
         """The inbox as follower i's law took it, or why it cannot be rebuilt from the log."""
         rows: list[list[float]] = []
         delayed: list[tuple[int, int]] = []
@@ -748,10 +770,10 @@ class _Verifier:
             for _inst, seq, out in self.outs[
                 i
             ]:  # in the follower's own order: hello, out 0, out 1, ...
-                if out.type == messages.HELLO:
+                if out.type == HELLO:
                     state = (out.p0hat, out.v0hat)
                     continue
-                if out.type == messages.STALL:
+                if out.type == STALL:
                     continue  # no step: the run stopped at that tick (the path failed)
                 box = self.inboxes[i].get(out.k)
                 if box is None or state is None:
@@ -764,7 +786,7 @@ class _Verifier:
                         )
                     state = (out.p0hat, out.v0hat)
                     continue  # (no inbox: the pairing check names it)
-                heard = self.heard(i, out, messages.decode_inbox(box[0], self.dim), data)
+                heard = self.heard(i, out, decode_inbox(box[0], self.dim), data)
                 if isinstance(heard, str):
                     t.fail(
                         "law",
@@ -811,12 +833,12 @@ class _Verifier:
         t = self.tally
         for j in self.ids:
             for _inst, seq, out in self.outs[j]:
-                if out.type != messages.OUT:
+                if out.type != OUT:
                     continue
                 nxt = self.inboxes[j].get(out.k + 1)
                 if nxt is None:
                     continue  # lost, or the end of the run
-                box = messages.decode_inbox(nxt[0], self.dim)
+                box = decode_inbox(nxt[0], self.dim)
                 if _bits_differ(out.p, box.p) or _bits_differ(out.v, box.v):
                     t.fail(
                         "reports",
@@ -828,16 +850,16 @@ class _Verifier:
                 else:
                     t.ok("reports")
 
-    def hellos(self) -> dict[tuple[int, int], messages.Out]:
+    def hellos(self) -> dict[tuple[int, int], Out]:
         """The hello each rejoin brought in: follower i's r-th rejoin is its (r+1)-th process."""
-        firsts: dict[int, list[messages.Out]] = {i: [] for i in self.ids}
+        firsts: dict[int, list[Out]] = {i: [] for i in self.ids}
         for i in self.ids:
             seen = set()
             for inst, _seq, out in self.outs[i]:
-                if inst not in seen and out.type == messages.HELLO:
+                if inst not in seen and out.type == HELLO:
                     seen.add(inst)
                     firsts[i].append(out)
-        out: dict[tuple[int, int], messages.Out] = {}
+        out: dict[tuple[int, int], Out] = {}
         for i in self.ids:
             for r, k in enumerate(self.rejoins[i], start=1):
                 if r < len(firsts[i]):
@@ -897,13 +919,13 @@ class _Verifier:
                 box = boxes[idx]
                 if rec is None or box is None:
                     continue  # (pairing and coverage name it)
-                want = messages.encode_inbox(box, rec[1])
+                want = encode_inbox(box, rec[1])
                 if want == rec[0]:
                     t.ok("inboxes")
                     continue
                 a, b = (
-                    messages.decode_inbox(want, self.dim),
-                    messages.decode_inbox(rec[0], self.dim),
+                    decode_inbox(want, self.dim),
+                    decode_inbox(rec[0], self.dim),
                 )
                 field = next(
                     (
@@ -983,9 +1005,7 @@ class _Verifier:
             else:
                 t.ok("integration")
 
-    def compare_links(
-        self, k: int, edge_state: Any, leader_up: Any, st: messages.WorldState
-    ) -> None:
+    def compare_links(self, k: int, edge_state: Any, leader_up: Any, st: WorldState) -> None:
         if np.array_equal(edge_state, st.link_state) and np.array_equal(leader_up, st.leader_up):
             self.tally.ok("links")
             return
@@ -1003,7 +1023,7 @@ class _Verifier:
         """The leader's states as the world takes them (a batch must start at the first tick not
         held yet), re-stepped with the leader's own core, and world/state's p0, v0, u0 against them."""
         t = self.tally
-        held: dict[int, messages.LeaderState] = {}
+        held: dict[int, LeaderState] = {}
         nxt = 0
         for seq, batch in self.leader_batches:
             if batch[0].k != nxt:
@@ -1123,7 +1143,7 @@ class _Verifier:
         }
 
 
-def law_inputs(path: str) -> dict[int, list[messages.Inbox | None]]:
+def law_inputs(path: str) -> dict[int, list[Inbox | None]]:
     """Per tick, per follower (index id-1), the inbox as its law took it in a recorded run: the
     world's inbox with the rows of the neighbours' data it let through (and that was heard), as
     ``formation replay --verify`` rebuilds them; None where the log holds no step."""
@@ -1131,13 +1151,13 @@ def law_inputs(path: str) -> dict[int, list[messages.Inbox | None]]:
     v = _Verifier(log, 0.0)
     v.read()
     data = v.neighbour_data()
-    out: dict[int, list[messages.Inbox | None]] = {}
+    out: dict[int, list[Inbox | None]] = {}
     for i in v.ids:
         for _inst, _seq, step in v.outs[i]:
             box = v.inboxes[i].get(step.k)
-            if step.type != messages.OUT or box is None:
+            if step.type != OUT or box is None:
                 continue
-            heard = v.heard(i, step, messages.decode_inbox(box[0], v.dim), data)
+            heard = v.heard(i, step, decode_inbox(box[0], v.dim), data)
             if isinstance(heard, str):
                 raise LogError(f"{log.path}: follower {i}, tick {step.k}: {heard}")
             out.setdefault(step.k, [None] * v.n)[i - 1] = heard
@@ -1155,10 +1175,10 @@ def verify(path: str, tolerance: float = 0.0) -> dict[str, Any]:
         raise UserError(f"--tolerance {tolerance:g}: must be >= 0")
     log = open_log(path)
     ver = log.schema_version
-    if ver != messages.SCHEMA_VERSION:
+    if ver != SCHEMA_VERSION:
         raise LogError(
             f"{log.path}: its messages are of schema version {ver}; formation replay --verify checks "
-            f"version {messages.SCHEMA_VERSION} logs only (version 1: the world relayed the neighbours' "
+            f"version {SCHEMA_VERSION} logs only (version 1: the world relayed the neighbours' "
             "data), formation report and formation info read it"
         )
     return _Verifier(log, tolerance).run()

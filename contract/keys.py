@@ -63,52 +63,72 @@ WORLD_RELAY = "world/relay"  # recorded runs only: transport, not recorded itsel
 EVENTS = "events"
 FAULT_REQUEST = "faults/request"
 FAULT_DONE = "faults/done"
+FAULTS = "faults/**"  # both
 BUILDS = "builds"
 SCENARIO = "scenario"
 
 
-def world_to(i: int | str) -> str:
+AGENT_HEAD = "agent/"  # what every follower's keys start with (agent/<i>/out, agent/<i>/nbr)
+
+
+def rel_world_to(i: int | str) -> str:
     """``world/to/<i>`` (``*``: every follower's)."""
     return f"world/to/{i}"
 
 
-def agent_out(i: int | str) -> str:
+def rel_agent_out(i: int | str) -> str:
     return f"agent/{i}/out"
 
 
-def agent_nbr(i: int | str) -> str:
+def rel_agent_nbr(i: int | str) -> str:
     return f"agent/{i}/nbr"
 
 
-def bye(role: str, i: int | None = None) -> str:
+def parse_rel_agent(rel: str, leaf: str = "out") -> int | None:
+    """The follower id of ``agent/<i>/out`` (or ``/<leaf>``), or None if ``rel`` is not of that
+    form."""
+    tail = f"/{leaf}"
+    if not rel.startswith(AGENT_HEAD) or not rel.endswith(tail):
+        return None
+    middle = rel[len(AGENT_HEAD) : -len(tail)]
+    return int(middle) if middle.isdigit() else None
+
+
+def rel_bye(role: str, i: int | None = None) -> str:
     """``bye/<role>`` or ``bye/agent/<i>`` (``bye/**``: everyone's)."""
     return f"bye/{role}" + (f"/{i}" if i is not None else "")
 
 
-def heartbeat(role: str) -> str:
+def rel_heartbeat(role: str) -> str:
     return f"heartbeat/{role}"
 
 
-def alive(role: str, i: int | None = None) -> str:
+def rel_alive(role: str, i: int | None = None) -> str:
     """A liveliness token: ``alive/<role>`` or ``alive/agent/<i>``."""
     return f"alive/{role}" + (f"/{i}" if i is not None else "")
 
 
 # The keys each role publishes (puts, and the liveliness token it declares), after the run's
-# prefix: what the access control of a TLS run (orchestrator/placement.py) lets only the hosts of
-# that role publish. ``world/**`` is world/to/<i>, world/clock, world/progress, world/state and
+# prefix: what the access control of a TLS run lets only the hosts of that role publish. ``world/**`` is world/to/<i>, world/clock, world/progress, world/state and
 # world/relay. The scenario is the orchestrator's queryable: its replies are not puts.
 PUBLISHES: dict[str, tuple[str, ...]] = {
-    "world": ("world/**", EVENTS, FAULT_REQUEST, heartbeat("world"), bye("world"), alive("world")),
-    "orchestrator": (FAULT_DONE, BUILDS, bye("orchestrator"), alive("orchestrator")),
-    "recorder": (heartbeat("recorder"), alive("recorder")),
-    "leader": ("leader/**", bye("leader"), alive("leader")),
+    "world": (
+        "world/**",
+        EVENTS,
+        FAULT_REQUEST,
+        rel_heartbeat("world"),
+        rel_bye("world"),
+        rel_alive("world"),
+    ),
+    "orchestrator": (FAULT_DONE, BUILDS, rel_bye("orchestrator"), rel_alive("orchestrator")),
+    "recorder": (rel_heartbeat("recorder"), rel_alive("recorder")),
+    "leader": ("leader/**", rel_bye("leader"), rel_alive("leader")),
 }
 
 
 def follower_publishes(fid: int) -> tuple[str, ...]:
     """What follower fid publishes: ``agent/<fid>/out`` and ``/nbr``, its bye, its token."""
-    return (f"agent/{fid}/**", bye("agent", fid), alive("agent", fid))
+    return (f"agent/{fid}/**", rel_bye("agent", fid), rel_alive("agent", fid))
 
 
 @dataclass(frozen=True)
@@ -131,22 +151,22 @@ class Keys:
         return f"{self.prefix}/**"
 
     def world_to(self, i: int) -> str:
-        return self.at(world_to(i))
+        return self.at(rel_world_to(i))
 
     @property
     def world_to_all(self) -> str:
-        return self.at(world_to("*"))
+        return self.at(rel_world_to("*"))
 
     def agent_out(self, i: int) -> str:
-        return self.at(agent_out(i))
+        return self.at(rel_agent_out(i))
 
     @property
     def agent_out_all(self) -> str:
-        return self.at(agent_out("*"))
+        return self.at(rel_agent_out("*"))
 
     def agent_nbr(self, i: int) -> str:
         """Follower i's data for its graph neighbours (only they subscribe)."""
-        return self.at(agent_nbr(i))
+        return self.at(rel_agent_nbr(i))
 
     @property
     def leader_state(self) -> str:
@@ -189,11 +209,11 @@ class Keys:
 
     def heartbeat(self, role: str) -> str:
         """The heartbeat of the world's or the recorder's loop (docs/faults.md: frozen ones)."""
-        return self.at(heartbeat(role))
+        return self.at(rel_heartbeat(role))
 
     @property
     def heartbeat_all(self) -> str:
-        return self.at(heartbeat("*"))
+        return self.at(rel_heartbeat("*"))
 
     @property
     def builds(self) -> str:
@@ -201,22 +221,22 @@ class Keys:
         return self.at(BUILDS)
 
     def bye(self, role: str, i: int | None = None) -> str:
-        return self.at(bye(role, i))
+        return self.at(rel_bye(role, i))
 
     @property
     def bye_all(self) -> str:
-        return self.at(bye("**"))
+        return self.at(rel_bye("**"))
 
     def alive(self, role: str, i: int | None = None) -> str:
-        return self.at(alive(role, i))
+        return self.at(rel_alive(role, i))
 
     @property
     def alive_all(self) -> str:
-        return self.at(alive("**"))
+        return self.at(rel_alive("**"))
 
     def parse_alive(self, key: str) -> tuple[str, int | None] | None:
         """('agent', 3) for ``.../alive/agent/3``, ('world', None) for ``.../alive/world``."""
-        head = self.at(alive(""))
+        head = self.at(rel_alive(""))
         if not key.startswith(head):
             return None
         parts = key[len(head) :].split("/")
@@ -229,11 +249,8 @@ class Keys:
     def parse_agent_out(self, key: str, leaf: str = "out") -> int | None:
         """The follower id of ``.../agent/<i>/out`` (or ``/<leaf>``), or None if the key is not of
         that form."""
-        head, tail = f"{self.prefix}/agent/", f"/{leaf}"
-        if not key.startswith(head) or not key.endswith(tail):
-            return None
-        middle = key[len(head) : -len(tail)]
-        return int(middle) if middle.isdigit() else None
+        head = f"{self.prefix}/"
+        return parse_rel_agent(key[len(head) :], leaf) if key.startswith(head) else None
 
 
 def relative_key(keys: Keys, key: str) -> str | None:

@@ -3,7 +3,7 @@
 It sends its states of ticks 0 .. LEADER_AHEAD once the world is there, then, each time the
 world's clock says tick k has started (every CLOCK_EVERY ticks), those up to tick k +
 LEADER_AHEAD, in one message: ahead of the world, so the world never waits for it, and one
-message per CLOCK_EVERY ticks (``contract/messages.py``). A live leader (a joystick, another
+message per CLOCK_EVERY ticks (``contract/messages/lockstep.py``). A live leader (a joystick, another
 program) would replace ``LeaderCore.advance`` and keep this loop, with a smaller lead.
 """
 
@@ -13,8 +13,10 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
-from formation.contract import messages
-from formation.contract.keys import Keys
+from formation.contract.keys import LEADER_STATE, Keys
+from formation.contract.messages.control import Bye
+from formation.contract.messages.lockstep import LEADER_AHEAD, Clock, encode_leader
+from formation.contract.messages.wire import MessageError
 from formation.leader.core import LeaderCore
 from formation.transport.node import DeadlinePassed, NodeLoop, PeerLeft
 from formation.transport.runtime import DropCounter, add_node_args, node_main, node_session
@@ -49,7 +51,7 @@ class LeaderNode:
         core: LeaderCore,
         ticks: int,
         publish: Callable[[bytes], None],
-        ahead: int = messages.LEADER_AHEAD,
+        ahead: int = LEADER_AHEAD,
     ) -> None:
         self.core = core
         self.ticks = ticks
@@ -74,19 +76,19 @@ class LeaderNode:
             if k < self.ticks:
                 c.advance()
         self.next = last + 1
-        self.publish(messages.encode_leader(first, self.seq, states))
+        self.publish(encode_leader(first, self.seq, states))
         self.seq += 1
 
     def on_clock(self, payload: bytes) -> None:
         try:
-            clock = messages.decode_clock(payload)
-        except messages.MessageError as exc:
+            clock = Clock.decode(payload)
+        except MessageError as exc:
             self.drops.drop(exc.cause)
             return
-        if clock["end"]:
+        if clock.end:
             self.done = True
             return
-        k = clock["k"]
+        k = clock.k
         if not self.clock <= k <= self.ticks:  # clocks only move forward, within the run
             self.drops.drop("tick")
             return
@@ -108,16 +110,16 @@ def run_leader(args: argparse.Namespace) -> int:
         node.send_state()
         code = follow_clock(node, loop, keys, args.idle_timeout, args.join_timeout)
         bye_pub.put(
-            messages.encode_bye(
+            Bye(
                 node.clock,
                 node.seq,
                 "leader",
                 {
                     "dropped": node.drops.as_dict(),
                     "sent": node.seq + 1,
-                    "sent_by_key": {"leader/state": node.seq},
+                    "sent_by_key": {LEADER_STATE: node.seq},
                 },
-            )
+            ).encode()
         )  # recording
         del token
     return code

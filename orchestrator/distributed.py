@@ -24,10 +24,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from formation.contract import messages
 from formation.contract.errors import RunFailed
 from formation.contract.hosts import Placement
-from formation.contract.keys import Keys
+from formation.contract.keys import BUILDS, FAULT_DONE, Keys
+from formation.contract.messages import control
+from formation.contract.messages.wire import MessageError
 from formation.contract.scenario import Scenario
 from formation.contract.trajectory import Trajectory
 from formation.orchestrator.launch import Child, Launcher
@@ -38,9 +39,7 @@ from formation.transport.events import EventQueue, JoinTimeout, track_liveliness
 from formation.transport.options import ZenohOptions
 from formation.transport.runtime import (
     StopRequested,
-    encode_scenario,
     heartbeat_deadline,
-    scenario_key,
 )
 from formation.transport.session import declare_publisher, declare_token, open_session
 
@@ -127,16 +126,16 @@ def run_distributed(
     ok = False
     try:
         with open_session(own) as session:
-            payload = encode_scenario(scenario)
+            payload = control.ScenarioReply(scenario.source, dict(scenario.raw)).encode()
             check = BuildCheck(
                 keys.run_id,
-                scenario_key(keys),
+                keys.scenario,
                 payload,
                 lambda r: plan.where(r.role, r.follower, r.host),
                 inbox.push,
                 allow_version_mismatch,
             )
-            queryable = session.declare_queryable(scenario_key(keys), check.on_query)
+            queryable = session.declare_queryable(keys.scenario, check.on_query)
             live = session.liveliness().declare_subscriber(
                 keys.alive_all, inbox.liveliness_callback("alive"), history=True
             )
@@ -214,7 +213,7 @@ def run_distributed(
             follower.wait_joined(join_timeout)
             if rec_mod is not None:  # recording: every process's build into the log's metadata
                 follower.on_build = lambda: builds_pub.put(
-                    messages.encode_builds(0, follower.builds_sent, check.snapshot())
+                    control.Builds(0, follower.builds_sent, check.snapshot()).encode()
                 )
                 follower.publish_builds()
             follower.wait_world()
@@ -229,17 +228,17 @@ def run_distributed(
                 rec_mod is not None and rec is not None
             ):  # recording: the orchestrator's bye, then the counts
                 rec_bye.put(
-                    messages.encode_bye(
+                    control.Bye(
                         max(follower.last_tick, 0),
                         0,
                         "orchestrator",
                         {
                             "sent_by_key": {
-                                "faults/done": injector.seq,
-                                "builds": follower.builds_sent,
+                                FAULT_DONE: injector.seq,
+                                BUILDS: follower.builds_sent,
                             }
                         },
-                    )
+                    ).encode()
                 )
                 info.update(rec_mod.collect(follower, rec.name, rec_summary, recording))
             follower.wait_others(3.0)
@@ -344,22 +343,22 @@ class RunFollower:
             self._on_build(tag, key, payload.decode(errors="replace"))
         elif tag == "heartbeat":
             try:
-                beat = messages.decode_heartbeat(payload)
-            except messages.MessageError:
+                beat = control.Heartbeat.decode(payload)
+            except MessageError:
                 return
-            self.heartbeat_at[beat["src"]] = (time.monotonic(), beat["k"])
+            self.heartbeat_at[beat.src] = (time.monotonic(), beat.k)
         elif tag == "progress":
             try:
-                msg = messages.decode_progress(payload)
-            except messages.MessageError:
+                msg = control.Progress.decode(payload)
+            except MessageError:
                 return
             if self.tick0_at is None:
                 self.tick0_at = time.monotonic()
                 if self.on_tick0 is not None:
                     self.on_tick0()
-            self.last_tick = msg["k"]
+            self.last_tick = msg.k
             if self.progress is not None:
-                self.progress(msg["k"], msg["ticks"])
+                self.progress(msg.k, msg.ticks)
 
     def _on_build(self, tag: str, name: str, line: str) -> None:
         """A process's build, checked by the orchestrator's BuildCheck (orchestrator/versions.py)."""
@@ -626,10 +625,10 @@ class FaultInjector:
 
     def execute(self, payload: bytes) -> None:
         try:
-            req = messages.decode_fault(payload)
-        except messages.MessageError:
+            req = control.Fault.decode(payload)
+        except MessageError:
             return
-        action, role, fid = req["action"], req["role"], req["follower"]
+        action, role, fid = req.action, req.role, req.follower
         ok, detail = True, ""
         child = self.launcher.current(role, fid if role == "agent" else None)
         if action == "restart":
@@ -648,14 +647,14 @@ class FaultInjector:
             child.expected_exit = role == "agent"
             self.launcher.signal(child, signal.SIGSTOP)
             timer = threading.Timer(
-                float(req["duration"]), self.launcher.signal, (child, signal.SIGCONT)
+                float(req.duration), self.launcher.signal, (child, signal.SIGCONT)
             )
             timer.daemon = True
             timer.start()
             self.timers.append(timer)
         self.done.append(
             {
-                "k": req["k"],
+                "k": req.k,
                 "action": action,
                 "role": role,
                 "follower": fid,
@@ -664,9 +663,7 @@ class FaultInjector:
             }
         )
         if role != "world":
-            self.reply(
-                messages.encode_fault_done(req["k"], self.seq, action, role, fid, ok, detail)
-            )
+            self.reply(control.FaultDone(req.k, self.seq, action, role, fid, ok, detail).encode())
             self.seq += 1
 
     def cancel(self) -> None:

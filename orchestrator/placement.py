@@ -26,6 +26,7 @@ from pathlib import Path
 
 from formation.contract.errors import UserError
 from formation.contract.hosts import MANUAL, Host, Placement
+from formation.contract.keys import PUBLISHES, follower_publishes
 from formation.transport.options import ZenohOptions
 from formation.transport.ports import bind_address, free_port_for, free_tcp_port, port_is_free
 from formation.transport.tls import check_tls_dir
@@ -313,26 +314,6 @@ def tls_names(tls_dir: str) -> list[str]:
     )
 
 
-# The keys a process publishes (and the liveliness token it declares), of any run: formation/*/...
-_ROLE_KEYS = {
-    "world": (
-        "world/**",
-        "events",
-        "faults/request",
-        "heartbeat/world",
-        "bye/world",
-        "alive/world",
-    ),
-    "orchestrator": ("faults/done", "builds", "bye/orchestrator", "alive/orchestrator"),
-    "recorder": ("heartbeat/recorder", "alive/recorder"),
-    "leader": ("leader/**", "bye/leader", "alive/leader"),
-}
-
-
-def _follower_keys(fid: int) -> tuple[str, ...]:
-    return (f"agent/{fid}/**", f"bye/agent/{fid}", f"alive/agent/{fid}")
-
-
 def publish_acl(
     placement: Placement,
     home: str,
@@ -356,8 +337,8 @@ def publish_acl(
             fid for fid in followers if placement.used and placement.host_of("agent", fid) == name
         }
         own |= set(manual)  # started by hand: wherever a person starts them
-        denied = [k for fid in followers if fid not in own for k in _follower_keys(fid)]
-        for role, keys in _ROLE_KEYS.items():
+        denied = [k for fid in followers if fid not in own for k in follower_publishes(fid)]
+        for role, keys in PUBLISHES.items():
             if not (role == "leader" and placement.used and placement.leader == name):
                 denied += keys
         rule = f"not-of-{name}"

@@ -18,6 +18,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+from formation.contract.messages.control import ProcessBuild
 from formation.contract.version import BuildInfo, JoinRequest, build_info, decode_join_request
 
 # The tags it pushes onto the orchestrator's queue (key: the process's name, payload: the line).
@@ -51,8 +52,8 @@ class BuildCheck:
         self.allow_mismatch = allow_mismatch
         self.own = build_info()
         self._lock = threading.Lock()
-        self.builds: dict[str, dict[str, Any]] = {
-            "orchestrator": {**self.own.as_dict(), "host": platform.node(), "where": "on this host"}
+        self.builds: dict[str, ProcessBuild] = {
+            "orchestrator": ProcessBuild(self.own, platform.node(), "on this host")
         }
 
     def on_query(self, query: Any) -> None:
@@ -92,17 +93,14 @@ class BuildCheck:
             while name in self.builds:
                 n += 1
                 name = f"{request.name} #{n}"
-            self.builds[name] = {
-                **request.build.as_dict(),
-                "host": request.host,
-                "pid": request.pid,
-                "where": self.where(request),
-            }
+            self.builds[name] = ProcessBuild(
+                request.build, request.host, self.where(request), request.pid
+            )
             return name
 
-    def snapshot(self) -> dict[str, dict[str, Any]]:
+    def snapshot(self) -> dict[str, ProcessBuild]:
         with self._lock:
-            return {name: dict(entry) for name, entry in self.builds.items()}
+            return dict(self.builds)
 
 
 def mismatch_line(name: str, where: str, theirs: BuildInfo, own: BuildInfo) -> str:

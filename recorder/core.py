@@ -40,7 +40,21 @@ from typing import IO, Any
 import msgpack
 from msgpack import unpackb
 
-from formation.contract.keys import Keys
+from formation.contract.keys import (
+    AGENT_HEAD,
+    EVENTS,
+    FAULT_DONE,
+    FAULT_REQUEST,
+    LEADER_STATE,
+    WORLD_CLOCK,
+    WORLD_PROGRESS,
+    WORLD_RELAY,
+    WORLD_STATE,
+    Keys,
+    rel_alive,
+    rel_bye,
+    rel_world_to,
+)
 from formation.contract.logformat import (
     LIVELINESS_TOPIC,
     LOG_FORMAT,
@@ -50,28 +64,25 @@ from formation.contract.logformat import (
     META_SCENARIO,
     RAW_ENCODING,
 )
-from formation.contract.messages import SCHEMA_VERSION
+from formation.contract.messages.wire import SCHEMA_VERSION
 from formation.contract.scenario import Scenario
 from formation.contract.version import build_info
 from formation.recorder.sinks import CHUNK_BYTES, Sink, foxglove_available, open_sink
 
 FLUSH_EVERY_S = 0.2
 BYE_GRACE_S = 3.0  # after the orchestrator's bye, how long to wait for the byes still in flight
-RELAY_KEY = (
-    "world/relay"  # the world's copies of each tick's lockstep messages (not recorded itself)
-)
 
 _SCHEMAS = (
-    ("world/to/", "formation.inbox"),
-    ("agent/", "formation.out"),
-    ("leader/state", "formation.leader"),
-    ("world/clock", "formation.clock"),
-    ("world/progress", "formation.progress"),
-    ("world/state", "formation.state"),
-    ("events", "formation.event"),
-    ("faults/request", "formation.fault"),
-    ("faults/done", "formation.fault_done"),
-    ("bye/", "formation.bye"),
+    (rel_world_to(""), "formation.inbox"),
+    (AGENT_HEAD, "formation.out"),
+    (LEADER_STATE, "formation.leader"),
+    (WORLD_CLOCK, "formation.clock"),
+    (WORLD_PROGRESS, "formation.progress"),
+    (WORLD_STATE, "formation.state"),
+    (EVENTS, "formation.event"),
+    (FAULT_REQUEST, "formation.fault"),
+    (FAULT_DONE, "formation.fault_done"),
+    (rel_bye(""), "formation.bye"),
 )
 
 
@@ -266,7 +277,7 @@ class RecorderCore:
             "seed": str(sc.run.seed),
             "started_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
             "host": platform.node(),
-            "schema_version": str(SCHEMA_VERSION),  # of the run's messages (contract/messages.py)
+            "schema_version": str(SCHEMA_VERSION),  # of the run's messages (contract/messages/)
             **versions(),
             **(extra or {}),
         }
@@ -287,7 +298,7 @@ class RecorderCore:
         if self.closed:
             return
         rel = key.removeprefix(self.head)
-        if rel == RELAY_KEY:
+        if rel == WORLD_RELAY:
             self._on_relay(payload)
         else:
             self._record(rel, key, payload)
@@ -316,10 +327,14 @@ class RecorderCore:
             self.undecodable[rel] = self.undecodable.get(rel, 0) + 1
             return
         src = obj.get("src")
-        if rel.startswith("bye/"):
+        bye_head = rel_bye("")
+        if rel.startswith(bye_head):
             counters = obj.get("counters")
-            self.byes[rel[4:]] = {"src": src, **(counters if isinstance(counters, dict) else {})}
-            if rel == "bye/orchestrator":
+            self.byes[rel[len(bye_head) :]] = {
+                "src": src,
+                **(counters if isinstance(counters, dict) else {}),
+            }
+            if rel == rel_bye("orchestrator"):
                 self.orchestrator_bye_at = time.monotonic()
             return
         seq = obj["seq"]
@@ -347,51 +362,48 @@ class RecorderCore:
 
     def _on_relay(self, payload: bytes) -> None:
         """The world's copies of a tick's lockstep messages: each is recorded as if received."""
-        from formation.contract import messages
+        from formation.contract.messages.recording import Relay
+        from formation.contract.messages.wire import MessageError
 
         try:
-            obj, msgs = messages.decode_relay(payload)
-        except messages.MessageError:
-            self.undecodable[RELAY_KEY] = self.undecodable.get(RELAY_KEY, 0) + 1
+            relay = Relay.decode(payload)
+        except MessageError:
+            self.undecodable[WORLD_RELAY] = self.undecodable.get(WORLD_RELAY, 0) + 1
             return
-        seq = obj["seq"]
+        seq = relay.seq
         if seq != self.relay_next:
             self.relay_lost += max(seq - self.relay_next, 0)
         self.relay_next = seq + 1
-        for rel, data in msgs:
+        for rel, data in relay.msgs:
             self._record(rel, None, data)
 
     def _on_builds(self, payload: bytes) -> None:
         """Every process's build as the orchestrator checked it at join, and the recorder's own:
         the metadata record ``formation.builds`` (one line per process, and all of it as JSON)."""
-        from formation.contract import messages
+        from formation.contract.messages.control import Builds, ProcessBuild
+        from formation.contract.messages.wire import MessageError
 
         try:
-            builds = messages.decode_builds(payload)
-        except messages.MessageError:
+            builds = Builds.decode(payload).builds
+        except MessageError:
             return
-        builds = {
-            **builds,
-            "recorder": {
-                **build_info().as_dict(),
-                "host": platform.node(),
-                "where": "on this host",
-            },
-        }
+        builds = {**builds, "recorder": ProcessBuild(build_info(), platform.node(), "on this host")}
         lines = {
-            name: f"{b.get('version')} (commit {b.get('commit')}, sources {b.get('sources')}) "
-            f"{b.get('where', '')}".strip()
+            name: f"{b.build.version} (commit {b.build.commit}, sources {b.build.sources}) "
+            f"{b.where}".strip()
             for name, b in builds.items()
         }
-        self.write_metadata(META_BUILDS, {**lines, "json": json.dumps(builds, sort_keys=True)})
+        as_json = json.dumps({name: b.as_dict() for name, b in builds.items()}, sort_keys=True)
+        self.write_metadata(META_BUILDS, {**lines, "json": as_json})
 
     def _on_state(self, payload: bytes, obj: dict[str, Any], log_ns: int) -> None:
         """A tick's world state: its /metrics message, and a scene frame every few ticks."""
-        from formation.contract import messages
+        from formation.contract.messages.recording import WorldState
+        from formation.contract.messages.wire import MessageError
 
         try:
-            st = messages.decode_world_state(payload)
-        except messages.MessageError:
+            st = WorldState.decode(payload)
+        except MessageError:
             return
         if st.p.shape[0] != self.scenario.n or st.link_state.shape[0] != len(
             self.scenario.topology.edges
@@ -414,7 +426,7 @@ class RecorderCore:
         rel = key.removeprefix(self.head)
         if alive:
             self.present.add(rel)
-            if rel == "alive/orchestrator":
+            if rel == rel_alive("orchestrator"):
                 self.seen_orchestrator = True
         else:
             self.present.discard(rel)
@@ -466,7 +478,7 @@ class RecorderCore:
                 if not isinstance(count, int):
                     continue
                 if (
-                    rel == RELAY_KEY
+                    rel == WORLD_RELAY
                 ):  # transport, not a message of the run: its loss shows per key too
                     relay_lost += max(count - self.relay_next, 0)
                     continue
@@ -490,7 +502,7 @@ class RecorderCore:
                     "all but the last checked by sequence numbers only"
                 )
         for name in missing_byes:
-            unverified.append(f"bye/{name}: not received")
+            unverified.append(f"{rel_bye(name)}: not received")
         lost_by_key = {k: v for k, v in sorted(lost_by_key.items()) if v}
         lost = sum(lost_by_key.values())
         recorded = sum(self.received.values())

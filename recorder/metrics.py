@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from formation.contract.geometry import closest_pair
-from formation.contract.messages import WorldState
+from formation.contract.messages.recording import WorldState
 from formation.contract.scenario import Scenario
 
 METRICS_TOPIC = "/metrics"

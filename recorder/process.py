@@ -28,10 +28,20 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TypeVar
 
-from formation.contract.keys import Keys, check_run_id
+from formation.contract.keys import (
+    BUILDS,
+    EVENTS,
+    FAULTS,
+    WORLD_PROGRESS,
+    WORLD_RELAY,
+    Keys,
+    check_run_id,
+    rel_bye,
+    rel_heartbeat,
+)
 from formation.contract.scenario import scenario_from_dict
 from formation.contract.version import build_info
-from formation.recorder.core import FLUSH_EVERY_S, RELAY_KEY, RecorderCore
+from formation.recorder.core import FLUSH_EVERY_S, RecorderCore
 from formation.transport.lifetime import StopRequested, die_with_parent, install_stop_signals
 from formation.transport.node import BatchedQueue, DeadlinePassed, NodeLoop, PeerLeft
 from formation.transport.options import add_zenoh_args, options_from_args
@@ -45,7 +55,14 @@ EXIT_LOST = 5
 NICE = 10  # once it listens, the recorder yields the CPU to the run's critical path (it has slack)
 BATCH_S = 0.005  # how often the recorder takes what Zenoh has queued for it
 # What the recorder subscribes to besides world/relay: the keys that are not relayed.
-DIRECT_KEYS = ("events", "faults/**", "bye/**", "world/progress", "builds", "heartbeat/world")
+DIRECT_KEYS = (
+    EVENTS,
+    FAULTS,
+    rel_bye("**"),
+    WORLD_PROGRESS,
+    BUILDS,
+    rel_heartbeat("world"),
+)
 FIFO_DEPTH = (
     1 << 14
 )  # samples Zenoh may queue for the recorder (beyond: backpressure, nothing dropped)
@@ -115,8 +132,8 @@ def run_recorder(args: argparse.Namespace) -> int:
         if args.direct:  # every key by itself (costs a delivery per message: docs/logs.md)
             loop.subscribe(keys.everything, record)
         else:
-            for k in (RELAY_KEY, *DIRECT_KEYS):
-                loop.subscribe(f"{keys.prefix}/{k}", record)
+            for rel in (WORLD_RELAY, *DIRECT_KEYS):
+                loop.subscribe(keys.at(rel), record)
         loop.subscribe_liveliness(keys.alive_all)
         loop.on_liveliness = guarded(core, core.on_liveliness)
         loop.every(FLUSH_EVERY_S, core.maybe_flush)

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from formation.contract.messages import WorldState
+from formation.contract.messages.recording import WorldState
 from formation.contract.scenario import Scenario
 
 if TYPE_CHECKING:

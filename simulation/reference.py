@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from formation.agent.core import AgentCore
-from formation.contract.messages import Inbox, NbrData
+from formation.contract.messages.lockstep import Inbox, NbrData
 from formation.contract.scenario import Scenario
 from formation.contract.trajectory import Trajectory
 from formation.leader.core import LeaderCore

@@ -22,8 +22,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from formation.contract import messages
 from formation.contract.keys import Keys
+from formation.contract.messages.control import Progress
+from formation.contract.messages.lockstep import Clock, encode_nbr, encode_out
+from formation.contract.messages.wire import SCHEMA_VERSION, pack
 from formation.contract.scenario import load_scenario
 from formation.contract.trajectory import Trajectory
 from formation.orchestrator.api import run, simulate
@@ -244,12 +246,12 @@ class Injector(ReportingThread):
                 if item[0] == "alive" and item[2].upper().endswith(b"PUT"):
                     seen.add(item[1])
                 elif item[0] == "clock":
-                    k = messages.decode_clock(item[2])["k"]
+                    k = Clock.decode(item[2]).k
             self.at = k
             z = [0.0] * m
-            bad_version = messages.pack(
+            bad_version = pack(
                 {
-                    "ver": messages.SCHEMA_VERSION + 1,
+                    "ver": SCHEMA_VERSION + 1,
                     "type": "out",
                     "k": k + 2,
                     "seq": 0,
@@ -259,7 +261,7 @@ class Injector(ReportingThread):
                     "v0hat": z,
                 }
             )
-            bad_version_inbox = messages.pack(
+            bad_version_inbox = pack(
                 {"ver": 0, "type": "inbox", "k": k + 2, "seq": 0, "src": "world"}
             )
             z3 = np.zeros(m)
@@ -269,20 +271,17 @@ class Injector(ReportingThread):
                 (keys.world_to(3), b"\xc1 garbage \x00\xff"),  # agent 3: undecodable
                 (
                     keys.agent_out(99),
-                    messages.encode_out(k + 2, 0, 99, big, z3, z3, z3, z3),
+                    encode_out(k + 2, 0, 99, big, z3, z3, z3, z3),
                 ),  # world: sender
                 (
                     keys.agent_out(2),
-                    messages.encode_out(k + 2, 0, 3, big, z3, z3, z3, z3),
+                    encode_out(k + 2, 0, 3, big, z3, z3, z3, z3),
                 ),  # world: sender (src != key)
                 (keys.agent_out(1), bad_version),  # world: version
                 (keys.world_to(4), bad_version_inbox),  # agent 4: version
                 # On neighbour 2's key (3 and 4 hear 2), data of the coming ticks from src 5 (also a
                 # neighbour of both): agents 3, 4: sender; if either law took it, it would be 1e6 off.
-                *[
-                    (keys.agent_nbr(2), messages.encode_nbr(k + d, 0, 5, big, big, big, big))
-                    for d in (1, 2)
-                ],
+                *[(keys.agent_nbr(2), encode_nbr(k + d, 0, 5, big, big, big, big)) for d in (1, 2)],
             ]
             for key, payload in puts:
                 pub = declare_publisher(s, key)  # CongestionControl.BLOCK, as the run's own
@@ -483,7 +482,7 @@ def _wait_ticking(endpoint: str, deadline_s: float) -> int:
         end = time.monotonic() + deadline_s
         while True:
             try:
-                k = messages.decode_progress(q.get(timeout=max(end - time.monotonic(), 0.001)))["k"]
+                k = Progress.decode(q.get(timeout=max(end - time.monotonic(), 0.001))).k
             except queue.Empty:
                 pytest.fail(f"no progress from the run on {endpoint} within {deadline_s:g} s")
             if k > 0:

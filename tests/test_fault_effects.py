@@ -31,8 +31,9 @@ import numpy as np
 import pytest
 
 from formation.analysis.replay import law_inputs
-from formation.contract import messages
 from formation.contract.keys import Keys
+from formation.contract.messages.lockstep import INBOX
+from formation.contract.messages.wire import unpack
 from formation.contract.scenario import Scenario, load_scenario
 from formation.contract.trajectory import Trajectory
 from formation.orchestrator import run, simulate
@@ -120,7 +121,7 @@ def inbox_values(box: Any) -> tuple[Any, ...]:
         tuple(map(float, box.p)),
         tuple(map(float, box.v)),
         rows(box.nbrs),
-        rows(box.sensed),
+        rows(box.ca_rows),
         None if box.leader is None else tuple(map(float, box.leader)),
         tuple(box.delayed),
     )
@@ -298,7 +299,7 @@ def check_noise(traj: Trajectory, boxes: Boxes, r_bar: float) -> None:
         dist = np.sqrt(((p[np.newaxis] - p[:, np.newaxis]) ** 2).sum(axis=-1))
         for i, box in enumerate(boxes[k]):
             dp, dv = np.subtract(box.p, p[i]), np.subtract(box.v, v[i])
-            sensed = np.array(box.sensed).reshape(-1, 1 + 2 * p.shape[1])
+            sensed = np.array(box.ca_rows).reshape(-1, 1 + 2 * p.shape[1])
             js = sensed[:, 0].astype(int) - 1
             near = [j for j in range(len(p)) if j != i and dist[i, j] <= r_bar]
             assert js.tolist() == near, (
@@ -477,7 +478,7 @@ def test_a_kill_is_a_sigkill_at_its_tick_and_a_restart_a_new_process(tmp_path: P
     received: dict[int, float] = {}  # tick -> when this test got follower 1's inbox of it
 
     def on_inbox(sample: Any) -> None:
-        k = messages.unpack(sample.payload.to_bytes(), messages.INBOX)["k"]
+        k = unpack(sample.payload.to_bytes(), INBOX)["k"]
         received.setdefault(k, time.monotonic())
 
     proc = subprocess.Popen(

@@ -606,7 +606,7 @@ def test_a_cut_between_two_follower_hosts_drops_only_the_links_across_it(hosts, 
     the links to the world stay up, the drops stop once the cut is gone, and the log verifies."""
     from formation.analysis.logfile import open_log
     from formation.analysis.replay import verify
-    from formation.contract import messages
+    from formation.contract.messages.lockstep import OUT, decode_out
 
     window: dict[str, float] = {}
 
@@ -658,8 +658,8 @@ def test_a_cut_between_two_follower_hosts_drops_only_the_links_across_it(hosts, 
     for _topic, _ns, payload in run.messages(
         {c.topic for c in run.run_channels if c.topic.endswith("/out")}
     ):
-        out = messages.decode_out(payload, 2)
-        if out.type == messages.OUT and out.unheard:
+        out = decode_out(payload, 2)
+        if out.type == OUT and out.unheard:
             ticks.append(out.k)
     assert ticks and max(ticks) < 600 - 100, (
         f"network drops at ticks {min(ticks)}..{max(ticks)} of 600"

@@ -36,7 +36,7 @@ from formation.analysis.metrics import (
     tracking_errors,
 )
 from formation.contract.faults import first_tick
-from formation.contract.messages import Inbox
+from formation.contract.messages.lockstep import Inbox
 from formation.contract.scenario import load_scenario, scenario_from_dict
 from formation.contract.trajectory import Trajectory
 from formation.orchestrator import simulate
@@ -250,7 +250,7 @@ def _chain(tau3_terms: list[dict[str, Any]], tau2_terms: list[dict[str, Any]] | 
 def _inbox(k: int, nbrs: list[int], delayed: tuple[tuple[int, int], ...] = ()) -> Inbox:
     rows = [[float(j), 10.0 * (j - 1), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0] for j in nbrs]
     return Inbox(
-        k=k, seq=k, p=[0.0, 0.0], v=[0.0, 0.0], nbrs=rows, sensed=[], leader=None, delayed=delayed
+        k=k, seq=k, p=[0.0, 0.0], v=[0.0, 0.0], nbrs=rows, ca_rows=[], leader=None, delayed=delayed
     )
 
 

@@ -21,9 +21,9 @@ from typing import Any
 
 import pytest
 
-from formation.contract import messages
 from formation.contract.keys import Keys
 from formation.contract.logformat import META_RECORDING
+from formation.contract.messages.control import Event
 from formation.contract.scenario import load_scenario
 from formation.transport.events import EventQueue
 from formation.transport.lifetime import StopRequested
@@ -310,7 +310,7 @@ def test_the_recorder_flushes_while_it_waits_and_ends_when_its_orchestrator_leav
     token = r.session.liveliness().declare_token(r.keys.alive("orchestrator"))
     r.wait_listening()
     pub = declare_publisher(r.session, r.keys.events)
-    pub.put(messages.encode_event(0, 0, "world", "join", followers=[1, 2, 3, 4, 5]))
+    pub.put(Event(0, 0, "join", followers=(1, 2, 3, 4, 5)).encode())
     # One small message and then silence: only the writer's periodic flush (every 0.2 s, a timer
     # of the node loop) puts it in the file while the recorder waits.
     end = time.monotonic() + 10.0

@@ -21,7 +21,28 @@ import pytest
 
 from formation.agent.core import AgentCore
 from formation.agent.process import AgentNode
-from formation.contract import messages
+from formation.contract.messages.control import Bye, Event
+from formation.contract.messages.lockstep import (
+    CLOCK_EVERY,
+    HELLO,
+    INBOX,
+    LEADER_AHEAD,
+    OUT,
+    STALL,
+    Clock,
+    Inbox,
+    decode_inbox,
+    decode_leader,
+    decode_nbr,
+    decode_out,
+    encode_hello,
+    encode_inbox,
+    encode_leader,
+    encode_nbr,
+    encode_out,
+    heard_inbox,
+)
+from formation.contract.messages.wire import SCHEMA_VERSION, MessageError, pack
 from formation.contract.scenario import Scenario, load_scenario
 from formation.leader.core import LeaderCore
 from formation.leader.process import LeaderNode
@@ -37,7 +58,7 @@ def ex1() -> Scenario:
     return load_scenario("paper-example-1", ["run.T=1"])
 
 
-def _inboxes(scenario: Scenario) -> list[messages.Inbox]:
+def _inboxes(scenario: Scenario) -> list[Inbox]:
     """Every follower's inbox from the world at tick 0."""
     lead = LeaderCore(scenario)
     return [box for box in WorldCore(scenario).inboxes(lead.p0, lead.v0) if box is not None]
@@ -48,18 +69,18 @@ def _inbox_payload(scenario: Scenario, fid: int, k: int | None = None, **changes
     box = _inboxes(scenario)[fid - 1]
     if k is not None:
         box.k = k
-    payload = messages.encode_inbox(box)
+    payload = encode_inbox(box)
     if changes:
         obj = msgpack.unpackb(payload, raw=False)
         obj.update(changes)
-        payload = messages.pack(obj)
+        payload = pack(obj)
     return payload
 
 
 def _with(payload: bytes, **changes: Any) -> bytes:
     obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
     obj.update(changes)
-    return messages.pack(obj)
+    return pack(obj)
 
 
 # --------------------------------------------------------------------------------------------
@@ -83,7 +104,7 @@ def _nbr_payloads(scenario: Scenario, fid: int) -> list[tuple[int, bytes]]:
     for j in scenario.topology.neighbours(fid):
         d = AgentCore(scenario, j).first_report(boxes[j - 1])
         assert d is not None
-        out.append((j, messages.encode_nbr(d.k, 0, j, d.p, d.v, d.p0hat, d.v0hat)))
+        out.append((j, encode_nbr(d.k, 0, j, d.p, d.v, d.p0hat, d.v0hat)))
     return out
 
 
@@ -97,8 +118,8 @@ def test_agent_hello_carries_its_initial_estimates(ex1: Scenario) -> None:
     node, sent = _agent(ex1, 3)
     node.hello()
     assert len(sent) == 1
-    out = messages.decode_out(sent[0], ex1.dim)
-    assert (out.type, out.k, out.seq, out.src, out.u) == (messages.HELLO, 0, 0, 3, None)
+    out = decode_out(sent[0], ex1.dim)
+    assert (out.type, out.k, out.seq, out.src, out.u) == (HELLO, 0, 0, 3, None)
     assert out.p0hat == [0.0, 0.0] and out.v0hat == [0.0, 0.0]
 
 
@@ -109,17 +130,17 @@ def test_agent_answers_an_inbox_with_the_cores_output(ex1: Scenario) -> None:
     node.on_inbox(payload)
     # its tick-0 data went to its neighbours at once; it waits for theirs (links 1-2, 1-3 up)
     assert sent == [] and len(nbr) == 1 and node.core.tick == 0
-    first = messages.decode_nbr(nbr[0], ex1.dim)
-    box = messages.decode_inbox(payload, ex1.dim)
+    first = decode_nbr(nbr[0], ex1.dim)
+    box = decode_inbox(payload, ex1.dim)
     assert (first.k, first.src, first.p, first.v, first.p0hat) == (0, 1, box.p, box.v, [0.0, 0.0])
     _fed(node, ex1, 1)
     assert node.drops.total == 0 and len(sent) == 1 and len(nbr) == 2
-    out = messages.decode_out(sent[0], ex1.dim)
+    out = decode_out(sent[0], ex1.dim)
     rows = [
         [
             float(j),
-            *messages.decode_nbr(b, ex1.dim).p,
-            *messages.decode_nbr(b, ex1.dim).v,
+            *decode_nbr(b, ex1.dim).p,
+            *decode_nbr(b, ex1.dim).v,
             0.0,
             0.0,
             0.0,
@@ -128,12 +149,12 @@ def test_agent_answers_an_inbox_with_the_cores_output(ex1: Scenario) -> None:
         for j, b in _nbr_payloads(ex1, 1)
     ]
     expected = AgentCore(ex1, 1).step(dataclasses.replace(box, nbrs=rows))
-    assert (out.type, out.k, out.src) == (messages.OUT, 0, 1)
+    assert (out.type, out.k, out.src) == (OUT, 0, 1)
     assert _bits(out.u) == _bits(expected.u)
     assert _bits(out.p0hat) == _bits(expected.p0hat_next)
     assert _bits(out.v0hat) == _bits(expected.v0hat_next)
     # its data of tick 1: its own Euler step from its sensed state, the estimates of tick 1
-    data = messages.decode_nbr(nbr[1], ex1.dim)
+    data = decode_nbr(nbr[1], ex1.dim)
     assert data.k == 1 and _bits(data.p) == _bits(np.array(box.p) + ex1.run.dt * np.array(box.v))
     assert _bits(data.v) == _bits(np.array(box.v) + ex1.run.dt * np.array(out.u))
     assert (data.p, data.v, data.p0hat, data.v0hat) == (out.p, out.v, out.p0hat, out.v0hat)
@@ -145,10 +166,10 @@ def test_agent_answers_an_inbox_with_the_cores_output(ex1: Scenario) -> None:
     [
         (lambda sc: b"\xc1 not msgpack at all", "undecodable"),
         (lambda sc: b"", "undecodable"),
-        (lambda sc: messages.pack([1, 2, 3]), "malformed"),
-        (lambda sc: _inbox_payload(sc, 1, ver=messages.SCHEMA_VERSION + 1), "version"),
+        (lambda sc: pack([1, 2, 3]), "malformed"),
+        (lambda sc: _inbox_payload(sc, 1, ver=SCHEMA_VERSION + 1), "version"),
         (lambda sc: _inbox_payload(sc, 1, ver=None), "version"),
-        (lambda sc: _inbox_payload(sc, 1, type=messages.OUT), "malformed"),
+        (lambda sc: _inbox_payload(sc, 1, type=OUT), "malformed"),
         (lambda sc: _inbox_payload(sc, 1, k="0"), "malformed"),
         (lambda sc: _inbox_payload(sc, 1, p=[1.0]), "malformed"),
         (lambda sc: _inbox_payload(sc, 1, v=[float("nan"), 0.0]), "malformed"),
@@ -206,21 +227,21 @@ def test_agent_drops_a_repeated_inbox_as_a_wrong_tick(ex1: Scenario) -> None:
 def test_agent_ends_on_the_end_or_abort_event_and_drops_a_bad_one(ex1: Scenario, name: str) -> None:
     node, _ = _agent(ex1, 1)
     node.on_event(b"\x00garbage")
-    node.on_event(_with(messages.encode_event(0, 0, "world", name), ver=99))
-    node.on_event(_with(messages.encode_event(0, 0, "world", name), event=3))
+    node.on_event(_with(Event(0, 0, name).encode(), ver=99))
+    node.on_event(_with(Event(0, 0, name).encode(), event=3))
     assert not node.done
     assert node.drops.as_dict() == {"malformed": 1, "undecodable": 1, "version": 1}
-    node.on_event(messages.encode_event(3, 1, "world", "join", followers=[1, 2]))
+    node.on_event(Event(3, 1, "join", followers=(1, 2)).encode())
     assert not node.done
-    node.on_event(messages.encode_event(3, 2, "world", name))
+    node.on_event(Event(3, 2, name).encode())
     assert node.done and node.lost_at is None
 
 
 def test_agent_leaves_when_the_world_declares_it_lost_and_only_then(ex1: Scenario) -> None:
     node, _ = _agent(ex1, 2)
-    node.on_event(messages.encode_event(7, 0, "world", "lost", follower=3, cause="x"))
+    node.on_event(Event(7, 0, "lost", follower=3, cause="x").encode())
     assert not node.done
-    node.on_event(messages.encode_event(8, 1, "world", "lost", follower=2, cause="x"))
+    node.on_event(Event(8, 1, "lost", follower=2, cause="x").encode())
     assert node.done and node.lost_at == 8
 
 
@@ -269,7 +290,7 @@ def test_a_follower_subscribes_to_exactly_its_neighbours_keys(name: str) -> None
 
 def _nbr(sc: Scenario, j: int, k: int, p: float, src: int | None = None) -> bytes:
     z = [0.0] * sc.dim
-    return messages.encode_nbr(k, 0, j if src is None else src, [p] * sc.dim, z, z, z)
+    return encode_nbr(k, 0, j if src is None else src, [p] * sc.dim, z, z, z)
 
 
 def _node(
@@ -321,7 +342,7 @@ def test_the_radio_applies_the_inboxs_link_states(ex1: Scenario) -> None:
     # tick 1: link 1-3 delayed by one tick: the law takes 3's datum of tick 0 (kept), not of tick 1
     node.on_nbr(2, _nbr(ex1, 2, 1, 5.0))
     node.on_nbr(3, _nbr(ex1, 3, 1, 123.0))
-    box = messages.decode_inbox(_inbox_payload(ex1, 1, k=1, ln=[0, 0], dl=[[3, 1]]), ex1.dim)
+    box = decode_inbox(_inbox_payload(ex1, 1, k=1, ln=[0, 0], dl=[[3, 1]]), ex1.dim)
     heard = core.radio.deliver(box)
     assert [r[:3] for r in heard.nbrs] == [[2.0, 5.0, 5.0], [3.0, 9.0, 9.0]] and heard.delayed == (
         (3, 1),
@@ -334,7 +355,7 @@ def test_network_links_a_missing_datum_times_out_as_a_network_drop(ex1: Scenario
     node.on_nbr(3, _nbr(ex1, 3, 0, 9.0))
     assert sent == [] and timer == [0.05]
     node.on_timer()  # the loop's timer: run.link_timeout_ms passed, 2's datum is not in
-    (out,) = [messages.decode_out(b, ex1.dim) for b in sent]
+    (out,) = [decode_out(b, ex1.dim) for b in sent]
     assert out.unheard == (2,) and node.core.radio.unheard == {"network": 1}
     assert node.core.radio.network_from == {2: 1}
     node.on_nbr(2, _nbr(ex1, 2, 0, 1.0))  # too late: tick 0 is done
@@ -346,8 +367,8 @@ def test_emulated_links_a_missing_datum_stalls_naming_the_path(ex1: Scenario) ->
     node.on_inbox(_inbox_payload(ex1, 1))
     node.on_nbr(3, _nbr(ex1, 3, 0, 9.0))
     node.on_timer()
-    (stall,) = [messages.decode_out(b, ex1.dim) for b in sent]
-    assert (stall.type, stall.k, stall.unheard) == (messages.STALL, 0, (2,))
+    (stall,) = [decode_out(b, ex1.dim) for b in sent]
+    assert (stall.type, stall.k, stall.unheard) == (STALL, 0, (2,))
     node.on_nbr(2, _nbr(ex1, 2, 0, 1.0))
     assert len(sent) == 1, "a stalled follower does not answer the tick any more"
     world, _ = _joined_world(ex1)
@@ -368,7 +389,7 @@ def test_a_neighbour_that_rejoins_is_sent_the_current_data_again_once_in_view(
     node = AgentNode(AgentCore(ex1, 2), lambda b: None, nbr.append, sees=seen.__contains__)
     node.on_inbox(_inbox_payload(ex1, 2))
     _fed(node, ex1, 2)
-    assert [messages.decode_nbr(b, ex1.dim).k for b in nbr] == [0, 1]
+    assert [decode_nbr(b, ex1.dim).k for b in nbr] == [0, 1]
     seen.discard(4)  # 4 was lost, then restarted: its new process's token is not in view yet
     node.on_inbox(_inbox_payload(ex1, 2, k=1, rj=[4]))
     assert (
@@ -376,13 +397,13 @@ def test_a_neighbour_that_rejoins_is_sent_the_current_data_again_once_in_view(
     )  # its subscription may not be here yet (docs/architecture.md, Zenoh pitfall 1)
     seen.add(4)
     node.on_liveliness("formation/r/alive/agent/4", True)
-    again = messages.decode_nbr(nbr[-1], ex1.dim)
-    assert (again.k, again.again, again.p) == (1, True, messages.decode_nbr(nbr[1], ex1.dim).p)
+    again = decode_nbr(nbr[-1], ex1.dim)
+    assert (again.k, again.again, again.p) == (1, True, decode_nbr(nbr[1], ex1.dim).p)
     # a receiver that has it already takes the repeat silently
     other = AgentCore(ex1, 1)
-    assert other.radio.receive(2, messages.decode_nbr(nbr[1], ex1.dim), 1) is None
+    assert other.radio.receive(2, decode_nbr(nbr[1], ex1.dim), 1) is None
     assert other.radio.receive(2, again, 1) is None
-    assert other.radio.receive(2, messages.decode_nbr(nbr[1], ex1.dim), 1) == "duplicate"
+    assert other.radio.receive(2, decode_nbr(nbr[1], ex1.dim), 1) == "duplicate"
 
 
 def test_a_neighbour_that_dies_before_it_sent_its_first_data_is_not_waited_for(
@@ -396,7 +417,7 @@ def test_a_neighbour_that_dies_before_it_sent_its_first_data_is_not_waited_for(
     node.on_nbr(3, _nbr(ex1, 3, 0, 9.0))
     assert sent == []
     node.on_liveliness("formation/r/alive/agent/2", False)
-    (out,) = [messages.decode_out(b, ex1.dim) for b in sent]
+    (out,) = [decode_out(b, ex1.dim) for b in sent]
     assert (
         out.gone == (2,) and out.unheard == () and node.core.radio.unheard == {"endpoint_lost": 1}
     )
@@ -406,7 +427,7 @@ def test_a_neighbour_that_dies_before_it_sent_its_first_data_is_not_waited_for(
     net.on_inbox(_inbox_payload(ex1, 1))
     net.on_nbr(3, _nbr(ex1, 3, 0, 9.0))
     net.on_liveliness("formation/r/alive/agent/2", False)
-    (out,) = [messages.decode_out(b, ex1.dim) for b in net_sent]
+    (out,) = [decode_out(b, ex1.dim) for b in net_sent]
     assert out.unheard == (2,) and out.gone == () and net.core.radio.unheard == {"network": 1}
 
 
@@ -422,15 +443,15 @@ def _leader(scenario: Scenario) -> tuple[LeaderNode, list[bytes]]:
 
 def test_leader_runs_ahead_of_the_clock_in_one_message_per_clock() -> None:
     sc = load_scenario("paper-example-2", ["run.T=0.8"])  # 80 ticks
-    ahead, every = messages.LEADER_AHEAD, messages.CLOCK_EVERY
+    ahead, every = LEADER_AHEAD, CLOCK_EVERY
     node, sent = _leader(sc)
     node.send_state()
-    states = messages.decode_leader(sent[0], sc.dim)
+    states = decode_leader(sent[0], sc.dim)
     assert [s.k for s in states] == list(range(ahead + 1)) and states[0].u0_prev is None
     for k in range(every, sc.run.ticks + 1, every):
         before = len(sent)
-        node.on_clock(messages.encode_clock(k, k // every, k * sc.run.dt))
-        batch = messages.decode_leader(sent[-1], sc.dim) if len(sent) > before else []
+        node.on_clock(Clock(k, k // every, k * sc.run.dt).encode())
+        batch = decode_leader(sent[-1], sc.dim) if len(sent) > before else []
         assert len(sent) - before <= 1, "one message per clock"
         states += batch
         assert states[-1].k == min(k + ahead, sc.run.ticks), f"after clock {k}"
@@ -441,24 +462,24 @@ def test_leader_runs_ahead_of_the_clock_in_one_message_per_clock() -> None:
         u0 = ref.advance()
         assert _bits(state.p0) == _bits(ref.p0) and _bits(state.v0) == _bits(ref.v0)
         assert _bits(state.u0_prev) == _bits(u0)
-    assert [messages.decode_leader(s, sc.dim)[0].seq for s in sent] == list(range(len(sent)))
+    assert [decode_leader(s, sc.dim)[0].seq for s in sent] == list(range(len(sent)))
     assert node.drops.total == 0
 
 
 def test_leader_drops_bad_clocks_and_stops_at_end(ex1: Scenario) -> None:
     node, sent = _leader(ex1)
     node.on_clock(b"junk")
-    node.on_clock(_with(messages.encode_clock(0, 0, 0.0), ver=0))
-    node.on_clock(_with(messages.encode_clock(0, 0, 0.0), t="soon"))
-    node.on_clock(_with(messages.encode_clock(0, 0, 0.0), end=1))
-    node.on_clock(messages.encode_clock(ex1.run.ticks + 1, 0, 0.07))  # beyond the run
+    node.on_clock(_with(Clock(0, 0, 0.0).encode(), ver=0))
+    node.on_clock(_with(Clock(0, 0, 0.0).encode(), t="soon"))
+    node.on_clock(_with(Clock(0, 0, 0.0).encode(), end=1))
+    node.on_clock(Clock(ex1.run.ticks + 1, 0, 0.07).encode())  # beyond the run
     assert sent == [] and node.core.tick == 0
     assert node.drops.as_dict() == {"malformed": 2, "tick": 1, "undecodable": 1, "version": 1}
-    node.on_clock(messages.encode_clock(32, 1, 0.32))
+    node.on_clock(Clock(32, 1, 0.32).encode())
     assert len(sent) == 1
-    node.on_clock(messages.encode_clock(16, 2, 0.16))  # a clock going back
+    node.on_clock(Clock(16, 2, 0.16).encode())  # a clock going back
     assert len(sent) == 1 and node.drops.by_cause["tick"] == 2
-    node.on_clock(messages.encode_clock(ex1.run.ticks, 2, 1.0, end=True))
+    node.on_clock(Clock(ex1.run.ticks, 2, 1.0, end=True).encode())
     assert node.done
 
 
@@ -480,14 +501,12 @@ class FakeWorldTransport:
 
 def _hello(sc: Scenario, fid: int, k: int = 0, src: int | None = None) -> bytes:
     z = np.zeros(sc.dim)
-    return messages.encode_hello(k, 0, fid if src is None else src, z, z, 1234)
+    return encode_hello(k, 0, fid if src is None else src, z, z, 1234)
 
 
 def _out(sc: Scenario, fid: int, k: int, src: int | None = None, u: float = 0.0) -> bytes:
     z = np.zeros(sc.dim)
-    return messages.encode_out(
-        k, k + 1, fid if src is None else src, np.full(sc.dim, u), z, z, z, z
-    )
+    return encode_out(k, k + 1, fid if src is None else src, np.full(sc.dim, u), z, z, z, z)
 
 
 def _start_tick(node: WorldNode) -> None:
@@ -506,7 +525,7 @@ def _joined_world(sc: Scenario) -> tuple[WorldNode, FakeWorldTransport]:
     lead = LeaderCore(sc)
     for i in sc.ids:
         node.on_out(i, _hello(sc, i))
-    node.on_leader(messages.encode_leader(0, 0, [(lead.p0, lead.v0, None)]))
+    node.on_leader(encode_leader(0, 0, [(lead.p0, lead.v0, None)]))
     assert node.joined and node.drops.total == 0
     return node, tr
 
@@ -517,7 +536,7 @@ def test_world_joins_on_every_hello_and_the_leaders_first_state(ex1: Scenario) -
     lead = LeaderCore(ex1)
     for i in ex1.ids[:-1]:
         node.on_out(i, _hello(ex1, i))
-    node.on_leader(messages.encode_leader(0, 0, [(lead.p0, lead.v0, None)]))
+    node.on_leader(encode_leader(0, 0, [(lead.p0, lead.v0, None)]))
     assert not node.joined
     node.on_out(ex1.n, _hello(ex1, ex1.n))
     assert node.joined and tr.sent == []
@@ -527,13 +546,13 @@ def test_world_start_tick_sends_the_clock_then_one_inbox_per_follower(ex1: Scena
     node, tr = _joined_world(ex1)
     _start_tick(node)
     assert [kind for kind, _, _ in tr.sent] == ["clock"] + ["inbox"] * ex1.n
-    assert messages.decode_clock(tr.of("clock")[0][1])["k"] == 0
+    assert Clock.decode(tr.of("clock")[0][1]).k == 0
     assert [i for i, _ in tr.of("inbox")] == list(ex1.ids)
     for i, payload in tr.of("inbox"):
-        box = messages.decode_inbox(payload, ex1.dim)
+        box = decode_inbox(payload, ex1.dim)
         assert box.k == 0 and box.p == list(ex1.followers[i - 1].p)
     # Follower 1 is the only one that hears the leader (leader_links = [1]).
-    heard = [messages.decode_inbox(p, ex1.dim).leader is not None for _, p in tr.of("inbox")]
+    heard = [decode_inbox(p, ex1.dim).leader is not None for _, p in tr.of("inbox")]
     assert heard == [True, False, False, False, False]
 
 
@@ -556,7 +575,7 @@ def test_world_start_tick_sends_the_clock_then_one_inbox_per_follower(ex1: Scena
         (2, lambda sc: _with(_out(sc, 2, 0), nw=["3"]), "malformed"),
         (2, lambda sc: _with(_out(sc, 2, 0), u=[0.0, 0.0, 0.0]), "malformed"),
         (2, lambda sc: _with(_out(sc, 2, 0), u=[float("inf"), 0.0]), "malformed"),
-        (2, lambda sc: _with(_out(sc, 2, 0), type=messages.INBOX), "malformed"),
+        (2, lambda sc: _with(_out(sc, 2, 0), type=INBOX), "malformed"),
         (2, lambda sc: _out(sc, 2, 1), "tick"),
         (2, lambda sc: _out(sc, 2, -1), "tick"),
         (2, lambda sc: _hello(sc, 2), "duplicate"),  # a second process claiming active follower 2
@@ -618,11 +637,11 @@ def test_world_waits_for_every_out_and_the_leaders_next_state(ex1: Scenario) -> 
     assert not node.tick_complete and node.expected == set(node.outs)
     lead = LeaderCore(ex1)
     lead.advance()
-    node.on_leader(messages.encode_leader(5, 1, [(lead.p0, lead.v0, None)]))  # not tick 1
+    node.on_leader(encode_leader(5, 1, [(lead.p0, lead.v0, None)]))  # not tick 1
     node.on_leader(b"\xc1")  # 0xc1: never valid msgpack
     assert not node.tick_complete
-    node.on_leader(messages.encode_leader(1, 1, [(lead.p0, lead.v0, lead.u0_prev)]))
-    node.on_leader(messages.encode_leader(1, 2, [(lead.p0, lead.v0, lead.u0_prev)]))  # again
+    node.on_leader(encode_leader(1, 1, [(lead.p0, lead.v0, lead.u0_prev)]))
+    node.on_leader(encode_leader(1, 2, [(lead.p0, lead.v0, lead.u0_prev)]))  # again
     assert node.tick_complete
     assert node.drops.as_dict() == {"tick": 2, "undecodable": 1}
     _finish_tick(node)
@@ -632,12 +651,8 @@ def test_world_waits_for_every_out_and_the_leaders_next_state(ex1: Scenario) -> 
 def test_world_sums_the_counters_of_every_bye(ex1: Scenario) -> None:
     node, _ = _joined_world(ex1)
     node.on_out(None, b"junk")
-    node.on_bye(
-        "formation/r/bye/agent/3", messages.encode_bye(9, 0, 3, {"dropped": {"undecodable": 2}})
-    )
-    node.on_bye(
-        "formation/r/bye/leader", messages.encode_bye(9, 0, "leader", {"dropped": {"tick": 1}})
-    )
+    node.on_bye("formation/r/bye/agent/3", Bye(9, 0, 3, {"dropped": {"undecodable": 2}}).encode())
+    node.on_bye("formation/r/bye/leader", Bye(9, 0, "leader", {"dropped": {"tick": 1}}).encode())
     node.on_bye("formation/r/bye/agent/4", b"junk")
     c = node.counters()
     assert c["messages_dropped"] == 5
@@ -784,13 +799,11 @@ def test_fake_lockstep_does_not_depend_on_arrival_order() -> None:
 def test_out_with_non_numbers_is_dropped(field, value):
     import msgpack
 
-    good = messages.encode_out(
-        0, 0, 1, np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2)
-    )
+    good = encode_out(0, 0, 1, np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2))
     obj = msgpack.unpackb(good)
     obj[field] = value
-    with pytest.raises(messages.MessageError, match="malformed"):
-        messages.decode_out(msgpack.packb(obj), 2)
+    with pytest.raises(MessageError, match="malformed"):
+        decode_out(msgpack.packb(obj), 2)
 
 
 def _bits(x: object) -> bytes:
@@ -818,21 +831,17 @@ def test_distances_a_coordinate_at_a_time_are_the_reduction_bits() -> None:
 
 def test_a_malformed_leader_batch_is_dropped(ex1: Scenario) -> None:
     node, _ = _joined_world(ex1)
-    good = messages.decode_leader(
-        messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], [0.0, 0.0])]), 2
-    )
+    good = decode_leader(encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], [0.0, 0.0])]), 2)
     assert good[0].k == 1 and good[0].u0_prev == [0.0, 0.0]
     for bad in (
-        _with(messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), p0=[]),  # no states
+        _with(encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), p0=[]),  # no states
         _with(
-            messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), v0=[[1.0, 0.0]] * 2
+            encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), v0=[[1.0, 0.0]] * 2
         ),  # unequal
         _with(
-            messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), p0=[["x", 0.0]]
+            encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), p0=[["x", 0.0]]
         ),  # not numbers
-        _with(
-            messages.encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), u0=None
-        ),  # not a list
+        _with(encode_leader(1, 1, [([0.0, 0.0], [1.0, 0.0], None)]), u0=None),  # not a list
     ):
         before = node.drops.total
         node.on_leader(bad)
@@ -845,7 +854,7 @@ def test_heard_inbox_is_replace_of_its_neighbour_rows() -> None:
     ``heard_inbox`` fails here): the same as ``dataclasses.replace``."""
     import dataclasses
 
-    box = messages.Inbox(
+    box = Inbox(
         7,
         3,
         [1.0, 2.0],
@@ -865,6 +874,6 @@ def test_heard_inbox_is_replace_of_its_neighbour_rows() -> None:
     for f in dataclasses.fields(box):  # every field set to something other than its default
         assert getattr(box, f.name) != f.default, f.name
     rows = [[2.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]]
-    assert messages.heard_inbox(box, rows, ((2, 1),)) == dataclasses.replace(
+    assert heard_inbox(box, rows, ((2, 1),)) == dataclasses.replace(
         box, nbrs=rows, delayed=((2, 1),)
     )

@@ -25,9 +25,12 @@ import numpy as np
 import pytest
 
 from formation.analysis.logfile import load_trajectory, open_log
-from formation.contract import messages
 from formation.contract.keys import Keys
 from formation.contract.logformat import META_RUN, META_SCENARIO
+from formation.contract.messages.control import Bye
+from formation.contract.messages.lockstep import encode_hello, encode_out
+from formation.contract.messages.recording import Relay, WorldState
+from formation.contract.messages.wire import MessageError
 from formation.contract.scenario import load_scenario
 from formation.contract.trajectory import Trajectory
 from formation.recorder.core import RecorderCore
@@ -257,7 +260,7 @@ def test_a_sigkilled_recorder_leaves_a_log_that_log_recover_repairs(tmp_path: Pa
             def count(sample: Any) -> None:
                 key = str(sample.key_expr)
                 if key == relay:
-                    for rel, _payload in messages.decode_relay(sample.payload.to_bytes())[1]:
+                    for rel, _payload in Relay.decode(sample.payload.to_bytes()).msgs:
                         got.put(rel)
                 elif not key.startswith(copied):
                     got.put(key)
@@ -409,7 +412,7 @@ def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> N
             except queue.Empty:
                 pytest.fail("the recorder never showed up")
             pub = declare_publisher(session, keys.bye("liar"))
-            pub.put(messages.encode_bye(0, 0, "leader", {"sent_by_key": {"leader/state": 10**6}}))
+            pub.put(Bye(0, 0, "leader", {"sent_by_key": {"leader/state": 10**6}}).encode())
             out, err = proc.communicate(timeout=90)
             del live, pub
     finally:
@@ -480,14 +483,14 @@ def test_recorder_counts_gaps_tails_and_restarts(tmp_path: Path) -> None:
     core = _core(tmp_path)
     out = "formation/unit/agent/3/out"
     z = np.zeros(2)
-    core.on_sample(out, messages.encode_hello(0, 0, 3, z, z, 1))
-    core.on_sample(out, messages.encode_out(0, 1, 3, z, z, z, z, z))
-    core.on_sample(out, messages.encode_out(2, 3, 3, z, z, z, z, z))  # seq 2 never arrived
-    core.on_sample(out, messages.encode_hello(-1, 0, 3, z, z, 2))  # a restarted process
-    core.on_sample(out, messages.encode_out(3, 1, 3, z, z, z, z, z))
+    core.on_sample(out, encode_hello(0, 0, 3, z, z, 1))
+    core.on_sample(out, encode_out(0, 1, 3, z, z, z, z, z))
+    core.on_sample(out, encode_out(2, 3, 3, z, z, z, z, z))  # seq 2 never arrived
+    core.on_sample(out, encode_hello(-1, 0, 3, z, z, 2))  # a restarted process
+    core.on_sample(out, encode_out(3, 1, 3, z, z, z, z, z))
     core.on_sample(
         "formation/unit/bye/agent/3",
-        messages.encode_bye(5, 9, 3, {"sent_by_key": {"agent/3/out": 4}}),
+        Bye(5, 9, 3, {"sent_by_key": {"agent/3/out": 4}}).encode(),
     )  # seq 2, 3 never came
     s = core.summary()
     assert s["lost_by_key"] == {"agent/3/out": 1 + 2}
@@ -500,7 +503,7 @@ def test_world_state_round_trip() -> None:
     rng = np.random.default_rng(1)
     p, v, ph, vh = (rng.normal(size=(4, 3)) for _ in range(4))
     u = rng.normal(size=(4, 3))
-    payload = messages.encode_world_state(
+    payload = WorldState(
         7,
         7,
         0.07,
@@ -515,14 +518,14 @@ def test_world_state_round_trip() -> None:
         np.array([True, True, False, True]),
         u,
         np.ones(3),
-    )
-    st = messages.decode_world_state(payload)
+    ).encode()
+    st = WorldState.decode(payload)
     assert st.k == 7 and st.t == 0.07
     for a, b in ((st.p, p), (st.v, v), (st.p0hat, ph), (st.v0hat, vh), (st.u_prev, u)):
         assert np.array_equal(a, b)
     assert st.link_state.tolist() == [0, 1, 3] and st.active.tolist() == [True, True, False, True]
-    with pytest.raises(messages.MessageError):
-        messages.decode_world_state(payload[:-3])
+    with pytest.raises(MessageError):
+        WorldState.decode(payload[:-3])
 
 
 def _leader_messages(ticks: int) -> int:

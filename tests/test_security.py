@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from formation.contract import messages
 from formation.contract.keys import Keys
+from formation.contract.messages.lockstep import Clock, encode_out
 from formation.orchestrator import run, simulate
 from formation.orchestrator.certs import make_certs
 from formation.orchestrator.recording import RecordOptions
@@ -53,7 +53,7 @@ def bad_messages(keys: Keys, k: int, dim: int) -> list[tuple[str, bytes]]:
     z = np.zeros(dim)
     return [
         (keys.agent_out(2), b"\xc1 garbage \x00\xff"),
-        (keys.agent_out(2), messages.encode_out(k + 2, 0, 3, z + 1e6, z, z, z, z)),
+        (keys.agent_out(2), encode_out(k + 2, 0, 3, z + 1e6, z, z, z, z)),
     ]
 
 
@@ -134,8 +134,8 @@ class Attack(ReportingThread):
                             f"{deadline_s:g} s (at {state['k']})"
                         ) from None
                     return state["k"]
-                msg = messages.decode_clock(payload)
-                state["k"], state["end"] = max(state["k"], msg["k"]), state["end"] or msg["end"]
+                msg = Clock.decode(payload)
+                state["k"], state["end"] = max(state["k"], msg.k), state["end"] or msg.end
 
         insider = dataclasses.replace(
             self.sec.good, connect=self.hubs, gossip=False, connect_timeout_s=20.0

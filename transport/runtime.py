@@ -13,9 +13,10 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from formation.contract import messages
 from formation.contract.errors import UserError
 from formation.contract.keys import Keys, check_run_id
+from formation.contract.messages import control
+from formation.contract.messages.wire import MessageError
 from formation.contract.scenario import Scenario, load_scenario, scenario_from_dict
 from formation.contract.version import encode_join_request
 from formation.transport.events import JoinTimeout
@@ -59,27 +60,6 @@ def run_keys(args: argparse.Namespace) -> Keys:
     return Keys(check_run_id(args.run))
 
 
-SCENARIO_KEY = "scenario"
-
-
-def scenario_key(keys: Keys) -> str:
-    return f"{keys.prefix}/{SCENARIO_KEY}"
-
-
-def encode_scenario(scenario: Scenario) -> bytes:
-    return messages.pack(
-        {
-            "ver": messages.SCHEMA_VERSION,
-            "type": "scenario",
-            "k": 0,
-            "seq": 0,
-            "src": "orchestrator",
-            "source": scenario.source,
-            "raw": dict(scenario.raw),
-        }
-    )
-
-
 class VersionRefused(Exception):
     """The orchestrator refused this process's build (its sources differ): exit code 3."""
 
@@ -121,14 +101,13 @@ def obtain_scenario(
     )
     remaining = max(end - time.monotonic(), 1.0)
     request = encode_join_request(role, getattr(args, "fid", None) if role == "agent" else None)
-    for reply in query(session, scenario_key(keys), request, remaining):
+    for reply in query(session, keys.scenario, request, remaining):
         if reply.err is not None:
             raise VersionRefused(reply.err.payload.to_bytes().decode(errors="replace"))
         try:
-            payload = reply.ok.payload.to_bytes()
-            obj = messages.unpack(payload, "scenario")
-            return scenario_from_dict(obj["raw"], source=str(obj.get("source", "<orchestrator>")))
-        except (messages.MessageError, AttributeError, KeyError) as exc:
+            answer = control.ScenarioReply.decode(reply.ok.payload.to_bytes())
+            return scenario_from_dict(answer.raw, source=answer.source)
+        except (MessageError, AttributeError, KeyError) as exc:
             raise UserError(
                 f"run {keys.run_id}: bad scenario reply from the orchestrator: {exc}"
             ) from None
@@ -163,7 +142,7 @@ class Heartbeat:
         self.beat()
 
     def beat(self) -> None:
-        self.pub.put(messages.encode_heartbeat(max(self.tick(), 0), self.sent, self.role))
+        self.pub.put(control.Heartbeat(max(self.tick(), 0), self.sent, self.role).encode())
         self.sent += 1
 
 

@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formation.contract.integrator import integrator
-from formation.contract.messages import Inbox
+from formation.contract.messages.lockstep import Inbox
 from formation.contract.radio import TOO_OLD, UP
 from formation.contract.scenario import Scenario
 from formation.world.links import LinkModel
@@ -104,7 +104,7 @@ class WorldCore:
         p_list, v_list = p_meas.tolist(), v_meas.tolist()
         codes = state.tolist()
         delays = faults.delays(k) if faults.max_delay else {}
-        sensed = self._sensed_rows(noisy, sigma_p, sigma_v)
+        ca_rows = self._ca_rows(noisy, sigma_p, sigma_v)
         ahead_p, ahead_v = faults.noise_sigmas(k + 1)
         next_noise: tuple[list, list] | None = None
         if ahead_p > 0.0 or ahead_v > 0.0:  # drawn now: after this tick's CA noise, as always
@@ -134,7 +134,7 @@ class WorldCore:
                     p=p_list[i],
                     v=v_list[i],
                     nbrs=(),
-                    sensed=sensed[i],
+                    ca_rows=ca_rows[i],
                     leader=leader_row if leader_up[i] else None,
                     delayed=tuple(delayed),
                     links=links,
@@ -142,7 +142,7 @@ class WorldCore:
                     true_v=None if true_v is None else true_v[i],
                     noise_p=None if next_noise is None else next_noise[0][i],
                     noise_v=None if next_noise is None else next_noise[1][i],
-                    fresh=tuple([j + 1 for j, _e in self._nbr_lists[i] if back[j]])
+                    rejoined=tuple([j + 1 for j, _e in self._nbr_lists[i] if back[j]])
                     if any(back)
                     else (),
                 )
@@ -151,8 +151,9 @@ class WorldCore:
             self._history.append(state.copy())
         return out
 
-    def _sensed_rows(self, noisy: bool, sigma_p: float, sigma_v: float) -> list[list[list[float]]]:
-        """Per follower, its rows [j, p_j - p_i, v_j - v_i] for every agent within r_bar, by id.
+    def _ca_rows(self, noisy: bool, sigma_p: float, sigma_v: float) -> list[list[list[float]]]:
+        """Per follower, its CA sensing: rows [j, p_j - p_i, v_j - v_i] for every agent within
+        r_bar, by id.
 
         Lost followers sense nothing (and draw no noise); their bodies are still sensed."""
         out: list[list[list[float]]] = [[] for _ in range(self.n)]

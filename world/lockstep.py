@@ -14,8 +14,8 @@ import argparse
 import sys
 import time
 
-from formation.contract import messages
 from formation.contract.keys import Keys
+from formation.contract.messages.control import Event, Progress
 from formation.contract.scenario import Scenario
 from formation.transport.events import JoinTimeout
 from formation.transport.node import NodeLoop, PeerLeft
@@ -57,7 +57,7 @@ class LockstepWorld(WorldNode):
             self.send(
                 "progress",
                 0,
-                messages.encode_progress(k, self._seq("progress"), self.ticks, now - self.start),
+                Progress(k, self._seq("progress"), self.ticks, now - self.start).encode(),
             )
 
     def apply_faults(self, k: int) -> None:
@@ -115,9 +115,7 @@ def run_lockstep(node: LockstepWorld, endpoints: str) -> int:
     node.send(
         "event",
         0,
-        messages.encode_event(
-            0, node._seq("event"), "world", "join", followers=sorted(node.hellos)
-        ),
+        Event(0, node._seq("event"), "join", followers=tuple(sorted(node.hellos))).encode(),
     )
     try:
         try:
@@ -135,9 +133,9 @@ def run_lockstep(node: LockstepWorld, endpoints: str) -> int:
         node.send(
             "event",
             0,
-            messages.encode_event(
-                exc.tick, node._seq("event"), "world", "abort", follower=exc.fid, cause=exc.cause
-            ),
+            Event(
+                exc.tick, node._seq("event"), "abort", follower=exc.fid, cause=exc.cause
+            ).encode(),
         )
         print(
             f'{PROG}: {exc}; aborting the run (on_agent_loss = "abort")',
@@ -152,15 +150,14 @@ def run_lockstep(node: LockstepWorld, endpoints: str) -> int:
         node.send(
             "event",
             0,
-            messages.encode_event(
+            Event(
                 exc.tick,
                 node._seq("event"),
-                "world",
                 "abort",
                 receiver=exc.receiver,
-                senders=list(exc.senders),
+                senders=tuple(exc.senders),
                 cause=str(exc),
-            ),
+            ).encode(),
         )
         print(f"{PROG}: {exc}; stopping", file=sys.stderr, flush=True)
         return 1
@@ -171,18 +168,14 @@ def run_lockstep(node: LockstepWorld, endpoints: str) -> int:
         node.send(
             "event",
             0,
-            messages.encode_event(
-                exc.tick, node._seq("event"), "world", "abort", role=exc.role, cause=str(exc)
-            ),
+            Event(exc.tick, node._seq("event"), "abort", role=exc.role, cause=str(exc)).encode(),
         )
         print(f"{PROG}: {exc}; stopping", file=sys.stderr, flush=True)
         return 1
     loop.unwatch()  # from here on, processes leaving is the normal end
     loop.on_liveliness = None
     node.wall_s = wall = time.monotonic() - node.start
-    node.send(
-        "progress", 0, messages.encode_progress(node.core.k, node._seq("progress"), ticks, wall)
-    )
+    node.send("progress", 0, Progress(node.core.k, node._seq("progress"), ticks, wall).encode())
     expected = {f"agent/{i}" for i in scenario.ids if node.core.active[i - 1]} | {"leader"}
 
     def no_byes() -> None:
@@ -239,10 +232,10 @@ def apply_process_faults(node: WorldNode, loop: NodeLoop, args: argparse.Namespa
             on_timeout=lambda a=action: _no_confirmation(a.kind, a.role, a.fid),
         )
         done = node.fault_done[0]
-        if not done.get("ok", False):
+        if not done.ok:
             print(
                 f"{PROG}: fault {action.kind} of {action.role} {fid or ''} at tick {core.k} not done: "
-                f"{done.get('detail', '')}",
+                f"{done.detail}",
                 file=sys.stderr,
                 flush=True,
             )

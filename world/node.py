@@ -10,7 +10,30 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from formation.contract import messages
+from formation.contract.keys import (
+    EVENTS,
+    FAULT_REQUEST,
+    WORLD_CLOCK,
+    WORLD_PROGRESS,
+    WORLD_RELAY,
+    WORLD_STATE,
+    rel_world_to,
+)
+from formation.contract.messages.control import Bye, Event, Fault, FaultDone
+from formation.contract.messages.lockstep import (
+    CLOCK_EVERY,
+    HELLO,
+    STALL,
+    Clock,
+    Inbox,
+    LeaderState,
+    Out,
+    decode_leader,
+    decode_out,
+    encode_inbox,
+)
+from formation.contract.messages.recording import WorldState
+from formation.contract.messages.wire import MessageError
 from formation.contract.scenario import Scenario
 from formation.contract.trajectory import Trajectory
 from formation.transport.runtime import DropCounter
@@ -73,14 +96,14 @@ class WorldNode(TickSteps):
         self.seq: dict[str, int] = {}
         self.traj = Trajectory.empty(self.ticks, self.n, self.dim, list(scenario.topology.edges))
         self.hellos: set[int] = set()
-        self.pending_rejoin: dict[int, messages.Out] = {}
-        self.leader: dict[int, messages.LeaderState] = {}
+        self.pending_rejoin: dict[int, Out] = {}
+        self.leader: dict[int, LeaderState] = {}
         self.leader_next = 0  # the first tick whose leader state has not arrived
         self.ids = list(scenario.ids)
         self._inbox_streams = {i: f"inbox/{i}" for i in scenario.ids}
-        self.outs: dict[int, messages.Out] = {}
+        self.outs: dict[int, Out] = {}
         self.expected: set[int] = set()
-        self.fault_done: list[dict[str, Any]] = []
+        self.fault_done: list[FaultDone] = []
         self.byes: dict[str, dict[str, Any]] = {}
         self.events: list[dict[str, Any]] = []
         self.wall_s: float | None = None
@@ -103,12 +126,12 @@ class WorldNode(TickSteps):
     # recording: the state of a tick, and what was sent on which key ---------------------------
 
     _STREAM_KEYS: ClassVar[dict[str, str]] = {
-        "clock": "world/clock",
-        "event": "events",
-        "progress": "world/progress",
-        "fault": "faults/request",
-        "state": "world/state",
-        "relay": "world/relay",
+        "clock": WORLD_CLOCK,
+        "event": EVENTS,
+        "progress": WORLD_PROGRESS,
+        "fault": FAULT_REQUEST,
+        "state": WORLD_STATE,
+        "relay": WORLD_RELAY,
     }
 
     def send_state(self, k: int) -> None:
@@ -120,7 +143,7 @@ class WorldNode(TickSteps):
         self.send(
             "state",
             0,
-            messages.encode_world_state(
+            WorldState(
                 k,
                 self._seq("state"),
                 float(tr.t[k]),
@@ -135,7 +158,7 @@ class WorldNode(TickSteps):
                 tr.active[k],
                 tr.u[k - 1] if k > 0 else None,
                 tr.u0[k - 1] if k > 0 else None,
-            ),
+            ).encode(),
         )
 
     def sent_by_key(self) -> dict[str, int]:
@@ -143,7 +166,7 @@ class WorldNode(TickSteps):
         out = {}
         for stream, count in self.seq.items():
             if stream.startswith("inbox/"):
-                out["world/to/" + stream.split("/", 1)[1]] = count
+                out[rel_world_to(stream.split("/", 1)[1])] = count
             else:
                 out[self._STREAM_KEYS.get(stream, stream)] = count
         return dict(sorted(out.items()))
@@ -152,27 +175,21 @@ class WorldNode(TickSteps):
 
     def on_out(self, key_id: int | None, payload: bytes) -> None:
         try:
-            msg = messages.decode_out(payload, self.dim)
-        except messages.MessageError as exc:
+            msg = decode_out(payload, self.dim)
+        except MessageError as exc:
             self.drops.drop(exc.cause)
             return
         if key_id is None or msg.src != key_id or not 1 <= msg.src <= self.n:
             self.drops.drop("sender")
             return
-        if msg.type == messages.HELLO:
+        if msg.type == HELLO:
             self.on_hello(msg)
             return
         if msg.k != self.core.k or msg.src not in self.expected:
             self.drops.drop("tick")
             return
-        if msg.type == messages.STALL:
-            waited = messages.unpack(payload, messages.STALL).get("waited", 0.0)
-            raise PathFailed(
-                msg.src,
-                msg.unheard,
-                msg.k,
-                float(waited) if isinstance(waited, (int, float)) else 0.0,
-            )
+        if msg.type == STALL:
+            raise PathFailed(msg.src, msg.unheard, msg.k, msg.waited)
         if msg.src in self.outs:
             self.drops.drop("duplicate")
             return
@@ -180,7 +197,7 @@ class WorldNode(TickSteps):
         for j in msg.unheard:  # network links: the receiver's law went without j's data
             self.network_drops[(msg.src, j)] = self.network_drops.get((msg.src, j), 0) + 1
 
-    def on_hello(self, msg: messages.Out) -> None:
+    def on_hello(self, msg: Out) -> None:
         fid = msg.src
         if not self.started:
             if fid in self.hellos or msg.k != 0:
@@ -197,8 +214,8 @@ class WorldNode(TickSteps):
     def on_leader(self, payload: bytes) -> None:
         """A batch of the leader's states: it must start at the first tick not held yet."""
         try:
-            states = messages.decode_leader(payload, self.dim)
-        except messages.MessageError as exc:
+            states = decode_leader(payload, self.dim)
+        except MessageError as exc:
             self.drops.drop(exc.cause)
             return
         if states[0].k != self.leader_next:
@@ -210,17 +227,17 @@ class WorldNode(TickSteps):
 
     def on_fault_done(self, payload: bytes) -> None:
         try:
-            self.fault_done.append(messages.decode_fault(payload, messages.FAULT_DONE))
-        except messages.MessageError as exc:
+            self.fault_done.append(FaultDone.decode(payload))
+        except MessageError as exc:
             self.drops.drop(exc.cause)
 
     def on_bye(self, key: str, payload: bytes) -> None:
         try:
-            msg = messages.decode_bye(payload)
-        except messages.MessageError as exc:
+            msg = Bye.decode(payload)
+        except MessageError as exc:
             self.drops.drop(exc.cause)
             return
-        self.byes[key.rsplit("/bye/", 1)[-1]] = msg["counters"]
+        self.byes[key.rsplit("/bye/", 1)[-1]] = msg.counters
 
     def on_agent_gone(self, fid: int) -> None:
         """Follower fid's liveliness token vanished (its process is gone, or its lease ran out)."""
@@ -242,7 +259,7 @@ class WorldNode(TickSteps):
     def event(self, name: str, **fields: Any) -> None:
         k = self.core.k
         self.events.append({"k": k, "event": name, **fields})
-        self.send("event", 0, messages.encode_event(k, self._seq("event"), "world", name, **fields))
+        self.send("event", 0, Event(k, self._seq("event"), name, **fields).encode())
 
     def apply_rejoins(self) -> None:
         """Lost followers that said hello come back at this tick, with the estimates they bring."""
@@ -256,7 +273,7 @@ class WorldNode(TickSteps):
         self.send(
             "fault",
             0,
-            messages.encode_fault(self.core.k, self._seq("fault"), action, role, fid, duration),
+            Fault(self.core.k, self._seq("fault"), action, role, fid, duration).encode(),
         )
 
     # ---- the tick (world/tick.py): this node's steps -----------------------------------------
@@ -270,7 +287,7 @@ class WorldNode(TickSteps):
         # outs only ever holds expected followers (on_out, lose): counting them is enough
         return len(self.outs) == len(self.expected) and (self.core.k + 1) in self.leader
 
-    def leader_at(self, k: int) -> messages.LeaderState:
+    def leader_at(self, k: int) -> LeaderState:
         return self.leader[k]
 
     def process_changes(self, k: int) -> None:
@@ -283,7 +300,7 @@ class WorldNode(TickSteps):
         """The process faults due at tick k: the world process executes them through the
         orchestrator (``world/lockstep.py``); without one, none."""
 
-    def answers(self, k: int, inboxes: list[messages.Inbox | None]) -> Answers:
+    def answers(self, k: int, inboxes: list[Inbox | None]) -> Answers:
         self.send_tick(k, inboxes)
         self.wait_for_answers()
         return self.take_answers()
@@ -292,13 +309,13 @@ class WorldNode(TickSteps):
         """Until :attr:`tick_complete` (or the tick's deadline): the caller's transport."""
         raise NotImplementedError("a WorldNode needs a transport to wait for the followers' outs")
 
-    def send_tick(self, k: int, inboxes: list[messages.Inbox | None]) -> None:
+    def send_tick(self, k: int, inboxes: list[Inbox | None]) -> None:
         """Send the clock (every CLOCK_EVERY ticks), then every active follower its inbox of tick
         k, then (recording) the state of tick k."""
-        if k % messages.CLOCK_EVERY == 0:  # the leader sends what is due (LEADER_AHEAD)
-            self.send("clock", 0, messages.encode_clock(k, self._seq("clock"), k * self.dt))
+        if k % CLOCK_EVERY == 0:  # the leader sends what is due (LEADER_AHEAD)
+            self.send("clock", 0, Clock(k, self._seq("clock"), k * self.dt).encode())
         expected = self.expected = set()
-        streams, send, encode = self._inbox_streams, self.send, messages.encode_inbox
+        streams, send, encode = self._inbox_streams, self.send, encode_inbox
         for i, box in enumerate(inboxes, start=1):
             if box is None:
                 continue
@@ -348,7 +365,7 @@ class WorldNode(TickSteps):
         k = self.core.k
         if self.publish_state:  # recording
             self.send_state(k)
-        self.send("clock", 0, messages.encode_clock(k, self._seq("clock"), k * self.dt, end=True))
+        self.send("clock", 0, Clock(k, self._seq("clock"), k * self.dt, end=True).encode())
         self.event("end")
 
     def counters(self) -> dict[str, Any]:

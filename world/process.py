@@ -13,8 +13,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from formation.contract import messages
-from formation.contract.keys import Keys, world_state_key
+from formation.contract.keys import Keys, rel_heartbeat
+from formation.contract.messages.control import Bye
+from formation.contract.messages.recording import Relay
 from formation.transport.runtime import Heartbeat, add_node_args, node_main, node_session
 from formation.transport.session import declare_publisher, declare_token
 from formation.world.lockstep import PROG, LockstepWorld, run_lockstep
@@ -73,11 +74,11 @@ class Outlets:
             "fault": declare_publisher(session, keys.fault_request),
         }
         if args.publish_state:  # recording
-            self.others["state"] = declare_publisher(session, world_state_key(keys))
+            self.others["state"] = declare_publisher(session, keys.world_state)
         self.relay: list[tuple[str, bytes]] | None = [] if args.relay else None  # recording
         if self.relay is not None:
-            self.relay_pub = declare_publisher(session, f"{keys.prefix}/world/relay")
-            self.relayed = {"clock": keys.world_clock, "state": f"{keys.prefix}/world/state"}
+            self.relay_pub = declare_publisher(session, keys.world_relay)
+            self.relayed = {"clock": keys.world_clock, "state": keys.world_state}
         self.node: WorldNode | None = None  # whose tick and numbering the relay messages carry
 
     def send(self, kind: str, i: int, payload: bytes) -> None:
@@ -104,7 +105,7 @@ class Outlets:
             head = len(self.keys.prefix) + 1
             node = self.node
             copies = [(key[head:], data) for key, data in self.relay]
-            self.relay_pub.put(messages.encode_relay(node.core.k, node._seq("relay"), copies))
+            self.relay_pub.put(Relay(node.core.k, node._seq("relay"), tuple(copies)).encode())
             self.relay.clear()
 
 
@@ -146,17 +147,20 @@ def run_world(args: argparse.Namespace) -> int:
             # recording: the world's own bye, last of its messages: what it sent on each key
             active = [i for i in scenario.ids if node.core.active[i - 1]]
             bye_pub.put(
-                messages.encode_bye(
+                Bye(
                     node.core.k,
                     0,
                     "world",
                     {
                         "dropped": node.drops.as_dict(),
-                        "sent_by_key": {**node.sent_by_key(), "heartbeat/world": heartbeat.sent},
+                        "sent_by_key": {
+                            **node.sent_by_key(),
+                            rel_heartbeat("world"): heartbeat.sent,
+                        },
                         "byes": sorted(node.byes),
                         "active": active,
                     },
-                )
+                ).encode()
             )
         finally:
             del token

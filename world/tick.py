@@ -33,7 +33,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.contract.messages import Inbox
+from formation.contract.messages.lockstep import Inbox
 from formation.contract.trajectory import Trajectory
 from formation.world.core import WorldCore
 

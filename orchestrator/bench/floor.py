@@ -122,7 +122,7 @@ def law_answerer(n: int, fid: int) -> Callable[[int], bytes]:
     """A real follower's work for one tick, on its tick-0 inbox of the bench's grid formation:
     decode the inbox, step the AgentCore, encode the out (stamped with tick k)."""
     from formation.agent.core import AgentCore
-    from formation.contract import messages
+    from formation.contract.messages.lockstep import decode_inbox, encode_inbox, encode_out
     from formation.contract.scenario import scenario_from_dict
     from formation.leader.core import LeaderCore
     from formation.orchestrator.bench import grid_scenario_dict
@@ -132,7 +132,7 @@ def law_answerer(n: int, fid: int) -> Callable[[int], bytes]:
     lead = LeaderCore(scenario)
     box = WorldCore(scenario).inboxes(lead.p0, lead.v0)[fid - 1]
     assert box is not None
-    payload = messages.encode_inbox(box)
+    payload = encode_inbox(box)
     core = AgentCore(scenario, fid)
     # its neighbours' data of tick 0, as they send it (their first reports)
     world = WorldCore(scenario)
@@ -142,13 +142,13 @@ def law_answerer(n: int, fid: int) -> Callable[[int], bytes]:
     }
 
     def answer(k: int) -> bytes:
-        inbox = messages.decode_inbox(payload, scenario.dim)
+        inbox = decode_inbox(payload, scenario.dim)
         core.tick = 0
         for j in core.radio.neighbours:
             core.radio.data[j][0] = firsts[j]
         ans = core.answer(inbox)
         out, data = ans.out, ans.data
-        return messages.encode_out(k, k, fid, out.u, out.p0hat_next, out.v0hat_next, data.p, data.v)
+        return encode_out(k, k, fid, out.u, out.p0hat_next, out.v0hat_next, data.p, data.v)
 
     return answer
 
@@ -182,10 +182,10 @@ def world(
         pubs = [declare_publisher(session, f"{prefix}/to/{i}") for i in range(1, n + 1)]
     progress = declare_publisher(session, f"{prefix}/progress")
     if args.work == "law":
-        from formation.contract import messages
+        from formation.contract.messages.lockstep import decode_out
 
         def tick_of(payload: bytes) -> int:
-            return messages.decode_out(payload, args.dim).k
+            return decode_out(payload, args.dim).k
     else:
 
         def tick_of(payload: bytes) -> int:
