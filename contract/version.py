@@ -124,7 +124,7 @@ def build_info() -> BuildInfo:
 # --------------------------------------------------------------------------------------------
 # The join request: what a process sends with its scenario query (docs/architecture.md, "Join")
 # --------------------------------------------------------------------------------------------
-# Deliberately its own small msgpack map, outside contract/messages.py and its schema version:
+# Deliberately its own small msgpack map, outside contract/messages/ and its schema version:
 # the messages between the processes may change from one build to another, and the check that
 # tells two builds apart must read every build's request the same way.
 

@@ -1,7 +1,7 @@
 """The nodes' message handling, driven through a fake transport (no Zenoh, no processes).
 
 ``AgentNode``, ``LeaderNode`` and ``WorldNode`` take a publish/send callable; here it appends to
-a list, and the tests feed the nodes encoded messages from ``contract/messages.py`` and check
+a list, and the tests feed the nodes encoded messages from ``contract/messages/`` and check
 what they publish and what they drop (by cause). The last tests wire the three nodes together by
 in-memory queues into the world's one tick sequence (``world/tick.py``, which the world process
 runs over Zenoh) and compare it with the in-process reference bit for bit, including with the
