@@ -113,8 +113,8 @@ class RunLog:
 
     @property
     def schema_version(self) -> int | None:
-        """The message schema version of the run's messages (``contract/messages/wire.py``): from the
-        metadata, or (logs written before it was there) from the first run message."""
+        """The message schema version of the run's messages (``contract/messages/wire.py``): from
+        the metadata, or (logs written before it was there) from the first run message."""
         ver = self.run.get("schema_version")
         if ver is not None and str(ver).isdigit():
             return int(ver)

@@ -3,8 +3,8 @@
 It sends its states of ticks 0 .. LEADER_AHEAD once the world is there, then, each time the
 world's clock says tick k has started (every CLOCK_EVERY ticks), those up to tick k +
 LEADER_AHEAD, in one message: ahead of the world, so the world never waits for it, and one
-message per CLOCK_EVERY ticks (``contract/messages/lockstep.py``). A live leader (a joystick, another
-program) would replace ``LeaderCore.advance`` and keep this loop, with a smaller lead.
+message per CLOCK_EVERY ticks (``contract/messages/lockstep.py``). A live leader (a joystick,
+another program) would replace ``LeaderCore.advance`` and keep this loop, with a smaller lead.
 """
 
 from __future__ import annotations
