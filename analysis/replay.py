@@ -933,7 +933,7 @@ class _Verifier:
                         for f in (
                             "p",
                             "v",
-                            "sensed",
+                            "ca_rows",
                             "leader",
                             "links",
                             "delayed",

@@ -531,7 +531,7 @@ def test_world_state_round_trip() -> None:
 def _leader_messages(ticks: int) -> int:
     """How many messages the leader sends in a run of this many ticks: its first (ticks 0 ..
     LEADER_AHEAD), then one per clock (every CLOCK_EVERY ticks) that has new ticks to send."""
-    from formation.contract.messages import CLOCK_EVERY, LEADER_AHEAD
+    from formation.contract.messages.lockstep import CLOCK_EVERY, LEADER_AHEAD
 
     sent, nxt = 1, min(LEADER_AHEAD, ticks) + 1
     for k in range(0, ticks, CLOCK_EVERY):
