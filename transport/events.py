@@ -8,6 +8,7 @@ import time
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING
 
+from formation.contract.keys import rel_alive
 from formation.transport.lifetime import StopRequested
 from formation.transport.session import declare_liveliness_subscriber, declare_subscriber
 
@@ -119,5 +120,5 @@ def track_liveliness(
 
 def short_key(key: str) -> str:
     """``agent/3`` from ``formation/<run>/alive/agent/3``."""
-    marker = "/alive/"
+    marker = "/" + rel_alive("")
     return key.split(marker, 1)[1] if marker in key else key
