@@ -311,7 +311,7 @@ def test_injected_bad_messages_are_dropped_and_counted_and_change_nothing() -> N
         for pid in pids:
             info = proc_info(pid)
             argv = info.argv if info is not None else ()
-            if "agent" in argv and "--listen" in argv:
+            if "formation.agent" in argv and "--listen" in argv:
                 listens[argv[argv.index("--id") + 1]] = argv[argv.index("--listen") + 1]
         inj = Injector(endpoint, keys, scenario.dim, agents=(listens["3"], listens["4"]))
         inj.start()

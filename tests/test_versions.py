@@ -75,6 +75,12 @@ def copy_sources(dest: Path) -> Path:
                 target = dest / path.relative_to(ROOT)
                 target.parent.mkdir(parents=True, exist_ok=True)
                 target.write_bytes(path.read_bytes())
+    # the one import name: formation/ links to the layers, as in the repository
+    (dest / "formation").mkdir()
+    for name in ("__init__.py", "__main__.py"):
+        (dest / "formation" / name).write_bytes((ROOT / "formation" / name).read_bytes())
+    for package in PACKAGES:
+        (dest / "formation" / package).symlink_to(Path("..") / package)
     return dest
 
 
@@ -124,9 +130,11 @@ def orchestrator(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[sub
 
 
 def start_by_hand(tree: Path, args: list[str]) -> subprocess.CompletedProcess[str]:
-    """``python -m formation.agent ARGS`` from another tree (its own sources come first on sys.path)."""
+    """``python -m formation.agent ARGS`` from another tree (its own sources come first on
+    sys.path); ``python -m agent`` in a tree from before the one import name."""
+    module = "formation.agent" if (tree / "formation").is_dir() else "agent"
     return subprocess.run(
-        [sys.executable, "-m", "formation.agent", *args],
+        [sys.executable, "-m", module, *args],
         cwd=tree,
         capture_output=True,
         text=True,
