@@ -22,22 +22,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.contract.geometry import close_pairs, closest_pair
+from formation.contract.geometry import close_pairs, closest_pair, distance_matrix, pair_lengths
+from formation.contract.radio import FAULT, LOST, RANGE, UP
 from formation.contract.scenario import Scenario
 from formation.contract.trajectory import Trajectory
-from formation.world.links import FAULT, LOST, RANGE, UP
-from formation.world.sensing import squared_norms
 
 Array = NDArray[np.float64]
 
 CELLS_ABOVE_N = 64  # compute_metrics searches pairs by cells above this many followers
 PAIR_SEARCHES = ("auto", "blocks", "cells")
-
-
-def pair_distances(p: Array) -> Array:
-    """(..., N, N) distances for positions (..., N, m), computed as ||p_j - p_i||."""
-    rel = p[..., np.newaxis, :, :] - p[..., :, np.newaxis, :]
-    return np.sqrt(squared_norms(rel))
 
 
 def offsets_at(scenario: Scenario, t: float) -> tuple[Array, Array]:
@@ -145,7 +138,7 @@ def block_pair_metrics(
     best = (math.inf, (0, 0), 0)
     collision_ticks = 0
     for start in range(0, positions.shape[0], chunk):
-        pairs = pair_distances(positions[start : start + chunk])[:, iu, ju]
+        pairs = distance_matrix(positions[start : start + chunk])[:, iu, ju]
         flat = int(np.argmin(pairs))
         k, q = divmod(flat, pairs.shape[1])
         if pairs[k, q] < best[0]:
@@ -164,9 +157,7 @@ def link_metrics(
     cut = 0
     if len(e):
         for start in range(0, positions.shape[0], chunk):
-            block = positions[start : start + chunk]
-            rel = block[:, e[:, 1]] - block[:, e[:, 0]]
-            links = np.sqrt(np.sum(rel * rel, axis=-1))
+            links = pair_lengths(positions[start : start + chunk], e[:, 0], e[:, 1])
             max_link = max(max_link, float(links.max()))
             cut += int(np.count_nonzero(links >= R_out))
     return max_link, cut

@@ -28,8 +28,9 @@ from typing import Any
 import numpy as np
 
 from formation.analysis.logfile import RunLog, load_trajectory, network_drops, open_log
-from formation.analysis.metrics import compute_metrics, pair_distances, tracking_errors
+from formation.analysis.metrics import compute_metrics, tracking_errors
 from formation.contract.errors import UserError
+from formation.contract.geometry import distance_matrix, edge_lengths
 from formation.contract.scenario import Scenario, scenario_from_dict
 from formation.contract.trajectory import Trajectory
 
@@ -330,7 +331,7 @@ def fig_distances(plt: Any, runs: list[LoadedRun]) -> Any:
     for c, run in enumerate(runs):
         tr, sc = run.traj, run.scenario
         n = sc.n
-        dist = pair_distances(tr.p)
+        dist = distance_matrix(tr.p)
         iu, ju = np.triu_indices(n, k=1)
         pairs = dist[:, iu, ju]
         edges = np.array(sc.topology.edges, dtype=int).reshape(-1, 2) - 1
@@ -406,7 +407,7 @@ def _closest_inset(ax: Any, runs: list[LoadedRun], law: Any, single: bool) -> No
     """A zoom on the closest approach (early in most runs, invisible at the scale of the run)."""
     best = None
     for run in runs:
-        dist = pair_distances(run.traj.p)
+        dist = distance_matrix(run.traj.p)
         n = run.scenario.n
         if n < 2:
             return
@@ -425,7 +426,7 @@ def _closest_inset(ax: Any, runs: list[LoadedRun], law: Any, single: bool) -> No
     for c, run in enumerate(runs):
         tr = run.traj
         mask = (tr.t >= lo) & (tr.t <= hi)
-        dist = pair_distances(tr.p[mask])
+        dist = distance_matrix(tr.p[mask])
         iu, ju = np.triu_indices(run.scenario.n, k=1)
         inset.plot(
             tr.t[mask],
@@ -474,11 +475,9 @@ def link_codes(run: LoadedRun) -> np.ndarray:
     """(K+1, E) codes: 0 up, 1 up in the CP band, 2 out of range, 3 down by a link fault,
     4 an endpoint lost (the link state plus one: world/links.py; range takes precedence)."""
     tr, sc = run.traj, run.scenario
-    edges = np.array(sc.topology.edges, dtype=int).reshape(-1, 2) - 1
-    if not len(edges):
+    if not len(sc.topology.edges):
         return np.zeros((len(tr.t), 0), dtype=int)
-    rel = tr.p[:, edges[:, 1]] - tr.p[:, edges[:, 0]]
-    d = np.sqrt(np.sum(rel * rel, axis=-1))
+    d = edge_lengths(tr.p, sc.topology.edges)
     state = tr.link_state.astype(int)
     codes = np.where(state == 0, np.where(d >= sc.law.R_t, 1, 0), state + 1)
     return codes

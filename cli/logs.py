@@ -287,41 +287,38 @@ def add_log_commands(sub: Any) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from formation.analysis.replay import replay, verify
+    from formation.analysis.replay import replay
+    from formation.analysis.verify import verify
     from formation.transport.options import options_from_args
 
     if args.verify:
         res = verify(args.log, args.tolerance)
         if args.json:
-            print(json.dumps(res, sort_keys=True))
+            print(json.dumps(res.as_dict(), sort_keys=True))
         else:
-            w = res["worst"]
+            w = res.worst
             print(
-                f"formation replay --verify {res['log']}: {res['checked']} of {res['expected']} follower steps "
-                f"re-computed ({res['followers']} followers, {res['ticks']} ticks), largest difference "
-                f"{res['max_diff']:.3g}"
-                + (
-                    f" (follower {w['follower']}, tick {w['tick']}, {w['what']})"
-                    if res["max_diff"]
-                    else ""
-                )
-                + (f"; {res['late']} late answers the world did not use" if res["late"] else "")
+                f"formation replay --verify {res.log}: {res.checked} of {res.expected} follower "
+                f"steps re-computed ({res.followers} followers, {res.ticks} ticks), largest "
+                f"difference {res.max_diff:.3g}"
+                + (f" (follower {w.follower}, tick {w.tick}, {w.what})" if res.max_diff else "")
+                + (f"; {res.late} late answers the world did not use" if res.late else "")
             )
-            for i, p in res["per_follower"].items():
+            for i, p in res.per_follower.items():
                 print(
-                    f"  follower {i}: {int(p['ticks'])} ticks, max |du| {p['u']:.3g}, |dp0hat| {p['p0hat']:.3g}, "
-                    f"|dv0hat| {p['v0hat']:.3g}"
+                    f"  follower {i}: {int(p.ticks)} ticks, max |du| {p.u:.3g}, |dp0hat| "
+                    f"{p.p0hat:.3g}, |dv0hat| {p.v0hat:.3g}"
                 )
             print(
                 "  checks: "
                 + ", ".join(
                     f"{name} {n}"
-                    + (f" ({res['failures'][name]} FAILED)" if res["failures"][name] else "")
-                    for name, n in res["checks"].items()
+                    + (f" ({res.failures[name]} FAILED)" if res.failures[name] else "")
+                    for name, n in res.checks.items()
                 )
             )
-        if not res["ok"]:
-            print(f"formation replay --verify: {res['first_failure']}", file=sys.stderr)
+        if not res.ok:
+            print(f"formation replay --verify: {res.first_failure}", file=sys.stderr)
             return 1
         return 0
     say = (

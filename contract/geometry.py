@@ -1,9 +1,16 @@
-"""Geometry every layer shares: all pairs within a radius, by a uniform grid of cells; the
-closest pair."""
+"""Geometry every layer shares, the one home of each formula: squared norms, distance matrices,
+the lengths of pairs and of graph edges, all pairs within a radius (by a uniform grid of cells),
+the closest pair. Pure functions.
+
+Two formulas compute a distance, with the same bits (``tests/test_nodes.py``): the distance
+matrix adds the squared coordinates one at a time (``squared_norms``, the world's sensing),
+every other function sums them with ``np.sum(rel * rel, axis=-1)`` (the reference's formula).
+Each caller keeps the one it had."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -14,6 +21,39 @@ Ints = NDArray[np.intp]
 _CELL_MARGIN = (
     1e-6  # cells a little larger than the radius: a pair within it is never 2 cells apart
 )
+
+
+def squared_norms(x: Array) -> Array:
+    """sum(x * x, axis=-1), summed left to right over the last axis (x_1^2 + x_2^2 + x_3^2).
+
+    The same bits as ``np.sum(x * x, axis=-1)`` (a reduction over a short last axis adds its
+    items in order), computed a coordinate at a time: a reduction over an axis of 2 or 3 items
+    is several times slower in numpy than two or three whole-array adds."""
+    acc = x[..., 0] * x[..., 0]
+    for c in range(1, x.shape[-1]):
+        acc = acc + x[..., c] * x[..., c]
+    return acc
+
+
+def distance_matrix(p: Array) -> Array:
+    """D[..., i, j] = ||p_j - p_i|| for positions (N, m), or a stack of them (..., N, m) (a
+    trajectory's ticks); row/column index = id - 1. The world senses with it."""
+    rel = p[..., np.newaxis, :, :] - p[..., :, np.newaxis, :]
+    return np.sqrt(squared_norms(rel))
+
+
+def pair_lengths(p: Array, a: Ints, b: Ints) -> Array:
+    """||p_b - p_a|| for the pairs of points (a[q], b[q]) (0-based indices into the points axis
+    of ``p`` (..., M, m)), as ``sqrt(sum((p_b - p_a)^2))`` (the reference's formula)."""
+    rel = p[..., b, :] - p[..., a, :]
+    return np.sqrt(np.sum(rel * rel, axis=-1))
+
+
+def edge_lengths(p: Array, edges: Sequence[tuple[int, int]]) -> Array:
+    """The length of each graph edge (a, b) (1-based follower ids, in the order given) at
+    positions (..., N, m): ``pair_lengths`` of the edges' ends; (..., 0) without edges."""
+    e = np.array(edges, dtype=np.intp).reshape(-1, 2) - 1
+    return pair_lengths(p, e[:, 0], e[:, 1])
 
 
 def _offsets(dim: int) -> NDArray[np.int64]:
@@ -81,8 +121,7 @@ def close_pairs(
     keep = np.where(same_cell, other > owner, True)
     a = np.minimum(owner[keep], other[keep])
     b = np.maximum(owner[keep], other[keep])
-    rel = p[b] - p[a]
-    d = np.sqrt(np.sum(rel * rel, axis=-1))
+    d = pair_lengths(p, a, b)
     near = d <= radius
     return a[near], b[near], d[near]
 

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from formation.contract.geometry import pair_lengths
 from formation.contract.messages.recording import WorldState
 from formation.contract.scenario import Scenario
 
@@ -197,8 +198,7 @@ class SceneBuilder:
         if not len(self.edges):
             return []
         a, b = self.edges[:, 0], self.edges[:, 1]
-        rel = st.p[b] - st.p[a]
-        dist = np.sqrt(np.sum(rel * rel, axis=1))
+        dist = pair_lengths(st.p, a, b)
         down = st.link_state != 0
         band = ~down & (dist >= self.R_t)
         up = ~down & ~band

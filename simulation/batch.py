@@ -37,14 +37,14 @@ from numpy.typing import NDArray
 
 from formation.agent.law_batch import BatchInputs, BatchOffsets, follower_steps
 from formation.contract.errors import UserError
-from formation.contract.geometry import close_pairs
+from formation.contract.geometry import close_pairs, pair_lengths
 from formation.contract.integrator import integrator
+from formation.contract.radio import FAULT, LOST, RANGE, UP
 from formation.contract.scenario import Scenario
 from formation.contract.trajectory import Trajectory
 from formation.leader.core import LeaderCore
 from formation.simulation.reference import ReferenceOutcome
 from formation.world.faults import FaultModel
-from formation.world.links import FAULT, LOST, RANGE, UP
 
 Array = NDArray[np.float64]
 Ints = NDArray[np.intp]
@@ -156,8 +156,7 @@ def run_batch(scenario: Scenario, progress: Progress | None = None) -> Reference
             injected = faults.injected_down(k)
             state[~(active[ea] & active[eb])] = LOST
             state[injected] = FAULT
-            rel = p[eb] - p[ea]
-            state[np.sqrt(np.sum(rel * rel, axis=-1)) >= law.R_out] = RANGE
+            state[pair_lengths(p, ea, eb) >= law.R_out] = RANGE
         return state, ~faults.leader_down(k)
 
     def record_state(k: int) -> None:
@@ -323,8 +322,7 @@ class Sensing:
         if self.ref is None or self.ref.shape != p.shape or self._moved(p) > 0.45 * self.skin:
             self.a, self.b, _ = close_pairs(p, self.r_bar + self.skin)
             self.ref = p.copy()
-        rel = p[self.b] - p[self.a]
-        near = np.sqrt(np.sum(rel * rel, axis=-1)) <= self.r_bar
+        near = pair_lengths(p, self.a, self.b) <= self.r_bar
         return self.a[near], self.b[near]
 
     def _moved(self, p: Array) -> float:

@@ -162,12 +162,9 @@ ZENOH_DECLARES = (
     "declare_token",
     "liveliness",
 )
-# Still calling zenoh themselves, each moved to transport's functions by its own refactor (the
-# run-monitor and verify refactors): empty this once both have landed.
-ZENOH_ALLOWED = (
-    "orchestrator/distributed.py",  # (moved by the run-monitor refactor)
-    "analysis/replay.py",  # (moved by the verify refactor)
-)
+# Still calling zenoh itself, moved to transport's functions by its own refactor (the
+# run-monitor refactor): empty this once it has landed.
+ZENOH_ALLOWED = ("orchestrator/distributed.py",)  # (moved by the run-monitor refactor)
 
 
 def zenoh_uses(tree: ast.AST) -> list[tuple[int, str]]:

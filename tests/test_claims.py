@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 from formation.agent.law import ca_magnitude, w_ca
-from formation.analysis.metrics import compute_metrics, pair_distances, tracking_errors
+from formation.analysis.metrics import compute_metrics, tracking_errors
+from formation.contract.geometry import distance_matrix
 from formation.contract.scenario import Scenario, load_scenario, scenario_from_dict
 from formation.contract.trajectory import Trajectory
 from formation.leader.profiles import leader_input
@@ -416,7 +417,7 @@ def _jumps(res: RunResult) -> np.ndarray:
 
 def _entries(res: RunResult, a: int, b: int) -> np.ndarray:
     """Ticks k with d_ab(k) > r_out >= d_ab(k+1) (0-based followers a, b)."""
-    d = pair_distances(res.trajectory.p)[:, a, b]
+    d = distance_matrix(res.trajectory.p)[:, a, b]
     r_out = res.scenario.law.r_out
     return np.flatnonzero((d[:-1] > r_out) & (d[1:] <= r_out))
 

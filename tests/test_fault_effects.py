@@ -5,7 +5,7 @@
 * delay and noise: what the followers' laws took, against the true trajectory. The reference shows
   every inbox with the neighbours' rows that reached the law (``run_reference(on_inboxes=...)``);
   a recorded distributed run has them in its MCAP log (the world's inboxes and the neighbours'
-  data they let through, rebuilt as ``replay --verify`` does: ``analysis.replay.law_inputs``). A
+  data they let through, rebuilt as ``replay --verify`` does: ``analysis.verify.law_inputs``). A
   delayed row is the sender's data of exactly n ticks before; the noise's sigma is estimated
   from the sensed-minus-true residual.
 * Each of these faults alone, against a fault-free run: nothing differs before its first effect,
@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from formation.analysis.replay import law_inputs
+from formation.analysis.verify import law_inputs
 from formation.contract.keys import Keys
 from formation.contract.messages.lockstep import INBOX
 from formation.contract.messages.wire import unpack

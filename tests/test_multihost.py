@@ -605,7 +605,7 @@ def test_a_cut_between_two_follower_hosts_drops_only_the_links_across_it(hosts, 
     (nftables on the bridge): only 2-4 and 3-5 show network drops, both ways; no follower is lost,
     the links to the world stay up, the drops stop once the cut is gone, and the log verifies."""
     from formation.analysis.logfile import open_log
-    from formation.analysis.replay import verify
+    from formation.analysis.verify import verify
     from formation.contract.messages.lockstep import OUT, decode_out
 
     window: dict[str, float] = {}
@@ -665,8 +665,8 @@ def test_a_cut_between_two_follower_hosts_drops_only_the_links_across_it(hosts, 
         f"network drops at ticks {min(ticks)}..{max(ticks)} of 600"
     )
     res = verify(str(log / "run.mcap"))
-    assert res["ok"], res["first_failure"]
-    assert res["checked"] == res["expected"] == 5 * 600
+    assert res.ok, res.first_failure
+    assert res.checked == res.expected == 5 * 600
     print(
         f"\ncut h1-h2 for {window['off'] - window['on']:.2f} s: {window['dropped']} packets dropped; network "
         f"drops {drops} at ticks {min(ticks)}-{max(ticks)}; {summary['ticks_per_s']} ticks/s"

@@ -37,11 +37,12 @@ from formation.analysis.metrics import (
 )
 from formation.contract.faults import first_tick
 from formation.contract.messages.lockstep import Inbox
+from formation.contract.radio import RANGE, UP
 from formation.contract.scenario import load_scenario, scenario_from_dict
 from formation.contract.trajectory import Trajectory
 from formation.orchestrator import simulate
 from formation.world.faults import FaultModel
-from formation.world.links import RANGE, UP, LinkModel
+from formation.world.links import LinkModel
 from tests.test_cli_simulate import (
     FAULTY_FAULTS,
     FAULTY_SET,

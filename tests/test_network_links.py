@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from formation.analysis.replay import verify
+from formation.analysis.verify import verify
 from formation.contract.trajectory import Trajectory
 from formation.orchestrator import simulate
 from tests.helpers import FORMATION, assert_same_trajectory, no_orphans  # noqa: F401  (autouse)
@@ -66,8 +66,8 @@ def test_the_network_links_log_verifies_and_reports_no_network_drops(
 ) -> None:
     _summary, log, _traj = network_run
     res = verify(str(log))
-    assert res["ok"], res["first_failure"]
-    assert res["checked"] == res["expected"] == 5 * 300 and res["checks"]["reports"] > 0
+    assert res.ok, res.first_failure
+    assert res.checked == res.expected == 5 * 300 and res.checks["reports"] > 0
     proc = subprocess.run(
         [*FORMATION, "report", str(log), "--out", str(tmp_path / "rep"), "--json"],
         capture_output=True,

@@ -812,10 +812,11 @@ def _bits(x: object) -> bytes:
 
 
 def test_distances_a_coordinate_at_a_time_are_the_reduction_bits() -> None:
-    """world.sensing.distance_matrix (and results.pair_distances) add the squared coordinates one
-    at a time: the same bits as sqrt(sum(rel * rel, axis=-1)), in 2-D and 3-D."""
-    from formation.analysis.metrics import pair_distances
-    from formation.world.sensing import distance_matrix
+    """contract.geometry.distance_matrix adds the squared coordinates one at a time: the same bits
+    as sqrt(sum(rel * rel, axis=-1)), in 2-D and 3-D, for one tick and for a stack of ticks; and
+    so do pair_lengths and edge_lengths, which sum with np.sum, and the same distances out of
+    the matrix."""
+    from formation.contract.geometry import distance_matrix, edge_lengths, pair_lengths
 
     rng = np.random.default_rng(11)
     for m in (2, 3):
@@ -826,7 +827,14 @@ def test_distances_a_coordinate_at_a_time_are_the_reduction_bits() -> None:
             assert distance_matrix(p).tobytes() == want.tobytes(), (m, n)
         traj = rng.normal(size=(5, 9, m)) * 30.0
         rel = traj[..., np.newaxis, :, :] - traj[..., :, np.newaxis, :]
-        assert pair_distances(traj).tobytes() == np.sqrt(np.sum(rel * rel, axis=-1)).tobytes()
+        assert distance_matrix(traj).tobytes() == np.sqrt(np.sum(rel * rel, axis=-1)).tobytes()
+        a, b = np.triu_indices(9, k=1)
+        assert pair_lengths(traj, a, b).tobytes() == distance_matrix(traj)[:, a, b].tobytes()
+        assert pair_lengths(traj[0], a, b).tobytes() == distance_matrix(traj[0])[a, b].tobytes()
+        edges = [(1, 2), (2, 5), (9, 3)]
+        want = np.stack([distance_matrix(traj)[:, x - 1, y - 1] for x, y in edges], axis=-1)
+        assert edge_lengths(traj, edges).tobytes() == want.tobytes()
+        assert edge_lengths(traj[0], []).shape == (0,)
 
 
 def test_a_malformed_leader_batch_is_dropped(ex1: Scenario) -> None:

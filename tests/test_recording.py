@@ -460,9 +460,9 @@ def test_direct_subscription_records_the_same_messages(
     nbr = {key: direct.pop(key) for key in [k for k in direct if k.endswith("/nbr")]}
     assert nbr == {f"agent/{i}/nbr": res.scenario.run.ticks + 1 for i in res.scenario.ids}
     assert direct == counts(recorded["log"])
-    from formation.analysis.replay import verify
+    from formation.analysis.verify import verify
 
-    assert verify(str(tmp_path / "d" / "run.mcap"))["ok"]
+    assert verify(str(tmp_path / "d" / "run.mcap")).ok
     assert_same_trajectory(
         load_trajectory(open_log(tmp_path / "d" / "run.mcap"))[0],
         load_trajectory(open_log(recorded["log"]))[0],

@@ -14,12 +14,12 @@ from collections import deque
 import numpy as np
 from numpy.typing import NDArray
 
+from formation.contract.geometry import distance_matrix
 from formation.contract.integrator import integrator
 from formation.contract.messages.lockstep import Inbox
 from formation.contract.radio import TOO_OLD, UP
 from formation.contract.scenario import Scenario
 from formation.world.links import LinkModel
-from formation.world.sensing import distance_matrix
 
 Array = NDArray[np.float64]
 

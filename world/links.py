@@ -19,11 +19,12 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.contract.radio import FAULT, LOST, RANGE, STATE_NAMES, UP  # noqa: F401  (re-exported)
+from formation.contract.radio import FAULT, LOST, RANGE
 from formation.contract.scenario import Scenario
 from formation.world.faults import FaultModel
 
-# Link state codes, per edge and tick (also in the trajectory's ``link_state``): contract/radio.py.
+# The link state codes, per edge and tick (also the trajectory's ``link_state``), are
+# contract/radio.py's: import them from there.
 
 
 class LinkModel:
