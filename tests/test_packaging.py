@@ -4,6 +4,7 @@ checked against the tree and against a real wheel."""
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -58,6 +59,24 @@ def test_every_package_of_the_tree_is_found_under_the_one_import_name() -> None:
 def test_the_wheel_installs_only_formation_with_its_packages_and_data(tmp_path: Path) -> None:
     """A real wheel (pip, no build isolation: the machine has no network): its top-level names
     are ``formation`` and its dist-info, it holds every package as real files, and the data."""
+    # from a copy of the tree (links kept): setuptools writes build/ into the tree it builds
+    src = tmp_path / "src"
+    shutil.copytree(
+        ROOT,
+        src,
+        symlinks=True,
+        ignore=shutil.ignore_patterns(
+            ".git",
+            ".venv",
+            "build",
+            "*.egg-info",
+            "__pycache__",
+            "runs",
+            "sweeps",
+            "mutants",
+            ".pytest_cache",
+        ),
+    )
     res = subprocess.run(
         [
             sys.executable,
@@ -69,7 +88,7 @@ def test_the_wheel_installs_only_formation_with_its_packages_and_data(tmp_path: 
             "-q",
             "-w",
             str(tmp_path),
-            str(ROOT),
+            str(src),
         ],
         capture_output=True,
         text=True,
