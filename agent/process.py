@@ -181,6 +181,15 @@ class AgentNode:
             return
         self.step_if_ready()
 
+    def awaited(self) -> int:
+        """What the next step waits for: 0 for the world's inbox, j for neighbour j's data
+        (the loop blocks on that input: ``NodeLoop.expect``)."""
+        inbox = self.inbox
+        if inbox is None or self.stalled or self.timed_out:
+            return 0
+        missing = self.waiting_for(inbox)
+        return missing[0] if missing else 0
+
     def waiting_for(self, inbox: Inbox) -> list[int]:
         """The neighbours whose data of this tick the law still waits for."""
         return [j for j in self.core.radio.missing(inbox) if j not in self.gone]
@@ -358,6 +367,8 @@ def run_follower(args: argparse.Namespace) -> int:
         ):  # one subscription per neighbour key: its id is the tag's
             loop.on(tag, lambda _key, payload, j=j: node.on_nbr(j, payload))
         loop.on_liveliness = node.on_liveliness
+        tag_of = dict(zip(neighbours, nbr_tags, strict=True))
+        loop.expect(lambda: tag_of.get(node.awaited(), inbox_tag))
         node.hello()
         if (
             not args.die_with_parent
@@ -402,9 +413,9 @@ def subscribe_inputs(
     """A follower's subscriptions (before its token): its inbox from the world, the run's
     events, and the data of each of its graph neighbours on that neighbour's own key, no other
     follower's. Returns their tags (inbox, events, one per neighbour)."""
-    inbox_tag = loop.subscribe(keys.world_to(fid))
+    inbox_tag = loop.subscribe(keys.world_to(fid), hot=True)
     event_tag = loop.subscribe(keys.events)
-    return inbox_tag, event_tag, [loop.subscribe(keys.agent_nbr(j)) for j in neighbours]
+    return inbox_tag, event_tag, [loop.subscribe(keys.agent_nbr(j), hot=True) for j in neighbours]
 
 
 def wait_for_world_and_neighbours(

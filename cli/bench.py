@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
 
 from formation.contract.errors import UserError
+from formation.transport.options import ONE_WORKER_EACH, RUNTIME_ENV
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -195,6 +197,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
             "neighbour_floor_cpu_ms_per_tick": {
                 str(n): r.get("neighbour_floor_cpu_ms_per_tick") for n, r in rows.items()
             },
+            **{
+                f"{name}switches_per_tick": {
+                    str(n): r.get(f"{name}switches_per_tick") for n, r in rows.items()
+                }
+                for name in ("", "floor_", "neighbour_floor_")
+            },
+            "zenoh_runtime": os.environ.get(RUNTIME_ENV, ONE_WORKER_EACH),
             "ladder": {str(n): r.get("ladder") for n, r in rows.items() if r.get("ladder")},
             "load_avg_before": report["load_before"],
             "load_avg_after": report["load_after"],

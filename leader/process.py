@@ -100,7 +100,7 @@ def run_leader(args: argparse.Namespace) -> int:
     """Join the run as its leader, keep the world supplied ahead of its clock, say bye."""
     with node_session(args, "leader") as ctx:
         keys, loop, scenario = ctx.keys, ctx.loop, ctx.scenario
-        clock_tag = loop.subscribe(keys.world_clock)
+        clock_tag = loop.subscribe(keys.world_clock, hot=True)
         pub = declare_publisher(ctx.session, keys.leader_state)
         bye_pub = declare_publisher(ctx.session, keys.bye("leader"))
         token = declare_token(ctx.session, keys.alive("leader"))

@@ -256,7 +256,7 @@ class FakeQueue:
     def __init__(self) -> None:
         self.subscribed: list[str] = []
 
-    def subscribe(self, session: object, key_expr: str, tag: str) -> object:
+    def subscribe(self, session: object, key_expr: str, tag: str, hot: bool = False) -> object:
         self.subscribed.append(key_expr)
         return self
 

@@ -53,7 +53,10 @@ class EventQueue:
 
         return on_sample
 
-    def subscribe(self, session: zenoh.Session, key_expr: str, tag: str) -> zenoh.Subscriber:
+    def subscribe(
+        self, session: zenoh.Session, key_expr: str, tag: str, hot: bool = False
+    ) -> zenoh.Subscriber:
+        """A callback subscriber (``hot`` means nothing here: every sample is pushed)."""
         return declare_subscriber(session, key_expr, self.callback(tag))
 
     def subscribe_liveliness(

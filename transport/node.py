@@ -43,6 +43,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
+from formation.transport.channels import ChannelQueue
 from formation.transport.events import EventQueue, Item, JoinTimeout, short_key
 from formation.transport.lifetime import StopRequested
 
@@ -78,7 +79,9 @@ class Queue(Protocol):
 
     def push(self, tag: str, key: str, payload: bytes) -> None: ...
 
-    def subscribe(self, session: zenoh.Session, key_expr: str, tag: str) -> zenoh.Subscriber: ...
+    def subscribe(
+        self, session: zenoh.Session, key_expr: str, tag: str, hot: bool = False
+    ) -> zenoh.Subscriber: ...
 
     def subscribe_liveliness(
         self, session: zenoh.Session, key_expr: str, tag: str
@@ -90,7 +93,7 @@ class NodeLoop:
 
     def __init__(self, session: zenoh.Session | None = None, events: Queue | None = None) -> None:
         self.session = session
-        self.queue: Queue = events if events is not None else EventQueue()
+        self.queue: Queue = events if events is not None else ChannelQueue()
         self.present: set[str] = set()
         self.handlers: dict[str, Handler] = {}
         self.watched: dict[str, tuple[str, float]] = {}  # token key -> (role, grace_s)
@@ -103,17 +106,30 @@ class NodeLoop:
     # ---- declaring -----------------------------------------------------------------------
 
     def subscribe(
-        self, key_expr: str, handler: Handler | None = None, tag: str | None = None
+        self,
+        key_expr: str,
+        handler: Handler | None = None,
+        tag: str | None = None,
+        *,
+        hot: bool = False,
     ) -> str:
         """A Zenoh subscriber on ``key_expr`` whose samples reach ``handler(key, payload)``;
-        returns its tag (``key_expr`` unless given), for :meth:`on`."""
+        returns its tag (``key_expr`` unless given), for :meth:`on`. ``hot``: an input of every
+        tick, taken from Zenoh's channel by this thread (``transport/channels.py``); the others
+        (rare: events, byes, faults) come through a callback."""
         if self.session is None:
             raise RuntimeError("a node loop without a session cannot subscribe")
         tag = key_expr if tag is None else tag
         if handler is not None:
             self.handlers[tag] = handler
-        self._declared.append(self.queue.subscribe(self.session, key_expr, tag))
+        self._declared.append(self.queue.subscribe(self.session, key_expr, tag, hot=hot))
         return tag
+
+    def expect(self, next_tag: Callable[[], str | None]) -> None:
+        """Tell the queue which hot input the role's next step needs (the tag of its
+        subscription, or None): the loop blocks on that one (``transport/channels.py``)."""
+        if isinstance(self.queue, ChannelQueue):
+            self.queue.expect = next_tag
 
     def subscribe_liveliness(self, key_expr: str) -> None:
         """Track the liveliness tokens under ``key_expr`` (those already there included)."""
@@ -152,10 +168,12 @@ class NodeLoop:
         return timer
 
     def close(self) -> None:
-        """Undeclare the subscribers (the session closes after)."""
+        """Undeclare the subscribers and stop the queue's waker (the session closes after)."""
         for sub in self._declared:
             sub.undeclare()
         self._declared.clear()
+        if isinstance(self.queue, ChannelQueue):
+            self.queue.close()
 
     # ---- one item ------------------------------------------------------------------------
 
@@ -352,7 +370,9 @@ class BatchedQueue:
         self._ready: deque[Item] = deque()
         self._control = EventQueue()
 
-    def subscribe(self, session: zenoh.Session, key_expr: str, tag: str) -> zenoh.Subscriber:
+    def subscribe(
+        self, session: zenoh.Session, key_expr: str, tag: str, hot: bool = False
+    ) -> zenoh.Subscriber:
         import zenoh
 
         sub = session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(self.depth))

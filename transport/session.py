@@ -105,6 +105,22 @@ def declare_subscriber(
     return session.declare_subscriber(key_expr, callback)
 
 
+def declare_ring_subscriber(session: zenoh.Session, key_expr: str, depth: int) -> zenoh.Subscriber:
+    """A subscriber whose samples wait in a ring channel of ``depth`` (the oldest dropped when
+    full, never blocking Zenoh's receive thread) until this process takes them:
+    ``sub.try_recv()``, or ``sub.recv()`` blocking without the GIL (``transport/channels.py``)."""
+    import zenoh
+
+    return session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(depth))
+
+
+def put_local(session: zenoh.Session, key: str, payload: bytes) -> None:
+    """A put that reaches only this session's own subscribers (a wake-up: never on the wire)."""
+    import zenoh
+
+    session.put(key, payload, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+
+
 def declare_liveliness_subscriber(
     session: zenoh.Session,
     key_expr: str,

@@ -287,6 +287,11 @@ class WorldNode(TickSteps):
         # outs only ever holds expected followers (on_out, lose): counting them is enough
         return len(self.outs) == len(self.expected) and (self.core.k + 1) in self.leader
 
+    def awaits_leader(self) -> bool:
+        """Whether the tick waits for the leader's state only (every out is in): the input the
+        loop blocks on (``NodeLoop.expect``); else the outs."""
+        return len(self.outs) == len(self.expected) and (self.core.k + 1) not in self.leader
+
     def leader_at(self, k: int) -> LeaderState:
         return self.leader[k]
 

@@ -122,14 +122,15 @@ def run_world(args: argparse.Namespace) -> int:
             outlets.copy(key, payload)  # recording
             node.on_leader(payload)
 
-        loop.subscribe(keys.agent_out_all, on_out)
-        loop.subscribe(keys.leader_state, on_leader)
+        out_tag = loop.subscribe(keys.agent_out_all, on_out, hot=True)
+        leader_tag = loop.subscribe(keys.leader_state, on_leader, hot=True)
         loop.subscribe(keys.bye_all, lambda key, payload: node.on_bye(key, payload))
         loop.subscribe(keys.fault_done, lambda _key, payload: node.on_fault_done(payload))
         outlets = Outlets(session, keys, scenario.ids, args)
         bye_pub = declare_publisher(session, keys.bye("world"))  # recording
         node = outlets.node = LockstepWorld(scenario, outlets.send, loop, keys, args)
         node.publish_state = bool(args.publish_state)  # recording
+        loop.expect(lambda: leader_tag if node.awaits_leader() else out_tag)
         token = declare_token(session, keys.alive("world"))
         try:
             if args.wait_recorder:  # recording: the recorder must hear this session's first message

@@ -47,7 +47,8 @@ from typing import Any
 
 import msgpack
 
-from formation.transport.events import EventQueue, track_liveliness, wait_for_tokens
+from formation.transport.channels import ChannelQueue
+from formation.transport.events import track_liveliness, wait_for_tokens
 from formation.transport.lifetime import StopRequested, die_with_parent, install_stop_signals
 from formation.transport.options import options_from_args
 from formation.transport.runtime import node_main
@@ -158,7 +159,9 @@ def run_floor(args: argparse.Namespace) -> int:
     if args.die_with_parent:
         die_with_parent()
     opts = options_from_args(args)
-    inbox = EventQueue()
+    inbox = (
+        ChannelQueue()
+    )  # the run's receive path (transport/channels.py): the floor stays its floor
     install_stop_signals(inbox)
     prefix = _prefix(args.run)
     with open_session(opts) as session:
@@ -168,13 +171,13 @@ def run_floor(args: argparse.Namespace) -> int:
 
 
 def world(
-    session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace, endpoints: str
+    session: Any, inbox: ChannelQueue, prefix: str, args: argparse.Namespace, endpoints: str
 ) -> int:
     start = time.monotonic()
     n = args.n
     present: set[str] = set()
     live = inbox.subscribe_liveliness(session, f"{prefix}/alive/**", "alive")
-    sub = inbox.subscribe(session, f"{prefix}/ans/*", "ans")
+    sub = inbox.subscribe(session, f"{prefix}/ans/*", "ans", hot=True)
     if args.fanout == "one":
         one = declare_publisher(session, f"{prefix}/tick")
         pubs = None
@@ -251,7 +254,7 @@ def world(
 
 
 def agent(
-    session: Any, inbox: EventQueue, prefix: str, args: argparse.Namespace, endpoints: str
+    session: Any, inbox: ChannelQueue, prefix: str, args: argparse.Namespace, endpoints: str
 ) -> int:
     fid = args.fid
     key = f"{prefix}/tick" if args.fanout == "one" else f"{prefix}/to/{fid}"
@@ -261,8 +264,10 @@ def agent(
         else (lambda k: answer_message(k, fid, args.dim))
     )
     neighbours = [int(x) for x in args.neighbours.split(",") if x.strip()]
-    sub = inbox.subscribe(session, key, "tick")
-    nbr_subs = [inbox.subscribe(session, f"{prefix}/nbr/{j}", "nbr") for j in neighbours]
+    sub = inbox.subscribe(session, key, "tick", hot=True)
+    nbr_subs = [
+        inbox.subscribe(session, f"{prefix}/nbr/{j}", f"nbr/{j}", hot=True) for j in neighbours
+    ]
     pub = declare_publisher(session, f"{prefix}/ans/{fid}")
     # as the run's, with its default emulated links: its own publisher, BLOCK, not express
     nbr_pub = declare_publisher(session, f"{prefix}/nbr/{fid}") if neighbours else None
@@ -281,10 +286,21 @@ def agent(
     # its subscribers declared and the world's (and its neighbours') in view: the run's join
     # handshake, per link.
     ready = declare_token(session, f"{prefix}/alive/ready/{fid}")
-    heard: dict[int, int] = {}  # tick -> how many neighbours' messages of that tick are in
+    heard: dict[int, set[int]] = {}  # tick -> the neighbours whose message of that tick is in
     pending: int | None = (
         None  # a tick received, waiting for the neighbours' messages of the one before
     )
+
+    def expected() -> str:
+        """The input to block on, as the run's follower does: the tick, then each neighbour."""
+        if pending is not None and pending > 0:
+            got = heard.get(pending - 1, set())
+            for j in neighbours:
+                if j not in got:
+                    return f"nbr/{j}"
+        return "tick"
+
+    inbox.expect = expected
     while True:
         item = inbox.get(args.join_timeout)
         if item is None:
@@ -300,13 +316,15 @@ def agent(
         if tag == "alive":
             continue
         msg = msgpack.unpackb(payload, raw=False)
-        if tag == "nbr":
-            heard[msg["k"]] = heard.get(msg["k"], 0) + 1
+        if tag.startswith("nbr/"):
+            heard.setdefault(msg["k"], set()).add(int(tag[4:]))
         elif msg["end"]:
             break
         else:
             pending = msg["k"]
-        if pending is not None and (pending == 0 or heard.get(pending - 1, 0) >= len(neighbours)):
+        if pending is not None and (
+            pending == 0 or len(heard.get(pending - 1, ())) >= len(neighbours)
+        ):
             k, pending = pending, None
             heard.pop(k - 1, None)
             if (

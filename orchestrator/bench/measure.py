@@ -201,6 +201,7 @@ def measure_run(
         "startup_s": result.info["startup_s"],
         "agent_rss_mb": None if rss is None else round(rss, 1),
         "cpu_ms_per_tick": windows[0].per_tick() if windows else None,
+        "switches_per_tick": windows[0].switches_per_tick() if windows else None,
     }
 
 
@@ -323,6 +324,7 @@ def measure_floor(
             "ticks": ticks,
             f"{name}_ticks_per_s": round(result["ticks_per_s"], 2),
             f"{name}_cpu_ms_per_tick": window.per_tick(),
+            f"{name}_switches_per_tick": window.switches_per_tick(),
         }
     finally:
         launcher.stop_all()
@@ -407,11 +409,13 @@ def bench(
                 if floor[f"{name}_ticks_per_s"] > best[f"{name}_ticks_per_s"]:
                     best[f"{name}_ticks_per_s"] = floor[f"{name}_ticks_per_s"]
                     best[f"{name}_cpu_ms_per_tick"] = floor[f"{name}_cpu_ms_per_tick"]
+                    best[f"{name}_switches_per_tick"] = floor[f"{name}_switches_per_tick"]
             if real.get("recorded_ticks_per_s", 0.0) > best.get("recorded_ticks_per_s", 0.0):
                 best["recorded_ticks_per_s"] = real["recorded_ticks_per_s"]
             if real["ticks_per_s"] > best["ticks_per_s"]:
                 best["ticks_per_s"] = real["ticks_per_s"]
                 best["cpu_ms_per_tick"] = real["cpu_ms_per_tick"]
+                best["switches_per_tick"] = real["switches_per_tick"]
             best["startup_s"] = min(best["startup_s"], real["startup_s"])
             if real["agent_rss_mb"] is not None:
                 best["agent_rss_mb"] = max(best["agent_rss_mb"] or 0.0, real["agent_rss_mb"])
@@ -531,6 +535,23 @@ def print_table(report: dict[str, Any]) -> None:
                 for k in ("wall", "world", "leader", "agents", "orchestrator", "total")
             )
             print(f"{n:>4} {label:>6} {cells}  {cpu['total'] / cpu['wall']:.2f}")
+    print("Context switches per tick, voluntary / involuntary (all threads of each role):")
+    print(f"{'N':>4} {'':>6} {'world':>13} {'leader':>13} {'agents':>13} {'orch.':>13}")
+    for n, r in rows.items():
+        for label, sw in (
+            ("floor", r.get("floor_switches_per_tick")),
+            ("nbr", r.get("neighbour_floor_switches_per_tick")),
+            ("run", r.get("switches_per_tick")),
+        ):
+            if not sw:
+                continue
+            cells = " ".join(
+                f"{sw[k]['voluntary']:>6.1f}/{sw[k]['involuntary']:<6.1f}"
+                if k in sw
+                else f"{'-':>13}"
+                for k in ("world", "leader", "agents", "orchestrator")
+            )
+            print(f"{n:>4} {label:>6} {cells}")
 
 
 # --------------------------------------------------------------------------------------------

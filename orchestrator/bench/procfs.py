@@ -53,24 +53,66 @@ def cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / _CLK_TCK
 
 
+def context_switches(pid: int) -> tuple[int, int] | None:
+    """Voluntary and involuntary context switches of every thread of ``pid`` so far
+    (/proc/<pid>/task/*/status), or None if it is gone. Voluntary: a thread waited (for a
+    message, a lock); involuntary: the scheduler took the core away (the machine is full)."""
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return None
+    vol = invol = 0
+    for tid in tasks:
+        try:
+            text = Path(f"/proc/{pid}/task/{tid}/status").read_text()
+        except OSError:
+            continue  # a thread that ended meanwhile
+        for line in text.splitlines():
+            if line.startswith("voluntary_ctxt_switches:"):
+                vol += int(line.split()[1])
+            elif line.startswith("nonvoluntary_ctxt_switches:"):
+                invol += int(line.split()[1])
+    return vol, invol
+
+
 class CpuWindow:
     """CPU time each process spends per tick between two ticks of a run (K/10 and 9K/10).
 
     ``mark(k)`` is called as the run reports its tick; the first call at or past each mark
-    snapshots the CPU times of every process (and the wall clock). ``per_tick()`` gives ms of
-    CPU per tick by role, and the wall ms per tick, over that window.
+    snapshots the CPU times and context switches of every process (and the wall clock).
+    ``per_tick()`` gives ms of CPU per tick by role, and the wall ms per tick, over that window;
+    ``switches_per_tick()`` the context switches per tick by role.
     """
 
     def __init__(self, roles: dict[int, str], ticks: int) -> None:
         self.roles = roles  # pid -> 'world' / 'leader' / 'agent' / 'orchestrator'
         self.marks = [ticks // 10, (9 * ticks) // 10]
         self.snaps: list[tuple[int, float, dict[int, float]]] = []
+        self.switches: list[dict[int, tuple[int, int]]] = []
 
     def mark(self, k: int) -> None:
         if len(self.snaps) < len(self.marks) and k >= self.marks[len(self.snaps)]:
             now = time.monotonic()
             cpu = {pid: c for pid in self.roles if (c := cpu_seconds(pid)) is not None}
             self.snaps.append((k, now, cpu))
+            self.switches.append(
+                {pid: s for pid in self.roles if (s := context_switches(pid)) is not None}
+            )
+
+    def switches_per_tick(self) -> dict[str, dict[str, float]] | None:
+        """Per role (all its processes together): voluntary and involuntary context switches per
+        tick over the window, as ``{"world": {"voluntary": v, "involuntary": i}, ...}``."""
+        if len(self.switches) < 2 or self.snaps[1][0] <= self.snaps[0][0]:
+            return None
+        dk = self.snaps[1][0] - self.snaps[0][0]
+        s0, s1 = self.switches
+        out: dict[str, dict[str, float]] = {}
+        for pid, role in self.roles.items():
+            if pid in s0 and pid in s1:
+                cell = out.setdefault(role, {"voluntary": 0.0, "involuntary": 0.0})
+                cell["voluntary"] += (s1[pid][0] - s0[pid][0]) / dk
+                cell["involuntary"] += (s1[pid][1] - s0[pid][1]) / dk
+        return {r: {k: round(v, 2) for k, v in c.items()} for r, c in out.items()}
 
     def per_tick(self) -> dict[str, float] | None:
         if len(self.snaps) < 2 or self.snaps[1][0] <= self.snaps[0][0]:
