@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 from collections.abc import Callable, Sequence
 
 from formation.agent.core import AgentCore
@@ -127,6 +128,8 @@ class AgentNode:
         ] = {}  # neighbour -> tick: it rejoined; send it that tick's data again
         self.alive_keys: dict[str, int] = {}  # a neighbour's liveliness key -> its id
         self.gone: set[int] = set()  # neighbours whose token vanished (and did not come back)
+        self.inbox_at = 0.0  # time.monotonic() when the current inbox came
+        self.lateness: dict[int, list[float]] = {}  # j -> [count, max s, sum s] after the inbox
 
     def hello(self) -> None:
         c = self.core
@@ -150,6 +153,7 @@ class AgentNode:
             self.drops.drop("malformed")  # one link state per graph neighbour, or it is not ours
             return
         self.started = True
+        self.inbox_at = time.monotonic()
         for j in inbox.rejoined:
             # j rejoins at this tick: a new process, which needs our data of the tick (it went
             # out before j was back); sent again once its token is in view
@@ -179,7 +183,23 @@ class AgentNode:
         if cause is not None:
             self.drops.drop(cause)
             return
+        inbox = self.inbox
+        if inbox is not None and msg.k == inbox.k and key_id is not None:
+            # after the inbox of its tick: how late (docs/results.md, CPU saturation)
+            late = time.monotonic() - self.inbox_at
+            cell = self.lateness.setdefault(key_id, [0, 0.0, 0.0])
+            cell[0] += 1
+            cell[1] = max(cell[1], late)
+            cell[2] += late
         self.step_if_ready()
+
+    def lateness_ms(self) -> dict[str, list[float]]:
+        """Per neighbour: how many of its data came after the inbox of their tick, and how late
+        they were then at most and on average (ms): for the bye."""
+        return {
+            str(j): [n, round(most * 1e3, 3), round(total / n * 1e3, 3)]
+            for j, (n, most, total) in sorted(self.lateness.items())
+        }
 
     def awaited(self) -> int:
         """What the next step waits for: 0 for the world's inbox, j for neighbour j's data
@@ -400,6 +420,7 @@ def run_follower(args: argparse.Namespace) -> int:
                     "nbr_sent": node.nbr_seq,
                     "unheard": dict(sorted(radio.unheard.items())),
                     "network_from": {str(j): n for j, n in sorted(radio.network_from.items())},
+                    "late_ms": node.lateness_ms(),
                 },
             ).encode()
         )

@@ -56,6 +56,11 @@ def summary_lines(row: dict[str, Any]) -> list[str]:
             + ", ".join(f"{k} {v}" for k, v in row["network_drops"].items())
             + "  (ticks a law went without a neighbour's data, apart from the link model's)"
         )
+    if row.get("cpu_saturated_ticks") is not None and row.get("network_drops"):
+        lines.append(
+            f"  CPU saturated        {row['cpu_saturated_ticks']} of {row['cpu_measured_ticks']} "
+            f"ticks; network drops then: {row['network_drops_while_saturated']}"
+        )
     if row.get("leader_link_down_ticks"):
         lines.append(f"  leader link down     {row['leader_link_down_ticks']} follower-ticks")
     for view, text in (("range", "by range"), ("any", "by any cause")):

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -86,7 +87,34 @@ RUN_KEYS = (
     "logs",
     "network_drops",
     "unheard_by_cause",
+    "cpu_saturated_ticks",
+    "cpu_measured_ticks",
+    "cpu_max_stall_share",
+    "network_drops_while_saturated",
+    "cpu_saturation_warning",
+    "neighbour_lateness_ms",
 )
+_SATURATION_KEYS = (
+    "cpu_saturated_ticks",
+    "cpu_measured_ticks",
+    "cpu_max_stall_share",
+    "network_drops_while_saturated",
+)
+
+
+def saturation_warning(info: dict[str, Any]) -> str | None:
+    """The one warning line when network drops came at CPU-saturated ticks (world/saturation.py)."""
+    from formation.world.saturation import Saturation
+
+    figures = Saturation(
+        measured_ticks=info.get("cpu_measured_ticks") or 0,
+        saturated_ticks=info.get("cpu_saturated_ticks") or 0,
+        network_drops=sum((info.get("network_drops") or {}).values()),
+        drops_while_saturated=info.get("network_drops_while_saturated") or 0,
+    )
+    return figures.warning()
+
+
 RECORDING_KEYS = (
     "recording",
     "recording_complete",
@@ -408,7 +436,14 @@ def run(
         "network_drops": info.get("network_drops", {}),
         # as the receivers counted them: link-ticks whose neighbour data did not reach a law, by cause
         "unheard_by_cause": info.get("unheard_by_cause", {}),
+        # the world's host: ticks whose CPU was saturated, network drops then (docs/results.md)
+        **{key: info.get(key) for key in _SATURATION_KEYS},
+        "cpu_saturation_warning": saturation_warning(info),
+        # network links: per path "j->i", the data that came after i's inbox, how late (ms)
+        "neighbour_lateness_ms": info.get("neighbour_lateness_ms", {}),
     }
+    if summary_info["cpu_saturation_warning"]:
+        print(f"formation run: warning: {summary_info['cpu_saturation_warning']}", file=sys.stderr)
     if "recording" in info:  # recording: where, and whether every message made it
         for key in (
             "recording",

@@ -21,6 +21,7 @@ from formation.transport.events import JoinTimeout
 from formation.transport.node import NodeLoop, PeerLeft
 from formation.transport.runtime import HEARTBEAT_S
 from formation.world.node import AgentLost, PathFailed, RoleLost, Send, WorldNode
+from formation.world.saturation import CpuPressure, Saturation
 from formation.world.tick import run_ticks
 
 PROG = "formation world"
@@ -45,6 +46,10 @@ class LockstepWorld(WorldNode):
         self.start = 0.0
         self.last_progress = 0.0
         self.pace = self.dt / args.pace if args.pace > 0 else 0.0  # recording: wall s per tick
+        # each tick's wall time and the host's CPU stall within it (world/saturation.py)
+        self.pressure = CpuPressure()
+        self.saturation = Saturation()
+        self.tick_started = (0.0, None)  # (time.monotonic(), the host's CPU stall so far, s)
 
     def begin_tick(self, k: int) -> None:
         if self.pace:  # recording (--live): tick k waits until start + k * pace; no number changes
@@ -52,6 +57,7 @@ class LockstepWorld(WorldNode):
                 time.sleep(min(ahead, HEARTBEAT_S))
                 self.loop.fire_timers()  # the heartbeat goes on while the world paces
         now = time.monotonic()
+        self.tick_started = (now, self.pressure.stall_s())
         if now - self.last_progress >= 0.1:
             self.last_progress = now
             self.send(
@@ -72,6 +78,16 @@ class LockstepWorld(WorldNode):
             "every active follower's out and the leader's next state",
             on_timeout=lambda: self.missed_deadline(deadline),
         )
+        t0, stall0 = self.tick_started
+        stall1 = self.pressure.stall_s()
+        self.saturation.tick(
+            time.monotonic() - t0,
+            None if stall0 is None or stall1 is None else stall1 - stall0,
+            self.tick_network_drops,
+        )
+
+    def counters(self) -> dict[str, object]:
+        return {**super().counters(), **self.saturation.as_dict()}
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         """While the run goes: a follower whose token vanished is lost."""

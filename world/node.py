@@ -114,6 +114,7 @@ class WorldNode(TickSteps):
         ] = {}  # follower -> the loss cause of the fault acting on it now
         # network links: (receiver, sender) -> ticks the receiver's law went without the sender's data
         self.network_drops: dict[tuple[int, int], int] = {}
+        self.tick_network_drops = 0  # network links: the current tick's, as its outs report them
         # recording: publish world/state of every tick (off: nothing on the hot path but a test)
         self.publish_state = False
         self.state_sent = -1  # the last tick whose state went out
@@ -194,6 +195,7 @@ class WorldNode(TickSteps):
             self.drops.drop("duplicate")
             return
         self.outs[msg.src] = msg
+        self.tick_network_drops += len(msg.unheard)
         for j in msg.unheard:  # network links: the receiver's law went without j's data
             self.network_drops[(msg.src, j)] = self.network_drops.get((msg.src, j), 0) + 1
 
@@ -320,6 +322,7 @@ class WorldNode(TickSteps):
         if k % CLOCK_EVERY == 0:  # the leader sends what is due (LEADER_AHEAD)
             self.send("clock", 0, Clock(k, self._seq("clock"), k * self.dt).encode())
         expected = self.expected = set()
+        self.tick_network_drops = 0
         streams, send, encode = self._inbox_streams, self.send, encode_inbox
         for i, box in enumerate(inboxes, start=1):
             if box is None:
@@ -373,6 +376,24 @@ class WorldNode(TickSteps):
         self.send("clock", 0, Clock(k, self._seq("clock"), k * self.dt, end=True).encode())
         self.event("end")
 
+    def lateness(self) -> dict[str, dict[str, float]]:
+        """Per path "j->i", as follower i measured it (its bye's ``late_ms``): how many of j's
+        data came after i's inbox of their tick, and how late at most and on average, in ms."""
+        out: dict[str, dict[str, float]] = {}
+        for who, counters in sorted(self.byes.items()):
+            role, _, i = who.partition("/")
+            late = counters.get("late_ms") if role == "agent" else None
+            if not isinstance(late, dict):
+                continue
+            for j, cell in late.items():
+                if (
+                    isinstance(cell, list)
+                    and len(cell) == 3
+                    and all(isinstance(x, int | float) and not isinstance(x, bool) for x in cell)
+                ):
+                    out[f"{j}->{i}"] = {"after_inbox": cell[0], "max": cell[1], "mean": cell[2]}
+        return dict(sorted(out.items(), key=lambda kv: tuple(int(x) for x in kv[0].split("->"))))
+
     def counters(self) -> dict[str, Any]:
         dropped: dict[str, int] = dict(self.drops.as_dict())
         unheard: dict[str, int] = {}
@@ -390,6 +411,8 @@ class WorldNode(TickSteps):
             "unheard_by_cause": dict(sorted(unheard.items())),
             # network links: per path sender -> receiver, the ticks its data did not reach the law
             "network_drops": {f"{j}->{i}": n for (i, j), n in sorted(self.network_drops.items())},
+            # per path: the data that came after the inbox of their tick, how late (ms)
+            "neighbour_lateness_ms": self.lateness(),
             "byes": sorted(self.byes),
             "events": self.events,
         }

@@ -1,0 +1,115 @@
+"""Telling a late neighbour from a starved machine (docs/results.md, "CPU saturation").
+
+With network links a follower's law goes without a neighbour's datum that is not in within
+``run.link_timeout_ms`` of its inbox: a ``network`` drop. A datum is late because the network
+delayed it, or because a process on the way (the sender, the receiver, the world) waited for a
+CPU. The world tells the two apart for its own host: each tick it notes the tick's wall time and
+how long, within it, some runnable task of the host waited for a CPU (Linux's CPU pressure,
+``/proc/pressure/cpu``, the "some" line's ``total``, in microseconds). A tick whose share of
+such waiting reaches :data:`SATURATED_SHARE` is **CPU-saturated**; network drops at such a tick
+may be late data from starved processes, not the network.
+
+The classifier (:class:`Saturation`) is pure: it takes each tick's wall time, stall time and
+network drops, so recorded timings test it without a machine to starve. Reading the pressure
+(:class:`CpuPressure`) costs one ``pread`` a tick on a file kept open.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+PRESSURE_FILE = "/proc/pressure/cpu"
+SATURATED_SHARE = 0.5  # of a tick's wall time, some task of the host waited for a CPU
+
+
+def stall_us(text: bytes) -> int | None:
+    """The ``total`` (microseconds) of the "some" line of a CPU pressure file, or None."""
+    for line in text.split(b"\n"):
+        if line.startswith(b"some "):
+            for field in line.split():
+                if field.startswith(b"total="):
+                    try:
+                        return int(field[6:])
+                    except ValueError:
+                        return None
+    return None
+
+
+class CpuPressure:
+    """The host's CPU stall time so far, in seconds (None where the kernel has no PSI)."""
+
+    def __init__(self, path: str = PRESSURE_FILE) -> None:
+        try:
+            self._fd: int | None = os.open(path, os.O_RDONLY)
+        except OSError:
+            self._fd = None
+
+    @property
+    def available(self) -> bool:
+        return self._fd is not None
+
+    def stall_s(self) -> float | None:
+        if self._fd is None:
+            return None
+        try:
+            us = stall_us(os.pread(self._fd, 256, 0))
+        except OSError:
+            return None
+        return None if us is None else us / 1e6
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+@dataclass
+class Saturation:
+    """Per tick: was the host's CPU saturated, and how many network drops came then.
+
+    ``tick(wall_s, stall_s, network_drops)`` adds one tick; ``stall_s`` None (no PSI) leaves it
+    unmeasured. The figures (:meth:`as_dict`) go into the result row.
+    """
+
+    threshold: float = SATURATED_SHARE
+    measured_ticks: int = 0
+    saturated_ticks: int = 0
+    network_drops: int = 0
+    drops_while_saturated: int = 0
+    max_share: float = 0.0
+
+    def tick(self, wall_s: float, stall_s: float | None, network_drops: int) -> bool:
+        """Add one tick; whether it was CPU-saturated."""
+        self.network_drops += network_drops
+        if stall_s is None or wall_s <= 0.0:
+            return False
+        share = min(max(stall_s / wall_s, 0.0), 1.0)
+        self.measured_ticks += 1
+        self.max_share = max(self.max_share, share)
+        if share < self.threshold:
+            return False
+        self.saturated_ticks += 1
+        self.drops_while_saturated += network_drops
+        return True
+
+    def as_dict(self) -> dict[str, float | int | None]:
+        measured = self.measured_ticks > 0
+        return {
+            "cpu_saturated_ticks": self.saturated_ticks if measured else None,
+            "cpu_measured_ticks": self.measured_ticks,
+            "cpu_max_stall_share": round(self.max_share, 3) if measured else None,
+            "network_drops_while_saturated": self.drops_while_saturated if measured else None,
+        }
+
+    def warning(self) -> str | None:
+        """One line when network drops coincide with a saturated CPU, else None."""
+        if not self.drops_while_saturated:
+            return None
+        return (
+            f"{self.drops_while_saturated} of {self.network_drops} network drops came at ticks "
+            f"when this host's CPU was saturated ({self.saturated_ticks} of "
+            f"{self.measured_ticks} ticks with some task waiting for a CPU >= "
+            f"{self.threshold:.0%} of the tick): they may be late data of starved processes, "
+            "not the network (docs/results.md, CPU saturation)"
+        )
