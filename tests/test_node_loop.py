@@ -197,6 +197,114 @@ def test_the_batched_queue_delivers_every_sample_in_order_and_wakes_at_a_stop() 
 
 
 # --------------------------------------------------------------------------------------------
+# ChannelQueue (transport/channels.py) on a real Zenoh session: what wakes a blocked recv()
+# --------------------------------------------------------------------------------------------
+
+
+def _channel_loop(session: Any) -> tuple[NodeLoop, list[bytes], list[bytes]]:
+    loop = NodeLoop(session)  # the default queue: ChannelQueue
+    hot: list[bytes] = []
+    cold: list[bytes] = []
+    loop.subscribe("chq/test/hot", lambda key, payload: hot.append(payload), hot=True)
+    loop.subscribe("chq/test/cold", lambda key, payload: cold.append(payload))
+    loop.subscribe_liveliness("chq/test/alive/**")
+    return loop, hot, cold
+
+
+@pytest.mark.processes
+def test_the_channel_queue_wakes_a_blocked_wait_for_every_kind_of_input() -> None:
+    """The main thread blocks in Rust on the hot channel; a hot sample, a cold one, a token,
+    the wait's deadline and a stop request each end that block, and each in well under its
+    deadline (a wake-up is one local put)."""
+    endpoint = listen_endpoint(free_port())
+    with open_session(ZenohOptions(listen=(endpoint,), gossip=False)) as session:
+        loop, hot, cold = _channel_loop(session)
+        pub_hot = declare_publisher(session, "chq/test/hot")
+        pub_cold = declare_publisher(session, "chq/test/cold")
+
+        def later(fn: Any, delay: float = 0.2) -> threading.Timer:
+            t = threading.Timer(delay, fn)
+            t.start()
+            return t
+
+        for what, fire, ready in (
+            ("a hot sample", lambda: pub_hot.put(b"h"), lambda: hot == [b"h"]),
+            ("a cold sample", lambda: pub_cold.put(b"c"), lambda: cold == [b"c"]),
+            (
+                "a token",
+                lambda: tokens.append(session.liveliness().declare_token("chq/test/alive/x")),
+                lambda: "chq/test/alive/x" in loop.present,
+            ),
+        ):
+            tokens: list[Any] = []
+            start = time.monotonic()
+            later(fire)
+            loop.run_until(ready, 20.0, what)
+            assert time.monotonic() - start < 10.0, what
+        start = time.monotonic()
+        with pytest.raises(DeadlinePassed):
+            loop.run_until(lambda: False, 0.3, "nothing")
+        assert 0.3 <= time.monotonic() - start < 5.0
+        later(lambda: loop.queue.push("stop", "", b"143"))
+        start = time.monotonic()
+        with pytest.raises(StopRequested):
+            loop.run_until(lambda: False, 20.0, "the stop")
+        assert time.monotonic() - start < 10.0
+        loop.close()
+
+
+@pytest.mark.processes
+def test_a_sigterm_ends_a_wait_blocked_inside_zenoh() -> None:
+    """A Python signal handler cannot run while the main thread blocks in Rust: the signal's
+    byte on the wakeup fd wakes the waker, which wakes the main thread, and the handler's stop
+    ends the wait."""
+    from formation.transport.lifetime import install_stop_signals
+
+    previous = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    endpoint = listen_endpoint(free_port())
+    try:
+        with open_session(ZenohOptions(listen=(endpoint,), gossip=False)) as session:
+            loop, _hot, _cold = _channel_loop(session)
+            install_stop_signals(loop.queue)
+            threading.Timer(0.3, lambda: signal.raise_signal(signal.SIGTERM)).start()
+            start = time.monotonic()
+            with pytest.raises(StopRequested) as exc:
+                loop.run_until(lambda: False, 30.0, "a signal")
+            assert exc.value.code == 143 and time.monotonic() - start < 10.0
+            loop.close()
+    finally:
+        signal.signal(signal.SIGTERM, previous[0])
+        signal.signal(signal.SIGINT, previous[1])
+
+
+@pytest.mark.processes
+def test_a_flood_on_a_hot_key_drops_its_oldest_and_never_blocks_the_session() -> None:
+    """A stranger floods a hot key far past its ring: the oldest are dropped, Zenoh's receive
+    thread never blocks (a token still comes through), and what is left is the newest."""
+    from formation.transport.channels import ChannelQueue
+
+    endpoint = listen_endpoint(free_port())
+    with open_session(ZenohOptions(listen=(endpoint,), gossip=False)) as session:
+        loop = NodeLoop(session, ChannelQueue(depth=64))
+        got: list[int] = []
+        loop.subscribe(
+            "chq/test/flood",
+            lambda key, payload: got.append(int.from_bytes(payload, "big")),
+            hot=True,
+        )
+        loop.subscribe_liveliness("chq/test/alive/**")
+        pub = declare_publisher(session, "chq/test/flood")
+        for i in range(1, 5001):
+            pub.put(i.to_bytes(2, "big"))
+        token = session.liveliness().declare_token("chq/test/alive/y")
+        loop.run_until(lambda: "chq/test/alive/y" in loop.present, 20.0, "the token")
+        loop.run_until(lambda: 5000 in got, 20.0, "the last sample")
+        assert len(got) <= 64 + 1 and got == sorted(got), got[:5]
+        del token
+        loop.close()
+
+
+# --------------------------------------------------------------------------------------------
 # The recorder process on the node loop
 # --------------------------------------------------------------------------------------------
 

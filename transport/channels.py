@@ -220,6 +220,7 @@ class _Waker(threading.Thread):
         self.start()
 
     def arm(self, key: str, due: float) -> None:
+        """The main thread blocks on ``key`` until ``due`` (time.monotonic()) at the latest."""
         with self._lock:
             self._key, self._due = key, due
             earlier = due < self._sleeping_until
@@ -227,12 +228,17 @@ class _Waker(threading.Thread):
             self._signal(b"a")
 
     def disarm(self) -> None:
+        """The main thread no longer blocks. The deadline stays planned: the next wait usually
+        has the same one (the loop's next timer), and re-planning it costs a wake-up."""
         with self._lock:
-            self._key, self._due = None, math.inf
+            self._key = None
 
     def kick(self) -> None:
-        """Wake the main thread if it is blocked (a cold item or a stop is in the queue)."""
-        self._signal(b"k")
+        """Wake the main thread if it is blocked (a cold item or a stop is in the queue). Not
+        blocked: nothing to do, since it looks at the control queue after it arms and before it
+        blocks."""
+        if self._key is not None:
+            self._signal(b"k")
 
     def _signal(self, what: bytes) -> None:
         try:
@@ -242,7 +248,7 @@ class _Waker(threading.Thread):
 
     def stop(self) -> None:
         self._closed = True
-        self.kick()
+        self._signal(b"k")
         self.join(timeout=2.0)
         if self._sig_w is not None:
             if self._previous_fd is not None:
@@ -254,14 +260,15 @@ class _Waker(threading.Thread):
         for fd in (self._kick_r, self._kick_w, self._sig_r):
             os.close(fd)
 
-    def _wake(self, only_if_due: bool = False) -> None:
-        """Put a wake-up on the key the main thread blocks on (once per deadline)."""
+    def _wake(self, now: bool) -> None:
+        """Put a wake-up on the key the main thread blocks on: ``now``, or once its deadline
+        has passed (then the deadline is spent)."""
         with self._lock:
             key = self._key
-            if only_if_due:
+            if not now:
                 if time.monotonic() < self._due:
                     return
-                self._due = math.inf  # fired: the main thread arms again if it waits on
+                self._due = math.inf
         if key is not None:
             put_local(self._session, key, b"")
 
@@ -269,20 +276,16 @@ class _Waker(threading.Thread):
         kick_r, sig_r = self._kick_r, self._sig_r
         while not self._closed:
             with self._lock:
-                due = self._due if self._key is not None else math.inf
-                self._sleeping_until = due
+                due = self._sleeping_until = self._due
             wait = None if due == math.inf else max(due - time.monotonic(), 0.0)
             readable, _, _ = select.select([kick_r, sig_r], [], [], wait)
             if self._closed:
                 return
-            wake = False
+            now = False
             for fd in readable:
                 data = _read_all(fd)
-                wake = wake or fd == sig_r or b"k" in data
-            if wake:
-                self._wake()
-            else:
-                self._wake(only_if_due=True)
+                now = now or fd == sig_r or b"k" in data
+            self._wake(now)
 
 
 def _read_all(fd: int) -> bytes:
