@@ -188,6 +188,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 for n, r in rows.items()
                 if "recording_cost_pct" in r
             },
+            "recording_cost_pct_each": {
+                str(n): r["recording_cost_pct_each"]
+                for n, r in rows.items()
+                if "recording_cost_pct_each" in r
+            },
             "agent_rss_mb": {str(n): r["agent_rss_mb"] for n, r in rows.items()},
             "agent_rss_source": "VmHWM of /proc/<pid>/status, sampled every 0.2 s, max of up to 3 agents",
             "cpu_ms_per_tick": {str(n): r.get("cpu_ms_per_tick") for n, r in rows.items()},

@@ -67,6 +67,8 @@ def test_bench_measures_the_recordings_cost_at_n_5_beside_the_plain_run() -> Non
     plain, recorded = line["ticks_per_s"]["5"], line["recorded_ticks_per_s"]["5"]
     assert plain > 0 and recorded > 0
     assert line["recording_cost_pct"]["5"] == round(100.0 * (1.0 - recorded / plain), 1)
-    met = line["targets_met"]["recording costs <= 10 % of ticks/s at N = 5"]
+    assert line["recording_cost_pct_each"]["5"] == [line["recording_cost_pct"]["5"]]  # one repeat
+    target = "recording costs <= 10 % of ticks/s at N = 5 (median of the repeats)"
+    met = line["targets_met"][target]
     assert met is (line["recording_cost_pct"]["5"] <= 10.0)
-    assert "recording costs <= 10 % of ticks/s at N = 5" in res.stdout
+    assert target in res.stdout

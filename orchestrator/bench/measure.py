@@ -8,6 +8,7 @@ import json
 import os
 import queue
 import shutil
+import statistics
 import tempfile
 import time
 from collections.abc import Sequence
@@ -25,7 +26,9 @@ TARGET_RATIO = 0.75  # ticks/s >= 0.75 of the floor, at N = 5 and N = 50
 TARGET_STARTUP_S = 3.0  # at N = 5
 TARGET_RSS_MB = 80.0
 TARGET_RECORDING_PCT = 10.0  # recording costs at most this much of ticks/s, at N = 5
-RECORDING_AT_N = 5  # the N whose recorded run the bench measures beside the plain one
+# the N whose recorded run the bench measures right after the plain one, in every repeat: the
+# cost is the median of those interleaved pairs (a single pair swings by tens of percent here)
+RECORDING_AT = (5, 50)
 
 
 def default_ticks(n: int) -> int:
@@ -370,6 +373,7 @@ def bench(
     for n in ns:
         k = ticks or default_ticks(n)
         best: dict[str, Any] = {}
+        costs: list[float] = []  # the recording's cost in each repeat (interleaved pairs), %
         for _ in range(repeat):
             print(f"  N = {n}: floor ({k} ticks) ...", file=log, flush=True)
             floor = measure_floor(n, k, extra=extra)
@@ -377,9 +381,10 @@ def bench(
             floor.update(measure_floor(n, k, extra=extra, neighbours=True))
             print(f"  N = {n}: run ({k} ticks) ...", file=log, flush=True)
             real = measure_run(n, k, extra)
-            if n == RECORDING_AT_N:  # the same run recorded, right after the plain one
+            if n in RECORDING_AT:  # the same run recorded, right after the plain one
                 print(f"  N = {n}: run, recorded ({k} ticks) ...", file=log, flush=True)
                 real["recorded_ticks_per_s"] = measure_recorded_run(n, k, extra)
+                costs.append(100.0 * (1.0 - real["recorded_ticks_per_s"] / real["ticks_per_s"]))
             print(
                 f"         floor {floor['floor_ticks_per_s']:.0f} ticks/s, neighbour floor "
                 f"{floor['neighbour_floor_ticks_per_s']:.0f}, run {real['ticks_per_s']:.0f} "
@@ -423,12 +428,9 @@ def bench(
         best["neighbour_ratio"] = round(
             best["ticks_per_s"] / best["neighbour_floor_ticks_per_s"], 3
         )
-        if (
-            "recorded_ticks_per_s" in best
-        ):  # best recorded against best plain: the cost of recording
-            best["recording_cost_pct"] = round(
-                100.0 * (1.0 - best["recorded_ticks_per_s"] / best["ticks_per_s"]), 1
-            )
+        if costs:  # the median of the interleaved pairs' costs
+            best["recording_cost_pct"] = round(statistics.median(costs), 1)
+            best["recording_cost_pct_each"] = [round(c, 1) for c in costs]
         rows[n] = best
     return {
         "rows": rows,
@@ -459,17 +461,19 @@ def targets(rows: dict[int, dict[str, Any]]) -> list[tuple[str, bool | None, str
             "-" if row is None else f"{row['startup_s']:.2f} s",
         )
     )
-    cost = (rows.get(RECORDING_AT_N) or {}).get("recording_cost_pct")
-    out.append(
-        (
-            f"recording costs <= {TARGET_RECORDING_PCT:g} % of ticks/s at N = {RECORDING_AT_N}",
-            None if cost is None else cost <= TARGET_RECORDING_PCT,
-            "-"
-            if cost is None
-            else f"{cost:.1f} % ({rows[RECORDING_AT_N]['recorded_ticks_per_s']:.0f} against "
-            f"{rows[RECORDING_AT_N]['ticks_per_s']:.0f} ticks/s)",
+    for n in RECORDING_AT:
+        row = rows.get(n) or {}
+        cost = row.get("recording_cost_pct")
+        out.append(
+            (
+                f"recording costs <= {TARGET_RECORDING_PCT:g} % of ticks/s at N = {n} "
+                "(median of the repeats)",
+                None if cost is None else cost <= TARGET_RECORDING_PCT,
+                "-"
+                if cost is None
+                else f"{cost:.1f} % (each repeat: {row['recording_cost_pct_each']})",
+            )
         )
-    )
     rss = [r["agent_rss_mb"] for r in rows.values() if r.get("agent_rss_mb") is not None]
     out.append(
         (
