@@ -1,5 +1,7 @@
-"""Placement of a run's processes on hosts: the scenario's ``[hosts]`` table, or an inventory
-file given with ``--hosts FILE`` (a TOML file holding the same ``[hosts]`` table).
+"""The inventory: the contract of the scenario's ``[hosts]`` table, or of an inventory file
+given with ``--hosts FILE`` (a TOML file holding the same ``[hosts]`` table): parsing and
+validating it. Which process runs where, and at which address, is answered from it by
+``orchestrator/placement.py``.
 
     [hosts]
     world = "lab1"                       # host of the world (and of the orchestrator)
@@ -55,8 +57,10 @@ class Host:
 
 
 @dataclass(frozen=True)
-class Placement:
-    """Which host runs what. ``followers`` maps an id to a host name or ``manual``."""
+class Inventory:
+    """A validated ``[hosts]`` table (empty: none given, every process on this host).
+    ``followers`` maps an id to a machine name or ``manual``; unlisted followers go with the
+    world."""
 
     machines: dict[str, Host] = field(default_factory=dict)
     world: str | None = None
@@ -64,33 +68,11 @@ class Placement:
     followers: dict[int, str] = field(default_factory=dict)
     port: int | None = None
 
-    @property
-    def used(self) -> bool:
-        return bool(self.machines)
 
-    def host_of(self, role: str, fid: int | None = None) -> str | None:
-        if role == "agent":
-            return self.followers.get(fid or 0, self.world)
-        return self.world if role == "world" else self.leader
-
-    @property
-    def home(self) -> Host:
-        """The orchestrator's (and the world's) host."""
-        return self.machines[self.world] if self.world else Host("local", "127.0.0.1", local=True)
-
-    def manual(self) -> list[int]:
-        """The followers started by hand: listed as ``manual``, or placed on a ``manual`` machine."""
-        return sorted(
-            i
-            for i, h in self.followers.items()
-            if h == MANUAL or (h in self.machines and self.machines[h].manual)
-        )
-
-
-def load_placement(raw: Any, n: int, source: str) -> Placement:
+def parse_hosts(raw: Any, n: int, source: str) -> Inventory:
     """Validate a ``[hosts]`` table for a run of n followers."""
     if raw is None or raw == {}:
-        return Placement()
+        return Inventory()
     if not isinstance(raw, dict):
         raise ScenarioError(source, "hosts", "expected a table")
     allowed = {"machines", "world", "leader", "followers", "port"}
@@ -148,7 +130,7 @@ def load_placement(raw: Any, n: int, source: str) -> Placement:
         isinstance(port, bool) or not isinstance(port, int) or not 0 < port < 65536
     ):
         raise ScenarioError(source, "hosts.port", f"expected a TCP port, got {port!r}")
-    return Placement(machines=machines, world=world, leader=leader, followers=followers, port=port)
+    return Inventory(machines=machines, world=world, leader=leader, followers=followers, port=port)
 
 
 def _host(name: str, item: Any, source: str) -> Host:
@@ -195,7 +177,7 @@ def _host(name: str, item: Any, source: str) -> Host:
     )
 
 
-def load_inventory(path: str, n: int) -> Placement:
+def load_inventory(path: str, n: int) -> Inventory:
     """A ``--hosts FILE``: TOML with a [hosts] table (or the table's keys at the top level)."""
     try:
         data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
@@ -203,4 +185,4 @@ def load_inventory(path: str, n: int) -> Placement:
         raise ScenarioError(path, "(file)", f"cannot read: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(path, "(toml)", f"not valid TOML: {exc}") from None
-    return load_placement(data.get("hosts", data), n, path)
+    return parse_hosts(data.get("hosts", data), n, path)

@@ -1,5 +1,6 @@
-"""Orchestration: the Python API (``simulate``, ``run``, ``sweep``), the distributed run, campaigns, launch, placement,
-fault execution, recording options, certificates, benchmarks and the scenario generator.
+"""Orchestration: the Python API (``simulate``, ``run``, ``sweep``), the distributed run and its
+monitor, campaigns, launch, placement, the network plan, access control, fault execution,
+recording options, certificates, benchmarks and the scenario generator.
 
 ``from formation.orchestrator import simulate, run, sweep`` loads the API on first use (a module ``__getattr__``),
 so that importing any submodule of the package loads nothing else.

@@ -409,7 +409,7 @@ def run(
             on_started=on_started,
             on_running=on_running,
             recording=record,
-            placement=None if hosts is None else load_inventory(str(hosts), sc.n),
+            inventory=None if hosts is None else load_inventory(str(hosts), sc.n),
             manual=manual,
             allow_version_mismatch=allow_version_mismatch,
         )

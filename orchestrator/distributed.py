@@ -1,53 +1,52 @@
 """``formation run``: the orchestrator of a distributed run.
 
-It opens its listen endpoint, serves the scenario, starts the world, the leader and N
-followers as separate OS processes (all at once: a follower retries the world's endpoint until it
-listens), waits for all of them to join, follows the run, collects the world's result and stops
-everything. The processes form a star (``orchestrator/placement.py``): the followers and the
-leader link to the orchestrator and to the world only. See ``docs/architecture.md``.
+:func:`run_distributed` reads as its steps. It plans the run (:func:`plan_run`: the placement,
+the network plan, the join deadline, the directories), opens its session on its listen endpoint
+and declares what it serves and hears (:func:`declare_channels`: the scenario, the tokens, the
+world's progress and heartbeats, its fault requests), starts the world, the leader and N
+followers as separate OS processes (:func:`start_children`: all at once, a follower retries the
+world's endpoint until it listens; recorded, then the recorder), follows the run until the world
+exits (:func:`follow`, with the run's monitor, ``orchestrator/monitor.py``), collects the world's
+result (:func:`collect_result`) and stops everything. The processes form a star
+(``orchestrator/network.py``): the followers and the leader link to the orchestrator and to the
+world only. See ``docs/architecture.md``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
-import re
 import shutil
 import signal
-import sys
 import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from formation.contract.errors import RunFailed
-from formation.contract.hosts import Placement
+from formation.contract.hosts import Inventory
 from formation.contract.keys import BUILDS, FAULT_DONE, Keys
 from formation.contract.messages import control
 from formation.contract.messages.wire import MessageError
 from formation.contract.scenario import Scenario
 from formation.contract.trajectory import Trajectory
 from formation.orchestrator.launch import Child, Launcher
-from formation.orchestrator.placement import announce_manual, join_deadline, plan_network
-from formation.orchestrator.versions import ALLOWED, REFUSED, REPORTED, BuildCheck
-from formation.transport.diagnosis import refused_connections
-from formation.transport.events import EventQueue, JoinTimeout, track_liveliness
+from formation.orchestrator.monitor import Progress, RunMonitor
+from formation.orchestrator.network import NetworkPlan, announce_manual, plan_network
+from formation.orchestrator.placement import Placement, join_deadline
+from formation.orchestrator.versions import BuildCheck
+from formation.transport.events import EventQueue
+from formation.transport.lifetime import StopRequested
 from formation.transport.options import ZenohOptions
-from formation.transport.runtime import (
-    StopRequested,
-    heartbeat_deadline,
-)
-from formation.transport.session import declare_publisher, declare_token, open_session
-
-Progress = Callable[[int, int], None]
-OLDER_GRACE_S = 2.0  # how long a refused older build has to exit, so the run can name it
-# a follower's join failure for neighbours not in view (agent/process.py, wait_for_world_and_neighbours)
-NEIGHBOURS_UNSEEN = re.compile(
-    r"cannot hear each other: no token of neighbours? (\d+(?:, \d+)*) in view"
+from formation.transport.session import (
+    declare_publisher,
+    declare_queryable,
+    declare_token,
+    open_session,
 )
 
 
@@ -72,21 +71,123 @@ def run_distributed(
     on_started: Callable[[list[int], Keys], None] | None = None,
     on_running: Callable[[Keys, float], None] | None = None,
     recording: Any = None,
-    placement: Placement | None = None,
+    inventory: Inventory | None = None,
     manual: Sequence[int] = (),
     allow_version_mismatch: bool = False,
 ) -> DistributedOutcome:
     """Run the scenario as separate processes over Zenoh and return the world's trajectory.
 
     ``zenoh`` given with its own ``listen``/``connect`` endpoints is passed through (multi-host);
-    by default the orchestrator listens on a free port of 127.0.0.1, the world on another, and every
-    other child connects to both (a star, gossip off: ``orchestrator/placement.py``).
-    ``on_started(pids, keys)`` is called once the children are started (tests use it), and
-    ``on_running(keys, startup_s)`` once the world has started tick 0.
-    ``recording`` (an ``orchestrator.recording.RecordOptions``) records the run and/or shows it live.
-    Every process's build is checked when it joins (``orchestrator/versions.py``): sources that
-    differ from the orchestrator's stop the run with exit code 3, unless ``allow_version_mismatch``.
+    by default the orchestrator listens on a free port of 127.0.0.1, the world on another, and
+    every other child connects to both (a star, gossip off: ``orchestrator/network.py``).
+    ``inventory`` places the processes on hosts (else the scenario's ``[hosts]``); ``manual``:
+    the followers someone starts by hand. ``on_started(pids, keys)`` is called once the
+    children are started (tests use it), and ``on_running(keys, startup_s)`` once the world has
+    started tick 0. ``recording`` (an ``orchestrator.recording.RecordOptions``) records the run
+    and/or shows it live. Every process's build is checked when it joins
+    (``orchestrator/versions.py``): sources that differ from the orchestrator's stop the run
+    with exit code 3, unless ``allow_version_mismatch``.
     """
+    plan = plan_run(scenario, zenoh, run_id, join_timeout_s, work_dir, recording, inventory, manual)
+    placement = plan.network.placement
+    events = EventQueue()
+    with sigterm_stops():
+        launcher = Launcher(
+            plan.logs, on_exit=lambda c, code: events.push("exit", c.name, str(code).encode())
+        )
+        try:
+            with open_session(plan.network.own) as session:
+                check = BuildCheck(
+                    plan.keys.run_id,
+                    plan.keys.scenario,
+                    control.ScenarioReply(scenario.source, dict(scenario.raw)).encode(),
+                    lambda r: placement.where(r.role, r.follower, r.host),
+                    events.push,
+                    allow_version_mismatch,
+                )
+                channels = declare_channels(session, plan, events, check)
+                started = start_children(plan, session, launcher, events)
+                if on_started is not None:
+                    on_started(started.pids(launcher), plan.keys)
+                injector = FaultInjector(
+                    launcher,
+                    channels.fault_done.put,
+                    lambda i: plan.agent_args(i, rejoin=True),
+                    lambda i: placement.host("agent", i),
+                )
+                monitor = follow(
+                    plan, events, launcher, started, channels, check, injector, progress, on_running
+                )
+                outcome = collect_result(plan, monitor, started, channels, injector, launcher)
+                del started, channels  # the token, subscribers and queryable: before the close
+        except BaseException as exc:  # a failure, an interrupt: the children's logs are kept
+            exc.logs = str(plan.logs)  # type: ignore[attr-defined]
+            raise
+        finally:
+            launcher.stop_all()
+    if work_dir is None:
+        shutil.rmtree(plan.work, ignore_errors=True)
+    return outcome
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """A run before anything starts: its scenario and keys, its network plan (with the
+    placement), its join deadline, its working directory (the world's result; temporary unless
+    ``work_dir`` was given, and kept when the run fails: its path is in the error) and where the
+    children's logs go (in the run's directory when it is recorded, ``runs/<run>/logs/``)."""
+
+    scenario: Scenario
+    keys: Keys
+    network: NetworkPlan
+    join_timeout: float
+    work: Path
+    temporary: bool  # the working directory is deleted after a run that completed
+    logs: Path
+    recording: Any  # an orchestrator.recording.RecordOptions, or None
+
+    @property
+    def recorded(self) -> bool:
+        return self.recording is not None and self.recording.active
+
+    @property
+    def result_dir(self) -> Path:
+        return self.work / "result"
+
+    def args(self, role: str, fid: int | None = None) -> list[str]:
+        """A child's command line: the run, its join deadline (recorded: every process waits for
+        the recorder before it publishes) and its Zenoh options."""
+        base = ["--run", self.keys.run_id, "--join-timeout", f"{self.join_timeout:g}"]
+        if self.recorded:
+            base.append("--wait-recorder")
+        return [*base, *self.network.options(role, fid).as_args()]
+
+    def world_args(self) -> list[str]:
+        """The world's command line: where it writes its result; recorded, it publishes its state
+        (through its relay, unless the recorder subscribes directly); --speed / --realtime: it
+        waits, at that pace."""
+        extra: list[str] = []
+        if self.recording is not None and self.recording.speed:
+            extra += ["--pace", repr(self.recording.speed)]
+        if self.recorded:
+            extra += ["--publish-state"] + ([] if self.recording.direct else ["--relay"])
+        return [*self.args("world"), "--result", str(self.result_dir), *extra]
+
+    def agent_args(self, fid: int, rejoin: bool = False) -> list[str]:
+        return [*self.args("agent", fid), "--id", str(fid), *(["--rejoin"] if rejoin else [])]
+
+
+def plan_run(
+    scenario: Scenario,
+    zenoh: ZenohOptions | None,
+    run_id: str | None,
+    join_timeout_s: float | None,
+    work_dir: Path | None,
+    recording: Any,
+    inventory: Inventory | None,
+    manual: Sequence[int],
+) -> RunPlan:
+    """The run's keys, placement and network plan, join deadline and directories."""
     zenoh = zenoh or ZenohOptions()
     if zenoh.lease_ms is None:
         # Set the Zenoh lease to match the loss deadline, so a frozen or cut-off process is
@@ -94,10 +195,10 @@ def run_distributed(
         zenoh = dataclasses.replace(zenoh, lease_ms=int(scenario.run.loss_deadline_s * 1000))
     keys = Keys(run_id or make_run_id(scenario.name))
     recorded = recording is not None and recording.active
-    plan = plan_network(
+    placement = Placement(inventory if inventory is not None else scenario.hosts, tuple(manual))
+    network = plan_network(
         zenoh,
-        placement if placement is not None else scenario.placement,
-        tuple(manual),
+        placement,
         recorder=recorded,
         followers=scenario.ids,
         edges=scenario.topology.edges,
@@ -106,499 +207,209 @@ def run_distributed(
         join_timeout_s,
         scenario.run.join_timeout_s,
         "join_timeout_s" in (scenario.raw.get("run") or {}),
-        plan.manual,
+        placement.manual,
     )
-    own = plan.own
-    tmp = (
+    work = (
         Path(tempfile.mkdtemp(prefix=f"formation-{keys.run_id}-")) if work_dir is None else work_dir
     )
-    inbox = EventQueue()
-    # SIGTERM ends the run like Ctrl-C (only the main thread may set handlers; from another
-    # thread, e.g. two runs at once in a notebook, the caller's handling stays as it is).
-    main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _raise_stop) if main_thread else None
-    # the children's logs: in the run's directory when it is recorded (runs/<run>/logs/), else in the
-    # temporary directory, which is kept when the run fails (its path is in the error)
-    logs = (recording.path.parent if recorded and recording.path is not None else tmp) / "logs"
-    launcher = Launcher(
-        logs, on_exit=lambda c, code: inbox.push("exit", c.name, str(code).encode())
-    )
-    ok = False
+    logs = (recording.path.parent if recorded and recording.path is not None else work) / "logs"
+    return RunPlan(scenario, keys, network, join_timeout, work, work_dir is None, logs, recording)
+
+
+@contextlib.contextmanager
+def sigterm_stops() -> Iterator[None]:
+    """SIGTERM ends the run like Ctrl-C (only the main thread may set handlers; from another
+    thread, e.g. two runs at once in a notebook, the caller's handling stays as it is)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_stop)
     try:
-        with open_session(own) as session:
-            payload = control.ScenarioReply(scenario.source, dict(scenario.raw)).encode()
-            check = BuildCheck(
-                keys.run_id,
-                keys.scenario,
-                payload,
-                lambda r: plan.where(r.role, r.follower, r.host),
-                inbox.push,
-                allow_version_mismatch,
-            )
-            queryable = session.declare_queryable(keys.scenario, check.on_query)
-            live = session.liveliness().declare_subscriber(
-                keys.alive_all, inbox.liveliness_callback("alive"), history=True
-            )
-            prog_sub = session.declare_subscriber(keys.world_progress, inbox.callback("progress"))
-            fault_sub = session.declare_subscriber(keys.fault_request, inbox.callback("fault"))
-            beat_sub = session.declare_subscriber(keys.heartbeat_all, inbox.callback("heartbeat"))
-            fault_pub = session.declare_publisher(keys.fault_done)
-            # recording: with a recorder, the orchestrator's token (which every other process waits
-            # for before it can publish anything) comes only once the recorder listens
-            rec_mod = rec = None
-            world_extra: list[str] = []
-            if recording is not None and recording.speed:  # --speed / --realtime: the world waits
-                world_extra += ["--pace", repr(recording.speed)]
-            if recording is not None and recording.active:
-                from formation.orchestrator import recording as rec_mod
-
-                rec_bye = declare_publisher(session, keys.bye("orchestrator"))
-                builds_pub = declare_publisher(
-                    session, keys.builds
-                )  # every process's build, for the log
-                world_extra += ["--publish-state"] + ([] if recording.direct else ["--relay"])
-            token = None if rec_mod else declare_token(session, keys.alive("orchestrator"))
-            base = ["--run", keys.run_id, "--join-timeout", f"{join_timeout:g}"]
-            if (
-                rec_mod is not None
-            ):  # recording: every process waits for the recorder before it publishes
-                base.append("--wait-recorder")
-
-            def args_of(role: str, fid: int | None = None) -> list[str]:
-                return [*base, *plan.options(role, fid).as_args()]
-
-            common = args_of("leader")
-            launcher.open_masters(
-                [plan.host("leader"), *(plan.host("agent", i) for i in scenario.ids)], keys.run_id
-            )
-            spawn_start = time.monotonic()
-            world = launcher.spawn(
-                "world", [*args_of("world"), "--result", str(tmp / "result"), *world_extra]
-            )
-            launcher.spawn("leader", common, host=plan.host("leader"))
-            for i in scenario.ids:
-                if i not in plan.manual:
-                    launcher.spawn(
-                        "agent",
-                        [*args_of("agent", i), "--id", str(i)],
-                        fid=i,
-                        host=plan.host("agent", i),
-                    )
-            announce_manual(
-                plan, keys.run_id, join_timeout, ("--wait-recorder",) if rec_mod is not None else ()
-            )
-            if rec_mod is not None:  # recording
-                rec_args, rec_summary = rec_mod.recorder_args(
-                    keys, scenario, recording, tmp, plan.options("recorder").as_args(), join_timeout
-                )
-                rec = launcher.spawn(rec_mod.MODULE, rec_args)
-                rec_mod.wait_ready(inbox, keys, rec, join_timeout)
-                token = declare_token(session, keys.alive("orchestrator"))
-            if on_started is not None:
-                on_started([c.popen.pid for c in launcher.children if c is not rec], keys)
-            injector = FaultInjector(
-                launcher,
-                fault_pub.put,
-                lambda i: [*args_of("agent", i), "--id", str(i), "--rejoin"],
-                lambda i: plan.host("agent", i),
-            )
-            follower = RunFollower(
-                inbox, keys, scenario, launcher, world, progress, plan.connect, injector
-            )
-            if on_running is not None:
-                follower.on_tick0 = lambda: on_running(keys, time.monotonic() - spawn_start)
-            follower.listen = (*plan.own.listen, *plan.world_listen, *plan.recorder_listen)
-            if rec is not None:  # recording: its heartbeat is watched too (record.on_stall)
-                follower.recorder = (rec.name, recording.path)
-            follower.wait_joined(join_timeout)
-            if rec_mod is not None:  # recording: every process's build into the log's metadata
-                follower.on_build = lambda: builds_pub.put(
-                    control.Builds(0, follower.builds_sent, check.snapshot()).encode()
-                )
-                follower.publish_builds()
-            follower.wait_world()
-            info = dict(follower.info)
-            info["startup_s"] = (
-                round(follower.tick0_at - spawn_start, 4) if follower.tick0_at else None
-            )
-            result_dir = tmp / "result"
-            info.update(json.loads((result_dir / "result.json").read_text()))
-            traj = Trajectory.load(result_dir / "result.npz")
-            if (
-                rec_mod is not None and rec is not None
-            ):  # recording: the orchestrator's bye, then the counts
-                rec_bye.put(
-                    control.Bye(
-                        max(follower.last_tick, 0),
-                        0,
-                        "orchestrator",
-                        {
-                            "sent_by_key": {
-                                FAULT_DONE: injector.seq,
-                                BUILDS: follower.builds_sent,
-                            }
-                        },
-                    ).encode()
-                )
-                info.update(rec_mod.collect(follower, rec.name, rec_summary, recording))
-            follower.wait_others(3.0)
-            injector.cancel()
-            # Every child as the launcher reaped it: pid and exit status (-9: SIGKILL; None: still
-            # running, stopped below). Seen from outside the run's own bookkeeping (docs/faults.md).
-            info["processes"] = {
-                c.name: {"pid": c.popen.pid, "exit": follower.exited.get(c.name)}
-                for c in launcher.children
-            }
-            del token, prog_sub, fault_sub, fault_pub, live, queryable, beat_sub
-        ok = True
-        info["logs"] = (
-            str(logs) if logs.parent != tmp or work_dir is not None else None
-        )  # None: deleted
-        return DistributedOutcome(trajectory=traj, info=info)
-    except (
-        BaseException
-    ) as exc:  # a failure, an interrupt: the children's logs are kept, and said where
-        exc.logs = str(logs)  # type: ignore[attr-defined]
-        raise
+        yield
     finally:
-        launcher.stop_all()
-        if main_thread:
-            signal.signal(signal.SIGTERM, previous)
-        if ok and work_dir is None:
-            shutil.rmtree(tmp, ignore_errors=True)
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _raise_stop(signum: int, frame: Any) -> None:
     raise StopRequested(143)
 
 
-class RunFollower:
-    """Follows a run from the orchestrator's inbox: joins, progress, exits of children."""
+@dataclass
+class Channels:
+    """What the orchestrator's session declares, alive until the run's end (transport's
+    handles): the scenario's queryable (each query checked by the build check), the subscribers
+    that feed its event queue, the fault confirmations it publishes, and, recorded, its bye and
+    every process's build for the log."""
 
-    def __init__(
-        self,
-        inbox: EventQueue,
-        keys: Keys,
-        scenario: Scenario,
-        launcher: Launcher,
-        world: Child,
-        progress: Progress | None,
-        endpoints: str,
-        injector: FaultInjector | None = None,
-    ) -> None:
-        self.injector = injector
-        self.inbox = inbox
-        self.keys = keys
-        self.scenario = scenario
-        self.launcher = launcher
-        self.world = world
-        self.progress = progress
-        self.endpoints = endpoints
-        self.present: set[str] = set()
-        self.ever_present: set[str] = set()  # every token seen at least once
-        self.waited_for: dict[
-            str, tuple[int, ...]
-        ] = {}  # follower -> the absent neighbours it gave up on
-        self.exited: dict[str, int] = {}
-        self.tick0_at: float | None = None
-        self.last_tick = -1
-        self.info: dict[str, Any] = {}
-        self.on_tick0: Callable[[], None] | None = None
-        self.listen: tuple[
-            str, ...
-        ] = ()  # the run's listen endpoints on this host (the refusal hint)
-        self.on_build: Callable[[], None] | None = (
-            None  # recording: publish the builds (after the join)
-        )
-        self.builds_sent = 0
-        self.older_refused: tuple[float, str] | None = (
-            None  # a query without a version: when, the line
-        )
-        self.heartbeat_at: dict[
-            str, tuple[float, int]
-        ] = {}  # role -> (when, its tick) of its last heartbeat
-        self.recorder: tuple[str, Path | None] | None = (
-            None  # recording: the recorder's name and log
-        )
-        self.recorder_stalled: str | None = (
-            None  # recording: why, once its heartbeat stopped (on_stall)
-        )
+    scenario: Any
+    alive: Any
+    progress: Any
+    faults: Any
+    heartbeats: Any
+    fault_done: Any
+    bye: Any = None
+    builds: Any = None
 
-    def expected(self) -> dict[str, str]:
-        out = {self.keys.alive("world"): "world", self.keys.alive("leader"): "leader"}
-        for i in self.scenario.ids:
-            out[self.keys.alive("agent", i)] = f"agent {i}"
-        return out
 
-    def handle(self, item: tuple[str, str, bytes]) -> None:
-        tag, key, payload = item
-        if tag == "alive":
-            track_liveliness(item, self.present)
-            self.ever_present |= self.present
-        elif tag == "exit":
-            self.exited[key] = int(payload)
-        elif tag == "fault" and self.injector is not None:
-            self.injector.execute(payload)
-        elif tag in (REFUSED, ALLOWED, REPORTED):
-            self._on_build(tag, key, payload.decode(errors="replace"))
-        elif tag == "heartbeat":
-            try:
-                beat = control.Heartbeat.decode(payload)
-            except MessageError:
-                return
-            self.heartbeat_at[beat.src] = (time.monotonic(), beat.k)
-        elif tag == "progress":
-            try:
-                msg = control.Progress.decode(payload)
-            except MessageError:
-                return
-            if self.tick0_at is None:
-                self.tick0_at = time.monotonic()
-                if self.on_tick0 is not None:
-                    self.on_tick0()
-            self.last_tick = msg.k
-            if self.progress is not None:
-                self.progress(msg.k, msg.ticks)
+def declare_channels(
+    session: Any, plan: RunPlan, events: EventQueue, check: BuildCheck
+) -> Channels:
+    """Declare the orchestrator's channels, through transport: every item they hear goes to the
+    run's event queue."""
+    keys = plan.keys
+    channels = Channels(
+        scenario=declare_queryable(session, keys.scenario, check.on_query),
+        alive=events.subscribe_liveliness(session, keys.alive_all, "alive"),  # with history
+        progress=events.subscribe(session, keys.world_progress, "progress"),
+        faults=events.subscribe(session, keys.fault_request, "fault"),
+        heartbeats=events.subscribe(session, keys.heartbeat_all, "heartbeat"),
+        # Zenoh's defaults (DROP, no encoding), as this publisher always had
+        fault_done=declare_publisher(session, keys.fault_done, drop=True, encoding=None),
+    )
+    if plan.recorded:
+        channels.bye = declare_publisher(session, keys.bye("orchestrator"))
+        channels.builds = declare_publisher(session, keys.builds)
+    return channels
 
-    def _on_build(self, tag: str, name: str, line: str) -> None:
-        """A process's build, checked by the orchestrator's BuildCheck (orchestrator/versions.py)."""
-        if tag == REFUSED and name:
-            raise RunFailed(line, JoinTimeout.exit_code)
-        if tag == REFUSED:  # an older build, which does not say who it is: named by its exit, below
-            self.older_refused = self.older_refused or (time.monotonic(), line)
-        elif tag == ALLOWED:
-            print(
-                f"formation run: warning (--allow-version-mismatch): {line}",
-                file=sys.stderr,
-                flush=True,
+
+@dataclass(frozen=True)
+class Started:
+    """The children as started: the world, and, recorded, the recorder (and where it writes its
+    summary); the orchestrator's token, which every other process waits for; when the first child
+    was started (time.monotonic)."""
+
+    world: Child
+    recorder: Child | None
+    recorder_summary: Path | None
+    token: Any  # transport's handle
+    at: float
+
+    def pids(self, launcher: Launcher) -> list[int]:
+        """Every child's pid but the recorder's."""
+        return [c.popen.pid for c in launcher.children if c is not self.recorder]
+
+
+def start_children(plan: RunPlan, session: Any, launcher: Launcher, events: EventQueue) -> Started:
+    """Start the world, the leader and every follower not started by hand (their commands are
+    printed), all at once. Recorded, the recorder after them: the orchestrator's token, which
+    every other process waits for before it can publish anything, comes only once the recorder
+    listens."""
+    keys, placement = plan.keys, plan.network.placement
+    token = None
+    if not plan.recorded:
+        token = declare_token(session, keys.alive("orchestrator"))
+    launcher.open_masters(
+        [placement.host("leader"), *(placement.host("agent", i) for i in plan.scenario.ids)],
+        keys.run_id,
+    )
+    at = time.monotonic()
+    world = launcher.spawn("world", plan.world_args())
+    launcher.spawn("leader", plan.args("leader"), host=placement.host("leader"))
+    for i in plan.scenario.ids:
+        if i not in placement.manual:
+            launcher.spawn("agent", plan.agent_args(i), fid=i, host=placement.host("agent", i))
+    announce_manual(
+        plan.network, keys.run_id, plan.join_timeout, ("--wait-recorder",) if plan.recorded else ()
+    )
+    recorder = summary = None
+    if plan.recorded:
+        from formation.orchestrator import recording as rec_mod
+
+        args, summary = rec_mod.recorder_args(
+            keys,
+            plan.scenario,
+            plan.recording,
+            plan.work,
+            plan.network.options("recorder").as_args(),
+            plan.join_timeout,
+        )
+        recorder = launcher.spawn(rec_mod.MODULE, args)
+        rec_mod.wait_ready(events, keys, recorder, plan.join_timeout)
+        token = declare_token(session, keys.alive("orchestrator"))
+    assert token is not None
+    return Started(world, recorder, summary, token, at)
+
+
+def follow(
+    plan: RunPlan,
+    events: EventQueue,
+    launcher: Launcher,
+    started: Started,
+    channels: Channels,
+    check: BuildCheck,
+    injector: FaultInjector,
+    progress: Progress | None,
+    on_running: Callable[[Keys, float], None] | None,
+) -> RunMonitor:
+    """Follow the run with its monitor until every process has joined, then until the world
+    exits (``orchestrator/monitor.py``)."""
+    keys, network = plan.keys, plan.network
+    builds = channels.builds
+    monitor = RunMonitor(
+        events,
+        keys,
+        plan.scenario,
+        launcher,
+        started.world,
+        endpoints=network.connect,
+        listen=(*network.own.listen, *network.world_listen, *network.recorder_listen),
+        on_fault=injector.execute,
+        progress=progress,
+        on_tick0=None
+        if on_running is None
+        else lambda: on_running(keys, time.monotonic() - started.at),
+        recorder=None if started.recorder is None else (started.recorder.name, plan.recording.path),
+        publish_builds=None
+        if builds is None
+        else lambda seq: builds.put(control.Builds(0, seq, check.snapshot()).encode()),
+    )
+    monitor.wait_joined(plan.join_timeout)
+    monitor.wait_world()
+    return monitor
+
+
+def collect_result(
+    plan: RunPlan,
+    monitor: RunMonitor,
+    started: Started,
+    channels: Channels,
+    injector: FaultInjector,
+    launcher: Launcher,
+) -> DistributedOutcome:
+    """The world's result and trajectory, the recorder's counts (after the orchestrator's bye),
+    and every child as the launcher reaped it, once the others have exited (3 s at most)."""
+    info: dict[str, Any] = {
+        "startup_s": round(monitor.tick0_at - started.at, 4) if monitor.tick0_at else None
+    }
+    info.update(json.loads((plan.result_dir / "result.json").read_text()))
+    traj = Trajectory.load(plan.result_dir / "result.npz")
+    if started.recorder is not None and channels.bye is not None:
+        from formation.orchestrator import recording as rec_mod
+
+        channels.bye.put(
+            control.Bye(
+                max(monitor.last_tick, 0),
+                0,
+                "orchestrator",
+                {"sent_by_key": {FAULT_DONE: injector.seq, BUILDS: monitor.builds_sent}},
+            ).encode()
+        )
+        assert started.recorder_summary is not None
+        info.update(
+            rec_mod.collect(
+                monitor, started.recorder.name, started.recorder_summary, plan.recording
             )
-        else:
-            self.publish_builds()
-
-    def publish_builds(self) -> None:
-        if self.on_build is not None:
-            self.on_build()
-            self.builds_sent += 1
-
-    def _older_build(self) -> None:
-        """Stop the run for a refused older build: named by the child that exited since (it
-        fails on the refusal), or, after OLDER_GRACE_S, by who has not joined."""
-        assert self.older_refused is not None
-        at, line = self.older_refused
-        for name, code in self.exited.items():
-            child = next(c for c in self.launcher.children if c.name == name)
-            if code != 0 and not child.expected_exit:
-                raise RunFailed(f"{name} {child.where} was refused: {line}", JoinTimeout.exit_code)
-        if time.monotonic() - at >= OLDER_GRACE_S:
-            missing = [n for key, n in self.expected().items() if key not in self.present]
-            raise RunFailed(
-                f"{line} (not joined: {', '.join(missing) or 'none'})", JoinTimeout.exit_code
-            )
-
-    def _child_failed(self, during: str) -> None:
-        """A child exited with an error before the world finished: stop with its message (one
-        that could not join first: exit 3 names its cause; the others may only have followed)."""
-        for name, code in sorted(self.exited.items(), key=lambda item: item[1] != 3):
-            child = next(c for c in self.launcher.children if c.name == name)
-            if code != 0 and name != "world" and not child.expected_exit:
-                detail = " | ".join(child.last_lines(3)) or "(no output)"
-                if (
-                    during == "before joining"
-                    and name in self.waited_for
-                    or self._waited_for_absent(name, code, detail)
-                ):
-                    continue  # a consequence: the neighbour it waited for never joined (wait_joined names it)
-                # 3: it could not join (e.g. a neighbour's link is not up: the line names both)
-                raise RunFailed(
-                    f"{name} {child.where} exited with code {code} {during}: {detail}"
-                    + failure_hint(child, code, detail),
-                    JoinTimeout.exit_code if during == "before joining" or code == 3 else 1,
-                )
-
-    def _waited_for_absent(self, name: str, code: int, detail: str) -> bool:
-        """Whether follower ``name`` exited 3 at join because neighbours that never joined the
-        run at all were not in view (``agent/process.py``: "cannot hear each other: no token of
-        neighbour(s) ..."): then the cause is theirs, and the run names them, not the link."""
-        match = NEIGHBOURS_UNSEEN.search(detail)
-        if code != JoinTimeout.exit_code or match is None or not name.startswith("agent "):
-            return False
-        ids = tuple(int(j) for j in match.group(1).split(", "))
-        absent = tuple(j for j in ids if self.keys.alive("agent", j) not in self.ever_present)
-        if not absent:
-            return False
-        self.waited_for[name] = absent
-        return True
-
-    def wait_joined(self, timeout_s: float) -> None:
-        expected = self.expected()
-        end = time.monotonic() + timeout_s
-        while not set(expected) <= self.present:
-            if self.older_refused is not None:
-                self._older_build()
-            if "world" in self.exited:
-                self._world_failed()
-            self._child_failed("before joining")
-            wait = end - time.monotonic()
-            if self.older_refused is not None:
-                wait = min(wait, self.older_refused[0] + OLDER_GRACE_S - time.monotonic())
-            item = self.inbox.get(wait)
-            if item is None and self.older_refused is not None:
-                self._older_build()
-            if item is None:
-                missing = [
-                    self._who(name)
-                    for key, name in expected.items()
-                    if key not in self.present and name not in self.waited_for
-                ]
-                gave_up = "".join(
-                    f"; {name} gave up waiting for its neighbour{'s' if len(ids) > 1 else ''} "
-                    f"{', '.join(map(str, ids))}"
-                    for name, ids in sorted(self.waited_for.items())
-                )
-                raise RunFailed(
-                    f"not joined after {timeout_s:g} s: {', '.join(missing)} "
-                    f"(endpoints tried: {self.endpoints})" + gave_up + self._refusals(),
-                    JoinTimeout.exit_code,
-                )
-            self.handle(item)
-
-    def wait_world(self) -> None:
-        """Until the world exits. The world's heartbeat (and, recording, the recorder's) must come
-        within ``run.loss_deadline_s``: the world stalls legitimately while it waits for a frozen
-        follower's deadline or a restart, which its tick progress cannot tell from a frozen world."""
-        start = time.monotonic()
-        while "world" not in self.exited:
-            if self.older_refused is not None:  # a restarted process of an older build
-                raise RunFailed(self.older_refused[1], JoinTimeout.exit_code)
-            due = self.check_heartbeats(start)
-            item = self.inbox.get(due - time.monotonic())
-            if item is not None:
-                self.handle(item)
-            if self.tick0_at is None:  # not started yet: a child that fails cannot have joined
-                self._child_failed("before the run started")
-            # Once it runs, a follower or leader exiting is the world's to judge (on_agent_loss).
-        if self.exited["world"] != 0:
-            self._world_failed()
-
-    def silent_for(self, role: str, since: float) -> float:
-        """How long ``role`` has sent no heartbeat (counted from ``since`` at the most)."""
-        at = max(self.heartbeat_at.get(role, (since, -1))[0], since)
-        return time.monotonic() - at
-
-    def check_heartbeats(self, since: float) -> float:
-        """Stop the run (the world) or apply ``record.on_stall`` (the recorder) when a heartbeat
-        is overdue; when the next one is due at the latest."""
-        deadline = heartbeat_deadline(self.scenario.run.loss_deadline_s)
-        roles = ["world"] + (
-            ["recorder"] if self.recorder is not None and self.recorder_stalled is None else []
         )
-        due = time.monotonic() + deadline
-        for role in roles:
-            silent = self.silent_for(role, since)
-            if silent > deadline or (
-                role == "recorder" and self.recorder is not None and self.recorder[0] in self.exited
-            ):  # a dead recorder: at once
-                self._stalled(role, silent)
-            else:
-                due = min(due, time.monotonic() + deadline - silent)
-        return due + 0.01
-
-    def _stalled(self, role: str, silent: float) -> None:
-        if role == "world":
-            raise RunFailed(
-                f"the world (pid {self.world.popen.pid}, {self.world.where}) sent no heartbeat for "
-                f"{silent:.1f} s (at tick {self.last_tick}): it is frozen or stuck, or its host is cut "
-                f"off (run.loss_deadline_s = {self.scenario.run.loss_deadline_s:g})",
-                1,
-            )
-        assert self.recorder is not None
-        name, path = self.recorder
-        child = next(c for c in self.launcher.children if c.name == name)
-        k = self.heartbeat_at.get("recorder", (0.0, 0))[1]
-        why = (
-            f"exited with code {self.exited[name]}"
-            if name in self.exited
-            else f"(pid {child.popen.pid}) sent no heartbeat for {silent:.1f} s: it is frozen or stalled"
-        )
-        salvage = (
-            f"the log so far is salvageable: formation log recover {path} OUT"
-            if path is not None
-            else "the live view stopped"
-        )
-        policy = self.scenario.record.on_stall
-        line = f"the recorder {why} (recorded up to tick {k}, the run at tick {self.last_tick})"
-        if policy == "abort":
-            raise RunFailed(f'{line}; stopping the run (record.on_stall = "abort"); {salvage}', 5)
-        self.recorder_stalled = line
-        print(
-            f'formation run: {line}; the run goes on unrecorded (record.on_stall = "continue") and will '
-            f"exit 5; {salvage}",
-            file=sys.stderr,
-            flush=True,
-        )
-
-    def _refusals(self) -> str:
-        """A hint when sessions to the run's endpoints were refused meanwhile
-        (transport/diagnosis.py: ``refused_connections``): a process that tried with other
-        credentials."""
-        refused = refused_connections(self.listen)
-        if not refused:
-            return ""
-        peers = ", ".join(f"{n} from {peer}" for peer, n in sorted(refused.items()))
-        return (
-            f"; sessions to this run's endpoints were refused meanwhile ({peers}): a process with other "
-            "credentials? (the --auth file, or a --tls certificate not of this run's CA; it says so itself)"
-        )
-
-    def _who(self, name: str) -> str:
-        """'agent 3 on lab2 (10.0.0.2)', 'agent 5 (started by hand)', 'world': a process and where."""
-        child = next((c for c in reversed(self.launcher.children) if c.name == name), None)
-        if child is None:
-            return f"{name} (started by hand)" if name.startswith("agent") else name
-        return name if child.host is None else f"{name} {child.where}"
-
-    def _world_failed(self) -> None:
-        code = self.exited["world"]
-        detail = " | ".join(self.world.last_lines(2)) or "(no output)"
-        for child in self.launcher.children:
-            exit_code = self.exited.get(child.name)
-            if child is not self.world and exit_code not in (None, 0) and not child.expected_exit:
-                detail += f" | {self._who(child.name)} exited with code {exit_code}: " + (
-                    " | ".join(child.last_lines(2)) or "(no output)"
-                )
-        raise RunFailed(
-            f"the world exited with code {code}: {detail}", code if code in (3, 4) else 1
-        )
-
-    def wait_others(self, timeout_s: float) -> None:
-        names = {c.name for c in self.launcher.children}
-        end = time.monotonic() + timeout_s
-        while not names <= set(self.exited):
-            item = self.inbox.get(end - time.monotonic())
-            if item is None:
-                return  # stop_all() ends whoever is left
-            self.handle(item)
-
-
-def failure_hint(child: Child, code: int, detail: str) -> str:
-    """What a failure of a child started over SSH likely means (docs/multi-host.md)."""
-    if child.host is None:
-        return ""
-    if code == 255:  # the OpenSSH client's own failure
-        return (
-            f" (ssh {child.host.ssh_target} failed: check the host's address in the inventory, that its sshd "
-            "runs and that the key lets this host in without a prompt: BatchMode)"
-        )
-    if code == 2 and "unrecognized arguments" in detail:
-        return " (the host may run an older build of formation: update its checkout)"
-    if code in (2, 127) and any(
-        word in detail for word in ("no such file", "No such file", "not found", "--tls", "--auth")
-    ):
-        return (
-            " (every host needs the package at its inventory's venv or python, and the files of --tls, "
-            "--auth and --zenoh-config at the same absolute path as on this host: docs/multi-host.md)"
-        )
-    return ""
+    monitor.wait_others(3.0)
+    injector.cancel()
+    # Every child as the launcher reaped it: pid and exit status (-9: SIGKILL; None: still
+    # running, stopped below). Seen from outside the run's own bookkeeping (docs/faults.md).
+    info["processes"] = {
+        c.name: {"pid": c.popen.pid, "exit": monitor.exited.get(c.name)} for c in launcher.children
+    }
+    kept = plan.logs.parent != plan.work or not plan.temporary
+    info["logs"] = str(plan.logs) if kept else None  # None: deleted
+    return DistributedOutcome(trajectory=traj, info=info)
 
 
 class FaultInjector:

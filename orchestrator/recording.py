@@ -10,12 +10,17 @@ import time
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from formation.contract.errors import RunFailed
 from formation.contract.keys import Keys
 from formation.contract.scenario import Scenario
 from formation.recorder.process import MODULE, ROLE  # noqa: F401  (MODULE: what distributed.py spawns)
+
+if TYPE_CHECKING:
+    from formation.orchestrator.launch import Child
+    from formation.orchestrator.monitor import RunMonitor
+    from formation.transport.events import EventQueue
 
 
 @dataclass(frozen=True)
@@ -95,7 +100,7 @@ def recorder_args(
     return args, summary
 
 
-def wait_ready(inbox: Any, keys: Keys, child: Any, timeout_s: float) -> None:
+def wait_ready(events: EventQueue, keys: Keys, child: Child, timeout_s: float) -> None:
     """Until the recorder's token is visible (it listens). Other items are kept for later."""
     name = child.name
     want = keys.alive(ROLE)
@@ -103,7 +108,7 @@ def wait_ready(inbox: Any, keys: Keys, child: Any, timeout_s: float) -> None:
     end = time.monotonic() + timeout_s
     try:
         while True:
-            item = inbox.get(end - time.monotonic())
+            item = events.get(end - time.monotonic())
             if item is None:
                 raise RunFailed(f"the recorder did not start listening within {timeout_s:g} s", 3)
             tag, key, payload = item
@@ -119,36 +124,36 @@ def wait_ready(inbox: Any, keys: Keys, child: Any, timeout_s: float) -> None:
             kept.append(item)
     finally:
         for item in kept:
-            inbox.push(*item)
+            events.push(*item)
 
 
 def collect(
-    follower: Any, name: str, summary: Path, opts: RecordOptions, timeout_s: float = 30.0
+    monitor: RunMonitor, name: str, summary: Path, opts: RecordOptions, timeout_s: float = 30.0
 ) -> dict[str, Any]:
     """After the orchestrator's bye: wait for the recorder to finish and read its counts (not
-    for one that stalled, nor past its heartbeat's deadline: ``follower.recorder_stalled``)."""
+    for one that stalled, nor past its heartbeat's deadline: ``monitor.recorder_stalled``)."""
     end = time.monotonic() + timeout_s
     since = time.monotonic()
     from formation.transport.runtime import heartbeat_deadline
 
-    deadline = heartbeat_deadline(follower.scenario.run.loss_deadline_s)
-    while name not in follower.exited and follower.recorder_stalled is None:
-        silent = follower.silent_for("recorder", since)
+    deadline = heartbeat_deadline(monitor.scenario.run.loss_deadline_s)
+    while name not in monitor.exited and monitor.recorder_stalled is None:
+        silent = monitor.silent_for("recorder", since)
         if silent > deadline:
-            follower.recorder_stalled = (
+            monitor.recorder_stalled = (
                 f"the recorder sent no heartbeat for {silent:.1f} s at the run's end: "
                 "it is frozen or stalled"
             )
             break
-        item = follower.inbox.get(
+        item = monitor.events.get(
             min(end, time.monotonic() + deadline - silent + 0.01) - time.monotonic()
         )
         if item is None:
             if time.monotonic() >= end:
                 break
             continue
-        follower.handle(item)
-    code = follower.exited.get(name)
+        monitor.handle(item)
+    code = monitor.exited.get(name)
     info: dict[str, Any] = {"recording": None if opts.path is None else str(opts.path)}
     if summary.is_file():
         data = json.loads(summary.read_text())
@@ -170,7 +175,7 @@ def collect(
         info["recording_complete"] = bool(data.get("complete"))
     else:
         why = "did not finish in time" if code is None else f"exited with code {code}"
-        stalled = follower.recorder_stalled
+        stalled = monitor.recorder_stalled
         info.update(
             {
                 "messages_sent": None,

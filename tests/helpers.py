@@ -273,7 +273,7 @@ def free_port() -> int:
 
 def star_port() -> int:
     """A free port P with P + 1 and P + 2 free too: a run whose orchestrator listens at P puts its
-    world at P + 1 and its recorder at P + 2 (orchestrator/placement.py), and stops with "port ...
+    world at P + 1 and its recorder at P + 2 (orchestrator/network.py), and stops with "port ...
     is in use" if either is taken, so a test that gives ``--listen`` a fixed port needs all three."""
     import socket
 

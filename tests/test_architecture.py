@@ -162,9 +162,9 @@ ZENOH_DECLARES = (
     "declare_token",
     "liveliness",
 )
-# Still calling zenoh itself, moved to transport's functions by its own refactor (the
-# run-monitor refactor): empty this once it has landed.
-ZENOH_ALLOWED = ("orchestrator/distributed.py",)  # (moved by the run-monitor refactor)
+# Files still allowed to call zenoh themselves until their refactor moves them to transport's
+# functions (none now: every layer above the transport goes through it).
+ZENOH_ALLOWED: tuple[str, ...] = ()
 
 
 def zenoh_uses(tree: ast.AST) -> list[tuple[int, str]]:

@@ -113,9 +113,10 @@ def test_the_hand_started_follower_of_multi_host_is_what_the_run_prints(
     """docs/multi-host.md's TLS example cannot run here (several machines; tests/test_multihost.py
     runs the real thing in network namespaces): its hand-start command must be, flag for flag,
     what the orchestrator prints for that placement (recorded: the recorder's endpoint too)."""
-    from formation.contract.hosts import Host, Placement
+    from formation.contract.hosts import Host, Inventory
     from formation.orchestrator.certs import make_certs
-    from formation.orchestrator.placement import plan_network
+    from formation.orchestrator.network import plan_network
+    from formation.orchestrator.placement import Placement
     from formation.transport.options import ZenohOptions
 
     monkeypatch.chdir(tmp_path)
@@ -131,7 +132,7 @@ def test_the_hand_started_follower_of_multi_host_is_what_the_run_prints(
         name: Host(name=name, address=f"10.0.0.{i}", local=i == 1)
         for i, name in enumerate(("lab1", "lab2", "lab3"), start=1)
     }
-    placement = Placement(
+    inventory = Inventory(
         machines=machines,
         world="lab1",
         leader="lab1",
@@ -148,8 +149,7 @@ def test_the_hand_started_follower_of_multi_host_is_what_the_run_prints(
     ]  # paper-example-1's graph: 5 hears 3 and 4
     plan = plan_network(
         ZenohOptions(tls_dir="certs/"),
-        placement,
-        manual=(5,),
+        Placement(inventory, manual_flag=(5,)),
         recorder=True,
         followers=range(1, 6),
         edges=edges,

@@ -175,7 +175,7 @@ class Attack(ReportingThread):
 def test_a_rogue_is_refused_by_every_hub_of_a_live_run_and_an_insider_is_counted(tmp_path, mode):
     sec = secured(mode, tmp_path)
     port = star_port()
-    # the orchestrator's endpoint, and the world's beside it (orchestrator/placement.py)
+    # the orchestrator's endpoint, and the world's beside it (orchestrator/network.py)
     hubs = (f"{sec.proto}/127.0.0.1:{port}", f"{sec.proto}/127.0.0.1:{port + 1}")
     ref = simulate("paper-example-1", overrides=SHORT)
     attacks: list[Attack] = []

@@ -1,4 +1,4 @@
-"""The run is a star, not a mesh (orchestrator/placement.py, docs/architecture.md, start-up).
+"""The run is a star, not a mesh (orchestrator/network.py, docs/architecture.md, start-up).
 
 Unit tests of the network plan and the Zenoh options, and real runs that count each follower's
 established TCP connections (its socket inodes in /proc/<pid>/fd looked up in /proc/net/tcp*):
@@ -18,8 +18,9 @@ from pathlib import Path
 import pytest
 
 from formation.contract.errors import UserError
-from formation.contract.hosts import Host, Placement
-from formation.orchestrator.placement import plan_network
+from formation.contract.hosts import Host, Inventory
+from formation.orchestrator.network import plan_network
+from formation.orchestrator.placement import Placement
 from formation.transport.diagnosis import diagnose
 from formation.transport.options import (
     CONNECT_RETRY,
@@ -72,7 +73,7 @@ def test_diagnose_names_only_the_endpoint_that_does_not_answer() -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# orchestrator/placement.py: plan_network
+# orchestrator/network.py: plan_network
 # --------------------------------------------------------------------------------------------
 
 
@@ -102,7 +103,7 @@ def test_neighbours_are_linked_directly_the_lower_id_listening() -> None:
     # (--manual needs --listen: 127.0.0.1 here, for a follower started by hand on this machine)
     listen = (f"tcp/127.0.0.1:{free_port()}",)
     plan = plan_network(
-        ZenohOptions(lease_ms=2000, listen=listen), Placement(), manual=(3,), edges=edges
+        ZenohOptions(lease_ms=2000, listen=listen), Placement(manual_flag=(3,)), edges=edges
     )
     hubs = (*plan.own.listen, *plan.world_listen)
     ep = plan.neighbour_listen
@@ -117,14 +118,14 @@ def test_neighbours_are_linked_directly_the_lower_id_listening() -> None:
     assert f"--connect {ep[1]} --connect {ep[2]}" in cmd and f"--listen {ep[3]}" in cmd
     # a fixed orchestrator port: on another host the orchestrator's port + 2 + id, here a free one
     home = Host("lab1", "10.0.0.1", local=True)
-    placement = Placement(
+    inventory = Inventory(
         machines={"lab1": home, "lab2": Host("lab2", "10.0.0.2")},
         world="lab1",
         leader="lab1",
         followers={1: "lab2", 2: "lab2"},
         port=7447,
     )
-    fixed = plan_network(ZenohOptions(), placement, edges=edges)
+    fixed = plan_network(ZenohOptions(), Placement(inventory), edges=edges)
     assert (
         fixed.neighbour_listen[1] == "tcp/10.0.0.2:7450"
         and fixed.neighbour_listen[2] == "tcp/10.0.0.2:7451"
@@ -137,7 +138,7 @@ def test_neighbours_are_linked_directly_the_lower_id_listening() -> None:
 
 def test_two_hand_started_neighbours_on_unknown_machines_are_one_clear_error() -> None:
     home = Host("lab1", "10.0.0.1", local=True)
-    placement = Placement(
+    inventory = Inventory(
         machines={"lab1": home},
         world="lab1",
         leader="lab1",
@@ -147,20 +148,20 @@ def test_two_hand_started_neighbours_on_unknown_machines_are_one_clear_error() -
     with pytest.raises(
         UserError, match="followers 3 and 5 are graph neighbours and both started by hand"
     ):
-        plan_network(ZenohOptions(), placement, edges=[(1, 3), (3, 5)])
+        plan_network(ZenohOptions(), Placement(inventory), edges=[(1, 3), (3, 5)])
     # one of them alone: it connects to its neighbour, which listens on its host
     plan = plan_network(
         ZenohOptions(),
-        dataclasses.replace(placement, followers={3: "manual"}),
+        Placement(dataclasses.replace(inventory, followers={3: "manual"})),
         edges=[(1, 3), (3, 5)],
     )
     assert sorted(plan.neighbour_listen) == [1, 5]  # (on the home host: free ports)
     # both on a machine with manual = true: started by hand, at an address the plan knows
     lab3 = Host("lab3", "10.0.0.3", manual=True)
     on_lab3 = dataclasses.replace(
-        placement, machines={"lab1": home, "lab3": lab3}, followers={3: "lab3", 5: "lab3"}
+        inventory, machines={"lab1": home, "lab3": lab3}, followers={3: "lab3", 5: "lab3"}
     )
-    plan3 = plan_network(ZenohOptions(), on_lab3, edges=[(1, 3), (3, 5)])
+    plan3 = plan_network(ZenohOptions(), Placement(on_lab3), edges=[(1, 3), (3, 5)])
     assert plan3.manual == (3, 5) and plan3.neighbour_listen[3] == "tcp/10.0.0.3:7452"
     assert plan3.options("agent", 5).connect[-1] == "tcp/10.0.0.3:7452"
     assert "--listen tcp/10.0.0.3:7452" in plan3.manual_command("R", 3, 10)
@@ -201,14 +202,14 @@ def test_placement_with_tls_world_on_the_home_address_children_listen_nowhere(
 
     make_certs(str(tmp_path), ["lab1=10.0.0.1", "lab2=10.0.0.2"])
     home = Host("lab1", "10.0.0.1", local=True)
-    placement = Placement(
+    inventory = Inventory(
         machines={"lab1": home, "lab2": Host("lab2", "10.0.0.2")},
         world="lab1",
         leader="lab1",
         followers={1: "lab2", 2: "manual"},
         port=7447,
     )
-    plan = plan_network(ZenohOptions(tls_dir=str(tmp_path)), placement)
+    plan = plan_network(ZenohOptions(tls_dir=str(tmp_path)), Placement(inventory))
     assert plan.own.listen == ("tls/10.0.0.1:7447",) and plan.own.tls_host == "lab1"
     assert plan.world_listen == ("tls/10.0.0.1:7448",)
     w = plan.options("world")

@@ -13,8 +13,9 @@ from typing import Any
 
 import pytest
 
-from formation.contract.hosts import Host, Placement
-from formation.orchestrator.placement import plan_network
+from formation.contract.hosts import Host, Inventory
+from formation.orchestrator.network import plan_network
+from formation.orchestrator.placement import Placement
 from formation.transport.options import CONFIG_ENV, ZenohOptions, add_zenoh_args, options_from_args
 from tests.helpers import FORMATION, config_value, no_orphans, wait_for  # noqa: F401  (no_orphans: autouse, no process left behind)
 
@@ -123,14 +124,14 @@ def test_the_config_reaches_every_child_remote_ones_too(config_file: Path) -> No
     line is built from these flags: docs/multi-host.md, the same path on every host)."""
     base = ZenohOptions(config_file=str(config_file))
     remote = Host(name="lab2", address="10.0.0.2")
-    placement = Placement(
+    inventory = Inventory(
         machines={"lab1": Host(name="lab1", address="127.0.0.1", local=True), "lab2": remote},
         world="lab1",
         leader="lab1",
         followers={1: "lab2"},
         port=17447,
     )
-    plan = plan_network(base, placement, recorder=True)
+    plan = plan_network(base, Placement(inventory), recorder=True)
     for role, fid in (
         ("world", None),
         ("leader", None),
@@ -140,7 +141,7 @@ def test_the_config_reaches_every_child_remote_ones_too(config_file: Path) -> No
     ):
         args = plan.options(role, fid).as_args()
         assert args[args.index("--zenoh-config") + 1] == str(config_file), (role, fid, args)
-    assert plan.host("agent", 1) is remote
+    assert plan.placement.host("agent", 1) is remote
 
 
 def exec_argv(pid: int) -> list[str] | None:

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from formation.contract.faults import Fault
-from formation.contract.hosts import Placement
+from formation.contract.hosts import Inventory
 
 Vector = tuple[float, ...]
 
@@ -207,7 +207,7 @@ class Scenario:
     leader: LeaderSpec
     followers: tuple[FollowerSpec, ...]
     faults: tuple[Fault, ...] = ()
-    placement: Placement = field(default_factory=Placement, compare=False)
+    hosts: Inventory = field(default_factory=Inventory, compare=False)  # its [hosts] table
     source: str = "<scenario>"
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
     record: RecordSpec = field(default_factory=RecordSpec)

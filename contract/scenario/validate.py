@@ -15,7 +15,7 @@ from typing import Any
 from formation.contract.errors import ScenarioError
 from formation.contract.faults import restarts_need_kills, validate_faults
 from formation.contract.graph import unreached
-from formation.contract.hosts import load_placement
+from formation.contract.hosts import parse_hosts
 from formation.contract.scenario.types import (
     FollowerSpec,
     LawParams,
@@ -183,7 +183,7 @@ class _Validator:
         leader = self.leader(top.table("leader"), dim)
         faults = validate_faults(top.raw("faults", []), len(followers), topology.edges, self.source)
         restarts_need_kills(faults, run.dt, self.source)
-        placement = load_placement(top.raw("hosts", None), len(followers), self.source)
+        hosts = parse_hosts(top.raw("hosts", None), len(followers), self.source)
         record_table = top.table("record", required=False)
         record = RecordSpec(on_stall=record_table.string("on_stall", "abort", _STALL_POLICIES))
         record_table.finish()
@@ -198,7 +198,7 @@ class _Validator:
             leader=leader,
             followers=followers,
             faults=faults,
-            placement=placement,
+            hosts=hosts,
             record=record,
             source=self.source,
             raw=data,

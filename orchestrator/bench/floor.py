@@ -11,7 +11,7 @@ It is bare on purpose: it measures Zenoh and the event queue without the project
 it does not use the node loop of the run's processes (``transport/node.py``) and waits on its
 queue itself. What it does use is the run's own (``transport/``): the same session options
 (peer, multicast off, ``connect_scouted`` off, explicit endpoints) and the run's star
-(``orchestrator/placement.py``): gossip off (``--no-gossip``), the floor world listening on its own
+(``orchestrator/network.py``): gossip off (``--no-gossip``), the floor world listening on its own
 endpoint (``--listen``) and connected to the bench's, every agent connected to both
 (``formation bench`` passes them: ``orchestrator/bench/measure.py: measure_floor``); publishers with
 CongestionControl.BLOCK, callbacks that only push onto one queue, the join handshake

@@ -220,7 +220,7 @@ def measure_floor(
     """The bare lockstep with N answering processes: ticks/s of the floor world's loop.
     ``fanout``/``work`` add back parts of a real tick (``orchestrator/bench/floor.py``). With
     ``neighbours``, the neighbour floor: each agent also hears its neighbours of the bench's grid
-    formation over the links a run would make (``orchestrator.placement.neighbour_links``) and
+    formation over the links a run would make (``orchestrator.network.neighbour_links``) and
     answers tick k once their messages of tick k - 1 are in (keys ``neighbour_floor_...``)."""
     import msgpack
 
@@ -231,7 +231,7 @@ def measure_floor(
     from formation.transport.session import declare_subscriber, open_session
 
     run_id = make_run_id(f"floor-{n}")
-    # The run's star (orchestrator/placement.py): gossip off; the floor world listens on its own
+    # The run's star (orchestrator/network.py): gossip off; the floor world listens on its own
     # endpoint; every agent connects to the world and to the bench's (the orchestrator's) endpoint.
     endpoint = listen_endpoint(free_tcp_port())
     while (world_ep := listen_endpoint(free_tcp_port())) == endpoint:
@@ -338,11 +338,11 @@ def measure_floor(
 def _neighbour_args(n: int, hub: str) -> dict[int, list[str]]:
     """Per floor agent: --neighbours (its graph neighbours in the bench's grid) and the endpoints
     a run would hand it for them (the lower id listens, the other connects to it)."""
-    from formation.contract.hosts import Placement
-    from formation.orchestrator.placement import neighbour_links
+    from formation.orchestrator.network import neighbour_links
+    from formation.orchestrator.placement import Placement
 
     edges = grid_edges(n, 2)
-    listens, connects = neighbour_links(edges, Placement(), (), hub, False, set())
+    listens, connects = neighbour_links(edges, Placement(), hub, False, set())
     out: dict[int, list[str]] = {}
     for i in range(1, n + 1):
         nbrs = sorted({b for a, b in edges if a == i} | {a for a, b in edges if b == i})

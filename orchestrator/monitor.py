@@ -1,0 +1,382 @@
+"""The run's monitor: the orchestrator's view of a run from its event queue, from the start of
+the children to the world's exit.
+
+It tracks the liveliness tokens (who has joined), the world's progress and heartbeats (and, in
+a recorded run, the recorder's), the children's exits and every process's build (checked by
+``orchestrator/versions.py``), hands the world's fault requests to the fault injector, and stops
+the run with one clear message (``RunFailed``) when a process does not join, fails, or freezes.
+``orchestrator/distributed.py`` starts the run and reads the monitor at its end.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from formation.contract.errors import RunFailed
+from formation.contract.keys import Keys
+from formation.contract.messages import control
+from formation.contract.messages.wire import MessageError
+from formation.contract.scenario import Scenario
+from formation.orchestrator.launch import Child, Launcher
+from formation.orchestrator.versions import ALLOWED, REFUSED, REPORTED
+from formation.transport.diagnosis import refused_connections
+from formation.transport.events import EventQueue, JoinTimeout, track_liveliness
+from formation.transport.runtime import heartbeat_deadline
+
+Progress = Callable[[int, int], None]
+OLDER_GRACE_S = 2.0  # how long a refused older build has to exit, so the run can name it
+# a follower's join failure for neighbours not in view (agent/process.py,
+# wait_for_world_and_neighbours)
+NEIGHBOURS_UNSEEN = re.compile(
+    r"cannot hear each other: no token of neighbours? (\d+(?:, \d+)*) in view"
+)
+
+
+class RunMonitor:
+    """Follows a run from the orchestrator's event queue: joins, progress, heartbeats, builds,
+    fault requests and the exits of children.
+
+    ``endpoints``: where the children connect (named when one does not join); ``listen``: the
+    run's listen endpoints on this host (the hint when sessions to them were refused);
+    ``on_fault``: executes a fault request of the world (the fault injector); ``progress(k,
+    ticks)`` on each of the world's progress messages and ``on_tick0()`` once, at the first.
+    Recording: ``recorder`` is the recorder's name and log (its heartbeat is watched too:
+    ``record.on_stall``), and ``publish_builds(seq)`` publishes every process's build for the
+    log, once all have joined and again on each restart."""
+
+    def __init__(
+        self,
+        events: EventQueue,
+        keys: Keys,
+        scenario: Scenario,
+        launcher: Launcher,
+        world: Child,
+        *,
+        endpoints: str,
+        listen: tuple[str, ...],
+        on_fault: Callable[[bytes], None],
+        progress: Progress | None = None,
+        on_tick0: Callable[[], None] | None = None,
+        recorder: tuple[str, Path | None] | None = None,
+        publish_builds: Callable[[int], None] | None = None,
+    ) -> None:
+        self.events = events
+        self.keys = keys
+        self.scenario = scenario
+        self.launcher = launcher
+        self.world = world
+        self.endpoints = endpoints
+        self.listen = listen
+        self.on_fault = on_fault
+        self.progress = progress
+        self.on_tick0 = on_tick0
+        self.recorder = recorder
+        self._publish_builds = publish_builds
+        self.present: set[str] = set()
+        self.ever_present: set[str] = set()  # every token seen at least once
+        # follower -> the absent neighbours it gave up on
+        self.waited_for: dict[str, tuple[int, ...]] = {}
+        self.exited: dict[str, int] = {}
+        self.joined = False  # every process has joined (wait_joined)
+        self.tick0_at: float | None = None
+        self.last_tick = -1
+        self.builds_sent = 0
+        # a query without a version: when, the line
+        self.older_refused: tuple[float, str] | None = None
+        # role -> (when, its tick) of its last heartbeat
+        self.heartbeat_at: dict[str, tuple[float, int]] = {}
+        # recording: why, once the recorder's heartbeat stopped (on_stall)
+        self.recorder_stalled: str | None = None
+
+    def expected(self) -> dict[str, str]:
+        out = {self.keys.alive("world"): "world", self.keys.alive("leader"): "leader"}
+        for i in self.scenario.ids:
+            out[self.keys.alive("agent", i)] = f"agent {i}"
+        return out
+
+    def handle(self, item: tuple[str, str, bytes]) -> None:
+        tag, key, payload = item
+        if tag == "alive":
+            track_liveliness(item, self.present)
+            self.ever_present |= self.present
+        elif tag == "exit":
+            self.exited[key] = int(payload)
+        elif tag == "fault":
+            self.on_fault(payload)
+        elif tag in (REFUSED, ALLOWED, REPORTED):
+            self._on_build(tag, key, payload.decode(errors="replace"))
+        elif tag == "heartbeat":
+            try:
+                beat = control.Heartbeat.decode(payload)
+            except MessageError:
+                return
+            self.heartbeat_at[beat.src] = (time.monotonic(), beat.k)
+        elif tag == "progress":
+            try:
+                msg = control.Progress.decode(payload)
+            except MessageError:
+                return
+            if self.tick0_at is None:
+                self.tick0_at = time.monotonic()
+                if self.on_tick0 is not None:
+                    self.on_tick0()
+            self.last_tick = msg.k
+            if self.progress is not None:
+                self.progress(msg.k, msg.ticks)
+
+    def _on_build(self, tag: str, name: str, line: str) -> None:
+        """A process's build, checked by the orchestrator's BuildCheck
+        (orchestrator/versions.py)."""
+        if tag == REFUSED and name:
+            raise RunFailed(line, JoinTimeout.exit_code)
+        if tag == REFUSED:  # an older build, which does not say who it is: named by its exit, below
+            self.older_refused = self.older_refused or (time.monotonic(), line)
+        elif tag == ALLOWED:
+            print(
+                f"formation run: warning (--allow-version-mismatch): {line}",
+                file=sys.stderr,
+                flush=True,
+            )
+        else:
+            self.publish_builds()
+
+    def publish_builds(self) -> None:
+        """Recording: every process's build into the log (once all have joined)."""
+        if self._publish_builds is not None and self.joined:
+            self._publish_builds(self.builds_sent)
+            self.builds_sent += 1
+
+    def _older_build(self) -> None:
+        """Stop the run for a refused older build: named by the child that exited since (it
+        fails on the refusal), or, after OLDER_GRACE_S, by who has not joined."""
+        assert self.older_refused is not None
+        at, line = self.older_refused
+        for name, code in self.exited.items():
+            child = next(c for c in self.launcher.children if c.name == name)
+            if code != 0 and not child.expected_exit:
+                raise RunFailed(f"{name} {child.where} was refused: {line}", JoinTimeout.exit_code)
+        if time.monotonic() - at >= OLDER_GRACE_S:
+            missing = [n for key, n in self.expected().items() if key not in self.present]
+            raise RunFailed(
+                f"{line} (not joined: {', '.join(missing) or 'none'})", JoinTimeout.exit_code
+            )
+
+    def _child_failed(self, during: str) -> None:
+        """A child exited with an error before the world finished: stop with its message (one
+        that could not join first: exit 3 names its cause; the others may only have followed)."""
+        for name, code in sorted(self.exited.items(), key=lambda item: item[1] != 3):
+            child = next(c for c in self.launcher.children if c.name == name)
+            if code != 0 and name != "world" and not child.expected_exit:
+                detail = " | ".join(child.last_lines(3)) or "(no output)"
+                if (
+                    during == "before joining"
+                    and name in self.waited_for
+                    or self._waited_for_absent(name, code, detail)
+                ):
+                    # a consequence: the neighbour it waited for never joined (wait_joined
+                    # names it)
+                    continue
+                # 3: it could not join (e.g. a neighbour's link is not up: the line names both)
+                raise RunFailed(
+                    f"{name} {child.where} exited with code {code} {during}: {detail}"
+                    + failure_hint(child, code, detail),
+                    JoinTimeout.exit_code if during == "before joining" or code == 3 else 1,
+                )
+
+    def _waited_for_absent(self, name: str, code: int, detail: str) -> bool:
+        """Whether follower ``name`` exited 3 at join because neighbours that never joined the
+        run at all were not in view (``agent/process.py``: "cannot hear each other: no token of
+        neighbour(s) ..."): then the cause is theirs, and the run names them, not the link."""
+        match = NEIGHBOURS_UNSEEN.search(detail)
+        if code != JoinTimeout.exit_code or match is None or not name.startswith("agent "):
+            return False
+        ids = tuple(int(j) for j in match.group(1).split(", "))
+        absent = tuple(j for j in ids if self.keys.alive("agent", j) not in self.ever_present)
+        if not absent:
+            return False
+        self.waited_for[name] = absent
+        return True
+
+    def wait_joined(self, timeout_s: float) -> None:
+        """Until every process's token is in view (then, recording, the builds go to the log), or
+        stop the run with who did not join and why."""
+        expected = self.expected()
+        end = time.monotonic() + timeout_s
+        while not set(expected) <= self.present:
+            if self.older_refused is not None:
+                self._older_build()
+            if "world" in self.exited:
+                self._world_failed()
+            self._child_failed("before joining")
+            wait = end - time.monotonic()
+            if self.older_refused is not None:
+                wait = min(wait, self.older_refused[0] + OLDER_GRACE_S - time.monotonic())
+            item = self.events.get(wait)
+            if item is None and self.older_refused is not None:
+                self._older_build()
+            if item is None:
+                missing = [
+                    self._who(name)
+                    for key, name in expected.items()
+                    if key not in self.present and name not in self.waited_for
+                ]
+                gave_up = "".join(
+                    f"; {name} gave up waiting for its neighbour{'s' if len(ids) > 1 else ''} "
+                    f"{', '.join(map(str, ids))}"
+                    for name, ids in sorted(self.waited_for.items())
+                )
+                raise RunFailed(
+                    f"not joined after {timeout_s:g} s: {', '.join(missing)} "
+                    f"(endpoints tried: {self.endpoints})" + gave_up + self._refusals(),
+                    JoinTimeout.exit_code,
+                )
+            self.handle(item)
+        self.joined = True
+        self.publish_builds()
+
+    def wait_world(self) -> None:
+        """Until the world exits. The world's heartbeat (and, recording, the recorder's) must
+        come within ``run.loss_deadline_s``: the world stalls legitimately while it waits for a
+        frozen follower's deadline or a restart, which its tick progress cannot tell from a
+        frozen world."""
+        start = time.monotonic()
+        while "world" not in self.exited:
+            if self.older_refused is not None:  # a restarted process of an older build
+                raise RunFailed(self.older_refused[1], JoinTimeout.exit_code)
+            due = self.check_heartbeats(start)
+            item = self.events.get(due - time.monotonic())
+            if item is not None:
+                self.handle(item)
+            if self.tick0_at is None:  # not started yet: a child that fails cannot have joined
+                self._child_failed("before the run started")
+            # Once it runs, a follower or leader exiting is the world's to judge (on_agent_loss).
+        if self.exited["world"] != 0:
+            self._world_failed()
+
+    def silent_for(self, role: str, since: float) -> float:
+        """How long ``role`` has sent no heartbeat (counted from ``since`` at the most)."""
+        at = max(self.heartbeat_at.get(role, (since, -1))[0], since)
+        return time.monotonic() - at
+
+    def check_heartbeats(self, since: float) -> float:
+        """Stop the run (the world) or apply ``record.on_stall`` (the recorder) when a heartbeat
+        is overdue; when the next one is due at the latest."""
+        deadline = heartbeat_deadline(self.scenario.run.loss_deadline_s)
+        roles = ["world"] + (
+            ["recorder"] if self.recorder is not None and self.recorder_stalled is None else []
+        )
+        due = time.monotonic() + deadline
+        for role in roles:
+            silent = self.silent_for(role, since)
+            if silent > deadline or (
+                role == "recorder" and self.recorder is not None and self.recorder[0] in self.exited
+            ):  # a dead recorder: at once
+                self._stalled(role, silent)
+            else:
+                due = min(due, time.monotonic() + deadline - silent)
+        return due + 0.01
+
+    def _stalled(self, role: str, silent: float) -> None:
+        if role == "world":
+            raise RunFailed(
+                f"the world (pid {self.world.popen.pid}, {self.world.where}) sent no heartbeat "
+                f"for {silent:.1f} s (at tick {self.last_tick}): it is frozen or stuck, or its "
+                f"host is cut off (run.loss_deadline_s = {self.scenario.run.loss_deadline_s:g})",
+                1,
+            )
+        assert self.recorder is not None
+        name, path = self.recorder
+        child = next(c for c in self.launcher.children if c.name == name)
+        k = self.heartbeat_at.get("recorder", (0.0, 0))[1]
+        why = (
+            f"exited with code {self.exited[name]}"
+            if name in self.exited
+            else f"(pid {child.popen.pid}) sent no heartbeat for {silent:.1f} s: it is frozen "
+            "or stalled"
+        )
+        salvage = (
+            f"the log so far is salvageable: formation log recover {path} OUT"
+            if path is not None
+            else "the live view stopped"
+        )
+        policy = self.scenario.record.on_stall
+        line = f"the recorder {why} (recorded up to tick {k}, the run at tick {self.last_tick})"
+        if policy == "abort":
+            raise RunFailed(f'{line}; stopping the run (record.on_stall = "abort"); {salvage}', 5)
+        self.recorder_stalled = line
+        print(
+            f"formation run: {line}; the run goes on unrecorded "
+            f'(record.on_stall = "continue") and will exit 5; {salvage}',
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def _refusals(self) -> str:
+        """A hint when sessions to the run's endpoints were refused meanwhile
+        (transport/diagnosis.py: ``refused_connections``): a process that tried with other
+        credentials."""
+        refused = refused_connections(self.listen)
+        if not refused:
+            return ""
+        peers = ", ".join(f"{n} from {peer}" for peer, n in sorted(refused.items()))
+        return (
+            f"; sessions to this run's endpoints were refused meanwhile ({peers}): a process "
+            "with other credentials? (the --auth file, or a --tls certificate not of this run's "
+            "CA; it says so itself)"
+        )
+
+    def _who(self, name: str) -> str:
+        """'agent 3 on lab2 (10.0.0.2)', 'agent 5 (started by hand)', 'world': a process and
+        where."""
+        child = next((c for c in reversed(self.launcher.children) if c.name == name), None)
+        if child is None:
+            return f"{name} (started by hand)" if name.startswith("agent") else name
+        return name if child.host is None else f"{name} {child.where}"
+
+    def _world_failed(self) -> None:
+        code = self.exited["world"]
+        detail = " | ".join(self.world.last_lines(2)) or "(no output)"
+        for child in self.launcher.children:
+            exit_code = self.exited.get(child.name)
+            if child is not self.world and exit_code not in (None, 0) and not child.expected_exit:
+                detail += f" | {self._who(child.name)} exited with code {exit_code}: " + (
+                    " | ".join(child.last_lines(2)) or "(no output)"
+                )
+        raise RunFailed(
+            f"the world exited with code {code}: {detail}", code if code in (3, 4) else 1
+        )
+
+    def wait_others(self, timeout_s: float) -> None:
+        names = {c.name for c in self.launcher.children}
+        end = time.monotonic() + timeout_s
+        while not names <= set(self.exited):
+            item = self.events.get(end - time.monotonic())
+            if item is None:
+                return  # stop_all() ends whoever is left
+            self.handle(item)
+
+
+def failure_hint(child: Child, code: int, detail: str) -> str:
+    """What a failure of a child started over SSH likely means (docs/multi-host.md)."""
+    if child.host is None:
+        return ""
+    if code == 255:  # the OpenSSH client's own failure
+        return (
+            f" (ssh {child.host.ssh_target} failed: check the host's address in the inventory, "
+            "that its sshd runs and that the key lets this host in without a prompt: BatchMode)"
+        )
+    if code == 2 and "unrecognized arguments" in detail:
+        return " (the host may run an older build of formation: update its checkout)"
+    if code in (2, 127) and any(
+        word in detail for word in ("no such file", "No such file", "not found", "--tls", "--auth")
+    ):
+        return (
+            " (every host needs the package at its inventory's venv or python, and the files of "
+            "--tls, --auth and --zenoh-config at the same absolute path as on this host: "
+            "docs/multi-host.md)"
+        )
+    return ""
