@@ -1,6 +1,6 @@
 """TCP ports to listen on: a free one (below the kernel's ephemeral range), whether a given one is
 free, and the endpoint that listens on one. The one home of these (the run's plan,
-``orchestrator/placement.py``, the bench and the tests take their ports here)."""
+``orchestrator/network.py``, the bench and the tests take their ports here)."""
 
 from __future__ import annotations
 
