@@ -324,7 +324,7 @@ def test_kill_by_hand_abort_ends_within_3_s_and_continue_completes():
     proc = start_run(["paper-example-1", "--set", "run.T=600"], run_id)
     try:
         wait_running(proc)
-        pid = child_pid(run_id, ["agent", "--id", "2"])
+        pid = child_pid(run_id, ["formation.agent", "--id", "2"])
         os.kill(pid, signal.SIGKILL)
         killed_at = time.monotonic()
         err = rest_of_stderr(proc, timeout=10)
@@ -343,7 +343,7 @@ def test_kill_by_hand_abort_ends_within_3_s_and_continue_completes():
     )
     try:
         wait_running(proc)
-        os.kill(child_pid(run_id, ["agent", "--id", "2"]), signal.SIGKILL)
+        os.kill(child_pid(run_id, ["formation.agent", "--id", "2"]), signal.SIGKILL)
         err = rest_of_stderr(proc, timeout=120)
         out = proc.stdout.read()
     finally:
@@ -437,7 +437,7 @@ def test_killing_the_world_or_the_orchestrator_leaves_no_orphans():
         proc = start_run(["paper-example-1", "--set", "run.T=600"], run_id)
         try:
             wait_running(proc)
-            pid = proc.pid if victim == "orchestrator" else child_pid(run_id, ["world"])
+            pid = proc.pid if victim == "orchestrator" else child_pid(run_id, ["formation.world"])
             os.kill(pid, signal.SIGKILL)
             if victim == "world":
                 err = rest_of_stderr(proc, timeout=10)
