@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from formation.agent.law import FollowerInputs, FollowerOutput, follower_step
+from formation.agent.law import FollowerInputs, FollowerOutput, Rows, follower_step
 from formation.agent.radio import Radio
 from formation.contract.integrator import float_integrator
 from formation.contract.messages.lockstep import Inbox, NbrData
@@ -73,6 +73,12 @@ class AgentCore:
         taus = self._taus(t)
         tau_p, tau_v, dtau_v = taus[self.fid]
         rows = inbox.nbrs
+        nbr_p: Rows  # lists built here, or () when no neighbour row came
+        nbr_v: Rows
+        nbr_p0hat: Rows
+        nbr_v0hat: Rows
+        nbr_tau_p: Rows
+        nbr_tau_v: Rows
         if len(rows):
             m1, m2, m3, m4 = 1 + m, 1 + 2 * m, 1 + 3 * m, 1 + 4 * m
             id_list, nbr_p, nbr_v, nbr_p0hat, nbr_v0hat = [], [], [], [], []
@@ -104,6 +110,8 @@ class AgentCore:
             ids = ()
             nbr_p = nbr_v = nbr_p0hat = nbr_v0hat = nbr_tau_p = nbr_tau_v = ()
         ca_rows = inbox.ca_rows
+        rel_p: Rows
+        rel_v: Rows
         if len(ca_rows):
             rel_p = [row[1 : 1 + m] for row in ca_rows]
             rel_v = [row[1 + m : 1 + 2 * m] for row in ca_rows]

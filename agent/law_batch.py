@@ -225,7 +225,7 @@ def consensus_errors(
     acc = np.full(own.shape, -0.0)
     for s in range(nbrs.shape[1]):  # slot by slot, in place: the law's left-to-right loop
         np.add(acc, terms[:, s], out=acc)
-    counted = live.any(axis=1)[:, np.newaxis]
+    counted: Bools = np.any(live, axis=1)[:, np.newaxis]
     if leader is not None and hears is not None:
         acc = acc + np.where(hears, own - leader, -0.0)
         counted = counted | hears

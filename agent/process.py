@@ -385,7 +385,7 @@ def run_follower(args: argparse.Namespace) -> int:
         for j, tag in zip(
             neighbours, nbr_tags, strict=False
         ):  # one subscription per neighbour key: its id is the tag's
-            loop.on(tag, lambda _key, payload, j=j: node.on_nbr(j, payload))
+            loop.on(tag, _nbr_handler(node, j))
         loop.on_liveliness = node.on_liveliness
         tag_of = dict(zip(neighbours, nbr_tags, strict=True))
         loop.expect(lambda: tag_of.get(node.awaited(), inbox_tag))
@@ -426,6 +426,11 @@ def run_follower(args: argparse.Namespace) -> int:
         )
         del token
     return code
+
+
+def _nbr_handler(node: AgentNode, j: int) -> Callable[[str, bytes], None]:
+    """The handler of neighbour j's data (one closure per neighbour: j is bound here)."""
+    return lambda _key, payload: node.on_nbr(j, payload)
 
 
 def subscribe_inputs(

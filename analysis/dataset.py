@@ -45,7 +45,9 @@ def trajectory_dataset(traj: Trajectory, scenario: Scenario, row: Mapping[str, A
         "edge": [f"{a}-{b}" for a, b in traj.edges.tolist()],
     }
     state = ("t", "follower", "axis")
-    data = {name: (state, getattr(traj, name)) for name in ("p", "v", "p0hat", "v0hat")}
+    data: dict[str, tuple[tuple[str, ...], Any]] = {
+        name: (state, getattr(traj, name)) for name in ("p", "v", "p0hat", "v0hat")
+    }
     data["u"] = (("t_u", "follower", "axis"), traj.u)
     data["p0"] = (("t", "axis"), traj.p0)
     data["v0"] = (("t", "axis"), traj.v0)

@@ -15,7 +15,7 @@ from formation.contract.errors import UserError
 from formation.transport.options import ONE_WORKER_EACH, RUNTIME_ENV
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_parser(sub: argparse._SubParsersAction[Any]) -> None:  # (of cli.main._Parser)
     p = sub.add_parser(
         "bench",
         help="measure ticks/s against the bare lockstep floor",

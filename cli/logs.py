@@ -335,7 +335,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    res = replay(
+    done = replay(
         args.log,
         options_from_args(args),
         speed=args.speed,
@@ -347,12 +347,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
         stop=lambda: bool(stopped),
     )
     if args.json:
-        print(json.dumps(res, sort_keys=True))
+        print(json.dumps(done, sort_keys=True))
     else:
         print(
-            f"formation replay: {res['messages']:,} messages published on {res['keys']} keys under "
-            f"{res['prefix']}/ in {res['wall_s']:.2f} s"
-            + (f" ({res['rounds']} rounds)" if args.loop else "")
+            f"formation replay: {done['messages']:,} messages published on {done['keys']} keys "
+            f"under {done['prefix']}/ in {done['wall_s']:.2f} s"
+            + (f" ({done['rounds']} rounds)" if args.loop else "")
         )
     return stopped[0] if stopped else 0
 
@@ -366,11 +366,11 @@ def cmd_report(args: argparse.Namespace) -> int:
     if any(Path(p).is_dir() for p in args.logs):  # sweep directories (formation sweep)
         from formation.analysis.sweep.report import print_sweep_report, report_sweeps
 
-        res = report_sweeps(args.logs, args.out)
+        sweeps = report_sweeps(args.logs, args.out)
         if args.json:
-            print(json.dumps(res, sort_keys=True, allow_nan=False))
+            print(json.dumps(sweeps, sort_keys=True, allow_nan=False))
         else:
-            print_sweep_report(res)
+            print_sweep_report(sweeps)
         return 0
     res = report(args.logs, args.out, args.fmt)
     for run in res.runs:

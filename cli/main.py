@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 from formation.cli.rows import emit, note_theorem1, print_row, print_summary
 from formation.contract.errors import UserError
@@ -27,7 +27,7 @@ class BadFlag(UserError):
 class _Parser(argparse.ArgumentParser):
     """argparse that reports a bad flag in one line with exit code 2 (its default code)."""
 
-    def error(self, message: str) -> None:  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
         raise BadFlag(f"{self.prog}: error: {message} (see {self.prog} --help)")
 
 
@@ -341,8 +341,9 @@ _ROW_COMMANDS = {"simulate": "simulate", "run": "run", "report": None, "info": N
 
 def _kept_logs(exc: BaseException) -> None:
     """An interrupted ``formation run`` keeps its children's logs: say where."""
-    if getattr(exc, "logs", None):
-        print(f"formation run: the processes' logs: {exc.logs}", file=sys.stderr)  # type: ignore[attr-defined]
+    logs = getattr(exc, "logs", None)  # (set by orchestrator.distributed on the way out)
+    if logs:
+        print(f"formation run: the processes' logs: {logs}", file=sys.stderr)
 
 
 def _failure_row(

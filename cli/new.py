@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from formation.contract.scenario.generate import (
     SHAPES,
@@ -21,7 +22,7 @@ from formation.contract.scenario.generate import (
 )
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_parser(sub: argparse._SubParsersAction[Any]) -> None:  # (of cli.main._Parser)
     p = sub.add_parser(
         "new",
         help="write a scenario TOML for a formation of any size",

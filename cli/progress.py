@@ -10,7 +10,10 @@ from __future__ import annotations
 import sys
 import time
 from types import TracebackType
-from typing import Self
+from typing import TYPE_CHECKING, Self
+
+if TYPE_CHECKING:  # rich is optional (the ``progress`` extra)
+    from rich.progress import Progress, TaskID
 
 
 class ProgressDisplay:
@@ -23,8 +26,7 @@ class ProgressDisplay:
         self._start = time.perf_counter()
         self._last = 0.0
         self._origin: tuple[float, int] | None = None
-        self._rich = None
-        self._task = None
+        self._rich: tuple[Progress, TaskID] | None = None  # the bar and its task, with rich
 
     def __enter__(self) -> Self:
         self._start = time.perf_counter()
@@ -40,7 +42,7 @@ class ProgressDisplay:
             )
         except ImportError:
             return self
-        self._rich = Progress(
+        bar = Progress(
             TextColumn("{task.description}"),
             BarColumn(),
             TextColumn("tick {task.completed:.0f}/{task.total:.0f}"),
@@ -51,8 +53,8 @@ class ProgressDisplay:
             transient=True,
             console=Console(file=sys.stderr),  # stderr, as the fallback: stdout is the result's
         )
-        self._rich.__enter__()
-        self._task = self._rich.add_task(self.label, total=1, sim_t=0.0, rate=0.0)
+        bar.__enter__()
+        self._rich = (bar, bar.add_task(self.label, total=1, sim_t=0.0, rate=0.0))
         return self
 
     def __call__(self, tick: int, ticks: int) -> None:
@@ -66,9 +68,8 @@ class ProgressDisplay:
         self._last = now
         rate = (tick - self._origin[1]) / max(now - self._origin[0], 1e-9)
         if self._rich is not None:
-            self._rich.update(
-                self._task, completed=tick, total=ticks, sim_t=tick * self.dt, rate=rate
-            )
+            bar, task = self._rich
+            bar.update(task, completed=tick, total=ticks, sim_t=tick * self.dt, rate=rate)
             return
         eta = (ticks - tick) / rate if rate > 0 else 0.0
         sys.stderr.write(
@@ -86,7 +87,7 @@ class ProgressDisplay:
         if not self.enabled:
             return
         if self._rich is not None:
-            self._rich.__exit__(exc_type, exc, tb)
+            self._rich[0].__exit__(exc_type, exc, tb)
         else:
             sys.stderr.write("\r\033[K")
             sys.stderr.flush()

@@ -177,7 +177,7 @@ class Campaign:
         """Every job: each grid point times each seed (seeds vary fastest)."""
         kinds = {a.key: a.kind for a in self.axes}
         seeds: tuple[int | None, ...] = self.seeds if self.seeds is not None else (None,)
-        out = []
+        out: list[Job] = []
         for point in self.points():
             values = dict(point)
             scenario = values.get("scenario", self.scenarios[0][0])
@@ -454,7 +454,7 @@ def _scenarios(value: Any, base_dir: Path, err: Any) -> list[tuple[str, Path]]:
             "campaign.scenario",
             f"expected a scenario name or path, or an array of them, got {value!r}",
         )
-    out = []
+    out: list[tuple[str, Path]] = []
     for i, item in enumerate(items, start=1):
         key = "campaign.scenario" if isinstance(value, str) else f"campaign.scenario[{i}]"
         if item in (s for s, _ in out):

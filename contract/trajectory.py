@@ -7,6 +7,7 @@ at ticks 0..K-1.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,8 @@ from numpy.typing import NDArray
 from formation.contract.errors import UserError
 
 Array = NDArray[np.float64]
+# a vector as it comes: a list (decoded from a message) or a numpy row
+AnyVector = Sequence[float] | Array
 
 TRAJECTORY_ARRAYS = ("t", "p", "v", "p0hat", "v0hat", "u", "p0", "v0")
 META_ARRAY = "meta"  # JSON: the run's scenario, events and mode (``Trajectory.save(meta=...)``)
@@ -66,7 +69,7 @@ class Trajectory:
             active=np.ones((ticks + 1, n), dtype=bool),
         )
 
-    def record_state(self, k: int, t: float, world: Any, p0: Array, v0: Array) -> None:
+    def record_state(self, k: int, t: float, world: Any, p0: AnyVector, v0: AnyVector) -> None:
         """Row k of the states, from a WorldCore and the leader's state."""
         self.t[k] = t
         self.p[k], self.v[k] = world.p, world.v

@@ -52,9 +52,10 @@ class BuildInfo:
         if not isinstance(data, dict):
             return None
         fields = [data.get(k) for k in ("version", "commit", "sources")]
-        if not all(isinstance(f, str) and 0 < len(f) <= 80 for f in fields):
+        strings = [f for f in fields if isinstance(f, str) and 0 < len(f) <= 80]
+        if len(strings) != len(fields):
             return None
-        return cls(*fields)  # type: ignore[arg-type]
+        return cls(*strings)
 
     def describe(self) -> str:
         commit = self.commit if self.commit == UNKNOWN else self.commit[:12]

@@ -252,7 +252,7 @@ class RecorderCore:
         return getattr(self.sink, "server", None)
 
     @property
-    def writer(self) -> Any:
+    def writer(self) -> Sink | None:
         """The file's writer, or None (no file, or closed)."""
         return self.sink if self.writes_file and not self.closed else None
 
@@ -442,8 +442,9 @@ class RecorderCore:
 
     def maybe_flush(self) -> None:
         now = time.monotonic()
-        if self.writer is not None and now - self.last_flush >= FLUSH_EVERY_S:
-            self.sink.flush()  # type: ignore[union-attr]
+        writer = self.writer
+        if writer is not None and now - self.last_flush >= FLUSH_EVERY_S:
+            writer.flush()
             self.last_flush = now
 
     # ---- the end -----------------------------------------------------------------------------
@@ -482,9 +483,9 @@ class RecorderCore:
                 ):  # transport, not a message of the run: its loss shows per key too
                     relay_lost += max(count - self.relay_next, 0)
                     continue
-                st = self.streams.get((rel, src))
+                seen = self.streams.get((rel, src))
                 covered.add((rel, src))
-                got = 0 if st is None else st.last + 1
+                got = 0 if seen is None else seen.last + 1
                 if count > got:
                     lost_by_key[rel] = lost_by_key.get(rel, 0) + count - got
         missing_byes = (

@@ -39,8 +39,11 @@ class McapSink:
     def __init__(self, out: str | Path | IO[bytes], chunk_bytes: int) -> None:
         from mcap.writer import CompressionType, Writer
 
-        self._owns = isinstance(out, (str, Path))
-        self._fh: IO[bytes] = open(out, "wb") if self._owns else out  # type: ignore[arg-type]  # noqa: SIM115
+        self._fh: IO[bytes]
+        if isinstance(out, (str, Path)):  # a path: this sink opens the file and closes it
+            self._owns, self._fh = True, open(out, "wb")  # noqa: SIM115
+        else:
+            self._owns, self._fh = False, out
         self.writer = Writer(self._fh, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
         self.writer.start(profile="", library=f"formation {build_info().version} (mcap)")
         self.live = False

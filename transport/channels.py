@@ -211,6 +211,7 @@ class _Waker(threading.Thread):
         for fd in (self._kick_r, self._kick_w, self._sig_r, sig_w):
             os.set_blocking(fd, False)
         self._sig_w: int | None = sig_w
+        self._previous_fd: int | None  # the wakeup fd before this loop's (None: not set here)
         try:  # only the main thread may; a loop made elsewhere (a test) does without
             self._previous_fd = signal.set_wakeup_fd(sig_w, warn_on_full_buffer=False)
         except ValueError:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import queue
 import time
 from collections.abc import Callable, Iterable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from formation.contract.keys import rel_alive
 from formation.transport.lifetime import StopRequested
@@ -23,6 +23,13 @@ class JoinTimeout(Exception):
 
 
 Item = tuple[str, str, bytes]  # (tag, key, payload): what a process's queue holds
+
+
+class ItemSource(Protocol):
+    """What :func:`wait_for_tokens` reads: an :class:`EventQueue`, or a
+    ``transport.channels.ChannelQueue``."""
+
+    def get(self, timeout: float | None) -> Item | None: ...
 
 
 class EventQueue:
@@ -79,7 +86,7 @@ class EventQueue:
 
 
 def wait_for_tokens(
-    events: EventQueue,
+    events: ItemSource,
     present: set[str],
     expected: Iterable[str],
     deadline_s: float,

@@ -105,6 +105,8 @@ def obtain_scenario(
         if reply.err is not None:
             raise VersionRefused(reply.err.payload.to_bytes().decode(errors="replace"))
         try:
+            if reply.ok is None:  # (a reply holds a sample or an error)
+                raise MessageError("malformed", "a reply with neither a sample nor an error")
             answer = control.ScenarioReply.decode(reply.ok.payload.to_bytes())
             return scenario_from_dict(answer.raw, source=answer.source)
         except (MessageError, AttributeError, KeyError) as exc:

@@ -10,6 +10,7 @@ does not pass here: it goes from neighbour to neighbour (docs/architecture.md).
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,6 +23,8 @@ from formation.contract.scenario import Scenario
 from formation.world.links import LinkModel
 
 Array = NDArray[np.float64]
+# a vector as it comes: a list (decoded from a message) or a numpy row
+AnyVector = Sequence[float] | Array
 
 
 class WorldCore:
@@ -79,7 +82,7 @@ class WorldCore:
         faults = self.links.faults
         return faults.noise(self.p.shape, sigma_p), faults.noise(self.v.shape, sigma_v)
 
-    def inboxes(self, p0: Array, v0: Array) -> list[Inbox | None]:
+    def inboxes(self, p0: AnyVector, v0: AnyVector) -> list[Inbox | None]:
         """What every follower receives from the world for tick k (None for a lost one), given the
         leader's state at tick k. Call once per tick, before ``advance``.
 
@@ -216,7 +219,7 @@ class WorldCore:
         """Follower fid is lost from the current tick on: no inbox, links down, body drifts."""
         self.active[fid - 1] = False
 
-    def rejoin(self, fid: int, p0hat: Array, v0hat: Array) -> None:
+    def rejoin(self, fid: int, p0hat: AnyVector, v0hat: AnyVector) -> None:
         """Follower fid is back from the current tick on, with the estimates it brought."""
         self.active[fid - 1] = True
         self.p0hat[fid - 1] = p0hat

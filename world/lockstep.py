@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from functools import partial
 
 from formation.contract.keys import Keys
 from formation.contract.messages.control import Event, Progress
@@ -49,7 +50,8 @@ class LockstepWorld(WorldNode):
         # each tick's wall time and the host's CPU stall within it (world/saturation.py)
         self.pressure = CpuPressure()
         self.saturation = Saturation()
-        self.tick_started = (0.0, None)  # (time.monotonic(), the host's CPU stall so far, s)
+        # (time.monotonic(), the host's CPU stall so far, s)
+        self.tick_started: tuple[float, float | None] = (0.0, None)
 
     def begin_tick(self, k: int) -> None:
         if self.pace:  # recording (--live): tick k waits until start + k * pace; no number changes
@@ -245,7 +247,7 @@ def apply_process_faults(node: WorldNode, loop: NodeLoop, args: argparse.Namespa
             lambda: bool(node.fault_done),
             FAULT_CONFIRM_S,
             what,
-            on_timeout=lambda a=action: _no_confirmation(a.kind, a.role, a.fid),
+            on_timeout=partial(_no_confirmation, action.kind, action.role, action.fid),
         )
         done = node.fault_done[0]
         if not done.ok:
@@ -261,10 +263,10 @@ def apply_process_faults(node: WorldNode, loop: NodeLoop, args: argparse.Namespa
                 node.lose(fid, "killed (fault)")
             elif action.kind == "restart":
                 loop.run_until(
-                    lambda f=fid: f in node.pending_rejoin,
+                    partial(_said_hello, node, fid),
                     args.join_timeout,
                     f"the hello of restarted follower {fid}",
-                    on_timeout=lambda f=fid: _no_rejoin(f, args.join_timeout),
+                    on_timeout=partial(_no_rejoin, fid, args.join_timeout),
                 )
 
 
@@ -274,6 +276,11 @@ def _no_confirmation(kind: str, role: str, fid: int | None) -> None:
         -1,
         f"no confirmation of the {kind} of {role} {fid or ''} within {FAULT_CONFIRM_S:g} s",
     )
+
+
+def _said_hello(node: WorldNode, fid: int) -> bool:
+    """Whether restarted follower ``fid`` has said hello (its rejoin waits for the next tick)."""
+    return fid in node.pending_rejoin
 
 
 def _no_rejoin(fid: int, timeout: float) -> None:

@@ -192,7 +192,7 @@ def compare_rows(a: SweepData, b: SweepData) -> list[dict[str, Any]]:
                     "diff": diff,
                     "diff_ci95_low": low,
                     "diff_ci95_high": high,
-                    "differs": None if low is None else not (low <= 0.0 <= high),
+                    "differs": None if low is None or high is None else not (low <= 0.0 <= high),
                 }
             )
     return out

@@ -235,7 +235,7 @@ def write_parquet(path: Path, rows: Sequence[Mapping[str, Any]]) -> Path | None:
     except ImportError:
         return None
     columns = columns_of(rows)
-    arrays = {}
+    arrays: dict[str, pa.Array] = {}
     for c in columns:
         values = [row.get(c) for row in rows]
         present = [v for v in values if v is not None]

@@ -69,10 +69,10 @@ def rejoin_hellos(rec: RunRecord) -> dict[tuple[int, int], Out]:
     firsts: dict[int, list[Out]] = {i: [] for i in rec.ids}
     for i in rec.ids:
         seen = set()
-        for inst, _seq, out in rec.outs[i]:
-            if inst not in seen and out.type == HELLO:
+        for inst, _seq, msg in rec.outs[i]:
+            if inst not in seen and msg.type == HELLO:
                 seen.add(inst)
-                firsts[i].append(out)
+                firsts[i].append(msg)
     out: dict[tuple[int, int], Out] = {}
     for i in rec.ids:
         for r, k in enumerate(rec.rejoins[i], start=1):
@@ -249,8 +249,8 @@ def check_leader(rec: RunRecord, K: int) -> None:
                 f"held every tick before {nxt}",
             )
             continue
-        for s in batch:
-            held[s.k] = s
+        for state in batch:
+            held[state.k] = state
         nxt = batch[-1].k + 1
     lead = rec.sc.leader
     for k in range(K + 1):

@@ -45,7 +45,8 @@ if TYPE_CHECKING:  # numpy is not imported by a follower: encoders take its arra
     import numpy as np
     from numpy.typing import NDArray
 
-    Array = NDArray[np.float64]
+    # a vector as an encoder takes it: a list (a follower's) or a numpy array (the world's)
+    AnyVector = Vector | NDArray[np.float64]
 
 # The leader runs ahead of the world: it holds the world up to LEADER_AHEAD ticks of its states,
 # and the world's clock (every CLOCK_EVERY ticks, and at the end) says when to send more. One
@@ -224,11 +225,11 @@ def encode_out(
     k: int,
     seq: int,
     src: int,
-    u: Array,
-    p0hat: Array,
-    v0hat: Array,
-    p: Array,
-    v: Array,
+    u: AnyVector,
+    p0hat: AnyVector,
+    v0hat: AnyVector,
+    p: AnyVector,
+    v: AnyVector,
     unheard: Sequence[int] = (),
     gone: Sequence[int] = (),
 ) -> bytes:
@@ -247,7 +248,7 @@ def encode_out(
     return pack(msg)
 
 
-def encode_hello(k: int, seq: int, src: int, p0hat: Array, v0hat: Array, pid: int) -> bytes:
+def encode_hello(k: int, seq: int, src: int, p0hat: AnyVector, v0hat: AnyVector, pid: int) -> bytes:
     return pack(
         {
             **header(HELLO, k, seq, src),
@@ -259,7 +260,13 @@ def encode_hello(k: int, seq: int, src: int, p0hat: Array, v0hat: Array, pid: in
 
 
 def encode_stall(
-    k: int, seq: int, src: int, p0hat: Array, v0hat: Array, missing: Sequence[int], waited_s: float
+    k: int,
+    seq: int,
+    src: int,
+    p0hat: AnyVector,
+    v0hat: AnyVector,
+    missing: Sequence[int],
+    waited_s: float,
 ) -> bytes:
     return pack(
         {
@@ -390,7 +397,7 @@ class LeaderState:
 
 
 def encode_leader(
-    k: int, seq: int, states: Sequence[tuple[Vector, Vector, Vector | None]]
+    k: int, seq: int, states: Sequence[tuple[AnyVector, AnyVector, AnyVector | None]]
 ) -> bytes:
     """The leader's states of ticks k, k+1, ..., one (p0, v0, u0_prev) per tick, in one message."""
     return pack(

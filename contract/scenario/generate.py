@@ -136,14 +136,14 @@ def shape_offsets(shape: str, n: int, dim: int, spacing: float) -> Array:
     return pts + 0.0
 
 
-def _cos(x: Array) -> Array:
+def _cos(x: NDArray[np.floating[Any]]) -> Array:
     """cos of each element with libm's ``math.cos``, as the law computes: numpy's vectorised
     kernels differ by an ulp between CPU extensions (AVX2, AVX-512), libm's do not
     (docs/model.md, "The same numbers on every machine")."""
     return np.array([math.cos(float(a)) for a in x], dtype=np.float64)
 
 
-def _sin(x: Array) -> Array:
+def _sin(x: NDArray[np.floating[Any]]) -> Array:
     """sin of each element with libm's ``math.sin`` (as :func:`_cos`)."""
     return np.array([math.sin(float(a)) for a in x], dtype=np.float64)
 

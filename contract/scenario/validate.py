@@ -403,7 +403,9 @@ class _Validator:
             for name, value in gains.items():
                 if value <= 0:
                     raise t.error(name, f"must be > 0, got {value!r}")
-            spec = WaypointInput(times=times, points=points, **gains)
+            spec = WaypointInput(
+                times=times, points=points, kp=gains["kp"], kd=gains["kd"], u_max=gains["u_max"]
+            )
         t.finish()
         return spec
 

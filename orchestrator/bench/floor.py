@@ -123,7 +123,12 @@ def law_answerer(n: int, fid: int) -> Callable[[int], bytes]:
     """A real follower's work for one tick, on its tick-0 inbox of the bench's grid formation:
     decode the inbox, step the AgentCore, encode the out (stamped with tick k)."""
     from formation.agent.core import AgentCore
-    from formation.contract.messages.lockstep import decode_inbox, encode_inbox, encode_out
+    from formation.contract.messages.lockstep import (
+        NbrData,
+        decode_inbox,
+        encode_inbox,
+        encode_out,
+    )
     from formation.contract.scenario import scenario_from_dict
     from formation.leader.core import LeaderCore
     from formation.orchestrator.bench import grid_scenario_dict
@@ -137,10 +142,12 @@ def law_answerer(n: int, fid: int) -> Callable[[int], bytes]:
     core = AgentCore(scenario, fid)
     # its neighbours' data of tick 0, as they send it (their first reports)
     world = WorldCore(scenario)
-    firsts = {
-        j: AgentCore(scenario, j).first_report(b)
-        for j, b in enumerate(world.inboxes(lead.p0, lead.v0), 1)
-    }
+    firsts: dict[int, NbrData] = {}
+    for j, b in enumerate(world.inboxes(lead.p0, lead.v0), 1):
+        assert b is not None  # (every follower is active at tick 0)
+        first = AgentCore(scenario, j).first_report(b)
+        assert first is not None  # (a new core has sent nothing yet)
+        firsts[j] = first
 
     def answer(k: int) -> bytes:
         inbox = decode_inbox(payload, scenario.dim)

@@ -594,7 +594,7 @@ def measure_recording_cost(
         sc = load_scenario(item)
         sc = load_scenario(sc, [f"run.T={ticks * sc.run.dt!r}"])
         tps: dict[str, list[float]] = {"plain": [], **{m: [] for m in modes}}
-        cpu: dict[str, list[float]] = {m: [] for m in modes}
+        cpu: dict[str, list[float | None]] = {m: [] for m in modes}  # None: not reported
         recorded: dict[str, Any] = {}
         for r in range(repeats):
             tps["plain"].append(run(sc).info["ticks_per_s"])
