@@ -67,7 +67,8 @@ class AgentCore:
         """FollowerInputs for tick ``inbox.k`` from an inbox and this follower's own state.
 
         The inbox rows are sequences of floats (lists as decoded from msgpack, or numpy rows):
-        ``[j, p, v, p0hat, v0hat]`` per neighbour, ``[j, p_j - p_i, v_j - v_i]`` per sensed agent."""
+        ``[j, p, v, p0hat, v0hat]`` per neighbour, ``[j, p_j - p_i, v_j - v_i]`` per sensed
+        agent."""
         m = self.dim
         t = inbox.k * self.law.dt
         taus = self._taus(t)
@@ -152,10 +153,11 @@ class AgentCore:
     ) -> Answer:
         """Tick ``inbox.k``: the radio applies the inbox's link states to the neighbours' data
         (``unheard``: with network links, the neighbours whose data did not arrive in time;
-        ``gone``: those whose process left before it sent it), the law steps, and this follower's data of tick k+1 is made for its neighbours: p, v of
-        tick k+1 integrated here with the run's integrator from its true state (its sensed one,
-        unless noise is on) and u(k), plus the noise the world drew for its tick k+1 sensing;
-        the estimates of tick k+1. The same values the world will sense and hold for it."""
+        ``gone``: those whose process left before it sent it), the law steps, and this
+        follower's data of tick k+1 is made for its neighbours: p, v of tick k+1 integrated here
+        with the run's integrator from its true state (its sensed one, unless noise is on) and
+        u(k), plus the noise the world drew for its tick k+1 sensing; the estimates of tick k+1.
+        The same values the world will sense and hold for it."""
         heard = self.radio.deliver(inbox, unheard, gone)
         out = self.step(heard)
         p = inbox.p if inbox.true_p is None else inbox.true_p

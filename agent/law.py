@@ -7,8 +7,8 @@ sibling, ``agent/law_batch.py``, is the same law for every follower at once on a
 engine, ``--engine batch``): each of its public names is the twin of one here (``ca_magnitudes``
 of ``ca_magnitude``, ``follower_steps`` of ``follower_step``, ...), doing the same float
 operations in the same order, and is proven equal to this code, bit for bit, by
-``tests/test_law.py`` and ``tests/test_batch_engine.py``. Equation numbers are the paper's; the exact
-reading of every garbled equation is ``docs/model.md``.
+``tests/test_law.py`` and ``tests/test_batch_engine.py``. Equation numbers are the paper's; the
+exact reading of every garbled equation is ``docs/model.md``.
 
 Conventions:
 * ``m`` is the dimension (2 or 3); a vector is a sequence of m floats (a list, a tuple, or a
@@ -103,7 +103,8 @@ class FollowerInputs:
 
 @dataclass(slots=True)
 class FollowerOutput:
-    """What follower i produces at tick k: u_i(k) (eq. 15), its parts, and its tick k+1 estimates."""
+    """What follower i produces at tick k: u_i(k) (eq. 15), its parts, and its tick k+1
+    estimates."""
 
     u: list[float]
     u_f: list[float]

@@ -394,14 +394,15 @@ def run_follower(args: argparse.Namespace) -> int:
             not args.die_with_parent
         ):  # started by hand: say that it is in (formation run's children log nothing)
             print(
-                f"{PROG} {fid}: joined run {keys.run_id} ({scenario.name}, {scenario.n} followers); the run "
-                "starts when every process has joined",
+                f"{PROG} {fid}: joined run {keys.run_id} ({scenario.name}, {scenario.n} "
+                "followers); the run starts when every process has joined",
                 flush=True,
             )
         code = follow_world(node, loop, keys, args.idle_timeout, args.join_timeout)
         if node.lost_at is not None:
             print(
-                f"{PROG} {fid}: the world declared this follower lost at tick {node.lost_at}; exiting",
+                f"{PROG} {fid}: the world declared this follower lost at tick {node.lost_at}; "
+                "exiting",
                 file=sys.stderr,
                 flush=True,
             )
@@ -449,10 +450,10 @@ def wait_for_world_and_neighbours(
 ) -> None:
     """The join handshake: the world's token, and (at the start of the run) every graph
     neighbour's, whose subscriptions to this follower's data have then reached here and whose
-    data this follower's subscriptions reach (docs/architecture.md, Zenoh pitfall 1). A neighbour not in view by
-    the join deadline: exit 3 naming both followers. A rejoining follower waits for the world
-    only: a lost neighbour never comes; its data is held until each neighbour whose link is up
-    is in view (:meth:`AgentNode.send_nbr`)."""
+    data this follower's subscriptions reach (docs/architecture.md, Zenoh pitfall 1). A
+    neighbour not in view by the join deadline: exit 3 naming both followers. A rejoining
+    follower waits for the world only: a lost neighbour never comes; its data is held until each
+    neighbour whose link is up is in view (:meth:`AgentNode.send_nbr`)."""
     keys = ctx.keys
     ctx.wait_for_peers(["world"], f"agent {fid}: waiting for the world")
     if rejoin or not neighbours:
@@ -463,10 +464,11 @@ def wait_for_world_and_neighbours(
         missing = sorted(j for key, j in wanted.items() if key not in ctx.loop.present)
         pairs = ", ".join(f"followers {fid} and {j}" for j in missing)
         raise JoinTimeout(
-            f"agent {fid}: {pairs} cannot hear each other: no token of neighbour{'s' if len(missing) > 1 else ''} "
-            f"{', '.join(map(str, missing))} in view after {NEIGHBOUR_SHARE * ctx.args.join_timeout:g} s (its link to follower "
-            f"{fid} is not up: a --connect, --zenoh-config or router that does not link or route neighbours; "
-            f"endpoints of this follower: {ctx.opts.endpoints()}; docs/multi-host.md)"
+            f"agent {fid}: {pairs} cannot hear each other: no token of "
+            f"neighbour{'s' if len(missing) > 1 else ''} {', '.join(map(str, missing))} in view "
+            f"after {NEIGHBOUR_SHARE * ctx.args.join_timeout:g} s (its link to follower {fid} is "
+            "not up: a --connect, --zenoh-config or router that does not link or route "
+            f"neighbours; endpoints of this follower: {ctx.opts.endpoints()}; docs/multi-host.md)"
         )
 
     # three quarters of the join deadline: this line, which names the link, comes before the

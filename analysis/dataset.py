@@ -5,7 +5,7 @@ Dimensions: ``t`` (the K+1 state ticks, in seconds), ``t_u`` (the K control tick
 
 | variable | dims | |
 |---|---|---|
-| ``p``, ``v``, ``p0hat``, ``v0hat`` | (t, follower, axis) | positions, velocities, the leader estimates |
+| ``p``, ``v``, ``p0hat``, ``v0hat`` | (t, follower, axis) | position, velocity, leader estimates |
 | ``u`` | (t_u, follower, axis) | the control applied over each tick |
 | ``p0``, ``v0`` | (t, axis) | the leader |
 | ``link_state`` | (t, edge) | 0 up, 1 out of range, 2 cut by a fault, 3 endpoint lost |

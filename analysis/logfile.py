@@ -389,13 +389,13 @@ def print_info(info: dict[str, Any]) -> None:
         + "".join(f"; --set {o}" for o in info["overrides"])
         + "".join(f"; fault {Fault.from_dict(f).describe()}" for f in info["faults"]),
         (
-            f"  recorded      {run.get('started_utc', '?')} by formation {run.get('package_version', '?')} "
-            f"(git {run.get('git_commit', 'unknown')[:12]}), zenoh {run.get('zenoh_version', '?')}, "
-            f"python {run.get('python_version', '?')}"
+            f"  recorded      {run.get('started_utc', '?')} by formation "
+            f"{run.get('package_version', '?')} (git {run.get('git_commit', 'unknown')[:12]}), "
+            f"zenoh {run.get('zenoh_version', '?')}, python {run.get('python_version', '?')}"
         ),
         (
-            f"  duration      {info['duration_s']:.3f} s simulated ({info['start_s']:g} .. {info['end_s']:g} s; "
-            f"{info['ticks_planned']} ticks planned)"
+            f"  duration      {info['duration_s']:.3f} s simulated "
+            f"({info['start_s']:g} .. {info['end_s']:g} s; {info['ticks_planned']} ticks planned)"
         ),
         (
             f"  messages      {info['messages']:,} in all; {info['run_messages']:,} of the run on "
@@ -410,13 +410,14 @@ def print_info(info: dict[str, Any]) -> None:
         )
     elif info["messages_lost"]:
         lines.append(
-            f"  loss          LOST {info['messages_lost']:,} of {info['messages_sent']:,} messages sent: "
+            f"  loss          LOST {info['messages_lost']:,} of {info['messages_sent']:,} "
+            "messages sent: "
             + ", ".join(f"{k} {v}" for k, v in sorted(info["lost_by_key"].items()))
         )
     elif not info["complete"]:
         lines.append(
-            f"  loss          none found in the {info['messages_recorded']:,} messages recorded, but the "
-            "recording ended before every process said bye"
+            f"  loss          none found in the {info['messages_recorded']:,} messages recorded, "
+            "but the recording ended before every process said bye"
         )
     else:
         lines.append(
@@ -459,7 +460,8 @@ def recover(src: str | Path, dst: str | Path) -> dict[str, Any]:
         if fh.read(len(MAGIC)) != MAGIC:
             raise _fail(
                 src,
-                "not an MCAP file (it does not start with the MCAP magic bytes): nothing to recover",
+                "not an MCAP file (it does not start with the MCAP magic bytes): nothing to "
+                "recover",
             )
     tmp = dst.with_name(dst.name + ".part")
     counts = {"messages": 0, "channels": 0, "schemas": 0, "metadata": 0, "attachments": 0}
@@ -530,8 +532,8 @@ def recover(src: str | Path, dst: str | Path) -> dict[str, Any]:
             name = type(exc).__name__
             if name in ("EndOfFile", "RecordLengthLimitExceeded"):
                 stopped = (
-                    f"an unfinished record at byte {fin.tell():,} of {size:,} (the writer was killed "
-                    "before it closed its last chunk)"
+                    f"an unfinished record at byte {fin.tell():,} of {size:,} (the writer was "
+                    "killed before it closed its last chunk)"
                 )
             else:
                 stopped = f"{name}: {exc}" if str(exc) else name

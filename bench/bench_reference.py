@@ -148,9 +148,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{mark[out['example1_ok']]})"
         )
         print(
-            f"grid {args.grid_side}x{args.grid_side}      {grid.run.ticks} ticks, {grid.n} followers, "
-            f"{len(grid.topology.edges)} edges: {grid_s:.3f} s wall, {grid_cpu:.3f} s CPU "
-            f"({grid_rate:.0f} ticks/s; "
+            f"grid {args.grid_side}x{args.grid_side}      {grid.run.ticks} ticks, {grid.n} "
+            f"followers, {len(grid.topology.edges)} edges: {grid_s:.3f} s wall, "
+            f"{grid_cpu:.3f} s CPU ({grid_rate:.0f} ticks/s; "
             f"target >= {TARGET_GRID_TICKS_PER_S:g}: {mark[out['grid_ok']]})"
         )
         print(f"grid, batch engine (--engine batch): {batch_rate:.0f} ticks/s")

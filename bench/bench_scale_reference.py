@@ -172,7 +172,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(out, sort_keys=True))
         return 0
     print(
-        f"{'N':>6} {'edges':>6}  {'path':<13} {'ticks':>6} {'ticks/s wall':>13} {'ticks/s CPU':>12} {'set-up s':>9}"
+        f"{'N':>6} {'edges':>6}  {'path':<13} {'ticks':>6} {'ticks/s wall':>13} "
+        f"{'ticks/s CPU':>12} {'set-up s':>9}"
     )
     for r in rows:
         for path in ("per_follower", "fast"):
@@ -182,14 +183,15 @@ def main(argv: list[str] | None = None) -> int:
                 f"{x['ticks_per_s']:>13.1f} {x['cpu_ticks_per_s']:>12.1f} {x['setup_s']:>9.3f}"
             )
         print(
-            f"{'':>6} {'':>6}  fast/per-follower (CPU) x{r['speedup_cpu']}; fast metrics {r['fast_metrics_s']:.3f} s"
+            f"{'':>6} {'':>6}  fast/per-follower (CPU) x{r['speedup_cpu']}; fast metrics "
+            f"{r['fast_metrics_s']:.3f} s"
         )
     if target is not None:
         mark = "ok" if out["target"]["ok"] else "MISSED"
         print(f"target: >= {TARGET_TICKS_PER_S:g} ticks/s at N = {TARGET_N} (wall): {mark}")
     print(
-        f"best of {args.repeat}; {out['cpus']} CPUs; load average {load_before[0]:.1f} -> {load_after[0]:.1f}; "
-        f"python {out['python']}, numpy {out['numpy']}"
+        f"best of {args.repeat}; {out['cpus']} CPUs; load average {load_before[0]:.1f} -> "
+        f"{load_after[0]:.1f}; python {out['python']}, numpy {out['numpy']}"
     )
     return 0
 

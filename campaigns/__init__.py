@@ -1,1 +1,2 @@
-"""The shipped campaigns (``formation sweep NAME``): TOML files, package data like ``scenarios/``."""
+"""The shipped campaigns (``formation sweep NAME``): TOML files, package data like
+``scenarios/``."""

@@ -40,7 +40,8 @@ def add_parser(sub: argparse._SubParsersAction[Any]) -> None:  # (of cli.main._P
         type=int,
         default=1,
         metavar="R",
-        help="measure each N this many times (floor and run in turn) and keep the best of each (default 1)",
+        help="measure each N this many times (floor and run in turn) and keep the best of each "
+        "(default 1)",
     )
     p.add_argument(
         "--ladder",
@@ -90,8 +91,8 @@ def cmd_scale(args: argparse.Namespace, extra: tuple[tuple[str, str], ...]) -> i
         import matplotlib  # noqa: F401
     except ImportError:
         print(
-            "formation bench --scale: matplotlib is needed for the plot: pip install 'formation[report]' "
-            "(or matplotlib)",
+            "formation bench --scale: matplotlib is needed for the plot: "
+            "pip install 'formation[report]' (or matplotlib)",
             file=sys.stderr,
         )
         return 2
@@ -131,10 +132,10 @@ def cmd_scale(args: argparse.Namespace, extra: tuple[tuple[str, str], ...]) -> i
             "cpu_per_follower_tick_us": per_n("cpu_per_follower_tick_us"),
             "clean": per_n("clean"),
             "errors": {str(n): r["error"] for n, r in rows.items() if "error" in r},
-            "total_rss_source": "sum of VmHWM (/proc/<pid>/status) of the world, leader and every follower, "
-            "sampled every 0.5 s and at the last tick",
-            "cpu_source": "utime+stime (/proc/<pid>/stat) of every follower at its last reading (the last tick), "
-            "over its whole life (start-up included), / N / ticks",
+            "total_rss_source": "sum of VmHWM (/proc/<pid>/status) of the world, leader and every "
+            "follower, sampled every 0.5 s and at the last tick",
+            "cpu_source": "utime+stime (/proc/<pid>/stat) of every follower at its last reading "
+            "(the last tick), over its whole life (start-up included), / N / ticks",
             "load_avg_before": report["load_before"],
             "load_avg_after": report["load_after"],
             "cpus": report["cpus"],
@@ -194,7 +195,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 if "recording_cost_pct_each" in r
             },
             "agent_rss_mb": {str(n): r["agent_rss_mb"] for n, r in rows.items()},
-            "agent_rss_source": "VmHWM of /proc/<pid>/status, sampled every 0.2 s, max of up to 3 agents",
+            "agent_rss_source": "VmHWM of /proc/<pid>/status, sampled every 0.2 s, max of up to "
+            "3 agents",
             "cpu_ms_per_tick": {str(n): r.get("cpu_ms_per_tick") for n, r in rows.items()},
             "floor_cpu_ms_per_tick": {
                 str(n): r.get("floor_cpu_ms_per_tick") for n, r in rows.items()

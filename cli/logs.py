@@ -104,7 +104,8 @@ def before_run(opts: Any, args: argparse.Namespace) -> None:
         what = (
             "the raw channels, /metrics and the Foxglove scene"
             if foxglove_available()
-            else "the raw channels and /metrics; no Foxglove scene (pip install 'formation-swarm[foxglove]')"
+            else "the raw channels and /metrics; no Foxglove scene "
+            "(pip install 'formation-swarm[foxglove]')"
         )
         print(f"formation run: recording to {opts.path}: {what}", file=sys.stderr, flush=True)
 
@@ -155,16 +156,18 @@ def after_run(result: Any, opts: Any, args: argparse.Namespace) -> int:
     ):  # as the JSON says: never "none lost" for a log not checked to the end
         missing = [u for u in info.get("unverified") or [] if u.endswith("not received")]
         print(
-            f"formation run: RECORDING INCOMPLETE: {info.get('messages_recorded')} messages recorded, but "
-            f"the count could not be checked to the end: {'; '.join(missing) or 'no final counts'} "
-            "(a process that did not reach the recorder: a hand-started follower needs the recorder's "
-            "endpoint and --wait-recorder, docs/multi-host.md)",
+            f"formation run: RECORDING INCOMPLETE: {info.get('messages_recorded')} messages "
+            "recorded, but the count could not be checked to the end: "
+            f"{'; '.join(missing) or 'no final counts'} (a process that did not reach the "
+            "recorder: a hand-started follower needs the recorder's endpoint and --wait-recorder, "
+            "docs/multi-host.md)",
             file=sys.stderr,
         )
         return result.exit_code
     print(
-        f"  {info.get('messages_recorded')} of {info.get('messages_sent')} messages of the run recorded, none lost "
-        f"(the file holds {info.get('log_messages_total')} with /metrics, /liveliness and the Foxglove scene)",
+        f"  {info.get('messages_recorded')} of {info.get('messages_sent')} messages of the run "
+        f"recorded, none lost (the file holds {info.get('log_messages_total')} with /metrics, "
+        "/liveliness and the Foxglove scene)",
         file=out,
     )
     print(f"next: formation report {opts.path}", file=out)
@@ -428,7 +431,7 @@ def cmd_recover(args: argparse.Namespace) -> int:
         )
         print(
             f"formation log recover: {res['messages']:,} messages on {res['channels']} channels "
-            f"(+ {res['metadata']} metadata records) from {res['src']} ({res['src_bytes']:,} bytes) "
-            f"written to {res['dst']}; {how}"
+            f"(+ {res['metadata']} metadata records) from {res['src']} "
+            f"({res['src_bytes']:,} bytes) written to {res['dst']}; {how}"
         )
     return 0

@@ -303,7 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="NAME=ADDRESS",
         required=True,
-        help="a host and the address the others reach it at (repeatable); NAME=local for one machine",
+        help="a host and the address the others reach it at (repeatable); NAME=local for one "
+        "machine",
     )
     p.add_argument("--days", type=int, default=30, help="validity (default 30 days)")
     p.set_defaults(func=cmd_certs)

@@ -26,10 +26,10 @@ def add_parser(sub: argparse._SubParsersAction[Any]) -> None:  # (of cli.main._P
     p = sub.add_parser(
         "new",
         help="write a scenario TOML for a formation of any size",
-        description="Write a scenario for N followers in a ring, grid, sphere or wedge formation, with "
-        "a ring, k-nearest, Delaunay or complete graph, the paper's Example 1 gains, and seeded initial "
-        "positions; checks that the formation keeps pairs outside r_bar and links inside R_t "
-        "(docs/scaling.md).",
+        description="Write a scenario for N followers in a ring, grid, sphere or wedge formation, "
+        "with a ring, k-nearest, Delaunay or complete graph, the paper's Example 1 gains, and "
+        "seeded initial positions; checks that the formation keeps pairs outside r_bar and links "
+        "inside R_t (docs/scaling.md).",
     )
     p.add_argument("--n", type=int, required=True, help="number of followers")
     p.add_argument("--shape", choices=SHAPES, default="grid", help="formation shape (default grid)")
@@ -111,7 +111,8 @@ def cmd_new(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise GenerateError(f"-o {args.output}: cannot write: {exc}") from None
         print(
-            f"formation new: wrote {path} ({args.n} followers, {len(gen.raw['topology']['edges'])} edges)",
+            f"formation new: wrote {path} ({args.n} followers, "
+            f"{len(gen.raw['topology']['edges'])} edges)",
             file=sys.stderr,
         )
     else:

@@ -68,8 +68,9 @@ def summary_lines(row: dict[str, Any]) -> list[str]:
         if c and (c["disconnected_ticks"] or c["edges_ever_down"]):
             edge = c["longest_down_edge"]
             lines.append(
-                f"  graph {text:<14} disconnected {c['disconnected_ticks']} ticks ({c['disconnected_s']:g} s); "
-                f"{c['edges_ever_down']} edges ever down, longest {c['longest_down_ticks']} ticks"
+                f"  graph {text:<14} disconnected {c['disconnected_ticks']} ticks "
+                f"({c['disconnected_s']:g} s); {c['edges_ever_down']} edges ever down, longest "
+                f"{c['longest_down_ticks']} ticks"
                 + (
                     f" (link {edge[0]}-{edge[1]} from tick {c['longest_down_from_tick']})"
                     if edge

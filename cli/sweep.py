@@ -37,13 +37,14 @@ def add_parser(sub: Any) -> None:
         type=int,
         default=None,
         metavar="J",
-        help="jobs at once on this machine (default: the CPU count in simulate mode, 1 in run mode)",
+        help="jobs at once on this machine (default: the CPU count in simulate mode, 1 in run "
+        "mode)",
     )
     p.add_argument(
         "--resume",
         action="store_true",
-        help="keep the jobs of --out DIR that already have a result (same scenario, mode and code); "
-        "run the others",
+        help="keep the jobs of --out DIR that already have a result (same scenario, mode and "
+        "code); run the others",
     )
     p.add_argument(
         "--cluster",
@@ -87,8 +88,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     out = sys.stderr if args.json else sys.stdout
     c = outcome.campaign
     print(
-        f"formation sweep {c.name}: {len(outcome.rows)} jobs ({outcome.ran} ran, {outcome.skipped} from before), "
-        f"{len(outcome.failed)} failed; {c.mode} mode",
+        f"formation sweep {c.name}: {len(outcome.rows)} jobs ({outcome.ran} ran, "
+        f"{outcome.skipped} from before), {len(outcome.failed)} failed; {c.mode} mode",
         file=out,
     )
     for path in outcome.tables:
@@ -99,7 +100,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"  note    {note}", file=out)
     for row in outcome.failed:
         print(
-            f"formation sweep: job {row['job']} failed (exit {row['exit_code']}): {row.get('error')}",
+            f"formation sweep: job {row['job']} failed (exit {row['exit_code']}): "
+            f"{row.get('error')}",
             file=sys.stderr,
         )
     for failure in outcome.expectation_failures:

@@ -1,4 +1,5 @@
-"""Campaign files: a set of runs (scenarios x grid x seeds) in one TOML file, for ``formation sweep``.
+"""Campaign files: a set of runs (scenarios x grid x seeds) in one TOML file, for
+``formation sweep``.
 
 The format, key by key, is in ``docs/experiments.md``. Like scenarios, every problem raises
 :class:`contract.errors.CampaignError`, one line naming the file, the key and what is wrong
@@ -7,8 +8,10 @@ jobs; running them is ``orchestrator.campaign``, their statistics ``analysis.swe
 
 >>> c = campaign_from_dict({"campaign": {"scenario": "faults-loss", "seeds": "0:2"},
 ...                         "grid": {"faults.1.p": [0.0, 0.2]}})
->>> [(j.values, j.seed, j.overrides) for j in c.jobs()][:2]
-[((('faults.1.p', 0.0),), 0, ('faults.1.p=0.0', 'run.seed=0')), ((('faults.1.p', 0.0),), 1, ('faults.1.p=0.0', 'run.seed=1'))]
+>>> for j in c.jobs()[:2]:
+...     print(j.values, j.seed, j.overrides)
+(('faults.1.p', 0.0),) 0 ('faults.1.p=0.0', 'run.seed=0')
+(('faults.1.p', 0.0),) 1 ('faults.1.p=0.0', 'run.seed=1')
 """
 
 from __future__ import annotations
@@ -482,7 +485,8 @@ def _seeds(value: Any, err: Any) -> tuple[int, ...] | None:
         if not 2 <= len(parts) <= 3 or not all(p.strip().isdigit() for p in parts):
             raise err(
                 key,
-                f'expected "START:STOP" (Python\'s range, e.g. "0:20" is 0 to 19) or a list, got {value!r}',
+                f'expected "START:STOP" (Python\'s range, e.g. "0:20" is 0 to 19) or a list, '
+                f"got {value!r}",
             )
         numbers = [int(p) for p in parts]
         if len(numbers) == 3 and numbers[2] == 0:

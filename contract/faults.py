@@ -291,7 +291,8 @@ def _validate_one(
         if role not in ROLES or (kind == "restart" and role != "agent"):
             raise err(
                 "role",
-                f"expected one of {', '.join(ROLES if kind != 'restart' else ('agent',))}, got {role!r}",
+                f"expected one of {', '.join(ROLES if kind != 'restart' else ('agent',))}, "
+                f"got {role!r}",
             )
         fault["role"] = role
         if role == "agent":

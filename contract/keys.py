@@ -109,8 +109,9 @@ def rel_alive(role: str, i: int | None = None) -> str:
 
 
 # The keys each role publishes (puts, and the liveliness token it declares), after the run's
-# prefix: what the access control of a TLS run lets only the hosts of that role publish. ``world/**`` is world/to/<i>, world/clock, world/progress, world/state and
-# world/relay. The scenario is the orchestrator's queryable: its replies are not puts.
+# prefix: what the access control of a TLS run lets only the hosts of that role publish.
+# ``world/**`` is world/to/<i>, world/clock, world/progress, world/state and world/relay. The
+# scenario is the orchestrator's queryable: its replies are not puts.
 PUBLISHES: dict[str, tuple[str, ...]] = {
     "world": (
         "world/**",

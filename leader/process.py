@@ -64,7 +64,8 @@ class LeaderNode:
         self.next = core.tick  # the first tick not sent yet (the core holds its state)
 
     def send_state(self) -> None:
-        """Send the states from ``next`` up to clock + ahead (at most the last tick), in one message."""
+        """Send the states from ``next`` up to clock + ahead (at most the last tick), in one
+        message."""
         c = self.core
         last = min(self.clock + self.ahead, self.ticks)
         if self.next > last:

@@ -2,8 +2,8 @@
 monitor, campaigns, launch, placement, the network plan, access control, fault execution,
 recording options, certificates, benchmarks and the scenario generator.
 
-``from formation.orchestrator import simulate, run, sweep`` loads the API on first use (a module ``__getattr__``),
-so that importing any submodule of the package loads nothing else.
+``from formation.orchestrator import simulate, run, sweep`` loads the API on first use (a module
+``__getattr__``), so that importing any submodule of the package loads nothing else.
 """
 
 from __future__ import annotations

@@ -434,7 +434,8 @@ def run(
         "logs": info.get("logs"),
         # network links: per path "j->i", the ticks follower i's law went without j's data
         "network_drops": info.get("network_drops", {}),
-        # as the receivers counted them: link-ticks whose neighbour data did not reach a law, by cause
+        # as the receivers counted them: link-ticks whose neighbour data did not reach a law, by
+        # cause
         "unheard_by_cause": info.get("unheard_by_cause", {}),
         # the world's host: ticks whose CPU was saturated, network drops then (docs/results.md)
         **{key: info.get(key) for key in _SATURATION_KEYS},

@@ -118,7 +118,8 @@ def wait_ready(events: EventQueue, keys: Keys, child: Child, timeout_s: float) -
             if tag == "exit" and key == name:
                 detail = " | ".join(child.last_lines(2)) or "(no output)"
                 raise RunFailed(
-                    f"the recorder exited with code {int(payload)} before the run started: {detail}",
+                    f"the recorder exited with code {int(payload)} before the run started: "
+                    f"{detail}",
                     1,
                 )
             kept.append(item)

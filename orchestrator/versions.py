@@ -63,7 +63,8 @@ class BuildCheck:
         if request is None:
             line = (
                 f"a process of an older build asked to join run {self.run_id} (its scenario query "
-                f"carried no version); the orchestrator runs formation {self.own.describe()}: {ADVICE}"
+                "carried no version); the orchestrator runs formation "
+                f"{self.own.describe()}: {ADVICE}"
             )
             if self.allow_mismatch:
                 query.reply(self.reply_key, self.scenario_payload)

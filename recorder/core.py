@@ -215,7 +215,10 @@ class RecorderCore:
     def channel_set(self) -> str:
         """What the file holds besides the raw channels, in words."""
         if self.with_scene:
-            return "the raw channels, /metrics and the Foxglove scene (/scene/swarm, /scene/shells, /events)"
+            return (
+                "the raw channels, /metrics and the Foxglove scene (/scene/swarm, /scene/shells, "
+                "/events)"
+            )
         return (
             "the raw channels and /metrics; no Foxglove scene (it needs foxglove-sdk: "
             "pip install 'formation-swarm[foxglove]')"
@@ -234,7 +237,8 @@ class RecorderCore:
         return self.sink.channel(topic, message_encoding, schema_name, schema_encoding, schema_data)
 
     def _raw_channel(self, topic: str, schema: str) -> Any:
-        """A channel of msgpack bytes (a key of the run, /liveliness): a schema name, no schema data."""
+        """A channel of msgpack bytes (a key of the run, /liveliness): a schema name, no schema
+        data."""
         return self._channel(topic, RAW_ENCODING, schema, "", b"")
 
     def _write(self, channel: Any, data: bytes, log_ns: int) -> None:

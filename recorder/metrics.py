@@ -39,7 +39,8 @@ _COUNTS = {
 SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": METRICS_SCHEMA_NAME,
-    "description": "One tick of a formation run (docs/logs.md). Follower arrays are indexed by id - 1.",
+    "description": "One tick of a formation run (docs/logs.md). Follower arrays are indexed by "
+    "id - 1.",
     "type": "object",
     "additionalProperties": False,
     "required": [

@@ -1,11 +1,12 @@
-"""``python -m formation.recorder``: the recorder process of a run, around its node (``recorder/core.py``).
+"""``python -m formation.recorder``: the recorder process of a run, around its node
+(``recorder/core.py``).
 
 ``formation run`` starts it in parallel with the other processes (``orchestrator/recording.py``
 gives its command line). It declares its subscribers, then its token ``alive/recorder``; the
 orchestrator declares its own token (which the others wait for) only once it sees that one, and
 every process of a recorded run also waits until it sees the recorder's token before it
-publishes anything (``--wait-recorder``; docs/architecture.md, Zenoh pitfall 1). So the recorder hears every
-message, hellos included.
+publishes anything (``--wait-recorder``; docs/architecture.md, Zenoh pitfall 1). So the recorder
+hears every message, hellos included.
 
 How messages reach it: the world relays (``--relay``) each tick's lockstep messages in one
 ``world/relay`` message; the recorder subscribes to the other keys (events, faults, byes,

@@ -14,8 +14,8 @@ file by ``recorder/core.py``; only when foxglove-sdk is installed):
 * ``/events`` (``foxglove.Log``): joins, losses, rejoins, faults, the end (stamped with the wall
   clock; the text says the tick and its simulated time).
 
-Frames are logged at least :data:`SCENE_FPS` times per simulated second (every ``stride`` ticks, and the
-last tick), with ``log_time`` = simulated time. ``docs/logs.md`` says how to look at them.
+Frames are logged at least :data:`SCENE_FPS` times per simulated second (every ``stride`` ticks,
+and the last tick), with ``log_time`` = simulated time. ``docs/logs.md`` says how to look at them.
 """
 
 from __future__ import annotations

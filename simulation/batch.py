@@ -5,8 +5,8 @@
 module is its world: the tick loop over all followers, the link states, the faults, what each
 follower senses and hears. The followers' law is ``agent.law_batch.follower_steps``, the
 declared twin of ``agent.law.follower_step`` (equation for equation; see that module for how
-the order of every sum is kept). ``tests/test_batch_engine.py`` compares the two engines tick by tick
-on the shipped scenarios, on generated ones and under every fault kind.
+the order of every sum is kept). ``tests/test_batch_engine.py`` compares the two engines tick by
+tick on the shipped scenarios, on generated ones and under every fault kind.
 
 The world's part, done as ``world/core.py`` and ``simulation/reference.py`` do it:
 
@@ -78,7 +78,7 @@ def unsupported(scenario: Scenario) -> str | None:
     """None when the batch engine runs this scenario exactly; else why not (a short sentence)."""
     for f in scenario.faults:
         if f.kind in ("kill", "freeze", "restart") and f.role != "agent":
-            continue  # world / leader process faults: only in distributed runs (as in the reference)
+            continue  # world / leader process faults: distributed runs only (as in the reference)
         if f.kind not in SUPPORTED_FAULTS:
             return (
                 f"fault kind {f.kind!r} (faults.{f.index + 1}) is not supported by the batch engine"

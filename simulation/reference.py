@@ -2,8 +2,8 @@
 
 It drives the very node cores the processes drive (``world.core.WorldCore``,
 ``leader.core.LeaderCore``, ``agent.core.AgentCore``) with the same values the processes
-exchange, in the world's one tick sequence (``world/tick.py``, the order of docs/model.md, "One tick"), so a
-distributed run equals it to the bit, faults included. Process faults take the meaning
+exchange, in the world's one tick sequence (``world/tick.py``, the order of docs/model.md, "One
+tick"), so a distributed run equals it to the bit, faults included. Process faults take the meaning
 ``docs/faults.md`` gives them:
 
 * kill of follower i at tick k: gone before tick k (no inbox, links down from k, u_i(k) = 0);

@@ -62,7 +62,10 @@ def diagnose(opts: ZenohOptions, error: str, answered: Iterable[str] = ()) -> st
     if "new TCP listener" in error or "Address already in use" in error:
         return f"cannot listen on {', '.join(opts.listen)}: {error.split(' at /')[0]}"
     if not opts.connect:
-        return f"cannot open a Zenoh session listening on {opts.endpoints()}: {error.split(' at /')[0]}"
+        return (
+            f"cannot open a Zenoh session listening on {opts.endpoints()}: "
+            f"{error.split(' at /')[0]}"
+        )
     earlier = set(answered)
     silent, refused = [], []
     for ep in opts.connect:

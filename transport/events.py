@@ -37,7 +37,8 @@ class EventQueue:
     (``transport/node.py``; the orchestrator and the bench's floor read it directly).
 
     Zenoh callbacks only push (tag, key, payload bytes) and return: no decoding and never a
-    close or undeclare inside a callback (docs/architecture.md, Zenoh pitfall 4). ``get`` always has a deadline.
+    close or undeclare inside a callback (docs/architecture.md, Zenoh pitfall 4). ``get`` always
+    has a deadline.
     """
 
     def __init__(self) -> None:
@@ -104,8 +105,8 @@ def wait_for_tokens(
         if item is None:
             missing = sorted(expected - present)
             raise JoinTimeout(
-                f"{what}: not joined after {deadline_s:g} s: {', '.join(short_key(k) for k in missing)} "
-                f"(endpoints tried: {endpoints})"
+                f"{what}: not joined after {deadline_s:g} s: "
+                f"{', '.join(short_key(k) for k in missing)} (endpoints tried: {endpoints})"
             )
         track_liveliness(item, present, on_other)
 

@@ -144,7 +144,8 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="KEY:JSON5",
-        help="the same as --zenoh-set, in Zenoh's own spelling, e.g. --cfg 'transport/link/tx/lease:3000'",
+        help="the same as --zenoh-set, in Zenoh's own spelling, e.g. "
+        "--cfg 'transport/link/tx/lease:3000'",
     )
     g.add_argument(
         "--tls",

@@ -28,5 +28,6 @@ def check_tls_dir(tls_dir: str, host: str | None) -> None:
         if not Path(path).is_file():
             raise UserError(
                 f"--tls {tls_dir}: no {what} file {path} (make them with "
-                f"'formation certs {tls_dir} --host {host or 'local'}=ADDRESS', and give --tls-host)"
+                f"'formation certs {tls_dir} --host {host or 'local'}=ADDRESS', and give "
+                "--tls-host)"
             )

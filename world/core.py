@@ -88,11 +88,12 @@ class WorldCore:
 
         Per follower: its sensed p, v; its CA sensing; one link code per graph neighbour
         (``contract/radio.py``: up, or why the neighbour's data does not reach it) and the delay of
-        each delayed link; the leader's state if it hears it; the neighbours that rejoin now. With noise on at tick k its true
-        p, v; with noise on at tick k+1 the noise drawn for its sensing then (docs/architecture.md:
-        it reports its tick k+1 state to its neighbours as they would sense it). Vectors are
-        Python lists of floats, the form they travel in (msgpack); the world process packs them
-        as they are and the reference hands them to the followers' cores as they are.
+        each delayed link; the leader's state if it hears it; the neighbours that rejoin now. With
+        noise on at tick k its true p, v; with noise on at tick k+1 the noise drawn for its sensing
+        then (docs/architecture.md: it reports its tick k+1 state to its neighbours as they would
+        sense it). Vectors are Python lists of floats, the form they travel in (msgpack); the
+        world process packs them as they are and the reference hands them to the followers' cores
+        as they are.
         """
         k = self.k
         state = self.observe()

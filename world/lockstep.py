@@ -252,8 +252,8 @@ def apply_process_faults(node: WorldNode, loop: NodeLoop, args: argparse.Namespa
         done = node.fault_done[0]
         if not done.ok:
             print(
-                f"{PROG}: fault {action.kind} of {action.role} {fid or ''} at tick {core.k} not done: "
-                f"{done.detail}",
+                f"{PROG}: fault {action.kind} of {action.role} {fid or ''} at tick {core.k} not "
+                f"done: {done.detail}",
                 file=sys.stderr,
                 flush=True,
             )

@@ -59,9 +59,10 @@ class PathFailed(Exception):
         self.receiver, self.senders, self.tick = receiver, senders, tick
         paths = ", ".join(f"{j} -> {receiver}" for j in senders)
         super().__init__(
-            f"tick {tick}: follower {receiver} got no data from its neighbour{'s' if len(senders) > 1 else ''} "
-            f"{', '.join(map(str, senders))} within {waited_s:g} s: the path{'s' if len(senders) > 1 else ''} "
-            f"{paths} failed (with emulated links a real network fault has no timeout; run.links = "
+            f"tick {tick}: follower {receiver} got no data from its "
+            f"neighbour{'s' if len(senders) > 1 else ''} {', '.join(map(str, senders))} within "
+            f"{waited_s:g} s: the path{'s' if len(senders) > 1 else ''} {paths} failed (with "
+            "emulated links a real network fault has no timeout; run.links = "
             '"network" counts it as a network drop)'
         )
 
@@ -112,7 +113,8 @@ class WorldNode(TickSteps):
         self.faulted: dict[
             int, str
         ] = {}  # follower -> the loss cause of the fault acting on it now
-        # network links: (receiver, sender) -> ticks the receiver's law went without the sender's data
+        # network links: (receiver, sender) -> ticks the receiver's law went without the sender's
+        # data
         self.network_drops: dict[tuple[int, int], int] = {}
         self.tick_network_drops = 0  # network links: the current tick's, as its outs report them
         # recording: publish world/state of every tick (off: nothing on the hot path but a test)

@@ -241,7 +241,7 @@ def print_sweep_report(res: Mapping[str, Any]) -> None:
         print(f"  table   {t}")
     if "compared" in res:
         print(
-            f"  {res['compared']} (grid point, metric) pairs compared; the 95 % CI of the difference "
-            f"excludes 0 in {res['differ']}"
+            f"  {res['compared']} (grid point, metric) pairs compared; the 95 % CI of the "
+            f"difference excludes 0 in {res['differ']}"
         )
     print(f"  {len(res['figures'])} figures in {Path(res['out']) / 'plots'}")

@@ -3,9 +3,10 @@ the expectations, and their files (CSV, Parquet).
 
 A results row (built by ``orchestrator.campaign``) is the job's columns (``job``, each swept key
 by its own name, ``seed``), then the job's result row flattened (``orchestrator.api.flatten_row``:
-``link_down_edge_ticks.range``, lists as JSON text), then ``job_dir``. Which columns are metrics is read off the row, never listed:
-every numeric column that is not one of the result row's fixed fields (``ROW_FIELDS``: inputs,
-build, outcome, run information; docs/results.md) nor one of the job's own.
+``link_down_edge_ticks.range``, lists as JSON text), then ``job_dir``. Which columns are metrics
+is read off the row, never listed: every numeric column that is not one of the result row's fixed
+fields (``ROW_FIELDS``: inputs, build, outcome, run information; docs/results.md) nor one of the
+job's own.
 """
 
 from __future__ import annotations
@@ -157,7 +158,8 @@ class ExpectationFailure:
 
     def describe(self, limit: int = 5) -> str:
         shown = "; ".join(
-            f"job {job} ({label}): {self.expectation.metric} = {fmt_label(value) if value is not None else 'null'}"
+            f"job {job} ({label}): {self.expectation.metric} = "
+            f"{fmt_label(value) if value is not None else 'null'}"
             for job, label, value in self.rows[:limit]
         )
         more = f"; and {len(self.rows) - limit} more" if len(self.rows) > limit else ""

@@ -1,4 +1,5 @@
-"""The scenario's types: frozen dataclasses, validated on the way in (``contract.scenario.validate``).
+"""The scenario's types: frozen dataclasses, validated on the way in
+(``contract.scenario.validate``).
 
 Follower ids are 1-based, in the order of the ``[[followers]]`` tables.
 """
@@ -40,7 +41,8 @@ class Offset:
         """Return (tau_p, tau_v, dtau_v) at time t, each a tuple of m floats.
 
         Plain float operations, in the order the batch engine repeats on arrays:
-        tau_p = const + amp s, tau_v = 0 + (amp omega) c, dtau_v = 0 - (amp omega^2) s, term by term.
+        tau_p = const + amp s, tau_v = 0 + (amp omega) c, dtau_v = 0 - (amp omega^2) s, term by
+        term.
         """
         tau_p = [float(x) for x in self.const]
         tau_v = [0.0] * len(tau_p)

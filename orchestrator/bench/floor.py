@@ -22,10 +22,11 @@ publishes ``floor/<run>/progress`` at ticks K/10 and 9K/10 (the bench reads CPU 
 The **neighbour floor** (``--neighbours J,K,...`` on each agent, its graph neighbours in the
 run's topology, with the endpoints the run would hand out: ``formation bench`` passes them) has
 the message pattern of a real run: each agent also subscribes to its neighbours' keys
-(``floor/<run>/nbr/<j>``), publishes its own there just before its answer (its own publisher, BLOCK, not express: as a follower of a run with emulated links),
-and answers tick k only once it holds its neighbours' messages of tick k - 1 (k >= 1): the "p2p"
-pattern. Its join: subscribers, a token, every neighbour's token in view, then a
-second token (``ready``) that the world waits for.
+(``floor/<run>/nbr/<j>``), publishes its own there just before its answer (its own publisher,
+BLOCK, not express: as a follower of a run with emulated links), and answers tick k only once it
+holds its neighbours' messages of tick k - 1 (k >= 1): the "p2p" pattern. Its join: subscribers,
+a token, every neighbour's token in view, then a second token (``ready``) that the world waits
+for.
 
 Two options add back one part of a real tick at a time (``formation bench --ladder``):
 

@@ -488,20 +488,21 @@ def targets(rows: dict[int, dict[str, Any]]) -> list[tuple[str, bool | None, str
 def print_table(report: dict[str, Any]) -> None:
     rows = report["rows"]
     print(
-        f"formation bench: {report['cpus']} CPUs, load average {' '.join(map(str, report['load_before']))} "
-        f"before, {' '.join(map(str, report['load_after']))} after"
+        f"formation bench: {report['cpus']} CPUs, load average "
+        f"{' '.join(map(str, report['load_before']))} before, "
+        f"{' '.join(map(str, report['load_after']))} after"
         + (f"; zenoh: {', '.join(report['zenoh_set'])}" if report.get("zenoh_set") else "")
     )
     print(
-        f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'nbr floor':>10} {'run ticks/s':>12} {'ratio':>6} "
-        f"{'nbr ratio':>10} {'startup s':>10} {'agent RSS MB':>13}"
+        f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'nbr floor':>10} {'run ticks/s':>12} "
+        f"{'ratio':>6} {'nbr ratio':>10} {'startup s':>10} {'agent RSS MB':>13}"
     )
     for n, r in rows.items():
         rss = "-" if r["agent_rss_mb"] is None else f"{r['agent_rss_mb']:.1f}"
         print(
-            f"{n:>4} {r['ticks']:>6} {r['floor_ticks_per_s']:>14.1f} {r['neighbour_floor_ticks_per_s']:>10.1f} "
-            f"{r['ticks_per_s']:>12.1f} {r['ratio']:>6.2f} {r['neighbour_ratio']:>10.2f} {r['startup_s']:>10.2f} "
-            f"{rss:>13}"
+            f"{n:>4} {r['ticks']:>6} {r['floor_ticks_per_s']:>14.1f} "
+            f"{r['neighbour_floor_ticks_per_s']:>10.1f} {r['ticks_per_s']:>12.1f} "
+            f"{r['ratio']:>6.2f} {r['neighbour_ratio']:>10.2f} {r['startup_s']:>10.2f} {rss:>13}"
         )
     for name, met, figure in targets(rows):
         status = "not measured" if met is None else ("met" if met else "MISSED")
@@ -512,7 +513,8 @@ def print_table(report: dict[str, Any]) -> None:
         for n, r in rows.items():
             lad = r.get("ladder") or {}
             print(
-                f"{n:>4} {r['floor_ticks_per_s']:>8.1f} {lad.get('fanout_each', float('nan')):>13.1f} "
+                f"{n:>4} {r['floor_ticks_per_s']:>8.1f} "
+                f"{lad.get('fanout_each', float('nan')):>13.1f} "
                 f"{lad.get('fanout_each_law', float('nan')):>12.1f} {r['ticks_per_s']:>9.1f}"
             )
     print(

@@ -1,6 +1,7 @@
 """``formation bench --scale``: N = 5 ... 100 (1,000 ticks at N >= 100), the two floors (bare,
-and with the neighbours' messages) and the real run with totals (every process's peak RSS, CPU per follower-tick, a clean shutdown), the scale
-targets, the table and a PNG of ticks/s against N beside the floor."""
+and with the neighbours' messages) and the real run with totals (every process's peak RSS, CPU
+per follower-tick, a clean shutdown), the scale targets, the table and a PNG of ticks/s against N
+beside the floor."""
 
 from __future__ import annotations
 
@@ -55,7 +56,8 @@ def bench_scale(
         for r in range(repeat):
             for part in ("floor", "neighbour_floor", "run"):
                 print(
-                    f"  N = {n}: {part.replace('_', ' ')} ({k} ticks){f' #{r + 1}' if repeat > 1 else ''} ...",
+                    f"  N = {n}: {part.replace('_', ' ')} ({k} ticks)"
+                    f"{f' #{r + 1}' if repeat > 1 else ''} ...",
                     file=log,
                     flush=True,
                 )
@@ -68,7 +70,8 @@ def bench_scale(
                 except Exception as exc:  # noqa: BLE001 - a benchmark reports a failure and goes on
                     code = getattr(exc, "exit_code", None)
                     errors.append(
-                        f"{part}: {type(exc).__name__}{'' if code is None else f' (exit {code})'}: {exc}"
+                        f"{part}: {type(exc).__name__}"
+                        f"{'' if code is None else f' (exit {code})'}: {exc}"
                     )
                     row[f"{part}_error"] = errors[-1]
                     print(f"  N = {n}: {part} FAILED: {errors[-1]}", file=log, flush=True)
@@ -149,11 +152,13 @@ def print_scale_table(report: dict[str, Any]) -> None:
     rows = report["rows"]
     print(
         f"formation bench --scale, {report['date']}: {report['cpus']} CPUs, load average "
-        f"{' '.join(map(str, report['load_before']))} before, {' '.join(map(str, report['load_after']))} after"
+        f"{' '.join(map(str, report['load_before']))} before, "
+        f"{' '.join(map(str, report['load_after']))} after"
     )
     print(
-        f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'nbr floor':>10} {'run ticks/s':>12} {'ratio':>6} "
-        f"{'nbr ratio':>10} {'startup s':>10} {'total RSS MB':>13} {'CPU us/fol.-tick':>17} {'clean':>6}"
+        f"{'N':>4} {'ticks':>6} {'floor ticks/s':>14} {'nbr floor':>10} {'run ticks/s':>12} "
+        f"{'ratio':>6} {'nbr ratio':>10} {'startup s':>10} {'total RSS MB':>13} "
+        f"{'CPU us/fol.-tick':>17} {'clean':>6}"
     )
     for n, r in rows.items():
 
@@ -165,7 +170,8 @@ def print_scale_table(report: dict[str, Any]) -> None:
         print(
             f"{n:>4} {r['ticks']:>6} {cell('floor_ticks_per_s', 14, '.1f')} "
             f"{cell('neighbour_floor_ticks_per_s', 10, '.1f')} {cell('ticks_per_s', 12, '.1f')} "
-            f"{cell('ratio', 6, '.2f')} {cell('neighbour_ratio', 10, '.2f')} {cell('startup_s', 10, '.2f')} "
+            f"{cell('ratio', 6, '.2f')} {cell('neighbour_ratio', 10, '.2f')} "
+            f"{cell('startup_s', 10, '.2f')} "
             f"{cell('total_rss_mb', 13, '.1f')} "
             f"{cell('cpu_per_follower_tick_us', 17, '.0f')} {clean:>6}"
         )

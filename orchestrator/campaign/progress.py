@@ -2,7 +2,8 @@
 
 Live (one line rewritten with a carriage return) on a terminal and in Jupyter (ipykernel's
 stderr shows a rewritten line as one line); elsewhere (a log file, CI) a line every tenth of the
-jobs (and at least once a minute). A failed job is always one line of its own. ``enabled=False`` silences all but those.
+jobs (and at least once a minute). A failed job is always one line of its own. ``enabled=False``
+silences all but those.
 """
 
 from __future__ import annotations
@@ -71,7 +72,8 @@ class JobProgress:
             self.failed += 1
             self._clear()
             print(
-                f"formation sweep: job {label} failed (exit {row.get('exit_code')}): {row.get('error')}",
+                f"formation sweep: job {label} failed (exit {row.get('exit_code')}): "
+                f"{row.get('error')}",
                 file=self.stream,
                 flush=True,
             )

@@ -86,7 +86,8 @@ class SweepOutcome:
 
     @property
     def exit_code(self) -> int:
-        """0: every job ran and every expectation holds; 1: a job failed; 6: an expectation failed."""
+        """0: every job ran and every expectation holds; 1: a job failed; 6: an expectation
+        failed."""
         if self.failed:
             return EXIT_JOB_FAILED
         return EXIT_EXPECTATION if self.expectation_failures else 0
@@ -385,8 +386,9 @@ def run_sweep(
     if interrupted is not None:
         left = len(planned) - len(rows)
         print(
-            f"formation sweep: interrupted with {left} of {len(planned)} jobs left; the results so far are in "
-            f"{out_dir}; to run the rest: formation sweep {c.source} --out {out_dir} --resume",
+            f"formation sweep: interrupted with {left} of {len(planned)} jobs left; the results so "
+            f"far are in {out_dir}; to run the rest: formation sweep {c.source} --out {out_dir} "
+            "--resume",
             file=sys.stderr,
             flush=True,
         )
