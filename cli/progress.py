@@ -26,7 +26,8 @@ class ProgressDisplay:
         self._start = time.perf_counter()
         self._last = 0.0
         self._origin: tuple[float, int] | None = None
-        self._rich: tuple[Progress, TaskID] | None = None  # the bar and its task, with rich
+        self._rich: Progress | None = None
+        self._task: TaskID | None = None  # the bar's one task (with rich)
 
     def __enter__(self) -> Self:
         self._start = time.perf_counter()
@@ -42,7 +43,7 @@ class ProgressDisplay:
             )
         except ImportError:
             return self
-        bar = Progress(
+        self._rich = Progress(
             TextColumn("{task.description}"),
             BarColumn(),
             TextColumn("tick {task.completed:.0f}/{task.total:.0f}"),
@@ -53,8 +54,8 @@ class ProgressDisplay:
             transient=True,
             console=Console(file=sys.stderr),  # stderr, as the fallback: stdout is the result's
         )
-        bar.__enter__()
-        self._rich = (bar, bar.add_task(self.label, total=1, sim_t=0.0, rate=0.0))
+        self._rich.__enter__()
+        self._task = self._rich.add_task(self.label, total=1, sim_t=0.0, rate=0.0)
         return self
 
     def __call__(self, tick: int, ticks: int) -> None:
@@ -68,8 +69,10 @@ class ProgressDisplay:
         self._last = now
         rate = (tick - self._origin[1]) / max(now - self._origin[0], 1e-9)
         if self._rich is not None:
-            bar, task = self._rich
-            bar.update(task, completed=tick, total=ticks, sim_t=tick * self.dt, rate=rate)
+            assert self._task is not None  # (added with the bar)
+            self._rich.update(
+                self._task, completed=tick, total=ticks, sim_t=tick * self.dt, rate=rate
+            )
             return
         eta = (ticks - tick) / rate if rate > 0 else 0.0
         sys.stderr.write(
@@ -87,7 +90,7 @@ class ProgressDisplay:
         if not self.enabled:
             return
         if self._rich is not None:
-            self._rich[0].__exit__(exc_type, exc, tb)
+            self._rich.__exit__(exc_type, exc, tb)
         else:
             sys.stderr.write("\r\033[K")
             sys.stderr.flush()
