@@ -121,7 +121,7 @@ def run_distributed(
                 outcome = collect_result(plan, monitor, started, channels, injector, launcher)
                 del started, channels  # the token, subscribers and queryable: before the close
         except BaseException as exc:  # a failure, an interrupt: the children's logs are kept
-            exc.logs = str(plan.logs)  # type: ignore[attr-defined]
+            exc.logs = str(plan.logs)  # type: ignore[attr-defined]  # any exception, Ctrl-C too, carries where the logs are (cli/main.py)
             raise
         finally:
             launcher.stop_all()
