@@ -6,15 +6,22 @@
 * ``formation_cmd``: that command as a list, for tests that start it themselves (Popen).
 * ``example1_raw``: a fresh deep copy of the shipped ``paper-example-1.toml`` as a dict, for
   tests that build a scenario by editing it (``contract.scenario.scenario_from_dict``).
+
+And the tiers (docs/testing.md, "Tiers"): every test carries exactly one of ``TIERS`` (a test
+with none, or two, is a collection error naming it), and a ``fast`` test that starts a process
+or opens a Zenoh session fails with :class:`TierViolation`.
 """
 
 from __future__ import annotations
 
+import _posixsubprocess
+import contextlib
 import copy
+import os
 import subprocess
 import sys
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -54,3 +61,99 @@ def formation() -> Callable[..., subprocess.CompletedProcess[str]]:
 @pytest.fixture
 def example1_raw() -> dict[str, Any]:
     return copy.deepcopy(_EXAMPLE1)
+
+
+# --------------------------------------------------------------------------------------------
+# Test tiers (docs/testing.md, "Tiers")
+# --------------------------------------------------------------------------------------------
+
+TIERS = ("fast", "processes", "slow", "multihost", "docs", "lint")
+
+
+def tiers_of(item: pytest.Item) -> list[str]:
+    return sorted({m.name for m in item.iter_markers()} & set(TIERS))
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_pycollect_makeitem(
+    collector: pytest.Module | pytest.Class, name: str, obj: object
+) -> Iterator[Any]:
+    """Every test carries exactly one tier marker: a test function with none, or with two, is a
+    collection error of its module naming it (whatever ``-m`` selects)."""
+    made = yield
+    items = made if isinstance(made, list) else [] if made is None else [made]
+    wrong = [
+        f"{item.nodeid}: {' and '.join(tiers_of(item)) or 'no tier marker'}"
+        for item in items
+        if isinstance(item, pytest.Function) and len(tiers_of(item)) != 1
+    ]
+    if wrong:
+        raise collector.CollectError(
+            f"every test carries exactly one tier marker of {', '.join(TIERS)} "
+            '(docs/testing.md, "Tiers"):\n  ' + "\n  ".join(wrong)
+        )
+    return made
+
+
+class TierViolation(Exception):
+    """A test of the fast tier started a process or opened a Zenoh session."""
+
+
+@contextlib.contextmanager
+def in_process_only(nodeid: str) -> Iterator[None]:
+    """While a ``fast`` test sets up, runs and tears down: starting a process (subprocess,
+    multiprocessing, fork, posix_spawn, os.system) or opening a Zenoh session raises
+    :class:`TierViolation`. A child would also import the code unmutated (mutation testing runs
+    the fast tier)."""
+
+    def refuse(what: str) -> Callable[..., Any]:
+        def refused(*args: Any, **kwargs: Any) -> Any:
+            raise TierViolation(
+                f"{nodeid} is marked fast but {what}: mark it processes (docs/testing.md)"
+            )
+
+        return refused
+
+    targets: list[tuple[Any, str, str]] = [
+        (subprocess.Popen, "_execute_child", "starts a process"),
+        (_posixsubprocess, "fork_exec", "starts a process"),
+        (os, "fork", "forks"),
+        (os, "forkpty", "forks"),
+        (os, "posix_spawn", "starts a process"),
+        (os, "posix_spawnp", "starts a process"),
+        (os, "system", "starts a process"),
+    ]
+    import zenoh
+
+    targets.append((zenoh, "open", "opens a Zenoh session"))
+    saved = [(obj, name, getattr(obj, name)) for obj, name, _ in targets if hasattr(obj, name)]
+    for obj, name, what in targets:
+        if hasattr(obj, name):
+            setattr(obj, name, refuse(what))
+    try:
+        yield
+    finally:
+        for obj, name, value in saved:
+            setattr(obj, name, value)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_setup(item: pytest.Item) -> Iterator[None]:
+    return (yield from _guarded(item))
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item: pytest.Item) -> Iterator[None]:
+    return (yield from _guarded(item))
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_teardown(item: pytest.Item) -> Iterator[None]:
+    return (yield from _guarded(item))
+
+
+def _guarded(item: pytest.Item) -> Iterator[None]:
+    if item.get_closest_marker("fast") is None:
+        return (yield)
+    with in_process_only(item.nodeid):
+        return (yield)

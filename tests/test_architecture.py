@@ -45,6 +45,7 @@ def lint_imports() -> str:
     return found
 
 
+@pytest.mark.lint
 def test_import_linter_contracts_are_kept() -> None:
     res = subprocess.run(
         [lint_imports(), "--no-cache"],
@@ -82,6 +83,7 @@ def top_levels(modules: set[str]) -> set[str]:
     return {layer_of(m) for m in modules}
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize(
     "argv",
     [
@@ -116,6 +118,7 @@ def test_a_follower_loads_no_numpy_and_no_other_layer(argv: tuple[str, ...]) -> 
     )
 
 
+@pytest.mark.processes
 def test_importing_an_orchestrator_submodule_loads_nothing_else() -> None:
     code = "import json, sys, formation.orchestrator.launch; print(json.dumps(sorted(sys.modules)))"
     res = subprocess.run(
@@ -135,6 +138,7 @@ def test_importing_an_orchestrator_submodule_loads_nothing_else() -> None:
     assert "formation.orchestrator.api" not in loaded
 
 
+@pytest.mark.processes
 def test_the_api_still_loads_on_first_use() -> None:
     code = (
         "import formation.orchestrator, sys; assert 'formation.orchestrator.api' not in sys.modules; "
@@ -202,7 +206,7 @@ def source_files() -> list[Path]:
     return sorted(f for layer in layers if layer.name != "transport" for f in layer.rglob("*.py"))
 
 
-@pytest.mark.fast
+@pytest.mark.lint  # a walk of the checkout's layers (through formation/'s links), as a linter
 def test_only_the_transport_calls_zenoh() -> None:
     uses = {
         f.relative_to(ROOT).as_posix(): zenoh_uses(ast.parse(f.read_text(), str(f)))

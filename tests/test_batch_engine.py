@@ -67,6 +67,7 @@ def _both(sc: Scenario) -> tuple[ReferenceOutcome, ReferenceOutcome]:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper-example-1", "paper-example-2", "cp-stress"])
 def test_shipped_paper_scenarios_bit_equal_over_60_s(name: str) -> None:
     sc = load_scenario(name)
@@ -79,12 +80,14 @@ def test_shipped_paper_scenarios_bit_equal_over_60_s(name: str) -> None:
         assert np.sqrt(np.sum(rel * rel, axis=-1)).max() > sc.law.R_t
 
 
+@pytest.mark.fast
 def test_paper_example_1_without_ca_bit_equal() -> None:
     """The collision of the paper's claim 1 (pairs pass through each other: d near 0)."""
     ref, _ = _both(load_scenario("paper-example-1", ["control.ca=false", "run.T=8"]))
     assert compute_metrics(ref.trajectory, load_scenario("paper-example-1")).collision_ticks > 0
 
 
+@pytest.mark.fast
 def test_generated_50_in_3d_bit_equal() -> None:
     """The shipped sphere-50-3d (generated; 22 neighbour pairs must pass each other, so CA acts
     for many pairs at once), the first 1.5 s."""
@@ -94,6 +97,7 @@ def test_generated_50_in_3d_bit_equal() -> None:
     assert m.min_pair_distance < sc.law.r_out  # CA acted
 
 
+@pytest.mark.fast
 def test_generated_2d_complete_graph_and_time_varying_offsets_bit_equal() -> None:
     """Many neighbour slots (complete graph of 12), k3 on with a deadband, the exact
     integrator, and breathing offsets (tau_p = const + amp sin(omega t + phase), two terms)."""
@@ -119,6 +123,7 @@ SHIPPED_FAULTS = {
 }
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("name", sorted(SHIPPED_FAULTS))
 def test_shipped_fault_scenarios_bit_equal(name: str) -> None:
     ref, _ = _both(load_scenario(name, SHIPPED_FAULTS[name]))
@@ -130,6 +135,7 @@ def test_shipped_fault_scenarios_bit_equal(name: str) -> None:
         ]
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     "faults",
     [
@@ -160,12 +166,14 @@ def test_faults_on_a_generated_swarm_bit_equal(faults: list[str]) -> None:
     assert ref.trajectory.link_state.any()  # links went down
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("fault", ["kill follower=2 t=1", "freeze follower=4 t=1.5 duration=3"])
 def test_abort_on_loss_bit_equal(fault: str) -> None:
     ref, _ = _both(load_scenario("paper-example-1", ["run.T=3"], [fault]))
     assert ref.aborted and ref.trajectory.ticks < 300
 
 
+@pytest.mark.fast
 def test_noise_with_ca_off_keeps_the_stream_aligned() -> None:
     """The world draws the sensing noise whether CA is on or not."""
     _both(
@@ -188,6 +196,7 @@ def _brute_pairs(p: np.ndarray, radius: float) -> set[tuple[int, int]]:
     return set(zip(i[keep].tolist(), j[keep].tolist(), strict=False))
 
 
+@pytest.mark.fast
 def test_close_pairs_finds_exactly_the_pairs_within_the_radius() -> None:
     rng = np.random.default_rng(0)
     for trial in range(150):
@@ -206,6 +215,7 @@ def test_close_pairs_finds_exactly_the_pairs_within_the_radius() -> None:
         assert np.array_equal(d, np.sqrt(np.sum(rel * rel, axis=-1)))
 
 
+@pytest.mark.fast
 def test_close_pairs_by_group_keeps_groups_apart() -> None:
     rng = np.random.default_rng(1)
     p = rng.uniform(-20, 20, (3, 40, 3))
@@ -218,6 +228,7 @@ def test_close_pairs_by_group_keeps_groups_apart() -> None:
         assert mine == _brute_pairs(p[g], 8.0)
 
 
+@pytest.mark.fast
 def test_verlet_list_never_misses_a_pair() -> None:
     rng = np.random.default_rng(2)
     p = rng.uniform(-25, 25, (150, 3))
@@ -228,6 +239,7 @@ def test_verlet_list_never_misses_a_pair() -> None:
         assert set(zip(a.tolist(), b.tolist(), strict=False)) == _brute_pairs(p, 6.0)
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     ("name", "overrides"),
     [
@@ -247,6 +259,7 @@ def test_metrics_by_cells_equal_those_by_blocks(name: str, overrides: list[str])
     assert got == want
 
 
+@pytest.mark.fast
 def test_pair_metrics_when_nobody_comes_near() -> None:
     """No pair ever within r_bar: the closest pair is still found (the search widens)."""
     rng = np.random.default_rng(3)
@@ -268,6 +281,7 @@ def test_pair_metrics_when_nobody_comes_near() -> None:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.fast
 def test_unsupported_is_refused_clearly() -> None:
     sc = load_scenario("paper-example-1")
     odd = dataclasses.replace(sc, faults=(Fault(index=0, kind="gremlin"),))
@@ -292,6 +306,7 @@ def _assert_same_result(a: Any, b: Any) -> None:
     assert a.aborted == b.aborted
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     ("name", "overrides", "auto"),
     [
@@ -313,6 +328,7 @@ def test_simulate_engine_each_value_same_bits(name: str, overrides: list[str], a
     _assert_same_result(results["scalar"], results["auto"])
 
 
+@pytest.mark.fast
 def test_the_engine_named_is_the_one_that_ran() -> None:
     """The bits cannot tell the engines apart, their cost can: at N = 200 (20 ticks) the batch
     engine takes about a tenth of the scalar one's CPU time (measured: 0.013 s against 0.13 s,
@@ -333,6 +349,7 @@ def test_the_engine_named_is_the_one_that_ran() -> None:
     assert 3.0 * batch < scalar and 3.0 * auto < scalar, (scalar, batch, auto)
 
 
+@pytest.mark.fast
 def test_simulate_refuses_a_bad_engine_name() -> None:
     with pytest.raises(UserError, match=r"engine 'warp': expected one of auto, scalar, batch"):
         simulate("paper-example-1", overrides=["run.T=0.1"], engine="warp")
@@ -346,6 +363,7 @@ def test_simulate_refuses_a_bad_engine_name() -> None:
         )
 
 
+@pytest.mark.processes
 def test_cli_fast_and_no_fast_give_the_same_numbers(formation: Any) -> None:
     """``--fast`` and ``--no-fast``, the aliases of ``--engine batch`` and ``--engine scalar``."""
     auto = formation("simulate", "ring-20", "--set", "run.T=1.5")

@@ -6,7 +6,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from tests.helpers import formation, no_orphans  # noqa: F401 - no_orphans is an autouse fixture
+
+pytestmark = pytest.mark.processes
 
 
 def test_bench_scale_writes_the_png_and_one_json_line_with_the_documented_keys(

@@ -14,6 +14,8 @@ from formation.analysis.sweep.table import check_expectations, metric_columns, s
 from formation.contract.campaign import Axis, campaign_from_dict, load_campaign, shipped_campaigns
 from formation.contract.errors import CampaignError
 
+pytestmark = pytest.mark.fast
+
 
 def campaign(**table: object) -> object:
     grid = table.pop("grid", {})

@@ -118,6 +118,7 @@ def _summary(res: RunResult) -> str:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.processes
 def test_claim1_example1_collides_without_ca_cp(formation: Any) -> None:
     proc = formation(
         "simulate",
@@ -142,6 +143,7 @@ def test_claim1_example1_collides_without_ca_cp(formation: Any) -> None:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_claim2_example1_no_collision_no_cut(ex1: RunResult) -> None:
     m = ex1.metrics
     assert m.min_pair_distance > 2.0, (
@@ -158,6 +160,7 @@ def test_claim2_example1_no_collision_no_cut(ex1: RunResult) -> None:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_claim3_example1_tracks(ex1: RunResult) -> None:
     m = ex1.metrics
     e_p, e_v = tracking_errors(ex1.trajectory, ex1.scenario)
@@ -175,6 +178,7 @@ def test_claim3_example1_tracks(ex1: RunResult) -> None:
     )
 
 
+@pytest.mark.slow
 def test_claim3_residual_shrinks_with_dt(ex1: RunResult, ex1_half_dt: RunResult) -> None:
     coarse, fine = ex1.metrics, ex1_half_dt.metrics
     ratio_p = fine.final_pos_error / coarse.final_pos_error
@@ -272,6 +276,7 @@ def paper_position_bound(sc: Scenario) -> dict[str, float]:
     }
 
 
+@pytest.mark.fast
 def test_claim4_paper_bound_computed() -> None:
     """V1(0) for Example 2, checked against its parts written out by hand from docs/model.md
     (p0 = v0 = 0, so e_p = p - tau_p(0), e_v = v - tau_v(0))."""
@@ -305,6 +310,7 @@ def test_claim4_paper_bound_computed() -> None:
     assert 842.0 < b["bound"] < 842.5 and 107.5 < b["bound_k3"] < 107.8, b
 
 
+@pytest.mark.slow
 def test_claim4_example2(ex2: RunResult) -> None:
     check_claim4(ex2)
 
@@ -350,6 +356,7 @@ def position_error_peak(res: RunResult) -> dict[str, float]:
     return {"value": float(sum_p[k]), "t": float(res.trajectory.t[k])}
 
 
+@pytest.mark.slow
 def test_claim4_bound_holds_through_the_transient_and_fails_without_its_premises(
     ex2: RunResult,
 ) -> None:
@@ -429,6 +436,7 @@ def two_runs() -> dict[bool, RunResult]:
     }
 
 
+@pytest.mark.fast
 def test_claim5_crafted_pair(two_runs: dict[bool, RunResult]) -> None:
     smooth, hard = two_runs[True], two_runs[False]
     jumps_smooth, jumps_hard = _jumps(smooth), _jumps(hard)
@@ -454,6 +462,7 @@ def test_claim5_crafted_pair(two_runs: dict[bool, RunResult]) -> None:
     assert hard.metrics.max_control_jump > 10 * smooth.metrics.max_control_jump
 
 
+@pytest.mark.slow
 def test_claim5_example1_jump_at_r_out(ex1: RunResult, ex1_hard: RunResult) -> None:
     """On Example 1, followers 1 and 2 enter each other's r_out closing fast: the control jump
     of that tick is several times larger with the hard cut-off than with w_ca."""
@@ -469,6 +478,7 @@ def test_claim5_example1_jump_at_r_out(ex1: RunResult, ex1_hard: RunResult) -> N
     )
 
 
+@pytest.mark.fast
 def test_claim5_ca_magnitude_continuity_across_r_out() -> None:
     law = load_scenario("paper-example-1").law
     hard = load_scenario("paper-example-1", ["control.chattering_free=false"]).law
@@ -485,6 +495,7 @@ def test_claim5_ca_magnitude_continuity_across_r_out() -> None:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_claim6_cp_stress(cp_stress_on: RunResult, cp_stress_off: RunResult) -> None:
     off, on = cp_stress_off.metrics, cp_stress_on.metrics
     R_in = cp_stress_on.scenario.law.R_in
@@ -502,8 +513,22 @@ def test_claim6_cp_stress(cp_stress_on: RunResult, cp_stress_off: RunResult) -> 
     assert on.max_link_length >= R_in, f"with CP max link {on.max_link_length:.4f}"
     assert cp_stress_on.trajectory.link_up.all()
     assert on.final_pos_error < 1.5, f"with CP final pos error {on.final_pos_error:.4f}"
+    # Without CP the cuts are early and short: the links come back in range once the transient
+    # is over, and the formation still converges (the distributed runs of both, over the cuts:
+    # tests/test_faults.py).
+    assert cp_stress_off.trajectory.link_up[-1].all(), (
+        "without CP some link is still cut at the end"
+    )
+    assert off.final_pos_error < 1.5, (
+        f"without CP the formation did not recover: final position error {off.final_pos_error:.3f}"
+    )
+    assert off.max_link_length > 39.0 > on.max_link_length, (
+        off.max_link_length,
+        on.max_link_length,
+    )
 
 
+@pytest.mark.slow
 def test_claim6_example1_links_stay_short_without_cp() -> None:
     """docs/model.md: with the default topology Example 1 does not stretch 1-2, 1-3 past R_out even
     without CP (the paper's Fig. says otherwise; its topology is unknown)."""
@@ -517,6 +542,9 @@ def test_claim6_example1_links_stay_short_without_cp() -> None:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
+# its setup waits for the 60,000-tick run started with the module (ex2_fine allows it 600 s)
+@pytest.mark.timeout(600)
 def test_claim4_example2_fine_dt(ex2_fine: tuple[RunResult, dict[str, Any]]) -> None:
     res, reported = ex2_fine
     assert res.metrics.ticks_done == 60000

@@ -15,12 +15,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from formation.contract.scenario import load_scenario
+from formation.contract.scenario import SCENARIO_DIR, load_scenario
 from formation.contract.trajectory import TRAJECTORY_ARRAYS
 from formation.contract.version import build_info
 from formation.orchestrator import simulate
 from formation.orchestrator.api import BUILD_KEYS, INPUT_KEYS, ROW_KEYS
 from tests import recount as rc
+
+pytestmark = pytest.mark.processes
 
 JSON_KEYS = {
     "ticks_done",
@@ -324,7 +326,7 @@ def faulty_expected(data: Any, cause: str) -> dict[str, Any]:
     checking its link states and its ``active`` mask against their definitions (docs/faults.md:
     range first, then a link fault, then a lost end; a killed follower is out from its kill tick
     until its restart tick). ``cause``: the loss cause as reported (it must name the kill)."""
-    raw = tomllib.loads((Path(__file__).parents[1] / "scenarios" / "cp-stress.toml").read_text())
+    raw = tomllib.loads((SCENARIO_DIR / "cp-stress.toml").read_text())
     taus = [f["tau"] for f in raw["followers"]]
     p = data["p"].tolist()
     K = len(p) - 1

@@ -70,12 +70,14 @@ SHIPPED_SHORT = [
 ]
 
 
+@pytest.mark.fast
 def test_every_shipped_scenario_is_covered_by_an_equality_test() -> None:
     from formation.contract.scenario import shipped_scenarios
 
     assert set(shipped_scenarios()) == {"cp-stress", "faults-crash", *(n for n, _ in SHIPPED_SHORT)}
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize(("name", "overrides"), SHIPPED_SHORT, ids=[n for n, _ in SHIPPED_SHORT])
 def test_run_equals_simulate_bit_for_bit(name: str, overrides: list[str]) -> None:
     ref = simulate(name, overrides=overrides)
@@ -88,6 +90,7 @@ def test_run_equals_simulate_bit_for_bit(name: str, overrides: list[str]) -> Non
         assert res.metrics.link_down_edge_ticks["fault"] > 0, res.metrics.link_down_edge_ticks
 
 
+@pytest.mark.slow
 def test_cli_run_equals_simulate_over_the_full_60_s(tmp_path: Path) -> None:
     """``formation run paper-example-1`` against ``formation simulate``: 6000 ticks, every array
     at every tick to the bit, and every metric of ``simulate --json`` exactly (the wall time and the engine aside)."""
@@ -130,6 +133,7 @@ def test_cli_run_equals_simulate_over_the_full_60_s(tmp_path: Path) -> None:
     assert_same_trajectory(ta, tb)
 
 
+@pytest.mark.fast
 def test_assert_same_trajectory_sees_one_ulp_in_any_array() -> None:
     """The shared comparison covers every field of the trajectory, bit for bit: one ulp (or one
     flipped flag) anywhere fails it, naming the array; so does -0.0 for 0.0 and a field only one
@@ -162,6 +166,7 @@ def test_assert_same_trajectory_sees_one_ulp_in_any_array() -> None:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.processes
 def test_two_concurrent_runs_both_equal_the_reference(tmp_path: Path) -> None:
     """Two ``formation run`` at once (different scenarios, even different dimensions): run ids
     keep their keys apart, so neither drops a message and both equal the reference."""
@@ -291,6 +296,7 @@ class Injector(ReportingThread):
             del live, clock
 
 
+@pytest.mark.processes
 def test_injected_bad_messages_are_dropped_and_counted_and_change_nothing() -> None:
     """Bad messages on the world's, a follower's and a neighbour's keys, among them data on
     neighbour 2's key whose src is not 2: each dropped and counted by the process it reached, for
@@ -321,7 +327,7 @@ def test_injected_bad_messages_are_dropped_and_counted_and_change_nothing() -> N
         scenario, zenoh=ZenohOptions(listen=(endpoint,)), on_started=on_started
     )
     (inj,) = injectors
-    inj.join(timeout=10)
+    inj.join(timeout=30)
     assert not inj.is_alive(), "the injector did not finish"
     assert inj.error is None, f"the injector failed: {inj.error!r}"
     assert inj.at is not None and inj.at < scenario.run.ticks - 100, inj.at
@@ -347,6 +353,7 @@ def test_injected_bad_messages_are_dropped_and_counted_and_change_nothing() -> N
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize(
     "role_args", [["agent", "--id", "1"], ["leader"], ["world"]], ids=["agent", "leader", "world"]
 )
@@ -370,6 +377,7 @@ def test_a_process_without_its_orchestrator_exits_3_naming_it(role_args: list[st
     assert 1.0 <= took < 15, took
 
 
+@pytest.mark.processes
 def test_run_with_a_tiny_join_timeout_exits_3_naming_the_missing(tmp_path: Path) -> None:
     res = formation(
         "run",
@@ -394,12 +402,15 @@ def test_run_with_a_tiny_join_timeout_exits_3_naming_the_missing(tmp_path: Path)
     assert "0.05 s" in res.stderr and "recorder" in res.stderr, res.stderr
 
 
+@pytest.mark.processes
 def test_a_follower_that_cannot_link_to_its_neighbours_stops_the_run_at_join_naming_both(
     tmp_path: Path,
 ) -> None:
     """Follower 5 started by hand with only the orchestrator's and the world's endpoints (not its
     neighbours' 3 and 4, which the run hands out): it joins the world, but no neighbour link comes
-    up; the run stops at join with exit 3, one line naming both followers of a link."""
+    up; the run stops at join with exit 3, one line naming both followers of a link. Deadlines
+    for a loaded machine (16 s each): the followers give up on their neighbours' links at three
+    quarters of theirs, from their own start, a quarter of it (4 s) before the run's."""
     port = star_port()
     endpoint = listen_endpoint(port)
     run_id = f"nolink-{os.getpid()}-{int(time.monotonic() * 1000) % 100000}"
@@ -417,7 +428,7 @@ def test_a_follower_that_cannot_link_to_its_neighbours_stops_the_run_at_join_nam
             "--manual",
             "5",
             "--join-timeout",
-            "4",
+            "16",
             "--no-record",
         ],
         stdout=subprocess.DEVNULL,
@@ -439,7 +450,7 @@ def test_a_follower_that_cannot_link_to_its_neighbours_stops_the_run_at_join_nam
             listen_endpoint(port + 1),
             "--no-gossip",
             "--join-timeout",
-            "4",
+            "16",
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
@@ -494,6 +505,7 @@ def _run_roles(pid: int) -> list[str]:
     return sorted(c.role for c in children_of(pid) if c.role in ("world", "leader", "agent"))
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize(
     ("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"]
 )
@@ -517,7 +529,8 @@ def test_a_signal_stops_the_run_and_every_child(sig: int, code: int, tmp_path: P
         pids = [c.pid for c in children_of(p.pid)]  # the recorder too, when it records
         start = time.monotonic()
         os.killpg(p.pid, sig)  # what a terminal's Ctrl-C does: the orchestrator's process group
-        _, err = p.communicate(timeout=10)
+        # the deadline of its exit holds on a loaded machine; how soon it came is asserted below
+        _, err = p.communicate(timeout=60)
         took = time.monotonic() - start
     finally:
         if p.poll() is None:
@@ -535,6 +548,7 @@ def test_a_signal_stops_the_run_and_every_child(sig: int, code: int, tmp_path: P
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("n", [5, 20, 50])
 def test_bench_grid_formations_are_valid_connected_scenarios(n: int) -> None:
     from formation.contract.scenario import scenario_from_dict
@@ -545,6 +559,7 @@ def test_bench_grid_formations_are_valid_connected_scenarios(n: int) -> None:
     assert len(sc.topology.edges) >= n - 1  # validation also checked it is connected
 
 
+@pytest.mark.processes
 def test_bench_runs_the_floor_and_a_real_run_and_prints_one_json_line() -> None:
     res = formation("bench", "--n", "2", "--ticks", "60", "--json", timeout_s=120)
     assert "Traceback" not in res.stderr, res.stderr

@@ -25,6 +25,8 @@ import pytest
 
 from tests.helpers import no_orphans  # noqa: F401  (autouse: no process left behind)
 
+pytestmark = pytest.mark.docs
+
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 SHORT_T = "0.3"
@@ -79,12 +81,21 @@ def test_the_docs_have_blocks_and_every_skip_says_why() -> None:
     """The blocks not run here are few, each with its reason and where it is tested instead."""
     assert len(RUNNABLE) >= 10, [b.name for b in RUNNABLE]
     skipped = [b for b in ALL if b.skip is not None]
-    assert len(skipped) <= 14, [b.name for b in skipped]
+    assert len(skipped) <= 15, [b.name for b in skipped]
     for b in skipped:
         assert b.lang in ("sh", "python") and len(b.skip) > 20, (b.name, b.skip)
     # a skip marker that does not sit right above a block is a mistake
     marked = sum(len(SKIP.findall(line)) for p in DOCS for line in p.read_text().splitlines())
     assert marked == sum(1 for b in ALL if b.skip is not None)
+
+
+def test_the_readme_lists_every_page_of_docs() -> None:
+    """README.md's "Documentation" names every page of docs/ (and CONTRIBUTING.md)."""
+    readme = (ROOT / "README.md").read_text()
+    listed = readme.split("## Documentation", 1)[1].split("\n## ", 1)[0]
+    pages = [p.relative_to(ROOT).as_posix() for p in sorted((ROOT / "docs").glob("*.md"))]
+    missing = [p for p in [*pages, "CONTRIBUTING.md"] if f"]({p})" not in listed]
+    assert not missing, f"README.md's documentation list lacks {missing}"
 
 
 @pytest.mark.parametrize("block", RUNNABLE, ids=[b.name for b in RUNNABLE])

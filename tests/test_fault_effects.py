@@ -338,6 +338,7 @@ def check_noise(traj: Trajectory, boxes: Boxes, r_bar: float) -> None:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("kind", list(FAULTS))
 def test_each_fault_alone_changes_the_run_from_its_first_effect_on(
     kind: str, clean: Trajectory
@@ -373,6 +374,7 @@ def test_each_fault_alone_changes_the_run_from_its_first_effect_on(
                 ), (k, i)
 
 
+@pytest.mark.fast
 def test_every_fault_together_leaves_the_run_alone_before_the_first(
     ref_all: Any, clean: Trajectory
 ) -> None:
@@ -384,6 +386,7 @@ def test_every_fault_together_leaves_the_run_alone_before_the_first(
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.processes
 def test_the_distributed_run_got_the_reference_inboxes(ref_all: Any, dist_all: Any) -> None:
     _sc, ref, ref_boxes = ref_all
     traj, boxes, _info = dist_all
@@ -396,6 +399,7 @@ def test_the_distributed_run_got_the_reference_inboxes(ref_all: Any, dist_all: A
             )
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("which", ["reference", "distributed"])
 def test_link_faults_down_their_links_inside_their_windows_only(
     which: str, ref_all: Any, dist_all: Any
@@ -403,6 +407,7 @@ def test_link_faults_down_their_links_inside_their_windows_only(
     check_link_states(both(ref_all, dist_all, which)[0])
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("which", ["reference", "distributed"])
 def test_a_delayed_link_carries_the_data_of_n_ticks_before(
     which: str, ref_all: Any, dist_all: Any
@@ -410,6 +415,7 @@ def test_a_delayed_link_carries_the_data_of_n_ticks_before(
     check_delay(*both(ref_all, dist_all, which))
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("which", ["reference", "distributed"])
 def test_noise_has_the_fault_sigma_inside_its_window_and_none_outside(
     which: str, ref_all: Any, dist_all: Any
@@ -422,6 +428,7 @@ def test_noise_has_the_fault_sigma_inside_its_window_and_none_outside(
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.fast
 def test_kill_restart_and_freeze_in_the_reference() -> None:
     """What the reference models (docs/faults.md, tick by tick); the processes are checked below."""
     faults = [
@@ -451,6 +458,7 @@ def test_kill_restart_and_freeze_in_the_reference() -> None:
     assert [(x["follower"], x["tick"]) for x in res.metrics.followers_rejoined] == [(4, 150)]
 
 
+@pytest.mark.processes
 def test_a_kill_is_a_sigkill_at_its_tick_and_a_restart_a_new_process(tmp_path: Path) -> None:
     """``formation run`` paced at real time (10 ms a tick), watched from outside: /proc for the
     pids, this test's own Zenoh subscriber for the ticks (follower 1's inboxes), the orchestrator's

@@ -103,7 +103,7 @@ def rest_of_stderr(proc: subprocess.Popen[str], timeout: float) -> str:
     proc.wait(timeout=timeout)
     out = []
     while True:
-        line = proc._lines.get(timeout=5)
+        line = proc._lines.get(timeout=30)
         if line is None:
             return "".join(out)
         out.append(line)
@@ -119,7 +119,7 @@ def start_run(args: list[str], run_id: str) -> subprocess.Popen[str]:
     )
 
 
-def assert_no_orphans(run_id: str, timeout: float = 5.0) -> None:
+def assert_no_orphans(run_id: str, timeout: float = 30.0) -> None:
     wait_for(lambda: not processes_of(run_id), timeout, f"every process of run {run_id} to exit")
 
 
@@ -158,12 +158,19 @@ def loop_wall_s(res) -> float:
 # ---- CP under the range model ---------------------------------------------------------------
 
 
+# cp-stress's range cuts (without CP) all fall in its first 5 s (ticks 134 to 385; 876 edge-ticks,
+# the whole run's): the distributed runs are cut there. Over the full 60 s (the links back in
+# range, the formation recovered): tests/test_claims.py, test_claim6_cp_stress, on the reference.
+CP_STRESS_CUT = ["run.T=5"]
+
+
+@pytest.mark.processes
 def test_cp_stress_distributed_range_cuts_without_cp_and_none_with_cp():
-    without = run("cp-stress", overrides=["control.cp=false"])
-    with_cp = run("cp-stress")
+    without = run("cp-stress", overrides=["control.cp=false", *CP_STRESS_CUT])
+    with_cp = run("cp-stress", overrides=CP_STRESS_CUT)
     # Both equal the reference to the bit, every array and every metric.
     for res, overrides in ((without, ["control.cp=false"]), (with_cp, [])):
-        ref = simulate("cp-stress", overrides=overrides)
+        ref = simulate("cp-stress", overrides=[*overrides, *CP_STRESS_CUT])
         assert_same_trajectory(res.trajectory, ref.trajectory)
         assert res.metrics == ref.metrics, (overrides, res.metrics, ref.metrics)
         assert res.info["messages_dropped"] == 0, res.info["messages_dropped_by_cause"]
@@ -177,15 +184,12 @@ def test_cp_stress_distributed_range_cuts_without_cp_and_none_with_cp():
     )
     assert m1.collision_ticks == 0, f"with CP {m1.collision_ticks} collision ticks"
     assert m1.max_link_length < 39.0, f"with CP the longest link was {m1.max_link_length:.3f}"
-    # How the formation fares after the cuts: the links come back in range once the transient is
-    # over, and the formation still converges (the cuts are early and short here).
+    # the cuts are early and short: by the end of the cut run every link is back in range
     assert without.trajectory.link_up[-1].all(), "without CP some link is still cut at the end"
-    assert m0.final_pos_error < 1.5, (
-        f"without CP the formation did not recover: final position error {m0.final_pos_error:.3f}"
-    )
     assert m0.max_link_length > 39.0 > m1.max_link_length
 
 
+@pytest.mark.slow
 def test_cp_permanent_cut_without_cp_kept_with_cp():
     without = simulate("cp-permanent", overrides=["control.cp=false"])
     with_cp = simulate("cp-permanent")
@@ -221,6 +225,7 @@ LINK_FAULTS = [
 ]
 
 
+@pytest.mark.slow
 def test_seeded_random_faults_reproduce_bit_for_bit_and_depend_on_the_seed():
     a = simulate("faults-loss", overrides=["run.T=10"])
     b = simulate("faults-loss", overrides=["run.T=10"])
@@ -235,6 +240,7 @@ def test_seeded_random_faults_reproduce_bit_for_bit_and_depend_on_the_seed():
     assert 0.25 < share < 0.45, f"{share:.3f} of the edge-ticks were lost"
 
 
+@pytest.mark.processes
 def test_distributed_run_equals_reference_with_every_link_fault(tmp_path):
     overrides = ["run.T=3"]
     ref = simulate("paper-example-2", overrides=overrides, faults=LINK_FAULTS)
@@ -248,6 +254,7 @@ def test_distributed_run_equals_reference_with_every_link_fault(tmp_path):
     assert dist.info["messages_dropped"] == 0
 
 
+@pytest.mark.processes
 def test_same_seed_same_trajectory_file_twice(tmp_path):
     files = []
     for n in range(2):
@@ -281,6 +288,7 @@ def test_same_seed_same_trajectory_file_twice(tmp_path):
         assert np.array_equal(files[0][name], files[1][name]), f"{name} differs between two runs"
 
 
+@pytest.mark.slow
 def test_partition_estimates_diverge_then_reconverge():
     res = simulate("faults-partition", overrides=["run.T=30"])
     err = estimator_errors(res.trajectory)
@@ -303,6 +311,7 @@ def test_partition_estimates_diverge_then_reconverge():
 # ---- dead and frozen processes ----------------------------------------------------------------
 
 
+@pytest.mark.processes
 def test_kill_fault_under_abort_ends_the_run_with_code_4_and_the_message():
     run_id = new_id("kill-abort")
     proc = start_run(
@@ -318,6 +327,7 @@ def test_kill_fault_under_abort_ends_the_run_with_code_4_and_the_message():
     assert_no_orphans(run_id)
 
 
+@pytest.mark.processes
 def test_kill_by_hand_abort_ends_within_3_s_and_continue_completes():
     # abort: kill follower 2 by hand while the run goes
     run_id = new_id("hand-abort")
@@ -327,7 +337,7 @@ def test_kill_by_hand_abort_ends_within_3_s_and_continue_completes():
         pid = child_pid(run_id, ["formation.agent", "--id", "2"])
         os.kill(pid, signal.SIGKILL)
         killed_at = time.monotonic()
-        err = rest_of_stderr(proc, timeout=10)
+        err = rest_of_stderr(proc, timeout=60)  # how soon: asserted below
         took = time.monotonic() - killed_at
     finally:
         proc.kill()
@@ -356,6 +366,7 @@ def test_kill_by_hand_abort_ends_within_3_s_and_continue_completes():
     assert_no_orphans(run_id)
 
 
+@pytest.mark.processes
 def test_kill_restart_and_freezes_under_continue_equal_the_reference():
     overrides = ["run.T=4", "run.on_agent_loss=continue", "run.loss_deadline_s=0.5"]
     faults = [
@@ -376,6 +387,7 @@ def test_kill_restart_and_freezes_under_continue_equal_the_reference():
     assert np.all(dist.trajectory.u[300:, 4] == 0.0)
 
 
+@pytest.mark.processes
 def test_short_freeze_only_slows_the_run():
     """Seen from outside: follower 3's process stopped (/proc state T) for the freeze's 0.3 s,
     the tick loop at least that long; and not a number changed."""
@@ -393,6 +405,7 @@ def test_short_freeze_only_slows_the_run():
     assert loop_wall_s(frozen) >= 0.3 - 0.01, f"the tick loop took {loop_wall_s(frozen):.3f} s"
 
 
+@pytest.mark.processes
 def test_freeze_past_the_deadline_under_abort_is_a_loss():
     with pytest.raises(RunFailed) as info:
         run(
@@ -404,6 +417,7 @@ def test_freeze_past_the_deadline_under_abort_is_a_loss():
     assert "follower 3 lost at tick 100" in str(info.value) and "frozen" in str(info.value)
 
 
+@pytest.mark.processes
 def test_a_frozen_leader_running_ahead_only_slows_the_run():
     """The leader holds the world 17-32 ticks ahead (docs/architecture.md): a freeze shorter than
     the deadline costs time, never a number, even when the world runs out of leader states."""
@@ -420,6 +434,7 @@ def test_a_frozen_leader_running_ahead_only_slows_the_run():
     assert loop_wall_s(frozen) >= 0.6 - 0.01, f"the tick loop took {loop_wall_s(frozen):.3f} s"
 
 
+@pytest.mark.processes
 def test_a_killed_leader_stops_the_run_at_once_however_far_ahead_it_was():
     with pytest.raises(RunFailed) as info:
         run("paper-example-1", overrides=["run.T=20"], faults=["kill role=leader t=1"])
@@ -431,6 +446,7 @@ def test_a_killed_leader_stops_the_run_at_once_however_far_ahead_it_was():
     assert 100 <= tick < 132, message
 
 
+@pytest.mark.processes
 def test_killing_the_world_or_the_orchestrator_leaves_no_orphans():
     for victim in ("world", "orchestrator"):
         run_id = new_id(f"kill-{victim}")
@@ -440,15 +456,16 @@ def test_killing_the_world_or_the_orchestrator_leaves_no_orphans():
             pid = proc.pid if victim == "orchestrator" else child_pid(run_id, ["formation.world"])
             os.kill(pid, signal.SIGKILL)
             if victim == "world":
-                err = rest_of_stderr(proc, timeout=10)
+                err = rest_of_stderr(proc, timeout=60)
                 assert proc.returncode not in (0, None), err
                 assert "the world exited" in err, err
-            assert_no_orphans(run_id, timeout=5.0)
+            assert_no_orphans(run_id)
         finally:
             proc.kill()
             proc.wait(timeout=5)
 
 
+@pytest.mark.processes
 def test_bad_fault_flag_is_one_clear_line():
     proc = subprocess.run(
         [*FORMATION, "simulate", "--fault", "cut link=1-4 t0=1"],

@@ -22,6 +22,8 @@ import pytest
 
 from tests.helpers import FORMATION, ProcWatch, Watched, no_orphans, wait_for  # noqa: F401 (fixture)
 
+pytestmark = pytest.mark.processes
+
 DEADLINE_S = 2.0  # run.loss_deadline_s, the default
 T = 6.0
 FREEZE_AFTER_S = 1.0  # after tick 0
@@ -137,7 +139,7 @@ def test_nothing_outlives_a_killed_orchestrator_not_even_a_stopped_process(
             children = {w.pid for w in watch.seen.values()}
             frozen = watch.find(role, 1 if role == "agent" else None)[0]
             os.kill(frozen.pid, signal.SIGSTOP)
-            wait_for(lambda: frozen.changes[-1][2] == "T", 5, f"the {role} to be stopped")
+            wait_for(lambda: frozen.changes[-1][2] == "T", 30, f"the {role} to be stopped")
             orch.kill()
             orch.wait(timeout=10)
             killed_at = time.monotonic()

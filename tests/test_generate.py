@@ -73,6 +73,7 @@ def _check_promises(raw: dict[str, Any]) -> None:
     assert sc.leader.input.kind == "zero" and any(x != 0 for x in sc.leader.v)
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     ("n", "shape", "topology", "dim", "extra"),
     [
@@ -107,6 +108,7 @@ def test_generated_scenarios_keep_their_promises(
             ]
 
 
+@pytest.mark.fast
 def test_one_grid_lattice_and_what_each_grid_builds_on_it() -> None:
     """``grid_lattice`` is the one point lattice (row by row, x fastest; side = the smallest
     with side^dim >= n) and ``grid_edges`` its edges (per point, its lower neighbour along x
@@ -157,6 +159,7 @@ def test_one_grid_lattice_and_what_each_grid_builds_on_it() -> None:
         assert all(abs(p - t) <= 1.0 for p, t in zip(f["p"], f["tau"], strict=False))
 
 
+@pytest.mark.fast
 def test_seed_changes_the_start_not_the_formation() -> None:
     a = generate(30, "grid", "k-nearest:3", 2, seed=1)
     b = generate(30, "grid", "k-nearest:3", 2, seed=1)
@@ -166,6 +169,7 @@ def test_seed_changes_the_start_not_the_formation() -> None:
     assert [f["p"] for f in a.raw["followers"]] != [f["p"] for f in c.raw["followers"]]
 
 
+@pytest.mark.fast
 def test_fmt_float_round_trips() -> None:
     rng = np.random.default_rng(0)
     values = list(rng.standard_normal(200) * 10.0 ** rng.integers(-20, 20, 200)) + [
@@ -184,6 +188,7 @@ def test_fmt_float_round_trips() -> None:
         )  # -0.0 as 0.0
 
 
+@pytest.mark.fast
 def test_delaunay_of_a_lattice() -> None:
     """A 6 x 6 lattice: its 60 lattice edges and one diagonal per cell (25), no sliver."""
     pts = shape_offsets("grid", 36, 2, 8.0)
@@ -193,6 +198,7 @@ def test_delaunay_of_a_lattice() -> None:
     assert np.allclose(lengths[:60], 8.0) and np.allclose(lengths[60:], 8.0 * math.sqrt(2))
 
 
+@pytest.mark.fast
 def test_3d_delaunay_falls_back_to_knn_and_says_so() -> None:
     gen = generate(27, "grid", "delaunay", 3)
     assert gen.topology_used == "k-nearest:6"
@@ -200,6 +206,7 @@ def test_3d_delaunay_falls_back_to_knn_and_says_so() -> None:
     assert any(line.startswith("# Note: delaunay in 3-D") for line in gen.text.splitlines())
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
@@ -232,6 +239,7 @@ def test_impossible_requests_fail_clearly(kwargs: dict[str, Any], match: str) ->
         generate(**kwargs)
 
 
+@pytest.mark.processes
 def test_cli_new_writes_a_file_and_fails_with_exit_2(formation: Any, tmp_path: Path) -> None:
     out = tmp_path / "big.toml"
     proc = formation(
@@ -268,6 +276,7 @@ def test_cli_new_writes_a_file_and_fails_with_exit_2(formation: Any, tmp_path: P
     assert "not inside R_t = 32" in lines[0]
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("name", ["ring-20", "sphere-50-3d"])
 def test_shipped_generated_scenarios_are_what_their_command_writes(
     formation: Any, name: str, tmp_path: Path
@@ -301,6 +310,7 @@ def test_the_one_toml_writer_writes_each_shipped_generated_file_byte_for_byte(na
     assert dump_scenario(tomllib.loads(text), header, rows_per_line=EDGES_PER_LINE) == text
 
 
+@pytest.mark.processes
 def test_generated_file_runs_with_formation_simulate(formation: Any, tmp_path: Path) -> None:
     out = tmp_path / "g.toml"
     gen = generate(40, "grid", "delaunay", 2, T=1.0)
@@ -315,6 +325,7 @@ def test_generated_file_runs_with_formation_simulate(formation: Any, tmp_path: P
     )
 
 
+@pytest.mark.processes
 def test_generated_scenario_runs_distributed_equal_to_the_reference() -> None:
     """``formation run`` (10 processes over Zenoh) of a generated 8-follower scenario."""
     from formation.orchestrator.api import run
@@ -332,6 +343,7 @@ def test_generated_scenario_runs_distributed_equal_to_the_reference() -> None:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_ring_20_no_collision_no_cut_with_ca_and_cp() -> None:
     """The shipped ring-20 (a generated 20-follower ring; 8 neighbour pairs start in each other's
     slots and must pass each other): over the full 60 s, with CA and CP on, no pair ever closer
@@ -346,6 +358,7 @@ def test_ring_20_no_collision_no_cut_with_ca_and_cp() -> None:
     assert off.collision_ticks > 0 and off.min_pair_distance < 2 * R
 
 
+@pytest.mark.slow
 def test_3d_swarm_of_20_no_collision_no_cut() -> None:
     gen = generate(
         20,
@@ -368,6 +381,7 @@ def test_3d_swarm_of_20_no_collision_no_cut() -> None:
     assert off.collision_ticks > 0
 
 
+@pytest.mark.processes
 def test_ring_20_distributed_equals_the_reference() -> None:
     """``formation run`` of the shipped ring-20 (22 processes over Zenoh) over the first 2 s,
     when the swapped pairs pass each other under CA: equal to the reference bit for bit."""

@@ -30,6 +30,8 @@ from formation.agent.law import (
 )
 from formation.contract.scenario import LawParams
 
+pytestmark = pytest.mark.fast
+
 LAW = LawParams(
     dim=2,
     dt=0.01,

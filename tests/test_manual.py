@@ -22,6 +22,8 @@ from formation.orchestrator.placement import MANUAL_JOIN_TIMEOUT_S, join_deadlin
 from tests.helpers import FORMATION, no_orphans, star_port  # noqa: F401 (fixture)
 from tests.helpers import hand_command as printed_hand_command
 
+pytestmark = pytest.mark.processes
+
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "multi-host.md"
 
 
@@ -200,8 +202,10 @@ def test_a_hand_started_follower_that_never_comes_is_named_not_its_neighbours(
 ) -> None:
     """Follower 5 is never started: its neighbours 3 and 4 give up on its token first (at three
     quarters of the deadline, exit 3), but the cause is that 5 never joined, so the run names 5
-    (and says who gave up waiting for it), not a link between them, and exits 3."""
-    run = Run(tmp_path, "--no-record", "--join-timeout", "4")
+    (and says who gave up waiting for it), not a link between them, and exits 3. The deadline
+    (16 s) leaves 3 and 4 a quarter of it, 4 s, to start on a loaded machine: they give up three
+    quarters of it after their own start, which must come before the run's deadline."""
+    run = Run(tmp_path, "--no-record", "--join-timeout", "16")
     runs.append(run)
     run.hand_command()  # printed, and never run
     _out, err = run.finish()
@@ -214,7 +218,7 @@ def test_a_hand_started_follower_that_never_comes_is_named_not_its_neighbours(
         and "the processes' logs" not in ln
     ]
     assert len(lines) == 1, err
-    assert "not joined after 4 s: agent 5 (started by hand) (endpoints tried" in lines[0], lines[0]
+    assert "not joined after 16 s: agent 5 (started by hand) (endpoints tried" in lines[0], lines[0]
     assert "agent 3 gave up waiting for its neighbour 5" in lines[0], lines[0]
     assert "agent 4 gave up waiting for its neighbour 5" in lines[0], lines[0]
     assert "cannot hear each other" not in lines[0] and "Traceback" not in err, lines[0]

@@ -25,6 +25,8 @@ from formation.analysis.metrics import connected_ticks, tracking_errors
 from formation.recorder.metrics import LAYOUT, METRICS_SCHEMA_NAME, METRICS_TOPIC
 from tests.helpers import FORMATION, no_orphans  # noqa: F401  (no_orphans: autouse)
 
+pytestmark = pytest.mark.processes
+
 RUN = (
     "paper-example-1",
     "--set",

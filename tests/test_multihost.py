@@ -42,7 +42,13 @@ from tests import netns
 from tests.helpers import all_processes, proc_info
 
 REASON = netns.unavailable()
-pytestmark = pytest.mark.skipif(REASON is not None, reason=f"multi-host test: {REASON}")
+pytestmark = [
+    pytest.mark.multihost,
+    pytest.mark.skipif(REASON is not None, reason=f"multi-host test: {REASON}"),
+    # a run over SSH across three namespaces waits up to 240 s for its end (and the first test
+    # sets up the hosts: sshd, keys, namespaces)
+    pytest.mark.timeout(360),
+]
 
 PY = sys.executable
 PORT = 7447

@@ -54,6 +54,8 @@ from tests.test_cli_simulate import (
 )
 from tests.test_law import LAW
 
+pytestmark = pytest.mark.fast
+
 E1 = 1.0 - math.exp(-1.0)  # 1 - e^-1, the (1 - exp(-rho)) factor at rho = 1
 
 

@@ -21,6 +21,8 @@ from formation.contract.trajectory import Trajectory
 from formation.orchestrator import simulate
 from tests.helpers import FORMATION, assert_same_trajectory, no_orphans  # noqa: F401  (autouse)
 
+pytestmark = pytest.mark.processes
+
 OVERRIDES = ["run.T=3"]
 
 

@@ -42,6 +42,7 @@ def _loop() -> NodeLoop:
     return NodeLoop(events=EventQueue())
 
 
+@pytest.mark.fast
 def test_run_until_hands_every_input_to_its_handler_until_ready() -> None:
     loop = _loop()
     got: list[tuple[str, bytes]] = []
@@ -55,6 +56,7 @@ def test_run_until_hands_every_input_to_its_handler_until_ready() -> None:
     assert got[-1] == ("k4", b"\x04")
 
 
+@pytest.mark.fast
 def test_a_deadline_says_what_was_waited_for_or_is_handed_to_the_role() -> None:
     loop = _loop()
     start = time.monotonic()
@@ -66,6 +68,7 @@ def test_a_deadline_says_what_was_waited_for_or_is_handed_to_the_role() -> None:
     assert called == [True]  # and the wait ended there
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("path", ["plain", "with a timer"])
 def test_an_idle_deadline_restarts_with_every_input(path: str) -> None:
     """A peer sends an input every 0.05 s for 1.5 s: a 1 s idle deadline never passes, a 1 s
@@ -100,6 +103,7 @@ def test_an_idle_deadline_restarts_with_every_input(path: str) -> None:
         wait(idle=False)
 
 
+@pytest.mark.fast
 def test_a_watched_token_that_vanishes_ends_the_node_and_names_its_role() -> None:
     loop = _loop()
     seen: list[tuple[str, bool]] = []
@@ -121,6 +125,7 @@ def test_a_watched_token_that_vanishes_ends_the_node_and_names_its_role() -> Non
     loop.run_until(lambda: not loop.present, 5.0, "the orchestrator to go")  # the normal end now
 
 
+@pytest.mark.fast
 def test_a_watched_token_with_a_grace_may_come_back_in_time() -> None:
     loop = _loop()
     loop.queue.push(ALIVE, "r/alive/orchestrator", b"put")
@@ -136,11 +141,13 @@ def test_a_watched_token_with_a_grace_may_come_back_in_time() -> None:
     assert 0.3 <= time.monotonic() - start < 3.0
 
 
+@pytest.mark.fast
 def test_a_wait_without_a_deadline_needs_a_watched_peer() -> None:
     with pytest.raises(ValueError, match="without a deadline"):
         _loop().run_until(lambda: False, None, "forever")
 
 
+@pytest.mark.fast
 def test_a_stop_request_ends_any_wait_and_a_last_drain_takes_the_rest() -> None:
     loop = _loop()
     got: list[str] = []
@@ -156,6 +163,7 @@ def test_a_stop_request_ends_any_wait_and_a_last_drain_takes_the_rest() -> None:
     assert got == ["1", "2"] and loop.stopped == 130
 
 
+@pytest.mark.fast
 def test_timers_run_while_waiting_and_a_time_dependent_ready_is_seen() -> None:
     loop = _loop()
     calls: list[float] = []
@@ -172,6 +180,7 @@ def test_timers_run_while_waiting_and_a_time_dependent_ready_is_seen() -> None:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.processes
 def test_the_batched_queue_delivers_every_sample_in_order_and_wakes_at_a_stop() -> None:
     endpoint = listen_endpoint(free_port())
     with open_session(ZenohOptions(listen=(endpoint,), gossip=False)) as session:
@@ -411,6 +420,7 @@ def _messages_in(path: Path, topic: str) -> int:
     return count
 
 
+@pytest.mark.processes
 def test_the_recorder_flushes_while_it_waits_and_ends_when_its_orchestrator_leaves(
     recorder: Any,
 ) -> None:
@@ -434,6 +444,7 @@ def test_the_recorder_flushes_while_it_waits_and_ends_when_its_orchestrator_leav
     assert summary["received_by_key"] == {"events": 1} and summary["messages_lost"] == 0
 
 
+@pytest.mark.processes
 def test_the_recorder_without_an_orchestrator_ends_at_the_join_deadline(recorder: Any) -> None:
     r = recorder(join_timeout=1.0)
     r.wait_listening()
@@ -442,6 +453,7 @@ def test_the_recorder_without_an_orchestrator_ends_at_the_join_deadline(recorder
     assert summary["note"] == want
 
 
+@pytest.mark.processes
 def test_a_sigterm_ends_the_recorder_with_a_closed_log(recorder: Any) -> None:
     from mcap.reader import make_reader
 

@@ -52,6 +52,8 @@ from formation.world.node import WorldNode
 from formation.world.tick import close_tick, open_tick, run_ticks
 from tests.helpers import assert_same_trajectory
 
+pytestmark = pytest.mark.fast
+
 
 @pytest.fixture(scope="module")
 def ex1() -> Scenario:

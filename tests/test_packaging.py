@@ -40,6 +40,7 @@ def tree_packages() -> set[str]:
     return out
 
 
+@pytest.mark.lint  # a check of the checkout itself (its links): not of a staged copy (docs/testing.md)
 def test_every_package_of_the_tree_is_found_under_the_one_import_name() -> None:
     conf = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     found = set(find_packages(str(ROOT), include=conf["packages"]["find"]["include"]))

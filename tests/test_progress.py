@@ -8,6 +8,8 @@ import pytest
 
 from formation.cli.progress import ProgressDisplay
 
+pytestmark = pytest.mark.fast
+
 
 def test_rich_progress_draws_on_stderr(capsys: pytest.CaptureFixture[str]) -> None:
     import rich.progress  # noqa: F401  (the progress extra, in [test]; the fallback is below)

@@ -105,6 +105,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     }
 
 
+@pytest.mark.processes
 def test_run_records_by_default_and_prints_the_path_and_the_next_command(
     recorded: dict[str, Any],
 ) -> None:
@@ -123,6 +124,7 @@ def test_run_records_by_default_and_prints_the_path_and_the_next_command(
     assert recorded["summary"]["recording"].endswith(str(rel))
 
 
+@pytest.mark.processes
 def test_log_holds_every_message_the_run_sent(recorded: dict[str, Any]) -> None:
     from mcap.reader import make_reader
 
@@ -161,6 +163,7 @@ def test_log_holds_every_message_the_run_sent(recorded: dict[str, Any]) -> None:
             assert got == list(range(len(got))), topic  # numbered from 0, none missing
 
 
+@pytest.mark.processes
 def test_metadata_holds_the_scenario_and_the_versions(recorded: dict[str, Any]) -> None:
     from mcap.reader import make_reader
 
@@ -175,6 +178,7 @@ def test_metadata_holds_the_scenario_and_the_versions(recorded: dict[str, Any]) 
     assert json.loads(meta["formation.recording"]["json"])["messages_lost"] == 0
 
 
+@pytest.mark.processes
 def test_recorded_run_equals_the_reference_bit_for_bit(recorded: dict[str, Any]) -> None:
     ref = simulate_reference(load_scenario("paper-example-1", [f"run.T={T}"]))
     assert_same_trajectory(Trajectory.load(recorded["cwd"] / "traj.npz"), ref)
@@ -183,6 +187,7 @@ def test_recorded_run_equals_the_reference_bit_for_bit(recorded: dict[str, Any])
     assert events == []
 
 
+@pytest.mark.processes
 def test_scene_channels_decode_from_the_descriptors_in_the_file(recorded: dict[str, Any]) -> None:
     frames = scene_messages(recorded["log"], "/scene/swarm")
     # at least 30 frames per simulated second (every 3rd tick at dt = 0.01), and the last tick
@@ -215,6 +220,7 @@ def test_scene_channels_decode_from_the_descriptors_in_the_file(recorded: dict[s
     )
 
 
+@pytest.mark.processes
 def test_a_sigkilled_recorder_leaves_a_log_that_log_recover_repairs(tmp_path: Path) -> None:
     """SIGKILL the recorder mid-run: the run goes on and exits 5 (recording incomplete); the
     damaged file is refused with a hint, `formation log recover` writes a valid file, and it
@@ -371,6 +377,7 @@ def _wait_for_recorder(parent: int, run_id: str, timeout_s: float = 30.0) -> int
     pytest.fail("no recorder process appeared")
 
 
+@pytest.mark.processes
 def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> None:
     """A bye claiming more messages than arrived is a loss: the summary says so, exit code 5."""
     run_id = f"loss-{uuid.uuid4().hex[:8]}"
@@ -432,6 +439,7 @@ def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> N
     _no_process_with(run_id)
 
 
+@pytest.mark.processes
 def test_direct_subscription_records_the_same_messages(
     recorded: dict[str, Any], tmp_path: Path
 ) -> None:
@@ -479,6 +487,7 @@ def _core(tmp_path: Path) -> RecorderCore:
     return RecorderCore(Keys("unit"), sc, out=tmp_path / "unit.mcap")
 
 
+@pytest.mark.fast
 def test_recorder_counts_gaps_tails_and_restarts(tmp_path: Path) -> None:
     core = _core(tmp_path)
     out = "formation/unit/agent/3/out"
@@ -499,6 +508,7 @@ def test_recorder_counts_gaps_tails_and_restarts(tmp_path: Path) -> None:
     core.finish()
 
 
+@pytest.mark.fast
 def test_world_state_round_trip() -> None:
     rng = np.random.default_rng(1)
     p, v, ph, vh = (rng.normal(size=(4, 3)) for _ in range(4))

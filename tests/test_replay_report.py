@@ -27,6 +27,8 @@ from formation.simulation.reference import simulate_reference
 from tests.helpers import FORMATION, assert_same_trajectory, free_port, no_orphans, zenoh_session  # noqa: F401
 from tests.log_helpers import nothing_left  # noqa: F401
 
+pytestmark = pytest.mark.processes
+
 T = 2.0
 
 
@@ -312,17 +314,27 @@ def _bad_files(tmp: Path, good: Path) -> dict[str, Path]:
     "command", [("info",), ("report",), ("replay", "--speed", "0"), ("replay", "--verify")]
 )
 def test_unreadable_files_get_one_line_and_exit_code_2(
-    run_log: dict[str, Any], tmp_path: Path, command: tuple[str, ...]
+    run_log: dict[str, Any],
+    tmp_path: Path,
+    capfd: pytest.CaptureFixture[str],
+    command: tuple[str, ...],
 ) -> None:
+    """In-process, through the CLI's entry point (``formation.cli.main.main``, which the console
+    script calls): its exit code and what reached the process's stdout and stderr; an exception
+    escaping it fails the test as a traceback would."""
+    from formation.cli.main import main
+
     for name, path in _bad_files(tmp_path, run_log["log"]).items():
-        proc = (
-            _cli(command[0], path, *command[1:], "--listen", f"tcp/127.0.0.1:{free_port()}")
+        listen = (
+            ("--listen", f"tcp/127.0.0.1:{free_port()}")
             if (command[0] == "replay" and "--verify" not in command)
-            else _cli(command[0], path, *command[1:])
+            else ()
         )
-        assert proc.returncode == 2, (name, proc.stdout, proc.stderr)
-        lines = proc.stderr.strip().splitlines()
-        assert len(lines) == 1 and "Traceback" not in proc.stderr, (name, proc.stderr)
+        code = main([command[0], str(path), *command[1:], *listen])
+        out, err = capfd.readouterr()
+        assert code == 2, (name, out, err)
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in err, (name, err)
         assert str(path) in lines[0], (name, lines[0])
 
 

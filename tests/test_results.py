@@ -57,6 +57,7 @@ def lossy() -> Any:
     return simulate(name, overrides=overrides, faults=faults)
 
 
+@pytest.mark.fast
 def test_connectivity_on_cp_stress_with_loss_is_the_union_find_recount(lossy: Any) -> None:
     """cp-stress with CP and 30 % loss on every link for 20 s: the range cuts links too (CP loses
     them under loss: docs/model.md), so both views count something; each equals a per-tick
@@ -75,6 +76,7 @@ def test_connectivity_on_cp_stress_with_loss_is_the_union_find_recount(lossy: An
     assert lossy.metrics.link_down_edge_ticks["range"] == lossy.metrics.out_of_range_edge_ticks > 0
 
 
+@pytest.mark.fast
 def test_connectivity_counts_a_graph_apart_by_any_cause() -> None:
     """Small hand-made cases: a path 1-2-3, its middle edge down for ticks 2..4 by a fault and
     at tick 6 by range; a lost endpoint; one follower alone; no edges."""
@@ -118,6 +120,7 @@ def test_connectivity_counts_a_graph_apart_by_any_cause() -> None:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.processes
 def test_a_one_follower_run_has_null_not_infinity(formation: Any, tmp_path: Path) -> None:
     gen = formation("new", "--n", "1", "--T", "0.5")
     assert gen.returncode == 0, gen.stderr
@@ -136,6 +139,7 @@ def test_a_one_follower_run_has_null_not_infinity(formation: Any, tmp_path: Path
     )
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize(
     ("args", "code", "in_error"),
     [
@@ -166,6 +170,7 @@ def test_a_failure_still_prints_its_row(
         assert row["overrides"] == [args[args.index("--set") + 1]]
 
 
+@pytest.mark.processes
 def test_a_run_that_does_not_join_prints_its_row(formation: Any) -> None:
     """A follower that is to be started by hand and never is: exit 3, the row says why, with the
     inputs and the run id."""
@@ -225,6 +230,7 @@ def test_a_run_that_does_not_join_prints_its_row(formation: Any) -> None:
     ]
 
 
+@pytest.mark.processes
 def test_an_aborted_simulation_carries_its_result(formation: Any) -> None:
     proc = formation(
         "simulate",
@@ -250,6 +256,7 @@ def test_an_aborted_simulation_carries_its_result(formation: Any) -> None:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.fast
 def test_failure_row_and_flatten_row(lossy: Any) -> None:
     row = failure_row(
         None, "run", "run", 3, "not joined after 1 s:\n agent 2", scenario="x.toml", seed=4
@@ -285,6 +292,7 @@ def test_failure_row_and_flatten_row(lossy: Any) -> None:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.processes
 def test_version_prints_the_build(formation: Any) -> None:
     from formation.contract.version import build_info
 
@@ -294,6 +302,7 @@ def test_version_prints_the_build(formation: Any) -> None:
     assert proc.stdout == f"formation {b.version} (commit {b.commit[:12]}, sources {b.sources})\n"
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     "name",
     [
@@ -316,6 +325,7 @@ def test_shipped_scenarios_meet_theorem1(name: str) -> None:
     assert got.holds and got.why is None, got
 
 
+@pytest.mark.fast
 def test_sup_u0_of_example_2_is_its_peak() -> None:
     """u0 = [0, 0.2 sin t + 0.02, 0.5 sin t + 0.1]: largest at sin t = 1, sqrt(0.22^2 + 0.6^2)."""
     from formation.analysis.theorem import sup_u0
@@ -330,6 +340,7 @@ def test_sup_u0_of_example_2_is_its_peak() -> None:
     assert sampled <= xi < sampled + 1e-6
 
 
+@pytest.mark.processes
 def test_outside_theorem1_warns_once_and_runs(formation: Any) -> None:
     """Example 2 with k3 = 0.5 < sup ||u0||: one line on stderr with the numbers, the row's
     theorem1 says why, and the run goes ahead; the paper's examples print no such line."""

@@ -36,6 +36,7 @@ def refused(raw: dict[str, Any], match: str, overrides: tuple[str, ...] = ()) ->
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.fast
 def test_shipped_scenarios_load() -> None:
     paper = {"paper-example-1", "paper-example-2", "cp-stress"}
     assert set(shipped_scenarios()) >= paper
@@ -57,6 +58,7 @@ def test_shipped_scenarios_load() -> None:
         )
 
 
+@pytest.mark.fast
 def test_example1_as_in_the_paper() -> None:
     sc = load_scenario("paper-example-1")
     assert sc.dim == 2 and sc.law.k3 == 0.0 and sc.leader.input.kind == "zero"
@@ -68,6 +70,7 @@ def test_example1_as_in_the_paper() -> None:
         assert f.tau.is_constant
 
 
+@pytest.mark.fast
 def test_example2_offsets_as_paper_notes_read_them() -> None:
     """tau_p2(t) = [0, 8 + 2 sin(0.5 t), -6]; tau_v = cos(0.5 t) [0, 1, 0] etc.; tau_p5 = [0,0,-12]."""
     sc = load_scenario("paper-example-2")
@@ -93,6 +96,7 @@ def test_example2_offsets_as_paper_notes_read_them() -> None:
     )
 
 
+@pytest.mark.fast
 def test_offset_derivatives_are_consistent() -> None:
     sc = load_scenario("paper-example-2")
     h = 1e-5
@@ -105,6 +109,7 @@ def test_offset_derivatives_are_consistent() -> None:
             np.testing.assert_allclose((v_hi - v_lo) / (2 * h), a, atol=1e-8)
 
 
+@pytest.mark.fast
 def test_defaults(example1_raw: dict[str, Any]) -> None:
     for key in ("run",):
         del example1_raw[key]
@@ -137,6 +142,7 @@ def test_defaults(example1_raw: dict[str, Any]) -> None:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.fast
 def test_overrides_dotted_paths() -> None:
     sc = load_scenario(
         "paper-example-1",
@@ -161,6 +167,7 @@ def test_overrides_dotted_paths() -> None:
     assert load_scenario("paper-example-1").followers[1].p == (0.0, 2.0)
 
 
+@pytest.mark.fast
 def test_overrides_on_a_scenario_object() -> None:
     sc = load_scenario("paper-example-1")
     again = load_scenario(sc, ["control.cp=false"])
@@ -168,6 +175,7 @@ def test_overrides_on_a_scenario_object() -> None:
     assert load_scenario(sc) is sc
 
 
+@pytest.mark.fast
 def test_override_errors() -> None:
     with pytest.raises(
         ScenarioError, match=r"control\.caa: unknown key \(did you mean control\.ca\?\)"
@@ -200,12 +208,14 @@ def test_override_errors() -> None:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.fast
 def test_missing_keys(example1_raw: dict[str, Any]) -> None:
     raw = dict(example1_raw)
     del raw["control"]["k1"]
     refused(raw, r"^bad\.toml: control\.k1: missing key$")
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     "path, key",
     [
@@ -226,11 +236,13 @@ def test_missing_key_named(example1_raw: dict[str, Any], path: tuple[str, ...], 
     refused(example1_raw, rf"^bad\.toml: {re.escape(key)}: missing key$")
 
 
+@pytest.mark.fast
 def test_missing_key_in_a_follower(example1_raw: dict[str, Any]) -> None:
     del example1_raw["followers"][3]["tau"]
     refused(example1_raw, r"^bad\.toml: followers\.4\.tau: missing key$")
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     "where, key, hint",
     [
@@ -254,11 +266,13 @@ def test_unknown_key_typo(
     )
 
 
+@pytest.mark.fast
 def test_unknown_key_without_hint(example1_raw: dict[str, Any]) -> None:
     example1_raw["followers"][0]["colour"] = "red"
     refused(example1_raw, r"followers\.1\.colour: unknown key")
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     "edit, match",
     [
@@ -310,6 +324,7 @@ def _example1_text() -> str:
     return (Path(load_scenario("paper-example-1").source)).read_text(encoding="utf-8")
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("table, old, new, match", NAN_INF, ids=[x[2] for x in NAN_INF])
 def test_non_finite_numbers_in_toml(
     tmp_path: Path, table: str, old: str, new: str, match: str
@@ -323,11 +338,13 @@ def test_non_finite_numbers_in_toml(
     assert str(info.value).startswith(f"{bad}: "), str(info.value)
 
 
+@pytest.mark.fast
 def test_non_finite_in_an_override() -> None:
     with pytest.raises(ScenarioError, match=r"run\.dt: must be a finite number, got nan"):
         load_scenario("paper-example-1", ["run.dt=nan"])
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     "changes, key, message",
     [
@@ -351,6 +368,7 @@ def test_radii_out_of_order(
     assert "2r < r_out < r_bar and R_t < R_in < R_out" in str(err)
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     "key, value, match",
     [
@@ -364,6 +382,7 @@ def test_field_positive(example1_raw: dict[str, Any], key: str, value: float, ma
     refused(example1_raw, match)
 
 
+@pytest.mark.fast
 def test_topology_not_connected(example1_raw: dict[str, Any]) -> None:
     example1_raw["topology"]["edges"] = [[1, 2], [2, 3], [4, 5]]
     refused(
@@ -377,6 +396,7 @@ def test_topology_not_connected(example1_raw: dict[str, Any]) -> None:
     )
 
 
+@pytest.mark.fast
 def test_topology_empty_leader_links(example1_raw: dict[str, Any]) -> None:
     example1_raw["topology"]["leader_links"] = []
     refused(
@@ -385,6 +405,7 @@ def test_topology_empty_leader_links(example1_raw: dict[str, Any]) -> None:
     )
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     "edges, links, match",
     [
@@ -425,6 +446,7 @@ def test_topology_bad_ids(
     refused(example1_raw, match)
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     "run, match",
     [
@@ -447,6 +469,7 @@ def test_run_table(example1_raw: dict[str, Any], run: dict[str, Any], match: str
     refused(example1_raw, match)
 
 
+@pytest.mark.fast
 def test_dt_multiples_accepted(example1_raw: dict[str, Any]) -> None:
     for dt, T, ticks in (
         (0.001, 60.0, 60000),
@@ -458,6 +481,7 @@ def test_dt_multiples_accepted(example1_raw: dict[str, Any]) -> None:
         assert scenario_from_dict(example1_raw).run.ticks == ticks
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(
     "edit, match",
     [
@@ -514,6 +538,7 @@ def test_other_errors(example1_raw: dict[str, Any], edit: Any, match: str) -> No
     refused(example1_raw, match)
 
 
+@pytest.mark.fast
 def test_file_errors(tmp_path: Path) -> None:
     with pytest.raises(ScenarioError, match=r"nosuch\.toml: \(file\): no such file"):
         load_scenario(tmp_path / "nosuch.toml")
@@ -528,6 +553,7 @@ def test_file_errors(tmp_path: Path) -> None:
         load_scenario(broken)
 
 
+@pytest.mark.fast
 def test_extends(tmp_path: Path) -> None:
     child = tmp_path / "child.toml"
     child.write_text(
@@ -544,6 +570,7 @@ def test_extends(tmp_path: Path) -> None:
         load_scenario(loop)
 
 
+@pytest.mark.fast
 def test_every_key_of_the_shipped_files_is_known() -> None:
     """The validator reads every key it accepts: a full round trip of a shipped file."""
     for name in shipped_scenarios():
@@ -600,6 +627,7 @@ CLI_CASES = [
 ]
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("case, old, new, message", CLI_CASES, ids=[c[0] for c in CLI_CASES])
 def test_cli_refuses_bad_file(
     formation: Any, tmp_path: Path, case: str, old: str, new: str, message: str
@@ -613,6 +641,7 @@ def test_cli_refuses_bad_file(
     assert message in line, line
 
 
+@pytest.mark.processes
 def test_cli_refuses_unknown_set_key(formation: Any) -> None:
     line = _one_line_error(formation("simulate", "paper-example-1", "--set", "control.caa=false"))
     assert "paper-example-1.toml: control.caa: unknown key" in line, line
@@ -620,6 +649,7 @@ def test_cli_refuses_unknown_set_key(formation: Any) -> None:
     assert "paper-example-1.toml: run.T: must be a whole multiple of run.dt" in line, line
 
 
+@pytest.mark.processes
 def test_cli_refuses_bad_flag(formation: Any) -> None:
     line = _one_line_error(formation("simulate", "paper-example-1", "--bogus"))
     assert "unrecognized arguments: --bogus" in line, line

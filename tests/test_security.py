@@ -40,6 +40,8 @@ from tests.helpers import (  # noqa: F401 (fixture)
     star_port,
 )
 
+pytestmark = pytest.mark.processes
+
 FORMATION = [sys.executable, "-m", "formation.cli"]
 T = 6.0  # simulated s; paced at real time, so the run ticks for T s of wall time
 SHORT = [f"run.T={T:g}"]
@@ -290,7 +292,10 @@ def test_refused_with_a_clear_message_while_the_right_one_joins(tmp_path, mode):
 def test_a_refusal_is_told_as_one_also_when_the_run_ended_meanwhile(tmp_path):
     """docs/multi-host.md's case (issue 15): a follower with a wrong password keeps trying past
     the run's own join deadline; the run gives up and its listeners close; the follower, when
-    its own deadline comes, still says the session was refused, not that nothing answers."""
+    its own deadline comes, still says the session was refused, not that nothing answers.
+    Deadlines for a loaded machine: the run's (10 s) lets its own processes start and join and
+    the impostor be refused; the impostor's (22 s, from its own start, after the run's) outlasts
+    the run's end, its stop included."""
     good, bad = tmp_path / "auth.txt", tmp_path / "bad.txt"
     good.write_text("alice:correct-horse\n")
     bad.write_text("alice:wrong\n")
@@ -307,7 +312,7 @@ def test_a_refusal_is_told_as_one_also_when_the_run_ended_meanwhile(tmp_path):
             "--listen",
             f"tcp/127.0.0.1:{star_port()}",
             "--join-timeout",
-            "3",
+            "10",
             "--json",
             "--no-record",
         ],
@@ -318,7 +323,7 @@ def test_a_refusal_is_told_as_one_also_when_the_run_ended_meanwhile(tmp_path):
     follower = None
     try:
         args = [str(bad) if a == str(good) else a for a in hand_command(orch)]
-        args[args.index("--join-timeout") + 1] = "8"
+        args[args.index("--join-timeout") + 1] = "22"
         follower = subprocess.Popen(
             [sys.executable, "-m", "formation.agent", *args],
             stdout=subprocess.DEVNULL,
@@ -328,7 +333,7 @@ def test_a_refusal_is_told_as_one_also_when_the_run_ended_meanwhile(tmp_path):
         _, run_err = orch.communicate(timeout=60)
         assert orch.returncode == 3, "the run should have given up waiting for follower 3"
         # the run's side (item 9): not only "not joined", but that sessions were refused meanwhile
-        assert "not joined after 3 s: agent 3 (started by hand)" in run_err, run_err
+        assert "not joined after 10 s: agent 3 (started by hand)" in run_err, run_err
         assert (
             "sessions to this run's endpoints were refused meanwhile" in run_err
             and "--auth" in run_err

@@ -42,6 +42,7 @@ def parse(*argv: str) -> argparse.Namespace:
     return p.parse_args(list(argv))
 
 
+@pytest.mark.fast
 def test_no_gossip_flag_round_trips_and_turns_gossip_off() -> None:
     on = options_from_args(parse("--connect", "tcp/127.0.0.1:1"))
     assert on.gossip and "--no-gossip" not in on.as_args()
@@ -55,12 +56,14 @@ def test_no_gossip_flag_round_trips_and_turns_gossip_off() -> None:
     assert config_value(listening, "listen/endpoints") == ["tcp/127.0.0.1:5"]
 
 
+@pytest.mark.fast
 def test_a_process_with_a_join_deadline_retries_fast() -> None:
     opts = options_from_args(parse("--connect", "tcp/127.0.0.1:1", "--join-timeout", "4"))
     assert config_value(opts, "connect/retry") == CONNECT_RETRY
     assert config_value(opts, "connect/timeout_ms") == 4000
 
 
+@pytest.mark.fast
 def test_diagnose_names_only_the_endpoint_that_does_not_answer() -> None:
     with socket.socket() as up:
         up.bind(("127.0.0.1", 0))
@@ -77,6 +80,7 @@ def test_diagnose_names_only_the_endpoint_that_does_not_answer() -> None:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.fast
 def test_default_plan_is_a_star_on_127_0_0_1() -> None:
     plan = plan_network(ZenohOptions(lease_ms=2000), Placement())
     assert plan.star
@@ -96,6 +100,7 @@ def test_default_plan_is_a_star_on_127_0_0_1() -> None:
     assert "--lease-ms" not in cmd and "--listen" not in cmd  # (no edges given: no neighbour links)
 
 
+@pytest.mark.fast
 def test_neighbours_are_linked_directly_the_lower_id_listening() -> None:
     """paper-example-1's edges 1-2, 1-3, 2-3, 2-4, 3-5, 4-5: 1, 2, 3, 4 listen for their
     higher-id neighbours, who connect to them; a hand-started follower gets the same endpoints."""
@@ -136,6 +141,7 @@ def test_neighbours_are_linked_directly_the_lower_id_listening() -> None:
     )
 
 
+@pytest.mark.fast
 def test_two_hand_started_neighbours_on_unknown_machines_are_one_clear_error() -> None:
     home = Host("lab1", "10.0.0.1", local=True)
     inventory = Inventory(
@@ -172,6 +178,7 @@ def test_two_hand_started_neighbours_on_unknown_machines_are_one_clear_error() -
     )
 
 
+@pytest.mark.fast
 def test_recorded_star_the_recorder_listens_and_everyone_connects_to_it() -> None:
     plan = plan_network(ZenohOptions(listen=("tcp/0.0.0.0:7447",)), Placement(), recorder=True)
     assert plan.world_listen == ("tcp/0.0.0.0:7448",)  # beside a fixed port: reachable, predictable
@@ -187,6 +194,7 @@ def test_recorded_star_the_recorder_listens_and_everyone_connects_to_it() -> Non
     )
 
 
+@pytest.mark.fast
 def test_connect_only_keeps_todays_behaviour() -> None:
     plan = plan_network(ZenohOptions(connect=("tcp/10.0.0.9:7447",)), Placement())
     assert not plan.star and plan.own.gossip and plan.own.listen == ()
@@ -195,6 +203,7 @@ def test_connect_only_keeps_todays_behaviour() -> None:
         assert o.connect == ("tcp/10.0.0.9:7447",) and o.gossip and o.listen == ()
 
 
+@pytest.mark.processes
 def test_placement_with_tls_world_on_the_home_address_children_listen_nowhere(
     tmp_path: Path,
 ) -> None:
@@ -224,6 +233,7 @@ def test_placement_with_tls_world_on_the_home_address_children_listen_nowhere(
     )
 
 
+@pytest.mark.fast
 def test_a_taken_port_beside_the_orchestrator_is_one_clear_error() -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -264,6 +274,7 @@ def _endpoint_port(argv: tuple[str, ...], flag: str) -> list[int]:
     return [int(b.rsplit(":", 1)[1]) for a, b in itertools.pairwise(argv) if a == flag]
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("recorded", [False, True])
 def test_followers_link_only_to_the_hubs_and_their_graph_neighbours(
     recorded: bool, tmp_path: Path
@@ -327,6 +338,7 @@ def test_followers_link_only_to_the_hubs_and_their_graph_neighbours(
         assert res.info["recording_complete"], res.info
 
 
+@pytest.mark.processes
 def test_a_hand_started_follower_with_only_the_orchestrators_endpoint_is_told_about_the_world(
     tmp_path: Path,
 ) -> None:
@@ -389,7 +401,7 @@ def test_a_hand_started_follower_with_only_the_orchestrators_endpoint_is_told_ab
         )
     finally:
         run.terminate()
-        run.communicate(timeout=15)
+        run.communicate(timeout=60)
     assert agent.returncode == 3, agent.stderr
     lines = agent.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in agent.stderr, agent.stderr
@@ -404,6 +416,7 @@ def _listening(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
+@pytest.mark.fast
 def test_planned_listen_ports_are_below_the_ephemeral_range() -> None:
     """Every port the plan chooses for a process to listen on later (the orchestrator's, the
     world's, the recorder's, each neighbour link's) lies below the kernel's ephemeral range,

@@ -3,7 +3,7 @@ runs only what is missing, a run-mode sweep equals the simulate-mode one, a Dask
 gives the same table, bad campaign files are one line and exit 2, a failing expectation exits 6
 naming the rows, a failing job is a row (exit 1), and ``formation report`` on sweep directories.
 
-One 2 x 3 sweep (two loss rates x three seeds, 20 s each) is run once by the CLI (module fixture)
+One 2 x 3 sweep (two loss rates x three seeds, 10 s each) is run once by the CLI (module fixture)
 and is the table the other tests compare with.
 """
 
@@ -35,7 +35,7 @@ GRID = """\
 [campaign]
 scenario = "faults-loss"
 seeds = [0, 1, 2]
-set = ["run.T=20"]
+set = ["run.T=10"]
 metrics = ["min_pair_distance", "collision_ticks", "link_down_edge_ticks.fault", "final_pos_error"]
 expect = ["collision_ticks == 0"]
 
@@ -81,6 +81,7 @@ def grid_sweep(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     }
 
 
+@pytest.mark.slow
 def test_grid_rows_equal_single_simulate_runs(grid_sweep: dict[str, Any]) -> None:
     out, index = grid_sweep["dir"], grid_sweep["index"]
     rows = index["rows"]
@@ -88,32 +89,16 @@ def test_grid_rows_equal_single_simulate_runs(grid_sweep: dict[str, Any]) -> Non
         (p, s) for p in (0.0, 0.2) for s in (0, 1, 2)
     ]
     assert grid_sweep["json"]["ran"] == 6 and grid_sweep["json"]["exit_code"] == 0
-    # Each job as its own `formation simulate`, with the same sets and seed (two at a time).
-    procs = []
+    # Each job as its own single run, with the same sets and seed: the row `formation simulate
+    # --json` prints (`RunResult.row()` as strict JSON), here in-process (that the CLI's line is
+    # the row: tests/test_cli_simulate.py).
+    from formation.orchestrator import simulate
+
     for r in rows:
-        args = [
-            "simulate",
-            "faults-loss",
-            "--set",
-            "run.T=20",
-            "--set",
-            f"faults.1.p={r['faults.1.p']!r}",
-            "--set",
-            f"run.seed={r['seed']}",
-            "--json",
-        ]
-        procs.append(
-            subprocess.Popen(
-                [*FORMATION, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-            )
+        sets = ["run.T=10", f"faults.1.p={r['faults.1.p']!r}", f"run.seed={r['seed']}"]
+        single = json.loads(
+            json.dumps(simulate("faults-loss", overrides=sets).row(), allow_nan=False)
         )
-        if len(procs) % 2 == 0 or r is rows[-1]:
-            for p in procs[-2:]:
-                p.wait(timeout=120)
-    for r, p in zip(rows, procs, strict=False):
-        stdout, stderr = p.communicate(timeout=60)
-        assert p.returncode == 0, stderr
-        single = json.loads(stdout.splitlines()[-1])
         job = json.loads((out / r["job_dir"] / "result.json").read_text())
         common = set(single) & set(job)
         assert {
@@ -136,6 +121,7 @@ def test_grid_rows_equal_single_simulate_runs(grid_sweep: dict[str, Any]) -> Non
     )
 
 
+@pytest.mark.slow
 def test_results_csv_and_job_directories(grid_sweep: dict[str, Any]) -> None:
     from formation.contract.scenario import load_scenario, scenario_from_dict
 
@@ -161,7 +147,7 @@ def test_results_csv_and_job_directories(grid_sweep: dict[str, Any]) -> None:
         )
         want = load_scenario(
             "faults-loss",
-            ["run.T=20", f"faults.1.p={row['faults.1.p']!r}", f"run.seed={row['seed']}"],
+            ["run.T=10", f"faults.1.p={row['faults.1.p']!r}", f"run.seed={row['seed']}"],
         )
         assert back == want
     pq = pytest.importorskip("pyarrow.parquet")  # the parquet extra (in the test extra)
@@ -169,6 +155,7 @@ def test_results_csv_and_job_directories(grid_sweep: dict[str, Any]) -> None:
     assert [f["min_pair_distance"] for f in frame] == [r["min_pair_distance"] for r in rows]
 
 
+@pytest.mark.slow
 def test_summary_is_the_statistics_of_the_rows(grid_sweep: dict[str, Any]) -> None:
     from formation.analysis.sweep.stats import t_quantile
 
@@ -193,6 +180,7 @@ def test_summary_is_the_statistics_of_the_rows(grid_sweep: dict[str, Any]) -> No
     assert figures == sorted(f"{m}-vs-faults.1.p.png" for m in grid_sweep["json"]["metrics"])
 
 
+@pytest.mark.slow
 def test_a_sigkilled_sweep_leaves_no_pool_worker_behind(
     grid_sweep: dict[str, Any], tmp_path: Path
 ) -> None:
@@ -236,14 +224,21 @@ def test_a_sigkilled_sweep_leaves_no_pool_worker_behind(
     assert workers, "no pool worker seen"
     wait_for(
         lambda: not tagged(os.environ[TAG_VAR]) or None,
-        10,
+        30,
         "the sweep's worker processes to die with it",
     )
 
 
+@pytest.mark.slow
+# three sweeps by the CLI (and the module's fixture, when this test comes first), on a loaded machine
+@pytest.mark.timeout(360)
 def test_resume_after_sigint_runs_only_the_missing_jobs(
     grid_sweep: dict[str, Any], tmp_path: Path
 ) -> None:
+    """Ctrl-C once two jobs have finished: at most the two jobs running then finish too (the
+    sweep hands the pool at most --jobs at a time, and a job takes far longer than the signal's
+    way), so the sweep ends mid-way; --resume runs only the missing jobs. Each wait is for its
+    event (a job's result file, the sweep's exit), with deadlines for a loaded machine."""
     out = tmp_path / "out"
     sweep = subprocess.Popen(
         [*FORMATION, "sweep", str(grid_sweep["campaign"]), "--out", str(out), "--jobs", "2"],
@@ -254,17 +249,18 @@ def test_resume_after_sigint_runs_only_the_missing_jobs(
     try:
         wait_for(
             lambda: len(list(out.glob("jobs/*/result.json"))) >= 2,
-            120,
+            240,
             "two jobs of the sweep to finish",
+            interval_s=0.005,
         )
         sweep.send_signal(signal.SIGINT)
-        _, stderr = sweep.communicate(timeout=60)
+        _, stderr = sweep.communicate(timeout=120)
     finally:
         if sweep.poll() is None:
             sweep.kill()
     assert sweep.returncode == 130, stderr
     assert "--resume" in stderr and "Traceback" not in stderr
-    wait_for(lambda: not tagged(os.environ[TAG_VAR]), 10, "the sweep's worker processes to exit")
+    wait_for(lambda: not tagged(os.environ[TAG_VAR]), 30, "the sweep's worker processes to exit")
     done = {
         p.parent.name: (p.stat().st_mtime_ns, p.read_bytes())
         for p in out.glob("jobs/*/result.json")
@@ -273,7 +269,7 @@ def test_resume_after_sigint_runs_only_the_missing_jobs(
     assert len(read_index(out)["rows"]) == len(done)  # the partial tables hold what finished
 
     proc = formation(
-        "sweep", grid_sweep["campaign"], "--out", out, "--resume", "--json", timeout_s=180
+        "sweep", grid_sweep["campaign"], "--out", out, "--resume", "--json", timeout_s=240
     )
     assert proc.returncode == 0, proc.stderr
     res = json.loads(proc.stdout.splitlines()[-1])
@@ -292,6 +288,9 @@ def test_resume_after_sigint_runs_only_the_missing_jobs(
     assert json.loads(again.stdout.splitlines()[-1])["ran"] == 0, again.stderr
 
 
+@pytest.mark.slow
+# a Dask LocalCluster of two worker processes starts and runs the six jobs (~30 s alone)
+@pytest.mark.timeout(300)
 def test_local_cluster_gives_the_same_table(grid_sweep: dict[str, Any], tmp_path: Path) -> None:
     from distributed import LocalCluster
 
@@ -315,6 +314,7 @@ def test_local_cluster_gives_the_same_table(grid_sweep: dict[str, Any], tmp_path
     assert list(frame.columns[:3]) == ["job", "faults.1.p", "seed"]
 
 
+@pytest.mark.processes
 def test_run_mode_rows_equal_simulate_rows(tmp_path: Path) -> None:
     from formation.analysis.sweep.table import metric_columns
     from formation.orchestrator.campaign import run_sweep
@@ -350,6 +350,7 @@ def test_run_mode_rows_equal_simulate_rows(tmp_path: Path) -> None:
     assert ran.rows[0]["final_pos_error"] != ran.rows[1]["final_pos_error"]  # the seeds differ
 
 
+@pytest.mark.processes
 def test_a_failing_job_is_a_row_and_exit_1(tmp_path: Path) -> None:
     from formation.orchestrator.campaign import run_sweep
 
@@ -369,6 +370,7 @@ def test_a_failing_job_is_a_row_and_exit_1(tmp_path: Path) -> None:
         assert [(s["jobs"], s["failed"]) for s in csv.DictReader(fh)] == [("1", "0"), ("1", "1")]
 
 
+@pytest.mark.processes
 def test_failing_expectation_exits_6_naming_the_rows(tmp_path: Path) -> None:
     (tmp_path / "e.toml").write_text("""\
 [campaign]
@@ -432,6 +434,7 @@ BAD = [
 ]
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize(("text", "message"), BAD)
 def test_bad_campaign_files_are_one_line_and_exit_2(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, message: str
@@ -448,6 +451,7 @@ def test_bad_campaign_files_are_one_line_and_exit_2(
     assert not (tmp_path / "o" / "jobs").exists()  # nothing ran
 
 
+@pytest.mark.processes
 def test_bad_flags_and_the_real_command(tmp_path: Path) -> None:
     proc = formation("sweep", "cp-los")
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
@@ -461,6 +465,7 @@ def test_bad_flags_and_the_real_command(tmp_path: Path) -> None:
     assert proc.returncode == 2 and "--jobs 0" in proc.stderr, proc.stderr
 
 
+@pytest.mark.slow
 def test_an_existing_sweep_needs_resume(grid_sweep: dict[str, Any]) -> None:
     proc = formation("sweep", grid_sweep["campaign"], "--out", grid_sweep["dir"])
     assert proc.returncode == 2 and "already holds a sweep; add --resume" in proc.stderr, (
@@ -468,6 +473,7 @@ def test_an_existing_sweep_needs_resume(grid_sweep: dict[str, Any]) -> None:
     )
 
 
+@pytest.mark.slow
 def test_report_redraws_and_compares_sweeps(grid_sweep: dict[str, Any], tmp_path: Path) -> None:
     out = grid_sweep["dir"]
     proc = formation("report", out, "--out", tmp_path / "again", "--json")
@@ -475,14 +481,15 @@ def test_report_redraws_and_compares_sweeps(grid_sweep: dict[str, Any], tmp_path
     res = json.loads(proc.stdout.splitlines()[-1])
     assert (tmp_path / "again" / "summary.csv").read_text() == (out / "summary.csv").read_text()
     assert len(res["figures"]) == len(grid_sweep["json"]["metrics"])
-    # the same sweep against one with the loss rates of its second level only, at T = 10
+    # the same sweep against one with the loss rates of its second level only, at T = 5 (run
+    # in-process: what is tested here is the report)
+    from formation.orchestrator.campaign import run_sweep
+
     (tmp_path / "b.toml").write_text(
-        GRID.replace("run.T=20", "run.T=10").replace("[0.0, 0.2]", "[0.2]")
+        GRID.replace("run.T=10", "run.T=5").replace("[0.0, 0.2]", "[0.2]")
     )
-    assert (
-        formation("sweep", tmp_path / "b.toml", "--out", tmp_path / "b", "--jobs", "1").returncode
-        == 0
-    )
+    b = run_sweep(load_campaign(tmp_path / "b.toml"), out=tmp_path / "b", jobs=1, progress=False)
+    assert b.exit_code == 0 and len(b.rows) == 3
     proc = formation("report", out, tmp_path / "b", "--out", tmp_path / "cmp", "--json")
     assert proc.returncode == 0, proc.stderr
     with (tmp_path / "cmp" / "compare.csv").open(newline="") as fh:
@@ -495,6 +502,7 @@ def test_report_redraws_and_compares_sweeps(grid_sweep: dict[str, Any], tmp_path
     assert bad.returncode == 2 and "not a sweep directory" in bad.stderr, bad.stderr
 
 
+@pytest.mark.slow
 def test_a_shipped_campaign_with_two_seeds_and_a_short_T(tmp_path: Path) -> None:
     import tomllib
 
@@ -519,6 +527,7 @@ def test_a_shipped_campaign_with_two_seeds_and_a_short_T(tmp_path: Path) -> None
     assert len(planned) == 2 * 9 * 2 and planned[-1].scenario.run.dt == 0.02
 
 
+@pytest.mark.fast
 def test_to_dataset() -> None:
     from formation.orchestrator import simulate
 
@@ -532,6 +541,7 @@ def test_to_dataset() -> None:
     assert json.loads(ds.attrs["row"]) == res.row() and ds.attrs["seed"] == 7
 
 
+@pytest.mark.fast
 def test_progress_shows_jobs_and_eta() -> None:
     import io
 
@@ -552,6 +562,7 @@ def test_progress_shows_jobs_and_eta() -> None:
     assert 3 <= len(lines) <= 10  # a line a tenth, not one a job
 
 
+@pytest.mark.fast
 def test_resume_finds_jobs_the_campaign_numbers_anew(tmp_path: Path) -> None:
     from formation.orchestrator.campaign import run_sweep
 

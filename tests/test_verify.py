@@ -24,6 +24,8 @@ from formation.contract.scenario import load_scenario
 from tests.helpers import FORMATION, no_orphans  # noqa: F401
 from tests.log_helpers import edit_log, nothing_left, pack, unpack  # noqa: F401
 
+pytestmark = pytest.mark.processes
+
 T = 1.0
 DT = 0.01
 TICKS = round(T / DT)

@@ -41,6 +41,7 @@ RUN = [
 ]  # and --listen (a free port)
 
 
+@pytest.mark.fast
 def test_a_join_request_round_trips_and_an_older_query_has_none() -> None:
     req = decode_join_request(encode_join_request("agent", 3))
     assert req is not None and req.name == "agent 3" and req.build == build_info()
@@ -55,6 +56,7 @@ def test_a_join_request_round_trips_and_an_older_query_has_none() -> None:
         assert decode_join_request(older) is None
 
 
+@pytest.mark.fast
 def test_the_sources_hash_sees_one_changed_character(tmp_path: Path) -> None:
     copy = copy_sources(tmp_path / "copy")
     assert sources_hash(copy) == build_info().sources
@@ -150,6 +152,7 @@ def _env_without_pythonpath() -> dict[str, str]:
     return {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("orchestrator", [["--no-record"]], indirect=True)
 def test_a_follower_of_other_sources_is_refused_and_the_run_exits_3_naming_both(
     orchestrator: subprocess.Popen[str], tmp_path: Path
@@ -179,6 +182,7 @@ def test_a_follower_of_other_sources_is_refused_and_the_run_exits_3_naming_both(
     assert f"sources {theirs}" in lines[0] and f"sources {ours}" in lines[0], lines[0]
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("orchestrator", [["--no-record"]], indirect=True)
 def test_a_follower_of_an_older_build_is_refused_as_older(
     orchestrator: subprocess.Popen[str], tmp_path: Path
@@ -198,6 +202,7 @@ def test_a_follower_of_an_older_build_is_refused_as_older(
     assert agent.returncode != 0, agent.stderr  # it cannot read the refusal it was sent
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize(
     "orchestrator", [["--allow-version-mismatch", "--out", "rec"]], indirect=True
 )

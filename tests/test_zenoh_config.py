@@ -42,6 +42,7 @@ def config_file(tmp_path: Path) -> Path:
     return path
 
 
+@pytest.mark.fast
 def test_zenoh_config_applies_first_and_the_runs_keys_win(
     config_file: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -56,6 +57,7 @@ def test_zenoh_config_applies_first_and_the_runs_keys_win(
     assert config_value(options_from_args(parse()), "transport/link/rx/buffer_size") == 65535
 
 
+@pytest.mark.fast
 def test_an_explicit_config_flag_beats_the_variable(
     config_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -70,6 +72,7 @@ def test_an_explicit_config_flag_beats_the_variable(
         )
 
 
+@pytest.mark.fast
 def test_zenoh_flag_aliases_are_the_long_flags() -> None:
     short = options_from_args(
         parse(
@@ -102,6 +105,7 @@ def test_zenoh_flag_aliases_are_the_long_flags() -> None:
     ]  # --cfg comes last: it wins
 
 
+@pytest.mark.processes
 def test_a_missing_config_is_one_line_exit_2(tmp_path: Path) -> None:
     env = {**os.environ, CONFIG_ENV: str(tmp_path / "nowhere.json5")}
     proc = subprocess.run(
@@ -119,6 +123,7 @@ def test_a_missing_config_is_one_line_exit_2(tmp_path: Path) -> None:
     )
 
 
+@pytest.mark.fast
 def test_the_config_reaches_every_child_remote_ones_too(config_file: Path) -> None:
     """The plan hands the file to every child as --zenoh-config (a remote child's ssh command
     line is built from these flags: docs/multi-host.md, the same path on every host)."""
@@ -153,6 +158,7 @@ def exec_argv(pid: int) -> list[str] | None:
     return argv if "-m" in argv[1:3] else None
 
 
+@pytest.mark.processes
 def test_a_run_under_zenoh_config_passes_it_to_its_processes(
     config_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -167,7 +173,7 @@ def test_a_run_under_zenoh_config_passes_it_to_its_processes(
     def on_started(pids: list[int], keys: Any) -> None:
         for pid in pids:  # once the child has exec'd its module (before, /proc shows its parent's)
             seen[pid] = wait_for(
-                lambda pid=pid: exec_argv(pid), 10, f"process {pid} to exec its module"
+                lambda pid=pid: exec_argv(pid), 30, f"process {pid} to exec its module"
             )
 
     res = run("paper-example-1", overrides=["run.T=0.2"], zenoh=opts, on_started=on_started)
