@@ -236,6 +236,7 @@ def test_the_channel_queue_wakes_a_blocked_wait_for_every_kind_of_input() -> Non
             t.start()
             return t
 
+        tokens: list[Any] = []  # kept alive while the loop looks at it
         for what, fire, ready in (
             ("a hot sample", lambda: pub_hot.put(b"h"), lambda: hot == [b"h"]),
             ("a cold sample", lambda: pub_cold.put(b"c"), lambda: cold == [b"c"]),
@@ -245,7 +246,6 @@ def test_the_channel_queue_wakes_a_blocked_wait_for_every_kind_of_input() -> Non
                 lambda: "chq/test/alive/x" in loop.present,
             ),
         ):
-            tokens: list[Any] = []
             start = time.monotonic()
             later(fire)
             loop.run_until(ready, 20.0, what)

@@ -20,9 +20,9 @@ from formation.world.saturation import PRESSURE_FILE, CpuPressure, Saturation, s
 from tests.helpers import FORMATION, no_orphans  # noqa: F401  (autouse)
 
 PSI = (
-    "some avg10=97.45 avg60=96.07 avg300=89.08 total=1518143877\n"
-    "full avg10=0.00 avg60=0.00 avg300=0.00 total=0\n"
-).encode()
+    b"some avg10=97.45 avg60=96.07 avg300=89.08 total=1518143877\n"
+    b"full avg10=0.00 avg60=0.00 avg300=0.00 total=0\n"
+)
 
 
 @pytest.mark.fast
