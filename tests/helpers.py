@@ -130,9 +130,10 @@ def has_tag(pid: int, tag: str) -> bool:
 
 
 def project_processes(tag: str | None = None, run_id: str | None = None) -> list[Proc]:
-    """Live processes of the project: ``-m formation.world|agent|leader|recorder|orchestrator.<x>`` children,
-    ``formation`` command lines, and (with ``tag``) the sweep's pool workers; only those carrying ``tag`` in their environment and/or
-    ``run_id`` on their command line when given. Never this process itself."""
+    """Live processes of the project: ``-m formation.world|agent|leader|recorder|orchestrator.<x>``
+    children, ``formation`` command lines, and (with ``tag``) the sweep's pool workers; only those
+    carrying ``tag`` in their environment and/or ``run_id`` on their command line when given. Never
+    this process itself."""
     me = os.getpid()
     out = []
     for p in all_processes():
@@ -274,7 +275,8 @@ def free_port() -> int:
 def star_port() -> int:
     """A free port P with P + 1 and P + 2 free too: a run whose orchestrator listens at P puts its
     world at P + 1 and its recorder at P + 2 (orchestrator/network.py), and stops with "port ...
-    is in use" if either is taken, so a test that gives ``--listen`` a fixed port needs all three."""
+    is in use" if either is taken, so a test that gives ``--listen`` a fixed port needs all
+    three."""
     import socket
 
     def free(port: int) -> bool:
@@ -361,10 +363,10 @@ class Watched:
 
 class ProcWatch(threading.Thread):
     """Polls /proc (every ``period_s``) for the project processes under ``root`` (its children
-    with a project role, ``python -m formation.world|agent|leader|...``) and keeps, per pid, what it saw:
-    when first and last seen alive, every change of state ('S', 'R', 'T' stopped, ...), and when
-    it was first seen gone (or a zombie). The children already known are sampled every period;
-    new ones are looked for every ``scan_every`` periods. Use it in a ``with`` block."""
+    with a project role, ``python -m formation.world|agent|leader|...``) and keeps, per pid, what
+    it saw: when first and last seen alive, every change of state ('S', 'R', 'T' stopped, ...), and
+    when it was first seen gone (or a zombie). The children already known are sampled every
+    period; new ones are looked for every ``scan_every`` periods. Use it in a ``with`` block."""
 
     def __init__(self, root: int, period_s: float = 0.002, scan_every: int = 5) -> None:
         super().__init__(name="procwatch", daemon=True)

@@ -141,7 +141,8 @@ def test_importing_an_orchestrator_submodule_loads_nothing_else() -> None:
 @pytest.mark.processes
 def test_the_api_still_loads_on_first_use() -> None:
     code = (
-        "import formation.orchestrator, sys; assert 'formation.orchestrator.api' not in sys.modules; "
+        "import formation.orchestrator, sys; "
+        "assert 'formation.orchestrator.api' not in sys.modules; "
         "from formation.orchestrator import simulate, run, RunResult; print(simulate.__module__)"
     )
     res = subprocess.run(

@@ -151,7 +151,8 @@ def test_claim2_example1_no_collision_no_cut(ex1: RunResult) -> None:
     )
     assert m.collision_ticks == 0, f"collision_ticks = {m.collision_ticks}"
     assert m.out_of_range_edge_ticks == 0, f"out_of_range_edge_ticks = {m.out_of_range_edge_ticks}"
-    # (max_link_length < R_out would follow from out_of_range_edge_ticks == 0: the link model instead)
+    # (max_link_length < R_out would follow from out_of_range_edge_ticks == 0: the link model
+    # instead)
     assert ex1.trajectory.link_up.all(), "a link was down at some tick"
 
 
@@ -185,11 +186,13 @@ def test_claim3_residual_shrinks_with_dt(ex1: RunResult, ex1_half_dt: RunResult)
     ratio_v = fine.final_vel_error / coarse.final_vel_error
     assert fine.ticks_done == 12000
     assert ratio_p < 0.75, (
-        f"final pos error dt 0.005: {fine.final_pos_error:.4f}, dt 0.01: {coarse.final_pos_error:.4f} "
+        f"final pos error dt 0.005: {fine.final_pos_error:.4f}, "
+        f"dt 0.01: {coarse.final_pos_error:.4f} "
         f"(ratio {ratio_p:.3f})"
     )
     assert ratio_v < 0.75, (
-        f"final vel error dt 0.005: {fine.final_vel_error:.4f}, dt 0.01: {coarse.final_vel_error:.4f} "
+        f"final vel error dt 0.005: {fine.final_vel_error:.4f}, "
+        f"dt 0.01: {coarse.final_vel_error:.4f} "
         f"(ratio {ratio_v:.3f})"
     )
     # the run at half the step is as safe as the other
@@ -209,10 +212,10 @@ def paper_position_bound(sc: Scenario) -> dict[str, float]:
     with the true errors of eq. (3) at t = 0 and E_p^T (L x I) E_p = sum over edges of
     ||e_pi - e_pj||^2. The potentials are the integrals of the force magnitudes of docs/model.md
     from the band's outer edge, rho frozen at its t = 0 value (it is a parameter of phi):
-        Psi_ca   = delta (1 - e^-rho) (1/(d - 2r + mu) - 1/(r_out - 2r + mu))        2r < d <= r_out
-                 = w_ca(d) delta (1 - e^-rho) (1/(d - 2r + mu) - 1/(r_bar - 2r + mu)) r_out < d <= r_bar
-        Psi_conn = delta (1 - e^rho) (1/(R_out - d + mu) - 1/(R_out - R_in + mu))      R_in <= d < R_out
-                 = w_cp(d) delta (1 - e^rho) (1/(R_out - d + mu) - 1/(R_out - R_t + mu)) R_t <= d < R_in
+    Psi_ca   = delta (1 - e^-rho) (1/(d - 2r + mu) - 1/(r_out - 2r + mu))        2r < d <= r_out
+             = w_ca(d) delta (1 - e^-rho) (1/(d - 2r + mu) - 1/(r_bar - 2r + mu)) r_out < d <= r_bar
+    Psi_conn = delta (1 - e^rho) (1/(R_out - d + mu) - 1/(R_out - R_in + mu))      R_in <= d < R_out
+             = w_cp(d) delta (1 - e^rho) (1/(R_out - d + mu) - 1/(R_out - R_t + mu)) R_t <= d < R_in
     (each >= 0; the extracted eq. (11) is garbled and its literal sign negative, docs/model.md).
     xi is the least bound of Assumption 2, sup_t ||u0(t)||, sampled over one period of u0.
     """
@@ -282,7 +285,8 @@ def test_claim4_paper_bound_computed() -> None:
     (p0 = v0 = 0, so e_p = p - tau_p(0), e_v = v - tau_v(0))."""
     b = paper_position_bound(load_scenario("paper-example-2"))
     s3 = math.sqrt(3.0)
-    # sup ||u0|| of u0 = [0, 0.2 sin t + 0.02, 0.5 sin t + 0.1] is at sin t = 1: sqrt(0.22^2 + 0.6^2)
+    # sup ||u0|| of u0 = [0, 0.2 sin t + 0.02, 0.5 sin t + 0.1] is at sin t = 1:
+    # sqrt(0.22^2 + 0.6^2)
     assert b["xi"] == pytest.approx(math.hypot(0.22, 0.6), rel=1e-9), b
     # e_p = [7, 0.4, 1], [1, -4, 4], [3 + 4 s3, 0, 1], [6 - 4 s3, 2, 2], [0.6, 0, 4];
     # e_v = [0.1, 0, 0], [0, -0.6, 0], [s3/2, 0.7, 0], [0.5 - s3/2, 0.5, 0], [0, 0.6, 0]
@@ -474,7 +478,8 @@ def test_claim5_example1_jump_at_r_out(ex1: RunResult, ex1_hard: RunResult) -> N
         u = res.trajectory.u
         out[name] = max(float(np.linalg.norm(u[k + 1, q] - u[k, q])) for q in (0, 1))
     assert out["hard"] > 2 * out["w_ca"], (
-        f"jump at the r_out entry of pair 1-2: hard cut-off {out['hard']:.3f}, w_ca {out['w_ca']:.3f}"
+        f"jump at the r_out entry of pair 1-2: hard cut-off {out['hard']:.3f}, "
+        f"w_ca {out['w_ca']:.3f}"
     )
 
 

@@ -93,7 +93,8 @@ def test_run_equals_simulate_bit_for_bit(name: str, overrides: list[str]) -> Non
 @pytest.mark.slow
 def test_cli_run_equals_simulate_over_the_full_60_s(tmp_path: Path) -> None:
     """``formation run paper-example-1`` against ``formation simulate``: 6000 ticks, every array
-    at every tick to the bit, and every metric of ``simulate --json`` exactly (the wall time and the engine aside)."""
+    at every tick to the bit, and every metric of ``simulate --json`` exactly (the wall time and
+    the engine aside)."""
     a, b = tmp_path / "a.npz", tmp_path / "b.npz"
     run_p = subprocess.Popen(
         [*FORMATION, "run", "paper-example-1", "--json", "--trajectory", str(a)],
@@ -285,7 +286,8 @@ class Injector(ReportingThread):
                 (keys.agent_out(1), bad_version),  # world: version
                 (keys.world_to(4), bad_version_inbox),  # agent 4: version
                 # On neighbour 2's key (3 and 4 hear 2), data of the coming ticks from src 5 (also a
-                # neighbour of both): agents 3, 4: sender; if either law took it, it would be 1e6 off.
+                # neighbour of both): agents 3, 4: sender; if either law took it, it would be 1e6
+                # off.
                 *[(keys.agent_nbr(2), encode_nbr(k + d, 0, 5, big, big, big, big)) for d in (1, 2)],
             ]
             for key, payload in puts:

@@ -227,7 +227,8 @@ def check_link_states(traj: Trajectory) -> None:
 
 
 def neighbour_row(traj: Trajectory, k: int, j: int) -> tuple[float, ...]:
-    """Follower j's row as its neighbours get it at tick k: [j, p, v, p0hat, v0hat] (true values)."""
+    """Follower j's row as its neighbours get it at tick k: [j, p, v, p0hat, v0hat] (true
+    values)."""
     return (
         float(j),
         *traj.p[k, j - 1].tolist(),
@@ -282,7 +283,8 @@ def assert_gaussian(residual: np.ndarray, sigma: float, what: str) -> None:
     assert m >= 500, f"{what}: only {m} samples"
     ratio = float(np.mean(x * x)) / sigma**2
     assert abs(ratio - 1.0) <= 5 * math.sqrt(2.0 / m), (
-        f"{what}: sigma estimated {math.sqrt(ratio) * sigma:.4g} from {m} samples, the fault's is {sigma:g}"
+        f"{what}: sigma estimated {math.sqrt(ratio) * sigma:.4g} from {m} samples, "
+        f"the fault's is {sigma:g}"
     )
     assert abs(float(np.mean(x))) <= 5 * sigma / math.sqrt(m), f"{what}: mean {np.mean(x):.3g}"
 

@@ -194,7 +194,8 @@ def test_a_core_install_records_the_raw_channels_and_metrics(tmp_path: Path) -> 
     lines = [line for line in proc.stderr.splitlines() if "recording to" in line]
     assert lines == [
         (
-            f"formation run: recording to {tmp_path / 'core' / 'run.mcap'}: the raw channels and /metrics; "
+            f"formation run: recording to {tmp_path / 'core' / 'run.mcap'}: "
+            "the raw channels and /metrics; "
             "no Foxglove scene (pip install 'formation-swarm[foxglove]')"
         )
     ], proc.stderr

@@ -674,6 +674,7 @@ def test_a_cut_between_two_follower_hosts_drops_only_the_links_across_it(hosts, 
     assert res.ok, res.first_failure
     assert res.checked == res.expected == 5 * 600
     print(
-        f"\ncut h1-h2 for {window['off'] - window['on']:.2f} s: {window['dropped']} packets dropped; network "
+        f"\ncut h1-h2 for {window['off'] - window['on']:.2f} s: "
+        f"{window['dropped']} packets dropped; network "
         f"drops {drops} at ticks {min(ticks)}-{max(ticks)}; {summary['ticks_per_s']} ticks/s"
     )

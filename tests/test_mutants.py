@@ -602,8 +602,8 @@ def test_metrics_of_a_single_follower() -> None:
 
 
 def test_metrics_above_64_followers_are_the_brute_force_count() -> None:
-    """compute_metrics searches by cells above 64 followers, events included: 70 followers on a ring of
-    spacing 10 (links i-(i+1) of length 10), followers 5 and 6 put 0.5 apart at tick 2."""
+    """compute_metrics searches by cells above 64 followers, events included: 70 followers on a
+    ring of spacing 10 (links i-(i+1) of length 10), followers 5 and 6 put 0.5 apart at tick 2."""
     n = 70
     angle = np.arange(n) * 2 * math.pi / n
     radius = 10.0 / (2 * math.sin(math.pi / n))

@@ -319,8 +319,8 @@ def test_a_flood_on_a_hot_key_drops_its_oldest_and_never_blocks_the_session() ->
 
 
 class Recorder:
-    """``python -m formation.recorder`` started by hand, linked to this test's session (which plays the
-    orchestrator's part where a test wants it)."""
+    """``python -m formation.recorder`` started by hand, linked to this test's session (which plays
+    the orchestrator's part where a test wants it)."""
 
     def __init__(self, tmp: Path, join_timeout: float = 10.0) -> None:
         sc = load_scenario("paper-example-1")

@@ -32,7 +32,8 @@ LAYERS = (
 
 
 def tree_packages() -> set[str]:
-    """Every package of the source tree, as ``formation.<layer>...`` (the layers sit at the root)."""
+    """Every package of the source tree, as ``formation.<layer>...`` (the layers sit at the
+    root)."""
     out = {"formation"}
     for layer in LAYERS:
         for init in (ROOT / layer).rglob("__init__.py"):
@@ -40,7 +41,8 @@ def tree_packages() -> set[str]:
     return out
 
 
-@pytest.mark.lint  # a check of the checkout itself (its links): not of a staged copy (docs/testing.md)
+# a check of the checkout itself (its links): not of a staged copy (docs/testing.md)
+@pytest.mark.lint
 def test_every_package_of_the_tree_is_found_under_the_one_import_name() -> None:
     conf = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     found = set(find_packages(str(ROOT), include=conf["packages"]["find"]["include"]))

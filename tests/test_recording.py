@@ -296,7 +296,8 @@ def test_a_sigkilled_recorder_leaves_a_log_that_log_recover_repairs(tmp_path: Pa
             proc.kill()
             proc.communicate()
     assert proc.returncode == 5, err
-    # record.on_stall = "abort" (the default): the run stops at once, naming the recorder and the salvage
+    # record.on_stall = "abort" (the default): the run stops at once, naming the recorder and the
+    # salvage
     assert "formation run: the recorder " in err and "stopping the run" in err, err
     assert "formation log recover" in err, err
     row = json.loads(out.strip().splitlines()[-1], parse_constant=_no_constant)  # the failure's row
@@ -354,7 +355,8 @@ def _connect(
         except (UserError, ConnectFailed):  # not listening yet: Zenoh retried for 1 s
             if run is not None and run.poll() is not None:
                 pytest.fail(
-                    f"the run exited with {run.returncode} before it listened: {run.communicate()[1]}"
+                    f"the run exited with {run.returncode} before it listened: "
+                    f"{run.communicate()[1]}"
                 )
             if time.monotonic() > end:
                 raise

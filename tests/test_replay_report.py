@@ -493,9 +493,9 @@ def test_report_reads_a_trajectory_file_and_equals_the_run(tmp_path: Path) -> No
     human = _cli("report", npz, "--out", tmp_path / "rep2")
     assert human.returncode == 0, human.stderr
     assert (
-        "  inputs               seed 0; --set run.T=3; --set run.on_agent_loss=continue; fault loss all "
-        "links [0, end) p=0.2; fault kill follower 4 t=1; fault restart follower 4 t=2"
-        in human.stdout
+        "  inputs               seed 0; --set run.T=3; --set run.on_agent_loss=continue; "
+        "fault loss all links [0, end) p=0.2; fault kill follower 4 t=1; "
+        "fault restart follower 4 t=2" in human.stdout
     )
     assert "  link down edge-ticks range 0, fault " in human.stdout, human.stdout
 

@@ -72,7 +72,8 @@ def test_example1_as_in_the_paper() -> None:
 
 @pytest.mark.fast
 def test_example2_offsets_as_paper_notes_read_them() -> None:
-    """tau_p2(t) = [0, 8 + 2 sin(0.5 t), -6]; tau_v = cos(0.5 t) [0, 1, 0] etc.; tau_p5 = [0,0,-12]."""
+    """tau_p2(t) = [0, 8 + 2 sin(0.5 t), -6]; tau_v = cos(0.5 t) [0, 1, 0] etc.;
+    tau_p5 = [0,0,-12]."""
     sc = load_scenario("paper-example-2")
     assert sc.dim == 3 and sc.law.k3 == 5.0
     assert isinstance(sc.leader.input, SinusoidInput)
@@ -401,7 +402,8 @@ def test_topology_empty_leader_links(example1_raw: dict[str, Any]) -> None:
     example1_raw["topology"]["leader_links"] = []
     refused(
         example1_raw,
-        r"^bad\.toml: topology\.leader_links: at least one follower must hear the leader \(Assumption 1\)",
+        r"^bad\.toml: topology\.leader_links: "
+        r"at least one follower must hear the leader \(Assumption 1\)",
     )
 
 
@@ -544,7 +546,10 @@ def test_file_errors(tmp_path: Path) -> None:
         load_scenario(tmp_path / "nosuch.toml")
     with pytest.raises(
         ScenarioError,
-        match=r"paper-example-3: \(scenario\): neither a file nor a shipped scenario \(did you mean paper-example-",
+        match=(
+            r"paper-example-3: \(scenario\): "
+            r"neither a file nor a shipped scenario \(did you mean paper-example-"
+        ),
     ):
         load_scenario("paper-example-3")
     broken = tmp_path / "broken.toml"

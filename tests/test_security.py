@@ -230,7 +230,8 @@ def test_refused_with_a_clear_message_while_the_right_one_joins(tmp_path, mode):
         make_certs(str(tmp_path / "theirs"), ["local=127.0.0.1"])
         run_flags = ["--tls", str(tmp_path / "ours")]
         swap = (str(tmp_path / "ours"), str(tmp_path / "theirs"))
-    listen = f"{'tls' if mode == 'certificate' else 'tcp'}/127.0.0.1:{star_port()}"  # --manual needs an address
+    # --manual needs an address
+    listen = f"{'tls' if mode == 'certificate' else 'tcp'}/127.0.0.1:{star_port()}"
     orch = subprocess.Popen(
         [
             *FORMATION,

@@ -230,7 +230,8 @@ def test_a_sigkilled_sweep_leaves_no_pool_worker_behind(
 
 
 @pytest.mark.slow
-# three sweeps by the CLI (and the module's fixture, when this test comes first), on a loaded machine
+# three sweeps by the CLI (and the module's fixture, when this test comes first), on a loaded
+# machine
 @pytest.mark.timeout(360)
 def test_resume_after_sigint_runs_only_the_missing_jobs(
     grid_sweep: dict[str, Any], tmp_path: Path
@@ -372,15 +373,16 @@ def test_a_failing_job_is_a_row_and_exit_1(tmp_path: Path) -> None:
 
 @pytest.mark.processes
 def test_failing_expectation_exits_6_naming_the_rows(tmp_path: Path) -> None:
-    (tmp_path / "e.toml").write_text("""\
-[campaign]
-scenario = "paper-example-1"
-set = ["run.T=0.5"]
-metrics = ["min_pair_distance"]
-expect = ["min_pair_distance > 3.5 where control.ca == true", "collision_ticks == 0 where control.ca == true"]
-[grid]
-"control.ca" = [true, false]
-""")
+    (tmp_path / "e.toml").write_text(
+        "[campaign]\n"
+        'scenario = "paper-example-1"\n'
+        'set = ["run.T=0.5"]\n'
+        'metrics = ["min_pair_distance"]\n'
+        'expect = ["min_pair_distance > 3.5 where control.ca == true", '
+        '"collision_ticks == 0 where control.ca == true"]\n'
+        "[grid]\n"
+        '"control.ca" = [true, false]\n'
+    )
     proc = formation("sweep", tmp_path / "e.toml", "--out", tmp_path / "o", "--jobs", "1")
     assert proc.returncode == 6, proc.stderr
     line = next(ln for ln in proc.stderr.splitlines() if "expectation" in ln)
@@ -411,14 +413,16 @@ BAD = [
     ),
     (
         "[campaign]\nscenario = 'faults-loss'\nexpect = ['colision_ticks == 0']\n",
-        "campaign.expect[1]: 'colision_ticks' is not a column of the result row (did you mean collision_ticks?)",
+        "campaign.expect[1]: 'colision_ticks' is not a column of the result row "
+        "(did you mean collision_ticks?)",
     ),
     (
         "[campaign]\nscenario = 'faults-loss'\nexpect = ['collision_ticks = 0']\n",
         'expected "METRIC OP NUMBER',
     ),
     (
-        "[campaign]\nscenario = 'faults-loss'\nexpect = ['collision_ticks == 0 where p == 1']\n[grid]\n'faults.1.p' = [0.1]\n",
+        "[campaign]\nscenario = 'faults-loss'\nexpect = ['collision_ticks == 0 where p == 1']\n"
+        "[grid]\n'faults.1.p' = [0.1]\n",
         "p is not a key of the grid",
     ),
     (

@@ -167,7 +167,8 @@ def test_a_log_with_faults_still_verifies(faulty: Path, capsys: pytest.CaptureFi
         obj = unpack(payload)
         if obj["event"] in ("lost", "rejoin"):
             events.append((obj["event"], obj["follower"], obj["k"]))
-    # The faults did act (a freeze is a loss at its tick: the follower got its inbox, never answered).
+    # The faults did act (a freeze is a loss at its tick: the follower got its inbox, never
+    # answered).
     assert events == [("lost", 3, KILL), ("rejoin", 3, RESTART), ("lost", 2, FREEZE)], events
     code, res, err = _verify(faulty, capsys)
     assert code == 0 and err == [], err
