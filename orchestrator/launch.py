@@ -21,7 +21,6 @@ from typing import IO
 
 from formation.contract.hosts import Host
 from formation.transport.lifetime import PARENT_PID_VAR, PDEATHSIG_EXEC
-from formation.transport.options import ONE_WORKER_EACH, RUNTIME_ENV
 
 
 @dataclass
@@ -103,8 +102,6 @@ class Launcher:
             )
             master = self.masters.get(host.name)
             mux = master.client_options() if master is not None else []
-            # the remote host's own ZENOH_RUNTIME wins there, as the local one does here
-            runtime = f'{RUNTIME_ENV}="${{{RUNTIME_ENV}:-{ONE_WORKER_EACH}}}"'
             cmd = [
                 "ssh",
                 *SSH_OPTIONS,
@@ -112,12 +109,11 @@ class Launcher:
                 *host.ssh_options,
                 host.ssh_target,
                 "--",
-                f"exec env {runtime} {remote}",
+                f"exec {remote}",
             ]
             cmd = [self.python, "-S", "-c", PDEATHSIG_EXEC, str(os.getpid()), *cmd]
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
-        env.setdefault(RUNTIME_ENV, ONE_WORKER_EACH)  # a user's own ZENOH_RUNTIME wins
         env[PARENT_PID_VAR] = str(os.getpid())  # a child started as the orchestrator dies ends
         popen = subprocess.Popen(
             cmd,

@@ -27,11 +27,12 @@ if TYPE_CHECKING:
 CONNECT_RETRY = {"period_init_ms": 20, "period_max_ms": 100, "period_increase_factor": 1.5}
 # Zenoh's convention: a config file named by this variable applies when no -c/--config is given
 # (it reaches the children as --zenoh-config: docs/multi-host.md).
-# The run's children start with one worker thread in each of Zenoh's runtimes (the zenoh-runtime
-# crate's app, acc, tx, rx and net), unless the environment already sets ZENOH_RUNTIME (the
-# user's own wins). On 2 cores a process's N + 1 messages a tick cost less when fewer threads
-# wake for them (docs/benchmarks.md, "The receive path"). Zenoh reads it once, at a process's
-# first session.
+# Zenoh's runtimes (the zenoh-runtime crate's app, acc, tx, rx and net) keep their own thread
+# counts in the run's children: one worker thread each (ONE_WORKER_EACH, exported as
+# ZENOH_RUNTIME) made the neighbour floor faster here, but a process then stalls every send when
+# one link is blocked: with a frozen recorder and record.on_stall = "continue" the world stopped
+# beating and was declared frozen (tests/test_freeze.py). A user may still export it for an
+# experiment; `formation bench --json` says which value ran (docs/benchmarks.md).
 RUNTIME_ENV = "ZENOH_RUNTIME"
 ONE_WORKER_EACH = (
     "(app: (worker_threads: 1), acc: (worker_threads: 1), tx: (worker_threads: 1), "
