@@ -61,13 +61,13 @@ class Proc:
     @property
     def role(self) -> str | None:
         """'world', 'agent', 'leader', 'recorder', 'orchestrator.bench.floor', ... for
-        ``python -m <role>`` (a child of a run or of the bench); else None."""
+        ``python -m formation.<role>`` (a child of a run or of the bench), and for the bare
+        ``python -m <role>`` of a tree from before the one import name (tests/test_versions.py
+        starts one: it must not outlive its test either); else None."""
         for a, b in zip(self.argv, self.argv[1:], strict=False):
             role = b.removeprefix("formation.")
-            if (
-                a == "-m"
-                and role != b
-                and (role in ROLE_MODULES or role.startswith("orchestrator."))
+            if a == "-m" and (
+                role in ROLE_MODULES or (role != b and role.startswith("orchestrator."))
             ):
                 return role
         return None
