@@ -14,21 +14,10 @@ from pathlib import Path
 import pytest
 from setuptools import find_packages
 
+from formation.contract.version import PACKAGES
+
 ROOT = Path(__file__).resolve().parents[1]
-LAYERS = (
-    "contract",
-    "transport",
-    "agent",
-    "leader",
-    "world",
-    "recorder",
-    "simulation",
-    "analysis",
-    "orchestrator",
-    "cli",
-    "scenarios",
-    "campaigns",
-)
+LAYERS = (*PACKAGES, "scenarios", "campaigns")  # the code layers and the data packages
 
 
 def tree_packages() -> set[str]:
