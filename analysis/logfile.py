@@ -29,6 +29,7 @@ from formation.contract.errors import UserError
 from formation.contract.faults import Fault
 from formation.contract.keys import EVENTS, WORLD_STATE, parse_rel_agent
 from formation.contract.logformat import (  # noqa: F401  (re-exported for readers of logs)
+    FORMATS,
     LIVELINESS_TOPIC,
     LOG_FORMAT,
     MAGIC,
@@ -36,6 +37,8 @@ from formation.contract.logformat import (  # noqa: F401  (re-exported for reade
     META_RUN,
     META_SCENARIO,
     RAW_ENCODING,
+    READABLE_FORMATS,
+    LogFormat,
 )
 from formation.contract.messages.control import Event
 from formation.contract.messages.lockstep import OUT, decode_out
@@ -75,6 +78,12 @@ class RunLog:
     end_ns: int
     message_count: int
     metadata_names: list[str] = field(default_factory=list)
+
+    @property
+    def format(self) -> LogFormat:
+        """The log's format (``contract/logformat.py``): metadata ``formation.run`` ``format``;
+        open_log has checked that this version reads it."""
+        return FORMATS[log_format_name(self.run)]
 
     @property
     def run_id(self) -> str:
@@ -138,6 +147,12 @@ def _fail(path: Path, message: str) -> LogError:
     return LogError(f"{path}: {message}")
 
 
+def log_format_name(run: dict[str, str]) -> str:
+    """The format a log's ``formation.run`` metadata names ("1" where it names none: the first
+    logs)."""
+    return str(run.get("format", "1"))
+
+
 def open_log(path: str | Path) -> RunLog:
     """Open a run log and check that it is one: a clear :class:`LogError` otherwise."""
     from mcap.reader import make_reader
@@ -194,6 +209,14 @@ def open_log(path: str | Path) -> RunLog:
             path,
             f"an MCAP file, but not a formation run log (no '{META_RUN}' metadata: "
             "written by another tool?)",
+        )
+    fmt = log_format_name(metadata[META_RUN])
+    if fmt not in FORMATS:
+        raise _fail(
+            path,
+            f"log format {fmt!r}, written by formation "
+            f"{metadata[META_RUN].get('package_version', '?')}; this version reads log formats "
+            f"{', '.join(READABLE_FORMATS)} (upgrade formation to read it)",
         )
     try:
         raw = json.loads(metadata[META_SCENARIO]["json"])
@@ -366,6 +389,7 @@ def log_info(path: str | Path) -> dict[str, Any]:
         "recorder_note": rec.get("note"),
         "run": log.run,
         "schema_version": log.schema_version,
+        "log_format": log.format.name,
         "channels": [
             {
                 "topic": c.topic,
@@ -403,6 +427,7 @@ def print_info(info: dict[str, Any]) -> None:
         ),
         f"  size          {info['bytes']:,} bytes",
         f"  messages of   schema version {info['schema_version']}",
+        f"  log format    {info['log_format']} ({FORMATS[info['log_format']].summary})",
     ]
     if not info["finished"]:
         lines.append(

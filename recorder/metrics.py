@@ -2,10 +2,17 @@
 JSON schema in the file, so that Foxglove plots them over time and a core install (no
 foxglove-sdk) records them too. Built from the world's state of each tick; no I/O.
 
-Fields (docs/logs.md, "The metrics channel"): the closest pair, ``‖e_p‖`` and ``‖e_v‖`` per
-follower (the true tracking errors of eq. 3), each follower's ``‖u‖`` (the control applied over
-the tick before), the links up and down by cause, and whether the followers' graph is connected,
-by range and by any cause (as the result row's ``connectivity``, docs/results.md).
+Fields (docs/logs.md, "The metrics channel"): the closest pair and the longest graph link, per
+follower (``followers``, one object each: the paper's Figs 5, 6, 8 and 9 one series per
+follower) ``‖e_p‖`` and ``‖e_v‖`` (the true tracking errors of eq. 3), ``‖u‖`` (the control
+applied over the tick before), the estimator's errors ``‖p0hat_i - p0‖`` and ``‖v0hat_i - v0‖``,
+the distance to the closest other follower, and the position; the links up and down by cause,
+and whether the followers' graph is connected, by range and by any cause (as the result row's
+``connectivity``, docs/results.md).
+
+The schema keeps to Foxglove's JSON-schema rules (log format 2, ``contract/logformat.py``): one
+JSON type per field, objects and arrays of them, no ``null``. A value that does not exist (the
+control at tick 0, the closest pair of one follower, a non-finite number) is a missing field.
 """
 
 from __future__ import annotations
@@ -17,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from formation.contract.geometry import closest_pair
+from formation.contract.geometry import closest_pair, pair_lengths
 from formation.contract.messages.recording import WorldState
 from formation.contract.scenario import Scenario
 
@@ -26,86 +33,122 @@ METRICS_TOPIC = "/metrics"
 LAYOUT = Path(__file__).resolve().with_name("foxglove-layout.json")
 METRICS_SCHEMA_NAME = "formation.TickMetrics"
 CAUSES = ("range", "fault", "endpoint_lost")  # link states 1, 2, 3 (world/links.py)
+NEAREST_CHUNK = 512  # rows of the distance matrix computed at once (memory O(chunk N))
 
-_NUMBER_OR_NULL = {"type": ["number", "null"]}
-_PER_FOLLOWER = {"type": "array", "items": _NUMBER_OR_NULL}
-_COUNTS = {
-    "type": "object",
-    "additionalProperties": False,
-    "required": ["up", *CAUSES],
-    "properties": {k: {"type": "integer", "minimum": 0} for k in ("up", *CAUSES)},
-}
+
+def _num(description: str, minimum: float | None = 0) -> dict[str, Any]:
+    out: dict[str, Any] = {"type": "number", "description": description}
+    if minimum is not None:
+        out["minimum"] = minimum
+    return out
+
+
+def _int(description: str) -> dict[str, Any]:
+    return {"type": "integer", "minimum": 0, "description": description}
+
+
+def _object(required: list[str], properties: dict[str, Any], description: str) -> dict[str, Any]:
+    return {
+        "type": "object",
+        "description": description,
+        "additionalProperties": False,
+        "required": required,
+        "properties": properties,
+    }
+
+
+_COUNTS = _object(
+    ["up", *CAUSES],
+    {k: _int(f"links {'up' if k == 'up' else 'down: ' + k}") for k in ("up", *CAUSES)},
+    "graph links up, and down by cause (one cause per link)",
+)
+_PAIR = _object(
+    ["distance", "i", "j"],
+    {"distance": _num("||p_j - p_i||"), "i": _int("follower id"), "j": _int("follower id")},
+    "the closest pair of followers (absent with one follower)",
+)
+_LINK = _object(
+    ["length", "i", "j"],
+    {"length": _num("||p_j - p_i||"), "i": _int("follower id"), "j": _int("follower id")},
+    "the longest graph link, up or down (absent without links)",
+)
+_FOLLOWER = _object(
+    ["id", "active", "x", "y"],
+    {
+        "id": _int("the follower's id (1-based; the array is in id order)"),
+        "active": {"type": "boolean", "description": "not lost"},
+        "x": _num("position p_i, x", minimum=None),
+        "y": _num("position p_i, y", minimum=None),
+        "z": _num("position p_i, z (3-D scenarios only)", minimum=None),
+        "e_p": _num("||p_i - p0 - tau_pi|| (eq. 3)"),
+        "e_v": _num("||v_i - v0 - tau_vi|| (eq. 3)"),
+        "u": _num("||u_i|| applied from tick k-1 to k (absent at tick 0)"),
+        "p0hat_err": _num("||p0hat_i - p0||: the leader estimator's position error"),
+        "v0hat_err": _num("||v0hat_i - v0||: the leader estimator's velocity error"),
+        "nearest": _num("distance to the closest other follower (absent with one follower)"),
+        "nearest_id": _int("the closest other follower's id"),
+    },
+    "one follower at tick k; a non-finite value is a missing field",
+)
 
 SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": METRICS_SCHEMA_NAME,
-    "description": "One tick of a formation run (docs/logs.md). Follower arrays are indexed by "
-    "id - 1.",
-    "type": "object",
-    "additionalProperties": False,
-    "required": [
-        "timestamp",
-        "tick",
-        "t",
-        "closest_pair",
-        "e_p",
-        "e_v",
-        "u_norm",
-        "links",
-        "connected",
-    ],
-    "properties": {
-        "timestamp": {
-            "type": "object",
-            "description": "simulated time t = k dt",
-            "additionalProperties": False,
-            "required": ["sec", "nsec"],
-            "properties": {
-                "sec": {"type": "integer", "minimum": 0},
-                "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
+    **_object(
+        [
+            "timestamp",
+            "tick",
+            "t",
+            "followers",
+            "links",
+            "leader_links_down",
+            "active",
+            "connected",
+        ],
+        {
+            "timestamp": _object(
+                ["sec", "nsec"],
+                {
+                    "sec": _int("seconds of t"),
+                    "nsec": {**_int("nanoseconds of t"), "maximum": 999_999_999},
+                },
+                "simulated time t = k dt (the message's log time)",
+            ),
+            "tick": _int("k"),
+            "t": _num("simulated time k dt, s"),
+            "closest_pair": _PAIR,
+            "longest_link": _LINK,
+            "followers": {
+                "type": "array",
+                "items": _FOLLOWER,
+                "description": "per follower, in id order: index i - 1 is follower i",
             },
+            "e_p_sum": _num("sum over followers of ||e_p||"),
+            "e_v_sum": _num("sum over followers of ||e_v||"),
+            "u_norm_max": _num("the largest ||u_i|| (absent at tick 0)"),
+            "links": _COUNTS,
+            "leader_links_down": _int("followers that hear the leader but not this tick"),
+            "active": _int("followers not lost"),
+            "connected": _object(
+                ["range", "any"],
+                {
+                    "range": {"type": "boolean", "description": "connected, by range alone"},
+                    "any": {"type": "boolean", "description": "connected, by any cause"},
+                },
+                "whether the followers' graph is connected",
+            ),
         },
-        "tick": {"type": "integer", "minimum": 0},
-        "t": {"type": "number", "minimum": 0},
-        "closest_pair": {
-            "type": "object",
-            "additionalProperties": False,
-            "required": ["distance", "i", "j"],
-            "description": "the closest pair of followers (null with one follower)",
-            "properties": {
-                "distance": _NUMBER_OR_NULL,
-                "i": {"type": ["integer", "null"]},
-                "j": {"type": ["integer", "null"]},
-            },
-        },
-        "e_p": {**_PER_FOLLOWER, "description": "per follower ||p_i - p0 - tau_pi||"},
-        "e_v": {**_PER_FOLLOWER, "description": "per follower ||v_i - v0 - tau_vi||"},
-        "e_p_sum": _NUMBER_OR_NULL,
-        "e_v_sum": _NUMBER_OR_NULL,
-        "u_norm": {
-            **_PER_FOLLOWER,
-            "description": "per follower ||u_i|| applied from tick k-1 to k (null at tick 0)",
-        },
-        "u_norm_max": _NUMBER_OR_NULL,
-        "links": {
-            **_COUNTS,
-            "description": "graph links up, and down by cause (one cause per link)",
-        },
-        "leader_links_down": {"type": "integer", "minimum": 0},
-        "active": {"type": "integer", "minimum": 0, "description": "followers not lost"},
-        "connected": {
-            "type": "object",
-            "additionalProperties": False,
-            "required": ["range", "any"],
-            "properties": {"range": {"type": "boolean"}, "any": {"type": "boolean"}},
-        },
-    },
+        "One tick of a formation run (docs/logs.md, 'The metrics channel'). A value that does "
+        "not exist is a missing field, never null.",
+    ),
 }
 SCHEMA_BYTES = json.dumps(SCHEMA, separators=(",", ":")).encode()
 
 
-def _finite(x: float) -> float | None:
-    return x if math.isfinite(x) else None
+def _put(obj: dict[str, Any], key: str, x: float) -> None:
+    """obj[key] = x when x is finite (JSON has no NaN or Infinity: a missing field instead)."""
+    if math.isfinite(x):
+        obj[key] = x
 
 
 def _connected(n: int, edges: list[tuple[int, int]], up: list[bool]) -> bool:
@@ -130,13 +173,34 @@ def _connected(n: int, edges: list[tuple[int, int]], up: list[bool]) -> bool:
     return parts == 1
 
 
+def nearest(p: np.ndarray, chunk: int = NEAREST_CHUNK) -> tuple[np.ndarray, np.ndarray]:
+    """Per point of ``p`` (N, m), N >= 2: the distance to the closest other point and its index
+    (0-based, the first among equals), by the reference's formula ``sqrt(sum((p_j - p_i)^2))``,
+    in row chunks (memory O(chunk N))."""
+    n = p.shape[0]
+    dist, idx = np.empty(n), np.empty(n, dtype=np.intp)
+    for start in range(0, n, chunk):
+        block = p[start : start + chunk]
+        rel = p[np.newaxis, :, :] - block[:, np.newaxis, :]
+        d = np.sqrt(np.sum(rel * rel, axis=-1))
+        rows = np.arange(block.shape[0])
+        d[rows, rows + start] = np.inf  # not itself
+        j = np.argmin(d, axis=1)
+        idx[start : start + len(block)] = j
+        dist[start : start + len(block)] = d[rows, j]
+    return dist, idx
+
+
 class TickMetrics:
     """Builds the ``/metrics`` message of each tick from its world state (no I/O)."""
 
     def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
         self.n = scenario.n
+        self.dim = scenario.dim
         self.edges = [(a - 1, b - 1) for a, b in scenario.topology.edges]
+        self.edge_a = np.array([a for a, _ in self.edges], dtype=np.intp)
+        self.edge_b = np.array([b for _, b in self.edges], dtype=np.intp)
         self.hears = [i - 1 for i in scenario.topology.leader_links]
         self.offsets = [f.tau for f in scenario.followers]
         self.constant = all(o.is_constant for o in self.offsets)
@@ -146,42 +210,77 @@ class TickMetrics:
         taus = [o.at(t) for o in self.offsets]
         return np.array([x[0] for x in taus]), np.array([x[1] for x in taus])
 
+    def _followers(
+        self, st: WorldState, e_p: np.ndarray, e_v: np.ndarray, u: np.ndarray | None
+    ) -> list[dict[str, Any]]:
+        n = self.n
+        ph = np.sqrt(np.sum((st.p0hat - st.p0) ** 2, axis=1))
+        vh = np.sqrt(np.sum((st.v0hat - st.v0) ** 2, axis=1))
+        near, near_id = nearest(st.p) if n >= 2 else (None, None)
+        cols: list[tuple[str, list[float]]] = [
+            ("e_p", e_p.tolist()),
+            ("e_v", e_v.tolist()),
+            ("p0hat_err", ph.tolist()),
+            ("v0hat_err", vh.tolist()),
+        ]
+        if u is not None:
+            cols.append(("u", u.tolist()))
+        if near is not None:
+            cols.append(("nearest", near.tolist()))
+        axes = ("x", "y", "z")[: self.dim]
+        pos = st.p.tolist()
+        active = st.active.tolist()
+        ids = None if near_id is None else (near_id + 1).tolist()
+        out = []
+        for i in range(n):
+            f: dict[str, Any] = {"id": i + 1, "active": bool(active[i])}
+            for axis, x in zip(axes, pos[i], strict=True):
+                _put(f, axis, x)
+            for key, col in cols:
+                _put(f, key, col[i])
+            if ids is not None and "nearest" in f:
+                f["nearest_id"] = ids[i]
+            out.append(f)
+        return out
+
     def message(self, st: WorldState, log_ns: int) -> dict[str, Any]:
         tau_p, tau_v = self._tau if self._tau is not None else self._taus(st.t)
         e_p = np.sqrt(np.sum((st.p - st.p0 - tau_p) ** 2, axis=1))
         e_v = np.sqrt(np.sum((st.v - st.v0 - tau_v) ** 2, axis=1))
-        if self.n >= 2:
-            d, i, j = closest_pair(st.p)
-            pair = {"distance": _finite(float(d)), "i": i + 1, "j": j + 1}
-        else:
-            pair = {"distance": None, "i": None, "j": None}
         state = st.link_state.tolist()
-        counts = {
-            "up": state.count(0),
-            **{c: state.count(s) for s, c in enumerate(CAUSES, start=1)},
-        }
-        u = None if st.u_prev is None else np.sqrt(np.sum(st.u_prev * st.u_prev, axis=1))
-        ep, ev = [_finite(x) for x in e_p.tolist()], [_finite(x) for x in e_v.tolist()]
-        return {
+        msg: dict[str, Any] = {
             "timestamp": {"sec": log_ns // 1_000_000_000, "nsec": log_ns % 1_000_000_000},
             "tick": st.k,
             "t": st.t,
-            "closest_pair": pair,
-            "e_p": ep,
-            "e_v": ev,
-            "e_p_sum": _finite(float(e_p.sum())),
-            "e_v_sum": _finite(float(e_v.sum())),
-            "u_norm": [None] * self.n if u is None else [_finite(x) for x in u.tolist()],
-            "u_norm_max": None if u is None or not len(u) else _finite(float(u.max())),
-            "links": counts,
-            "leader_links_down": int(sum(1 for i in self.hears if not st.leader_up[i])),
-            "active": int(np.count_nonzero(st.active)),
-            "connected": {
-                "range": _connected(self.n, self.edges, [s != 1 for s in state]),
-                "any": _connected(self.n, self.edges, [s == 0 for s in state]),
-            },
         }
+        if self.n >= 2:
+            d, i, j = closest_pair(st.p)
+            if math.isfinite(d):
+                msg["closest_pair"] = {"distance": float(d), "i": i + 1, "j": j + 1}
+        if self.edges:
+            lengths = pair_lengths(st.p, self.edge_a, self.edge_b)
+            e = int(np.argmax(lengths))
+            if math.isfinite(float(lengths[e])):
+                a, b = self.edges[e]
+                msg["longest_link"] = {"length": float(lengths[e]), "i": a + 1, "j": b + 1}
+        u = None if st.u_prev is None else np.sqrt(np.sum(st.u_prev * st.u_prev, axis=1))
+        msg["followers"] = self._followers(st, e_p, e_v, u)
+        _put(msg, "e_p_sum", float(e_p.sum()))
+        _put(msg, "e_v_sum", float(e_v.sum()))
+        if u is not None and len(u):
+            _put(msg, "u_norm_max", float(u.max()))
+        msg["links"] = {
+            "up": state.count(0),
+            **{c: state.count(s) for s, c in enumerate(CAUSES, start=1)},
+        }
+        msg["leader_links_down"] = int(sum(1 for i in self.hears if not st.leader_up[i]))
+        msg["active"] = int(np.count_nonzero(st.active))
+        msg["connected"] = {
+            "range": _connected(self.n, self.edges, [s != 1 for s in state]),
+            "any": _connected(self.n, self.edges, [s == 0 for s in state]),
+        }
+        return msg
 
     def encode(self, st: WorldState, log_ns: int) -> bytes:
-        """The message as strict JSON bytes (no NaN or Infinity: null)."""
+        """The message as strict JSON bytes (no NaN, Infinity or null: a missing field)."""
         return json.dumps(self.message(st, log_ns), separators=(",", ":"), allow_nan=False).encode()

@@ -11,15 +11,18 @@ file by ``recorder/core.py``; only when foxglove-sdk is installed):
 * ``/scene/shells`` (``foxglove.SceneUpdate``): translucent spheres of radius r_out (the safe
   distance) and R_out (the communication range) around every follower; toggle the topic in the
   3D panel;
-* ``/events`` (``foxglove.Log``): joins, losses, rejoins, faults, the end (stamped with the wall
-  clock; the text says the tick and its simulated time).
+* ``/events`` (``foxglove.Log``): joins, losses, rejoins, faults, the end (stamped with their
+  simulated time, as every message; the text says the tick, the simulated time and the wall
+  clock when the recorder got it).
 
 Frames are logged at least :data:`SCENE_FPS` times per simulated second (every ``stride`` ticks,
-and the last tick), with ``log_time`` = simulated time. ``docs/logs.md`` says how to look at them.
+and the last tick), with ``log_time`` = simulated time (one clock). ``docs/logs.md`` says how to
+look at them.
 """
 
 from __future__ import annotations
 
+from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -253,10 +256,10 @@ class SceneBuilder:
         return fm.SceneUpdate(entities=entities)
 
     def event_log(self, event: dict[str, Any], log_ns: int, wall_ns: int | None = None) -> Log:
-        """A foxglove.Log line for one event message of the run. Its ``timestamp`` is the wall
-        clock (UTC) when the recorder got it, ``wall_ns`` (the message's log time is its
-        simulated time, which is 0 at tick 0: an empty timestamp); the text names the tick and
-        the simulated time."""
+        """A foxglove.Log line for one event message of the run. Its ``timestamp`` is the
+        message's log time, simulated time from 0 (log format 2: one clock for the timeline and
+        the Log panel); the text names the tick, the simulated time and, given ``wall_ns``, the
+        wall clock (UTC) when the recorder got it."""
         fm = self.fm
         name = str(event.get("event", "?"))
         level = {"lost": fm.LogLevel.Warning, "abort": fm.LogLevel.Error}.get(
@@ -267,8 +270,11 @@ class SceneBuilder:
         text = f"tick {event.get('k')} (t = {log_ns / 1e9:g} s): {name}" + (
             f" ({details})" if details else ""
         )
+        if wall_ns is not None:
+            wall = datetime.fromtimestamp(wall_ns / 1e9, UTC).strftime("%Y-%m-%dT%H:%M:%S.%f")
+            text += f" [wall {wall[:-3]}Z]"
         return fm.Log(
-            timestamp=timestamp(log_ns if wall_ns is None else wall_ns),
+            timestamp=timestamp(log_ns),
             level=level,
             message=text,
             name=str(event.get("src", "world")),

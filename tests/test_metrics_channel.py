@@ -1,7 +1,8 @@
 """What Foxglove reads in a run log (docs/logs.md): the per-tick ``/metrics`` JSON channel checked
 against the JSON schema stored in the file and against the trajectory, the scene channels through
-Foxglove's own protobuf decoder (mcap-protobuf-support), the ``/events`` timestamps, the shipped
-layout, and a core install (no foxglove-sdk) that records the raw channels and ``/metrics``.
+Foxglove's own protobuf decoder (mcap-protobuf-support), the ``/events`` timestamps on the one
+clock, the shipped layout, and a core install (no foxglove-sdk) that records the raw channels
+and ``/metrics``.
 
 Two recorded runs (real processes, real Zenoh, 3 s of paper-example-1 with a partition, loss and
 a kill and restart, so that links go down by every cause).
@@ -22,8 +23,9 @@ from mcap.reader import make_reader
 
 from formation.analysis.logfile import load_trajectory, open_log
 from formation.analysis.metrics import connected_ticks, tracking_errors
-from formation.recorder.metrics import LAYOUT, METRICS_SCHEMA_NAME, METRICS_TOPIC
+from formation.recorder.metrics import LAYOUT, METRICS_SCHEMA_NAME, METRICS_TOPIC, SCHEMA
 from tests.helpers import FORMATION, no_orphans  # noqa: F401  (no_orphans: autouse)
+from tests.viewing import PLOTTABLE, message_problems, path_steps, plotted_paths, schema_at
 
 pytestmark = pytest.mark.processes
 
@@ -100,9 +102,10 @@ def test_metrics_channel_validates_against_its_schema_and_equals_the_trajectory(
             "sec": log_ns // 10**9,
             "nsec": log_ns % 10**9,
         }
-        assert m["e_p"] == pytest.approx(e_p[k].tolist(), rel=1e-12) and m["e_v"] == pytest.approx(
-            e_v[k].tolist(), rel=1e-12
-        )
+        fs = m["followers"]
+        assert [f["e_p"] for f in fs] == pytest.approx(e_p[k].tolist(), rel=1e-12)
+        assert [f["e_v"] for f in fs] == pytest.approx(e_v[k].tolist(), rel=1e-12)
+        assert message_problems(SCHEMA, m) == []  # one JSON type per field, no null
         state = traj.link_state[k].tolist()
         assert m["links"] == {
             "up": state.count(0),
@@ -112,18 +115,19 @@ def test_metrics_channel_validates_against_its_schema_and_equals_the_trajectory(
         }
         d = np.linalg.norm(traj.p[k][:, None] - traj.p[k][None], axis=-1) + np.eye(5) * 1e9
         assert m["closest_pair"]["distance"] == pytest.approx(d.min(), rel=1e-12)
+        assert [f["nearest"] for f in fs] == pytest.approx(d.min(axis=1).tolist(), rel=1e-12)
         if k > 0:
-            assert m["u_norm"] == pytest.approx(
+            assert [f["u"] for f in fs] == pytest.approx(
                 np.linalg.norm(traj.u[k - 1], axis=1).tolist(), rel=1e-12
             )
         else:
-            assert m["u_norm"] == [None] * 5
+            assert not any("u" in f for f in fs) and "u_norm_max" not in m
         assert m["active"] == int(traj.active[k].sum())
     seen = {c for _t, d in msgs for c, v in json.loads(d)["links"].items() if v and c != "up"}
     assert seen == {"fault", "endpoint_lost"}, seen  # the run exercises the causes it should
 
 
-def test_scene_channels_decode_with_foxgloves_decoder_and_events_carry_a_timestamp(
+def test_scene_channels_decode_with_foxgloves_decoder_and_events_on_the_one_clock(
     recorded: Path,
 ) -> None:
     from mcap_protobuf.decoder import DecoderFactory
@@ -132,20 +136,22 @@ def test_scene_channels_decode_with_foxgloves_decoder_and_events_carry_a_timesta
     events = []
     with open(recorded, "rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
-        for schema, channel, _msg, decoded in reader.iter_decoded_messages(
+        for schema, channel, msg, decoded in reader.iter_decoded_messages(
             topics=["/scene/swarm", "/scene/shells", "/events"], log_time_order=False
         ):
             kinds.setdefault(channel.topic, set()).add(type(decoded).DESCRIPTOR.full_name)
             assert schema.name == type(decoded).DESCRIPTOR.full_name
             if channel.topic == "/events":
-                events.append(decoded)
+                events.append((msg.log_time, decoded))
     assert kinds == {
         "/scene/swarm": {"foxglove.SceneUpdate"},
         "/scene/shells": {"foxglove.SceneUpdate"},
         "/events": {"foxglove.Log"},
     }
-    assert events[0].message.startswith("tick 0 (t = 0 s): join")
-    assert all(e.timestamp.seconds > 1_600_000_000 for e in events)  # the wall clock, never empty
+    assert events[0][1].message.startswith("tick 0 (t = 0 s): join")
+    for log_ns, e in events:  # one clock: the Log's timestamp is its log time (simulated)
+        assert e.timestamp.seconds * 10**9 + e.timestamp.nanos == log_ns
+        assert "[wall 20" in e.message  # the wall clock, in the text
 
 
 def test_the_layout_plots_fields_of_the_schema_and_topics_of_the_log(recorded: Path) -> None:
@@ -153,20 +159,13 @@ def test_the_layout_plots_fields_of_the_schema_and_topics_of_the_log(recorded: P
     schema = json.loads(_messages(recorded, METRICS_TOPIC)[0].data)
     with open(recorded, "rb") as fh:
         topics = {c.topic for c in make_reader(fh).get_summary().channels.values()}
-    plotted = [
-        p["value"]
-        for key, cfg in layout["configById"].items()
-        if key.startswith("Plot!")
-        for p in cfg["paths"]
-    ]
+    plotted = plotted_paths(layout)
     assert plotted
     for path in plotted:
         topic, _, fields = path.partition(".")
         assert topic in topics, path
-        node = schema
-        for name in fields.split("."):
-            node = node["properties"][name]  # a KeyError names a field the channel does not have
-        assert "number" in node["type"] or node["type"] in ("integer", "boolean"), path
+        node = schema_at(schema, path_steps("." + fields))  # KeyError: a field it does not have
+        assert node["type"] in PLOTTABLE, path
     shown = {t for key, cfg in layout["configById"].items() for t in (cfg.get("topics") or {})}
     shown |= {
         cfg["topicToRender"] for cfg in layout["configById"].values() if "topicToRender" in cfg
