@@ -60,15 +60,23 @@ def run_log(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 
 
+FORMAT1 = Path(__file__).resolve().parent / "data" / "format1-kill.mcap"  # tests/test_viewing.py
+
+
+@pytest.mark.parametrize("which", ["run", "format-1"])
 def test_replay_as_fast_as_possible_delivers_every_message_byte_for_byte(
-    run_log: dict[str, Any],
+    run_log: dict[str, Any], which: str
 ) -> None:
-    log = open_log(run_log["log"])
+    """A log of this version, and one of log format 1 (the replay reads both alike)."""
+    path = run_log["log"] if which == "run" else FORMAT1
+    log = open_log(path)
     expected: dict[str, list[bytes]] = {}
     for topic, _t, payload in log.messages({c.topic for c in log.run_channels}):
         expected.setdefault(log.relative(topic), []).append(payload)
     total = sum(map(len, expected.values()))
-    assert total == log.run_message_count == run_log["summary"]["messages_sent"]
+    assert total == log.run_message_count
+    if which == "run":
+        assert total == run_log["summary"]["messages_sent"]
 
     prefix = f"replay-{uuid.uuid4().hex[:6]}"
     keys = Keys(prefix)
@@ -85,7 +93,7 @@ def test_replay_as_fast_as_possible_delivers_every_message_byte_for_byte(
             [
                 *FORMATION,
                 "replay",
-                run_log["log"],
+                path,
                 "--speed",
                 "0",
                 "--prefix",
