@@ -5,7 +5,7 @@ foxglove-sdk) records them too. Built from the world's state of each tick; no I/
 Fields (docs/logs.md, "The metrics channel"): the closest pair and the longest graph link, per
 follower (``followers``, one object each: the paper's Figs 5, 6, 8 and 9 one series per
 follower) ``‖e_p‖`` and ``‖e_v‖`` (the true tracking errors of eq. 3), ``‖u‖`` (the control
-applied over the tick before), the estimator's errors ``‖p0hat_i - p0‖`` and ``‖v0hat_i - v0‖``,
+applied over the tick before), the estimator's error ``‖p0hat_i - p0‖``,
 the distance to the closest other follower, and the position; the links up and down by cause,
 and whether the followers' graph is connected, by range and by any cause (as the result row's
 ``connectivity``, docs/results.md).
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from formation.contract.geometry import closest_pair, pair_lengths
+from formation.contract.geometry import pair_lengths
 from formation.contract.messages.recording import WorldState
 from formation.contract.scenario import Scenario
 
@@ -84,7 +84,6 @@ _FOLLOWER = _object(
         "e_v": _num("||v_i - v0 - tau_vi|| (eq. 3)"),
         "u": _num("||u_i|| applied from tick k-1 to k (absent at tick 0)"),
         "p0hat_err": _num("||p0hat_i - p0||: the leader estimator's position error"),
-        "v0hat_err": _num("||v0hat_i - v0||: the leader estimator's velocity error"),
         "nearest": _num("distance to the closest other follower (absent with one follower)"),
         "nearest_id": _int("the closest other follower's id"),
     },
@@ -176,7 +175,8 @@ def _connected(n: int, edges: list[tuple[int, int]], up: list[bool]) -> bool:
 def nearest(p: np.ndarray, chunk: int = NEAREST_CHUNK) -> tuple[np.ndarray, np.ndarray]:
     """Per point of ``p`` (N, m), N >= 2: the distance to the closest other point and its index
     (0-based, the first among equals), by the reference's formula ``sqrt(sum((p_j - p_i)^2))``,
-    in row chunks (memory O(chunk N))."""
+    in row chunks (memory O(chunk N)). The first point at the smallest distance and its nearest
+    are the closest pair of ``contract.geometry.closest_pair`` (its first in (i, j) order)."""
     n = p.shape[0]
     dist, idx = np.empty(n), np.empty(n, dtype=np.intp)
     for start in range(0, n, chunk):
@@ -211,60 +211,72 @@ class TickMetrics:
         return np.array([x[0] for x in taus]), np.array([x[1] for x in taus])
 
     def _followers(
-        self, st: WorldState, e_p: np.ndarray, e_v: np.ndarray, u: np.ndarray | None
+        self, st: WorldState, norms: np.ndarray, near_id: np.ndarray | None
     ) -> list[dict[str, Any]]:
-        n = self.n
-        ph = np.sqrt(np.sum((st.p0hat - st.p0) ** 2, axis=1))
-        vh = np.sqrt(np.sum((st.v0hat - st.v0) ** 2, axis=1))
-        near, near_id = nearest(st.p) if n >= 2 else (None, None)
-        cols: list[tuple[str, list[float]]] = [
-            ("e_p", e_p.tolist()),
-            ("e_v", e_v.tolist()),
-            ("p0hat_err", ph.tolist()),
-            ("v0hat_err", vh.tolist()),
-        ]
-        if u is not None:
-            cols.append(("u", u.tolist()))
-        if near is not None:
-            cols.append(("nearest", near.tolist()))
-        axes = ("x", "y", "z")[: self.dim]
-        pos = st.p.tolist()
+        """One object per follower: position, then the columns of ``norms`` (n, c) named by
+        ``self._columns(...)``; a non-finite value is left out."""
+        keys = [*("x", "y", "z")[: self.dim], *self._columns(st.u_prev is not None, near_id)]
+        table = np.column_stack([st.p, norms])
         active = st.active.tolist()
-        ids = None if near_id is None else (near_id + 1).tolist()
-        out = []
-        for i in range(n):
-            f: dict[str, Any] = {"id": i + 1, "active": bool(active[i])}
-            for axis, x in zip(axes, pos[i], strict=True):
-                _put(f, axis, x)
-            for key, col in cols:
-                _put(f, key, col[i])
-            if ids is not None and "nearest" in f:
-                f["nearest_id"] = ids[i]
-            out.append(f)
+        ids = [] if near_id is None else (near_id + 1).tolist()
+        rows = table.tolist()
+        if np.isfinite(table).all():  # the usual case: every field present
+            out = [
+                {"id": i + 1, "active": bool(active[i]), **dict(zip(keys, row, strict=True))}
+                for i, row in enumerate(rows)
+            ]
+        else:
+            out = []
+            for i, row in enumerate(rows):
+                f: dict[str, Any] = {"id": i + 1, "active": bool(active[i])}
+                for key, x in zip(keys, row, strict=True):
+                    _put(f, key, x)
+                out.append(f)
+        if ids:
+            for f, j in zip(out, ids, strict=True):
+                if "nearest" in f:
+                    f["nearest_id"] = j
         return out
+
+    @staticmethod
+    def _columns(with_u: bool, near_id: np.ndarray | None) -> list[str]:
+        cols = ["e_p", "e_v", "p0hat_err"]
+        if with_u:
+            cols.append("u")
+        if near_id is not None:
+            cols.append("nearest")
+        return cols
 
     def message(self, st: WorldState, log_ns: int) -> dict[str, Any]:
         tau_p, tau_v = self._tau if self._tau is not None else self._taus(st.t)
-        e_p = np.sqrt(np.sum((st.p - st.p0 - tau_p) ** 2, axis=1))
-        e_v = np.sqrt(np.sum((st.v - st.v0 - tau_v) ** 2, axis=1))
+        diffs = [st.p - st.p0 - tau_p, st.v - st.v0 - tau_v, st.p0hat - st.p0]
+        if st.u_prev is not None:
+            diffs.append(st.u_prev)
+        d = np.stack(diffs)  # (c, n, m): one reduction for every per-follower norm
+        norms = np.sqrt(np.sum(d * d, axis=2))  # (c, n)
+        e_p, e_v = norms[0], norms[1]
+        u = norms[3] if st.u_prev is not None else None
         state = st.link_state.tolist()
         msg: dict[str, Any] = {
             "timestamp": {"sec": log_ns // 1_000_000_000, "nsec": log_ns % 1_000_000_000},
             "tick": st.k,
             "t": st.t,
         }
+        near_id = None
         if self.n >= 2:
-            d, i, j = closest_pair(st.p)
-            if math.isfinite(d):
-                msg["closest_pair"] = {"distance": float(d), "i": i + 1, "j": j + 1}
+            near, near_id = nearest(st.p)
+            norms = np.vstack([norms, near])
+            i = int(np.argmin(near))  # the closest pair: (i, its nearest), i < j (nearest())
+            if math.isfinite(float(near[i])):
+                j = int(near_id[i])
+                msg["closest_pair"] = {"distance": float(near[i]), "i": i + 1, "j": j + 1}
         if self.edges:
             lengths = pair_lengths(st.p, self.edge_a, self.edge_b)
             e = int(np.argmax(lengths))
             if math.isfinite(float(lengths[e])):
                 a, b = self.edges[e]
                 msg["longest_link"] = {"length": float(lengths[e]), "i": a + 1, "j": b + 1}
-        u = None if st.u_prev is None else np.sqrt(np.sum(st.u_prev * st.u_prev, axis=1))
-        msg["followers"] = self._followers(st, e_p, e_v, u)
+        msg["followers"] = self._followers(st, norms.T, near_id)
         _put(msg, "e_p_sum", float(e_p.sum()))
         _put(msg, "e_v_sum", float(e_v.sum()))
         if u is not None and len(u):
@@ -273,7 +285,8 @@ class TickMetrics:
             "up": state.count(0),
             **{c: state.count(s) for s, c in enumerate(CAUSES, start=1)},
         }
-        msg["leader_links_down"] = int(sum(1 for i in self.hears if not st.leader_up[i]))
+        leader_up = st.leader_up.tolist()
+        msg["leader_links_down"] = sum(1 for i in self.hears if not leader_up[i])
         msg["active"] = int(np.count_nonzero(st.active))
         msg["connected"] = {
             "range": _connected(self.n, self.edges, [s != 1 for s in state]),

@@ -117,9 +117,6 @@ def test_every_metrics_message_keeps_to_the_schema_and_equals_the_trajectory(
             assert f["p0hat_err"] == pytest.approx(
                 np.linalg.norm(traj.p0hat[k, i] - traj.p0[k]), rel=1e-12, abs=1e-300
             )
-            assert f["v0hat_err"] == pytest.approx(
-                np.linalg.norm(traj.v0hat[k, i] - traj.v0[k]), rel=1e-12, abs=1e-300
-            )
             assert f["nearest"] == pytest.approx(d[i].min(), rel=1e-12)
             assert f["nearest_id"] == int(np.argmin(d[i])) + 1
             assert f["active"] == bool(traj.active[k, i])
