@@ -260,3 +260,35 @@ def test_a_log_of_an_unknown_format_is_refused_in_one_line(tmp_path: Path) -> No
         open_log(future)
     msg = str(err.value)
     assert "\n" not in msg and "log format '3'" in msg and "reads log formats 1, 2" in msg
+
+
+def test_the_rules_checker_refuses_what_foxgloves_parser_refuses() -> None:
+    """The checker of tests/viewing.py against parseJsonSchema.ts's cases, one by one."""
+
+    def obj(**props: Any) -> dict[str, Any]:
+        return {"type": "object", "properties": props}
+
+    ok = obj(
+        a={"type": "number"},
+        b={"type": "string", "contentEncoding": "base64"},
+        c={"type": "array", "items": obj(d={"type": "integer"})},
+        e={"oneOf": [{"const": 1, "title": "ONE"}, {"const": 2, "title": "TWO"}]},
+        f={"type": "array", "items": {"type": "boolean"}},
+    )
+    assert foxglove_schema_problems(ok) == []
+    bad = {
+        'a: unsupported type "null"': obj(a={"type": "null"}),
+        'a: unsupported type ["number", "null"]': obj(a={"type": ["number", "null"]}),
+        'a: unsupported contentEncoding "base32"': obj(
+            a={"type": "string", "contentEncoding": "base32"}
+        ),
+        "a[]: contentEncoding on an array item": obj(
+            a={"type": "array", "items": {"type": "string", "contentEncoding": "base64"}}
+        ),
+        "a: oneOf alternatives must have number values": obj(a={"oneOf": [{"const": "x"}]}),
+        "a: an object without properties": obj(a={"type": "object"}),
+        'a[]: unsupported item type "null"': obj(a={"type": "array", "items": {"type": "null"}}),
+    }
+    for want, schema in bad.items():
+        assert foxglove_schema_problems(schema) == [want], want
+    assert foxglove_schema_problems({"type": "array"}) == ['root: expected "type": "object"']

@@ -16,15 +16,30 @@
 // contentEncoding other than base64. A log of format 1 breaks them (docs/logs.md, "Log
 // formats"): its problems are listed under metrics.schema_problems, and not held against it.
 
-import { readFileSync } from "node:fs";
+import { existsSync, readFileSync } from "node:fs";
 import { open } from "node:fs/promises";
-import { crc32 } from "node:zlib";
 
 import { McapIndexedReader, McapStreamReader } from "@mcap/core";
 import { FileHandleReadable } from "@mcap/nodejs";
 import { loadDecompressHandlers, protobufFromBinaryDescriptor } from "@mcap/support";
 
 const SCALARS = new Set(["boolean", "string", "number", "integer"]);
+
+// CRC-32 (IEEE, as MCAP's): node:zlib has crc32 only from node 20.15, Debian's node is older
+const CRC_TABLE = Uint32Array.from({ length: 256 }, (_, n) => {
+  let c = n;
+  for (let k = 0; k < 8; k += 1) {
+    c = c & 1 ? 0xedb88320 ^ (c >>> 1) : c >>> 1;
+  }
+  return c >>> 0;
+});
+function crc32(bytes) {
+  let c = 0xffffffff;
+  for (let i = 0; i < bytes.length; i += 1) {
+    c = CRC_TABLE[(c ^ bytes[i]) & 0xff] ^ (c >>> 8);
+  }
+  return (c ^ 0xffffffff) >>> 0;
+}
 
 /** Every place where a JSON schema breaks Foxglove's rules (parseJsonSchema.ts). */
 export function schemaProblems(schema, where = "") {
@@ -289,6 +304,10 @@ async function main(args) {
   }
   let ok = true;
   for (let i = 0; i < args.length; i += 2) {
+    if (!existsSync(args[i])) {
+      console.error(`check.mjs: ${args[i]}: no such file`);
+      return 2;
+    }
     let info;
     try {
       info = JSON.parse(readFileSync(args[i + 1], "utf8").trim().split("\n").at(-1));
