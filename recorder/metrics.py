@@ -73,7 +73,7 @@ _LINK = _object(
     "the longest graph link, up or down (absent without links)",
 )
 _FOLLOWER = _object(
-    ["id", "active", "x", "y"],
+    ["id", "active"],
     {
         "id": _int("the follower's id (1-based; the array is in id order)"),
         "active": {"type": "boolean", "description": "not lost"},
@@ -295,5 +295,8 @@ class TickMetrics:
         return msg
 
     def encode(self, st: WorldState, log_ns: int) -> bytes:
-        """The message as strict JSON bytes (no NaN, Infinity or null: a missing field)."""
-        return json.dumps(self.message(st, log_ns), separators=(",", ":"), allow_nan=False).encode()
+        """The message as strict JSON bytes (no NaN, Infinity or null: a missing field). A
+        diverged state (inf positions) gives missing fields, not numpy warnings."""
+        with np.errstate(invalid="ignore", over="ignore"):
+            msg = self.message(st, log_ns)
+        return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()

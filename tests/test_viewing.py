@@ -292,3 +292,48 @@ def test_the_rules_checker_refuses_what_foxgloves_parser_refuses() -> None:
     for want, schema in bad.items():
         assert foxglove_schema_problems(schema) == [want], want
     assert foxglove_schema_problems({"type": "array"}) == ['root: expected "type": "object"']
+
+
+def test_missing_values_are_missing_fields() -> None:
+    """One follower (no closest pair, no nearest), tick 0 (no control), and a diverged state
+    (non-finite positions): fields left out, every message still valid, never a null."""
+    from formation.contract.messages.recording import WorldState
+    from formation.contract.scenario import load_scenario, scenario_from_dict
+    from formation.recorder.metrics import TickMetrics
+
+    base = dict(load_scenario("paper-example-1").raw)
+    one = scenario_from_dict(
+        {
+            **base,
+            "followers": [base["followers"][0]],
+            "topology": {**base["topology"], "edges": [], "leader_links": [1]},
+        }
+    )
+    for sc in (one, load_scenario("paper-example-2")):
+        n, m, e = sc.n, sc.dim, len(sc.topology.edges)
+        for p, u in (
+            (np.arange(n * m, dtype=float).reshape(n, m), None),
+            (np.full((n, m), np.inf), np.ones((n, m))),
+        ):
+            st = WorldState(
+                k=0, seq=0, t=0.0, p=p, v=np.zeros((n, m)), p0hat=np.zeros((n, m)),
+                v0hat=np.zeros((n, m)), p0=np.zeros(m), v0=np.zeros(m),
+                link_state=np.zeros(e, np.int8), leader_up=np.ones(n, bool),
+                active=np.ones(n, bool), u_prev=u, u0_prev=None if u is None else np.zeros(m),
+            )  # fmt: skip
+            data = TickMetrics(sc).encode(st, 0)
+            msg = json.loads(data)
+            jsonschema.validate(msg, SCHEMA)
+            assert message_problems(SCHEMA, msg) == [] and b"null" not in data
+            fs = msg["followers"]
+            assert [f["id"] for f in fs] == list(range(1, n + 1))
+            assert ("u_norm_max" in msg) == (u is not None)
+            if not np.isfinite(p).all():  # diverged: no position, no distance, no error
+                assert "closest_pair" not in msg and "longest_link" not in msg
+                assert not any(k in f for f in fs for k in ("x", "y", "z", "e_p", "nearest"))
+                assert all(f["u"] == pytest.approx(np.sqrt(m)) for f in fs)
+            elif n == 1:
+                assert "closest_pair" not in msg and "nearest" not in fs[0]
+                assert set(fs[0]) == {"id", "active", "x", "y", "e_p", "e_v", "p0hat_err"}
+            else:
+                assert "closest_pair" in msg and all("z" in f and "nearest" in f for f in fs)
