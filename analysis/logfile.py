@@ -10,8 +10,14 @@ A run log is an MCAP file holding (``docs/logs.md``):
 * ``/metrics`` (JSON, with its JSON schema): one message a tick (``recorder/metrics.py``);
 * Foxglove channels (``/scene/swarm``, ``/scene/shells``, ``/events``; protobuf; with
   foxglove-sdk only);
-* metadata ``formation.run`` (run id, versions, git commit...), ``formation.scenario`` (the
-  scenario as run, JSON) and, once the recorder finished, ``formation.recording`` (counts, loss).
+* metadata ``formation.run`` (log format, run id, versions, git commit...),
+  ``formation.scenario`` (the scenario as run, JSON) and, once the recorder finished,
+  ``formation.recording`` (counts, loss).
+
+Every log format this version knows (``contract/logformat.py``: ``READABLE_FORMATS``) is read:
+the raw channels, the metadata and the log times are the same in all of them, so the readers
+here serve each alike; ``RunLog.format`` says what differs (the viewing channels' clock, the
+``/metrics`` schema). A log of an unknown format is a :class:`LogError` naming it.
 """
 
 from __future__ import annotations
