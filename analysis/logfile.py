@@ -11,8 +11,9 @@ A run log is an MCAP file holding (``docs/logs.md``):
 * Foxglove channels (``/scene/swarm``, ``/scene/shells``, ``/events``; protobuf; with
   foxglove-sdk only);
 * metadata ``formation.run`` (log format, run id, versions, git commit...),
-  ``formation.scenario`` (the scenario as run, JSON) and, once the recorder finished,
-  ``formation.recording`` (counts, loss).
+  ``formation.scenario`` (the scenario as run, JSON), ``formation.builds`` and
+  ``formation.platforms`` (every process's build and platform, once all joined) and, once the
+  recorder finished, ``formation.recording`` (counts, loss).
 
 Every log format this version knows (``contract/logformat.py``: ``READABLE_FORMATS``) is read:
 the raw channels, the metadata and the log times are the same in all of them, so the readers
@@ -39,6 +40,7 @@ from formation.contract.logformat import (  # noqa: F401  (re-exported for reade
     LIVELINESS_TOPIC,
     LOG_FORMAT,
     MAGIC,
+    META_PLATFORMS,
     META_RECORDING,
     META_RUN,
     META_SCENARIO,
@@ -84,6 +86,9 @@ class RunLog:
     end_ns: int
     message_count: int
     metadata_names: list[str] = field(default_factory=list)
+    # every process's platform by its name, with its "host" (formation.platforms; empty in a log
+    # written before it was there)
+    platforms: dict[str, dict[str, str]] = field(default_factory=dict)
 
     @property
     def format(self) -> LogFormat:
@@ -244,6 +249,7 @@ def open_log(path: str | Path) -> RunLog:
             recording = json.loads(metadata[META_RECORDING]["json"])
         except (KeyError, ValueError):
             recording = None
+    platforms = _platforms(metadata.get(META_PLATFORMS))
     counts = dict(summary.statistics.channel_message_counts) if summary.statistics else {}
     channels = []
     for cid, ch in sorted(summary.channels.items()):
@@ -268,7 +274,37 @@ def open_log(path: str | Path) -> RunLog:
         end_ns=int(stats.message_end_time) if stats else 0,
         message_count=int(stats.message_count) if stats else sum(c.count for c in channels),
         metadata_names=sorted(metadata),
+        platforms=platforms,
     )
+
+
+def _platforms(record: dict[str, str] | None) -> dict[str, dict[str, str]]:
+    """The processes' platforms of a ``formation.platforms`` record (none when it is missing or
+    unreadable: a log of an older build)."""
+    try:
+        data = json.loads((record or {}).get("json", "{}"))
+    except ValueError:
+        return {}
+    if not isinstance(data, dict):
+        return {}
+    return {
+        str(name): {str(k): str(v) for k, v in p.items()}
+        for name, p in data.items()
+        if isinstance(p, dict)
+    }
+
+
+def platforms_by_host(platforms: dict[str, dict[str, str]]) -> list[tuple[str, list[str], str]]:
+    """(host, its processes, the platform in one line) for each host and platform of a log, in
+    the order the processes come (``contract/fingerprint.py``)."""
+    from formation.contract.fingerprint import PlatformInfo
+
+    groups: dict[tuple[str, str], list[str]] = {}
+    for name, data in platforms.items():
+        info = PlatformInfo.from_dict(data)
+        line = info.describe() if info is not None else "unreadable"
+        groups.setdefault((data.get("host", "?"), line), []).append(name)
+    return [(host, names, line) for (host, line), names in groups.items()]
 
 
 # --------------------------------------------------------------------------------------------
@@ -396,6 +432,7 @@ def log_info(path: str | Path) -> dict[str, Any]:
         "run": log.run,
         "schema_version": log.schema_version,
         "log_format": log.format.name,
+        "platforms": log.platforms,
         "channels": [
             {
                 "topic": c.topic,
@@ -435,6 +472,12 @@ def print_info(info: dict[str, Any]) -> None:
         f"  messages of   schema version {info['schema_version']}",
         f"  log format    {info['log_format']} ({FORMATS[info['log_format']].summary})",
     ]
+    hosts = platforms_by_host(info.get("platforms") or {})
+    for n, (host, names, line) in enumerate(hosts):
+        head = "  platform      " if n == 0 else " " * 16
+        lines.append(f"{head}{host} ({', '.join(names)}): {line}")
+    if not hosts:
+        lines.append("  platform      not in the log (recorded by an older build)")
     if not info["finished"]:
         lines.append(
             "  loss          unknown: the recorder did not finish (no final counts in the log)"

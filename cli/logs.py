@@ -296,6 +296,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     if args.verify:
         res = verify(args.log, args.tolerance)
+        if res.platform_note:  # a log made elsewhere: one line, and every check still runs
+            print(f"formation replay --verify: {res.platform_note}", file=sys.stderr, flush=True)
         if args.json:
             print(json.dumps(res.as_dict(), sort_keys=True))
         else:

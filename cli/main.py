@@ -164,6 +164,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 hosts=args.hosts,
                 manual=_ids(args.manual, scenario.n),
                 allow_version_mismatch=args.allow_version_mismatch,
+                allow_platform_mismatch=args.allow_platform_mismatch,
             )
         except RunFailed as exc:
             print(f"formation run: {exc}", file=sys.stderr)
@@ -282,8 +283,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--allow-version-mismatch",
         action="store_true",
-        help="let processes whose sources differ from this one's join, with a warning "
-        "(default: the run stops with exit code 3; docs/architecture.md, Join)",
+        help="let processes whose sources differ from this one's join, with a warning, when "
+        "they speak this run's wire version (default: the run stops with exit code 3; "
+        "docs/architecture.md, Join)",
+    )
+    p.add_argument(
+        "--allow-platform-mismatch",
+        action="store_true",
+        help="let processes on another platform (CPU kernels, libm, Python, numpy) join, with a "
+        "warning; the row's bit_comparable is then false (default: exit code 3 before tick 0; "
+        "docs/model.md)",
     )
     from formation.transport.options import add_zenoh_args
 

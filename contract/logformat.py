@@ -18,6 +18,8 @@ META_RUN = "formation.run"
 META_SCENARIO = "formation.scenario"
 META_RECORDING = "formation.recording"
 META_BUILDS = "formation.builds"  # every process's build (version, commit, sources hash, host)
+# every process's platform (contract/fingerprint.py: CPU kernel flags, libm, Python, numpy, maths)
+META_PLATFORMS = "formation.platforms"
 LIVELINESS_TOPIC = "/liveliness"
 RAW_ENCODING = "msgpack"
 LOG_FORMAT = "2"

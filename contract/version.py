@@ -14,6 +14,8 @@ from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
+from formation.contract.fingerprint import PlatformInfo
+
 # The package version: the single source (pyproject.toml reads it: [tool.setuptools.dynamic]).
 VERSION = "0.1.0"
 ROOT = Path(__file__).resolve().parent.parent
@@ -133,13 +135,18 @@ def build_info() -> BuildInfo:
 @dataclass(frozen=True)
 class JoinRequest:
     """Who asks to join (``role``: world, leader, agent, recorder; ``follower`` for an agent),
-    from which machine (``host``: its host name as it knows it) and pid, and its build."""
+    from which machine (``host``: its host name as it knows it) and pid, its build, the schema
+    version of the messages it speaks (``wire``, ``contract/messages/wire.py``) and its platform
+    (``contract/fingerprint.py``). ``wire`` and ``platform`` are None in the request of a build
+    from before they were sent."""
 
     role: str
     follower: int | None
     host: str
     pid: int
     build: BuildInfo
+    wire: int | None = None
+    platform: PlatformInfo | None = None
 
     @property
     def name(self) -> str:
@@ -148,11 +155,14 @@ class JoinRequest:
 
 
 def encode_join_request(role: str, follower: int | None = None) -> bytes:
-    """This process's join request (its build included)."""
+    """This process's join request (its build, wire version and platform included)."""
     import os
     import platform
 
     import msgpack
+
+    from formation.contract.fingerprint import platform_info
+    from formation.contract.messages.wire import SCHEMA_VERSION
 
     return msgpack.packb(
         {
@@ -162,6 +172,8 @@ def encode_join_request(role: str, follower: int | None = None) -> bytes:
             "host": platform.node(),
             "pid": os.getpid(),
             "build": build_info().as_dict(),
+            "wire": SCHEMA_VERSION,
+            "platform": platform_info().as_dict(),
         },
         use_bin_type=True,
     )
@@ -188,4 +200,14 @@ def decode_join_request(payload: bytes | None) -> JoinRequest | None:
         return None
     host = host if isinstance(host, str) and len(host) <= 255 else "?"
     pid = pid if isinstance(pid, int) and not isinstance(pid, bool) else 0
-    return JoinRequest(role=role, follower=follower, host=host, pid=pid, build=build)
+    wire = obj.get("wire")
+    wire = wire if type(wire) is int else None
+    return JoinRequest(
+        role=role,
+        follower=follower,
+        host=host,
+        pid=pid,
+        build=build,
+        wire=wire,
+        platform=PlatformInfo.from_dict(obj.get("platform")),
+    )

@@ -84,6 +84,7 @@ RUN_KEYS = (
     "messages_dropped",
     "messages_dropped_by_cause",
     "processes",
+    "bit_comparable",
     "logs",
     "network_drops",
     "unheard_by_cause",
@@ -370,6 +371,7 @@ def run(
     on_started: Callable[[list[int], Keys], None] | None = None,
     on_running: Callable[[Keys, float], None] | None = None,
     allow_version_mismatch: bool = False,
+    allow_platform_mismatch: bool = False,
 ) -> RunResult:
     """Run a scenario as separate OS processes over Zenoh (world, leader, one per follower).
 
@@ -383,7 +385,9 @@ def run(
 
     ``hosts``: an inventory file placing the processes on hosts (else the scenario's [hosts]);
     ``manual``: follower ids that someone starts by hand (``formation agent ...``).
-    ``allow_version_mismatch``: let processes whose sources differ from this one's join (warned).
+    ``allow_version_mismatch``: let processes whose sources differ from this one's join (warned)
+    when they speak its wire version; ``allow_platform_mismatch``: let processes on another
+    platform join (warned); either makes the row's ``bit_comparable`` false.
 
     Raises :class:`contract.errors.RunFailed` (with ``exit_code`` and ``run_id``) when the run
     does not complete: 3 when a process does not join in time, 4 when a follower is lost
@@ -412,6 +416,7 @@ def run(
             inventory=None if hosts is None else load_inventory(str(hosts), sc.n),
             manual=manual,
             allow_version_mismatch=allow_version_mismatch,
+            allow_platform_mismatch=allow_platform_mismatch,
         )
     except RunFailed as exc:
         exc.run_id = run_id  # type: ignore[attr-defined]  # for the failure's row
@@ -431,6 +436,7 @@ def run(
         "messages_dropped": info.get("messages_dropped", 0),
         "messages_dropped_by_cause": info.get("messages_dropped_by_cause", {}),
         "processes": info.get("processes", {}),
+        "bit_comparable": info.get("bit_comparable"),
         "logs": info.get("logs"),
         # network links: per path "j->i", the ticks follower i's law went without j's data
         "network_drops": info.get("network_drops", {}),

@@ -74,6 +74,7 @@ def run_distributed(
     inventory: Inventory | None = None,
     manual: Sequence[int] = (),
     allow_version_mismatch: bool = False,
+    allow_platform_mismatch: bool = False,
 ) -> DistributedOutcome:
     """Run the scenario as separate processes over Zenoh and return the world's trajectory.
 
@@ -86,7 +87,9 @@ def run_distributed(
     started tick 0. ``recording`` (an ``orchestrator.recording.RecordOptions``) records the run
     and/or shows it live. Every process's build is checked when it joins
     (``orchestrator/versions.py``): sources that differ from the orchestrator's stop the run
-    with exit code 3, unless ``allow_version_mismatch``.
+    with exit code 3, unless ``allow_version_mismatch``; so does another platform
+    (``contract/fingerprint.py``), unless ``allow_platform_mismatch``. The outcome's
+    ``bit_comparable`` says whether every process ran this one's sources on this one's platform.
     """
     plan = plan_run(scenario, zenoh, run_id, join_timeout_s, work_dir, recording, inventory, manual)
     placement = plan.network.placement
@@ -104,6 +107,7 @@ def run_distributed(
                     lambda r: placement.where(r.role, r.follower, r.host),
                     events.push,
                     allow_version_mismatch,
+                    allow_platform_mismatch,
                 )
                 channels = declare_channels(session, plan, events, check)
                 started = start_children(plan, session, launcher, events)
@@ -119,6 +123,7 @@ def run_distributed(
                     plan, events, launcher, started, channels, check, injector, progress, on_running
                 )
                 outcome = collect_result(plan, monitor, started, channels, injector, launcher)
+                outcome.info["bit_comparable"] = check.bit_comparable
                 del started, channels  # the token, subscribers and queryable: before the close
         except BaseException as exc:  # a failure, an interrupt: the children's logs are kept
             exc.logs = str(plan.logs)  # type: ignore[attr-defined]  # any exception, Ctrl-C too, carries where the logs are (cli/main.py)
@@ -361,7 +366,9 @@ def follow(
         recorder=None if started.recorder is None else (started.recorder.name, plan.recording.path),
         publish_builds=None
         if builds is None
-        else lambda seq: builds.put(control.Builds(0, seq, check.snapshot()).encode()),
+        else lambda seq: builds.put(
+            control.Builds(0, seq, check.snapshot(), check.platforms_snapshot()).encode()
+        ),
     )
     monitor.wait_joined(plan.join_timeout)
     monitor.wait_world()

@@ -22,7 +22,7 @@ from formation.contract.messages import control
 from formation.contract.messages.wire import MessageError
 from formation.contract.scenario import Scenario
 from formation.orchestrator.launch import Child, Launcher
-from formation.orchestrator.versions import ALLOWED, REFUSED, REPORTED
+from formation.orchestrator.versions import ALLOWED, PLATFORM_ALLOWED, REFUSED, REPORTED
 from formation.transport.diagnosis import refused_connections
 from formation.transport.events import EventQueue, JoinTimeout, track_liveliness
 from formation.transport.runtime import heartbeat_deadline
@@ -107,7 +107,7 @@ class RunMonitor:
             self.exited[key] = int(payload)
         elif tag == "fault":
             self.on_fault(payload)
-        elif tag in (REFUSED, ALLOWED, REPORTED):
+        elif tag in (REFUSED, ALLOWED, PLATFORM_ALLOWED, REPORTED):
             self._on_build(tag, key, payload.decode(errors="replace"))
         elif tag == "heartbeat":
             try:
@@ -135,12 +135,9 @@ class RunMonitor:
             raise RunFailed(line, JoinTimeout.exit_code)
         if tag == REFUSED:  # an older build, which does not say who it is: named by its exit, below
             self.older_refused = self.older_refused or (time.monotonic(), line)
-        elif tag == ALLOWED:
-            print(
-                f"formation run: warning (--allow-version-mismatch): {line}",
-                file=sys.stderr,
-                flush=True,
-            )
+        elif tag in (ALLOWED, PLATFORM_ALLOWED):
+            flag = "--allow-version-mismatch" if tag == ALLOWED else "--allow-platform-mismatch"
+            print(f"formation run: warning ({flag}): {line}", file=sys.stderr, flush=True)
         else:
             self.publish_builds()
 

@@ -59,6 +59,7 @@ from formation.contract.logformat import (
     LIVELINESS_TOPIC,
     LOG_FORMAT,
     META_BUILDS,
+    META_PLATFORMS,
     META_RECORDING,
     META_RUN,
     META_SCENARIO,
@@ -388,10 +389,11 @@ class RecorderCore:
         from formation.contract.messages.wire import MessageError
 
         try:
-            builds = Builds.decode(payload).builds
+            message = Builds.decode(payload)
         except MessageError:
             return
-        builds = {**builds, "recorder": ProcessBuild(build_info(), platform.node(), "on this host")}
+        own = ProcessBuild(build_info(), platform.node(), "on this host")
+        builds = {**message.builds, "recorder": own}
         lines = {
             name: f"{b.build.version} (commit {b.build.commit}, sources {b.build.sources}) "
             f"{b.where}".strip()
@@ -399,6 +401,21 @@ class RecorderCore:
         }
         as_json = json.dumps({name: b.as_dict() for name, b in builds.items()}, sort_keys=True)
         self.write_metadata(META_BUILDS, {**lines, "json": as_json})
+        self._write_platforms(message, builds)
+
+    def _write_platforms(self, message: Any, builds: dict[str, Any]) -> None:
+        """The metadata record ``formation.platforms``: every process's platform and host (one
+        line each: 'lab2: x86_64 (avx avx2 fma ...), glibc 2.36, ...'), and all of it as JSON."""
+        from formation.contract.fingerprint import platform_info
+
+        platforms = {**message.platforms, "recorder": platform_info()}
+        hosts = {name: b.host for name, b in builds.items()}
+        lines = {name: f"{hosts.get(name, '?')}: {p.describe()}" for name, p in platforms.items()}
+        as_json = json.dumps(
+            {name: {**p.as_dict(), "host": hosts.get(name, "?")} for name, p in platforms.items()},
+            sort_keys=True,
+        )
+        self.write_metadata(META_PLATFORMS, {**lines, "json": as_json})
 
     def _on_state(self, payload: bytes, obj: dict[str, Any], log_ns: int) -> None:
         """A tick's world state: its /metrics message, and a scene frame every few ticks."""

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from formation.contract import keys as keynames
+from formation.contract.fingerprint import PlatformInfo
 from formation.contract.keys import PUBLISHES, Keys, follower_publishes
 from formation.contract.messages.control import (
     Builds,
@@ -60,6 +61,9 @@ def with_field(payload: bytes, **fields: Any) -> bytes:
 
 
 BUILD = BuildInfo("0.1.0", "0123456789abcdef0123456789abcdef01234567", "fedcba9876543210")
+PLATFORM = PlatformInfo(
+    "x86_64", "avx avx2 fma", "glibc 2.36", "CPython 3.11.7", "2.4.6", "c4d59ded0c17df26"
+)
 
 # (record, the map the wire holds for it): one of each message of the control plane and the
 # recording, with every optional field both absent and present.
@@ -168,6 +172,17 @@ RECORDS: list[tuple[Any, bytes]] = [
         ),
     ),
     (
+        Builds(0, 2, {"world": ProcessBuild(BUILD, "lab1", "on this host")}, {"world": PLATFORM}),
+        wire(
+            "builds",
+            0,
+            2,
+            "orchestrator",
+            builds={"world": {**BUILD.as_dict(), "host": "lab1", "where": "on this host"}},
+            platforms={"world": PLATFORM.as_dict()},
+        ),
+    ),
+    (
         ScenarioReply("scenarios/paper-example-1.toml", {"run": {"ticks": 400}}),
         wire(
             "scenario",
@@ -255,6 +270,8 @@ def test_the_builds_as_the_log_s_metadata_json() -> None:
         (with_field(Bye(1, 0, "leader", {}).encode(), counters=[]), Bye.decode),
         (with_field(Builds(0, 0, {}).encode(), builds={"world": {"version": "x"}}), Builds.decode),
         (with_field(Builds(0, 0, {}).encode(), builds=[]), Builds.decode),
+        (with_field(Builds(0, 0, {}).encode(), platforms={"world": {"cpu": 1}}), Builds.decode),
+        (with_field(Builds(0, 0, {}).encode(), platforms=[]), Builds.decode),
         (with_field(ScenarioReply("s", {}).encode(), raw=[]), ScenarioReply.decode),
         (with_field(Relay(0, 0, ()).encode(), msgs=[["k", "not bytes"]]), Relay.decode),
         (with_field(Clock(0, 0, 0.0).encode(), type="progress"), Clock.decode),

@@ -26,7 +26,10 @@ class VerifyResult:
     ``max_diff``, ``worst`` and ``per_follower``: the law's largest differences; ``checks`` and
     ``failures``: per check (in ``CHECKS`` order), the items looked at and those that failed;
     ``ok`` is False on any failure, and ``first_failure`` names the first one (which follower,
-    which tick, which key), of the check ``failed_check``."""
+    which tick, which key), of the check ``failed_check``. ``platform``: "same" when every
+    process of the log ran on this machine's platform (``contract/fingerprint.py``), "other"
+    when one did not (``platform_note`` then says which, in one line: a difference in the last
+    bit may be the platform's), "unknown" when the log does not say (an older build's)."""
 
     log: str
     checked: int
@@ -44,6 +47,8 @@ class VerifyResult:
     checks: dict[str, int]
     failures: dict[str, int]
     per_follower: dict[str, FollowerDiffs]
+    platform: str = "unknown"
+    platform_note: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
         """The result as plain JSON types (``worst`` and each follower's diffs as maps)."""
@@ -67,6 +72,7 @@ def verify(path: str, tolerance: float = 0.0) -> VerifyResult:
             f"checks version {SCHEMA_VERSION} logs only (version 1: the world relayed "
             "the neighbours' data), formation report and formation info read it"
         )
+    platform, note = platform_note(log.platforms)
     t = Tally()
     rec = RunRecord(log, t)
     rec.read()
@@ -109,4 +115,32 @@ def verify(path: str, tolerance: float = 0.0) -> VerifyResult:
         checks=dict(t.checked),
         failures=dict(t.failed),
         per_follower=outcome.per_follower,
+        platform=platform,
+        platform_note=note,
+    )
+
+
+def platform_note(platforms: dict[str, dict[str, str]]) -> tuple[str, str | None]:
+    """("same" | "other" | "unknown", the one line for "other"): the log's processes' platforms
+    against this machine's."""
+    from formation.contract.fingerprint import PlatformInfo, platform_info
+
+    if not platforms:
+        return "unknown", None
+    own = platform_info()
+    others: dict[str, list[str]] = {}
+    for name, data in platforms.items():
+        info = PlatformInfo.from_dict(data)
+        differs = "; ".join(info.differences(own)) if info is not None else "unreadable"
+        if info is None or differs:
+            where = f"{name} on {data.get('host', '?')}"
+            others.setdefault(differs, []).append(where)
+    if not others:
+        return "same", None
+    parts = [f"{', '.join(names)}: {differs}" for differs, names in others.items()]
+    return "other", (
+        "the log was recorded on another platform than this machine's ("
+        + "; ".join(parts)
+        + "; the log's vs this machine's): every check still runs, and a difference in the last "
+        "bit may be the platform's, not the run's (docs/model.md)"
     )

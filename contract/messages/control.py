@@ -23,8 +23,8 @@ message            from -> to (key)                    fields (wire name where i
                    (``heartbeat/<role>``)
 ``Bye``            every process -> world, recorder    its ``counters`` at its end
                    (``bye/<role>[/<i>]``)
-``Builds``         orchestrator -> recorder            every process's build (``ProcessBuild``),
-                   (``builds``)                        checked at join
+``Builds``         orchestrator -> recorder            every process's build (``ProcessBuild``)
+                   (``builds``)                        and platform (``platforms``), checked at join
 =================  ==================================  =============================================
 
 A process's join request, which its scenario query carries, is not here: it is its own small
@@ -33,9 +33,10 @@ map outside the schema version, so that every build reads it alike (``contract/v
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
+from formation.contract.fingerprint import PlatformInfo
 from formation.contract.messages.wire import (
     SCHEMA_VERSION,
     MessageError,
@@ -371,15 +372,22 @@ class ProcessBuild:
 @dataclass(frozen=True, slots=True)
 class Builds:
     """Every process's build by its name ('orchestrator', 'agent 3', a restart's 'agent 3 #2'),
-    sent to the recorder once all have joined and again on a restart."""
+    sent to the recorder once all have joined and again on a restart; ``platforms``: every
+    process's platform by the same names (``contract/fingerprint.py``; absent in a message of a
+    build from before it was sent: empty)."""
 
     k: int
     seq: int
     builds: dict[str, ProcessBuild]
+    platforms: dict[str, PlatformInfo] = field(default_factory=dict)
 
     def encode(self) -> bytes:
         builds = {name: b.as_dict() for name, b in self.builds.items()}
-        return pack({**header(BUILDS, self.k, self.seq, "orchestrator"), "builds": builds})
+        # "platforms" after "builds", and only when there are any (a message without them has
+        # the bytes it always had)
+        platforms = {name: p.as_dict() for name, p in self.platforms.items()}
+        extra = {"platforms": platforms} if platforms else {}
+        return pack({**header(BUILDS, self.k, self.seq, "orchestrator"), "builds": builds, **extra})
 
     @staticmethod
     def decode(payload: bytes) -> Builds:
@@ -387,6 +395,17 @@ class Builds:
         builds = obj.get("builds")
         if not isinstance(builds, dict) or not all(isinstance(v, dict) for v in builds.values()):
             raise MessageError("malformed", "field 'builds' is not a map of maps")
+        raw = obj.get("platforms", {})
+        platforms = (
+            {str(n): PlatformInfo.from_dict(p) for n, p in raw.items()}
+            if isinstance(raw, dict)
+            else None
+        )
+        if platforms is None or any(p is None for p in platforms.values()):
+            raise MessageError("malformed", "field 'platforms' holds a process without a platform")
         return Builds(
-            obj["k"], obj["seq"], {str(n): ProcessBuild.from_dict(b) for n, b in builds.items()}
+            obj["k"],
+            obj["seq"],
+            {str(n): ProcessBuild.from_dict(b) for n, b in builds.items()},
+            {n: p for n, p in platforms.items() if p is not None},
         )
