@@ -295,12 +295,21 @@ def _platforms(record: dict[str, str] | None) -> dict[str, dict[str, str]]:
 
 
 def platforms_by_host(platforms: dict[str, dict[str, str]]) -> list[tuple[str, list[str], str]]:
-    """(host, its processes, the platform in one line) for each host and platform of a log, in
-    the order the processes come (``contract/fingerprint.py``)."""
+    """(host, its processes, the platform in one line) for each host and platform of a log, the
+    processes in the run's order: orchestrator, world, leader, followers by id, recorder
+    (``contract/fingerprint.py``)."""
     from formation.contract.fingerprint import PlatformInfo
 
+    roles = ("orchestrator", "world", "leader", "agent", "recorder")
+
+    def order(name: str) -> tuple[int, int, str]:
+        role, _, rest = name.partition(" ")
+        digits = rest.split(" ")[0]
+        rank = roles.index(role) if role in roles else len(roles)
+        return rank, int(digits) if digits.isdigit() else 0, name
+
     groups: dict[tuple[str, str], list[str]] = {}
-    for name, data in platforms.items():
+    for name, data in sorted(platforms.items(), key=lambda item: order(item[0])):
         info = PlatformInfo.from_dict(data)
         line = info.describe() if info is not None else "unreadable"
         groups.setdefault((data.get("host", "?"), line), []).append(name)

@@ -110,11 +110,7 @@ def compute_metrics(
         link_down_edge_ticks=link_down_edge_ticks(traj),
         leader_link_down_ticks=leader_link_down_ticks(traj, scenario),
         connectivity=connectivity_metrics(traj.link_state, traj.edges, n, scenario.run.dt),
-        followers_lost=[
-            {"follower": e["follower"], "tick": e["k"], "cause": e.get("cause", "")}
-            for e in events
-            if e.get("event") == "lost"
-        ],
+        followers_lost=lost_followers(events),
         followers_rejoined=[
             {"follower": e["follower"], "tick": e["k"]}
             for e in events
@@ -122,6 +118,15 @@ def compute_metrics(
         ],
         estimator_reconverge_s=reconvergence(traj, scenario),
     )
+
+
+def lost_followers(events: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """``followers_lost``: ``{follower, tick, cause}`` of every loss among a run's events."""
+    return [
+        {"follower": e["follower"], "tick": e["k"], "cause": e.get("cause", "")}
+        for e in events
+        if e.get("event") == "lost"
+    ]
 
 
 def block_pair_metrics(

@@ -169,10 +169,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         except RunFailed as exc:
             print(f"formation run: {exc}", file=sys.stderr)
             logcli.after_failure(record, getattr(exc, "logs", None))
-            if args.json:
-                from formation.orchestrator.api import failure_row
+            if args.json:  # every key; what the run got to: ticks, losses, processes (run())
+                from formation.orchestrator.api import make_row
 
-                row = failure_row(scenario, "run", "run", exc.exit_code, str(exc))
+                row = make_row(scenario, "run", "run", exc.exit_code, str(exc), exc.row_values)
                 row.update(run_id=getattr(exc, "run_id", None), logs=getattr(exc, "logs", None))
                 print_row(row)
             return exc.exit_code

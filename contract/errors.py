@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 
 class UserError(Exception):
     """A mistake in the user's input (a file, a flag): printed as one line, exit code 2."""
@@ -23,10 +25,15 @@ class ScenarioError(UserError):
 
 
 class RunFailed(Exception):
-    """The run did not complete; ``exit_code`` is what ``formation run`` exits with."""
+    """The run did not complete; ``exit_code`` is what ``formation run`` exits with. ``info``
+    holds what is known of the run when it failed (the orchestrator fills it on the way out:
+    ticks done, the processes and their exits, the world's result when it wrote one), for the
+    failure's row (docs/results.md), and ``row_values`` the row's values made of it."""
 
     def __init__(self, message: str, exit_code: int) -> None:
         self.exit_code = exit_code
+        self.info: dict[str, Any] = {}
+        self.row_values: dict[str, Any] | None = None  # the row's values (orchestrator.api.run)
         super().__init__(message)
 
 

@@ -29,9 +29,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from formation.analysis.metrics import METRIC_KEYS, Metrics, compute_metrics
+from formation.analysis.metrics import METRIC_KEYS, Metrics, compute_metrics, lost_followers
 from formation.analysis.theorem import check_theorem1
-from formation.contract.errors import UserError
+from formation.contract.errors import RunFailed, UserError
 from formation.contract.hosts import load_inventory
 from formation.contract.keys import Keys
 from formation.contract.scenario import Scenario, load_scenario
@@ -116,6 +116,14 @@ def saturation_warning(info: dict[str, Any]) -> str | None:
     return figures.warning()
 
 
+# the world's counts in a row (its result.json): null in the row of a run it wrote none for
+_WORLD_COUNTS = (
+    "messages_dropped",
+    "messages_dropped_by_cause",
+    "network_drops",
+    "unheard_by_cause",
+    "neighbour_lateness_ms",
+)
 RECORDING_KEYS = (
     "recording",
     "recording_complete",
@@ -393,7 +401,6 @@ def run(
     does not complete: 3 when a process does not join in time, 4 when a follower is lost
     (``failure_row`` makes its row).
     """
-    from formation.contract.errors import RunFailed
     from formation.orchestrator.distributed import make_run_id, run_distributed
 
     sc = load_scenario(scenario, overrides, faults)
@@ -420,6 +427,7 @@ def run(
         )
     except RunFailed as exc:
         exc.run_id = run_id  # type: ignore[attr-defined]  # for the failure's row
+        exc.row_values = failed_run_values(sc, exc, run_id, time.perf_counter() - start)
         raise
     wall = time.perf_counter() - start
     info = outcome.info
@@ -427,11 +435,31 @@ def run(
         outcome.trajectory.save(
             trajectory, trajectory_meta(sc, "run", "distributed", info.get("events", []), run_id)
         )
+    summary_info = run_values(sc, run_id, info)
+    if summary_info["cpu_saturation_warning"]:
+        print(f"formation run: warning: {summary_info['cpu_saturation_warning']}", file=sys.stderr)
+    error = recording_problem(summary_info)
+    return RunResult(
+        scenario=sc,
+        metrics=compute_metrics(outcome.trajectory, sc, info.get("events", [])),
+        trajectory=outcome.trajectory,
+        wall_s=wall,
+        mode="run",
+        info=summary_info,
+        aborted=info.get("aborted"),
+        exit_code=EXIT_RECORDING_INCOMPLETE if error else 0,
+        error=error,
+    )
+
+
+def run_values(scenario: Scenario, run_id: str, info: dict[str, Any]) -> dict[str, Any]:
+    """A distributed run's own fields of its row (``RUN_KEYS``, and the recording's when it was
+    recorded) from what the orchestrator collected (``info``)."""
     loop = info.get("loop_wall_s") or 0.0
-    summary_info = {
+    values = {
         "engine": "distributed",
         "run_id": run_id,
-        "ticks_per_s": round(sc.run.ticks / loop, 2) if loop else None,
+        "ticks_per_s": round(scenario.run.ticks / loop, 2) if loop else None,
         "startup_s": info.get("startup_s"),
         "messages_dropped": info.get("messages_dropped", 0),
         "messages_dropped_by_cause": info.get("messages_dropped_by_cause", {}),
@@ -449,8 +477,6 @@ def run(
         # network links: per path "j->i", the data that came after i's inbox, how late (ms)
         "neighbour_lateness_ms": info.get("neighbour_lateness_ms", {}),
     }
-    if summary_info["cpu_saturation_warning"]:
-        print(f"formation run: warning: {summary_info['cpu_saturation_warning']}", file=sys.stderr)
     if "recording" in info:  # recording: where, and whether every message made it
         for key in (
             "recording",
@@ -466,19 +492,33 @@ def run(
             "log_messages_total",
         ):
             if key in info:
-                summary_info[key] = info[key]
-    error = recording_problem(summary_info)
-    return RunResult(
-        scenario=sc,
-        metrics=compute_metrics(outcome.trajectory, sc, info.get("events", [])),
-        trajectory=outcome.trajectory,
-        wall_s=wall,
-        mode="run",
-        info=summary_info,
-        aborted=info.get("aborted"),
-        exit_code=EXIT_RECORDING_INCOMPLETE if error else 0,
-        error=error,
+                values[key] = info[key]
+    return values
+
+
+def failed_run_values(
+    scenario: Scenario, exc: RunFailed, run_id: str, wall_s: float
+) -> dict[str, Any]:
+    """The row's values of a distributed run that failed (``RunFailed``, exit 1, 3, 4 or 5):
+    ``aborted`` (why it ended early: the world's words when it aborted, else the error), its
+    ``ticks_done``, ``followers_lost`` and ``processes`` always; every metric too when the world
+    wrote its result (an abort under ``on_agent_loss = "abort"``: its trajectory up to then)."""
+    info = dict(exc.info)
+    traj = info.pop("trajectory", None)
+    events = info.get("events") or []
+    values: dict[str, Any] = {}
+    if traj is not None:
+        values.update(compute_metrics(traj, scenario, events).as_dict())
+    values.update(
+        ticks_done=int(info.get("ticks_done") or 0),
+        followers_lost=lost_followers(events),
+        wall_s=round(wall_s, 6),
+        **run_values(scenario, run_id, info),
     )
+    if traj is None:  # the world wrote no result: its counts are unknown, not zero
+        values.update(dict.fromkeys(_WORLD_COUNTS))
+    values["aborted"] = info.get("aborted") or one_line(str(exc))
+    return values
 
 
 def trajectory_meta(

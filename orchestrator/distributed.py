@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from formation.contract.errors import RunFailed
 from formation.contract.hosts import Inventory
 from formation.contract.keys import BUILDS, FAULT_DONE, Keys
 from formation.contract.messages import control
@@ -94,6 +95,7 @@ def run_distributed(
     plan = plan_run(scenario, zenoh, run_id, join_timeout_s, work_dir, recording, inventory, manual)
     placement = plan.network.placement
     events = EventQueue()
+    check: BuildCheck | None = None
     with sigterm_stops():
         launcher = Launcher(
             plan.logs, on_exit=lambda c, code: events.push("exit", c.name, str(code).encode())
@@ -127,6 +129,9 @@ def run_distributed(
                 del started, channels  # the token, subscribers and queryable: before the close
         except BaseException as exc:  # a failure, an interrupt: the children's logs are kept
             exc.logs = str(plan.logs)  # type: ignore[attr-defined]  # any exception, Ctrl-C too, carries where the logs are (cli/main.py)
+            if isinstance(exc, RunFailed):  # what is known of the run, for its row
+                launcher.stop_all()
+                failed_run_info(exc, plan, launcher, check)
             raise
         finally:
             launcher.stop_all()
@@ -370,8 +375,12 @@ def follow(
             control.Builds(0, seq, check.snapshot(), check.platforms_snapshot()).encode()
         ),
     )
-    monitor.wait_joined(plan.join_timeout)
-    monitor.wait_world()
+    try:
+        monitor.wait_joined(plan.join_timeout)
+        monitor.wait_world()
+    except RunFailed as exc:
+        exc.info.setdefault("ticks_done", max(monitor.last_tick, 0))  # as the world last said
+        raise
     return monitor
 
 
@@ -417,6 +426,30 @@ def collect_result(
     kept = plan.logs.parent != plan.work or not plan.temporary
     info["logs"] = str(plan.logs) if kept else None  # None: deleted
     return DistributedOutcome(trajectory=traj, info=info)
+
+
+def failed_run_info(
+    exc: RunFailed, plan: RunPlan, launcher: Launcher, check: BuildCheck | None
+) -> None:
+    """Fill ``exc.info`` for the row of a run that failed, its children stopped: the ticks done
+    (the world's own count when it wrote its result, as it does when it aborts; else the last
+    tick its progress said, 0 before tick 0), the world's result and trajectory when there are
+    (``exc.info["trajectory"]``), every child as the launcher reaped it, and whether the run was
+    bit-comparable."""
+    info = exc.info
+    info.setdefault("ticks_done", 0)
+    try:
+        result = json.loads((plan.result_dir / "result.json").read_text())
+        trajectory = Trajectory.load(plan.result_dir / "result.npz")
+    except (OSError, ValueError, KeyError):
+        pass  # no result: the world did not get to write one
+    else:
+        info.update(result, trajectory=trajectory)
+    info["processes"] = {
+        c.name: {"pid": c.popen.pid, "exit": c.popen.returncode} for c in launcher.children
+    }
+    info["bit_comparable"] = None if check is None else check.bit_comparable
+    info["logs"] = str(plan.logs)
 
 
 class FaultInjector:

@@ -13,8 +13,11 @@ request), and a build of another wire version is the project's own older commit.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import subprocess
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -35,6 +38,15 @@ from formation.contract.version import (
     encode_join_request,
 )
 from formation.orchestrator.versions import ALLOWED, PLATFORM_ALLOWED, REFUSED, BuildCheck
+from tests.helpers import (  # noqa: F401 (no_orphans: a fixture)
+    FORMATION,
+    formation,
+    hand_command,
+    no_orphans,
+    star_port,
+    wait_for,
+    zenoh_session,
+)
 
 OTHER = dataclasses.replace(platform_info(), cpu="avx avx2 avx512f fma", numpy="1.26.4")
 
@@ -233,3 +245,124 @@ def test_other_sources_are_still_refused_without_the_flag() -> None:
     bc.on_query(q)
     assert q.errors and "the sources differ" in q.errors[0], q
     assert BuildInfo.from_dict(BUILD_OTHER) is not None
+
+
+# ---- real runs -----------------------------------------------------------------------------
+
+RUN = ["run", "--set", "run.T=0.3", "--manual", "5", "--join-timeout", "60", "--json"]
+
+
+@dataclass
+class Started:
+    """A ``formation run`` waiting for follower 5, started by hand: its process, port, run id and
+    the hand-start command it printed."""
+
+    proc: subprocess.Popen[str]
+    port: int
+    run_id: str
+    command: list[str]
+
+
+def start_run(cwd: Path, *extra: str) -> Started:
+    port = star_port()
+    proc = subprocess.Popen(
+        [*FORMATION, *RUN, "--listen", f"tcp/127.0.0.1:{port}", *extra],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=cwd,
+    )
+    command = hand_command(proc)
+    return Started(proc, port, command[command.index("--run") + 1], command)
+
+
+def join_as_another_platform(run: Started) -> list[Any]:
+    """A scenario query of 'agent 5' on another platform, from a session of this test linked to
+    the run's orchestrator: the replies (an error or the scenario)."""
+    from formation.contract.keys import Keys
+    from formation.transport.session import query
+
+    payload = msgpack.packb(
+        {
+            "join": 1,
+            "role": "agent",
+            "follower": 5,
+            "host": "elsewhere",
+            "pid": 1,
+            "build": build_info().as_dict(),
+            "wire": SCHEMA_VERSION,
+            "platform": OTHER.as_dict(),
+        }
+    )
+    key = Keys(run.run_id).scenario
+    with zenoh_session(f"tcp/127.0.0.1:{run.port}") as session:
+        # (a query sent before the link is up reaches nobody: it is asked again)
+        replies = wait_for(
+            lambda: list(query(session, key, payload, 2.0)), 30, "a reply to the scenario query"
+        )
+    return [
+        r.err.payload.to_bytes().decode() if r.err is not None else r.ok.payload.to_bytes()
+        for r in replies
+    ]
+
+
+def finish(run: Started) -> tuple[dict[str, Any], str]:
+    out, err = run.proc.communicate(timeout=90)
+    return json.loads(out.strip().splitlines()[-1]), err
+
+
+@pytest.mark.processes
+def test_a_process_of_another_platform_is_refused_before_tick_0(
+    tmp_path: Path,
+) -> None:
+    run = start_run(tmp_path, "--no-record")
+    try:
+        replies = join_as_another_platform(run)
+        row, err = finish(run)
+    finally:
+        if run.proc.poll() is None:
+            run.proc.kill()
+            run.proc.communicate()
+    assert len(replies) == 1 and isinstance(replies[0], str), replies
+    assert "agent 5 started by hand (on elsewhere) computes on another platform" in replies[0]
+    assert run.proc.returncode == 3 and row["exit_code"] == 3, err
+    assert "computes on another platform" in row["error"] and "numpy 1.26.4 vs" in row["error"]
+    assert "running (startup" not in err and "Traceback" not in err, err  # before tick 0
+    assert row["ticks_done"] == 0, row
+
+
+@pytest.mark.processes
+def test_allow_platform_mismatch_runs_flagged_and_the_log_and_verify_say_so(
+    tmp_path: Path,
+) -> None:
+    run = start_run(tmp_path, "--out", "rec", "--allow-platform-mismatch")
+    try:
+        replies = join_as_another_platform(run)
+        agent = subprocess.run(
+            [*FORMATION, "agent", *run.command],
+            capture_output=True,
+            text=True,
+            timeout=90,
+            check=False,
+            cwd=tmp_path,
+        )
+        row, err = finish(run)
+    finally:
+        if run.proc.poll() is None:
+            run.proc.kill()
+            run.proc.communicate()
+    assert len(replies) == 1 and isinstance(replies[0], bytes), replies  # the scenario
+    assert agent.returncode == 0, agent.stderr
+    assert run.proc.returncode == 0 and row["bit_comparable"] is False, err
+    assert "warning (--allow-platform-mismatch): agent 5 started by hand (on elsewhere)" in err, err
+    log = tmp_path / "rec" / "run.mcap"
+    info = formation("info", log)
+    assert info.returncode == 0, info.stderr
+    lines = [line for line in info.stdout.splitlines() if "(orchestrator, world" in line]
+    assert lines and platform_info().describe() in lines[0], info.stdout
+    assert f"elsewhere (agent 5): {OTHER.describe()}" in info.stdout, info.stdout
+    verified = formation("replay", log, "--verify")
+    assert verified.returncode == 0, verified.stdout + verified.stderr  # the same numbers here
+    note = verified.stderr.strip().splitlines()
+    assert len(note) == 1 and "recorded on another platform than this machine's" in note[0]
+    assert "agent 5 on elsewhere: cpu avx avx2 avx512f fma vs" in note[0], note

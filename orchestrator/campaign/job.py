@@ -72,9 +72,9 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
         return row
     except StopRequested:
         raise
-    except RunFailed as exc:
-        return api.failure_row(
-            scenario, spec.mode, spec.mode, exc.exit_code, _one_line(exc), **inputs
+    except RunFailed as exc:  # what the run got to (ticks, losses, processes) in the row too
+        return api.make_row(
+            scenario, spec.mode, spec.mode, exc.exit_code, _one_line(exc), exc.row_values, **inputs
         )
     except UserError as exc:
         return api.failure_row(
