@@ -154,15 +154,16 @@ class JoinRequest:
         return self.role if self.follower is None else f"{self.role} {self.follower}"
 
 
-def encode_join_request(role: str, follower: int | None = None) -> bytes:
-    """This process's join request (its build, wire version and platform included)."""
+def encode_join_request(role: str, follower: int | None = None, *, wire: int) -> bytes:
+    """This process's join request: its build and platform, and ``wire``, the schema version of
+    the messages it speaks (``contract/messages/wire.py``'s ``SCHEMA_VERSION``: the caller's, as
+    the messages import this module)."""
     import os
     import platform
 
     import msgpack
 
     from formation.contract.fingerprint import platform_info
-    from formation.contract.messages.wire import SCHEMA_VERSION
 
     return msgpack.packb(
         {
@@ -172,7 +173,7 @@ def encode_join_request(role: str, follower: int | None = None) -> bytes:
             "host": platform.node(),
             "pid": os.getpid(),
             "build": build_info().as_dict(),
-            "wire": SCHEMA_VERSION,
+            "wire": wire,
             "platform": platform_info().as_dict(),
         },
         use_bin_type=True,

@@ -89,7 +89,7 @@ def test_the_maths_digest_sees_one_ulp_of_libm(monkeypatch: pytest.MonkeyPatch) 
 
 @pytest.mark.fast
 def test_a_join_request_says_its_wire_version_and_platform() -> None:
-    req = decode_join_request(encode_join_request("agent", 2))
+    req = decode_join_request(encode_join_request("agent", 2, wire=SCHEMA_VERSION))
     assert req is not None and req.wire == SCHEMA_VERSION and req.platform == platform_info()
     older = msgpack.packb({"join": 1, "role": "agent", "follower": 2, "build": BUILD_OTHER})
     req = decode_join_request(older)  # a build from before the wire version and the platform

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 
+from formation.contract.messages.wire import SCHEMA_VERSION
 from formation.contract.version import (
     PACKAGES,
     ROOT,
@@ -43,9 +44,9 @@ RUN = [
 
 @pytest.mark.fast
 def test_a_join_request_round_trips_and_an_older_query_has_none() -> None:
-    req = decode_join_request(encode_join_request("agent", 3))
+    req = decode_join_request(encode_join_request("agent", 3, wire=SCHEMA_VERSION))
     assert req is not None and req.name == "agent 3" and req.build == build_info()
-    assert decode_join_request(encode_join_request("world")).name == "world"  # type: ignore[union-attr]
+    assert decode_join_request(encode_join_request("world", wire=SCHEMA_VERSION)).name == "world"  # type: ignore[union-attr]
     for older in (
         None,
         b"",
@@ -86,26 +87,18 @@ def copy_sources(dest: Path) -> Path:
     return dest
 
 
-def older_checkout(dest: Path) -> Path:
+def older_checkout(dest: Path, added: str = "encode_join_request") -> Path:
     """The project as it was just before every process reported its build: git's tree of the
-    parent of the commit that added the join request."""
+    parent of the commit that added the join request (or, ``added``, another string: the first
+    commit that added it)."""
     git = ["git", "-C", str(ROOT)]
     found = subprocess.run(
-        [
-            *git,
-            "log",
-            "-n1",
-            "--format=%H",
-            "-S",
-            "encode_join_request",
-            "--",
-            "transport/runtime.py",
-        ],
+        [*git, "log", "--reverse", "--format=%H", "-S", added],
         capture_output=True,
         text=True,
         check=False,
     )
-    commit = found.stdout.strip()
+    commit = next(iter(found.stdout.split()), "")
     if found.returncode != 0 or not commit:
         pytest.skip("needs the project's git history (the older build is an older commit)")
     tree = subprocess.run([*git, "archive", f"{commit}^"], capture_output=True, check=True).stdout
@@ -232,3 +225,27 @@ def test_allowed_mismatch_runs_warned_and_the_log_lists_every_build(
         want = sources_hash(copy) if name == "agent 5" else build_info().sources
         assert build["sources"] == want and build["version"] == build_info().version, (name, build)
         assert meta[-1][name].startswith(build["version"]), meta[-1]
+
+
+@pytest.mark.processes
+@pytest.mark.parametrize(
+    "orchestrator", [["--no-record", "--allow-version-mismatch"]], indirect=True
+)
+def test_allowed_mismatch_refuses_another_wire_version_up_front(
+    orchestrator: subprocess.Popen[str], tmp_path: Path
+) -> None:
+    """Issue 25, item 4: a build of another wire version (the project just before its messages'
+    schema version 2, whose join request carries no wire version) is refused at its scenario
+    query even with --allow-version-mismatch, with one line that says so, on both sides: no
+    'bad scenario reply' after the join."""
+    old = older_checkout(tmp_path / "old", "SCHEMA_VERSION = 2")
+    agent = start_by_hand(old, hand_command(orchestrator))
+    _, err = orchestrator.communicate(timeout=60)
+    assert orchestrator.returncode == 3, err
+    last = next(
+        line for line in reversed(err.strip().splitlines()) if "the processes' logs" not in line
+    )
+    assert last.startswith("formation run: agent 5 started by hand"), err
+    assert "does not say its wire version" in last and "refused up front" in last, last
+    assert "bad scenario reply" not in err + agent.stderr, agent.stderr
+    assert agent.returncode == 3 and "does not say its wire version" in agent.stderr, agent.stderr

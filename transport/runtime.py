@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 from formation.contract.errors import UserError
 from formation.contract.keys import Keys, check_run_id
 from formation.contract.messages import control
-from formation.contract.messages.wire import MessageError
+from formation.contract.messages.wire import SCHEMA_VERSION, MessageError
 from formation.contract.scenario import Scenario, load_scenario, scenario_from_dict
 from formation.contract.version import encode_join_request
 from formation.transport.events import JoinTimeout
@@ -100,7 +100,9 @@ def obtain_scenario(
         on_timeout=unseen,
     )
     remaining = max(end - time.monotonic(), 1.0)
-    request = encode_join_request(role, getattr(args, "fid", None) if role == "agent" else None)
+    request = encode_join_request(
+        role, getattr(args, "fid", None) if role == "agent" else None, wire=SCHEMA_VERSION
+    )
     for reply in query(session, keys.scenario, request, remaining):
         if reply.err is not None:
             raise VersionRefused(reply.err.payload.to_bytes().decode(errors="replace"))
