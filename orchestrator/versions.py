@@ -86,9 +86,7 @@ class BuildCheck:
         payload = query.payload.to_bytes() if query.payload is not None else None
         request = decode_join_request(payload)
         if request is None:
-            advice = ADVICE
-            if self.allow_mismatch:
-                advice = f"it cannot say its wire version; {WIRE_ADVICE}"
+            advice = f"it cannot say its wire version; {WIRE_ADVICE}"
             line = (
                 f"a process of an older build asked to join run {self.run_id} (its scenario query "
                 f"carried no version); the orchestrator runs formation {self.own.describe()}: "
@@ -111,11 +109,11 @@ class BuildCheck:
         pushed as a warning and marks the run not bit-comparable."""
         where = self.where(request)
         if not request.build.same_law(self.own):
+            if request.wire != SCHEMA_VERSION:  # no flag would let it in: say so, flag or not
+                return wire_line(name, where, request.build, request.wire, self.own)
             line = mismatch_line(name, where, request.build, self.own)
             if not self.allow_mismatch:
                 return line
-            if request.wire != SCHEMA_VERSION:
-                return wire_line(name, where, request.build, request.wire, self.own)
             self._mismatched(name)
             self.push(ALLOWED, name, line.encode())
         theirs = request.platform

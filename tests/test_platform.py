@@ -216,11 +216,13 @@ def test_allow_version_mismatch_lets_in_other_sources_of_the_same_wire_version()
         (None, "does not say its wire version"),
     ],
 )
+@pytest.mark.parametrize("allowed", [True, False])
 @pytest.mark.fast
 def test_other_sources_of_another_wire_version_are_refused_up_front_even_when_allowed(
-    wire: int | None, says: str
+    wire: int | None, says: str, allowed: bool
 ) -> None:
-    bc, pushed = check(allow_mismatch=True, allow_platform_mismatch=True)
+    """Flag or not, the line says that no flag lets it in (the hint points the right way)."""
+    bc, pushed = check(allow_mismatch=allowed, allow_platform_mismatch=True)
     q = request(build=BUILD_OTHER, platform=platform_info(), wire=wire)
     bc.on_query(q)
     assert not q.replies and len(q.errors) == 1, q
@@ -235,6 +237,7 @@ def test_an_older_build_without_a_join_request_is_refused_even_when_allowed() ->
     q = FakeQuery(None)
     bc.on_query(q)
     assert not q.replies and "it cannot say its wire version" in q.errors[0], q
+    assert "or pass --allow-version-mismatch" not in q.errors[0], q
     assert pushed[0][:2] == (REFUSED, "")
 
 

@@ -206,7 +206,7 @@ def test_a_run_that_does_not_join_prints_its_row(formation: Any) -> None:
         and (logs / "agent-1.log").is_file()
     )
     shutil.rmtree(logs.parent)  # the --no-record run's temporary directory
-    assert row["ticks_done"] is None and row["min_pair_distance"] is None
+    assert row["ticks_done"] == 0 and row["min_pair_distance"] is None  # it made no tick
     assert row["overrides"] == ["run.T=1"] and row["seed"] == 0 and row["T"] == 1.0
     assert row["faults"] == [
         {
