@@ -486,7 +486,10 @@ def print_info(info: dict[str, Any]) -> None:
         head = "  platform      " if n == 0 else " " * 16
         lines.append(f"{head}{host} ({', '.join(names)}): {line}")
     if not hosts:
-        lines.append("  platform      not in the log (recorded by an older build)")
+        lines.append(
+            "  platform      not in the log (an older build's, or the run stopped before every "
+            "process joined)"
+        )
     if not info["finished"]:
         lines.append(
             "  loss          unknown: the recorder did not finish (no final counts in the log)"

@@ -398,8 +398,10 @@ def run(
     platform join (warned); either makes the row's ``bit_comparable`` false.
 
     Raises :class:`contract.errors.RunFailed` (with ``exit_code`` and ``run_id``) when the run
-    does not complete: 3 when a process does not join in time, 4 when a follower is lost
-    (``failure_row`` makes its row).
+    does not complete: 1 when a process fails, 3 when a process does not join in time, 4 when a
+    follower is lost, 5 when the recorder stopped under ``record.on_stall = "abort"``; its
+    ``row_values`` hold what the run got to (``failed_run_values``), and ``make_row(scenario,
+    "run", "run", exc.exit_code, str(exc), exc.row_values)`` is its row.
     """
     from formation.orchestrator.distributed import make_run_id, run_distributed
 

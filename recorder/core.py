@@ -40,6 +40,7 @@ from typing import IO, Any
 import msgpack
 from msgpack import unpackb
 
+from formation.contract.fingerprint import PlatformInfo, platform_info
 from formation.contract.keys import (
     AGENT_HEAD,
     EVENTS,
@@ -401,15 +402,13 @@ class RecorderCore:
         }
         as_json = json.dumps({name: b.as_dict() for name, b in builds.items()}, sort_keys=True)
         self.write_metadata(META_BUILDS, {**lines, "json": as_json})
-        self._write_platforms(message, builds)
+        self._write_platforms(message.platforms, {name: b.host for name, b in builds.items()})
 
-    def _write_platforms(self, message: Any, builds: dict[str, Any]) -> None:
-        """The metadata record ``formation.platforms``: every process's platform and host (one
-        line each: 'lab2: x86_64 (avx avx2 fma ...), glibc 2.36, ...'), and all of it as JSON."""
-        from formation.contract.fingerprint import platform_info
-
-        platforms = {**message.platforms, "recorder": platform_info()}
-        hosts = {name: b.host for name, b in builds.items()}
+    def _write_platforms(self, theirs: dict[str, PlatformInfo], hosts: dict[str, str]) -> None:
+        """The metadata record ``formation.platforms``: every process's platform (the
+        orchestrator's as it checked them at join, and the recorder's own) and host (one line
+        each: 'lab2: x86_64 (avx avx2 fma ...), glibc 2.36, ...'), and all of it as JSON."""
+        platforms = {**theirs, "recorder": platform_info()}
         lines = {name: f"{hosts.get(name, '?')}: {p.describe()}" for name, p in platforms.items()}
         as_json = json.dumps(
             {name: {**p.as_dict(), "host": hosts.get(name, "?")} for name, p in platforms.items()},

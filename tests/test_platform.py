@@ -364,6 +364,14 @@ def test_allow_platform_mismatch_runs_flagged_and_the_log_and_verify_say_so(
     lines = [line for line in info.stdout.splitlines() if "(orchestrator, world" in line]
     assert lines and platform_info().describe() in lines[0], info.stdout
     assert f"elsewhere (agent 5): {OTHER.describe()}" in info.stdout, info.stdout
+    as_json = formation("info", log, "--json")
+    platforms = json.loads(as_json.stdout.splitlines()[-1])["platforms"]  # formation.platforms
+    names = {"orchestrator", "world", "leader", "recorder", "agent 5 #2"}
+    assert set(platforms) == names | {f"agent {i}" for i in range(1, 6)}, platforms
+    assert platforms["agent 5"] == {**OTHER.as_dict(), "host": "elsewhere"}, platforms
+    assert all(
+        platforms[n] == {**platform_info().as_dict(), "host": platforms[n]["host"]} for n in names
+    ), platforms
     verified = formation("replay", log, "--verify")
     assert verified.returncode == 0, verified.stdout + verified.stderr  # the same numbers here
     note = verified.stderr.strip().splitlines()
