@@ -144,6 +144,7 @@ ROW_KEYS = (
     "engine",
     *INPUT_KEYS,
     *BUILD_KEYS,
+    "platform",
     "exit_code",
     "error",
     *METRIC_KEYS,
@@ -229,6 +230,7 @@ def make_row(
     ``values``; the inputs from ``scenario`` when there is one, else from ``inputs``."""
     if command not in COMMANDS:
         raise ValueError(f"command {command!r}: expected one of {', '.join(COMMANDS)}")
+    from formation.contract.fingerprint import platform_info
     from formation.contract.version import build_info
 
     row: dict[str, Any] = dict.fromkeys(ROW_KEYS)
@@ -241,6 +243,7 @@ def make_row(
             raise TypeError(f"failure_row: {key!r} is not an input ({', '.join(INPUT_KEYS)})")
         row[key] = value
     row.update(build_info().as_dict())
+    row["platform"] = platform_info().as_dict()  # where these numbers were computed (or read)
     row.update(values or {})
     row["exit_code"] = int(exit_code)
     row["error"] = None if error is None else one_line(error)

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from formation.contract.fingerprint import platform_info
 from formation.contract.scenario import SCENARIO_DIR, load_scenario
 from formation.contract.trajectory import TRAJECTORY_ARRAYS
 from formation.contract.version import build_info
@@ -81,6 +82,7 @@ def test_json_line(formation: Any) -> None:
         "links": "emulated",
     }
     assert {k: m[k] for k in BUILD_KEYS} == build_info().as_dict()
+    assert m["platform"] == platform_info().as_dict()  # where these numbers were computed
     assert (m["schema"], m["command"], m["mode"], m["exit_code"], m["error"]) == (
         "formation.result/1",
         "simulate",
@@ -253,7 +255,7 @@ def recount(
 
 # the row's keys a recount does not give: the inputs (test_json_line checks them), the build, the
 # wall time; every other key of a simulate row is null (it is about a distributed run)
-NOT_RECOUNTED = {*INPUT_KEYS, *BUILD_KEYS, "wall_s", "theorem1"}
+NOT_RECOUNTED = {*INPUT_KEYS, *BUILD_KEYS, "platform", "wall_s", "theorem1"}
 
 
 def assert_reported(reported: dict[str, Any], want: dict[str, Any], elapsed: float) -> None:
