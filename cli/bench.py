@@ -70,6 +70,21 @@ def add_parser(sub: argparse._SubParsersAction[Any]) -> None:  # (of cli.main._P
         metavar="PATH",
         help="with --scale: where to write the plot (default bench-scale.png)",
     )
+    p.add_argument(
+        "--soak",
+        type=int,
+        default=None,
+        metavar="TICKS",
+        help="the soak: one recorded run of TICKS ticks (the grid formation, N = --n, default "
+        "5) and every process's RSS over time, its growth per 1,000 ticks and per hour",
+    )
+    p.add_argument(
+        "--every",
+        type=float,
+        default=None,
+        metavar="S",
+        help="with --soak: sample every S seconds (default 5)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON line last")
     p.set_defaults(func=cmd_bench)
 
@@ -148,7 +163,33 @@ def cmd_scale(args: argparse.Namespace, extra: tuple[tuple[str, str], ...]) -> i
     return 0
 
 
+def cmd_soak(args: argparse.Namespace) -> int:
+    from formation.orchestrator.bench.soak import SOAK_EVERY_S, SOAK_N, print_soak_table, soak
+
+    ns = parse_ns(args.n) if args.n else [SOAK_N]
+    if len(ns) != 1:
+        raise UserError(f"--n {args.n}: --soak runs one N")
+    if args.soak < 1:
+        raise UserError(f"--soak {args.soak}: must be >= 1 tick")
+    every = SOAK_EVERY_S if args.every is None else args.every
+    if not every > 0:
+        raise UserError(f"--every {args.every:g}: must be > 0 seconds")
+    for flag, given in (("--scale", args.scale), ("--ladder", args.ladder), ("--png", args.png)):
+        if given:
+            raise UserError(f"{flag} does not go with --soak")
+    print(f"formation bench --soak: N = {ns[0]}, {args.soak} ticks, recorded ...", file=sys.stderr)
+    report = soak(ns[0], args.soak, every, sys.stderr)
+    print_soak_table(report)
+    if args.json:
+        print(json.dumps({"soak": True, **report}, sort_keys=True))
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.soak is not None:
+        return cmd_soak(args)
+    if args.every is not None:
+        raise UserError("--every goes with --soak")
     ns = parse_ns(args.n or "5,20,50")
     if args.ticks is not None and args.ticks < 1:
         raise UserError(f"--ticks {args.ticks}: must be >= 1")

@@ -10,7 +10,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,6 +23,51 @@ AnyVector = Sequence[float] | Array
 
 TRAJECTORY_ARRAYS = ("t", "p", "v", "p0hat", "v0hat", "u", "p0", "v0")
 META_ARRAY = "meta"  # JSON: the run's scenario, events and mode (``Trajectory.save(meta=...)``)
+
+
+@dataclass(frozen=True, slots=True)
+class StateRow:
+    """Row k of a trajectory as recorded: what the world's ``world/state`` message of tick k
+    carries (``contract.messages.recording.WorldState``). u_prev, u0_prev: u(k-1), u0(k-1)
+    (None at tick 0)."""
+
+    t: float
+    p: Array
+    v: Array
+    p0hat: Array
+    v0hat: Array
+    p0: Array
+    v0: Array
+    link_state: NDArray[np.int8]
+    leader_up: NDArray[np.bool_]
+    active: NDArray[np.bool_]
+    u_prev: Array | None
+    u0_prev: Array | None
+
+
+class TrajectorySink(Protocol):
+    """What ``world/tick.py`` records a run into, row by row in tick order: a ``Trajectory`` in
+    memory (the in-process reference), or a ``contract.trajectory_stream.TrajectoryStream``
+    that writes it to a file as it goes (the world process)."""
+
+    @property
+    def ticks(self) -> int: ...
+
+    def record_state(self, k: int, t: float, world: Any, p0: AnyVector, v0: AnyVector) -> None: ...
+
+    def record_u0(self, k: int, u0: AnyVector) -> None: ...
+
+    def record_links(
+        self,
+        k: int,
+        state: NDArray[np.int8],
+        leader_up: NDArray[np.bool_],
+        active: NDArray[np.bool_],
+    ) -> None: ...
+
+    def record_u(self, k: int, u: AnyVector) -> None: ...
+
+    def row(self, k: int) -> StateRow: ...
 
 
 @dataclass
@@ -76,6 +121,10 @@ class Trajectory:
         self.p0hat[k], self.v0hat[k] = world.p0hat, world.v0hat
         self.p0[k], self.v0[k] = p0, v0
 
+    def record_u0(self, k: int, u0: AnyVector) -> None:
+        """u0 applied over tick k (it comes with the leader's state of tick k + 1)."""
+        self.u0[k] = u0
+
     def record_links(
         self,
         k: int,
@@ -87,6 +136,27 @@ class Trajectory:
         self.link_up[k] = state == 0
         self.leader_up[k] = leader_up
         self.active[k] = active
+
+    def record_u(self, k: int, u: AnyVector) -> None:
+        """u(k), the followers' controls over tick k."""
+        self.u[k] = u
+
+    def row(self, k: int) -> StateRow:
+        """Row k as recorded."""
+        return StateRow(
+            float(self.t[k]),
+            self.p[k],
+            self.v[k],
+            self.p0hat[k],
+            self.v0hat[k],
+            self.p0[k],
+            self.v0[k],
+            self.link_state[k],
+            self.leader_up[k],
+            self.active[k],
+            self.u[k - 1] if k > 0 else None,
+            self.u0[k - 1] if k > 0 else None,
+        )
 
     def truncated(self, k: int) -> Trajectory:
         """The run up to tick k (states 0..k, controls 0..k-1): what an aborted run has."""

@@ -35,6 +35,7 @@ from formation.contract.messages import control
 from formation.contract.messages.wire import MessageError
 from formation.contract.scenario import Scenario
 from formation.contract.trajectory import Trajectory
+from formation.contract.trajectory_stream import STREAM_FILE, read_trajectory
 from formation.orchestrator.launch import Child, Launcher
 from formation.orchestrator.monitor import Progress, RunMonitor
 from formation.orchestrator.network import NetworkPlan, announce_manual, plan_network
@@ -398,7 +399,8 @@ def collect_result(
         "startup_s": round(monitor.tick0_at - started.at, 4) if monitor.tick0_at else None
     }
     info.update(json.loads((plan.result_dir / "result.json").read_text()))
-    traj = Trajectory.load(plan.result_dir / "result.npz")
+    # the world streamed it there; mapped, not read (contract/trajectory_stream.py)
+    traj = read_trajectory(plan.result_dir / STREAM_FILE, plan.scenario.topology.edges)
     if started.recorder is not None and channels.bye is not None:
         from formation.orchestrator import recording as rec_mod
 

@@ -14,10 +14,12 @@ import argparse
 import sys
 import time
 from functools import partial
+from pathlib import Path
 
 from formation.contract.keys import Keys
 from formation.contract.messages.control import Event, Progress
 from formation.contract.scenario import Scenario
+from formation.contract.trajectory_stream import STREAM_FILE, TrajectoryStream
 from formation.transport.events import JoinTimeout
 from formation.transport.node import NodeLoop, PeerLeft
 from formation.transport.runtime import HEARTBEAT_S
@@ -34,12 +36,21 @@ BYE_WAIT_S = 2.0  # after the end, how long to wait for every process's final co
 class LockstepWorld(WorldNode):
     """A WorldNode whose followers answer over the network: outs and the leader's states come
     through the node loop, with the tick's deadline; process faults go through the orchestrator;
-    progress (and, with ``--pace``, the wall clock) at the start of every tick."""
+    progress (and, with ``--pace``, the wall clock) at the start of every tick. The trajectory
+    streams to ``trajectory.npy`` in the ``--result`` directory as the run goes (without one, it
+    is not kept): the world's memory does not grow with the run (docs/architecture.md)."""
 
     def __init__(
         self, scenario: Scenario, send: Send, loop: NodeLoop, keys: Keys, args: argparse.Namespace
     ) -> None:
-        super().__init__(scenario, send)
+        self.stream = TrajectoryStream(
+            Path(args.result) / STREAM_FILE if getattr(args, "result", None) else None,
+            scenario.run.ticks,
+            scenario.n,
+            scenario.dim,
+            scenario.topology.edges,
+        )
+        super().__init__(scenario, send, self.stream)
         self.loop = loop
         self.keys = keys
         self.args = args

@@ -35,7 +35,7 @@ from formation.contract.messages.lockstep import (
 from formation.contract.messages.recording import WorldState
 from formation.contract.messages.wire import MessageError
 from formation.contract.scenario import Scenario
-from formation.contract.trajectory import Trajectory
+from formation.contract.trajectory import Trajectory, TrajectorySink
 from formation.transport.runtime import DropCounter
 from formation.world.core import WorldCore
 from formation.world.tick import Answers, TickSteps
@@ -81,10 +81,12 @@ class WorldNode(TickSteps):
 
     ``send(kind, i, payload)`` publishes: kind is 'inbox' (to follower i), 'clock', 'progress',
     'event', 'fault' or 'state'. How the followers' outs come back is the caller's
-    (:meth:`wait_for_answers`).
+    (:meth:`wait_for_answers`). ``traj``: what the run is recorded into; default a
+    ``Trajectory`` in memory (the world process streams it to a file instead:
+    ``contract.trajectory_stream.TrajectoryStream``, ``world/lockstep.py``).
     """
 
-    def __init__(self, scenario: Scenario, send: Send) -> None:
+    def __init__(self, scenario: Scenario, send: Send, traj: TrajectorySink | None = None) -> None:
         self.scenario = scenario
         self.core = WorldCore(scenario)
         self.n = scenario.n
@@ -95,7 +97,11 @@ class WorldNode(TickSteps):
         self.send = send
         self.drops = DropCounter()
         self.seq: dict[str, int] = {}
-        self.traj = Trajectory.empty(self.ticks, self.n, self.dim, list(scenario.topology.edges))
+        self.traj: TrajectorySink = (
+            Trajectory.empty(self.ticks, self.n, self.dim, list(scenario.topology.edges))
+            if traj is None
+            else traj
+        )
         self.hellos: set[int] = set()
         self.pending_rejoin: dict[int, Out] = {}
         self.leader: dict[int, LeaderState] = {}
@@ -142,25 +148,25 @@ class WorldNode(TickSteps):
         if k == self.state_sent:
             return
         self.state_sent = k
-        tr = self.traj
+        row = self.traj.row(k)
         self.send(
             "state",
             0,
             WorldState(
                 k,
                 self._seq("state"),
-                float(tr.t[k]),
-                tr.p[k],
-                tr.v[k],
-                tr.p0hat[k],
-                tr.v0hat[k],
-                tr.p0[k],
-                tr.v0[k],
-                tr.link_state[k],
-                tr.leader_up[k],
-                tr.active[k],
-                tr.u[k - 1] if k > 0 else None,
-                tr.u0[k - 1] if k > 0 else None,
+                row.t,
+                row.p,
+                row.v,
+                row.p0hat,
+                row.v0hat,
+                row.p0,
+                row.v0,
+                row.link_state,
+                row.leader_up,
+                row.active,
+                row.u_prev,
+                row.u0_prev,
             ).encode(),
         )
 

@@ -170,12 +170,12 @@ def run_world(args: argparse.Namespace) -> int:
     return code
 
 
-def write_result(directory: Path, node: WorldNode) -> None:
-    """result.npz (the trajectory, cut at the tick an abort ended it) and result.json (the
-    counters, the events, the wall time) for the orchestrator."""
+def write_result(directory: Path, node: LockstepWorld) -> None:
+    """trajectory.npy (streamed there as the run went: closed here, cut at the tick an abort
+    ended it; ``contract/trajectory_stream.py``) and result.json (the counters, the events, the
+    wall time) for the orchestrator."""
     directory.mkdir(parents=True, exist_ok=True)
-    traj = node.traj if node.aborted is None else node.traj.truncated(node.core.k)
-    traj.save(directory / "result.npz")
+    node.stream.close(node.core.k + 1)
     info = node.counters()
     info["ticks_done"] = node.core.k
     info["loop_wall_s"] = node.wall_s

@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formation.contract.messages.lockstep import Inbox
-from formation.contract.trajectory import Trajectory
+from formation.contract.trajectory import TrajectorySink
 from formation.world.core import WorldCore
 
 Array = NDArray[np.float64]
@@ -84,37 +84,37 @@ class TickSteps:
         """After tick k is integrated (the world is at k + 1)."""
 
 
-def open_tick(core: WorldCore, traj: Trajectory, steps: TickSteps) -> list[Inbox | None]:
+def open_tick(core: WorldCore, traj: TrajectorySink, steps: TickSteps) -> list[Inbox | None]:
     """Steps 2-4 of tick ``core.k``: record its state, apply its process changes, build its
     inboxes and record its link states."""
     k = core.k
     lead = steps.leader_at(k)
     traj.record_state(k, k * core.dt, core, lead.p0, lead.v0)
     if k > 0 and lead.u0_prev is not None:
-        traj.u0[k - 1] = lead.u0_prev
+        traj.record_u0(k - 1, lead.u0_prev)
     steps.process_changes(k)
     inboxes = core.inboxes(lead.p0, lead.v0)
     traj.record_links(k, core.edge_state, core.leader_up, core.active)
     return inboxes
 
 
-def close_tick(core: WorldCore, traj: Trajectory, answers: Answers) -> None:
+def close_tick(core: WorldCore, traj: TrajectorySink, answers: Answers) -> None:
     """Step 6: record u(k) and integrate to k+1."""
-    traj.u[core.k] = answers.u
+    traj.record_u(core.k, answers.u)
     core.advance(answers.u, answers.p0hat_next, answers.v0hat_next)
 
 
-def close_run(core: WorldCore, traj: Trajectory, steps: TickSteps) -> None:
+def close_run(core: WorldCore, traj: TrajectorySink, steps: TickSteps) -> None:
     """The state and the link states of the last tick."""
     k = core.k
     lead = steps.leader_at(k)
     traj.record_state(k, k * core.dt, core, lead.p0, lead.v0)
     if k > 0 and lead.u0_prev is not None:
-        traj.u0[k - 1] = lead.u0_prev
+        traj.record_u0(k - 1, lead.u0_prev)
     traj.record_links(k, core.observe(), core.leader_up, core.active)
 
 
-def run_ticks(core: WorldCore, traj: Trajectory, steps: TickSteps) -> None:
+def run_ticks(core: WorldCore, traj: TrajectorySink, steps: TickSteps) -> None:
     """The run from the world's current tick to the last one, in the order above."""
     ticks = traj.ticks
     while core.k < ticks:
