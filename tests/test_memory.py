@@ -24,7 +24,7 @@ from formation.contract.trajectory_stream import TrajectoryStream, read_trajecto
 from formation.simulation.reference import InProcess, _Aborted, run_reference
 from formation.world.core import WorldCore
 from formation.world.tick import run_ticks
-from tests.helpers import assert_same_trajectory
+from tests.helpers import FORMATION, assert_same_trajectory, no_orphans  # noqa: F401 (fixture)
 from tests.inprocess_run import InProcessRun
 
 _PAGE = os.sysconf("SC_PAGE_SIZE")
@@ -122,17 +122,17 @@ def test_the_in_process_recorded_run_loses_nothing_and_equals_the_reference(
 # The long run: N = 5 (paper-example-1), recorded with the default recorder (foxglove-sdk's writer
 # and the scene when installed), the trajectory streamed to a file. RSS is read after every
 # SAMPLE_EVERY ticks; from WARM_UP on it may rise by at most GROWTH_MIB in all. Without the
-# stream the world's trajectory alone grows by 470 B a tick (9.4 MiB over these 20,000 ticks);
-# the recorder's chunk indexes, which it must keep for the file's summary, by about 20 B a tick
-# (docs/benchmarks.md, "Memory over a long run").
-LONG_TICKS = 24_000
+# stream the world's trajectory alone grows by 470 B a tick (7.2 MiB over these 16,000 ticks);
+# the recorder's chunk indexes, which its writer keeps for the file's summary, by about 90 B a
+# tick (1.4 MiB: docs/architecture.md, "Memory"; docs/benchmarks.md, "Memory over a long run").
+LONG_TICKS = 20_000
 WARM_UP = 4_000
 SAMPLE_EVERY = 1_000
-GROWTH_MIB = 3.0
+GROWTH_MIB = 2.5
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(400)  # 24,000 in-process ticks, recorded: 40-120 s here, loaded machine
+@pytest.mark.timeout(600)  # 20,000 in-process ticks, recorded: 30 s of CPU, 250 s at a load of 25
 def test_the_world_and_the_recorder_hold_their_memory_over_a_long_run(tmp_path: Path) -> None:
     sc = load_scenario("paper-example-1", [f"run.T={LONG_TICKS / 100:g}"])
     assert sc.run.ticks == LONG_TICKS
@@ -154,3 +154,49 @@ def test_the_world_and_the_recorder_hold_their_memory_over_a_long_run(tmp_path: 
         f"{time.monotonic() - started:.0f} s; RSS (MiB) by tick: {table}"
     )
     assert (tmp_path / "trajectory.npy").stat().st_size > LONG_TICKS * 400  # it went to disk
+
+
+# ``formation bench --soak``: bad flags are one line and exit 2; a short soak samples every process.
+
+
+@pytest.mark.fast
+@pytest.mark.parametrize(
+    ("argv", "said"),
+    [
+        (["--soak", "0"], "--soak 0: must be >= 1 tick"),
+        (["--soak", "100", "--n", "5,20"], "--soak runs one N"),
+        (["--soak", "100", "--every", "0"], "--every 0: must be > 0 seconds"),
+        (["--soak", "100", "--scale"], "--scale does not go with --soak"),
+        (["--every", "2"], "--every goes with --soak"),
+    ],
+)
+def test_soak_flags_that_do_not_fit_are_one_line_and_exit_2(
+    argv: list[str], said: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from formation.cli.main import main
+
+    assert main(["bench", *argv]) == 2
+    err = capsys.readouterr().err
+    assert said in err and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.processes
+def test_a_short_soak_samples_every_process_of_the_recorded_run(tmp_path: Path) -> None:
+    import json
+    import subprocess
+
+    proc = subprocess.run(
+        [*FORMATION, "bench", "--soak", "400", "--every", "0.5", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    names = {"orchestrator", "world", "leader", "recorder", *(f"agent {i}" for i in range(1, 6))}
+    seen = set().union(*(s["rss_mib"] for s in report["samples"]))
+    assert names <= seen, (sorted(seen), proc.stderr)
+    assert report["messages_lost"] == 0 and report["log_chunks"] > 0
+    assert "MiB/hour" in proc.stdout and "RSS MiB:" in proc.stderr

@@ -27,7 +27,11 @@ if TYPE_CHECKING:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="The world of a formation run.")
-    p.add_argument("--result", metavar="DIR", help="write result.npz and result.json here")
+    p.add_argument(
+        "--result",
+        metavar="DIR",
+        help="stream the trajectory to DIR/trajectory.npy as the run goes; write result.json there",
+    )
     # recording: publish world/state every tick (for the recorder / live view); pace the ticks
     p.add_argument(
         "--publish-state",

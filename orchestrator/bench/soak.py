@@ -136,9 +136,9 @@ def _order(role: str) -> tuple[int, int]:
 
 def growth(samples: list[Sample], ticks: int) -> dict[str, dict[str, float | None]]:
     """Per process: RSS at the first sample past the warm-up (``WARM_UP_SHARE`` of the ticks)
-    and at its last sample while the run went, the growth between, and that growth per 1,000
-    ticks."""
-    during = [s for s in samples if 0 < s.tick]
+    and at its last sample while the run went (before its last tick: not the orchestrator
+    reading the result), the growth between, and that growth per 1,000 ticks."""
+    during = [s for s in samples if 0 < s.tick < ticks]
     warm = [s for s in during if s.tick >= WARM_UP_SHARE * ticks]
     out: dict[str, dict[str, float | None]] = {}
     if not warm:
@@ -160,6 +160,21 @@ def growth(samples: list[Sample], ticks: int) -> dict[str, dict[str, float | Non
     return out
 
 
+def log_figures(path: Path) -> dict[str, Any]:
+    """The log's size and its chunks (from its summary): the recorder's writer keeps one chunk
+    index per chunk until the file is finished."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    stats = None if summary is None else summary.statistics
+    return {
+        "log_mib": round(path.stat().st_size / 2**20, 1),
+        "log_chunks": None if stats is None else stats.chunk_count,
+        "log_messages": None if stats is None else stats.message_count,
+    }
+
+
 def soak(n: int, ticks: int, every_s: float, log: TextIO) -> dict[str, Any]:
     """The recorded run (the default recorder, into a temporary directory, removed after) and
     its samples; the orchestrator's RSS once more after ``run`` returned (the result read)."""
@@ -179,6 +194,7 @@ def soak(n: int, ticks: int, every_s: float, log: TextIO) -> dict[str, Any]:
     try:
         result = run(scenario, record=RecordOptions(path=out / "run.mcap"), progress=progress)
         after, peak = rss_kib(os.getpid()), rss_kib(os.getpid(), "VmHWM")
+        log = log_figures(out / "run.mcap")
     finally:
         sampler.stop(thread)
         shutil.rmtree(out, ignore_errors=True)
@@ -198,6 +214,7 @@ def soak(n: int, ticks: int, every_s: float, log: TextIO) -> dict[str, Any]:
         "exit_code": result.exit_code,
         "orchestrator_after_result_mib": None if after is None else round(after / 1024, 1),
         "orchestrator_peak_mib": None if peak is None else round(peak / 1024, 1),
+        **log,
         "samples": [{"t_s": s.t_s, "tick": s.tick, "rss_mib": s.rss_mib} for s in sampler.samples],
         "growth": growth(sampler.samples, ticks),
     }
@@ -233,5 +250,6 @@ def print_soak_table(report: dict[str, Any]) -> None:
         )
     print(
         f"messages recorded {report['messages_recorded']}, lost {report['messages_lost']}, "
-        f"exit code {report['exit_code']}"
+        f"exit code {report['exit_code']}; the log: {report['log_mib']} MiB, "
+        f"{report['log_chunks']} chunks, {report['log_messages']} messages"
     )
