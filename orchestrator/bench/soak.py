@@ -194,7 +194,7 @@ def soak(n: int, ticks: int, every_s: float, log: TextIO) -> dict[str, Any]:
     try:
         result = run(scenario, record=RecordOptions(path=out / "run.mcap"), progress=progress)
         after, peak = rss_kib(os.getpid()), rss_kib(os.getpid(), "VmHWM")
-        log = log_figures(out / "run.mcap")
+        figures = log_figures(out / "run.mcap")
     finally:
         sampler.stop(thread)
         shutil.rmtree(out, ignore_errors=True)
@@ -214,7 +214,7 @@ def soak(n: int, ticks: int, every_s: float, log: TextIO) -> dict[str, Any]:
         "exit_code": result.exit_code,
         "orchestrator_after_result_mib": None if after is None else round(after / 1024, 1),
         "orchestrator_peak_mib": None if peak is None else round(peak / 1024, 1),
-        **log,
+        **figures,
         "samples": [{"t_s": s.t_s, "tick": s.tick, "rss_mib": s.rss_mib} for s in sampler.samples],
         "growth": growth(sampler.samples, ticks),
     }
