@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from formation.contract.errors import RunFailed
+from formation.contract.errors import RunFailed, UserError
 from formation.contract.hosts import Inventory
 from formation.contract.keys import BUILDS, FAULT_DONE, Keys
 from formation.contract.messages import control
@@ -442,9 +442,9 @@ def failed_run_info(
     info.setdefault("ticks_done", 0)
     try:
         result = json.loads((plan.result_dir / "result.json").read_text())
-        trajectory = Trajectory.load(plan.result_dir / "result.npz")
-    except (OSError, ValueError, KeyError):
-        pass  # no result: the world did not get to write one
+        trajectory = read_trajectory(plan.result_dir / STREAM_FILE, plan.scenario.topology.edges)
+    except (OSError, ValueError, KeyError, UserError):
+        pass  # no result: the world did not get to write one (or its trajectory is cut)
     else:
         info.update(result, trajectory=trajectory)
     info["processes"] = {
