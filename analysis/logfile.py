@@ -89,6 +89,13 @@ class RunLog:
     # every process's platform by its name, with its "host" (formation.platforms; empty in a log
     # written before it was there)
     platforms: dict[str, dict[str, str]] = field(default_factory=dict)
+    # a log in segments (analysis/segments.py): its files in order; empty: one file, ``path``
+    files: list[Path] = field(default_factory=list)
+
+    @property
+    def paths(self) -> list[Path]:
+        """The log's files, in order: its segments, or ``path`` alone."""
+        return self.files or [self.path]
 
     @property
     def format(self) -> LogFormat:
@@ -116,20 +123,21 @@ class RunLog:
         """(topic, log_time ns, payload) in file (arrival) order, of the given topics or all."""
         from mcap.reader import make_reader
 
-        try:
-            with open(self.path, "rb") as fh:
-                reader = make_reader(fh)
-                for _schema, channel, message in reader.iter_messages(
-                    topics=None if topics is None else sorted(topics), log_time_order=False
-                ):
-                    yield channel.topic, message.log_time, message.data
-        except LogError:
-            raise
-        except Exception as exc:  # noqa: BLE001  (mcap raises several types for damaged data)
-            raise LogError(
-                f"{self.path}: damaged MCAP data ({type(exc).__name__}: {exc}); "
-                f"try 'formation log recover {self.path} OUT'"
-            ) from None
+        for path in self.paths:  # a segmented log's files in order: one stream
+            try:
+                with open(path, "rb") as fh:
+                    reader = make_reader(fh)
+                    for _schema, channel, message in reader.iter_messages(
+                        topics=None if topics is None else sorted(topics), log_time_order=False
+                    ):
+                        yield channel.topic, message.log_time, message.data
+            except LogError:
+                raise
+            except Exception as exc:  # noqa: BLE001  (mcap raises several types for damaged data)
+                raise LogError(
+                    f"{path}: damaged MCAP data ({type(exc).__name__}: {exc}); "
+                    f"try 'formation log recover {path} OUT'"
+                ) from None
 
     @property
     def schema_version(self) -> int | None:
@@ -165,10 +173,22 @@ def log_format_name(run: dict[str, str]) -> str:
 
 
 def open_log(path: str | Path) -> RunLog:
-    """Open a run log and check that it is one: a clear :class:`LogError` otherwise."""
-    from mcap.reader import make_reader
+    """Open a run log and check that it is one: a clear :class:`LogError` otherwise. A log in
+    segments (a run folder of ``run_0000.mcap``, ..., one of them, or the absent ``run.mcap``
+    beside them) is opened as one log (``analysis/segments.py``)."""
+    from formation.analysis.segments import open_segments, segment_set
 
     path = Path(path)
+    segments = segment_set(path)  # a log in segments (run_0000.mcap, ...): read as one
+    if segments is not None:
+        return open_segments(segments)
+    return open_file(path)
+
+
+def open_file(path: Path) -> RunLog:
+    """Open one MCAP file of a run log (the whole log, or one of its segments) and check it."""
+    from mcap.reader import make_reader
+
     if not path.exists():
         raise _fail(path, "no such file")
     if path.is_dir():
@@ -415,7 +435,8 @@ def log_info(path: str | Path) -> dict[str, Any]:
     dt = sc.run.dt
     return {
         "log": str(log.path),
-        "bytes": os.path.getsize(log.path),
+        "bytes": sum(os.path.getsize(p) for p in log.paths),
+        "segments": [str(p) for p in log.files],
         "run_id": log.run_id,
         "scenario": sc.name,
         "seed": sc.run.seed,
@@ -477,7 +498,8 @@ def print_info(info: dict[str, Any]) -> None:
             f"  messages      {info['messages']:,} in all; {info['run_messages']:,} of the run on "
             f"{sum(1 for c in info['channels'] if c['topic'].startswith('formation/'))} keys"
         ),
-        f"  size          {info['bytes']:,} bytes",
+        f"  size          {info['bytes']:,} bytes"
+        + (f" in {len(info['segments'])} segments" if info.get("segments") else ""),
         f"  messages of   schema version {info['schema_version']}",
         f"  log format    {info['log_format']} ({FORMATS[info['log_format']].summary})",
     ]
@@ -556,11 +578,18 @@ def recover(src: str | Path, dst: str | Path) -> dict[str, Any]:
     channel_ids: dict[int, int] = {}
     header = None
     dst.parent.mkdir(parents=True, exist_ok=True)
+    # the writer string is this project's (the original's is gone with its header: the mcap
+    # library writes its own), and the data section carries a CRC the original did not
+    from formation.contract.version import build_info
+
+    library = f"formation {build_info().version} (formation log recover, mcap)"
     with open(src, "rb") as fin, open(tmp, "wb") as fout:
-        writer = Writer(fout, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        writer = Writer(
+            fout, chunk_size=1 << 20, compression=CompressionType.ZSTD, enable_data_crcs=True
+        )
         started = False
 
-        def start(profile: str = "", library: str = "formation log recover") -> None:
+        def start(profile: str = "") -> None:
             nonlocal started
             if not started:
                 writer.start(profile=profile, library=library)
@@ -571,7 +600,7 @@ def recover(src: str | Path, dst: str | Path) -> dict[str, Any]:
             for record in reader.records:
                 if isinstance(record, Header):
                     header = record
-                    start(record.profile, record.library or "formation log recover")
+                    start(record.profile)
                 elif isinstance(record, Schema):
                     start()
                     if record.id not in schema_ids:
@@ -634,5 +663,6 @@ def recover(src: str | Path, dst: str | Path) -> dict[str, Any]:
         "complete": stopped is None,
         "stopped_at": stopped,
         "profile": header.profile if header else None,
+        "library": header.library if header else None,  # the original's writer
         **counts,
     }

@@ -30,6 +30,22 @@ def add_record_args(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--no-record", action="store_true", help="do not record the run")
     g.add_argument(
+        "--split",
+        type=float,
+        default=None,
+        metavar="S",
+        help="write the log in segments of S seconds of simulated time, each a complete MCAP "
+        "file: run_0000.mcap, run_0001.mcap, ... (default: the scenario's record.split_s; 0: one "
+        "file)",
+    )
+    g.add_argument(
+        "--split-mb",
+        type=float,
+        default=None,
+        metavar="M",
+        help="start a new segment once the open one holds M MB (default: record.split_mb)",
+    )
+    g.add_argument(
         "--live",
         action="store_true",
         help="serve the run to the Foxglove app over WebSocket on 127.0.0.1 while it goes "
@@ -86,7 +102,14 @@ def record_options(args: argparse.Namespace, scenario: Any) -> Any:
                 "--live needs foxglove-sdk: pip install 'formation-swarm[foxglove]'"
             ) from None
         live_port = args.live_port if args.live_port is not None else free_tcp_port()
-    opts = RecordOptions(path=path, live_port=live_port, speed=speed)
+    for flag, value in (("--split", args.split), ("--split-mb", args.split_mb)):
+        if value is not None and not value >= 0:
+            raise UserError(f"{flag} {value:g}: must be >= 0 (0: one file)")
+        if value and args.no_record:
+            raise UserError(f"{flag} and --no-record contradict each other")
+    opts = RecordOptions(
+        path=path, live_port=live_port, speed=speed, split_s=args.split, split_mb=args.split_mb
+    )
     if not opts.active and not speed:
         return None
     return opts
@@ -140,7 +163,15 @@ def after_run(result: Any, opts: Any, args: argparse.Namespace) -> int:
     info = result.info
     out = _err(args)
     lost = info.get("messages_lost")
-    print(f"recording: {opts.path}", file=out)
+    segments = info.get("segments") or []
+    where = opts.path if not segments else opts.path.parent
+    if segments:
+        print(
+            f"recording: {where}/ in {len(segments)} segments ({segments[0]} .. {segments[-1]})",
+            file=out,
+        )
+    else:
+        print(f"recording: {opts.path}", file=out)
     if info.get("recording_error"):
         print(f"formation run: RECORDING INCOMPLETE: {info['recording_error']}", file=sys.stderr)
         return result.exit_code
@@ -170,14 +201,19 @@ def after_run(result: Any, opts: Any, args: argparse.Namespace) -> int:
         "/liveliness and the Foxglove scene)",
         file=out,
     )
-    print(f"next: formation report {opts.path}", file=out)
+    print(f"next: formation report {where}", file=out)
     return result.exit_code
 
 
 def after_failure(opts: Any, logs: str | None = None) -> None:
     """Where a failed run's log so far and its processes' logs are."""
-    if opts is not None and opts.path is not None and opts.path.exists():
-        print(f"formation run: the run's log so far: {opts.path}", file=sys.stderr)
+    if opts is not None and opts.path is not None:
+        from formation.contract.segments import segment_files
+
+        if opts.path.exists():
+            print(f"formation run: the run's log so far: {opts.path}", file=sys.stderr)
+        elif segment_files(opts.path.parent, opts.path.stem):
+            print(f"formation run: the run's log so far: {opts.path.parent}/", file=sys.stderr)
     if logs:
         print(f"formation run: the processes' logs: {logs}", file=sys.stderr)
 
@@ -279,8 +315,19 @@ def add_log_commands(sub: Any) -> None:
     q = logsub.add_parser(
         "recover", help="write a valid MCAP file from what is readable in a damaged one"
     )
-    q.add_argument("damaged", metavar="DAMAGED")
-    q.add_argument("out", metavar="OUT")
+    q.add_argument(
+        "damaged",
+        metavar="DAMAGED",
+        help="a damaged MCAP file, or a run folder (or one segment) of a log in segments",
+    )
+    q.add_argument(
+        "out",
+        metavar="OUT",
+        nargs="?",
+        default=None,
+        help="where to write the repaired file (default: in place, the damaged original kept "
+        "as DAMAGED.damaged; a folder: every unfinished segment in place)",
+    )
     q.add_argument("--json", action="store_true", help="print one JSON line")
     q.set_defaults(func=cmd_recover)
     q = logsub.add_parser("info", help="the same as formation info")
@@ -368,7 +415,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     from formation.cli.rows import print_row, summary_lines
     from formation.orchestrator.api import make_row
 
-    if any(Path(p).is_dir() for p in args.logs):  # sweep directories (formation sweep)
+    from formation.analysis.segments import is_run_folder
+
+    if any(Path(p).is_dir() and not is_run_folder(Path(p)) for p in args.logs):  # sweeps
         from formation.analysis.sweep.report import print_sweep_report, report_sweeps
 
         sweeps = report_sweeps(args.logs, args.out)
@@ -420,20 +469,22 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
-    from formation.analysis.logfile import recover
+    from formation.analysis.repair import repair
 
-    res = recover(args.damaged, args.out)
-    if args.json:
-        print(json.dumps(res, sort_keys=True))
-    else:
+    results = repair(args.damaged, args.out)
+    for res in results:
+        if args.json:
+            print(json.dumps(res, sort_keys=True))
+            continue
         how = (
             "the file was complete"
             if res["complete"]
             else f"stopped at the first unreadable record ({res['stopped_at']})"
         )
+        kept = f" (the damaged file kept as {res['kept']})" if res["kept"] else ""
         print(
             f"formation log recover: {res['messages']:,} messages on {res['channels']} channels "
             f"(+ {res['metadata']} metadata records) from {res['src']} "
-            f"({res['src_bytes']:,} bytes) written to {res['dst']}; {how}"
+            f"({res['src_bytes']:,} bytes) written to {res['dst']}{kept}; {how}"
         )
     return 0

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 from formation.contract.errors import RunFailed
 from formation.contract.keys import Keys
 from formation.contract.scenario import Scenario
+from formation.contract.segments import SplitRule
 from formation.recorder.process import MODULE, ROLE  # noqa: F401  (MODULE: what distributed.py spawns)
 
 if TYPE_CHECKING:
@@ -33,10 +34,22 @@ class RecordOptions:
     live_host: str = "127.0.0.1"
     speed: float = 0.0
     direct: bool = False  # the recorder subscribes to every key (no world relay): for comparison
+    # the log in segments (docs/logs.md): every split_s simulated seconds, at split_mb MB;
+    # None: as the scenario's [record] table says (split_s, split_mb; 0: no split)
+    split_s: float | None = None
+    split_mb: float | None = None
 
     @property
     def active(self) -> bool:
         return self.path is not None or self.live_port is not None
+
+    def split(self, scenario: Scenario) -> SplitRule:
+        """The split rule of the run: these options', else the scenario's ``[record]`` table's."""
+        rec = scenario.record
+        return SplitRule(
+            rec.split_s if self.split_s is None else self.split_s,
+            rec.split_mb if self.split_mb is None else self.split_mb,
+        )
 
 
 def live_url(host: str, port: int) -> tuple[str, str]:
@@ -97,6 +110,11 @@ def recorder_args(
         args += ["--live-port", str(opts.live_port), "--live-host", opts.live_host]
     if opts.direct:
         args.append("--direct")
+    split = opts.split(scenario)
+    if split.seconds:
+        args += ["--split-s", repr(split.seconds)]
+    if split.megabytes:
+        args += ["--split-mb", repr(split.megabytes)]
     return args, summary
 
 
@@ -170,6 +188,7 @@ def collect(
                     "scene_frames",
                     "recorder_cpu_s",
                     "log_messages_total",
+                    "segments",
                 )
             }
         )

@@ -69,6 +69,8 @@ from formation.contract.logformat import (
 from formation.contract.messages.wire import SCHEMA_VERSION
 from formation.contract.scenario import Scenario
 from formation.contract.version import build_info
+from formation.contract.segments import SplitRule
+from formation.recorder.segments import SegmentedSink
 from formation.recorder.sinks import CHUNK_BYTES, Sink, foxglove_available, open_sink
 
 FLUSH_EVERY_S = 0.2
@@ -142,6 +144,7 @@ class RecorderCore:
         live: tuple[str, int] | None = None,
         chunk_bytes: int = CHUNK_BYTES,
         scene: bool | None = None,
+        split: SplitRule | None = None,
     ) -> None:
         from formation.recorder.metrics import (
             METRICS_SCHEMA_NAME,
@@ -156,7 +159,19 @@ class RecorderCore:
         self.dt_ns = scenario.run.dt * 1e9
         self.last_tick = scenario.run.ticks
         self.with_scene = (foxglove_available() if scene is None else scene) or live is not None
-        self.sink: Sink | None = open_sink(out, live, chunk_bytes, keys.run_id, self.with_scene)
+        self.segments: SegmentedSink | None = None
+        if split is not None and split.active and isinstance(out, (str, Path)):
+            # run_0000.mcap, run_0001.mcap, ... beside where run.mcap would be (docs/logs.md)
+            out = Path(out)
+            first = SegmentedSink.first_path(out, out.stem)
+            inner = open_sink(first, live, chunk_bytes, keys.run_id, self.with_scene)
+            assert inner is not None
+            self.segments = SegmentedSink(inner, out.parent, out.stem, split)
+        self.sink: Sink | SegmentedSink | None = (
+            self.segments
+            if self.segments is not None
+            else open_sink(out, live, chunk_bytes, keys.run_id, self.with_scene)
+        )
         self.writes_file = out is not None
         self.metrics = TickMetrics(scenario)
         self.metrics_ch = self._channel(
@@ -258,7 +273,7 @@ class RecorderCore:
         return getattr(self.sink, "server", None)
 
     @property
-    def writer(self) -> Sink | None:
+    def writer(self) -> Sink | SegmentedSink | None:
         """The file's writer, or None (no file, or closed)."""
         return self.sink if self.writes_file and not self.closed else None
 
@@ -543,6 +558,9 @@ class RecorderCore:
             "recorder_failures": self.failures,
             "relay_lost": relay_lost,
             "end_s": self.latest_ns / 1e9,
+            "segments": (
+                [p.name for p in self.segments.files] if self.segments is not None else []
+            ),
             "complete": self.orchestrator_bye_at is not None and not missing_byes,
             "note": note,
         }

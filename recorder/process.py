@@ -41,6 +41,7 @@ from formation.contract.keys import (
     rel_heartbeat,
 )
 from formation.contract.scenario import scenario_from_dict
+from formation.contract.segments import SplitRule
 from formation.contract.version import build_info
 from formation.recorder.core import FLUSH_EVERY_S, RecorderCore
 from formation.transport.lifetime import StopRequested, die_with_parent, install_stop_signals
@@ -105,6 +106,20 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help=f"lower the recorder's CPU priority by N (default {NICE}; 0: as the run's processes)",
     )
+    p.add_argument(
+        "--split-s",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="write the log in segments of S seconds of simulated time (run_0000.mcap, ...)",
+    )
+    p.add_argument(
+        "--split-mb",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="write the log in segments of about M MB (run_0000.mcap, ...)",
+    )
     p.add_argument("--join-timeout", type=float, default=10.0, metavar="S", help=argparse.SUPPRESS)
     p.add_argument("--die-with-parent", action="store_true", help=argparse.SUPPRESS)
     add_zenoh_args(p)
@@ -124,7 +139,8 @@ def run_recorder(args: argparse.Namespace) -> int:
     loop = NodeLoop(events=BatchedQueue(BATCH_S, FIFO_DEPTH))
     install_stop_signals(loop.queue)
     live = None if args.live_port is None else (args.live_host, args.live_port)
-    core = RecorderCore(keys, scenario, out=args.out, live=live)
+    split = SplitRule(args.split_s, args.split_mb)
+    core = RecorderCore(keys, scenario, out=args.out, live=live, split=split)
     with open_session(opts) as session:
         loop.session = session
         # Samples wait in Zenoh's own queues and are taken in batches every BATCH_S: one wake-up

@@ -9,7 +9,9 @@
   raw channels, ``/liveliness`` and ``/metrics``.
 
 Both write zstd chunks of ``CHUNK_BYTES`` (small, so a SIGKILLed recorder loses at most the last
-one) and answer the same five calls: ``channel``, ``log``, ``metadata``, ``flush``, ``close``.
+one) and answer the same five calls: ``channel``, ``log``, ``metadata``, ``flush``, ``close``;
+and two more for a log in segments (``recorder/segments.py``): ``reopen`` (close this file,
+go on in another with the same channels) and ``bytes_written``.
 """
 
 from __future__ import annotations
@@ -37,16 +39,22 @@ class McapSink:
     """The log file through the ``mcap`` library (a core install: no foxglove-sdk)."""
 
     def __init__(self, out: str | Path | IO[bytes], chunk_bytes: int) -> None:
-        from mcap.writer import CompressionType, Writer
-
         self._fh: IO[bytes]
         if isinstance(out, (str, Path)):  # a path: this sink opens the file and closes it
             self._owns, self._fh = True, open(out, "wb")  # noqa: SIM115
         else:
             self._owns, self._fh = False, out
-        self.writer = Writer(self._fh, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
-        self.writer.start(profile="", library=f"formation {build_info().version} (mcap)")
+        self._chunk_bytes = chunk_bytes
+        self._specs: list[tuple[str, str, str, str, bytes]] = []  # every channel, in order
+        self.writer = self._start()
         self.live = False
+
+    def _start(self) -> Any:
+        from mcap.writer import CompressionType, Writer
+
+        writer = Writer(self._fh, chunk_size=self._chunk_bytes, compression=CompressionType.ZSTD)
+        writer.start(profile="", library=f"formation {build_info().version} (mcap)")
+        return writer
 
     def channel(
         self,
@@ -56,8 +64,31 @@ class McapSink:
         schema_encoding: str,
         schema_data: bytes,
     ) -> int:
+        self._specs.append((topic, message_encoding, schema_name, schema_encoding, schema_data))
+        return self._register(*self._specs[-1])
+
+    def _register(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_name: str,
+        schema_encoding: str,
+        schema_data: bytes,
+    ) -> int:
         sid = self.writer.register_schema(schema_name, schema_encoding, schema_data)
-        return self.writer.register_channel(topic, message_encoding, sid)
+        return int(self.writer.register_channel(topic, message_encoding, sid))
+
+    def reopen(self, out: Path) -> None:
+        """Finish this file and go on in ``out`` with every channel registered again, in the
+        same order: the same channel ids (the writer numbers them from 1)."""
+        self.close()
+        self._owns, self._fh = True, open(out, "wb")  # noqa: SIM115
+        self.writer = self._start()
+        for spec in self._specs:
+            self._register(*spec)
+
+    def bytes_written(self) -> int:
+        return int(self._fh.tell())
 
     def log(self, channel: int, data: bytes, log_ns: int) -> None:
         self.writer.add_message(channel, log_time=log_ns, data=data, publish_time=log_ns)
@@ -92,11 +123,12 @@ class FoxgloveSink:
         self.ctx = foxglove.Context()
         self.writer: Any = None
         self.server: Any = None
+        self._opts = MCAPWriteOptions(
+            chunk_size=chunk_bytes, compression=MCAPCompression.Zstd, compression_threads=0
+        )
+        self._path = out if isinstance(out, (str, Path)) else None
         if out is not None:
-            opts = MCAPWriteOptions(
-                chunk_size=chunk_bytes, compression=MCAPCompression.Zstd, compression_threads=0
-            )
-            self.writer = foxglove.open_mcap(out, context=self.ctx, writer_options=opts)
+            self.writer = foxglove.open_mcap(out, context=self.ctx, writer_options=self._opts)
         if live is not None:
             self.server = foxglove.start_server(
                 name=f"formation {run_id}",
@@ -132,6 +164,19 @@ class FoxgloveSink:
     def flush(self) -> None:
         if self.writer is not None:
             self.writer.flush()
+
+    def reopen(self, out: Path) -> None:
+        """Close this file and go on in ``out``: the channels live in the Context, and the
+        writer writes each one again before its first message there."""
+        if self.writer is not None:
+            self.writer.close()
+        self._path = out
+        self.writer = self.fox.open_mcap(out, context=self.ctx, writer_options=self._opts)
+
+    def bytes_written(self) -> int:
+        import os
+
+        return os.stat(self._path).st_size if self._path is not None else 0
 
     def close(self) -> None:
         if self.writer is not None:

@@ -190,9 +190,12 @@ class RunSpec:
 class RecordSpec:
     """The ``[record]`` table: what a recorded run does when its recorder stalls (no heartbeat
     within ``run.loss_deadline_s``): ``"abort"`` the run (exit 5 at once) or ``"continue"`` it
-    unrecorded (exit 5 at the end)."""
+    unrecorded (exit 5 at the end); and the log in segments, every ``split_s`` seconds of
+    simulated time or at ``split_mb`` MB (0: one file; docs/logs.md)."""
 
     on_stall: str = "abort"
+    split_s: float = 0.0
+    split_mb: float = 0.0
 
 
 @dataclass(frozen=True)

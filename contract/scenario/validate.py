@@ -185,7 +185,16 @@ class _Validator:
         restarts_need_kills(faults, run.dt, self.source)
         hosts = parse_hosts(top.raw("hosts", None), len(followers), self.source)
         record_table = top.table("record", required=False)
-        record = RecordSpec(on_stall=record_table.string("on_stall", "abort", _STALL_POLICIES))
+        record = RecordSpec(
+            on_stall=record_table.string("on_stall", "abort", _STALL_POLICIES),
+            split_s=record_table.number("split_s", 0.0),
+            split_mb=record_table.number("split_mb", 0.0),
+        )
+        for name in ("split_s", "split_mb"):
+            if not getattr(record, name) >= 0:
+                raise record_table.error(
+                    name, f"must be >= 0 (0: no split), got {getattr(record, name)!r}"
+                )
         record_table.finish()
         top.finish()
         return Scenario(

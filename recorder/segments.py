@@ -1,0 +1,116 @@
+"""A log in segments (``formation run --split S`` / ``--split-mb M``; the names and the rule:
+``contract/segments.py``): :class:`SegmentedSink` wraps the recorder's sink
+(``recorder/sinks.py``) and, when the rule says, closes the open file as a complete MCAP and goes
+on in the next one, with the run's metadata written again at its head.
+
+A segment starts at the first message whose log time reaches the next multiple of ``seconds``
+after the first message's, or at the first check (every ``SIZE_CHECK_EVERY`` messages) after
+the open file reached ``megabytes``. A SIGKILL thus costs only the open segment, which
+``formation log recover`` repairs; every earlier one is complete.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from formation.contract.logformat import META_RECORDING
+from formation.contract.segments import META_SEGMENT, SplitRule, segment_name
+from formation.recorder.sinks import Sink
+
+SIZE_CHECK_EVERY = 200  # messages between two looks at the open file's size
+
+
+class SegmentedSink:
+    """The recorder's sink, writing ``<stem>_0000.mcap``, ``<stem>_0001.mcap``, ... in ``folder``.
+
+    ``inner`` is a sink already open on segment 0's path. It answers the sinks' five calls; every
+    metadata record but the end counts is kept and written again at the head of each segment."""
+
+    def __init__(self, inner: Sink, folder: Path, stem: str, rule: SplitRule) -> None:
+        self.inner = inner
+        self.folder, self.stem, self.rule = folder, stem, rule
+        self.index = 0
+        self.files = [folder / segment_name(0, stem)]
+        self.kept: dict[str, dict[str, str]] = {}
+        self.origin_ns: int | None = None
+        self.next_ns = 0
+        self.since_check = 0
+        self.live = inner.live
+        self._segment_record(last=False)
+
+    @staticmethod
+    def first_path(out: Path, stem: str) -> Path:
+        return out.parent / segment_name(0, stem)
+
+    @property
+    def server(self) -> Any:
+        return getattr(self.inner, "server", None)
+
+    def _segment_record(self, last: bool) -> None:
+        record = {
+            "index": str(self.index),
+            "split": self.rule.describe(),
+            "last": str(last).lower(),
+        }
+        if last:
+            record["count"] = str(self.index + 1)
+        self.inner.metadata(META_SEGMENT, record)
+
+    def _rotate(self) -> None:
+        self.index += 1
+        path = self.folder / segment_name(self.index, self.stem)
+        self.inner.reopen(path)
+        self.files.append(path)
+        self._segment_record(last=False)
+        for name, data in self.kept.items():
+            self.inner.metadata(name, data)
+        self.inner.flush()
+        self.since_check = 0
+
+    def _due(self, log_ns: int) -> bool:
+        if self.rule.seconds > 0:
+            if self.origin_ns is None:
+                self.origin_ns = log_ns
+                self.next_ns = log_ns + int(self.rule.seconds * 1e9)
+            elif log_ns >= self.next_ns:
+                period = int(self.rule.seconds * 1e9)
+                self.next_ns += period * ((log_ns - self.next_ns) // period + 1)
+                return True
+        if self.rule.max_bytes:
+            self.since_check += 1
+            if self.since_check >= SIZE_CHECK_EVERY:
+                self.since_check = 0
+                return self.inner.bytes_written() >= self.rule.max_bytes
+        return False
+
+    # ---- the sinks' calls ------------------------------------------------------------------
+
+    def channel(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_name: str,
+        schema_encoding: str,
+        schema_data: bytes,
+    ) -> Any:
+        return self.inner.channel(
+            topic, message_encoding, schema_name, schema_encoding, schema_data
+        )
+
+    def log(self, channel: Any, data: bytes, log_ns: int) -> None:
+        if self._due(log_ns):
+            self._rotate()
+        self.inner.log(channel, data, log_ns)
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        if name != META_RECORDING:  # the end counts go into the last segment only
+            self.kept[name] = data
+        self.inner.metadata(name, data)
+
+    def flush(self) -> None:
+        self.inner.flush()
+
+    def close(self) -> None:
+        self._segment_record(last=True)
+        self.inner.close()
