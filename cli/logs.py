@@ -412,10 +412,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     """One result row per log (``--json``: one line each, in the order given), then the figures."""
     from formation.analysis.report import report
+    from formation.analysis.segments import is_run_folder
     from formation.cli.rows import print_row, summary_lines
     from formation.orchestrator.api import make_row
-
-    from formation.analysis.segments import is_run_folder
 
     if any(Path(p).is_dir() and not is_run_folder(Path(p)) for p in args.logs):  # sweeps
         from formation.analysis.sweep.report import print_sweep_report, report_sweeps

@@ -68,8 +68,8 @@ from formation.contract.logformat import (
 )
 from formation.contract.messages.wire import SCHEMA_VERSION
 from formation.contract.scenario import Scenario
-from formation.contract.version import build_info
 from formation.contract.segments import SplitRule
+from formation.contract.version import build_info
 from formation.recorder.segments import SegmentedSink
 from formation.recorder.sinks import CHUNK_BYTES, Sink, foxglove_available, open_sink
 
