@@ -176,12 +176,15 @@ def open_log(path: str | Path) -> RunLog:
     """Open a run log and check that it is one: a clear :class:`LogError` otherwise. A log in
     segments (a run folder of ``run_0000.mcap``, ..., one of them, or the absent ``run.mcap``
     beside them) is opened as one log (``analysis/segments.py``)."""
-    from formation.analysis.segments import open_segments, segment_set
+    from formation.analysis.segments import SegmentError, open_segments, segment_set
 
     path = Path(path)
     segments = segment_set(path)  # a log in segments (run_0000.mcap, ...): read as one
     if segments is not None:
-        return open_segments(segments)
+        try:
+            return open_segments(segments, open_file)
+        except SegmentError as exc:
+            raise LogError(str(exc)) from None
     return open_file(path)
 
 

@@ -13,10 +13,13 @@ tools read the one stream of the run, keyed by (key, seq) across the files.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, TypeVar
 
-from formation.analysis.logfile import ChannelInfo, LogError, RunLog, open_file
+from formation.contract.errors import UserError
 from formation.contract.logformat import MAGIC, META_RECORDING
 from formation.contract.segments import (
     META_SEGMENT,
@@ -24,6 +27,14 @@ from formation.contract.segments import (
     STEM,
     segment_files,
 )
+
+
+Log = TypeVar("Log")  # analysis.logfile.RunLog (this module is below it: no import cycle)
+
+
+class SegmentError(UserError):
+    """A log in segments that cannot be read as one (``analysis.logfile.open_log`` says it as a
+    ``LogError``): one line, exit code 2."""
 
 
 def segment_set(path: Path) -> list[Path] | None:
@@ -68,35 +79,36 @@ def metadata_records(path: Path) -> list[tuple[str, dict[str, str]]]:
         return [(m.name, dict(m.metadata)) for m in make_reader(fh).iter_metadata()]
 
 
-def open_segments(files: list[Path]) -> RunLog:
-    """The segments as one run log; a clear :class:`LogError` naming the segment otherwise."""
+def open_segments(files: list[Path], open_file: Callable[[Path], Log]) -> Log:
+    """The segments as one run log (``open_file``: ``analysis.logfile.open_file``, which opens
+    and checks one file); a clear :class:`SegmentError` naming the segment otherwise."""
     folder = files[0].parent
     for i, f in enumerate(files):
         m = SEGMENT_RE.match(f.name)
         if m is None or int(m["index"]) != i:
-            raise LogError(
+            raise SegmentError(
                 f"{folder}: segment {i} of the run log is missing (the segments there: "
                 f"{', '.join(p.name for p in files)})"
             )
-    logs: list[RunLog] = []
+    logs: list[Any] = []
     last_records: dict[str, dict[str, str]] = {}
     for i, f in enumerate(files):
         if not finished(f):
-            raise LogError(
+            raise SegmentError(
                 f"{f}: segment {i} of the {len(files)} in {folder} is truncated (no end magic: "
                 "the recorder did not finish it); repair it in place with "
                 f"'formation log recover {f}'"
             )
-        log = open_file(f)
+        log: Any = open_file(f)
         records = metadata_records(f)
         seg = [r for name, r in records if name == META_SEGMENT]
         if not seg or seg[0].get("index") != str(i):
-            raise LogError(
+            raise SegmentError(
                 f"{f}: not segment {i} of a run log (its '{META_SEGMENT}' metadata says "
                 f"{seg[0].get('index') if seg else 'nothing'})"
             )
         if logs and log.run_id != logs[0].run_id:
-            raise LogError(
+            raise SegmentError(
                 f"{f}: a segment of run {log.run_id}, not of run {logs[0].run_id} "
                 f"({files[0].name}): segments of two runs in {folder}"
             )
@@ -110,20 +122,19 @@ def open_segments(files: list[Path]) -> RunLog:
             recording = json.loads(last_records[META_RECORDING]["json"])
         except (KeyError, ValueError):
             recording = None
-    channels: dict[str, ChannelInfo] = {}
+    channels: dict[str, Any] = {}
     for log in logs:
         for c in log.channels:
             have = channels.get(c.topic)
             if have is None:
-                channels[c.topic] = ChannelInfo(
-                    c.id, c.topic, c.message_encoding, c.schema_name, c.count
-                )
+                channels[c.topic] = dataclasses.replace(c)
             else:
                 have.count += c.count
     counted = [log for log in logs if log.message_count]
     run = dict(first.run)
     run.update({k: v for k, v in last.run.items() if k not in run})
-    return RunLog(
+    merged: Log = dataclasses.replace(
+        first,
         path=files[0],
         run=run,
         scenario=first.scenario,
@@ -135,3 +146,4 @@ def open_segments(files: list[Path]) -> RunLog:
         metadata_names=sorted({n for log in logs for n in log.metadata_names}),
         files=list(files),
     )
+    return merged

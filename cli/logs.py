@@ -1,5 +1,6 @@
 """The command line of logs: ``formation run``'s recording flags, ``formation replay``,
-``formation report``, ``formation info`` and ``formation log recover|info`` (docs/logs.md).
+``formation report``, ``formation info`` and ``formation log recover|info`` (docs/logs.md); the
+log tools ``formation log filter|cat|doctor`` are in ``cli/logtools.py``.
 
 ``cli/main.py`` calls :func:`add_record_args`, :func:`record_options`,
 :func:`on_running`, :func:`after_run` for ``formation run`` and :func:`add_log_commands` for the
@@ -163,7 +164,11 @@ def after_run(result: Any, opts: Any, args: argparse.Namespace) -> int:
     info = result.info
     out = _err(args)
     lost = info.get("messages_lost")
-    segments = info.get("segments") or []
+    from formation.contract.segments import segment_files
+
+    # a log in segments (--split): run_0000.mcap, ... where run.mcap would be; the row's
+    # 'recording' stays that name, which the log tools open as the whole set
+    segments = [] if opts.path.exists() else [p.name for p in segment_files(opts.path.parent)]
     where = opts.path if not segments else opts.path.parent
     if segments:
         print(
@@ -310,7 +315,7 @@ def add_log_commands(sub: Any) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON line")
     p.set_defaults(func=cmd_info)
 
-    p = sub.add_parser("log", help="log tools: recover a damaged log, info")
+    p = sub.add_parser("log", help="log tools: recover, info, filter, cat, doctor")
     logsub = p.add_subparsers(dest="log_command", required=True, parser_class=type(p))
     q = logsub.add_parser(
         "recover", help="write a valid MCAP file from what is readable in a damaged one"
@@ -334,6 +339,9 @@ def add_log_commands(sub: Any) -> None:
     q.add_argument("log", metavar="LOG")
     q.add_argument("--json", action="store_true", help="print one JSON line")
     q.set_defaults(func=cmd_info)
+    from formation.cli.logtools import add_log_tools
+
+    add_log_tools(logsub)  # filter, cat, doctor
 
 
 def cmd_replay(args: argparse.Namespace) -> int:

@@ -188,7 +188,6 @@ def collect(
                     "scene_frames",
                     "recorder_cpu_s",
                     "log_messages_total",
-                    "segments",
                 )
             }
         )

@@ -65,6 +65,11 @@ def verify(path: str, tolerance: float = 0.0) -> VerifyResult:
     if not tolerance >= 0:
         raise UserError(f"--tolerance {tolerance:g}: must be >= 0")
     log = open_log(path)
+    from formation.analysis.filter import verify_blocker
+
+    blocked = verify_blocker(log)  # a filtered log without every message of the run
+    if blocked is not None:
+        raise LogError(f"{log.path}: {blocked}")
     ver = log.schema_version
     if ver != SCHEMA_VERSION:
         raise LogError(

@@ -190,10 +190,10 @@ class _Validator:
             split_s=record_table.number("split_s", 0.0),
             split_mb=record_table.number("split_mb", 0.0),
         )
-        for name in ("split_s", "split_mb"):
-            if not getattr(record, name) >= 0:
+        for split_key in ("split_s", "split_mb"):
+            if not getattr(record, split_key) >= 0:
                 raise record_table.error(
-                    name, f"must be >= 0 (0: no split), got {getattr(record, name)!r}"
+                    split_key, f"must be >= 0 (0: no split), got {getattr(record, split_key)!r}"
                 )
         record_table.finish()
         top.finish()
