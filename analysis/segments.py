@@ -28,7 +28,6 @@ from formation.contract.segments import (
     segment_files,
 )
 
-
 Log = TypeVar("Log")  # analysis.logfile.RunLog (this module is below it: no import cycle)
 
 
