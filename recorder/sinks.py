@@ -52,7 +52,12 @@ class McapSink:
     def _start(self) -> Any:
         from mcap.writer import CompressionType, Writer
 
-        writer = Writer(self._fh, chunk_size=self._chunk_bytes, compression=CompressionType.ZSTD)
+        writer = Writer(  # a data-section CRC, as foxglove-sdk's writer stores one
+            self._fh,
+            chunk_size=self._chunk_bytes,
+            compression=CompressionType.ZSTD,
+            enable_data_crcs=True,
+        )
         writer.start(profile="", library=f"formation {build_info().version} (mcap)")
         return writer
 
