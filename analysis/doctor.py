@@ -330,7 +330,6 @@ def examine_file(path: Path) -> FileReport:
                 f"the Footer's summary start {footer.summary_start:,} is not the first "
                 f"summary record ({first_summary})",
             )
-        end = footer_rec.offset
         if footer.summary_crc:
             calc = zlib.crc32(data[footer.summary_start : footer_rec.offset + 9 + 16])
             if calc != footer.summary_crc:
@@ -370,7 +369,6 @@ def examine_file(path: Path) -> FileReport:
         rep.counted[summ] = f"{len(summary_records):,} summary records in {groups} groups" + (
             ", summary CRC checked" if footer.summary_crc else ""
         )
-        del end
     # the summary's chunk indexes, schemas and channels
     for r in summary_records:
         if r.op == CHUNK_INDEX:
