@@ -97,12 +97,11 @@ class TimeWindow:
 
 
 def time_origin_ns(log: RunLog) -> int:
-    """The log time of simulated time 0: a log's times are the origin plus k dt (docs/logs.md;
-    format 1 logs have origin 0, a log that says otherwise names it in ``time_origin_ns``)."""
-    try:
-        return int(log.run.get("time_origin_ns", "0") or 0)
-    except ValueError:
-        return 0
+    """The log time of simulated time 0. Every log format so far logs simulated time from 0
+    (k dt; docs/logs.md, "Log formats"), so 0: the one place to change if a format ever
+    logs another clock."""
+    del log
+    return 0
 
 
 @dataclass
