@@ -92,6 +92,14 @@ def record_options(args: argparse.Namespace, scenario: Any) -> Any:
                 raise UserError(
                     f"--out {args.out}: {path} already exists; choose another directory"
                 )
+            from formation.contract.segments import segment_files
+
+            old = segment_files(out)
+            if old:  # a log in segments is there (formation run --split)
+                raise UserError(
+                    f"--out {args.out}: {old[0]} already exists (a log in segments); choose "
+                    "another directory"
+                )
         else:
             path = default_record_path(scenario.name)
     live_port = None

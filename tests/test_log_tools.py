@@ -445,3 +445,16 @@ def test_doctor_finds_a_sequence_gap_and_an_unanswered_inbox(tmp_path: Path) -> 
     )
     assert got["pairing"].status == FAIL and "follower 3, tick 7" in got["pairing"].detail
     assert all(v.status == OK for c, v in got.items() if c in CHECKS[:3])
+
+
+def test_run_refuses_an_out_folder_that_holds_a_log_in_segments(
+    segmented: tuple[Path, dict[str, int]], capsys: pytest.CaptureFixture[str]
+) -> None:
+    from formation.cli.main import main
+
+    folder, _ = segmented
+    assert main(["run", "paper-example-1", "--out", str(folder), "--split", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "run_0000.mcap already exists (a log in segments)" in err, err
+    assert main(["run", "paper-example-1", "--split", "-1"]) == 2
+    assert "--split -1: must be >= 0" in capsys.readouterr().err
