@@ -3,7 +3,7 @@
 * ``recover DAMAGED OUT``: a valid MCAP file ``OUT`` from what is readable in ``DAMAGED``
   (``analysis.logfile.recover``: record by record up to the first unreadable one);
 * ``recover DAMAGED`` (no OUT): in place: the repaired file takes ``DAMAGED``'s name, the
-  damaged original is kept beside it as ``DAMAGED.damaged``;
+  damaged original is kept beside it as ``DAMAGED.damaged`` (a finished file is refused);
 * ``recover RUN_FOLDER`` (or any segment of a log in segments): every segment that is not
   finished (the open segment of a killed recorder) repaired in place; the others are complete
   and left as they are.
@@ -39,6 +39,11 @@ def repair(src: str | Path, dst: str | Path | None = None) -> list[dict[str, Any
         return [_in_place(p) for p in todo]
     if src.is_dir():
         raise LogError(f"{src}: a folder without a run log (no run.mcap, no run_0000.mcap, ...)")
+    if finished(src):
+        raise LogError(
+            f"{src}: a finished MCAP file (it ends with the MCAP magic): nothing to repair in "
+            "place; give OUT to rewrite it record by record"
+        )
     return [_in_place(src)]
 
 

@@ -251,6 +251,8 @@ def _data_end(data: bytes) -> int:
 def test_recover_into_a_new_file_keeps_the_old_usage(
     single: tuple[Path, dict[str, int]], tmp_path: Path
 ) -> None:
+    with pytest.raises(LogError, match="nothing to repair in place; give OUT"):
+        repair(single[0])
     (res,) = repair(single[0], tmp_path / "copy.mcap")
     assert res["complete"] and not res["in_place"] and res["messages"] > 0
     assert open_log(tmp_path / "copy.mcap").run_message_count == sum(single[1].values())
