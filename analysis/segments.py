@@ -6,7 +6,7 @@ tools read the one stream of the run, keyed by (key, seq) across the files.
 * the run's metadata (``formation.run``, ``formation.scenario``) is repeated in every segment;
   it is taken from the first, and every other must name the same run;
 * the end counts (``formation.recording``) are in the last segment (none if the recorder did
-  not finish it), and the latest ``formation.builds`` counts;
+  not finish it), and the latest ``formation.builds`` and ``formation.platforms`` count;
 * the segments run 0, 1, 2, ... without a gap, each a complete MCAP file: a truncated one (the
   open segment of a killed recorder) is refused naming it and ``formation log recover``.
 """
@@ -145,4 +145,8 @@ def open_segments(files: list[Path], open_file: Callable[[Path], Log]) -> Log:
         metadata_names=sorted({n for log in logs for n in log.metadata_names}),
         files=list(files),
     )
+    for later in reversed(logs):  # the latest processes' platforms, once they all joined
+        if getattr(later, "platforms", None):
+            merged = dataclasses.replace(merged, platforms=later.platforms)  # type: ignore[type-var]
+            break
     return merged
