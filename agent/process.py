@@ -340,11 +340,28 @@ class AgentNode:
             return
         if event.name in ("end", "abort"):
             self.done = True
+            if event.name == "abort":  # its log says why it ends (docs/faults.md)
+                print(f"{PROG} {self.core.fid}: {abort_reason(event)}", file=sys.stderr, flush=True)
         elif event.name == "lost" and event.follower == self.core.fid:
             # The world gave up on us (we were frozen past the deadline): leave; a restart
             # brings a fresh process.
             self.done = True
             self.lost_at = event.k
+
+
+def abort_reason(event: Event) -> str:
+    """'the world stopped the run at tick 12: the orchestrator left at tick 12 (its process is
+    gone)': the event's cause, else what it names."""
+    if event.role is not None:
+        why = f"the {event.role} left"
+    elif event.receiver is not None:
+        senders = ", ".join(map(str, event.senders or ()))
+        why = f"follower {event.receiver} got no data from {senders}"
+    elif event.follower is not None:
+        why = f"follower {event.follower} lost"
+    else:
+        why = "abort"
+    return f"the world stopped the run at tick {event.k}: {event.cause or why}"
 
 
 def run_follower(args: argparse.Namespace) -> int:

@@ -37,7 +37,7 @@ def new_prefix(log: RunLog, prefix: str | None) -> str:
         if any(ch in p for ch in "*$?#"):
             raise UserError(f"--prefix {prefix!r}: a key prefix has no wildcards")
         return p
-    return f"formation/{check_run_id(prefix.strip('/'))}"
+    return f"formation/{check_run_id(prefix.strip('/'), '--prefix')}"
 
 
 def replay(

@@ -102,6 +102,7 @@ def record_options(args: argparse.Namespace, scenario: Any) -> Any:
                 )
         else:
             path = default_record_path(scenario.name)
+        writable_dir(path.parent, f"--out {args.out}" if args.out else "the default --out")
     live_port = None
     if args.live:
         try:
@@ -122,6 +123,26 @@ def record_options(args: argparse.Namespace, scenario: Any) -> Any:
     if not opts.active and not speed:
         return None
     return opts
+
+
+def writable_dir(path: Path, what: str) -> None:
+    """Make the directory ``path`` (and its parents), or one line naming ``what`` and why: a
+    file in its way, or a place one cannot write (``/proc/1/x``)."""
+    import os
+
+    from formation.contract.errors import UserError
+
+    for at in (path, *path.parents):
+        if at.exists() and not at.is_dir():
+            raise UserError(f"{what}: {at} is a file, not a directory")
+        if at.exists():
+            break
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{what}: cannot make the directory {path}: {exc.strerror}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise UserError(f"{what}: cannot write in {path}")
 
 
 def _err(args: argparse.Namespace) -> Any:

@@ -31,6 +31,25 @@ class _Parser(argparse.ArgumentParser):
         raise BadFlag(f"{self.prog}: error: {message} (see {self.prog} --help)")
 
 
+class _RunId(argparse.Action):
+    """``--run-id ID``, checked as it is parsed: a bad id is one line naming the flag as typed
+    (``--run-id``, or its abbreviation ``--run``), exit code 2."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: Any,
+        option_string: str | None = None,
+    ) -> None:
+        from formation.contract.keys import check_run_id
+
+        try:
+            setattr(namespace, self.dest, check_run_id(str(values), option_string or "--run-id"))
+        except UserError as exc:
+            parser.error(str(exc))
+
+
 class _Version(argparse.Action):
     """``formation --version``: the build (contract/version.py), e.g.
     ``formation 0.1.0 (commit 230b16093a6d, sources 772e882b9c8c9ab0)``."""
@@ -134,7 +153,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     from formation.cli import logs as logcli  # recording
     from formation.cli.progress import ProgressDisplay
     from formation.contract.errors import RunFailed
-    from formation.contract.keys import check_run_id
     from formation.contract.scenario import load_scenario
     from formation.orchestrator.api import run
     from formation.transport.options import options_from_args
@@ -158,7 +176,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 trajectory=args.trajectory,
                 zenoh=zenoh,
                 join_timeout_s=args.join_timeout,
-                run_id=None if args.run_id is None else check_run_id(args.run_id),
+                run_id=args.run_id,  # checked as parsed (_RunId)
                 on_running=logcli.on_running(record, _announce_running),
                 record=record,
                 hosts=args.hosts,
@@ -276,6 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--run-id",
+        action=_RunId,
         metavar="ID",
         default=None,
         help="the run id (the Zenoh key prefix formation/ID/...; default <scenario>-<random>)",

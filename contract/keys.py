@@ -44,11 +44,14 @@ ROOT = "formation"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 
-def check_run_id(run_id: str) -> str:
-    """A run id is 1-64 of [A-Za-z0-9_.-]: no '/', '*', '$', '?', '#' (Zenoh key syntax)."""
-    if not _RUN_ID.match(run_id):
+def check_run_id(run_id: str, flag: str = "--run") -> str:
+    """A run id is 1-64 of [A-Za-z0-9_.-]: no '/', '*', '$', '?', '#' (Zenoh key syntax), and
+    not '.' or '..' (it names directories and files too). ``flag``: as the user typed it
+    (``--run``, ``--run-id``, ``--prefix``), for the error."""
+    if not _RUN_ID.match(run_id) or run_id in (".", ".."):
         raise UserError(
-            f"--run {run_id!r}: a run id is 1-64 characters of letters, digits, '_', '.', '-'"
+            f"{flag} {run_id!r}: a run id is 1-64 characters of letters, digits, '_', '.', '-', "
+            "and not '.' or '..'"
         )
     return run_id
 

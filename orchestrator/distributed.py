@@ -37,7 +37,7 @@ from formation.contract.scenario import Scenario
 from formation.contract.trajectory import Trajectory
 from formation.contract.trajectory_stream import STREAM_FILE, read_trajectory
 from formation.orchestrator.launch import Child, Launcher
-from formation.orchestrator.monitor import Progress, RunMonitor
+from formation.orchestrator.monitor import Pauses, Progress, RunMonitor, failed_at_start
 from formation.orchestrator.network import NetworkPlan, announce_manual, plan_network
 from formation.orchestrator.placement import Placement, join_deadline
 from formation.orchestrator.versions import BuildCheck
@@ -97,7 +97,8 @@ def run_distributed(
     placement = plan.network.placement
     events = EventQueue()
     check: BuildCheck | None = None
-    with sigterm_stops():
+    pauses = Pauses()  # its own stops (SIGSTOP, Ctrl-Z): docs/faults.md
+    with sigterm_stops(), pauses.noted():
         launcher = Launcher(
             plan.logs, on_exit=lambda c, code: events.push("exit", c.name, str(code).encode())
         )
@@ -123,7 +124,16 @@ def run_distributed(
                     lambda i: placement.host("agent", i),
                 )
                 monitor = follow(
-                    plan, events, launcher, started, channels, check, injector, progress, on_running
+                    plan,
+                    events,
+                    launcher,
+                    started,
+                    channels,
+                    check,
+                    injector,
+                    progress,
+                    on_running,
+                    pauses,
                 )
                 outcome = collect_result(plan, monitor, started, channels, injector, launcher)
                 outcome.info["bit_comparable"] = check.bit_comparable
@@ -335,7 +345,14 @@ def start_children(plan: RunPlan, session: Any, launcher: Launcher, events: Even
             plan.join_timeout,
         )
         recorder = launcher.spawn(rec_mod.MODULE, args)
-        rec_mod.wait_ready(events, keys, recorder, plan.join_timeout)
+        rec_mod.wait_ready(
+            events,
+            keys,
+            recorder,
+            plan.join_timeout,
+            other_exit=lambda name, code: failed_at_start(launcher, name, code),
+            stopped_note=launcher.stopped_note,
+        )
         token = declare_token(session, keys.alive("orchestrator"))
     assert token is not None
     return Started(world, recorder, summary, token, at)
@@ -351,6 +368,7 @@ def follow(
     injector: FaultInjector,
     progress: Progress | None,
     on_running: Callable[[Keys, float], None] | None,
+    pauses: Pauses | None = None,
 ) -> RunMonitor:
     """Follow the run with its monitor until every process has joined, then until the world
     exits (``orchestrator/monitor.py``)."""
@@ -375,6 +393,8 @@ def follow(
         else lambda seq: builds.put(
             control.Builds(0, seq, check.snapshot(), check.platforms_snapshot()).encode()
         ),
+        pauses=pauses,
+        lease_s=None if network.own.lease_ms is None else network.own.lease_ms / 1000,
     )
     try:
         monitor.wait_joined(plan.join_timeout)

@@ -46,6 +46,13 @@ class Child:
         base = self.role if self.fid is None else f"{self.role} {self.fid}"
         return base if self.generation == 1 else f"{base} #{self.generation}"
 
+    def state(self) -> str:
+        """What it is doing, for a line that names it: '(pid 123, stopped by a signal)' from
+        /proc for a local child (its ssh client's for a remote one), '(pid 123)' where /proc
+        does not say."""
+        what = proc_state(self.popen.pid)
+        return f"(pid {self.popen.pid}{', ' + what if what else ''})"
+
     def last_lines(self, n: int = 5) -> list[str]:
         try:
             lines = self.log_path.read_text(errors="replace").strip().splitlines()
@@ -177,6 +184,16 @@ class Launcher:
         for master in self.masters.values():  # the children's connections, once they are gone
             master.close()
 
+    def stopped_note(self) -> str:
+        """'; agent 1 (pid 123) is stopped by a signal' for each local child /proc shows stopped:
+        the likely cause of a start-up that did not complete (the others wait for it)."""
+        notes = []
+        for c in self.alive():
+            what = proc_state(c.popen.pid) if c.host is None else None
+            if what is not None and what.startswith("stopped"):
+                notes.append(f"; {c.name} (pid {c.popen.pid}) is {what}")
+        return "".join(notes)
+
     def pids(self) -> list[int]:
         return [c.popen.pid for c in self.children]
 
@@ -251,6 +268,30 @@ class SshMaster:
                 self.popen.wait(timeout=2.0)
         self.log.close()
         shutil.rmtree(self.dir, ignore_errors=True)
+
+
+# /proc/<pid>/stat's state letter (proc(5)) as a line names it
+PROC_STATES = {
+    "R": "running",
+    "S": "sleeping",
+    "D": "waiting in the kernel (uninterruptible)",
+    "T": "stopped by a signal",
+    "t": "stopped by a debugger",
+    "Z": "exited, not yet reaped",
+    "X": "exited",
+    "I": "idle",
+}
+
+
+def proc_state(pid: int) -> str | None:
+    """The state /proc gives process ``pid`` ('stopped by a signal', 'sleeping', ...), or None
+    (gone, or not Linux)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_bytes()
+    except OSError:
+        return None
+    letter = stat[stat.rfind(b")") + 2 :][:1].decode(errors="replace")
+    return PROC_STATES.get(letter, f"state {letter}")
 
 
 def _signal(child: Child, sig: int) -> None:

@@ -10,18 +10,22 @@ the run with one clear message (``RunFailed``) when a process does not join, fai
 
 from __future__ import annotations
 
+import contextlib
 import re
+import signal
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import NoReturn
 
 from formation.contract.errors import RunFailed
 from formation.contract.keys import Keys
 from formation.contract.messages import control
 from formation.contract.messages.wire import MessageError
 from formation.contract.scenario import Scenario
-from formation.orchestrator.launch import Child, Launcher
+from formation.orchestrator.launch import Child, Launcher, proc_state
 from formation.orchestrator.versions import ALLOWED, PLATFORM_ALLOWED, REFUSED, REPORTED
 from formation.transport.diagnosis import refused_connections
 from formation.transport.events import EventQueue, JoinTimeout, track_liveliness
@@ -36,6 +40,44 @@ NEIGHBOURS_UNSEEN = re.compile(
 )
 
 
+class Pauses:
+    """The orchestrator's own pauses: SIGSTOP, or Ctrl-Z (SIGTSTP to its process group; each
+    child is in a session of its own and runs on). A SIGCONT handler notes when it was
+    continued, and how long it was stopped: since the monitor last ran (``awake``, at every
+    item it handles: the world's heartbeats come every 0.1 s), so within a heartbeat's period.
+
+    Meanwhile the run goes on without it. A pause shorter than the Zenoh lease is invisible to
+    the children, and the monitor gives every heartbeat a fresh deadline from the continue (so
+    no freeze is declared for its own pause). A longer one: the children's sessions dropped it,
+    its token vanished, and each child ended by its own deadline ("the orchestrator left");
+    continued, the orchestrator ends the run with one line that says so (docs/faults.md)."""
+
+    def __init__(self) -> None:
+        self.awake_at = time.monotonic()
+        self.continued_at: float | None = None
+        self.stopped_s = 0.0  # the longest pause so far
+
+    def awake(self) -> None:
+        self.awake_at = time.monotonic()
+
+    def on_continue(self, signum: int, frame: object) -> None:
+        now = time.monotonic()
+        self.stopped_s = max(self.stopped_s, now - self.awake_at)
+        self.continued_at = self.awake_at = now
+
+    @contextlib.contextmanager
+    def noted(self) -> Iterator[None]:
+        """While the run goes on: SIGCONT noted (the main thread only sets handlers)."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        previous = signal.signal(signal.SIGCONT, self.on_continue)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGCONT, previous)
+
+
 class RunMonitor:
     """Follows a run from the orchestrator's event queue: joins, progress, heartbeats, builds,
     fault requests and the exits of children.
@@ -46,7 +88,9 @@ class RunMonitor:
     ticks)`` on each of the world's progress messages and ``on_tick0()`` once, at the first.
     Recording: ``recorder`` is the recorder's name and log (its heartbeat is watched too:
     ``record.on_stall``), and ``publish_builds(seq)`` publishes every process's build for the
-    log, once all have joined and again on each restart."""
+    log, once all have joined and again on each restart. ``pauses``: the orchestrator's own
+    stops (:class:`Pauses`); one longer than ``lease_s`` (the children's Zenoh lease) ends the
+    run with a line that says so."""
 
     def __init__(
         self,
@@ -63,6 +107,8 @@ class RunMonitor:
         on_tick0: Callable[[], None] | None = None,
         recorder: tuple[str, Path | None] | None = None,
         publish_builds: Callable[[int], None] | None = None,
+        pauses: Pauses | None = None,
+        lease_s: float | None = None,
     ) -> None:
         self.events = events
         self.keys = keys
@@ -76,6 +122,9 @@ class RunMonitor:
         self.on_tick0 = on_tick0
         self.recorder = recorder
         self._publish_builds = publish_builds
+        self.pauses = pauses if pauses is not None else Pauses()
+        # how long the children's sessions keep a silent orchestrator (its token)
+        self.lease_s = lease_s if lease_s is not None else scenario.run.loss_deadline_s
         self.present: set[str] = set()
         self.ever_present: set[str] = set()  # every token seen at least once
         # follower -> the absent neighbours it gave up on
@@ -99,6 +148,7 @@ class RunMonitor:
         return out
 
     def handle(self, item: tuple[str, str, bytes]) -> None:
+        self.pauses.awake()
         tag, key, payload = item
         if tag == "alive":
             track_liveliness(item, self.present)
@@ -178,9 +228,10 @@ class RunMonitor:
                     # names it)
                     continue
                 # 3: it could not join (e.g. a neighbour's link is not up: the line names both)
-                raise RunFailed(
+                self._fail(
                     f"{name} {child.where} exited with code {code} {during}: {detail}"
-                    + failure_hint(child, code, detail),
+                    + failure_hint(child, code, detail)
+                    + self.launcher.stopped_note(),
                     JoinTimeout.exit_code if during == "before joining" or code == 3 else 1,
                 )
 
@@ -197,6 +248,23 @@ class RunMonitor:
             return False
         self.waited_for[name] = absent
         return True
+
+    def _fail(self, line: str, code: int, short: str | None = None) -> NoReturn:
+        """Stop the run with ``line``, or, once the orchestrator itself was stopped for half
+        the children's lease or more, with the line that says so: they took it for gone and
+        ended by their own deadlines (what they said is in their logs; ``short``: the line
+        without the others' words)."""
+        stopped = self.pauses.stopped_s
+        if stopped >= self.lease_s / 2:
+            where = f"at tick {self.last_tick}" if self.tick0_at is not None else "before tick 0"
+            line = (
+                f"this orchestrator was stopped for {stopped:.1f} s {where} (SIGSTOP, or Ctrl-Z "
+                f"until fg) and the Zenoh lease is {self.lease_s:g} s: the run's processes took "
+                f"it for gone and ended by their own deadlines (their logs say so); "
+                f"{short or line}"
+            )
+            code = 1
+        raise RunFailed(line, code)
 
     def wait_joined(self, timeout_s: float) -> None:
         """Until every process's token is in view (then, recording, the builds go to the log), or
@@ -217,7 +285,7 @@ class RunMonitor:
                 self._older_build()
             if item is None:
                 missing = [
-                    self._who(name)
+                    self._who(name, state=True)
                     for key, name in expected.items()
                     if key not in self.present and name not in self.waited_for
                 ]
@@ -226,7 +294,7 @@ class RunMonitor:
                     f"{', '.join(map(str, ids))}"
                     for name, ids in sorted(self.waited_for.items())
                 )
-                raise RunFailed(
+                self._fail(
                     f"not joined after {timeout_s:g} s: {', '.join(missing)} "
                     f"(endpoints tried: {self.endpoints})" + gave_up + self._refusals(),
                     JoinTimeout.exit_code,
@@ -257,6 +325,8 @@ class RunMonitor:
     def silent_for(self, role: str, since: float) -> float:
         """How long ``role`` has sent no heartbeat (counted from ``since`` at the most)."""
         at = max(self.heartbeat_at.get(role, (since, -1))[0], since)
+        if self.pauses.continued_at is not None:  # its own pause is no silence of theirs
+            at = max(at, self.pauses.continued_at)
         return time.monotonic() - at
 
     def check_heartbeats(self, since: float) -> float:
@@ -279,8 +349,10 @@ class RunMonitor:
 
     def _stalled(self, role: str, silent: float) -> None:
         if role == "world":
-            raise RunFailed(
-                f"the world (pid {self.world.popen.pid}, {self.world.where}) sent no heartbeat "
+            state = proc_state(self.world.popen.pid) if self.world.host is None else None
+            self._fail(
+                f"the world (pid {self.world.popen.pid}, {self.world.where}"
+                f"{', ' + state if state else ''}) sent no heartbeat "
                 f"for {silent:.1f} s (at tick {self.last_tick}): it is frozen or stuck, or its "
                 f"host is cut off (run.loss_deadline_s = {self.scenario.run.loss_deadline_s:g})",
                 1,
@@ -303,7 +375,7 @@ class RunMonitor:
         policy = self.scenario.record.on_stall
         line = f"the recorder {why} (recorded up to tick {k}, the run at tick {self.last_tick})"
         if policy == "abort":
-            raise RunFailed(f'{line}; stopping the run (record.on_stall = "abort"); {salvage}', 5)
+            self._fail(f'{line}; stopping the run (record.on_stall = "abort"); {salvage}', 5)
         self.recorder_stalled = line
         print(
             f"formation run: {line}; the run goes on unrecorded "
@@ -326,25 +398,29 @@ class RunMonitor:
             "CA; it says so itself)"
         )
 
-    def _who(self, name: str) -> str:
+    def _who(self, name: str, state: bool = False) -> str:
         """'agent 3 on lab2 (10.0.0.2)', 'agent 5 (started by hand)', 'world': a process and
-        where."""
+        where; with ``state``, a local one's pid and state from /proc ('agent 1 (pid 123,
+        stopped by a signal)')."""
         child = next((c for c in reversed(self.launcher.children) if c.name == name), None)
         if child is None:
             return f"{name} (started by hand)" if name.startswith("agent") else name
-        return name if child.host is None else f"{name} {child.where}"
+        if child.host is None:
+            return f"{name} {child.state()}" if state else name
+        return f"{name} {child.where}"
 
-    def _world_failed(self) -> None:
+    def _world_failed(self) -> NoReturn:
         code = self.exited["world"]
         detail = " | ".join(self.world.last_lines(2)) or "(no output)"
+        own = f"the world exited with code {code}: {detail}"
         for child in self.launcher.children:
             exit_code = self.exited.get(child.name)
             if child is not self.world and exit_code not in (None, 0) and not child.expected_exit:
                 detail += f" | {self._who(child.name)} exited with code {exit_code}: " + (
                     " | ".join(child.last_lines(2)) or "(no output)"
                 )
-        raise RunFailed(
-            f"the world exited with code {code}: {detail}", code if code in (3, 4) else 1
+        self._fail(
+            f"the world exited with code {code}: {detail}", code if code in (3, 4) else 1, own
         )
 
     def wait_others(self, timeout_s: float) -> None:
@@ -355,6 +431,25 @@ class RunMonitor:
             if item is None:
                 return  # stop_all() ends whoever is left
             self.handle(item)
+
+
+def failed_at_start(launcher: Launcher, name: str, code: int) -> NoReturn:
+    """Stop the run for child ``name``, which exited with ``code`` while the run was starting and
+    nobody could join yet (the orchestrator waits for its recorder): the world's exit with 1
+    (3 or 4: its own), another's with 3, as when it exits before joining."""
+    child = next(c for c in reversed(launcher.children) if c.name == name)
+    detail = " | ".join(child.last_lines(3)) or "(no output)"
+    if child.role == "world":
+        raise RunFailed(
+            f"the world exited with code {code} before the run started: {detail}",
+            code if code in (3, 4) else 1,
+        )
+    raise RunFailed(
+        f"{name} {child.where} exited with code {code} before joining: {detail}"
+        + failure_hint(child, code, detail)
+        + launcher.stopped_note(),
+        JoinTimeout.exit_code,
+    )
 
 
 def failure_hint(child: Child, code: int, detail: str) -> str:

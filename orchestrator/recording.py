@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -118,8 +119,19 @@ def recorder_args(
     return args, summary
 
 
-def wait_ready(events: EventQueue, keys: Keys, child: Child, timeout_s: float) -> None:
-    """Until the recorder's token is visible (it listens). Other items are kept for later."""
+def wait_ready(
+    events: EventQueue,
+    keys: Keys,
+    child: Child,
+    timeout_s: float,
+    other_exit: Callable[[str, int], None],
+    stopped_note: Callable[[], str] = lambda: "",
+) -> None:
+    """Until the recorder's token is visible (it listens). Other items are kept for later; the
+    exit of another child ends the wait at once: ``other_exit(name, code)`` raises (every other
+    process waits for the orchestrator's token, which comes only after this wait: none can
+    have joined, and the run cannot start without it). At the deadline, ``stopped_note()``
+    names the children stopped meanwhile (``Launcher.stopped_note``)."""
     name = child.name
     want = keys.alive(ROLE)
     kept = []
@@ -128,7 +140,11 @@ def wait_ready(events: EventQueue, keys: Keys, child: Child, timeout_s: float) -
         while True:
             item = events.get(end - time.monotonic())
             if item is None:
-                raise RunFailed(f"the recorder did not start listening within {timeout_s:g} s", 3)
+                raise RunFailed(
+                    f"the recorder {child.state()} did not start listening within {timeout_s:g} s"
+                    + stopped_note(),
+                    3,
+                )
             tag, key, payload = item
             if tag == "alive" and key == want and payload == b"put":
                 kept.append(item)
@@ -140,6 +156,8 @@ def wait_ready(events: EventQueue, keys: Keys, child: Child, timeout_s: float) -
                     f"{detail}",
                     1,
                 )
+            if tag == "exit":
+                other_exit(key, int(payload))
             kept.append(item)
     finally:
         for item in kept:

@@ -170,6 +170,8 @@ def run_recorder(args: argparse.Namespace) -> int:
         loop.drain()
         if loop.stopped is not None:
             note = f"stopped by signal {loop.stopped - 128} before the run's end"
+        elif note is not None:  # its log says why it ends early (docs/faults.md)
+            print(f"{PROG}: {note}", file=sys.stderr, flush=True)
         loop.close()
         out = core.finish(note)
         del token, heartbeat

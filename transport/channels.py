@@ -126,7 +126,7 @@ class ChannelQueue:
 
     def _start(self, session: zenoh.Session) -> None:
         if self._waker is None:
-            self._waker = _Waker(session)
+            self._waker = _Waker(session, lambda: self._control.put(_SIGNALLED))
 
     def _wake_main(self) -> None:
         if self._waker is not None:
@@ -161,7 +161,10 @@ class ChannelQueue:
         end = math.inf if timeout is None else time.monotonic() + max(timeout, 0.0)
         while True:
             try:
-                return control.get_nowait()
+                got = control.get_nowait()
+                if got is not _SIGNALLED:
+                    return got
+                continue  # the signal's handler has run by now: its stop item is queued
             except queue.Empty:
                 pass
             item = self._scan()
@@ -172,9 +175,12 @@ class ChannelQueue:
             waker = self._waker
             if waker is None or not self._hot:  # cold inputs only: their callbacks feed control
                 try:
-                    return control.get(timeout=None if end == math.inf else end - time.monotonic())
+                    got = control.get(timeout=None if end == math.inf else end - time.monotonic())
                 except queue.Empty:
                     return None
+                if got is not _SIGNALLED:
+                    return got
+                continue
             channel = self._by_tag.get(self.expect() or "") or self._hot[0]
             waker.arm(channel.wake_key, end)
             try:
@@ -193,14 +199,22 @@ def _nothing() -> str | None:
     return None
 
 
+# What the waker puts on the control queue on a signal: a main thread waiting on that queue (no
+# hot input yet: the join) wakes, and the signal's handler, which the kernel may have delivered
+# to another thread, runs there; the item itself is skipped.
+_SIGNALLED: Item = ("signalled", "", b"")
+
+
 class _Waker(threading.Thread):
     """The thread that ends the main thread's blocked ``recv()``: at the armed deadline, when
     kicked (a cold item, a stop) and on a signal (``signal.set_wakeup_fd``), it puts a wake-up
-    on the key the main thread waits on, if it waits."""
+    on the key the main thread waits on, if it waits; on a signal also ``on_signal()`` (for a
+    main thread that waits on the control queue)."""
 
-    def __init__(self, session: zenoh.Session) -> None:
+    def __init__(self, session: zenoh.Session, on_signal: Callable[[], None]) -> None:
         super().__init__(name="formation-waker", daemon=True)
         self._session = session
+        self._on_signal = on_signal
         self._lock = threading.Lock()
         self._key: str | None = None  # the key the main thread blocks on (None: not blocked)
         self._due = math.inf  # when to wake it
@@ -286,6 +300,8 @@ class _Waker(threading.Thread):
             for fd in readable:
                 data = _read_all(fd)
                 now = now or fd == sig_r or b"k" in data
+                if fd == sig_r:
+                    self._on_signal()
             self._wake(now)
 
 

@@ -12,6 +12,7 @@ from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any
 
 from formation.transport.diagnosis import EndpointWatch, diagnose
+from formation.transport.lifetime import StopRequested, interruptible
 from formation.transport.options import ZenohOptions, build_config
 
 if TYPE_CHECKING:
@@ -19,6 +20,7 @@ if TYPE_CHECKING:
     from zenoh import Session as Session  # for the type hints of the layers above
 
 ENCODING = "application/msgpack"
+DEFAULT_LEASE_MS = 10_000  # Zenoh's transport/link/tx/lease
 
 
 def open_session(opts: ZenohOptions) -> SessionScope:
@@ -30,23 +32,43 @@ def open_session(opts: ZenohOptions) -> SessionScope:
     # at all, so watch the endpoints with plain TCP connects while it tries (diagnose).
     watch = EndpointWatch(opts.connect) if opts.connect and opts.connect_timeout_s else None
     try:
-        session = zenoh.open(conf)
+        # zenoh.open retries the endpoints until its deadline in Rust, where no signal handler
+        # runs: a SIGTERM (the run's end: its world died) ends it at once (transport/lifetime.py)
+        session = interruptible(lambda: zenoh.open(conf), abandon=_close_quietly)
+    except StopRequested:
+        raise
     except Exception as exc:  # noqa: BLE001  any failure to open: one line naming the endpoint
         answered = watch.stop() if watch is not None else []
         raise ConnectFailed(diagnose(opts, str(exc), answered)) from None
     finally:
         if watch is not None:
             watch.stop()
-    return SessionScope(session)
+    lease_s = (opts.lease_ms or DEFAULT_LEASE_MS) / 1000
+    return SessionScope(session, close_wait_s=lease_s)
+
+
+def _close_quietly(session: zenoh.Session) -> None:
+    """A session that opened after its process gave up waiting for it (a stop signal)."""
+    try:
+        session.close()
+    except Exception:  # noqa: BLE001, S110  the process is ending anyway
+        pass
 
 
 class SessionScope:
     """``with open_session(opts) as session``: closes the session at the end, and a close that
     times out (Zenoh gives up after a while with many peers leaving at once) is said in one
-    line instead of replacing whatever ended the block."""
+    line instead of replacing whatever ended the block.
 
-    def __init__(self, session: zenoh.Session) -> None:
+    The close is bounded too (``close_wait_s``: the lease, else Zenoh's default 10 s): Zenoh's
+    close says goodbye on every link, and one to a stopped process (SIGSTOP) whose socket no
+    longer drains blocks it until that process runs again, however long; measured here, the
+    world and the leader of a run whose orchestrator alone was stopped stayed in close for as
+    long as it was (docs/faults.md). Past the bound the process says so and exits without it."""
+
+    def __init__(self, session: zenoh.Session, close_wait_s: float = 10.0) -> None:
         self.session = session
+        self.close_wait_s = close_wait_s
 
     def __enter__(self) -> zenoh.Session:
         return self.session
@@ -55,15 +77,27 @@ class SessionScope:
         return getattr(self.session, name)
 
     def __exit__(self, *exc_info: object) -> None:
-        try:
-            self.session.close()
-        except Exception as exc:  # noqa: BLE001  zenoh.ZError: "close operation timed out!"
-            import sys
+        import sys
+        import threading
 
-            print(
-                f"formation: closing the Zenoh session: {str(exc).split(' at /')[0]}",
-                file=sys.stderr,
+        failed: list[str] = []
+
+        def close() -> None:
+            try:
+                self.session.close()
+            except Exception as exc:  # noqa: BLE001  zenoh.ZError: "close operation timed out!"
+                failed.append(str(exc).split(" at /")[0])
+
+        closing = threading.Thread(target=close, name="zenoh-close", daemon=True)
+        closing.start()
+        closing.join(self.close_wait_s)
+        if closing.is_alive():
+            failed.append(
+                f"not done after {self.close_wait_s:g} s (a peer that stopped reading: a stopped "
+                "process?); exiting without it"
             )
+        if failed:
+            print(f"formation: closing the Zenoh session: {failed[0]}", file=sys.stderr, flush=True)
 
 
 class ConnectFailed(Exception):
