@@ -250,12 +250,15 @@ class RunMonitor:
         return True
 
     def _fail(self, line: str, code: int, short: str | None = None) -> NoReturn:
-        """Stop the run with ``line``, or, once the orchestrator itself was stopped for half
-        the children's lease or more, with the line that says so: they took it for gone and
+        """Stop the run with ``line``, or, just after the orchestrator itself was stopped for
+        half the children's lease or more, with the line that says so: they took it for gone and
         ended by their own deadlines (what they said is in their logs; ``short``: the line
         without the others' words)."""
-        stopped = self.pauses.stopped_s
-        if stopped >= self.lease_s / 2:
+        stopped, since = self.pauses.stopped_s, self.pauses.continued_at
+        # the children end within about twice the lease and a second of its stop (the lease,
+        # their bounded close, the recorder's grace): a failure later than that is not its own
+        recent = since is not None and time.monotonic() - since <= 2 * self.lease_s + 1.0
+        if recent and stopped >= self.lease_s / 2:
             where = f"at tick {self.last_tick}" if self.tick0_at is not None else "before tick 0"
             line = (
                 f"this orchestrator was stopped for {stopped:.1f} s {where} (SIGSTOP, or Ctrl-Z "
