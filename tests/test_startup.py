@@ -205,8 +205,10 @@ def test_an_orchestrator_stopped_longer_than_the_lease_is_outlived_by_nothing(
     assert said is not None, err.text
     assert f"the Zenoh lease is {LEASE_S:g} s" in said[1], said[1]
     assert "Traceback" not in err.text, err.text
-    for name, text in _child_logs(tmp_path).items():  # each says why it ended
-        assert any(why in text for why in ("orchestrator left", "world left", "stopped the run")), (
+    # each says why it ended, what it saw first: the orchestrator left, or a peer that ended
+    # before it (the world, the leader, a follower lost), or the world's abort of the run
+    for name, text in _child_logs(tmp_path).items():
+        assert any(why in text for why in (" left", "stopped the run", " lost at tick")), (
             f"{name}.log: {text!r}"
         )
 
