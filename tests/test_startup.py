@@ -127,9 +127,10 @@ def test_a_child_killed_before_tick_0_ends_the_run_at_once(role: str, tmp_path: 
     assert took <= KILL_ENDS_RUN_S, (
         f"the run ended {took:.2f} s after the {role}'s death: {said[1]}"
     )
-    # the line comes after every child is gone (stop_all)
-    gone = [w.gone_at for w in watch.seen.values()]
-    assert all(g is not None and g <= said[0] for g in gone), (gone, said)
+    # the line comes after every child is gone (stop_all): each was last seen alive before it
+    # (its first sample gone may come a sampling gap later)
+    for w in watch.seen.values():
+        assert w.gone_at is not None and w.last_alive <= said[0], (w, said)
 
 
 @pytest.mark.processes
