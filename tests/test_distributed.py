@@ -42,6 +42,7 @@ from tests.helpers import (
     children_of,
     formation,
     free_port,
+    no_orphans,  # noqa: F401 (autouse: nothing left behind)
     star_port,
     star_session,
     wait_for,
@@ -57,24 +58,26 @@ METRICS = ("min_pair_distance", "final_pos_error", "max_control_jump")
 
 # Every shipped scenario, cut short (faults-partition's window moved into the cut); cp-stress is
 # in test_faults.py (CP on and off), faults-crash's kill, restart and freezes there too
-# (test_kill_restart_and_freezes_under_continue_equal_the_reference), paper-example-1's full
-# 60 s below.
+# (test_kill_restart_and_freezes_under_continue_equal_the_reference), ring-20 in
+# test_generate.py (test_ring_20_distributed_equals_the_reference: its first 2 s, every array,
+# every metric, no drop: one run of 22 processes serves both claims), paper-example-1 over its
+# full 60 s below (test_cli_run_equals_simulate_over_the_full_60_s: every array, every metric,
+# no drop, its ticks/s and start-up; a cut run of it beside that one would claim nothing more).
 SHIPPED_SHORT = [
-    ("paper-example-1", ["run.T=5"]),
-    ("paper-example-2", ["run.T=10"]),
+    ("paper-example-2", ["run.T=5"]),
     ("cp-permanent", ["run.T=5"]),
     ("faults-loss", ["run.T=3"]),
     ("faults-partition", ["run.T=2", "faults.1.t0=0.5", "faults.1.t1=1.5"]),
-    ("ring-20", ["run.T=1"]),
     ("sphere-50-3d", ["run.T=0.3"]),
 ]
+ELSEWHERE = {"cp-stress", "faults-crash", "ring-20", "paper-example-1"}
 
 
 @pytest.mark.fast
 def test_every_shipped_scenario_is_covered_by_an_equality_test() -> None:
     from formation.contract.scenario import shipped_scenarios
 
-    assert set(shipped_scenarios()) == {"cp-stress", "faults-crash", *(n for n, _ in SHIPPED_SHORT)}
+    assert set(shipped_scenarios()) == {*ELSEWHERE, *(n for n, _ in SHIPPED_SHORT)}
 
 
 @pytest.mark.processes
@@ -128,7 +131,8 @@ def test_cli_run_equals_simulate_over_the_full_60_s(tmp_path: Path) -> None:
     assert set(METRICS) <= set(metrics), metrics
     differ = {key: (got.get(key), want[key]) for key in metrics if got.get(key) != want[key]}
     assert not differ, f"run vs simulate: {differ}"
-    assert got["messages_dropped"] == 0
+    assert got["messages_dropped"] == 0, got["messages_dropped_by_cause"]
+    assert got["ticks_per_s"] > 0 and got["startup_s"] > 0
     ta, tb = Trajectory.load(a), Trajectory.load(b)
     assert ta.p.shape == (6001, 5, 2)
     assert_same_trajectory(ta, tb)
@@ -170,8 +174,10 @@ def test_assert_same_trajectory_sees_one_ulp_in_any_array() -> None:
 @pytest.mark.processes
 def test_two_concurrent_runs_both_equal_the_reference(tmp_path: Path) -> None:
     """Two ``formation run`` at once (different scenarios, even different dimensions): run ids
-    keep their keys apart, so neither drops a message and both equal the reference."""
-    runs = {"paper-example-1": ["run.T=15"], "paper-example-2": ["run.T=15"]}
+    keep their keys apart, so neither drops a message and both equal the reference. 500 ticks
+    each: both worlds are seen alive at once (asserted), and each run ticks for longer than the
+    other takes to start."""
+    runs = {"paper-example-1": ["run.T=5"], "paper-example-2": ["run.T=5"]}
     procs = {}
     for name, overrides in runs.items():
         sets = [x for o in overrides for x in ("--set", o)]

@@ -384,12 +384,20 @@ def test_3d_swarm_of_20_no_collision_no_cut() -> None:
 @pytest.mark.processes
 def test_ring_20_distributed_equals_the_reference() -> None:
     """``formation run`` of the shipped ring-20 (22 processes over Zenoh) over the first 2 s,
-    when the swapped pairs pass each other under CA: equal to the reference bit for bit."""
+    when the swapped pairs pass each other under CA: equal to the reference bit for bit, every
+    array and every metric, no message dropped (ring-20's case of tests/test_distributed.py's
+    ``test_run_equals_simulate_bit_for_bit``, which leaves it to this run)."""
     from formation.orchestrator.api import run
+    from tests.helpers import assert_same_trajectory
 
     sc = load_scenario("ring-20", ["run.T=2"])
     res = run(sc)
-    ref = run_reference(sc).trajectory
+    scalar = run_reference(sc).trajectory
     for name in TRAJECTORY_ARRAYS:
-        assert np.array_equal(getattr(res.trajectory, name), getattr(ref, name)), name
+        assert np.array_equal(getattr(res.trajectory, name), getattr(scalar, name)), name
+    ref = simulate(sc)  # what test_distributed.py compares with: the engine `auto` picks
+    assert_same_trajectory(res.trajectory, ref.trajectory)
+    assert res.metrics == ref.metrics
+    assert res.info["messages_dropped"] == 0, res.info["messages_dropped_by_cause"]
+    assert res.info["ticks_per_s"] > 0 and res.info["startup_s"] > 0
     assert res.metrics.min_pair_distance < 5.0  # CA acted during those 2 s
