@@ -442,6 +442,12 @@ def test_deterministic(two_short_runs: tuple[Path, Path, dict[str, Any], dict[st
 ENGINE_RUN = ("ring-20", "--set", "run.T=1")  # 20 followers: auto takes the batch engine
 
 
+@pytest.fixture(scope="module")
+def scalar_ring20() -> Any:
+    """``ENGINE_RUN`` in this process with the scalar engine: what every spelling must print."""
+    return simulate("ring-20", overrides=["run.T=1"], engine="scalar")
+
+
 @pytest.mark.parametrize(
     ("flags", "engine"),
     [
@@ -466,19 +472,28 @@ ENGINE_RUN = ("ring-20", "--set", "run.T=1")  # 20 followers: auto takes the bat
     ],
 )
 def test_engine_flag_and_aliases(
-    formation: Any, tmp_path: Path, flags: tuple[str, ...], engine: str
+    formation: Any,
+    tmp_path: Path,
+    flags: tuple[str, ...],
+    engine: str,
+    scalar_ring20: Any,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     """Each spelling runs the engine it names (``engine`` in --json, ``batch engine`` in the title);
-    the figures and every array of the --trajectory file are the scalar engine's, bit for bit."""
+    the figures and every array of the --trajectory file are the scalar engine's, bit for bit.
+    The --json run is the real command; the human one goes through the CLI's entry point in this
+    process (``formation.cli.main.main``, what the console script calls: the same parser)."""
+    from formation.cli.main import main
+
     traj = tmp_path / "run.npz"
     m = _run_with_trajectory(formation, traj, *ENGINE_RUN, *flags)
     assert m.pop("engine") == engine
-    human = formation("simulate", *ENGINE_RUN, *flags)
-    assert human.returncode == 0, human.stderr
-    title = human.stdout.splitlines()[0]
+    capsys.readouterr()
+    assert main(["simulate", *ENGINE_RUN, *flags]) == 0
+    title = capsys.readouterr().out.splitlines()[0]
     batch = ", batch engine" if engine == "batch" else ""
     assert title == f"formation simulate ring-20 (in-process reference{batch})"
-    want = simulate("ring-20", overrides=["run.T=1"], engine="scalar")
+    want = scalar_ring20
     got = want.row()
     assert got.pop("engine") == "scalar"
     for summary in (m, got):
