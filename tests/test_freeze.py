@@ -5,7 +5,9 @@ Each test starts a real ``formation run`` at real time (``--realtime``: the run 
 wall time), SIGSTOPs one process of one role a second after tick 0, and watches from outside:
 when the frozen process leaves the stopped state (the orchestrator, having noticed, continues
 and stops it) or, for a recorder the run goes on without, when the run says so on stderr. The
-run must end with its exit code and a line naming the frozen process.
+run must end with its exit code and a line naming the frozen process. The runs whose
+orchestrator is SIGKILLed with a process stopped are one run, every role stopped at once
+(``killed_with_stopped``).
 """
 
 from __future__ import annotations
@@ -16,11 +18,13 @@ import signal
 import subprocess
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
-from tests.helpers import FORMATION, ProcWatch, Watched, no_orphans, wait_for  # noqa: F401 (fixture)
+from tests.helpers import FORMATION, ProcWatch, Watched, no_orphans, project_processes, wait_for  # noqa: F401 (fixture)
+from tests.shared_runs import own_tag
 
 pytestmark = pytest.mark.processes
 
@@ -115,45 +119,74 @@ def test_a_frozen_process_is_noticed_within_the_deadline_plus_1_s(
             assert "ticks                600" in orch.stdout.read(), text
 
 
+STOPPED_ROLES = ("world", "leader", "agent", "recorder")
+
+
+@dataclass(frozen=True)
+class KilledWithStopped:
+    """The run of ``killed_with_stopped``: what was seen of it from outside."""
+
+    children: frozenset[int]  # the run's processes at tick 0
+    stopped: dict[str, Watched]  # role -> its process, seen stopped before the kill
+    left: tuple[str, ...]  # processes of the run alive 3 s after the orchestrator's SIGKILL
+
+
+@pytest.fixture(scope="module")
+def killed_with_stopped(tmp_path_factory: pytest.TempPathFactory) -> KilledWithStopped:
+    """Issue 15, item 3, for every role in one run: once the run ticks, its world, its leader,
+    follower 1 and its recorder are stopped (SIGSTOP: none of them can handle a signal), then
+    the orchestrator is SIGKILLed; what is left of the run 3 s later. A stopped process cannot
+    help another one die, so each must go by itself (as it does when it is the only one
+    stopped)."""
+    tmp = tmp_path_factory.mktemp("stopped")
+    with own_tag() as tag:
+        orch = subprocess.Popen(
+            [*FORMATION, "run", "--set", f"run.T={T:g}", "--realtime", "--out", str(tmp / "rec")],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=tmp,
+        )
+        try:
+            with ProcWatch(orch.pid) as watch:
+                err = StderrLines(orch)
+                wait_for(lambda: err.first(": running (startup"), 60, "the run's tick 0")
+                children = frozenset(w.pid for w in watch.seen.values())
+                stopped = {
+                    role: watch.find(role, 1 if role == "agent" else None)[0]
+                    for role in STOPPED_ROLES
+                }
+                for w in stopped.values():
+                    os.kill(w.pid, signal.SIGSTOP)
+                for role, w in stopped.items():
+                    wait_for(lambda w=w: w.changes[-1][2] == "T", 30, f"the {role} to be stopped")
+                orch.kill()
+                orch.wait(timeout=10)
+                killed_at = time.monotonic()
+        finally:
+            if orch.poll() is None:
+                orch.kill()
+                orch.wait()
+        left = project_processes(tag=tag)
+        while left and time.monotonic() < killed_at + 3.0:
+            time.sleep(0.05)
+            left = project_processes(tag=tag)
+        for p in left:  # (own_tag would reap them too, and fail)
+            os.kill(p.pid, signal.SIGKILL)
+    return KilledWithStopped(children, stopped, tuple(map(str, left)))
+
+
 @pytest.mark.parametrize("role", ["world", "leader", "agent", "recorder"])
 def test_nothing_outlives_a_killed_orchestrator_not_even_a_stopped_process(
-    role: str, tmp_path: Path
+    role: str, killed_with_stopped: KilledWithStopped
 ) -> None:
     """Issue 15, item 3: one process of the run is stopped (SIGSTOP: it can handle no signal),
-    then the orchestrator is SIGKILLed; 3 s later no process of the run is left, stopped or not."""
-    from tests.helpers import TAG_VAR, project_processes
-
-    tag = os.environ[TAG_VAR]  # every process this test starts carries it (the no_orphans fixture)
-
-    orch = subprocess.Popen(
-        [*FORMATION, "run", "--set", f"run.T={T:g}", "--realtime", "--out", str(tmp_path / "rec")],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=tmp_path,
-    )
-    try:
-        with ProcWatch(orch.pid) as watch:
-            err = StderrLines(orch)
-            wait_for(lambda: err.first(": running (startup"), 60, "the run's tick 0")
-            children = {w.pid for w in watch.seen.values()}
-            frozen = watch.find(role, 1 if role == "agent" else None)[0]
-            os.kill(frozen.pid, signal.SIGSTOP)
-            wait_for(lambda: frozen.changes[-1][2] == "T", 30, f"the {role} to be stopped")
-            orch.kill()
-            orch.wait(timeout=10)
-            killed_at = time.monotonic()
-    finally:
-        if orch.poll() is None:
-            orch.kill()
-            orch.wait()
-    assert len(children) >= 8, children  # world, leader, 5 followers, recorder
-    left = project_processes(tag=tag)
-    while left and time.monotonic() < killed_at + 3.0:
-        time.sleep(0.05)
-        left = project_processes(tag=tag)
-    for p in left:  # (the no_orphans fixture would reap them too, and fail)
-        os.kill(p.pid, signal.SIGKILL)
-    assert not left, f"3 s after the orchestrator's SIGKILL (the {role} stopped): " + "; ".join(
-        map(str, left)
+    then the orchestrator is SIGKILLed; 3 s later no process of the run is left, stopped or not.
+    (One run for the four roles, each stopped: ``killed_with_stopped``.)"""
+    seen = killed_with_stopped
+    assert len(seen.children) >= 8, seen.children  # world, leader, 5 followers, recorder
+    frozen = seen.stopped[role]
+    assert frozen.intervals("T"), f"the {role} was never seen stopped"
+    assert not seen.left, (
+        f"3 s after the orchestrator's SIGKILL (the {role} stopped): " + "; ".join(seen.left)
     )
