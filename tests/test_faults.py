@@ -387,16 +387,28 @@ def test_kill_restart_and_freezes_under_continue_equal_the_reference():
     assert np.all(dist.trajectory.u[300:, 4] == 0.0)
 
 
+# One run, two freezes shorter than the loss deadline, one after the other: the leader's (it holds
+# the world 17-32 ticks ahead: docs/architecture.md) at t = 0.5 for 0.6 s, follower 3's at t = 1
+# for 0.3 s. Each test below asserts on its own process; neither freeze changes a number.
+SHORT_FREEZES = ["freeze role=leader t=0.5 duration=0.6", "freeze follower=3 t=1 duration=0.3"]
+SHORT_FREEZE_SETS = ["run.T=2", "run.loss_deadline_s=1.5"]
+
+
+@pytest.fixture(scope="module")
+def short_freezes():
+    """The run with ``SHORT_FREEZES``, watched from outside (``ProcWatch``), and the plain
+    reference."""
+    plain = simulate("paper-example-1", overrides=SHORT_FREEZE_SETS)
+    with ProcWatch(os.getpid()) as watch:  # the run's processes are this process's children
+        frozen = run("paper-example-1", overrides=SHORT_FREEZE_SETS, faults=SHORT_FREEZES)
+    return plain, frozen, watch
+
+
 @pytest.mark.processes
-def test_short_freeze_only_slows_the_run():
+def test_short_freeze_only_slows_the_run(short_freezes):
     """Seen from outside: follower 3's process stopped (/proc state T) for the freeze's 0.3 s,
     the tick loop at least that long; and not a number changed."""
-    overrides = ["run.T=2", "run.loss_deadline_s=1"]
-    plain = simulate("paper-example-1", overrides=overrides)
-    with ProcWatch(os.getpid()) as watch:  # the run's processes are this test's children
-        frozen = run(
-            "paper-example-1", overrides=overrides, faults=["freeze follower=3 t=1 duration=0.3"]
-        )
+    plain, frozen, watch = short_freezes
     assert_same_trajectory(plain.trajectory, frozen.trajectory)
     assert frozen.metrics.followers_lost == []
     assert_stopped_for(watch, "agent", 3, 0.3)
@@ -418,15 +430,10 @@ def test_freeze_past_the_deadline_under_abort_is_a_loss():
 
 
 @pytest.mark.processes
-def test_a_frozen_leader_running_ahead_only_slows_the_run():
+def test_a_frozen_leader_running_ahead_only_slows_the_run(short_freezes):
     """The leader holds the world 17-32 ticks ahead (docs/architecture.md): a freeze shorter than
     the deadline costs time, never a number, even when the world runs out of leader states."""
-    overrides = ["run.T=2", "run.loss_deadline_s=1.5"]
-    plain = simulate("paper-example-1", overrides=overrides)
-    with ProcWatch(os.getpid()) as watch:
-        frozen = run(
-            "paper-example-1", overrides=overrides, faults=["freeze role=leader t=0.5 duration=0.6"]
-        )
+    plain, frozen, watch = short_freezes
     assert_same_trajectory(plain.trajectory, frozen.trajectory)
     assert frozen.info["messages_dropped"] == 0
     assert_stopped_for(watch, "leader", None, 0.6)
