@@ -136,7 +136,7 @@ def project_processes(tag: str | None = None, run_id: str | None = None) -> list
     this process itself."""
     me = os.getpid()
     out = []
-    for p in all_processes():
+    for p in _candidates():
         if (
             p.pid == me
             or p.state == "Z"
@@ -148,6 +148,30 @@ def project_processes(tag: str | None = None, run_id: str | None = None) -> list
         if tag is not None and not has_tag(p.pid, tag):
             continue
         out.append(p)
+    return out
+
+
+_MAY_BE_OURS = (
+    b"formation",
+    b"--multiprocessing-fork",
+    *(f"-m\0{r}".encode() for r in ROLE_MODULES),
+)
+
+
+def _candidates() -> list[Proc]:
+    """The processes whose command line may be one of the project's (the filter of
+    ``project_processes``, done on the raw command line first: after every test the orphan check
+    looks at every process of the machine, and most are not ours, so their stat is not read)."""
+    out = []
+    for name in os.listdir("/proc"):
+        if not name.isdigit():
+            continue
+        cmdline = _read(f"/proc/{name}/cmdline")
+        if cmdline is None or not any(m in cmdline for m in _MAY_BE_OURS):
+            continue
+        p = proc_info(int(name))
+        if p is not None:
+            out.append(p)
     return out
 
 
