@@ -28,6 +28,7 @@ from typing import Any
 import pytest
 
 from formation.contract.scenario import SCENARIO_DIR
+from tests.shared_runs import recorded_ex1  # noqa: F401 (a fixture: docs/testing.md)
 
 _SCRIPT = Path(sys.executable).with_name("formation")
 FORMATION_CMD = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "formation.cli"]

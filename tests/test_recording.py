@@ -76,33 +76,11 @@ def _no_process_with(run_id: str, timeout_s: float = 5.0) -> None:
 
 
 @pytest.fixture(scope="module")
-def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """One recorded run of paper-example-1 (T = 2 s), by the CLI, with the default output path."""
-    cwd = tmp_path_factory.mktemp("rec")
-    run_id = f"rec-{uuid.uuid4().hex[:8]}"
-    proc = _cli(
-        "run",
-        "paper-example-1",
-        *OVERRIDES,
-        "--run-id",
-        run_id,
-        "--json",
-        "--trajectory",
-        cwd / "traj.npz",
-        cwd=cwd,
-    )
-    assert proc.returncode == 0, proc.stderr
-    _no_process_with(run_id)
-    logs = sorted(cwd.glob("runs/*/run.mcap"))
-    assert len(logs) == 1, list(cwd.rglob("*"))
-    return {
-        "cwd": cwd,
-        "log": logs[0],
-        "summary": _last_json(proc.stdout),
-        "stdout": proc.stdout,
-        "stderr": proc.stderr,
-        "run_id": run_id,
-    }
+def recorded(recorded_ex1: dict[str, Any]) -> dict[str, Any]:
+    """One recorded run of paper-example-1 (T = 2 s), by the CLI, with the default output path:
+    the session's (``tests/shared_runs.py``; test_replay_report.py asserts on it too)."""
+    assert recorded_ex1["T"] == T
+    return recorded_ex1
 
 
 @pytest.mark.processes

@@ -1,7 +1,8 @@
 """Using a run log: `formation replay` (republish, --verify), `formation report`, `formation info`,
 the live view, and clear errors for files that are not run logs.
 
-One recorded run (paper-example-1, T = 2 s) serves every test of the module. Real processes, real
+One recorded run (paper-example-1, T = 2 s) serves every test of the module: the session's
+(``tests/shared_runs.py``; test_recording.py asserts on it too). Real processes, real
 Zenoh on 127.0.0.1, real files; every wait has a deadline; nothing left behind.
 """
 
@@ -48,11 +49,9 @@ def _last_json(text: str) -> dict[str, Any]:
 
 
 @pytest.fixture(scope="module")
-def run_log(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    d = tmp_path_factory.mktemp("log")
-    proc = _cli("run", "paper-example-1", "--set", f"run.T={T}", "--out", d / "ex1", "--json")
-    assert proc.returncode == 0, proc.stderr
-    return {"log": d / "ex1" / "run.mcap", "summary": _last_json(proc.stdout), "dir": d}
+def run_log(recorded_ex1: dict[str, Any]) -> dict[str, Any]:
+    assert recorded_ex1["T"] == T
+    return recorded_ex1
 
 
 # --------------------------------------------------------------------------------------------
@@ -253,7 +252,7 @@ def test_report_without_matplotlib_says_how_to_get_it(
 
 def test_the_processes_logs_sit_in_the_runs_directory(run_log: dict[str, Any]) -> None:
     logs = run_log["log"].parent / "logs"
-    assert run_log["summary"]["logs"] == str(logs)
+    assert run_log["cwd"] / run_log["summary"]["logs"] == logs  # printed relative to the cwd
     assert sorted(p.name for p in logs.iterdir()) == sorted(
         ["world.log", "leader.log", "recorder.log", *(f"agent-{i}.log" for i in range(1, 6))]
     )
