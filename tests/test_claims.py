@@ -2,7 +2,9 @@
 
 Every run is the in-process reference (``orchestrator.simulate``, what ``formation simulate``
 runs); claim 1 goes through the CLI exactly as ``formation simulate paper-example-1 --set
-control.ca=false --set control.cp=false --json``. Runs are module-scoped fixtures, shared
+control.ca=false --set control.cp=false --json``, and the longest run (Example 2 at dt = 0.001)
+through ``formation simulate --engine batch``: the scalar engine's bit-equal twin
+(tests/test_batch_engine.py), 40 % less CPU at N = 5. Runs are module-scoped fixtures, shared
 between tests. Each assertion message carries the measured figure.
 """
 
@@ -69,6 +71,7 @@ def ex2_fine_started(
         return
     out = tmp_path_factory.mktemp("fine") / "ex2-dt0.001.npz"
     args = ["simulate", FINE[0], *[x for o in FINE[1] for x in ("--set", o)], "--json"]
+    args += ["--engine", "batch"]  # the scalar one's bit-equal twin, 40 % less CPU at N = 5
     proc = subprocess.Popen(
         [*formation_cmd, *args, "--trajectory", str(out)],
         stdout=subprocess.PIPE,
