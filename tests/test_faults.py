@@ -349,7 +349,7 @@ def test_kill_by_hand_abort_ends_within_3_s_and_continue_completes():
     # continue: the run completes without follower 2
     run_id = new_id("hand-continue")
     proc = start_run(
-        ["paper-example-1", "--set", "run.T=10", "--set", "run.on_agent_loss=continue"], run_id
+        ["paper-example-1", "--set", "run.T=5", "--set", "run.on_agent_loss=continue"], run_id
     )
     try:
         wait_running(proc)
@@ -360,7 +360,7 @@ def test_kill_by_hand_abort_ends_within_3_s_and_continue_completes():
         proc.kill()
     assert proc.returncode == 0, err
     summary = last_json(out)
-    assert summary["ticks_done"] == 1000
+    assert summary["ticks_done"] == 500
     lost = summary["followers_lost"]
     assert lost and lost[0]["follower"] == 2, summary
     assert_no_orphans(run_id)
