@@ -94,6 +94,8 @@ def test_run_equals_simulate_bit_for_bit(name: str, overrides: list[str]) -> Non
 
 
 @pytest.mark.slow
+# 6000 ticks of 9 processes beside a `formation simulate`: 22 s alone, past 120 s at load 25-40
+@pytest.mark.timeout(300)
 def test_cli_run_equals_simulate_over_the_full_60_s(tmp_path: Path) -> None:
     """``formation run paper-example-1`` against ``formation simulate``: 6000 ticks, every array
     at every tick to the bit, and every metric of ``simulate --json`` exactly (the wall time and
@@ -107,9 +109,9 @@ def test_cli_run_equals_simulate_over_the_full_60_s(tmp_path: Path) -> None:
         cwd=tmp_path,
     )  # it records into ./runs/ by default
     sim = formation(
-        "simulate", "paper-example-1", "--json", "--trajectory", str(b), timeout_s=120, cwd=tmp_path
+        "simulate", "paper-example-1", "--json", "--trajectory", str(b), timeout_s=240, cwd=tmp_path
     )
-    out, err = run_p.communicate(timeout=150)
+    out, err = run_p.communicate(timeout=270)
     assert run_p.returncode == 0, err
     assert sim.returncode == 0, sim.stderr
     got, want = (
