@@ -3,8 +3,10 @@ runs only what is missing, a run-mode sweep equals the simulate-mode one, a Dask
 gives the same table, bad campaign files are one line and exit 2, a failing expectation exits 6
 naming the rows, a failing job is a row (exit 1), and ``formation report`` on sweep directories.
 
-One 2 x 3 sweep (two loss rates x three seeds, 10 s each) is run once by the CLI (module fixture)
-and is the table the other tests compare with.
+One 2 x 3 sweep (two loss rates x three seeds, 5 s each: 500 ticks, enough for the loss rate and
+the seeds to change every row) is run once by the CLI (module fixture) and is the table the other
+tests compare with; three more sweeps of it (killed, interrupted and resumed, on a Dask cluster)
+run its six jobs again.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ GRID = """\
 [campaign]
 scenario = "faults-loss"
 seeds = [0, 1, 2]
-set = ["run.T=10"]
+set = ["run.T=5"]
 metrics = ["min_pair_distance", "collision_ticks", "link_down_edge_ticks.fault", "final_pos_error"]
 expect = ["collision_ticks == 0"]
 
@@ -95,7 +97,7 @@ def test_grid_rows_equal_single_simulate_runs(grid_sweep: dict[str, Any]) -> Non
     from formation.orchestrator import simulate
 
     for r in rows:
-        sets = ["run.T=10", f"faults.1.p={r['faults.1.p']!r}", f"run.seed={r['seed']}"]
+        sets = ["run.T=5", f"faults.1.p={r['faults.1.p']!r}", f"run.seed={r['seed']}"]
         single = json.loads(
             json.dumps(simulate("faults-loss", overrides=sets).row(), allow_nan=False)
         )
@@ -147,7 +149,7 @@ def test_results_csv_and_job_directories(grid_sweep: dict[str, Any]) -> None:
         )
         want = load_scenario(
             "faults-loss",
-            ["run.T=10", f"faults.1.p={row['faults.1.p']!r}", f"run.seed={row['seed']}"],
+            ["run.T=5", f"faults.1.p={row['faults.1.p']!r}", f"run.seed={row['seed']}"],
         )
         assert back == want
     pq = pytest.importorskip("pyarrow.parquet")  # the parquet extra (in the test extra)
@@ -485,12 +487,12 @@ def test_report_redraws_and_compares_sweeps(grid_sweep: dict[str, Any], tmp_path
     res = json.loads(proc.stdout.splitlines()[-1])
     assert (tmp_path / "again" / "summary.csv").read_text() == (out / "summary.csv").read_text()
     assert len(res["figures"]) == len(grid_sweep["json"]["metrics"])
-    # the same sweep against one with the loss rates of its second level only, at T = 5 (run
+    # the same sweep against one with the loss rates of its second level only, at T = 3 (run
     # in-process: what is tested here is the report)
     from formation.orchestrator.campaign import run_sweep
 
     (tmp_path / "b.toml").write_text(
-        GRID.replace("run.T=10", "run.T=5").replace("[0.0, 0.2]", "[0.2]")
+        GRID.replace("run.T=5", "run.T=3").replace("[0.0, 0.2]", "[0.2]")
     )
     b = run_sweep(load_campaign(tmp_path / "b.toml"), out=tmp_path / "b", jobs=1, progress=False)
     assert b.exit_code == 0 and len(b.rows) == 3
