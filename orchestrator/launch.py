@@ -104,9 +104,7 @@ class Launcher:
         log = open(log_path, "ab")  # noqa: SIM115  (the child's stdout: closed when it is reaped)
         cmd = [self.python, "-m", f"formation.{role}", *args, "--die-with-parent"]
         if host is not None and not host.local:
-            remote = shlex.join(
-                [host.interpreter, "-m", f"formation.{role}", *args, "--die-with-parent"]
-            )
+            remote = remote_command(host, role, args)
             master = self.masters.get(host.name)
             mux = master.client_options() if master is not None else []
             cmd = [
@@ -292,6 +290,19 @@ def proc_state(pid: int) -> str | None:
         return None
     letter = stat[stat.rfind(b")") + 2 :][:1].decode(errors="replace")
     return PROC_STATES.get(letter, f"state {letter}")
+
+
+def remote_command(host: Host, role: str, args: Sequence[str]) -> str:
+    """The remote shell's line for a child on ``host``: its interpreter first runs
+    PDEATHSIG_EXEC (``python -S``: no site, no imports, a few ms) with ``$PPID``, the sshd
+    session that forked the shell, then execs the process itself. The death signal so holds
+    from the first milliseconds on, and a session that ended before (a run that failed while this
+    process started: a version refused elsewhere, a missing file on another host) ends it at
+    once, where ``--die-with-parent`` alone comes only after the imports, seconds later under load,
+    and an orphan would run on with ppid 1 until its join deadline."""
+    guard = shlex.join([host.interpreter, "-S", "-c", PDEATHSIG_EXEC])
+    process = shlex.join([host.interpreter, "-m", f"formation.{role}", *args, "--die-with-parent"])
+    return f'{guard} "$PPID" {process}'
 
 
 def _signal(child: Child, sig: int) -> None:

@@ -419,8 +419,11 @@ class RunMonitor:
         for child in self.launcher.children:
             exit_code = self.exited.get(child.name)
             if child is not self.world and exit_code not in (None, 0) and not child.expected_exit:
+                lines = child.last_lines(2)
+                if followed_the_world(lines):
+                    continue  # a consequence, and its tick is its own: the world's tick says it
                 detail += f" | {self._who(child.name)} exited with code {exit_code}: " + (
-                    " | ".join(child.last_lines(2)) or "(no output)"
+                    " | ".join(lines) or "(no output)"
                 )
         self._fail(
             f"the world exited with code {code}: {detail}", code if code in (3, 4) else 1, own
@@ -455,6 +458,30 @@ def failed_at_start(launcher: Launcher, name: str, code: int) -> NoReturn:
     )
 
 
+# a host's missing TLS bundle, as transport/tls.py: check_tls_dir says it
+MISSING_BUNDLE = re.compile(r"--tls (\S+): host (\S+)'s bundle is not there")
+
+
+def copy_bundle_hint(target: str, tls_dir: str, name: str) -> str:
+    """The command that copies host ``name``'s bundle there from this host (the CA's, where
+    ``formation certs`` wrote every bundle), or, when this host has none either, how to make it."""
+    bundle = Path(tls_dir) / name
+    if not (bundle / f"{name}.pem").is_file():
+        return (
+            f" (this host has no {bundle}/ either: 'formation certs' made no bundle for {name}; "
+            f"make the CA and every host's bundle again with a --host {name}=ADDRESS among them)"
+        )
+    return f" (copy it from this host: scp -r {bundle} {target}:{tls_dir}/)"
+
+
+def followed_the_world(lines: list[str]) -> bool:
+    """Whether a child's last lines say it only left because the world did ("the world left at
+    tick K; exiting", agent/process.py and leader/process.py): a consequence of the world's exit,
+    whose tick (where that process was) differs from the world's, so the run does not repeat it:
+    the run's line carries one tick, the world's."""
+    return any("the world left at tick" in line for line in lines)
+
+
 def failure_hint(child: Child, code: int, detail: str) -> str:
     """What a failure of a child started over SSH likely means (docs/multi-host.md)."""
     if child.host is None:
@@ -464,6 +491,9 @@ def failure_hint(child: Child, code: int, detail: str) -> str:
             f" (ssh {child.host.ssh_target} failed: check the host's address in the inventory, "
             "that its sshd runs and that the key lets this host in without a prompt: BatchMode)"
         )
+    bundle = MISSING_BUNDLE.search(detail)
+    if code == 2 and bundle is not None:
+        return copy_bundle_hint(child.host.ssh_target, bundle.group(1), bundle.group(2))
     if code == 2 and "unrecognized arguments" in detail:
         return " (the host may run an older build of formation: update its checkout)"
     if code in (2, 127) and any(

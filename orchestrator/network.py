@@ -32,6 +32,9 @@ from formation.transport.ports import bind_address, free_port_for, free_tcp_port
 from formation.transport.tls import check_tls_dir
 
 
+MANUAL_TLS_HOST = "HOST"  # the placeholder of an unknown machine's certificate name
+
+
 @dataclass(frozen=True)
 class NetworkPlan:
     own: ZenohOptions  # the orchestrator's session
@@ -105,12 +108,23 @@ class NetworkPlan:
         address = self.placement.address(role, fid) or self.placement.home.address
         return dataclasses.replace(self.base, tls_host=tls_host, listen=(f"tls/{address}:0",))
 
+    def manual_tls_host(self, fid: int) -> str | None:
+        """The certificate a hand-started follower presents (``--tls-host``) in its printed
+        command: its machine's name when the inventory knows the machine (``manual = true``),
+        else MANUAL_TLS_HOST, which the person replaces with that machine's bundle's name."""
+        if not self.base.tls_dir:
+            return None
+        host = self.placement.host("agent", fid)
+        return host.name if host is not None else MANUAL_TLS_HOST
+
     def manual_command(
         self, run_id: str, fid: int, join_timeout: float, extra: tuple[str, ...] = ()
     ) -> str:
         """What a person types on another machine to start follower fid by hand (one shell line:
         arguments quoted where they need it, e.g. a listening follower's access-control policy)."""
-        opts = dataclasses.replace(self.options("agent", fid), lease_ms=None, tls_host=None)
+        opts = dataclasses.replace(
+            self.options("agent", fid), lease_ms=None, tls_host=self.manual_tls_host(fid)
+        )
         args = shlex.join([*opts.as_args(), *extra])
         head = f"formation agent --id {fid} --run {run_id} --join-timeout {join_timeout:g}"
         return f"{head} {args}".strip()

@@ -167,7 +167,10 @@ def test_the_hand_started_follower_of_multi_host_is_what_the_run_prints(
     )
     printed = plan.manual_command("RUN", 5, 120.0, ("--wait-recorder",))  # a hand join's deadline
     # the run prints --tls made absolute (issue 15): the doc writes it as the user typed it
-    printed = (
-        printed.replace(f"--tls {Path('certs').resolve()}", "--tls certs/") + " --tls-host lab3"
+    # (issue 25) it names --tls-host, a placeholder for a machine the inventory does not know
+    # (manual = [5]): the doc's follower 5 runs on lab3
+    assert "--tls-host HOST" in printed, printed
+    printed = printed.replace(f"--tls {Path('certs').resolve()}", "--tls certs/").replace(
+        "--tls-host HOST", "--tls-host lab3"
     )
     assert documented == " ".join(printed.split()), (documented, printed)

@@ -417,7 +417,11 @@ def test_missing_certificate_is_a_clear_error(tmp_path):
         check=False,
     )
     assert proc.returncode == 2
-    assert f"no ca file {Path(tmp_path) / 'ca.pem'}" in proc.stderr, proc.stderr
+    # the files host h9 needs, and the copy from the CA's host, not the CA's own ca.pem (issue 25)
+    line = proc.stderr.strip()
+    assert f"host h9's bundle is not there (no {Path(tmp_path) / 'h9'}/" in line, line
+    assert "h9.pem and h9-key.pem" in line and f"scp -r CA_HOST:{Path(tmp_path) / 'h9'}" in line
+    assert len(line.splitlines()) == 1, line
 
 
 @pytest.mark.parametrize("spec", ["lab1", "=1.2.3.4", "a/b=1.2.3.4"])

@@ -168,8 +168,10 @@ class DropCounter:
 
 
 def fail(prog: str, message: str, code: int) -> int:
-    """Print one line on stderr and return the exit code."""
-    print(f"{prog}: {message}", file=sys.stderr, flush=True)
+    """Print one line on stderr and return the exit code. The line carries the prefix once: a
+    message that already starts with it (raised as ``f"{PROG}: ..."``) is not prefixed again."""
+    line = message if message.startswith(f"{prog}: ") else f"{prog}: {message}"
+    print(line, file=sys.stderr, flush=True)
     return code
 
 

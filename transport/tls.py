@@ -24,10 +24,24 @@ def tls_files(tls_dir: str, host: str | None) -> dict[str, str]:
 
 
 def check_tls_dir(tls_dir: str, host: str | None) -> None:
-    for what, path in tls_files(tls_dir, host).items():
-        if not Path(path).is_file():
-            raise UserError(
-                f"--tls {tls_dir}: no {what} file {path} (make them with "
-                f"'formation certs {tls_dir} --host {host or 'local'}=ADDRESS', and give "
-                "--tls-host)"
-            )
+    """One line when host ``host``'s files are not in ``--tls DIR``: the three files that host
+    needs (never the CA's key, nor ``DIR/ca.pem`` alone: the CA's own files stay where
+    ``formation certs`` made them), and the command that copies its bundle from there (a new
+    ``formation certs`` would make another CA, which the run's other hosts do not trust)."""
+    files = tls_files(tls_dir, host)
+    absent = [path for path in files.values() if not Path(path).is_file()]
+    if not absent:
+        return
+    name = host or "local"
+    bundle = Path(tls_dir) / name
+    if not bundle.is_dir() and not (Path(tls_dir) / f"{name}.pem").is_file():
+        what = f"no {bundle}/, nor {name}.pem in {tls_dir}"
+    else:
+        what = f"no {', '.join(absent)}"
+    raise UserError(
+        f"--tls {tls_dir}: host {name}'s bundle is not there ({what}): it "
+        f"needs {bundle}/ holding ca.pem, {name}.pem and {name}-key.pem (or those three in "
+        f"{tls_dir} itself); copy it from the host where 'formation certs' made the CA: "
+        f"scp -r CA_HOST:{bundle} {tls_dir}/ (a new 'formation certs' would make another CA)"
+        + ("" if host else "; a host other than 'local' needs --tls-host NAME")
+    )

@@ -121,7 +121,7 @@ def run_lockstep(node: LockstepWorld, endpoints: str) -> int:
         if 0 not in node.leader:
             missing.append("leader")
         raise JoinTimeout(
-            f"{PROG}: not joined after {args.join_timeout:g} s: {', '.join(missing)} "
+            f"not joined after {args.join_timeout:g} s: {', '.join(missing)} "
             f"(endpoints tried: {endpoints})"
         )
 
@@ -295,4 +295,4 @@ def _said_hello(node: WorldNode, fid: int) -> bool:
 
 
 def _no_rejoin(fid: int, timeout: float) -> None:
-    raise JoinTimeout(f"{PROG}: restarted follower {fid} did not say hello within {timeout:g} s")
+    raise JoinTimeout(f"restarted follower {fid} did not say hello within {timeout:g} s")
