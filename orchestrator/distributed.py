@@ -395,6 +395,7 @@ def follow(
         ),
         pauses=pauses,
         lease_s=None if network.own.lease_ms is None else network.own.lease_ms / 1000,
+        world_finished=(plan.result_dir / "result.json").is_file,
     )
     try:
         monitor.wait_joined(plan.join_timeout)

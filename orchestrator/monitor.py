@@ -32,6 +32,9 @@ from formation.transport.events import EventQueue, JoinTimeout, track_liveliness
 from formation.transport.runtime import heartbeat_deadline
 
 Progress = Callable[[int, int], None]
+# Zenoh's own bound on a session's close ("close operation timed out!"): a world whose links
+# include one to a host gone silent closes that slowly (seen here: 5-7 s after its last beat)
+ZENOH_CLOSE_S = 10.0
 OLDER_GRACE_S = 2.0  # how long a refused older build has to exit, so the run can name it
 # a follower's join failure for neighbours not in view (agent/process.py,
 # wait_for_world_and_neighbours)
@@ -90,7 +93,8 @@ class RunMonitor:
     ``record.on_stall``), and ``publish_builds(seq)`` publishes every process's build for the
     log, once all have joined and again on each restart. ``pauses``: the orchestrator's own
     stops (:class:`Pauses`); one longer than ``lease_s`` (the children's Zenoh lease) ends the
-    run with a line that says so."""
+    run with a line that says so. ``world_finished()``: whether the world has written its
+    result (it has finished its run, and is closing)."""
 
     def __init__(
         self,
@@ -109,6 +113,7 @@ class RunMonitor:
         publish_builds: Callable[[int], None] | None = None,
         pauses: Pauses | None = None,
         lease_s: float | None = None,
+        world_finished: Callable[[], bool] | None = None,
     ) -> None:
         self.events = events
         self.keys = keys
@@ -125,6 +130,7 @@ class RunMonitor:
         self.pauses = pauses if pauses is not None else Pauses()
         # how long the children's sessions keep a silent orchestrator (its token)
         self.lease_s = lease_s if lease_s is not None else scenario.run.loss_deadline_s
+        self.world_finished = world_finished  # whether the world's result is written
         self.present: set[str] = set()
         self.ever_present: set[str] = set()  # every token seen at least once
         # follower -> the absent neighbours it gave up on
@@ -342,13 +348,29 @@ class RunMonitor:
         due = time.monotonic() + deadline
         for role in roles:
             silent = self.silent_for(role, since)
-            if silent > deadline or (
+            allowed = deadline + (self.blocked_allowance() if role == "world" else 0.0)
+            if silent > allowed or (
                 role == "recorder" and self.recorder is not None and self.recorder[0] in self.exited
             ):  # a dead recorder: at once
                 self._stalled(role, silent)
             else:
-                due = min(due, time.monotonic() + deadline - silent)
+                due = min(due, time.monotonic() + allowed - silent)
         return due + 0.01
+
+    def blocked_allowance(self) -> float:
+        """How much longer than its heartbeat deadline a silent world is given while its
+        liveliness token is in view: its Zenoh session is up, so it is not frozen (a frozen
+        process's token goes with its lease, and then the deadline alone holds), but its loop
+        may be blocked in a put to a host cut off without a FIN, for up to the lease (Zenoh's
+        ``wait_before_close``, transport/options.py), after which it loses that host's followers
+        itself and applies ``on_agent_loss``. A world that reports within that is not blamed,
+        nor one that has written its result (``world_finished``) and is closing."""
+        if self.world_finished is not None and self.world_finished():
+            # its result is written (world/process.py): it is saying goodbye (a put that a silent
+            # host blocks for up to the lease) and closing its session, which Zenoh gives up
+            # after ZENOH_CLOSE_S at most: its exit, and its exit code, come within that
+            return self.lease_s + ZENOH_CLOSE_S
+        return self.lease_s if self.keys.alive("world") in self.present else 0.0
 
     def _stalled(self, role: str, silent: float) -> None:
         if role == "world":

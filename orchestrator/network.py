@@ -31,7 +31,6 @@ from formation.transport.options import ZenohOptions
 from formation.transport.ports import bind_address, free_port_for, free_tcp_port, port_is_free
 from formation.transport.tls import check_tls_dir
 
-
 MANUAL_TLS_HOST = "HOST"  # the placeholder of an unknown machine's certificate name
 
 

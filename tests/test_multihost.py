@@ -22,6 +22,7 @@ Needs root and ``ip netns``: skipped with the reason where either is missing (CI
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shlex
@@ -72,15 +73,43 @@ def hosts(tmp_path_factory):
 DEFAULT_PLACEMENT = {"h1": (1, 2), "h2": (3, 4, 5)}  # h1: over SSH; h2: by hand (manual = true)
 
 
+def remote_python(directory: Path, sources: str | None = None, slow_start_s: float = 0) -> str:
+    """The interpreter a host of the inventory runs: PY importing ``sources``, or else the
+    sources this test imports (its PYTHONPATH, e.g. a git worktree's: ssh passes no environment,
+    and PY's own installation may point at another checkout, whose build the run would refuse).
+    ``slow_start_s``: every Python it starts (but one with ``-S``, no site) first sleeps that
+    long in a ``sitecustomize``, as imports take on a loaded host."""
+    path = sources or os.environ.get("PYTHONPATH") or ""
+    if slow_start_s:
+        slow = directory / f"slow-{uuid.uuid4().hex[:6]}"
+        slow.mkdir()
+        (slow / "sitecustomize.py").write_text(f"import time\ntime.sleep({slow_start_s!r})\n")
+        path = f"{slow}:{path}" if path else str(slow)
+    if not path:
+        return PY
+    script = directory / f"python-{uuid.uuid4().hex[:6]}"
+    script.write_text(f'#!/bin/sh\nPYTHONPATH={shlex.quote(path)} exec {shlex.quote(PY)} "$@"\n')
+    script.chmod(0o755)
+    return str(script)
+
+
 def inventory(
-    h, path: Path, placement: dict[str, tuple[int, ...]] = DEFAULT_PLACEMENT, h2: str = "manual"
+    h,
+    path: Path,
+    placement: dict[str, tuple[int, ...]] = DEFAULT_PLACEMENT,
+    h2: str = "manual",
+    machines: str = "",
+    h1_python: str | None = None,
 ) -> Path:
     """The inventory: h0 this host, h1 over SSH, h2 a machine whose followers are started by hand
-    (``h2="manual"``: ``manual = true``) or one reached over SSH (``h2="ssh"``; it runs no sshd)."""
+    (``h2="manual"``: ``manual = true``) or one reached over SSH (``h2="ssh"``; it runs no sshd);
+    ``machines``: more ``[hosts.machines.NAME]`` tables (``{opts}``: h1's ssh options);
+    ``h1_python``: h1's interpreter (else :func:`remote_python`'s)."""
+    py = h1_python or remote_python(path.parent)
     h2_how = (
         "manual = true"
         if h2 == "manual"
-        else f'user = "root"\npython = "{PY}"\nssh_options = {{opts}}'
+        else f'user = "root"\npython = "{py}"\nssh_options = {{opts}}'
     )
     opts = json.dumps(netns.ssh_options(h))
     followers = ", ".join(f"{host} = {list(ids)}" for host, ids in placement.items())
@@ -98,12 +127,13 @@ local = true
 [hosts.machines.h1]
 address = "{h.addresses[1]}"
 user = "root"
-python = "{PY}"
+python = "{py}"
 ssh_options = {opts}
 
 [hosts.machines.h2]
 address = "{h.addresses[2]}"
 {h2_how.replace("{opts}", opts)}
+{machines.replace("{opts}", opts)}
 """
     )
     return path
@@ -678,3 +708,196 @@ def test_a_cut_between_two_follower_hosts_drops_only_the_links_across_it(hosts, 
         f"{window['dropped']} packets dropped; network "
         f"drops {drops} at ticks {min(ticks)}-{max(ticks)}; {summary['ticks_per_s']} ticks/s"
     )
+
+
+# --------------------------------------------------------------------------------------------
+# Failed runs leave nothing behind, on any host (issue 25)
+# --------------------------------------------------------------------------------------------
+
+
+def other_build(root: Path) -> str:
+    """A copy of this test's sources with one comment more: another build (its sources hash
+    differs), as a host on another commit runs; the directory to import it from."""
+    from formation.contract.version import ROOT
+
+    package = root / "formation"
+    package.mkdir(parents=True)
+    for entry in (ROOT / "formation").iterdir():
+        if entry.is_symlink():
+            target = (ROOT / "formation" / os.readlink(entry)).resolve()
+            copy = root / target.name
+            if not copy.exists():
+                subprocess.run(
+                    ["cp", "-r", str(target), str(copy)], check=True, capture_output=True
+                )
+            (package / entry.name).symlink_to(f"../{target.name}")
+        elif entry.is_file():
+            (package / entry.name).write_bytes(entry.read_bytes())
+    with open(root / "agent" / "__init__.py", "a") as f:
+        f.write("\n# another build\n")
+    return str(root)
+
+
+def test_no_remote_process_outlives_a_failed_run(hosts, tmp_path):
+    """Follower 3 on a machine "h1b" (h1's address, its own settings) fails at start, three ways:
+    another build (refused by the version check), a venv that is not there, no TLS bundle for
+    h1b. Each run exits 3 naming follower 3 and h1b, and within 1 s of the run's exit nothing of
+    it is left in any namespace: not followers 1-2 under h1's sshd (which may still have been
+    importing when the run failed: here their Python sleeps 4 s at start-up, before it could
+    ask for a death signal itself), not the local children, not the SSH connections."""
+    names = [
+        a for i, addr in enumerate(hosts.addresses) for a in ("--host", f"h{i}={addr}")
+    ]  # no bundle for h1b
+    made = subprocess.run(
+        [PY, "-m", "formation.cli", "certs", "certs/", *names],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+        cwd=tmp_path,
+    )
+    assert made.returncode == 0, made.stderr
+    h1b = f'[hosts.machines.h1b]\naddress = "{hosts.addresses[1]}"\nuser = "root"\n'
+    h1b += "ssh_options = {opts}\n"
+    cases = {
+        "another build": (
+            f'python = "{remote_python(tmp_path, other_build(tmp_path / "other"))}"',
+            (),
+            "sources",
+        ),
+        "a venv that is not there": ('venv = "/nonexistent/formation/.venv"', (), "127"),
+        "no TLS bundle": (
+            f'python = "{remote_python(tmp_path)}"',
+            ("--tls", "certs/"),
+            "h1b's bundle is not there",
+        ),
+    }
+    slow = remote_python(tmp_path, slow_start_s=4.0)
+    report = []
+    for what, (how, extra, said) in cases.items():
+        run_id = f"mh-{uuid.uuid4().hex[:8]}"
+        inv = inventory(
+            hosts,
+            tmp_path / "hosts.toml",
+            {"h1": (1, 2), "h1b": (3,)},
+            machines=h1b + how,
+            h1_python=slow,
+        )
+        proc = subprocess.run(
+            hosts.exec(
+                0,
+                PY,
+                "-m",
+                "formation.cli",
+                "run",
+                "paper-example-1",
+                "--set",
+                "run.T=1",
+                "--hosts",
+                str(inv),
+                "--run-id",
+                run_id,
+                "--no-record",
+                "--join-timeout",
+                "60",
+                *extra,
+            ),
+            capture_output=True,
+            text=True,
+            timeout=180,
+            check=False,
+            cwd=tmp_path,
+        )
+        exited = time.monotonic()
+        left = processes_of(run_id)
+        while left and time.monotonic() < exited + 1.0:
+            time.sleep(0.02)  # polls /proc with a deadline: watching other processes
+            left = processes_of(run_id)
+        survivors = [str(proc_info(pid)) for pid in left]
+        for pid in left:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, 9)
+        assert proc.returncode == 3, f"{what}: exit {proc.returncode}: {proc.stderr}"
+        assert "agent 3" in proc.stderr and "h1b" in proc.stderr and said in proc.stderr, (
+            f"{what}: {proc.stderr}"
+        )
+        assert not left, f"{what}: 1 s after the run's exit: " + "; ".join(survivors)
+        report.append(f"{what}: {proc.stderr.strip().splitlines()[0][:160]}")
+    print("\n" + "\n".join(report))
+
+
+def test_a_silent_host_loses_its_followers_not_the_world(hosts, tmp_path):
+    """Issue 25, the right culprit: followers 1-2 on h1 over SSH; a second into the run h1's
+    link is set down, then its followers are SIGKILLed (a crash that sends no FIN: nobody hears
+    it). The world loses them within the lease and applies ``on_agent_loss = "abort"``: exit 4,
+    naming a follower of h1, and the orchestrator never blames the world, which stayed alive and
+    reporting (a put blocked on the silent host waits at most the lease). Nothing of the run is
+    left afterwards, and the link is set up again."""
+    import signal
+
+    run_id = f"mh-{uuid.uuid4().hex[:8]}"
+    inv = inventory(hosts, tmp_path / "hosts.toml", {"h1": (1, 2)})
+    orch = subprocess.Popen(
+        hosts.exec(
+            0,
+            PY,
+            "-m",
+            "formation.cli",
+            "run",
+            "paper-example-1",
+            "--set",
+            "run.T=60",
+            "--speed",
+            "1",
+            "--hosts",
+            str(inv),
+            "--run-id",
+            run_id,
+            "--no-record",
+            "--join-timeout",
+            "60",
+        ),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    err = StderrLines(orch)
+    err.start()
+    dev = hosts.veth(1)
+    try:
+        tick0 = err.wait_for(
+            lambda lines: next((t for t, ln in lines if ": running" in ln), None),
+            120,
+            "the run to start tick 0",
+        )
+        time.sleep(max(tick0 + 1.0 - time.monotonic(), 0.0))  # the fault's schedule
+        remote = [
+            p.pid
+            for p in all_processes()
+            if run_id in p.argv
+            and p.argv[1:3] == ("-m", "formation.agent")
+            and comm(p.ppid).startswith("sshd")
+        ]
+        assert len(remote) == 2, remote
+        netns.sh(*hosts.exec(0, "ip", "link", "set", dev, "down"))
+        down = time.monotonic()
+        for pid in remote:
+            os.kill(pid, signal.SIGKILL)
+        orch.wait(timeout=60)
+        took = time.monotonic() - down
+        err.join(timeout=10)
+    finally:
+        netns.sh(*hosts.exec(0, "ip", "link", "set", dev, "up"), check=False)
+        if orch.poll() is None:
+            orch.kill()
+            orch.wait(timeout=10)
+    said = err.text
+    assert orch.returncode == 4, f"exit {orch.returncode}: {said[-2000:]}"
+    assert "sent no heartbeat" not in said, said[-2000:]
+    line = next(ln for ln in said.splitlines() if "exited with code 4" in ln)
+    assert "follower 1 lost" in line or "follower 2 lost" in line, line
+    end = time.monotonic() + 10
+    while processes_of(run_id) and time.monotonic() < end:
+        time.sleep(0.05)  # polls /proc with a deadline: watching other processes
+    assert not processes_of(run_id), f"processes of {run_id} survived the run"
+    print(f"\nh1 silent: the run exited 4 {took:.2f} s after its link went down: {line[:200]}")

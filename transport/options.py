@@ -272,6 +272,13 @@ def build_config(opts: ZenohOptions) -> zenoh.Config:
         put("open/return_conditions/connect_scouted", "false")
     if opts.lease_ms is not None:
         put("transport/link/tx/lease", str(int(opts.lease_ms)))
+        # A blocking put to a peer that takes nothing (a host cut off: no FIN) waits at most the
+        # lease, then Zenoh closes that link (its default waits 5 s): the world goes on, within
+        # the lease, and applies on_agent_loss to the followers whose tokens went with it.
+        put(
+            "transport/link/tx/queue/congestion_control/block/wait_before_close",
+            str(int(opts.lease_ms) * 1000),
+        )
     if opts.connect and opts.connect_timeout_s is not None:
         # Fail loudly when the endpoint cannot be reached, instead of waiting in silence.
         put("connect/exit_on_failure", "true")

@@ -148,6 +148,11 @@ def run_world(args: argparse.Namespace) -> int:
                 session, loop, keys, "world", lambda: node.core.k
             )  # a frozen world shows
             code = run_lockstep(node, ctx.opts.endpoints())
+            if args.result:
+                # first: the orchestrator reads a written result as "the world has finished its
+                # run"; what follows (the bye, the session's close) may block on a host that went
+                # silent, up to the lease, and the heartbeat has stopped (orchestrator/monitor.py)
+                write_result(Path(args.result), node)
             outlets.flush()  # recording: the rest of the copies
             # recording: the world's own bye, last of its messages: what it sent on each key
             active = [i for i in scenario.ids if node.core.active[i - 1]]
@@ -169,8 +174,6 @@ def run_world(args: argparse.Namespace) -> int:
             )
         finally:
             del token
-        if args.result:
-            write_result(Path(args.result), node)
     return code
 
 
