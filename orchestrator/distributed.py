@@ -37,7 +37,13 @@ from formation.contract.scenario import Scenario
 from formation.contract.trajectory import Trajectory
 from formation.contract.trajectory_stream import STREAM_FILE, read_trajectory
 from formation.orchestrator.launch import Child, Launcher
-from formation.orchestrator.monitor import Pauses, Progress, RunMonitor, failed_at_start
+from formation.orchestrator.monitor import (
+    Pauses,
+    Progress,
+    RunMonitor,
+    failed_at_start,
+    run_credentials,
+)
 from formation.orchestrator.network import NetworkPlan, announce_manual, plan_network
 from formation.orchestrator.placement import Placement, join_deadline
 from formation.orchestrator.versions import BuildCheck
@@ -396,6 +402,7 @@ def follow(
         pauses=pauses,
         lease_s=None if network.own.lease_ms is None else network.own.lease_ms / 1000,
         world_finished=(plan.result_dir / "result.json").is_file,
+        credentials=run_credentials(bool(network.base.auth_file), bool(network.base.tls_dir)),
     )
     try:
         monitor.wait_joined(plan.join_timeout)

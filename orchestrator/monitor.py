@@ -27,7 +27,7 @@ from formation.contract.messages.wire import MessageError
 from formation.contract.scenario import Scenario
 from formation.orchestrator.launch import Child, Launcher, proc_state
 from formation.orchestrator.versions import ALLOWED, PLATFORM_ALLOWED, REFUSED, REPORTED
-from formation.transport.diagnosis import refused_connections
+from formation.transport.diagnosis import refused_connection_ids, refused_connections
 from formation.transport.events import EventQueue, JoinTimeout, track_liveliness
 from formation.transport.runtime import heartbeat_deadline
 
@@ -36,6 +36,8 @@ Progress = Callable[[int, int], None]
 # include one to a host gone silent closes that slowly (seen here: 5-7 s after its last beat)
 ZENOH_CLOSE_S = 10.0
 OLDER_GRACE_S = 2.0  # how long a refused older build has to exit, so the run can name it
+# what a hub checks, when the run does not say (run_credentials)
+CREDENTIALS = "the --auth file, or a --tls certificate not of this run's CA"
 # a follower's join failure for neighbours not in view (agent/process.py,
 # wait_for_world_and_neighbours)
 NEIGHBOURS_UNSEEN = re.compile(
@@ -94,7 +96,8 @@ class RunMonitor:
     log, once all have joined and again on each restart. ``pauses``: the orchestrator's own
     stops (:class:`Pauses`); one longer than ``lease_s`` (the children's Zenoh lease) ends the
     run with a line that says so. ``world_finished()``: whether the world has written its
-    result (it has finished its run, and is closing)."""
+    result (it has finished its run, and is closing); ``credentials``: what a hub of this run
+    checks (:func:`run_credentials`), named when sessions were refused."""
 
     def __init__(
         self,
@@ -114,6 +117,7 @@ class RunMonitor:
         pauses: Pauses | None = None,
         lease_s: float | None = None,
         world_finished: Callable[[], bool] | None = None,
+        credentials: str = CREDENTIALS,
     ) -> None:
         self.events = events
         self.keys = keys
@@ -131,6 +135,9 @@ class RunMonitor:
         # how long the children's sessions keep a silent orchestrator (its token)
         self.lease_s = lease_s if lease_s is not None else scenario.run.loss_deadline_s
         self.world_finished = world_finished  # whether the world's result is written
+        self.credentials = credentials
+        # the refused connections in TIME_WAIT before this run (an earlier run's: no hint)
+        self.refused_before = refused_connection_ids(listen)
         self.present: set[str] = set()
         self.ever_present: set[str] = set()  # every token seen at least once
         # follower -> the absent neighbours it gave up on
@@ -293,21 +300,8 @@ class RunMonitor:
             if item is None and self.older_refused is not None:
                 self._older_build()
             if item is None:
-                missing = [
-                    self._who(name, state=True)
-                    for key, name in expected.items()
-                    if key not in self.present and name not in self.waited_for
-                ]
-                gave_up = "".join(
-                    f"; {name} gave up waiting for its neighbour{'s' if len(ids) > 1 else ''} "
-                    f"{', '.join(map(str, ids))}"
-                    for name, ids in sorted(self.waited_for.items())
-                )
-                self._fail(
-                    f"not joined after {timeout_s:g} s: {', '.join(missing)} "
-                    f"(endpoints tried: {self.endpoints})" + gave_up + self._refusals(),
-                    JoinTimeout.exit_code,
-                )
+                failed = self._not_joined(timeout_s, expected)
+                self._fail(str(failed), failed.exit_code)
             self.handle(item)
         self.joined = True
         self.publish_builds()
@@ -409,18 +403,73 @@ class RunMonitor:
             flush=True,
         )
 
-    def _refusals(self) -> str:
-        """A hint when sessions to the run's endpoints were refused meanwhile
-        (transport/diagnosis.py: ``refused_connections``): a process that tried with other
-        credentials."""
-        refused = refused_connections(self.listen)
+    def _not_joined(self, timeout_s: float, expected: dict[str, str]) -> RunFailed:
+        """The join deadline passed: who never joined (only those: a process whose token was
+        seen has joined, even if Zenoh reported it gone and back meanwhile), where, what each
+        said last (a follower refused by a hub says so at once: transport/diagnosis.py), who
+        gave up on a neighbour, and sessions refused from a missing process's address."""
+        never = [
+            name
+            for key, name in expected.items()
+            if key not in self.ever_present and name not in self.waited_for
+        ]
+        left = [
+            name
+            for key, name in expected.items()
+            if key in self.ever_present and key not in self.present and name not in never
+        ]
+        gave_up = "".join(
+            f"; {name} gave up waiting for its neighbour{'s' if len(ids) > 1 else ''} "
+            f"{', '.join(map(str, ids))}"
+            for name, ids in sorted(self.waited_for.items())
+        )
+        gone = f"; joined, then gone: {', '.join(left)}" if left else ""
+        return RunFailed(
+            f"not joined after {timeout_s:g} s: {', '.join(self._said(n) for n in never)} "
+            f"(endpoints tried: {self.endpoints})" + gave_up + gone + self._refusals(never),
+            JoinTimeout.exit_code,
+        )
+
+    def _said(self, name: str) -> str:
+        """'agent 3 on lab3 (10.0.0.3)', and what it said last when it said anything (its log)."""
+        child = self._child(name)
+        last = child.last_lines(1) if child is not None else []
+        return self._who(name, state=True) + (f" (it says: {last[0].strip()})" if last else "")
+
+    def _child(self, name: str) -> Child | None:
+        return next((c for c in reversed(self.launcher.children) if c.name == name), None)
+
+    def _address_of(self, name: str) -> tuple[str, ...] | None:
+        """The addresses a process's connections come from: its host's (over SSH), this host's
+        (a local child: loopback or the run's listen address), None: unknown (started by hand)."""
+        child = self._child(name)
+        if child is None:
+            return None
+        if child.host is not None:
+            return (child.host.address,)
+        own = tuple(ep.partition("/")[2].rpartition(":")[0].strip("[]") for ep in self.listen)
+        return ("127.0.0.1", "::1", *own)
+
+    def _refusals(self, missing: list[str]) -> str:
+        """A hint when sessions to the run's endpoints were refused during this run
+        (transport/diagnosis.py: ``refused_connections``, less those in TIME_WAIT before it
+        started) from the address of a process that did not join: it tried with other
+        credentials. Refusals from elsewhere (an earlier run's) are no hint."""
+        refused = refused_connections(self.listen, exclude=self.refused_before)
+        addresses: set[str] = set()
+        for name in missing:
+            got = self._address_of(name)
+            if got is None:
+                addresses = set(refused)  # started by hand: from anywhere
+                break
+            addresses.update(got)
+        refused = {peer: n for peer, n in refused.items() if peer in addresses}
         if not refused:
             return ""
         peers = ", ".join(f"{n} from {peer}" for peer, n in sorted(refused.items()))
         return (
             f"; sessions to this run's endpoints were refused meanwhile ({peers}): a process "
-            "with other credentials? (the --auth file, or a --tls certificate not of this run's "
-            "CA; it says so itself)"
+            f"with other credentials? ({self.credentials}; it says so itself)"
         )
 
     def _who(self, name: str, state: bool = False) -> str:
@@ -494,6 +543,15 @@ def copy_bundle_hint(target: str, tls_dir: str, name: str) -> str:
             f"make the CA and every host's bundle again with a --host {name}=ADDRESS among them)"
         )
     return f" (copy it from this host: scp -r {bundle} {target}:{tls_dir}/)"
+
+
+def run_credentials(auth: bool, tls: bool) -> str:
+    """What the run's hubs check of a process: its password (``--auth``), its certificate and
+    its CA (``--tls``); a run with neither refuses none for credentials."""
+    kinds = (["a password not in this run's --auth file"] if auth else []) + (
+        ["a certificate not of this run's CA, or a CA other than this run's (--tls)"] if tls else []
+    )
+    return " or ".join(kinds) or "this run checks no credentials: --auth or --tls on its side?"
 
 
 def followed_the_world(lines: list[str]) -> bool:

@@ -348,7 +348,12 @@ def test_a_refusal_is_told_as_one_also_when_the_run_ended_meanwhile(tmp_path):
                 f"{hub} answered, but the Zenoh session was refused" in err
                 and "it answers no more (the run may have ended)" in err
             ), err
-        assert "nothing answers" not in err and len(err.strip().splitlines()) == 1, err
+        # (issue 25) it said so at once too, naming what it presents: a line before the last,
+        # while the run still waited
+        lines = err.strip().splitlines()
+        assert "nothing answers" not in err and len(lines) == 2, err
+        assert "gave no Zenoh session within 3 s: refused there, likely: its password" in lines[0]
+        assert f"--auth {bad}" in lines[0], lines[0]
     finally:
         stop(orch)
         if follower is not None:

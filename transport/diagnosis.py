@@ -6,8 +6,9 @@ this host's listeners refused lately (``refused_connections``). ``transport/sess
 from __future__ import annotations
 
 import socket
+import sys
 import threading
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -32,9 +33,12 @@ class EndpointWatch:
     A refused session is told from silence by this, also when the listener is gone by the time
     Zenoh gives up (a run that ended meanwhile)."""
 
-    def __init__(self, endpoints: Iterable[str]) -> None:
+    def __init__(
+        self, endpoints: Iterable[str], on_refused: Callable[[list[str]], None] | None = None
+    ) -> None:
         self.pending = list(endpoints)
         self.answered: list[str] = []
+        self.on_refused = on_refused
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="endpoint-watch", daemon=True)
         self._thread.start()
@@ -47,12 +51,60 @@ class EndpointWatch:
                     self.pending.remove(ep)
                     self.answered.append(ep)
             interval = min(interval * 2, 1.0)
+        # Every endpoint answers and still no session (the watch runs until zenoh.open returns):
+        # a refusal, said now, while Zenoh retries until the join deadline: the run's own deadline
+        # may end this process before it could say so at its end.
+        if self.on_refused is not None and not self._stop.wait(REFUSED_AFTER_S):
+            self.on_refused(list(self.answered))
 
     def stop(self) -> list[str]:
         """Stop probing; the endpoints that answered."""
         self._stop.set()
         self._thread.join(timeout=2.0)
         return list(self.answered)
+
+
+REFUSED_AFTER_S = 3.0  # every endpoint answers TCP, and no session this long after: refused
+
+
+def credentials(opts: ZenohOptions) -> str:
+    """What a hub may have refused, by what this process presents: its password (``--auth``),
+    its certificate or its CA (``--tls``)."""
+    kinds = []
+    if opts.auth_file:
+        kinds.append(
+            f"its password (--auth {opts.auth_file}: its first line) is not in the hub's dictionary"
+        )
+    if opts.tls_dir:
+        host = opts.tls_host or "local"
+        kinds.append(
+            f"its certificate (host {host}'s, --tls {opts.tls_dir}) is not of the hub's CA, or "
+            "the hub's certificate is not of its CA (another 'formation certs')"
+        )
+    if not kinds:
+        return (
+            "the hub asks for credentials this process does not present (--auth or --tls on "
+            "the run's side?), or a protocol mismatch"
+        )
+    return "; or ".join(kinds)
+
+
+def say_refused(opts: ZenohOptions, prog: str = "formation") -> Callable[[list[str]], None]:
+    """The line a process says at once when its endpoints answer but give it no session (an
+    EndpointWatch's ``on_refused``): on stderr, which is its log in a run."""
+
+    def say(answered: list[str]) -> None:
+        if opts.connect_timeout_s is not None and opts.connect_timeout_s <= 2 * REFUSED_AFTER_S:
+            return  # a deadline this short ends with its own line soon enough
+        print(
+            f"{prog}: {', '.join(answered)} answer{'s' if len(answered) == 1 else ''}, but gave "
+            f"no Zenoh session within {REFUSED_AFTER_S:g} s: refused there, likely: "
+            f"{credentials(opts)}; retrying until the join deadline",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    return say
 
 
 def diagnose(opts: ZenohOptions, error: str, answered: Iterable[str] = ()) -> str:
@@ -93,20 +145,21 @@ def diagnose(opts: ZenohOptions, error: str, answered: Iterable[str] = ()) -> st
     return f"cannot connect{waited}: " + "; ".join(causes)
 
 
-def refused_connections(endpoints: Iterable[str]) -> dict[str, int]:
-    """Connections to these listen endpoints (of this host) that the listener closed lately, by
-    the peer's address: the sockets in TIME_WAIT whose local port is an endpoint's, as Linux
-    lists them (/proc/net/tcp, tcp6; they stay there ~60 s). A listener that refuses a session
-    (a wrong password, a certificate of another CA) closes the connection itself, once per
-    attempt of the peer; a session that ends normally is closed later, and a plain TCP probe
-    (``EndpointWatch``) is closed by the prober. Empty where /proc is not there."""
+def refused_connection_ids(endpoints: Iterable[str]) -> set[tuple[str, str]]:
+    """The connections to these listen endpoints (of this host) that the listener closed lately,
+    each as its (local, remote) address pair: the sockets in TIME_WAIT whose local port is an
+    endpoint's, as Linux lists them (/proc/net/tcp, tcp6; they stay there ~60 s). A listener that
+    refuses a session (a wrong password, a certificate of another CA) closes the connection
+    itself, once per attempt of the peer; a session that ends normally is closed later, and a
+    plain TCP probe (``EndpointWatch``) is closed by the prober. Empty where /proc is not
+    there."""
     ports = set()
     for ep in endpoints:
         try:
             ports.add(int(ep.partition("#")[0].rpartition(":")[2]))
         except ValueError:
             pass
-    found: dict[str, int] = {}
+    found: set[tuple[str, str]] = set()
     for table in ("/proc/net/tcp", "/proc/net/tcp6"):
         try:
             rows = Path(table).read_text().splitlines()[1:]
@@ -118,8 +171,20 @@ def refused_connections(endpoints: Iterable[str]) -> dict[str, int]:
                 continue
             local, remote = fields[1], fields[2]
             if int(local.rpartition(":")[2], 16) in ports:
-                peer = _hex_address(remote.rpartition(":")[0])
-                found[peer] = found.get(peer, 0) + 1
+                found.add((local, remote))
+    return found
+
+
+def refused_connections(
+    endpoints: Iterable[str],
+    exclude: set[tuple[str, str]] = frozenset(),  # type: ignore[assignment]
+) -> dict[str, int]:
+    """:func:`refused_connection_ids` by the peer's address (how many from each), less those in
+    ``exclude`` (the ones there before: an earlier run's)."""
+    found: dict[str, int] = {}
+    for pair in refused_connection_ids(endpoints) - (exclude or set()):
+        peer = _hex_address(pair[1].rpartition(":")[0])
+        found[peer] = found.get(peer, 0) + 1
     return found
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any
 
-from formation.transport.diagnosis import EndpointWatch, diagnose
+from formation.transport.diagnosis import EndpointWatch, diagnose, say_refused
 from formation.transport.lifetime import StopRequested, interruptible
 from formation.transport.options import ZenohOptions, build_config
 
@@ -30,7 +30,11 @@ def open_session(opts: ZenohOptions) -> SessionScope:
     conf = build_config(opts)
     # Zenoh's error is the same "Timeout!" for a listener that refused the session and for none
     # at all, so watch the endpoints with plain TCP connects while it tries (diagnose).
-    watch = EndpointWatch(opts.connect) if opts.connect and opts.connect_timeout_s else None
+    watch = (
+        EndpointWatch(opts.connect, say_refused(opts))
+        if opts.connect and opts.connect_timeout_s
+        else None
+    )
     try:
         # zenoh.open retries the endpoints until its deadline in Rust, where no signal handler
         # runs: a SIGTERM (the run's end: its world died) ends it at once (transport/lifetime.py)
