@@ -135,6 +135,17 @@ def follower_publishes(fid: int) -> tuple[str, ...]:
     return (f"agent/{fid}/**", rel_bye("agent", fid), rel_alive("agent", fid))
 
 
+def any_run(rel: str) -> str:
+    """``rel``'s key in every run (``formation/*/<rel>``): what a process that finds no
+    orchestrator of its own run looks at, to name the runs it sees instead."""
+    return f"{ROOT}/*/{rel}"
+
+
+def run_of(key: str) -> str:
+    """The run id of a key of some run (``formation/<run>/...``)."""
+    return key.removeprefix(f"{ROOT}/").partition("/")[0]
+
+
 @dataclass(frozen=True)
 class Keys:
     """The keys of one run: each one of the spellings above under the run's prefix."""

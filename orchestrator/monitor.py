@@ -416,7 +416,10 @@ class RunMonitor:
         left = [
             name
             for key, name in expected.items()
-            if key in self.ever_present and key not in self.present and name not in never
+            if key in self.ever_present
+            and key not in self.present
+            and name not in never
+            and name not in self.waited_for
         ]
         gave_up = "".join(
             f"; {name} gave up waiting for its neighbour{'s' if len(ids) > 1 else ''} "
@@ -424,6 +427,9 @@ class RunMonitor:
             for name, ids in sorted(self.waited_for.items())
         )
         gone = f"; joined, then gone: {', '.join(left)}" if left else ""
+        if any(self._child(name) is None for name in never):  # started by hand
+            gone += f"; this run's id is {self.keys.run_id}: a follower started by hand joins "
+            gone += f"with --run {self.keys.run_id}, as in its printed command"
         return RunFailed(
             f"not joined after {timeout_s:g} s: {', '.join(self._said(n) for n in never)} "
             f"(endpoints tried: {self.endpoints})" + gave_up + gone + self._refusals(never),

@@ -167,6 +167,10 @@ class NodeLoop:
         self._timers.append(timer)
         return timer
 
+    def drop(self, timer: OneShot) -> None:
+        """Forget a one-shot timer (a wait's own: the loop's later waits go without it)."""
+        self._timers = [t for t in self._timers if t is not timer]
+
     def close(self) -> None:
         """Undeclare the subscribers and stop the queue's waker (the session closes after)."""
         for sub in self._declared:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from formation.contract.errors import UserError
-from formation.contract.keys import Keys, check_run_id
+from formation.contract.keys import Keys, any_run, check_run_id, rel_alive, run_of
 from formation.contract.messages import control
 from formation.contract.messages.wire import SCHEMA_VERSION, MessageError
 from formation.contract.scenario import Scenario, load_scenario, scenario_from_dict
@@ -84,21 +84,8 @@ def obtain_scenario(
     """
     if args.scenario:
         return load_scenario(args.scenario, args.overrides)
-    orchestrator = keys.alive("orchestrator")
     end = time.monotonic() + args.join_timeout
-
-    def unseen() -> None:
-        raise JoinTimeout(
-            f"no orchestrator of run {keys.run_id!r} seen after {args.join_timeout:g} s "
-            f"(endpoints tried: {endpoints}); start it with 'formation run', or pass --scenario"
-        )
-
-    loop.run_until(
-        lambda: orchestrator in loop.present,
-        args.join_timeout,
-        f"the orchestrator of run {keys.run_id}",
-        on_timeout=unseen,
-    )
+    wait_for_orchestrator(loop, keys, args.join_timeout, endpoints)
     remaining = max(end - time.monotonic(), 1.0)
     request = encode_join_request(
         role, getattr(args, "fid", None) if role == "agent" else None, wire=SCHEMA_VERSION
@@ -116,6 +103,65 @@ def obtain_scenario(
                 f"run {keys.run_id}: bad scenario reply from the orchestrator: {exc}"
             ) from None
     raise JoinTimeout(f"run {keys.run_id}: the orchestrator did not answer the scenario query")
+
+
+OTHER_RUN_GRACE_S = (
+    2.0  # another run's orchestrator in view, and not this run's, this long: a mistake
+)
+
+
+def wait_for_orchestrator(loop: NodeLoop, keys: Keys, deadline_s: float, endpoints: str) -> None:
+    """Until the orchestrator of this run is in view. Every run's orchestrator token is watched
+    too (``formation/*/alive/orchestrator``): one of another run only, for OTHER_RUN_GRACE_S,
+    is a wrong ``--run`` (the endpoints are that run's), said at once with the run ids seen,
+    instead of at the join deadline (120 s for a follower started by hand); at the deadline the
+    line says which runs' orchestrators were in view, or that none was."""
+    own = keys.alive("orchestrator")
+    loop.subscribe_liveliness(any_run(rel_alive("orchestrator")))
+    # a timer of its own, every 0.25 s, so that the grace below is looked at between inputs
+    look = loop.timer(lambda: look.arm(0.25))
+    look.arm(0.25)
+    seen_other: list[float] = []
+
+    def others() -> list[str]:
+        return sorted(
+            run_of(k) for k in loop.present if k.endswith(rel_alive("orchestrator")) and k != own
+        )
+
+    def ready() -> bool:
+        if own in loop.present:
+            return True
+        if others() and not seen_other:
+            seen_other.append(time.monotonic())
+        return bool(seen_other) and time.monotonic() - seen_other[0] >= OTHER_RUN_GRACE_S
+
+    def in_view() -> str:
+        runs = others()
+        return (
+            f"the orchestrator of run {', '.join(map(repr, runs))} is in view: a wrong --run? "
+            "(formation run prints the id in each command it prints)"
+            if runs
+            else "no orchestrator of any run is in view"
+        )
+
+    def unseen() -> None:
+        raise JoinTimeout(
+            f"no orchestrator of run {keys.run_id!r} seen after {deadline_s:g} s "
+            f"(endpoints tried: {endpoints}); {in_view()}; start it with 'formation run', or "
+            "pass --scenario"
+        )
+
+    try:
+        loop.run_until(
+            ready, deadline_s, f"the orchestrator of run {keys.run_id}", on_timeout=unseen
+        )
+    finally:
+        loop.drop(look)
+    if own not in loop.present:
+        raise JoinTimeout(
+            f"no orchestrator of run {keys.run_id!r} in view after {OTHER_RUN_GRACE_S:g} s, but "
+            f"{in_view()} (endpoints: {endpoints})"
+        )
 
 
 HEARTBEAT_S = 0.1  # how often the world's and the recorder's loops say they run
