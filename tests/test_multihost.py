@@ -386,6 +386,8 @@ def run_across(
             assert "--join-timeout" in args and ("--wait-recorder" in args) == (
                 record is not None
             ), args
+            # complete: with --tls, the certificate this machine presents (issue 25)
+            assert ("--tls" in args) == ("--tls-host" in args), args
             manual.append(
                 subprocess.Popen(
                     h.exec(2, PY, "-m", "formation.agent", *args, *manual_extra),
@@ -492,7 +494,8 @@ def test_with_tls_and_auth_from_relative_paths_recorded_equals_the_reference(
     """docs/multi-host.md as written: ``--tls certs/`` and ``--auth auth.txt`` relative to where
     ``formation run`` is typed (they reach the SSH host as absolute paths, where the same files
     are: the namespaces share one file system), recorded, the hand-started followers started with
-    the printed commands (recorder endpoint and --wait-recorder included) plus --tls-host."""
+    the printed commands pasted as printed (recorder endpoint, --wait-recorder and, issue 25,
+    --tls-host h2 included)."""
     names = [a for i, addr in enumerate(hosts.addresses) for a in ("--host", f"h{i}={addr}")]
     proc = subprocess.run(
         [PY, "-m", "formation.cli", "certs", "certs/", *names],
@@ -508,7 +511,6 @@ def test_with_tls_and_auth_from_relative_paths_recorded_equals_the_reference(
         hosts,
         tmp_path,
         extra=("--tls", "certs/", "--auth", "auth.txt"),
-        manual_extra=("--tls-host", "h2"),
         record=tmp_path / "rec",
     )
     assert_equal_to_reference(traj, reference)
@@ -901,3 +903,106 @@ def test_a_silent_host_loses_its_followers_not_the_world(hosts, tmp_path):
         time.sleep(0.05)  # polls /proc with a deadline: watching other processes
     assert not processes_of(run_id), f"processes of {run_id} survived the run"
     print(f"\nh1 silent: the run exited 4 {took:.2f} s after its link went down: {line[:200]}")
+
+
+def wrong_password_python(directory: Path, bad: Path) -> str:
+    """An interpreter for machine h1b whose ``--auth`` file holds another password: the same
+    path as on h0 (the run passes it on absolute), another file there, as on a host whose copy
+    differs (the namespaces share one file system, so the test swaps the path instead)."""
+    path = os.environ.get("PYTHONPATH")
+    script = directory / f"python-bad-{uuid.uuid4().hex[:6]}"
+    script.write_text(
+        f"#!{PY} -S\n"
+        "import os, sys\n"
+        "args = sys.argv[1:]\n"
+        f"if '--auth' in args: args[args.index('--auth') + 1] = {str(bad)!r}\n"
+        + (f"os.environ['PYTHONPATH'] = {path!r}\n" if path else "")
+        + f"os.execv({PY!r}, [{PY!r}, *args])\n"
+    )
+    script.chmod(0o755)
+    return str(script)
+
+
+def test_refusals_and_wrong_run_ids_reach_the_user(hosts, tmp_path):
+    """Issue 25, in one run with a password (``--auth``): follower 5 on machine h1b (h1's
+    address) has another password (5 only connects: to the hubs and to its neighbours 3 and 4,
+    who refuse it too, and nobody depends on it to open a session), follower 4 is started by
+    hand on h2 with a wrong run id. Follower 4 exits 3 within seconds naming the run id it saw;
+    the run exits 3 at its join deadline, its line listing only the followers that never joined
+    (4 and 5, not the world nor the leader), follower 5 with its own words (refused there, its
+    password), the run's id for the hand-started one, and the refusals from h1's address."""
+    (tmp_path / "auth.txt").write_text("alice:correct-horse\n")
+    (tmp_path / "bad.txt").write_text("alice:wrong\n")
+    h1b = f'[hosts.machines.h1b]\naddress = "{hosts.addresses[1]}"\nuser = "root"\n'
+    bad = wrong_password_python(tmp_path, tmp_path / "bad.txt")
+    h1b += f'ssh_options = {{opts}}\npython = "{bad}"\n'
+    run_id = f"mh-{uuid.uuid4().hex[:8]}"
+    inv = inventory(
+        hosts, tmp_path / "hosts.toml", {"h1": (1, 2, 3), "h1b": (5,), "h2": (4,)}, machines=h1b
+    )
+    orch = subprocess.Popen(
+        hosts.exec(
+            0,
+            PY,
+            "-m",
+            "formation.cli",
+            "run",
+            "paper-example-1",
+            "--set",
+            "run.T=1",
+            "--hosts",
+            str(inv),
+            "--run-id",
+            run_id,
+            "--no-record",
+            "--auth",
+            "auth.txt",
+            "--join-timeout",
+            "25",
+        ),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
+    err = StderrLines(orch)
+    err.start()
+    by_hand = []
+    try:
+        commands = err.wait_for(
+            lambda lines: manual_commands(lines, (4,)), 60, "the command for follower 4"
+        )
+        args = list(commands[4])
+        args[args.index("--run") + 1] = "mh-wrong"
+        by_hand.append(
+            subprocess.Popen(
+                hosts.exec(2, PY, "-m", "formation.agent", *args),
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+                cwd=tmp_path,
+            )
+        )
+        started = time.monotonic()
+        _, wrong_err = by_hand[0].communicate(timeout=60)
+        wrong_took = time.monotonic() - started
+        orch.wait(timeout=120)
+        err.join(timeout=10)
+    finally:
+        for p in [orch, *by_hand]:
+            if p.poll() is None:
+                p.kill()
+                p.wait(timeout=10)
+    assert by_hand[0].returncode == 3, wrong_err
+    assert f"the orchestrator of run '{run_id}' is in view: a wrong --run?" in wrong_err, wrong_err
+    assert wrong_took < 20, f"the wrong run id took {wrong_took:.1f} s to be said: {wrong_err}"
+    assert orch.returncode == 3, err.text[-3000:]
+    line = next(ln for ln in err.text.splitlines() if "not joined after" in ln)
+    never = line.split("not joined after 25 s: ", 1)[1].split(" (endpoints tried")[0]
+    assert "world" not in never and "leader" not in never, line
+    assert f"agent 5 on h1b ({hosts.addresses[1]}) (it says: " in line, line
+    assert "refused there, likely: its password" in line, line
+    assert "agent 4 (started by hand)" in line and f"--run {run_id}" in line, line
+    assert "refused meanwhile (" in line and f"from {hosts.addresses[1]}" in line, line
+    assert "a password not in this run's --auth file" in line, line
+    print(f"\nwrong run id said in {wrong_took:.1f} s: {wrong_err.strip()[:200]}\n{line[:600]}")
