@@ -24,6 +24,8 @@ key (after ``formation/<run>/``)   publisher                       subscribers
                                    leader, followers,              orchestrator, recorder (each
                                    orchestrator, recorder          the peers it needs)
 ``scenario``                       orchestrator (a queryable)      world, leader, followers query it
+``failed/agent/<i>``               follower i started by hand,     orchestrator
+                                   giving up before it joined
 =================================  ==============================  =================================
 
 The recorder of a recorded run gets the lockstep keys (``world/to/<i>``, ``agent/<i>/out``,
@@ -130,9 +132,21 @@ PUBLISHES: dict[str, tuple[str, ...]] = {
 }
 
 
+def rel_failed(role: str, i: int | None = None) -> str:
+    """``failed/agent/<i>``: the line a follower started by hand says as it gives up before it
+    joined (UTF-8 text), so that the run ends at once with its words (``failed/**``: all)."""
+    return f"failed/{role}" + (f"/{i}" if i is not None else "")
+
+
 def follower_publishes(fid: int) -> tuple[str, ...]:
-    """What follower fid publishes: ``agent/<fid>/out`` and ``/nbr``, its bye, its token."""
-    return (f"agent/{fid}/**", rel_bye("agent", fid), rel_alive("agent", fid))
+    """What follower fid publishes: ``agent/<fid>/out`` and ``/nbr``, its bye, its token, its
+    failure."""
+    return (
+        f"agent/{fid}/**",
+        rel_bye("agent", fid),
+        rel_alive("agent", fid),
+        rel_failed("agent", fid),
+    )
 
 
 def any_run(rel: str) -> str:
@@ -237,6 +251,13 @@ class Keys:
 
     def bye(self, role: str, i: int | None = None) -> str:
         return self.at(rel_bye(role, i))
+
+    def failed(self, role: str, i: int | None = None) -> str:
+        return self.at(rel_failed(role, i))
+
+    @property
+    def failed_all(self) -> str:
+        return self.at(rel_failed("**"))
 
     @property
     def bye_all(self) -> str:

@@ -274,6 +274,7 @@ class Channels:
     faults: Any
     heartbeats: Any
     fault_done: Any
+    failed: Any = None  # followers started by hand that gave up (failed/agent/<i>)
     bye: Any = None
     builds: Any = None
 
@@ -292,6 +293,7 @@ def declare_channels(
         heartbeats=events.subscribe(session, keys.heartbeat_all, "heartbeat"),
         # Zenoh's defaults (DROP, no encoding), as this publisher always had
         fault_done=declare_publisher(session, keys.fault_done, drop=True, encoding=None),
+        failed=events.subscribe(session, keys.failed_all, "failed"),
     )
     if plan.recorded:
         channels.bye = declare_publisher(session, keys.bye("orchestrator"))

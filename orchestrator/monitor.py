@@ -168,6 +168,8 @@ class RunMonitor:
             self.ever_present |= self.present
         elif tag == "exit":
             self.exited[key] = int(payload)
+        elif tag == "failed":
+            self._hand_started_failed(key, payload.decode(errors="replace"))
         elif tag == "fault":
             self.on_fault(payload)
         elif tag in (REFUSED, ALLOWED, PLATFORM_ALLOWED, REPORTED):
@@ -403,7 +405,23 @@ class RunMonitor:
             flush=True,
         )
 
-    def _not_joined(self, timeout_s: float, expected: dict[str, str]) -> RunFailed:
+    def _hand_started_failed(self, key: str, line: str) -> None:
+        """A follower started by hand gave up before it joined and said why (``failed/agent/<i>``,
+        transport/runtime.py: ``say_failed``): the run ends at once with its words and who else
+        has not joined, instead of at its join deadline. Once joined, a follower's end is the
+        world's to judge; the run's own children are judged by their exits."""
+        fid = key.rpartition("/")[2]
+        name = f"agent {fid}"
+        if self.joined or self._child(name) is not None:
+            return
+        line = line if line.startswith("formation agent") else f"formation agent: {line}"
+        raise self._not_joined(
+            None, self.expected(), head=f"{name} (started by hand) gave up: {line}"
+        )
+
+    def _not_joined(
+        self, timeout_s: float | None, expected: dict[str, str], head: str | None = None
+    ) -> RunFailed:
         """The join deadline passed: who never joined (only those: a process whose token was
         seen has joined, even if Zenoh reported it gone and back meanwhile), where, what each
         said last (a follower refused by a hub says so at once: transport/diagnosis.py), who
@@ -430,9 +448,18 @@ class RunMonitor:
         if any(self._child(name) is None for name in never):  # started by hand
             gone += f"; this run's id is {self.keys.run_id}: a follower started by hand joins "
             gone += f"with --run {self.keys.run_id}, as in its printed command"
+        said = ", ".join(self._said(n) for n in never if head is None or n not in head)
+        first = (
+            f"not joined after {timeout_s:g} s: {said}"
+            if head is None
+            else f"{head}; not joined yet: {said or 'none'}"
+        )
         return RunFailed(
-            f"not joined after {timeout_s:g} s: {', '.join(self._said(n) for n in never)} "
-            f"(endpoints tried: {self.endpoints})" + gave_up + gone + self._refusals(never),
+            first
+            + f" (endpoints tried: {self.endpoints})"
+            + gave_up
+            + gone
+            + self._refusals(never),
             JoinTimeout.exit_code,
         )
 

@@ -476,4 +476,9 @@ def test_what_each_role_publishes_is_the_access_control_s_list() -> None:
         "recorder": ("heartbeat/recorder", "alive/recorder"),
         "leader": ("leader/**", "bye/leader", "alive/leader"),
     }
-    assert follower_publishes(3) == ("agent/3/**", "bye/agent/3", "alive/agent/3")
+    assert follower_publishes(3) == (
+        "agent/3/**",
+        "bye/agent/3",
+        "alive/agent/3",
+        "failed/agent/3",  # issue 25: a follower started by hand that gives up says so
+    )

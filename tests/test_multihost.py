@@ -926,11 +926,11 @@ def wrong_password_python(directory: Path, bad: Path) -> str:
 def test_refusals_and_wrong_run_ids_reach_the_user(hosts, tmp_path):
     """Issue 25, in one run with a password (``--auth``): follower 5 on machine h1b (h1's
     address) has another password (5 only connects: to the hubs and to its neighbours 3 and 4,
-    who refuse it too, and nobody depends on it to open a session), follower 4 is started by
-    hand on h2 with a wrong run id. Follower 4 exits 3 within seconds naming the run id it saw;
-    the run exits 3 at its join deadline, its line listing only the followers that never joined
-    (4 and 5, not the world nor the leader), follower 5 with its own words (refused there, its
-    password), the run's id for the hand-started one, and the refusals from h1's address."""
+    who refuse it too, and nobody depends on it to open a session); once its log says it was
+    refused, follower 4 is started by hand on h2 with a wrong run id. Follower 4 exits 3 within
+    seconds naming the run id it saw, and the run ends at once with its words (not at its join
+    deadline), and with who else never joined: follower 5 only (not the world nor the leader),
+    with its own words (refused there, its password), and the refusals from h1's address."""
     (tmp_path / "auth.txt").write_text("alice:correct-horse\n")
     (tmp_path / "bad.txt").write_text("alice:wrong\n")
     h1b = f'[hosts.machines.h1b]\naddress = "{hosts.addresses[1]}"\nuser = "root"\n'
@@ -972,6 +972,13 @@ def test_refusals_and_wrong_run_ids_reach_the_user(hosts, tmp_path):
         commands = err.wait_for(
             lambda lines: manual_commands(lines, (4,)), 60, "the command for follower 4"
         )
+        end = time.monotonic() + 60
+        while not any(
+            "gave no Zenoh session" in log.read_text(errors="replace")
+            for log in Path("/tmp").glob(f"formation-{run_id}-*/logs/agent-5.log")
+        ):
+            assert time.monotonic() < end and orch.poll() is None, f"follower 5: {err.text}"
+            time.sleep(0.1)  # polls a log file with a deadline
         args = list(commands[4])
         args[args.index("--run") + 1] = "mh-wrong"
         by_hand.append(
@@ -987,6 +994,7 @@ def test_refusals_and_wrong_run_ids_reach_the_user(hosts, tmp_path):
         _, wrong_err = by_hand[0].communicate(timeout=60)
         wrong_took = time.monotonic() - started
         orch.wait(timeout=120)
+        run_took = time.monotonic() - started
         err.join(timeout=10)
     finally:
         for p in [orch, *by_hand]:
@@ -997,12 +1005,16 @@ def test_refusals_and_wrong_run_ids_reach_the_user(hosts, tmp_path):
     assert f"the orchestrator of run '{run_id}' is in view: a wrong --run?" in wrong_err, wrong_err
     assert wrong_took < 20, f"the wrong run id took {wrong_took:.1f} s to be said: {wrong_err}"
     assert orch.returncode == 3, err.text[-3000:]
-    line = next(ln for ln in err.text.splitlines() if "not joined after" in ln)
-    never = line.split("not joined after 25 s: ", 1)[1].split(" (endpoints tried")[0]
-    assert "world" not in never and "leader" not in never, line
-    assert f"agent 5 on h1b ({hosts.addresses[1]}) (it says: " in line, line
-    assert "refused there, likely: its password" in line, line
-    assert "agent 4 (started by hand)" in line and f"--run {run_id}" in line, line
+    assert run_took < 20, f"the run ended {run_took:.1f} s after follower 4's start: {err.text}"
+    line = next(ln for ln in err.text.splitlines() if "agent 4 (started by hand) gave up" in ln)
+    assert f"the orchestrator of run '{run_id}' is in view: a wrong --run?" in line, line
+    never = line.split("; not joined yet: ", 1)[1].split(" (endpoints tried")[0]
+    assert "world" not in never and "leader" not in never and "agent 4" not in never, line
+    assert f"agent 5 on h1b ({hosts.addresses[1]}) (it says: " in never, line
+    assert "refused there, likely: its password" in never, line
     assert "refused meanwhile (" in line and f"from {hosts.addresses[1]}" in line, line
     assert "a password not in this run's --auth file" in line, line
-    print(f"\nwrong run id said in {wrong_took:.1f} s: {wrong_err.strip()[:200]}\n{line[:600]}")
+    print(
+        f"\nwrong run id said in {wrong_took:.1f} s, the run ended in {run_took:.1f} s: "
+        f"{line[:700]}"
+    )

@@ -158,10 +158,12 @@ def wait_for_orchestrator(loop: NodeLoop, keys: Keys, deadline_s: float, endpoin
     finally:
         loop.drop(look)
     if own not in loop.present:
-        raise JoinTimeout(
+        exc = JoinTimeout(
             f"no orchestrator of run {keys.run_id!r} in view after {OTHER_RUN_GRACE_S:g} s, but "
             f"{in_view()} (endpoints: {endpoints})"
         )
+        exc.runs_seen = tuple(others())  # type: ignore[attr-defined]  # say_failed tells them
+        raise exc
 
 
 HEARTBEAT_S = 0.1  # how often the world's and the recorder's loops say they run
@@ -269,12 +271,32 @@ def node_session(args: argparse.Namespace, role: str) -> Iterator[NodeContext]:
     install_stop_signals(loop.queue)
     with open_session(opts) as session:
         loop.session = session
-        loop.subscribe_liveliness(keys.alive_all)
-        scenario = obtain_scenario(session, keys, args, loop, opts.endpoints(), role)
         try:
-            yield NodeContext(args, session, keys, opts, loop, scenario)
-        finally:
-            loop.close()
+            loop.subscribe_liveliness(keys.alive_all)
+            scenario = obtain_scenario(session, keys, args, loop, opts.endpoints(), role)
+            try:
+                yield NodeContext(args, session, keys, opts, loop, scenario)
+            finally:
+                loop.close()
+        except (JoinTimeout, VersionRefused, UserError) as exc:
+            if role == "agent" and not args.die_with_parent:
+                say_failed(session, keys, getattr(args, "fid", None), exc)
+            raise
+
+
+def say_failed(session: zenoh.Session, keys: Keys, fid: int | None, exc: Exception) -> None:
+    """A follower started by hand gives up: its line to its run's orchestrator (``failed/agent/
+    <i>``), and to the run of each orchestrator it saw instead (a wrong --run), so that the run
+    ends at once with its words rather than at its join deadline (the run's own children need
+    not: their exits are seen). Best effort: the process exits with its line either way."""
+    if fid is None:
+        return
+    line = str(exc).encode()
+    for run in dict.fromkeys([keys.run_id, *getattr(exc, "runs_seen", ())]):
+        try:
+            session.put(Keys(run).failed("agent", fid), line)
+        except Exception:  # noqa: BLE001, S110  the process is failing anyway
+            pass
 
 
 def node_main(
