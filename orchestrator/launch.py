@@ -82,7 +82,12 @@ class Launcher:
         remote children of a host then share it (``spawn`` waits for it). ``tag`` (the run id)
         names its control socket's directory."""
         for host in hosts:
-            if host is not None and not host.local and host.name not in self.masters:
+            if (
+                host is not None
+                and not host.local
+                and not host.manual  # its followers are started by hand: no ssh there
+                and host.name not in self.masters
+            ):
                 self.masters[host.name] = SshMaster(host, self.python, self.log_dir, tag)
 
     def spawn(

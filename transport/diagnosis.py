@@ -8,12 +8,56 @@ from __future__ import annotations
 import socket
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from formation.transport.options import ZenohOptions
+
+
+def holds_connection(endpoint: str) -> bool:
+    """Whether this process holds an established TCP connection to the endpoint (its own
+    sockets, /proc/self/fd, in /proc/self/net/tcp and tcp6): a session that Zenoh opened keeps
+    one; one refused is closed by the other side at each attempt. True where /proc says
+    nothing (no claim)."""
+    import os
+
+    rest = endpoint.partition("/")[2].partition("#")[0]
+    host, _, port = rest.rpartition(":")
+    try:
+        fds = os.listdir("/proc/self/fd")
+    except OSError:
+        return True
+    inodes = set()
+    for fd in fds:
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:  # closed meanwhile (Zenoh's threads open and close sockets)
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    addresses = {host.strip("[]")}
+    try:
+        addresses |= {str(info[4][0]) for info in socket.getaddrinfo(host.strip("[]"), None)}
+    except OSError:
+        pass
+    seen = False
+    for table in ("/proc/self/net/tcp", "/proc/self/net/tcp6"):
+        try:
+            rows = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        seen = True
+        for row in rows:
+            fields = row.split()
+            if len(fields) < 10 or fields[3] != "01" or fields[9] not in inodes:  # ESTABLISHED
+                continue
+            address, _, hex_port = fields[2].rpartition(":")
+            if int(hex_port, 16) == int(port) and _hex_address(address) in addresses:
+                return True
+    return not seen
 
 
 def tcp_answers(endpoint: str, timeout_s: float = 1.0) -> bool:
@@ -45,17 +89,28 @@ class EndpointWatch:
 
     def _run(self) -> None:
         interval = 0.2
-        while self.pending and not self._stop.wait(interval):
+        since: dict[str, float] = {}  # endpoint -> when it first answered
+        told = False
+        while not self._stop.wait(interval):
             for ep in list(self.pending):
                 if tcp_answers(ep):
                     self.pending.remove(ep)
                     self.answered.append(ep)
+                    since[ep] = time.monotonic()
             interval = min(interval * 2, 1.0)
-        # Every endpoint answers and still no session (the watch runs until zenoh.open returns):
-        # a refusal, said now, while Zenoh retries until the join deadline: the run's own deadline
-        # may end this process before it could say so at its end.
-        if self.on_refused is not None and not self._stop.wait(REFUSED_AFTER_S):
-            self.on_refused(list(self.answered))
+            if told or self.on_refused is None:
+                if not self.pending:
+                    return
+                continue
+            # An endpoint that answers TCP, and that this process holds no connection to
+            # REFUSED_AFTER_S later, while Zenoh still tries (the watch runs until zenoh.open
+            # returns): it refused the session. Said now: the run's own deadline may end this
+            # process before it could say so at its end.
+            due = [ep for ep, t in since.items() if time.monotonic() - t >= REFUSED_AFTER_S]
+            refused = [ep for ep in due if not holds_connection(ep)]
+            if refused:
+                self.on_refused(refused)
+                told = True
 
     def stop(self) -> list[str]:
         """Stop probing; the endpoints that answered."""
@@ -64,7 +119,7 @@ class EndpointWatch:
         return list(self.answered)
 
 
-REFUSED_AFTER_S = 3.0  # every endpoint answers TCP, and no session this long after: refused
+REFUSED_AFTER_S = 3.0  # an endpoint answers TCP, and holds no connection of ours this long after
 
 
 def credentials(opts: ZenohOptions) -> str:
