@@ -518,7 +518,9 @@ class RunMonitor:
 
     def _world_failed(self) -> NoReturn:
         code = self.exited["world"]
-        detail = " | ".join(self.world.last_lines(2)) or "(no output)"
+        # its verdict, not the close that a silent peer made slow after it (transport/session.py)
+        said = [ln for ln in self.world.last_lines(3) if "closing the Zenoh session" not in ln]
+        detail = " | ".join(said[-2:]) or "(no output)"
         own = f"the world exited with code {code}: {detail}"
         for child in self.launcher.children:
             exit_code = self.exited.get(child.name)
