@@ -32,8 +32,9 @@ from formation.transport.events import EventQueue, JoinTimeout, track_liveliness
 from formation.transport.runtime import heartbeat_deadline
 
 Progress = Callable[[int, int], None]
-# Zenoh's own bound on a session's close ("close operation timed out!"): a world whose links
-# include one to a host gone silent closes that slowly (seen here: 5-7 s after its last beat)
+# Zenoh's own bound on a session's close ("close operation timed out!"), the most a finished
+# world's close takes (transport/session.py bounds it to the lease; a world whose links include
+# one to a host gone silent closes that slowly)
 ZENOH_CLOSE_S = 10.0
 OLDER_GRACE_S = 2.0  # how long a refused older build has to exit, so the run can name it
 # what a hub checks, when the run does not say (run_credentials)
