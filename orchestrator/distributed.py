@@ -283,7 +283,8 @@ def declare_channels(
         alive=events.subscribe_liveliness(session, keys.alive_all, "alive"),  # with history
         progress=events.subscribe(session, keys.world_progress, "progress"),
         faults=events.subscribe(session, keys.fault_request, "fault"),
-        heartbeats=events.subscribe(session, keys.heartbeat_all, "heartbeat"),
+        # stamped: silence is judged by arrival, not by when the monitor handles it
+        heartbeats=events.subscribe(session, keys.heartbeat_all, "heartbeat", stamp=True),
         # Zenoh's defaults (DROP, no encoding), as this publisher always had
         fault_done=declare_publisher(session, keys.fault_done, drop=True, encoding=None),
     )

@@ -326,8 +326,13 @@ class RunMonitor:
             self._world_failed()
 
     def silent_for(self, role: str, since: float) -> float:
-        """How long ``role`` has sent no heartbeat (counted from ``since`` at the most)."""
+        """How long ``role`` has sent no heartbeat (counted from ``since`` at the most), by when
+        its latest heartbeat arrived, handled or still queued: a monitor busy elsewhere (a slow
+        callback, a loaded machine) does not make a beating world silent."""
         at = max(self.heartbeat_at.get(role, (since, -1))[0], since)
+        arrived = self.events.arrived_at(self.keys.heartbeat(role))
+        if arrived is not None:
+            at = max(at, arrived)
         if self.pauses.continued_at is not None:  # its own pause is no silence of theirs
             at = max(at, self.pauses.continued_at)
         return time.monotonic() - at

@@ -146,3 +146,76 @@ def test_a_pause_longer_than_half_the_lease_shapes_the_failure_line(tmp_path: Pa
     assert line.startswith("this orchestrator was stopped for 3.0 s before tick 0"), line
     assert "the Zenoh lease is 2 s" in line and line.endswith("the world: x"), line
     assert paused.value.exit_code == 1
+
+
+class FakeClock:
+    """``time.monotonic`` for the monitor and the event queue, moved by hand."""
+
+    def __init__(self, now: float) -> None:
+        self.now = now
+
+    def monotonic(self) -> float:
+        return self.now
+
+
+class FakeSample:
+    """What a Zenoh callback gets: the key and the payload."""
+
+    def __init__(self, key: str, payload: bytes) -> None:
+        self.key_expr = key
+        self.payload = self
+
+        def to_bytes() -> bytes:
+            return payload
+
+        self.to_bytes = to_bytes
+
+
+def test_a_heartbeat_handled_late_is_no_freeze_and_a_real_silence_is(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Silence is judged by when a heartbeat arrived (stamped where it is queued), not by when the
+    monitor, busy elsewhere, handles it."""
+    from types import SimpleNamespace
+
+    from formation.contract.errors import RunFailed
+    from formation.contract.keys import Keys
+    from formation.contract.messages.control import Heartbeat
+    from formation.contract.scenario import load_scenario
+    from formation.orchestrator import monitor as monitor_module
+    from formation.orchestrator.launch import Launcher
+    from formation.orchestrator.monitor import RunMonitor
+    from formation.transport import events as events_module
+    from formation.transport.events import EventQueue
+    from formation.transport.runtime import heartbeat_deadline
+
+    clock = FakeClock(1000.0)
+    monkeypatch.setattr(monitor_module, "time", clock)
+    monkeypatch.setattr(events_module, "time", clock)
+    keys, scenario, events = Keys("x"), load_scenario("paper-example-1"), EventQueue()
+    world = SimpleNamespace(popen=SimpleNamespace(pid=2**22 + 12345), host=None, where="here")
+    monitor = RunMonitor(
+        events,
+        keys,
+        scenario,
+        Launcher(tmp_path, on_exit=lambda c, code: None),
+        world,  # type: ignore[arg-type]  # only its pid, host and where are read
+        endpoints="tcp/127.0.0.1:1",
+        listen=(),
+        on_fault=lambda payload: None,
+    )
+    deadline = heartbeat_deadline(scenario.run.loss_deadline_s)
+    arrive = events.callback("heartbeat", stamp=True)
+    since = clock.now
+    # the monitor is busy for twice the deadline while the world beats every 0.1 s
+    for seq in range(int(2 * deadline / 0.1)):
+        clock.now += 0.1
+        beat = Heartbeat(seq, seq, "world").encode()
+        arrive(FakeSample(keys.heartbeat("world"), beat))  # type: ignore[arg-type]
+    assert monitor.silent_for("world", since) < 0.2
+    monitor.check_heartbeats(since)  # no freeze: the beats came in time, handled late
+    while (item := events.get(0.0)) is not None:
+        monitor.handle(item)
+    clock.now += deadline + 0.1  # a real silence
+    with pytest.raises(RunFailed, match=r"sent no heartbeat for \d+\.\d s"):
+        monitor.check_heartbeats(since)

@@ -39,18 +39,33 @@ class EventQueue:
     Zenoh callbacks only push (tag, key, payload bytes) and return: no decoding and never a
     close or undeclare inside a callback (docs/architecture.md, Zenoh pitfall 4). ``get`` always
     has a deadline.
+
+    A subscription with ``stamp`` also notes, per key, when its latest sample arrived
+    (``arrived_at``): the orchestrator judges a heartbeat's silence by when it came, not by when
+    its own loop got round to it (orchestrator/monitor.py, ``RunMonitor.silent_for``).
     """
 
     def __init__(self) -> None:
         self._q: queue.SimpleQueue[Item] = queue.SimpleQueue()
+        self._arrived: dict[str, float] = {}  # key -> time.monotonic() of its latest sample
 
-    def callback(self, tag: str) -> Callable[[zenoh.Sample], None]:
-        q = self._q
+    def callback(self, tag: str, stamp: bool = False) -> Callable[[zenoh.Sample], None]:
+        q, arrived = self._q, self._arrived
 
         def on_sample(sample: zenoh.Sample) -> None:
             q.put((tag, str(sample.key_expr), sample.payload.to_bytes()))
 
-        return on_sample
+        def on_stamped_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            arrived[key] = time.monotonic()
+            q.put((tag, key, sample.payload.to_bytes()))
+
+        return on_stamped_sample if stamp else on_sample
+
+    def arrived_at(self, key: str) -> float | None:
+        """When the latest sample on ``key`` of a ``stamp`` subscription arrived (handled or
+        still queued), or None."""
+        return self._arrived.get(key)
 
     def liveliness_callback(self, tag: str) -> Callable[[zenoh.Sample], None]:
         q = self._q
@@ -62,10 +77,16 @@ class EventQueue:
         return on_sample
 
     def subscribe(
-        self, session: zenoh.Session, key_expr: str, tag: str, hot: bool = False
+        self,
+        session: zenoh.Session,
+        key_expr: str,
+        tag: str,
+        hot: bool = False,
+        stamp: bool = False,
     ) -> zenoh.Subscriber:
-        """A callback subscriber (``hot`` means nothing here: every sample is pushed)."""
-        return declare_subscriber(session, key_expr, self.callback(tag))
+        """A callback subscriber (``hot`` means nothing here: every sample is pushed; ``stamp``:
+        note each key's arrival times, :meth:`arrived_at`)."""
+        return declare_subscriber(session, key_expr, self.callback(tag, stamp))
 
     def subscribe_liveliness(
         self, session: zenoh.Session, key_expr: str, tag: str
