@@ -16,7 +16,13 @@ from pathlib import Path
 
 import pytest
 
-from formation.world.saturation import PRESSURE_FILE, CpuPressure, Saturation, stall_us
+from formation.world.saturation import (
+    PRESSURE_FILE,
+    CpuPressure,
+    Saturation,
+    TickWindows,
+    stall_us,
+)
 from tests.helpers import FORMATION, no_orphans  # noqa: F401  (autouse)
 
 PSI = (
@@ -49,6 +55,36 @@ def test_recorded_ticks_are_classified_by_their_share_of_stall() -> None:
     }
     line = s.warning()
     assert line is not None and line.startswith("3 of 5 network drops came at ticks")
+
+
+@pytest.mark.fast
+def test_the_pressure_is_read_once_a_tick_in_back_to_back_windows() -> None:
+    """K ticks take K + 1 readings (the first tick's start, then each tick's end), and each
+    tick's figures are the differences of consecutive readings."""
+    clock = iter([0.0, 0.010, 0.060, 0.080])  # s: the start, then the end of ticks 0, 1, 2
+    stall = iter([5.0, 5.001, 5.046, 5.057])  # the host's stall so far, s
+    reads: list[float] = []
+
+    def read() -> float:
+        reads.append(next(stall))
+        return reads[-1]
+
+    windows, s = TickWindows(read, lambda: next(clock)), Saturation()
+    flags = []
+    for drops in (0, 3, 0):
+        windows.start()  # every tick's begin: a reading before the first only
+        wall, stalled = windows.end()
+        flags.append(s.tick(wall, stalled, drops))
+    assert len(reads) == 4
+    assert flags == [False, True, True]
+    assert s.as_dict() == {
+        "cpu_saturated_ticks": 2,
+        "cpu_measured_ticks": 3,
+        "cpu_max_stall_share": 0.9,
+        "network_drops_while_saturated": 3,
+    }
+    unmeasured = TickWindows(lambda: None, iter([0.0, 0.01]).__next__)
+    assert unmeasured.end()[1] is None  # no PSI: no stall figure
 
 
 @pytest.mark.fast

@@ -24,7 +24,7 @@ from formation.transport.events import JoinTimeout
 from formation.transport.node import NodeLoop, PeerLeft
 from formation.transport.runtime import HEARTBEAT_S
 from formation.world.node import AgentLost, PathFailed, RoleLost, Send, WorldNode
-from formation.world.saturation import CpuPressure, Saturation
+from formation.world.saturation import CpuPressure, Saturation, TickWindows
 from formation.world.tick import run_ticks
 
 PROG = "formation world"
@@ -61,8 +61,7 @@ class LockstepWorld(WorldNode):
         # each tick's wall time and the host's CPU stall within it (world/saturation.py)
         self.pressure = CpuPressure()
         self.saturation = Saturation()
-        # (time.monotonic(), the host's CPU stall so far, s)
-        self.tick_started: tuple[float, float | None] = (0.0, None)
+        self.windows = TickWindows(self.pressure.stall_s)  # one reading a tick
 
     def begin_tick(self, k: int) -> None:
         if self.pace:  # recording (--live): tick k waits until start + k * pace; no number changes
@@ -70,7 +69,7 @@ class LockstepWorld(WorldNode):
                 time.sleep(min(ahead, HEARTBEAT_S))
                 self.loop.fire_timers()  # the heartbeat goes on while the world paces
         now = time.monotonic()
-        self.tick_started = (now, self.pressure.stall_s())
+        self.windows.start()  # the run's first tick only
         if now - self.last_progress >= 0.1:
             self.last_progress = now
             self.send(
@@ -91,13 +90,8 @@ class LockstepWorld(WorldNode):
             "every active follower's out and the leader's next state",
             on_timeout=lambda: self.missed_deadline(deadline),
         )
-        t0, stall0 = self.tick_started
-        stall1 = self.pressure.stall_s()
-        self.saturation.tick(
-            time.monotonic() - t0,
-            None if stall0 is None or stall1 is None else stall1 - stall0,
-            self.tick_network_drops,
-        )
+        wall, stall = self.windows.end()
+        self.saturation.tick(wall, stall, self.tick_network_drops)
 
     def counters(self) -> dict[str, object]:
         return {**super().counters(), **self.saturation.as_dict()}

@@ -11,12 +11,17 @@ may be late data from starved processes, not the network.
 
 The classifier (:class:`Saturation`) is pure: it takes each tick's wall time, stall time and
 network drops, so recorded timings test it without a machine to starve. Reading the pressure
-(:class:`CpuPressure`) costs one ``pread`` a tick on a file kept open.
+(:class:`CpuPressure`) costs one ``pread`` a tick on a file kept open: :class:`TickWindows`
+reads it once a tick, at the tick's end, and each tick's window runs from the previous reading
+to this one (the first from the run's first tick's start), so the windows are back to back and
+every stall of the run falls in exactly one tick.
 """
 
 from __future__ import annotations
 
 import os
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 PRESSURE_FILE = "/proc/pressure/cpu"
@@ -62,6 +67,33 @@ class CpuPressure:
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
+
+
+class TickWindows:
+    """Each tick's wall time and the host's CPU stall within it, from one reading a tick.
+
+    ``start()`` before the first tick takes the first reading (later calls do nothing);
+    ``end()`` at each tick's end takes the next and returns (wall s, stall s or None) since the
+    one before. ``read`` is :meth:`CpuPressure.stall_s` (a fake in the tests)."""
+
+    def __init__(
+        self, read: Callable[[], float | None], clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        self.read = read
+        self.clock = clock
+        self.last: tuple[float, float | None] | None = None  # (clock, stall so far)
+
+    def start(self) -> None:
+        if self.last is None:
+            self.last = (self.clock(), self.read())
+
+    def end(self) -> tuple[float, float | None]:
+        self.start()
+        assert self.last is not None
+        t0, stall0 = self.last
+        now, stall1 = self.clock(), self.read()
+        self.last = (now, stall1)
+        return now - t0, None if stall0 is None or stall1 is None else stall1 - stall0
 
 
 @dataclass
