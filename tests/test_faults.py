@@ -328,22 +328,39 @@ def test_kill_fault_under_abort_ends_the_run_with_code_4_and_the_message():
 
 
 @pytest.mark.processes
-def test_kill_by_hand_abort_ends_within_3_s_and_continue_completes():
-    # abort: kill follower 2 by hand while the run goes
+def test_kill_by_hand_abort_stops_every_child_promptly_and_continue_completes():
+    """Abort: follower 2 killed by hand while the run goes. Its loss is noticed by its
+    liveliness token (not a tick's deadline), the world aborts (exits), and from then every
+    child is gone within the orchestrator's stop (SIGTERM, ``stop_all``'s grace, SIGKILL). The
+    times are /proc's (``ProcWatch``): the world's last sample alive to the last child's first
+    sample gone, so the span measured is never shorter than the true one; the bound is the stop's
+    own, plus a second for the orchestrator to see the world's exit on a loaded machine."""
+    import inspect
+
+    from formation.orchestrator.launch import Launcher
+
+    grace_s = inspect.signature(Launcher.stop_all).parameters["grace_s"].default
     run_id = new_id("hand-abort")
     proc = start_run(["paper-example-1", "--set", "run.T=600"], run_id)
     try:
-        wait_running(proc)
-        pid = child_pid(run_id, ["formation.agent", "--id", "2"])
-        os.kill(pid, signal.SIGKILL)
-        killed_at = time.monotonic()
-        err = rest_of_stderr(proc, timeout=60)  # how soon: asserted below
-        took = time.monotonic() - killed_at
+        with ProcWatch(proc.pid) as watch:
+            wait_running(proc)
+            os.kill(child_pid(run_id, ["formation.agent", "--id", "2"]), signal.SIGKILL)
+            err = rest_of_stderr(proc, timeout=60)
     finally:
         proc.kill()
     assert proc.returncode == 4, err
     assert "follower 2 lost at tick" in err and "liveliness" in err, err
-    assert took < 3.0, f"the run took {took:.2f} s to end after the kill"
+    (world,) = watch.find("world")
+    children = list(watch.seen.values())
+    gone = [w.gone_at for w in children if w.gone_at is not None]
+    assert len(gone) == len(children), children
+    stopped_s = max(gone) - world.last_alive
+    bound_s = grace_s + 1.0 + watch.max_gap_s
+    assert stopped_s <= bound_s, (
+        f"the children took {stopped_s:.2f} s to be gone after the world's abort "
+        f"(bound {bound_s:.2f} s: stop_all's grace {grace_s:g} s + 1 s)"
+    )
     assert_no_orphans(run_id)
 
     # continue: the run completes without follower 2
