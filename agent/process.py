@@ -17,14 +17,16 @@ import time
 from collections.abc import Callable, Sequence
 
 from formation.agent.core import AgentCore
+from formation.contract.accept import KEY, Conflict, Gate, accept
 from formation.contract.errors import UserError
-from formation.contract.keys import Keys, rel_agent_out
+from formation.contract.keys import Keys, rel_agent_out, relative_key
 from formation.contract.messages.control import Bye, Event
 from formation.contract.messages.lockstep import (
     Inbox,
     NbrData,
     decode_inbox,
     decode_nbr,
+    encode_conflict,
     encode_hello,
     encode_nbr,
     encode_out,
@@ -91,6 +93,14 @@ class AgentNode:
     the node's one timer (None: disarm), which calls :meth:`on_timer`; ``sees(j)`` says whether
     neighbour j's token is in view (its subscription to this follower's data has reached here);
     ``alive_keys`` maps each neighbour's liveliness key to its id.
+
+    Every inbox and every neighbour's datum passes :func:`contract.accept.accept` first, with
+    the key it came on (``keys``: the run's; None: a run id of its own, for a caller without
+    Zenoh): the inbox of exactly the tick to compute, a neighbour's data of that tick or the next
+    (or, over a delayed link, up to ``max_delay`` ticks before, and one tick more: a datum whose
+    link was down may come after its tick). Two different messages for one (sender, tick) are a
+    conflict: with emulated links the node tells the world, which stops the run, and steps no
+    further; with network links it is counted and listed in its bye (``conflicts``).
     """
 
     def __init__(
@@ -102,6 +112,7 @@ class AgentNode:
         stall_after_s: float = 1.0,
         schedule: Callable[[float | None], None] | None = None,
         sees: Callable[[int], bool] | None = None,
+        keys: Keys | None = None,
     ) -> None:
         self.core = core
         self.publish = publish
@@ -130,6 +141,53 @@ class AgentNode:
         self.gone: set[int] = set()  # neighbours whose token vanished (and did not come back)
         self.inbox_at = 0.0  # time.monotonic() when the current inbox came
         self.lateness: dict[int, list[float]] = {}  # j -> [count, max s, sum s] after the inbox
+        self.keys = keys if keys is not None else Keys("local")
+        self.conflicts: list[tuple[str, int]] = []  # (relative key, tick) of every conflict
+        self._gates(core)
+
+    def _gates(self, core: AgentCore) -> None:
+        """The accept gates of its inputs (``contract/accept.py``): the inbox, each neighbour."""
+        keys, fid, dim, drop = self.keys, core.fid, core.dim, self.drops.drop
+        self.inbox_key = keys.world_to(fid)
+        links = len(self.neighbours)
+        self.inbox_gate: Gate[Inbox] = Gate(
+            {self.inbox_key: "world"},
+            lambda payload: _inbox_of(decode_inbox(payload, dim), links),
+            lambda box, _payload: (None, box.k, _inbox_content(box), False),
+            drop,
+            on_conflict=self.on_conflict,
+        )
+        radio = core.radio
+        behind = radio.max_delay + 1  # a datum whose link was down may come after its tick
+        self.nbr_keys = {j: keys.agent_nbr(j) for j in self.neighbours}
+        self.nbr_gates: dict[int, Gate[NbrData]] = {
+            j: Gate(
+                {key: j},
+                lambda payload: decode_nbr(payload, dim),
+                lambda m, _payload: (m.src, m.k, (m.p, m.v, m.p0hat, m.v0hat), m.again),
+                drop,
+                behind=behind,
+                ahead=1,
+                memory=behind + 32,
+                late=lambda j, k: (j, k) in radio.given_up,
+                on_conflict=self.on_conflict,
+            )
+            for j, key in self.nbr_keys.items()
+        }
+
+    def on_conflict(self, conflict: Conflict) -> None:
+        """Two different messages for one (sender, tick) came in (``contract/accept.py``)."""
+        rel = relative_key(self.keys, conflict.key) or conflict.key
+        self.conflicts.append((rel, conflict.tick))
+        if self.link_timeout_s is not None or self.stalled:
+            return  # network links: counted, and listed in the bye (the row flags it)
+        # emulated links: a deterministic run cannot go on; the world stops it naming both
+        c = self.core
+        tick = -1 if c.tick is None else c.tick
+        self.stalled = True
+        self.publish(
+            encode_conflict(tick, self._next(), c.fid, c.p0hat, c.v0hat, rel, conflict.tick)
+        )
 
     def hello(self) -> None:
         c = self.core
@@ -140,17 +198,12 @@ class AgentNode:
         self.seq += 1
         return self.seq - 1
 
-    def on_inbox(self, payload: bytes) -> None:
-        try:
-            inbox = decode_inbox(payload, self.core.dim)
-        except MessageError as exc:
-            self.drops.drop(exc.cause)
-            return
-        if self.core.tick is not None and inbox.k != self.core.tick:
-            self.drops.drop("tick")
-            return
-        if len(inbox.links) != len(self.neighbours):
-            self.drops.drop("malformed")  # one link state per graph neighbour, or it is not ours
+    def on_inbox(self, payload: bytes, key: str | None = None) -> None:
+        """The world's inbox, on ``key`` (None: the expected one)."""
+        inbox = accept(
+            self.inbox_gate, self.inbox_key if key is None else key, payload, self.core.tick
+        )
+        if inbox is None:
             return
         self.started = True
         self.inbox_at = time.monotonic()
@@ -172,12 +225,15 @@ class AgentNode:
             )
         self.step_if_ready()
 
-    def on_nbr(self, key_id: int | None, payload: bytes) -> None:
-        """Neighbour ``key_id``'s data (the id of the key it came on)."""
-        try:
-            msg = decode_nbr(payload, self.core.dim)
-        except MessageError as exc:
-            self.drops.drop(exc.cause)
+    def on_nbr(self, key_id: int | None, payload: bytes, key: str | None = None) -> None:
+        """Neighbour ``key_id``'s data (the neighbour whose subscription it came through), on
+        ``key`` (None: that neighbour's key)."""
+        gate = self.nbr_gates.get(key_id) if key_id is not None else None
+        if key_id is None or gate is None:
+            self.drops.drop(KEY)  # no subscription of this node's takes it
+            return
+        msg = accept(gate, self.nbr_keys[key_id] if key is None else key, payload, self.core.tick)
+        if msg is None:
             return
         cause = self.core.radio.receive(key_id, msg, self.core.tick)
         if cause is not None:
@@ -332,7 +388,10 @@ class AgentNode:
         if who is not None and not alive:
             self.step_if_ready()  # a neighbour it waited for is gone
 
-    def on_event(self, payload: bytes) -> None:
+    def on_event(self, payload: bytes, key: str | None = None) -> None:
+        if key is not None and key != self.keys.events:
+            self.drops.drop(KEY)  # a put on a key expression that only matches the events'
+            return
         try:
             event = Event.decode(payload)
         except MessageError as exc:
@@ -395,10 +454,11 @@ def run_follower(args: argparse.Namespace) -> int:
             run.loss_deadline_s / 2.0,
             lambda delay: timer.disarm() if delay is None else timer.arm(delay),
             lambda j: alive_of[j] in loop.present,
+            keys,
         )
         node.alive_keys = {key: j for j, key in alive_of.items()}
-        loop.on(inbox_tag, lambda _key, payload: node.on_inbox(payload))
-        loop.on(event_tag, lambda _key, payload: node.on_event(payload))
+        loop.on(inbox_tag, lambda key, payload: node.on_inbox(payload, key))
+        loop.on(event_tag, lambda key, payload: node.on_event(payload, key))
         for j, tag in zip(
             neighbours, nbr_tags, strict=False
         ):  # one subscription per neighbour key: its id is the tag's
@@ -439,6 +499,7 @@ def run_follower(args: argparse.Namespace) -> int:
                     "unheard": dict(sorted(radio.unheard.items())),
                     "network_from": {str(j): n for j, n in sorted(radio.network_from.items())},
                     "late_ms": node.lateness_ms(),
+                    "conflicts": [list(c) for c in node.conflicts],
                 },
             ).encode()
         )
@@ -446,9 +507,33 @@ def run_follower(args: argparse.Namespace) -> int:
     return code
 
 
+def _inbox_of(inbox: Inbox, links: int) -> Inbox:
+    """An inbox with one link state per graph neighbour, or it is not this follower's."""
+    if len(inbox.links) != links:
+        raise MessageError("malformed", f"{len(inbox.links)} link states, expected {links}")
+    return inbox
+
+
+def _inbox_content(box: Inbox) -> tuple[object, ...]:
+    """What two inboxes of one tick must share to be the same (all but the message number)."""
+    return (
+        box.p,
+        box.v,
+        box.ca_rows,
+        box.leader,
+        box.links,
+        box.delayed,
+        box.true_p,
+        box.true_v,
+        box.noise_p,
+        box.noise_v,
+        box.rejoined,
+    )
+
+
 def _nbr_handler(node: AgentNode, j: int) -> Callable[[str, bytes], None]:
     """The handler of neighbour j's data (one closure per neighbour: j is bound here)."""
-    return lambda _key, payload: node.on_nbr(j, payload)
+    return lambda key, payload: node.on_nbr(j, payload, key)
 
 
 def subscribe_inputs(

@@ -48,7 +48,7 @@ from formation.leader.core import LeaderCore
 from formation.leader.process import LeaderNode
 from formation.simulation.reference import simulate_reference
 from formation.world.core import WorldCore
-from formation.world.node import WorldNode
+from formation.world.node import Conflicting, WorldNode
 from formation.world.tick import close_tick, open_tick, run_ticks
 from tests.helpers import assert_same_trajectory
 
@@ -174,15 +174,15 @@ def test_agent_answers_an_inbox_with_the_cores_output(ex1: Scenario) -> None:
         (lambda sc: _inbox_payload(sc, 1, type=OUT), "malformed"),
         (lambda sc: _inbox_payload(sc, 1, k="0"), "malformed"),
         (lambda sc: _inbox_payload(sc, 1, p=[1.0]), "malformed"),
-        (lambda sc: _inbox_payload(sc, 1, v=[float("nan"), 0.0]), "malformed"),
+        (lambda sc: _inbox_payload(sc, 1, v=[float("nan"), 0.0]), "nonfinite"),
         (lambda sc: _inbox_payload(sc, 1, ca=[[2.0, 1.0]]), "malformed"),
         (lambda sc: _inbox_payload(sc, 1, ln=[0]), "malformed"),  # one link state per neighbour
         (lambda sc: _inbox_payload(sc, 1, ln=[0, 7]), "malformed"),
         (lambda sc: _inbox_payload(sc, 1, tp=[0.0, 0.0]), "malformed"),  # tp without tv
         (lambda sc: _inbox_payload(sc, 1, ca="rows"), "malformed"),
         (lambda sc: _inbox_payload(sc, 1, ld=[1.0, 2.0, 3.0]), "malformed"),
-        (lambda sc: _inbox_payload(sc, 1, k=5), "tick"),
-        (lambda sc: _inbox_payload(sc, 1, k=-1), "tick"),
+        (lambda sc: _inbox_payload(sc, 1, k=5), "early"),
+        (lambda sc: _inbox_payload(sc, 1, k=-1), "stale"),
     ],
     ids=[
         "garbage",
@@ -216,13 +216,13 @@ def test_agent_drops_and_counts_a_bad_inbox(ex1: Scenario, payload_of: Any, caus
     assert len(sent) == 1 and node.core.tick == 1
 
 
-def test_agent_drops_a_repeated_inbox_as_a_wrong_tick(ex1: Scenario) -> None:
+def test_agent_drops_a_repeated_inbox_as_a_duplicate(ex1: Scenario) -> None:
     node, sent = _agent(ex1, 2)
     payload = _inbox_payload(ex1, 2)
     node.on_inbox(payload)
     _fed(node, ex1, 2)
     node.on_inbox(payload)
-    assert len(sent) == 1 and node.drops.as_dict() == {"tick": 1}
+    assert len(sent) == 1 and node.drops.as_dict() == {"duplicate": 1}
 
 
 @pytest.mark.parametrize("name", ["end", "abort"])
@@ -316,9 +316,9 @@ def test_data_on_a_neighbours_key_from_another_sender_never_reaches_the_law(ex1:
     node.on_nbr(2, _nbr(ex1, 2, 0, 1e6, src=5))
     node.on_nbr(4, _nbr(ex1, 4, 0, 1e6))
     node.on_nbr(None, _nbr(ex1, 2, 0, 1e6))  # a key that is not agent/<j>/nbr
-    assert node.drops.as_dict() == {"sender": 4} and sent == []
+    assert node.drops.as_dict() == {"key": 2, "sender": 2} and sent == []
     node.on_nbr(2, _nbr(ex1, 2, 2, 1e6))  # beyond the next tick
-    assert node.drops.as_dict() == {"sender": 4, "tick": 1}
+    assert node.drops.as_dict() == {"key": 2, "sender": 2, "early": 1}
     _fed(node, ex1, 1)
     node.drops.by_cause.clear()
     clean, clean_sent = _agent(ex1, 1)
@@ -564,11 +564,11 @@ def test_world_start_tick_sends_the_clock_then_one_inbox_per_follower(ex1: Scena
         (
             99,
             lambda sc: _out(sc, 99, 0),
-            "sender",
-        ),  # a well-formed out from a follower not in the run
-        (0, lambda sc: _out(sc, 0, 0), "sender"),
+            "key",
+        ),  # a well-formed out from a follower not in the run (on a key nobody expects)
+        (0, lambda sc: _out(sc, 0, 0), "key"),
         (2, lambda sc: _out(sc, 2, 0, src=3), "sender"),  # src disagrees with the key
-        (None, lambda sc: _out(sc, 2, 0), "sender"),  # a key that is not agent/<i>/out
+        (None, lambda sc: _out(sc, 2, 0), "key"),  # a key that is not agent/<i>/out
         (2, lambda sc: _with(_out(sc, 2, 0), src="2"), "malformed"),
         (2, lambda sc: _with(_out(sc, 2, 0), src=True), "malformed"),
         (2, lambda sc: b"\xc1\xc1\xc1", "undecodable"),
@@ -576,10 +576,10 @@ def test_world_start_tick_sends_the_clock_then_one_inbox_per_follower(ex1: Scena
         (2, lambda sc: _with(_out(sc, 2, 0), p=[0.0]), "malformed"),  # its data of tick 1, short
         (2, lambda sc: _with(_out(sc, 2, 0), nw=["3"]), "malformed"),
         (2, lambda sc: _with(_out(sc, 2, 0), u=[0.0, 0.0, 0.0]), "malformed"),
-        (2, lambda sc: _with(_out(sc, 2, 0), u=[float("inf"), 0.0]), "malformed"),
+        (2, lambda sc: _with(_out(sc, 2, 0), u=[float("inf"), 0.0]), "nonfinite"),
         (2, lambda sc: _with(_out(sc, 2, 0), type=INBOX), "malformed"),
-        (2, lambda sc: _out(sc, 2, 1), "tick"),
-        (2, lambda sc: _out(sc, 2, -1), "tick"),
+        (2, lambda sc: _out(sc, 2, 1), "early"),
+        (2, lambda sc: _out(sc, 2, -1), "stale"),
         (2, lambda sc: _hello(sc, 2), "duplicate"),  # a second process claiming active follower 2
     ],
     ids=[
@@ -621,13 +621,29 @@ def test_world_drops_a_second_hello_before_the_run_starts(ex1: Scenario) -> None
     assert node.drops.as_dict() == {"tick": 2} and node.hellos == {1}
 
 
-def test_world_keeps_the_first_out_of_a_tick_and_drops_a_duplicate(ex1: Scenario) -> None:
+def test_world_drops_a_repeated_out_and_stops_on_a_different_one(ex1: Scenario) -> None:
+    """The same out again (another seq) is a duplicate; a different one for the same tick is a
+    conflict, never first come, first served: with emulated links it stops the run naming the
+    key and the tick."""
     node, _ = _joined_world(ex1)
     _start_tick(node)
     node.on_out(2, _out(ex1, 2, 0, u=1.0))
-    node.on_out(2, _out(ex1, 2, 0, u=-1.0))
+    node.on_out(2, _with(_out(ex1, 2, 0, u=1.0), seq=7))
     assert node.drops.as_dict() == {"duplicate": 1}
+    with pytest.raises(Conflicting, match=r"two different messages on agent/2/out for tick 0"):
+        node.on_out(2, _out(ex1, 2, 0, u=-1.0))
+    assert node.drops.as_dict() == {"conflict": 1, "duplicate": 1}
     assert node.outs[2].u == [1.0, 1.0]
+
+
+def test_world_counts_and_lists_a_conflict_with_network_links() -> None:
+    sc = load_scenario("paper-example-1", ["run.T=1", "run.links=network"])
+    node, _ = _joined_world(sc)
+    _start_tick(node)
+    node.on_out(2, _out(sc, 2, 0, u=1.0))
+    node.on_out(2, _out(sc, 2, 0, u=-1.0))
+    assert node.drops.as_dict() == {"conflict": 1} and node.outs[2].u == [1.0, 1.0]
+    assert node.counters()["conflicts"] == [{"receiver": "world", "key": "agent/2/out", "tick": 0}]
 
 
 def test_world_waits_for_every_out_and_the_leaders_next_state(ex1: Scenario) -> None:
@@ -645,17 +661,18 @@ def test_world_waits_for_every_out_and_the_leaders_next_state(ex1: Scenario) -> 
     node.on_leader(encode_leader(1, 1, [(lead.p0, lead.v0, lead.u0_prev)]))
     node.on_leader(encode_leader(1, 2, [(lead.p0, lead.v0, lead.u0_prev)]))  # again
     assert node.tick_complete
-    assert node.drops.as_dict() == {"tick": 2, "undecodable": 1}
+    assert node.drops.as_dict() == {"duplicate": 1, "early": 1, "undecodable": 1}
     _finish_tick(node)
     assert node.core.k == 1 and node.outs == {}
 
 
 def test_world_sums_the_counters_of_every_bye(ex1: Scenario) -> None:
     node, _ = _joined_world(ex1)
-    node.on_out(None, b"junk")
-    node.on_bye("formation/r/bye/agent/3", Bye(9, 0, 3, {"dropped": {"undecodable": 2}}).encode())
-    node.on_bye("formation/r/bye/leader", Bye(9, 0, "leader", {"dropped": {"tick": 1}}).encode())
-    node.on_bye("formation/r/bye/agent/4", b"junk")
+    node.on_out(1, b"junk")
+    bye = node.keys.bye
+    node.on_bye(bye("agent", 3), Bye(9, 0, 3, {"dropped": {"undecodable": 2}}).encode())
+    node.on_bye(bye("leader"), Bye(9, 0, "leader", {"dropped": {"tick": 1}}).encode())
+    node.on_bye(bye("agent", 4), b"junk")
     c = node.counters()
     assert c["messages_dropped"] == 5
     assert c["messages_dropped_by_cause"] == {"tick": 1, "undecodable": 4}
@@ -797,14 +814,24 @@ def test_fake_lockstep_does_not_depend_on_arrival_order() -> None:
     assert_same_trajectory(world.traj, simulate_reference(sc))
 
 
-@pytest.mark.parametrize("field,value", [("u", ["1.0", 2.0]), ("u", [True, 1.0]), ("p0hat", [1.0])])
-def test_out_with_non_numbers_is_dropped(field, value):
+@pytest.mark.parametrize(
+    "field,value,cause",
+    [
+        ("u", ["1.0", 2.0], "malformed"),
+        ("u", [True, 1.0], "bool"),
+        ("u", [1, 1.0], "int"),
+        ("u", [2**64 - 1, 1.0], "uint64"),
+        ("u", [float("nan"), 1.0], "nonfinite"),
+        ("p0hat", [1.0], "malformed"),
+    ],
+)
+def test_out_with_non_numbers_is_dropped(field, value, cause):
     import msgpack
 
     good = encode_out(0, 0, 1, np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2))
     obj = msgpack.unpackb(good)
     obj[field] = value
-    with pytest.raises(MessageError, match="malformed"):
+    with pytest.raises(MessageError, match=f"^{cause}:"):
         decode_out(msgpack.packb(obj), 2)
 
 

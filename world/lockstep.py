@@ -23,7 +23,7 @@ from formation.contract.trajectory_stream import STREAM_FILE, TrajectoryStream
 from formation.transport.events import JoinTimeout
 from formation.transport.node import NodeLoop, PeerLeft
 from formation.transport.runtime import HEARTBEAT_S
-from formation.world.node import AgentLost, PathFailed, RoleLost, Send, WorldNode
+from formation.world.node import AgentLost, Conflicting, PathFailed, RoleLost, Send, WorldNode
 from formation.world.saturation import CpuPressure, Saturation, TickWindows
 from formation.world.tick import run_ticks
 
@@ -50,7 +50,7 @@ class LockstepWorld(WorldNode):
             scenario.dim,
             scenario.topology.edges,
         )
-        super().__init__(scenario, send, self.stream)
+        super().__init__(scenario, send, self.stream, keys)
         self.loop = loop
         self.keys = keys
         self.args = args
@@ -181,6 +181,17 @@ def run_lockstep(node: LockstepWorld, endpoints: str) -> int:
                 senders=tuple(exc.senders),
                 cause=str(exc),
             ).encode(),
+        )
+        print(f"{PROG}: {exc}; stopping", file=sys.stderr, flush=True)
+        return 1
+    except Conflicting as exc:
+        node.aborted = str(exc)
+        if node.publish_state:  # recording
+            node.send_state(node.core.k)
+        node.send(
+            "event",
+            0,
+            Event(node.core.k, node._seq("event"), "abort", cause=str(exc)).encode(),
         )
         print(f"{PROG}: {exc}; stopping", file=sys.stderr, flush=True)
         return 1

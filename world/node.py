@@ -10,19 +10,25 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from formation.contract.accept import KEY, Conflict, Gate, accept
 from formation.contract.keys import (
     EVENTS,
     FAULT_REQUEST,
+    LEADER_STATE,
     WORLD_CLOCK,
     WORLD_PROGRESS,
     WORLD_RELAY,
     WORLD_STATE,
+    Keys,
     rel_world_to,
+    relative_key,
 )
 from formation.contract.messages.control import Bye, Event, Fault, FaultDone
 from formation.contract.messages.lockstep import (
     CLOCK_EVERY,
+    CONFLICT,
     HELLO,
+    LEADER_AHEAD,
     STALL,
     Clock,
     Inbox,
@@ -34,6 +40,7 @@ from formation.contract.messages.lockstep import (
 )
 from formation.contract.messages.recording import WorldState
 from formation.contract.messages.wire import MessageError
+from formation.contract.radio import LINKS_EMULATED
 from formation.contract.scenario import Scenario
 from formation.contract.trajectory import Trajectory, TrajectorySink
 from formation.transport.runtime import DropCounter
@@ -67,12 +74,39 @@ class PathFailed(Exception):
         )
 
 
+class Conflicting(Exception):
+    """Two different messages for one (sender, tick) reached a process of a run with emulated
+    links: a forgery, or a second process publishing as the sender (docs/architecture.md,
+    "Threat model"). A deterministic run cannot tell which one is true: it stops (exit 1)."""
+
+    def __init__(self, receiver: str, key: str, tick: int, at: int) -> None:
+        self.receiver, self.key, self.tick = receiver, key, tick
+        super().__init__(
+            f"tick {at}: {receiver} got two different messages on {key} for tick {tick} (a "
+            "forged message, or a second process publishing as its sender: with emulated links "
+            'a conflict stops the run; docs/architecture.md, "Threat model")'
+        )
+
+
 class RoleLost(Exception):
     """The leader or the orchestrator left: the run cannot go on (exit 1)."""
 
     def __init__(self, role: str, tick: int, cause: str = "its process is gone") -> None:
         self.role, self.tick = role, tick
         super().__init__(f"the {role} left at tick {tick} ({cause})")
+
+
+def _out_ident(msg: Out, _payload: bytes) -> tuple[int, int | None, tuple[Any, ...], bool]:
+    """What the world's gate reads of an out: a hello or a conflict has no tick window (a hello
+    is checked by :meth:`WorldNode.on_hello`, a conflict stops the run whatever its tick); two
+    outs are the same when all but their message number is."""
+    k = None if msg.type in (HELLO, CONFLICT) else msg.k
+    return msg.src, k, (msg.type, msg.u, msg.p0hat, msg.v0hat, msg.p, msg.v, msg.unheard), False
+
+
+def _leader_content(states: list[LeaderState]) -> tuple[Any, ...]:
+    """A leader batch as two batches that are the same share it (all but the message number)."""
+    return tuple((s.k, s.p0, s.v0, s.u0_prev) for s in states)
 
 
 class WorldNode(TickSteps):
@@ -86,7 +120,13 @@ class WorldNode(TickSteps):
     ``contract.trajectory_stream.TrajectoryStream``, ``world/lockstep.py``).
     """
 
-    def __init__(self, scenario: Scenario, send: Send, traj: TrajectorySink | None = None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        send: Send,
+        traj: TrajectorySink | None = None,
+        keys: Keys | None = None,
+    ) -> None:
         self.scenario = scenario
         self.core = WorldCore(scenario)
         self.n = scenario.n
@@ -126,6 +166,34 @@ class WorldNode(TickSteps):
         # recording: publish world/state of every tick (off: nothing on the hot path but a test)
         self.publish_state = False
         self.state_sent = -1  # the last tick whose state went out
+        # what it accepts of the followers and the leader, on which keys (contract/accept.py);
+        # a conflict stops a run with emulated links, and is listed with network links
+        self.keys = keys if keys is not None else Keys("local")
+        self.emulated = scenario.run.links == LINKS_EMULATED
+        self.conflicts: list[dict[str, Any]] = []
+        dim = self.dim
+        self.out_keys = {i: self.keys.agent_out(i) for i in scenario.ids}
+        self.out_gate: Gate[Out] = Gate(
+            {key: i for i, key in self.out_keys.items()},
+            lambda payload: decode_out(payload, dim),
+            _out_ident,
+            self.drops.drop,
+            on_conflict=self.on_conflict,
+        )
+        self.leader_key = self.keys.at(LEADER_STATE)
+        self.leader_gate: Gate[list[LeaderState]] = Gate(
+            {self.leader_key: "leader"},
+            lambda payload: decode_leader(payload, dim),
+            lambda states, _payload: (None, states[0].k, _leader_content(states), False),
+            self.drops.drop,
+            memory=4 * LEADER_AHEAD,
+            on_conflict=self.on_conflict,
+        )
+        self.bye_keys = {
+            self.keys.bye(role, i)
+            for role, i in [("leader", None), ("orchestrator", None), ("recorder", None)]
+            + [("agent", i) for i in scenario.ids]
+        }
 
     def _seq(self, stream: str) -> int:
         n = self.seq.get(stream, 0)
@@ -182,24 +250,24 @@ class WorldNode(TickSteps):
 
     # ---- messages in -----------------------------------------------------------------------
 
-    def on_out(self, key_id: int | None, payload: bytes) -> None:
-        try:
-            msg = decode_out(payload, self.dim)
-        except MessageError as exc:
-            self.drops.drop(exc.cause)
-            return
-        if key_id is None or msg.src != key_id or not 1 <= msg.src <= self.n:
-            self.drops.drop("sender")
+    def on_out(self, key_id: int | None, payload: bytes, key: str | None = None) -> None:
+        """Follower ``key_id``'s out, hello, stall or conflict, on ``key`` (None: its key)."""
+        if key is None:
+            key = self.out_keys.get(key_id, "") if key_id is not None else ""
+        msg = accept(self.out_gate, key, payload, self.core.k)
+        if msg is None:
             return
         if msg.type == HELLO:
             self.on_hello(msg)
             return
-        if msg.k != self.core.k or msg.src not in self.expected:
-            self.drops.drop("tick")
+        if msg.type == CONFLICT:
+            raise Conflicting(f"follower {msg.src}", msg.key, msg.conflict_tick, self.core.k)
+        if msg.src not in self.expected:
+            self.drops.drop("tick")  # a lost follower's
             return
         if msg.type == STALL:
             raise PathFailed(msg.src, msg.unheard, msg.k, msg.waited)
-        if msg.src in self.outs:
+        if msg.src in self.outs:  # (a second message of the tick is the gate's conflict)
             self.drops.drop("duplicate")
             return
         self.outs[msg.src] = msg
@@ -221,27 +289,37 @@ class WorldNode(TickSteps):
         else:
             self.pending_rejoin[fid] = msg
 
-    def on_leader(self, payload: bytes) -> None:
+    def on_conflict(self, conflict: Conflict) -> None:
+        """Two different messages for one (sender, tick) came in (``contract/accept.py``)."""
+        rel = relative_key(self.keys, conflict.key) or conflict.key
+        if self.emulated:
+            raise Conflicting("the world", rel, conflict.tick, self.core.k)
+        self.conflicts.append({"receiver": "world", "key": rel, "tick": conflict.tick})
+
+    def on_leader(self, payload: bytes, key: str | None = None) -> None:
         """A batch of the leader's states: it must start at the first tick not held yet."""
-        try:
-            states = decode_leader(payload, self.dim)
-        except MessageError as exc:
-            self.drops.drop(exc.cause)
-            return
-        if states[0].k != self.leader_next:
-            self.drops.drop("tick")
+        states = accept(
+            self.leader_gate, self.leader_key if key is None else key, payload, self.leader_next
+        )
+        if states is None:
             return
         for state in states:
             self.leader[state.k] = state
         self.leader_next = states[-1].k + 1
 
-    def on_fault_done(self, payload: bytes) -> None:
+    def on_fault_done(self, payload: bytes, key: str | None = None) -> None:
+        if key is not None and key != self.keys.fault_done:
+            self.drops.drop(KEY)
+            return
         try:
             self.fault_done.append(FaultDone.decode(payload))
         except MessageError as exc:
             self.drops.drop(exc.cause)
 
     def on_bye(self, key: str, payload: bytes) -> None:
+        if key not in self.bye_keys:
+            self.drops.drop(KEY)  # e.g. a put on bye/** itself
+            return
         try:
             msg = Bye.decode(payload)
         except MessageError as exc:
@@ -402,6 +480,24 @@ class WorldNode(TickSteps):
                     out[f"{j}->{i}"] = {"after_inbox": cell[0], "max": cell[1], "mean": cell[2]}
         return dict(sorted(out.items(), key=lambda kv: tuple(int(x) for x in kv[0].split("->"))))
 
+    def all_conflicts(self) -> list[dict[str, Any]]:
+        """Every conflict of the run (network links; with emulated links the first one stopped
+        it): the world's, and each follower's as its bye lists them."""
+        out = list(self.conflicts)
+        for who, counters in sorted(self.byes.items()):
+            listed = counters.get("conflicts")
+            if not isinstance(listed, list):
+                continue
+            for item in listed:
+                if (
+                    isinstance(item, list)
+                    and len(item) == 2
+                    and isinstance(item[0], str)
+                    and type(item[1]) is int
+                ):
+                    out.append({"receiver": who, "key": item[0], "tick": item[1]})
+        return out
+
     def counters(self) -> dict[str, Any]:
         dropped: dict[str, int] = dict(self.drops.as_dict())
         unheard: dict[str, int] = {}
@@ -421,6 +517,8 @@ class WorldNode(TickSteps):
             "network_drops": {f"{j}->{i}": n for (i, j), n in sorted(self.network_drops.items())},
             # per path: the data that came after the inbox of their tick, how late (ms)
             "neighbour_lateness_ms": self.lateness(),
+            # network links: two different messages for one (sender, tick), where they came in
+            "conflicts": self.all_conflicts(),
             "byes": sorted(self.byes),
             "events": self.events,
         }

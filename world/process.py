@@ -120,16 +120,16 @@ def run_world(args: argparse.Namespace) -> int:
 
         def on_out(key: str, payload: bytes) -> None:
             outlets.copy(key, payload)  # recording
-            node.on_out(keys.parse_agent_out(key), payload)
+            node.on_out(None, payload, key)  # the key must be exactly one of agent/<i>/out
 
         def on_leader(key: str, payload: bytes) -> None:
             outlets.copy(key, payload)  # recording
-            node.on_leader(payload)
+            node.on_leader(payload, key)
 
         out_tag = loop.subscribe(keys.agent_out_all, on_out, hot=True)
         leader_tag = loop.subscribe(keys.leader_state, on_leader, hot=True)
         loop.subscribe(keys.bye_all, lambda key, payload: node.on_bye(key, payload))
-        loop.subscribe(keys.fault_done, lambda _key, payload: node.on_fault_done(payload))
+        loop.subscribe(keys.fault_done, lambda key, payload: node.on_fault_done(payload, key))
         outlets = Outlets(session, keys, scenario.ids, args)
         bye_pub = declare_publisher(session, keys.bye("world"))  # recording
         node = outlets.node = LockstepWorld(scenario, outlets.send, loop, keys, args)

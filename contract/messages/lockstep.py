@@ -2,8 +2,9 @@
 leader (``docs/architecture.md``, "One tick").
 
 * ``inbox`` (world -> follower i, ``world/to/<i>``): what is i's own for tick k;
-* ``out``, ``hello``, ``stall`` (follower i -> world, ``agent/<i>/out``): u_i(k) and its data of
-  tick k+1; its estimates at the tick it (re)joins; a neighbour's data that never came;
+* ``out``, ``hello``, ``stall``, ``conflict`` (follower i -> world, ``agent/<i>/out``): u_i(k)
+  and its data of tick k+1; its estimates at the tick it (re)joins; a neighbour's data that never
+  came; two different messages for one (sender, tick) (``contract/accept.py``);
 * ``nbr`` (follower j -> its graph neighbours, ``agent/<j>/nbr``): its data of a tick;
 * ``leader`` (leader -> world, ``leader/state``): its states of ticks k, k+1, ...;
 * ``clock`` (world -> leader, ``world/clock``): tick k has started.
@@ -33,6 +34,7 @@ from formation.contract.messages.wire import (
     follower_ids,
     follower_src,
     header,
+    integer,
     optional_vec,
     pack,
     rows,
@@ -61,6 +63,8 @@ OUT = "out"  # follower i -> world: u_i(k) and its data of tick k+1 (estimates, 
 NBR = "nbr"  # follower j -> its graph neighbours: its data of tick k (p, v, p0hat, v0hat)
 STALL = "stall"  # follower i -> world (emulated links): a neighbour's data never came; stop the run
 HELLO = "hello"  # follower i -> world: its estimates at the tick it (re)joins
+# follower i -> world (emulated links): two different messages for one (sender, tick) came in
+CONFLICT = "conflict"
 LEADER = "leader"  # leader -> world: p0, v0 of ticks k, k+1, ... and the u0 applied before each
 CLOCK = "clock"  # world -> leader: tick k has started (every CLOCK_EVERY ticks: send what is due)
 
@@ -204,7 +208,9 @@ class Out:
     A HELLO has no ``u`` (nor ``p``, ``v``) and carries the estimates for the tick the follower
     (re)joins at. A STALL (emulated links) says which neighbours' data of tick k never came
     (``unheard``) after how long it waited for them (``waited``, seconds): the world stops the
-    run naming those paths.
+    run naming those paths. A CONFLICT (emulated links) says that two different messages came
+    for one (sender, tick): on ``key`` (relative to the run's prefix, e.g. ``agent/2/nbr``) for
+    tick ``conflict_tick``; the world stops the run naming them.
     """
 
     type: str
@@ -219,6 +225,8 @@ class Out:
     unheard: tuple[int, ...] = ()
     gone: tuple[int, ...] = ()
     waited: float = 0.0
+    key: str = ""
+    conflict_tick: int = -1
 
 
 def encode_out(
@@ -279,7 +287,22 @@ def encode_stall(
     )
 
 
-_OUT_TYPES = (OUT, HELLO, STALL)
+def encode_conflict(
+    k: int, seq: int, src: int, p0hat: AnyVector, v0hat: AnyVector, key: str, tick: int
+) -> bytes:
+    """Two different messages on ``key`` (relative) for ``tick``: the run must stop."""
+    return pack(
+        {
+            **header(CONFLICT, k, seq, src),
+            "p0hat": as_list(p0hat),
+            "v0hat": as_list(v0hat),
+            "key": key,
+            "ck": tick,
+        }
+    )
+
+
+_OUT_TYPES = (OUT, HELLO, STALL, CONFLICT)
 
 
 def decode_out(payload: bytes, dim: int) -> Out:
@@ -310,7 +333,16 @@ def decode_out(payload: bytes, dim: int) -> Out:
         vec(obj, "v0hat", dim),
         unheard=follower_ids(obj, "nw"),
         waited=_waited(obj) if kind == STALL else 0.0,
+        key=_text(obj, "key") if kind == CONFLICT else "",
+        conflict_tick=integer(obj, "ck") if kind == CONFLICT else -1,
     )
+
+
+def _text(obj: dict[str, Any], name: str) -> str:
+    value = obj.get(name)
+    if not isinstance(value, str):
+        raise MessageError("malformed", f"field {name!r} is not a string")
+    return value
 
 
 def _waited(obj: dict[str, Any]) -> float:

@@ -16,7 +16,6 @@ byes are the same) and refused by ``formation replay --verify`` (``LOG_VERSIONS`
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -117,26 +116,38 @@ def sender(obj: dict[str, Any]) -> str | int:
 # ---- numbers --------------------------------------------------------------------------------
 
 
+# The causes of a number that is not a finite float64 (the law takes only those: an int, even a
+# small one, is not what any sender of the run puts on the wire, and a msgpack uint64 such as
+# 2**64 - 1 would pass float() as 1.8e19).
+CAUSE_BOOL = "bool"  # a msgpack true/false where a number should be
+CAUSE_INT = "int"  # a msgpack integer (int64 range)
+CAUSE_UINT64 = "uint64"  # a msgpack integer beyond int64: only a uint64 encodes one
+CAUSE_NONFINITE = "nonfinite"  # a float64 NaN, inf or -inf
+NUMBER_CAUSES = (CAUSE_BOOL, CAUSE_INT, CAUSE_UINT64, CAUSE_NONFINITE)
+_INT64_MAX = 2**63 - 1
+
+
+def number_cause(x: Any) -> str:
+    """Why ``x`` (an item of a decoded vector) is not a finite float64: one of NUMBER_CAUSES, or
+    ``malformed`` for anything that is not a number at all."""
+    if type(x) is bool:
+        return CAUSE_BOOL
+    if type(x) is int:
+        return CAUSE_UINT64 if x > _INT64_MAX else CAUSE_INT
+    if type(x) is float:
+        return CAUSE_NONFINITE
+    return "malformed"
+
+
 def finite_floats(value: list[Any], name: str) -> list[float]:
-    """The items of a decoded list as floats, or MessageError (booleans, strings, NaN, inf)."""
+    """The items of a decoded list, all finite float64s, or MessageError by cause: ``bool``,
+    ``int``, ``uint64``, ``nonfinite`` (NaN, inf), ``malformed`` (strings, lists, None...)."""
     for x in value:
-        # Fast path: msgpack float64s, all finite (x - x is 0.0 only for a finite x).
+        # msgpack float64s only (not int, not bool), all finite (x - x is 0.0 only for a finite x)
         if type(x) is not float or x - x != 0.0:
-            break
-    else:
-        return value
-    out = []
-    for x in value:
-        if isinstance(x, bool) or not isinstance(x, (int, float)):
-            raise MessageError("malformed", f"field {name!r} holds non-numbers")
-        try:
-            f = float(x)
-        except OverflowError:
-            raise MessageError("malformed", f"field {name!r} is not finite") from None
-        if not math.isfinite(f):
-            raise MessageError("malformed", f"field {name!r} is not finite")
-        out.append(f)
-    return out
+            cause = number_cause(x)
+            raise MessageError(cause, f"field {name!r} holds a {cause} where a float64 should be")
+    return value
 
 
 def vec(obj: dict[str, Any], name: str, dim: int) -> list[float]:
