@@ -94,6 +94,7 @@ RUN_KEYS = (
     "network_drops_while_saturated",
     "cpu_saturation_warning",
     "neighbour_lateness_ms",
+    "conflicts",
 )
 _SATURATION_KEYS = (
     "cpu_saturated_ticks",
@@ -481,6 +482,9 @@ def run_values(scenario: Scenario, run_id: str, info: dict[str, Any]) -> dict[st
         "cpu_saturation_warning": saturation_warning(info),
         # network links: per path "j->i", the data that came after i's inbox, how late (ms)
         "neighbour_lateness_ms": info.get("neighbour_lateness_ms", {}),
+        # network links: two different messages for one (sender, tick), where each came in (with
+        # emulated links the first stops the run: docs/architecture.md, "Threat model")
+        "conflicts": info.get("conflicts", []),
     }
     if "recording" in info:  # recording: where, and whether every message made it
         for key in (
