@@ -35,6 +35,19 @@ def tls_names(tls_dir: str) -> list[str]:
     )
 
 
+# Zenoh's access-control messages (zenoh 1.10, ``AclMessage``): those that publish, which a host
+# may send only on its own keys, and the others, allowed on every key.
+PUBLISHING = ("put", "delete", "liveliness_token")
+OTHERS = (
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+)
+
+
 def publish_acl(
     placement: Placement,
     home: str,
@@ -44,41 +57,80 @@ def publish_acl(
     """A Zenoh access-control policy for the hubs of a TLS run (JSON5 of ``access_control``): a
     peer presenting host NAME's certificate (its CN) may publish (put, delete, liveliness token)
     only the keys of the processes that run on NAME: follower j's only from j's host, the
-    leader's only from the leader's, the world's, the orchestrator's and the recorder's only from
-    the orchestrator's host (``home``, unrestricted). The keys of a follower started by hand may
-    come from any host of the run (the inventory's, or one with a bundle in --tls DIR): the run
-    does not know where a person starts it. Every other message, and every other certificate,
-    is allowed (the CA signs only the run's hosts). Zenoh applies a deny over any allow, so each
-    host gets one rule listing what it may not publish."""
+    leader's only from the leader's; the orchestrator's host (``home``) publishes anything (the
+    world, the orchestrator and the recorder run there). The keys of a follower started by hand
+    may come from any host of the run (the inventory's, or one with a bundle in --tls DIR): the
+    run does not know where a person starts it. Every other message (subscribing, querying,
+    replying, liveliness subscriptions) is allowed from every host of the run, and everything
+    towards them (egress); a certificate of no host of the run is denied everything.
+
+    Why an allow list with ``default_permission = "deny"``, not deny rules: Zenoh matches a
+    message's key expression against a rule's only when the rule's *includes* it (zenoh's
+    ``policy_decision_point``: ``nodes_including``). A deny of ``formation/*/agent/2/nbr`` does
+    not include a put on ``formation/<run>/agent/*/nbr``, ``.../agent/$*2/nbr`` or
+    ``formation/<run>/**``, which all reach a subscriber of agent/2/nbr. An allow of
+    ``formation/*/agent/1/**`` includes none of them either: so a host may put only key
+    expressions that lie within its own keys, and any wildcard that intersects another host's
+    keys is denied (docs/multi-host.md, "TLS")."""
     hosts = sorted({*names, *placement.machines} - {home})
-    rules, subjects, policies = [], [], []
+    if not hosts:  # one host only: nothing to tell apart
+        return None
+    rules: list[dict[str, object]] = [
+        {
+            "id": "anything-from-home",
+            "permission": "allow",
+            "flows": ["ingress", "egress"],
+            "messages": [*PUBLISHING, *OTHERS],
+            "key_exprs": ["**"],
+        },
+        {
+            "id": "anything-to-the-run",
+            "permission": "allow",
+            "flows": ["egress"],
+            "messages": [*PUBLISHING, *OTHERS],
+            "key_exprs": ["**"],
+        },
+        {
+            "id": "no-publishing-from-the-run",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": list(OTHERS),
+            "key_exprs": ["**"],
+        },
+    ]
+    subjects: list[dict[str, object]] = [{"id": f"host-{home}", "cert_common_names": [home]}]
+    policies: list[dict[str, object]] = [
+        {"id": f"policy-{home}", "rules": ["anything-from-home"], "subjects": [f"host-{home}"]}
+    ]
     for name in hosts:
         own = {
             fid for fid in followers if placement.used and placement.host_name("agent", fid) == name
         }
         own |= set(placement.manual)  # started by hand: wherever a person starts them
-        denied = [k for fid in followers if fid not in own for k in follower_publishes(fid)]
-        for role, keys in PUBLISHES.items():
-            if not (role == "leader" and placement.used and placement.inventory.leader == name):
-                denied += keys
-        rule = f"not-of-{name}"
-        rules.append(
-            {
-                "id": rule,
-                "permission": "deny",
-                "flows": ["ingress"],
-                "messages": ["put", "delete", "liveliness_token"],
-                "key_exprs": [f"formation/*/{k}" for k in denied],
-            }
-        )
+        allowed = [k for fid in sorted(own) for k in follower_publishes(fid)]
+        if placement.used and placement.inventory.leader == name:
+            allowed += PUBLISHES["leader"]
+        rule = f"own-keys-of-{name}"
+        names_rules = ["anything-to-the-run", "no-publishing-from-the-run"]
+        if allowed:
+            rules.append(
+                {
+                    "id": rule,
+                    "permission": "allow",
+                    "flows": ["ingress"],
+                    "messages": list(PUBLISHING),
+                    "key_exprs": [f"formation/*/{k}" for k in allowed],
+                }
+            )
+            names_rules.append(rule)
         subjects.append({"id": f"host-{name}", "cert_common_names": [name]})
-        policies.append({"id": f"policy-{name}", "rules": [rule], "subjects": [f"host-{name}"]})
-    if not hosts:  # one host only: nothing to tell apart
-        return None
+        policies.append(
+            {"id": f"policy-{name}", "rules": names_rules, "subjects": [f"host-{name}"]}
+        )
     return json.dumps(
         {
             "enabled": True,
-            "default_permission": "allow",
+            "default_permission": "deny",
             "rules": rules,
             "subjects": subjects,
             "policies": policies,

@@ -1,0 +1,307 @@
+"""Hostile peer sessions on 127.0.0.1 against a real run (docs/architecture.md, "Threat
+model"; docs/multi-host.md, "TLS"). The unit tests of the accept function are
+tests/test_accept.py.
+
+* Without TLS a stranger links to follower 1's neighbour listener and puts wildcards, numbers
+  that are not float64, ticks out of the window: every one is dropped by cause and the
+  trajectory is the reference's, bit for bit. A well-formed forgery for follower 1's current
+  tick is a conflict: the run (emulated links) stops naming the key and the tick; with network
+  links it is counted and flagged in the row.
+* With ``--tls`` a host of the run that runs none of the followers puts each wildcard form that
+  intersects follower 2's keys on both hubs and on follower 1's listener: Zenoh's access control
+  denies every one (nothing reaches any process, the trajectory is the reference's); with the
+  access control of before (deny rules), the same puts reach follower 1's subscriptions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import queue
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import pytest
+
+from formation.contract.errors import RunFailed
+from formation.contract.keys import PUBLISHES, Keys, follower_publishes
+from formation.contract.messages.lockstep import decode_nbr, encode_nbr
+from formation.contract.messages.wire import pack
+from formation.orchestrator import run, simulate
+from formation.orchestrator.certs import make_certs
+from formation.orchestrator.placement import Placement
+from formation.orchestrator.recording import RecordOptions
+from formation.transport.options import ZenohOptions
+from formation.transport.session import declare_publisher, open_session
+from tests.helpers import ReportingThread, assert_same_trajectory, star_port
+
+pytestmark = pytest.mark.processes
+
+T = 3.0  # simulated s, paced at real time (the world's ticks follow the wall clock)
+SHORT = [f"run.T={T:g}"]
+PACED = RecordOptions(speed=1.0)  # no file, no live view: the world paced at real time
+
+
+def listen_endpoint(run_id: str, fid: int, deadline_s: float = 20.0) -> str:
+    """Where follower ``fid`` of run ``run_id`` listens for its neighbours (its --listen, read
+    from its command line in /proc)."""
+    end = time.monotonic() + deadline_s
+    while time.monotonic() < end:
+        for proc in Path("/proc").iterdir():
+            if not proc.name.isdigit():
+                continue
+            try:
+                args = (proc / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            words = [a.decode(errors="replace") for a in args]
+            if (
+                "formation.agent" in words
+                and run_id in words
+                and words[words.index("--id") + 1] == str(fid)
+                and "--listen" in words
+            ):
+                return words[words.index("--listen") + 1]
+        time.sleep(0.05)  # polling /proc for a child that is being spawned; bounded above
+    raise TimeoutError(f"follower {fid} of run {run_id} listens nowhere after {deadline_s:g} s")
+
+
+class Stranger(ReportingThread):
+    """A Zenoh session of no process of the run: it links to ``endpoints`` (found once the run
+    ticks: ``where(keys)``), follows follower 1's own data (agent/1/nbr, which it gets as a
+    subscriber on follower 1's listener) to learn the tick, and puts ``puts(keys, k)``."""
+
+    def __init__(
+        self, keys: Keys, opts: ZenohOptions, where: Any, puts: Any, at_tick: int = 20
+    ) -> None:
+        super().__init__("stranger")
+        self.keys, self.opts, self.where, self.puts, self.at_tick = keys, opts, where, puts, at_tick
+        self.sent: list[tuple[str, int]] = []  # (key, tick it was sent at)
+
+    def _run(self) -> None:
+        endpoints = self.where(self.keys)
+        opts = dataclasses.replace(
+            self.opts, connect=tuple(endpoints), gossip=False, connect_timeout_s=20.0
+        )
+        ticks: queue.SimpleQueue[int] = queue.SimpleQueue()
+        with open_session(opts) as s:
+            sub = s.declare_subscriber(
+                self.keys.agent_nbr(1), lambda smp: ticks.put(_tick_of(smp.payload.to_bytes()))
+            )
+            k = -1
+            end = time.monotonic() + 30.0
+            while k < self.at_tick:
+                k = max(k, ticks.get(timeout=max(end - time.monotonic(), 0.01)))
+            for key, payload in self.puts(self.keys, k):
+                pub = declare_publisher(s, key)
+                pub.put(payload)
+                del pub
+                self.sent.append((key, k))
+            del sub
+
+
+def _tick_of(payload: bytes) -> int:
+    return decode_nbr(payload, 2).k
+
+
+def nbr(keys: Keys, j: int, k: int, p: float = 0.0, **changes: Any) -> bytes:
+    payload = encode_nbr(k, 0, j, [p, p], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0])
+    if changes:
+        obj = msgpack.unpackb(payload, raw=False)
+        obj.update(changes)
+        payload = pack(obj)
+    return payload
+
+
+# ---- without TLS ------------------------------------------------------------------------------
+
+# What the stranger puts (on follower 1's listener, every put reaching only follower 1: a peer
+# does not pass a peer's puts on) and what follower 1 counts for it.
+WILDCARDS = {  # key expression (after the run's prefix, or whole) -> follower 1's deliveries
+    "agent/*/nbr": 2,  # its subscriptions of agent/2/nbr and agent/3/nbr
+    "agent/$*2/nbr": 1,
+    "formation/*/agent/*/nbr": 2,
+    "**": 4,  # the run's whole space: its inbox, the events, both neighbours' data
+}
+
+
+def malformed_puts(keys: Keys, k: int) -> list[tuple[str, bytes]]:
+    exact = keys.agent_nbr(2)
+    out = [
+        (ke if ke.startswith("formation/") else keys.at(ke), nbr(keys, 2, k)) for ke in WILDCARDS
+    ]
+    zero = [0.0] * 8
+    out += [
+        (exact, nbr(keys, 2, k, d=[1] + zero[1:])),  # an int
+        (exact, nbr(keys, 2, k, d=[True] + zero[1:])),  # a bool
+        (exact, nbr(keys, 2, k, d=[2**64 - 1] + zero[1:])),  # a uint64
+        (exact, nbr(keys, 2, k, d=[float("nan")] + zero[1:])),
+        (exact, nbr(keys, 2, 10**6)),  # too early
+        (exact, nbr(keys, 2, -5)),  # stale
+    ]
+    return out
+
+
+MALFORMED_DROPS = {
+    "key": sum(WILDCARDS.values()),
+    "int": 1,
+    "bool": 1,
+    "uint64": 1,
+    "nonfinite": 1,
+    "early": 1,
+    "stale": 1,
+}
+
+
+def _attack_run(puts: Any, overrides: list[str]) -> tuple[Any, list[Stranger]]:
+    strangers: list[Stranger] = []
+
+    def on_running(keys: Keys, _startup_s: float) -> None:
+        stranger = Stranger(keys, ZenohOptions(), lambda ks: [listen_endpoint(ks.run_id, 1)], puts)
+        stranger.start()
+        strangers.append(stranger)
+
+    try:
+        res: Any = run("paper-example-1", overrides=overrides, on_running=on_running, record=PACED)
+    except RunFailed as exc:
+        res = exc
+    for stranger in strangers:
+        stranger.join(timeout=30)
+        assert not stranger.is_alive(), "the stranger did not finish"
+        assert stranger.error is None, f"the stranger failed: {stranger.error!r}"
+    return res, strangers
+
+
+def test_a_strangers_wildcards_bad_numbers_and_wrong_ticks_are_dropped_by_cause():
+    ref = simulate("paper-example-1", overrides=SHORT)
+    res, (stranger,) = _attack_run(malformed_puts, SHORT)
+    assert not isinstance(res, RunFailed), res
+    assert len(stranger.sent) == len(malformed_puts(Keys("x"), 0))
+    dropped = {cause: n for cause, n in res.info["messages_dropped_by_cause"].items() if n}
+    assert dropped == MALFORMED_DROPS, res.info["messages_dropped_by_cause"]
+    assert res.row()["conflicts"] == []
+    assert_same_trajectory(res.trajectory, ref.trajectory)
+
+
+def forged_puts(keys: Keys, k: int) -> list[tuple[str, bytes]]:
+    """Well-formed data of follower 2 for follower 1's current tick and the next ones (k: the
+    tick of follower 1's latest data): within follower 1's window, whatever came first."""
+    return [(keys.agent_nbr(2), nbr(keys, 2, t, 1e-3)) for t in range(k - 1, k + 3)]
+
+
+def test_a_forgery_with_emulated_links_stops_the_run_naming_the_key_and_the_tick():
+    res, (stranger,) = _attack_run(forged_puts, SHORT)
+    assert isinstance(res, RunFailed), "the run went on with two different data of one tick"
+    assert res.exit_code == 1, res
+    assert "follower 1 got two different messages on agent/2/nbr for tick " in str(res), res
+
+
+def test_a_forgery_with_network_links_is_counted_and_flagged_in_the_row():
+    res, (stranger,) = _attack_run(forged_puts, [*SHORT, "run.links=network"])
+    assert not isinstance(res, RunFailed), res
+    row = res.row()
+    assert row["messages_dropped_by_cause"].get("conflict", 0) >= 1, row
+    assert row["conflicts"] and {c["receiver"] for c in row["conflicts"]} == {"agent/1"}, row
+    assert {c["key"] for c in row["conflicts"]} == {"agent/2/nbr"}, row
+
+
+# ---- with TLS: the access control -------------------------------------------------------------
+
+# Each form a host might put to reach follower 2's data: none is within lab2's own keys.
+FORMS = ("agent/$*2/nbr", "agent/*/nbr", "formation/*/agent/*/nbr", "**")
+
+
+def wildcard_puts(keys: Keys, k: int) -> list[tuple[str, bytes]]:
+    return [
+        (form if form.startswith("formation/") else keys.at(form), nbr(keys, 2, t, 1e-3))
+        for form in FORMS
+        for t in range(k - 1, k + 3)
+    ]
+
+
+def old_publish_acl(placement: Placement, home: str, names: Any, followers: Any) -> str | None:
+    """The access control of before (deny rules over a default allow): the positive control.
+    A deny of formation/*/agent/2/** does not include a put on agent/*/nbr, so Zenoh lets it
+    through."""
+    hosts = sorted({*names, *placement.machines} - {home})
+    rules, subjects, policies = [], [], []
+    for name in hosts:
+        own = set(placement.manual)
+        denied = [k for fid in followers if fid not in own for k in follower_publishes(fid)]
+        for keys in PUBLISHES.values():
+            denied += keys
+        rules.append(
+            {
+                "id": f"not-of-{name}",
+                "permission": "deny",
+                "flows": ["ingress"],
+                "messages": ["put", "delete", "liveliness_token"],
+                "key_exprs": [f"formation/*/{k}" for k in denied],
+            }
+        )
+        subjects.append({"id": f"host-{name}", "cert_common_names": [name]})
+        policies.append(
+            {"id": f"policy-{name}", "rules": [f"not-of-{name}"], "subjects": [f"host-{name}"]}
+        )
+    if not hosts:
+        return None
+    return json.dumps(
+        {
+            "enabled": True,
+            "default_permission": "allow",
+            "rules": rules,
+            "subjects": subjects,
+            "policies": policies,
+        }
+    )
+
+
+def _tls_attack(tmp_path: Path, puts: Any) -> tuple[Any, Stranger]:
+    certs = tmp_path / "certs"
+    make_certs(str(certs), ["local=127.0.0.1", "lab2=127.0.0.1"])
+    port = star_port()
+    hubs = [f"tls/127.0.0.1:{port}", f"tls/127.0.0.1:{port + 1}"]  # orchestrator, world
+    lab2 = ZenohOptions(tls_dir=str(certs), tls_host="lab2")
+    strangers: list[Stranger] = []
+
+    def on_running(keys: Keys, _startup_s: float) -> None:
+        stranger = Stranger(keys, lab2, lambda ks: [*hubs, listen_endpoint(ks.run_id, 1)], puts)
+        stranger.start()
+        strangers.append(stranger)
+
+    res = run(
+        "paper-example-1",
+        overrides=SHORT,
+        zenoh=ZenohOptions(tls_dir=str(certs), listen=(hubs[0],)),
+        on_running=on_running,
+        record=PACED,
+    )
+    (stranger,) = strangers
+    stranger.join(timeout=30)
+    assert not stranger.is_alive() and stranger.error is None, stranger.error
+    return res, stranger
+
+
+def test_with_tls_no_wildcard_of_another_hosts_keys_passes_the_access_control(tmp_path):
+    ref = simulate("paper-example-1", overrides=SHORT)
+    res, stranger = _tls_attack(tmp_path, wildcard_puts)
+    assert len(stranger.sent) == len(FORMS) * 4
+    dropped = {cause: n for cause, n in res.info["messages_dropped_by_cause"].items() if n}
+    assert dropped == {}, f"a wildcard put of lab2 reached a process of the run: {dropped}"
+    assert_same_trajectory(res.trajectory, ref.trajectory)
+
+
+def test_the_access_control_of_before_lets_the_same_wildcards_through(tmp_path, monkeypatch):
+    """The positive control: the same test with the old deny rules. The puts reach follower 1's
+    subscriptions (its accept function drops them by their key: tests/test_accept.py). (The
+    run-wide ``**`` is left out here: it would reach the orchestrator's own subscriptions too.)"""
+    monkeypatch.setattr("formation.orchestrator.network.publish_acl", old_publish_acl)
+
+    def control_puts(keys: Keys, k: int) -> list[tuple[str, bytes]]:
+        return [(key, payload) for key, payload in wildcard_puts(keys, k) if "**" not in key]
+
+    res, _ = _tls_attack(tmp_path, control_puts)
+    dropped = {cause: n for cause, n in res.info["messages_dropped_by_cause"].items() if n}
+    assert dropped.get("key", 0) > 0, dropped
