@@ -11,7 +11,8 @@ orchestrator's host's (``local`` without an inventory).
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+import secrets
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from formation.contract.keys import PUBLISHES, follower_publishes
@@ -32,6 +33,48 @@ def tls_names(tls_dir: str) -> list[str]:
         sorted(d.name for d in base.iterdir() if (d / f"{d.name}.pem").is_file())
         if base.is_dir()
         else []
+    )
+
+
+def session_ids(followers: Sequence[int], recorder: bool) -> dict[str, str]:
+    """A Zenoh session id for each process of a run without TLS ('orchestrator', 'world',
+    'leader', 'recorder' when recorded, 'agent/<i>'): 32 random hex digits each, new for every
+    run, none starting with 0 (Zenoh prints an id without its leading zeros)."""
+    names = ["orchestrator", "world", "leader", *(["recorder"] if recorder else [])]
+    names += [f"agent/{fid}" for fid in followers]
+    return {
+        name: f"{secrets.choice('123456789abcdef')}{secrets.token_hex(16)[1:]}" for name in names
+    }
+
+
+def run_sessions_acl(zids: Iterable[str]) -> str:
+    """The access control of a listener of a run without TLS (JSON5 of ``access_control``):
+    sessions with the run's ids (:func:`session_ids`) may do anything, any other session
+    nothing, in either direction. A peer brokers for its clients (it passes a client's puts on
+    to its other peers: docs/architecture.md, "Threat model"), and Zenoh can refuse no client
+    session; this policy makes a stranger's session deaf and mute instead: its puts reach no
+    subscriber of the listener nor of its peers, and nothing of the run reaches it. The ids are
+    not secrets a stranger could not learn (any process on the host can read a command line;
+    the handshake does not prove them): this is not authentication, only ``--tls`` is."""
+    everything = [*PUBLISHING, *OTHERS]
+    return json.dumps(
+        {
+            "enabled": True,
+            "default_permission": "deny",
+            "rules": [
+                {
+                    "id": "the-run",
+                    "permission": "allow",
+                    "flows": ["ingress", "egress"],
+                    "messages": everything,
+                    "key_exprs": ["**"],
+                }
+            ],
+            "subjects": [{"id": "sessions-of-the-run", "zids": sorted(zids)}],
+            "policies": [
+                {"id": "the-run", "rules": ["the-run"], "subjects": ["sessions-of-the-run"]}
+            ],
+        }
     )
 
 

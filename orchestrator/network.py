@@ -18,6 +18,7 @@ message never passes through a third process or host (docs/architecture.md). Wit
 from __future__ import annotations
 
 import dataclasses
+import json
 import shlex
 import sys
 from collections.abc import Sequence
@@ -25,7 +26,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from formation.contract.errors import UserError
-from formation.orchestrator.access import publish_acl, tls_name, tls_names
+from formation.orchestrator.access import (
+    publish_acl,
+    run_sessions_acl,
+    session_ids,
+    tls_name,
+    tls_names,
+)
 from formation.orchestrator.placement import Placement
 from formation.transport.options import ZenohOptions
 from formation.transport.ports import bind_address, free_port_for, free_tcp_port, port_is_free
@@ -44,7 +51,11 @@ class NetworkPlan:
     hub_connect: tuple[
         str, ...
     ] = ()  # star: the orchestrator's endpoints as the children reach them
-    acl: tuple[tuple[str, str], ...] = ()  # star with TLS: the hubs' access control (publish_acl)
+    # star: the listeners' access control (with TLS publish_acl, else run_sessions_acl)
+    acl: tuple[tuple[str, str], ...] = ()
+    # star without TLS: each process's Zenoh session id ('world', 'agent/3', ...), which
+    # run_sessions_acl lets in (a restarted follower takes its first process's)
+    zids: dict[str, str] = dataclasses.field(default_factory=dict)
     # star: follower -> the endpoint it listens on for its neighbours, and the ones it connects to
     neighbour_listen: dict[int, str] = dataclasses.field(default_factory=dict)
     neighbour_connect: dict[int, tuple[str, ...]] = dataclasses.field(default_factory=dict)
@@ -63,6 +74,15 @@ class NetworkPlan:
         return self.placement.manual
 
     def options(self, role: str, fid: int | None = None) -> ZenohOptions:
+        """The Zenoh options of one child ('world', 'leader', 'agent', 'recorder'), with its
+        session id when the plan gives one (a star without TLS)."""
+        opts = self._options(role, fid)
+        zid = self.zids.get(role if fid is None or role != "agent" else f"agent/{fid}")
+        if zid is None:
+            return opts
+        return dataclasses.replace(opts, extra=(*opts.extra, ("id", json.dumps(zid))))
+
+    def _options(self, role: str, fid: int | None = None) -> ZenohOptions:
         """The Zenoh options of one child ('world', 'leader', 'agent', 'recorder').
 
         Star: the world listens on its endpoint and connects to the orchestrator; the recorder
@@ -209,15 +229,25 @@ def plan_network(
         if zenoh.tls_dir and followers
         else None
     )
+    zids: dict[str, str] = {}
     if policy is not None:
         acl = (("access_control", policy),)
+    elif not zenoh.tls_dir and followers:
+        # no TLS: the listeners let in only the run's own sessions (a stranger's session, which a
+        # peer would broker for as a client, stays deaf and mute: docs/architecture.md)
+        zids = session_ids(followers, recorder)
+        acl = (("access_control", run_sessions_acl(zids.values())),)
     own = dataclasses.replace(
         zenoh,
         listen=listen,
         tls_host=zenoh.tls_host or home_tls,
         connect_timeout_s=None,
         gossip=False,
-        extra=(*zenoh.extra, *acl),
+        extra=(
+            *zenoh.extra,
+            *acl,
+            *((("id", json.dumps(zids["orchestrator"])),) if zids else ()),
+        ),
     )
     connect = (*hub, *_local(world_listen), *_local(recorder_listen))
     base = dataclasses.replace(
@@ -232,6 +262,7 @@ def plan_network(
         recorder_listen=recorder_listen,
         hub_connect=hub,
         acl=acl,
+        zids=zids,
         neighbour_listen=listens,
         neighbour_connect=connects,
     )

@@ -2,11 +2,14 @@
 model"; docs/multi-host.md, "TLS"). The unit tests of the accept function are
 tests/test_accept.py.
 
-* Without TLS a stranger links to follower 1's neighbour listener and puts wildcards, numbers
-  that are not float64, ticks out of the window: every one is dropped by cause and the
-  trajectory is the reference's, bit for bit. A well-formed forgery for follower 1's current
-  tick is a conflict: the run (emulated links) stops naming the key and the tick; with network
-  links it is counted and flagged in the row.
+* Without TLS the listeners let in only the run's own sessions: a client-mode stranger at
+  follower 1's neighbour listener, which a peer would broker for, reaches no process (and with
+  that policy off, the positive control, its puts reach the world and follower 1's neighbours).
+* A stranger that claims a session id of the run (follower 4's: ids are no secret) links to
+  follower 1's neighbour listener and puts wildcards, numbers that are not float64, ticks out of
+  the window: every one is dropped by cause and the trajectory is the reference's, bit for bit.
+  A well-formed forgery for follower 1's current tick is a conflict: the run (emulated links)
+  stops naming the key and the tick; with network links it is counted and flagged in the row.
 * With ``--tls`` a host of the run that runs none of the followers puts each wildcard form that
   intersects follower 2's keys on both hubs and on follower 1's listener: Zenoh's access control
   denies every one (nothing reaches any process, the trajectory is the reference's); with the
@@ -44,9 +47,8 @@ SHORT = [f"run.T={T:g}"]
 PACED = RecordOptions(speed=1.0)  # no file, no live view: the world paced at real time
 
 
-def listen_endpoint(run_id: str, fid: int, deadline_s: float = 20.0) -> str:
-    """Where follower ``fid`` of run ``run_id`` listens for its neighbours (its --listen, read
-    from its command line in /proc)."""
+def child_args(run_id: str, fid: int, deadline_s: float = 20.0) -> list[str]:
+    """The command line of follower ``fid`` of run ``run_id`` (read from /proc)."""
     end = time.monotonic() + deadline_s
     while time.monotonic() < end:
         for proc in Path("/proc").iterdir():
@@ -61,30 +63,41 @@ def listen_endpoint(run_id: str, fid: int, deadline_s: float = 20.0) -> str:
                 "formation.agent" in words
                 and run_id in words
                 and words[words.index("--id") + 1] == str(fid)
-                and "--listen" in words
             ):
-                return words[words.index("--listen") + 1]
+                return words
         time.sleep(0.05)  # polling /proc for a child that is being spawned; bounded above
-    raise TimeoutError(f"follower {fid} of run {run_id} listens nowhere after {deadline_s:g} s")
+    raise TimeoutError(f"no follower {fid} of run {run_id} after {deadline_s:g} s")
+
+
+def listen_endpoint(run_id: str, fid: int) -> str:
+    """Where follower ``fid`` listens for its neighbours (its --listen)."""
+    words = child_args(run_id, fid)
+    return words[words.index("--listen") + 1]
+
+
+def session_id(run_id: str, fid: int) -> tuple[tuple[str, str], ...]:
+    """Follower ``fid``'s Zenoh session id, as the ``extra`` of options that claim it: a
+    stranger that knows it (any process of the host can read a command line) is let in."""
+    words = child_args(run_id, fid)
+    for i, word in enumerate(words[:-1]):
+        if word == "--zenoh-set" and words[i + 1].startswith("id="):
+            return (("id", words[i + 1][3:]),)
+    raise AssertionError(f"follower {fid} has no session id: {words}")
 
 
 class Stranger(ReportingThread):
-    """A Zenoh session of no process of the run: it links to ``endpoints`` (found once the run
-    ticks: ``where(keys)``), follows follower 1's own data (agent/1/nbr, which it gets as a
-    subscriber on follower 1's listener) to learn the tick, and puts ``puts(keys, k)``."""
+    """A Zenoh session of no process of the run: ``options(keys)`` says how it links (once the
+    run ticks); it follows follower 1's own data (agent/1/nbr, which it gets as a subscriber on
+    follower 1's listener) to learn the tick (``at_tick``; None: it puts at once), and puts
+    ``puts(keys, k)``."""
 
-    def __init__(
-        self, keys: Keys, opts: ZenohOptions, where: Any, puts: Any, at_tick: int = 20
-    ) -> None:
+    def __init__(self, keys: Keys, options: Any, puts: Any, at_tick: int | None = 20) -> None:
         super().__init__("stranger")
-        self.keys, self.opts, self.where, self.puts, self.at_tick = keys, opts, where, puts, at_tick
+        self.keys, self.options, self.puts, self.at_tick = keys, options, puts, at_tick
         self.sent: list[tuple[str, int]] = []  # (key, tick it was sent at)
 
     def _run(self) -> None:
-        endpoints = self.where(self.keys)
-        opts = dataclasses.replace(
-            self.opts, connect=tuple(endpoints), gossip=False, connect_timeout_s=20.0
-        )
+        opts = dataclasses.replace(self.options(self.keys), gossip=False, connect_timeout_s=20.0)
         ticks: queue.SimpleQueue[int] = queue.SimpleQueue()
         with open_session(opts) as s:
             sub = s.declare_subscriber(
@@ -92,13 +105,17 @@ class Stranger(ReportingThread):
             )
             k = -1
             end = time.monotonic() + 30.0
-            while k < self.at_tick:
+            while self.at_tick is not None and k < self.at_tick:
                 k = max(k, ticks.get(timeout=max(end - time.monotonic(), 0.01)))
             for key, payload in self.puts(self.keys, k):
                 pub = declare_publisher(s, key)
                 pub.put(payload)
                 del pub
                 self.sent.append((key, k))
+            if self.at_tick is None:  # let the puts travel before the session closes
+                flushed = time.monotonic() + 1.0
+                while time.monotonic() < flushed:
+                    time.sleep(0.1)
             del sub
 
 
@@ -155,11 +172,21 @@ MALFORMED_DROPS = {
 }
 
 
-def _attack_run(puts: Any, overrides: list[str]) -> tuple[Any, list[Stranger]]:
+def insider(keys: Keys) -> ZenohOptions:
+    """A peer at follower 1's listener with follower 4's session id (4 is no neighbour of 1:
+    the listener has no session of that id yet)."""
+    return ZenohOptions(
+        connect=(listen_endpoint(keys.run_id, 1),), extra=session_id(keys.run_id, 4)
+    )
+
+
+def _attack_run(
+    puts: Any, overrides: list[str], options: Any = insider, at_tick: int | None = 20
+) -> tuple[Any, list[Stranger]]:
     strangers: list[Stranger] = []
 
     def on_running(keys: Keys, _startup_s: float) -> None:
-        stranger = Stranger(keys, ZenohOptions(), lambda ks: [listen_endpoint(ks.run_id, 1)], puts)
+        stranger = Stranger(keys, options, puts, at_tick)
         stranger.start()
         strangers.append(stranger)
 
@@ -205,6 +232,40 @@ def test_a_forgery_with_network_links_is_counted_and_flagged_in_the_row():
     assert row["messages_dropped_by_cause"].get("conflict", 0) >= 1, row
     assert row["conflicts"] and {c["receiver"] for c in row["conflicts"]} == {"agent/1"}, row
     assert {c["key"] for c in row["conflicts"]} == {"agent/2/nbr"}, row
+
+
+def stranger_puts(keys: Keys, _k: int) -> list[tuple[str, bytes]]:
+    """On keys follower 1 does not subscribe to: only if passed on do they reach anyone (the
+    world: agent/2/out, leader/state; follower 1's neighbours: agent/1/nbr)."""
+    junk = b"\xc1 a stranger"
+    return [(keys.agent_out(2), junk), (keys.leader_state, junk), (keys.agent_nbr(1), junk)]
+
+
+def client_stranger(keys: Keys) -> ZenohOptions:
+    """A client session, with an id of its own, at follower 1's neighbour listener."""
+    return ZenohOptions(connect=(listen_endpoint(keys.run_id, 1),), mode="client")
+
+
+def test_no_listener_passes_a_strangers_puts_on():
+    """A peer brokers for its clients: a client at follower 1's listener would reach the world and
+    follower 1's neighbours through it. The listeners let in only the run's sessions, so nothing
+    of the stranger reaches any process."""
+    res, (stranger,) = _attack_run(stranger_puts, SHORT, client_stranger, at_tick=None)
+    assert not isinstance(res, RunFailed), res
+    assert len(stranger.sent) == 3
+    dropped = {cause: n for cause, n in res.info["messages_dropped_by_cause"].items() if n}
+    assert dropped == {}, f"a stranger's put was passed on: {dropped}"
+
+
+def test_without_the_run_sessions_policy_a_listener_passes_a_clients_puts_on(monkeypatch):
+    """The positive control: the same stranger, the listeners' policy switched off."""
+    monkeypatch.setattr(
+        "formation.orchestrator.network.run_sessions_acl", lambda _zids: '{"enabled": false}'
+    )
+    res, _ = _attack_run(stranger_puts, SHORT, client_stranger, at_tick=None)
+    assert not isinstance(res, RunFailed), res
+    dropped = {cause: n for cause, n in res.info["messages_dropped_by_cause"].items() if n}
+    assert dropped == {"undecodable": 4}, dropped  # the world's two, follower 2's and 3's
 
 
 # ---- with TLS: the access control -------------------------------------------------------------
@@ -267,7 +328,11 @@ def _tls_attack(tmp_path: Path, puts: Any) -> tuple[Any, Stranger]:
     strangers: list[Stranger] = []
 
     def on_running(keys: Keys, _startup_s: float) -> None:
-        stranger = Stranger(keys, lab2, lambda ks: [*hubs, listen_endpoint(ks.run_id, 1)], puts)
+        stranger = Stranger(
+            keys,
+            lambda ks: dataclasses.replace(lab2, connect=(*hubs, listen_endpoint(ks.run_id, 1))),
+            puts,
+        )
         stranger.start()
         strangers.append(stranger)
 
