@@ -169,7 +169,7 @@ class AgentNode:
                 behind=behind,
                 ahead=1,
                 memory=behind + 32,
-                late=lambda j, k: (j, k) in radio.given_up,
+                old=radio.too_old,
                 on_conflict=self.on_conflict,
             )
             for j, key in self.nbr_keys.items()

@@ -32,6 +32,21 @@ class Radio:
         self.given_up: set[tuple[int, int]] = (
             set()
         )  # (j, tick): data the law went without (network)
+        # (j, tick): links that were not up at a tick this follower computed (their data, which
+        # may arrive after the tick, crossed no live link)
+        self.down: set[tuple[int, int]] = set()
+        self.first: int | None = None  # the first tick this follower computed
+
+    def too_old(self, j: int, k: int) -> str | None:
+        """Why j's datum of tick ``k``, older than the receiver's window, is dropped: ``late``
+        (the law went without it: network links), ``stale``; or None: it is let go uncounted,
+        since its link was down at that tick, or the tick is before the first of this process (a
+        restarted follower's) and after the run's start."""
+        if (j, k) in self.given_up:
+            return "late"
+        if (j, k) in self.down or (self.first is not None and 0 <= k < self.first):
+            return None
+        return "stale"
 
     def receive(self, key_id: int | None, msg: NbrData, tick: int | None) -> str | None:
         """Keep j's data of tick ``msg.k``; or the cause it is dropped: ``sender`` (not on its
@@ -82,9 +97,12 @@ class Radio:
         lost = set(unheard)
         left = set(gone)
         data, counts = self.data, self.unheard
+        if self.first is None:
+            self.first = box.k
         for j, code in zip(self.neighbours, box.links, strict=False):
             if code != UP:
                 counts[CAUSES[code]] += 1
+                self.down.add((j, box.k))
                 continue
             if j in left:
                 counts[CAUSES[LOST]] += 1
@@ -112,3 +130,5 @@ class Radio:
             self.given_up = {
                 (j, t) for j, t in self.given_up if t >= oldest - 50
             }  # a late one counts
+        if len(self.down) > 64 * max(len(self.neighbours), 1):
+            self.down = {(j, t) for j, t in self.down if t >= oldest - 50}

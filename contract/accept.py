@@ -14,7 +14,9 @@ neighbour's data (``agent/process.py``: ``AgentNode``), the world's outs and the
 3. **the sender**: its ``src`` is the one its key belongs to: else ``sender``;
 4. **the tick**: only the ticks the protocol allows for this input, ``now - behind`` to
    ``now + ahead`` (``now`` the receiver's tick, None before its first): else ``early`` or
-   ``stale`` (or ``late``: data the receiver's law already went without, with network links);
+   ``stale`` (the receiver may say better for an older one, ``old``: ``late``, data its law
+   already went without, with network links; or nothing, data of a tick whose link was down,
+   which may come after its tick and is let go);
 5. **one message per (sender, tick)**: the same again is a ``duplicate`` (not counted when it
    says it is sent again: ``again``); a different one is a ``conflict``, also when the first was
    already used and its tick is over (the gate remembers ``memory`` ticks back). Never first
@@ -64,9 +66,10 @@ class Gate(Generic[M]):
 
     ``senders``: each concrete key this input accepts -> the sender its messages must name.
     ``decode(payload)`` raises MessageError; ``ident(msg, payload)`` -> (sender, tick, content,
-    quiet). ``late(sender, tick)``: whether a datum too old for the window is one the law went
-    without (counted ``late``, not ``stale``). ``drop(cause)`` counts; ``on_conflict`` is told of
-    each conflict (it may raise: a run with emulated links stops there).
+    quiet). ``old(sender, tick)``: the cause of a message older than the window (default
+    ``stale``), or None to let it go uncounted (remembered all the same). ``drop(cause)`` counts;
+    ``on_conflict`` is told of each conflict (it may raise: a run with emulated links stops
+    there).
     """
 
     __slots__ = (
@@ -75,8 +78,8 @@ class Gate(Generic[M]):
         "decode",
         "drop",
         "ident",
-        "late",
         "memory",
+        "old",
         "on_conflict",
         "pruned",
         "seen",
@@ -93,7 +96,7 @@ class Gate(Generic[M]):
         behind: int = 0,
         ahead: int = 0,
         memory: int = 8,
-        late: Callable[[Any, int], bool] | None = None,
+        old: Callable[[Any, int], str | None] | None = None,
         on_conflict: Callable[[Conflict], None] | None = None,
     ) -> None:
         if not 0 <= behind <= memory:
@@ -103,7 +106,7 @@ class Gate(Generic[M]):
         self.ident = ident
         self.drop = drop
         self.behind, self.ahead, self.memory = behind, ahead, memory
-        self.late = late
+        self.old = old
         self.on_conflict = on_conflict
         self.seen: dict[tuple[Any, int], Any] = {}
         self.pruned = 0  # the oldest tick the memory may still hold
@@ -154,8 +157,11 @@ def accept(gate: Gate[M], key: str, payload: bytes, now: int | None) -> M | None
             gate.drop(EARLY)
             return None
         if k < now - gate.behind:
-            late = gate.late
-            gate.drop(LATE if late is not None and late(sender, k) else STALE)
+            cause = STALE if gate.old is None else gate.old(sender, k)
+            if cause is not None:
+                gate.drop(cause)
+                return None
+            seen[slot] = content  # let go: it reaches nothing, but a second one is a conflict
             return None
         if now - gate.pruned > 2 * gate.memory:
             gate.forget(now)

@@ -142,6 +142,25 @@ def test_a_neighbours_data_is_taken_only_for_the_ticks_the_protocol_allows(ex1: 
     assert sorted(node.core.radio.data[2]) == [1, 2]
 
 
+def test_data_of_a_tick_whose_link_was_down_may_come_late_uncounted(ex1: Scenario) -> None:
+    """2's link is down at tick 0 (range): follower 1 computes tick 0 without 2's data, and tick 1
+    with it; 2's data of tick 0 coming after both crossed no live link: let go, not counted (a
+    second, different one would be a conflict)."""
+    node, sent = _node(ex1)
+    node.on_inbox(_with(_inbox(ex1, 1, 0), ln=[1, 0]))
+    node.on_nbr(3, _nbr(ex1, 3, 0))
+    node.on_inbox(_inbox(ex1, 1, 1))
+    node.on_nbr(2, _nbr(ex1, 2, 1))
+    node.on_nbr(3, _nbr(ex1, 3, 1))
+    assert len(sent) == 2 and node.core.tick == 2
+    node.on_nbr(2, _nbr(ex1, 2, 0))
+    assert node.drops.as_dict() == {}
+    node.on_nbr(2, _nbr(ex1, 2, 0, 5.0))
+    assert node.drops.as_dict() == {"conflict": 1}
+    node.on_nbr(3, _nbr(ex1, 3, -1))  # before the run: stale
+    assert node.drops.as_dict() == {"conflict": 1, "stale": 1}
+
+
 def test_data_the_law_went_without_is_late_not_stale(ex1_network: Scenario) -> None:
     sc = ex1_network
     node, sent = _node(sc)
