@@ -37,9 +37,9 @@ def tls_names(tls_dir: str) -> list[str]:
 
 
 def session_ids(followers: Sequence[int], recorder: bool) -> dict[str, str]:
-    """A Zenoh session id for each process of a run without TLS ('orchestrator', 'world',
-    'leader', 'recorder' when recorded, 'agent/<i>'): 32 random hex digits each, new for every
-    run, none starting with 0 (Zenoh prints an id without its leading zeros)."""
+    """A Zenoh session id for each process of a run without TLS or a password ('orchestrator',
+    'world', 'leader', 'recorder' when recorded, 'agent/<i>'): 32 random hex digits each, new for
+    every run, none starting with 0 (Zenoh prints an id without its leading zeros)."""
     names = ["orchestrator", "world", "leader", *(["recorder"] if recorder else [])]
     names += [f"agent/{fid}" for fid in followers]
     return {
@@ -48,7 +48,8 @@ def session_ids(followers: Sequence[int], recorder: bool) -> dict[str, str]:
 
 
 def run_sessions_acl(zids: Iterable[str]) -> str:
-    """The access control of a listener of a run without TLS (JSON5 of ``access_control``):
+    """The access control of a listener of a run without TLS or a password (JSON5 of
+    ``access_control``):
     sessions with the run's ids (:func:`session_ids`) may do anything, any other session
     nothing, in either direction. A peer brokers for its clients (it passes a client's puts on
     to its other peers: docs/architecture.md, "Threat model"), and Zenoh can refuse no client

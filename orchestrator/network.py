@@ -232,9 +232,10 @@ def plan_network(
     zids: dict[str, str] = {}
     if policy is not None:
         acl = (("access_control", policy),)
-    elif not zenoh.tls_dir and followers:
-        # no TLS: the listeners let in only the run's own sessions (a stranger's session, which a
-        # peer would broker for as a client, stays deaf and mute: docs/architecture.md)
+    elif not zenoh.tls_dir and not zenoh.auth_file and followers:
+        # neither TLS nor a password: the listeners let in only the run's own sessions (a
+        # stranger's, which a peer would broker for as a client, stays deaf and mute:
+        # docs/architecture.md, "Threat model")
         zids = session_ids(followers, recorder)
         acl = (("access_control", run_sessions_acl(zids.values())),)
     own = dataclasses.replace(
