@@ -10,6 +10,8 @@ orchestrator's host's (``local`` without an inventory).
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
 import secrets
 from collections.abc import Iterable, Sequence
@@ -36,28 +38,61 @@ def tls_names(tls_dir: str) -> list[str]:
     )
 
 
+# The key of guest_session_id: this process's own, never written anywhere.
+_GUEST_KEY = secrets.token_bytes(16)
+# Zenoh's link protocols (an access-control subject by protocol matches every session on it).
+LINK_PROTOCOLS = (
+    "tcp",
+    "udp",
+    "tls",
+    "quic",
+    "ws",
+    "serial",
+    "unixsock-stream",
+    "unixpipe",
+    "vsock",
+)
+
+
+def _hex_id(raw: str) -> str:
+    """32 hex digits that do not start with 0 (Zenoh prints an id without leading zeros)."""
+    return ("1" if raw[0] == "0" else raw[0]) + raw[1:32]
+
+
 def session_ids(followers: Sequence[int], recorder: bool) -> dict[str, str]:
     """A Zenoh session id for each process of a run without TLS or a password ('orchestrator',
-    'world', 'leader', 'recorder' when recorded, 'agent/<i>'): 32 random hex digits each, new for
-    every run, none starting with 0 (Zenoh prints an id without its leading zeros)."""
+    'world', 'leader', 'recorder' when recorded, 'agent/<i>'): 32 random hex digits each, new
+    for every run."""
     names = ["orchestrator", "world", "leader", *(["recorder"] if recorder else [])]
     names += [f"agent/{fid}" for fid in followers]
-    return {
-        name: f"{secrets.choice('123456789abcdef')}{secrets.token_hex(16)[1:]}" for name in names
-    }
+    return {name: _hex_id(secrets.token_hex(16)) for name in names}
+
+
+def guest_session_id(run_id: str) -> str:
+    """One more session id the run's listeners let publish: only the orchestrator's own process
+    can compute it (a notebook's ``run()``, a test that injects messages into a run it started),
+    from a key it never writes down."""
+    return _hex_id(hmac.new(_GUEST_KEY, run_id.encode(), hashlib.sha256).hexdigest())
 
 
 def run_sessions_acl(zids: Iterable[str]) -> str:
     """The access control of a listener of a run without TLS or a password (JSON5 of
-    ``access_control``):
-    sessions with the run's ids (:func:`session_ids`) may do anything, any other session
-    nothing, in either direction. A peer brokers for its clients (it passes a client's puts on
-    to its other peers: docs/architecture.md, "Threat model"), and Zenoh can refuse no client
-    session; this policy makes a stranger's session deaf and mute instead: its puts reach no
-    subscriber of the listener nor of its peers, and nothing of the run reaches it. The ids are
-    not secrets a stranger could not learn (any process on the host can read a command line;
-    the handshake does not prove them): this is not authentication, only ``--tls`` is."""
+    ``access_control``): the sessions with the run's ids (:func:`session_ids`, and the
+    orchestrator's guest, :func:`guest_session_id`) may do anything; any other session may only
+    watch: subscribe, query, subscribe to liveliness, and receive, but not publish (put, delete,
+    declare a liveliness token), declare a queryable or reply. A peer brokers for its clients
+    (it passes a client's puts on to its other peers: docs/architecture.md, "Threat model"), and
+    Zenoh refuses no client session; this policy drops a stranger's puts at the listener
+    instead, so they reach no subscriber of the listener nor of its peers. The ids are not
+    secrets a stranger could not learn (any process on the host can read a command line; the
+    handshake does not prove them): this is not authentication, only ``--tls`` is."""
     everything = [*PUBLISHING, *OTHERS]
+    watching = [
+        "declare_subscriber",
+        "query",
+        "declare_liveliness_subscriber",
+        "liveliness_query",
+    ]
     return json.dumps(
         {
             "enabled": True,
@@ -69,11 +104,29 @@ def run_sessions_acl(zids: Iterable[str]) -> str:
                     "flows": ["ingress", "egress"],
                     "messages": everything,
                     "key_exprs": ["**"],
-                }
+                },
+                {
+                    "id": "watch",
+                    "permission": "allow",
+                    "flows": ["ingress"],
+                    "messages": watching,
+                    "key_exprs": ["**"],
+                },
+                {
+                    "id": "be-watched",
+                    "permission": "allow",
+                    "flows": ["egress"],
+                    "messages": everything,
+                    "key_exprs": ["**"],
+                },
             ],
-            "subjects": [{"id": "sessions-of-the-run", "zids": sorted(zids)}],
+            "subjects": [
+                {"id": "sessions-of-the-run", "zids": sorted(zids)},
+                {"id": "any-session", "link_protocols": list(LINK_PROTOCOLS)},
+            ],
             "policies": [
-                {"id": "the-run", "rules": ["the-run"], "subjects": ["sessions-of-the-run"]}
+                {"id": "the-run", "rules": ["the-run"], "subjects": ["sessions-of-the-run"]},
+                {"id": "strangers", "rules": ["watch", "be-watched"], "subjects": ["any-session"]},
             ],
         }
     )

@@ -229,6 +229,7 @@ def plan_run(
         recorder=recorded,
         followers=scenario.ids,
         edges=scenario.topology.edges,
+        run_id=keys.run_id,
     )
     join_timeout = join_deadline(
         join_timeout_s,

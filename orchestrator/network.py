@@ -27,6 +27,7 @@ from pathlib import Path
 
 from formation.contract.errors import UserError
 from formation.orchestrator.access import (
+    guest_session_id,
     publish_acl,
     run_sessions_acl,
     session_ids,
@@ -155,9 +156,11 @@ def plan_network(
     recorder: bool = False,
     followers: Sequence[int] = (),
     edges: Sequence[tuple[int, int]] = (),
+    run_id: str = "",
 ) -> NetworkPlan:
     """Work out the endpoints from the flags and the placement (an inventory's, and the
-    followers started by hand).
+    followers started by hand). ``run_id``: the run's, for the guest session id of a run
+    without TLS or a password (``orchestrator/access.py: guest_session_id``).
 
     * ``--listen`` given: the orchestrator listens there; children connect to it
       (0.0.0.0 becomes 127.0.0.1 for local children).
@@ -237,7 +240,8 @@ def plan_network(
         # stranger's, which a peer would broker for as a client, stays deaf and mute:
         # docs/architecture.md, "Threat model")
         zids = session_ids(followers, recorder)
-        acl = (("access_control", run_sessions_acl(zids.values())),)
+        guest = guest_session_id(run_id) if run_id else None
+        acl = (("access_control", run_sessions_acl([*zids.values(), *([guest] if guest else [])])),)
     own = dataclasses.replace(
         zenoh,
         listen=listen,

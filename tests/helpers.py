@@ -332,17 +332,25 @@ def zenoh_session(endpoint: str) -> Any:
 # --------------------------------------------------------------------------------------------
 
 
-def star_session(endpoint: str, *more: str) -> Any:
+def star_session(endpoint: str, *more: str, zid: str | None = None) -> Any:
     """A session of this test linked to a run's orchestrator at ``endpoint`` (port P) and its
     world (P + 1), and to ``more`` endpoints; no gossip, as the run's own processes (the run is a
-    star: only the world publishes the inboxes, so a test that wants them links to the world)."""
+    star: only the world publishes the inboxes, so a test that wants them links to the world).
+    Without ``zid`` it may only watch the run (its listeners drop a stranger's puts); a test that
+    injects into a run it started in-process takes the guest's
+    (``orchestrator.access.guest_session_id``)."""
+    import json
+
     from formation.transport.options import ZenohOptions
     from formation.transport.session import open_session
 
     port = int(endpoint.rsplit(":", 1)[1])
     world = f"tcp/127.0.0.1:{port + 1}"
+    extra = (("id", json.dumps(zid)),) if zid else ()
     return open_session(
-        ZenohOptions(connect=(endpoint, world, *more), gossip=False, connect_timeout_s=20.0)
+        ZenohOptions(
+            connect=(endpoint, world, *more), gossip=False, connect_timeout_s=20.0, extra=extra
+        )
     )
 
 

@@ -41,6 +41,7 @@ from tests.helpers import (
     assert_same_trajectory,
     children_of,
     formation,
+    hand_command,
     free_port,
     no_orphans,  # noqa: F401 (autouse: nothing left behind)
     star_port,
@@ -242,7 +243,10 @@ class Injector(ReportingThread):
     def _run(self) -> None:
         keys, m = self.keys, self.dim
         q: queue.Queue[tuple[str, str, bytes]] = queue.Queue()
-        with star_session(self.endpoint, *self.agents) as s:
+        from formation.orchestrator.access import guest_session_id
+
+        # the guest's session id: the run's listeners drop a stranger's puts
+        with star_session(self.endpoint, *self.agents, zid=guest_session_id(keys.run_id)) as s:
             live = s.liveliness().declare_subscriber(
                 keys.alive_all,
                 lambda smp: q.put(("alive", str(smp.key_expr), str(smp.kind).encode())),
@@ -286,7 +290,7 @@ class Injector(ReportingThread):
                 (
                     keys.agent_out(99),
                     encode_out(k + 2, 0, 99, big, z3, z3, z3, z3),
-                ),  # world: sender
+                ),  # world: key (agent/99/out is no key of the run's)
                 (
                     keys.agent_out(2),
                     encode_out(k + 2, 0, 3, big, z3, z3, z3, z3),
@@ -347,7 +351,7 @@ def test_injected_bad_messages_are_dropped_and_counted_and_change_nothing() -> N
     agents = {cause: total[cause] - world.get(cause, 0) for cause in total}
     # Each one dropped exactly once by the process it was meant for (the two on neighbour 2's
     # key by both followers that hear 2), for its cause.
-    assert world == {"sender": 2, "undecodable": 1, "version": 1}, info
+    assert world == {"key": 1, "sender": 1, "undecodable": 1, "version": 1}, info
     assert {c: n for c, n in agents.items() if n} == {
         "undecodable": 1,
         "version": 1,
@@ -446,6 +450,9 @@ def test_a_follower_that_cannot_link_to_its_neighbours_stops_the_run_at_join_nam
         text=True,
         cwd=tmp_path,
     )
+    said: list[str] = []
+    printed = hand_command(run_p, said)  # for its session id: the run lets in only its own
+    zid = printed[printed.index("--zenoh-set") + 1]
     hand = subprocess.Popen(
         [
             *FORMATION,
@@ -458,6 +465,8 @@ def test_a_follower_that_cannot_link_to_its_neighbours_stops_the_run_at_join_nam
             endpoint,
             "--connect",
             listen_endpoint(port + 1),
+            "--zenoh-set",
+            zid,
             "--no-gossip",
             "--join-timeout",
             "16",
@@ -467,7 +476,8 @@ def test_a_follower_that_cannot_link_to_its_neighbours_stops_the_run_at_join_nam
         text=True,
     )
     try:
-        _, err = run_p.communicate(timeout=60)
+        _, rest = run_p.communicate(timeout=60)
+        err = "\n".join(said) + "\n" + rest
         _, hand_err = hand.communicate(timeout=30)
     finally:
         for p in (run_p, hand):

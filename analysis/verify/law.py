@@ -19,7 +19,15 @@ from typing import Any
 from formation.analysis.logfile import LogError, open_log
 from formation.analysis.verify.checks import Tally, bits_differ, largest_diff
 from formation.analysis.verify.pairing import RunRecord
-from formation.contract.messages.lockstep import HELLO, OUT, STALL, Inbox, Out, decode_inbox
+from formation.contract.messages.lockstep import (
+    CONFLICT,
+    HELLO,
+    OUT,
+    STALL,
+    Inbox,
+    Out,
+    decode_inbox,
+)
 
 # Follower j's data of tick t, as its neighbours got it: data[j][t] = (p, v, p0hat, v0hat).
 NeighbourData = dict[int, dict[int, tuple[Any, Any, Any, Any]]]
@@ -133,8 +141,8 @@ def check_law(rec: RunRecord, tolerance: float) -> LawOutcome:
             if out.type == HELLO:
                 state = (out.p0hat, out.v0hat)
                 continue
-            if out.type == STALL:
-                continue  # no step: the run stopped at that tick (the path failed)
+            if out.type in (STALL, CONFLICT):
+                continue  # no step: the run stopped at that tick (a path failed, a conflict)
             box = rec.inboxes[i].get(out.k)
             if box is None or state is None:
                 if state is None:
