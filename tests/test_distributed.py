@@ -41,8 +41,8 @@ from tests.helpers import (
     assert_same_trajectory,
     children_of,
     formation,
-    hand_command,
     free_port,
+    hand_command,
     no_orphans,  # noqa: F401 (autouse: nothing left behind)
     star_port,
     star_session,

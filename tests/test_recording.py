@@ -359,64 +359,63 @@ def _wait_for_recorder(parent: int, run_id: str, timeout_s: float = 30.0) -> int
 
 @pytest.mark.processes
 def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> None:
-    """A bye claiming more messages than arrived is a loss: the summary says so, exit code 5."""
-    run_id = f"loss-{uuid.uuid4().hex[:8]}"
+    """A bye claiming more messages than arrived is a loss: the summary says so, exit code 5. The
+    run is started in-process: the liar takes the guest's session id (the run's listeners drop a
+    stranger's puts: docs/architecture.md, "Threat model")."""
+    from formation.orchestrator import run
+    from formation.orchestrator.access import guest_session_id
+    from formation.orchestrator.recording import RecordOptions
+    from formation.transport.options import ZenohOptions
+    from formation.transport.session import declare_publisher, open_session
+    from tests.helpers import ReportingThread
+
     port = star_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    keys = Keys(run_id)
-    proc = subprocess.Popen(
-        [
-            *FORMATION,
-            "run",
-            "paper-example-1",
-            *OVERRIDES,
-            "--run-id",
-            run_id,
-            "--listen",
-            endpoint,
-            "--out",
-            tmp_path / "run",
-            "--json",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        # the run is a star: the recorder listens beside the orchestrator (port + 2); the liar's
-        # bye must reach it directly
-        with _connect(
-            endpoint, deadline_s=20.0, world=f"tcp/127.0.0.1:{port + 2}", run=proc
-        ) as session:
-            from formation.transport.session import declare_publisher
 
-            seen: queue.SimpleQueue[str] = queue.SimpleQueue()
-            live = session.liveliness().declare_subscriber(
-                keys.alive("recorder"), lambda s: seen.put("x"), history=True
+    class Liar(ReportingThread):
+        def __init__(self, keys: Keys) -> None:
+            super().__init__("liar")
+            self.keys = keys
+
+        def _run(self) -> None:
+            # the run is a star: the recorder listens beside the orchestrator (port + 2); the
+            # liar's bye must reach it directly
+            opts = ZenohOptions(
+                connect=(endpoint, f"tcp/127.0.0.1:{port + 2}"),
+                gossip=False,
+                connect_timeout_s=20.0,
+                extra=(("id", json.dumps(guest_session_id(self.keys.run_id))),),
             )
-            try:
-                seen.get(timeout=30.0)
-            except queue.Empty:
-                pytest.fail("the recorder never showed up")
-            pub = declare_publisher(session, keys.bye("liar"))
-            pub.put(Bye(0, 0, "leader", {"sent_by_key": {"leader/state": 10**6}}).encode())
-            out, err = proc.communicate(timeout=90)
-            del live, pub
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 5, err
-    summary = _last_json(out)
+            with open_session(opts) as session:
+                pub = declare_publisher(session, self.keys.bye("liar"))
+                pub.put(Bye(0, 0, "leader", {"sent_by_key": {"leader/state": 10**6}}).encode())
+                del pub
+
+    liars: list[Liar] = []
+
+    def on_running(keys: Keys, _startup_s: float) -> None:
+        liar = Liar(keys)
+        liar.start()
+        liars.append(liar)
+
+    res = run(
+        "paper-example-1",
+        overrides=[OVERRIDES[1]],
+        zenoh=ZenohOptions(listen=(endpoint,)),
+        record=RecordOptions(path=tmp_path / "run" / "run.mcap"),
+        on_running=on_running,
+    )
+    (liar,) = liars
+    liar.join(timeout=30)
+    assert not liar.is_alive() and liar.error is None, liar.error
+    summary = res.row()
+    assert summary["exit_code"] == 5, summary
     assert summary["messages_lost"] > 0 and summary["lost_by_key"].get("leader/state", 0) > 0
-    assert summary["exit_code"] == 5 and summary["error"].startswith("recording lost "), summary[
-        "error"
-    ]
+    assert summary["error"].startswith("recording lost "), summary["error"]
     assert summary["ticks_done"] == summary["ticks"] and isinstance(
         summary["final_pos_error"], float
     )
-    assert "RECORDING LOST" in err
-    _no_process_with(run_id)
+    _no_process_with(summary["run_id"])
 
 
 @pytest.mark.processes
