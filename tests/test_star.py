@@ -339,12 +339,11 @@ def test_followers_link_only_to_the_hubs_and_their_graph_neighbours(
 
 
 @pytest.mark.processes
-def test_a_hand_started_follower_without_the_printed_line_is_told_to_use_it(
+def test_a_hand_started_follower_with_only_the_orchestrators_endpoint_is_told_about_the_world(
     tmp_path: Path,
 ) -> None:
-    """The old way to start a follower by hand (one --connect, no session id) cannot join a
-    star: the run lets in only the sessions it names (docs/architecture.md, "Threat model"), so
-    it sees no orchestrator, and says so in one line with exit code 3, naming the line to use."""
+    """The old way to start a follower by hand (one --connect) cannot reach the world in a star:
+    it says so in one line, with exit code 3, instead of only 'not joined'."""
     import subprocess
     import uuid
 
@@ -407,9 +406,7 @@ def test_a_hand_started_follower_without_the_printed_line_is_told_to_use_it(
     lines = agent.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in agent.stderr, agent.stderr
     assert (
-        "no orchestrator of run" in lines[0]
-        and "lets in only the sessions it names" in lines[0]
-        and "--zenoh-set id=" in lines[0]
+        "waiting for the world" in lines[0] and "connect to the world's endpoint too" in lines[0]
     ), lines[0]
 
 
