@@ -38,7 +38,12 @@ from formation.orchestrator.placement import Placement
 from formation.orchestrator.recording import RecordOptions
 from formation.transport.options import ZenohOptions
 from formation.transport.session import declare_publisher, open_session
-from tests.helpers import ReportingThread, assert_same_trajectory, star_port
+from tests.helpers import (  # noqa: F401 (fixture)
+    ReportingThread,
+    assert_same_trajectory,
+    no_orphans,
+    star_port,
+)
 
 pytestmark = pytest.mark.processes
 
