@@ -164,8 +164,9 @@ class BatchInputs:
     ``delayed_rows`` (K, 6m) holds its p, v, p0hat, v0hat and the sender's offsets tau_p, tau_v
     at the tick it was sent.
 
-    Leader: ``leader_p0``, ``leader_v0`` (m,), counted for the followers with ``hears_leader``
-    (N,: b_i = 1 and the leader link up this tick).
+    Leader: ``leader_p0``, ``leader_v0`` (m,), or (N, m) when a leader link is delayed (each
+    follower's row the leader's state it takes), counted for the followers with
+    ``hears_leader`` (N,: b_i = 1 and the leader link up this tick).
 
     Sensed (CA): one row per (follower, agent within r_bar), sorted by (follower, agent):
     ``sensed_owner`` (the follower's 0-based index), ``sensed_rel_p`` = p_j - p_i and
@@ -263,7 +264,10 @@ def consensus_errors_of(
     quantities side by side (``slot_rows``): (e_p, e_v, sum of xi_p, sum of xi_v), (N, m) each."""
     n, w = own.shape
     m = w // 4
-    leader = np.concatenate([inp.leader_p0, inp.leader_v0, np.zeros(2 * m)])
+    if inp.leader_p0.ndim == 2:  # per follower (a delayed leader link): the same elementwise bits
+        leader = np.concatenate([inp.leader_p0, inp.leader_v0, np.zeros((n, 2 * m))], axis=1)
+    else:
+        leader = np.concatenate([inp.leader_p0, inp.leader_v0, np.zeros(2 * m)])
     hears = np.zeros((n, w), dtype=bool)
     hears[:, : 2 * m] = inp.hears_leader[
         :, np.newaxis

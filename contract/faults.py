@@ -4,9 +4,14 @@ Both become the same validated, frozen dataclasses. Times are simulated seconds;
 t acts from the first tick k with k dt >= t, and a window [t0, t1) covers the ticks with
 t0 <= k dt < t1. The grammar and the meaning of each kind are in ``docs/faults.md``.
 
---fault grammar: ``KIND key=value ...``, values: a number, ``all``, a link ``1-2``, a list
-``4,5``; e.g. ``--fault "cut link=1-2 t0=5 t1=10"``, ``--fault "loss link=all p=0.1"``,
-``--fault "kill follower=3 t=20"``.
+--fault grammar: ``KIND key=value ...``, values: a number, ``all``, a link ``1-2``, a leader
+link ``leader-3`` (or ``leader``: every leader link), a list ``4,5`` or ``1-2,leader-1``; e.g.
+``--fault "cut link=1-2 t0=5 t1=10"``, ``--fault "loss link=all p=0.1"``, ``--fault "delay
+link=all,leader ticks=2"``, ``--fault "kill follower=3 t=20"``.
+
+Every link fault (cut, loss, burst, delay) takes the same targets: one link, a list, ``all``
+(every graph link), ``leader-i`` (follower i's leader link), ``leader`` (every leader link), and
+lists mixing them. ``ticks = 0`` (delay) and ``p = 0`` (loss) are accepted and change nothing.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from formation.contract.errors import ScenarioError
 INF = math.inf
 
 LINK_KINDS = ("cut", "leader_cut", "loss", "burst", "partition", "delay")
+TARGETED_KINDS = ("cut", "loss", "burst", "delay")  # the kinds with a ``link`` key
 PROCESS_KINDS = ("kill", "freeze", "restart")
 KINDS = LINK_KINDS + PROCESS_KINDS + ("noise",)
 ROLES = ("agent", "world", "leader")
@@ -28,7 +34,8 @@ ROLES = ("agent", "world", "leader")
 
 @dataclass(frozen=True)
 class Fault:
-    """One fault. ``links`` are 1-based edges (None = every graph link); ``followers`` ids."""
+    """One fault. ``links`` are 1-based edges (None = every graph link); ``leader`` the followers
+    whose leader link it takes (cut, loss, burst, delay); ``followers`` ids."""
 
     index: int
     kind: str
@@ -36,6 +43,7 @@ class Fault:
     t1: float = INF
     links: tuple[tuple[int, int], ...] | None = None
     followers: tuple[int, ...] = ()
+    leader: tuple[int, ...] = ()
     p: float = 0.0
     p_good_to_bad: float = 0.0
     p_bad_to_good: float = 1.0
@@ -60,7 +68,7 @@ class Fault:
             value = getattr(self, name)
             if name == "links":
                 value = None if value is None else [list(e) for e in value]
-            elif name == "followers":
+            elif name in ("followers", "leader"):
                 value = list(value)
             elif isinstance(value, float) and not math.isfinite(value):
                 value = None
@@ -69,10 +77,11 @@ class Fault:
 
     def describe(self) -> str:
         where = ""
-        if self.links is not None:
-            where = " link " + ",".join(f"{a}-{b}" for a, b in self.links)
-        elif self.kind in ("loss", "burst"):
-            where = " all links"
+        if self.kind in TARGETED_KINDS:
+            targets = (["all"] if self.links is None else [f"{a}-{b}" for a, b in self.links]) + [
+                f"leader-{i}" for i in self.leader
+            ]
+            where = " link " + ",".join(targets)
         if self.followers:
             where += " follower " + ",".join(map(str, self.followers))
         if self.kind in PROCESS_KINDS and self.role != "agent":
@@ -100,6 +109,7 @@ class Fault:
         if out.get("links") is not None:
             out["links"] = tuple(tuple(e) for e in out["links"])
         out["followers"] = tuple(out.get("followers", ()))
+        out["leader"] = tuple(out.get("leader", ()))
         return cls(**out)
 
 
@@ -168,8 +178,10 @@ def validate_faults(
     edges: Sequence[tuple[int, int]],
     source: str,
     path: str = "faults",
+    leader_links: Sequence[int] | None = None,
 ) -> tuple[Fault, ...]:
-    """Validate a list of fault tables (from TOML or --fault) against the run's followers/edges."""
+    """Validate a list of fault tables (from TOML or --fault) against the run's followers, edges
+    and leader links (the followers that hear the leader; None: every follower)."""
     if items is None:
         return ()
     if not isinstance(items, list):
@@ -180,12 +192,19 @@ def validate_faults(
         key = f"{path}.{index}" if path else ""
         if not isinstance(item, Mapping):
             raise ScenarioError(source, key or "fault", "expected a table")
-        out.append(_validate_one(dict(item), index, n, edge_set, source, key))
+        hearing = tuple(range(1, n + 1)) if leader_links is None else tuple(sorted(leader_links))
+        out.append(_validate_one(dict(item), index, n, edge_set, hearing, source, key))
     return tuple(out)
 
 
 def _validate_one(
-    item: dict[str, Any], index: int, n: int, edges: set[tuple[int, int]], source: str, key: str
+    item: dict[str, Any],
+    index: int,
+    n: int,
+    edges: set[tuple[int, int]],
+    hearing: tuple[int, ...],
+    source: str,
+    key: str,
 ) -> Fault:
     def err(name: str, message: str) -> ScenarioError:
         return ScenarioError(source, f"{key}.{name}" if key else name, message)
@@ -224,42 +243,76 @@ def _validate_one(
             raise err(name, f"expected a follower id in 1..{n}, got {value!r}")
         return value
 
-    def link_list(name: str, allow_all: bool) -> tuple[tuple[int, int], ...] | None:
+    def targets(name: str) -> tuple[tuple[tuple[int, int], ...] | None, tuple[int, ...]]:
+        """(graph links, None for every one; leader links by follower) of a ``link`` value: a
+        link [i, j], "all", "leader", "leader-i", or a list of them."""
+        form = 'a link [i, j], "all", "leader", "leader-i" or a list of them'
         if name not in item:
-            raise err(name, "missing key (a link [i, j]" + (' or "all")' if allow_all else ")"))
+            raise err(name, f"missing key ({form})")
         value = item[name]
-        if value == "all" and allow_all:
-            return None
-        pairs = value if value and isinstance(value[0], list) else [value]
-        result = []
-        for pair in pairs:
-            if (
-                not isinstance(pair, list)
-                or len(pair) != 2
-                or any(isinstance(x, bool) or not isinstance(x, int) for x in pair)
+        if (
+            isinstance(value, list)
+            and value
+            and all(isinstance(x, int) and not isinstance(x, bool) for x in value)
+        ):
+            value = [value]  # one link [i, j]
+        items = value if isinstance(value, list) else [value]
+        if not items:
+            raise err(name, f"expected {form}, got {item[name]!r}")
+        graph: list[tuple[int, int]] | None = []
+        leader: list[int] = []
+        for x in items:
+            if x == "all":
+                graph = None
+            elif x == "leader":
+                leader.extend(hearing)
+            elif isinstance(x, str) and x.startswith("leader-") and x[7:].isdigit():
+                fid = int(x[7:])
+                if fid not in hearing:
+                    heard = ", ".join(map(str, hearing)) or "none"
+                    raise err(
+                        name,
+                        f"follower {fid} has no leader link (the followers that hear the leader: "
+                        f"{heard})",
+                    )
+                leader.append(fid)
+            elif (
+                isinstance(x, list)
+                and len(x) == 2
+                and all(isinstance(y, int) and not isinstance(y, bool) for y in x)
             ):
-                alternative = ' or "all"' if allow_all else ""
-                raise err(name, f"expected a link [i, j]{alternative}, got {value!r}")
-            edge = (min(pair), max(pair))
-            if edge not in edges:
-                raise err(name, f"{edge[0]}-{edge[1]} is not a link of the topology")
-            result.append(edge)
-        return tuple(result)
+                edge = (min(x), max(x))
+                if edge not in edges:
+                    raise err(name, f"{edge[0]}-{edge[1]} is not a link of the topology")
+                if graph is not None and edge not in graph:
+                    graph.append(edge)
+            else:
+                raise err(name, f"expected {form}, got {item[name]!r}")
+        return (None if graph is None else tuple(graph)), tuple(sorted(set(leader)))
+
+    def follower_ids(name: str) -> tuple[int, ...]:
+        """A follower id, a list of them, or "all" (every follower that hears the leader)."""
+        value = item.get(name)
+        if value == "all":
+            return hearing
+        values = value if isinstance(value, list) and value else [value]
+        for x in values:
+            if isinstance(x, bool) or not isinstance(x, int) or not 1 <= x <= n:
+                raise err(name, f'expected follower ids in 1..{n} or "all", got {value!r}')
+        return tuple(sorted(set(values)))
 
     t0 = number("t0", 0.0, low=0.0)
     t1 = number("t1", INF) if "t1" in item else INF
     if t1 <= t0:
         raise err("t1", f"must be greater than t0 = {t0:g}, got {t1:g}")
     fault = {"index": index, "kind": kind, "t0": t0, "t1": t1}
-    if kind == "cut":
-        fault["links"] = link_list("link", allow_all=False)
-    elif kind == "leader_cut":
-        fault["followers"] = (follower_id("follower"),)
+    if kind in TARGETED_KINDS:
+        fault["links"], fault["leader"] = targets("link")
+    if kind == "leader_cut":
+        fault["followers"] = follower_ids("follower")
     elif kind == "loss":
-        fault["links"] = link_list("link", allow_all=True)
         fault["p"] = number("p", low=0.0, high=1.0)
     elif kind == "burst":
-        fault["links"] = link_list("link", allow_all=True)
         fault["p_good_to_bad"] = number("p_good_to_bad", low=0.0, high=1.0)
         fault["p_bad_to_good"] = number("p_bad_to_good", low=0.0, high=1.0)
         fault["loss_good"] = number("loss_good", 0.0, low=0.0, high=1.0)
@@ -279,10 +332,9 @@ def _validate_one(
             raise err("group", "a partition must leave some followers on the other side")
         fault["followers"] = tuple(sorted(set(group)))
     elif kind == "delay":
-        fault["links"] = link_list("link", allow_all=False)
         ticks = item.get("ticks")
-        if isinstance(ticks, bool) or not isinstance(ticks, int) or ticks < 1:
-            raise err("ticks", f"expected a whole number of ticks >= 1, got {ticks!r}")
+        if isinstance(ticks, bool) or not isinstance(ticks, int) or ticks < 0:
+            raise err("ticks", f"expected a whole number of ticks >= 0, got {ticks!r}")
         fault["ticks"] = ticks
     elif kind in PROCESS_KINDS:
         fault["t0"] = number("t", low=0.0)

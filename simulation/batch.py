@@ -50,7 +50,8 @@ Array = NDArray[np.float64]
 Ints = NDArray[np.intp]
 Bools = NDArray[np.bool_]
 Progress = Callable[[int, int], None]
-History = deque[tuple[Array, NDArray[np.int8]]]
+# per earlier tick: every follower's row, the link states, the leader's row, the leader links
+History = deque[tuple[Array, NDArray[np.int8], Array, Bools]]
 
 SKIN = 0.25  # the Verlet list holds the pairs within (1 + SKIN) r_bar
 
@@ -216,8 +217,22 @@ def run_batch(scenario: Scenario, progress: Progress | None = None) -> Reference
         delayed = no_delays
         if delays:
             live, delayed = _delayed(live, nb_idx, nb_edge, delays, history, offsets, k, law.dt, m)
+        leader_p0, leader_v0 = np.asarray(leader.p0), np.asarray(leader.v0)
+        hears_now = hears & leader_up
+        lead_lags = faults.leader_delays(k) if max_delay else {}
+        if lead_lags:
+            leader_p0, leader_v0, hears_now = _delayed_leader(
+                np.asarray(leader.p0), np.asarray(leader.v0), hears_now, lead_lags, history, m
+            )
         if max_delay:
-            history.append((np.concatenate([pm, vm, p0hat, v0hat], axis=1), state.copy()))
+            history.append(
+                (
+                    np.concatenate([pm, vm, p0hat, v0hat], axis=1),
+                    state.copy(),
+                    np.concatenate([np.asarray(leader.p0), np.asarray(leader.v0)]),
+                    hears & leader_up,
+                )
+            )
         record_links(k, state, leader_up)
         sensed = no_rows
         if law.ca or noisy:  # the world senses (and draws the sensing noise) even with CA off
@@ -237,9 +252,9 @@ def run_batch(scenario: Scenario, progress: Progress | None = None) -> Reference
                 dtau_v=dtau_v,
                 nbr_index=nb_idx,
                 nbr_live=live,
-                leader_p0=leader.p0,
-                leader_v0=leader.v0,
-                hears_leader=hears & leader_up,
+                leader_p0=leader_p0,
+                leader_v0=leader_v0,
+                hears_leader=hears_now,
                 sensed_owner=sensed[0],
                 sensed_rel_p=sensed[1],
                 sensed_rel_v=sensed[2],
@@ -292,7 +307,7 @@ def _delayed(
         if lag > len(history):
             live[i, s] = False  # no message that old exists yet
             continue
-        old_table, old_state = history[-lag]
+        old_table, old_state, _, _ = history[-lag]
         if old_state[nb_edge[i, s]] != UP:
             live[i, s] = False
             continue
@@ -303,6 +318,30 @@ def _delayed(
     if not slots:
         return live, (np.zeros((0, 2), dtype=np.intp), np.zeros((0, 6 * m)))
     return live, (np.array(slots, dtype=np.intp), np.array(rows))
+
+
+def _delayed_leader(
+    p0: Array, v0: Array, hears: Bools, lags: Mapping[int, int], history: History, m: int
+) -> tuple[Array, Array, Bools]:
+    """Delayed leader links (WorldCore._leader_rows): per follower the leader's p0, v0 (N, m)
+    its law takes, of tick k-n over a link delayed by n, and whether it hears it (the link up
+    at tick k-n as well as now; nothing before tick n)."""
+    n = hears.shape[0]
+    rows_p = np.tile(p0, (n, 1))
+    rows_v = np.tile(v0, (n, 1))
+    hears = hears.copy()
+    for i, lag in lags.items():
+        if not hears[i]:
+            continue
+        if lag > len(history):
+            hears[i] = False
+            continue
+        _, _, old_row, old_up = history[-lag]
+        if not old_up[i]:
+            hears[i] = False
+            continue
+        rows_p[i], rows_v[i] = old_row[:m], old_row[m:]
+    return rows_p, rows_v, hears
 
 
 class Sensing:

@@ -143,6 +143,9 @@ def test_shipped_fault_scenarios_bit_equal(name: str) -> None:
             "noise sigma_p=0.2 sigma_v=0.05 t0=0.3",
             "delay link=1-2,2-3 ticks=3 t0=0.5 t1=2.5",
             "burst link=all p_good_to_bad=0.1 p_bad_to_good=0.3",
+            "delay link=all,leader ticks=2 t0=1.5 t1=2.2",  # the symmetric grammar's forms
+            "loss link=leader-9,4-5 p=0.4",
+            "cut link=leader t0=2.2 t1=2.3",
         ],
         [
             "kill follower=3 t=0.5",

@@ -222,6 +222,10 @@ LINK_FAULTS = [
     "partition group=4,5 t0=1.5 t1=2",
     "delay link=3-5 ticks=3 t0=0.2 t1=2.5",
     "noise sigma_p=0.01 sigma_v=0.01 t0=2.5 t1=2.8",
+    # the symmetric grammar's forms (docs/faults.md, targets): the world applies them
+    "delay link=all,leader ticks=2 t0=1.3 t1=2.0",
+    "loss link=leader,2-4 p=0.5 t0=2.9",
+    "cut link=all t0=2.8 t1=2.85",
 ]
 
 
@@ -249,7 +253,9 @@ def test_distributed_run_equals_reference_with_every_link_fault(tmp_path):
     down = dist.metrics.link_down_edge_ticks
     assert down["fault"] > 0 and down == ref.metrics.link_down_edge_ticks
     assert (
-        not dist.trajectory.leader_up[80:120, 0].any() and dist.trajectory.leader_up[120:, 0].all()
+        not dist.trajectory.leader_up[80:120, 0].any()
+        and dist.trajectory.leader_up[120:290, 0].all()
+        and not dist.trajectory.leader_up[290:, 0].all()
     )
     assert dist.info["messages_dropped"] == 0
 

@@ -56,8 +56,12 @@ class WorldCore:
         self.dist: Array = distance_matrix(self.p)
         self.edge_state: NDArray[np.int8] = np.zeros(len(scenario.topology.edges), dtype=np.int8)
         self.leader_up: NDArray[np.bool_] = np.ones(self.n, dtype=bool)
-        # The link states of earlier ticks, for delayed links.
+        # The link states of earlier ticks, for delayed links; the leader's state and the leader
+        # links' of earlier ticks, for delayed leader links.
         self._history: deque[NDArray[np.int8]] = deque(maxlen=self.links.faults.max_delay)
+        self._leader_history: deque[tuple[list[float], list[bool]]] = deque(
+            maxlen=self.links.faults.max_delay
+        )
         # The noise of the followers' own sensing, drawn one tick ahead: (tick, p noise, v noise).
         self._noise: tuple[int, Array, Array] | None = None
         self._was_active = self.active.copy()  # at the last inboxes(): who is back at this tick
@@ -121,6 +125,8 @@ class WorldCore:
         self._was_active = self.active.copy()
         leader_row = np.concatenate([p0, v0]).tolist()
         leader_up = (self.hears_leader & self.leader_up).tolist()
+        leader_lags = faults.leader_delays(k) if faults.max_delay else {}
+        leader_rows = self._leader_rows(leader_row, leader_up, leader_lags)
         out: list[Inbox | None] = []
         for i in range(self.n):
             if not self.active[i]:
@@ -139,7 +145,7 @@ class WorldCore:
                     v=v_list[i],
                     nbrs=(),
                     ca_rows=ca_rows[i],
-                    leader=leader_row if leader_up[i] else None,
+                    leader=leader_rows[i],
                     delayed=tuple(delayed),
                     links=links,
                     true_p=None if true_p is None else true_p[i],
@@ -153,6 +159,24 @@ class WorldCore:
             )
         if faults.max_delay:
             self._history.append(state.copy())
+            self._leader_history.append((leader_row, leader_up))
+        return out
+
+    def _leader_rows(
+        self, row: list[float], up: list[bool], delays: dict[int, int]
+    ) -> list[list[float] | None]:
+        """Per follower, the leader's state its inbox carries: this tick's over a live leader
+        link; over one delayed by n the state of tick k-n, and only if the link was up then as
+        well as now (before tick n nothing: no state that old exists); None when not heard."""
+        out: list[list[float] | None] = [row if heard else None for heard in up]
+        for i, lag in delays.items():
+            if not up[i]:
+                continue
+            if lag > len(self._leader_history):
+                out[i] = None
+            else:
+                old_row, old_up = self._leader_history[-lag]
+                out[i] = old_row if old_up[i] else None
         return out
 
     def _ca_rows(self, noisy: bool, sigma_p: float, sigma_v: float) -> list[list[list[float]]]:

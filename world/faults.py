@@ -57,9 +57,14 @@ class FaultModel:
         }
         self._noise_rng = np.random.default_rng([seed, NOISE_STREAM])
         self.max_delay = max((f.ticks for f in self.faults if f.kind == "delay"), default=0)
+        self._drawn: tuple[int, Bools, Bools] | None = None  # (tick, edges down, leaders down)
+
+    def _edge_count(self, f: Fault) -> int:
+        return len(self.edges) if f.links is None else len(f.links)
 
     def _count(self, f: Fault) -> int:
-        return len(self.edges) if f.links is None else len(f.links)
+        """The links a fault draws for each tick: its graph links, then its leader links."""
+        return self._edge_count(f) + len(f.leader)
 
     def _mask(self, f: Fault) -> NDArray[np.intp]:
         if f.links is None:
@@ -72,16 +77,41 @@ class FaultModel:
 
     def injected_down(self, k: int) -> Bools:
         """Per edge: is it cut at tick k by an injected fault (cut, loss, burst, partition)?"""
+        return self._links_down(k)[0]
+
+    def leader_down(self, k: int) -> Bools:
+        """Per follower (index id-1): is its leader link cut at tick k (leader_cut, or a cut,
+        loss or burst that names it)?"""
+        return self._links_down(k)[1]
+
+    def _links_down(self, k: int) -> tuple[Bools, Bools]:
+        """(per edge, per follower's leader link) down at tick k by an injected fault. The
+        random faults draw here once per tick (a second call for the same tick returns the same
+        states): one number per link of the fault, its graph links first, then its leader links
+        in id order, so a fault without leader links draws what it always drew."""
+        if self._drawn is not None and self._drawn[0] == k:
+            return self._drawn[1], self._drawn[2]
         down = np.zeros(len(self.edges), dtype=bool)
+        leader = np.zeros(self.n, dtype=bool)
         for f in self.faults:
-            if f.kind not in ("cut", "loss", "burst", "partition") or not self.active(f, k):
+            if f.kind not in ("cut", "leader_cut", "loss", "burst", "partition"):
+                continue
+            if not self.active(f, k):
+                continue
+            if f.kind == "leader_cut":
+                leader[[i - 1 for i in f.followers]] = True
+                continue
+            if f.kind == "partition":  # every edge with exactly one end in the group
+                group = set(f.followers)
+                for e, (a, b) in enumerate(self.edges):
+                    if (a in group) != (b in group):
+                        down[e] = True
                 continue
             if f.kind == "cut":
-                down[self._mask(f)] = True
+                lost = np.ones(self._count(f), dtype=bool)
             elif f.kind == "loss":
                 lost = self._rng[f.index].random(self._count(f)) < f.p
-                down[self._mask(f)[lost]] = True
-            elif f.kind == "burst":
+            else:  # burst
                 rng = self._rng[f.index]
                 bad = self._bad[f.index]
                 u = rng.random(bad.shape[0])
@@ -89,29 +119,29 @@ class FaultModel:
                 self._bad[f.index] = bad
                 v = rng.random(bad.shape[0])
                 lost = np.where(bad, v < f.loss_bad, v < f.loss_good)
-                down[self._mask(f)[lost]] = True
-            else:  # partition: every edge with exactly one end in the group
-                group = set(f.followers)
-                for e, (a, b) in enumerate(self.edges):
-                    if (a in group) != (b in group):
-                        down[e] = True
-        return down
-
-    def leader_down(self, k: int) -> Bools:
-        """Per follower (index id-1): is its leader link cut at tick k?"""
-        down = np.zeros(self.n, dtype=bool)
-        for f in self.faults:
-            if f.kind == "leader_cut" and self.active(f, k):
-                down[f.followers[0] - 1] = True
-        return down
+            split = self._edge_count(f)
+            down[self._mask(f)[lost[:split]]] = True
+            if f.leader:
+                leader[np.array(f.leader, dtype=np.intp)[lost[split:]] - 1] = True
+        self._drawn = (k, down, leader)
+        return down, leader
 
     def delays(self, k: int) -> dict[int, int]:
         """Edge index -> delay in ticks for the delay faults active at tick k (largest wins)."""
         out: dict[int, int] = {}
         for f in self.faults:
-            if f.kind == "delay" and self.active(f, k):
+            if f.kind == "delay" and f.ticks and self.active(f, k):
                 for e in self._mask(f):
                     out[int(e)] = max(out.get(int(e), 0), f.ticks)
+        return out
+
+    def leader_delays(self, k: int) -> dict[int, int]:
+        """Follower index (id-1) -> delay in ticks of its leader link at tick k (largest wins)."""
+        out: dict[int, int] = {}
+        for f in self.faults:
+            if f.kind == "delay" and f.ticks and f.leader and self.active(f, k):
+                for i in f.leader:
+                    out[i - 1] = max(out.get(i - 1, 0), f.ticks)
         return out
 
     def noise_sigmas(self, k: int) -> tuple[float, float]:

@@ -147,7 +147,14 @@ def scenario_from_dict(
         for text in faults:
             table = parse_fault_flag(text)
             # Validate the flag on its own first, so its error names the flag.
-            validate_faults([dict(table)], base.n, base.topology.edges, f"--fault {text!r}", "")
+            validate_faults(
+                [dict(table)],
+                base.n,
+                base.topology.edges,
+                f"--fault {text!r}",
+                "",
+                leader_links=base.topology.leader_links,
+            )
             listed.append(table)
     scenario = validate(data, source)
     return dataclasses.replace(scenario, overrides=(*applied, *overrides))

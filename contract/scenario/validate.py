@@ -181,7 +181,13 @@ class _Validator:
             )
         topology = self.topology(top.table("topology"), len(followers))
         leader = self.leader(top.table("leader"), dim)
-        faults = validate_faults(top.raw("faults", []), len(followers), topology.edges, self.source)
+        faults = validate_faults(
+            top.raw("faults", []),
+            len(followers),
+            topology.edges,
+            self.source,
+            leader_links=topology.leader_links,
+        )
         restarts_need_kills(faults, run.dt, self.source)
         hosts = parse_hosts(top.raw("hosts", None), len(followers), self.source)
         record_table = top.table("record", required=False)
