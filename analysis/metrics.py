@@ -61,6 +61,10 @@ class Metrics:
     followers_lost: list[dict[str, Any]] = field(default_factory=list)
     followers_rejoined: list[dict[str, Any]] = field(default_factory=list)
     estimator_reconverge_s: list[dict[str, Any]] = field(default_factory=list)
+    estimator_error_final: float = 0.0
+    pos_error_trend: float = 0.0
+    pos_error_growing: bool = False
+    window: dict[str, Any] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -68,6 +72,8 @@ class Metrics:
 
 METRIC_KEYS = tuple(Metrics.__dataclass_fields__)
 RECONVERGE_TOL = 0.1  # floor of the band an estimate must be back in to count as re-converged
+GROWING_SHARE = 0.1  # still growing: the error's trend over the end adds more than this share
+TREND_PART = 0.5  # ... over this last part of the run (docs/results.md: why not a tenth)
 
 
 def compute_metrics(
@@ -117,6 +123,15 @@ def compute_metrics(
             if e.get("event") == "rejoin"
         ],
         estimator_reconverge_s=reconvergence(traj, scenario),
+        estimator_error_final=estimator_error_final(traj),
+        **growth(traj, scenario),
+        window=window_metrics(
+            traj,
+            scenario,
+            pair_search,
+            chunk,
+            full=(dmin, pair, pair_tick, collision_ticks, max_link, out_of_range),
+        ),
     )
 
 
@@ -127,6 +142,108 @@ def lost_followers(events: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         for e in events
         if e.get("event") == "lost"
     ]
+
+
+# --------------------------------------------------------------------------------------------
+# The window (scenario [metrics]) and the end of the run
+# --------------------------------------------------------------------------------------------
+
+
+def error_series(
+    traj: Trajectory, scenario: Scenario, first: int = 0, last: int | None = None
+) -> tuple[Array, Array, Array]:
+    """Per tick of [first, last]: sum_i ||e_pi||, sum_i ||e_vi|| (eq. 3) and the estimator's
+    sum_i ||p0hat_i - p0||, each (ticks,). The offsets come from ``BatchOffsets`` (the same
+    bits as ``Offset.at``), one call per tick."""
+    from formation.agent.law_batch import BatchOffsets
+
+    last = traj.ticks if last is None else last
+    offsets = BatchOffsets(scenario)
+    ticks = np.arange(first, last + 1)
+    pos = np.zeros(ticks.shape[0])
+    vel = np.zeros(ticks.shape[0])
+    for q, k in enumerate(ticks.tolist()):
+        tau_p, tau_v, _ = offsets.at(float(traj.t[k]))
+        e_p = traj.p[k] - traj.p0[k] - tau_p
+        e_v = traj.v[k] - traj.v0[k] - tau_v
+        pos[q] = np.sum(np.sqrt(np.sum(e_p * e_p, axis=-1)))
+        vel[q] = np.sum(np.sqrt(np.sum(e_v * e_v, axis=-1)))
+    est = traj.p0hat[first : last + 1] - traj.p0[first : last + 1, np.newaxis, :]
+    return pos, vel, np.sum(np.sqrt(np.sum(est * est, axis=-1)), axis=-1)
+
+
+def estimator_error_final(traj: Trajectory) -> float:
+    """sum_i ||p0hat_i - p0|| at the last tick: how far the followers' leader estimates are."""
+    est = traj.p0hat[-1] - traj.p0[-1]
+    return float(np.sum(np.sqrt(np.sum(est * est, axis=-1))))
+
+
+def growth(traj: Trajectory, scenario: Scenario) -> dict[str, Any]:
+    """``pos_error_trend``: the least-squares slope (per second) of sum_i ||e_pi|| over the last
+    half of the run (TREND_PART, at least 2 ticks); ``pos_error_growing``: that trend adds more
+    than GROWING_SHARE of the error's mean over that part, across it: the error is still rising
+    when the run ends. A half, not a tenth: Example 2's formation breathes with a period of
+    4 pi s, and over a tenth of 60 s (half a period) the slope measures the breathing's phase
+    (docs/results.md)."""
+    ticks = traj.ticks
+    if ticks < 1:
+        return {"pos_error_trend": 0.0, "pos_error_growing": False}
+    first = min(ticks - 1, ticks - max(1, round(ticks * TREND_PART)))
+    pos, _, _ = error_series(traj, scenario, first, ticks)
+    t = traj.t[first : ticks + 1]
+    tc = t - t.mean()
+    slope = float(np.dot(tc, pos - pos.mean()) / np.dot(tc, tc))
+    span = float(t[-1] - t[0])
+    return {
+        "pos_error_trend": slope,
+        "pos_error_growing": bool(slope * span > GROWING_SHARE * float(pos.mean())),
+    }
+
+
+def window_metrics(
+    traj: Trajectory,
+    scenario: Scenario,
+    pair_search: str = "auto",
+    chunk: int = 256,
+    full: tuple[float, list[int], int, int, float, int] | None = None,
+) -> dict[str, Any]:
+    """The extremal figures over the scenario's window ``[metrics] after_s, until_s`` (default
+    the whole run; docs/results.md): ``from_s``, ``to_s`` (on the tick grid), the closest pair
+    (``min_pair_distance``, ``min_pair``, ``min_pair_tick``) and ``collision_ticks``, the longest
+    link and ``out_of_range_edge_ticks``, and the maxima of sum_i ||e_pi||, sum_i ||e_vi|| and
+    sum_i ||p0hat_i - p0|| (``max_pos_error``, ``max_vel_error``, ``max_estimator_error``). A run
+    cut short (an abort) has its window cut at its last tick."""
+    dt = scenario.run.dt
+    first, last = scenario.metrics.ticks(dt, scenario.run.ticks)
+    last = min(last, traj.ticks)
+    first = min(first, last)
+    n = traj.p.shape[1]
+    law = scenario.law
+    two_r = 2.0 * law.r
+    block = traj.p[first : last + 1]
+    if first == 0 and last == traj.ticks and full is not None:  # the whole run: found already
+        dmin, pair, pair_tick, collisions, max_link, out_of_range = full
+    else:
+        if pair_search == "cells" or (pair_search == "auto" and n > CELLS_ABOVE_N):
+            dmin, pair, pair_tick, collisions = pair_metrics(block, two_r)
+        else:
+            dmin, pair, pair_tick, collisions = block_pair_metrics(block, two_r, chunk)
+        max_link, out_of_range = link_metrics(block, scenario.topology.edges, law.R_out)
+    pos, vel, est = error_series(traj, scenario, first, last)
+    single = n < 2
+    return {
+        "from_s": round(first * dt, 9),
+        "to_s": round(last * dt, 9),
+        "min_pair_distance": None if single else dmin,
+        "min_pair": None if single else pair,
+        "min_pair_tick": None if single else first + pair_tick,
+        "collision_ticks": collisions,
+        "max_link_length": max_link if len(scenario.topology.edges) else None,
+        "out_of_range_edge_ticks": out_of_range,
+        "max_pos_error": float(pos.max()),
+        "max_vel_error": float(vel.max()),
+        "max_estimator_error": float(est.max()),
+    }
 
 
 def block_pair_metrics(

@@ -89,9 +89,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     c = outcome.campaign
     print(
         f"formation sweep {c.name}: {len(outcome.rows)} jobs ({outcome.ran} ran, "
-        f"{outcome.skipped} from before), {len(outcome.failed)} failed; {c.mode} mode",
+        f"{outcome.skipped} from before), {len(outcome.failed)} failed; {c.mode} mode, "
+        f"{outcome.where}",
         file=out,
     )
+    for verdict in outcome.verdicts:
+        print(f"  expect  {verdict.describe()}", file=out)
     for path in outcome.tables:
         print(f"  table   {path}", file=out)
     if outcome.figures:

@@ -38,6 +38,10 @@ OPS = ("==", "!=", "<=", ">=", "<", ">")
 # The grid keys that are not scenario keys: the fault axis (each value: a --fault spec, a list of
 # them, or "" for none).
 FAULT_AXIS = "fault"
+# The fault axis's level without a fault, in every table (results.csv, parquet, sweep()): the
+# campaign may write it "" or [] or "none"; the tables all say "none" (an empty CSV field would
+# read back as NaN, and pandas' groupby drops NaN keys).
+NO_FAULT = "none"
 CAMPAIGN_KEYS = (
     "name",
     "description",
@@ -106,8 +110,11 @@ class Expectation:
 
 
 def compare(value: Any, op: str, number: float) -> bool:
-    """``value OP number`` for a number value (a boolean, a string, null or NaN: False)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+    """``value OP number`` for a number value, a boolean as 0 / 1 (a string, null or NaN:
+    False)."""
+    if isinstance(value, bool):
+        value = int(value)
+    if not isinstance(value, (int, float)) or math.isnan(value):
         return False
     return {
         "==": value == number,
@@ -228,9 +235,14 @@ def fill_placeholders(spec: str, values: Mapping[str, Any]) -> str:
 
 
 def fault_specs(value: Any) -> list[str]:
-    """The ``fault`` axis's value as a list of ``--fault`` specs ("" or [] for none)."""
+    """The ``fault`` axis's value as a list of ``--fault`` specs ("none", "" or [] for none)."""
     items = value if isinstance(value, list) else [value]
-    return [s for s in items if s.strip()]
+    return [s for s in items if s.strip() and s.strip() != NO_FAULT]
+
+
+def fault_level(value: Any) -> Any:
+    """A fault axis's value as the tables hold it: "none" for no fault ("", [], "none")."""
+    return NO_FAULT if not fault_specs(value) else value
 
 
 def shipped_campaigns() -> list[str]:
@@ -324,6 +336,8 @@ def campaign_from_dict(
         kind = "fault" if key == FAULT_AXIS else "placeholder" if key in placeholders else "set"
         for i, v in enumerate(values, start=1):
             _check_grid_value(v, kind, f"{where}[{i}]", err)
+        if kind == "fault":
+            values = [fault_level(v) for v in values]
         for i, v in enumerate(values, start=1):
             if any(same_value(v, w) for w in values[: i - 1]):
                 raise err(f"{where}[{i}]", f"{fmt_label(v)} is listed twice")
@@ -391,6 +405,8 @@ def parse_expectation(
                     f'{text!r}: expected "where KEY OP VALUE [and KEY OP VALUE]", got {part!r}',
                 )
             key, op, value = c.group("key"), c.group("op"), parse_override_value(c.group("value"))
+            if key == FAULT_AXIS and value in ("", '""', "''", []):
+                value = NO_FAULT
             if key not in axis_values:
                 keys = ", ".join(axis_values) or "none"
                 raise err(

@@ -100,13 +100,24 @@ class Stats:
         return {k: getattr(self, k) for k in self.FIELDS}
 
 
+def mean_of(xs: Sequence[float]) -> float:
+    """The correctly rounded sum (``math.fsum``) over n, held to [min, max], so that n equal
+    values give that value: fsum of five 3.7416573867739413 is exact, but its division by 5
+    rounds to 3.7416573867739418, above their max."""
+    low, high = min(xs), max(xs)
+    if low == high:
+        return low
+    return min(max(math.fsum(xs) / len(xs), low), high)
+
+
 def describe(values: Sequence[float]) -> Stats:
-    """mean, std, min, max and the 95 % CI of the mean, mean +- t(0.975, n - 1) std / sqrt(n)."""
+    """mean, std, min, max and the 95 % CI of the mean, mean +- t(0.975, n - 1) std / sqrt(n).
+    n equal values have their value as mean, std 0 and an interval of zero width at it."""
     xs = [float(v) for v in values]
     n = len(xs)
     if n == 0:
         return Stats(0, None, None, None, None, None, None)
-    mean = math.fsum(xs) / n
+    mean = mean_of(xs)
     if n == 1:
         return Stats(1, mean, None, xs[0], xs[0], None, None)
     std = math.sqrt(math.fsum((x - mean) ** 2 for x in xs) / (n - 1))

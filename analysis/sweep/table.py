@@ -99,12 +99,15 @@ def columns_of(rows: Iterable[Mapping[str, Any]]) -> list[str]:
 
 @dataclass(frozen=True)
 class PointSummary:
-    """One grid point over its seeds: how many jobs, how many failed, each metric's Stats."""
+    """One grid point over its seeds: how many jobs, how many failed, each metric's Stats, and
+    whether the jobs that ran gave identical rows (``identical``: at least two, every metric
+    column equal: the seed changes nothing there, the sample is one value n times)."""
 
     values: tuple[tuple[str, Any], ...]
     jobs: int
     failed: int
     stats: Mapping[str, Stats]
+    identical: bool = False
 
     def value(self, key: str) -> Any:
         return dict(self.values)[key]
@@ -113,6 +116,7 @@ class PointSummary:
         out: dict[str, Any] = dict(self.values)
         out["jobs"] = self.jobs
         out["failed"] = self.failed
+        out["identical_runs"] = self.identical
         for m in metrics:
             for k, v in self.stats[m].as_dict().items():
                 out[f"{m}.{k}"] = v
@@ -141,12 +145,46 @@ def summarize(
     out = []
     for pk, group in groups.items():
         ran = [r for r in group if r.get("exit_code") == 0]
-        stats = {
-            m: describe([r[m] for r in ran if is_number(r.get(m)) and math.isfinite(r[m])])
-            for m in metrics
-        }
-        out.append(PointSummary(points[pk], len(group), len(group) - len(ran), stats))
+        stats = {m: describe(sample(ran, m)) for m in metrics}
+        out.append(
+            PointSummary(points[pk], len(group), len(group) - len(ran), stats, identical_rows(ran))
+        )
     return out
+
+
+def sample(rows: Sequence[Mapping[str, Any]], metric: str) -> list[float]:
+    """A metric's finite values over the rows (a boolean column counts as 0 / 1)."""
+    out = []
+    for r in rows:
+        v = r.get(metric)
+        if isinstance(v, bool):
+            out.append(float(v))
+        elif is_number(v) and math.isfinite(v):
+            out.append(v)
+    return out
+
+
+def identical_rows(rows: Sequence[Mapping[str, Any]]) -> bool:
+    """At least two rows, and every metric column (``metric_columns``) the same in all."""
+    if len(rows) < 2:
+        return False
+    columns = metric_columns(rows)
+    first = rows[0]
+    return all(r.get(c) == first.get(c) for r in rows[1:] for c in columns)
+
+
+def identical_note(points: Sequence[PointSummary]) -> str | None:
+    """The sweep's one line about grid points whose seeds gave identical rows, or None."""
+    same = [p for p in points if p.identical]
+    if not same:
+        return None
+    runs = sorted({p.jobs - p.failed for p in same})
+    each = "/".join(map(str, runs))
+    return (
+        f"{len(same)} of {len(points)} grid points gave identical rows over their {each} "
+        "seeds: deterministic there (the seed changes nothing), so their samples are one value "
+        "repeated and their intervals have zero width (summary.csv: identical_runs)"
+    )
 
 
 @dataclass(frozen=True)
@@ -190,6 +228,35 @@ def check_expectations(
                 bad.append((int(row["job"]), row_label(row, axes), value))
         if bad:
             out.append(ExpectationFailure(e, tuple(bad)))
+    return out
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """An expectation over the rows it applies to: how many, how many it fails in."""
+
+    expectation: Expectation
+    checked: int
+    failed: int
+
+    def describe(self) -> str:
+        text = repr(self.expectation.text)
+        if self.checked == 0:
+            return f"{text}: applies to no row that ran (nothing checked)"
+        if self.failed:
+            return f"{text}: FAILS in {self.failed} of {self.checked} rows"
+        return f"{text}: holds in all {self.checked} rows"
+
+
+def verdicts(
+    rows: Sequence[Mapping[str, Any]], expectations: Sequence[Expectation]
+) -> list[Verdict]:
+    """Every expectation's verdict over the rows whose job ran and that match its conditions."""
+    out = []
+    for e in expectations:
+        applies = [r for r in rows if r.get("exit_code") == 0 and e.applies(r)]
+        bad = sum(1 for r in applies if not e.holds(r.get(e.metric)))
+        out.append(Verdict(e, len(applies), bad))
     return out
 
 

@@ -199,6 +199,23 @@ class RecordSpec:
 
 
 @dataclass(frozen=True)
+class MetricsSpec:
+    """The ``[metrics]`` table: the window [after_s, until_s] (simulated seconds, within
+    [0, T]) over which the row's ``window`` figures are taken (docs/results.md). The default is
+    the whole run, and the row's other figures are over the whole run whatever it says."""
+
+    after_s: float = 0.0
+    until_s: float | None = None  # None: T
+
+    def ticks(self, dt: float, ticks: int) -> tuple[int, int]:
+        """(first tick, last tick) of the window on the tick grid, both included: the first k
+        with k dt >= after_s, the last with k dt <= until_s (to 1e-9 of a tick)."""
+        first = max(0, math.ceil(self.after_s / dt - 1e-9))
+        last = ticks if self.until_s is None else min(ticks, math.floor(self.until_s / dt + 1e-9))
+        return first, last
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A whole, validated scenario. ``raw`` is the TOML table it came from (overrides applied);
     ``overrides`` the ``--set`` strings applied to it, in order (a run's result echoes them)."""
@@ -217,6 +234,7 @@ class Scenario:
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
     record: RecordSpec = field(default_factory=RecordSpec)
     overrides: tuple[str, ...] = field(default=(), compare=False)
+    metrics: MetricsSpec = field(default_factory=MetricsSpec)
 
     @property
     def n(self) -> int:

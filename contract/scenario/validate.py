@@ -21,6 +21,7 @@ from formation.contract.scenario.types import (
     LawParams,
     LeaderInput,
     LeaderSpec,
+    MetricsSpec,
     Offset,
     PiecewiseInput,
     RecordSpec,
@@ -202,6 +203,7 @@ class _Validator:
                     split_key, f"must be >= 0 (0: no split), got {getattr(record, split_key)!r}"
                 )
         record_table.finish()
+        metrics = self.metrics(top.table("metrics", required=False), run.T)
         top.finish()
         return Scenario(
             name=name,
@@ -215,9 +217,25 @@ class _Validator:
             faults=faults,
             hosts=hosts,
             record=record,
+            metrics=metrics,
             source=self.source,
             raw=data,
         )
+
+    def metrics(self, t: _Table, T: float) -> MetricsSpec:
+        """``[metrics]``: the window of the row's ``window`` figures, within [0, T]."""
+        after = t.number("after_s", 0.0)
+        if not 0.0 <= after <= T:
+            raise t.error("after_s", f"must be in [0, T = {T:g}], got {after:g}")
+        until = None
+        if t.has("until_s"):
+            until = t.number("until_s")
+            if not after < until <= T:
+                raise t.error(
+                    "until_s", f"must be in (after_s = {after:g}, T = {T:g}], got {until:g}"
+                )
+        t.finish()
+        return MetricsSpec(after_s=after, until_s=until)
 
     def run(self, t: _Table) -> RunSpec:
         dt = t.number("dt", 0.01)

@@ -32,6 +32,8 @@ def default_jobs(mode: str) -> int:
 class InlineExecutor:
     """One job after the other, in this process (``--jobs 1``)."""
 
+    where = "on this machine, in the sweep's own process (1 job at a time)"
+
     def run(self, specs: Sequence[JobSpec]) -> Iterator[Finished]:
         for spec in specs:
             yield spec, run_job(spec)
@@ -58,6 +60,7 @@ class PoolExecutor:
     finish (the pool would otherwise have queued more to its workers already)."""
 
     def __init__(self, jobs: int) -> None:
+        self.where = f"on this machine, {jobs} worker processes"
         self.jobs = jobs
         self.pool = ProcessPoolExecutor(
             max_workers=jobs,
@@ -129,6 +132,7 @@ class DaskExecutor:
                 f"({_short(exc)}); start one with: dask worker {address}"
             ) from None
         sources = self.client.run(worker_sources)
+        self.where = f"on the Dask cluster {address}, {len(sources)} workers"
         other = {w: s for w, s in sources.items() if s != expected_sources}
         if other:
             self.client.close()

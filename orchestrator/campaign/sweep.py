@@ -32,10 +32,13 @@ from formation.analysis.sweep.report import INDEX, campaign_index, summary_rows,
 from formation.analysis.sweep.table import (
     ExpectationFailure,
     PointSummary,
+    Verdict,
     check_expectations,
     columns_of,
+    identical_note,
     metric_columns,
     summarize,
+    verdicts,
     write_csv,
     write_parquet,
 )
@@ -75,6 +78,8 @@ class SweepOutcome:
     metrics: list[str]
     summary: list[PointSummary] = field(default_factory=list)
     expectation_failures: list[ExpectationFailure] = field(default_factory=list)
+    verdicts: list[Verdict] = field(default_factory=list)
+    where: str = ""  # where the jobs ran: this machine (how many workers) or a cluster
     tables: list[Path] = field(default_factory=list)
     figures: list[Path] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
@@ -104,6 +109,11 @@ class SweepOutcome:
                 {"expectation": f.expectation.text, "jobs": [j for j, _, _ in f.rows]}
                 for f in self.expectation_failures
             ],
+            "expectations": [
+                {"expectation": v.expectation.text, "checked": v.checked, "failed": v.failed}
+                for v in self.verdicts
+            ],
+            "where": self.where,
             "metrics": self.metrics,
             "tables": [str(p) for p in self.tables],
             "figures": [str(p) for p in self.figures],
@@ -219,7 +229,7 @@ def check_columns(campaign: Campaign, first: PlannedJob) -> None:
             raise CampaignError(
                 campaign.source, where, f"{name!r} is not a column of the result row{hint}"
             )
-        if isinstance(columns[name], (str, bool)):
+        if isinstance(columns[name], str):
             raise CampaignError(
                 campaign.source, where, f"{name!r} is not a number (it is {columns[name]!r})"
             )
@@ -383,6 +393,9 @@ def run_sweep(
     outcome = _finish(
         c, out_dir, build, index_campaign, planned, rows, ran, skipped, interrupted is not None
     )
+    outcome.where = (
+        executor.where if executor is not None else "nowhere: every job's result was kept"
+    )
     if interrupted is not None:
         left = len(planned) - len(rows)
         print(
@@ -444,6 +457,9 @@ def _finish(
             "no results.parquet: it needs pyarrow (pip install 'formation-swarm[parquet]')"
         )
     outcome.summary = summarize(table, c.axes, metrics)
+    same = identical_note(outcome.summary)
+    if same is not None:
+        outcome.notes.append(same)
     outcome.tables.append(
         write_csv(out_dir / "summary.csv", summary_rows(outcome.summary, metrics))
     )
@@ -456,6 +472,7 @@ def _finish(
     write_index(out_dir, index_campaign, build.as_dict(), len(planned), table, complete=complete)
     if complete:
         outcome.expectation_failures = check_expectations(table, c.expect, c.axes)
+        outcome.verdicts = verdicts(table, c.expect)
     return outcome
 
 
