@@ -58,7 +58,14 @@ class SweepData:
         return summarize(self.rows, self.axes, self.summary_metrics)
 
     def view(self) -> SweepView:
-        return SweepView(self.name, self.axes, tuple(self.summary()), len(self.seeds or (None,)))
+        faults = self.campaign.get("raw", {}).get("campaign", {}).get("faults", [])
+        return SweepView(
+            self.name,
+            self.axes,
+            tuple(self.summary()),
+            len(self.seeds or (None,)),
+            tuple(faults) if isinstance(faults, list) else (faults,),
+        )
 
 
 def campaign_index(

@@ -206,10 +206,13 @@ def check_columns(campaign: Campaign, first: PlannedJob) -> None:
     columns: dict[str, Any] = {}
     try:
         dt = first.scenario.run.dt
+        # one tick: without the [metrics] window, which a tick's run cannot hold (same columns)
+        raw = {k: v for k, v in first.spec.raw.items() if k != "metrics"}
+        kept = [o for o in first.spec.overrides if not o.startswith("metrics.")]
         probe = scenario_from_dict(
-            first.spec.raw,
+            raw,
             source=first.spec.source,
-            overrides=(*first.spec.overrides, f"run.T={fmt_value(dt)}"),
+            overrides=(*kept, f"run.T={fmt_value(dt)}"),
             faults=first.spec.faults,
         )
         columns.update(flatten_row(simulate(probe, engine="scalar").row()))
@@ -464,7 +467,9 @@ def _finish(
         write_csv(out_dir / "summary.csv", summary_rows(outcome.summary, metrics))
     )
     try:
-        view = SweepView(c.name, c.axes, tuple(outcome.summary), len(c.seeds or (None,)))
+        view = SweepView(
+            c.name, c.axes, tuple(outcome.summary), len(c.seeds or (None,)), c.faults
+        )
         outcome.figures = plot_sweeps([view], metrics, out_dir / "plots") if c.axes else []
     except UserError as exc:
         outcome.notes.append(f"no plots: {exc}")
