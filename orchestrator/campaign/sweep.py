@@ -467,9 +467,7 @@ def _finish(
         write_csv(out_dir / "summary.csv", summary_rows(outcome.summary, metrics))
     )
     try:
-        view = SweepView(
-            c.name, c.axes, tuple(outcome.summary), len(c.seeds or (None,)), c.faults
-        )
+        view = SweepView(c.name, c.axes, tuple(outcome.summary), len(c.seeds or (None,)), c.faults)
         outcome.figures = plot_sweeps([view], metrics, out_dir / "plots") if c.axes else []
     except UserError as exc:
         outcome.notes.append(f"no plots: {exc}")
