@@ -167,10 +167,12 @@ def test_expectations() -> None:
 
 
 def test_shipped_campaigns_load() -> None:
-    assert shipped_campaigns() == ["cp-loss", "dt-guarantees"]
+    assert shipped_campaigns() == ["cp-loss", "delay-ex2", "dt-guarantees"]
     cp = load_campaign("cp-loss")
     assert len(cp.jobs()) == 6 * 2 * 20 and cp.seeds == tuple(range(20))
     assert len(load_campaign("dt-guarantees").jobs()) == 2 * 9 * 2
+    delay = load_campaign("delay-ex2")
+    assert len(delay.jobs()) == 2 * 5 * 5 and delay.axes[1].numeric  # d = 0 .. 10: numeric
 
 
 @pytest.mark.parametrize(

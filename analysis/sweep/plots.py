@@ -64,7 +64,8 @@ class Notes:
 
     band: bool = False
     bars: bool = False
-    zero: int = 0  # points with an interval of zero width
+    zero: int = 0  # points with an interval of zero width whose runs were identical
+    equal: int = 0  # ... whose runs differed, but not in this metric
     single: int = 0  # points of one run (no interval)
     identical: set[int] = field(default_factory=set)  # n of the identical-run points
 
@@ -74,17 +75,21 @@ class Notes:
             parts.append(f"band: {CONFIDENCE:.0%} CI of the mean (Student's t)")
         if self.bars:
             parts.append(f"bars: {CONFIDENCE:.0%} CI of the mean (Student's t)")
-        if self.zero:
-            runs = "/".join(str(n) for n in sorted(self.identical)) or "the"
-            parts.append(
-                f"□ interval of zero width: n = {runs} identical runs, deterministic "
-                f"({self.zero} point{'s' if self.zero > 1 else ''})"
-            )
+        if self.zero or self.equal:
+            said = []
+            if self.zero:
+                runs = "/".join(str(n) for n in sorted(self.identical))
+                said.append(f"n = {runs} identical runs, deterministic ({_points(self.zero)})")
+            if self.equal:
+                said.append(f"runs that differ, with this metric equal ({_points(self.equal)})")
+            parts.append("□ interval of zero width: " + "; ".join(said))
         if self.single:
-            parts.append(
-                f"{self.single} point{'s' if self.single > 1 else ''} of one run: no interval"
-            )
+            parts.append(f"{_points(self.single)} of one run: no interval")
         return "; ".join(parts)
+
+
+def _points(n: int) -> str:
+    return f"{n} point{'s' if n > 1 else ''}"
 
 
 def plot_sweeps(views: Sequence[SweepView], metrics: Sequence[str], out_dir: Path) -> list[Path]:
@@ -252,8 +257,10 @@ def _draw(
                 markerfacecolor="none",
                 markeredgecolor=color,
             )
-            notes.zero += len(zero)
-            notes.identical.update(keep[i].jobs - keep[i].failed for i in zero if keep[i].identical)
+            same = [i for i in zero if keep[i].identical]
+            notes.zero += len(same)
+            notes.equal += len(zero) - len(same)
+            notes.identical.update(keep[i].jobs - keep[i].failed for i in same)
         notes.single += sum(1 for s in stats if s.n == 1)
         drawn += 1
     if not x.numeric:
