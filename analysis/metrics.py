@@ -149,27 +149,49 @@ def lost_followers(events: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
 # --------------------------------------------------------------------------------------------
 
 
+def offsets_over(scenario: Scenario, t: Array) -> tuple[Array, Array]:
+    """tau_p and tau_v of every follower at each time of ``t``, (T, N, m) each: ``Offset.at``'s
+    sum on arrays of times (numpy's sin and cos: equal to it to rounding, not to the bit)."""
+    n, m = scenario.n, scenario.dim
+    tau_p = np.zeros((t.shape[0], n, m))
+    tau_v = np.zeros((t.shape[0], n, m))
+    for i, f in enumerate(scenario.followers):
+        tau_p[:, i, :] = np.asarray(f.tau.const, dtype=np.float64)
+        for term in f.tau.terms:
+            arg = term.omega * t + term.phase
+            amp = np.asarray(term.amp, dtype=np.float64)
+            tau_p[:, i, :] += np.sin(arg)[:, np.newaxis] * amp
+            tau_v[:, i, :] += np.cos(arg)[:, np.newaxis] * (amp * term.omega)
+    return tau_p, tau_v
+
+
 def error_series(
-    traj: Trajectory, scenario: Scenario, first: int = 0, last: int | None = None
+    traj: Trajectory, scenario: Scenario, first: int = 0, last: int | None = None, chunk: int = 512
 ) -> tuple[Array, Array, Array]:
     """Per tick of [first, last]: sum_i ||e_pi||, sum_i ||e_vi|| (eq. 3) and the estimator's
-    sum_i ||p0hat_i - p0||, each (ticks,). The offsets come from ``BatchOffsets`` (the same
-    bits as ``Offset.at``), one call per tick."""
-    from formation.agent.law_batch import BatchOffsets
-
+    sum_i ||p0hat_i - p0||, each (ticks,), in chunks of ticks."""
     last = traj.ticks if last is None else last
-    offsets = BatchOffsets(scenario)
-    ticks = np.arange(first, last + 1)
-    pos = np.zeros(ticks.shape[0])
-    vel = np.zeros(ticks.shape[0])
-    for q, k in enumerate(ticks.tolist()):
-        tau_p, tau_v, _ = offsets.at(float(traj.t[k]))
-        e_p = traj.p[k] - traj.p0[k] - tau_p
-        e_v = traj.v[k] - traj.v0[k] - tau_v
-        pos[q] = np.sum(np.sqrt(np.sum(e_p * e_p, axis=-1)))
-        vel[q] = np.sum(np.sqrt(np.sum(e_v * e_v, axis=-1)))
-    est = traj.p0hat[first : last + 1] - traj.p0[first : last + 1, np.newaxis, :]
-    return pos, vel, np.sum(np.sqrt(np.sum(est * est, axis=-1)), axis=-1)
+    parts: list[tuple[Array, Array, Array]] = []
+    for start in range(first, last + 1, chunk):
+        end = min(start + chunk, last + 1)
+        tau_p, tau_v = offsets_over(scenario, traj.t[start:end])
+        p0 = traj.p0[start:end, np.newaxis, :]
+        v0 = traj.v0[start:end, np.newaxis, :]
+        e_p = traj.p[start:end] - p0 - tau_p
+        e_v = traj.v[start:end] - v0 - tau_v
+        est = traj.p0hat[start:end] - p0
+        parts.append(
+            (
+                np.sum(np.sqrt(np.sum(e_p * e_p, axis=-1)), axis=-1),
+                np.sum(np.sqrt(np.sum(e_v * e_v, axis=-1)), axis=-1),
+                np.sum(np.sqrt(np.sum(est * est, axis=-1)), axis=-1),
+            )
+        )
+    return (
+        np.concatenate([x[0] for x in parts]),
+        np.concatenate([x[1] for x in parts]),
+        np.concatenate([x[2] for x in parts]),
+    )
 
 
 def estimator_error_final(traj: Trajectory) -> float:

@@ -239,7 +239,7 @@ def test_figures_in_png_and_svg_numeric_and_categorical(tmp_path: Path) -> None:
 # ---- the sweep says what happened ---------------------------------------------------------------
 
 
-@pytest.mark.fast
+@pytest.mark.slow  # a sweep of 4 short runs, its tables and figures: several seconds
 def test_the_sweep_prints_each_verdict_where_it_ran_and_the_identical_note(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
