@@ -78,10 +78,11 @@ class Fault:
     def describe(self) -> str:
         where = ""
         if self.kind in TARGETED_KINDS:
-            targets = (["all"] if self.links is None else [f"{a}-{b}" for a, b in self.links]) + [
-                f"leader-{i}" for i in self.leader
-            ]
-            where = " link " + ",".join(targets)
+            leader = [f"leader-{i}" for i in self.leader]
+            if self.links is None:
+                where = " all links" + "".join(f", {x}" for x in leader)
+            else:
+                where = " link " + ",".join([f"{a}-{b}" for a, b in self.links] + leader)
         if self.followers:
             where += " follower " + ",".join(map(str, self.followers))
         if self.kind in PROCESS_KINDS and self.role != "agent":
@@ -296,10 +297,12 @@ def _validate_one(
         if value == "all":
             return hearing
         values = value if isinstance(value, list) and value else [value]
+        ids: set[int] = set()
         for x in values:
             if isinstance(x, bool) or not isinstance(x, int) or not 1 <= x <= n:
                 raise err(name, f'expected follower ids in 1..{n} or "all", got {value!r}')
-        return tuple(sorted(set(values)))
+            ids.add(x)
+        return tuple(sorted(ids))
 
     t0 = number("t0", 0.0, low=0.0)
     t1 = number("t1", INF) if "t1" in item else INF

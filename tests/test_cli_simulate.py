@@ -226,6 +226,29 @@ def recount(
         for s in row:
             if s:
                 down[("range", "fault", "endpoint_lost")[s - 1]] += 1
+    # the end of the run, and the window (by default the whole run: docs/results.md)
+    p0hat = data["p0hat"].tolist()
+    est = [
+        sum(_norm([p0hat[k][i][c] - p0[k][c] for c in range(len(p0[k]))]) for i in range(n))
+        for k in range(K + 1)
+    ]
+    errs_p, errs_v = [], []
+    for k in range(K + 1):
+        tp, tv = tau_p(k * DT), tau_v(k * DT)
+        m = len(p0[k])
+        errs_p.append(
+            sum(_norm([p[k][i][c] - p0[k][c] - tp[i][c] for c in range(m)]) for i in range(n))
+        )
+        errs_v.append(
+            sum(_norm([v[k][i][c] - v0[k][c] - tv[i][c] for c in range(m)]) for i in range(n))
+        )
+    first = K - max(1, round(K * 0.5))  # the last half: least squares of sum ||e_p|| against t
+    ts = [k * DT for k in range(first, K + 1)]
+    ys = errs_p[first:]
+    t_mean, y_mean = sum(ts) / len(ts), sum(ys) / len(ys)
+    slope = sum((t - t_mean) * (y - y_mean) for t, y in zip(ts, ys, strict=False)) / sum(
+        (t - t_mean) ** 2 for t in ts
+    )
     return {
         "schema": "formation.result/1",
         "command": "simulate",
@@ -248,6 +271,22 @@ def recount(
         "followers_lost": [],
         "followers_rejoined": [],
         "estimator_reconverge_s": [],
+        "estimator_error_final": est[K],
+        "pos_error_trend": slope,
+        "pos_error_growing": slope * (ts[-1] - ts[0]) > 0.1 * y_mean,
+        "window": {
+            "from_s": 0.0,
+            "to_s": round(K * DT, 9),
+            "min_pair_distance": best,
+            "min_pair": best_pair,
+            "min_pair_tick": best_tick,
+            "collision_ticks": collisions,
+            "max_link_length": max_link,
+            "out_of_range_edge_ticks": cut,
+            "max_pos_error": max(errs_p),
+            "max_vel_error": max(errs_v),
+            "max_estimator_error": max(est),
+        },
         "aborted": None,
         "engine": "scalar",  # 5 followers: --engine auto runs the scalar engine (docs/scaling.md)
     }
@@ -263,16 +302,22 @@ def assert_reported(reported: dict[str, Any], want: dict[str, Any], elapsed: flo
     assert list(reported) == list(ROW_KEYS), set(reported) ^ set(ROW_KEYS)
     for key in set(ROW_KEYS) - set(want) - NOT_RECOUNTED:
         assert reported[key] is None, (key, reported[key])
+    assert_same_figures(reported, want)
+    assert 0 < reported["wall_s"] < elapsed, (reported["wall_s"], elapsed)
+
+
+def assert_same_figures(got: dict[str, Any], want: dict[str, Any]) -> None:
+    """Each figure of ``want`` in ``got``: floats to 1e-12 (a trend, a difference of sums, also
+    to 1e-12 absolute), nested objects (``window``) key by key, the rest equal."""
     for key, value in want.items():
         if isinstance(value, float):
-            assert reported[key] == pytest.approx(value, rel=1e-12, abs=0), (
-                key,
-                reported[key],
-                value,
-            )
+            tol = 1e-12 if key == "pos_error_trend" else 0
+            assert got[key] == pytest.approx(value, rel=1e-12, abs=tol), (key, got[key], value)
+        elif isinstance(value, dict) and key == "window":
+            assert set(got[key]) == set(value), key
+            assert_same_figures(got[key], value)
         else:
-            assert reported[key] == value, (key, reported[key], value)
-    assert 0 < reported["wall_s"] < elapsed, (reported["wall_s"], elapsed)
+            assert got[key] == value, (key, got[key], value)
 
 
 S3 = math.sqrt(3.0)

@@ -46,6 +46,7 @@ from formation.world.links import LinkModel
 from tests.test_cli_simulate import (
     FAULTY_FAULTS,
     FAULTY_SET,
+    assert_same_figures,
     ex2_tau_p,
     ex2_tau_v,
     faulty_expected,
@@ -450,11 +451,7 @@ def _arrays(traj: object) -> dict[str, np.ndarray]:
 
 
 def _same(got: dict, want: dict) -> None:
-    for key, value in want.items():
-        if isinstance(value, float):
-            assert got[key] == pytest.approx(value, rel=1e-12, abs=0), (key, got[key], value)
-        else:
-            assert got[key] == value, (key, got[key], value)
+    assert_same_figures(got, want)
 
 
 @pytest.fixture(scope="module")

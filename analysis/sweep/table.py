@@ -154,13 +154,13 @@ def summarize(
 
 def sample(rows: Sequence[Mapping[str, Any]], metric: str) -> list[float]:
     """A metric's finite values over the rows (a boolean column counts as 0 / 1)."""
-    out = []
+    out: list[float] = []
     for r in rows:
         v = r.get(metric)
         if isinstance(v, bool):
             out.append(float(v))
-        elif is_number(v) and math.isfinite(v):
-            out.append(v)
+        elif isinstance(v, (int, float)) and math.isfinite(v):
+            out.append(float(v))
     return out
 
 
