@@ -70,6 +70,8 @@ class Notes:
     identical: set[int] = field(default_factory=set)  # n of the identical-run points
 
     def footer(self, seeds: str) -> str:
+        if seeds == "1":  # one run per point: no mean, no interval
+            return "one run per point: no interval"
         parts = [f"mean over seeds ({seeds} per point)"]
         if self.band:
             parts.append(f"band: {CONFIDENCE:.0%} CI of the mean (Student's t)")
