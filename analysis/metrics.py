@@ -214,7 +214,8 @@ def growth(traj: Trajectory, scenario: Scenario) -> dict[str, Any]:
     pos, _, _ = error_series(traj, scenario, first, ticks)
     t = traj.t[first : ticks + 1]
     tc = t - t.mean()
-    slope = float(np.dot(tc, pos - pos.mean()) / np.dot(tc, tc))
+    spread = float(np.dot(tc, tc))
+    slope = float(np.dot(tc, pos - pos.mean()) / spread) if spread > 0.0 else 0.0
     span = float(t[-1] - t[0])
     return {
         "pos_error_trend": slope,
