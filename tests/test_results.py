@@ -216,6 +216,7 @@ def test_a_run_that_does_not_join_prints_its_row(formation: Any) -> None:
             "t1": None,
             "links": [[1, 2]],
             "followers": [],
+            "leader": [],
             "p": 0.5,
             "p_good_to_bad": 0.0,
             "p_bad_to_good": 1.0,
