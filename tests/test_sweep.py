@@ -464,9 +464,7 @@ def test_bad_flags_and_the_real_command(tmp_path: Path) -> None:
     assert "did you mean cp-loss?" in proc.stderr
     (tmp_path / "m.toml").write_text("[campaign]\nscenario = 'faults-loss'\nmode = 'run'\n")
     proc = formation("sweep", tmp_path / "m.toml", "--cluster", "tcp://127.0.0.1:9")
-    assert proc.returncode == 2 and "--cluster runs simulate-mode campaigns" in proc.stderr, (
-        proc.stderr
-    )
+    assert proc.returncode == 2 and "cannot reach a Dask scheduler" in proc.stderr, proc.stderr
     proc = formation("sweep", "cp-loss", "--jobs", "0")
     assert proc.returncode == 2 and "--jobs 0" in proc.stderr, proc.stderr
 

@@ -48,6 +48,13 @@ from formation.contract.scenario import Scenario, read_scenario, scenario_from_d
 from formation.contract.scenario.dump import dump_scenario, fmt_value
 from formation.contract.version import BuildInfo, build_info
 from formation.orchestrator.api import failure_row, flatten_row, simulate
+from formation.orchestrator.campaign.cluster_run import (
+    ClusterRunExecutor,
+    JobPlace,
+    cluster_note,
+    files_intact,
+    refuse_spanning_runs,
+)
 from formation.orchestrator.campaign.executors import default_jobs, make_executor
 from formation.orchestrator.campaign.job import JobSpec
 from formation.orchestrator.campaign.progress import JobProgress
@@ -273,7 +280,9 @@ def _read_done(path: Path) -> dict[str, Any] | None:
         row = json.loads((path / "result.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-    return row if isinstance(row, dict) and row.get("exit_code") == 0 else None
+    if not isinstance(row, dict) or row.get("exit_code") != 0:
+        return None
+    return row if files_intact(path, row.get("files")) else None  # a run's files, checked
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -305,11 +314,6 @@ def run_sweep(
     Ctrl-C (or SIGTERM) stops it: the jobs that finished keep their results, the tables hold
     them, and KeyboardInterrupt (StopRequested for SIGTERM) is raised again."""
     c = load_campaign(campaign)
-    if cluster is not None and c.mode != "simulate":
-        raise UserError(
-            f'--cluster runs simulate-mode campaigns; {c.source} has mode = "run" '
-            "(a distributed run spans hosts through the scenario's [hosts])"
-        )
     if jobs is not None and jobs < 1:
         raise UserError(f"--jobs {jobs}: expected at least 1")
     if c.record:
@@ -329,6 +333,8 @@ def run_sweep(
     build = build_info()
     planned = plan_jobs(c, out_dir, build)
     check_columns(c, planned[0])
+    if cluster is not None and c.mode == "run":
+        refuse_spanning_runs(c, planned)
 
     rows: dict[int, dict[str, Any]] = {}
     todo: list[PlannedJob] = []
@@ -350,7 +356,11 @@ def run_sweep(
         c.name, c.description, c.source, c.mode, c.seeds, c.axes, c.metrics, c.expect, c.raw
     )
     # the executor first (a cluster that cannot be reached is an error before anything is written)
-    executor = make_executor(workers, cluster, build.sources) if todo else None
+    if todo and cluster is not None and c.mode == "run":
+        places = {p.job.index: JobPlace(out_dir / p.dir) for p in todo}
+        executor: Any = ClusterRunExecutor(cluster, build.sources, places)
+    else:
+        executor = make_executor(workers, cluster, build.sources) if todo else None
 
     display = JobProgress(c.name, len(planned), skipped, enabled=progress)
     by_index = {p.job.index: p for p in todo}
@@ -370,7 +380,8 @@ def run_sweep(
         _write_json(out_dir / p.dir / "result.json", row)
         rows[spec.index] = table_row(p, row)
         ran += 1
-        display.done(f"{spec.index} ({p.job.label()})", row)
+        where = f" on {row['worker']}" if row.get("worker") else ""
+        display.done(f"{spec.index} ({p.job.label()}){where}", row)
         if on_job is not None:
             on_job(rows[spec.index])
 
@@ -399,6 +410,8 @@ def run_sweep(
     outcome.where = (
         executor.where if executor is not None else "nowhere: every job's result was kept"
     )
+    if isinstance(executor, ClusterRunExecutor) and ran:
+        outcome.notes.append(cluster_note(outcome.rows, executor.wall_s))
     if interrupted is not None:
         left = len(planned) - len(rows)
         print(
