@@ -50,8 +50,8 @@ def add_parser(sub: Any) -> None:
         "--cluster",
         metavar="ADDRESS",
         default=None,
-        help="send the jobs to a Dask distributed scheduler, e.g. tcp://HOST:8786 (simulate mode; "
-        "the cluster extra)",
+        help="send the jobs to a Dask distributed scheduler, e.g. tcp://HOST:8786 (the cluster "
+        "extra; run mode: workers started with --resources run=1, docs/experiments.md)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress display on stderr")
     p.add_argument(
