@@ -39,6 +39,7 @@ MAY_DIFFER = {
     "files",
     "worker",
     "worker_host",
+    "attempt",
     "commit",
 }
 RAW: dict[str, Any] = {
@@ -88,7 +89,7 @@ def test_a_cluster_row_equals_the_local_row(cluster_and_local: dict[str, Any]) -
     assert remote.exit_code == local.exit_code == 0, [r.get("error") for r in remote.rows]
     for a, b in zip(remote.rows, local.rows, strict=True):
         assert differing(a, b) == [], a["job"]
-        assert a["worker"].startswith("tcp://") and a["mode"] == "run"
+        assert a["worker"].startswith("tcp://") and a["mode"] == "run" and a["attempt"] == 1
     assert remote.rows[0]["final_pos_error"] != remote.rows[1]["final_pos_error"]  # two seeds
     assert any(n.startswith("cluster: tcp://") and "s of job wall time" in n for n in remote.notes)
 
@@ -196,3 +197,79 @@ def test_a_cluster_without_run_workers_is_one_line(tmp_path: Path) -> None:
             )
     assert "--resources run=1" in str(err.value) and "\n" not in str(err.value)
     assert not (tmp_path / "o").exists()
+
+
+def _run_children(parent_of: int) -> list[tuple[int, int]]:
+    """(pid, its parent) of every live run_child process whose grandparent is ``parent_of``."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmd = (entry / "cmdline").read_bytes()
+            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            gpid = int(
+                (Path("/proc") / str(ppid) / "stat").read_text().rsplit(")", 1)[1].split()[1]
+            )
+        except (OSError, ValueError, IndexError):
+            continue
+        if b"formation.orchestrator.campaign.run_child" in cmd and gpid == parent_of:
+            found.append((int(entry.name), ppid))
+    return found
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_worker_killed_mid_run_is_retried_on_another(tmp_path: Path) -> None:
+    import os
+    import signal
+    import threading
+    import time
+
+    from distributed import LocalCluster
+
+    from formation.orchestrator.campaign import run_sweep
+
+    raw = {"campaign": dict(RAW["campaign"], set=["run.T=3"])}
+    result: dict[str, Any] = {}
+    with LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=None,
+        resources={"run": 1},
+    ) as cluster:
+
+        def sweep() -> None:
+            result["outcome"] = run_sweep(
+                campaign_from_dict(raw, source="<kill>"),
+                out=tmp_path / "k",
+                cluster=cluster.scheduler_address,
+                progress=False,
+            )
+
+        thread = threading.Thread(target=sweep)
+        thread.start()
+        deadline = time.monotonic() + 120
+        while not (children := _run_children(os.getpid())):
+            assert time.monotonic() < deadline, "no job's run started on a worker within 120 s"
+            time.sleep(0.2)
+        orphan, worker_pid = children[0]
+        os.kill(worker_pid, signal.SIGKILL)  # the worker of the running job, mid-run
+        thread.join(timeout=240)
+        assert not thread.is_alive(), "the sweep did not end within 240 s of the kill"
+    outcome = result["outcome"]
+    assert outcome.exit_code == 0, [r.get("error") for r in outcome.rows]
+    assert [r["exit_code"] for r in outcome.rows] == [0, 0]
+    assert sorted(r["attempt"] for r in outcome.rows) == [1, 2]  # the killed job's second attempt
+    deadline = time.monotonic() + 30
+    while Path(f"/proc/{orphan}").exists() and "Z" not in _state(orphan):
+        assert time.monotonic() < deadline, "the killed worker's run still runs 30 s later"
+        time.sleep(0.2)
+
+
+def _state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return "Z"

@@ -160,7 +160,7 @@ class ClusterRunExecutor(DaskExecutor):
         """The attempt's files into the sweep directory, checked; then its row (module doc)."""
         assert outcome.row is not None
         final = self.places[spec.index].final
-        row = dict(outcome.row, worker=outcome.worker, worker_host=outcome.host)
+        row = dict(outcome.row, worker=outcome.worker, worker_host=outcome.host, attempt=attempt)
         total = sum(f.size for f in outcome.files)
         free = shutil.disk_usage(final.parent).free
         if too_large(total, free):
