@@ -232,6 +232,8 @@ def remove_folder(folder: str) -> None:
     shutil.rmtree(path, ignore_errors=True)
     for suffix in ("spec", "row.json", "out"):
         path.with_name(f"{path.name}.{suffix}").unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        path.parent.rmdir()  # the sweep's folder on this worker, once its last job is home
 
 
 def kill_live_groups() -> None:

@@ -131,7 +131,15 @@ class DaskExecutor:
                 f"--cluster {address}: no worker joined the scheduler within {WORKER_WAIT_S:g} s "
                 f"({_short(exc)}); start one with: dask worker {address}"
             ) from None
-        sources = self.client.run(worker_sources)
+        sources = self.client.run(worker_sources, on_error="return")
+        broken = {w: s for w, s in sources.items() if isinstance(s, BaseException)}
+        if broken:
+            self.client.close()
+            worker, why = next(iter(broken.items()))
+            raise UserError(
+                f"--cluster {address}: worker {worker} cannot run the project's code "
+                f"({type(why).__name__}: {_short(why)}); install formation-swarm there"
+            )
         self.where = f"on the Dask cluster {address}, {len(sources)} workers"
         other = {w: s for w, s in sources.items() if s != expected_sources}
         if other:
