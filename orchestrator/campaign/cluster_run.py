@@ -40,6 +40,11 @@ from formation.orchestrator.campaign.job import JobSpec
 CHUNK = 4 << 20  # bytes per pulled piece
 DISK_MARGIN = 64 << 20  # left free on the sweep's disk after a job's files
 RUN_RESOURCE = "run"
+PIECE_TIMEOUT_S = 120.0  # a piece not home by then: its worker is gone
+
+
+class WorkerGone(Exception):
+    """The worker holding a finished attempt's files went away before they came home."""
 
 
 @dataclass(frozen=True)
@@ -136,7 +141,16 @@ class ClusterRunExecutor(DaskExecutor):
                 yield spec, _lost_row(spec, f"{lost}, on attempt {attempt}; not run again")
                 continue
             assert outcome is not None
-            yield spec, self._bring_home(spec, attempt, outcome)
+            try:
+                row = self._bring_home(spec, attempt, outcome)
+            except WorkerGone as exc:
+                again = self._submit(spec, attempt + 1, outcome.worker) if attempt == 1 else None
+                if again is not None:
+                    pending[again.key] = (spec, attempt + 1)
+                    done.add(again)
+                    continue
+                row = self._failed(spec, outcome, f"{exc}, on attempt {attempt}; not run again")
+            yield spec, row
         self.wall_s = time.perf_counter() - self.started
 
     def _outcome(self, fut: Any) -> tuple[AttemptOutcome | None, str | None]:
@@ -183,12 +197,10 @@ class ClusterRunExecutor(DaskExecutor):
             return self._failed(spec, outcome, f"its run folder did not come home: {_short(exc)}")
         except Exception as exc:  # noqa: BLE001  (the worker went away during the pull)
             shutil.rmtree(staging, ignore_errors=True)
-            return self._failed(
-                spec,
-                outcome,
-                f"worker {outcome.worker} went away while its files came home "
-                f"({type(exc).__name__}: {_short(exc)})",
-            )
+            raise WorkerGone(
+                f"worker {outcome.worker} went away before its files came home "
+                f"({type(exc).__name__}: {_short(exc)})"
+            ) from None
         row["files"] = [f.as_dict() for f in outcome.files]
         for key, name in (("recording", "run.mcap"), ("logs", "logs")):
             if row.get(key):
@@ -210,6 +222,8 @@ class ClusterRunExecutor(DaskExecutor):
         got = 0
         with dest.open("wb") as out:
             while got < entry.size:
+                if outcome.worker not in self._run_workers():
+                    raise WorkerGone(f"worker {outcome.worker} left the cluster")
                 piece: bytes = self.client.submit(
                     read_chunk,
                     src,
@@ -219,7 +233,7 @@ class ClusterRunExecutor(DaskExecutor):
                     workers=[outcome.worker],
                     allow_other_workers=False,
                     pure=False,
-                ).result()
+                ).result(timeout=PIECE_TIMEOUT_S)
                 if not piece:
                     raise ValueError(f"{entry.path} ended at {got} of {entry.size} bytes")
                 out.write(piece)
