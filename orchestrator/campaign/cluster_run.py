@@ -94,6 +94,9 @@ class ClusterRunExecutor(DaskExecutor):
         from formation.orchestrator.campaign.cluster_plugin import RunGroupPlugin
 
         self.client.register_plugin(RunGroupPlugin(), name=RunGroupPlugin.name)
+        self.where = (
+            f"on the Dask cluster {address}, {len(self.run_workers)} run workers (one run per host)"
+        )
         self.started = time.perf_counter()
         self.wall_s = 0.0
 
