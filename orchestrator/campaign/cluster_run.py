@@ -41,6 +41,7 @@ CHUNK = 4 << 20  # bytes per pulled piece
 DISK_MARGIN = 64 << 20  # left free on the sweep's disk after a job's files
 RUN_RESOURCE = "run"
 PIECE_TIMEOUT_S = 120.0  # a piece not home by then: its worker is gone
+FORGET_WAIT_S = 10.0  # at the end, for the workers to remove their copies
 
 
 class WorkerGone(Exception):
@@ -99,6 +100,7 @@ class ClusterRunExecutor(DaskExecutor):
         )
         self.started = time.perf_counter()
         self.wall_s = 0.0
+        self.forgets: list[Any] = []
 
     def _run_workers(self) -> list[str]:
         workers = self.client.scheduler_info(n_workers=-1)["workers"]
@@ -258,7 +260,7 @@ class ClusterRunExecutor(DaskExecutor):
 
     def _forget(self, outcome: AttemptOutcome) -> None:
         if outcome.folder:
-            self.client.submit(
+            fut = self.client.submit(
                 remove_folder,
                 outcome.folder,
                 key=f"formation-forget-{uuid.uuid4().hex}",
@@ -266,10 +268,22 @@ class ClusterRunExecutor(DaskExecutor):
                 allow_other_workers=False,
                 pure=False,
             )
+            self.forgets.append(fut)
 
     def stop(self) -> list[Finished]:
         self.client.cancel(self.futures)
         return []
+
+    def close(self) -> None:
+        """The workers' copies removed (at most ``FORGET_WAIT_S``), then the client closed."""
+        from distributed import wait as dask_wait
+
+        if self.forgets:
+            try:
+                dask_wait(self.forgets, timeout=FORGET_WAIT_S)
+            except Exception:  # noqa: BLE001  (a worker gone: its copy went with it)
+                pass
+        super().close()
 
 
 def cluster_note(rows: Sequence[Mapping[str, Any]], wall_s: float) -> str:
