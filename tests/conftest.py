@@ -18,6 +18,7 @@ import _posixsubprocess
 import contextlib
 import copy
 import os
+import signal
 import subprocess
 import sys
 import tomllib
@@ -29,6 +30,12 @@ import pytest
 
 from formation.contract.scenario import SCENARIO_DIR
 from tests.shared_runs import recorded_ex1  # noqa: F401 (a fixture: docs/testing.md)
+
+# A test process that ignores SIGINT (a pytest-xdist worker does) hands SIG_IGN to every child it
+# starts, and Python keeps an inherited SIG_IGN: the tests that Ctrl-C a run or a sweep would see
+# it run on. The children get the default, as from a terminal.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 _SCRIPT = Path(sys.executable).with_name("formation")
 FORMATION_CMD = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "formation.cli"]

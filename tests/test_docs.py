@@ -81,9 +81,9 @@ def test_the_docs_have_blocks_and_every_skip_says_why() -> None:
     """The blocks not run here are few, each with its reason and where it is tested instead."""
     assert len(RUNNABLE) >= 10, [b.name for b in RUNNABLE]
     skipped = [b for b in ALL if b.skip is not None]
-    # 17: the soak, a killed recorder's repair, a segmented run, node's readers and the firewall
-    # cut joined the older skips; each names the test that runs it instead
-    assert len(skipped) <= 17, [b.name for b in skipped]
+    # 18: the soak, a killed recorder's repair, a segmented run, node's readers, the firewall cut
+    # and a Dask cluster's workers joined the older skips; each names the test that runs it instead
+    assert len(skipped) <= 18, [b.name for b in skipped]
     for b in skipped:
         assert b.lang in ("sh", "python") and len(b.skip) > 20, (b.name, b.skip)
     # a skip marker that does not sit right above a block is a mistake

@@ -219,3 +219,19 @@ def test_a_heartbeat_handled_late_is_no_freeze_and_a_real_silence_is(
     clock.now += deadline + 0.1  # a real silence
     with pytest.raises(RunFailed, match=r"sent no heartbeat for \d+\.\d s"):
         monitor.check_heartbeats(since)
+
+
+def test_a_new_loop_starts_unstopped_after_an_earlier_loop_was_stopped(handlers: None) -> None:
+    """A stop recorded by an earlier loop of this process (an in-process test's SIGTERM) must not
+    end the next loop's start-up: ``install_stop_signals`` starts it afresh, and a stop after it
+    still counts (seen in CI: one test's SIGTERM made every later in-process session open raise
+    StopRequested)."""
+    lifetime.install_stop_signals(Pushed())
+    os.kill(os.getpid(), signal.SIGTERM)
+    assert lifetime._requested == [143]
+    queue = Pushed()
+    lifetime.install_stop_signals(queue)
+    assert lifetime._requested == []
+    assert lifetime.interruptible(lambda: 7) == 7
+    os.kill(os.getpid(), signal.SIGTERM)
+    assert lifetime._requested == [143] and queue.items[0][0] == "stop"

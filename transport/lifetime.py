@@ -35,6 +35,9 @@ def install_stop_signals(events: Pushes) -> None:
         _requested.append(128 + signum)
         events.push("stop", "", str(128 + signum).encode())
 
+    # a new loop starts unstopped: a stop of an earlier loop of this process (a test's, in
+    # process) must not end this one's start-up
+    _requested.clear()
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
 
