@@ -165,3 +165,18 @@ def _guarded(item: pytest.Item) -> Iterator[None]:
         return (yield)
     with in_process_only(item.nodeid):
         return (yield)
+
+
+@pytest.fixture(autouse=True)
+def _signals_as_they_were() -> Iterator[None]:
+    """A test that installs a node's stop handlers in this process (``install_stop_signals``)
+    leaves neither them nor a stop it recorded to the next test: a recorded stop makes every
+    later ``open_session`` of this process raise ``StopRequested`` (seen in CI)."""
+    from formation.transport import lifetime
+
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    yield
+    for sig, handler in before.items():
+        if handler is not None and signal.getsignal(sig) is not handler:
+            signal.signal(sig, handler)
+    lifetime._requested.clear()

@@ -25,6 +25,7 @@ from formation.contract.keys import Keys
 from formation.contract.logformat import META_RECORDING
 from formation.contract.messages.control import Event
 from formation.contract.scenario import load_scenario
+from formation.transport import lifetime
 from formation.transport.events import EventQueue
 from formation.transport.lifetime import StopRequested
 from formation.transport.node import ALIVE, BatchedQueue, DeadlinePassed, NodeLoop, PeerLeft
@@ -284,6 +285,7 @@ def test_a_sigterm_ends_a_wait_blocked_inside_zenoh() -> None:
     finally:
         signal.signal(signal.SIGTERM, previous[0])
         signal.signal(signal.SIGINT, previous[1])
+        lifetime._requested.clear()  # this process's stop was the test's, not the next test's
 
 
 @pytest.mark.processes

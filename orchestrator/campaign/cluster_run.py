@@ -229,16 +229,19 @@ class ClusterRunExecutor(DaskExecutor):
             while got < entry.size:
                 if outcome.worker not in self._run_workers():
                     raise WorkerGone(f"worker {outcome.worker} left the cluster")
-                piece: bytes = self.client.submit(
-                    read_chunk,
-                    src,
-                    got,
-                    min(CHUNK, entry.size - got),
-                    key=f"formation-chunk-{uuid.uuid4().hex}",
-                    workers=[outcome.worker],
-                    allow_other_workers=False,
-                    pure=False,
-                ).result(timeout=PIECE_TIMEOUT_S)
+                piece = self._piece(
+                    outcome.worker,
+                    self.client.submit(
+                        read_chunk,
+                        src,
+                        got,
+                        min(CHUNK, entry.size - got),
+                        key=f"formation-chunk-{uuid.uuid4().hex}",
+                        workers=[outcome.worker],
+                        allow_other_workers=False,
+                        pure=False,
+                    ),
+                )
                 if not piece:
                     raise ValueError(f"{entry.path} ended at {got} of {entry.size} bytes")
                 out.write(piece)
@@ -248,6 +251,26 @@ class ClusterRunExecutor(DaskExecutor):
             raise ValueError(
                 f"{entry.path}: sha256 {h.hexdigest()[:12]} is not the worker's {entry.sha256[:12]}"
             )
+
+    def _piece(self, worker: str, fut: Any) -> bytes:
+        """One piece of a file, from the worker that holds it. A worker that leaves the cluster,
+        or does not answer within ``PIECE_TIMEOUT_S``, is gone (``WorkerGone``: the job is run
+        again elsewhere). Dask's timeout is a ``TimeoutError``, an ``OSError``: it must not read
+        as a damaged file."""
+        deadline = time.monotonic() + PIECE_TIMEOUT_S
+        while True:
+            try:
+                piece: bytes = fut.result(timeout=1.0)
+                return piece
+            except TimeoutError:
+                if worker not in self._run_workers():
+                    fut.cancel()
+                    raise WorkerGone(f"worker {worker} left the cluster") from None
+                if time.monotonic() > deadline:
+                    fut.cancel()
+                    raise WorkerGone(
+                        f"worker {worker} sent no piece within {PIECE_TIMEOUT_S:.0f} s"
+                    ) from None
 
     def _failed(
         self, spec: JobSpec, outcome: AttemptOutcome, error: str, keep: bool = False
