@@ -15,6 +15,7 @@ import os
 import queue
 import signal
 import subprocess
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -23,6 +24,7 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from formation.analysis.logfile import load_trajectory, open_log
 from formation.contract.keys import Keys
@@ -366,7 +368,11 @@ def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> N
     from formation.orchestrator.access import guest_session_id
     from formation.orchestrator.recording import RecordOptions
     from formation.transport.options import ZenohOptions
-    from formation.transport.session import declare_publisher, open_session
+    from formation.transport.session import (
+        declare_liveliness_subscriber,
+        declare_publisher,
+        open_session,
+    )
     from tests.helpers import ReportingThread
 
     port = star_port()
@@ -388,15 +394,28 @@ def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> N
             )
             with open_session(opts) as session:
                 pub = declare_publisher(session, self.keys.bye("liar"))
+                # a put sent before this session knows the recorder's subscribers is lost
+                # (ZENOH-NOTES "Pitfalls" 1): wait for the token it declares after them
+                seen = threading.Event()
+                watch = declare_liveliness_subscriber(
+                    session,
+                    self.keys.alive("recorder"),
+                    lambda s: seen.set() if s.kind == zenoh.SampleKind.PUT else None,
+                )
+                if not seen.wait(20.0):
+                    raise AssertionError("the recorder's token did not appear within 20 s")
                 pub.put(Bye(0, 0, "leader", {"sent_by_key": {"leader/state": 10**6}}).encode())
-                del pub
+                del pub, watch
 
     liars: list[Liar] = []
 
     def on_running(keys: Keys, _startup_s: float) -> None:
+        # the monitor waits here until the bye is out: a 2 s run can end before a new session
+        # has connected, and a bye after the recorder's end is no loss
         liar = Liar(keys)
         liar.start()
         liars.append(liar)
+        liar.join(timeout=30)
 
     res = run(
         "paper-example-1",
