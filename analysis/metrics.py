@@ -10,6 +10,15 @@ within max(best so far, 2r) (``contract.geometry.close_pairs``), memory O(N) per
 ``compute_metrics`` picks above ``CELLS_ABOVE_N`` followers. Everything else (link lengths,
 final errors, the control jump, the fault metrics, the connectivity of the followers' graph) is
 one helper each, shared by both.
+
+Memory: nothing spans the whole run but the trend's two series over its last half
+(``growth``: 16 B a tick there, kept whole because its least-squares sums are numpy's pairwise
+mean and BLAS's dot, whose order a block-wise sum would change). Everything else is computed in
+blocks of ``block_ticks`` ticks (``BLOCK_VALUES`` floats of a (ticks, N, m) array, at most
+``BLOCK_TICKS`` ticks): per-tick values are computed element by element (the same operations on
+a block as on the whole array, so the same bits), and blocks are combined only by max, min, OR,
+integer counts and "the last tick that...", which do not depend on how the ticks are cut
+(``tests/test_metrics_blocks.py`` holds every figure equal for several block sizes).
 """
 
 from __future__ import annotations
@@ -30,6 +39,8 @@ from formation.contract.trajectory import Trajectory
 Array = NDArray[np.float64]
 
 CELLS_ABOVE_N = 64  # compute_metrics searches pairs by cells above this many followers
+BLOCK_TICKS = 4096  # at most this many ticks a block (the module's docstring: memory)
+BLOCK_VALUES = 1 << 17  # ... and at most this many floats of a (ticks, N, m) array: 1 MiB
 PAIR_SEARCHES = ("auto", "blocks", "cells")
 
 
@@ -76,12 +87,23 @@ GROWING_SHARE = 0.1  # still growing: the error's trend over the end adds more t
 TREND_PART = 0.5  # ... over this last part of the run (docs/results.md: why not a tenth)
 
 
+def block_ticks_for(n: int, dim: int) -> int:
+    """The ticks of one block for N followers in ``dim`` dimensions (the module's docstring)."""
+    return max(1, min(BLOCK_TICKS, BLOCK_VALUES // max(1, n * dim)))
+
+
+def tick_blocks(first: int, last: int, block: int) -> range:
+    """The first tick of each block of ``block`` ticks over [first, last]."""
+    return range(first, last + 1, block)
+
+
 def compute_metrics(
     traj: Trajectory,
     scenario: Scenario,
     events: Sequence[Mapping[str, Any]] = (),
     chunk: int = 256,
     pair_search: str = "auto",
+    block: int | None = None,
 ) -> Metrics:
     """Metrics over ticks 0..K of a trajectory, in chunks of ticks.
 
@@ -89,7 +111,13 @@ def compute_metrics(
     ``pair_search``: "blocks" ((chunk, N, N) distance blocks), "cells" (a grid search, O(N)
     memory per tick, so a 1,000-follower run fits in memory) or "auto" (cells above
     ``CELLS_ABOVE_N`` followers); the same numbers either way (tests/test_batch_engine.py).
+    ``block``: the ticks of one block of the other figures (default ``block_ticks_for``); the
+    same numbers for any block (the module's docstring).
     """
+    if block is None:
+        block = block_ticks_for(traj.p.shape[1], traj.p.shape[2])
+    if block < 1:
+        raise ValueError(f"block={block!r}: must be >= 1 tick")
     if pair_search not in PAIR_SEARCHES:
         raise ValueError(f"pair_search={pair_search!r}: expected one of {', '.join(PAIR_SEARCHES)}")
     n = traj.p.shape[1]
@@ -113,16 +141,18 @@ def compute_metrics(
         final_pos_error=final_pos,
         final_vel_error=final_vel,
         max_control_jump=max_control_jump(traj),
-        link_down_edge_ticks=link_down_edge_ticks(traj),
-        leader_link_down_ticks=leader_link_down_ticks(traj, scenario),
-        connectivity=connectivity_metrics(traj.link_state, traj.edges, n, scenario.run.dt),
+        link_down_edge_ticks=link_down_edge_ticks(traj, block),
+        leader_link_down_ticks=leader_link_down_ticks(traj, scenario, block),
+        connectivity=connectivity_metrics(
+            traj.link_state, traj.edges, n, scenario.run.dt, block=block
+        ),
         followers_lost=lost_followers(events),
         followers_rejoined=[
             {"follower": e["follower"], "tick": e["k"]}
             for e in events
             if e.get("event") == "rejoin"
         ],
-        estimator_reconverge_s=reconvergence(traj, scenario),
+        estimator_reconverge_s=reconvergence(traj, scenario, block),
         estimator_error_final=estimator_error_final(traj),
         **growth(traj, scenario),
         window=window_metrics(
@@ -131,6 +161,7 @@ def compute_metrics(
             pair_search,
             chunk,
             full=(dmin, pair, pair_tick, collision_ticks, max_link, out_of_range),
+            block=block,
         ),
     )
 
@@ -165,33 +196,51 @@ def offsets_over(scenario: Scenario, t: Array) -> tuple[Array, Array]:
     return tau_p, tau_v
 
 
+def error_block(
+    traj: Trajectory, scenario: Scenario, start: int, end: int
+) -> tuple[Array, Array, Array]:
+    """Per tick of [start, end): sum_i ||e_pi||, sum_i ||e_vi|| (eq. 3) and the estimator's
+    sum_i ||p0hat_i - p0||, each (end - start,)."""
+    tau_p, tau_v = offsets_over(scenario, traj.t[start:end])
+    p0 = traj.p0[start:end, np.newaxis, :]
+    v0 = traj.v0[start:end, np.newaxis, :]
+    e_p = traj.p[start:end] - p0 - tau_p
+    e_v = traj.v[start:end] - v0 - tau_v
+    est = traj.p0hat[start:end] - p0
+    return (
+        np.sum(np.sqrt(np.sum(e_p * e_p, axis=-1)), axis=-1),
+        np.sum(np.sqrt(np.sum(e_v * e_v, axis=-1)), axis=-1),
+        np.sum(np.sqrt(np.sum(est * est, axis=-1)), axis=-1),
+    )
+
+
 def error_series(
     traj: Trajectory, scenario: Scenario, first: int = 0, last: int | None = None, chunk: int = 512
 ) -> tuple[Array, Array, Array]:
     """Per tick of [first, last]: sum_i ||e_pi||, sum_i ||e_vi|| (eq. 3) and the estimator's
     sum_i ||p0hat_i - p0||, each (ticks,), in chunks of ticks."""
     last = traj.ticks if last is None else last
-    parts: list[tuple[Array, Array, Array]] = []
-    for start in range(first, last + 1, chunk):
-        end = min(start + chunk, last + 1)
-        tau_p, tau_v = offsets_over(scenario, traj.t[start:end])
-        p0 = traj.p0[start:end, np.newaxis, :]
-        v0 = traj.v0[start:end, np.newaxis, :]
-        e_p = traj.p[start:end] - p0 - tau_p
-        e_v = traj.v[start:end] - v0 - tau_v
-        est = traj.p0hat[start:end] - p0
-        parts.append(
-            (
-                np.sum(np.sqrt(np.sum(e_p * e_p, axis=-1)), axis=-1),
-                np.sum(np.sqrt(np.sum(e_v * e_v, axis=-1)), axis=-1),
-                np.sum(np.sqrt(np.sum(est * est, axis=-1)), axis=-1),
-            )
-        )
+    parts = [
+        error_block(traj, scenario, start, min(start + chunk, last + 1))
+        for start in range(first, last + 1, chunk)
+    ]
     return (
         np.concatenate([x[0] for x in parts]),
         np.concatenate([x[1] for x in parts]),
         np.concatenate([x[2] for x in parts]),
     )
+
+
+def error_maxima(
+    traj: Trajectory, scenario: Scenario, first: int, last: int, block: int
+) -> tuple[float, float, float]:
+    """The maxima over [first, last] of ``error_block``'s three series, block by block."""
+    top = [-math.inf, -math.inf, -math.inf]
+    for start in tick_blocks(first, last, block):
+        series = error_block(traj, scenario, start, min(start + block, last + 1))
+        for i, values in enumerate(series):
+            top[i] = float(np.maximum(top[i], values.max()))  # a NaN stays, as in a whole max
+    return top[0], top[1], top[2]
 
 
 def estimator_error_final(traj: Trajectory) -> float:
@@ -211,7 +260,12 @@ def growth(traj: Trajectory, scenario: Scenario) -> dict[str, Any]:
     if ticks < 1:
         return {"pos_error_trend": 0.0, "pos_error_growing": False}
     first = min(ticks - 1, ticks - max(1, round(ticks * TREND_PART)))
-    pos, _, _ = error_series(traj, scenario, first, ticks)
+    pos = np.concatenate(  # the only series the trend needs (16 B a tick with tc, below)
+        [
+            error_block(traj, scenario, start, min(start + 512, ticks + 1))[0]
+            for start in range(first, ticks + 1, 512)
+        ]
+    )
     t = traj.t[first : ticks + 1]
     tc = t - t.mean()
     spread = float(np.dot(tc, tc))
@@ -229,6 +283,7 @@ def window_metrics(
     pair_search: str = "auto",
     chunk: int = 256,
     full: tuple[float, list[int], int, int, float, int] | None = None,
+    block: int = BLOCK_TICKS,
 ) -> dict[str, Any]:
     """The extremal figures over the scenario's window ``[metrics] after_s, until_s`` (default
     the whole run; docs/results.md): ``from_s``, ``to_s`` (on the tick grid), the closest pair
@@ -243,16 +298,16 @@ def window_metrics(
     n = traj.p.shape[1]
     law = scenario.law
     two_r = 2.0 * law.r
-    block = traj.p[first : last + 1]
+    positions = traj.p[first : last + 1]
     if first == 0 and last == traj.ticks and full is not None:  # the whole run: found already
         dmin, pair, pair_tick, collisions, max_link, out_of_range = full
     else:
         if pair_search == "cells" or (pair_search == "auto" and n > CELLS_ABOVE_N):
-            dmin, pair, pair_tick, collisions = pair_metrics(block, two_r)
+            dmin, pair, pair_tick, collisions = pair_metrics(positions, two_r)
         else:
-            dmin, pair, pair_tick, collisions = block_pair_metrics(block, two_r, chunk)
-        max_link, out_of_range = link_metrics(block, scenario.topology.edges, law.R_out)
-    pos, vel, est = error_series(traj, scenario, first, last)
+            dmin, pair, pair_tick, collisions = block_pair_metrics(positions, two_r, chunk)
+        max_link, out_of_range = link_metrics(positions, scenario.topology.edges, law.R_out)
+    max_pos, max_vel, max_est = error_maxima(traj, scenario, first, last, block)
     single = n < 2
     return {
         "from_s": round(first * dt, 9),
@@ -263,9 +318,9 @@ def window_metrics(
         "collision_ticks": collisions,
         "max_link_length": max_link if len(scenario.topology.edges) else None,
         "out_of_range_edge_ticks": out_of_range,
-        "max_pos_error": float(pos.max()),
-        "max_vel_error": float(vel.max()),
-        "max_estimator_error": float(est.max()),
+        "max_pos_error": max_pos,
+        "max_vel_error": max_vel,
+        "max_estimator_error": max_est,
     }
 
 
@@ -328,45 +383,78 @@ def max_control_jump(traj: Trajectory, chunk: int = 512) -> float:
     return jump
 
 
-def link_down_edge_ticks(traj: Trajectory) -> dict[str, int]:
+def link_down_edge_ticks(traj: Trajectory, block: int = BLOCK_TICKS) -> dict[str, int]:
     """(tick, edge) pairs down, by cause: ``range`` (d >= R_out), ``fault`` (a link fault: cut,
     loss, burst, partition, delay), ``endpoint_lost`` (an end is a lost follower). One cause per
     edge-tick, by the link model's precedence range > fault > endpoint_lost (world/links.py)."""
-    state = traj.link_state
-    return {
-        "range": int(np.count_nonzero(state == RANGE)),
-        "fault": int(np.count_nonzero(state == FAULT)),
-        "endpoint_lost": int(np.count_nonzero(state == LOST)),
-    }
+    counts = {"range": 0, "fault": 0, "endpoint_lost": 0}
+    for start in range(0, traj.link_state.shape[0], block):
+        state = traj.link_state[start : start + block]
+        counts["range"] += int(np.count_nonzero(state == RANGE))
+        counts["fault"] += int(np.count_nonzero(state == FAULT))
+        counts["endpoint_lost"] += int(np.count_nonzero(state == LOST))
+    return counts
 
 
-def leader_link_down_ticks(traj: Trajectory, scenario: Scenario) -> int:
+def leader_link_down_ticks(traj: Trajectory, scenario: Scenario, block: int = BLOCK_TICKS) -> int:
     """(tick, follower) pairs with a follower that hears the leader (b_i = 1) not hearing it (a
     ``leader_cut``). ``leader_up`` of a follower without a leader link is True and means
     nothing: it is not counted."""
     hears = [i - 1 for i in scenario.topology.leader_links]
-    return int(np.count_nonzero(~traj.leader_up[:, hears])) if hears else 0
+    if not hears:
+        return 0
+    return sum(
+        int(np.count_nonzero(~traj.leader_up[start : start + block, hears]))
+        for start in range(0, traj.leader_up.shape[0], block)
+    )
 
 
-def estimator_errors(traj: Trajectory) -> Array:
-    """Per tick and follower, ||p0hat_i - p0|| + ||v0hat_i - v0|| (K+1, N)."""
-    ep = traj.p0hat - traj.p0[:, np.newaxis, :]
-    ev = traj.v0hat - traj.v0[:, np.newaxis, :]
+def estimator_errors(traj: Trajectory, start: int = 0, end: int | None = None) -> Array:
+    """Per tick of [start, end) (default every tick) and follower, ||p0hat_i - p0|| +
+    ||v0hat_i - v0|| (ticks, N)."""
+    ep = traj.p0hat[start:end] - traj.p0[start:end, np.newaxis, :]
+    ev = traj.v0hat[start:end] - traj.v0[start:end, np.newaxis, :]
     return np.sqrt(np.sum(ep * ep, axis=-1)) + np.sqrt(np.sum(ev * ev, axis=-1))
 
 
-def reconvergence(traj: Trajectory, scenario: Scenario) -> list[dict[str, Any]]:
+def estimator_error_max(traj: Trajectory, first: int, last: int, block: int) -> Array:
+    """Per follower, the largest estimator error over ticks [first, last] (N,), block by block
+    (-inf for an empty range)."""
+    top = np.full(traj.p0hat.shape[1], -np.inf)
+    for start in tick_blocks(first, last, block):
+        errors = estimator_errors(traj, start, min(start + block, last + 1))
+        np.maximum(top, errors.max(axis=0), out=top)
+    return top
+
+
+def last_above(traj: Trajectory, first: int, bands: Array, block: int) -> NDArray[np.int64]:
+    """Per follower, the last tick from ``first`` on whose estimator error is >= its band, or -1
+    if none is (block by block)."""
+    last = traj.p0hat.shape[0] - 1
+    found = np.full(traj.p0hat.shape[1], -1, dtype=np.int64)
+    for start in tick_blocks(first, last, block):
+        above = estimator_errors(traj, start, min(start + block, last + 1)) >= bands
+        rows = above.shape[0] - 1 - np.argmax(above[::-1], axis=0)  # the last True per column
+        hit = above.any(axis=0)
+        found[hit] = start + rows[hit]
+    return found
+
+
+def reconvergence(
+    traj: Trajectory, scenario: Scenario, block: int = BLOCK_TICKS
+) -> list[dict[str, Any]]:
     """For each partition that heals: per follower, the time from the heal until its estimate
     error ||p0hat_i - p0|| + ||v0hat_i - v0|| is back, for good, inside its band before the
     partition (twice its largest error over the second before t0, at least RECONVERGE_TOL);
     None if it never is before the run ends. The sign() estimator chatters in an O(dt) band,
-    so "converged" means "back in that band", not zero."""
+    so "converged" means "back in that band", not zero. Block by block (``block`` ticks): the
+    maxima and the last tick above the band do not depend on the blocks."""
     from formation.contract.faults import first_tick
 
     out = []
     dt = scenario.run.dt
-    err = estimator_errors(traj)
-    last = err.shape[0] - 1
+    last = traj.p0hat.shape[0] - 1
+    n = traj.p0hat.shape[1]
     for f in scenario.faults:
         if f.kind != "partition" or not math.isfinite(f.t1):
             continue
@@ -375,33 +463,34 @@ def reconvergence(traj: Trajectory, scenario: Scenario) -> list[dict[str, Any]]:
             continue
         per: dict[str, float | None] = {}
         start = first_tick(f.t0, dt)
-        during = err[start : heal + 1]
-        before = err[max(0, start - round(1.0 / dt)) : start]
-        for i in range(err.shape[1]):
-            band = (
-                max(RECONVERGE_TOL, 2.0 * float(before[:, i].max()))
-                if before.size
-                else RECONVERGE_TOL
-            )
-            above = np.flatnonzero(err[heal:, i] >= band)
-            if above.size == 0:
+        during = estimator_error_max(traj, start, heal, block)
+        from_tick = max(0, start - round(1.0 / dt))
+        before = (
+            estimator_error_max(traj, from_tick, start - 1, block) if start > from_tick else None
+        )
+        bands = (
+            np.fmax(RECONVERGE_TOL, 2.0 * before)  # Python's max(TOL, x): TOL for a NaN
+            if before is not None
+            else np.full(n, RECONVERGE_TOL)
+        )
+        above = last_above(traj, heal, bands, block)
+        for i in range(n):
+            if above[i] < 0:
                 per[str(i + 1)] = 0.0
-            elif above[-1] == last - heal:
+            elif above[i] == last:
                 per[str(i + 1)] = None
             else:
-                per[str(i + 1)] = round(float((above[-1] + 1) * dt), 9)
+                per[str(i + 1)] = round(float((int(above[i]) - heal + 1) * dt), 9)
         out.append(
             {
                 "fault": f.index,
                 "healed_at_s": heal * dt,
-                "max_error_during": {
-                    str(i + 1): round(float(during[:, i].max()), 6) for i in range(err.shape[1])
-                },
+                "max_error_during": {str(i + 1): round(float(during[i]), 6) for i in range(n)},
                 "band_before": {
-                    str(i + 1): round(max(RECONVERGE_TOL, 2.0 * float(before[:, i].max())), 6)
-                    if before.size
+                    str(i + 1): round(max(RECONVERGE_TOL, 2.0 * float(before[i])), 6)
+                    if before is not None
                     else RECONVERGE_TOL
-                    for i in range(err.shape[1])
+                    for i in range(n)
                 },
                 "reconverge_s": per,
             }
@@ -436,7 +525,7 @@ def pair_metrics(
         return math.inf, [0, 0], 0, 0
     d0, i0, j0 = closest_pair(positions[0])
     best = (d0, 0, i0, j0)
-    colliding = {0} if d0 < two_r else set()
+    colliding = 1 if d0 < two_r else 0  # ticks with a pair closer than 2r (blocks are disjoint)
     step = max(1, chunk_points // n)
     for start in range(1, ticks1, step):
         block = positions[start : start + step]
@@ -448,11 +537,11 @@ def pair_metrics(
             continue
         tick = a // n
         i, j = a % n, b % n
-        colliding.update((start + tick[d < two_r]).tolist())
+        colliding += int(np.unique(tick[d < two_r]).shape[0])
         o = np.lexsort((j, i, tick, d))[0]
         if d[o] < best[0]:
             best = (float(d[o]), start + int(tick[o]), int(i[o]), int(j[o]))
-    return best[0], [best[2] + 1, best[3] + 1], best[1], len(colliding)
+    return best[0], [best[2] + 1, best[3] + 1], best[1], colliding
 
 
 # --------------------------------------------------------------------------------------------
@@ -494,23 +583,42 @@ def connected_ticks(up: NDArray[np.bool_], edges: NDArray[np.int64], n: int) -> 
     return (labels.max(axis=1) == 0)[np.asarray(which).reshape(-1)]
 
 
+class LongestRuns:
+    """Per column of ``down`` (T, E), fed in blocks of ticks in order (``add``): the length of
+    its longest run of consecutive True (``best``), and the tick that run starts at (``start``:
+    the earliest of equal runs; 0 for a column never True). A run goes on across blocks."""
+
+    def __init__(self, count: int) -> None:
+        self.best = np.zeros(count, dtype=np.int64)
+        self.start = np.zeros(count, dtype=np.int64)
+        self.run = np.zeros(count, dtype=np.int64)
+        self.k = 0  # the next tick
+
+    def add(self, down: NDArray[np.bool_]) -> None:
+        best, start, run = self.best, self.start, self.run
+        for row in down:
+            run = np.where(row, run + 1, 0)
+            longer = run > best
+            best[longer] = run[longer]
+            start[longer] = self.k - run[longer] + 1
+            self.k += 1
+        self.run = run
+
+
 def longest_runs(down: NDArray[np.bool_]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Per column of ``down`` (T, E): the length of its longest run of consecutive True, and the
     tick that run starts at (the earliest of equal runs; 0 for a column never True)."""
-    ticks, count = down.shape
-    best = np.zeros(count, dtype=np.int64)
-    start = np.zeros(count, dtype=np.int64)
-    run = np.zeros(count, dtype=np.int64)
-    for k in range(ticks):
-        run = np.where(down[k], run + 1, 0)
-        longer = run > best
-        best[longer] = run[longer]
-        start[longer] = k - run[longer] + 1
-    return best, start
+    runs = LongestRuns(down.shape[1])
+    runs.add(down)
+    return runs.best, runs.start
 
 
 def connectivity_metrics(
-    link_state: NDArray[np.int8], edges: NDArray[np.int64], n: int, dt: float
+    link_state: NDArray[np.int8],
+    edges: NDArray[np.int64],
+    n: int,
+    dt: float,
+    block: int = BLOCK_TICKS,
 ) -> dict[str, dict[str, Any]]:
     """The followers' graph over ticks 0..K, counted twice (docs/results.md):
 
@@ -523,21 +631,28 @@ def connectivity_metrics(
     Per view: the ticks (and seconds, ticks x dt) the graph is disconnected, the edges ever
     down, and the longest run of consecutive down ticks of any one edge: its length, seconds,
     edge (the first in the topology's order among edges with equally long runs) and first tick
-    (of that edge's earliest such run).
+    (of that edge's earliest such run). In blocks of ``block`` ticks: counts, an OR and runs
+    that go on across blocks.
     """
     out: dict[str, dict[str, Any]] = {}
     edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     for view in CONNECTIVITY_VIEWS:
-        down = link_state == RANGE if view == "range" else link_state != UP
-        apart = ~connected_ticks(~down, edges, n)
-        ticks_apart = int(np.count_nonzero(apart))
-        runs, starts = longest_runs(down)
+        ticks_apart = 0
+        ever = np.zeros(link_state.shape[1], dtype=bool)
+        tracker = LongestRuns(link_state.shape[1])
+        for first in range(0, link_state.shape[0], block):
+            states = link_state[first : first + block]
+            down = states == RANGE if view == "range" else states != UP
+            ticks_apart += int(np.count_nonzero(~connected_ticks(~down, edges, n)))
+            ever |= down.any(axis=0)
+            tracker.add(down)
+        runs, starts = tracker.best, tracker.start
         worst = int(np.argmax(runs)) if runs.size and runs.max() > 0 else None
         longest = int(runs[worst]) if worst is not None else 0
         out[view] = {
             "disconnected_ticks": ticks_apart,
             "disconnected_s": round(ticks_apart * dt, 9),
-            "edges_ever_down": int(np.count_nonzero(down.any(axis=0))),
+            "edges_ever_down": int(np.count_nonzero(ever)),
             "longest_down_ticks": longest,
             "longest_down_s": round(longest * dt, 9),
             "longest_down_edge": None

@@ -5,6 +5,15 @@ world's clock says tick k has started (every CLOCK_EVERY ticks), those up to tic
 LEADER_AHEAD, in one message: ahead of the world, so the world never waits for it, and one
 message per CLOCK_EVERY ticks (``contract/messages/lockstep.py``). A live leader (a joystick,
 another program) would replace ``LeaderCore.advance`` and keep this loop, with a smaller lead.
+
+The clock passes the one accept function (``contract/accept.py``; docs/architecture.md, "Threat
+model"): exactly the key ``world/clock``, from the world, a finite float64 time, a tick from
+the last clock's to CLOCK_EVERY after it (the world sends one every CLOCK_EVERY ticks and the
+end's at the last tick); the same clock again is a ``duplicate``, a different one for a tick it
+has a ``conflict``, counted and listed in the bye (the row's ``conflicts``). A clock changes no
+number of the run (the leader's states do not depend on it, only when they are sent), so a
+conflict is flagged, not fatal; a forged end that came first makes the leader leave early,
+which the world reports (the leader gone).
 """
 
 from __future__ import annotations
@@ -12,11 +21,12 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any
 
-from formation.contract.keys import LEADER_STATE, Keys
+from formation.contract.accept import Conflict, Gate, accept
+from formation.contract.keys import LEADER_STATE, WORLD_CLOCK, Keys
 from formation.contract.messages.control import Bye
-from formation.contract.messages.lockstep import LEADER_AHEAD, Clock, encode_leader
-from formation.contract.messages.wire import MessageError
+from formation.contract.messages.lockstep import CLOCK_EVERY, LEADER_AHEAD, Clock, encode_leader
 from formation.leader.core import LeaderCore
 from formation.transport.node import DeadlinePassed, NodeLoop, PeerLeft
 from formation.transport.runtime import DropCounter, add_node_args, node_main, node_session
@@ -52,6 +62,7 @@ class LeaderNode:
         ticks: int,
         publish: Callable[[bytes], None],
         ahead: int = LEADER_AHEAD,
+        keys: Keys | None = None,
     ) -> None:
         self.core = core
         self.ticks = ticks
@@ -62,6 +73,17 @@ class LeaderNode:
         self.done = False
         self.clock = 0  # the last tick the world's clock announced
         self.next = core.tick  # the first tick not sent yet (the core holds its state)
+        self.clock_key = (keys if keys is not None else Keys("local")).world_clock
+        self.conflicts: list[list[Any]] = []  # [key, tick] of each conflict (the bye's)
+        self.clock_gate: Gate[Clock] = Gate(
+            {self.clock_key: "world"},
+            Clock.decode,
+            lambda c, _payload: (c.src, c.k, (c.t, c.end), False),
+            self.drops.drop,
+            ahead=CLOCK_EVERY,
+            memory=4 * CLOCK_EVERY,
+            on_conflict=self.on_conflict,
+        )
 
     def send_state(self) -> None:
         """Send the states from ``next`` up to clock + ahead (at most the last tick), in one
@@ -80,20 +102,22 @@ class LeaderNode:
         self.publish(encode_leader(first, self.seq, states))
         self.seq += 1
 
-    def on_clock(self, payload: bytes) -> None:
-        try:
-            clock = Clock.decode(payload)
-        except MessageError as exc:
-            self.drops.drop(exc.cause)
+    def on_conflict(self, conflict: Conflict) -> None:
+        """Two different clocks for one tick (``contract/accept.py``): listed in the bye."""
+        self.conflicts.append([WORLD_CLOCK, conflict.tick])
+
+    def on_clock(self, payload: bytes, key: str | None = None) -> None:
+        """A clock of the world, through the accept function (the module's docstring)."""
+        clock = accept(self.clock_gate, self.clock_key if key is None else key, payload, self.clock)
+        if clock is None:
             return
         if clock.end:
             self.done = True
             return
-        k = clock.k
-        if not self.clock <= k <= self.ticks:  # clocks only move forward, within the run
-            self.drops.drop("tick")
+        if clock.k > self.ticks:  # beyond the run's last tick
+            self.drops.drop("early")
             return
-        self.clock = k
+        self.clock = clock.k
         self.send_state()
 
 
@@ -106,8 +130,8 @@ def run_leader(args: argparse.Namespace) -> int:
         bye_pub = declare_publisher(ctx.session, keys.bye("leader"))
         token = declare_token(ctx.session, keys.alive("leader"))
         ctx.wait_for_peers(["world"], "leader: waiting for the world")
-        node = LeaderNode(LeaderCore(scenario), scenario.run.ticks, pub.put)
-        loop.on(clock_tag, lambda _key, payload: node.on_clock(payload))
+        node = LeaderNode(LeaderCore(scenario), scenario.run.ticks, pub.put, keys=keys)
+        loop.on(clock_tag, lambda key, payload: node.on_clock(payload, key))
         node.send_state()
         code = follow_clock(node, loop, keys, args.idle_timeout, args.join_timeout)
         bye_pub.put(
@@ -117,6 +141,7 @@ def run_leader(args: argparse.Namespace) -> int:
                 "leader",
                 {
                     "dropped": node.drops.as_dict(),
+                    "conflicts": node.conflicts,
                     "sent": node.seq + 1,
                     "sent_by_key": {LEADER_STATE: node.seq},
                 },

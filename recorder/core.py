@@ -160,13 +160,15 @@ class RecorderCore:
         self.last_tick = scenario.run.ticks
         self.with_scene = (foxglove_available() if scene is None else scene) or live is not None
         self.segments: SegmentedSink | None = None
-        if split is not None and split.active and isinstance(out, (str, Path)):
-            # run_0000.mcap, run_0001.mcap, ... beside where run.mcap would be (docs/logs.md)
+        split = SplitRule() if split is None else split  # the default: the chunk bound
+        if split.bounded and isinstance(out, (str, Path)):
+            # run_0000.mcap, run_0001.mcap, ... beside where run.mcap would be (docs/logs.md);
+            # with only the chunk bound, run.mcap until the bound is reached
             out = Path(out)
-            first = SegmentedSink.first_path(out, out.stem)
+            first = SegmentedSink.first_path(out, out.stem, split)
             inner = open_sink(first, live, chunk_bytes, keys.run_id, self.with_scene)
             assert inner is not None
-            self.segments = SegmentedSink(inner, out.parent, out.stem, split)
+            self.segments = SegmentedSink(inner, out.parent, out.stem, split, chunk_bytes)
         self.sink: Sink | SegmentedSink | None = (
             self.segments
             if self.segments is not None
@@ -559,7 +561,9 @@ class RecorderCore:
             "relay_lost": relay_lost,
             "end_s": self.latest_ns / 1e9,
             "segments": (
-                [p.name for p in self.segments.files] if self.segments is not None else []
+                [p.name for p in self.segments.files]
+                if self.segments is not None and not self.segments.unsplit
+                else []
             ),
             "complete": self.orchestrator_bye_at is not None and not missing_byes,
             "note": note,

@@ -41,7 +41,7 @@ from formation.contract.keys import (
     rel_heartbeat,
 )
 from formation.contract.scenario import scenario_from_dict
-from formation.contract.segments import SplitRule
+from formation.contract.segments import DEFAULT_MAX_CHUNKS, SplitRule
 from formation.contract.version import build_info
 from formation.recorder.core import FLUSH_EVERY_S, RecorderCore
 from formation.transport.lifetime import StopRequested, die_with_parent, install_stop_signals
@@ -120,6 +120,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="M",
         help="write the log in segments of about M MB (run_0000.mcap, ...)",
     )
+    p.add_argument(
+        "--max-chunks",
+        type=int,
+        default=DEFAULT_MAX_CHUNKS,
+        metavar="N",
+        help="start a new segment once a file holds N chunks: the bound on the writer's memory "
+        f"(default {DEFAULT_MAX_CHUNKS}; a shorter log stays one file; 0: no bound)",
+    )
     p.add_argument("--join-timeout", type=float, default=10.0, metavar="S", help=argparse.SUPPRESS)
     p.add_argument("--die-with-parent", action="store_true", help=argparse.SUPPRESS)
     add_zenoh_args(p)
@@ -139,7 +147,7 @@ def run_recorder(args: argparse.Namespace) -> int:
     loop = NodeLoop(events=BatchedQueue(BATCH_S, FIFO_DEPTH))
     install_stop_signals(loop.queue)
     live = None if args.live_port is None else (args.live_host, args.live_port)
-    split = SplitRule(args.split_s, args.split_mb)
+    split = SplitRule(args.split_s, args.split_mb, args.max_chunks)
     core = RecorderCore(keys, scenario, out=args.out, live=live, split=split)
     with open_session(opts) as session:
         loop.session = session

@@ -83,10 +83,13 @@ class McapSink:
         sid = self.writer.register_schema(schema_name, schema_encoding, schema_data)
         return int(self.writer.register_channel(topic, message_encoding, sid))
 
-    def reopen(self, out: Path) -> None:
-        """Finish this file and go on in ``out`` with every channel registered again, in the
-        same order: the same channel ids (the writer numbers them from 1)."""
+    def reopen(self, out: Path, rename_to: Path | None = None) -> None:
+        """Finish this file (then rename it ``rename_to``, if given) and go on in ``out`` with
+        every channel registered again, in the same order: the same channel ids (the writer
+        numbers them from 1)."""
         self.close()
+        if rename_to is not None:
+            Path(self._fh.name).rename(rename_to)
         self._owns, self._fh = True, open(out, "wb")  # noqa: SIM115
         self.writer = self._start()
         for spec in self._specs:
@@ -170,11 +173,14 @@ class FoxgloveSink:
         if self.writer is not None:
             self.writer.flush()
 
-    def reopen(self, out: Path) -> None:
-        """Close this file and go on in ``out``: the channels live in the Context, and the
-        writer writes each one again before its first message there."""
+    def reopen(self, out: Path, rename_to: Path | None = None) -> None:
+        """Close this file (then rename it ``rename_to``, if given) and go on in ``out``: the
+        channels live in the Context, and the writer writes each one again before its first
+        message there."""
         if self.writer is not None:
             self.writer.close()
+        if rename_to is not None and self._path is not None:
+            Path(self._path).rename(rename_to)
         self._path = out
         self.writer = self.fox.open_mcap(out, context=self.ctx, writer_options=self._opts)
 

@@ -20,6 +20,7 @@ from formation.agent.core import AgentCore
 from formation.agent.process import AgentNode
 from formation.contract.keys import Keys
 from formation.contract.scenario import Scenario
+from formation.contract.segments import SplitRule
 from formation.contract.trajectory_stream import TrajectoryStream
 from formation.leader.core import LeaderCore
 from formation.leader.process import LeaderNode
@@ -66,10 +67,15 @@ class InProcessWorld(WorldNode):
 class InProcessRun:
     """The world, the leader, the followers and (``record``: a path) the recorder of one run, in
     this process. ``trajectory``: where the world streams its trajectory (None: it keeps only
-    the rows it has not written yet, and writes none)."""
+    the rows it has not written yet, and writes none). ``split``: the recorder's split rule
+    (None: its default)."""
 
     def __init__(
-        self, scenario: Scenario, record: Path | None, trajectory: Path | None = None
+        self,
+        scenario: Scenario,
+        record: Path | None,
+        trajectory: Path | None = None,
+        split: SplitRule | None = None,
     ) -> None:
         self.scenario = sc = scenario
         self.keys = keys = Keys("memory-00000000")
@@ -79,7 +85,9 @@ class InProcessRun:
             i: collections.deque() for i in sc.ids
         }
         self.recorder = (
-            None if record is None else RecorderCore(keys, sc, out=record, live=None, scene=None)
+            None
+            if record is None
+            else RecorderCore(keys, sc, out=record, live=None, scene=None, split=split)
         )
         self.recorded_keys = {keys.at(rel) for rel in DIRECT_KEYS if "*" not in rel}
         self.recorded_keys.add(keys.world_relay)

@@ -301,6 +301,48 @@ def per_message_us(sc: Scenario, rounds: int = 20_000) -> tuple[float, float]:
     return base / rounds * 1e6, full / rounds * 1e6
 
 
+def test_the_leaders_clock_passes_the_accept_function(ex1: Scenario) -> None:
+    """The leader takes only the world's clock on world/clock, float64 times, ticks from its
+    last clock's to CLOCK_EVERY after; a different clock for a tick it has is a conflict."""
+    from formation.contract.keys import Keys
+    from formation.contract.messages.lockstep import CLOCK_EVERY, Clock
+    from formation.leader.core import LeaderCore
+    from formation.leader.process import LeaderNode
+
+    keys = Keys("unit")
+    sent: list[bytes] = []
+    node = LeaderNode(LeaderCore(ex1), ex1.run.ticks, sent.append, keys=keys)
+    key = keys.world_clock
+    clock0 = Clock(0, 0, 0.0).encode()
+    node.on_clock(clock0, key)
+    assert node.clock == 0 and not node.drops.as_dict()
+    c16 = Clock(CLOCK_EVERY, 1, CLOCK_EVERY * ex1.run.dt).encode()
+    node.on_clock(c16, keys.at("world/*"))  # a key expression
+    node.on_clock(_with(c16, src="leader"), key)  # not the world
+    node.on_clock(_with(c16, t=16), key)  # an int
+    node.on_clock(_with(c16, t=float("inf")), key)
+    node.on_clock(Clock(2 * CLOCK_EVERY + 1, 1, 0.33).encode(), key)  # beyond the window
+    assert node.clock == 0, "a bad clock moved the leader"
+    node.on_clock(c16, key)
+    assert node.clock == CLOCK_EVERY
+    node.on_clock(_with(c16, seq=7), key)  # the same clock again
+    node.on_clock(clock0, key)  # an old one again: a duplicate still
+    node.on_clock(Clock(5, 9, 0.05).encode(), key)  # before the window
+    node.on_clock(Clock(CLOCK_EVERY, 2, 0.5, end=True).encode(), key)  # a forged end, too late
+    assert not node.done and node.clock == CLOCK_EVERY
+    assert node.drops.as_dict() == {
+        "conflict": 1,
+        "duplicate": 2,
+        "early": 1,
+        "int": 1,
+        "key": 1,
+        "nonfinite": 1,
+        "sender": 1,
+        "stale": 1,
+    }
+    assert node.conflicts == [["world/clock", CLOCK_EVERY]]
+
+
 def test_the_checks_cost_a_message_little(ex1: Scenario) -> None:
     """docs/benchmarks.md quotes these figures (``python -m tests.test_accept`` prints them).
     The bound is loose: a loaded 2-core machine; the checks beyond decoding cost ~1 us here."""

@@ -170,6 +170,32 @@ def test_split_by_size_starts_a_segment_once_the_open_one_is_full(tmp_path: Path
     assert {log.relative(c.topic): c.count for c in log.run_channels} == sent
 
 
+@pytest.mark.parametrize("scene", [False, True])
+def test_a_log_that_reaches_the_chunk_bound_goes_on_in_segments(tmp_path: Path, scene: bool) -> None:
+    """The default split (docs/logs.md): run.mcap until a file holds ``chunks`` chunks, then it
+    is run_0000.mcap and the log goes on in run_0001.mcap, ...; read as one, every message."""
+    from mcap.reader import make_reader
+
+    sent = write_log(tmp_path / "run.mcap", SplitRule(chunks=1), scene=scene)
+    files = segment_files(tmp_path)
+    assert len(files) >= 2 and not (tmp_path / "run.mcap").exists(), sorted(tmp_path.iterdir())
+    for f in files:
+        with open(f, "rb") as fh:
+            stats = make_reader(fh).get_summary().statistics
+        assert stats.chunk_count <= 1, (f.name, stats.chunk_count)  # the bound held
+    log = open_log(tmp_path / "run.mcap")  # the name the row gives: the whole set
+    assert log.recording is not None and log.recording["messages_lost"] == 0
+    assert {log.relative(c.topic): c.count for c in log.run_channels} == sent
+
+
+def test_a_log_below_the_chunk_bound_is_one_file_as_before(tmp_path: Path) -> None:
+    sent = write_log(tmp_path / "run.mcap", None)  # the recorder's default: 4096 chunks a file
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.mcap"]
+    assert META_SEGMENT not in open_log(tmp_path / "run.mcap").metadata_names
+    log = open_log(tmp_path / "run.mcap")
+    assert {log.relative(c.topic): c.count for c in log.run_channels} == sent
+
+
 def test_a_missing_or_foreign_segment_is_one_line(
     segmented: tuple[Path, dict[str, int]], tmp_path: Path
 ) -> None:

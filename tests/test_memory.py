@@ -20,6 +20,7 @@ import pytest
 
 from formation.contract.errors import UserError
 from formation.contract.scenario import Scenario, load_scenario
+from formation.contract.segments import SplitRule
 from formation.contract.trajectory_stream import TrajectoryStream, read_trajectory, row_dtype
 from formation.simulation.reference import InProcess, _Aborted, run_reference
 from formation.world.core import WorldCore
@@ -123,12 +124,16 @@ def test_the_in_process_recorded_run_loses_nothing_and_equals_the_reference(
 # and the scene when installed), the trajectory streamed to a file. RSS is read after every
 # SAMPLE_EVERY ticks; from WARM_UP on it may rise by at most GROWTH_MIB in all. Without the
 # stream the world's trajectory alone grows by 470 B a tick (7.2 MiB over these 16,000 ticks);
-# the recorder's chunk indexes, which its writer keeps for the file's summary, by about 90 B a
-# tick (1.4 MiB: docs/architecture.md, "Memory"; docs/benchmarks.md, "Memory over a long run").
+# without a bound on a file's chunks the recorder's chunk indexes, which its writer keeps for
+# the file's summary, by about 90 B a tick (1.6 MiB measured: docs/architecture.md, "Memory";
+# docs/benchmarks.md, "Memory over a long run"). The run's 2,400 chunks would not reach the
+# default bound (4,096 chunks a file), so the test bounds a file at SEGMENT_CHUNKS: the same
+# rotation, five times (0.3 MiB of growth measured, flat from tick 8,000).
 LONG_TICKS = 20_000
 WARM_UP = 4_000
 SAMPLE_EVERY = 1_000
-GROWTH_MIB = 2.5
+SEGMENT_CHUNKS = 512  # about 0.5 MiB of chunk indexes at most
+GROWTH_MIB = 1.0
 
 
 @pytest.mark.slow
@@ -136,7 +141,9 @@ GROWTH_MIB = 2.5
 def test_the_world_and_the_recorder_hold_their_memory_over_a_long_run(tmp_path: Path) -> None:
     sc = load_scenario("paper-example-1", [f"run.T={LONG_TICKS / 100:g}"])
     assert sc.run.ticks == LONG_TICKS
-    run = InProcessRun(sc, tmp_path / "run.mcap", tmp_path / "trajectory.npy")
+    run = InProcessRun(
+        sc, tmp_path / "run.mcap", tmp_path / "trajectory.npy", SplitRule(chunks=SEGMENT_CHUNKS)
+    )
     samples: list[tuple[int, float]] = []
     started = time.monotonic()
 
@@ -154,6 +161,7 @@ def test_the_world_and_the_recorder_hold_their_memory_over_a_long_run(tmp_path: 
         f"{time.monotonic() - started:.0f} s; RSS (MiB) by tick: {table}"
     )
     assert (tmp_path / "trajectory.npy").stat().st_size > LONG_TICKS * 400  # it went to disk
+    assert len(summary["segments"]) >= 4, summary["segments"]  # the recorder rotated its files
 
 
 # ``formation bench --soak``: bad flags are one line and exit 2; a short soak samples every process.

@@ -30,7 +30,7 @@ from formation.contract.messages.wire import (
     MessageError,
     Vector,
     as_list,
-    finite_number,
+    finite_floats,
     follower_ids,
     follower_src,
     header,
@@ -485,9 +485,10 @@ class Clock:
     seq: int
     t: float
     end: bool = False
+    src: Any = "world"  # as it came (the leader's gate checks it is the world)
 
     def encode(self) -> bytes:
-        msg = header(CLOCK, self.k, self.seq, "world")
+        msg = header(CLOCK, self.k, self.seq, self.src)
         msg["t"] = self.t
         msg["end"] = self.end
         return pack(msg)
@@ -498,4 +499,5 @@ class Clock:
         end = obj.get("end")
         if not isinstance(end, bool):
             raise MessageError("malformed", "field 'end' is not a boolean")
-        return Clock(obj["k"], obj["seq"], finite_number(obj, "t"), end)
+        (t,) = finite_floats([obj.get("t")], "t")  # a float64, as the world sends it
+        return Clock(obj["k"], obj["seq"], t, end, obj.get("src"))
