@@ -8,12 +8,13 @@ another program) would replace ``LeaderCore.advance`` and keep this loop, with a
 
 The clock passes the one accept function (``contract/accept.py``; docs/architecture.md, "Threat
 model"): exactly the key ``world/clock``, from the world, a finite float64 time, a tick from
-the last clock's to CLOCK_EVERY after it (the world sends one every CLOCK_EVERY ticks and the
-end's at the last tick); the same clock again is a ``duplicate``, a different one for a tick it
-has a ``conflict``, counted and listed in the bye (the row's ``conflicts``). A clock changes no
-number of the run (the leader's states do not depend on it, only when they are sent), so a
-conflict is flagged, not fatal; a forged end that came first makes the leader leave early,
-which the world reports (the leader gone).
+the last clock's to LEADER_AHEAD after it (the world sends one every CLOCK_EVERY ticks and the
+end's at the last tick; it cannot pass the last state the leader sent, LEADER_AHEAD after the
+clock it answered, so even after a lost clock the next is within the window). The same clock
+again is a ``duplicate``, a different one for a tick it has a ``conflict``, counted and listed
+in the bye (the row's ``conflicts``). A clock changes no number of the run (the leader's states
+do not depend on it, only when they are sent), so a conflict is flagged, not fatal; a forged
+end that came first makes the leader leave early, which the world reports (the leader gone).
 """
 
 from __future__ import annotations
@@ -80,7 +81,7 @@ class LeaderNode:
             Clock.decode,
             lambda c, _payload: (c.src, c.k, (c.t, c.end), False),
             self.drops.drop,
-            ahead=CLOCK_EVERY,
+            ahead=LEADER_AHEAD,  # the world can be no further ahead (the module's docstring)
             memory=4 * CLOCK_EVERY,
             on_conflict=self.on_conflict,
         )

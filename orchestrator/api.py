@@ -137,6 +137,7 @@ RECORDING_KEYS = (
     "scene_frames",
     "recorder_cpu_s",
     "log_messages_total",
+    "recording_dropped_by_cause",
 )
 ROW_KEYS = (
     "schema",
@@ -499,6 +500,7 @@ def run_values(scenario: Scenario, run_id: str, info: dict[str, Any]) -> dict[st
             "scene_frames",
             "recorder_cpu_s",
             "log_messages_total",
+            "recording_dropped_by_cause",
         ):
             if key in info:
                 values[key] = info[key]

@@ -210,6 +210,8 @@ def collect(
             }
         )
         info["recording_complete"] = bool(data.get("complete"))
+        # what the recorder's gate kept out of its books, by cause (recorder/intake.py)
+        info["recording_dropped_by_cause"] = data.get("dropped_by_cause", {})
     else:
         why = "did not finish in time" if code is None else f"exited with code {code}"
         stalled = monitor.recorder_stalled

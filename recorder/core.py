@@ -29,6 +29,7 @@ at most the last chunk (about 150 messages); ``formation log recover`` rewrites 
 
 from __future__ import annotations
 
+import collections
 import json
 import platform
 import time
@@ -40,6 +41,7 @@ from typing import IO, Any
 import msgpack
 from msgpack import unpackb
 
+from formation.contract.accept import CONFLICT, KEY, accept
 from formation.contract.fingerprint import PlatformInfo, platform_info
 from formation.contract.keys import (
     AGENT_HEAD,
@@ -70,6 +72,7 @@ from formation.contract.messages.wire import SCHEMA_VERSION
 from formation.contract.scenario import Scenario
 from formation.contract.segments import SplitRule
 from formation.contract.version import build_info
+from formation.recorder.intake import recorder_gate
 from formation.recorder.segments import SegmentedSink
 from formation.recorder.sinks import CHUNK_BYTES, Sink, foxglove_available, open_sink
 
@@ -133,7 +136,9 @@ class RecorderCore:
     foxglove-sdk). ``scene``: write the Foxglove scene channels (``/scene/swarm``,
     ``/scene/shells``, ``/events``) and use foxglove-sdk's writer; default: when foxglove-sdk
     is installed. Without it the file is written with the ``mcap`` library: the raw channels,
-    ``/liveliness`` and ``/metrics`` (docs/logs.md).
+    ``/liveliness`` and ``/metrics`` (docs/logs.md). ``direct``: every key of the run may reach
+    it (its gate's keys, ``recorder/intake.py``); False: only the relay and the keys it is not
+    given in it (the recorder process without ``--direct``).
     """
 
     def __init__(
@@ -145,6 +150,7 @@ class RecorderCore:
         chunk_bytes: int = CHUNK_BYTES,
         scene: bool | None = None,
         split: SplitRule | None = None,
+        direct: bool = True,
     ) -> None:
         from formation.recorder.metrics import (
             METRICS_SCHEMA_NAME,
@@ -156,6 +162,10 @@ class RecorderCore:
         self.keys = keys
         self.scenario = scenario
         self.head = keys.prefix + "/"
+        # what it lets into its books (recorder/intake.py; docs/architecture.md, "Threat model")
+        self.dropped: collections.Counter[str] = collections.Counter()
+        self.gate = recorder_gate(keys, scenario.ids, direct, self._drop)
+        self.bye_conflicts: list[str] = []  # byes whose sender said two different things
         self.dt_ns = scenario.run.dt * 1e9
         self.last_tick = scenario.run.ticks
         self.with_scene = (foxglove_available() if scene is None else scene) or live is not None
@@ -316,22 +326,42 @@ class RecorderCore:
             },
         )
 
+    def _drop(self, cause: str) -> None:
+        self.dropped[cause] += 1
+
     def on_sample(self, key: str, payload: bytes) -> None:
-        """One message of the run's key space, as received."""
+        """One message of the run's key space, as received: through the recorder's gate
+        (``recorder/intake.py``): a key of no process of the run is dropped; on a key of the
+        run, what fails the checks is written but kept out of the books."""
         if self.closed:
             return
+        if key not in self.gate.senders:
+            self._drop(KEY)
+            return
         rel = key.removeprefix(self.head)
+        obj = accept(self.gate, key, payload, None)
         if rel == WORLD_RELAY:
-            self._on_relay(payload)
+            if obj is not None:
+                self._on_relay(payload)
         else:
-            self._record(rel, key, payload)
+            self._record(rel, key, payload, obj, checked=True)
 
-    def _record(self, rel: str, key: str | None, payload: bytes) -> None:
-        """Write one message (``rel``: its key after the run prefix) and do its bookkeeping."""
-        try:
-            obj = unpackb(payload, raw=False, strict_map_key=False)
-        except Exception:  # noqa: BLE001  whatever msgpack refuses is counted as undecodable
-            obj = None
+    def _record(
+        self,
+        rel: str,
+        key: str | None,
+        payload: bytes,
+        obj: Any = None,
+        checked: bool = False,
+    ) -> None:
+        """Write one message (``rel``: its key after the run prefix) and do its bookkeeping.
+        ``checked``: ``obj`` is what the gate let through (None: refused, written only); else
+        the message is a relayed copy, decoded here."""
+        if not checked:
+            try:
+                obj = unpackb(payload, raw=False, strict_map_key=False)
+            except Exception:  # noqa: BLE001  whatever msgpack refuses is counted as undecodable
+                obj = None
         k = obj.get("k") if type(obj) is dict else None
         if type(k) is int and k >= 0:
             log_ns = int(k * self.dt_ns + 0.5)
@@ -346,6 +376,8 @@ class RecorderCore:
                 )
             self._write(cid, payload, log_ns)
         self.received[rel] = self.received.get(rel, 0) + 1
+        if checked and obj is None:  # refused by the gate (counted by cause): no books
+            return
         if obj is None or type(obj.get("seq")) is not int:
             self.undecodable[rel] = self.undecodable.get(rel, 0) + 1
             return
@@ -353,10 +385,10 @@ class RecorderCore:
         bye_head = rel_bye("")
         if rel.startswith(bye_head):
             counters = obj.get("counters")
-            self.byes[rel[len(bye_head) :]] = {
-                "src": src,
-                **(counters if isinstance(counters, dict) else {}),
-            }
+            self._on_bye(
+                rel[len(bye_head) :],
+                {"src": src, **(counters if isinstance(counters, dict) else {})},
+            )
             if rel == rel_bye("orchestrator"):
                 self.orchestrator_bye_at = time.monotonic()
             return
@@ -382,6 +414,25 @@ class RecorderCore:
 
             log = self.scene.event_log(obj, log_ns, wall_ns=time.time_ns())
             self._derived(self.scene_ch[EVENTS_TOPIC], log.encode(), log_ns)
+
+    def _on_bye(self, name: str, bye: dict[str, Any]) -> None:
+        """A process's bye. A second, different bye of one sender is a ``conflict`` (a forgery,
+        or a second process of that name): never first come, first served. Its counts of each
+        key are merged by the larger (a forged claim shows as a loss, loudly) and the recording
+        is marked not verified for it."""
+        had = self.byes.get(name)
+        if had is None or had == bye:
+            self.byes[name] = bye
+            return
+        self._drop(CONFLICT)
+        self.bye_conflicts.append(name)
+        merged = {**had, **bye}
+        sent = dict(had.get("sent_by_key") or {})
+        for rel, count in (bye.get("sent_by_key") or {}).items():
+            if type(count) is int and (type(sent.get(rel)) is not int or count > sent[rel]):
+                sent[rel] = count
+        merged["sent_by_key"] = sent
+        self.byes[name] = merged
 
     def _on_relay(self, payload: bytes) -> None:
         """The world's copies of a tick's lockstep messages: each is recorded as if received."""
@@ -541,6 +592,11 @@ class RecorderCore:
                 )
         for name in missing_byes:
             unverified.append(f"{rel_bye(name)}: not received")
+        for name in sorted(set(self.bye_conflicts)):
+            unverified.append(
+                f"{rel_bye(name)}: two different byes of one sender (a forgery, or a second "
+                "process of that name); its counts merged by the larger"
+            )
         lost_by_key = {k: v for k, v in sorted(lost_by_key.items()) if v}
         lost = sum(lost_by_key.values())
         recorded = sum(self.received.values())
@@ -551,6 +607,7 @@ class RecorderCore:
             "lost_by_key": lost_by_key,
             "received_by_key": dict(sorted(self.received.items())),
             "undecodable_by_key": dict(sorted(self.undecodable.items())),
+            "dropped_by_cause": dict(sorted(self.dropped.items())),
             "unverified": unverified,
             "byes": sorted(self.byes),
             "scene_frames": self.frames,

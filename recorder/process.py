@@ -148,7 +148,7 @@ def run_recorder(args: argparse.Namespace) -> int:
     install_stop_signals(loop.queue)
     live = None if args.live_port is None else (args.live_host, args.live_port)
     split = SplitRule(args.split_s, args.split_mb, args.max_chunks)
-    core = RecorderCore(keys, scenario, out=args.out, live=live, split=split)
+    core = RecorderCore(keys, scenario, out=args.out, live=live, split=split, direct=args.direct)
     with open_session(opts) as session:
         loop.session = session
         # Samples wait in Zenoh's own queues and are taken in batches every BATCH_S: one wake-up

@@ -303,9 +303,9 @@ def per_message_us(sc: Scenario, rounds: int = 20_000) -> tuple[float, float]:
 
 def test_the_leaders_clock_passes_the_accept_function(ex1: Scenario) -> None:
     """The leader takes only the world's clock on world/clock, float64 times, ticks from its
-    last clock's to CLOCK_EVERY after; a different clock for a tick it has is a conflict."""
+    last clock's to LEADER_AHEAD after; a different clock for a tick it has is a conflict."""
     from formation.contract.keys import Keys
-    from formation.contract.messages.lockstep import CLOCK_EVERY, Clock
+    from formation.contract.messages.lockstep import CLOCK_EVERY, LEADER_AHEAD, Clock
     from formation.leader.core import LeaderCore
     from formation.leader.process import LeaderNode
 
@@ -321,7 +321,7 @@ def test_the_leaders_clock_passes_the_accept_function(ex1: Scenario) -> None:
     node.on_clock(_with(c16, src="leader"), key)  # not the world
     node.on_clock(_with(c16, t=16), key)  # an int
     node.on_clock(_with(c16, t=float("inf")), key)
-    node.on_clock(Clock(2 * CLOCK_EVERY + 1, 1, 0.33).encode(), key)  # beyond the window
+    node.on_clock(Clock(LEADER_AHEAD + 1, 1, 0.33).encode(), key)  # beyond the window
     assert node.clock == 0, "a bad clock moved the leader"
     node.on_clock(c16, key)
     assert node.clock == CLOCK_EVERY
@@ -357,3 +357,43 @@ if __name__ == "__main__":
             f"{name}: decode {decode:.2f} us, accept (with decode) {full:.2f} us, "
             f"the checks {full - decode:.2f} us a message"
         )
+
+
+def test_the_recorders_gate_keeps_a_strangers_keys_and_senders_out_of_its_books(
+    tmp_path: Any,
+) -> None:
+    """The recorder (``recorder/intake.py``): a key expression or a key of no process is not
+    written; a message of another sender, or undecodable, on a key of the run is written (the
+    evidence) but kept out of the books; two different byes of one sender are a conflict."""
+    from formation.analysis.logfile import open_log
+    from formation.contract.keys import Keys
+    from formation.contract.messages.control import Bye, Event
+    from formation.recorder.core import RecorderCore
+
+    sc = load_scenario("paper-example-1", ["run.T=0.05"])
+    keys = Keys("unit")
+    core = RecorderCore(keys, sc, out=tmp_path / "run.mcap", direct=False)
+    core.start_metadata()
+    bye = Bye(5, 0, 3, {"sent_by_key": {"agent/3/out": 4}}).encode()
+    core.on_sample(keys.at("bye/*"), bye)  # a key expression
+    core.on_sample(keys.at("**"), bye)
+    core.on_sample(keys.at("bye/stranger"), Bye(5, 0, "stranger", {}).encode())  # no process
+    core.on_sample(keys.agent_out(3), bye)  # relayed, not subscribed to: not this input
+    core.on_sample(keys.bye("agent", 3), _with(bye, src=2))  # another sender
+    core.on_sample(keys.events, b"\xc1 not msgpack")
+    core.on_sample(keys.events, Event(0, 0, "join", followers=(1, 2, 3, 4, 5)).encode())
+    core.on_sample(keys.bye("world"), Bye(5, 0, "world", {"sent_by_key": {"events": 1}}).encode())
+    core.on_sample(keys.bye("world"), Bye(5, 0, "world", {"sent_by_key": {"events": 9}}).encode())
+    summary = core.summary()
+    assert summary["dropped_by_cause"] == {
+        "conflict": 1,
+        "key": 4,
+        "sender": 1,
+        "undecodable": 1,
+    }
+    assert "agent/3" not in summary["byes"]  # the other sender's bye: no books
+    assert summary["lost_by_key"] == {"events": 8}  # the larger claim of the two byes
+    assert any("bye/world: two different byes" in u for u in summary["unverified"])
+    core.finish()
+    topics = {c.topic for c in open_log(tmp_path / "run.mcap").run_channels}
+    assert topics == {keys.bye("agent", 3), keys.events, keys.bye("world")}, topics

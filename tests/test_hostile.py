@@ -273,6 +273,109 @@ def test_without_the_run_sessions_policy_a_listener_passes_a_clients_puts_on(mon
     assert dropped == {"undecodable": 4}, dropped  # the world's two, follower 2's and 3's
 
 
+# ---- the leader's clock and the recorder's inputs ----------------------------------------------
+
+
+class ClockAndBookForger(ReportingThread):
+    """With the orchestrator's guest id (no secret: docs/architecture.md, "Threat model"): a
+    client at the world's listener, which the world brokers for, puts clocks the leader must
+    drop; a peer at the recorder's listener puts byes and events the recorder must keep out of
+    its books. Each waits for the token its target declares after its subscribers."""
+
+    def __init__(self, keys: Keys, port: int) -> None:
+        super().__init__("forger")
+        self.keys, self.port = keys, port
+
+    def _session(self, mode: str, port: int, role: str) -> Any:
+        from formation.orchestrator.access import guest_session_id
+        from formation.transport.session import declare_liveliness_subscriber
+
+        opts = ZenohOptions(
+            connect=(f"tcp/127.0.0.1:{port}",),
+            mode=mode,
+            gossip=False,
+            connect_timeout_s=20.0,
+            extra=(("id", json.dumps(guest_session_id(self.keys.run_id))),),
+        )
+        session = open_session(opts).__enter__()
+        seen: queue.SimpleQueue[bool] = queue.SimpleQueue()
+        watch = declare_liveliness_subscriber(
+            session, self.keys.alive(role), lambda smp: seen.put(True)
+        )
+        seen.get(timeout=20.0)  # its token: its subscribers are known to this session
+        del watch
+        return session
+
+    def _run(self) -> None:
+        from formation.contract.messages.control import Bye
+        from formation.contract.messages.lockstep import Clock
+
+        keys = self.keys
+        clock = Clock(10**6, 0, 0.0).encode()
+        with self._session("client", self.port + 1, "leader") as s:
+            ticks: queue.SimpleQueue[int] = queue.SimpleQueue()
+            sub = s.declare_subscriber(
+                keys.world_clock, lambda smp: ticks.put(Clock.decode(smp.payload.to_bytes()).k)
+            )
+            k, end = 0, time.monotonic() + 30.0
+            while k < 32:  # the leader is past tick 5: a clock of tick 5 is stale
+                k = max(k, ticks.get(timeout=max(end - time.monotonic(), 0.01)))
+            del sub
+            for key, payload in [
+                (keys.at("world/c$*"), Clock(16, 0, 0.16).encode()),  # a key expression
+                (keys.world_clock, msgpack.packb({**msgpack.unpackb(clock), "src": 3})),
+                (keys.world_clock, msgpack.packb({**msgpack.unpackb(clock), "t": 1})),  # an int
+                (keys.world_clock, clock),  # too early
+                (keys.world_clock, Clock(5, 0, 0.05).encode()),  # before the leader's window
+            ]:
+                declare_publisher(s, key).put(payload)
+            self._flush(s, keys.alive("leader"))
+        bye = Bye(1, 0, 3, {"sent_by_key": {"agent/3/out": 10**6}}).encode()
+        with self._session("peer", self.port + 2, "recorder") as s:
+            for key, payload in [
+                (keys.at("bye/*"), bye),  # a key expression
+                (keys.bye("stranger"), Bye(1, 0, "stranger", {}).encode()),  # no process
+                (keys.bye("agent", 3), msgpack.packb({**msgpack.unpackb(bye), "src": 2})),
+                (keys.events, b"\xc1 not msgpack"),
+            ]:
+                declare_publisher(s, key).put(payload)
+            self._flush(s, keys.alive("recorder"))
+
+    def _flush(self, session: Any, token: str) -> None:
+        """The puts are on their way once a query after them is answered (one link: in order)."""
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and not list(session.liveliness().get(token)):
+            time.sleep(0.05)  # a liveliness query answered: the link is flushed; bounded above
+
+
+def test_the_leaders_clock_and_the_recorders_books_drop_a_forgery_by_cause(tmp_path):
+    ref = simulate("paper-example-1", overrides=SHORT)
+    port = star_port()
+    forgers: list[ClockAndBookForger] = []
+
+    def on_running(keys: Keys, _startup_s: float) -> None:
+        forger = ClockAndBookForger(keys, port)
+        forger.start()
+        forgers.append(forger)
+        forger.join(timeout=60)  # the run waits here: the forgeries come before its end
+
+    res = run(
+        "paper-example-1",
+        overrides=SHORT,
+        zenoh=ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)),
+        record=RecordOptions(path=tmp_path / "run.mcap"),
+        on_running=on_running,
+    )
+    (forger,) = forgers
+    assert not forger.is_alive() and forger.error is None, forger.error
+    row = res.row()
+    dropped = {cause: n for cause, n in row["messages_dropped_by_cause"].items() if n}
+    assert dropped == {"key": 1, "sender": 1, "int": 1, "early": 1, "stale": 1}, dropped
+    assert row["recording_dropped_by_cause"] == {"key": 2, "sender": 1, "undecodable": 1}, row
+    assert row["messages_lost"] == 0 and row["exit_code"] == 0, row
+    assert_same_trajectory(res.trajectory, ref.trajectory)
+
+
 # ---- with TLS: the access control -------------------------------------------------------------
 
 # Each form a host might put to reach follower 2's data: none is within lab2's own keys.

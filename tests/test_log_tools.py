@@ -171,7 +171,9 @@ def test_split_by_size_starts_a_segment_once_the_open_one_is_full(tmp_path: Path
 
 
 @pytest.mark.parametrize("scene", [False, True])
-def test_a_log_that_reaches_the_chunk_bound_goes_on_in_segments(tmp_path: Path, scene: bool) -> None:
+def test_a_log_that_reaches_the_chunk_bound_goes_on_in_segments(
+    tmp_path: Path, scene: bool
+) -> None:
     """The default split (docs/logs.md): run.mcap until a file holds ``chunks`` chunks, then it
     is run_0000.mcap and the log goes on in run_0001.mcap, ...; read as one, every message."""
     from mcap.reader import make_reader

@@ -476,11 +476,14 @@ def test_leader_drops_bad_clocks_and_stops_at_end(ex1: Scenario) -> None:
     node.on_clock(_with(Clock(0, 0, 0.0).encode(), end=1))
     node.on_clock(Clock(ex1.run.ticks + 1, 0, 0.07).encode())  # beyond the run
     assert sent == [] and node.core.tick == 0
-    assert node.drops.as_dict() == {"malformed": 2, "tick": 1, "undecodable": 1, "version": 1}
-    node.on_clock(Clock(32, 1, 0.32).encode())
+    # through the accept function (contract/accept.py): beyond the window is early
+    assert node.drops.as_dict() == {"early": 1, "malformed": 2, "undecodable": 1, "version": 1}
+    node.on_clock(Clock(32, 1, 0.32).encode())  # clock 16 lost: 32 is within LEADER_AHEAD
     assert len(sent) == 1
     node.on_clock(Clock(16, 2, 0.16).encode())  # a clock going back
-    assert len(sent) == 1 and node.drops.by_cause["tick"] == 2
+    assert len(sent) == 1 and node.drops.by_cause["stale"] == 1
+    for k in range(48, ex1.run.ticks, 16):  # the clocks up to the end's (within its window)
+        node.on_clock(Clock(k, k, k * ex1.run.dt).encode())
     node.on_clock(Clock(ex1.run.ticks, 2, 1.0, end=True).encode())
     assert node.done
 

@@ -363,7 +363,8 @@ def _wait_for_recorder(parent: int, run_id: str, timeout_s: float = 30.0) -> int
 def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> None:
     """A bye claiming more messages than arrived is a loss: the summary says so, exit code 5. The
     run is started in-process: the liar takes the guest's session id (the run's listeners drop a
-    stranger's puts: docs/architecture.md, "Threat model")."""
+    stranger's puts: docs/architecture.md, "Threat model") and puts a bye as the leader (one of
+    another name, or with another sender, the recorder's gate drops: recorder/intake.py)."""
     from formation.orchestrator import run
     from formation.orchestrator.access import guest_session_id
     from formation.orchestrator.recording import RecordOptions
@@ -393,7 +394,7 @@ def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> N
                 extra=(("id", json.dumps(guest_session_id(self.keys.run_id))),),
             )
             with open_session(opts) as session:
-                pub = declare_publisher(session, self.keys.bye("liar"))
+                pub = declare_publisher(session, self.keys.bye("leader"))
                 # a put sent before this session knows the recorder's subscribers is lost
                 # (ZENOH-NOTES "Pitfalls" 1): wait for the token it declares after them
                 seen = threading.Event()
@@ -429,6 +430,10 @@ def test_lost_messages_are_reported_loudly_with_exit_code_5(tmp_path: Path) -> N
     assert not liar.is_alive() and liar.error is None, liar.error
     summary = res.row()
     assert summary["exit_code"] == 5, summary
+    # the leader's own bye came too: two different byes of one sender, never first come, first
+    # served (recorder/core.py: _on_bye)
+    assert summary["recording_dropped_by_cause"] == {"conflict": 1}, summary
+    assert any("two different byes" in u for u in summary["unverified"]), summary["unverified"]
     assert summary["messages_lost"] > 0 and summary["lost_by_key"].get("leader/state", 0) > 0
     assert summary["error"].startswith("recording lost "), summary["error"]
     assert summary["ticks_done"] == summary["ticks"] and isinstance(

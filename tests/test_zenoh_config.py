@@ -181,3 +181,83 @@ def test_a_run_under_zenoh_config_passes_it_to_its_processes(
     assert len(seen) == 7, seen
     for argv in seen.values():
         assert argv[argv.index("--zenoh-config") + 1] == str(config_file), argv
+
+
+# What Zenoh 1.10 shows of a put its access control denies (docs/multi-host.md, "What is seen of a
+# denied put"): the sender's put returns as if it went; the receiver gets nothing; the admin
+# space's metrics (``@/<zid>/<whatami>/metrics``) hold only the build's line, no drop counter (the
+# Python wheel is built without Zenoh's ``stats`` feature). If this test fails on a newer Zenoh,
+# it exposes a count: count it (docs/multi-host.md says where the run would).
+@pytest.mark.processes
+def test_zenoh_shows_nothing_of_a_denied_put_but_its_trace_log() -> None:
+    import gzip
+    import json
+    import queue
+    import socket
+    import time
+
+    import zenoh
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    acl = {
+        "enabled": True,
+        "default_permission": "allow",
+        "rules": [
+            {
+                "id": "no-denied",
+                "permission": "deny",
+                "flows": ["ingress"],
+                "messages": ["put"],
+                "key_exprs": ["demo/denied/**"],
+            }
+        ],
+        "subjects": [{"id": "anyone"}],
+        "policies": [{"id": "p", "rules": ["no-denied"], "subjects": ["anyone"]}],
+    }
+
+    def config(**keys: str) -> zenoh.Config:
+        c = zenoh.Config()
+        c.insert_json5("scouting/multicast/enabled", "false")
+        for key, value in keys.items():
+            c.insert_json5(key.replace("__", "/"), value)
+        return c
+
+    got: queue.SimpleQueue[str] = queue.SimpleQueue()
+    with zenoh.open(
+        config(
+            listen__endpoints=json.dumps([f"tcp/127.0.0.1:{port}"]),
+            access_control=json.dumps(acl),
+            adminspace__enabled="true",
+            adminspace__permissions__read="true",
+        )
+    ) as hub:
+        sub = hub.declare_subscriber("demo/**", lambda smp: got.put(str(smp.key_expr)))
+        with zenoh.open(config(connect__endpoints=json.dumps([f"tcp/127.0.0.1:{port}"]))) as peer:
+            deadline = time.monotonic() + 20.0
+            seen: list[str] = []
+            while "demo/ok/first" not in seen:  # until the hub's subscriber is known here
+                assert time.monotonic() < deadline, "the hub's subscriber never got a put"
+                peer.put("demo/ok/first", b"1")
+                try:
+                    seen.append(got.get(timeout=0.1))
+                except queue.Empty:
+                    pass
+            for _ in range(5):
+                peer.put("demo/denied/x", b"1")  # returns as if it went
+            peer.put("demo/ok/last", b"1")  # one link, in order: after the denied ones
+            while "demo/ok/last" not in seen:
+                seen.append(got.get(timeout=max(deadline - time.monotonic(), 0.01)))
+            assert not [k for k in seen if "denied" in k], seen
+            zid = str(hub.info.zid())
+            replies = list(hub.get(f"@/{zid}/peer/metrics", timeout=10.0))
+        del sub
+    (reply,) = [r.ok for r in replies if r.ok is not None]
+    data = reply.payload.to_bytes()
+    try:
+        data = gzip.decompress(data)
+    except OSError:  # not compressed
+        pass
+    lines = [ln for ln in data.decode().splitlines() if ln.strip() and not ln.startswith("#")]
+    assert len(lines) == 1 and lines[0].startswith("zenoh_build_info"), lines

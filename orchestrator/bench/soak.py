@@ -161,17 +161,31 @@ def growth(samples: list[Sample], ticks: int) -> dict[str, dict[str, float | Non
 
 
 def log_figures(path: Path) -> dict[str, Any]:
-    """The log's size and its chunks (from its summary): the recorder's writer keeps one chunk
-    index per chunk until the file is finished."""
+    """The log's size and its chunks (from each file's summary: the recorder's writer keeps one
+    chunk index per chunk until the file is finished), over its segments when it reached the
+    recorder's chunk bound (docs/logs.md, "Logs in segments"); ``log_files``: how many."""
     from mcap.reader import make_reader
 
-    with open(path, "rb") as fh:
-        summary = make_reader(fh).get_summary()
-    stats = None if summary is None else summary.statistics
+    from formation.contract.segments import segment_files
+
+    files = [path] if path.exists() else segment_files(path.parent, path.stem)
+    size = chunks = messages = 0
+    counted = True
+    for f in files:
+        size += f.stat().st_size
+        with open(f, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+        stats = None if summary is None else summary.statistics
+        if stats is None:
+            counted = False
+            continue
+        chunks += stats.chunk_count
+        messages += stats.message_count
     return {
-        "log_mib": round(path.stat().st_size / 2**20, 1),
-        "log_chunks": None if stats is None else stats.chunk_count,
-        "log_messages": None if stats is None else stats.message_count,
+        "log_mib": round(size / 2**20, 1),
+        "log_chunks": chunks if counted and files else None,
+        "log_messages": messages if counted and files else None,
+        "log_files": len(files),
     }
 
 
@@ -251,5 +265,6 @@ def print_soak_table(report: dict[str, Any]) -> None:
     print(
         f"messages recorded {report['messages_recorded']}, lost {report['messages_lost']}, "
         f"exit code {report['exit_code']}; the log: {report['log_mib']} MiB, "
-        f"{report['log_chunks']} chunks, {report['log_messages']} messages"
+        f"{report['log_chunks']} chunks, {report['log_messages']} messages, in "
+        f"{report.get('log_files', 1)} file(s)"
     )
