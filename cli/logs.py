@@ -47,6 +47,14 @@ def add_record_args(p: argparse.ArgumentParser) -> None:
         help="start a new segment once the open one holds M MB (default: record.split_mb)",
     )
     g.add_argument(
+        "--max-chunks",
+        type=int,
+        default=None,
+        metavar="N",
+        help="start a new segment once a file holds N chunks: the bound on the recorder's memory "
+        "(default 4096: a shorter log stays one file, run.mcap; 0: no bound)",
+    )
+    g.add_argument(
         "--live",
         action="store_true",
         help="serve the run to the Foxglove app over WebSocket on 127.0.0.1 while it goes "
@@ -117,8 +125,15 @@ def record_options(args: argparse.Namespace, scenario: Any) -> Any:
             raise UserError(f"{flag} {value:g}: must be >= 0 (0: one file)")
         if value and args.no_record:
             raise UserError(f"{flag} and --no-record contradict each other")
+    if args.max_chunks is not None and args.max_chunks < 0:
+        raise UserError(f"--max-chunks {args.max_chunks}: must be >= 0 (0: no bound)")
     opts = RecordOptions(
-        path=path, live_port=live_port, speed=speed, split_s=args.split, split_mb=args.split_mb
+        path=path,
+        live_port=live_port,
+        speed=speed,
+        split_s=args.split,
+        split_mb=args.split_mb,
+        max_chunks=args.max_chunks,
     )
     if not opts.active and not speed:
         return None

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 from formation.contract.errors import RunFailed
 from formation.contract.keys import Keys
 from formation.contract.scenario import Scenario
-from formation.contract.segments import SplitRule
+from formation.contract.segments import DEFAULT_MAX_CHUNKS, SplitRule
 from formation.recorder.process import MODULE, ROLE  # noqa: F401  (MODULE: what distributed.py spawns)
 
 if TYPE_CHECKING:
@@ -39,6 +39,8 @@ class RecordOptions:
     # None: as the scenario's [record] table says (split_s, split_mb; 0: no split)
     split_s: float | None = None
     split_mb: float | None = None
+    # a new file once one holds this many chunks (None: the recorder's default, 4096; 0: none)
+    max_chunks: int | None = None
 
     @property
     def active(self) -> bool:
@@ -50,6 +52,7 @@ class RecordOptions:
         return SplitRule(
             rec.split_s if self.split_s is None else self.split_s,
             rec.split_mb if self.split_mb is None else self.split_mb,
+            DEFAULT_MAX_CHUNKS if self.max_chunks is None else self.max_chunks,
         )
 
 
@@ -116,6 +119,8 @@ def recorder_args(
         args += ["--split-s", repr(split.seconds)]
     if split.megabytes:
         args += ["--split-mb", repr(split.megabytes)]
+    if split.chunks != DEFAULT_MAX_CHUNKS:
+        args += ["--max-chunks", str(split.chunks)]
     return args, summary
 
 

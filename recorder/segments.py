@@ -9,7 +9,8 @@ the open file reached ``megabytes``, or once the open file holds ``chunks`` chun
 on the MCAP writer's memory, which keeps one chunk index per chunk until the file is finished
 (on by default: ``contract/segments.py``, ``DEFAULT_MAX_CHUNKS``). The chunks are counted as
 the writer makes them: a chunk ends once it holds ``chunk_bytes`` of records (a message record
-is its data and ``RECORD_BYTES``), and at each flush that has something to write.
+is its data and ``RECORD_BYTES``; a channel's first message in a file brings its schema and
+channel records), and at each flush that has something to write.
 
 With only the chunk bound (no ``seconds``, no ``megabytes``: the default), the first file is
 ``run.mcap``, as an unsplit log: a run that never reaches the bound leaves exactly the file it
@@ -57,6 +58,10 @@ class SegmentedSink:
         self.since_check = 0
         self.chunks = 0  # the chunks of the open file, ended or open
         self.pending = 0  # the bytes of records in the open chunk
+        # per channel: the bytes of its schema and channel records, which the writer puts in
+        # the chunk of its first message in each file (a Foxglove scene's schema is kilobytes)
+        self.header_bytes: dict[int, int] = {}
+        self.in_file: set[int] = set()  # the channels with a message in the open file
         self.live = inner.live
         if not self.unsplit:
             self._segment_record(last=False)
@@ -98,6 +103,7 @@ class SegmentedSink:
         self.inner.flush()
         self.since_check = 0
         self.chunks = self.pending = 0
+        self.in_file = set()
 
     def _due(self, log_ns: int) -> bool:
         if self.rule.chunks and self.chunks >= self.rule.chunks:
@@ -127,9 +133,13 @@ class SegmentedSink:
         schema_encoding: str,
         schema_data: bytes,
     ) -> Any:
-        return self.inner.channel(
+        channel = self.inner.channel(
             topic, message_encoding, schema_name, schema_encoding, schema_data
         )
+        self.header_bytes[id(channel)] = (
+            len(schema_data) + len(schema_name) + len(topic) + 2 * RECORD_BYTES
+        )
+        return channel
 
     def log(self, channel: Any, data: bytes, log_ns: int) -> None:
         if self._due(log_ns):
@@ -138,6 +148,9 @@ class SegmentedSink:
         if self.pending == 0:
             self.chunks += 1  # this message opens a chunk
         self.pending += len(data) + RECORD_BYTES
+        if id(channel) not in self.in_file:  # its schema and channel records come first
+            self.in_file.add(id(channel))
+            self.pending += self.header_bytes.get(id(channel), 0)
         if self.pending > self.chunk_bytes:
             self.pending = 0  # the writer ends the chunk
 

@@ -131,6 +131,37 @@ def test_doctor_and_filter_on_the_segments(split_run: dict[str, Any], tmp_path: 
     assert len(ver.stderr.strip().splitlines()) == 1 and "Traceback" not in ver.stderr
 
 
+def test_a_run_that_reaches_the_chunk_bound_turns_into_segments_read_as_one(
+    tmp_path: Path,
+) -> None:
+    """The default split (docs/logs.md, "A bound by default"), at a bound a short run reaches:
+    the recorder process closes run.mcap, renames it run_0000.mcap and goes on; the row's
+    recording (run.mcap) and --verify read the set as one log, every message there."""
+    out = tmp_path / "run"
+    proc = _cli(
+        "run", "paper-example-1", "--set", "run.T=1", "--max-chunks", "4", "--out", out,
+        "--run-id", f"chunks-{uuid.uuid4().hex[:8]}", "--json",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    row = _last_json(proc.stdout)
+    files = segment_files(out)
+    assert len(files) >= 2 and not (out / "run.mcap").exists(), sorted(out.iterdir())
+    assert row["recording"] == str(out / "run.mcap") and row["messages_lost"] == 0, row
+    for f in files:
+        with open(f, "rb") as fh:
+            assert make_reader(fh).get_summary().statistics.chunk_count <= 4, f
+    ver = _cli("replay", out / "run.mcap", "--verify", "--json")
+    assert ver.returncode == 0, ver.stderr
+    res = _last_json(ver.stdout)
+    assert res["ok"] and res["checked"] == res["expected"] == 5 * 100
+
+
+def test_max_chunks_below_zero_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    proc = _cli("run", "paper-example-1", "--max-chunks", "-1", "--out", tmp_path / "r")
+    assert proc.returncode == 2 and "--max-chunks -1: must be >= 0" in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
 def _recorder_of(parent: int, timeout_s: float = 30.0) -> int:
     from tests.helpers import all_processes
 
