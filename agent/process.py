@@ -268,7 +268,9 @@ class AgentNode:
 
     def waiting_for(self, inbox: Inbox) -> list[int]:
         """The neighbours whose data of this tick the law still waits for."""
-        return [j for j in self.core.radio.missing(inbox) if j not in self.gone]
+        missing = self.core.radio.missing(inbox)
+        gone = self.gone
+        return [j for j in missing if j not in gone] if gone else missing
 
     def ready(self) -> bool:
         """Whether every input of the tick is in: the inbox, and the data of every neighbour its

@@ -83,6 +83,13 @@ class Radio:
     def missing(self, box: Inbox) -> list[int]:
         """The neighbours whose datum for this tick has not arrived (yet)."""
         data = self.data
+        if not box.delayed:  # (the common case in one pass: it runs after every input)
+            k = box.k
+            return [
+                j
+                for j, code in zip(self.neighbours, box.links, strict=False)
+                if code == UP and k not in data[j]
+            ]
         return [j for j, t in self.wanted(box) if t not in data[j]]
 
     def deliver(self, box: Inbox, unheard: Iterable[int] = (), gone: Iterable[int] = ()) -> Inbox:

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from formation.contract.errors import UserError
-from formation.transport.options import RUNTIME_ENV
+from formation.transport.options import ROLE_RUNTIMES, RUNTIME_ENV
 
 
 def add_parser(sub: argparse._SubParsersAction[Any]) -> None:  # (of cli.main._Parser)
@@ -251,7 +251,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 }
                 for name in ("", "floor_", "neighbour_floor_")
             },
-            "zenoh_runtime": os.environ.get(RUNTIME_ENV, "Zenoh's default"),
+            "zenoh_runtime": os.environ.get(RUNTIME_ENV, ROLE_RUNTIMES),
             "ladder": {str(n): r.get("ladder") for n, r in rows.items() if r.get("ladder")},
             "load_avg_before": report["load_before"],
             "load_avg_after": report["load_after"],

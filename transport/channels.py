@@ -33,6 +33,7 @@ tick holds (the world's outs channel holds N outs a tick).
 
 from __future__ import annotations
 
+import collections
 import math
 import os
 import queue
@@ -87,6 +88,7 @@ class ChannelQueue:
         self._by_tag: dict[str, _Channel] = {}
         self._control: queue.SimpleQueue[Item] = queue.SimpleQueue()
         self._waker: _Waker | None = None
+        self._taken: collections.deque[Item] = collections.deque()  # drained, not handed yet
 
     # ---- declaring -----------------------------------------------------------------------
 
@@ -146,27 +148,31 @@ class ChannelQueue:
     # ---- taking --------------------------------------------------------------------------
 
     def _scan(self) -> Item | None:
-        """The first sample any hot channel holds (wake-ups skipped), without waiting."""
-        for channel in self._hot:
-            recv = channel.sub.try_recv
-            while (sample := recv()) is not None:
-                payload = sample.payload.to_bytes()
-                if payload:
-                    return channel.tag, str(sample.key_expr), payload
-        return None
+        """The next sample the hot channels hold (wake-ups skipped), without waiting: every
+        channel is drained at once, in the order they were declared, and the samples handed
+        out one by one (one pass over the channels per wake-up, not one per sample)."""
+        taken = self._taken
+        if not taken:
+            for channel in self._hot:
+                recv, tag = channel.sub.try_recv, channel.tag
+                while (sample := recv()) is not None:
+                    payload = sample.payload.to_bytes()
+                    if payload:
+                        taken.append((tag, str(sample.key_expr), payload))
+            if not taken:
+                return None
+        return taken.popleft()
 
     def get(self, timeout: float | None) -> Item | None:
         """The next item within ``timeout`` seconds (None: until one comes), or None."""
         control = self._control
         end = math.inf if timeout is None else time.monotonic() + max(timeout, 0.0)
         while True:
-            try:
+            if not control.empty():  # (only this thread takes from it: get_nowait cannot fail)
                 got = control.get_nowait()
                 if got is not _SIGNALLED:
                     return got
                 continue  # the signal's handler has run by now: its stop item is queued
-            except queue.Empty:
-                pass
             item = self._scan()
             if item is not None:
                 return item

@@ -279,8 +279,14 @@ class NodeLoop:
 
     def _next_due(self) -> float:
         """When the next timer or grace is due (inf: none)."""
-        dues = [timer.due for timer in self._timers] + list(self._leaving.values())
-        return min(dues, default=math.inf)
+        due = math.inf  # (no list built: it runs after every input)
+        for timer in self._timers:
+            if timer.due < due:
+                due = timer.due
+        for when in self._leaving.values():
+            if when < due:
+                due = when
+        return due
 
     def fire_timers(self) -> None:
         """Run the timers that are due now (for a process that waits outside the loop, e.g. the

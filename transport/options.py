@@ -27,17 +27,40 @@ if TYPE_CHECKING:
 CONNECT_RETRY = {"period_init_ms": 20, "period_max_ms": 100, "period_increase_factor": 1.5}
 # Zenoh's convention: a config file named by this variable applies when no -c/--config is given
 # (it reaches the children as --zenoh-config: docs/multi-host.md).
-# Zenoh's runtimes (the zenoh-runtime crate's app, acc, tx, rx and net) keep their own thread
-# counts in the run's children: one worker thread each (ONE_WORKER_EACH, exported as
-# ZENOH_RUNTIME) made the neighbour floor faster here, but a process then stalls every send when
-# one link is blocked: with a frozen recorder and record.on_stall = "continue" the world stopped
-# beating and was declared frozen (tests/test_freeze.py). A user may still export it for an
-# experiment; `formation bench --json` says which value ran (docs/benchmarks.md).
+# Zenoh's runtimes (the zenoh-runtime crate's app, acc, tx, rx and net: its defaults are one
+# worker thread each, two for rx) by role (docs/architecture.md, "Zenoh's threads"). A follower
+# hands every runtime over to app (FOLLOWER_RUNTIME): one Zenoh worker thread in all, which
+# receives its inbox and its neighbours' data and sends its out and data, and a third fewer
+# context switches a tick at N = 50 (docs/benchmarks.md). The world, the leader, the recorder
+# and the orchestrator keep Zenoh's own counts: with one worker thread in each runtime
+# (ONE_WORKER_EACH) a process stalls every send when one link is blocked, and with a frozen
+# recorder and record.on_stall = "continue" the world stopped beating and was declared frozen
+# (tests/test_freeze.py). A user's own ZENOH_RUNTIME wins, for every process (``()``: Zenoh's
+# defaults everywhere); `formation bench --json` says which values ran.
 RUNTIME_ENV = "ZENOH_RUNTIME"
 ONE_WORKER_EACH = (
     "(app: (worker_threads: 1), acc: (worker_threads: 1), tx: (worker_threads: 1), "
     "rx: (worker_threads: 1), net: (worker_threads: 1))"
 )
+FOLLOWER_RUNTIME = (
+    "(acc: (handover: app), tx: (handover: app), rx: (handover: app), net: (handover: app))"
+)
+ROLE_RUNTIMES = {"agent": FOLLOWER_RUNTIME}  # role -> ZENOH_RUNTIME (absent: Zenoh's own)
+
+
+def use_role_runtime(role: str) -> str | None:
+    """Before the process opens its first session (Zenoh reads ZENOH_RUNTIME once, then): the
+    role's Zenoh runtime settings, unless the environment has its own. Returns what is in
+    effect (None: Zenoh's defaults)."""
+    own = os.environ.get(RUNTIME_ENV)
+    if own is not None:
+        return own
+    value = ROLE_RUNTIMES.get(role)
+    if value is not None:
+        os.environ[RUNTIME_ENV] = value
+    return value
+
+
 CONFIG_ENV = "ZENOH_CONFIG"
 
 

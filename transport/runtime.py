@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import gc
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -22,7 +23,12 @@ from formation.contract.version import encode_join_request
 from formation.transport.events import JoinTimeout
 from formation.transport.lifetime import StopRequested, die_with_parent, install_stop_signals
 from formation.transport.node import NodeLoop
-from formation.transport.options import ZenohOptions, add_zenoh_args, options_from_args
+from formation.transport.options import (
+    ZenohOptions,
+    add_zenoh_args,
+    options_from_args,
+    use_role_runtime,
+)
 from formation.transport.session import ConnectFailed, declare_publisher, open_session, query
 
 if TYPE_CHECKING:
@@ -259,6 +265,23 @@ class NodeContext:
             raise
 
 
+# The cyclic garbage collector of a run's process (docs/architecture.md, "The receive path"): a
+# tick allocates a few hundred short-lived containers (decoded maps, lists, records), which free
+# themselves by reference counting, yet every 700 allocations start a collection that walks the
+# young objects, and every 100th walks everything the process imported. Once the scenario is in,
+# the objects made so far (modules, the scenario, Zenoh's wrappers) are frozen out of every
+# collection, and a collection starts every GC_THRESHOLD0 allocations. Nothing of the run makes
+# cycles per tick, so the memory stays as it was (tests/test_memory.py).
+GC_THRESHOLD0 = 10_000
+
+
+def settle_heap() -> None:
+    """Freeze what the process holds now out of the collector's walks, and collect less often."""
+    gc.freeze()
+    _, older, oldest = gc.get_threshold()
+    gc.set_threshold(GC_THRESHOLD0, older, oldest)
+
+
 @contextmanager
 def node_session(args: argparse.Namespace, role: str) -> Iterator[NodeContext]:
     """The start of every run process (``role``: world, leader, agent): die with the parent
@@ -269,11 +292,13 @@ def node_session(args: argparse.Namespace, role: str) -> Iterator[NodeContext]:
     opts = options_from_args(args)
     loop = NodeLoop()
     install_stop_signals(loop.queue)
+    use_role_runtime(role)  # Zenoh's threads for the role, before its first session
     with open_session(opts) as session:
         loop.session = session
         try:
             loop.subscribe_liveliness(keys.alive_all)
             scenario = obtain_scenario(session, keys, args, loop, opts.endpoints(), role)
+            settle_heap()
             try:
                 yield NodeContext(args, session, keys, opts, loop, scenario)
             finally:

@@ -27,10 +27,12 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from formation.contract.messages.wire import (
+    SCHEMA_VERSION,
     MessageError,
     Vector,
     as_list,
     finite_floats,
+    floats_ok,
     follower_ids,
     follower_src,
     header,
@@ -41,6 +43,7 @@ from formation.contract.messages.wire import (
     unpack,
     vec,
     vector,
+    well_formed,
 )
 
 if TYPE_CHECKING:  # numpy is not imported by a follower: encoders take its arrays as they come
@@ -153,6 +156,46 @@ def encode_inbox(box: Inbox, seq: int | None = None) -> bytes:
 
 
 def decode_inbox(payload: bytes, dim: int) -> Inbox:
+    """An inbox, every field checked (``MessageError`` by cause). The inbox of a run without
+    noise, delays or rejoins takes a quick path (:func:`wire.well_formed`): the same checks
+    inline, the same result; any other goes the checked way."""
+    obj = well_formed(payload, INBOX)
+    if obj is not None:
+        p, v, ca, ld, ln = obj.get("p"), obj.get("v"), obj.get("ca"), obj.get("ld"), obj.get("ln")
+        if (
+            floats_ok(p, dim)
+            and floats_ok(v, dim)
+            and (ld is None or floats_ok(ld, 2 * dim))
+            and type(ln) is list
+            and _link_codes_ok(ln)
+            and type(ca) is list
+            and _rows_ok(ca, 1 + 2 * dim)
+            and obj.get("dl") is None
+            and obj.get("tp") is None
+            and obj.get("tv") is None
+            and obj.get("np") is None
+            and obj.get("nv") is None
+            and "rj" not in obj
+        ):
+            return Inbox(obj["k"], obj["seq"], p, v, (), ca, ld, (), tuple(ln))
+    return _decode_inbox_checked(payload, dim)
+
+
+def _link_codes_ok(links: list[Any]) -> bool:
+    for c in links:
+        if type(c) is not int or not 0 <= c <= 4:
+            return False
+    return True
+
+
+def _rows_ok(value: list[Any], width: int) -> bool:
+    for row in value:
+        if not floats_ok(row, width):
+            return False
+    return True
+
+
+def _decode_inbox_checked(payload: bytes, dim: int) -> Inbox:
     obj = unpack(payload, INBOX)
     leader_raw = obj.get("ld")
     leader = None
@@ -241,8 +284,12 @@ def encode_out(
     unheard: Sequence[int] = (),
     gone: Sequence[int] = (),
 ) -> bytes:
-    msg = {
-        **header(OUT, k, seq, src),
+    msg = {  # the header's fields first, as header() orders them (the bytes are the same)
+        "ver": SCHEMA_VERSION,
+        "type": OUT,
+        "k": k,
+        "seq": seq,
+        "src": src,
         "u": as_list(u),
         "p0hat": as_list(p0hat),
         "v0hat": as_list(v0hat),
@@ -306,6 +353,28 @@ _OUT_TYPES = (OUT, HELLO, STALL, CONFLICT)
 
 
 def decode_out(payload: bytes, dim: int) -> Out:
+    """An out, hello, stall or conflict, every field checked (``MessageError`` by cause). An
+    out that names no neighbour (``nw``, ``gn``) takes a quick path (:func:`wire.well_formed`):
+    the same checks inline, the same result; any other goes the checked way."""
+    obj = well_formed(payload, OUT)
+    if obj is not None:
+        src, u, a, b = obj.get("src"), obj.get("u"), obj.get("p0hat"), obj.get("v0hat")
+        p, v = obj.get("p"), obj.get("v")
+        if (
+            type(src) is int
+            and floats_ok(u, dim)
+            and floats_ok(a, dim)
+            and floats_ok(b, dim)
+            and floats_ok(p, dim)
+            and floats_ok(v, dim)
+            and "nw" not in obj
+            and "gn" not in obj
+        ):
+            return Out(OUT, obj["k"], obj["seq"], src, u, a, b, p, v)
+    return _decode_out_checked(payload, dim)
+
+
+def _decode_out_checked(payload: bytes, dim: int) -> Out:
     obj = unpack(payload, _OUT_TYPES)
     src = follower_src(obj)
     kind = obj["type"]
@@ -387,8 +456,12 @@ def encode_nbr(
     again: bool = False,
 ) -> bytes:
     """``d``: p, v, p0hat, v0hat in one vector of 4 m floats (one check on the way in)."""
-    msg = {
-        **header(NBR, k, seq, src),
+    msg = {  # the header's fields first, as header() orders them (the bytes are the same)
+        "ver": SCHEMA_VERSION,
+        "type": NBR,
+        "k": k,
+        "seq": seq,
+        "src": src,
         "d": [*as_list(p), *as_list(v), *as_list(p0hat), *as_list(v0hat)],
     }
     if again:
@@ -397,6 +470,26 @@ def encode_nbr(
 
 
 def decode_nbr(payload: bytes, dim: int) -> NbrData:
+    """A neighbour's data, every field checked (``MessageError`` by cause): a quick path
+    (:func:`wire.well_formed`), the same checks inline, then the checked way for anything else."""
+    obj = well_formed(payload, NBR)
+    if obj is not None:
+        src, d = obj.get("src"), obj.get("d")
+        if type(src) is int and floats_ok(d, 4 * dim):
+            return NbrData(
+                obj["k"],
+                obj["seq"],
+                src,
+                d[:dim],
+                d[dim : 2 * dim],
+                d[2 * dim : 3 * dim],
+                d[3 * dim :],
+                obj.get("again") is True,
+            )
+    return _decode_nbr_checked(payload, dim)
+
+
+def _decode_nbr_checked(payload: bytes, dim: int) -> NbrData:
     obj = unpack(payload, NBR)
     src = follower_src(obj)
     d = vec(obj, "d", 4 * dim)

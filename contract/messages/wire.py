@@ -17,7 +17,7 @@ byes are the same) and refused by ``formation replay --verify`` (``LOG_VERSIONS`
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, TypeGuard
 
 import msgpack
 
@@ -45,8 +45,15 @@ def header(kind: str, k: int, seq: int, src: str | int) -> dict[str, Any]:
     return {"ver": SCHEMA_VERSION, "type": kind, "k": k, "seq": seq, "src": src}
 
 
+# One packer for the process: ``msgpack.packb`` builds a Packer at every call (a third of what
+# packing a per-tick message costs). Its ``pack`` runs in C under the GIL from start to end (no
+# Python hook is set), so threads may share it; it resets itself after an error. The bytes are
+# those of ``msgpack.packb(obj, use_bin_type=True)``.
+_pack = msgpack.Packer(use_bin_type=True).pack
+
+
 def pack(obj: dict[str, Any]) -> bytes:
-    return msgpack.packb(obj, use_bin_type=True)
+    return _pack(obj)
 
 
 def unpack(
@@ -76,6 +83,40 @@ def unpack(
     if type(obj.get("seq")) is not int:
         raise MessageError("malformed", "field 'seq' is not an integer")
     return obj
+
+
+def well_formed(payload: bytes, kind: str) -> dict[str, Any] | None:
+    """The map of ``payload`` if its envelope is that of a message of type ``kind`` and schema
+    version ``SCHEMA_VERSION`` (what :func:`unpack` checks), else None: a decoder's quick path,
+    which hands anything else to its checked path (that one names the cause).
+
+    A decoder's quick path accepts a message only where its checked path does, with the same
+    result; it may send a good one to the checked path (an optional field present), never the
+    other way round."""
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception:  # noqa: BLE001  (the checked path says why)
+        return None
+    if (
+        type(obj) is dict
+        and obj.get("type") == kind
+        and type(obj.get("ver")) is int
+        and obj["ver"] == SCHEMA_VERSION
+        and type(obj.get("k")) is int
+        and type(obj.get("seq")) is int
+    ):
+        return obj
+    return None
+
+
+def floats_ok(value: Any, dim: int) -> TypeGuard[list[float]]:
+    """Whether ``value`` is a list of ``dim`` finite float64s (what :func:`vector` accepts)."""
+    if type(value) is not list or len(value) != dim:
+        return False
+    for x in value:
+        if type(x) is not float or x - x != 0.0:
+            return False
+    return True
 
 
 def as_list(x: Any) -> list[float]:

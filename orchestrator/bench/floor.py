@@ -51,8 +51,8 @@ import msgpack
 from formation.transport.channels import ChannelQueue
 from formation.transport.events import track_liveliness, wait_for_tokens
 from formation.transport.lifetime import StopRequested, die_with_parent, install_stop_signals
-from formation.transport.options import options_from_args
-from formation.transport.runtime import node_main
+from formation.transport.options import options_from_args, use_role_runtime
+from formation.transport.runtime import node_main, settle_heap
 from formation.transport.session import declare_publisher, declare_token, open_session
 
 PROG = "python -m formation.orchestrator.bench.floor"
@@ -172,7 +172,9 @@ def run_floor(args: argparse.Namespace) -> int:
     )  # the run's receive path (transport/channels.py): the floor stays its floor
     install_stop_signals(inbox)
     prefix = _prefix(args.run)
+    use_role_runtime(args.role)  # the run's Zenoh threads for the role: its agents a follower's
     with open_session(opts) as session:
+        settle_heap()  # and its collector settings (transport/runtime.py)
         if args.role == "world":
             return world(session, inbox, prefix, args, opts.endpoints())
         return agent(session, inbox, prefix, args, opts.endpoints())
