@@ -16,7 +16,15 @@ import pytest
 from formation.contract.hosts import Host, Inventory
 from formation.orchestrator.network import plan_network
 from formation.orchestrator.placement import Placement
-from formation.transport.options import CONFIG_ENV, ZenohOptions, add_zenoh_args, options_from_args
+from formation.transport.options import (
+    CONFIG_ENV,
+    FOLLOWER_RUNTIME,
+    RUNTIME_ENV,
+    ZenohOptions,
+    add_zenoh_args,
+    options_from_args,
+    use_role_runtime,
+)
 from tests.helpers import FORMATION, config_value, no_orphans, wait_for  # noqa: F401  (no_orphans: autouse, no process left behind)
 
 # a key the run never sets, and keys it must set (mode, endpoints) that the file tries to change
@@ -261,3 +269,17 @@ def test_zenoh_shows_nothing_of_a_denied_put_but_its_trace_log() -> None:
         pass
     lines = [ln for ln in data.decode().splitlines() if ln.strip() and not ln.startswith("#")]
     assert len(lines) == 1 and lines[0].startswith("zenoh_build_info"), lines
+
+
+@pytest.mark.fast
+def test_a_follower_hands_zenohs_runtimes_over_unless_the_user_set_them(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """docs/architecture.md, "Zenoh's threads": the role's value before the first session; the
+    other roles keep Zenoh's own; a user's ZENOH_RUNTIME wins for every role."""
+    monkeypatch.setenv(RUNTIME_ENV, "")  # so that monkeypatch restores the process's own after
+    monkeypatch.delenv(RUNTIME_ENV)
+    assert use_role_runtime("world") is None and RUNTIME_ENV not in os.environ
+    assert use_role_runtime("agent") == FOLLOWER_RUNTIME == os.environ[RUNTIME_ENV]
+    monkeypatch.setenv(RUNTIME_ENV, "()")
+    assert use_role_runtime("agent") == "()" == os.environ[RUNTIME_ENV]
