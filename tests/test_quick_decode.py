@@ -18,6 +18,7 @@ from formation.contract.messages.lockstep import (
     decode_inbox,
     decode_nbr,
     decode_out,
+    encode_inbox,
     encode_nbr,
     encode_out,
 )
@@ -146,5 +147,14 @@ def test_the_encoders_bytes_are_the_header_s_map_packed() -> None:
     )
     assert encode_nbr(7, 3, 4, vec, other, vec, other, again=True) == msgpack.packb(
         {**header(NBR, 7, 3, 4), "d": [*vec, *other, *vec, *other], "again": True},
+        use_bin_type=True,
+    )
+    box = decode_inbox(msgpack.packb(_inbox(dl=[[2, 1]], rj=[3]), use_bin_type=True), DIM)
+    assert encode_inbox(box, 9) == msgpack.packb(
+        {
+            **header("inbox", 7, 9, "world"),
+            **{"p": box.p, "v": box.v, "ca": box.ca_rows, "ld": box.leader, "ln": [0, 3, 1]},
+            **{"dl": [[2, 1]], "rj": [3]},
+        },
         use_bin_type=True,
     )

@@ -136,8 +136,12 @@ def heard_inbox(box: Inbox, nbrs: Sequence[Vector], delayed: tuple[tuple[int, in
 
 def encode_inbox(box: Inbox, seq: int | None = None) -> bytes:
     """The wire form of an inbox (``seq``: the message number, default ``box.seq``)."""
-    msg: dict[str, Any] = {
-        **header(INBOX, box.k, box.seq if seq is None else seq, "world"),
+    msg: dict[str, Any] = {  # the header's fields first, as header() orders them
+        "ver": SCHEMA_VERSION,
+        "type": INBOX,
+        "k": box.k,
+        "seq": box.seq if seq is None else seq,
+        "src": "world",
         "p": as_list(box.p),
         "v": as_list(box.v),
         "ca": box.ca_rows,
