@@ -33,8 +33,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-import msgpack
-
 from formation.contract.accept import Gate
 from formation.contract.keys import (
     BUILDS,
@@ -54,7 +52,7 @@ from formation.contract.keys import (
     rel_heartbeat,
     rel_world_to,
 )
-from formation.contract.messages.wire import SCHEMA_VERSION, MessageError
+from formation.contract.messages.wire import unpack
 
 ROLES = ("world", "orchestrator", "leader", "recorder")  # the run's processes but the followers
 
@@ -90,17 +88,7 @@ def _envelope(payload: bytes) -> dict[str, Any]:
     """The message's map, its schema version, integer tick and ``seq`` checked (MessageError by
     cause: ``undecodable``, ``malformed``, ``version``); of any type: the recorder writes every
     kind."""
-    try:
-        obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
-    except Exception as exc:  # noqa: BLE001  (msgpack raises several types for garbage)
-        raise MessageError("undecodable", f"not msgpack ({type(exc).__name__})") from None
-    if not isinstance(obj, dict):
-        raise MessageError("malformed", f"expected a map, got {type(obj).__name__}")
-    if obj.get("ver") != SCHEMA_VERSION or type(obj.get("ver")) is not int:
-        raise MessageError("version", f"schema version {obj.get('ver')!r}")
-    if type(obj.get("k")) is not int or type(obj.get("seq")) is not int:
-        raise MessageError("malformed", "field 'k' or 'seq' is not an integer")
-    return obj
+    return unpack(payload, None)
 
 
 def recorder_gate(

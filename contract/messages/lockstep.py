@@ -480,23 +480,17 @@ def decode_nbr(payload: bytes, dim: int) -> NbrData:
     if obj is not None:
         src, d = obj.get("src"), obj.get("d")
         if type(src) is int and floats_ok(d, 4 * dim):
-            return NbrData(
-                obj["k"],
-                obj["seq"],
-                src,
-                d[:dim],
-                d[dim : 2 * dim],
-                d[2 * dim : 3 * dim],
-                d[3 * dim :],
-                obj.get("again") is True,
-            )
+            return _nbr(obj, src, d, dim)
     return _decode_nbr_checked(payload, dim)
 
 
 def _decode_nbr_checked(payload: bytes, dim: int) -> NbrData:
     obj = unpack(payload, NBR)
-    src = follower_src(obj)
-    d = vec(obj, "d", 4 * dim)
+    return _nbr(obj, follower_src(obj), vec(obj, "d", 4 * dim), dim)
+
+
+def _nbr(obj: dict[str, Any], src: int, d: list[float], dim: int) -> NbrData:
+    """The datum of a checked map: ``d`` is p, v, p0hat, v0hat of ``dim`` floats each."""
     return NbrData(
         obj["k"],
         obj["seq"],

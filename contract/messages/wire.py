@@ -58,11 +58,12 @@ def pack(obj: dict[str, Any]) -> bytes:
 
 def unpack(
     payload: bytes,
-    expected_type: str | tuple[str, ...],
+    expected_type: str | tuple[str, ...] | None,
     versions: tuple[int, ...] = (SCHEMA_VERSION,),
 ) -> dict[str, Any]:
     """Decode and check the envelope (version, type, tick, seq); ``versions``: the schema
-    versions accepted (a log reader passes ``LOG_VERSIONS`` for the messages that never changed)."""
+    versions accepted (a log reader passes ``LOG_VERSIONS`` for the messages that never changed);
+    ``expected_type`` None: of any type (the recorder's gate, which writes every kind)."""
     try:
         obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
     except Exception as exc:  # noqa: BLE001  (msgpack raises several types for garbage)
@@ -75,7 +76,11 @@ def unpack(
             "version", f"schema version {ver!r}, expected {'/'.join(map(str, versions))}"
         )
     kind = obj.get("type")
-    if kind != expected_type and (type(expected_type) is str or kind not in expected_type):
+    if (
+        expected_type is not None
+        and kind != expected_type
+        and (type(expected_type) is str or kind not in expected_type)
+    ):
         kinds = (expected_type,) if isinstance(expected_type, str) else expected_type
         raise MessageError("malformed", f"type {kind!r}, expected {'/'.join(kinds)}")
     if type(obj.get("k")) is not int:  # (bool is not int here: type(True) is bool)
