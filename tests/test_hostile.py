@@ -90,10 +90,18 @@ def session_id(run_id: str, fid: int) -> tuple[tuple[str, str], ...]:
     raise AssertionError(f"follower {fid} has no session id: {words}")
 
 
+# The processes a put of ``stranger_puts`` reaches when a listener passes it on (the world, and
+# follower 1's neighbours 2 and 3): a stranger that puts at once waits for their liveliness tokens
+# first (ZENOH-NOTES.md, "Pitfalls" 1: a put from a session just opened, sent before the session
+# has heard of the receivers, is lost; each process declares its subscribers before its token).
+RECEIVERS = (("world", None), ("agent", 2), ("agent", 3))
+
+
 class Stranger(ReportingThread):
     """A Zenoh session of no process of the run: ``options(keys)`` says how it links (once the
     run ticks); it follows follower 1's own data (agent/1/nbr, which it gets as a subscriber on
-    follower 1's listener) to learn the tick (``at_tick``; None: it puts at once), and puts
+    follower 1's listener) to learn the tick (``at_tick``; None: it puts as soon as it has seen
+    the liveliness tokens of ``RECEIVERS``, which a stranger may watch), and puts
     ``puts(keys, k)``."""
 
     def __init__(self, keys: Keys, options: Any, puts: Any, at_tick: int | None = 20) -> None:
@@ -104,14 +112,31 @@ class Stranger(ReportingThread):
     def _run(self) -> None:
         opts = dataclasses.replace(self.options(self.keys), gossip=False, connect_timeout_s=20.0)
         ticks: queue.SimpleQueue[int] = queue.SimpleQueue()
+        tokens: queue.SimpleQueue[str] = queue.SimpleQueue()
         with open_session(opts) as s:
             sub = s.declare_subscriber(
                 self.keys.agent_nbr(1), lambda smp: ticks.put(_tick_of(smp.payload.to_bytes()))
+            )
+            live = s.liveliness().declare_subscriber(
+                self.keys.alive_all,
+                lambda smp: (
+                    tokens.put(str(smp.key_expr)) if "PUT" in str(smp.kind).upper() else None
+                ),
+                history=True,
             )
             k = -1
             end = time.monotonic() + 30.0
             while self.at_tick is not None and k < self.at_tick:
                 k = max(k, ticks.get(timeout=max(end - time.monotonic(), 0.01)))
+            wanted = {self.keys.alive(role, i) for role, i in RECEIVERS}
+            seen: set[str] = set()
+            while self.at_tick is None and not wanted <= seen:
+                try:
+                    seen.add(tokens.get(timeout=max(end - time.monotonic(), 0.01)))
+                except queue.Empty:
+                    raise TimeoutError(
+                        f"the stranger saw no token of {sorted(wanted - seen)} within 30 s"
+                    ) from None
             for key, payload in self.puts(self.keys, k):
                 pub = declare_publisher(s, key)
                 pub.put(payload)
@@ -121,7 +146,7 @@ class Stranger(ReportingThread):
                 flushed = time.monotonic() + 1.0
                 while time.monotonic() < flushed:
                     time.sleep(0.1)
-            del sub
+            del sub, live
 
 
 def _tick_of(payload: bytes) -> int:
