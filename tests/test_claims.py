@@ -1,11 +1,14 @@
 """The paper's claims 1-6 (docs/model.md, "The paper's claims"), shown on the shipped scenarios.
 
-Every run is the in-process reference (``orchestrator.simulate``, what ``formation simulate``
-runs); claim 1 goes through the CLI exactly as ``formation simulate paper-example-1 --set
-control.ca=false --set control.cp=false --json``, and the longest run (Example 2 at dt = 0.001)
-through ``formation simulate --engine batch``: the scalar engine's bit-equal twin
-(tests/test_batch_engine.py), 40 % less CPU at N = 5. Runs are module-scoped fixtures, shared
-between tests. Each assertion message carries the measured figure.
+Every long run is in-process (``orchestrator.simulate``, what ``formation simulate`` runs) on
+the batch engine (``claim_run``): the scalar engine's bit-equal twin (tests/test_batch_engine.py,
+over the full 60 s of paper-example-1, paper-example-2 and cp-stress), half the CPU at N = 5
+(1.6 s against 3.1 s for paper-example-1), so every figure below is the reference's to the bit.
+Claim 1 goes through the CLI exactly as ``formation simulate paper-example-1 --set
+control.ca=false --set control.cp=false --json`` (the engine the CLI picks), and the longest run
+(Example 2 at dt = 0.001) through ``formation simulate --engine batch``. The crafted pair of claim
+5 (fast tier, which mutation testing runs) stays on the scalar engine. Runs are module-scoped
+fixtures, shared between tests. Each assertion message carries the measured figure.
 """
 
 from __future__ import annotations
@@ -33,24 +36,30 @@ from formation.orchestrator import RunResult, simulate
 # --------------------------------------------------------------------------------------------
 
 
+def claim_run(name: str, overrides: list[str] | None = None) -> RunResult:
+    """``simulate(name, overrides)`` on the batch engine: the same bits as the scalar engine
+    (tests/test_batch_engine.py), in half the CPU."""
+    return simulate(name, overrides=overrides, engine="batch")
+
+
 @pytest.fixture(scope="module")
 def ex1() -> RunResult:
-    return simulate("paper-example-1")
+    return claim_run("paper-example-1")
 
 
 @pytest.fixture(scope="module")
 def ex1_half_dt() -> RunResult:
-    return simulate("paper-example-1", overrides=["run.dt=0.005"])
+    return claim_run("paper-example-1", ["run.dt=0.005"])
 
 
 @pytest.fixture(scope="module")
 def ex1_hard() -> RunResult:
-    return simulate("paper-example-1", overrides=["control.chattering_free=false"])
+    return claim_run("paper-example-1", ["control.chattering_free=false"])
 
 
 @pytest.fixture(scope="module")
 def ex2() -> RunResult:
-    return simulate("paper-example-2")
+    return claim_run("paper-example-2")
 
 
 FINE = ("paper-example-2", ["run.dt=0.001"])
@@ -104,12 +113,12 @@ def ex2_fine(
 
 @pytest.fixture(scope="module")
 def cp_stress_on() -> RunResult:
-    return simulate("cp-stress")
+    return claim_run("cp-stress")
 
 
 @pytest.fixture(scope="module")
 def cp_stress_off() -> RunResult:
-    return simulate("cp-stress", overrides=["control.cp=false"])
+    return claim_run("cp-stress", ["control.cp=false"])
 
 
 def _summary(res: RunResult) -> str:
@@ -374,9 +383,7 @@ def test_claim4_bound_holds_through_the_transient_and_fails_without_its_premises
     bound = paper_position_bound(ex2.scenario)["bound_k3"]
     peak = position_error_peak(ex2)
     assert 0.25 * bound < peak["value"] <= bound and peak["t"] < 1.0, (peak, bound)
-    slow = simulate(
-        "paper-example-2", overrides=["control.eps1=0.05", "control.eps2=0.05", "run.T=30"]
-    )
+    slow = claim_run("paper-example-2", ["control.eps1=0.05", "control.eps2=0.05", "run.T=30"])
     assert slow.scenario.law.eps2 < paper_position_bound(slow.scenario)["xi"]
     assert paper_position_bound(slow.scenario)["bound_k3"] == bound  # the same V1(0) and k3
     crossed = position_error_peak(slow)
@@ -540,7 +547,7 @@ def test_claim6_cp_stress(cp_stress_on: RunResult, cp_stress_off: RunResult) -> 
 def test_claim6_example1_links_stay_short_without_cp() -> None:
     """docs/model.md: with the default topology Example 1 does not stretch 1-2, 1-3 past R_out even
     without CP (the paper's Fig. says otherwise; its topology is unknown)."""
-    res = simulate("paper-example-1", overrides=["control.cp=false"])
+    res = claim_run("paper-example-1", ["control.cp=false"])
     assert res.metrics.out_of_range_edge_ticks == 0, _summary(res)
     assert 20.0 < res.metrics.max_link_length < 30.0, f"max link {res.metrics.max_link_length:.3f}"
 

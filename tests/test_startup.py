@@ -15,11 +15,13 @@ Each test starts a real ``formation run`` and watches its children from outside
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -35,6 +37,7 @@ from tests.helpers import (  # noqa: F401 (no_orphans: a fixture)
     no_orphans,
     wait_for,
 )
+from tests.shared_runs import own_tag
 
 ROLES = ("world", "leader", "agent", "recorder")
 # The claim is 1 s from the death to the run's end (the line is printed once every child is
@@ -133,27 +136,89 @@ def test_a_child_killed_before_tick_0_ends_the_run_at_once(role: str, tmp_path: 
         assert w.gone_at is not None and w.last_alive <= said[0], (w, said)
 
 
+@dataclass(frozen=True)
+class StoppedBeforeTick0:
+    """One run of ``stopped_before_tick_0``: the child stopped, when, and how the run ended."""
+
+    child: int  # the pid stopped (SIGSTOP) before tick 0
+    stopped_at: float
+    returncode: int
+    lines: tuple[tuple[float, str], ...]  # the orchestrator's stderr, with when each was read
+
+    def first(self, text: str) -> tuple[float, str] | None:
+        return next(((t, line) for t, line in self.lines if text in line), None)
+
+    @property
+    def text(self) -> str:
+        return "\n".join(line for _, line in self.lines)
+
+
+@pytest.fixture(scope="module")
+def stopped_before_tick_0(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> dict[str, StoppedBeforeTick0]:
+    """For each role, a run whose first process of that role is stopped (SIGSTOP) as soon as it
+    is seen, before tick 0. The four runs at once: each spends most of its time waiting for its
+    join deadline (twice when recorded), which does not need the CPU the others' start-ups use;
+    each child is stopped the moment it is seen (a run cannot reach tick 0 without it)."""
+    base = tmp_path_factory.mktemp("stopped")
+    out: dict[str, StoppedBeforeTick0] = {}
+    with own_tag(), contextlib.ExitStack() as stack:
+        runs: dict[str, tuple[subprocess.Popen[str], ProcWatch, Stderr]] = {}
+        try:
+            for role in ROLES:
+                tmp = base / role
+                tmp.mkdir()
+                orch = start_run(
+                    tmp,
+                    "--set",
+                    "run.T=2",
+                    "--join-timeout",
+                    f"{JOIN_S:g}",
+                    *record_flags(role, tmp),
+                )
+                watch = stack.enter_context(ProcWatch(orch.pid, period_s=0.005))
+                runs[role] = (orch, watch, Stderr(orch))
+            stopped: dict[str, tuple[int, float]] = {}
+
+            def stop_each_seen() -> bool:
+                for role, (_orch, watch, _err) in runs.items():
+                    if role not in stopped and (
+                        seen := watch.find(role, 1 if role == "agent" else None)
+                    ):
+                        os.kill(seen[0].pid, signal.SIGSTOP)
+                        stopped[role] = (seen[0].pid, time.monotonic())
+                return len(stopped) == len(runs)
+
+            wait_for(
+                stop_each_seen, 60, "a process of each role to start, in its run", interval_s=0.005
+            )
+            for role, (orch, _watch, err) in runs.items():
+                finish(orch, err, 60)
+                pid, at = stopped[role]
+                out[role] = StoppedBeforeTick0(pid, at, orch.returncode, tuple(err.lines))
+        finally:
+            for orch, _watch, _err in runs.values():
+                if orch.poll() is None:
+                    orch.kill()
+                    orch.wait()
+    return out
+
+
 @pytest.mark.processes
 @pytest.mark.parametrize("role", ROLES)
 def test_a_child_stopped_before_tick_0_is_named_at_the_join_deadline(
-    role: str, tmp_path: Path
+    role: str, stopped_before_tick_0: dict[str, StoppedBeforeTick0]
 ) -> None:
-    orch = start_run(
-        tmp_path, "--set", "run.T=2", "--join-timeout", f"{JOIN_S:g}", *record_flags(role, tmp_path)
-    )
-    with ProcWatch(orch.pid) as watch:
-        err = Stderr(orch)
-        child = first_child(watch, role)
-        os.kill(child.pid, signal.SIGSTOP)
-        stopped = time.monotonic()
-        finish(orch, err, 60)
-    said = err.first("stopped by a signal")
-    assert said is not None, err.text
-    assert f"{name_of(role)} (pid {child.pid}" in said[1], said[1]
-    assert orch.returncode == 3, err.text
-    assert "Traceback" not in err.text, err.text
+    """(The four roles' runs at once: ``stopped_before_tick_0``.)"""
+    run = stopped_before_tick_0[role]
+    said = run.first("stopped by a signal")
+    assert said is not None, run.text
+    assert f"{name_of(role)} (pid {run.child}" in said[1], said[1]
+    assert run.returncode == 3, run.text
+    assert "Traceback" not in run.text, run.text
     # the join deadline (twice when recorded: the recorder's, then everyone's) and a margin
-    took = said[0] - stopped
+    took = said[0] - run.stopped_at
     assert took <= 2 * JOIN_S + 5.0, f"named after {took:.1f} s: {said[1]}"
 
 
