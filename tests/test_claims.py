@@ -36,10 +36,10 @@ from formation.orchestrator import RunResult, simulate
 # --------------------------------------------------------------------------------------------
 
 
-def claim_run(name: str, overrides: list[str] | None = None) -> RunResult:
+def claim_run(name: str, overrides: tuple[str, ...] | list[str] = ()) -> RunResult:
     """``simulate(name, overrides)`` on the batch engine: the same bits as the scalar engine
     (tests/test_batch_engine.py), in half the CPU."""
-    return simulate(name, overrides=overrides, engine="batch")
+    return simulate(name, overrides=list(overrides), engine="batch")
 
 
 @pytest.fixture(scope="module")
