@@ -409,7 +409,10 @@ def follow(
         credentials=run_credentials(bool(network.base.auth_file), bool(network.base.tls_dir)),
     )
     try:
-        monitor.wait_joined(plan.join_timeout)
+        # from the first spawn, as each child's own deadline counts from its start: the
+        # orchestrator's ends first and names who did not join (a forked world starts its own
+        # deadline at once; an exec'd one only after its imports)
+        monitor.wait_joined(max(plan.join_timeout - (time.monotonic() - started.at), 0.0))
         monitor.wait_world()
     except RunFailed as exc:
         exc.info.setdefault("ticks_done", max(monitor.last_tick, 0))  # as the world last said

@@ -1,5 +1,6 @@
-"""Starting and stopping the processes of a run: never fork after zenoh.open (subprocess only),
-every child in its own session (a Ctrl-C reaches only the orchestrator, which stops them), every
+"""Starting and stopping the processes of a run: never fork after zenoh.open (a local child is
+forked by the run's fork server, which never opens a session, or started with subprocess), every
+child in its own session (a Ctrl-C reaches only the orchestrator, which stops them), every
 child told to die with its parent, and nothing left behind.
 """
 
@@ -17,10 +18,29 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Protocol
 
 from formation.contract.hosts import Host
+from formation.orchestrator.forked import ForkServer, forking
+from formation.orchestrator.zygote import ROLES
 from formation.transport.lifetime import PARENT_PID_VAR, PDEATHSIG_EXEC
+
+
+class ChildProcess(Protocol):
+    """What the launcher uses of a started process: a ``subprocess.Popen`` (an exec'd or remote
+    child) or an ``orchestrator.forked.ForkedProcess`` (forked by the run's fork server)."""
+
+    @property
+    def pid(self) -> int: ...
+
+    @property
+    def returncode(self) -> int | None: ...
+
+    def poll(self) -> int | None: ...
+
+    def wait(self, timeout: float | None = None) -> int: ...
+
+    def send_signal(self, sig: int) -> None: ...
 
 
 @dataclass
@@ -29,7 +49,7 @@ class Child:
 
     role: str
     fid: int | None
-    popen: subprocess.Popen[bytes]
+    popen: ChildProcess
     log_path: Path
     log: IO[bytes] = field(repr=False)
     generation: int = 1
@@ -62,7 +82,12 @@ class Child:
 
 
 class Launcher:
-    """Spawns ``python -m <role> ...`` children and reports each exit through ``on_exit``."""
+    """Spawns ``python -m <role> ...`` children and reports each exit through ``on_exit``.
+
+    A local child of a role the fork server knows is forked by the run's one fork server
+    (``orchestrator/zygote.py``), started at the first such spawn (from the thread that spawns
+    it: PR_SET_PDEATHSIG follows that thread, the run's main thread); ``FORMATION_SPAWN=exec``
+    starts every child with subprocess instead. The server's pid is ``zygote_pid``."""
 
     def __init__(
         self,
@@ -75,7 +100,13 @@ class Launcher:
         self.python = python
         self.children: list[Child] = []
         self.masters: dict[str, SshMaster] = {}  # host name -> its one SSH connection
+        self.forks: ForkServer | None = None  # started at the first forked spawn
+        self.fork = forking()
         log_dir.mkdir(parents=True, exist_ok=True)
+
+    @property
+    def zygote_pid(self) -> int | None:
+        return None if self.forks is None else self.forks.pid
 
     def open_masters(self, hosts: Iterable[Host | None], tag: str) -> None:
         """Start one SSH connection (ControlMaster) to each remote host, all at once; the
@@ -108,6 +139,41 @@ class Launcher:
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "ab")  # noqa: SIM115  (the child's stdout: closed when it is reaped)
         cmd = [self.python, "-m", f"formation.{role}", *args, "--die-with-parent"]
+        remote = host is not None and not host.local
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        env[PARENT_PID_VAR] = str(os.getpid())  # a child started as the orchestrator dies ends
+        popen: ChildProcess
+        if self.fork and not remote and self.forks is None and role in ROLES:
+            self.forks = ForkServer(self.python, self.log_dir, env)
+        if self.forks is not None and not remote and self.forks.fits(role, env, cmd):
+            comm = "fm-" + name.replace("orchestrator.bench.", "")
+            popen = self.forks.spawn(role, [*args, "--die-with-parent"], cmd, comm, log_path, env)
+        else:
+            popen = self._popen(cmd, host, role, args, log, env)
+        child = Child(
+            role=role,
+            fid=fid,
+            popen=popen,
+            log_path=log_path,
+            log=log,
+            generation=generation,
+            host=host if remote else None,
+        )
+        self.children.append(child)
+        threading.Thread(target=self._wait, args=(child,), name=f"wait-{name}", daemon=True).start()
+        return child
+
+    def _popen(
+        self,
+        cmd: list[str],
+        host: Host | None,
+        role: str,
+        args: Sequence[str],
+        log: IO[bytes],
+        env: dict[str, str],
+    ) -> subprocess.Popen[bytes]:
+        """Start the child with subprocess: ``cmd`` here, or over SSH on a remote ``host``."""
         if host is not None and not host.local:
             remote = remote_command(host, role, args)
             master = self.masters.get(host.name)
@@ -122,10 +188,7 @@ class Launcher:
                 f"exec {remote}",
             ]
             cmd = [self.python, "-S", "-c", PDEATHSIG_EXEC, str(os.getpid()), *cmd]
-        env = dict(os.environ)
-        env.setdefault("PYTHONUNBUFFERED", "1")
-        env[PARENT_PID_VAR] = str(os.getpid())  # a child started as the orchestrator dies ends
-        popen = subprocess.Popen(
+        return subprocess.Popen(
             cmd,
             stdin=subprocess.DEVNULL,
             stdout=log,
@@ -133,18 +196,6 @@ class Launcher:
             start_new_session=True,
             env=env,
         )
-        child = Child(
-            role=role,
-            fid=fid,
-            popen=popen,
-            log_path=log_path,
-            log=log,
-            generation=generation,
-            host=host if host is not None and not host.local else None,
-        )
-        self.children.append(child)
-        threading.Thread(target=self._wait, args=(child,), name=f"wait-{name}", daemon=True).start()
-        return child
 
     def _wait(self, child: Child) -> None:
         code = child.popen.wait()
@@ -184,6 +235,8 @@ class Launcher:
                     file=sys.stderr,
                 )
             c.log.close()
+        if self.forks is not None:  # after its children: it would take them with it
+            self.forks.close()
         for master in self.masters.values():  # the children's connections, once they are gone
             master.close()
 

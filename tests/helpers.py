@@ -175,8 +175,30 @@ def _candidates() -> list[Proc]:
     return out
 
 
+# the run's fork server (orchestrator/zygote.py): the parent of a run's local children
+FORK_SERVER = "orchestrator.zygote"
+
+
 def children_of(pid: int) -> list[Proc]:
-    return [p for p in all_processes() if p.ppid == pid and p.state != "Z"]
+    """The live processes ``pid`` started: its children, and the children of its fork server
+    (which forks a run's local children: their parent is the server); not the server itself,
+    nor a child it forked that does not show its own command line yet (it shows the server's
+    for the first microseconds)."""
+    procs = [p for p in all_processes() if p.state != "Z"]
+    servers = {p.pid for p in procs if p.ppid == pid and p.role == FORK_SERVER}
+    return [
+        p
+        for p in procs
+        if (p.ppid == pid or p.ppid in servers) and p.pid not in servers and p.role != FORK_SERVER
+    ]
+
+
+def fork_server_of(pid: int) -> Proc | None:
+    """The fork server of orchestrator ``pid`` (None: it started none, or not yet)."""
+    return next(
+        (p for p in all_processes() if p.ppid == pid and p.role == FORK_SERVER and p.state != "Z"),
+        None,
+    )
 
 
 class ReportingThread(threading.Thread):

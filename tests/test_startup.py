@@ -70,13 +70,18 @@ class Stderr(threading.Thread):
         return "\n".join(line for _, line in self.lines)
 
 
-def start_run(tmp_path: Path, *flags: str, group: bool = False) -> subprocess.Popen[str]:
+def start_run(
+    tmp_path: Path, *flags: str, group: bool = False, spawn: str = "fork"
+) -> subprocess.Popen[str]:
+    """``formation run flags``; ``spawn="exec"``: its children started as ``python -m`` each,
+    not forked by the run's fork server (``FORMATION_SPAWN``, docs/architecture.md)."""
     return subprocess.Popen(
         [*FORMATION, "run", *flags],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         cwd=tmp_path,
+        env={**os.environ, "FORMATION_SPAWN": spawn},
         # its own process group in this session, as a shell's job: SIGTSTP stops it (in a new
         # session the group would be orphaned, and the kernel drops a SIGTSTP sent to it)
         process_group=0 if group else None,
@@ -176,6 +181,7 @@ def stopped_before_tick_0(
                     "--join-timeout",
                     f"{JOIN_S:g}",
                     *record_flags(role, tmp),
+                    spawn="exec",
                 )
                 watch = stack.enter_context(ProcWatch(orch.pid, period_s=0.005))
                 runs[role] = (orch, watch, Stderr(orch))
@@ -210,7 +216,10 @@ def stopped_before_tick_0(
 def test_a_child_stopped_before_tick_0_is_named_at_the_join_deadline(
     role: str, stopped_before_tick_0: dict[str, StoppedBeforeTick0]
 ) -> None:
-    """(The four roles' runs at once: ``stopped_before_tick_0``.)"""
+    """(The four roles' runs at once: ``stopped_before_tick_0``.) Exec'd children
+    (FORMATION_SPAWN=exec): a forked child joins within ~0.1 s of its fork, too soon for a
+    watcher of /proc to stop it before it joins; an exec'd one first imports for ~0.4 s of CPU.
+    The line that names a stopped child is the same for both (its /proc state)."""
     run = stopped_before_tick_0[role]
     said = run.first("stopped by a signal")
     assert said is not None, run.text
