@@ -109,6 +109,7 @@ def run_distributed(
             plan.logs, on_exit=lambda c, code: events.push("exit", c.name, str(code).encode())
         )
         try:
+            launcher.prepare()  # the fork server imports while this process opens its session
             with open_session(plan.network.own) as session:
                 check = BuildCheck(
                     plan.keys.run_id,
@@ -365,6 +366,7 @@ def start_children(plan: RunPlan, session: Any, launcher: Launcher, events: Even
         )
         token = declare_token(session, keys.alive("orchestrator"))
     assert token is not None
+    launcher.settle()  # every child shows its own command line before anyone is told its pid
     return Started(world, recorder, summary, token, at)
 
 

@@ -32,15 +32,17 @@ def forking() -> bool:
 class ForkedProcess:
     """A child forked by the fork server. It is not this process's child: its exit comes as the
     server's report (``returncode`` as ``Popen`` gives it: minus the signal's number), and a
-    signal is sent only while no exit was reported (its pid is then still its own: the server
-    reaps it only after it reported the exit... and reports after it reaped it, so a signal in
-    that instant may reach a gone pid, never another process while the server holds it)."""
+    signal goes to it only while no exit was reported (the server reports an exit once it has
+    reaped the pid, so the pid is not another process's while it is signalled here, but for
+    the instant between the two). ``ready``: it has set itself up (its own session, death
+    signal, output, command line and name), or it died."""
 
-    def __init__(self, pid: int, args: Sequence[str], log_path: Path) -> None:
+    def __init__(self, pid: int) -> None:
         self.pid = pid
-        self.args = list(args)
-        self.log_path = log_path
+        self.args: list[str] = []
+        self.log_path = Path()
         self.returncode: int | None = None
+        self.ready = threading.Event()
         self._done = threading.Event()
 
     def poll(self) -> int | None:
@@ -58,6 +60,7 @@ class ForkedProcess:
 
     def exited(self, code: int) -> None:
         self.returncode = code
+        self.ready.set()
         self._done.set()
 
 
@@ -125,7 +128,8 @@ class ForkServer:
         log_path: Path,
         env: dict[str, str],
     ) -> ForkedProcess:
-        """Fork ``role`` with ``argv``: its handle once the server says it is set up."""
+        """Fork ``role`` with ``argv``: its handle once the server has forked it (it sets itself
+        up meanwhile: :meth:`settle`)."""
         request = {
             "role": role,
             "argv": list(argv),
@@ -157,13 +161,24 @@ class ForkServer:
         handle.log_path = log_path
         return handle
 
+    def settle(self, timeout_s: float = START_TIMEOUT_S) -> None:
+        """Wait until every child forked so far has set itself up (or died): then each shows
+        its own command line and name in /proc. The forks themselves do not wait for it."""
+        end = time.monotonic() + timeout_s
+        for child in list(self.children.values()):
+            child.ready.wait(max(end - time.monotonic(), 0.0))
+
     def _read(self, stream: IO[bytes]) -> None:
         for line in stream:
             message = json.loads(line)
             if "pid" in message:
-                handle = ForkedProcess(message["pid"], (), Path())
+                handle = ForkedProcess(message["pid"])
                 self.children[handle.pid] = handle  # before its exit can be read
                 self.replies.put(("pid", handle))
+            elif "ready" in message:
+                child = self.children.get(message["ready"])
+                if child is not None:
+                    child.ready.set()
             elif "exit" in message:
                 child = self.children.get(message["exit"])
                 if child is not None:

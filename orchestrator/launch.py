@@ -104,6 +104,21 @@ class Launcher:
         self.fork = forking()
         log_dir.mkdir(parents=True, exist_ok=True)
 
+    def prepare(self) -> None:
+        """Start the fork server now, so that its imports overlap what the caller does before
+        its first spawn (the orchestrator's own session); else the first forked spawn starts
+        it. Call it from the thread that spawns (the death signal follows that thread)."""
+        if self.fork and self.forks is None:
+            self.forks = ForkServer(self.python, self.log_dir, self._child_env())
+
+    def _child_env(self) -> dict[str, str]:
+        """A local child's environment: this process's, unbuffered output, and its parent's pid
+        (a child started as the orchestrator dies ends at once: ``die_with_parent``)."""
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        env[PARENT_PID_VAR] = str(os.getpid())
+        return env
+
     @property
     def zygote_pid(self) -> int | None:
         return None if self.forks is None else self.forks.pid
@@ -140,9 +155,7 @@ class Launcher:
         log = open(log_path, "ab")  # noqa: SIM115  (the child's stdout: closed when it is reaped)
         cmd = [self.python, "-m", f"formation.{role}", *args, "--die-with-parent"]
         remote = host is not None and not host.local
-        env = dict(os.environ)
-        env.setdefault("PYTHONUNBUFFERED", "1")
-        env[PARENT_PID_VAR] = str(os.getpid())  # a child started as the orchestrator dies ends
+        env = self._child_env()
         popen: ChildProcess
         if self.fork and not remote and self.forks is None and role in ROLES:
             self.forks = ForkServer(self.python, self.log_dir, env)
@@ -250,7 +263,15 @@ class Launcher:
                 notes.append(f"; {c.name} (pid {c.popen.pid}) is {what}")
         return "".join(notes)
 
+    def settle(self) -> None:
+        """Until every forked child has set itself up (its own command line and name in /proc,
+        its own session and death signal), as every exec'd one has when ``spawn`` returns."""
+        if self.forks is not None:
+            self.forks.settle()
+
     def pids(self) -> list[int]:
+        """Every child's pid (settled: :meth:`settle`)."""
+        self.settle()
         return [c.popen.pid for c in self.children]
 
 

@@ -12,12 +12,13 @@ alone the child's ``zenoh.open`` works (measured, repeatedly).
 A request is one JSON line: ``role``, ``argv`` (the role's flags), ``cmdline`` (what the child's
 ``/proc/<pid>/cmdline`` shows: the ``python -m formation.<role> ...`` an exec'd child would have),
 ``comm`` (its ``ps -o comm`` name, ``fm-agent-7``), ``log`` (its stdout and stderr), ``cwd`` and
-``env`` (its whole environment). The reply is ``{"pid": P}`` once the child is set up (its own
-session, its death signal, its output, its name: as a ``subprocess.Popen`` returns after the
-exec), or ``{"error": LINE}``; each child's end is ``{"exit": P, "code": C}``, C as
-``Popen.returncode`` gives it (a signal: minus its number). Replies go to stdout. The server ends
-when its stdin closes (the launcher's close, or the launcher's death), and its children die with
-it (PR_SET_PDEATHSIG), as it dies with the orchestrator.
+``env`` (its whole environment). The reply is ``{"pid": P}`` right after the fork (or
+``{"error": LINE}``), then ``{"ready": P}`` once the child is set up (its own session, its death
+signal, its output, its name: what a ``subprocess.Popen`` has when it returns), and at its end
+``{"exit": P, "code": C}``, C as ``Popen.returncode`` gives it (a signal: minus its number).
+Replies go to stdout. The server ends when its stdin closes (the launcher's close, or the
+launcher's death), and its children die with it (PR_SET_PDEATHSIG), as it dies with the
+orchestrator.
 
 The command line: ``--room`` is filler that the server gives back at once (``/proc`` then shows
 NULs there); it is the room a forked child writes its own command line into, so that ``ps`` and
@@ -140,6 +141,8 @@ class Server:
         self.argv0 = argv0
         self.title = title
         self.pending = b""
+        self.sel = selectors.DefaultSelector()
+        self.setting_up: dict[int, int] = {}  # set-up pipe -> its child, until it says READY
         self.wake_r, self.wake_w = os.pipe()
         os.set_blocking(self.wake_r, False)
         os.set_blocking(self.wake_w, False)
@@ -147,11 +150,10 @@ class Server:
     def serve(self) -> int:
         signal.signal(signal.SIGCHLD, lambda signum, frame: None)
         signal.set_wakeup_fd(self.wake_w, warn_on_full_buffer=False)
-        sel = selectors.DefaultSelector()
-        sel.register(self.requests, selectors.EVENT_READ)
-        sel.register(self.wake_r, selectors.EVENT_READ)
+        self.sel.register(self.requests, selectors.EVENT_READ)
+        self.sel.register(self.wake_r, selectors.EVENT_READ)
         while True:
-            for key, _ in sel.select():
+            for key, _ in self.sel.select():
                 if key.fd == self.wake_r:
                     while True:
                         try:
@@ -159,21 +161,37 @@ class Server:
                                 break
                         except BlockingIOError:
                             break
-                    self.reap()
-                    continue
-                data = os.read(self.requests, 1 << 16)
-                if not data:  # the launcher closed its end, or died
-                    return 0
-                self.pending += data
-                while b"\n" in self.pending:
-                    line, self.pending = self.pending.split(b"\n", 1)
-                    self.report(self.fork(json.loads(line)))
+                elif key.fd != self.requests:
+                    self.set_up(key.fd)
+                else:
+                    data = os.read(self.requests, 1 << 16)
+                    if not data:  # the launcher closed its end, or died
+                        return 0
+                    self.pending += data
+                    while b"\n" in self.pending:
+                        line, self.pending = self.pending.split(b"\n", 1)
+                        self.fork(json.loads(line))
                 self.reap()
 
     def report(self, message: dict[str, Any]) -> None:
         data = (json.dumps(message) + "\n").encode()
         while data:
             data = data[os.write(self.reports, data) :]
+
+    def set_up(self, fd: int, died: bool = False) -> None:
+        """A child's set-up pipe said READY, or closed (it died): report it set up. (An event
+        of a pipe already closed, or of a new one on the same fd, reads nothing yet: ignored.)"""
+        if fd not in self.setting_up:
+            return
+        if not died:
+            try:
+                os.read(fd, 1)
+            except BlockingIOError:
+                return
+        pid = self.setting_up.pop(fd)
+        self.sel.unregister(fd)
+        os.close(fd)
+        self.report({"ready": pid})
 
     def reap(self) -> None:
         while True:
@@ -183,11 +201,16 @@ class Server:
                 return
             if pid == 0:
                 return
+            for fd in [fd for fd, p in self.setting_up.items() if p == pid]:
+                self.set_up(
+                    fd, died=True
+                )  # it died setting up: "ready" (a state it was in) before "exit"
             self.report({"exit": pid, "code": os.waitstatus_to_exitcode(status)})
 
-    def fork(self, request: dict[str, Any]) -> dict[str, Any]:
-        """Fork the child of ``request`` and return its pid once it is set up (it says so on a
-        pipe of its own), or the line of a fork that failed."""
+    def fork(self, request: dict[str, Any]) -> None:
+        """Fork the child of ``request`` and report its pid at once (``ready`` follows once it
+        is set up: it says so on a pipe of its own, read by the loop, so that forks do not wait
+        for the children to be scheduled), or the line of a fork that failed."""
         ready_r, ready_w = os.pipe()
         me = os.getpid()
         try:
@@ -195,14 +218,16 @@ class Server:
         except OSError as exc:
             os.close(ready_r)
             os.close(ready_w)
-            return {"error": f"fork failed: {exc}"}
+            self.report({"error": f"fork failed: {exc}"})
+            return
         if pid == 0:  # the child: never returns
             os.close(ready_r)
             self.child(request, ready_w, me)
         os.close(ready_w)
-        os.read(ready_r, 1)  # READY, or nothing: it died setting up (its exit is reported)
-        os.close(ready_r)
-        return {"pid": pid}
+        os.set_blocking(ready_r, False)
+        self.setting_up[ready_r] = pid
+        self.sel.register(ready_r, selectors.EVENT_READ)
+        self.report({"pid": pid})
 
     def child(self, request: dict[str, Any], ready: int, server: int) -> None:
         try:
@@ -213,7 +238,8 @@ class Server:
                 os._exit(1)
             signal.set_wakeup_fd(-1)
             signal.signal(signal.SIGCHLD, signal.SIG_DFL)
-            for fd in (self.requests, self.reports, self.wake_r, self.wake_w):
+            self.sel.close()
+            for fd in (self.requests, self.reports, self.wake_r, self.wake_w, *self.setting_up):
                 os.close(fd)
             log = os.open(request["log"], os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
             os.dup2(log, 1)

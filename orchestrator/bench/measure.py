@@ -241,6 +241,7 @@ def measure_floor(
     launcher = Launcher(tmp / "logs", on_exit=lambda c, code: events.put(("exit", (c.name, code))))
     ok = False
     try:
+        launcher.prepare()  # the fork server imports while the bench opens its session
         # The bench's own session plays the orchestrator's part.
         with open_session(ZenohOptions(listen=(endpoint,), extra=extra, gossip=False)) as session:
             sub = declare_subscriber(
