@@ -40,7 +40,7 @@ import sys
 import threading
 import traceback
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 # role (``python -m formation.<role>``) -> the module whose ``main(argv)`` that command runs
 ROLES = {
@@ -57,7 +57,7 @@ PR_SET_NAME = 15
 READY = b"r"
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None) -> NoReturn:
     p = argparse.ArgumentParser(prog=f"python -m {MODULE}", description=__doc__)
     p.add_argument("--logs", required=True, help="the run's log directory (names the run)")
     p.add_argument("--room", default="", help="filler: the children's command-line room")
@@ -78,7 +78,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     mains = {role: load(module) for role, module in ROLES.items()}
     argv0 = {role: main_path(role) for role in ROLES}
     warm()
-    return Server(requests, reports, mains, argv0, title).serve()
+    Server(requests, reports, mains, argv0, title).serve()
 
 
 def load(module: str) -> Any:
@@ -147,7 +147,7 @@ class Server:
         os.set_blocking(self.wake_r, False)
         os.set_blocking(self.wake_w, False)
 
-    def serve(self) -> int:
+    def serve(self) -> NoReturn:
         signal.signal(signal.SIGCHLD, lambda signum, frame: None)
         signal.set_wakeup_fd(self.wake_w, warn_on_full_buffer=False)
         self.sel.register(self.requests, selectors.EVENT_READ)
@@ -165,8 +165,8 @@ class Server:
                     self.set_up(key.fd)
                 else:
                     data = os.read(self.requests, 1 << 16)
-                    if not data:  # the launcher closed its end, or died
-                        return 0
+                    if not data:  # the launcher closed its end, or died: at once, without
+                        os._exit(0)  # the interpreter's teardown (the launcher waits for it)
                     self.pending += data
                     while b"\n" in self.pending:
                         line, self.pending = self.pending.split(b"\n", 1)
