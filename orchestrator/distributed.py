@@ -363,6 +363,7 @@ def start_children(plan: RunPlan, session: Any, launcher: Launcher, events: Even
             plan.join_timeout,
             other_exit=lambda name, code: failed_at_start(launcher, name, code),
             stopped_note=launcher.stopped_note,
+            since=at,
         )
         token = declare_token(session, keys.alive("orchestrator"))
     assert token is not None
@@ -414,7 +415,7 @@ def follow(
         # from the first spawn, as each child's own deadline counts from its start: the
         # orchestrator's ends first and names who did not join (a forked world starts its own
         # deadline at once; an exec'd one only after its imports)
-        monitor.wait_joined(max(plan.join_timeout - (time.monotonic() - started.at), 0.0))
+        monitor.wait_joined(plan.join_timeout, since=started.at)
         monitor.wait_world()
     except RunFailed as exc:
         exc.info.setdefault("ticks_done", max(monitor.last_tick, 0))  # as the world last said

@@ -285,12 +285,16 @@ class RunMonitor:
             code = 1
         raise RunFailed(line, code)
 
-    def wait_joined(self, timeout_s: float) -> None:
+    def wait_joined(self, timeout_s: float, since: float | None = None) -> None:
         """Until every process's token is in view (then, recording, the builds go to the log), or
-        stop the run with who did not join and why."""
+        stop the run with who did not join and why, ``timeout_s`` after ``since`` (a
+        ``time.monotonic``; None: now)."""
         expected = self.expected()
-        end = time.monotonic() + timeout_s
+        end = (time.monotonic() if since is None else since) + timeout_s
         while not set(expected) <= self.present:
+            if time.monotonic() >= end:  # its own verdict first: every child's deadline is as
+                failed = self._not_joined(timeout_s, expected)  # long, counted from later
+                self._fail(str(failed), failed.exit_code)
             if self.older_refused is not None:
                 self._older_build()
             if "world" in self.exited:

@@ -131,19 +131,23 @@ def wait_ready(
     timeout_s: float,
     other_exit: Callable[[str, int], None],
     stopped_note: Callable[[], str] = lambda: "",
+    since: float | None = None,
 ) -> None:
     """Until the recorder's token is visible (it listens). Other items are kept for later; the
     exit of another child ends the wait at once: ``other_exit(name, code)`` raises (every other
     process waits for the orchestrator's token, which comes only after this wait: none can
     have joined, and the run cannot start without it). At the deadline, ``stopped_note()``
-    names the children stopped meanwhile (``Launcher.stopped_note``)."""
+    names the children stopped meanwhile (``Launcher.stopped_note``). The deadline counts from
+    ``since`` (a ``time.monotonic``: the run's first spawn; None: now); once it has passed, this
+    wait's own verdict comes first (a child's deadline, as long, counts from its start)."""
     name = child.name
     want = keys.alive(ROLE)
     kept = []
-    end = time.monotonic() + timeout_s
+    end = (time.monotonic() if since is None else since) + timeout_s
     try:
         while True:
-            item = events.get(end - time.monotonic())
+            late = time.monotonic() >= end
+            item = None if late else events.get(end - time.monotonic())
             if item is None:
                 raise RunFailed(
                     f"the recorder {child.state()} did not start listening within {timeout_s:g} s"

@@ -407,9 +407,10 @@ def test_run_with_a_tiny_join_timeout_exits_3_naming_the_missing(tmp_path: Path)
     for name in ("world", "leader", "agent 1", "agent 5"):
         assert name in res.stderr, res.stderr
     assert "endpoints tried: tcp/127.0.0.1:" in res.stderr, res.stderr
-    assert "refused" not in res.stderr, (
-        res.stderr
-    )  # nobody was refused (tests/test_security.py: when one is)
+    # nobody was refused (tests/test_security.py: when one is); a forked child may have tried
+    # and said so itself ("cannot connect within 0.05 s: ... the Zenoh session was refused": a
+    # handshake cut by its own deadline), so only the orchestrator's hint is looked for
+    assert "were refused meanwhile" not in res.stderr, res.stderr
     # Recording (the default), the recorder is the first process waited for.
     res = formation("run", "paper-example-1", "--join-timeout", "0.05", timeout_s=60, cwd=tmp_path)
     assert res.returncode == 3, (res.returncode, res.stderr)
