@@ -190,8 +190,11 @@ class ForkServer:
             return
         how = f"was killed by signal {-code}" if code < 0 else f"exited with code {code}"
         self.died = f"the run's fork server (zygote, pid {self.pid}) {how}"
+        said = self.last_lines()
+        if said and not live_children(self.children):  # it failed before it forked anyone
+            self.died += f": {' | '.join(said)}"
         self.replies.put(("error", self.died))
-        live = [c for c in self.children.values() if c.returncode is None]
+        live = live_children(self.children)
         end = time.monotonic() + 2.0
         for child in live:  # they die with it (their death signal): seen gone, then reported
             while _running(child.pid) and time.monotonic() < end:
@@ -202,6 +205,14 @@ class ForkServer:
             except OSError:
                 pass
             child.exited(-int(signal.SIGKILL))
+
+    def last_lines(self, n: int = 3) -> list[str]:
+        """The server's last lines (its log: an import that failed, say)."""
+        try:
+            lines = self.log_path.read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return []
+        return lines[-n:]
 
     def close(self) -> None:
         """End the server (its stdin closed: it exits; any child left dies with it)."""
@@ -222,6 +233,10 @@ class ForkServer:
                 self.log_path.unlink()
         except OSError:
             pass
+
+
+def live_children(children: dict[int, ForkedProcess]) -> list[ForkedProcess]:
+    return [c for c in children.values() if c.returncode is None]
 
 
 def _running(pid: int) -> bool:

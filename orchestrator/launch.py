@@ -20,8 +20,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Protocol
 
+from formation.contract.errors import RunFailed
 from formation.contract.hosts import Host
-from formation.orchestrator.forked import ForkServer, forking
+from formation.orchestrator.forked import ForkServer, ForkServerDied, forking
 from formation.orchestrator.zygote import ROLES
 from formation.transport.lifetime import PARENT_PID_VAR, PDEATHSIG_EXEC
 
@@ -161,7 +162,13 @@ class Launcher:
             self.forks = ForkServer(self.python, self.log_dir, env)
         if self.forks is not None and not remote and self.forks.fits(role, env, cmd):
             comm = "fm-" + name.replace("orchestrator.bench.", "")
-            popen = self.forks.spawn(role, [*args, "--die-with-parent"], cmd, comm, log_path, env)
+            try:
+                popen = self.forks.spawn(
+                    role, [*args, "--die-with-parent"], cmd, comm, log_path, env
+                )
+            except ForkServerDied as exc:  # its line, and its log's last lines: no traceback
+                log.close()
+                raise RunFailed(f"{name} could not be started: {exc}", 1) from None
         else:
             popen = self._popen(cmd, host, role, args, log, env)
         child = Child(
