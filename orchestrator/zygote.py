@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import gc
 import importlib
 import importlib.util
 import json
@@ -78,6 +79,8 @@ def main(argv: Sequence[str] | None = None) -> NoReturn:
     mains = {role: load(module) for role, module in ROLES.items()}
     argv0 = {role: main_path(role) for role in ROLES}
     warm()
+    gc.freeze()  # the imports live as long as the children: their collector skips them (no
+    # copy-on-write of every object by the first full collection of each child)
     Server(requests, reports, mains, argv0, title).serve()
 
 
