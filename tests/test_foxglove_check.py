@@ -23,7 +23,7 @@ from typing import Any
 
 import pytest
 
-from tests.helpers import FORMATION, all_processes, formation, no_orphans, wait_for  # noqa: F401
+from tests.helpers import FORMATION, children_of, formation, no_orphans, wait_for  # noqa: F401
 
 pytestmark = pytest.mark.slow
 
@@ -73,8 +73,8 @@ def _killed_recording(tmp: Path) -> tuple[Path, Path]:
     try:
 
         def recorder() -> int | None:
-            for p in all_processes():
-                if p.ppid == proc.pid and "formation.recorder" in p.argv and p.state != "Z":
+            for p in children_of(proc.pid):  # through the run's fork server
+                if "formation.recorder" in p.argv:
                     return p.pid
             return None
 

@@ -163,12 +163,12 @@ def test_max_chunks_below_zero_is_one_line_and_exit_2(tmp_path: Path) -> None:
 
 
 def _recorder_of(parent: int, timeout_s: float = 30.0) -> int:
-    from tests.helpers import all_processes
+    from tests.helpers import children_of
 
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
-        for p in all_processes():
-            if p.ppid == parent and "formation.recorder" in p.argv and p.state != "Z":
+        for p in children_of(parent):  # through the run's fork server
+            if "formation.recorder" in p.argv:
                 return p.pid
         time.sleep(0.02)
     pytest.fail("no recorder process appeared within 30 s")

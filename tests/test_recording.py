@@ -348,12 +348,12 @@ def _no_constant(name: str) -> Any:
 
 
 def _wait_for_recorder(parent: int, run_id: str, timeout_s: float = 30.0) -> int:
-    from tests.helpers import all_processes
+    from tests.helpers import children_of
 
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
-        for p in all_processes():
-            if p.ppid == parent and "formation.recorder" in p.argv and p.state != "Z":
+        for p in children_of(parent):  # through the run's fork server
+            if "formation.recorder" in p.argv:
                 return p.pid
         time.sleep(0.02)
     pytest.fail("no recorder process appeared")
