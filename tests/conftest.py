@@ -145,6 +145,14 @@ def in_process_only(nodeid: str) -> Iterator[None]:
             setattr(obj, name, value)
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Matplotlib (the ``study`` extra) builds its font cache the first time it is imported on a
+    machine, and runs ``fc-list`` to do it: a process, which the fast tier refuses. Built here,
+    once, before any test (a machine's one-time set-up, not a test's work)."""
+    with contextlib.suppress(ImportError):
+        import matplotlib.font_manager  # noqa: F401
+
+
 @pytest.hookimpl(wrapper=True)
 def pytest_runtest_setup(item: pytest.Item) -> Iterator[None]:
     return (yield from _guarded(item))
