@@ -101,17 +101,23 @@ class Runs:
             cwd=self.cwd,
         )
 
-    def finish(self, proc: subprocess.Popen[str]) -> None:
+    def finish(self, proc: subprocess.Popen[str], code: int) -> None:
+        """The run meant to exit ``code``; one that exits otherwise says how (its stderr)."""
         out, err = proc.communicate(timeout=90)
         lines = out.strip().splitlines()
         assert lines, f"no row on stdout (exit {proc.returncode}): {err}"
-        self.rows[proc.returncode] = (json.loads(lines[-1]), err)
+        row = json.loads(lines[-1])
+        assert proc.returncode == code, (
+            f"{proc.args}: exit {proc.returncode}, not {code}:\n{err}\nits faults: {row['faults']}"
+        )
+        self.rows[code] = (row, err)
 
 
 @pytest.fixture(scope="module")
 def rows(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Runs]:
     runs = Runs(tmp_path_factory.mktemp("exits"))
     procs: list[subprocess.Popen[str]] = []
+    codes = [0, 1, 3, 4, 5]
     try:
         for args in (  # at once: each waits mostly for its processes to start
             [*SHORT, "--out", "done"],  # 0, recorded
@@ -133,8 +139,8 @@ def rows(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Runs]:
             if ": running (startup" in line:
                 break
         os.kill(recorder.pid, signal.SIGKILL)
-        for proc in procs:
-            runs.finish(proc)
+        for proc, code in zip(procs, codes, strict=True):
+            runs.finish(proc, code)
         yield runs
     finally:
         for proc in procs:

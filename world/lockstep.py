@@ -255,7 +255,16 @@ def apply_process_faults(node: WorldNode, loop: NodeLoop, args: argparse.Namespa
             )
         node.request_fault(action.kind, action.role, fid, action.duration)
         if action.role == "world":
-            continue  # the orchestrator executes it; nothing to wait for here
+            if action.kind == "kill":
+                # this process's own death, at this tick: it waits for the orchestrator's
+                # SIGKILL rather than run on (a short run would otherwise end first, exit 0)
+                loop.run_until(
+                    lambda: False,
+                    FAULT_CONFIRM_S,
+                    "the orchestrator's kill of this world process",
+                    on_timeout=partial(_no_confirmation, action.kind, action.role, None),
+                )
+            continue  # a freeze: the orchestrator stops it; nothing to wait for here
         what = (
             f"the orchestrator's confirmation of the {action.kind} of {action.role} {fid or ''}"
         ).rstrip()

@@ -31,12 +31,16 @@ class RssSampler(threading.Thread):
                     self.peak_kb[pid] = max(self.peak_kb.get(pid, 0), kb)
 
     def run(self) -> None:
+        # a first sample at once: a short run (forked followers join in a tenth of a second) can
+        # be over before the first period ends
+        self.sample()
         while not self._halt.wait(self.period_s):
             self.sample()
 
     def stop(self) -> float | None:
         self._halt.set()
         self.join(timeout=2.0)
+        self.sample()  # the processes still there: their peak so far (VmHWM only grows)
         return max(self.peak_kb.values()) / 1024.0 if self.peak_kb else None
 
 
