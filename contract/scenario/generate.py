@@ -415,7 +415,10 @@ def initial_positions(
         direction = rng.standard_normal((count, dim))
         norm = np.sqrt(np.sum(direction * direction, axis=1, keepdims=True))
         norm[norm == 0.0] = 1.0
-        radius = jitter * rng.uniform(0.0, 1.0, (count, 1)) ** (1.0 / dim)
+        # libm's pow, element by element: numpy's vectorised power differs by an ulp between
+        # CPU extensions (AVX2, AVX-512), as its sin and cos do (``_cos``)
+        u = rng.uniform(0.0, 1.0, count)
+        radius = jitter * np.array([[math.pow(float(x), 1.0 / dim)] for x in u], dtype=np.float64)
         return direction / norm * radius
 
     base = offsets[start_slot] + leader_p if start_slot is not None else offsets + leader_p
