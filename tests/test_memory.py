@@ -204,6 +204,7 @@ def test_a_short_soak_samples_every_process_of_the_recorded_run(tmp_path: Path) 
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     names = {"orchestrator", "world", "leader", "recorder", *(f"agent {i}" for i in range(1, 6))}
+    names.add("fork server")  # forks the local children (docs/architecture.md)
     seen = set().union(*(s["rss_mib"] for s in report["samples"]))
     assert names <= seen, (sorted(seen), proc.stderr)
     assert report["messages_lost"] == 0 and report["log_chunks"] > 0

@@ -283,9 +283,9 @@ def assert_placed(
     orch_pid: int,
     placement: dict[str, tuple[int, ...]] = DEFAULT_PLACEMENT,
 ) -> None:
-    """World and leader on h0 under the orchestrator, followers on h1 under its sshd, followers
-    on h2 started by this test (and those of neither, on h0 under the orchestrator), each seen
-    while the run was live."""
+    """World and leader on h0 under the orchestrator (through its fork server), followers on h1
+    under its sshd, followers on h2 started by this test (and those of neither, on h0 under the
+    orchestrator), each seen while the run was live."""
     missing = [r for r in watch.ROLES if r not in watch.seen]
     assert not missing, f"not seen while the run was live: {missing} (seen: {watch.seen})"
     for role, seen in watch.seen.items():
@@ -318,7 +318,9 @@ def assert_placed(
             f"followers {on_h1} came over several SSH connections (sshd pids {first})"
         )
     for role in ("world", "leader", *(f"agent {i}" for i in range(1, 6) if i not in host_of)):
-        assert watch.seen[role].ancestors[0] == orch_pid, (role, watch.seen[role])
+        # forked by the run's fork server, the orchestrator's child (FORMATION_SPAWN=exec: the
+        # orchestrator's own child)
+        assert orch_pid in watch.seen[role].ancestors[:2], (role, watch.seen[role])
     for fid in placement.get("h2", ()):
         assert watch.seen[f"agent {fid}"].ancestors[0] == os.getpid(), watch.seen[f"agent {fid}"]
 

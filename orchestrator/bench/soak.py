@@ -51,23 +51,32 @@ def role_of(argv: list[str]) -> str | None:
     return None
 
 
+FORK_SERVER = "orchestrator.zygote"  # the role of a run's fork server (orchestrator/zygote.py)
+
+
 def children_of(parent: int) -> dict[int, str]:
-    """The live children of ``parent`` that are processes of a run, by pid: their role."""
-    out: dict[int, str] = {}
+    """The live processes of a run that ``parent`` started, by pid: their role. A run's local
+    children are forked by its fork server, a child of ``parent``: the server's children count
+    (and the server itself, a process of the run too)."""
+    procs: list[tuple[int, int, str]] = []  # pid, parent, role
     for entry in os.listdir("/proc"):
         if not entry.isdigit():
             continue
         try:
             stat = Path(f"/proc/{entry}/stat").read_bytes()
-            if int(stat[stat.rfind(b")") + 2 :].split()[1]) != parent:
-                continue
+            ppid = int(stat[stat.rfind(b")") + 2 :].split()[1])
             argv = Path(f"/proc/{entry}/cmdline").read_bytes().decode().split("\0")
         except (OSError, ValueError, IndexError):
             continue
         role = role_of(argv)
         if role is not None:
-            out[int(entry)] = role
-    return out
+            procs.append((int(entry), ppid, role))
+    servers = {pid for pid, ppid, role in procs if ppid == parent and role == FORK_SERVER}
+    return {
+        pid: "fork server" if role == FORK_SERVER else role
+        for pid, ppid, role in procs
+        if ppid == parent or (ppid in servers and role != FORK_SERVER)
+    }
 
 
 @dataclass
