@@ -13,6 +13,7 @@ import multiprocessing
 import os
 import subprocess
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -105,11 +106,12 @@ def test_drops_only_at_free_ticks_give_no_warning() -> None:
     assert s.saturated_ticks == 1 and s.drops_while_saturated == 0 and s.warning() is None
 
 
-def _hog(seconds: float) -> None:
+def _hog(seconds: float, spinning: Any) -> None:
     import time
 
     end = time.monotonic() + seconds
-    while time.monotonic() < end:
+    spinning.release()  # the run starts once every hog spins (a run starts in a fraction of a
+    while time.monotonic() < end:  # second: its first ticks would otherwise go unstarved)
         pass
 
 
@@ -121,10 +123,13 @@ def test_network_drops_of_a_starved_run_are_all_flagged(tmp_path: Path) -> None:
     reports network drops (late data of starved processes), and every one of them came at a
     tick the world saw saturated; the warning line says so."""
     ctx = multiprocessing.get_context("spawn")
-    hogs = [ctx.Process(target=_hog, args=(120.0,), daemon=True) for _ in range(4)]
+    spinning = ctx.Semaphore(0)
+    hogs = [ctx.Process(target=_hog, args=(120.0, spinning), daemon=True) for _ in range(4)]
     for h in hogs:
         h.start()
     try:
+        for i in range(len(hogs)):
+            assert spinning.acquire(timeout=60), f"hog {i + 1} of {len(hogs)} did not start"
         proc = subprocess.run(
             [
                 *FORMATION,
@@ -156,6 +161,7 @@ def test_network_drops_of_a_starved_run_are_all_flagged(tmp_path: Path) -> None:
     drops = sum(row["network_drops"].values())
     assert drops > 0, row  # the starved processes' data was late
     assert row["cpu_saturated_ticks"] > 0
-    assert row["network_drops_while_saturated"] == drops, row
+    said = {k: row[k] for k in ("network_drops", "cpu_saturated_ticks", "cpu_measured_ticks")}
+    assert row["network_drops_while_saturated"] == drops, said
     assert "network drops came at ticks" in proc.stderr
     assert row["cpu_saturation_warning"] and row["neighbour_lateness_ms"]
