@@ -43,7 +43,8 @@ def test_the_pressure_file_is_read_for_its_some_total() -> None:
 @pytest.mark.fast
 def test_recorded_ticks_are_classified_by_their_share_of_stall() -> None:
     # (wall s, stall s, network drops): a quiet tick, a starved one with drops, a half-starved
-    # one exactly at the threshold, a slow tick whose CPU was free (a real network delay)
+    # one (with the two before it, its 100 ms span: 70 %), a slow tick whose CPU was free (a
+    # real network delay)
     ticks = [(0.010, 0.001, 0), (0.050, 0.045, 3), (0.020, 0.010, 0), (0.200, 0.002, 2)]
     s = Saturation()
     flags = [s.tick(w, st, d) for w, st, d in ticks]
@@ -51,7 +52,7 @@ def test_recorded_ticks_are_classified_by_their_share_of_stall() -> None:
     assert s.as_dict() == {
         "cpu_saturated_ticks": 2,
         "cpu_measured_ticks": 4,
-        "cpu_max_stall_share": 0.9,
+        "cpu_max_stall_share": 0.767,  # tick 1 with tick 0 (a span of 100 ms or all there is)
         "network_drops_while_saturated": 3,
     }
     line = s.warning()
@@ -81,7 +82,7 @@ def test_the_pressure_is_read_once_a_tick_in_back_to_back_windows() -> None:
     assert s.as_dict() == {
         "cpu_saturated_ticks": 2,
         "cpu_measured_ticks": 3,
-        "cpu_max_stall_share": 0.9,
+        "cpu_max_stall_share": 0.767,  # tick 1 with tick 0 (a span of 100 ms or all there is)
         "network_drops_while_saturated": 3,
     }
     unmeasured = TickWindows(lambda: None, iter([0.0, 0.01]).__next__)
@@ -102,8 +103,22 @@ def test_no_pressure_file_leaves_the_ticks_unmeasured_and_says_nothing() -> None
 def test_drops_only_at_free_ticks_give_no_warning() -> None:
     s = Saturation()
     s.tick(0.3, 0.0, 5)
-    s.tick(0.01, 0.009, 0)
+    s.tick(0.12, 0.108, 0)
     assert s.saturated_ticks == 1 and s.drops_while_saturated == 0 and s.warning() is None
+
+
+@pytest.mark.fast
+def test_short_ticks_are_judged_over_the_last_100_ms() -> None:
+    """Ticks of 4 ms whose pressure readings step between 0 % and 100 % (the kernel's totals
+    advance in steps of a few ms): judged over 100 ms, every one of a starved stretch (2 in 3
+    read 100 %) is saturated, and a drop at a tick that read 0 % is flagged; a quiet stretch
+    (1 in 5) is free again once the starved ticks are out of its span."""
+    s = Saturation()
+    starved = [(0.004, 0.004 if (k + 1) % 3 else 0.0, 1 if k == 8 else 0) for k in range(30)]
+    quiet = [(0.004, 0.004 if k % 5 == 0 else 0.0, 0) for k in range(60)]
+    flags = [s.tick(w, st, d) for w, st, d in starved + quiet]
+    assert all(flags[:30]) and not any(flags[-30:]), flags
+    assert starved[8][1] == 0.0 and s.drops_while_saturated == 1 == s.network_drops
 
 
 def _hog(seconds: float, spinning: Any) -> None:

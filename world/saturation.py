@@ -6,7 +6,8 @@ delayed it, or because a process on the way (the sender, the receiver, the world
 CPU. The world tells the two apart for its own host: each tick it notes the tick's wall time and
 how long, within it, some runnable task of the host waited for a CPU (Linux's CPU pressure,
 ``/proc/pressure/cpu``, the "some" line's ``total``, in microseconds). A tick whose share of
-such waiting reaches :data:`SATURATED_SHARE` is **CPU-saturated**; network drops at such a tick
+such waiting, over the last :data:`SPAN_S` of ticks ending with it, reaches
+:data:`SATURATED_SHARE` is **CPU-saturated**; network drops at such a tick
 may be late data from starved processes, not the network.
 
 The classifier (:class:`Saturation`) is pure: it takes each tick's wall time, stall time and
@@ -22,20 +23,28 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 PRESSURE_FILE = "/proc/pressure/cpu"
-SATURATED_SHARE = 0.5  # of a tick's wall time, some task of the host waited for a CPU
+# A tick's share is taken over the last SPAN_S of ticks: the kernel's pressure totals advance
+# in steps of a few ms (beside four CPU hogs on 2 cores a 4 ms tick read 0 % or 100 %, nothing
+# between, and a drop at a tick of 0 % went unflagged), so a shorter window is noise. Measured
+# 2026-12-24 on 2 cores, ring-20 with network links: over 100 ms, 0 % on a quiet machine once
+# past tick 0, 26-100 % beside four or eight hogs (the host-wide "some" share does not reach
+# 100 % there: the run's processes keep waking and taking the CPUs); the network drops of those
+# runs came at 53-100 %. Hence a quarter, where half (the first choice) flipped by the noise.
+SATURATED_SHARE = 0.25  # of the span's wall time, some task of the host waited for a CPU
+SPAN_S = 0.1
 
 
 def stall_us(text: bytes) -> int | None:
     """The ``total`` (microseconds) of the "some" line of a CPU pressure file, or None."""
     for line in text.split(b"\n"):
         if line.startswith(b"some "):
-            for field in line.split():
-                if field.startswith(b"total="):
+            for item in line.split():
+                if item.startswith(b"total="):
                     try:
-                        return int(field[6:])
+                        return int(item[6:])
                     except ValueError:
                         return None
     return None
@@ -110,13 +119,18 @@ class Saturation:
     network_drops: int = 0
     drops_while_saturated: int = 0
     max_share: float = 0.0
+    span_s: float = SPAN_S
+    _recent: list[tuple[float, float]] = field(default_factory=list, repr=False)
 
     def tick(self, wall_s: float, stall_s: float | None, network_drops: int) -> bool:
-        """Add one tick; whether it was CPU-saturated."""
+        """Add one tick; whether it was CPU-saturated: its share of stall over the last
+        :data:`SPAN_S` of ticks ending with it (the tick alone when it is that long)."""
         self.network_drops += network_drops
         if stall_s is None or wall_s <= 0.0:
             return False
-        share = min(max(stall_s / wall_s, 0.0), 1.0)
+        self._recent.append((wall_s, stall_s))
+        wall, stall = self._span()
+        share = min(max(stall / wall, 0.0), 1.0)
         self.measured_ticks += 1
         self.max_share = max(self.max_share, share)
         if share < self.threshold:
@@ -124,6 +138,18 @@ class Saturation:
         self.saturated_ticks += 1
         self.drops_while_saturated += network_drops
         return True
+
+    def _span(self) -> tuple[float, float]:
+        """Wall and stall of the latest ticks that together last SPAN_S (or all there are); the
+        ones before are dropped."""
+        wall = stall = 0.0
+        for i in range(len(self._recent) - 1, -1, -1):
+            w, st = self._recent[i]
+            wall, stall = wall + w, stall + st
+            if wall >= self.span_s - 1e-9:  # (a tick of 50 ms by two clock readings)
+                del self._recent[:i]
+                break
+        return wall, stall
 
     def as_dict(self) -> dict[str, float | int | None]:
         measured = self.measured_ticks > 0
@@ -142,6 +168,7 @@ class Saturation:
             f"{self.drops_while_saturated} of {self.network_drops} network drops came at ticks "
             f"when this host's CPU was saturated ({self.saturated_ticks} of "
             f"{self.measured_ticks} ticks with some task waiting for a CPU >= "
-            f"{self.threshold:.0%} of the tick): they may be late data of starved processes, "
+            f"{self.threshold:.0%} of the tick's last {self.span_s * 1e3:g} ms): they may be "
+            "late data of starved processes, "
             "not the network (docs/results.md, CPU saturation)"
         )
