@@ -8,11 +8,43 @@ import errno
 import ipaddress
 import random
 import socket
+import time
 from pathlib import Path
+
+# How long a port handed out stays held (below); a listener is up well within it.
+HOLD_S = 60.0
+_held: dict[tuple[str, int], tuple[socket.socket, float]] = {}
+
+
+def _hold(host: str, port: int) -> None:
+    """Keep ``port`` bound at ``host`` for :data:`HOLD_S`, with SO_REUSEADDR and not listening:
+    another :func:`free_tcp_port` of this host (whose probe binds without SO_REUSEADDR) then
+    skips it, while the listener it was chosen for (Zenoh's sets SO_REUSEADDR) binds and
+    listens on it all the same (Linux lets two such sockets share a port while neither
+    listens). Two runs started at once on one host (two test workers, a sweep's parallel jobs)
+    otherwise drew the same port between one's probe and its listener ("Address already in
+    use"). Expired holds are released at the next call."""
+    now = time.monotonic()
+    for key, (sock, until) in list(_held.items()):
+        if until <= now:
+            sock.close()
+            del _held[key]
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError:  # taken between the probe and here: nothing to hold
+        sock.close()
+        return
+    old = _held.pop((host, port), None)
+    if old is not None:
+        old[0].close()
+    _held[(host, port)] = (sock, now + HOLD_S)
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A TCP port to listen on (now or a moment later) that is free now.
+    """A TCP port to listen on (now or a moment later) that is free now, held for the listener
+    it is meant for (:func:`_hold`).
 
     It is taken from below the kernel's ephemeral range (``ip_local_port_range``, 32768-60999 by
     default): the OS gives the local port of every outgoing connection from that range, so a
@@ -29,10 +61,13 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
                 s.bind((host, port))
             except OSError:
                 continue
-            return port
+        _hold(host, port)
+        return port
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
-        return int(s.getsockname()[1])
+        port = int(s.getsockname()[1])
+    _hold(host, port)
+    return port
 
 
 def _ephemeral_low() -> int:
