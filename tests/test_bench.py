@@ -50,7 +50,7 @@ def test_bench_scale_writes_the_png_and_one_json_line_with_the_documented_keys(
         "total_rss_mb",
         "cpu_per_follower_tick_us",
     ):
-        assert line[key]["3"] > 0, (key, line)
+        assert (line[key]["3"] or 0) > 0, (key, line[key], line)
     assert set(line["targets"]) == {
         "N = 100 starts, runs 1,000 ticks and shuts down cleanly",
         "ticks/s >= 0.75 x neighbour floor at every N",

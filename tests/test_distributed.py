@@ -596,6 +596,6 @@ def test_bench_runs_the_floor_and_a_real_run_and_prints_one_json_line() -> None:
         "startup_s",
         "agent_rss_mb",
     ):
-        assert line[key]["2"] > 0, (key, line)
+        assert (line[key]["2"] or 0) > 0, (key, line[key], line)
     assert "nbr floor" in res.stdout and "neighbour floor (60 ticks)" in res.stderr
     assert "floor ticks/s" in res.stdout

@@ -167,6 +167,8 @@ def measure_run(
             windows[0].mark(k)
         if total and k >= of:  # the last tick: the CPU times just before the processes exit
             total[0].sample()
+        elif total:  # every progress report (10 a second): a short run is read near its end
+            total[0].sample_cpu()
 
     try:
         result = run(

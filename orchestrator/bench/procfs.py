@@ -141,6 +141,11 @@ class TotalSampler(RssSampler):
 
     def sample(self) -> None:
         super().sample()
+        self.sample_cpu()
+
+    def sample_cpu(self) -> None:
+        """The CPU readings alone (one read of /proc/<pid>/stat each): cheap enough for every
+        progress report of a run, so that a run shorter than the period is read near its end."""
         for pid in self.pids:
             c = cpu_seconds(pid)
             if c is not None:
