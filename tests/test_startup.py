@@ -117,8 +117,11 @@ def finish(orch: subprocess.Popen[str], err: Stderr, timeout_s: float) -> None:
 @pytest.mark.parametrize("role", ROLES)
 def test_a_child_killed_before_tick_0_ends_the_run_at_once(role: str, tmp_path: Path) -> None:
     """Killed as soon as it exists (the others are starting, connecting, or retrying its
-    endpoint); recorded, so the orchestrator is also waiting for its recorder to listen."""
-    orch = start_run(tmp_path, "--set", "run.T=2", "--out", str(tmp_path / "rec"))
+    endpoint); recorded, so the orchestrator is also waiting for its recorder to listen.
+    Exec'd children (FORMATION_SPAWN=exec), as ``stopped_before_tick_0``'s: a forked one can
+    join before a watcher of /proc kills it (beside two CPU hogs the run once reached tick 0
+    first); an exec'd one imports for ~0.4 s of CPU before it can."""
+    orch = start_run(tmp_path, "--set", "run.T=2", "--out", str(tmp_path / "rec"), spawn="exec")
     with ProcWatch(orch.pid) as watch:
         err = Stderr(orch)
         child = first_child(watch, role)
