@@ -524,7 +524,9 @@ def test_a_kill_is_a_sigkill_at_its_tick_and_a_restart_a_new_process(tmp_path: P
     # before it publishes tick 150), alive to the end
     assert second.pid != first.pid and "--rejoin" in second.argv and "--rejoin" not in first.argv
     assert reaped["agent 4 #2"] == {"pid": second.pid, "exit": 0}, reaped
-    assert received[140] < second.first_seen < received[150], (
+    # (a forked child joins within tens of ms, so the watcher may first see it up to one
+    # sampling gap after the world published tick 150)
+    assert received[140] < second.first_seen < received[150] + watch.max_gap_s, (
         f"the new process appeared late or early {gap}"
     )
     assert second.gone_at is None or second.gone_at > received[190]
