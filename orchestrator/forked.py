@@ -208,11 +208,7 @@ class ForkServer:
 
     def last_lines(self, n: int = 3) -> list[str]:
         """The server's last lines (its log: an import that failed, say)."""
-        try:
-            lines = self.log_path.read_text(errors="replace").strip().splitlines()
-        except OSError:
-            return []
-        return lines[-n:]
+        return log_tail(self.log_path, n)
 
     def close(self) -> None:
         """End the server (its stdin closed: it exits; any child left dies with it)."""
@@ -246,3 +242,12 @@ def _running(pid: int) -> bool:
     except OSError:
         return False
     return stat[stat.rfind(b")") + 2 :][:1] not in (b"Z", b"X")
+
+
+def log_tail(path: Path, n: int) -> list[str]:
+    """The last ``n`` lines of a process's log (none when it cannot be read)."""
+    try:
+        lines = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return []
+    return lines[-n:]

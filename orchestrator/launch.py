@@ -22,7 +22,7 @@ from typing import IO, Protocol
 
 from formation.contract.errors import RunFailed
 from formation.contract.hosts import Host
-from formation.orchestrator.forked import ForkServer, ForkServerDied, forking
+from formation.orchestrator.forked import ForkServer, ForkServerDied, forking, log_tail
 from formation.orchestrator.zygote import ROLES
 from formation.transport.lifetime import PARENT_PID_VAR, PDEATHSIG_EXEC
 
@@ -75,11 +75,7 @@ class Child:
         return f"(pid {self.popen.pid}{', ' + what if what else ''})"
 
     def last_lines(self, n: int = 5) -> list[str]:
-        try:
-            lines = self.log_path.read_text(errors="replace").strip().splitlines()
-        except OSError:
-            return []
-        return lines[-n:]
+        return log_tail(self.log_path, n)
 
 
 class Launcher:
