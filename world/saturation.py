@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -120,7 +121,8 @@ class Saturation:
     drops_while_saturated: int = 0
     max_share: float = 0.0
     span_s: float = SPAN_S
-    _recent: list[tuple[float, float]] = field(default_factory=list, repr=False)
+    _recent: deque[tuple[float, float]] = field(default_factory=deque, repr=False)
+    _sums: tuple[float, float] = (0.0, 0.0)  # wall and stall of _recent
 
     def tick(self, wall_s: float, stall_s: float | None, network_drops: int) -> bool:
         """Add one tick; whether it was CPU-saturated: its share of stall over the last
@@ -140,16 +142,15 @@ class Saturation:
         return True
 
     def _span(self) -> tuple[float, float]:
-        """Wall and stall of the latest ticks that together last SPAN_S (or all there are); the
-        ones before are dropped."""
-        wall = stall = 0.0
-        for i in range(len(self._recent) - 1, -1, -1):
-            w, st = self._recent[i]
-            wall, stall = wall + w, stall + st
-            if wall >= self.span_s - 1e-9:  # (a tick of 50 ms by two clock readings)
-                del self._recent[:i]
-                break
-        return wall, stall
+        """Wall and stall of the latest ticks that together last SPAN_S (or all there are): the
+        running sums of ``_recent``, whose older ticks are dropped once the rest still last it
+        (amortised O(1) a tick)."""
+        w, st = self._recent[-1]
+        self._sums = (self._sums[0] + w, self._sums[1] + st)
+        while len(self._recent) > 1 and self._sums[0] - self._recent[0][0] >= self.span_s - 1e-9:
+            w0, st0 = self._recent.popleft()
+            self._sums = (self._sums[0] - w0, self._sums[1] - st0)
+        return self._sums
 
     def as_dict(self) -> dict[str, float | int | None]:
         measured = self.measured_ticks > 0
