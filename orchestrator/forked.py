@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
+from formation.orchestrator.proc import running
 from formation.orchestrator.zygote import MODULE, ROLES, ROOM
 
 SPAWN_VAR = "FORMATION_SPAWN"  # "exec": every child started as `python -m`, no fork server
@@ -197,7 +198,7 @@ class ForkServer:
         live = live_children(self.children)
         end = time.monotonic() + 2.0
         for child in live:  # they die with it (their death signal): seen gone, then reported
-            while _running(child.pid) and time.monotonic() < end:
+            while running(child.pid) and time.monotonic() < end:
                 time.sleep(0.005)  # nothing to wait on: they are not this process's children
             try:
                 with open(child.log_path, "a") as log:
@@ -233,15 +234,6 @@ class ForkServer:
 
 def live_children(children: dict[int, ForkedProcess]) -> list[ForkedProcess]:
     return [c for c in children.values() if c.returncode is None]
-
-
-def _running(pid: int) -> bool:
-    """Whether ``pid`` exists and is no zombie."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_bytes()
-    except OSError:
-        return False
-    return stat[stat.rfind(b")") + 2 :][:1] not in (b"Z", b"X")
 
 
 def log_tail(path: Path, n: int) -> list[str]:

@@ -23,6 +23,7 @@ from typing import IO, Protocol
 from formation.contract.errors import RunFailed
 from formation.contract.hosts import Host
 from formation.orchestrator.forked import ForkServer, ForkServerDied, forking, log_tail
+from formation.orchestrator.proc import proc_state
 from formation.orchestrator.zygote import ROLES
 from formation.transport.lifetime import PARENT_PID_VAR, PDEATHSIG_EXEC
 
@@ -348,30 +349,6 @@ class SshMaster:
                 self.popen.wait(timeout=2.0)
         self.log.close()
         shutil.rmtree(self.dir, ignore_errors=True)
-
-
-# /proc/<pid>/stat's state letter (proc(5)) as a line names it
-PROC_STATES = {
-    "R": "running",
-    "S": "sleeping",
-    "D": "waiting in the kernel (uninterruptible)",
-    "T": "stopped by a signal",
-    "t": "stopped by a debugger",
-    "Z": "exited, not yet reaped",
-    "X": "exited",
-    "I": "idle",
-}
-
-
-def proc_state(pid: int) -> str | None:
-    """The state /proc gives process ``pid`` ('stopped by a signal', 'sleeping', ...), or None
-    (gone, or not Linux)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_bytes()
-    except OSError:
-        return None
-    letter = stat[stat.rfind(b")") + 2 :][:1].decode(errors="replace")
-    return PROC_STATES.get(letter, f"state {letter}")
 
 
 def remote_command(host: Host, role: str, args: Sequence[str]) -> str:

@@ -25,7 +25,8 @@ from formation.contract.keys import Keys
 from formation.contract.messages import control
 from formation.contract.messages.wire import MessageError
 from formation.contract.scenario import Scenario
-from formation.orchestrator.launch import Child, Launcher, proc_state
+from formation.orchestrator.launch import Child, Launcher
+from formation.orchestrator.proc import proc_state
 from formation.orchestrator.versions import ALLOWED, PLATFORM_ALLOWED, REFUSED, REPORTED
 from formation.transport.diagnosis import refused_connection_ids, refused_connections
 from formation.transport.events import EventQueue, JoinTimeout, track_liveliness

@@ -6,8 +6,8 @@ launcher (``orchestrator/forked.py``) so starts this one process per run instead
 roles' modules once (:data:`ROLES`, by name: the orchestrator layer starts them, it does not call
 them), warms the build and platform fingerprints every process sends when it joins, and then
 forks one child per request read from its stdin. It never opens a Zenoh session: a child forked
-after ``zenoh.open`` hangs in its own (../shared/ZENOH-NOTES.md, pitfall 2); after ``import zenoh``
-alone the child's ``zenoh.open`` works (measured, repeatedly).
+after ``zenoh.open`` hangs in its own (docs/architecture.md, Zenoh pitfall 2); after
+``import zenoh`` alone the child's ``zenoh.open`` works (measured, repeatedly).
 
 A request is one JSON line: ``role``, ``argv`` (the role's flags), ``cmdline`` (what the child's
 ``/proc/<pid>/cmdline`` shows: the ``python -m formation.<role> ...`` an exec'd child would have),
@@ -204,10 +204,9 @@ class Server:
                 return
             if pid == 0:
                 return
+            # died setting up: "ready" (a state it was in) before "exit"
             for fd in [fd for fd, p in self.setting_up.items() if p == pid]:
-                self.set_up(
-                    fd, died=True
-                )  # it died setting up: "ready" (a state it was in) before "exit"
+                self.set_up(fd, died=True)
             self.report({"exit": pid, "code": os.waitstatus_to_exitcode(status)})
 
     def fork(self, request: dict[str, Any]) -> None:

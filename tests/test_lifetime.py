@@ -1,6 +1,6 @@
 """A process's lifetime at start-up, in process (issue 23, items 1 and 2): a blocking call made
 interruptible by SIGTERM (``transport.lifetime.interruptible``, around ``zenoh.open``), a
-process's state from /proc (``orchestrator.launch.proc_state``), and the orchestrator's own
+process's state from /proc (``orchestrator.proc.proc_state``), and the orchestrator's own
 pauses (``orchestrator.monitor.Pauses``) turned into the line that ends the run."""
 
 from __future__ import annotations
@@ -101,7 +101,7 @@ def test_a_stop_that_came_before_the_wait_ends_it_before_it_begins(handlers: Non
 
 
 def test_proc_state_names_a_process_s_state() -> None:
-    from formation.orchestrator.launch import PROC_STATES, proc_state
+    from formation.orchestrator.proc import PROC_STATES, proc_state
 
     assert proc_state(os.getpid()) in ("running", "sleeping")
     assert PROC_STATES["T"] == "stopped by a signal"

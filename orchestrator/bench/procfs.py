@@ -8,6 +8,8 @@ import threading
 import time
 from pathlib import Path
 
+from formation.orchestrator.proc import running
+
 
 class RssSampler(threading.Thread):
     """Samples VmHWM (peak resident set) of some processes until stopped; keeps the largest."""
@@ -154,8 +156,4 @@ class TotalSampler(RssSampler):
 
 def alive(pid: int) -> bool:
     """Whether ``pid`` still exists and is not a zombie."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_bytes()
-    except OSError:
-        return False
-    return stat[stat.rfind(b")") + 2 :].split()[0] != b"Z"
+    return running(pid)
